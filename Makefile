@@ -1,0 +1,33 @@
+# vibctl: two commands for a newcomer.
+#   make demo  - create .venv, install, run the controller comparison on the default mill, write a report
+#   make test  - create .venv, install, run the test suite
+PY ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+
+.PHONY: demo test bench docs clean venv
+
+$(STAMP): pyproject.toml
+	$(PY) -m venv $(VENV)
+	$(BIN)/pip install -q --upgrade pip
+	$(BIN)/pip install -q -e '.[dev]'
+	touch $(STAMP)
+
+venv: $(STAMP)
+
+demo: $(STAMP)
+	$(BIN)/vibctl compare --preset csp-f2-f4 --scenario tail-out --controllers pi,lqr-drive,lqr-tension --out out/demo
+	@echo "report: out/demo/report.html"
+
+test: $(STAMP)
+	$(BIN)/python -m pytest -q
+
+bench: $(STAMP)
+	$(BIN)/vibctl bench --out out/bench
+
+docs: $(STAMP)
+	$(BIN)/mkdocs build --strict
+
+clean:
+	rm -rf $(VENV) out site

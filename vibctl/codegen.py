@@ -1,0 +1,68 @@
+"""Compile CasADi functions to native code with the system C compiler, cached on disk.
+
+:func:`compiled` generates C for a ``casadi.Function``, hashes the source, builds a
+shared library once per source (``gcc -O2``) in the cache folder and loads it back
+with ``casadi.external``.  A second process (or test) with the same function gets
+the library from the cache in milliseconds.  Without a C compiler the original
+(interpreted) function is returned, so nothing breaks, only slower.
+
+The cache folder is ``$VIBCTL_CACHE`` or ``~/.cache/vibctl``.
+"""
+from __future__ import annotations
+
+import hashlib
+import os
+import shutil
+import subprocess
+import tempfile
+from pathlib import Path
+
+import casadi as ca
+
+__all__ = ["compiled", "cache_dir", "have_compiler"]
+
+
+def cache_dir() -> Path:
+    d = Path(os.environ.get("VIBCTL_CACHE", Path.home() / ".cache" / "vibctl"))
+    d.mkdir(parents=True, exist_ok=True)
+    return d
+
+
+def have_compiler() -> bool:
+    return shutil.which(os.environ.get("CC", "gcc")) is not None
+
+
+def compiled(f: ca.Function, flags: tuple[str, ...] = ("-O2",)) -> ca.Function:
+    """Native-code version of ``f`` with the same name, inputs and outputs.
+
+    Examples
+    --------
+    >>> import casadi as ca
+    >>> x = ca.SX.sym("x")
+    >>> g = compiled(ca.Function("sq", [x], [x ** 2], ["x"], ["y"]))
+    >>> float(g(3.0))
+    9.0
+    """
+    if not have_compiler() or os.environ.get("VIBCTL_NO_CODEGEN"):
+        return f
+    cg = ca.CodeGenerator(f.name() + ".c", {"with_header": False})
+    cg.add(f)
+    src = cg.dump()
+    key = hashlib.sha1((src + " ".join(flags) + ca.__version__).encode()).hexdigest()[:16]
+    lib = cache_dir() / f"{f.name()}_{key}.so"
+    if not lib.exists():
+        with tempfile.TemporaryDirectory() as tmp:
+            c_file = Path(tmp) / f"{f.name()}.c"
+            c_file.write_text(src)
+            tmp_lib = Path(tmp) / lib.name
+            cc = os.environ.get("CC", "gcc")
+            r = subprocess.run([cc, *flags, "-shared", "-fPIC", "-o", str(tmp_lib), str(c_file), "-lm"],
+                               capture_output=True, text=True)
+            if r.returncode != 0:
+                return f
+            # atomic publish: never leave a half-written library in the cache
+            fd, part = tempfile.mkstemp(dir=cache_dir(), suffix=".part")
+            os.close(fd)
+            shutil.copyfile(tmp_lib, part)
+            os.replace(part, lib)
+    return ca.external(f.name(), str(lib))

@@ -1,0 +1,91 @@
+"""The controller interface the simulator knows, and the two baselines.
+
+A controller is a small object with
+
+* ``name`` (str) and ``speed_loop`` (bool: keep the stands' basic speed PI loops),
+* ``reset(ctx)`` called once before a run with a :class:`Context`,
+* ``__call__(obs) -> u``: the plant input vector (actuator trims in the order of
+  ``ctx.model.input_names``) for one sample, from an :class:`Observation`,
+* ``stats() -> dict`` (optional): solver figures such as ``failures`` and ``fallbacks``.
+
+The simulator applies ``u`` with a zero-order hold over the sample, replaces a
+non-finite ``u`` by zero (counting a failure), and never looks inside.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+
+__all__ = ["Context", "Observation", "Controller", "NoControl", "SpeedPI"]
+
+
+@dataclass(frozen=True)
+class Context:
+    """What a controller may know before a run."""
+
+    model: object  # vibctl.model.MillModel
+    trim: object  # vibctl.trim.Trim at the run's initial schedule
+    dt: float  # controller sample time, s
+
+
+@dataclass(frozen=True)
+class Observation:
+    """What a controller sees at one sample.
+
+    ``x`` is the state the controller may use: the true plant state for state
+    feedback, the estimator's estimate for output feedback.  ``y`` are the sensor
+    readings (names in ``y_names``), ``p`` the schedule (strip presence etc.),
+    ``d`` the estimated load-torque disturbance per stand (N m) or ``None``.
+    """
+
+    t: float
+    x: np.ndarray
+    y: np.ndarray
+    y_names: tuple
+    p: np.ndarray
+    d: np.ndarray | None = None
+
+
+@runtime_checkable
+class Controller(Protocol):
+    name: str
+    speed_loop: bool
+
+    def reset(self, ctx: Context) -> None: ...
+
+    def __call__(self, obs: Observation) -> np.ndarray: ...
+
+
+class _ZeroTrim:
+    """Applies no trim: the plant runs on its basic automation alone."""
+
+    zero_input = True  # lets the simulator integrate whole blocks in compiled code
+
+    def reset(self, ctx: Context) -> None:
+        self._u = np.zeros(ctx.model.nu)
+
+    def __call__(self, obs: Observation) -> np.ndarray:
+        return self._u
+
+    def stats(self) -> dict:
+        return {"failures": 0, "fallbacks": 0}
+
+
+class NoControl(_ZeroTrim):
+    """``none``: open-loop constant motor torque (the published simulation).
+
+    The speed loops are opened and the torque reference stays at its trim value,
+    so the drive only feels the motor-torque ripple and the roll-gap excitation.
+    """
+
+    name = "none"
+    speed_loop = False
+
+
+class SpeedPI(_ZeroTrim):
+    """``pi``: the industrial baseline, the stands' PI speed loops (and looper automation) alone."""
+
+    name = "pi"
+    speed_loop = True

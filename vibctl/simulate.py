@@ -1,0 +1,336 @@
+"""Closed-loop simulation of a mill model under a scenario, a controller and an estimator.
+
+The controller runs at a fixed sample time (default 1 ms); between samples the
+plant is integrated by compiled CasADi RK4 substeps (``n_sub`` per sample, inputs
+held).  Controllers that apply no trim (``none``, ``pi``) without an estimator run
+as one CasADi ``mapaccum`` call over the whole record.
+
+The simulator knows controllers and estimators only through their small
+interfaces (:mod:`vibctl.controllers.base`, :class:`Estimator`).
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+
+from .codegen import compiled
+from .controllers.base import Context, Observation
+from .model import MillModel
+from .params import ParameterError
+from .scenarios import Scenario
+from .trim import Trim, trim
+
+__all__ = ["SensorModel", "Estimator", "SimResult", "simulate", "measurement_names"]
+
+
+@dataclass(frozen=True)
+class SensorModel:
+    """What a real drive measures, and how well (seeded, documented noise).
+
+    * motor speed from a sin/cos encoder interpolated to ``encoder_counts`` per
+      revolution, differentiated over one sample: quantization
+      ``2 pi / (counts dt)`` (6.0e-3 rad/s at 2**20 counts and 1 ms) plus white
+      noise ``omega_noise`` (rad/s);
+    * motor torque from the measured current: white noise ``torque_noise`` (N m,
+      0.25 % of a 4 MN m drive);
+    * gap tension from looper load cells: ``tension_noise`` relative to the set point;
+    * looper angle from its encoder: ``angle_noise`` (rad);
+    * ``delay_steps`` whole samples of measurement delay.
+    """
+
+    omega_noise: float = 2e-3
+    encoder_counts: int = 2**20
+    torque_noise: float = 1e4
+    tension_noise: float = 0.01
+    angle_noise: float = 1e-3
+    delay_steps: int = 0
+
+    def __post_init__(self):
+        for n in ("omega_noise", "torque_noise", "tension_noise", "angle_noise"):
+            v = getattr(self, n)
+            if not (np.isfinite(v) and v >= 0):
+                raise ParameterError(f"sensor {n}={v!r} must be finite and >= 0")
+        if not (isinstance(self.encoder_counts, int) and self.encoder_counts >= 0):
+            raise ParameterError(f"sensor encoder_counts={self.encoder_counts!r} must be an integer >= 0 (0: no quantization)")
+        if not (isinstance(self.delay_steps, int) and 0 <= self.delay_steps <= 100):
+            raise ParameterError(f"sensor delay_steps={self.delay_steps!r} must be an integer in [0, 100]")
+
+
+def measurement_names(model: MillModel) -> tuple[str, ...]:
+    names = []
+    for s in model.stands:
+        names += [f"{s}.omega_M", f"{s}.motor_torque"]
+    for g in model.mill.gaps:
+        names.append(f"{g.name}.tension")
+        if g.looper is not None:
+            names.append(f"{g.name}.looper_angle")
+    return tuple(names)
+
+
+class _Sensors:
+    def __init__(self, model: MillModel, sensors: SensorModel, dt: float, rng):
+        self.names = measurement_names(model)
+        self.idx = np.array([model.index(n) for n in self.names])
+        std = []
+        self.quant = np.zeros(len(self.names))
+        for i, n in enumerate(self.names):
+            sig = n.split(".")[-1]
+            if sig == "omega_M":
+                std.append(sensors.omega_noise)
+                if sensors.encoder_counts:
+                    self.quant[i] = 2 * np.pi / (sensors.encoder_counts * dt)
+            elif sig == "motor_torque":
+                std.append(sensors.torque_noise)
+            elif sig == "tension":
+                std.append(sensors.tension_noise * model.mill.gap(n.split(".")[0]).sigma_ref)
+            else:
+                std.append(sensors.angle_noise)
+        self.std = np.array(std)
+        self.rng = rng
+        self.buf: list[np.ndarray] = []
+        self.delay = sensors.delay_steps
+
+    def __call__(self, x: np.ndarray) -> np.ndarray:
+        y = x[self.idx].copy()
+        q = self.quant > 0
+        y[q] = np.round(y[q] / self.quant[q]) * self.quant[q]
+        y = y + self.std * self.rng.standard_normal(y.size)
+        self.buf.append(y)
+        if len(self.buf) > self.delay + 1:
+            self.buf.pop(0)
+        return self.buf[0]
+
+
+class Estimator(Protocol):
+    """State estimator interface (e.g. :class:`vibctl.estimation.MillEKF`).
+
+    ``reset(ctx, y_names)`` once; then each sample ``update(y, u_prev, p, t)``
+    returns ``(x_hat, d_hat)``: the plant-state estimate and the estimated load
+    torque disturbance per stand (N m, or ``None``).
+    """
+
+    name: str
+
+    def reset(self, ctx: Context, y_names: tuple) -> None: ...
+
+    def update(self, y: np.ndarray, u_prev: np.ndarray, p: np.ndarray, t: float): ...
+
+
+@dataclass
+class SimResult:
+    """A run: sample times ``t`` (s) and named signals in SI units (``STAND.SIGNAL``)."""
+
+    t: np.ndarray
+    signals: dict
+    preset: str
+    scenario: Scenario
+    controller: str
+    status: str
+    trim: Trim
+    model: MillModel = field(repr=False)
+    step_times_s: np.ndarray = field(default_factory=lambda: np.zeros(0), repr=False)
+    solver: dict = field(default_factory=dict)
+    events: list = field(default_factory=list)
+    wall_time_s: float = 0.0
+
+    def __getitem__(self, name: str) -> np.ndarray:
+        try:
+            return self.signals[name]
+        except KeyError:
+            raise KeyError(f"no signal {name!r}; have {', '.join(sorted(self.signals))}") from None
+
+    @property
+    def dt(self) -> float:
+        return float(self.t[1] - self.t[0])
+
+    def to_dataframe(self):
+        """All signals as a pandas DataFrame indexed by ``t`` (s)."""
+        import pandas as pd
+
+        df = pd.DataFrame(self.signals)
+        df.insert(0, "t", self.t)
+        return df
+
+    def plot(self, signals=("shaft_torque", "omega_L", "motor_torque"), stands=None, ax=None):
+        """Plot per-stand signals (one axis per signal) and the gap tensions; returns the figure."""
+        from .plotting import plot_result
+
+        return plot_result(self, signals=signals, stands=stands, axes=ax)
+
+
+BLOCK = 200  # samples per compiled block of the open-loop path
+
+
+def compiled_step(model: MillModel, dt: float, n_sub: int):
+    """The model's sample step compiled to native code (cached per model)."""
+    key = ("step_c", float(dt), int(n_sub))
+    if key not in model._cache:
+        model._cache[key] = compiled(model.step_function(dt, n_sub))
+    return model._cache[key]
+
+
+def _block_function(model: MillModel, dt: float, n_sub: int):
+    key = ("block_c", float(dt), int(n_sub))
+    if key not in model._cache:
+        model._cache[key] = compiled(model.step_function(dt, n_sub).mapaccum("sim_block", BLOCK))
+    return model._cache[key]
+
+
+def _zero_input(controller) -> bool:
+    return bool(getattr(controller, "zero_input", False))
+
+
+def simulate(model: MillModel, scenario: Scenario, controller, estimator=None, dt: float = 1e-3,
+             n_sub: int = 4, duration: float | None = None, seed: int = 0,
+             sensors: SensorModel | None = None, x0: np.ndarray | None = None) -> SimResult:
+    """Run ``controller`` (and ``estimator``) on ``model`` through ``scenario``.
+
+    Parameters
+    ----------
+    model : plant from :func:`vibctl.model.build_model`.
+    scenario : from :func:`vibctl.scenarios.get_scenario`.
+    controller : object with the :class:`~vibctl.controllers.base.Controller` interface.
+    estimator : optional :class:`Estimator`; the controller then sees its estimate.
+    dt : controller sample time in s, in [1e-4, 0.05].
+    n_sub : RK4 substeps per sample, in [1, 100].
+    duration : run length in s (default: the scenario's), in (0, 600].
+    seed : sensor-noise seed.
+    sensors : :class:`SensorModel` (default noise levels).
+    x0 : initial state (default: the trim of the scenario's first sample).
+
+    Returns
+    -------
+    SimResult
+    """
+    if not (np.isfinite(dt) and 1e-4 <= dt <= 0.05):
+        raise ParameterError(f"dt={dt!r} s out of range; valid [1e-4, 0.05] s")
+    if not (isinstance(n_sub, int) and 1 <= n_sub <= 100):
+        raise ParameterError(f"n_sub={n_sub!r} out of range; valid integer [1, 100]")
+    if duration is not None and not (np.isfinite(duration) and 0 < duration <= 600):
+        raise ParameterError(f"duration={duration!r} s out of range; valid (0, 600] s")
+    scenario.check(model)
+    sensors = sensors or SensorModel()
+    t = scenario.times(dt, duration)
+    N = t.size - 1
+    P = scenario.schedule(model, t)
+    if not controller.speed_loop:
+        P[model.schedule_index("speed_loop")] = 0.0
+    tr = trim(model, P[:, 0])
+    x = tr.x.copy() if x0 is None else np.asarray(x0, dtype=float).copy()
+    ctx = Context(model=model, trim=tr, dt=dt)
+    controller.reset(ctx)
+    step = compiled_step(model, dt, n_sub)
+    rng = np.random.default_rng(seed)
+    meas = _Sensors(model, sensors, dt, rng)
+    X = np.empty((model.nx, N + 1))
+    U = np.zeros((model.nu, N + 1))
+    X[:, 0] = x
+    step_times = []
+    failures = 0
+    status = "ok"
+    t_wall = time.perf_counter()
+    xhat_log = None
+    if _zero_input(controller) and estimator is None:
+        F = _block_function(model, dt, n_sub)
+        nb = -(-N // BLOCK)
+        Ppad = np.concatenate([P[:, :N], np.repeat(P[:, N - 1:N], nb * BLOCK - N, axis=1)], axis=1)
+        tpad = t[0] + dt * np.arange(nb * BLOCK)
+        Upad = np.zeros((model.nu, nb * BLOCK))
+        xb = x
+        for b in range(nb):
+            sl = slice(b * BLOCK, (b + 1) * BLOCK)
+            Xb = np.asarray(F(xb, Upad[:, sl], Ppad[:, sl], tpad[sl]))
+            n_keep = min(BLOCK, N - b * BLOCK)
+            X[:, 1 + b * BLOCK: 1 + b * BLOCK + n_keep] = Xb[:, :n_keep]
+            xb = Xb[:, -1]
+            if not np.all(np.isfinite(xb)):
+                X[:, 1 + b * BLOCK + n_keep:] = np.nan
+                break
+    else:
+        if estimator is not None:
+            estimator.reset(ctx, meas.names)
+            xhat_log = np.empty((model.nx, N + 1))
+        u_prev = np.zeros(model.nu)
+        for k in range(N):
+            y = meas(x)
+            d = None
+            if estimator is not None:
+                xh, d = estimator.update(y, u_prev, P[:, k], t[k])
+                xhat_log[:, k] = xh
+                xs = xh
+            else:
+                xs = x
+            obs = Observation(t=t[k], x=xs, y=y, y_names=meas.names, p=P[:, k], d=d)
+            c0 = time.perf_counter()
+            u = np.asarray(controller(obs), dtype=float).ravel()
+            step_times.append(time.perf_counter() - c0)
+            if u.shape != (model.nu,) or not np.all(np.isfinite(u)):
+                failures += 1
+                u = np.zeros(model.nu)
+            U[:, k] = u
+            x = np.asarray(step(x, u, P[:, k], t[k])).ravel()
+            X[:, k + 1] = x
+            u_prev = u
+            if not np.all(np.isfinite(x)):
+                break
+        if xhat_log is not None:
+            xhat_log[:, N] = xhat_log[:, N - 1]
+    wall = time.perf_counter() - t_wall
+    finite = np.all(np.isfinite(X), axis=0)
+    if not finite.all():
+        last = int(np.argmin(finite))
+        status = "non_finite_state"
+        X, U, P, t = X[:, :last], U[:, :last], P[:, :last], t[:last]
+        if xhat_log is not None:
+            xhat_log = xhat_log[:, :last]
+    U[:, -1] = U[:, -2] if U.shape[1] > 1 else U[:, -1]
+    Y = np.asarray(model._cache.setdefault(("ymap", X.shape[1]), model.y.map(X.shape[1]))(X, U, P, t))
+    signals = {n: Y[i] for i, n in enumerate(model.output_names)}
+    for i, n in enumerate(model.input_names):
+        signals[n] = U[i]
+    if xhat_log is not None:
+        Yh = np.asarray(model.y.map(X.shape[1])(xhat_log, U, P, t))
+        for s in model.stands:
+            i = model.output_index(f"{s}.shaft_torque")
+            signals[f"{s}.shaft_torque_est"] = Yh[i]
+    events = []
+    for g in model.mill.gaps:
+        sig = signals[f"{g.name}.tension"]
+        pres = P[model.schedule_index(f"{g.name}.present")] > 0.5
+        # established strip: present for at least 0.3 s
+        run = np.zeros_like(pres, dtype=int)
+        c = 0
+        for k, pk in enumerate(pres):
+            c = c + 1 if pk else 0
+            run[k] = c
+        # established strip: tension reached half its set point since the gap filled
+        est = np.zeros_like(pres)
+        reached = False
+        for k in range(pres.size):
+            reached = bool(pres[k]) and (reached or sig[k] >= 0.5 * g.sigma_ref)
+            est[k] = reached
+        slack = est & (run * dt >= 0.05) & (sig <= 1e-3 * g.sigma_ref)
+        if slack.any():
+            events.append({"event": "strip_slack", "gap": g.name, "t": float(t[np.argmax(slack)])})
+    if status == "ok" and events:
+        status = "strip_slack"
+    stats = dict(getattr(controller, "stats", lambda: {})())
+    failures += int(stats.get("failures", 0))
+    fallbacks = int(stats.get("fallbacks", 0))
+    if status == "ok" and fallbacks:
+        status = "solver_fallback"
+    st = np.asarray(step_times) * 1e3
+    solver = {
+        "step_time_ms_median": float(np.median(st)) if st.size else 0.0,
+        "step_time_ms_p95": float(np.percentile(st, 95)) if st.size else 0.0,
+        "step_time_ms_max": float(st.max()) if st.size else 0.0,
+        "failures": failures,
+        "fallbacks": fallbacks,
+    }
+    solver.update({k: v for k, v in stats.items() if k not in ("failures", "fallbacks")})
+    return SimResult(t=t, signals=signals, preset=model.mill.name, scenario=scenario, controller=controller.name,
+                     status=status, trim=tr, model=model, step_times_s=np.asarray(step_times), solver=solver,
+                     events=events, wall_time_s=wall)
