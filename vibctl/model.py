@@ -31,6 +31,8 @@ Per gap ``G`` between stand i and i+1 (tension stress s in Pa)::
     J_lp theta'' = T_lp - s B h l'(theta) - T_w(theta) - D_lp theta'
     T_lp = s_ref B h l'(theta) + T_w(theta) + u_lp        (tension-holding feedforward)
 
+The arm has end stops at 5 and 45 deg.
+
 with the looper geometry l(theta) of Choi, Rossiter & Fleming (2007), the tension
 torque from virtual work (force times dl/dtheta) and the gravity moment of arm and
 strip.  The angle PI trims the upstream stand's speed (mass-flow loop).
@@ -52,6 +54,10 @@ __all__ = ["MillModel", "build_model", "looper_strip_length", "STAND_STATES", "G
 G_ACC = 9.81
 TAU_RELAX = 0.005  # s: a gap without strip relaxes its (numerical) tension state to zero
 TAU_AW = 0.05  # s: back-calculation anti-windup time constant of the speed PI
+LOOPER_THETA_MIN = math.radians(5.0)  # rad: looper arm end stops (working range 5-45 deg)
+LOOPER_THETA_MAX = math.radians(45.0)
+LOOPER_STOP_K = 1e7  # N m/rad: end-stop stiffness
+LOOPER_STOP_D = 2e5  # N m s/rad: end-stop damping (about critical for J_lp ~ 1500 kg m^2)
 
 STAND_STATES = ("twist", "omega_M", "omega_L", "motor_torque", "speed_int")
 LOOPER_STATES = ("looper_angle", "looper_rate", "looper_int")
@@ -327,6 +333,12 @@ def build_model(mill: MillParams) -> MillModel:
 
     strip_speed = {}
     sig_bf = {}
+    load_ff = {}
+    for s in stands:
+        ps = passes[s.name]
+        sb_set, sf_set = tens[s.name]
+        mu0 = s.mu_a * math.exp(-s.mu_b * s.R * speeds[s.name] + s.mu_c)
+        load_ff[s.name] = (ps.P * s.R * mu0 + (sb_set * s.B * s.H - sf_set * s.B * s.h) * s.R) / s.gear_ratio
     for i, s in enumerate(stands):
         d = S[s.name]
         lam = d["load"]
@@ -363,7 +375,10 @@ def build_model(mill: MillParams) -> MillModel:
         tw = d["twist"]
         T_ML = s.K * (1 - tw**2 / 6) * tw + s.C * (1 + s.gamma * dw**2) * dw
         e = speed_loop * (d["omega_ref"] + d["u_w"] + looper_trim[s.name] - d["omega_M"])
-        T_ref = d["x_I"] + s.Kp * e + d["u_T"]
+        # load-torque feedforward of the basic automation (impact-drop compensation): the set-up
+        # model's rolling torque, switched with the strip presence
+        T_ff = lam * load_ff[s.name]
+        T_ref = d["x_I"] + s.Kp * e + d["u_T"] + T_ff
         T_ref_sat = ca.fmin(ca.fmax(T_ref, -s.T_M_max), s.T_M_max)
         dT = ca.fmin(ca.fmax((T_ref_sat - d["T_M"]) / s.tau_T, -s.dT_M_max), s.dT_M_max)
         dxI = s.Ki * e + speed_loop * (T_ref_sat - T_ref) / TAU_AW
@@ -424,12 +439,16 @@ def build_model(mill: MillParams) -> MillModel:
             T_ff = d["looper_ff"] * (g.sigma_ref * A_strip * d["dell"] + T_w)
             T_lp = ca.fmin(ca.fmax(T_ff + d["u_lp"], -lp.T_lp_max), lp.T_lp_max)
             T_sig = sig * A_strip * d["dell"]
-            acc = (T_lp - T_sig - T_w - lp.D_lp * thd) / lp.J_lp
+            # mechanical end stops of the arm (stiff spring-damper outside the working range)
+            over = ca.fmax(th - LOOPER_THETA_MAX, 0) + ca.fmin(th - LOOPER_THETA_MIN, 0)
+            in_stop = ca.if_else(ca.fabs(over) > 0, 1, 0)
+            T_stop = -LOOPER_STOP_K * over - in_stop * LOOPER_STOP_D * thd
+            acc = (T_lp - T_sig - T_w - lp.D_lp * thd + T_stop) / lp.J_lp
             rhs[th] = thd
             rhs[thd] = pres * acc - (1 - pres) * thd / 0.05
             rhs[d["x_th"]] = pres * lp.K_i_theta * (lp.theta_ref - th)
             outs[g.name + ".looper_angle"] = th
-            outs[g.name + ".looper_torque"] = T_lp
+            outs[g.name + ".looper_motor_torque"] = T_lp
 
     x = ca.vertcat(*sx)
     u = ca.vertcat(*uu) if uu else ca.SX(0, 1)

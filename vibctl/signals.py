@@ -595,36 +595,74 @@ class _NoDecay(ValueError):
 
 
 def _damping_input(x, fs, f_band):
-    """Validate and optionally band-pass; return (fs, y, filter function)."""
+    """Validate and optionally band-pass.
+
+    Returns ``(fs, x, y, filt, settle_s)``: the raw record, the filtered one,
+    the filter function (None without `f_band`) and the filter's settling
+    time (three time constants of its slowest pole, 0 without `f_band`).
+    """
     fs = _as_fs(fs)
     x = _as_signal(x)
     if f_band is None:
-        return fs, x, None
+        return fs, x, x, None, 0.0
     lo, hi = _as_band(f_band, fs)
     sos = _band_sos(fs, lo, hi, _DAMPING_BAND_ORDER)
+    _, poles, _ = _sig.sos2zpk(sos)
+    slowest = float(np.min(-np.log(np.abs(poles)))) * fs     # 1/s
+    settle_s = 3.0 / slowest
 
     def filt(v):
         return _zero_phase(sos, v, lo, fs)
 
-    return fs, filt(x), filt
+    return fs, x, filt(x), filt, settle_s
 
 
 def _refined_extrema(y, idx):
-    """Parabolic refinement of |y| extrema at sample indices `idx`: (positions, amplitudes)."""
+    """Least-squares parabola refinement of the extrema of `y` at sample indices `idx`.
+
+    Each extremum is fitted over +-1/8 of the local period (at least 3
+    samples), which averages the noise on a flat crest instead of picking
+    its largest sample (that would inflate small peaks). All crests of a
+    damped sinusoid share one shape, so the common model error cancels in
+    amplitude ratios. Returns (fractional positions in samples, |amplitudes|).
+    """
     n = y.size
+    spacing = float(np.median(np.diff(idx))) if idx.size > 1 else 4.0   # half period
+    h = max(1, int(round(spacing / 4.0)))
+    offs = np.arange(-h, h + 1)
+    inner = (idx - h >= 0) & (idx + h <= n - 1)
     pos = idx.astype(float)
     amp = np.abs(y[idx])
-    inner = (idx > 0) & (idx < n - 1)
     i = idx[inner]
-    s = np.sign(y[i])
-    a, b, c = s * y[i - 1], s * y[i], s * y[i + 1]
-    den = a - 2.0 * b + c
-    ok = den < 0.0
-    p = np.zeros_like(b)
-    p[ok] = np.clip(0.5 * (a[ok] - c[ok]) / den[ok], -0.5, 0.5)
-    pos[inner] = i + p
-    amp[inner] = b - 0.25 * (a - c) * p
+    if i.size:
+        sgn = np.sign(y[i])[:, None]
+        win = y[i[:, None] + offs] * sgn                          # crests made positive
+        V = np.column_stack([offs ** 2, offs, np.ones_like(offs)]).astype(float)
+        qa, qb, qc = np.linalg.lstsq(V, win.T, rcond=None)[0]
+        ok = qa < 0.0
+        p = np.zeros_like(qa)
+        p[ok] = np.clip(-qb[ok] / (2.0 * qa[ok]), -h, h)
+        pos[inner] = i + p
+        amp[inner] = np.where(ok, qa * p ** 2 + qb * p + qc, amp[inner])
     return pos, amp
+
+
+def _alternating_extrema(y, floor, distance):
+    """Maxima and minima with prominence > floor, alternating in sign (runs keep the largest)."""
+    i_max, _ = _sig.find_peaks(y, prominence=floor, distance=distance)
+    i_min, _ = _sig.find_peaks(-y, prominence=floor, distance=distance)
+    idx = np.concatenate([i_max, i_min])
+    sgn = np.concatenate([np.ones(i_max.size), -np.ones(i_min.size)])
+    order = np.argsort(idx)
+    idx, sgn = idx[order], sgn[order]
+    if idx.size == 0:
+        return idx, sgn
+    run = np.concatenate([[0], np.cumsum(sgn[1:] != sgn[:-1])])
+    mag = np.abs(y[idx])
+    best = np.lexsort((-mag, run))           # per run, largest magnitude first
+    first = np.concatenate([[True], run[best][1:] != run[best][:-1]])
+    keep = np.sort(best[first])
+    return idx[keep], sgn[keep]
 
 
 def _decay_extrema(y, fs):
@@ -641,24 +679,16 @@ def _decay_extrema(y, fs):
     if peak == 0.0:
         raise _NoDecay("x is identically zero: no free decay")
     floor = max(_FLOOR_FACTOR * float(np.std(tail)), _REL_FLOOR * peak)
-    i_max, _ = _sig.find_peaks(y, prominence=floor)
-    i_min, _ = _sig.find_peaks(-y, prominence=floor)
-    idx = np.concatenate([i_max, i_min])
-    sgn = np.concatenate([np.ones(i_max.size), -np.ones(i_min.size)])
-    order = np.argsort(idx)
-    idx, sgn = idx[order], sgn[order]
     need = int(2 * MIN_DECAY_CYCLES) + 1
+    idx, sgn = _alternating_extrema(y, floor, None)
     if idx.size < need:
         raise _NoDecay(
             f"x: no free decay found (fewer than {MIN_DECAY_CYCLES:g} cycles above the noise floor)"
         )
-    # collapse runs of equal sign to the largest member
-    run = np.concatenate([[0], np.cumsum(sgn[1:] != sgn[:-1])])
-    mag = np.abs(y[idx])
-    best = np.lexsort((-mag, run))           # per run, largest magnitude first
-    first = np.concatenate([[True], run[best][1:] != run[best][:-1]])
-    keep = np.sort(best[first])
-    idx, sgn = idx[keep], sgn[keep]
+    # Second pass: same-sign extrema at least 0.6 periods apart, which
+    # removes noise wiggles on flat crests (they would count as half cycles).
+    half = float(np.median(np.diff(idx)))
+    idx, sgn = _alternating_extrema(y, floor, max(1.0, 1.2 * half))
     t_pos, amp = _refined_extrema(y, idx)
     start = int(np.argmax(amp))
     below = np.flatnonzero(amp[start:] <= floor)
@@ -691,22 +721,47 @@ def _zeta_from(sigma, omega_d):
     return sigma / wn, wn / (2.0 * np.pi)
 
 
-def _log_decrement_fit(y, fs):
-    """Log decrement from alternating extrema; returns (zeta, f_n_hz)."""
+def _log_decrement_fit(y, fs, settle_s=0.0):
+    """Log decrement from alternating extrema; returns (zeta, f_n_hz).
+
+    Extrema within `settle_s` after the largest one are skipped (band-pass
+    ringing).
+    """
     idx, t, amp, sgn, _ = _decay_extrema(y, fs)
+    if settle_s > 0.0:
+        keep = t >= t[0] + settle_s
+        idx, t, amp, sgn = idx[keep], t[keep], amp[keep], sgn[keep]
+        if idx.size < int(2 * MIN_DECAY_CYCLES) + 1:
+            raise _NoDecay(
+                f"x: decay too fast for the band-pass (settling {settle_s:.3g} s): "
+                "use f_band=None or a lower f_lo"
+            )
     k = np.arange(idx.size, dtype=float)     # half-cycle index
-    # log|peak| = c_sign - (delta/2) k ; separate intercepts for maxima/minima
-    # absorb a small offset. Weights amp**2 ~ inverse variance of log(amp)
-    # for additive noise.
-    w = (amp / amp[0]) ** 2
-    A = np.column_stack([k, sgn > 0, sgn < 0]).astype(float) * np.sqrt(w)[:, None]
-    coef, *_ = np.linalg.lstsq(A, np.log(amp) * np.sqrt(w), rcond=None)
+    # log|peak| = c_sign - (delta/2) k ; separate intercepts for maxima and
+    # minima absorb a small offset. Weighted least squares with weights
+    # (fitted amplitude)**2 ~ inverse variance of log(amp) under additive
+    # noise: first an unweighted fit, then reweighted from its prediction
+    # (not from the noisy amplitudes themselves, which would bias the slope).
+    design = np.column_stack([k, sgn > 0, sgn < 0]).astype(float)
+    log_amp = np.log(amp)
+    w = np.ones_like(k)
+    for _ in range(3):
+        sw = np.sqrt(w)[:, None]
+        coef, *_ = np.linalg.lstsq(design * sw, log_amp * sw[:, 0], rcond=None)
+        pred = design @ coef
+        w = np.exp(2.0 * (pred - pred.max()))
     delta = -2.0 * float(coef[0])             # per full cycle
-    half_period, _, _ = _wls_line(k, t, np.ones_like(k))
+    half_period, _, _ = _wls_line(k, t, w)
     if delta <= 0.0 or half_period <= 0.0:
         raise _NoDecay("x: the oscillation does not decay (log decrement <= 0)")
     t_d = 2.0 * half_period
-    return _zeta_from(delta / t_d, 2.0 * np.pi / t_d)
+    sigma = delta / t_d
+    if settle_s > 0.0 and sigma > 0.7 * 3.0 / settle_s:
+        raise _NoDecay(
+            f"x: decay rate {sigma:.3g} 1/s is comparable with the band-pass ringing "
+            f"({3.0 / settle_s:.3g} 1/s): use f_band=None, a lower f_lo, or hilbert_damping"
+        )
+    return _zeta_from(sigma, 2.0 * np.pi / t_d)
 
 
 def log_decrement(x, fs, f_band=None):
@@ -754,12 +809,16 @@ def log_decrement(x, fs, f_band=None):
     >>> round(log_decrement(x, fs), 4)
     0.05
     """
-    fs, y, _ = _damping_input(x, fs, f_band)
-    return float(_log_decrement_fit(y, fs)[0])
+    fs, _, y, _, settle_s = _damping_input(x, fs, f_band)
+    return float(_log_decrement_fit(y, fs, settle_s)[0])
 
 
-def _hilbert_fit(y, fs, filt, idx, t_ext, n_iter=30):
-    """Hilbert envelope / phase fit with end-effect correction; returns (zeta, f_n, r2)."""
+def _hilbert_fit(x, y, fs, filt, idx, t_ext, n_iter=200):
+    """Hilbert envelope / phase fit with end-effect correction; returns (zeta, f_n, r2).
+
+    `x` is the raw record, `y = filt(x)` (or `x` when `filt` is None), `idx`
+    and `t_ext` the decay extrema of `y` from :func:`_decay_extrema`.
+    """
     n = y.size
     t_d = 2.0 * float(np.median(np.diff(t_ext)))          # damped period estimate
     guard = max(1, int(round(0.25 * t_d * fs)))           # exclude the record edges
@@ -771,36 +830,46 @@ def _hilbert_fit(y, fs, filt, idx, t_ext, n_iter=30):
     tau_all = (np.arange(n) - i0) / fs
     tau = tau_all[seg]
     post = tau_all >= 0.0
-    zseg = _sig.hilbert(y)[seg]
+    f = filt if filt is not None else (lambda v: v)
 
-    def fit(zs):
+    def fit(zs, weight):
         env = np.abs(zs)
         ok = env > 0
-        w = (env[ok] / env[ok].max()) ** 2
+        w = weight[ok] / weight[ok].max()
         s, _, r2 = _wls_line(tau[ok], np.log(env[ok]), w)
         wd, _, _ = _wls_line(tau[ok], np.unwrap(np.angle(zs[ok])), w)
         return -s, wd, r2
 
-    sigma, omega_d, r2 = fit(zseg)
+    # Start from the spacing and decrement of the extrema.
+    z_ext, fn_ext = _log_decrement_fit(y, fs)
+    sigma = z_ext * 2.0 * np.pi * fn_ext
+    omega_d = 2.0 * np.pi * fn_ext * np.sqrt(1.0 - z_ext ** 2)
+    r2 = 0.0
+    # Data from the window start on (after removing the settled value, so
+    # the cut at i0 adds no offset step), through the same filter.
+    settled = float(np.mean(x[-max(n // 10, _MIN_SAMPLES):]))
+    y_post = f(np.where(post, x - settled, 0.0))
+    slow = [f(post.astype(float)), f(np.where(post, tau_all, 0.0))] if filt is not None else []
     for _ in range(n_iter):
         if not (sigma > 0 and omega_d > 0):
             break
-        # Model free decay from i0 on; pass its basis through the same filter
-        # as the data so filter transients are part of the model.
+        # Model free decay from i0 on; pass its basis through the same
+        # filter as the data so filter transients are part of the model.
         decay = np.where(post, np.exp(-sigma * np.where(post, tau_all, 0.0)), 0.0)
-        bc = decay * np.cos(omega_d * tau_all)
-        bs = decay * np.sin(omega_d * tau_all)
-        fc, fsn = (filt(bc), filt(bs)) if filt is not None else (bc, bs)
-        basis = np.column_stack([fc[seg], fsn[seg]])
-        (a, b), *_ = np.linalg.lstsq(basis, y[seg], rcond=None)
+        fc = f(decay * np.cos(omega_d * tau_all))
+        fsn = f(decay * np.sin(omega_d * tau_all))
+        basis = np.column_stack([fc, fsn] + slow)
+        coef, *_ = np.linalg.lstsq(basis[seg], y_post[seg], rcond=None)
+        a, b = coef[0], coef[1]
         # Analytic signal corrected for the Hilbert end effects of a
         # one-sided transient: ideal model phasor + Hilbert of the residual.
-        resid = np.zeros(n)
-        resid[post] = y[post] - (a * fc + b * fsn)[post]
+        resid = y_post - basis @ coef
         ideal = (a - 1j * b) * np.exp((-sigma + 1j * omega_d) * tau)
         zc = ideal + _sig.hilbert(resid)[seg]
-        s_new, w_new, r2 = fit(zc)
-        done = abs(s_new - sigma) + abs(w_new - omega_d) < 1e-9 * np.hypot(sigma, omega_d)
+        # weights |model|**2 ~ inverse variance of log|z| for additive noise
+        # (model-based, so noise peaks do not pull the fit)
+        s_new, w_new, r2 = fit(zc, np.abs(ideal) ** 2)
+        done = abs(s_new - sigma) + abs(w_new - omega_d) < 1e-8 * np.hypot(sigma, omega_d)
         sigma, omega_d = s_new, w_new
         if done:
             break
@@ -861,9 +930,9 @@ def hilbert_damping(x, fs, f_band=None):
     >>> round(z, 3), round(f, 2)
     (0.3, 17.3)
     """
-    fs, y, filt = _damping_input(x, fs, f_band)
+    fs, x, y, filt, settle_s = _damping_input(x, fs, f_band)
     idx, t_ext, _, _, _ = _decay_extrema(y, fs)
-    zeta, fn, _ = _hilbert_fit(y, fs, filt, idx, t_ext)
+    zeta, fn, _ = _hilbert_fit(x, y, fs, filt, idx, t_ext)
     return float(zeta), float(fn)
 
 
@@ -1043,19 +1112,19 @@ def estimate_damping(x, fs, f_band=(5.0, 60.0)):
     >>> estimate_damping(np.sin(2 * np.pi * fn * t), fs) is None
     True
     """
-    fs, y, filt = _damping_input(x, fs, f_band)
+    fs, x, y, filt, settle_s = _damping_input(x, fs, f_band)
     try:
         idx, t_ext, _, _, _ = _decay_extrema(y, fs)
     except _NoDecay:
         return None
     try:
-        zeta, fn, r2 = _hilbert_fit(y, fs, filt, idx, t_ext)
+        zeta, fn, r2 = _hilbert_fit(x, y, fs, filt, idx, t_ext)
         if r2 >= 0.9 and 0.0 < zeta < 1.0:
             return DampingEstimate(float(zeta), float(fn), "hilbert")
     except (_NoDecay, np.linalg.LinAlgError):
         pass
     try:
-        zeta, fn = _log_decrement_fit(y, fs)
+        zeta, fn = _log_decrement_fit(y, fs, settle_s)
     except (_NoDecay, np.linalg.LinAlgError):
         return None
     return DampingEstimate(float(zeta), float(fn), "log_decrement")

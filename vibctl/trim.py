@@ -61,7 +61,7 @@ def initial_guess(model: MillModel, p: np.ndarray) -> np.ndarray:
         T_ML = T_L + s.C_L * w_L
         T_M = T_ML / s.gear_ratio + s.C_M * w_M
         for nm, v in (("twist", _twist_for(s.K, T_ML)), ("omega_M", w_M), ("omega_L", w_L),
-                      ("motor_torque", T_M), ("speed_int", T_M)):
+                      ("motor_torque", T_M), ("speed_int", 0.1 * T_M)):
             x[model.index(f"{s.name}.{nm}")] = v
     for g in mill.gaps:
         pres = p[model.schedule_index(f"{g.name}.present")]

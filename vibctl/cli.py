@@ -1,0 +1,237 @@
+"""The ``vibctl`` command line (DESIGN section 4).
+
+    vibctl simulate  --preset P --scenario S --controller C [--duration T] [--seed N] --out DIR
+    vibctl compare   --preset P --scenario S --controllers C1,C2,... --out DIR
+    vibctl linearize --preset P [--controller C] --json
+    vibctl bench     --out DIR [--quick]
+
+Every command takes ``--set NAME=VALUE`` (repeatable) and ``--json``.  Bad input
+exits with status 2 and one line on stderr naming the offending item.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["main"]
+
+
+class UsageError(Exception):
+    pass
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # one line, status 2
+        raise UsageError(f"{self.prog}: {message}")
+
+
+def _common(p):
+    p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
+                   help="override a parameter (repeatable), e.g. F3.K=1.1e7 or E_s=1.2e11")
+    p.add_argument("--json", action="store_true", help="machine-readable result on stdout")
+
+
+def _parser():
+    ap = _Parser(prog="vibctl", description="vibration-suppression controllers for hot strip mills")
+    sub = ap.add_subparsers(dest="cmd", required=True, parser_class=_Parser)
+    s = sub.add_parser("simulate", help="one closed-loop run on the nonlinear plant")
+    s.add_argument("--preset", required=True)
+    s.add_argument("--scenario", required=True)
+    s.add_argument("--controller", default="pi")
+    s.add_argument("--duration", type=float, default=None, help="s")
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--dt", type=float, default=1e-3, help="controller sample time, s")
+    s.add_argument("--out", required=True)
+    s.add_argument("--no-plots", action="store_true")
+    _common(s)
+    c = sub.add_parser("compare", help="several controllers on the same run, with a report")
+    c.add_argument("--preset", required=True)
+    c.add_argument("--scenario", required=True)
+    c.add_argument("--controllers", required=True, help="comma-separated names")
+    c.add_argument("--duration", type=float, default=None)
+    c.add_argument("--seed", type=int, default=0)
+    c.add_argument("--dt", type=float, default=1e-3)
+    c.add_argument("--out", required=True)
+    _common(c)
+    lz = sub.add_parser("linearize", help="trim, linearize, modes")
+    lz.add_argument("--preset", required=True)
+    lz.add_argument("--controller", default=None)
+    lz.add_argument("--scenario", default="steady", help="operating configuration (initial schedule)")
+    lz.add_argument("--dt", type=float, default=1e-3)
+    _common(lz)
+    b = sub.add_parser("bench", help="benchmark suite -> DIR/bench.json")
+    b.add_argument("--out", required=True)
+    b.add_argument("--quick", action="store_true")
+    _common(b)
+    return ap
+
+
+def _model(preset: str, sets):
+    from .model import build_model
+    from .params import parse_overrides
+    from .presets import load_preset
+
+    return build_model(load_preset(preset, parse_overrides(sets)))
+
+
+def _run(model, scenario_name, controller_name, duration, seed, dt):
+    from .registry import make_controller
+    from .scenarios import get_scenario
+    from .simulate import simulate
+
+    sc = get_scenario(scenario_name)
+    ctrl, est = make_controller(controller_name)
+    return simulate(model, sc, ctrl, estimator=est, dt=dt, duration=duration, seed=seed)
+
+
+def _write_run(result, out: Path, plots: bool = True) -> dict:
+    from .io import save_figure, write_json, write_timeseries_csv
+    from .metrics import compute_metrics
+
+    m = compute_metrics(result)
+    write_timeseries_csv(out / "timeseries.csv", result)
+    if plots:
+        from .plotting import plot_result, plot_spectrum
+
+        save_figure(plot_result(result, signals=("shaft_torque", "omega_L", "omega_M", "motor_torque")),
+                    out / "timeseries.png")
+        stand = result.model.mill.pivot
+        save_figure(plot_spectrum({result.controller: result}, stand=stand), out / "spectrum.png")
+    write_json(out / "metrics.json", m)
+    return m
+
+
+def cmd_simulate(a):
+    model = _model(a.preset, a.set)
+    r = _run(model, a.scenario, a.controller, a.duration, a.seed, a.dt)
+    m = _write_run(r, Path(a.out), plots=not a.no_plots)
+    if a.json:
+        from .io import to_jsonable
+
+        print(json.dumps(to_jsonable(m)))
+    else:
+        print(f"{a.preset} {a.scenario} {a.controller}: status {m['status']} -> {a.out}")
+    return 0
+
+
+def cmd_compare(a):
+    from .io import to_jsonable, write_json
+    from .registry import make_controller
+
+    names = [n.strip() for n in a.controllers.split(",") if n.strip()]
+    if not names:
+        raise UsageError("vibctl compare: --controllers needs at least one name")
+    for n in names:
+        make_controller(n)  # validate all names before any run
+    model = _model(a.preset, a.set)
+    out = Path(a.out)
+    results, metrics = {}, {}
+    for n in names:
+        r = _run(model, a.scenario, n, a.duration, a.seed, a.dt)
+        metrics[n] = _write_run(r, out / n)
+        results[n] = r
+    doc = {"preset": a.preset, "scenario": a.scenario, "controllers": metrics}
+    from .report import write_report
+
+    write_report(out, results, metrics)
+    write_json(out / "metrics.json", doc)
+    if a.json:
+        print(json.dumps(to_jsonable(doc)))
+    else:
+        print(f"compared {', '.join(names)} on {a.preset}/{a.scenario} -> {out / 'report.html'}")
+    return 0
+
+
+def linearize_document(model, scenario_name="steady", controller_name=None, dt=1e-3) -> dict:
+    """The ``vibctl linearize --json`` document (DESIGN section 4)."""
+    from .linearize import linearize, modes
+    from .scenarios import get_scenario
+    from .trim import trim
+
+    sc = get_scenario(scenario_name)
+    tr = trim(model, sc.initial_schedule(model))
+    lin = linearize(model, tr)
+    if controller_name:
+        from .controllers.base import Context
+        from .controllers.lqr import closed_loop_modes
+        from .registry import make_controller
+
+        ctrl, _ = make_controller(controller_name)
+        if not ctrl.speed_loop:
+            p = tr.p.copy()
+            p[model.schedule_index("speed_loop")] = 0.0
+            tr = type(tr)(x=tr.x, u=tr.u, p=p, outputs=tr.outputs, residual=tr.residual)
+            lin = linearize(model, tr)
+        if controller_name in ("none", "pi"):
+            ms = modes(lin.A, lin.state_names, 0.1, 500.0, stands=lin.stands)
+        else:
+            ctrl.reset(Context(model=model, trim=tr, dt=dt))
+            ms = closed_loop_modes(ctrl, model, tr, dt)
+    else:
+        ms = modes(lin.A, lin.state_names, 0.1, 500.0, stands=lin.stands)
+    o = tr.outputs
+    trim_doc = {
+        "stands": {s: {"rolling_force_N": o[f"{s}.rolling_force"], "shaft_torque_Nm": o[f"{s}.shaft_torque"],
+                       "motor_torque_Nm": o[f"{s}.motor_torque"], "omega_L_rad_s": o[f"{s}.omega_L"]}
+                   for s in model.stands},
+        "gaps": {g: {"tension_Pa": o[f"{g}.tension"]} for g in model.gaps},
+        "residual": tr.residual,
+    }
+    return {
+        "preset": model.mill.name,
+        "trim": trim_doc,
+        "states": list(lin.state_names),
+        "inputs": list(lin.input_names),
+        "outputs": list(lin.output_names),
+        "A": lin.A, "B": lin.B, "C": lin.C, "D": lin.D,
+        "modes": [{"freq_hz": m.freq_hz, "zeta": m.zeta, "stand": m.stand} for m in ms],
+    }
+
+
+def cmd_linearize(a):
+    from .io import to_jsonable
+
+    model = _model(a.preset, a.set)
+    doc = linearize_document(model, a.scenario, a.controller, a.dt)
+    if a.json:
+        print(json.dumps(to_jsonable(doc)))
+    else:
+        for s, v in doc["trim"]["stands"].items():
+            print(f"{s}: P = {v['rolling_force_N'] / 1e6:.2f} MN, T_shaft = {v['shaft_torque_Nm'] / 1e6:.3f} MN m, "
+                  f"w_L = {v['omega_L_rad_s']:.3f} rad/s")
+        for m in doc["modes"]:
+            if 5 <= m["freq_hz"] <= 60:
+                print(f"mode {m['freq_hz']:7.2f} Hz  zeta {m['zeta']:6.3f}  {m['stand']}")
+    return 0
+
+
+def cmd_bench(a):
+    from .bench import run_benchmarks
+    from .io import to_jsonable
+
+    doc = run_benchmarks(Path(a.out), quick=a.quick)
+    print(json.dumps(to_jsonable(doc)) if a.json else f"benchmarks -> {Path(a.out) / 'bench.json'}")
+    return 0
+
+
+def main(argv=None) -> int:
+    from .params import ParameterError
+    from .trim import TrimError
+
+    try:
+        a = _parser().parse_args(argv)
+        return {"simulate": cmd_simulate, "compare": cmd_compare, "linearize": cmd_linearize,
+                "bench": cmd_bench}[a.cmd](a)
+    except (UsageError, ParameterError, TrimError) as e:
+        print(f"vibctl: error: {e}".replace("vibctl: error: vibctl", "vibctl"), file=sys.stderr)
+        return 2
+    except SystemExit as e:  # --help
+        return int(e.code or 0)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
