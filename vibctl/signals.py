@@ -617,18 +617,17 @@ def _damping_input(x, fs, f_band):
     return fs, x, filt(x), filt, settle_s
 
 
-def _refined_extrema(y, idx):
+def _refined_extrema(y, idx, half_period):
     """Least-squares parabola refinement of the extrema of `y` at sample indices `idx`.
 
     Each extremum is fitted over +-1/8 of the local period (at least 3
-    samples), which averages the noise on a flat crest instead of picking
+    samples; `half_period` in samples), which averages the noise on a flat crest instead of picking
     its largest sample (that would inflate small peaks). All crests of a
     damped sinusoid share one shape, so the common model error cancels in
     amplitude ratios. Returns (fractional positions in samples, |amplitudes|).
     """
     n = y.size
-    spacing = float(np.median(np.diff(idx))) if idx.size > 1 else 4.0   # half period
-    h = max(1, int(round(spacing / 4.0)))
+    h = max(1, int(round(half_period / 4.0)))
     offs = np.arange(-h, h + 1)
     inner = (idx - h >= 0) & (idx + h <= n - 1)
     pos = idx.astype(float)
@@ -645,6 +644,15 @@ def _refined_extrema(y, idx):
         pos[inner] = i + p
         amp[inner] = np.where(ok, qa * p ** 2 + qb * p + qc, amp[inner])
     return pos, amp
+
+
+def _half_period_samples(y, idx):
+    """Amplitude**2-weighted median spacing of alternating extrema, in samples."""
+    gaps = np.diff(idx).astype(float)
+    w = np.minimum(np.abs(y[idx[:-1]]), np.abs(y[idx[1:]])) ** 2
+    order = np.argsort(gaps)
+    cw = np.cumsum(w[order])
+    return float(gaps[order][np.searchsorted(cw, 0.5 * cw[-1])])
 
 
 def _alternating_extrema(y, floor, distance):
@@ -687,9 +695,15 @@ def _decay_extrema(y, fs):
         )
     # Second pass: same-sign extrema at least 0.6 periods apart, which
     # removes noise wiggles on flat crests (they would count as half cycles).
-    half = float(np.median(np.diff(idx)))
+    # The half period is the amplitude-weighted median spacing, i.e. that of
+    # the strong part of the decay (not of a weak filter-ringing tail).
+    half = _half_period_samples(y, idx)
     idx, sgn = _alternating_extrema(y, floor, max(1.0, 1.2 * half))
-    t_pos, amp = _refined_extrema(y, idx)
+    if idx.size < need:
+        raise _NoDecay(
+            f"x: no free decay found (fewer than {MIN_DECAY_CYCLES:g} cycles above the noise floor)"
+        )
+    t_pos, amp = _refined_extrema(y, idx, _half_period_samples(y, idx))
     start = int(np.argmax(amp))
     below = np.flatnonzero(amp[start:] <= floor)
     stop = start + (int(below[0]) if below.size else amp.size - start)
