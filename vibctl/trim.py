@@ -108,35 +108,33 @@ def trim(model: MillModel, p: np.ndarray | None = None, x0: np.ndarray | None = 
     nu = model.nu
     # unknown layout: states, except tensions of looper-less present gaps, which swap with
     # the upstream stand's speed reference
-    swaps = []
+    swaps = []  # (state index of the held tension, schedule index of the solved speed, set point)
     for j, g in enumerate(model.mill.gaps):
         if g.looper is None and p[model.schedule_index(f"{g.name}.present")] > 0.5:
             swaps.append((model.index(f"{g.name}.tension"),
-                          model.schedule_index(f"{model.mill.stands[j].name}.omega_ref")))
+                          model.schedule_index(f"{model.mill.stands[j].name}.omega_ref"), g.sigma_ref))
     xs = ca.SX.sym("x", model.nx)
     ps = ca.SX.sym("p", model.np_)
     r = model.f(xs, ca.DM.zeros(nu), ps, 0.0)
     z_sym = [xs[k] for k in range(model.nx)]
-    for ix, ip in swaps:
+    for ix, ip, _ in swaps:
         z_sym[ix] = ps[ip]
-    z = ca.vertcat(*z_sym)
-    fr = ca.Function("trim_res", [xs, ps], [r, ca.jacobian(r, z)])
+    fr = ca.Function("trim_res", [xs, ps], [r, ca.jacobian(r, ca.vertcat(*z_sym))])
     scale = model.state_scale.copy()
-    for ix, ip in swaps:
+    for ix, ip, _ in swaps:
         scale[ix] = 0.01 * abs(p[ip])
-    # equation scale: the same state scale per time unit (f has units state/s)
+
     def unpack():
         zz = x.copy()
-        for ix, ip in swaps:
+        for ix, ip, _ in swaps:
             zz[ix] = p[ip]
         return zz
 
     def pack(zz):
         x[:] = zz
-        for ix, ip in swaps:
+        for ix, ip, sigma in swaps:
             p[ip] = zz[ix]
-            x[ix] = model.mill.gap(model.mill.gaps[[g.name for g in model.mill.gaps].index(
-                model.state_names[ix].split(".")[0])].name).sigma_ref
+            x[ix] = sigma
 
     res = np.inf
     for it in range(max_iter):
