@@ -26,6 +26,7 @@ from dataclasses import dataclass
 from numbers import Integral, Real
 
 import numpy as np
+from scipy import optimize as _optimize
 from scipy import signal as _sig
 
 __all__ = [
@@ -70,7 +71,10 @@ _DAMPING_BAND_ORDER = 4
 def _as_signal(x, name="x", min_len=_MIN_SAMPLES):
     """Return ``x`` as a finite 1-D float array with at least ``min_len`` samples."""
     try:
-        a = np.asarray(x, dtype=float)
+        a = np.asarray(x)
+        if np.iscomplexobj(a):
+            raise TypeError
+        a = a.astype(float, copy=False)
     except (TypeError, ValueError):
         raise ValueError(f"{name} must be a 1-D array of real numbers") from None
     if a.ndim != 1:
@@ -85,16 +89,29 @@ def _as_signal(x, name="x", min_len=_MIN_SAMPLES):
     return a
 
 
+def _real_scalar(value):
+    """`value` as a float if it is a real scalar (Python/numpy number or 0-d array), else None."""
+    if isinstance(value, (bool, np.bool_)):
+        return None
+    if isinstance(value, Real):
+        return float(value)
+    if isinstance(value, np.ndarray) and value.ndim == 0 and np.isrealobj(value) and value.dtype != bool:
+        return float(value)
+    return None
+
+
 def _as_fs(fs):
-    if isinstance(fs, bool) or not isinstance(fs, Real) or not np.isfinite(fs) or fs <= 0:
+    v = _real_scalar(fs)
+    if v is None or not np.isfinite(v) or v <= 0:
         raise ValueError(f"fs must be a finite sample rate > 0 Hz, got {fs!r}")
-    return float(fs)
+    return v
 
 
 def _as_positive(value, name, unit):
-    if isinstance(value, bool) or not isinstance(value, Real) or not np.isfinite(value) or value <= 0:
+    v = _real_scalar(value)
+    if v is None or not np.isfinite(v) or v <= 0:
         raise ValueError(f"{name} must be a finite number > 0 {unit}, got {value!r}")
-    return float(value)
+    return v
 
 
 def _as_int(value, name, lo, hi=None):
@@ -178,7 +195,7 @@ def welch_psd(x, fs, nperseg=None):
     f_hz : ndarray, shape (nperseg // 2 + 1,)
         Frequencies 0 ... fs/2 in Hz.
     psd : ndarray, same shape as `f_hz`
-        PSD in x-units**2/Hz; ``sum(psd) * df`` equals the variance of `x`.
+        PSD in x-units**2/Hz; ``sum(psd) * df`` is about the variance of `x`.
 
     Examples
     --------
@@ -244,9 +261,10 @@ def spectrogram(x, fs, window_s=0.25, overlap=0.9):
             f"window_s must be in [{_MIN_SAMPLES / fs:g}, {x.size / fs:g}] s "
             f"(8 samples .. record length), got {window_s:g}"
         )
-    if isinstance(overlap, bool) or not isinstance(overlap, Real) or not 0.0 <= overlap < 1.0:
+    ov = _real_scalar(overlap)
+    if ov is None or not 0.0 <= ov < 1.0:
         raise ValueError(f"overlap must be a fraction in [0, 1), got {overlap!r}")
-    noverlap = min(int(round(overlap * nperseg)), nperseg - 1)
+    noverlap = min(int(round(ov * nperseg)), nperseg - 1)
     f, t, S = _sig.spectrogram(x - x.mean(), fs=fs, window="hann", nperseg=nperseg,
                                noverlap=noverlap, detrend="constant",
                                scaling="density", mode="psd")
@@ -384,8 +402,11 @@ def trend(x, fs, cutoff_hz=5.0):
 
     The filter runs forward and backward (``sosfiltfilt``), so the magnitude
     response is squared (-6 dB at `cutoff_hz`) and there is no phase lag.
-    Odd (point-symmetric) padding of about three cutoff periods, limited to
-    the record length, keeps ramps undistorted at the ends.
+    The least-squares line through the record is removed before filtering
+    and added back (the filter passes lines unchanged), and the rest is
+    padded by point reflection over about three cutoff periods, limited to
+    the record length, so ramps stay exact even in records shorter than the
+    filter's memory.
 
     Parameters
     ----------
@@ -417,7 +438,13 @@ def trend(x, fs, cutoff_hz=5.0):
     if cutoff_hz >= 0.5 * fs:
         raise ValueError(f"cutoff_hz must be in (0, fs/2) = (0, {0.5 * fs:g}) Hz, got {cutoff_hz:g}")
     sos = _sig.butter(2, cutoff_hz, btype="lowpass", fs=fs, output="sos")
-    return _zero_phase(sos, x, cutoff_hz, fs)
+    # The low-pass passes straight lines unchanged, so filter only the
+    # deviation from the least-squares line: records shorter than the
+    # filter's memory (a few / cutoff_hz) then keep their ramp exactly.
+    k = np.arange(x.size, dtype=float)
+    slope, offset = np.polyfit(k, x, 1)
+    line = offset + slope * k
+    return line + _zero_phase(sos, x - line, cutoff_hz, fs)
 
 
 def oscillation_rms(x, fs, cutoff_hz=5.0):
@@ -614,17 +641,21 @@ def _damping_input(x, fs, f_band):
     def filt(v):
         return _zero_phase(sos, v, lo, fs)
 
-    return fs, x, filt(x), filt, settle_s
+    y = filt(x)
+    if np.max(np.abs(y)) <= 1e-12 * np.max(np.abs(x)):
+        y = np.zeros_like(y)                 # nothing in band but rounding noise
+    return fs, x, y, filt, settle_s
 
 
 def _refined_extrema(y, idx, half_period):
     """Least-squares parabola refinement of the extrema of `y` at sample indices `idx`.
 
-    Each extremum is fitted over +-1/8 of the local period (at least 3
-    samples; `half_period` in samples), which averages the noise on a flat crest instead of picking
-    its largest sample (that would inflate small peaks). All crests of a
-    damped sinusoid share one shape, so the common model error cancels in
-    amplitude ratios. Returns (fractional positions in samples, |amplitudes|).
+    Each extremum is fitted over +-1/8 of the period (`half_period` in
+    samples; at least 3 samples), which averages the noise on a flat crest
+    instead of picking its largest sample (that would inflate small peaks).
+    All crests of a damped sinusoid share one shape, so the common model
+    error cancels in amplitude ratios. Returns (fractional positions in
+    samples, |amplitudes|).
     """
     n = y.size
     h = max(1, int(round(half_period / 4.0)))
@@ -735,22 +766,9 @@ def _zeta_from(sigma, omega_d):
     return sigma / wn, wn / (2.0 * np.pi)
 
 
-def _log_decrement_fit(y, fs, settle_s=0.0):
-    """Log decrement from alternating extrema; returns (zeta, f_n_hz).
-
-    Extrema within `settle_s` after the largest one are skipped (band-pass
-    ringing).
-    """
-    idx, t, amp, sgn, _ = _decay_extrema(y, fs)
-    if settle_s > 0.0:
-        keep = t >= t[0] + settle_s
-        idx, t, amp, sgn = idx[keep], t[keep], amp[keep], sgn[keep]
-        if idx.size < int(2 * MIN_DECAY_CYCLES) + 1:
-            raise _NoDecay(
-                f"x: decay too fast for the band-pass (settling {settle_s:.3g} s): "
-                "use f_band=None or a lower f_lo"
-            )
-    k = np.arange(idx.size, dtype=float)     # half-cycle index
+def _decrement_line(t, amp, sgn):
+    """Fit log|peak| vs half-cycle index; returns (sigma 1/s, damped period s)."""
+    k = np.arange(amp.size, dtype=float)     # half-cycle index
     # log|peak| = c_sign - (delta/2) k ; separate intercepts for maxima and
     # minima absorb a small offset. Weighted least squares with weights
     # (fitted amplitude)**2 ~ inverse variance of log(amp) under additive
@@ -769,24 +787,47 @@ def _log_decrement_fit(y, fs, settle_s=0.0):
     if delta <= 0.0 or half_period <= 0.0:
         raise _NoDecay("x: the oscillation does not decay (log decrement <= 0)")
     t_d = 2.0 * half_period
-    sigma = delta / t_d
-    if settle_s > 0.0 and sigma > 0.7 * 3.0 / settle_s:
-        raise _NoDecay(
-            f"x: decay rate {sigma:.3g} 1/s is comparable with the band-pass ringing "
-            f"({3.0 / settle_s:.3g} 1/s): use f_band=None, a lower f_lo, or hilbert_damping"
-        )
+    return delta / t_d, t_d
+
+
+def _log_decrement_fit(y, fs, settle_s=0.0):
+    """Log decrement from alternating extrema; returns (zeta, f_n_hz).
+
+    With a band-pass (`settle_s` > 0, three time constants of the filter's
+    slowest pole) extrema within `settle_s` after the largest one are
+    skipped, and decays that are not clearly slower than the filter's own
+    ringing are rejected (the decrement would be the filter's).
+    """
+    idx, t, amp, sgn, _ = _decay_extrema(y, fs)
+    sigma, t_d = _decrement_line(t, amp, sgn)
+    if settle_s > 0.0:
+        ring = 3.0 / settle_s
+        keep = t >= t[0] + settle_s
+        if sigma > 0.7 * ring or np.count_nonzero(keep) < int(2 * MIN_DECAY_CYCLES) + 1:
+            raise _NoDecay(
+                f"x: decay too fast for the band-pass (its ringing decays at {ring:.3g} 1/s, "
+                f"settling {settle_s:.3g} s): use f_band=None, a lower f_lo, or hilbert_damping"
+            )
+        sigma, t_d = _decrement_line(t[keep], amp[keep], sgn[keep])
+        if sigma > 0.7 * ring:
+            raise _NoDecay(
+                f"x: decay rate {sigma:.3g} 1/s is comparable with the band-pass ringing "
+                f"({ring:.3g} 1/s): use f_band=None, a lower f_lo, or hilbert_damping"
+            )
     return _zeta_from(sigma, 2.0 * np.pi / t_d)
 
 
 def log_decrement(x, fs, f_band=None):
     """Damping ratio of a free decay from the logarithmic decrement of its peaks.
 
-    The alternating maxima and minima (parabolically interpolated) from the
-    largest one down to the noise floor (3x the RMS of the last 10 % of the
-    record) are used. ``log|peak|`` is fitted by weighted least squares
-    against the half-cycle index (common slope, separate intercepts for
-    maxima and minima, weights peak**2); the decrement per cycle is
-    ``delta = sigma * T_d`` and ``zeta = delta / sqrt(4 pi**2 + delta**2)``.
+    The alternating maxima and minima from the largest one down to the
+    noise floor (3x the RMS of the last 10 % of the record) are used, each
+    located by a least-squares parabola over +-1/8 period. ``log|peak|`` is
+    fitted by weighted least squares against the half-cycle index (common
+    slope, separate intercepts for maxima and minima, weights = fitted
+    amplitude**2, i.e. inverse variance under additive noise); the
+    decrement per cycle is ``delta = sigma * T_d`` and
+    ``zeta = delta / sqrt(4 pi**2 + delta**2)``.
 
     Parameters
     ----------
@@ -797,10 +838,12 @@ def log_decrement(x, fs, f_band=None):
         Sample rate in Hz, > 0.
     f_band : (float, float), optional
         Band-pass the record first (4th-order Butterworth, zero phase), in
-        Hz, 0 < f_lo < f_hi < fs/2. Note that the filter's own ringing decays
-        at a rate set by `f_lo`; for heavy damping (zeta > ~0.1 with f_lo near
-        f_n/3) it biases the decrement, see :func:`hilbert_damping`, which
-        accounts for the filter.
+        Hz, 0 < f_lo < f_hi < fs/2. The filter rings itself, at a decay rate
+        set by `f_lo` (about 10 1/s for f_lo = 5 Hz); peaks within three of
+        its time constants after the largest one are skipped, and a decay
+        faster than 0.7x the ringing rate is refused (for f_lo = 5 Hz and a
+        17 Hz mode: zeta >~ 0.07). :func:`hilbert_damping` models the filter
+        and has no such limit.
 
     Returns
     -------
@@ -810,8 +853,8 @@ def log_decrement(x, fs, f_band=None):
     Raises
     ------
     ValueError
-        Bad input, or no decay of at least ``MIN_DECAY_CYCLES`` cycles above
-        the noise floor.
+        Bad input, no decay of at least ``MIN_DECAY_CYCLES`` cycles above the
+        noise floor, or (with `f_band`) a decay as fast as the filter ringing.
 
     Examples
     --------
@@ -828,13 +871,16 @@ def log_decrement(x, fs, f_band=None):
 
 
 def _hilbert_fit(x, y, fs, filt, idx, t_ext, n_iter=200):
-    """Hilbert envelope / phase fit with end-effect correction; returns (zeta, f_n, r2).
+    """Hilbert envelope / phase fit with end-effect correction.
 
     `x` is the raw record, `y = filt(x)` (or `x` when `filt` is None), `idx`
     and `t_ext` the decay extrema of `y` from :func:`_decay_extrema`.
+    Returns ``(zeta, f_n_hz, r2, rel_resid)``: weighted R**2 of the final
+    log-envelope line and the relative energy of the model residual in the
+    fitted window.
     """
     n = y.size
-    t_d = 2.0 * float(np.median(np.diff(t_ext)))          # damped period estimate
+    t_d = 2.0 * _half_period_samples(y, idx) / fs           # damped period estimate
     guard = max(1, int(round(0.25 * t_d * fs)))           # exclude the record edges
     i0 = max(int(idx[0]), guard)
     i1 = min(int(idx[-1]), n - 1 - guard)
@@ -845,8 +891,17 @@ def _hilbert_fit(x, y, fs, filt, idx, t_ext, n_iter=200):
     tau = tau_all[seg]
     post = tau_all >= 0.0
     f = filt if filt is not None else (lambda v: v)
+    settled = float(np.mean(x[-max(n // 10, _MIN_SAMPLES):]))
+    # Data from the window start on (minus the settled value, so the cut at
+    # i0 adds no offset step), through the same filter as the model below.
+    y_post = f(np.where(post, x - settled, 0.0))
+    energy = float(np.sum(y_post[seg] ** 2))
+    if not energy > 0.0:
+        raise _NoDecay("x: no oscillation in the fitted window")
+    # After a band-pass the cut at i0 leaves filtered offset/drift steps.
+    slow = [f(post.astype(float)), f(np.where(post, tau_all, 0.0))] if filt is not None else []
 
-    def fit(zs, weight):
+    def line_fit(zs, weight):
         env = np.abs(zs)
         ok = env > 0
         w = weight[ok] / weight[ok].max()
@@ -854,61 +909,102 @@ def _hilbert_fit(x, y, fs, filt, idx, t_ext, n_iter=200):
         wd, _, _ = _wls_line(tau[ok], np.unwrap(np.angle(zs[ok])), w)
         return -s, wd, r2
 
-    # Start from the spacing and decrement of the extrema.
-    z_ext, fn_ext = _log_decrement_fit(y, fs)
-    sigma = z_ext * 2.0 * np.pi * fn_ext
-    omega_d = 2.0 * np.pi * fn_ext * np.sqrt(1.0 - z_ext ** 2)
-    r2 = 0.0
-    # Data from the window start on (after removing the settled value, so
-    # the cut at i0 adds no offset step), through the same filter.
-    settled = float(np.mean(x[-max(n // 10, _MIN_SAMPLES):]))
-    y_post = f(np.where(post, x - settled, 0.0))
-    slow = [f(post.astype(float)), f(np.where(post, tau_all, 0.0))] if filt is not None else []
-    for _ in range(n_iter):
-        if not (sigma > 0 and omega_d > 0):
-            break
-        # Model free decay from i0 on; pass its basis through the same
-        # filter as the data so filter transients are part of the model.
+    def update(sigma, omega_d):
+        """One correction step: (sigma, omega_d) -> refitted (sigma, omega_d, r2, rel)."""
+        # Free-decay model from i0 on; its basis goes through the same
+        # filter as the data, so filter transients are part of the model.
         decay = np.where(post, np.exp(-sigma * np.where(post, tau_all, 0.0)), 0.0)
         fc = f(decay * np.cos(omega_d * tau_all))
         fsn = f(decay * np.sin(omega_d * tau_all))
         basis = np.column_stack([fc, fsn] + slow)
         coef, *_ = np.linalg.lstsq(basis[seg], y_post[seg], rcond=None)
         a, b = coef[0], coef[1]
-        # Analytic signal corrected for the Hilbert end effects of a
-        # one-sided transient: ideal model phasor + Hilbert of the residual.
+        # Analytic signal without the end effects of a one-sided transient:
+        # ideal model phasor + Hilbert of the residual.
         resid = y_post - basis @ coef
+        rel = float(np.sum(resid[seg] ** 2)) / energy
         ideal = (a - 1j * b) * np.exp((-sigma + 1j * omega_d) * tau)
         zc = ideal + _sig.hilbert(resid)[seg]
-        # weights |model|**2 ~ inverse variance of log|z| for additive noise
-        # (model-based, so noise peaks do not pull the fit)
-        s_new, w_new, r2 = fit(zc, np.abs(ideal) ** 2)
-        done = abs(s_new - sigma) + abs(w_new - omega_d) < 1e-8 * np.hypot(sigma, omega_d)
-        sigma, omega_d = s_new, w_new
-        if done:
-            break
+        # weights |model|**2 ~ inverse variance of log|z| under additive
+        # noise (model-based, so noise peaks do not pull the fit)
+        s_new, w_new, r2 = line_fit(zc, np.abs(ideal) ** 2)
+        return s_new, w_new, r2, rel
+
+    def iterate(sigma, omega_d):
+        """Fixed point of `update`; plain steps, then a Newton-type solve if slow."""
+        scale = float(np.hypot(sigma, omega_d))
+        tol = 1e-8 * scale
+        for k in range(n_iter):
+            if not (sigma > 0 and omega_d > 0):
+                return sigma, omega_d, 0.0, np.inf
+            s_new, w_new, r2, rel = update(sigma, omega_d)
+            step = abs(s_new - sigma) + abs(w_new - omega_d)
+            sigma, omega_d = s_new, w_new
+            if step < tol:
+                return sigma, omega_d, r2, rel
+            if k == 5:
+                # slow linear convergence (heavy damping after a band-pass):
+                # solve update(p) - p = 0 directly, then verify below
+                def residual(v):
+                    s_, w_ = v * scale
+                    if not (s_ > 0 and w_ > 0):
+                        return np.array([1.0, 1.0])
+                    return (np.array(update(s_, w_)[:2]) - (s_, w_)) / scale
+
+                sol = _optimize.root(residual, np.array([sigma, omega_d]) / scale,
+                                     method="hybr", options={"xtol": 1e-10})
+                if sol.success and np.all(sol.x > 0):
+                    sigma, omega_d = sol.x * scale
+        return sigma, omega_d, 0.0, np.inf                  # not converged
+
+    # Starting points: decrement and spacing of the extrema of the analysed
+    # signal and, after a band-pass, of the raw record (the filter's own
+    # ringing can dominate the extrema of a heavily damped mode).
+    starts = []
+    for sig_in in ([y, x - settled] if filt is not None else [y]):
+        try:
+            z0, f0 = _log_decrement_fit(sig_in, fs)
+        except (_NoDecay, np.linalg.LinAlgError):
+            continue
+        starts.append((z0 * 2.0 * np.pi * f0, 2.0 * np.pi * f0 * np.sqrt(1.0 - z0 ** 2)))
+    if not starts:
+        raise _NoDecay("x: no free decay found for the envelope fit")
+    best = None
+    for s0, w0 in starts:
+        res = iterate(s0, w0)
+        if np.isfinite(res[3]) and (best is None or res[3] < best[3]):
+            best = res
+    if best is None:
+        raise _NoDecay("x: the envelope fit did not converge to a decaying oscillation")
+    sigma, omega_d, r2, rel = best
     zeta, fn = _zeta_from(sigma, omega_d)
-    return zeta, fn, r2
+    return zeta, fn, r2, rel
 
 
 def hilbert_damping(x, fs, f_band=None):
     """Damping ratio and natural frequency from the Hilbert envelope of a free decay.
 
-    The analytic signal ``z = hilbert(y)`` of the (optionally band-passed)
-    record is fitted between the largest extremum and the last extremum
-    above the noise floor (3x the RMS of the last 10 % of the record),
-    keeping a quarter period away from the record ends:
+    The analytic signal ``z`` of the (optionally band-passed) record is
+    fitted between the largest extremum and the last extremum above the
+    noise floor (3x the RMS of the last 10 % of the record), keeping a
+    quarter period away from the record ends:
     ``log|z| = c - sigma t`` and ``unwrap(angle z) = phi + omega_d t``
-    (weighted least squares, weights |z|**2). Then
+    (weighted least squares, weights = model envelope**2, the inverse
+    variance of ``log|z|`` under additive noise). Then
     ``zeta = sigma / sqrt(sigma**2 + omega_d**2)``.
 
-    A one-sided decay is not narrow-band, so the plain Hilbert envelope is
-    biased (a slowly decaying ``1/t`` error from the spectrum near 0 Hz and,
-    after a band-pass, the filter's own ringing); for zeta >~ 0.2 this
-    dominates after one cycle. The fit is therefore iterated: the fitted
-    decay, passed through the same filter, is subtracted and the envelope
-    is re-fitted on ``ideal model phasor + hilbert(residual)``, which
-    converges to the true decay rate in a few iterations.
+    A one-sided decay is not narrow-band, so the plain ``hilbert(y)``
+    envelope is biased: a slowly decaying ``1/t`` error from the spectrum
+    near 0 Hz and, after a band-pass, the filter's own ringing. For
+    zeta >~ 0.2 this dominates after about one cycle. The fit is therefore
+    iterated to a fixed point: the fitted decay (from the window start on,
+    passed through the same filter as the data, plus filtered offset/drift
+    terms when band-passing) is subtracted, and the envelope and phase are
+    re-fitted on ``ideal model phasor + hilbert(residual)``. It starts from
+    the peak decrement of the analysed signal (and of the raw record when
+    band-passing) and keeps the converged solution with the smaller model
+    residual. Without `f_band` the record must oscillate about a constant
+    level (taken as the mean of its last 10 %).
 
     Parameters
     ----------
@@ -946,7 +1042,7 @@ def hilbert_damping(x, fs, f_band=None):
     """
     fs, x, y, filt, settle_s = _damping_input(x, fs, f_band)
     idx, t_ext, _, _, _ = _decay_extrema(y, fs)
-    zeta, fn, _ = _hilbert_fit(x, y, fs, filt, idx, t_ext)
+    zeta, fn, _, _ = _hilbert_fit(x, y, fs, filt, idx, t_ext)
     return float(zeta), float(fn)
 
 
@@ -1002,15 +1098,15 @@ def half_power_damping(f_hz, psd):
     k = int(np.argmax(p))
     if 0 < k < f.size - 1 and p[k - 1] > 0 and p[k + 1] > 0:
         off, logpk = _parabolic_offset(*np.log(p[k - 1:k + 2]))
-        # non-uniform grids: interpolate the position between neighbours
+        # non-uniform grids: scale the offset by the spacing on that side
         f_pk = f[k] + off * (f[k + 1] - f[k] if off > 0 else f[k] - f[k - 1])
         p_pk = float(np.exp(logpk))
     else:
-        f_pk, p_pk = f[k], p[k]
+        f_pk, p_pk = float(f[k]), float(p[k])
     half = 0.5 * p_pk
 
     def crossing(step):
-        """First half-power crossing walking from the peak by `step` (+1 or -1) bins."""
+        """Half-power crossing on one flank (`step` +1: above the peak, -1: below)."""
         rng = np.arange(k + step, f.size if step > 0 else -1, step)
         below = np.flatnonzero(p[rng] < half)
         if below.size == 0:
@@ -1067,12 +1163,13 @@ def half_power_damping_from_signal(x, fs, f_band=None, nperseg=None):
     --------
     >>> import numpy as np
     >>> from scipy import signal
-    >>> fs, fn, zeta = 1000.0, 17.3, 0.1
+    >>> fs, fn, zeta = 1000.0, 17.3, 0.3
     >>> wn = 2 * np.pi * fn
-    >>> sysd = signal.cont2discrete(([wn**2], [1, 2 * zeta * wn, wn**2]), 1 / fs)
-    >>> u = np.random.default_rng(0).standard_normal(200_000)
-    >>> y = signal.lfilter(sysd[0].ravel(), sysd[1], u)
-    >>> bool(abs(half_power_damping_from_signal(y, fs, (5, 60)) - zeta) < 0.015)
+    >>> num, den, _ = signal.cont2discrete(([wn**2], [1, 2 * zeta * wn, wn**2]), 1 / fs)
+    >>> u = np.random.default_rng(0).standard_normal(400_000)
+    >>> y = signal.lfilter(num.ravel(), den, u)
+    >>> z = half_power_damping_from_signal(y, fs, (5, 60), nperseg=2048)
+    >>> bool(abs(z / zeta - 1) < 0.15)
     True
     """
     fs = _as_fs(fs)
@@ -1092,9 +1189,12 @@ def estimate_damping(x, fs, f_band=(5.0, 60.0)):
 
     Band-passes the record to `f_band`, finds the decay (largest extremum
     down to the noise floor), and returns the end-effect-corrected Hilbert
-    fit (:func:`hilbert_damping`) when its log-envelope fit is good
-    (weighted R**2 >= 0.9); otherwise falls back to the log decrement
-    (:func:`log_decrement`). Returns ``None`` instead of a NaN when there is
+    fit (:func:`hilbert_damping`) when it is credible: log-envelope line
+    with weighted R**2 >= 0.9, model residual <= 10 % of the signal energy
+    in the fitted window, damped frequency inside `f_band`. Otherwise it
+    falls back to the log decrement (:func:`log_decrement`, which refuses
+    decays as fast as the band-pass's own ringing). The record should be
+    dominated by one mode in `f_band`; narrow the band to isolate a mode. Returns ``None`` instead of a NaN when there is
     no decay: fewer than ``MIN_DECAY_CYCLES`` cycles above the noise floor
     (for example a stationary oscillation or pure noise) or a non-positive
     decay rate.
@@ -1132,8 +1232,9 @@ def estimate_damping(x, fs, f_band=(5.0, 60.0)):
     except _NoDecay:
         return None
     try:
-        zeta, fn, r2 = _hilbert_fit(x, y, fs, filt, idx, t_ext)
-        if r2 >= 0.9 and 0.0 < zeta < 1.0:
+        zeta, fn, r2, rel = _hilbert_fit(x, y, fs, filt, idx, t_ext)
+        in_band = f_band is None or f_band[0] <= fn * np.sqrt(1.0 - zeta ** 2) <= f_band[1]
+        if r2 >= 0.9 and rel <= 0.1 and in_band and 0.0 < zeta < 1.0:
             return DampingEstimate(float(zeta), float(fn), "hilbert")
     except (_NoDecay, np.linalg.LinAlgError):
         pass
@@ -1172,11 +1273,12 @@ def torque_amplification_factor(shaft_torque, steady_torque):
         raise ValueError("shaft_torque must not be empty")
     if not np.all(np.isfinite(t)):
         raise ValueError("shaft_torque must contain only finite values")
-    if isinstance(steady_torque, bool) or not isinstance(steady_torque, Real) or not np.isfinite(steady_torque):
+    steady = _real_scalar(steady_torque)
+    if steady is None or not np.isfinite(steady):
         raise ValueError(f"steady_torque must be a finite non-zero number in N*m, got {steady_torque!r}")
-    if steady_torque == 0:
+    if steady == 0:
         raise ValueError("steady_torque must be non-zero (|T_steady| > 0 N*m), got 0")
-    return float(np.max(np.abs(t)) / abs(float(steady_torque)))
+    return float(np.max(np.abs(t)) / abs(steady))
 
 
 def chatter_mark_spacing(strip_speed_m_s, freq_hz):
