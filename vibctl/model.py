@@ -334,11 +334,16 @@ def build_model(mill: MillParams) -> MillModel:
     strip_speed = {}
     sig_bf = {}
     load_ff = {}
-    for s in stands:
+    for i, s in enumerate(stands):
+        # set-up model's steady load torque for the current strip configuration (schedule only,
+        # no measured state): set-point tensions switched by the presence of strip on each side
         ps = passes[s.name]
         sb_set, sf_set = tens[s.name]
+        pb = p_entry if i == 0 else Gs[gaps[i - 1].name]["present"]
+        pf = p_exit if i == n - 1 else Gs[gaps[i].name]["present"]
         mu0 = s.mu_a * math.exp(-s.mu_b * s.R * speeds[s.name] + s.mu_c)
-        load_ff[s.name] = (ps.P * s.R * mu0 + (sb_set * s.B * s.H - sf_set * s.B * s.h) * s.R) / s.gear_ratio
+        P_set = s.P0 if s.P0 is not None else ps.torque_arm_force * (ps.K_d - 0.7 * sb_set * pb - 0.3 * sf_set * pf)
+        load_ff[s.name] = (P_set * s.R * mu0 + (sb_set * pb * s.B * s.H - sf_set * pf * s.B * s.h) * s.R) / s.gear_ratio
     for i, s in enumerate(stands):
         d = S[s.name]
         lam = d["load"]
