@@ -97,3 +97,18 @@ def test_linearize_json_document(capsys):
 def test_module_entry_point_runs():
     r = subprocess.run([sys.executable, "-m", "vibctl", "linearize", "--preset", "csp-f3"], capture_output=True, text=True)
     assert r.returncode == 0 and "F3" in r.stdout
+
+
+def test_run_that_ends_early_still_writes_complete_files(tmp_path, capsys):
+    # a strongly negative Van der Pol coefficient makes the shaft damping C(1 + gamma dw^2) a cubic
+    # negative damping: the open-loop state escapes in finite time. The run must say so in
+    # `status` and still write complete, strict-JSON files.
+    out = tmp_path / "nf"
+    rc, _, _ = _cli(["compare", "--preset", "csp-f3", "--scenario", "steady", "--controllers", "none",
+                     "--set", "F3.gamma=-1000", "--out", str(out)], capsys)
+    assert rc == 0
+    doc = json.loads((out / "metrics.json").read_text())
+    assert doc["controllers"]["none"]["status"] == "non_finite_state"
+    data = np.loadtxt(out / "none" / "timeseries.csv", delimiter=",", skiprows=1, ndmin=2)
+    assert np.all(np.isfinite(data))
+    assert (out / "report.html").exists()

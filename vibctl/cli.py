@@ -99,8 +99,9 @@ def _write_run(result, out: Path, plots: bool = True) -> dict:
 
         save_figure(plot_result(result, signals=("shaft_torque", "omega_L", "omega_M", "motor_torque")),
                     out / "timeseries.png")
-        stand = result.model.mill.pivot
-        save_figure(plot_spectrum({result.controller: result}, stand=stand), out / "spectrum.png")
+        if result.t.size >= 256:  # a run that ended early may be too short for a spectrum
+            stand = result.model.mill.pivot
+            save_figure(plot_spectrum({result.controller: result}, stand=stand), out / "spectrum.png")
     write_json(out / "metrics.json", m)
     return m
 

@@ -67,6 +67,8 @@ def plot_spectrum(results, stand="F3", signal="shaft_torque", window=None, ax=No
         if window is not None:
             sel = (r.t >= window[0]) & (r.t < window[1])
         x = r[f"{stand}.{signal}"][sel]
+        if x.size < 256:  # too short for a spectrum (e.g. a run that ended early)
+            continue
         f, P = sg.welch_psd(x - sg.trend(x, 1 / r.dt), 1 / r.dt)
         ax.semilogy(f, P, lw=0.9, label=name)
     ax.set_xlim(0, 100)
