@@ -75,7 +75,8 @@ def plot_spectrum(results, stand="F3", signal="shaft_torque", window=None, ax=No
     ax.set_xlabel("f (Hz)")
     ax.set_ylabel(f"PSD of {stand}.{signal}")
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=7)
+    if ax.lines:
+        ax.legend(fontsize=7)
     ax.figure.tight_layout()
     return ax.figure
 

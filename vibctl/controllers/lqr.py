@@ -1,10 +1,85 @@
-"""Discrete-time LQR designs for torsional damping."""
+"""Discrete-time LQR designs for torsional damping.
+
+Three controllers share one machinery (designed at :meth:`reset` from the
+linearization at ``ctx.trim``, ZOH at ``ctx.dt``):
+
+* :class:`LQRDrive` (``lqr-drive``): the stands' motor-torque trims;
+* :class:`LQRTension` (``lqr-tension``): looper torques and the speed trims of
+  the stands next to the target stand (not the target stand's own drive);
+* :class:`LQRCombined` (``lqr-combined``): both sets of inputs.
+
+The speed PI loops stay closed (they are part of the plant, so the design
+model contains their integrators and the torque lag). Weights are Bryson
+weights on physical units: a unit of shaft torque is 1 % of the stand's
+nominal torque, a unit of speed 1 % of its roll speed, a unit of tension 5 % of
+the set point, a unit of input the model's ``input_scale``.  The controller acts
+on the deviation of the state from a slowly moving reference (a first-order
+washout of the state by default), so operating-point changes produce no
+steady trims; it saturates its trims to the actuator limits; it redesigns its
+gain when the strip-presence configuration changes (gain scheduling).
+
+Disturbance rejection, two options measured in ``docs/tension-channel.md``:
+
+* feedforward of ``obs.d`` (estimated extra load torque per stand, N m,
+  positive = braking): an observer of the spindle-tooth lines
+  ``(z_a +- 1) omega_r`` extracts them from ``d`` and the LQ-optimal
+  feedforward gain (from a Sylvester equation) cancels their effect;
+* an internal model (``internal_model=True``): resonant states at the tooth
+  lines driven by the target stand's shaft-torque deviation are added to the
+  design model, so the LQR puts zeros of the loop at those lines.
+
+Plain functions give the same designs python-control style:
+:func:`dlqr`, :func:`lqr_gain`, :func:`design_drive`, :func:`design_tension`,
+:func:`design_combined`, :func:`tune_for_damping`, :func:`closed_loop_matrix`,
+:func:`closed_loop_modes`.
+
+Examples
+--------
+>>> from vibctl.presets import load_preset
+>>> from vibctl.model import build_model
+>>> from vibctl.trim import trim
+>>> m = build_model(load_preset("csp-f3")); tr = trim(m)
+>>> d = design_drive(m, tr, dt=1e-3)
+>>> f3 = torsional_mode_cl(d, "F3")
+>>> bool(f3.zeta > 0.5)
+True
+"""
 from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
 
 import numpy as np
 import scipy.linalg
 
-__all__ = ["dlqr"]
+from ..linearize import Linearization, Mode, linearize, modes
+from ..params import ParameterError
+from ..trim import Trim, TrimError, trim as solve_trim
+
+__all__ = [
+    "dlqr",
+    "LQRWeights",
+    "LQRDesign",
+    "design_lqr",
+    "design_drive",
+    "design_tension",
+    "design_combined",
+    "lqr_gain",
+    "drive_inputs",
+    "tension_inputs",
+    "tooth_lines",
+    "input_limits",
+    "closed_loop_matrix",
+    "closed_loop_modes",
+    "torsional_mode_cl",
+    "tune_for_damping",
+    "TuneResult",
+    "LQRDrive",
+    "LQRTension",
+    "LQRCombined",
+    "TrueDisturbance",
+]
 
 
 def dlqr(Ad: np.ndarray, Bd: np.ndarray, Q: np.ndarray, R: np.ndarray, N: np.ndarray | None = None):
@@ -22,3 +97,1110 @@ def dlqr(Ad: np.ndarray, Bd: np.ndarray, Q: np.ndarray, R: np.ndarray, N: np.nda
     S = scipy.linalg.solve_discrete_are(Ad, Bd, Q, R, s=N)
     K = np.linalg.solve(R + Bd.T @ S @ Bd, Bd.T @ S @ Ad + N.T)
     return K, S
+
+
+# --------------------------------------------------------------------------
+# inputs, limits, excitation lines
+# --------------------------------------------------------------------------
+def _target_stand(model, stand):
+    stand = model.mill.pivot if stand is None else stand
+    if stand not in model.stands:
+        raise ParameterError(f"stand={stand!r} is not a stand of {model.mill.name}; valid: {', '.join(model.stands)}")
+    return stand
+
+
+def drive_inputs(model, stands=None) -> tuple[str, ...]:
+    """Motor-torque trim inputs ``S.torque_trim`` of ``stands`` (default: every stand)."""
+    stands = model.stands if stands is None else tuple(stands)
+    for s in stands:
+        _target_stand(model, s)
+    return tuple(f"{s}.torque_trim" for s in stands)
+
+
+def tension_inputs(model, stand=None, loopers=True, speed_trims=True) -> tuple[str, ...]:
+    """Tension-channel inputs acting on ``stand`` (default the pivot).
+
+    The looper torques of every gap (``loopers``) and the speed-reference trims of
+    the stands other than ``stand`` (``speed_trims``); never the target stand's
+    own drive.
+    """
+    stand = _target_stand(model, stand)
+    names = []
+    if speed_trims:
+        names += [f"{s}.speed_trim" for s in model.stands if s != stand]
+    if loopers:
+        names += [f"{g.name}.looper_torque" for g in model.mill.gaps if g.looper is not None]
+    if not names:
+        raise ParameterError(f"preset {model.mill.name} has no tension-channel input (no gaps, no other stand)")
+    return tuple(names)
+
+
+def tooth_lines(model, stands=None) -> np.ndarray:
+    """Angular frequencies (rad/s) of the spindle-tooth force lines ``(z_a +- 1) omega_r``.
+
+    ``P (1 + kappa cos(w_r t) cos(z_a w_r t))`` holds the two lines ``(z_a - 1) w_r``
+    and ``(z_a + 1) w_r``; stands with ``kappa = 0`` contribute none.
+    ``stands`` defaults to every stand.
+    """
+    stands = model.stands if stands is None else tuple(stands)
+    lines = []
+    for s in stands:
+        sp = model.mill.stand(s)
+        if sp.kappa <= 0 or sp.z_a <= 1:
+            continue
+        w_r = model.nominal_schedule[model.schedule_index(f"{s}.omega_ref")] / sp.gear_ratio
+        lines += [(sp.z_a - 1) * w_r, (sp.z_a + 1) * w_r]
+    return np.unique(np.round(np.asarray(lines, dtype=float), 9))
+
+
+def input_limits(model, tr: Trim, inputs, torque_limit=None, speed_trim_limit=0.02,
+                 looper_torque_limit=1e5) -> tuple[np.ndarray, np.ndarray]:
+    """Lower and upper bounds of the trims ``inputs`` at the trim ``tr``.
+
+    * ``S.torque_trim``: the drive's headroom ``[-T_M_max, T_M_max] - T_M(trim)``,
+      narrowed to ``+-torque_limit`` (N m) if given;
+    * ``S.speed_trim``: ``+-speed_trim_limit`` times the speed reference (rad/s);
+    * ``G.looper_torque``: ``+-looper_torque_limit`` (N m), narrowed to the looper
+      motor's headroom ``[-T_lp_max, T_lp_max] - T_ff``.
+
+    Returns
+    -------
+    lo, hi : ndarray, shape (len(inputs),)
+    """
+    if not (0 < speed_trim_limit <= 0.2):
+        raise ParameterError(f"speed_trim_limit={speed_trim_limit!r} out of range; valid (0, 0.2] (fraction of speed)")
+    if not (looper_torque_limit > 0):
+        raise ParameterError(f"looper_torque_limit={looper_torque_limit!r} out of range; valid (0, inf) N m")
+    lo, hi = [], []
+    for n in inputs:
+        owner, sig = n.rsplit(".", 1)
+        if sig == "torque_trim":
+            sp = model.mill.stand(owner)
+            T = tr.output(f"{owner}.torque_ref")
+            a, b = -sp.T_M_max - T, sp.T_M_max - T
+            if torque_limit is not None:
+                a, b = max(a, -torque_limit), min(b, torque_limit)
+        elif sig == "speed_trim":
+            w = abs(tr.p[model.schedule_index(f"{owner}.omega_ref")])
+            a, b = -speed_trim_limit * w, speed_trim_limit * w
+        elif sig == "looper_torque":
+            lp = model.mill.gap(owner).looper
+            T = tr.output(f"{owner}.looper_torque")
+            a, b = max(-looper_torque_limit, -lp.T_lp_max - T), min(looper_torque_limit, lp.T_lp_max - T)
+        else:  # pragma: no cover - the model has no other inputs
+            raise ParameterError(f"unknown input {n!r}")
+        lo.append(min(a, 0.0))
+        hi.append(max(b, 0.0))
+    return np.asarray(lo), np.asarray(hi)
+
+
+# --------------------------------------------------------------------------
+# design model and weights
+# --------------------------------------------------------------------------
+@dataclass(frozen=True)
+class LQRWeights:
+    """Bryson weights (cost per physical unit squared; see the module docstring).
+
+    Parameters
+    ----------
+    shaft_torque : weight on each weighted stand's shaft-torque deviation (unit 1 % of nominal torque).
+    twist_rate : weight on ``omega_M / n - omega_L`` (unit 1 % of roll speed).
+    roll_speed : weight on ``omega_L`` (unit 1 % of roll speed).
+    tension : weight on every present gap's tension (unit 5 % of the set point).
+    state : small weight on every state in its ``state_scale`` (keeps the Riccati equation regular).
+    input : weight on every input in its ``input_scale``.
+    internal_model : weight on the internal-model states (1 unit = one period's growth of a
+        1 % shaft-torque line).
+    target_factor : multiplier of the drive weights on the target stand (others get 1).
+    """
+
+    shaft_torque: float = 10.0
+    twist_rate: float = 1.0
+    roll_speed: float = 0.0
+    tension: float = 0.0
+    state: float = 1e-6
+    input: float = 1.0
+    internal_model: float = 1.0
+    target_factor: float = 1.0
+
+    def __post_init__(self):
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            if not (np.isfinite(v) and v >= 0):
+                raise ParameterError(f"weight {f.name}={v!r} out of range; valid [0, inf)")
+        if self.input <= 0:
+            raise ParameterError(f"weight input={self.input!r} out of range; valid (0, inf)")
+
+    def scaled(self, q: float) -> "LQRWeights":
+        """The same weights with the performance terms (not ``state``, ``input``) multiplied by ``q``."""
+        return dataclasses.replace(self, shaft_torque=q * self.shaft_torque, twist_rate=q * self.twist_rate,
+                                   roll_speed=q * self.roll_speed, tension=q * self.tension,
+                                   internal_model=q * self.internal_model)
+
+
+def _active_states(model, p) -> np.ndarray:
+    """Indices of the states that take part in the dynamics under schedule ``p``.
+
+    The states of a gap without strip (tension relaxing to zero, parked looper)
+    are uncontrollable and marginally stable; they are left out of the design.
+    """
+    drop = set()
+    for g in model.mill.gaps:
+        if p[model.schedule_index(f"{g.name}.present")] < 0.5:
+            drop |= {i for i, n in enumerate(model.state_names) if n.split(".")[0] == g.name}
+    return np.array([i for i in range(model.nx) if i not in drop], dtype=int)
+
+
+def _zoh(A, B, dt):
+    n, m = B.shape
+    M = np.zeros((n + m, n + m))
+    M[:n, :n] = A
+    M[:n, n:] = B
+    E = scipy.linalg.expm(M * dt)
+    return E[:n, :n], E[:n, n:]
+
+
+def _loaded_stands(model, p):
+    st = [s for s in model.stands if p[model.schedule_index(f"{s}.load")] > 0.5]
+    return st or list(model.stands)
+
+
+def _resonator(lines, dt):
+    """Block-diagonal discrete oscillators (rotation by w dt) for angular frequencies ``lines``."""
+    W = np.zeros((2 * len(lines), 2 * len(lines)))
+    for k, w in enumerate(lines):
+        c, s = math.cos(w * dt), math.sin(w * dt)
+        W[2 * k:2 * k + 2, 2 * k:2 * k + 2] = [[c, -s], [s, c]]
+    return W
+
+
+@dataclass(frozen=True, eq=False)
+class LQRDesign:
+    """One discrete LQR design (all arrays in SI units of the plant deviations).
+
+    Design state ``z = [dx (active plant states); f (shaft-torque low-pass
+    filters); q (input integral); u_prev (if delay); xi (internal model)]``; the
+    new command is ``v = -K z`` on ``inputs``. ``blocks`` maps ``"x", "f", "q",
+    "u_prev", "xi"`` to slices of ``z``.  The controller states evolve by the
+    rows of ``Ad``, ``Bd`` below ``x`` (with the applied, saturated command).
+    """
+
+    K: np.ndarray  # (m, nz)
+    S: np.ndarray  # (nz, nz) Riccati solution
+    Ad: np.ndarray  # (nz, nz) augmented design model
+    Bd: np.ndarray  # (nz, m)
+    Q: np.ndarray
+    R: np.ndarray
+    dt: float
+    inputs: tuple[str, ...]
+    input_index: np.ndarray  # model input indices
+    state_index: np.ndarray  # active plant states (indices into model.state_names)
+    state_names: tuple[str, ...]  # names of z
+    blocks: dict
+    trim: Trim
+    lin: Linearization
+    stand: str  # target stand
+    delay: bool
+    lines: np.ndarray  # internal-model lines (rad/s), empty if none
+    lo: np.ndarray  # input bounds (SI)
+    hi: np.ndarray
+    weights: LQRWeights
+    # disturbance feedforward of obs.d at the tooth lines (None if not designed)
+    ff_gain: np.ndarray | None = None  # (m, nw) on the line states
+    ff_W: np.ndarray | None = None  # (nw, nw) line dynamics
+    ff_L: np.ndarray | None = None  # (nw, n_stands) observer gain (filter form)
+    ff_H: np.ndarray | None = None  # (n_stands, nw)
+
+    @property
+    def n_active(self) -> int:
+        return len(self.state_index)
+
+    @property
+    def n_xi(self) -> int:
+        return self.blocks["xi"].stop - self.blocks["xi"].start
+
+    def block(self, name: str) -> np.ndarray:
+        """Columns of ``K`` belonging to block ``name`` (``x``, ``f``, ``q``, ``u_prev``, ``xi``)."""
+        return self.K[:, self.blocks[name]]
+
+    def gain_full(self, model) -> np.ndarray:
+        """Gain on the full plant-state deviation: ``(model.nu, model.nx)``, zero outside the design.
+
+        The controller states (input integral, delay, internal model) are not
+        included; :func:`closed_loop_matrix` has the complete loop.
+        """
+        Kf = np.zeros((model.nu, model.nx))
+        Kf[np.ix_(self.input_index, self.state_index)] = self.block("x")
+        return Kf
+
+
+def _output_rows(lin, idx, names):
+    return np.array([lin.C[lin.output_names.index(n)][idx] for n in names])
+
+
+def _torque_unit(model, stand):
+    """Unit of shaft torque: 1 % of the drive's rated torque ``T_M0`` (N m)."""
+    return 0.01 * model.mill.stand(stand).T_M0
+
+
+def _velocity_unit(model, stand):
+    """Unit of twist rate and roll speed: the twist-rate amplitude of a 1 % torque
+    oscillation at the drive's free natural frequency, ``w0 T_unit / K`` (rad/s)."""
+    sp = model.mill.stand(stand)
+    w0 = math.sqrt(sp.K * (sp.J_M + sp.J_L) / (sp.J_M * sp.J_L))
+    return w0 * _torque_unit(model, stand) / sp.K
+
+
+def _input_units(model, inputs) -> np.ndarray:
+    """Bryson input units: 5 % of rated torque for a torque trim, else ``model.input_scale``."""
+    out = []
+    for n in inputs:
+        owner, sig = n.rsplit(".", 1)
+        out.append(0.05 * model.mill.stand(owner).T_M0 if sig == "torque_trim" else
+                   model.input_scale[model.input_index(n)])
+    return np.asarray(out)
+
+
+def _performance_rows(model, lin, idx, weights: LQRWeights, stand, weighted_stands):
+    """Performance outputs on the active states in Bryson units.
+
+    Returns ``(shaft, other)``: lists of ``(row, weight)``; ``shaft`` are the
+    shaft-torque rows (which may be high-pass shaped), ``other`` the twist-rate,
+    roll-speed and tension rows.
+    """
+    names = [model.state_names[i] for i in idx]
+    n = len(idx)
+    pos = {nm: k for k, nm in enumerate(names)}
+    shaft, other = [], []
+    for s in weighted_stands:
+        sp = model.mill.stand(s)
+        f = weights.target_factor if s == stand else 1.0
+        w_unit = _velocity_unit(model, s)
+        if weights.shaft_torque > 0:
+            shaft.append((_output_rows(lin, idx, [f"{s}.shaft_torque"])[0] / _torque_unit(model, s),
+                          f * weights.shaft_torque))
+        if weights.twist_rate > 0:
+            c = np.zeros(n)
+            c[pos[f"{s}.omega_M"]] = 1.0 / (sp.gear_ratio * w_unit)
+            c[pos[f"{s}.omega_L"]] = -1.0 / w_unit
+            other.append((c, f * weights.twist_rate))
+        if weights.roll_speed > 0:
+            c = np.zeros(n)
+            c[pos[f"{s}.omega_L"]] = 1.0 / w_unit
+            other.append((c, f * weights.roll_speed))
+    if weights.tension > 0:
+        for g in model.gaps:
+            k = pos.get(f"{g}.tension")
+            if k is not None:
+                c = np.zeros(n)
+                c[k] = 1.0 / model.state_scale[model.index(f"{g}.tension")]
+                other.append((c, weights.tension))
+    return shaft, other
+
+
+def _lines_arg(model, internal_model, stand, dt):
+    if internal_model is True:
+        lines = tooth_lines(model, [stand])
+        if lines.size == 0:
+            raise ParameterError(f"internal_model=True but {stand}.kappa = 0 (no tooth lines); pass frequencies in rad/s")
+        return lines
+    if internal_model is False or internal_model is None:
+        return np.zeros(0)
+    lines = np.asarray(internal_model, dtype=float).ravel()
+    if lines.size == 0 or not np.all(np.isfinite(lines)) or np.any(lines <= 0) or np.any(lines >= math.pi / dt):
+        raise ParameterError(f"internal_model frequencies must be in (0, pi/dt) = (0, {math.pi / dt:g}) rad/s")
+    return lines
+
+
+def design_lqr(model, tr: Trim, inputs, dt: float = 1e-3, weights: LQRWeights | None = None,
+               stand: str | None = None, weighted_stands=None, shaft_torque_hp_hz: float | None = 3.0,
+               input_integral_s: float | None = 0.1, delay: bool = False, internal_model=False,
+               feedforward: bool = False, limits: dict | None = None) -> LQRDesign:
+    """Discrete LQR on the linearization of ``model`` at ``tr`` (ZOH at ``dt``).
+
+    Parameters
+    ----------
+    model : :class:`vibctl.model.MillModel`.
+    tr : trim (operating point); its schedule decides which gaps hold strip.
+    inputs : input names (e.g. :func:`drive_inputs`, :func:`tension_inputs`).
+    dt : sample time in s, in [1e-4, 0.05].
+    weights : :class:`LQRWeights` (default: shaft torque 10, twist rate 1).
+    stand : target stand (default the pivot): its torsional mode is the design
+        objective, its shaft torque feeds the internal model.
+    weighted_stands : stands whose drive terms are weighted (default: the loaded stands).
+    shaft_torque_hp_hz : weight the shaft torque's *oscillation*: its deviation
+        from a first-order low-pass (corner in Hz, a filter state per stand in the
+        design), so the loop does not fight the steady torque a load change needs;
+        ``None`` weights the raw deviation.
+    input_integral_s : augment the integral ``q`` of each input and weight it with
+        the unit ``input_scale * input_integral_s`` (N m s): the loop then has
+        no steady trim (``q`` can only settle when ``u = 0``) and low-frequency
+        trims are costly; ``None`` leaves it out.
+    delay : design for a one-sample computation delay (the command computed at
+        sample k is applied at k+1).
+    internal_model : ``True`` (the target stand's tooth lines), a sequence of
+        angular frequencies in rad/s, or ``False``.
+    feedforward : also design the feedforward of the disturbance estimate
+        ``obs.d`` at the tooth lines (see the module docstring).
+    limits : keyword arguments of :func:`input_limits`.
+
+    Returns
+    -------
+    LQRDesign
+
+    Raises
+    ------
+    vibctl.trim.TrimError
+        If the Riccati equation has no stabilising solution at this operating point.
+
+    Examples
+    --------
+    >>> from vibctl.presets import load_preset
+    >>> from vibctl.model import build_model
+    >>> from vibctl.trim import trim
+    >>> m = build_model(load_preset("csp-f3")); tr = trim(m)
+    >>> d = design_lqr(m, tr, drive_inputs(m), dt=1e-3)
+    >>> d.K.shape   # 5 plant states, 1 shaft-torque filter, 1 input integral
+    (1, 7)
+    """
+    if not (np.isfinite(dt) and 1e-4 <= dt <= 0.05):
+        raise ParameterError(f"dt={dt!r} s out of range; valid [1e-4, 0.05] s")
+    if input_integral_s is not None and not (np.isfinite(input_integral_s) and input_integral_s > 0):
+        raise ParameterError(f"input_integral_s={input_integral_s!r} out of range; valid (0, inf) s or None")
+    if shaft_torque_hp_hz is not None and not (np.isfinite(shaft_torque_hp_hz) and 0 < shaft_torque_hp_hz < 0.1 / dt):
+        raise ParameterError(f"shaft_torque_hp_hz={shaft_torque_hp_hz!r} out of range; valid (0, {0.1 / dt:g}) Hz or None")
+    weights = LQRWeights() if weights is None else weights
+    stand = _target_stand(model, stand)
+    inputs = tuple(inputs)
+    if not inputs:
+        raise ParameterError("inputs must name at least one input; valid: " + ", ".join(model.input_names))
+    for nm in inputs:
+        if nm not in model.input_names:
+            raise ParameterError(f"unknown input {nm!r}; valid: {', '.join(model.input_names)}")
+    iu = np.array([model.input_index(nm) for nm in inputs], dtype=int)
+    lin = linearize(model, tr)
+    idx = _active_states(model, tr.p)
+    Ad, Bd = _zoh(lin.A[np.ix_(idx, idx)], lin.B[np.ix_(idx, iu)], dt)
+    n, m = Bd.shape
+    weighted = _loaded_stands(model, tr.p) if weighted_stands is None else list(weighted_stands)
+    shaft, other = _performance_rows(model, lin, idx, weights, stand, weighted)
+    lines = _lines_arg(model, internal_model, stand, dt)
+    nf = len(shaft) if shaft_torque_hp_hz else 0
+    nq = m if input_integral_s else 0
+    nd = m if delay else 0
+    nxi = 2 * lines.size
+    sizes = {"x": n, "f": nf, "q": nq, "u_prev": nd, "xi": nxi}
+    blocks, k0 = {}, 0
+    for b, sz in sizes.items():
+        blocks[b] = slice(k0, k0 + sz)
+        k0 += sz
+    nz = k0
+    sx, sf, sq, sd, sxi = (blocks[b] for b in sizes)
+    Az = np.zeros((nz, nz))
+    Bz = np.zeros((nz, m))
+    Az[sx, sx] = Ad
+    if delay:  # x+ = Ad x + Bd u_prev, u_prev+ = v
+        Az[sx, sd] = Bd
+        Bz[sd] = np.eye(m)
+    else:
+        Bz[sx] = Bd
+    Qz = np.zeros((nz, nz))
+    Qz[sx, sx] = weights.state * np.diag(1.0 / model.state_scale[idx] ** 2)
+    for c, w in other:
+        Qz[sx, sx] += w * np.outer(c, c)
+    if nf:  # f+ = (1 - b) f + b c_sh x; cost on (c_sh x - f)
+        beta = 1.0 - math.exp(-2 * math.pi * shaft_torque_hp_hz * dt)
+        for k, (c, w) in enumerate(shaft):
+            j = sf.start + k
+            Az[j, j] = 1.0 - beta
+            Az[j, sx] = beta * c
+            row = np.zeros(nz)
+            row[sx] = c
+            row[j] = -1.0
+            Qz += w * np.outer(row, row)
+    else:
+        for c, w in shaft:
+            Qz[sx, sx] += w * np.outer(c, c)
+    if nq:  # q+ = q + dt * (applied input)
+        Az[sq, sq] = np.eye(m)
+        if delay:
+            Az[sq, sd] = dt * np.eye(m)
+        else:
+            Bz[sq] = dt * np.eye(m)
+        Qz[sq, sq] = np.diag(1.0 / (_input_units(model, inputs) * input_integral_s) ** 2)
+    G = np.zeros((nxi, n))
+    if nxi:  # xi+ = W xi + G dx: the target shaft torque in 1 % units, one period's growth ~ pi
+        c_sh = _output_rows(lin, idx, [f"{stand}.shaft_torque"])[0] / _torque_unit(model, stand)
+        for k, w in enumerate(lines):
+            G[2 * k] = (w * dt) * c_sh
+        Az[sxi, sxi] = _resonator(lines, dt)
+        Az[sxi, sx] = G
+        Qz[sxi, sxi] = weights.internal_model * np.eye(nxi)
+    R = weights.input * np.diag(1.0 / _input_units(model, inputs) ** 2)
+    try:
+        K, S = dlqr(Az, Bz, Qz, R)
+    except (np.linalg.LinAlgError, ValueError) as exc:
+        raise TrimError(f"LQR design failed at this operating point ({exc})") from None
+    names = [model.state_names[i] for i in idx]
+    names += [f"ctrl.hp.{weighted[k]}" for k in range(nf)]
+    names += [f"ctrl.u_int.{u}" for u in inputs] if nq else []
+    names += [f"ctrl.u_prev.{u}" for u in inputs] if nd else []
+    names += [f"ctrl.im.{k}" for k in range(nxi)]
+    lo, hi = input_limits(model, tr, inputs, **(limits or {}))
+    d = LQRDesign(K=K, S=S, Ad=Az, Bd=Bz, Q=Qz, R=R, dt=float(dt), inputs=inputs, input_index=iu, state_index=idx,
+                  state_names=tuple(names), blocks=blocks, trim=tr, lin=lin, stand=stand, delay=bool(delay),
+                  lines=lines, lo=lo, hi=hi, weights=weights)
+    if feedforward:
+        d = _with_feedforward(model, d)
+    return d
+
+
+def _with_feedforward(model, d: LQRDesign, bandwidth_hz: float = 5.0) -> LQRDesign:
+    """Add the LQ-optimal feedforward of the tooth-line part of ``obs.d``.
+
+    ``d_s`` (extra load torque on stand ``s``, N m, positive braking) is
+    modelled as a sum of oscillators at the stand's tooth lines, ``w+ = W w``,
+    ``d = H w``; it acts on the plant through ``E = -e_{omega_L} / J_L`` (ZOH).
+    With ``Acl = Az - Bz K`` the cost-to-go cross term ``P`` solves the Stein
+    equation ``P = Acl' (S E + P W)`` and the feedforward gain is
+    ``K_w = (R + Bz' S Bz)^-1 Bz' (S E + P W)``.  A steady-state Kalman filter of
+    the oscillators (bandwidth about ``bandwidth_hz``) extracts ``w`` from ``d``.
+    """
+    idx = d.state_index
+    n = d.n_active
+    A = d.lin.A[np.ix_(idx, idx)]
+    Ws, Es, cols = [], [], []
+    col = 0
+    for j, s in enumerate(model.stands):
+        ls = tooth_lines(model, [s])
+        if ls.size == 0:
+            continue
+        e = np.zeros(model.nx)
+        e[model.index(f"{s}.omega_L")] = -1.0 / model.mill.stand(s).J_L
+        _, Ed = _zoh(A, e[idx][:, None], d.dt)
+        Ws.append(_resonator(ls, d.dt))
+        for k in range(ls.size):
+            Es += [Ed[:, 0], np.zeros(n)]  # d = first component of each oscillator
+            cols.append((j, col + 2 * k))
+        col += 2 * ls.size
+    if not Ws:
+        return d
+    Ww = scipy.linalg.block_diag(*Ws)
+    nw = Ww.shape[0]
+    H = np.zeros((len(model.stands), nw))
+    for j, c in cols:
+        H[j, c] = 1.0
+    nz = d.Ad.shape[0]
+    Ez = np.zeros((nz, nw))
+    Ez[:n] = np.column_stack(Es)
+    Acl = d.Ad - d.Bd @ d.K
+    M = d.S @ Ez
+    # P - Acl' P Ww = Acl' M, vectorised (column-major): (I - Ww' kron Acl') vec P = vec(Acl' M)
+    lhs = np.eye(nz * nw) - np.kron(Ww.T, Acl.T)
+    P = np.linalg.solve(lhs, (Acl.T @ M).reshape(-1, order="F")).reshape((nz, nw), order="F")
+    Kw = np.linalg.solve(d.R + d.Bd.T @ d.S @ d.Bd, d.Bd.T @ (M + P @ Ww))
+    rows = np.flatnonzero(np.any(H != 0, axis=1))
+    Hm = H[rows]
+    q_w = (2 * math.pi * bandwidth_hz * d.dt) ** 2
+    Pk = scipy.linalg.solve_discrete_are(Ww.T, Hm.T, q_w * np.eye(nw), np.eye(len(rows)))
+    L = np.zeros((nw, len(model.stands)))
+    L[:, rows] = Pk @ Hm.T @ np.linalg.inv(Hm @ Pk @ Hm.T + np.eye(len(rows)))
+    return dataclasses.replace(d, ff_gain=Kw, ff_W=Ww, ff_L=L, ff_H=H)
+
+
+# --------------------------------------------------------------------------
+# named designs
+# --------------------------------------------------------------------------
+#: Default drive-side weights: shaft torque and twist rate of the loaded stands.
+DRIVE_WEIGHTS = LQRWeights(shaft_torque=10.0, twist_rate=16.0, roll_speed=16.0)
+#: Default tension-channel weights: the same plus every present gap's tension.
+TENSION_WEIGHTS = LQRWeights(shaft_torque=10.0, twist_rate=16.0, roll_speed=16.0, tension=1.0)
+
+
+def design_drive(model, tr: Trim, dt: float = 1e-3, q: float = 1.0, weights: LQRWeights | None = None,
+                 stands=None, **kw) -> LQRDesign:
+    """Drive-side design: motor-torque trims of ``stands`` (default every stand).
+
+    ``q`` scales the performance weights (:meth:`LQRWeights.scaled`); other
+    keywords go to :func:`design_lqr`.
+    """
+    w = (DRIVE_WEIGHTS if weights is None else weights).scaled(q)
+    return design_lqr(model, tr, drive_inputs(model, stands), dt=dt, weights=w, **kw)
+
+
+def design_tension(model, tr: Trim, dt: float = 1e-3, q: float = 1.0, weights: LQRWeights | None = None,
+                   loopers: bool = True, speed_trims: bool = True, **kw) -> LQRDesign:
+    """Tension-channel design: looper torques and the other stands' speed trims (see :func:`tension_inputs`)."""
+    w = (TENSION_WEIGHTS if weights is None else weights).scaled(q)
+    stand = kw.pop("stand", None)
+    return design_lqr(model, tr, tension_inputs(model, stand, loopers, speed_trims), dt=dt, weights=w,
+                      stand=stand, **kw)
+
+
+def design_combined(model, tr: Trim, dt: float = 1e-3, q: float = 1.0, weights: LQRWeights | None = None,
+                    **kw) -> LQRDesign:
+    """Both channels: every motor-torque trim, the looper torques and the other stands' speed trims."""
+    w = (TENSION_WEIGHTS if weights is None else weights).scaled(q)
+    stand = kw.pop("stand", None)
+    inputs = drive_inputs(model) + tension_inputs(model, stand)
+    return design_lqr(model, tr, inputs, dt=dt, weights=w, stand=stand, **kw)
+
+
+def lqr_gain(model, tr: Trim, inputs=None, dt: float = 1e-3, **kw):
+    """python-control style static gain: ``K, S, E = lqr_gain(model, trim, inputs, dt)``.
+
+    The plain state-feedback LQR (no input integral, delay or internal model):
+    ``K`` is ``(len(inputs), model.nx)`` acting as ``u = -K (x - x_trim)``
+    (columns of inactive states are zero), ``S`` the Riccati solution on the
+    active states, ``E`` the closed-loop discrete eigenvalues.  Keywords
+    (``weights``, ``stand``, ...) go to :func:`design_lqr`; ``inputs`` defaults
+    to :func:`drive_inputs`.
+    """
+    for k in ("input_integral_s", "delay", "internal_model", "feedforward"):
+        if kw.pop(k, None):
+            raise ParameterError(f"lqr_gain returns a static state gain: {k} needs design_lqr")
+    d = design_lqr(model, tr, drive_inputs(model) if inputs is None else inputs, dt=dt, input_integral_s=None, **kw)
+    K = d.gain_full(model)[d.input_index]
+    E = np.linalg.eigvals(d.Ad - d.Bd @ d.K)
+    return K, d.S, E
+
+
+# --------------------------------------------------------------------------
+# closed loop
+# --------------------------------------------------------------------------
+def closed_loop_matrix(d: LQRDesign, washout_s: float | None = None, plant: Linearization | None = None):
+    """Discrete closed-loop matrix of the plant (active states) with the design's controller.
+
+    Without a washout and on the design's own plant the loop is exactly
+    ``Az - Bz K`` (the controller states are part of the design model).  With
+    ``washout_s`` the feedback acts on ``dx - r`` with the reference
+    ``r+ = r + a (dx - r)``, ``a = 1 - exp(-dt/washout_s)``.  ``plant`` (a
+    linearization of the same model at another operating point) analyses the
+    fixed controller on that plant (robustness without gain scheduling).
+
+    Returns
+    -------
+    Acl : (nz, nz) ndarray
+    names : state names (plant states, then ``ctrl.*`` controller states)
+    """
+    n = d.n_active
+    Az = d.Ad
+    if plant is not None:
+        idx = d.state_index
+        Ad, Bd = _zoh(plant.A[np.ix_(idx, idx)], plant.B[np.ix_(idx, d.input_index)], d.dt)
+        Az = d.Ad.copy()
+        Bz = d.Bd.copy()
+        Az[:n, :n] = Ad
+        if d.delay:
+            Az[:n, d.blocks["u_prev"]] = Bd
+        else:
+            Bz[:n] = Bd
+        Acl = Az - Bz @ d.K
+    else:
+        Bz = d.Bd
+        Acl = d.Ad - d.Bd @ d.K
+    names = list(d.state_names)
+    if not washout_s:
+        return Acl, tuple(names)
+    nz = Acl.shape[0]
+    a = 1.0 - math.exp(-d.dt / washout_s)
+    Gz = np.zeros((nz, n))
+    Gz[n:] = d.Ad[n:, :n]  # controller states driven by the plant deviation see dx - r
+    top = np.hstack([Acl, Bz @ d.block("x") - Gz])
+    bot = np.hstack([a * np.eye(n, nz), (1 - a) * np.eye(n)])
+    names += [f"ctrl.washout.{nm}" for nm in d.state_names[:n]]
+    return np.vstack([top, bot]), tuple(names)
+
+
+def _discrete_modes(Acl, dt, names, stands, band_hz):
+    lam, V = np.linalg.eig(Acl)
+    lam = np.where(np.abs(lam) < 1e-300, 1e-300, lam)
+    s = np.log(lam.astype(complex)) / dt
+    # continuous equivalent with the same eigenvectors: participation factors carry over
+    Ac = (V @ np.diag(s) @ np.linalg.inv(V)).real
+    return modes(Ac, names, *band_hz, stands=stands)
+
+
+def closed_loop_modes(controller_or_gain, model, tr: Trim, dt: float = 1e-3, band_hz=None) -> list[Mode]:
+    """Closed-loop modes (discrete eigenvalues mapped by ``s = ln(z) / dt``).
+
+    Parameters
+    ----------
+    controller_or_gain : an LQR controller of this module (its design at ``tr``:
+        gain scheduling), an :class:`LQRDesign` (that fixed controller on the plant
+        linearized at ``tr``), or a state gain ``K`` of shape ``(model.nu, model.nx)``
+        acting as ``u = -K (x - x_trim)``.
+    model, tr, dt : plant, operating point, sample time (s).
+    band_hz : ``(f_min, f_max)``; default ``(0.1, 0.5 / dt)``.
+
+    Returns
+    -------
+    list of :class:`vibctl.linearize.Mode`, sorted by frequency (controller
+    states are named ``ctrl.*``).
+
+    Examples
+    --------
+    >>> from vibctl.presets import load_preset
+    >>> from vibctl.model import build_model
+    >>> from vibctl.trim import trim
+    >>> m = build_model(load_preset("csp-f3")); tr = trim(m)
+    >>> ms = closed_loop_modes(LQRDrive(), m, tr, 1e-3, band_hz=(5, 60))
+    >>> bool(max(ms, key=lambda x: x.twist_participation["F3"]).zeta > 0.5)
+    True
+    """
+    band = (0.1, 0.5 / dt) if band_hz is None else tuple(band_hz)
+    if isinstance(controller_or_gain, np.ndarray):
+        K = np.asarray(controller_or_gain, dtype=float)
+        if K.shape != (model.nu, model.nx):
+            raise ParameterError(f"gain shape {K.shape} must be (nu, nx) = ({model.nu}, {model.nx})")
+        lin = linearize(model, tr)
+        idx = _active_states(model, tr.p)
+        Ad, Bd = _zoh(lin.A[np.ix_(idx, idx)], lin.B[idx], dt)
+        names = tuple(model.state_names[i] for i in idx)
+        return _discrete_modes(Ad - Bd @ K[:, idx], dt, names, model.stands, band)
+    plant = None
+    if isinstance(controller_or_gain, LQRDesign):
+        d, wo = controller_or_gain, None
+        if tr is not d.trim:
+            plant = linearize(model, tr)
+    elif isinstance(controller_or_gain, _LQRController):
+        d = controller_or_gain.design_at(model, tr, dt)
+        wo = controller_or_gain.washout_s if controller_or_gain.reference == "washout" else None
+    else:
+        raise ParameterError("controller_or_gain must be an LQR controller, an LQRDesign or a (nu, nx) gain array")
+    Acl, names = closed_loop_matrix(d, wo, plant)
+    return _discrete_modes(Acl, d.dt, names, model.stands, band)
+
+
+def torsional_mode_cl(d: LQRDesign, stand: str | None = None, washout_s: float | None = None,
+                      band_hz=(5.0, 60.0), plant: Linearization | None = None) -> Mode:
+    """Closed-loop torsional mode of ``stand`` (default the design's target).
+
+    The 5-60 Hz closed-loop mode with the largest twist participation of the
+    stand (DESIGN section 5).  If the feedback has left no oscillatory mode in
+    the band, a placeholder with ``zeta = 1`` and ``freq_hz = nan`` is returned.
+    """
+    stand = d.stand if stand is None else stand
+    Acl, names = closed_loop_matrix(d, washout_s, plant)
+    ms = _discrete_modes(Acl, d.dt, names, d.lin.stands, band_hz)
+    if not ms:
+        return Mode(complex(-1.0), float("nan"), 1.0, stand, {}, {stand: 0.0}, np.zeros(0), np.zeros(0))
+    return max(ms, key=lambda m: m.twist_participation.get(stand, 0.0))
+
+
+def min_damping_cl(d: LQRDesign, stand: str | None = None, washout_s: float | None = None,
+                   band_hz=(5.0, 60.0), min_participation: float = 0.05, plant: Linearization | None = None) -> float:
+    """Smallest closed-loop damping ratio of the band's modes in which ``stand``'s twist takes part."""
+    stand = d.stand if stand is None else stand
+    Acl, names = closed_loop_matrix(d, washout_s, plant)
+    ms = _discrete_modes(Acl, d.dt, names, d.lin.stands, band_hz)
+    z = [m.zeta for m in ms if m.twist_participation.get(stand, 0.0) >= min_participation]
+    return float(min(z)) if z else 1.0
+
+
+def spectral_radius_cl(d: LQRDesign, washout_s: float | None = None, plant: Linearization | None = None) -> float:
+    """Largest closed-loop |z| (< 1: the linear loop is stable)."""
+    return float(np.max(np.abs(np.linalg.eigvals(closed_loop_matrix(d, washout_s, plant)[0]))))
+
+
+# --------------------------------------------------------------------------
+# tuning
+# --------------------------------------------------------------------------
+@dataclass(frozen=True)
+class TuneResult:
+    """Result of :func:`tune_for_damping`."""
+
+    design: LQRDesign
+    q: float  # weight scale
+    zeta: float  # reached closed-loop torsional damping ratio of the target stand
+    freq_hz: float
+    peak_input: np.ndarray  # peak |u| (SI) of the linear response to the reference load step
+    within_limits: bool
+    reached: bool  # zeta >= zeta_target within limits
+
+
+def _applied_input_matrix(d: LQRDesign, washout_s: float | None = None) -> np.ndarray:
+    """Row map from the closed-loop state of :func:`closed_loop_matrix` to the applied input."""
+    nz = d.Ad.shape[0]
+    if d.delay:
+        C = np.zeros((len(d.inputs), nz))
+        C[:, d.blocks["u_prev"]] = np.eye(len(d.inputs))
+    else:
+        C = -d.K
+    if washout_s:
+        extra = np.zeros((len(d.inputs), d.n_active)) if d.delay else d.block("x")
+        C = np.hstack([C, extra])
+    return C
+
+
+def _step_peak(d: LQRDesign, model, step_Nm: float, t_end: float = 1.0, washout_s=None) -> np.ndarray:
+    """Peak |u| (SI) of the linear closed loop after a load-torque step of ``step_Nm`` on the target stand."""
+    idx = d.state_index
+    e = np.zeros((len(idx), 1))
+    e[list(idx).index(model.index(f"{d.stand}.omega_L")), 0] = -step_Nm / model.mill.stand(d.stand).J_L
+    _, Ed = _zoh(d.lin.A[np.ix_(idx, idx)], e, d.dt)
+    Acl, _ = closed_loop_matrix(d, washout_s)
+    C = _applied_input_matrix(d, washout_s)
+    z = np.zeros(Acl.shape[0])
+    Ez = np.zeros(Acl.shape[0])
+    Ez[:len(idx)] = Ed[:, 0]
+    peak = np.zeros(len(d.inputs))
+    for _ in range(int(round(t_end / d.dt))):
+        z = Acl @ z + Ez
+        peak = np.maximum(peak, np.abs(C @ z))
+    return peak
+
+
+def tune_for_damping(model, tr: Trim, zeta_target: float = 0.5, design=design_drive, dt: float = 1e-3,
+                     q_range=(1e-3, 1e3), step_fraction: float = 0.1, n_grid: int = 25, **kw) -> TuneResult:
+    """Smallest weight scale ``q`` whose design reaches ``zeta_target`` within the actuator limits.
+
+    Scans ``q`` on a log grid over ``q_range`` (the damping is not monotone in
+    ``q``: strong feedback moves the mode), then bisects between the last grid
+    point below and the first at or above the target.  "Within limits" means
+    the linear closed-loop response to a load-torque step of ``step_fraction``
+    times the target stand's trim load torque (the ``impact`` scenario) keeps
+    every input inside :func:`input_limits`.
+
+    Parameters
+    ----------
+    model, tr : plant and operating point.
+    zeta_target : requested damping ratio of the target stand's torsional mode, in (0, 1).
+    design : design function (:func:`design_drive`, :func:`design_tension`, :func:`design_combined`).
+    dt : sample time, s.
+    q_range : (q_min, q_max) of the scan, 0 < q_min < q_max.
+    step_fraction : reference load step (fraction of trim load torque) for the limit check.
+    n_grid : scan points.
+    **kw : passed to ``design``.
+
+    Returns
+    -------
+    TuneResult
+        The best design found; ``reached`` tells whether the target was met.
+    """
+    if not (0 < zeta_target < 1):
+        raise ParameterError(f"zeta_target={zeta_target!r} out of range; valid (0, 1)")
+    lo_q, hi_q = q_range
+    if not (0 < lo_q < hi_q):
+        raise ParameterError(f"q_range={q_range!r}; valid 0 < q_min < q_max")
+    stand = _target_stand(model, kw.get("stand"))
+    step = step_fraction * abs(tr.output(f"{stand}.load_torque"))
+
+    def evaluate(q):
+        d = design(model, tr, dt=dt, q=q, **kw)
+        md = torsional_mode_cl(d, stand)
+        pk = _step_peak(d, model, step)
+        ok = bool(np.all(pk <= np.maximum(-d.lo, d.hi)))
+        return d, md, pk, ok
+
+    grid = np.geomspace(lo_q, hi_q, n_grid)
+    best = None
+    prev = None
+    for q in grid:
+        d, md, pk, ok = evaluate(q)
+        if best is None or (ok and md.zeta > best[2].zeta) or (not best[4] and ok):
+            best = (q, d, md, pk, ok)
+        if ok and md.zeta >= zeta_target:
+            a, b = (prev if prev is not None else q / 10), q
+            res = (q, d, md, pk, ok)
+            for _ in range(20):
+                c = math.sqrt(a * b)
+                dc, mc, pc, okc = evaluate(c)
+                if okc and mc.zeta >= zeta_target:
+                    b, res = c, (c, dc, mc, pc, okc)
+                else:
+                    a = c
+                if b / a < 1.01:
+                    break
+            q, d, md, pk, ok = res
+            return TuneResult(d, float(q), float(md.zeta), float(md.freq_hz), pk, ok, True)
+        prev = q
+    q, d, md, pk, ok = best
+    return TuneResult(d, float(q), float(md.zeta), float(md.freq_hz), pk, ok, False)
+
+
+# --------------------------------------------------------------------------
+# controllers
+# --------------------------------------------------------------------------
+_FLAG_SCHEDULE = ("load", "present", "entry_tension", "exit_tension")
+REFERENCES = ("trim", "washout")
+
+
+class _LQRController:
+    """Shared runtime: reference, saturation, anti-windup, gain scheduling, feedforward."""
+
+    name = "lqr"
+    speed_loop = True
+
+    def __init__(self, q: float = 1.0, weights: LQRWeights | None = None, reference: str = "trim",
+                 ref_tau_s: float = 0.2, washout_s: float = 0.5, input_integral_s: float | None = 0.1,
+                 shaft_torque_hp_hz: float | None = 3.0,
+                 delay: bool = False, internal_model=False, feedforward: bool = True, stand: str | None = None,
+                 schedule: bool = True, limits: dict | None = None):
+        if reference not in REFERENCES:
+            raise ParameterError(f"reference={reference!r}; valid: {', '.join(REFERENCES)}")
+        for nm, v in (("ref_tau_s", ref_tau_s), ("washout_s", washout_s)):
+            if not (np.isfinite(v) and v > 0):
+                raise ParameterError(f"{nm}={v!r} out of range; valid (0, inf) s")
+        if not (np.isfinite(q) and q > 0):
+            raise ParameterError(f"q={q!r} out of range; valid (0, inf)")
+        self.q = float(q)
+        self.weights = weights
+        self.reference = reference
+        self.ref_tau_s = float(ref_tau_s)
+        self.washout_s = float(washout_s)
+        self.input_integral_s = input_integral_s
+        self.shaft_torque_hp_hz = shaft_torque_hp_hz
+        self.delay = bool(delay)
+        self.internal_model = internal_model
+        self.feedforward = bool(feedforward)
+        self.stand = stand
+        self.schedule = bool(schedule)
+        self.limits = dict(limits or {})
+        self._designs: dict = {}
+        self._stats = self._zero_stats()
+
+    @staticmethod
+    def _zero_stats():
+        return {"failures": 0, "fallbacks": 0, "redesigns": 0, "saturated_samples": 0}
+
+    # --- design ------------------------------------------------------
+    def _design(self, model, tr, dt) -> LQRDesign:  # pragma: no cover - overridden
+        raise NotImplementedError
+
+    def _kw(self):
+        return dict(stand=self.stand, input_integral_s=self.input_integral_s, delay=self.delay,
+                    shaft_torque_hp_hz=self.shaft_torque_hp_hz,
+                    internal_model=self.internal_model, feedforward=self.feedforward, limits=self.limits)
+
+    def design_at(self, model, tr: Trim, dt: float) -> LQRDesign:
+        """The design this controller uses at operating point ``tr`` (cached)."""
+        key = (id(model), float(dt), tr.p.tobytes(), tr.x.tobytes())
+        if key not in self._designs:
+            self._designs[key] = self._design(model, tr, dt)
+        return self._designs[key]
+
+    @staticmethod
+    def configuration(model, p) -> tuple:
+        """Strip-presence configuration of schedule ``p``: the gain-scheduling key (0/1 flags)."""
+        return tuple(int(p[i] > 0.5) for i, nm in enumerate(model.schedule_names)
+                     if nm.split(".")[-1] in _FLAG_SCHEDULE)
+
+    @staticmethod
+    def settled_schedule(model, p) -> np.ndarray:
+        """The schedule once the current ramps have settled (flags snapped to 0/1,
+        looper feedforward equal to the strip presence): where a new gain is designed."""
+        q = np.asarray(p, dtype=float).copy()
+        for i, nm in enumerate(model.schedule_names):
+            if nm.split(".")[-1] in _FLAG_SCHEDULE:
+                q[i] = float(q[i] > 0.5)
+        for g in model.gaps:
+            q[model.schedule_index(f"{g}.looper_ff")] = q[model.schedule_index(f"{g}.present")]
+        return q
+
+    # --- runtime -----------------------------------------------------
+    def reset(self, ctx) -> None:
+        """Design at ``ctx.trim`` (ZOH at ``ctx.dt``) and clear the controller states."""
+        self._model = model = ctx.model
+        self._dt = float(ctx.dt)
+        self._stats = self._zero_stats()
+        self._u = np.zeros(model.nu)
+        self._ref = ctx.trim.x.copy()  # absolute reference of the state deviation
+        self._ref_target = ctx.trim.x.copy()
+        self._cfg = self.configuration(model, ctx.trim.p)
+        self._by_cfg = {self._cfg: self.design_at(model, ctx.trim, self._dt)}
+        self._c = None
+        self._activate(self._by_cfg[self._cfg])
+        self._a_ref = 1.0 - math.exp(-self._dt / (self.washout_s if self.reference == "washout" else self.ref_tau_s))
+
+    def _activate(self, d: LQRDesign):
+        old = self._c
+        self._d = d
+        n = d.n_active
+        c = np.zeros(d.Ad.shape[0] - n)
+        if old is not None and old.shape == c.shape:
+            c[:] = old  # same structure: carry the filter, integral, delay and internal-model states
+        self._c = c
+        self._Kx = d.block("x")
+        self._Kc = d.K[:, n:]
+        self._Acc = d.Ad[n:, n:]
+        self._Acx = d.Ad[n:, :n]
+        self._Bc = d.Bd[n:]
+        self._sd = slice(d.blocks["u_prev"].start - n, d.blocks["u_prev"].stop - n)
+        self._sxi = slice(d.blocks["xi"].start - n, d.blocks["xi"].stop - n)
+        self._Kxi_pinv = np.linalg.pinv(d.block("xi")) if d.n_xi else None
+        self._w = np.zeros(d.ff_W.shape[0]) if d.ff_W is not None else None
+        self._ref_target = d.trim.x.copy()
+
+    def _reschedule(self, p):
+        cfg = self.configuration(self._model, p)
+        if cfg == self._cfg:
+            return
+        self._cfg = cfg
+        if cfg not in self._by_cfg:
+            try:
+                tr = solve_trim(self._model, self.settled_schedule(self._model, p))
+                self._by_cfg[cfg] = self.design_at(self._model, tr, self._dt)
+                self._stats["redesigns"] += 1
+            except (TrimError, np.linalg.LinAlgError, ValueError):
+                self._stats["fallbacks"] += 1  # keep the gain of the previous configuration
+                self._by_cfg[cfg] = self._d
+        d_old = self._d
+        self._activate(self._by_cfg[cfg])
+        # the reference moves on smoothly; states new to the design start at their present value
+        new = np.setdiff1d(self._d.state_index, d_old.state_index)
+        self._ref[new] = self._x_last[new]
+
+    def __call__(self, obs) -> np.ndarray:
+        x = np.asarray(obs.x, dtype=float)
+        self._x_last = x
+        if self.schedule:
+            self._reschedule(obs.p)
+        d = self._d
+        c = self._c
+        e = (x - self._ref)[d.state_index]
+        v = -(self._Kx @ e) - self._Kc @ c
+        if self._w is not None and obs.d is not None:
+            dd = np.asarray(obs.d, dtype=float).ravel()
+            if dd.shape == (len(self._model.stands),) and np.all(np.isfinite(dd)):
+                w = self._w + d.ff_L @ (dd - d.ff_H @ self._w)
+                v -= d.ff_gain @ w
+                self._w = d.ff_W @ w
+        vs = np.minimum(np.maximum(v, d.lo), d.hi)
+        sat = bool(np.any(vs != v))
+        applied = c[self._sd].copy() if d.delay else vs
+        # controller states by the design model's rows, driven by the saturated command (no windup)
+        c_new = self._Acc @ c + self._Acx @ e + self._Bc @ vs
+        if sat:
+            self._stats["saturated_samples"] += 1
+            if d.n_xi:  # back-calculation: move the internal model toward the saturated command
+                c_new[self._sxi] += self._Kxi_pinv @ (v - vs)
+        self._c = c_new
+        target = x if self.reference == "washout" else self._ref_target
+        self._ref += self._a_ref * (target - self._ref)
+        u = self._u
+        u[:] = 0.0
+        u[d.input_index] = applied
+        return u.copy()
+
+    def stats(self) -> dict:
+        """``failures``, ``fallbacks`` (configurations without a new design), ``redesigns``, ``saturated_samples``."""
+        return dict(self._stats)
+
+
+_PARAMS_DOC = """
+    Parameters
+    ----------
+    q : scale of the performance weights.
+    weights : :class:`LQRWeights` (default per controller).
+    reference : ``"trim"`` (the trim of the current strip configuration, approached
+        with time constant ``ref_tau_s`` after a change) or ``"washout"`` (a
+        first-order low-pass of the state, time constant ``washout_s``).
+    input_integral_s : see :func:`design_lqr` (no steady trims); ``None`` to drop it.
+    shaft_torque_hp_hz : high-pass corner (Hz) of the shaft-torque weight (see :func:`design_lqr`).
+    delay : design for, and apply, a one-sample computation delay.
+    internal_model : resonant states at the tooth lines (``True``) or at the given
+        angular frequencies (rad/s).
+    feedforward : feed ``obs.d`` forward at the tooth lines when the observation has it.
+    stand : target stand (default the pivot).
+    schedule : redesign when the strip-presence configuration changes.
+    limits : keyword arguments of :func:`input_limits` (``torque_limit``,
+        ``speed_trim_limit``, ``looper_torque_limit``).
+"""
+
+
+class LQRDrive(_LQRController):
+    """``lqr-drive``: LQR on the stands' motor-torque trims, the speed PI loops kept.
+    """ + _PARAMS_DOC + """    stands : stands whose torque trims are used (default every stand).
+
+    Examples
+    --------
+    >>> from vibctl.presets import load_preset
+    >>> from vibctl.model import build_model
+    >>> from vibctl.scenarios import get_scenario
+    >>> from vibctl.simulate import simulate
+    >>> r = simulate(build_model(load_preset("csp-f3")), get_scenario("impact"), LQRDrive())
+    >>> r.status
+    'ok'
+    """
+
+    name = "lqr-drive"
+
+    def __init__(self, *args, stands=None, **kw):
+        super().__init__(*args, **kw)
+        self.stands = stands
+
+    def _design(self, model, tr, dt):
+        return design_drive(model, tr, dt=dt, q=self.q, weights=self.weights, stands=self.stands, **self._kw())
+
+
+class LQRTension(_LQRController):
+    """``lqr-tension``: LQR on the looper torques and the other stands' speed trims.
+
+    Never the target stand's own drive.  Limits: looper torque within +-1e5 N m
+    (and the looper motor's headroom), speed trims within +-2 %.
+    """ + _PARAMS_DOC + """    loopers, speed_trims : which tension-channel inputs to use.
+    hold_force : after a configuration change that removes the target stand's back
+        tension, raise its front tension by up to ``band`` (fraction of the set
+        point) with a looper-torque offset, to hold its rolling force (``K_q`` path).
+    band : tension band, fraction of the set point, in [0, 0.5].
+    """
+
+    name = "lqr-tension"
+
+    def __init__(self, *args, loopers: bool = True, speed_trims: bool = True, hold_force: bool = True,
+                 band: float = 0.1, **kw):
+        kw.setdefault("feedforward", False)
+        super().__init__(*args, **kw)
+        if not (0 <= band <= 0.5):
+            raise ParameterError(f"band={band!r} out of range; valid [0, 0.5] (fraction of the tension set point)")
+        self.loopers, self.speed_trims = bool(loopers), bool(speed_trims)
+        self.hold_force, self.band = bool(hold_force), float(band)
+
+    def _design(self, model, tr, dt):
+        return design_tension(model, tr, dt=dt, q=self.q, weights=self.weights, loopers=self.loopers,
+                              speed_trims=self.speed_trims, **self._kw())
+
+
+class LQRCombined(_LQRController):
+    """``lqr-combined``: the drive and tension channels in one LQR.
+    """ + _PARAMS_DOC
+
+    name = "lqr-combined"
+
+    def _design(self, model, tr, dt):
+        return design_combined(model, tr, dt=dt, q=self.q, weights=self.weights, **self._kw())
+
+
+class TrueDisturbance:
+    """Wrap a controller so that it sees the true load-torque disturbance as ``obs.d``.
+
+    ``d_s = T_L,s(x, p, t) - T_L,s(x, p with excitation off, t)`` (N m per
+    stand, positive braking): the part of the load torque an estimator with an
+    excitation-free model would attribute to a disturbance.  A benchmark of
+    perfect disturbance estimation for state-feedback runs (the observation's
+    ``x`` must be the true state).
+    """
+
+    def __init__(self, controller):
+        self.inner = controller
+        self.name = f"{controller.name}+true-d"
+        self.speed_loop = controller.speed_loop
+
+    def reset(self, ctx) -> None:
+        m = ctx.model
+        self._model = m
+        self._rows = [m.output_index(f"{s}.load_torque") for s in m.stands]
+        self._iexc = m.schedule_index("excitation")
+        self._u0 = np.zeros(m.nu)
+        self.inner.reset(ctx)
+
+    def __call__(self, obs):
+        p0 = np.array(obs.p, dtype=float)
+        p0[self._iexc] = 0.0
+        y1 = np.asarray(self._model.y(obs.x, self._u0, obs.p, obs.t)).ravel()[self._rows]
+        y0 = np.asarray(self._model.y(obs.x, self._u0, p0, obs.t)).ravel()[self._rows]
+        return self.inner(dataclasses.replace(obs, d=y1 - y0))
+
+    def stats(self) -> dict:
+        return dict(getattr(self.inner, "stats", dict)())
