@@ -156,6 +156,20 @@ class MillModel:
         return self.mill.gap_names
 
 
+class _SymbolList:
+    """Named CasADi symbols declared one by one, with a number attached to each (scale or nominal)."""
+
+    def __init__(self):
+        self.syms, self.names, self.values = [], [], []
+
+    def add(self, name: str, value: float) -> ca.SX:
+        s = ca.SX.sym(name)
+        self.syms.append(s)
+        self.names.append(name)
+        self.values.append(value)
+        return s
+
+
 def _rk4_step(model: MillModel, dt: float, n_sub: int) -> ca.Function:
     x = ca.SX.sym("x", model.nx)
     u = ca.SX.sym("u", model.nu)
@@ -241,33 +255,8 @@ def build_model(mill: MillParams) -> MillModel:
     speeds, passes, slips = nominal_speeds(mill)
     tens = stand_tensions(mill)
 
-    sx, sxs = [], []  # state symbols and scales
-    snames = []
-
-    def state(name, scale):
-        s = ca.SX.sym(name)
-        sx.append(s)
-        sxs.append(scale)
-        snames.append(name)
-        return s
-
-    uu, unames, uscale = [], [], []
-
-    def inp(name, scale):
-        s = ca.SX.sym(name)
-        uu.append(s)
-        unames.append(name)
-        uscale.append(scale)
-        return s
-
-    pp, pnames, pnom = [], [], []
-
-    def sched(name, nominal):
-        s = ca.SX.sym(name)
-        pp.append(s)
-        pnames.append(name)
-        pnom.append(nominal)
-        return s
+    states, inputs, schedule = _SymbolList(), _SymbolList(), _SymbolList()
+    state, inp, sched = states.add, inputs.add, schedule.add  # (name, scale or nominal value) -> symbol
 
     t = ca.SX.sym("t")
     S = {}  # per-stand symbols
@@ -455,25 +444,25 @@ def build_model(mill: MillParams) -> MillModel:
             outs[g.name + ".looper_angle"] = th
             outs[g.name + ".looper_motor_torque"] = T_lp
 
-    x = ca.vertcat(*sx)
-    u = ca.vertcat(*uu) if uu else ca.SX(0, 1)
-    p = ca.vertcat(*pp)
-    xdot = ca.vertcat(*[rhs[s] for s in sx])
+    x = ca.vertcat(*states.syms)
+    u = ca.vertcat(*inputs.syms) if inputs.syms else ca.SX(0, 1)
+    p = ca.vertcat(*schedule.syms)
+    xdot = ca.vertcat(*[rhs[s] for s in states.syms])
     onames = tuple(outs)
     yv = ca.vertcat(*[outs[k] for k in onames])
     f = ca.Function("f", [x, u, p, t], [xdot], ["x", "u", "p", "t"], ["xdot"])
     yf = ca.Function("y", [x, u, p, t], [yv], ["x", "u", "p", "t"], ["y"])
     return MillModel(
         mill=mill,
-        state_names=tuple(snames),
-        input_names=tuple(unames),
-        schedule_names=tuple(pnames),
+        state_names=tuple(states.names),
+        input_names=tuple(inputs.names),
+        schedule_names=tuple(schedule.names),
         output_names=onames,
         f=f,
         y=yf,
         passes=passes,
-        nominal_schedule=np.array(pnom, dtype=float),
-        input_scale=np.array(uscale, dtype=float),
-        state_scale=np.array(sxs, dtype=float),
+        nominal_schedule=np.array(schedule.values, dtype=float),
+        input_scale=np.array(inputs.values, dtype=float),
+        state_scale=np.array(states.values, dtype=float),
         slip0=slips,
     )
