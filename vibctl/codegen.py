@@ -18,8 +18,9 @@ import tempfile
 from pathlib import Path
 
 import casadi as ca
+import numpy as np
 
-__all__ = ["compiled", "cache_dir", "have_compiler"]
+__all__ = ["compiled", "cache_dir", "have_compiler", "BufferedCall"]
 
 
 def cache_dir() -> Path:
@@ -38,6 +39,7 @@ def compiled(f: ca.Function, flags: tuple[str, ...] = ("-O2",)) -> ca.Function:
     Examples
     --------
     >>> import casadi as ca
+import numpy as np
     >>> x = ca.SX.sym("x")
     >>> g = compiled(ca.Function("sq", [x], [x ** 2], ["x"], ["y"]))
     >>> float(g(3.0))
@@ -66,3 +68,35 @@ def compiled(f: ca.Function, flags: tuple[str, ...] = ("-O2",)) -> ca.Function:
             shutil.copyfile(tmp_lib, part)
             os.replace(part, lib)
     return ca.external(f.name(), str(lib))
+
+
+class BufferedCall:
+    """Call a (compiled) CasADi function on preallocated numpy vectors, without conversions.
+
+    ``casadi.Function.__call__`` converts every numpy argument to a ``DM`` and the
+    result back (about 45 us per call for the 23-state plant step);
+    :meth:`casadi.Function.buffer` evaluates on bound memory instead (about 4 us).
+
+    Parameters
+    ----------
+    f : casadi.Function with dense inputs and outputs.
+
+    Attributes
+    ----------
+    args, res : lists of float64 numpy vectors bound to the inputs / outputs (a
+        matrix flattened column-major, ``a.ravel(order="F")``); write into
+        ``args[i][:]``, call, read ``res[j]`` (copy it if you keep it).
+    """
+
+    def __init__(self, f: ca.Function):
+        self.f = f
+        self.args = [np.zeros(f.nnz_in(i)) for i in range(f.n_in())]
+        self.res = [np.zeros(f.nnz_out(j)) for j in range(f.n_out())]
+        self._buf, self._eval = f.buffer()
+        for i, a in enumerate(self.args):
+            self._buf.set_arg(i, memoryview(a))
+        for j, r in enumerate(self.res):
+            self._buf.set_res(j, memoryview(r))
+
+    def __call__(self) -> None:
+        self._eval()

@@ -16,7 +16,7 @@ from typing import Protocol
 
 import numpy as np
 
-from .codegen import compiled
+from .codegen import BufferedCall, compiled
 from .controllers.base import Context, Observation
 from .model import MillModel
 from .params import ParameterError
@@ -179,6 +179,82 @@ def _block_function(model: MillModel, dt: float, n_sub: int):
     return model._cache[key]
 
 
+def _output_block(model: MillModel):
+    key = ("ymap_c", BLOCK)
+    if key not in model._cache:
+        model._cache[key] = BufferedCall(compiled(model.y.map(BLOCK)))
+    return model._cache[key]
+
+
+def _pad(M: np.ndarray, n: int) -> np.ndarray:
+    """Columns of ``M`` padded to ``n`` by repeating the last one."""
+    return M if M.shape[1] == n else np.concatenate([M, np.repeat(M[:, -1:], n - M.shape[1], axis=1)], axis=1)
+
+
+def _run_blocks(model: MillModel, dt: float, n_sub: int, x0, P, t, X) -> None:
+    """Zero-input run: compiled blocks of ``BLOCK`` samples on bound buffers, into ``X``."""
+    N = t.size - 1
+    call = model._cache.get(("block_buf", dt, n_sub))
+    if call is None:
+        call = model._cache[("block_buf", dt, n_sub)] = BufferedCall(_block_function(model, dt, n_sub))
+    nb = -(-N // BLOCK)
+    Ppad = _pad(P[:, :N], nb * BLOCK)
+    tpad = t[0] + dt * np.arange(nb * BLOCK)
+    xa, ua, pa, ta = call.args
+    xo = call.res[0].reshape((model.nx, BLOCK), order="F")
+    ua[:] = 0.0
+    xa[:] = x0
+    for b in range(nb):
+        sl = slice(b * BLOCK, (b + 1) * BLOCK)
+        pa[:] = Ppad[:, sl].ravel(order="F")
+        ta[:] = tpad[sl]
+        call()
+        n_keep = min(BLOCK, N - b * BLOCK)
+        X[:, 1 + b * BLOCK: 1 + b * BLOCK + n_keep] = xo[:, :n_keep]
+        xa[:] = xo[:, -1]
+        if not np.all(np.isfinite(xa)):
+            X[:, 1 + b * BLOCK + n_keep:] = np.nan
+            break
+
+
+def evaluate_outputs(model: MillModel, X, U, P, t) -> np.ndarray:
+    """The model's named outputs at every sample (compiled, in blocks), shape ``(n_y, len(t))``."""
+    call = _output_block(model)
+    n = t.size
+    nb = -(-n // BLOCK)
+    Y = np.empty((len(model.output_names), nb * BLOCK))
+    Xp, Up, Pp = _pad(X, nb * BLOCK), _pad(U, nb * BLOCK), _pad(P, nb * BLOCK)
+    tp = np.concatenate([t, np.full(nb * BLOCK - n, t[-1])])
+    yo = call.res[0].reshape((len(model.output_names), BLOCK), order="F")
+    for b in range(nb):
+        sl = slice(b * BLOCK, (b + 1) * BLOCK)
+        call.args[0][:] = Xp[:, sl].ravel(order="F")
+        call.args[1][:] = Up[:, sl].ravel(order="F")
+        call.args[2][:] = Pp[:, sl].ravel(order="F")
+        call.args[3][:] = tp[sl]
+        call()
+        Y[:, sl] = yo
+    return Y[:, :n]
+
+
+def slack_events(model: MillModel, signals: dict, P: np.ndarray, t: np.ndarray) -> list[dict]:
+    """Strip-slack events: tension of an established strip (one that reached half its set point
+    since the gap filled, present >= 50 ms) at or below 0.1 % of the set point."""
+    events = []
+    k = np.arange(t.size)
+    dt = float(t[1] - t[0]) if t.size > 1 else 1.0
+    for g in model.mill.gaps:
+        sig = signals[f"{g.name}.tension"]
+        pres = P[model.schedule_index(f"{g.name}.present")] > 0.5
+        gap_start = np.maximum.accumulate(np.where(pres, -1, k))  # last sample without strip
+        run = np.where(pres, k - gap_start, 0)
+        hit = np.maximum.accumulate(np.where(pres & (sig >= 0.5 * g.sigma_ref), k, -1))
+        slack = pres & (hit > gap_start) & (run * dt >= 0.05) & (sig <= 1e-3 * g.sigma_ref)
+        if slack.any():
+            events.append({"event": "strip_slack", "gap": g.name, "t": float(t[np.argmax(slack)])})
+    return events
+
+
 def _zero_input(controller) -> bool:
     return bool(getattr(controller, "zero_input", False))
 
@@ -222,10 +298,11 @@ def simulate(model: MillModel, scenario: Scenario, controller, estimator=None, d
     x = tr.x.copy() if x0 is None else np.asarray(x0, dtype=float).copy()
     ctx = Context(model=model, trim=tr, dt=dt)
     controller.reset(ctx)
-    step = compiled_step(model, dt, n_sub)
+    step = BufferedCall(compiled_step(model, dt, n_sub))
+    sa = step.args
     rng = np.random.default_rng(seed)
     meas = _Sensors(model, sensors, dt, rng)
-    X = np.empty((model.nx, N + 1))
+    X = np.full((model.nx, N + 1), np.nan)
     U = np.zeros((model.nu, N + 1))
     X[:, 0] = x
     step_times = []
@@ -234,25 +311,11 @@ def simulate(model: MillModel, scenario: Scenario, controller, estimator=None, d
     t_wall = time.perf_counter()
     xhat_log = None
     if _zero_input(controller) and estimator is None:
-        F = _block_function(model, dt, n_sub)
-        nb = -(-N // BLOCK)
-        Ppad = np.concatenate([P[:, :N], np.repeat(P[:, N - 1:N], nb * BLOCK - N, axis=1)], axis=1)
-        tpad = t[0] + dt * np.arange(nb * BLOCK)
-        Upad = np.zeros((model.nu, nb * BLOCK))
-        xb = x
-        for b in range(nb):
-            sl = slice(b * BLOCK, (b + 1) * BLOCK)
-            Xb = np.asarray(F(xb, Upad[:, sl], Ppad[:, sl], tpad[sl]))
-            n_keep = min(BLOCK, N - b * BLOCK)
-            X[:, 1 + b * BLOCK: 1 + b * BLOCK + n_keep] = Xb[:, :n_keep]
-            xb = Xb[:, -1]
-            if not np.all(np.isfinite(xb)):
-                X[:, 1 + b * BLOCK + n_keep:] = np.nan
-                break
+        _run_blocks(model, dt, n_sub, x, P, t, X)
     else:
         if estimator is not None:
             estimator.reset(ctx, meas.names)
-            xhat_log = np.empty((model.nx, N + 1))
+            xhat_log = np.full((model.nx, N + 1), np.nan)
         u_prev = np.zeros(model.nu)
         for k in range(N):
             y = meas(x)
@@ -271,7 +334,12 @@ def simulate(model: MillModel, scenario: Scenario, controller, estimator=None, d
                 failures += 1
                 u = np.zeros(model.nu)
             U[:, k] = u
-            x = np.asarray(step(x, u, P[:, k], t[k])).ravel()
+            sa[0][:] = x
+            sa[1][:] = u
+            sa[2][:] = P[:, k]
+            sa[3][0] = t[k]
+            step()
+            x = step.res[0].copy()
             X[:, k + 1] = x
             u_prev = u
             if not np.all(np.isfinite(x)):
@@ -281,40 +349,22 @@ def simulate(model: MillModel, scenario: Scenario, controller, estimator=None, d
     wall = time.perf_counter() - t_wall
     finite = np.all(np.isfinite(X), axis=0)
     if not finite.all():
-        last = int(np.argmin(finite))
+        last = max(int(np.argmin(finite)), 1)
         status = "non_finite_state"
         X, U, P, t = X[:, :last], U[:, :last], P[:, :last], t[:last]
         if xhat_log is not None:
             xhat_log = xhat_log[:, :last]
     U[:, -1] = U[:, -2] if U.shape[1] > 1 else U[:, -1]
-    Y = np.asarray(model._cache.setdefault(("ymap", X.shape[1]), model.y.map(X.shape[1]))(X, U, P, t))
+    Y = evaluate_outputs(model, X, U, P, t)
     signals = {n: Y[i] for i, n in enumerate(model.output_names)}
     for i, n in enumerate(model.input_names):
         signals[n] = U[i]
     if xhat_log is not None:
-        Yh = np.asarray(model.y.map(X.shape[1])(xhat_log, U, P, t))
+        Yh = evaluate_outputs(model, xhat_log, U, P, t)
         for s in model.stands:
             i = model.output_index(f"{s}.shaft_torque")
             signals[f"{s}.shaft_torque_est"] = Yh[i]
-    events = []
-    for g in model.mill.gaps:
-        sig = signals[f"{g.name}.tension"]
-        pres = P[model.schedule_index(f"{g.name}.present")] > 0.5
-        # established strip: present for at least 0.3 s
-        run = np.zeros_like(pres, dtype=int)
-        c = 0
-        for k, pk in enumerate(pres):
-            c = c + 1 if pk else 0
-            run[k] = c
-        # established strip: tension reached half its set point since the gap filled
-        est = np.zeros_like(pres)
-        reached = False
-        for k in range(pres.size):
-            reached = bool(pres[k]) and (reached or sig[k] >= 0.5 * g.sigma_ref)
-            est[k] = reached
-        slack = est & (run * dt >= 0.05) & (sig <= 1e-3 * g.sigma_ref)
-        if slack.any():
-            events.append({"event": "strip_slack", "gap": g.name, "t": float(t[np.argmax(slack)])})
+    events = slack_events(model, signals, P, t)
     if status == "ok" and events:
         status = "strip_slack"
     stats = dict(getattr(controller, "stats", lambda: {})())
