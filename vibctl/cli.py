@@ -15,8 +15,6 @@ import json
 import sys
 from pathlib import Path
 
-import numpy as np
-
 __all__ = ["main"]
 
 
@@ -147,54 +145,10 @@ def cmd_compare(a):
     return 0
 
 
-def linearize_document(model, scenario_name="steady", controller_name=None, dt=1e-3) -> dict:
-    """The ``vibctl linearize --json`` document (DESIGN section 4)."""
-    from .linearize import linearize, modes
-    from .scenarios import get_scenario
-    from .trim import trim
-
-    sc = get_scenario(scenario_name)
-    tr = trim(model, sc.initial_schedule(model))
-    lin = linearize(model, tr)
-    if controller_name:
-        from .controllers.base import Context
-        from .controllers.lqr import closed_loop_modes
-        from .registry import make_controller
-
-        ctrl, _ = make_controller(controller_name)
-        if not ctrl.speed_loop:
-            p = tr.p.copy()
-            p[model.schedule_index("speed_loop")] = 0.0
-            tr = type(tr)(x=tr.x, u=tr.u, p=p, outputs=tr.outputs, residual=tr.residual)
-            lin = linearize(model, tr)
-        if controller_name in ("none", "pi"):
-            ms = modes(lin.A, lin.state_names, 0.1, 500.0, stands=lin.stands)
-        else:
-            ctrl.reset(Context(model=model, trim=tr, dt=dt))
-            ms = closed_loop_modes(ctrl, model, tr, dt)
-    else:
-        ms = modes(lin.A, lin.state_names, 0.1, 500.0, stands=lin.stands)
-    o = tr.outputs
-    trim_doc = {
-        "stands": {s: {"rolling_force_N": o[f"{s}.rolling_force"], "shaft_torque_Nm": o[f"{s}.shaft_torque"],
-                       "motor_torque_Nm": o[f"{s}.motor_torque"], "omega_L_rad_s": o[f"{s}.omega_L"]}
-                   for s in model.stands},
-        "gaps": {g: {"tension_Pa": o[f"{g}.tension"]} for g in model.gaps},
-        "residual": tr.residual,
-    }
-    return {
-        "preset": model.mill.name,
-        "trim": trim_doc,
-        "states": list(lin.state_names),
-        "inputs": list(lin.input_names),
-        "outputs": list(lin.output_names),
-        "A": lin.A, "B": lin.B, "C": lin.C, "D": lin.D,
-        "modes": [{"freq_hz": m.freq_hz, "zeta": m.zeta, "stand": m.stand} for m in ms],
-    }
-
-
 def cmd_linearize(a):
     from .io import to_jsonable
+
+    from .analysis import linearize_document
 
     model = _model(a.preset, a.set)
     doc = linearize_document(model, a.scenario, a.controller, a.dt)

@@ -20,7 +20,8 @@ import scipy.linalg
 from .model import MillModel
 from .trim import Trim
 
-__all__ = ["Linearization", "Mode", "linearize", "modes", "torsional_mode", "discretize", "to_statespace"]
+__all__ = ["Linearization", "Mode", "linearize", "modes", "torsional_mode", "discretize", "to_statespace",
+           "signal_label"]
 
 
 @dataclass(frozen=True)
@@ -123,15 +124,24 @@ def to_statespace(lin: Linearization, dt: float | None = None, outputs=None):
     """Export to ``control.StateSpace`` with named states, inputs and outputs.
 
     ``dt=None`` gives the continuous model, a number the ZOH discrete one.
-    ``outputs`` selects output names (default all).
+    ``outputs`` selects output names (default all).  Signal labels use ``:`` for the
+    dot of vibctl names (:func:`signal_label`), e.g. ``F3:shaft_torque``.
     """
     import control
 
     idx = list(range(len(lin.output_names))) if outputs is None else [lin.output_names.index(o) for o in outputs]
     C, D = lin.C[idx], lin.D[idx]
-    onames = [lin.output_names[i] for i in idx]
+    names = dict(states=[signal_label(n) for n in lin.state_names], inputs=[signal_label(n) for n in lin.input_names],
+                 outputs=[signal_label(lin.output_names[i]) for i in idx])
     if dt is None:
-        A, B = lin.A, lin.B
-        return control.ss(A, B, C, D, states=list(lin.state_names), inputs=list(lin.input_names), outputs=onames)
+        return control.ss(lin.A, lin.B, C, D, **names)
     Ad, Bd = discretize(lin, dt)
-    return control.ss(Ad, Bd, C, D, dt, states=list(lin.state_names), inputs=list(lin.input_names), outputs=onames)
+    return control.ss(Ad, Bd, C, D, dt, **names)
+
+
+def signal_label(name: str) -> str:
+    """python-control signal label of a vibctl name: ``F3.shaft_torque`` -> ``F3:shaft_torque``.
+
+    (python-control reserves ``.`` in signal names.)
+    """
+    return name.replace(".", ":")

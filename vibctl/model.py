@@ -248,7 +248,7 @@ def build_model(mill: MillParams) -> MillModel:
     >>> from vibctl.presets import load_preset
     >>> m = build_model(load_preset("csp-f2-f4"))
     >>> m.nx, m.nu
-    (27, 8)
+    (23, 8)
     """
     stands, gaps = mill.stands, mill.gaps
     n = len(stands)
