@@ -61,7 +61,7 @@ from .io import to_jsonable, write_json
 from .model import MillModel, build_model
 from .presets import load_preset
 from .scenarios import get_scenario
-from .simulate import BLOCK, SensorModel, _block_function, _Sensors, compiled_step, simulate
+from .simulate import BLOCK, SensorModel, _block_function, Sensors, compiled_step, simulate
 from .trim import trim
 
 __all__ = ["bench_simulation", "run_benchmarks", "TARGETS", "FixedGainFeedback", "fixed_gain_lqr",
@@ -440,7 +440,7 @@ def _bench_lqr(model: MillModel, duration: float, repeats: int) -> dict:
     step = compiled_step(model, DT, N_SUB)
     bstep = BufferedCall(step)
     bstep.args[0][:], bstep.args[2][:] = x, p
-    meas = _Sensors(model, SensorModel(), DT, np.random.default_rng(0))
+    meas = Sensors(model, SensorModel(), DT, np.random.default_rng(0))
     obs = Observation(t=float(t[0]), x=x, y=meas(x), y_names=meas.names, p=p)
     n = 2000
     bd = {

@@ -23,7 +23,8 @@ from .params import ParameterError
 from .scenarios import Scenario
 from .trim import Trim, trim
 
-__all__ = ["SensorModel", "Estimator", "SimResult", "simulate", "measurement_names"]
+__all__ = ["SensorModel", "Sensors", "Estimator", "SimResult", "simulate", "measurement_names", "evaluate_outputs",
+           "slack_events"]
 
 
 @dataclass(frozen=True)
@@ -31,11 +32,12 @@ class SensorModel:
     """What a real drive measures, and how well (seeded, documented noise).
 
     * motor speed from a sin/cos encoder interpolated to ``encoder_counts`` per
-      revolution, differentiated over one sample: quantization
-      ``2 pi / (counts dt)`` (6.0e-3 rad/s at 2**20 counts and 1 ms) plus white
-      noise ``omega_noise`` (rad/s);
+      revolution: the count of the (integrated) shaft angle differenced over one
+      sample, a speed resolution of ``2 pi / (counts dt)`` (6.0e-3 rad/s at 2**20
+      counts and 1 ms, error variance q^2/6), plus white noise ``omega_noise`` (rad/s);
     * motor torque from the measured current: white noise ``torque_noise`` (N m,
-      0.25 % of a 4 MN m drive);
+      0.25 % of a 4 MN m drive) and a relative gain error ``torque_gain_error``
+      (flux / temperature error of the torque-from-current model; default 0);
     * gap tension from looper load cells: ``tension_noise`` relative to the set point;
     * looper angle from its encoder: ``angle_noise`` (rad);
     * ``delay_steps`` whole samples of measurement delay.
@@ -47,6 +49,7 @@ class SensorModel:
     tension_noise: float = 0.01
     angle_noise: float = 1e-3
     delay_steps: int = 0
+    torque_gain_error: float = 0.0
 
     def __post_init__(self):
         for n in ("omega_noise", "torque_noise", "tension_noise", "angle_noise"):
@@ -55,6 +58,8 @@ class SensorModel:
                 raise ParameterError(f"sensor {n}={v!r} must be finite and >= 0")
         if not (isinstance(self.encoder_counts, int) and self.encoder_counts >= 0):
             raise ParameterError(f"sensor encoder_counts={self.encoder_counts!r} must be an integer >= 0 (0: no quantization)")
+        if not (np.isfinite(self.torque_gain_error) and abs(self.torque_gain_error) <= 0.2):
+            raise ParameterError(f"sensor torque_gain_error={self.torque_gain_error!r} must be in [-0.2, 0.2]")
         if not (isinstance(self.delay_steps, int) and 0 <= self.delay_steps <= 100):
             raise ParameterError(f"sensor delay_steps={self.delay_steps!r} must be an integer in [0, 100]")
 
@@ -70,18 +75,24 @@ def measurement_names(model: MillModel) -> tuple[str, ...]:
     return tuple(names)
 
 
-class _Sensors:
+class Sensors:
+    """The sensor readings of one run (stateful: encoder angle, delay line, seeded noise).
+
+    Call it once per sample with the true state; it returns the readings named
+    :attr:`names` (see :class:`SensorModel` for what each one models).
+    """
+
     def __init__(self, model: MillModel, sensors: SensorModel, dt: float, rng):
         self.names = measurement_names(model)
         self.idx = np.array([model.index(n) for n in self.names])
+        self.dt = dt
         std = []
-        self.quant = np.zeros(len(self.names))
-        for i, n in enumerate(self.names):
+        kinds = []
+        for n in self.names:
             sig = n.split(".")[-1]
+            kinds.append(sig)
             if sig == "omega_M":
                 std.append(sensors.omega_noise)
-                if sensors.encoder_counts:
-                    self.quant[i] = 2 * np.pi / (sensors.encoder_counts * dt)
             elif sig == "motor_torque":
                 std.append(sensors.torque_noise)
             elif sig == "tension":
@@ -89,14 +100,29 @@ class _Sensors:
             else:
                 std.append(sensors.angle_noise)
         self.std = np.array(std)
+        self.is_speed = np.array([k == "omega_M" for k in kinds])
+        self.gain = np.where([k == "motor_torque" for k in kinds], 1.0 + sensors.torque_gain_error, 1.0)
+        self.q_angle = 2 * np.pi / sensors.encoder_counts if sensors.encoder_counts else 0.0
+        self.angle = None  # true encoder angles (rad), integrated from the motor speeds
+        self.angle_q_prev = None
         self.rng = rng
         self.buf: list[np.ndarray] = []
         self.delay = sensors.delay_steps
 
+    def _quantize(self, a):
+        return np.floor(a / self.q_angle) * self.q_angle if self.q_angle else a
+
     def __call__(self, x: np.ndarray) -> np.ndarray:
-        y = x[self.idx].copy()
-        q = self.quant > 0
-        y[q] = np.round(y[q] / self.quant[q]) * self.quant[q]
+        y = x[self.idx] * self.gain
+        if self.q_angle:
+            w = y[self.is_speed]
+            if self.angle is None:  # start with a random sub-count phase
+                self.angle = self.rng.uniform(0.0, self.q_angle, w.size) - w * self.dt
+                self.angle_q_prev = self._quantize(self.angle)
+            self.angle = self.angle + w * self.dt
+            aq = self._quantize(self.angle)
+            y[self.is_speed] = (aq - self.angle_q_prev) / self.dt  # backward difference of counts
+            self.angle_q_prev = aq
         y = y + self.std * self.rng.standard_normal(y.size)
         self.buf.append(y)
         if len(self.buf) > self.delay + 1:
@@ -108,8 +134,8 @@ class Estimator(Protocol):
     """State estimator interface (e.g. :class:`vibctl.estimation.MillEKF`).
 
     ``reset(ctx, y_names)`` once; then each sample ``update(y, u_prev, p, t)``
-    returns ``(x_hat, d_hat)``: the plant-state estimate and the estimated load
-    torque disturbance per stand (N m, or ``None``).
+    returns ``(x_hat, d_hat)``: the plant-state estimate and the estimated extra
+    load torque per stand (N m, positive braking the roll; or ``None``).
     """
 
     name: str
@@ -301,7 +327,7 @@ def simulate(model: MillModel, scenario: Scenario, controller, estimator=None, d
     step = BufferedCall(compiled_step(model, dt, n_sub))
     sa = step.args
     rng = np.random.default_rng(seed)
-    meas = _Sensors(model, sensors, dt, rng)
+    meas = Sensors(model, sensors, dt, rng)
     X = np.full((model.nx, N + 1), np.nan)
     U = np.zeros((model.nu, N + 1))
     X[:, 0] = x

@@ -37,7 +37,8 @@ class Observation:
     ``x`` is the state the controller may use: the true plant state for state
     feedback, the estimator's estimate for output feedback.  ``y`` are the sensor
     readings (names in ``y_names``), ``p`` the schedule (strip presence etc.),
-    ``d`` the estimated load-torque disturbance per stand (N m) or ``None``.
+    ``d`` the estimated extra load torque per stand (N m, positive braking the
+    roll, in the order of ``ctx.model.stands``) or ``None``.
     """
 
     t: float
