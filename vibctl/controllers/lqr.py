@@ -10,23 +10,30 @@ linearization at ``ctx.trim``, ZOH at ``ctx.dt``):
 
 The speed PI loops stay closed (they are part of the plant, so the design
 model contains their integrators and the torque lag). Weights are Bryson
-weights on physical units: a unit of shaft torque is 1 % of the stand's
-nominal torque, a unit of speed 1 % of its roll speed, a unit of tension 5 % of
-the set point, a unit of input the model's ``input_scale``.  The controller acts
-on the deviation of the state from a slowly moving reference (a first-order
-washout of the state by default), so operating-point changes produce no
-steady trims; it saturates its trims to the actuator limits; it redesigns its
-gain when the strip-presence configuration changes (gain scheduling).
+weights on drive ratings, the same at every operating point: a unit of shaft
+torque is 1 % of the rated torque ``T_M0``, a unit of twist rate or roll speed
+the twist-rate amplitude of such a torque oscillation at the drive's natural
+frequency, a unit of tension 5 % of the set point, a unit of torque trim 5 % of
+``T_M0`` (other inputs: the model's ``input_scale``).  The shaft torque is
+weighted through a high-pass (its oscillation, not the steady torque a load
+needs), and the integral of every input is weighted, so the loop has no steady
+trim.  The controller acts on the deviation of the state from a slowly moving
+reference (the trim of the current strip configuration, approached smoothly
+after a change; or a washout of the state); it saturates its trims to the
+actuator limits with anti-windup; it redesigns its gain when the
+strip-presence configuration changes (gain scheduling).
 
 Disturbance rejection, two options measured in ``docs/tension-channel.md``:
 
 * feedforward of ``obs.d`` (estimated extra load torque per stand, N m,
   positive = braking): an observer of the spindle-tooth lines
   ``(z_a +- 1) omega_r`` extracts them from ``d`` and the LQ-optimal
-  feedforward gain (from a Sylvester equation) cancels their effect;
+  feedforward gain (from a Stein equation) cancels their effect;
 * an internal model (``internal_model=True``): resonant states at the tooth
   lines driven by the target stand's shaft-torque deviation are added to the
-  design model, so the LQR puts zeros of the loop at those lines.
+  design model, so the LQR puts zeros of the loop at those lines (best under
+  steady tooth forcing; its lightly damped controller modes ring in a free
+  decay, so it is off by default).
 
 Plain functions give the same designs python-control style:
 :func:`dlqr`, :func:`lqr_gain`, :func:`design_drive`, :func:`design_tension`,
@@ -48,7 +55,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 import scipy.linalg
@@ -73,12 +80,18 @@ __all__ = [
     "closed_loop_matrix",
     "closed_loop_modes",
     "torsional_mode_cl",
+    "min_damping_cl",
+    "spectral_radius_cl",
     "tune_for_damping",
     "TuneResult",
     "LQRDrive",
     "LQRTension",
     "LQRCombined",
     "TrueDisturbance",
+    "front_tension_offset",
+    "DRIVE_WEIGHTS",
+    "TENSION_WEIGHTS",
+    "COMBINED_WEIGHTS",
 ]
 
 
@@ -153,6 +166,13 @@ def tooth_lines(model, stands=None) -> np.ndarray:
     return np.unique(np.round(np.asarray(lines, dtype=float), 9))
 
 
+def _first_output(tr: Trim, *names) -> float:
+    for n in names:
+        if n in tr.outputs:
+            return tr.output(n)
+    raise KeyError(f"trim has none of the outputs {names}")
+
+
 def input_limits(model, tr: Trim, inputs, torque_limit=None, speed_trim_limit=0.02,
                  looper_torque_limit=1e5) -> tuple[np.ndarray, np.ndarray]:
     """Lower and upper bounds of the trims ``inputs`` at the trim ``tr``.
@@ -176,7 +196,7 @@ def input_limits(model, tr: Trim, inputs, torque_limit=None, speed_trim_limit=0.
         owner, sig = n.rsplit(".", 1)
         if sig == "torque_trim":
             sp = model.mill.stand(owner)
-            T = tr.output(f"{owner}.torque_ref")
+            T = _first_output(tr, f"{owner}.torque_ref", f"{owner}.motor_torque")
             a, b = -sp.T_M_max - T, sp.T_M_max - T
             if torque_limit is not None:
                 a, b = max(a, -torque_limit), min(b, torque_limit)
@@ -185,7 +205,7 @@ def input_limits(model, tr: Trim, inputs, torque_limit=None, speed_trim_limit=0.
             a, b = -speed_trim_limit * w, speed_trim_limit * w
         elif sig == "looper_torque":
             lp = model.mill.gap(owner).looper
-            T = tr.output(f"{owner}.looper_torque")
+            T = _first_output(tr, f"{owner}.looper_motor_torque", f"{owner}.looper_torque")
             a, b = max(-looper_torque_limit, -lp.T_lp_max - T), min(looper_torque_limit, lp.T_lp_max - T)
         else:  # pragma: no cover - the model has no other inputs
             raise ParameterError(f"unknown input {n!r}")
@@ -203,20 +223,21 @@ class LQRWeights:
 
     Parameters
     ----------
-    shaft_torque : weight on each weighted stand's shaft-torque deviation (unit 1 % of nominal torque).
-    twist_rate : weight on ``omega_M / n - omega_L`` (unit 1 % of roll speed).
-    roll_speed : weight on ``omega_L`` (unit 1 % of roll speed).
+    shaft_torque : weight on each weighted stand's shaft-torque oscillation (unit 1 % of ``T_M0``).
+    twist_rate : weight on ``omega_M / n - omega_L`` (unit ``w0 * 0.01 T_M0 / K``, rad/s, with
+        ``w0`` the drive's free natural frequency).
+    roll_speed : weight on ``omega_L`` (same unit).
     tension : weight on every present gap's tension (unit 5 % of the set point).
     state : small weight on every state in its ``state_scale`` (keeps the Riccati equation regular).
-    input : weight on every input in its ``input_scale``.
+    input : weight on every input (unit 5 % of ``T_M0`` for a torque trim, else ``input_scale``).
     internal_model : weight on the internal-model states (1 unit = one period's growth of a
         1 % shaft-torque line).
     target_factor : multiplier of the drive weights on the target stand (others get 1).
     """
 
     shaft_torque: float = 10.0
-    twist_rate: float = 1.0
-    roll_speed: float = 0.0
+    twist_rate: float = 16.0
+    roll_speed: float = 16.0
     tension: float = 0.0
     state: float = 1e-6
     input: float = 1.0
@@ -433,7 +454,7 @@ def design_lqr(model, tr: Trim, inputs, dt: float = 1e-3, weights: LQRWeights | 
         design), so the loop does not fight the steady torque a load change needs;
         ``None`` weights the raw deviation.
     input_integral_s : augment the integral ``q`` of each input and weight it with
-        the unit ``input_scale * input_integral_s`` (N m s): the loop then has
+        the unit ``input unit * input_integral_s``: the loop then has
         no steady trim (``q`` can only settle when ``u = 0``) and low-frequency
         trims are costly; ``None`` leaves it out.
     delay : design for a one-sample computation delay (the command computed at
@@ -536,11 +557,22 @@ def design_lqr(model, tr: Trim, inputs, dt: float = 1e-3, weights: LQRWeights | 
         Az[sxi, sxi] = _resonator(lines, dt)
         Az[sxi, sx] = G
         Qz[sxi, sxi] = weights.internal_model * np.eye(nxi)
-    R = weights.input * np.diag(1.0 / _input_units(model, inputs) ** 2)
+    uu = _input_units(model, inputs)
+    R = weights.input * np.diag(1.0 / uu ** 2)
+    # solve in Bryson-scaled coordinates z = Dz zs, u = Du us (the SI problem spans ~20 decades)
+    Dz = np.ones(nz)
+    Dz[sx] = model.state_scale[idx]
+    if nq:
+        Dz[sq] = uu * input_integral_s
+    if nd:
+        Dz[sd] = uu
     try:
-        K, S = dlqr(Az, Bz, Qz, R)
+        Ks, Ss = dlqr(Az * (1 / Dz)[:, None] * Dz[None, :], Bz * (1 / Dz)[:, None] * uu[None, :],
+                      Qz * Dz[:, None] * Dz[None, :], R * uu[:, None] * uu[None, :])
     except (np.linalg.LinAlgError, ValueError) as exc:
         raise TrimError(f"LQR design failed at this operating point ({exc})") from None
+    K = Ks * uu[:, None] / Dz[None, :]
+    S = Ss / Dz[:, None] / Dz[None, :]
     names = [model.state_names[i] for i in idx]
     names += [f"ctrl.hp.{weighted[k]}" for k in range(nf)]
     names += [f"ctrl.u_int.{u}" for u in inputs] if nq else []
@@ -559,18 +591,19 @@ def _with_feedforward(model, d: LQRDesign, bandwidth_hz: float = 5.0) -> LQRDesi
     """Add the LQ-optimal feedforward of the tooth-line part of ``obs.d``.
 
     ``d_s`` (extra load torque on stand ``s``, N m, positive braking) is
-    modelled as a sum of oscillators at the stand's tooth lines, ``w+ = W w``,
-    ``d = H w``; it acts on the plant through ``E = -e_{omega_L} / J_L`` (ZOH).
-    With ``Acl = Az - Bz K`` the cost-to-go cross term ``P`` solves the Stein
-    equation ``P = Acl' (S E + P W)`` and the feedforward gain is
-    ``K_w = (R + Bz' S Bz)^-1 Bz' (S E + P W)``.  A steady-state Kalman filter of
-    the oscillators (bandwidth about ``bandwidth_hz``) extracts ``w`` from ``d``.
+    modelled as a slow bias plus oscillators at the stand's tooth lines,
+    ``w+ = W w``, ``d = H w``; it acts on the plant through
+    ``E = -e_{omega_L} / J_L`` (ZOH).  With ``Acl = Az - Bz K`` the cost-to-go
+    cross term ``P`` solves the Stein equation ``P = Acl' (S E + P W)`` and the
+    feedforward gain is ``K_w = (R + Bz' S Bz)^-1 Bz' (S E + P W)``; the bias
+    columns are zeroed (a steady load is the speed loop's business: no steady
+    trims).  A steady-state Kalman filter (bandwidth about ``bandwidth_hz``)
+    extracts ``w`` from ``d``.
     """
     idx = d.state_index
     n = d.n_active
     A = d.lin.A[np.ix_(idx, idx)]
-    Ws, Es, cols = [], [], []
-    col = 0
+    Ws, Es, Hs, bias = [], [], [], []
     for j, s in enumerate(model.stands):
         ls = tooth_lines(model, [s])
         if ls.size == 0:
@@ -578,27 +611,33 @@ def _with_feedforward(model, d: LQRDesign, bandwidth_hz: float = 5.0) -> LQRDesi
         e = np.zeros(model.nx)
         e[model.index(f"{s}.omega_L")] = -1.0 / model.mill.stand(s).J_L
         _, Ed = _zoh(A, e[idx][:, None], d.dt)
-        Ws.append(_resonator(ls, d.dt))
-        for k in range(ls.size):
-            Es += [Ed[:, 0], np.zeros(n)]  # d = first component of each oscillator
-            cols.append((j, col + 2 * k))
-        col += 2 * ls.size
+        Ws.append(scipy.linalg.block_diag(_resonator(ls, d.dt), np.eye(1)))
+        h = np.zeros(2 * ls.size + 1)
+        h[0::2] = 1.0  # first component of every oscillator, and the bias
+        Hs.append((j, h))
+        Es.append(Ed[:, 0][:, None] * h[None, :])
+        bias.append(len(h) - 1)
     if not Ws:
         return d
     Ww = scipy.linalg.block_diag(*Ws)
     nw = Ww.shape[0]
     H = np.zeros((len(model.stands), nw))
-    for j, c in cols:
-        H[j, c] = 1.0
+    is_bias = np.zeros(nw, dtype=bool)
+    col = 0
+    for (j, h), W, b in zip(Hs, Ws, bias):
+        H[j, col:col + h.size] = h
+        is_bias[col + b] = True
+        col += h.size
     nz = d.Ad.shape[0]
     Ez = np.zeros((nz, nw))
-    Ez[:n] = np.column_stack(Es)
+    Ez[:n] = np.hstack(Es)
     Acl = d.Ad - d.Bd @ d.K
     M = d.S @ Ez
     # P - Acl' P Ww = Acl' M, vectorised (column-major): (I - Ww' kron Acl') vec P = vec(Acl' M)
     lhs = np.eye(nz * nw) - np.kron(Ww.T, Acl.T)
     P = np.linalg.solve(lhs, (Acl.T @ M).reshape(-1, order="F")).reshape((nz, nw), order="F")
     Kw = np.linalg.solve(d.R + d.Bd.T @ d.S @ d.Bd, d.Bd.T @ (M + P @ Ww))
+    Kw[:, is_bias] = 0.0
     rows = np.flatnonzero(np.any(H != 0, axis=1))
     Hm = H[rows]
     q_w = (2 * math.pi * bandwidth_hz * d.dt) ** 2
@@ -612,9 +651,12 @@ def _with_feedforward(model, d: LQRDesign, bandwidth_hz: float = 5.0) -> LQRDesi
 # named designs
 # --------------------------------------------------------------------------
 #: Default drive-side weights: shaft torque and twist rate of the loaded stands.
-DRIVE_WEIGHTS = LQRWeights(shaft_torque=10.0, twist_rate=16.0, roll_speed=16.0)
-#: Default tension-channel weights: the same plus every present gap's tension.
-TENSION_WEIGHTS = LQRWeights(shaft_torque=10.0, twist_rate=16.0, roll_speed=16.0, tension=1.0)
+DRIVE_WEIGHTS = LQRWeights()
+#: Default tension-channel weights: a tenth of the drive weights plus the gaps' tensions, the
+#: largest scale whose inputs stay inside the looper / speed-trim limits in ``steady`` on csp-f2-f4.
+TENSION_WEIGHTS = LQRWeights(shaft_torque=1.0, twist_rate=1.6, roll_speed=1.6, tension=0.1)
+#: Default combined weights: the drive weights plus the gaps' tensions.
+COMBINED_WEIGHTS = LQRWeights(shaft_torque=10.0, twist_rate=16.0, roll_speed=16.0, tension=1.0)
 
 
 def design_drive(model, tr: Trim, dt: float = 1e-3, q: float = 1.0, weights: LQRWeights | None = None,
@@ -640,7 +682,7 @@ def design_tension(model, tr: Trim, dt: float = 1e-3, q: float = 1.0, weights: L
 def design_combined(model, tr: Trim, dt: float = 1e-3, q: float = 1.0, weights: LQRWeights | None = None,
                     **kw) -> LQRDesign:
     """Both channels: every motor-torque trim, the looper torques and the other stands' speed trims."""
-    w = (TENSION_WEIGHTS if weights is None else weights).scaled(q)
+    w = (COMBINED_WEIGHTS if weights is None else weights).scaled(q)
     stand = kw.pop("stand", None)
     inputs = drive_inputs(model) + tension_inputs(model, stand)
     return design_lqr(model, tr, inputs, dt=dt, weights=w, stand=stand, **kw)
@@ -649,7 +691,7 @@ def design_combined(model, tr: Trim, dt: float = 1e-3, q: float = 1.0, weights: 
 def lqr_gain(model, tr: Trim, inputs=None, dt: float = 1e-3, **kw):
     """python-control style static gain: ``K, S, E = lqr_gain(model, trim, inputs, dt)``.
 
-    The plain state-feedback LQR (no input integral, delay or internal model):
+    The plain state-feedback LQR (no shaping filter, input integral, delay or internal model):
     ``K`` is ``(len(inputs), model.nx)`` acting as ``u = -K (x - x_trim)``
     (columns of inactive states are zero), ``S`` the Riccati solution on the
     active states, ``E`` the closed-loop discrete eigenvalues.  Keywords
@@ -659,7 +701,9 @@ def lqr_gain(model, tr: Trim, inputs=None, dt: float = 1e-3, **kw):
     for k in ("input_integral_s", "delay", "internal_model", "feedforward"):
         if kw.pop(k, None):
             raise ParameterError(f"lqr_gain returns a static state gain: {k} needs design_lqr")
-    d = design_lqr(model, tr, drive_inputs(model) if inputs is None else inputs, dt=dt, input_integral_s=None, **kw)
+    kw.pop("shaft_torque_hp_hz", None)
+    d = design_lqr(model, tr, drive_inputs(model) if inputs is None else inputs, dt=dt, input_integral_s=None,
+                   shaft_torque_hp_hz=None, **kw)
     K = d.gain_full(model)[d.input_index]
     E = np.linalg.eigvals(d.Ad - d.Bd @ d.K)
     return K, d.S, E
@@ -803,6 +847,56 @@ def spectral_radius_cl(d: LQRDesign, washout_s: float | None = None, plant: Line
     return float(np.max(np.abs(np.linalg.eigvals(closed_loop_matrix(d, washout_s, plant)[0]))))
 
 
+def front_tension_offset(model, d: LQRDesign, band: float = 0.1):
+    """Looper-torque offset that raises the target stand's front tension by ``band`` of its set point.
+
+    Applies when the target stand has lost its back tension (the gap before it
+    holds no strip, or a first stand's entry tension is off) and the gap after it
+    holds strip and has a looper among the design's inputs: the rolling force
+    ``P ~ K_d - 0.7 s_b - 0.3 s_f`` rose with the lost ``s_b``; a higher ``s_f``
+    (within its band) takes part of the rise back (the ``K_q`` path).  The offset
+    and the state shift follow from the steady linear model ``0 = A dx + B du``
+    at the design's trim.
+
+    Returns
+    -------
+    (du, dx) : full-length input offset (N m on the looper input) and state shift, or
+    ``None`` when it does not apply.
+    """
+    stand = d.stand
+    p = d.trim.p
+    names = list(model.stands)
+    i = names.index(stand)
+    gaps = list(model.mill.gaps)
+    if i == 0:
+        lost = p[model.schedule_index("entry_tension")] < 0.5
+    else:
+        lost = p[model.schedule_index(f"{gaps[i - 1].name}.present")] < 0.5
+    if not lost or i >= len(gaps):
+        return None
+    g = gaps[i]
+    name = f"{g.name}.looper_torque"
+    if g.looper is None or p[model.schedule_index(f"{g.name}.present")] < 0.5 or name not in d.inputs:
+        return None
+    idx = d.state_index
+    A = d.lin.A[np.ix_(idx, idx)]
+    b = d.lin.B[idx, model.input_index(name)]
+    try:
+        sens = -np.linalg.solve(A, b)  # steady state shift per N m of looper torque
+    except np.linalg.LinAlgError:
+        return None
+    k = list(idx).index(model.index(f"{g.name}.tension"))
+    if abs(sens[k]) <= 0:
+        return None
+    j = d.inputs.index(name)
+    du_lp = float(np.clip(band * g.sigma_ref / sens[k], d.lo[j], d.hi[j]))
+    du = np.zeros(model.nu)
+    du[model.input_index(name)] = du_lp
+    dx = np.zeros(model.nx)
+    dx[idx] = sens * du_lp
+    return du, dx
+
+
 # --------------------------------------------------------------------------
 # tuning
 # --------------------------------------------------------------------------
@@ -814,7 +908,7 @@ class TuneResult:
     q: float  # weight scale
     zeta: float  # reached closed-loop torsional damping ratio of the target stand
     freq_hz: float
-    peak_input: np.ndarray  # peak |u| (SI) of the linear response to the reference load step
+    peak_input: np.ndarray  # peak |u| (SI) of the linear responses of ``limit_check``
     within_limits: bool
     reached: bool  # zeta >= zeta_target within limits
 
@@ -851,16 +945,48 @@ def _step_peak(d: LQRDesign, model, step_Nm: float, t_end: float = 1.0, washout_
     return peak
 
 
+def _tooth_peak(d: LQRDesign, model) -> np.ndarray:
+    """Steady peak |u| (SI, worst-case phasing) of the linear loop under the tooth-force lines.
+
+    Each stand with ``kappa > 0`` carries the load-torque lines ``kappa / 2 * P R mu``
+    at ``(z_a +- 1) omega_r`` (the trim's force and friction).
+    """
+    idx = d.state_index
+    A = d.lin.A[np.ix_(idx, idx)]
+    Acl, _ = closed_loop_matrix(d)
+    C = _applied_input_matrix(d)
+    nz = Acl.shape[0]
+    peak = np.zeros(len(d.inputs))
+    for s in model.stands:
+        sp = model.mill.stand(s)
+        lines = tooth_lines(model, [s])
+        if lines.size == 0:
+            continue
+        amp = 0.5 * sp.kappa * abs(d.trim.output(f"{s}.rolling_force") * sp.R * d.trim.output(f"{s}.friction"))
+        e = np.zeros((len(idx), 1))
+        e[list(idx).index(model.index(f"{s}.omega_L")), 0] = -1.0 / sp.J_L
+        _, Ed = _zoh(A, e, d.dt)
+        Ez = np.zeros(nz)
+        Ez[:len(idx)] = Ed[:, 0]
+        for w in lines:
+            z = np.exp(1j * w * d.dt)
+            peak += amp * np.abs(C @ np.linalg.solve(z * np.eye(nz) - Acl, Ez))
+    return peak
+
+
 def tune_for_damping(model, tr: Trim, zeta_target: float = 0.5, design=design_drive, dt: float = 1e-3,
-                     q_range=(1e-3, 1e3), step_fraction: float = 0.1, n_grid: int = 25, **kw) -> TuneResult:
-    """Smallest weight scale ``q`` whose design reaches ``zeta_target`` within the actuator limits.
+                     q_range=(1e-3, 1e3), step_fraction: float = 0.1, n_grid: int = 25,
+                     limit_check: str = "both", **kw) -> TuneResult:
+    """Smallest weight scale ``q`` whose design reaches ``zeta_target``, and whether it fits the limits.
 
     Scans ``q`` on a log grid over ``q_range`` (the damping is not monotone in
     ``q``: strong feedback moves the mode), then bisects between the last grid
-    point below and the first at or above the target.  "Within limits" means
-    the linear closed-loop response to a load-torque step of ``step_fraction``
-    times the target stand's trim load torque (the ``impact`` scenario) keeps
-    every input inside :func:`input_limits`.
+    point below and the first at or above the target.  "Within limits"
+    (``limit_check``): ``"step"``, the linear closed-loop response to a
+    load-torque step of ``step_fraction`` times the target stand's trim load
+    torque (the ``impact`` scenario) keeps every input inside
+    :func:`input_limits`; ``"tooth"``, so does the steady response to the
+    spindle-tooth force lines (worst-case phasing); ``"both"``.
 
     Parameters
     ----------
@@ -871,13 +997,28 @@ def tune_for_damping(model, tr: Trim, zeta_target: float = 0.5, design=design_dr
     q_range : (q_min, q_max) of the scan, 0 < q_min < q_max.
     step_fraction : reference load step (fraction of trim load torque) for the limit check.
     n_grid : scan points.
+    limit_check : ``"step"``, ``"tooth"`` or ``"both"``.
     **kw : passed to ``design``.
 
     Returns
     -------
     TuneResult
-        The best design found; ``reached`` tells whether the target was met.
+        The design with the smallest ``q`` reaching the damping (``within_limits``
+        tells whether its inputs fit; ``reached`` = both), or, if no ``q`` in the
+        range reaches it, the most damped design (within limits if any is).
+
+    Examples
+    --------
+    >>> from vibctl.presets import load_preset
+    >>> from vibctl.model import build_model
+    >>> from vibctl.trim import trim
+    >>> m = build_model(load_preset("csp-f3")); tr = trim(m)
+    >>> res = tune_for_damping(m, tr, 0.5)
+    >>> res.reached, round(res.zeta, 2)
+    (True, 0.5)
     """
+    if limit_check not in ("step", "tooth", "both"):
+        raise ParameterError(f"limit_check={limit_check!r}; valid: step, tooth, both")
     if not (0 < zeta_target < 1):
         raise ParameterError(f"zeta_target={zeta_target!r} out of range; valid (0, 1)")
     lo_q, hi_q = q_range
@@ -889,31 +1030,32 @@ def tune_for_damping(model, tr: Trim, zeta_target: float = 0.5, design=design_dr
     def evaluate(q):
         d = design(model, tr, dt=dt, q=q, **kw)
         md = torsional_mode_cl(d, stand)
-        pk = _step_peak(d, model, step)
-        ok = bool(np.all(pk <= np.maximum(-d.lo, d.hi)))
+        pk = np.zeros(len(d.inputs))
+        if limit_check in ("step", "both"):
+            pk = np.maximum(pk, _step_peak(d, model, step))
+        if limit_check in ("tooth", "both"):
+            pk = np.maximum(pk, _tooth_peak(d, model))
+        ok = bool(np.all(pk <= np.minimum(-d.lo, d.hi)))
         return d, md, pk, ok
 
     grid = np.geomspace(lo_q, hi_q, n_grid)
-    best = None
-    prev = None
+    best, prev = None, None
     for q in grid:
         d, md, pk, ok = evaluate(q)
-        if best is None or (ok and md.zeta > best[2].zeta) or (not best[4] and ok):
+        if best is None or (ok, md.zeta) > (best[4], best[2].zeta):
             best = (q, d, md, pk, ok)
-        if ok and md.zeta >= zeta_target:
-            a, b = (prev if prev is not None else q / 10), q
-            res = (q, d, md, pk, ok)
-            for _ in range(20):
+        if md.zeta >= zeta_target:
+            # smallest q reaching the damping (the least input), by bisection on a log scale
+            a, b, res = (prev if prev is not None else q / 10), q, (q, d, md, pk, ok)
+            while b / a > 1.01:
                 c = math.sqrt(a * b)
                 dc, mc, pc, okc = evaluate(c)
-                if okc and mc.zeta >= zeta_target:
+                if mc.zeta >= zeta_target:
                     b, res = c, (c, dc, mc, pc, okc)
                 else:
                     a = c
-                if b / a < 1.01:
-                    break
             q, d, md, pk, ok = res
-            return TuneResult(d, float(q), float(md.zeta), float(md.freq_hz), pk, ok, True)
+            return TuneResult(d, float(q), float(md.zeta), float(md.freq_hz), pk, ok, bool(ok))
         prev = q
     q, d, md, pk, ok = best
     return TuneResult(d, float(q), float(md.zeta), float(md.freq_hz), pk, ok, False)
@@ -924,6 +1066,15 @@ def tune_for_damping(model, tr: Trim, zeta_target: float = 0.5, design=design_dr
 # --------------------------------------------------------------------------
 _FLAG_SCHEDULE = ("load", "present", "entry_tension", "exit_tension")
 REFERENCES = ("trim", "washout")
+SCHEDULE_DEBOUNCE = 2  # samples a new strip configuration must persist before the gain switches
+
+
+def _flag_indices(model) -> np.ndarray:
+    key = ("lqr_flag_indices",)
+    if key not in model._cache:
+        model._cache[key] = np.array([i for i, nm in enumerate(model.schedule_names)
+                                      if nm.split(".")[-1] in _FLAG_SCHEDULE], dtype=int)
+    return model._cache[key]
 
 
 class _LQRController:
@@ -934,7 +1085,7 @@ class _LQRController:
 
     def __init__(self, q: float = 1.0, weights: LQRWeights | None = None, reference: str = "trim",
                  ref_tau_s: float = 0.2, washout_s: float = 0.5, input_integral_s: float | None = 0.1,
-                 shaft_torque_hp_hz: float | None = 3.0,
+                 shaft_torque_hp_hz: float | None = 3.0, feedforward_lead: int = 0,
                  delay: bool = False, internal_model=False, feedforward: bool = True, stand: str | None = None,
                  schedule: bool = True, limits: dict | None = None):
         if reference not in REFERENCES:
@@ -951,6 +1102,9 @@ class _LQRController:
         self.washout_s = float(washout_s)
         self.input_integral_s = input_integral_s
         self.shaft_torque_hp_hz = shaft_torque_hp_hz
+        if not (isinstance(feedforward_lead, (int, np.integer)) and 0 <= feedforward_lead <= 100):
+            raise ParameterError(f"feedforward_lead={feedforward_lead!r} out of range; valid integer [0, 100] samples")
+        self.feedforward_lead = int(feedforward_lead)
         self.delay = bool(delay)
         self.internal_model = internal_model
         self.feedforward = bool(feedforward)
@@ -983,8 +1137,7 @@ class _LQRController:
     @staticmethod
     def configuration(model, p) -> tuple:
         """Strip-presence configuration of schedule ``p``: the gain-scheduling key (0/1 flags)."""
-        return tuple(int(p[i] > 0.5) for i, nm in enumerate(model.schedule_names)
-                     if nm.split(".")[-1] in _FLAG_SCHEDULE)
+        return tuple(int(v) for v in np.asarray(p)[_flag_indices(model)] > 0.5)
 
     @staticmethod
     def settled_schedule(model, p) -> np.ndarray:
@@ -1008,43 +1161,75 @@ class _LQRController:
         self._ref = ctx.trim.x.copy()  # absolute reference of the state deviation
         self._ref_target = ctx.trim.x.copy()
         self._cfg = self.configuration(model, ctx.trim.p)
+        self._flags_idx = _flag_indices(model)
+        self._flags_prev = ctx.trim.p[self._flags_idx].copy()
+        self._flags = (self._flags_prev > 0.5).tobytes()
+        self._pending = 0
         self._by_cfg = {self._cfg: self.design_at(model, ctx.trim, self._dt)}
         self._c = None
+        self._u_off = np.zeros(model.nu)
         self._activate(self._by_cfg[self._cfg])
         self._a_ref = 1.0 - math.exp(-self._dt / (self.washout_s if self.reference == "washout" else self.ref_tau_s))
 
     def _activate(self, d: LQRDesign):
         old = self._c
         self._d = d
-        n = d.n_active
+        n, m = d.n_active, len(d.inputs)
         c = np.zeros(d.Ad.shape[0] - n)
         if old is not None and old.shape == c.shape:
             c[:] = old  # same structure: carry the filter, integral, delay and internal-model states
         self._c = c
-        self._Kx = d.block("x")
-        self._Kc = d.K[:, n:]
-        self._Acc = d.Ad[n:, n:]
-        self._Acx = d.Ad[n:, :n]
-        self._Bc = d.Bd[n:]
+        Kx, Kc = d.block("x"), d.K[:, n:]
+        Acc, Acx, Bc = d.Ad[n:, n:], d.Ad[n:, :n], d.Bd[n:]
+        # one product per sample: [v; c+ (unsaturated)] = M [e; c]
+        self._M = np.block([[-Kx, -Kc], [Acx - Bc @ Kx, Acc - Bc @ Kc]])
+        self._Bc = Bc
+        self._m = m
+        self._ec = np.zeros(n + c.size)
+        idx = d.state_index
+        self._sl = slice(0, len(idx)) if np.array_equal(idx, np.arange(len(idx))) else idx
         self._sd = slice(d.blocks["u_prev"].start - n, d.blocks["u_prev"].stop - n)
         self._sxi = slice(d.blocks["xi"].start - n, d.blocks["xi"].stop - n)
         self._Kxi_pinv = np.linalg.pinv(d.block("xi")) if d.n_xi else None
         self._w = np.zeros(d.ff_W.shape[0]) if d.ff_W is not None else None
-        self._ref_target = d.trim.x.copy()
+        if d.ff_W is not None:  # act on the line states predicted `feedforward_lead` samples ahead
+            self._Kw = d.ff_gain @ np.linalg.matrix_power(d.ff_W, self.feedforward_lead)
+        du, dx = self._offset(d)
+        self._u_off_target = du
+        self._ref_target = d.trim.x + dx
+        self._ref_moving = True
+
+    def _offset(self, d: LQRDesign):
+        """Input offset (full ``nu``) held outside the LQR and the state shift it causes (full ``nx``)."""
+        return np.zeros(self._model.nu), np.zeros(self._model.nx)
 
     def _reschedule(self, p):
-        cfg = self.configuration(self._model, p)
-        if cfg == self._cfg:
+        v = np.asarray(p)[self._flags_idx]
+        dv = v - self._flags_prev
+        self._flags_prev = v
+        # a ramping flag counts at its destination (falling: 0, rising: 1) from its first step on
+        dest = np.where(dv < -1e-12, False, np.where(dv > 1e-12, True, v > 0.5))
+        key = dest.tobytes()
+        if key == self._flags:
+            self._pending = 0
             return
-        self._cfg = cfg
+        self._pending += 1
+        if self._pending < SCHEDULE_DEBOUNCE:
+            return
+        self._pending = 0
+        self._flags = key
+        cfg = tuple(int(f) for f in dest)
         if cfg not in self._by_cfg:
+            q = np.asarray(p, dtype=float).copy()
+            q[self._flags_idx] = dest
             try:
-                tr = solve_trim(self._model, self.settled_schedule(self._model, p))
+                tr = solve_trim(self._model, self.settled_schedule(self._model, q))
                 self._by_cfg[cfg] = self.design_at(self._model, tr, self._dt)
                 self._stats["redesigns"] += 1
             except (TrimError, np.linalg.LinAlgError, ValueError):
                 self._stats["fallbacks"] += 1  # keep the gain of the previous configuration
                 self._by_cfg[cfg] = self._d
+        self._cfg = cfg
         d_old = self._d
         self._activate(self._by_cfg[cfg])
         # the reference moves on smoothly; states new to the design start at their present value
@@ -1052,36 +1237,51 @@ class _LQRController:
         self._ref[new] = self._x_last[new]
 
     def __call__(self, obs) -> np.ndarray:
-        x = np.asarray(obs.x, dtype=float)
+        x = obs.x
         self._x_last = x
         if self.schedule:
             self._reschedule(obs.p)
         d = self._d
-        c = self._c
-        e = (x - self._ref)[d.state_index]
-        v = -(self._Kx @ e) - self._Kc @ c
+        m = self._m
+        ec = self._ec
+        ne = ec.size - self._c.size
+        ec[:ne] = (x - self._ref)[self._sl]
+        ec[ne:] = self._c
+        y = self._M @ ec
+        v, c_new = y[:m], y[m:]
         if self._w is not None and obs.d is not None:
             dd = np.asarray(obs.d, dtype=float).ravel()
-            if dd.shape == (len(self._model.stands),) and np.all(np.isfinite(dd)):
+            if dd.shape == (len(self._model.stands),) and np.isfinite(dd).all():
                 w = self._w + d.ff_L @ (dd - d.ff_H @ self._w)
-                v -= d.ff_gain @ w
+                dv = self._Kw @ w
+                v -= dv
+                c_new -= self._Bc @ dv
                 self._w = d.ff_W @ w
         vs = np.minimum(np.maximum(v, d.lo), d.hi)
-        sat = bool(np.any(vs != v))
-        applied = c[self._sd].copy() if d.delay else vs
-        # controller states by the design model's rows, driven by the saturated command (no windup)
-        c_new = self._Acc @ c + self._Acx @ e + self._Bc @ vs
-        if sat:
+        dv = vs - v
+        if dv.any():  # saturated: controller states follow the applied command (no windup)
             self._stats["saturated_samples"] += 1
+            c_new += self._Bc @ dv
             if d.n_xi:  # back-calculation: move the internal model toward the saturated command
-                c_new[self._sxi] += self._Kxi_pinv @ (v - vs)
+                c_new[self._sxi] -= self._Kxi_pinv @ dv
+        applied = self._c[self._sd].copy() if d.delay else vs
         self._c = c_new
-        target = x if self.reference == "washout" else self._ref_target
-        self._ref += self._a_ref * (target - self._ref)
-        u = self._u
-        u[:] = 0.0
-        u[d.input_index] = applied
-        return u.copy()
+        if self._ref_moving:
+            target = x if self.reference == "washout" else self._ref_target
+            self._ref += self._a_ref * (target - self._ref)
+            self._u_off += self._a_ref * (self._u_off_target - self._u_off)
+            if self.reference == "trim" and np.max(np.abs(self._ref - target) / self._model.state_scale) < 1e-9:
+                self._ref[:] = target
+                self._u_off[:] = self._u_off_target
+                self._ref_moving = False
+        u = self._u_off.copy()
+        u[d.input_index] += applied
+        return u
+
+    @property
+    def design(self) -> LQRDesign:
+        """The design in use (after :meth:`reset`; it changes with the strip configuration)."""
+        return self._d
 
     def stats(self) -> dict:
         """``failures``, ``fallbacks`` (configurations without a new design), ``redesigns``, ``saturated_samples``."""
@@ -1102,6 +1302,8 @@ _PARAMS_DOC = """
     internal_model : resonant states at the tooth lines (``True``) or at the given
         angular frequencies (rad/s).
     feedforward : feed ``obs.d`` forward at the tooth lines when the observation has it.
+    feedforward_lead : samples by which the estimate ``obs.d`` lags the true disturbance; the
+        line states are predicted that far ahead (exact for the known tooth lines).
     stand : target stand (default the pivot).
     schedule : redesign when the strip-presence configuration changes.
     limits : keyword arguments of :func:`input_limits` (``torque_limit``,
@@ -1160,6 +1362,15 @@ class LQRTension(_LQRController):
     def _design(self, model, tr, dt):
         return design_tension(model, tr, dt=dt, q=self.q, weights=self.weights, loopers=self.loopers,
                               speed_trims=self.speed_trims, **self._kw())
+
+    def _offset(self, d: LQRDesign):
+        du, dx = super()._offset(d)
+        if not (self.hold_force and self.band > 0):
+            return du, dx
+        off = front_tension_offset(self._model, d, self.band)
+        if off is None:
+            return du, dx
+        return off
 
 
 class LQRCombined(_LQRController):
