@@ -477,3 +477,26 @@ def test_bad_input_raises_value_error_naming_parameter(name, func, args, kwargs)
     msg = str(info.value)
     assert name in msg
     assert "\n" not in msg                               # one-line message
+
+
+# --- modal fit of short, well-damped decays (matrix pencil) ------------------------------------
+
+
+@pytest.mark.parametrize("zeta", [0.05, 0.3, 0.6, 0.8])
+def test_free_decay_damping_of_a_step_response(zeta):
+    # step response of a 2nd-order system (exact, scipy.signal.step): the modal fit on its
+    # derivative recovers zeta and f_n to 1 % (noise-free; the pencil is exact for exponentials
+    # up to the RK-free sampling of the analytic solution)
+    wn = 2 * np.pi * 21.0
+    sys = signal.lti([wn**2], [1, 2 * zeta * wn, wn**2])
+    t = np.arange(0, 0.5, 1e-3)
+    _, y = signal.step(sys, T=t)
+    est = S.free_decay_damping(1.7e6 + 1e5 * y, 1000.0)
+    assert est is not None and est.method == "matrix-pencil"
+    assert est.zeta == pytest.approx(zeta, rel=0.01)
+    assert est.freq_hz == pytest.approx(21.0, rel=0.01)
+
+
+def test_free_decay_damping_none_without_oscillation():
+    t = np.arange(0, 0.5, 1e-3)
+    assert S.free_decay_damping(1.0 - np.exp(-t / 0.05), 1000.0) is None  # first order: no mode in band

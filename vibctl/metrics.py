@@ -7,7 +7,8 @@ the phases of ``paper-fig4``), per stand:
   trend, a zero-phase 5 Hz low-pass), ``shaft_torque_peak_Nm`` (max |T|),
   ``taf`` (peak over the steady trim shaft torque), ``dominant_freq_hz`` (Welch
   peak of the oscillation, 5-100 Hz), ``damping_ratio_est`` (from the free decay
-  of the oscillation where the window has one, else ``None``),
+  of the oscillation where the window has one: Hilbert-envelope fit, or a
+  matrix-pencil modal fit for decays shorter than two cycles; else ``None``),
   ``motor_torque_peak_Nm`` and, with an estimator, ``shaft_torque_est_rms_err_Nm``;
 
 per gap: ``tension_mean_Pa``, ``tension_dev_rms_Pa`` (RMS about the window mean).
@@ -57,8 +58,11 @@ def window_metrics(result, t0: float, t1: float, free_decay: bool = False) -> di
             m["dominant_freq_hz"] = None
         zeta = None
         if free_decay:
+            # envelope fit first; a decay too short for it (zeta > ~0.3) by a modal fit
             try:
                 est = signals.estimate_damping(osc, fs, f_band=(5.0, 60.0))
+                if est is None:
+                    est = signals.free_decay_damping(T, fs, f_band=(5.0, 60.0))
                 zeta = None if est is None else _finite(est.zeta)
             except ValueError:
                 zeta = None

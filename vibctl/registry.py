@@ -18,7 +18,16 @@ def controller_names() -> tuple[str, ...]:
     return CONTROLLER_NAMES
 
 
-def _base_controller(name: str):
+# Output feedback: the EKF's load-torque estimate lags the 17-18 Hz tooth lines (random-walk
+# disturbance model); the LQR feeds it forward with an 8-sample lead and low-passes its trim at
+# 50 Hz against estimation noise.  Measured on csp-f2-f4 tail-out (F3 oscillation after the
+# event / PI): 0.096 with these settings, trim noise 0.34 MN m RMS (EKF load_rw_gain 5);
+# 0.084 with the EKF default gain 20 and lead 5, but 0.67 MN m RMS of trim noise.
+EKF_LOAD_RW_GAIN = 5.0
+LQR_EKF_OPTIONS = {"feedforward_lead": 8, "input_filter_hz": 50.0}
+
+
+def _base_controller(name: str, output_feedback: bool = False):
     from .controllers.base import NoControl, SpeedPI
 
     if name == "none":
@@ -29,7 +38,8 @@ def _base_controller(name: str):
         from .controllers import lqr
 
         cls = {"lqr-drive": "LQRDrive", "lqr-tension": "LQRTension", "lqr-combined": "LQRCombined"}[name]
-        return getattr(lqr, cls)()
+        opts = LQR_EKF_OPTIONS if output_feedback and name != "lqr-tension" else {}
+        return getattr(lqr, cls)(**opts)
     if name.startswith("nmpc-"):
         from .controllers import nmpc
 
@@ -50,11 +60,11 @@ def make_controller(name: str):
     if name not in CONTROLLER_NAMES:
         raise ParameterError(f"unknown controller {name!r}; valid: {', '.join(CONTROLLER_NAMES)}")
     base, _, est = name.partition("+")
-    ctrl = _base_controller(base)
+    ctrl = _base_controller(base, output_feedback=est == "ekf")
     estimator = None
     if est == "ekf":
-        from .estimation import MillEKF
+        from .estimation import EKFTuning, MillEKF
 
-        estimator = MillEKF()
+        estimator = MillEKF(tuning=EKFTuning(load_rw_gain=EKF_LOAD_RW_GAIN))
         ctrl.name = name
     return ctrl, estimator

@@ -84,6 +84,7 @@ __all__ = [
     "spectral_radius_cl",
     "tune_for_damping",
     "TuneResult",
+    "step_within_limits",
     "LQRDrive",
     "LQRTension",
     "LQRCombined",
@@ -321,7 +322,7 @@ class LQRDesign:
     trim: Trim
     lin: Linearization
     stand: str  # target stand
-    delay: bool
+    delay: bool  # the applied input is the ``u_prev`` block (one-sample delay or input filter)
     lines: np.ndarray  # internal-model lines (rad/s), empty if none
     lo: np.ndarray  # input bounds (SI)
     hi: np.ndarray
@@ -423,7 +424,8 @@ def _lines_arg(model, internal_model, stand, dt):
     if internal_model is True:
         lines = tooth_lines(model, [stand])
         if lines.size == 0:
-            raise ParameterError(f"internal_model=True but {stand}.kappa = 0 (no tooth lines); pass frequencies in rad/s")
+            raise ParameterError(f"internal_model=True but {stand}.kappa = 0 (no tooth lines); "
+                                 "pass frequencies in rad/s")
         return lines
     if internal_model is False or internal_model is None:
         return np.zeros(0)
@@ -436,7 +438,8 @@ def _lines_arg(model, internal_model, stand, dt):
 def design_lqr(model, tr: Trim, inputs, dt: float = 1e-3, weights: LQRWeights | None = None,
                stand: str | None = None, weighted_stands=None, shaft_torque_hp_hz: float | None = 3.0,
                input_integral_s: float | None = 0.1, delay: bool = False, internal_model=False,
-               feedforward: bool = False, limits: dict | None = None) -> LQRDesign:
+               feedforward: bool = False, limits: dict | None = None,
+               input_filter_hz: float | None = None) -> LQRDesign:
     """Discrete LQR on the linearization of ``model`` at ``tr`` (ZOH at ``dt``).
 
     Parameters
@@ -462,8 +465,14 @@ def design_lqr(model, tr: Trim, inputs, dt: float = 1e-3, weights: LQRWeights | 
     internal_model : ``True`` (the target stand's tooth lines), a sequence of
         angular frequencies in rad/s, or ``False``.
     feedforward : also design the feedforward of the disturbance estimate
-        ``obs.d`` at the tooth lines (see the module docstring).
+        ``obs.d`` at the tooth lines: ``"cancel"`` (or ``True``) nulls the target
+        stand's closed-loop shaft-torque response at each line, ``"lq"`` is the
+        LQ-optimal feedforward for the design's cost; ``False`` none.
     limits : keyword arguments of :func:`input_limits`.
+    input_filter_hz : apply the command through a first-order low-pass (corner in Hz,
+        one state per input in the design, so the gain accounts for its lag): rolls
+        off estimation noise in output feedback.  Excludes ``delay`` (the filter's
+        output is already one sample old).
 
     Returns
     -------
@@ -486,10 +495,17 @@ def design_lqr(model, tr: Trim, inputs, dt: float = 1e-3, weights: LQRWeights | 
     """
     if not (np.isfinite(dt) and 1e-4 <= dt <= 0.05):
         raise ParameterError(f"dt={dt!r} s out of range; valid [1e-4, 0.05] s")
+    if input_filter_hz is not None:
+        if not (np.isfinite(input_filter_hz) and 0 < input_filter_hz < 0.5 / dt):
+            raise ParameterError(f"input_filter_hz={input_filter_hz!r} out of range; "
+                                 f"valid (0, {0.5 / dt:g}) Hz or None")
+        if delay:
+            raise ParameterError("input_filter_hz and delay exclude each other (the filter output is one sample old)")
     if input_integral_s is not None and not (np.isfinite(input_integral_s) and input_integral_s > 0):
         raise ParameterError(f"input_integral_s={input_integral_s!r} out of range; valid (0, inf) s or None")
     if shaft_torque_hp_hz is not None and not (np.isfinite(shaft_torque_hp_hz) and 0 < shaft_torque_hp_hz < 0.1 / dt):
-        raise ParameterError(f"shaft_torque_hp_hz={shaft_torque_hp_hz!r} out of range; valid (0, {0.1 / dt:g}) Hz or None")
+        raise ParameterError(f"shaft_torque_hp_hz={shaft_torque_hp_hz!r} out of range; "
+                             f"valid (0, {0.1 / dt:g}) Hz or None")
     weights = LQRWeights() if weights is None else weights
     stand = _target_stand(model, stand)
     inputs = tuple(inputs)
@@ -508,7 +524,7 @@ def design_lqr(model, tr: Trim, inputs, dt: float = 1e-3, weights: LQRWeights | 
     lines = _lines_arg(model, internal_model, stand, dt)
     nf = len(shaft) if shaft_torque_hp_hz else 0
     nq = m if input_integral_s else 0
-    nd = m if delay else 0
+    nd = m if (delay or input_filter_hz) else 0
     nxi = 2 * lines.size
     sizes = {"x": n, "f": nf, "q": nq, "u_prev": nd, "xi": nxi}
     blocks, k0 = {}, 0
@@ -520,9 +536,11 @@ def design_lqr(model, tr: Trim, inputs, dt: float = 1e-3, weights: LQRWeights | 
     Az = np.zeros((nz, nz))
     Bz = np.zeros((nz, m))
     Az[sx, sx] = Ad
-    if delay:  # x+ = Ad x + Bd u_prev, u_prev+ = v
+    if nd:  # x+ = Ad x + Bd u_prev; delay: u_prev+ = v; filter: u_prev+ = a u_prev + (1 - a) v
+        a_f = math.exp(-2 * math.pi * input_filter_hz * dt) if input_filter_hz else 0.0
         Az[sx, sd] = Bd
-        Bz[sd] = np.eye(m)
+        Az[sd, sd] = a_f * np.eye(m)
+        Bz[sd] = (1 - a_f) * np.eye(m)
     else:
         Bz[sx] = Bd
     Qz = np.zeros((nz, nz))
@@ -544,7 +562,7 @@ def design_lqr(model, tr: Trim, inputs, dt: float = 1e-3, weights: LQRWeights | 
             Qz[sx, sx] += w * np.outer(c, c)
     if nq:  # q+ = q + dt * (applied input)
         Az[sq, sq] = np.eye(m)
-        if delay:
+        if nd:
             Az[sq, sd] = dt * np.eye(m)
         else:
             Bz[sq] = dt * np.eye(m)
@@ -576,29 +594,43 @@ def design_lqr(model, tr: Trim, inputs, dt: float = 1e-3, weights: LQRWeights | 
     names = [model.state_names[i] for i in idx]
     names += [f"ctrl.hp.{weighted[k]}" for k in range(nf)]
     names += [f"ctrl.u_int.{u}" for u in inputs] if nq else []
-    names += [f"ctrl.u_prev.{u}" for u in inputs] if nd else []
+    names += [f"ctrl.{'u_filt' if input_filter_hz else 'u_prev'}.{u}" for u in inputs] if nd else []
     names += [f"ctrl.im.{k}" for k in range(nxi)]
     lo, hi = input_limits(model, tr, inputs, **(limits or {}))
     d = LQRDesign(K=K, S=S, Ad=Az, Bd=Bz, Q=Qz, R=R, dt=float(dt), inputs=inputs, input_index=iu, state_index=idx,
-                  state_names=tuple(names), blocks=blocks, trim=tr, lin=lin, stand=stand, delay=bool(delay),
+                  state_names=tuple(names), blocks=blocks, trim=tr, lin=lin, stand=stand, delay=bool(nd),
                   lines=lines, lo=lo, hi=hi, weights=weights)
     if feedforward:
-        d = _with_feedforward(model, d)
+        mode = "cancel" if feedforward is True else feedforward
+        if mode not in FEEDFORWARD_MODES:
+            raise ParameterError(f"feedforward={feedforward!r}; valid: False, True, {', '.join(FEEDFORWARD_MODES)}")
+        d = _with_feedforward(model, d, mode=mode)
     return d
 
 
-def _with_feedforward(model, d: LQRDesign, bandwidth_hz: float = 5.0) -> LQRDesign:
-    """Add the LQ-optimal feedforward of the tooth-line part of ``obs.d``.
+FEEDFORWARD_MODES = ("cancel", "lq")
+
+
+def _with_feedforward(model, d: LQRDesign, bandwidth_hz: float = 5.0, mode: str = "cancel") -> LQRDesign:
+    """Add the feedforward of the tooth-line part of ``obs.d``.
 
     ``d_s`` (extra load torque on stand ``s``, N m, positive braking) is
     modelled as a slow bias plus oscillators at the stand's tooth lines,
     ``w+ = W w``, ``d = H w``; it acts on the plant through
-    ``E = -e_{omega_L} / J_L`` (ZOH).  With ``Acl = Az - Bz K`` the cost-to-go
-    cross term ``P`` solves the Stein equation ``P = Acl' (S E + P W)`` and the
-    feedforward gain is ``K_w = (R + Bz' S Bz)^-1 Bz' (S E + P W)``; the bias
-    columns are zeroed (a steady load is the speed loop's business: no steady
-    trims).  A steady-state Kalman filter (bandwidth about ``bandwidth_hz``)
-    extracts ``w`` from ``d``.
+    ``E = -e_{omega_L} / J_L`` (ZOH).  A steady-state Kalman filter (bandwidth
+    about ``bandwidth_hz``) extracts ``w`` from ``d``; the bias is not fed
+    forward (a steady load is the speed loop's business: no steady trims).
+
+    * ``mode="cancel"``: per line ``w`` (phasor ``D = w_0 + j w_1``) the target
+      stand's torque trim ``u = Re(g D)``, ``g = -G_Td(z) / G_Tu(z)`` at
+      ``z = exp(j w dt)``, with ``G_Td``, ``G_Tu`` the closed-loop transfer
+      functions from the disturbance and from the trim to the target shaft
+      torque: the line vanishes from that torque (if ``d`` is exact).  Lines the
+      design's internal model covers are skipped (it nulls them already).
+    * ``mode="lq"``: with ``Acl = Az - Bz K`` the cost-to-go cross term ``P``
+      solves the Stein equation ``P = Acl' (S E + P W)`` and
+      ``K_w = (R + Bz' S Bz)^-1 Bz' (S E + P W)``: optimal for the design's cost,
+      which also weighs roll speed and input, so it cancels less.
     """
     idx = d.state_index
     n = d.n_active
@@ -632,11 +664,26 @@ def _with_feedforward(model, d: LQRDesign, bandwidth_hz: float = 5.0) -> LQRDesi
     Ez = np.zeros((nz, nw))
     Ez[:n] = np.hstack(Es)
     Acl = d.Ad - d.Bd @ d.K
-    M = d.S @ Ez
-    # P - Acl' P Ww = Acl' M, vectorised (column-major): (I - Ww' kron Acl') vec P = vec(Acl' M)
-    lhs = np.eye(nz * nw) - np.kron(Ww.T, Acl.T)
-    P = np.linalg.solve(lhs, (Acl.T @ M).reshape(-1, order="F")).reshape((nz, nw), order="F")
-    Kw = np.linalg.solve(d.R + d.Bd.T @ d.S @ d.Bd, d.Bd.T @ (M + P @ Ww))
+    if mode == "lq":
+        M = d.S @ Ez
+        # P - Acl' P Ww = Acl' M, vectorised (column-major): (I - Ww' kron Acl') vec P = vec(Acl' M)
+        lhs = np.eye(nz * nw) - np.kron(Ww.T, Acl.T)
+        P = np.linalg.solve(lhs, (Acl.T @ M).reshape(-1, order="F")).reshape((nz, nw), order="F")
+        Kw = np.linalg.solve(d.R + d.Bd.T @ d.S @ d.Bd, d.Bd.T @ (M + P @ Ww))
+    else:
+        c_T = np.zeros(nz)
+        c_T[:n] = _output_rows(d.lin, idx, [f"{d.stand}.shaft_torque"])[0]
+        Kw = np.zeros((len(d.inputs), nw))
+        own = f"{d.stand}.torque_trim"
+        for c0 in np.flatnonzero(~is_bias & np.any(H != 0, axis=0)):
+            w = math.atan2(Ww[c0 + 1, c0], Ww[c0, c0]) / d.dt  # the line's angular frequency
+            if d.lines.size and np.min(np.abs(d.lines - w)) < 1e-6 * w:
+                continue  # the internal model already nulls this line (G_Tu = G_Td = 0 there)
+            zI = np.exp(1j * w * d.dt) * np.eye(nz) - Acl
+            g_u = c_T @ np.linalg.solve(zI, d.Bd)
+            j = d.inputs.index(own) if own in d.inputs else int(np.argmax(np.abs(g_u)))
+            g = -(c_T @ np.linalg.solve(zI, Ez[:, c0])) / g_u[j]
+            Kw[j, c0], Kw[j, c0 + 1] = -g.real, g.imag  # u = Re(g (w0 + j w1)) = -Kw w
     Kw[:, is_bias] = 0.0
     rows = np.flatnonzero(np.any(H != 0, axis=1))
     Hm = H[rows]
@@ -927,8 +974,9 @@ def _applied_input_matrix(d: LQRDesign, washout_s: float | None = None) -> np.nd
     return C
 
 
-def _step_peak(d: LQRDesign, model, step_Nm: float, t_end: float = 1.0, washout_s=None) -> np.ndarray:
-    """Peak |u| (SI) of the linear closed loop after a load-torque step of ``step_Nm`` on the target stand."""
+def _step_extremes(d: LQRDesign, model, step_Nm: float, t_end: float = 1.0, washout_s=None):
+    """Smallest and largest input (SI) of the linear closed loop after a load-torque step
+    of ``step_Nm`` on the target stand (from the trim)."""
     idx = d.state_index
     e = np.zeros((len(idx), 1))
     e[list(idx).index(model.index(f"{d.stand}.omega_L")), 0] = -step_Nm / model.mill.stand(d.stand).J_L
@@ -938,11 +986,26 @@ def _step_peak(d: LQRDesign, model, step_Nm: float, t_end: float = 1.0, washout_
     z = np.zeros(Acl.shape[0])
     Ez = np.zeros(Acl.shape[0])
     Ez[:len(idx)] = Ed[:, 0]
-    peak = np.zeros(len(d.inputs))
+    umin = np.zeros(len(d.inputs))
+    umax = np.zeros(len(d.inputs))
     for _ in range(int(round(t_end / d.dt))):
         z = Acl @ z + Ez
-        peak = np.maximum(peak, np.abs(C @ z))
-    return peak
+        u = C @ z
+        umin, umax = np.minimum(umin, u), np.maximum(umax, u)
+    return umin, umax
+
+
+def _step_peak(d: LQRDesign, model, step_Nm: float, t_end: float = 1.0, washout_s=None) -> np.ndarray:
+    """Peak |u| (SI) of the linear closed loop after a load-torque step on the target stand."""
+    umin, umax = _step_extremes(d, model, step_Nm, t_end, washout_s)
+    return np.maximum(-umin, umax)
+
+
+def step_within_limits(d: LQRDesign, model, step_fraction: float = 0.1) -> bool:
+    """Whether the linear response to a load step of ``step_fraction`` times the target stand's
+    trim load torque (the ``impact`` event) keeps every input inside ``[d.lo, d.hi]``."""
+    umin, umax = _step_extremes(d, model, step_fraction * abs(d.trim.output(f"{d.stand}.load_torque")))
+    return bool(np.all(umin >= d.lo) and np.all(umax <= d.hi))
 
 
 def _tooth_peak(d: LQRDesign, model) -> np.ndarray:
@@ -1031,11 +1094,15 @@ def tune_for_damping(model, tr: Trim, zeta_target: float = 0.5, design=design_dr
         d = design(model, tr, dt=dt, q=q, **kw)
         md = torsional_mode_cl(d, stand)
         pk = np.zeros(len(d.inputs))
+        ok = True
         if limit_check in ("step", "both"):
-            pk = np.maximum(pk, _step_peak(d, model, step))
+            umin, umax = _step_extremes(d, model, step)
+            pk = np.maximum(pk, np.maximum(-umin, umax))
+            ok = ok and bool(np.all(umin >= d.lo) and np.all(umax <= d.hi))
         if limit_check in ("tooth", "both"):
-            pk = np.maximum(pk, _tooth_peak(d, model))
-        ok = bool(np.all(pk <= np.minimum(-d.lo, d.hi)))
+            tp = _tooth_peak(d, model)
+            pk = np.maximum(pk, tp)
+            ok = ok and bool(np.all(tp <= np.minimum(-d.lo, d.hi)))
         return d, md, pk, ok
 
     grid = np.geomspace(lo_q, hi_q, n_grid)
@@ -1086,7 +1153,8 @@ class _LQRController:
     def __init__(self, q: float = 1.0, weights: LQRWeights | None = None, reference: str = "trim",
                  ref_tau_s: float = 0.2, washout_s: float = 0.5, input_integral_s: float | None = 0.1,
                  shaft_torque_hp_hz: float | None = 3.0, feedforward_lead: int = 0,
-                 delay: bool = False, internal_model=False, feedforward: bool = True, stand: str | None = None,
+                 input_filter_hz: float | None = None,
+                 delay: bool = False, internal_model=False, feedforward="cancel", stand: str | None = None,
                  schedule: bool = True, limits: dict | None = None):
         if reference not in REFERENCES:
             raise ParameterError(f"reference={reference!r}; valid: {', '.join(REFERENCES)}")
@@ -1105,9 +1173,12 @@ class _LQRController:
         if not (isinstance(feedforward_lead, (int, np.integer)) and 0 <= feedforward_lead <= 100):
             raise ParameterError(f"feedforward_lead={feedforward_lead!r} out of range; valid integer [0, 100] samples")
         self.feedforward_lead = int(feedforward_lead)
+        self.input_filter_hz = input_filter_hz
         self.delay = bool(delay)
         self.internal_model = internal_model
-        self.feedforward = bool(feedforward)
+        if feedforward not in (True, False, None) + FEEDFORWARD_MODES:
+            raise ParameterError(f"feedforward={feedforward!r}; valid: False, True, {', '.join(FEEDFORWARD_MODES)}")
+        self.feedforward = feedforward or False
         self.stand = stand
         self.schedule = bool(schedule)
         self.limits = dict(limits or {})
@@ -1124,6 +1195,7 @@ class _LQRController:
 
     def _kw(self):
         return dict(stand=self.stand, input_integral_s=self.input_integral_s, delay=self.delay,
+                    input_filter_hz=self.input_filter_hz,
                     shaft_torque_hp_hz=self.shaft_torque_hp_hz,
                     internal_model=self.internal_model, feedforward=self.feedforward, limits=self.limits)
 
@@ -1299,9 +1371,13 @@ _PARAMS_DOC = """
     input_integral_s : see :func:`design_lqr` (no steady trims); ``None`` to drop it.
     shaft_torque_hp_hz : high-pass corner (Hz) of the shaft-torque weight (see :func:`design_lqr`).
     delay : design for, and apply, a one-sample computation delay.
+    input_filter_hz : first-order low-pass on the command, designed in (see :func:`design_lqr`);
+        for output feedback, to roll off estimation noise.
     internal_model : resonant states at the tooth lines (``True``) or at the given
         angular frequencies (rad/s).
-    feedforward : feed ``obs.d`` forward at the tooth lines when the observation has it.
+    feedforward : feed ``obs.d`` forward at the tooth lines when the observation has it:
+        ``"cancel"`` (default, null the target shaft torque's line response), ``"lq"``
+        (LQ-optimal for the design's cost) or ``False``.
     feedforward_lead : samples by which the estimate ``obs.d`` lags the true disturbance; the
         line states are predicted that far ahead (exact for the known tooth lines).
     stand : target stand (default the pivot).
