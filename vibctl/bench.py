@@ -521,27 +521,6 @@ def bench_simulation(quick: bool = False) -> dict:
                    + ("; quick mode: 1 s runs, lqr wall extrapolated x10" if quick else "")),
         "sim_open_loop_realtime_factor": "whole simulate() call under 'none' (trim, compiled mapaccum blocks, "
                                          "output map, event scan); *_integration_* counts the block loop only",
-        "sim_first_call_s": ol["first_call_s"],
-        "sim_codegen_cold_compile_s": cold,
-        "solve_ivp_speedup": cb["wall_s_plain_rhs"] / iv["vibctl_wall_s"],
-        "solve_ivp_speedup_compiled_rhs": cf["wall_s_compiled_rhs"] / iv["vibctl_wall_s"],
-        "solve_ivp_error": cb["error"],
-        "solve_ivp_compiled_rhs_error": cf["error"],
-        "vibctl_sim_error": iv["vibctl_error"],
-        "solve_ivp_rtol": cb["rtol"],
-        "sim_lqr_10s_wall_s": lq["wall_s"] * scale10,
-        "sim_linear_law_10s_wall_s_compiled_step": lq["compiled_law_loop_wall_s"] * scale10,
-    }
-    notes = {
-        "common": (f"{PRESET}, scenario steady (excitation on), dt={DT:g} s, {N_SUB} RK4 substeps, "
-                   f"{T:g} s simulated, fastest of {reps} run(s) after a warm-up call (medians in details)"
-                   + ("; quick mode: 1 s runs, lqr wall extrapolated x10" if quick else "")),
-        "sim_open_loop_realtime_factor": "whole simulate() call under 'none' (trim, compiled mapaccum blocks, "
-                                         "output map, event scan); *_integration_* counts the block loop only",
-        "sim_open_loop_realtime_factor_buffered": ("the same work (trim, blocks, outputs, slack scan) with every "
-                                                   "CasADi call on bound buffers (Function.buffer), the output "
-                                                   "map compiled and the slack scan vectorised: a measurement "
-                                                   "helper in vibctl.bench showing what simulate() can reach"),
         "sim_first_call_s": "first simulate() of a fresh model: code generation or disk-cache load, excluded above",
         "sim_codegen_cold_compile_s": "C generation + gcc -O2 of the 200-sample block with an empty cache",
         "solve_ivp_speedup": (f"solve_ivp {iv['best_plain']} at rtol={cb['rtol']:.1e} (atol=rtol*state_scale) "
