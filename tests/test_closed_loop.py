@@ -1,0 +1,56 @@
+"""Regression pins on closed-loop results through the public names (registry, metrics, CLI JSON).
+
+These are the numbers a user of `vibctl compare` / `vibctl linearize` sees; the design
+modules have their own, finer tests.
+"""
+import json
+
+import pytest
+
+from vibctl.cli import main
+from vibctl.metrics import compute_metrics
+from vibctl.registry import make_controller
+from vibctl.scenarios import get_scenario
+from vibctl.simulate import simulate
+
+
+@pytest.fixture(scope="module")
+def tail_out(mill_model):
+    runs = {}
+    for name in ("pi", "lqr-drive", "lqr-drive+ekf"):
+        ctrl, est = make_controller(name)
+        runs[name] = compute_metrics(simulate(mill_model, get_scenario("tail-out"), ctrl, estimator=est, seed=7))
+    return runs
+
+
+def _osc(m, stand="F3", window="after"):
+    return m["windows"][window][stand]["shaft_torque_osc_rms_Nm"]
+
+
+def test_tail_out_drive_damping_and_output_feedback(tail_out):
+    pi, sf, of = (tail_out[n] for n in ("pi", "lqr-drive", "lqr-drive+ekf"))
+    assert all(m["status"] == "ok" for m in tail_out.values())
+    # DESIGN 5: damping alone <= 35 % of PI (measured 27 %); with the load-torque estimate fed
+    # forward <= 20 % (measured ~10 %)
+    assert _osc(sf) <= 0.35 * _osc(pi)
+    assert _osc(of) <= 0.20 * _osc(pi)
+    # output feedback keeps >= 80 % of the state-feedback reduction
+    assert (_osc(pi) - _osc(of)) >= 0.8 * (_osc(pi) - _osc(sf))
+    # the EKF's shaft-torque estimate: RMS error <= 2 % of the mean shaft torque (measured ~0.4 %)
+    for w in ("before", "after"):
+        f3 = of["windows"][w]["F3"]
+        assert f3["shaft_torque_est_rms_err_Nm"] <= 0.02 * f3["shaft_torque_mean_Nm"]
+    # within the actuator limit (4 MN m on F3)
+    assert of["windows"]["all"]["F3"]["motor_torque_peak_Nm"] <= 4.0e6
+
+
+def test_cli_closed_loop_modes_pin_the_damping(capsys):
+    assert main(["linearize", "--preset", "csp-f2-f4", "--controller", "lqr-drive", "--json"]) == 0
+    modes = json.loads(capsys.readouterr().out)["modes"]
+    f3 = [m for m in modes if m["stand"] == "F3" and 5.0 <= m["freq_hz"] <= 60.0]
+    # DESIGN 5: drive-side LQR closed-loop torsional damping >= 0.5 at nominal (measured 0.63)
+    assert f3 and min(m["zeta"] for m in f3) >= 0.5
+    assert main(["linearize", "--preset", "csp-f2-f4", "--controller", "pi", "--json"]) == 0
+    modes_pi = json.loads(capsys.readouterr().out)["modes"]
+    f3_pi = [m for m in modes_pi if m["stand"] == "F3" and 5.0 <= m["freq_hz"] <= 60.0]
+    assert min(m["zeta"] for m in f3_pi) < 0.1  # the lightly damped baseline it improves on
