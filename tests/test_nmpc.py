@@ -1,0 +1,307 @@
+"""NMPC: the real-time iteration against IPOPT, closed-loop quality and constraints, robustness.
+
+Every closed loop runs on the nonlinear three-stand plant (``csp-f2-f4``) or the one-stand
+preset, with the controllers' default tuning.  The simulations are deterministic (state
+feedback, seeded sensors), so the comparisons below are exact reruns, not statistics.
+"""
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from vibctl.controllers.base import Context, Observation, SpeedPI
+from vibctl.controllers.nmpc import NMPCDrive, NMPCTension, available_qp_solvers
+from vibctl.params import ParameterError
+from vibctl.scenarios import get_scenario
+from vibctl.signals import oscillation_rms
+from vibctl.simulate import simulate
+from vibctl.trim import trim
+
+
+def _window(r, scenario, name="after"):
+    w = scenario.windows(r.t[-1])
+    t0, t1 = w.get(name, w["all"])
+    return (r.t >= t0) & (r.t < t1)
+
+
+def _osc(r, scenario, name="after", stand="F3"):
+    sel = _window(r, scenario, name)
+    T = r[f"{stand}.shaft_torque"][sel]
+    return oscillation_rms(T, 1.0 / r.dt), float(np.max(np.abs(T)))
+
+
+def _obs(model, x, p):
+    return Observation(t=0.0, x=x, y=np.zeros(0), y_names=(), p=p, d=None)
+
+
+@pytest.fixture(scope="module")
+def mill_trim(mill_model):
+    return trim(mill_model)
+
+
+# --------------------------------------------------------------------------------------------
+# the real-time iteration solves the same OCP as IPOPT
+# --------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("dw, active", [(0.02, False), (0.6, True)])
+def test_rti_iterations_converge_to_ipopt(mill_model, mill_trim, dw, active):
+    """Real-time iterations repeated at a fixed state converge to IPOPT's solution of the OCP.
+
+    Gauss-Newton SQP has the KKT points of the NLP as fixed points (the Hessian
+    approximation changes the path, not the solution), so iterating the RTI at one
+    state must reach the converged NLP solution.  A 0.02 rad/s roll-speed error keeps
+    every inequality inactive; 0.6 rad/s puts the first inputs on the torque-rate bound
+    and then on the trim bound.
+    """
+    m, tr = mill_model, mill_trim
+    c = NMPCDrive()
+    c.reset(Context(m, tr, 1e-3))
+    x = tr.x.copy()
+    x[m.index("F3.omega_L")] += dw
+    obs = _obs(m, x, tr.p)
+    ref = c.solve_ocp(obs, "ipopt")
+    assert ref.success
+    one = c.solve_ocp(obs, "rti", iterations=1)
+    sol = c.solve_ocp(obs, "rti", iterations=8)
+    assert one.success and sol.success
+    err1, err = np.max(np.abs(one.w - ref.w)), np.max(np.abs(sol.w - ref.w))
+    assert err < 1e-2 * err1  # the iterations converge (measured: 2 iterations reach the tolerance)
+    # scaled variables (O(1)-O(100)): with the inequalities inactive only the solvers' tolerances
+    # remain (IPOPT's KKT error 1e-10, the QP's 1e-8; measured 2e-11); with active bounds IPOPT's
+    # interior point stays ~mu_final away from the exact active-set solution the RTI produces
+    # (measured 2e-7)
+    assert err < (1e-5 if active else 1e-9), err
+    scale = c.ocp.Du[0]
+    du = np.max(np.abs(sol.u - ref.u))
+    assert du < (1e-4 if active else 1e-7) * scale, du
+    assert abs(sol.cost - ref.cost) <= 1e-8 * max(1.0, ref.cost)
+    rate = c._du_max[0]  # 0.95 dT_M_max per sample; u_prev = 0, so u_0 is bounded by it
+    if active:
+        assert abs(sol.u[0, 0] - rate) <= 1e-9 * rate  # exactly on the bound
+    else:
+        assert abs(sol.u[0, 0]) < 0.9 * rate
+
+
+def test_rti_iterations_converge_to_ipopt_tension(mill_model, mill_trim):
+    """The same on the whole-mill tension OCP (23 plant states, soft tension band, 4 inputs)."""
+    m, tr = mill_model, mill_trim
+    c = NMPCTension()
+    c.reset(Context(m, tr, 1e-3))
+    x = tr.x.copy()
+    x[m.index("F3.omega_L")] += 0.05
+    x[m.index("F3-F4.tension")] *= 1.12  # outside the 10 % band: the soft constraint is active
+    obs = _obs(m, x, tr.p)
+    ref = c.solve_ocp(obs, "ipopt")
+    sol = c.solve_ocp(obs, "rti", iterations=8)
+    assert ref.success and sol.success
+    # same tolerances as the drive case with an active (soft) constraint
+    assert np.max(np.abs(sol.w - ref.w)) < 1e-5
+    assert abs(sol.cost - ref.cost) <= 1e-7 * ref.cost
+    # the band is active: the slack of the F3-F4 tension row is positive along the horizon
+    assert sol.z[0, m.index("F3-F4.tension")] > 1.1 * m.mill.gap("F3-F4").sigma_ref
+
+
+def test_rti_closed_loop_matches_ipopt(mill_model):
+    """The real-time path's closed loop follows the converged reference path's.
+
+    ``impact`` up to 60 ms after the force step: the trim bound and the torque-rate
+    bound switch on and off.  With the preparation done for the current sample
+    (``split=False``) both paths see the same information and differ only by the
+    RTI's inexact Newton step: inputs within 1e-3 of their range.  The split default
+    prepares the next QP with this sample's frozen tensions (one sample old when the
+    QP is solved): inputs within 5 % of their range, shaft torque within 0.1 % of its
+    steady value (the oscillation RMS is about 20x larger).
+    """
+    m, sc = mill_model, get_scenario("impact")
+    ref = simulate(m, sc, NMPCDrive(solver="ipopt"), duration=0.56)
+    T0 = abs(ref.trim.output("F3.shaft_torque"))
+    u_ref = ref["F3.torque_trim"]
+    span = np.ptp(u_ref)
+    assert span > 1e6  # the transient uses the trim range: a real test of the constrained path
+    for split, tol_u, tol_T in ((False, 1e-3, 1e-5), (True, 0.05, 1e-3)):
+        r = simulate(m, sc, NMPCDrive(split=split), duration=0.56)
+        assert r.status == "ok"
+        assert np.max(np.abs(r["F3.torque_trim"] - u_ref)) <= tol_u * span
+        assert np.max(np.abs(r["F3.shaft_torque"] - ref["F3.shaft_torque"])) <= tol_T * T0
+
+
+# --------------------------------------------------------------------------------------------
+# closed loop on the nonlinear mill
+# --------------------------------------------------------------------------------------------
+
+
+def _check_torque_constraints(r, c, m, stand="F3", margin=0.95):
+    sp = m.mill.stand(stand)
+    u = r[f"{stand}.torque_trim"]
+    pm = c.pm
+    assert np.all(np.isfinite(u))
+    assert np.all(u >= pm.u_lb[0] - 1e-6) and np.all(u <= pm.u_ub[0] + 1e-6)
+    du = np.abs(np.diff(u))
+    assert np.all(du <= c._du_max[0] * (1 + 1e-9) + 1e-6)
+    # the torque reference stays inside the NMPC's margin (the plant saturates only at T_M_max), and
+    # so does the motor torque rate: the rate is constrained at each sample start and decays within
+    # the sample (first-order torque loop), 1 % allows for the speed PI's proportional part moving
+    # the reference inside the sample
+    assert np.max(np.abs(r[f"{stand}.torque_ref"])) <= margin * sp.T_M_max * 1.001
+    rate = np.abs(np.diff(r[f"{stand}.motor_torque"])) / r.dt
+    assert np.max(rate) <= margin * sp.dT_M_max * 1.01
+    assert c.stats()["clipped"] == 0  # the QPs themselves respected the bounds: nothing was clipped
+
+
+@pytest.mark.parametrize("scenario", ["tail-out", "impact"])
+def test_nmpc_drive_at_least_as_good_as_lqr(mill_model, scenario):
+    """``nmpc-drive`` against ``lqr-drive`` (full-state LQR on all drives, the LQR designer's
+    tuning): F3 oscillation RMS and peak shaft torque after the event, constraints respected."""
+    lqr = pytest.importorskip("vibctl.controllers.lqr")
+    if not hasattr(lqr, "LQRDrive"):
+        pytest.skip("LQRDrive not available")
+    m, sc = mill_model, get_scenario(scenario)
+    c = NMPCDrive()
+    r = simulate(m, sc, c)
+    rl = simulate(m, sc, lqr.LQRDrive())
+    rp = simulate(m, sc, SpeedPI())
+    assert r.status == "ok" and c.stats()["fallbacks"] == 0
+    rms, peak = _osc(r, sc)
+    rms_l, peak_l = _osc(rl, sc)
+    rms_p, _ = _osc(rp, sc)
+    # measured: tail-out 7.8e3 vs 16.7e3 N m (PI 62.5e3); impact 19.4e3 vs 22.7e3 (PI 47.8e3); peaks
+    # 1.771 vs 1.791 and 1.793 vs 1.797 MN m.  Deterministic reruns: no statistical margin needed.
+    assert rms <= rms_l
+    assert peak <= peak_l
+    assert rms < 0.5 * rms_p
+    _check_torque_constraints(r, c, m)
+    # the trim does not drift: the mean torque trim after the event is small against its range
+    sel = _window(r, sc)
+    assert abs(np.mean(r["F3.torque_trim"][sel])) < 0.02 * c.pm.u_ub[0]
+
+
+def test_nmpc_drive_torque_reference_constraint_active(mill_model):
+    """A torque limit that the unconstrained damping action would exceed is kept at every sample."""
+    m, sc = mill_model, get_scenario("impact")
+    free = simulate(m, sc, NMPCDrive(), duration=0.8)
+    T_lim = 0.55 * m.mill.stand("F3").T_M_max
+    assert np.max(free["F3.torque_ref"]) > 1.1 * T_lim  # without the limit the reference goes beyond it
+    c = NMPCDrive(torque_margin=0.55)
+    r = simulate(m, sc, c, duration=0.8)
+    assert r.status == "ok" and c.stats()["fallbacks"] == 0
+    _check_torque_constraints(r, c, m, margin=0.55)
+
+
+def test_nmpc_tension_better_than_pi(mill_model):
+    """``nmpc-tension`` (loopers and neighbour speed trims only) damps F3 more than ``pi`` in
+    ``steady`` and holds both gap tensions closer to their set points, within the 10 % band."""
+    m, sc = mill_model, get_scenario("steady")
+    c = NMPCTension()
+    r = simulate(m, sc, c)
+    rp = simulate(m, sc, SpeedPI())
+    assert r.status == "ok" and c.stats()["fallbacks"] == 0
+    rms, _ = _osc(r, sc, "all")
+    rms_p, _ = _osc(rp, sc, "all")
+    # measured 0.80 of PI: the tension channel is weak by physics (DESIGN section 5), 0.95 leaves
+    # margin yet fails if the damping action is lost
+    assert rms < 0.95 * rms_p
+    sel = _window(r, sc, "all")
+    for g in m.gaps:
+        ref = m.mill.gap(g).sigma_ref
+        dev = np.sqrt(np.mean((r[f"{g}.tension"][sel] / ref - 1) ** 2))
+        dev_p = np.sqrt(np.mean((rp[f"{g}.tension"][sel] / ref - 1) ** 2))
+        assert dev <= 0.10  # DESIGN: tension RMS deviation within 10 % in steady (measured 2-5 %)
+        assert dev <= dev_p
+    for i, n in enumerate(c.pm.u_names):
+        assert np.all(np.abs(r[n]) <= c.pm.u_ub[i] + 1e-6)
+    assert c.stats()["nmpc_step_ms_median"] < 20.0  # sanity only: the 2 ms figure is the benchmark's
+
+
+# --------------------------------------------------------------------------------------------
+# robustness
+# --------------------------------------------------------------------------------------------
+
+
+class _Poison:
+    """Feeds a NaN schedule entry to the controller for samples ``k0 <= k < k1``."""
+
+    def __init__(self, inner, k0, k1):
+        self.inner, self.k0, self.k1, self.k = inner, k0, k1, 0
+        self.name, self.speed_loop = inner.name, inner.speed_loop
+        self.u = []
+
+    def reset(self, ctx):
+        self.inner.reset(ctx)
+
+    def __call__(self, obs):
+        if self.k0 <= self.k < self.k1:
+            p = np.array(obs.p, dtype=float)
+            p[0] = np.nan
+            obs = dataclasses.replace(obs, p=p)
+        self.k += 1
+        u = self.inner(obs)
+        self.u.append(u.copy())
+        return u
+
+    def stats(self):
+        return self.inner.stats()
+
+
+@pytest.mark.parametrize("how", ["iterations", "poison", "deadline"])
+def test_forced_failure_falls_back(mill_model, how):
+    """A QP that cannot succeed (zero iterations), a poisoned parameter or a zero time budget
+    trigger the fallback; the run ends with a finite state and finite inputs."""
+    m, sc = mill_model, get_scenario("impact")
+    n = 700
+    if how == "iterations":
+        c = NMPCDrive(qp_iter_max=0, fast_path=False)
+    elif how == "deadline":
+        c = NMPCDrive(time_budget=0.0)
+    else:
+        c = _Poison(NMPCDrive(), 500, 520)
+    r = simulate(m, sc, c, duration=n * 1e-3)
+    st = c.stats()
+    assert r.status == "solver_fallback"
+    assert np.all(np.isfinite(r["F3.shaft_torque"])) and np.all(np.isfinite(r["F3.torque_trim"]))
+    assert r.t.size == n + 1  # the run was not cut short by a non-finite state
+    if how == "poison":
+        assert st["fallbacks"] == 20  # exactly the poisoned samples: the controller recovers after them
+        assert np.all(np.isfinite(np.asarray(c.u)))
+    else:
+        assert st["fallbacks"] == n
+        if how == "deadline":
+            assert st["deadline_misses"] == n
+        assert st["lqr_fallbacks"] > 0  # the plan runs out after a horizon: the LQR law takes over
+    # the fallback is safe: the drive stays damped (PI alone: F3 oscillation RMS 4.8e4 N m here)
+    rms, _ = _osc(r, sc)
+    assert rms < 4.8e4
+
+
+def test_qp_plugins_agree_with_direct_hpipm(f3_model):
+    """CasADi's QP plugins on the same QP data give the same closed loop as HPIPM called directly."""
+    m, sc = f3_model, get_scenario("impact")
+    base = simulate(m, sc, NMPCDrive(), duration=0.56)
+    u0 = base["F3.torque_trim"]
+    span = np.ptp(u0)
+    assert span > 1e5
+    for s in ("qrqp", "casadi-hpipm"):
+        if s.replace("casadi-", "") not in available_qp_solvers():
+            continue
+        r = simulate(m, sc, NMPCDrive(qp_solver=s), duration=0.56)
+        assert r.status == "ok"
+        assert np.max(np.abs(r["F3.torque_trim"] - u0)) <= 1e-4 * span  # both solve the QP to 1e-8
+
+
+def test_interface_and_bad_input(f3_model):
+    c = NMPCDrive()
+    assert (c.name, c.speed_loop) == ("nmpc-drive", True)
+    assert NMPCTension().name == "nmpc-tension"
+    r = simulate(f3_model, get_scenario("impact"), c, duration=0.1)
+    st = c.stats()
+    for k in ("failures", "fallbacks", "nmpc_step_ms_median", "nmpc_step_ms_p99", "feedback_ms_median",
+              "preparation_ms_median"):
+        assert k in st
+    assert r.solver["fallbacks"] == 0 and r.status == "ok"
+    for bad in (dict(horizon=1), dict(solver="sqp"), dict(time_budget=-1.0)):
+        with pytest.raises(ParameterError):
+            NMPCDrive(**bad)
+    with pytest.raises(ParameterError, match="gaps"):
+        NMPCTension().reset(Context(f3_model, trim(f3_model), 1e-3))
