@@ -130,11 +130,11 @@ def bench_ekf(quick: bool = False) -> dict:
     dict
         ``ekf_step_us_median``, ``ekf_step_us_p99`` (one-stand ``csp-f3``,
         predict + update + boundary checks), ``filterpy_plain_step_us_median``,
-        ``filterpy_plain_step_us_p99`` (same data, interleaved), ``speedup_vs_plain``,
+        ``filterpy_plain_step_us_p99`` (same data, interleaved), ``ekf_speedup_vs_plain``,
         ``ekf_vs_plain_max_rel_diff`` (largest difference of the two filters'
         state estimates relative to the state scale: they compute the same
         filter), ``ekf_mill_step_us_median`` (three-stand ``csp-f2-f4``) and
-        ``n_steps``; ``targets`` (``{figure: {target, value, met}}``, as in
+        ``ekf_n_steps``; ``targets`` (``{figure: {target, value, met}}``, as in
         :func:`vibctl.bench.run_benchmarks`).
     """
     duration = 0.3 if quick else 2.0
@@ -165,11 +165,11 @@ def bench_ekf(quick: bool = False) -> dict:
         "ekf_step_us_p99": float(np.percentile(te, 99)),
         "filterpy_plain_step_us_median": float(np.median(tp)),
         "filterpy_plain_step_us_p99": float(np.percentile(tp, 99)),
-        "speedup_vs_plain": float(np.median(tp) / np.median(te)),
+        "ekf_speedup_vs_plain": float(np.median(tp) / np.median(te)),
         "ekf_vs_plain_max_rel_diff": max_diff,
         "ekf_mill_step_us_median": float(np.median(tm)),
         "ekf_mill_step_us_p99": float(np.percentile(tm, 99)),
-        "n_steps": int(te.size),
+        "ekf_n_steps": int(te.size),
         "targets": {"ekf_step_us_median": {"target": f"<= {TARGET_STEP_US:g}", "value": med,
                                            "met": bool(med <= TARGET_STEP_US)}},
     }
