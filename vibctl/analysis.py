@@ -19,6 +19,13 @@ def linearize_document(model, scenario_name="steady", controller_name=None, dt=1
         from .registry import make_controller
 
         ctrl, _ = make_controller(controller_name)
+        if not (controller_name in ("none", "pi") or controller_name.split("+")[0].startswith("lqr-")):
+            from .params import ParameterError
+
+            raise ParameterError(
+                f"--controller {controller_name}: no linear closed loop to analyse (nonlinear MPC); "
+                "closed-loop modes are available for none, pi, lqr-drive, lqr-tension, lqr-combined"
+            )
         if not ctrl.speed_loop:
             p = tr.p.copy()
             p[model.schedule_index("speed_loop")] = 0.0

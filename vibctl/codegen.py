@@ -20,7 +20,7 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
-__all__ = ["compiled", "cache_dir", "have_compiler", "BufferedCall"]
+__all__ = ["compiled", "native_library", "cache_dir", "have_compiler", "BufferedCall"]
 
 
 def cache_dir() -> Path:
@@ -33,41 +33,63 @@ def have_compiler() -> bool:
     return shutil.which(os.environ.get("CC", "gcc")) is not None
 
 
+def native_library(f: ca.Function, flags: tuple[str, ...] = ("-O2",), codegen_options: dict | None = None,
+                   prefix: str = "") -> Path | None:
+    """Shared library of the C code CasADi generates for ``f``, built once with gcc and cached.
+
+    The cache key is the hash of the generated source, the flags and the CasADi
+    version; a library is published atomically (no half-written file in the cache).
+    If ``flags`` contain ``-march=native`` and the build fails, it is retried
+    without.  Returns ``None`` without a compiler, with ``VIBCTL_NO_CODEGEN`` set,
+    or if the build fails.
+    """
+    if not have_compiler() or os.environ.get("VIBCTL_NO_CODEGEN"):
+        return None
+    try:
+        cg = ca.CodeGenerator(f.name() + ".c", {"with_header": False, **(codegen_options or {})})
+        cg.add(f)
+        src = cg.dump()
+    except Exception:  # noqa: BLE001 - a function CasADi cannot generate stays interpreted
+        return None
+    key = hashlib.sha1((src + " ".join(flags) + ca.__version__).encode()).hexdigest()[:16]
+    lib = cache_dir() / f"{prefix}{f.name()}_{key}.so"
+    if lib.exists():
+        return lib
+    cc = os.environ.get("CC", "gcc")
+    with tempfile.TemporaryDirectory() as tmp:
+        c_file = Path(tmp) / f"{f.name()}.c"
+        c_file.write_text(src)
+        tmp_lib = Path(tmp) / lib.name
+
+        def build(fl):
+            return subprocess.run([cc, *fl, "-shared", "-fPIC", "-o", str(tmp_lib), str(c_file), "-lm"],
+                                  capture_output=True, text=True).returncode == 0
+
+        ok = build(flags) or ("-march=native" in flags and build(tuple(x for x in flags if x != "-march=native")))
+        if not ok:
+            return None
+        fd, part = tempfile.mkstemp(dir=cache_dir(), suffix=".part")
+        os.close(fd)
+        shutil.copyfile(tmp_lib, part)
+        os.replace(part, lib)
+    return lib
+
+
 def compiled(f: ca.Function, flags: tuple[str, ...] = ("-O2",)) -> ca.Function:
     """Native-code version of ``f`` with the same name, inputs and outputs.
+
+    Falls back to ``f`` itself (interpreted) where no library can be built.
 
     Examples
     --------
     >>> import casadi as ca
-import numpy as np
     >>> x = ca.SX.sym("x")
     >>> g = compiled(ca.Function("sq", [x], [x ** 2], ["x"], ["y"]))
     >>> float(g(3.0))
     9.0
     """
-    if not have_compiler() or os.environ.get("VIBCTL_NO_CODEGEN"):
-        return f
-    cg = ca.CodeGenerator(f.name() + ".c", {"with_header": False})
-    cg.add(f)
-    src = cg.dump()
-    key = hashlib.sha1((src + " ".join(flags) + ca.__version__).encode()).hexdigest()[:16]
-    lib = cache_dir() / f"{f.name()}_{key}.so"
-    if not lib.exists():
-        with tempfile.TemporaryDirectory() as tmp:
-            c_file = Path(tmp) / f"{f.name()}.c"
-            c_file.write_text(src)
-            tmp_lib = Path(tmp) / lib.name
-            cc = os.environ.get("CC", "gcc")
-            r = subprocess.run([cc, *flags, "-shared", "-fPIC", "-o", str(tmp_lib), str(c_file), "-lm"],
-                               capture_output=True, text=True)
-            if r.returncode != 0:
-                return f
-            # atomic publish: never leave a half-written library in the cache
-            fd, part = tempfile.mkstemp(dir=cache_dir(), suffix=".part")
-            os.close(fd)
-            shutil.copyfile(tmp_lib, part)
-            os.replace(part, lib)
-    return ca.external(f.name(), str(lib))
+    lib = native_library(f, flags)
+    return f if lib is None else ca.external(f.name(), str(lib))
 
 
 class BufferedCall:
