@@ -2093,7 +2093,7 @@ class NMPCTension(_NMPC):
         nonlinear runs 10 damped better than 20 and costs half).
     inputs : plant inputs used (default: looper torques and the pivot's neighbours' speed trims).
     tension_band, looper_range, looper_max, speed_trim_max : see :func:`tension_prediction_model`.
-    Other parameters as :class:`NMPCDrive`.
+    **kw : other parameters as :class:`NMPCDrive`.
 
     Examples
     --------
