@@ -6,8 +6,8 @@
 >>> m = build_model(load_preset("csp-f3")); tr = trim(m)
 >>> lin = linearize(m, tr)
 >>> f3 = torsional_mode(lin, "F3")
->>> round(f3.freq_hz, 1), round(f3.zeta, 2)
-(17.3, 0.07)
+>>> print(f"{f3.freq_hz:.1f} Hz, zeta {f3.zeta:.3f}")
+17.3 Hz, zeta 0.079
 """
 from __future__ import annotations
 

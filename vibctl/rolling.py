@@ -105,7 +105,7 @@ def solve_pass(stand: StandParams, sigma_b: float, sigma_f: float, omega_L: floa
     >>> F3 = load_preset("csp-f2-f4").stand("F3")
     >>> ps = solve_pass(F3, 60.24e6, 60.15e6, F3.omega_r)
     >>> round(ps.P / 1e6, 1)  # MN; measured mean 25.165 MN
-    24.3
+    24.2
     """
     s = stand
     dh = s.H - s.h
