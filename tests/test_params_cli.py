@@ -48,6 +48,10 @@ def _cli(args, capsys):
     (["simulate", "--preset", "csp-f2-f4", "--scenario", "paper-fig4", "--out", "X"], "paper-fig4"),
     (["compare", "--preset", "csp-f3", "--scenario", "steady", "--controllers", "pi,zz", "--out", "X"], "zz"),
     (["linearize", "--preset", "csp-f3", "--set", "F3.T_B0=1e12"], "T_B0"),
+    (["simulate", "--preset", "csp-f3", "--scenario", "steady", "--seed", "-1", "--out", "X"], "seed"),
+    (["simulate", "--preset", "csp-f2-f4", "--scenario", "steady", "--set", "F2-F3.R1=6", "--out", "X"], "F2-F3.R1"),
+    (["simulate", "--preset", "csp-f2-f4", "--scenario", "steady", "--set", "F3-F4.sigma_ref=9e8", "--out", "X"],
+     "deformation resistance"),
 ])
 def test_cli_bad_input_one_line_status_2(args, word, capsys, tmp_path):
     args = [str(tmp_path / "o") if a == "X" else a for a in args]

@@ -370,7 +370,10 @@ def apply_overrides(mill: MillParams, overrides: Mapping[str, object]) -> MillPa
         if key in looper_names:
             if g.looper is None:
                 raise ParameterError(f"{gname}.{key}: gap {gname} has no looper")
-            lp = dataclasses.replace(g.looper, **{key: _coerce(f"{gname}.{key}", raw)})
+            try:
+                lp = dataclasses.replace(g.looper, **{key: _coerce(f"{gname}.{key}", raw)})
+            except ParameterError as e:  # name the gap, not just "looper"
+                raise ParameterError(str(e).replace("looper.", f"{gname}.", 1)) from None
             gaps[gname] = dataclasses.replace(g, looper=lp)
         else:
             gaps[gname] = dataclasses.replace(g, **{key: _coerce(f"{gname}.{key}", raw)})

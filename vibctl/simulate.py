@@ -311,6 +311,8 @@ def simulate(model: MillModel, scenario: Scenario, controller, estimator=None, d
         raise ParameterError(f"dt={dt!r} s out of range; valid [1e-4, 0.05] s")
     if not (isinstance(n_sub, int) and 1 <= n_sub <= 100):
         raise ParameterError(f"n_sub={n_sub!r} out of range; valid integer [1, 100]")
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or not 0 <= seed < 2**63:
+        raise ParameterError(f"seed={seed!r} must be an integer in [0, 2**63)")
     if duration is not None and not (np.isfinite(duration) and 0 < duration <= 600):
         raise ParameterError(f"duration={duration!r} s out of range; valid (0, 600] s")
     scenario.check(model)
