@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 
 from vibctl.controllers import NoControl, SpeedPI
-from vibctl.linearize import linearize, modes, torsional_mode
+from vibctl.linearize import linearize, torsional_mode
 from vibctl.metrics import compute_metrics
 from vibctl.model import build_model
 from vibctl.presets import load_preset, preset_names, preset_notes

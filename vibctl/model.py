@@ -46,7 +46,7 @@ from functools import cached_property
 import casadi as ca
 import numpy as np
 
-from .params import GapParams, LooperParams, MillParams, StandParams
+from .params import LooperParams, MillParams
 from .rolling import PassState, forward_slip, solve_pass
 
 __all__ = ["MillModel", "build_model", "looper_strip_length", "STAND_STATES", "GAP_STATES"]
@@ -321,7 +321,6 @@ def build_model(mill: MillParams) -> MillModel:
         looper_trim[up.name] = dv / ((1 + slips[up.name]) * up.R) * up.gear_ratio
 
     strip_speed = {}
-    sig_bf = {}
     load_ff = {}
     for i, s in enumerate(stands):
         # set-up model's steady load torque for the current strip configuration (schedule only,
@@ -392,7 +391,6 @@ def build_model(mill: MillParams) -> MillModel:
             f_slip = f0 + s.slip_gain * (f_sym - f_ref)
         v_out = (1 + f_slip) * s.R * wL
         strip_speed[s.name] = (v_out, v_out * s.h / s.H)
-        sig_bf[s.name] = (sig_b, sig_f)
         pre = s.name + "."
         outs.update(
             {

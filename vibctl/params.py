@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 from typing import Mapping
 
 __all__ = [
@@ -408,7 +408,3 @@ def apply_overrides(mill: MillParams, overrides: Mapping[str, object]) -> MillPa
             else:
                 raise ParameterError(f"unknown parameter {key!r} in {full!r}")
     return dataclasses.replace(mill, stands=tuple(stands.values()), gaps=tuple(gaps.values()), **mill_kw)
-
-
-def stand_field_names() -> tuple[str, ...]:
-    return tuple(f.name for f in fields(StandParams) if f.name != "name")

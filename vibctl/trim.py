@@ -16,7 +16,6 @@ import casadi as ca
 import numpy as np
 
 from .model import MillModel
-from .params import ParameterError
 
 __all__ = ["Trim", "TrimError", "trim", "initial_guess"]
 
