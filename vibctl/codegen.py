@@ -7,6 +7,11 @@ the library from the cache in milliseconds.  Without a C compiler the original
 (interpreted) function is returned, so nothing breaks, only slower.
 
 The cache folder is ``$VIBCTL_CACHE`` or ``~/.cache/vibctl``.
+
+This module and :mod:`vibctl.native` are the one place that builds and loads native
+code: here the C is generated and compiled (:func:`native_library`, with
+:func:`native_flags` for code tuned to this CPU); :mod:`vibctl.native` calls such
+libraries, and the HPIPM solver shipped with CasADi, through ``ctypes``.
 """
 from __future__ import annotations
 
@@ -20,7 +25,7 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
-__all__ = ["compiled", "native_library", "cache_dir", "have_compiler", "BufferedCall"]
+__all__ = ["compiled", "native_library", "native_flags", "cache_dir", "have_compiler", "BufferedCall"]
 
 
 def cache_dir() -> Path:
@@ -31,6 +36,27 @@ def cache_dir() -> Path:
 
 def have_compiler() -> bool:
     return shutil.which(os.environ.get("CC", "gcc")) is not None
+
+
+def _cpu_signature() -> str:
+    try:
+        with open("/proc/cpuinfo") as fh:
+            lines = [ln for ln in fh if ln.startswith(("model name", "flags"))][:2]
+        return "".join(lines)
+    except OSError:  # pragma: no cover
+        import platform
+
+        return platform.processor()
+
+
+def native_flags() -> tuple[str, ...]:
+    """Compiler flags for code tuned to this CPU (``-O3 -march=native``).
+
+    ``-march=native`` code is tied to the CPU it was built on: a define carrying a
+    hash of the CPU's model and flags goes into the cache key of :func:`native_library`.
+    """
+    sig = hashlib.sha1(_cpu_signature().encode()).hexdigest()[:8]
+    return ("-O3", "-march=native", f"-DVIBCTL_CPU_{sig}")
 
 
 def native_library(f: ca.Function, flags: tuple[str, ...] = ("-O2",), codegen_options: dict | None = None,

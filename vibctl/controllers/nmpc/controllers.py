@@ -1,0 +1,449 @@
+"""The NMPC controllers the simulator runs: ``nmpc-drive`` (:class:`NMPCDrive`) and ``nmpc-tension`` (:class:`NMPCTension`).
+
+The controller interface (:mod:`vibctl.controllers.base`) around the solvers: at
+``reset`` the prediction model, its transcription (cached per process, native code
+on disk) and the LQR terminal weight and fallback gain at the run's trim; every
+sample the parameter vector from the observation (measured state, schedule,
+disturbance estimate through the :class:`~.observer.LineObserver`), the real-time
+iteration with the preparation split off after the input is out, the fallbacks
+(shifted plan, LQR law, previous input) and the clipping to the input bounds; the
+step-time and solver statistics (``stats()``) and the open-loop OCP solve for
+analysis (``solve_ocp``).
+"""
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+
+from ...params import ParameterError
+from .observer import LineObserver
+from .ocp import OCPSolution, ShootingOCP
+from .prediction import PredictionModel, drive_prediction_model, tension_prediction_model, tooth_line_frequencies
+from .rti import RTISolver
+
+__all__ = ["NMPCDrive", "NMPCTension", "SOLVERS"]
+
+
+SOLVERS = ("rti", "ipopt", "lqr")
+_OCP_CACHE: dict = {}  # in-process cache of transcriptions (their native libraries are cached on disk)
+
+
+def _percentile(a, q):
+    return float(np.percentile(a, q)) if len(a) else 0.0
+
+
+class _NMPC:
+    """Common machinery of :class:`NMPCDrive` and :class:`NMPCTension` (see :mod:`vibctl.controllers.nmpc`)."""
+
+    name = "nmpc"
+    speed_loop = True
+
+    def __init__(self, horizon: int = 30, solver: str = "rti", qp_solver: str = "hpipm", n_sub: int = 1,
+                 weights: dict | None = None, time_budget: float | None = None, qp_iter_max: int = 50,
+                 qp_tol: float = 1e-8, hpipm_mode: str = "speed", split: bool = True, fast_path: bool = True,
+                 soft_l1: float = 1e3, soft_l2: float = 1e2, codegen: bool = True, ipopt_options: dict | None = None):
+        if solver not in SOLVERS:
+            raise ParameterError(f"solver={solver!r}; valid: {', '.join(SOLVERS)}")
+        if not (isinstance(horizon, (int, np.integer)) and 2 <= horizon <= 500):
+            raise ParameterError(f"horizon={horizon!r} out of range; valid integer [2, 500]")
+        if time_budget is not None and not (np.isfinite(time_budget) and time_budget >= 0):
+            raise ParameterError(f"time_budget={time_budget!r} s out of range; valid None or [0, inf)")
+        self.horizon, self.solver, self.qp_solver, self.n_sub = int(horizon), solver, qp_solver, n_sub
+        self.weights = dict(weights or {})
+        self.time_budget = time_budget
+        self.qp_iter_max, self.qp_tol, self.hpipm_mode = qp_iter_max, qp_tol, hpipm_mode
+        self.split, self.fast_path = bool(split), bool(fast_path)
+        self.soft_l1, self.soft_l2, self.codegen = soft_l1, soft_l2, codegen
+        self.ipopt_options = ipopt_options
+        self._ready = False
+
+    # -- to be provided by the subclasses ------------------------------------------------------
+    def _prediction_model(self, model, trim) -> PredictionModel:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def _disturbance(self, obs) -> np.ndarray | None:
+        return None
+
+    # -- interface -----------------------------------------------------------------------------
+    def reset(self, ctx) -> None:
+        """Build (or fetch from the caches) the prediction model, transcription and solvers."""
+        self._ctx = ctx
+        self._setup(self._prediction_model(ctx.model, ctx.trim))
+        self._t_step, self._t_fb, self._t_prep = [], [], []
+        self.failures = self.fallbacks = self.lqr_fallbacks = self.deadline_misses = self.clipped = 0
+        self._iters = []
+        self._ready = True
+
+    def _setup(self, pm: PredictionModel) -> None:
+        model, tr = self._ctx.model, self._ctx.trim
+        self.dt = float(self._ctx.dt)
+        self.pm = pm
+        key = (pm.key, self.horizon, self.dt, self.n_sub, self.soft_l1, self.soft_l2, self.codegen)
+        ocp = _OCP_CACHE.get(key)
+        if ocp is None:
+            ocp = ShootingOCP(pm, self.horizon, self.dt, n_sub=self.n_sub, soft_l1=self.soft_l1,
+                              soft_l2=self.soft_l2, codegen=self.codegen)
+            _OCP_CACHE[key] = ocp
+        self.ocp = ocp
+        # terminal weight and fallback gain: LQR of the same cost at this run's trim
+        self.theta_trim = pm.theta(tr.x, np.asarray(tr.p, float))
+        self.z_trim = np.asarray(pm.equilibrium(self.theta_trim), float).ravel()
+        self.S, self.K = ocp.lqr(self.theta_trim, self.z_trim)
+        self.rti = RTISolver(ocp, self.qp_solver if self.solver == "rti" else "hpipm", hpipm_mode=self.hpipm_mode,
+                             iter_max=self.qp_iter_max, tol=self.qp_tol, fast_path=self.fast_path)
+        self.rti.set_terminal(self.S)
+        if self.solver == "ipopt":
+            ocp.nlp_solver(self.ipopt_options)
+        self._u_full = np.zeros(model.nu)
+        self._u_prev = np.zeros(pm.nu)
+        self._xi = np.zeros(pm.n_int)
+        self._xd = np.zeros(2 * len(pm.lines))
+        self._line_obs = LineObserver(pm.lines, self.dt) if pm.lines else None
+        a = math.exp(-self.dt / pm.aux_tau)
+        self._aux_a, self._aux_b = a, pm.aux_tau * (1 - a)
+        self._du_max = pm.du_rate * self.dt
+        self._zh = np.zeros(ocp.nzh)
+        self._prepared = False
+        self._plan_ok = False
+        self._shift = False
+        self._p_prep = None
+        self._n_bad = 0
+
+    def _theta(self, obs, observe: bool = True) -> np.ndarray:
+        d = self._disturbance(obs)
+        if self._line_obs is not None:
+            if d is None or not np.all(np.isfinite(d)):
+                self._xd[:] = 0.0  # no (usable) disturbance estimate: no line prediction
+            elif observe:
+                d0, xd = self._line_obs.update(d[0])
+                self._xd[:] = xd
+                d = np.array([d0])
+            else:
+                d = np.array([self._line_obs.x[0]])
+        return self.pm.theta(obs.x, obs.p, d)
+
+    def _state(self, obs) -> np.ndarray:
+        ocp, pm = self.ocp, self.pm
+        zh = self._zh
+        npl = pm.nz - pm.n_aux
+        zh[:npl] = (np.asarray(obs.x)[pm.z_index] - ocp.z_off[:npl]) / ocp.Dz[:npl]
+        aux = np.concatenate([self._xi, self._xd])
+        zh[npl:pm.nz] = (aux - ocp.z_off[npl:pm.nz]) / ocp.Dz[npl:pm.nz]
+        zh[pm.nz:] = self._u_prev / ocp.Du
+        return zh
+
+    def _advance_aux(self, u) -> None:
+        """Exact zero-order-hold update of the input integrals ``d(xi)/dt = u - xi / tau``."""
+        if self.pm.n_int:
+            self._xi = self._aux_a * self._xi + self._aux_b * u
+
+    def _lqr(self, zh, theta) -> np.ndarray:
+        ocp = self.ocp
+        zeq = np.asarray(self.rti.equilibrium(theta), float)
+        zeq_s = np.concatenate([(zeq - ocp.z_off) / ocp.Dz, np.zeros(ocp.pm.nu)])
+        return ocp.Du * (-(self.K @ (zh - zeq_s)))
+
+    def _safe(self, u) -> np.ndarray:
+        """Clip to the input bounds and the rate bound; never non-finite.
+
+        A solved QP already satisfies them (up to its tolerance): ``stats()["clipped"]``
+        counts the samples where clipping changed the input by more than 1e-6 of its scale.
+        """
+        pm = self.pm
+        v = np.where(np.isfinite(u), u, self._u_prev)
+        v = np.clip(v, self._u_prev - self._du_max, self._u_prev + self._du_max)
+        v = np.clip(v, pm.u_lb, pm.u_ub)
+        if not np.all(np.abs(v - u) <= 1e-6 * self.ocp.Du):
+            self.clipped += 1
+        return v
+
+    def _fallback(self, zh, theta) -> np.ndarray:
+        self.fallbacks += 1
+        u = None
+        if self._n_bad <= self.horizon and self._plan_ok and self.solver != "lqr":
+            u = self.rti.plan_input()  # the shifted previous plan
+            if not np.all(np.isfinite(u)):
+                u = None
+        if u is None and np.all(np.isfinite(theta)):
+            self.lqr_fallbacks += 1
+            u = self._lqr(zh, theta)
+        if u is None or not np.all(np.isfinite(u)):
+            u = self._u_prev.copy()
+        return u
+
+    def __call__(self, obs) -> np.ndarray:
+        t0 = time.perf_counter()
+        if not self._ready:
+            raise RuntimeError(f"{self.name}: call reset(ctx) before the first sample")
+        theta = self._theta(obs)
+        zh = self._state(obs)
+        rti, ocp = self.rti, self.ocp
+        finite = bool(np.all(np.isfinite(theta)) and np.all(np.isfinite(zh)))
+        t_fb = t_prep = 0.0
+        ok = False
+        u = None
+        if self.solver == "lqr":
+            if finite:
+                u = self._lqr(zh, theta)
+                ok = bool(np.all(np.isfinite(u)))
+        elif finite and self.solver == "ipopt":
+            u, ok = self._ipopt_step(zh, theta)
+        elif finite:
+            if not self._plan_ok:  # (re)start: a plan that holds the last input
+                v0 = np.concatenate([self._u_prev / ocp.Du, np.zeros(ocp.nv - self.pm.nu)])
+                rti.initialize(zh, v0, theta)
+                self._plan_ok = bool(np.all(np.isfinite(rti.w)))
+                self._prepared, self._shift = False, False
+            # the split preparation used the previous sample's parameters: prepare again when the
+            # schedule changed since (strip events), so the event is seen at its sample
+            p_new = self._p_prep is None or not np.array_equal(obs.p, self._p_prep)
+            if self._plan_ok and (not self._prepared or not self.split or p_new):
+                tp = time.perf_counter()
+                self._prepared = rti.prepare(theta, shift=self._shift)  # the plan w is unchanged
+                t_prep += time.perf_counter() - tp
+            if self._prepared:
+                tf = time.perf_counter()
+                u, ok = rti.feedback(zh)
+                t_fb = time.perf_counter() - tf
+                if ok and self.time_budget is not None and time.perf_counter() - t0 > self.time_budget:
+                    ok = False  # late: the shifted plan is applied instead
+                    self.deadline_misses += 1
+        if ok:
+            self._n_bad = 0
+            if self.solver == "rti":
+                rti.accept()
+                self._iters.append(rti.iterations)
+        else:
+            if self.solver != "lqr":
+                self.failures += 1
+            self._n_bad += 1
+            u = self._fallback(zh, theta)
+            if self.solver == "rti":
+                if self._prepared:
+                    rti.hold()  # the shifted previous plan stays the plan
+                else:
+                    self._plan_ok = False
+        u = self._safe(np.asarray(u, float))
+        self._u_prev = u
+        self._advance_aux(u)
+        self._shift = True
+        if self.solver == "rti" and self.split and finite and self._plan_ok:
+            # preparation of the next sample, after this sample's input is out
+            tp = time.perf_counter()
+            self._p_prep = np.array(obs.p, dtype=float)
+            self._prepared = rti.prepare(theta, shift=True)
+            t_prep += time.perf_counter() - tp
+            if not self._prepared:
+                self._plan_ok = False
+        elif self.split:
+            self._prepared = False
+        out = self._u_full
+        out[:] = 0.0
+        out[self.pm.u_index] = u
+        self._t_fb.append(t_fb)
+        self._t_prep.append(t_prep)
+        self._t_step.append(time.perf_counter() - t0)
+        return out.copy()
+
+    def _ipopt_step(self, zh, theta):
+        rti, ocp = self.rti, self.ocp
+        if self._plan_ok:
+            w0 = np.asarray(rti.shift(rti.w, theta), float).copy()
+        else:
+            rti.initialize(zh, np.concatenate([self._u_prev / ocp.Du, np.zeros(ocp.nv - self.pm.nu)]), theta)
+            w0 = rti.w.copy()
+        rti.wbar[:] = w0  # the shifted plan (fallback input)
+        w, _, ok, it = ocp.solve_nlp(zh, theta, w0, self.S, self.ipopt_options)
+        ok = ok and bool(np.all(np.isfinite(w)))
+        if ok:
+            rti.w[:] = w
+            self._plan_ok = True
+            self._iters.append(it)
+        else:
+            rti.w[:] = w0
+            self._plan_ok = bool(np.all(np.isfinite(w0)))
+        return ocp.Du * w[ocp.nzh:ocp.nzh + self.pm.nu], ok
+
+    def stats(self) -> dict:
+        """Failures, fallbacks and timing (ms) of the run so far."""
+        st = np.asarray(self._t_step) * 1e3
+        fb = np.asarray(self._t_fb) * 1e3
+        pr = np.asarray(self._t_prep) * 1e3
+        out = {
+            "failures": int(self.failures),
+            "fallbacks": int(self.fallbacks),
+            "lqr_fallbacks": int(self.lqr_fallbacks),
+            "deadline_misses": int(self.deadline_misses),
+            "clipped": int(self.clipped),
+            "solver_name": self.solver,
+            "qp_solver": self.qp_solver if self.solver == "rti" else ("ipopt" if self.solver == "ipopt" else "none"),
+            "horizon": self.horizon,
+            "nmpc_step_ms_median": float(np.median(st)) if st.size else 0.0,
+            "nmpc_step_ms_p99": _percentile(st, 99),
+            "nmpc_step_ms_max": float(st.max()) if st.size else 0.0,
+            "feedback_ms_median": float(np.median(fb)) if fb.size else 0.0,
+            "feedback_ms_p99": _percentile(fb, 99),
+            "preparation_ms_median": float(np.median(pr)) if pr.size else 0.0,
+            "preparation_ms_p99": _percentile(pr, 99),
+            "overruns": int(np.sum(st > 1e3 * getattr(self, "dt", 1e-3))),
+        }
+        if self._ready and self.solver == "rti":
+            n = self.rti.n_lq + self.rti.n_qp
+            out["qp_fast_path_fraction"] = float(self.rti.n_lq / n) if n else 0.0
+        if self._iters:
+            out["iterations_mean"] = float(np.mean(self._iters))
+        return out
+
+    # -- analysis ------------------------------------------------------------------------------
+    def solve_ocp(self, obs, method: str = "ipopt", iterations: int = 1, u_prev=None) -> OCPSolution:
+        """Solve the OCP at one observation without advancing the controller.
+
+        ``method="ipopt"``: converged NLP solution; ``"rti"``: ``iterations`` real-time
+        iterations at the fixed state (no shifting), from the plan that holds ``u_prev``.
+        """
+        if not self._ready:
+            raise RuntimeError(f"{self.name}: call reset(ctx) first")
+        ocp = self.ocp
+        up = np.zeros(self.pm.nu) if u_prev is None else np.asarray(u_prev, float)
+        theta = self._theta(obs, observe=False)
+        pm = self.pm
+        npl = pm.nz - pm.n_aux
+        z = np.concatenate([np.asarray(obs.x)[pm.z_index], np.zeros(pm.n_aux)])
+        zh = np.concatenate([(z - ocp.z_off) / ocp.Dz, up / ocp.Du])
+        del npl
+        rti = RTISolver(ocp, self.qp_solver, hpipm_mode=self.hpipm_mode, iter_max=self.qp_iter_max, tol=self.qp_tol,
+                        fast_path=self.fast_path)
+        rti.set_terminal(self.S)
+        rti.initialize(zh, np.concatenate([up / ocp.Du, np.zeros(ocp.nv - self.pm.nu)]), theta)
+        if method == "ipopt":
+            w, cost, ok, it = ocp.solve_nlp(zh, theta, rti.w.copy(), self.S, self.ipopt_options)
+        elif method == "rti":
+            ok = True
+            for _ in range(int(iterations)):
+                ok = rti.prepare(theta, shift=False)
+                if ok:
+                    _, ok = rti.feedback(zh)
+                if not ok:
+                    break
+                rti.accept()
+            w, it = rti.w.copy(), int(iterations)
+            cost = ocp.cost(w, theta, self.S)
+        else:
+            raise ParameterError(f"method={method!r}; valid: ipopt, rti")
+        Z, U = ocp.unpack(w)
+        return OCPSolution(u=U, z=Z, cost=float(cost), success=bool(ok), iterations=it, w=w)
+
+
+class NMPCDrive(_NMPC):
+    """``nmpc-drive``: NMPC of one stand's motor torque trim on its nonlinear drive model.
+
+    The prediction model (:func:`drive_prediction_model`) is the stand's two-inertia
+    drive with the torque lag and the speed PI, extracted from the plant, with the
+    strip tensions, looper states and neighbours held at their measured values and
+    the estimated load-torque disturbance (``obs.d``) held over the horizon.
+
+    Parameters
+    ----------
+    stand : the damped stand (default: the mill's pivot).
+    horizon : shooting intervals (1 ms each by default), >= 2; 30 by default.
+    solver : ``"rti"`` (real time, default), ``"ipopt"`` (reference) or ``"lqr"`` (fallback law only).
+    qp_solver : ``"hpipm"`` (direct, default) or a CasADi QP plugin (see :class:`RTISolver`).
+    weights : overrides of :data:`DRIVE_WEIGHTS`.
+    u_max : torque-trim bound in N m (default ``0.25 T_M_max``).
+    torque_margin : torque reference and torque rate kept within this fraction of the drive's limits.
+    time_budget : seconds per sample after which the shifted plan is applied instead (None: off,
+        so that simulations do not depend on the machine's load).
+    qp_iter_max, qp_tol, hpipm_mode : HPIPM settings.
+    split : preparation right after the feedback (True) or both in one go per sample.
+    fast_path : try the Riccati solution for the active set guessed from the previous plan
+        before the interior-point QP solver (same result when its KKT check passes).
+    n_sub : RK4 substeps per prediction sample.
+    lines : angular frequencies (rad/s) of the disturbance internal model.  Default
+        (``None``): the stand's tooth lines as soon as the observation carries a
+        disturbance estimate ``obs.d`` (with an estimator), none without.
+    rate_bound : bound the trim's rate (default); ``False`` keeps only its cost.
+
+    Examples
+    --------
+    >>> c = NMPCDrive(horizon=30)
+    >>> c.name, c.speed_loop
+    ('nmpc-drive', True)
+    """
+
+    name = "nmpc-drive"
+
+    def __init__(self, stand: str | None = None, horizon: int = 30, u_max: float | None = None,
+                 torque_margin: float = 0.95, lines=None, rate_bound: bool = True, **kw):
+        super().__init__(horizon=horizon, **kw)
+        self.stand, self.u_max, self.torque_margin = stand, u_max, torque_margin
+        self.rate_bound = bool(rate_bound)
+        self.lines = None if lines is None else tuple(lines)
+        self._lines_pending = False
+
+    def _prediction_model(self, model, trim, lines=()):
+        self._stand = self.stand or model.mill.pivot
+        self._i_stand = model.stands.index(self._stand) if self._stand in model.stands else 0
+        if self.lines is not None:
+            lines = self.lines
+        return drive_prediction_model(model, self._stand, self.weights, self.u_max, self.torque_margin, lines,
+                                      self.rate_bound)
+
+    def _disturbance(self, obs):
+        if obs.d is None:
+            return None
+        return np.asarray(obs.d, float).ravel()[self._i_stand:self._i_stand + 1]
+
+    def __call__(self, obs) -> np.ndarray:
+        if self._lines_pending and obs.d is not None:
+            # a disturbance estimate is there: switch (once) to the model with the tooth-line
+            # internal model; without an estimator the line states would stay zero
+            self._lines_pending = False
+            lines = tooth_line_frequencies(self._ctx.model, self._stand)
+            if lines and self._ready:
+                self._setup(self._prediction_model(self._ctx.model, self._ctx.trim, lines))
+        return super().__call__(obs)
+
+    def reset(self, ctx) -> None:
+        self._lines_pending = self.lines is None
+        super().reset(ctx)
+
+
+class NMPCTension(_NMPC):
+    """``nmpc-tension``: NMPC of the looper torques and the neighbours' speed trims on the whole mill.
+
+    The prediction model (:func:`tension_prediction_model`) is the full nonlinear
+    multi-stand plant (excitation off) with the pivot stand's torsional motion, the
+    tensions and looper angles in the cost and the tension band and looper range as
+    soft constraints.  The pivot's own motor is not used.
+
+    Parameters
+    ----------
+    horizon : shooting intervals, >= 2 (default 10: the LQR terminal cost carries the tail; on the
+        nonlinear runs 10 damped better than 20 and costs half).
+    inputs : plant inputs used (default: looper torques and the pivot's neighbours' speed trims).
+    tension_band, looper_range, looper_max, speed_trim_max : see :func:`tension_prediction_model`.
+    **kw : other parameters as :class:`NMPCDrive`.
+
+    Examples
+    --------
+    >>> NMPCTension().name
+    'nmpc-tension'
+    """
+
+    name = "nmpc-tension"
+
+    def __init__(self, horizon: int = 10, inputs=None, tension_band: float = 0.10,
+                 looper_range: float = math.radians(10.0), looper_max: float | None = None,
+                 speed_trim_max: float = 0.02, **kw):
+        super().__init__(horizon=horizon, **kw)
+        self.inputs, self.tension_band, self.looper_range = inputs, tension_band, looper_range
+        self.looper_max, self.speed_trim_max = looper_max, speed_trim_max
+
+    def _prediction_model(self, model, trim):
+        return tension_prediction_model(model, self.inputs, self.weights, self.tension_band, self.looper_range,
+                                        self.looper_max, self.speed_trim_max)
+
+    def _disturbance(self, obs):
+        return None if obs.d is None else np.asarray(obs.d, float).ravel()

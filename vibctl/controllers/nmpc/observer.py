@@ -1,0 +1,59 @@
+"""The tooth-line observer: the initial state of the NMPC's load-torque disturbance model.
+
+The drive NMPC predicts the spindle-tooth forcing with harmonic oscillators at the
+known line frequencies (:func:`~.prediction.tooth_line_frequencies`).
+:class:`LineObserver`, a steady-state Kalman filter on the estimator's load-torque
+estimate, splits that estimate into a slow part and the lines' phase and amplitude,
+which start the oscillators at every sample.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import scipy.linalg
+
+__all__ = ["LineObserver"]
+
+
+class LineObserver:
+    """Steady-state Kalman filter of a load-torque disturbance ``d = d0 + sum_i c_i``.
+
+    ``d0`` is a random walk (the slow part), each line ``i`` a harmonic oscillator
+    ``(c_i, s_i)`` at the known angular frequency ``lines[i]`` (rad/s), sampled
+    exactly at ``dt``.  :meth:`update` takes one measurement (e.g. the EKF's ``d_hat``,
+    N m) and returns ``(d0, [c_1, s_1, ...])``: the initial state of the NMPC's
+    disturbance internal model.
+
+    Parameters
+    ----------
+    lines : angular frequencies in rad/s.
+    dt : sample time in s.
+    sigma_slow, sigma_line : process noise per sample (N m) of ``d0`` and of each line state.
+    sigma_meas : measurement noise (N m) of ``d``.
+    """
+
+    def __init__(self, lines, dt: float, sigma_slow: float = 1e3, sigma_line: float = 3e2,
+                 sigma_meas: float = 2e4):
+        n = 1 + 2 * len(lines)
+        F = np.zeros((n, n))
+        F[0, 0] = 1.0
+        H = np.zeros((1, n))
+        H[0, 0] = 1.0
+        for i, wl in enumerate(lines):
+            c, s_ = math.cos(wl * dt), math.sin(wl * dt)
+            j = 1 + 2 * i
+            F[j:j + 2, j:j + 2] = [[c, s_], [-s_, c]]
+            H[0, j] = 1.0
+        Q = np.diag([sigma_slow ** 2] + [sigma_line ** 2] * (n - 1))
+        Rm = np.array([[sigma_meas ** 2]])
+        P = scipy.linalg.solve_discrete_are(F.T, H.T, Q, Rm)
+        self.L = (P @ H.T / (H @ P @ H.T + Rm)).ravel()
+        self.F, self.H = F, H.ravel()
+        self.x = np.zeros(n)
+
+    def update(self, y: float) -> tuple[float, np.ndarray]:
+        """One measurement ``y`` (N m) in: the slow part ``d0`` (N m) and the line states out."""
+        xp = self.F @ self.x
+        self.x = xp + self.L * (float(y) - self.H @ xp)
+        return float(self.x[0]), self.x[1:]

@@ -1,0 +1,379 @@
+"""The multiple-shooting transcription of an NMPC's optimal control problem (OCP).
+
+:class:`ShootingOCP` turns a :class:`~.prediction.PredictionModel` into the OCP on
+``N`` shooting intervals (RK4 of the model per sample, the input-rate and slack
+variables, the path constraints) and builds, once per model, the compiled functions
+the solvers run on: the *preparation* (linearization at the shifted plan: the QP in
+HPIPM's per-stage layout, :attr:`ShootingOCP.layout`, plus the active-set Riccati
+factorization of :mod:`.qp`), the shift, the rollout and the equilibrium; the LQR of
+the stage cost (terminal weight and fallback gain, :meth:`ShootingOCP.lqr`); and the
+same transcription as an NLP for IPOPT (:meth:`ShootingOCP.solve_nlp`, the reference
+path).  :class:`OCPSolution` is a solved OCP in SI units.
+"""
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass, field
+
+import casadi as ca
+import numpy as np
+
+from ...native import NativeFunction, ctypes_library
+from ...params import ParameterError
+from ..lqr import dlqr
+from .prediction import PredictionModel
+from .qp import fast_feedback_function, riccati_active_set
+
+__all__ = ["ShootingOCP", "OCPSolution"]
+
+
+@dataclass
+class OCPSolution:
+    """A solved (or iterated) OCP: inputs ``u`` (N, nu), states ``z`` (N+1, nz) in SI units."""
+
+    u: np.ndarray
+    z: np.ndarray
+    cost: float
+    success: bool
+    iterations: int
+    w: np.ndarray = field(repr=False, default=None)
+
+
+_BIG = 1e10  # stands for an infinite bound in QP data (masked out for HPIPM)
+
+_FIELDS = ("A", "B", "b", "Q", "S", "R", "q", "r", "C", "D", "lg", "ug", "lbu", "ubu", "cost")
+
+
+class ShootingOCP:
+    """Multiple-shooting transcription of a :class:`PredictionModel` OCP, built once.
+
+    Decision variables (scaled, see :class:`PredictionModel`): ``w = [zh_0, v_0, zh_1,
+    v_1, ..., zh_N]`` with the augmented state ``zh = [z, u_prev]`` (for the input-rate
+    cost and bound) and the stage controls ``v = [u, s]`` (``s``: slacks of the soft
+    constraints, ``s >= 0``).  Per stage: dynamics ``zh_{k+1} = F(zh_k, v_k)``, path
+    rows ``[hard c; c_soft - s <= ub; c_soft + s >= lb; u - u_prev]``.
+
+    The preparation function ``prep(w, theta, shift) -> data`` linearizes the OCP at
+    ``w`` (shifted by one sample if ``shift = 1``) and returns the QP in HPIPM's
+    per-stage layout (dynamics ``A B b``, Gauss-Newton Hessian ``Q S R``, gradient
+    ``q r``, path rows ``C D lg ug``, control bounds ``lbu ubu``; see :attr:`layout`)
+    followed by the linearization point ``w_bar`` and its cost.  The same
+    transcription gives the NLP solved by IPOPT (:meth:`solve_nlp`).
+
+    Parameters
+    ----------
+    pm : the prediction model.
+    horizon : number of shooting intervals N, in [2, 500].
+    dt : sample time of the prediction in s, in [1e-5, 1].
+    n_sub : RK4 substeps per sample, in [1, 20].
+    soft_l1, soft_l2 : exact (L1) and quadratic penalties on the slacks, per unit of the
+        dimensionless constraint row.
+    codegen : build native libraries (gcc) of the preparation and helper functions.
+    """
+
+    def __init__(self, pm: PredictionModel, horizon: int, dt: float, n_sub: int = 1, soft_l1: float = 1e3,
+                 soft_l2: float = 1e2, codegen: bool = True):
+        if not (isinstance(horizon, (int, np.integer)) and 2 <= horizon <= 500):
+            raise ParameterError(f"horizon={horizon!r} out of range; valid integer [2, 500]")
+        if not (isinstance(n_sub, (int, np.integer)) and 1 <= n_sub <= 20):
+            raise ParameterError(f"n_sub={n_sub!r} out of range; valid integer [1, 20]")
+        if not (np.isfinite(dt) and 1e-5 <= dt <= 1.0):
+            raise ParameterError(f"dt={dt!r} s out of range; valid [1e-5, 1] s")
+        for name, v in (("soft_l1", soft_l1), ("soft_l2", soft_l2)):
+            if not (np.isfinite(v) and v > 0):
+                raise ParameterError(f"{name}={v!r} out of range; valid (0, inf)")
+        self.pm, self.N, self.dt, self.n_sub = pm, int(horizon), float(dt), int(n_sub)
+        self.soft_l1, self.soft_l2 = float(soft_l1), float(soft_l2)
+        nz, nu = pm.nz, pm.nu
+        self.soft = np.flatnonzero(pm.c_soft)
+        self.hard = np.flatnonzero(~pm.c_soft)
+        ns = self.soft.size
+        self.nzh = nz + nu  # augmented state
+        self.nv = nu + ns  # stage controls
+        self.nw = self.nzh + self.nv
+        self.ng = self.hard.size + 2 * ns + nu
+        self.n_w = self.N * self.nw + self.nzh
+        self.Dz, self.Du = np.asarray(pm.z_scale, float), np.asarray(pm.u_scale, float)
+        self.z_off = np.asarray(pm.z_offset, float)
+        self.ulb_s, self.uub_s = pm.u_lb / self.Du, pm.u_ub / self.Du
+        self.du_s = pm.du_rate * self.dt / self.Du
+        self._build_functions()
+        self._build_layout()
+        self._build_prep()
+        if self.prep.nnz_out(0) != self.n_data:  # pragma: no cover - layout bookkeeping
+            raise RuntimeError("internal error: QP data layout does not match the preparation function")
+        self.key = hashlib.sha1(repr((pm.key, self.N, self.dt, self.n_sub, self.soft_l1, self.soft_l2)).encode()
+                                ).hexdigest()[:16]
+        self.libs = {}
+        if codegen:
+            for name in ("prep", "fast_feedback", "shift", "equilibrium", "rollout"):
+                self.libs[name] = ctypes_library(getattr(self, name), prefix="nmpc_")
+        self._nlp = None
+        self.conic_cache = {}  # CasADi QP-plugin feedback functions built so far (qp.conic_feedback)
+
+    # -- scaling -------------------------------------------------------------------------------
+    def scale_state(self, z: np.ndarray, u_prev: np.ndarray) -> np.ndarray:
+        """Augmented scaled state ``[(z - z_offset) / z_scale, u_prev / u_scale]``."""
+        return np.concatenate([(np.asarray(z, float) - self.z_off) / self.Dz, np.asarray(u_prev, float) / self.Du])
+
+    def unpack(self, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """States ``(N+1, nz)`` and inputs ``(N, nu)`` in SI units from a scaled ``w``."""
+        nz, nu = self.pm.nz, self.pm.nu
+        W = np.asarray(w[: self.N * self.nw]).reshape(self.N, self.nw)
+        Z = np.vstack([W[:, :nz], np.asarray(w[self.N * self.nw:])[None, :nz]]) * self.Dz + self.z_off
+        U = W[:, self.nzh:self.nzh + nu] * self.Du
+        return Z, U
+
+    # -- symbolic pieces -----------------------------------------------------------------------
+    def _build_functions(self):
+        pm = self.pm
+        nz, nu, ns = pm.nz, pm.nu, self.soft.size
+        zh = ca.SX.sym("zh", self.nzh)
+        v = ca.SX.sym("v", self.nv)
+        th = ca.SX.sym("theta", pm.ntheta)
+        zeq = ca.SX.sym("z_eq", nz)
+        Dz, Du = ca.DM(self.Dz), ca.DM(self.Du)
+        z = ca.DM(self.z_off) + Dz * zh[:nz]
+        up = Du * zh[nz:]
+        u = Du * v[:nu]
+        s = v[nu:] if ns else ca.SX(0, 1)
+        h = self.dt / self.n_sub
+        xk = z
+        for _ in range(self.n_sub):  # classic RK4, input and parameters held over the sample
+            k1 = pm.f(xk, u, th)
+            k2 = pm.f(xk + 0.5 * h * k1, u, th)
+            k3 = pm.f(xk + 0.5 * h * k2, u, th)
+            k4 = pm.f(xk + h * k3, u, th)
+            xk = xk + (h / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4)
+        zh_next = ca.vertcat((xk - ca.DM(self.z_off)) / Dz, v[:nu])
+        self.F = ca.Function("ocp_F", [zh, v, th], [zh_next], ["zh", "v", "theta"], ["zh_next"])
+        r = pm.residual(z, u, up, th, zeq)
+        c = pm.constraint(z, u, th)
+        rows = [c[int(i)] for i in self.hard]
+        lb = [pm.c_lb[i] for i in self.hard]
+        ub = [pm.c_ub[i] for i in self.hard]
+        for j, i in enumerate(self.soft):
+            rows += [c[int(i)] - s[j], c[int(i)] + s[j]]
+            lb += [-np.inf, pm.c_lb[i]]
+            ub += [pm.c_ub[i], np.inf]
+        for j in range(nu):
+            rows.append(v[j] - zh[nz + j])
+            lb.append(-self.du_s[j])
+            ub.append(self.du_s[j])
+        G = ca.vertcat(*rows)
+        self.g_lb, self.g_ub = np.array(lb, float), np.array(ub, float)
+        slack_cost = self.soft_l1 * ca.sum1(s) + self.soft_l2 * ca.sumsqr(s) if ns else ca.SX(0)
+        stage_cost = ca.sumsqr(r) + slack_cost
+        self.stage_r = ca.Function("ocp_r", [zh, v, th, zeq], [r])
+        self.stage_nlp = ca.Function("ocp_stage", [zh, v, th, zeq], [zh_next, G, stage_cost])
+        # QP of one stage at a linearization point (Gauss-Newton Hessian), HPIPM layout
+        zh1 = ca.SX.sym("zh1", self.nzh)
+        y = ca.vertcat(zh, v)
+        Jr = ca.densify(ca.jacobian(r, y))
+        H = 2 * Jr.T @ Jr + 1e-9 * ca.SX.eye(self.nw)
+        g = 2 * Jr.T @ r
+        if ns:
+            H = H + ca.diag(ca.vertcat(ca.SX.zeros(self.nzh + nu), 2 * self.soft_l2 * ca.SX.ones(ns)))
+            g = g + ca.vertcat(ca.SX.zeros(self.nzh + nu), self.soft_l1 + 2 * self.soft_l2 * s)
+        nzh = self.nzh
+        big = lambda a: ca.DM(np.clip(a, -_BIG, _BIG))  # noqa: E731
+        lbu = ca.vertcat(ca.DM(self.ulb_s) - v[:nu], -s) if ns else ca.DM(self.ulb_s) - v[:nu]
+        ubu = ca.vertcat(ca.DM(self.uub_s) - v[:nu], _BIG * ca.SX.ones(ns)) if ns else ca.DM(self.uub_s) - v[:nu]
+        Jz, Jv = ca.jacobian(zh_next, zh), ca.jacobian(zh_next, v)
+        JGz, JGv = ca.jacobian(G, zh), ca.jacobian(G, v)
+        # structural sparsity (used by the Riccati recursion; the QP data stay dense per stage)
+        self._stage_sp = {"A": Jz.sparsity(), "B": Jv.sparsity(), "C": JGz.sparsity(), "D": JGv.sparsity()}
+        pieces = {
+            "A": ca.densify(Jz),
+            "B": ca.densify(Jv),
+            "b": zh_next - zh1,
+            "Q": H[:nzh, :nzh],
+            "S": H[nzh:, :nzh],
+            "R": H[nzh:, nzh:],
+            "q": g[:nzh],
+            "r": g[nzh:],
+            "C": ca.densify(JGz),
+            "D": ca.densify(JGv),
+            "lg": big(self.g_lb) - G,
+            "ug": big(self.g_ub) - G,
+            "lbu": lbu,
+            "ubu": ubu,
+            "cost": stage_cost,
+        }
+        self._sizes = {k: int(pieces[k].numel()) for k in _FIELDS}
+        blk = ca.vertcat(*[ca.vec(pieces[k]) for k in _FIELDS])
+        self.stage_qp = ca.Function("ocp_stage_qp", [zh, v, zh1, th, zeq], [blk])
+        self.L = int(blk.numel())
+
+    def lqr(self, theta: np.ndarray, z_eq: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """LQR of the stage cost linearized at the equilibrium ``z_eq`` under ``theta``.
+
+        Returns ``(S, K)`` in scaled augmented coordinates: ``S`` the stabilizing Riccati
+        solution (the terminal weight, passed to the preparation at run time, so one
+        compiled transcription serves every operating point of a model) and ``K`` the
+        gain of the fallback law ``v = -K (zh - zh_eq)``.
+        """
+        nu = self.pm.nu
+        zh = ca.SX.sym("zh", self.nzh)
+        v = ca.SX.sym("v", self.nv)
+        th = ca.DM(np.asarray(theta, float))
+        z_eq = np.asarray(z_eq, float)
+        zh0 = self.scale_state(z_eq, np.zeros(nu))
+        r = self.stage_r(zh, v, th, ca.DM(z_eq))
+        zn = self.F(zh, v, th)
+        J = ca.Function("lin", [zh, v], [ca.jacobian(zn, zh), ca.jacobian(zn, v[:nu]), ca.jacobian(r, zh),
+                                         ca.jacobian(r, v[:nu])])
+        A, B, Jz, Ju = (np.asarray(M, float) for M in J(zh0, np.zeros(self.nv)))
+        Q = Jz.T @ Jz + 1e-9 * np.eye(self.nzh)
+        R, Nc = Ju.T @ Ju, Jz.T @ Ju
+        try:
+            K, S = dlqr(A, B, Q, R, Nc)
+        except (np.linalg.LinAlgError, ValueError):
+            # uncontrollable marginal modes (states of an empty gap): contract them slightly
+            K, S = dlqr(A * (1 - 1e-4), B, Q, R, Nc)
+        return 0.5 * (S + S.T), K
+
+    def _build_layout(self):
+        N, L = self.N, self.L
+        off, o = {}, 0
+        for k in _FIELDS:
+            off[k] = o
+            o += self._sizes[k]
+        self.layout = {k: np.array([j * L + off[k] for j in range(N)]) for k in _FIELDS}
+        n_stage = N * L
+        self.layout["Q"] = np.append(self.layout["Q"], n_stage)
+        self.layout["q"] = np.append(self.layout["q"], n_stage + self.nzh ** 2)
+        self._stage_off = off
+        self.off_w = n_stage + self.nzh ** 2 + self.nzh
+        self.off_cost = self.off_w + self.n_w
+        # Riccati blocks of the equality-constrained QP for a guessed active set (see :func:`.qp.riccati_active_set`)
+        nzh, nu = self.nzh, self.pm.nu
+        self.ric_sizes = {"K": nu * nzh, "kf": nu, "bh": nzh, "P1": nzh * nzh, "p1": nzh, "act": nu}
+        # act: +1 where a fixed input's objective gradient must be <= 0 (upper bound/rate active),
+        # -1 where it must be >= 0 (lower), 0 for free inputs
+        self.L_ric = sum(self.ric_sizes.values())
+        self.off_ric = self.off_cost + 1
+        self.n_data = self.off_ric + N * self.L_ric
+
+    def _build_prep(self):
+        N, nzh, nw, nu = self.N, self.nzh, self.nw, self.pm.nu
+        W = ca.MX.sym("w", self.n_w)
+        th = ca.MX.sym("theta", self.pm.ntheta)
+        sh = ca.MX.sym("shift")
+        act = ca.MX.sym("act", N * 2 * nu)
+        Sv = ca.MX.sym("S", nzh * nzh)
+        # shift: drop the first stage, extend by simulating the last state with the last input
+        Wm = ca.reshape(W[: N * nw], nw, N)
+        zN = W[N * nw:]
+        v_last = Wm[nzh:, N - 1]
+        Ws = ca.vertcat(ca.vec(ca.horzcat(Wm[:, 1:], ca.vertcat(zN, v_last))), self.F(zN, v_last, th))
+        self.shift = ca.Function("nmpc_shift", [W, th], [Ws], ["w", "theta"], ["w_shifted"])
+        zeq = self.pm.equilibrium(th)
+        self.equilibrium = ca.Function("nmpc_equilibrium", [th], [zeq], ["theta"], ["z_eq"])
+        # rollout: hold v from zh0
+        zh0 = ca.MX.sym("zh0", nzh)
+        v0 = ca.MX.sym("v0", self.nv)
+        X = self.F.mapaccum("roll", N)(zh0, ca.repmat(v0, 1, N), ca.repmat(th, 1, N))
+        Wr = ca.vertcat(ca.vec(ca.vertcat(ca.horzcat(zh0, X[:, :N - 1]), ca.repmat(v0, 1, N))), X[:, N - 1])
+        self.rollout = ca.Function("nmpc_rollout", [zh0, v0, th], [Wr], ["zh0", "v0", "theta"], ["w"])
+        # preparation
+        Wb = sh * Ws + (1 - sh) * W
+        Wm = ca.reshape(Wb[: N * nw], nw, N)
+        zN = Wb[N * nw:]
+        Z1 = ca.horzcat(Wm[:nzh, 1:], zN)
+        blocks = self.stage_qp.map(N, "serial")(Wm[:nzh, :], Wm[nzh:, :], Z1, ca.repmat(th, 1, N),
+                                                 ca.repmat(zeq, 1, N))
+        zeq_s = ca.vertcat((zeq - ca.DM(self.z_off)) / ca.DM(self.Dz), ca.DM.zeros(nu))
+        S = ca.reshape(Sv, nzh, nzh)
+        QN = 2 * S + 1e-9 * ca.DM.eye(nzh)
+        qN = 2 * S @ (zN - zeq_s)
+        cost = ca.sum2(blocks[self.L - 1, :]) + ca.bilin(S, zN - zeq_s, zN - zeq_s)
+        act_s = ca.vertcat(act[2 * nu:], act[(N - 1) * 2 * nu:])
+        act_b = sh * act_s + (1 - sh) * act
+        ric = riccati_active_set(self, blocks, QN, qN, ca.reshape(act_b, 2 * nu, N))
+        data = ca.vertcat(ca.vec(blocks), ca.vec(QN), qN, Wb, cost, ca.vec(ric))
+        self.prep = ca.Function("nmpc_prep", [W, th, sh, act, Sv], [data], ["w", "theta", "shift", "active", "S"],
+                                ["qp_data"])
+        self.fast_feedback = fast_feedback_function(self)
+
+    def stage_field(self, blk, name):
+        """Field ``name`` of a stage block (column) as a matrix."""
+        o = self._stage_off[name]
+        shapes = {"A": (self.nzh, self.nzh), "B": (self.nzh, self.nv), "Q": (self.nzh, self.nzh),
+                  "S": (self.nv, self.nzh), "R": (self.nv, self.nv), "C": (self.ng, self.nzh),
+                  "D": (self.ng, self.nv)}
+        x = blk[o:o + self._sizes[name]]
+        if name not in shapes:
+            return x
+        M = ca.reshape(x, *shapes[name])
+        sp = self._stage_sp.get(name)
+        # drop the structural zeros of the dynamics and constraint Jacobians (exact)
+        return ca.project(M, sp) if sp is not None and isinstance(M, ca.MX) else M
+
+    # -- reference path ------------------------------------------------------------------------
+    def nlp_solver(self, options: dict | None = None) -> ca.Function:
+        """IPOPT on the same transcription (exact Hessian), parameters ``[zh0, theta, z_eq, S]``; built on first use
+        (one solver per set of IPOPT ``options``)."""
+        okey = repr(sorted((options or {}).items()))
+        if self._nlp is not None and okey in self._nlp:
+            return self._nlp[okey]
+        N, nzh, nw, nu = self.N, self.nzh, self.nw, self.pm.nu
+        W = ca.MX.sym("w", self.n_w)
+        nt = self.pm.ntheta
+        nz = self.pm.nz
+        P = ca.MX.sym("p", nzh + nt + nz + nzh * nzh)  # [zh0, theta, z_eq, S]: z_eq computed outside
+        th = P[nzh:nzh + nt]
+        zeq = P[nzh + nt:nzh + nt + nz]
+        S = ca.reshape(P[nzh + nt + nz:], nzh, nzh)
+        Wm = ca.reshape(W[: N * nw], nw, N)
+        zN = W[N * nw:]
+        Z, V = Wm[:nzh, :], Wm[nzh:, :]
+        Z1 = ca.horzcat(Wm[:nzh, 1:], zN)
+        Fn, G, cst = self.stage_nlp.map(N, "serial")(Z, V, ca.repmat(th, 1, N), ca.repmat(zeq, 1, N))
+        zeq_s = ca.vertcat((zeq - ca.DM(self.z_off)) / ca.DM(self.Dz), ca.DM.zeros(nu))
+        J = ca.sum2(cst) + ca.bilin(S, zN - zeq_s, zN - zeq_s)
+        g = ca.vec(ca.vertcat(Fn - Z1, G))
+        self._nlp_lbg = np.tile(np.concatenate([np.zeros(nzh), self.g_lb]), N)
+        self._nlp_ubg = np.tile(np.concatenate([np.zeros(nzh), self.g_ub]), N)
+        lbx = np.full((N, nw), -np.inf)
+        ubx = np.full((N, nw), np.inf)
+        lbx[:, nzh:nzh + nu] = self.ulb_s
+        ubx[:, nzh:nzh + nu] = self.uub_s
+        lbx[:, nzh + nu:] = 0.0
+        self._nlp_lbx = np.concatenate([lbx.ravel(), np.full(nzh, -np.inf)])
+        self._nlp_ubx = np.concatenate([ubx.ravel(), np.full(nzh, np.inf)])
+        # bound_relax_factor 0: IPOPT's default relaxes bounds by 1e-8, which the L1 slack
+        # penalty would turn into a (tiny) cost advantage over the exact solution
+        opts = {"ipopt": {"print_level": 0, "tol": 1e-10, "acceptable_tol": 1e-8, "max_iter": 500,
+                          "sb": "yes", "bound_relax_factor": 0.0},
+                "print_time": False, "error_on_fail": False, "expand": True}
+        if options:
+            opts["ipopt"].update(options)
+        solver = ca.nlpsol("nmpc_ref", "ipopt", {"x": W, "p": P, "f": J, "g": g}, opts)
+        self._nlp = self._nlp or {}
+        self._nlp[okey] = solver
+        return solver
+
+    def solve_nlp(self, zh0: np.ndarray, theta: np.ndarray, w0: np.ndarray, S: np.ndarray,
+                  options: dict | None = None):
+        """IPOPT solution from the initial guess ``w0`` (terminal weight ``S``): ``(w, cost, success, iterations)``."""
+        solver = self.nlp_solver(options)
+        if getattr(self, "_eq_fun", None) is None:
+            self._eq_fun = NativeFunction(self.equilibrium, self.libs.get("equilibrium"))
+        lbx, ubx = self._nlp_lbx.copy(), self._nlp_ubx.copy()
+        lbx[: self.nzh] = zh0
+        ubx[: self.nzh] = zh0
+        w0 = np.asarray(w0, float).copy()
+        w0[: self.nzh] = zh0
+        zeq = np.asarray(self._eq_fun(theta), float).ravel()
+        sol = solver(x0=w0, p=np.concatenate([zh0, theta, zeq, np.asarray(S, float).ravel(order="F")]), lbx=lbx,
+                     ubx=ubx, lbg=self._nlp_lbg, ubg=self._nlp_ubg)
+        st = solver.stats()
+        return (np.asarray(sol["x"]).ravel(), float(sol["f"]), bool(st.get("success", False)),
+                int(st.get("iter_count", -1)))
+
+    def cost(self, w: np.ndarray, theta: np.ndarray, S: np.ndarray) -> float:
+        """OCP objective at ``w`` (scaled) with terminal weight ``S``."""
+        out = self.prep(w, theta, 0.0, np.zeros(self.N * 2 * self.pm.nu), np.asarray(S, float).ravel(order="F"))
+        return float(np.asarray(out).ravel()[self.off_cost])
+

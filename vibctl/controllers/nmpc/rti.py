@@ -1,0 +1,194 @@
+"""The real-time iteration (RTI): one SQP iteration per sample on a :class:`~.ocp.ShootingOCP`.
+
+:class:`RTISolver` holds the mutable state of one controller's iteration on a shared,
+immutable transcription: the current plan (warm start, shifted by one sample), the
+guessed active set, the QP data buffer and the native callables.  ``prepare``
+linearizes at the shifted plan (one compiled call: QP data and the Riccati
+factorization of the guessed active set), ``feedback`` maps the measured state to the
+first input (the compiled fast path, else a QP back-end of :mod:`.qp`), ``accept``
+makes the solution the plan and guesses the next active set, ``hold`` keeps the old
+plan after a failure.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from ...native import HPIPM_MODES, HpipmQP, NativeFunction
+from ...params import ParameterError
+from .ocp import ShootingOCP
+from .qp import NOISY_PLUGINS, QP_SOLVERS, conic_feedback, quiet_stdout
+
+__all__ = ["RTISolver"]
+
+
+class RTISolver:
+    """Mutable real-time-iteration state of one controller on a (shared, immutable) :class:`ShootingOCP`.
+
+    ``prepare(w, theta)`` linearizes at the shifted plan and loads the QP;
+    ``feedback(zh0)`` solves it for the measured state and returns the first input;
+    ``accept()`` makes the QP solution the new plan.
+
+    Parameters
+    ----------
+    ocp : the transcription.
+    qp_solver : ``"hpipm"`` (HPIPM called directly, the default) or a CasADi QP plugin
+        (``"casadi-hpipm"``, ``"qrqp"``, ``"osqp"``, ``"daqp"``, ``"fatrop"``, ``"qpoases"``).
+    hpipm_mode, iter_max, tol : HPIPM settings (direct interface).
+    qp_options : options of a CasADi QP plugin.
+    """
+
+    def __init__(self, ocp: ShootingOCP, qp_solver: str = "hpipm", hpipm_mode: str = "speed",
+                 iter_max: int = 30, tol: float = 1e-8, qp_options: dict | None = None, fast_path: bool = True):
+        valid = ("hpipm", "casadi-hpipm") + tuple(s for s in QP_SOLVERS if s != "hpipm")
+        if qp_solver not in valid:
+            raise ParameterError(f"qp_solver={qp_solver!r}; valid: {', '.join(valid)}")
+        if hpipm_mode not in HPIPM_MODES:
+            raise ParameterError(f"hpipm_mode={hpipm_mode!r}; valid: {', '.join(HPIPM_MODES)}")
+        if not (isinstance(iter_max, (int, np.integer)) and 0 <= iter_max <= 1000):
+            raise ParameterError(f"iter_max={iter_max!r} out of range; valid integer [0, 1000]")
+        self.ocp = ocp
+        self.qp_solver = qp_solver
+        self.prep = NativeFunction(ocp.prep, ocp.libs.get("prep"))
+        self.shift = NativeFunction(ocp.shift, ocp.libs.get("shift"))
+        self.equilibrium = NativeFunction(ocp.equilibrium, ocp.libs.get("equilibrium"))
+        self.rollout = NativeFunction(ocp.rollout, ocp.libs.get("rollout"))
+        self.data = d = self.prep.outputs[0]
+        o = ocp.off_w
+        self.wbar = d[o:o + ocp.n_w]  # view: the linearization point of the loaded QP
+        self.w = np.zeros(ocp.n_w)  # the current plan
+        nzh, nu = ocp.nzh, ocp.pm.nu
+        self._iu = slice(nzh, nzh + nu)
+        self.fast = NativeFunction(ocp.fast_feedback, ocp.libs.get("fast_feedback"))
+        self.fast.set_input(0, d)
+        self._fast_out = self.fast.outputs[0]
+        # guessed active set of the plan, per stage [bound (nu), rate (nu)], -1 lower / +1 upper / 0
+        self.act = np.zeros(ocp.N * 2 * nu)
+        self.prep.set_input(3, self.act)
+        self.S = np.zeros(nzh * nzh)  # terminal weight (column-major), see set_terminal
+        self.prep.set_input(4, self.S)
+        Wst = self.w[:ocp.N * ocp.nw].reshape(ocp.N, ocp.nw)
+        self._U = Wst[:, nzh:nzh + nu]  # views of the plan's inputs and previous inputs
+        self._Up = Wst[:, ocp.pm.nz:nzh]
+        rng = ocp.uub_s - ocp.ulb_s
+        atol = 1e-6 * rng
+        self._act_lo, self._act_hi = ocp.ulb_s + atol, ocp.uub_s - atol
+        self._rate_lo, self._rate_hi = -ocp.du_s + atol, ocp.du_s - atol
+        A2 = self.act.reshape(ocp.N, 2 * nu)
+        self._actb, self._actr = A2[:, :nu], A2[:, nu:]
+        sh = self._U.shape
+        self._m1, self._m2, self._dU = np.zeros(sh), np.zeros(sh), np.zeros(sh)
+        self.fast_path = bool(fast_path)
+        self._dx0 = np.zeros(nzh)
+        self._lq = False
+        self._loaded = False
+        self.iterations = 0
+        self.n_lq = self.n_qp = 0
+        self._quiet = False
+        if qp_solver == "hpipm":
+            ns = ocp.nv - nu
+            lg_mask = (ocp.g_lb > -np.inf).astype(float)
+            ug_mask = (ocp.g_ub < np.inf).astype(float)
+            ubu_mask = np.concatenate([np.ones(nu), np.zeros(ns)])
+            self.qp = HpipmQP(ocp.N, nzh, ocp.nv, ocp.nv, ocp.ng, self.data, ocp.layout, lg_mask, ug_mask,
+                              ubu_mask, mode=hpipm_mode, iter_max=iter_max, tol=tol)
+            self._fb = None
+        else:
+            name = "hpipm" if qp_solver == "casadi-hpipm" else qp_solver
+            opts = dict(qp_options or {})
+            if name == "hpipm":
+                opts.setdefault("hpipm", {})["iter_max"] = int(iter_max)
+            self.qp = None
+            self._quiet = name in NOISY_PLUGINS
+            if self._quiet:
+                with quiet_stdout():
+                    self._fb = conic_feedback(ocp, name, opts)
+            else:
+                self._fb = conic_feedback(ocp, name, opts)
+            self._fb_out = None
+
+    def set_terminal(self, S: np.ndarray) -> None:
+        """Terminal weight of the QPs prepared from now on (scaled, from :meth:`ShootingOCP.lqr`)."""
+        self.S[:] = np.asarray(S, float).ravel(order="F")
+
+    def initialize(self, zh0: np.ndarray, v0: np.ndarray, theta: np.ndarray) -> None:
+        """Plan that holds ``v0`` from the scaled augmented state ``zh0``."""
+        self.w[:] = self.rollout(zh0, v0, theta)
+        self.act[:] = 0.0
+
+    def prepare(self, theta: np.ndarray, shift: bool = True) -> bool:
+        """Linearize at the (shifted) plan and build the QP; False if the data are not finite."""
+        p = self.prep
+        p.inputs[0][:] = self.w
+        p.inputs[1][:] = theta
+        p.inputs[2][0] = 1.0 if shift else 0.0
+        self._loaded = False
+        return p.run() == 0 and bool(np.isfinite(self.data).all())
+
+    def feedback(self, zh0: np.ndarray) -> tuple[np.ndarray, bool]:
+        """Solve the prepared QP for the state ``zh0``: first input (SI units) and success.
+
+        First the compiled fast feedback: forward pass of the Riccati solution for the
+        guessed active set and its KKT check; if that fails, the QP solver.
+        """
+        ocp = self.ocp
+        dx0 = self._dx0
+        np.subtract(zh0, self.wbar[:ocp.nzh], out=dx0)
+        nu = ocp.pm.nu
+        if self.fast_path and self.qp is not None:
+            f = self.fast
+            f.inputs[1][:] = dx0
+            out = self._fast_out
+            if f.run() == 0 and out[nu] <= 0.0 and out[nu + 1] <= 0.0:
+                u = ocp.Du * (self.wbar[self._iu] + out[:nu])
+                if np.isfinite(u).all():
+                    self._lq = True
+                    self.n_lq += 1
+                    return u, True
+        self._lq = False
+        self.n_qp += 1
+        if self.qp is not None:
+            if not self._loaded:
+                self.qp.load()
+                self._loaded = True
+            status = self.qp.solve(dx0)
+            du = self.qp.u0()
+            u = ocp.Du * (self.wbar[self._iu] + du[:nu])
+            return u, status == 0 and bool(np.isfinite(u).all())
+        if self._quiet:
+            with quiet_stdout():
+                out = np.asarray(self._fb(self.data, zh0)).ravel()
+        else:
+            out = np.asarray(self._fb(self.data, zh0)).ravel()
+        self._fb_out = out
+        u = out[:nu]
+        ok = bool(np.isfinite(out).all()) and out[nu] < 1e-6 * max(1.0, np.abs(out[nu + 3:]).max())
+        return u, ok
+
+    def accept(self) -> None:
+        """The solved QP step becomes the plan; its active input bounds the next guess."""
+        if self._lq:
+            self.iterations = 0
+            np.add(self.wbar, self._fast_out[self.ocp.pm.nu + 2:], out=self.w)
+        elif self.qp is not None:
+            self.iterations = self.qp.iterations
+            np.add(self.wbar, self.qp.step(), out=self.w)
+        else:
+            self.w[:] = self._fb_out[self.ocp.pm.nu + 3:]
+        U, m1, m2 = self._U, self._m1, self._m2
+        np.greater_equal(U, self._act_hi, out=m1, casting="unsafe")
+        np.less_equal(U, self._act_lo, out=m2, casting="unsafe")
+        np.subtract(m1, m2, out=self._actb)
+        np.subtract(U, self._Up, out=self._dU)
+        np.greater_equal(self._dU, self._rate_hi, out=m1, casting="unsafe")
+        np.less_equal(self._dU, self._rate_lo, out=m2, casting="unsafe")
+        np.subtract(m1, m2, out=self._actr)
+        self._actr[self._actb != 0] = 0.0  # a bound and a rate limit at once: keep the bound
+
+    def hold(self) -> None:
+        """Keep the linearization point (the shifted old plan) as the plan (after a failed QP)."""
+        self.w[:] = self.wbar
+        self.act[:] = 0.0
+
+    def plan_input(self) -> np.ndarray:
+        """First input of the loaded linearization point (the shifted previous plan), SI units."""
+        return self.ocp.Du * self.wbar[self._iu]
