@@ -2,7 +2,10 @@
 
     vibctl simulate  --preset P --scenario S --controller C [--duration T] [--seed N] --out DIR
     vibctl compare   --preset P --scenario S --controllers C1,C2,... --out DIR
-    vibctl linearize --preset P [--controller C] --json
+    vibctl linearize --preset P [--controller C] [--conditions ideal|field] --json
+
+``simulate`` and ``compare`` also take ``--conditions ideal|field``, ``--plant-set NAME=VALUE``,
+``--sensor NAME=VALUE`` and ``--fault SPEC`` (all repeatable but the first).
     vibctl bench     --out DIR [--quick]
 
 Every command takes ``--set NAME=VALUE`` (repeatable) and ``--json``.  Bad input
@@ -33,6 +36,20 @@ def _common(p):
     p.add_argument("--json", action="store_true", help="machine-readable result on stdout")
 
 
+def _field(p, faults=True):
+    """Conditions, model mismatch, sensors and faults (DESIGN section 6)."""
+    p.add_argument("--conditions", choices=("ideal", "field"), default="ideal",
+                   help="ideal: true state/schedule, no delays; field: what a drive has")
+    if not faults:
+        return
+    p.add_argument("--plant-set", action="append", default=[], metavar="NAME=VALUE",
+                   help="change a parameter in the plant only (model mismatch; repeatable)")
+    p.add_argument("--sensor", action="append", default=[], metavar="NAME=VALUE",
+                   help="a SensorModel field, e.g. omega_noise=0.01 or delay_steps=2 (repeatable)")
+    p.add_argument("--fault", action="append", default=[], metavar="SPEC",
+                   help="KIND:SIGNAL@T0[+DURATION][=VALUE], e.g. spike:F3.omega_M@5.0=1000 (repeatable)")
+
+
 def _parser():
     ap = _Parser(prog="vibctl", description="vibration-suppression controllers for hot strip mills")
     sub = ap.add_subparsers(dest="cmd", required=True, parser_class=_Parser)
@@ -45,6 +62,7 @@ def _parser():
     s.add_argument("--dt", type=float, default=1e-3, help="controller sample time, s")
     s.add_argument("--out", required=True)
     s.add_argument("--no-plots", action="store_true")
+    _field(s)
     _common(s)
     c = sub.add_parser("compare", help="several controllers on the same run, with a report")
     c.add_argument("--preset", required=True)
@@ -54,12 +72,14 @@ def _parser():
     c.add_argument("--seed", type=int, default=0)
     c.add_argument("--dt", type=float, default=1e-3)
     c.add_argument("--out", required=True)
+    _field(c)
     _common(c)
     lz = sub.add_parser("linearize", help="trim, linearize, modes")
     lz.add_argument("--preset", required=True)
     lz.add_argument("--controller", default=None)
     lz.add_argument("--scenario", default="steady", help="operating configuration (initial schedule)")
     lz.add_argument("--dt", type=float, default=1e-3)
+    _field(lz, faults=False)
     _common(lz)
     b = sub.add_parser("bench", help="benchmark suite -> DIR/bench.json")
     b.add_argument("--out", required=True)
@@ -76,14 +96,43 @@ def _model(preset: str, sets):
     return build_model(load_preset(preset, parse_overrides(sets)))
 
 
-def _run(model, scenario_name, controller_name, duration, seed, dt):
+def _field_kw(a) -> dict:
+    """simulate() keywords of the field options, checked before any run (bad values: ParameterError)."""
+    from .faults import parse_faults
+    from .params import ParameterError, parse_overrides
+    from .sensors import sensor_model
+
+    def parsed(items, opt):
+        try:
+            return parse_overrides(items)
+        except ParameterError as e:
+            raise ParameterError(str(e).replace("--set", opt, 1)) from None
+
+    sensors = parsed(a.sensor, "--sensor")
+    sensor_model(a.conditions, sensors)
+    return {"conditions": a.conditions, "plant_overrides": parsed(a.plant_set, "--plant-set"), "sensors": sensors,
+            "faults": parse_faults(a.fault)}
+
+
+def _checked_model(a, fkw):
+    from .simulate import plant_model
+
+    model = _model(a.preset, a.set)
+    plant_model(model, fkw["plant_overrides"])  # a bad --plant-set fails before any run
+    return model
+
+
+def _run(model, scenario_name, controller_name, duration, seed, dt, fkw=None, sets=()):
+    from .params import parse_overrides
     from .registry import make_controller
     from .scenarios import get_scenario
     from .simulate import simulate
 
     sc = get_scenario(scenario_name)
     ctrl, est = make_controller(controller_name)
-    return simulate(model, sc, ctrl, estimator=est, dt=dt, duration=duration, seed=seed)
+    r = simulate(model, sc, ctrl, estimator=est, dt=dt, duration=duration, seed=seed, **(fkw or {}))
+    r.overrides = parse_overrides(sets)
+    return r
 
 
 def _write_run(result, out: Path, plots: bool = True) -> dict:
@@ -105,15 +154,16 @@ def _write_run(result, out: Path, plots: bool = True) -> dict:
 
 
 def cmd_simulate(a):
-    model = _model(a.preset, a.set)
-    r = _run(model, a.scenario, a.controller, a.duration, a.seed, a.dt)
+    fkw = _field_kw(a)
+    model = _checked_model(a, fkw)
+    r = _run(model, a.scenario, a.controller, a.duration, a.seed, a.dt, fkw, a.set)
     m = _write_run(r, Path(a.out), plots=not a.no_plots)
     if a.json:
         from .io import to_jsonable
 
         print(json.dumps(to_jsonable(m)))
     else:
-        print(f"{a.preset} {a.scenario} {a.controller}: status {m['status']} -> {a.out}")
+        print(f"{a.preset} {a.scenario} {a.controller} ({a.conditions}): status {m['status']} -> {a.out}")
     return 0
 
 
@@ -126,14 +176,15 @@ def cmd_compare(a):
         raise UsageError("vibctl compare: --controllers needs at least one name")
     for n in names:
         make_controller(n)  # validate all names before any run
-    model = _model(a.preset, a.set)
+    fkw = _field_kw(a)
+    model = _checked_model(a, fkw)
     out = Path(a.out)
     results, metrics = {}, {}
     for n in names:
-        r = _run(model, a.scenario, n, a.duration, a.seed, a.dt)
+        r = _run(model, a.scenario, n, a.duration, a.seed, a.dt, fkw, a.set)
         metrics[n] = _write_run(r, out / n)
         results[n] = r
-    doc = {"preset": a.preset, "scenario": a.scenario, "controllers": metrics}
+    doc = {"preset": a.preset, "scenario": a.scenario, "conditions": a.conditions, "controllers": metrics}
     from .report import write_report
 
     write_report(out, results, metrics)
@@ -152,6 +203,7 @@ def cmd_linearize(a):
 
     model = _model(a.preset, a.set)
     doc = linearize_document(model, a.scenario, a.controller, a.dt)
+    doc.setdefault("conditions", a.conditions)
     if a.json:
         print(json.dumps(to_jsonable(doc)))
     else:

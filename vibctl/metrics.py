@@ -15,6 +15,8 @@ per gap: ``tension_mean_Pa``, ``tension_dev_rms_Pa`` (RMS about the window mean)
 """
 from __future__ import annotations
 
+import dataclasses
+
 import math
 
 import numpy as np
@@ -109,4 +111,10 @@ def compute_metrics(result) -> dict:
         "solver": dict(result.solver),
         "events": list(result.events),
         "wall_time_s": float(result.wall_time_s),
+        "conditions": getattr(result, "conditions", "ideal"),
+        "overrides": dict(getattr(result, "overrides", {}) or {}),
+        "plant_overrides": dict(getattr(result, "plant_overrides", {}) or {}),
+        "sensor": dataclasses.asdict(result.sensors) if getattr(result, "sensors", None) is not None else None,
+        "faults": list(getattr(result, "faults", ())),
+        "detections": list(getattr(result, "detections", []) or []),
     }

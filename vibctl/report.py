@@ -133,6 +133,23 @@ def plot_pole_map(results: dict):
     return fig, notes
 
 
+def _conditions_html(r) -> str:
+    """One paragraph stating the conditions of the runs (information, delays, mismatch, faults)."""
+    cond = getattr(r, "conditions", "ideal")
+    if cond == "field":
+        text = ("Conditions: <b>field</b> (readings only, with the sensor model's noise and "
+                f"{r.sensors.delay_steps if r.sensors else 1} sample(s) of measurement delay, 1 sample of computation "
+                "delay, strip events detected from measurements, discrete basic automation).")
+    else:
+        text = "Conditions: <b>ideal</b> (true state and schedule, no delays: a reference, not a field result)."
+    if getattr(r, "plant_overrides", None):
+        text += " Plant differs from the design model: " + html.escape(
+            ", ".join(f"{k}={v}" for k, v in r.plant_overrides.items())) + "."
+    if getattr(r, "faults", ()):
+        text += " Faults: " + html.escape(", ".join(r.faults)) + "."
+    return f"<p>{text}</p>"
+
+
 def write_report(out_dir, results: dict, metrics: dict) -> Path:
     """Write ``out_dir/report.html`` comparing ``results`` (name -> SimResult)."""
     from .plotting import plot_overlay, plot_spectrum
@@ -143,7 +160,7 @@ def write_report(out_dir, results: dict, metrics: dict) -> Path:
     parts = [f"<h1>vibctl comparison: {html.escape(r0.preset)} / {html.escape(r0.scenario.name)}</h1>",
              f"<p>{html.escape(r0.scenario.description)}. Windows: "
              + ", ".join(f"{k} [{a:.2f}, {b:.2f}) s" for k, (a, b) in r0.scenario.windows(float(r0.t[-1]) + r0.dt).items())
-             + "</p>"]
+             + "</p>", _conditions_html(r0)]
     for wname in next(iter(metrics.values()))["windows"]:
         parts.append(f"<h2>window {html.escape(wname)}</h2><table border=1 cellpadding=3 cellspacing=0>")
         parts.append("<tr><th>controller</th><th>status</th><th>stand</th>"

@@ -16,118 +16,24 @@ from typing import Protocol
 
 import numpy as np
 
+from .automation import BasicAutomation, load_feedforward
 from .codegen import BufferedCall, compiled
 from .controllers.base import Context, Observation
-from .model import MillModel
-from .params import ParameterError
+from .events import EventDetector
+from .faults import FaultInjector, parse_faults
+from .model import MillModel, build_model
+from .params import ParameterError, apply_overrides
 from .scenarios import Scenario
+from .sensors import SensorModel, Sensors, measurement_names, sensor_model
 from .trim import Trim, trim
 
 __all__ = ["SensorModel", "Sensors", "Estimator", "SimResult", "simulate", "measurement_names", "evaluate_outputs",
-           "slack_events"]
+           "slack_events", "plant_model", "CONDITIONS", "STATUS_SEVERITY"]
 
-
-@dataclass(frozen=True)
-class SensorModel:
-    """What a real drive measures, and how well (seeded, documented noise).
-
-    * motor speed from a sin/cos encoder interpolated to ``encoder_counts`` per
-      revolution: the count of the (integrated) shaft angle differenced over one
-      sample, a speed resolution of ``2 pi / (counts dt)`` (6.0e-3 rad/s at 2**20
-      counts and 1 ms, error variance q^2/6), plus white noise ``omega_noise`` (rad/s);
-    * motor torque from the measured current: white noise ``torque_noise`` (N m,
-      0.25 % of a 4 MN m drive) and a relative gain error ``torque_gain_error``
-      (flux / temperature error of the torque-from-current model; default 0);
-    * gap tension from looper load cells: ``tension_noise`` relative to the set point;
-    * looper angle from its encoder: ``angle_noise`` (rad);
-    * ``delay_steps`` whole samples of measurement delay.
-    """
-
-    omega_noise: float = 2e-3
-    encoder_counts: int = 2**20
-    torque_noise: float = 1e4
-    tension_noise: float = 0.01
-    angle_noise: float = 1e-3
-    delay_steps: int = 0
-    torque_gain_error: float = 0.0
-
-    def __post_init__(self):
-        for n in ("omega_noise", "torque_noise", "tension_noise", "angle_noise"):
-            v = getattr(self, n)
-            if not (np.isfinite(v) and v >= 0):
-                raise ParameterError(f"sensor {n}={v!r} must be finite and >= 0")
-        if not (isinstance(self.encoder_counts, int) and self.encoder_counts >= 0):
-            raise ParameterError(f"sensor encoder_counts={self.encoder_counts!r} must be an integer >= 0 (0: no quantization)")
-        if not (np.isfinite(self.torque_gain_error) and abs(self.torque_gain_error) <= 0.2):
-            raise ParameterError(f"sensor torque_gain_error={self.torque_gain_error!r} must be in [-0.2, 0.2]")
-        if not (isinstance(self.delay_steps, int) and 0 <= self.delay_steps <= 100):
-            raise ParameterError(f"sensor delay_steps={self.delay_steps!r} must be an integer in [0, 100]")
-
-
-def measurement_names(model: MillModel) -> tuple[str, ...]:
-    names = []
-    for s in model.stands:
-        names += [f"{s}.omega_M", f"{s}.motor_torque"]
-    for g in model.mill.gaps:
-        names.append(f"{g.name}.tension")
-        if g.looper is not None:
-            names.append(f"{g.name}.looper_angle")
-    return tuple(names)
-
-
-class Sensors:
-    """The sensor readings of one run (stateful: encoder angle, delay line, seeded noise).
-
-    Call it once per sample with the true state; it returns the readings named
-    :attr:`names` (see :class:`SensorModel` for what each one models).
-    """
-
-    def __init__(self, model: MillModel, sensors: SensorModel, dt: float, rng):
-        self.names = measurement_names(model)
-        self.idx = np.array([model.index(n) for n in self.names])
-        self.dt = dt
-        std = []
-        kinds = []
-        for n in self.names:
-            sig = n.split(".")[-1]
-            kinds.append(sig)
-            if sig == "omega_M":
-                std.append(sensors.omega_noise)
-            elif sig == "motor_torque":
-                std.append(sensors.torque_noise)
-            elif sig == "tension":
-                std.append(sensors.tension_noise * model.mill.gap(n.split(".")[0]).sigma_ref)
-            else:
-                std.append(sensors.angle_noise)
-        self.std = np.array(std)
-        self.is_speed = np.array([k == "omega_M" for k in kinds])
-        self.gain = np.where([k == "motor_torque" for k in kinds], 1.0 + sensors.torque_gain_error, 1.0)
-        self.q_angle = 2 * np.pi / sensors.encoder_counts if sensors.encoder_counts else 0.0
-        self.angle = None  # true encoder angles (rad), integrated from the motor speeds
-        self.angle_q_prev = None
-        self.rng = rng
-        self.buf: list[np.ndarray] = []
-        self.delay = sensors.delay_steps
-
-    def _quantize(self, a):
-        return np.floor(a / self.q_angle) * self.q_angle if self.q_angle else a
-
-    def __call__(self, x: np.ndarray) -> np.ndarray:
-        y = x[self.idx] * self.gain
-        if self.q_angle:
-            w = y[self.is_speed]
-            if self.angle is None:  # start with a random sub-count phase
-                self.angle = self.rng.uniform(0.0, self.q_angle, w.size) - w * self.dt
-                self.angle_q_prev = self._quantize(self.angle)
-            self.angle = self.angle + w * self.dt
-            aq = self._quantize(self.angle)
-            y[self.is_speed] = (aq - self.angle_q_prev) / self.dt  # backward difference of counts
-            self.angle_q_prev = aq
-        y = y + self.std * self.rng.standard_normal(y.size)
-        self.buf.append(y)
-        if len(self.buf) > self.delay + 1:
-            self.buf.pop(0)
-        return self.buf[0]
+CONDITIONS = ("ideal", "field")
+# worst first: the status of a run names the worst event that happened
+STATUS_SEVERITY = ("non_finite_state", "strip_slack", "controller_failure", "estimator_restart", "solver_fallback")
+OVERRUN_SKIP = 10  # the first samples (code loading, caches) do not count as overruns
 
 
 class Estimator(Protocol):
@@ -161,6 +67,14 @@ class SimResult:
     solver: dict = field(default_factory=dict)
     events: list = field(default_factory=list)
     wall_time_s: float = 0.0
+    conditions: str = "ideal"
+    overrides: dict = field(default_factory=dict)  # design-model parameter changes (``--set``), for the record
+    plant_overrides: dict = field(default_factory=dict)
+    sensors: SensorModel | None = None
+    faults: tuple = ()
+    detections: list = field(default_factory=list)  # field: detected events ``{"event", "signal", "t", "source"}``
+    p_detected: np.ndarray | None = field(default=None, repr=False)  # field: detected schedule per sample
+    design_model: MillModel | None = field(default=None, repr=False)
 
     def __getitem__(self, name: str) -> np.ndarray:
         try:
@@ -285,28 +199,29 @@ def _zero_input(controller) -> bool:
     return bool(getattr(controller, "zero_input", False))
 
 
-def simulate(model: MillModel, scenario: Scenario, controller, estimator=None, dt: float = 1e-3,
-             n_sub: int = 4, duration: float | None = None, seed: int = 0,
-             sensors: SensorModel | None = None, x0: np.ndarray | None = None) -> SimResult:
-    """Run ``controller`` (and ``estimator``) on ``model`` through ``scenario``.
+def plant_model(model: MillModel, plant_overrides=None) -> MillModel:
+    """The simulated plant: ``model`` itself, or the same mill with ``plant_overrides`` applied (cached).
 
     Parameters
     ----------
-    model : plant from :func:`vibctl.model.build_model`.
-    scenario : from :func:`vibctl.scenarios.get_scenario`.
-    controller : object with the :class:`~vibctl.controllers.base.Controller` interface.
-    estimator : optional :class:`Estimator`; the controller then sees its estimate.
-    dt : controller sample time in s, in [1e-4, 0.05].
-    n_sub : RK4 substeps per sample, in [1, 100].
-    duration : run length in s (default: the scenario's), in (0, 600].
-    seed : sensor-noise seed.
-    sensors : :class:`SensorModel` (default noise levels).
-    x0 : initial state (default: the trim of the scenario's first sample).
+    model : the design model.
+    plant_overrides : dict ``NAME -> value`` (names as for ``--set``, e.g. ``{"F3.K": 9.35e6}``) or None.
 
     Returns
     -------
-    SimResult
+    MillModel
     """
+    if not plant_overrides:
+        return model
+    if not isinstance(plant_overrides, dict):
+        raise ParameterError(f"plant_overrides={plant_overrides!r} must be a dict NAME -> value")
+    key = ("plant", tuple(sorted((k, str(v)) for k, v in plant_overrides.items())))
+    if key not in model._cache:
+        model._cache[key] = build_model(apply_overrides(model.mill, plant_overrides))
+    return model._cache[key]
+
+
+def _check_args(dt, n_sub, seed, duration, conditions):
     if not (np.isfinite(dt) and 1e-4 <= dt <= 0.05):
         raise ParameterError(f"dt={dt!r} s out of range; valid [1e-4, 0.05] s")
     if not (isinstance(n_sub, int) and 1 <= n_sub <= 100):
@@ -315,100 +230,257 @@ def simulate(model: MillModel, scenario: Scenario, controller, estimator=None, d
         raise ParameterError(f"seed={seed!r} must be an integer in [0, 2**63)")
     if duration is not None and not (np.isfinite(duration) and 0 < duration <= 600):
         raise ParameterError(f"duration={duration!r} s out of range; valid (0, 600] s")
+    if conditions not in CONDITIONS:
+        raise ParameterError(f"conditions={conditions!r} unknown; valid: {', '.join(CONDITIONS)}")
+
+
+def _stepper(plant: MillModel, dt: float, n_sub: int, faults: FaultInjector):
+    """``(t, x, u, p) -> x_next`` on the plant, switching to the faulted plant while an actuator fault acts."""
+    calls = {}
+
+    def get(ov):
+        if ov not in calls:
+            m = plant if not ov else plant_model(plant, dict(ov))
+            calls[ov] = BufferedCall(compiled_step(m, dt, n_sub))
+        return calls[ov]
+
+    def step(t, x, u, p):
+        c = get(faults.actuator_overrides(plant.mill, t) if faults.actuator else ())
+        a = c.args
+        a[0][:] = x
+        a[1][:] = u
+        a[2][:] = p
+        a[3][0] = t
+        c()
+        return c.res[0].copy()
+
+    return step
+
+
+def simulate(model: MillModel, scenario: Scenario, controller, estimator=None, *, dt: float = 1e-3,
+             n_sub: int = 4, duration: float | None = None, seed: int = 0, sensors=None,
+             x0: np.ndarray | None = None, conditions: str = "ideal", plant_overrides: dict | None = None,
+             faults=()) -> SimResult:
+    """Run ``controller`` (and ``estimator``) on the plant through ``scenario``.
+
+    Parameters
+    ----------
+    model : the design model from :func:`vibctl.model.build_model` (what the controller and
+        estimator are designed on and get in their :class:`~vibctl.controllers.base.Context`).
+    scenario : from :func:`vibctl.scenarios.get_scenario`.
+    controller : object with the :class:`~vibctl.controllers.base.Controller` interface.
+    estimator : optional :class:`Estimator`; the controller then sees its estimate.
+    dt : controller sample time in s, in [1e-4, 0.05].
+    n_sub : RK4 substeps per sample, in [1, 100].
+    duration : run length in s (default: the scenario's), in (0, 600].
+    seed : sensor-noise seed.
+    sensors : :class:`SensorModel`, or a dict of its fields changed from the defaults of
+        ``conditions`` (see :func:`vibctl.sensors.sensor_model`), or None (the defaults).
+    x0 : initial plant state (default: the plant's trim at the scenario's first sample).
+    conditions : ``"ideal"`` (true state and schedule, no delays) or ``"field"`` (DESIGN
+        section 6: readings only, 1 sample of measurement and of computation delay, the
+        detected schedule, the discrete basic automation of :mod:`vibctl.automation`).
+    plant_overrides : dict ``NAME -> value``: the plant is the same preset with these values
+        changed (model mismatch; ``model`` stays the design model).
+    faults : fault specs ``KIND:SIGNAL@T0[+DURATION][=VALUE]`` or :class:`vibctl.faults.Fault`
+        objects (times on the scenario clock).
+
+    Returns
+    -------
+    SimResult
+        ``solver`` holds ``step_time_ms_median/p95/p99/max`` (estimator + controller per
+        sample), ``overruns``, ``failures``, ``fallbacks``, ``estimator_restarts``,
+        ``rejected_measurements`` and ``faults``; ``status`` names the worst event
+        (:data:`STATUS_SEVERITY`) or is ``"ok"``.
+
+    Raises
+    ------
+    ParameterError : a bad argument, or a state-feedback controller under ``field``.
+    """
+    _check_args(dt, n_sub, seed, duration, conditions)
+    field_ = conditions == "field"
     scenario.check(model)
-    sensors = sensors or SensorModel()
+    if field_ and estimator is None and not getattr(controller, "measurement_only", False):
+        name = getattr(controller, "name", type(controller).__name__)
+        raise ParameterError(f"{name} reads the true state; under --conditions field use {name}+ekf "
+                             "(or a measurement-only controller: none, pi)")
+    fault_list = parse_faults(faults)
+    sm = sensor_model(conditions, sensors)
+    plant = plant_model(model, plant_overrides)
     t = scenario.times(dt, duration)
     N = t.size - 1
-    P = scenario.schedule(model, t)
-    if not controller.speed_loop:
-        P[model.schedule_index("speed_loop")] = 0.0
-    tr = trim(model, P[:, 0])
-    x = tr.x.copy() if x0 is None else np.asarray(x0, dtype=float).copy()
-    ctx = Context(model=model, trim=tr, dt=dt)
-    controller.reset(ctx)
-    step = BufferedCall(compiled_step(model, dt, n_sub))
-    sa = step.args
+    P = scenario.schedule(plant, t)
+    i_sl = plant.schedule_index("speed_loop")
+    if not controller.speed_loop or field_:
+        P[i_sl] = 0.0
     rng = np.random.default_rng(seed)
-    meas = Sensors(model, sensors, dt, rng)
-    X = np.full((model.nx, N + 1), np.nan)
-    U = np.zeros((model.nu, N + 1))
+    meas = Sensors(plant, sm, dt, rng)
+    inj = FaultInjector(fault_list, plant, meas.names, t)
+    same = not field_ and plant is model  # the design model's trim is the plant's
+    tr_plant = trim(plant, P[:, 0]) if (x0 is None or same) else None
+    x = tr_plant.x.copy() if x0 is None else np.asarray(x0, dtype=float).copy()
+    det = auto = None
+    P_obs = P
+    if field_:
+        det = EventDetector(model, dt, delay_steps=sm.delay_steps, rng=np.random.default_rng([seed, 1]))
+        i_force = [plant.output_index(f"{s}.rolling_force") for s in plant.stands]
+        i_ref = [plant.schedule_index(f"{s}.omega_ref") for s in plant.stands]
+        y_call = BufferedCall(compiled(plant.y))
+        P_obs = np.zeros((model.np_, N + 1))
+    # the design model's view of the initial configuration (field: detected from the first readings)
+    if field_:
+        y_call.args[0][:], y_call.args[1][:], y_call.args[2][:], y_call.args[3][0] = x, 0.0, P[:, 0], t[0]
+        y_call()
+        det.sense(y_call.res[0][i_force], P[:, 0])
+        det0 = EventDetector(model, dt, delay_steps=sm.delay_steps, rng=np.random.default_rng([seed, 2]))
+        det0.sense(y_call.res[0][i_force], P[:, 0])
+        p_ctx = det0.update(t[0], x[meas.idx], meas.names, P[i_ref, 0], float(controller.speed_loop))
+    else:
+        p_ctx = scenario.schedule(model, t[:1])[:, 0] if plant is not model else P[:, 0]
+        if plant is not model and not controller.speed_loop:
+            p_ctx[i_sl] = 0.0
+    tr = tr_plant if same else trim(model, p_ctx)
+    if field_:
+        auto = BasicAutomation(model, tr, dt, meas.names, speed_loop=controller.speed_loop)
+        ff_true = load_feedforward(plant, P, x)  # the plant's built-in feedforward, replaced by the automation's
+        iuT = np.array([plant.input_index(f"{s}.torque_trim") for s in plant.stands])
+        ixI = np.array([plant.index(f"{s}.speed_int") for s in plant.stands])
+        det_first = True
+    ctx = Context(model=model, trim=tr, dt=dt, conditions=conditions, meas_delay_steps=sm.delay_steps,
+                  comp_delay_steps=1 if field_ else 0, sensors=sm, automation=auto)
+    controller.reset(ctx)
+    step = _stepper(plant, dt, n_sub, inj)
+    X = np.full((plant.nx, N + 1), np.nan)
+    U = np.zeros((plant.nu, N + 1))  # the controller's command as applied (after the computation delay)
+    U_plant = U if not field_ else np.zeros((plant.nu, N + 1))  # + the discrete automation
+    T_auto_log = np.zeros((len(plant.stands), N + 1)) if field_ else None
     X[:, 0] = x
     step_times = []
     failures = 0
-    status = "ok"
+    first_error = None
     t_wall = time.perf_counter()
     xhat_log = None
-    if _zero_input(controller) and estimator is None:
-        _run_blocks(model, dt, n_sub, x, P, t, X)
+    nan_x = np.full(model.nx, np.nan)
+    if _zero_input(controller) and estimator is None and not field_ and not inj.actuator:
+        _run_blocks(plant, dt, n_sub, x, P, t, X)
     else:
         if estimator is not None:
             estimator.reset(ctx, meas.names)
             xhat_log = np.full((model.nx, N + 1), np.nan)
-        u_prev = np.zeros(model.nu)
+        u_prev = np.zeros(model.nu)  # the controller command applied during the last sample
+        u_good = np.zeros(model.nu)
+        u_next = np.zeros(model.nu)  # field: computed now, applied next sample
+        T_next = auto.torque_reference_trim.copy() if field_ else None
         for k in range(N):
-            y = meas(x)
+            y = inj.apply(meas(x), t[k])
+            if field_:
+                if not det_first:
+                    y_call.args[0][:], y_call.args[1][:] = x, U_plant[:, k - 1]
+                    y_call.args[2][:], y_call.args[3][0] = P[:, k], t[k]
+                    y_call()
+                    det.sense(y_call.res[0][i_force], P[:, k])
+                det_first = False
+                p_k = det.update(t[k], y, meas.names, P[i_ref, k], float(controller.speed_loop))
+                P_obs[:, k] = p_k
+            else:
+                p_k = P[:, k]
+            c0 = time.perf_counter()
             d = None
             if estimator is not None:
-                xh, d = estimator.update(y, u_prev, P[:, k], t[k])
-                xhat_log[:, k] = xh
-                xs = xh
+                xs, d = estimator.update(y, u_prev, p_k, t[k])
+                xhat_log[:, k] = xs
             else:
-                xs = x
-            obs = Observation(t=t[k], x=xs, y=y, y_names=meas.names, p=P[:, k], d=d)
-            c0 = time.perf_counter()
-            u = np.asarray(controller(obs), dtype=float).ravel()
+                xs = nan_x if field_ else x
+            obs = Observation(t=t[k], x=xs, y=y, y_names=meas.names, p=p_k, d=d)
+            try:
+                u = np.asarray(controller(obs), dtype=float).ravel()
+                bad = u.shape != (model.nu,) or not np.all(np.isfinite(u))
+            except Exception as e:  # a failing controller: counted, the last good command held
+                bad, first_error = True, first_error or f"{type(e).__name__}: {e}"
             step_times.append(time.perf_counter() - c0)
-            if u.shape != (model.nu,) or not np.all(np.isfinite(u)):
+            if bad:
                 failures += 1
-                u = np.zeros(model.nu)
-            U[:, k] = u
-            sa[0][:] = x
-            sa[1][:] = u
-            sa[2][:] = P[:, k]
-            sa[3][0] = t[k]
-            step()
-            x = step.res[0].copy()
+                u = u_good.copy()
+            u_good = u
+            if field_:
+                T_cmd = auto(y, p_k, u)
+                U[:, k], u_next = u_next, u
+                T_auto_log[:, k], T_next = T_next, T_cmd
+                up = U[:, k].copy()
+                up[iuT] += T_auto_log[:, k] - x[ixI] - ff_true[:, k]  # plant PI opened, its feedforward replaced
+                U_plant[:, k] = up
+            else:
+                U[:, k] = u
+            x = step(t[k], x, U_plant[:, k], P[:, k])
             X[:, k + 1] = x
-            u_prev = u
+            u_prev = U[:, k]
             if not np.all(np.isfinite(x)):
                 break
         if xhat_log is not None:
             xhat_log[:, N] = xhat_log[:, N - 1]
+        if field_:
+            P_obs[:, N] = P_obs[:, N - 1]
+            T_auto_log[:, N] = T_auto_log[:, N - 1]
     wall = time.perf_counter() - t_wall
     finite = np.all(np.isfinite(X), axis=0)
+    status_events = []
     if not finite.all():
         last = max(int(np.argmin(finite)), 1)
-        status = "non_finite_state"
-        X, U, P, t = X[:, :last], U[:, :last], P[:, :last], t[:last]
+        status_events.append("non_finite_state")
+        X, U, U_plant, P, t = X[:, :last], U[:, :last], U_plant[:, :last], P[:, :last], t[:last]
         if xhat_log is not None:
             xhat_log = xhat_log[:, :last]
-    U[:, -1] = U[:, -2] if U.shape[1] > 1 else U[:, -1]
-    Y = evaluate_outputs(model, X, U, P, t)
-    signals = {n: Y[i] for i, n in enumerate(model.output_names)}
-    for i, n in enumerate(model.input_names):
+        if field_:
+            P_obs, T_auto_log = P_obs[:, :last], T_auto_log[:, :last]
+    for A in {id(U): U, id(U_plant): U_plant}.values():
+        A[:, -1] = A[:, -2] if A.shape[1] > 1 else A[:, -1]
+    Y = evaluate_outputs(plant, X, U_plant, P, t)
+    signals = {n: Y[i] for i, n in enumerate(plant.output_names)}
+    for i, n in enumerate(plant.input_names):
         signals[n] = U[i]
+    if field_:
+        for i, s in enumerate(plant.stands):
+            signals[f"{s}.automation_torque"] = T_auto_log[i]
     if xhat_log is not None:
-        Yh = evaluate_outputs(model, xhat_log, U, P, t)
+        Yh = evaluate_outputs(model, xhat_log, U, P_obs if field_ else P, t)
         for s in model.stands:
-            i = model.output_index(f"{s}.shaft_torque")
-            signals[f"{s}.shaft_torque_est"] = Yh[i]
-    events = slack_events(model, signals, P, t)
-    if status == "ok" and events:
-        status = "strip_slack"
+            signals[f"{s}.shaft_torque_est"] = Yh[model.output_index(f"{s}.shaft_torque")]
+    events = slack_events(plant, signals, P, t)
+    if events:
+        status_events.append("strip_slack")
     stats = dict(getattr(controller, "stats", lambda: {})())
+    est_stats = dict(getattr(estimator, "stats", lambda: {})()) if estimator is not None else {}
     failures += int(stats.get("failures", 0))
     fallbacks = int(stats.get("fallbacks", 0))
-    if status == "ok" and fallbacks:
-        status = "solver_fallback"
+    restarts = int(est_stats.get("restarts", est_stats.get("estimator_restarts", 0)))
+    rejected = int(est_stats.get("rejected_measurements", est_stats.get("rejected", 0)))
+    if failures:
+        status_events.append("controller_failure")
+    if restarts:
+        status_events.append("estimator_restart")
+    if fallbacks:
+        status_events.append("solver_fallback")
+    status = min(status_events, key=STATUS_SEVERITY.index) if status_events else "ok"
     st = np.asarray(step_times) * 1e3
+    q = (lambda v: float(np.percentile(st, v)) if st.size else 0.0)
     solver = {
-        "step_time_ms_median": float(np.median(st)) if st.size else 0.0,
-        "step_time_ms_p95": float(np.percentile(st, 95)) if st.size else 0.0,
+        "step_time_ms_median": q(50),
+        "step_time_ms_p95": q(95),
+        "step_time_ms_p99": q(99),
         "step_time_ms_max": float(st.max()) if st.size else 0.0,
+        "overruns": int(np.sum(st[OVERRUN_SKIP:] > dt * 1e3)),
         "failures": failures,
         "fallbacks": fallbacks,
+        "estimator_restarts": restarts,
+        "rejected_measurements": rejected,
+        "faults": [f.spec for f in fault_list],
     }
-    solver.update({k: v for k, v in stats.items() if k not in ("failures", "fallbacks")})
-    return SimResult(t=t, signals=signals, preset=model.mill.name, scenario=scenario, controller=controller.name,
-                     status=status, trim=tr, model=model, step_times_s=np.asarray(step_times), solver=solver,
-                     events=events, wall_time_s=wall)
+    if first_error:
+        solver["controller_error"] = first_error
+    solver.update({k: v for k, v in stats.items() if k not in solver})
+    return SimResult(t=t, signals=signals, preset=plant.mill.name, scenario=scenario, controller=controller.name,
+                     status=status, trim=tr, model=plant, step_times_s=np.asarray(step_times), solver=solver,
+                     events=events, wall_time_s=wall, conditions=conditions, plant_overrides=dict(plant_overrides or {}),
+                     sensors=sm, faults=tuple(f.spec for f in fault_list),
+                     detections=list(det.events) if det else [], p_detected=P_obs if field_ else None,
+                     design_model=model)

@@ -8,8 +8,11 @@ A controller is a small object with
   ``ctx.model.input_names``) for one sample, from an :class:`Observation`,
 * ``stats() -> dict`` (optional): solver figures such as ``failures`` and ``fallbacks``.
 
-The simulator applies ``u`` with a zero-order hold over the sample, replaces a
-non-finite ``u`` by zero (counting a failure), and never looks inside.
+The simulator applies ``u`` with a zero-order hold over the sample; a ``u`` that is
+non-finite or has the wrong shape, or a controller that raises, counts as a
+controller failure and the last good command is held.  ``measurement_only = True``
+marks a controller that reads no state (allowed without an estimator under
+``conditions="field"``).
 """
 from __future__ import annotations
 
@@ -23,11 +26,27 @@ __all__ = ["Context", "Observation", "Controller", "NoControl", "SpeedPI"]
 
 @dataclass(frozen=True)
 class Context:
-    """What a controller may know before a run."""
+    """What a controller (and an estimator) may know before a run.
+
+    ``model`` is the *design* model (under model mismatch the plant differs), ``trim``
+    its trim at the run's initial schedule (under ``conditions="field"``: the initial
+    *detected* schedule), ``dt`` the sample time in s.  ``conditions`` is ``"ideal"``
+    or ``"field"``; ``meas_delay_steps`` the whole samples by which a reading lags the
+    plant (the sensor model's ``delay_steps``), ``comp_delay_steps`` the samples between
+    the sample a command is computed in and the one it is applied in (field: 1, the
+    command of sample k acts during sample k+1), ``sensors`` the
+    :class:`~vibctl.sensors.SensorModel`, ``automation`` the discrete basic automation
+    (:class:`~vibctl.automation.BasicAutomation`, field only, else None).
+    """
 
     model: object  # vibctl.model.MillModel
     trim: object  # vibctl.trim.Trim at the run's initial schedule
     dt: float  # controller sample time, s
+    conditions: str = "ideal"
+    meas_delay_steps: int = 0
+    comp_delay_steps: int = 0
+    sensors: object = None  # vibctl.sensors.SensorModel
+    automation: object = None  # vibctl.automation.BasicAutomation under field conditions
 
 
 @dataclass(frozen=True)
@@ -39,6 +58,11 @@ class Observation:
     readings (names in ``y_names``), ``p`` the schedule (strip presence etc.),
     ``d`` the estimated extra load torque per stand (N m, positive braking the
     roll, in the order of ``ctx.model.stands``) or ``None``.
+
+    Under ``conditions="field"``: ``y`` are delayed readings (a missing reading is
+    NaN), ``x`` is the estimate (all NaN without an estimator: the true state is not
+    available), and ``p`` is the *detected* schedule (:mod:`vibctl.events`), same
+    layout as the true one, never the true one.
     """
 
     t: float
@@ -63,6 +87,7 @@ class _ZeroTrim:
     """Applies no trim: the plant runs on its basic automation alone."""
 
     zero_input = True  # lets the simulator integrate whole blocks in compiled code
+    measurement_only = True  # reads no state: runs without an estimator under field conditions
 
     def reset(self, ctx: Context) -> None:
         self._u = np.zeros(ctx.model.nu)
