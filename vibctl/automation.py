@@ -24,7 +24,13 @@ tension-holding torque feedforward stays in the plant (switched by the true
 ``looper_ff`` schedule entry): it is a torque feedforward of the looper drive, not a
 loop closed on measurements.
 
-A missing (NaN) reading is replaced by the last valid one.
+A missing (NaN) reading is replaced by the last valid one, and so is an implausible
+motor-speed reading (the drive's encoder plausibility check): one that jumps from the
+last accepted value by more than ``SPEED_JUMP_FACTOR`` times the largest change the
+drive can make in one sample, ``2 T_M_max / J_M * dt`` (motor and shaft torque both at
+the limit).  After ``RESYNC_SAMPLES`` consecutive rejections the reading is accepted
+again (a real step, or a sensor that stays off: the loop follows what it is given).
+Rejected readings are counted in :attr:`BasicAutomation.rejected`.
 """
 from __future__ import annotations
 
@@ -32,7 +38,10 @@ import numpy as np
 
 from .model import TAU_AW
 
-__all__ = ["BasicAutomation", "load_feedforward"]
+__all__ = ["BasicAutomation", "load_feedforward", "SPEED_JUMP_FACTOR", "RESYNC_SAMPLES"]
+
+SPEED_JUMP_FACTOR = 5.0
+RESYNC_SAMPLES = 20
 
 
 def load_feedforward(model, P: np.ndarray, x_ref: np.ndarray) -> np.ndarray:
@@ -105,6 +114,9 @@ class BasicAutomation:
         self.Kp = np.array([s.Kp for s in st])
         self.Ki = np.array([s.Ki for s in st])
         self.T_max = np.array([s.T_M_max for s in st])
+        self.jump = SPEED_JUMP_FACTOR * 2 * self.T_max / np.array([s.J_M for s in st]) * self.dt  # rad/s per sample
+        self.n_bad = np.zeros(len(st), dtype=int)
+        self.rejected = 0
         self.iw = np.array([names.index(f"{s}.omega_M") for s in model.stands])
         self.i_ref = np.array([model.schedule_index(f"{s}.omega_ref") for s in model.stands])
         self.i_uT = np.array([model.input_index(f"{s}.torque_trim") for s in model.stands])
@@ -139,6 +151,14 @@ class BasicAutomation:
         and the controller's command ``u_ctrl`` of the same sample (its speed trims enter the
         speed error, its torque trims the saturation check of the anti-windup)."""
         y = np.where(np.isfinite(y), y, self._y_last)
+        w = y[self.iw]
+        bad = np.abs(w - self._y_last[self.iw]) > self.jump
+        self.n_bad = np.where(bad, self.n_bad + 1, 0)
+        bad &= self.n_bad <= RESYNC_SAMPLES
+        if bad.any():
+            self.rejected += int(bad.sum())
+            y = y.copy()
+            y[self.iw[bad]] = self._y_last[self.iw[bad]]
         self._y_last = y
         trim_w = np.zeros(self.x_I.size)
         for lp in self.loopers:  # looper angle PI -> strip speed trim of the upstream stand

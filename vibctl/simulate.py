@@ -450,11 +450,12 @@ def simulate(model: MillModel, scenario: Scenario, controller, estimator=None, *
         status_events.append("strip_slack")
     stats = dict(getattr(controller, "stats", lambda: {})())
     est_stats = dict(getattr(estimator, "stats", lambda: {})()) if estimator is not None else {}
-    failures += int(stats.get("failures", 0))
+    sim_failures = failures  # non-finite / wrong-shape commands and exceptions seen by the simulator
+    failures += int(stats.get("failures", 0))  # + the controller's own (handled) solver failures
     fallbacks = int(stats.get("fallbacks", 0))
     restarts = int(est_stats.get("restarts", est_stats.get("estimator_restarts", 0)))
     rejected = int(est_stats.get("rejected_measurements", est_stats.get("rejected", 0)))
-    if failures:
+    if sim_failures:
         status_events.append("controller_failure")
     if restarts:
         status_events.append("estimator_restart")
@@ -470,6 +471,7 @@ def simulate(model: MillModel, scenario: Scenario, controller, estimator=None, *
         "step_time_ms_max": float(st.max()) if st.size else 0.0,
         "overruns": int(np.sum(st[OVERRUN_SKIP:] > dt * 1e3)),
         "failures": failures,
+        "controller_failures": sim_failures,
         "fallbacks": fallbacks,
         "estimator_restarts": restarts,
         "rejected_measurements": rejected,
@@ -477,6 +479,8 @@ def simulate(model: MillModel, scenario: Scenario, controller, estimator=None, *
     }
     if first_error:
         solver["controller_error"] = first_error
+    if auto is not None:
+        solver["automation_rejected"] = auto.rejected
     solver.update({k: v for k, v in stats.items() if k not in solver})
     return SimResult(t=t, signals=signals, preset=plant.mill.name, scenario=scenario, controller=controller.name,
                      status=status, trim=tr, model=plant, step_times_s=np.asarray(step_times), solver=solver,
