@@ -127,6 +127,19 @@ def test_measurement_and_computation_delay(mill_model):
 def test_event_detection_within_documented_lag(mill_model, scenario, signal, event, t_event):
     sc = get_scenario(scenario)
     r = simulate(mill_model, sc, SpeedPI(), conditions="field", duration=1.2)
+    _check_detection(mill_model, sc, r, signal, event, t_event)
+
+
+def test_boundary_tension_from_hot_metal_detector(f3_model):
+    # one stand: no load cell sees the exit tension, only the detector (lag 10 ms, + 1 sample)
+    sc = get_scenario("bite")
+    r = simulate(f3_model, sc, SpeedPI(), conditions="field", duration=1.2)
+    hit = [e for e in r.detections if e["signal"] == "exit_tension"]
+    assert len(hit) == 1 and hit[0]["source"] == "hmd"
+    assert HMD_LAG_S <= hit[0]["t"] - 1.64 <= HMD_LAG_S + 1e-3 + 1e-9
+
+
+def _check_detection(mill_model, sc, r, signal, event, t_event):
     hits = [e for e in r.detections if e["event"] == event and e["signal"] == signal]
     assert len(hits) == 1, r.detections  # detected once, no chatter
     lag = hits[0]["t"] - t_event
@@ -139,7 +152,7 @@ def test_event_detection_within_documented_lag(mill_model, scenario, signal, eve
     k_ev = int(np.argmin(np.abs(r.t - t_event)))
     assert P_true[i, k_ev + 2] != r.p_detected[i, k_ev + 2]
     assert r.p_detected[i, -1] == P_true[i, -1]  # and it ends in the true configuration
-    gap = "F3-F4" if scenario == "bite" else "F2-F3"
+    gap = "F3-F4" if sc.name == "bite" else "F2-F3"
     ig = mill_model.schedule_index(f"{gap}.present")
     assert r.p_detected[ig, -1] == P_true[ig, -1]
 

@@ -14,7 +14,8 @@ nominal force factor 1) and from signals a mill has:
   loses its strip when the reading stays below ``TENSION_LOST_FRACTION`` (20 %) of the
   set point for ``TENSION_LOST_SAMPLES`` (3) samples (tail-out seen from the gap);
 * **hot-metal detectors** (HMD) at every stand and at the mill's entry and exit
-  (the boundary tensions): a presence signal that follows the true strip presence
+  (the boundary tensions): a presence signal that switches when the strip arrives
+  (head: the load starts to rise) or leaves (tail: the load starts to fall), delivered
   with a detection lag of ``HMD_LAG_S`` = 10 ms (optical HMDs respond in 5-20 ms).
   They are the only source for the boundary tensions and the back-up for the stands.
 
@@ -103,7 +104,12 @@ class EventDetector:
         HMD lag.  Nothing else of ``p_true`` is used.
         """
         f = np.asarray(force_true, dtype=float) + LOAD_CELL_NOISE * self.F_set * self.rng.standard_normal(self.F_set.size)
-        hmd = np.concatenate([p_true[self.i_load] > 0.5, [p_true[self.i_entry] > 0.5, p_true[self.i_exit] > 0.5]])
+        v = np.concatenate([p_true[self.i_load], [p_true[self.i_entry], p_true[self.i_exit]]])
+        if not self.started:  # the detectors see the strip the moment it arrives or leaves (then lag)
+            self._hmd, self._v_prev = v > 0.5, v
+        self._hmd = np.where(self._hmd, ~(v < self._v_prev - 1e-9), v > self._v_prev + 1e-9)
+        self._v_prev = v
+        hmd = self._hmd.copy()
         if not self.started:
             self._f_line = [f] * (self.delay + 1)
             self._h_line = [hmd] * (self.hmd_lag_steps + 1)
