@@ -25,6 +25,14 @@ def controller_names() -> tuple[str, ...]:
 # 0.084 with the EKF default gain 20 and lead 5, but 0.67 MN m RMS of trim noise.
 EKF_LOAD_RW_GAIN = 5.0
 LQR_EKF_OPTIONS = {"feedforward_lead": 8, "input_filter_hz": 50.0}
+# nmpc-drive on the EKF's estimate: a cheaper input rate (the estimate's noise would otherwise
+# drive the trim bang-bang between its bounds) and a lighter twist-rate weight; the tooth-line
+# states of the disturbance model advanced by 10 samples against the lag of the EKF's random-walk
+# load-torque estimate.  Measured under field conditions, csp-f2-f4 tail-out, F3 after the event /
+# pi, seed 0 (with the delay-compensating EKF): 0.230 with the state-feedback tuning, 0.113 with
+# these settings, QP fast path on every sample.
+NMPC_EKF_OPTIONS = {"weights": {"input_rate": (1.0, 1.5e4), "twist_rate": (1.0, 0.01)}, "line_lead": 10.0,
+                    "slow_sigma": 100.0, "tension_floor": 0.3, "qp_tol": 1e-6}
 
 
 def _base_controller(name: str, output_feedback: bool = False):
@@ -44,7 +52,8 @@ def _base_controller(name: str, output_feedback: bool = False):
         from .controllers import nmpc
 
         cls = {"nmpc-drive": "NMPCDrive", "nmpc-tension": "NMPCTension"}[name]
-        return getattr(nmpc, cls)()
+        opts = NMPC_EKF_OPTIONS if output_feedback and name == "nmpc-drive" else {}
+        return getattr(nmpc, cls)(**opts)
     raise KeyError(name)
 
 

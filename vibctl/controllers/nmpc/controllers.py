@@ -18,6 +18,7 @@ import time
 import numpy as np
 
 from ...params import ParameterError
+from ...native import NativeFunction
 from .observer import LineObserver
 from .ocp import OCPSolution, ShootingOCP
 from .prediction import PredictionModel, drive_prediction_model, tension_prediction_model, tooth_line_frequencies
@@ -43,7 +44,8 @@ class _NMPC:
     def __init__(self, horizon: int = 30, solver: str = "rti", qp_solver: str = "hpipm", n_sub: int = 1,
                  weights: dict | None = None, time_budget: float | None = None, qp_iter_max: int = 50,
                  qp_tol: float = 1e-8, hpipm_mode: str = "speed", split: bool = True, fast_path: bool = True,
-                 soft_l1: float = 1e3, soft_l2: float = 1e2, codegen: bool = True, ipopt_options: dict | None = None):
+                 soft_l1: float = 1e3, soft_l2: float = 1e2, codegen: bool = True, ipopt_options: dict | None = None,
+                 line_lead: float = 0.0, slow_sigma: float = 1e3, qp_accept_inexact: bool = False):
         if solver not in SOLVERS:
             raise ParameterError(f"solver={solver!r}; valid: {', '.join(SOLVERS)}")
         if not (isinstance(horizon, (int, np.integer)) and 2 <= horizon <= 500):
@@ -57,6 +59,13 @@ class _NMPC:
         self.split, self.fast_path = bool(split), bool(fast_path)
         self.soft_l1, self.soft_l2, self.codegen = soft_l1, soft_l2, codegen
         self.ipopt_options = ipopt_options
+        if not (np.isfinite(line_lead) and 0 <= line_lead <= 1000):
+            raise ParameterError(f"line_lead={line_lead!r} samples out of range; valid [0, 1000]")
+        self.line_lead = float(line_lead)
+        if not (np.isfinite(slow_sigma) and slow_sigma > 0):
+            raise ParameterError(f"slow_sigma={slow_sigma!r} N m out of range; valid (0, inf)")
+        self.slow_sigma = float(slow_sigma)
+        self.qp_accept_inexact = bool(qp_accept_inexact)
         self._ready = False
 
     # -- to be provided by the subclasses ------------------------------------------------------
@@ -92,15 +101,25 @@ class _NMPC:
         self.z_trim = np.asarray(pm.equilibrium(self.theta_trim), float).ravel()
         self.S, self.K = ocp.lqr(self.theta_trim, self.z_trim)
         self.rti = RTISolver(ocp, self.qp_solver if self.solver == "rti" else "hpipm", hpipm_mode=self.hpipm_mode,
-                             iter_max=self.qp_iter_max, tol=self.qp_tol, fast_path=self.fast_path)
+                             iter_max=self.qp_iter_max, tol=self.qp_tol, fast_path=self.fast_path,
+                             accept_inexact=self.qp_accept_inexact)
         self.rti.set_terminal(self.S)
         if self.solver == "ipopt":
             ocp.nlp_solver(self.ipopt_options)
         self._u_full = np.zeros(model.nu)
-        self._u_prev = np.zeros(pm.nu)
+        self._u_prev = np.zeros(pm.nu)  # the last computed input
+        # computation delay: the input computed at sample k is applied during sample k + n_delay;
+        # _pending holds the computed inputs not yet applied (applied during k .. k+n_delay-1),
+        # _u_applied the one applied during the previous sample
+        self.n_delay = int(getattr(self._ctx, "comp_delay_steps", 0) or 0)
+        self._pending = [np.zeros(pm.nu) for _ in range(self.n_delay)]
+        self._u_applied = np.zeros(pm.nu)
+        self._v = np.zeros(ocp.nv)
+        self._F = NativeFunction(ocp.F, ocp.libs.get("F")) if self.n_delay else None
         self._xi = np.zeros(pm.n_int)
         self._xd = np.zeros(2 * len(pm.lines))
-        self._line_obs = LineObserver(pm.lines, self.dt) if pm.lines else None
+        self._line_obs = (LineObserver(pm.lines, self.dt, sigma_slow=self.slow_sigma, lead=self.line_lead)
+                          if pm.lines else None)
         a = math.exp(-self.dt / pm.aux_tau)
         self._aux_a, self._aux_b = a, pm.aux_tau * (1 - a)
         self._du_max = pm.du_rate * self.dt
@@ -131,8 +150,28 @@ class _NMPC:
         zh[:npl] = (np.asarray(obs.x)[pm.z_index] - ocp.z_off[:npl]) / ocp.Dz[:npl]
         aux = np.concatenate([self._xi, self._xd])
         zh[npl:pm.nz] = (aux - ocp.z_off[npl:pm.nz]) / ocp.Dz[npl:pm.nz]
-        zh[pm.nz:] = self._u_prev / ocp.Du
+        zh[pm.nz:] = self._u_applied / ocp.Du
         return zh
+
+    def _predict(self, zh, theta) -> np.ndarray:
+        """The augmented state at the time the input computed now is applied.
+
+        With ``n_delay`` samples of computation delay, ``zh`` (now) is propagated through the
+        prediction model with the inputs already computed and waiting to be applied; the
+        result's ``u_prev`` is the last computed input (the input-rate reference).
+        """
+        if not self.n_delay:
+            return zh
+        F, v, Du = self._F, self._v, self.ocp.Du
+        F.inputs[2][:] = theta
+        for u in self._pending:
+            F.inputs[0][:] = zh
+            v[:u.size] = u / Du
+            F.inputs[1][:] = v
+            if F.run() != 0:
+                return np.full_like(zh, np.nan)
+            zh = F.outputs[0]
+        return zh.copy()
 
     def _advance_aux(self, u) -> None:
         """Exact zero-order-hold update of the input integrals ``d(xi)/dt = u - xi / tau``."""
@@ -178,7 +217,7 @@ class _NMPC:
         if not self._ready:
             raise RuntimeError(f"{self.name}: call reset(ctx) before the first sample")
         theta = self._theta(obs)
-        zh = self._state(obs)
+        zh = self._predict(self._state(obs), theta)
         rti, ocp = self.rti, self.ocp
         finite = bool(np.all(np.isfinite(theta)) and np.all(np.isfinite(zh)))
         t_fb = t_prep = 0.0
@@ -227,7 +266,12 @@ class _NMPC:
                     self._plan_ok = False
         u = self._safe(np.asarray(u, float))
         self._u_prev = u
-        self._advance_aux(u)
+        if self.n_delay:
+            self._pending.append(u)
+            self._u_applied = self._pending.pop(0)  # applied during this sample
+        else:
+            self._u_applied = u
+        self._advance_aux(self._u_applied)
         self._shift = True
         if self.solver == "rti" and self.split and finite and self._plan_ok:
             # preparation of the next sample, after this sample's input is out
@@ -292,6 +336,7 @@ class _NMPC:
         if self._ready and self.solver == "rti":
             n = self.rti.n_lq + self.rti.n_qp
             out["qp_fast_path_fraction"] = float(self.rti.n_lq / n) if n else 0.0
+            out["qp_inexact"] = int(self.rti.n_inexact)
         if self._iters:
             out["iterations_mean"] = float(np.mean(self._iters))
         return out
@@ -375,9 +420,11 @@ class NMPCDrive(_NMPC):
     name = "nmpc-drive"
 
     def __init__(self, stand: str | None = None, horizon: int = 30, u_max: float | None = None,
-                 torque_margin: float = 0.95, lines=None, rate_bound: bool = True, **kw):
+                 torque_margin: float = 0.95, lines=None, rate_bound: bool = True,
+                 tension_floor: float | None = None, **kw):
         super().__init__(horizon=horizon, **kw)
         self.stand, self.u_max, self.torque_margin = stand, u_max, torque_margin
+        self.tension_floor = tension_floor
         self.rate_bound = bool(rate_bound)
         self.lines = None if lines is None else tuple(lines)
         self._lines_pending = False
@@ -388,7 +435,7 @@ class NMPCDrive(_NMPC):
         if self.lines is not None:
             lines = self.lines
         return drive_prediction_model(model, self._stand, self.weights, self.u_max, self.torque_margin, lines,
-                                      self.rate_bound)
+                                      self.rate_bound, tension_floor=self.tension_floor)
 
     def _disturbance(self, obs):
         if obs.d is None:

@@ -13,6 +13,8 @@ import math
 import numpy as np
 import scipy.linalg
 
+from ...params import ParameterError
+
 __all__ = ["LineObserver"]
 
 
@@ -31,11 +33,17 @@ class LineObserver:
     dt : sample time in s.
     sigma_slow, sigma_line : process noise per sample (N m) of ``d0`` and of each line state.
     sigma_meas : measurement noise (N m) of ``d``.
+    lead : samples, >= 0: the line states returned are advanced by this many samples
+        (phase ``w * lead * dt``), compensating the lag of an estimate ``d`` that follows
+        the true disturbance late (a random-walk EKF disturbance state).
     """
 
     def __init__(self, lines, dt: float, sigma_slow: float = 1e3, sigma_line: float = 3e2,
-                 sigma_meas: float = 2e4):
+                 sigma_meas: float = 2e4, lead: float = 0.0):
+        if not (np.isfinite(lead) and 0 <= lead <= 1000):
+            raise ParameterError(f"line lead={lead!r} samples out of range; valid [0, 1000]")
         n = 1 + 2 * len(lines)
+        G = np.zeros((n - 1, n - 1))  # rotation of the line states by the lead
         F = np.zeros((n, n))
         F[0, 0] = 1.0
         H = np.zeros((1, n))
@@ -45,15 +53,19 @@ class LineObserver:
             j = 1 + 2 * i
             F[j:j + 2, j:j + 2] = [[c, s_], [-s_, c]]
             H[0, j] = 1.0
+            cl, sl = math.cos(wl * dt * lead), math.sin(wl * dt * lead)
+            G[j - 1:j + 1, j - 1:j + 1] = [[cl, sl], [-sl, cl]]
         Q = np.diag([sigma_slow ** 2] + [sigma_line ** 2] * (n - 1))
         Rm = np.array([[sigma_meas ** 2]])
         P = scipy.linalg.solve_discrete_are(F.T, H.T, Q, Rm)
         self.L = (P @ H.T / (H @ P @ H.T + Rm)).ravel()
         self.F, self.H = F, H.ravel()
         self.x = np.zeros(n)
+        self._G = G if lead else None
 
     def update(self, y: float) -> tuple[float, np.ndarray]:
         """One measurement ``y`` (N m) in: the slow part ``d0`` (N m) and the line states out."""
         xp = self.F @ self.x
         self.x = xp + self.L * (float(y) - self.H @ xp)
-        return float(self.x[0]), self.x[1:]
+        lines = self.x[1:] if self._G is None else self._G @ self.x[1:]
+        return float(self.x[0]), lines

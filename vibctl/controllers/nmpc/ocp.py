@@ -106,7 +106,7 @@ class ShootingOCP:
                                 ).hexdigest()[:16]
         self.libs = {}
         if codegen:
-            for name in ("prep", "fast_feedback", "shift", "equilibrium", "rollout"):
+            for name in ("prep", "fast_feedback", "shift", "equilibrium", "rollout", "F"):
                 self.libs[name] = ctypes_library(getattr(self, name), prefix="nmpc_")
         self._nlp = None
         self.conic_cache = {}  # CasADi QP-plugin feedback functions built so far (qp.conic_feedback)

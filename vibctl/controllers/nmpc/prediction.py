@@ -160,6 +160,7 @@ DRIVE_WEIGHTS = {
     "input": (1.0, 1.0e6),  # N m: torque trim
     "input_rate": (1.0, 3.0e5),  # N m per sample
     "input_integral": (1.0, 5.0e3),  # N m s: leaky integral of the trim (no steady trims)
+    "tension": (1.0, 6.0e6),  # Pa: neighbouring gap tension from its equilibrium (with tension_floor)
     "regularization": 1e-3,  # on every scaled state deviation from equilibrium
 }
 AUX_TAU = 0.2  # s: time constant of the input integrals
@@ -181,7 +182,8 @@ def tooth_line_frequencies(model, stand: str) -> tuple[float, ...]:
 
 def drive_prediction_model(model, stand: str | None = None, weights: dict | None = None,
                            u_max: float | None = None, torque_margin: float = 0.95,
-                           lines=None, rate_bound: bool = True, n_newton: int = 3) -> PredictionModel:
+                           lines=None, rate_bound: bool = True, n_newton: int = 3,
+                           tension_floor: float | None = None) -> PredictionModel:
     """One-stand drive prediction model for :class:`NMPCDrive`, extracted from ``model``.
 
     The states are the stand's ``twist``, ``omega_M``, ``omega_L``, ``motor_torque``
@@ -210,6 +212,11 @@ def drive_prediction_model(model, stand: str | None = None, weights: dict | None
     rate_bound : bound the trim's change per sample by ``torque_margin * dT_M_max * dt``
         (``False``: only its cost; e.g. to compare with tools without input-rate bounds).
     n_newton : Levenberg-Marquardt steps of the equilibrium solve.
+    tension_floor : ``None`` (default): the strip tensions are held at their measured values.
+        A fraction of the set point in [0, 1): the tensions of the gaps next to the stand
+        are predicted too (the plant's tension dynamics, neighbours and loopers held), weighed
+        against their equilibrium (``tension`` weight) while the gap holds strip, and kept
+        above ``tension_floor * sigma_ref`` by a soft constraint: the strip must not go slack.
 
     Returns
     -------
@@ -222,7 +229,13 @@ def drive_prediction_model(model, stand: str | None = None, weights: dict | None
         raise ParameterError(f"torque_margin={torque_margin!r} out of range; valid (0, 1]")
     w = _weights(DRIVE_WEIGHTS, weights)
     sp = model.mill.stand(stand)
-    idx = np.array([model.index(f"{stand}.{s}") for s in STAND_STATES])
+    gaps = [g for g in model.mill.gaps if stand in (g.upstream, g.downstream)] if tension_floor is not None else []
+    if tension_floor is not None and not (math.isfinite(tension_floor) and 0 <= tension_floor < 1):
+        raise ParameterError(f"tension_floor={tension_floor!r} out of range; valid None or [0, 1)")
+    i_drive = [model.index(f"{stand}.{s}") for s in STAND_STATES]
+    i_ten = [model.index(f"{g.name}.tension") for g in gaps]
+    idx = np.array(i_drive + i_ten)  # plant states predicted: the drive, then the neighbouring tensions
+    npl = idx.size
     iu = np.array([model.input_index(f"{stand}.torque_trim")])
     i_exc = model.schedule_index("excitation")
     nx, nu_p, np_ = model.nx, model.nu, model.np_
@@ -233,8 +246,9 @@ def drive_prediction_model(model, stand: str | None = None, weights: dict | None
         if not (math.isfinite(x) and 0 < x < math.pi / 1e-4):
             raise ParameterError(f"lines: {x!r} rad/s out of range; valid (0, pi / 1e-4)")
     nl = len(lines)
-    nz = 6 + 2 * nl
-    z = ca.SX.sym("z", nz)  # 5 drive states, the torque-trim integral, the line oscillators
+    i_xi, i_l = npl, npl + 1  # the torque-trim integral, the first line state
+    nz = npl + 1 + 2 * nl
+    z = ca.SX.sym("z", nz)  # drive states, neighbouring tensions, the torque-trim integral, the line oscillators
     u = ca.SX.sym("u", 1)
     up = ca.SX.sym("u_prev", 1)
     th = ca.SX.sym("theta", nx + np_ + n_d)
@@ -243,18 +257,18 @@ def drive_prediction_model(model, stand: str | None = None, weights: dict | None
     p0 = _sub_expr(p, [i_exc], [0.0])
 
     def plant(zz, uu):
-        x_full = _sub_expr(xm, idx, [zz[i] for i in range(5)])
+        x_full = _sub_expr(xm, idx, [zz[i] for i in range(npl)])
         u_full = _sub_expr(ca.SX.zeros(nu_p), iu, [uu[0]])
         return x_full, u_full
 
     xf, uf = plant(z, u)
     xdot = model.f(xf, uf, p0, 0.0)[idx.tolist()]
-    d_lines = sum(z[6 + 2 * i] for i in range(nl)) if nl else 0
+    d_lines = sum(z[i_l + 2 * i] for i in range(nl)) if nl else 0
     xdot[2] -= (d + d_lines) / sp.J_L  # omega_L: disturbance load torque (slow part + lines)
     osc = []
     for i, wl in enumerate(lines):  # c' = w s, s' = -w c: the line c = A cos(w t + phi)
-        osc += [wl * z[7 + 2 * i], -wl * z[6 + 2 * i]]
-    xdot = ca.vertcat(xdot, u - z[5] / tau, *osc)
+        osc += [wl * z[i_l + 1 + 2 * i], -wl * z[i_l + 2 * i]]
+    xdot = ca.vertcat(xdot, u - z[i_xi] / tau, *osc)
     f = ca.Function("drive_f", [z, u, th], [xdot], ["z", "u", "theta"], ["zdot"])
     yv = model.y(xf, uf, p0, 0.0)
     T_ML = yv[model.output_index(f"{stand}.shaft_torque")]
@@ -265,19 +279,25 @@ def drive_prediction_model(model, stand: str | None = None, weights: dict | None
     z_scale = np.concatenate([np.asarray(model.state_scale)[idx], [w["input_integral"][1]],
                               np.full(2 * nl, LINE_SCALE)])
     wt = lambda k: w[k][0] / w[k][1]  # noqa: E731
+    pres = [p[model.schedule_index(f"{g.name}.present")] for g in gaps]
     r = ca.vertcat(
         wt("shaft_torque") * (T_ML - T_ML_eq),
         wt("twist_rate") * (z[1] / n - z[2]),
         wt("speed") * (z[2] - zeq[2]),
+        *[wt("tension") * pres[j] * (z[5 + j] - zeq[5 + j]) for j in range(len(gaps))],
         wt("input") * u,
         wt("input_rate") * (u - up),
-        wt("input_integral") * z[5],
-        w["regularization"] * (z[:6] - zeq[:6]) / ca.DM(z_scale[:6]),  # not the (uncontrollable) lines
+        wt("input_integral") * z[i_xi],
+        w["regularization"] * (z[:i_l] - zeq[:i_l]) / ca.DM(z_scale[:i_l]),  # not the (uncontrollable) lines
     )
     residual = ca.Function("drive_r", [z, u, up, th, zeq], [r], ["z", "u", "u_prev", "theta", "z_eq"], ["r"])
     T_lim = torque_margin * sp.T_M_max
     dT_lim = torque_margin * sp.dT_M_max
-    c = ca.vertcat(T_ref / T_lim, xdot[3] / dT_lim)
+    # tension floor (soft): a gap holding strip keeps at least tension_floor of its set point;
+    # the row is 1 at the set point and 0 at the floor (scaled by the set point's distance to it)
+    floor = [pres[j] * (z[5 + j] - g.sigma_ref) / ((1 - tension_floor) * g.sigma_ref) for j, g in enumerate(gaps)]
+    c = ca.vertcat(T_ref / T_lim, xdot[3] / dT_lim, *floor)
+    n_c = 2 + len(gaps)
     constraint = ca.Function("drive_c", [z, u, th], [c], ["z", "u", "theta"], ["c"])
     # equilibrium with u = 0 from the measured drive state
     res = ca.Function("drive_eq_res", [z, th], [f(z, 0.0, th)])
@@ -287,16 +307,16 @@ def drive_prediction_model(model, stand: str | None = None, weights: dict | None
     if not (math.isfinite(umax) and umax > 0):
         raise ParameterError(f"u_max={u_max!r} N m out of range; valid (0, inf)")
     z_off = np.zeros(nz)  # no trim-dependent constants in the generated code: one build per model
-    key = hashlib.sha1(repr((model.mill, stand, w, umax, torque_margin, n_newton, tau, lines, rate_bound)).encode()
-                       ).hexdigest()
+    key = hashlib.sha1(repr((model.mill, stand, w, umax, torque_margin, n_newton, tau, lines, rate_bound,
+                             tension_floor)).encode()).hexdigest()
     return PredictionModel(
         name=f"drive_{stand}",
         f=f,
         residual=residual,
         constraint=constraint,
-        c_lb=-np.ones(2),
-        c_ub=np.ones(2),
-        c_soft=np.zeros(2, dtype=bool),
+        c_lb=np.concatenate([-np.ones(2), -np.ones(len(gaps))]),
+        c_ub=np.concatenate([np.ones(2), np.full(len(gaps), np.inf)]),
+        c_soft=np.arange(n_c) >= 2,
         equilibrium=equilibrium,
         u_lb=np.array([-umax]),
         u_ub=np.array([umax]),
@@ -306,8 +326,8 @@ def drive_prediction_model(model, stand: str | None = None, weights: dict | None
         u_scale=np.asarray(model.input_scale)[iu],
         z_index=idx,
         u_index=iu,
-        z_names=tuple(f"{stand}.{s}" for s in STAND_STATES) + (f"{stand}.torque_trim_integral",)
-        + tuple(f"{stand}.line{i}_{c}" for i in range(nl) for c in ("cos", "sin")),
+        z_names=tuple(f"{stand}.{s}" for s in STAND_STATES) + tuple(f"{g.name}.tension" for g in gaps)
+        + (f"{stand}.torque_trim_integral",) + tuple(f"{stand}.line{i}_{c}" for i in range(nl) for c in ("cos", "sin")),
         u_names=(f"{stand}.torque_trim",),
         n_x=nx,
         n_p=np_,

@@ -27,6 +27,7 @@ __all__ = ["QP_SOLVERS", "available_qp_solvers", "riccati_active_set", "fast_fee
            "NOISY_PLUGINS", "quiet_stdout"]
 
 QP_SOLVERS = ("hpipm", "qrqp", "osqp", "daqp", "fatrop", "qpoases")
+SCALAR_MAX = 16  # augmented states up to which the Riccati code is scalar (SX), else matrix (MX) products
 
 
 
@@ -60,7 +61,7 @@ def riccati_active_set(ocp, blocks, QN, qN, act):
     """
     N, nzh, nv, nu = ocp.N, ocp.nzh, ocp.nv, ocp.pm.nu
     nz, ns = ocp.pm.nz, nv - nu
-    X = ca.SX if nzh <= 12 else ca.MX
+    X = ca.SX if nzh <= SCALAR_MAX else ca.MX
     Rs = ca.SX.sym("R", nu, nu)
     Ms = ca.SX.sym("M", nu, nzh + 1)
     small = ca.Function("ric_solve", [Rs, Ms], [-ca.solve(Rs, Ms)])
@@ -117,10 +118,15 @@ def riccati_active_set(ocp, blocks, QN, qN, act):
 
 
 def fast_feedback_function(ocp) -> ca.Function:
-    """``(qp_data, dz0) -> [du_0, primal violation, dual violation, dw]`` for the guessed active set."""
+    """``(qp_data, zh0) -> [u_0, primal violation, dual violation, dw]`` for the guessed active set.
+
+    ``zh0`` is the (scaled, augmented) initial state, ``u_0`` the first input in SI units
+    (the linearization point's plus the step), ``dw`` the whole primal step: state to
+    input in one compiled call.
+    """
     N, nzh, nv, nu = ocp.N, ocp.nzh, ocp.nv, ocp.pm.nu
     ns = nv - nu
-    X = ca.SX if nzh <= 12 else ca.MX
+    X = ca.SX if nzh <= SCALAR_MAX else ca.MX
     blk = X.sym("blk", ocp.L)
     rb = X.sym("ric", ocp.L_ric)
     dz = X.sym("dz", nzh)
@@ -146,13 +152,16 @@ def fast_feedback_function(ocp) -> ca.Function:
     dual = ca.mmax(f["act"] * gu) - tol  # > 0: a fixed input's bound multiplier has the wrong sign
     step = ca.Function("fast_step", [dz, blk, rb], [dz1, ca.vertcat(dz, du, ds), viol, dual])
     data = ca.MX.sym("qp_data", ocp.n_data)
-    dz0 = ca.MX.sym("dz0", nzh)
+    zh0 = ca.MX.sym("zh0", nzh)
+    wbar = data[ocp.off_w:ocp.off_w + nzh + nu]
+    dz0 = zh0 - wbar[:nzh]
     blocks = ca.reshape(data[:N * ocp.L], ocp.L, N)
     rics = ca.reshape(data[ocp.off_ric:ocp.off_ric + N * ocp.L_ric], ocp.L_ric, N)
     zs, wk, vs, dl = step.mapaccum("fast_N", N, 1)(dz0, blocks, rics)
     dw = ca.vertcat(ca.vec(wk), zs[:, N - 1])
-    out = ca.vertcat(wk[nzh:nzh + nu, 0], ca.mmax(vs), ca.mmax(dl), dw)
-    return ca.Function("nmpc_fast_feedback", [data, dz0], [out], ["qp_data", "dz0"], ["out"])
+    u0 = ca.DM(ocp.Du) * (wbar[nzh:] + wk[nzh:nzh + nu, 0])
+    out = ca.vertcat(u0, ca.mmax(vs), ca.mmax(dl), dw)
+    return ca.Function("nmpc_fast_feedback", [data, zh0], [out], ["qp_data", "zh0"], ["out"])
 
 
 def _qp_maps(ocp):

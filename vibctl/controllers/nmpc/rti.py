@@ -34,11 +34,15 @@ class RTISolver:
     qp_solver : ``"hpipm"`` (HPIPM called directly, the default) or a CasADi QP plugin
         (``"casadi-hpipm"``, ``"qrqp"``, ``"osqp"``, ``"daqp"``, ``"fatrop"``, ``"qpoases"``).
     hpipm_mode, iter_max, tol : HPIPM settings (direct interface).
+    accept_inexact : use HPIPM's iterate when it stops at ``iter_max`` (>= 1) iterations before
+        its tolerances: an interior point of the QP, so inside every bound, and a descent step
+        (the real-time iteration is inexact anyway); counted in :attr:`n_inexact`.
     qp_options : options of a CasADi QP plugin.
     """
 
     def __init__(self, ocp: ShootingOCP, qp_solver: str = "hpipm", hpipm_mode: str = "speed",
-                 iter_max: int = 30, tol: float = 1e-8, qp_options: dict | None = None, fast_path: bool = True):
+                 iter_max: int = 30, tol: float = 1e-8, qp_options: dict | None = None, fast_path: bool = True,
+                 accept_inexact: bool = False):
         valid = ("hpipm", "casadi-hpipm") + tuple(s for s in QP_SOLVERS if s != "hpipm")
         if qp_solver not in valid:
             raise ParameterError(f"qp_solver={qp_solver!r}; valid: {', '.join(valid)}")
@@ -82,7 +86,8 @@ class RTISolver:
         self._lq = False
         self._loaded = False
         self.iterations = 0
-        self.n_lq = self.n_qp = 0
+        self.n_lq = self.n_qp = self.n_inexact = 0
+        self.accept_inexact = bool(accept_inexact) and iter_max >= 1
         self._quiet = False
         if qp_solver == "hpipm":
             ns = ocp.nv - nu
@@ -131,15 +136,13 @@ class RTISolver:
         guessed active set and its KKT check; if that fails, the QP solver.
         """
         ocp = self.ocp
-        dx0 = self._dx0
-        np.subtract(zh0, self.wbar[:ocp.nzh], out=dx0)
         nu = ocp.pm.nu
         if self.fast_path and self.qp is not None:
             f = self.fast
-            f.inputs[1][:] = dx0
+            f.inputs[1][:] = zh0
             out = self._fast_out
             if f.run() == 0 and out[nu] <= 0.0 and out[nu + 1] <= 0.0:
-                u = ocp.Du * (self.wbar[self._iu] + out[:nu])
+                u = out[:nu].copy()
                 if np.isfinite(u).all():
                     self._lq = True
                     self.n_lq += 1
@@ -150,10 +153,14 @@ class RTISolver:
             if not self._loaded:
                 self.qp.load()
                 self._loaded = True
+            dx0 = self._dx0
+            np.subtract(zh0, self.wbar[:ocp.nzh], out=dx0)
             status = self.qp.solve(dx0)
             du = self.qp.u0()
             u = ocp.Du * (self.wbar[self._iu] + du[:nu])
-            return u, status == 0 and bool(np.isfinite(u).all())
+            inexact = status == 1 and self.accept_inexact
+            self.n_inexact += int(inexact)
+            return u, (status == 0 or inexact) and bool(np.isfinite(u).all())
         if self._quiet:
             with quiet_stdout():
                 out = np.asarray(self._fb(self.data, zh0)).ravel()
