@@ -13,7 +13,7 @@ from vibctl.controllers import NoControl, SpeedPI
 from vibctl.linearize import linearize
 from vibctl.model import build_model
 from vibctl.presets import load_preset
-from vibctl.scenarios import get_scenario
+from vibctl.scenarios import gap_transit_s, get_scenario
 from vibctl.simulate import simulate
 from vibctl.trim import trim
 
@@ -53,8 +53,8 @@ def _steady_no_excitation():
 @pytest.mark.parametrize("speed_loop", [0.0, 1.0])
 def test_rk4_step_converges_with_fourth_order(preset, speed_loop):
     m = _model(preset)
-    x0 = trim(m).x
     p = _schedule(m, excitation=1.0, speed_loop=speed_loop)
+    x0 = trim(m, p).x  # the equilibrium of this loop configuration (open loop: constant torque reference)
     u = np.zeros(m.nu)
     N = 100  # 0.1 s: two periods of the ~20 Hz torsional modes, the excitation switching on at t = 0
 
@@ -183,8 +183,9 @@ def test_tail_out_drops_the_gap_tension_to_zero():
     r = simulate(m, sc, SpeedPI())
     g = "F2-F3"
     t = r.t
-    before = r[f"{g}.tension"][(t > sc.event_s - 0.2) & (t < sc.event_s)]
-    assert np.all(before > 0.5 * m.mill.gap(g).sigma_ref)  # rolling under tension until the tail leaves
+    t_in = sc.event_s - gap_transit_s(m, "F2")  # the tail enters F2's roll gap (its load ramps out to te)
+    before = r[f"{g}.tension"][(t > t_in - 0.2) & (t < t_in)]
+    assert np.all(before > 0.5 * m.mill.gap(g).sigma_ref)  # rolling under tension until the tail reaches F2
     # the strip-less gap relaxes its tension state with a 5 ms time constant: after 50 ms, e^-10 = 4.5e-5
     after = r[f"{g}.tension"][t >= sc.event_s + 0.05]
     assert np.max(after) < 1e-4 * m.mill.gap(g).sigma_ref

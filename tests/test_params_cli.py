@@ -48,6 +48,10 @@ def _cli(args, capsys):
     (["simulate", "--preset", "csp-f2-f4", "--scenario", "paper-fig4", "--out", "X"], "paper-fig4"),
     (["compare", "--preset", "csp-f3", "--scenario", "steady", "--controllers", "pi,zz", "--out", "X"], "zz"),
     (["linearize", "--preset", "csp-f3", "--set", "F3.T_B0=1e12"], "T_B0"),
+    (["linearize", "--preset", "csp-f3", "--strip-grade", "S235"], "strip grade 'S235'"),
+    (["simulate", "--preset", "csp-f3", "--scenario", "steady", "--strip-grade", "X70", "--out", "X"], "SPHC"),
+    (["linearize", "--preset", "csp-f3", "--set", "JL=1000"], "did you mean J_L"),
+    (["linearize", "--preset", "csp-f2-f4", "--set", "F3.J_l=1000"], "did you mean J_L"),
     (["simulate", "--preset", "csp-f3", "--scenario", "steady", "--seed", "-1", "--out", "X"], "seed"),
     (["simulate", "--preset", "csp-f2-f4", "--scenario", "steady", "--set", "F2-F3.R1=6", "--out", "X"], "F2-F3.R1"),
     (["simulate", "--preset", "csp-f2-f4", "--scenario", "steady", "--set", "F3-F4.sigma_ref=9e8", "--out", "X"],
@@ -92,7 +96,14 @@ def test_linearize_json_document(capsys):
     assert set(d) >= {"preset", "trim", "states", "inputs", "outputs", "A", "B", "C", "D", "modes"}
     assert np.array(d["A"]).shape == (len(d["states"]), len(d["states"]))
     assert np.array(d["B"]).shape == (len(d["states"]), len(d["inputs"]))
-    assert d["trim"]["stands"]["F3"]["rolling_force_N"] == pytest.approx(24.2e6, rel=0.02)
+    f3s = d["trim"]["stands"]["F3"]
+    # Table 1: F3 mean rolling force 25 165 kN (set-up adaptation calibrated on it; 1 % covers rounding
+    # of the coefficient), rolling velocity 2.87 m/s (the pivot runs exactly at it)
+    assert f3s["rolling_force_N"] == pytest.approx(25.165e6, rel=0.01)
+    assert f3s["rolling_velocity_m_s"] == pytest.approx(2.87, rel=1e-6)
+    # the raw formula's force is reported beside the adapted one: their ratio is the coefficient
+    assert f3s["rolling_force_N"] / f3s["rolling_force_raw_N"] == pytest.approx(f3s["force_adapt"], rel=1e-9)
+    assert f3s["rolling_power_W"] == pytest.approx(f3s["shaft_torque_Nm"] * f3s["omega_L_rad_s"], rel=1e-12)
     assert d["trim"]["gaps"]["F2-F3"]["tension_Pa"] == pytest.approx(60.24e6)
     f3 = [m for m in d["modes"] if m["stand"] == "F3" and 5 < m["freq_hz"] < 60]
     assert f3

@@ -31,6 +31,8 @@ def _common(p):
     p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
                    help="override a parameter (repeatable), e.g. F3.K=1.1e7 or E_s=1.2e11")
     p.add_argument("--json", action="store_true", help="machine-readable result on stdout")
+    p.add_argument("--strip-grade", default=None, metavar="NAME",
+                   help="strip steel grade of the rolling-force model (SPA-H, SPHC; default: the preset's)")
 
 
 def _parser():
@@ -68,12 +70,15 @@ def _parser():
     return ap
 
 
-def _model(preset: str, sets):
+def _model(preset: str, sets, strip_grade=None):
     from .model import build_model
     from .params import parse_overrides
     from .presets import load_preset
 
-    return build_model(load_preset(preset, parse_overrides(sets)))
+    ov = parse_overrides(sets)
+    if strip_grade is not None:
+        ov["strip_grade"] = strip_grade
+    return build_model(load_preset(preset, ov))
 
 
 def _run(model, scenario_name, controller_name, duration, seed, dt):
@@ -105,7 +110,7 @@ def _write_run(result, out: Path, plots: bool = True) -> dict:
 
 
 def cmd_simulate(a):
-    model = _model(a.preset, a.set)
+    model = _model(a.preset, a.set, a.strip_grade)
     r = _run(model, a.scenario, a.controller, a.duration, a.seed, a.dt)
     m = _write_run(r, Path(a.out), plots=not a.no_plots)
     if a.json:
@@ -126,7 +131,7 @@ def cmd_compare(a):
         raise UsageError("vibctl compare: --controllers needs at least one name")
     for n in names:
         make_controller(n)  # validate all names before any run
-    model = _model(a.preset, a.set)
+    model = _model(a.preset, a.set, a.strip_grade)
     out = Path(a.out)
     results, metrics = {}, {}
     for n in names:
@@ -150,7 +155,7 @@ def cmd_linearize(a):
 
     from .analysis import linearize_document
 
-    model = _model(a.preset, a.set)
+    model = _model(a.preset, a.set, a.strip_grade)
     doc = linearize_document(model, a.scenario, a.controller, a.dt)
     if a.json:
         print(json.dumps(to_jsonable(doc)))

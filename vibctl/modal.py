@@ -294,10 +294,10 @@ def operating_points(mill: MillParams, speed_factors=SPEED_FACTORS, force_factor
 
 
 def _tail_out_schedule(model) -> np.ndarray:
-    from .scenarios import TAIL_RAMP_S, get_scenario
+    from .scenarios import get_scenario
 
     sc = get_scenario("tail-out")
-    return sc.schedule(model, [sc.event_s + 10 * TAIL_RAMP_S])[:, 0]
+    return sc.schedule(model, [sc.event_s + 0.5])[:, 0]  # after every ramp of the event
 
 
 def operating_schedule(model, point: OperatingPoint) -> np.ndarray:

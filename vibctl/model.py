@@ -216,7 +216,8 @@ def nominal_speeds(mill: MillParams) -> tuple[dict[str, float], dict[str, PassSt
     passes: dict[str, PassState] = {}
     slips: dict[str, float] = {}
     w_piv = pivot.omega_r
-    ps = solve_pass(pivot, *tens[pivot.name], w_piv)
+    grade = mill.strip_grade
+    ps = solve_pass(pivot, *tens[pivot.name], w_piv, grade=grade)
     f_piv = forward_slip(pivot, ps.R_flat, ps.K_d, *tens[pivot.name]) if not mill.paper_mode else 0.0
     flow = pivot.h * (1 + f_piv) * pivot.R * w_piv  # m^2/s per unit width
     for s in mill.stands:
@@ -226,14 +227,14 @@ def nominal_speeds(mill: MillParams) -> tuple[dict[str, float], dict[str, PassSt
             # fixed point: slip and strain rate depend (weakly) on the speed
             w = flow / (s.h * s.R)
             for _ in range(50):
-                ps_i = solve_pass(s, *tens[s.name], w)
+                ps_i = solve_pass(s, *tens[s.name], w, grade=grade)
                 f_i = forward_slip(s, ps_i.R_flat, ps_i.K_d, *tens[s.name])
                 w_new = flow / (s.h * (1 + f_i) * s.R)
                 if abs(w_new - w) < 1e-12 * w:
                     break
                 w = w_new
         speeds[s.name] = w
-        passes[s.name] = solve_pass(s, *tens[s.name], w)
+        passes[s.name] = solve_pass(s, *tens[s.name], w, grade=grade)
         slips[s.name] = (
             0.0 if mill.paper_mode else float(forward_slip(s, passes[s.name].R_flat, passes[s.name].K_d, *tens[s.name]))
         )
@@ -323,8 +324,9 @@ def build_model(mill: MillParams) -> MillModel:
     strip_speed = {}
     load_ff = {}
     for i, s in enumerate(stands):
-        # set-up model's steady load torque for the current strip configuration (schedule only,
-        # no measured state): set-point tensions switched by the presence of strip on each side
+        # set-up load-torque feedforward of the basic automation (impact-drop compensation): the
+        # set-up model's steady rolling torque for the current strip configuration (schedule only,
+        # no measured state), set-point tensions switched by the presence of strip on each side
         ps = passes[s.name]
         sb_set, sf_set = tens[s.name]
         pb = p_entry if i == 0 else Gs[gaps[i - 1].name]["present"]
@@ -359,6 +361,8 @@ def build_model(mill: MillParams) -> MillModel:
                 K_d = ps.K_d * (ca.fmax(wL, 0.01 * w_r) / w_r) ** 0.15
             P_base = ps.torque_arm_force * (K_d - 0.7 * sig_b_r - 0.3 * sig_f_r)
         P = ca.fmax(d["force_factor"] * P_base * (1 + exc * s.kappa * ca.cos(w_r * t) * ca.cos(s.z_a * w_r * t)), 0)
+        P_raw = P / s.force_adapt if s.P0 is None else (
+            ps.torque_arm_force / s.force_adapt * (ps.K_d - 0.7 * sig_b - 0.3 * sig_f))
         mu = s.mu_a * ca.exp(-s.mu_b * s.R * wL + s.mu_c)
         T_B = sig_b_r * s.B * s.H
         T_F = sig_f_r * s.B * s.h
@@ -368,13 +372,15 @@ def build_model(mill: MillParams) -> MillModel:
         tw = d["twist"]
         T_ML = s.K * (1 - tw**2 / 6) * tw + s.C * (1 + s.gamma * dw**2) * dw
         e = speed_loop * (d["omega_ref"] + d["u_w"] + looper_trim[s.name] - d["omega_M"])
-        # load-torque feedforward of the basic automation (impact-drop compensation): the set-up
-        # model's rolling torque, switched with the strip presence
-        T_ff = lam * load_ff[s.name]
-        T_ref = d["x_I"] + s.Kp * e + d["u_T"] + T_ff
+        # the basic automation (speed_loop = 1: controller pi and above) adds the set-up load-torque
+        # feedforward, switched with the strip presence; without it (controller none) the torque
+        # reference is the constant x_I (+ trim): the published open-loop motor torque
+        T_ff = speed_loop * lam * load_ff[s.name]
+        Kp, Ki = s.speed_pi_gains()
+        T_ref = d["x_I"] + Kp * e + d["u_T"] + T_ff
         T_ref_sat = ca.fmin(ca.fmax(T_ref, -s.T_M_max), s.T_M_max)
         dT = ca.fmin(ca.fmax((T_ref_sat - d["T_M"]) / s.tau_T, -s.dT_M_max), s.dT_M_max)
-        dxI = s.Ki * e + speed_loop * (T_ref_sat - T_ref) / TAU_AW
+        dxI = Ki * e + speed_loop * (T_ref_sat - T_ref) / TAU_AW
         T_mot = d["T_M"] * (1 + exc * s.xi * ca.cos(s.omega_m * t))
         rhs[d["twist"]] = dw
         rhs[d["omega_M"]] = (T_mot - T_ML / ng - s.C_M * d["omega_M"]) / s.J_M
@@ -402,6 +408,8 @@ def build_model(mill: MillParams) -> MillModel:
                 pre + "torque_ref": T_ref_sat,
                 pre + "load_torque": T_L,
                 pre + "rolling_force": lam * P,
+                pre + "rolling_force_raw": lam * P_raw,
+                pre + "setup_feedforward": T_ff,
                 pre + "friction": mu,
                 pre + "forward_slip": f_slip,
                 pre + "strip_speed": v_out,

@@ -13,6 +13,7 @@ object, made with :func:`apply_overrides`.
 from __future__ import annotations
 
 import dataclasses
+import difflib
 import math
 from dataclasses import dataclass, field
 from typing import Mapping
@@ -56,6 +57,8 @@ PARAMETER_SPEC: dict[str, tuple[float | None, float | None, str, str]] = {
     "omega_r": (0.01, 200.0, "rad/s", "roll angular speed set point (also the tooth excitation's rotation)"),
     "T_B0": (0.0, 1e8, "N", "back tension force (boundary stand side only in a mill)"),
     "T_F0": (0.0, 1e8, "N", "front tension force (boundary stand side only in a mill)"),
+    "sigma_B0": (0.0, 1e9, "Pa", "back tension stress at the line's entry (replaces T_B0 when given)"),
+    "sigma_F0": (0.0, 1e9, "Pa", "front tension stress at the line's exit (replaces T_F0 when given)"),
     "zeta_B": (0.0, 0.5, "-", "relative back-tension ripple amplitude"),
     "zeta_F": (0.0, 0.5, "-", "relative front-tension ripple amplitude"),
     "omega_TB": (0.0, 1e5, "rad/s", "back-tension ripple angular frequency"),
@@ -64,8 +67,8 @@ PARAMETER_SPEC: dict[str, tuple[float | None, float | None, str, str]] = {
     "tau_T": (1e-4, 0.1, "s", "torque (current) loop time constant"),
     "T_M_max": (1.0, 1e9, "N m", "motor torque limit (symmetric)"),
     "dT_M_max": (1.0, 1e12, "N m/s", "motor torque rate limit"),
-    "Kp": (0.0, 1e9, "N m s/rad", "speed PI proportional gain"),
-    "Ki": (0.0, 1e10, "N m/rad", "speed PI integral gain"),
+    "Kp": (0.0, 1e9, "N m s/rad", "speed PI proportional gain (None: 8 rad/s x rigid inertia)"),
+    "Ki": (0.0, 1e10, "N m/rad", "speed PI integral gain (None: 2 rad/s x Kp)"),
     "gear_ratio": (0.01, 100.0, "-", "motor-to-spindle gear ratio (inertias given referred to the spindle)"),
     # --- pass (rolling-force model) ---
     "B": (0.1, 5.0, "m", "strip width"),
@@ -77,6 +80,7 @@ PARAMETER_SPEC: dict[str, tuple[float | None, float | None, str, str]] = {
     "mu_s": (0.01, 1.0, "-", "Coulomb friction in the neutral-point (forward slip) model"),
     "slip_gain": (0.0, 100.0, "-", "multiplier on the tension sensitivity of forward slip"),
     "force_scale": (0.05, 5.0, "-", "multiplier on the modelled rolling force (operating envelope)"),
+    "force_adapt": (0.2, 5.0, "-", "set-up model force adaptation coefficient (measured / formula force)"),
     # --- gap ---
     "L": (0.5, 50.0, "m", "inter-stand distance"),
     "E_s": (1e8, 3e11, "Pa", "effective strip modulus in the span"),
@@ -98,9 +102,15 @@ PARAMETER_SPEC: dict[str, tuple[float | None, float | None, str, str]] = {
 
 _STAND_PARAMS = (
     "J_M J_L C_M C_L K C gamma R mu_a mu_b mu_c T_M0 xi omega_m P0 kappa z_a omega_r T_B0 T_F0 "
-    "zeta_B zeta_F omega_TB omega_TF tau_T T_M_max dT_M_max Kp Ki gear_ratio "
-    "B H h T_entry_C E_R nu_R mu_s slip_gain force_scale"
+    "zeta_B zeta_F omega_TB omega_TF sigma_B0 sigma_F0 tau_T T_M_max dT_M_max Kp Ki gear_ratio "
+    "B H h T_entry_C E_R nu_R mu_s slip_gain force_scale force_adapt"
 ).split()
+_OPTIONAL = ("P0", "omega_r", "sigma_B0", "sigma_F0", "Kp", "Ki")
+
+# Speed-PI tuning rule of the basic automation: crossover SPEED_PI_CROSSOVER on the rigid
+# drive inertia, PI zero at SPEED_PI_ZERO (a quarter of the crossover).
+SPEED_PI_CROSSOVER = 8.0  # rad/s
+SPEED_PI_ZERO = 2.0  # rad/s
 
 
 def _check(owner: str, name: str, value, optional: bool = False) -> None:
@@ -122,7 +132,20 @@ class StandParams:
 
     ``omega_r`` is the roll speed set point in rad/s; ``None`` means "derived
     from the pivot stand by mass flow" (mill presets).  ``P0`` is ``None`` unless
-    the steady rolling force is pinned to a constant.
+    the steady rolling force is pinned to a constant.  ``Kp``/``Ki`` are ``None``
+    unless pinned: the speed PI then follows the inertias by the tuning rule
+    (:meth:`speed_pi_gains`).  A boundary tension is given either as a force
+    (``T_B0``/``T_F0``, N, the published one-stand data) or as a stress
+    (``sigma_B0``/``sigma_F0``, Pa, the mill presets), never both: a stress stays
+    what it is when the width ``B`` or a thickness changes.  ``force_adapt`` is the
+    set-up model's force adaptation coefficient: the rolling force is
+    ``force_adapt`` times the formula's (the raw force).
+
+    Examples
+    --------
+    >>> s = StandParams("F3", J_L=1100.0)
+    >>> s.speed_pi_gains()   # (J_M + J_L) 8 rad/s, then x 2 rad/s
+    (104800.0, 209600.0)
     """
 
     name: str
@@ -146,6 +169,8 @@ class StandParams:
     omega_r: float | None = 2 * math.pi * 0.8
     T_B0: float = 0.0
     T_F0: float = 0.0
+    sigma_B0: float | None = None
+    sigma_F0: float | None = None
     zeta_B: float = 0.0
     zeta_F: float = 0.0
     omega_TB: float = 2 * math.pi * 14
@@ -153,8 +178,8 @@ class StandParams:
     tau_T: float = 0.003
     T_M_max: float = 4e6
     dT_M_max: float = 4e8
-    Kp: float = 1.04e5
-    Ki: float = 2.08e5
+    Kp: float | None = None
+    Ki: float | None = None
     gear_ratio: float = 1.0
     B: float = 1.14254
     H: float = 10.546e-3
@@ -165,25 +190,41 @@ class StandParams:
     mu_s: float = 0.3
     slip_gain: float = 1.0
     force_scale: float = 1.0
+    force_adapt: float = 1.0
 
     def __post_init__(self):
         if not isinstance(self.name, str) or not self.name:
             raise ParameterError(f"stand name {self.name!r} must be a non-empty string")
         owner = f"{self.name}."
         for n in _STAND_PARAMS:
-            _check(owner, n, getattr(self, n), optional=n in ("P0", "omega_r"))
+            _check(owner, n, getattr(self, n), optional=n in _OPTIONAL)
         if not self.h < self.H:
             raise ParameterError(f"{owner}h={self.h:g} m must be smaller than {owner}H={self.H:g} m (exit < entry)")
+        for stress, force in (("sigma_B0", "T_B0"), ("sigma_F0", "T_F0")):
+            if getattr(self, stress) is not None and getattr(self, force) != 0:
+                raise ParameterError(
+                    f"{owner}{stress} and {owner}{force} both given; valid: one of them (stress in Pa or force in N)"
+                )
+
+    def speed_pi_gains(self) -> tuple[float, float]:
+        """Speed-PI gains ``(Kp, Ki)``: the pinned values, else the tuning rule.
+
+        Rule: crossover 8 rad/s on the rigid drive inertia ``J_M + J_L / n^2``
+        (``Kp = 8 (J_M + J_L/n^2)``), PI zero at 2 rad/s (``Ki = 2 Kp``).
+        """
+        kp = self.Kp if self.Kp is not None else SPEED_PI_CROSSOVER * (self.J_M + self.J_L / self.gear_ratio**2)
+        ki = self.Ki if self.Ki is not None else SPEED_PI_ZERO * kp
+        return float(kp), float(ki)
 
     @property
     def sigma_b0(self) -> float:
-        """Back tension stress from the boundary force ``T_B0`` (Pa)."""
-        return self.T_B0 / (self.B * self.H)
+        """Boundary back tension stress (Pa): ``sigma_B0``, else ``T_B0 / (B H)``."""
+        return self.sigma_B0 if self.sigma_B0 is not None else self.T_B0 / (self.B * self.H)
 
     @property
     def sigma_f0(self) -> float:
-        """Front tension stress from the boundary force ``T_F0`` (Pa)."""
-        return self.T_F0 / (self.B * self.h)
+        """Boundary front tension stress (Pa): ``sigma_F0``, else ``T_F0 / (B h)``."""
+        return self.sigma_F0 if self.sigma_F0 is not None else self.T_F0 / (self.B * self.h)
 
 
 _LOOPER_PARAMS = "R1 R2 a H_p theta_ref J_lp D_lp m_rG K_p_theta K_i_theta T_lp_max rho_strip".split()
@@ -258,6 +299,9 @@ class MillParams:
         (deformation resistance follows the instantaneous roll speed).
     paper_mode : one stand as published: rolling force frozen at trim, tension
         forces constant (``T_B0``, ``T_F0``), no mass-flow dynamics.
+    strip_grade : steel grade of the strip, a name of :data:`vibctl.grades.GRADES`
+        (``"SPA-H"``, the measured passes, or ``"SPHC"``); it selects the
+        deformation-resistance law of the rolling-force model.
     """
 
     name: str
@@ -266,6 +310,7 @@ class MillParams:
     pivot: str = ""
     strain_rate: str = "setpoint"
     paper_mode: bool = False
+    strip_grade: str = "SPA-H"
     notes: Mapping[str, str] = field(default_factory=dict, compare=False, hash=False)
 
     def __post_init__(self):
@@ -291,6 +336,9 @@ class MillParams:
             raise ParameterError(f"{self.pivot}.omega_r (pivot stand) must be given")
         if self.strain_rate not in STRAIN_RATE_MODES:
             raise ParameterError(f"strain_rate={self.strain_rate!r}; valid: {', '.join(STRAIN_RATE_MODES)}")
+        from .grades import get_grade
+
+        get_grade(self.strip_grade)
         if self.paper_mode and len(self.stands) != 1:
             raise ParameterError("paper_mode is the one-stand published model: it needs exactly one stand")
 
@@ -315,7 +363,17 @@ class MillParams:
         raise ParameterError(f"unknown gap {name!r}; valid: {', '.join(self.gap_names) or '(none)'}")
 
 
-_MILL_OPTIONS = {"strain_rate": str, "pivot": str}
+_MILL_OPTIONS = {"strain_rate": str, "pivot": str, "strip_grade": str}
+# a boundary tension is a stress or a force: setting one clears the other
+_EXCLUSIVE = {"sigma_B0": ("T_B0", 0.0), "T_B0": ("sigma_B0", None),
+              "sigma_F0": ("T_F0", 0.0), "T_F0": ("sigma_F0", None)}
+
+
+def _suggest(name: str, valid) -> str:
+    valid = list(valid)
+    same = [v for v in valid if v.lower() == name.lower()]
+    close = same or difflib.get_close_matches(name, valid, n=3, cutoff=0.6)
+    return f" (did you mean {' or '.join(close)}?)" if close else ""
 
 
 def _coerce(name: str, text):
@@ -346,7 +404,12 @@ def apply_overrides(mill: MillParams, overrides: Mapping[str, object]) -> MillPa
 
     Names are ``NAME`` (every stand and gap that has it), ``STAND.NAME``
     (``F3.K``), ``GAP.NAME`` (``F2-F3.E_s``) or ``GAP.looper.NAME``; the mill
-    options ``strain_rate`` and ``pivot`` are set by their bare names.
+    options ``strain_rate``, ``pivot`` and ``strip_grade`` are set by their bare
+    names.  Setting a boundary tension as a stress (``sigma_B0``) clears its force
+    (``T_B0``) and vice versa.  A changed ``J_M``/``J_L`` moves the speed-PI gains
+    by the tuning rule unless ``Kp``/``Ki`` are pinned (see
+    :meth:`StandParams.speed_pi_gains`).  An unknown name is a
+    :class:`ParameterError` with close matches suggested.
 
     Examples
     --------
@@ -363,7 +426,11 @@ def apply_overrides(mill: MillParams, overrides: Mapping[str, object]) -> MillPa
     looper_names = set(_LOOPER_PARAMS)
 
     def set_stand(sname, key, raw):
-        stands[sname] = dataclasses.replace(stands[sname], **{key: _coerce(f"{sname}.{key}", raw)})
+        kw = {key: _coerce(f"{sname}.{key}", raw)}
+        if key in _EXCLUSIVE and kw[key] is not None:
+            other, cleared = _EXCLUSIVE[key]
+            kw[other] = cleared
+        stands[sname] = dataclasses.replace(stands[sname], **kw)
 
     def set_gap(gname, key, raw):
         g = gaps[gname]
@@ -394,7 +461,7 @@ def apply_overrides(mill: MillParams, overrides: Mapping[str, object]) -> MillPa
                     set_gap(gname, key, raw)
             else:
                 valid = sorted(stand_names | gap_names | looper_names | set(_MILL_OPTIONS))
-                raise ParameterError(f"unknown parameter {key!r}; valid names: {' '.join(valid)}")
+                raise ParameterError(f"unknown parameter {key!r}{_suggest(key, valid)}; valid names: {' '.join(valid)}")
         else:
             owner, key = parts[0], parts[-1]
             if owner in stands and len(parts) == 2 and key in stand_names:
@@ -403,8 +470,11 @@ def apply_overrides(mill: MillParams, overrides: Mapping[str, object]) -> MillPa
                 set_gap(owner, key, raw)
             elif owner not in stands and owner not in gaps:
                 raise ParameterError(
-                    f"unknown stand or gap {owner!r} in {full!r}; valid: {', '.join([*stands, *gaps])}"
+                    f"unknown stand or gap {owner!r} in {full!r}{_suggest(owner, [*stands, *gaps])}; "
+                    f"valid: {', '.join([*stands, *gaps])}"
                 )
             else:
-                raise ParameterError(f"unknown parameter {key!r} in {full!r}")
+                valid = stand_names if owner in stands else gap_names | looper_names
+                raise ParameterError(f"unknown parameter {key!r} in {full!r}{_suggest(key, valid)}; "
+                                     f"valid names: {' '.join(sorted(valid))}")
     return dataclasses.replace(mill, stands=tuple(stands.values()), gaps=tuple(gaps.values()), **mill_kw)

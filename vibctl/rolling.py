@@ -22,6 +22,7 @@ from dataclasses import dataclass
 
 import casadi as ca
 
+from .grades import DEFAULT_GRADE, get_grade
 from .params import ParameterError, StandParams
 
 __all__ = [
@@ -63,10 +64,9 @@ def strain_rate(N_rpm, R, H, eps):
     return (math.pi * N_rpm / 30.0) * _sqrt(R / H) / _sqrt(eps) * _log(1.0 / (1.0 - eps))
 
 
-def deformation_resistance(T_C, eps, eps_dot):
-    """Deformation resistance K_d in Pa (the design's MPa law times 1e6)."""
-    T = (T_C + 273.15) / 1000.0
-    return 5922.5e6 * math.exp(-2.95 * T) * eps ** (-0.01) * eps_dot**0.15
+def deformation_resistance(T_C, eps, eps_dot, grade: str = DEFAULT_GRADE):
+    """Deformation resistance K_d in Pa of strip grade ``grade`` (:mod:`vibctl.grades`)."""
+    return get_grade(grade).resistance(T_C, eps, eps_dot)
 
 
 def force_function_QP(l_c, h_m, eps):
@@ -79,7 +79,8 @@ def force_function_QP(l_c, h_m, eps):
 class PassState:
     """Steady state of one pass at given tensions and roll speed (SI units)."""
 
-    P: float  # rolling force, N
+    P: float  # rolling force, N (force_adapt x the formula's force)
+    P_raw: float  # the formula's rolling force before the set-up adaptation, N
     l_c: float  # flattened contact arc length, m
     l_c_rigid: float  # unflattened arc sqrt(R dh), m
     R_flat: float  # Hitchcock flattened radius l_c^2 / dh, m
@@ -90,29 +91,46 @@ class PassState:
     eps_dot: float  # 1/s
     sigma_b: float  # Pa
     sigma_f: float  # Pa
-    torque_arm_force: float  # B l_c Q_P: the force per Pa of (K_d - 0.7 q_b - 0.3 q_f), m^2
+    torque_arm_force: float  # force_adapt B l_c Q_P: the force per Pa of (K_d - 0.7 q_b - 0.3 q_f), m^2
+    grade: str = DEFAULT_GRADE
 
 
-def solve_pass(stand: StandParams, sigma_b: float, sigma_f: float, omega_L: float, tol: float = 1e-10) -> PassState:
+def solve_pass(stand: StandParams, sigma_b: float, sigma_f: float, omega_L: float, tol: float = 1e-10,
+               grade: str = DEFAULT_GRADE) -> PassState:
     """Steady rolling force of ``stand`` with tension stresses ``sigma_b``/``sigma_f`` (Pa).
 
     The Hitchcock flattening is solved as a fixed point in the contact arc
-    (a contraction: converges in ~10 iterations here).
+    (a contraction: converges in ~10 iterations here) on the formula's force
+    ``P_raw``; the set-up model's adaptation coefficient ``stand.force_adapt``
+    then scales it to ``P`` (adaptation corrects the model's output, as an
+    industrial set-up model does, so the contact arc stays the formula's).
+
+    Parameters
+    ----------
+    stand : the stand and its pass.
+    sigma_b, sigma_f : back and front tension stress, Pa.
+    omega_L : roll speed, rad/s (enters through the strain rate).
+    tol : relative tolerance of the flattening fixed point.
+    grade : strip grade (:func:`vibctl.grades.grade_names`).
+
+    Returns
+    -------
+    PassState
 
     Examples
     --------
     >>> from vibctl.presets import load_preset
     >>> F3 = load_preset("csp-f2-f4").stand("F3")
     >>> ps = solve_pass(F3, 60.24e6, 60.15e6, F3.omega_r)
-    >>> round(ps.P / 1e6, 1)  # MN; measured mean 25.165 MN
-    24.2
+    >>> round(ps.P_raw / 1e6, 1)  # MN; measured mean 25.165 MN
+    25.7
     """
     s = stand
     dh = s.H - s.h
     eps = dh / s.H
     N_rpm = omega_L * 30.0 / math.pi
     eps_dot = strain_rate(N_rpm, s.R, s.H, eps)
-    K_d = deformation_resistance(s.T_entry_C, eps, eps_dot)
+    K_d = deformation_resistance(s.T_entry_C, eps, eps_dot, grade)
     K_dq = K_d - 0.7 * sigma_b - 0.3 * sigma_f
     if K_dq <= 0:
         raise ParameterError(
@@ -136,9 +154,10 @@ def solve_pass(stand: StandParams, sigma_b: float, sigma_f: float, omega_L: floa
     else:  # pragma: no cover - the map is a contraction for physical data
         raise ParameterError(f"{s.name}: Hitchcock flattening did not converge (check E_R, R, H, h)")
     Q = force_function_QP(l_c, h_m, eps)
-    P = s.force_scale * s.B * l_c * Q * K_dq
+    P_raw = s.force_scale * s.B * l_c * Q * K_dq
     return PassState(
-        P=P,
+        P=s.force_adapt * P_raw,
+        P_raw=P_raw,
         l_c=l_c,
         l_c_rigid=l_rigid,
         R_flat=l_c**2 / dh,
@@ -149,7 +168,8 @@ def solve_pass(stand: StandParams, sigma_b: float, sigma_f: float, omega_L: floa
         eps_dot=eps_dot,
         sigma_b=sigma_b,
         sigma_f=sigma_f,
-        torque_arm_force=s.force_scale * s.B * l_c * Q,
+        torque_arm_force=s.force_adapt * s.force_scale * s.B * l_c * Q,
+        grade=grade,
     )
 
 

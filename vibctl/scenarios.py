@@ -7,9 +7,15 @@ field record the scenario reproduces (DESIGN section 3):
 * ``steady``: rolling at the set point, excitation on.
 * ``bite``: the strip head is bitten by the stand after the pivot (F4 at 1.64 s in
   the F3 record); before it, that stand runs empty and the pivot has no front
-  tension. Load ramps in over 10 ms, the looper's tension feedforward over 0.3 s.
+  tension. Load ramps in over the head's transit of the roll gap (contact arc /
+  entry speed, 9 ms at F4), the looper's tension feedforward over 0.3 s.
 * ``tail-out``: the tail leaves the stand before the pivot (F2 at 4.78 s in the F3
   record); the pivot loses its back tension. Stands further upstream are empty.
+  The load of the stand the tail leaves ramps out over the tail's transit of its
+  roll gap (contact arc / entry speed, 0.11 s at F2) ending at the event, when the
+  span loses its tension: a strip end leaves the arc gradually (the tension torques
+  act on the roll only through the strip in the arc), and a faster release would
+  unwind the spindle violently enough to spin the emptied roll backwards.
 * ``impact``: excitation off, a 10 % rolling-force step on the pivot stand at
   0.5 s, then free decay (the damping test).
 * ``paper-fig4``: one stand, three 2 s phases: both tensions, no back tension,
@@ -26,7 +32,7 @@ import numpy as np
 
 from .params import ParameterError
 
-__all__ = ["Scenario", "SCENARIOS", "get_scenario", "scenario_names"]
+__all__ = ["Scenario", "SCENARIOS", "get_scenario", "scenario_names", "gap_transit_s"]
 
 SETTLE_S = 0.2  # s: start-up transient excluded from every window
 BITE_RAMP_S = 0.010
@@ -36,6 +42,23 @@ TAIL_RAMP_S = 0.010
 
 def _ramp(t, t0, width):
     return np.clip((t - t0) / width, 0.0, 1.0)
+
+
+def gap_transit_s(model, stand: str) -> float:
+    """Time a strip end needs to pass the roll gap of ``stand`` (s): contact arc / entry speed.
+
+    Examples
+    --------
+    >>> from vibctl.model import build_model
+    >>> from vibctl.presets import load_preset
+    >>> m = build_model(load_preset("csp-f2-f4"))
+    >>> round(gap_transit_s(m, "F2"), 3), round(gap_transit_s(m, "F4"), 4)
+    (0.113, 0.0091)
+    """
+    s = model.mill.stand(stand)
+    w = model.nominal_schedule[model.schedule_index(f"{stand}.omega_ref")] / s.gear_ratio
+    v_in = (1.0 + model.slip0[stand]) * s.R * w * s.h / s.H
+    return float(model.passes[stand].l_c / v_in)
 
 
 @dataclass(frozen=True)
@@ -79,7 +102,7 @@ class Scenario:
                     set_(f"{g}.present", 0.0)
                     set_(f"{g}.looper_ff", 0.0)
                 set_("exit_tension", 0.0)
-                set_(f"{names[ip + 1]}.load", _ramp(t, te, BITE_RAMP_S))
+                set_(f"{names[ip + 1]}.load", _ramp(t, te, gap_transit_s(model, names[ip + 1])))
                 g = mill.gap_names[ip]
                 set_(f"{g}.present", (t >= te).astype(float))
                 set_(f"{g}.looper_ff", _ramp(t, te, LOOPER_RAMP_S))
@@ -95,7 +118,10 @@ class Scenario:
                     set_(f"{g}.looper_ff", 0.0)
                 if ip - 1 > 0:
                     set_("entry_tension", 0.0)
-                set_(f"{names[ip - 1]}.load", 1.0 - _ramp(t, te, TAIL_RAMP_S))
+                # the tail crosses the roll gap during the transit before te (the load and the tension
+                # torques it carries ramp out); at te it is out and the span loses its tension
+                tr_s = gap_transit_s(model, names[ip - 1])
+                set_(f"{names[ip - 1]}.load", 1.0 - _ramp(t, te - tr_s, tr_s))
                 g = mill.gap_names[ip - 1]
                 set_(f"{g}.present", (t < te).astype(float))
                 set_(f"{g}.looper_ff", (t < te).astype(float))

@@ -78,7 +78,10 @@ def trim(model: MillModel, p: np.ndarray | None = None, x0: np.ndarray | None = 
     ----------
     model : the plant from :func:`vibctl.model.build_model`.
     p : schedule (defaults to the nominal one); excitation is switched off and the
-        speed loops closed for the solve, whatever ``p`` says.
+        speed loops closed for the solve, whatever ``p`` says.  If ``p`` opens the
+        speed loops (``speed_loop = 0``, controller ``none``), the returned state
+        holds the solved motor torque as the constant torque reference (the
+        speed integrator carries it) and the returned schedule keeps the loops open.
     x0 : initial guess (default :func:`initial_guess`).
     tol : accepted scaled residual max |f_k| / scale_k in 1/s.
 
@@ -101,8 +104,10 @@ def trim(model: MillModel, p: np.ndarray | None = None, x0: np.ndarray | None = 
     1.73
     """
     p = model.nominal_schedule.copy() if p is None else np.asarray(p, dtype=float).copy()
+    i_loop = model.schedule_index("speed_loop")
+    open_loop = p[i_loop] < 0.5
     p[model.schedule_index("excitation")] = 0.0
-    p[model.schedule_index("speed_loop")] = 1.0
+    p[i_loop] = 1.0
     x = initial_guess(model, p) if x0 is None else np.asarray(x0, dtype=float).copy()
     nu = model.nu
     # unknown layout: states, except tensions of looper-less present gaps, which swap with
@@ -164,5 +169,9 @@ def trim(model: MillModel, p: np.ndarray | None = None, x0: np.ndarray | None = 
     if np.any(x[[model.index(f"{g}.tension") for g in model.gaps]] < -1e-6):
         raise TrimError("the steady state has a negative strip tension: no taut-strip operating point exists")
     u = np.zeros(nu)
+    if open_loop:  # constant torque reference = the trim motor torque (no feedforward, no PI)
+        for s in model.stands:
+            x[model.index(f"{s}.speed_int")] = x[model.index(f"{s}.motor_torque")]
+        p[i_loop] = 0.0
     y = np.asarray(model.y(x, u, p, 0.0)).ravel()
     return Trim(x=x, u=u, p=p, outputs=dict(zip(model.output_names, y)), residual=res)
