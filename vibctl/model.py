@@ -21,8 +21,9 @@ Per stand ``S`` (drive, actuator and basic speed PI; design reference sections 2
     T_ML = K (1 - dtheta^2 / 6) dtheta + C (1 + gamma dw^2) dw,     dw = w_M / n - w_L
     T_L  = P R mu + (T_B - T_F) R,   mu = a exp(-b R w_L + c)
     P    = B l_c' Q_P (K_d - 0.7 s_b - 0.3 s_f) (1 + kappa cos(w_r t) cos(z_a w_r t))
-    tau_T dT_M/dt = sat(T_ref) - T_M,   T_ref = x_I + K_p e + u_T,   dx_I/dt = K_i e,
-    e = w_ref + u_w + (looper trim) - w_M
+    tau_T dT_M/dt = sat(T_ref) - T_M,   T_ref = x_I + K_p e + u_T + s lambda T_ff,   dx_I/dt = K_i e,
+    e = s (w_ref + u_w + (looper trim) - w_M),   s: speed_loop (basic automation on), T_ff: set-up
+    load-torque feedforward; P is force_adapt x the formula's force (output S.rolling_force_raw)
 
 Per gap ``G`` between stand i and i+1 (tension stress s in Pa)::
 
