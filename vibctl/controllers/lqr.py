@@ -699,9 +699,10 @@ def _with_feedforward(model, d: LQRDesign, bandwidth_hz: float = 5.0, mode: str 
 # --------------------------------------------------------------------------
 #: Default drive-side weights: shaft torque and twist rate of the loaded stands.
 DRIVE_WEIGHTS = LQRWeights()
-#: Default tension-channel weights: a tenth of the drive weights plus the gaps' tensions, the
-#: largest scale whose inputs stay inside the looper / speed-trim limits in ``steady`` on csp-f2-f4.
-TENSION_WEIGHTS = LQRWeights(shaft_torque=1.0, twist_rate=1.6, roll_speed=1.6, tension=0.1)
+#: Default tension-channel weights: 0.15 of the drive weights plus the gaps' tensions, about the
+#: largest scale whose inputs stay inside the looper / speed-trim limits in ``steady`` on csp-f2-f4
+#: (F3-F4 looper trim peak 8.4e4 of 1e5 N m; 2x saturates it).
+TENSION_WEIGHTS = LQRWeights(shaft_torque=1.5, twist_rate=2.4, roll_speed=2.4, tension=0.15)
 #: Default combined weights: the drive weights plus the gaps' tensions.
 COMBINED_WEIGHTS = LQRWeights(shaft_torque=10.0, twist_rate=16.0, roll_speed=16.0, tension=1.0)
 
