@@ -77,8 +77,8 @@ def test_page_python_blocks_run(page, monkeypatch, tmp_path):
     for i, code in enumerate(blocks):
         exec(compile(code, f"docs/{page}[block {i}]", "exec"), ns)
     if page == "getting-started.md":
-        # the page quotes F3's mode under the PI baseline (19.64 Hz, zeta 0.033) and the tail-out growth
-        assert abs(ns["mode"].freq_hz - 19.64) < 0.05 and abs(ns["mode"].zeta - 0.033) < 0.003
+        # the page quotes F3's mode under the PI baseline (20.01 Hz, zeta 0.070) and the tail-out growth
+        assert abs(ns["mode"].freq_hz - 20.01) < 0.05 and abs(ns["mode"].zeta - 0.070) < 0.003
         assert ns["after"] > ns["before"]
     import matplotlib.pyplot as plt
 
