@@ -30,13 +30,13 @@ def _osc(m, stand="F3", window="after"):
 def test_tail_out_drive_damping_and_output_feedback(tail_out):
     pi, sf, of = (tail_out[n] for n in ("pi", "lqr-drive", "lqr-drive+ekf"))
     assert all(m["status"] == "ok" for m in tail_out.values())
-    # DESIGN 5: damping alone <= 35 % of PI (measured 27 %); with the load-torque estimate fed
-    # forward <= 20 % (measured ~10 %)
+    # DESIGN 5: damping alone <= 35 % of PI (measured 20.3 %); with the load-torque estimate fed
+    # forward <= 20 % (measured 6.4 %)
     assert _osc(sf) <= 0.35 * _osc(pi)
     assert _osc(of) <= 0.20 * _osc(pi)
     # output feedback keeps >= 80 % of the state-feedback reduction
     assert (_osc(pi) - _osc(of)) >= 0.8 * (_osc(pi) - _osc(sf))
-    # the EKF's shaft-torque estimate: RMS error <= 2 % of the mean shaft torque (measured ~0.4 %)
+    # the EKF's shaft-torque estimate: RMS error <= 2 % of the mean shaft torque (measured 0.25 %)
     for w in ("before", "after"):
         f3 = of["windows"][w]["F3"]
         assert f3["shaft_torque_est_rms_err_Nm"] <= 0.02 * f3["shaft_torque_mean_Nm"]
@@ -48,7 +48,7 @@ def test_cli_closed_loop_modes_pin_the_damping(capsys):
     assert main(["linearize", "--preset", "csp-f2-f4", "--controller", "lqr-drive", "--json"]) == 0
     modes = json.loads(capsys.readouterr().out)["modes"]
     f3 = [m for m in modes if m["stand"] == "F3" and 5.0 <= m["freq_hz"] <= 60.0]
-    # DESIGN 5: drive-side LQR closed-loop torsional damping >= 0.5 at nominal (measured 0.63)
+    # DESIGN 5: drive-side LQR closed-loop torsional damping >= 0.5 at nominal (measured 0.591, its 21.9 Hz mode)
     assert f3 and min(m["zeta"] for m in f3) >= 0.5
     assert main(["linearize", "--preset", "csp-f2-f4", "--controller", "pi", "--json"]) == 0
     modes_pi = json.loads(capsys.readouterr().out)["modes"]

@@ -150,9 +150,9 @@ def test_drive_damps_f3_at_nominal(preset):
     ol = torsional_mode(linearize(m, tr), "F3")
     d = design_drive(m, tr, dt=DT)
     md = torsional_mode_cl(d, "F3")
-    # target 0.5 (DESIGN section 5); measured 0.670 (csp-f3) and 0.625 (csp-f2-f4) from 0.079 / 0.033
+    # target 0.5 (DESIGN section 5); measured 0.670 (csp-f3) and 0.938 (csp-f2-f4: its 11.4 Hz closed-loop mode carries the most F3 twist) from 0.079 / 0.070
     assert md.zeta >= 0.5 and ol.zeta < 0.1
-    # every 5-60 Hz mode F3's twist takes part in (>= 5 %) is damped too (measured >= 0.576)
+    # every 5-60 Hz mode F3's twist takes part in (>= 5 %) is damped too (measured >= 0.591)
     assert min_damping_cl(d, "F3") >= 0.5
     # within limits: the linear responses to the impact's 10 % load step and to the steady tooth
     # lines stay inside the drive's headroom (csp-f2-f4, F3: step -1.24 / +0.28 MN m, tooth lines
@@ -178,7 +178,7 @@ def test_drive_damping_over_the_operating_envelope(preset):
         assert spectral_radius_cl(dn, plant=lin) < 1.0, pt.label
         zf = min(torsional_mode_cl(dn, "F3", plant=lin).zeta, min_damping_cl(dn, "F3", plant=lin))
         worst_sched, worst_fixed = min(worst_sched, z), min(worst_fixed, zf)
-    # target 0.3; measured worst 0.669 / 0.574 (scheduled) and 0.664 / 0.570 (fixed), csp-f3 / csp-f2-f4
+    # target 0.3; measured worst 0.669 / 0.564 (scheduled) and 0.664 / 0.554 (fixed), csp-f3 / csp-f2-f4
     assert worst_sched >= 0.3
     assert worst_fixed >= 0.3
 
@@ -210,7 +210,7 @@ def _decay_modes(result, t0=0.5, t1=1.0):
 @pytest.mark.parametrize("preset", ["csp-f3", "csp-f2-f4"])
 def test_impact_free_decay_is_damped_for_every_gamma(preset):
     m_nom, _ = plant(preset)
-    # the identification sees the baseline's light damping (linear 0.079 / 0.033; measured 0.074 / 0.018)
+    # the identification sees the baseline's light damping (linear 0.079 / 0.070)
     f_pi, z_pi = _decay_modes(simulate(m_nom, get_scenario("impact"), SpeedPI()))
     assert z_pi.size and np.max(z_pi) < 0.15
     for gamma in (-1.0, 0.0, 1.0):
@@ -218,7 +218,7 @@ def test_impact_free_decay_is_damped_for_every_gamma(preset):
         r = simulate(m, get_scenario("impact"), LQRDrive())
         assert r.status == "ok"
         f, z = _decay_modes(r)
-        # target 0.3; measured 23.4 Hz zeta 0.67 (csp-f3) and 21.2-21.6 Hz zeta 0.59-0.60 (csp-f2-f4)
+        # target 0.3; measured 23.4 Hz zeta 0.67 (csp-f3); csp-f2-f4 damping_ratio_est 0.58 at gamma 0
         assert z.size and np.min(z) >= 0.3, (gamma, f, z)
         # the library estimator on the trend-free record: no decay found (None: fewer than
         # 2 cycles above the floor, which a zeta > 0.5 decay gives) or a ratio above the target
@@ -243,7 +243,7 @@ def test_tail_out_oscillation_against_the_baseline():
         for s in m.stands:
             assert np.max(np.abs(r[f"{s}.motor_torque"])) <= m.mill.stand(s).T_M_max
         ratios[name] = f3_osc(r, "after") / base
-    # targets 0.35 (damping) and 0.20 (disturbance rejected); measured 0.267, 0.070, 0.062
+    # targets 0.35 (damping) and 0.20 (disturbance rejected); measured 0.203, 0.027, 0.027
     assert ratios["damping"] <= 0.35
     assert ratios["internal model"] <= 0.20
     assert ratios["feedforward of true d"] <= 0.20
@@ -276,8 +276,8 @@ def test_feedforward_lead_compensates_a_lagging_estimate():
     late = f3_osc(simulate(m, sc, TrueDisturbance(_LaggedNoisyEstimate(LQRDrive(), 4, 1e4))), "after")
     lead = f3_osc(simulate(m, sc, TrueDisturbance(_LaggedNoisyEstimate(LQRDrive(feedforward_lead=4), 4, 1e4))),
                   "after")
-    # 4 ms of lag is 24-26 degrees at the tooth lines: measured 0.143 of PI; predicting the line
-    # states 4 samples ahead restores 0.062, the exact estimate's figure (noise 1e4 N m, the
+    # 4 ms of lag is 29 degrees at the 20 Hz tooth line: measured 0.114 of PI; predicting the line
+    # states 4 samples ahead gives 0.032 (the exact estimate's figure 0.027) (noise 1e4 N m, the
     # torque-sensor level, is filtered out by the line observer)
     assert lead <= 0.10 * base
     assert lead < 0.8 * late
@@ -292,7 +292,7 @@ def test_output_feedback_with_the_ekf_rejects_the_tooth_lines():
     # the EKF's d lags the tooth lines by 25-29 degrees (its docstring), about 5 samples at 17.6 Hz
     r = simulate(m, sc, LQRDrive(feedforward_lead=5), estimator=MillEKF())
     assert r.status == "ok"
-    # target 0.20 with the estimate fed forward; measured 0.084 (lead 0: 0.183; no feedforward: 0.27)
+    # target 0.20 with the estimate fed forward; measured 0.046 (0.1's plant: 0.084)
     assert f3_osc(r, "after") <= 0.20 * base
 
 
@@ -301,7 +301,7 @@ def test_events_are_scheduled_and_leave_no_steady_trim():
     c = LQRDrive()
     r = simulate(m, get_scenario("tail-out"), c, duration=3.0)
     st = c.stats()
-    # two new designs: F2 empties first (its load ramps out over the tail's 0.11 s transit of the gap,
+    # two new designs: F2 empties first (its load ramps out over the tail's 0.105 s transit of the gap,
     # the span still under tension), then the span loses its strip; no fallback
     assert st["redesigns"] == 2 and st["fallbacks"] == 0
     post = c.design  # the gain in use after the event: designed without the empty gap's states
@@ -328,14 +328,14 @@ def test_tension_channel_adds_damping_within_realistic_inputs():
     rp = simulate(m, sc, SpeedPI())
     r = simulate(m, sc, c)
     assert r.status == "ok"
-    # measured 0.886 of PI's F3 oscillation
+    # measured 0.860 of PI's F3 oscillation
     assert f3_osc(r, "all") < f3_osc(rp, "all")
     w = compute_metrics(r)["windows"]["all"]
     for g in m.gaps:
-        # target 10 % (aim 5 %); measured 2.1 % / 5.4 %
+        # target 10 % (aim 5 %); measured 1.0 % / 7.2 %
         assert w[g]["tension_dev_rms_Pa"] <= 0.10 * w[g]["tension_mean_Pa"], g
     # the linear tooth-forcing prediction of the looper torques matches the nonlinear run
-    # (measured 8.2e4 vs 8.3e4 N m; 20 % allows for the ripple lines the linear check omits)
+    # (F3-F4 looper peak 8.4e4 N m in the run; 20 % allows for the ripple lines the linear check omits)
     pred = dict(zip(d.inputs, _tooth_peak(d, m)))
     for name in ("F2-F3.looper_torque", "F3-F4.looper_torque"):
         assert abs(pred[name] - np.max(np.abs(r[name]))) < 0.2 * pred[name]
@@ -362,8 +362,8 @@ def test_kq_path_is_weak_within_the_tension_band():
                      np.mean(r["F3-F4.tension"][after]))
     rise = res[False][1] - res[False][0]
     taken_back = (res[False][1] - res[True][1]) / rise
-    assert res[True][2] > res[False][2]  # the front tension went up (measured +3.4 MPa by 5.3-5.8 s)
-    # measured 2.4 % of the rise; the quasi-static bound is 0.3 * 6 / (0.7 * 60) = 4.3 %
+    assert res[True][2] > res[False][2]  # the front tension went up (measured +3.6 MPa by 5.3-5.8 s)
+    # measured 2.5 % of the rise; the quasi-static bound is 0.3 * 6 / (0.7 * 60) = 4.3 %
     assert 0.0 < taken_back < 0.10
 
 

@@ -329,7 +329,7 @@ def expected_load_rate(model: MillModel) -> dict[str, float]:
     >>> m = build_model(load_preset("csp-f2-f4"))
     >>> r = expected_load_rate(m); T = nominal_torques(m)
     >>> {s: round(r[s] * 1e-3 / T[s], 5) for s in m.stands}     # per 1 ms, relative to T_nom
-    {'F2': 0.0, 'F3': 0.00168, 'F4': 0.0}
+    {'F2': 0.0, 'F3': 0.0017, 'F4': 0.0}
     """
     tens = stand_tensions(model.mill)
     Tn = nominal_torques(model)

@@ -23,7 +23,7 @@ rate (1/s).  The table below carries the coefficients and their source.
 Examples
 --------
 >>> round(deformation_resistance(971.53, 0.5, 44.0, "SPA-H") / 1e6, 1)   # MPa
-267.7
+267.5
 >>> grade_names()
 ('SPA-H', 'SPHC')
 """

@@ -122,8 +122,8 @@ def solve_pass(stand: StandParams, sigma_b: float, sigma_f: float, omega_L: floa
     >>> from vibctl.presets import load_preset
     >>> F3 = load_preset("csp-f2-f4").stand("F3")
     >>> ps = solve_pass(F3, 60.24e6, 60.15e6, F3.omega_r)
-    >>> round(ps.P_raw / 1e6, 1)  # MN; measured mean 25.165 MN
-    25.7
+    >>> round(ps.P_raw / 1e6, 1), round(ps.P / 1e6, 2)  # MN; measured mean 25.165 MN
+    (26.3, 25.17)
     """
     s = stand
     dh = s.H - s.h

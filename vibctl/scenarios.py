@@ -8,11 +8,11 @@ field record the scenario reproduces (DESIGN section 3):
 * ``bite``: the strip head is bitten by the stand after the pivot (F4 at 1.64 s in
   the F3 record); before it, that stand runs empty and the pivot has no front
   tension. Load ramps in over the head's transit of the roll gap (contact arc /
-  entry speed, 9 ms at F4), the looper's tension feedforward over 0.3 s.
+  entry speed, 8 ms at F4), the looper's tension feedforward over 0.3 s.
 * ``tail-out``: the tail leaves the stand before the pivot (F2 at 4.78 s in the F3
   record); the pivot loses its back tension. Stands further upstream are empty.
   The load of the stand the tail leaves ramps out over the tail's transit of its
-  roll gap (contact arc / entry speed, 0.11 s at F2) ending at the event, when the
+  roll gap (contact arc / entry speed, 0.105 s at F2) ending at the event, when the
   span loses its tension: a strip end leaves the arc gradually (the tension torques
   act on the roll only through the strip in the arc), and a faster release would
   unwind the spindle violently enough to spin the emptied roll backwards.
@@ -53,7 +53,7 @@ def gap_transit_s(model, stand: str) -> float:
     >>> from vibctl.presets import load_preset
     >>> m = build_model(load_preset("csp-f2-f4"))
     >>> round(gap_transit_s(m, "F2"), 3), round(gap_transit_s(m, "F4"), 4)
-    (0.113, 0.0091)
+    (0.105, 0.0083)
     """
     s = model.mill.stand(stand)
     w = model.nominal_schedule[model.schedule_index(f"{stand}.omega_ref")] / s.gear_ratio
