@@ -18,6 +18,7 @@ nav:
   - Getting started: getting-started.md
   - The model: model.md
   - Scenarios and metrics: scenarios-metrics.md
+  - Field conditions: field-conditions.md
   - Adding a controller: controllers.md
   - Tension channel: tension-channel.md
   - CLI and file formats: cli.md

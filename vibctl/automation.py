@@ -90,6 +90,12 @@ class BasicAutomation:
     y_names : names of the readings the automation receives.
     speed_loop : run the speed PI loops (False: feedforward only, as for ``none``).
 
+    Attributes
+    ----------
+    applied : torque reference per stand (N m) that acted on the plant during the last sample
+        (kept current by the simulator; what the drive sent, so an estimator may use it).
+    rejected : implausible speed readings replaced so far.
+
     Examples
     --------
     >>> from vibctl.model import build_model
@@ -137,6 +143,9 @@ class BasicAutomation:
         self._y_last = np.asarray(trim.x, dtype=float)[[model.index(n) for n in names]] if all(
             n in model.state_names for n in names) else np.zeros(len(names))
         self.torque_reference_trim = self.x_I + self.feedforward(trim.p)
+        # the automation's torque reference (N m per stand) that acted during the last sample; the
+        # simulator keeps it current: the plant's torque reference was this + the controller's trim
+        self.applied = self.torque_reference_trim.copy()
 
     def feedforward(self, p: np.ndarray) -> np.ndarray:
         """Set-up load-torque feedforward (N m per stand) for the schedule ``p`` (cached)."""

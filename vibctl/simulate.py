@@ -7,6 +7,13 @@ as one CasADi ``mapaccum`` call over the whole record.
 
 The simulator knows controllers and estimators only through their small
 interfaces (:mod:`vibctl.controllers.base`, :class:`Estimator`).
+
+``conditions="field"`` (DESIGN section 6) gives them what a drive has: delayed
+readings (:mod:`vibctl.sensors`), one sample of computation delay, the detected
+schedule (:mod:`vibctl.events`) and the basic automation run discretely on the
+readings (:mod:`vibctl.automation`); ``plant_overrides`` make the plant differ from
+the design model and ``faults`` (:mod:`vibctl.faults`) inject sensor and actuator
+faults.
 """
 from __future__ import annotations
 
@@ -42,6 +49,14 @@ class Estimator(Protocol):
     ``reset(ctx, y_names)`` once; then each sample ``update(y, u_prev, p, t)``
     returns ``(x_hat, d_hat)``: the plant-state estimate and the estimated extra
     load torque per stand (N m, positive braking the roll; or ``None``).
+
+    ``u_prev`` is the controller's command that acted on the plant during the last
+    sample (under field conditions: the one computed a sample before that).  Under
+    field conditions ``y`` is delayed by ``ctx.meas_delay_steps`` samples and may hold
+    NaN (a missing reading), ``p`` is the detected schedule, and the basic automation's
+    torque (``ctx.automation``, a deterministic function of the readings) adds to the
+    torque trim.  An optional ``stats()`` may report ``restarts`` and
+    ``rejected_measurements``.
     """
 
     name: str
@@ -382,6 +397,7 @@ def simulate(model: MillModel, scenario: Scenario, controller, estimator=None, *
                 det_first = False
                 p_k = det.update(t[k], y, meas.names, P[i_ref, k], float(controller.speed_loop))
                 P_obs[:, k] = p_k
+                auto.applied = T_auto_log[:, k - 1] if k else auto.torque_reference_trim
             else:
                 p_k = P[:, k]
             c0 = time.perf_counter()
