@@ -288,12 +288,12 @@ def test_cli_records_conditions(tmp_path, capsys):
     out = tmp_path / "run"
     assert main(["simulate", "--preset", "csp-f2-f4", "--scenario", "tail-out", "--controller", "pi",
                  "--conditions", "field", "--plant-set", "F3.K=9.35e6", "--sensor", "omega_noise=4e-3",
-                 "--fault", "spike:F3.omega_M@4.9=1000", "--set", "F3.C=500", "--duration", "1.2",
+                 "--fault", "spike:F3.omega_M@4.90=1000", "--set", "F3.C=500", "--duration", "1.2",
                  "--no-plots", "--out", str(out)]) == 0
     m = json.loads((out / "metrics.json").read_text())
     assert m["conditions"] == "field" and m["plant_overrides"] == {"F3.K": "9.35e6"}
     assert m["overrides"] == {"F3.C": "500"} and m["sensor"]["omega_noise"] == 4e-3
-    assert m["sensor"]["delay_steps"] == 1 and m["faults"] == ["spike:F3.omega_M@4.9=1000"]
+    assert m["sensor"]["delay_steps"] == 1 and m["faults"] == ["spike:F3.omega_M@4.90=1000"]  # as given
     for k in ("overruns", "estimator_restarts", "rejected_measurements", "faults", "step_time_ms_p99"):
         assert k in m["solver"]
     assert main(["linearize", "--preset", "csp-f3", "--conditions", "field", "--json"]) == 0

@@ -36,7 +36,7 @@ from __future__ import annotations
 
 import math
 import re
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -73,6 +73,7 @@ class Fault:
     t0: float
     duration: float | None = None
     value: float | None = None
+    given: str | None = field(default=None, compare=False, repr=False)  # the spec string as written
 
     def __post_init__(self):
         if self.kind not in FAULT_KINDS:
@@ -105,7 +106,7 @@ class Fault:
         return s
 
     def __str__(self) -> str:
-        return self.spec
+        return self.given or self.spec
 
     @property
     def actuator(self) -> bool:
@@ -152,7 +153,8 @@ def parse_fault(spec) -> Fault:
         except ValueError:
             raise ParameterError(f"fault {spec!r}: {what} {text!r} is not a number") from None
 
-    return Fault(kind, m["sig"].strip(), num(m["t0"], "T0"), num(m["dur"], "DURATION"), num(m["val"], "VALUE"))
+    return Fault(kind, m["sig"].strip(), num(m["t0"], "T0"), num(m["dur"], "DURATION"), num(m["val"], "VALUE"),
+                 given=spec.strip())
 
 
 def parse_faults(specs) -> tuple[Fault, ...]:
