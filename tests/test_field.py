@@ -298,3 +298,43 @@ def test_cli_records_conditions(tmp_path, capsys):
         assert k in m["solver"]
     assert main(["linearize", "--preset", "csp-f3", "--conditions", "field", "--json"]) == 0
     assert json.loads(capsys.readouterr().out.splitlines()[-1])["conditions"] == "field"
+
+
+class CountingEstimator:
+    """A measurement-only estimator (the trim state, readings copied in) that reports restarts and rejections."""
+
+    name = "counting"
+
+    def reset(self, ctx, y_names):
+        self.x0, self.idx = ctx.trim.x.copy(), [ctx.model.index(n) for n in y_names]
+        self.calls, self.nan_seen = 0, 0
+
+    def update(self, y, u_prev, p, t):
+        self.calls += 1
+        self.nan_seen += int(np.isnan(y).any())
+        x = self.x0.copy()
+        x[self.idx] = np.where(np.isfinite(y), y, x[self.idx])
+        return x, None
+
+    def stats(self):
+        return {"restarts": 2, "rejected_measurements": 5}
+
+
+def test_estimator_stats_reach_solver_and_status(mill_model):
+    est = CountingEstimator()
+    r = simulate(mill_model, get_scenario("steady"), SpeedPI(), est, duration=0.1, conditions="field",
+                 faults=["dropout:F3.motor_torque@0.05+0.01"])
+    assert r.solver["estimator_restarts"] == 2 and r.solver["rejected_measurements"] == 5
+    assert r.status == "estimator_restart"
+    assert est.calls == 100 and est.nan_seen == 10  # 10 samples of dropout delivered as NaN
+    assert "F3.shaft_torque_est" in r.signals
+
+
+def test_cli_compare_under_field(tmp_path, capsys):
+    out = tmp_path / "cmp"
+    assert main(["compare", "--preset", "csp-f2-f4", "--scenario", "tail-out", "--controllers", "none,pi",
+                 "--conditions", "field", "--duration", "1.1", "--out", str(out)]) == 0
+    doc = json.loads((out / "metrics.json").read_text())
+    assert doc["conditions"] == "field"
+    assert all(m["conditions"] == "field" and m["status"] == "ok" for m in doc["controllers"].values())
+    assert "Conditions: <b>field</b>" in (out / "report.html").read_text()
