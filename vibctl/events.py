@@ -52,7 +52,8 @@ TENSION_LOST_SAMPLES = 3
 
 
 def _ramp(t, t0, width):
-    return float(np.clip((t - t0) / width, 0.0, 1.0))
+    r = (t - t0) / width
+    return 0.0 if r <= 0.0 else (1.0 if r >= 1.0 else r)
 
 
 class EventDetector:
@@ -149,9 +150,12 @@ class EventDetector:
         -------
         numpy.ndarray : schedule vector, layout of ``model.schedule_names``.
         """
-        names = list(y_names)
-        sig = np.array([y[names.index(f"{g.name}.tension")] if f"{g.name}.tension" in names else np.nan
-                        for g in self.gaps])
+        if getattr(self, "_y_names", None) != tuple(y_names):
+            names = list(y_names)
+            self._y_names = tuple(y_names)
+            self._i_sig = np.array([names.index(f"{g.name}.tension") if f"{g.name}.tension" in names else -1
+                                    for g in self.gaps], dtype=int)
+        sig = np.where(self._i_sig >= 0, np.asarray(y, dtype=float)[self._i_sig], np.nan) if self.gaps else np.zeros(0)
         if not self.started:
             self._init_state(sig)
         f, h = self._f_line[0], self._h_line[0]
