@@ -338,3 +338,17 @@ def test_cli_compare_under_field(tmp_path, capsys):
     assert doc["conditions"] == "field"
     assert all(m["conditions"] == "field" and m["status"] == "ok" for m in doc["controllers"].values())
     assert "Conditions: <b>field</b>" in (out / "report.html").read_text()
+
+
+def test_true_schedule_and_plant_stay_hidden(mill_model):
+    # impact: the true force factor of F3 steps to 1.1 at 0.5 s; the controller only has the set-up value
+    p = Probe()
+    r = simulate(mill_model, get_scenario("impact"), p, duration=0.7, conditions="field",
+                 plant_overrides={"F3.K": 0.85 * mill_model.mill.stand("F3").K})
+    i = mill_model.schedule_index("F3.force_factor")
+    assert np.all(np.array([s[2][i] for s in p.seen]) == 1.0)
+    assert get_scenario("impact").schedule(mill_model, r.t)[i, -1] == pytest.approx(1.1)
+    # model mismatch: the plant has the override, the controller's context the design model
+    assert r.model.mill.stand("F3").K == pytest.approx(0.85 * mill_model.mill.stand("F3").K)
+    assert p.ctx.model is mill_model and r.design_model is mill_model
+    assert r.plant_overrides == {"F3.K": 0.85 * mill_model.mill.stand("F3").K} and r.status == "ok"
