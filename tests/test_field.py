@@ -41,6 +41,18 @@ class Probe(SpeedPI):
         return u
 
 
+class InPlaceProbe(Probe):
+    """Returns the same buffer every sample, overwritten in place (as compiled controllers may)."""
+
+    def reset(self, ctx):
+        super().reset(ctx)
+        self._buf = np.zeros(ctx.model.nu)
+
+    def __call__(self, obs):
+        self._buf[:] = super().__call__(obs)
+        return self._buf
+
+
 class NaNController(SpeedPI):
     zero_input = False
     name = "nan"
@@ -110,6 +122,10 @@ def test_measurement_and_computation_delay(mill_model):
     # ideal: the command of sample k acts during [k, k+1], so T_M differs first at k+1; field: at k+2
     assert runs["ideal"][0] == k_step + 1
     assert runs["field"][0] == k_step + 2
+    # the same with a controller that reuses its output buffer: the held command is a copy
+    base = simulate(mill_model, sc, Probe(), duration=0.2, conditions="field", sensors=QUIET)
+    stepped = simulate(mill_model, sc, InPlaceProbe(t_step), duration=0.2, conditions="field", sensors=QUIET)
+    assert int(np.argmax(np.abs(stepped["F3.motor_torque"] - base["F3.motor_torque"]) > 1.0)) == k_step + 2
     # one sample of measurement delay: the quiet reading at sample k is the true motor torque at k-1
     _, r, p = runs["field"]
     y = np.array([s[1] for s in p.seen])

@@ -334,7 +334,7 @@ def simulate(model: MillModel, scenario: Scenario, controller, estimator=None, *
                 xs = nan_x if field_ else x
             obs = Observation(t=t[k], x=xs, y=y, y_names=meas.names, p=p_k, d=d)
             try:
-                u = np.asarray(controller(obs), dtype=float).ravel()
+                u = np.array(controller(obs), dtype=float).ravel()  # a copy: held over the delay
                 bad = u.shape != (model.nu,) or not np.all(np.isfinite(u))
             except Exception as e:  # a failing controller: counted, the last good command held
                 bad, first_error = True, first_error or f"{type(e).__name__}: {e}"
