@@ -368,3 +368,12 @@ def test_true_schedule_and_plant_stay_hidden(mill_model):
     assert r.model.mill.stand("F3").K == pytest.approx(0.85 * mill_model.mill.stand("F3").K)
     assert p.ctx.model is mill_model and r.design_model is mill_model
     assert r.plant_overrides == {"F3.K": 0.85 * mill_model.mill.stand("F3").K} and r.status == "ok"
+
+
+def test_missing_tension_readings_do_not_fake_a_tail_out(mill_model):
+    # the looper load cell of F2-F3 drops out for 0.5 s before the tail: no reading is no evidence,
+    # the gap stays full until the load cell of F2 sees the tail
+    r = simulate(mill_model, get_scenario("tail-out"), SpeedPI(), conditions="field", duration=1.2,
+                 faults=["dropout:F2-F3.tension@4.2+0.5"])
+    lost = [e for e in r.detections if e["event"] == "gap_lost" and e["signal"] == "F2-F3.present"]
+    assert len(lost) == 1 and 4.78 <= lost[0]["t"] <= 4.78 + HMD_LAG_S + 2e-3
