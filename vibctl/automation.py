@@ -38,24 +38,26 @@ import numpy as np
 
 from .model import TAU_AW
 
-__all__ = ["BasicAutomation", "load_feedforward", "SPEED_JUMP_FACTOR", "RESYNC_SAMPLES"]
+__all__ = ["BasicAutomation", "load_feedforward", "speed_pi_gains", "SPEED_JUMP_FACTOR", "RESYNC_SAMPLES"]
 
 SPEED_JUMP_FACTOR = 5.0
 RESYNC_SAMPLES = 20
 
 
-def load_feedforward(model, P: np.ndarray, x_ref: np.ndarray) -> np.ndarray:
+def load_feedforward(model, P: np.ndarray, x_ref: np.ndarray, automation_on: bool | None = None) -> np.ndarray:
     """The plant's set-up load-torque feedforward (N m, per stand) for the schedule columns ``P``.
 
-    Evaluated from the model's ``torque_ref`` output with the speed loop opened, the
-    speed integrators at zero and no input: what remains of the torque reference is
-    the feedforward (the set-up rolling torque switched by the strip presence).
+    The set-up rolling torque switched by the strip presence, as the continuous plant
+    adds it to the torque reference: the model's ``S.setup_feedforward`` output where it
+    has one, else what remains of the ``torque_ref`` output with the speed loop opened,
+    the speed integrators at zero and no input.
 
     Parameters
     ----------
     model : :class:`~vibctl.model.MillModel`.
     P : schedule, shape ``(np,)`` or ``(np, n)``.
     x_ref : a state vector (the feedforward does not depend on it; the trim's will do).
+    automation_on : evaluate with the basic automation on (True) / off (False); None: as ``P`` says.
 
     Returns
     -------
@@ -63,20 +65,32 @@ def load_feedforward(model, P: np.ndarray, x_ref: np.ndarray) -> np.ndarray:
     """
     P = np.asarray(P, dtype=float)
     one = P.ndim == 1
-    P2 = P[:, None] if one else P.copy()
-    P2 = P2.copy()
-    P2[model.schedule_index("speed_loop")] = 0.0
+    P2 = (P[:, None] if one else P).copy()
+    isl = model.schedule_index("speed_loop")
+    if automation_on is not None:
+        P2[isl] = 1.0 if automation_on else 0.0
     x = np.array(x_ref, dtype=float).copy()
-    for s in model.stands:
-        x[model.index(f"{s}.speed_int")] = 0.0
+    direct = f"{model.stands[0]}.setup_feedforward" in model.output_names
+    if direct:
+        rows = [model.output_index(f"{s}.setup_feedforward") for s in model.stands]
+    else:  # the feedforward does not depend on speed_loop: isolate it in the torque reference
+        P2[isl] = 0.0
+        for s in model.stands:
+            x[model.index(f"{s}.speed_int")] = 0.0
+        rows = [model.output_index(f"{s}.torque_ref") for s in model.stands]
     n = P2.shape[1]
     key = ("ff_map", n)
     if key not in model._cache:
         model._cache[key] = model.y.map(n)
     Y = np.asarray(model._cache[key](np.repeat(x[:, None], n, axis=1), np.zeros((model.nu, n)), P2, np.zeros(n)))
-    rows = [model.output_index(f"{s}.torque_ref") for s in model.stands]
     out = Y[rows]
     return out[:, 0] if one else out
+
+
+def speed_pi_gains(stand) -> tuple[float, float]:
+    """``(Kp, Ki)`` of a stand's speed PI, as the plant uses them."""
+    g = getattr(stand, "speed_pi_gains", None)
+    return tuple(g()) if callable(g) else (stand.Kp, stand.Ki)
 
 
 class BasicAutomation:
@@ -117,8 +131,7 @@ class BasicAutomation:
         mill = model.mill
         names = list(y_names)
         st = [mill.stand(s) for s in model.stands]
-        self.Kp = np.array([s.Kp for s in st])
-        self.Ki = np.array([s.Ki for s in st])
+        self.Kp, self.Ki = (np.array(v, dtype=float) for v in zip(*(speed_pi_gains(s) for s in st)))
         self.T_max = np.array([s.T_M_max for s in st])
         self.jump = SPEED_JUMP_FACTOR * 2 * self.T_max / np.array([s.J_M for s in st]) * self.dt  # rad/s per sample
         self.n_bad = np.zeros(len(st), dtype=int)
@@ -152,7 +165,7 @@ class BasicAutomation:
         key = p.tobytes()
         v = self._ff_cache.get(key)
         if v is None:
-            v = self._ff_cache[key] = load_feedforward(self.model, p, self._x_ref)
+            v = self._ff_cache[key] = load_feedforward(self.model, p, self._x_ref, automation_on=self.speed_loop)
         return v
 
     def __call__(self, y: np.ndarray, p: np.ndarray, u_ctrl: np.ndarray) -> np.ndarray:

@@ -41,7 +41,7 @@ import numpy as np
 
 from .scenarios import BITE_RAMP_S, LOOPER_RAMP_S, TAIL_RAMP_S
 
-__all__ = ["EventDetector", "HMD_LAG_S", "LOAD_CELL_NOISE", "BITE_FRACTION", "TAIL_FRACTION"]
+__all__ = ["EventDetector", "setup_forces", "HMD_LAG_S", "LOAD_CELL_NOISE", "BITE_FRACTION", "TAIL_FRACTION"]
 
 HMD_LAG_S = 0.010  # s: hot-metal-detector detection lag (documented range 5-20 ms)
 LOAD_CELL_NOISE = 0.005  # relative to the set-up rolling force
@@ -49,6 +49,17 @@ BITE_FRACTION = 0.5
 TAIL_FRACTION = 0.3
 TENSION_LOST_FRACTION = 0.2
 TENSION_LOST_SAMPLES = 3
+
+
+def setup_forces(model) -> np.ndarray:
+    """Set-up rolling force per stand (N): the design model's steady force with every stand loaded (cached)."""
+    key = ("setup_forces",)
+    if key not in model._cache:
+        from .trim import trim
+
+        tr = trim(model)
+        model._cache[key] = np.array([tr.output(f"{s}.rolling_force") for s in model.stands])
+    return model._cache[key]
 
 
 def _ramp(t, t0, width):
@@ -81,7 +92,7 @@ class EventDetector:
         self.dt = float(dt)
         self.stands = tuple(model.stands)
         self.gaps = tuple(model.mill.gaps)
-        self.F_set = np.array([model.passes[s].P for s in self.stands])
+        self.F_set = setup_forces(model)
         self.hmd_lag_steps = max(1, int(round(hmd_lag_s / dt)))
         self.delay = int(delay_steps)
         self.rng = rng if rng is not None else np.random.default_rng(0)
