@@ -426,7 +426,7 @@ TENSION_WEIGHTS = {
 
 
 def tension_prediction_model(model, inputs=None, weights: dict | None = None,
-                             tension_band: float = 0.10, looper_range: float = math.radians(10.0),
+                             tension_band: float = 0.15, looper_range: float = math.radians(10.0),
                              looper_max: float | None = None, speed_trim_max: float = 0.02,
                              n_newton: int = 2) -> PredictionModel:
     """Whole-mill prediction model for :class:`NMPCTension` (``model.f`` with the excitation off).
@@ -442,7 +442,10 @@ def tension_prediction_model(model, inputs=None, weights: dict | None = None,
     model : :class:`vibctl.model.MillModel` with at least one gap.
     inputs : plant input names (default: every ``G.looper_torque`` and the pivot's neighbours' ``S.speed_trim``).
     weights : overrides of :data:`TENSION_WEIGHTS`.
-    tension_band : allowed relative tension deviation, in (0, 1).
+    tension_band : allowed relative tension deviation (a soft bound on the peak), in (0, 1).
+        Default 0.15: the target is an RMS deviation of 10 %, whose sinusoidal peak is 14 %; a
+        10 % peak band is touched by the tooth-forced F3-F4 tension ripple at Table 1's speeds
+        (RMS 7.4 %) and made two thirds of the steps solve the full QP.
     looper_range : allowed looper angle deviation in rad, in (0, 1].
     looper_max : looper torque-trim bound in N m (default ``min(1e5, T_lp_max / 2)``: a looper
         motor of the usual 1e5 N m class, headroom left for the tension-holding feedforward).
@@ -2103,7 +2106,7 @@ class NMPCTension(_NMPC):
 
     name = "nmpc-tension"
 
-    def __init__(self, horizon: int = 10, inputs=None, tension_band: float = 0.10,
+    def __init__(self, horizon: int = 10, inputs=None, tension_band: float = 0.15,
                  looper_range: float = math.radians(10.0), looper_max: float | None = None,
                  speed_trim_max: float = 0.02, **kw):
         super().__init__(horizon=horizon, **kw)
