@@ -4,6 +4,7 @@
     vibctl compare   --preset P --scenario S --controllers C1,C2,... --out DIR
     vibctl linearize --preset P [--controller C] --json
     vibctl bench     --out DIR [--quick]
+    vibctl sweep     --preset P --scenario S --controllers C1,C2 [--vary NAME=LO:HI:N ...] --out DIR
 
 Every command takes ``--set NAME=VALUE`` (repeatable) and ``--json``.  Bad input
 exits with status 2 and one line on stderr naming the offending item.
@@ -61,6 +62,31 @@ def _parser():
     lz.add_argument("--scenario", default="steady", help="operating configuration (initial schedule)")
     lz.add_argument("--dt", type=float, default=1e-3)
     _common(lz)
+    w = sub.add_parser("sweep", help="robustness study on Dask: grid / Monte Carlo over plant parameters")
+    w.add_argument("--preset", required=True)
+    w.add_argument("--scenario", required=True)
+    w.add_argument("--controllers", required=True, help="comma-separated names")
+    w.add_argument("--vary", action="append", default=[], metavar="NAME=LO:HI:N",
+                   help="plant factor grid (design nominal); several: full factorial")
+    w.add_argument("--vary-design", action="append", default=[], metavar="NAME=LO:HI:N",
+                   help="factor grid on the design model and the plant")
+    w.add_argument("--draw", action="append", default=[], metavar="NAME=normal:MEAN:SD|uniform:LO:HI")
+    w.add_argument("--draws", type=int, default=0, help="Monte Carlo draws")
+    w.add_argument("--seed", type=int, default=0, help="draw and sensor-noise seed")
+    w.add_argument("--duration", type=float, default=None, help="s")
+    w.add_argument("--dt", type=float, default=1e-3)
+    w.add_argument("--conditions", default="ideal", choices=("ideal", "field"))
+    w.add_argument("--plant-set", action="append", default=[], metavar="NAME=VALUE")
+    w.add_argument("--fault", action="append", default=[], metavar="SPEC")
+    w.add_argument("--sensor", action="append", default=[], metavar="NAME=VALUE")
+    w.add_argument("--baseline", default=None, help="ratio denominator (default pi when swept)")
+    w.add_argument("--pass-ratio", type=float, default=0.5, help="report: pass when ratio <= this")
+    w.add_argument("--workers", type=int, default=None, help="LocalCluster processes (default CPU count)")
+    w.add_argument("--scheduler", default=None, metavar="tcp://HOST:PORT", help="join an existing cluster")
+    w.add_argument("--retry-failed", action="store_true")
+    w.add_argument("--no-codegen", action="store_true", help="interpreted CasADi on the workers")
+    w.add_argument("--out", required=True)
+    _common(w)
     b = sub.add_parser("bench", help="benchmark suite -> DIR/bench.json")
     b.add_argument("--out", required=True)
     b.add_argument("--quick", action="store_true")
@@ -173,6 +199,12 @@ def cmd_bench(a):
     return 0
 
 
+def cmd_sweep(a):
+    from .study import sweep_command
+
+    return sweep_command(a)
+
+
 def main(argv=None) -> int:
     from .params import ParameterError
     from .trim import TrimError
@@ -180,7 +212,7 @@ def main(argv=None) -> int:
     try:
         a = _parser().parse_args(argv)
         return {"simulate": cmd_simulate, "compare": cmd_compare, "linearize": cmd_linearize,
-                "bench": cmd_bench}[a.cmd](a)
+                "bench": cmd_bench, "sweep": cmd_sweep}[a.cmd](a)
     except (UsageError, ParameterError, TrimError) as e:
         print(f"vibctl: error: {e}".replace("vibctl: error: vibctl", "vibctl"), file=sys.stderr)
         return 2
