@@ -1,0 +1,220 @@
+"""Robustness studies on Dask (DESIGN section 7): specs, case store, engine, report.
+
+Sweeps here are tiny (one-stand preset, 0.8 s impact runs, 2 workers) and run the case
+functions interpreted (``codegen=False``): a distinct plant then costs no C compilation.
+"""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from vibctl.cli import main
+from vibctl.params import ParameterError
+from vibctl.study import StudySpec, build_cases, parse_draw, parse_vary, run_case, run_study
+
+DUR = 0.8  # s: impact at 0.5 s, 0.3 s of free decay after it (about 5 cycles at 17 Hz)
+
+
+def _cli_error(capsys, *argv):
+    rc = main(list(argv))
+    err = capsys.readouterr().err.strip()
+    assert rc == 2, err
+    assert len(err.splitlines()) == 1 and "Traceback" not in err, err
+    return err
+
+
+@pytest.mark.parametrize("extra, needle", [
+    (["--vary", "F3.nope=0.9:1.1:3"], "nope"),
+    (["--vary", "F9.K=0.9:1.1:3"], "F9"),
+    (["--vary", "F3.K=0.9:1.1:0"], "empty grid"),
+    (["--vary", "F3.K=0.9:1.1"], "LO:HI:N"),
+    (["--draw", "F3.K=gamma:1:2", "--draws", "3"], "unknown distribution"),
+    (["--draw", "F3.K=normal:1:0.05", "--draws", "0"], "--draws"),
+    (["--vary", "F3.K=0.5:-1:3"], "out of range"),  # a negative stiffness, caught before any case runs
+    (["--vary", "F3.K=0.9:1.1:2", "--baseline", "lqr-drive"], "baseline"),
+    (["--scheduler", "not-an-address"], "tcp://HOST:PORT"),
+    (["--controllers", "pi,bogus"], "bogus"),
+])
+def test_bad_specs_one_line_exit_2(capsys, tmp_path, extra, needle):
+    argv = ["sweep", "--preset", "csp-f3", "--scenario", "impact", "--controllers", "pi", "--out", str(tmp_path / "o")]
+    if "--controllers" in extra:
+        argv[argv.index("--controllers") + 1] = extra[extra.index("--controllers") + 1]
+        extra = []
+    assert needle in _cli_error(capsys, *argv, *extra)
+    assert not list((tmp_path / "o").glob("cases/*.json"))
+
+
+def test_unreachable_scheduler_exit_2(capsys, tmp_path):
+    with socket.socket() as s:  # a port nobody listens on
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    err = _cli_error(capsys, "sweep", "--preset", "csp-f3", "--scenario", "impact", "--controllers", "pi",
+                     "--scheduler", f"tcp://127.0.0.1:{port}", "--out", str(tmp_path / "o"))
+    assert "unreachable" in err
+    assert not list((tmp_path / "o").glob("cases/*.json"))
+
+
+def test_grid_is_full_factorial_times_controllers():
+    spec = StudySpec("csp-f2-f4", "tail-out", ["pi", "lqr-drive", "lqr-tension"],
+                     vary=[parse_vary("F3.K=0.85:1.15:3"), parse_vary("E_s=0.5:1.5:2")])
+    cases = build_cases(spec)
+    assert len(cases) == 3 * 2 * 3
+    c = next(c for c in cases if dict(c.factors) == {"F3.K": 1.15, "E_s": 1.5})
+    p = dict(c.plant_overrides)
+    # the factor multiplies the preset's value; a bare gap name varies every gap
+    assert p["F3.K"] == pytest.approx(1.15 * 1.1e7)
+    assert {"F2-F3.E_s", "F3-F4.E_s"} <= set(p)
+    assert c.overrides == ()  # design nominal
+    assert len({c.key for c in cases}) == len(cases)
+    assert len({c.plant_key for c in cases}) == 6  # three controllers per plant
+
+
+def test_monte_carlo_draws_are_seeded():
+    spec = StudySpec("csp-f3", "impact", ["pi"], draws=[parse_draw("F3.K=normal:1:0.05"),
+                                                       parse_draw("F3.J_L=uniform:0.9:1.1")], n_draws=50, seed=3)
+    f = np.array([[dict(c.factors)["F3.K"], dict(c.factors)["F3.J_L"]] for c in build_cases(spec)])
+    assert f.shape == (50, 2)
+    assert [c.key for c in build_cases(spec)] == [c.key for c in build_cases(spec)]
+    # 50 draws: the sample mean is within 4 standard errors of the distribution's mean
+    assert abs(f[:, 0].mean() - 1.0) < 4 * 0.05 / np.sqrt(50)
+    assert f[:, 1].min() >= 0.9 and f[:, 1].max() <= 1.1
+
+
+def test_case_raising_is_an_error_row():
+    # a torque limit at 10 % of the rated one leaves the stand without a steady rolling state
+    spec = StudySpec("csp-f3", "impact", ["pi"], vary=[parse_vary("F3.T_M_max=0.1:0.1:1", design=True)],
+                     duration=DUR)
+    row = run_case(build_cases(spec)[0])
+    assert row["status"] == "error"
+    assert "TrimError" in row["error"] and "\n" not in row["error"]
+
+
+@pytest.fixture(scope="module")
+def sweep_dir(tmp_path_factory):
+    return tmp_path_factory.mktemp("sweep")
+
+
+def _spec():
+    # design varied with the plant (the operating-point form): runs on any simulator version
+    return StudySpec("csp-f3", "impact", ["pi", "lqr-drive"],
+                     vary=[parse_vary("F3.K=0.9:1.1:2", design=True),
+                           parse_vary("F3.T_M_max=0.1:1:2", design=True)], duration=DUR)
+
+
+def test_sweep_localcluster_store_rerun_retry(sweep_dir):
+    res = run_study(_spec(), sweep_dir, workers=2, codegen=False)
+    s = res.summary
+    assert (s["cases"], s["computed"], s["cached"], s["workers"]) == (8, 8, 0, 2)
+    df = res.table
+    assert s["failed"] == 4 == int((df["status"] == "error").sum())  # T_M_max x0.1: no trim
+    assert len(list((sweep_dir / "cases").glob("*.json"))) == 8
+    ok = df[df["status"] == "ok"]
+    assert set(ok["F3.T_M_max"]) == {1.0}
+    assert {"F3.K", "F3.K_value", "controller", "seed", "status", "error", "after.F3.shaft_torque_osc_rms_Nm",
+            "after.F3.damping_ratio_est", "step_time_ms_p99", "ratio", "command"} <= set(df.columns)
+    assert np.allclose(ok["F3.K_value"], ok["F3.K"] * 1.1e7)
+    pi, lqr = ok[ok.controller == "pi"], ok[ok.controller == "lqr-drive"]
+    assert np.all(pi["ratio"] == 1.0)
+    # lqr-drive is designed for zeta >= 0.5 against the open loop's ~0.07 (DESIGN section 5):
+    # its free decay after the impact is several times shorter, far below half the PI oscillation
+    assert np.all(lqr["ratio"] < 0.5)
+    assert np.all(lqr["after.F3.damping_ratio_est"] > 0.3)
+    assert set(df.loc[df.status == "error", "ratio"].isna()) == {True}
+    for f in ("results.parquet", "results.csv", "summary.json", "report.html"):
+        assert (sweep_dir / f).stat().st_size > 0
+    import pandas as pd
+
+    assert len(pd.read_parquet(sweep_dir / "results.parquet")) == 8
+    html = (sweep_dir / "report.html").read_text()
+    assert html.index("Summary") < html.index("Worst cases") and "vibctl simulate" in html
+
+    # nothing changed: nothing computed, the same numbers
+    again = run_study(_spec(), sweep_dir, workers=2, codegen=False)
+    assert (again.summary["computed"], again.summary["cached"]) == (0, 8)
+    col = "after.F3.shaft_torque_osc_rms_Nm"
+    assert again.table[col].equals(df[col])
+    # a lost case file is recomputed, and gives the same result (a case is a pure function)
+    key = ok.iloc[0]["case"]
+    (sweep_dir / "cases" / f"{key}.json").unlink()
+    third = run_study(_spec(), sweep_dir, workers=1, codegen=False, report=False)
+    assert third.summary["computed"] == 1
+    assert third.table.set_index("case").loc[key, col] == pytest.approx(ok.iloc[0][col], rel=1e-12)
+    # failures are kept unless retried
+    retry = run_study(_spec(), sweep_dir, workers=1, codegen=False, retry_failed=True, report=False)
+    assert (retry.summary["computed"], retry.summary["failed"]) == (4, 4)
+
+
+def test_scheduler_path_joins_existing_cluster(tmp_path):
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    addr = f"tcp://127.0.0.1:{port}"
+    bindir = Path(sys.executable).parent
+    env = dict(os.environ, VIBCTL_NO_CODEGEN="1")
+    sched = subprocess.Popen([str(bindir / "dask"), "scheduler", "--host", "127.0.0.1", "--port", str(port),
+                              "--no-dashboard"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
+    worker = subprocess.Popen([str(bindir / "dask"), "worker", addr, "--nworkers", "1", "--nthreads", "1",
+                               "--no-dashboard"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
+    try:
+        from distributed import Client
+
+        deadline = time.time() + 60
+        while True:
+            try:
+                with Client(addr, timeout="2s") as c:
+                    if c.scheduler_info()["workers"]:
+                        break
+            except OSError:
+                pass
+            assert time.time() < deadline, "scheduler/worker did not come up"
+            time.sleep(0.5)
+        spec = StudySpec("csp-f3", "impact", ["pi", "lqr-drive"], vary=[parse_vary("F3.K=1:1:1", design=True)],
+                         duration=DUR)
+        res = run_study(spec, tmp_path / "remote", scheduler=addr, codegen=False, report=False)
+        assert res.summary["workers"] == 1 and res.summary["computed"] == 2
+        local = run_case(build_cases(spec)[1])
+        # the same case on another engine: bit-identical physics (seeded noise, same code)
+        assert res.table.iloc[1]["after.F3.shaft_torque_osc_rms_Nm"] == local["after.F3.shaft_torque_osc_rms_Nm"]
+        assert res.table.iloc[1]["ratio"] < 0.5
+    finally:
+        for p in (worker, sched):
+            p.send_signal(signal.SIGINT)
+        for p in (worker, sched):
+            try:
+                p.wait(20)
+            except subprocess.TimeoutExpired:
+                p.kill()
+
+
+def test_killed_sweep_keeps_finished_cases(tmp_path):
+    out = tmp_path / "k"
+    argv = [sys.executable, "-m", "vibctl", "sweep", "--preset", "csp-f3", "--scenario", "impact",
+            "--controllers", "pi,lqr-drive", "--vary-design", "F3.K=0.8:1.2:6", "--duration", str(DUR),
+            "--workers", "1", "--no-codegen", "--out", str(out)]
+    p = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    try:
+        deadline = time.time() + 120
+        while len(list(out.glob("cases/*.json"))) < 2:
+            assert p.poll() is None, "sweep ended before it could be killed"
+            assert time.time() < deadline
+            time.sleep(0.05)
+    finally:
+        os.killpg(p.pid, signal.SIGKILL)
+        p.wait()
+    stored = list(out.glob("cases/*.json"))
+    assert 2 <= len(stored) < 12
+    for f in stored:
+        assert json.loads(f.read_text())["row"]["status"] == "ok"  # atomic: no half-written case
+    rc = main(argv[3:])
+    assert rc == 0
+    s = json.loads((out / "summary.json").read_text())
+    assert s["cached"] >= len(stored) and s["computed"] == 12 - s["cached"]
