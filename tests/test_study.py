@@ -6,6 +6,7 @@ functions interpreted (``codegen=False``): a distinct plant then costs no C comp
 from __future__ import annotations
 
 import json
+import shlex
 import os
 import signal
 import socket
@@ -42,6 +43,8 @@ def _cli_error(capsys, *argv):
     (["--vary", "F3.K=0.5:-1:3"], "out of range"),  # a negative stiffness, caught before any case runs
     (["--vary", "F3.K=0.9:1.1:2", "--baseline", "lqr-drive"], "baseline"),
     (["--scheduler", "not-an-address"], "tcp://HOST:PORT"),
+    (["--fault", "spike:F3.omega_M@9.0=1000"], "outside the run"),
+    (["--sensor", "nope=1"], "nope"),
     (["--controllers", "pi,bogus"], "bogus"),
 ])
 def test_bad_specs_one_line_exit_2(capsys, tmp_path, extra, needle):
@@ -104,9 +107,9 @@ def sweep_dir(tmp_path_factory):
 
 
 def _spec():
-    # design varied with the plant (the operating-point form): runs on any simulator version
+    # plant stiffness mismatched (design nominal); the torque limit on design and plant
     return StudySpec("csp-f3", "impact", ["pi", "lqr-drive"],
-                     vary=[parse_vary("F3.K=0.9:1.1:2", design=True),
+                     vary=[parse_vary("F3.K=0.9:1.1:2"),
                            parse_vary("F3.T_M_max=0.1:1:2", design=True)], duration=DUR)
 
 
@@ -153,6 +156,31 @@ def test_sweep_localcluster_store_rerun_retry(sweep_dir):
     assert (retry.summary["computed"], retry.summary["failed"]) == (4, 4)
 
 
+def test_field_mismatch_sweep_cli(tmp_path, capsys):
+    out = tmp_path / "f"
+    rc = main(["sweep", "--preset", "csp-f3", "--scenario", "impact", "--controllers", "pi,lqr-drive+ekf",
+               "--conditions", "field", "--vary", "F3.J_L=0.85:1.15:2", "--duration", str(DUR), "--workers", "2",
+               "--no-codegen", "--json", "--out", str(out)])
+    assert rc == 0
+    s = json.loads(capsys.readouterr().out)
+    assert (s["cases"], s["failed"], s["workers"]) == (4, 0, 2)
+    import pandas as pd
+
+    df = pd.read_csv(out / "results.csv")
+    assert set(df["conditions"]) == {"field"} and set(df["status"]) == {"ok"}
+    ekf = df[df.controller == "lqr-drive+ekf"]
+    assert np.all(df[df.controller == "pi"]["ratio"] == 1.0) and np.all(np.isfinite(ekf["ratio"]))
+    assert np.all(ekf["step_time_ms_p99"] > 0)
+    cmd = ekf.iloc[0]["command"]
+    assert "--conditions field" in cmd and "--plant-set F3.J_L=" in cmd
+    # the row's command reproduces the row: the same number from an independent `vibctl simulate`
+    argv = shlex.split(cmd)[1:-2] + ["--out", str(tmp_path / "repro"), "--no-plots", "--json"]
+    assert main(argv) == 0
+    m = json.loads(capsys.readouterr().out)
+    col = "after.F3.shaft_torque_osc_rms_Nm"
+    assert m["windows"]["after"]["F3"]["shaft_torque_osc_rms_Nm"] == pytest.approx(ekf.iloc[0][col], rel=1e-9)
+
+
 def test_scheduler_path_joins_existing_cluster(tmp_path):
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -177,7 +205,7 @@ def test_scheduler_path_joins_existing_cluster(tmp_path):
                 pass
             assert time.time() < deadline, "scheduler/worker did not come up"
             time.sleep(0.5)
-        spec = StudySpec("csp-f3", "impact", ["pi", "lqr-drive"], vary=[parse_vary("F3.K=1:1:1", design=True)],
+        spec = StudySpec("csp-f3", "impact", ["pi", "lqr-drive"], vary=[parse_vary("F3.K=0.9:0.9:1")],
                          duration=DUR)
         res = run_study(spec, tmp_path / "remote", scheduler=addr, codegen=False, report=False)
         assert res.summary["workers"] == 1 and res.summary["computed"] == 2

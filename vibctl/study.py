@@ -299,6 +299,10 @@ class StudySpec:
     dt: float = 1e-3
 
 
+def _fault_spec(f) -> str:
+    return str(getattr(f, "spec", f))
+
+
 def build_cases(spec: StudySpec) -> list[Case]:
     """The full factorial of the grid axes (x Monte Carlo draws x fault sets x scenarios), crossed with
     the controllers. Every case's parameter values are checked against their ranges here, before
@@ -337,6 +341,17 @@ def build_cases(spec: StudySpec) -> list[Case]:
         get_scenario(s)
     if spec.conditions not in ("ideal", "field"):
         raise ParameterError(f"conditions={spec.conditions!r}; valid: ideal, field")
+    from .faults import parse_faults
+    from .sensors import sensor_model
+
+    sensor_model(spec.conditions, dict(spec.sensors or {}) or None)
+    all_faults = [_fault_spec(f) for f in list(spec.faults) + [f for fs in (spec.fault_sets or ()) for f in fs]]
+    for sc in scenarios:
+        t = get_scenario(sc).times(spec.dt, spec.duration)
+        for f in parse_faults(all_faults):
+            if not t[0] <= f.t0 <= t[-1]:
+                raise ParameterError(f"fault {f.spec}: T0={f.t0:g} s is outside the run [{t[0]:g}, {t[-1]:g}] s "
+                                     f"of scenario {sc} (times are on the scenario clock)")
     if isinstance(spec.seed, bool) or not isinstance(spec.seed, (int, np.integer)) or not 0 <= spec.seed < 2**63:
         raise ParameterError(f"seed={spec.seed!r} must be an integer in [0, 2**63)")
     if spec.draws and (not isinstance(spec.n_draws, int) or spec.n_draws < 1):
@@ -370,8 +385,9 @@ def build_cases(spec: StudySpec) -> list[Case]:
         draw_points = pts
     else:
         draw_points = [[]]
-    fault_sets = [tuple(spec.faults)] if spec.fault_sets is None else [tuple(spec.faults) + tuple(f)
-                                                                          for f in spec.fault_sets]
+    base_faults = tuple(_fault_spec(f) for f in spec.faults)
+    fault_sets = [base_faults] if spec.fault_sets is None else [base_faults + tuple(_fault_spec(f) for f in fs)
+                                                                for fs in spec.fault_sets]
     cases = []
     seen = set()
     for combo in itertools.product(*axes) if axes else [()]:
@@ -427,18 +443,6 @@ def _design_model(preset: str, overrides: tuple):
     return m
 
 
-def _sensor_model(items: tuple):
-    from .simulate import SensorModel
-
-    kw = {}
-    types = {f.name: f.type for f in dataclasses.fields(SensorModel)}
-    for k, v in items:
-        if k not in types:
-            raise ParameterError(f"unknown sensor field {k!r}; valid: {', '.join(types)}")
-        kw[k] = int(float(v)) if types[k] in (int, "int") else float(v)
-    return SensorModel(**kw)
-
-
 def _one_line(e: BaseException) -> str:
     msg = " ".join(str(e).split()) or "(no message)"
     return f"{type(e).__name__}: {msg}"[:500]
@@ -488,19 +492,11 @@ def run_case(case: Case) -> dict:
         from .scenarios import get_scenario
         from .simulate import simulate
 
-        model = _design_model(case.preset, case.overrides)
+        model = _design_model(case.preset, case.overrides)  # plants are cached on it (simulate.plant_model)
         ctrl, est = make_controller(case.controller)
-        kw = {}
-        if case.conditions != "ideal":
-            kw["conditions"] = case.conditions
-        if case.plant_overrides:
-            kw["plant_overrides"] = dict(case.plant_overrides)
-        if case.faults:
-            kw["faults"] = list(case.faults)
-        if case.sensors:
-            kw["sensors"] = _sensor_model(case.sensors)
         r = simulate(model, get_scenario(case.scenario), ctrl, est, dt=case.dt, duration=case.duration,
-                     seed=case.seed, **kw)
+                     seed=case.seed, conditions=case.conditions, plant_overrides=dict(case.plant_overrides),
+                     faults=list(case.faults), sensors=dict(case.sensors) or None)
         m = compute_metrics(r)
         row = _flatten(m, r, model.mill.pivot)
         row["error"] = ""
@@ -786,8 +782,6 @@ def sweep_command(a) -> int:
         faults=tuple(a.fault), sensors=parse_overrides(a.sensor), duration=a.duration, dt=a.dt)
     if a.workers is not None and a.workers < 1:
         raise ParameterError(f"--workers {a.workers}: must be >= 1")
-    if a.sensor:
-        _sensor_model(_items(spec.sensors))  # bad sensor fields before any case runs
     res = run_study(spec, a.out, workers=a.workers, scheduler=a.scheduler, baseline=a.baseline,
                     retry_failed=a.retry_failed, codegen=not a.no_codegen, pass_ratio=a.pass_ratio)
     s = res.summary
