@@ -544,8 +544,12 @@ class StudyResult:
     cases: list
 
     def worst(self, n: int = 5):
-        """The ``n`` worst rows: errors and non-``ok`` status first, then by ``ratio`` (descending)."""
+        """The ``n`` worst rows (baseline rows left out): errors and non-``ok`` status first, then by
+        ``ratio`` (descending)."""
         df = self.table.copy()
+        base = self.summary.get("baseline")
+        if base is not None and (df["controller"] != base).any():
+            df = df[df["controller"] != base]
         df["_bad"] = (df["status"] != "ok").astype(int)
         sort = ["_bad", "ratio"] if "ratio" in df else ["_bad"]
         return df.sort_values(sort, ascending=False, na_position="last").drop(columns="_bad").head(n)

@@ -117,6 +117,8 @@ def plot_pass_fail(table, params: list, baseline: str | None, pass_ratio: float)
 
 
 def _cell(v) -> str:
+    if v is None:
+        return "–"
     if isinstance(v, float):
         return "–" if not np.isfinite(v) else f"{v:.4g}"
     return html.escape(str(v))

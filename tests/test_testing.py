@@ -1,0 +1,61 @@
+"""vibctl.testing: the assertions users pin their designs with, used on the project's own designs."""
+from __future__ import annotations
+
+import re
+
+import pytest
+
+from vibctl.params import ParameterError
+from vibctl.testing import assert_damping, assert_reduction
+
+
+def test_lqr_drive_damping_pinned_across_stiffness():
+    # DESIGN section 5: drive-side LQR >= 0.5 at nominal, >= 0.3 across the envelope; here the
+    # linear closed loop on the mill preset, nominal and with the spindle 15 % softer / stiffer
+    assert assert_damping("csp-f2-f4", "lqr-drive", 0.5) >= 0.5
+    for k in (0.85 * 1.1e7, 1.15 * 1.1e7):
+        assert_damping("csp-f2-f4", "lqr-drive", 0.3, overrides={"F3.K": k})
+
+
+def test_assert_damping_failure_message():
+    # the PI baseline leaves F3's torsional mode lightly damped (open-loop zeta ~ 0.07, DESIGN section 2)
+    with pytest.raises(AssertionError) as e:
+        assert_damping("csp-f3", "pi", 0.3, overrides={"F3.C": 2.4e4})
+    msg = str(e.value)
+    zeta = float(re.search(r"zeta = ([0-9.]+)", msg).group(1))
+    assert 0.03 < zeta < 0.2
+    assert "zeta_min = 0.3" in msg and "Hz" in msg
+    assert "vibctl linearize --preset csp-f3 --controller pi --set F3.C=24000.0 --json" in msg
+
+
+def test_assert_damping_bad_input():
+    with pytest.raises(ParameterError, match="zeta_min"):
+        assert_damping("csp-f3", "lqr-drive", 1.5)
+    with pytest.raises(ParameterError, match="F7"):
+        assert_damping("csp-f3", "lqr-drive", 0.5, stand="F7")
+    with pytest.raises(ParameterError, match="nonlinear MPC"):
+        assert_damping("csp-f3", "nmpc-drive", 0.5)
+    with pytest.raises(TypeError, match="controller"):
+        assert_damping("csp-f3", 42, 0.5)
+
+
+def test_lqr_drive_tail_out_reduction_pinned():
+    # DESIGN section 5 (ideal information): lqr-drive <= 0.35 x PI after the tail leaves F2
+    r = assert_reduction("csp-f2-f4", "tail-out", "lqr-drive", max_ratio=0.35, conditions="ideal")
+    assert r["status"] == r["baseline_status"] == "ok"
+    # a limit the design cannot meet: the message carries numbers, case and commands
+    with pytest.raises(AssertionError) as e:
+        assert_reduction("csp-f2-f4", "tail-out", "lqr-drive", max_ratio=0.5 * r["ratio"], conditions="ideal")
+    msg = str(e.value)
+    assert f"ratio = {r['ratio']:.4f} >" in msg and "window 'after'" in msg
+    assert "vibctl simulate --preset csp-f2-f4 --scenario tail-out --controller lqr-drive --conditions ideal" in msg
+    assert "--controller pi" in msg
+
+
+def test_assert_reduction_controller_object_and_window():
+    from vibctl.controllers.lqr import LQRDrive
+
+    r = assert_reduction("csp-f3", "impact", LQRDrive(), max_ratio=0.6, conditions="ideal", duration=0.8)
+    assert 0 < r["ratio"] < 0.6
+    with pytest.raises(ParameterError, match="window"):
+        assert_reduction("csp-f3", "steady", "lqr-drive", max_ratio=0.5, conditions="ideal", duration=0.5)

@@ -1,0 +1,231 @@
+"""Assertions for regression tests of a damping design (pytest or any test runner).
+
+A control engineer pins a design with two kinds of checks:
+
+* :func:`assert_damping`: the damping ratio of a stand's torsional mode in the **linear** closed
+  loop (the 5-60 Hz mode with the largest participation of the stand's twist, DESIGN section 5)
+  is at least ``zeta_min``;
+* :func:`assert_reduction`: on the **nonlinear** plant, the stand's shaft-torque oscillation RMS
+  in a window of a scenario is at most ``max_ratio`` times the baseline controller's on the same
+  plant, same conditions, same seed.
+
+A failure raises :class:`AssertionError` whose message gives the measured number, the limit,
+the case and the ``vibctl`` command that reproduces it.  On success the measured figures are
+returned, so a test can log them.
+
+Examples
+--------
+>>> from vibctl.testing import assert_damping
+>>> zeta = assert_damping("csp-f3", "lqr-drive", 0.5)
+>>> bool(zeta >= 0.5)
+True
+"""
+from __future__ import annotations
+
+import shlex
+
+from .params import ParameterError
+
+__all__ = ["assert_damping", "assert_reduction", "TORSIONAL_BAND_HZ"]
+
+TORSIONAL_BAND_HZ = (5.0, 60.0)
+
+
+def _sets(items: dict | None, flag: str) -> str:
+    return "".join(f" {flag} {shlex.quote(f'{k}={v}')}" for k, v in (items or {}).items())
+
+
+def _controller(controller):
+    """(controller, estimator, name) from a name / ``NAME:KEY=VALUE`` spec, an object, or a pair."""
+    from .registry import make_controller
+
+    if isinstance(controller, str):
+        c, e = make_controller(controller)
+        return c, e, controller
+    if isinstance(controller, tuple) and len(controller) == 2:
+        c, e = controller
+        return c, e, getattr(c, "name", type(c).__name__)
+    if callable(controller) and hasattr(controller, "reset"):
+        return controller, None, getattr(controller, "name", type(controller).__name__)
+    raise TypeError(f"controller={controller!r}: expected a name (e.g. 'lqr-drive' or 'lqr-drive:q=0.3'), "
+                    "a controller object or a (controller, estimator) pair")
+
+
+def _model_and_preset(preset_or_model, overrides):
+    from .model import MillModel, build_model
+    from .params import apply_overrides
+    from .presets import load_preset
+
+    if isinstance(preset_or_model, MillModel):
+        mill = apply_overrides(preset_or_model.mill, overrides) if overrides else preset_or_model.mill
+        return (build_model(mill) if overrides else preset_or_model), preset_or_model.mill.name
+    if isinstance(preset_or_model, str):
+        return build_model(load_preset(preset_or_model, overrides or None)), preset_or_model
+    raise TypeError(f"preset_or_model={preset_or_model!r}: expected a preset name or a MillModel")
+
+
+def assert_damping(preset_or_model, controller, zeta_min: float, *, stand: str = "F3", overrides=None,
+                   conditions: str = "ideal", dt: float = 1e-3) -> float:
+    """Assert that ``stand``'s torsional mode has damping ratio >= ``zeta_min`` in the linear closed loop.
+
+    Parameters
+    ----------
+    preset_or_model : preset name (or path) or a :class:`~vibctl.model.MillModel`.
+    controller : ``none``, ``pi``, an LQR name (``lqr-drive``, ``lqr-tension``, ``lqr-combined``, with
+        ``+ekf`` and ``NAME:KEY=VALUE`` settings), an LQR controller object, or ``(controller, estimator)``.
+    zeta_min : the required damping ratio, in (0, 1).
+    stand : the stand whose torsional mode is checked.
+    overrides : dict ``NAME -> value`` applied to the model (as ``--set``).
+    conditions : ``"ideal"``. Under ideal conditions an output-feedback design (``+ekf``) has
+        the modes of its state-feedback law plus the estimator's (separation principle), so
+        the torsional mode is the state-feedback one. ``"field"`` (estimator and delays in the
+        linear loop) is not available in this version and raises ParameterError.
+    dt : controller sample time (s) of the discrete closed loop.
+
+    Returns
+    -------
+    float
+        The damping ratio found.
+
+    Raises
+    ------
+    AssertionError : the damping ratio is below ``zeta_min`` (message: measured value, limit,
+        frequency, case and the ``vibctl linearize`` command).
+
+    Examples
+    --------
+    >>> assert_damping("csp-f3", "pi", 0.5)  # doctest: +ELLIPSIS
+    Traceback (most recent call last):
+    AssertionError: F3 torsional mode: zeta = 0.0... < zeta_min = 0.5 ...
+    """
+    from .controllers.base import Context
+    from .linearize import linearize, modes
+    from .scenarios import get_scenario
+    from .trim import trim
+
+    if not (isinstance(zeta_min, (int, float)) and 0 < zeta_min < 1):
+        raise ParameterError(f"zeta_min={zeta_min!r} out of range; valid (0, 1)")
+    if conditions not in ("ideal", "field"):
+        raise ParameterError(f"conditions={conditions!r}; valid: ideal, field")
+    if conditions == "field":
+        raise ParameterError("assert_damping(conditions='field'): the linear closed loop with estimator and "
+                             "delays is not available in this version; use conditions='ideal' or "
+                             "assert_reduction(conditions='field') on the nonlinear plant")
+    model, preset = _model_and_preset(preset_or_model, overrides)
+    if stand not in model.stands:
+        raise ParameterError(f"stand={stand!r}; valid: {', '.join(model.stands)}")
+    ctrl, _, name = _controller(controller)
+    sc = get_scenario("steady")
+    tr = trim(model, sc.initial_schedule(model))
+    base = name.split(":")[0].split("+")[0]
+    if base in ("none", "pi"):
+        if not ctrl.speed_loop:
+            p = tr.p.copy()
+            p[model.schedule_index("speed_loop")] = 0.0
+            tr = trim(model, p)
+        ms = modes(linearize(model, tr).A, model.state_names, *TORSIONAL_BAND_HZ, stands=model.stands)
+    else:
+        from .controllers.lqr import closed_loop_modes
+
+        if not hasattr(ctrl, "_design"):
+            raise ParameterError(f"controller {name}: no linear closed loop to analyse (nonlinear MPC); "
+                                 "assert_damping takes none, pi and the LQR designs")
+        ctrl.reset(Context(model=model, trim=tr, dt=dt))
+        ms = closed_loop_modes(ctrl, model, tr, dt, band_hz=TORSIONAL_BAND_HZ)
+    ms = [m for m in ms if not m.stand.startswith("ctrl")]
+    if not ms:
+        raise AssertionError(f"{stand}: no oscillatory mode in {TORSIONAL_BAND_HZ} Hz")
+    m = max(ms, key=lambda m: m.twist_participation.get(stand, 0.0))
+    if not m.zeta >= zeta_min:
+        cmd = (f"vibctl linearize --preset {shlex.quote(preset)} --controller {shlex.quote(name)}"
+               f"{_sets(overrides, '--set')} --json")
+        raise AssertionError(
+            f"{stand} torsional mode: zeta = {m.zeta:.4f} < zeta_min = {zeta_min:g} "
+            f"({m.freq_hz:.2f} Hz; preset {preset}, controller {name}, overrides {dict(overrides or {})}, "
+            f"conditions {conditions}); reproduce: {cmd}")
+    return float(m.zeta)
+
+
+def assert_reduction(preset: str, scenario: str, controller, *, max_ratio: float, baseline="pi",
+                     window: str = "after", stand: str = "F3", conditions: str = "field", overrides=None,
+                     plant_overrides=None, seed: int = 0, duration: float | None = None,
+                     require_ok: bool = True) -> dict:
+    """Assert that ``controller`` reduces ``stand``'s oscillation to at most ``max_ratio`` x the baseline's.
+
+    Both run on the nonlinear plant through ``scenario`` with the same conditions, plant,
+    design model and seed; the metric is ``shaft_torque_osc_rms_Nm`` of ``stand`` in ``window``.
+
+    Parameters
+    ----------
+    preset : preset name (or path).
+    scenario : scenario name.
+    controller : a name (``lqr-drive+ekf``, ``NAME:KEY=VALUE`` settings), a controller object, or a
+        ``(controller, estimator)`` pair.
+    max_ratio : the largest allowed ratio to the baseline, > 0.
+    baseline : the baseline controller (same forms), default ``pi``.
+    window : metrics window (``after``, ``before``, ``all``, or a phase name).
+    stand : the stand whose oscillation is compared.
+    conditions : ``"field"`` (default) or ``"ideal"``.
+    overrides : design-model overrides (``--set``); plant_overrides : plant only (``--plant-set``).
+    seed : sensor-noise seed (the same for both runs).
+    duration : run length in s (default: the scenario's).
+    require_ok : also fail when a run's status is not ``ok``.
+
+    Returns
+    -------
+    dict
+        ``ratio``, ``value_Nm``, ``baseline_Nm``, ``status``, ``baseline_status``.
+
+    Raises
+    ------
+    AssertionError : ratio above ``max_ratio`` (or a status not ``ok``); the message gives the
+        numbers, the case and the two ``vibctl simulate`` commands.
+
+    Examples
+    --------
+    >>> r = assert_reduction("csp-f3", "impact", "lqr-drive", max_ratio=0.6, conditions="ideal",
+    ...                      duration=0.8)
+    >>> bool(r["ratio"] < 0.6)
+    True
+    """
+    from .metrics import compute_metrics
+    from .model import build_model
+    from .presets import load_preset
+    from .scenarios import get_scenario
+    from .simulate import simulate
+
+    if not (isinstance(max_ratio, (int, float)) and max_ratio > 0):
+        raise ParameterError(f"max_ratio={max_ratio!r} must be > 0")
+    sc = get_scenario(scenario)
+    model = build_model(load_preset(preset, overrides or None))
+    if stand not in model.stands:
+        raise ParameterError(f"stand={stand!r}; valid: {', '.join(model.stands)}")
+    runs = {}
+    for role, spec in (("controller", controller), ("baseline", baseline)):
+        c, e, name = _controller(spec)
+        r = simulate(model, sc, c, e, duration=duration, seed=seed, conditions=conditions,
+                     plant_overrides=dict(plant_overrides or {}), faults=())
+        m = compute_metrics(r)
+        if window not in m["windows"]:
+            raise ParameterError(f"window={window!r} not in scenario {scenario}; valid: {', '.join(m['windows'])}")
+        runs[role] = (name, m["status"], m["windows"][window][stand]["shaft_torque_osc_rms_Nm"])
+    (cn, cs, cv), (bn, bs, bv) = runs["controller"], runs["baseline"]
+    ratio = cv / bv if bv > 0 else float("inf")
+
+    def cmd(name):
+        return (f"vibctl simulate --preset {shlex.quote(preset)} --scenario {shlex.quote(scenario)} "
+                f"--controller {shlex.quote(name)} --conditions {conditions}{_sets(overrides, '--set')}"
+                f"{_sets(plant_overrides, '--plant-set')} --seed {seed}"
+                + (f" --duration {duration:g}" if duration is not None else "") + f" --out out/{name.replace(':', '_')}")
+
+    bad_status = require_ok and (cs != "ok" or bs != "ok")
+    if not ratio <= max_ratio or bad_status:
+        what = (f"ratio = {ratio:.4f} > max_ratio = {max_ratio:g}" if not ratio <= max_ratio
+                else f"status {cs!r} / baseline {bs!r} (ratio {ratio:.4f} <= {max_ratio:g})")
+        raise AssertionError(
+            f"{stand} shaft-torque oscillation RMS in window {window!r}: {what}: {cn} {cv:.4g} N m "
+            f"(status {cs}) vs {bn} {bv:.4g} N m (status {bs}); case: preset {preset}, scenario {scenario}, "
+            f"conditions {conditions}, overrides {dict(overrides or {})}, plant_overrides "
+            f"{dict(plant_overrides or {})}, seed {seed}; reproduce: {cmd(cn)} ; {cmd(bn)}")
+    return {"ratio": float(ratio), "value_Nm": float(cv), "baseline_Nm": float(bv), "status": cs,
+            "baseline_status": bs}
