@@ -588,7 +588,8 @@ def _run_suite(module: str, func: str, quick: bool) -> dict:
 
 SUITES = (("simulation", "vibctl.bench", "bench_simulation"),
           ("nmpc", "vibctl.bench_nmpc", "bench_nmpc"),
-          ("ekf", "vibctl.bench_ekf", "bench_ekf"))
+          ("ekf", "vibctl.bench_ekf", "bench_ekf"),
+          ("sweep", "vibctl.bench_sweep", "bench_sweep"))
 
 
 def run_benchmarks(out_dir, quick: bool = False) -> dict:

@@ -485,7 +485,7 @@ def run_case(case: Case) -> dict:
         ``status``, ``error``, headline metrics ``WINDOW.STAND.METRIC`` of the pivot stand,
         ``WINDOW.GAP.tension_dev_rms_Pa`` / ``tension_dev_rel``, solver figures, ``case_wall_s``.
     """
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     try:
         from .metrics import compute_metrics
         from .registry import make_controller
@@ -503,6 +503,7 @@ def run_case(case: Case) -> dict:
     except Exception as e:  # noqa: BLE001 - a failing case is a row, never a lost sweep
         row = {"status": "error", "error": _one_line(e)}
     row["case_wall_s"] = time.perf_counter() - t0
+    row["case_cpu_s"] = time.process_time() - c0
     row["worker_pid"] = os.getpid()
     return row
 
@@ -743,6 +744,10 @@ def run_study(spec: StudySpec | list, out=None, *, workers: int | None = None, s
                "workers": n_workers, "baseline": baseline, "pivot": pivot, "pass_ratio": pass_ratio,
                "per_case_s_median": float(np.median([rows[c.key].get("case_wall_s", np.nan) for c in todo]))
                if todo else None,
+               "per_case_cpu_s_median": float(np.median([rows[c.key].get("case_cpu_s", np.nan) for c in todo]))
+               if todo else None,
+               # case-seconds per wall second: how many cases ran at once on average
+               "parallelism": float(sum(rows[c.key].get("case_wall_s", 0.0) for c in todo) / wall) if wall > 0 else None,
                "varied": list(dict.fromkeys(n for c in cases for n, _ in c.factors)),
                "controllers": controllers}
     res = StudyResult(table=df, summary=summary, out=out, cases=cases)
