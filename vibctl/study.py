@@ -44,7 +44,7 @@ HEADLINE = "shaft_torque_osc_rms_Nm"  # the metric the ratio to the baseline is 
 DEFAULT_PASS_RATIO = 0.5  # pass/fail maps: ratio to the baseline at most this (DESIGN section 5, mismatch)
 _STAND_KEYS = ("shaft_torque_osc_rms_Nm", "shaft_torque_peak_Nm", "shaft_torque_mean_Nm", "taf",
                "dominant_freq_hz", "damping_ratio_est", "motor_torque_peak_Nm", "shaft_torque_est_rms_err_Nm")
-_SOLVER_KEYS = ("step_time_ms_median", "step_time_ms_p99", "overruns", "failures", "fallbacks",
+_SOLVER_KEYS = ("step_time_ms_median", "step_time_ms_p99", "overruns", "failures", "controller_failures", "fallbacks",
                 "estimator_restarts", "rejected_measurements")
 
 
@@ -166,7 +166,7 @@ class Case:
     """
 
     preset: str
-    scenario: str
+    scenario: object  # a scenario name, or a Scenario object (API only: no CLI command reproduces it)
     controller: str
     conditions: str = "ideal"
     overrides: tuple = ()  # design model: ((NAME, VALUE), ...)
@@ -186,7 +186,13 @@ class Case:
         d["plant_overrides"] = [list(p) for p in self.plant_overrides]
         d["sensors"] = [list(p) for p in self.sensors]
         d["faults"] = list(self.faults)
+        if not isinstance(self.scenario, str):
+            d["scenario"] = {"class": type(self.scenario).__qualname__, "repr": repr(self.scenario)}
         return d
+
+    @property
+    def scenario_name(self) -> str:
+        return self.scenario if isinstance(self.scenario, str) else self.scenario.name
 
     @property
     def key(self) -> str:
@@ -210,7 +216,7 @@ class Case:
 def case_command(case: Case, out: str | None = None) -> str:
     """The ``vibctl simulate`` command that reproduces ``case``."""
     q = shlex.quote
-    parts = ["vibctl simulate", f"--preset {q(case.preset)}", f"--scenario {q(case.scenario)}",
+    parts = ["vibctl simulate", f"--preset {q(case.preset)}", f"--scenario {q(case.scenario_name)}",
              f"--controller {q(case.controller)}"]
     if case.conditions != "ideal":
         parts.append(f"--conditions {q(case.conditions)}")
@@ -283,7 +289,7 @@ class StudySpec:
     """What to sweep (see :func:`build_cases`)."""
 
     preset: str
-    scenario: str | Sequence[str]
+    scenario: object  # name, Scenario, or a sequence of them
     controllers: Sequence[str]
     vary: Sequence[Vary] = ()
     draws: Sequence[Draw] = ()
@@ -334,11 +340,14 @@ def build_cases(spec: StudySpec) -> list[Case]:
         raise ParameterError(f"controllers: duplicate names in {','.join(controllers)}")
     for c in controllers:
         make_controller(c)  # validates name and settings before any case runs
-    scenarios = [spec.scenario] if isinstance(spec.scenario, str) else list(spec.scenario)
+    from .scenarios import Scenario
+
+    scenarios = [spec.scenario] if isinstance(spec.scenario, (str, Scenario)) else list(spec.scenario)
     if not scenarios:
         raise ParameterError("scenario: at least one scenario is needed")
     for s in scenarios:
-        get_scenario(s)
+        if isinstance(s, str):
+            get_scenario(s)
     if spec.conditions not in ("ideal", "field"):
         raise ParameterError(f"conditions={spec.conditions!r}; valid: ideal, field")
     from .faults import parse_faults
@@ -347,7 +356,7 @@ def build_cases(spec: StudySpec) -> list[Case]:
     sensor_model(spec.conditions, dict(spec.sensors or {}) or None)
     all_faults = [_fault_spec(f) for f in list(spec.faults) + [f for fs in (spec.fault_sets or ()) for f in fs]]
     for sc in scenarios:
-        t = get_scenario(sc).times(spec.dt, spec.duration)
+        t = (get_scenario(sc) if isinstance(sc, str) else sc).times(spec.dt, spec.duration)
         for f in parse_faults(all_faults):
             if not t[0] <= f.t0 <= t[-1]:
                 raise ParameterError(f"fault {f.spec}: T0={f.t0:g} s is outside the run [{t[0]:g}, {t[-1]:g}] s "
@@ -494,7 +503,8 @@ def run_case(case: Case) -> dict:
 
         model = _design_model(case.preset, case.overrides)  # plants are cached on it (simulate.plant_model)
         ctrl, est = make_controller(case.controller)
-        r = simulate(model, get_scenario(case.scenario), ctrl, est, dt=case.dt, duration=case.duration,
+        sc = get_scenario(case.scenario) if isinstance(case.scenario, str) else case.scenario
+        r = simulate(model, sc, ctrl, est, dt=case.dt, duration=case.duration,
                      seed=case.seed, conditions=case.conditions, plant_overrides=dict(case.plant_overrides),
                      faults=list(case.faults), sensors=dict(case.sensors) or None)
         m = compute_metrics(r)
@@ -566,7 +576,7 @@ def _table(cases: list[Case], rows: dict, baseline: str | None, pivot: str):
         for (name, f), (_, v) in zip(c.factors, c.values):
             rec[name] = f
             rec[f"{name}_value"] = v
-        rec.update(controller=c.controller, scenario=c.scenario, conditions=c.conditions,
+        rec.update(controller=c.controller, scenario=c.scenario_name, conditions=c.conditions,
                    faults=";".join(c.faults), seed=c.seed, status=r.pop("status"), error=r.pop("error", ""))
         rec.update(r)
         rec["case"] = c.key

@@ -142,7 +142,7 @@ def write_study_report(path, res) -> None:
         "body{font-family:sans-serif;margin:1.5em;max-width:1300px}table{border-collapse:collapse;font-size:12px}"
         "td,th{border:1px solid #ccc;padding:2px 6px;text-align:right}th{background:#eee}"
         "code{font-size:11px;white-space:pre-wrap}.ok{color:#2a7}.bad{color:#c33}</style></head><body>",
-        f"<h1>Robustness sweep: {html.escape(c0.preset)} / {html.escape(', '.join(dict.fromkeys(c.scenario for c in res.cases)))}</h1>",
+        f"<h1>Robustness sweep: {html.escape(c0.preset)} / {html.escape(', '.join(dict.fromkeys(c.scenario_name for c in res.cases)))}</h1>",
     ]
     n_ok = int((df["status"] == "ok").sum())
     ctrl_rows = []
