@@ -20,6 +20,8 @@ nav:
   - Scenarios and metrics: scenarios-metrics.md
   - Adding a controller: controllers.md
   - Tension channel: tension-channel.md
+  - Robustness studies: studies.md
+  - Pinning a design in tests: testing.md
   - CLI and file formats: cli.md
   - Notebooks: notebooks.md
   - API reference: api.md
