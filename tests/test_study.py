@@ -106,6 +106,18 @@ def sweep_dir(tmp_path_factory):
     return tmp_path_factory.mktemp("sweep")
 
 
+@pytest.fixture(scope="module")
+def client():
+    """One 2-worker LocalCluster for the API tests (each CLI run starts its own)."""
+    import logging
+
+    from distributed import Client, LocalCluster
+
+    with LocalCluster(n_workers=2, threads_per_worker=1, dashboard_address=None,
+                      silence_logs=logging.ERROR) as cluster, Client(cluster) as c:
+        yield c
+
+
 def _spec():
     # plant stiffness mismatched (design nominal); the torque limit on design and plant
     return StudySpec("csp-f3", "impact", ["pi", "lqr-drive"],
@@ -113,8 +125,8 @@ def _spec():
                            parse_vary("F3.T_M_max=0.1:1:2", design=True)], duration=DUR)
 
 
-def test_sweep_localcluster_store_rerun_retry(sweep_dir):
-    res = run_study(_spec(), sweep_dir, workers=2, codegen=False)
+def test_sweep_localcluster_store_rerun_retry(sweep_dir, client):
+    res = run_study(_spec(), sweep_dir, codegen=False, client=client)
     s = res.summary
     assert (s["cases"], s["computed"], s["cached"], s["workers"]) == (8, 8, 0, 2)
     df = res.table
@@ -141,18 +153,18 @@ def test_sweep_localcluster_store_rerun_retry(sweep_dir):
     assert html.index("Summary") < html.index("Worst cases") and "vibctl simulate" in html
 
     # nothing changed: nothing computed, the same numbers
-    again = run_study(_spec(), sweep_dir, workers=2, codegen=False)
+    again = run_study(_spec(), sweep_dir, codegen=False, client=client)
     assert (again.summary["computed"], again.summary["cached"]) == (0, 8)
     col = "after.F3.shaft_torque_osc_rms_Nm"
     assert again.table[col].equals(df[col])
     # a lost case file is recomputed, and gives the same result (a case is a pure function)
     key = ok.iloc[0]["case"]
     (sweep_dir / "cases" / f"{key}.json").unlink()
-    third = run_study(_spec(), sweep_dir, workers=1, codegen=False, report=False)
+    third = run_study(_spec(), sweep_dir, codegen=False, report=False, client=client)
     assert third.summary["computed"] == 1
     assert third.table.set_index("case").loc[key, col] == pytest.approx(ok.iloc[0][col], rel=1e-12)
     # failures are kept unless retried
-    retry = run_study(_spec(), sweep_dir, workers=1, codegen=False, retry_failed=True, report=False)
+    retry = run_study(_spec(), sweep_dir, codegen=False, retry_failed=True, report=False, client=client)
     assert (retry.summary["computed"], retry.summary["failed"]) == (4, 4)
 
 

@@ -518,10 +518,18 @@ def run_case(case: Case) -> dict:
     return row
 
 
+_NO_CODEGEN_SET = False  # this module set VIBCTL_NO_CODEGEN in the worker (and may take it back)
+
+
 def _worker_setup(codegen: bool) -> int:
     """Import the simulation stack once per worker (counted in start-up) and set its code generation."""
-    if not codegen:
+    global _NO_CODEGEN_SET
+    if not codegen and not os.environ.get("VIBCTL_NO_CODEGEN"):
         os.environ["VIBCTL_NO_CODEGEN"] = "1"
+        _NO_CODEGEN_SET = True
+    elif codegen and _NO_CODEGEN_SET:
+        os.environ.pop("VIBCTL_NO_CODEGEN", None)
+        _NO_CODEGEN_SET = False
     from . import metrics, registry, simulate  # noqa: F401
     from .controllers import lqr  # noqa: F401
 
@@ -643,7 +651,8 @@ def _connect(scheduler: str | None, workers: int | None, codegen: bool):
 
 def run_study(spec: StudySpec | list, out=None, *, workers: int | None = None, scheduler: str | None = None,
               baseline: str | None = None, retry_failed: bool = False, codegen: bool = True,
-              pass_ratio: float = DEFAULT_PASS_RATIO, report: bool = True, progress: bool = True) -> StudyResult:
+              pass_ratio: float = DEFAULT_PASS_RATIO, report: bool = True, progress: bool = True,
+              client=None) -> StudyResult:
     """Run every case of ``spec`` that is not stored yet, on Dask; collect the table.
 
     Parameters
@@ -662,6 +671,8 @@ def run_study(spec: StudySpec | list, out=None, *, workers: int | None = None, s
     pass_ratio : the ratio to the baseline at most which a case passes (report maps).
     report : write ``report.html``.
     progress : progress bar on stderr when it is a terminal.
+    client : an open :class:`distributed.Client` to run on (then ``workers`` and ``scheduler`` are
+        not used and the client is left open), e.g. to run several studies on one cluster.
 
     Returns
     -------
@@ -719,7 +730,13 @@ def run_study(spec: StudySpec | list, out=None, *, workers: int | None = None, s
         from .io import write_json
 
         t_start = time.perf_counter()
-        client, cluster, n_workers = _connect(scheduler, workers, codegen)
+        own = client is None
+        if own:
+            client, cluster, n_workers = _connect(scheduler, workers, codegen)
+        else:
+            cluster = None
+            client.run(_worker_setup, codegen)
+            n_workers = len(client.scheduler_info()["workers"])
         startup = time.perf_counter() - t_start
         bar = _progress(len(cases), cached) if progress else None
         try:
@@ -741,9 +758,10 @@ def run_study(spec: StudySpec | list, out=None, *, workers: int | None = None, s
         finally:
             if bar is not None:
                 bar.close()
-            client.close()
-            if cluster is not None:
-                cluster.close()
+            if own:
+                client.close()
+                if cluster is not None:
+                    cluster.close()
 
     from .presets import load_preset
 
