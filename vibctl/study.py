@@ -231,6 +231,8 @@ def case_command(case: Case, out: str | None = None) -> str:
         parts.append(f"--dt {case.dt:g}")
     parts.append(f"--seed {case.seed}")
     parts.append(f"--out {q(out or 'out/case-' + case.key[:10])}")
+    if not isinstance(case.scenario, str):
+        parts.append("# scenario object defined in Python: run it with vibctl.study.run_case")
     return " ".join(parts)
 
 

@@ -16,7 +16,7 @@ import numpy as np
 from .io import write_text
 from .report import _png
 
-__all__ = ["write_study_report", "plot_ratio", "plot_pass_fail"]
+__all__ = ["write_study_report", "plot_ratio", "plot_ratio_by", "plot_pass_fail"]
 
 N_WORST = 10
 
@@ -55,6 +55,33 @@ def plot_ratio(table, param: str, baseline: str, pass_ratio: float, ax=None):
     if fig is not None:
         fig.tight_layout()
     return fig or ax.figure
+
+
+def plot_ratio_by(table, label: str, baseline: str, pass_ratio: float):
+    """Ratio to ``baseline`` per value of a categorical column (``faults``, ``scenario``), one marker
+    row per controller (crosses: status not ``ok``). Returns the figure."""
+    import matplotlib.pyplot as plt
+
+    cats = list(dict.fromkeys(table[label].fillna("").replace("", "(none)")))
+    fig, ax = plt.subplots(figsize=(9, 0.32 * len(cats) + 1.4))
+    lab = table[label].fillna("").replace("", "(none)")
+    ctrls = [c for c in dict.fromkeys(table["controller"]) if c != baseline]
+    for k, c in enumerate(ctrls):
+        g = table[table["controller"] == c]
+        y = np.array([cats.index(v) for v in lab[g.index]]) + 0.12 * (k - (len(ctrls) - 1) / 2)
+        r = _finite(g["ratio"])
+        ok = (g["status"] == "ok").to_numpy()
+        pts = ax.plot(r[ok], y[ok], "o", label=c)
+        ax.plot(r[~ok], y[~ok], "x", color=pts[0].get_color(), ms=8, mew=2)
+    ax.axvline(pass_ratio, color="k", ls="--", lw=0.8)
+    ax.axvline(1.0, color="0.5", ls=":", lw=0.8)
+    ax.set_yticks(range(len(cats)), cats, fontsize=7)
+    ax.set_xscale("log")
+    ax.set_xlabel(f"osc. RMS / {baseline} (x: status not ok)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    return fig
 
 
 def _passes(g, pass_ratio):
@@ -168,6 +195,11 @@ def write_study_report(path, res) -> None:
         f"Wall {s['wall_s']:.1f} s on {s['workers']} worker(s) (start-up {s['startup_s']:.1f} s).</p>")
     parts.append(_table_html(pd.DataFrame(ctrl_rows), ["controller", "cases", "ok", "errors", "pass",
                                                        "ratio median", "ratio worst"]))
+    labels = [c for c in ("scenario", "faults", "conditions") if c in df and df[c].nunique() > 1]
+    if baseline and labels and df["ratio"].notna().any():
+        parts.append("<h2>Ratio to the baseline per " + " and ".join(labels) + "</h2>")
+        for lab in labels:
+            parts.append(f"<img src='data:image/png;base64,{_png(plot_ratio_by(df, lab, baseline, pr))}'>")
     if baseline and params and df["ratio"].notna().any():
         parts.append("<h2>Ratio to the baseline against each varied parameter</h2>")
         for p in params:
@@ -177,12 +209,12 @@ def write_study_report(path, res) -> None:
     parts.append("<h2>Worst cases</h2><p>Errors and non-ok status first, then by ratio; each with the command "
                  "that reproduces it.</p>")
     worst = res.worst(N_WORST)
-    cols = params + ["controller", "status", "ratio", f"after.{pivot}.{'shaft_torque_osc_rms_Nm'}",
+    cols = params + labels + ["controller", "status", "ratio", f"after.{pivot}.{'shaft_torque_osc_rms_Nm'}",
                      "step_time_ms_p99", "error"]
     parts.append(_table_html(worst, cols))
     parts.append("<ul>" + "".join(f"<li><code>{html.escape(c)}</code></li>" for c in worst["command"]) + "</ul>")
     parts.append("<h2>All cases</h2>")
-    parts.append(_table_html(df, params + ["controller", "status", "ratio", f"after.{pivot}.shaft_torque_osc_rms_Nm",
+    parts.append(_table_html(df, params + labels + ["controller", "status", "ratio", f"after.{pivot}.shaft_torque_osc_rms_Nm",
                                            f"all.{pivot}.shaft_torque_osc_rms_Nm", f"all.{pivot}.damping_ratio_est",
                                            f"after.{pivot}.damping_ratio_est", "step_time_ms_p99", "case_wall_s"]))
     parts.append("</body></html>")
