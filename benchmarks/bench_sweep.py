@@ -13,7 +13,7 @@ from vibctl.io import to_jsonable
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--quick", action="store_true", help="3 points, 1 s runs (smoke run, not the figure)")
+    ap.add_argument("--quick", action="store_true", help="3 points, 1.4 s runs (smoke run, not the figure)")
     ap.add_argument("--json", action="store_true")
     a = ap.parse_args(argv)
     res = to_jsonable(bench_sweep(quick=a.quick))

@@ -64,3 +64,18 @@ def test_run_benchmarks_merges_and_writes_atomically(quick, tmp_path, monkeypatc
     assert on_disk["sim_lqr_10s_wall_s"] == pytest.approx(quick["sim_lqr_10s_wall_s"])
     assert "missing" in on_disk["suites"]["nmpc"]
     assert [p.name for p in (tmp_path / "out").iterdir()] == ["bench.json"]  # no temporary left behind
+
+
+@pytest.mark.slow  # two cluster start-ups and 12 closed loops (~25 s on a quiet machine): run with -m slow
+def test_sweep_scaling_quick_form():
+    # the quick form of benchmarks/bench_sweep.py: figures present; no timing threshold (machine load)
+    from vibctl.bench_sweep import bench_sweep
+
+    r = bench_sweep(quick=True)
+    assert r["sweep_cases"] == 6
+    for k in ("sweep_speedup_2_workers", "sweep_wall_s_1_worker", "sweep_wall_s_2_workers", "sweep_case_s_median"):
+        assert math.isfinite(r[k]) and r[k] > 0, (k, r[k])
+    assert r["details"]["results_identical"]  # the engine does not change the physics
+    assert r["targets"]["sweep_speedup_2_workers"]["value"] == r["sweep_speedup_2_workers"]
+    # two workers really ran cases at the same time (case-seconds per wall second above one worker's)
+    assert r["sweep_parallelism_2_workers"] > 1.2, r["sweep_parallelism_2_workers"]

@@ -32,7 +32,7 @@ def sweep_spec(quick: bool = False):
 
     n = 3 if quick else 6
     return StudySpec("csp-f2-f4", "tail-out", ["pi", "lqr-drive"], vary=[parse_vary(f"F3.K=0.85:1.15:{n}")],
-                     duration=1.0 if quick else None)
+                     duration=1.4 if quick else None)  # quick: 0.4 s windows either side of the tail-out
 
 
 def bench_sweep(quick: bool = False) -> dict:
@@ -40,7 +40,7 @@ def bench_sweep(quick: bool = False) -> dict:
 
     Parameters
     ----------
-    quick : 3 grid points and 1 s runs (a smoke run; the speed-up of so short a sweep is dominated
+    quick : 3 grid points and 1.4 s runs (a smoke run; the speed-up of so short a sweep is dominated
         by scheduling and is not the figure).
 
     Returns
