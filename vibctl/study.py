@@ -814,10 +814,13 @@ def sweep_command(a) -> int:
     from .params import parse_overrides
 
     vary = [parse_vary(v) for v in a.vary] + [parse_vary(v, design=True) for v in a.vary_design]
+    sets = parse_overrides(a.set)
+    if getattr(a, "strip_grade", None):
+        sets["strip_grade"] = a.strip_grade
     spec = StudySpec(
         preset=a.preset, scenario=a.scenario, controllers=[c for c in a.controllers.split(",") if c.strip()],
         vary=vary, draws=[parse_draw(d) for d in a.draw], n_draws=a.draws, seed=a.seed,
-        conditions=a.conditions, overrides=parse_overrides(a.set), plant_overrides=parse_overrides(a.plant_set),
+        conditions=a.conditions, overrides=sets, plant_overrides=parse_overrides(a.plant_set),
         faults=tuple(a.fault), sensors=parse_overrides(a.sensor), duration=a.duration, dt=a.dt)
     if a.workers is not None and a.workers < 1:
         raise ParameterError(f"--workers {a.workers}: must be >= 1")
