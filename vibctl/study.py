@@ -38,7 +38,7 @@ import numpy as np
 from .params import ParameterError
 
 __all__ = ["Vary", "Draw", "Case", "StudySpec", "parse_vary", "parse_draw", "build_cases", "run_case",
-           "run_study", "StudyResult", "case_command", "HEADLINE"]
+           "run_study", "StudyResult", "case_command", "code_fingerprint", "HEADLINE"]
 
 HEADLINE = "shaft_torque_osc_rms_Nm"  # the metric the ratio to the baseline is taken of
 DEFAULT_PASS_RATIO = 0.5  # pass/fail maps: ratio to the baseline at most this (DESIGN section 5, mismatch)
@@ -196,11 +196,10 @@ class Case:
 
     @property
     def key(self) -> str:
-        """Hash of the inputs (and of the vibctl version and a preset file's content)."""
-        from . import __version__
-
+        """Hash of the inputs, of the code that computes them (:func:`code_fingerprint`) and of a
+        preset file's content: a stored result is reused only for the same inputs and code."""
         ident = self.identity()
-        ident["vibctl"] = __version__
+        ident["code"] = code_fingerprint()
         if os.path.isfile(self.preset):
             ident["preset_sha1"] = hashlib.sha1(Path(self.preset).read_bytes()).hexdigest()
         return hashlib.sha1(json.dumps(ident, sort_keys=True, default=repr).encode()).hexdigest()[:20]
@@ -211,6 +210,29 @@ class Case:
         ident = self.identity()
         ident.pop("controller")
         return hashlib.sha1(json.dumps(ident, sort_keys=True, default=repr).encode()).hexdigest()[:20]
+
+
+_FINGERPRINT: list = []
+
+
+def code_fingerprint() -> str:
+    """Hash of the vibctl version, its Python sources and shipped presets, the CasADi version.
+
+    The report module is left out (it does not change a case's numbers). Computed once per process.
+    """
+    if not _FINGERPRINT:
+        import casadi
+
+        from . import __version__
+
+        root = Path(__file__).resolve().parent
+        h = hashlib.sha1(f"{__version__} {casadi.__version__}".encode())
+        for p in sorted([*root.rglob("*.py"), *root.rglob("presets/*.json"), *root.rglob("presets/*.toml")]):
+            if p.name != "study_report.py" and "__pycache__" not in p.parts:
+                h.update(str(p.relative_to(root)).encode())
+                h.update(p.read_bytes())
+        _FINGERPRINT.append(h.hexdigest()[:16])
+    return _FINGERPRINT[0]
 
 
 def case_command(case: Case, out: str | None = None) -> str:
