@@ -21,6 +21,8 @@ nav:
   - Field conditions: field-conditions.md
   - Adding a controller: controllers.md
   - Tension channel: tension-channel.md
+  - Robustness studies: studies.md
+  - Pinning a design in tests: testing.md
   - CLI and file formats: cli.md
   - Notebooks: notebooks.md
   - API reference: api.md
