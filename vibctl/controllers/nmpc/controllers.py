@@ -45,7 +45,8 @@ class _NMPC:
                  weights: dict | None = None, time_budget: float | None = None, qp_iter_max: int = 50,
                  qp_tol: float = 1e-8, hpipm_mode: str = "speed", split: bool = True, fast_path: bool = True,
                  soft_l1: float = 1e3, soft_l2: float = 1e2, codegen: bool = True, ipopt_options: dict | None = None,
-                 line_lead: float = 0.0, slow_sigma: float = 1e3, qp_accept_inexact: bool = False):
+                 line_lead: float = 0.0, slow_sigma: float = 1e3, qp_accept_inexact: bool = False,
+                 qp_corrections: int = 3):
         if solver not in SOLVERS:
             raise ParameterError(f"solver={solver!r}; valid: {', '.join(SOLVERS)}")
         if not (isinstance(horizon, (int, np.integer)) and 2 <= horizon <= 500):
@@ -66,6 +67,7 @@ class _NMPC:
             raise ParameterError(f"slow_sigma={slow_sigma!r} N m out of range; valid (0, inf)")
         self.slow_sigma = float(slow_sigma)
         self.qp_accept_inexact = bool(qp_accept_inexact)
+        self.qp_corrections = qp_corrections
         self._ready = False
 
     # -- to be provided by the subclasses ------------------------------------------------------
@@ -102,7 +104,7 @@ class _NMPC:
         self.S, self.K = ocp.lqr(self.theta_trim, self.z_trim)
         self.rti = RTISolver(ocp, self.qp_solver if self.solver == "rti" else "hpipm", hpipm_mode=self.hpipm_mode,
                              iter_max=self.qp_iter_max, tol=self.qp_tol, fast_path=self.fast_path,
-                             accept_inexact=self.qp_accept_inexact)
+                             accept_inexact=self.qp_accept_inexact, max_corrections=self.qp_corrections)
         self.rti.set_terminal(self.S)
         if self.solver == "ipopt":
             ocp.nlp_solver(self.ipopt_options)
@@ -337,6 +339,7 @@ class _NMPC:
             n = self.rti.n_lq + self.rti.n_qp
             out["qp_fast_path_fraction"] = float(self.rti.n_lq / n) if n else 0.0
             out["qp_inexact"] = int(self.rti.n_inexact)
+            out["qp_corrections"] = int(self.rti.n_corrections)
         if self._iters:
             out["iterations_mean"] = float(np.mean(self._iters))
         return out
@@ -481,7 +484,7 @@ class NMPCTension(_NMPC):
 
     name = "nmpc-tension"
 
-    def __init__(self, horizon: int = 10, inputs=None, tension_band: float = 0.10,
+    def __init__(self, horizon: int = 10, inputs=None, tension_band: float = 0.15,
                  looper_range: float = math.radians(10.0), looper_max: float | None = None,
                  speed_trim_max: float = 0.02, **kw):
         super().__init__(horizon=horizon, **kw)

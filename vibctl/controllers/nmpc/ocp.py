@@ -22,7 +22,7 @@ from ...native import NativeFunction, ctypes_library
 from ...params import ParameterError
 from ..lqr import dlqr
 from .prediction import PredictionModel
-from .qp import fast_feedback_function, riccati_active_set
+from .qp import fast_feedback_function, riccati_active_set, riccati_function
 
 __all__ = ["ShootingOCP", "OCPSolution"]
 
@@ -106,7 +106,7 @@ class ShootingOCP:
                                 ).hexdigest()[:16]
         self.libs = {}
         if codegen:
-            for name in ("prep", "fast_feedback", "shift", "equilibrium", "rollout", "F"):
+            for name in ("prep", "fast_feedback", "riccati", "shift", "equilibrium", "rollout", "F"):
                 self.libs[name] = ctypes_library(getattr(self, name), prefix="nmpc_")
         self._nlp = None
         self.conic_cache = {}  # CasADi QP-plugin feedback functions built so far (qp.conic_feedback)
@@ -295,6 +295,7 @@ class ShootingOCP:
         self.prep = ca.Function("nmpc_prep", [W, th, sh, act, Sv], [data], ["w", "theta", "shift", "active", "S"],
                                 ["qp_data"])
         self.fast_feedback = fast_feedback_function(self)
+        self.riccati = riccati_function(self)
 
     def stage_field(self, blk, name):
         """Field ``name`` of a stage block (column) as a matrix."""

@@ -23,7 +23,8 @@ import scipy.sparse
 
 from ...params import ParameterError
 
-__all__ = ["QP_SOLVERS", "available_qp_solvers", "riccati_active_set", "fast_feedback_function", "conic_feedback",
+__all__ = ["QP_SOLVERS", "available_qp_solvers", "riccati_active_set", "riccati_function", "fast_feedback_function",
+           "conic_feedback",
            "NOISY_PLUGINS", "quiet_stdout"]
 
 QP_SOLVERS = ("hpipm", "qrqp", "osqp", "daqp", "fatrop", "qpoases")
@@ -117,12 +118,31 @@ def riccati_active_set(ocp, blocks, QN, qN, act):
     return ric[:, rev]
 
 
-def fast_feedback_function(ocp) -> ca.Function:
-    """``(qp_data, zh0) -> [u_0, primal violation, dual violation, dw]`` for the guessed active set.
+def riccati_function(ocp) -> ca.Function:
+    """``(qp_data, active) -> ric``: the Riccati blocks of the prepared QP for another active-set guess.
 
-    ``zh0`` is the (scaled, augmented) initial state, ``u_0`` the first input in SI units
-    (the linearization point's plus the step), ``dw`` the whole primal step: state to
-    input in one compiled call.
+    The backward recursion of :func:`riccati_active_set` on the QP data already in the
+    buffer (no new linearization): an active-set correction costs one Riccati sweep.
+    """
+    N, nzh, nu, L = ocp.N, ocp.nzh, ocp.pm.nu, ocp.L
+    data = ca.MX.sym("qp_data", ocp.n_data)
+    act = ca.MX.sym("active", N * 2 * nu)
+    blocks = ca.reshape(data[:N * L], L, N)
+    QN = ca.reshape(data[N * L:N * L + nzh * nzh], nzh, nzh)
+    qN = data[N * L + nzh * nzh:N * L + nzh * nzh + nzh]
+    ric = riccati_active_set(ocp, blocks, QN, qN, ca.reshape(act, 2 * nu, N))
+    return ca.Function("nmpc_riccati", [data, act], [ca.vec(ric)], ["qp_data", "active"], ["ric"])
+
+
+def fast_feedback_function(ocp) -> ca.Function:
+    """``(qp_data, zh0) -> [u_0, primal violation, dual violation, general-row violation, dw, g]``.
+
+    For the guessed active set: ``zh0`` is the (scaled, augmented) initial state, ``u_0``
+    the first input in SI units (the linearization point's plus the step), the
+    violations are > 0 where the KKT check fails (any row or bound; a fixed input's
+    multiplier of the wrong sign; a hard or soft path row), ``dw`` the whole primal step
+    and ``g`` per stage and input the fixed inputs' signed gradients (> 0: release it).
+    State to input in one compiled call.
     """
     N, nzh, nv, nu = ocp.N, ocp.nzh, ocp.nv, ocp.pm.nu
     ns = nv - nu
@@ -149,18 +169,21 @@ def fast_feedback_function(ocp) -> ca.Function:
     gu = ca.mtimes(R[:nu, :nu], du) + ca.mtimes(Sm[:nu, :], dz) + r[:nu] + ca.mtimes(B[:, :nu].T, lam1)
     if ns:
         gu = gu + ca.mtimes(R[:nu, nu:], ds)
-    dual = ca.mmax(f["act"] * gu) - tol  # > 0: a fixed input's bound multiplier has the wrong sign
-    step = ca.Function("fast_step", [dz, blk, rb], [dz1, ca.vertcat(dz, du, ds), viol, dual])
+    g_act = f["act"] * gu  # > 0: a fixed input's bound multiplier has the wrong sign
+    dual = ca.mmax(g_act) - tol
+    n_gen = ocp.ng - nu  # general rows (hard and soft), before the rate rows
+    viol_gen = (ca.mmax(ca.vertcat(lg[:n_gen] - y[:n_gen], y[:n_gen] - ug[:n_gen])) - tol) if n_gen else X(-tol)
+    step = ca.Function("fast_step", [dz, blk, rb], [dz1, ca.vertcat(dz, du, ds), viol, dual, viol_gen, g_act])
     data = ca.MX.sym("qp_data", ocp.n_data)
     zh0 = ca.MX.sym("zh0", nzh)
     wbar = data[ocp.off_w:ocp.off_w + nzh + nu]
     dz0 = zh0 - wbar[:nzh]
     blocks = ca.reshape(data[:N * ocp.L], ocp.L, N)
     rics = ca.reshape(data[ocp.off_ric:ocp.off_ric + N * ocp.L_ric], ocp.L_ric, N)
-    zs, wk, vs, dl = step.mapaccum("fast_N", N, 1)(dz0, blocks, rics)
+    zs, wk, vs, dl, vg, ga = step.mapaccum("fast_N", N, 1)(dz0, blocks, rics)
     dw = ca.vertcat(ca.vec(wk), zs[:, N - 1])
     u0 = ca.DM(ocp.Du) * (wbar[nzh:] + wk[nzh:nzh + nu, 0])
-    out = ca.vertcat(u0, ca.mmax(vs), ca.mmax(dl), dw)
+    out = ca.vertcat(u0, ca.mmax(vs), ca.mmax(dl), ca.mmax(vg), dw, ca.vec(ga))
     return ca.Function("nmpc_fast_feedback", [data, zh0], [out], ["qp_data", "zh0"], ["out"])
 
 

@@ -34,6 +34,12 @@ class RTISolver:
     qp_solver : ``"hpipm"`` (HPIPM called directly, the default) or a CasADi QP plugin
         (``"casadi-hpipm"``, ``"qrqp"``, ``"osqp"``, ``"daqp"``, ``"fatrop"``, ``"qpoases"``).
     hpipm_mode, iter_max, tol : HPIPM settings (direct interface).
+    max_corrections : active-set corrections of the fast path before the QP solver, in [0, 20]:
+        where the guess fails only on input bounds or rate bounds (no path row violated),
+        the guess is corrected (primal-dual active-set step: the inputs the trial
+        solution puts on a bound are fixed there, fixed inputs whose multiplier has the
+        wrong sign are released) and the Riccati sweep repeated on the loaded QP.
+        A passed KKT check is the QP's solution, whatever the number of corrections.
     accept_inexact : use HPIPM's iterate when it stops at ``iter_max`` (>= 1) iterations before
         its tolerances: an interior point of the QP, so inside every bound, and a descent step
         (the real-time iteration is inexact anyway); counted in :attr:`n_inexact`.
@@ -42,12 +48,14 @@ class RTISolver:
 
     def __init__(self, ocp: ShootingOCP, qp_solver: str = "hpipm", hpipm_mode: str = "speed",
                  iter_max: int = 30, tol: float = 1e-8, qp_options: dict | None = None, fast_path: bool = True,
-                 accept_inexact: bool = False):
+                 accept_inexact: bool = False, max_corrections: int = 0):
         valid = ("hpipm", "casadi-hpipm") + tuple(s for s in QP_SOLVERS if s != "hpipm")
         if qp_solver not in valid:
             raise ParameterError(f"qp_solver={qp_solver!r}; valid: {', '.join(valid)}")
         if hpipm_mode not in HPIPM_MODES:
             raise ParameterError(f"hpipm_mode={hpipm_mode!r}; valid: {', '.join(HPIPM_MODES)}")
+        if not (isinstance(max_corrections, (int, np.integer)) and 0 <= max_corrections <= 20):
+            raise ParameterError(f"max_corrections={max_corrections!r} out of range; valid integer [0, 20]")
         if not (isinstance(iter_max, (int, np.integer)) and 0 <= iter_max <= 1000):
             raise ParameterError(f"iter_max={iter_max!r} out of range; valid integer [0, 1000]")
         self.ocp = ocp
@@ -65,9 +73,21 @@ class RTISolver:
         self.fast = NativeFunction(ocp.fast_feedback, ocp.libs.get("fast_feedback"))
         self.fast.set_input(0, d)
         self._fast_out = self.fast.outputs[0]
+        o = nu + 3  # fast feedback output: [u_0, violation, dual violation, path-row violation, dw, g]
+        self._fast_dw = self._fast_out[o:o + ocp.n_w]
+        self._fast_g = self._fast_out[o + ocp.n_w:].reshape(ocp.N, nu)
         # guessed active set of the plan, per stage [bound (nu), rate (nu)], -1 lower / +1 upper / 0
         self.act = np.zeros(ocp.N * 2 * nu)
         self.prep.set_input(3, self.act)
+        # active-set corrections: a new Riccati sweep on the loaded QP for a corrected guess
+        self.ric = NativeFunction(ocp.riccati, ocp.libs.get("riccati"))
+        self.ric.set_input(0, d)
+        self.ric.set_input(1, self.act)
+        self.ric.set_output(0, d[ocp.off_ric:ocp.off_ric + ocp.N * ocp.L_ric])
+        self.max_corrections = int(max_corrections)
+        self._wt = np.zeros(ocp.n_w)  # a trial plan (before a correction)
+        Wt = self._wt[:ocp.N * ocp.nw].reshape(ocp.N, ocp.nw)
+        self._Ut, self._Upt = Wt[:, nzh:nzh + nu], Wt[:, ocp.pm.nz:nzh]
         self.S = np.zeros(nzh * nzh)  # terminal weight (column-major), see set_terminal
         self.prep.set_input(4, self.S)
         Wst = self.w[:ocp.N * ocp.nw].reshape(ocp.N, ocp.nw)
@@ -86,7 +106,7 @@ class RTISolver:
         self._lq = False
         self._loaded = False
         self.iterations = 0
-        self.n_lq = self.n_qp = self.n_inexact = 0
+        self.n_lq = self.n_qp = self.n_inexact = self.n_corrections = 0
         self.accept_inexact = bool(accept_inexact) and iter_max >= 1
         self._quiet = False
         if qp_solver == "hpipm":
@@ -141,12 +161,26 @@ class RTISolver:
             f = self.fast
             f.inputs[1][:] = zh0
             out = self._fast_out
-            if f.run() == 0 and out[nu] <= 0.0 and out[nu + 1] <= 0.0:
-                u = out[:nu].copy()
-                if np.isfinite(u).all():
-                    self._lq = True
-                    self.n_lq += 1
-                    return u, True
+            for k in range(self.max_corrections + 1):
+                if f.run() != 0:
+                    break
+                if out[nu] <= 0.0 and out[nu + 1] <= 0.0:
+                    u = out[:nu].copy()
+                    if np.isfinite(u).all():
+                        self._lq = True
+                        self.n_lq += 1
+                        return u, True
+                    break
+                if k == self.max_corrections or out[nu + 2] > 0.0:
+                    break  # a path row is violated: the guess cannot hold it, the QP solver does
+                np.add(self.wbar, self._fast_dw, out=self._wt)
+                self._set_guess(self._Ut, self._Upt)
+                rel = self._fast_g > 1e-9
+                self._actb[rel] = 0.0
+                self._actr[rel] = 0.0
+                if self.ric.run() != 0:
+                    break
+                self.n_corrections += 1
         self._lq = False
         self.n_qp += 1
         if self.qp is not None:
@@ -175,17 +209,21 @@ class RTISolver:
         """The solved QP step becomes the plan; its active input bounds the next guess."""
         if self._lq:
             self.iterations = 0
-            np.add(self.wbar, self._fast_out[self.ocp.pm.nu + 2:], out=self.w)
+            np.add(self.wbar, self._fast_dw, out=self.w)
         elif self.qp is not None:
             self.iterations = self.qp.iterations
             np.add(self.wbar, self.qp.step(), out=self.w)
         else:
             self.w[:] = self._fb_out[self.ocp.pm.nu + 3:]
-        U, m1, m2 = self._U, self._m1, self._m2
+        self._set_guess(self._U, self._Up)
+
+    def _set_guess(self, U, Up) -> None:
+        """Active-set guess from a plan's inputs ``U`` and previous inputs ``Up`` (scaled, per stage)."""
+        m1, m2 = self._m1, self._m2
         np.greater_equal(U, self._act_hi, out=m1, casting="unsafe")
         np.less_equal(U, self._act_lo, out=m2, casting="unsafe")
         np.subtract(m1, m2, out=self._actb)
-        np.subtract(U, self._Up, out=self._dU)
+        np.subtract(U, Up, out=self._dU)
         np.greater_equal(self._dU, self._rate_hi, out=m1, casting="unsafe")
         np.less_equal(self._dU, self._rate_lo, out=m2, casting="unsafe")
         np.subtract(m1, m2, out=self._actr)
