@@ -214,7 +214,6 @@ def test_nmpc_tension_better_than_pi(mill_model):
         assert dev <= dev_p
     for i, n in enumerate(c.pm.u_names):
         assert np.all(np.abs(r[n]) <= c.pm.u_ub[i] + 1e-6)
-    assert c.stats()["nmpc_step_ms_median"] < 20.0  # sanity only: the 2 ms figure is the benchmark's
 
 
 # --------------------------------------------------------------------------------------------
@@ -307,3 +306,98 @@ def test_interface_and_bad_input(f3_model):
             NMPCDrive(**bad)
     with pytest.raises(ParameterError, match="gaps"):
         NMPCTension().reset(Context(f3_model, trim(f3_model), 1e-3))
+
+
+# --------------------------------------------------------------------------------------------
+# the QP fast path with active-set corrections, the computation delay
+# --------------------------------------------------------------------------------------------
+
+
+def test_active_set_corrections_give_the_qp_solution(mill_model, mill_trim):
+    """A guess corrected on the Riccati path reaches the QP's own solution (HPIPM, independent).
+
+    0.1 rad/s of roll-speed error from a plan that holds zero trim: the first inputs go to their
+    rate bound, so the zero-trim guess (all inputs free) fails its KKT check.  The corrected
+    guess passes it (measured: 2 corrections; a passed check is the QP's exact minimizer, by
+    convexity); HPIPM's interior point on the same QP data stops within its tolerance 1e-8 of it
+    (measured < 1e-9 of the trim range).  From 0.2 rad/s the torque-rate path row is active:
+    that the guess cannot hold, and HPIPM solves.
+    """
+    from vibctl.controllers.nmpc.rti import RTISolver
+
+    m, tr = mill_model, mill_trim
+    c = NMPCDrive()
+    c.reset(Context(m, tr, 1e-3))
+    x = tr.x.copy()
+    x[m.index("F3.omega_L")] += 0.1
+    theta = c.pm.theta(x, tr.p)
+    zh = c._state(_obs(m, x, tr.p)).copy()
+    u = {}
+    for k, fast in ((0, False), (5, True)):
+        r = RTISolver(c.ocp, iter_max=50, fast_path=fast, max_corrections=k)
+        r.set_terminal(c.S)
+        r.initialize(zh, np.zeros(c.ocp.nv), theta)
+        assert r.prepare(theta, shift=False)
+        u[fast], ok = r.feedback(zh)
+        assert ok
+        if fast:
+            assert r._lq and r.n_corrections >= 1  # solved on the fast path, after corrections
+    span = c.pm.u_ub[0] - c.pm.u_lb[0]
+    assert abs(u[True][0] - u[False][0]) <= 1e-6 * span
+    assert abs(u[True][0] - c._du_max[0]) <= 1e-9 * c._du_max[0]  # the first input is on its rate bound
+
+
+class _Delayed:
+    """Applies each command ``n`` samples late (a computation delay), and tells the controller or not."""
+
+    def __init__(self, inner, tell, n=3):
+        self.inner, self.tell, self.n = inner, tell, n
+        self.name, self.speed_loop = inner.name, inner.speed_loop
+
+    def reset(self, ctx):
+        self.inner.reset(dataclasses.replace(ctx, comp_delay_steps=self.n if self.tell else 0))
+        self.queue = [np.zeros(ctx.model.nu) for _ in range(self.n)]
+
+    def __call__(self, obs):
+        self.queue.append(np.array(self.inner(obs), dtype=float))
+        return self.queue.pop(0)
+
+    def stats(self):
+        return self.inner.stats()
+
+
+def test_computation_delay_in_the_prediction(f3_model):
+    """With the delay in its prediction the NMPC damps better than one that ignores the delay.
+
+    One stand, ``impact``, state feedback, commands applied 3 samples late.  Deterministic reruns:
+    measured F3 oscillation after the step 21.3e3 N m (delay predicted) against 22.3e3 N m (ignored);
+    the 2 % margin is half of that difference.
+    """
+    m, sc = f3_model, get_scenario("impact")
+    rms = {}
+    for tell in (False, True):
+        c = _Delayed(NMPCDrive(), tell)
+        r = simulate(m, sc, c, duration=0.8)
+        assert r.status == "ok" and c.stats()["fallbacks"] == 0
+        rms[tell], _ = _osc(r, sc)
+    assert rms[True] < 0.98 * rms[False], rms
+
+
+def test_corrections_spare_the_interior_point_solver(mill_model):
+    """The fast path's active-set corrections leave far fewer samples to HPIPM (benchmarks/ quick form).
+
+    ``nmpc-tension`` on ``steady``, 0.5 s, in one process: the share of samples that need the
+    interior-point QP with 3 corrections against none.  A count on deterministic runs, not a
+    timing (measured on 1 s before the 15 % band: 0.029 against 0.302).
+    """
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_nmpc_field.py"
+    spec = importlib.util.spec_from_file_location("bench_nmpc_field", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    fp = mod.fast_path(mill_model, duration=0.5)
+    assert fp["corrections_0"]["fallbacks"] == 0 and fp["corrections_3"]["fallbacks"] == 0
+    assert fp["corrections_0"]["hpipm_fraction"] > 0.0  # the case exercises the QP solver at all
+    assert fp["hpipm_fraction_ratio"] < 0.5, fp

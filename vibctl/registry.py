@@ -31,7 +31,7 @@ LQR_EKF_OPTIONS = {"feedforward_lead": 8, "input_filter_hz": 50.0}
 # load-torque estimate.  Measured under field conditions, csp-f2-f4 tail-out, F3 after the event /
 # pi, seed 0 (with the delay-compensating EKF): 0.230 with the state-feedback tuning, 0.113 with
 # these settings, QP fast path on every sample.
-NMPC_EKF_OPTIONS = {"weights": {"input_rate": (1.0, 1.5e4), "twist_rate": (1.0, 0.01)}, "line_lead": 10.0,
+NMPC_EKF_OPTIONS = {"weights": {"input_rate": (1.0, 7e3), "twist_rate": (1.0, 0.01)}, "line_lead": 10.0,
                     "tension_floor": 0.3, "qp_tol": 1e-6}
 
 

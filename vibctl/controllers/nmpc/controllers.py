@@ -45,8 +45,7 @@ class _NMPC:
                  weights: dict | None = None, time_budget: float | None = None, qp_iter_max: int = 50,
                  qp_tol: float = 1e-8, hpipm_mode: str = "speed", split: bool = True, fast_path: bool = True,
                  soft_l1: float = 1e3, soft_l2: float = 1e2, codegen: bool = True, ipopt_options: dict | None = None,
-                 line_lead: float = 0.0, slow_sigma: float = 1e3, qp_accept_inexact: bool = False,
-                 qp_corrections: int = 3):
+                 line_lead: float = 0.0, slow_sigma: float = 1e3, qp_corrections: int = 3):
         if solver not in SOLVERS:
             raise ParameterError(f"solver={solver!r}; valid: {', '.join(SOLVERS)}")
         if not (isinstance(horizon, (int, np.integer)) and 2 <= horizon <= 500):
@@ -66,7 +65,6 @@ class _NMPC:
         if not (np.isfinite(slow_sigma) and slow_sigma > 0):
             raise ParameterError(f"slow_sigma={slow_sigma!r} N m out of range; valid (0, inf)")
         self.slow_sigma = float(slow_sigma)
-        self.qp_accept_inexact = bool(qp_accept_inexact)
         self.qp_corrections = qp_corrections
         self._ready = False
 
@@ -104,7 +102,7 @@ class _NMPC:
         self.S, self.K = ocp.lqr(self.theta_trim, self.z_trim)
         self.rti = RTISolver(ocp, self.qp_solver if self.solver == "rti" else "hpipm", hpipm_mode=self.hpipm_mode,
                              iter_max=self.qp_iter_max, tol=self.qp_tol, fast_path=self.fast_path,
-                             accept_inexact=self.qp_accept_inexact, max_corrections=self.qp_corrections)
+                             max_corrections=self.qp_corrections)
         self.rti.set_terminal(self.S)
         if self.solver == "ipopt":
             ocp.nlp_solver(self.ipopt_options)
@@ -338,7 +336,6 @@ class _NMPC:
         if self._ready and self.solver == "rti":
             n = self.rti.n_lq + self.rti.n_qp
             out["qp_fast_path_fraction"] = float(self.rti.n_lq / n) if n else 0.0
-            out["qp_inexact"] = int(self.rti.n_inexact)
             out["qp_corrections"] = int(self.rti.n_corrections)
         if self._iters:
             out["iterations_mean"] = float(np.mean(self._iters))
@@ -407,11 +404,24 @@ class NMPCDrive(_NMPC):
     split : preparation right after the feedback (True) or both in one go per sample.
     fast_path : try the Riccati solution for the active set guessed from the previous plan
         before the interior-point QP solver (same result when its KKT check passes).
+    qp_corrections : active-set corrections of that guess before the QP solver (see
+        :class:`~vibctl.controllers.nmpc.rti.RTISolver`, ``max_corrections``), default 3.
     n_sub : RK4 substeps per prediction sample.
     lines : angular frequencies (rad/s) of the disturbance internal model.  Default
         (``None``): the stand's tooth lines as soon as the observation carries a
         disturbance estimate ``obs.d`` (with an estimator), none without.
     rate_bound : bound the trim's rate (default); ``False`` keeps only its cost.
+    tension_floor : predict the neighbouring gaps' tensions and keep them above this fraction
+        of their set points by a soft constraint (see :func:`drive_prediction_model`); None
+        (default): tensions held at their measured values.
+    line_lead : samples by which the tooth-line states are advanced (:class:`LineObserver`),
+        against the lag of the estimator's disturbance estimate; default 0.
+    slow_sigma : process noise (N m per sample) of the slow disturbance part in the
+        :class:`LineObserver`, i.e. its bandwidth; default 1e3.
+
+    With ``ctx.comp_delay_steps`` samples of computation delay (``conditions="field"``)
+    the state is predicted to the sample the input is applied in, with the inputs
+    already computed (:meth:`_predict`).
 
     Examples
     --------

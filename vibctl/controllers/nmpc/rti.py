@@ -40,15 +40,12 @@ class RTISolver:
         solution puts on a bound are fixed there, fixed inputs whose multiplier has the
         wrong sign are released) and the Riccati sweep repeated on the loaded QP.
         A passed KKT check is the QP's solution, whatever the number of corrections.
-    accept_inexact : use HPIPM's iterate when it stops at ``iter_max`` (>= 1) iterations before
-        its tolerances: an interior point of the QP, so inside every bound, and a descent step
-        (the real-time iteration is inexact anyway); counted in :attr:`n_inexact`.
     qp_options : options of a CasADi QP plugin.
     """
 
     def __init__(self, ocp: ShootingOCP, qp_solver: str = "hpipm", hpipm_mode: str = "speed",
                  iter_max: int = 30, tol: float = 1e-8, qp_options: dict | None = None, fast_path: bool = True,
-                 accept_inexact: bool = False, max_corrections: int = 0):
+                 max_corrections: int = 0):
         valid = ("hpipm", "casadi-hpipm") + tuple(s for s in QP_SOLVERS if s != "hpipm")
         if qp_solver not in valid:
             raise ParameterError(f"qp_solver={qp_solver!r}; valid: {', '.join(valid)}")
@@ -106,8 +103,7 @@ class RTISolver:
         self._lq = False
         self._loaded = False
         self.iterations = 0
-        self.n_lq = self.n_qp = self.n_inexact = self.n_corrections = 0
-        self.accept_inexact = bool(accept_inexact) and iter_max >= 1
+        self.n_lq = self.n_qp = self.n_corrections = 0
         self._quiet = False
         if qp_solver == "hpipm":
             ns = ocp.nv - nu
@@ -192,9 +188,7 @@ class RTISolver:
             status = self.qp.solve(dx0)
             du = self.qp.u0()
             u = ocp.Du * (self.wbar[self._iu] + du[:nu])
-            inexact = status == 1 and self.accept_inexact
-            self.n_inexact += int(inexact)
-            return u, (status == 0 or inexact) and bool(np.isfinite(u).all())
+            return u, status == 0 and bool(np.isfinite(u).all())
         if self._quiet:
             with quiet_stdout():
                 out = np.asarray(self._fb(self.data, zh0)).ravel()
