@@ -127,3 +127,17 @@ def test_run_that_ends_early_still_writes_complete_files(tmp_path, capsys):
     data = np.loadtxt(out / "none" / "timeseries.csv", delimiter=",", skiprows=1, ndmin=2)
     assert np.all(np.isfinite(data))
     assert (out / "report.html").exists()
+
+
+def test_strip_grade_option_changes_the_force(capsys):
+    docs = {}
+    for grade in ("SPA-H", "SPHC"):
+        rc, out, _ = _cli(["linearize", "--preset", "csp-f2-f4", "--strip-grade", grade, "--json"], capsys)
+        assert rc == 0
+        docs[grade] = json.loads(out)["trim"]
+    assert docs["SPHC"]["strip_grade"] == "SPHC"
+    # the softer plain low-carbon grade: K_d 1.35x lower at F3, force ~1.5x lower (the same tensions
+    # subtract from both); the adaptation coefficients are the stand's, so they stay
+    ratio = docs["SPA-H"]["stands"]["F3"]["rolling_force_N"] / docs["SPHC"]["stands"]["F3"]["rolling_force_N"]
+    assert 1.35 < ratio < 1.7
+    assert docs["SPHC"]["stands"]["F3"]["force_adapt"] == docs["SPA-H"]["stands"]["F3"]["force_adapt"]
