@@ -2,8 +2,12 @@
 
     vibctl simulate  --preset P --scenario S --controller C [--duration T] [--seed N] --out DIR
     vibctl compare   --preset P --scenario S --controllers C1,C2,... --out DIR
-    vibctl linearize --preset P [--controller C] --json
+    vibctl linearize --preset P [--controller C] [--conditions ideal|field] --json
+
+``simulate`` and ``compare`` also take ``--conditions ideal|field``, ``--plant-set NAME=VALUE``,
+``--sensor NAME=VALUE`` and ``--fault SPEC`` (all repeatable but the first).
     vibctl bench     --out DIR [--quick]
+    vibctl sweep     --preset P --scenario S --controllers C1,C2 [--vary NAME=LO:HI:N ...] --out DIR
 
 Every command takes ``--set NAME=VALUE`` (repeatable) and ``--json``.  Bad input
 exits with status 2 and one line on stderr naming the offending item.
@@ -35,6 +39,20 @@ def _common(p):
                    help="strip steel grade of the rolling-force model (SPA-H, SPHC; default: the preset's)")
 
 
+def _field(p, faults=True):
+    """Conditions, model mismatch, sensors and faults (DESIGN section 6)."""
+    p.add_argument("--conditions", choices=("ideal", "field"), default="ideal",
+                   help="ideal: true state/schedule, no delays; field: what a drive has")
+    if not faults:
+        return
+    p.add_argument("--plant-set", action="append", default=[], metavar="NAME=VALUE",
+                   help="change a parameter in the plant only (model mismatch; repeatable)")
+    p.add_argument("--sensor", action="append", default=[], metavar="NAME=VALUE",
+                   help="a SensorModel field, e.g. omega_noise=0.01 or delay_steps=2 (repeatable)")
+    p.add_argument("--fault", action="append", default=[], metavar="SPEC",
+                   help="KIND:SIGNAL@T0[+DURATION][=VALUE], e.g. spike:F3.omega_M@5.0=1000 (repeatable)")
+
+
 def _parser():
     ap = _Parser(prog="vibctl", description="vibration-suppression controllers for hot strip mills")
     sub = ap.add_subparsers(dest="cmd", required=True, parser_class=_Parser)
@@ -47,6 +65,7 @@ def _parser():
     s.add_argument("--dt", type=float, default=1e-3, help="controller sample time, s")
     s.add_argument("--out", required=True)
     s.add_argument("--no-plots", action="store_true")
+    _field(s)
     _common(s)
     c = sub.add_parser("compare", help="several controllers on the same run, with a report")
     c.add_argument("--preset", required=True)
@@ -56,13 +75,37 @@ def _parser():
     c.add_argument("--seed", type=int, default=0)
     c.add_argument("--dt", type=float, default=1e-3)
     c.add_argument("--out", required=True)
+    _field(c)
     _common(c)
     lz = sub.add_parser("linearize", help="trim, linearize, modes")
     lz.add_argument("--preset", required=True)
     lz.add_argument("--controller", default=None)
     lz.add_argument("--scenario", default="steady", help="operating configuration (initial schedule)")
     lz.add_argument("--dt", type=float, default=1e-3)
+    _field(lz, faults=False)
     _common(lz)
+    w = sub.add_parser("sweep", help="robustness study on Dask: grid / Monte Carlo over plant parameters")
+    w.add_argument("--preset", required=True)
+    w.add_argument("--scenario", required=True)
+    w.add_argument("--controllers", required=True, help="comma-separated names")
+    w.add_argument("--vary", action="append", default=[], metavar="NAME=LO:HI:N",
+                   help="plant factor grid (design nominal); several: full factorial")
+    w.add_argument("--vary-design", action="append", default=[], metavar="NAME=LO:HI:N",
+                   help="factor grid on the design model and the plant")
+    w.add_argument("--draw", action="append", default=[], metavar="NAME=normal:MEAN:SD|uniform:LO:HI")
+    w.add_argument("--draws", type=int, default=0, help="Monte Carlo draws")
+    w.add_argument("--seed", type=int, default=0, help="draw and sensor-noise seed")
+    w.add_argument("--duration", type=float, default=None, help="s")
+    w.add_argument("--dt", type=float, default=1e-3)
+    w.add_argument("--baseline", default=None, help="ratio denominator (default pi when swept)")
+    w.add_argument("--pass-ratio", type=float, default=0.5, help="report: pass when ratio <= this")
+    w.add_argument("--workers", type=int, default=None, help="LocalCluster processes (default CPU count)")
+    w.add_argument("--scheduler", default=None, metavar="tcp://HOST:PORT", help="join an existing cluster")
+    w.add_argument("--retry-failed", action="store_true")
+    w.add_argument("--no-codegen", action="store_true", help="interpreted CasADi on the workers")
+    w.add_argument("--out", required=True)
+    _field(w)
+    _common(w)
     b = sub.add_parser("bench", help="benchmark suite -> DIR/bench.json")
     b.add_argument("--out", required=True)
     b.add_argument("--quick", action="store_true")
@@ -81,14 +124,43 @@ def _model(preset: str, sets, strip_grade=None):
     return build_model(load_preset(preset, ov))
 
 
-def _run(model, scenario_name, controller_name, duration, seed, dt):
+def _field_kw(a) -> dict:
+    """simulate() keywords of the field options, checked before any run (bad values: ParameterError)."""
+    from .faults import parse_faults
+    from .params import ParameterError, parse_overrides
+    from .sensors import sensor_model
+
+    def parsed(items, opt):
+        try:
+            return parse_overrides(items)
+        except ParameterError as e:
+            raise ParameterError(str(e).replace("--set", opt, 1)) from None
+
+    sensors = parsed(a.sensor, "--sensor")
+    sensor_model(a.conditions, sensors)
+    return {"conditions": a.conditions, "plant_overrides": parsed(a.plant_set, "--plant-set"), "sensors": sensors,
+            "faults": parse_faults(a.fault)}
+
+
+def _checked_model(a, fkw):
+    from .simulate import plant_model
+
+    model = _model(a.preset, a.set, a.strip_grade)
+    plant_model(model, fkw["plant_overrides"])  # a bad --plant-set fails before any run
+    return model
+
+
+def _run(model, scenario_name, controller_name, duration, seed, dt, fkw=None, sets=()):
+    from .params import parse_overrides
     from .registry import make_controller
     from .scenarios import get_scenario
     from .simulate import simulate
 
     sc = get_scenario(scenario_name)
     ctrl, est = make_controller(controller_name)
-    return simulate(model, sc, ctrl, estimator=est, dt=dt, duration=duration, seed=seed)
+    r = simulate(model, sc, ctrl, estimator=est, dt=dt, duration=duration, seed=seed, **(fkw or {}))
+    r.overrides = parse_overrides(sets)
+    return r
 
 
 def _write_run(result, out: Path, plots: bool = True) -> dict:
@@ -110,15 +182,16 @@ def _write_run(result, out: Path, plots: bool = True) -> dict:
 
 
 def cmd_simulate(a):
-    model = _model(a.preset, a.set, a.strip_grade)
-    r = _run(model, a.scenario, a.controller, a.duration, a.seed, a.dt)
+    fkw = _field_kw(a)
+    model = _checked_model(a, fkw)
+    r = _run(model, a.scenario, a.controller, a.duration, a.seed, a.dt, fkw, a.set)
     m = _write_run(r, Path(a.out), plots=not a.no_plots)
     if a.json:
         from .io import to_jsonable
 
         print(json.dumps(to_jsonable(m)))
     else:
-        print(f"{a.preset} {a.scenario} {a.controller}: status {m['status']} -> {a.out}")
+        print(f"{a.preset} {a.scenario} {a.controller} ({a.conditions}): status {m['status']} -> {a.out}")
     return 0
 
 
@@ -131,14 +204,15 @@ def cmd_compare(a):
         raise UsageError("vibctl compare: --controllers needs at least one name")
     for n in names:
         make_controller(n)  # validate all names before any run
-    model = _model(a.preset, a.set, a.strip_grade)
+    fkw = _field_kw(a)
+    model = _checked_model(a, fkw)
     out = Path(a.out)
     results, metrics = {}, {}
     for n in names:
-        r = _run(model, a.scenario, n, a.duration, a.seed, a.dt)
+        r = _run(model, a.scenario, n, a.duration, a.seed, a.dt, fkw, a.set)
         metrics[n] = _write_run(r, out / n)
         results[n] = r
-    doc = {"preset": a.preset, "scenario": a.scenario, "controllers": metrics}
+    doc = {"preset": a.preset, "scenario": a.scenario, "conditions": a.conditions, "controllers": metrics}
     from .report import write_report
 
     write_report(out, results, metrics)
@@ -157,6 +231,7 @@ def cmd_linearize(a):
 
     model = _model(a.preset, a.set, a.strip_grade)
     doc = linearize_document(model, a.scenario, a.controller, a.dt)
+    doc.setdefault("conditions", a.conditions)
     if a.json:
         print(json.dumps(to_jsonable(doc)))
     else:
@@ -178,6 +253,12 @@ def cmd_bench(a):
     return 0
 
 
+def cmd_sweep(a):
+    from .study import sweep_command
+
+    return sweep_command(a)
+
+
 def main(argv=None) -> int:
     from .params import ParameterError
     from .trim import TrimError
@@ -185,7 +266,7 @@ def main(argv=None) -> int:
     try:
         a = _parser().parse_args(argv)
         return {"simulate": cmd_simulate, "compare": cmd_compare, "linearize": cmd_linearize,
-                "bench": cmd_bench}[a.cmd](a)
+                "bench": cmd_bench, "sweep": cmd_sweep}[a.cmd](a)
     except (UsageError, ParameterError, TrimError) as e:
         print(f"vibctl: error: {e}".replace("vibctl: error: vibctl", "vibctl"), file=sys.stderr)
         return 2
