@@ -251,7 +251,7 @@ class EventDetector:
                 # filled: from the downstream stand's estimated bite (the looper ramp starts there)
                 self.present[j], self.t_pres[j] = pres, min(t, self.t_edge[j + 1]) if pres else t
                 self.established[j], self.low_count[j] = False, 0
-                self._event("gap_filled" if pres else "gap_lost", f"{g.name}.present", t, "stands")
+                self._event("gap_filled" if pres else "gap_lost", f"{g.name}.present", t, "stands", self.t_pres[j])
         return self._schedule(t, omega_ref, speed_loop)
 
     def _schedule(self, t, omega_ref, speed_loop):
