@@ -155,17 +155,21 @@ class BasicAutomation:
         self._ff_cache: dict = {}
         self._y_last = np.asarray(trim.x, dtype=float)[[model.index(n) for n in names]] if all(
             n in model.state_names for n in names) else np.zeros(len(names))
-        self.torque_reference_trim = self.x_I + self.feedforward(trim.p)
+        self.torque_reference_trim = self.x_I + self.feedforward(trim.p, self.speed_loop)
         # the automation's torque reference (N m per stand) that acted during the last sample; the
         # simulator keeps it current: the plant's torque reference was this + the controller's trim
         self.applied = self.torque_reference_trim.copy()
 
-    def feedforward(self, p: np.ndarray) -> np.ndarray:
-        """Set-up load-torque feedforward (N m per stand) for the schedule ``p`` (cached)."""
-        key = p.tobytes()
+    def feedforward(self, p: np.ndarray, automation_on: bool | None = None) -> np.ndarray:
+        """Set-up load-torque feedforward (N m per stand) of the continuous model for the schedule ``p``.
+
+        As ``p``'s ``speed_loop`` entry says (None; on a model whose feedforward belongs to the
+        basic automation, 0 gives none), or with the automation on (True) / off (False); cached.
+        """
+        key = (p.tobytes(), automation_on)
         v = self._ff_cache.get(key)
         if v is None:
-            v = self._ff_cache[key] = load_feedforward(self.model, p, self._x_ref, automation_on=self.speed_loop)
+            v = self._ff_cache[key] = load_feedforward(self.model, p, self._x_ref, automation_on=automation_on)
         return v
 
     def __call__(self, y: np.ndarray, p: np.ndarray, u_ctrl: np.ndarray) -> np.ndarray:
@@ -188,7 +192,7 @@ class BasicAutomation:
             e_th = lp["lp"].theta_ref - y[lp["iy"]]
             trim_w[lp["j"]] += pres * (lp["lp"].K_p_theta * e_th + lp["x"]) * lp["scale"]
             lp["x"] += self.dt * pres * lp["lp"].K_i_theta * e_th
-        ff = self.feedforward(p)
+        ff = self.feedforward(p, self.speed_loop)  # the automation's own feedforward on the detected schedule
         if not self.speed_loop:
             return self.x_I + ff
         e = p[self.i_ref] + u_ctrl[self.i_uw] + trim_w - y[self.iw]
