@@ -27,8 +27,8 @@ from vibctl.controllers.lqr import (
     torsional_mode_cl,
     step_within_limits,
     tune_for_damping,
-    _tooth_peak,
 )
+from vibctl.controllers.lqr_design import _tooth_peak
 from vibctl.linearize import linearize, torsional_mode
 from vibctl.metrics import compute_metrics
 from vibctl.modal import operating_points, operating_schedule

@@ -22,7 +22,7 @@
 * ``sim_lqr_10s_wall_s``: wall time of 10 s under ``LQRDrive`` (state feedback on
   the true state) through the simulator's per-sample Python loop; if
   :class:`vibctl.controllers.lqr.LQRDrive` cannot be made, a fixed linear
-  state-feedback gain from :func:`~vibctl.controllers.lqr.dlqr` stands in (the
+  state-feedback gain from :func:`~vibctl.controllers.lqr_design.dlqr` stands in (the
   figure's note says which ran).  ``details["lqr"]["breakdown_us"]`` splits one
   sample's cost.
 
@@ -120,7 +120,7 @@ def fixed_gain_lqr(model: MillModel, tr, dt: float = DT) -> np.ndarray:
     -------
     K : (nu, nx) ndarray, ``u = -K (x - tr.x)``; zero rows for the other inputs.
     """
-    from .controllers.lqr import dlqr
+    from .controllers.lqr_design import dlqr
     from .linearize import discretize, linearize
 
     Ad, Bd = discretize(linearize(model, tr), dt)

@@ -319,10 +319,10 @@ def authority_rows(rows, model, tr) -> list[dict]:
 
     Each row of :func:`modal_controllability` scaled from one ``input_unit`` to
     the input's symmetric headroom at ``tr`` (the smaller side of
-    :func:`vibctl.controllers.lqr.input_limits`: torque headroom of the drive,
+    :func:`vibctl.controllers.lqr_design.input_limits`: torque headroom of the drive,
     looper torque 1e5 N m, speed trims 2 %).
     """
-    from .controllers.lqr import input_limits
+    from .controllers.lqr_design import input_limits
 
     out = []
     for r in rows:

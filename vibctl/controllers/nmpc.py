@@ -14,7 +14,7 @@ transcribed by multiple shooting (:class:`ShootingOCP`).  ``r`` holds the torsio
 motion (shaft-torque deviation from its equilibrium value, twist rate), speed and
 tension tracking, input size, rate and leaky integral; ``S`` is the Riccati
 solution of the LQR problem with the same cost at the run's trim
-(:func:`vibctl.controllers.lqr.dlqr`), ``z_eq`` the equilibrium of the prediction
+(:func:`vibctl.controllers.lqr_design.dlqr`), ``z_eq`` the equilibrium of the prediction
 model under the current schedule (Levenberg-Marquardt steps in compiled code).
 
 * :class:`NMPCDrive` (``nmpc-drive``): one stand's torque trim on that stand's
@@ -76,7 +76,7 @@ import scipy.sparse
 from ..codegen import native_library as _native_library
 from ..model import STAND_STATES
 from ..params import ParameterError
-from .lqr import dlqr
+from .lqr_design import dlqr
 
 __all__ = [
     "NMPCDrive",

@@ -1,0 +1,1115 @@
+"""Discrete-time LQR design functions for torsional damping (systems in, gains out).
+
+This module owns the *design*: from a model and an operating point (a
+:class:`~vibctl.trim.Trim`) to a gain, python-control style, and the analysis
+of the resulting linear closed loop.  It holds no run-time state; the
+controller classes that run these designs in the loop (reference, saturation,
+anti-windup, gain scheduling) live in :mod:`vibctl.controllers.lqr`.
+
+* :func:`dlqr` (discrete Riccati), :func:`lqr_gain` (plain static state gain);
+* :func:`design_lqr` and the named designs :func:`design_drive`,
+  :func:`design_tension`, :func:`design_combined`: the augmented design model
+  (active plant states, shaft-torque high-pass filters, input integrals,
+  one-sample delay or input filter, internal model of the tooth lines) and its
+  LQR gain, returned as an :class:`LQRDesign`; optional feedforward of the
+  estimated load-torque disturbance at the tooth lines;
+* :func:`input_limits`, :func:`drive_inputs`, :func:`tension_inputs`,
+  :func:`tooth_lines`: inputs, their limits, the excitation lines;
+* :func:`closed_loop_matrix`, :func:`closed_loop_modes`,
+  :func:`torsional_mode_cl`, :func:`min_damping_cl`, :func:`spectral_radius_cl`:
+  the linear closed loop;
+* :func:`tune_for_damping`: the smallest weight scale reaching a damping ratio.
+
+Weights are Bryson weights on drive ratings, the same at every operating point:
+a unit of shaft torque is 1 % of the rated torque ``T_M0``, a unit of twist rate
+or roll speed the twist-rate amplitude of such a torque oscillation at the
+drive's natural frequency, a unit of tension 5 % of the set point, a unit of
+torque trim 5 % of ``T_M0`` (other inputs: the model's ``input_scale``).  The
+shaft torque is weighted through a high-pass (its oscillation, not the steady
+torque a load needs), and the integral of every input is weighted, so the loop
+has no steady trim.
+
+Examples
+--------
+>>> from vibctl.presets import load_preset
+>>> from vibctl.model import build_model
+>>> from vibctl.trim import trim
+>>> m = build_model(load_preset("csp-f3")); tr = trim(m)
+>>> d = design_drive(m, tr, dt=1e-3)
+>>> f3 = torsional_mode_cl(d, "F3")
+>>> bool(f3.zeta > 0.5)
+True
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.linalg
+
+from ..linearize import Linearization, Mode, linearize, modes
+from ..params import ParameterError
+from ..trim import Trim, TrimError
+
+__all__ = [
+    "dlqr",
+    "LQRWeights",
+    "LQRDesign",
+    "design_lqr",
+    "design_drive",
+    "design_tension",
+    "design_combined",
+    "lqr_gain",
+    "drive_inputs",
+    "tension_inputs",
+    "tooth_lines",
+    "input_limits",
+    "closed_loop_matrix",
+    "closed_loop_modes",
+    "torsional_mode_cl",
+    "min_damping_cl",
+    "spectral_radius_cl",
+    "tune_for_damping",
+    "TuneResult",
+    "step_within_limits",
+    "front_tension_offset",
+    "FEEDFORWARD_MODES",
+    "DRIVE_WEIGHTS",
+    "TENSION_WEIGHTS",
+    "COMBINED_WEIGHTS",
+]
+
+
+def dlqr(Ad: np.ndarray, Bd: np.ndarray, Q: np.ndarray, R: np.ndarray, N: np.ndarray | None = None):
+    """Discrete LQR: gain ``K`` (u = -K x) and Riccati solution ``S``.
+
+    Minimises sum x'Qx + u'Ru + 2x'Nu for x+ = Ad x + Bd u.
+
+    Returns
+    -------
+    K : (m, n) ndarray
+    S : (n, n) ndarray, the stabilising solution of the discrete algebraic Riccati equation
+    """
+    n, m = Bd.shape
+    N = np.zeros((n, m)) if N is None else N
+    S = scipy.linalg.solve_discrete_are(Ad, Bd, Q, R, s=N)
+    K = np.linalg.solve(R + Bd.T @ S @ Bd, Bd.T @ S @ Ad + N.T)
+    return K, S
+
+
+# --------------------------------------------------------------------------
+# inputs, limits, excitation lines
+# --------------------------------------------------------------------------
+def _target_stand(model, stand):
+    stand = model.mill.pivot if stand is None else stand
+    if stand not in model.stands:
+        raise ParameterError(f"stand={stand!r} is not a stand of {model.mill.name}; valid: {', '.join(model.stands)}")
+    return stand
+
+
+def drive_inputs(model, stands=None) -> tuple[str, ...]:
+    """Motor-torque trim inputs ``S.torque_trim`` of ``stands`` (default: every stand)."""
+    stands = model.stands if stands is None else tuple(stands)
+    for s in stands:
+        _target_stand(model, s)
+    return tuple(f"{s}.torque_trim" for s in stands)
+
+
+def tension_inputs(model, stand=None, loopers=True, speed_trims=True) -> tuple[str, ...]:
+    """Tension-channel inputs acting on ``stand`` (default the pivot).
+
+    The looper torques of every gap (``loopers``) and the speed-reference trims of
+    the stands other than ``stand`` (``speed_trims``); never the target stand's
+    own drive.
+    """
+    stand = _target_stand(model, stand)
+    names = []
+    if speed_trims:
+        names += [f"{s}.speed_trim" for s in model.stands if s != stand]
+    if loopers:
+        names += [f"{g.name}.looper_torque" for g in model.mill.gaps if g.looper is not None]
+    if not names:
+        raise ParameterError(f"preset {model.mill.name} has no tension-channel input (no gaps, no other stand)")
+    return tuple(names)
+
+
+def tooth_lines(model, stands=None) -> np.ndarray:
+    """Angular frequencies (rad/s) of the spindle-tooth force lines ``(z_a +- 1) omega_r``.
+
+    ``P (1 + kappa cos(w_r t) cos(z_a w_r t))`` holds the two lines ``(z_a - 1) w_r``
+    and ``(z_a + 1) w_r``; stands with ``kappa = 0`` contribute none.
+    ``stands`` defaults to every stand.
+    """
+    stands = model.stands if stands is None else tuple(stands)
+    lines = []
+    for s in stands:
+        sp = model.mill.stand(s)
+        if sp.kappa <= 0 or sp.z_a <= 1:
+            continue
+        w_r = model.nominal_schedule[model.schedule_index(f"{s}.omega_ref")] / sp.gear_ratio
+        lines += [(sp.z_a - 1) * w_r, (sp.z_a + 1) * w_r]
+    return np.unique(np.round(np.asarray(lines, dtype=float), 9))
+
+
+def _first_output(tr: Trim, *names) -> float:
+    for n in names:
+        if n in tr.outputs:
+            return tr.output(n)
+    raise KeyError(f"trim has none of the outputs {names}")
+
+
+def input_limits(model, tr: Trim, inputs, torque_limit=None, speed_trim_limit=0.02,
+                 looper_torque_limit=1e5) -> tuple[np.ndarray, np.ndarray]:
+    """Lower and upper bounds of the trims ``inputs`` at the trim ``tr``.
+
+    * ``S.torque_trim``: the drive's headroom ``[-T_M_max, T_M_max] - T_M(trim)``,
+      narrowed to ``+-torque_limit`` (N m) if given;
+    * ``S.speed_trim``: ``+-speed_trim_limit`` times the speed reference (rad/s);
+    * ``G.looper_torque``: ``+-looper_torque_limit`` (N m), narrowed to the looper
+      motor's headroom ``[-T_lp_max, T_lp_max] - T_ff``.
+
+    Returns
+    -------
+    lo, hi : ndarray, shape (len(inputs),)
+    """
+    if not (0 < speed_trim_limit <= 0.2):
+        raise ParameterError(f"speed_trim_limit={speed_trim_limit!r} out of range; valid (0, 0.2] (fraction of speed)")
+    if not (looper_torque_limit > 0):
+        raise ParameterError(f"looper_torque_limit={looper_torque_limit!r} out of range; valid (0, inf) N m")
+    lo, hi = [], []
+    for n in inputs:
+        owner, sig = n.rsplit(".", 1)
+        if sig == "torque_trim":
+            sp = model.mill.stand(owner)
+            T = _first_output(tr, f"{owner}.torque_ref", f"{owner}.motor_torque")
+            a, b = -sp.T_M_max - T, sp.T_M_max - T
+            if torque_limit is not None:
+                a, b = max(a, -torque_limit), min(b, torque_limit)
+        elif sig == "speed_trim":
+            w = abs(tr.p[model.schedule_index(f"{owner}.omega_ref")])
+            a, b = -speed_trim_limit * w, speed_trim_limit * w
+        elif sig == "looper_torque":
+            lp = model.mill.gap(owner).looper
+            T = _first_output(tr, f"{owner}.looper_motor_torque", f"{owner}.looper_torque")
+            a, b = max(-looper_torque_limit, -lp.T_lp_max - T), min(looper_torque_limit, lp.T_lp_max - T)
+        else:  # pragma: no cover - the model has no other inputs
+            raise ParameterError(f"unknown input {n!r}")
+        lo.append(min(a, 0.0))
+        hi.append(max(b, 0.0))
+    return np.asarray(lo), np.asarray(hi)
+
+
+# --------------------------------------------------------------------------
+# design model and weights
+# --------------------------------------------------------------------------
+@dataclass(frozen=True)
+class LQRWeights:
+    """Bryson weights (cost per physical unit squared; see the module docstring).
+
+    Parameters
+    ----------
+    shaft_torque : weight on each weighted stand's shaft-torque oscillation (unit 1 % of ``T_M0``).
+    twist_rate : weight on ``omega_M / n - omega_L`` (unit ``w0 * 0.01 T_M0 / K``, rad/s, with
+        ``w0`` the drive's free natural frequency).
+    roll_speed : weight on ``omega_L`` (same unit).
+    tension : weight on every present gap's tension (unit 5 % of the set point).
+    state : small weight on every state in its ``state_scale`` (keeps the Riccati equation regular).
+    input : weight on every input (unit 5 % of ``T_M0`` for a torque trim, else ``input_scale``).
+    internal_model : weight on the internal-model states (1 unit = one period's growth of a
+        1 % shaft-torque line).
+    target_factor : multiplier of the drive weights on the target stand (others get 1).
+    """
+
+    shaft_torque: float = 10.0
+    twist_rate: float = 16.0
+    roll_speed: float = 16.0
+    tension: float = 0.0
+    state: float = 1e-6
+    input: float = 1.0
+    internal_model: float = 1.0
+    target_factor: float = 1.0
+
+    def __post_init__(self):
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            if not (np.isfinite(v) and v >= 0):
+                raise ParameterError(f"weight {f.name}={v!r} out of range; valid [0, inf)")
+        if self.input <= 0:
+            raise ParameterError(f"weight input={self.input!r} out of range; valid (0, inf)")
+
+    def scaled(self, q: float) -> "LQRWeights":
+        """The same weights with the performance terms (not ``state``, ``input``) multiplied by ``q``."""
+        return dataclasses.replace(self, shaft_torque=q * self.shaft_torque, twist_rate=q * self.twist_rate,
+                                   roll_speed=q * self.roll_speed, tension=q * self.tension,
+                                   internal_model=q * self.internal_model)
+
+
+def _active_states(model, p) -> np.ndarray:
+    """Indices of the states that take part in the dynamics under schedule ``p``.
+
+    The states of a gap without strip (tension relaxing to zero, parked looper)
+    are uncontrollable and marginally stable; they are left out of the design.
+    """
+    drop = set()
+    for g in model.mill.gaps:
+        if p[model.schedule_index(f"{g.name}.present")] < 0.5:
+            drop |= {i for i, n in enumerate(model.state_names) if n.split(".")[0] == g.name}
+    return np.array([i for i in range(model.nx) if i not in drop], dtype=int)
+
+
+def _zoh(A, B, dt):
+    n, m = B.shape
+    M = np.zeros((n + m, n + m))
+    M[:n, :n] = A
+    M[:n, n:] = B
+    E = scipy.linalg.expm(M * dt)
+    return E[:n, :n], E[:n, n:]
+
+
+def _loaded_stands(model, p):
+    st = [s for s in model.stands if p[model.schedule_index(f"{s}.load")] > 0.5]
+    return st or list(model.stands)
+
+
+def _resonator(lines, dt):
+    """Block-diagonal discrete oscillators (rotation by w dt) for angular frequencies ``lines``."""
+    W = np.zeros((2 * len(lines), 2 * len(lines)))
+    for k, w in enumerate(lines):
+        c, s = math.cos(w * dt), math.sin(w * dt)
+        W[2 * k:2 * k + 2, 2 * k:2 * k + 2] = [[c, -s], [s, c]]
+    return W
+
+
+@dataclass(frozen=True, eq=False)
+class LQRDesign:
+    """One discrete LQR design (all arrays in SI units of the plant deviations).
+
+    Design state ``z = [dx (active plant states); f (shaft-torque low-pass
+    filters); q (input integral); u_prev (if delay); xi (internal model)]``; the
+    new command is ``v = -K z`` on ``inputs``. ``blocks`` maps ``"x", "f", "q",
+    "u_prev", "xi"`` to slices of ``z``.  The controller states evolve by the
+    rows of ``Ad``, ``Bd`` below ``x`` (with the applied, saturated command).
+    """
+
+    K: np.ndarray  # (m, nz)
+    S: np.ndarray  # (nz, nz) Riccati solution
+    Ad: np.ndarray  # (nz, nz) augmented design model
+    Bd: np.ndarray  # (nz, m)
+    Q: np.ndarray
+    R: np.ndarray
+    dt: float
+    inputs: tuple[str, ...]
+    input_index: np.ndarray  # model input indices
+    state_index: np.ndarray  # active plant states (indices into model.state_names)
+    state_names: tuple[str, ...]  # names of z
+    blocks: dict
+    trim: Trim
+    lin: Linearization
+    stand: str  # target stand
+    delay: bool  # the applied input is the ``u_prev`` block (one-sample delay or input filter)
+    lines: np.ndarray  # internal-model lines (rad/s), empty if none
+    lo: np.ndarray  # input bounds (SI)
+    hi: np.ndarray
+    weights: LQRWeights
+    # disturbance feedforward of obs.d at the tooth lines (None if not designed)
+    ff_gain: np.ndarray | None = None  # (m, nw) on the line states
+    ff_W: np.ndarray | None = None  # (nw, nw) line dynamics
+    ff_L: np.ndarray | None = None  # (nw, n_stands) observer gain (filter form)
+    ff_H: np.ndarray | None = None  # (n_stands, nw)
+
+    @property
+    def n_active(self) -> int:
+        return len(self.state_index)
+
+    @property
+    def n_xi(self) -> int:
+        return self.blocks["xi"].stop - self.blocks["xi"].start
+
+    def block(self, name: str) -> np.ndarray:
+        """Columns of ``K`` belonging to block ``name`` (``x``, ``f``, ``q``, ``u_prev``, ``xi``)."""
+        return self.K[:, self.blocks[name]]
+
+    def gain_full(self, model) -> np.ndarray:
+        """Gain on the full plant-state deviation: ``(model.nu, model.nx)``, zero outside the design.
+
+        The controller states (input integral, delay, internal model) are not
+        included; :func:`closed_loop_matrix` has the complete loop.
+        """
+        Kf = np.zeros((model.nu, model.nx))
+        Kf[np.ix_(self.input_index, self.state_index)] = self.block("x")
+        return Kf
+
+
+def _output_rows(lin, idx, names):
+    return np.array([lin.C[lin.output_names.index(n)][idx] for n in names])
+
+
+def _torque_unit(model, stand):
+    """Unit of shaft torque: 1 % of the drive's rated torque ``T_M0`` (N m)."""
+    return 0.01 * model.mill.stand(stand).T_M0
+
+
+def _velocity_unit(model, stand):
+    """Unit of twist rate and roll speed: the twist-rate amplitude of a 1 % torque
+    oscillation at the drive's free natural frequency, ``w0 T_unit / K`` (rad/s)."""
+    sp = model.mill.stand(stand)
+    w0 = math.sqrt(sp.K * (sp.J_M + sp.J_L) / (sp.J_M * sp.J_L))
+    return w0 * _torque_unit(model, stand) / sp.K
+
+
+def _input_units(model, inputs) -> np.ndarray:
+    """Bryson input units: 5 % of rated torque for a torque trim, else ``model.input_scale``."""
+    out = []
+    for n in inputs:
+        owner, sig = n.rsplit(".", 1)
+        out.append(0.05 * model.mill.stand(owner).T_M0 if sig == "torque_trim" else
+                   model.input_scale[model.input_index(n)])
+    return np.asarray(out)
+
+
+def _performance_rows(model, lin, idx, weights: LQRWeights, stand, weighted_stands):
+    """Performance outputs on the active states in Bryson units.
+
+    Returns ``(shaft, other)``: lists of ``(row, weight)``; ``shaft`` are the
+    shaft-torque rows (which may be high-pass shaped), ``other`` the twist-rate,
+    roll-speed and tension rows.
+    """
+    names = [model.state_names[i] for i in idx]
+    n = len(idx)
+    pos = {nm: k for k, nm in enumerate(names)}
+    shaft, other = [], []
+    for s in weighted_stands:
+        sp = model.mill.stand(s)
+        f = weights.target_factor if s == stand else 1.0
+        w_unit = _velocity_unit(model, s)
+        if weights.shaft_torque > 0:
+            shaft.append((_output_rows(lin, idx, [f"{s}.shaft_torque"])[0] / _torque_unit(model, s),
+                          f * weights.shaft_torque))
+        if weights.twist_rate > 0:
+            c = np.zeros(n)
+            c[pos[f"{s}.omega_M"]] = 1.0 / (sp.gear_ratio * w_unit)
+            c[pos[f"{s}.omega_L"]] = -1.0 / w_unit
+            other.append((c, f * weights.twist_rate))
+        if weights.roll_speed > 0:
+            c = np.zeros(n)
+            c[pos[f"{s}.omega_L"]] = 1.0 / w_unit
+            other.append((c, f * weights.roll_speed))
+    if weights.tension > 0:
+        for g in model.gaps:
+            k = pos.get(f"{g}.tension")
+            if k is not None:
+                c = np.zeros(n)
+                c[k] = 1.0 / model.state_scale[model.index(f"{g}.tension")]
+                other.append((c, weights.tension))
+    return shaft, other
+
+
+def _lines_arg(model, internal_model, stand, dt):
+    if internal_model is True:
+        lines = tooth_lines(model, [stand])
+        if lines.size == 0:
+            raise ParameterError(f"internal_model=True but {stand}.kappa = 0 (no tooth lines); "
+                                 "pass frequencies in rad/s")
+        return lines
+    if internal_model is False or internal_model is None:
+        return np.zeros(0)
+    lines = np.asarray(internal_model, dtype=float).ravel()
+    if lines.size == 0 or not np.all(np.isfinite(lines)) or np.any(lines <= 0) or np.any(lines >= math.pi / dt):
+        raise ParameterError(f"internal_model frequencies must be in (0, pi/dt) = (0, {math.pi / dt:g}) rad/s")
+    return lines
+
+
+def design_lqr(model, tr: Trim, inputs, dt: float = 1e-3, weights: LQRWeights | None = None,
+               stand: str | None = None, weighted_stands=None, shaft_torque_hp_hz: float | None = 3.0,
+               input_integral_s: float | None = 0.1, delay: bool = False, internal_model=False,
+               feedforward: bool = False, limits: dict | None = None,
+               input_filter_hz: float | None = None) -> LQRDesign:
+    """Discrete LQR on the linearization of ``model`` at ``tr`` (ZOH at ``dt``).
+
+    Parameters
+    ----------
+    model : :class:`vibctl.model.MillModel`.
+    tr : trim (operating point); its schedule decides which gaps hold strip.
+    inputs : input names (e.g. :func:`drive_inputs`, :func:`tension_inputs`).
+    dt : sample time in s, in [1e-4, 0.05].
+    weights : :class:`LQRWeights` (default: shaft torque 10, twist rate 1).
+    stand : target stand (default the pivot): its torsional mode is the design
+        objective, its shaft torque feeds the internal model.
+    weighted_stands : stands whose drive terms are weighted (default: the loaded stands).
+    shaft_torque_hp_hz : weight the shaft torque's *oscillation*: its deviation
+        from a first-order low-pass (corner in Hz, a filter state per stand in the
+        design), so the loop does not fight the steady torque a load change needs;
+        ``None`` weights the raw deviation.
+    input_integral_s : augment the integral ``q`` of each input and weight it with
+        the unit ``input unit * input_integral_s``: the loop then has
+        no steady trim (``q`` can only settle when ``u = 0``) and low-frequency
+        trims are costly; ``None`` leaves it out.
+    delay : design for a one-sample computation delay (the command computed at
+        sample k is applied at k+1).
+    internal_model : ``True`` (the target stand's tooth lines), a sequence of
+        angular frequencies in rad/s, or ``False``.
+    feedforward : also design the feedforward of the disturbance estimate
+        ``obs.d`` at the tooth lines: ``"cancel"`` (or ``True``) nulls the target
+        stand's closed-loop shaft-torque response at each line, ``"lq"`` is the
+        LQ-optimal feedforward for the design's cost; ``False`` none.
+    limits : keyword arguments of :func:`input_limits`.
+    input_filter_hz : apply the command through a first-order low-pass (corner in Hz,
+        one state per input in the design, so the gain accounts for its lag): rolls
+        off estimation noise in output feedback.  Excludes ``delay`` (the filter's
+        output is already one sample old).
+
+    Returns
+    -------
+    LQRDesign
+
+    Raises
+    ------
+    vibctl.trim.TrimError
+        If the Riccati equation has no stabilising solution at this operating point.
+
+    Examples
+    --------
+    >>> from vibctl.presets import load_preset
+    >>> from vibctl.model import build_model
+    >>> from vibctl.trim import trim
+    >>> m = build_model(load_preset("csp-f3")); tr = trim(m)
+    >>> d = design_lqr(m, tr, drive_inputs(m), dt=1e-3)
+    >>> d.K.shape   # 5 plant states, 1 shaft-torque filter, 1 input integral
+    (1, 7)
+    """
+    if not (np.isfinite(dt) and 1e-4 <= dt <= 0.05):
+        raise ParameterError(f"dt={dt!r} s out of range; valid [1e-4, 0.05] s")
+    if input_filter_hz is not None:
+        if not (np.isfinite(input_filter_hz) and 0 < input_filter_hz < 0.5 / dt):
+            raise ParameterError(f"input_filter_hz={input_filter_hz!r} out of range; "
+                                 f"valid (0, {0.5 / dt:g}) Hz or None")
+        if delay:
+            raise ParameterError("input_filter_hz and delay exclude each other (the filter output is one sample old)")
+    if input_integral_s is not None and not (np.isfinite(input_integral_s) and input_integral_s > 0):
+        raise ParameterError(f"input_integral_s={input_integral_s!r} out of range; valid (0, inf) s or None")
+    if shaft_torque_hp_hz is not None and not (np.isfinite(shaft_torque_hp_hz) and 0 < shaft_torque_hp_hz < 0.1 / dt):
+        raise ParameterError(f"shaft_torque_hp_hz={shaft_torque_hp_hz!r} out of range; "
+                             f"valid (0, {0.1 / dt:g}) Hz or None")
+    weights = LQRWeights() if weights is None else weights
+    stand = _target_stand(model, stand)
+    inputs = tuple(inputs)
+    if not inputs:
+        raise ParameterError("inputs must name at least one input; valid: " + ", ".join(model.input_names))
+    for nm in inputs:
+        if nm not in model.input_names:
+            raise ParameterError(f"unknown input {nm!r}; valid: {', '.join(model.input_names)}")
+    iu = np.array([model.input_index(nm) for nm in inputs], dtype=int)
+    lin = linearize(model, tr)
+    idx = _active_states(model, tr.p)
+    Ad, Bd = _zoh(lin.A[np.ix_(idx, idx)], lin.B[np.ix_(idx, iu)], dt)
+    n, m = Bd.shape
+    weighted = _loaded_stands(model, tr.p) if weighted_stands is None else list(weighted_stands)
+    shaft, other = _performance_rows(model, lin, idx, weights, stand, weighted)
+    lines = _lines_arg(model, internal_model, stand, dt)
+    nf = len(shaft) if shaft_torque_hp_hz else 0
+    nq = m if input_integral_s else 0
+    nd = m if (delay or input_filter_hz) else 0
+    nxi = 2 * lines.size
+    sizes = {"x": n, "f": nf, "q": nq, "u_prev": nd, "xi": nxi}
+    blocks, k0 = {}, 0
+    for b, sz in sizes.items():
+        blocks[b] = slice(k0, k0 + sz)
+        k0 += sz
+    nz = k0
+    sx, sf, sq, sd, sxi = (blocks[b] for b in sizes)
+    Az = np.zeros((nz, nz))
+    Bz = np.zeros((nz, m))
+    Az[sx, sx] = Ad
+    if nd:  # x+ = Ad x + Bd u_prev; delay: u_prev+ = v; filter: u_prev+ = a u_prev + (1 - a) v
+        a_f = math.exp(-2 * math.pi * input_filter_hz * dt) if input_filter_hz else 0.0
+        Az[sx, sd] = Bd
+        Az[sd, sd] = a_f * np.eye(m)
+        Bz[sd] = (1 - a_f) * np.eye(m)
+    else:
+        Bz[sx] = Bd
+    Qz = np.zeros((nz, nz))
+    Qz[sx, sx] = weights.state * np.diag(1.0 / model.state_scale[idx] ** 2)
+    for c, w in other:
+        Qz[sx, sx] += w * np.outer(c, c)
+    if nf:  # f+ = (1 - b) f + b c_sh x; cost on (c_sh x - f)
+        beta = 1.0 - math.exp(-2 * math.pi * shaft_torque_hp_hz * dt)
+        for k, (c, w) in enumerate(shaft):
+            j = sf.start + k
+            Az[j, j] = 1.0 - beta
+            Az[j, sx] = beta * c
+            row = np.zeros(nz)
+            row[sx] = c
+            row[j] = -1.0
+            Qz += w * np.outer(row, row)
+    else:
+        for c, w in shaft:
+            Qz[sx, sx] += w * np.outer(c, c)
+    if nq:  # q+ = q + dt * (applied input)
+        Az[sq, sq] = np.eye(m)
+        if nd:
+            Az[sq, sd] = dt * np.eye(m)
+        else:
+            Bz[sq] = dt * np.eye(m)
+        Qz[sq, sq] = np.diag(1.0 / (_input_units(model, inputs) * input_integral_s) ** 2)
+    G = np.zeros((nxi, n))
+    if nxi:  # xi+ = W xi + G dx: the target shaft torque in 1 % units, one period's growth ~ pi
+        c_sh = _output_rows(lin, idx, [f"{stand}.shaft_torque"])[0] / _torque_unit(model, stand)
+        for k, w in enumerate(lines):
+            G[2 * k] = (w * dt) * c_sh
+        Az[sxi, sxi] = _resonator(lines, dt)
+        Az[sxi, sx] = G
+        Qz[sxi, sxi] = weights.internal_model * np.eye(nxi)
+    uu = _input_units(model, inputs)
+    R = weights.input * np.diag(1.0 / uu ** 2)
+    # solve in Bryson-scaled coordinates z = Dz zs, u = Du us (the SI problem spans ~20 decades)
+    Dz = np.ones(nz)
+    Dz[sx] = model.state_scale[idx]
+    if nq:
+        Dz[sq] = uu * input_integral_s
+    if nd:
+        Dz[sd] = uu
+    try:
+        Ks, Ss = dlqr(Az * (1 / Dz)[:, None] * Dz[None, :], Bz * (1 / Dz)[:, None] * uu[None, :],
+                      Qz * Dz[:, None] * Dz[None, :], R * uu[:, None] * uu[None, :])
+    except (np.linalg.LinAlgError, ValueError) as exc:
+        raise TrimError(f"LQR design failed at this operating point ({exc})") from None
+    K = Ks * uu[:, None] / Dz[None, :]
+    S = Ss / Dz[:, None] / Dz[None, :]
+    names = [model.state_names[i] for i in idx]
+    names += [f"ctrl.hp.{weighted[k]}" for k in range(nf)]
+    names += [f"ctrl.u_int.{u}" for u in inputs] if nq else []
+    names += [f"ctrl.{'u_filt' if input_filter_hz else 'u_prev'}.{u}" for u in inputs] if nd else []
+    names += [f"ctrl.im.{k}" for k in range(nxi)]
+    lo, hi = input_limits(model, tr, inputs, **(limits or {}))
+    d = LQRDesign(K=K, S=S, Ad=Az, Bd=Bz, Q=Qz, R=R, dt=float(dt), inputs=inputs, input_index=iu, state_index=idx,
+                  state_names=tuple(names), blocks=blocks, trim=tr, lin=lin, stand=stand, delay=bool(nd),
+                  lines=lines, lo=lo, hi=hi, weights=weights)
+    if feedforward:
+        mode = "cancel" if feedforward is True else feedforward
+        if mode not in FEEDFORWARD_MODES:
+            raise ParameterError(f"feedforward={feedforward!r}; valid: False, True, {', '.join(FEEDFORWARD_MODES)}")
+        d = _with_feedforward(model, d, mode=mode)
+    return d
+
+
+FEEDFORWARD_MODES = ("cancel", "lq")
+
+
+def _with_feedforward(model, d: LQRDesign, bandwidth_hz: float = 5.0, mode: str = "cancel") -> LQRDesign:
+    """Add the feedforward of the tooth-line part of ``obs.d``.
+
+    ``d_s`` (extra load torque on stand ``s``, N m, positive braking) is
+    modelled as a slow bias plus oscillators at the stand's tooth lines,
+    ``w+ = W w``, ``d = H w``; it acts on the plant through
+    ``E = -e_{omega_L} / J_L`` (ZOH).  A steady-state Kalman filter (bandwidth
+    about ``bandwidth_hz``) extracts ``w`` from ``d``; the bias is not fed
+    forward (a steady load is the speed loop's business: no steady trims).
+
+    * ``mode="cancel"``: per line ``w`` (phasor ``D = w_0 + j w_1``) the target
+      stand's torque trim ``u = Re(g D)``, ``g = -G_Td(z) / G_Tu(z)`` at
+      ``z = exp(j w dt)``, with ``G_Td``, ``G_Tu`` the closed-loop transfer
+      functions from the disturbance and from the trim to the target shaft
+      torque: the line vanishes from that torque (if ``d`` is exact).  Lines the
+      design's internal model covers are skipped (it nulls them already).
+    * ``mode="lq"``: with ``Acl = Az - Bz K`` the cost-to-go cross term ``P``
+      solves the Stein equation ``P = Acl' (S E + P W)`` and
+      ``K_w = (R + Bz' S Bz)^-1 Bz' (S E + P W)``: optimal for the design's cost,
+      which also weighs roll speed and input, so it cancels less.
+    """
+    idx = d.state_index
+    n = d.n_active
+    A = d.lin.A[np.ix_(idx, idx)]
+    Ws, Es, Hs, bias = [], [], [], []
+    for j, s in enumerate(model.stands):
+        ls = tooth_lines(model, [s])
+        if ls.size == 0:
+            continue
+        e = np.zeros(model.nx)
+        e[model.index(f"{s}.omega_L")] = -1.0 / model.mill.stand(s).J_L
+        _, Ed = _zoh(A, e[idx][:, None], d.dt)
+        Ws.append(scipy.linalg.block_diag(_resonator(ls, d.dt), np.eye(1)))
+        h = np.zeros(2 * ls.size + 1)
+        h[0::2] = 1.0  # first component of every oscillator, and the bias
+        Hs.append((j, h))
+        Es.append(Ed[:, 0][:, None] * h[None, :])
+        bias.append(len(h) - 1)
+    if not Ws:
+        return d
+    Ww = scipy.linalg.block_diag(*Ws)
+    nw = Ww.shape[0]
+    H = np.zeros((len(model.stands), nw))
+    is_bias = np.zeros(nw, dtype=bool)
+    col = 0
+    for (j, h), W, b in zip(Hs, Ws, bias):
+        H[j, col:col + h.size] = h
+        is_bias[col + b] = True
+        col += h.size
+    nz = d.Ad.shape[0]
+    Ez = np.zeros((nz, nw))
+    Ez[:n] = np.hstack(Es)
+    Acl = d.Ad - d.Bd @ d.K
+    if mode == "lq":
+        M = d.S @ Ez
+        # P - Acl' P Ww = Acl' M, vectorised (column-major): (I - Ww' kron Acl') vec P = vec(Acl' M)
+        lhs = np.eye(nz * nw) - np.kron(Ww.T, Acl.T)
+        P = np.linalg.solve(lhs, (Acl.T @ M).reshape(-1, order="F")).reshape((nz, nw), order="F")
+        Kw = np.linalg.solve(d.R + d.Bd.T @ d.S @ d.Bd, d.Bd.T @ (M + P @ Ww))
+    else:
+        c_T = np.zeros(nz)
+        c_T[:n] = _output_rows(d.lin, idx, [f"{d.stand}.shaft_torque"])[0]
+        Kw = np.zeros((len(d.inputs), nw))
+        own = f"{d.stand}.torque_trim"
+        for c0 in np.flatnonzero(~is_bias & np.any(H != 0, axis=0)):
+            w = math.atan2(Ww[c0 + 1, c0], Ww[c0, c0]) / d.dt  # the line's angular frequency
+            if d.lines.size and np.min(np.abs(d.lines - w)) < 1e-6 * w:
+                continue  # the internal model already nulls this line (G_Tu = G_Td = 0 there)
+            zI = np.exp(1j * w * d.dt) * np.eye(nz) - Acl
+            g_u = c_T @ np.linalg.solve(zI, d.Bd)
+            j = d.inputs.index(own) if own in d.inputs else int(np.argmax(np.abs(g_u)))
+            g = -(c_T @ np.linalg.solve(zI, Ez[:, c0])) / g_u[j]
+            Kw[j, c0], Kw[j, c0 + 1] = -g.real, g.imag  # u = Re(g (w0 + j w1)) = -Kw w
+    Kw[:, is_bias] = 0.0
+    rows = np.flatnonzero(np.any(H != 0, axis=1))
+    Hm = H[rows]
+    q_w = (2 * math.pi * bandwidth_hz * d.dt) ** 2
+    Pk = scipy.linalg.solve_discrete_are(Ww.T, Hm.T, q_w * np.eye(nw), np.eye(len(rows)))
+    L = np.zeros((nw, len(model.stands)))
+    L[:, rows] = Pk @ Hm.T @ np.linalg.inv(Hm @ Pk @ Hm.T + np.eye(len(rows)))
+    return dataclasses.replace(d, ff_gain=Kw, ff_W=Ww, ff_L=L, ff_H=H)
+
+
+# --------------------------------------------------------------------------
+# named designs
+# --------------------------------------------------------------------------
+#: Default drive-side weights: shaft torque and twist rate of the loaded stands.
+DRIVE_WEIGHTS = LQRWeights()
+#: Default tension-channel weights: a tenth of the drive weights plus the gaps' tensions, the
+#: largest scale whose inputs stay inside the looper / speed-trim limits in ``steady`` on csp-f2-f4.
+TENSION_WEIGHTS = LQRWeights(shaft_torque=1.0, twist_rate=1.6, roll_speed=1.6, tension=0.1)
+#: Default combined weights: the drive weights plus the gaps' tensions.
+COMBINED_WEIGHTS = LQRWeights(shaft_torque=10.0, twist_rate=16.0, roll_speed=16.0, tension=1.0)
+
+
+def design_drive(model, tr: Trim, dt: float = 1e-3, q: float = 1.0, weights: LQRWeights | None = None,
+                 stands=None, **kw) -> LQRDesign:
+    """Drive-side design: motor-torque trims of ``stands`` (default every stand).
+
+    ``q`` scales the performance weights (:meth:`LQRWeights.scaled`); other
+    keywords go to :func:`design_lqr`.
+    """
+    w = (DRIVE_WEIGHTS if weights is None else weights).scaled(q)
+    return design_lqr(model, tr, drive_inputs(model, stands), dt=dt, weights=w, **kw)
+
+
+def design_tension(model, tr: Trim, dt: float = 1e-3, q: float = 1.0, weights: LQRWeights | None = None,
+                   loopers: bool = True, speed_trims: bool = True, **kw) -> LQRDesign:
+    """Tension-channel design: looper torques and the other stands' speed trims (see :func:`tension_inputs`)."""
+    w = (TENSION_WEIGHTS if weights is None else weights).scaled(q)
+    stand = kw.pop("stand", None)
+    return design_lqr(model, tr, tension_inputs(model, stand, loopers, speed_trims), dt=dt, weights=w,
+                      stand=stand, **kw)
+
+
+def design_combined(model, tr: Trim, dt: float = 1e-3, q: float = 1.0, weights: LQRWeights | None = None,
+                    **kw) -> LQRDesign:
+    """Both channels: every motor-torque trim, the looper torques and the other stands' speed trims."""
+    w = (COMBINED_WEIGHTS if weights is None else weights).scaled(q)
+    stand = kw.pop("stand", None)
+    inputs = drive_inputs(model) + tension_inputs(model, stand)
+    return design_lqr(model, tr, inputs, dt=dt, weights=w, stand=stand, **kw)
+
+
+def lqr_gain(model, tr: Trim, inputs=None, dt: float = 1e-3, **kw):
+    """python-control style static gain: ``K, S, E = lqr_gain(model, trim, inputs, dt)``.
+
+    The plain state-feedback LQR (no shaping filter, input integral, delay or internal model):
+    ``K`` is ``(len(inputs), model.nx)`` acting as ``u = -K (x - x_trim)``
+    (columns of inactive states are zero), ``S`` the Riccati solution on the
+    active states, ``E`` the closed-loop discrete eigenvalues.  Keywords
+    (``weights``, ``stand``, ...) go to :func:`design_lqr`; ``inputs`` defaults
+    to :func:`drive_inputs`.
+    """
+    for k in ("input_integral_s", "delay", "internal_model", "feedforward"):
+        if kw.pop(k, None):
+            raise ParameterError(f"lqr_gain returns a static state gain: {k} needs design_lqr")
+    kw.pop("shaft_torque_hp_hz", None)
+    d = design_lqr(model, tr, drive_inputs(model) if inputs is None else inputs, dt=dt, input_integral_s=None,
+                   shaft_torque_hp_hz=None, **kw)
+    K = d.gain_full(model)[d.input_index]
+    E = np.linalg.eigvals(d.Ad - d.Bd @ d.K)
+    return K, d.S, E
+
+
+# --------------------------------------------------------------------------
+# closed loop
+# --------------------------------------------------------------------------
+def closed_loop_matrix(d: LQRDesign, washout_s: float | None = None, plant: Linearization | None = None):
+    """Discrete closed-loop matrix of the plant (active states) with the design's controller.
+
+    Without a washout and on the design's own plant the loop is exactly
+    ``Az - Bz K`` (the controller states are part of the design model).  With
+    ``washout_s`` the feedback acts on ``dx - r`` with the reference
+    ``r+ = r + a (dx - r)``, ``a = 1 - exp(-dt/washout_s)``.  ``plant`` (a
+    linearization of the same model at another operating point) analyses the
+    fixed controller on that plant (robustness without gain scheduling).
+
+    Returns
+    -------
+    Acl : (nz, nz) ndarray
+    names : state names (plant states, then ``ctrl.*`` controller states)
+    """
+    n = d.n_active
+    Az = d.Ad
+    if plant is not None:
+        idx = d.state_index
+        Ad, Bd = _zoh(plant.A[np.ix_(idx, idx)], plant.B[np.ix_(idx, d.input_index)], d.dt)
+        Az = d.Ad.copy()
+        Bz = d.Bd.copy()
+        Az[:n, :n] = Ad
+        if d.delay:
+            Az[:n, d.blocks["u_prev"]] = Bd
+        else:
+            Bz[:n] = Bd
+        Acl = Az - Bz @ d.K
+    else:
+        Bz = d.Bd
+        Acl = d.Ad - d.Bd @ d.K
+    names = list(d.state_names)
+    if not washout_s:
+        return Acl, tuple(names)
+    nz = Acl.shape[0]
+    a = 1.0 - math.exp(-d.dt / washout_s)
+    Gz = np.zeros((nz, n))
+    Gz[n:] = d.Ad[n:, :n]  # controller states driven by the plant deviation see dx - r
+    top = np.hstack([Acl, Bz @ d.block("x") - Gz])
+    bot = np.hstack([a * np.eye(n, nz), (1 - a) * np.eye(n)])
+    names += [f"ctrl.washout.{nm}" for nm in d.state_names[:n]]
+    return np.vstack([top, bot]), tuple(names)
+
+
+def _discrete_modes(Acl, dt, names, stands, band_hz):
+    lam, V = np.linalg.eig(Acl)
+    lam = np.where(np.abs(lam) < 1e-300, 1e-300, lam)
+    s = np.log(lam.astype(complex)) / dt
+    # continuous equivalent with the same eigenvectors: participation factors carry over
+    Ac = (V @ np.diag(s) @ np.linalg.inv(V)).real
+    return modes(Ac, names, *band_hz, stands=stands)
+
+
+def closed_loop_modes(controller_or_gain, model, tr: Trim, dt: float = 1e-3, band_hz=None) -> list[Mode]:
+    """Closed-loop modes (discrete eigenvalues mapped by ``s = ln(z) / dt``).
+
+    Parameters
+    ----------
+    controller_or_gain : an LQR controller of :mod:`vibctl.controllers.lqr` (anything with
+        ``design_at(model, tr, dt)``: its design at ``tr``, gain scheduling), an :class:`LQRDesign` (that fixed controller on the plant
+        linearized at ``tr``), or a state gain ``K`` of shape ``(model.nu, model.nx)``
+        acting as ``u = -K (x - x_trim)``.
+    model, tr, dt : plant, operating point, sample time (s).
+    band_hz : ``(f_min, f_max)``; default ``(0.1, 0.5 / dt)``.
+
+    Returns
+    -------
+    list of :class:`vibctl.linearize.Mode`, sorted by frequency (controller
+    states are named ``ctrl.*``).
+
+    Examples
+    --------
+    >>> from vibctl.presets import load_preset
+    >>> from vibctl.model import build_model
+    >>> from vibctl.trim import trim
+    >>> m = build_model(load_preset("csp-f3")); tr = trim(m)
+    >>> ms = closed_loop_modes(design_drive(m, tr), m, tr, 1e-3, band_hz=(5, 60))
+    >>> bool(max(ms, key=lambda x: x.twist_participation["F3"]).zeta > 0.5)
+    True
+    """
+    band = (0.1, 0.5 / dt) if band_hz is None else tuple(band_hz)
+    if isinstance(controller_or_gain, np.ndarray):
+        K = np.asarray(controller_or_gain, dtype=float)
+        if K.shape != (model.nu, model.nx):
+            raise ParameterError(f"gain shape {K.shape} must be (nu, nx) = ({model.nu}, {model.nx})")
+        lin = linearize(model, tr)
+        idx = _active_states(model, tr.p)
+        Ad, Bd = _zoh(lin.A[np.ix_(idx, idx)], lin.B[idx], dt)
+        names = tuple(model.state_names[i] for i in idx)
+        return _discrete_modes(Ad - Bd @ K[:, idx], dt, names, model.stands, band)
+    plant = None
+    if isinstance(controller_or_gain, LQRDesign):
+        d, wo = controller_or_gain, None
+        if tr is not d.trim:
+            plant = linearize(model, tr)
+    elif callable(getattr(controller_or_gain, "design_at", None)):
+        d = controller_or_gain.design_at(model, tr, dt)
+        wo = controller_or_gain.washout_s if controller_or_gain.reference == "washout" else None
+    else:
+        raise ParameterError("controller_or_gain must be an LQR controller, an LQRDesign or a (nu, nx) gain array")
+    Acl, names = closed_loop_matrix(d, wo, plant)
+    return _discrete_modes(Acl, d.dt, names, model.stands, band)
+
+
+def torsional_mode_cl(d: LQRDesign, stand: str | None = None, washout_s: float | None = None,
+                      band_hz=(5.0, 60.0), plant: Linearization | None = None) -> Mode:
+    """Closed-loop torsional mode of ``stand`` (default the design's target).
+
+    The 5-60 Hz closed-loop mode with the largest twist participation of the
+    stand (DESIGN section 5).  If the feedback has left no oscillatory mode in
+    the band, a placeholder with ``zeta = 1`` and ``freq_hz = nan`` is returned.
+    """
+    stand = d.stand if stand is None else stand
+    Acl, names = closed_loop_matrix(d, washout_s, plant)
+    ms = _discrete_modes(Acl, d.dt, names, d.lin.stands, band_hz)
+    if not ms:
+        return Mode(complex(-1.0), float("nan"), 1.0, stand, {}, {stand: 0.0}, np.zeros(0), np.zeros(0))
+    return max(ms, key=lambda m: m.twist_participation.get(stand, 0.0))
+
+
+def min_damping_cl(d: LQRDesign, stand: str | None = None, washout_s: float | None = None,
+                   band_hz=(5.0, 60.0), min_participation: float = 0.05, plant: Linearization | None = None) -> float:
+    """Smallest closed-loop damping ratio of the band's modes in which ``stand``'s twist takes part."""
+    stand = d.stand if stand is None else stand
+    Acl, names = closed_loop_matrix(d, washout_s, plant)
+    ms = _discrete_modes(Acl, d.dt, names, d.lin.stands, band_hz)
+    z = [m.zeta for m in ms if m.twist_participation.get(stand, 0.0) >= min_participation]
+    return float(min(z)) if z else 1.0
+
+
+def spectral_radius_cl(d: LQRDesign, washout_s: float | None = None, plant: Linearization | None = None) -> float:
+    """Largest closed-loop |z| (< 1: the linear loop is stable)."""
+    return float(np.max(np.abs(np.linalg.eigvals(closed_loop_matrix(d, washout_s, plant)[0]))))
+
+
+def front_tension_offset(model, d: LQRDesign, band: float = 0.1):
+    """Looper-torque offset that raises the target stand's front tension by ``band`` of its set point.
+
+    Applies when the target stand has lost its back tension (the gap before it
+    holds no strip, or a first stand's entry tension is off) and the gap after it
+    holds strip and has a looper among the design's inputs: the rolling force
+    ``P ~ K_d - 0.7 s_b - 0.3 s_f`` rose with the lost ``s_b``; a higher ``s_f``
+    (within its band) takes part of the rise back (the ``K_q`` path).  The offset
+    and the state shift follow from the steady linear model ``0 = A dx + B du``
+    at the design's trim.
+
+    Returns
+    -------
+    (du, dx) : full-length input offset (N m on the looper input) and state shift, or
+    ``None`` when it does not apply.
+    """
+    stand = d.stand
+    p = d.trim.p
+    names = list(model.stands)
+    i = names.index(stand)
+    gaps = list(model.mill.gaps)
+    if i == 0:
+        lost = p[model.schedule_index("entry_tension")] < 0.5
+    else:
+        lost = p[model.schedule_index(f"{gaps[i - 1].name}.present")] < 0.5
+    if not lost or i >= len(gaps):
+        return None
+    g = gaps[i]
+    name = f"{g.name}.looper_torque"
+    if g.looper is None or p[model.schedule_index(f"{g.name}.present")] < 0.5 or name not in d.inputs:
+        return None
+    idx = d.state_index
+    A = d.lin.A[np.ix_(idx, idx)]
+    b = d.lin.B[idx, model.input_index(name)]
+    try:
+        sens = -np.linalg.solve(A, b)  # steady state shift per N m of looper torque
+    except np.linalg.LinAlgError:
+        return None
+    k = list(idx).index(model.index(f"{g.name}.tension"))
+    if abs(sens[k]) <= 0:
+        return None
+    j = d.inputs.index(name)
+    du_lp = float(np.clip(band * g.sigma_ref / sens[k], d.lo[j], d.hi[j]))
+    du = np.zeros(model.nu)
+    du[model.input_index(name)] = du_lp
+    dx = np.zeros(model.nx)
+    dx[idx] = sens * du_lp
+    return du, dx
+
+
+# --------------------------------------------------------------------------
+# tuning
+# --------------------------------------------------------------------------
+@dataclass(frozen=True)
+class TuneResult:
+    """Result of :func:`tune_for_damping`."""
+
+    design: LQRDesign
+    q: float  # weight scale
+    zeta: float  # reached closed-loop torsional damping ratio of the target stand
+    freq_hz: float
+    peak_input: np.ndarray  # peak |u| (SI) of the linear responses of ``limit_check``
+    within_limits: bool
+    reached: bool  # zeta >= zeta_target within limits
+
+
+def _applied_input_matrix(d: LQRDesign, washout_s: float | None = None) -> np.ndarray:
+    """Row map from the closed-loop state of :func:`closed_loop_matrix` to the applied input."""
+    nz = d.Ad.shape[0]
+    if d.delay:
+        C = np.zeros((len(d.inputs), nz))
+        C[:, d.blocks["u_prev"]] = np.eye(len(d.inputs))
+    else:
+        C = -d.K
+    if washout_s:
+        extra = np.zeros((len(d.inputs), d.n_active)) if d.delay else d.block("x")
+        C = np.hstack([C, extra])
+    return C
+
+
+def _step_extremes(d: LQRDesign, model, step_Nm: float, t_end: float = 1.0, washout_s=None):
+    """Smallest and largest input (SI) of the linear closed loop after a load-torque step
+    of ``step_Nm`` on the target stand (from the trim)."""
+    idx = d.state_index
+    e = np.zeros((len(idx), 1))
+    e[list(idx).index(model.index(f"{d.stand}.omega_L")), 0] = -step_Nm / model.mill.stand(d.stand).J_L
+    _, Ed = _zoh(d.lin.A[np.ix_(idx, idx)], e, d.dt)
+    Acl, _ = closed_loop_matrix(d, washout_s)
+    C = _applied_input_matrix(d, washout_s)
+    z = np.zeros(Acl.shape[0])
+    Ez = np.zeros(Acl.shape[0])
+    Ez[:len(idx)] = Ed[:, 0]
+    umin = np.zeros(len(d.inputs))
+    umax = np.zeros(len(d.inputs))
+    for _ in range(int(round(t_end / d.dt))):
+        z = Acl @ z + Ez
+        u = C @ z
+        umin, umax = np.minimum(umin, u), np.maximum(umax, u)
+    return umin, umax
+
+
+def _step_peak(d: LQRDesign, model, step_Nm: float, t_end: float = 1.0, washout_s=None) -> np.ndarray:
+    """Peak |u| (SI) of the linear closed loop after a load-torque step on the target stand."""
+    umin, umax = _step_extremes(d, model, step_Nm, t_end, washout_s)
+    return np.maximum(-umin, umax)
+
+
+def step_within_limits(d: LQRDesign, model, step_fraction: float = 0.1) -> bool:
+    """Whether the linear response to a load step of ``step_fraction`` times the target stand's
+    trim load torque (the ``impact`` event) keeps every input inside ``[d.lo, d.hi]``."""
+    umin, umax = _step_extremes(d, model, step_fraction * abs(d.trim.output(f"{d.stand}.load_torque")))
+    return bool(np.all(umin >= d.lo) and np.all(umax <= d.hi))
+
+
+def _tooth_peak(d: LQRDesign, model) -> np.ndarray:
+    """Steady peak |u| (SI, worst-case phasing) of the linear loop under the tooth-force lines.
+
+    Each stand with ``kappa > 0`` carries the load-torque lines ``kappa / 2 * P R mu``
+    at ``(z_a +- 1) omega_r`` (the trim's force and friction).
+    """
+    idx = d.state_index
+    A = d.lin.A[np.ix_(idx, idx)]
+    Acl, _ = closed_loop_matrix(d)
+    C = _applied_input_matrix(d)
+    nz = Acl.shape[0]
+    peak = np.zeros(len(d.inputs))
+    for s in model.stands:
+        sp = model.mill.stand(s)
+        lines = tooth_lines(model, [s])
+        if lines.size == 0:
+            continue
+        amp = 0.5 * sp.kappa * abs(d.trim.output(f"{s}.rolling_force") * sp.R * d.trim.output(f"{s}.friction"))
+        e = np.zeros((len(idx), 1))
+        e[list(idx).index(model.index(f"{s}.omega_L")), 0] = -1.0 / sp.J_L
+        _, Ed = _zoh(A, e, d.dt)
+        Ez = np.zeros(nz)
+        Ez[:len(idx)] = Ed[:, 0]
+        for w in lines:
+            z = np.exp(1j * w * d.dt)
+            peak += amp * np.abs(C @ np.linalg.solve(z * np.eye(nz) - Acl, Ez))
+    return peak
+
+
+def tune_for_damping(model, tr: Trim, zeta_target: float = 0.5, design=design_drive, dt: float = 1e-3,
+                     q_range=(1e-3, 1e3), step_fraction: float = 0.1, n_grid: int = 25,
+                     limit_check: str = "both", **kw) -> TuneResult:
+    """Smallest weight scale ``q`` whose design reaches ``zeta_target``, and whether it fits the limits.
+
+    Scans ``q`` on a log grid over ``q_range`` (the damping is not monotone in
+    ``q``: strong feedback moves the mode), then bisects between the last grid
+    point below and the first at or above the target.  "Within limits"
+    (``limit_check``): ``"step"``, the linear closed-loop response to a
+    load-torque step of ``step_fraction`` times the target stand's trim load
+    torque (the ``impact`` scenario) keeps every input inside
+    :func:`input_limits`; ``"tooth"``, so does the steady response to the
+    spindle-tooth force lines (worst-case phasing); ``"both"``.
+
+    Parameters
+    ----------
+    model, tr : plant and operating point.
+    zeta_target : requested damping ratio of the target stand's torsional mode, in (0, 1).
+    design : design function (:func:`design_drive`, :func:`design_tension`, :func:`design_combined`).
+    dt : sample time, s.
+    q_range : (q_min, q_max) of the scan, 0 < q_min < q_max.
+    step_fraction : reference load step (fraction of trim load torque) for the limit check.
+    n_grid : scan points.
+    limit_check : ``"step"``, ``"tooth"`` or ``"both"``.
+    **kw : passed to ``design``.
+
+    Returns
+    -------
+    TuneResult
+        The design with the smallest ``q`` reaching the damping (``within_limits``
+        tells whether its inputs fit; ``reached`` = both), or, if no ``q`` in the
+        range reaches it, the most damped design (within limits if any is).
+
+    Examples
+    --------
+    >>> from vibctl.presets import load_preset
+    >>> from vibctl.model import build_model
+    >>> from vibctl.trim import trim
+    >>> m = build_model(load_preset("csp-f3")); tr = trim(m)
+    >>> res = tune_for_damping(m, tr, 0.5)
+    >>> res.reached, round(res.zeta, 2)
+    (True, 0.5)
+    """
+    if limit_check not in ("step", "tooth", "both"):
+        raise ParameterError(f"limit_check={limit_check!r}; valid: step, tooth, both")
+    if not (0 < zeta_target < 1):
+        raise ParameterError(f"zeta_target={zeta_target!r} out of range; valid (0, 1)")
+    lo_q, hi_q = q_range
+    if not (0 < lo_q < hi_q):
+        raise ParameterError(f"q_range={q_range!r}; valid 0 < q_min < q_max")
+    stand = _target_stand(model, kw.get("stand"))
+    step = step_fraction * abs(tr.output(f"{stand}.load_torque"))
+
+    def evaluate(q):
+        d = design(model, tr, dt=dt, q=q, **kw)
+        md = torsional_mode_cl(d, stand)
+        pk = np.zeros(len(d.inputs))
+        ok = True
+        if limit_check in ("step", "both"):
+            umin, umax = _step_extremes(d, model, step)
+            pk = np.maximum(pk, np.maximum(-umin, umax))
+            ok = ok and bool(np.all(umin >= d.lo) and np.all(umax <= d.hi))
+        if limit_check in ("tooth", "both"):
+            tp = _tooth_peak(d, model)
+            pk = np.maximum(pk, tp)
+            ok = ok and bool(np.all(tp <= np.minimum(-d.lo, d.hi)))
+        return d, md, pk, ok
+
+    grid = np.geomspace(lo_q, hi_q, n_grid)
+    best, prev = None, None
+    for q in grid:
+        d, md, pk, ok = evaluate(q)
+        if best is None or (ok, md.zeta) > (best[4], best[2].zeta):
+            best = (q, d, md, pk, ok)
+        if md.zeta >= zeta_target:
+            # smallest q reaching the damping (the least input), by bisection on a log scale
+            a, b, res = (prev if prev is not None else q / 10), q, (q, d, md, pk, ok)
+            while b / a > 1.01:
+                c = math.sqrt(a * b)
+                dc, mc, pc, okc = evaluate(c)
+                if mc.zeta >= zeta_target:
+                    b, res = c, (c, dc, mc, pc, okc)
+                else:
+                    a = c
+            q, d, md, pk, ok = res
+            return TuneResult(d, float(q), float(md.zeta), float(md.freq_hz), pk, ok, bool(ok))
+        prev = q
+    q, d, md, pk, ok = best
+    return TuneResult(d, float(q), float(md.zeta), float(md.freq_hz), pk, ok, False)
+
