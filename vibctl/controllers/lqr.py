@@ -318,20 +318,31 @@ _PARAMS_DOC = """
 """
 
 
-class LQRDrive(_LQRController):
-    """``lqr-drive``: LQR on the stands' motor-torque trims, the speed PI loops kept.
-    """ + _PARAMS_DOC + """    stands : stands whose torque trims are used (default every stand).
+def _documented(summary: str, extra: str = "", examples: str = ""):
+    """Class decorator: numpydoc ``__doc__`` = summary, the shared parameters, ``extra``, examples.
 
+    (A docstring built by ``+`` in the class body is an expression, not a docstring.)
+    """
+    def deco(cls):
+        cls.__doc__ = summary.rstrip() + "\n" + _PARAMS_DOC + extra + examples
+        return cls
+    return deco
+
+
+@_documented("""``lqr-drive``: LQR on the stands' motor-torque trims, the speed PI loops kept.
+""", """    stands : stands whose torque trims are used (default every stand).
+""", """
     Examples
     --------
     >>> from vibctl.presets import load_preset
     >>> from vibctl.model import build_model
     >>> from vibctl.scenarios import get_scenario
     >>> from vibctl.simulate import simulate
-    >>> r = simulate(build_model(load_preset("csp-f3")), get_scenario("impact"), LQRDrive())
+    >>> r = simulate(build_model(load_preset("csp-f3")), get_scenario("impact"), LQRDrive(), duration=0.5)
     >>> r.status
     'ok'
-    """
+""")
+class LQRDrive(_LQRController):
 
     name = "lqr-drive"
 
@@ -343,17 +354,17 @@ class LQRDrive(_LQRController):
         return design_drive(model, tr, dt=dt, q=self.q, weights=self.weights, stands=self.stands, **self._kw())
 
 
-class LQRTension(_LQRController):
-    """``lqr-tension``: LQR on the looper torques and the other stands' speed trims.
+@_documented("""``lqr-tension``: LQR on the looper torques and the other stands' speed trims.
 
     Never the target stand's own drive.  Limits: looper torque within +-1e5 N m
     (and the looper motor's headroom), speed trims within +-2 %.
-    """ + _PARAMS_DOC + """    loopers, speed_trims : which tension-channel inputs to use.
+""", """    loopers, speed_trims : which tension-channel inputs to use.
     hold_force : after a configuration change that removes the target stand's back
         tension, raise its front tension by up to ``band`` (fraction of the set
         point) with a looper-torque offset, to hold its rolling force (``K_q`` path).
     band : tension band, fraction of the set point, in [0, 0.5].
-    """
+""")
+class LQRTension(_LQRController):
 
     name = "lqr-tension"
 
@@ -380,9 +391,9 @@ class LQRTension(_LQRController):
         return off
 
 
+@_documented("""``lqr-combined``: the drive and tension channels in one LQR.
+""")
 class LQRCombined(_LQRController):
-    """``lqr-combined``: the drive and tension channels in one LQR.
-    """ + _PARAMS_DOC
 
     name = "lqr-combined"
 
