@@ -325,5 +325,5 @@ def test_a_diverged_filter_never_hands_out_a_non_finite_estimate(f3_model):
     with np.errstate(invalid="ignore"):
         x, d = est.update(z, tr.u, tr.p, 1e-3)
     assert np.all(np.isfinite(x)) and np.all(np.isfinite(d))
-    assert est.stats()["restarts"] == 1
+    assert est.stats()["estimator_restarts"] == 1
     np.testing.assert_allclose(x, x_good[: f3_model.nx])

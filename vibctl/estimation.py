@@ -127,6 +127,7 @@ from dataclasses import dataclass, fields
 
 import casadi as ca
 import numpy as np
+import scipy.stats
 from filterpy.kalman import ExtendedKalmanFilter
 
 from .codegen import compiled
@@ -618,23 +619,57 @@ class MillEKF:
     sensor readings (:func:`vibctl.simulate.measurement_names`) with a
     :class:`DriveEKF` on the augmented model (module docstring).
 
+    **Measurement delay.** The readings delivered at sample ``k`` were taken
+    ``D = ctx.meas_delay_steps`` samples earlier (field conditions: ``D = 1``).
+    The filter itself runs at the measurement time: it predicts ``x_{k-D|k-D-1}``
+    with the input applied over that interval, corrects it with the reading, and
+    the estimate handed out is forward-predicted (mean only, the same compiled
+    model) through the ``D`` intervals since, with the inputs actually applied
+    over them, to ``x_{k|k-D}``: the state at the time the next command is
+    computed.  ``u_prev`` of :meth:`update` is the input applied to the plant
+    over the last sample (under a computation delay, the command computed one
+    sample earlier: the controller, not the estimator, owns that delay).
+
+    **Faults.** A non-finite reading (dropout) is left out of that sample's
+    update.  Each remaining reading is gated on its normalized innovation
+    ``y_i^2 / S_ii`` against the chi-square (1 dof) quantile ``1 - gate_alpha``
+    (``gate_alpha = 1e-5``: 19.5, a 4.4 sigma outlier; a healthy filter rejects
+    one reading in 1e5); a rejected reading is counted (``rejected_measurements``)
+    and not fed in.  A channel rejected on ``gate_reset`` consecutive samples is
+    no outlier but a filter that has lost it: the reading is then accepted with
+    its covariance rows re-inflated to the initial ones.  A restart (estimate
+    non-finite, or outside its physical bounds: a speed further from its set
+    point than half of it plus the swing of a released twist of 3 torque units,
+    a twist or load disturbance beyond 3 torque units; the unit is the largest of
+    the stand's nominal rolling torque, trim shaft torque and rated torque ``T_M0``) resets
+    the filter to the trim of the schedule it was given (the *detected*
+    configuration under field conditions) with the initial covariance, and is
+    counted (``estimator_restarts``).
+
     Parameters
     ----------
     tuning : :class:`EKFTuning` (process noise, initial covariance).
     sensors : :class:`~vibctl.simulate.SensorModel` the noise covariance ``R`` is
-        built from (default: the simulator's default sensors).
+        built from (default: the simulator's default sensors; ``ctx.sensors`` when
+        the context has one).
     n_sub : RK4 substeps of the prediction per sample, integer in [1, 20].
     x0 : initial plant-state estimate ``(nx,)`` (default: the run's trim).
     d0 : initial disturbance estimate ``(n_stands,)`` in N m (default 0).
     name : estimator name (default ``"ekf"``).
+    gate_alpha : false-rejection probability of the innovation gate per reading, in
+        (0, 0.5); ``None`` turns gating off.
+    gate_reset : consecutive rejections of one channel after which it is accepted again
+        (integer >= 1).
+    meas_delay_steps : measurement delay in samples, integer in [0, 100]; ``None``
+        (default) takes ``ctx.meas_delay_steps`` (0 if the context has none).
 
     Attributes
     ----------
     ekf : the :class:`DriveEKF` (``x, P, F, H, Q, R`` also readable here).
     state_names : names of the augmented state (``model.state_names`` then ``S.load_disturbance``).
     nis : normalised innovation squared of the last update.
-    restarts : samples where the estimate became non-finite; the filter then restarts
-        from its last finite estimate with the initial covariance (see :meth:`stats`).
+    restarts : estimator restarts so far (see :meth:`stats`).
+    rejected : readings rejected by the gate so far.
 
     Examples
     --------
@@ -649,18 +684,33 @@ class MillEKF:
     >>> x_hat, d_hat = est.update(tr.x[[1, 3]], tr.u, tr.p, 0.0)
     >>> x_hat.shape, d_hat.shape
     ((5,), (1,))
+    >>> y = tr.x[[1, 3]] + [1000.0, 0.0]          # a 1000 rad/s speed spike
+    >>> _ = est.update(y, tr.u, tr.p, 1e-3)
+    >>> est.stats()["rejected_measurements"], est.stats()["estimator_restarts"]
+    (1, 0)
     """
 
     def __init__(self, tuning: EKFTuning | None = None, sensors: SensorModel | None = None, n_sub: int = 1,
-                 x0=None, d0=None, name: str = "ekf"):
+                 x0=None, d0=None, name: str = "ekf", gate_alpha: float | None = 1e-5, gate_reset: int = 20,
+                 meas_delay_steps: int | None = None):
         if not (isinstance(n_sub, int) and 1 <= n_sub <= 20):
             raise ParameterError(f"n_sub={n_sub!r} out of range; valid integer [1, 20]")
+        if gate_alpha is not None and not (np.isfinite(gate_alpha) and 0 < gate_alpha < 0.5):
+            raise ParameterError(f"gate_alpha={gate_alpha!r} out of range; valid (0, 0.5) or None")
+        if not (isinstance(gate_reset, (int, np.integer)) and gate_reset >= 1):
+            raise ParameterError(f"gate_reset={gate_reset!r} out of range; valid integer >= 1 samples")
+        if meas_delay_steps is not None and not (isinstance(meas_delay_steps, (int, np.integer))
+                                                 and 0 <= meas_delay_steps <= 100):
+            raise ParameterError(f"meas_delay_steps={meas_delay_steps!r} out of range; valid integer [0, 100] or None")
         self.tuning = tuning or EKFTuning()
-        self.sensors = sensors or SensorModel()
+        self.sensors = sensors
         self.n_sub = n_sub
         self.x0 = None if x0 is None else np.asarray(x0, dtype=float).ravel()
         self.d0 = None if d0 is None else np.asarray(d0, dtype=float).ravel()
         self.name = name
+        self.gate_alpha = gate_alpha
+        self.gate_reset = int(gate_reset)
+        self.meas_delay_steps = meas_delay_steps
         self.ekf: DriveEKF | None = None
 
     # -- the textbook symbols, read through to the filter
@@ -693,36 +743,112 @@ class MillEKF:
             raise ParameterError(f"x0 has shape {x0.shape}; expected ({nx},) states of preset {model.mill.name}")
         if d0.shape != (ns,):
             raise ParameterError(f"d0 has shape {d0.shape}; expected ({ns},), one per stand")
+        sensors = self.sensors or getattr(ctx, "sensors", None) or SensorModel()
+        D = self.meas_delay_steps
+        self.delay = int(getattr(ctx, "meas_delay_steps", 0) or 0) if D is None else int(D)
+        self._step_fn = augmented_step(model, self.dt, self.n_sub)
         self.ekf = DriveEKF(
-            augmented_step(model, self.dt, self.n_sub), H,
+            self._step_fn, H,
             Q=process_noise(model, self.tuning, self.dt),
-            R=measurement_noise(model, self.y_names, self.sensors, self.dt),
+            R=measurement_noise(model, self.y_names, sensors, self.dt),
             x0=np.concatenate([x0, d0]),
             P0=initial_covariance(model, self.tuning),
         )
+        self._trim = ctx.trim
+        self._trims = {}  # restart states per strip configuration
+        self._P0 = self.ekf.P.copy()
+        self._hist: list = []  # (u, p, t) of the intervals since the filter's time, oldest first
         self._p_prev = None
         self._t_prev = 0.0
-        self._P0 = self.ekf.P.copy()
-        self._x_good = self.ekf.x.copy()
+        self._gate = (float(scipy.stats.chi2.ppf(1.0 - self.gate_alpha, 1)) if self.gate_alpha else np.inf)
+        self._streak = np.zeros(len(self.y_names), dtype=int)
+        self._bounds_setup(model)
+        self._pred = _Predictor(self._step_fn)
         self.restarts = 0
+        self.rejected = 0
+
+    def _bounds_setup(self, model):
+        """Physical bounds of the estimate deviation from the trim (see the class docstring)."""
+        tr = self._trim
+        T = nominal_torques(model)
+        b = np.full(self.nx + self.ns, np.inf)
+        for s in model.stands:
+            sp = model.mill.stand(s)
+            # torque scale: the largest of the nominal rolling torque, the trim shaft torque
+            # and the drive's rated torque
+            T[s] = max(T[s], abs(tr.output(f"{s}.shaft_torque")), sp.T_M0)
+            w = abs(tr.x[model.index(f"{s}.omega_L")]) or 1.0
+            # half the set point plus the roll-speed swing of releasing 3 nominal torques of
+            # twist (an emptied stand rings: F2 at tail-out swings by 15 rad/s about 2.3 rad/s)
+            w0 = math.sqrt(sp.K * (sp.J_M + sp.J_L) / (sp.J_M * sp.J_L))
+            dw = 0.5 * w + 3.0 * w0 * T[s] / sp.K
+            b[model.index(f"{s}.omega_L")] = dw
+            b[model.index(f"{s}.omega_M")] = dw * sp.gear_ratio
+            b[model.index(f"{s}.twist")] = 3.0 * T[s] / sp.K
+            b[self.nx + list(model.stands).index(s)] = 3.0 * T[s]
+        self._bound = b
 
     def stats(self) -> dict:
-        """``restarts``: samples where the estimate became non-finite and the filter restarted."""
-        return {"restarts": int(getattr(self, "restarts", 0))}
+        """``estimator_restarts`` (resets to a bounded state) and ``rejected_measurements`` (gated readings)."""
+        return {"estimator_restarts": int(getattr(self, "restarts", 0)),
+                "rejected_measurements": int(getattr(self, "rejected", 0))}
+
+    def _restart(self, p):
+        """Reset to the trim of schedule ``p`` (the configuration the estimator was told), P = P0."""
+        from .trim import TrimError, trim as solve_trim
+
+        key = p.tobytes()
+        if key not in self._trims:
+            try:
+                self._trims[key] = solve_trim(self.model, p).x
+            except (TrimError, ValueError, np.linalg.LinAlgError):
+                self._trims[key] = self._trim.x
+        self.ekf.x = np.concatenate([self._trims[key], np.zeros(self.ns)]).reshape(-1, 1)
+        self.ekf.P = self._P0.copy()
+        self._streak[:] = 0
+        self.restarts += 1
+
+    def _correct(self, z):
+        """Gated, dropout-aware Joseph update with the readings ``z`` (column)."""
+        ekf = self.ekf
+        ok = np.isfinite(z[:, 0])
+        if self.gate_alpha is not None and ok.any():
+            y = z[:, 0] - (ekf.H @ ekf.x)[:, 0]
+            s = np.einsum("ij,jk,ik->i", ekf.H, ekf.P, ekf.H) + np.diag(ekf.R)
+            with np.errstate(invalid="ignore", over="ignore"):
+                bad = ok & ~(y * y <= self._gate * s)
+            lost = bad & (self._streak + 1 >= self.gate_reset)
+            self._streak = np.where(bad, self._streak + 1, 0)
+            if lost.any():  # the filter lost these channels: accept them, re-open their uncertainty
+                cols = np.flatnonzero(np.any(ekf.H[lost] != 0, axis=0))
+                P = ekf.P
+                P[cols, :] = 0.0
+                P[:, cols] = 0.0
+                P[np.ix_(cols, cols)] = self._P0[np.ix_(cols, cols)]
+                self._streak[lost] = 0
+                bad &= ~lost
+            self.rejected += int(bad.sum())
+            ok &= ~bad
+        if ok.all():
+            ekf._joseph(z, ekf.H, ekf.R, ekf.H @ ekf.x)
+        else:
+            ekf.update_partial(np.where(ok[:, None], z, 0.0), ok)
 
     def update(self, y, u_prev, p, t: float):
-        """One sample: predict from the last sample with ``u_prev``, then correct with ``y``.
+        """One sample: predict the filter to the readings' time, correct, predict forward to ``t``.
 
         Parameters
         ----------
-        y : readings at ``t`` in ``y_names`` order, shape ``(m,)`` (or ``(m, 1)``).
-        u_prev : plant input applied since the last sample, shape ``(nu,)``.
-        p : schedule at ``t`` (used for the next prediction; the excitation entry is ignored).
+        y : readings delivered at ``t`` (taken ``meas_delay_steps`` samples earlier), in
+            ``y_names`` order, shape ``(m,)`` (or ``(m, 1)``); NaN marks a missing reading.
+        u_prev : plant input applied over the last sample, shape ``(nu,)``.
+        p : schedule at ``t`` (the detected one under field conditions; the excitation
+            entry is ignored), used for the prediction over the next sample.
         t : sample time in s.
 
         Returns
         -------
-        x_hat : (nx,) plant-state estimate.
+        x_hat : (nx,) plant-state estimate at ``t``.
         d_hat : (n_stands,) extra load torque estimate in N m (positive braking).
         """
         ekf = self.ekf
@@ -730,23 +856,59 @@ class MillEKF:
             raise ParameterError("MillEKF.update called before reset(ctx, y_names)")
         z = _column(y, ekf.dim_z, f"y (readings {', '.join(self.y_names)})")
         if self._p_prev is not None:
-            ekf.predict(_column(u_prev, self.model.nu, "u_prev")[:, 0], self._p_prev, self._t_prev)
-        ok = np.isfinite(z[:, 0])
-        if ok.all():
-            ekf._joseph(z, ekf.H, ekf.R, ekf.H @ ekf.x)
-        else:
-            ekf.update_partial(np.where(ok[:, None], z, 0.0), ok)
-        if not np.isfinite(ekf.x).all():
-            # divergence (a fault the model cannot follow): restart from the last finite
-            # estimate with the initial covariance, never hand a non-finite state out
-            ekf.x, ekf.P = self._x_good.copy(), self._P0.copy()
-            self.restarts += 1
-        else:
-            self._x_good = ekf.x
-        self._p_prev = _column(p, self.model.np_, "p")[:, 0].copy()
+            self._hist.append((_column(u_prev, self.model.nu, "u_prev")[:, 0].copy(), self._p_prev, self._t_prev))
+        if len(self._hist) > self.delay:  # the interval that ends at the readings' time
+            u0, p0, t0 = self._hist.pop(0)
+            ekf.predict(u0, p0, t0)
+        self._correct(z)
+        xz = ekf.x[:, 0]
+        p_now = _column(p, self.model.np_, "p")[:, 0].copy()
+        with np.errstate(invalid="ignore"):
+            fine = (np.isfinite(xz).all() and bool(np.all(np.abs(xz - self._ref(p_now)) <= self._bound))
+                    and bool(np.all(np.diag(ekf.P) >= 0)))  # False for a NaN covariance too
+        if not fine:
+            self._restart(p_now)
+            self._hist.clear()
+        self._p_prev = p_now
         self._t_prev = float(t)
         xz = ekf.x[:, 0]
+        if self._hist:  # forward prediction through the measurement delay (mean only)
+            xz = self._pred(xz, self._hist)
         return xz[: self.nx].copy(), xz[self.nx:].copy()
+
+    def _ref(self, p):
+        """Centre of the physical bounds: the trim (speeds), zero disturbance."""
+        r = np.zeros(self.nx + self.ns)
+        r[: self.nx] = self._trim.x
+        return r
+
+
+class _Predictor:
+    """Mean-only multi-step prediction with the EKF's compiled model (zero-copy buffers)."""
+
+    def __init__(self, step: ca.Function):
+        self._buf, self._eval = step.buffer()
+        n = step.size1_in(0)
+        self.z = np.zeros(n)
+        self.u = np.zeros(step.size1_in(1))
+        self.p = np.zeros(step.size1_in(2))
+        self.t = np.zeros(1)
+        self.out = np.zeros(n)
+        self._F = np.zeros(n * n)
+        for i, a in enumerate((self.z, self.u, self.p, self.t)):
+            self._buf.set_arg(i, memoryview(a))
+        self._buf.set_res(0, memoryview(self.out))
+        self._buf.set_res(1, memoryview(self._F))
+
+    def __call__(self, z0, hist):
+        self.z[:] = z0
+        for u, p, t in hist:
+            self.u[:] = u
+            self.p[:] = p
+            self.t[0] = t
+            self._eval()
+            self.z[:] = self.out
+        return self.z.copy()
 
 
 # --------------------------------------------------------------------------- consistency

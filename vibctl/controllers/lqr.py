@@ -125,14 +125,18 @@ class _LQRController:
         raise NotImplementedError
 
     def _kw(self):
-        return dict(stand=self.stand, input_integral_s=self.input_integral_s, delay=self.delay,
+        # a computation delay of the loop (ctx.comp_delay_steps) is designed in: through the
+        # input filter's state when there is one (its output is one sample old), else a delay state
+        comp = getattr(self, "_comp_delay", 0) > 0
+        delay = self.delay or (comp and not self.input_filter_hz)
+        return dict(stand=self.stand, input_integral_s=self.input_integral_s, delay=delay,
                     input_filter_hz=self.input_filter_hz,
                     shaft_torque_hp_hz=self.shaft_torque_hp_hz,
                     internal_model=self.internal_model, feedforward=self.feedforward, limits=self.limits)
 
     def design_at(self, model, tr: Trim, dt: float) -> LQRDesign:
         """The design this controller uses at operating point ``tr`` (cached)."""
-        key = (id(model), float(dt), tr.p.tobytes(), tr.x.tobytes())
+        key = (id(model), float(dt), tr.p.tobytes(), tr.x.tobytes(), getattr(self, "_comp_delay", 0))
         if key not in self._designs:
             self._designs[key] = self._design(model, tr, dt)
         return self._designs[key]
@@ -159,6 +163,12 @@ class _LQRController:
         """Design at ``ctx.trim`` (ZOH at ``ctx.dt``) and clear the controller states."""
         self._model = model = ctx.model
         self._dt = float(ctx.dt)
+        comp = int(getattr(ctx, "comp_delay_steps", 0) or 0)
+        if comp not in (0, 1):
+            raise ParameterError(f"comp_delay_steps={comp!r} not supported by {self.name}; valid 0 or 1 samples")
+        self._comp_delay = comp
+        # the estimate obs.d is older by the measurement delay, and acts one sample later
+        self._lead_extra = comp + int(getattr(ctx, "meas_delay_steps", 0) or 0)
         self._stats = self._zero_stats()
         self._u = np.zeros(model.nu)
         self._ref = ctx.trim.x.copy()  # absolute reference of the state deviation
@@ -196,7 +206,7 @@ class _LQRController:
         self._Kxi_pinv = np.linalg.pinv(d.block("xi")) if d.n_xi else None
         self._w = np.zeros(d.ff_W.shape[0]) if d.ff_W is not None else None
         if d.ff_W is not None:  # act on the line states predicted `feedforward_lead` samples ahead
-            self._Kw = d.ff_gain @ np.linalg.matrix_power(d.ff_W, self.feedforward_lead)
+            self._Kw = d.ff_gain @ np.linalg.matrix_power(d.ff_W, self.feedforward_lead + self._lead_extra)
         du, dx = self._offset(d)
         self._u_off_target = du
         self._ref_target = d.trim.x + dx
@@ -267,7 +277,10 @@ class _LQRController:
             c_new += self._Bc @ dv
             if d.n_xi:  # back-calculation: move the internal model toward the saturated command
                 c_new[self._sxi] -= self._Kxi_pinv @ dv
-        applied = self._c[self._sd].copy() if d.delay else vs
+        if self._comp_delay:  # the simulator applies this command during the next sample
+            applied = c_new[self._sd].copy()
+        else:
+            applied = self._c[self._sd].copy() if d.delay else vs
         self._c = c_new
         if self._ref_moving:
             target = x if self.reference == "washout" else self._ref_target
@@ -301,7 +314,9 @@ _PARAMS_DOC = """
         first-order low-pass of the state, time constant ``washout_s``).
     input_integral_s : see :func:`design_lqr` (no steady trims); ``None`` to drop it.
     shaft_torque_hp_hz : high-pass corner (Hz) of the shaft-torque weight (see :func:`design_lqr`).
-    delay : design for, and apply, a one-sample computation delay.
+    delay : design for, and apply, a one-sample computation delay inside the controller.  A
+        delay of the loop itself (``ctx.comp_delay_steps = 1``, field conditions) is designed
+        in automatically (through the input filter's state when there is one).
     input_filter_hz : first-order low-pass on the command, designed in (see :func:`design_lqr`);
         for output feedback, to roll off estimation noise.
     internal_model : resonant states at the tooth lines (``True``) or at the given
@@ -310,7 +325,8 @@ _PARAMS_DOC = """
         ``"cancel"`` (default, null the target shaft torque's line response), ``"lq"``
         (LQ-optimal for the design's cost) or ``False``.
     feedforward_lead : samples by which the estimate ``obs.d`` lags the true disturbance; the
-        line states are predicted that far ahead (exact for the known tooth lines).
+        line states are predicted that far ahead (exact for the known tooth lines).  The
+        context's ``meas_delay_steps`` and ``comp_delay_steps`` are added to it.
     stand : target stand (default the pivot).
     schedule : redesign when the strip-presence configuration changes.
     limits : keyword arguments of :func:`input_limits` (``torque_limit``,
