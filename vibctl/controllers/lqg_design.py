@@ -1,0 +1,421 @@
+"""Output-feedback (LQG) design and analysis: LQR gain, Kalman estimator, input filter and delays as one loop.
+
+An output-feedback design is the LQR of :mod:`vibctl.controllers.lqr_design`
+(gain and first-order input filter on the delay-augmented design model) plus
+the Kalman estimator of :mod:`vibctl.estimation` (the EKF's augmented model
+``z = [x; d]`` with one load-torque disturbance per stand), closed through the
+delays a drive has: ``D`` samples of measurement delay (the estimator runs at
+the readings' time and predicts forward, :class:`~vibctl.estimation.MillEKF`)
+and one sample of computation delay (the command computed at sample ``k`` is
+applied over sample ``k+1``: the input filter's state, so the gain was
+designed for it).
+
+* :func:`kalman_design`: the steady-state Kalman gain of the EKF's linearized
+  model at a trim (``scipy.linalg.solve_discrete_are``), optionally with
+  loop-transfer recovery (fictitious noise ``ltr`` on the controlled inputs,
+  Doyle-Stein): the gain the EKF converges to at that operating point;
+* :func:`output_feedback_loop`: the discrete closed loop of plant, measurement
+  delay, estimator (update and forward prediction), LQR (input filter,
+  integrals, shaft-torque filters, tooth-line feedforward of the disturbance
+  estimate) and computation delay: ``(Acl, names, Bw, Cu)`` with the noise
+  input ``Bw`` (measurement noise) and the applied-input map ``Cu``;
+* :func:`output_feedback_modes`: its modes (estimator and controller states
+  named ``est.*`` / ``ctrl.*``; only plant twist counts as participation);
+* :func:`input_noise_rms`: the RMS of an applied input above a corner
+  frequency (4th-order Butterworth high-pass, forward-backward, as measured on
+  ``timeseries.csv``) driven by the measurement noise: the linear prediction of
+  the torque-trim noise.
+
+Examples
+--------
+>>> from vibctl.presets import load_preset
+>>> from vibctl.model import build_model
+>>> from vibctl.trim import trim
+>>> from vibctl.controllers.lqr_design import design_drive
+>>> m = build_model(load_preset("csp-f3")); tr = trim(m)
+>>> d = design_drive(m, tr, input_filter_hz=50.0)
+>>> loop = output_feedback_loop(m, d, meas_delay_steps=1)
+>>> bool(max(abs(np.linalg.eigvals(loop.A))) < 1)
+True
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.linalg
+import scipy.signal
+
+from ..params import ParameterError
+from ..linearize import Mode
+from .lqr_design import LQRDesign, _zoh
+
+__all__ = ["KalmanDesign", "kalman_design", "OutputFeedbackLoop", "output_feedback_loop",
+           "output_feedback_modes", "input_noise_rms"]
+
+
+@dataclass(frozen=True, eq=False)
+class KalmanDesign:
+    """Steady-state Kalman filter of the EKF's augmented model at one trim.
+
+    ``Phi, Gamma`` (ZOH of ``[A E; 0 0]``, ``[B; 0]``), ``H`` (reading selection),
+    ``Q, R`` (process and measurement covariance), ``P`` (prior covariance, DARE),
+    ``L = P H' (H P H' + R)^-1`` (filter-form gain).
+    """
+
+    Phi: np.ndarray
+    Gamma: np.ndarray
+    H: np.ndarray
+    Q: np.ndarray
+    R: np.ndarray
+    P: np.ndarray
+    L: np.ndarray
+    y_names: tuple
+    state_names: tuple
+
+
+def kalman_design(model, tr, dt: float = 1e-3, tuning=None, sensors=None, y_names=None,
+                  ltr: float = 0.0, inputs=None) -> KalmanDesign:
+    """Steady-state Kalman gain of :class:`~vibctl.estimation.MillEKF` linearized at ``tr``.
+
+    Parameters
+    ----------
+    model, tr : plant and operating point.
+    dt : sample time in s.
+    tuning : :class:`~vibctl.estimation.EKFTuning` (default tuning).
+    sensors : :class:`~vibctl.simulate.SensorModel` (default sensors).
+    y_names : readings (default :func:`vibctl.simulate.measurement_names`).
+    ltr : loop-transfer recovery: fictitious white noise on ``inputs``, standard
+        deviation ``ltr`` times 5 % of the stand's rated torque per sample (>= 0).
+    inputs : input names the recovery noise enters (default the torque trims).
+
+    Returns
+    -------
+    KalmanDesign
+
+    Examples
+    --------
+    >>> from vibctl.presets import load_preset
+    >>> from vibctl.model import build_model
+    >>> from vibctl.trim import trim
+    >>> m = build_model(load_preset("csp-f3")); tr = trim(m)
+    >>> kd = kalman_design(m, tr)
+    >>> bool(np.all(np.abs(np.linalg.eigvals(kd.Phi - kd.Phi @ kd.L @ kd.H)) < 1))
+    True
+    """
+    from ..estimation import EKFTuning, _disturbance_matrix, measurement_noise, process_noise
+    from ..linearize import linearize
+    from ..simulate import measurement_names
+
+    if not (np.isfinite(ltr) and ltr >= 0):
+        raise ParameterError(f"ltr={ltr!r} out of range; valid [0, inf)")
+    tuning = tuning or EKFTuning()
+    y_names = tuple(measurement_names(model) if y_names is None else y_names)
+    lin = linearize(model, tr)
+    nx, ns = model.nx, len(model.stands)
+    Ac = np.zeros((nx + ns, nx + ns))
+    Ac[:nx, :nx] = lin.A
+    Ac[:nx, nx:] = _disturbance_matrix(model)
+    Bc = np.vstack([lin.B, np.zeros((ns, model.nu))])
+    Phi, Gamma = _zoh(Ac, Bc, dt)
+    H = np.zeros((len(y_names), nx + ns))
+    for i, n in enumerate(y_names):
+        H[i, model.index(n)] = 1.0
+    Q = process_noise(model, tuning, dt)
+    if ltr > 0:
+        names = [f"{s}.torque_trim" for s in model.stands] if inputs is None else list(inputs)
+        for n in names:
+            owner = n.split(".")[0]
+            g = Gamma[:, model.input_index(n)] * (ltr * 0.05 * model.mill.stand(owner).T_M0)
+            Q = Q + np.outer(g, g)
+    R = measurement_noise(model, y_names, sensors, dt)
+    # scaled coordinates: the SI problem spans many decades
+    sc = np.sqrt(np.maximum(np.diag(Q), 1e-300))
+    sy = np.sqrt(np.diag(R))
+    Phs = Phi / sc[:, None] * sc[None, :]
+    Hs = H * sc[None, :] / sy[:, None]
+    Ps = scipy.linalg.solve_discrete_are(Phs.T, Hs.T, Q / np.outer(sc, sc), R / np.outer(sy, sy))
+    P = Ps * np.outer(sc, sc)
+    L = P @ H.T @ np.linalg.inv(H @ P @ H.T + R)
+    names = tuple(model.state_names) + tuple(f"{s}.load_disturbance" for s in model.stands)
+    return KalmanDesign(Phi, Gamma, H, Q, R, P, L, y_names, names)
+
+
+@dataclass(frozen=True, eq=False)
+class OutputFeedbackLoop:
+    """Discrete closed loop ``s+ = A s + Bw w`` (``w``: measurement noise, unit variance).
+
+    ``w`` holds one unit-variance white input per reading and one per encoder
+    speed reading (the count rounding, differenced: blue noise).
+    ``Cu`` maps ``s`` to the applied design inputs (SI), ``names`` labels ``s``:
+    plant states (``model.state_names``), ``meas.*`` (readings in the delay line),
+    ``est.*`` (estimator), ``uhist.*`` (applied inputs the estimator replays),
+    ``ctrl.*`` (controller), ``hist.*`` (past plant states, read by nothing: they
+    define the error coordinates ``T`` of the modal analysis).
+    """
+
+    A: np.ndarray
+    Bw: np.ndarray
+    Cu: np.ndarray
+    names: tuple
+    dt: float
+    design: LQRDesign
+    kalman: KalmanDesign
+    error_coordinates: np.ndarray  # T: s_err = T s (copies of plant signals as errors)
+
+
+def output_feedback_loop(model, d: LQRDesign, kalman: KalmanDesign | None = None, meas_delay_steps: int = 1,
+                         comp_delay_steps: int = 1, feedforward_lead: int = 0, plant=None, **kalman_kw
+                         ) -> OutputFeedbackLoop:
+    """The linear closed loop of plant, delays, estimator and the LQR design ``d``.
+
+    Mirrors the run-time code sample by sample (saturation aside): at sample ``k``
+    the estimator predicts its state ``z_{k-D-1}`` to ``z_{k-D}`` with the input
+    then applied, corrects it with the reading taken at ``k - D``, predicts forward
+    through the ``D`` applied inputs since; the controller acts on that estimate
+    (deviation from the trim) and on the disturbance estimate (tooth-line
+    feedforward, advanced by ``feedforward_lead + D + comp_delay_steps`` samples);
+    the applied input over sample ``k`` is the input filter's (or delay's) state.
+
+    Parameters
+    ----------
+    model : the design model.
+    d : :class:`~vibctl.controllers.lqr_design.LQRDesign`; with ``comp_delay_steps = 1``
+        it must have an input filter or delay state (``d.delay``).
+    kalman : :class:`KalmanDesign` (default :func:`kalman_design` at ``d.trim`` with ``kalman_kw``).
+    meas_delay_steps : ``D``, integer in [0, 10].
+    comp_delay_steps : 0 or 1.
+    feedforward_lead : the controller's ``feedforward_lead``.
+    plant : a :class:`~vibctl.linearize.Linearization` of the *plant* (model mismatch);
+        default the design's own.
+
+    Returns
+    -------
+    OutputFeedbackLoop
+    """
+    if not (isinstance(meas_delay_steps, (int, np.integer)) and 0 <= meas_delay_steps <= 10):
+        raise ParameterError(f"meas_delay_steps={meas_delay_steps!r} out of range; valid integer [0, 10]")
+    if comp_delay_steps not in (0, 1):
+        raise ParameterError(f"comp_delay_steps={comp_delay_steps!r}; valid 0 or 1")
+    if comp_delay_steps and not d.delay:
+        raise ParameterError("comp_delay_steps=1 needs a design with an input filter or delay state "
+                             "(design it with input_filter_hz or delay=True)")
+    kd = kalman_design(model, d.trim, d.dt, **kalman_kw) if kalman is None else kalman
+    D = int(meas_delay_steps)
+    nx, ns = model.nx, len(model.stands)
+    ne = nx + ns
+    ny = kd.H.shape[0]
+    m = len(d.inputs)
+    n = d.n_active
+    nzc = d.Ad.shape[0] - n
+    lin = d.lin if plant is None else plant
+    Ap, Bp = _zoh(lin.A, lin.B[:, d.input_index], d.dt)
+    Hx = kd.H[:, :nx]
+    nw = 0 if d.ff_W is None else d.ff_W.shape[0]
+    # state layout
+    # encoder speed readings: count differences, noise (r_{k-1} - r_k) / dt with r the rounding
+    # error (uniform, std q / sqrt 12): blue noise, one memory state per speed reading
+    sens = kalman_kw.get("sensors") or _default_sensors()
+    spd = [i for i, y in enumerate(kd.y_names) if y.endswith(".omega_M")]
+    q_ang = 2 * math.pi / sens.encoder_counts if sens.encoder_counts else 0.0
+    s_r = q_ang / math.sqrt(12.0) / d.dt
+    nr = len(spd) if s_r > 0 else 0
+    sizes = [("x", nx), ("meas", ny * D), ("est", ne), ("uh", m * (D + 1)), ("c", nzc), ("w", nw), ("rq", nr),
+             ("xh", nx * (D + 1))]
+    sl, k0 = {}, 0
+    for nm, sz in sizes:
+        sl[nm] = slice(k0, k0 + sz)
+        k0 += sz
+    N = k0
+    I = np.eye(N)
+
+    def rows(name):
+        return I[sl[name]]
+
+    # the applied input over sample k: the filter / delay state (or, without one, the new command)
+    c_rows = rows("c")
+    iu = slice(d.blocks["u_prev"].start - n, d.blocks["u_prev"].stop - n) if d.delay else None
+    Gam_u = kd.Gamma[:, d.input_index]
+    # estimator: uh holds the applied inputs of samples k-D-1 .. k-1 (oldest first)
+    uh = [rows("uh")[j * m:(j + 1) * m] for j in range(D + 1)]
+    reading = rows("meas")[:ny] if D else Hx @ rows("x")  # the reading delivered at k (taken at k-D)
+    # measurement noise (unit-variance inputs w = [white per reading; rounding per speed reading])
+    # enters the reading when it is taken: directly into this sample's correction without
+    # delay, else into the delay line
+    sw = _white_std(model, kd.y_names, sens)
+    G = np.zeros((ny, nr))
+    G[spd[:nr], np.arange(nr)] = 1.0
+    nv = ny + nr
+    Nw = np.hstack([np.diag(sw), -s_r * G])  # reading noise from w ...
+    Nrq = np.zeros((ny, N)) if nr == 0 else G @ rows("rq")  # ... and from the rounding memory
+    if D == 0:
+        reading = reading + Nrq
+    Bw_zp = kd.L @ Nw if D == 0 else np.zeros((ne, nv))
+    zm = kd.Phi @ rows("est") + Gam_u @ uh[0]
+    zp = zm + kd.L @ (reading - kd.H @ zm)
+    zf = zp
+    for j in range(1, D + 1):
+        zf = kd.Phi @ zf + Gam_u @ uh[j]
+    Bw_zf = Bw_zp
+    e = zf[d.state_index]
+    Be = Bw_zf[d.state_index]
+    Kx, Kc = d.K[:, :n], d.K[:, n:]
+    Acc, Acx, Bc = d.Ad[n:, n:], d.Ad[n:, :n], d.Bd[n:]
+    v = -Kx @ e - Kc @ c_rows
+    Bv = -Kx @ Be
+    c_new = (Acx - Bc @ Kx) @ e + (Acc - Bc @ Kc) @ c_rows
+    Bc_new = (Acx - Bc @ Kx) @ Be
+    w_next = np.zeros((nw, N))
+    Bw_w = np.zeros((nw, nv))
+    if nw:
+        lead = feedforward_lead + D + comp_delay_steps
+        Kw = d.ff_gain @ np.linalg.matrix_power(d.ff_W, lead)
+        dh = zf[nx:]
+        Bdh = Bw_zf[nx:]
+        w_post = rows("w") + d.ff_L @ (dh - d.ff_H @ rows("w"))
+        Bw_post = d.ff_L @ Bdh
+        v = v - Kw @ w_post
+        Bv = Bv - Kw @ Bw_post
+        c_new = c_new - Bc @ (Kw @ w_post)
+        Bc_new = Bc_new - Bc @ (Kw @ Bw_post)
+        w_next = d.ff_W @ w_post
+        Bw_w = d.ff_W @ Bw_post
+    if d.delay:
+        u_now, Bu_now = c_rows[iu], np.zeros((m, nv))  # applied over sample k: the filter state
+    else:
+        u_now, Bu_now = v, Bv
+    A = np.zeros((N, N))
+    Bw = np.zeros((N, nv))
+    A[sl["x"]] = Ap @ rows("x") + Bp @ u_now
+    Bw[sl["x"]] = Bp @ Bu_now
+    if D:
+        sm = sl["meas"]
+        A[sm.start:sm.start + ny * (D - 1)] = rows("meas")[ny:]
+        A[sm.stop - ny:sm.stop] = Hx @ rows("x")
+    A[sl["est"]] = zp
+    Bw[sl["est"]] = Bw_zp
+    su = sl["uh"]
+    A[su.start:su.stop - m] = rows("uh")[m:]
+    A[su.stop - m:su.stop] = u_now
+    Bw[su.stop - m:su.stop] = Bu_now
+    A[sl["c"]] = c_new
+    Bw[sl["c"]] = Bc_new
+    A[sl["w"]] = w_next
+    Bw[sl["w"]] = Bw_w
+    Cu = u_now
+    if D:
+        sm = sl["meas"]
+        A[sm.stop - ny:sm.stop] += Nrq
+        Bw[sm.stop - ny:sm.stop] = Nw
+    if nr:
+        Bw[sl["rq"], ny + np.arange(nr)] = s_r
+    # plant-state history x_{k-1} .. x_{k-D-1} (read by nothing: it only defines the errors below)
+    sh = sl["xh"]
+    A[sh.start:sh.start + nx] = rows("x")
+    A[sh.start + nx:sh.stop] = rows("xh")[:nx * D]
+    names = list(model.state_names)
+    names += [f"meas.{k}.{y}" for k in range(D) for y in kd.y_names]
+    names += [f"est.{s}" for s in kd.state_names]
+    names += [f"uhist.{j}.{u}" for j in range(D + 1) for u in d.inputs]
+    names += list(d.state_names[n:])
+    names += [f"ctrl.ff.{k}" for k in range(nw)]
+    names += [f"meas.rounding.{kd.y_names[i]}" for i in spd[:nr]]
+    names += [f"hist.{j}.{x}" for j in range(D + 1) for x in model.state_names]
+    # error coordinates for the modal analysis: estimator, delay-line and input-history states
+    # as differences from the plant signals they copy (the eigenvalues are unchanged; the
+    # participation of a plant mode then lies in the plant and controller states)
+    T = np.eye(N)
+    xh = [sh.start + j * nx for j in range(D + 1)]  # x_{k-1-j}
+    T[sl["est"].start + np.arange(nx), xh[D] + np.arange(nx)] = -1.0  # the estimate of x_{k-D-1}
+    for k in range(D):  # meas[k]: the reading taken at k-D+k = x_{k-1-(D-1-k)}
+        r0 = sl["meas"].start + k * ny
+        T[r0:r0 + ny, xh[D - 1 - k]:xh[D - 1 - k] + nx] -= Hx
+    return OutputFeedbackLoop(A, Bw, Cu, tuple(names), d.dt, d, kd, T)
+
+
+def _default_sensors():
+    from ..simulate import SensorModel
+
+    return SensorModel()
+
+
+def _white_std(model, y_names, sens) -> np.ndarray:
+    """Standard deviations of the white part of each reading's noise (SI)."""
+    out = []
+    for n in y_names:
+        owner, sig = n.split(".", 1)[0], n.rsplit(".", 1)[1]
+        out.append({"omega_M": sens.omega_noise, "motor_torque": sens.torque_noise,
+                    "looper_angle": sens.angle_noise}.get(sig, None)
+                   if sig != "tension" else sens.tension_noise * model.mill.gap(owner).sigma_ref)
+    return np.asarray(out, dtype=float)
+
+
+def output_feedback_modes(loop: OutputFeedbackLoop, band_hz=(0.1, 500.0), stands=None):
+    """Modes of the closed loop (see :func:`vibctl.controllers.lqr_design.closed_loop_modes`).
+
+    Participation factors are taken in error coordinates (estimates, delayed
+    readings and replayed inputs as their errors), so a plant mode's
+    participation lies in the plant and controller states and an estimator mode's
+    in the estimation errors.  Only the plant's ``S.twist`` states give twist
+    participation, so estimator, filter and delay modes are never a stand's
+    torsional mode.
+    """
+    model_stands = stands if stands is not None else loop.design.lin.stands
+    T = loop.error_coordinates
+    Ae = T @ loop.A @ np.linalg.solve(T, np.eye(T.shape[0]))
+    # discrete eigenvalues with left and right eigenvectors: the delay lines are nilpotent
+    # (Jordan blocks at z = 0), so the loop is not mapped to a continuous matrix as a whole
+    lam, W, V = scipy.linalg.eig(Ae, left=True, right=True)
+    names = loop.names
+    groups = sorted({n.split(".")[0] for n in names})
+    tw = {st: names.index(f"{st}.twist") for st in model_stands if f"{st}.twist" in names}
+    f_lo, f_hi = band_hz
+    out = []
+    for k, z in enumerate(lam):
+        if abs(z) < 1e-9 or z.imag <= 1e-12:
+            continue
+        sk = np.log(complex(z)) / loop.dt
+        wn = abs(sk)
+        f = wn / (2 * math.pi)
+        if not f_lo <= f <= f_hi:
+            continue
+        v = V[:, k]
+        w = W[:, k] / np.conj(np.vdot(W[:, k], v))
+        part = np.abs(np.conj(w) * v)
+        part = part / part.sum()
+        pg = {g: 0.0 for g in groups}
+        for n, pk in zip(names, part):
+            pg[n.split(".")[0]] += float(pk)
+        tp = {st: float(part[i]) for st, i in tw.items()}
+        dom = max(model_stands, key=lambda st: pg.get(st, 0.0)) if model_stands else ""
+        out.append(Mode(complex(sk), f, float(-sk.real / wn), dom, pg, tp, v, w))
+    return sorted(out, key=lambda x: x.freq_hz)
+
+
+def input_noise_rms(loop: OutputFeedbackLoop, input_name: str, corner_hz: float = 30.0,
+                    n_freq: int = 4000) -> float:
+    """RMS (SI) of the applied input above ``corner_hz`` driven by the measurement noise.
+
+    The linear prediction of the measured figure: the input's spectrum from the
+    closed loop, weighted by ``|H_hp|^4`` (a 4th-order Butterworth high-pass
+    applied forward and backward squares its magnitude), integrated up to Nyquist.
+    """
+    d = loop.design
+    if input_name not in d.inputs:
+        raise ParameterError(f"input {input_name!r} is not an input of the design; valid: {', '.join(d.inputs)}")
+    j = d.inputs.index(input_name)
+    dt = loop.dt
+    f = np.linspace(0.0, 0.5 / dt, n_freq + 1)[1:]
+    z = np.exp(1j * 2 * math.pi * f * dt)
+    b, a = scipy.signal.butter(4, corner_hz, btype="high", fs=1.0 / dt)
+    _, h = scipy.signal.freqz(b, a, worN=f, fs=1.0 / dt)
+    N = loop.A.shape[0]
+    c = loop.Cu[j]
+    psd = np.zeros(f.size)
+    for k, zk in enumerate(z):
+        g = c @ np.linalg.solve(zk * np.eye(N) - loop.A, loop.Bw)
+        psd[k] = float(np.sum(np.abs(g) ** 2))
+    # one-sided: variance = (1/pi) * integral_0^pi |G|^2 dw (unit-variance white inputs) = 2 dt * integral_0^(fs/2) ...
+    var = 2.0 * dt * np.trapezoid(psd * np.abs(h) ** 4, f)
+    return float(math.sqrt(var))
