@@ -630,6 +630,12 @@ class MillEKF:
     over the last sample (under a computation delay, the command computed one
     sample earlier: the controller, not the estimator, owns that delay).
 
+    **Basic automation.** Under field conditions the stands' speed PI runs
+    discretely on the readings (``ctx.automation``); the filter then predicts with
+    the model's speed loop opened and the automation's torque reference that
+    acted (``ctx.automation.applied``) added to the torque-trim input, so the
+    motor-torque reference of the prediction is the one the drive received.
+
     **Faults.** A non-finite reading (dropout) is left out of that sample's
     update.  Each remaining reading is gated on its normalized innovation
     ``y_i^2 / S_ii`` against the chi-square (1 dof) quantile ``1 - gate_alpha``
@@ -691,7 +697,7 @@ class MillEKF:
     """
 
     def __init__(self, tuning: EKFTuning | None = None, sensors: SensorModel | None = None, n_sub: int = 1,
-                 x0=None, d0=None, name: str = "ekf", gate_alpha: float | None = 1e-5, gate_reset: int = 20,
+                 x0=None, d0=None, name: str = "ekf", gate_alpha: float | None = 1e-5, gate_reset: int = 5,
                  meas_delay_steps: int | None = None):
         if not (isinstance(n_sub, int) and 1 <= n_sub <= 20):
             raise ParameterError(f"n_sub={n_sub!r} out of range; valid integer [1, 20]")
@@ -764,6 +770,12 @@ class MillEKF:
         self._streak = np.zeros(len(self.y_names), dtype=int)
         self._bounds_setup(model)
         self._pred = _Predictor(self._step_fn)
+        # field conditions: the basic automation (discrete speed PI on the readings) replaces
+        # the model's continuous speed loop; its torque reference that acted is known
+        self._auto = getattr(ctx, "automation", None)
+        self._iuT = np.array([model.input_index(f"{s}.torque_trim") for s in model.stands])
+        self._ixI = np.array([model.index(f"{s}.speed_int") for s in model.stands])
+        self._i_sl = model.schedule_index("speed_loop")
         self.restarts = 0
         self.rejected = 0
 
@@ -856,7 +868,14 @@ class MillEKF:
             raise ParameterError("MillEKF.update called before reset(ctx, y_names)")
         z = _column(y, ekf.dim_z, f"y (readings {', '.join(self.y_names)})")
         if self._p_prev is not None:
-            self._hist.append((_column(u_prev, self.model.nu, "u_prev")[:, 0].copy(), self._p_prev, self._t_prev))
+            u = _column(u_prev, self.model.nu, "u_prev")[:, 0].copy()
+            pp = self._p_prev
+            if self._auto is not None:  # the model's speed loop opened, the automation's torque as input
+                pp = pp.copy()
+                pp[self._i_sl] = 0.0
+                u[self._iuT] += (np.asarray(self._auto.applied, dtype=float) - ekf.x[self._ixI, 0]
+                                 - self._auto.feedforward(pp))
+            self._hist.append((u, pp, self._t_prev))
         if len(self._hist) > self.delay:  # the interval that ends at the readings' time
             u0, p0, t0 = self._hist.pop(0)
             ekf.predict(u0, p0, t0)

@@ -18,13 +18,17 @@ def controller_names() -> tuple[str, ...]:
     return CONTROLLER_NAMES
 
 
-# Output feedback: the EKF's load-torque estimate lags the 17-18 Hz tooth lines (random-walk
-# disturbance model); the LQR feeds it forward with an 8-sample lead and low-passes its trim at
-# 50 Hz against estimation noise.  Measured on csp-f2-f4 tail-out (F3 oscillation after the
-# event / PI): 0.096 with these settings, trim noise 0.34 MN m RMS (EKF load_rw_gain 5);
-# 0.084 with the EKF default gain 20 and lead 5, but 0.67 MN m RMS of trim noise.
+# Output feedback.  The drive-side LQR's output-feedback design (lqr-drive+ekf, lqr-combined+ekf)
+# is tuned on its linear closed loop with the estimator and both delays in it
+# (vibctl.controllers.lqg_design): a 30 Hz input filter designed into the LQR (with the
+# computation delay it is the applied command's state), the EKF's load random walk at 1.5x the
+# expected load rate (the smallest trim noise), the tooth-line feedforward advanced 12 samples
+# (+ the loop's delays).  csp-f2-f4, --conditions field: predicted torque-trim noise above 30 Hz
+# 48.7 kN m (simulated 47-49), F3 after tail-out 0.15-0.16 of pi; load_rw_gain 5 with a 50 Hz
+# filter: 0.12 of pi but 126-161 kN m of trim noise.  Other +ekf designs keep gain 5.
 EKF_LOAD_RW_GAIN = 5.0
-LQR_EKF_OPTIONS = {"feedforward_lead": 8, "input_filter_hz": 50.0}
+LQG_LOAD_RW_GAIN = 1.5
+LQR_EKF_OPTIONS = {"feedforward_lead": 12, "input_filter_hz": 30.0}
 
 
 def _base_controller(name: str, output_feedback: bool = False):
@@ -65,6 +69,7 @@ def make_controller(name: str):
     if est == "ekf":
         from .estimation import EKFTuning, MillEKF
 
-        estimator = MillEKF(tuning=EKFTuning(load_rw_gain=EKF_LOAD_RW_GAIN))
+        g = LQG_LOAD_RW_GAIN if base in ("lqr-drive", "lqr-combined") else EKF_LOAD_RW_GAIN
+        estimator = MillEKF(tuning=EKFTuning(load_rw_gain=g))
         ctrl.name = name
     return ctrl, estimator
