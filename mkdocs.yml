@@ -19,6 +19,7 @@ nav:
   - The model: model.md
   - Scenarios and metrics: scenarios-metrics.md
   - Field conditions: field-conditions.md
+  - Output feedback under field conditions: output-feedback.md
   - Adding a controller: controllers.md
   - Tension channel: tension-channel.md
   - CLI and file formats: cli.md

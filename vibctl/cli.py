@@ -202,8 +202,7 @@ def cmd_linearize(a):
     from .analysis import linearize_document
 
     model = _model(a.preset, a.set)
-    doc = linearize_document(model, a.scenario, a.controller, a.dt)
-    doc.setdefault("conditions", a.conditions)
+    doc = linearize_document(model, a.scenario, a.controller, a.dt, conditions=a.conditions)
     if a.json:
         print(json.dumps(to_jsonable(doc)))
     else:

@@ -637,7 +637,8 @@ class MillEKF:
     motor-torque reference of the prediction is the one the drive received.
 
     **Faults.** A non-finite reading (dropout) is left out of that sample's
-    update.  Each remaining reading is gated on its normalized innovation
+    update, and so is a stale one (a stuck encoder repeats its last value: equal
+    bit for bit on ``stale_samples`` consecutive samples).  Each remaining reading is gated on its normalized innovation
     ``y_i^2 / S_ii`` against the chi-square (1 dof) quantile ``1 - gate_alpha``
     (``gate_alpha = 1e-5``: 19.5, a 4.4 sigma outlier; a healthy filter rejects
     one reading in 1e5); a rejected reading is counted (``rejected_measurements``)
@@ -668,6 +669,10 @@ class MillEKF:
         (integer >= 1).
     meas_delay_steps : measurement delay in samples, integer in [0, 100]; ``None``
         (default) takes ``ctx.meas_delay_steps`` (0 if the context has none).
+    stale_samples : a reading equal bit for bit to the previous one on this many consecutive
+        samples is a frozen sensor and left out (counted as rejected; integer >= 1, ``None``
+        off).  Noisy readings never repeat exactly; a noise-free encoder at an exactly
+        constant count rate would, and should set ``None``.
 
     Attributes
     ----------
@@ -698,7 +703,7 @@ class MillEKF:
 
     def __init__(self, tuning: EKFTuning | None = None, sensors: SensorModel | None = None, n_sub: int = 1,
                  x0=None, d0=None, name: str = "ekf", gate_alpha: float | None = 1e-5, gate_reset: int = 5,
-                 meas_delay_steps: int | None = None):
+                 meas_delay_steps: int | None = None, stale_samples: int | None = 2):
         if not (isinstance(n_sub, int) and 1 <= n_sub <= 20):
             raise ParameterError(f"n_sub={n_sub!r} out of range; valid integer [1, 20]")
         if gate_alpha is not None and not (np.isfinite(gate_alpha) and 0 < gate_alpha < 0.5):
@@ -717,6 +722,9 @@ class MillEKF:
         self.gate_alpha = gate_alpha
         self.gate_reset = int(gate_reset)
         self.meas_delay_steps = meas_delay_steps
+        if stale_samples is not None and not (isinstance(stale_samples, (int, np.integer)) and stale_samples >= 1):
+            raise ParameterError(f"stale_samples={stale_samples!r} out of range; valid integer >= 1 or None")
+        self.stale_samples = stale_samples
         self.ekf: DriveEKF | None = None
 
     # -- the textbook symbols, read through to the filter
@@ -768,6 +776,8 @@ class MillEKF:
         self._t_prev = 0.0
         self._gate = (float(scipy.stats.chi2.ppf(1.0 - self.gate_alpha, 1)) if self.gate_alpha else np.inf)
         self._streak = np.zeros(len(self.y_names), dtype=int)
+        self._same = np.zeros(len(self.y_names), dtype=int)
+        self._z_last = np.full(len(self.y_names), np.nan)
         self._bounds_setup(model)
         self._pred = _Predictor(self._step_fn)
         # field conditions: the basic automation (discrete speed PI on the readings) replaces
@@ -824,6 +834,13 @@ class MillEKF:
         """Gated, dropout-aware Joseph update with the readings ``z`` (column)."""
         ekf = self.ekf
         ok = np.isfinite(z[:, 0])
+        if self.stale_samples:  # a reading repeated bit for bit is a frozen sensor, not news
+            same = ok & (z[:, 0] == self._z_last)
+            self._same = np.where(same, self._same + 1, 0)
+            stale = self._same >= self.stale_samples
+            self._z_last = np.where(ok, z[:, 0], self._z_last)
+            self.rejected += int(stale.sum())
+            ok &= ~stale
         if self.gate_alpha is not None and ok.any():
             y = z[:, 0] - (ekf.H @ ekf.x)[:, 0]
             s = np.einsum("ij,jk,ik->i", ekf.H, ekf.P, ekf.H) + np.diag(ekf.R)

@@ -49,10 +49,11 @@ import scipy.signal
 
 from ..params import ParameterError
 from ..linearize import Mode
-from .lqr_design import LQRDesign, _zoh
+from .lqr_design import LQRDesign, _active_states, _zoh
 
 __all__ = ["KalmanDesign", "kalman_design", "OutputFeedbackLoop", "output_feedback_loop",
-           "output_feedback_modes", "input_noise_rms"]
+           "output_feedback_modes", "input_noise_rms", "load_disturbance_gain", "OutputFeedbackTuning",
+           "tune_output_feedback"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -73,10 +74,11 @@ class KalmanDesign:
     L: np.ndarray
     y_names: tuple
     state_names: tuple
+    state_index: np.ndarray  # plant states (indices into model.state_names)
 
 
 def kalman_design(model, tr, dt: float = 1e-3, tuning=None, sensors=None, y_names=None,
-                  ltr: float = 0.0, inputs=None) -> KalmanDesign:
+                  ltr: float = 0.0, inputs=None, states=None) -> KalmanDesign:
     """Steady-state Kalman gain of :class:`~vibctl.estimation.MillEKF` linearized at ``tr``.
 
     Parameters
@@ -89,6 +91,8 @@ def kalman_design(model, tr, dt: float = 1e-3, tuning=None, sensors=None, y_name
     ltr : loop-transfer recovery: fictitious white noise on ``inputs``, standard
         deviation ``ltr`` times 5 % of the stand's rated torque per sample (>= 0).
     inputs : input names the recovery noise enters (default the torque trims).
+    states : indices of the plant states in the design (default: the states active under
+        ``tr.p``; a gap without strip is decoupled and left out, with its readings).
 
     Returns
     -------
@@ -113,16 +117,20 @@ def kalman_design(model, tr, dt: float = 1e-3, tuning=None, sensors=None, y_name
     tuning = tuning or EKFTuning()
     y_names = tuple(measurement_names(model) if y_names is None else y_names)
     lin = linearize(model, tr)
-    nx, ns = model.nx, len(model.stands)
+    idx = _active_states(model, tr.p) if states is None else np.asarray(states, dtype=int)
+    nx, ns = len(idx), len(model.stands)
+    pos = {int(i): k for k, i in enumerate(idx)}
+    y_names = tuple(y for y in y_names if model.index(y) in pos)
     Ac = np.zeros((nx + ns, nx + ns))
-    Ac[:nx, :nx] = lin.A
-    Ac[:nx, nx:] = _disturbance_matrix(model)
-    Bc = np.vstack([lin.B, np.zeros((ns, model.nu))])
+    Ac[:nx, :nx] = lin.A[np.ix_(idx, idx)]
+    Ac[:nx, nx:] = _disturbance_matrix(model)[idx]
+    Bc = np.vstack([lin.B[idx], np.zeros((ns, model.nu))])
     Phi, Gamma = _zoh(Ac, Bc, dt)
     H = np.zeros((len(y_names), nx + ns))
     for i, n in enumerate(y_names):
-        H[i, model.index(n)] = 1.0
-    Q = process_noise(model, tuning, dt)
+        H[i, pos[model.index(n)]] = 1.0
+    sel = np.concatenate([idx, model.nx + np.arange(ns)])
+    Q = process_noise(model, tuning, dt)[np.ix_(sel, sel)]
     if ltr > 0:
         names = [f"{s}.torque_trim" for s in model.stands] if inputs is None else list(inputs)
         for n in names:
@@ -138,8 +146,8 @@ def kalman_design(model, tr, dt: float = 1e-3, tuning=None, sensors=None, y_name
     Ps = scipy.linalg.solve_discrete_are(Phs.T, Hs.T, Q / np.outer(sc, sc), R / np.outer(sy, sy))
     P = Ps * np.outer(sc, sc)
     L = P @ H.T @ np.linalg.inv(H @ P @ H.T + R)
-    names = tuple(model.state_names) + tuple(f"{s}.load_disturbance" for s in model.stands)
-    return KalmanDesign(Phi, Gamma, H, Q, R, P, L, y_names, names)
+    names = tuple(model.state_names[i] for i in idx) + tuple(f"{s}.load_disturbance" for s in model.stands)
+    return KalmanDesign(Phi, Gamma, H, Q, R, P, L, y_names, names, idx)
 
 
 @dataclass(frozen=True, eq=False)
@@ -149,7 +157,7 @@ class OutputFeedbackLoop:
     ``w`` holds one unit-variance white input per reading and one per encoder
     speed reading (the count rounding, differenced: blue noise).
     ``Cu`` maps ``s`` to the applied design inputs (SI), ``names`` labels ``s``:
-    plant states (``model.state_names``), ``meas.*`` (readings in the delay line),
+    plant states (the design's active states), ``meas.*`` (readings in the delay line),
     ``est.*`` (estimator), ``uhist.*`` (applied inputs the estimator replays),
     ``ctrl.*`` (controller), ``hist.*`` (past plant states, read by nothing: they
     define the error coordinates ``T`` of the modal analysis).
@@ -201,16 +209,19 @@ def output_feedback_loop(model, d: LQRDesign, kalman: KalmanDesign | None = None
     if comp_delay_steps and not d.delay:
         raise ParameterError("comp_delay_steps=1 needs a design with an input filter or delay state "
                              "(design it with input_filter_hz or delay=True)")
-    kd = kalman_design(model, d.trim, d.dt, **kalman_kw) if kalman is None else kalman
+    kd = kalman_design(model, d.trim, d.dt, states=d.state_index, **kalman_kw) if kalman is None else kalman
+    if not np.array_equal(kd.state_index, d.state_index):
+        raise ParameterError("the Kalman design and the LQR design must have the same plant states")
     D = int(meas_delay_steps)
-    nx, ns = model.nx, len(model.stands)
+    idx = d.state_index
+    nx, ns = len(idx), len(model.stands)
     ne = nx + ns
     ny = kd.H.shape[0]
     m = len(d.inputs)
     n = d.n_active
     nzc = d.Ad.shape[0] - n
     lin = d.lin if plant is None else plant
-    Ap, Bp = _zoh(lin.A, lin.B[:, d.input_index], d.dt)
+    Ap, Bp = _zoh(lin.A[np.ix_(idx, idx)], lin.B[np.ix_(idx, d.input_index)], d.dt)
     Hx = kd.H[:, :nx]
     nw = 0 if d.ff_W is None else d.ff_W.shape[0]
     # state layout
@@ -258,8 +269,8 @@ def output_feedback_loop(model, d: LQRDesign, kalman: KalmanDesign | None = None
     for j in range(1, D + 1):
         zf = kd.Phi @ zf + Gam_u @ uh[j]
     Bw_zf = Bw_zp
-    e = zf[d.state_index]
-    Be = Bw_zf[d.state_index]
+    e = zf[:nx]
+    Be = Bw_zf[:nx]
     Kx, Kc = d.K[:, :n], d.K[:, n:]
     Acc, Acx, Bc = d.Ad[n:, n:], d.Ad[n:, :n], d.Bd[n:]
     v = -Kx @ e - Kc @ c_rows
@@ -314,14 +325,15 @@ def output_feedback_loop(model, d: LQRDesign, kalman: KalmanDesign | None = None
     sh = sl["xh"]
     A[sh.start:sh.start + nx] = rows("x")
     A[sh.start + nx:sh.stop] = rows("xh")[:nx * D]
-    names = list(model.state_names)
+    pnames = [model.state_names[i] for i in idx]
+    names = list(pnames)
     names += [f"meas.{k}.{y}" for k in range(D) for y in kd.y_names]
     names += [f"est.{s}" for s in kd.state_names]
     names += [f"uhist.{j}.{u}" for j in range(D + 1) for u in d.inputs]
     names += list(d.state_names[n:])
     names += [f"ctrl.ff.{k}" for k in range(nw)]
     names += [f"meas.rounding.{kd.y_names[i]}" for i in spd[:nr]]
-    names += [f"hist.{j}.{x}" for j in range(D + 1) for x in model.state_names]
+    names += [f"hist.{j}.{x}" for j in range(D + 1) for x in pnames]
     # error coordinates for the modal analysis: estimator, delay-line and input-history states
     # as differences from the plant signals they copy (the eigenvalues are unchanged; the
     # participation of a plant mode then lies in the plant and controller states)
@@ -419,3 +431,127 @@ def input_noise_rms(loop: OutputFeedbackLoop, input_name: str, corner_hz: float 
     # one-sided: variance = (1/pi) * integral_0^pi |G|^2 dw (unit-variance white inputs) = 2 dt * integral_0^(fs/2) ...
     var = 2.0 * dt * np.trapezoid(psd * np.abs(h) ** 4, f)
     return float(math.sqrt(var))
+
+
+def load_disturbance_gain(loop: OutputFeedbackLoop, model, freqs_hz, stand: str | None = None,
+                          open_loop: bool = False) -> np.ndarray:
+    """Gain from a load torque on ``stand``'s roll to its shaft torque (N m / N m) at ``freqs_hz``.
+
+    The disturbance acts on the plant only (the estimator does not know it: it
+    has to estimate it); ``open_loop=True`` gives the same gain of the plant with
+    its speed loops alone (the ``pi`` baseline).  At the spindle-tooth lines
+    (:func:`~vibctl.controllers.lqr_design.tooth_lines`) the ratio of the two is
+    the linear prediction of the oscillation ratio to ``pi``.
+    """
+    d = loop.design
+    stand = d.stand if stand is None else stand
+    lin = d.lin
+    idx = d.state_index
+    nx = len(idx)
+    e = np.zeros((nx, 1))
+    e[list(idx).index(model.index(f"{stand}.omega_L")), 0] = -1.0 / model.mill.stand(stand).J_L
+    Ap, Ed = _zoh(lin.A[np.ix_(idx, idx)], e, d.dt)
+    c = lin.C[lin.output_names.index(f"{stand}.shaft_torque")][idx]
+    if open_loop:
+        A, b, cc = Ap, Ed[:, 0], c
+    else:
+        N = loop.A.shape[0]
+        A, b, cc = loop.A, np.zeros(N), np.zeros(N)
+        b[:nx], cc[:nx] = Ed[:, 0], c
+    out = []
+    for f in np.atleast_1d(freqs_hz):
+        z = np.exp(1j * 2 * math.pi * f * d.dt)
+        out.append(abs(cc @ np.linalg.solve(z * np.eye(A.shape[0]) - A, b)))
+    return np.asarray(out)
+
+
+@dataclass(frozen=True)
+class OutputFeedbackTuning:
+    """Result of :func:`tune_output_feedback`: the chosen settings and their linear predictions.
+
+    ``ratio`` is the predicted oscillation ratio to ``pi`` at the tooth lines (RMS over the
+    lines of :func:`load_disturbance_gain`, closed / open loop), ``noise_Nm`` the predicted
+    torque-trim noise above the corner (:func:`input_noise_rms`), ``zeta`` the damping ratio of
+    the target stand's torsional mode in the loop; ``table`` every evaluated point as
+    ``(input_filter_hz, feedforward_lead, load_rw_gain, ratio, noise_Nm, zeta)``.
+    """
+
+    input_filter_hz: float
+    feedforward_lead: int
+    load_rw_gain: float
+    ratio: float
+    noise_Nm: float
+    zeta: float
+    table: tuple
+
+
+def tune_output_feedback(model, tr, noise_trim=None, noise_limit_Nm: float = 40e3, zeta_min: float = 0.5,
+                         input_filters_hz=(22.0, 26.0, 30.0), leads=(8, 10, 12, 14), load_rw_gains=(1.0, 1.5, 2.5),
+                         meas_delay_steps: int = 1, comp_delay_steps: int = 1, q: float = 1.0,
+                         noise_input: str | None = None, corner_hz: float = 30.0) -> OutputFeedbackTuning:
+    """Joint choice of input filter, EKF load random walk and feedforward lead of ``lqr-drive+ekf``.
+
+    For every combination the LQR (with the input filter designed in) and the
+    Kalman filter are designed, the output-feedback loop with both delays is
+    formed, and the point is kept if its predicted torque-trim noise is at most
+    ``noise_limit_Nm`` and the target stand's torsional mode has ``zeta >=
+    zeta_min``; of those, the one with the smallest predicted tooth-line
+    oscillation ratio to ``pi`` wins (DESIGN section 5: noise <= 50 kN m, ratio <= 0.35).
+
+    Parameters
+    ----------
+    model : the design model.
+    tr : operating point of the performance prediction (e.g. after tail-out).
+    noise_trim : operating point of the noise prediction (default ``tr``).
+    noise_limit_Nm : admissible predicted noise, N m (leave a margin below the target).
+    zeta_min : admissible torsional damping ratio.
+    input_filters_hz, leads, load_rw_gains : the candidates.
+    meas_delay_steps, comp_delay_steps : the loop's delays (field: 1, 1).
+    q : LQR weight scale.
+    noise_input : the input whose noise is limited (default the target stand's torque trim).
+    corner_hz : high-pass corner of the noise figure, Hz.
+
+    Returns
+    -------
+    OutputFeedbackTuning
+
+    Raises
+    ------
+    vibctl.params.ParameterError
+        If no candidate meets the noise limit and the damping.
+    """
+    from ..estimation import EKFTuning
+    from .lqr_design import design_drive, tooth_lines, torsional_mode_cl
+
+    noise_trim = tr if noise_trim is None else noise_trim
+    table = []
+    best = None
+    for fhz in input_filters_hz:
+        d = design_drive(model, tr, q=q, input_filter_hz=fhz, feedforward="cancel")
+        dn = d if noise_trim is tr else design_drive(model, noise_trim, q=q, input_filter_hz=fhz, feedforward="cancel")
+        zeta = float(torsional_mode_cl(d).zeta)  # the loop's torsional eigenvalue (separation)
+        lines = tooth_lines(model, [d.stand]) / (2 * math.pi)
+        if lines.size == 0:
+            raise ParameterError(f"{d.stand}.kappa = 0: no tooth lines to tune the feedforward on")
+        name = noise_input or f"{d.stand}.torque_trim"
+        for g in load_rw_gains:
+            tun = EKFTuning(load_rw_gain=g)
+            kd = kalman_design(model, tr, d.dt, tuning=tun, states=d.state_index)
+            kn = kd if dn is d else kalman_design(model, noise_trim, d.dt, tuning=tun, states=dn.state_index)
+            for lead in leads:
+                loop = output_feedback_loop(model, d, kd, meas_delay_steps, comp_delay_steps, lead)
+                gcl = load_disturbance_gain(loop, model, lines)
+                gol = load_disturbance_gain(loop, model, lines, open_loop=True)
+                ratio = float(np.sqrt(np.mean(gcl ** 2) / np.mean(gol ** 2)))
+                ln = loop if dn is d and kn is kd else output_feedback_loop(model, dn, kn, meas_delay_steps,
+                                                                            comp_delay_steps, lead)
+                noise = input_noise_rms(ln, name, corner_hz, n_freq=300)
+                stable = float(np.max(np.abs(np.linalg.eigvals(loop.A)))) < 1.0
+                row = (float(fhz), int(lead), float(g), ratio, noise, zeta)
+                table.append(row)
+                if stable and noise <= noise_limit_Nm and zeta >= zeta_min and (best is None or ratio < best[3]):
+                    best = row
+    if best is None:
+        raise ParameterError(f"no candidate meets noise <= {noise_limit_Nm:g} N m and zeta >= {zeta_min:g}; "
+                             "widen the candidates or relax the limits")
+    return OutputFeedbackTuning(*best[:3], ratio=best[3], noise_Nm=best[4], zeta=best[5], table=tuple(table))

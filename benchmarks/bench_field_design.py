@@ -1,0 +1,105 @@
+"""Field-condition study of the output-feedback LQR designs (long: not part of the test suite).
+
+csp-f2-f4 ``tail-out`` under ``conditions="field"``, designs on the nominal model:
+
+* the model-mismatch matrix of DESIGN section 5 (plant F3.K x0.85/x1.15, F3.J_L x0.85/x1.15,
+  E_s x0.5/x1.5, F3.C x0.5/x2): F3's oscillation after the event of each ``+ekf`` LQR design as a
+  fraction of ``pi`` on the same plant, and the run's status;
+* the faults: a 1000 rad/s speed spike, a 100 ms torque dropout, a 0.5 s stuck encoder;
+* the torque-trim noise above 30 Hz in ``steady`` (first 0.5 s dropped, 4th-order
+  Butterworth high-pass forward-backward).
+
+Run: ``.venv/bin/python benchmarks/bench_field_design.py [--seeds 0,1,2] [--quick]``; prints one
+line per case and a JSON summary.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+import numpy as np
+from scipy.signal import butter, filtfilt
+
+from vibctl.metrics import compute_metrics
+from vibctl.model import build_model
+from vibctl.presets import load_preset
+from vibctl.registry import make_controller
+from vibctl.scenarios import get_scenario
+from vibctl.simulate import simulate
+
+MISMATCH = [("F3.K", 0.85), ("F3.K", 1.15), ("F3.J_L", 0.85), ("F3.J_L", 1.15),
+            ("E_s", 0.5), ("E_s", 1.5), ("F3.C", 0.5), ("F3.C", 2.0)]
+FAULTS = ["spike:F3.omega_M@5.0=1000", "dropout:F3.motor_torque@5.0+0.1", "stuck:F3.omega_M@5.0+0.5"]
+DESIGNS = ("lqr-drive+ekf", "lqr-tension+ekf", "lqr-combined+ekf")
+
+
+def osc_after(r, stand="F3"):
+    return compute_metrics(r)["windows"]["after"][stand]["shaft_torque_osc_rms_Nm"]
+
+
+def trim_noise_hp(r, signal="F3.torque_trim", drop_s=0.5, corner_hz=30.0):
+    """RMS (N m) of ``signal`` above ``corner_hz``: 4th-order Butterworth high-pass, filtfilt."""
+    k = r.t >= r.t[0] + drop_s
+    b, a = butter(4, corner_hz, btype="high", fs=1.0 / r.dt)
+    return float(np.sqrt(np.mean(filtfilt(b, a, r[signal][k]) ** 2)))
+
+
+def nominal_value(model, name):
+    """The nominal value of parameter NAME (``F3.K``, ``E_s``) of the preset."""
+    mill = model.mill
+    if "." in name:
+        st, par = name.split(".")
+        return float(getattr(mill.stand(st), par))
+    return float(getattr(mill.gaps[0], name))
+
+
+def run(model, name, seed, **kw):
+    c, e = make_controller(name)
+    return simulate(model, get_scenario(kw.pop("scenario", "tail-out")), c, estimator=e, seed=seed,
+                    conditions="field", **kw)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--seeds", default="0,1,2")
+    ap.add_argument("--quick", action="store_true", help="one mismatch case, one seed")
+    a = ap.parse_args(argv)
+    seeds = [int(s) for s in a.seeds.split(",")]
+    model = build_model(load_preset("csp-f2-f4"))
+    cases = MISMATCH[:1] if a.quick else MISMATCH
+    seeds = seeds[:1] if a.quick else seeds
+    out = {"nominal": {}, "mismatch": {}, "faults": {}, "trim_noise_hp_Nm": {}}
+    for seed in seeds:
+        base = osc_after(run(model, "pi", seed))
+        for n in DESIGNS:
+            r = run(model, n, seed)
+            out["nominal"].setdefault(n, []).append((osc_after(r) / base, r.status))
+        r = run(model, "lqr-drive+ekf", seed, scenario="steady", duration=2.0)
+        out["trim_noise_hp_Nm"].setdefault("lqr-drive+ekf", []).append(trim_noise_hp(r))
+        print("seed", seed, "nominal", {k: v[-1] for k, v in out["nominal"].items()},
+              "trim noise", round(out["trim_noise_hp_Nm"]["lqr-drive+ekf"][-1]), flush=True)
+        for par, f in cases:
+            v = nominal_value(model, par) * f
+            po = {par: v}
+            base = osc_after(run(model, "pi", seed, plant_overrides=po))
+            row = {}
+            for n in DESIGNS:
+                r = run(model, n, seed, plant_overrides=po)
+                row[n] = (round(osc_after(r) / base, 3), r.status)
+            out["mismatch"].setdefault(f"{par}x{f}", []).append(row)
+            print("seed", seed, f"{par} x{f}", row, flush=True)
+        r0 = run(model, "lqr-drive+ekf", seed)
+        for fs in FAULTS:
+            r = run(model, "lqr-drive+ekf", seed, faults=[fs])
+            finite = bool(np.all(np.isfinite(r["F3.shaft_torque"])))
+            row = (round(osc_after(r) / osc_after(r0), 3), r.status, r.solver.get("rejected_measurements"),
+                   r.solver.get("estimator_restarts"), finite)
+            out["faults"].setdefault(fs, []).append(row)
+            print("seed", seed, fs, "osc/no-fault, status, rejected, restarts, finite:", row, flush=True)
+    json.dump(out, sys.stdout, indent=1, default=str)
+    print()
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,147 @@
+"""The output-feedback LQR design under field conditions (DESIGN sections 5 and 6).
+
+Figures measured on csp-f2-f4 (seeds 0, 1, 2; machine-independent, the runs are deterministic
+per seed): tail-out, F3 oscillation after the event / pi under the same conditions,
+lqr-drive+ekf 0.158 / 0.163 / 0.155; torque-trim noise above 30 Hz in steady 47-49 kN m with
+the linear prediction 48.7 kN m.  The full mismatch matrix and the fault cases are in
+benchmarks/bench_field_design.py.
+"""
+import json
+
+import numpy as np
+import pytest
+import scipy.linalg
+
+from vibctl.cli import main
+from vibctl.controllers.lqg_design import (input_noise_rms, kalman_design, output_feedback_loop,
+                                           output_feedback_modes)
+from vibctl.controllers.lqr import LQRCombined, LQRDrive, LQRTension
+from vibctl.controllers.lqr_design import closed_loop_matrix, design_drive
+from vibctl.estimation import EKFTuning
+from vibctl.metrics import compute_metrics
+from vibctl.registry import LQG_LOAD_RW_GAIN, LQR_EKF_OPTIONS, make_controller
+from vibctl.scenarios import get_scenario
+from vibctl.simulate import simulate
+from vibctl.trim import trim
+
+sys_bench = pytest.importorskip("scipy.signal")
+
+
+def _osc(r, stand="F3"):
+    return compute_metrics(r)["windows"]["after"][stand]["shaft_torque_osc_rms_Nm"]
+
+
+def _field(model, name, scen="tail-out", seed=0, **kw):
+    c, e = make_controller(name)
+    return simulate(model, get_scenario(scen), c, estimator=e, seed=seed, conditions="field", **kw)
+
+
+def _hp_rms(r, sig="F3.torque_trim"):
+    b, a = scipy.signal.butter(4, 30.0, btype="high", fs=1.0 / r.dt)
+    k = r.t >= r.t[0] + 0.5
+    return float(np.sqrt(np.mean(scipy.signal.filtfilt(b, a, r[sig][k]) ** 2)))
+
+
+@pytest.fixture(scope="module")
+def steady_design(mill_model):
+    tr = trim(mill_model, get_scenario("steady").initial_schedule(mill_model))
+    d = design_drive(mill_model, tr, input_filter_hz=LQR_EKF_OPTIONS["input_filter_hz"], feedforward="cancel")
+    return tr, d
+
+
+def test_controller_classes_have_numpydoc():
+    for cls in (LQRDrive, LQRTension, LQRCombined):
+        assert cls.__doc__ is not None and "Parameters\n" in cls.__doc__
+
+
+def test_kalman_gain_solves_the_riccati_equation(mill_model, steady_design):
+    tr, _ = steady_design
+    kd = kalman_design(mill_model, tr, tuning=EKFTuning(load_rw_gain=LQG_LOAD_RW_GAIN))
+    Phi, H, Q, R, P = kd.Phi, kd.H, kd.Q, kd.R, kd.P
+    # independent check of scipy's solution (solved in scaled coordinates): the DARE residual
+    S = H @ P @ H.T + R
+    res = Phi @ P @ Phi.T - Phi @ P @ H.T @ np.linalg.solve(S, H @ P @ Phi.T) + Q - P
+    scale = np.sqrt(np.outer(np.diag(P), np.diag(P)))
+    assert np.max(np.abs(res) / scale) < 1e-6
+    np.testing.assert_allclose(kd.L, P @ H.T @ np.linalg.inv(S), rtol=1e-9, atol=0)
+    assert np.max(np.abs(np.linalg.eigvals((np.eye(Phi.shape[0]) - kd.L @ H) @ Phi))) < 1.0
+
+
+def test_loop_eigenvalues_are_lqr_and_kalman_eigenvalues(mill_model, steady_design):
+    """Separation: on the nominal model the output-feedback loop (both delays, the feedforward of
+    the disturbance estimate) has the LQR's and the Kalman filter's eigenvalues, plus zeros."""
+    tr, d = steady_design
+    loop = output_feedback_loop(mill_model, d, meas_delay_steps=1, comp_delay_steps=1,
+                                feedforward_lead=LQR_EKF_OPTIONS["feedforward_lead"],
+                                tuning=EKFTuning(load_rw_gain=LQG_LOAD_RW_GAIN))
+    ev = np.linalg.eigvals(loop.A)
+    kd = loop.kalman
+    ref = np.concatenate([np.linalg.eigvals(closed_loop_matrix(d)[0]),
+                          np.linalg.eigvals((np.eye(kd.Phi.shape[0]) - kd.L @ kd.H) @ kd.Phi),
+                          np.linalg.eigvals(d.ff_W - d.ff_L @ d.ff_H @ d.ff_W)])
+    # every predicted eigenvalue is in the loop (1e-6: eigenvalue conditioning of a 100-state loop)
+    assert max(np.min(np.abs(ev - r)) for r in ref) < 1e-6
+    nonzero = ev[np.abs(ev) > 1e-6]
+    assert nonzero.size == ref[np.abs(ref) > 1e-6].size
+
+
+def test_predicted_trim_noise_matches_the_field_simulation(mill_model, steady_design):
+    tr, d = steady_design
+    loop = output_feedback_loop(mill_model, d, meas_delay_steps=1, comp_delay_steps=1,
+                                feedforward_lead=LQR_EKF_OPTIONS["feedforward_lead"],
+                                tuning=EKFTuning(load_rw_gain=LQG_LOAD_RW_GAIN))
+    pred = input_noise_rms(loop, "F3.torque_trim", 30.0, n_freq=600)
+    r = _field(mill_model, "lqr-drive+ekf", "steady", seed=0, duration=2.0)
+    assert r.status == "ok"
+    meas = _hp_rms(r)
+    # DESIGN 5: <= 50 kN m (measured 47-49 kN m over seeds 0-2)
+    assert meas <= 50e3
+    # the linear loop predicts it: within 10 % (seed-to-seed spread of a 1.5 s record ~3 %; the
+    # field loop's discrete speed PI is continuous in the linear model)
+    assert abs(pred - meas) <= 0.1 * meas
+
+
+def test_field_tail_out_lqr_drive_ekf(mill_model):
+    base = _osc(_field(mill_model, "pi"))
+    r = _field(mill_model, "lqr-drive+ekf")
+    assert r.status == "ok" and r.solver["estimator_restarts"] == 0
+    # DESIGN 5 targets 0.35, aim 0.2; measured 0.155-0.163 over seeds 0-2 (spread 0.008)
+    assert _osc(r) <= 0.2 * base
+
+
+def test_spike_is_rejected_and_barely_changes_the_oscillation(mill_model):
+    r0 = _field(mill_model, "lqr-drive+ekf")
+    r1 = _field(mill_model, "lqr-drive+ekf", faults=["spike:F3.omega_M@5.0=1000"])
+    assert r1.status == "ok"
+    assert r1.solver["rejected_measurements"] >= r0.solver["rejected_measurements"] + 1
+    # DESIGN 5: <= 20 % change (measured 0.1 %)
+    assert abs(_osc(r1) / _osc(r0) - 1.0) <= 0.2
+
+
+@pytest.mark.parametrize("fault", ["dropout:F3.motor_torque@5.0+0.1", "stuck:F3.omega_M@5.0+0.5"])
+def test_dropout_and_stuck_encoder_end_finite_with_a_named_status(mill_model, fault):
+    r = _field(mill_model, "lqr-drive+ekf", faults=[fault])
+    assert r.status in ("ok", "estimator_restart", "controller_failure", "solver_fallback")
+    assert np.all(np.isfinite(r["F3.shaft_torque"])) and np.all(np.isfinite(r["F3.torque_trim"]))
+
+
+def test_mismatch_stiffness_minus_15_percent(mill_model):
+    """One case of the mismatch matrix (all cases: benchmarks/bench_field_design.py)."""
+    po = {"F3.K": 0.85 * mill_model.mill.stand("F3").K}
+    base = _osc(_field(mill_model, "pi", plant_overrides=po))
+    r = _field(mill_model, "lqr-drive+ekf", plant_overrides=po)
+    assert r.status == "ok"
+    assert _osc(r) <= 0.5 * base  # DESIGN 5 (measured: see the benchmark)
+
+
+def test_cli_linearize_output_feedback_field(capsys):
+    assert main(["linearize", "--preset", "csp-f2-f4", "--controller", "lqr-drive+ekf", "--conditions", "field",
+                 "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["conditions"] == "field"
+    f3 = [m for m in doc["modes"] if m.get("torsional") and m["stand"] == "F3"]
+    # DESIGN 5: F3's torsional zeta >= 0.5 with estimator and delays in the loop (measured 0.96)
+    assert len(f3) == 1 and f3[0]["zeta"] >= 0.5 and 5 <= f3[0]["freq_hz"] <= 60
+    # the loop holds the estimator and the delays: more modes than the plant's
+    assert main(["linearize", "--preset", "csp-f2-f4", "--controller", "lqr-drive", "--json"]) == 0
+    assert len(doc["modes"]) > len(json.loads(capsys.readouterr().out)["modes"])
