@@ -41,6 +41,18 @@ class Probe(SpeedPI):
         return u
 
 
+class InPlaceProbe(Probe):
+    """Returns the same buffer every sample, overwritten in place (as compiled controllers may)."""
+
+    def reset(self, ctx):
+        super().reset(ctx)
+        self._buf = np.zeros(ctx.model.nu)
+
+    def __call__(self, obs):
+        self._buf[:] = super().__call__(obs)
+        return self._buf
+
+
 class NaNController(SpeedPI):
     zero_input = False
     name = "nan"
@@ -110,6 +122,10 @@ def test_measurement_and_computation_delay(mill_model):
     # ideal: the command of sample k acts during [k, k+1], so T_M differs first at k+1; field: at k+2
     assert runs["ideal"][0] == k_step + 1
     assert runs["field"][0] == k_step + 2
+    # the same with a controller that reuses its output buffer: the held command is a copy
+    base = simulate(mill_model, sc, Probe(), duration=0.2, conditions="field", sensors=QUIET)
+    stepped = simulate(mill_model, sc, InPlaceProbe(t_step), duration=0.2, conditions="field", sensors=QUIET)
+    assert int(np.argmax(np.abs(stepped["F3.motor_torque"] - base["F3.motor_torque"]) > 1.0)) == k_step + 2
     # one sample of measurement delay: the quiet reading at sample k is the true motor torque at k-1
     _, r, p = runs["field"]
     y = np.array([s[1] for s in p.seen])
@@ -146,11 +162,14 @@ def _check_detection(mill_model, sc, r, signal, event, t_event):
     # never before the event; no later than the hot-metal detector's lag plus one sample of
     # measurement delay and one of sampling (the load cells usually see it first)
     assert 0.0 <= lag <= HMD_LAG_S + 2e-3 + 1e-9
-    # the detected schedule is not the true one: the ramp starts at the detection, not at the event
+    # the detected schedule is not the true one: until the detector has seen the strip end, the true
+    # load has moved (by >= 5 %: 9 of the 113 ms tail transit of F2, half of F4's 9 ms bite ramp)
+    # and the detected one has not
     P_true = sc.schedule(mill_model, r.t)
     i = mill_model.schedule_index(signal)
-    k_ev = int(np.argmin(np.abs(r.t - t_event)))
-    assert P_true[i, k_ev + 2] != r.p_detected[i, k_ev + 2]
+    first = min(e["t"] for e in r.detections if e["signal"] == signal)
+    k = int(np.argmin(np.abs(r.t - first))) - 1
+    assert r.p_detected[i, k] == r.p_detected[i, 0] and abs(P_true[i, k] - P_true[i, 0]) > 0.05
     assert r.p_detected[i, -1] == P_true[i, -1]  # and it ends in the true configuration
     gap = "F3-F4" if sc.name == "bite" else "F2-F3"
     ig = mill_model.schedule_index(f"{gap}.present")
@@ -199,13 +218,16 @@ def test_sensor_faults_do_what_they_say(mill_model, clean):
 
 
 def test_actuator_faults(mill_model):
-    # torque limit scaled to 0.4 of 4 MN m = 1.6 MN m, below F3's steady 1.75 MN m: the motor torque
+    # torque limit scaled to 0.4 of 4 MN m = 1.6 MN m, below F3's steady torque: the motor torque
     # is held at the new limit from T0 on (after the current loop has followed, 10 tau_T = 30 ms)
     r, _, t = _fault_run(mill_model, "torque_limit:F3@0.1=0.4", cond="ideal")
     lim = 0.4 * mill_model.mill.stand("F3").T_M_max
     late = r.t >= 0.13
-    # residual of the first-order lag after 10 tau_T: e^-10 * (1.75 - 1.6) MN m ~ 7 N m
-    assert r["F3.motor_torque"][late].max() <= lim + 10.0
+    # residual of the first-order current loop 30 ms = 10 tau_T after the limit dropped: at most
+    # e^-10 of the step from the steady torque (x 1.5 for the torque ripple)
+    tau = mill_model.mill.stand("F3").tau_T
+    step = r["F3.motor_torque"][r.t < 0.1].max() - lim
+    assert r["F3.motor_torque"][late].max() <= lim + 1.5 * step * np.exp(-0.03 / tau)
     assert r["F3.motor_torque"][r.t < 0.1].min() > lim  # it was above before the fault
     # current-loop lag x4: the first-sample response to a torque step is 1-exp(-dt/(4 tau)) instead
     # of 1-exp(-dt/tau) (first-order lag, exact for a held input; rate limit not reached)
@@ -288,13 +310,77 @@ def test_cli_records_conditions(tmp_path, capsys):
     out = tmp_path / "run"
     assert main(["simulate", "--preset", "csp-f2-f4", "--scenario", "tail-out", "--controller", "pi",
                  "--conditions", "field", "--plant-set", "F3.K=9.35e6", "--sensor", "omega_noise=4e-3",
-                 "--fault", "spike:F3.omega_M@4.9=1000", "--set", "F3.C=500", "--duration", "1.2",
+                 "--fault", "spike:F3.omega_M@4.90=1000", "--set", "F3.C=500", "--duration", "1.2",
                  "--no-plots", "--out", str(out)]) == 0
     m = json.loads((out / "metrics.json").read_text())
     assert m["conditions"] == "field" and m["plant_overrides"] == {"F3.K": "9.35e6"}
     assert m["overrides"] == {"F3.C": "500"} and m["sensor"]["omega_noise"] == 4e-3
-    assert m["sensor"]["delay_steps"] == 1 and m["faults"] == ["spike:F3.omega_M@4.9=1000"]
+    assert m["sensor"]["delay_steps"] == 1 and m["faults"] == ["spike:F3.omega_M@4.90=1000"]  # as given
     for k in ("overruns", "estimator_restarts", "rejected_measurements", "faults", "step_time_ms_p99"):
         assert k in m["solver"]
     assert main(["linearize", "--preset", "csp-f3", "--conditions", "field", "--json"]) == 0
     assert json.loads(capsys.readouterr().out.splitlines()[-1])["conditions"] == "field"
+
+
+class CountingEstimator:
+    """A measurement-only estimator (the trim state, readings copied in) that reports restarts and rejections."""
+
+    name = "counting"
+
+    def reset(self, ctx, y_names):
+        self.x0, self.idx = ctx.trim.x.copy(), [ctx.model.index(n) for n in y_names]
+        self.calls, self.nan_seen = 0, 0
+
+    def update(self, y, u_prev, p, t):
+        self.calls += 1
+        self.nan_seen += int(np.isnan(y).any())
+        x = self.x0.copy()
+        x[self.idx] = np.where(np.isfinite(y), y, x[self.idx])
+        return x, None
+
+    def stats(self):
+        return {"restarts": 2, "rejected_measurements": 5}
+
+
+def test_estimator_stats_reach_solver_and_status(mill_model):
+    est = CountingEstimator()
+    r = simulate(mill_model, get_scenario("steady"), SpeedPI(), est, duration=0.1, conditions="field",
+                 faults=["dropout:F3.motor_torque@0.05+0.01"])
+    assert r.solver["estimator_restarts"] == 2 and r.solver["rejected_measurements"] == 5
+    assert r.status == "estimator_restart"
+    assert est.calls == 100 and est.nan_seen == 10  # 10 samples of dropout delivered as NaN
+    assert "F3.shaft_torque_est" in r.signals
+
+
+def test_cli_compare_under_field(tmp_path, capsys):
+    out = tmp_path / "cmp"
+    assert main(["compare", "--preset", "csp-f2-f4", "--scenario", "tail-out", "--controllers", "none,pi",
+                 "--conditions", "field", "--duration", "1.1", "--out", str(out)]) == 0
+    doc = json.loads((out / "metrics.json").read_text())
+    assert doc["conditions"] == "field"
+    assert all(m["conditions"] == "field" for m in doc["controllers"].values())
+    assert doc["controllers"]["pi"]["status"] == "ok"  # (none, the published open loop, may go slack)
+    assert "Conditions: <b>field</b>" in (out / "report.html").read_text()
+
+
+def test_true_schedule_and_plant_stay_hidden(mill_model):
+    # impact: the true force factor of F3 steps to 1.1 at 0.5 s; the controller only has the set-up value
+    p = Probe()
+    r = simulate(mill_model, get_scenario("impact"), p, duration=0.7, conditions="field",
+                 plant_overrides={"F3.K": 0.85 * mill_model.mill.stand("F3").K})
+    i = mill_model.schedule_index("F3.force_factor")
+    assert np.all(np.array([s[2][i] for s in p.seen]) == 1.0)
+    assert get_scenario("impact").schedule(mill_model, r.t)[i, -1] == pytest.approx(1.1)
+    # model mismatch: the plant has the override, the controller's context the design model
+    assert r.model.mill.stand("F3").K == pytest.approx(0.85 * mill_model.mill.stand("F3").K)
+    assert p.ctx.model is mill_model and r.design_model is mill_model
+    assert r.plant_overrides == {"F3.K": 0.85 * mill_model.mill.stand("F3").K} and r.status == "ok"
+
+
+def test_missing_tension_readings_do_not_fake_a_tail_out(mill_model):
+    # the looper load cell of F2-F3 drops out for 0.5 s before the tail: no reading is no evidence,
+    # the gap stays full until the load cell of F2 sees the tail
+    r = simulate(mill_model, get_scenario("tail-out"), SpeedPI(), conditions="field", duration=1.2,
+                 faults=["dropout:F2-F3.tension@4.2+0.5"])
+    lost = [e for e in r.detections if e["event"] == "gap_lost" and e["signal"] == "F2-F3.present"]
+    assert len(lost) == 1 and 4.78 <= lost[0]["t"] <= 4.78 + HMD_LAG_S + 2e-3

@@ -2,29 +2,35 @@
 
 A drive does not know the true schedule (strip presence, load ramps, force factors).
 :class:`EventDetector` builds a schedule vector with the layout of the true one from
-set-up knowledge (the pass schedule: set-up rolling forces, ramp times, the
-nominal force factor 1) and from signals a mill has:
+set-up knowledge (the pass schedule: set-up rolling forces, the transit time of a
+strip end through each roll gap, the nominal force factor 1) and from signals a mill
+has:
 
 * **roll-force load cells** on every stand (``LOAD_CELL_NOISE`` = 0.5 % of the set-up
-  force, white, seeded; the same measurement delay as the drive's readings): a
-  stand is *loaded* from the sample its force rises above ``BITE_FRACTION`` (50 %) of
-  the set-up force (head bite) until it falls below ``TAIL_FRACTION`` (30 %, tail-out);
-* **tension load cells** of the loopers (the drive's ``G.tension`` readings): a gap
-  whose strip has been established (tension above half its set point since it filled)
-  loses its strip when the reading stays below ``TENSION_LOST_FRACTION`` (20 %) of the
-  set point for ``TENSION_LOST_SAMPLES`` (3) samples (tail-out seen from the gap);
+  force, white, seeded; the same measurement delay as the drive's readings): the
+  force rising through ``BITE_FRACTION`` (50 %) of the set-up force is a head bite,
+  falling through ``TAIL_FRACTION`` (30 %) a tail entering the roll gap;
 * **hot-metal detectors** (HMD) at every stand and at the mill's entry and exit
   (the boundary tensions): a presence signal that switches when the strip arrives
   (head: the load starts to rise) or leaves (tail: the load starts to fall), delivered
-  with a detection lag of ``HMD_LAG_S`` = 10 ms (optical HMDs respond in 5-20 ms).
-  They are the only source for the boundary tensions and the back-up for the stands.
+  with a detection lag of ``HMD_LAG_S`` = 10 ms (optical HMDs respond in 5-20 ms);
+  the only source for the boundary tensions;
+* **tension load cells** of the loopers (the drive's ``G.tension`` readings): while the
+  upstream stand's tail is passing, a span whose tension reading stays below
+  ``TENSION_LOST_FRACTION`` (2 %, twice the load cell's noise) of its set point for
+  ``TENSION_LOST_SAMPLES`` (3) samples holds no strip any more.
 
-A change of a stand's state is taken from whichever source sees it first.  A gap
-holds strip while both of its stands are loaded and its tension has not been lost;
-the detected ramps are the set-up ramps (:mod:`vibctl.scenarios`) started at the
-detection time; ``force_factor`` stays at its set-up value 1; ``omega_ref`` is the
-speed reference the automation itself commands, ``speed_loop`` the design
-configuration, ``excitation`` its set-up value.
+Per stand the detector follows the strip end through the roll gap: on the first
+source that sees a head (or a tail) it starts the set-up load ramp, back-dated to the
+estimated arrival (the detector's nominal lag, or the load cell's delay plus the part
+of the set-up ramp before its threshold), over the set-up transit time
+(:func:`vibctl.scenarios.gap_transit_s`, contact arc over entry speed); the stand is
+empty when the tail's ramp has run out (or the span's tension is lost). A gap holds
+strip while both of its stands do. Detected events go to :attr:`EventDetector.events`
+with the time the detector knew (``t``) and the estimated event time (``t_est``).
+``force_factor`` stays at its set-up value 1; ``omega_ref`` is the speed reference the
+automation itself commands, ``speed_loop`` the design configuration, ``excitation``
+its set-up value.
 
 Examples
 --------
@@ -41,18 +47,39 @@ import numpy as np
 
 from .scenarios import BITE_RAMP_S, LOOPER_RAMP_S, TAIL_RAMP_S
 
-__all__ = ["EventDetector", "HMD_LAG_S", "LOAD_CELL_NOISE", "BITE_FRACTION", "TAIL_FRACTION"]
+__all__ = ["EventDetector", "setup_forces", "HMD_LAG_S", "LOAD_CELL_NOISE", "BITE_FRACTION", "TAIL_FRACTION"]
 
 HMD_LAG_S = 0.010  # s: hot-metal-detector detection lag (documented range 5-20 ms)
 LOAD_CELL_NOISE = 0.005  # relative to the set-up rolling force
 BITE_FRACTION = 0.5
 TAIL_FRACTION = 0.3
-TENSION_LOST_FRACTION = 0.2
+TENSION_LOST_FRACTION = 0.02  # twice the load cell's noise: the span holds no strip
 TENSION_LOST_SAMPLES = 3
 
 
+def setup_forces(model) -> np.ndarray:
+    """Set-up rolling force per stand (N): the design model's steady force with every stand loaded (cached)."""
+    key = ("setup_forces",)
+    if key not in model._cache:
+        from .trim import trim
+
+        tr = trim(model)
+        model._cache[key] = np.array([tr.output(f"{s}.rolling_force") for s in model.stands])
+    return model._cache[key]
+
+
+def _transit(model, stand, default):
+    """Set-up time (s) a strip end takes through ``stand``'s roll gap (the scenarios' load ramp)."""
+    try:
+        from .scenarios import gap_transit_s
+    except ImportError:  # schedules with fixed ramps
+        return default
+    return max(float(gap_transit_s(model, stand)), 1e-3)
+
+
 def _ramp(t, t0, width):
-    return float(np.clip((t - t0) / width, 0.0, 1.0))
+    r = (t - t0) / width
+    return 0.0 if r <= 0.0 else (1.0 if r >= 1.0 else r)
 
 
 class EventDetector:
@@ -68,7 +95,9 @@ class EventDetector:
 
     Attributes
     ----------
-    events : list of ``{"event", "signal", "t", "source"}`` detections (``t`` in s).
+    events : list of ``{"event", "signal", "t", "source", "t_est"}`` detections (s): ``bite``,
+        ``tail_in`` (a tail enters the roll gap), ``tail_out`` (the stand is empty), ``gap_filled``,
+        ``gap_lost``, ``entry_tension_on/lost``, ``exit_tension_on/lost``.
     """
 
     def __init__(self, model, dt: float, delay_steps: int = 1, hmd_lag_s: float = HMD_LAG_S, rng=None):
@@ -80,8 +109,9 @@ class EventDetector:
         self.dt = float(dt)
         self.stands = tuple(model.stands)
         self.gaps = tuple(model.mill.gaps)
-        self.F_set = np.array([model.passes[s].P for s in self.stands])
+        self.F_set = setup_forces(model)
         self.hmd_lag_steps = max(1, int(round(hmd_lag_s / dt)))
+        self.hmd_lag_s = self.hmd_lag_steps * self.dt  # nominal lag, known to the detector
         self.delay = int(delay_steps)
         self.rng = rng if rng is not None else np.random.default_rng(0)
         r = model.schedule_index
@@ -92,6 +122,9 @@ class EventDetector:
         self.i_lff = np.array([r(f"{g.name}.looper_ff") for g in self.gaps], dtype=int)
         self.i_entry, self.i_exit = r("entry_tension"), r("exit_tension")
         self.i_speed_loop = r("speed_loop")
+        # set-up transit times of a strip end through each roll gap: the detected load ramps
+        self.T_bite = np.array([_transit(model, s, BITE_RAMP_S) for s in self.stands])
+        self.T_tail = np.array([_transit(model, s, TAIL_RAMP_S) for s in self.stands])
         self.base = model.nominal_schedule.copy()
         self.started = False
         self.events: list[dict] = []
@@ -119,20 +152,33 @@ class EventDetector:
         self._h_line.pop(0)
 
     # ------------------------------------------------------------------ detection
-    def _init_state(self, y_tension):
+    def _init_state(self):
         f, h = self._f_line[0], self._h_line[0]
-        self.loaded = f > BITE_FRACTION * self.F_set
-        self.t_load = np.full(len(self.stands), -np.inf)
-        self.entry, self.exit = bool(h[-2]), bool(h[-1])
+        n = len(self.stands)
+        self.holding = f > BITE_FRACTION * self.F_set  # strip in the roll gap
+        self.lam0 = self.holding.astype(float)  # detected load at the last edge
+        self.t_edge = np.full(n, -np.inf)
+        self.dir = np.zeros(n, dtype=int)  # +1 head ramping in, -1 tail ramping out, 0 steady
+        self.f_prev = f.copy()
+        self.entry, self.exit = bool(h[n]), bool(h[n + 1])
         self.t_entry = self.t_exit = -np.inf
         self.h_prev = h.copy()
-        self.f_prev_loaded = self.loaded.copy()
-        self.present = np.array([self.loaded[j] and self.loaded[j + 1] for j in range(len(self.gaps))], dtype=bool)
+        self.present = np.array([self.holding[j] and self.holding[j + 1] for j in range(len(self.gaps))], dtype=bool)
         self.t_pres = np.full(len(self.gaps), -np.inf)
         self.established = self.present.copy()
         self.low_count = np.zeros(len(self.gaps), dtype=int)
-        self.lost = np.zeros(len(self.gaps), dtype=bool)
         self.started = True
+
+    def _lam(self, i, t):
+        if self.dir[i] > 0:
+            return min(1.0, self.lam0[i] + (t - self.t_edge[i]) / self.T_bite[i])
+        if self.dir[i] < 0:
+            return max(0.0, self.lam0[i] - (t - self.t_edge[i]) / self.T_tail[i])
+        return self.lam0[i]
+
+    def _event(self, event, signal, t, source, t_est=None):
+        self.events.append({"event": event, "signal": signal, "t": float(t), "source": source,
+                            "t_est": float(t if t_est is None else t_est)})
 
     def update(self, t: float, y: np.ndarray, y_names, omega_ref: np.ndarray, speed_loop: float = 1.0) -> np.ndarray:
         """The detected schedule at sample time ``t`` (s) from the readings ``y`` (names ``y_names``).
@@ -149,62 +195,69 @@ class EventDetector:
         -------
         numpy.ndarray : schedule vector, layout of ``model.schedule_names``.
         """
-        names = list(y_names)
-        sig = np.array([y[names.index(f"{g.name}.tension")] if f"{g.name}.tension" in names else np.nan
-                        for g in self.gaps])
+        if getattr(self, "_y_names", None) != tuple(y_names):
+            names = list(y_names)
+            self._y_names = tuple(y_names)
+            self._i_sig = np.array([names.index(f"{g.name}.tension") if f"{g.name}.tension" in names else -1
+                                    for g in self.gaps], dtype=int)
+        sig = np.where(self._i_sig >= 0, np.asarray(y, dtype=float)[self._i_sig], np.nan) if self.gaps else np.zeros(0)
         if not self.started:
-            self._init_state(sig)
+            self._init_state()
         f, h = self._f_line[0], self._h_line[0]
         n = len(self.stands)
         for i, s in enumerate(self.stands):
-            up_f = f[i] > BITE_FRACTION * self.F_set[i]
-            down_f = f[i] < TAIL_FRACTION * self.F_set[i]
-            h_edge = h[i] != self.h_prev[i]
-            if not self.loaded[i] and (up_f or (h_edge and h[i])):
-                self._set_load(i, True, t, "load_cell" if up_f else "hmd")
-            elif self.loaded[i] and (down_f or (h_edge and not h[i])):
-                self._set_load(i, False, t, "load_cell" if down_f else "hmd")
+            lam = self._lam(i, t)
+            if self.dir[i] < 0 and lam <= 0.0:  # the tail has passed the roll gap (set-up transit time)
+                self.dir[i], self.lam0[i], self.holding[i] = 0, 0.0, False
+                self._event("tail_out", f"{s}.load", t, "transit")
+            elif self.dir[i] > 0 and lam >= 1.0:
+                self.dir[i], self.lam0[i] = 0, 1.0
+            cell_up = f[i] > BITE_FRACTION * self.F_set[i] >= self.f_prev[i]
+            cell_down = f[i] < TAIL_FRACTION * self.F_set[i] <= self.f_prev[i]
+            hmd_up, hmd_down = h[i] and not self.h_prev[i], self.h_prev[i] and not h[i]
+            if (cell_up or hmd_up) and not self.holding[i]:
+                # back-dated to the estimated arrival: the detector's nominal lag, or the load cell's
+                # delay plus the part of the set-up ramp before the threshold
+                back = self.delay * self.dt + BITE_FRACTION * self.T_bite[i] if cell_up else self.hmd_lag_s
+                self.holding[i], self.dir[i], self.lam0[i], self.t_edge[i] = True, 1, 0.0, t - back
+                self._event("bite", f"{s}.load", t, "load_cell" if cell_up else "hmd", t - back)
+            elif (cell_down or hmd_down) and self.holding[i] and self.dir[i] >= 0:
+                back = self.delay * self.dt + (1 - TAIL_FRACTION) * self.T_tail[i] if cell_down else self.hmd_lag_s
+                self.lam0[i] = self._lam(i, t - back) if self.dir[i] > 0 else 1.0
+                self.dir[i], self.t_edge[i] = -1, t - back
+                self._event("tail_in", f"{s}.load", t, "load_cell" if cell_down else "hmd", t - back)
+        self.f_prev = f.copy()
+        t_h = t - self.hmd_lag_s
         if h[n] != self.h_prev[n]:
-            self.entry, self.t_entry = bool(h[n]), t
-            self.events.append({"event": "entry_tension_" + ("on" if h[n] else "lost"), "signal": "entry_tension",
-                                "t": float(t), "source": "hmd"})
+            self.entry, self.t_entry = bool(h[n]), t_h
+            self._event("entry_tension_" + ("on" if h[n] else "lost"), "entry_tension", t, "hmd", t_h)
         if h[n + 1] != self.h_prev[n + 1]:
-            self.exit, self.t_exit = bool(h[n + 1]), t
-            self.events.append({"event": "exit_tension_" + ("on" if h[n + 1] else "lost"), "signal": "exit_tension",
-                                "t": float(t), "source": "hmd"})
+            self.exit, self.t_exit = bool(h[n + 1]), t_h
+            self._event("exit_tension_" + ("on" if h[n + 1] else "lost"), "exit_tension", t, "hmd", t_h)
         self.h_prev = h.copy()
         for j, g in enumerate(self.gaps):
-            both = bool(self.loaded[j] and self.loaded[j + 1])
-            if not both:
-                self.lost[j] = False
-                self.established[j] = False
-            elif self.present[j] and np.isfinite(sig[j]):
+            if self.present[j] and np.isfinite(sig[j]):
                 if sig[j] >= 0.5 * g.sigma_ref:
                     self.established[j] = True
-                if self.established[j] and sig[j] < TENSION_LOST_FRACTION * g.sigma_ref:
-                    self.low_count[j] += 1
-                else:
-                    self.low_count[j] = 0
-                if self.low_count[j] >= TENSION_LOST_SAMPLES:
-                    self.lost[j] = True
-            pres = both and not self.lost[j]
+                low = self.established[j] and sig[j] < TENSION_LOST_FRACTION * g.sigma_ref
+                self.low_count[j] = self.low_count[j] + 1 if low else 0
+                if self.low_count[j] >= TENSION_LOST_SAMPLES and self.dir[j] < 0:
+                    # the span has lost its tension while the upstream stand's tail was passing:
+                    # the tail is out (earlier than the set-up transit said)
+                    self.dir[j], self.lam0[j], self.holding[j] = 0, 0.0, False
+                    self._event("tail_out", f"{self.stands[j]}.load", t, "tension_load_cell")
+            pres = bool(self.holding[j] and self.holding[j + 1])
             if pres != self.present[j]:
-                self.present[j], self.t_pres[j] = pres, t
-                src = "tension_load_cell" if self.lost[j] else "stands"
-                self.events.append({"event": "gap_filled" if pres else "gap_lost", "signal": f"{g.name}.present",
-                                    "t": float(t), "source": src})
+                # filled: from the downstream stand's estimated bite (the looper ramp starts there)
+                self.present[j], self.t_pres[j] = pres, min(t, self.t_edge[j + 1]) if pres else t
+                self.established[j], self.low_count[j] = False, 0
+                self._event("gap_filled" if pres else "gap_lost", f"{g.name}.present", t, "stands")
         return self._schedule(t, omega_ref, speed_loop)
-
-    def _set_load(self, i, on, t, source):
-        self.loaded[i], self.t_load[i] = on, t
-        self.events.append({"event": "bite" if on else "tail_out", "signal": f"{self.stands[i]}.load",
-                            "t": float(t), "source": source})
 
     def _schedule(self, t, omega_ref, speed_loop):
         p = self.base.copy()
         for i in range(len(self.stands)):
-            p[self.i_load[i]] = (_ramp(t, self.t_load[i], BITE_RAMP_S) if self.loaded[i]
-                                 else 1.0 - _ramp(t, self.t_load[i], TAIL_RAMP_S))
+            p[self.i_load[i]] = self._lam(i, t)
         p[self.i_ff] = 1.0
         p[self.i_wref] = omega_ref
         for j in range(len(self.gaps)):
