@@ -786,6 +786,7 @@ class MillEKF:
         self._iuT = np.array([model.input_index(f"{s}.torque_trim") for s in model.stands])
         self._ixI = np.array([model.index(f"{s}.speed_int") for s in model.stands])
         self._i_sl = model.schedule_index("speed_loop")
+        self._ff_cache = {}
         self.restarts = 0
         self.rejected = 0
 
@@ -891,7 +892,7 @@ class MillEKF:
                 pp = pp.copy()
                 pp[self._i_sl] = 0.0
                 u[self._iuT] += (np.asarray(self._auto.applied, dtype=float) - ekf.x[self._ixI, 0]
-                                 - self._auto.feedforward(pp))
+                                 - self._own_feedforward(pp))
             self._hist.append((u, pp, self._t_prev))
         if len(self._hist) > self.delay:  # the interval that ends at the readings' time
             u0, p0, t0 = self._hist.pop(0)
@@ -911,6 +912,16 @@ class MillEKF:
         if self._hist:  # forward prediction through the measurement delay (mean only)
             xz = self._pred(xz, self._hist)
         return xz[: self.nx].copy(), xz[self.nx:].copy()
+
+    def _own_feedforward(self, p):
+        """The feedforward the prediction model adds to its torque reference under ``p`` (N m per stand)."""
+        from .automation import load_feedforward
+
+        key = p.tobytes()
+        v = self._ff_cache.get(key)
+        if v is None:
+            v = self._ff_cache[key] = load_feedforward(self.model, p, self._trim.x)
+        return v
 
     def _ref(self, p):
         """Centre of the physical bounds: the trim (speeds), zero disturbance."""
