@@ -141,6 +141,7 @@ __all__ = [
     "MillEKF",
     "augmented_rhs",
     "augmented_step",
+    "augmented_step_function",
     "measurement_noise",
     "process_noise",
     "initial_covariance",
@@ -260,19 +261,18 @@ def augmented_rhs(model: MillModel) -> ca.Function:
     return model._cache[key]
 
 
-def augmented_step(model: MillModel, dt: float, n_sub: int = 1) -> ca.Function:
-    """EKF prediction ``(z, u, p, t) -> (z_next, F)`` with the excitation switched off (cached).
+def augmented_step_function(model: MillModel, dt: float, n_sub: int = 1) -> ca.Function:
+    """The symbolic (SX, not compiled) EKF prediction behind :func:`augmented_step` (cached).
 
-    ``z = [x; d]``; ``z_next`` is ``n_sub`` RK4 substeps of :func:`augmented_rhs`
-    over ``dt`` (s) with ``u``, ``p`` held and ``d`` constant, tensions clipped at
-    zero; ``F`` (dense, ``nz x nz``) its exact Jacobian with respect to ``z``.
-    The schedule entry ``excitation`` of ``p`` is ignored (forced to 0).
+    The same ``(z, u, p, t) -> (z_next, F)`` function; C generated from it
+    (``casadi.CodeGenerator``) is what :func:`augmented_step` compiles and what
+    :mod:`vibctl.export` writes into an exported controller.
     """
     if not (np.isfinite(dt) and dt > 0):
         raise ParameterError(f"dt={dt!r} s must be finite and > 0")
     if not (isinstance(n_sub, int) and 1 <= n_sub <= 20):
         raise ParameterError(f"n_sub={n_sub!r} out of range; valid integer [1, 20]")
-    key = ("ekf_step", float(dt), int(n_sub))
+    key = ("ekf_step_sx", float(dt), int(n_sub))
     if key not in model._cache:
         ns = len(model.stands)
         nz = model.nx + ns
@@ -297,8 +297,22 @@ def augmented_step(model: MillModel, dt: float, n_sub: int = 1) -> ca.Function:
             xk[i] = ca.fmax(xk[i], 0)
         z_next = ca.vertcat(xk, d)
         F = ca.densify(ca.jacobian(z_next, z))
-        model._cache[key] = compiled(ca.Function("ekf_step", [z, u, p, t], [z_next, F],
-                                                 ["z", "u", "p", "t"], ["z_next", "F"]))
+        model._cache[key] = ca.Function("ekf_step", [z, u, p, t], [z_next, F], ["z", "u", "p", "t"], ["z_next", "F"])
+    return model._cache[key]
+
+
+def augmented_step(model: MillModel, dt: float, n_sub: int = 1) -> ca.Function:
+    """EKF prediction ``(z, u, p, t) -> (z_next, F)`` with the excitation switched off (cached).
+
+    ``z = [x; d]``; ``z_next`` is ``n_sub`` RK4 substeps of :func:`augmented_rhs`
+    over ``dt`` (s) with ``u``, ``p`` held and ``d`` constant, tensions clipped at
+    zero; ``F`` (dense, ``nz x nz``) its exact Jacobian with respect to ``z``.
+    The schedule entry ``excitation`` of ``p`` is ignored (forced to 0).
+    Compiled from :func:`augmented_step_function`.
+    """
+    key = ("ekf_step", float(dt), int(n_sub))
+    if key not in model._cache:
+        model._cache[key] = compiled(augmented_step_function(model, dt, n_sub))
     return model._cache[key]
 
 

@@ -1,0 +1,15 @@
+"""Deployable controllers: a designed controller as self-contained C99 (DESIGN section 9).
+
+* :func:`export_controller` writes ``DIR/NAME.h``, ``DIR/NAME.c``, ``DIR/README.md``
+  (and ``DIR/export.json``) from the CasADi functions of the Python design;
+* :func:`check_export` compiles it warning-free and runs it in the closed loop on the
+  nonlinear plant with the Python design in shadow -> ``DIR/check.json``;
+* :func:`load` returns the compiled C as a controller object for
+  :func:`vibctl.simulate.simulate`.
+"""
+from .check import ShadowPair, check_export
+from .runtime import ExportedController, ExportError, compile_check, load
+from .writer import EXPORTABLE, export_controller
+
+__all__ = ["EXPORTABLE", "export_controller", "check_export", "load", "ExportedController", "ExportError",
+           "ShadowPair", "compile_check"]

@@ -1,0 +1,137 @@
+"""The export check: the compiled C in the closed loop, the Python design in shadow.
+
+:func:`check_export` compiles the folder warning-free, then runs
+:func:`vibctl.simulate.simulate` on the nonlinear plant with the C controller
+applying its commands and the Python controller (and its EKF) fed the same
+readings, schedule and applied commands at every sample, so the two cannot drift
+apart through different histories.  ``DIR/check.json``: ``max_abs_diff_u`` (largest
+difference between the C and the Python torque commands -- torque trims and looper
+torques -- over the run, N m; the speed trims are reported apart, rad/s), ``c_step_us_median``, ``c_step_us_max`` (the C step alone,
+``clock_gettime`` around ``NAME_step``), ``state_bytes``, and the figures they
+assume.
+"""
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from ..controllers.base import Observation
+from ..registry import make_controller
+from ..scenarios import get_scenario
+from ..simulate import measurement_names, simulate
+from .runtime import CFLAGS, compile_check, load
+
+__all__ = ["ShadowPair", "check_export", "TOLERANCE_OF_LIMIT"]
+
+TOLERANCE_OF_LIMIT = 1e-6  # target: C command within 1e-6 of the torque limit of the Python one
+
+
+class ShadowPair:
+    """Applies the C controller's command; runs the Python controller (and estimator) in shadow.
+
+    Both see the same readings ``obs.y``, schedule ``obs.p`` and the same applied
+    commands (the Python EKF predicts with the C command of the last sample).
+    ``diff`` collects ``|u_C - u_Python|`` per sample.
+    """
+
+    speed_loop = True
+
+    def __init__(self, c_controller, py_controller, py_estimator=None):
+        self.c, self.py, self.est = c_controller, py_controller, py_estimator
+        self.name = c_controller.name
+        self.diff: list[np.ndarray] = []
+        self.u_py: list[np.ndarray] = []
+
+    def reset(self, ctx) -> None:
+        self.c.reset(ctx)
+        self.py.reset(ctx)
+        self._names = measurement_names(ctx.model)
+        if self.est is not None:
+            self.est.reset(ctx, self._names)
+        self._u_prev = np.zeros(ctx.model.nu)
+        self.diff, self.u_py = [], []
+
+    def __call__(self, obs) -> np.ndarray:
+        u_c = self.c(obs)
+        if self.est is not None:
+            xh, d = self.est.update(obs.y, self._u_prev, obs.p, obs.t)
+            o = Observation(t=obs.t, x=xh, y=obs.y, y_names=obs.y_names, p=obs.p, d=d)
+        else:
+            o = obs
+        u_p = np.asarray(self.py(o), dtype=float).ravel()
+        self.diff.append(np.abs(u_c - u_p))
+        self.u_py.append(u_p)
+        self._u_prev = u_c
+        return u_c
+
+    def stats(self) -> dict:
+        return self.c.stats()
+
+
+def _torque_limit(model) -> float:
+    return float(min(s.T_M_max for s in model.mill.stands))
+
+
+def check_export(folder, model, *, scenario: str = "tail-out", seed: int = 0, duration: float | None = None,
+                 conditions: str = "ideal") -> dict:
+    """Compile, run in the loop against the Python design and write ``folder/check.json``.
+
+    Parameters
+    ----------
+    folder : an export folder (:func:`vibctl.export.export_controller`).
+    model : the model the export was designed on (also the simulated plant).
+    scenario : the pass (default ``tail-out``).
+    seed : sensor-noise seed.
+    duration : run length in s (default the scenario's).
+    conditions : ``"ideal"`` or ``"field"``.
+
+    Returns
+    -------
+    dict
+        The contents of ``check.json``.
+    """
+    folder = Path(folder)
+    compiled = compile_check(folder)
+    c = load(folder)
+    name = c.meta["controller"]
+    py_ctrl, py_est = make_controller(name)
+    pair = ShadowPair(c, py_ctrl, py_est)
+    kw = {} if conditions == "ideal" else {"conditions": conditions}
+    r = simulate(model, get_scenario(scenario), pair, dt=c.meta["dt"], seed=seed, duration=duration, **kw)
+    D = np.array(pair.diff)
+    ns = np.array(c.step_ns[1:]) if len(c.step_ns) > 1 else np.array(c.step_ns)  # first call: cold caches
+    limit = _torque_limit(model)
+    torque_cols = [i for i, n in enumerate(model.input_names) if n.endswith(("torque_trim", "looper_torque"))]
+    speed_cols = [i for i, n in enumerate(model.input_names) if n.endswith("speed_trim")]
+    dT = float(D[:, torque_cols].max()) if D.size and torque_cols else 0.0
+    doc = {
+        "max_abs_diff_u": dT,
+        "c_step_us_median": float(np.median(ns) / 1e3),
+        "c_step_us_max": float(ns.max() / 1e3),
+        "state_bytes": int(c.state_bytes),
+        "max_abs_diff_speed_trim_rad_s": float(D[:, speed_cols].max()) if D.size and speed_cols else 0.0,
+        "torque_limit_Nm": limit,
+        "tolerance_Nm": TOLERANCE_OF_LIMIT * limit,
+        "within_tolerance": bool(dT <= TOLERANCE_OF_LIMIT * limit),
+        "samples": int(D.shape[0]),
+        "controller": name,
+        "preset": c.meta["preset"],
+        "scenario": scenario,
+        "seed": int(seed),
+        "conditions": conditions,
+        "status": r.status,
+        "c_status_counts": {str(k): int(v) for k, v in zip(*np.unique(c.statuses, return_counts=True))},
+        "c_counters": c.counters(),
+        "compiled": compiled,
+        "cflags": " ".join(CFLAGS),
+        "note": "step times on a shared, loaded machine; the first call (cold caches) is left out",
+    }
+    fd, part = tempfile.mkstemp(dir=folder, suffix=".part")
+    with os.fdopen(fd, "w") as fh:
+        json.dump(doc, fh, indent=1)
+    os.replace(part, folder / "check.json")
+    return doc

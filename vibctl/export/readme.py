@@ -1,0 +1,126 @@
+"""``README.md`` of an exported controller: API, signal order and units, sample time, memory, design point."""
+from __future__ import annotations
+
+import re
+
+__all__ = ["readme_text", "state_bytes_lp64"]
+
+_UNITS = {
+    "omega_M": "rad/s (motor side)", "motor_torque": "N m", "tension": "Pa (strip stress)", "looper_angle": "rad",
+    "twist": "rad", "omega_L": "rad/s (roll side)", "speed_int": "N m (speed-PI integrator)",
+    "looper_rate": "rad/s", "looper_int": "m/s (looper integrator)",
+    "torque_trim": "N m, added to the speed PI's torque reference", "speed_trim": "rad/s, added to the speed reference",
+    "looper_torque": "N m, added to the looper motor torque",
+    "load": "0..1, strip in the stand (ramps over 10 ms)", "force_factor": "1, rolling-force factor",
+    "omega_ref": "rad/s, motor speed reference", "present": "0/1, strip in the gap",
+    "looper_ff": "0..1, looper tension feedforward", "entry_tension": "0/1, back tension at the mill entry",
+    "exit_tension": "0/1, front tension at the mill exit", "excitation": "0/1 (ignored by the estimator)",
+    "speed_loop": "0/1, speed PI loops closed",
+}
+
+_SIZES = {"double": 8, "long": 8, "int": 4, "unsigned char": 1}
+
+
+def state_bytes_lp64(fields: str) -> int:
+    """``sizeof`` of the generated state struct on an LP64 target (x86-64, aarch64), from its field list."""
+    off = 0
+    align_max = 1
+    for line in fields.splitlines():
+        mt = re.match(r"\s*(const double \*|double \*|unsigned char|double|long|int)\s*\w+(?:\[(\d+)\])?;", line)
+        if not mt:
+            continue
+        t, n = mt.group(1), int(mt.group(2) or 1)
+        size = 8 if "*" in t else _SIZES[t]
+        off = -(-off // size) * size + size * n
+        align_max = max(align_max, size)
+    return -(-off // align_max) * align_max
+
+
+def _unit(name: str) -> str:
+    return _UNITS.get(name.split(".")[-1], "SI")
+
+
+def _table(names, values=None) -> str:
+    rows = ["| index | signal | unit |" + (" design point |" if values is not None else ""),
+            "|---:|---|---|" + ("---:|" if values is not None else "")]
+    for i, n in enumerate(names):
+        rows.append(f"| {i} | `{n}` | {_unit(n)} |" + (f" {values[i]:.6g} |" if values is not None else ""))
+    return "\n".join(rows)
+
+
+def readme_text(meta: dict, model, tables, state_bytes: int | None = None) -> str:
+    cn = meta["name"]
+    CN = cn.upper()
+    ekf = meta["estimator"] == "ekf"
+    cfg_lines = []
+    for k, c in enumerate(meta["configurations"]):
+        on = [n for n, f in zip(meta["flag_names"], c["flags"]) if f]
+        cfg_lines.append(f"{k}. {', '.join(on) or '(no strip)'}" + (" -- initial" if k == 0 else ""))
+    y_desc = ("the sensor readings of one sample (a missing reading is passed as NaN: it is left out of "
+              "that sample's estimator update and the step returns `FALLBACK`)" if ekf else
+              "the full plant state (state feedback; order below)")
+    return f"""# `{cn}`: {meta['controller']} for preset `{meta['preset']}`
+
+Exported by vibctl {meta['vibctl']} (`vibctl export --preset {meta['preset']} --controller {meta['controller']}`).
+C99, no dynamic memory, libm only: `{cn}.h`, `{cn}.c`.
+Compile: `cc -std=c99 -Wall -Wextra -Werror -O2 -c {cn}.c` and link with `-lm`.
+
+- **Sample time**: {meta['dt'] * 1e3:g} ms (`{CN}_DT` s). Call `{cn}_step` once per sample.
+- **Timing convention**: the command `u` returned at sample k is computed from the readings of
+  sample k; it is meant to be applied during the next sample (the estimator predicts with the
+  command of the previous call).
+- **Memory**: one `{cn}_state` ({state_bytes or state_bytes_lp64_from_meta(meta)} bytes on an LP64 target:
+  estimator, controller states, work arrays); the design tables are `static const` in the object code.
+- **Design point**: the trim of the first sample of the `{meta['scenario']}` pass (table below);
+  {'an EKF estimates the plant state and one extra load torque per stand from the readings; ' if ekf else ''}
+  the LQR gain is scheduled on the strip-presence configuration.
+
+## API
+
+```c
+#include "{cn}.h"
+static {cn}_state ctl;                       /* static or on the stack: nothing is allocated */
+{cn}_init(&ctl);                             /* at the design point; {cn}_reset(&ctl) restarts */
+/* every {meta['dt'] * 1e3:g} ms: */
+{cn}_set_schedule(&ctl, p);                  /* when the mill tracking's schedule changes ({CN}_NP values) */
+int status = {cn}_step(&ctl, y, u);          /* y[{CN}_NY] readings -> u[{CN}_NU] commands */
+```
+
+`{cn}_step` returns `{CN}_OK` (0), `{CN}_FALLBACK` (1: command computed but degraded -- a reading
+was missing, or the strip configuration has no designed gain and the previous one is kept) or
+`{CN}_FAULT` (2: the estimator diverged and restarted from its last finite estimate with the
+initial covariance, or the command was not finite and is returned as zeros).  Counters in the
+state: `restarts`, `missing_samples`, `fallbacks`, `switches` (gain switches),
+`saturated_samples`.
+
+The schedule `p` is the strip-presence and set-up information of the pass (what the mill's
+tracking and pass schedule know); the controller keeps the last one given and starts from the
+design point's.  The gain switches {tables.debounce} samples after the strip-presence flags change.
+
+## Readings `y` ({meta['ny']}): {y_desc}
+
+{_table(meta['y_names'])}
+
+## Commands `u` ({meta['nu']})
+
+Trims added to the basic automation (the speed PI loops stay closed); a trim the design does
+not use is 0.
+
+{_table(meta['u_names'])}
+
+## Schedule `p` ({meta['np']}) and the design point
+
+{_table(meta['p_names'], tables.p0)}
+
+Plant state at the design point (the estimator's initial estimate and the controller's reference):
+
+{_table(model.state_names, tables.x0)}
+
+## Gain-scheduled configurations
+
+{chr(10).join(cfg_lines)}
+"""
+
+
+def state_bytes_lp64_from_meta(meta) -> str:
+    return str(meta.get("state_bytes_lp64", "see check.json"))

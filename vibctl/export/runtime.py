@@ -1,0 +1,216 @@
+"""Compile an exported controller and run it from Python (ctypes).
+
+:func:`compile_check` compiles every ``.c`` in the folder with
+``-std=c99 -Wall -Wextra -Werror``; :func:`load` builds a shared library of the
+exported ``NAME.c`` plus a small timing harness (generated in the cache folder, never
+in the export folder) and returns an :class:`ExportedController`, a controller with
+the :class:`~vibctl.controllers.base.Controller` interface that
+:func:`vibctl.simulate.simulate` runs like any other.
+"""
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import json
+import os
+import shutil
+import subprocess
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from ..codegen import cache_dir, have_compiler
+from ..params import ParameterError
+
+__all__ = ["CFLAGS", "compile_check", "build_library", "load", "ExportedController", "ExportError"]
+
+CFLAGS = ("-std=c99", "-Wall", "-Wextra", "-Werror", "-O2")
+
+
+class ExportError(ParameterError):
+    """An export folder that cannot be compiled or loaded."""
+
+
+def _cc() -> str:
+    return os.environ.get("CC", "gcc")
+
+
+def _meta(folder: Path) -> dict:
+    try:
+        return json.loads((folder / "export.json").read_text())
+    except (OSError, ValueError):
+        raise ExportError(f"{str(folder)!r} is not an export folder (no readable export.json)") from None
+
+
+def compile_check(folder) -> list[str]:
+    """Compile every ``.c`` in ``folder`` with :data:`CFLAGS` (objects go to a temporary folder).
+
+    Returns the compiled file names; raises :class:`ExportError` with the compiler's
+    first diagnostic line if one fails.
+    """
+    folder = Path(folder)
+    if not have_compiler():
+        raise ExportError(f"no C compiler ({_cc()}) found")
+    files = sorted(folder.glob("*.c"))
+    with tempfile.TemporaryDirectory() as tmp:
+        for f in files:
+            r = subprocess.run([_cc(), *CFLAGS, "-c", str(f), "-o", str(Path(tmp) / (f.stem + ".o"))],
+                               capture_output=True, text=True)
+            if r.returncode != 0:
+                first = next((ln for ln in r.stderr.splitlines() if "error" in ln), r.stderr.strip()[:200])
+                raise ExportError(f"{f.name} does not compile with {' '.join(CFLAGS)}: {first}")
+    return [f.name for f in files]
+
+
+HARNESS = """\
+#define _POSIX_C_SOURCE 199309L
+#include <time.h>
+#include <stddef.h>
+#include "{cn}.h"
+size_t {cn}_h_size(void) {{ return sizeof({cn}_state); }}
+int {cn}_h_step({cn}_state *s, const double *y, const double *p, double *u, double *ns)
+{{
+  struct timespec a, b;
+  int r;
+  if (p) {cn}_set_schedule(s, p);
+  clock_gettime(CLOCK_MONOTONIC, &a);
+  r = {cn}_step(s, y, u);
+  clock_gettime(CLOCK_MONOTONIC, &b);
+  *ns = (double)(b.tv_sec - a.tv_sec) * 1e9 + (double)(b.tv_nsec - a.tv_nsec);
+  return r;
+}}
+void {cn}_h_counters(const {cn}_state *s, long *out)
+{{
+  out[0] = s->restarts; out[1] = s->missing_samples; out[2] = s->fallbacks; out[3] = s->switches;
+  out[4] = s->saturated_samples;
+}}
+"""
+
+
+def build_library(folder) -> Path:
+    """Shared library of ``folder``'s controller plus the timing harness (cached by source hash)."""
+    folder = Path(folder)
+    meta = _meta(folder)
+    cn = meta["name"]
+    if not have_compiler():
+        raise ExportError(f"no C compiler ({_cc()}) found")
+    src, hdr = folder / f"{cn}.c", folder / f"{cn}.h"
+    if not (src.exists() and hdr.exists()):
+        raise ExportError(f"{str(folder)!r} lacks {cn}.c / {cn}.h")
+    harness = HARNESS.format(cn=cn)
+    key = hashlib.sha1(src.read_bytes() + hdr.read_bytes() + harness.encode() + " ".join(CFLAGS).encode()).hexdigest()[:16]
+    lib = cache_dir() / f"export_{cn}_{key}.so"
+    if lib.exists():
+        return lib
+    with tempfile.TemporaryDirectory() as tmp:
+        hs = Path(tmp) / f"{cn}_harness.c"
+        hs.write_text(harness)
+        out = Path(tmp) / lib.name
+        r = subprocess.run([_cc(), *CFLAGS, "-fPIC", "-shared", f"-I{folder}", "-o", str(out), str(src), str(hs), "-lm"],
+                           capture_output=True, text=True)
+        if r.returncode != 0:
+            raise ExportError(f"building {cn} failed: {r.stderr.strip().splitlines()[0] if r.stderr else r.returncode}")
+        fd, part = tempfile.mkstemp(dir=cache_dir(), suffix=".part")
+        os.close(fd)
+        shutil.copyfile(out, part)
+        os.replace(part, lib)
+    return lib
+
+
+_dp = ctypes.POINTER(ctypes.c_double)
+
+
+class ExportedController:
+    """The compiled C controller of an export folder, as a vibctl controller.
+
+    ``__call__(obs)`` hands the schedule ``obs.p`` to ``NAME_set_schedule`` and the
+    readings ``obs.y`` (state feedback: ``obs.x``) to ``NAME_step``; use it with
+    ``estimator=None`` (an exported ``+ekf`` controller carries its own estimator).
+
+    Attributes
+    ----------
+    name : controller name with ``(C)`` appended.
+    meta : the folder's ``export.json``.
+    state_bytes : ``sizeof(NAME_state)``.
+    step_ns : list of the C step times (ns, ``clock_gettime`` around ``NAME_step``).
+    statuses : list of the step return codes.
+    """
+
+    speed_loop = True
+
+    def __init__(self, folder):
+        folder = Path(folder)
+        self.meta = _meta(folder)
+        self.folder = folder
+        cn = self.meta["name"]
+        self._lib = ctypes.CDLL(str(build_library(folder)))
+        self._lib[f"{cn}_h_size"].restype = ctypes.c_size_t
+        self.state_bytes = int(self._lib[f"{cn}_h_size"]())
+        self._state = ctypes.create_string_buffer(self.state_bytes)
+        self._init = self._lib[f"{cn}_init"]
+        self._step = self._lib[f"{cn}_h_step"]
+        self._step.restype = ctypes.c_int
+        self._counters = self._lib[f"{cn}_h_counters"]
+        self.name = self.meta["controller"] + "(C)"
+        self._u = np.zeros(self.meta["nu"])
+        self._ns = ctypes.c_double(0.0)
+        self.step_ns: list[float] = []
+        self.statuses: list[int] = []
+        self._sf = self.meta["estimator"] is None
+
+    def reset(self, ctx) -> None:
+        m = ctx.model
+        if (m.nx, m.nu, m.np_) != (self.meta["nx"], self.meta["nu"], self.meta["np"]) or \
+                list(m.input_names) != self.meta["u_names"]:
+            raise ParameterError(f"export {self.meta['name']} was made for preset {self.meta['preset']}; "
+                                 f"the run's model {m.mill.name} has other signals")
+        if abs(ctx.dt - self.meta["dt"]) > 1e-12:
+            raise ParameterError(f"dt={ctx.dt!r} s; the export runs at {self.meta['dt']!r} s")
+        self._init(self._state)
+        self.step_ns, self.statuses = [], []
+
+    def step(self, y, p=None) -> np.ndarray:
+        """One C step: readings ``y`` (and schedule ``p``) -> command (a new array)."""
+        y = np.ascontiguousarray(y, dtype=float)
+        if y.shape != (self.meta["ny"],):
+            raise ParameterError(f"y has shape {y.shape}; expected ({self.meta['ny']},)")
+        pp = None if p is None else np.ascontiguousarray(p, dtype=float)
+        st = self._step(self._state, y.ctypes.data_as(_dp), None if pp is None else pp.ctypes.data_as(_dp),
+                        self._u.ctypes.data_as(_dp), ctypes.byref(self._ns))
+        self.step_ns.append(self._ns.value)
+        self.statuses.append(int(st))
+        return self._u.copy()
+
+    def __call__(self, obs) -> np.ndarray:
+        return self.step(obs.x if self._sf else obs.y, obs.p)
+
+    def counters(self) -> dict:
+        out = (ctypes.c_long * 5)()
+        self._counters(self._state, out)
+        return dict(zip(("restarts", "missing_samples", "fallbacks", "switches", "saturated_samples"), map(int, out)))
+
+    def stats(self) -> dict:
+        c = self.counters()
+        return {"failures": 0, "fallbacks": c["fallbacks"], "estimator_restarts": c["restarts"],
+                "saturated_samples": c["saturated_samples"]}
+
+
+def load(folder) -> ExportedController:
+    """The exported controller in ``folder`` compiled and loaded (see :class:`ExportedController`).
+
+    Examples
+    --------
+    >>> import tempfile
+    >>> from vibctl.presets import load_preset
+    >>> from vibctl.model import build_model
+    >>> from vibctl.scenarios import get_scenario
+    >>> from vibctl.simulate import simulate
+    >>> from vibctl.export import export_controller
+    >>> m = build_model(load_preset("csp-f3")); d = tempfile.mkdtemp()
+    >>> _ = export_controller(m, "lqr-drive", d, scenario="impact")
+    >>> r = simulate(m, get_scenario("impact"), load(d), duration=0.2)   # doctest: +SKIP
+    >>> r.status                                                          # doctest: +SKIP
+    'ok'
+    """
+    return ExportedController(folder)

@@ -1,0 +1,174 @@
+"""The design an exported controller carries: gain-scheduled LQR tables and the EKF set-up.
+
+The Python LQR redesigns its gain when the strip-presence configuration changes
+(trim + Riccati equation at run time).  A drive controller cannot solve a trim; the
+export designs ahead, for every configuration the pass goes through, with the Python
+controller's own scheduling logic run over the schedules of the pass (``scenario``)
+and of the other standard events of the preset (``steady``, ``bite``, ``tail-out``,
+``impact``).  A configuration outside the table keeps the previous gain at run time
+and reports ``fallback`` (the Python controller's behaviour when a redesign fails).
+
+Every matrix here is read out of the Python controller after its own
+``_activate`` (the one-product form ``M`` of the gain law, the anti-windup column
+``Bc``, the feedforward observer), so the C tables are the Python design, bit for bit.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..controllers.base import Context
+from ..params import ParameterError
+from ..scenarios import get_scenario
+from ..trim import trim as solve_trim
+from .functions import LawSizes
+
+__all__ = ["ConfigTable", "LQRTables", "lqr_tables", "run_context"]
+
+STANDARD_PASSES = ("steady", "bite", "tail-out", "impact")
+
+
+def run_context(model, scenario, dt: float, controller) -> Context:
+    """The :class:`Context` :func:`vibctl.simulate.simulate` builds for ``scenario`` (initial trim)."""
+    t = scenario.times(dt)
+    P = scenario.schedule(model, t[:1])
+    if not controller.speed_loop:
+        P[model.schedule_index("speed_loop")] = 0.0
+    return Context(model=model, trim=solve_trim(model, P[:, 0]), dt=dt)
+
+
+@dataclass
+class ConfigTable:
+    """One gain-scheduled configuration (arrays padded to the table's sizes)."""
+
+    flags: np.ndarray  # 0/1 strip-presence flags (the schedule key)
+    nc: int  # controller states in use
+    active: np.ndarray  # 0/1 per plant state: part of this design
+    M: np.ndarray
+    Bc: np.ndarray
+    lo: np.ndarray
+    hi: np.ndarray
+    ffL: np.ndarray
+    ffH: np.ndarray
+    ffW: np.ndarray
+    Kw: np.ndarray
+    has_ff: float
+    Sd: np.ndarray
+    delay: float
+    Sel: np.ndarray
+    ref_target: np.ndarray
+    u_off_target: np.ndarray
+    inputs: tuple
+    trim_p: np.ndarray  # schedule the design was made at
+
+
+@dataclass
+class LQRTables:
+    sizes: LawSizes
+    configs: list  # ConfigTable, the initial configuration first
+    flag_index: np.ndarray  # schedule rows of the flags
+    debounce: int
+    a_ref: float
+    state_scale: np.ndarray
+    x0: np.ndarray  # initial trim state
+    p0: np.ndarray  # initial schedule
+
+
+def _designs_over(ctrl, ctx, P) -> None:
+    """Run the controller's own rescheduling over the schedule columns ``P`` (no plant)."""
+    for k in range(P.shape[1]):
+        ctrl._x_last = ctx.trim.x
+        ctrl._reschedule(P[:, k])
+
+
+def lqr_tables(model, ctrl_factory, scenario_name: str, dt: float) -> LQRTables:
+    """Design tables of an LQR controller (``ctrl_factory()`` makes a fresh Python controller).
+
+    Raises
+    ------
+    ParameterError
+        For LQR options the generated runtime does not carry (``reference="washout"``,
+        an internal model).
+    """
+    from ..controllers.lqr import _LQRController, _flag_indices, SCHEDULE_DEBOUNCE
+
+    ctrl = ctrl_factory()
+    if not isinstance(ctrl, _LQRController):
+        raise ParameterError(f"controller {ctrl.name!r} is not an LQR design")
+    if ctrl.reference != "trim":
+        raise ParameterError(f"export supports reference='trim' only (got {ctrl.reference!r})")
+    if ctrl.internal_model:
+        raise ParameterError("export does not support the LQR internal model (internal_model=True)")
+    sc = get_scenario(scenario_name)
+    ctx = run_context(model, sc, dt, ctrl)
+    ctrl.reset(ctx)
+    by_cfg = {}  # cfg tuple -> design, the pass's own first
+    order = []
+    if ctrl.schedule:
+        for name in (scenario_name,) + tuple(n for n in STANDARD_PASSES if n != scenario_name):
+            other = get_scenario(name)
+            try:
+                other.check(model)
+            except ParameterError:
+                continue
+            c2 = ctrl_factory()
+            c2._designs = ctrl._designs  # share the design cache: one design per operating point
+            octx = ctx if name == scenario_name else run_context(model, other, dt, c2)
+            c2.reset(octx)
+            _designs_over(c2, octx, other.schedule(model, other.times(dt)))
+            for cfg, d in c2._by_cfg.items():
+                if cfg not in by_cfg:
+                    by_cfg[cfg] = d
+                    order.append(cfg)
+    cfg0 = ctrl._cfg
+    if cfg0 not in by_cfg:
+        by_cfg[cfg0] = ctrl._d
+        order.append(cfg0)
+    order.remove(cfg0)
+    order.insert(0, cfg0)
+    by_cfg[cfg0] = ctrl._by_cfg[cfg0]
+    # read the runtime matrices out of the controller
+    acts = []
+    for cfg in order:
+        ctrl._activate(by_cfg[cfg])
+        d = ctrl._d
+        n = d.n_active
+        acts.append((cfg, d, ctrl._M.copy(), ctrl._Bc.copy(), ctrl._c.size, getattr(ctrl, "_Kw", None) if d.ff_W is not None else None,
+                     ctrl._sd, ctrl._ref_target.copy(), ctrl._u_off_target.copy(), n))
+    nx, nu, ns = model.nx, model.nu, len(model.stands)
+    m = max(len(a[1].inputs) for a in acts)
+    nc = max(max(a[4] for a in acts), 1)
+    nw = max(max((a[1].ff_W.shape[0] if a[1].ff_W is not None else 0) for a in acts), 1)
+    sizes = LawSizes(nx, nu, ns, m, nc, nw)
+    configs = []
+    for cfg, d, M, Bc, nci, Kw, sd, ref_t, uo_t, n in acts:
+        mi = len(d.inputs)
+        Mp = np.zeros((m + nc, nx + nc))
+        cols = np.concatenate([d.state_index, nx + np.arange(nci)])
+        rows = np.concatenate([np.arange(mi), m + np.arange(nci)])
+        Mp[np.ix_(rows, cols)] = M
+        Bp = np.zeros((nc, m))
+        Bp[:nci, :mi] = Bc
+        lo = np.zeros(m)
+        hi = np.zeros(m)
+        lo[:mi], hi[:mi] = d.lo, d.hi
+        ffL, ffH, ffW, Kwp = np.zeros((nw, ns)), np.zeros((ns, nw)), np.zeros((nw, nw)), np.zeros((m, nw))
+        has_ff = 0.0
+        if d.ff_W is not None:
+            k = d.ff_W.shape[0]
+            ffL[:k], ffH[:, :k], ffW[:k, :k], Kwp[:mi, :k] = d.ff_L, d.ff_H, d.ff_W, Kw
+            has_ff = 1.0
+        Sd = np.zeros((m, nc))
+        if d.delay:
+            Sd[np.arange(sd.stop - sd.start), np.arange(sd.start, sd.stop)] = 1.0
+        Sel = np.zeros((nu, m))
+        Sel[d.input_index, np.arange(mi)] = 1.0
+        active = np.zeros(nx)
+        active[d.state_index] = 1.0
+        configs.append(ConfigTable(flags=np.array(cfg, dtype=int), nc=nci, active=active, M=Mp, Bc=Bp, lo=lo, hi=hi,
+                                   ffL=ffL, ffH=ffH, ffW=ffW, Kw=Kwp, has_ff=has_ff, Sd=Sd, delay=float(d.delay),
+                                   Sel=Sel, ref_target=ref_t, u_off_target=uo_t, inputs=d.inputs, trim_p=d.trim.p.copy()))
+    return LQRTables(sizes=sizes, configs=configs, flag_index=_flag_indices(model).copy(), debounce=SCHEDULE_DEBOUNCE,
+                     a_ref=float(ctrl._a_ref), state_scale=np.asarray(model.state_scale, dtype=float),
+                     x0=ctx.trim.x.copy(), p0=ctx.trim.p.copy())

@@ -1,0 +1,135 @@
+"""Write an exported controller: ``DIR/NAME.h``, ``DIR/NAME.c``, ``DIR/README.md``, ``DIR/export.json``."""
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from .. import __version__
+from ..params import ParameterError
+from ..registry import CONTROLLER_NAMES, make_controller
+from ..simulate import measurement_names
+from .cgen import c_identifier, generated_numerics, header_text, source_text, state_fields
+from .functions import ekf_predict, ekf_update, lower_index, lqr_law
+from .tables import lqr_tables, run_context
+
+__all__ = ["EXPORTABLE", "export_controller", "check_out_dir"]
+
+EXPORTABLE = ("lqr-drive", "lqr-tension", "lqr-drive+ekf", "lqr-tension+ekf")
+
+
+def _check_name(controller: str, conditions: str) -> None:
+    if conditions not in ("ideal", "field"):
+        raise ParameterError(f"conditions={conditions!r}; valid: ideal, field")
+    if controller not in CONTROLLER_NAMES:
+        raise ParameterError(f"unknown controller {controller!r}; valid: {', '.join(CONTROLLER_NAMES)}")
+    if controller not in EXPORTABLE:
+        raise ParameterError(f"controller {controller!r} cannot be exported; exportable: {', '.join(EXPORTABLE)}")
+    if conditions == "field" and not controller.endswith("+ekf"):
+        raise ParameterError(f"controller {controller!r} is state feedback: under field conditions it has no "
+                             f"state to act on; use {controller}+ekf")
+
+
+def check_out_dir(out) -> Path:
+    """Create ``out`` if needed and make sure it is writable (ParameterError otherwise)."""
+    out = Path(out)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        fd, probe = tempfile.mkstemp(dir=out, suffix=".probe")
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as e:
+        raise ParameterError(f"--out {str(out)!r} is not a writable directory ({e.strerror or e})") from None
+    return out
+
+
+def _write_atomic(path: Path, text: str) -> None:
+    fd, part = tempfile.mkstemp(dir=path.parent, suffix=".part")
+    with os.fdopen(fd, "w") as fh:
+        fh.write(text)
+    os.replace(part, path)
+
+
+def export_controller(model, controller: str, out, *, preset: str | None = None, scenario: str = "tail-out",
+                      dt: float = 1e-3, conditions: str = "ideal") -> dict:
+    """Write ``controller`` designed on ``model`` as self-contained C99 into ``out``.
+
+    Parameters
+    ----------
+    model : the design model (:func:`vibctl.model.build_model`).
+    controller : one of :data:`EXPORTABLE` (``lqr-drive``, ``lqr-tension`` and their ``+ekf`` variants).
+    out : output folder (created).
+    preset : preset name recorded in the files (default ``model.mill.name``).
+    scenario : the pass whose set-up the controller starts from (initial trim and strip
+        configuration) and whose configurations it is scheduled for first.
+    dt : sample time in s.
+    conditions : ``"ideal"`` or ``"field"`` (state-feedback names refused under ``field``).
+
+    Returns
+    -------
+    dict
+        The contents of ``out/export.json`` (names, sizes, signal order).
+
+    Examples
+    --------
+    >>> import tempfile
+    >>> from vibctl.presets import load_preset
+    >>> from vibctl.model import build_model
+    >>> m = build_model(load_preset("csp-f3"))
+    >>> meta = export_controller(m, "lqr-drive", tempfile.mkdtemp())
+    >>> meta["name"], meta["ny"] == m.nx
+    ('lqr_drive', True)
+    """
+    _check_name(controller, conditions)
+    if not (np.isfinite(dt) and 1e-4 <= dt <= 0.05):
+        raise ParameterError(f"dt={dt!r} s out of range; valid [1e-4, 0.05] s")
+    out = check_out_dir(out)
+    preset = preset or model.mill.name
+    cname = c_identifier(controller)
+    has_ekf = controller.endswith("+ekf")
+    tables = lqr_tables(model, lambda: make_controller(controller)[0], scenario, dt)
+    sz = tables.sizes
+    law = lqr_law(sz, tables.a_ref, tables.state_scale, f"{cname}_law")
+    functions = [law]
+    ekf_data = None
+    y_names = tuple(measurement_names(model)) if has_ekf else tuple(model.state_names)
+    if has_ekf:
+        from ..estimation import augmented_step_function
+        from ..scenarios import get_scenario
+
+        ctrl, est = make_controller(controller)
+        ctx = run_context(model, get_scenario(scenario), dt, ctrl)
+        est.reset(ctx, y_names)
+        nz = model.nx + len(model.stands)
+        h_index = [int(np.argmax(r)) for r in est.ekf.H]
+        functions = [ekf_predict(model, augmented_step_function(model, dt, est.n_sub), est.ekf.Q, f"{cname}_ekf_predict"),
+                     ekf_update(h_index, est.ekf.R, nz, f"{cname}_ekf_update"), law]
+        li = lower_index(nz)
+        ekf_data = {"z0": est.ekf.x[:, 0].copy(), "P0_lower": est.ekf.P.ravel(order="F")[li]}
+    numerics, work = generated_numerics(cname, functions)
+    fields = state_fields(cname, has_ekf, sz, len(tables.flag_index), work)
+    dims = {"ny": len(y_names), "np": model.np_}
+    h = header_text(cname, controller, preset, __version__, dt, len(y_names), model.nu, model.np_, model.nx,
+                    model.nx + len(model.stands) if has_ekf else model.nx, fields)
+    c = source_text(cname, controller, preset, __version__, numerics, tables, has_ekf, ekf_data, dims)
+    meta = {
+        "name": cname, "controller": controller, "preset": preset, "scenario": scenario, "conditions": conditions,
+        "dt": float(dt), "ny": len(y_names), "nu": model.nu, "np": model.np_, "nx": model.nx,
+        "y_names": list(y_names), "u_names": list(model.input_names), "p_names": list(model.schedule_names),
+        "estimator": "ekf" if has_ekf else None,
+        "configurations": [{"flags": [int(v) for v in cf.flags], "inputs": list(cf.inputs)} for cf in tables.configs],
+        "flag_names": [model.schedule_names[i] for i in tables.flag_index],
+        "vibctl": __version__,
+    }
+    from .readme import readme_text, state_bytes_lp64
+
+    meta["state_bytes_lp64"] = state_bytes_lp64(fields)
+    readme = readme_text(meta, model, tables)
+    _write_atomic(out / f"{cname}.h", h)
+    _write_atomic(out / f"{cname}.c", c)
+    _write_atomic(out / "README.md", readme)
+    _write_atomic(out / "export.json", json.dumps(meta, indent=1))
+    return meta
