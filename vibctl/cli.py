@@ -4,6 +4,7 @@
     vibctl compare   --preset P --scenario S --controllers C1,C2,... --out DIR
     vibctl linearize --preset P [--controller C] --json
     vibctl bench     --out DIR [--quick]
+    vibctl export    --preset P --controller C [--conditions field] [--check] --out DIR
 
 Every command takes ``--set NAME=VALUE`` (repeatable) and ``--json``.  Bad input
 exits with status 2 and one line on stderr naming the offending item.
@@ -65,6 +66,16 @@ def _parser():
     b.add_argument("--out", required=True)
     b.add_argument("--quick", action="store_true")
     _common(b)
+    e = sub.add_parser("export", help="the designed controller as self-contained C99 (+ closed-loop check)")
+    e.add_argument("--preset", required=True)
+    e.add_argument("--controller", required=True)
+    e.add_argument("--conditions", default="ideal", choices=("ideal", "field"))
+    e.add_argument("--scenario", default="tail-out", help="pass the controller is set up for (and checked on)")
+    e.add_argument("--seed", type=int, default=0)
+    e.add_argument("--dt", type=float, default=1e-3)
+    e.add_argument("--check", action="store_true", help="compile, run against the Python design -> DIR/check.json")
+    e.add_argument("--out", required=True)
+    _common(e)
     return ap
 
 
@@ -173,6 +184,33 @@ def cmd_bench(a):
     return 0
 
 
+def cmd_export(a):
+    from .export import check_export, export_controller
+    from .export.writer import check_out_dir, validate_request
+    from .io import to_jsonable
+    from .scenarios import get_scenario
+
+    validate_request(a.controller, a.conditions)
+    get_scenario(a.scenario)
+    out = check_out_dir(a.out)
+    model = _model(a.preset, a.set)
+    meta = export_controller(model, a.controller, out, preset=a.preset, scenario=a.scenario, dt=a.dt,
+                             conditions=a.conditions)
+    doc = {"export": meta}
+    if a.check:
+        doc["check"] = check_export(out, model, scenario=a.scenario, seed=a.seed, conditions=a.conditions)
+    if a.json:
+        print(json.dumps(to_jsonable(doc)))
+    else:
+        msg = f"{a.controller} -> {out / (meta['name'] + '.c')}"
+        if a.check:
+            c = doc["check"]
+            msg += (f"; check: max |u_C - u_py| {c['max_abs_diff_u']:.3g} N m, C step {c['c_step_us_median']:.1f} us "
+                    f"median, {c['state_bytes']} bytes")
+        print(msg)
+    return 0
+
+
 def main(argv=None) -> int:
     from .params import ParameterError
     from .trim import TrimError
@@ -180,7 +218,7 @@ def main(argv=None) -> int:
     try:
         a = _parser().parse_args(argv)
         return {"simulate": cmd_simulate, "compare": cmd_compare, "linearize": cmd_linearize,
-                "bench": cmd_bench}[a.cmd](a)
+                "bench": cmd_bench, "export": cmd_export}[a.cmd](a)
     except (UsageError, ParameterError, TrimError) as e:
         print(f"vibctl: error: {e}".replace("vibctl: error: vibctl", "vibctl"), file=sys.stderr)
         return 2

@@ -6,10 +6,13 @@ control law alone for state feedback:
 * :func:`ekf_predict` -- the EKF prior ``z = phi(z, u, p)``, ``P = F P F' + Q`` built on
   :func:`vibctl.estimation.augmented_step_function`, the same symbolic prediction and
   exact Jacobian the Python :class:`~vibctl.estimation.MillEKF` compiles;
-* :func:`ekf_update` -- the Joseph-form measurement update of
-  :class:`~vibctl.estimation.DriveEKF`, with a 0/1 mask for missing readings
-  (a missing reading's row of ``S`` becomes a unit row, its gain column exactly zero:
-  the reduced update of :meth:`DriveEKF.update_partial`); ``S`` is factored by Cholesky;
+* :func:`ekf_update` -- the measurement update of :class:`~vibctl.estimation.DriveEKF`
+  with a 0/1 mask for missing readings (a missing reading's row of ``S`` becomes a unit
+  row, its gain column exactly zero: the reduced update of :meth:`DriveEKF.update_partial`).
+  ``S = U' U`` by Cholesky and, with ``W = P H' U^-1``, ``K = W U'^-1`` and
+  ``P+ = P - W W'``: the Joseph form ``(I-KH) P (I-KH)' + K R K'`` of the Python filter
+  for its (optimal) gain, symmetric by construction, at a fifth of the operations
+  (the two differ by rounding only; the export check measures the command difference);
 * :func:`lqr_law` -- one call of :class:`vibctl.controllers.lqr._LQRController`:
   ``[v; c+] = M [x - ref; c]``, the tooth-line feedforward of ``d``, saturation with
   anti-windup, the (optionally delayed) applied command and the reference motion.
@@ -76,17 +79,23 @@ def ekf_predict(model, step_sx: ca.Function, Q: np.ndarray, name: str) -> ca.Fun
     return ca.Function(name, [z, Pl, u, p], [z_next, _lower(Pn)], ["z", "P", "u", "p"], ["z_next", "P_next"])
 
 
-def _chol_solve(U, B):
-    """``S^-1 B`` for ``S = U' U`` (``U`` upper triangular from ``casadi.chol``), by two substitutions."""
+def _forward(U, B):
+    """``U'^-1 B`` for upper-triangular ``U`` (forward substitution)."""
     n = U.shape[0]
     Y = ca.SX(n, B.shape[1])
-    for i in range(n):  # U' Y = B
+    for i in range(n):
         acc = B[i, :]
         for k in range(i):
             acc = acc - U[k, i] * Y[k, :]
         Y[i, :] = acc / U[i, i]
-    X = ca.SX(n, B.shape[1])
-    for i in reversed(range(n)):  # U X = Y
+    return Y
+
+
+def _backward(U, Y):
+    """``U^-1 Y`` for upper-triangular ``U`` (back substitution)."""
+    n = U.shape[0]
+    X = ca.SX(n, Y.shape[1])
+    for i in reversed(range(n)):
         acc = Y[i, :]
         for k in range(i + 1, n):
             acc = acc - U[i, k] * X[k, :]
@@ -95,12 +104,12 @@ def _chol_solve(U, B):
 
 
 def ekf_update(h_index, R: np.ndarray, nz: int, name: str) -> ca.Function:
-    """``(z, P, y, mask) -> (z_post, P_post, nis)``: Joseph update for readings ``y = z[h_index] + v``.
+    """``(z, P, y, mask) -> (z_post, P_post, nis)``: update for readings ``y = z[h_index] + v``.
 
     ``R`` is the (diagonal) measurement covariance; ``mask[i]`` is 1 for a reading
     present, 0 for a missing one (its ``y[i]`` must be finite, e.g. 0).  ``P`` in and
-    out as its lower triangle; ``P_post`` is the symmetric part of the Joseph form, as in
-    :class:`~vibctl.estimation.DriveEKF`.
+    out as its lower triangle; ``P_post = P - W W'`` equals the Joseph form of
+    :class:`~vibctl.estimation.DriveEKF` for the optimal gain (module docstring).
     """
     h_index = [int(i) for i in h_index]
     m = len(h_index)
@@ -122,18 +131,15 @@ def ekf_update(h_index, R: np.ndarray, nz: int, name: str) -> ca.Function:
             else:
                 S[i, j] = mask[i] * mask[j] * HPHt[i, j]
     B = PHt * ca.repmat(mask.T, nz, 1)  # columns of missing readings are zero
-    U = ca.chol(S)
-    K = _chol_solve(U, B.T).T  # (nz, m)
+    U = ca.chol(S)  # S = U' U
+    Wt = _forward(U, B.T)  # W = B U^-1, as W' = U'^-1 B'
+    K = _backward(U, Wt).T  # K = B S^-1 = W U'^-1
     innov = mask * (y - z[h_index])
     z_post = z + ca.mtimes(K, innov)
-    I_KH = ca.SX.eye(nz)
-    for k, i in enumerate(h_index):
-        I_KH[:, i] = I_KH[:, i] - K[:, k]
-    KRKt = ca.mtimes([K, ca.diag(ca.DM(r) * 1.0) * ca.diag(mask * mask), K.T])
-    A = ca.mtimes([I_KH, P, I_KH.T]) + KRKt
-    P_post = 0.5 * (A + A.T)
-    Si_innov = _chol_solve(U, innov)
-    nis = ca.dot(innov, Si_innov)
+    # Joseph form with the optimal gain: (I-KH) P (I-KH)' + K R K' = P - K S K' = P - W W'
+    P_post = P - ca.mtimes(Wt.T, Wt)
+    v = _forward(U, innov)
+    nis = ca.dot(v, v)
     return ca.Function(name, [z, Pl, y, mask], [z_post, _lower(P_post), nis],
                        ["z", "P", "y", "mask"], ["z_post", "P_post", "nis"])
 

@@ -63,7 +63,7 @@ def readme_text(meta: dict, model, tables, state_bytes: int | None = None) -> st
 
 Exported by vibctl {meta['vibctl']} (`vibctl export --preset {meta['preset']} --controller {meta['controller']}`).
 C99, no dynamic memory, libm only: `{cn}.h`, `{cn}.c`.
-Compile: `cc -std=c99 -Wall -Wextra -Werror -O2 -c {cn}.c` and link with `-lm`.
+Compile: `cc -std=c99 -Wall -Wextra -Werror -O1 -c {cn}.c` and link with `-lm`.
 
 - **Sample time**: {meta['dt'] * 1e3:g} ms (`{CN}_DT` s). Call `{cn}_step` once per sample.
 - **Timing convention**: the command `u` returned at sample k is computed from the readings of

@@ -25,7 +25,10 @@ from ..params import ParameterError
 
 __all__ = ["CFLAGS", "compile_check", "build_library", "load", "ExportedController", "ExportError"]
 
-CFLAGS = ("-std=c99", "-Wall", "-Wextra", "-Werror", "-O2")
+CFLAGS = ("-std=c99", "-Wall", "-Wextra", "-Werror", "-O1")
+"""Flags of the check.  ``-O1``: the generated code is long straight-line arithmetic; ``-O2``
+compiles it about six times slower (nearly two minutes for ``lqr-drive+ekf`` on ``csp-f2-f4``)
+for the same step time (15.6 vs 14.9 us best case, measured here)."""
 
 
 class ExportError(ParameterError):
@@ -43,23 +46,42 @@ def _meta(folder: Path) -> dict:
         raise ExportError(f"{str(folder)!r} is not an export folder (no readable export.json)") from None
 
 
+def _compile(src: Path, obj: Path, extra=()) -> None:
+    r = subprocess.run([_cc(), *CFLAGS, *extra, "-c", str(src), "-o", str(obj)], capture_output=True, text=True)
+    if r.returncode != 0:
+        first = next((ln for ln in r.stderr.splitlines() if "error" in ln), r.stderr.strip()[:200])
+        raise ExportError(f"{src.name} does not compile with {' '.join(CFLAGS)}: {first}")
+
+
+def _object(src: Path) -> Path:
+    """``src`` compiled with :data:`CFLAGS` and ``-fPIC``, cached by the hash of the folder's sources."""
+    h = hashlib.sha1(" ".join(CFLAGS).encode())
+    for f in sorted(src.parent.glob("*.[ch]")):
+        h.update(f.name.encode() + f.read_bytes())
+    obj = cache_dir() / f"export_{src.stem}_{h.hexdigest()[:16]}.o"
+    if not obj.exists():
+        with tempfile.TemporaryDirectory() as tmp:
+            o = Path(tmp) / obj.name
+            _compile(src, o, ("-fPIC",))
+            fd, part = tempfile.mkstemp(dir=cache_dir(), suffix=".part")
+            os.close(fd)
+            shutil.copyfile(o, part)
+            os.replace(part, obj)
+    return obj
+
+
 def compile_check(folder) -> list[str]:
-    """Compile every ``.c`` in ``folder`` with :data:`CFLAGS` (objects go to a temporary folder).
+    """Compile every ``.c`` in ``folder`` with :data:`CFLAGS` (objects go to the cache folder).
 
     Returns the compiled file names; raises :class:`ExportError` with the compiler's
-    first diagnostic line if one fails.
+    first diagnostic line if one fails (a warning is an error).
     """
     folder = Path(folder)
     if not have_compiler():
         raise ExportError(f"no C compiler ({_cc()}) found")
     files = sorted(folder.glob("*.c"))
-    with tempfile.TemporaryDirectory() as tmp:
-        for f in files:
-            r = subprocess.run([_cc(), *CFLAGS, "-c", str(f), "-o", str(Path(tmp) / (f.stem + ".o"))],
-                               capture_output=True, text=True)
-            if r.returncode != 0:
-                first = next((ln for ln in r.stderr.splitlines() if "error" in ln), r.stderr.strip()[:200])
-                raise ExportError(f"{f.name} does not compile with {' '.join(CFLAGS)}: {first}")
+    for f in files:
+        _object(f)
     return [f.name for f in files]
 
 
@@ -99,7 +121,8 @@ def build_library(folder) -> Path:
     if not (src.exists() and hdr.exists()):
         raise ExportError(f"{str(folder)!r} lacks {cn}.c / {cn}.h")
     harness = HARNESS.format(cn=cn)
-    key = hashlib.sha1(src.read_bytes() + hdr.read_bytes() + harness.encode() + " ".join(CFLAGS).encode()).hexdigest()[:16]
+    obj = _object(src)
+    key = hashlib.sha1(obj.name.encode() + harness.encode()).hexdigest()[:16]
     lib = cache_dir() / f"export_{cn}_{key}.so"
     if lib.exists():
         return lib
@@ -107,7 +130,7 @@ def build_library(folder) -> Path:
         hs = Path(tmp) / f"{cn}_harness.c"
         hs.write_text(harness)
         out = Path(tmp) / lib.name
-        r = subprocess.run([_cc(), *CFLAGS, "-fPIC", "-shared", f"-I{folder}", "-o", str(out), str(src), str(hs), "-lm"],
+        r = subprocess.run([_cc(), *CFLAGS, "-fPIC", "-shared", f"-I{folder}", "-o", str(out), str(obj), str(hs), "-lm"],
                            capture_output=True, text=True)
         if r.returncode != 0:
             raise ExportError(f"building {cn} failed: {r.stderr.strip().splitlines()[0] if r.stderr else r.returncode}")

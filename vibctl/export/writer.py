@@ -16,12 +16,13 @@ from .cgen import c_identifier, generated_numerics, header_text, source_text, st
 from .functions import ekf_predict, ekf_update, lower_index, lqr_law
 from .tables import lqr_tables, run_context
 
-__all__ = ["EXPORTABLE", "export_controller", "check_out_dir"]
+__all__ = ["EXPORTABLE", "export_controller", "check_out_dir", "validate_request"]
 
 EXPORTABLE = ("lqr-drive", "lqr-tension", "lqr-drive+ekf", "lqr-tension+ekf")
 
 
-def _check_name(controller: str, conditions: str) -> None:
+def validate_request(controller: str, conditions: str) -> None:
+    """ParameterError for a controller name or conditions the export does not take."""
     if conditions not in ("ideal", "field"):
         raise ParameterError(f"conditions={conditions!r}; valid: ideal, field")
     if controller not in CONTROLLER_NAMES:
@@ -31,6 +32,18 @@ def _check_name(controller: str, conditions: str) -> None:
     if conditions == "field" and not controller.endswith("+ekf"):
         raise ParameterError(f"controller {controller!r} is state feedback: under field conditions it has no "
                              f"state to act on; use {controller}+ekf")
+    if conditions == "field" and not field_available():
+        raise ParameterError("conditions='field' needs the field simulator (event detection from measurements), "
+                             "which this build does not have; valid here: ideal")
+
+
+def field_available() -> bool:
+    """Whether :func:`vibctl.simulate.simulate` runs field conditions (DESIGN section 6)."""
+    import inspect
+
+    from ..simulate import simulate
+
+    return "conditions" in inspect.signature(simulate).parameters
 
 
 def check_out_dir(out) -> Path:
@@ -83,7 +96,7 @@ def export_controller(model, controller: str, out, *, preset: str | None = None,
     >>> meta["name"], meta["ny"] == m.nx
     ('lqr_drive', True)
     """
-    _check_name(controller, conditions)
+    validate_request(controller, conditions)
     if not (np.isfinite(dt) and 1e-4 <= dt <= 0.05):
         raise ParameterError(f"dt={dt!r} s out of range; valid [1e-4, 0.05] s")
     out = check_out_dir(out)
