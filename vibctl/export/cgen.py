@@ -128,8 +128,7 @@ def header_text(cname, controller, preset, version, dt, ny, nu, np_, nx, nz, fie
                          guard=cname.upper() + "_H", fields=fields)
 
 
-def state_fields(cname: str, has_ekf: bool, sz, nf: int, work: dict) -> str:
-    CN = cname.upper()
+def state_fields(cname: str, has_ekf: bool, sz, nf: int, work: dict, np_: int) -> str:
     f = []
     if has_ekf:
         nz = sz.nx + sz.ns
@@ -139,15 +138,15 @@ def state_fields(cname: str, has_ekf: bool, sz, nf: int, work: dict) -> str:
               f"  double z_good[{nz}];     /* last finite estimate (restart point) */",
               f"  double z_tmp[{nz}];",
               f"  double P_tmp[{npl}];",
-              f"  double p_prev[{CN}_NP];",
+              f"  double p_prev[{np_}];",
               "  double nis;              /* normalised innovation squared of the last update */",
               "  int have_prev;"]
-    f += [f"  double p[{CN}_NP];        /* schedule in use */",
-          f"  double u_prev[{CN}_NU];   /* command of the last sample */",
+    f += [f"  double p[{np_}];        /* schedule in use */",
+          f"  double u_prev[{sz.nu}];   /* command of the last sample */",
           f"  double ref[{sz.nx}];       /* reference of the state deviation */",
           f"  double c[{sz.nc}];         /* controller states (filters, input integrals, delayed command) */",
           f"  double w[{sz.nw}];         /* tooth-line feedforward states */",
-          f"  double u_off[{CN}_NU];",
+          f"  double u_off[{sz.nu}];",
           "  double moving;           /* reference still moving toward the configuration's trim */",
           f"  double flags_prev[{nf}];",
           f"  unsigned char flags[{nf}]; /* strip-presence configuration in use */",

@@ -4,11 +4,13 @@
 :func:`vibctl.simulate.simulate` on the nonlinear plant with the C controller
 applying its commands and the Python controller (and its EKF) fed the same
 readings, schedule and applied commands at every sample, so the two cannot drift
-apart through different histories.  ``DIR/check.json``: ``max_abs_diff_u`` (largest
+apart through different histories; a second run with the C controller alone in the
+loop (same seed) gives the step times.  ``DIR/check.json``: ``max_abs_diff_u`` (largest
 difference between the C and the Python torque commands -- torque trims and looper
-torques -- over the run, N m; the speed trims are reported apart, rad/s), ``c_step_us_median``, ``c_step_us_max`` (the C step alone,
-``clock_gettime`` around ``NAME_step``), ``state_bytes``, and the figures they
-assume.
+torques -- over the run, N m; the speed trims are reported apart, rad/s), ``c_step_us_median``,
+``c_step_us_max`` (``clock_gettime`` around ``NAME_step``, C alone in the loop; the
+median with the shadow interleaved is ``c_step_us_median_with_shadow``),
+``state_bytes`` (``sizeof`` of the state struct), and the figures they assume.
 """
 from __future__ import annotations
 
@@ -72,6 +74,12 @@ class ShadowPair:
         return self.c.stats()
 
 
+def _skip_first(step_ns) -> np.ndarray:
+    """Step times without the first call (cold caches, page faults)."""
+    a = np.asarray(step_ns, dtype=float)
+    return a[1:] if a.size > 1 else a
+
+
 def _torque_limit(model) -> float:
     return float(min(s.T_M_max for s in model.mill.stands))
 
@@ -103,7 +111,12 @@ def check_export(folder, model, *, scenario: str = "tail-out", seed: int = 0, du
     kw = {} if conditions == "ideal" else {"conditions": conditions}
     r = simulate(model, get_scenario(scenario), pair, dt=c.meta["dt"], seed=seed, duration=duration, **kw)
     D = np.array(pair.diff)
-    ns = np.array(c.step_ns[1:]) if len(c.step_ns) > 1 else np.array(c.step_ns)  # first call: cold caches
+    ns_shadow = _skip_first(c.step_ns)
+    # timing run: the C controller alone in the loop (as on a drive); with the Python design
+    # interleaved, its memory traffic evicts the C step's code and data between samples
+    c_alone = load(folder)
+    simulate(model, get_scenario(scenario), c_alone, dt=c.meta["dt"], seed=seed, duration=duration, **kw)
+    ns = _skip_first(c_alone.step_ns)
     limit = _torque_limit(model)
     torque_cols = [i for i, n in enumerate(model.input_names) if n.endswith(("torque_trim", "looper_torque"))]
     speed_cols = [i for i, n in enumerate(model.input_names) if n.endswith("speed_trim")]
@@ -113,6 +126,8 @@ def check_export(folder, model, *, scenario: str = "tail-out", seed: int = 0, du
         "c_step_us_median": float(np.median(ns) / 1e3),
         "c_step_us_max": float(ns.max() / 1e3),
         "state_bytes": int(c.state_bytes),
+        "c_step_us_median_with_shadow": float(np.median(ns_shadow) / 1e3),
+        "c_step_us_p90": float(np.percentile(ns, 90) / 1e3),
         "max_abs_diff_speed_trim_rad_s": float(D[:, speed_cols].max()) if D.size and speed_cols else 0.0,
         "torque_limit_Nm": limit,
         "tolerance_Nm": TOLERANCE_OF_LIMIT * limit,

@@ -123,7 +123,7 @@ def export_controller(model, controller: str, out, *, preset: str | None = None,
         li = lower_index(nz)
         ekf_data = {"z0": est.ekf.x[:, 0].copy(), "P0_lower": est.ekf.P.ravel(order="F")[li]}
     numerics, work = generated_numerics(cname, functions)
-    fields = state_fields(cname, has_ekf, sz, len(tables.flag_index), work)
+    fields = state_fields(cname, has_ekf, sz, len(tables.flag_index), work, model.np_)
     dims = {"ny": len(y_names), "np": model.np_}
     h = header_text(cname, controller, preset, __version__, dt, len(y_names), model.nu, model.np_, model.nx,
                     model.nx + len(model.stands) if has_ekf else model.nx, fields)

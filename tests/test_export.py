@@ -1,0 +1,123 @@
+"""Exported controllers: the generated C compiles warning-free and commands what the Python design commands.
+
+The closed-loop checks run the compiled C on the nonlinear plant with the Python controller
+(and its EKF) in shadow, fed the same readings, schedule and applied commands: the target is
+a command difference <= 1e-6 of the torque limit over the whole run (DESIGN section 9).  Both
+sides evaluate the same functions in double precision; what is left is rounding (observed
+1e-10 .. 1e-7 N m), so the tolerance has five or more orders of magnitude of margin and still
+fails at once on a wrong table entry, a wrong signal order or a scheduling slip.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import re
+
+import numpy as np
+import pytest
+
+from vibctl.cli import main
+from vibctl.codegen import have_compiler
+from vibctl.export import ShadowPair, check_export, export_controller, load
+from vibctl.export.cgen import c_identifier
+from vibctl.registry import make_controller
+from vibctl.scenarios import get_scenario
+from vibctl.simulate import simulate
+
+needs_cc = pytest.mark.skipif(not have_compiler(), reason="no C compiler (gcc or $CC) on this machine: "
+                                                          "the export cannot be compiled and run")
+
+
+def test_c_identifier():
+    assert c_identifier("lqr-drive+ekf") == "lqr_drive_ekf"
+    assert c_identifier("lqr-tension") == "lqr_tension"
+
+
+@pytest.mark.parametrize("args, word", [
+    (["--controller", "nope"], "unknown controller 'nope'"),
+    (["--controller", "lqr-drive", "--conditions", "field"], "use lqr-drive+ekf"),
+    (["--controller", "pi"], "cannot be exported"),
+    (["--controller", "lqr-drive", "--out", "/proc/no/such/dir"], "--out"),
+    (["--controller", "lqr-drive", "--scenario", "nope"], "unknown scenario"),
+])
+def test_bad_export_requests_are_one_line_exit_2(args, word, capsys, tmp_path):
+    argv = ["export", "--preset", "csp-f3"] + args
+    if "--out" not in args:
+        argv += ["--out", str(tmp_path / "x")]
+    rc = main(argv)
+    err = capsys.readouterr().err
+    assert rc == 2
+    assert len(err.strip().splitlines()) == 1 and word in err, err
+
+
+def test_export_files_are_self_contained(f3_model, tmp_path):
+    meta = export_controller(f3_model, "lqr-drive+ekf", tmp_path, scenario="tail-out")
+    c = (tmp_path / "lqr_drive_ekf.c").read_text()
+    h = (tmp_path / "lqr_drive_ekf.h").read_text()
+    assert set(re.findall(r'#include\s*[<"]([^>"]+)[>"]', c)) == {"lqr_drive_ekf.h", "math.h", "string.h"}
+    assert not re.search(r"\b(malloc|calloc|realloc|free)\s*\(", c)  # no dynamic memory at all
+    for api in ("int lqr_drive_ekf_init(lqr_drive_ekf_state *s)", "int lqr_drive_ekf_reset(lqr_drive_ekf_state *s)",
+                "int lqr_drive_ekf_step(lqr_drive_ekf_state *s, const double *y, double *u)"):
+        assert api in h
+    readme = (tmp_path / "README.md").read_text()
+    for n in meta["y_names"] + meta["u_names"]:  # every signal documented with its index
+        assert f"`{n}`" in readme
+    assert meta["ny"] == 2 and meta["nu"] == f3_model.nu
+
+
+@needs_cc
+def test_ekf_export_matches_python_in_closed_loop(f3_model, tmp_path):
+    """csp-f3 tail-out (boundary back tension lost at 1.0 s into the run): C vs Python, seed 0."""
+    export_controller(f3_model, "lqr-drive+ekf", tmp_path, scenario="tail-out")
+    doc = check_export(tmp_path, f3_model, scenario="tail-out", seed=0)
+    saved = json.loads((tmp_path / "check.json").read_text())
+    assert saved["max_abs_diff_u"] == doc["max_abs_diff_u"]
+    assert {"max_abs_diff_u", "c_step_us_median", "c_step_us_max", "state_bytes"} <= set(saved)
+    assert doc["samples"] == 2000 and doc["status"] == "ok"
+    assert doc["max_abs_diff_u"] <= 1e-6 * doc["torque_limit_Nm"]
+    assert doc["c_counters"]["switches"] == 1  # the gain really switched at tail-out, in C as in Python
+    assert doc["state_bytes"] == json.loads((tmp_path / "export.json").read_text())["state_bytes_lp64"]
+
+
+@needs_cc
+def test_missing_readings_degrade_like_python(f3_model, tmp_path):
+    """A 20 ms motor-torque dropout (NaN): the C step reports FALLBACK and its reduced EKF update
+    commands what the Python filter's partial update commands."""
+    export_controller(f3_model, "lqr-drive+ekf", tmp_path, scenario="impact")
+    c = load(tmp_path)
+    ctrl, est = make_controller("lqr-drive+ekf")
+    pair = ShadowPair(c, ctrl, est)
+
+    class Dropout:
+        name, speed_loop = "dropout", True
+
+        def reset(self, ctx):
+            self.k = 0
+            pair.reset(ctx)
+
+        def __call__(self, obs):
+            self.k += 1
+            if 300 <= self.k < 320:
+                y = obs.y.copy()
+                y[1] = np.nan  # F3.motor_torque
+                obs = dataclasses.replace(obs, y=y)
+            return pair(obs)
+
+    r = simulate(f3_model, get_scenario("impact"), Dropout(), duration=0.8)
+    assert r.status == "ok"
+    assert c.statuses[299:319] == [1] * 20 and set(c.statuses[:299] + c.statuses[320:]) == {0}
+    assert c.counters()["missing_samples"] == 20
+    assert np.max(pair.diff) <= 1e-6 * 4e6
+
+
+@needs_cc
+def test_state_feedback_tension_export_runs_in_simulate(mill_model, tmp_path):
+    """lqr-tension (speed trims, looper torques, the force-holding looper offset after tail-out) on
+    csp-f2-f4: the C controller loaded into ``simulate`` against the Python controller in shadow."""
+    export_controller(mill_model, "lqr-tension", tmp_path, scenario="tail-out")
+    doc = check_export(tmp_path, mill_model, scenario="tail-out")
+    assert doc["status"] == "ok"
+    assert doc["max_abs_diff_u"] <= 1e-6 * doc["torque_limit_Nm"]
+    # speed trims: 1e-6 of their +-2 % limit at ~100 rad/s motor speed
+    assert doc["max_abs_diff_speed_trim_rad_s"] <= 1e-6 * 2.0
+    assert doc["c_counters"]["switches"] == 1
