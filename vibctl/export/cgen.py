@@ -128,21 +128,31 @@ def header_text(cname, controller, preset, version, dt, ny, nu, np_, nx, nz, fie
                          guard=cname.upper() + "_H", fields=fields)
 
 
-def state_fields(cname: str, has_ekf: bool, sz, nf: int, work: dict, np_: int) -> str:
+def state_fields(cname: str, has_ekf: bool, sz, nf: int, work: dict, np_: int, ekf: dict | None = None) -> str:
     f = []
     if has_ekf:
         nz = sz.nx + sz.ns
         npl = nz * (nz + 1) // 2
-        f += [f"  double z[{nz}];          /* estimate [x; d]: plant states, extra load torque per stand (N m) */",
-              f"  double P[{npl}];         /* covariance, lower triangle column by column */",
-              f"  double z_good[{nz}];     /* last finite estimate (restart point) */",
+        D = ekf["delay"] + 1  # entries: the delay line plus the interval just appended
+        f += [f"  double z[{nz}];          /* filter estimate [x; d] at the readings' time (d: extra load torque per stand, N m) */",
+              f"  double P[{npl}];         /* its covariance, lower triangle column by column */",
+              f"  double zf[{nz}];         /* estimate forward-predicted to the sample time */",
               f"  double z_tmp[{nz}];",
               f"  double P_tmp[{npl}];",
               f"  double p_prev[{np_}];",
+              f"  double hist_u[{D * sz.nu}];  /* inputs and schedules of the samples since the readings' time */",
+              f"  double hist_p[{D * np_}];",
+              f"  double innov[{ekf['ny']}];",
+              f"  double s_innov[{ekf['ny']}];",
+              f"  double tff[{sz.ns}];",
               "  double nis;              /* normalised innovation squared of the last update */",
-              "  int have_prev;"]
+              f"  int streak[{ekf['ny']}];      /* consecutive gate rejections per reading */",
+              "  int n_hist;",
+              "  int have_prev;",
+              "  long rejected;           /* readings rejected by the innovation gate */"]
     f += [f"  double p[{np_}];        /* schedule in use */",
-          f"  double u_prev[{sz.nu}];   /* command of the last sample */",
+          f"  double u_prev[{sz.nu}];   /* command returned by the last call */",
+          f"  double u_act[{sz.nu}];    /* command that acted during the last sample */",
           f"  double ref[{sz.nx}];       /* reference of the state deviation */",
           f"  double c[{sz.nc}];         /* controller states (filters, input integrals, delayed command) */",
           f"  double w[{sz.nw}];         /* tooth-line feedforward states */",
@@ -192,12 +202,14 @@ RUNTIME = """
 #define NF_ {nf}
 #define NCFG_ {ncfg}
 #define DEBOUNCE_ {debounce}
+#define COMP_DELAY_ {comp}
+{ekf_defs}
 {tables}
 typedef struct {{
   const int *flags;
   int nc;
   const int *active;
-  const double *M, *Bc, *lo, *hi, *ffL, *ffH, *ffW, *Kw, *Sd, *Sel, *ref_target, *u_off_target;
+  const double *M, *Bc, *lo, *hi, *ffL, *ffH, *ffW, *Kw, *Sd, *Sel, *ref_target, *u_off_target, *trim_x;
   double has_ff, delay;
 }} cfg_t_;
 
@@ -310,6 +322,8 @@ int {cname}_step(struct_t_ *s, const double *y, double *u)
       break;
     }}
   }}
+  /* the command that acts during the next sample: this one, or under a computation delay the last one */
+  memcpy(s->u_act, COMP_DELAY_ ? s->u_prev : u_n, sizeof s->u_act);
   for (i = 0; i < NU_; ++i) u[i] = s->u_prev[i] = u_n[i];
   return status;
 }}
@@ -317,20 +331,37 @@ int {cname}_step(struct_t_ *s, const double *y, double *u)
 
 INIT_EKF = """\
   memcpy(s->z, Z_INIT_, sizeof s->z);
-  memcpy(s->z_good, Z_INIT_, sizeof s->z_good);
+  memcpy(s->zf, Z_INIT_, sizeof s->zf);
   memcpy(s->P, P0_, sizeof s->P);
-  s->have_prev = 0;"""
+  s->have_prev = 0;
+  s->n_hist = 0;"""
 
 STEP_EKF = """\
   {{
     double yc[NY_], mask[NY_];
-    int n_ok = 0;
-    if (s->have_prev) {{ /* prior from the last sample's command and schedule */
-      s->arg[0] = s->z; s->arg[1] = s->P; s->arg[2] = s->u_prev; s->arg[3] = s->p_prev;
+    int n_ok = 0, j, k, fine;
+    if (s->have_prev) {{ /* the interval since the last sample: its input and schedule */
+      double *uu = s->hist_u + NU_ * s->n_hist, *pp = s->hist_p + NP_ * s->n_hist;
+      memcpy(uu, s->u_act, sizeof s->u_act);
+      memcpy(pp, s->p_prev, sizeof s->p_prev);
+#if HAS_AUTO_
+      /* the model's speed loop opened, the basic automation's torque that acted as input */
+      pp[I_SL_] = 0.0;
+      s->arg[0] = pp; s->res[0] = s->tff;
+      {cname}_ffwd(s->arg, s->res, s->iw, s->w_work, 0);
+      for (j = 0; j < NS_; ++j) uu[IUT_[j]] += y[NY_ + j] - s->z[IXI_[j]] - s->tff[j];
+#endif
+      s->n_hist++;
+    }}
+    if (s->n_hist > DELAY_) {{ /* prior at the readings' time */
+      s->arg[0] = s->z; s->arg[1] = s->P; s->arg[2] = s->hist_u; s->arg[3] = s->hist_p;
       s->res[0] = s->z_tmp; s->res[1] = s->P_tmp;
       {cname}_ekf_predict(s->arg, s->res, s->iw, s->w_work, 0);
       memcpy(s->z, s->z_tmp, sizeof s->z);
       memcpy(s->P, s->P_tmp, sizeof s->P);
+      s->n_hist--;
+      memmove(s->hist_u, s->hist_u + NU_, sizeof(double) * NU_ * (size_t)s->n_hist);
+      memmove(s->hist_p, s->hist_p + NP_, sizeof(double) * NP_ * (size_t)s->n_hist);
     }}
     for (i = 0; i < NY_; ++i) {{ /* a missing reading (NaN) is left out of this update */
       int ok = isfinite(y[i]) != 0;
@@ -339,6 +370,27 @@ STEP_EKF = """\
       n_ok += ok;
     }}
     if (n_ok < NY_) {{ s->missing_samples++; status = {CN}_FALLBACK; }}
+#if HAS_GATE_
+    if (n_ok > 0) {{ /* chi-square gate per reading; a channel rejected GATE_RESET_ times running is re-opened */
+      s->arg[0] = s->z; s->arg[1] = s->P; s->arg[2] = yc; s->res[0] = s->innov; s->res[1] = s->s_innov;
+      {cname}_ekf_gate(s->arg, s->res, s->iw, s->w_work, 0);
+      for (i = 0; i < NY_; ++i) {{
+        int bad = mask[i] > 0.5 && !(s->innov[i] * s->innov[i] <= GATE_ * s->s_innov[i]);
+        int lost = bad && s->streak[i] + 1 >= GATE_RESET_;
+        s->streak[i] = bad ? s->streak[i] + 1 : 0;
+        if (lost) {{
+          int c = H_IDX_[i];
+          for (k = 0; k < NZ_; ++k) {{
+            int a = k > c ? k : c, b = k > c ? c : k, e = b * NZ_ - b * (b - 1) / 2 + (a - b);
+            s->P[e] = (k == c) ? P0_[e] : 0.0;
+          }}
+          s->streak[i] = 0;
+          bad = 0;
+        }}
+        if (bad) {{ s->rejected++; mask[i] = 0.0; n_ok--; status = {CN}_FALLBACK; }}
+      }}
+    }}
+#endif
     if (n_ok > 0) {{
       s->arg[0] = s->z; s->arg[1] = s->P; s->arg[2] = yc; s->arg[3] = mask;
       s->res[0] = s->z_tmp; s->res[1] = s->P_tmp; s->res[2] = &s->nis;
@@ -346,19 +398,35 @@ STEP_EKF = """\
       memcpy(s->z, s->z_tmp, sizeof s->z);
       memcpy(s->P, s->P_tmp, sizeof s->P);
     }}
-    for (i = 0; i < NZ_ && isfinite(s->z[i]); ++i) {{}}
-    if (i < NZ_) {{ /* diverged: restart from the last finite estimate with the initial covariance */
-      memcpy(s->z, s->z_good, sizeof s->z);
+    fine = 1;  /* finite, within the physical bounds around the trim, variances >= 0 */
+    for (i = 0; i < NZ_; ++i)
+      if (!(fabs(s->z[i] - ZREF_[i]) <= BOUND_[i])) fine = 0;
+    for (j = 0; j < NZ_; ++j)
+      if (!(s->P[j * NZ_ - j * (j - 1) / 2] >= 0.0)) fine = 0;
+    if (!fine) {{ /* restart at the trim of the configuration the schedule names, initial covariance */
+      const double *xr = X_INIT_;
+      for (k = 0; k < NCFG_; ++k) {{
+        for (j = 0; j < NF_ && CFG_[k].flags[j] == (s->p[FLAG_INDEX_[j]] > 0.5); ++j) {{}}
+        if (j == NF_) {{ xr = CFG_[k].trim_x; break; }}
+      }}
+      for (i = 0; i < NZ_; ++i) s->z[i] = i < NX_ ? xr[i] : 0.0;
       memcpy(s->P, P0_, sizeof s->P);
+      for (i = 0; i < NY_; ++i) s->streak[i] = 0;
       s->restarts++;
+      s->n_hist = 0;
       status = {CN}_FAULT;
-    }} else {{
-      memcpy(s->z_good, s->z, sizeof s->z);
     }}
     memcpy(s->p_prev, s->p, sizeof s->p_prev);
     s->have_prev = 1;
-    x = s->z;
-    d = s->z + NX_;
+    memcpy(s->zf, s->z, sizeof s->zf);
+    for (k = 0; k < s->n_hist; ++k) {{ /* forward prediction through the measurement delay (mean only) */
+      s->arg[0] = s->zf; s->arg[1] = s->hist_u + NU_ * k; s->arg[2] = s->hist_p + NP_ * k;
+      s->res[0] = s->z_tmp;
+      {cname}_ekf_mean(s->arg, s->res, s->iw, s->w_work, 0);
+      memcpy(s->zf, s->z_tmp, sizeof s->zf);
+    }}
+    x = s->zf;
+    d = s->zf + NX_;
   }}"""
 
 STEP_SF = """\
@@ -374,23 +442,37 @@ def source_text(cname, controller, preset, version, numerics, tables, has_ekf, e
     tab.append(c_array("int", "FLAG_INDEX_", tables.flag_index))
     tab.append(c_array("double", "P_INIT_", tables.p0))
     tab.append(c_array("double", "X_INIT_", tables.x0))
+    ekf_defs = ""
     if has_ekf:
-        tab.append(c_array("double", "Z_INIT_", ekf_data["z0"]))
-        tab.append(c_array("double", "P0_", ekf_data["P0_lower"]))
+        e = ekf_data
+        tab.append(c_array("double", "Z_INIT_", e["z0"]))
+        tab.append(c_array("double", "P0_", e["P0_lower"]))
+        tab.append(c_array("double", "ZREF_", e["zref"]))
+        tab.append(c_array("double", "BOUND_", np.where(np.isfinite(e["bound"]), e["bound"], 1e300)))
+        tab.append(c_array("int", "H_IDX_", e["h_index"]))
+        if e["auto"]:
+            tab.append(c_array("int", "IUT_", e["iuT"]))
+            tab.append(c_array("int", "IXI_", e["ixI"]))
+        ekf_defs = "\n".join([f"#define DELAY_ {e['delay']}", f"#define HAS_AUTO_ {int(e['auto'])}",
+                              f"#define I_SL_ {e['i_sl']}", f"#define HAS_GATE_ {int(e['gate'] is not None)}",
+                              f"#define GATE_ {_lit(e['gate'] or 0.0)}", f"#define GATE_RESET_ {e['gate_reset']}"])
     else:
         tab.append(c_array("double", "ZERO_D_", np.zeros(sz.ns)))
     rows = []
     for k, c in enumerate(tables.configs):
-        for nm in ("M", "Bc", "lo", "hi", "ffL", "ffH", "ffW", "Kw", "Sd", "Sel", "ref_target", "u_off_target"):
+        for nm in ("M", "Bc", "lo", "hi", "ffL", "ffH", "ffW", "Kw", "Sd", "Sel", "ref_target", "u_off_target",
+                   "trim_x"):
             tab.append(c_array("double", f"{nm}_{k}_", getattr(c, nm)))
         tab.append(c_array("int", f"FLAGS_{k}_", c.flags))
         tab.append(c_array("int", f"ACTIVE_{k}_", c.active))
         rows.append(f"  {{FLAGS_{k}_, {c.nc}, ACTIVE_{k}_, M_{k}_, Bc_{k}_, lo_{k}_, hi_{k}_, ffL_{k}_, ffH_{k}_, ffW_{k}_, "
-                    f"Kw_{k}_, Sd_{k}_, Sel_{k}_, ref_target_{k}_, u_off_target_{k}_, {_lit(c.has_ff)}, {_lit(c.delay)}}}")
+                    f"Kw_{k}_, Sd_{k}_, Sel_{k}_, ref_target_{k}_, u_off_target_{k}_, trim_x_{k}_, {_lit(c.has_ff)}, "
+                    f"{_lit(c.delay)}}}")
     CN = cname.upper()
-    rt = RUNTIME.format(cname=cname, CN=CN, nx=sz.nx, nu=sz.nu, ny=dims["ny"], np=dims["np"], ns=sz.ns, nz=nz,
+    rt = RUNTIME.format(cname=cname, CN=CN, nx=sz.nx, nu=sz.nu, ny=dims["ny_read"], np=dims["np"], ns=sz.ns, nz=nz,
                         npl=nz * (nz + 1) // 2, m=sz.m, nc=sz.nc, nw=sz.nw, nf=len(tables.flag_index),
                         ncfg=len(tables.configs), debounce=tables.debounce, tables="\n".join(tab),
+                        comp=int(tables.comp_delay), ekf_defs=ekf_defs,
                         cfg_rows=",\n".join(rows),
                         init_ekf=INIT_EKF if has_ekf else "",
                         step_ekf=STEP_EKF.format(cname=cname, CN=CN) if has_ekf else STEP_SF)

@@ -48,26 +48,29 @@ class ShadowPair:
         self.diff: list[np.ndarray] = []
         self.u_py: list[np.ndarray] = []
 
+    measurement_only = True
+
     def reset(self, ctx) -> None:
         self.c.reset(ctx)
         self.py.reset(ctx)
         self._names = measurement_names(ctx.model)
         if self.est is not None:
             self.est.reset(ctx, self._names)
-        self._u_prev = np.zeros(ctx.model.nu)
+        # the command that acted during the last sample (a computation delay postpones it)
+        self._queue = [np.zeros(ctx.model.nu)] * (1 + int(getattr(ctx, "comp_delay_steps", 0) or 0))
         self.diff, self.u_py = [], []
 
     def __call__(self, obs) -> np.ndarray:
         u_c = self.c(obs)
         if self.est is not None:
-            xh, d = self.est.update(obs.y, self._u_prev, obs.p, obs.t)
+            xh, d = self.est.update(obs.y, self._queue[0], obs.p, obs.t)
             o = Observation(t=obs.t, x=xh, y=obs.y, y_names=obs.y_names, p=obs.p, d=d)
         else:
             o = obs
         u_p = np.asarray(self.py(o), dtype=float).ravel()
         self.diff.append(np.abs(u_c - u_p))
         self.u_py.append(u_p)
-        self._u_prev = u_c
+        self._queue = self._queue[1:] + [u_c]
         return u_c
 
     def stats(self) -> dict:

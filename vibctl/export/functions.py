@@ -29,7 +29,7 @@ import numpy as np
 
 from ..params import ParameterError
 
-__all__ = ["ekf_predict", "ekf_update", "lqr_law", "LawSizes"]
+__all__ = ["ekf_predict", "ekf_update", "ekf_mean", "ekf_gate", "load_feedforward_function", "lqr_law", "LawSizes"]
 
 
 def _sym_lower(name: str, n: int):
@@ -77,6 +77,42 @@ def ekf_predict(model, step_sx: ca.Function, Q: np.ndarray, name: str) -> ca.Fun
     Pl, P = _sym_lower("P", nz)
     Pn = ca.mtimes([F, P, F.T]) + ca.DM(Q)
     return ca.Function(name, [z, Pl, u, p], [z_next, _lower(Pn)], ["z", "P", "u", "p"], ["z_next", "P_next"])
+
+
+def ekf_mean(step_sx: ca.Function, name: str) -> ca.Function:
+    """``(z, u, p) -> z_next``: the mean-only prediction (forward prediction through a measurement delay)."""
+    z = ca.SX.sym("z", step_sx.size1_in(0))
+    u = ca.SX.sym("u", step_sx.size1_in(1))
+    p = ca.SX.sym("p", step_sx.size1_in(2))
+    z_next, _ = step_sx(z, u, p, 0.0)
+    return ca.Function(name, [z, u, p], [z_next], ["z", "u", "p"], ["z_next"])
+
+
+def ekf_gate(h_index, R: np.ndarray, nz: int, name: str) -> ca.Function:
+    """``(z, P, y) -> (innov, s)``: innovation ``y - z[h]`` and its variance ``P_hh + R_hh`` per reading
+    (the chi-square gate of :class:`~vibctl.estimation.MillEKF` compares ``innov**2`` with ``gate * s``)."""
+    h_index = [int(i) for i in h_index]
+    r = np.diag(np.asarray(R, dtype=float))
+    z = ca.SX.sym("z", nz)
+    Pl, P = _sym_lower("P", nz)
+    y = ca.SX.sym("y", len(h_index))
+    s = ca.vertcat(*[P[i, i] + r[k] for k, i in enumerate(h_index)])
+    return ca.Function(name, [z, Pl, y], [y - z[h_index], s], ["z", "P", "y"], ["innov", "s"])
+
+
+def load_feedforward_function(model, x_ref: np.ndarray, name: str) -> ca.Function:
+    """``p -> T_ff``: the set-up load-torque feedforward per stand (N m) of
+    :func:`vibctl.automation.load_feedforward` (the model's ``torque_ref`` output with the
+    speed loop opened, the speed integrators at zero, no input)."""
+    p = ca.SX.sym("p", model.np_)
+    x = np.array(x_ref, dtype=float).copy()
+    for s in model.stands:
+        x[model.index(f"{s}.speed_int")] = 0.0
+    i_sl = model.schedule_index("speed_loop")
+    p_open = ca.vertcat(*[ca.SX(0) if i == i_sl else p[i] for i in range(model.np_)])
+    y = model.y(ca.DM(x), ca.DM.zeros(model.nu), p_open, 0.0)
+    rows = [model.output_index(f"{s}.torque_ref") for s in model.stands]
+    return ca.Function(name, [p], [y[rows]], ["p"], ["T_ff"])
 
 
 def _forward(U, B):
@@ -152,7 +188,7 @@ class LawSizes:
         self.nx, self.nu, self.ns, self.m, self.nc, self.nw = int(nx), int(nu), int(ns), int(m), int(nc), int(nw)
 
 
-def lqr_law(sz: LawSizes, a_ref: float, state_scale: np.ndarray, name: str) -> ca.Function:
+def lqr_law(sz: LawSizes, a_ref: float, state_scale: np.ndarray, name: str, comp_delay: bool = False) -> ca.Function:
     """One sample of the LQR runtime of :mod:`vibctl.controllers.lqr` with the design as data.
 
     Inputs: ``x`` (state the law acts on), ``ref``, ``c`` (controller states), ``w``
@@ -164,7 +200,9 @@ def lqr_law(sz: LawSizes, a_ref: float, state_scale: np.ndarray, name: str) -> c
     ``u_off_target``.
 
     Outputs: ``u`` (plant input vector), the next ``ref``, ``c``, ``w``, ``u_off``,
-    ``moving`` and ``saturated`` (1 if a command was clipped).
+    ``moving`` and ``saturated`` (1 if a command was clipped).  With ``comp_delay`` (a
+    computation delay designed in, field conditions) the command is the delayed-input
+    state of the *next* sample, as the Python controller returns it.
     """
     nx, nu, ns, m, nc, nw = sz.nx, sz.nu, sz.ns, sz.m, sz.nc, sz.nw
     S = ca.SX.sym
@@ -187,7 +225,10 @@ def lqr_law(sz: LawSizes, a_ref: float, state_scale: np.ndarray, name: str) -> c
     dv = vs - v
     c_new = c_new + ca.mtimes(Bc, dv)
     saturated = ca.mmax(ca.fabs(dv)) > 0
-    applied = ca.if_else(delay > 0.5, ca.mtimes(Sd, c), vs)
+    if comp_delay:
+        applied = ca.mtimes(Sd, c_new)
+    else:
+        applied = ca.if_else(delay > 0.5, ca.mtimes(Sd, c), vs)
     # reference: toward the configuration's trim, snapped once within 1e-9 of the state scale
     ref1 = ref + a_ref * (ref_target - ref)
     uo1 = u_off + a_ref * (u_off_target - u_off)

@@ -105,7 +105,7 @@ int {cn}_h_step({cn}_state *s, const double *y, const double *p, double *u, doub
 void {cn}_h_counters(const {cn}_state *s, long *out)
 {{
   out[0] = s->restarts; out[1] = s->missing_samples; out[2] = s->fallbacks; out[3] = s->switches;
-  out[4] = s->saturated_samples;
+  out[4] = s->saturated_samples; out[5] = {rejected};
 }}
 """
 
@@ -120,7 +120,7 @@ def build_library(folder) -> Path:
     src, hdr = folder / f"{cn}.c", folder / f"{cn}.h"
     if not (src.exists() and hdr.exists()):
         raise ExportError(f"{str(folder)!r} lacks {cn}.c / {cn}.h")
-    harness = HARNESS.format(cn=cn)
+    harness = HARNESS.format(cn=cn, rejected="s->rejected" if meta["estimator"] else "0")
     obj = _object(src)
     key = hashlib.sha1(obj.name.encode() + harness.encode()).hexdigest()[:16]
     lib = cache_dir() / f"export_{cn}_{key}.so"
@@ -161,6 +161,7 @@ class ExportedController:
     """
 
     speed_loop = True
+    measurement_only = True  # an exported +ekf controller reads readings only
 
     def __init__(self, folder):
         folder = Path(folder)
@@ -190,6 +191,10 @@ class ExportedController:
                                  f"the run's model {m.mill.name} has other signals")
         if abs(ctx.dt - self.meta["dt"]) > 1e-12:
             raise ParameterError(f"dt={ctx.dt!r} s; the export runs at {self.meta['dt']!r} s")
+        if self.meta["automation_inputs"] and getattr(ctx, "automation", None) is None:
+            raise ParameterError(f"export {self.meta['name']} was made for field conditions (it reads the basic "
+                                 "automation's torque); run it with conditions='field'")
+        self._ctx = ctx
         self._init(self._state)
         self.step_ns, self.statuses = [], []
 
@@ -206,17 +211,22 @@ class ExportedController:
         return self._u.copy()
 
     def __call__(self, obs) -> np.ndarray:
-        return self.step(obs.x if self._sf else obs.y, obs.p)
+        if self._sf:
+            return self.step(obs.x, obs.p)
+        if self.meta["automation_inputs"]:  # + the torque the basic automation applied over the last sample
+            return self.step(np.concatenate([obs.y, self._ctx.automation.applied]), obs.p)
+        return self.step(obs.y, obs.p)
 
     def counters(self) -> dict:
-        out = (ctypes.c_long * 5)()
+        out = (ctypes.c_long * 6)()
         self._counters(self._state, out)
-        return dict(zip(("restarts", "missing_samples", "fallbacks", "switches", "saturated_samples"), map(int, out)))
+        names = ("restarts", "missing_samples", "fallbacks", "switches", "saturated_samples", "rejected")
+        return dict(zip(names, map(int, out)))
 
     def stats(self) -> dict:
         c = self.counters()
         return {"failures": 0, "fallbacks": c["fallbacks"], "estimator_restarts": c["restarts"],
-                "saturated_samples": c["saturated_samples"]}
+                "rejected_measurements": c["rejected"], "saturated_samples": c["saturated_samples"]}
 
 
 def load(folder) -> ExportedController:

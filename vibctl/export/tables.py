@@ -29,13 +29,34 @@ __all__ = ["ConfigTable", "LQRTables", "lqr_tables", "run_context"]
 STANDARD_PASSES = ("steady", "bite", "tail-out", "impact")
 
 
-def run_context(model, scenario, dt: float, controller) -> Context:
-    """The :class:`Context` :func:`vibctl.simulate.simulate` builds for ``scenario`` (initial trim)."""
-    t = scenario.times(dt)
-    P = scenario.schedule(model, t[:1])
-    if not controller.speed_loop:
-        P[model.schedule_index("speed_loop")] = 0.0
-    return Context(model=model, trim=solve_trim(model, P[:, 0]), dt=dt)
+class _Probe:
+    """Records the :class:`Context` :func:`vibctl.simulate.simulate` builds, and applies nothing."""
+
+    measurement_only = True
+
+    def __init__(self, speed_loop: bool):
+        self.name, self.speed_loop, self.ctx = "probe", speed_loop, None
+
+    def reset(self, ctx):
+        self.ctx = ctx
+        self._u = np.zeros(ctx.model.nu)
+
+    def __call__(self, obs):
+        return self._u
+
+
+def run_context(model, scenario, dt: float, controller, conditions: str = "ideal", seed: int = 0) -> Context:
+    """The :class:`Context` :func:`vibctl.simulate.simulate` gives a controller on ``scenario``.
+
+    Taken from a one-sample run, so that the initial (under field conditions: detected)
+    schedule, its trim, the delays and the basic automation are exactly the simulator's.
+    """
+    from ..simulate import simulate
+
+    probe = _Probe(controller.speed_loop)
+    kw = {} if conditions == "ideal" else {"conditions": conditions}
+    simulate(model, scenario, probe, dt=dt, duration=dt, seed=seed, **kw)
+    return probe.ctx
 
 
 @dataclass
@@ -61,6 +82,7 @@ class ConfigTable:
     u_off_target: np.ndarray
     inputs: tuple
     trim_p: np.ndarray  # schedule the design was made at
+    trim_x: np.ndarray  # its trim state (the estimator's restart point in this configuration)
 
 
 @dataclass
@@ -73,6 +95,8 @@ class LQRTables:
     state_scale: np.ndarray
     x0: np.ndarray  # initial trim state
     p0: np.ndarray  # initial schedule
+    ctx: Context = None  # the run context the design was made in
+    comp_delay: bool = False
 
 
 def _designs_over(ctrl, ctx, P) -> None:
@@ -82,7 +106,7 @@ def _designs_over(ctrl, ctx, P) -> None:
         ctrl._reschedule(P[:, k])
 
 
-def lqr_tables(model, ctrl_factory, scenario_name: str, dt: float) -> LQRTables:
+def lqr_tables(model, ctrl_factory, scenario_name: str, dt: float, conditions: str = "ideal") -> LQRTables:
     """Design tables of an LQR controller (``ctrl_factory()`` makes a fresh Python controller).
 
     Raises
@@ -101,7 +125,7 @@ def lqr_tables(model, ctrl_factory, scenario_name: str, dt: float) -> LQRTables:
     if ctrl.internal_model:
         raise ParameterError("export does not support the LQR internal model (internal_model=True)")
     sc = get_scenario(scenario_name)
-    ctx = run_context(model, sc, dt, ctrl)
+    ctx = run_context(model, sc, dt, ctrl, conditions)
     ctrl.reset(ctx)
     by_cfg = {}  # cfg tuple -> design, the pass's own first
     order = []
@@ -114,7 +138,7 @@ def lqr_tables(model, ctrl_factory, scenario_name: str, dt: float) -> LQRTables:
                 continue
             c2 = ctrl_factory()
             c2._designs = ctrl._designs  # share the design cache: one design per operating point
-            octx = ctx if name == scenario_name else run_context(model, other, dt, c2)
+            octx = ctx if name == scenario_name else run_context(model, other, dt, c2, conditions)
             c2.reset(octx)
             _designs_over(c2, octx, other.schedule(model, other.times(dt)))
             for cfg, d in c2._by_cfg.items():
@@ -159,16 +183,17 @@ def lqr_tables(model, ctrl_factory, scenario_name: str, dt: float) -> LQRTables:
             k = d.ff_W.shape[0]
             ffL[:k], ffH[:, :k], ffW[:k, :k], Kwp[:mi, :k] = d.ff_L, d.ff_H, d.ff_W, Kw
             has_ff = 1.0
-        Sd = np.zeros((m, nc))
-        if d.delay:
-            Sd[np.arange(sd.stop - sd.start), np.arange(sd.start, sd.stop)] = 1.0
+        Sd = np.zeros((m, nc))  # the delayed-command block (used with a delay or a computation delay)
+        Sd[np.arange(sd.stop - sd.start), np.arange(sd.start, sd.stop)] = 1.0
         Sel = np.zeros((nu, m))
         Sel[d.input_index, np.arange(mi)] = 1.0
         active = np.zeros(nx)
         active[d.state_index] = 1.0
         configs.append(ConfigTable(flags=np.array(cfg, dtype=int), nc=nci, active=active, M=Mp, Bc=Bp, lo=lo, hi=hi,
                                    ffL=ffL, ffH=ffH, ffW=ffW, Kw=Kwp, has_ff=has_ff, Sd=Sd, delay=float(d.delay),
-                                   Sel=Sel, ref_target=ref_t, u_off_target=uo_t, inputs=d.inputs, trim_p=d.trim.p.copy()))
+                                   Sel=Sel, ref_target=ref_t, u_off_target=uo_t, inputs=d.inputs, trim_p=d.trim.p.copy(),
+                                   trim_x=d.trim.x.copy()))
     return LQRTables(sizes=sizes, configs=configs, flag_index=_flag_indices(model).copy(), debounce=SCHEDULE_DEBOUNCE,
                      a_ref=float(ctrl._a_ref), state_scale=np.asarray(model.state_scale, dtype=float),
-                     x0=ctx.trim.x.copy(), p0=ctx.trim.p.copy())
+                     x0=ctx.trim.x.copy(), p0=ctx.trim.p.copy(), ctx=ctx,
+                     comp_delay=bool(getattr(ctx, "comp_delay_steps", 0)))

@@ -13,7 +13,7 @@ from ..params import ParameterError
 from ..registry import CONTROLLER_NAMES, make_controller
 from ..simulate import measurement_names
 from .cgen import c_identifier, generated_numerics, header_text, source_text, state_fields
-from .functions import ekf_predict, ekf_update, lower_index, lqr_law
+from .functions import ekf_gate, ekf_mean, ekf_predict, ekf_update, load_feedforward_function, lower_index, lqr_law
 from .tables import lqr_tables, run_context
 
 __all__ = ["EXPORTABLE", "export_controller", "check_out_dir", "validate_request"]
@@ -103,28 +103,39 @@ def export_controller(model, controller: str, out, *, preset: str | None = None,
     preset = preset or model.mill.name
     cname = c_identifier(controller)
     has_ekf = controller.endswith("+ekf")
-    tables = lqr_tables(model, lambda: make_controller(controller)[0], scenario, dt)
+    tables = lqr_tables(model, lambda: make_controller(controller)[0], scenario, dt, conditions)
     sz = tables.sizes
-    law = lqr_law(sz, tables.a_ref, tables.state_scale, f"{cname}_law")
+    law = lqr_law(sz, tables.a_ref, tables.state_scale, f"{cname}_law", comp_delay=tables.comp_delay)
     functions = [law]
     ekf_data = None
-    y_names = tuple(measurement_names(model)) if has_ekf else tuple(model.state_names)
+    y_read = tuple(measurement_names(model)) if has_ekf else tuple(model.state_names)
+    y_names = y_read
     if has_ekf:
         from ..estimation import augmented_step_function
-        from ..scenarios import get_scenario
 
-        ctrl, est = make_controller(controller)
-        ctx = run_context(model, get_scenario(scenario), dt, ctrl)
-        est.reset(ctx, y_names)
+        ctx = tables.ctx
+        _, est = make_controller(controller)
+        est.reset(ctx, y_read)
         nz = model.nx + len(model.stands)
         h_index = [int(np.argmax(r)) for r in est.ekf.H]
-        functions = [ekf_predict(model, augmented_step_function(model, dt, est.n_sub), est.ekf.Q, f"{cname}_ekf_predict"),
-                     ekf_update(h_index, est.ekf.R, nz, f"{cname}_ekf_update"), law]
+        step_sx = augmented_step_function(model, dt, est.n_sub)
+        functions = [ekf_predict(model, step_sx, est.ekf.Q, f"{cname}_ekf_predict"),
+                     ekf_update(h_index, est.ekf.R, nz, f"{cname}_ekf_update"),
+                     ekf_gate(h_index, est.ekf.R, nz, f"{cname}_ekf_gate"),
+                     ekf_mean(step_sx, f"{cname}_ekf_mean"), law]
+        auto = getattr(ctx, "automation", None)
+        if auto is not None:
+            functions.append(load_feedforward_function(model, auto._x_ref, f"{cname}_ffwd"))
+            y_names = y_read + tuple(f"{s}.automation_torque" for s in model.stands)
         li = lower_index(nz)
-        ekf_data = {"z0": est.ekf.x[:, 0].copy(), "P0_lower": est.ekf.P.ravel(order="F")[li]}
+        ekf_data = {"z0": est.ekf.x[:, 0].copy(), "P0_lower": est.ekf.P.ravel(order="F")[li],
+                    "zref": np.concatenate([ctx.trim.x, np.zeros(len(model.stands))]), "bound": est._bound.copy(),
+                    "h_index": h_index, "iuT": est._iuT, "ixI": est._ixI, "i_sl": est._i_sl, "delay": est.delay,
+                    "auto": auto is not None, "gate": est._gate if est.gate_alpha is not None else None,
+                    "gate_reset": est.gate_reset, "ny": len(y_read)}
     numerics, work = generated_numerics(cname, functions)
-    fields = state_fields(cname, has_ekf, sz, len(tables.flag_index), work, model.np_)
-    dims = {"ny": len(y_names), "np": model.np_}
+    fields = state_fields(cname, has_ekf, sz, len(tables.flag_index), work, model.np_, ekf_data)
+    dims = {"ny": len(y_names), "ny_read": len(y_read), "np": model.np_}
     h = header_text(cname, controller, preset, __version__, dt, len(y_names), model.nu, model.np_, model.nx,
                     model.nx + len(model.stands) if has_ekf else model.nx, fields)
     c = source_text(cname, controller, preset, __version__, numerics, tables, has_ekf, ekf_data, dims)
@@ -133,6 +144,9 @@ def export_controller(model, controller: str, out, *, preset: str | None = None,
         "dt": float(dt), "ny": len(y_names), "nu": model.nu, "np": model.np_, "nx": model.nx,
         "y_names": list(y_names), "u_names": list(model.input_names), "p_names": list(model.schedule_names),
         "estimator": "ekf" if has_ekf else None,
+        "meas_delay_steps": int(getattr(tables.ctx, "meas_delay_steps", 0) or 0),
+        "comp_delay_steps": int(tables.comp_delay),
+        "automation_inputs": bool(ekf_data and ekf_data["auto"]),
         "configurations": [{"flags": [int(v) for v in cf.flags], "inputs": list(cf.inputs)} for cf in tables.configs],
         "flag_names": [model.schedule_names[i] for i in tables.flag_index],
         "vibctl": __version__,
