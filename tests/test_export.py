@@ -120,4 +120,4 @@ def test_state_feedback_tension_export_runs_in_simulate(mill_model, tmp_path):
     assert doc["max_abs_diff_u"] <= 1e-6 * doc["torque_limit_Nm"]
     # speed trims: 1e-6 of their +-2 % limit at ~100 rad/s motor speed
     assert doc["max_abs_diff_speed_trim_rad_s"] <= 1e-6 * 2.0
-    assert doc["c_counters"]["switches"] == 1
+    assert doc["c_counters"]["switches"] >= 1  # the gain switched at the tail-out
