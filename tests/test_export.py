@@ -121,3 +121,23 @@ def test_state_feedback_tension_export_runs_in_simulate(mill_model, tmp_path):
     # speed trims: 1e-6 of their +-2 % limit at ~100 rad/s motor speed
     assert doc["max_abs_diff_speed_trim_rad_s"] <= 1e-6 * 2.0
     assert doc["c_counters"]["switches"] >= 1  # the gain switched at the tail-out
+
+
+@needs_cc
+def test_field_export_with_sensor_fault_matches_python(f3_model, tmp_path):
+    """Field conditions (measurement and computation delay, detected schedule, discrete basic
+    automation) with a 1000 rad/s speed spike at 4.5 s: the C innovation gate rejects what the
+    Python gate rejects, and the commands stay equal over the whole tail-out run."""
+    export_controller(f3_model, "lqr-drive+ekf", tmp_path, scenario="tail-out", conditions="field")
+    meta = json.loads((tmp_path / "export.json").read_text())
+    assert meta["comp_delay_steps"] == 1 and meta["meas_delay_steps"] == 1 and meta["automation_inputs"]
+    c = load(tmp_path)
+    ctrl, est = make_controller("lqr-drive+ekf")
+    pair = ShadowPair(c, ctrl, est)
+    r = simulate(f3_model, get_scenario("tail-out"), pair, conditions="field", seed=3,
+                 faults=("spike:F3.omega_M@4.5=1000",))
+    assert r.status == "ok"
+    assert c.counters()["rejected"] == est.stats()["rejected_measurements"] >= 1
+    assert c.counters()["restarts"] == est.stats()["estimator_restarts"] == 0
+    assert c.counters()["switches"] >= 1  # the detected tail-out switched the gain
+    assert np.max(pair.diff) <= 1e-6 * 4e6

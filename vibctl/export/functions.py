@@ -100,18 +100,26 @@ def ekf_gate(h_index, R: np.ndarray, nz: int, name: str) -> ca.Function:
     return ca.Function(name, [z, Pl, y], [y - z[h_index], s], ["z", "P", "y"], ["innov", "s"])
 
 
-def load_feedforward_function(model, x_ref: np.ndarray, name: str) -> ca.Function:
+def load_feedforward_function(model, x_ref: np.ndarray, name: str, automation_on: bool = True) -> ca.Function:
     """``p -> T_ff``: the set-up load-torque feedforward per stand (N m) of
-    :func:`vibctl.automation.load_feedforward` (the model's ``torque_ref`` output with the
-    speed loop opened, the speed integrators at zero, no input)."""
+    :func:`vibctl.automation.load_feedforward` as the basic automation evaluates it: the
+    model's ``S.setup_feedforward`` output with the automation's speed-loop flag, or, for a
+    model without that output, the ``torque_ref`` output with the speed loop opened, the
+    speed integrators at zero and no input."""
     p = ca.SX.sym("p", model.np_)
     x = np.array(x_ref, dtype=float).copy()
-    for s in model.stands:
-        x[model.index(f"{s}.speed_int")] = 0.0
     i_sl = model.schedule_index("speed_loop")
-    p_open = ca.vertcat(*[ca.SX(0) if i == i_sl else p[i] for i in range(model.np_)])
-    y = model.y(ca.DM(x), ca.DM.zeros(model.nu), p_open, 0.0)
-    rows = [model.output_index(f"{s}.torque_ref") for s in model.stands]
+    direct = f"{model.stands[0]}.setup_feedforward" in model.output_names
+    if direct:
+        sl = ca.SX(1.0 if automation_on else 0.0)
+        rows = [model.output_index(f"{s}.setup_feedforward") for s in model.stands]
+    else:
+        sl = ca.SX(0.0)
+        for s in model.stands:
+            x[model.index(f"{s}.speed_int")] = 0.0
+        rows = [model.output_index(f"{s}.torque_ref") for s in model.stands]
+    p_used = ca.vertcat(*[sl if i == i_sl else p[i] for i in range(model.np_)])
+    y = model.y(ca.DM(x), ca.DM.zeros(model.nu), p_used, 0.0)
     return ca.Function(name, [p], [y[rows]], ["p"], ["T_ff"])
 
 
