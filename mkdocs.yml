@@ -21,6 +21,7 @@ nav:
   - Field conditions: field-conditions.md
   - Adding a controller: controllers.md
   - Tension channel: tension-channel.md
+  - Exported controllers (C): export.md
   - CLI and file formats: cli.md
   - Notebooks: notebooks.md
   - API reference: api.md
