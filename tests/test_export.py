@@ -141,3 +141,21 @@ def test_field_export_with_sensor_fault_matches_python(f3_model, tmp_path):
     assert c.counters()["restarts"] == est.stats()["estimator_restarts"] == 0
     assert c.counters()["switches"] >= 1  # the detected tail-out switched the gain
     assert np.max(pair.diff) <= 1e-6 * 4e6
+
+
+@needs_cc
+def test_configuration_without_gain_falls_back(mill_model, tmp_path):
+    """A schedule naming a strip configuration no pass of the preset has (F3 empty between two
+    loaded stands) keeps the previous gain: FALLBACK once the debounce (2 samples) has passed."""
+    export_controller(mill_model, "lqr-drive", tmp_path, scenario="steady")
+    c = load(tmp_path)
+    from vibctl.export.tables import run_context
+
+    ctx = run_context(mill_model, get_scenario("steady"), 1e-3, c)
+    c.reset(ctx)
+    p = ctx.trim.p.copy()
+    p[mill_model.schedule_index("F3.load")] = 0.0
+    u = [c.step(ctx.trim.x, p) for _ in range(4)]
+    assert c.statuses == [0, 1, 0, 0]  # the switch is tried once, on the second sample
+    assert c.counters()["fallbacks"] == 1 and c.counters()["switches"] == 0
+    assert np.all(np.isfinite(u)) and np.allclose(u[0], 0.0, atol=1e-6)  # at the trim: no trim command
