@@ -265,6 +265,11 @@ def cmd_export(a):
             msg += (f"; check: max |u_C - u_py| {c['max_abs_diff_u']:.3g} N m, C step {c['c_step_us_median']:.1f} us "
                     f"median, {c['state_bytes']} bytes")
         print(msg)
+    if a.check and not doc["check"]["within_tolerance"]:
+        c = doc["check"]
+        print(f"vibctl export: check failed: max |u_C - u_py| {c['max_abs_diff_u']:.3g} N m > "
+              f"{c['tolerance_Nm']:.3g} N m (see {out / 'check.json'})", file=sys.stderr)
+        return 1
     return 0
 
 
