@@ -15,6 +15,7 @@ _UNITS = {
     "omega_ref": "rad/s, motor speed reference", "present": "0/1, strip in the gap",
     "looper_ff": "0..1, looper tension feedforward", "entry_tension": "0/1, back tension at the mill entry",
     "exit_tension": "0/1, front tension at the mill exit", "excitation": "0/1 (ignored by the estimator)",
+    "automation_torque": "N m, torque reference the stand's speed PI sent during the last sample",
     "speed_loop": "0/1, speed PI loops closed",
 }
 
@@ -56,19 +57,29 @@ def readme_text(meta: dict, model, tables, state_bytes: int | None = None) -> st
     for k, c in enumerate(meta["configurations"]):
         on = [n for n, f in zip(meta["flag_names"], c["flags"]) if f]
         cfg_lines.append(f"{k}. {', '.join(on) or '(no strip)'}" + (" -- initial" if k == 0 else ""))
+    if ekf:
+        cond = (f"`{meta['conditions']}`: readings {meta['meas_delay_steps']} sample(s) old (the estimator filters at "
+                f"their time and predicts forward), computation delay {meta['comp_delay_steps']} sample(s) "
+                + ("(the command returned at sample k is the one for sample k+1, designed into the LQR)."
+                   if meta["comp_delay_steps"] else "(the command returned at sample k acts during sample k)."))
+        gate = ("  A reading outside the innovation gate (chi-square, 1 dof) is rejected (`FALLBACK`); a "
+                "channel rejected on 5 samples running is re-opened with its initial covariance.")
+    else:
+        cond = (f"`{meta['conditions']}`: the readings are the plant state of the sample; the command returned "
+                "at sample k acts during sample k.")
+        gate = ""
     y_desc = ("the sensor readings of one sample (a missing reading is passed as NaN: it is left out of "
               "that sample's estimator update and the step returns `FALLBACK`)" if ekf else
               "the full plant state (state feedback; order below)")
     return f"""# `{cn}`: {meta['controller']} for preset `{meta['preset']}`
 
-Exported by vibctl {meta['vibctl']} (`vibctl export --preset {meta['preset']} --controller {meta['controller']}`).
+Exported by vibctl {meta['vibctl']} (`vibctl export --preset {meta['preset']} --controller {meta['controller']}
+--conditions {meta['conditions']} --scenario {meta['scenario']}`).
 C99, no dynamic memory, libm only: `{cn}.h`, `{cn}.c`.
 Compile: `cc -std=c99 -Wall -Wextra -Werror -O1 -c {cn}.c` and link with `-lm`.
 
 - **Sample time**: {meta['dt'] * 1e3:g} ms (`{CN}_DT` s). Call `{cn}_step` once per sample.
-- **Timing convention**: the command `u` returned at sample k is computed from the readings of
-  sample k; it is meant to be applied during the next sample (the estimator predicts with the
-  command of the previous call).
+- **Conditions**: {cond}
 - **Memory**: one `{cn}_state` ({state_bytes or state_bytes_lp64_from_meta(meta)} bytes on an LP64 target:
   estimator, controller states, work arrays); the design tables are `static const` in the object code.
 - **Design point**: the trim of the first sample of the `{meta['scenario']}` pass (table below);
@@ -88,10 +99,10 @@ int status = {cn}_step(&ctl, y, u);          /* y[{CN}_NY] readings -> u[{CN}_NU
 
 `{cn}_step` returns `{CN}_OK` (0), `{CN}_FALLBACK` (1: command computed but degraded -- a reading
 was missing, or the strip configuration has no designed gain and the previous one is kept) or
-`{CN}_FAULT` (2: the estimator diverged and restarted from its last finite estimate with the
-initial covariance, or the command was not finite and is returned as zeros).  Counters in the
-state: `restarts`, `missing_samples`, `fallbacks`, `switches` (gain switches),
-`saturated_samples`.
+`{CN}_FAULT` (2: the estimate left its physical bounds and the estimator restarted at the trim
+of the configuration the schedule names with the initial covariance, or the command was not
+finite and is returned as zeros).{gate}  Counters in the state: `restarts`, `missing_samples`, `fallbacks`, `switches`
+(gain switches), `saturated_samples`{', `rejected` (gated readings)' if ekf else ''}.
 
 The schedule `p` is the strip-presence and set-up information of the pass (what the mill's
 tracking and pass schedule know); the controller keeps the last one given and starts from the
