@@ -123,12 +123,19 @@ int {cname}_step({cname}_state *s, const double *y, double *u);
 
 
 def header_text(cname, controller, preset, version, dt, ny, nu, np_, nx, nz, fields) -> str:
+    """The whole ``NAME.h``: sizes, status codes, the state struct (``fields`` from :func:`state_fields`), the API."""
     return HEADER.format(cname=cname, CN=cname.upper(), controller=controller, preset=preset, version=version,
                          dt_ms=f"{dt * 1e3:g}", dt=float(dt), ny=ny, nu=nu, np=np_, nx=nx, nz=nz,
                          guard=cname.upper() + "_H", fields=fields)
 
 
 def state_fields(cname: str, has_ekf: bool, sz, nf: int, work: dict, np_: int, ekf: dict | None = None) -> str:
+    """Member declarations of ``NAME_state``: estimator, controller states, counters, CasADi work arrays.
+
+    ``sz`` are the padded law sizes, ``nf`` the number of strip-presence flags, ``work``
+    the work sizes of :func:`generated_numerics`, ``np_`` the schedule length, ``ekf``
+    the estimator set-up (``delay``, ``ny``) of an output-feedback export.
+    """
     f = []
     if has_ekf:
         nz = sz.nx + sz.ns
@@ -435,7 +442,12 @@ STEP_SF = """\
 
 
 def source_text(cname, controller, preset, version, numerics, tables, has_ekf, ekf_data, dims) -> str:
-    """The whole ``NAME.c``."""
+    """The whole ``NAME.c``: the generated ``numerics``, the design ``tables`` and the runtime template.
+
+    ``ekf_data`` holds the estimator's tables (initial state and covariance, bounds,
+    reading indices, gate, delays) of an output-feedback export; ``dims`` the reading
+    counts (``ny_read``: sensor readings) and the schedule length ``np``.
+    """
     sz = tables.sizes
     nz = sz.nx + sz.ns
     tab = []
