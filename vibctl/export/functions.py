@@ -100,18 +100,18 @@ def ekf_gate(h_index, R: np.ndarray, nz: int, name: str) -> ca.Function:
     return ca.Function(name, [z, Pl, y], [y - z[h_index], s], ["z", "P", "y"], ["innov", "s"])
 
 
-def load_feedforward_function(model, x_ref: np.ndarray, name: str, automation_on: bool = True) -> ca.Function:
+def load_feedforward_function(model, x_ref: np.ndarray, name: str, automation_on: bool | None = None) -> ca.Function:
     """``p -> T_ff``: the set-up load-torque feedforward per stand (N m) of
-    :func:`vibctl.automation.load_feedforward` as the basic automation evaluates it: the
-    model's ``S.setup_feedforward`` output with the automation's speed-loop flag, or, for a
-    model without that output, the ``torque_ref`` output with the speed loop opened, the
-    speed integrators at zero and no input."""
+    :func:`vibctl.automation.load_feedforward` with the same arguments: the model's
+    ``S.setup_feedforward`` output (speed-loop flag from ``p``, or forced by
+    ``automation_on``), or, for a model without that output, the ``torque_ref`` output
+    with the speed loop opened, the speed integrators at zero and no input."""
     p = ca.SX.sym("p", model.np_)
     x = np.array(x_ref, dtype=float).copy()
     i_sl = model.schedule_index("speed_loop")
     direct = f"{model.stands[0]}.setup_feedforward" in model.output_names
+    sl = p[i_sl] if automation_on is None else ca.SX(1.0 if automation_on else 0.0)
     if direct:
-        sl = ca.SX(1.0 if automation_on else 0.0)
         rows = [model.output_index(f"{s}.setup_feedforward") for s in model.stands]
     else:
         sl = ca.SX(0.0)

@@ -125,7 +125,8 @@ def export_controller(model, controller: str, out, *, preset: str | None = None,
                      ekf_mean(step_sx, f"{cname}_ekf_mean"), law]
         auto = getattr(ctx, "automation", None)
         if auto is not None:
-            functions.append(load_feedforward_function(model, auto._x_ref, f"{cname}_ffwd", automation_on=auto.speed_loop))
+            # as the estimator evaluates it: auto.feedforward(pp), the speed-loop flag as pp says
+            functions.append(load_feedforward_function(model, auto._x_ref, f"{cname}_ffwd"))
             y_names = y_read + tuple(f"{s}.automation_torque" for s in model.stands)
         li = lower_index(nz)
         ekf_data = {"z0": est.ekf.x[:, 0].copy(), "P0_lower": est.ekf.P.ravel(order="F")[li],
