@@ -1,0 +1,249 @@
+"""Compile an exported controller and run it from Python (ctypes).
+
+:func:`compile_check` compiles every ``.c`` in the folder with
+``-std=c99 -Wall -Wextra -Werror``; :func:`load` builds a shared library of the
+exported ``NAME.c`` plus a small timing harness (generated in the cache folder, never
+in the export folder) and returns an :class:`ExportedController`, a controller with
+the :class:`~vibctl.controllers.base.Controller` interface that
+:func:`vibctl.simulate.simulate` runs like any other.
+"""
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import json
+import os
+import shutil
+import subprocess
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from ..codegen import cache_dir, have_compiler
+from ..params import ParameterError
+
+__all__ = ["CFLAGS", "compile_check", "build_library", "load", "ExportedController", "ExportError"]
+
+CFLAGS = ("-std=c99", "-Wall", "-Wextra", "-Werror", "-O1")
+"""Flags of the check.  ``-O1``: the generated code is long straight-line arithmetic; ``-O2``
+compiles it about six times slower (nearly two minutes for ``lqr-drive+ekf`` on ``csp-f2-f4``)
+for the same step time (15.6 vs 14.9 us best case, measured here)."""
+
+
+class ExportError(ParameterError):
+    """An export folder that cannot be compiled or loaded."""
+
+
+def _cc() -> str:
+    return os.environ.get("CC", "gcc")
+
+
+def _meta(folder: Path) -> dict:
+    try:
+        return json.loads((folder / "export.json").read_text())
+    except (OSError, ValueError):
+        raise ExportError(f"{str(folder)!r} is not an export folder (no readable export.json)") from None
+
+
+def _compile(src: Path, obj: Path, extra=()) -> None:
+    r = subprocess.run([_cc(), *CFLAGS, *extra, "-c", str(src), "-o", str(obj)], capture_output=True, text=True)
+    if r.returncode != 0:
+        first = next((ln for ln in r.stderr.splitlines() if "error" in ln), r.stderr.strip()[:200])
+        raise ExportError(f"{src.name} does not compile with {' '.join(CFLAGS)}: {first}")
+
+
+def _object(src: Path) -> Path:
+    """``src`` compiled with :data:`CFLAGS` and ``-fPIC``, cached by the hash of the folder's sources."""
+    h = hashlib.sha1(" ".join(CFLAGS).encode())
+    for f in sorted(src.parent.glob("*.[ch]")):
+        h.update(f.name.encode() + f.read_bytes())
+    obj = cache_dir() / f"export_{src.stem}_{h.hexdigest()[:16]}.o"
+    if not obj.exists():
+        with tempfile.TemporaryDirectory() as tmp:
+            o = Path(tmp) / obj.name
+            _compile(src, o, ("-fPIC",))
+            fd, part = tempfile.mkstemp(dir=cache_dir(), suffix=".part")
+            os.close(fd)
+            shutil.copyfile(o, part)
+            os.replace(part, obj)
+    return obj
+
+
+def compile_check(folder) -> list[str]:
+    """Compile every ``.c`` in ``folder`` with :data:`CFLAGS` (objects go to the cache folder).
+
+    Returns the compiled file names; raises :class:`ExportError` with the compiler's
+    first diagnostic line if one fails (a warning is an error).
+    """
+    folder = Path(folder)
+    if not have_compiler():
+        raise ExportError(f"no C compiler ({_cc()}) found")
+    files = sorted(folder.glob("*.c"))
+    for f in files:
+        _object(f)
+    return [f.name for f in files]
+
+
+HARNESS = """\
+#define _POSIX_C_SOURCE 199309L
+#include <time.h>
+#include <stddef.h>
+#include "{cn}.h"
+size_t {cn}_h_size(void) {{ return sizeof({cn}_state); }}
+int {cn}_h_step({cn}_state *s, const double *y, const double *p, double *u, double *ns)
+{{
+  struct timespec a, b;
+  int r;
+  if (p) {cn}_set_schedule(s, p);
+  clock_gettime(CLOCK_MONOTONIC, &a);
+  r = {cn}_step(s, y, u);
+  clock_gettime(CLOCK_MONOTONIC, &b);
+  *ns = (double)(b.tv_sec - a.tv_sec) * 1e9 + (double)(b.tv_nsec - a.tv_nsec);
+  return r;
+}}
+void {cn}_h_counters(const {cn}_state *s, long *out)
+{{
+  out[0] = s->restarts; out[1] = s->missing_samples; out[2] = s->fallbacks; out[3] = s->switches;
+  out[4] = s->saturated_samples; out[5] = {rejected};
+}}
+"""
+
+
+def build_library(folder) -> Path:
+    """Shared library of ``folder``'s controller plus the timing harness (cached by source hash)."""
+    folder = Path(folder)
+    meta = _meta(folder)
+    cn = meta["name"]
+    if not have_compiler():
+        raise ExportError(f"no C compiler ({_cc()}) found")
+    src, hdr = folder / f"{cn}.c", folder / f"{cn}.h"
+    if not (src.exists() and hdr.exists()):
+        raise ExportError(f"{str(folder)!r} lacks {cn}.c / {cn}.h")
+    harness = HARNESS.format(cn=cn, rejected="s->rejected" if meta["estimator"] else "0")
+    obj = _object(src)
+    key = hashlib.sha1(obj.name.encode() + harness.encode()).hexdigest()[:16]
+    lib = cache_dir() / f"export_{cn}_{key}.so"
+    if lib.exists():
+        return lib
+    with tempfile.TemporaryDirectory() as tmp:
+        hs = Path(tmp) / f"{cn}_harness.c"
+        hs.write_text(harness)
+        out = Path(tmp) / lib.name
+        r = subprocess.run([_cc(), *CFLAGS, "-fPIC", "-shared", f"-I{folder}", "-o", str(out), str(obj), str(hs), "-lm"],
+                           capture_output=True, text=True)
+        if r.returncode != 0:
+            raise ExportError(f"building {cn} failed: {r.stderr.strip().splitlines()[0] if r.stderr else r.returncode}")
+        fd, part = tempfile.mkstemp(dir=cache_dir(), suffix=".part")
+        os.close(fd)
+        shutil.copyfile(out, part)
+        os.replace(part, lib)
+    return lib
+
+
+_dp = ctypes.POINTER(ctypes.c_double)
+
+
+class ExportedController:
+    """The compiled C controller of an export folder, as a vibctl controller.
+
+    ``__call__(obs)`` hands the schedule ``obs.p`` to ``NAME_set_schedule`` and the
+    readings ``obs.y`` (state feedback: ``obs.x``) to ``NAME_step``; use it with
+    ``estimator=None`` (an exported ``+ekf`` controller carries its own estimator).
+
+    Attributes
+    ----------
+    name : controller name with ``(C)`` appended.
+    meta : the folder's ``export.json``.
+    state_bytes : ``sizeof(NAME_state)``.
+    step_ns : list of the C step times (ns, ``clock_gettime`` around ``NAME_step``).
+    statuses : list of the step return codes.
+    """
+
+    speed_loop = True
+    measurement_only = True  # an exported +ekf controller reads readings only
+
+    def __init__(self, folder):
+        folder = Path(folder)
+        self.meta = _meta(folder)
+        self.folder = folder
+        cn = self.meta["name"]
+        self._lib = ctypes.CDLL(str(build_library(folder)))
+        self._lib[f"{cn}_h_size"].restype = ctypes.c_size_t
+        self.state_bytes = int(self._lib[f"{cn}_h_size"]())
+        self._state = ctypes.create_string_buffer(self.state_bytes)
+        self._init = self._lib[f"{cn}_init"]
+        self._step = self._lib[f"{cn}_h_step"]
+        self._step.restype = ctypes.c_int
+        self._counters = self._lib[f"{cn}_h_counters"]
+        self.name = self.meta["controller"] + "(C)"
+        self._u = np.zeros(self.meta["nu"])
+        self._ns = ctypes.c_double(0.0)
+        self.step_ns: list[float] = []
+        self.statuses: list[int] = []
+        self._sf = self.meta["estimator"] is None
+
+    def reset(self, ctx) -> None:
+        m = ctx.model
+        if (m.nx, m.nu, m.np_) != (self.meta["nx"], self.meta["nu"], self.meta["np"]) or \
+                list(m.input_names) != self.meta["u_names"]:
+            raise ParameterError(f"export {self.meta['name']} was made for preset {self.meta['preset']}; "
+                                 f"the run's model {m.mill.name} has other signals")
+        if abs(ctx.dt - self.meta["dt"]) > 1e-12:
+            raise ParameterError(f"dt={ctx.dt!r} s; the export runs at {self.meta['dt']!r} s")
+        if self.meta["automation_inputs"] and getattr(ctx, "automation", None) is None:
+            raise ParameterError(f"export {self.meta['name']} was made for field conditions (it reads the basic "
+                                 "automation's torque); run it with conditions='field'")
+        self._ctx = ctx
+        self._init(self._state)
+        self.step_ns, self.statuses = [], []
+
+    def step(self, y, p=None) -> np.ndarray:
+        """One C step: readings ``y`` (and schedule ``p``) -> command (a new array)."""
+        y = np.ascontiguousarray(y, dtype=float)
+        if y.shape != (self.meta["ny"],):
+            raise ParameterError(f"y has shape {y.shape}; expected ({self.meta['ny']},)")
+        pp = None if p is None else np.ascontiguousarray(p, dtype=float)
+        st = self._step(self._state, y.ctypes.data_as(_dp), None if pp is None else pp.ctypes.data_as(_dp),
+                        self._u.ctypes.data_as(_dp), ctypes.byref(self._ns))
+        self.step_ns.append(self._ns.value)
+        self.statuses.append(int(st))
+        return self._u.copy()
+
+    def __call__(self, obs) -> np.ndarray:
+        if self._sf:
+            return self.step(obs.x, obs.p)
+        if self.meta["automation_inputs"]:  # + the torque the basic automation applied over the last sample
+            return self.step(np.concatenate([obs.y, self._ctx.automation.applied]), obs.p)
+        return self.step(obs.y, obs.p)
+
+    def counters(self) -> dict:
+        out = (ctypes.c_long * 6)()
+        self._counters(self._state, out)
+        names = ("restarts", "missing_samples", "fallbacks", "switches", "saturated_samples", "rejected")
+        return dict(zip(names, map(int, out)))
+
+    def stats(self) -> dict:
+        c = self.counters()
+        return {"failures": 0, "fallbacks": c["fallbacks"], "estimator_restarts": c["restarts"],
+                "rejected_measurements": c["rejected"], "saturated_samples": c["saturated_samples"]}
+
+
+def load(folder) -> ExportedController:
+    """The exported controller in ``folder`` compiled and loaded (see :class:`ExportedController`).
+
+    Examples
+    --------
+    >>> import tempfile
+    >>> from vibctl.presets import load_preset
+    >>> from vibctl.model import build_model
+    >>> from vibctl.scenarios import get_scenario
+    >>> from vibctl.simulate import simulate
+    >>> from vibctl.export import export_controller
+    >>> m = build_model(load_preset("csp-f3")); d = tempfile.mkdtemp()
+    >>> _ = export_controller(m, "lqr-drive", d, scenario="impact")
+    >>> r = simulate(m, get_scenario("impact"), load(d), duration=0.2)   # doctest: +SKIP
+    >>> r.status                                                          # doctest: +SKIP
+    'ok'
+    """
+    return ExportedController(folder)
