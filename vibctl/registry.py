@@ -18,19 +18,23 @@ def controller_names() -> tuple[str, ...]:
     return CONTROLLER_NAMES
 
 
-# Output feedback: the EKF's load-torque estimate lags the 17-18 Hz tooth lines (random-walk
-# disturbance model); the LQR feeds it forward with an 8-sample lead and low-passes its trim at
-# 50 Hz against estimation noise.  Measured on csp-f2-f4 tail-out (F3 oscillation after the
-# event / PI): 0.096 with these settings, trim noise 0.34 MN m RMS (EKF load_rw_gain 5);
-# 0.084 with the EKF default gain 20 and lead 5, but 0.67 MN m RMS of trim noise.
+# Output feedback.  The drive-side LQR's output-feedback design (lqr-drive+ekf, lqr-combined+ekf)
+# is tuned on its linear closed loop with the estimator and both delays in it
+# (vibctl.controllers.lqg_design): a 30 Hz input filter designed into the LQR (with the
+# computation delay it is the applied command's state), the EKF's load random walk at 1.5x the
+# expected load rate (the smallest trim noise), the tooth-line feedforward advanced 12 samples
+# (+ the loop's delays).  csp-f2-f4, --conditions field: predicted torque-trim noise above 30 Hz
+# 48.7 kN m (simulated 47-49), F3 after tail-out 0.15-0.16 of pi; load_rw_gain 5 with a 50 Hz
+# filter: 0.12 of pi but 126-161 kN m of trim noise.  Other +ekf designs keep gain 5.
 EKF_LOAD_RW_GAIN = 5.0
-LQR_EKF_OPTIONS = {"feedforward_lead": 8, "input_filter_hz": 50.0}
-# nmpc-drive on the EKF's estimate: a cheaper input rate (the estimate's noise would otherwise
+LQG_LOAD_RW_GAIN = 1.5
+LQR_EKF_OPTIONS = {"feedforward_lead": 12, "input_filter_hz": 30.0}
+# nmpc-drive on the EKF's estimate: a costlier input rate (the estimate's noise would otherwise
 # drive the trim bang-bang between its bounds) and a lighter twist-rate weight; the tooth-line
 # states of the disturbance model advanced by 10 samples against the lag of the EKF's random-walk
 # load-torque estimate.  Measured under field conditions, csp-f2-f4 tail-out, F3 after the event /
-# pi, seed 0 (with the delay-compensating EKF): 0.230 with the state-feedback tuning, 0.113 with
-# these settings, QP fast path on every sample.
+# pi on the same plant, seed 0: nominal 0.053; see benchmarks/bench_nmpc_field.py for the
+# mismatched plants.
 NMPC_EKF_OPTIONS = {"weights": {"input_rate": (1.0, 7e3), "twist_rate": (1.0, 0.01)}, "line_lead": 10.0,
                     "tension_floor": 0.3, "qp_tol": 1e-6}
 
@@ -74,6 +78,7 @@ def make_controller(name: str):
     if est == "ekf":
         from .estimation import EKFTuning, MillEKF
 
-        estimator = MillEKF(tuning=EKFTuning(load_rw_gain=EKF_LOAD_RW_GAIN))
+        g = LQG_LOAD_RW_GAIN if base in ("lqr-drive", "lqr-combined") else EKF_LOAD_RW_GAIN
+        estimator = MillEKF(tuning=EKFTuning(load_rw_gain=g))
         ctrl.name = name
     return ctrl, estimator

@@ -20,7 +20,7 @@ import numpy as np
 
 from ...native import NativeFunction, ctypes_library
 from ...params import ParameterError
-from ..lqr import dlqr
+from ..lqr_design import dlqr
 from .prediction import PredictionModel
 from .qp import fast_feedback_function, riccati_active_set, riccati_function
 
