@@ -10,7 +10,8 @@ csp-f2-f4 ``tail-out`` under ``conditions="field"``, designs on the nominal mode
   Butterworth high-pass forward-backward).
 
 Run: ``.venv/bin/python benchmarks/bench_field_design.py [--seeds 0,1,2] [--quick]``; prints one
-line per case and a JSON summary.
+line per case and a JSON summary.  ``--tune`` reruns the joint tuning of input filter, EKF load
+random walk and feedforward lead on the linear output-feedback loop whose result the registry uses.
 """
 from __future__ import annotations
 
@@ -45,13 +46,14 @@ def trim_noise_hp(r, signal="F3.torque_trim", drop_s=0.5, corner_hz=30.0):
     return float(np.sqrt(np.mean(filtfilt(b, a, r[signal][k]) ** 2)))
 
 
-def nominal_value(model, name):
-    """The nominal value of parameter NAME (``F3.K``, ``E_s``) of the preset."""
+def scaled_overrides(model, name, factor):
+    """``plant_overrides`` scaling parameter NAME by ``factor``: ``F3.K`` for one stand, a bare gap
+    parameter (``E_s``) on every gap from its own nominal value (the gaps' moduli differ)."""
     mill = model.mill
     if "." in name:
         st, par = name.split(".")
-        return float(getattr(mill.stand(st), par))
-    return float(getattr(mill.gaps[0], name))
+        return {name: float(getattr(mill.stand(st), par)) * factor}
+    return {f"{g.name}.{name}": float(getattr(g, name)) * factor for g in mill.gaps}
 
 
 def run(model, name, seed, **kw):
@@ -60,11 +62,34 @@ def run(model, name, seed, **kw):
                     conditions="field", **kw)
 
 
+def tune():
+    """The joint tuning of ``lqr-drive+ekf`` (vibctl.registry documents its result)."""
+    from vibctl.controllers.lqr import LQRDrive
+    from vibctl.controllers.lqg_design import tune_output_feedback
+    from vibctl.trim import trim
+
+    m = build_model(load_preset("csp-f2-f4"))
+    sc = get_scenario("tail-out")
+    after = LQRDrive.settled_schedule(m, sc.schedule(m, np.array([sc.t_start + sc.duration]))[:, 0])
+    res = tune_output_feedback(m, trim(m, after), trim(m, get_scenario("steady").initial_schedule(m)),
+                               noise_limit_Nm=40e3, input_filters_hz=(22.0, 26.0, 30.0), leads=(9, 11, 13),
+                               load_rw_gains=(1.0, 1.5, 2.5))
+    print("chosen: input_filter_hz", res.input_filter_hz, "feedforward_lead", res.feedforward_lead,
+          "load_rw_gain", res.load_rw_gain, "predicted ratio", round(res.ratio, 3), "noise N m", round(res.noise_Nm),
+          "zeta", round(res.zeta, 3))
+    for row in sorted(res.table, key=lambda r: r[3]):
+        print("  filter %.0f Hz lead %d gain %.1f: ratio %.3f noise %.0f N m zeta %.3f" % row)
+    return res
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser()
     ap.add_argument("--seeds", default="0,1,2")
     ap.add_argument("--quick", action="store_true", help="one mismatch case, one seed")
+    ap.add_argument("--tune", action="store_true", help="only rerun the joint tuning behind the registry settings")
     a = ap.parse_args(argv)
+    if a.tune:
+        return tune()
     seeds = [int(s) for s in a.seeds.split(",")]
     model = build_model(load_preset("csp-f2-f4"))
     cases = MISMATCH[:1] if a.quick else MISMATCH
@@ -80,8 +105,7 @@ def main(argv=None):
         print("seed", seed, "nominal", {k: v[-1] for k, v in out["nominal"].items()},
               "trim noise", round(out["trim_noise_hp_Nm"]["lqr-drive+ekf"][-1]), flush=True)
         for par, f in cases:
-            v = nominal_value(model, par) * f
-            po = {par: v}
+            po = scaled_overrides(model, par, f)
             base = osc_after(run(model, "pi", seed, plant_overrides=po))
             row = {}
             for n in DESIGNS:

@@ -152,6 +152,7 @@ __all__ = [
 ]
 
 DT_REF = 1e-3  # s: the sample time the per-sample tuning values refer to
+GATE_MS_RATE = 0.02  # per sample: the innovation gate's running mean square (about 50 samples)
 
 
 @dataclass(frozen=True)
@@ -641,10 +642,13 @@ class MillEKF:
     bit for bit on ``stale_samples`` consecutive samples).  Each remaining reading is gated on its normalized innovation
     ``y_i^2 / S_ii`` against the chi-square (1 dof) quantile ``1 - gate_alpha``
     (``gate_alpha = 1e-5``: 19.5, a 4.4 sigma outlier; a healthy filter rejects
-    one reading in 1e5); a rejected reading is counted (``rejected_measurements``)
-    and not fed in.  A channel rejected on ``gate_reset`` consecutive samples is
-    no outlier but a filter that has lost it: the reading is then accepted with
-    its covariance rows re-inflated to the initial ones.  A restart (estimate
+    one reading in 1e5), where the innovation variance ``S_ii`` is replaced by the
+    running mean square of the channel's accepted innovations when that is larger
+    (about 50 samples; a model mismatch makes innovations persistently larger than
+    predicted, which is no outlier); a rejected reading is counted
+    (``rejected_measurements``) and not fed in.  A channel rejected on
+    ``gate_reset`` consecutive samples is no outlier but a real change: the reading
+    is then accepted.  A restart (estimate
     non-finite, or outside its physical bounds: a speed further from its set
     point than half of it plus the swing of a released twist of 3 torque units,
     a twist or load disturbance beyond 3 torque units; the unit is the largest of
@@ -777,6 +781,7 @@ class MillEKF:
         self._gate = (float(scipy.stats.chi2.ppf(1.0 - self.gate_alpha, 1)) if self.gate_alpha else np.inf)
         self._streak = np.zeros(len(self.y_names), dtype=int)
         self._same = np.zeros(len(self.y_names), dtype=int)
+        self._y2 = np.diag(self.ekf.R).copy()  # running mean square of the accepted innovations
         self._z_last = np.full(len(self.y_names), np.nan)
         self._bounds_setup(model)
         self._pred = _Predictor(self._step_fn)
@@ -845,18 +850,19 @@ class MillEKF:
         if self.gate_alpha is not None and ok.any():
             y = z[:, 0] - (ekf.H @ ekf.x)[:, 0]
             s = np.einsum("ij,jk,ik->i", ekf.H, ekf.P, ekf.H) + np.diag(ekf.R)
+            # the gate's scale: the predicted innovation variance, or the recent innovations'
+            # mean square when larger (model mismatch makes innovations persistently larger
+            # than predicted: that is no outlier and must not be gated away)
+            scale = np.maximum(s, self._y2)
             with np.errstate(invalid="ignore", over="ignore"):
-                bad = ok & ~(y * y <= self._gate * s)
+                bad = ok & ~(y * y <= self._gate * scale)
             lost = bad & (self._streak + 1 >= self.gate_reset)
             self._streak = np.where(bad, self._streak + 1, 0)
-            if lost.any():  # the filter lost these channels: accept them, re-open their uncertainty
-                cols = np.flatnonzero(np.any(ekf.H[lost] != 0, axis=0))
-                P = ekf.P
-                P[cols, :] = 0.0
-                P[:, cols] = 0.0
-                P[np.ix_(cols, cols)] = self._P0[np.ix_(cols, cols)]
-                self._streak[lost] = 0
-                bad &= ~lost
+            bad &= ~lost  # rejected gate_reset times in a row: a real change, accepted
+            self._streak[lost] = 0
+            acc = ok & ~bad
+            with np.errstate(invalid="ignore", over="ignore"):
+                self._y2 = np.where(acc, self._y2 + GATE_MS_RATE * (y * y - self._y2), self._y2)
             self.rejected += int(bad.sum())
             ok &= ~bad
         if ok.all():

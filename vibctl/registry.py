@@ -19,16 +19,19 @@ def controller_names() -> tuple[str, ...]:
 
 
 # Output feedback.  The drive-side LQR's output-feedback design (lqr-drive+ekf, lqr-combined+ekf)
-# is tuned on its linear closed loop with the estimator and both delays in it
-# (vibctl.controllers.lqg_design): a 30 Hz input filter designed into the LQR (with the
-# computation delay it is the applied command's state), the EKF's load random walk at 1.5x the
-# expected load rate (the smallest trim noise), the tooth-line feedforward advanced 12 samples
-# (+ the loop's delays).  csp-f2-f4, --conditions field: predicted torque-trim noise above 30 Hz
-# 48.7 kN m (simulated 47-49), F3 after tail-out 0.15-0.16 of pi; load_rw_gain 5 with a 50 Hz
-# filter: 0.12 of pi but 126-161 kN m of trim noise.  Other +ekf designs keep gain 5.
+# is chosen on its linear closed loop with the estimator and both delays in it by
+# vibctl.controllers.lqg_design.tune_output_feedback (csp-f2-f4, performance after tail-out,
+# noise in steady, predicted trim noise <= 40 kN m, torsional zeta >= 0.5; candidates: filters
+# 22/26/30 Hz, load random-walk gains 1/1.5/2.5, leads 9/11/13): a 26 Hz input filter designed
+# into the LQR (with the computation delay its state is the applied command), the EKF's load
+# random walk at 1.5x the expected load rate, the tooth-line feedforward advanced 11 samples
+# (+ the loop's delays); predicted tooth-line ratio to pi 0.090, trim noise 36.7 kN m, zeta
+# 0.89.  22 Hz filters predict less noise (31 kN m) but zeta 0.41 after tail-out; gain 2.5
+# predicts ratio 0.063 with 47-63 kN m of noise.  The ideal-conditions tuning (50 Hz, gain 5,
+# lead 8) gives 144 kN m of trim noise under field conditions.  Other +ekf designs keep gain 5.
 EKF_LOAD_RW_GAIN = 5.0
 LQG_LOAD_RW_GAIN = 1.5
-LQR_EKF_OPTIONS = {"feedforward_lead": 12, "input_filter_hz": 30.0}
+LQR_EKF_OPTIONS = {"feedforward_lead": 11, "input_filter_hz": 26.0}
 
 
 def _base_controller(name: str, output_feedback: bool = False):
