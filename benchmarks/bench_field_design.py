@@ -24,6 +24,7 @@ from scipy.signal import butter, filtfilt
 
 from vibctl.metrics import compute_metrics
 from vibctl.model import build_model
+from vibctl.params import ParameterError
 from vibctl.presets import load_preset
 from vibctl.registry import make_controller
 from vibctl.scenarios import get_scenario
@@ -71,14 +72,25 @@ def tune():
     m = build_model(load_preset("csp-f2-f4"))
     sc = get_scenario("tail-out")
     after = LQRDrive.settled_schedule(m, sc.schedule(m, np.array([sc.t_start + sc.duration]))[:, 0])
-    res = tune_output_feedback(m, trim(m, after), trim(m, get_scenario("steady").initial_schedule(m)),
-                               noise_limit_Nm=40e3, input_filters_hz=(22.0, 26.0, 30.0), leads=(9, 11, 13),
-                               load_rw_gains=(1.0, 1.5, 2.5))
-    print("chosen: input_filter_hz", res.input_filter_hz, "feedforward_lead", res.feedforward_lead,
-          "load_rw_gain", res.load_rw_gain, "predicted ratio", round(res.ratio, 3), "noise N m", round(res.noise_Nm),
-          "zeta", round(res.zeta, 3))
-    for row in sorted(res.table, key=lambda r: r[3]):
-        print("  filter %.0f Hz lead %d gain %.1f: ratio %.3f noise %.0f N m zeta %.3f" % row)
+    tr_after, tr_steady = trim(m, after), trim(m, get_scenario("steady").initial_schedule(m))
+    res = None
+    for q in (1.0, 1.5, 2.0):  # the LQR weight scale, outermost
+        try:
+            r = tune_output_feedback(m, tr_after, tr_steady, q=q, noise_limit_Nm=40e3,
+                                     input_filters_hz=(22.0, 26.0, 30.0), leads=(9, 11, 13),
+                                     load_rw_gains=(1.0, 1.5, 2.5))
+        except ParameterError as e:
+            print("q", q, ":", e)
+            continue
+        print("q", q, "chosen: input_filter_hz", r.input_filter_hz, "feedforward_lead", r.feedforward_lead,
+              "load_rw_gain", r.load_rw_gain, "predicted ratio", round(r.ratio, 3), "noise N m", round(r.noise_Nm),
+              "zeta", round(r.zeta, 3), flush=True)
+        for row in sorted(r.table, key=lambda x: x[3]):
+            print("  filter %.0f Hz lead %d gain %.1f: ratio %.3f noise %.0f N m zeta %.3f" % row)
+        if res is None or r.ratio < res[1].ratio:
+            res = (q, r)
+    print("best: q", res[0], "filter", res[1].input_filter_hz, "lead", res[1].feedforward_lead, "gain",
+          res[1].load_rw_gain)
     return res
 
 

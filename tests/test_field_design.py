@@ -45,7 +45,8 @@ def _hp_rms(r, sig="F3.torque_trim"):
 @pytest.fixture(scope="module")
 def steady_design(mill_model):
     tr = trim(mill_model, get_scenario("steady").initial_schedule(mill_model))
-    d = design_drive(mill_model, tr, input_filter_hz=LQR_EKF_OPTIONS["input_filter_hz"], feedforward="cancel")
+    d = design_drive(mill_model, tr, q=LQR_EKF_OPTIONS["q"], input_filter_hz=LQR_EKF_OPTIONS["input_filter_hz"],
+                     feedforward="cancel")
     return tr, d
 
 

@@ -20,18 +20,18 @@ def controller_names() -> tuple[str, ...]:
 
 # Output feedback.  The drive-side LQR's output-feedback design (lqr-drive+ekf, lqr-combined+ekf)
 # is chosen on its linear closed loop with the estimator and both delays in it by
-# vibctl.controllers.lqg_design.tune_output_feedback (csp-f2-f4, performance after tail-out,
-# noise in steady, predicted trim noise <= 40 kN m, torsional zeta >= 0.5; candidates: filters
-# 22/26/30 Hz, load random-walk gains 1/1.5/2.5, leads 9/11/13): a 26 Hz input filter designed
-# into the LQR (with the computation delay its state is the applied command), the EKF's load
-# random walk at 1.5x the expected load rate, the tooth-line feedforward advanced 11 samples
-# (+ the loop's delays); predicted tooth-line ratio to pi 0.090, trim noise 36.7 kN m, zeta
-# 0.89.  22 Hz filters predict less noise (31 kN m) but zeta 0.41 after tail-out; gain 2.5
-# predicts ratio 0.063 with 47-63 kN m of noise.  The ideal-conditions tuning (50 Hz, gain 5,
-# lead 8) gives 144 kN m of trim noise under field conditions.  Other +ekf designs keep gain 5.
+# vibctl.controllers.lqg_design.tune_output_feedback (csp-f2-f4; performance after tail-out, noise
+# in steady; predicted trim noise <= 40 kN m, F3 torsional zeta >= 0.5 in both configurations;
+# benchmarks/bench_field_design.py --tune): LQR weights x1.5, a 22 Hz input filter designed into
+# the LQR (with the computation delay its state is the applied command), the EKF's load random
+# walk at 1.5x the expected load rate, the tooth-line feedforward advanced 11 samples (+ the
+# loop's delays).  Predicted: tooth-line ratio to pi 0.091, trim noise 39.5 kN m, zeta 0.79.
+# With weights x1 the steady configuration keeps zeta 0.41-0.45 (22-26 Hz filters); a 26 Hz
+# filter at x1.5 predicts 46 kN m.  The ideal-conditions tuning (50 Hz, gain 5, lead 8) gives
+# 144 kN m of trim noise under field conditions.  Other +ekf designs keep gain 5.
 EKF_LOAD_RW_GAIN = 5.0
 LQG_LOAD_RW_GAIN = 1.5
-LQR_EKF_OPTIONS = {"feedforward_lead": 11, "input_filter_hz": 26.0}
+LQR_EKF_OPTIONS = {"q": 1.5, "feedforward_lead": 11, "input_filter_hz": 22.0}
 
 
 def _base_controller(name: str, output_feedback: bool = False):

@@ -495,7 +495,7 @@ def tune_output_feedback(model, tr, noise_trim=None, noise_limit_Nm: float = 40e
     Kalman filter are designed, the output-feedback loop with both delays is
     formed, and the point is kept if its predicted torque-trim noise is at most
     ``noise_limit_Nm`` and the target stand's torsional mode has ``zeta >=
-    zeta_min``; of those, the one with the smallest predicted tooth-line
+    zeta_min`` at both operating points; of those, the one with the smallest predicted tooth-line
     oscillation ratio to ``pi`` wins (DESIGN section 5: noise <= 50 kN m, ratio <= 0.35).
 
     Parameters
@@ -529,7 +529,8 @@ def tune_output_feedback(model, tr, noise_trim=None, noise_limit_Nm: float = 40e
     for fhz in input_filters_hz:
         d = design_drive(model, tr, q=q, input_filter_hz=fhz, feedforward="cancel")
         dn = d if noise_trim is tr else design_drive(model, noise_trim, q=q, input_filter_hz=fhz, feedforward="cancel")
-        zeta = float(torsional_mode_cl(d).zeta)  # the loop's torsional eigenvalue (separation)
+        # the loop's torsional eigenvalue is the LQR's (separation), at both operating points
+        zeta = float(min(torsional_mode_cl(d).zeta, torsional_mode_cl(dn).zeta))
         lines = tooth_lines(model, [d.stand]) / (2 * math.pi)
         if lines.size == 0:
             raise ParameterError(f"{d.stand}.kappa = 0: no tooth lines to tune the feedforward on")
