@@ -118,8 +118,9 @@ def main(argv=None):
               "trim noise", round(out["trim_noise_hp_Nm"]["lqr-drive+ekf"][-1]), flush=True)
         for par, f in cases:
             po = scaled_overrides(model, par, f)
-            base = osc_after(run(model, "pi", seed, plant_overrides=po))
-            row = {}
+            rp = run(model, "pi", seed, plant_overrides=po)
+            base = osc_after(rp)
+            row = {"pi": rp.status}  # the baseline's status on the same plant
             for n in DESIGNS:
                 r = run(model, n, seed, plant_overrides=po)
                 row[n] = (round(osc_after(r) / base, 3), r.status)
