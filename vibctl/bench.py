@@ -591,7 +591,7 @@ SUITES = (("simulation", "vibctl.bench", "bench_simulation"),
           ("ekf", "vibctl.bench_ekf", "bench_ekf"))
 
 
-def run_benchmarks(out_dir, quick: bool = False) -> dict:
+def run_benchmarks(out_dir, quick: bool = False, quiet: bool = False) -> dict:
     """Run every benchmark suite and write ``out_dir/bench.json`` atomically.
 
     The scalar figures of all suites sit at the top level of the document
@@ -603,6 +603,7 @@ def run_benchmarks(out_dir, quick: bool = False) -> dict:
     ----------
     out_dir : folder (created if needed).
     quick : short runs in every suite that supports it.
+    quiet : no progress on stderr (it is shown only on a terminal anyway).
 
     Returns
     -------
@@ -612,7 +613,9 @@ def run_benchmarks(out_dir, quick: bool = False) -> dict:
     out_dir.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     suites = {}
-    for name, module, func in SUITES:
+    from .progress import progress
+
+    for name, module, func in progress(SUITES, desc="bench", quiet=quiet, label=lambda s: s[0]):
         if module == __name__:
             try:
                 suites[name] = bench_simulation(quick=quick)

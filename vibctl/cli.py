@@ -6,7 +6,9 @@
     vibctl bench     --out DIR [--quick]
 
 Every command takes ``--set NAME=VALUE`` (repeatable) and ``--json``.  Bad input
-exits with status 2 and one line on stderr naming the offending item.
+(and any error writing ``--out``) exits with status 2 and one line on stderr naming
+the offending item; Ctrl-C exits with status 130.  ``--out`` is created and checked
+writable before any work, and a run's files are staged and moved into place together.
 """
 from __future__ import annotations
 
@@ -33,38 +35,77 @@ def _common(p):
     p.add_argument("--json", action="store_true", help="machine-readable result on stdout")
 
 
+_EPILOG = """examples:
+  vibctl simulate --preset csp-f2-f4 --scenario tail-out --controller lqr-drive+ekf:q=0.3 --out out/run
+  vibctl compare --preset my_mill.json --scenario bite --controllers pi,lqr-drive,lqr-drive:q=3 --out out/cmp
+  vibctl linearize --preset csp-f3 --controller lqr-drive --json
+  vibctl preset show csp-f2-f4 --json > my_mill.json"""
+
+
+def _names_help():
+    from .presets import preset_names
+    from .registry import CONTROLLER_NAMES
+    from .scenarios import scenario_names
+
+    return (f"presets: {', '.join(preset_names())} or a preset file (.json/.toml); "
+            f"scenarios: {', '.join(scenario_names())} or a scenario file; controllers: "
+            f"{', '.join(CONTROLLER_NAMES)}, each optionally with settings NAME:KEY=VALUE,... "
+            "(`vibctl controllers NAME` lists the keys and defaults)")
+
+
+_H_PRESET = "shipped preset name or preset file (.json/.toml; `vibctl preset show NAME --json` gives a template)"
+_H_SCENARIO = "shipped scenario name or scenario file (.json/.toml; see docs 'Your own mill')"
+_H_CONTROLLER = "controller NAME or NAME:KEY=VALUE,... e.g. lqr-drive+ekf:q=0.3,feedforward=0"
+
+
 def _parser():
-    ap = _Parser(prog="vibctl", description="vibration-suppression controllers for hot strip mills")
+    from . import __version__
+
+    ap = _Parser(prog="vibctl", description="vibration-suppression controllers for hot strip mills. "
+                 + _names_help(), epilog=_EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--version", action="version", version=f"vibctl {__version__}")
     sub = ap.add_subparsers(dest="cmd", required=True, parser_class=_Parser)
     s = sub.add_parser("simulate", help="one closed-loop run on the nonlinear plant")
-    s.add_argument("--preset", required=True)
-    s.add_argument("--scenario", required=True)
-    s.add_argument("--controller", default="pi")
-    s.add_argument("--duration", type=float, default=None, help="s")
+    s.add_argument("--preset", required=True, help=_H_PRESET)
+    s.add_argument("--scenario", required=True, help=_H_SCENARIO)
+    s.add_argument("--controller", default="pi", help=_H_CONTROLLER + " (default: pi)")
+    s.add_argument("--duration", type=float, default=None, help="run length in s (default: the scenario's)")
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--dt", type=float, default=1e-3, help="controller sample time, s")
     s.add_argument("--out", required=True)
     s.add_argument("--no-plots", action="store_true")
     _common(s)
     c = sub.add_parser("compare", help="several controllers on the same run, with a report")
-    c.add_argument("--preset", required=True)
-    c.add_argument("--scenario", required=True)
-    c.add_argument("--controllers", required=True, help="comma-separated names")
+    c.add_argument("--preset", required=True, help=_H_PRESET)
+    c.add_argument("--scenario", required=True, help=_H_SCENARIO)
+    c.add_argument("--controllers", required=True, help="comma-separated controllers, each NAME or "
+                   "NAME:KEY=VALUE,... (a setting list ends at the next NAME), e.g. pi,lqr-drive:q=0.3,weights.input=2,nmpc-drive")
     c.add_argument("--duration", type=float, default=None)
     c.add_argument("--seed", type=int, default=0)
     c.add_argument("--dt", type=float, default=1e-3)
     c.add_argument("--out", required=True)
+    c.add_argument("--quiet", action="store_true", help="no progress on stderr")
     _common(c)
     lz = sub.add_parser("linearize", help="trim, linearize, modes")
-    lz.add_argument("--preset", required=True)
-    lz.add_argument("--controller", default=None)
-    lz.add_argument("--scenario", default="steady", help="operating configuration (initial schedule)")
+    lz.add_argument("--preset", required=True, help=_H_PRESET)
+    lz.add_argument("--controller", default=None, help=_H_CONTROLLER + " (default: open loop)")
+    lz.add_argument("--scenario", default="steady", help="scenario whose schedule sets the operating point")
+    lz.add_argument("--at", type=float, default=None, metavar="TIME",
+                    help="scenario clock time (s) of the operating point (default: the scenario's first sample)")
     lz.add_argument("--dt", type=float, default=1e-3)
     _common(lz)
     b = sub.add_parser("bench", help="benchmark suite -> DIR/bench.json")
     b.add_argument("--out", required=True)
     b.add_argument("--quick", action="store_true")
+    b.add_argument("--quiet", action="store_true", help="no progress on stderr")
     _common(b)
+    pr = sub.add_parser("preset", help="shipped presets as starting points: preset show NAME --json")
+    pr.add_argument("action", choices=["show", "list"])
+    pr.add_argument("name", nargs="?", help="preset name or file")
+    _common(pr)
+    co = sub.add_parser("controllers", help="controller names, or one controller's settings and defaults")
+    co.add_argument("name", nargs="?", help="controller name, e.g. lqr-drive+ekf")
+    _common(co)
     return ap
 
 
@@ -76,14 +117,22 @@ def _model(preset: str, sets):
     return build_model(load_preset(preset, parse_overrides(sets)))
 
 
-def _run(model, scenario_name, controller_name, duration, seed, dt):
+def _run(model, scenario, controller_name, duration, seed, dt):
     from .registry import make_controller
-    from .scenarios import get_scenario
     from .simulate import simulate
 
-    sc = get_scenario(scenario_name)
     ctrl, est = make_controller(controller_name)
-    return simulate(model, sc, ctrl, estimator=est, dt=dt, duration=duration, seed=seed)
+    return simulate(model, scenario, ctrl, estimator=est, dt=dt, duration=duration, seed=seed)
+
+
+def _scenario(name, model, a):
+    """The scenario, checked with the run's arguments against the model before any work."""
+    from .scenarios import get_scenario
+    from .simulate import check_run_args
+
+    sc = get_scenario(name)
+    check_run_args(model, sc, dt=a.dt, duration=a.duration, seed=a.seed)
+    return sc
 
 
 def _write_run(result, out: Path, plots: bool = True) -> dict:
@@ -92,7 +141,7 @@ def _write_run(result, out: Path, plots: bool = True) -> dict:
 
     m = compute_metrics(result)
     write_timeseries_csv(out / "timeseries.csv", result)
-    if plots:
+    if plots and result.t.size >= 2:
         from .plotting import plot_result, plot_spectrum
 
         save_figure(plot_result(result, signals=("shaft_torque", "omega_L", "omega_M", "motor_torque")),
@@ -105,9 +154,15 @@ def _write_run(result, out: Path, plots: bool = True) -> dict:
 
 
 def cmd_simulate(a):
+    from .io import StagedOutput
+    from .registry import make_controller
+
+    make_controller(a.controller)  # validate before any work
     model = _model(a.preset, a.set)
-    r = _run(model, a.scenario, a.controller, a.duration, a.seed, a.dt)
-    m = _write_run(r, Path(a.out), plots=not a.no_plots)
+    sc = _scenario(a.scenario, model, a)
+    with StagedOutput(a.out) as st:
+        r = _run(model, sc, a.controller, a.duration, a.seed, a.dt)
+        m = _write_run(r, st.path, plots=not a.no_plots)
     if a.json:
         from .io import to_jsonable
 
@@ -118,30 +173,32 @@ def cmd_simulate(a):
 
 
 def cmd_compare(a):
-    from .io import to_jsonable, write_json
-    from .registry import make_controller
+    from .io import StagedOutput, to_jsonable, write_json
+    from .progress import progress
+    from .registry import make_controller, split_controller_list
 
-    names = [n.strip() for n in a.controllers.split(",") if n.strip()]
+    names = split_controller_list(a.controllers)
     if not names:
         raise UsageError("vibctl compare: --controllers needs at least one name")
     for n in names:
         make_controller(n)  # validate all names before any run
     model = _model(a.preset, a.set)
-    out = Path(a.out)
+    sc = _scenario(a.scenario, model, a)
     results, metrics = {}, {}
-    for n in names:
-        r = _run(model, a.scenario, n, a.duration, a.seed, a.dt)
-        metrics[n] = _write_run(r, out / n)
-        results[n] = r
-    doc = {"preset": a.preset, "scenario": a.scenario, "controllers": metrics}
-    from .report import write_report
+    with StagedOutput(a.out) as st:
+        for n in progress(names, desc="compare", quiet=a.quiet):
+            r = _run(model, sc, n, a.duration, a.seed, a.dt)
+            metrics[n] = _write_run(r, st.path / n)
+            results[n] = r
+        doc = {"preset": model.mill.name, "scenario": sc.name, "controllers": metrics}
+        from .report import write_report
 
-    write_report(out, results, metrics)
-    write_json(out / "metrics.json", doc)
+        write_report(st.path, results, metrics)
+        write_json(st.path / "metrics.json", doc)
     if a.json:
         print(json.dumps(to_jsonable(doc)))
     else:
-        print(f"compared {', '.join(names)} on {a.preset}/{a.scenario} -> {out / 'report.html'}")
+        print(f"compared {', '.join(names)} on {a.preset}/{a.scenario} -> {Path(a.out) / 'report.html'}")
     return 0
 
 
@@ -151,7 +208,7 @@ def cmd_linearize(a):
     from .analysis import linearize_document
 
     model = _model(a.preset, a.set)
-    doc = linearize_document(model, a.scenario, a.controller, a.dt)
+    doc = linearize_document(model, a.scenario, a.controller, a.dt, **({"at": a.at} if a.at is not None else {}))
     if a.json:
         print(json.dumps(to_jsonable(doc)))
     else:
@@ -166,10 +223,40 @@ def cmd_linearize(a):
 
 def cmd_bench(a):
     from .bench import run_benchmarks
-    from .io import to_jsonable
+    from .io import StagedOutput, to_jsonable
 
-    doc = run_benchmarks(Path(a.out), quick=a.quick)
+    with StagedOutput(a.out) as st:
+        doc = run_benchmarks(st.path, quick=a.quick, quiet=a.quiet)
     print(json.dumps(to_jsonable(doc)) if a.json else f"benchmarks -> {Path(a.out) / 'bench.json'}")
+    return 0
+
+
+def cmd_preset(a):
+    from .presets import preset_document, preset_names
+
+    if a.action == "list" or not a.name:
+        print("\n".join(preset_names()))
+        return 0
+    doc = preset_document(a.name)
+    print(json.dumps(doc, indent=2) if a.json else json.dumps(doc, indent=2))
+    return 0
+
+
+def cmd_controllers(a):
+    from .registry import CONTROLLER_NAMES, controller_settings
+
+    if not a.name:
+        print("\n".join(CONTROLLER_NAMES))
+        return 0
+    name = a.name.partition(":")[0]
+    st = controller_settings(name)
+    if a.json:
+        from .io import to_jsonable
+
+        print(json.dumps(to_jsonable({"controller": name, "settings": st}), default=repr))
+    else:
+        for k, v in st.items():
+            print(f"{name}:{k}={v!r}")
     return 0
 
 
@@ -180,11 +267,18 @@ def main(argv=None) -> int:
     try:
         a = _parser().parse_args(argv)
         return {"simulate": cmd_simulate, "compare": cmd_compare, "linearize": cmd_linearize,
-                "bench": cmd_bench}[a.cmd](a)
+                "bench": cmd_bench, "preset": cmd_preset, "controllers": cmd_controllers}[a.cmd](a)
     except (UsageError, ParameterError, TrimError) as e:
         print(f"vibctl: error: {e}".replace("vibctl: error: vibctl", "vibctl"), file=sys.stderr)
         return 2
-    except SystemExit as e:  # --help
+    except OSError as e:  # --out, preset files, caches: one line naming the file
+        where = f" {e.filename}" if getattr(e, "filename", None) else ""
+        print(f"vibctl: error:{where} {e.strerror or e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("vibctl: interrupted", file=sys.stderr)
+        return 130
+    except SystemExit as e:  # --help, --version
         return int(e.code or 0)
 
 

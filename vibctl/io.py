@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["write_json", "write_text", "write_timeseries_csv", "save_figure", "to_jsonable"]
+__all__ = ["write_json", "write_text", "write_timeseries_csv", "save_figure", "to_jsonable", "StagedOutput"]
 
 
 def to_jsonable(obj):
@@ -72,3 +72,87 @@ def save_figure(fig, path) -> None:
 
     _atomic(path, lambda fh: fig.savefig(fh, format=Path(path).suffix[1:] or "png", dpi=110))
     plt.close(fig)
+
+
+MANIFEST = ".vibctl-run.json"  # the files of the last run written into an output folder
+
+
+class StagedOutput:
+    """An output folder filled by one run at a time: files are staged, then moved into place.
+
+    Creating the object creates ``out`` (and its parents) and a staging folder inside
+    it, so an unwritable place fails (``OSError``) before any work.  Write the
+    run's files under :attr:`path`; :meth:`commit` then removes the files of the
+    previous run into ``out`` (listed in its manifest; other files are left alone)
+    and moves the new ones in under a lock, so a folder never mixes two runs.
+    :meth:`discard` (or leaving a ``with`` block by an exception) removes the stage.
+
+    Parameters
+    ----------
+    out : the output folder.
+
+    Examples
+    --------
+    >>> import tempfile, pathlib
+    >>> d = pathlib.Path(tempfile.mkdtemp()) / "run"
+    >>> with StagedOutput(d) as st:
+    ...     write_text(st.path / "a.txt", "1")
+    >>> sorted(p.name for p in d.iterdir())  # the run's file, its manifest and the lock
+    ['.vibctl-run.json', '.vibctl.lock', 'a.txt']
+    """
+
+    def __init__(self, out):
+        self.out = Path(out)
+        if self.out.exists() and not self.out.is_dir():
+            raise NotADirectoryError(20, "exists and is not a folder", str(self.out))
+        self._created = [p for p in (self.out, *self.out.parents) if not p.exists()]
+        self.out.mkdir(parents=True, exist_ok=True)
+        self.path = Path(tempfile.mkdtemp(dir=self.out, prefix=".staging-"))
+
+    def __enter__(self) -> "StagedOutput":
+        return self
+
+    def __exit__(self, exc_type, exc, tb):
+        if exc_type is None:
+            self.commit()
+        else:
+            self.discard()
+        return False
+
+    def discard(self) -> None:
+        import shutil
+
+        shutil.rmtree(self.path, ignore_errors=True)
+        for d in self._created:  # folders this run created stay only with a result in them
+            try:
+                d.rmdir()
+            except OSError:
+                break
+
+    def commit(self) -> None:
+        import fcntl
+        import shutil
+
+        files = sorted(p.relative_to(self.path) for p in self.path.rglob("*") if p.is_file())
+        with open(self.out / ".vibctl.lock", "a") as lock:
+            fcntl.flock(lock, fcntl.LOCK_EX)
+            try:
+                old = json.loads((self.out / MANIFEST).read_text()).get("files", [])
+            except (OSError, ValueError):
+                old = []
+            for rel in old:
+                p = self.out / rel
+                if p.is_file() and ".." not in Path(rel).parts:
+                    p.unlink()
+            for rel in files:
+                dst = self.out / rel
+                dst.parent.mkdir(parents=True, exist_ok=True)
+                os.replace(self.path / rel, dst)
+            write_json(self.out / MANIFEST, {"files": [str(f) for f in files]})
+        shutil.rmtree(self.path, ignore_errors=True)
+        for d in sorted({(self.out / r).parent for r in old}, key=lambda p: -len(p.parts)):
+            if d != self.out:
+                try:
+                    d.rmdir()  # an emptied folder of the previous run (e.g. a controller not run again)
+                except OSError:
+                    pass

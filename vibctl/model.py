@@ -250,6 +250,9 @@ def build_model(mill: MillParams) -> MillModel:
     >>> m.nx, m.nu
     (23, 8)
     """
+    if not isinstance(mill, MillParams):
+        hint = f" (load it first: build_model(load_preset({mill!r})))" if isinstance(mill, str) else ""
+        raise TypeError(f"build_model expects a MillParams, got {type(mill).__name__}{hint}")
     stands, gaps = mill.stands, mill.gaps
     n = len(stands)
     speeds, passes, slips = nominal_speeds(mill)

@@ -108,6 +108,8 @@ def _check(owner: str, name: str, value, optional: bool = False) -> None:
         return
     lo, hi, unit, _ = PARAMETER_SPEC[name]
     rng = f"[{'-inf' if lo is None else f'{lo:g}'}, {'inf' if hi is None else f'{hi:g}'}] {unit}"
+    if isinstance(value, (str, bytes, bool)):  # "1e7" would pass float() here and fail later in numpy
+        raise TypeError(f"{owner}{name}={value!r} must be a number (float) in {rng}, not {type(value).__name__}")
     try:
         v = float(value)
     except (TypeError, ValueError):

@@ -1,20 +1,37 @@
-"""Controller names (DESIGN section 4) to controller and estimator objects.
+"""Controller names (DESIGN section 4) and settings to controller and estimator objects.
 
 ``none``, ``pi``, ``lqr-drive``, ``lqr-tension``, ``lqr-combined``, ``nmpc-drive``,
 ``nmpc-tension``; a state-feedback design with ``+ekf`` appended runs as output
 feedback on the EKF's estimate (e.g. ``lqr-drive+ekf``).
+
+Settings follow the name as ``NAME:KEY=VALUE,...`` (the same string on the command
+line and in the API): a key is a keyword of the controller class (see its
+docstring), ``weights.FIELD`` / ``limits.FIELD`` for the structured ones and
+``ekf.FIELD`` (an :class:`~vibctl.estimation.EKFTuning` field) for the estimator of a
+``+ekf`` variant.  Values are numbers, ``true``/``false`` (or ``1``/``0``), ``none``,
+words, or ``;``-separated lists (``stands=F2;F3``).
+
+>>> c, e = make_controller("lqr-drive+ekf:q=0.3,feedforward=0")
+>>> c.q, c.feedforward, c.name
+(0.3, False, 'lqr-drive+ekf:q=0.3,feedforward=0')
 """
 from __future__ import annotations
 
+import dataclasses
+import inspect
+import re
+
 from .params import ParameterError
 
-__all__ = ["CONTROLLER_NAMES", "make_controller", "controller_names"]
+__all__ = ["CONTROLLER_NAMES", "make_controller", "controller_names", "parse_controller_spec",
+           "controller_settings", "controller_class", "split_controller_list"]
 
 _BASE = ("none", "pi", "lqr-drive", "lqr-tension", "lqr-combined", "nmpc-drive", "nmpc-tension")
 CONTROLLER_NAMES = _BASE + tuple(f"{n}+ekf" for n in _BASE if n not in ("none", "pi"))
 
 
 def controller_names() -> tuple[str, ...]:
+    """Every valid controller name (without settings)."""
     return CONTROLLER_NAMES
 
 
@@ -26,45 +43,276 @@ def controller_names() -> tuple[str, ...]:
 EKF_LOAD_RW_GAIN = 5.0
 LQR_EKF_OPTIONS = {"feedforward_lead": 8, "input_filter_hz": 50.0}
 
+_CLASSES = {"none": ("base", "NoControl"), "pi": ("base", "SpeedPI"), "lqr-drive": ("lqr", "LQRDrive"),
+            "lqr-tension": ("lqr", "LQRTension"), "lqr-combined": ("lqr", "LQRCombined"),
+            "nmpc-drive": ("nmpc", "NMPCDrive"), "nmpc-tension": ("nmpc", "NMPCTension")}
+_SEQUENCE_KEYS = {"stands", "lines", "inputs"}  # always lists, even with one item
 
-def _base_controller(name: str, output_feedback: bool = False):
-    from .controllers.base import NoControl, SpeedPI
 
-    if name == "none":
-        return NoControl()
-    if name == "pi":
-        return SpeedPI()
-    if name.startswith("lqr-"):
+def controller_class(name: str):
+    """The class behind base name ``name`` (``"lqr-drive"`` -> :class:`~vibctl.controllers.lqr.LQRDrive`)."""
+    import importlib
+
+    mod, cls = _CLASSES[name]
+    return getattr(importlib.import_module(f".controllers.{mod}", __package__), cls)
+
+
+def _keywords(cls) -> dict[str, object]:
+    """Constructor keywords of ``cls`` and of the bases it forwards ``**kw`` to, with their defaults."""
+    out: dict[str, object] = {}
+    for c in cls.__mro__:
+        init = c.__dict__.get("__init__")
+        if init is None:
+            continue
+        sig = inspect.signature(init)
+        forwards = False
+        for p in list(sig.parameters.values())[1:]:
+            if p.kind in (p.VAR_KEYWORD, p.VAR_POSITIONAL):
+                forwards = True
+                continue
+            out.setdefault(p.name, p.default)
+        if not forwards:
+            break
+    return out
+
+
+def _nested(base: str) -> dict[str, tuple[str, ...]]:
+    """Structured settings: ``PARENT -> valid FIELD names`` (``weights.shaft_torque``)."""
+    if base.startswith("lqr-"):
         from .controllers import lqr
 
-        cls = {"lqr-drive": "LQRDrive", "lqr-tension": "LQRTension", "lqr-combined": "LQRCombined"}[name]
-        opts = LQR_EKF_OPTIONS if output_feedback and name != "lqr-tension" else {}
-        return getattr(lqr, cls)(**opts)
-    if name.startswith("nmpc-"):
+        lim = [p for p in inspect.signature(lqr.input_limits).parameters if p not in ("model", "tr", "inputs")]
+        return {"weights": tuple(f.name for f in dataclasses.fields(lqr.LQRWeights)), "limits": tuple(lim)}
+    if base.startswith("nmpc-"):
         from .controllers import nmpc
 
-        cls = {"nmpc-drive": "NMPCDrive", "nmpc-tension": "NMPCTension"}[name]
-        return getattr(nmpc, cls)()
-    raise KeyError(name)
+        w = nmpc.DRIVE_WEIGHTS if base == "nmpc-drive" else nmpc.TENSION_WEIGHTS
+        return {"weights": tuple(w)}
+    return {}
 
 
-def make_controller(name: str):
-    """Return ``(controller, estimator_or_None)`` for a controller name.
+def controller_settings(name: str) -> dict[str, object]:
+    """Valid setting keys of controller ``name`` (with or without ``+ekf``) and their defaults.
+
+    Parameters
+    ----------
+    name : a controller name from :data:`CONTROLLER_NAMES`.
+
+    Returns
+    -------
+    dict
+        ``KEY -> default`` (``weights.FIELD``-style keys for structured settings,
+        ``ekf.FIELD`` for the estimator of a ``+ekf`` variant).
+
+    Examples
+    --------
+    >>> s = controller_settings("lqr-drive+ekf")
+    >>> s["q"], s["feedforward_lead"], "weights.shaft_torque" in s, "ekf.load_rw_gain" in s
+    (1.0, 8, True, True)
+    """
+    if name not in CONTROLLER_NAMES:
+        raise ParameterError(f"unknown controller {name!r}; valid: {', '.join(CONTROLLER_NAMES)}")
+    base, _, est = name.partition("+")
+    kw = _keywords(controller_class(base))
+    nested = _nested(base)
+    out: dict[str, object] = {}
+    for k, v in kw.items():
+        if k in nested:
+            if base.startswith("lqr-") and k == "weights":
+                from .controllers.lqr import LQRWeights
+
+                defaults = dataclasses.asdict(LQRWeights())
+            elif k == "limits":
+                from .controllers.lqr import input_limits
+
+                defaults = {p.name: p.default for p in inspect.signature(input_limits).parameters.values()}
+            else:
+                from .controllers import nmpc
+
+                defaults = nmpc.DRIVE_WEIGHTS if base == "nmpc-drive" else nmpc.TENSION_WEIGHTS
+            for f in nested[k]:
+                out[f"{k}.{f}"] = defaults.get(f)
+        elif k != "ipopt_options":  # IPOPT's own option table: API only
+            out[k] = v
+    if est == "ekf":
+        if base.startswith("lqr-") and base != "lqr-tension":
+            out.update(LQR_EKF_OPTIONS)
+        from .estimation import EKFTuning
+
+        for f in dataclasses.fields(EKFTuning):
+            out[f"ekf.{f.name}"] = EKF_LOAD_RW_GAIN if f.name == "load_rw_gain" else f.default
+    return out
+
+
+_NUMBER = re.compile(r"[+-]?(\d+(\.\d*)?|\.\d+)([eE][+-]?\d+)?$")
+
+
+def _value(text: str, default):
+    t = text.strip()
+    low = t.lower()
+    if low in ("none", "null"):
+        return None
+    if low in ("true", "yes", "on"):
+        return True
+    if low in ("false", "no", "off"):
+        return False
+    if not _NUMBER.match(t):
+        return t
+    v = float(t)
+    if isinstance(default, bool) or (isinstance(default, str) and v in (0.0, 1.0)):
+        if v not in (0.0, 1.0):
+            raise ValueError("expected true/false or 1/0")
+        return bool(v)
+    if isinstance(default, int) or (default is None and re.fullmatch(r"[+-]?\d+", t)):
+        if v != int(v):
+            raise ValueError("expected an integer")
+        return int(v)
+    return v
+
+
+def parse_controller_spec(spec: str) -> tuple[str, dict[str, object]]:
+    """Split ``NAME:KEY=VALUE,...`` into the controller name and its typed settings.
+
+    Parameters
+    ----------
+    spec : e.g. ``"lqr-drive+ekf:q=0.3,feedforward=0"``.
+
+    Returns
+    -------
+    (str, dict)
+        The name and ``KEY -> value`` (checked against :func:`controller_settings`).
+
+    Raises
+    ------
+    ParameterError
+        Unknown name or key (the message lists the valid ones) or a malformed value.
+
+    Examples
+    --------
+    >>> parse_controller_spec("nmpc-drive:horizon=20,stand=F3")
+    ('nmpc-drive', {'horizon': 20, 'stand': 'F3'})
+    """
+    if not isinstance(spec, str):
+        raise TypeError(f"controller must be a name string such as 'lqr-drive:q=0.3', got {type(spec).__name__}")
+    name, _, rest = spec.strip().partition(":")
+    name = name.strip()
+    valid = controller_settings(name)
+    out: dict[str, object] = {}
+    for item in (x.strip() for x in rest.split(",")):
+        if not item:
+            continue
+        key, eq, raw = item.partition("=")
+        key = key.strip()
+        if not eq:
+            raise ParameterError(f"controller {name}: setting {item!r} must be KEY=VALUE")
+        if key not in valid:
+            raise ParameterError(f"controller {name}: unknown setting {key!r}; valid: {', '.join(valid)}")
+        if key in out:
+            raise ParameterError(f"controller {name}: setting {key!r} given twice")
+        default = valid[key]
+        try:
+            if key in _SEQUENCE_KEYS:
+                v = tuple(_value(x, None) for x in raw.split(";") if x.strip())
+            elif ";" in raw:
+                v = tuple(_value(x, None) for x in raw.split(";") if x.strip())
+            else:
+                v = _value(raw, default)
+        except ValueError as e:
+            raise ParameterError(f"controller {name}: {key}={raw!r}: {e}") from None
+        out[key] = v
+    return name, out
+
+
+def _build(name: str, settings: dict):
+    base, _, est = name.partition("+")
+    cls = controller_class(base)
+    kw: dict[str, object] = {}
+    if est == "ekf" and base.startswith("lqr-") and base != "lqr-tension":
+        kw.update(LQR_EKF_OPTIONS)
+    groups: dict[str, dict] = {}
+    for k, v in settings.items():
+        parent, dot, field = k.partition(".")
+        if dot:
+            groups.setdefault(parent, {})[field] = v
+        else:
+            kw[k] = v
+    ekf = groups.pop("ekf", {})
+    for parent, fields in groups.items():
+        if parent == "weights" and base.startswith("lqr-"):
+            from .controllers.lqr import LQRWeights
+
+            kw["weights"] = LQRWeights(**fields)
+        elif parent == "weights":
+            from .controllers import nmpc
+
+            table = nmpc.DRIVE_WEIGHTS if base == "nmpc-drive" else nmpc.TENSION_WEIGHTS
+            # one number: the weight at the default scale; two (w;scale): both
+            kw["weights"] = {f: (v if isinstance(v, tuple) else (float(v), table[f][1])) for f, v in fields.items()}
+        else:
+            kw[parent] = fields
+    try:
+        ctrl = cls(**kw)
+    except TypeError as e:
+        raise ParameterError(f"controller {name}: {e}") from None
+    estimator = None
+    if est == "ekf":
+        from .estimation import EKFTuning, MillEKF
+
+        try:
+            estimator = MillEKF(tuning=EKFTuning(**{"load_rw_gain": EKF_LOAD_RW_GAIN, **ekf}))
+        except TypeError as e:
+            raise ParameterError(f"controller {name}: ekf settings: {e}") from None
+    return ctrl, estimator
+
+
+def make_controller(spec: str):
+    """Return ``(controller, estimator_or_None)`` for a controller name with optional settings.
+
+    Parameters
+    ----------
+    spec : ``NAME`` or ``NAME:KEY=VALUE,...`` (see the module docstring and
+        :func:`controller_settings` for the keys).
+
+    Returns
+    -------
+    (controller, estimator or None)
+        ``controller.name`` is the spec as given (so runs with different settings
+        stay apart in reports).
 
     Examples
     --------
     >>> c, e = make_controller("pi")
     >>> c.name, e
     ('pi', None)
+    >>> make_controller("lqr-drive:qq=1")  # doctest: +ELLIPSIS
+    Traceback (most recent call last):
+    ...
+    vibctl.params.ParameterError: controller lqr-drive: unknown setting 'qq'; valid: stands, q, weights.shaft_torque, ...
     """
-    if name not in CONTROLLER_NAMES:
-        raise ParameterError(f"unknown controller {name!r}; valid: {', '.join(CONTROLLER_NAMES)}")
-    base, _, est = name.partition("+")
-    ctrl = _base_controller(base, output_feedback=est == "ekf")
-    estimator = None
-    if est == "ekf":
-        from .estimation import EKFTuning, MillEKF
-
-        estimator = MillEKF(tuning=EKFTuning(load_rw_gain=EKF_LOAD_RW_GAIN))
-        ctrl.name = name
+    name, settings = parse_controller_spec(spec)
+    ctrl, estimator = _build(name, settings)
+    if settings or estimator is not None:
+        ctrl.name = spec.strip()
     return ctrl, estimator
+
+
+def split_controller_list(text: str) -> list[str]:
+    """Split a ``--controllers`` list: an item with ``=`` but no ``:`` continues the previous spec.
+
+    Examples
+    --------
+    >>> split_controller_list("pi,lqr-drive:q=0.3,weights.input=2,nmpc-drive")
+    ['pi', 'lqr-drive:q=0.3,weights.input=2', 'nmpc-drive']
+    """
+    out: list[str] = []
+    for item in (x.strip() for x in text.split(",")):
+        if not item:
+            continue
+        if "=" in item and ":" not in item and out:
+            out[-1] += "," + item
+        else:
+            out.append(item)
+    if len(set(out)) != len(out):
+        dup = sorted({n for n in out if out.count(n) > 1})
+        raise ParameterError(f"--controllers: {', '.join(dup)} given twice (runs are named by their spec)")
+    return out

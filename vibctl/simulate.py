@@ -23,8 +23,8 @@ from .params import ParameterError
 from .scenarios import Scenario
 from .trim import Trim, trim
 
-__all__ = ["SensorModel", "Sensors", "Estimator", "SimResult", "simulate", "measurement_names", "evaluate_outputs",
-           "slack_events"]
+__all__ = ["SensorModel", "Sensors", "Estimator", "SimResult", "simulate", "check_run_args", "measurement_names",
+           "evaluate_outputs", "slack_events"]
 
 
 @dataclass(frozen=True)
@@ -161,6 +161,7 @@ class SimResult:
     solver: dict = field(default_factory=dict)
     events: list = field(default_factory=list)
     wall_time_s: float = 0.0
+    sample_time_s: float | None = None  # the controller sample time (kept for runs cut to one sample)
 
     def __getitem__(self, name: str) -> np.ndarray:
         try:
@@ -170,6 +171,9 @@ class SimResult:
 
     @property
     def dt(self) -> float:
+        """Sample time in s."""
+        if self.sample_time_s is not None:
+            return float(self.sample_time_s)
         return float(self.t[1] - self.t[0])
 
     def to_dataframe(self):
@@ -285,6 +289,50 @@ def _zero_input(controller) -> bool:
     return bool(getattr(controller, "zero_input", False))
 
 
+def _number(name: str, v, unit: str = "") -> float:
+    if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, float, np.integer, np.floating)):
+        raise TypeError(f"{name} must be a number{' in ' + unit if unit else ''}, got {type(v).__name__} {v!r}")
+    return float(v)
+
+
+def check_run_args(model, scenario, dt: float = 1e-3, n_sub: int = 4, duration: float | None = None,
+                   seed: int = 0, x0=None) -> None:
+    """Check the arguments of :func:`simulate` before any work (types, ranges, ``x0`` length).
+
+    Raises ``TypeError`` for a wrong type and
+    :class:`~vibctl.params.ParameterError` for a value out of range; both name the
+    argument and what is expected.
+    """
+    if not isinstance(model, MillModel):
+        raise TypeError(f"model must be a MillModel from vibctl.model.build_model, got {type(model).__name__}")
+    if not isinstance(scenario, Scenario):
+        raise TypeError(f"scenario must be a Scenario (vibctl.scenarios.get_scenario or Scenario(...)), "
+                        f"got {type(scenario).__name__} {scenario!r}")
+    dt = _number("dt", dt, "s")
+    if not (np.isfinite(dt) and 1e-4 <= dt <= 0.05):
+        raise ParameterError(f"dt={dt!r} s out of range; valid [1e-4, 0.05] s")
+    if not (isinstance(n_sub, (int, np.integer)) and not isinstance(n_sub, bool) and 1 <= n_sub <= 100):
+        raise ParameterError(f"n_sub={n_sub!r} out of range; valid integer [1, 100]")
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or not 0 <= seed < 2**63:
+        raise ParameterError(f"seed={seed!r} must be an integer in [0, 2**63)")
+    if duration is not None:
+        duration = _number("duration", duration, "s")
+        if not (np.isfinite(duration) and 0 < duration <= 600):
+            raise ParameterError(f"duration={duration!r} s out of range; valid (0, 600] s")
+        if duration < dt:
+            raise ParameterError(f"duration={duration:g} s is shorter than one sample (dt={dt:g} s)")
+    if x0 is not None:
+        try:
+            x0 = np.asarray(x0, dtype=float)
+        except (TypeError, ValueError):
+            raise TypeError(f"x0 must be a vector of {model.nx} numbers (model.state_names), got {x0!r}") from None
+        if x0.shape != (model.nx,):
+            raise ParameterError(f"x0 has shape {x0.shape}; expected ({model.nx},): one value per model.state_names")
+        if not np.all(np.isfinite(x0)):
+            raise ParameterError("x0 must be finite")
+    scenario.check(model)
+
+
 def simulate(model: MillModel, scenario: Scenario, controller, estimator=None, dt: float = 1e-3,
              n_sub: int = 4, duration: float | None = None, seed: int = 0,
              sensors: SensorModel | None = None, x0: np.ndarray | None = None) -> SimResult:
@@ -307,15 +355,7 @@ def simulate(model: MillModel, scenario: Scenario, controller, estimator=None, d
     -------
     SimResult
     """
-    if not (np.isfinite(dt) and 1e-4 <= dt <= 0.05):
-        raise ParameterError(f"dt={dt!r} s out of range; valid [1e-4, 0.05] s")
-    if not (isinstance(n_sub, int) and 1 <= n_sub <= 100):
-        raise ParameterError(f"n_sub={n_sub!r} out of range; valid integer [1, 100]")
-    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or not 0 <= seed < 2**63:
-        raise ParameterError(f"seed={seed!r} must be an integer in [0, 2**63)")
-    if duration is not None and not (np.isfinite(duration) and 0 < duration <= 600):
-        raise ParameterError(f"duration={duration!r} s out of range; valid (0, 600] s")
-    scenario.check(model)
+    check_run_args(model, scenario, dt=dt, n_sub=n_sub, duration=duration, seed=seed, x0=x0)
     sensors = sensors or SensorModel()
     t = scenario.times(dt, duration)
     N = t.size - 1
@@ -411,4 +451,4 @@ def simulate(model: MillModel, scenario: Scenario, controller, estimator=None, d
     solver.update({k: v for k, v in stats.items() if k not in ("failures", "fallbacks")})
     return SimResult(t=t, signals=signals, preset=model.mill.name, scenario=scenario, controller=controller.name,
                      status=status, trim=tr, model=model, step_times_s=np.asarray(step_times), solver=solver,
-                     events=events, wall_time_s=wall)
+                     events=events, wall_time_s=wall, sample_time_s=float(dt))

@@ -16,6 +16,7 @@ import casadi as ca
 import numpy as np
 
 from .model import MillModel
+from .params import ParameterError
 
 __all__ = ["Trim", "TrimError", "trim", "initial_guess"]
 
@@ -100,6 +101,16 @@ def trim(model: MillModel, p: np.ndarray | None = None, x0: np.ndarray | None = 
     >>> round(tr.output("F3.motor_torque") / 1e6, 2)   # MN m, published T_M0 = 2e6
     1.73
     """
+    if not isinstance(model, MillModel):
+        raise TypeError(f"model must be a MillModel from vibctl.model.build_model, got {type(model).__name__}")
+    for nm, v, n in (("p", p, model.np_), ("x0", x0, model.nx)):
+        if v is not None:
+            try:
+                a = np.asarray(v, dtype=float)
+            except (TypeError, ValueError):
+                raise TypeError(f"{nm} must be a vector of {n} numbers, got {v!r}") from None
+            if a.shape != (n,):
+                raise ParameterError(f"{nm} has shape {a.shape}; expected ({n},)")
     p = model.nominal_schedule.copy() if p is None else np.asarray(p, dtype=float).copy()
     p[model.schedule_index("excitation")] = 0.0
     p[model.schedule_index("speed_loop")] = 1.0

@@ -60,6 +60,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.linalg
 
+from ..docstrings import fill_doc
 from ..linearize import Linearization, Mode, linearize, modes
 from ..params import ParameterError
 from ..trim import Trim, TrimError, trim as solve_trim
@@ -1387,9 +1388,10 @@ _PARAMS_DOC = """
 """
 
 
+@fill_doc(params=_PARAMS_DOC)
 class LQRDrive(_LQRController):
     """``lqr-drive``: LQR on the stands' motor-torque trims, the speed PI loops kept.
-    """ + _PARAMS_DOC + """    stands : stands whose torque trims are used (default every stand).
+    {params}    stands : stands whose torque trims are used (default every stand).
 
     Examples
     --------
@@ -1412,12 +1414,13 @@ class LQRDrive(_LQRController):
         return design_drive(model, tr, dt=dt, q=self.q, weights=self.weights, stands=self.stands, **self._kw())
 
 
+@fill_doc(params=_PARAMS_DOC)
 class LQRTension(_LQRController):
     """``lqr-tension``: LQR on the looper torques and the other stands' speed trims.
 
     Never the target stand's own drive.  Limits: looper torque within +-1e5 N m
     (and the looper motor's headroom), speed trims within +-2 %.
-    """ + _PARAMS_DOC + """    loopers, speed_trims : which tension-channel inputs to use.
+    {params}    loopers, speed_trims : which tension-channel inputs to use.
     hold_force : after a configuration change that removes the target stand's back
         tension, raise its front tension by up to ``band`` (fraction of the set
         point) with a looper-torque offset, to hold its rolling force (``K_q`` path).
@@ -1449,9 +1452,10 @@ class LQRTension(_LQRController):
         return off
 
 
+@fill_doc(params=_PARAMS_DOC)
 class LQRCombined(_LQRController):
     """``lqr-combined``: the drive and tension channels in one LQR.
-    """ + _PARAMS_DOC
+    {params}"""
 
     name = "lqr-combined"
 
