@@ -1,37 +1,104 @@
-"""Analysis on top of the designs: the linearization document with open- or closed-loop modes."""
+"""Analysis on top of the designs: operating points of a scenario, the linearization document with
+open- or closed-loop modes, and the closed loop of a design as a python-control system.
+
+A disturbance-to-shaft-torque Bode plot of a design in three lines:
+
+>>> import control
+>>> from vibctl.model import build_model
+>>> from vibctl.presets import load_preset
+>>> cl = closed_loop(build_model(load_preset("csp-f3")), "lqr-drive",
+...                  inputs=["F3.load_torque_dist"], outputs=["F3.shaft_torque"])
+>>> cl.name, cl.input_labels, cl.output_labels, cl.dt
+('csp-f3 lqr-drive closed loop', ['F3:load_torque_dist'], ['F3:shaft_torque'], 0.001)
+>>> # control.bode_plot(cl)
+"""
 from __future__ import annotations
 
-__all__ = ["linearize_document"]
+import numpy as np
+
+from .params import ParameterError
+
+__all__ = ["linearize_document", "operating_point", "closed_loop"]
 
 
-def linearize_document(model, scenario_name="steady", controller_name=None, dt=1e-3) -> dict:
-    """The ``vibctl linearize --json`` document (DESIGN section 4)."""
-    from .linearize import linearize, modes
+def operating_point(model, scenario="steady", at: float | None = None):
+    """The trim of ``model`` in the strip configuration of ``scenario`` at time ``at``.
+
+    Parameters
+    ----------
+    model : from :func:`vibctl.model.build_model`.
+    scenario : name, file or :class:`~vibctl.scenarios.Scenario`.
+    at : time in s on the scenario clock, within the scenario's run (default its
+        first sample), e.g. after a tail-out to analyse the post-event mill.
+
+    Returns
+    -------
+    vibctl.trim.Trim
+    """
     from .scenarios import get_scenario
     from .trim import trim
 
-    sc = get_scenario(scenario_name)
-    tr = trim(model, sc.initial_schedule(model))
+    sc = get_scenario(scenario)
+    sc.check(model)
+    if at is None:
+        return trim(model, sc.initial_schedule(model))
+    if isinstance(at, bool) or not isinstance(at, (int, float, np.integer, np.floating)):
+        raise TypeError(f"at must be a time in s, got {type(at).__name__} {at!r}")
+    t_end = sc.t_start + sc.duration
+    if not (np.isfinite(at) and sc.t_start <= at <= t_end):
+        raise ParameterError(f"--at {at!r} s is outside scenario {sc.name}: valid [{sc.t_start:g}, {t_end:g}] s "
+                             "(scenario clock)")
+    return trim(model, sc.schedule(model, [float(at)])[:, 0])
+
+
+def _controller(spec):
+    from .registry import make_controller, parse_controller_spec
+
+    name, _ = parse_controller_spec(spec)
+    ctrl, _ = make_controller(spec)
+    return name.partition("+")[0], ctrl
+
+
+def _linear_design_check(base: str, spec: str):
+    if not (base in ("none", "pi") or base.startswith("lqr-")):
+        raise ParameterError(
+            f"--controller {spec}: no linear closed loop to analyse (nonlinear MPC); "
+            "closed-loop modes are available for none, pi, lqr-drive, lqr-tension, lqr-combined")
+
+
+def _with_speed_loop(model, tr, on: bool):
+    if on:
+        return tr
+    p = tr.p.copy()
+    p[model.schedule_index("speed_loop")] = 0.0
+    return type(tr)(x=tr.x, u=tr.u, p=p, outputs=tr.outputs, residual=tr.residual)
+
+
+def linearize_document(model, scenario_name="steady", controller_name=None, dt=1e-3, at: float | None = None) -> dict:
+    """The ``vibctl linearize --json`` document (DESIGN section 4).
+
+    Parameters
+    ----------
+    model : plant.
+    scenario_name : scenario (name, file or object) whose schedule sets the operating point.
+    controller_name : controller spec for closed-loop modes (``None``: open loop).
+    dt : controller sample time in s.
+    at : scenario-clock time of the operating point (default the first sample).
+    """
+    from .linearize import linearize, modes
+
+    tr = operating_point(model, scenario_name, at)
     lin = linearize(model, tr)
     if controller_name:
         from .controllers.base import Context
         from .controllers.lqr import closed_loop_modes
-        from .registry import make_controller
 
-        ctrl, _ = make_controller(controller_name)
-        if not (controller_name in ("none", "pi") or controller_name.split("+")[0].startswith("lqr-")):
-            from .params import ParameterError
-
-            raise ParameterError(
-                f"--controller {controller_name}: no linear closed loop to analyse (nonlinear MPC); "
-                "closed-loop modes are available for none, pi, lqr-drive, lqr-tension, lqr-combined"
-            )
+        base, ctrl = _controller(controller_name)
+        _linear_design_check(base, controller_name)
         if not ctrl.speed_loop:
-            p = tr.p.copy()
-            p[model.schedule_index("speed_loop")] = 0.0
-            tr = type(tr)(x=tr.x, u=tr.u, p=p, outputs=tr.outputs, residual=tr.residual)
+            tr = _with_speed_loop(model, tr, False)
             lin = linearize(model, tr)
-        if controller_name in ("none", "pi"):
+        if base in ("none", "pi"):
             ms = modes(lin.A, lin.state_names, 0.1, 500.0, stands=lin.stands)
         else:
             ctrl.reset(Context(model=model, trim=tr, dt=dt))
@@ -53,5 +120,84 @@ def linearize_document(model, scenario_name="steady", controller_name=None, dt=1
         "inputs": list(lin.input_names),
         "outputs": list(lin.output_names),
         "A": lin.A, "B": lin.B, "C": lin.C, "D": lin.D,
+        "disturbances": list(lin.disturbance_names), "Bw": lin.Bw, "Dw": lin.Dw,
+        "at_s": at,
         "modes": [{"freq_hz": m.freq_hz, "zeta": m.zeta, "stand": m.stand} for m in ms],
     }
+
+
+def closed_loop(model, controller="pi", scenario="steady", at: float | None = None, dt: float = 1e-3,
+                inputs=None, outputs=None):
+    """The closed loop of a design at an operating point as a named ``control.StateSpace``.
+
+    Inputs are the disturbances (``S.load_torque_dist`` in N m, ``S.rolling_force_dist``
+    in N) followed by the plant's trim inputs as additive input disturbances
+    (``S.torque_trim`` ...); outputs are the plant's outputs (``S.shaft_torque`` ...).
+
+    Parameters
+    ----------
+    model : plant.
+    controller : spec (``"pi"``, ``"lqr-drive:q=0.3"``, ...): ``none`` and ``pi`` give the
+        continuous-time plant with its basic automation, an LQR design the discrete
+        loop at ``dt`` (plant ZOH-sampled, controller states included, reference =
+        the trim; gain scheduling and disturbance feedforward are not part of the
+        linear loop).  ``+ekf`` variants analyse their state-feedback design.
+    scenario, at : operating point (see :func:`operating_point`).
+    dt : controller sample time in s.
+    inputs, outputs : vibctl names to keep (``.`` or ``:`` separated), default all.
+
+    Returns
+    -------
+    control.StateSpace
+        Named ``"<preset> <controller> closed loop"``; signal labels use ``:`` for
+        the ``.`` of vibctl names (python-control reserves ``.``).
+    """
+    import control
+
+    from .linearize import _select, linearize, signal_label
+
+    if isinstance(controller, str):
+        spec = controller
+        base, ctrl = _controller(controller)
+    else:
+        raise TypeError(f"controller must be a spec string such as 'lqr-drive', got {type(controller).__name__}")
+    _linear_design_check(base, spec)
+    tr = _with_speed_loop(model, operating_point(model, scenario, at), ctrl.speed_loop)
+    lin = linearize(model, tr)
+    in_names = list(lin.disturbance_names) + list(lin.input_names)
+    Bext = np.hstack([lin.Bw, lin.B])
+    Dext = np.hstack([lin.Dw, lin.D])
+    io = _select(lin.output_names, outputs, "output")
+    ii = _select(in_names, inputs, "input")
+    labels = dict(inputs=[signal_label(in_names[i]) for i in ii], outputs=[signal_label(lin.output_names[i]) for i in io],
+                  name=f"{model.mill.name} {spec} closed loop")
+    if base in ("none", "pi"):
+        return control.ss(lin.A, Bext[:, ii], lin.C[io], Dext[np.ix_(io, ii)],
+                          states=[signal_label(n) for n in lin.state_names], **labels)
+    from .controllers.base import Context
+    from .controllers.lqr import _zoh, closed_loop_matrix
+
+    ctrl.reset(Context(model=model, trim=tr, dt=dt))
+    d = ctrl.design_at(model, tr, dt)
+    wo = ctrl.washout_s if ctrl.reference == "washout" else None
+    Acl, znames = closed_loop_matrix(d, wo)
+    n, nz_all = d.n_active, Acl.shape[0]
+    idx = d.state_index
+    _, Bw_d = _zoh(lin.A[np.ix_(idx, idx)], Bext[np.ix_(idx, ii)], d.dt)
+    Bcl = np.zeros((nz_all, len(ii)))
+    Bcl[:n] = Bw_d
+    # applied command on the design inputs: -K z (+ K_x r with a washout reference), or the
+    # delayed / filtered command held in the u_prev block
+    nzd = d.K.shape[1]
+    G = np.zeros((d.K.shape[0], nz_all))
+    if d.delay:
+        G[:, d.blocks["u_prev"]] = np.eye(d.K.shape[0])
+    else:
+        G[:, :nzd] = -d.K
+        if wo:
+            G[:, nzd:] = d.block("x")
+    Cx = np.zeros((len(io), nz_all))
+    Cx[:, :n] = lin.C[np.ix_(io, idx)]
+    Cx += lin.D[np.ix_(io, d.input_index)] @ G
+    Dcl = Dext[np.ix_(io, ii)]
+    return control.ss(Acl, Bcl, Cx, Dcl, d.dt, states=[signal_label(z) for z in znames], **labels)

@@ -18,15 +18,22 @@ import numpy as np
 import scipy.linalg
 
 from .model import MillModel
+from .params import ParameterError
 from .trim import Trim
 
 __all__ = ["Linearization", "Mode", "linearize", "modes", "torsional_mode", "discretize", "to_statespace",
-           "signal_label"]
+           "signal_label", "disturbance_names", "signal_name"]
 
 
 @dataclass(frozen=True)
 class Linearization:
-    """Continuous-time model ``dx = A dx + B du``, ``dy = C dx + D du`` about a trim."""
+    """Continuous-time model ``dx = A dx + B du + Bw w``, ``dy = C dx + D du + Dw w`` about a trim.
+
+    ``w`` are the disturbance inputs ``disturbance_names``: per stand
+    ``S.load_torque_dist`` (N m, an extra load torque braking the roll) and
+    ``S.rolling_force_dist`` (N, an additive change of the rolling force; it acts
+    only on a stand with strip).
+    """
 
     A: np.ndarray
     B: np.ndarray
@@ -38,6 +45,14 @@ class Linearization:
     trim: Trim
     stands: tuple[str, ...]
     gaps: tuple[str, ...]
+    Bw: np.ndarray | None = None
+    Dw: np.ndarray | None = None
+    disturbance_names: tuple[str, ...] = ()
+
+
+def disturbance_names(model: MillModel) -> tuple[str, ...]:
+    """Names of the disturbance inputs of :func:`linearize`: ``S.load_torque_dist``, ``S.rolling_force_dist``."""
+    return tuple(f"{s}.{k}" for s in model.stands for k in ("load_torque_dist", "rolling_force_dist"))
 
 
 @dataclass(frozen=True)
@@ -62,8 +77,38 @@ def linearize(model: MillModel, tr: Trim, t: float = 0.0) -> Linearization:
     y = model.y(x, u, tr.p, t)
     J = ca.Function("J", [x, u], [ca.jacobian(f, x), ca.jacobian(f, u), ca.jacobian(y, x), ca.jacobian(y, u)])
     A, B, C, D = (np.asarray(M, dtype=float) for M in J(tr.x, tr.u))
+    Bw, Dw = _disturbance_columns(model, tr, t)
     return Linearization(A, B, C, D, model.state_names, model.input_names, model.output_names, tr,
-                         model.stands, model.gaps)
+                         model.stands, model.gaps, Bw, Dw, disturbance_names(model))
+
+
+def _disturbance_columns(model: MillModel, tr: Trim, t: float):
+    """``Bw``, ``Dw`` of the load-torque and rolling-force disturbances (exact, from the model).
+
+    An extra load torque ``d`` enters the roll equation as ``J_L dw_L/dt = ... - d``;
+    a rolling-force change ``dF`` is the Jacobian with respect to the stand's
+    ``force_factor`` schedule (the force is ``force_factor * P_base``) divided by
+    ``P_base`` at the trim.
+    """
+    ns = len(model.stands)
+    ny = len(model.output_names)
+    Bw, Dw = np.zeros((model.nx, 2 * ns)), np.zeros((ny, 2 * ns))
+    pp = ca.SX.sym("p", model.np_)
+    ff_rows = [model.schedule_index(f"{s}.force_factor") for s in model.stands]
+    Jp = ca.Function("Jp", [pp], [ca.jacobian(model.f(tr.x, tr.u, pp, t), pp)[:, ff_rows],
+                                  ca.jacobian(model.y(tr.x, tr.u, pp, t), pp)[:, ff_rows]])
+    Fp, Yp = (np.asarray(M, dtype=float) for M in Jp(tr.p))
+    for i, s in enumerate(model.stands):
+        J_L = model.mill.stand(s).J_L
+        Bw[model.index(f"{s}.omega_L"), 2 * i] = -1.0 / J_L
+        lam = tr.p[model.schedule_index(f"{s}.load")]
+        ff = tr.p[ff_rows[i]]
+        force = tr.output(f"{s}.rolling_force")
+        if lam > 0 and ff > 0 and force > 0:
+            P_base = force / (lam * ff)
+            Bw[:, 2 * i + 1] = Fp[:, i] / P_base
+            Dw[:, 2 * i + 1] = Yp[:, i] / P_base
+    return Bw, Dw
 
 
 def _group(name: str) -> str:
@@ -120,23 +165,73 @@ def discretize(lin: Linearization, dt: float) -> tuple[np.ndarray, np.ndarray]:
     return E[:n, :n], E[:n, n:]
 
 
-def to_statespace(lin: Linearization, dt: float | None = None, outputs=None):
+def _select(names, wanted, what):
+    if wanted is None:
+        return list(range(len(names)))
+    if isinstance(wanted, str):
+        wanted = [wanted]
+    idx = []
+    for w in wanted:
+        key = w.replace(":", ".")
+        if key not in names:
+            raise ParameterError(f"unknown {what} {w!r}; valid: {', '.join(names)}")
+        idx.append(list(names).index(key))
+    return idx
+
+
+def to_statespace(lin: Linearization, dt: float | None = None, outputs=None, inputs=None,
+                  disturbances: bool = False, name: str | None = None):
     """Export to ``control.StateSpace`` with named states, inputs and outputs.
 
-    ``dt=None`` gives the continuous model, a number the ZOH discrete one.
-    ``outputs`` selects output names (default all).  Signal labels use ``:`` for the
-    dot of vibctl names (:func:`signal_label`), e.g. ``F3:shaft_torque``.
+    Parameters
+    ----------
+    lin : from :func:`linearize`.
+    dt : ``None`` for the continuous model, a sample time (s) for the ZOH discrete one.
+    outputs, inputs : vibctl names to keep (default all), e.g. ``["F3.shaft_torque"]``;
+        the inputs are the plant's trims followed, with ``disturbances=True``, by the
+        disturbance inputs (``F3.load_torque_dist``, ``F3.rolling_force_dist``).
+    disturbances : include the disturbance inputs.
+    name : system name (default ``"plant"``).
+
+    Returns
+    -------
+    control.StateSpace
+        Signal labels are the vibctl names with ``:`` for the ``.``
+        (:func:`signal_label`; python-control rejects ``.`` in a signal name, it
+        separates system and signal in ``interconnect``).
+
+    Examples
+    --------
+    >>> from vibctl.presets import load_preset
+    >>> from vibctl.model import build_model
+    >>> from vibctl.trim import trim
+    >>> m = build_model(load_preset("csp-f3"))
+    >>> sys = to_statespace(linearize(m, trim(m)), inputs=["F3.load_torque_dist"], outputs=["F3.shaft_torque"],
+    ...                     disturbances=True)
+    >>> sys.input_labels, sys.output_labels
+    (['F3:load_torque_dist'], ['F3:shaft_torque'])
     """
     import control
 
-    idx = list(range(len(lin.output_names))) if outputs is None else [lin.output_names.index(o) for o in outputs]
-    C, D = lin.C[idx], lin.D[idx]
-    names = dict(states=[signal_label(n) for n in lin.state_names], inputs=[signal_label(n) for n in lin.input_names],
-                 outputs=[signal_label(lin.output_names[i]) for i in idx])
+    B, D, in_names = lin.B, lin.D, list(lin.input_names)
+    if disturbances or (inputs is not None and any(str(i).replace(":", ".") in lin.disturbance_names
+                                                   for i in ([inputs] if isinstance(inputs, str) else inputs))):
+        B, D = np.hstack([B, lin.Bw]), np.hstack([D, lin.Dw])
+        in_names += list(lin.disturbance_names)
+    io = _select(lin.output_names, outputs, "output")
+    ii = _select(in_names, inputs, "input")
+    names = dict(states=[signal_label(n) for n in lin.state_names], inputs=[signal_label(in_names[i]) for i in ii],
+                 outputs=[signal_label(lin.output_names[i]) for i in io],
+                 name=name or "plant")
+    C, D = lin.C[io], D[np.ix_(io, ii)]
     if dt is None:
-        return control.ss(lin.A, lin.B, C, D, **names)
-    Ad, Bd = discretize(lin, dt)
-    return control.ss(Ad, Bd, C, D, dt, **names)
+        return control.ss(lin.A, B[:, ii], C, D, **names)
+    M = np.zeros((lin.A.shape[0] + len(ii),) * 2)
+    M[:lin.A.shape[0], :lin.A.shape[0]] = lin.A
+    M[:lin.A.shape[0], lin.A.shape[0]:] = B[:, ii]
+    E = scipy.linalg.expm(M * dt)
+    n = lin.A.shape[0]
+    return control.ss(E[:n, :n], E[:n, n:], C, D, dt, **names)
 
 
 def signal_label(name: str) -> str:
@@ -145,3 +240,8 @@ def signal_label(name: str) -> str:
     (python-control reserves ``.`` in signal names.)
     """
     return name.replace(".", ":")
+
+
+def signal_name(label: str) -> str:
+    """vibctl name of a python-control label: ``F3:shaft_torque`` -> ``F3.shaft_torque``."""
+    return label.replace(":", ".")
