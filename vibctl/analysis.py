@@ -18,7 +18,7 @@ import numpy as np
 
 from .params import ParameterError
 
-__all__ = ["linearize_document", "operating_point", "closed_loop"]
+__all__ = ["linearize_document", "operating_point", "closed_loop", "torsional_damping"]
 
 
 def operating_point(model, scenario="steady", at: float | None = None):
@@ -201,3 +201,35 @@ def closed_loop(model, controller="pi", scenario="steady", at: float | None = No
     Cx += lin.D[np.ix_(io, d.input_index)] @ G
     Dcl = Dext[np.ix_(io, ii)]
     return control.ss(Acl, Bcl, Cx, Dcl, d.dt, states=[signal_label(z) for z in znames], **labels)
+
+
+def torsional_damping(model, controller="pi", scenario="steady", at: float | None = None, dt: float = 1e-3,
+                      stand: str | None = None):
+    """The torsional mode of ``stand`` (default the pivot) in the closed loop of a design.
+
+    The 5-60 Hz mode with the largest participation of the stand's twist (DESIGN
+    section 5), of the open loop with the basic automation (``none``, ``pi``) or of the
+    discrete LQR loop; ``None`` if the feedback left no oscillatory mode in the band.
+
+    Returns
+    -------
+    vibctl.linearize.Mode or None
+    """
+    from .controllers.base import Context
+    from .linearize import linearize, modes
+
+    base, ctrl = _controller(controller)
+    _linear_design_check(base, controller)
+    stand = stand or model.mill.pivot
+    tr = _with_speed_loop(model, operating_point(model, scenario, at), ctrl.speed_loop)
+    if base in ("none", "pi"):
+        lin = linearize(model, tr)
+        ms = modes(lin.A, lin.state_names, 5.0, 60.0, stands=lin.stands)
+    else:
+        from .controllers.lqr import closed_loop_modes
+
+        ctrl.reset(Context(model=model, trim=tr, dt=dt))
+        ms = closed_loop_modes(ctrl, model, tr, dt, band_hz=(5.0, 60.0))
+    if not ms:
+        return None
+    return max(ms, key=lambda m: m.twist_participation.get(stand, 0.0))

@@ -98,7 +98,8 @@ def compute_metrics(result) -> dict:
     t_end = float(result.t[-1]) + result.dt
     windows = {}
     for name, (a, b) in sc.windows(t_end).items():
-        free = sc.name in FREE_DECAY_SCENARIOS and name == "after"
+        # after an event without excitation the oscillation decays freely (e.g. impact)
+        free = name == "after" and (sc.name in FREE_DECAY_SCENARIOS or sc.excitation == 0)
         windows[name] = window_metrics(result, a, b, free_decay=free)
     return {
         "preset": result.preset,

@@ -6,13 +6,22 @@ import numpy as np
 __all__ = ["plot_result", "plot_spectrum", "plot_overlay"]
 
 LABELS = {
-    "shaft_torque": "shaft torque (N m)",
+    "shaft_torque": "shaft torque (MN m)",
     "omega_L": "roll speed (rad/s)",
     "omega_M": "motor speed (rad/s)",
-    "motor_torque": "motor torque (N m)",
-    "tension": "tension (Pa)",
-    "twist": "twist (rad)",
+    "motor_torque": "motor torque (MN m)",
+    "torque_trim": "torque trim (MN m)",
+    "tension": "tension (MPa)",
+    "twist": "twist (mrad)",
 }
+# plotted value = SI value * SCALE (engineering units of LABELS)
+SCALE = {"shaft_torque": 1e-6, "motor_torque": 1e-6, "torque_trim": 1e-6, "tension": 1e-6, "twist": 1e3}
+LEGEND = dict(fontsize=9, framealpha=0.85)
+
+
+def _eng(ax):
+    """Plain tick labels (no offset / scientific factor hidden at the axis end)."""
+    ax.ticklabel_format(axis="y", useOffset=False, style="plain")
 
 
 def _plt():
@@ -35,20 +44,22 @@ def plot_result(result, signals=("shaft_torque", "omega_L", "motor_torque"), sta
     fig = axes[0].figure
     for ax, sig in zip(axes, signals):
         for s in stands:
-            ax.plot(result.t, result[f"{s}.{sig}"], lw=0.8, label=s)
+            ax.plot(result.t, SCALE.get(sig, 1.0) * result[f"{s}.{sig}"], lw=0.8, label=s)
         ax.set_ylabel(LABELS.get(sig, sig))
-        ax.legend(loc="upper right", fontsize=7)
+        ax.legend(loc="upper right", **LEGEND)
         ax.grid(alpha=0.3)
+        _eng(ax)
     if result.model.gaps:
         ax = axes[len(signals)]
         for g in result.model.gaps:
-            ax.plot(result.t, result[f"{g}.tension"], lw=0.8, label=g)
+            ax.plot(result.t, SCALE["tension"] * result[f"{g}.tension"], lw=0.8, label=g)
         ax.set_ylabel(LABELS["tension"])
-        ax.legend(loc="upper right", fontsize=7)
+        ax.legend(loc="upper right", **LEGEND)
         ax.grid(alpha=0.3)
-    if result.scenario.event_s is not None:
+        _eng(ax)
+    for te, _ in result.scenario.event_labels(result.model):
         for ax in axes:
-            ax.axvline(result.scenario.event_s, color="k", ls="--", lw=0.7)
+            ax.axvline(te, color="k", ls="--", lw=0.7)
     axes[-1].set_xlabel("t (s)")
     fig.suptitle(f"{result.preset} / {result.scenario.name} / {result.controller} ({result.status})")
     fig.tight_layout()
@@ -76,7 +87,7 @@ def plot_spectrum(results, stand="F3", signal="shaft_torque", window=None, ax=No
     ax.set_ylabel(f"PSD of {stand}.{signal}")
     ax.grid(alpha=0.3)
     if ax.lines:
-        ax.legend(fontsize=7)
+        ax.legend(**LEGEND)
     ax.figure.tight_layout()
     return ax.figure
 
@@ -87,13 +98,14 @@ def plot_overlay(results, stand, signal, ax=None):
     if ax is None:
         fig, ax = plt.subplots(figsize=(9, 2.8))
     for name, r in results.items():
-        ax.plot(r.t, r[f"{stand}.{signal}"], lw=0.8, label=name)
+        ax.plot(r.t, SCALE.get(signal, 1.0) * r[f"{stand}.{signal}"], lw=0.8, label=name)
     r0 = next(iter(results.values()))
-    if r0.scenario.event_s is not None:
-        ax.axvline(r0.scenario.event_s, color="k", ls="--", lw=0.7)
+    for te, _ in r0.scenario.event_labels(r0.model):
+        ax.axvline(te, color="k", ls="--", lw=0.7)
     ax.set_xlabel("t (s)")
     ax.set_ylabel(f"{stand}: {LABELS.get(signal, signal)}")
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=7)
+    _eng(ax)
+    ax.legend(loc="upper right", **LEGEND)
     ax.figure.tight_layout()
     return ax.figure

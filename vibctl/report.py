@@ -1,4 +1,11 @@
-"""Self-contained HTML comparison report (metrics table and embedded plots)."""
+"""Self-contained HTML comparison report: a summary first, then captioned tables and plots.
+
+The summary gives per controller the pivot stand's oscillation after the event as a
+percentage of the baseline's (``pi`` when it is in the comparison), the damping ratio
+of the pivot's closed-loop torsional mode, the peak shaft torque, the run status and
+the conditions.  Tables and plots use engineering units (MN m, MPa, Hz) and show, in
+each window, only the stands and gaps that carry strip there.
+"""
 from __future__ import annotations
 
 import base64
@@ -10,15 +17,17 @@ from .io import write_text
 
 __all__ = ["write_report"]
 
+# (metrics key, column title, format, factor from SI)
 TABLE_KEYS = (
-    ("shaft_torque_osc_rms_Nm", "osc RMS (N m)", "{:.3g}"),
-    ("shaft_torque_peak_Nm", "peak (N m)", "{:.4g}"),
-    ("taf", "TAF", "{:.3f}"),
-    ("dominant_freq_hz", "f dom (Hz)", "{:.2f}"),
-    ("damping_ratio_est", "zeta est", "{:.3f}"),
-    ("motor_torque_peak_Nm", "motor peak (N m)", "{:.4g}"),
-    ("shaft_torque_est_rms_err_Nm", "est. err RMS (N m)", "{:.3g}"),
+    ("shaft_torque_osc_rms_Nm", "osc RMS (MN m)", "{:.4f}", 1e-6),
+    ("shaft_torque_peak_Nm", "peak (MN m)", "{:.3f}", 1e-6),
+    ("taf", "TAF", "{:.3f}", 1.0),
+    ("dominant_freq_hz", "f dom (Hz)", "{:.2f}", 1.0),
+    ("damping_ratio_est", "ζ est", "{:.3f}", 1.0),
+    ("motor_torque_peak_Nm", "motor peak (MN m)", "{:.3f}", 1e-6),
+    ("shaft_torque_est_rms_err_Nm", "est. err RMS (MN m)", "{:.4f}", 1e-6),
 )
+STRIP_SHARE = 0.95  # a stand / gap is shown in a window if it carries strip for (nearly) all of it (10 ms ramps)
 
 
 def _png(fig) -> str:
@@ -30,8 +39,8 @@ def _png(fig) -> str:
     return base64.b64encode(buf.getvalue()).decode()
 
 
-def _fmt(v, f):
-    return "–" if v is None else f.format(v)
+def _fmt(v, f, scale=1.0):
+    return "–" if v is None else f.format(v * scale)
 
 
 TF_HALF_WINDOW_S = 0.5  # s: time-frequency maps span the event +/- this (the whole run without an event)
@@ -76,12 +85,12 @@ def plot_time_frequency(results: dict, stand: str, signal: str = "shaft_torque")
     vmax = max((float(W.max()) for *_, W in maps), default=1.0) or 1.0
     for ax, (name, ts, f, W) in zip(axes[:, 0], maps):
         mesh = ax.pcolormesh(ts, f, W.T, shading="auto", vmin=0.0, vmax=vmax)
-        if r0.scenario.event_s is not None:
-            ax.axvline(r0.scenario.event_s, color="w", ls="--", lw=0.8)
+        for te, _ in r0.scenario.event_labels(r0.model):
+            ax.axvline(te, color="w", ls="--", lw=0.8)
         ax.set_ylabel("f (Hz)")
-        ax.set_title(f"{name}: {stand}.{signal} oscillation, pseudo Wigner-Ville", fontsize=8)
+        ax.set_title(f"{name}", fontsize=9)
     axes[-1, 0].set_xlabel("t (s)")
-    fig.colorbar(mesh, ax=axes[:, 0].tolist(), label="(N m)^2/Hz", shrink=0.9)
+    fig.colorbar(mesh, ax=axes[:, 0].tolist(), label="(N m)²/Hz", shrink=0.9)
     return fig
 
 
@@ -94,100 +103,214 @@ def closed_loop_poles(result) -> tuple[list, str]:
     from .analysis import linearize_document
 
     try:
-        doc = linearize_document(result.model, result.scenario.name, result.controller.split("+")[0], result.dt)
+        doc = linearize_document(result.model, result.scenario, result.controller, result.dt)
     except Exception as err:  # noqa: BLE001 - the report must not fail on one design
         return [], f"{type(err).__name__}: {err}"
     return [m for m in doc["modes"] if 0.5 <= m["freq_hz"] <= 100.0], ""
 
 
-def plot_pole_map(results: dict):
-    """Closed-loop poles (s-plane, 0.5-100 Hz) of every run's controller with constant-zeta rays."""
+def pivot_torsional_zeta(result) -> float | None:
+    """Damping ratio of the pivot stand's torsional mode (5-60 Hz, largest twist participation)
+    of the run's controller at the run's initial trim; ``None`` without a linear closed loop."""
+    from .analysis import torsional_damping
+
+    try:
+        m = torsional_damping(result.model, result.controller, result.scenario, dt=result.dt)
+    except Exception:  # noqa: BLE001 - e.g. NMPC: no linear closed loop
+        return None
+    return None if m is None else float(m.zeta)
+
+
+def plot_pole_map(results: dict, poles: dict | None = None):
+    """Closed-loop poles (s-plane, 0.5-100 Hz) of every run's controller with constant-zeta rays.
+
+    The rays are told apart in the legend (no text on the plot, so nothing overlaps).
+    """
     import matplotlib.pyplot as plt
     import numpy as np
 
-    fig, ax = plt.subplots(figsize=(7, 4.2))
+    fig, ax = plt.subplots(figsize=(9, 4.6))
     notes = []
     markers = "os^dvD<>ph"  # filled shapes drawn hollow, so overlapping poles stay visible
     for k, (name, r) in enumerate(results.items()):
-        poles, why = closed_loop_poles(r)
-        if not poles:
+        pl, why = poles[name] if poles and name in poles else closed_loop_poles(r)
+        if not pl:
             notes.append(f"{name}: no linear closed loop ({why})" if why else f"{name}: no modes")
             continue
-        w = 2 * np.pi * np.array([m["freq_hz"] for m in poles])
-        z = np.clip(np.array([m["zeta"] for m in poles]), -1.0, 1.0)
-        color = f"C{k % 10}"
+        w = 2 * np.pi * np.array([m["freq_hz"] for m in pl])
+        z = np.clip(np.array([m["zeta"] for m in pl]), -1.0, 1.0)
         ax.scatter(-z * w, w * np.sqrt(1.0 - z**2) / (2 * np.pi), marker=markers[k % len(markers)],
-                   facecolors="none", edgecolors=color, label=name, s=30)
-    for zeta in (0.05, 0.1, 0.3, 0.5):
+                   facecolors="none", edgecolors=f"C{k % 10}", label=name, s=36)
+    styles = {0.05: ":", 0.1: "-.", 0.3: "--", 0.5: "-"}
+    for zeta, ls in styles.items():
         y = np.linspace(0.0, 100.0, 2)
-        ax.plot(-zeta / np.sqrt(1 - zeta**2) * 2 * np.pi * y, y, color="0.7", lw=0.6)
-        ax.text(-zeta / np.sqrt(1 - zeta**2) * 2 * np.pi * 60, 60, f"ζ={zeta}", fontsize=7, color="0.4")
+        ax.plot(-zeta / np.sqrt(1 - zeta**2) * 2 * np.pi * y, y, color="0.55", lw=0.8, ls=ls, label=f"ζ = {zeta}")
     ax.axvline(0.0, color="k", lw=0.6)
     ax.set_xlabel("Re s (1/s)")
     ax.set_ylabel("Im s / 2π (Hz)")
     ax.set_ylim(0.0, 100.0)
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=7)
-    ax.set_title("closed-loop poles at the initial trim", fontsize=9)
+    ax.legend(fontsize=9, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0)
     fig.tight_layout()
     return fig, notes
 
 
+def carrying_strip(result, window) -> tuple[list[str], list[str]]:
+    """Stands and gaps carrying strip for at least :data:`STRIP_SHARE` of ``window`` (t0, t1) s."""
+    import numpy as np
+
+    m = result.model
+    t = result.t[(result.t >= window[0]) & (result.t < window[1])]
+    if t.size == 0:
+        t = result.t
+    P = result.scenario.schedule(m, t)
+    stands = [s for s in m.stands if np.mean(P[m.schedule_index(f"{s}.load")] > 0.5) >= STRIP_SHARE]
+    gaps = [g for g in m.gaps if np.mean(P[m.schedule_index(f"{g}.present")] > 0.5) >= STRIP_SHARE]
+    return stands, gaps
+
+
+class _Figures:
+    def __init__(self):
+        self.n = 0
+
+    def __call__(self, fig, caption: str) -> str:
+        self.n += 1
+        return (f'<figure><img src="data:image/png;base64,{_png(fig)}" alt="{html.escape(caption)}"/>'
+                f"<figcaption>Figure {self.n}. {html.escape(caption)}</figcaption></figure>")
+
+
+_CSS = """body{font-family:sans-serif;max-width:1250px;margin:1em auto;color:#222}
+table{border-collapse:collapse;margin:0.4em 0 1em 0}td,th{border:1px solid #bbb;padding:3px 8px;text-align:right}
+th{background:#eee}td:first-child,th:first-child{text-align:left}
+figure{margin:0.5em 0 1.5em 0}figcaption{font-size:0.9em;color:#444;max-width:1000px}
+.summary{font-size:1.05em}.summary td{padding:4px 10px}"""
+
+
+def summary_rows(results: dict, metrics: dict) -> tuple[list[dict], str, str, str]:
+    """The summary: per controller ``{"controller", "pct_of_baseline", "zeta", "peak_Nm", "status",
+    "conditions"}``, with the baseline name, the window and the stand they refer to."""
+    r0 = next(iter(results.values()))
+    stand = r0.model.mill.pivot
+    first = next(iter(metrics.values()))["windows"]
+    window = "after" if "after" in first else "all"
+    base = "pi" if "pi" in metrics else next(iter(metrics))
+
+    def osc(name):
+        return metrics[name]["windows"].get(window, {}).get(stand, {}).get("shaft_torque_osc_rms_Nm")
+
+    b = osc(base)
+    rows = []
+    for name, m in metrics.items():
+        o = osc(name)
+        rows.append({"controller": name, "pct_of_baseline": None if (o is None or not b) else 100.0 * o / b,
+                     "zeta": pivot_torsional_zeta(results[name]) if name in results else None,
+                     "peak_Nm": m["windows"].get(window, {}).get(stand, {}).get("shaft_torque_peak_Nm"),
+                     "status": m.get("status", ""), "conditions": m.get("conditions", "ideal")})
+    return rows, base, window, stand
+
+
 def write_report(out_dir, results: dict, metrics: dict) -> Path:
-    """Write ``out_dir/report.html`` comparing ``results`` (name -> SimResult)."""
+    """Write ``out_dir/report.html`` comparing ``results`` (name -> SimResult).
+
+    Parameters
+    ----------
+    out_dir : folder of the report.
+    results : controller name -> :class:`~vibctl.simulate.SimResult` (same preset and scenario).
+    metrics : controller name -> its ``metrics.json`` document.
+
+    Returns
+    -------
+    Path of the report.
+    """
     from .plotting import plot_overlay, plot_spectrum
 
     out_dir = Path(out_dir)
     r0 = next(iter(results.values()))
-    stands = r0.model.stands
-    parts = [f"<h1>vibctl comparison: {html.escape(r0.preset)} / {html.escape(r0.scenario.name)}</h1>",
-             f"<p>{html.escape(r0.scenario.description)}. Windows: "
-             + ", ".join(f"{k} [{a:.2f}, {b:.2f}) s" for k, (a, b) in r0.scenario.windows(float(r0.t[-1]) + r0.dt).items())
-             + "</p>"]
+    model, sc = r0.model, r0.scenario
+    t_end = float(r0.t[-1]) + r0.dt
+    wins = sc.windows(t_end)
+    fig = _Figures()
+    events = sc.describe(model)
+    rows, base, window, stand = summary_rows(results, metrics)
+    wa, wb = wins.get(window, (r0.t[0], t_end))
+    parts = [f"<h1>vibctl comparison: {html.escape(r0.preset)} / {html.escape(sc.name)}</h1>",
+             "<h2 id='summary'>Summary</h2>",
+             f"<p>{html.escape(events)}. Stand {html.escape(stand)} (the pivot), window <b>{window}</b> "
+             f"[{wa:.2f}, {wb:.2f}) s; oscillation = RMS of the shaft torque about its 5 Hz trend, "
+             f"as % of <b>{html.escape(base)}</b>. ζ: damping ratio of {html.escape(stand)}'s closed-loop torsional "
+             "mode at the initial trim (linear analysis; – where the design has no linear closed loop).</p>",
+             "<table class='summary'><tr><th>controller</th><th>oscillation (% of "
+             f"{html.escape(base)})</th><th>ζ</th><th>peak shaft torque (MN m)</th><th>status</th>"
+             "<th>conditions</th></tr>"]
+    for row in rows:
+        parts.append(f"<tr><td>{html.escape(row['controller'])}</td><td>{_fmt(row['pct_of_baseline'], '{:.0f} %')}"
+                     f"</td><td>{_fmt(row['zeta'], '{:.3f}')}</td><td>{_fmt(row['peak_Nm'], '{:.3f}', 1e-6)}</td>"
+                     f"<td>{html.escape(str(row['status']))}</td><td>{html.escape(str(row['conditions']))}</td></tr>")
+    parts.append("</table>")
+    parts.append("<p>Windows: " + ", ".join(f"{k} [{a:.2f}, {b:.2f}) s" for k, (a, b) in wins.items()) + ".</p>")
     for wname in next(iter(metrics.values()))["windows"]:
-        parts.append(f"<h2>window {html.escape(wname)}</h2><table border=1 cellpadding=3 cellspacing=0>")
-        parts.append("<tr><th>controller</th><th>status</th><th>stand</th>"
-                     + "".join(f"<th>{lab}</th>" for _, lab, _ in TABLE_KEYS) + "</tr>")
+        a, b = wins.get(wname, (r0.t[0], t_end))
+        stands, gaps = carrying_strip(r0, (a, b))
+        empty = [s for s in model.stands if s not in stands] + [g for g in model.gaps if g not in gaps]
+        parts.append(f"<h2>Window {html.escape(wname)} [{a:.2f}, {b:.2f}) s</h2>")
+        if empty:
+            parts.append(f"<p>Without strip in this window (not shown): {html.escape(', '.join(empty))}.</p>")
+        parts.append("<table><tr><th>controller</th><th>status</th><th>stand</th>"
+                     + "".join(f"<th>{lab}</th>" for _, lab, _, _ in TABLE_KEYS) + "</tr>")
         for cname, m in metrics.items():
             w = m["windows"].get(wname, {})
             for s in stands:
                 row = w.get(s, {})
                 parts.append(f"<tr><td>{html.escape(cname)}</td><td>{m['status']}</td><td>{s}</td>"
-                             + "".join(f"<td>{_fmt(row.get(k), f)}</td>" for k, _, f in TABLE_KEYS) + "</tr>")
+                             + "".join(f"<td>{_fmt(row.get(k), f, sc_)}</td>" for k, _, f, sc_ in TABLE_KEYS) + "</tr>")
         parts.append("</table>")
-        gaps = r0.model.gaps
         if gaps:
-            parts.append("<table border=1 cellpadding=3 cellspacing=0><tr><th>controller</th><th>gap</th>"
+            parts.append("<table><tr><th>controller</th><th>gap</th>"
                          "<th>tension mean (MPa)</th><th>tension dev RMS (% of mean)</th></tr>")
             for cname, m in metrics.items():
                 for g in gaps:
                     row = m["windows"].get(wname, {}).get(g, {})
                     mean = row.get("tension_mean_Pa")
                     dev = row.get("tension_dev_rms_Pa")
-                    pct = None if not mean else 100 * dev / mean
-                    parts.append(f"<tr><td>{html.escape(cname)}</td><td>{g}</td><td>{_fmt(None if mean is None else mean / 1e6, '{:.2f}')}"
+                    pct = None if not mean or dev is None else 100 * dev / mean
+                    parts.append(f"<tr><td>{html.escape(cname)}</td><td>{g}</td><td>{_fmt(mean, '{:.2f}', 1e-6)}"
                                  f"</td><td>{_fmt(pct, '{:.1f}')}</td></tr>")
             parts.append("</table>")
-    parts.append("<h2>overlays</h2>")
-    for s in stands:
-        for sig in ("shaft_torque", "motor_torque", "omega_L"):
-            parts.append(f'<img src="data:image/png;base64,{_png(plot_overlay(results, s, sig))}"/>')
-        parts.append(f'<img src="data:image/png;base64,{_png(plot_spectrum(results, stand=s))}"/>')
-    for g in r0.model.gaps:
-        parts.append(f'<img src="data:image/png;base64,{_png(plot_overlay(results, g, "tension"))}"/>')
+    shown, shown_gaps = carrying_strip(r0, (r0.t[0], t_end))
+    shown = [s for s in model.stands if s in shown or s in carrying_strip(r0, wins.get("before", (0, 0)))[0]
+             or s in carrying_strip(r0, wins.get("after", (0, 0)))[0]]
+    parts.append("<h2>Time histories and spectra</h2>")
+    ev_txt = f" Dashed lines: {events}." if sc.events else ""
+    partly = {w: carrying_strip(r0, wins[w])[0] for w in wins}
+    for s in shown:
+        without = [w for w in wins if s not in partly[w]]
+        part_txt = f" {s} is without strip in window(s) {', '.join(without)}." if without else ""
+        for sig, what in (("shaft_torque", "shaft torque"), ("motor_torque", "motor torque"),
+                          ("omega_L", "roll speed")):
+            parts.append(fig(plot_overlay(results, s, sig), f"{s} {what}, every controller.{ev_txt}{part_txt}"))
+        parts.append(fig(plot_spectrum(results, stand=s),
+                         f"{s} shaft-torque oscillation spectrum (Welch PSD of the torque minus its 5 Hz trend, "
+                         "whole run)."))
+    for g in model.gaps:
+        if g in shown_gaps or any(g in carrying_strip(r0, wins[w])[1] for w in ("before", "after") if w in wins):
+            parts.append(fig(plot_overlay(results, g, "tension"), f"{g} strip tension, every controller.{ev_txt}"))
     a, b = _tf_window(r0)
-    pivot = r0.model.mill.pivot
-    parts.append(f"<h2>time-frequency maps of {html.escape(pivot)}, [{a:.2f}, {b:.2f}) s</h2>")
+    pivot = model.mill.pivot
+    parts.append(f"<h2>Time-frequency maps of {html.escape(pivot)}</h2>")
     tf = plot_time_frequency(results, pivot)
     if tf is not None:
-        parts.append(f'<img src="data:image/png;base64,{_png(tf)}"/>')
-    parts.append("<h2>closed-loop pole maps</h2>")
-    fig, notes = plot_pole_map(results)
-    parts.append(f'<img src="data:image/png;base64,{_png(fig)}"/>')
+        parts.append(fig(tf, f"{pivot} shaft-torque oscillation (torque minus its 5 Hz trend), smoothed pseudo "
+                             f"Wigner-Ville distribution over [{a:.2f}, {b:.2f}) s, one row per controller, common "
+                             f"colour scale.{' White dashed lines: ' + events + '.' if sc.events else ''}"))
+    parts.append("<h2>Closed-loop pole maps</h2>")
+    pm, notes = plot_pole_map(results)
+    parts.append(fig(pm, "Closed-loop poles (0.5-100 Hz) of each design at the run's initial trim; rays of "
+                         "constant damping ratio ζ. Hollow markers, so coinciding poles stay visible."))
     if notes:
         parts.append("<ul>" + "".join(f"<li>{html.escape(n)}</li>" for n in notes) + "</ul>")
-    doc = "<!doctype html><html><head><meta charset='utf-8'><title>vibctl report</title></head><body>" + \
-        "\n".join(parts) + "</body></html>"
+    doc = ("<!doctype html><html><head><meta charset='utf-8'><title>vibctl report: "
+           f"{html.escape(r0.preset)} / {html.escape(sc.name)}</title><style>{_CSS}</style></head><body>"
+           + "\n".join(parts) + "</body></html>")
     path = out_dir / "report.html"
     write_text(path, doc)
     return path
