@@ -29,6 +29,12 @@ class _Parser(argparse.ArgumentParser):
         raise UsageError(f"{self.prog}: {message}")
 
 
+def _output(p):
+    p.add_argument("--format", choices=["csv", "parquet"], default="csv", help="time-series file format (default csv)")
+    p.add_argument("--signals", default=None, metavar="PATTERNS",
+                   help="comma-separated glob patterns of the signals to write, e.g. 'F3.*,*.tension' (default all)")
+
+
 def _common(p):
     p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
                    help="override a parameter (repeatable), e.g. F3.K=1.1e7 or E_s=1.2e11")
@@ -74,6 +80,7 @@ def _parser():
     s.add_argument("--dt", type=float, default=1e-3, help="controller sample time, s")
     s.add_argument("--out", required=True)
     s.add_argument("--no-plots", action="store_true")
+    _output(s)
     _common(s)
     c = sub.add_parser("compare", help="several controllers on the same run, with a report")
     c.add_argument("--preset", required=True, help=_H_PRESET)
@@ -85,6 +92,7 @@ def _parser():
     c.add_argument("--dt", type=float, default=1e-3)
     c.add_argument("--out", required=True)
     c.add_argument("--quiet", action="store_true", help="no progress on stderr")
+    _output(c)
     _common(c)
     lz = sub.add_parser("linearize", help="trim, linearize, modes")
     lz.add_argument("--preset", required=True, help=_H_PRESET)
@@ -132,15 +140,22 @@ def _scenario(name, model, a):
 
     sc = get_scenario(name)
     check_run_args(model, sc, dt=a.dt, duration=a.duration, seed=a.seed)
+    if getattr(a, "signals", None):  # patterns checked against the model's signal names before the run
+        from types import SimpleNamespace
+
+        from .io import select_signals
+
+        names = [*model.output_names, *model.input_names, *(f"{s}.shaft_torque_est" for s in model.stands)]
+        select_signals(SimpleNamespace(signals=dict.fromkeys(names)), a.signals)
     return sc
 
 
-def _write_run(result, out: Path, plots: bool = True) -> dict:
-    from .io import save_figure, write_json, write_timeseries_csv
+def _write_run(result, out: Path, plots: bool = True, fmt: str = "csv", signals=None) -> dict:
+    from .io import save_figure, write_json, write_timeseries
     from .metrics import compute_metrics
 
     m = compute_metrics(result)
-    write_timeseries_csv(out / "timeseries.csv", result)
+    write_timeseries(out, result, fmt, signals)
     if plots and result.t.size >= 2:
         from .plotting import plot_result, plot_spectrum
 
@@ -162,7 +177,7 @@ def cmd_simulate(a):
     sc = _scenario(a.scenario, model, a)
     with StagedOutput(a.out) as st:
         r = _run(model, sc, a.controller, a.duration, a.seed, a.dt)
-        m = _write_run(r, st.path, plots=not a.no_plots)
+        m = _write_run(r, st.path, plots=not a.no_plots, fmt=a.format, signals=a.signals)
     if a.json:
         from .io import to_jsonable
 
@@ -188,7 +203,7 @@ def cmd_compare(a):
     with StagedOutput(a.out) as st:
         for n in progress(names, desc="compare", quiet=a.quiet):
             r = _run(model, sc, n, a.duration, a.seed, a.dt)
-            metrics[n] = _write_run(r, st.path / n)
+            metrics[n] = _write_run(r, st.path / n, fmt=a.format, signals=a.signals)
             results[n] = r
         doc = {"preset": model.mill.name, "scenario": sc.name, "controllers": metrics}
         from .report import write_report

@@ -6,7 +6,10 @@ with ``casadi.external``.  A second process (or test) with the same function get
 the library from the cache in milliseconds.  Without a C compiler the original
 (interpreted) function is returned, so nothing breaks, only slower.
 
-The cache folder is ``$VIBCTL_CACHE`` or ``~/.cache/vibctl``.
+The cache folder is ``$VIBCTL_CACHE`` or ``~/.cache/vibctl``.  Every library is
+published with a ``.sha256`` record (size and SHA-256); an entry that does not match
+its record (truncated, corrupt, or from an interrupted copy) is rebuilt instead of
+loaded, and an unwritable cache folder means the uncompiled functions are used.
 """
 from __future__ import annotations
 
@@ -20,13 +23,56 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
-__all__ = ["compiled", "native_library", "cache_dir", "have_compiler", "BufferedCall"]
+__all__ = ["compiled", "native_library", "cache_dir", "have_compiler", "verified", "BufferedCall"]
 
 
 def cache_dir() -> Path:
+    """The native-code cache folder (created); raises ``OSError`` if it cannot be created."""
     d = Path(os.environ.get("VIBCTL_CACHE", Path.home() / ".cache" / "vibctl"))
     d.mkdir(parents=True, exist_ok=True)
     return d
+
+
+def _writable_cache() -> Path | None:
+    try:
+        d = cache_dir()
+    except OSError:
+        return None
+    return d if os.access(d, os.W_OK | os.X_OK) else None
+
+
+def _digest(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for chunk in iter(lambda: fh.read(1 << 20), b""):
+            h.update(chunk)
+    return f"{path.stat().st_size} {h.hexdigest()}"
+
+
+def verified(lib: Path) -> bool:
+    """Whether cached library ``lib`` matches its recorded size and SHA-256."""
+    rec = lib.with_name(lib.name + ".sha256")
+    try:
+        return rec.read_text().strip() == _digest(lib)
+    except OSError:
+        return False
+
+
+def _publish(src: Path, lib: Path) -> None:
+    """Copy ``src`` into the cache as ``lib`` with its record, each replaced atomically."""
+    d = lib.parent
+    fd, part = tempfile.mkstemp(dir=d, suffix=".part")
+    os.close(fd)
+    try:
+        shutil.copyfile(src, part)
+        os.replace(part, lib)
+    finally:
+        if os.path.exists(part):
+            os.unlink(part)
+    fd, part = tempfile.mkstemp(dir=d, suffix=".part")
+    with os.fdopen(fd, "w") as fh:
+        fh.write(_digest(lib) + "\n")
+    os.replace(part, lib.with_name(lib.name + ".sha256"))
 
 
 def have_compiler() -> bool:
@@ -52,8 +98,11 @@ def native_library(f: ca.Function, flags: tuple[str, ...] = ("-O2",), codegen_op
     except Exception:  # noqa: BLE001 - a function CasADi cannot generate stays interpreted
         return None
     key = hashlib.sha1((src + " ".join(flags) + ca.__version__).encode()).hexdigest()[:16]
-    lib = cache_dir() / f"{prefix}{f.name()}_{key}.so"
-    if lib.exists():
+    cache = _writable_cache()
+    if cache is None:  # unwritable cache: the caller keeps the uncompiled function
+        return None
+    lib = cache / f"{prefix}{f.name()}_{key}.so"
+    if lib.exists() and verified(lib):
         return lib
     cc = os.environ.get("CC", "gcc")
     with tempfile.TemporaryDirectory() as tmp:
@@ -68,10 +117,10 @@ def native_library(f: ca.Function, flags: tuple[str, ...] = ("-O2",), codegen_op
         ok = build(flags) or ("-march=native" in flags and build(tuple(x for x in flags if x != "-march=native")))
         if not ok:
             return None
-        fd, part = tempfile.mkstemp(dir=cache_dir(), suffix=".part")
-        os.close(fd)
-        shutil.copyfile(tmp_lib, part)
-        os.replace(part, lib)
+        try:
+            _publish(tmp_lib, lib)
+        except OSError:  # e.g. the cache filled up or became read-only meanwhile
+            return None
     return lib
 
 

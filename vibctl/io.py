@@ -9,7 +9,8 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["write_json", "write_text", "write_timeseries_csv", "save_figure", "to_jsonable", "StagedOutput"]
+__all__ = ["write_json", "write_text", "write_timeseries_csv", "write_timeseries_parquet", "write_timeseries",
+           "select_signals", "save_figure", "to_jsonable", "StagedOutput"]
 
 
 def to_jsonable(obj):
@@ -55,9 +56,36 @@ def write_json(path, obj) -> None:
     write_text(path, json.dumps(to_jsonable(obj), indent=2, allow_nan=False) + "\n")
 
 
-def write_timeseries_csv(path, result) -> None:
-    """``t`` in s, then every ``STAND.SIGNAL`` / ``GAP.SIGNAL`` column in SI units."""
+TIMESERIES_FORMATS = ("csv", "parquet")
+
+
+def select_signals(result, patterns=None) -> list[str]:
+    """Signal names of ``result`` matching any of the glob ``patterns`` (default: every signal).
+
+    Examples: ``["F3.*"]``, ``["*.shaft_torque", "*.tension"]``.  A pattern that
+    matches nothing raises :class:`~vibctl.params.ParameterError` listing the signals.
+    """
+    import fnmatch
+
     names = list(result.signals)
+    if not patterns:
+        return names
+    if isinstance(patterns, str):
+        patterns = [p for p in patterns.split(",") if p.strip()]
+    keep = set()
+    for pat in patterns:
+        hit = fnmatch.filter(names, pat.strip())
+        if not hit:
+            from .params import ParameterError
+
+            raise ParameterError(f"--signals {pat!r} matches no signal; valid: {', '.join(names)}")
+        keep.update(hit)
+    return [n for n in names if n in keep]
+
+
+def write_timeseries_csv(path, result, signals=None) -> None:
+    """``t`` in s, then every ``STAND.SIGNAL`` / ``GAP.SIGNAL`` column in SI units (or the selected ones)."""
+    names = select_signals(result, signals)
     data = np.column_stack([result.t] + [result.signals[n] for n in names])
 
     def w(fh):
@@ -65,6 +93,34 @@ def write_timeseries_csv(path, result) -> None:
         np.savetxt(fh, data, delimiter=",", fmt="%.9g")
 
     _atomic(path, w)
+
+
+def write_timeseries_parquet(path, result, signals=None) -> None:
+    """The time series as Parquet (float64 columns ``t`` and ``STAND.SIGNAL``, SI units, exact values).
+
+    The file's metadata holds ``preset``, ``scenario``, ``controller`` and ``status``.
+    """
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    names = select_signals(result, signals)
+    cols = {"t": np.asarray(result.t, dtype=float)}
+    cols.update({n: np.asarray(result.signals[n], dtype=float) for n in names})
+    meta = {"preset": str(result.preset), "scenario": str(result.scenario.name), "controller": str(result.controller),
+            "status": str(result.status), "units": "SI"}
+    table = pa.table(cols).replace_schema_metadata({f"vibctl.{k}": v for k, v in meta.items()})
+    _atomic(path, lambda fh: pq.write_table(table, fh))
+
+
+def write_timeseries(folder, result, format: str = "csv", signals=None) -> Path:
+    """Write ``folder/timeseries.csv`` or ``folder/timeseries.parquet``; returns the path."""
+    if format not in TIMESERIES_FORMATS:
+        from .params import ParameterError
+
+        raise ParameterError(f"--format {format!r}; valid: {', '.join(TIMESERIES_FORMATS)}")
+    path = Path(folder) / f"timeseries.{format}"
+    (write_timeseries_csv if format == "csv" else write_timeseries_parquet)(path, result, signals)
+    return path
 
 
 def save_figure(fig, path) -> None:
