@@ -20,6 +20,7 @@ nav:
   - Scenarios and metrics: scenarios-metrics.md
   - Adding a controller: controllers.md
   - Tension channel: tension-channel.md
+  - Your own mill: own-mill.md
   - CLI and file formats: cli.md
   - Notebooks: notebooks.md
   - API reference: api.md

@@ -17,7 +17,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 DOCS = ROOT / "docs"
 PAGES = ("index.md", "getting-started.md", "model.md", "scenarios-metrics.md", "controllers.md", "cli.md",
-         "notebooks.md", "api.md")
+         "notebooks.md", "api.md", "own-mill.md")
 
 
 def _need(module: str, why: str):
@@ -41,6 +41,8 @@ def test_mkdocs_build_strict(tmp_path):
     html = (tmp_path / "site" / "api" / "index.html").read_text()
     # the API reference really rendered the docstrings (not an empty page)
     assert "build_model" in html and "compute_metrics" in html and "simulate" in html
+    # controller classes carry their own docstrings (settings documented on the API page)
+    assert "lqr-drive" in html and "feedforward_lead" in html and "closed_loop" in html
 
 
 def _worked_example() -> str:

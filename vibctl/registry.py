@@ -206,7 +206,7 @@ def parse_controller_spec(spec: str) -> tuple[str, dict[str, object]]:
         if not eq:
             raise ParameterError(f"controller {name}: setting {item!r} must be KEY=VALUE")
         if key not in valid:
-            raise ParameterError(f"controller {name}: unknown setting {key!r}; valid: {', '.join(valid)}")
+            raise ParameterError(f"controller {name}: unknown setting {key!r}; valid: {', '.join(valid) or '(none)'}")
         if key in out:
             raise ParameterError(f"controller {name}: setting {key!r} given twice")
         default = valid[key]

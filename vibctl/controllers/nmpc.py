@@ -2033,6 +2033,8 @@ class NMPCDrive(_NMPC):
         (``None``): the stand's tooth lines as soon as the observation carries a
         disturbance estimate ``obs.d`` (with an estimator), none without.
     rate_bound : bound the trim's rate (default); ``False`` keeps only its cost.
+    soft_l1, soft_l2, codegen : see :class:`ShootingOCP` (slack penalties, native libraries).
+    ipopt_options : options of the ``solver="ipopt"`` reference (API only).
 
     Examples
     --------
