@@ -478,3 +478,30 @@ def test_own_mill_walkthrough_runs(tmp_path, monkeypatch, capsys):
         exec(compile(code, f"docs/own-mill.md[block {i}]", "exec"), ns)
     assert ns["cl"].input_labels == ["S1:load_torque_dist"]
     plt.close("all")
+
+
+def test_progress_only_on_a_terminal():
+    import io
+
+    from vibctl.progress import progress
+
+    class TTY(io.StringIO):
+        def isatty(self):
+            return True
+
+    quiet, tty = io.StringIO(), TTY()
+    assert list(progress(["pi", "lqr-drive"], desc="compare", stream=quiet)) == ["pi", "lqr-drive"]
+    assert quiet.getvalue() == ""  # not a terminal: silent
+    assert list(progress(["pi", "lqr-drive"], desc="compare", stream=tty)) == ["pi", "lqr-drive"]
+    assert "compare" in tty.getvalue() and "lqr-drive" in tty.getvalue()
+    tty2 = TTY()
+    list(progress(["pi"], desc="compare", stream=tty2, quiet=True))
+    assert tty2.getvalue() == ""
+
+
+def test_simulate_rejects_a_controller_name(f3_model):
+    from vibctl.scenarios import get_scenario
+    from vibctl.simulate import simulate
+
+    with pytest.raises(TypeError, match="make_controller"):
+        simulate(f3_model, get_scenario("steady"), "pi")

@@ -356,6 +356,10 @@ def simulate(model: MillModel, scenario: Scenario, controller, estimator=None, d
     SimResult
     """
     check_run_args(model, scenario, dt=dt, n_sub=n_sub, duration=duration, seed=seed, x0=x0)
+    if isinstance(controller, str) or not all(hasattr(controller, a) for a in ("reset", "speed_loop", "__call__")):
+        raise TypeError(f"controller must be a controller object (name, speed_loop, reset, __call__), got "
+                        f"{type(controller).__name__} {controller!r}; for a name use "
+                        "vibctl.registry.make_controller(name)")
     sensors = sensors or SensorModel()
     t = scenario.times(dt, duration)
     N = t.size - 1
