@@ -97,6 +97,10 @@ def test_schema_page_is_generated_from_the_parameter_table():
     assert table in page, "docs/own-mill.md: regenerate the table with vibctl.presets.schema_markdown()"
     for name, (lo, hi, unit, _) in PARAMETER_SPEC.items():
         assert f"`{name}`" in table
+    # every field that may be null in a file has its meaning documented
+    from vibctl import params, presets
+
+    assert set(presets._OPTIONAL) == set(params._OPTIONAL)
 
 
 # --- scenarios ------------------------------------------------------------------------------------

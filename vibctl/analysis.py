@@ -67,11 +67,15 @@ def _linear_design_check(base: str, spec: str):
 
 
 def _with_speed_loop(model, tr, on: bool):
+    """The operating point with the speed loops open (``none``): re-trimmed, so the motor torque
+    is held as a constant reference."""
     if on:
         return tr
+    from .trim import trim
+
     p = tr.p.copy()
     p[model.schedule_index("speed_loop")] = 0.0
-    return type(tr)(x=tr.x, u=tr.u, p=p, outputs=tr.outputs, residual=tr.residual)
+    return trim(model, p)
 
 
 def linearize_document(model, scenario_name="steady", controller_name=None, dt=1e-3, at: float | None = None) -> dict:
@@ -106,10 +110,18 @@ def linearize_document(model, scenario_name="steady", controller_name=None, dt=1
     else:
         ms = modes(lin.A, lin.state_names, 0.1, 500.0, stands=lin.stands)
     o = tr.outputs
+    mill = model.mill
     trim_doc = {
         "stands": {s: {"rolling_force_N": o[f"{s}.rolling_force"], "shaft_torque_Nm": o[f"{s}.shaft_torque"],
-                       "motor_torque_Nm": o[f"{s}.motor_torque"], "omega_L_rad_s": o[f"{s}.omega_L"]}
+                       "motor_torque_Nm": o[f"{s}.motor_torque"], "omega_L_rad_s": o[f"{s}.omega_L"],
+                       # roll peripheral speed R w_L, the power through the spindle T_shaft w_L, and the
+                       # force formula's value before the set-up adaptation coefficient
+                       "rolling_velocity_m_s": mill.stand(s).R * o[f"{s}.omega_L"],
+                       "rolling_power_W": o[f"{s}.shaft_torque"] * o[f"{s}.omega_L"],
+                       "rolling_force_raw_N": o[f"{s}.rolling_force_raw"],
+                       "force_adapt": mill.stand(s).force_adapt}
                    for s in model.stands},
+        "strip_grade": mill.strip_grade,
         "gaps": {g: {"tension_Pa": o[f"{g}.tension"]} for g in model.gaps},
         "residual": tr.residual,
     }

@@ -39,6 +39,8 @@ def _common(p):
     p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
                    help="override a parameter (repeatable), e.g. F3.K=1.1e7 or E_s=1.2e11")
     p.add_argument("--json", action="store_true", help="machine-readable result on stdout")
+    p.add_argument("--strip-grade", default=None, metavar="NAME",
+                   help="strip steel grade of the rolling-force model (SPA-H, SPHC; default: the preset's)")
 
 
 _EPILOG = """examples:
@@ -117,12 +119,15 @@ def _parser():
     return ap
 
 
-def _model(preset: str, sets):
+def _model(preset: str, sets, strip_grade=None):
     from .model import build_model
     from .params import parse_overrides
     from .presets import load_preset
 
-    return build_model(load_preset(preset, parse_overrides(sets)))
+    ov = parse_overrides(sets)
+    if strip_grade is not None:
+        ov["strip_grade"] = strip_grade
+    return build_model(load_preset(preset, ov))
 
 
 def _run(model, scenario, controller_name, duration, seed, dt):
@@ -173,7 +178,7 @@ def cmd_simulate(a):
     from .registry import make_controller
 
     make_controller(a.controller)  # validate before any work
-    model = _model(a.preset, a.set)
+    model = _model(a.preset, a.set, a.strip_grade)
     sc = _scenario(a.scenario, model, a)
     with StagedOutput(a.out) as st:
         r = _run(model, sc, a.controller, a.duration, a.seed, a.dt)
@@ -197,7 +202,7 @@ def cmd_compare(a):
         raise UsageError("vibctl compare: --controllers needs at least one name")
     for n in names:
         make_controller(n)  # validate all names before any run
-    model = _model(a.preset, a.set)
+    model = _model(a.preset, a.set, a.strip_grade)
     sc = _scenario(a.scenario, model, a)
     results, metrics = {}, {}
     with StagedOutput(a.out) as st:
@@ -222,7 +227,7 @@ def cmd_linearize(a):
 
     from .analysis import linearize_document
 
-    model = _model(a.preset, a.set)
+    model = _model(a.preset, a.set, a.strip_grade)
     doc = linearize_document(model, a.scenario, a.controller, a.dt, **({"at": a.at} if a.at is not None else {}))
     if a.json:
         print(json.dumps(to_jsonable(doc)))

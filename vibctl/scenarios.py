@@ -5,13 +5,18 @@ A :class:`Scenario` is a list of :class:`Event` s on a clock (``t_start`` to
 :mod:`vibctl.model`) and names the analysis windows.  Event kinds:
 
 * ``bite`` at stand S: the strip head reaches S.  Before the first bite, S and the
-  stands after it are empty; S's load ramps in over 10 ms, the gap before S fills
-  and its looper's tension feedforward ramps in over 0.3 s.  ``stand="exit"``: the
-  head reaches the stand after the mill's last one (its front tension ramps in).
+  stands after it are empty; S's load ramps in over the head's transit of the roll
+  gap (contact arc / entry speed, :func:`gap_transit_s`, 8 ms at F4), the gap before
+  S fills and its looper's tension feedforward ramps in over 0.3 s.
+  ``stand="exit"``: the head reaches the stand after the mill's last one (its
+  front tension ramps in over 10 ms).
 * ``tail_out`` at stand S: the tail leaves S.  The stands before S are empty from
-  the start (the tail has passed them), S's load ramps out over 10 ms and the gap
-  after S empties.  ``stand="entry"``: the tail leaves the stand before the mill's
-  first one (its back tension ramps out).
+  the start (the tail has passed them); S's load ramps out over the tail's transit
+  of its roll gap ending at the event (0.105 s at F2: a strip end leaves the arc
+  gradually, and a faster release would unwind the spindle violently enough to
+  spin the emptied roll backwards), when the gap after S loses its strip.
+  ``stand="entry"``: the tail leaves the stand before the mill's first one (its
+  back tension ramps out over 10 ms).
 * ``load_step`` at stand S: the rolling force steps by the fraction ``size``
   (``0.1``: +10 %).
 * ``speed_change``: the speed set point of stand S (default every stand, i.e. the
@@ -54,7 +59,8 @@ import numpy as np
 
 from .params import ParameterError
 
-__all__ = ["Event", "Scenario", "SCENARIOS", "EVENT_KINDS", "get_scenario", "scenario_names", "load_scenario"]
+__all__ = ["Event", "Scenario", "SCENARIOS", "EVENT_KINDS", "get_scenario", "scenario_names", "load_scenario",
+           "gap_transit_s"]
 
 SETTLE_S = 0.2  # s: start-up transient excluded from every window
 BITE_RAMP_S = 0.010
@@ -72,6 +78,23 @@ def _ramp(t, t0, width):
     if width <= 0:
         return (t >= t0).astype(float)
     return np.clip((t - t0) / width, 0.0, 1.0)
+
+
+def gap_transit_s(model, stand: str) -> float:
+    """Time a strip end needs to pass the roll gap of ``stand`` (s): contact arc / entry speed.
+
+    Examples
+    --------
+    >>> from vibctl.model import build_model
+    >>> from vibctl.presets import load_preset
+    >>> m = build_model(load_preset("csp-f2-f4"))
+    >>> round(gap_transit_s(m, "F2"), 3), round(gap_transit_s(m, "F4"), 4)
+    (0.105, 0.0083)
+    """
+    s = model.mill.stand(stand)
+    w = model.nominal_schedule[model.schedule_index(f"{stand}.omega_ref")] / s.gear_ratio
+    v_in = (1.0 + model.slip0[stand]) * s.R * w * s.h / s.H
+    return float(model.passes[stand].l_c / v_in)
 
 
 @dataclass(frozen=True)
@@ -232,12 +255,16 @@ class Scenario:
                     lam_in = 1.0
                 else:
                     tb = first_after(bites, j)
-                    lam_in = 0.0 if tb is None else _ramp(t, tb, BITE_RAMP_S)
+                    lam_in = 0.0 if tb is None else _ramp(t, tb, gap_transit_s(model, s))
                 if j <= tail0:
                     lam_out = 0.0
                 else:
                     tt = first_after(tails, j)
-                    lam_out = 1.0 if tt is None else 1.0 - _ramp(t, tt, TAIL_RAMP_S)
+                    if tt is None:
+                        lam_out = 1.0
+                    else:  # the tail crosses the roll gap during the transit before the event
+                        tr_s = gap_transit_s(model, s)
+                        lam_out = 1.0 - _ramp(t, tt - tr_s, tr_s)
                 if not (np.isscalar(lam_in) and lam_in == 1.0 and np.isscalar(lam_out) and lam_out == 1.0):
                     P[row(f"{s}.load")] = lam_in * lam_out
             head = np.full(t.size, head0)

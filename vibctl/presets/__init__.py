@@ -17,6 +17,7 @@ import dataclasses
 import difflib
 import json
 import math
+import re
 from importlib import resources
 from pathlib import Path
 from typing import Mapping
@@ -24,18 +25,23 @@ from typing import Mapping
 from ..params import (PARAMETER_SPEC, STRAIN_RATE_MODES, GapParams, LooperParams, MillParams, ParameterError,
                       StandParams, apply_overrides)
 
-__all__ = ["load_preset", "preset_names", "preset_notes", "preset_document", "preset_schema", "schema_markdown"]
+__all__ = ["load_preset", "preset_names", "preset_notes", "preset_document", "preset_schema", "schema_markdown",
+           "undocumented_values"]
 
 _TOP = {"name": "preset name (default: the file name)", "description": "one line describing the mill",
         "paper_mode": "true: the one-stand published model (frozen force, constant tension forces)",
         "pivot": "the speed-pivot stand (default: the middle stand)",
         "strain_rate": f"deformation-resistance strain rate: {' or '.join(STRAIN_RATE_MODES)}",
+        "strip_grade": "steel grade of the strip (vibctl.grades.GRADES)",
         "stand_defaults": "stand fields shared by every stand (a stand's own value wins)",
         "stands": "list of stands in rolling order, each {\"name\": ..., stand fields}",
         "gap_defaults": "gap fields shared by every gap, with an optional \"looper\" object",
         "gaps": "list of len(stands) - 1 gaps, each {\"upstream\", \"downstream\", gap fields, \"looper\"}",
         "notes": "free text: where each assumed value comes from"}
-_OPTIONAL = {"P0", "omega_r"}  # may be null (JSON) / "none" (TOML): from the model / by mass flow
+# may be null (JSON) / "none" (TOML), with the meaning given in the schema
+_OPTIONAL = {"P0": "from the rolling-force model", "omega_r": "by mass flow from the pivot",
+             "sigma_B0": "the force T_B0 is used", "sigma_F0": "the force T_F0 is used",
+             "Kp": "follows the inertias", "Ki": "follows the inertias"}
 
 
 def preset_names() -> tuple[str, ...]:
@@ -81,6 +87,39 @@ def _read(name) -> tuple[dict, str]:
 def preset_notes(name) -> dict[str, str]:
     """The documented sources and reasons of a preset's assumed values."""
     return dict(_read(name)[0].get("notes", {}))
+
+
+def _value_names(d: dict) -> set[str]:
+    """Every parameter name a preset file sets (stand, gap and looper values)."""
+    names: set[str] = set()
+    for block in [d.get("stand_defaults", {}), *d.get("stands", []), d.get("gap_defaults", {}), *d.get("gaps", [])]:
+        for k, v in block.items():
+            if k == "looper" and isinstance(v, dict):
+                names |= set(v)
+            elif k not in ("name", "upstream", "downstream"):
+                names.add(k)
+    return names
+
+
+def undocumented_values(name) -> list[str]:
+    """Parameter names set in preset ``name`` that no note documents (should be empty).
+
+    A value is documented when its name appears as a word in a note's key (``"F2.J_L,
+    F4.J_L"`` documents ``J_L``), or in the text of the note ``"published"``.
+
+    Examples
+    --------
+    >>> undocumented_values("csp-f2-f4")
+    []
+    """
+    d = _read(name)[0]
+    notes = d.get("notes", {})
+    words: set[str] = set()
+    for key, text in notes.items():
+        words |= set(re.findall(r"[A-Za-z_][A-Za-z0-9_]*", key))
+        if key == "published":
+            words |= set(re.findall(r"[A-Za-z_][A-Za-z0-9_]*", text))
+    return sorted(_value_names(d) - words)
 
 
 def preset_document(name) -> dict:
@@ -170,12 +209,13 @@ def _build(d: dict, src: str) -> MillParams:
             if not isinstance(kw.get(k), str):
                 raise ParameterError(f"{src}: {where}: needs \"upstream\" and \"downstream\" stand names")
         gaps.append(make(where, GapParams, looper=lp, **kw))
-    for k, typ in (("name", str), ("pivot", str), ("strain_rate", str), ("paper_mode", bool), ("notes", dict)):
+    for k, typ in (("name", str), ("pivot", str), ("strain_rate", str), ("strip_grade", str), ("paper_mode", bool),
+                   ("notes", dict)):
         if k in d and not isinstance(d[k], typ):
             raise ParameterError(f"{src}: {k}={d[k]!r} must be a {typ.__name__}")
     return make("mill", MillParams, name=d["name"], stands=tuple(stands), gaps=tuple(gaps), pivot=d.get("pivot", ""),
                 strain_rate=d.get("strain_rate", "setpoint"), paper_mode=bool(d.get("paper_mode", False)),
-                notes=d.get("notes", {}))
+                strip_grade=d.get("strip_grade", "SPA-H"), notes=d.get("notes", {}))
 
 
 def load_preset(name, overrides: Mapping[str, object] | None = None) -> MillParams:
@@ -226,7 +266,7 @@ def preset_schema() -> list[dict]:
     defaults, so the documented format cannot drift from what is checked.
     """
     rows = [{"section": "mill", "field": k, "unit": "", "min": None, "max": None,
-             "default": {"paper_mode": False, "strain_rate": "setpoint"}.get(k), "meaning": v}
+             "default": {"paper_mode": False, "strain_rate": "setpoint", "strip_grade": "SPA-H"}.get(k), "meaning": v}
             for k, v in _TOP.items()]
     for section, cls, skip in (("stand", StandParams, ()), ("gap", GapParams, ("looper",)),
                                ("looper", LooperParams, ())):
@@ -240,8 +280,7 @@ def preset_schema() -> list[dict]:
                 lo, hi, unit, meaning = None, None, "", {"name": "stand name (unique)", "upstream": "upstream stand name",
                                                          "downstream": "downstream stand name"}.get(f.name, "")
             if f.name in _OPTIONAL:
-                meaning += " (null: " + ("from the rolling-force model" if f.name == "P0" else
-                                         "by mass flow from the pivot") + ")"
+                meaning += f" (null: {_OPTIONAL[f.name]})"
             if isinstance(default, float) and not math.isfinite(default):
                 default = None
             rows.append({"section": section, "field": f.name, "unit": unit, "min": lo, "max": hi,
