@@ -109,13 +109,14 @@ def closed_loop_poles(result) -> tuple[list, str]:
     return [m for m in doc["modes"] if 0.5 <= m["freq_hz"] <= 100.0], ""
 
 
-def pivot_torsional_zeta(result) -> float | None:
+def pivot_torsional_zeta(result, at: float | None = None) -> float | None:
     """Damping ratio of the pivot stand's torsional mode (5-60 Hz, largest twist participation)
-    of the run's controller at the run's initial trim; ``None`` without a linear closed loop."""
+    of the run's controller at the operating point of scenario time ``at`` (default: the run's
+    initial trim); ``None`` without a linear closed loop."""
     from .analysis import torsional_damping
 
     try:
-        m = torsional_damping(result.model, result.controller, result.scenario, dt=result.dt)
+        m = torsional_damping(result.model, result.controller, result.scenario, at=at, dt=result.dt)
     except Exception:  # noqa: BLE001 - e.g. NMPC: no linear closed loop
         return None
     return None if m is None else float(m.zeta)
@@ -188,7 +189,8 @@ figure{margin:0.5em 0 1.5em 0}figcaption{font-size:0.9em;color:#444;max-width:10
 
 def summary_rows(results: dict, metrics: dict) -> tuple[list[dict], str, str, str]:
     """The summary: per controller ``{"controller", "pct_of_baseline", "zeta", "peak_Nm", "status",
-    "conditions"}``, with the baseline name, the window and the stand they refer to."""
+    "conditions"}``, with the baseline name, the window, the stand and the scenario time of the
+    operating point of ``zeta`` (None: the initial trim) they refer to."""
     r0 = next(iter(results.values()))
     stand = r0.model.mill.pivot
     first = next(iter(metrics.values()))["windows"]
@@ -199,14 +201,20 @@ def summary_rows(results: dict, metrics: dict) -> tuple[list[dict], str, str, st
         return metrics[name]["windows"].get(window, {}).get(stand, {}).get("shaft_torque_osc_rms_Nm")
 
     b = osc(base)
+    # zeta in the configuration the window is about: after the event, once its ramps are over
+    at = None
+    if window == "after":
+        from .scenarios import LOOPER_RAMP_S
+
+        at = min(r0.scenario.event_s + LOOPER_RAMP_S + 0.05, float(r0.t[-1]))
     rows = []
     for name, m in metrics.items():
         o = osc(name)
         rows.append({"controller": name, "pct_of_baseline": None if (o is None or not b) else 100.0 * o / b,
-                     "zeta": pivot_torsional_zeta(results[name]) if name in results else None,
+                     "zeta": pivot_torsional_zeta(results[name], at) if name in results else None,
                      "peak_Nm": m["windows"].get(window, {}).get(stand, {}).get("shaft_torque_peak_Nm"),
                      "status": m.get("status", ""), "conditions": m.get("conditions", "ideal")})
-    return rows, base, window, stand
+    return rows, base, window, stand, at
 
 
 def write_report(out_dir, results: dict, metrics: dict) -> Path:
@@ -231,14 +239,15 @@ def write_report(out_dir, results: dict, metrics: dict) -> Path:
     wins = sc.windows(t_end)
     fig = _Figures()
     events = sc.describe(model)
-    rows, base, window, stand = summary_rows(results, metrics)
+    rows, base, window, stand, at = summary_rows(results, metrics)
     wa, wb = wins.get(window, (r0.t[0], t_end))
     parts = [f"<h1>vibctl comparison: {html.escape(r0.preset)} / {html.escape(sc.name)}</h1>",
              "<h2 id='summary'>Summary</h2>",
              f"<p>{html.escape(events)}. Stand {html.escape(stand)} (the pivot), window <b>{window}</b> "
              f"[{wa:.2f}, {wb:.2f}) s; oscillation = RMS of the shaft torque about its 5 Hz trend, "
              f"as % of <b>{html.escape(base)}</b>. ζ: damping ratio of {html.escape(stand)}'s closed-loop torsional "
-             "mode at the initial trim (linear analysis; – where the design has no linear closed loop).</p>",
+             + ("mode at the initial trim" if at is None else f"mode in the configuration at {at:.2f} s (after the event)")
+             + " (linear analysis; – where the design has no linear closed loop).</p>",
              "<table class='summary'><tr><th>controller</th><th>oscillation (% of "
              f"{html.escape(base)})</th><th>ζ</th><th>peak shaft torque (MN m)</th><th>status</th>"
              "<th>conditions</th></tr>"]
