@@ -2,8 +2,11 @@
 
     vibctl simulate  --preset P --scenario S --controller C [--duration T] [--seed N] --out DIR
     vibctl compare   --preset P --scenario S --controllers C1,C2,... --out DIR
-    vibctl linearize --preset P [--controller C] --json
+    vibctl linearize --preset P [--controller C] [--at TIME] [--conditions ideal|field] --json
     vibctl bench     --out DIR [--quick]
+
+``simulate`` and ``compare`` also take ``--conditions ideal|field``, ``--plant-set NAME=VALUE``,
+``--sensor NAME=VALUE`` and ``--fault SPEC`` (all repeatable but the first).
 
 Every command takes ``--set NAME=VALUE`` (repeatable) and ``--json``.  Bad input
 (and any error writing ``--out``) exits with status 2 and one line on stderr naming
@@ -41,6 +44,20 @@ def _common(p):
     p.add_argument("--json", action="store_true", help="machine-readable result on stdout")
     p.add_argument("--strip-grade", default=None, metavar="NAME",
                    help="strip steel grade of the rolling-force model (SPA-H, SPHC; default: the preset's)")
+
+
+def _field(p, faults=True):
+    """Conditions, model mismatch, sensors and faults (DESIGN section 6)."""
+    p.add_argument("--conditions", choices=("ideal", "field"), default="ideal",
+                   help="ideal: true state/schedule, no delays; field: what a drive has")
+    if not faults:
+        return
+    p.add_argument("--plant-set", action="append", default=[], metavar="NAME=VALUE",
+                   help="change a parameter in the plant only (model mismatch; repeatable)")
+    p.add_argument("--sensor", action="append", default=[], metavar="NAME=VALUE",
+                   help="a SensorModel field, e.g. omega_noise=0.01 or delay_steps=2 (repeatable)")
+    p.add_argument("--fault", action="append", default=[], metavar="SPEC",
+                   help="KIND:SIGNAL@T0[+DURATION][=VALUE], e.g. spike:F3.omega_M@5.0=1000 (repeatable)")
 
 
 _EPILOG = """examples:
@@ -83,6 +100,7 @@ def _parser():
     s.add_argument("--out", required=True)
     s.add_argument("--no-plots", action="store_true")
     _output(s)
+    _field(s)
     _common(s)
     c = sub.add_parser("compare", help="several controllers on the same run, with a report")
     c.add_argument("--preset", required=True, help=_H_PRESET)
@@ -95,6 +113,7 @@ def _parser():
     c.add_argument("--out", required=True)
     c.add_argument("--quiet", action="store_true", help="no progress on stderr")
     _output(c)
+    _field(c)
     _common(c)
     lz = sub.add_parser("linearize", help="trim, linearize, modes")
     lz.add_argument("--preset", required=True, help=_H_PRESET)
@@ -103,6 +122,7 @@ def _parser():
     lz.add_argument("--at", type=float, default=None, metavar="TIME",
                     help="scenario clock time (s) of the operating point (default: the scenario's first sample)")
     lz.add_argument("--dt", type=float, default=1e-3)
+    _field(lz, faults=False)
     _common(lz)
     b = sub.add_parser("bench", help="benchmark suite -> DIR/bench.json")
     b.add_argument("--out", required=True)
@@ -130,12 +150,41 @@ def _model(preset: str, sets, strip_grade=None):
     return build_model(load_preset(preset, ov))
 
 
-def _run(model, scenario, controller_name, duration, seed, dt):
+def _field_kw(a) -> dict:
+    """simulate() keywords of the field options, checked before any run (bad values: ParameterError)."""
+    from .faults import parse_faults
+    from .params import ParameterError, parse_overrides
+    from .sensors import sensor_model
+
+    def parsed(items, opt):
+        try:
+            return parse_overrides(items)
+        except ParameterError as e:
+            raise ParameterError(str(e).replace("--set", opt, 1)) from None
+
+    sensors = parsed(a.sensor, "--sensor")
+    sensor_model(a.conditions, sensors)
+    return {"conditions": a.conditions, "plant_overrides": parsed(a.plant_set, "--plant-set"), "sensors": sensors,
+            "faults": parse_faults(a.fault)}
+
+
+def _checked_model(a, fkw):
+    from .simulate import plant_model
+
+    model = _model(a.preset, a.set, a.strip_grade)
+    plant_model(model, fkw["plant_overrides"])  # a bad --plant-set fails before any run
+    return model
+
+
+def _run(model, scenario, controller_name, duration, seed, dt, fkw=None, sets=()):
+    from .params import parse_overrides
     from .registry import make_controller
     from .simulate import simulate
 
     ctrl, est = make_controller(controller_name)
-    return simulate(model, scenario, ctrl, estimator=est, dt=dt, duration=duration, seed=seed)
+    r = simulate(model, scenario, ctrl, estimator=est, dt=dt, duration=duration, seed=seed, **(fkw or {}))
+    r.overrides = parse_overrides(sets)
+    return r
 
 
 def _scenario(name, model, a):
@@ -144,7 +193,7 @@ def _scenario(name, model, a):
     from .simulate import check_run_args
 
     sc = get_scenario(name)
-    check_run_args(model, sc, dt=a.dt, duration=a.duration, seed=a.seed)
+    check_run_args(model, sc, dt=a.dt, duration=a.duration, seed=a.seed, conditions=a.conditions)
     if getattr(a, "signals", None):  # patterns checked against the model's signal names before the run
         from types import SimpleNamespace
 
@@ -178,17 +227,18 @@ def cmd_simulate(a):
     from .registry import make_controller
 
     make_controller(a.controller)  # validate before any work
-    model = _model(a.preset, a.set, a.strip_grade)
+    fkw = _field_kw(a)
+    model = _checked_model(a, fkw)
     sc = _scenario(a.scenario, model, a)
     with StagedOutput(a.out) as st:
-        r = _run(model, sc, a.controller, a.duration, a.seed, a.dt)
+        r = _run(model, sc, a.controller, a.duration, a.seed, a.dt, fkw, a.set)
         m = _write_run(r, st.path, plots=not a.no_plots, fmt=a.format, signals=a.signals)
     if a.json:
         from .io import to_jsonable
 
         print(json.dumps(to_jsonable(m)))
     else:
-        print(f"{a.preset} {a.scenario} {a.controller}: status {m['status']} -> {a.out}")
+        print(f"{a.preset} {a.scenario} {a.controller} ({a.conditions}): status {m['status']} -> {a.out}")
     return 0
 
 
@@ -202,15 +252,16 @@ def cmd_compare(a):
         raise UsageError("vibctl compare: --controllers needs at least one name")
     for n in names:
         make_controller(n)  # validate all names before any run
-    model = _model(a.preset, a.set, a.strip_grade)
+    fkw = _field_kw(a)
+    model = _checked_model(a, fkw)
     sc = _scenario(a.scenario, model, a)
     results, metrics = {}, {}
     with StagedOutput(a.out) as st:
         for n in progress(names, desc="compare", quiet=a.quiet):
-            r = _run(model, sc, n, a.duration, a.seed, a.dt)
+            r = _run(model, sc, n, a.duration, a.seed, a.dt, fkw, a.set)
             metrics[n] = _write_run(r, st.path / n, fmt=a.format, signals=a.signals)
             results[n] = r
-        doc = {"preset": model.mill.name, "scenario": sc.name, "controllers": metrics}
+        doc = {"preset": model.mill.name, "scenario": sc.name, "conditions": a.conditions, "controllers": metrics}
         from .report import write_report
 
         write_report(st.path, results, metrics)
@@ -229,6 +280,7 @@ def cmd_linearize(a):
 
     model = _model(a.preset, a.set, a.strip_grade)
     doc = linearize_document(model, a.scenario, a.controller, a.dt, **({"at": a.at} if a.at is not None else {}))
+    doc.setdefault("conditions", a.conditions)
     if a.json:
         print(json.dumps(to_jsonable(doc)))
     else:

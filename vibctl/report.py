@@ -217,6 +217,23 @@ def summary_rows(results: dict, metrics: dict) -> tuple[list[dict], str, str, st
     return rows, base, window, stand, at
 
 
+def _conditions_html(r) -> str:
+    """One paragraph stating the conditions of the runs (information, delays, mismatch, faults)."""
+    cond = getattr(r, "conditions", "ideal")
+    if cond == "field":
+        text = ("Conditions: <b>field</b> (readings only, with the sensor model's noise and "
+                f"{r.sensors.delay_steps if r.sensors else 1} sample(s) of measurement delay, 1 sample of computation "
+                "delay, strip events detected from measurements, discrete basic automation).")
+    else:
+        text = "Conditions: <b>ideal</b> (true state and schedule, no delays: a reference, not a field result)."
+    if getattr(r, "plant_overrides", None):
+        text += " Plant differs from the design model: " + html.escape(
+            ", ".join(f"{k}={v}" for k, v in r.plant_overrides.items())) + "."
+    if getattr(r, "faults", ()):
+        text += " Faults: " + html.escape(", ".join(r.faults)) + "."
+    return f"<p>{text}</p>"
+
+
 def write_report(out_dir, results: dict, metrics: dict) -> Path:
     """Write ``out_dir/report.html`` comparing ``results`` (name -> SimResult).
 
@@ -256,6 +273,7 @@ def write_report(out_dir, results: dict, metrics: dict) -> Path:
                      f"</td><td>{_fmt(row['zeta'], '{:.3f}')}</td><td>{_fmt(row['peak_Nm'], '{:.3f}', 1e-6)}</td>"
                      f"<td>{html.escape(str(row['status']))}</td><td>{html.escape(str(row['conditions']))}</td></tr>")
     parts.append("</table>")
+    parts.append(_conditions_html(r0))
     parts.append("<p>Windows: " + ", ".join(f"{k} [{a:.2f}, {b:.2f}) s" for k, (a, b) in wins.items()) + ".</p>")
     for wname in next(iter(metrics.values()))["windows"]:
         a, b = wins.get(wname, (r0.t[0], t_end))
