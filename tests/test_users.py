@@ -164,7 +164,9 @@ def test_controller_settings_reach_the_objects():
 
     c, e = make_controller("lqr-drive+ekf:q=0.3,feedforward=0,weights.input=2,ekf.load_rw_gain=7,stands=F3")
     assert (c.q, c.feedforward, c.weights.input, c.stands) == (0.3, False, 2.0, ("F3",))
-    assert c.feedforward_lead == 8  # the output-feedback default stays unless set
+    from vibctl.registry import LQR_EKF_OPTIONS
+
+    assert c.feedforward_lead == LQR_EKF_OPTIONS["feedforward_lead"]  # the output-feedback default stays
     assert e.tuning.load_rw_gain == 7.0
     c, _ = make_controller("nmpc-drive:horizon=12,weights.shaft_torque=2")
     assert c.horizon == 12 and c.weights["shaft_torque"][0] == 2.0

@@ -78,8 +78,58 @@ def _with_speed_loop(model, tr, on: bool):
     return trim(model, p)
 
 
-def linearize_document(model, scenario_name="steady", controller_name=None, dt=1e-3, at: float | None = None) -> dict:
+def _output_feedback_modes(model, tr, controller_name, dt, conditions):
+    """Modes of the linear output-feedback loop of an ``lqr-*+ekf`` design, torsional modes marked.
+
+    Under ``field`` the loop holds one sample of measurement and one of computation delay
+    (:func:`vibctl.controllers.lqg_design.output_feedback_loop`); the basic automation's speed
+    PI is the design model's (continuous) one.  A stand's torsional mode is the loop's
+    continuation of the design's torsional mode (with the nominal model the loop's
+    eigenvalues are the LQR's and the Kalman filter's: separation), so estimator, observer
+    and filter modes are never marked.
+    """
+    import numpy as np
+
+    from .controllers.base import Context
+    from .controllers.lqg_design import output_feedback_loop, output_feedback_modes
+    from .controllers.lqr_design import torsional_mode_cl
+    from .registry import make_controller
+
+    field = conditions == "field"
+    ctrl, est = make_controller(controller_name)
+    D = 1 if field else 0
+    ctx = Context(model=model, trim=tr, dt=dt, conditions=conditions, meas_delay_steps=D, comp_delay_steps=D)
+    ctrl.reset(ctx)
+    d = ctrl.design
+    loop = output_feedback_loop(model, d, meas_delay_steps=D, comp_delay_steps=D,
+                                feedforward_lead=ctrl.feedforward_lead, tuning=est.tuning)
+    ms = output_feedback_modes(loop, (0.1, 0.5 / dt), stands=model.stands)
+    marks = {}
+    for s in model.stands:
+        sf = torsional_mode_cl(d, s)
+        if np.isfinite(sf.freq_hz) and ms:
+            k = min(range(len(ms)), key=lambda i: abs(ms[i].eigenvalue - sf.eigenvalue))
+            if 5.0 <= ms[k].freq_hz <= 60.0:
+                marks[k] = s
+    return ms, marks
+
+
+def _torsional_marks(ms, stands) -> dict:
+    """Per stand, the 5-60 Hz mode with the largest participation of its twist (index -> stand)."""
+    marks = {}
+    for s in stands:
+        cand = [i for i, m in enumerate(ms) if 5.0 <= m.freq_hz <= 60.0 and m.twist_participation.get(s, 0.0) > 0]
+        if cand:
+            marks[max(cand, key=lambda i: ms[i].twist_participation[s])] = s
+    return marks
+
+
+def linearize_document(model, scenario_name="steady", controller_name=None, dt=1e-3, at: float | None = None,
+                       conditions="ideal") -> dict:
     """The ``vibctl linearize --json`` document (DESIGN section 4).
+
+    With an ``lqr-*+ekf`` controller the modes are those of the output-feedback loop
+    (estimator and, under ``conditions="field"``, both one-sample delays included).
 
     Parameters
     ----------
@@ -88,6 +138,7 @@ def linearize_document(model, scenario_name="steady", controller_name=None, dt=1
     controller_name : controller spec for closed-loop modes (``None``: open loop).
     dt : controller sample time in s.
     at : scenario-clock time of the operating point (default the first sample).
+    conditions : ``"ideal"`` or ``"field"`` (delays in the output-feedback loop).
     """
     from .linearize import linearize, modes
 
@@ -97,18 +148,26 @@ def linearize_document(model, scenario_name="steady", controller_name=None, dt=1
         from .controllers.base import Context
         from .controllers.lqr import closed_loop_modes
 
+        from .registry import parse_controller_spec
+
         base, ctrl = _controller(controller_name)
         _linear_design_check(base, controller_name)
         if not ctrl.speed_loop:
             tr = _with_speed_loop(model, tr, False)
             lin = linearize(model, tr)
+        marks = None
         if base in ("none", "pi"):
             ms = modes(lin.A, lin.state_names, 0.1, 500.0, stands=lin.stands)
+        elif parse_controller_spec(controller_name)[0].endswith("+ekf"):
+            ms, marks = _output_feedback_modes(model, tr, controller_name, dt, conditions)
         else:
             ctrl.reset(Context(model=model, trim=tr, dt=dt))
             ms = closed_loop_modes(ctrl, model, tr, dt)
     else:
+        marks = None
         ms = modes(lin.A, lin.state_names, 0.1, 500.0, stands=lin.stands)
+    if marks is None:
+        marks = _torsional_marks(ms, model.stands)
     o = tr.outputs
     mill = model.mill
     trim_doc = {
@@ -134,7 +193,10 @@ def linearize_document(model, scenario_name="steady", controller_name=None, dt=1
         "A": lin.A, "B": lin.B, "C": lin.C, "D": lin.D,
         "disturbances": list(lin.disturbance_names), "Bw": lin.Bw, "Dw": lin.Dw,
         "at_s": at,
-        "modes": [{"freq_hz": m.freq_hz, "zeta": m.zeta, "stand": m.stand} for m in ms],
+        "conditions": conditions,
+        "modes": [dict({"freq_hz": m.freq_hz, "zeta": m.zeta, "stand": marks.get(i, m.stand),
+                        "participation": float(m.twist_participation.get(marks.get(i, m.stand), 0.0))},
+                       **({"torsional": True} if i in marks else {})) for i, m in enumerate(ms)],
     }
 
 
@@ -187,7 +249,7 @@ def closed_loop(model, controller="pi", scenario="steady", at: float | None = No
         return control.ss(lin.A, Bext[:, ii], lin.C[io], Dext[np.ix_(io, ii)],
                           states=[signal_label(n) for n in lin.state_names], **labels)
     from .controllers.base import Context
-    from .controllers.lqr import _zoh, closed_loop_matrix
+    from .controllers.lqr_design import _zoh, closed_loop_matrix
 
     ctrl.reset(Context(model=model, trim=tr, dt=dt))
     d = ctrl.design_at(model, tr, dt)

@@ -4,6 +4,9 @@
     vibctl compare   --preset P --scenario S --controllers C1,C2,... --out DIR
     vibctl linearize --preset P [--controller C] [--at TIME] [--conditions ideal|field] --json
     vibctl bench     --out DIR [--quick]
+    vibctl export    --preset P --controller C [--conditions field] [--check] --out DIR
+    vibctl sweep     --preset P --scenario S --controllers C1,C2 [--vary NAME=LO:HI:N ...] --out DIR
+    vibctl preset show NAME --json;  vibctl controllers [NAME];  vibctl --version
 
 ``simulate`` and ``compare`` also take ``--conditions ideal|field``, ``--plant-set NAME=VALUE``,
 ``--sensor NAME=VALUE`` and ``--fault SPEC`` (all repeatable but the first).
@@ -124,11 +127,43 @@ def _parser():
     lz.add_argument("--dt", type=float, default=1e-3, help="controller sample time, s (default 1e-3)")
     _field(lz, faults=False)
     _common(lz)
+    w = sub.add_parser("sweep", help="robustness study on Dask: grid / Monte Carlo over plant parameters")
+    w.add_argument("--preset", required=True)
+    w.add_argument("--scenario", required=True)
+    w.add_argument("--controllers", required=True, help="comma-separated names")
+    w.add_argument("--vary", action="append", default=[], metavar="NAME=LO:HI:N",
+                   help="plant factor grid (design nominal); several: full factorial")
+    w.add_argument("--vary-design", action="append", default=[], metavar="NAME=LO:HI:N",
+                   help="factor grid on the design model and the plant")
+    w.add_argument("--draw", action="append", default=[], metavar="NAME=normal:MEAN:SD|uniform:LO:HI")
+    w.add_argument("--draws", type=int, default=0, help="Monte Carlo draws")
+    w.add_argument("--seed", type=int, default=0, help="draw and sensor-noise seed")
+    w.add_argument("--duration", type=float, default=None, help="s")
+    w.add_argument("--dt", type=float, default=1e-3)
+    w.add_argument("--baseline", default=None, help="ratio denominator (default pi when swept)")
+    w.add_argument("--pass-ratio", type=float, default=0.5, help="report: pass when ratio <= this")
+    w.add_argument("--workers", type=int, default=None, help="LocalCluster processes (default CPU count)")
+    w.add_argument("--scheduler", default=None, metavar="tcp://HOST:PORT", help="join an existing cluster")
+    w.add_argument("--retry-failed", action="store_true")
+    w.add_argument("--no-codegen", action="store_true", help="interpreted CasADi on the workers")
+    w.add_argument("--out", required=True)
+    _field(w)
+    _common(w)
     b = sub.add_parser("bench", help="benchmark suite -> DIR/bench.json")
     b.add_argument("--out", required=True, help="result folder for bench.json")
     b.add_argument("--quick", action="store_true", help="short runs (smoke test)")
     b.add_argument("--quiet", action="store_true", help="no progress on stderr")
     _common(b)
+    e = sub.add_parser("export", help="the designed controller as self-contained C99 (+ closed-loop check)")
+    e.add_argument("--preset", required=True)
+    e.add_argument("--controller", required=True)
+    e.add_argument("--conditions", default="ideal", choices=("ideal", "field"))
+    e.add_argument("--scenario", default="tail-out", help="pass the controller is set up for (and checked on)")
+    e.add_argument("--seed", type=int, default=0)
+    e.add_argument("--dt", type=float, default=1e-3)
+    e.add_argument("--check", action="store_true", help="compile, run against the Python design -> DIR/check.json")
+    e.add_argument("--out", required=True)
+    _common(e)
     pr = sub.add_parser("preset", help="shipped presets as starting points: preset show NAME --json")
     pr.add_argument("action", choices=["show", "list"])
     pr.add_argument("name", nargs="?", help="preset name or file")
@@ -279,8 +314,7 @@ def cmd_linearize(a):
     from .analysis import linearize_document
 
     model = _model(a.preset, a.set, a.strip_grade)
-    doc = linearize_document(model, a.scenario, a.controller, a.dt, **({"at": a.at} if a.at is not None else {}))
-    doc.setdefault("conditions", a.conditions)
+    doc = linearize_document(model, a.scenario, a.controller, a.dt, at=a.at, conditions=a.conditions)
     if a.json:
         print(json.dumps(to_jsonable(doc)))
     else:
@@ -332,6 +366,44 @@ def cmd_controllers(a):
     return 0
 
 
+def cmd_export(a):
+    from .export import check_export, export_controller
+    from .export.writer import check_out_dir, validate_request
+    from .io import to_jsonable
+    from .scenarios import get_scenario
+
+    validate_request(a.controller, a.conditions)
+    get_scenario(a.scenario)
+    out = check_out_dir(a.out)
+    model = _model(a.preset, a.set, a.strip_grade)
+    meta = export_controller(model, a.controller, out, preset=a.preset, scenario=a.scenario, dt=a.dt,
+                             conditions=a.conditions)
+    doc = {"export": meta}
+    if a.check:
+        doc["check"] = check_export(out, model, scenario=a.scenario, seed=a.seed, conditions=a.conditions)
+    if a.json:
+        print(json.dumps(to_jsonable(doc)))
+    else:
+        msg = f"{a.controller} -> {out / (meta['name'] + '.c')}"
+        if a.check:
+            c = doc["check"]
+            msg += (f"; check: max |u_C - u_py| {c['max_abs_diff_u']:.3g} N m, C step {c['c_step_us_median']:.1f} us "
+                    f"median, {c['state_bytes']} bytes")
+        print(msg)
+    if a.check and not doc["check"]["within_tolerance"]:
+        c = doc["check"]
+        print(f"vibctl export: check failed: max |u_C - u_py| {c['max_abs_diff_u']:.3g} N m > "
+              f"{c['tolerance_Nm']:.3g} N m (see {out / 'check.json'})", file=sys.stderr)
+        return 1
+    return 0
+
+
+def cmd_sweep(a):
+    from .study import sweep_command
+
+    return sweep_command(a)
+
+
 def main(argv=None) -> int:
     from .params import ParameterError
     from .trim import TrimError
@@ -339,7 +411,8 @@ def main(argv=None) -> int:
     try:
         a = _parser().parse_args(argv)
         return {"simulate": cmd_simulate, "compare": cmd_compare, "linearize": cmd_linearize,
-                "bench": cmd_bench, "preset": cmd_preset, "controllers": cmd_controllers}[a.cmd](a)
+                "bench": cmd_bench, "export": cmd_export, "sweep": cmd_sweep, "preset": cmd_preset,
+                "controllers": cmd_controllers}[a.cmd](a)
     except (UsageError, ParameterError, TrimError) as e:
         print(f"vibctl: error: {e}".replace("vibctl: error: vibctl", "vibctl"), file=sys.stderr)
         return 2

@@ -7,7 +7,7 @@ from __future__ import annotations
 import sys
 from typing import Iterable, Iterator, TypeVar
 
-__all__ = ["progress", "progress_enabled"]
+__all__ = ["progress", "progress_bar", "progress_enabled"]
 
 T = TypeVar("T")
 
@@ -54,3 +54,34 @@ def progress(items: Iterable[T], desc: str = "", total: int | None = None, quiet
             yield it
     finally:
         bar.close()
+
+
+def progress_bar(total: int, desc: str = "", initial: int = 0, unit: str = "it", quiet: bool = False, stream=None):
+    """A tqdm bar to ``update(n)`` by hand (e.g. as parallel results arrive), or ``None`` when quiet.
+
+    Shown only on a terminal, like :func:`progress`.
+
+    Parameters
+    ----------
+    total : number of steps.
+    desc : label of the bar.
+    initial : steps already done (e.g. cached results).
+    unit : name of one step.
+    quiet : never show anything.
+    stream : where to draw (default ``sys.stderr``).
+
+    Returns
+    -------
+    tqdm.tqdm or None
+
+    Examples
+    --------
+    >>> progress_bar(10, desc="sweep") is None  # stderr is not a terminal here
+    True
+    """
+    stream = sys.stderr if stream is None else stream
+    if not progress_enabled(quiet, stream):
+        return None
+    from tqdm import tqdm
+
+    return tqdm(total=total, initial=initial, file=stream, unit=unit, desc=desc, dynamic_ncols=True)
