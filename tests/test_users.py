@@ -511,3 +511,23 @@ def test_simulate_rejects_a_controller_name(f3_model):
 
     with pytest.raises(TypeError, match="make_controller"):
         simulate(f3_model, get_scenario("steady"), "pi")
+
+
+def test_output_feedback_closed_loop_matches_the_design_tools(f3_model):
+    """The lqr-drive+ekf loop from closed_loop against lqg_design.load_disturbance_gain (its own
+    disturbance injection and frequency sweep of the same loop): equal to rounding (1e-9)."""
+    from vibctl.analysis import closed_loop
+    from vibctl.controllers.base import Context
+    from vibctl.controllers.lqg_design import load_disturbance_gain, output_feedback_loop
+    from vibctl.registry import make_controller
+    from vibctl.trim import trim
+
+    cl = closed_loop(f3_model, "lqr-drive+ekf", inputs=["F3.load_torque_dist"], outputs=["F3.shaft_torque"])
+    f = np.array([8.0, 17.3, 30.0])
+    mine = np.abs(np.squeeze(cl.frequency_response(2 * np.pi * f).complex))
+    c, e = make_controller("lqr-drive+ekf")
+    c.reset(Context(model=f3_model, trim=trim(f3_model), dt=1e-3, conditions="ideal", meas_delay_steps=0,
+                    comp_delay_steps=0))
+    loop = output_feedback_loop(f3_model, c.design, meas_delay_steps=0, comp_delay_steps=0,
+                                feedforward_lead=c.feedforward_lead, tuning=e.tuning)
+    np.testing.assert_allclose(mine, load_disturbance_gain(loop, f3_model, f, stand="F3"), rtol=1e-9)

@@ -201,7 +201,7 @@ def linearize_document(model, scenario_name="steady", controller_name=None, dt=1
 
 
 def closed_loop(model, controller="pi", scenario="steady", at: float | None = None, dt: float = 1e-3,
-                inputs=None, outputs=None):
+                inputs=None, outputs=None, conditions: str = "ideal"):
     """The closed loop of a design at an operating point as a named ``control.StateSpace``.
 
     Inputs are the disturbances (``S.load_torque_dist`` in N m, ``S.rolling_force_dist``
@@ -215,10 +215,17 @@ def closed_loop(model, controller="pi", scenario="steady", at: float | None = No
         continuous-time plant with its basic automation, an LQR design the discrete
         loop at ``dt`` (plant ZOH-sampled, controller states included, reference =
         the trim; gain scheduling and disturbance feedforward are not part of the
-        linear loop).  ``+ekf`` variants analyse their state-feedback design.
+        linear loop), an ``lqr-*+ekf`` design its output-feedback loop (plant, estimator,
+        tooth-line feedforward of the estimated disturbance and, under ``field``, one
+        sample each of measurement and computation delay:
+        :func:`vibctl.controllers.lqg_design.output_feedback_loop`); its disturbance inputs act
+        on the plant only, unknown to the estimator (in a simulation under ``ideal``
+        conditions the estimator knows the schedule, so a scheduled force change is not
+        an unknown disturbance there).
     scenario, at : operating point (see :func:`operating_point`).
     dt : controller sample time in s.
     inputs, outputs : vibctl names to keep (``.`` or ``:`` separated), default all.
+    conditions : ``"ideal"`` or ``"field"`` (the delays of an output-feedback loop).
 
     Returns
     -------
@@ -251,6 +258,11 @@ def closed_loop(model, controller="pi", scenario="steady", at: float | None = No
     from .controllers.base import Context
     from .controllers.lqr_design import _zoh, closed_loop_matrix
 
+    from .registry import parse_controller_spec
+
+    idx_in = ii
+    if parse_controller_spec(spec)[0].endswith("+ekf"):
+        return _output_feedback_closed_loop(model, spec, tr, lin, Bext, Dext, io, idx_in, dt, conditions, labels)
     ctrl.reset(Context(model=model, trim=tr, dt=dt))
     d = ctrl.design_at(model, tr, dt)
     wo = ctrl.washout_s if ctrl.reference == "washout" else None
@@ -275,6 +287,34 @@ def closed_loop(model, controller="pi", scenario="steady", at: float | None = No
     Cx += lin.D[np.ix_(io, d.input_index)] @ G
     Dcl = Dext[np.ix_(io, ii)]
     return control.ss(Acl, Bcl, Cx, Dcl, d.dt, states=[signal_label(z) for z in znames], **labels)
+
+
+def _output_feedback_closed_loop(model, spec, tr, lin, Bext, Dext, io, ii, dt, conditions, labels):
+    """The output-feedback loop of ``spec`` with the disturbance / input-disturbance columns and
+    the plant outputs (the disturbances act on the plant only: the estimator has to estimate them)."""
+    import control
+
+    from .controllers.base import Context
+    from .controllers.lqg_design import output_feedback_loop
+    from .controllers.lqr_design import _zoh
+    from .linearize import signal_label
+    from .registry import make_controller
+
+    D = 1 if conditions == "field" else 0
+    ctrl, est = make_controller(spec)
+    ctrl.reset(Context(model=model, trim=tr, dt=dt, conditions=conditions, meas_delay_steps=D, comp_delay_steps=D))
+    d = ctrl.design
+    loop = output_feedback_loop(model, d, meas_delay_steps=D, comp_delay_steps=D,
+                                feedforward_lead=ctrl.feedforward_lead, tuning=est.tuning)
+    N, n, idx = loop.A.shape[0], d.n_active, d.state_index
+    _, Bw_d = _zoh(lin.A[np.ix_(idx, idx)], Bext[np.ix_(idx, ii)], d.dt)
+    B = np.zeros((N, len(ii)))
+    B[:n] = Bw_d  # the loop's first states are the design's active plant states
+    C = np.zeros((len(io), N))
+    C[:, :n] = lin.C[np.ix_(io, idx)]
+    C += lin.D[np.ix_(io, d.input_index)] @ loop.Cu
+    return control.ss(loop.A, B, C, Dext[np.ix_(io, ii)], d.dt, states=[signal_label(x) for x in loop.names],
+                      **labels)
 
 
 def torsional_damping(model, controller="pi", scenario="steady", at: float | None = None, dt: float = 1e-3,
