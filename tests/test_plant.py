@@ -174,6 +174,16 @@ def test_emptied_stand_holds_its_threading_speed(mill_model):
     assert np.mean(w[r.t > sc.event_s + 0.7]) == pytest.approx(w_ref, rel=0.005)
 
 
+def test_tail_out_is_not_a_slack_strip():
+    # while the tail crosses F2's roll gap the emptying stand's spindle unwinds and overspeeds the
+    # roll: the F2-F3 tension collapses in the last samples before the tail is out (on the six-stand
+    # line to zero). That is the strip's end, not a slack strip: the run must stay "ok"
+    m = build_model(load_preset("csp-f1-f6"))
+    r = simulate(m, get_scenario("tail-out"), SpeedPI())
+    assert r.status == "ok" and r.events == []
+    assert np.min(r["F2-F3.tension"][r.t < 4.78]) < 0.01 * 60.24e6  # the collapse did happen
+
+
 def test_parameter_traps():
     from vibctl.params import ParameterError
 

@@ -119,13 +119,19 @@ class SimResult:
 
 def slack_events(model: MillModel, signals: dict, P: np.ndarray, t: np.ndarray) -> list[dict]:
     """Strip-slack events: tension of an established strip (one that reached half its set point
-    since the gap filled, present >= 50 ms) at or below 0.1 % of the set point."""
+    since the gap filled, present >= 50 ms) at or below 0.1 % of the set point.
+
+    Not while a strip end crosses the roll gap of either stand of the span (its load below 1,
+    e.g. the tail's transit at tail-out): the emptying stand's spindle unwinds and overspeeds the
+    roll, and the span's tension collapsing then is the strip's end, not a slack strip."""
     events = []
     k = np.arange(t.size)
     dt = float(t[1] - t[0]) if t.size > 1 else 1.0
     for g in model.mill.gaps:
         sig = signals[f"{g.name}.tension"]
-        pres = P[model.schedule_index(f"{g.name}.present")] > 0.5
+        ends = ((P[model.schedule_index(f"{g.upstream}.load")] < 1.0 - 1e-9)
+                | (P[model.schedule_index(f"{g.downstream}.load")] < 1.0 - 1e-9))
+        pres = (P[model.schedule_index(f"{g.name}.present")] > 0.5) & ~ends
         gap_start = np.maximum.accumulate(np.where(pres, -1, k))  # last sample without strip
         run = np.where(pres, k - gap_start, 0)
         hit = np.maximum.accumulate(np.where(pres & (sig >= 0.5 * g.sigma_ref), k, -1))
