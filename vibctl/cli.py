@@ -7,6 +7,7 @@
 ``simulate`` and ``compare`` also take ``--conditions ideal|field``, ``--plant-set NAME=VALUE``,
 ``--sensor NAME=VALUE`` and ``--fault SPEC`` (all repeatable but the first).
     vibctl bench     --out DIR [--quick]
+    vibctl export    --preset P --controller C [--conditions field] [--check] --out DIR
     vibctl sweep     --preset P --scenario S --controllers C1,C2 [--vary NAME=LO:HI:N ...] --out DIR
 
 Every command takes ``--set NAME=VALUE`` (repeatable) and ``--json``.  Bad input
@@ -110,6 +111,16 @@ def _parser():
     b.add_argument("--out", required=True)
     b.add_argument("--quick", action="store_true")
     _common(b)
+    e = sub.add_parser("export", help="the designed controller as self-contained C99 (+ closed-loop check)")
+    e.add_argument("--preset", required=True)
+    e.add_argument("--controller", required=True)
+    e.add_argument("--conditions", default="ideal", choices=("ideal", "field"))
+    e.add_argument("--scenario", default="tail-out", help="pass the controller is set up for (and checked on)")
+    e.add_argument("--seed", type=int, default=0)
+    e.add_argument("--dt", type=float, default=1e-3)
+    e.add_argument("--check", action="store_true", help="compile, run against the Python design -> DIR/check.json")
+    e.add_argument("--out", required=True)
+    _common(e)
     return ap
 
 
@@ -230,8 +241,7 @@ def cmd_linearize(a):
     from .analysis import linearize_document
 
     model = _model(a.preset, a.set, a.strip_grade)
-    doc = linearize_document(model, a.scenario, a.controller, a.dt)
-    doc.setdefault("conditions", a.conditions)
+    doc = linearize_document(model, a.scenario, a.controller, a.dt, conditions=a.conditions)
     if a.json:
         print(json.dumps(to_jsonable(doc)))
     else:
@@ -253,6 +263,38 @@ def cmd_bench(a):
     return 0
 
 
+def cmd_export(a):
+    from .export import check_export, export_controller
+    from .export.writer import check_out_dir, validate_request
+    from .io import to_jsonable
+    from .scenarios import get_scenario
+
+    validate_request(a.controller, a.conditions)
+    get_scenario(a.scenario)
+    out = check_out_dir(a.out)
+    model = _model(a.preset, a.set, a.strip_grade)
+    meta = export_controller(model, a.controller, out, preset=a.preset, scenario=a.scenario, dt=a.dt,
+                             conditions=a.conditions)
+    doc = {"export": meta}
+    if a.check:
+        doc["check"] = check_export(out, model, scenario=a.scenario, seed=a.seed, conditions=a.conditions)
+    if a.json:
+        print(json.dumps(to_jsonable(doc)))
+    else:
+        msg = f"{a.controller} -> {out / (meta['name'] + '.c')}"
+        if a.check:
+            c = doc["check"]
+            msg += (f"; check: max |u_C - u_py| {c['max_abs_diff_u']:.3g} N m, C step {c['c_step_us_median']:.1f} us "
+                    f"median, {c['state_bytes']} bytes")
+        print(msg)
+    if a.check and not doc["check"]["within_tolerance"]:
+        c = doc["check"]
+        print(f"vibctl export: check failed: max |u_C - u_py| {c['max_abs_diff_u']:.3g} N m > "
+              f"{c['tolerance_Nm']:.3g} N m (see {out / 'check.json'})", file=sys.stderr)
+        return 1
+    return 0
+
+
 def cmd_sweep(a):
     from .study import sweep_command
 
@@ -266,7 +308,7 @@ def main(argv=None) -> int:
     try:
         a = _parser().parse_args(argv)
         return {"simulate": cmd_simulate, "compare": cmd_compare, "linearize": cmd_linearize,
-                "bench": cmd_bench, "sweep": cmd_sweep}[a.cmd](a)
+                "bench": cmd_bench, "export": cmd_export, "sweep": cmd_sweep}[a.cmd](a)
     except (UsageError, ParameterError, TrimError) as e:
         print(f"vibctl: error: {e}".replace("vibctl: error: vibctl", "vibctl"), file=sys.stderr)
         return 2
