@@ -661,9 +661,13 @@ def _connect(scheduler: str | None, workers: int | None, codegen: bool):
             raise ParameterError(f"--scheduler {scheduler}: unreachable ({_one_line(e)})") from None
         cluster = None
     else:
+        import warnings
+
         n = workers or os.cpu_count() or 1
-        cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None,
-                               silence_logs=logging.ERROR)
+        with warnings.catch_warnings():  # "port 8787 in use, HTTP server on another port": not the user's concern
+            warnings.filterwarnings("ignore", message=".*already in use.*", category=UserWarning)
+            cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None,
+                                   silence_logs=logging.ERROR)
         client = Client(cluster)
     client.run(_worker_setup, codegen)
     n_workers = len(client.scheduler_info()["workers"])
