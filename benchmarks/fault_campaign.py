@@ -27,7 +27,6 @@ design's no-fault run.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from dataclasses import dataclass
 from pathlib import Path
