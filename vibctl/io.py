@@ -9,7 +9,8 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["write_json", "write_text", "write_timeseries_csv", "save_figure", "to_jsonable"]
+__all__ = ["write_json", "write_text", "write_timeseries_csv", "write_timeseries_parquet", "write_timeseries",
+           "select_signals", "save_figure", "to_jsonable", "StagedOutput"]
 
 
 def to_jsonable(obj):
@@ -55,9 +56,36 @@ def write_json(path, obj) -> None:
     write_text(path, json.dumps(to_jsonable(obj), indent=2, allow_nan=False) + "\n")
 
 
-def write_timeseries_csv(path, result) -> None:
-    """``t`` in s, then every ``STAND.SIGNAL`` / ``GAP.SIGNAL`` column in SI units."""
+TIMESERIES_FORMATS = ("csv", "parquet")
+
+
+def select_signals(result, patterns=None) -> list[str]:
+    """Signal names of ``result`` matching any of the glob ``patterns`` (default: every signal).
+
+    Examples: ``["F3.*"]``, ``["*.shaft_torque", "*.tension"]``.  A pattern that
+    matches nothing raises :class:`~vibctl.params.ParameterError` listing the signals.
+    """
+    import fnmatch
+
     names = list(result.signals)
+    if not patterns:
+        return names
+    if isinstance(patterns, str):
+        patterns = [p for p in patterns.split(",") if p.strip()]
+    keep = set()
+    for pat in patterns:
+        hit = fnmatch.filter(names, pat.strip())
+        if not hit:
+            from .params import ParameterError
+
+            raise ParameterError(f"--signals {pat!r} matches no signal; valid: {', '.join(names)}")
+        keep.update(hit)
+    return [n for n in names if n in keep]
+
+
+def write_timeseries_csv(path, result, signals=None) -> None:
+    """``t`` in s, then every ``STAND.SIGNAL`` / ``GAP.SIGNAL`` column in SI units (or the selected ones)."""
+    names = select_signals(result, signals)
     data = np.column_stack([result.t] + [result.signals[n] for n in names])
 
     def w(fh):
@@ -67,8 +95,120 @@ def write_timeseries_csv(path, result) -> None:
     _atomic(path, w)
 
 
+def write_timeseries_parquet(path, result, signals=None) -> None:
+    """The time series as Parquet (float64 columns ``t`` and ``STAND.SIGNAL``, SI units, exact values).
+
+    The file's metadata holds ``preset``, ``scenario``, ``controller`` and ``status``.
+    """
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    names = select_signals(result, signals)
+    cols = {"t": np.asarray(result.t, dtype=float)}
+    cols.update({n: np.asarray(result.signals[n], dtype=float) for n in names})
+    meta = {"preset": str(result.preset), "scenario": str(result.scenario.name), "controller": str(result.controller),
+            "status": str(result.status), "units": "SI"}
+    table = pa.table(cols).replace_schema_metadata({f"vibctl.{k}": v for k, v in meta.items()})
+    _atomic(path, lambda fh: pq.write_table(table, fh))
+
+
+def write_timeseries(folder, result, format: str = "csv", signals=None) -> Path:
+    """Write ``folder/timeseries.csv`` or ``folder/timeseries.parquet``; returns the path."""
+    if format not in TIMESERIES_FORMATS:
+        from .params import ParameterError
+
+        raise ParameterError(f"--format {format!r}; valid: {', '.join(TIMESERIES_FORMATS)}")
+    path = Path(folder) / f"timeseries.{format}"
+    (write_timeseries_csv if format == "csv" else write_timeseries_parquet)(path, result, signals)
+    return path
+
+
 def save_figure(fig, path) -> None:
     import matplotlib.pyplot as plt
 
     _atomic(path, lambda fh: fig.savefig(fh, format=Path(path).suffix[1:] or "png", dpi=110))
     plt.close(fig)
+
+
+MANIFEST = ".vibctl-run.json"  # the files of the last run written into an output folder
+
+
+class StagedOutput:
+    """An output folder filled by one run at a time: files are staged, then moved into place.
+
+    Creating the object creates ``out`` (and its parents) and a staging folder inside
+    it, so an unwritable place fails (``OSError``) before any work.  Write the
+    run's files under :attr:`path`; :meth:`commit` then removes the files of the
+    previous run into ``out`` (listed in its manifest; other files are left alone)
+    and moves the new ones in under a lock, so a folder never mixes two runs.
+    :meth:`discard` (or leaving a ``with`` block by an exception) removes the stage.
+
+    Parameters
+    ----------
+    out : the output folder.
+
+    Examples
+    --------
+    >>> import tempfile, pathlib
+    >>> d = pathlib.Path(tempfile.mkdtemp()) / "run"
+    >>> with StagedOutput(d) as st:
+    ...     write_text(st.path / "a.txt", "1")
+    >>> sorted(p.name for p in d.iterdir())  # the run's file, its manifest and the lock
+    ['.vibctl-run.json', '.vibctl.lock', 'a.txt']
+    """
+
+    def __init__(self, out):
+        self.out = Path(out)
+        if self.out.exists() and not self.out.is_dir():
+            raise NotADirectoryError(20, "exists and is not a folder", str(self.out))
+        self._created = [p for p in (self.out, *self.out.parents) if not p.exists()]
+        self.out.mkdir(parents=True, exist_ok=True)
+        self.path = Path(tempfile.mkdtemp(dir=self.out, prefix=".staging-"))
+
+    def __enter__(self) -> "StagedOutput":
+        return self
+
+    def __exit__(self, exc_type, exc, tb):
+        if exc_type is None:
+            self.commit()
+        else:
+            self.discard()
+        return False
+
+    def discard(self) -> None:
+        import shutil
+
+        shutil.rmtree(self.path, ignore_errors=True)
+        for d in self._created:  # folders this run created stay only with a result in them
+            try:
+                d.rmdir()
+            except OSError:
+                break
+
+    def commit(self) -> None:
+        import fcntl
+        import shutil
+
+        files = sorted(p.relative_to(self.path) for p in self.path.rglob("*") if p.is_file())
+        with open(self.out / ".vibctl.lock", "a") as lock:
+            fcntl.flock(lock, fcntl.LOCK_EX)
+            try:
+                old = json.loads((self.out / MANIFEST).read_text()).get("files", [])
+            except (OSError, ValueError):
+                old = []
+            for rel in old:
+                p = self.out / rel
+                if p.is_file() and ".." not in Path(rel).parts:
+                    p.unlink()
+            for rel in files:
+                dst = self.out / rel
+                dst.parent.mkdir(parents=True, exist_ok=True)
+                os.replace(self.path / rel, dst)
+            write_json(self.out / MANIFEST, {"files": [str(f) for f in files]})
+        shutil.rmtree(self.path, ignore_errors=True)
+        for d in sorted({(self.out / r).parent for r in old}, key=lambda p: -len(p.parts)):
+            if d != self.out:
+                try:
+                    d.rmdir()  # an emptied folder of the previous run (e.g. a controller not run again)
+                except OSError:
+                    pass
