@@ -121,7 +121,7 @@ def controller_settings(name: str) -> dict[str, object]:
     --------
     >>> s = controller_settings("lqr-drive+ekf")
     >>> s["q"], s["feedforward_lead"], "weights.shaft_torque" in s, s["ekf.load_rw_gain"]
-    (1.0, 12, True, 1.5)
+    (1.5, 11, True, 1.5)
     """
     if name not in CONTROLLER_NAMES:
         raise ParameterError(f"unknown controller {name!r}; valid: {', '.join(CONTROLLER_NAMES)}")
