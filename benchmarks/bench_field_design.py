@@ -74,7 +74,7 @@ def tune():
     after = LQRDrive.settled_schedule(m, sc.schedule(m, np.array([sc.t_start + sc.duration]))[:, 0])
     tr_after, tr_steady = trim(m, after), trim(m, get_scenario("steady").initial_schedule(m))
     res = None
-    for q in (1.0, 1.5, 2.0):  # the LQR weight scale, outermost
+    for q in (1.0, 1.5, 2.0, 3.0):  # the LQR weight scale, outermost
         try:
             r = tune_output_feedback(m, tr_after, tr_steady, q=q, noise_limit_Nm=40e3,
                                      input_filters_hz=(22.0, 26.0, 30.0), leads=(9, 11, 13),

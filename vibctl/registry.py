@@ -38,17 +38,18 @@ def controller_names() -> tuple[str, ...]:
 # Output feedback.  The drive-side LQR's output-feedback design (lqr-drive+ekf, lqr-combined+ekf)
 # is chosen on its linear closed loop with the estimator and both delays in it by
 # vibctl.controllers.lqg_design.tune_output_feedback (csp-f2-f4; performance after tail-out, noise
-# in steady; predicted trim noise <= 40 kN m, F3 torsional zeta >= 0.5 in both configurations;
-# benchmarks/bench_field_design.py --tune): LQR weights x1.5, a 22 Hz input filter designed into
-# the LQR (with the computation delay its state is the applied command), the EKF's load random
-# walk at 1.5x the expected load rate, the tooth-line feedforward advanced 11 samples (+ the
-# loop's delays).  Predicted: tooth-line ratio to pi 0.091, trim noise 39.5 kN m, zeta 0.79.
-# With weights x1 the steady configuration keeps zeta 0.41-0.45 (22-26 Hz filters); a 26 Hz
-# filter at x1.5 predicts 46 kN m.  The ideal-conditions tuning (50 Hz, gain 5, lead 8) gives
+# in steady; every 5-60 Hz mode with F3 twist participation >= 5 % at zeta >= 0.5 in both
+# configurations; benchmarks/bench_field_design.py --tune): LQR weights x2, a 26 Hz input
+# filter designed into the LQR (with the computation delay its state is the applied command),
+# the EKF's load random walk at 1x the expected load rate, the tooth-line feedforward advanced
+# 11 samples (+ the loop's delays).  Predicted: tooth-line ratio to pi 0.117, trim noise
+# 38.8 kN m, smallest F3 zeta 0.556; simulated (field, seed 0): 0.144 of pi, 38.8 kN m.
+# Weights x1-1.5 leave a 24-26 Hz mode sharing F3's twist at zeta 0.41-0.47; load random-walk
+# gain 1.5 at x2 predicts 47 kN m.  The ideal-conditions tuning (50 Hz, gain 5, lead 8) gives
 # 144 kN m of trim noise under field conditions.  Other +ekf designs keep gain 5.
 EKF_LOAD_RW_GAIN = 5.0
-LQG_LOAD_RW_GAIN = 1.5
-LQR_EKF_OPTIONS = {"q": 1.5, "feedforward_lead": 11, "input_filter_hz": 22.0}
+LQG_LOAD_RW_GAIN = 1.0
+LQR_EKF_OPTIONS = {"q": 2.0, "feedforward_lead": 11, "input_filter_hz": 26.0}
 
 
 def _ekf_gain(base: str) -> float:
@@ -121,7 +122,7 @@ def controller_settings(name: str) -> dict[str, object]:
     --------
     >>> s = controller_settings("lqr-drive+ekf")
     >>> s["q"], s["feedforward_lead"], "weights.shaft_torque" in s, s["ekf.load_rw_gain"]
-    (1.5, 11, True, 1.5)
+    (2.0, 11, True, 1.0)
     """
     if name not in CONTROLLER_NAMES:
         raise ParameterError(f"unknown controller {name!r}; valid: {', '.join(CONTROLLER_NAMES)}")

@@ -471,8 +471,8 @@ class OutputFeedbackTuning:
 
     ``ratio`` is the predicted oscillation ratio to ``pi`` at the tooth lines (RMS over the
     lines of :func:`load_disturbance_gain`, closed / open loop), ``noise_Nm`` the predicted
-    torque-trim noise above the corner (:func:`input_noise_rms`), ``zeta`` the damping ratio of
-    the target stand's torsional mode in the loop; ``table`` every evaluated point as
+    torque-trim noise above the corner (:func:`input_noise_rms`), ``zeta`` the smallest damping
+    ratio of the loop's modes in which the target stand's twist takes part; ``table`` every evaluated point as
     ``(input_filter_hz, feedforward_lead, load_rw_gain, ratio, noise_Nm, zeta)``.
     """
 
@@ -494,8 +494,9 @@ def tune_output_feedback(model, tr, noise_trim=None, noise_limit_Nm: float = 40e
     For every combination the LQR (with the input filter designed in) and the
     Kalman filter are designed, the output-feedback loop with both delays is
     formed, and the point is kept if its predicted torque-trim noise is at most
-    ``noise_limit_Nm`` and the target stand's torsional mode has ``zeta >=
-    zeta_min`` at both operating points; of those, the one with the smallest predicted tooth-line
+    ``noise_limit_Nm`` and every 5-60 Hz mode in which the target stand's twist
+    takes part (participation >= 5 %) has ``zeta >= zeta_min``, at both
+    operating points; of those, the one with the smallest predicted tooth-line
     oscillation ratio to ``pi`` wins (DESIGN section 5: noise <= 50 kN m, ratio <= 0.35).
 
     Parameters
@@ -521,7 +522,7 @@ def tune_output_feedback(model, tr, noise_trim=None, noise_limit_Nm: float = 40e
         If no candidate meets the noise limit and the damping.
     """
     from ..estimation import EKFTuning
-    from .lqr_design import design_drive, tooth_lines, torsional_mode_cl
+    from .lqr_design import design_drive, min_damping_cl, tooth_lines
 
     noise_trim = tr if noise_trim is None else noise_trim
     table = []
@@ -529,8 +530,10 @@ def tune_output_feedback(model, tr, noise_trim=None, noise_limit_Nm: float = 40e
     for fhz in input_filters_hz:
         d = design_drive(model, tr, q=q, input_filter_hz=fhz, feedforward="cancel")
         dn = d if noise_trim is tr else design_drive(model, noise_trim, q=q, input_filter_hz=fhz, feedforward="cancel")
-        # the loop's torsional eigenvalue is the LQR's (separation), at both operating points
-        zeta = float(min(torsional_mode_cl(d).zeta, torsional_mode_cl(dn).zeta))
+        # the loop's plant eigenvalues are the LQR's (separation): the smallest damping ratio of the
+        # band's modes in which the target stand's twist takes part (>= 5 %), at both operating
+        # points (two modes may share the twist almost equally)
+        zeta = float(min(min_damping_cl(d), min_damping_cl(dn)))
         lines = tooth_lines(model, [d.stand]) / (2 * math.pi)
         if lines.size == 0:
             raise ParameterError(f"{d.stand}.kappa = 0: no tooth lines to tune the feedforward on")
