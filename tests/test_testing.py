@@ -17,6 +17,17 @@ def test_lqr_drive_damping_pinned_across_stiffness():
         assert_damping("csp-f2-f4", "lqr-drive", 0.3, overrides={"F3.K": k})
 
 
+def test_output_feedback_damping_under_field_conditions():
+    # DESIGN section 5 (0.2): the linear loop of lqr-drive+ekf with estimator and both one-sample
+    # delays keeps F3's torsional zeta >= 0.5 (the same loop `vibctl linearize --conditions field` shows)
+    zeta = assert_damping("csp-f2-f4", "lqr-drive+ekf", 0.5, conditions="field")
+    assert zeta < 1.0
+    from vibctl.controllers.lqr import LQRDrive
+
+    with pytest.raises(ParameterError, match="spec string"):
+        assert_damping("csp-f3", LQRDrive(), 0.5, conditions="field")
+
+
 def test_assert_damping_failure_message():
     # the PI baseline leaves F3's torsional mode lightly damped (open-loop zeta ~ 0.07, DESIGN section 2)
     with pytest.raises(AssertionError) as e:

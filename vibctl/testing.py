@@ -76,10 +76,12 @@ def assert_damping(preset_or_model, controller, zeta_min: float, *, stand: str =
     zeta_min : the required damping ratio, in (0, 1).
     stand : the stand whose torsional mode is checked.
     overrides : dict ``NAME -> value`` applied to the model (as ``--set``).
-    conditions : ``"ideal"``. Under ideal conditions an output-feedback design (``+ekf``) has
-        the modes of its state-feedback law plus the estimator's (separation principle), so
-        the torsional mode is the state-feedback one. ``"field"`` (estimator and delays in the
-        linear loop) is not available in this version and raises ParameterError.
+    conditions : ``"ideal"`` or ``"field"``. A spec string is analysed as ``vibctl linearize
+        --controller SPEC --conditions C`` does (:func:`vibctl.analysis.linearize_document`): an
+        ``lqr-*+ekf`` design as its output-feedback loop (estimator, feedforward and, under
+        ``field``, one sample each of measurement and computation delay), and the torsional mode
+        is the one that document marks. A controller object is analysed as its state-feedback
+        loop (:func:`vibctl.controllers.lqr.closed_loop_modes`), under ``ideal`` only.
     dt : controller sample time (s) of the discrete closed loop.
 
     Returns
@@ -98,54 +100,67 @@ def assert_damping(preset_or_model, controller, zeta_min: float, *, stand: str =
     Traceback (most recent call last):
     AssertionError: F3 torsional mode: zeta = 0.0... < zeta_min = 0.5 ...
     """
+    if not (isinstance(zeta_min, (int, float)) and 0 < zeta_min < 1):
+        raise ParameterError(f"zeta_min={zeta_min!r} out of range; valid (0, 1)")
+    if conditions not in ("ideal", "field"):
+        raise ParameterError(f"conditions={conditions!r}; valid: ideal, field")
+    model, preset = _model_and_preset(preset_or_model, overrides)
+    if stand not in model.stands:
+        raise ParameterError(f"stand={stand!r}; valid: {', '.join(model.stands)}")
+    if isinstance(controller, str):
+        from .analysis import linearize_document
+
+        name = controller
+        doc = linearize_document(model, "steady", controller, dt, conditions=conditions)
+        tors = [m for m in doc["modes"] if m.get("torsional") and m["stand"] == stand]
+        if not tors:
+            raise AssertionError(f"{stand}: no torsional mode in the closed loop of {controller}")
+        zeta, freq = float(tors[0]["zeta"]), float(tors[0]["freq_hz"])
+    else:
+        if conditions != "ideal":
+            raise ParameterError("assert_damping: a controller object is analysed under conditions='ideal' "
+                                 "only; give its spec string (e.g. 'lqr-drive+ekf:q=0.5') for 'field'")
+        zeta, freq, name = _object_damping(model, controller, stand, dt)
+    if not zeta >= zeta_min:
+        cond = f" --conditions {conditions}" if conditions != "ideal" else ""
+        cmd = (f"vibctl linearize --preset {shlex.quote(preset)} --controller {shlex.quote(name)}"
+               f"{cond}{_sets(overrides, '--set')} --json")
+        raise AssertionError(
+            f"{stand} torsional mode: zeta = {zeta:.4f} < zeta_min = {zeta_min:g} "
+            f"({freq:.2f} Hz; preset {preset}, controller {name}, overrides {dict(overrides or {})}, "
+            f"conditions {conditions}); reproduce: {cmd}")
+    return zeta
+
+
+def _object_damping(model, controller, stand, dt):
+    """(zeta, freq_hz, name) of ``stand``'s torsional mode for a controller object (state feedback)."""
     from .controllers.base import Context
     from .linearize import linearize, modes
     from .scenarios import get_scenario
     from .trim import trim
 
-    if not (isinstance(zeta_min, (int, float)) and 0 < zeta_min < 1):
-        raise ParameterError(f"zeta_min={zeta_min!r} out of range; valid (0, 1)")
-    if conditions not in ("ideal", "field"):
-        raise ParameterError(f"conditions={conditions!r}; valid: ideal, field")
-    if conditions == "field":
-        raise ParameterError("assert_damping(conditions='field'): the linear closed loop with estimator and "
-                             "delays is not available in this version; use conditions='ideal' or "
-                             "assert_reduction(conditions='field') on the nonlinear plant")
-    model, preset = _model_and_preset(preset_or_model, overrides)
-    if stand not in model.stands:
-        raise ParameterError(f"stand={stand!r}; valid: {', '.join(model.stands)}")
     ctrl, _, name = _controller(controller)
-    sc = get_scenario("steady")
-    tr = trim(model, sc.initial_schedule(model))
-    base = name.split(":")[0].split("+")[0]
-    if base in ("none", "pi"):
-        if not ctrl.speed_loop:
-            p = tr.p.copy()
-            p[model.schedule_index("speed_loop")] = 0.0
-            tr = trim(model, p)
-        ms = modes(linearize(model, tr).A, model.state_names, *TORSIONAL_BAND_HZ, stands=model.stands)
+    tr = trim(model, get_scenario("steady").initial_schedule(model))
+    if not hasattr(ctrl, "_design"):
+        if getattr(ctrl, "name", "") in ("none", "pi"):
+            if not ctrl.speed_loop:
+                p = tr.p.copy()
+                p[model.schedule_index("speed_loop")] = 0.0
+                tr = trim(model, p)
+            ms = modes(linearize(model, tr).A, model.state_names, *TORSIONAL_BAND_HZ, stands=model.stands)
+        else:
+            raise ParameterError(f"controller {name}: no linear closed loop to analyse; assert_damping takes "
+                                 "none, pi and the LQR designs")
     else:
         from .controllers.lqr import closed_loop_modes
 
-        if not hasattr(ctrl, "_design"):
-            raise ParameterError(f"controller {name}: no linear closed loop to analyse (nonlinear MPC); "
-                                 "assert_damping takes none, pi and the LQR designs")
         ctrl.reset(Context(model=model, trim=tr, dt=dt))
         ms = closed_loop_modes(ctrl, model, tr, dt, band_hz=TORSIONAL_BAND_HZ)
     ms = [m for m in ms if not m.stand.startswith("ctrl")]
     if not ms:
         raise AssertionError(f"{stand}: no oscillatory mode in {TORSIONAL_BAND_HZ} Hz")
     m = max(ms, key=lambda m: m.twist_participation.get(stand, 0.0))
-    if not m.zeta >= zeta_min:
-        cmd = (f"vibctl linearize --preset {shlex.quote(preset)} --controller {shlex.quote(name)}"
-               f"{_sets(overrides, '--set')} --json")
-        raise AssertionError(
-            f"{stand} torsional mode: zeta = {m.zeta:.4f} < zeta_min = {zeta_min:g} "
-            f"({m.freq_hz:.2f} Hz; preset {preset}, controller {name}, overrides {dict(overrides or {})}, "
-            f"conditions {conditions}); reproduce: {cmd}")
-    return float(m.zeta)
-
-
+    return float(m.zeta), float(m.freq_hz), name
 def assert_reduction(preset: str, scenario: str, controller, *, max_ratio: float, baseline="pi",
                      window: str = "after", stand: str = "F3", conditions: str = "field", overrides=None,
                      plant_overrides=None, seed: int = 0, duration: float | None = None,
