@@ -27,7 +27,6 @@ import math
 import os
 import re
 import shlex
-import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -633,13 +632,9 @@ def _table(cases: list[Case], rows: dict, baseline: str | None, pivot: str):
 
 
 def _progress(total: int, initial: int):
-    if not sys.stderr.isatty():
-        return None
-    try:
-        from tqdm import tqdm
-    except ImportError:  # pragma: no cover - tqdm is a dependency
-        return None
-    return tqdm(total=total, initial=initial, file=sys.stderr, unit="case", desc="sweep", dynamic_ncols=True)
+    from .progress import progress_bar
+
+    return progress_bar(total, desc="sweep", initial=initial, unit="case")
 
 
 def _check_scheduler(address: str) -> None:
@@ -661,9 +656,13 @@ def _connect(scheduler: str | None, workers: int | None, codegen: bool):
             raise ParameterError(f"--scheduler {scheduler}: unreachable ({_one_line(e)})") from None
         cluster = None
     else:
+        import warnings
+
         n = workers or os.cpu_count() or 1
-        cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None,
-                               silence_logs=logging.ERROR)
+        with warnings.catch_warnings():  # "port 8787 in use, HTTP server on another port": not the user's concern
+            warnings.filterwarnings("ignore", message=".*already in use.*", category=UserWarning)
+            cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None,
+                                   silence_logs=logging.ERROR)
         client = Client(cluster)
     client.run(_worker_setup, codegen)
     n_workers = len(client.scheduler_info()["workers"])

@@ -411,6 +411,8 @@ class NMPCDrive(_NMPC):
         (``None``): the stand's tooth lines as soon as the observation carries a
         disturbance estimate ``obs.d`` (with an estimator), none without.
     rate_bound : bound the trim's rate (default); ``False`` keeps only its cost.
+    soft_l1, soft_l2, codegen : see :class:`ShootingOCP` (slack penalties, native libraries).
+    ipopt_options : options of the ``solver="ipopt"`` reference (API only).
     tension_floor : predict the neighbouring gaps' tensions and keep them above this fraction
         of their set points by a soft constraint (see :func:`drive_prediction_model`); None
         (default): tensions held at their measured values.
