@@ -401,3 +401,27 @@ def test_corrections_spare_the_interior_point_solver(mill_model):
     assert fp["corrections_0"]["fallbacks"] == 0 and fp["corrections_3"]["fallbacks"] == 0
     assert fp["corrections_0"]["hpipm_fraction"] > 0.0  # the case exercises the QP solver at all
     assert fp["hpipm_fraction_ratio"] < 0.5, fp
+
+
+def test_nmpc_drive_ekf_under_field_conditions(mill_model):
+    """``nmpc-drive+ekf`` under field conditions: tail-out on csp-f2-f4, F3 after the event.
+
+    Readings only (1 sample of measurement delay), 1 sample of computation delay, the detected
+    schedule; ratios to ``pi`` on the same run conditions.  Measured, seeds 0 / 1 / 2: 0.047 /
+    0.044 / 0.044 (``lqr-drive+ekf`` 0.14 at seed 0); the bound 0.08 leaves that spread and
+    tuning drift room and is far inside the target 0.35.  No fallbacks, no slack.
+    """
+    from vibctl.registry import make_controller
+
+    sc = get_scenario("tail-out")
+    rms = {}
+    for name in ("pi", "lqr-drive+ekf", "nmpc-drive+ekf"):
+        c, e = make_controller(name)
+        r = simulate(mill_model, sc, c, e, conditions="field", seed=1)
+        assert r.status == "ok", (name, r.status)
+        rms[name], _ = _osc(r, sc)
+        if name == "nmpc-drive+ekf":
+            assert r.solver["fallbacks"] == 0 and not r.events
+    ratio = rms["nmpc-drive+ekf"] / rms["pi"]
+    assert ratio <= 0.08, ratio
+    assert rms["nmpc-drive+ekf"] <= 1.05 * rms["lqr-drive+ekf"]
