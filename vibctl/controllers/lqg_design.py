@@ -11,9 +11,8 @@ applied over sample ``k+1``: the input filter's state, so the gain was
 designed for it).
 
 * :func:`kalman_design`: the steady-state Kalman gain of the EKF's linearized
-  model at a trim (``scipy.linalg.solve_discrete_are``), optionally with
-  loop-transfer recovery (fictitious noise ``ltr`` on the controlled inputs,
-  Doyle-Stein): the gain the EKF converges to at that operating point;
+  model at a trim (``scipy.linalg.solve_discrete_are``): the gain the EKF
+  converges to at that operating point;
 * :func:`output_feedback_loop`: the discrete closed loop of plant, measurement
   delay, estimator (update and forward prediction), LQR (input filter,
   integrals, shaft-torque filters, tooth-line feedforward of the disturbance
@@ -78,7 +77,7 @@ class KalmanDesign:
 
 
 def kalman_design(model, tr, dt: float = 1e-3, tuning=None, sensors=None, y_names=None,
-                  ltr: float = 0.0, inputs=None, states=None) -> KalmanDesign:
+                  states=None) -> KalmanDesign:
     """Steady-state Kalman gain of :class:`~vibctl.estimation.MillEKF` linearized at ``tr``.
 
     Parameters
@@ -88,9 +87,6 @@ def kalman_design(model, tr, dt: float = 1e-3, tuning=None, sensors=None, y_name
     tuning : :class:`~vibctl.estimation.EKFTuning` (default tuning).
     sensors : :class:`~vibctl.simulate.SensorModel` (default sensors).
     y_names : readings (default :func:`vibctl.simulate.measurement_names`).
-    ltr : loop-transfer recovery: fictitious white noise on ``inputs``, standard
-        deviation ``ltr`` times 5 % of the stand's rated torque per sample (>= 0).
-    inputs : input names the recovery noise enters (default the torque trims).
     states : indices of the plant states in the design (default: the states active under
         ``tr.p``; a gap without strip is decoupled and left out, with its readings).
 
@@ -112,8 +108,6 @@ def kalman_design(model, tr, dt: float = 1e-3, tuning=None, sensors=None, y_name
     from ..linearize import linearize
     from ..simulate import measurement_names
 
-    if not (np.isfinite(ltr) and ltr >= 0):
-        raise ParameterError(f"ltr={ltr!r} out of range; valid [0, inf)")
     tuning = tuning or EKFTuning()
     y_names = tuple(measurement_names(model) if y_names is None else y_names)
     lin = linearize(model, tr)
@@ -131,12 +125,6 @@ def kalman_design(model, tr, dt: float = 1e-3, tuning=None, sensors=None, y_name
         H[i, pos[model.index(n)]] = 1.0
     sel = np.concatenate([idx, model.nx + np.arange(ns)])
     Q = process_noise(model, tuning, dt)[np.ix_(sel, sel)]
-    if ltr > 0:
-        names = [f"{s}.torque_trim" for s in model.stands] if inputs is None else list(inputs)
-        for n in names:
-            owner = n.split(".")[0]
-            g = Gamma[:, model.input_index(n)] * (ltr * 0.05 * model.mill.stand(owner).T_M0)
-            Q = Q + np.outer(g, g)
     R = measurement_noise(model, y_names, sensors, dt)
     # scaled coordinates: the SI problem spans many decades
     sc = np.sqrt(np.maximum(np.diag(Q), 1e-300))
