@@ -2,8 +2,8 @@
 
 Figures on csp-f2-f4 under --conditions field (benchmarks/bench_field_design.py, seeds 0, 1, 2;
 each run is deterministic per seed): tail-out, F3 oscillation after the event / pi under the same
-conditions, lqr-drive+ekf 0.144 (seed 0; spread over the seeds in the assertions' comments);
-torque-trim noise above 30 Hz in steady 38.8 kN m against the linear prediction 38.8 kN m.  The
+conditions, lqr-drive+ekf 0.144 / 0.144 / 0.141; torque-trim noise above 30 Hz in steady
+38.8 / 39.7 / 35.8 kN m against the linear prediction 38.8 kN m.  The
 full mismatch matrix and the fault cases run in the benchmark.
 """
 import json
@@ -95,10 +95,9 @@ def test_predicted_trim_noise_matches_the_field_simulation(mill_model, steady_de
     r = _field(mill_model, "lqr-drive+ekf", "steady", seed=0, duration=2.0)
     assert r.status == "ok"
     meas = _hp_rms(r)
-    # DESIGN 5: <= 50 kN m (measured 38.8 kN m on seed 0; seeds 0-2 of the previous tuning spread
-    # by +-5 %)
+    # DESIGN 5: <= 50 kN m (measured 38.8 / 39.7 / 35.8 kN m on seeds 0 / 1 / 2)
     assert meas <= 50e3
-    # the linear loop predicts it: within 10 % (seed-to-seed spread of a 1.5 s record ~3 %; the
+    # the linear loop predicts it: within 10 % (seed-to-seed spread of a 1.5 s record +-5 %; the
     # field loop's discrete speed PI is continuous in the linear model)
     assert abs(pred - meas) <= 0.1 * meas
 
@@ -107,8 +106,8 @@ def test_field_tail_out_lqr_drive_ekf(mill_model):
     base = _osc(_field(mill_model, "pi"))
     r = _field(mill_model, "lqr-drive+ekf")
     assert r.status == "ok" and r.solver["estimator_restarts"] == 0
-    # DESIGN 5 targets 0.35, aim 0.2; measured 0.144 on seed 0 (seeds 0-2 of the previous tuning:
-    # 0.113-0.118, spread 0.005), so 0.2 leaves ten spreads of margin
+    # DESIGN 5 targets 0.35, aim 0.2; measured 0.144 / 0.144 / 0.141 on seeds 0 / 1 / 2 (spread
+    # 0.003): the aim is asserted
     assert _osc(r) <= 0.2 * base
 
 
@@ -119,7 +118,7 @@ def test_spike_is_rejected_and_barely_changes_the_oscillation(mill_model):
     # the spiked reading is gated (the estimator-level count is in MillEKF's doctest; here the
     # count also holds the few borderline readings around the event, which vary from run to run)
     assert r1.solver["rejected_measurements"] >= 1
-    # DESIGN 5: <= 20 % change (measured 0.1 %)
+    # DESIGN 5: <= 20 % change (measured < 0.1 % on seeds 0-2)
     assert abs(_osc(r1) / _osc(r0) - 1.0) <= 0.2
 
 
@@ -136,7 +135,7 @@ def test_mismatch_stiffness_minus_15_percent(mill_model):
     base = _osc(_field(mill_model, "pi", plant_overrides=po))
     r = _field(mill_model, "lqr-drive+ekf", plant_overrides=po)
     assert r.status == "ok"
-    assert _osc(r) <= 0.5 * base  # DESIGN 5 (measured: see the benchmark)
+    assert _osc(r) <= 0.5 * base  # DESIGN 5; measured 0.162 / 0.162 / 0.158 on seeds 0 / 1 / 2
 
 
 def test_cli_linearize_output_feedback_field(capsys):
