@@ -531,3 +531,12 @@ def test_output_feedback_closed_loop_matches_the_design_tools(f3_model):
     loop = output_feedback_loop(f3_model, c.design, meas_delay_steps=0, comp_delay_steps=0,
                                 feedforward_lead=c.feedforward_lead, tuning=e.tuning)
     np.testing.assert_allclose(mine, load_disturbance_gain(loop, f3_model, f, stand="F3"), rtol=1e-9)
+
+
+def test_sweep_takes_the_same_controller_lists(tmp_path, capsys):
+    # NAME:KEY=VALUE,... lists as in compare; a duplicate or an unknown key stops before any case runs
+    base = ["sweep", "--preset", "csp-f3", "--scenario", "impact", "--vary", "F3.K=0.9:1.1:2", "--out", tmp_path / "s"]
+    rc, _, err = _cli(base + ["--controllers", "pi,lqr-drive:q=2,weights.input=2,pi"], capsys)
+    assert rc == 2 and "pi given twice" in _one_line(err)
+    rc, _, err = _cli(base + ["--controllers", "pi,lqr-drive:q=2,qq=1"], capsys)
+    assert rc == 2 and "unknown setting 'qq'" in _one_line(err)

@@ -834,12 +834,14 @@ def sweep_command(a) -> int:
     from .io import to_jsonable
     from .params import parse_overrides
 
+    from .registry import split_controller_list
+
     vary = [parse_vary(v) for v in a.vary] + [parse_vary(v, design=True) for v in a.vary_design]
     sets = parse_overrides(a.set)
     if getattr(a, "strip_grade", None):
         sets["strip_grade"] = a.strip_grade
     spec = StudySpec(
-        preset=a.preset, scenario=a.scenario, controllers=[c for c in a.controllers.split(",") if c.strip()],
+        preset=a.preset, scenario=a.scenario, controllers=split_controller_list(a.controllers),
         vary=vary, draws=[parse_draw(d) for d in a.draw], n_draws=a.draws, seed=a.seed,
         conditions=a.conditions, overrides=sets, plant_overrides=parse_overrides(a.plant_set),
         faults=tuple(a.fault), sensors=parse_overrides(a.sensor), duration=a.duration, dt=a.dt)
