@@ -540,3 +540,11 @@ def test_sweep_takes_the_same_controller_lists(tmp_path, capsys):
     assert rc == 2 and "pi given twice" in _one_line(err)
     rc, _, err = _cli(base + ["--controllers", "pi,lqr-drive:q=2,qq=1"], capsys)
     assert rc == 2 and "unknown setting 'qq'" in _one_line(err)
+
+
+def test_field_rejects_state_feedback_before_any_run(tmp_path, capsys):
+    t0 = time.perf_counter()
+    rc, _, err = _cli(["compare", "--preset", "csp-f2-f4", "--scenario", "tail-out", "--controllers",
+                       "pi,lqr-drive:q=2", "--conditions", "field", "--out", tmp_path / "o"], capsys)
+    assert rc == 2 and "use lqr-drive+ekf:q=2" in _one_line(err)
+    assert time.perf_counter() - t0 < 10 and not (tmp_path / "o").exists()  # pi did not run first

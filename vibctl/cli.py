@@ -185,6 +185,18 @@ def _model(preset: str, sets, strip_grade=None):
     return build_model(load_preset(preset, ov))
 
 
+def _check_controller(spec: str, conditions: str) -> None:
+    """A controller spec that can run under ``conditions`` (ParameterError otherwise)."""
+    from .params import ParameterError
+    from .registry import make_controller
+
+    ctrl, est = make_controller(spec)
+    if conditions == "field" and est is None and not getattr(ctrl, "measurement_only", False):
+        name, colon, settings = spec.partition(":")
+        raise ParameterError(f"{spec} reads the true state; under --conditions field use "
+                             f"{name}+ekf{colon}{settings} (or a measurement-only controller: none, pi)")
+
+
 def _field_kw(a) -> dict:
     """simulate() keywords of the field options, checked before any run (bad values: ParameterError)."""
     from .faults import parse_faults
@@ -259,9 +271,8 @@ def _write_run(result, out: Path, plots: bool = True, fmt: str = "csv", signals=
 
 def cmd_simulate(a):
     from .io import StagedOutput
-    from .registry import make_controller
 
-    make_controller(a.controller)  # validate before any work
+    _check_controller(a.controller, a.conditions)  # before any work
     fkw = _field_kw(a)
     model = _checked_model(a, fkw)
     sc = _scenario(a.scenario, model, a)
@@ -280,13 +291,13 @@ def cmd_simulate(a):
 def cmd_compare(a):
     from .io import StagedOutput, to_jsonable, write_json
     from .progress import progress
-    from .registry import make_controller, split_controller_list
+    from .registry import split_controller_list
 
     names = split_controller_list(a.controllers)
     if not names:
         raise UsageError("vibctl compare: --controllers needs at least one name")
     for n in names:
-        make_controller(n)  # validate all names before any run
+        _check_controller(n, a.conditions)  # all names and settings before any run
     fkw = _field_kw(a)
     model = _checked_model(a, fkw)
     sc = _scenario(a.scenario, model, a)
