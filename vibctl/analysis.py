@@ -318,12 +318,14 @@ def _output_feedback_closed_loop(model, spec, tr, lin, Bext, Dext, io, ii, dt, c
 
 
 def torsional_damping(model, controller="pi", scenario="steady", at: float | None = None, dt: float = 1e-3,
-                      stand: str | None = None):
+                      stand: str | None = None, conditions: str = "ideal"):
     """The torsional mode of ``stand`` (default the pivot) in the closed loop of a design.
 
     The 5-60 Hz mode with the largest participation of the stand's twist (DESIGN
     section 5), of the open loop with the basic automation (``none``, ``pi``) or of the
-    discrete LQR loop; ``None`` if the feedback left no oscillatory mode in the band.
+    discrete LQR loop, or of the output-feedback loop of an ``lqr-*+ekf`` design (with the field
+    delays under ``conditions="field"``); ``None`` if the feedback left no oscillatory mode in
+    the band.
 
     Returns
     -------
@@ -336,9 +338,15 @@ def torsional_damping(model, controller="pi", scenario="steady", at: float | Non
     _linear_design_check(base, controller)
     stand = stand or model.mill.pivot
     tr = _with_speed_loop(model, operating_point(model, scenario, at), ctrl.speed_loop)
+    from .registry import parse_controller_spec
+
     if base in ("none", "pi"):
         lin = linearize(model, tr)
         ms = modes(lin.A, lin.state_names, 5.0, 60.0, stands=lin.stands)
+    elif parse_controller_spec(controller)[0].endswith("+ekf"):
+        ms, marks = _output_feedback_modes(model, tr, controller, dt, conditions)
+        ks = [k for k, s in marks.items() if s == stand]
+        return ms[ks[0]] if ks else None
     else:
         from .controllers.lqr import closed_loop_modes
 

@@ -27,7 +27,7 @@ TABLE_KEYS = (
     ("motor_torque_peak_Nm", "motor peak (MN m)", "{:.3f}", 1e-6),
     ("shaft_torque_est_rms_err_Nm", "est. err RMS (MN m)", "{:.4f}", 1e-6),
 )
-STRIP_SHARE = 0.95  # a stand / gap is shown in a window if it carries strip for (nearly) all of it (10 ms ramps)
+STRIP_SHARE = 0.95  # a stand / gap is shown in a window if it carries strip for (nearly) all of it
 
 
 def _png(fig) -> str:
@@ -116,7 +116,8 @@ def pivot_torsional_zeta(result, at: float | None = None) -> float | None:
     from .analysis import torsional_damping
 
     try:
-        m = torsional_damping(result.model, result.controller, result.scenario, at=at, dt=result.dt)
+        m = torsional_damping(getattr(result, "design_model", None) or result.model, result.controller,
+                              result.scenario, at=at, dt=result.dt, conditions=getattr(result, "conditions", "ideal"))
     except Exception:  # noqa: BLE001 - e.g. NMPC: no linear closed loop
         return None
     return None if m is None else float(m.zeta)
@@ -165,7 +166,8 @@ def carrying_strip(result, window) -> tuple[list[str], list[str]]:
     if t.size == 0:
         t = result.t
     P = result.scenario.schedule(m, t)
-    stands = [s for s in m.stands if np.mean(P[m.schedule_index(f"{s}.load")] > 0.5) >= STRIP_SHARE]
+    # a stand carries strip while any of it is in the roll gap (a strip end crosses it over the transit)
+    stands = [s for s in m.stands if np.mean(P[m.schedule_index(f"{s}.load")] > 0.01) >= STRIP_SHARE]
     gaps = [g for g in m.gaps if np.mean(P[m.schedule_index(f"{g}.present")] > 0.5) >= STRIP_SHARE]
     return stands, gaps
 
