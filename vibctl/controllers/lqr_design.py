@@ -49,7 +49,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.linalg
 
-from ..linearize import Linearization, Mode, linearize, modes
+from ..linearize import Linearization, Mode, linearize, modes, torsional_mode
 from ..params import ParameterError
 from ..trim import Trim, TrimError
 
@@ -78,6 +78,8 @@ __all__ = [
     "FEEDFORWARD_MODES",
     "DRIVE_WEIGHTS",
     "TENSION_WEIGHTS",
+    "TENSION_NOTCH",
+    "off_mode_tooth_lines_hz",
     "COMBINED_WEIGHTS",
 ]
 
@@ -287,9 +289,9 @@ class LQRDesign:
     """One discrete LQR design (all arrays in SI units of the plant deviations).
 
     Design state ``z = [dx (active plant states); f (shaft-torque low-pass
-    filters); q (input integral); u_prev (if delay); xi (internal model)]``; the
-    new command is ``v = -K z`` on ``inputs``. ``blocks`` maps ``"x", "f", "q",
-    "u_prev", "xi"`` to slices of ``z``.  The controller states evolve by the
+    filters); q (input integral); u_prev (if delay); xi (internal model);
+    nb (input notch weights)]``; the new command is ``v = -K z`` on ``inputs``.
+    ``blocks`` maps ``"x", "f", "q", "u_prev", "xi", "nb"`` to slices of ``z``.  The controller states evolve by the
     rows of ``Ad``, ``Bd`` below ``x`` (with the applied, saturated command).
     """
 
@@ -425,7 +427,8 @@ def design_lqr(model, tr: Trim, inputs, dt: float = 1e-3, weights: LQRWeights | 
                stand: str | None = None, weighted_stands=None, shaft_torque_hp_hz: float | None = 3.0,
                input_integral_s: float | None = 0.1, delay: bool = False, internal_model=False,
                feedforward: bool = False, limits: dict | None = None,
-               input_filter_hz: float | None = None) -> LQRDesign:
+               input_filter_hz: float | None = None, input_notch_hz=None,
+               input_notch_weight: float = 1.0, input_notch_zeta: float = 0.02) -> LQRDesign:
     """Discrete LQR on the linearization of ``model`` at ``tr`` (ZOH at ``dt``).
 
     Parameters
@@ -459,6 +462,16 @@ def design_lqr(model, tr: Trim, inputs, dt: float = 1e-3, weights: LQRWeights | 
         one state per input in the design, so the gain accounts for its lag): rolls
         off estimation noise in output feedback.  Excludes ``delay`` (the filter's
         output is already one sample old).
+    input_notch_hz : frequencies in Hz (a sequence, or ``None``) at which the
+        applied inputs are made expensive: a frequency-weighted input cost, the
+        band-pass ``2 zeta w s / (s^2 + 2 zeta w s + w^2)`` of each input (unit
+        gain at ``w``, two design states per input and frequency) weighted by
+        ``input_notch_weight`` in the input's Bryson unit.  The gain then has
+        little response at those frequencies (a notch the Riccati design accounts
+        for): the tension channel spends its limited looper torque on the torsional
+        mode rather than on a tooth line off the mode.
+    input_notch_weight : weight of the band-passed inputs, in [0, inf).
+    input_notch_zeta : damping ratio of the band-passes (relative width), in (0, 0.5].
 
     Returns
     -------
@@ -492,6 +505,15 @@ def design_lqr(model, tr: Trim, inputs, dt: float = 1e-3, weights: LQRWeights | 
     if shaft_torque_hp_hz is not None and not (np.isfinite(shaft_torque_hp_hz) and 0 < shaft_torque_hp_hz < 0.1 / dt):
         raise ParameterError(f"shaft_torque_hp_hz={shaft_torque_hp_hz!r} out of range; "
                              f"valid (0, {0.1 / dt:g}) Hz or None")
+    notch = np.zeros(0) if input_notch_hz is None else np.asarray(input_notch_hz, dtype=float).ravel()
+    if not (np.all(np.isfinite(notch)) and np.all(notch > 0) and np.all(notch < 0.5 / dt)):
+        raise ParameterError(f"input_notch_hz={input_notch_hz!r} out of range; valid frequencies in (0, {0.5 / dt:g}) Hz")
+    if not (np.isfinite(input_notch_weight) and input_notch_weight >= 0):
+        raise ParameterError(f"input_notch_weight={input_notch_weight!r} out of range; valid [0, inf)")
+    if not (np.isfinite(input_notch_zeta) and 0 < input_notch_zeta <= 0.5):
+        raise ParameterError(f"input_notch_zeta={input_notch_zeta!r} out of range; valid (0, 0.5]")
+    if input_notch_weight == 0:
+        notch = np.zeros(0)
     weights = LQRWeights() if weights is None else weights
     stand = _target_stand(model, stand)
     inputs = tuple(inputs)
@@ -512,13 +534,14 @@ def design_lqr(model, tr: Trim, inputs, dt: float = 1e-3, weights: LQRWeights | 
     nq = m if input_integral_s else 0
     nd = m if (delay or input_filter_hz) else 0
     nxi = 2 * lines.size
-    sizes = {"x": n, "f": nf, "q": nq, "u_prev": nd, "xi": nxi}
+    nnb = 2 * m * notch.size
+    sizes = {"x": n, "f": nf, "q": nq, "u_prev": nd, "xi": nxi, "nb": nnb}
     blocks, k0 = {}, 0
     for b, sz in sizes.items():
         blocks[b] = slice(k0, k0 + sz)
         k0 += sz
     nz = k0
-    sx, sf, sq, sd, sxi = (blocks[b] for b in sizes)
+    sx, sf, sq, sd, sxi, snb = (blocks[b] for b in sizes)
     Az = np.zeros((nz, nz))
     Bz = np.zeros((nz, m))
     Az[sx, sx] = Ad
@@ -562,6 +585,21 @@ def design_lqr(model, tr: Trim, inputs, dt: float = 1e-3, weights: LQRWeights | 
         Az[sxi, sx] = G
         Qz[sxi, sxi] = weights.internal_model * np.eye(nxi)
     uu = _input_units(model, inputs)
+    if nnb:  # nb+ = Wb nb + Gb (applied input in Bryson units); cost on the band-passed input
+        for k, f_hz in enumerate(notch):
+            w = 2 * math.pi * f_hz
+            Ab, Bb = _zoh(np.array([[0.0, 1.0], [-w * w, -2 * input_notch_zeta * w]]), np.array([[0.0], [1.0]]), dt)
+            cb = np.array([0.0, 2 * input_notch_zeta * w])
+            for j in range(m):
+                sl = slice(snb.start + 2 * (k * m + j), snb.start + 2 * (k * m + j) + 2)
+                Az[sl, sl] = Ab
+                if nd:
+                    Az[sl, sd.start + j] = Bb[:, 0] / uu[j]
+                else:
+                    Bz[sl, j] = Bb[:, 0] / uu[j]
+                row = np.zeros(nz)
+                row[sl] = cb
+                Qz += input_notch_weight * np.outer(row, row)
     R = weights.input * np.diag(1.0 / uu ** 2)
     # solve in Bryson-scaled coordinates z = Dz zs, u = Du us (the SI problem spans ~20 decades)
     Dz = np.ones(nz)
@@ -570,6 +608,8 @@ def design_lqr(model, tr: Trim, inputs, dt: float = 1e-3, weights: LQRWeights | 
         Dz[sq] = uu * input_integral_s
     if nd:
         Dz[sd] = uu
+    for k, f_hz in enumerate(notch):  # band-pass position states ~ 1/w of the rate states
+        Dz[snb.start + 2 * k * m:snb.start + 2 * (k + 1) * m:2] = 1.0 / (2 * math.pi * f_hz)
     try:
         Ks, Ss = dlqr(Az * (1 / Dz)[:, None] * Dz[None, :], Bz * (1 / Dz)[:, None] * uu[None, :],
                       Qz * Dz[:, None] * Dz[None, :], R * uu[:, None] * uu[None, :])
@@ -582,6 +622,7 @@ def design_lqr(model, tr: Trim, inputs, dt: float = 1e-3, weights: LQRWeights | 
     names += [f"ctrl.u_int.{u}" for u in inputs] if nq else []
     names += [f"ctrl.{'u_filt' if input_filter_hz else 'u_prev'}.{u}" for u in inputs] if nd else []
     names += [f"ctrl.im.{k}" for k in range(nxi)]
+    names += [f"ctrl.notch.{f_hz:g}Hz.{u}.{i}" for f_hz in notch for u in inputs for i in (0, 1)]
     lo, hi = input_limits(model, tr, inputs, **(limits or {}))
     d = LQRDesign(K=K, S=S, Ad=Az, Bd=Bz, Q=Qz, R=R, dt=float(dt), inputs=inputs, input_index=iu, state_index=idx,
                   state_names=tuple(names), blocks=blocks, trim=tr, lin=lin, stand=stand, delay=bool(nd),
@@ -685,10 +726,11 @@ def _with_feedforward(model, d: LQRDesign, bandwidth_hz: float = 5.0, mode: str 
 # --------------------------------------------------------------------------
 #: Default drive-side weights: shaft torque and twist rate of the loaded stands.
 DRIVE_WEIGHTS = LQRWeights()
-#: Default tension-channel weights: 0.15 of the drive weights plus the gaps' tensions, about the
-#: largest scale whose inputs stay inside the looper / speed-trim limits in ``steady`` on csp-f2-f4
-#: (F3-F4 looper trim peak 8.4e4 of 1e5 N m; 2x saturates it).
-TENSION_WEIGHTS = LQRWeights(shaft_torque=1.5, twist_rate=2.4, roll_speed=2.4, tension=0.15)
+#: Default tension-channel weights: 0.45 of the drive weights plus the gaps' tensions, with the
+#: frequency-weighted input cost :data:`TENSION_NOTCH` about the largest scale whose inputs stay
+#: inside the looper / speed-trim limits in ``steady`` on csp-f2-f4 (F3-F4 looper trim peak 8.1e4 of
+#: 1e5 N m; without the notch 0.15 of the drive weights already reach 8.4e4).
+TENSION_WEIGHTS = LQRWeights(shaft_torque=4.5, twist_rate=7.2, roll_speed=7.2, tension=0.45)
 #: Default combined weights: the drive weights plus the gaps' tensions.
 COMBINED_WEIGHTS = LQRWeights(shaft_torque=10.0, twist_rate=16.0, roll_speed=16.0, tension=1.0)
 
@@ -704,11 +746,67 @@ def design_drive(model, tr: Trim, dt: float = 1e-3, q: float = 1.0, weights: LQR
     return design_lqr(model, tr, drive_inputs(model, stands), dt=dt, weights=w, **kw)
 
 
+def off_mode_tooth_lines_hz(model, tr: Trim, stand: str | None = None, clearance: float = 0.05) -> np.ndarray:
+    """The tooth lines of ``stand`` (Hz, at the speed of ``tr``) away from its torsional mode.
+
+    The lines ``(z_a +- 1) omega_r`` (see :func:`tooth_lines`, here at the trim's
+    speed reference) farther than ``clearance`` (relative) from the open-loop
+    torsional mode of ``stand`` at ``tr``: a damping loop must answer a line on
+    the mode (the mode's own motion) but need not answer one beside it.
+
+    Parameters
+    ----------
+    model, tr : plant and operating point.
+    stand : the stand (default the pivot).
+    clearance : relative distance from the mode's frequency, in [0, 1).
+
+    Returns
+    -------
+    ndarray
+        Frequencies in Hz (empty if the stand has no tooth lines or no loaded mode).
+    """
+    stand = _target_stand(model, stand)
+    if not (0 <= clearance < 1):
+        raise ParameterError(f"clearance={clearance!r} out of range; valid [0, 1)")
+    sp = model.mill.stand(stand)
+    if sp.kappa <= 0 or sp.z_a <= 1:
+        return np.zeros(0)
+    w_r = abs(tr.p[model.schedule_index(f"{stand}.omega_ref")]) / sp.gear_ratio
+    lines = np.array([(sp.z_a - 1) * w_r, (sp.z_a + 1) * w_r]) / (2 * math.pi)
+    try:
+        f_mode = torsional_mode(linearize(model, tr), stand).freq_hz
+    except (ValueError, KeyError):
+        return np.zeros(0)
+    return lines[np.abs(lines / f_mode - 1.0) > clearance]
+
+
+#: Frequency-weighted input cost of the tension channel (see ``input_notch_hz`` of
+#: :func:`design_lqr`): the band-passed inputs at the target stand's off-mode tooth line weighted 30,
+#: relative width 0.02. On csp-f2-f4 it takes the F3-F4 looper's response to F3's 17.8 Hz line out
+#: of its peak, which leaves room for 2.5x the weights within the 1e5 N m looper limit.
+TENSION_NOTCH = dict(input_notch_weight=30.0, input_notch_zeta=0.02)
+
+
 def design_tension(model, tr: Trim, dt: float = 1e-3, q: float = 1.0, weights: LQRWeights | None = None,
-                   loopers: bool = True, speed_trims: bool = True, **kw) -> LQRDesign:
-    """Tension-channel design: looper torques and the other stands' speed trims (see :func:`tension_inputs`)."""
+                   loopers: bool = True, speed_trims: bool = True, notch_off_mode_lines: bool = True,
+                   **kw) -> LQRDesign:
+    """Tension-channel design: looper torques and the other stands' speed trims (see :func:`tension_inputs`).
+
+    The drive terms of the cost weight the target stand only (``weighted_stands``
+    defaults to it: the tension inputs cannot usefully damp the neighbours' modes),
+    and with ``notch_off_mode_lines`` the inputs are expensive at the target
+    stand's tooth lines beside its mode (:func:`off_mode_tooth_lines_hz`,
+    :data:`TENSION_NOTCH`), so the limited looper torque goes to the mode.
+    Other keywords go to :func:`design_lqr`.
+    """
     w = (TENSION_WEIGHTS if weights is None else weights).scaled(q)
     stand = kw.pop("stand", None)
+    target = _target_stand(model, stand)
+    kw.setdefault("weighted_stands", [target])
+    if notch_off_mode_lines and kw.get("input_notch_hz") is None:
+        kw["input_notch_hz"] = off_mode_tooth_lines_hz(model, tr, target)
+        for k, v in TENSION_NOTCH.items():
+            kw.setdefault(k, v)
     return design_lqr(model, tr, tension_inputs(model, stand, loopers, speed_trims), dt=dt, weights=w,
                       stand=stand, **kw)
 
