@@ -320,22 +320,25 @@ def test_tension_channel_adds_damping_within_realistic_inputs():
     d = c.design_at(m, tr, DT)
     assert "F3.torque_trim" not in d.inputs and "F3.speed_trim" not in d.inputs
     dz = torsional_mode_cl(d, "F3").zeta - ol.zeta
-    # target +0.02 (prototype: +0.03). On the Table-1 plant (F2-F3 span 4x softer, F3 already at
-    # zeta 0.070) the looper channel reaches +0.012 with the F3-F4 looper trim at 84 % of its 1e5 N m
-    # limit; +0.02 needs q ~ 2.6 and saturates the looper. Pinned at the reachable level:
-    assert dz >= 0.01
+    # target +0.02 (DESIGN section 5). Measured +0.030 with the F3-F4 looper trim at 81 % of its
+    # 1e5 N m limit in the run below: the frequency-weighted input cost keeps the looper out of F3's
+    # 17.8 Hz tooth line. The pin is the target itself; the 0.01 margin to the measured value is
+    # what the design keeps in hand (without the notch the same looper peak gives only +0.012).
+    assert dz >= 0.02
+    assert d.blocks["nb"].stop - d.blocks["nb"].start == 2 * len(d.inputs)  # one notched line per input
     sc = get_scenario("steady")
     rp = simulate(m, sc, SpeedPI())
     r = simulate(m, sc, c)
     assert r.status == "ok"
-    # measured 0.860 of PI's F3 oscillation
-    assert f3_osc(r, "all") < f3_osc(rp, "all")
+    # measured 0.837 of PI's F3 oscillation (the previous design without the notch: 0.860)
+    assert f3_osc(r, "all") < 0.9 * f3_osc(rp, "all")
     w = compute_metrics(r)["windows"]["all"]
     for g in m.gaps:
-        # target 10 % (aim 5 %); measured 1.0 % / 7.2 %
+        # target 10 % (aim 5 %); measured 1.1 % / 6.8 %
         assert w[g]["tension_dev_rms_Pa"] <= 0.10 * w[g]["tension_mean_Pa"], g
     # the linear tooth-forcing prediction of the looper torques matches the nonlinear run
-    # (F3-F4 looper peak 8.4e4 N m in the run; 20 % allows for the ripple lines the linear check omits)
+    # (F3-F4 looper peak 8.1e4 N m in the run, predicted 8.0e4; 20 % allows for the ripple lines the
+    # linear check omits)
     pred = dict(zip(d.inputs, _tooth_peak(d, m)))
     for name in ("F2-F3.looper_torque", "F3-F4.looper_torque"):
         assert abs(pred[name] - np.max(np.abs(r[name]))) < 0.2 * pred[name]
@@ -346,6 +349,38 @@ def test_tension_channel_adds_damping_within_realistic_inputs():
             assert u <= 1e5
         else:
             assert u <= 0.02 * tr.p[m.schedule_index(name.replace("speed_trim", "omega_ref"))] + 1e-12
+
+
+def test_input_notch_takes_the_off_mode_tooth_line_out_of_the_looper():
+    """The frequency-weighted input cost cuts the looper's response at F3's 17.8 Hz tooth line
+    (beside the 20.0 Hz mode) while the 20.2 Hz line on the mode is left to the damping loop."""
+    from vibctl.controllers.lqr_design import off_mode_tooth_lines_hz
+    m, tr = plant("csp-f2-f4")
+    f = off_mode_tooth_lines_hz(m, tr, "F3")
+    # (z_a - 1) omega_r / 2 pi at F3's Table-1 speed; (z_a + 1) omega_r lies within 1 % of the mode
+    assert f.shape == (1,) and 17.0 < f[0] < 18.5
+    on = design_tension(m, tr, dt=DT)
+    off = design_tension(m, tr, dt=DT, notch_off_mode_lines=False)
+    # the load-torque line's response of the F3-F4 looper at the notched frequency, linear loop
+    k = on.inputs.index("F3-F4.looper_torque")
+
+    def line_gain(d, f_hz):
+        idx = d.state_index
+        e = np.zeros((len(idx), 1))
+        e[list(idx).index(m.index("F3.omega_L")), 0] = -1.0 / m.mill.stand("F3").J_L
+        from vibctl.controllers.lqr_design import _applied_input_matrix, _zoh
+        _, Ed = _zoh(d.lin.A[np.ix_(idx, idx)], e, DT)
+        Acl, _ = closed_loop_matrix(d)
+        Ez = np.zeros(Acl.shape[0])
+        Ez[:len(idx)] = Ed[:, 0]
+        z = np.exp(2j * np.pi * f_hz * DT)
+        return abs((_applied_input_matrix(d) @ np.linalg.solve(z * np.eye(len(Ez)) - Acl, Ez))[k])
+
+    # weight 30 at relative width 0.02: measured 0.76 against 4.36 N m per N m of load line (5.7x), at
+    # the same F3 damping (zeta 0.100 against 0.102): an independent frequency response, not the cost
+    assert line_gain(on, f[0]) < 0.3 * line_gain(off, f[0])
+    with pytest.raises(ParameterError, match="input_notch_hz"):
+        design_lqr(m, tr, ["F3-F4.looper_torque"], input_notch_hz=[600.0])
 
 
 def test_kq_path_is_weak_within_the_tension_band():
