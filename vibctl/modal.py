@@ -390,6 +390,23 @@ def tension_channel_report(preset: str = "csp-f2-f4", dt: float = 1e-3) -> str:
             out.append(f"| {c.name} | {label} | {md.freq_hz:.2f} | {md.zeta:.3f} | {md.zeta - ol.zeta:+.3f} | "
                        f"{min_damping_cl(d, stand):.3f} |")
     out.append("")
+    # the tension channel's limit: the looper's answer to the tooth lines (linear loop, worst phasing)
+    from .controllers.lqr_design import TENSION_WEIGHTS, _tooth_peak, design_tension
+    tr0 = trims["nominal"]
+    ol0 = torsional_mode(linearize(m, tr0), stand)
+    out += ["Tension channel at its limit (nominal point, linear loop): the looper's peak answer to the "
+            f"tooth lines, worst phasing, per cent of its 1e5 N m limit.", "",
+            "| lqr-tension design | delta zeta | peak inputs, % of limit |", "|---|---|---|"]
+    for label, kw in (("weights / 3, drive terms on every stand, no input notch",
+                       dict(weights=TENSION_WEIGHTS.scaled(1 / 3), weighted_stands=list(m.stands),
+                            notch_off_mode_lines=False)),
+                      ("default weights, no input notch", dict(notch_off_mode_lines=False)),
+                      ("default (input notch at the off-mode tooth line)", {})):
+        d = design_tension(m, tr0, dt=dt, **kw)
+        lim = np.minimum(-d.lo, d.hi)
+        pk = ", ".join(f"{n} {100 * u / l:.0f} %" for n, u, l in zip(d.inputs, _tooth_peak(d, m), lim))
+        out.append(f"| {label} | {torsional_mode_cl(d, stand).zeta - ol0.zeta:+.4f} | {pk} |")
+    out.append("")
     st, to = get_scenario("steady"), get_scenario("tail-out")
     rp, tp = simulate(m, st, SpeedPI(), dt=dt), simulate(m, to, SpeedPI(), dt=dt)
     out += [f"| run | scenario | status | {stand} osc RMS (N m) | ratio to pi | tension RMS dev / mean per gap "
@@ -417,6 +434,19 @@ def tension_channel_report(preset: str = "csp-f2-f4", dt: float = 1e-3) -> str:
             pk = ", ".join(f"{n} {np.max(np.abs(r[n])):.3g}" for n in m.input_names if np.max(np.abs(r[n])) > 0)
             out.append(f"| {name} | {sc_name} ({w}) | {r.status} | {osc(r, w):.4g} | {osc(r, w) / osc(base, w):.3f} | "
                        f"{ten} | {pk or '-'} |")
+    out.append("")
+    # output feedback under field conditions (measurements only, delays, detected schedule)
+    from .registry import make_controller
+    out += ["Under `--conditions field` (`tail-out`, after the event):", "",
+            f"| run | status | {stand} osc RMS (N m) | ratio to pi | peak inputs |", "|---|---|---|---|---|"]
+    field = {}
+    for name in ("pi", "lqr-tension+ekf"):
+        c, e = make_controller(name)
+        field[name] = simulate(m, to, c, estimator=e, dt=dt, conditions="field")
+    for name, r in field.items():
+        pk = ", ".join(f"{n} {np.max(np.abs(r[n])):.3g}" for n in m.input_names if np.max(np.abs(r[n])) > 0)
+        out.append(f"| {name} | {r.status} | {osc(r, 'after'):.4g} | {osc(r, 'after') / osc(field['pi'], 'after'):.3f} "
+                   f"| {pk or '-'} |")
     out.append("")
     # the K_q path after tail-out
     te = to.event_s
