@@ -270,9 +270,7 @@ class _LQRController:
                 v -= dv
                 c_new -= self._Bc @ dv
                 self._w = d.ff_W @ w
-        # the bounds hold for the whole trim: the held offset (lqr-tension's front-tension raise) included
-        off = self._u_off[d.input_index]
-        vs = np.minimum(np.maximum(v, d.lo - off), d.hi - off)
+        vs = np.minimum(np.maximum(v, d.lo), d.hi)
         dv = vs - v
         if dv.any():  # saturated: controller states follow the applied command (no windup)
             self._stats["saturated_samples"] += 1
