@@ -46,6 +46,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import weakref
 
 import numpy as np
 
@@ -394,17 +395,25 @@ class LQRTension(_LQRController):
         self.hold_force, self.band = bool(hold_force), float(band)
 
     def _design(self, model, tr, dt):
-        return design_tension(model, tr, dt=dt, q=self.q, weights=self.weights, loopers=self.loopers,
-                              speed_trims=self.speed_trims, **self._kw())
+        d = design_tension(model, tr, dt=dt, q=self.q, weights=self.weights, loopers=self.loopers,
+                           speed_trims=self.speed_trims, **self._kw())
+        off = front_tension_offset(model, d, self.band) if (self.hold_force and self.band > 0) else None
+        if off is None:
+            return d
+        # the input bounds hold for the whole looper trim, the held offset (ramping in from 0) inside
+        du = off[0][d.input_index]
+        d = dataclasses.replace(d, lo=np.minimum(d.lo - np.minimum(du, 0.0), 0.0),
+                                hi=np.maximum(d.hi - np.maximum(du, 0.0), 0.0))
+        _HELD[d] = off
+        return d
 
     def _offset(self, d: LQRDesign):
-        du, dx = super()._offset(d)
-        if not (self.hold_force and self.band > 0):
-            return du, dx
-        off = front_tension_offset(self._model, d, self.band)
-        if off is None:
-            return du, dx
-        return off
+        return _HELD.get(d) or super()._offset(d)
+
+
+#: the front-tension offset of each lqr-tension design whose bounds were narrowed by it (designs
+#: are shared between controller instances through their design cache)
+_HELD: "weakref.WeakKeyDictionary[LQRDesign, tuple]" = weakref.WeakKeyDictionary()
 
 
 @_documented("""``lqr-combined``: the drive and tension channels in one LQR.
