@@ -146,6 +146,7 @@ def _parser():
     w.add_argument("--scheduler", default=None, metavar="tcp://HOST:PORT", help="join an existing cluster")
     w.add_argument("--retry-failed", action="store_true")
     w.add_argument("--no-codegen", action="store_true", help="interpreted CasADi on the workers")
+    w.add_argument("--quiet", action="store_true", help="no progress on stderr")
     w.add_argument("--out", required=True)
     _field(w)
     _common(w)

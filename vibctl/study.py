@@ -846,7 +846,8 @@ def sweep_command(a) -> int:
     if a.workers is not None and a.workers < 1:
         raise ParameterError(f"--workers {a.workers}: must be >= 1")
     res = run_study(spec, a.out, workers=a.workers, scheduler=a.scheduler, baseline=a.baseline,
-                    retry_failed=a.retry_failed, codegen=not a.no_codegen, pass_ratio=a.pass_ratio)
+                    retry_failed=a.retry_failed, codegen=not a.no_codegen, pass_ratio=a.pass_ratio,
+                    progress=not getattr(a, "quiet", False))
     s = res.summary
     if a.json:
         print(json.dumps(to_jsonable(s)))

@@ -196,11 +196,12 @@ def write_study_report(path, res) -> None:
     parts.append(_table_html(pd.DataFrame(ctrl_rows), ["controller", "cases", "ok", "errors", "pass",
                                                        "ratio median", "ratio worst"]))
     labels = [c for c in ("scenario", "faults", "conditions") if c in df and df[c].nunique() > 1]
-    if baseline and labels and df["ratio"].notna().any():
+    if baseline and labels and any(c != baseline for c in s.get("controllers", [])) and df["ratio"].notna().any():
         parts.append("<h2>Ratio to the baseline per " + " and ".join(labels) + "</h2>")
         for lab in labels:
             parts.append(f"<img src='data:image/png;base64,{_png(plot_ratio_by(df, lab, baseline, pr))}'>")
-    if baseline and params and df["ratio"].notna().any():
+    others = [c for c in s.get("controllers", []) if c != baseline]
+    if baseline and params and others and df["ratio"].notna().any():
         parts.append("<h2>Ratio to the baseline against each varied parameter</h2>")
         for p in params:
             parts.append(f"<img src='data:image/png;base64,{_png(plot_ratio(df, p, baseline, pr))}'>")
