@@ -10,7 +10,8 @@ import json
 import math
 import sys
 
-from vibctl.bench import TARGETS, bench_simulation, run_benchmarks
+from vibctl.benchmarks import run_benchmarks
+from vibctl.benchmarks.simulation import TARGETS, bench_simulation
 from vibctl.io import to_jsonable
 
 

@@ -1,66 +1,92 @@
-"""Smoke test of the simulation benchmark (figures present, finite, positive) and of the suite file.
+"""Speed claims as ratios measured in one process, and the benchmark document.
 
-No timing thresholds: wall times depend on the machine and its load; the targets are
-checked by ``vibctl bench`` itself (``targets`` in bench.json), not here.
+Both sides of each ratio run in the same process on the same work, interleaved in short
+rounds where they are short, so machine load scales both and the ratios can be asserted;
+absolute times cannot (the machine is shared) and are reported by ``vibctl bench`` only.
+Each margin below is stated against the value measured on the loaded 2-core development
+machine (the per-round spread is in ``details``).
 """
 import json
 import math
 
+import numpy as np
 import pytest
 
-import vibctl.bench as bench
-
-FIGURES = (
-    "sim_open_loop_realtime_factor",
-    "sim_open_loop_integration_realtime_factor",
-    "sim_pi_realtime_factor",
-    "sim_first_call_s",
-    "solve_ivp_speedup",
-    "solve_ivp_speedup_compiled_rhs",
-    "solve_ivp_error",
-    "vibctl_sim_error",
-    "solve_ivp_rtol",
-    "sim_lqr_10s_wall_s",
-    "sim_linear_law_10s_wall_s_compiled_step",
-)
+from vibctl.benchmarks import run_benchmarks
+from vibctl.benchmarks.ratios import interleaved_ratio, speed_ratios
+from vibctl.benchmarks.simulation import bench_simulation
 
 
 @pytest.fixture(scope="module")
-def quick():
-    return bench.bench_simulation(quick=True)
+def ratios():
+    return speed_ratios(rounds=7, quick=False)
 
 
-def test_quick_figures_exist_finite_positive(quick):
-    for k in FIGURES:
-        v = quick[k]
-        assert isinstance(v, float) and math.isfinite(v) and v > 0, (k, v)
-    for k in bench.TARGETS:
-        assert quick["targets"][k]["value"] == quick[k]
-        assert isinstance(quick["targets"][k]["met"], bool)
-    assert set(bench.TARGETS) <= set(quick["notes"])
+def test_the_ratio_method_recovers_a_known_ratio():
+    """Calibration: ``slow`` does exactly 4 times ``fast``'s work, so the ratio must be about 4."""
+    a = np.random.default_rng(0).standard_normal((80, 80))
+
+    def fast():
+        np.linalg.solve(a, a)
+
+    def slow():
+        for _ in range(4):
+            np.linalg.solve(a, a)
+
+    r = interleaved_ratio(slow, fast, 20, 80, 7)["ratio"]
+    # loop overhead is < 1 % of a solve; 2.8-5.7 is +-40 %, the worst round-to-round spread seen
+    # under load (the median of 7 rounds is much tighter), so a wrong bookkeeping (1, 16, 0.25) fails
+    assert 2.8 <= r <= 5.7
 
 
-def test_quick_figures_are_consistent(quick):
-    # equal accuracy: the chosen solve_ivp tolerance is at least as accurate as the vibctl run
-    assert quick["solve_ivp_error"] <= quick["vibctl_sim_error"]
-    iv = quick["details"]["solve_ivp"]
-    assert iv["replay_diff"] == 0.0  # the full-state replay is the simulator's own path
-    assert iv["reference_check"] < 1e-3 * quick["vibctl_sim_error"]  # the reference is converged
-    # the measurement helpers integrate the same closed loops as simulate()
-    lq = quick["details"]["lqr"]
-    assert lq["status"] == "ok"
-    assert lq["compiled_law_max_state_diff"] < 1e-9
+def test_compiled_plant_step_faster_than_the_casadi_virtual_machine(ratios):
+    # csp-f2-f4 step, both on bound buffers: measured 5.9x (rounds 4.9-7.4); 3x is below every round
+    assert ratios["codegen_step_speedup"] >= 3.0
+    assert ratios["details"]["codegen"]  # the figure is about compiled code: a compiler must be there
 
 
-def test_run_benchmarks_merges_and_writes_atomically(quick, tmp_path, monkeypatch):
-    # the simulation figures are those of the fixture (no second run); the other suite does not exist
-    result = dict(quick)
-    monkeypatch.setattr(bench, "bench_simulation", lambda quick=False: result)
-    monkeypatch.setattr(bench, "SUITES", (("simulation", "vibctl.bench", "bench_simulation"),
-                                          ("nmpc", "vibctl.no_such_bench_module", "bench_nmpc")))
-    doc = bench.run_benchmarks(tmp_path / "out", quick=True)
+def test_buffered_call_faster_than_function_call(ratios):
+    # the same compiled step: measured 11x (rounds 7.8-21), from ~45 us of numpy<->DM conversions
+    assert ratios["buffered_call_speedup"] >= 5.0
+
+
+def test_real_time_iteration_faster_than_converged_ipopt_on_the_same_window(ratios):
+    # same OCP, same 50 samples around impact's force step: measured 124x (0.069 ms vs 8.5 ms);
+    # 40x leaves a factor 3 for a load burst on one side of a window run (median of 3 runs)
+    assert ratios["rti_vs_ipopt_step_speedup"] >= 40.0
+
+
+@pytest.fixture(scope="module")
+def sim():
+    return bench_simulation(quick=True)
+
+
+def test_solve_ivp_slower_at_equal_accuracy(sim):
+    # DESIGN section 5: >= 20x against solve_ivp on the Python-called right-hand side at the same
+    # accuracy; measured 93x in the quick form (1 s), 25-125x in full runs depending on load
+    assert sim["solve_ivp_speedup"] >= 20.0
+    # against the compiled right-hand side solve_ivp needs fewer evaluations than fixed-step RK4:
+    # measured 8.6x; the simulator must stay ahead of solve_ivp's strongest set-up
+    assert sim["solve_ivp_speedup_compiled_rhs"] >= 1.5
+
+
+def test_simulator_accuracy_is_that_of_rk4_at_its_step(sim):
+    # 4 RK4 substeps per 1 ms sample on csp-f2-f4 against DOP853 at rtol 1e-13: max scaled error
+    # measured 6.48e-6 (deterministic: same code, same inputs); 1.5x bounds it, and the reference
+    # itself must be converged far below that (rtol 1e-12 vs 1e-13)
+    assert sim["vibctl_sim_error"] <= 1.0e-5
+    assert sim["details"]["solve_ivp"]["reference_check"] <= 1e-3 * sim["vibctl_sim_error"]
+
+
+def test_run_benchmarks_writes_one_document_atomically(tmp_path):
+    suites = (("ratios", "vibctl.benchmarks.ratios", "speed_ratios"),
+              ("nothing", "vibctl.benchmarks.no_such_suite", "bench"),
+              ("no-function", "vibctl.benchmarks.ratios", "no_such_function"))
+    doc = run_benchmarks(tmp_path / "out", quick=True, suites=suites)
     on_disk = json.loads((tmp_path / "out" / "bench.json").read_text())
     assert on_disk == doc
-    assert on_disk["sim_lqr_10s_wall_s"] == pytest.approx(quick["sim_lqr_10s_wall_s"])
-    assert "missing" in on_disk["suites"]["nmpc"]
+    # the suite's scalar figures are lifted to the top level, its full answer kept under suites
+    assert doc["codegen_step_speedup"] == doc["suites"]["ratios"]["codegen_step_speedup"]
+    assert math.isfinite(doc["codegen_step_speedup"]) and "details" not in doc
+    assert "missing" in doc["suites"]["nothing"] and "missing" in doc["suites"]["no-function"]
     assert [p.name for p in (tmp_path / "out").iterdir()] == ["bench.json"]  # no temporary left behind

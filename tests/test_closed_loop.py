@@ -8,8 +8,9 @@ import json
 import pytest
 
 from vibctl.cli import main
+from vibctl.controllers.lqr import LQRDrive, TrueDisturbance
 from vibctl.metrics import compute_metrics
-from vibctl.registry import make_controller
+from vibctl.registry import LQR_EKF_OPTIONS, make_controller
 from vibctl.scenarios import get_scenario
 from vibctl.simulate import simulate
 
@@ -20,6 +21,10 @@ def tail_out(mill_model):
     for name in ("pi", "lqr-drive", "lqr-drive+ekf"):
         ctrl, est = make_controller(name)
         runs[name] = compute_metrics(simulate(mill_model, get_scenario("tail-out"), ctrl, estimator=est, seed=7))
+    # lqr-drive+ekf's state-feedback counterpart: the same law and feedforward, fed the true state
+    # and the true load-torque disturbance instead of the EKF's estimates
+    sf_ff = TrueDisturbance(LQRDrive(input_filter_hz=LQR_EKF_OPTIONS["input_filter_hz"]))
+    runs["lqr-drive+true-d"] = compute_metrics(simulate(mill_model, get_scenario("tail-out"), sf_ff, seed=7))
     return runs
 
 
@@ -34,8 +39,10 @@ def test_tail_out_drive_damping_and_output_feedback(tail_out):
     # forward <= 20 % (measured ~10 %)
     assert _osc(sf) <= 0.35 * _osc(pi)
     assert _osc(of) <= 0.20 * _osc(pi)
-    # output feedback keeps >= 80 % of the state-feedback reduction
-    assert (_osc(pi) - _osc(of)) >= 0.8 * (_osc(pi) - _osc(sf))
+    # output feedback keeps >= 80 % of the reduction of the same design on the true state and the
+    # true disturbance (measured 97 %)
+    sf_ff = tail_out["lqr-drive+true-d"]
+    assert (_osc(pi) - _osc(of)) >= 0.8 * (_osc(pi) - _osc(sf_ff))
     # the EKF's shaft-torque estimate: RMS error <= 2 % of the mean shaft torque (measured ~0.4 %)
     for w in ("before", "after"):
         f3 = of["windows"][w]["F3"]

@@ -6,9 +6,13 @@ on csp-f2-f4 under ``pi``: F2 2.05e6, F3 1.69e6, F4 0.98e6 N m; the 2 % target o
 """
 from __future__ import annotations
 
+import casadi as ca
 import numpy as np
 import pytest
 from filterpy.kalman import ExtendedKalmanFilter
+from scipy.integrate import solve_ivp
+
+from vibctl.codegen import BufferedCall, compiled
 
 from vibctl.controllers import Context, SpeedPI
 from vibctl.estimation import (
@@ -284,37 +288,152 @@ def test_nees_two_sided_consistent_with_the_consistent_tuning(f3_model):
 
 
 # --------------------------------------------------------------------------- output feedback
-def test_lqr_drive_with_ekf_keeps_80pct_of_its_reduction(mill_model):
+@pytest.fixture(scope="module")
+def tail_out_runs(mill_model):
+    """F3 oscillation after tail-out: PI, and LQRDrive on the true state and on the EKF's estimate.
+
+    Like with like: without feedforward both loops run the same damping law; with feedforward
+    the state-feedback loop gets the true load-torque disturbance (``TrueDisturbance``) where
+    the output-feedback loop gets the EKF's estimate of it (the registry's ``lqr-drive+ekf``:
+    8-sample lead for the estimate's lag, 50 Hz command filter, which the state-feedback loop
+    gets too).
+    """
     lqr = pytest.importorskip("vibctl.controllers.lqr")
-    if not hasattr(lqr, "LQRDrive"):
-        pytest.skip("vibctl.controllers.lqr has no LQRDrive yet")
     from vibctl.metrics import compute_metrics
+    from vibctl.registry import LQR_EKF_OPTIONS, make_controller
 
     sc = get_scenario("tail-out")
 
-    def osc(r):
+    def osc(controller, estimator=None):
+        r = simulate(mill_model, sc, controller, estimator=estimator)
         assert r.status == "ok"
         return compute_metrics(r)["windows"]["after"]["F3"]["shaft_torque_osc_rms_Nm"]
 
-    base = osc(simulate(mill_model, sc, SpeedPI()))
-    sf = osc(simulate(mill_model, sc, lqr.LQRDrive()))
-    of = osc(simulate(mill_model, sc, lqr.LQRDrive(), estimator=MillEKF()))
-    assert sf < base  # the state-feedback design reduces F3's oscillation at all
-    # DESIGN section 5: output feedback keeps >= 80 % of the state-feedback reduction
+    of_ff, ekf = make_controller("lqr-drive+ekf")
+    return {
+        "pi": osc(SpeedPI()),
+        "sf": osc(lqr.LQRDrive(feedforward=False)),
+        "of": osc(lqr.LQRDrive(feedforward=False), MillEKF()),
+        "sf_ff": osc(lqr.TrueDisturbance(lqr.LQRDrive(input_filter_hz=LQR_EKF_OPTIONS["input_filter_hz"]))),
+        "of_ff": osc(of_ff, ekf),
+    }
+
+
+@pytest.mark.parametrize("pair", [("sf", "of"), ("sf_ff", "of_ff")], ids=["damping", "with-feedforward"])
+def test_output_feedback_keeps_80pct_of_the_state_feedback_reduction(tail_out_runs, pair):
+    base = tail_out_runs["pi"]
+    sf, of = (tail_out_runs[k] for k in pair)
+    assert sf < 0.5 * base  # the state-feedback design reduces F3's oscillation a lot (0.27 / 0.07 of PI)
+    # DESIGN section 5: the output-feedback loop keeps >= 80 % of the state-feedback reduction;
+    # measured 99.5 % (damping only: 0.270 against 0.267 of PI) and 97 % (estimated against true
+    # disturbance fed forward: 0.096 against 0.067 of PI)
     assert (base - of) >= 0.8 * (base - sf)
+
+
+# --------------------------------------------------------------------------- an independent filter
+class _IntegratedEKF(ExtendedKalmanFilter):
+    """filterpy's plain EKF whose prediction integrates the continuous augmented model numerically.
+
+    ``x`` and the transition matrix ``F`` come from :func:`scipy.integrate.solve_ivp` (DOP853,
+    ``rtol = 1e-10``) on the ODE ``z' = f_aug(z)`` together with its variational equation
+    ``Phi' = (df_aug/dz) Phi``, inputs and schedule held over the sample, excitation off; the
+    covariance step and the update are filterpy's own.  Nothing is shared with
+    :class:`MillEKF` but the model equations, ``H``, ``Q``, ``R`` and the initial values.
+    """
+
+    def __init__(self, model, H, Q, R, x0, P0, dt, scale):
+        dim_z, dim_x = H.shape
+        super().__init__(dim_x, dim_z)
+        nx, ns = model.nx, len(model.stands)
+        z = ca.SX.sym("z", nx + ns)
+        Phi = ca.SX.sym("Phi", nx + ns, nx + ns)
+        u, p, t = ca.SX.sym("u", model.nu), ca.SX.sym("p", model.np_), ca.SX.sym("t")
+        zdot = ca.vertcat(augmented_rhs(model)(z[:nx], z[nx:], u, p, t), ca.SX.zeros(ns))
+        var = ca.densify(ca.vertcat(zdot, ca.vec(ca.mtimes(ca.jacobian(zdot, z), Phi))))
+        self._rhs = BufferedCall(compiled(ca.Function("ekf_test_var", [z, Phi, u, p, t], [var])))
+        self._iexc, self._n, self._dt = model.schedule_index("excitation"), nx + ns, dt
+        self._atol = np.concatenate([scale, np.full((nx + ns) ** 2, 1e-3)]) * 1e-10
+        self.H, self.Q, self.R = H, Q.copy(), R.copy()
+        self.x = np.asarray(x0, dtype=float).reshape(-1, 1).copy()
+        self.P = P0.copy()
+
+    def predict_x(self, u=0):
+        uu, p, t = u
+        n, a = self._n, self._rhs.args
+        a[2][:] = uu
+        a[3][:] = p
+        a[3][self._iexc] = 0.0
+
+        def rhs(tt, w):
+            a[0][:], a[1][:], a[4][0] = w[:n], w[n:], tt
+            self._rhs()
+            return self._rhs.res[0].copy()
+
+        w0 = np.concatenate([self.x[:, 0], np.eye(n).ravel(order="F")])
+        s = solve_ivp(rhs, (t, t + self._dt), w0, method="DOP853", rtol=1e-10, atol=self._atol)
+        self.x = s.y[:n, -1].reshape(-1, 1)
+        self.F = s.y[n:, -1].reshape(n, n, order="F")
+
+
+class _Recorder:
+    """Estimator stand-in: records what the simulator hands an estimator (readings, inputs, schedule)."""
+
+    name = "record"
+
+    def reset(self, ctx, y_names):
+        self.ctx, self.y_names, self.calls = ctx, tuple(y_names), []
+        self._x, self._ns = ctx.trim.x.copy(), len(ctx.model.stands)
+
+    def update(self, y, u_prev, p, t):
+        self.calls.append((np.array(y), np.array(u_prev), np.array(p), float(t)))
+        return self._x, np.zeros(self._ns)
+
+
+def test_mill_ekf_agrees_with_an_independent_integrated_filter(f3_model):
+    """MillEKF (compiled RK4 prediction, exact discrete Jacobian, own Joseph update) against a plain
+    filterpy EKF on a numerically integrated prediction, on the same recorded readings.
+
+    The two differ by MillEKF's RK4 truncation error only, so the difference must be small and
+    shrink as RK4's fourth order says: with 4 substeps instead of 1, by about 4^4 = 256.
+    """
+    m = f3_model
+    rec = _Recorder()
+    simulate(m, get_scenario("steady"), SpeedPI(), estimator=rec, duration=0.1)
+    scale = np.concatenate([m.state_scale, 0.01 * np.array(list(nominal_torques(m).values()))])
+    worst = {}
+    for n_sub in (1, 4):
+        est = MillEKF(n_sub=n_sub)
+        est.reset(rec.ctx, rec.y_names)
+        k = est.ekf
+        ref = _IntegratedEKF(m, k.H, k.Q, k.R, k.x, k.P, rec.ctx.dt, scale)
+        diff, p_prev, t_prev = 0.0, None, None
+        for i, (y, u, p, t) in enumerate(rec.calls):
+            est.update(y, u, p, t)
+            if i > 0:
+                ref.predict((u, p_prev, t_prev))
+            ref.update(y.reshape(-1, 1), lambda x: k.H, lambda x: k.H @ x)
+            p_prev, t_prev = p, t
+            diff = max(diff, float(np.max(np.abs(est.ekf.x[:, 0] - ref.x[:, 0]) / scale)))
+        worst[n_sub] = diff
+    # one substep: measured 3.2e-4 of the state scale (roll speed and load estimate, where the
+    # 1 ms step is coarsest against the motor-torque loop); 1e-3 is 0.1 % of the scale, well
+    # below the filter's own error (~1 % of the scale)
+    assert worst[1] <= 1e-3
+    # fourth order: measured 1/310; at least 1/100 (a first-order error, or a shared bug in the
+    # prediction that does not converge, gives ~1/4 or ~1)
+    assert worst[4] <= worst[1] / 100
 
 
 # --------------------------------------------------------------------------- speed
 def test_step_time_within_budget_and_faster_than_plain_filterpy():
-    from vibctl.bench_ekf import bench_ekf
+    from vibctl.benchmarks.ekf import bench_ekf
 
     r = bench_ekf(quick=True)
-    # both filters compute the same estimate (same model, Q, R, Joseph update)
-    assert r["ekf_vs_plain_max_rel_diff"] < 1e-8
-    # DESIGN target 150 us per step on one stand (measured ~35 us); the ratio is measured side
-    # by side, so machine load cancels (measured ~2.5x)
+    # DESIGN target 150 us per step on one stand (measured ~37 us on the loaded machine)
     assert r["ekf_step_us_median"] <= 150.0
-    assert r["ekf_step_us_median"] < r["filterpy_plain_step_us_median"]
+    # the same data through filterpy's generic EKF, interleaved sample by sample in one process,
+    # so machine load cancels: measured 2.3x; 1.5x leaves a third for the spread of quick runs
+    assert r["ekf_speedup_vs_plain"] >= 1.5
 
 
 def test_a_diverged_filter_never_hands_out_a_non_finite_estimate(f3_model):

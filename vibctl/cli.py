@@ -165,7 +165,7 @@ def cmd_linearize(a):
 
 
 def cmd_bench(a):
-    from .bench import run_benchmarks
+    from .benchmarks import run_benchmarks
     from .io import to_jsonable
 
     doc = run_benchmarks(Path(a.out), quick=a.quick)

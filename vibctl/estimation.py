@@ -105,7 +105,7 @@ ensemble NEES and NIS lie in their two-sided 95 % chi-square bands at about
 noise bookkeeping; on the real plant the NIS stays in its band and the NEES
 below the band's upper end (the filter is never overconfident); the
 ``load_rw_gain=1.5`` tuning puts the real-plant NEES inside the band too.
-``vibctl.bench_ekf.ekf_study()`` prints every figure.
+``vibctl.benchmarks.ekf.ekf_study()`` prints every figure.
 
 Examples
 --------

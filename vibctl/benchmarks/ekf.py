@@ -25,12 +25,12 @@ import time
 import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter
 
-from .controllers import SpeedPI
-from .estimation import MillEKF
-from .model import build_model
-from .presets import load_preset
-from .scenarios import get_scenario
-from .simulate import simulate
+from ..controllers import SpeedPI
+from ..estimation import MillEKF
+from ..model import build_model
+from ..presets import load_preset
+from ..scenarios import get_scenario
+from ..simulate import simulate
 
 __all__ = ["bench_ekf", "ekf_study", "PlainFilterpyEKF", "TARGET_STEP_US"]
 
@@ -135,7 +135,7 @@ def bench_ekf(quick: bool = False) -> dict:
         state estimates relative to the state scale: they compute the same
         filter), ``ekf_mill_step_us_median`` (three-stand ``csp-f2-f4``) and
         ``ekf_n_steps``; ``targets`` (``{figure: {target, value, met}}``, as in
-        :func:`vibctl.bench.run_benchmarks`).
+        :func:`vibctl.benchmarks.run_benchmarks`).
     """
     duration = 0.3 if quick else 2.0
     passes = 1 if quick else 3
@@ -184,8 +184,8 @@ def _window_err(r, stand, window):
 
 
 def _convergence_s(model, n_seconds=0.6):
-    from .estimation import nominal_torques
-    from .trim import trim
+    from ..estimation import nominal_torques
+    from ..trim import trim
 
     sc = get_scenario("steady")
     tr = trim(model, sc.initial_schedule(model))
@@ -202,7 +202,7 @@ def _convergence_s(model, n_seconds=0.6):
 
 
 def _nees_nis(model, states=None, **kw):
-    from .estimation import consistency_runs
+    from ..estimation import consistency_runs
 
     res = consistency_runs(model, get_scenario("steady"), states=states, **kw)
     skip = res.t >= res.t[0] + 0.05
@@ -230,9 +230,9 @@ def ekf_study() -> dict:
     -------
     dict
     """
-    from .estimation import EKFTuning
-    from .metrics import compute_metrics
-    from .simulate import SensorModel
+    from ..estimation import EKFTuning
+    from ..metrics import compute_metrics
+    from ..simulate import SensorModel
 
     out: dict = {"rms_err_pct": {}, "convergence": {}, "consistency": {}}
     mill = build_model(load_preset("csp-f2-f4"))
@@ -259,7 +259,7 @@ def ekf_study() -> dict:
     c["csp-f2-f4/plant/F3-states/load_rw_gain=1.5"] = _nees_nis(mill, states=f3, duration=0.5,
                                                                 estimator=MillEKF(tuning=consistent))
     try:
-        from .controllers.lqr import LQRDrive
+        from ..controllers.lqr import LQRDrive
     except ImportError:  # pragma: no cover - the LQR module is another engineer's
         return out
     sc = get_scenario("tail-out")

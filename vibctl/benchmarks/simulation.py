@@ -1,7 +1,12 @@
-"""Simulation speed and accuracy benchmarks (DESIGN section 5, "Speed"), and the suite runner.
+"""Simulation benchmarks: the simulator against ``solve_ivp`` at equal accuracy, open and closed loop.
 
+This module owns the figures of the simulator itself (DESIGN section 5, "Speed"):
+how fast :func:`~vibctl.simulate.simulate` integrates the three-stand mill in open and
+closed loop, and how that compares with :func:`scipy.integrate.solve_ivp` on the same
+right-hand side at the same accuracy, called from Python or compiled.
 :func:`bench_simulation` measures, side by side in one process, on ``csp-f2-f4``
-(1 ms sample, 4 RK4 substeps, scenario ``steady`` with excitation on):
+(1 ms sample, 4 RK4 substeps, scenario ``steady`` with excitation on), each wall
+time the median of repeated runs:
 
 * ``sim_open_loop_realtime_factor``: simulated seconds per wall second of a whole
   :func:`~vibctl.simulate.simulate` call (trim, integration, output map, slack scan)
@@ -24,48 +29,40 @@
   :class:`vibctl.controllers.lqr.LQRDrive` cannot be made, a fixed linear
   state-feedback gain from :func:`~vibctl.controllers.lqr.dlqr` stands in (the
   figure's note says which ran).  ``details["lqr"]["breakdown_us"]`` splits one
-  sample's cost.
+  sample's cost.  ``sim_closed_loop_realtime_factor`` is the same run as simulated
+  seconds per wall second, next to the open-loop factor.
 
 A measurement-only variant shows what a further step would give:
 ``sim_linear_law_10s_wall_s_compiled_step`` (one compiled call per sample that also
 evaluates ``u = -K (x - x_trim)``, no Python controller).
 
-:func:`run_benchmarks` merges these with :func:`vibctl.bench_nmpc.bench_nmpc` and
-:func:`vibctl.bench_ekf.bench_ekf` into ``OUT/bench.json`` (written atomically).
-
 Examples
 --------
->>> from vibctl.bench import bench_simulation
+>>> from vibctl.benchmarks.simulation import bench_simulation
 >>> figs = bench_simulation(quick=True)                       # doctest: +SKIP
 >>> figs["sim_open_loop_realtime_factor"] > 0                 # doctest: +SKIP
 True
 """
 from __future__ import annotations
 
-import importlib
-import inspect
 import math
 import os
-import platform
 import statistics
 import tempfile
 import time
-from pathlib import Path
 
 import casadi as ca
 import numpy as np
 
-from .codegen import BufferedCall, compiled, have_compiler
-from .controllers.base import Context, NoControl, Observation, SpeedPI
-from .io import to_jsonable, write_json
-from .model import MillModel, build_model
-from .presets import load_preset
-from .scenarios import get_scenario
-from .simulate import BLOCK, SensorModel, _block_function, Sensors, compiled_step, simulate
-from .trim import trim
+from ..codegen import BufferedCall, compiled, have_compiler
+from ..controllers.base import Context, NoControl, Observation, SpeedPI
+from ..model import MillModel, build_model
+from ..presets import load_preset
+from ..scenarios import get_scenario
+from ..simulate import BLOCK, SensorModel, _block_function, Sensors, compiled_step, simulate
+from ..trim import trim
 
-__all__ = ["bench_simulation", "run_benchmarks", "TARGETS", "FixedGainFeedback", "fixed_gain_lqr",
-           "closed_loop_step", "BufferedCall"]
+__all__ = ["bench_simulation", "TARGETS", "FixedGainFeedback", "fixed_gain_lqr", "closed_loop_step"]
 
 PRESET = "csp-f2-f4"
 DT = 1e-3  # s, controller sample
@@ -120,8 +117,8 @@ def fixed_gain_lqr(model: MillModel, tr, dt: float = DT) -> np.ndarray:
     -------
     K : (nu, nx) ndarray, ``u = -K (x - tr.x)``; zero rows for the other inputs.
     """
-    from .controllers.lqr import dlqr
-    from .linearize import discretize, linearize
+    from ..controllers.lqr import dlqr
+    from ..linearize import discretize, linearize
 
     Ad, Bd = discretize(linearize(model, tr), dt)
     cols = [model.input_index(f"{s}.torque_trim") for s in model.stands]
@@ -180,17 +177,17 @@ def closed_loop_step(model: MillModel, dt: float = DT, n_sub: int = N_SUB) -> ca
 
 
 def _timed(fn, repeats: int):
-    """``(best, median, last result)`` of the wall times (s) of ``repeats`` calls of ``fn``.
+    """``(median, fastest, last result)`` of the wall times (s) of ``repeats`` calls of ``fn``.
 
-    The figures use the fastest call (the convention of :mod:`timeit`: other load
-    on the machine only adds time); the median is kept in the details.
+    The figures use the median call: what a user sees on the same machine; the fastest
+    call (the convention of :mod:`timeit`) is kept in the details for comparison.
     """
     walls, out = [], None
     for _ in range(max(1, repeats)):
         t0 = time.perf_counter()
         out = fn()
         walls.append(time.perf_counter() - t0)
-    return min(walls), statistics.median(walls), out
+    return statistics.median(walls), min(walls), out
 
 
 def _steady_schedule(model: MillModel, speed_loop: bool) -> np.ndarray:
@@ -235,8 +232,9 @@ def _bench_zero_input(controller, duration: float, repeats: int) -> dict:
         integ.append(rr.wall_time_s)
         return rr
 
-    best, med, r = _timed(run, repeats)
-    return {"first_call_s": first, "wall_s": best, "wall_s_median": med, "integration_wall_s": min(integ),
+    med, fastest, r = _timed(run, repeats)
+    return {"first_call_s": first, "wall_s": med, "wall_s_fastest": fastest,
+            "integration_wall_s": statistics.median(integ),
             "status": r.status, "model": model}
 
 
@@ -284,7 +282,8 @@ def _bench_solve_ivp(model: MillModel, duration: float, repeats: int, quick: boo
     sc = get_scenario("steady")
     ctrl = NoControl()
     # the vibctl side: whole simulate() calls (the model's code is already loaded)
-    wall_v, _, r = _timed(lambda: simulate(model, sc, ctrl, dt=DT, n_sub=N_SUB, duration=duration), repeats)
+    # the short vibctl runs repeat at least 3 times (a load burst in one run must not set the ratio)
+    wall_v, _, r = _timed(lambda: simulate(model, sc, ctrl, dt=DT, n_sub=N_SUB, duration=duration), max(3, repeats))
     t_eval = r.t
     N = t_eval.size - 1
     p = _steady_schedule(model, speed_loop=False)
@@ -330,10 +329,10 @@ def _bench_solve_ivp(model: MillModel, duration: float, repeats: int, quick: boo
         c["wall_s_compiled_rhs"], _, _ = _timed(lambda: ivp(fast, method, c["rtol"]), repeats)
         c["wall_s_plain_rhs"], _, _ = _timed(lambda: ivp(plain, method, c["rtol"]), 1)
     best_plain = min(chosen, key=lambda m: chosen[m]["wall_s_plain_rhs"])
-    if repeats > 1:  # the slow plain-RHS runs (~10 s each): repeat the winner only, twice
+    if repeats > 1:  # the slow plain-RHS runs (~10 s each): the winner runs 3 times, the median counts
         c = chosen[best_plain]
-        more, _, _ = _timed(lambda: ivp(plain, best_plain, c["rtol"]), min(repeats, 3) - 1)
-        c["wall_s_plain_rhs"] = min(c["wall_s_plain_rhs"], more)
+        walls = [c["wall_s_plain_rhs"]] + [ivp(plain, best_plain, c["rtol"])[0] for _ in range(2)]
+        c["wall_s_plain_rhs"] = statistics.median(walls)
     best_fast = min(chosen, key=lambda m: chosen[m]["wall_s_compiled_rhs"])
     return {
         "vibctl_wall_s": wall_v,
@@ -352,7 +351,7 @@ def _bench_solve_ivp(model: MillModel, duration: float, repeats: int, quick: boo
 def _lqr_controller(model: MillModel):
     """``(controller, note)``: LQRDrive when it exists, else the fixed-gain stand-in."""
     try:
-        from .controllers import lqr
+        from ..controllers import lqr
 
         if hasattr(lqr, "LQRDrive"):
             return lqr.LQRDrive(), "vibctl.controllers.lqr.LQRDrive (state feedback, true state)"
@@ -426,9 +425,9 @@ def _bench_lqr(model: MillModel, duration: float, repeats: int) -> dict:
         loop_walls.append(rr.wall_time_s)
         return rr
 
-    wall, wall_med, r = _timed(run, repeats)
+    wall, wall_fast, r = _timed(run, repeats)
     out = {"controller": getattr(ctrl, "name", type(ctrl).__name__), "note": note, "wall_s": wall,
-           "wall_s_median": wall_med, "loop_wall_s": min(loop_walls), "status": r.status,
+           "wall_s_fastest": wall_fast, "loop_wall_s": statistics.median(loop_walls), "status": r.status,
            "duration_s": duration}
     t = sc.times(DT, duration)
     N = t.size - 1
@@ -513,11 +512,12 @@ def bench_simulation(quick: bool = False) -> dict:
         "vibctl_sim_error": iv["vibctl_error"],
         "solve_ivp_rtol": cb["rtol"],
         "sim_lqr_10s_wall_s": lq["wall_s"] * scale10,
+        "sim_closed_loop_realtime_factor": T / lq["wall_s"],
         "sim_linear_law_10s_wall_s_compiled_step": lq["compiled_law_loop_wall_s"] * scale10,
     }
     notes = {
         "common": (f"{PRESET}, scenario steady (excitation on), dt={DT:g} s, {N_SUB} RK4 substeps, "
-                   f"{T:g} s simulated, fastest of {reps} run(s) after a warm-up call (medians in details)"
+                   f"{T:g} s simulated, median of {reps} run(s) after a warm-up call (fastest runs in details)"
                    + ("; quick mode: 1 s runs, lqr wall extrapolated x10" if quick else "")),
         "sim_open_loop_realtime_factor": "whole simulate() call under 'none' (trim, compiled mapaccum blocks, "
                                          "output map, event scan); *_integration_* counts the block loop only",
@@ -531,6 +531,9 @@ def bench_simulation(quick: bool = False) -> dict:
                                            "compiled model.f evaluated through a bound buffer (no per-call "
                                            "conversions): the strongest solve_ivp set-up"),
         "sim_lqr_10s_wall_s": lq["note"],
+        "sim_closed_loop_realtime_factor": ("simulated s per wall s of the whole simulate() call of "
+                                            "sim_lqr_10s_wall_s (per-sample Python loop: sensors, controller, "
+                                            "compiled plant step); the open-loop figure runs compiled blocks"),
         "sim_linear_law_10s_wall_s_compiled_step": "one compiled call per sample evaluating u = -K (x - x_trim) "
                                                    "and the RK4 step (no sensors), bound buffers",
     }
@@ -548,94 +551,3 @@ def bench_simulation(quick: bool = False) -> dict:
         "quick": quick,
     }
     return {**figs, "targets": targets, "notes": notes, "details": details}
-
-
-def _machine() -> dict:
-    cpu = platform.processor()
-    try:
-        with open("/proc/cpuinfo") as fh:
-            for line in fh:
-                if line.startswith("model name"):
-                    cpu = line.split(":", 1)[1].strip()
-                    break
-    except OSError:
-        pass
-    import scipy
-
-    return {"python": platform.python_version(), "platform": platform.platform(), "cpu": cpu,
-            "cpus": os.cpu_count(), "casadi": ca.__version__, "numpy": np.__version__, "scipy": scipy.__version__,
-            "codegen": bool(have_compiler() and not os.environ.get("VIBCTL_NO_CODEGEN")),
-            "load_average_1_5_15min": list(os.getloadavg()) if hasattr(os, "getloadavg") else None}
-
-
-def _run_suite(module: str, func: str, quick: bool) -> dict:
-    try:
-        mod = importlib.import_module(module)
-    except ModuleNotFoundError as e:
-        if e.name and (module == e.name or module.startswith(e.name + ".")):
-            return {"missing": f"{module} (module not written yet)"}
-        return {"error": f"importing {module}: {type(e).__name__}: {e}"}
-    fn = getattr(mod, func, None)
-    if fn is None:
-        return {"missing": f"{module}.{func}"}
-    try:
-        kw = {"quick": quick} if "quick" in inspect.signature(fn).parameters else {}
-        res = fn(**kw)
-    except Exception as e:  # noqa: BLE001 - one failing suite must not lose the others' figures
-        return {"error": f"{module}.{func}: {type(e).__name__}: {e}"}
-    return dict(res) if isinstance(res, dict) else {"error": f"{module}.{func} returned {type(res).__name__}"}
-
-
-SUITES = (("simulation", "vibctl.bench", "bench_simulation"),
-          ("nmpc", "vibctl.bench_nmpc", "bench_nmpc"),
-          ("ekf", "vibctl.bench_ekf", "bench_ekf"))
-
-
-def run_benchmarks(out_dir, quick: bool = False) -> dict:
-    """Run every benchmark suite and write ``out_dir/bench.json`` atomically.
-
-    The scalar figures of all suites sit at the top level of the document
-    (``sim_open_loop_realtime_factor``, ``nmpc_drive_step_ms_median``, ...); each
-    suite's full answer is under ``suites`` (``{"missing": ...}`` for a suite whose
-    module does not exist, ``{"error": ...}`` for one that raised).
-
-    Parameters
-    ----------
-    out_dir : folder (created if needed).
-    quick : short runs in every suite that supports it.
-
-    Returns
-    -------
-    dict : the document written.
-    """
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    t0 = time.perf_counter()
-    suites = {}
-    for name, module, func in SUITES:
-        if module == __name__:
-            try:
-                suites[name] = bench_simulation(quick=quick)
-            except Exception as e:  # noqa: BLE001
-                suites[name] = {"error": f"bench_simulation: {type(e).__name__}: {e}"}
-        else:
-            suites[name] = _run_suite(module, func, quick)
-    doc: dict = {}
-    for name, res in suites.items():
-        for k, v in res.items():
-            if isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, bool) and k not in doc:
-                doc[k] = v
-    targets = {}
-    for res in suites.values():
-        targets.update(res.get("targets", {}) if isinstance(res.get("targets"), dict) else {})
-    doc.update({
-        "targets": targets,
-        "suites": suites,
-        "quick": quick,
-        "machine": _machine(),
-        "created_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-        "total_wall_s": time.perf_counter() - t0,
-    })
-    doc = to_jsonable(doc)
-    write_json(out_dir / "bench.json", doc)  # temporary file in out_dir, then rename
-    return doc
