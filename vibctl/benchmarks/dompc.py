@@ -58,7 +58,8 @@ class DoMPCDrive:
     Attributes
     ----------
     step_times_s : wall time (s) of each sample's step (parameters, equilibrium, ``make_step``).
-    solver_times_s, iterations : IPOPT's own wall time (s) and iteration count per sample.
+    solver_times_s, iterations : wall time (s) of the NLP solve inside ``make_step`` (IPOPT
+        and the NLP's function evaluations) and IPOPT's iteration count, per sample.
     compiled : whether the compiled NLP is in use; ``compile_s`` the time it took to build.
     failures : samples where do-mpc returned a non-finite input (zero input applied).
 
@@ -136,6 +137,14 @@ class DoMPCDrive:
         x0 = np.concatenate([ctx.trim.x[pm.z_index], np.zeros(pm.n_aux)])
         mpc.x0 = x0
         mpc.set_initial_guess()
+        solve = mpc.solve
+
+        def timed_solve():  # make_step's NLP solve (IPOPT), timed apart from do-mpc's bookkeeping
+            t0 = time.perf_counter()
+            solve()
+            self.solver_times_s.append(time.perf_counter() - t0)
+
+        mpc.solve = timed_solve
         self.mpc = mpc
         self._u_full = np.zeros(ctx.model.nu)
         self._xi = np.zeros(pm.n_aux)
@@ -182,9 +191,7 @@ class DoMPCDrive:
         self._zeq[:] = np.asarray(self.ref.rti.equilibrium(self._theta), float)
         u = np.asarray(self.mpc.make_step(z.reshape(-1, 1)), float).ravel()
         self.step_times_s.append(time.perf_counter() - t0)
-        st = self.mpc.solver_stats
-        self.solver_times_s.append(float(st.get("t_wall_total", np.nan)))
-        self.iterations.append(int(st.get("iter_count", -1)))
+        self.iterations.append(int(self.mpc.solver_stats.get("iter_count", -1)))
         if not np.all(np.isfinite(u)):
             self.failures += 1
             u = np.zeros(self.pm.nu)

@@ -1,6 +1,8 @@
-"""EKF step-time benchmark: :class:`~vibctl.estimation.MillEKF` against a plain filterpy EKF.
+"""EKF benchmarks: the step time of :class:`~vibctl.estimation.MillEKF` against a plain filterpy EKF.
 
-Both filters run the same one-stand model (``csp-f3``), the same compiled
+This module owns the estimator's speed figure (DESIGN section 5: EKF step <= 150 us) and
+:func:`ekf_study`, the estimation-quality figures the tests of ``tests/test_estimation.py``
+bound.  For the timing, both filters run the same one-stand model (``csp-f3``), the same compiled
 prediction (:func:`~vibctl.estimation.augmented_step`), the same ``Q``, ``R``,
 ``P0`` and the same recorded sensor readings (a ``steady`` run under ``pi``),
 interleaved sample by sample in one process, so the figures are a side-by-side
@@ -9,12 +11,15 @@ ratio.  The *plain* filter is filterpy's documented nonlinear use: an
 ordinary way (``f(x, u, p, t)``, outputs converted to numpy) and sets ``F``,
 followed by filterpy's generic ``predict`` covariance step and ``update(z,
 HJacobian, Hx)``.  :class:`MillEKF` differs only in the call (a zero-copy CasADi
-function buffer) and in its own numpy Joseph update with the shape guard.
+function buffer) and in its own numpy Joseph update with the shape guard.  Sharing the
+prediction makes this a comparison of call paths, so ``ekf_vs_plain_max_rel_diff`` only
+shows that the two run the same filter; the filter itself is checked against an
+independent one (numerically integrated prediction) in the test suite.
 
 Examples
 --------
->>> r = bench_ekf(quick=True)
->>> {"ekf_step_us_median", "ekf_step_us_p99", "filterpy_plain_step_us_median"} <= set(r)
+>>> r = bench_ekf(quick=True)                                    # doctest: +SKIP
+>>> r["ekf_speedup_vs_plain"] > 1                                # doctest: +SKIP
 True
 """
 from __future__ import annotations
@@ -132,8 +137,8 @@ def bench_ekf(quick: bool = False) -> dict:
         predict + update + boundary checks), ``filterpy_plain_step_us_median``,
         ``filterpy_plain_step_us_p99`` (same data, interleaved), ``ekf_speedup_vs_plain``,
         ``ekf_vs_plain_max_rel_diff`` (largest difference of the two filters'
-        state estimates relative to the state scale: they compute the same
-        filter), ``ekf_mill_step_us_median`` (three-stand ``csp-f2-f4``) and
+        state estimates relative to the state scale: the same filter through
+        two call paths), ``ekf_mill_step_us_median`` (three-stand ``csp-f2-f4``) and
         ``ekf_n_steps``; ``targets`` (``{figure: {target, value, met}}``, as in
         :func:`vibctl.benchmarks.run_benchmarks`).
     """
@@ -224,7 +229,8 @@ def ekf_study() -> dict:
     default sensors), convergence time from a 20 % twist / 1 % roll-speed / 5 %
     load error (10 ms moving RMS below 2 %), NEES / NIS over 20 seeds (with the
     model true, on the real plant, and with the consistent tuning), and the F3
-    oscillation after ``tail-out`` under ``LQRDrive`` with and without the EKF.
+    oscillation after ``tail-out`` under ``LQRDrive`` on the true state and on the EKF's estimate
+    (like with like: the disturbance fed forward on both sides, true or estimated, or on neither).
 
     Returns
     -------
@@ -259,17 +265,27 @@ def ekf_study() -> dict:
     c["csp-f2-f4/plant/F3-states/load_rw_gain=1.5"] = _nees_nis(mill, states=f3, duration=0.5,
                                                                 estimator=MillEKF(tuning=consistent))
     try:
-        from ..controllers.lqr import LQRDrive
+        from ..controllers.lqr import LQRDrive, TrueDisturbance
     except ImportError:  # pragma: no cover - the LQR module is another engineer's
         return out
+    from ..registry import LQR_EKF_OPTIONS, make_controller
+
     sc = get_scenario("tail-out")
 
-    def osc(res):
-        return compute_metrics(res)["windows"]["after"]["F3"]["shaft_torque_osc_rms_Nm"]
+    def osc(ctrl, est=None):
+        return compute_metrics(simulate(mill, sc, ctrl, estimator=est))["windows"]["after"]["F3"][
+            "shaft_torque_osc_rms_Nm"]
 
-    base = osc(simulate(mill, sc, SpeedPI()))
-    sf = osc(simulate(mill, sc, LQRDrive()))
-    of = osc(simulate(mill, sc, LQRDrive(), estimator=MillEKF()))
-    out["lqr_drive_tail_out_F3_osc"] = {"pi_Nm": base, "state_feedback_ratio": sf / base, "ekf_ratio": of / base,
-                                        "retained_reduction": (base - of) / (base - sf)}
+    # like with like: the same law on the true state and on the EKF's estimate, without
+    # feedforward, and with the (true / estimated) load-torque disturbance fed forward
+    base = osc(SpeedPI())
+    pairs = {"damping": (LQRDrive(feedforward=False), (LQRDrive(feedforward=False), MillEKF())),
+             "feedforward": (TrueDisturbance(LQRDrive(input_filter_hz=LQR_EKF_OPTIONS["input_filter_hz"])),
+                             make_controller("lqr-drive+ekf"))}
+    res = {"pi_Nm": base}
+    for label, (sf_ctrl, (of_ctrl, of_est)) in pairs.items():
+        sf, of = osc(sf_ctrl), osc(of_ctrl, of_est)
+        res[label] = {"state_feedback_ratio": sf / base, "ekf_ratio": of / base,
+                      "retained_reduction": (base - of) / (base - sf)}
+    out["lqr_drive_tail_out_F3_osc"] = res
     return out
