@@ -190,6 +190,19 @@ def _timed(fn, repeats: int):
     return statistics.median(walls), min(walls), out
 
 
+def _timed_simulate(model: MillModel, sc, controller, duration: float, repeats: int):
+    """``(median wall, fastest wall, median integration wall, last result)`` of repeated simulate() calls (s)."""
+    integ = []
+
+    def run():
+        rr = simulate(model, sc, controller, dt=DT, n_sub=N_SUB, duration=duration)
+        integ.append(rr.wall_time_s)
+        return rr
+
+    med, fastest, r = _timed(run, repeats)
+    return med, fastest, statistics.median(integ), r
+
+
 def _steady_schedule(model: MillModel, speed_loop: bool) -> np.ndarray:
     sc = get_scenario("steady")
     p = sc.initial_schedule(model)
@@ -225,16 +238,8 @@ def _bench_zero_input(controller, duration: float, repeats: int) -> dict:
     t0 = time.perf_counter()
     r = simulate(model, sc, controller, dt=DT, n_sub=N_SUB, duration=duration)
     first = time.perf_counter() - t0
-    integ = []
-
-    def run():
-        rr = simulate(model, sc, controller, dt=DT, n_sub=N_SUB, duration=duration)
-        integ.append(rr.wall_time_s)
-        return rr
-
-    med, fastest, r = _timed(run, repeats)
-    return {"first_call_s": first, "wall_s": med, "wall_s_fastest": fastest,
-            "integration_wall_s": statistics.median(integ),
+    med, fastest, integ, r = _timed_simulate(model, sc, controller, duration, repeats)
+    return {"first_call_s": first, "wall_s": med, "wall_s_fastest": fastest, "integration_wall_s": integ,
             "status": r.status, "model": model}
 
 
@@ -418,16 +423,9 @@ def _bench_lqr(model: MillModel, duration: float, repeats: int) -> dict:
     sc = get_scenario("steady")
     ctrl, note = _lqr_controller(model)
     simulate(model, sc, ctrl, dt=DT, n_sub=N_SUB, duration=0.05)  # warm-up: load the compiled step
-    loop_walls = []
-
-    def run():
-        rr = simulate(model, sc, ctrl, dt=DT, n_sub=N_SUB, duration=duration)
-        loop_walls.append(rr.wall_time_s)
-        return rr
-
-    wall, wall_fast, r = _timed(run, repeats)
+    wall, wall_fast, loop_wall, r = _timed_simulate(model, sc, ctrl, duration, repeats)
     out = {"controller": getattr(ctrl, "name", type(ctrl).__name__), "note": note, "wall_s": wall,
-           "wall_s_fastest": wall_fast, "loop_wall_s": statistics.median(loop_walls), "status": r.status,
+           "wall_s_fastest": wall_fast, "loop_wall_s": loop_wall, "status": r.status,
            "duration_s": duration}
     t = sc.times(DT, duration)
     N = t.size - 1
