@@ -90,3 +90,17 @@ def test_run_benchmarks_writes_one_document_atomically(tmp_path):
     assert math.isfinite(doc["codegen_step_speedup"]) and "details" not in doc
     assert "missing" in doc["suites"]["nothing"] and "missing" in doc["suites"]["no-function"]
     assert [p.name for p in (tmp_path / "out").iterdir()] == ["bench.json"]  # no temporary left behind
+
+
+@pytest.mark.slow
+def test_same_window_same_ocp_against_do_mpc():
+    """RTI and vibctl's converged IPOPT against do-mpc on the same 60 samples and OCP (slow: do-mpc builds
+    and compiles its collocation NLP, about 1 min)."""
+    pytest.importorskip("do_mpc")
+    from vibctl.benchmarks.nmpc import window_comparison
+
+    w = window_comparison(quick=True, repeats=3)
+    # DESIGN section 5: >= 20x faster than do-mpc's defaults; measured 300-970x on the loaded machine
+    assert w["nmpc_vs_dompc_speedup"] >= 20.0
+    # the same OCP: RTI and IPOPT agree (measured 0.2 N m of a 1 MN m input range)
+    assert w["rti_vs_ipopt_max_input_dev_Nm"] <= 1e-4 * w["dompc_input_range_Nm"]

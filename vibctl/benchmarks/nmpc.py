@@ -73,7 +73,7 @@ from ..scenarios import get_scenario
 from ..signals import oscillation_rms
 from ..simulate import simulate
 
-__all__ = ["bench_nmpc", "full_step_times", "TARGETS"]
+__all__ = ["bench_nmpc", "window_comparison", "full_step_times", "TARGETS"]
 
 TARGETS = {
     "nmpc_drive_step_ms_median": ("<=", 0.3),
@@ -177,8 +177,24 @@ def _machine() -> dict:
             "casadi": ca.__version__, "hpipm_direct": True}
 
 
-def _window_comparison(one, impact, quick: bool, repeats: int) -> dict:
-    """The same OCP on the same samples: vibctl RTI, vibctl IPOPT, do-mpc default, do-mpc best."""
+def window_comparison(quick: bool = True, repeats: int = 1) -> dict:
+    """The same OCP on the same samples: vibctl RTI, vibctl IPOPT, do-mpc default, do-mpc best.
+
+    Parameters
+    ----------
+    quick : a 60-sample window (0.47-0.53 s of ``impact``) instead of 200 samples.
+    repeats : window runs of the RTI (the median of their medians / p99s counts).
+
+    Returns
+    -------
+    dict
+        ``nmpc_window_step_ms_median``, ``ipopt_window_step_ms_median``,
+        ``dompc_drive_step_ms_median``, ``dompc_best_drive_step_ms_median``, the ratios
+        ``nmpc_vs_dompc_speedup``, ``ipopt_vs_dompc_speedup`` (and ``*_best_*``), the
+        input deviations, ``window_s`` and ``details``.
+    """
+    one = build_model(load_preset("csp-f3"))
+    impact = get_scenario("impact")
     win = dataclasses.replace(impact, t_start=WINDOW_START_S, duration=0.06 if quick else 0.2)
     pivot = one.mill.pivot
     out: dict = {"window_s": [win.t_start, win.t_start + win.duration]}
@@ -193,6 +209,8 @@ def _window_comparison(one, impact, quick: bool, repeats: int) -> dict:
         ip_runs.append(_step_ms(ri))
     out["ipopt_window_step_ms_median"], out["ipopt_window_step_ms_p99"] = _median_of_runs(ip_runs)
     out["details"] = {"rti_runs_ms": rti_runs, "ipopt_runs_ms": ip_runs, "ipopt_status": ri.status}
+    # the same OCP: one RTI per sample against the converged NLP, same closed loop
+    out["rti_vs_ipopt_max_input_dev_Nm"] = float(np.max(np.abs(ri[f"{pivot}.torque_trim"] - rn[f"{pivot}.torque_trim"])))
     try:
         from .dompc import DoMPCDrive
 
@@ -297,7 +315,7 @@ def bench_nmpc(quick: bool = False) -> dict:
     _mark("drive")
 
     # --- one window, one OCP: RTI, IPOPT, do-mpc default, do-mpc best ------------------------
-    wc = _window_comparison(one, impact, quick, repeats)
+    wc = window_comparison(quick, repeats)
     out["window_comparison"] = wc.pop("details")
     out.update(wc)
     _mark("window_comparison")
