@@ -123,7 +123,7 @@ def _conditions_kw() -> dict:
     return {"conditions": "field"} if "conditions" in inspect.signature(simulate).parameters else {}
 
 
-def full_step_times(model, scenario, name: str, **sim_kw) -> tuple[np.ndarray, object]:
+def full_step_times(model, scenario, name: str, split: bool = False, **sim_kw):
     """Per-sample wall time (s) of estimator update plus controller call of controller ``name``.
 
     Parameters
@@ -132,22 +132,23 @@ def full_step_times(model, scenario, name: str, **sim_kw) -> tuple[np.ndarray, o
         (for example ``"nmpc-drive+ekf"``); **sim_kw : further :func:`~vibctl.simulate.simulate`
         arguments.
 
+    split : also return the estimator's and the controller's part.
+
     Returns
     -------
     times : (n_samples,) seconds per sample, estimator and controller of the same sample added.
     result : the :class:`~vibctl.simulate.SimResult` of the run.
+    parts : with ``split``, ``(estimator_times, controller_times)`` in s.
     """
     ctrl, est = make_controller(name)
     tc = _Timed(ctrl, "__call__")
     te = None if est is None else _Timed(est, "update")
     r = simulate(model, scenario, tc, estimator=te, **sim_kw)
     c = np.asarray(tc.times_s)
-    if te is None:
-        return c, r
-    e = np.asarray(te.times_s)
+    e = np.zeros_like(c) if te is None else np.asarray(te.times_s)
     if e.size != c.size:
         raise RuntimeError(f"{name}: {e.size} estimator updates for {c.size} controller calls; cannot pair them")
-    return c + e, r
+    return (c + e, r, (e, c)) if split else (c + e, r)
 
 
 def _osc(r, scenario, stand="F3", window="after"):
@@ -253,15 +254,19 @@ def _full_steps(mill, quick: bool, repeats: int) -> dict:
     dur = 0.3 if quick else None  # quick: the first 0.3 s only (no event)
     out = {"ekf_step_conditions": kw.get("conditions", "ideal"), "details": {}}
     for name, key in (("nmpc-drive+ekf", "nmpc_drive_ekf"), ("nmpc-tension+ekf", "nmpc_tension_ekf")):
-        runs, status = [], []
+        runs, est, ctl, status = [], [], [], []
         for _ in range(repeats):
-            st, r = full_step_times(mill, sc, name, duration=dur, **kw)
+            st, r, (te, tc) = full_step_times(mill, sc, name, split=True, duration=dur, **kw)
             runs.append(_step_ms(st))
+            est.append(_step_ms(te))
+            ctl.append(_step_ms(tc))
             status.append(r.status)
         med, p99 = _median_of_runs(runs)
         out[f"{key}_step_ms_median"] = med
         out[f"{key}_step_ms_p99"] = p99
-        out["details"][name] = {"runs_ms": runs, "status": status, "fallbacks": r.solver.get("fallbacks")}
+        out["details"][name] = {"runs_ms": runs, "status": status, "fallbacks": r.solver.get("fallbacks"),
+                                "estimator_ms_median_p99": _median_of_runs(est),
+                                "controller_ms_median_p99": _median_of_runs(ctl)}
     out["nmpc_tension_step_ms_p99"] = out.pop("nmpc_tension_ekf_step_ms_p99")
     return out
 
