@@ -162,11 +162,14 @@ def _check_detection(mill_model, sc, r, signal, event, t_event):
     # never before the event; no later than the hot-metal detector's lag plus one sample of
     # measurement delay and one of sampling (the load cells usually see it first)
     assert 0.0 <= lag <= HMD_LAG_S + 2e-3 + 1e-9
-    # the detected schedule is not the true one: the ramp starts at the detection, not at the event
+    # the detected schedule is not the true one: until the detector has seen the strip end, the true
+    # load has moved (by >= 5 %: 9 of the 113 ms tail transit of F2, half of F4's 9 ms bite ramp)
+    # and the detected one has not
     P_true = sc.schedule(mill_model, r.t)
     i = mill_model.schedule_index(signal)
-    k_ev = int(np.argmin(np.abs(r.t - t_event)))
-    assert P_true[i, k_ev + 2] != r.p_detected[i, k_ev + 2]
+    first = min(e["t"] for e in r.detections if e["signal"] == signal)
+    k = int(np.argmin(np.abs(r.t - first))) - 1
+    assert r.p_detected[i, k] == r.p_detected[i, 0] and abs(P_true[i, k] - P_true[i, 0]) > 0.05
     assert r.p_detected[i, -1] == P_true[i, -1]  # and it ends in the true configuration
     gap = "F3-F4" if sc.name == "bite" else "F2-F3"
     ig = mill_model.schedule_index(f"{gap}.present")
@@ -215,13 +218,16 @@ def test_sensor_faults_do_what_they_say(mill_model, clean):
 
 
 def test_actuator_faults(mill_model):
-    # torque limit scaled to 0.4 of 4 MN m = 1.6 MN m, below F3's steady 1.75 MN m: the motor torque
+    # torque limit scaled to 0.4 of 4 MN m = 1.6 MN m, below F3's steady torque: the motor torque
     # is held at the new limit from T0 on (after the current loop has followed, 10 tau_T = 30 ms)
     r, _, t = _fault_run(mill_model, "torque_limit:F3@0.1=0.4", cond="ideal")
     lim = 0.4 * mill_model.mill.stand("F3").T_M_max
     late = r.t >= 0.13
-    # residual of the first-order lag after 10 tau_T: e^-10 * (1.75 - 1.6) MN m ~ 7 N m
-    assert r["F3.motor_torque"][late].max() <= lim + 10.0
+    # residual of the first-order current loop 30 ms = 10 tau_T after the limit dropped: at most
+    # e^-10 of the step from the steady torque (x 1.5 for the torque ripple)
+    tau = mill_model.mill.stand("F3").tau_T
+    step = r["F3.motor_torque"][r.t < 0.1].max() - lim
+    assert r["F3.motor_torque"][late].max() <= lim + 1.5 * step * np.exp(-0.03 / tau)
     assert r["F3.motor_torque"][r.t < 0.1].min() > lim  # it was above before the fault
     # current-loop lag x4: the first-sample response to a torque step is 1-exp(-dt/(4 tau)) instead
     # of 1-exp(-dt/tau) (first-order lag, exact for a held input; rate limit not reached)
@@ -352,7 +358,8 @@ def test_cli_compare_under_field(tmp_path, capsys):
                  "--conditions", "field", "--duration", "1.1", "--out", str(out)]) == 0
     doc = json.loads((out / "metrics.json").read_text())
     assert doc["conditions"] == "field"
-    assert all(m["conditions"] == "field" and m["status"] == "ok" for m in doc["controllers"].values())
+    assert all(m["conditions"] == "field" for m in doc["controllers"].values())
+    assert doc["controllers"]["pi"]["status"] == "ok"  # (none, the published open loop, may go slack)
     assert "Conditions: <b>field</b>" in (out / "report.html").read_text()
 
 

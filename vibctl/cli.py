@@ -34,6 +34,8 @@ def _common(p):
     p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
                    help="override a parameter (repeatable), e.g. F3.K=1.1e7 or E_s=1.2e11")
     p.add_argument("--json", action="store_true", help="machine-readable result on stdout")
+    p.add_argument("--strip-grade", default=None, metavar="NAME",
+                   help="strip steel grade of the rolling-force model (SPA-H, SPHC; default: the preset's)")
 
 
 def _field(p, faults=True):
@@ -88,12 +90,15 @@ def _parser():
     return ap
 
 
-def _model(preset: str, sets):
+def _model(preset: str, sets, strip_grade=None):
     from .model import build_model
     from .params import parse_overrides
     from .presets import load_preset
 
-    return build_model(load_preset(preset, parse_overrides(sets)))
+    ov = parse_overrides(sets)
+    if strip_grade is not None:
+        ov["strip_grade"] = strip_grade
+    return build_model(load_preset(preset, ov))
 
 
 def _field_kw(a) -> dict:
@@ -117,7 +122,7 @@ def _field_kw(a) -> dict:
 def _checked_model(a, fkw):
     from .simulate import plant_model
 
-    model = _model(a.preset, a.set)
+    model = _model(a.preset, a.set, a.strip_grade)
     plant_model(model, fkw["plant_overrides"])  # a bad --plant-set fails before any run
     return model
 
@@ -201,7 +206,7 @@ def cmd_linearize(a):
 
     from .analysis import linearize_document
 
-    model = _model(a.preset, a.set)
+    model = _model(a.preset, a.set, a.strip_grade)
     doc = linearize_document(model, a.scenario, a.controller, a.dt)
     doc.setdefault("conditions", a.conditions)
     if a.json:
