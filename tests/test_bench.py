@@ -63,18 +63,18 @@ def sim():
 
 def test_solve_ivp_slower_at_equal_accuracy(sim):
     # DESIGN section 5: >= 20x against solve_ivp on the Python-called right-hand side at the same
-    # accuracy; measured 93x in the quick form (1 s), 25-125x in full runs depending on load
+    # accuracy; measured 93-100x in the quick form (1 s), 25-141x in full runs depending on load
     assert sim["solve_ivp_speedup"] >= 20.0
     # against the compiled right-hand side solve_ivp needs fewer evaluations than fixed-step RK4:
-    # measured 8.6x; the simulator must stay ahead of solve_ivp's strongest set-up
+    # measured 7.6-9.2x; the simulator must stay ahead of solve_ivp's strongest set-up
     assert sim["solve_ivp_speedup_compiled_rhs"] >= 1.5
 
 
 def test_simulator_accuracy_is_that_of_rk4_at_its_step(sim):
     # 4 RK4 substeps per 1 ms sample on csp-f2-f4 against DOP853 at rtol 1e-13: max scaled error
-    # measured 6.48e-6 (deterministic: same code, same inputs); 1.5x bounds it, and the reference
+    # measured 1.62e-6 (deterministic: same code, same inputs); 1.5x bounds it, and the reference
     # itself must be converged far below that (rtol 1e-12 vs 1e-13)
-    assert sim["vibctl_sim_error"] <= 1.0e-5
+    assert sim["vibctl_sim_error"] <= 2.5e-6
     assert sim["details"]["solve_ivp"]["reference_check"] <= 1e-3 * sim["vibctl_sim_error"]
 
 

@@ -323,10 +323,10 @@ def tail_out_runs(mill_model):
 def test_output_feedback_keeps_80pct_of_the_state_feedback_reduction(tail_out_runs, pair):
     base = tail_out_runs["pi"]
     sf, of = (tail_out_runs[k] for k in pair)
-    assert sf < 0.5 * base  # the state-feedback design reduces F3's oscillation a lot (0.27 / 0.07 of PI)
+    assert sf < 0.5 * base  # the state-feedback design reduces F3's oscillation a lot (0.20 / 0.037 of PI)
     # DESIGN section 5: the output-feedback loop keeps >= 80 % of the state-feedback reduction;
-    # measured 99.5 % (damping only: 0.270 against 0.267 of PI) and 97 % (estimated against true
-    # disturbance fed forward: 0.096 against 0.067 of PI)
+    # measured 99 % (damping only: 0.208 against 0.203 of PI) and 97 % (estimated against true
+    # disturbance fed forward: 0.067 against 0.037 of PI)
     assert (base - of) >= 0.8 * (base - sf)
 
 
