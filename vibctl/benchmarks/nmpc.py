@@ -204,6 +204,7 @@ def window_comparison(quick: bool = True, repeats: int = 1) -> dict:
         rn = simulate(one, win, NMPCDrive(horizon=30, rate_bound=False))
         rti_runs.append(_step_ms(rn))
     out["nmpc_window_step_ms_median"], out["nmpc_window_step_ms_p99"] = _median_of_runs(rti_runs)
+    out["dompc_window_nmpc_step_ms_median"] = out["nmpc_window_step_ms_median"]  # its name in 0.1
     ip_runs, ri = [], None
     for _ in range(1 if quick else 2):
         ri = simulate(one, win, NMPCDrive(horizon=30, rate_bound=False, solver="ipopt"))
@@ -230,6 +231,7 @@ def window_comparison(quick: bool = True, repeats: int = 1) -> dict:
                                    "max_input_dev_from_rti_Nm": float(np.max(np.abs(ud - rn[f"{pivot}.torque_trim"]))),
                                    "max_input_dev_from_ipopt_Nm": float(np.max(np.abs(ud - ri[f"{pivot}.torque_trim"])))}
             if not best:
+                out["dompc_samples"], out["dompc_failures"] = len(d.step_times_s), d.failures
                 out["dompc_vs_nmpc_max_input_dev_Nm"] = out["details"][key]["max_input_dev_from_rti_Nm"]
                 out["ipopt_vs_dompc_max_input_dev_Nm"] = out["details"][key]["max_input_dev_from_ipopt_Nm"]
                 out["dompc_vs_nmpc_max_shaft_torque_dev_Nm"] = float(np.max(np.abs(
