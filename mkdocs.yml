@@ -19,8 +19,12 @@ nav:
   - The model: model.md
   - Scenarios and metrics: scenarios-metrics.md
   - Field conditions: field-conditions.md
+  - Output feedback under field conditions: output-feedback.md
   - Adding a controller: controllers.md
   - Tension channel: tension-channel.md
+  - Exported controllers (C): export.md
+  - Robustness studies: studies.md
+  - Pinning a design in tests: testing.md
   - CLI and file formats: cli.md
   - Notebooks: notebooks.md
   - API reference: api.md

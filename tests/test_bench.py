@@ -104,3 +104,17 @@ def test_same_window_same_ocp_against_do_mpc():
     assert w["nmpc_vs_dompc_speedup"] >= 20.0
     # the same OCP: RTI and IPOPT agree (measured 0.2 N m of a 1 MN m input range)
     assert w["rti_vs_ipopt_max_input_dev_Nm"] <= 1e-4 * w["dompc_input_range_Nm"]
+
+
+@pytest.mark.slow  # two cluster start-ups and 12 closed loops (~25 s on a quiet machine): run with -m slow
+def test_sweep_scaling_quick_form():
+    # the quick form of benchmarks/bench_sweep.py: figures present; no timing threshold (machine load)
+    from vibctl.benchmarks.sweep import bench_sweep
+
+    r = bench_sweep(quick=True)
+    assert r["sweep_cases"] == 6
+    for k in ("sweep_speedup_2_workers", "sweep_wall_s_1_worker", "sweep_wall_s_2_workers", "sweep_case_s_median"):
+        assert math.isfinite(r[k]) and r[k] > 0, (k, r[k])
+    assert r["details"]["results_identical"]  # the engine does not change the physics
+    # two workers really ran cases at the same time (case-seconds per wall second above one worker's)
+    assert r["sweep_parallelism_2_workers"] > 1.2, r["sweep_parallelism_2_workers"]

@@ -8,14 +8,14 @@ times), never the best run.  One module per subject: :mod:`~vibctl.benchmarks.si
 window and one OCP), :mod:`~vibctl.benchmarks.dompc` (that OCP built in do-mpc),
 :mod:`~vibctl.benchmarks.ekf` (EKF step time against a plain filterpy EKF) and
 :mod:`~vibctl.benchmarks.ratios` (the quick same-process speed ratios the test suite
-asserts).  :func:`run_benchmarks` merges the suites into ``OUT/bench.json``; the keys and what
+asserts) and :mod:`~vibctl.benchmarks.sweep` (a sweep on 1 and on 2 Dask workers).  :func:`run_benchmarks` merges the suites into ``OUT/bench.json``; the keys and what
 each assumes are listed in ``benchmarks/README.md``.
 
 Examples
 --------
 >>> from vibctl.benchmarks import SUITES
 >>> [name for name, _, _ in SUITES]
-['simulation', 'nmpc', 'ekf', 'ratios']
+['simulation', 'nmpc', 'ekf', 'ratios', 'sweep']
 """
 from __future__ import annotations
 
@@ -37,7 +37,8 @@ __all__ = ["run_benchmarks", "SUITES", "machine"]
 SUITES = (("simulation", "vibctl.benchmarks.simulation", "bench_simulation"),
           ("nmpc", "vibctl.benchmarks.nmpc", "bench_nmpc"),
           ("ekf", "vibctl.benchmarks.ekf", "bench_ekf"),
-          ("ratios", "vibctl.benchmarks.ratios", "speed_ratios"))
+          ("ratios", "vibctl.benchmarks.ratios", "speed_ratios"),
+          ("sweep", "vibctl.benchmarks.sweep", "bench_sweep"))
 
 
 def machine() -> dict:
