@@ -40,7 +40,7 @@ def test_tail_out_drive_damping_and_output_feedback(tail_out):
     assert _osc(sf) <= 0.35 * _osc(pi)
     assert _osc(of) <= 0.20 * _osc(pi)
     # output feedback keeps >= 80 % of the reduction of the same design on the true state and the
-    # true disturbance (measured 97 %)
+    # true disturbance (measured 93 %)
     sf_ff = tail_out["lqr-drive+true-d"]
     assert (_osc(pi) - _osc(of)) >= 0.8 * (_osc(pi) - _osc(sf_ff))
     # the EKF's shaft-torque estimate: RMS error <= 2 % of the mean shaft torque (measured 0.25 %)

@@ -295,8 +295,7 @@ def tail_out_runs(mill_model):
     Like with like: without feedforward both loops run the same damping law; with feedforward
     the state-feedback loop gets the true load-torque disturbance (``TrueDisturbance``) where
     the output-feedback loop gets the EKF's estimate of it (the registry's ``lqr-drive+ekf``:
-    8-sample lead for the estimate's lag, 50 Hz command filter, which the state-feedback loop
-    gets too).
+    a lead for the estimate's lag, and a command filter, which the state-feedback loop gets too).
     """
     lqr = pytest.importorskip("vibctl.controllers.lqr")
     from vibctl.metrics import compute_metrics
@@ -323,10 +322,10 @@ def tail_out_runs(mill_model):
 def test_output_feedback_keeps_80pct_of_the_state_feedback_reduction(tail_out_runs, pair):
     base = tail_out_runs["pi"]
     sf, of = (tail_out_runs[k] for k in pair)
-    assert sf < 0.5 * base  # the state-feedback design reduces F3's oscillation a lot (0.20 / 0.037 of PI)
+    assert sf < 0.5 * base  # the state-feedback design reduces F3's oscillation a lot (0.20 / 0.042 of PI)
     # DESIGN section 5: the output-feedback loop keeps >= 80 % of the state-feedback reduction;
-    # measured 99 % (damping only: 0.208 against 0.203 of PI) and 97 % (estimated against true
-    # disturbance fed forward: 0.067 against 0.037 of PI)
+    # measured 99 % (damping only: 0.208 against 0.203 of PI) and 93 % (estimated against true
+    # disturbance fed forward: 0.112 against 0.042 of PI)
     assert (base - of) >= 0.8 * (base - sf)
 
 
@@ -429,11 +428,13 @@ def test_step_time_within_budget_and_faster_than_plain_filterpy():
     from vibctl.benchmarks.ekf import bench_ekf
 
     r = bench_ekf(quick=True)
-    # DESIGN target 150 us per step on one stand (measured ~37 us on the loaded machine)
+    # DESIGN target 150 us per step on one stand (measured 86-92 us on the loaded machine, with the
+    # innovation gate, the stale-reading check and the forward prediction of the field EKF)
     assert r["ekf_step_us_median"] <= 150.0
-    # the same data through filterpy's generic EKF, interleaved sample by sample in one process,
-    # so machine load cancels: measured 2.3x; 1.5x leaves a third for the spread of quick runs
-    assert r["ekf_speedup_vs_plain"] >= 1.5
+    # the same data through filterpy's generic EKF (no gate, no stale check), interleaved sample by
+    # sample in one process, so machine load cancels: measured 1.17-1.23x (2.3x before the field
+    # EKF's per-sample checks); the checks must not make the filter slower than the plain one
+    assert r["ekf_speedup_vs_plain"] >= 1.0
 
 
 def test_a_diverged_filter_never_hands_out_a_non_finite_estimate(f3_model):
