@@ -22,6 +22,7 @@ nav:
   - Output feedback under field conditions: output-feedback.md
   - Adding a controller: controllers.md
   - Tension channel: tension-channel.md
+  - Your own mill: own-mill.md
   - Exported controllers (C): export.md
   - Robustness studies: studies.md
   - Pinning a design in tests: testing.md

@@ -35,8 +35,8 @@ from .sensors import SensorModel, Sensors, measurement_names, sensor_model
 from .stepping import BLOCK, _block_function, _run_blocks, compiled_step, evaluate_outputs  # noqa: F401 (re-exported)
 from .trim import Trim, trim
 
-__all__ = ["SensorModel", "Sensors", "Estimator", "SimResult", "simulate", "measurement_names", "evaluate_outputs",
-           "slack_events", "plant_model", "CONDITIONS", "STATUS_SEVERITY"]
+__all__ = ["SensorModel", "Sensors", "Estimator", "SimResult", "simulate", "check_run_args", "measurement_names",
+           "evaluate_outputs", "slack_events", "plant_model", "CONDITIONS", "STATUS_SEVERITY"]
 
 CONDITIONS = ("ideal", "field")
 # worst first: the status of a run names the worst event that happened
@@ -91,6 +91,7 @@ class SimResult:
     detections: list = field(default_factory=list)  # field: detected events ``{"event", "signal", "t", "source"}``
     p_detected: np.ndarray | None = field(default=None, repr=False)  # field: detected schedule per sample
     design_model: MillModel | None = field(default=None, repr=False)
+    sample_time_s: float | None = None  # the controller sample time (kept for runs cut to one sample)
 
     def __getitem__(self, name: str) -> np.ndarray:
         try:
@@ -100,6 +101,9 @@ class SimResult:
 
     @property
     def dt(self) -> float:
+        """Sample time in s."""
+        if self.sample_time_s is not None:
+            return float(self.sample_time_s)
         return float(self.t[1] - self.t[0])
 
     def to_dataframe(self):
@@ -119,13 +123,19 @@ class SimResult:
 
 def slack_events(model: MillModel, signals: dict, P: np.ndarray, t: np.ndarray) -> list[dict]:
     """Strip-slack events: tension of an established strip (one that reached half its set point
-    since the gap filled, present >= 50 ms) at or below 0.1 % of the set point."""
+    since the gap filled, present >= 50 ms) at or below 0.1 % of the set point.
+
+    Not while a strip end crosses the roll gap of either stand of the span (its load below 1,
+    e.g. the tail's transit at tail-out): the emptying stand's spindle unwinds and overspeeds the
+    roll, and the span's tension collapsing then is the strip's end, not a slack strip."""
     events = []
     k = np.arange(t.size)
     dt = float(t[1] - t[0]) if t.size > 1 else 1.0
     for g in model.mill.gaps:
         sig = signals[f"{g.name}.tension"]
-        pres = P[model.schedule_index(f"{g.name}.present")] > 0.5
+        ends = ((P[model.schedule_index(f"{g.upstream}.load")] < 1.0 - 1e-9)
+                | (P[model.schedule_index(f"{g.downstream}.load")] < 1.0 - 1e-9))
+        pres = (P[model.schedule_index(f"{g.name}.present")] > 0.5) & ~ends
         gap_start = np.maximum.accumulate(np.where(pres, -1, k))  # last sample without strip
         run = np.where(pres, k - gap_start, 0)
         hit = np.maximum.accumulate(np.where(pres & (sig >= 0.5 * g.sigma_ref), k, -1))
@@ -161,17 +171,50 @@ def plant_model(model: MillModel, plant_overrides=None) -> MillModel:
     return model._cache[key]
 
 
-def _check_args(dt, n_sub, seed, duration, conditions):
+def _number(name: str, v, unit: str = "") -> float:
+    if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, float, np.integer, np.floating)):
+        raise TypeError(f"{name} must be a number{' in ' + unit if unit else ''}, got {type(v).__name__} {v!r}")
+    return float(v)
+
+
+def check_run_args(model, scenario, dt: float = 1e-3, n_sub: int = 4, duration: float | None = None,
+                   seed: int = 0, x0=None, conditions: str = "ideal") -> None:
+    """Check the arguments of :func:`simulate` before any work (types, ranges, ``x0`` length).
+
+    Raises ``TypeError`` for a wrong type and
+    :class:`~vibctl.params.ParameterError` for a value out of range; both name the
+    argument and what is expected.
+    """
+    if not isinstance(model, MillModel):
+        raise TypeError(f"model must be a MillModel from vibctl.model.build_model, got {type(model).__name__}")
+    if not isinstance(scenario, Scenario):
+        raise TypeError(f"scenario must be a Scenario (vibctl.scenarios.get_scenario or Scenario(...)), "
+                        f"got {type(scenario).__name__} {scenario!r}")
+    dt = _number("dt", dt, "s")
     if not (np.isfinite(dt) and 1e-4 <= dt <= 0.05):
         raise ParameterError(f"dt={dt!r} s out of range; valid [1e-4, 0.05] s")
-    if not (isinstance(n_sub, int) and 1 <= n_sub <= 100):
+    if not (isinstance(n_sub, (int, np.integer)) and not isinstance(n_sub, bool) and 1 <= n_sub <= 100):
         raise ParameterError(f"n_sub={n_sub!r} out of range; valid integer [1, 100]")
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or not 0 <= seed < 2**63:
         raise ParameterError(f"seed={seed!r} must be an integer in [0, 2**63)")
-    if duration is not None and not (np.isfinite(duration) and 0 < duration <= 600):
-        raise ParameterError(f"duration={duration!r} s out of range; valid (0, 600] s")
+    if duration is not None:
+        duration = _number("duration", duration, "s")
+        if not (np.isfinite(duration) and 0 < duration <= 600):
+            raise ParameterError(f"duration={duration!r} s out of range; valid (0, 600] s")
+        if duration < dt:
+            raise ParameterError(f"duration={duration:g} s is shorter than one sample (dt={dt:g} s)")
     if conditions not in CONDITIONS:
         raise ParameterError(f"conditions={conditions!r} unknown; valid: {', '.join(CONDITIONS)}")
+    if x0 is not None:
+        try:
+            x0 = np.asarray(x0, dtype=float)
+        except (TypeError, ValueError):
+            raise TypeError(f"x0 must be a vector of {model.nx} numbers (model.state_names), got {x0!r}") from None
+        if x0.shape != (model.nx,):
+            raise ParameterError(f"x0 has shape {x0.shape}; expected ({model.nx},): one value per model.state_names")
+        if not np.all(np.isfinite(x0)):
+            raise ParameterError("x0 must be finite")
+    scenario.check(model)
 
 
 def _stepper(plant: MillModel, dt: float, n_sub: int, faults: FaultInjector):
@@ -237,9 +280,12 @@ def simulate(model: MillModel, scenario: Scenario, controller, estimator=None, *
     ------
     ParameterError : a bad argument, or a state-feedback controller under ``field``.
     """
-    _check_args(dt, n_sub, seed, duration, conditions)
+    check_run_args(model, scenario, dt=dt, n_sub=n_sub, duration=duration, seed=seed, x0=x0, conditions=conditions)
+    if isinstance(controller, str) or not all(hasattr(controller, a) for a in ("reset", "speed_loop", "__call__")):
+        raise TypeError(f"controller must be a controller object (name, speed_loop, reset, __call__), got "
+                        f"{type(controller).__name__} {controller!r}; for a name use "
+                        "vibctl.registry.make_controller(name)")
     field_ = conditions == "field"
-    scenario.check(model)
     if field_ and estimator is None and not getattr(controller, "measurement_only", False):
         name = getattr(controller, "name", type(controller).__name__)
         raise ParameterError(f"{name} reads the true state; under --conditions field use {name}+ekf "
@@ -428,4 +474,4 @@ def simulate(model: MillModel, scenario: Scenario, controller, estimator=None, *
                      events=events, wall_time_s=wall, conditions=conditions, plant_overrides=dict(plant_overrides or {}),
                      sensors=sm, faults=tuple(str(f) for f in fault_list),
                      detections=list(det.events) if det else [], p_detected=P_obs if field_ else None,
-                     design_model=model)
+                     design_model=model, sample_time_s=float(dt))

@@ -85,7 +85,7 @@ def _run_suite(module: str, func: str, quick: bool) -> dict:
     return dict(res) if isinstance(res, dict) else {"error": f"{module}.{func} returned {type(res).__name__}"}
 
 
-def run_benchmarks(out_dir, quick: bool = False, suites=SUITES) -> dict:
+def run_benchmarks(out_dir, quick: bool = False, suites=SUITES, quiet: bool = False) -> dict:
     """Run every benchmark suite and write ``out_dir/bench.json`` atomically.
 
     The scalar figures of all suites sit at the top level of the document
@@ -98,6 +98,7 @@ def run_benchmarks(out_dir, quick: bool = False, suites=SUITES) -> dict:
     out_dir : folder (created if needed).
     quick : short runs in every suite that supports it (figures indicative only).
     suites : ``(name, module, function)`` triples to run (default :data:`SUITES`).
+    quiet : no progress on stderr (it is shown only on a terminal anyway).
 
     Returns
     -------
@@ -106,7 +107,10 @@ def run_benchmarks(out_dir, quick: bool = False, suites=SUITES) -> dict:
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    answers = {name: _run_suite(module, func, quick) for name, module, func in suites}
+    from ..progress import progress
+
+    answers = {name: _run_suite(module, func, quick)
+               for name, module, func in progress(suites, desc="bench", quiet=quiet, label=lambda s: s[0])}
     doc: dict = {}
     for res in answers.values():
         for k, v in res.items():
