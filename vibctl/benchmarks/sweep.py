@@ -28,7 +28,7 @@ TARGET_SPEEDUP = 1.6
 
 def sweep_spec(quick: bool = False):
     """The benchmark sweep (see the module docstring)."""
-    from .study import StudySpec, parse_vary
+    from ..study import StudySpec, parse_vary
 
     n = 3 if quick else 6
     return StudySpec("csp-f2-f4", "tail-out", ["pi", "lqr-drive"], vary=[parse_vary(f"F3.K=0.85:1.15:{n}")],
@@ -50,7 +50,7 @@ def bench_sweep(quick: bool = False) -> dict:
         ``sweep_case_s_median``, ``sweep_cases``, ``sweep_startup_s_2_workers``, ``targets``,
         ``details`` (both summaries, load average).
     """
-    from .study import build_cases, run_study
+    from ..study import build_cases, run_study
 
     cases = build_cases(sweep_spec(quick))
     runs = {}
