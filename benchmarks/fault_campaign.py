@@ -16,7 +16,7 @@ Preset ``csp-f2-f4``, scenario ``tail-out`` (the tail leaves F2 at 4.78 s; run 3
 * actuator saturation: the plant's F3 torque limit at 1.05 x its trim motor torque for the
   whole run (the design believes the nominal limit), so every damping trim beyond 5 % saturates;
 * solver time-out (NMPC designs): ``time_budget`` 20 us per sample, below any real step, so
-  every late step falls back to the shifted plan (needs ``NAME:KEY=VALUE`` controller settings).
+  every late step falls back to the shifted plan (``NAME:time_budget=...`` controller setting).
 
 Reported (``DIR/campaign.json``, and the study's ``results.*``/``report.html``): faults tried,
 runs ending ``ok`` or with a named status, non-finite commands (the simulator's
