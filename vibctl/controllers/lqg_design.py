@@ -11,9 +11,8 @@ applied over sample ``k+1``: the input filter's state, so the gain was
 designed for it).
 
 * :func:`kalman_design`: the steady-state Kalman gain of the EKF's linearized
-  model at a trim (``scipy.linalg.solve_discrete_are``), optionally with
-  loop-transfer recovery (fictitious noise ``ltr`` on the controlled inputs,
-  Doyle-Stein): the gain the EKF converges to at that operating point;
+  model at a trim (``scipy.linalg.solve_discrete_are``): the gain the EKF
+  converges to at that operating point;
 * :func:`output_feedback_loop`: the discrete closed loop of plant, measurement
   delay, estimator (update and forward prediction), LQR (input filter,
   integrals, shaft-torque filters, tooth-line feedforward of the disturbance
@@ -78,7 +77,7 @@ class KalmanDesign:
 
 
 def kalman_design(model, tr, dt: float = 1e-3, tuning=None, sensors=None, y_names=None,
-                  ltr: float = 0.0, inputs=None, states=None) -> KalmanDesign:
+                  states=None) -> KalmanDesign:
     """Steady-state Kalman gain of :class:`~vibctl.estimation.MillEKF` linearized at ``tr``.
 
     Parameters
@@ -88,9 +87,6 @@ def kalman_design(model, tr, dt: float = 1e-3, tuning=None, sensors=None, y_name
     tuning : :class:`~vibctl.estimation.EKFTuning` (default tuning).
     sensors : :class:`~vibctl.simulate.SensorModel` (default sensors).
     y_names : readings (default :func:`vibctl.simulate.measurement_names`).
-    ltr : loop-transfer recovery: fictitious white noise on ``inputs``, standard
-        deviation ``ltr`` times 5 % of the stand's rated torque per sample (>= 0).
-    inputs : input names the recovery noise enters (default the torque trims).
     states : indices of the plant states in the design (default: the states active under
         ``tr.p``; a gap without strip is decoupled and left out, with its readings).
 
@@ -112,8 +108,6 @@ def kalman_design(model, tr, dt: float = 1e-3, tuning=None, sensors=None, y_name
     from ..linearize import linearize
     from ..simulate import measurement_names
 
-    if not (np.isfinite(ltr) and ltr >= 0):
-        raise ParameterError(f"ltr={ltr!r} out of range; valid [0, inf)")
     tuning = tuning or EKFTuning()
     y_names = tuple(measurement_names(model) if y_names is None else y_names)
     lin = linearize(model, tr)
@@ -131,12 +125,6 @@ def kalman_design(model, tr, dt: float = 1e-3, tuning=None, sensors=None, y_name
         H[i, pos[model.index(n)]] = 1.0
     sel = np.concatenate([idx, model.nx + np.arange(ns)])
     Q = process_noise(model, tuning, dt)[np.ix_(sel, sel)]
-    if ltr > 0:
-        names = [f"{s}.torque_trim" for s in model.stands] if inputs is None else list(inputs)
-        for n in names:
-            owner = n.split(".")[0]
-            g = Gamma[:, model.input_index(n)] * (ltr * 0.05 * model.mill.stand(owner).T_M0)
-            Q = Q + np.outer(g, g)
     R = measurement_noise(model, y_names, sensors, dt)
     # scaled coordinates: the SI problem spans many decades
     sc = np.sqrt(np.maximum(np.diag(Q), 1e-300))
@@ -471,8 +459,8 @@ class OutputFeedbackTuning:
 
     ``ratio`` is the predicted oscillation ratio to ``pi`` at the tooth lines (RMS over the
     lines of :func:`load_disturbance_gain`, closed / open loop), ``noise_Nm`` the predicted
-    torque-trim noise above the corner (:func:`input_noise_rms`), ``zeta`` the damping ratio of
-    the target stand's torsional mode in the loop; ``table`` every evaluated point as
+    torque-trim noise above the corner (:func:`input_noise_rms`), ``zeta`` the smallest damping
+    ratio of the loop's modes in which the target stand's twist takes part; ``table`` every evaluated point as
     ``(input_filter_hz, feedforward_lead, load_rw_gain, ratio, noise_Nm, zeta)``.
     """
 
@@ -494,8 +482,9 @@ def tune_output_feedback(model, tr, noise_trim=None, noise_limit_Nm: float = 40e
     For every combination the LQR (with the input filter designed in) and the
     Kalman filter are designed, the output-feedback loop with both delays is
     formed, and the point is kept if its predicted torque-trim noise is at most
-    ``noise_limit_Nm`` and the target stand's torsional mode has ``zeta >=
-    zeta_min``; of those, the one with the smallest predicted tooth-line
+    ``noise_limit_Nm`` and every 5-60 Hz mode in which the target stand's twist
+    takes part (participation >= 5 %) has ``zeta >= zeta_min``, at both
+    operating points; of those, the one with the smallest predicted tooth-line
     oscillation ratio to ``pi`` wins (DESIGN section 5: noise <= 50 kN m, ratio <= 0.35).
 
     Parameters
@@ -521,7 +510,7 @@ def tune_output_feedback(model, tr, noise_trim=None, noise_limit_Nm: float = 40e
         If no candidate meets the noise limit and the damping.
     """
     from ..estimation import EKFTuning
-    from .lqr_design import design_drive, tooth_lines, torsional_mode_cl
+    from .lqr_design import design_drive, min_damping_cl, tooth_lines
 
     noise_trim = tr if noise_trim is None else noise_trim
     table = []
@@ -529,7 +518,10 @@ def tune_output_feedback(model, tr, noise_trim=None, noise_limit_Nm: float = 40e
     for fhz in input_filters_hz:
         d = design_drive(model, tr, q=q, input_filter_hz=fhz, feedforward="cancel")
         dn = d if noise_trim is tr else design_drive(model, noise_trim, q=q, input_filter_hz=fhz, feedforward="cancel")
-        zeta = float(torsional_mode_cl(d).zeta)  # the loop's torsional eigenvalue (separation)
+        # the loop's plant eigenvalues are the LQR's (separation): the smallest damping ratio of the
+        # band's modes in which the target stand's twist takes part (>= 5 %), at both operating
+        # points (two modes may share the twist almost equally)
+        zeta = float(min(min_damping_cl(d), min_damping_cl(dn)))
         lines = tooth_lines(model, [d.stand]) / (2 * math.pi)
         if lines.size == 0:
             raise ParameterError(f"{d.stand}.kappa = 0: no tooth lines to tune the feedforward on")
