@@ -397,8 +397,8 @@ def test_kq_path_is_weak_within_the_tension_band():
                      np.mean(r["F3-F4.tension"][after]))
     rise = res[False][1] - res[False][0]
     taken_back = (res[False][1] - res[True][1]) / rise
-    assert res[True][2] > res[False][2]  # the front tension went up (measured +3.6 MPa by 5.3-5.8 s)
-    # measured 2.5 % of the rise; the quasi-static bound is 0.3 * 6 / (0.7 * 60) = 4.3 %
+    assert res[True][2] > res[False][2]  # the front tension went up (measured +3.8 MPa over 5.3-5.8 s)
+    # measured 3.0 % of the rise; the quasi-static bound is 0.3 * 6 / (0.7 * 60) = 4.3 %
     assert 0.0 < taken_back < 0.10
 
 
