@@ -50,6 +50,14 @@ def controller_names() -> tuple[str, ...]:
 EKF_LOAD_RW_GAIN = 5.0
 LQG_LOAD_RW_GAIN = 1.0
 LQR_EKF_OPTIONS = {"q": 2.0, "feedforward_lead": 11, "input_filter_hz": 26.0}
+# nmpc-drive on the EKF's estimate: a costlier input rate (the estimate's noise would otherwise
+# drive the trim bang-bang between its bounds) and a lighter twist-rate weight; the tooth-line
+# states of the disturbance model advanced by 10 samples against the lag of the EKF's random-walk
+# load-torque estimate; the neighbouring tensions predicted with a soft floor at 30 % of their set
+# points.  Measured under field conditions, csp-f2-f4 tail-out, F3 after the event / pi on the
+# same plant, seed 0: 0.049 (benchmarks/bench_nmpc_field.py, with the mismatched plants).
+NMPC_EKF_OPTIONS = {"weights": {"input_rate": (1.0, 7e3), "twist_rate": (1.0, 0.01)}, "line_lead": 10.0,
+                    "tension_floor": 0.3, "qp_tol": 1e-6}
 
 
 def _ekf_gain(base: str) -> float:
@@ -151,6 +159,12 @@ def controller_settings(name: str) -> dict[str, object]:
     if est == "ekf":
         if base.startswith("lqr-") and base != "lqr-tension":
             out.update(LQR_EKF_OPTIONS)
+        if base == "nmpc-drive":
+            for k, v in NMPC_EKF_OPTIONS.items():
+                if isinstance(v, dict):
+                    out.update({f"{k}.{f}": x for f, x in v.items()})
+                else:
+                    out[k] = v
         from .estimation import EKFTuning
 
         for f in dataclasses.fields(EKFTuning):
@@ -243,6 +257,8 @@ def _build(name: str, settings: dict):
     kw: dict[str, object] = {}
     if est == "ekf" and base.startswith("lqr-") and base != "lqr-tension":
         kw.update(LQR_EKF_OPTIONS)
+    if est == "ekf" and base == "nmpc-drive":
+        kw.update({k: (dict(v) if isinstance(v, dict) else v) for k, v in NMPC_EKF_OPTIONS.items()})
     groups: dict[str, dict] = {}
     for k, v in settings.items():
         parent, dot, field = k.partition(".")
@@ -261,7 +277,8 @@ def _build(name: str, settings: dict):
 
             table = nmpc.DRIVE_WEIGHTS if base == "nmpc-drive" else nmpc.TENSION_WEIGHTS
             # one number: the weight at the default scale; two (w;scale): both
-            kw["weights"] = {f: (v if isinstance(v, tuple) else (float(v), table[f][1])) for f, v in fields.items()}
+            kw["weights"] = {**kw.get("weights", {}),
+                             **{f: (v if isinstance(v, tuple) else (float(v), table[f][1])) for f, v in fields.items()}}
         else:
             kw[parent] = fields
     try:
