@@ -214,7 +214,7 @@ def test_nmpc_tension_better_than_pi(mill_model):
         assert dev <= dev_p
     for i, n in enumerate(c.pm.u_names):
         assert np.all(np.abs(r[n]) <= c.pm.u_ub[i] + 1e-6)
-    # DESIGN target: median step <= 2 ms (measured 0.53 ms on the loaded machine; the median is
+    # DESIGN target: median step <= 2 ms (measured 0.5-0.9 ms on the loaded machine; the median is
     # robust to the preemption spikes that load adds)
     assert c.stats()["nmpc_step_ms_median"] <= 2.0
 
