@@ -398,7 +398,12 @@ def test_ctrl_c_is_one_line_and_130(tmp_path):
     p = subprocess.Popen([sys.executable, "-m", "vibctl", "compare", "--preset", "csp-f2-f4", "--scenario",
                           "tail-out", "--controllers", "lqr-drive,lqr-tension", "--out", str(tmp_path / "o")],
                          stderr=subprocess.PIPE, text=True)
-    time.sleep(4.0)  # inside the runs (imports and the first design take longer than this)
+    # interrupt inside the run: the staging folder appears once main() has checked --out, before any
+    # design or simulation (polling, not a fixed sleep, so a loaded machine cannot interrupt the imports)
+    deadline = time.monotonic() + 120.0
+    while not list((tmp_path / "o").glob(".staging-*")) and time.monotonic() < deadline and p.poll() is None:
+        time.sleep(0.05)
+    time.sleep(0.5)
     p.send_signal(signal.SIGINT)
     _, err = p.communicate(timeout=60)
     assert p.returncode == 130 and _one_line(err) == "vibctl: interrupted"
