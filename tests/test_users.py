@@ -398,7 +398,12 @@ def test_ctrl_c_is_one_line_and_130(tmp_path):
     p = subprocess.Popen([sys.executable, "-m", "vibctl", "compare", "--preset", "csp-f2-f4", "--scenario",
                           "tail-out", "--controllers", "lqr-drive,lqr-tension", "--out", str(tmp_path / "o")],
                          stderr=subprocess.PIPE, text=True)
-    time.sleep(4.0)  # inside the runs (imports and the first design take longer than this)
+    # interrupt inside the run: the staging folder appears once main() has checked --out, before any
+    # design or simulation (polling, not a fixed sleep, so a loaded machine cannot interrupt the imports)
+    deadline = time.monotonic() + 120.0
+    while not list((tmp_path / "o").glob(".staging-*")) and time.monotonic() < deadline and p.poll() is None:
+        time.sleep(0.05)
+    time.sleep(0.5)
     p.send_signal(signal.SIGINT)
     _, err = p.communicate(timeout=60)
     assert p.returncode == 130 and _one_line(err) == "vibctl: interrupted"
@@ -531,3 +536,20 @@ def test_output_feedback_closed_loop_matches_the_design_tools(f3_model):
     loop = output_feedback_loop(f3_model, c.design, meas_delay_steps=0, comp_delay_steps=0,
                                 feedforward_lead=c.feedforward_lead, tuning=e.tuning)
     np.testing.assert_allclose(mine, load_disturbance_gain(loop, f3_model, f, stand="F3"), rtol=1e-9)
+
+
+def test_sweep_takes_the_same_controller_lists(tmp_path, capsys):
+    # NAME:KEY=VALUE,... lists as in compare; a duplicate or an unknown key stops before any case runs
+    base = ["sweep", "--preset", "csp-f3", "--scenario", "impact", "--vary", "F3.K=0.9:1.1:2", "--out", tmp_path / "s"]
+    rc, _, err = _cli(base + ["--controllers", "pi,lqr-drive:q=2,weights.input=2,pi"], capsys)
+    assert rc == 2 and "pi given twice" in _one_line(err)
+    rc, _, err = _cli(base + ["--controllers", "pi,lqr-drive:q=2,qq=1"], capsys)
+    assert rc == 2 and "unknown setting 'qq'" in _one_line(err)
+
+
+def test_field_rejects_state_feedback_before_any_run(tmp_path, capsys):
+    t0 = time.perf_counter()
+    rc, _, err = _cli(["compare", "--preset", "csp-f2-f4", "--scenario", "tail-out", "--controllers",
+                       "pi,lqr-drive:q=2", "--conditions", "field", "--out", tmp_path / "o"], capsys)
+    assert rc == 2 and "use lqr-drive+ekf:q=2" in _one_line(err)
+    assert time.perf_counter() - t0 < 10 and not (tmp_path / "o").exists()  # pi did not run first
