@@ -17,7 +17,7 @@ $(STAMP): pyproject.toml
 venv: $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/vibctl compare --preset csp-f2-f4 --scenario tail-out --controllers pi,lqr-drive,lqr-tension --out out/demo
+	$(BIN)/vibctl compare --preset csp-f2-f4 --scenario tail-out --conditions field --controllers pi,lqr-drive+ekf,nmpc-drive+ekf,lqr-tension+ekf --out out/demo
 	@echo "report: out/demo/report.html"
 
 test: $(STAMP)
