@@ -144,6 +144,24 @@ def test_field_export_with_sensor_fault_matches_python(f3_model, tmp_path):
 
 
 @needs_cc
+def test_field_export_with_frozen_sensor_matches_python(f3_model, tmp_path):
+    """Field conditions with the motor-torque reading frozen for 50 ms at 4.5 s: the C step skips the
+    repeated readings as the Python filter does (a reading equal bit for bit to the previous one on
+    ``stale_samples`` = 2 samples), counts the same number, and the commands stay equal."""
+    export_controller(f3_model, "lqr-drive+ekf", tmp_path, scenario="tail-out", conditions="field")
+    c = load(tmp_path)
+    ctrl, est = make_controller("lqr-drive+ekf")
+    pair = ShadowPair(c, ctrl, est)
+    r = simulate(f3_model, get_scenario("tail-out"), pair, conditions="field", seed=3,
+                 faults=("stuck:F3.motor_torque@4.5+0.05",))
+    assert r.status == "ok"
+    # 50 samples frozen: the first repeat is news-free but not yet stale, the other 49 are skipped
+    # (a healthy noisy reading never repeats bit for bit, so nothing else is counted)
+    assert c.counters()["rejected"] == est.stats()["rejected_measurements"] >= 40
+    assert np.max(pair.diff) <= 1e-6 * 4e6
+
+
+@needs_cc
 def test_configuration_without_gain_falls_back(mill_model, tmp_path):
     """A schedule naming a strip configuration no pass of the preset has (F3 empty between two
     loaded stands) keeps the previous gain: FALLBACK once the debounce (2 samples) has passed."""

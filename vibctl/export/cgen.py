@@ -14,6 +14,7 @@ import re
 import casadi as ca
 import numpy as np
 
+from ..estimation import GATE_MS_RATE
 from ..params import ParameterError
 
 __all__ = ["c_identifier", "generated_numerics", "c_array", "header_text", "source_text"]
@@ -153,7 +154,10 @@ def state_fields(cname: str, has_ekf: bool, sz, nf: int, work: dict, np_: int, e
               f"  double s_innov[{ekf['ny']}];",
               f"  double tff[{sz.ns}];",
               "  double nis;              /* normalised innovation squared of the last update */",
+              f"  double y2[{ekf['ny']}];       /* running mean square of the accepted innovations (gate scale floor) */",
               f"  int streak[{ekf['ny']}];      /* consecutive gate rejections per reading */",
+              f"  double y_last[{ekf['ny']}];   /* last finite reading (frozen-sensor detection) */",
+              f"  int same[{ekf['ny']}];        /* consecutive samples the reading repeated bit for bit */",
               "  int n_hist;",
               "  int have_prev;",
               "  long rejected;           /* readings rejected by the innovation gate */"]
@@ -340,6 +344,8 @@ INIT_EKF = """\
   memcpy(s->z, Z_INIT_, sizeof s->z);
   memcpy(s->zf, Z_INIT_, sizeof s->zf);
   memcpy(s->P, P0_, sizeof s->P);
+  memcpy(s->y2, R_DIAG_, sizeof s->y2);
+  for (i = 0; i < NY_; ++i) s->y_last[i] = NAN;
   s->have_prev = 0;
   s->n_hist = 0;"""
 
@@ -377,23 +383,25 @@ STEP_EKF = """\
       n_ok += ok;
     }}
     if (n_ok < NY_) {{ s->missing_samples++; status = {CN}_FALLBACK; }}
+#if STALE_SAMPLES_ > 0
+    for (i = 0; i < NY_; ++i) {{ /* a reading repeated bit for bit STALE_SAMPLES_ times running is a frozen sensor */
+      int ok = mask[i] > 0.5;
+      s->same[i] = (ok && y[i] == s->y_last[i]) ? s->same[i] + 1 : 0;
+      if (ok) s->y_last[i] = y[i];
+      if (s->same[i] >= STALE_SAMPLES_) {{ s->rejected++; mask[i] = 0.0; n_ok--; status = {CN}_FALLBACK; }}
+    }}
+#endif
 #if HAS_GATE_
-    if (n_ok > 0) {{ /* chi-square gate per reading; a channel rejected GATE_RESET_ times running is re-opened */
-      s->arg[0] = s->z; s->arg[1] = s->P; s->arg[2] = yc; s->res[0] = s->innov; s->res[1] = s->s_innov;
+    if (n_ok > 0) {{ /* chi-square gate per reading; rejected GATE_RESET_ times running it is a real change: accepted */
+      s->arg[0] = s->z; s->arg[1] = s->P; s->arg[2] = yc; s->arg[3] = s->y2; s->res[0] = s->innov; s->res[1] = s->s_innov;
       {cname}_ekf_gate(s->arg, s->res, s->iw, s->w_work, 0);
       for (i = 0; i < NY_; ++i) {{
-        int bad = mask[i] > 0.5 && !(s->innov[i] * s->innov[i] <= GATE_ * s->s_innov[i]);
+        double e2 = s->innov[i] * s->innov[i];
+        int bad = mask[i] > 0.5 && !(e2 <= GATE_ * s->s_innov[i]);
         int lost = bad && s->streak[i] + 1 >= GATE_RESET_;
         s->streak[i] = bad ? s->streak[i] + 1 : 0;
-        if (lost) {{
-          int c = H_IDX_[i];
-          for (k = 0; k < NZ_; ++k) {{
-            int a = k > c ? k : c, b = k > c ? c : k, e = b * NZ_ - b * (b - 1) / 2 + (a - b);
-            s->P[e] = (k == c) ? P0_[e] : 0.0;
-          }}
-          s->streak[i] = 0;
-          bad = 0;
-        }}
+        if (lost) {{ s->streak[i] = 0; bad = 0; }}
+        if (mask[i] > 0.5 && !bad) s->y2[i] += GATE_MS_RATE_ * (e2 - s->y2[i]);
         if (bad) {{ s->rejected++; mask[i] = 0.0; n_ok--; status = {CN}_FALLBACK; }}
       }}
     }}
@@ -459,15 +467,17 @@ def source_text(cname, controller, preset, version, numerics, tables, has_ekf, e
         e = ekf_data
         tab.append(c_array("double", "Z_INIT_", e["z0"]))
         tab.append(c_array("double", "P0_", e["P0_lower"]))
+        tab.append(c_array("double", "R_DIAG_", e["r_diag"]))
         tab.append(c_array("double", "ZREF_", e["zref"]))
         tab.append(c_array("double", "BOUND_", np.where(np.isfinite(e["bound"]), e["bound"], 1e300)))
-        tab.append(c_array("int", "H_IDX_", e["h_index"]))
         if e["auto"]:
             tab.append(c_array("int", "IUT_", e["iuT"]))
             tab.append(c_array("int", "IXI_", e["ixI"]))
         ekf_defs = "\n".join([f"#define DELAY_ {e['delay']}", f"#define HAS_AUTO_ {int(e['auto'])}",
                               f"#define I_SL_ {e['i_sl']}", f"#define HAS_GATE_ {int(e['gate'] is not None)}",
-                              f"#define GATE_ {_lit(e['gate'] or 0.0)}", f"#define GATE_RESET_ {e['gate_reset']}"])
+                              f"#define GATE_ {_lit(e['gate'] or 0.0)}", f"#define GATE_RESET_ {e['gate_reset']}",
+                              f"#define GATE_MS_RATE_ {_lit(GATE_MS_RATE)}",
+                              f"#define STALE_SAMPLES_ {int(e['stale_samples'] or 0)}"])
     else:
         tab.append(c_array("double", "ZERO_D_", np.zeros(sz.ns)))
     rows = []

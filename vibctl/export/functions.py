@@ -89,15 +89,20 @@ def ekf_mean(step_sx: ca.Function, name: str) -> ca.Function:
 
 
 def ekf_gate(h_index, R: np.ndarray, nz: int, name: str) -> ca.Function:
-    """``(z, P, y) -> (innov, s)``: innovation ``y - z[h]`` and its variance ``P_hh + R_hh`` per reading
-    (the chi-square gate of :class:`~vibctl.estimation.MillEKF` compares ``innov**2`` with ``gate * s``)."""
+    """``(z, P, y, y2) -> (innov, scale)``: innovation ``y - z[h]`` and the gate's scale per reading.
+
+    The scale is the innovation variance ``P_hh + R_hh`` or, when larger, ``y2``, the running
+    mean square of the reading's accepted innovations; the chi-square gate of
+    :class:`~vibctl.estimation.MillEKF` compares ``innov**2`` with ``gate * scale``."""
     h_index = [int(i) for i in h_index]
     r = np.diag(np.asarray(R, dtype=float))
     z = ca.SX.sym("z", nz)
     Pl, P = _sym_lower("P", nz)
     y = ca.SX.sym("y", len(h_index))
+    y2 = ca.SX.sym("y2", len(h_index))
     s = ca.vertcat(*[P[i, i] + r[k] for k, i in enumerate(h_index)])
-    return ca.Function(name, [z, Pl, y], [y - z[h_index], s], ["z", "P", "y"], ["innov", "s"])
+    return ca.Function(name, [z, Pl, y, y2], [y - z[h_index], ca.fmax(s, y2)], ["z", "P", "y", "y2"],
+                       ["innov", "scale"])
 
 
 def load_feedforward_function(model, x_ref: np.ndarray, name: str, automation_on: bool | None = None) -> ca.Function:

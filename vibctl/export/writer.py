@@ -133,7 +133,8 @@ def export_controller(model, controller: str, out, *, preset: str | None = None,
                     "zref": np.concatenate([ctx.trim.x, np.zeros(len(model.stands))]), "bound": est._bound.copy(),
                     "h_index": h_index, "iuT": est._iuT, "ixI": est._ixI, "i_sl": est._i_sl, "delay": est.delay,
                     "auto": auto is not None, "gate": est._gate if est.gate_alpha is not None else None,
-                    "gate_reset": est.gate_reset, "ny": len(y_read)}
+                    "gate_reset": est.gate_reset, "ny": len(y_read),
+                    "r_diag": np.diag(est.ekf.R).copy(), "stale_samples": est.stale_samples}
     numerics, work = generated_numerics(cname, functions)
     fields = state_fields(cname, has_ekf, sz, len(tables.flag_index), work, model.np_, ekf_data)
     dims = {"ny": len(y_names), "ny_read": len(y_read), "np": model.np_}
