@@ -340,7 +340,7 @@ def cmd_linearize(a):
 
 
 def cmd_bench(a):
-    from .bench import run_benchmarks
+    from .benchmarks import run_benchmarks
     from .io import StagedOutput, to_jsonable
 
     with StagedOutput(a.out) as st:
