@@ -154,6 +154,9 @@ def state_fields(cname: str, has_ekf: bool, sz, nf: int, work: dict, np_: int, e
               f"  double tff[{sz.ns}];",
               "  double nis;              /* normalised innovation squared of the last update */",
               f"  int streak[{ekf['ny']}];      /* consecutive gate rejections per reading */",
+              f"  double y2[{ekf['ny']}];       /* running mean square of the accepted innovations */",
+              f"  double z_last[{ekf['ny']}];   /* last finite reading (frozen-sensor check) */",
+              f"  int same[{ekf['ny']}];        /* consecutive bit-identical readings */",
               "  int n_hist;",
               "  int have_prev;",
               "  long rejected;           /* readings rejected by the innovation gate */"]
@@ -340,6 +343,8 @@ INIT_EKF = """\
   memcpy(s->z, Z_INIT_, sizeof s->z);
   memcpy(s->zf, Z_INIT_, sizeof s->zf);
   memcpy(s->P, P0_, sizeof s->P);
+  memcpy(s->y2, R_DIAG_, sizeof s->y2);
+  {{ int q; for (q = 0; q < NY_; ++q) {{ s->z_last[q] = NAN; s->same[q] = 0; s->streak[q] = 0; }} }}
   s->have_prev = 0;
   s->n_hist = 0;"""
 
@@ -377,23 +382,26 @@ STEP_EKF = """\
       n_ok += ok;
     }}
     if (n_ok < NY_) {{ s->missing_samples++; status = {CN}_FALLBACK; }}
+#if STALE_ > 0
+    for (i = 0; i < NY_; ++i) {{ /* a reading repeated bit for bit STALE_ times running is a frozen sensor */
+      int ok = mask[i] > 0.5;
+      s->same[i] = (ok && y[i] == s->z_last[i]) ? s->same[i] + 1 : 0;
+      if (ok) s->z_last[i] = y[i];
+      if (s->same[i] >= STALE_) {{ s->rejected++; mask[i] = 0.0; n_ok--; status = {CN}_FALLBACK; }}
+    }}
+#endif
 #if HAS_GATE_
     if (n_ok > 0) {{ /* chi-square gate per reading; a channel rejected GATE_RESET_ times running is re-opened */
       s->arg[0] = s->z; s->arg[1] = s->P; s->arg[2] = yc; s->res[0] = s->innov; s->res[1] = s->s_innov;
       {cname}_ekf_gate(s->arg, s->res, s->iw, s->w_work, 0);
-      for (i = 0; i < NY_; ++i) {{
-        int bad = mask[i] > 0.5 && !(s->innov[i] * s->innov[i] <= GATE_ * s->s_innov[i]);
+      for (i = 0; i < NY_; ++i) {{ /* scale: the predicted variance, or the recent mean square if larger */
+        double y2 = s->innov[i] * s->innov[i];
+        double sc = s->s_innov[i] > s->y2[i] ? s->s_innov[i] : s->y2[i];
+        int bad = mask[i] > 0.5 && !(y2 <= GATE_ * sc);
         int lost = bad && s->streak[i] + 1 >= GATE_RESET_;
         s->streak[i] = bad ? s->streak[i] + 1 : 0;
-        if (lost) {{
-          int c = H_IDX_[i];
-          for (k = 0; k < NZ_; ++k) {{
-            int a = k > c ? k : c, b = k > c ? c : k, e = b * NZ_ - b * (b - 1) / 2 + (a - b);
-            s->P[e] = (k == c) ? P0_[e] : 0.0;
-          }}
-          s->streak[i] = 0;
-          bad = 0;
-        }}
+        if (lost) {{ s->streak[i] = 0; bad = 0; }}  /* rejected GATE_RESET_ times running: a real change */
+        if (mask[i] > 0.5 && !bad) s->y2[i] += GATE_MS_RATE_ * (y2 - s->y2[i]);
         if (bad) {{ s->rejected++; mask[i] = 0.0; n_ok--; status = {CN}_FALLBACK; }}
       }}
     }}
@@ -461,13 +469,14 @@ def source_text(cname, controller, preset, version, numerics, tables, has_ekf, e
         tab.append(c_array("double", "P0_", e["P0_lower"]))
         tab.append(c_array("double", "ZREF_", e["zref"]))
         tab.append(c_array("double", "BOUND_", np.where(np.isfinite(e["bound"]), e["bound"], 1e300)))
-        tab.append(c_array("int", "H_IDX_", e["h_index"]))
         if e["auto"]:
             tab.append(c_array("int", "IUT_", e["iuT"]))
             tab.append(c_array("int", "IXI_", e["ixI"]))
         ekf_defs = "\n".join([f"#define DELAY_ {e['delay']}", f"#define HAS_AUTO_ {int(e['auto'])}",
                               f"#define I_SL_ {e['i_sl']}", f"#define HAS_GATE_ {int(e['gate'] is not None)}",
-                              f"#define GATE_ {_lit(e['gate'] or 0.0)}", f"#define GATE_RESET_ {e['gate_reset']}"])
+                              f"#define GATE_ {_lit(e['gate'] or 0.0)}", f"#define GATE_RESET_ {e['gate_reset']}",
+                              f"#define GATE_MS_RATE_ {_lit(e['gate_ms_rate'])}", f"#define STALE_ {e['stale']}"])
+        tab.append(c_array("double", "R_DIAG_", e["r_diag"]))
     else:
         tab.append(c_array("double", "ZERO_D_", np.zeros(sz.ns)))
     rows = []

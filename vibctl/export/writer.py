@@ -10,6 +10,7 @@ import numpy as np
 
 from .. import __version__
 from ..params import ParameterError
+from ..estimation import GATE_MS_RATE
 from ..registry import CONTROLLER_NAMES, make_controller
 from ..simulate import measurement_names
 from .cgen import c_identifier, generated_numerics, header_text, source_text, state_fields
@@ -133,7 +134,9 @@ def export_controller(model, controller: str, out, *, preset: str | None = None,
                     "zref": np.concatenate([ctx.trim.x, np.zeros(len(model.stands))]), "bound": est._bound.copy(),
                     "h_index": h_index, "iuT": est._iuT, "ixI": est._ixI, "i_sl": est._i_sl, "delay": est.delay,
                     "auto": auto is not None, "gate": est._gate if est.gate_alpha is not None else None,
-                    "gate_reset": est.gate_reset, "ny": len(y_read)}
+                    "gate_reset": est.gate_reset, "ny": len(y_read),
+                    "gate_ms_rate": GATE_MS_RATE, "stale": int(est.stale_samples or 0),
+                    "r_diag": np.diag(est.ekf.R).copy()}
     numerics, work = generated_numerics(cname, functions)
     fields = state_fields(cname, has_ekf, sz, len(tables.flag_index), work, model.np_, ekf_data)
     dims = {"ny": len(y_names), "ny_read": len(y_read), "np": model.np_}
