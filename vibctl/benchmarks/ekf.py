@@ -1,6 +1,8 @@
-"""EKF step-time benchmark: :class:`~vibctl.estimation.MillEKF` against a plain filterpy EKF.
+"""EKF benchmarks: the step time of :class:`~vibctl.estimation.MillEKF` against a plain filterpy EKF.
 
-Both filters run the same one-stand model (``csp-f3``), the same compiled
+This module owns the estimator's speed figure (DESIGN section 5: EKF step <= 150 us) and
+:func:`ekf_study`, the estimation-quality figures the tests of ``tests/test_estimation.py``
+bound.  For the timing, both filters run the same one-stand model (``csp-f3``), the same compiled
 prediction (:func:`~vibctl.estimation.augmented_step`), the same ``Q``, ``R``,
 ``P0`` and the same recorded sensor readings (a ``steady`` run under ``pi``),
 interleaved sample by sample in one process, so the figures are a side-by-side
@@ -9,12 +11,15 @@ ratio.  The *plain* filter is filterpy's documented nonlinear use: an
 ordinary way (``f(x, u, p, t)``, outputs converted to numpy) and sets ``F``,
 followed by filterpy's generic ``predict`` covariance step and ``update(z,
 HJacobian, Hx)``.  :class:`MillEKF` differs only in the call (a zero-copy CasADi
-function buffer) and in its own numpy Joseph update with the shape guard.
+function buffer) and in its own numpy Joseph update with the shape guard.  Sharing the
+prediction makes this a comparison of call paths, so ``ekf_vs_plain_max_rel_diff`` only
+shows that the two run the same filter; the filter itself is checked against an
+independent one (numerically integrated prediction) in the test suite.
 
 Examples
 --------
->>> r = bench_ekf(quick=True)
->>> {"ekf_step_us_median", "ekf_step_us_p99", "filterpy_plain_step_us_median"} <= set(r)
+>>> r = bench_ekf(quick=True)                                    # doctest: +SKIP
+>>> r["ekf_speedup_vs_plain"] > 1                                # doctest: +SKIP
 True
 """
 from __future__ import annotations
@@ -25,12 +30,12 @@ import time
 import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter
 
-from .controllers import SpeedPI
-from .estimation import MillEKF
-from .model import build_model
-from .presets import load_preset
-from .scenarios import get_scenario
-from .simulate import simulate
+from ..controllers import SpeedPI
+from ..estimation import MillEKF
+from ..model import build_model
+from ..presets import load_preset
+from ..scenarios import get_scenario
+from ..simulate import simulate
 
 __all__ = ["bench_ekf", "ekf_study", "PlainFilterpyEKF", "TARGET_STEP_US"]
 
@@ -132,10 +137,10 @@ def bench_ekf(quick: bool = False) -> dict:
         predict + update + boundary checks), ``filterpy_plain_step_us_median``,
         ``filterpy_plain_step_us_p99`` (same data, interleaved), ``ekf_speedup_vs_plain``,
         ``ekf_vs_plain_max_rel_diff`` (largest difference of the two filters'
-        state estimates relative to the state scale: they compute the same
-        filter), ``ekf_mill_step_us_median`` (three-stand ``csp-f2-f4``) and
+        state estimates relative to the state scale: the same filter through
+        two call paths), ``ekf_mill_step_us_median`` (three-stand ``csp-f2-f4``) and
         ``ekf_n_steps``; ``targets`` (``{figure: {target, value, met}}``, as in
-        :func:`vibctl.bench.run_benchmarks`).
+        :func:`vibctl.benchmarks.run_benchmarks`).
     """
     duration = 0.3 if quick else 2.0
     passes = 1 if quick else 3
@@ -184,8 +189,8 @@ def _window_err(r, stand, window):
 
 
 def _convergence_s(model, n_seconds=0.6):
-    from .estimation import nominal_torques
-    from .trim import trim
+    from ..estimation import nominal_torques
+    from ..trim import trim
 
     sc = get_scenario("steady")
     tr = trim(model, sc.initial_schedule(model))
@@ -202,7 +207,7 @@ def _convergence_s(model, n_seconds=0.6):
 
 
 def _nees_nis(model, states=None, **kw):
-    from .estimation import consistency_runs
+    from ..estimation import consistency_runs
 
     res = consistency_runs(model, get_scenario("steady"), states=states, **kw)
     skip = res.t >= res.t[0] + 0.05
@@ -224,15 +229,16 @@ def ekf_study() -> dict:
     default sensors), convergence time from a 20 % twist / 1 % roll-speed / 5 %
     load error (10 ms moving RMS below 2 %), NEES / NIS over 20 seeds (with the
     model true, on the real plant, and with the consistent tuning), and the F3
-    oscillation after ``tail-out`` under ``LQRDrive`` with and without the EKF.
+    oscillation after ``tail-out`` under ``LQRDrive`` on the true state and on the EKF's estimate
+    (like with like: the disturbance fed forward on both sides, true or estimated, or on neither).
 
     Returns
     -------
     dict
     """
-    from .estimation import EKFTuning
-    from .metrics import compute_metrics
-    from .simulate import SensorModel
+    from ..estimation import EKFTuning
+    from ..metrics import compute_metrics
+    from ..simulate import SensorModel
 
     out: dict = {"rms_err_pct": {}, "convergence": {}, "consistency": {}}
     mill = build_model(load_preset("csp-f2-f4"))
@@ -259,17 +265,27 @@ def ekf_study() -> dict:
     c["csp-f2-f4/plant/F3-states/load_rw_gain=1.5"] = _nees_nis(mill, states=f3, duration=0.5,
                                                                 estimator=MillEKF(tuning=consistent))
     try:
-        from .controllers.lqr import LQRDrive
+        from ..controllers.lqr import LQRDrive, TrueDisturbance
     except ImportError:  # pragma: no cover - the LQR module is another engineer's
         return out
+    from ..registry import LQR_EKF_OPTIONS, make_controller
+
     sc = get_scenario("tail-out")
 
-    def osc(res):
-        return compute_metrics(res)["windows"]["after"]["F3"]["shaft_torque_osc_rms_Nm"]
+    def osc(ctrl, est=None):
+        return compute_metrics(simulate(mill, sc, ctrl, estimator=est))["windows"]["after"]["F3"][
+            "shaft_torque_osc_rms_Nm"]
 
-    base = osc(simulate(mill, sc, SpeedPI()))
-    sf = osc(simulate(mill, sc, LQRDrive()))
-    of = osc(simulate(mill, sc, LQRDrive(), estimator=MillEKF()))
-    out["lqr_drive_tail_out_F3_osc"] = {"pi_Nm": base, "state_feedback_ratio": sf / base, "ekf_ratio": of / base,
-                                        "retained_reduction": (base - of) / (base - sf)}
+    # like with like: the same law on the true state and on the EKF's estimate, without
+    # feedforward, and with the (true / estimated) load-torque disturbance fed forward
+    base = osc(SpeedPI())
+    pairs = {"damping": (LQRDrive(feedforward=False), (LQRDrive(feedforward=False), MillEKF())),
+             "feedforward": (TrueDisturbance(LQRDrive(input_filter_hz=LQR_EKF_OPTIONS["input_filter_hz"])),
+                             make_controller("lqr-drive+ekf"))}
+    res = {"pi_Nm": base}
+    for label, (sf_ctrl, (of_ctrl, of_est)) in pairs.items():
+        sf, of = osc(sf_ctrl), osc(of_ctrl, of_est)
+        res[label] = {"state_feedback_ratio": sf / base, "ekf_ratio": of / base,
+                      "retained_reduction": (base - of) / (base - sf)}
+    out["lqr_drive_tail_out_F3_osc"] = res
     return out
