@@ -27,11 +27,41 @@ __all__ = [
     "PARAMETER_SPEC",
     "apply_overrides",
     "parse_overrides",
+    "read_document",
 ]
 
 
 class ParameterError(ValueError):
     """A parameter value or name is invalid; the message names it and the valid range."""
+
+
+def read_document(path, what: str) -> dict:
+    """The object in a JSON or TOML (by suffix ``.toml``) file ``path``.
+
+    ``what`` names the file in errors (``"preset file"``, ``"scenario file"``): an unreadable
+    file, invalid JSON/TOML or a document that is not an object raise a one-line
+    :class:`ParameterError` naming the file.
+    """
+    from pathlib import Path
+
+    p = Path(path)
+    try:
+        text = p.read_text()
+    except OSError as e:
+        raise ParameterError(f"{what} {p}: {e.strerror or e}") from None
+    toml = p.suffix.lower() == ".toml"
+    try:
+        if toml:
+            import tomllib
+
+            d = tomllib.loads(text)
+        else:
+            import json
+
+            d = json.loads(text)
+    except ValueError as e:
+        raise ParameterError(f"{what} {p}: not valid {'TOML' if toml else 'JSON'}: {e}") from None
+    return d
 
 
 # name: (lower bound, upper bound, unit, meaning).  Bounds are inclusive; None = unbounded.

@@ -50,14 +50,13 @@ directly from the classes:
 """
 from __future__ import annotations
 
-import json
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from .params import ParameterError
+from .params import ParameterError, read_document
 
 __all__ = ["Event", "Scenario", "SCENARIOS", "EVENT_KINDS", "get_scenario", "scenario_names", "load_scenario",
            "gap_transit_s"]
@@ -402,19 +401,7 @@ def load_scenario(path) -> Scenario:
     Scenario
     """
     p = Path(path)
-    try:
-        text = p.read_text()
-    except OSError as e:
-        raise ParameterError(f"scenario file {p}: {e.strerror or e}") from None
-    try:
-        if p.suffix.lower() == ".toml":
-            import tomllib
-
-            d = tomllib.loads(text)
-        else:
-            d = json.loads(text)
-    except ValueError as e:
-        raise ParameterError(f"scenario file {p}: not valid {p.suffix.lstrip('.').upper() or 'JSON'}: {e}") from None
+    d = read_document(p, "scenario file")
     if not isinstance(d, dict):
         raise ParameterError(f"scenario file {p}: expected an object with fields {', '.join(_SCENARIO_FIELDS)}")
     for k in d:

@@ -22,7 +22,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Mapping
 
-from ..params import (PARAMETER_SPEC, STRAIN_RATE_MODES, GapParams, LooperParams, MillParams, ParameterError,
+from ..params import (read_document, PARAMETER_SPEC, STRAIN_RATE_MODES, GapParams, LooperParams, MillParams, ParameterError,
                       StandParams, apply_overrides)
 
 __all__ = ["load_preset", "preset_names", "preset_notes", "preset_document", "preset_schema", "schema_markdown",
@@ -64,20 +64,7 @@ def _read(name) -> tuple[dict, str]:
         raise ParameterError(f"unknown preset {str(name)!r}; valid: {', '.join(preset_names())} or a preset file "
                              "(.json/.toml)")
     p = Path(name)
-    try:
-        text = p.read_text()
-    except OSError as e:
-        raise ParameterError(f"preset file {p}: {e.strerror or e}") from None
-    try:
-        if p.suffix.lower() == ".toml":
-            import tomllib
-
-            d = tomllib.loads(text)
-        else:
-            d = json.loads(text)
-    except ValueError as e:
-        kind = "TOML" if p.suffix.lower() == ".toml" else "JSON"
-        raise ParameterError(f"preset file {p}: not valid {kind}: {e}") from None
+    d = read_document(p, "preset file")
     if not isinstance(d, dict):
         raise ParameterError(f"preset file {p}: expected an object with fields {', '.join(_TOP)}")
     d.setdefault("name", p.stem)
