@@ -134,7 +134,7 @@ from .codegen import compiled
 from .controllers.base import Context
 from .model import MillModel, stand_tensions
 from .params import ParameterError
-from .simulate import SensorModel
+from .sensors import SensorModel
 
 __all__ = [
     "EKFTuning",
@@ -706,7 +706,7 @@ class MillEKF:
     >>> from vibctl.model import build_model
     >>> from vibctl.trim import trim
     >>> from vibctl.controllers import Context
-    >>> from vibctl.simulate import measurement_names
+    >>> from vibctl.sensors import measurement_names
     >>> m = build_model(load_preset("csp-f3")); tr = trim(m)
     >>> est = MillEKF()
     >>> est.reset(Context(m, tr, 1e-3), measurement_names(m))
@@ -1043,7 +1043,8 @@ def consistency_runs(model: MillModel, scenario, seeds=range(20), duration: floa
     -------
     ConsistencyResult
     """
-    from .simulate import Sensors, compiled_step
+    from .sensors import Sensors
+    from .stepping import compiled_step
     from .trim import trim as _trim
 
     if truth not in ("plant", "model"):

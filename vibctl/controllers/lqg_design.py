@@ -106,7 +106,7 @@ def kalman_design(model, tr, dt: float = 1e-3, tuning=None, sensors=None, y_name
     """
     from ..estimation import EKFTuning, _disturbance_matrix, measurement_noise, process_noise
     from ..linearize import linearize
-    from ..simulate import measurement_names
+    from ..sensors import measurement_names
 
     tuning = tuning or EKFTuning()
     y_names = tuple(measurement_names(model) if y_names is None else y_names)
@@ -335,7 +335,7 @@ def output_feedback_loop(model, d: LQRDesign, kalman: KalmanDesign | None = None
 
 
 def _default_sensors():
-    from ..simulate import SensorModel
+    from ..sensors import SensorModel
 
     return SensorModel()
 
