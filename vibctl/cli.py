@@ -86,6 +86,14 @@ _H_SCENARIO = "shipped scenario name or scenario file (.json/.toml; see docs 'Yo
 _H_CONTROLLER = "controller NAME or NAME:KEY=VALUE,... e.g. lqr-drive+ekf:q=0.3,feedforward=0"
 
 
+def _run_options(p, runs: str) -> None:
+    """Run length, seed, sample time and result folder of ``simulate`` and ``compare``."""
+    p.add_argument("--duration", type=float, default=None, help="run length in s (default: the scenario's)")
+    p.add_argument("--seed", type=int, default=0, help="sensor-noise seed (default 0)")
+    p.add_argument("--dt", type=float, default=1e-3, help="controller sample time, s (default 1e-3)")
+    p.add_argument("--out", required=True, help=f"result folder (created; checked writable before the {runs})")
+
+
 def _parser():
     from . import __version__
 
@@ -97,10 +105,7 @@ def _parser():
     s.add_argument("--preset", required=True, help=_H_PRESET)
     s.add_argument("--scenario", required=True, help=_H_SCENARIO)
     s.add_argument("--controller", default="pi", help=_H_CONTROLLER + " (default: pi)")
-    s.add_argument("--duration", type=float, default=None, help="run length in s (default: the scenario's)")
-    s.add_argument("--seed", type=int, default=0, help="sensor-noise seed (default 0)")
-    s.add_argument("--dt", type=float, default=1e-3, help="controller sample time, s (default 1e-3)")
-    s.add_argument("--out", required=True, help="result folder (created; checked writable before the run)")
+    _run_options(s, "run")
     s.add_argument("--no-plots", action="store_true", help="no PNG plots")
     _output(s)
     _field(s)
@@ -110,10 +115,7 @@ def _parser():
     c.add_argument("--scenario", required=True, help=_H_SCENARIO)
     c.add_argument("--controllers", required=True, help="comma-separated controllers, each NAME or "
                    "NAME:KEY=VALUE,... (a setting list ends at the next NAME), e.g. pi,lqr-drive:q=0.3,weights.input=2,nmpc-drive")
-    c.add_argument("--duration", type=float, default=None, help="run length in s (default: the scenario's)")
-    c.add_argument("--seed", type=int, default=0, help="sensor-noise seed (default 0)")
-    c.add_argument("--dt", type=float, default=1e-3, help="controller sample time, s (default 1e-3)")
-    c.add_argument("--out", required=True, help="result folder (created; checked writable before the runs)")
+    _run_options(c, "runs")
     c.add_argument("--quiet", action="store_true", help="no progress on stderr")
     _output(c)
     _field(c)
