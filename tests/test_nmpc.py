@@ -425,3 +425,25 @@ def test_nmpc_drive_ekf_under_field_conditions(mill_model):
     ratio = rms["nmpc-drive+ekf"] / rms["pi"]
     assert ratio <= 0.08, ratio
     assert rms["nmpc-drive+ekf"] <= 1.05 * rms["lqr-drive+ekf"]
+
+
+def test_nmpc_drive_ekf_strip_modulus_mismatch(mill_model):
+    """``nmpc-drive+ekf`` (field, tail-out, designs nominal) on a plant with both gaps' E_s x0.5.
+
+    With the input-rate cost of scale 7e3 N m the NMPC on the EKF's estimate drove the
+    speed-tension mode of this plant into a limit cycle that slackened the strip (0.935 of pi,
+    ``strip_slack``); at 1e5 N m, measured seed 0: 0.171, ``ok`` (x1.5: 0.444, ``ok``, in
+    benchmarks/bench_nmpc_field.py).  The bound is the 0.2 target, 0.5 of pi, with ``ok``: a
+    limit cycle shows as slack and a ratio near 1, far outside it.
+    """
+    from vibctl.registry import make_controller
+
+    sc = get_scenario("tail-out")
+    plant = {f"{g.name}.E_s": 0.5 * g.E_s for g in mill_model.mill.gaps}
+    rms = {}
+    for name in ("pi", "nmpc-drive+ekf"):
+        c, e = make_controller(name)
+        r = simulate(mill_model, sc, c, e, conditions="field", plant_overrides=plant, seed=0)
+        assert r.status == "ok", (name, r.status, r.events)
+        rms[name], _ = _osc(r, sc)
+    assert rms["nmpc-drive+ekf"] / rms["pi"] <= 0.5, rms

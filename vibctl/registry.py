@@ -50,13 +50,19 @@ def controller_names() -> tuple[str, ...]:
 EKF_LOAD_RW_GAIN = 5.0
 LQG_LOAD_RW_GAIN = 1.0
 LQR_EKF_OPTIONS = {"q": 2.0, "feedforward_lead": 11, "input_filter_hz": 26.0}
-# nmpc-drive on the EKF's estimate: a costlier input rate (the estimate's noise would otherwise
-# drive the trim bang-bang between its bounds) and a lighter twist-rate weight; the tooth-line
-# states of the disturbance model advanced by 10 samples against the lag of the EKF's random-walk
-# load-torque estimate; the neighbouring tensions predicted with a soft floor at 30 % of their set
-# points.  Measured under field conditions, csp-f2-f4 tail-out, F3 after the event / pi on the
-# same plant, seed 0: 0.049 (benchmarks/bench_nmpc_field.py, with the mismatched plants).
-NMPC_EKF_OPTIONS = {"weights": {"input_rate": (1.0, 7e3), "twist_rate": (1.0, 0.01)}, "line_lead": 10.0,
+# nmpc-drive on the EKF's estimate: a costlier input rate than the state-feedback default (the
+# estimate's noise would otherwise drive the trim bang-bang between its bounds), but not too
+# costly: at scale 7e3 N m the slow trim let the speed-tension mode of a plant whose strip
+# modulus differs from the design's (both gaps' E_s x0.5 / x1.5) settle into a limit cycle that
+# slackened the strip (0.935 / 0.445 of pi, strip_slack); scale 1e5 gives 0.171 / 0.444, ok
+# (2e4: 0.463 slack / 0.437; 5e4: 0.320 slack / 0.452; 2e5: 0.161 / 0.479).  A lighter
+# twist-rate weight; the tooth-line states of the disturbance model advanced by 10 samples
+# against the lag of the EKF's random-walk load-torque estimate; the neighbouring tensions
+# predicted with a soft floor at 30 % of their set points (without it, x0.5 stays slack).
+# Measured under field conditions, csp-f2-f4 tail-out, F3 after the event / pi on the same plant,
+# seed 0: 0.052 on the design plant (0.047 at 7e3; benchmarks/bench_nmpc_field.py, with the
+# mismatched plants).
+NMPC_EKF_OPTIONS = {"weights": {"input_rate": (1.0, 1e5), "twist_rate": (1.0, 0.01)}, "line_lead": 10.0,
                     "tension_floor": 0.3, "qp_tol": 1e-6}
 
 
