@@ -407,8 +407,8 @@ def test_nmpc_drive_ekf_under_field_conditions(mill_model):
     """``nmpc-drive+ekf`` under field conditions: tail-out on csp-f2-f4, F3 after the event.
 
     Readings only (1 sample of measurement delay), 1 sample of computation delay, the detected
-    schedule; ratios to ``pi`` on the same run conditions.  Measured, seeds 0 / 1 / 2: 0.047 /
-    0.044 / 0.044 (``lqr-drive+ekf`` 0.14 at seed 0); the bound 0.08 leaves that spread and
+    schedule; ratios to ``pi`` on the same run conditions.  Measured, seeds 0 / 1 / 2: 0.052 /
+    0.049 / 0.045 (``lqr-drive+ekf`` 0.14 at seeds 1 and 2); the bound 0.08 leaves that spread and
     tuning drift room and is far inside the target 0.35.  No fallbacks, no slack.
     """
     from vibctl.registry import make_controller
