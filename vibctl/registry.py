@@ -58,7 +58,8 @@ LQR_EKF_OPTIONS = {"q": 2.0, "feedforward_lead": 11, "input_filter_hz": 26.0}
 # (2e4: 0.463 slack / 0.437; 5e4: 0.320 slack / 0.452; 2e5: 0.161 / 0.479).  A lighter
 # twist-rate weight; the tooth-line states of the disturbance model advanced by 10 samples
 # against the lag of the EKF's random-walk load-torque estimate; the neighbouring tensions
-# predicted with a soft floor at 30 % of their set points (without it, x0.5 stays slack).
+# predicted with a soft floor at 30 % of their set points (without it, at 1e5: x1.5 goes slack
+# at 0.347, x0.5 0.153 ok).
 # Measured under field conditions, csp-f2-f4 tail-out, F3 after the event / pi on the same plant,
 # seed 0: 0.052 on the design plant (0.047 at 7e3; benchmarks/bench_nmpc_field.py, with the
 # mismatched plants).
