@@ -123,20 +123,26 @@ def test_state_feedback_tension_export_runs_in_simulate(mill_model, tmp_path):
     assert doc["c_counters"]["switches"] >= 1  # the gain switched at the tail-out
 
 
+def _field_shadow_run(model, out, fault):
+    """Export ``lqr-drive+ekf`` under field conditions to ``out`` and run the C beside the Python
+    design (the Python one in shadow, fed the same readings) through ``tail-out`` with ``fault``."""
+    export_controller(model, "lqr-drive+ekf", out, scenario="tail-out", conditions="field")
+    c = load(out)
+    ctrl, est = make_controller("lqr-drive+ekf")
+    pair = ShadowPair(c, ctrl, est)
+    r = simulate(model, get_scenario("tail-out"), pair, conditions="field", seed=3, faults=(fault,))
+    assert r.status == "ok"
+    return c, est, pair
+
+
 @needs_cc
 def test_field_export_with_sensor_fault_matches_python(f3_model, tmp_path):
     """Field conditions (measurement and computation delay, detected schedule, discrete basic
     automation) with a 1000 rad/s speed spike at 4.5 s: the C innovation gate rejects what the
     Python gate rejects, and the commands stay equal over the whole tail-out run."""
-    export_controller(f3_model, "lqr-drive+ekf", tmp_path, scenario="tail-out", conditions="field")
+    c, est, pair = _field_shadow_run(f3_model, tmp_path, "spike:F3.omega_M@4.5=1000")
     meta = json.loads((tmp_path / "export.json").read_text())
     assert meta["comp_delay_steps"] == 1 and meta["meas_delay_steps"] == 1 and meta["automation_inputs"]
-    c = load(tmp_path)
-    ctrl, est = make_controller("lqr-drive+ekf")
-    pair = ShadowPair(c, ctrl, est)
-    r = simulate(f3_model, get_scenario("tail-out"), pair, conditions="field", seed=3,
-                 faults=("spike:F3.omega_M@4.5=1000",))
-    assert r.status == "ok"
     assert c.counters()["rejected"] == est.stats()["rejected_measurements"] >= 1
     assert c.counters()["restarts"] == est.stats()["estimator_restarts"] == 0
     assert c.counters()["switches"] >= 1  # the detected tail-out switched the gain
@@ -148,13 +154,7 @@ def test_field_export_with_frozen_sensor_matches_python(f3_model, tmp_path):
     """Field conditions with the motor-torque reading frozen for 50 ms at 4.5 s: the C step skips the
     repeated readings as the Python filter does (a reading equal bit for bit to the previous one on
     ``stale_samples`` = 2 samples), counts the same number, and the commands stay equal."""
-    export_controller(f3_model, "lqr-drive+ekf", tmp_path, scenario="tail-out", conditions="field")
-    c = load(tmp_path)
-    ctrl, est = make_controller("lqr-drive+ekf")
-    pair = ShadowPair(c, ctrl, est)
-    r = simulate(f3_model, get_scenario("tail-out"), pair, conditions="field", seed=3,
-                 faults=("stuck:F3.motor_torque@4.5+0.05",))
-    assert r.status == "ok"
+    c, est, pair = _field_shadow_run(f3_model, tmp_path, "stuck:F3.motor_torque@4.5+0.05")
     # 50 samples frozen: the first repeat is news-free but not yet stale, the other 49 are skipped
     # (a healthy noisy reading never repeats bit for bit, so nothing else is counted)
     assert c.counters()["rejected"] == est.stats()["rejected_measurements"] >= 40
