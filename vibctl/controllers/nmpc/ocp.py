@@ -169,7 +169,8 @@ class ShootingOCP:
         # QP of one stage at a linearization point (Gauss-Newton Hessian), HPIPM layout
         zh1 = ca.SX.sym("zh1", self.nzh)
         y = ca.vertcat(zh, v)
-        Jr = ca.densify(ca.jacobian(r, y))
+        Jr_sp = ca.jacobian(r, y)
+        Jr = ca.densify(Jr_sp)
         H = 2 * Jr.T @ Jr + 1e-9 * ca.SX.eye(self.nw)
         g = 2 * Jr.T @ r
         if ns:
@@ -182,7 +183,10 @@ class ShootingOCP:
         Jz, Jv = ca.jacobian(zh_next, zh), ca.jacobian(zh_next, v)
         JGz, JGv = ca.jacobian(G, zh), ca.jacobian(G, v)
         # structural sparsity (used by the Riccati recursion; the QP data stay dense per stage)
-        self._stage_sp = {"A": Jz.sparsity(), "B": Jv.sparsity(), "C": JGz.sparsity(), "D": JGv.sparsity()}
+        Hs = Jr_sp.T @ Jr_sp + ca.SX.eye(self.nw)  # Gauss-Newton Hessian's structure (+ regularization, slacks)
+        self._stage_sp = {"A": Jz.sparsity(), "B": Jv.sparsity(), "C": JGz.sparsity(), "D": JGv.sparsity(),
+                          "Q": Hs[:nzh, :nzh].sparsity(), "S": Hs[nzh:, :nzh].sparsity(),
+                          "R": Hs[nzh:, nzh:].sparsity()}
         pieces = {
             "A": ca.densify(Jz),
             "B": ca.densify(Jv),
@@ -309,7 +313,7 @@ class ShootingOCP:
         M = ca.reshape(x, *shapes[name])
         sp = self._stage_sp.get(name)
         # drop the structural zeros of the dynamics and constraint Jacobians (exact)
-        return ca.project(M, sp) if sp is not None and isinstance(M, ca.MX) else M
+        return ca.project(M, sp) if sp is not None else M
 
     # -- reference path ------------------------------------------------------------------------
     def nlp_solver(self, options: dict | None = None) -> ca.Function:
