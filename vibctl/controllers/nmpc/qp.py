@@ -47,21 +47,25 @@ def available_qp_solvers() -> tuple[str, ...]:
 def riccati_active_set(ocp, blocks, QN, qN, act):
     """Riccati recursion of the QP restricted to a guessed active set.
 
-    The guess (per stage and input: ``act = [bound, rate]`` with -1 lower / +1 upper
-    / 0 inactive) fixes those inputs at their bounds or at the rate bound relative to
-    the previous input (an affine law in the augmented state), and the slacks at
-    zero; every other inequality is dropped.  The equality-constrained QP that
-    remains is solved by a backward Riccati recursion here (the preparation); the
-    forward pass for the measured state and the KKT check (every dropped row
-    satisfied, every active row's multiplier of the right sign) are the compiled
-    fast feedback.  When the check passes the result is the QP's solution
-    (convexity), else the QP solver runs.
+    The guess, per stage ``act = [bound (nu), rate (nu), slack (ns)]`` with -1 lower
+    / +1 upper / 0 inactive, fixes inputs at their bounds or at the rate bound
+    relative to the previous input (an affine law in the augmented state), and each
+    slack either at zero (0) or on its soft row (-1: the lower row ``c + s >= lb``
+    holds with equality, so ``s = lb - c``; +1: the upper row ``c - s <= ub``): an
+    affine law in the state and the inputs.  Every other inequality is dropped.  The
+    equality-constrained QP that remains is solved by a backward Riccati recursion
+    here (the preparation); the forward pass for the measured state and the KKT
+    check (every dropped row satisfied, every slack non-negative, every active
+    row's multiplier of the right sign) are the compiled fast feedback.  When the
+    check passes the result is the QP's solution (convexity), else the guess is
+    corrected or the QP solver runs.
 
-    Small models use scalar code (fastest), large ones sparse-dense MX matrix
-    products (compact generated code for the whole-mill model).
+    Small models use scalar code on the structural sparsity of the stage blocks
+    (fastest), large ones sparse-dense MX matrix products (compact generated code
+    for the whole-mill model).
     """
     N, nzh, nv, nu = ocp.N, ocp.nzh, ocp.nv, ocp.pm.nu
-    nz, ns = ocp.pm.nz, nv - nu
+    nz, ns, nh = ocp.pm.nz, nv - nu, ocp.hard.size
     X = ca.SX if nzh <= SCALAR_MAX else ca.MX
     Rs = ca.SX.sym("R", nu, nu)
     Ms = ca.SX.sym("M", nu, nzh + 1)
@@ -69,13 +73,13 @@ def riccati_active_set(ocp, blocks, QN, qN, act):
     blk = X.sym("blk", ocp.L)
     P = X.sym("P", nzh, nzh)
     p = X.sym("p", nzh)
-    a = X.sym("act", 2 * nu)
+    a = X.sym("act", ocp.n_act)
     A, B, Q, Sm, R = (ocp.stage_field(blk, k) for k in ("A", "B", "Q", "S", "R"))
+    C, D = ocp.stage_field(blk, "C"), ocp.stage_field(blk, "D")
     b, q, r = ocp.stage_field(blk, "b"), ocp.stage_field(blk, "q"), ocp.stage_field(blk, "r")
     lbu, ubu = ocp.stage_field(blk, "lbu"), ocp.stage_field(blk, "ubu")
     lg, ug = ocp.stage_field(blk, "lg"), ocp.stage_field(blk, "ug")
-    Bu, Su, Ruu, ru = B[:, :nu], Sm[:nu, :], R[:nu, :nu], r[:nu]
-    ab, ar = a[:nu], a[nu:]
+    ab, ar = a[:nu], a[nu:2 * nu]
     lo_b, hi_b = ab * (ab - 1) / 2, ab * (ab + 1) / 2  # -1 / +1 selectors without branches
     lo_r, hi_r = ar * (ar - 1) / 2, ar * (ar + 1) / 2
     e = 1 - lo_b - hi_b - lo_r - hi_r  # free inputs
@@ -83,35 +87,43 @@ def riccati_active_set(ocp, blocks, QN, qN, act):
     # fixed inputs: du = Lz dzh + l (bound: constant; rate: previous input + rate bound)
     l = lo_b * lbu[:nu] + hi_b * ubu[:nu] + lo_r * lg[i_rate:] + hi_r * ug[i_rate:]
     Lz = ca.horzcat(X.zeros(nu, nz), ca.diag(lo_r + hi_r))
-    if ns:  # slacks fixed at zero: ds = lbu_s = -s
-        ds = lbu[nu:]
-        bh = b + ca.mtimes(B[:, nu:], ds)
-        q = q + ca.mtimes(Sm[nu:, :].T, ds)
-        ru = ru + ca.mtimes(R[:nu, nu:], ds)
-    else:
-        bh = b
-    # substitute du = E du_f + Lz dz + l
-    At = A + ca.mtimes(Bu, Lz)
-    bt = bh + ca.mtimes(Bu, l)
-    SuL = ca.mtimes(Su.T, Lz)
-    Qt = Q + SuL + SuL.T + ca.mtimes(Lz.T, ca.mtimes(Ruu, Lz))
-    St = Su + ca.mtimes(Ruu, Lz)
-    rl = ru + ca.mtimes(Ruu, l)
-    qt = q + ca.mtimes(Lz.T, rl) + ca.mtimes(Su.T, l)
-    Pb = ca.mtimes(P, bt) + p
-    PB = ca.mtimes(P, Bu)
     E = ca.diag(e)
-    Rh = ca.mtimes(E, ca.mtimes(Ruu + ca.mtimes(Bu.T, PB), E)) + ca.diag(1 - e)
-    Sh = ca.mtimes(E, St + ca.mtimes(PB.T, At))
-    rh = e * (rl + ca.mtimes(Bu.T, Pb))
+    if ns:  # slacks: ds = Gz dzh + Gu du + g0 (zero, or on their lower / upper soft row)
+        asl = a[2 * nu:]
+        lo_s, hi_s = asl * (asl - 1) / 2, asl * (asl + 1) / 2
+        i_up = [nh + 2 * j for j in range(ns)]
+        i_lo = [nh + 2 * j + 1 for j in range(ns)]
+        Gz = ca.mtimes(ca.diag(hi_s), C[i_up, :]) - ca.mtimes(ca.diag(lo_s), C[i_lo, :])
+        Gu = ca.mtimes(ca.diag(hi_s), D[i_up, :nu]) - ca.mtimes(ca.diag(lo_s), D[i_lo, :nu])
+        g0 = (1 - lo_s - hi_s) * lbu[nu:] + lo_s * lg[i_lo] - hi_s * ug[i_up]
+        Vz = ca.vertcat(Lz, Gz + ca.mtimes(Gu, Lz))
+        Vu = ca.vertcat(E, ca.mtimes(Gu, E))
+        v0 = ca.vertcat(l, g0 + ca.mtimes(Gu, l))
+    else:
+        Gu = X(0, nu)
+        Vz, Vu, v0 = Lz, E, l
+    # substitute dv = Vz dz + Vu du_f + v0 (du_f: the free inputs)
+    At = A + ca.mtimes(B, Vz)
+    bt = b + ca.mtimes(B, v0)
+    SV = Sm + ca.mtimes(R, Vz)
+    SvV = ca.mtimes(Sm.T, Vz)
+    Qt = Q + SvV + SvV.T + ca.mtimes(Vz.T, ca.mtimes(R, Vz))
+    rv = r + ca.mtimes(R, v0)
+    qt = q + ca.mtimes(Vz.T, rv) + ca.mtimes(Sm.T, v0)
+    Pb = ca.mtimes(P, bt) + p
+    Bt = ca.mtimes(B, Vu)
+    PB = ca.mtimes(P, Bt)
+    Rh = ca.mtimes(Vu.T, ca.mtimes(R, Vu)) + ca.mtimes(Bt.T, PB) + ca.diag(1 - e)
+    Sh = ca.mtimes(Vu.T, SV) + ca.mtimes(PB.T, At)
+    rh = ca.mtimes(Vu.T, rv) + ca.mtimes(Bt.T, Pb)
     Kk = small(Rh, ca.horzcat(Sh, rh))
     K, k = Kk[:, :nzh], Kk[:, nzh]
     Pn = Qt + ca.mtimes(At.T, ca.mtimes(P, At)) + ca.mtimes(Sh.T, K)
     Pn = 0.5 * (Pn + Pn.T)
     pn = qt + ca.mtimes(At.T, Pb) + ca.mtimes(Sh.T, k)
-    # total law du = (K + Lz) dz + (k + l): K, k vanish on fixed rows
+    # total law dv = (Vz + Vu K) dz + (v0 + Vu k): K, k vanish on fixed rows
     sgn = lo_b + lo_r - hi_b - hi_r  # -sign of the admissible objective gradient
-    out = ca.vertcat(ca.vec(K + Lz), k + l, bh, ca.vec(P), p, -sgn)
+    out = ca.densify(ca.vertcat(ca.vec(Vz + ca.mtimes(Vu, K)), v0 + ca.mtimes(Vu, k), ca.vec(P), p, -sgn, ca.vec(Gu)))
     back = ca.Function("ric_back", [P, p, blk, a], [Pn, pn, out])
     rev = list(range(N - 1, -1, -1))
     _, _, ric = back.mapaccum("ric_back_N", N, 2)(QN, qN, blocks[:, rev], act[:, rev])
@@ -126,26 +138,28 @@ def riccati_function(ocp) -> ca.Function:
     """
     N, nzh, nu, L = ocp.N, ocp.nzh, ocp.pm.nu, ocp.L
     data = ca.MX.sym("qp_data", ocp.n_data)
-    act = ca.MX.sym("active", N * 2 * nu)
+    act = ca.MX.sym("active", N * ocp.n_act)
     blocks = ca.reshape(data[:N * L], L, N)
     QN = ca.reshape(data[N * L:N * L + nzh * nzh], nzh, nzh)
     qN = data[N * L + nzh * nzh:N * L + nzh * nzh + nzh]
-    ric = riccati_active_set(ocp, blocks, QN, qN, ca.reshape(act, 2 * nu, N))
+    ric = riccati_active_set(ocp, blocks, QN, qN, ca.reshape(act, ocp.n_act, N))
     return ca.Function("nmpc_riccati", [data, act], [ca.vec(ric)], ["qp_data", "active"], ["ric"])
 
 
 def fast_feedback_function(ocp) -> ca.Function:
-    """``(qp_data, zh0) -> [u_0, primal violation, dual violation, general-row violation, dw, g]``.
+    """``(qp_data, zh0) -> [u_0, primal violation, dual violation, hard-row violation, dw, g, s_guess]``.
 
     For the guessed active set: ``zh0`` is the (scaled, augmented) initial state, ``u_0``
     the first input in SI units (the linearization point's plus the step), the
-    violations are > 0 where the KKT check fails (any row or bound; a fixed input's
-    multiplier of the wrong sign; a hard or soft path row), ``dw`` the whole primal step
-    and ``g`` per stage and input the fixed inputs' signed gradients (> 0: release it).
-    State to input in one compiled call.
+    violations are > 0 where the KKT check fails (any row or bound, a negative slack; a
+    fixed input's or an active soft row's multiplier of the wrong sign; a hard path
+    row), ``dw`` the whole primal step, ``g`` per stage and input the fixed inputs'
+    signed gradients (> 0: release it) and ``s_guess`` per stage and slack the slack
+    guess the trial step implies (-1 / +1: its lower / upper soft row needs a positive
+    slack, 0: none).  State to input in one compiled call.
     """
     N, nzh, nv, nu = ocp.N, ocp.nzh, ocp.nv, ocp.pm.nu
-    ns = nv - nu
+    ns, nh = nv - nu, ocp.hard.size
     X = ca.SX if nzh <= SCALAR_MAX else ca.MX
     blk = X.sym("blk", ocp.L)
     rb = X.sym("ric", ocp.L_ric)
@@ -154,36 +168,46 @@ def fast_feedback_function(ocp) -> ca.Function:
     for k, n in ocp.ric_sizes.items():
         f[k] = rb[o:o + n]
         o += n
-    K = ca.reshape(f["K"], nu, nzh)
+    K = ca.reshape(f["K"], nv, nzh)
     P1 = ca.reshape(f["P1"], nzh, nzh)
     A, B, C, D = (ocp.stage_field(blk, k) for k in ("A", "B", "C", "D"))
-    Sm, R, r = ocp.stage_field(blk, "S"), ocp.stage_field(blk, "R"), ocp.stage_field(blk, "r")
+    Sm, R, r, b = ocp.stage_field(blk, "S"), ocp.stage_field(blk, "R"), ocp.stage_field(blk, "r"), \
+        ocp.stage_field(blk, "b")
     lg, ug, lbu, ubu = (ocp.stage_field(blk, k) for k in ("lg", "ug", "lbu", "ubu"))
-    du = ca.mtimes(K, dz) + f["kf"]
-    ds = lbu[nu:] if ns else X(0, 1)
-    dz1 = ca.mtimes(A, dz) + ca.mtimes(B[:, :nu], du) + f["bh"]
-    y = ca.mtimes(C, dz) + ca.mtimes(D[:, :nu], du) + (ca.mtimes(D[:, nu:], ds) if ns else 0)
+    dv = ca.mtimes(K, dz) + f["kf"]
+    du, ds = dv[:nu], dv[nu:]
+    dz1 = ca.mtimes(A, dz) + ca.mtimes(B, dv) + b
+    y = ca.mtimes(C, dz) + ca.mtimes(D, dv)
     tol = 1e-9
-    viol = ca.mmax(ca.vertcat(lg - y, y - ug, lbu[:nu] - du, du - ubu[:nu])) - tol
+    viol = ca.mmax(ca.vertcat(lg - y, y - ug, lbu - dv, du - ubu[:nu])) - tol
     lam1 = ca.mtimes(P1, dz1) + f["p1"]
-    gu = ca.mtimes(R[:nu, :nu], du) + ca.mtimes(Sm[:nu, :], dz) + r[:nu] + ca.mtimes(B[:, :nu].T, lam1)
-    if ns:
-        gu = gu + ca.mtimes(R[:nu, nu:], ds)
+    grad = ca.mtimes(R, dv) + ca.mtimes(Sm, dz) + r + ca.mtimes(B.T, lam1)
+    gu = grad[:nu]
+    if ns:  # an active soft row's multiplier is the slack's gradient; it acts on u through the row
+        gu = gu + ca.mtimes(ca.reshape(f["Gu"], ns, nu).T, grad[nu:])
     g_act = f["act"] * gu  # > 0: a fixed input's bound multiplier has the wrong sign
-    dual = ca.mmax(g_act) - tol
-    n_gen = ocp.ng - nu  # general rows (hard and soft), before the rate rows
-    viol_gen = (ca.mmax(ca.vertcat(lg[:n_gen] - y[:n_gen], y[:n_gen] - ug[:n_gen])) - tol) if n_gen else X(-tol)
-    step = ca.Function("fast_step", [dz, blk, rb], [dz1, ca.vertcat(dz, du, ds), viol, dual, viol_gen, g_act])
+    dual = ca.mmax(ca.vertcat(g_act, -grad[nu:])) - tol  # slack gradients: bound or row multipliers >= 0
+    viol_gen = (ca.mmax(ca.vertcat(lg[:nh] - y[:nh], y[:nh] - ug[:nh])) - tol) if nh else X(-tol)
+    if ns:  # slack each soft row needs at the trial (z, u): lower row lb - c, upper row c - ub
+        i_up = [nh + 2 * j for j in range(ns)]
+        i_lo = [nh + 2 * j + 1 for j in range(ns)]
+        need_lo = lg[i_lo] - y[i_lo] + ds - lbu[nu:]
+        need_up = y[i_up] + ds - ug[i_up] - lbu[nu:]
+        s_new = ca.if_else(need_lo > tol, -1.0, 0.0) * (need_lo >= need_up) \
+            + ca.if_else(need_up > tol, 1.0, 0.0) * (need_up > need_lo)
+    else:
+        s_new = X(0, 1)
+    step = ca.Function("fast_step", [dz, blk, rb], [dz1, ca.vertcat(dz, dv), viol, dual, viol_gen, g_act, s_new])
     data = ca.MX.sym("qp_data", ocp.n_data)
     zh0 = ca.MX.sym("zh0", nzh)
     wbar = data[ocp.off_w:ocp.off_w + nzh + nu]
     dz0 = zh0 - wbar[:nzh]
     blocks = ca.reshape(data[:N * ocp.L], ocp.L, N)
     rics = ca.reshape(data[ocp.off_ric:ocp.off_ric + N * ocp.L_ric], ocp.L_ric, N)
-    zs, wk, vs, dl, vg, ga = step.mapaccum("fast_N", N, 1)(dz0, blocks, rics)
+    zs, wk, vs, dl, vg, ga, sg = step.mapaccum("fast_N", N, 1)(dz0, blocks, rics)
     dw = ca.vertcat(ca.vec(wk), zs[:, N - 1])
     u0 = ca.DM(ocp.Du) * (wbar[nzh:] + wk[nzh:nzh + nu, 0])
-    out = ca.vertcat(u0, ca.mmax(vs), ca.mmax(dl), ca.mmax(vg), dw, ca.vec(ga))
+    out = ca.vertcat(u0, ca.mmax(vs), ca.mmax(dl), ca.mmax(vg), dw, ca.vec(ga), ca.vec(sg))
     return ca.Function("nmpc_fast_feedback", [data, zh0], [out], ["qp_data", "zh0"], ["out"])
 
 

@@ -35,10 +35,12 @@ class RTISolver:
         (``"casadi-hpipm"``, ``"qrqp"``, ``"osqp"``, ``"daqp"``, ``"fatrop"``, ``"qpoases"``).
     hpipm_mode, iter_max, tol : HPIPM settings (direct interface).
     max_corrections : active-set corrections of the fast path before the QP solver, in [0, 20]:
-        where the guess fails only on input bounds or rate bounds (no path row violated),
-        the guess is corrected (primal-dual active-set step: the inputs the trial
-        solution puts on a bound are fixed there, fixed inputs whose multiplier has the
-        wrong sign are released) and the Riccati sweep repeated on the loaded QP.
+        where the guess fails only on input bounds, rate bounds or soft rows (no hard
+        path row violated), the guess is corrected (primal-dual active-set step: the
+        inputs the trial solution puts on a bound are fixed there, fixed inputs whose
+        multiplier has the wrong sign are released, each slack is put on the soft row
+        that the trial violates, or back to zero) and the Riccati sweep repeated on the
+        loaded QP.
         A passed KKT check is the QP's solution, whatever the number of corrections.
     qp_options : options of a CasADi QP plugin.
     """
@@ -70,11 +72,14 @@ class RTISolver:
         self.fast = NativeFunction(ocp.fast_feedback, ocp.libs.get("fast_feedback"))
         self.fast.set_input(0, d)
         self._fast_out = self.fast.outputs[0]
-        o = nu + 3  # fast feedback output: [u_0, violation, dual violation, path-row violation, dw, g]
+        o = nu + 3  # fast feedback output: [u_0, violation, dual violation, hard-row violation, dw, g, s_guess]
+        ns = ocp.nv - nu
         self._fast_dw = self._fast_out[o:o + ocp.n_w]
-        self._fast_g = self._fast_out[o + ocp.n_w:].reshape(ocp.N, nu)
-        # guessed active set of the plan, per stage [bound (nu), rate (nu)], -1 lower / +1 upper / 0
-        self.act = np.zeros(ocp.N * 2 * nu)
+        o += ocp.n_w
+        self._fast_g = self._fast_out[o:o + ocp.N * nu].reshape(ocp.N, nu)
+        self._fast_s = self._fast_out[o + ocp.N * nu:].reshape(ocp.N, ns)
+        # guessed active set of the plan, per stage [bound (nu), rate (nu), slack (ns)], -1 lower / +1 upper / 0
+        self.act = np.zeros(ocp.N * ocp.n_act)
         self.prep.set_input(3, self.act)
         # active-set corrections: a new Riccati sweep on the loaded QP for a corrected guess
         self.ric = NativeFunction(ocp.riccati, ocp.libs.get("riccati"))
@@ -94,8 +99,11 @@ class RTISolver:
         atol = 1e-6 * rng
         self._act_lo, self._act_hi = ocp.ulb_s + atol, ocp.uub_s - atol
         self._rate_lo, self._rate_hi = -ocp.du_s + atol, ocp.du_s - atol
-        A2 = self.act.reshape(ocp.N, 2 * nu)
-        self._actb, self._actr = A2[:, :nu], A2[:, nu:]
+        A2 = self.act.reshape(ocp.N, ocp.n_act)
+        self._actb, self._actr, self._acts = A2[:, :nu], A2[:, nu:2 * nu], A2[:, 2 * nu:]
+        # a positive slack of the plan goes on its lower soft row where that row has a bound, else the upper
+        self._s_side = np.where(np.isfinite(ocp.pm.c_lb[ocp.soft]), -1.0, 1.0)
+        self._S = Wst[:, nzh + nu:ocp.nw]  # view of the plan's slacks
         sh = self._U.shape
         self._m1, self._m2, self._dU = np.zeros(sh), np.zeros(sh), np.zeros(sh)
         self.fast_path = bool(fast_path)
@@ -168,12 +176,13 @@ class RTISolver:
                         return u, True
                     break
                 if k == self.max_corrections or out[nu + 2] > 0.0:
-                    break  # a path row is violated: the guess cannot hold it, the QP solver does
+                    break  # a hard path row is violated: the guess cannot hold it, the QP solver does
                 np.add(self.wbar, self._fast_dw, out=self._wt)
                 self._set_guess(self._Ut, self._Upt)
                 rel = self._fast_g > 1e-9
                 self._actb[rel] = 0.0
                 self._actr[rel] = 0.0
+                self._acts[:] = self._fast_s  # slacks where the trial's soft rows need them
                 if self.ric.run() != 0:
                     break
                 self.n_corrections += 1
@@ -210,6 +219,10 @@ class RTISolver:
         else:
             self.w[:] = self._fb_out[self.ocp.pm.nu + 3:]
         self._set_guess(self._U, self._Up)
+        if self._lq:
+            self._acts[:] = self._fast_s  # the accepted solution's soft rows (its check passed)
+        else:
+            self._acts[:] = np.where(self._S > 1e-9, self._s_side, 0.0)
 
     def _set_guess(self, U, Up) -> None:
         """Active-set guess from a plan's inputs ``U`` and previous inputs ``Up`` (scaled, per stage)."""
@@ -221,7 +234,15 @@ class RTISolver:
         np.greater_equal(self._dU, self._rate_hi, out=m1, casting="unsafe")
         np.less_equal(self._dU, self._rate_lo, out=m2, casting="unsafe")
         np.subtract(m1, m2, out=self._actr)
-        self._actr[self._actb != 0] = 0.0  # a bound and a rate limit at once: keep the bound
+        # a bound and a rate limit at once: keep the tighter of the two (on the same side, the rate
+        # limit where the rate-limited input stays inside the bound), else the bound
+        np.multiply(self._actb, self._actr, out=m1)
+        if m1.any():
+            np.multiply(self._actr, self.ocp.du_s, out=m2)
+            m2 += Up  # the rate-limited input
+            tight = (m1 > 0) & (np.where(self._actb > 0, self.ocp.uub_s - m2, m2 - self.ocp.ulb_s) > 0)
+            self._actb[tight] = 0.0
+        self._actr[self._actb != 0] = 0.0
 
     def hold(self) -> None:
         """Keep the linearization point (the shifted old plan) as the plan (after a failed QP)."""
