@@ -253,7 +253,13 @@ class ShootingOCP:
         # Riccati blocks of the equality-constrained QP for a guessed active set (see :func:`.qp.riccati_active_set`)
         nzh, nu = self.nzh, self.pm.nu
         nv, ns = self.nv, self.nv - nu
-        self.n_act = 2 * nu + ns  # active-set guess per stage: [input bound (nu), input rate (nu), slack (ns)]
+        # hard path rows the fast path can hold: with one input, the rows it enters (the input is then
+        # fixed by the row); other hard rows are left to the QP solver
+        Dsp = np.array(self._stage_sp["D"])
+        self.hard_fix = (np.flatnonzero(Dsp[:self.hard.size, 0] != 0) if nu == 1
+                         else np.zeros(0, dtype=int))
+        # active-set guess per stage: [input bound (nu), input rate (nu), slack (ns), hard row (hard_fix)]
+        self.n_act = 2 * nu + ns + self.hard_fix.size
         self.ric_sizes = {"K": nv * nzh, "kf": nv, "P1": nzh * nzh, "p1": nzh, "act": nu, "Gu": ns * nu}
         # K, kf: the stage's control law dv = K dzh + kf; P1, p1: the next stage's cost-to-go;
         # act: +1 where a fixed input's objective gradient must be <= 0 (upper bound/rate active),

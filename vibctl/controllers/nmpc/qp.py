@@ -47,9 +47,10 @@ def available_qp_solvers() -> tuple[str, ...]:
 def riccati_active_set(ocp, blocks, QN, qN, act):
     """Riccati recursion of the QP restricted to a guessed active set.
 
-    The guess, per stage ``act = [bound (nu), rate (nu), slack (ns)]`` with -1 lower
-    / +1 upper / 0 inactive, fixes inputs at their bounds or at the rate bound
-    relative to the previous input (an affine law in the augmented state), and each
+    The guess, per stage ``act = [bound (nu), rate (nu), slack (ns), hard row
+    (ocp.hard_fix)]`` with -1 lower / +1 upper / 0 inactive, fixes inputs at their
+    bounds, at the rate bound relative to the previous input or (one input) on an
+    active hard path row (affine laws in the augmented state), and each
     slack either at zero (0) or on its soft row (-1: the lower row ``c + s >= lb``
     holds with equality, so ``s = lb - c``; +1: the upper row ``c - s <= ub``): an
     affine law in the state and the inputs.  Every other inequality is dropped.  The
@@ -87,9 +88,21 @@ def riccati_active_set(ocp, blocks, QN, qN, act):
     # fixed inputs: du = Lz dzh + l (bound: constant; rate: previous input + rate bound)
     l = lo_b * lbu[:nu] + hi_b * ubu[:nu] + lo_r * lg[i_rate:] + hi_r * ug[i_rate:]
     Lz = ca.horzcat(X.zeros(nu, nz), ca.diag(lo_r + hi_r))
+    sgn = lo_b + lo_r - hi_b - hi_r  # -sign of the admissible objective gradient
+    hf = [int(i) for i in ocp.hard_fix]
+    if hf:  # one input, fixed by an active hard row: du = (bound - C_r dzh) / D_r
+        ah = a[2 * nu + ns:]
+        lo_h, hi_h = ah * (ah - 1) / 2, ah * (ah + 1) / 2
+        sel = lo_h + hi_h
+        Dh = D[hf, 0]
+        den = Dh * sel + (1 - sel)
+        l = l + ca.sum1((lo_h * lg[hf] + hi_h * ug[hf]) / den)
+        Lz = Lz - ca.mtimes((sel / den).T, C[hf, :])
+        e = e - ca.sum1(sel)
+        sgn = sgn + ca.sum1((lo_h - hi_h) * ca.sign(Dh))
     E = ca.diag(e)
     if ns:  # slacks: ds = Gz dzh + Gu du + g0 (zero, or on their lower / upper soft row)
-        asl = a[2 * nu:]
+        asl = a[2 * nu:2 * nu + ns]
         lo_s, hi_s = asl * (asl - 1) / 2, asl * (asl + 1) / 2
         i_up = [nh + 2 * j for j in range(ns)]
         i_lo = [nh + 2 * j + 1 for j in range(ns)]
@@ -122,7 +135,6 @@ def riccati_active_set(ocp, blocks, QN, qN, act):
     Pn = 0.5 * (Pn + Pn.T)
     pn = qt + ca.mtimes(At.T, Pb) + ca.mtimes(Sh.T, k)
     # total law dv = (Vz + Vu K) dz + (v0 + Vu k): K, k vanish on fixed rows
-    sgn = lo_b + lo_r - hi_b - hi_r  # -sign of the admissible objective gradient
     out = ca.densify(ca.vertcat(ca.vec(Vz + ca.mtimes(Vu, K)), v0 + ca.mtimes(Vu, k), ca.vec(P), p, -sgn, ca.vec(Gu)))
     back = ca.Function("ric_back", [P, p, blk, a], [Pn, pn, out])
     rev = list(range(N - 1, -1, -1))
@@ -147,7 +159,7 @@ def riccati_function(ocp) -> ca.Function:
 
 
 def fast_feedback_function(ocp) -> ca.Function:
-    """``(qp_data, zh0) -> [u_0, primal violation, dual violation, hard-row violation, dw, g, s_guess]``.
+    """``(qp_data, zh0) -> [u_0, primal violation, dual violation, hard-row violation, dw, g, s_guess, h_guess]``.
 
     For the guessed active set: ``zh0`` is the (scaled, augmented) initial state, ``u_0``
     the first input in SI units (the linearization point's plus the step), the
@@ -156,7 +168,9 @@ def fast_feedback_function(ocp) -> ca.Function:
     row), ``dw`` the whole primal step, ``g`` per stage and input the fixed inputs'
     signed gradients (> 0: release it) and ``s_guess`` per stage and slack the slack
     guess the trial step implies (-1 / +1: its lower / upper soft row needs a positive
-    slack, 0: none).  State to input in one compiled call.
+    slack, 0: none), ``h_guess`` per stage and hard row of ``ocp.hard_fix`` the rows the
+    trial puts on or beyond a bound (-1 / +1).  The hard-row violation counts the
+    other hard rows only (those the guess cannot hold).  State to input in one compiled call.
     """
     N, nzh, nv, nu = ocp.N, ocp.nzh, ocp.nv, ocp.pm.nu
     ns, nh = nv - nu, ocp.hard.size
@@ -187,7 +201,12 @@ def fast_feedback_function(ocp) -> ca.Function:
         gu = gu + ca.mtimes(ca.reshape(f["Gu"], ns, nu).T, grad[nu:])
     g_act = f["act"] * gu  # > 0: a fixed input's bound multiplier has the wrong sign
     dual = ca.mmax(ca.vertcat(g_act, -grad[nu:])) - tol  # slack gradients: bound or row multipliers >= 0
-    viol_gen = (ca.mmax(ca.vertcat(lg[:nh] - y[:nh], y[:nh] - ug[:nh])) - tol) if nh else X(-tol)
+    hf = [int(i) for i in ocp.hard_fix]
+    h_left = [i for i in range(nh) if i not in hf]  # hard rows the guess cannot hold
+    viol_gen = (ca.mmax(ca.vertcat(lg[h_left] - y[h_left], y[h_left] - ug[h_left])) - tol) if h_left else X(-tol)
+    # hard rows the trial puts on or beyond a bound: -1 lower / +1 upper
+    h_new = (ca.if_else(y[hf] >= ug[hf] - tol, 1.0, 0.0) - ca.if_else(y[hf] <= lg[hf] + tol, 1.0, 0.0)) if hf \
+        else X(0, 1)
     if ns:  # slack each soft row needs at the trial (z, u): lower row lb - c, upper row c - ub
         i_up = [nh + 2 * j for j in range(ns)]
         i_lo = [nh + 2 * j + 1 for j in range(ns)]
@@ -197,17 +216,18 @@ def fast_feedback_function(ocp) -> ca.Function:
             + ca.if_else(need_up > tol, 1.0, 0.0) * (need_up > need_lo)
     else:
         s_new = X(0, 1)
-    step = ca.Function("fast_step", [dz, blk, rb], [dz1, ca.vertcat(dz, dv), viol, dual, viol_gen, g_act, s_new])
+    step = ca.Function("fast_step", [dz, blk, rb], [dz1, ca.vertcat(dz, dv), viol, dual, viol_gen, g_act, s_new,
+                                                    h_new])
     data = ca.MX.sym("qp_data", ocp.n_data)
     zh0 = ca.MX.sym("zh0", nzh)
     wbar = data[ocp.off_w:ocp.off_w + nzh + nu]
     dz0 = zh0 - wbar[:nzh]
     blocks = ca.reshape(data[:N * ocp.L], ocp.L, N)
     rics = ca.reshape(data[ocp.off_ric:ocp.off_ric + N * ocp.L_ric], ocp.L_ric, N)
-    zs, wk, vs, dl, vg, ga, sg = step.mapaccum("fast_N", N, 1)(dz0, blocks, rics)
+    zs, wk, vs, dl, vg, ga, sg, hg = step.mapaccum("fast_N", N, 1)(dz0, blocks, rics)
     dw = ca.vertcat(ca.vec(wk), zs[:, N - 1])
     u0 = ca.DM(ocp.Du) * (wbar[nzh:] + wk[nzh:nzh + nu, 0])
-    out = ca.vertcat(u0, ca.mmax(vs), ca.mmax(dl), ca.mmax(vg), dw, ca.vec(ga), ca.vec(sg))
+    out = ca.vertcat(u0, ca.mmax(vs), ca.mmax(dl), ca.mmax(vg), dw, ca.vec(ga), ca.vec(sg), ca.vec(hg))
     return ca.Function("nmpc_fast_feedback", [data, zh0], [out], ["qp_data", "zh0"], ["out"])
 
 

@@ -77,7 +77,10 @@ class RTISolver:
         self._fast_dw = self._fast_out[o:o + ocp.n_w]
         o += ocp.n_w
         self._fast_g = self._fast_out[o:o + ocp.N * nu].reshape(ocp.N, nu)
-        self._fast_s = self._fast_out[o + ocp.N * nu:].reshape(ocp.N, ns)
+        o += ocp.N * nu
+        self._fast_s = self._fast_out[o:o + ocp.N * ns].reshape(ocp.N, ns)
+        nh = ocp.hard_fix.size
+        self._fast_h = self._fast_out[o + ocp.N * ns:].reshape(ocp.N, nh)
         # guessed active set of the plan, per stage [bound (nu), rate (nu), slack (ns)], -1 lower / +1 upper / 0
         self.act = np.zeros(ocp.N * ocp.n_act)
         self.prep.set_input(3, self.act)
@@ -100,7 +103,8 @@ class RTISolver:
         self._act_lo, self._act_hi = ocp.ulb_s + atol, ocp.uub_s - atol
         self._rate_lo, self._rate_hi = -ocp.du_s + atol, ocp.du_s - atol
         A2 = self.act.reshape(ocp.N, ocp.n_act)
-        self._actb, self._actr, self._acts = A2[:, :nu], A2[:, nu:2 * nu], A2[:, 2 * nu:]
+        self._actb, self._actr = A2[:, :nu], A2[:, nu:2 * nu]
+        self._acts, self._acth = A2[:, 2 * nu:2 * nu + ns], A2[:, 2 * nu + ns:]
         # a positive slack of the plan goes on its lower soft row where that row has a bound, else the upper
         self._s_side = np.where(np.isfinite(ocp.pm.c_lb[ocp.soft]), -1.0, 1.0)
         self._S = Wst[:, nzh + nu:ocp.nw]  # view of the plan's slacks
@@ -178,10 +182,16 @@ class RTISolver:
                 if k == self.max_corrections or out[nu + 2] > 0.0:
                     break  # a hard path row is violated: the guess cannot hold it, the QP solver does
                 np.add(self.wbar, self._fast_dw, out=self._wt)
+                if self._acth.size:
+                    h_prev = self._acth.copy()
                 self._set_guess(self._Ut, self._Upt)
+                if self._acth.size:
+                    self._hard_guess(h_prev)
                 rel = self._fast_g > 1e-9
                 self._actb[rel] = 0.0
                 self._actr[rel] = 0.0
+                if self._acth.size:
+                    self._acth[rel[:, 0]] = 0.0
                 self._acts[:] = self._fast_s  # slacks where the trial's soft rows need them
                 if self.ric.run() != 0:
                     break
@@ -218,11 +228,19 @@ class RTISolver:
             np.add(self.wbar, self.qp.step(), out=self.w)
         else:
             self.w[:] = self._fb_out[self.ocp.pm.nu + 3:]
-        self._set_guess(self._U, self._Up)
         if self._lq:
+            h = self._acth.copy()
+            self._set_guess(self._U, self._Up)
             self._acts[:] = self._fast_s  # the accepted solution's soft rows (its check passed)
+            if h.size:  # the hard rows that held the inputs
+                on = h.any(axis=1)
+                self._acth[:] = h
+                self._actb[on] = 0.0
+                self._actr[on] = 0.0
         else:
+            self._set_guess(self._U, self._Up)
             self._acts[:] = np.where(self._S > 1e-9, self._s_side, 0.0)
+            self._acth[:] = 0.0
 
     def _set_guess(self, U, Up) -> None:
         """Active-set guess from a plan's inputs ``U`` and previous inputs ``Up`` (scaled, per stage)."""
@@ -243,6 +261,20 @@ class RTISolver:
             tight = (m1 > 0) & (np.where(self._actb > 0, self.ocp.uub_s - m2, m2 - self.ocp.ulb_s) > 0)
             self._actb[tight] = 0.0
         self._actr[self._actb != 0] = 0.0
+
+    def _hard_guess(self, h_prev) -> None:
+        """Hard rows in the corrected guess (one input): a row the trial violates is tighter than
+        whatever fixed the input there (which the trial meets with equality) and takes the stage; a row
+        that fixed it stays unless a bound or rate limit is now violated."""
+        hf = self._fast_h
+        new = (hf != 0) & (hf != h_prev)
+        st_new = new.any(axis=1)
+        kept = (h_prev != 0) & (hf == h_prev) & ~st_new[:, None]
+        kept[(self._actb[:, 0] != 0) | (self._actr[:, 0] != 0)] = False
+        first = new & (np.cumsum(new, axis=1) == 1)
+        self._acth[:] = np.where(first, hf, 0.0) + np.where(kept, h_prev, 0.0)
+        self._actb[st_new] = 0.0
+        self._actr[st_new] = 0.0
 
     def hold(self) -> None:
         """Keep the linearization point (the shifted old plan) as the plan (after a failed QP)."""
