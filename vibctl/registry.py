@@ -63,8 +63,11 @@ LQR_EKF_OPTIONS = {"q": 2.0, "feedforward_lead": 11, "input_filter_hz": 26.0}
 # Measured under field conditions, csp-f2-f4 tail-out, F3 after the event / pi on the same plant,
 # seed 0: 0.052 on the design plant (0.047 at 7e3; benchmarks/bench_nmpc_field.py, with the
 # mismatched plants).
+# Up to 10 active-set corrections of the fast path: on the nominal tail-out run no sample needs
+# more than 6 (0: 56 %, 1: 29 %, 2: 10 %, 3-6: 5 %), so HPIPM's interior point (2.5-3.5 ms here) is
+# not needed; with 3, 17 samples went to it.
 NMPC_EKF_OPTIONS = {"weights": {"input_rate": (1.0, 1e5), "twist_rate": (1.0, 0.01)}, "line_lead": 10.0,
-                    "tension_floor": 0.3, "qp_tol": 1e-6}
+                    "tension_floor": 0.3, "qp_tol": 1e-6, "qp_corrections": 10}
 
 
 def _ekf_gain(base: str) -> float:
