@@ -83,6 +83,7 @@ class RTISolver:
         self._fast_h = self._fast_out[o + ocp.N * ns:].reshape(ocp.N, nh)
         # guessed active set of the plan, per stage [bound (nu), rate (nu), slack (ns)], -1 lower / +1 upper / 0
         self.act = np.zeros(ocp.N * ocp.n_act)
+        self._act_1, self._act_2 = np.zeros_like(self.act), np.zeros_like(self.act)
         self.prep.set_input(3, self.act)
         # active-set corrections: a new Riccati sweep on the loaded QP for a corrected guess
         self.ric = NativeFunction(ocp.riccati, ocp.libs.get("riccati"))
@@ -112,6 +113,7 @@ class RTISolver:
         self._m1, self._m2, self._dU = np.zeros(sh), np.zeros(sh), np.zeros(sh)
         self.fast_path = bool(fast_path)
         self._dx0 = np.zeros(nzh)
+        self._prep_shift = False
         self._lq = False
         self._loaded = False
         self.iterations = 0
@@ -154,6 +156,7 @@ class RTISolver:
         p.inputs[0][:] = self.w
         p.inputs[1][:] = theta
         p.inputs[2][0] = 1.0 if shift else 0.0
+        self._prep_shift = bool(shift)
         self._loaded = False
         return p.run() == 0 and bool(np.isfinite(self.data).all())
 
@@ -169,6 +172,15 @@ class RTISolver:
             f = self.fast
             f.inputs[1][:] = zh0
             out = self._fast_out
+            a1, a2 = self._act_1, self._act_2  # the guesses one and two corrections back
+            if self._prep_shift:  # the preparation factorized the guess shifted by one stage
+                na = ocp.n_act
+                a1[:-na] = self.act[na:]
+                a1[-na:] = self.act[-na:]
+                self.act[:] = a1  # from now on the guess of the loaded QP, stage by stage
+                self._prep_shift = False
+            else:
+                a1[:] = self.act
             for k in range(self.max_corrections + 1):
                 if f.run() != 0:
                     break
@@ -193,6 +205,10 @@ class RTISolver:
                 if self._acth.size:
                     self._acth[rel[:, 0]] = 0.0
                 self._acts[:] = self._fast_s  # slacks where the trial's soft rows need them
+                if np.array_equal(self.act, a1) or (k and np.array_equal(self.act, a2)):
+                    break  # the guess stalls or cycles (e.g. a bound and a rate limit both active): the QP solver
+                a2[:] = a1
+                a1[:] = self.act
                 if self.ric.run() != 0:
                     break
                 self.n_corrections += 1
