@@ -124,6 +124,10 @@ class _NMPC:
         self._aux_a, self._aux_b = a, pm.aux_tau * (1 - a)
         self._du_max = pm.du_rate * self.dt
         self._zh = np.zeros(ocp.nzh)
+        self._zh_off = np.concatenate([ocp.z_off, np.zeros(pm.nu)])
+        self._zh_scale = np.concatenate([ocp.Dz, ocp.Du])
+        self._th = np.zeros(pm.ntheta)
+        self._u_lo, self._u_hi = np.zeros(pm.nu), np.zeros(pm.nu)
         self._prepared = False
         self._plan_ok = False
         self._shift = False
@@ -131,6 +135,7 @@ class _NMPC:
         self._n_bad = 0
 
     def _theta(self, obs, observe: bool = True) -> np.ndarray:
+        """The parameter vector ``[x, p, d]`` of this sample (a buffer reused every sample)."""
         d = self._disturbance(obs)
         if self._line_obs is not None:
             if d is None or not np.all(np.isfinite(d)):
@@ -138,19 +143,26 @@ class _NMPC:
             elif observe:
                 d0, xd = self._line_obs.update(d[0])
                 self._xd[:] = xd
-                d = np.array([d0])
+                d = (d0,)
             else:
-                d = np.array([self._line_obs.x[0]])
-        return self.pm.theta(obs.x, obs.p, d)
+                d = (self._line_obs.x[0],)
+        th, pm = self._th, self.pm
+        th[:pm.n_x] = obs.x
+        th[pm.n_x:pm.n_x + pm.n_p] = obs.p
+        th[pm.n_x + pm.n_p:] = 0.0 if d is None else d
+        return th
 
     def _state(self, obs) -> np.ndarray:
+        """Scaled augmented state ``[z, u_applied]`` of the observation (a buffer reused every sample)."""
         ocp, pm = self.ocp, self.pm
         zh = self._zh
         npl = pm.nz - pm.n_aux
-        zh[:npl] = (np.asarray(obs.x)[pm.z_index] - ocp.z_off[:npl]) / ocp.Dz[:npl]
-        aux = np.concatenate([self._xi, self._xd])
-        zh[npl:pm.nz] = (aux - ocp.z_off[npl:pm.nz]) / ocp.Dz[npl:pm.nz]
-        zh[pm.nz:] = self._u_applied / ocp.Du
+        zh[:npl] = np.take(obs.x, pm.z_index)
+        zh[npl:npl + pm.n_int] = self._xi
+        zh[npl + pm.n_int:pm.nz] = self._xd
+        zh[pm.nz:] = self._u_applied
+        zh -= self._zh_off
+        zh /= self._zh_scale
         return zh
 
     def _predict(self, zh, theta) -> np.ndarray:
@@ -191,10 +203,14 @@ class _NMPC:
         counts the samples where clipping changed the input by more than 1e-6 of its scale.
         """
         pm = self.pm
+        lo, hi = self._u_lo, self._u_hi
+        np.subtract(self._u_prev, self._du_max, out=lo)
+        np.maximum(lo, pm.u_lb, out=lo)
+        np.add(self._u_prev, self._du_max, out=hi)
+        np.minimum(hi, pm.u_ub, out=hi)
         v = np.where(np.isfinite(u), u, self._u_prev)
-        v = np.clip(v, self._u_prev - self._du_max, self._u_prev + self._du_max)
-        v = np.clip(v, pm.u_lb, pm.u_ub)
-        if not np.all(np.abs(v - u) <= 1e-6 * self.ocp.Du):
+        np.minimum(np.maximum(v, lo, out=v), hi, out=v)
+        if not (np.abs(v - u) <= 1e-6 * self.ocp.Du).all():
             self.clipped += 1
         return v
 
@@ -219,7 +235,7 @@ class _NMPC:
         theta = self._theta(obs)
         zh = self._predict(self._state(obs), theta)
         rti, ocp = self.rti, self.ocp
-        finite = bool(np.all(np.isfinite(theta)) and np.all(np.isfinite(zh)))
+        finite = math.isfinite(theta.sum() + zh.sum())
         t_fb = t_prep = 0.0
         ok = False
         u = None
@@ -237,7 +253,7 @@ class _NMPC:
                 self._prepared, self._shift = False, False
             # the split preparation used the previous sample's parameters: prepare again when the
             # schedule changed since (strip events), so the event is seen at its sample
-            p_new = self._p_prep is None or not np.array_equal(obs.p, self._p_prep)
+            p_new = self._p_prep is None or not (self._p_prep == obs.p).all()
             if self._plan_ok and (not self._prepared or not self.split or p_new):
                 tp = time.perf_counter()
                 self._prepared = rti.prepare(theta, shift=self._shift)  # the plan w is unchanged
@@ -276,7 +292,10 @@ class _NMPC:
         if self.solver == "rti" and self.split and finite and self._plan_ok:
             # preparation of the next sample, after this sample's input is out
             tp = time.perf_counter()
-            self._p_prep = np.array(obs.p, dtype=float)
+            if self._p_prep is None:
+                self._p_prep = np.array(obs.p, dtype=float)
+            else:
+                self._p_prep[:] = obs.p
             self._prepared = rti.prepare(theta, shift=True)
             t_prep += time.perf_counter() - tp
             if not self._prepared:

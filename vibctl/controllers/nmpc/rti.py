@@ -11,6 +11,8 @@ plan after a failure.
 """
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from ...native import HPIPM_MODES, HpipmQP, NativeFunction
@@ -158,7 +160,7 @@ class RTISolver:
         p.inputs[2][0] = 1.0 if shift else 0.0
         self._prep_shift = bool(shift)
         self._loaded = False
-        return p.run() == 0 and bool(np.isfinite(self.data).all())
+        return p.run() == 0 and math.isfinite(self.data.sum())  # one non-finite entry makes the sum so
 
     def feedback(self, zh0: np.ndarray) -> tuple[np.ndarray, bool]:
         """Solve the prepared QP for the state ``zh0``: first input (SI units) and success.
