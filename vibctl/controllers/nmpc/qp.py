@@ -72,8 +72,10 @@ def riccati_active_set(ocp, blocks, QN, qN, act):
     Ms = ca.SX.sym("M", nu, nzh + 1)
     small = ca.Function("ric_solve", [Rs, Ms], [-ca.solve(Rs, Ms)])
     blk = X.sym("blk", ocp.L)
-    P = X.sym("P", nzh, nzh)
-    p = X.sym("p", nzh)
+    sp_P, sp_p = _cost_to_go_sparsity(ocp)
+    P_l = X.sym("P", sp_P)  # the cost-to-go Hessian by its lower triangle
+    P = ca.tril2symm(P_l)
+    p = X.sym("p", sp_p)
     a = X.sym("act", ocp.n_act)
     A, B, Q, Sm, R = (ocp.stage_field(blk, k) for k in ("A", "B", "Q", "S", "R"))
     C, D = ocp.stage_field(blk, "C"), ocp.stage_field(blk, "D")
@@ -131,15 +133,37 @@ def riccati_active_set(ocp, blocks, QN, qN, act):
     rh = ca.mtimes(Vu.T, rv) + ca.mtimes(Bt.T, Pb)
     Kk = small(Rh, ca.horzcat(Sh, rh))
     K, k = Kk[:, :nzh], Kk[:, nzh]
-    Pn = Qt + ca.mtimes(At.T, ca.mtimes(P, At)) + ca.mtimes(Sh.T, K)
-    Pn = 0.5 * (Pn + Pn.T)
-    pn = qt + ca.mtimes(At.T, Pb) + ca.mtimes(Sh.T, k)
+    Pn = ca.project(ca.tril(Qt + ca.mtimes(At.T, ca.mtimes(P, At)) + ca.mtimes(Sh.T, K)), sp_P)
+    pn = ca.project(qt + ca.mtimes(At.T, Pb) + ca.mtimes(Sh.T, k), sp_p)
     # total law dv = (Vz + Vu K) dz + (v0 + Vu k): K, k vanish on fixed rows
     out = ca.densify(ca.vertcat(ca.vec(Vz + ca.mtimes(Vu, K)), v0 + ca.mtimes(Vu, k), ca.vec(P), p, -sgn, ca.vec(Gu)))
-    back = ca.Function("ric_back", [P, p, blk, a], [Pn, pn, out])
+    back = ca.Function("ric_back", [P_l, p, blk, a], [Pn, pn, out])
     rev = list(range(N - 1, -1, -1))
-    _, _, ric = back.mapaccum("ric_back_N", N, 2)(QN, qN, blocks[:, rev], act[:, rev])
+    _, _, ric = back.mapaccum("ric_back_N", N, 2)(ca.project(ca.tril(QN), sp_P), ca.project(qN, sp_p),
+                                                  blocks[:, rev], act[:, rev])
     return ric[:, rev]
+
+
+def _cost_to_go_sparsity(ocp):
+    """Sparsity of the cost-to-go ``(P, p)`` the recursion needs: ``P``'s lower triangle, and neither
+    the block of ``P`` nor the entries of ``p`` of the *exogenous* states (no input enters them, they
+    evolve among themselves: the disturbance-line oscillators).  Those entries never reach the gains,
+    the feedforward or the multipliers of the inputs (exactly: the stage blocks' structural zeros)."""
+    nzh = ocp.nzh
+    A = np.array(ocp._stage_sp["A"]) != 0
+    B = np.array(ocp._stage_sp["B"]) != 0
+    exo = ~B.any(axis=1)
+    while True:
+        drop = exo & (A & ~exo[None, :]).any(axis=1)
+        if not drop.any():
+            break
+        exo &= ~drop
+    i, j = np.tril_indices(nzh)
+    keep = ~(exo[i] & exo[j])
+    sp_P = ca.Sparsity.triplet(nzh, nzh, i[keep].tolist(), j[keep].tolist())
+    rows = np.flatnonzero(~exo).tolist()
+    sp_p = ca.Sparsity.triplet(nzh, 1, rows, [0] * len(rows))
+    return sp_P, sp_p
 
 
 def riccati_function(ocp) -> ca.Function:
