@@ -11,6 +11,7 @@ import sys
 import time
 from pathlib import Path
 
+import control
 import numpy as np
 import pytest
 
@@ -252,6 +253,14 @@ def test_closed_loop_bode_matches_the_nonlinear_plant(controller, f3_model):
     cl = closed_loop(f3_model, controller, inputs=["F3.rolling_force_dist"], outputs=["F3.shaft_torque"])
     assert cl.input_labels == ["F3:rolling_force_dist"] and cl.output_labels == ["F3:shaft_torque"]
     assert cl.name == f"csp-f3 {controller} closed loop"
+    assert "F3.omega_M" in cl.state_labels  # states keep the vibctl names
+    # the ':' labels are what python-control's interconnect can address as "system.signal"
+    k = control.ss([], [], [], [[2.0]], dt=cl.dt, inputs=["y"], outputs=["z"], name="k")
+    ic = control.interconnect([cl, k], connections=[["k.y", f"{cl.name}.F3:shaft_torque"]],
+                              inplist=["F3:rolling_force_dist"], outlist=["k.z"])
+    w = [2 * np.pi * 17.0]
+    assert abs(np.squeeze(ic.frequency_response(w).complex)) == pytest.approx(
+        2.0 * abs(np.squeeze(cl.frequency_response(w).complex)), rel=1e-12)
     for f in (8.0, 17.0, 30.0):
         ctrl, _ = make_controller(controller)
         r = simulate(f3_model, _wobble_scenario(f, 0.005), ctrl)

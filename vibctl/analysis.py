@@ -230,8 +230,9 @@ def closed_loop(model, controller="pi", scenario="steady", at: float | None = No
     Returns
     -------
     control.StateSpace
-        Named ``"<preset> <controller> closed loop"``; signal labels use ``:`` for
-        the ``.`` of vibctl names (python-control reserves ``.``).
+        Named ``"<preset> <controller> closed loop"``; states carry the vibctl names,
+        input and output labels use ``:`` for their ``.`` (python-control refuses ``.``
+        there: in ``interconnect`` it separates system and signal).
     """
     import control
 
@@ -254,7 +255,7 @@ def closed_loop(model, controller="pi", scenario="steady", at: float | None = No
                   name=f"{model.mill.name} {spec} closed loop")
     if base in ("none", "pi"):
         return control.ss(lin.A, Bext[:, ii], lin.C[io], Dext[np.ix_(io, ii)],
-                          states=[signal_label(n) for n in lin.state_names], **labels)
+                          states=list(lin.state_names), **labels)
     from .controllers.base import Context
     from .controllers.lqr_design import _zoh, closed_loop_matrix
 
@@ -286,7 +287,7 @@ def closed_loop(model, controller="pi", scenario="steady", at: float | None = No
     Cx[:, :n] = lin.C[np.ix_(io, idx)]
     Cx += lin.D[np.ix_(io, d.input_index)] @ G
     Dcl = Dext[np.ix_(io, ii)]
-    return control.ss(Acl, Bcl, Cx, Dcl, d.dt, states=[signal_label(z) for z in znames], **labels)
+    return control.ss(Acl, Bcl, Cx, Dcl, d.dt, states=list(znames), **labels)
 
 
 def _output_feedback_closed_loop(model, spec, tr, lin, Bext, Dext, io, ii, dt, conditions, labels):
@@ -297,7 +298,6 @@ def _output_feedback_closed_loop(model, spec, tr, lin, Bext, Dext, io, ii, dt, c
     from .controllers.base import Context
     from .controllers.lqg_design import output_feedback_loop
     from .controllers.lqr_design import _zoh
-    from .linearize import signal_label
     from .registry import make_controller
 
     D = 1 if conditions == "field" else 0
@@ -313,7 +313,7 @@ def _output_feedback_closed_loop(model, spec, tr, lin, Bext, Dext, io, ii, dt, c
     C = np.zeros((len(io), N))
     C[:, :n] = lin.C[np.ix_(io, idx)]
     C += lin.D[np.ix_(io, d.input_index)] @ loop.Cu
-    return control.ss(loop.A, B, C, Dext[np.ix_(io, ii)], d.dt, states=[signal_label(x) for x in loop.names],
+    return control.ss(loop.A, B, C, Dext[np.ix_(io, ii)], d.dt, states=list(loop.names),
                       **labels)
 
 

@@ -196,9 +196,10 @@ def to_statespace(lin: Linearization, dt: float | None = None, outputs=None, inp
     Returns
     -------
     control.StateSpace
-        Signal labels are the vibctl names with ``:`` for the ``.``
-        (:func:`signal_label`; python-control rejects ``.`` in a signal name, it
-        separates system and signal in ``interconnect``).
+        States carry the vibctl names (``F3.omega_M``). Input and output labels are
+        the vibctl names with ``:`` for the ``.`` (:func:`signal_label`):
+        python-control refuses ``.`` in an input or output name, where it separates
+        system and signal in ``interconnect`` (``"plant.F3:shaft_torque"``).
 
     Examples
     --------
@@ -220,7 +221,7 @@ def to_statespace(lin: Linearization, dt: float | None = None, outputs=None, inp
         in_names += list(lin.disturbance_names)
     io = _select(lin.output_names, outputs, "output")
     ii = _select(in_names, inputs, "input")
-    names = dict(states=[signal_label(n) for n in lin.state_names], inputs=[signal_label(in_names[i]) for i in ii],
+    names = dict(states=list(lin.state_names), inputs=[signal_label(in_names[i]) for i in ii],
                  outputs=[signal_label(lin.output_names[i]) for i in io],
                  name=name or "plant")
     C, D = lin.C[io], D[np.ix_(io, ii)]
@@ -235,9 +236,10 @@ def to_statespace(lin: Linearization, dt: float | None = None, outputs=None, inp
 
 
 def signal_label(name: str) -> str:
-    """python-control signal label of a vibctl name: ``F3.shaft_torque`` -> ``F3:shaft_torque``.
+    """python-control input/output label of a vibctl name: ``F3.shaft_torque`` -> ``F3:shaft_torque``.
 
-    (python-control reserves ``.`` in signal names.)
+    python-control refuses ``.`` in input and output names (in ``interconnect`` it
+    separates a system's name from its signal's); state names keep the ``.``.
     """
     return name.replace(".", ":")
 
