@@ -30,7 +30,10 @@ same samples.  :func:`bench_nmpc` measures, in one process:
   (``nmpc_tension_controller_step_ms_p99`` its p99);
 * ``nmpc_drive_ekf_step_ms_median`` / ``_p99`` and ``nmpc_tension_step_ms_p99`` (with
   ``nmpc_tension_ekf_step_ms_median``): the full step, estimator update plus controller
-  call, of ``nmpc-drive+ekf`` and ``nmpc-tension+ekf`` on ``csp-f2-f4`` in ``tail-out``,
+  call, of ``nmpc-drive+ekf`` and ``nmpc-tension+ekf`` on ``csp-f2-f4`` in ``tail-out``
+  (``nmpc_drive_ekf_overruns`` / ``nmpc_tension_ekf_overruns``: samples after the first 10
+  whose full step exceeded the sample time; ``details`` also counts the samples that
+  needed the interior-point QP solver, ``qp_solves``),
   under ``conditions="field"`` where the simulator has it, else under ideal information
   (``ekf_step_conditions`` says which);
 * ``horizon_scaling``: drive step time for horizons 10 / 20 / 30 / 50;
@@ -256,17 +259,21 @@ def _full_steps(mill, quick: bool, repeats: int) -> dict:
     dur = 0.3 if quick else None  # quick: the first 0.3 s only (no event)
     out = {"ekf_step_conditions": kw.get("conditions", "ideal"), "details": {}}
     for name, key in (("nmpc-drive+ekf", "nmpc_drive_ekf"), ("nmpc-tension+ekf", "nmpc_tension_ekf")):
-        runs, est, ctl, status = [], [], [], []
+        runs, est, ctl, status, over, qp = [], [], [], [], [], []
         for _ in range(repeats):
             st, r, (te, tc) = full_step_times(mill, sc, name, split=True, duration=dur, **kw)
             runs.append(_step_ms(st))
             est.append(_step_ms(te))
             ctl.append(_step_ms(tc))
             status.append(r.status)
+            over.append(int(np.sum(st[10:] > r.dt)))  # as the simulator counts them (after the first 10)
+            qp.append(round((1.0 - r.solver.get("qp_fast_path_fraction", 1.0)) * st.size))
         med, p99 = _median_of_runs(runs)
         out[f"{key}_step_ms_median"] = med
         out[f"{key}_step_ms_p99"] = p99
+        out[f"{key}_overruns"] = int(np.median(over))
         out["details"][name] = {"runs_ms": runs, "status": status, "fallbacks": r.solver.get("fallbacks"),
+                                "overruns": over, "qp_solves": qp,
                                 "estimator_ms_median_p99": _median_of_runs(est),
                                 "controller_ms_median_p99": _median_of_runs(ctl)}
     out["nmpc_tension_step_ms_p99"] = out.pop("nmpc_tension_ekf_step_ms_p99")
