@@ -183,18 +183,16 @@ def riccati_function(ocp) -> ca.Function:
 
 
 def fast_feedback_function(ocp) -> ca.Function:
-    """``(qp_data, zh0) -> [u_0, primal violation, dual violation, hard-row violation, dw, g, s_guess, h_guess]``.
+    """``(qp_data, zh0, active) -> [u_0, primal violation, dual violation, hard-row violation, dw, next guess]``.
 
-    For the guessed active set: ``zh0`` is the (scaled, augmented) initial state, ``u_0``
-    the first input in SI units (the linearization point's plus the step), the
-    violations are > 0 where the KKT check fails (any row or bound, a negative slack; a
-    fixed input's or an active soft row's multiplier of the wrong sign; a hard path
-    row), ``dw`` the whole primal step, ``g`` per stage and input the fixed inputs'
-    signed gradients (> 0: release it) and ``s_guess`` per stage and slack the slack
-    guess the trial step implies (-1 / +1: its lower / upper soft row needs a positive
-    slack, 0: none), ``h_guess`` per stage and hard row of ``ocp.hard_fix`` the rows the
-    trial puts on or beyond a bound (-1 / +1).  The hard-row violation counts the
-    other hard rows only (those the guess cannot hold).  State to input in one compiled call.
+    For the guessed active set ``active`` (the one the loaded Riccati blocks were
+    computed for): ``zh0`` is the (scaled, augmented) initial state, ``u_0`` the first
+    input in SI units (the linearization point's plus the step), the violations are > 0
+    where the KKT check fails (any row or bound, a negative slack; a fixed input's or an
+    active soft row's multiplier of the wrong sign; a hard path row the guess cannot
+    hold: only those count in the hard-row violation), ``dw`` the whole primal step and
+    the next guess the corrected active set (:func:`_next_guess`, per stage as
+    ``active``).  State to input in one compiled call.
     """
     N, nzh, nv, nu = ocp.N, ocp.nzh, ocp.nv, ocp.pm.nu
     ns, nh = nv - nu, ocp.hard.size
@@ -228,9 +226,6 @@ def fast_feedback_function(ocp) -> ca.Function:
     hf = [int(i) for i in ocp.hard_fix]
     h_left = [i for i in range(nh) if i not in hf]  # hard rows the guess cannot hold
     viol_gen = (ca.mmax(ca.vertcat(lg[h_left] - y[h_left], y[h_left] - ug[h_left])) - tol) if h_left else X(-tol)
-    # hard rows the trial puts on or beyond a bound: -1 lower / +1 upper
-    h_new = (ca.if_else(y[hf] >= ug[hf] - tol, 1.0, 0.0) - ca.if_else(y[hf] <= lg[hf] + tol, 1.0, 0.0)) if hf \
-        else X(0, 1)
     if ns:  # slack each soft row needs at the trial (z, u): lower row lb - c, upper row c - ub
         i_up = [nh + 2 * j for j in range(ns)]
         i_lo = [nh + 2 * j + 1 for j in range(ns)]
@@ -240,19 +235,69 @@ def fast_feedback_function(ocp) -> ca.Function:
             + ca.if_else(need_up > tol, 1.0, 0.0) * (need_up > need_lo)
     else:
         s_new = X(0, 1)
-    step = ca.Function("fast_step", [dz, blk, rb], [dz1, ca.vertcat(dz, dv), viol, dual, viol_gen, g_act, s_new,
-                                                    h_new])
+    a = X.sym("act", ocp.n_act)
+    act_next = _next_guess(ocp, a, dz, du, y, lg, ug, lbu, ubu, g_act, s_new, tol)
+    step = ca.Function("fast_step", [dz, blk, rb, a], [dz1, ca.vertcat(dz, dv), viol, dual, viol_gen, act_next])
     data = ca.MX.sym("qp_data", ocp.n_data)
     zh0 = ca.MX.sym("zh0", nzh)
     wbar = data[ocp.off_w:ocp.off_w + nzh + nu]
     dz0 = zh0 - wbar[:nzh]
     blocks = ca.reshape(data[:N * ocp.L], ocp.L, N)
     rics = ca.reshape(data[ocp.off_ric:ocp.off_ric + N * ocp.L_ric], ocp.L_ric, N)
-    zs, wk, vs, dl, vg, ga, sg, hg = step.mapaccum("fast_N", N, 1)(dz0, blocks, rics)
+    act = ca.MX.sym("active", N * ocp.n_act)
+    zs, wk, vs, dl, vg, an = step.mapaccum("fast_N", N, 1)(dz0, blocks, rics, ca.reshape(act, ocp.n_act, N))
     dw = ca.vertcat(ca.vec(wk), zs[:, N - 1])
     u0 = ca.DM(ocp.Du) * (wbar[nzh:] + wk[nzh:nzh + nu, 0])
-    out = ca.vertcat(u0, ca.mmax(vs), ca.mmax(dl), ca.mmax(vg), dw, ca.vec(ga), ca.vec(sg), ca.vec(hg))
-    return ca.Function("nmpc_fast_feedback", [data, zh0], [out], ["qp_data", "zh0"], ["out"])
+    out = ca.vertcat(u0, ca.mmax(vs), ca.mmax(dl), ca.mmax(vg), dw, ca.vec(an))
+    return ca.Function("nmpc_fast_feedback", [data, zh0, act], [out], ["qp_data", "zh0", "active"], ["out"])
+
+
+def _next_guess(ocp, a, dz, du, y, lg, ug, lbu, ubu, g_act, s_new, tol):
+    """The active-set guess of one stage after a trial step (primal-dual active-set update).
+
+    Inputs on or beyond a bound or a rate bound at the trial are fixed there (where both,
+    the tighter: on the same side the rate limit where the rate-limited input stays
+    inside the bound, else the bound); with one input, a hard row the trial violates
+    takes the stage (it is tighter than what fixed the input, which the trial meets with
+    equality), a hard row that fixed the input stays unless a bound or rate is now hit;
+    fixed inputs whose multiplier has the wrong sign (``g_act`` > tol) are released;
+    each slack goes to the soft row the trial violates (``s_new``).  At a solution whose
+    KKT check passed this is the guess for the next sample's (shifted) QP.
+    """
+    nu, nz, ng = ocp.pm.nu, ocp.pm.nz, ocp.ng
+    ns, nh = ocp.nv - nu, ocp.hard.size
+    hf = [int(i) for i in ocp.hard_fix]
+    atol = ca.DM(1e-6 * (ocp.uub_s - ocp.ulb_s))
+    ir = ng - nu  # the rate rows
+    yr, lgr, ugr, up = y[ir:], lg[ir:], ug[ir:], dz[nz:]
+
+    def flag(x, lo, hi, t):
+        return ca.if_else(x >= hi - t, 1.0, 0.0) - ca.if_else(x <= lo + t, 1.0, 0.0)
+
+    fb = flag(du, lbu[:nu], ubu[:nu], atol)
+    fr = flag(yr, lgr, ugr, atol)
+    same = (fb * fr) > 0
+    tight = ca.if_else(fb > 0, ubu[:nu] - ugr - up > 0, lgr + up - lbu[:nu] > 0)
+    fb = fb * (1 - same * tight)
+    fr = fr * (fb == 0)
+    rel = g_act > tol
+    parts = [fb * (1 - rel), fr * (1 - rel), s_new]
+    if hf:
+        ah = a[2 * nu + ns:]
+        h = flag(y[hf], lg[hf], ug[hf], tol)
+        new = [ca.logic_and(h[i] != 0, h[i] != ah[i]) for i in range(len(hf))]
+        st_new = new[0]
+        first = [new[0]]
+        for i in range(1, len(hf)):
+            first.append(ca.logic_and(new[i], 1 - st_new))
+            st_new = ca.logic_or(st_new, new[i])
+        free_br = ca.logic_and(fb[0] == 0, fr[0] == 0)
+        ah_next = ca.vertcat(*[first[i] * h[i] + ca.logic_and(ca.logic_and(ah[i] != 0, h[i] == ah[i]),
+                                                              ca.logic_and(1 - st_new, free_br)) * ah[i]
+                               for i in range(len(hf))])
+        keep = (1 - st_new) * (1 - rel[0])
+        parts = [fb * keep, fr * keep, s_new, ah_next * (1 - rel[0])]
+    return ca.vertcat(*parts)
 
 
 def _qp_maps(ocp):

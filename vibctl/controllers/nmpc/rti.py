@@ -74,17 +74,14 @@ class RTISolver:
         self.fast = NativeFunction(ocp.fast_feedback, ocp.libs.get("fast_feedback"))
         self.fast.set_input(0, d)
         self._fast_out = self.fast.outputs[0]
-        o = nu + 3  # fast feedback output: [u_0, violation, dual violation, hard-row violation, dw, g, s_guess]
+        o = nu + 3  # fast feedback output: [u_0, violation, dual violation, hard-row violation, dw, next guess]
         ns = ocp.nv - nu
         self._fast_dw = self._fast_out[o:o + ocp.n_w]
-        o += ocp.n_w
-        self._fast_g = self._fast_out[o:o + ocp.N * nu].reshape(ocp.N, nu)
-        o += ocp.N * nu
-        self._fast_s = self._fast_out[o:o + ocp.N * ns].reshape(ocp.N, ns)
-        nh = ocp.hard_fix.size
-        self._fast_h = self._fast_out[o + ocp.N * ns:].reshape(ocp.N, nh)
-        # guessed active set of the plan, per stage [bound (nu), rate (nu), slack (ns)], -1 lower / +1 upper / 0
+        self._fast_next = self._fast_out[o + ocp.n_w:]
+        # guessed active set of the plan, per stage [bound (nu), rate (nu), slack (ns), hard row (hard_fix)],
+        # -1 lower / +1 upper / 0
         self.act = np.zeros(ocp.N * ocp.n_act)
+        self.fast.set_input(2, self.act)
         self._act_1, self._act_2 = np.zeros_like(self.act), np.zeros_like(self.act)
         self.prep.set_input(3, self.act)
         # active-set corrections: a new Riccati sweep on the loaded QP for a corrected guess
@@ -93,9 +90,6 @@ class RTISolver:
         self.ric.set_input(1, self.act)
         self.ric.set_output(0, d[ocp.off_ric:ocp.off_ric + ocp.N * ocp.L_ric])
         self.max_corrections = int(max_corrections)
-        self._wt = np.zeros(ocp.n_w)  # a trial plan (before a correction)
-        Wt = self._wt[:ocp.N * ocp.nw].reshape(ocp.N, ocp.nw)
-        self._Ut, self._Upt = Wt[:, nzh:nzh + nu], Wt[:, ocp.pm.nz:nzh]
         self.S = np.zeros(nzh * nzh)  # terminal weight (column-major), see set_terminal
         self.prep.set_input(4, self.S)
         Wst = self.w[:ocp.N * ocp.nw].reshape(ocp.N, ocp.nw)
@@ -195,18 +189,7 @@ class RTISolver:
                     break
                 if k == self.max_corrections or out[nu + 2] > 0.0:
                     break  # a hard path row is violated: the guess cannot hold it, the QP solver does
-                np.add(self.wbar, self._fast_dw, out=self._wt)
-                if self._acth.size:
-                    h_prev = self._acth.copy()
-                self._set_guess(self._Ut, self._Upt)
-                if self._acth.size:
-                    self._hard_guess(h_prev)
-                rel = self._fast_g > 1e-9
-                self._actb[rel] = 0.0
-                self._actr[rel] = 0.0
-                if self._acth.size:
-                    self._acth[rel[:, 0]] = 0.0
-                self._acts[:] = self._fast_s  # slacks where the trial's soft rows need them
+                self.act[:] = self._fast_next  # the corrected guess (computed with the trial)
                 if np.array_equal(self.act, a1) or (k and np.array_equal(self.act, a2)):
                     break  # the guess stalls or cycles (e.g. a bound and a rate limit both active): the QP solver
                 a2[:] = a1
@@ -247,21 +230,15 @@ class RTISolver:
         else:
             self.w[:] = self._fb_out[self.ocp.pm.nu + 3:]
         if self._lq:
-            h = self._acth.copy()
-            self._set_guess(self._U, self._Up)
-            self._acts[:] = self._fast_s  # the accepted solution's soft rows (its check passed)
-            if h.size:  # the hard rows that held the inputs
-                on = h.any(axis=1)
-                self._acth[:] = h
-                self._actb[on] = 0.0
-                self._actr[on] = 0.0
+            self.act[:] = self._fast_next  # the guess at the accepted solution (its check passed)
         else:
             self._set_guess(self._U, self._Up)
             self._acts[:] = np.where(self._S > 1e-9, self._s_side, 0.0)
             self._acth[:] = 0.0
 
     def _set_guess(self, U, Up) -> None:
-        """Active-set guess from a plan's inputs ``U`` and previous inputs ``Up`` (scaled, per stage)."""
+        """Input part of the active-set guess from a plan's inputs ``U`` and previous inputs ``Up`` (scaled,
+        per stage), after an interior-point solve: the rules of the compiled guess (:func:`.qp._next_guess`)."""
         m1, m2 = self._m1, self._m2
         np.greater_equal(U, self._act_hi, out=m1, casting="unsafe")
         np.less_equal(U, self._act_lo, out=m2, casting="unsafe")
@@ -279,20 +256,6 @@ class RTISolver:
             tight = (m1 > 0) & (np.where(self._actb > 0, self.ocp.uub_s - m2, m2 - self.ocp.ulb_s) > 0)
             self._actb[tight] = 0.0
         self._actr[self._actb != 0] = 0.0
-
-    def _hard_guess(self, h_prev) -> None:
-        """Hard rows in the corrected guess (one input): a row the trial violates is tighter than
-        whatever fixed the input there (which the trial meets with equality) and takes the stage; a row
-        that fixed it stays unless a bound or rate limit is now violated."""
-        hf = self._fast_h
-        new = (hf != 0) & (hf != h_prev)
-        st_new = new.any(axis=1)
-        kept = (h_prev != 0) & (hf == h_prev) & ~st_new[:, None]
-        kept[(self._actb[:, 0] != 0) | (self._actr[:, 0] != 0)] = False
-        first = new & (np.cumsum(new, axis=1) == 1)
-        self._acth[:] = np.where(first, hf, 0.0) + np.where(kept, h_prev, 0.0)
-        self._actb[st_new] = 0.0
-        self._actr[st_new] = 0.0
 
     def hold(self) -> None:
         """Keep the linearization point (the shifted old plan) as the plan (after a failed QP)."""
