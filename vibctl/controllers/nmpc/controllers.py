@@ -116,6 +116,8 @@ class _NMPC:
         self._u_applied = np.zeros(pm.nu)
         self._v = np.zeros(ocp.nv)
         self._F = NativeFunction(ocp.F, ocp.libs.get("F")) if self.n_delay else None
+        if self._F is not None:
+            self._F.set_input(1, self._v)
         self._xi = np.zeros(pm.n_int)
         self._xd = np.zeros(2 * len(pm.lines))
         self._line_obs = (LineObserver(pm.lines, self.dt, sigma_slow=self.slow_sigma, lead=self.line_lead)
@@ -174,16 +176,17 @@ class _NMPC:
         """
         if not self.n_delay:
             return zh
-        F, v, Du = self._F, self._v, self.ocp.Du
+        F, v, Du, nu = self._F, self._v, self.ocp.Du, self.pm.nu
+        z = F.inputs[0]
+        z[:] = zh
         F.inputs[2][:] = theta
         for u in self._pending:
-            F.inputs[0][:] = zh
-            v[:u.size] = u / Du
-            F.inputs[1][:] = v
+            np.divide(u, Du, out=v[:nu])  # F reads v in place
             if F.run() != 0:
-                return np.full_like(zh, np.nan)
-            zh = F.outputs[0]
-        return zh.copy()
+                z[:] = np.nan
+                break
+            z[:] = F.outputs[0]
+        return z
 
     def _advance_aux(self, u) -> None:
         """Exact zero-order-hold update of the input integrals ``d(xi)/dt = u - xi / tau``."""

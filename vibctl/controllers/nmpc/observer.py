@@ -60,12 +60,16 @@ class LineObserver:
         P = scipy.linalg.solve_discrete_are(F.T, H.T, Q, Rm)
         self.L = (P @ H.T / (H @ P @ H.T + Rm)).ravel()
         self.F, self.H = F, H.ravel()
+        self._M = F - np.outer(self.L, self.H @ F)  # x+ = M x + L y: prediction and correction in one product
         self.x = np.zeros(n)
+        self._xn = np.zeros(n)
         self._G = G if lead else None
 
     def update(self, y: float) -> tuple[float, np.ndarray]:
         """One measurement ``y`` (N m) in: the slow part ``d0`` (N m) and the line states out."""
-        xp = self.F @ self.x
-        self.x = xp + self.L * (float(y) - self.H @ xp)
-        lines = self.x[1:] if self._G is None else self._G @ self.x[1:]
-        return float(self.x[0]), lines
+        xn = self._xn
+        np.dot(self._M, self.x, out=xn)
+        xn += self.L * float(y)
+        self._xn, self.x = self.x, xn
+        lines = xn[1:] if self._G is None else self._G @ xn[1:]
+        return float(xn[0]), lines

@@ -68,7 +68,8 @@ class RTISolver:
         self.data = d = self.prep.outputs[0]
         o = ocp.off_w
         self.wbar = d[o:o + ocp.n_w]  # view: the linearization point of the loaded QP
-        self.w = np.zeros(ocp.n_w)  # the current plan
+        self.w = np.zeros(ocp.n_w)  # the current plan (the preparation reads it in place)
+        self.prep.set_input(0, self.w)
         nzh, nu = ocp.nzh, ocp.pm.nu
         self._iu = slice(nzh, nzh + nu)
         self.fast = NativeFunction(ocp.fast_feedback, ocp.libs.get("fast_feedback"))
@@ -88,7 +89,8 @@ class RTISolver:
         self.ric = NativeFunction(ocp.riccati, ocp.libs.get("riccati"))
         self.ric.set_input(0, d)
         self.ric.set_input(1, self.act)
-        self.ric.set_output(0, d[ocp.off_ric:ocp.off_ric + ocp.N * ocp.L_ric])
+        self._ric_view = d[ocp.off_ric:ocp.off_ric + ocp.N * ocp.L_ric]
+        self.ric.set_output(0, self._ric_view)
         self.max_corrections = int(max_corrections)
         self.S = np.zeros(nzh * nzh)  # terminal weight (column-major), see set_terminal
         self.prep.set_input(4, self.S)
@@ -149,12 +151,13 @@ class RTISolver:
     def prepare(self, theta: np.ndarray, shift: bool = True) -> bool:
         """Linearize at the (shifted) plan and build the QP; False if the data are not finite."""
         p = self.prep
-        p.inputs[0][:] = self.w
         p.inputs[1][:] = theta
         p.inputs[2][0] = 1.0 if shift else 0.0
         self._prep_shift = bool(shift)
         self._loaded = False
-        return p.run() == 0 and math.isfinite(self.data.sum())  # one non-finite entry makes the sum so
+        # a non-finite QP entry reaches the Riccati blocks (every field the solvers read enters them,
+        # with symbolic selectors: 0 * nan is nan); one sum over them and the linearization point tests it
+        return p.run() == 0 and math.isfinite(self._ric_view.sum() + self.wbar.sum())
 
     def feedback(self, zh0: np.ndarray) -> tuple[np.ndarray, bool]:
         """Solve the prepared QP for the state ``zh0``: first input (SI units) and success.
