@@ -114,20 +114,15 @@ class _NMPC:
         self.n_delay = int(getattr(self._ctx, "comp_delay_steps", 0) or 0)
         self._pending = [np.zeros(pm.nu) for _ in range(self.n_delay)]
         self._u_applied = np.zeros(pm.nu)
-        self._v = np.zeros(ocp.nv)
-        self._F = NativeFunction(ocp.F, ocp.libs.get("F")) if self.n_delay else None
-        if self._F is not None:
-            self._F.set_input(1, self._v)
-        self._xi = np.zeros(pm.n_int)
-        self._xd = np.zeros(2 * len(pm.lines))
+        self._aux = np.zeros(pm.n_aux)  # the controller's own model states: input integrals, line oscillators
+        self._xi, self._xd = self._aux[:pm.n_int], self._aux[pm.n_int:]
+        self._pre = NativeFunction(*ocp.predictor(self.n_delay))  # state scaling and delay prediction
+        self._pre.set_input(1, self._aux)
         self._line_obs = (LineObserver(pm.lines, self.dt, sigma_slow=self.slow_sigma, lead=self.line_lead)
                           if pm.lines else None)
         a = math.exp(-self.dt / pm.aux_tau)
         self._aux_a, self._aux_b = a, pm.aux_tau * (1 - a)
         self._du_max = pm.du_rate * self.dt
-        self._zh = np.zeros(ocp.nzh)
-        self._zh_off = np.concatenate([ocp.z_off, np.zeros(pm.nu)])
-        self._zh_scale = np.concatenate([ocp.Dz, ocp.Du])
         self._th = np.zeros(pm.ntheta)
         self._u_lo, self._u_hi = np.zeros(pm.nu), np.zeros(pm.nu)
         self._prepared = False
@@ -154,44 +149,30 @@ class _NMPC:
         th[pm.n_x + pm.n_p:] = 0.0 if d is None else d
         return th
 
-    def _state(self, obs) -> np.ndarray:
-        """Scaled augmented state ``[z, u_applied]`` of the observation (a buffer reused every sample)."""
-        ocp, pm = self.ocp, self.pm
-        zh = self._zh
-        npl = pm.nz - pm.n_aux
-        zh[:npl] = np.take(obs.x, pm.z_index)
-        zh[npl:npl + pm.n_int] = self._xi
-        zh[npl + pm.n_int:pm.nz] = self._xd
-        zh[pm.nz:] = self._u_applied
-        zh -= self._zh_off
-        zh /= self._zh_scale
-        return zh
+    def _predicted_state(self, theta) -> np.ndarray:
+        """The scaled augmented state at the time the input computed now is applied.
 
-    def _predict(self, zh, theta) -> np.ndarray:
-        """The augmented state at the time the input computed now is applied.
-
-        With ``n_delay`` samples of computation delay, ``zh`` (now) is propagated through the
-        prediction model with the inputs already computed and waiting to be applied; the
-        result's ``u_prev`` is the last computed input (the input-rate reference).
+        With ``n_delay`` samples of computation delay, the measured state (in ``theta``) and the
+        controller's own states are propagated through the prediction model with the inputs
+        already computed and waiting to be applied (one compiled call,
+        :meth:`ShootingOCP.predictor`); the result's ``u_prev`` is the last computed input (the
+        input-rate reference), else the applied one.
         """
-        if not self.n_delay:
-            return zh
-        F, v, Du, nu = self._F, self._v, self.ocp.Du, self.pm.nu
-        z = F.inputs[0]
-        z[:] = zh
-        F.inputs[2][:] = theta
-        for u in self._pending:
-            np.divide(u, Du, out=v[:nu])  # F reads v in place
-            if F.run() != 0:
-                z[:] = np.nan
-                break
-            z[:] = F.outputs[0]
-        return z
+        pre = self._pre
+        pre.inputs[0][:] = theta
+        pre.inputs[2][:] = self._u_applied
+        nu = self.pm.nu
+        for j, u in enumerate(self._pending):
+            pre.inputs[3][j * nu:(j + 1) * nu] = u
+        if pre.run() != 0:
+            pre.outputs[0][:] = np.nan
+        return pre.outputs[0]
 
     def _advance_aux(self, u) -> None:
         """Exact zero-order-hold update of the input integrals ``d(xi)/dt = u - xi / tau``."""
         if self.pm.n_int:
-            self._xi = self._aux_a * self._xi + self._aux_b * u
+            self._xi *= self._aux_a
+            self._xi += self._aux_b * u
 
     def _lqr(self, zh, theta) -> np.ndarray:
         ocp = self.ocp
@@ -236,7 +217,7 @@ class _NMPC:
         if not self._ready:
             raise RuntimeError(f"{self.name}: call reset(ctx) before the first sample")
         theta = self._theta(obs)
-        zh = self._predict(self._state(obs), theta)
+        zh = self._predicted_state(theta)
         rti, ocp = self.rti, self.ocp
         finite = math.isfinite(theta.sum() + zh.sum())
         t_fb = t_prep = 0.0
@@ -445,7 +426,7 @@ class NMPCDrive(_NMPC):
 
     With ``ctx.comp_delay_steps`` samples of computation delay (``conditions="field"``)
     the state is predicted to the sample the input is applied in, with the inputs
-    already computed (:meth:`_predict`).
+    already computed (:meth:`_predicted_state`).
 
     Examples
     --------

@@ -105,11 +105,38 @@ class ShootingOCP:
         self.key = hashlib.sha1(repr((pm.key, self.N, self.dt, self.n_sub, self.soft_l1, self.soft_l2)).encode()
                                 ).hexdigest()[:16]
         self.libs = {}
+        self._codegen = bool(codegen)
+        self._predictors = {}
         if codegen:
             for name in ("prep", "fast_feedback", "riccati", "shift", "equilibrium", "rollout", "F"):
                 self.libs[name] = ctypes_library(getattr(self, name), prefix="nmpc_")
         self._nlp = None
         self.conic_cache = {}  # CasADi QP-plugin feedback functions built so far (qp.conic_feedback)
+
+    def predictor(self, n_delay: int) -> tuple[ca.Function, object]:
+        """``(theta, aux, u_applied, pending) -> zh``: the scaled augmented state at the sample the input
+        computed now is applied, and its native library (built once per delay).
+
+        ``z = [theta_x[z_index], aux]`` (the measured plant states of the model, then the controller's
+        own states), scaled with the applied input as ``u_prev``, and propagated through ``F`` with
+        the ``n_delay`` inputs already computed and waiting (``pending``, oldest first, SI units).
+        """
+        key = int(n_delay)
+        if key not in self._predictors:
+            pm, nu = self.pm, self.pm.nu
+            th = ca.SX.sym("theta", pm.ntheta)
+            aux = ca.SX.sym("aux", pm.n_aux)
+            ua = ca.SX.sym("u_applied", nu)
+            pend = ca.SX.sym("pending", key * nu)
+            z = ca.vertcat(th[[int(i) for i in pm.z_index]], aux)
+            zh = ca.vertcat((z - ca.DM(self.z_off)) / ca.DM(self.Dz), ua / ca.DM(self.Du))
+            for j in range(key):
+                v = ca.vertcat(pend[j * nu:(j + 1) * nu] / ca.DM(self.Du), ca.DM.zeros(self.nv - nu))
+                zh = self.F(zh, v, th)
+            f = ca.Function(f"nmpc_predict_{key}", [th, aux, ua, pend], [zh], ["theta", "aux", "u_applied", "pending"],
+                            ["zh"])
+            self._predictors[key] = (f, ctypes_library(f, prefix="nmpc_") if self._codegen else None)
+        return self._predictors[key]
 
     # -- scaling -------------------------------------------------------------------------------
     def scale_state(self, z: np.ndarray, u_prev: np.ndarray) -> np.ndarray:
