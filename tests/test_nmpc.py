@@ -320,8 +320,8 @@ def test_active_set_corrections_give_the_qp_solution(mill_model, mill_trim):
     rate bound, so the zero-trim guess (all inputs free) fails its KKT check.  The corrected
     guess passes it (measured: 2 corrections; a passed check is the QP's exact minimizer, by
     convexity); HPIPM's interior point on the same QP data stops within its tolerance 1e-8 of it
-    (measured < 1e-9 of the trim range).  From 0.2 rad/s the torque-rate path row is active:
-    that the guess cannot hold, and HPIPM solves.
+    (measured < 1e-9 of the trim range).  From 0.2 rad/s the torque-rate path row is active
+    (the guess holds it too, the input fixed on the row).
     """
     from vibctl.controllers.nmpc.rti import RTISolver
 
@@ -345,6 +345,41 @@ def test_active_set_corrections_give_the_qp_solution(mill_model, mill_trim):
     span = c.pm.u_ub[0] - c.pm.u_lb[0]
     assert abs(u[True][0] - u[False][0]) <= 1e-6 * span
     assert abs(u[True][0] - c._du_max[0]) <= 1e-9 * c._du_max[0]  # the first input is on its rate bound
+
+
+
+def test_fast_path_holds_the_tension_floor_with_the_slack(mill_model, mill_trim):
+    """With the upstream gap's tension at 20 % of its trim value the 30 % tension floor is violated
+    over the whole horizon: the slacks must carry it.  The corrected guess puts every stage's slack
+    on its floor row and passes its KKT check (measured: 2 corrections, 30 stages with the slack
+    active); HPIPM on the same QP data agrees within its tolerance (1e-8; measured 6e-17 of the
+    trim range, so 1e-6 of it as in the test above)."""
+    from vibctl.controllers.nmpc.rti import RTISolver
+
+    m, tr = mill_model, mill_trim
+    c = NMPCDrive(tension_floor=0.3)
+    c.reset(Context(m, tr, 1e-3))
+    x = tr.x.copy()
+    x[m.index("F3.omega_L")] += 0.1
+    x[m.index("F2-F3.tension")] *= 0.2
+    theta = c.pm.theta(x, tr.p)
+    zh = c._state(_obs(m, x, tr.p)).copy()
+    ns = c.ocp.nv - c.pm.nu
+    assert ns == 2  # the two gaps next to F3
+    u = {}
+    for k, fast in ((0, False), (10, True)):
+        r = RTISolver(c.ocp, iter_max=50, fast_path=fast, max_corrections=k)
+        r.set_terminal(c.S)
+        r.initialize(zh, np.zeros(c.ocp.nv), theta)
+        assert r.prepare(theta, shift=False)
+        u[fast], ok = r.feedback(zh)
+        assert ok
+        if fast:
+            assert r._lq and r.n_corrections >= 1
+            slack = r.act.reshape(c.ocp.N, c.ocp.n_act)[:, 2 * c.pm.nu:2 * c.pm.nu + ns]
+            assert np.all(slack[:, 0] == -1)  # F2-F3's floor row (lower) holds at every stage
+    span = c.pm.u_ub[0] - c.pm.u_lb[0]
+    assert abs(u[True][0] - u[False][0]) <= 1e-6 * span
 
 
 class _Delayed:

@@ -149,6 +149,12 @@ class _NMPC:
         th[pm.n_x + pm.n_p:] = 0.0 if d is None else d
         return th
 
+    def _state(self, obs) -> np.ndarray:
+        """Scaled augmented state ``[z, u_applied]`` of the observation now (no delay prediction)."""
+        ocp, pm = self.ocp, self.pm
+        z = np.concatenate([np.asarray(obs.x, float)[pm.z_index], self._aux])
+        return np.concatenate([(z - ocp.z_off) / ocp.Dz, self._u_applied / ocp.Du])
+
     def _predicted_state(self, theta) -> np.ndarray:
         """The scaled augmented state at the time the input computed now is applied.
 
