@@ -124,7 +124,7 @@ class _NMPC:
         self._aux_a, self._aux_b = a, pm.aux_tau * (1 - a)
         self._du_max = pm.du_rate * self.dt
         self._th = np.zeros(pm.ntheta)
-        self._u_lo, self._u_hi = np.zeros(pm.nu), np.zeros(pm.nu)
+        self._clip_tol = 1e-6 * ocp.Du
         self._prepared = False
         self._plan_ok = False
         self._shift = False
@@ -135,7 +135,7 @@ class _NMPC:
         """The parameter vector ``[x, p, d]`` of this sample (a buffer reused every sample)."""
         d = self._disturbance(obs)
         if self._line_obs is not None:
-            if d is None or not np.all(np.isfinite(d)):
+            if d is None or not math.isfinite(d.sum()):
                 self._xd[:] = 0.0  # no (usable) disturbance estimate: no line prediction
             elif observe:
                 d0, xd = self._line_obs.update(d[0])
@@ -192,15 +192,10 @@ class _NMPC:
         A solved QP already satisfies them (up to its tolerance): ``stats()["clipped"]``
         counts the samples where clipping changed the input by more than 1e-6 of its scale.
         """
-        pm = self.pm
-        lo, hi = self._u_lo, self._u_hi
-        np.subtract(self._u_prev, self._du_max, out=lo)
-        np.maximum(lo, pm.u_lb, out=lo)
-        np.add(self._u_prev, self._du_max, out=hi)
-        np.minimum(hi, pm.u_ub, out=hi)
-        v = np.where(np.isfinite(u), u, self._u_prev)
-        np.minimum(np.maximum(v, lo, out=v), hi, out=v)
-        if not (np.abs(v - u) <= 1e-6 * self.ocp.Du).all():
+        pm, up = self.pm, self._u_prev
+        v = u if math.isfinite(u.sum()) else np.where(np.isfinite(u), u, up)
+        v = np.minimum(np.maximum(v, np.maximum(up - self._du_max, pm.u_lb)), np.minimum(up + self._du_max, pm.u_ub))
+        if not (np.abs(v - u) <= self._clip_tol).all():
             self.clipped += 1
         return v
 

@@ -185,7 +185,7 @@ class RTISolver:
                     break
                 if out[nu] <= 0.0 and out[nu + 1] <= 0.0:
                     u = out[:nu].copy()
-                    if np.isfinite(u).all():
+                    if math.isfinite(u.sum()):
                         self._lq = True
                         self.n_lq += 1
                         return u, True
