@@ -17,7 +17,7 @@ import numpy as np
 from ..estimation import GATE_MS_RATE
 from ..params import ParameterError
 
-__all__ = ["c_identifier", "generated_numerics", "c_array", "header_text", "source_text"]
+__all__ = ["c_identifier", "generated_numerics", "c_array", "header_text", "source_text", "ekf_fields", "state_fields"]
 
 
 def c_identifier(name: str) -> str:
@@ -28,19 +28,33 @@ def c_identifier(name: str) -> str:
     return s
 
 
-_FN_DEF = re.compile(r"^(?:static int|CASADI_SYMBOL_EXPORT [\w ]+?\*?)\s*(\w+)\(([^)]*)\)\s*\{\s*$")
+# a function definition at file level: return type (and qualifiers), name, parameters, opening brace
+_FN_DEF = re.compile(r"^(?:[A-Za-z_][\w]*\**\s+\**)+(\w+)\(([^)]*)\)\s*\{\s*$")
+_IO_INCLUDES = ("#include <stdarg.h>", "#include <stdio.h>")
 
 
 def _void_unused(src: str) -> str:
     """Mark every parameter of every generated function as possibly unused (``(void)p;``).
 
     CasADi's generated entry points take the full ``(arg, res, iw, w, mem)`` signature
-    whether or not a function needs all of it; ``-Wextra -Werror`` would refuse that.
+    whether or not a function needs all of it (and the QP solver's printing helpers keep
+    theirs with printing compiled out); ``-Wextra -Werror`` would refuse that.
     """
     out = []
-    for line in src.splitlines():
+    lines = src.splitlines()
+    i = 0
+    while i < len(lines):
+        line = lines[i]
         out.append(line)
-        mt = _FN_DEF.match(line)
+        i += 1
+        head = line
+        # a signature over several lines: joined up to its opening brace
+        while (re.match(r"^[A-Za-z_]", head) and "(" in head and not head.rstrip().endswith(("{", ";"))
+               and i < len(lines) and len(head) < 2000):
+            out.append(lines[i])
+            head = head.rstrip() + " " + lines[i].strip()
+            i += 1
+        mt = _FN_DEF.match(head)
         if not mt or mt.group(2).strip() in ("", "void"):
             continue
         for par in mt.group(2).split(","):
@@ -56,6 +70,9 @@ def generated_numerics(cname: str, functions) -> tuple[str, dict]:
     for f in functions:
         cg.add(f)
     src = _void_unused(cg.dump())
+    if not re.search(r"\b(v?s?n?printf|va_start|va_list|fputs|puts|FILE)\b", src):
+        # the QP solver's printing is compiled out (no CASADI_SNPRINTF): libm is the only dependency
+        src = "\n".join(ln for ln in src.splitlines() if ln.strip() not in _IO_INCLUDES) + "\n"
     sizes = {"arg": max(f.sz_arg() for f in functions), "res": max(f.sz_res() for f in functions),
              "iw": max(max(f.sz_iw() for f in functions), 1), "w": max(max(f.sz_w() for f in functions), 1)}
     return src, sizes
@@ -130,6 +147,34 @@ def header_text(cname, controller, preset, version, dt, ny, nu, np_, nx, nz, fie
                          guard=cname.upper() + "_H", fields=fields)
 
 
+def ekf_fields(nz: int, nu: int, ns: int, np_: int, ekf: dict) -> list[str]:
+    """Member declarations of the estimator part of a state struct (``nz`` estimator states, ``nu``
+    plant inputs, ``ns`` stands, ``np_`` schedule entries, ``ekf`` the set-up: ``delay``, ``ny``)."""
+    f = []
+    npl = nz * (nz + 1) // 2
+    D = ekf["delay"] + 1  # entries: the delay line plus the interval just appended
+    f += [f"  double z[{nz}];          /* filter estimate [x; d] at the readings' time (d: extra load torque per stand, N m) */",
+          f"  double P[{npl}];         /* its covariance, lower triangle column by column */",
+          f"  double zf[{nz}];         /* estimate forward-predicted to the sample time */",
+          f"  double z_tmp[{nz}];",
+          f"  double P_tmp[{npl}];",
+          f"  double p_prev[{np_}];",
+          f"  double hist_u[{D * nu}];  /* inputs and schedules of the samples since the readings' time */",
+          f"  double hist_p[{D * np_}];",
+          f"  double innov[{ekf['ny']}];",
+          f"  double s_innov[{ekf['ny']}];",
+          f"  double tff[{ns}];",
+          "  double nis;              /* normalised innovation squared of the last update */",
+          f"  double y2[{ekf['ny']}];       /* running mean square of the accepted innovations (gate scale floor) */",
+          f"  int streak[{ekf['ny']}];      /* consecutive gate rejections per reading */",
+          f"  double y_last[{ekf['ny']}];   /* last finite reading (frozen-sensor detection) */",
+          f"  int same[{ekf['ny']}];        /* consecutive samples the reading repeated bit for bit */",
+          "  int n_hist;",
+          "  int have_prev;",
+          "  long rejected;           /* readings rejected by the innovation gate */"]
+    return f
+
+
 def state_fields(cname: str, has_ekf: bool, sz, nf: int, work: dict, np_: int, ekf: dict | None = None) -> str:
     """Member declarations of ``NAME_state``: estimator, controller states, counters, CasADi work arrays.
 
@@ -137,30 +182,7 @@ def state_fields(cname: str, has_ekf: bool, sz, nf: int, work: dict, np_: int, e
     the work sizes of :func:`generated_numerics`, ``np_`` the schedule length, ``ekf``
     the estimator set-up (``delay``, ``ny``) of an output-feedback export.
     """
-    f = []
-    if has_ekf:
-        nz = sz.nx + sz.ns
-        npl = nz * (nz + 1) // 2
-        D = ekf["delay"] + 1  # entries: the delay line plus the interval just appended
-        f += [f"  double z[{nz}];          /* filter estimate [x; d] at the readings' time (d: extra load torque per stand, N m) */",
-              f"  double P[{npl}];         /* its covariance, lower triangle column by column */",
-              f"  double zf[{nz}];         /* estimate forward-predicted to the sample time */",
-              f"  double z_tmp[{nz}];",
-              f"  double P_tmp[{npl}];",
-              f"  double p_prev[{np_}];",
-              f"  double hist_u[{D * sz.nu}];  /* inputs and schedules of the samples since the readings' time */",
-              f"  double hist_p[{D * np_}];",
-              f"  double innov[{ekf['ny']}];",
-              f"  double s_innov[{ekf['ny']}];",
-              f"  double tff[{sz.ns}];",
-              "  double nis;              /* normalised innovation squared of the last update */",
-              f"  double y2[{ekf['ny']}];       /* running mean square of the accepted innovations (gate scale floor) */",
-              f"  int streak[{ekf['ny']}];      /* consecutive gate rejections per reading */",
-              f"  double y_last[{ekf['ny']}];   /* last finite reading (frozen-sensor detection) */",
-              f"  int same[{ekf['ny']}];        /* consecutive samples the reading repeated bit for bit */",
-              "  int n_hist;",
-              "  int have_prev;",
-              "  long rejected;           /* readings rejected by the innovation gate */"]
+    f = ekf_fields(sz.nx + sz.ns, sz.nu, sz.ns, np_, ekf) if has_ekf else []
     f += [f"  double p[{np_}];        /* schedule in use */",
           f"  double u_prev[{sz.nu}];   /* command returned by the last call */",
           f"  double u_act[{sz.nu}];    /* command that acted during the last sample */",

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import re
 
-__all__ = ["readme_text", "state_bytes_lp64"]
+__all__ = ["readme_text", "nmpc_readme_text", "state_bytes_lp64"]
 
 _UNITS = {
     "omega_M": "rad/s (motor side)", "motor_torque": "N m", "tension": "Pa (strip stress)", "looper_angle": "rad",
@@ -137,3 +137,88 @@ Plant state at the design point (the estimator's initial estimate and the contro
 
 def state_bytes_lp64_from_meta(meta) -> str:
     return str(meta.get("state_bytes_lp64", "see check.json"))
+
+
+def nmpc_readme_text(meta: dict, model, ctx) -> str:
+    """``README.md`` of an exported ``nmpc-drive+ekf``: API (with the split step), signals, timing, QP solver."""
+    cn = meta["name"]
+    CN = cn.upper()
+    nm = meta["nmpc"]
+    cfg_lines = []
+    for k, c in enumerate(meta["configurations"]):
+        on = [n for n, f in zip(meta["flag_names"], c["flags"]) if f]
+        cfg_lines.append(f"{k}. {', '.join(on) or '(no strip)'}" + (" -- initial" if k == 0 else ""))
+    delay = (f"readings {meta['meas_delay_steps']} sample(s) old (the estimator filters at their time and predicts "
+             f"forward), computation delay {meta['comp_delay_steps']} sample(s): the command returned at sample k "
+             f"acts during sample k+{meta['comp_delay_steps']}, and the NMPC predicts its state through the commands "
+             "already computed and not yet applied" if meta["comp_delay_steps"] else
+             "the command returned at sample k acts during sample k")
+    u_name = ", ".join(f"`{n}`" for n in nm["u_name"])
+    return f"""# `{cn}`: {meta['controller']} for preset `{meta['preset']}`
+
+Exported by vibctl {meta['vibctl']} (`vibctl export --preset {meta['preset']} --controller {meta['controller']}
+--conditions {meta['conditions']} --scenario {meta['scenario']}`).
+C99, no dynamic memory, libm only: `{cn}.h`, `{cn}.c`.
+Compile: `cc -std=c99 -Wall -Wextra -Werror -O1 -c {cn}.c` and link with `-lm`.
+
+- **Sample time**: {meta['dt'] * 1e3:g} ms (`{CN}_DT` s). Call `{cn}_step` once per sample, or
+  `{cn}_feedback` and, once the command is out, `{cn}_prepare`.
+- **Conditions**: `{meta['conditions']}`: {delay}.
+- **Controller**: real-time-iteration NMPC of stand {nm['stand']}'s torque trim ({u_name},
+  bounds {nm['u_lb'][0]:.6g} .. {nm['u_ub'][0]:.6g} N m), horizon {nm['horizon']} samples of the
+  nonlinear drive model (RK4), tooth-line internal model at
+  {', '.join(f'{w:.6g}' for w in nm['lines_rad_s']) or 'none'} rad/s, terminal weight and fallback gain
+  from the LQR of the same cost at the design point; an EKF estimates the plant state and one
+  extra load torque per stand from the readings.
+- **QP**: every sample first the Riccati solution of the active set guessed from the last plan
+  and its KKT check (up to {nm['max_corrections']} active-set corrections); only when that fails
+  CasADi's active-set QP solver `{nm['qp_solver_c']}` (generated C) on the full QP.  The Python
+  design uses `{nm['qp_solver_python']}` there; `check.json` states which design the C was compared
+  with and the difference to each.
+- **Memory**: one `{cn}_state` ({meta.get('state_bytes_lp64', 'see check.json')} bytes on an LP64
+  target: estimator, plan, prepared QP, work arrays of the generated functions); the design tables
+  are `static const` in the object code.
+- **Design point**: the trim of the first sample of the `{meta['scenario']}` pass (table below).
+
+## API
+
+```c
+#include "{cn}.h"
+static {cn}_state ctl;                       /* static: nothing is allocated */
+{cn}_init(&ctl);                             /* at the design point; {cn}_reset(&ctl) restarts */
+/* every {meta['dt'] * 1e3:g} ms: */
+{cn}_set_schedule(&ctl, p);                  /* when the mill tracking's schedule changes ({CN}_NP values) */
+int status = {cn}_feedback(&ctl, y, u);      /* y[{CN}_NY] readings -> u[{CN}_NU] commands: send u now */
+{cn}_prepare(&ctl);                          /* then the next sample's linearization and QP set-up */
+/* or both in one call: status = {cn}_step(&ctl, y, u); */
+```
+
+The step returns `{CN}_OK` (0), `{CN}_FALLBACK` (1: a reading was missing or rejected, or the
+QP failed and the command is the shifted previous plan's, the LQR law's or the previous
+command) or `{CN}_FAULT` (2: the estimate left its physical bounds and the estimator restarted
+at the trim of the configuration the schedule names).  The command is always finite and within
+the input and rate bounds.  Counters in the state: {', '.join(f'`{c}`' for c in meta['counters'])}.
+
+## Readings `y` ({meta['ny']}): the sensor readings of one sample (NaN: missing)
+
+{_table(meta['y_names'])}
+
+## Commands `u` ({meta['nu']})
+
+Trims added to the basic automation (the speed PI loops stay closed); a trim the design does
+not use is 0.
+
+{_table(meta['u_names'])}
+
+## Schedule `p` ({meta['np']}) and the design point
+
+{_table(meta['p_names'], ctx.trim.p)}
+
+Plant state at the design point (the estimator's initial estimate):
+
+{_table(model.state_names, ctx.trim.x)}
+
+## Estimator restart points (strip configurations)
+
+{chr(10).join(cfg_lines)}
+"""

@@ -91,23 +91,45 @@ HARNESS = """\
 #include <stddef.h>
 #include "{cn}.h"
 size_t {cn}_h_size(void) {{ return sizeof({cn}_state); }}
+static double ns_(const struct timespec *a, const struct timespec *b)
+{{
+  return (double)(b->tv_sec - a->tv_sec) * 1e9 + (double)(b->tv_nsec - a->tv_nsec);
+}}
 int {cn}_h_step({cn}_state *s, const double *y, const double *p, double *u, double *ns)
 {{
-  struct timespec a, b;
+  struct timespec a, b, c;
   int r;
   if (p) {cn}_set_schedule(s, p);
   clock_gettime(CLOCK_MONOTONIC, &a);
-  r = {cn}_step(s, y, u);
-  clock_gettime(CLOCK_MONOTONIC, &b);
-  *ns = (double)(b.tv_sec - a.tv_sec) * 1e9 + (double)(b.tv_nsec - a.tv_nsec);
+{call}
+  ns[0] = ns_(&a, &c);
+  ns[1] = ns_(&a, &b);
+  ns[2] = ns_(&b, &c);
   return r;
 }}
 void {cn}_h_counters(const {cn}_state *s, long *out)
 {{
-  out[0] = s->restarts; out[1] = s->missing_samples; out[2] = s->fallbacks; out[3] = s->switches;
-  out[4] = s->saturated_samples; out[5] = {rejected};
+{counters}
 }}
 """
+
+_CALL_STEP = "  r = {cn}_step(s, y, u);\n  clock_gettime(CLOCK_MONOTONIC, &b);\n  c = b;"
+_CALL_SPLIT = ("  r = {cn}_feedback(s, y, u);\n  clock_gettime(CLOCK_MONOTONIC, &b);\n"
+               "  {{ int r2 = {cn}_prepare(s); if (r == 0) r = r2; }}\n  clock_gettime(CLOCK_MONOTONIC, &c);")
+COUNTERS = ("restarts", "missing_samples", "fallbacks", "switches", "saturated_samples", "rejected")
+
+
+def _counter_names(meta) -> tuple[str, ...]:
+    return tuple(meta.get("counters", COUNTERS))
+
+
+def _harness(meta) -> str:
+    cn = meta["name"]
+    names = _counter_names(meta)
+    lines = [f"  out[{i}] = " + ("0" if (n == "rejected" and not meta["estimator"]) else f"s->{n}") + ";"
+             for i, n in enumerate(names)]
+    call = (_CALL_SPLIT if meta.get("split_api") else _CALL_STEP).format(cn=cn)
+    return HARNESS.format(cn=cn, call=call, counters="\n".join(lines))
 
 
 def build_library(folder) -> Path:
@@ -120,7 +142,7 @@ def build_library(folder) -> Path:
     src, hdr = folder / f"{cn}.c", folder / f"{cn}.h"
     if not (src.exists() and hdr.exists()):
         raise ExportError(f"{str(folder)!r} lacks {cn}.c / {cn}.h")
-    harness = HARNESS.format(cn=cn, rejected="s->rejected" if meta["estimator"] else "0")
+    harness = _harness(meta)
     obj = _object(src)
     key = hashlib.sha1(obj.name.encode() + harness.encode()).hexdigest()[:16]
     lib = cache_dir() / f"export_{cn}_{key}.so"
@@ -156,7 +178,9 @@ class ExportedController:
     name : controller name with ``(C)`` appended.
     meta : the folder's ``export.json``.
     state_bytes : ``sizeof(NAME_state)``.
-    step_ns : list of the C step times (ns, ``clock_gettime`` around ``NAME_step``).
+    step_ns : list of the C step times (ns, ``clock_gettime`` around ``NAME_step``, or around
+        ``NAME_feedback`` + ``NAME_prepare`` of a split export).
+    feedback_ns, prepare_ns : a split export's (``meta["split_api"]``) feedback and preparation times (ns).
     statuses : list of the step return codes.
     """
 
@@ -178,8 +202,10 @@ class ExportedController:
         self._counters = self._lib[f"{cn}_h_counters"]
         self.name = self.meta["controller"] + "(C)"
         self._u = np.zeros(self.meta["nu"])
-        self._ns = ctypes.c_double(0.0)
+        self._ns = (ctypes.c_double * 3)()
         self.step_ns: list[float] = []
+        self.feedback_ns: list[float] = []
+        self.prepare_ns: list[float] = []
         self.statuses: list[int] = []
         self._sf = self.meta["estimator"] is None
 
@@ -196,7 +222,7 @@ class ExportedController:
                                  "automation's torque); run it with conditions='field'")
         self._ctx = ctx
         self._init(self._state)
-        self.step_ns, self.statuses = [], []
+        self.step_ns, self.statuses, self.feedback_ns, self.prepare_ns = [], [], [], []
 
     def step(self, y, p=None) -> np.ndarray:
         """One C step: readings ``y`` (and schedule ``p``) -> command (a new array)."""
@@ -205,8 +231,11 @@ class ExportedController:
             raise ParameterError(f"y has shape {y.shape}; expected ({self.meta['ny']},)")
         pp = None if p is None else np.ascontiguousarray(p, dtype=float)
         st = self._step(self._state, y.ctypes.data_as(_dp), None if pp is None else pp.ctypes.data_as(_dp),
-                        self._u.ctypes.data_as(_dp), ctypes.byref(self._ns))
-        self.step_ns.append(self._ns.value)
+                        self._u.ctypes.data_as(_dp), self._ns)
+        self.step_ns.append(self._ns[0])
+        if self.meta.get("split_api"):
+            self.feedback_ns.append(self._ns[1])
+            self.prepare_ns.append(self._ns[2])
         self.statuses.append(int(st))
         return self._u.copy()
 
@@ -218,15 +247,15 @@ class ExportedController:
         return self.step(obs.y, obs.p)
 
     def counters(self) -> dict:
-        out = (ctypes.c_long * 6)()
+        names = _counter_names(self.meta)
+        out = (ctypes.c_long * len(names))()
         self._counters(self._state, out)
-        names = ("restarts", "missing_samples", "fallbacks", "switches", "saturated_samples", "rejected")
         return dict(zip(names, map(int, out)))
 
     def stats(self) -> dict:
         c = self.counters()
-        return {"failures": 0, "fallbacks": c["fallbacks"], "estimator_restarts": c["restarts"],
-                "rejected_measurements": c["rejected"], "saturated_samples": c["saturated_samples"]}
+        return {"failures": c.get("failures", 0), "fallbacks": c["fallbacks"], "estimator_restarts": c["restarts"],
+                "rejected_measurements": c["rejected"], "saturated_samples": c.get("saturated_samples", c.get("clipped", 0))}
 
 
 def load(folder) -> ExportedController:

@@ -18,7 +18,7 @@ from .tables import lqr_tables, run_context
 
 __all__ = ["EXPORTABLE", "export_controller", "check_out_dir", "validate_request"]
 
-EXPORTABLE = ("lqr-drive", "lqr-tension", "lqr-drive+ekf", "lqr-tension+ekf")
+EXPORTABLE = ("lqr-drive", "lqr-tension", "lqr-drive+ekf", "lqr-tension+ekf", "nmpc-drive+ekf")
 
 
 def validate_request(controller: str, conditions: str) -> None:
@@ -66,6 +66,37 @@ def _write_atomic(path: Path, text: str) -> None:
     os.replace(part, path)
 
 
+def ekf_part(model, controller: str, ctx, cname: str, dt: float, y_read: tuple):
+    """The estimator of an output-feedback export: its CasADi functions (predict, update, gate,
+    mean prediction and, under field conditions, the set-up feedforward), its tables and the
+    reading names (sensor readings, then the basic automation's torques under field conditions)."""
+    from ..estimation import augmented_step_function
+
+    _, est = make_controller(controller)
+    est.reset(ctx, y_read)
+    nz = model.nx + len(model.stands)
+    h_index = [int(np.argmax(r)) for r in est.ekf.H]
+    step_sx = augmented_step_function(model, dt, est.n_sub)
+    functions = [ekf_predict(model, step_sx, est.ekf.Q, f"{cname}_ekf_predict"),
+                 ekf_update(h_index, est.ekf.R, nz, f"{cname}_ekf_update"),
+                 ekf_gate(h_index, est.ekf.R, nz, f"{cname}_ekf_gate"),
+                 ekf_mean(step_sx, f"{cname}_ekf_mean")]
+    y_names = y_read
+    auto = getattr(ctx, "automation", None)
+    if auto is not None:
+        # as the estimator evaluates it: auto.feedforward(pp), the speed-loop flag as pp says
+        functions.append(load_feedforward_function(model, auto._x_ref, f"{cname}_ffwd"))
+        y_names = y_read + tuple(f"{s}.automation_torque" for s in model.stands)
+    li = lower_index(nz)
+    ekf_data = {"z0": est.ekf.x[:, 0].copy(), "P0_lower": est.ekf.P.ravel(order="F")[li],
+                "zref": np.concatenate([ctx.trim.x, np.zeros(len(model.stands))]), "bound": est._bound.copy(),
+                "h_index": h_index, "iuT": est._iuT, "ixI": est._ixI, "i_sl": est._i_sl, "delay": est.delay,
+                "auto": auto is not None, "gate": est._gate if est.gate_alpha is not None else None,
+                "gate_reset": est.gate_reset, "ny": len(y_read),
+                "r_diag": np.diag(est.ekf.R).copy(), "stale_samples": est.stale_samples}
+    return functions, ekf_data, y_names
+
+
 def export_controller(model, controller: str, out, *, preset: str | None = None, scenario: str = "tail-out",
                       dt: float = 1e-3, conditions: str = "ideal") -> dict:
     """Write ``controller`` designed on ``model`` as self-contained C99 into ``out``.
@@ -73,7 +104,8 @@ def export_controller(model, controller: str, out, *, preset: str | None = None,
     Parameters
     ----------
     model : the design model (:func:`vibctl.model.build_model`).
-    controller : one of :data:`EXPORTABLE` (``lqr-drive``, ``lqr-tension`` and their ``+ekf`` variants).
+    controller : one of :data:`EXPORTABLE` (``lqr-drive``, ``lqr-tension``, their ``+ekf`` variants and
+        ``nmpc-drive+ekf``, see :mod:`vibctl.export.nmpc`).
     out : output folder (created).
     preset : preset name recorded in the files (default ``model.mill.name``).
     scenario : the pass whose set-up the controller starts from (initial trim and strip
@@ -101,6 +133,10 @@ def export_controller(model, controller: str, out, *, preset: str | None = None,
         raise ParameterError(f"dt={dt!r} s out of range; valid [1e-4, 0.05] s")
     out = check_out_dir(out)
     preset = preset or model.mill.name
+    if controller.startswith("nmpc-"):
+        from .nmpc import export_nmpc
+
+        return export_nmpc(model, controller, out, preset=preset, scenario=scenario, dt=dt, conditions=conditions)
     cname = c_identifier(controller)
     has_ekf = controller.endswith("+ekf")
     tables = lqr_tables(model, lambda: make_controller(controller)[0], scenario, dt, conditions)
@@ -111,30 +147,8 @@ def export_controller(model, controller: str, out, *, preset: str | None = None,
     y_read = tuple(measurement_names(model)) if has_ekf else tuple(model.state_names)
     y_names = y_read
     if has_ekf:
-        from ..estimation import augmented_step_function
-
-        ctx = tables.ctx
-        _, est = make_controller(controller)
-        est.reset(ctx, y_read)
-        nz = model.nx + len(model.stands)
-        h_index = [int(np.argmax(r)) for r in est.ekf.H]
-        step_sx = augmented_step_function(model, dt, est.n_sub)
-        functions = [ekf_predict(model, step_sx, est.ekf.Q, f"{cname}_ekf_predict"),
-                     ekf_update(h_index, est.ekf.R, nz, f"{cname}_ekf_update"),
-                     ekf_gate(h_index, est.ekf.R, nz, f"{cname}_ekf_gate"),
-                     ekf_mean(step_sx, f"{cname}_ekf_mean"), law]
-        auto = getattr(ctx, "automation", None)
-        if auto is not None:
-            # as the estimator evaluates it: auto.feedforward(pp), the speed-loop flag as pp says
-            functions.append(load_feedforward_function(model, auto._x_ref, f"{cname}_ffwd"))
-            y_names = y_read + tuple(f"{s}.automation_torque" for s in model.stands)
-        li = lower_index(nz)
-        ekf_data = {"z0": est.ekf.x[:, 0].copy(), "P0_lower": est.ekf.P.ravel(order="F")[li],
-                    "zref": np.concatenate([ctx.trim.x, np.zeros(len(model.stands))]), "bound": est._bound.copy(),
-                    "h_index": h_index, "iuT": est._iuT, "ixI": est._ixI, "i_sl": est._i_sl, "delay": est.delay,
-                    "auto": auto is not None, "gate": est._gate if est.gate_alpha is not None else None,
-                    "gate_reset": est.gate_reset, "ny": len(y_read),
-                    "r_diag": np.diag(est.ekf.R).copy(), "stale_samples": est.stale_samples}
+        ekf_functions, ekf_data, y_names = ekf_part(model, controller, tables.ctx, cname, dt, y_read)
+        functions = ekf_functions[:4] + [law] + ekf_functions[4:]
     numerics, work = generated_numerics(cname, functions)
     fields = state_fields(cname, has_ekf, sz, len(tables.flag_index), work, model.np_, ekf_data)
     dims = {"ny": len(y_names), "ny_read": len(y_read), "np": model.np_}

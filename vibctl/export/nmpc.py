@@ -1,0 +1,637 @@
+"""Export of ``nmpc-drive+ekf``: the real-time NMPC and its EKF as self-contained C99.
+
+The numerics are the CasADi functions the Python design runs (:class:`~vibctl.controllers.nmpc.ocp.ShootingOCP`:
+the preparation ``prep`` -- linearization at the shifted plan, QP data and the Riccati
+factorization of the guessed active set --, the fast feedback, the Riccati sweep of an
+active-set correction, the rollout, the RK4 step ``F``), the QP for the samples where the
+fast path fails (:func:`~vibctl.controllers.nmpc.qp.conic_feedback` with CasADi's
+active-set solver ``qrqp``, code-generatable, where the Python design calls HPIPM), and a
+few small functions built here from the design's data: the tooth-line observer
+(:class:`~vibctl.controllers.nmpc.observer.LineObserver`), the scaled augmented state, the
+active-set guess and the LQR fallback law.  The glue (:data:`NMPC_RUNTIME`) mirrors the
+per-sample logic of :class:`vibctl.controllers.nmpc.controllers._NMPC` with
+``solver="rti"``: theta and scaled state, prediction through the computation delay, fast
+path with active-set corrections, the QP when it fails, accept / hold, the fallbacks
+(shifted plan, LQR law, previous input), clipping, and the split preparation after the
+command (``NAME_prepare``; ``NAME_step`` = ``NAME_feedback`` + ``NAME_prepare``).
+"""
+from __future__ import annotations
+
+import math
+
+import casadi as ca
+import numpy as np
+
+from ..params import ParameterError
+
+__all__ = ["NMPCDesign", "nmpc_design", "nmpc_functions", "restart_trims", "QP_NAME", "NMPC_RUNTIME"]
+
+QP_NAME = "qrqp"  # the QP solver of the generated code (CasADi's active-set solver, code-generatable)
+
+
+class NMPCDesign:
+    """The Python ``nmpc-drive`` design as the export reads it: controller, prediction model, transcription."""
+
+    def __init__(self, ctrl, ctx):
+        self.ctrl, self.ctx = ctrl, ctx
+        self.pm, self.ocp = ctrl.pm, ctrl.ocp
+        self.n_delay = int(ctrl.n_delay)
+        self.line_obs = ctrl._line_obs
+
+
+def nmpc_design(model, ctrl, ctx, with_estimator: bool = True) -> NMPCDesign:
+    """Set ``ctrl`` (a fresh :class:`~vibctl.controllers.nmpc.NMPCDrive`) up for the run context ``ctx``.
+
+    With an estimator the Python controller switches, at its first sample, to the prediction
+    model with the tooth-line internal model; the export starts there.
+
+    Raises
+    ------
+    ParameterError
+        For options the generated runtime does not carry (``solver`` other than ``"rti"``,
+        ``split=False``, ``fast_path=False``, a ``time_budget``, ``qp_solver`` other than
+        HPIPM or qrqp).
+    """
+    from ..controllers.nmpc import NMPCDrive, tooth_line_frequencies
+
+    if not isinstance(ctrl, NMPCDrive):
+        raise ParameterError(f"controller {ctrl.name!r} is not nmpc-drive")
+    bad = [(k, v) for k, v, ok in (("solver", ctrl.solver, ctrl.solver == "rti"), ("split", ctrl.split, ctrl.split),
+                                   ("fast_path", ctrl.fast_path, ctrl.fast_path),
+                                   ("time_budget", ctrl.time_budget, ctrl.time_budget is None),
+                                   ("qp_solver", ctrl.qp_solver, ctrl.qp_solver in ("hpipm", QP_NAME))) if not ok]
+    if bad:
+        k, v = bad[0]
+        raise ParameterError(f"export of nmpc-drive supports solver='rti', split=True, fast_path=True, "
+                             f"time_budget=None, qp_solver hpipm or qrqp (got {k}={v!r})")
+    ctrl.reset(ctx)
+    if with_estimator and ctrl._lines_pending:  # as the first sample with a disturbance estimate does
+        ctrl._lines_pending = False
+        lines = tooth_line_frequencies(ctx.model, ctrl._stand)
+        if lines:
+            ctrl._setup(ctrl._prediction_model(ctx.model, ctx.trim, lines))
+    return NMPCDesign(ctrl, ctx)
+
+
+def _named(f: ca.Function, name: str) -> ca.Function:
+    """``f`` under another name (its generated C symbol), same inputs and outputs."""
+    ins = [ca.MX.sym(f.name_in(i), f.sparsity_in(i)) for i in range(f.n_in())]
+    return ca.Function(name, ins, f.call(ins), f.name_in(), f.name_out())
+
+
+def line_observer_function(lo, name: str) -> ca.Function:
+    """``(xo, d) -> (xo_next, d0, xd)``: one update of the :class:`LineObserver` ``lo`` (steady-state gain)."""
+    n = lo.F.shape[0]
+    x = ca.SX.sym("xo", n)
+    y = ca.SX.sym("d")
+    xp = ca.mtimes(ca.DM(lo.F), x)
+    xn = xp + ca.DM(lo.L) * (y - ca.dot(ca.DM(lo.H), xp))
+    lines = xn[1:] if lo._G is None else ca.mtimes(ca.DM(lo._G), xn[1:])
+    return ca.Function(name, [x, y], [xn, xn[0], lines], ["xo", "d"], ["xo_next", "d0", "xd"])
+
+
+def state_function(ocp, nx: int, name: str) -> ca.Function:
+    """``(x, xi, xd, u_applied) -> zh``: the scaled augmented state of ``_NMPC._state``."""
+    pm = ocp.pm
+    npl = pm.nz - pm.n_aux
+    x = ca.SX.sym("x", nx)
+    xi = ca.SX.sym("xi", pm.n_int)
+    xd = ca.SX.sym("xd", 2 * len(pm.lines))
+    ua = ca.SX.sym("u_applied", pm.nu)
+    z = ca.vertcat(*[x[int(i)] for i in pm.z_index])
+    aux = ca.vertcat(xi, xd)
+    zh = ca.vertcat((z - ca.DM(ocp.z_off[:npl])) / ca.DM(ocp.Dz[:npl]),
+                    (aux - ca.DM(ocp.z_off[npl:pm.nz])) / ca.DM(ocp.Dz[npl:pm.nz]), ua / ca.DM(ocp.Du))
+    return ca.Function(name, [x, xi, xd, ua], [zh], ["x", "xi", "xd", "u_applied"], ["zh"])
+
+
+def lqr_function(ocp, K: np.ndarray, name: str) -> ca.Function:
+    """``(zh, theta) -> u``: the fallback law ``u = -Du K (zh - zh_eq(theta))`` of ``_NMPC._lqr`` (SI units)."""
+    zh = ca.MX.sym("zh", ocp.nzh)
+    th = ca.MX.sym("theta", ocp.pm.ntheta)
+    zeq = ocp.equilibrium(th)
+    zeq_s = ca.vertcat((zeq - ca.DM(ocp.z_off)) / ca.DM(ocp.Dz), ca.DM.zeros(ocp.pm.nu))
+    u = ca.DM(ocp.Du) * (-ca.mtimes(ca.DM(K), zh - zeq_s))
+    return ca.Function(name, [zh, th], [u], ["zh", "theta"], ["u"])
+
+
+def guess_function(ocp, name: str) -> ca.Function:
+    """``(w, g) -> act``: the active-set guess of ``RTISolver._set_guess`` from a plan ``w``.
+
+    Per stage ``[bound (nu), rate (nu)]``, -1 lower / +1 upper / 0; a bound and a rate limit
+    at once keep the bound; entries whose fixed-input gradient ``g`` is > 1e-9 are released
+    (``g = 0``: the guess of an accepted plan).
+    """
+    N, nzh, nw, nu, nz = ocp.N, ocp.nzh, ocp.nw, ocp.pm.nu, ocp.pm.nz
+    w = ca.SX.sym("w", ocp.n_w)
+    g = ca.SX.sym("g", N * nu)
+    atol = 1e-6 * (ocp.uub_s - ocp.ulb_s)
+    lo, hi = ocp.ulb_s + atol, ocp.uub_s - atol
+    rlo, rhi = -ocp.du_s + atol, ocp.du_s - atol
+    out = []
+    for k in range(N):
+        U = w[k * nw + nzh:k * nw + nzh + nu]
+        Up = w[k * nw + nz:k * nw + nzh]
+        dU = U - Up
+        ab, ar = [], []
+        for j in range(nu):
+            b = ca.if_else(U[j] >= hi[j], 1, 0) - ca.if_else(U[j] <= lo[j], 1, 0)
+            r = ca.if_else(dU[j] >= rhi[j], 1, 0) - ca.if_else(dU[j] <= rlo[j], 1, 0)
+            r = ca.if_else(b != 0, 0, r)
+            rel = g[k * nu + j] > 1e-9
+            ab.append(ca.if_else(rel, 0, b))
+            ar.append(ca.if_else(rel, 0, r))
+        out += ab + ar
+    return ca.Function(name, [w, g], [ca.vertcat(*out)], ["w", "g"], ["act"])
+
+
+def nmpc_functions(design: NMPCDesign, cname: str) -> list:
+    """The CasADi functions of the generated NMPC, named ``cname_*`` (see the module docstring)."""
+    from ..controllers.nmpc.qp import conic_feedback
+
+    ocp, ctrl = design.ocp, design.ctrl
+    fs = [_named(getattr(ocp, n), f"{cname}_{n}") for n in ("prep", "fast_feedback", "riccati", "rollout", "F")]
+    fs.append(_named(conic_feedback(ocp, QP_NAME, {}), f"{cname}_full_qp"))
+    fs.append(lqr_function(ocp, ctrl.K, f"{cname}_lqr"))
+    fs.append(guess_function(ocp, f"{cname}_guess"))
+    fs.append(state_function(ocp, design.ctx.model.nx, f"{cname}_scale"))
+    if design.line_obs is not None:
+        fs.append(line_observer_function(design.line_obs, f"{cname}_lineobs"))
+    return fs
+
+
+def restart_trims(model, scenario: str, dt: float, conditions: str, ctx) -> list[tuple[np.ndarray, np.ndarray]]:
+    """``(flags, trim_x)`` per strip-presence configuration of the pass and the preset's standard
+    passes, the pass's initial one first: the estimator's restart points (``MillEKF._restart``
+    solves the trim of the schedule it is told; the export solves it ahead, per configuration)."""
+    from ..controllers.lqr import _flag_indices
+    from ..scenarios import get_scenario
+    from ..trim import TrimError, trim as solve_trim
+    from .tables import STANDARD_PASSES
+
+    fi = _flag_indices(model)
+    out, seen = [], set()
+
+    def add(p):
+        key = tuple(int(v > 0.5) for v in np.asarray(p)[fi])
+        if key in seen:
+            return
+        seen.add(key)
+        try:
+            x = solve_trim(model, np.asarray(p, float)).x
+        except (TrimError, ValueError, np.linalg.LinAlgError):
+            x = ctx.trim.x
+        out.append((np.array(key, dtype=int), np.asarray(x, float).copy()))
+
+    seen.add(tuple(int(v > 0.5) for v in np.asarray(ctx.trim.p)[fi]))
+    out.append((np.array([int(v > 0.5) for v in np.asarray(ctx.trim.p)[fi]], dtype=int), ctx.trim.x.copy()))
+    for name in (scenario,) + tuple(n for n in STANDARD_PASSES if n != scenario):
+        sc = get_scenario(name)
+        try:
+            sc.check(model)
+        except ParameterError:
+            continue
+        P = sc.schedule(model, sc.times(dt))
+        # configurations settled for a while (not the 10 ms load ramps)
+        for k in range(P.shape[1]):
+            if k + 20 < P.shape[1] and np.array_equal(P[fi, k], P[fi, k + 20]):
+                add(P[:, k])
+    return out
+
+
+NMPC_STATE_FIELDS = """\
+  double p[{np}];        /* schedule in use */
+  double u_prev[{nu_plant}];   /* command returned by the last call (plant input vector) */
+  double u_act[{nu_plant}];    /* command that acted during the last sample */
+  double theta[{ntheta}];   /* NMPC parameters of the sample: [x_hat, p, d0] */
+  double zh[{nzh}];      /* scaled augmented state (predicted through the computation delay) */
+  double zh_tmp[{nzh}];
+  double v[{nv}];        /* stage controls [u, slacks] of a prediction step */
+  double w[{n_w}];      /* the plan (scaled) */
+  double w_tmp[{n_w}];
+  double act[{nact}];     /* guessed active set, per stage [bound, rate]: -1 / 0 / +1 */
+  double data[{n_data}];   /* prepared QP: stage data, terminal cost, linearization point, Riccati blocks */
+  double fast[{n_fast}];   /* fast feedback: [u0, violations (3), dw, g] */
+  double qp_out[{n_qp}];  /* QP: [u0, violation, dual residual, cost, w] */
+  double S[{nS}];       /* terminal weight (design) */
+  double xo[{nxo}];       /* tooth-line observer state [d0, c1, s1, ...] */
+  double xd[{nxd}];       /* tooth-line states of the prediction */
+  double xi[{nxi}];       /* input integrals */
+  double uc[{nu}];       /* the NMPC's last computed input (N m) */
+  double u_applied[{nu}];  /* its input applied during this sample */
+  double pending[{npend}];  /* computed inputs not yet applied (computation delay) */
+  double p_prep[{np}];   /* schedule of the last preparation */
+  double d0;             /* slow part of the load-torque estimate, N m */
+  int plan_ok;           /* a plan exists */
+  int prepared;          /* the QP of the plan is prepared */
+  int shift;             /* the next preparation shifts the plan */
+  int have_prep;         /* p_prep holds a schedule */
+  int n_bad;             /* samples in a row without a solved QP */
+  int lq;                /* the last solution came from the fast path */
+  int prep_due;          /* the preparation of the next sample is due */
+  long failures;         /* samples whose QP failed or was not tried */
+  long fallbacks;        /* samples on a fallback input (shifted plan, LQR law, previous input) */
+  long lqr_fallbacks;    /* of which on the LQR law */
+  long clipped;          /* samples where clipping changed the input by more than 1e-6 of its scale */
+  long fast_path;        /* samples solved by the fast path (Riccati of the guessed active set) */
+  long qp_solves;        /* samples that called the QP solver */
+  long corrections;      /* active-set corrections of the fast path */
+  long restarts;         /* estimator restarts */
+  long missing_samples;  /* samples with a missing (non-finite) reading */
+  const double *arg[{arg}];
+  double *res[{res}];
+  int iw[{iw}];
+  double w_work[{w}];"""
+
+
+NMPC_RUNTIME = """
+/* ---------------------------------------------------------------- design tables */
+#define NX_ {nx}
+#define NU_ {nu_plant}
+#define NY_ {ny}
+#define NP_ {np}
+#define NS_ {ns}
+#define NZ_ {nz}
+#define NPL_ {npl}
+#define NF_ {nf}
+#define NCFG_ {ncfg}
+#define COMP_DELAY_ {comp}
+#define N_ {N}
+#define NUC_ {nu}
+#define NV_ {nv}
+#define NZH_ {nzh}
+#define NW_ {n_w}
+#define NTH_ {ntheta}
+#define NDATA_ {n_data}
+#define OFF_W_ {off_w}
+#define OFF_RIC_ {off_ric}
+#define NRIC_ {nric}
+#define NDELAY_ {n_delay}
+#define HORIZON_ {N}
+#define MAX_CORR_ {max_corr}
+#define HAS_LINES_ {has_lines}
+#define I_D_ {i_d}
+{ekf_defs}
+{tables}
+typedef struct {{
+  const int *flags;
+  const double *trim_x;
+}} cfg_t_;
+
+static const cfg_t_ CFG_[NCFG_] = {{
+{cfg_rows}
+}};
+
+/* ---------------------------------------------------------------- runtime */
+static int finite_(const double *a, int n)
+{{
+  int i;
+  for (i = 0; i < n; ++i)
+    if (!isfinite(a[i])) return 0;
+  return 1;
+}}
+
+#define CALL_(f) f(s->arg, s->res, s->iw, s->w_work, 0)
+
+/* linearize at the (shifted) plan and build the QP; 1 if the data are finite */
+static int prepare_(struct_t_ *s, double shift)
+{{
+  s->arg[0] = s->w; s->arg[1] = s->theta; s->arg[2] = &shift; s->arg[3] = s->act; s->arg[4] = s->S;
+  s->res[0] = s->data;
+  CALL_({cname}_prep);
+  return finite_(s->data, NDATA_);
+}}
+
+/* active-set guess from the plan w (g: fixed-input gradients, released where > 1e-9) */
+static void guess_(struct_t_ *s, const double *w, const double *g)
+{{
+  s->arg[0] = w; s->arg[1] = g; s->res[0] = s->act;
+  CALL_({cname}_guess);
+}}
+
+/* the prepared QP solved for the state zh: first input (N m) and 1 on success */
+static int feedback_qp_(struct_t_ *s, double *u)
+{{
+  int k, i;
+  const double *wbar = s->data + OFF_W_;
+  for (k = 0; k <= MAX_CORR_; ++k) {{ /* fast path: Riccati of the guessed active set and its KKT check */
+    s->arg[0] = s->data; s->arg[1] = s->zh; s->res[0] = s->fast;
+    CALL_({cname}_fast_feedback);
+    if (s->fast[NUC_] <= 0.0 && s->fast[NUC_ + 1] <= 0.0) {{
+      if (!finite_(s->fast, NUC_)) break;
+      for (i = 0; i < NUC_; ++i) u[i] = s->fast[i];
+      s->lq = 1;
+      s->fast_path++;
+      return 1;
+    }}
+    if (k == MAX_CORR_ || s->fast[NUC_ + 2] > 0.0) break;  /* a path row violated: the QP solver */
+    for (i = 0; i < NW_; ++i) s->w_tmp[i] = wbar[i] + s->fast[NUC_ + 3 + i];
+    guess_(s, s->w_tmp, s->fast + NUC_ + 3 + NW_);  /* corrected guess, one Riccati sweep */
+    s->arg[0] = s->data; s->arg[1] = s->act; s->res[0] = s->data + OFF_RIC_;
+    CALL_({cname}_riccati);
+    s->corrections++;
+  }}
+  s->lq = 0;
+  s->qp_solves++;
+  s->arg[0] = s->data; s->arg[1] = s->zh; s->res[0] = s->qp_out;
+  CALL_({cname}_full_qp);
+  {{
+    double big = 1.0;  /* solved: finite, primal violation below 1e-6 of the plan's size */
+    for (i = NUC_ + 3; i < NUC_ + 3 + NW_; ++i) if (fabs(s->qp_out[i]) > big) big = fabs(s->qp_out[i]);
+    if (!finite_(s->qp_out, NUC_ + 3 + NW_) || !(s->qp_out[NUC_] < 1e-6 * big)) return 0;
+  }}
+  for (i = 0; i < NUC_; ++i) u[i] = s->qp_out[i];
+  return 1;
+}}
+
+/* the NMPC of one sample from the estimate x (plant state), d (load torque per stand): input uc (N m);
+   returns 1 on a fallback input */
+static int nmpc_(struct_t_ *s, const double *x, const double *d, double *uc)
+{{
+  int i, k, finite, ok = 0, p_new;
+  double dd = d[I_D_];
+  /* theta = [x, p, d0]; the tooth-line observer on the load-torque estimate */
+  for (i = 0; i < NX_; ++i) s->theta[i] = x[i];
+  for (i = 0; i < NP_; ++i) s->theta[NX_ + i] = s->p[i];
+#if HAS_LINES_
+  if (!isfinite(dd)) {{
+    for (i = 0; i < NXD_; ++i) s->xd[i] = 0.0;  /* no usable estimate: no line prediction */
+  }} else {{
+    double xo_n[NXO_];
+    s->arg[0] = s->xo; s->arg[1] = &dd; s->res[0] = xo_n; s->res[1] = &s->d0; s->res[2] = s->xd;
+    CALL_({cname}_lineobs);
+    memcpy(s->xo, xo_n, sizeof xo_n);
+    dd = s->d0;
+  }}
+#endif
+  s->theta[NX_ + NP_] = dd;
+  /* scaled augmented state, predicted through the computation delay with the inputs waiting */
+  s->arg[0] = x; s->arg[1] = s->xi; s->arg[2] = s->xd; s->arg[3] = s->u_applied; s->res[0] = s->zh;
+  CALL_({cname}_scale);
+  for (k = 0; k < NDELAY_; ++k) {{
+    for (i = 0; i < NUC_; ++i) s->v[i] = s->pending[NUC_ * k + i] / DU_[i];
+    s->arg[0] = s->zh; s->arg[1] = s->v; s->arg[2] = s->theta; s->res[0] = s->zh_tmp;
+    CALL_({cname}_F);
+    memcpy(s->zh, s->zh_tmp, sizeof s->zh);
+  }}
+  finite = finite_(s->theta, NTH_) && finite_(s->zh, NZH_);
+  if (finite) {{
+    if (!s->plan_ok) {{ /* (re)start: a plan that holds the last input */
+      for (i = 0; i < NV_; ++i) s->v[i] = i < NUC_ ? s->uc[i] / DU_[i] : 0.0;
+      s->arg[0] = s->zh; s->arg[1] = s->v; s->arg[2] = s->theta; s->res[0] = s->w;
+      CALL_({cname}_rollout);
+      for (i = 0; i < NACT_; ++i) s->act[i] = 0.0;
+      s->plan_ok = finite_(s->w, NW_);
+      s->prepared = 0;
+      s->shift = 0;
+    }}
+    /* the split preparation used the last sample's schedule: prepare again when it changed */
+    p_new = !s->have_prep;
+    for (i = 0; i < NP_ && !p_new; ++i) if (s->p[i] != s->p_prep[i]) p_new = 1;
+    if (s->plan_ok && (!s->prepared || p_new)) s->prepared = prepare_(s, s->shift ? 1.0 : 0.0);
+    if (s->prepared) ok = feedback_qp_(s, uc);
+  }}
+  if (ok) {{ /* the solution becomes the plan; its active bounds the next guess */
+    const double *wbar = s->data + OFF_W_;
+    s->n_bad = 0;
+    if (s->lq) for (i = 0; i < NW_; ++i) s->w[i] = wbar[i] + s->fast[NUC_ + 3 + i];
+    else memcpy(s->w, s->qp_out + NUC_ + 3, sizeof s->w);
+    guess_(s, s->w, ZERO_G_);
+  }} else {{
+    int have = 0;
+    s->failures++;
+    s->n_bad++;
+    s->fallbacks++;
+    if (s->n_bad <= HORIZON_ && s->plan_ok) {{ /* the shifted previous plan */
+      const double *wbar = s->data + OFF_W_;
+      for (i = 0; i < NUC_; ++i) uc[i] = DU_[i] * wbar[NZH_ + i];
+      have = finite_(uc, NUC_);
+    }}
+    if (!have && finite_(s->theta, NTH_)) {{ /* the LQR law */
+      s->lqr_fallbacks++;
+      s->arg[0] = s->zh; s->arg[1] = s->theta; s->res[0] = uc;
+      CALL_({cname}_lqr);
+      have = finite_(uc, NUC_);
+    }}
+    if (!have) for (i = 0; i < NUC_; ++i) uc[i] = s->uc[i];  /* the previous input */
+    if (s->prepared) {{ /* hold: the shifted previous plan stays the plan */
+      memcpy(s->w, s->data + OFF_W_, sizeof s->w);
+      for (i = 0; i < NACT_; ++i) s->act[i] = 0.0;
+    }} else {{
+      s->plan_ok = 0;
+    }}
+  }}
+  {{ /* clip to the rate bound and the input bounds; never non-finite */
+    int changed = 0;
+    for (i = 0; i < NUC_; ++i) {{
+      double v = isfinite(uc[i]) ? uc[i] : s->uc[i], lo = s->uc[i] - DU_MAX_[i], hi = s->uc[i] + DU_MAX_[i];
+      v = v < lo ? lo : (v > hi ? hi : v);
+      v = v < U_LB_[i] ? U_LB_[i] : (v > U_UB_[i] ? U_UB_[i] : v);
+      if (!(fabs(v - uc[i]) <= 1e-6 * DU_[i])) changed = 1;
+      uc[i] = v;
+    }}
+    if (changed) s->clipped++;
+  }}
+  memcpy(s->uc, uc, sizeof s->uc);
+#if NDELAY_ > 0
+  memcpy(s->u_applied, s->pending, sizeof s->u_applied);  /* applied during this sample */
+  memmove(s->pending, s->pending + NUC_, sizeof(double) * NUC_ * (NDELAY_ - 1));
+  memcpy(s->pending + NUC_ * (NDELAY_ - 1), uc, sizeof(double) * NUC_);
+#else
+  memcpy(s->u_applied, uc, sizeof s->u_applied);
+#endif
+  for (i = 0; i < NXI_; ++i) s->xi[i] = AUX_A_ * s->xi[i] + AUX_B_ * s->u_applied[INT_U_[i]];
+  s->shift = 1;
+  s->prep_due = finite && s->plan_ok;
+  if (!s->prep_due) s->prepared = 0;
+  return !ok;
+}}
+
+int {cname}_init(struct_t_ *s)
+{{
+  int i;
+  memset(s, 0, sizeof *s);
+{init_ekf}
+  memcpy(s->p, P_INIT_, sizeof s->p);
+  memcpy(s->S, S_TERM_, sizeof s->S);
+  return {CN}_OK;
+}}
+
+int {cname}_reset(struct_t_ *s)
+{{
+  return {cname}_init(s);
+}}
+
+int {cname}_set_schedule(struct_t_ *s, const double *p)
+{{
+  int i;
+  for (i = 0; i < NP_; ++i)
+    if (!isfinite(p[i])) return {CN}_FAULT;
+  memcpy(s->p, p, sizeof s->p);
+  return {CN}_OK;
+}}
+
+int {cname}_prepare(struct_t_ *s)
+{{
+  if (!s->prep_due) return {CN}_OK;
+  s->prep_due = 0;
+  memcpy(s->p_prep, s->p_fb, sizeof s->p_prep);
+  s->have_prep = 1;
+  s->prepared = prepare_(s, 1.0);
+  if (!s->prepared) {{ s->plan_ok = 0; return {CN}_FALLBACK; }}
+  return {CN}_OK;
+}}
+
+int {cname}_feedback(struct_t_ *s, const double *y, double *u)
+{{
+  int i, status = {CN}_OK;
+  const double *x, *d;
+  double uc[NUC_];
+  if (s->prep_due) {cname}_prepare(s);  /* the last sample's preparation, if it was not called */
+{step_ekf}
+  memcpy(s->p_fb, s->p, sizeof s->p_fb);
+  if (nmpc_(s, x, d, uc) && status == {CN}_OK) status = {CN}_FALLBACK;
+  for (i = 0; i < NU_; ++i) u[i] = 0.0;
+  for (i = 0; i < NUC_; ++i) u[U_INDEX_[i]] = uc[i];
+  /* the command that acts during the next sample: this one, or under a computation delay the last one */
+  memcpy(s->u_act, COMP_DELAY_ ? s->u_prev : u, sizeof s->u_act);
+  memcpy(s->u_prev, u, sizeof s->u_prev);
+  return status;
+}}
+
+int {cname}_step(struct_t_ *s, const double *y, double *u)
+{{
+  int status = {cname}_feedback(s, y, u);
+  int st2 = {cname}_prepare(s);
+  return status == {CN}_OK ? st2 : status;
+}}
+"""
+
+
+EXTRA_API = """\
+/* The step split at the command: {cname}_feedback (readings -> command, the latency-critical
+   part) and {cname}_prepare (linearization and QP set-up of the next sample, to call once the
+   command is out, before the next sample); {cname}_step = {cname}_feedback + {cname}_prepare.
+   A {cname}_prepare left out is made up at the start of the next {cname}_feedback. */
+int {cname}_feedback({cname}_state *s, const double *y, double *u);
+int {cname}_prepare({cname}_state *s);
+
+"""
+
+
+def _sizes(design, model) -> dict:
+    ocp, pm = design.ocp, design.pm
+    lo = design.line_obs
+    f = ocp.fast_feedback
+    return {"nx": model.nx, "nu_plant": model.nu, "np": model.np_, "ns": len(model.stands), "N": ocp.N, "nu": pm.nu,
+            "nv": ocp.nv, "nzh": ocp.nzh, "n_w": ocp.n_w, "ntheta": pm.ntheta, "n_data": ocp.n_data,
+            "off_w": ocp.off_w, "off_ric": ocp.off_ric, "nric": ocp.N * ocp.L_ric, "n_delay": design.n_delay,
+            "nact": ocp.N * 2 * pm.nu, "n_fast": f.nnz_out(0), "n_qp": pm.nu + 3 + ocp.n_w, "nS": ocp.nzh ** 2,
+            "nxo": lo.F.shape[0] if lo is not None else 1, "nxd": max(2 * len(pm.lines), 1),
+            "nxi": max(pm.n_int, 1), "npend": max(design.n_delay * pm.nu, 1)}
+
+
+def export_nmpc(model, controller: str, out, *, preset: str, scenario: str, dt: float, conditions: str) -> dict:
+    """Write ``nmpc-drive+ekf`` designed on ``model`` into ``out`` (see
+    :func:`vibctl.export.export_controller`); returns the contents of ``out/export.json``."""
+    from .. import __version__
+    from ..registry import make_controller
+    from ..scenarios import get_scenario
+    from ..simulate import measurement_names
+    from .cgen import INIT_EKF, SOURCE_HEAD, STEP_EKF, _lit, c_array, c_identifier, ekf_fields, generated_numerics
+    from .cgen import header_text
+    from .readme import nmpc_readme_text, state_bytes_lp64
+    from .tables import run_context
+    from .writer import _write_atomic, ekf_part
+
+    if not controller.endswith("+ekf"):
+        raise ParameterError(f"controller {controller!r}: the export of the NMPC carries its estimator; "
+                             f"use {controller}+ekf")
+    cname = c_identifier(controller)
+    ctrl, _ = make_controller(controller)
+    sc = get_scenario(scenario)
+    ctx = run_context(model, sc, dt, ctrl, conditions)
+    design = nmpc_design(model, ctrl, ctx)
+    ocp, pm = design.ocp, design.pm
+    if pm.n_int not in (0, pm.nu) and pm.nu != 1:
+        raise ParameterError(f"export needs one input integral per input (got {pm.n_int} for {pm.nu} inputs)")
+    y_read = tuple(measurement_names(model))
+    ekf_functions, e, y_names = ekf_part(model, controller, ctx, cname, dt, y_read)
+    functions = ekf_functions + nmpc_functions(design, cname)
+    numerics, work = generated_numerics(cname, functions)
+    z = _sizes(design, model)
+    fields = ekf_fields(model.nx + len(model.stands), model.nu, len(model.stands), model.np_, e)
+    fields += NMPC_STATE_FIELDS.format(**z, **work).splitlines()
+    fields.append(f"  double p_fb[{model.np_}];     /* schedule of the last feedback */")
+    fields = "\n".join(fields)
+    nz = model.nx + len(model.stands)
+    h = header_text(cname, controller, preset, __version__, dt, len(y_names), model.nu, model.np_, model.nx, nz,
+                    fields)
+    h = h.replace("\n#endif\n", "\n" + EXTRA_API.format(cname=cname) + "#endif\n")
+    # tables
+    trims = restart_trims(model, scenario, dt, conditions, ctx)
+    from ..controllers.lqr import _flag_indices
+
+    fi = _flag_indices(model)
+    tab = [c_array("int", "FLAG_INDEX_", fi), c_array("double", "P_INIT_", ctx.trim.p), c_array("double", "X_INIT_", ctx.trim.x),
+           c_array("double", "Z_INIT_", e["z0"]), c_array("double", "P0_", e["P0_lower"]),
+           c_array("double", "R_DIAG_", e["r_diag"]), c_array("double", "ZREF_", e["zref"]),
+           c_array("double", "BOUND_", np.where(np.isfinite(e["bound"]), e["bound"], 1e300))]
+    if e["auto"]:
+        tab += [c_array("int", "IUT_", e["iuT"]), c_array("int", "IXI_", e["ixI"])]
+    lo_mask = np.asarray(pm.u_lb, float)
+    tab += [c_array("double", "DU_", ocp.Du), c_array("double", "DU_MAX_", np.asarray(pm.du_rate, float) * ocp.dt),
+            c_array("double", "U_LB_", lo_mask), c_array("double", "U_UB_", np.asarray(pm.u_ub, float)),
+            c_array("double", "S_TERM_", np.asarray(ctrl.rti.S, float)),
+            c_array("double", "ZERO_G_", np.zeros(ocp.N * pm.nu)), c_array("int", "U_INDEX_", pm.u_index),
+            c_array("int", "INT_U_", [i if pm.nu == pm.n_int else 0 for i in range(max(pm.n_int, 1))])]
+    rows = []
+    for k, (flags, tx) in enumerate(trims):
+        tab += [c_array("int", f"FLAGS_{k}_", flags), c_array("double", f"trim_x_{k}_", tx)]
+        rows.append(f"  {{FLAGS_{k}_, trim_x_{k}_}}")
+    ekf_defs = "\n".join([f"#define DELAY_ {e['delay']}", f"#define HAS_AUTO_ {int(e['auto'])}",
+                          f"#define I_SL_ {e['i_sl']}", f"#define HAS_GATE_ {int(e['gate'] is not None)}",
+                          f"#define GATE_ {_lit(e['gate'] or 0.0)}", f"#define GATE_RESET_ {e['gate_reset']}",
+                          f"#define GATE_MS_RATE_ {_lit(__import__('vibctl.estimation', fromlist=['x']).GATE_MS_RATE)}",
+                          f"#define STALE_SAMPLES_ {int(e['stale_samples'] or 0)}",
+                          f"#define NXD_ {2 * len(pm.lines)}", f"#define NXO_ {z['nxo']}", f"#define NACT_ {z['nact']}",
+                          f"#define NXI_ {pm.n_int}", f"#define AUX_A_ {_lit(ctrl._aux_a)}",
+                          f"#define AUX_B_ {_lit(ctrl._aux_b)}"])
+    CN = cname.upper()
+    comp = int(getattr(ctx, "comp_delay_steps", 0) or 0)
+    rt = NMPC_RUNTIME.format(cname=cname, CN=CN, ny=len(y_read), nz=nz, npl=nz * (nz + 1) // 2, nf=len(fi),
+                             ncfg=len(trims), comp=comp, max_corr=int(ctrl.rti.max_corrections),
+                             has_lines=int(design.line_obs is not None), i_d=int(ctrl._i_stand), ekf_defs=ekf_defs,
+                             tables="\n".join(tab), cfg_rows=",\n".join(rows),
+                             init_ekf=INIT_EKF, step_ekf=STEP_EKF.format(cname=cname, CN=CN),
+                             **{k: v for k, v in z.items() if k not in ("nu_plant",)}, nu_plant=model.nu)
+    rt = rt.replace("struct_t_", f"{cname}_state")
+    c = SOURCE_HEAD.format(cname=cname, controller=controller, preset=preset, version=__version__,
+                           casadi=ca.__version__) + numerics + rt
+    meta = {
+        "name": cname, "controller": controller, "preset": preset, "scenario": scenario, "conditions": conditions,
+        "dt": float(dt), "ny": len(y_names), "nu": model.nu, "np": model.np_, "nx": model.nx,
+        "y_names": list(y_names), "u_names": list(model.input_names), "p_names": list(model.schedule_names),
+        "estimator": "ekf", "meas_delay_steps": int(getattr(ctx, "meas_delay_steps", 0) or 0),
+        "comp_delay_steps": comp, "automation_inputs": bool(e["auto"]),
+        "configurations": [{"flags": [int(v) for v in f]} for f, _ in trims],
+        "flag_names": [model.schedule_names[i] for i in fi],
+        "nmpc": {"stand": ctrl._stand, "horizon": ocp.N, "qp_solver_c": QP_NAME, "qp_solver_python": ctrl.qp_solver,
+                 "max_corrections": int(ctrl.rti.max_corrections), "nzh": ocp.nzh, "nv": ocp.nv, "ng": ocp.ng,
+                 "u_name": [model.input_names[i] for i in pm.u_index], "u_lb": [float(v) for v in pm.u_lb],
+                 "u_ub": [float(v) for v in pm.u_ub], "lines_rad_s": [float(v) for v in pm.lines],
+                 "split": True},
+        "counters": ["restarts", "missing_samples", "fallbacks", "lqr_fallbacks", "failures", "clipped",
+                     "fast_path", "qp_solves", "corrections", "rejected"],
+        "split_api": True,
+        "vibctl": __version__,
+    }
+    meta["state_bytes_lp64"] = state_bytes_lp64(fields)
+    readme = nmpc_readme_text(meta, model, ctx)
+    _write_atomic(out / f"{cname}.h", h)
+    _write_atomic(out / f"{cname}.c", c)
+    _write_atomic(out / "README.md", readme)
+    import json
+
+    _write_atomic(out / "export.json", json.dumps(meta, indent=1))
+    return meta
