@@ -148,6 +148,22 @@ def check_export(folder, model, *, scenario: str = "tail-out", seed: int = 0, du
         "cflags": " ".join(CFLAGS),
         "note": "step times on a shared, loaded machine; the first call (cold caches) is left out",
     }
+    doc["c_step_us_p99"] = float(np.percentile(ns, 99) / 1e3)
+    if c_alone.feedback_ns:  # a split export: the command's latency and the preparation after it
+        fb, pr = _skip_first(c_alone.feedback_ns), _skip_first(c_alone.prepare_ns)
+        doc.update({"c_feedback_us_median": float(np.median(fb) / 1e3), "c_feedback_us_p99": float(np.percentile(fb, 99) / 1e3),
+                    "c_feedback_us_max": float(fb.max() / 1e3), "c_prepare_us_median": float(np.median(pr) / 1e3),
+                    "c_prepare_us_p99": float(np.percentile(pr, 99) / 1e3), "c_prepare_us_max": float(pr.max() / 1e3),
+                    "c_step_is": "NAME_feedback + NAME_prepare (= NAME_step)"})
+    nm = c.meta.get("nmpc")
+    if nm:
+        st = py_ctrl.stats()
+        doc.update({"reference_design": f"{name} in Python (qp_solver={py_ctrl.qp_solver} where the fast path fails)",
+                    "c_qp_solver": f"{nm['qp_solver_c']} (CasADi, generated C) where the fast path fails",
+                    "python_qp_fast_path_fraction": st.get("qp_fast_path_fraction"),
+                    "python_qp_corrections": st.get("qp_corrections"), "python_fallbacks": st.get("fallbacks"),
+                    "c_qp_fast_path_fraction": c.counters()["fast_path"] / max(1, c.counters()["fast_path"]
+                                                                               + c.counters()["qp_solves"])})
     fd, part = tempfile.mkstemp(dir=folder, suffix=".part")
     with os.fdopen(fd, "w") as fh:
         json.dump(doc, fh, indent=1)

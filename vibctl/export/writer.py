@@ -27,11 +27,11 @@ def validate_request(controller: str, conditions: str) -> None:
         raise ParameterError(f"conditions={conditions!r}; valid: ideal, field")
     if controller not in CONTROLLER_NAMES:
         raise ParameterError(f"unknown controller {controller!r}; valid: {', '.join(CONTROLLER_NAMES)}")
-    if controller not in EXPORTABLE:
-        raise ParameterError(f"controller {controller!r} cannot be exported; exportable: {', '.join(EXPORTABLE)}")
-    if conditions == "field" and not controller.endswith("+ekf"):
+    if conditions == "field" and not controller.endswith("+ekf") and controller + "+ekf" in EXPORTABLE:
         raise ParameterError(f"controller {controller!r} is state feedback: under field conditions it has no "
                              f"state to act on; use {controller}+ekf")
+    if controller not in EXPORTABLE:
+        raise ParameterError(f"controller {controller!r} cannot be exported; exportable: {', '.join(EXPORTABLE)}")
     if conditions == "field" and not field_available():
         raise ParameterError("conditions='field' needs the field simulator (event detection from measurements), "
                              "which this build does not have; valid here: ideal")
