@@ -177,3 +177,41 @@ def test_configuration_without_gain_falls_back(mill_model, tmp_path):
     assert c.statuses == [0, 1, 0, 0]  # the switch is tried once, on the second sample
     assert c.counters()["fallbacks"] == 1 and c.counters()["switches"] == 0
     assert np.all(np.isfinite(u)) and np.allclose(u[0], 0.0, atol=1e-6)  # at the trim: no trim command
+
+
+@needs_cc
+def test_nmpc_export_matches_python_in_closed_loop(f3_model, tmp_path):
+    """``nmpc-drive+ekf`` under field conditions, csp-f3 tail-out, seed 0: the generated C (real-time
+    iteration, EKF, tooth-line observer, computation-delay prediction) in the loop, the Python design
+    in shadow on the same readings.  Where the fast path fails the C solves the QP with qrqp, the
+    Python design with HPIPM (tolerance 1e-6): both solve the same strictly convex QP, so the commands
+    differ by the QP tolerances only (measured 7.6e-5 N m; the bound is 1e-6 of the 4 MN m limit,
+    4 N m, and a wrong table entry, signal order or skipped preparation gives kN m at once).  The fast
+    path takes the same samples and the same number of active-set corrections in both."""
+    meta = export_controller(f3_model, "nmpc-drive+ekf", tmp_path, scenario="tail-out", conditions="field")
+    c_src = (tmp_path / "nmpc_drive_ekf.c").read_text()
+    assert set(re.findall(r'#include\s*[<"]([^>"]+)[>"]', c_src)) == {"nmpc_drive_ekf.h", "math.h", "string.h"}
+    assert not re.search(r"\b(malloc|calloc|realloc|free|printf)\s*\(", c_src)
+    h = (tmp_path / "nmpc_drive_ekf.h").read_text()
+    for api in ("int nmpc_drive_ekf_step(nmpc_drive_ekf_state *s, const double *y, double *u)",
+                "int nmpc_drive_ekf_feedback(nmpc_drive_ekf_state *s, const double *y, double *u)",
+                "int nmpc_drive_ekf_prepare(nmpc_drive_ekf_state *s)"):
+        assert api in h
+    assert meta["comp_delay_steps"] == 1 and meta["nmpc"]["qp_solver_c"] == "qrqp"
+    doc = check_export(tmp_path, f3_model, scenario="tail-out", seed=0, conditions="field")
+    assert doc["samples"] == 2000 and doc["status"] == "ok"
+    assert doc["max_abs_diff_u"] <= 1e-6 * doc["torque_limit_Nm"]
+    cc = doc["c_counters"]
+    assert cc["fallbacks"] == doc["python_fallbacks"] == 0
+    assert cc["corrections"] == doc["python_qp_corrections"] > 0
+    assert doc["c_qp_fast_path_fraction"] == doc["python_qp_fast_path_fraction"]
+    assert 0 < cc["qp_solves"] < 0.2 * doc["samples"]  # the generated QP solver really ran
+    assert doc["state_bytes"] == meta["state_bytes_lp64"]
+    assert {"c_feedback_us_median", "c_prepare_us_median", "c_step_us_p99"} <= set(doc)
+
+
+def test_nmpc_export_refuses_state_feedback_under_field(capsys, tmp_path):
+    rc = main(["export", "--preset", "csp-f3", "--controller", "nmpc-drive", "--conditions", "field",
+               "--out", str(tmp_path / "x")])
+    err = capsys.readouterr().err
+    assert rc == 2 and len(err.strip().splitlines()) == 1 and "use nmpc-drive+ekf" in err, err
