@@ -42,11 +42,13 @@ class ShadowPair:
 
     speed_loop = True
 
-    def __init__(self, c_controller, py_controller, py_estimator=None):
+    def __init__(self, c_controller, py_controller, py_estimator=None, others=()):
         self.c, self.py, self.est = c_controller, py_controller, py_estimator
+        self.others = tuple(others)  # more (controller, estimator) pairs in shadow: diffs in other_diff[i]
         self.name = c_controller.name
         self.diff: list[np.ndarray] = []
         self.u_py: list[np.ndarray] = []
+        self.other_diff: list[list[np.ndarray]] = [[] for _ in self.others]
 
     measurement_only = True
 
@@ -56,20 +58,28 @@ class ShadowPair:
         self._names = measurement_names(ctx.model)
         if self.est is not None:
             self.est.reset(ctx, self._names)
+        for ctrl, est in self.others:
+            ctrl.reset(ctx)
+            if est is not None:
+                est.reset(ctx, self._names)
+        self.other_diff = [[] for _ in self.others]
         # the command that acted during the last sample (a computation delay postpones it)
         self._queue = [np.zeros(ctx.model.nu)] * (1 + int(getattr(ctx, "comp_delay_steps", 0) or 0))
         self.diff, self.u_py = [], []
 
+    def _shadow(self, ctrl, est, obs) -> np.ndarray:
+        if est is not None:
+            xh, d = est.update(obs.y, self._queue[0], obs.p, obs.t)
+            obs = Observation(t=obs.t, x=xh, y=obs.y, y_names=obs.y_names, p=obs.p, d=d)
+        return np.asarray(ctrl(obs), dtype=float).ravel()
+
     def __call__(self, obs) -> np.ndarray:
         u_c = self.c(obs)
-        if self.est is not None:
-            xh, d = self.est.update(obs.y, self._queue[0], obs.p, obs.t)
-            o = Observation(t=obs.t, x=xh, y=obs.y, y_names=obs.y_names, p=obs.p, d=d)
-        else:
-            o = obs
-        u_p = np.asarray(self.py(o), dtype=float).ravel()
+        u_p = self._shadow(self.py, self.est, obs)
         self.diff.append(np.abs(u_c - u_p))
         self.u_py.append(u_p)
+        for i, (ctrl, est) in enumerate(self.others):
+            self.other_diff[i].append(np.abs(u_c - self._shadow(ctrl, est, obs)))
         self._queue = self._queue[1:] + [u_c]
         return u_c
 
@@ -110,7 +120,18 @@ def check_export(folder, model, *, scenario: str = "tail-out", seed: int = 0, du
     c = load(folder)
     name = c.meta["controller"]
     py_ctrl, py_est = make_controller(name)
-    pair = ShadowPair(c, py_ctrl, py_est)
+    others = ()
+    nm = c.meta.get("nmpc")
+    if nm and nm["qp_solver_c"] != py_ctrl.qp_solver:
+        # reference: the Python design with the C's QP solver where the fast path fails; the
+        # default design (its own QP solver) in shadow beside it
+        from .nmpc import SameQPReference
+
+        default_ctrl = py_ctrl
+        py_ctrl, py_est2 = SameQPReference(make_controller(name)[0]), make_controller(name)[1]
+        others = ((default_ctrl, py_est),)
+        py_est = py_est2
+    pair = ShadowPair(c, py_ctrl, py_est, others)
     kw = {} if conditions == "ideal" else {"conditions": conditions}
     r = simulate(model, get_scenario(scenario), pair, dt=c.meta["dt"], seed=seed, duration=duration, **kw)
     D = np.array(pair.diff)
@@ -149,16 +170,24 @@ def check_export(folder, model, *, scenario: str = "tail-out", seed: int = 0, du
         "note": "step times on a shared, loaded machine; the first call (cold caches) is left out",
     }
     doc["c_step_us_p99"] = float(np.percentile(ns, 99) / 1e3)
+    for (ctrl, _), dd in zip(pair.others, pair.other_diff):
+        Do = np.array(dd)
+        doc["max_abs_diff_u_default_design"] = float(Do[:, torque_cols].max()) if Do.size and torque_cols else 0.0
+        doc["default_design_qp_solver"] = ctrl.qp_solver
+        doc["default_design_within_tolerance"] = bool(doc["max_abs_diff_u_default_design"]
+                                                      <= TOLERANCE_OF_LIMIT * limit)
     if c_alone.feedback_ns:  # a split export: the command's latency and the preparation after it
         fb, pr = _skip_first(c_alone.feedback_ns), _skip_first(c_alone.prepare_ns)
         doc.update({"c_feedback_us_median": float(np.median(fb) / 1e3), "c_feedback_us_p99": float(np.percentile(fb, 99) / 1e3),
                     "c_feedback_us_max": float(fb.max() / 1e3), "c_prepare_us_median": float(np.median(pr) / 1e3),
                     "c_prepare_us_p99": float(np.percentile(pr, 99) / 1e3), "c_prepare_us_max": float(pr.max() / 1e3),
                     "c_step_is": "NAME_feedback + NAME_prepare (= NAME_step)"})
-    nm = c.meta.get("nmpc")
     if nm:
         st = py_ctrl.stats()
-        doc.update({"reference_design": f"{name} in Python (qp_solver={py_ctrl.qp_solver} where the fast path fails)",
+        ref_qp = nm["qp_solver_c"] if others else py_ctrl.qp_solver
+        doc.update({"reference_design": f"{name} in Python with qp_solver={ref_qp} where the fast path fails"
+                                        + (" (the C's QP solver; the default design uses "
+                                           f"{others[0][0].qp_solver})" if others else ""),
                     "c_qp_solver": f"{nm['qp_solver_c']} (CasADi, generated C) where the fast path fails",
                     "python_qp_fast_path_fraction": st.get("qp_fast_path_fraction"),
                     "python_qp_corrections": st.get("qp_corrections"), "python_fallbacks": st.get("fallbacks"),

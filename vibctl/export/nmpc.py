@@ -635,3 +635,59 @@ def export_nmpc(model, controller: str, out, *, preset: str, scenario: str, dt: 
 
     _write_atomic(out / "export.json", json.dumps(meta, indent=1))
     return meta
+
+
+class _GeneratedQP:
+    """The QP back-end of the generated C (:func:`~vibctl.controllers.nmpc.qp.conic_feedback` with
+    ``qrqp``, same options, same success test) behind the interface the real-time iteration
+    calls HPIPM through (``load``, ``solve``, ``u0``, ``step``, ``iterations``)."""
+
+    def __init__(self, rti):
+        from ..controllers.nmpc.qp import conic_feedback
+
+        self.rti, self.ocp = rti, rti.ocp
+        self.f = conic_feedback(self.ocp, QP_NAME, {})
+        self.iterations = 0
+        self._dw = np.zeros(self.ocp.n_w)
+
+    def load(self) -> None:
+        pass
+
+    def solve(self, dx0) -> int:
+        ocp, nu = self.ocp, self.ocp.pm.nu
+        wbar = self.rti.wbar
+        out = np.asarray(self.f(self.rti.data, wbar[:ocp.nzh] + dx0)).ravel()
+        W = out[nu + 3:]
+        self._dw = W - wbar
+        ok = bool(np.isfinite(out).all()) and out[nu] < 1e-6 * max(1.0, float(np.abs(W).max()))
+        return 0 if ok else 1
+
+    def u0(self) -> np.ndarray:
+        nzh = self.ocp.nzh
+        return self._dw[nzh:nzh + self.ocp.nv]
+
+    def step(self) -> np.ndarray:
+        return self._dw
+
+
+class SameQPReference:
+    """The Python ``nmpc-drive`` design with the generated C's QP solver (``qrqp``) where the fast
+    path fails, instead of HPIPM: every other step of the real-time iteration (fast path,
+    corrections, accept / hold, fallbacks) is the Python controller's own.  The reference of the
+    export check where the QP solvers' tolerances matter (see :func:`vibctl.export.check_export`)."""
+
+    speed_loop = True
+
+    def __init__(self, ctrl):
+        self.ctrl = ctrl
+        self.name = ctrl.name + f" (qp {QP_NAME})"
+
+    def reset(self, ctx) -> None:
+        nmpc_design(ctx.model, self.ctrl, ctx)  # reset, and the tooth-line model its first sample would switch to
+        self.ctrl.rti.qp = _GeneratedQP(self.ctrl.rti)
+
+    def __call__(self, obs):
+        return self.ctrl(obs)
+
+    def stats(self) -> dict:
+        return self.ctrl.stats()
