@@ -49,6 +49,7 @@ class ShadowPair:
         self.diff: list[np.ndarray] = []
         self.u_py: list[np.ndarray] = []
         self.other_diff: list[list[np.ndarray]] = [[] for _ in self.others]
+        self.other_u: list[list[np.ndarray]] = [[] for _ in self.others]
 
     measurement_only = True
 
@@ -63,6 +64,7 @@ class ShadowPair:
             if est is not None:
                 est.reset(ctx, self._names)
         self.other_diff = [[] for _ in self.others]
+        self.other_u = [[] for _ in self.others]
         # the command that acted during the last sample (a computation delay postpones it)
         self._queue = [np.zeros(ctx.model.nu)] * (1 + int(getattr(ctx, "comp_delay_steps", 0) or 0))
         self.diff, self.u_py = [], []
@@ -79,7 +81,9 @@ class ShadowPair:
         self.diff.append(np.abs(u_c - u_p))
         self.u_py.append(u_p)
         for i, (ctrl, est) in enumerate(self.others):
-            self.other_diff[i].append(np.abs(u_c - self._shadow(ctrl, est, obs)))
+            u_o = self._shadow(ctrl, est, obs)
+            self.other_u[i].append(u_o)
+            self.other_diff[i].append(np.abs(u_c - u_o))
         self._queue = self._queue[1:] + [u_c]
         return u_c
 
@@ -98,7 +102,7 @@ def _torque_limit(model) -> float:
 
 
 def check_export(folder, model, *, scenario: str = "tail-out", seed: int = 0, duration: float | None = None,
-                 conditions: str = "ideal") -> dict:
+                 conditions: str = "ideal", rounding_floor: bool = True) -> dict:
     """Compile, run in the loop against the Python design and write ``folder/check.json``.
 
     Parameters
@@ -109,6 +113,9 @@ def check_export(folder, model, *, scenario: str = "tail-out", seed: int = 0, du
     seed : sensor-noise seed.
     duration : run length in s (default the scenario's).
     conditions : ``"ideal"`` or ``"field"``.
+    rounding_floor : for an NMPC export, also run the default Python design with its CasADi
+        functions evaluated by CasADi's virtual machine instead of compiled code, and report how
+        far rounding alone moves the command (``rounding_floor_Nm``).
 
     Returns
     -------
@@ -131,6 +138,10 @@ def check_export(folder, model, *, scenario: str = "tail-out", seed: int = 0, du
         py_ctrl, py_est2 = SameQPReference(make_controller(name)[0]), make_controller(name)[1]
         others = ((default_ctrl, py_est),)
         py_est = py_est2
+    if nm and rounding_floor:
+        # the default design once more, its CasADi functions evaluated by CasADi's virtual machine
+        # instead of the compiled code: what rounding alone does to the command
+        others = (others or ((make_controller(name)),)) + (make_controller(f"{name}:codegen=False"),)
     pair = ShadowPair(c, py_ctrl, py_est, others)
     kw = {} if conditions == "ideal" else {"conditions": conditions}
     r = simulate(model, get_scenario(scenario), pair, dt=c.meta["dt"], seed=seed, duration=duration, **kw)
@@ -170,12 +181,18 @@ def check_export(folder, model, *, scenario: str = "tail-out", seed: int = 0, du
         "note": "step times on a shared, loaded machine; the first call (cold caches) is left out",
     }
     doc["c_step_us_p99"] = float(np.percentile(ns, 99) / 1e3)
-    for (ctrl, _), dd in zip(pair.others, pair.other_diff):
-        Do = np.array(dd)
+    if pair.others and (not nm or nm["qp_solver_c"] != pair.others[0][0].qp_solver):
+        Do = np.array(pair.other_diff[0])
         doc["max_abs_diff_u_default_design"] = float(Do[:, torque_cols].max()) if Do.size and torque_cols else 0.0
-        doc["default_design_qp_solver"] = ctrl.qp_solver
+        doc["default_design_qp_solver"] = pair.others[0][0].qp_solver
         doc["default_design_within_tolerance"] = bool(doc["max_abs_diff_u_default_design"]
                                                       <= TOLERANCE_OF_LIMIT * limit)
+    if nm and rounding_floor:
+        Ua, Ub = np.array(pair.other_u[0]), np.array(pair.other_u[-1])
+        doc["rounding_floor_Nm"] = float(np.abs(Ua - Ub)[:, torque_cols].max()) if Ua.size and torque_cols else 0.0
+        doc["rounding_floor_is"] = ("max |u| difference of the default Python design run twice in shadow on the same "
+                                    "readings, its CasADi functions once compiled (native code) and once evaluated by "
+                                    "CasADi's virtual machine: the command difference rounding alone makes")
     if c_alone.feedback_ns:  # a split export: the command's latency and the preparation after it
         fb, pr = _skip_first(c_alone.feedback_ns), _skip_first(c_alone.prepare_ns)
         doc.update({"c_feedback_us_median": float(np.median(fb) / 1e3), "c_feedback_us_p99": float(np.percentile(fb, 99) / 1e3),
