@@ -183,12 +183,13 @@ def test_configuration_without_gain_falls_back(mill_model, tmp_path):
 def test_nmpc_export_matches_python_in_closed_loop(f3_model, tmp_path):
     """``nmpc-drive+ekf`` under field conditions, csp-f3 tail-out, seed 0: the generated C (real-time
     iteration, EKF, tooth-line observer, computation-delay prediction) in the loop, the Python design
-    in shadow on the same readings.  Where the fast path fails the C solves the QP with qrqp; the
-    reference is the Python design with the same QP solver there (measured 3.6e-6 N m: rounding), and
-    the default Python design (HPIPM, tolerance 1e-6) runs beside it (measured 7.6e-5 N m: both solve
-    the same strictly convex QP).  The bound is 1e-6 of the 4 MN m limit, 4 N m; a wrong table
-    entry, signal order or skipped preparation gives kN m at once.  The fast path takes the same
-    samples and the same number of active-set corrections in C and Python."""
+    in shadow on the same readings.  Where the fast path fails the C solves the QP with qrqp, the
+    default Python design with HPIPM (tolerance 1e-6): both solve the same strictly convex QP
+    (measured 7.6e-5 N m); the Python design with qrqp there runs beside it (3.6e-6 N m), and so
+    does the default design evaluated by CasADi's VM instead of compiled code (the rounding floor,
+    1.6e-4 N m).  The bound is 1e-6 of the 4 MN m limit, 4 N m; a wrong table entry, signal order
+    or skipped preparation gives kN m at once.  The fast path takes the same samples and the same
+    number of active-set corrections in C and Python."""
     meta = export_controller(f3_model, "nmpc-drive+ekf", tmp_path, scenario="tail-out", conditions="field")
     c_src = (tmp_path / "nmpc_drive_ekf.c").read_text()
     assert set(re.findall(r'#include\s*[<"]([^>"]+)[>"]', c_src)) == {"nmpc_drive_ekf.h", "math.h", "string.h"}
@@ -202,8 +203,9 @@ def test_nmpc_export_matches_python_in_closed_loop(f3_model, tmp_path):
     doc = check_export(tmp_path, f3_model, scenario="tail-out", seed=0, conditions="field")
     assert doc["samples"] == 2000 and doc["status"] == "ok"
     assert doc["max_abs_diff_u"] <= 1e-6 * doc["torque_limit_Nm"]
-    assert doc["max_abs_diff_u_default_design"] <= 1e-6 * doc["torque_limit_Nm"]
-    assert "qrqp" in doc["reference_design"] and doc["default_design_qp_solver"] == "hpipm"
+    assert doc["max_abs_diff_u_same_qp_design"] <= 1e-6 * doc["torque_limit_Nm"]
+    assert doc["max_abs_diff_u"] <= 10 * doc["rounding_floor_Nm"]  # the C within rounding of the design
+    assert "hpipm" in doc["reference_design"] and "qrqp" in doc["same_qp_design"]
     cc = doc["c_counters"]
     assert cc["fallbacks"] == doc["python_fallbacks"] == 0
     assert cc["corrections"] == doc["python_qp_corrections"] > 0

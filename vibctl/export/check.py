@@ -25,6 +25,7 @@ from ..controllers.base import Observation
 from ..registry import make_controller
 from ..scenarios import get_scenario
 from ..simulate import measurement_names, simulate
+from .nmpc import SameQPReference
 from .runtime import CFLAGS, compile_check, load
 
 __all__ = ["ShadowPair", "check_export", "TOLERANCE_OF_LIMIT"]
@@ -130,18 +131,14 @@ def check_export(folder, model, *, scenario: str = "tail-out", seed: int = 0, du
     others = ()
     nm = c.meta.get("nmpc")
     if nm and nm["qp_solver_c"] != py_ctrl.qp_solver:
-        # reference: the Python design with the C's QP solver where the fast path fails; the
-        # default design (its own QP solver) in shadow beside it
-        from .nmpc import SameQPReference
+        # beside the default design: the Python design with the C's QP solver where the fast path fails
 
-        default_ctrl = py_ctrl
-        py_ctrl, py_est2 = SameQPReference(make_controller(name)[0]), make_controller(name)[1]
-        others = ((default_ctrl, py_est),)
-        py_est = py_est2
+        ctrl2, est2 = make_controller(name)
+        others = ((SameQPReference(ctrl2), est2),)
     if nm and rounding_floor:
         # the default design once more, its CasADi functions evaluated by CasADi's virtual machine
         # instead of the compiled code: what rounding alone does to the command
-        others = (others or ((make_controller(name)),)) + (make_controller(f"{name}:codegen=False"),)
+        others = others + (make_controller(f"{name}:codegen=False"),)
     pair = ShadowPair(c, py_ctrl, py_est, others)
     kw = {} if conditions == "ideal" else {"conditions": conditions}
     r = simulate(model, get_scenario(scenario), pair, dt=c.meta["dt"], seed=seed, duration=duration, **kw)
@@ -181,18 +178,19 @@ def check_export(folder, model, *, scenario: str = "tail-out", seed: int = 0, du
         "note": "step times on a shared, loaded machine; the first call (cold caches) is left out",
     }
     doc["c_step_us_p99"] = float(np.percentile(ns, 99) / 1e3)
-    if pair.others and (not nm or nm["qp_solver_c"] != pair.others[0][0].qp_solver):
-        Do = np.array(pair.other_diff[0])
-        doc["max_abs_diff_u_default_design"] = float(Do[:, torque_cols].max()) if Do.size and torque_cols else 0.0
-        doc["default_design_qp_solver"] = pair.others[0][0].qp_solver
-        doc["default_design_within_tolerance"] = bool(doc["max_abs_diff_u_default_design"]
-                                                      <= TOLERANCE_OF_LIMIT * limit)
-    if nm and rounding_floor:
-        Ua, Ub = np.array(pair.other_u[0]), np.array(pair.other_u[-1])
-        doc["rounding_floor_Nm"] = float(np.abs(Ua - Ub)[:, torque_cols].max()) if Ua.size and torque_cols else 0.0
-        doc["rounding_floor_is"] = ("max |u| difference of the default Python design run twice in shadow on the same "
-                                    "readings, its CasADi functions once compiled (native code) and once evaluated by "
-                                    "CasADi's virtual machine: the command difference rounding alone makes")
+    if nm:
+        for (ctrl, _), dd, uu in zip(pair.others, pair.other_diff, pair.other_u):
+            if isinstance(ctrl, SameQPReference):
+                Do = np.array(dd)
+                doc["max_abs_diff_u_same_qp_design"] = float(Do[:, torque_cols].max()) if Do.size and torque_cols else 0.0
+                doc["same_qp_design"] = f"{name} in Python with qp_solver={nm['qp_solver_c']} where the fast path fails"
+                doc["same_qp_design_fallbacks"] = int(ctrl.stats()["fallbacks"])
+            elif rounding_floor:
+                Ua, Ub = np.array(pair.u_py), np.array(uu)
+                doc["rounding_floor_Nm"] = float(np.abs(Ua - Ub)[:, torque_cols].max()) if Ua.size and torque_cols else 0.0
+                doc["rounding_floor_is"] = ("max |u| difference of the default Python design run twice in shadow on the "
+                                            "same readings, its CasADi functions once compiled (native code) and once "
+                                            "evaluated by CasADi's virtual machine: what rounding alone does to the command")
     if c_alone.feedback_ns:  # a split export: the command's latency and the preparation after it
         fb, pr = _skip_first(c_alone.feedback_ns), _skip_first(c_alone.prepare_ns)
         doc.update({"c_feedback_us_median": float(np.median(fb) / 1e3), "c_feedback_us_p99": float(np.percentile(fb, 99) / 1e3),
@@ -201,10 +199,8 @@ def check_export(folder, model, *, scenario: str = "tail-out", seed: int = 0, du
                     "c_step_is": "NAME_feedback + NAME_prepare (= NAME_step)"})
     if nm:
         st = py_ctrl.stats()
-        ref_qp = nm["qp_solver_c"] if others else py_ctrl.qp_solver
-        doc.update({"reference_design": f"{name} in Python with qp_solver={ref_qp} where the fast path fails"
-                                        + (" (the C's QP solver; the default design uses "
-                                           f"{others[0][0].qp_solver})" if others else ""),
+        doc.update({"reference_design": f"{name} in Python, default settings (qp_solver={py_ctrl.qp_solver} where "
+                                        "the fast path fails)",
                     "c_qp_solver": f"{nm['qp_solver_c']} (CasADi, generated C) where the fast path fails",
                     "python_qp_fast_path_fraction": st.get("qp_fast_path_fraction"),
                     "python_qp_corrections": st.get("qp_corrections"), "python_fallbacks": st.get("fallbacks"),
