@@ -406,8 +406,9 @@ def cmd_export(a):
         print(msg)
     if a.check and not doc["check"]["within_tolerance"]:
         c = doc["check"]
+        floor = f"; rounding floor of the design {c['rounding_floor_Nm']:.3g} N m" if "rounding_floor_Nm" in c else ""
         print(f"vibctl export: check failed: max |u_C - u_py| {c['max_abs_diff_u']:.3g} N m > "
-              f"{c['tolerance_Nm']:.3g} N m (see {out / 'check.json'})", file=sys.stderr)
+              f"{c['tolerance_Nm']:.3g} N m{floor} (see {out / 'check.json'})", file=sys.stderr)
         return 1
     return 0
 
