@@ -174,7 +174,9 @@ Compile: `cc -std=c99 -Wall -Wextra -Werror -O1 -c {cn}.c` and link with `-lm`.
   and its KKT check (up to {nm['max_corrections']} active-set corrections); only when that fails
   CasADi's active-set QP solver `{nm['qp_solver_c']}` (generated C) on the full QP.  The Python
   design uses `{nm['qp_solver_python']}` there; `check.json` states which design the C was compared
-  with and the difference to each.
+  with and the difference to each.  `{nm['qp_solver_c']}` starts from an empty active set: such a
+  sample takes milliseconds (`c_feedback_us_p99` in `check.json`), more than the sample time;
+  the step is not real time on those samples.
 - **Memory**: one `{cn}_state` ({meta.get('state_bytes_lp64', 'see check.json')} bytes on an LP64
   target: estimator, plan, prepared QP, work arrays of the generated functions); the design tables
   are `static const` in the object code.
