@@ -568,6 +568,9 @@ def export_nmpc(model, controller: str, out, *, preset: str, scenario: str, dt: 
     h = header_text(cname, controller, preset, __version__, dt, len(y_names), model.nu, model.np_, model.nx, nz,
                     fields)
     h = h.replace("\n#endif\n", "\n" + EXTRA_API.format(cname=cname) + "#endif\n")
+    h = h.replace("a reading missing or no gain for the configuration */",
+                  "a reading missing or rejected, or the QP failed (fallback input) */")
+    h = h.replace("estimator restarted or command not finite (u set to 0) */", "estimator restarted */")
     # tables
     trims = restart_trims(model, scenario, dt, conditions, ctx)
     from ..controllers.lqr import _flag_indices
