@@ -220,3 +220,20 @@ def test_nmpc_export_refuses_state_feedback_under_field(capsys, tmp_path):
                "--out", str(tmp_path / "x")])
     err = capsys.readouterr().err
     assert rc == 2 and len(err.strip().splitlines()) == 1 and "use nmpc-drive+ekf" in err, err
+
+
+@needs_cc
+def test_nmpc_export_with_sensor_fault_matches_python(f3_model, tmp_path):
+    """``nmpc-drive+ekf`` (field) with a 1000 rad/s speed spike at 4.5 s on the tail-out clock: the C
+    estimator gates the reading as the Python one does, and the NMPC commands stay within the 4 N m
+    target of the Python design's (1e-6 of the torque limit) over the first second of the run."""
+    export_controller(f3_model, "nmpc-drive+ekf", tmp_path, scenario="tail-out", conditions="field")
+    c = load(tmp_path)
+    ctrl, est = make_controller("nmpc-drive+ekf")
+    pair = ShadowPair(c, ctrl, est)
+    r = simulate(f3_model, get_scenario("tail-out"), pair, conditions="field", seed=3, duration=1.0,
+                 faults=("spike:F3.omega_M@4.5=1000",))
+    assert r.status == "ok"
+    assert c.counters()["rejected"] == est.stats()["rejected_measurements"] >= 1
+    assert c.counters()["fallbacks"] == ctrl.stats()["fallbacks"] == 0
+    assert np.max(pair.diff) <= 1e-6 * 4e6
