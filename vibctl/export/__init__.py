@@ -1,7 +1,8 @@
 """Deployable controllers: a designed controller as self-contained C99 (DESIGN section 9).
 
 * :func:`export_controller` writes ``DIR/NAME.h``, ``DIR/NAME.c``, ``DIR/README.md``
-  (and ``DIR/export.json``) from the CasADi functions of the Python design;
+  (and ``DIR/export.json``) from the CasADi functions of the Python design (the LQR designs
+  and their EKF here; ``nmpc-drive+ekf`` in :mod:`vibctl.export.nmpc`);
 * :func:`check_export` compiles it warning-free and runs it in the closed loop on the
   nonlinear plant with the Python design in shadow -> ``DIR/check.json``;
 * :func:`load` returns the compiled C as a controller object for
