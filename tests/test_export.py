@@ -184,12 +184,20 @@ def test_nmpc_export_matches_python_in_closed_loop(f3_model, tmp_path):
     """``nmpc-drive+ekf`` under field conditions, csp-f3 tail-out, seed 0: the generated C (real-time
     iteration, EKF, tooth-line observer, computation-delay prediction) in the loop, the Python design
     in shadow on the same readings.  Where the fast path fails the C solves the QP with qrqp, the
-    default Python design with HPIPM (tolerance 1e-6): both solve the same strictly convex QP
-    (measured 7.6e-5 N m); the Python design with qrqp there runs beside it (3.6e-6 N m), and so
-    does the default design evaluated by CasADi's VM instead of compiled code (the rounding floor,
-    1.6e-4 N m).  The bound is 1e-6 of the 4 MN m limit, 4 N m; a wrong table entry, signal order
-    or skipped preparation gives kN m at once.  The fast path takes the same samples and the same
-    number of active-set corrections in C and Python."""
+    default Python design with HPIPM (tolerance 1e-6); the Python design with qrqp there runs
+    beside it, and so does the default design evaluated by CasADi's VM instead of compiled code
+    (the rounding floor).  The bound is 1e-6 of the 4 MN m limit, 4 N m; a wrong table entry,
+    signal order or skipped preparation gives kN m at once.  The fast path takes the same samples
+    and the same number of active-set corrections in C and Python.
+
+    Within rounding: when about 4 % of the samples went to the QP the VM-vs-compiled floor was
+    set by the interior point's rounding (1.6e-4 N m; C against the design 7.6e-5, against the
+    same-QP design 3.6e-6 N m).  Since the fast path holds the tension floor and the hard rows it
+    solves (nearly) every sample here and the floor drops to 3e-8 N m, below the rounding the C
+    and Python estimators and glue differ by (3.6e-6 N m against the same-QP design before,
+    3.8-4.1e-6 N m now: 1e-12 of the limit).  So the C must stay within 10x the floor or within
+    1e-10 of the limit (4e-4 N m, 100x the measured difference and 4x below what the old floor
+    allowed).  The generated QP solver is exercised by the next test."""
     meta = export_controller(f3_model, "nmpc-drive+ekf", tmp_path, scenario="tail-out", conditions="field")
     c_src = (tmp_path / "nmpc_drive_ekf.c").read_text()
     assert set(re.findall(r'#include\s*[<"]([^>"]+)[>"]', c_src)) == {"nmpc_drive_ekf.h", "math.h", "string.h"}
@@ -204,16 +212,37 @@ def test_nmpc_export_matches_python_in_closed_loop(f3_model, tmp_path):
     assert doc["samples"] == 2000 and doc["status"] == "ok"
     assert doc["max_abs_diff_u"] <= 1e-6 * doc["torque_limit_Nm"]
     assert doc["max_abs_diff_u_same_qp_design"] <= 1e-6 * doc["torque_limit_Nm"]
-    assert doc["max_abs_diff_u"] <= 10 * doc["rounding_floor_Nm"]  # the C within rounding of the design
+    # the C within rounding of the design (see the docstring)
+    assert doc["max_abs_diff_u"] <= max(10 * doc["rounding_floor_Nm"], 1e-10 * doc["torque_limit_Nm"])
     assert "hpipm" in doc["reference_design"] and "qrqp" in doc["same_qp_design"]
     cc = doc["c_counters"]
     assert cc["fallbacks"] == doc["python_fallbacks"] == 0
     assert cc["corrections"] == doc["python_qp_corrections"] > 0
     assert doc["c_qp_fast_path_fraction"] == doc["python_qp_fast_path_fraction"]
-    assert 0 < cc["qp_solves"] < 0.2 * doc["samples"]  # the generated QP solver really ran
+    assert cc["qp_solves"] < 0.2 * doc["samples"]
     assert doc["state_bytes"] == meta["state_bytes_lp64"]
     assert {"c_feedback_us_median", "c_prepare_us_median", "c_step_us_p99"} <= set(doc)
 
+
+
+@needs_cc
+def test_nmpc_export_qp_path_matches_python(f3_model, tmp_path, monkeypatch):
+    """The generated QP solver (qrqp) where the fast path fails: the export of ``nmpc-drive+ekf``
+    with no active-set corrections (every sample whose guessed active set fails its KKT check
+    goes to the QP) over the first 0.5 s of the field tail-out run, against the Python design
+    with qrqp there: the same samples go to the QP (measured: 220 of 500), and the commands agree
+    within 1e-6 of the torque limit, 4 N m (the bound of the test above; measured 1.0e-3 N m)."""
+    import vibctl.registry as registry
+
+    monkeypatch.setitem(registry.NMPC_EKF_OPTIONS, "qp_corrections", 0)
+    export_controller(f3_model, "nmpc-drive+ekf", tmp_path, scenario="tail-out", conditions="field")
+    doc = check_export(tmp_path, f3_model, scenario="tail-out", seed=0, conditions="field", duration=0.5,
+                       rounding_floor=False)
+    cc = doc["c_counters"]
+    assert doc["status"] == "ok" and cc["fallbacks"] == 0
+    assert cc["qp_solves"] > 0  # the generated QP solver really ran
+    assert doc["c_qp_fast_path_fraction"] == doc["python_qp_fast_path_fraction"]
+    assert doc["max_abs_diff_u_same_qp_design"] <= 1e-6 * doc["torque_limit_Nm"]
 
 def test_nmpc_export_refuses_state_feedback_under_field(capsys, tmp_path):
     rc = main(["export", "--preset", "csp-f3", "--controller", "nmpc-drive", "--conditions", "field",

@@ -80,12 +80,12 @@ def _named(f: ca.Function, name: str) -> ca.Function:
 
 
 def line_observer_function(lo, name: str) -> ca.Function:
-    """``(xo, d) -> (xo_next, d0, xd)``: one update of the :class:`LineObserver` ``lo`` (steady-state gain)."""
+    """``(xo, d) -> (xo_next, d0, xd)``: one update of the :class:`LineObserver` ``lo`` (steady-state gain,
+    prediction and correction in one product as there: ``x+ = M x + L d``)."""
     n = lo.F.shape[0]
     x = ca.SX.sym("xo", n)
     y = ca.SX.sym("d")
-    xp = ca.mtimes(ca.DM(lo.F), x)
-    xn = xp + ca.DM(lo.L) * (y - ca.dot(ca.DM(lo.H), xp))
+    xn = ca.mtimes(ca.DM(lo._M), x) + ca.DM(lo.L) * y
     lines = xn[1:] if lo._G is None else ca.mtimes(ca.DM(lo._G), xn[1:])
     return ca.Function(name, [x, y], [xn, xn[0], lines], ["xo", "d"], ["xo_next", "d0", "xd"])
 
@@ -116,33 +116,38 @@ def lqr_function(ocp, K: np.ndarray, name: str) -> ca.Function:
 
 
 def guess_function(ocp, name: str) -> ca.Function:
-    """``(w, g) -> act``: the active-set guess of ``RTISolver._set_guess`` from a plan ``w``.
+    """``w -> act``: the active-set guess of ``RTISolver.accept`` after a full QP solve, from the plan ``w``.
 
-    Per stage ``[bound (nu), rate (nu)]``, -1 lower / +1 upper / 0; a bound and a rate limit
-    at once keep the bound; entries whose fixed-input gradient ``g`` is > 1e-9 are released
-    (``g = 0``: the guess of an accepted plan).
+    Per stage ``[bound (nu), rate (nu), slack (ns), hard row (hard_fix)]``, -1 lower / +1 upper
+    / 0 (``RTISolver._set_guess``): a bound and a rate limit at once keep the tighter (on the
+    same side the rate limit where the rate-limited input stays inside the bound), else the
+    bound; a positive slack (> 1e-9) on its lower soft row where that row has a bound, else the
+    upper; no hard row.  (After the fast path the guess is the fast feedback's own output.)
     """
     N, nzh, nw, nu, nz = ocp.N, ocp.nzh, ocp.nw, ocp.pm.nu, ocp.pm.nz
+    ns, nhf = ocp.nv - nu, ocp.hard_fix.size
     w = ca.SX.sym("w", ocp.n_w)
-    g = ca.SX.sym("g", N * nu)
     atol = 1e-6 * (ocp.uub_s - ocp.ulb_s)
     lo, hi = ocp.ulb_s + atol, ocp.uub_s - atol
     rlo, rhi = -ocp.du_s + atol, ocp.du_s - atol
+    side = np.where(np.isfinite(ocp.pm.c_lb[ocp.soft]), -1.0, 1.0)
     out = []
     for k in range(N):
         U = w[k * nw + nzh:k * nw + nzh + nu]
         Up = w[k * nw + nz:k * nw + nzh]
+        Sl = w[k * nw + nzh + nu:(k + 1) * nw]
         dU = U - Up
         ab, ar = [], []
         for j in range(nu):
             b = ca.if_else(U[j] >= hi[j], 1, 0) - ca.if_else(U[j] <= lo[j], 1, 0)
             r = ca.if_else(dU[j] >= rhi[j], 1, 0) - ca.if_else(dU[j] <= rlo[j], 1, 0)
-            r = ca.if_else(b != 0, 0, r)
-            rel = g[k * nu + j] > 1e-9
-            ab.append(ca.if_else(rel, 0, b))
-            ar.append(ca.if_else(rel, 0, r))
-        out += ab + ar
-    return ca.Function(name, [w, g], [ca.vertcat(*out)], ["w", "g"], ["act"])
+            rl = Up[j] + r * ocp.du_s[j]  # the rate-limited input
+            tight = ca.logic_and(b * r > 0, ca.if_else(b > 0, ocp.uub_s[j] - rl, rl - ocp.ulb_s[j]) > 0)
+            b = ca.if_else(tight, 0, b)
+            ab.append(b)
+            ar.append(ca.if_else(b != 0, 0, r))
+        out += ab + ar + [ca.if_else(Sl[j] > 1e-9, side[j], 0) for j in range(ns)] + [ca.DM(0)] * nhf
+    return ca.Function(name, [w], [ca.vertcat(*out)], ["w"], ["act"])
 
 
 def nmpc_functions(design: NMPCDesign, cname: str) -> list:
@@ -154,7 +159,7 @@ def nmpc_functions(design: NMPCDesign, cname: str) -> list:
     fs.append(_named(conic_feedback(ocp, QP_NAME, {}), f"{cname}_full_qp"))
     fs.append(lqr_function(ocp, ctrl.K, f"{cname}_lqr"))
     fs.append(guess_function(ocp, f"{cname}_guess"))
-    fs.append(state_function(ocp, design.ctx.model.nx, f"{cname}_scale"))
+    fs.append(_named(ocp.predictor(design.n_delay)[0], f"{cname}_predict"))
     if design.line_obs is not None:
         fs.append(line_observer_function(design.line_obs, f"{cname}_lineobs"))
     return fs
@@ -208,10 +213,11 @@ NMPC_STATE_FIELDS = """\
   double zh_tmp[{nzh}];
   double v[{nv}];        /* stage controls [u, slacks] of a prediction step */
   double w[{n_w}];      /* the plan (scaled) */
-  double w_tmp[{n_w}];
-  double act[{nact}];     /* guessed active set, per stage [bound, rate]: -1 / 0 / +1 */
+  double act[{nact}];     /* guessed active set, per stage [bound, rate, slack, hard row]: -1 / 0 / +1 */
+  double act1[{nact}];    /* the guesses one and two corrections back (stall and cycle test) */
+  double act2[{nact}];
   double data[{n_data}];   /* prepared QP: stage data, terminal cost, linearization point, Riccati blocks */
-  double fast[{n_fast}];   /* fast feedback: [u0, violations (3), dw, g] */
+  double fast[{n_fast}];   /* fast feedback: [u0, violations (3), dw, next guess] */
   double qp_out[{n_qp}];  /* QP: [u0, violation, dual residual, cost, w] */
   double S[{nS}];       /* terminal weight (design) */
   double xo[{nxo}];       /* tooth-line observer state [d0, c1, s1, ...] */
@@ -229,6 +235,7 @@ NMPC_STATE_FIELDS = """\
   int n_bad;             /* samples in a row without a solved QP */
   int lq;                /* the last solution came from the fast path */
   int prep_due;          /* the preparation of the next sample is due */
+  int prep_shift;        /* the loaded QP's guess is act shifted by one stage */
   long failures;         /* samples whose QP failed or was not tried */
   long fallbacks;        /* samples on a fallback input (shifted plan, LQR law, previous input) */
   long lqr_fallbacks;    /* of which on the LQR law */
@@ -291,21 +298,31 @@ static int finite_(const double *a, int n)
   return 1;
 }}
 
+static int same_(const double *a, const double *b, int n)
+{{
+  int i;
+  for (i = 0; i < n; ++i)
+    if (a[i] != b[i]) return 0;
+  return 1;
+}}
+
 #define CALL_(f) f(s->arg, s->res, s->iw, s->w_work, 0)
 
-/* linearize at the (shifted) plan and build the QP; 1 if the data are finite */
+/* linearize at the (shifted) plan and build the QP; 1 if the data are finite (a non-finite entry
+   reaches the Riccati blocks: they and the linearization point are tested) */
 static int prepare_(struct_t_ *s, double shift)
 {{
   s->arg[0] = s->w; s->arg[1] = s->theta; s->arg[2] = &shift; s->arg[3] = s->act; s->arg[4] = s->S;
   s->res[0] = s->data;
   CALL_({cname}_prep);
-  return finite_(s->data, NDATA_);
+  s->prep_shift = shift != 0.0;
+  return finite_(s->data + OFF_RIC_, NRIC_) && finite_(s->data + OFF_W_, NW_);
 }}
 
-/* active-set guess from the plan w (g: fixed-input gradients, released where > 1e-9) */
-static void guess_(struct_t_ *s, const double *w, const double *g)
+/* active-set guess from the plan w after a full QP solve */
+static void guess_(struct_t_ *s, const double *w)
 {{
-  s->arg[0] = w; s->arg[1] = g; s->res[0] = s->act;
+  s->arg[0] = w; s->res[0] = s->act;
   CALL_({cname}_guess);
 }}
 
@@ -313,9 +330,13 @@ static void guess_(struct_t_ *s, const double *w, const double *g)
 static int feedback_qp_(struct_t_ *s, double *u)
 {{
   int k, i;
-  const double *wbar = s->data + OFF_W_;
+  if (s->prep_shift) {{ /* the preparation factorized the guess shifted by one stage: make it act */
+    memmove(s->act, s->act + NA_, sizeof(double) * (NACT_ - NA_));  /* the last stage repeated */
+    s->prep_shift = 0;
+  }}
+  memcpy(s->act1, s->act, sizeof s->act1);
   for (k = 0; k <= MAX_CORR_; ++k) {{ /* fast path: Riccati of the guessed active set and its KKT check */
-    s->arg[0] = s->data; s->arg[1] = s->zh; s->res[0] = s->fast;
+    s->arg[0] = s->data; s->arg[1] = s->zh; s->arg[2] = s->act; s->res[0] = s->fast;
     CALL_({cname}_fast_feedback);
     if (s->fast[NUC_] <= 0.0 && s->fast[NUC_ + 1] <= 0.0) {{
       if (!finite_(s->fast, NUC_)) break;
@@ -324,10 +345,13 @@ static int feedback_qp_(struct_t_ *s, double *u)
       s->fast_path++;
       return 1;
     }}
-    if (k == MAX_CORR_ || s->fast[NUC_ + 2] > 0.0) break;  /* a path row violated: the QP solver */
-    for (i = 0; i < NW_; ++i) s->w_tmp[i] = wbar[i] + s->fast[NUC_ + 3 + i];
-    guess_(s, s->w_tmp, s->fast + NUC_ + 3 + NW_);  /* corrected guess, one Riccati sweep */
-    s->arg[0] = s->data; s->arg[1] = s->act; s->res[0] = s->data + OFF_RIC_;
+    if (k == MAX_CORR_ || s->fast[NUC_ + 2] > 0.0) break;  /* a hard row it cannot hold: the QP solver */
+    memcpy(s->act, s->fast + NUC_ + 3 + NW_, sizeof s->act);  /* the corrected guess */
+    if (same_(s->act, s->act1, NACT_) || (k && same_(s->act, s->act2, NACT_)))
+      break;  /* the guess stalls or cycles: the QP solver */
+    memcpy(s->act2, s->act1, sizeof s->act);
+    memcpy(s->act1, s->act, sizeof s->act);
+    s->arg[0] = s->data; s->arg[1] = s->act; s->res[0] = s->data + OFF_RIC_;  /* one Riccati sweep */
     CALL_({cname}_riccati);
     s->corrections++;
   }}
@@ -348,7 +372,7 @@ static int feedback_qp_(struct_t_ *s, double *u)
    returns 1 on a fallback input */
 static int nmpc_(struct_t_ *s, const double *x, const double *d, double *uc)
 {{
-  int i, k, finite, ok = 0, p_new;
+  int i, finite, ok = 0, p_new;
   double dd = d[I_D_];
   /* theta = [x, p, d0]; the tooth-line observer on the load-torque estimate */
   for (i = 0; i < NX_; ++i) s->theta[i] = x[i];
@@ -365,14 +389,14 @@ static int nmpc_(struct_t_ *s, const double *x, const double *d, double *uc)
   }}
 #endif
   s->theta[NX_ + NP_] = dd;
-  /* scaled augmented state, predicted through the computation delay with the inputs waiting */
-  s->arg[0] = x; s->arg[1] = s->xi; s->arg[2] = s->xd; s->arg[3] = s->u_applied; s->res[0] = s->zh;
-  CALL_({cname}_scale);
-  for (k = 0; k < NDELAY_; ++k) {{
-    for (i = 0; i < NUC_; ++i) s->v[i] = s->pending[NUC_ * k + i] / DU_[i];
-    s->arg[0] = s->zh; s->arg[1] = s->v; s->arg[2] = s->theta; s->res[0] = s->zh_tmp;
-    CALL_({cname}_F);
-    memcpy(s->zh, s->zh_tmp, sizeof s->zh);
+  /* scaled augmented state, predicted through the computation delay with the inputs waiting
+     (one generated function: ShootingOCP.predictor) */
+  {{
+    double aux[NXI_ + NXD_ + 1];
+    for (i = 0; i < NXI_; ++i) aux[i] = s->xi[i];
+    for (i = 0; i < NXD_; ++i) aux[NXI_ + i] = s->xd[i];
+    s->arg[0] = s->theta; s->arg[1] = aux; s->arg[2] = s->u_applied; s->arg[3] = s->pending; s->res[0] = s->zh;
+    CALL_({cname}_predict);
   }}
   finite = finite_(s->theta, NTH_) && finite_(s->zh, NZH_);
   if (finite) {{
@@ -394,9 +418,13 @@ static int nmpc_(struct_t_ *s, const double *x, const double *d, double *uc)
   if (ok) {{ /* the solution becomes the plan; its active bounds the next guess */
     const double *wbar = s->data + OFF_W_;
     s->n_bad = 0;
-    if (s->lq) for (i = 0; i < NW_; ++i) s->w[i] = wbar[i] + s->fast[NUC_ + 3 + i];
-    else memcpy(s->w, s->qp_out + NUC_ + 3, sizeof s->w);
-    guess_(s, s->w, ZERO_G_);
+    if (s->lq) {{
+      for (i = 0; i < NW_; ++i) s->w[i] = wbar[i] + s->fast[NUC_ + 3 + i];
+      memcpy(s->act, s->fast + NUC_ + 3 + NW_, sizeof s->act);  /* the guess at the solution */
+    }} else {{
+      memcpy(s->w, s->qp_out + NUC_ + 3, sizeof s->w);
+      guess_(s, s->w);
+    }}
   }} else {{
     int have = 0;
     s->failures++;
@@ -526,7 +554,7 @@ def _sizes(design, model) -> dict:
     return {"nx": model.nx, "nu_plant": model.nu, "np": model.np_, "ns": len(model.stands), "N": ocp.N, "nu": pm.nu,
             "nv": ocp.nv, "nzh": ocp.nzh, "n_w": ocp.n_w, "ntheta": pm.ntheta, "n_data": ocp.n_data,
             "off_w": ocp.off_w, "off_ric": ocp.off_ric, "nric": ocp.N * ocp.L_ric, "n_delay": design.n_delay,
-            "nact": ocp.N * 2 * pm.nu, "n_fast": f.nnz_out(0), "n_qp": pm.nu + 3 + ocp.n_w, "nS": ocp.nzh ** 2,
+            "nact": ocp.N * ocp.n_act, "na": ocp.n_act, "n_fast": f.nnz_out(0), "n_qp": pm.nu + 3 + ocp.n_w, "nS": ocp.nzh ** 2,
             "nxo": lo.F.shape[0] if lo is not None else 1, "nxd": max(2 * len(pm.lines), 1),
             "nxi": max(pm.n_int, 1), "npend": max(design.n_delay * pm.nu, 1)}
 
@@ -586,7 +614,7 @@ def export_nmpc(model, controller: str, out, *, preset: str, scenario: str, dt: 
     tab += [c_array("double", "DU_", ocp.Du), c_array("double", "DU_MAX_", np.asarray(pm.du_rate, float) * ocp.dt),
             c_array("double", "U_LB_", lo_mask), c_array("double", "U_UB_", np.asarray(pm.u_ub, float)),
             c_array("double", "S_TERM_", np.asarray(ctrl.rti.S, float)),
-            c_array("double", "ZERO_G_", np.zeros(ocp.N * pm.nu)), c_array("int", "U_INDEX_", pm.u_index),
+            c_array("int", "U_INDEX_", pm.u_index),
             c_array("int", "INT_U_", [i if pm.nu == pm.n_int else 0 for i in range(max(pm.n_int, 1))])]
     rows = []
     for k, (flags, tx) in enumerate(trims):
@@ -598,6 +626,7 @@ def export_nmpc(model, controller: str, out, *, preset: str, scenario: str, dt: 
                           f"#define GATE_MS_RATE_ {_lit(__import__('vibctl.estimation', fromlist=['x']).GATE_MS_RATE)}",
                           f"#define STALE_SAMPLES_ {int(e['stale_samples'] or 0)}",
                           f"#define NXD_ {2 * len(pm.lines)}", f"#define NXO_ {z['nxo']}", f"#define NACT_ {z['nact']}",
+                          f"#define NA_ {z['na']}",
                           f"#define NXI_ {pm.n_int}", f"#define AUX_A_ {_lit(ctrl._aux_a)}",
                           f"#define AUX_B_ {_lit(ctrl._aux_b)}"])
     CN = cname.upper()
