@@ -7,11 +7,11 @@ active-set correction, the rollout, the RK4 step ``F``), the QP for the samples 
 fast path fails (:func:`~vibctl.controllers.nmpc.qp.conic_feedback` with CasADi's
 active-set solver ``qrqp``, code-generatable, where the Python design calls HPIPM), and a
 few small functions built here from the design's data: the tooth-line observer
-(:class:`~vibctl.controllers.nmpc.observer.LineObserver`), the scaled augmented state, the
-active-set guess and the LQR fallback law.  The glue (:data:`NMPC_RUNTIME`) mirrors the
+(:class:`~vibctl.controllers.nmpc.observer.LineObserver`), the active-set guess after a full QP
+solve and the LQR fallback law; the state predicted through the computation delay is
+``ShootingOCP.predictor``.  The glue (:data:`NMPC_RUNTIME`) mirrors the
 per-sample logic of :class:`vibctl.controllers.nmpc.controllers._NMPC` with
-``solver="rti"``: theta and scaled state, prediction through the computation delay, fast
-path with active-set corrections, the QP when it fails, accept / hold, the fallbacks
+``solver="rti"``: theta and the predicted scaled state, fast path with active-set corrections, the QP when it fails, accept / hold, the fallbacks
 (shifted plan, LQR law, previous input), clipping, and the split preparation after the
 command (``NAME_prepare``; ``NAME_step`` = ``NAME_feedback`` + ``NAME_prepare``).
 """
@@ -88,21 +88,6 @@ def line_observer_function(lo, name: str) -> ca.Function:
     xn = ca.mtimes(ca.DM(lo._M), x) + ca.DM(lo.L) * y
     lines = xn[1:] if lo._G is None else ca.mtimes(ca.DM(lo._G), xn[1:])
     return ca.Function(name, [x, y], [xn, xn[0], lines], ["xo", "d"], ["xo_next", "d0", "xd"])
-
-
-def state_function(ocp, nx: int, name: str) -> ca.Function:
-    """``(x, xi, xd, u_applied) -> zh``: the scaled augmented state of ``_NMPC._state``."""
-    pm = ocp.pm
-    npl = pm.nz - pm.n_aux
-    x = ca.SX.sym("x", nx)
-    xi = ca.SX.sym("xi", pm.n_int)
-    xd = ca.SX.sym("xd", 2 * len(pm.lines))
-    ua = ca.SX.sym("u_applied", pm.nu)
-    z = ca.vertcat(*[x[int(i)] for i in pm.z_index])
-    aux = ca.vertcat(xi, xd)
-    zh = ca.vertcat((z - ca.DM(ocp.z_off[:npl])) / ca.DM(ocp.Dz[:npl]),
-                    (aux - ca.DM(ocp.z_off[npl:pm.nz])) / ca.DM(ocp.Dz[npl:pm.nz]), ua / ca.DM(ocp.Du))
-    return ca.Function(name, [x, xi, xd, ua], [zh], ["x", "xi", "xd", "u_applied"], ["zh"])
 
 
 def lqr_function(ocp, K: np.ndarray, name: str) -> ca.Function:
