@@ -75,7 +75,7 @@ def _ekf_gain(base: str) -> float:
 _CLASSES = {"none": ("base", "NoControl"), "pi": ("base", "SpeedPI"), "lqr-drive": ("lqr", "LQRDrive"),
             "lqr-tension": ("lqr", "LQRTension"), "lqr-combined": ("lqr", "LQRCombined"),
             "nmpc-drive": ("nmpc", "NMPCDrive"), "nmpc-tension": ("nmpc", "NMPCTension")}
-_SEQUENCE_KEYS = {"stands", "lines", "inputs"}  # always lists, even with one item
+_SEQUENCE_KEYS = {"stands", "lines", "inputs", "hold"}  # always lists, even with one item
 
 
 def controller_class(name: str):

@@ -486,6 +486,8 @@ class NMPCTension(_NMPC):
         nonlinear runs 10 damped better than 20 and costs half).
     inputs : plant inputs used (default: looper torques and the pivot's neighbours' speed trims).
     tension_band, looper_range, looper_max, speed_trim_max : see :func:`tension_prediction_model`.
+    hold : plant states (names or kinds) held at their measured values over the horizon: a
+        reduced-order prediction model (see :func:`tension_prediction_model`); default none.
     **kw : other parameters as :class:`NMPCDrive`.
 
     Examples
@@ -498,14 +500,15 @@ class NMPCTension(_NMPC):
 
     def __init__(self, horizon: int = 10, inputs=None, tension_band: float = 0.15,
                  looper_range: float = math.radians(10.0), looper_max: float | None = None,
-                 speed_trim_max: float = 0.02, **kw):
+                 speed_trim_max: float = 0.02, hold=(), **kw):
         super().__init__(horizon=horizon, **kw)
         self.inputs, self.tension_band, self.looper_range = inputs, tension_band, looper_range
         self.looper_max, self.speed_trim_max = looper_max, speed_trim_max
+        self.hold = (hold,) if isinstance(hold, str) else tuple(hold or ())
 
     def _prediction_model(self, model, trim):
         return tension_prediction_model(model, self.inputs, self.weights, self.tension_band, self.looper_range,
-                                        self.looper_max, self.speed_trim_max)
+                                        self.looper_max, self.speed_trim_max, hold=self.hold)
 
     def _disturbance(self, obs):
         return None if obs.d is None else np.asarray(obs.d, float).ravel()

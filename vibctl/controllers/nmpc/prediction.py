@@ -341,6 +341,29 @@ def drive_prediction_model(model, stand: str | None = None, weights: dict | None
     )
 
 
+def _held_states(model, hold) -> list[int]:
+    """Plant-state indices of ``hold`` (state names or kinds) for :func:`tension_prediction_model`."""
+    if isinstance(hold, str):
+        hold = (hold,)
+    mill = model.mill
+    kinds = {n.split(".", 1)[1] for n in model.state_names}
+    kept = {f"{mill.pivot}.{s}" for s in STAND_STATES if s != "speed_int"}
+    kept |= {f"{g.name}.{s}" for g in mill.gaps for s in ("tension", "looper_angle", "looper_rate")}
+    out = []
+    for h in hold:
+        h = str(h).strip()
+        names = [n for n in model.state_names if n == h or n.split(".", 1)[1] == h]
+        if not names:
+            raise ParameterError(f"hold: {h!r} is neither a state nor a state kind; valid: "
+                                 f"{', '.join(sorted(kinds))} or a state name")
+        for n in names:
+            if n in kept:
+                raise ParameterError(f"hold: {n!r} must be predicted (cost, constraints or inputs act on it); "
+                                     f"valid: other states, e.g. speed_int, looper_int")
+            out.append(model.index(n))
+    return sorted(set(out))
+
+
 TENSION_WEIGHTS = {
     # stage residuals (weight, physical scale): cost = (weight * value / scale)^2.  Tuned on the
     # nonlinear csp-f2-f4 steady and tail-out runs; the tension channel's authority, not the
@@ -359,7 +382,7 @@ TENSION_WEIGHTS = {
 def tension_prediction_model(model, inputs=None, weights: dict | None = None,
                              tension_band: float = 0.15, looper_range: float = math.radians(10.0),
                              looper_max: float | None = None, speed_trim_max: float = 0.02,
-                             n_newton: int = 2) -> PredictionModel:
+                             n_newton: int = 2, hold=()) -> PredictionModel:
     """Whole-mill prediction model for :class:`NMPCTension` (``model.f`` with the excitation off).
 
     The inputs are the loopers' torque trims and the speed-reference trims of the
@@ -382,10 +405,23 @@ def tension_prediction_model(model, inputs=None, weights: dict | None = None,
         motor of the usual 1e5 N m class, headroom left for the tension-holding feedforward).
     speed_trim_max : speed-trim bound as a fraction of the stand's speed reference, in (0, 0.2].
     n_newton : Levenberg-Marquardt steps of the equilibrium solve.
+    hold : plant states held at their measured values over the horizon instead of predicted
+        (a reduced-order prediction model): state names (``"F2.speed_int"``) or state kinds
+        (``"speed_int"``: that state of every stand or gap).  Default ``()``: every state
+        predicted.  States the cost, the constraints or the inputs act on directly cannot be
+        held (the pivot's torsional states, gap tensions and looper angles and rates).
 
     Returns
     -------
     PredictionModel
+
+    Examples
+    --------
+    >>> from vibctl.model import build_model
+    >>> from vibctl.presets import load_preset
+    >>> m = build_model(load_preset("csp-f2-f4"))
+    >>> tension_prediction_model(m, hold=("speed_int", "looper_int")).nz
+    18
     """
     mill = model.mill
     if not mill.gaps:
@@ -410,7 +446,10 @@ def tension_prediction_model(model, inputs=None, weights: dict | None = None,
             raise ParameterError(f"input {n!r} is the pivot's own motor: nmpc-tension acts through tension only")
     iu = np.array([model.input_index(n) for n in inputs])
     nx, nu_p, np_ = model.nx, model.nu, model.np_
-    nz, nu = nx, len(inputs)
+    i_held = _held_states(model, hold)
+    idx = np.array([i for i in range(nx) if i not in i_held])  # plant states predicted
+    pos = {int(i): j for j, i in enumerate(idx)}  # plant state index -> entry of z
+    nz, nu = idx.size, len(inputs)
     n_d = len(names)
     z = ca.SX.sym("z", nz)
     u = ca.SX.sym("u", nu)
@@ -420,27 +459,29 @@ def tension_prediction_model(model, inputs=None, weights: dict | None = None,
     xm, p, d = th[:nx], th[nx:nx + np_], th[nx + np_:]
     p0 = _sub_expr(p, [model.schedule_index("excitation")], [0.0])
     u_full = _sub_expr(ca.SX.zeros(nu_p), iu, [u[i] for i in range(nu)])
-    xdot = model.f(z, u_full, p0, 0.0)
+    x_full = _sub_expr(xm, idx, [z[j] for j in range(nz)])  # held states: their measured values
+    xdot = model.f(x_full, u_full, p0, 0.0)
     wl = [model.index(f"{s.name}.omega_L") for s in mill.stands]
-    xdot = _sub_expr(xdot, wl, [xdot[j] - d[i] / mill.stands[i].J_L for i, j in enumerate(wl)])
+    xdot = _sub_expr(xdot, wl, [xdot[j] - d[i] / mill.stands[i].J_L for i, j in enumerate(wl)])[idx.tolist()]
     f = ca.Function("tension_f", [z, u, th], [xdot], ["z", "u", "theta"], ["zdot"])
     piv = mill.stand(mill.pivot)
-    yv = model.y(z, u_full, p0, 0.0)
+    yv = model.y(x_full, u_full, p0, 0.0)
     i_T = model.output_index(f"{mill.pivot}.shaft_torque")
     T_ML = yv[i_T]
-    T_ML_eq = model.y(zeq, ca.DM.zeros(nu_p), p0, 0.0)[i_T]
-    z_scale = np.asarray(model.state_scale)
+    T_ML_eq = model.y(_sub_expr(xm, idx, [zeq[j] for j in range(nz)]), ca.DM.zeros(nu_p), p0, 0.0)[i_T]
+    z_scale = np.asarray(model.state_scale)[idx]
     wt = lambda k: w[k][0] / w[k][1]  # noqa: E731
-    iwM, iwL = model.index(f"{mill.pivot}.omega_M"), model.index(f"{mill.pivot}.omega_L")
-    res = [wt("shaft_torque") * (T_ML - T_ML_eq), wt("twist_rate") * (z[iwM] / piv.gear_ratio - z[iwL])]
+    zs = lambda name: z[pos[model.index(name)]]  # noqa: E731
+    res = [wt("shaft_torque") * (T_ML - T_ML_eq),
+           wt("twist_rate") * (zs(f"{mill.pivot}.omega_M") / piv.gear_ratio - zs(f"{mill.pivot}.omega_L"))]
     cons = []
     for g in mill.gaps:
         pres = p[model.schedule_index(f"{g.name}.present")]
-        sig = z[model.index(f"{g.name}.tension")]
+        sig = zs(f"{g.name}.tension")
         res.append(wt("tension") * pres * (sig - g.sigma_ref))
         cons.append(pres * (sig - g.sigma_ref) / (tension_band * g.sigma_ref))
         if g.looper is not None:
-            th_l = z[model.index(f"{g.name}.looper_angle")]
+            th_l = zs(f"{g.name}.looper_angle")
             res.append(wt("looper_angle") * pres * (th_l - g.looper.theta_ref))
             cons.append(pres * (th_l - g.looper.theta_ref) / looper_range)
     u_lb, u_ub, du_rate, u_unit = [], [], [], []
@@ -471,12 +512,20 @@ def tension_prediction_model(model, inputs=None, weights: dict | None = None,
     residual = ca.Function("tension_r", [z, u, up, th, zeq], [r], ["z", "u", "u_prev", "theta", "z_eq"], ["r"])
     c = ca.vertcat(*cons)
     constraint = ca.Function("tension_c", [z, u, th], [c], ["z", "u", "theta"], ["c"])
-    resf = ca.Function("tension_eq_res", [z, th], [f(z, ca.DM.zeros(nu), th)])
+    # equilibrium of the whole mill (held states included: where the plant settles), restricted
+    # to the predicted states
+    xa = ca.SX.sym("x", nx)
+    xdot_a = model.f(xa, ca.SX.zeros(nu_p), p0, 0.0)
+    xdot_a = _sub_expr(xdot_a, wl, [xdot_a[j] - d[i] / mill.stands[i].J_L for i, j in enumerate(wl)])
+    resf = ca.Function("tension_eq_res", [xa, th], [xdot_a])
     guess = ca.Function("tension_eq_guess", [th], [xm])
-    equilibrium = _levenberg_marquardt(resf, guess, th.numel(), z_scale, n_newton, lam=1e-6)
+    equilibrium = _levenberg_marquardt(resf, guess, th.numel(), np.asarray(model.state_scale), n_newton, lam=1e-6)
+    if i_held:
+        TH = ca.MX.sym("theta", th.numel())
+        equilibrium = ca.Function("equilibrium", [TH], [equilibrium(TH)[idx.tolist()]], ["theta"], ["z_eq"])
     z_off = np.zeros(nz)
     key = hashlib.sha1(repr((model.mill, inputs, w, tension_band, looper_range, looper_max, speed_trim_max,
-                             n_newton)).encode()).hexdigest()
+                             n_newton) + ((tuple(i_held),) if i_held else ())).encode()).hexdigest()
     nc = int(c.numel())
     return PredictionModel(
         name="tension",
@@ -493,9 +542,9 @@ def tension_prediction_model(model, inputs=None, weights: dict | None = None,
         z_scale=z_scale,
         z_offset=z_off,
         u_scale=np.array(u_ub) * 0.1,
-        z_index=np.arange(nx),
+        z_index=idx,
         u_index=iu,
-        z_names=tuple(model.state_names),
+        z_names=tuple(model.state_names[i] for i in idx),
         u_names=tuple(inputs),
         n_x=nx,
         n_p=np_,
