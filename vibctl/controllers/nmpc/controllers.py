@@ -45,7 +45,8 @@ class _NMPC:
                  weights: dict | None = None, time_budget: float | None = None, qp_iter_max: int = 50,
                  qp_tol: float = 1e-8, hpipm_mode: str = "speed", split: bool = True, fast_path: bool = True,
                  soft_l1: float = 1e3, soft_l2: float = 1e2, codegen: bool = True, ipopt_options: dict | None = None,
-                 line_lead: float = 0.0, slow_sigma: float = 1e3, qp_corrections: int = 3):
+                 line_lead: float = 0.0, slow_sigma: float = 1e3, qp_corrections: int = 3,
+                 reprepare_tol: float = 0.0):
         if solver not in SOLVERS:
             raise ParameterError(f"solver={solver!r}; valid: {', '.join(SOLVERS)}")
         if not (isinstance(horizon, (int, np.integer)) and 2 <= horizon <= 500):
@@ -66,6 +67,9 @@ class _NMPC:
             raise ParameterError(f"slow_sigma={slow_sigma!r} N m out of range; valid (0, inf)")
         self.slow_sigma = float(slow_sigma)
         self.qp_corrections = qp_corrections
+        if not (np.isfinite(reprepare_tol) and reprepare_tol >= 0):
+            raise ParameterError(f"reprepare_tol={reprepare_tol!r} out of range; valid [0, inf)")
+        self.reprepare_tol = float(reprepare_tol)
         self._ready = False
 
     # -- to be provided by the subclasses ------------------------------------------------------
@@ -237,7 +241,7 @@ class _NMPC:
                 self._prepared, self._shift = False, False
             # the split preparation used the previous sample's parameters: prepare again when the
             # schedule changed since (strip events), so the event is seen at its sample
-            p_new = self._p_prep is None or not np.array_equal(obs.p, self._p_prep)
+            p_new = self._p_prep is None or self._schedule_changed(obs.p)
             if self._plan_ok and (not self._prepared or not self.split or p_new):
                 tp = time.perf_counter()
                 self._prepared = rti.prepare(theta, shift=self._shift)  # the plan w is unchanged
@@ -290,6 +294,14 @@ class _NMPC:
         self._t_prep.append(t_prep)
         self._t_step.append(time.perf_counter() - t0)
         return out.copy()
+
+    def _schedule_changed(self, p) -> bool:
+        """Whether ``p`` differs from the schedule of the split preparation by more than
+        ``reprepare_tol`` (relative to ``max(1, |p|)``) in any entry; any change with tolerance 0."""
+        if self.reprepare_tol == 0.0:
+            return not np.array_equal(p, self._p_prep)
+        p = np.asarray(p, float)
+        return bool(np.any(np.abs(p - self._p_prep) > self.reprepare_tol * np.maximum(1.0, np.abs(p))))
 
     def _ipopt_step(self, zh, theta):
         rti, ocp = self.rti, self.ocp
@@ -418,6 +430,10 @@ class NMPCDrive(_NMPC):
         (default): tensions held at their measured values.
     line_lead : samples by which the tooth-line states are advanced (:class:`LineObserver`),
         against the lag of the estimator's disturbance estimate; default 0.
+    reprepare_tol : with the split preparation, the QP is prepared again at the sample when the
+        schedule changed since (a strip event is seen at its sample); changes of at most this
+        fraction of ``max(1, |entry|)`` in every entry (the samples of a load ramp) keep the
+        prepared QP.  Default 0: any change.
     slow_sigma : process noise (N m per sample) of the slow disturbance part in the
         :class:`LineObserver`, i.e. its bandwidth; default 1e3.
 
