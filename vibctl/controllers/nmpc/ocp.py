@@ -248,9 +248,14 @@ class ShootingOCP:
         self.off_cost = self.off_w + self.n_w
         # Riccati blocks of the equality-constrained QP for a guessed active set (see :func:`.qp.riccati_active_set`)
         nzh, nu = self.nzh, self.pm.nu
+        ns = self.soft.size
+        # the guess per stage: [bound (nu), rate (nu), soft row (ns)], -1 lower / +1 upper / 0 inactive
+        self.n_act = 2 * nu + ns
         self.ric_sizes = {"K": nu * nzh, "kf": nu, "bh": nzh, "P1": nzh * nzh, "p1": nzh, "act": nu}
         # act: +1 where a fixed input's objective gradient must be <= 0 (upper bound/rate active),
         # -1 where it must be >= 0 (lower), 0 for free inputs
+        if ns:  # slacks ds = Mz dzh + Mu du + m ("Ms" = [Mz, Mu, m]) and the soft-row guess ("as")
+            self.ric_sizes.update({"Ms": ns * (nzh + nu + 1), "as": ns})
         self.L_ric = sum(self.ric_sizes.values())
         self.off_ric = self.off_cost + 1
         self.n_data = self.off_ric + N * self.L_ric
@@ -260,7 +265,8 @@ class ShootingOCP:
         W = ca.MX.sym("w", self.n_w)
         th = ca.MX.sym("theta", self.pm.ntheta)
         sh = ca.MX.sym("shift")
-        act = ca.MX.sym("act", N * 2 * nu)
+        na = self.n_act
+        act = ca.MX.sym("act", N * na)
         Sv = ca.MX.sym("S", nzh * nzh)
         # shift: drop the first stage, extend by simulating the last state with the last input
         Wm = ca.reshape(W[: N * nw], nw, N)
@@ -288,9 +294,9 @@ class ShootingOCP:
         QN = 2 * S + 1e-9 * ca.DM.eye(nzh)
         qN = 2 * S @ (zN - zeq_s)
         cost = ca.sum2(blocks[self.L - 1, :]) + ca.bilin(S, zN - zeq_s, zN - zeq_s)
-        act_s = ca.vertcat(act[2 * nu:], act[(N - 1) * 2 * nu:])
+        act_s = ca.vertcat(act[na:], act[(N - 1) * na:])
         act_b = sh * act_s + (1 - sh) * act
-        ric = riccati_active_set(self, blocks, QN, qN, ca.reshape(act_b, 2 * nu, N))
+        ric = riccati_active_set(self, blocks, QN, qN, ca.reshape(act_b, na, N))
         data = ca.vertcat(ca.vec(blocks), ca.vec(QN), qN, Wb, cost, ca.vec(ric))
         self.prep = ca.Function("nmpc_prep", [W, th, sh, act, Sv], [data], ["w", "theta", "shift", "active", "S"],
                                 ["qp_data"])
@@ -375,6 +381,6 @@ class ShootingOCP:
 
     def cost(self, w: np.ndarray, theta: np.ndarray, S: np.ndarray) -> float:
         """OCP objective at ``w`` (scaled) with terminal weight ``S``."""
-        out = self.prep(w, theta, 0.0, np.zeros(self.N * 2 * self.pm.nu), np.asarray(S, float).ravel(order="F"))
+        out = self.prep(w, theta, 0.0, np.zeros(self.N * self.n_act), np.asarray(S, float).ravel(order="F"))
         return float(np.asarray(out).ravel()[self.off_cost])
 

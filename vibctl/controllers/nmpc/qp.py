@@ -47,10 +47,12 @@ def available_qp_solvers() -> tuple[str, ...]:
 def riccati_active_set(ocp, blocks, QN, qN, act):
     """Riccati recursion of the QP restricted to a guessed active set.
 
-    The guess (per stage and input: ``act = [bound, rate]`` with -1 lower / +1 upper
-    / 0 inactive) fixes those inputs at their bounds or at the rate bound relative to
-    the previous input (an affine law in the augmented state), and the slacks at
-    zero; every other inequality is dropped.  The equality-constrained QP that
+    The guess (per stage: ``act = [bound, rate, soft]``, per input and per soft row, with
+    -1 lower / +1 upper / 0 inactive) fixes those inputs at their bounds or at the rate
+    bound relative to the previous input (an affine law in the augmented state), and each
+    slack at zero (inactive) or at the soft row's excess over the bound of the guessed
+    side (the row holds with equality: an affine law in state and inputs, eliminated from
+    the stage QP); every other inequality is dropped.  The equality-constrained QP that
     remains is solved by a backward Riccati recursion here (the preparation); the
     forward pass for the measured state and the KKT check (every dropped row
     satisfied, every active row's multiplier of the right sign) are the compiled
@@ -69,13 +71,14 @@ def riccati_active_set(ocp, blocks, QN, qN, act):
     blk = X.sym("blk", ocp.L)
     P = X.sym("P", nzh, nzh)
     p = X.sym("p", nzh)
-    a = X.sym("act", 2 * nu)
+    a = X.sym("act", ocp.n_act)
     A, B, Q, Sm, R = (ocp.stage_field(blk, k) for k in ("A", "B", "Q", "S", "R"))
     b, q, r = ocp.stage_field(blk, "b"), ocp.stage_field(blk, "q"), ocp.stage_field(blk, "r")
     lbu, ubu = ocp.stage_field(blk, "lbu"), ocp.stage_field(blk, "ubu")
     lg, ug = ocp.stage_field(blk, "lg"), ocp.stage_field(blk, "ug")
+    C, D = ocp.stage_field(blk, "C"), ocp.stage_field(blk, "D")
     Bu, Su, Ruu, ru = B[:, :nu], Sm[:nu, :], R[:nu, :nu], r[:nu]
-    ab, ar = a[:nu], a[nu:]
+    ab, ar = a[:nu], a[nu:2 * nu]
     lo_b, hi_b = ab * (ab - 1) / 2, ab * (ab + 1) / 2  # -1 / +1 selectors without branches
     lo_r, hi_r = ar * (ar - 1) / 2, ar * (ar + 1) / 2
     e = 1 - lo_b - hi_b - lo_r - hi_r  # free inputs
@@ -83,11 +86,21 @@ def riccati_active_set(ocp, blocks, QN, qN, act):
     # fixed inputs: du = Lz dzh + l (bound: constant; rate: previous input + rate bound)
     l = lo_b * lbu[:nu] + hi_b * ubu[:nu] + lo_r * lg[i_rate:] + hi_r * ug[i_rate:]
     Lz = ca.horzcat(X.zeros(nu, nz), ca.diag(lo_r + hi_r))
-    if ns:  # slacks fixed at zero: ds = lbu_s = -s
-        ds = lbu[nu:]
-        bh = b + ca.mtimes(B[:, nu:], ds)
-        q = q + ca.mtimes(Sm[nu:, :].T, ds)
-        ru = ru + ca.mtimes(R[:nu, nu:], ds)
+    if ns:  # slacks: ds = Mz dzh + Mu du + m, eliminated from the stage QP
+        Mz, Mu, m = _slack_law(ocp, a[2 * nu:], C, D, lg, ug, lbu)
+        Bs, Ss, Rus, Rss = B[:, nu:], Sm[nu:, :], R[:nu, nu:], R[nu:, nu:]
+        SsM = ca.mtimes(Ss.T, Mz)
+        RM = ca.mtimes(Rss, Mz)
+        gs = r[nu:] + ca.mtimes(Rss, m)
+        A = A + ca.mtimes(Bs, Mz)
+        Bu = Bu + ca.mtimes(Bs, Mu)
+        bh = b + ca.mtimes(Bs, m)
+        Q = Q + SsM + SsM.T + ca.mtimes(Mz.T, RM)
+        Su = Su + ca.mtimes(Rus, Mz) + ca.mtimes(Mu.T, Ss) + ca.mtimes(Mu.T, RM)
+        RuM = ca.mtimes(Rus, Mu)
+        Ruu = Ruu + RuM + RuM.T + ca.mtimes(Mu.T, ca.mtimes(Rss, Mu))
+        q = q + ca.mtimes(Ss.T, m) + ca.mtimes(Mz.T, gs)
+        ru = ru + ca.mtimes(Rus, m) + ca.mtimes(Mu.T, gs)
     else:
         bh = b
     # substitute du = E du_f + Lz dz + l
@@ -112,10 +125,31 @@ def riccati_active_set(ocp, blocks, QN, qN, act):
     # total law du = (K + Lz) dz + (k + l): K, k vanish on fixed rows
     sgn = lo_b + lo_r - hi_b - hi_r  # -sign of the admissible objective gradient
     out = ca.vertcat(ca.vec(K + Lz), k + l, bh, ca.vec(P), p, -sgn)
+    if ns:
+        out = ca.vertcat(out, ca.vec(ca.densify(ca.horzcat(Mz, Mu, m))), a[2 * nu:])
     back = ca.Function("ric_back", [P, p, blk, a], [Pn, pn, out])
     rev = list(range(N - 1, -1, -1))
     _, _, ric = back.mapaccum("ric_back_N", N, 2)(QN, qN, blocks[:, rev], act[:, rev])
     return ric[:, rev]
+
+
+def _slack_law(ocp, a_s, C, D, lg, ug, lbu):
+    """``(Mz, Mu, m)`` of the slacks' law ``ds = Mz dzh + Mu du + m`` for the soft-row guess ``a_s``.
+
+    Soft row ``j`` is the pair of rows ``c - s <= ub`` (row ``n_hard + 2 j``) and
+    ``c + s >= lb`` (the next): guessed upper (+1), the first holds with equality,
+    ``ds = C dzh + D_u du - ug``; lower (-1), ``ds = lg - C dzh - D_u du``; inactive (0),
+    the slack is zero, ``ds = -s = lbu``.
+    """
+    nu, ns, nh = ocp.pm.nu, ocp.nv - ocp.pm.nu, ocp.hard.size
+    iu = [nh + 2 * j for j in range(ns)]
+    il = [nh + 2 * j + 1 for j in range(ns)]
+    hi, lo = a_s * (a_s + 1) / 2, a_s * (a_s - 1) / 2
+    Hi, Lo = ca.diag(hi), ca.diag(lo)
+    Mz = ca.mtimes(Hi, C[iu, :]) - ca.mtimes(Lo, C[il, :])
+    Mu = ca.mtimes(Hi, D[iu, :nu]) - ca.mtimes(Lo, D[il, :nu])
+    m = -hi * ug[iu] + lo * lg[il] + (1 - hi - lo) * lbu[nu:]
+    return Mz, Mu, m
 
 
 def riccati_function(ocp) -> ca.Function:
@@ -124,24 +158,25 @@ def riccati_function(ocp) -> ca.Function:
     The backward recursion of :func:`riccati_active_set` on the QP data already in the
     buffer (no new linearization): an active-set correction costs one Riccati sweep.
     """
-    N, nzh, nu, L = ocp.N, ocp.nzh, ocp.pm.nu, ocp.L
+    N, nzh, L = ocp.N, ocp.nzh, ocp.L
     data = ca.MX.sym("qp_data", ocp.n_data)
-    act = ca.MX.sym("active", N * 2 * nu)
+    act = ca.MX.sym("active", N * ocp.n_act)
     blocks = ca.reshape(data[:N * L], L, N)
     QN = ca.reshape(data[N * L:N * L + nzh * nzh], nzh, nzh)
     qN = data[N * L + nzh * nzh:N * L + nzh * nzh + nzh]
-    ric = riccati_active_set(ocp, blocks, QN, qN, ca.reshape(act, 2 * nu, N))
+    ric = riccati_active_set(ocp, blocks, QN, qN, ca.reshape(act, ocp.n_act, N))
     return ca.Function("nmpc_riccati", [data, act], [ca.vec(ric)], ["qp_data", "active"], ["ric"])
 
 
 def fast_feedback_function(ocp) -> ca.Function:
-    """``(qp_data, zh0) -> [u_0, primal violation, dual violation, general-row violation, dw, g]``.
+    """``(qp_data, zh0) -> [u_0, primal violation, dual violation, hard-row violation, dw, g, a_s]``.
 
     For the guessed active set: ``zh0`` is the (scaled, augmented) initial state, ``u_0``
     the first input in SI units (the linearization point's plus the step), the
-    violations are > 0 where the KKT check fails (any row or bound; a fixed input's
-    multiplier of the wrong sign; a hard or soft path row), ``dw`` the whole primal step
-    and ``g`` per stage and input the fixed inputs' signed gradients (> 0: release it).
+    violations are > 0 where the KKT check fails (any row or bound; a fixed input's or
+    an active soft row's multiplier of the wrong sign; a hard path row), ``dw`` the whole
+    primal step, ``g`` per stage and input the fixed inputs' signed gradients (> 0: release
+    it) and ``a_s`` per stage and soft row the corrected soft-row guess.
     State to input in one compiled call.
     """
     N, nzh, nv, nu = ocp.N, ocp.nzh, ocp.nv, ocp.pm.nu
@@ -160,30 +195,49 @@ def fast_feedback_function(ocp) -> ca.Function:
     Sm, R, r = ocp.stage_field(blk, "S"), ocp.stage_field(blk, "R"), ocp.stage_field(blk, "r")
     lg, ug, lbu, ubu = (ocp.stage_field(blk, k) for k in ("lg", "ug", "lbu", "ubu"))
     du = ca.mtimes(K, dz) + f["kf"]
-    ds = lbu[nu:] if ns else X(0, 1)
-    dz1 = ca.mtimes(A, dz) + ca.mtimes(B[:, :nu], du) + f["bh"]
+    if ns:  # the slacks' law of the guess
+        Msl = ca.reshape(f["Ms"], ns, nzh + nu + 1)
+        ds = ca.mtimes(Msl[:, :nzh], dz) + ca.mtimes(Msl[:, nzh:nzh + nu], du) + Msl[:, nzh + nu]
+        dz1 = ca.mtimes(A, dz) + ca.mtimes(B[:, :nu], du) + ca.mtimes(B[:, nu:], ds) + ocp.stage_field(blk, "b")
+    else:
+        ds = X(0, 1)
+        dz1 = ca.mtimes(A, dz) + ca.mtimes(B[:, :nu], du) + f["bh"]
     y = ca.mtimes(C, dz) + ca.mtimes(D[:, :nu], du) + (ca.mtimes(D[:, nu:], ds) if ns else 0)
     tol = 1e-9
-    viol = ca.mmax(ca.vertcat(lg - y, y - ug, lbu[:nu] - du, du - ubu[:nu])) - tol
+    rows = [lg - y, y - ug, lbu[:nu] - du, du - ubu[:nu]] + ([lbu[nu:] - ds] if ns else [])  # slacks >= 0
+    viol = ca.mmax(ca.vertcat(*rows)) - tol
     lam1 = ca.mtimes(P1, dz1) + f["p1"]
     gu = ca.mtimes(R[:nu, :nu], du) + ca.mtimes(Sm[:nu, :], dz) + r[:nu] + ca.mtimes(B[:, :nu].T, lam1)
+    n_h = ocp.hard.size  # hard path rows, then the soft rows' pairs, then the rate rows
     if ns:
         gu = gu + ca.mtimes(R[:nu, nu:], ds)
+        # the slacks' gradient: the multiplier of an active soft row or of an inactive slack's bound
+        gs = (ca.mtimes(R[nu:, :nu], du) + ca.mtimes(R[nu:, nu:], ds) + ca.mtimes(Sm[nu:, :], dz) + r[nu:]
+              + ca.mtimes(B[:, nu:].T, lam1))
+        gu = gu + ca.mtimes(Msl[:, nzh:nzh + nu].T, gs)  # a fixed input moves the active rows' slacks
+        a_s = f["as"]
+        iu = [n_h + 2 * j for j in range(ns)]
+        il = [n_h + 2 * j + 1 for j in range(ns)]
+        on = a_s * a_s
+        # next guess: an active row stays while its slack is positive, an inactive one becomes active
+        # on the side it violates
+        sg = on * a_s * (ds - lbu[nu:] > tol) + (1 - on) * ((y[iu] - ug[iu] > tol) - (lg[il] - y[il] > tol))
+    else:
+        sg = X(0, 1)
     g_act = f["act"] * gu  # > 0: a fixed input's bound multiplier has the wrong sign
-    dual = ca.mmax(g_act) - tol
-    n_gen = ocp.ng - nu  # general rows (hard and soft), before the rate rows
-    viol_gen = (ca.mmax(ca.vertcat(lg[:n_gen] - y[:n_gen], y[:n_gen] - ug[:n_gen])) - tol) if n_gen else X(-tol)
-    step = ca.Function("fast_step", [dz, blk, rb], [dz1, ca.vertcat(dz, du, ds), viol, dual, viol_gen, g_act])
+    dual = ca.mmax(ca.vertcat(g_act, -gs if ns else X(0, 1))) - tol
+    viol_gen = (ca.mmax(ca.vertcat(lg[:n_h] - y[:n_h], y[:n_h] - ug[:n_h])) - tol) if n_h else X(-tol)
+    step = ca.Function("fast_step", [dz, blk, rb], [dz1, ca.vertcat(dz, du, ds), viol, dual, viol_gen, g_act, sg])
     data = ca.MX.sym("qp_data", ocp.n_data)
     zh0 = ca.MX.sym("zh0", nzh)
     wbar = data[ocp.off_w:ocp.off_w + nzh + nu]
     dz0 = zh0 - wbar[:nzh]
     blocks = ca.reshape(data[:N * ocp.L], ocp.L, N)
     rics = ca.reshape(data[ocp.off_ric:ocp.off_ric + N * ocp.L_ric], ocp.L_ric, N)
-    zs, wk, vs, dl, vg, ga = step.mapaccum("fast_N", N, 1)(dz0, blocks, rics)
+    zs, wk, vs, dl, vg, ga, sg = step.mapaccum("fast_N", N, 1)(dz0, blocks, rics)
     dw = ca.vertcat(ca.vec(wk), zs[:, N - 1])
     u0 = ca.DM(ocp.Du) * (wbar[nzh:] + wk[nzh:nzh + nu, 0])
-    out = ca.vertcat(u0, ca.mmax(vs), ca.mmax(dl), ca.mmax(vg), dw, ca.vec(ga))
+    out = ca.vertcat(u0, ca.mmax(vs), ca.mmax(dl), ca.mmax(vg), dw, ca.vec(ga), ca.vec(sg))
     return ca.Function("nmpc_fast_feedback", [data, zh0], [out], ["qp_data", "zh0"], ["out"])
 
 

@@ -35,10 +35,12 @@ class RTISolver:
         (``"casadi-hpipm"``, ``"qrqp"``, ``"osqp"``, ``"daqp"``, ``"fatrop"``, ``"qpoases"``).
     hpipm_mode, iter_max, tol : HPIPM settings (direct interface).
     max_corrections : active-set corrections of the fast path before the QP solver, in [0, 20]:
-        where the guess fails only on input bounds or rate bounds (no path row violated),
-        the guess is corrected (primal-dual active-set step: the inputs the trial
-        solution puts on a bound are fixed there, fixed inputs whose multiplier has the
-        wrong sign are released) and the Riccati sweep repeated on the loaded QP.
+        where the guess fails only on input bounds, rate bounds or soft rows (no hard path
+        row violated), the guess is corrected (primal-dual active-set step: the inputs the
+        trial solution puts on a bound are fixed there, fixed inputs whose multiplier has the
+        wrong sign are released, soft rows the trial violates become active on that side,
+        active ones whose slack would turn negative are released) and the Riccati sweep
+        repeated on the loaded QP.
         A passed KKT check is the QP's solution, whatever the number of corrections.
     qp_options : options of a CasADi QP plugin.
     """
@@ -70,11 +72,14 @@ class RTISolver:
         self.fast = NativeFunction(ocp.fast_feedback, ocp.libs.get("fast_feedback"))
         self.fast.set_input(0, d)
         self._fast_out = self.fast.outputs[0]
-        o = nu + 3  # fast feedback output: [u_0, violation, dual violation, path-row violation, dw, g]
+        o = nu + 3  # fast feedback output: [u_0, violation, dual violation, hard-row violation, dw, g, a_s]
+        ns = ocp.nv - nu
         self._fast_dw = self._fast_out[o:o + ocp.n_w]
-        self._fast_g = self._fast_out[o + ocp.n_w:].reshape(ocp.N, nu)
-        # guessed active set of the plan, per stage [bound (nu), rate (nu)], -1 lower / +1 upper / 0
-        self.act = np.zeros(ocp.N * 2 * nu)
+        o += ocp.n_w
+        self._fast_g = self._fast_out[o:o + ocp.N * nu].reshape(ocp.N, nu)
+        self._fast_sg = self._fast_out[o + ocp.N * nu:].reshape(ocp.N, ns)
+        # guessed active set of the plan, per stage [bound (nu), rate (nu), soft row (ns)], -1 lower / +1 upper / 0
+        self.act = np.zeros(ocp.N * ocp.n_act)
         self.prep.set_input(3, self.act)
         # active-set corrections: a new Riccati sweep on the loaded QP for a corrected guess
         self.ric = NativeFunction(ocp.riccati, ocp.libs.get("riccati"))
@@ -94,8 +99,20 @@ class RTISolver:
         atol = 1e-6 * rng
         self._act_lo, self._act_hi = ocp.ulb_s + atol, ocp.uub_s - atol
         self._rate_lo, self._rate_hi = -ocp.du_s + atol, ocp.du_s - atol
-        A2 = self.act.reshape(ocp.N, 2 * nu)
-        self._actb, self._actr = A2[:, :nu], A2[:, nu:]
+        A2 = self.act.reshape(ocp.N, ocp.n_act)
+        self._actb, self._actr, self._acts = A2[:, :nu], A2[:, nu:2 * nu], A2[:, 2 * nu:]
+        if ns:  # soft rows' data (row pairs after the hard rows), for the guess after an interior-point solve
+            st = self.data.strides[0]
+            nh, ng = ocp.hard.size, ocp.ng
+            C = np.lib.stride_tricks.as_strided(self.data[ocp.layout["C"][0]:], (ocp.N, nzh, ng),
+                                                (ocp.L * st, ng * st, st), writeable=False)
+            D = np.lib.stride_tricks.as_strided(self.data[ocp.layout["D"][0]:], (ocp.N, ocp.nv, ng),
+                                                (ocp.L * st, ng * st, st), writeable=False)
+            lg = np.lib.stride_tricks.as_strided(self.data[ocp.layout["lg"][0]:], (ocp.N, ng), (ocp.L * st, st),
+                                                 writeable=False)
+            ug = np.lib.stride_tricks.as_strided(self.data[ocp.layout["ug"][0]:], (ocp.N, ng), (ocp.L * st, st),
+                                                 writeable=False)
+            self._soft_rows = (C, D, ug, lg, nh + 2 * np.arange(ns), nh + 2 * np.arange(ns) + 1)  # views
         sh = self._U.shape
         self._m1, self._m2, self._dU = np.zeros(sh), np.zeros(sh), np.zeros(sh)
         self.fast_path = bool(fast_path)
@@ -168,12 +185,13 @@ class RTISolver:
                         return u, True
                     break
                 if k == self.max_corrections or out[nu + 2] > 0.0:
-                    break  # a path row is violated: the guess cannot hold it, the QP solver does
+                    break  # a hard path row is violated: the guess cannot hold it, the QP solver does
                 np.add(self.wbar, self._fast_dw, out=self._wt)
                 self._set_guess(self._Ut, self._Upt)
                 rel = self._fast_g > 1e-9
                 self._actb[rel] = 0.0
                 self._actr[rel] = 0.0
+                self._acts[:] = self._fast_sg
                 if self.ric.run() != 0:
                     break
                 self.n_corrections += 1
@@ -206,10 +224,28 @@ class RTISolver:
             np.add(self.wbar, self._fast_dw, out=self.w)
         elif self.qp is not None:
             self.iterations = self.qp.iterations
-            np.add(self.wbar, self.qp.step(), out=self.w)
+            dw = self.qp.step()
+            np.add(self.wbar, dw, out=self.w)
+            self._soft_guess(dw)
         else:
             self.w[:] = self._fb_out[self.ocp.pm.nu + 3:]
+            self._soft_guess(self.w - self.wbar)
         self._set_guess(self._U, self._Up)
+
+    def _soft_guess(self, dw) -> None:
+        """Soft-row guess from a QP step ``dw``: a positive slack is active on the side its row holds."""
+        if not self._acts.size:
+            return
+        ocp = self.ocp
+        nzh, nu = ocp.nzh, ocp.pm.nu
+        W = np.asarray(dw[:ocp.N * ocp.nw]).reshape(ocp.N, ocp.nw)
+        dz, dv = W[:, :nzh], W[:, nzh:]
+        C, D, ug, lg, iu, il = self._soft_rows
+        y = np.einsum("kij,ki->kj", C, dz) + np.einsum("kij,ki->kj", D, dv)  # the QP's rows at the step
+        gap_u = ug[:, iu] - y[:, iu]  # >= 0, 0 where the upper side is active
+        gap_l = y[:, il] - lg[:, il]
+        s = self.w[:ocp.N * ocp.nw].reshape(ocp.N, ocp.nw)[:, nzh + nu:]
+        self._acts[:] = np.where(s > 1e-9, np.where(gap_u <= gap_l, 1.0, -1.0), 0.0)
 
     def _set_guess(self, U, Up) -> None:
         """Active-set guess from a plan's inputs ``U`` and previous inputs ``Up`` (scaled, per stage)."""
