@@ -447,3 +447,85 @@ def test_nmpc_drive_ekf_strip_modulus_mismatch(mill_model):
         assert r.status == "ok", (name, r.status, r.events)
         rms[name], _ = _osc(r, sc)
     assert rms["nmpc-drive+ekf"] / rms["pi"] <= 0.5, rms
+
+
+def test_soft_rows_on_the_fast_path_give_the_qp_solution(mill_model, mill_trim):
+    """A soft row in the active-set guess: the fast path reaches the QP's own solution (HPIPM, independent).
+
+    ``nmpc-tension`` from F3-F4 tension 30 % above its set point (tension band 15 %): the band row
+    is violated over the horizon, so its slack is positive.  The zero guess fails its KKT check;
+    the corrections make the soft rows active (measured: 3 corrections, 10 stage rows active) and
+    the check passes, so the result is the QP's exact minimizer (convexity).  HPIPM's interior
+    point on the same data stops within its tolerance (measured 1e-17 of the input ranges).
+    """
+    from vibctl.controllers.nmpc.rti import RTISolver
+
+    m, tr = mill_model, mill_trim
+    c = NMPCTension(hold=("speed_int", "looper_int"))
+    c.reset(Context(m, tr, 1e-3))
+    x = tr.x.copy()
+    x[m.index("F3-F4.tension")] += 0.3 * m.mill.gap("F3-F4").sigma_ref
+    theta = c.pm.theta(x, tr.p)
+    zh = np.concatenate([(x[c.pm.z_index] - c.ocp.z_off) / c.ocp.Dz, np.zeros(c.pm.nu)])
+    u = {}
+    for k, fast in ((0, False), (5, True)):
+        r = RTISolver(c.ocp, iter_max=50, fast_path=fast, max_corrections=k)
+        r.set_terminal(c.S)
+        r.initialize(zh, np.zeros(c.ocp.nv), theta)
+        assert r.prepare(theta, shift=False)
+        u[fast], ok = r.feedback(zh)
+        assert ok
+        if fast:
+            assert r._lq and np.any(r._acts != 0)  # solved on the fast path with soft rows active
+    span = c.pm.u_ub - c.pm.u_lb
+    assert np.all(np.abs(u[True] - u[False]) <= 1e-6 * span)
+
+
+def test_reduced_tension_prediction_model(mill_model, mill_trim):
+    """Holding the integrator states over the horizon changes the prediction negligibly.
+
+    10 samples (the default horizon) of the RK4 prediction from the trim with a 10 % tension step
+    in F3-F4 and the looper torques at 30 % of their bounds, full model against ``hold=(speed_int,
+    looper_int)``: the integrators move by the integral of small errors over 10 ms.  Measured here:
+    at most 6.8e-3 of a state's motion over the horizon (F2's motor torque; deterministic), on
+    closed-loop states of a field tail-out run at most 5.5e-4; the bound 1e-2 fails if a state
+    the inputs act through is held (a neighbour's twist: 0.18).  (A held speed
+    integral is not negligible under a sustained speed-reference step: 0.6 % of the speed held
+    over the horizon gives 1.5 % of the neighbour's torque motion.)
+    """
+    from vibctl.controllers.nmpc import tension_prediction_model
+
+    m, tr = mill_model, mill_trim
+    full = tension_prediction_model(m)
+    red = tension_prediction_model(m, hold=("speed_int", "looper_int"))
+    assert red.nz == full.nz - 5 and "F3.speed_int" not in red.z_names
+    x = tr.x.copy()
+    x[m.index("F3-F4.tension")] *= 1.1
+    theta = full.theta(x, tr.p)
+    u = np.where([n.endswith("looper_torque") for n in full.u_names], 0.3 * full.u_ub, 0.0)
+
+    def roll(pm, n=10, h=1e-3):
+        f = lambda z: np.asarray(pm.f(z, u, theta)).ravel()  # noqa: E731
+        z = x[pm.z_index].copy()
+        out = [z]
+        for _ in range(n):
+            k1 = f(z)
+            k2 = f(z + h / 2 * k1)
+            k3 = f(z + h / 2 * k2)
+            k4 = f(z + h * k3)
+            z = z + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+            out.append(z)
+        return np.array(out)
+
+    Zf, Zr = roll(full), roll(red)
+    for j, name in enumerate(red.z_names):
+        i = full.z_names.index(name)
+        motion = np.abs(Zf[:, i] - Zf[0, i]).max()
+        assert np.abs(Zf[:, i] - Zr[:, j]).max() <= 1e-2 * motion + 1e-12 * m.state_scale[i], name
+    # the equilibrium is the whole mill's, restricted to the predicted states
+    ze_f = np.asarray(full.equilibrium(theta)).ravel()
+    ze_r = np.asarray(red.equilibrium(theta)).ravel()
+    assert np.allclose(ze_r, ze_f[red.z_index], rtol=1e-9, atol=1e-9 * np.asarray(m.state_scale)[red.z_index].max())
+    for bad in (("tension",), ("F3.twist",), ("nonsense",)):
+        with pytest.raises(ParameterError, match="hold"):
+            tension_prediction_model(m, hold=bad)
