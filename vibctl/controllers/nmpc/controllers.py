@@ -18,7 +18,7 @@ import time
 import numpy as np
 
 from ...params import ParameterError
-from ...native import NativeFunction
+from ...native import NativeFunction, ctypes_library
 from .observer import LineObserver
 from .ocp import OCPSolution, ShootingOCP
 from .prediction import PredictionModel, drive_prediction_model, tension_prediction_model, tooth_line_frequencies
@@ -29,6 +29,7 @@ __all__ = ["NMPCDrive", "NMPCTension", "SOLVERS"]
 
 SOLVERS = ("rti", "ipopt", "lqr")
 _OCP_CACHE: dict = {}  # in-process cache of transcriptions (their native libraries are cached on disk)
+_STEP_CACHE: dict = {}  # one-sample prediction steps of transcriptions with interval > 1
 
 
 def _percentile(a, q):
@@ -46,7 +47,7 @@ class _NMPC:
                  qp_tol: float = 1e-8, hpipm_mode: str = "speed", split: bool = True, fast_path: bool = True,
                  soft_l1: float = 1e3, soft_l2: float = 1e2, codegen: bool = True, ipopt_options: dict | None = None,
                  line_lead: float = 0.0, slow_sigma: float = 1e3, qp_corrections: int = 3,
-                 reprepare_tol: float = 0.0):
+                 reprepare_tol: float = 0.0, interval: int = 1):
         if solver not in SOLVERS:
             raise ParameterError(f"solver={solver!r}; valid: {', '.join(SOLVERS)}")
         if not (isinstance(horizon, (int, np.integer)) and 2 <= horizon <= 500):
@@ -70,6 +71,9 @@ class _NMPC:
         if not (np.isfinite(reprepare_tol) and reprepare_tol >= 0):
             raise ParameterError(f"reprepare_tol={reprepare_tol!r} out of range; valid [0, inf)")
         self.reprepare_tol = float(reprepare_tol)
+        if not (isinstance(interval, (int, np.integer)) and not isinstance(interval, bool) and 1 <= interval <= 20):
+            raise ParameterError(f"interval={interval!r} samples out of range; valid integer [1, 20]")
+        self.interval = int(interval)
         self._ready = False
 
     # -- to be provided by the subclasses ------------------------------------------------------
@@ -93,10 +97,11 @@ class _NMPC:
         model, tr = self._ctx.model, self._ctx.trim
         self.dt = float(self._ctx.dt)
         self.pm = pm
-        key = (pm.key, self.horizon, self.dt, self.n_sub, self.soft_l1, self.soft_l2, self.codegen)
+        dt_ocp = self.dt * self.interval  # the shooting interval
+        key = (pm.key, self.horizon, dt_ocp, self.n_sub, self.soft_l1, self.soft_l2, self.codegen)
         ocp = _OCP_CACHE.get(key)
         if ocp is None:
-            ocp = ShootingOCP(pm, self.horizon, self.dt, n_sub=self.n_sub, soft_l1=self.soft_l1,
+            ocp = ShootingOCP(pm, self.horizon, dt_ocp, n_sub=self.n_sub, soft_l1=self.soft_l1,
                               soft_l2=self.soft_l2, codegen=self.codegen)
             _OCP_CACHE[key] = ocp
         self.ocp = ocp
@@ -119,7 +124,7 @@ class _NMPC:
         self._pending = [np.zeros(pm.nu) for _ in range(self.n_delay)]
         self._u_applied = np.zeros(pm.nu)
         self._v = np.zeros(ocp.nv)
-        self._F = NativeFunction(ocp.F, ocp.libs.get("F")) if self.n_delay else None
+        self._F = self._sample_step(ocp) if self.n_delay else None
         self._xi = np.zeros(pm.n_int)
         self._xd = np.zeros(2 * len(pm.lines))
         self._line_obs = (LineObserver(pm.lines, self.dt, sigma_slow=self.slow_sigma, lead=self.line_lead)
@@ -131,6 +136,7 @@ class _NMPC:
         self._prepared = False
         self._plan_ok = False
         self._shift = False
+        self._since_shift = 0  # samples since the plan was last shifted by one shooting interval
         self._p_prep = None
         self._n_bad = 0
 
@@ -239,6 +245,7 @@ class _NMPC:
                 rti.initialize(zh, v0, theta)
                 self._plan_ok = bool(np.all(np.isfinite(rti.w)))
                 self._prepared, self._shift = False, False
+                self._since_shift = 0
             # the split preparation used the previous sample's parameters: prepare again when the
             # schedule changed since (strip events), so the event is seen at its sample
             p_new = self._p_prep is None or self._schedule_changed(obs.p)
@@ -276,12 +283,17 @@ class _NMPC:
         else:
             self._u_applied = u
         self._advance_aux(self._u_applied)
-        self._shift = True
+        # the plan moves on by one shooting interval every `interval` samples (in between, the next
+        # QP starts from the same linearization point, at most interval - 1 samples old)
+        self._since_shift += 1
+        self._shift = self._since_shift >= self.interval
+        if self._shift:
+            self._since_shift = 0
         if self.solver == "rti" and self.split and finite and self._plan_ok:
             # preparation of the next sample, after this sample's input is out
             tp = time.perf_counter()
             self._p_prep = np.array(obs.p, dtype=float)
-            self._prepared = rti.prepare(theta, shift=True)
+            self._prepared = rti.prepare(theta, shift=self._shift)
             t_prep += time.perf_counter() - tp
             if not self._prepared:
                 self._plan_ok = False
@@ -294,6 +306,17 @@ class _NMPC:
         self._t_prep.append(t_prep)
         self._t_step.append(time.perf_counter() - t0)
         return out.copy()
+
+    def _sample_step(self, ocp) -> NativeFunction:
+        """The prediction over one controller sample (the shooting interval's :attr:`ShootingOCP.F`
+        when ``interval`` is 1), for the computation-delay prediction."""
+        if self.interval == 1:
+            return NativeFunction(ocp.F, ocp.libs.get("F"))
+        key = (ocp.key, self.dt, self.codegen)
+        if key not in _STEP_CACHE:
+            f = ocp.step_function(self.dt)
+            _STEP_CACHE[key] = (f, ctypes_library(f, prefix="nmpc_") if self.codegen else None)
+        return NativeFunction(*_STEP_CACHE[key])
 
     def _schedule_changed(self, p) -> bool:
         """Whether ``p`` differs from the schedule of the split preparation by more than
@@ -434,6 +457,12 @@ class NMPCDrive(_NMPC):
         schedule changed since (a strip event is seen at its sample); changes of at most this
         fraction of ``max(1, |entry|)`` in every entry (the samples of a load ramp) keep the
         prepared QP.  Default 0: any change.
+    interval : samples per shooting interval, in [1, 20] (default 1): the OCP's ``horizon``
+        intervals span ``horizon * interval`` samples, its inputs are held over an interval (move
+        blocking: the same prediction time for a fraction of the QP size); the controller still
+        solves a QP every sample from the measured state, and the plan is shifted by one interval
+        every ``interval`` samples.  The input-rate bound and cost apply per interval, the applied
+        input is clipped to the rate bound per sample.
     slow_sigma : process noise (N m per sample) of the slow disturbance part in the
         :class:`LineObserver`, i.e. its bandwidth; default 1e3.
 

@@ -137,15 +137,7 @@ class ShootingOCP:
         up = Du * zh[nz:]
         u = Du * v[:nu]
         s = v[nu:] if ns else ca.SX(0, 1)
-        h = self.dt / self.n_sub
-        xk = z
-        for _ in range(self.n_sub):  # classic RK4, input and parameters held over the sample
-            k1 = pm.f(xk, u, th)
-            k2 = pm.f(xk + 0.5 * h * k1, u, th)
-            k3 = pm.f(xk + 0.5 * h * k2, u, th)
-            k4 = pm.f(xk + h * k3, u, th)
-            xk = xk + (h / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4)
-        zh_next = ca.vertcat((xk - ca.DM(self.z_off)) / Dz, v[:nu])
+        zh_next = self._rk4(z, u, v, th, self.dt)
         self.F = ca.Function("ocp_F", [zh, v, th], [zh_next], ["zh", "v", "theta"], ["zh_next"])
         r = pm.residual(z, u, up, th, zeq)
         c = pm.constraint(z, u, th)
@@ -204,6 +196,30 @@ class ShootingOCP:
         blk = ca.vertcat(*[ca.vec(pieces[k]) for k in _FIELDS])
         self.stage_qp = ca.Function("ocp_stage_qp", [zh, v, zh1, th, zeq], [blk])
         self.L = int(blk.numel())
+
+    def _rk4(self, z, u, v, th, dt):
+        """Scaled augmented state after ``dt`` s from ``z`` (SI) with ``u`` held: ``n_sub`` classic RK4 steps."""
+        h = dt / self.n_sub
+        xk = z
+        for _ in range(self.n_sub):  # input and parameters held over the step
+            k1 = self.pm.f(xk, u, th)
+            k2 = self.pm.f(xk + 0.5 * h * k1, u, th)
+            k3 = self.pm.f(xk + 0.5 * h * k2, u, th)
+            k4 = self.pm.f(xk + h * k3, u, th)
+            xk = xk + (h / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4)
+        return ca.vertcat((xk - ca.DM(self.z_off)) / ca.DM(self.Dz), v[:self.pm.nu])
+
+    def step_function(self, dt: float) -> ca.Function:
+        """``(zh, v, theta) -> zh_next`` as :attr:`F`, over ``dt`` s instead of the shooting interval."""
+        if not (np.isfinite(dt) and 1e-5 <= dt <= 1.0):
+            raise ParameterError(f"dt={dt!r} s out of range; valid [1e-5, 1] s")
+        zh = ca.SX.sym("zh", self.nzh)
+        v = ca.SX.sym("v", self.nv)
+        th = ca.SX.sym("theta", self.pm.ntheta)
+        z = ca.DM(self.z_off) + ca.DM(self.Dz) * zh[:self.pm.nz]
+        u = ca.DM(self.Du) * v[:self.pm.nu]
+        return ca.Function("ocp_F_step", [zh, v, th], [self._rk4(z, u, v, th, float(dt))], ["zh", "v", "theta"],
+                           ["zh_next"])
 
     def lqr(self, theta: np.ndarray, z_eq: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """LQR of the stage cost linearized at the equilibrium ``z_eq`` under ``theta``.
