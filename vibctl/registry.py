@@ -65,6 +65,16 @@ LQR_EKF_OPTIONS = {"q": 2.0, "feedforward_lead": 11, "input_filter_hz": 26.0}
 # mismatched plants).
 NMPC_EKF_OPTIONS = {"weights": {"input_rate": (1.0, 1e5), "twist_rate": (1.0, 0.01)}, "line_lead": 10.0,
                     "tension_floor": 0.3, "qp_tol": 1e-6}
+# nmpc-tension on the EKF's estimate, in real time under field conditions: the speed and looper
+# integrals held over the horizon (they move by the integral of small errors in 12 ms: at most
+# 5.5e-4 of any state's motion on the tail-out run's states; the equilibrium stays the whole
+# mill's), 3 samples per shooting interval and 4 intervals (12 ms of prediction, the QP a fifth of
+# horizon 10's at 1 ms: 22 augmented states instead of 27), the split preparation kept through the
+# samples of a load ramp (re-prepared at changes above 5 %).  Measured under field conditions,
+# csp-f2-f4 tail-out, seed 0: 0.814 of pi (registry defaults before: 0.844, horizon 10 at 1 ms on
+# the 23-state model), controller median 0.26 ms / p99 0.73 ms of CPU time (before 1.35 / 5.5 ms);
+# benchmarks/bench_nmpc_field.py has the mismatch matrix.
+NMPC_TENSION_EKF_OPTIONS = {"hold": ("speed_int", "looper_int"), "interval": 3, "horizon": 4, "reprepare_tol": 0.05}
 
 
 def _ekf_gain(base: str) -> float:
@@ -172,6 +182,8 @@ def controller_settings(name: str) -> dict[str, object]:
                     out.update({f"{k}.{f}": x for f, x in v.items()})
                 else:
                     out[k] = v
+        if base == "nmpc-tension":
+            out.update(NMPC_TENSION_EKF_OPTIONS)
         from .estimation import EKFTuning
 
         for f in dataclasses.fields(EKFTuning):
@@ -266,6 +278,8 @@ def _build(name: str, settings: dict):
         kw.update(LQR_EKF_OPTIONS)
     if est == "ekf" and base == "nmpc-drive":
         kw.update({k: (dict(v) if isinstance(v, dict) else v) for k, v in NMPC_EKF_OPTIONS.items()})
+    if est == "ekf" and base == "nmpc-tension":
+        kw.update(NMPC_TENSION_EKF_OPTIONS)
     groups: dict[str, dict] = {}
     for k, v in settings.items():
         parent, dot, field = k.partition(".")
