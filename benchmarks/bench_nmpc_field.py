@@ -1,7 +1,7 @@
 """NMPC under field conditions: ratios to pi under plant mismatch, step times, the QP fast path.
 
     python benchmarks/bench_nmpc_field.py --quick   # nominal plant + fast-path ratio (about 1 min)
-    python benchmarks/bench_nmpc_field.py           # + the mismatch matrix (about 10 min on a loaded machine)
+    python benchmarks/bench_nmpc_field.py           # + the mismatch matrix (about 13 min on a loaded machine)
 
 Every case: preset ``csp-f2-f4``, scenario ``tail-out``, ``conditions="field"``, designs on the
 nominal model, seed 0; the figure is F3's shaft-torque oscillation RMS after the event divided
@@ -24,7 +24,7 @@ import sys
 
 PLANT_CASES = (("F3.K", 0.85), ("F3.K", 1.15), ("F3.J_L", 0.85), ("F3.J_L", 1.15), ("E_s", 0.5), ("E_s", 1.5),
                ("F3.C", 0.5), ("F3.C", 2.0))
-CONTROLLERS = ("pi", "lqr-drive+ekf", "nmpc-drive+ekf")
+CONTROLLERS = ("pi", "lqr-drive+ekf", "nmpc-drive+ekf", "nmpc-tension+ekf")
 
 
 def plant_overrides(preset, name: str, factor: float) -> dict:
