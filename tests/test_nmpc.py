@@ -529,3 +529,61 @@ def test_reduced_tension_prediction_model(mill_model, mill_trim):
     for bad in (("tension",), ("F3.twist",), ("nonsense",)):
         with pytest.raises(ParameterError, match="hold"):
             tension_prediction_model(m, hold=bad)
+
+
+def test_nmpc_tension_ekf_under_field_conditions(mill_model):
+    """``nmpc-tension+ekf`` under field conditions on its real-time QP: tail-out on csp-f2-f4, F3 after the event.
+
+    Registry settings (integrals held, 4 shooting intervals of 3 samples).  Measured, seeds 0 / 1 / 2:
+    0.814 / 0.809 / 0.809 of ``pi``; the bound 0.83 leaves that spread and some tuning drift room
+    (the 23-state model at horizon 10 gave 0.844).  The share of samples solved on the Riccati fast
+    path is a count, not a timing: measured 0.999 / 0.999 / 1.000 (0.78 before the soft rows were
+    part of the guess); below 0.99 the interior-point solves would dominate the step time's p99.
+    """
+    from vibctl.registry import make_controller
+
+    sc = get_scenario("tail-out")
+    rms = {}
+    for name in ("pi", "nmpc-tension+ekf"):
+        c, e = make_controller(name)
+        r = simulate(mill_model, sc, c, e, conditions="field", seed=1)
+        assert r.status == "ok", (name, r.status)
+        rms[name], _ = _osc(r, sc)
+    st = c.stats()
+    assert r.solver["fallbacks"] == 0 and not r.events
+    assert st["qp_fast_path_fraction"] >= 0.99, st
+    assert rms["nmpc-tension+ekf"] / rms["pi"] <= 0.83
+
+
+def test_shooting_interval_of_several_samples(mill_model, mill_trim):
+    """``interval``: the OCP's shooting interval spans several samples; one sample's step is separate.
+
+    With 3 samples per interval, three one-sample steps (:meth:`ShootingOCP.step_function`, the
+    computation-delay prediction) from the trim with a tension offset agree with one interval step
+    of the transcription to RK4's error (|lambda h| <= 0.65 for the fastest mode at 3 ms, whose
+    local error is about (lambda h)^5 / 120 = 1e-3 of the motion; measured 6.5e-4, bound 1e-2 of the largest scaled
+    change over the interval), and the step function over the interval itself is the
+    transcription's (exact: the same expression).
+    """
+    from vibctl.registry import make_controller
+
+    m, tr = mill_model, mill_trim
+    c, _ = make_controller("nmpc-tension+ekf")
+    c.reset(Context(m, tr, 1e-3))
+    ocp = c.ocp
+    assert c.interval == 3 and abs(ocp.dt - 3e-3) < 1e-15
+    x = tr.x.copy()
+    x[m.index("F3-F4.tension")] *= 1.05
+    theta = c.pm.theta(x, tr.p)
+    zh = np.concatenate([(x[c.pm.z_index] - ocp.z_off) / ocp.Dz, np.zeros(c.pm.nu)])
+    v = np.concatenate([0.2 * c.pm.u_ub / ocp.Du, np.zeros(ocp.nv - c.pm.nu)])
+    F3 = np.asarray(ocp.F(zh, v, theta)).ravel()
+    assert np.allclose(np.asarray(ocp.step_function(ocp.dt)(zh, v, theta)).ravel(), F3, rtol=0, atol=1e-12)
+    step = c._sample_step(ocp)
+    z = zh.copy()
+    for _ in range(3):
+        z = step(z, v, theta).copy()
+    assert np.all(np.abs(z - F3) <= 1e-2 * np.abs(F3 - zh).max()), np.max(np.abs(z - F3)) / np.abs(F3 - zh).max()
+    for bad in (0, 21, 1.5, True):
+        with pytest.raises(ParameterError, match="interval"):
+            NMPCTension(interval=bad)
