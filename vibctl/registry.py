@@ -72,8 +72,8 @@ NMPC_EKF_OPTIONS = {"weights": {"input_rate": (1.0, 1e5), "twist_rate": (1.0, 0.
 # horizon 10's at 1 ms: 22 augmented states instead of 27), the split preparation kept through the
 # samples of a load ramp (re-prepared at changes above 5 %).  Measured under field conditions,
 # csp-f2-f4 tail-out, seed 0: 0.814 of pi (registry defaults before: 0.844, horizon 10 at 1 ms on
-# the 23-state model), controller median 0.26 ms / p99 0.73 ms of CPU time (before 1.35 / 5.5 ms);
-# benchmarks/bench_nmpc_field.py has the mismatch matrix.
+# the 23-state model), controller median 0.25 ms / p99 0.68 ms (before 1.30 / 5.99 ms; 3 runs, load
+# average 2-3); benchmarks/bench_nmpc_field.py has the mismatch matrix (all ok, at most 0.953).
 NMPC_TENSION_EKF_OPTIONS = {"hold": ("speed_int", "looper_int"), "interval": 3, "horizon": 4, "reprepare_tol": 0.05}
 
 
