@@ -25,6 +25,7 @@ from ..controllers.base import Observation
 from ..registry import make_controller
 from ..scenarios import get_scenario
 from ..simulate import measurement_names, simulate
+from .nmpc import SameQPReference
 from .runtime import CFLAGS, compile_check, load
 
 __all__ = ["ShadowPair", "check_export", "TOLERANCE_OF_LIMIT"]
@@ -42,11 +43,14 @@ class ShadowPair:
 
     speed_loop = True
 
-    def __init__(self, c_controller, py_controller, py_estimator=None):
+    def __init__(self, c_controller, py_controller, py_estimator=None, others=()):
         self.c, self.py, self.est = c_controller, py_controller, py_estimator
+        self.others = tuple(others)  # more (controller, estimator) pairs in shadow: diffs in other_diff[i]
         self.name = c_controller.name
         self.diff: list[np.ndarray] = []
         self.u_py: list[np.ndarray] = []
+        self.other_diff: list[list[np.ndarray]] = [[] for _ in self.others]
+        self.other_u: list[list[np.ndarray]] = [[] for _ in self.others]
 
     measurement_only = True
 
@@ -56,20 +60,31 @@ class ShadowPair:
         self._names = measurement_names(ctx.model)
         if self.est is not None:
             self.est.reset(ctx, self._names)
+        for ctrl, est in self.others:
+            ctrl.reset(ctx)
+            if est is not None:
+                est.reset(ctx, self._names)
+        self.other_diff = [[] for _ in self.others]
+        self.other_u = [[] for _ in self.others]
         # the command that acted during the last sample (a computation delay postpones it)
         self._queue = [np.zeros(ctx.model.nu)] * (1 + int(getattr(ctx, "comp_delay_steps", 0) or 0))
         self.diff, self.u_py = [], []
 
+    def _shadow(self, ctrl, est, obs) -> np.ndarray:
+        if est is not None:
+            xh, d = est.update(obs.y, self._queue[0], obs.p, obs.t)
+            obs = Observation(t=obs.t, x=xh, y=obs.y, y_names=obs.y_names, p=obs.p, d=d)
+        return np.asarray(ctrl(obs), dtype=float).ravel()
+
     def __call__(self, obs) -> np.ndarray:
         u_c = self.c(obs)
-        if self.est is not None:
-            xh, d = self.est.update(obs.y, self._queue[0], obs.p, obs.t)
-            o = Observation(t=obs.t, x=xh, y=obs.y, y_names=obs.y_names, p=obs.p, d=d)
-        else:
-            o = obs
-        u_p = np.asarray(self.py(o), dtype=float).ravel()
+        u_p = self._shadow(self.py, self.est, obs)
         self.diff.append(np.abs(u_c - u_p))
         self.u_py.append(u_p)
+        for i, (ctrl, est) in enumerate(self.others):
+            u_o = self._shadow(ctrl, est, obs)
+            self.other_u[i].append(u_o)
+            self.other_diff[i].append(np.abs(u_c - u_o))
         self._queue = self._queue[1:] + [u_c]
         return u_c
 
@@ -88,7 +103,7 @@ def _torque_limit(model) -> float:
 
 
 def check_export(folder, model, *, scenario: str = "tail-out", seed: int = 0, duration: float | None = None,
-                 conditions: str = "ideal") -> dict:
+                 conditions: str = "ideal", rounding_floor: bool = True) -> dict:
     """Compile, run in the loop against the Python design and write ``folder/check.json``.
 
     Parameters
@@ -99,6 +114,9 @@ def check_export(folder, model, *, scenario: str = "tail-out", seed: int = 0, du
     seed : sensor-noise seed.
     duration : run length in s (default the scenario's).
     conditions : ``"ideal"`` or ``"field"``.
+    rounding_floor : for an NMPC export, also run the default Python design with its CasADi
+        functions evaluated by CasADi's virtual machine instead of compiled code, and report how
+        far rounding alone moves the command (``rounding_floor_Nm``).
 
     Returns
     -------
@@ -110,7 +128,18 @@ def check_export(folder, model, *, scenario: str = "tail-out", seed: int = 0, du
     c = load(folder)
     name = c.meta["controller"]
     py_ctrl, py_est = make_controller(name)
-    pair = ShadowPair(c, py_ctrl, py_est)
+    others = ()
+    nm = c.meta.get("nmpc")
+    if nm and nm["qp_solver_c"] != py_ctrl.qp_solver:
+        # beside the default design: the Python design with the C's QP solver where the fast path fails
+
+        ctrl2, est2 = make_controller(name)
+        others = ((SameQPReference(ctrl2), est2),)
+    if nm and rounding_floor:
+        # the default design once more, its CasADi functions evaluated by CasADi's virtual machine
+        # instead of the compiled code: what rounding alone does to the command
+        others = others + (make_controller(f"{name}:codegen=False"),)
+    pair = ShadowPair(c, py_ctrl, py_est, others)
     kw = {} if conditions == "ideal" else {"conditions": conditions}
     r = simulate(model, get_scenario(scenario), pair, dt=c.meta["dt"], seed=seed, duration=duration, **kw)
     D = np.array(pair.diff)
@@ -148,6 +177,35 @@ def check_export(folder, model, *, scenario: str = "tail-out", seed: int = 0, du
         "cflags": " ".join(CFLAGS),
         "note": "step times on a shared, loaded machine; the first call (cold caches) is left out",
     }
+    doc["c_step_us_p99"] = float(np.percentile(ns, 99) / 1e3)
+    if nm:
+        for (ctrl, _), dd, uu in zip(pair.others, pair.other_diff, pair.other_u):
+            if isinstance(ctrl, SameQPReference):
+                Do = np.array(dd)
+                doc["max_abs_diff_u_same_qp_design"] = float(Do[:, torque_cols].max()) if Do.size and torque_cols else 0.0
+                doc["same_qp_design"] = f"{name} in Python with qp_solver={nm['qp_solver_c']} where the fast path fails"
+                doc["same_qp_design_fallbacks"] = int(ctrl.stats()["fallbacks"])
+            elif rounding_floor:
+                Ua, Ub = np.array(pair.u_py), np.array(uu)
+                doc["rounding_floor_Nm"] = float(np.abs(Ua - Ub)[:, torque_cols].max()) if Ua.size and torque_cols else 0.0
+                doc["rounding_floor_is"] = ("max |u| difference of the default Python design run twice in shadow on the "
+                                            "same readings, its CasADi functions once compiled (native code) and once "
+                                            "evaluated by CasADi's virtual machine: what rounding alone does to the command")
+    if c_alone.feedback_ns:  # a split export: the command's latency and the preparation after it
+        fb, pr = _skip_first(c_alone.feedback_ns), _skip_first(c_alone.prepare_ns)
+        doc.update({"c_feedback_us_median": float(np.median(fb) / 1e3), "c_feedback_us_p99": float(np.percentile(fb, 99) / 1e3),
+                    "c_feedback_us_max": float(fb.max() / 1e3), "c_prepare_us_median": float(np.median(pr) / 1e3),
+                    "c_prepare_us_p99": float(np.percentile(pr, 99) / 1e3), "c_prepare_us_max": float(pr.max() / 1e3),
+                    "c_step_is": "NAME_feedback + NAME_prepare (= NAME_step)"})
+    if nm:
+        st = py_ctrl.stats()
+        doc.update({"reference_design": f"{name} in Python, default settings (qp_solver={py_ctrl.qp_solver} where "
+                                        "the fast path fails)",
+                    "c_qp_solver": f"{nm['qp_solver_c']} (CasADi, generated C) where the fast path fails",
+                    "python_qp_fast_path_fraction": st.get("qp_fast_path_fraction"),
+                    "python_qp_corrections": st.get("qp_corrections"), "python_fallbacks": st.get("fallbacks"),
+                    "c_qp_fast_path_fraction": c.counters()["fast_path"] / max(1, c.counters()["fast_path"]
+                                                                               + c.counters()["qp_solves"])})
     fd, part = tempfile.mkstemp(dir=folder, suffix=".part")
     with os.fdopen(fd, "w") as fh:
         json.dump(doc, fh, indent=1)
