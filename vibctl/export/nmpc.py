@@ -116,15 +116,25 @@ def lqr_function(ocp, K: np.ndarray, name: str) -> ca.Function:
 
 
 def guess_function(ocp, name: str) -> ca.Function:
-    """``(w, g) -> act``: the active-set guess of ``RTISolver._set_guess`` from a plan ``w``.
+    """``(w, g, a_s, use_a_s, qp_data) -> act``: the active-set guess of ``RTISolver`` from a plan ``w``.
 
-    Per stage ``[bound (nu), rate (nu)]``, -1 lower / +1 upper / 0; a bound and a rate limit
-    at once keep the bound; entries whose fixed-input gradient ``g`` is > 1e-9 are released
-    (``g = 0``: the guess of an accepted plan).
+    Per stage ``[bound (nu), rate (nu), soft row (ns)]``, -1 lower / +1 upper / 0; a bound and
+    a rate limit at once keep the bound; entries whose fixed-input gradient ``g`` is > 1e-9
+    are released (``g = 0``: the guess of an accepted plan).  The soft rows: ``a_s`` where
+    ``use_a_s`` is 1 (a correction: the fast feedback's corrected guess), else from the plan
+    (``RTISolver._soft_guess``: a positive slack is active on the side its row holds in the
+    QP of ``qp_data``).
     """
+    from ..controllers.nmpc.rti import SLACK_ACTIVE
+
     N, nzh, nw, nu, nz = ocp.N, ocp.nzh, ocp.nw, ocp.pm.nu, ocp.pm.nz
+    ns, nh, ng = ocp.nv - nu, ocp.hard.size, ocp.ng
     w = ca.SX.sym("w", ocp.n_w)
     g = ca.SX.sym("g", N * nu)
+    a_s = ca.SX.sym("a_s", N * ns)
+    use = ca.SX.sym("use_a_s")
+    data = ca.SX.sym("qp_data", ocp.n_data)
+    dw = w - data[ocp.off_w:ocp.off_w + ocp.n_w]
     atol = 1e-6 * (ocp.uub_s - ocp.ulb_s)
     lo, hi = ocp.ulb_s + atol, ocp.uub_s - atol
     rlo, rhi = -ocp.du_s + atol, ocp.du_s - atol
@@ -141,8 +151,20 @@ def guess_function(ocp, name: str) -> ca.Function:
             rel = g[k * nu + j] > 1e-9
             ab.append(ca.if_else(rel, 0, b))
             ar.append(ca.if_else(rel, 0, r))
-        out += ab + ar
-    return ca.Function(name, [w, g], [ca.vertcat(*out)], ["w", "g"], ["act"])
+        soft = []
+        if ns:
+            C = ca.reshape(data[ocp.layout["C"][k]:ocp.layout["C"][k] + ng * nzh], ng, nzh)
+            D = ca.reshape(data[ocp.layout["D"][k]:ocp.layout["D"][k] + ng * ocp.nv], ng, ocp.nv)
+            lg, ug = data[ocp.layout["lg"][k]:ocp.layout["lg"][k] + ng], data[ocp.layout["ug"][k]:ocp.layout["ug"][k] + ng]
+            y = ca.mtimes(C, dw[k * nw:k * nw + nzh]) + ca.mtimes(D, dw[k * nw + nzh:(k + 1) * nw])
+            for j in range(ns):
+                iu, il = nh + 2 * j, nh + 2 * j + 1
+                side = ca.if_else(ug[iu] - y[iu] <= y[il] - lg[il], 1, -1)
+                plan = ca.if_else(w[k * nw + nzh + nu + j] > SLACK_ACTIVE, side, 0)
+                soft.append(ca.if_else(use != 0, a_s[k * ns + j], plan))
+        out += ab + ar + soft
+    return ca.Function(name, [w, g, a_s, use, data], [ca.vertcat(*out)], ["w", "g", "a_s", "use_a_s", "qp_data"],
+                       ["act"])
 
 
 def nmpc_functions(design: NMPCDesign, cname: str) -> list:
@@ -209,9 +231,9 @@ NMPC_STATE_FIELDS = """\
   double v[{nv}];        /* stage controls [u, slacks] of a prediction step */
   double w[{n_w}];      /* the plan (scaled) */
   double w_tmp[{n_w}];
-  double act[{nact}];     /* guessed active set, per stage [bound, rate]: -1 / 0 / +1 */
+  double act[{nact}];     /* guessed active set, per stage [bound, rate, soft row]: -1 / 0 / +1 */
   double data[{n_data}];   /* prepared QP: stage data, terminal cost, linearization point, Riccati blocks */
-  double fast[{n_fast}];   /* fast feedback: [u0, violations (3), dw, g] */
+  double fast[{n_fast}];   /* fast feedback: [u0, violations (3), dw, g, soft-row guess] */
   double qp_out[{n_qp}];  /* QP: [u0, violation, dual residual, cost, w] */
   double S[{nS}];       /* terminal weight (design) */
   double xo[{nxo}];       /* tooth-line observer state [d0, c1, s1, ...] */
@@ -302,10 +324,11 @@ static int prepare_(struct_t_ *s, double shift)
   return finite_(s->data, NDATA_);
 }}
 
-/* active-set guess from the plan w (g: fixed-input gradients, released where > 1e-9) */
-static void guess_(struct_t_ *s, const double *w, const double *g)
+/* active-set guess from the plan w (g: fixed-input gradients, released where > 1e-9; soft rows:
+   a_s where use_a_s, else from the plan's slacks) */
+static void guess_(struct_t_ *s, const double *w, const double *g, const double *a_s, double use_a_s)
 {{
-  s->arg[0] = w; s->arg[1] = g; s->res[0] = s->act;
+  s->arg[0] = w; s->arg[1] = g; s->arg[2] = a_s; s->arg[3] = &use_a_s; s->arg[4] = s->data; s->res[0] = s->act;
   CALL_({cname}_guess);
 }}
 
@@ -324,9 +347,9 @@ static int feedback_qp_(struct_t_ *s, double *u)
       s->fast_path++;
       return 1;
     }}
-    if (k == MAX_CORR_ || s->fast[NUC_ + 2] > 0.0) break;  /* a path row violated: the QP solver */
+    if (k == MAX_CORR_ || s->fast[NUC_ + 2] > 0.0) break;  /* a hard path row violated: the QP solver */
     for (i = 0; i < NW_; ++i) s->w_tmp[i] = wbar[i] + s->fast[NUC_ + 3 + i];
-    guess_(s, s->w_tmp, s->fast + NUC_ + 3 + NW_);  /* corrected guess, one Riccati sweep */
+    guess_(s, s->w_tmp, s->fast + NUC_ + 3 + NW_, s->fast + OFF_SG_, 1.0);  /* corrected guess, one Riccati sweep */
     s->arg[0] = s->data; s->arg[1] = s->act; s->res[0] = s->data + OFF_RIC_;
     CALL_({cname}_riccati);
     s->corrections++;
@@ -396,7 +419,7 @@ static int nmpc_(struct_t_ *s, const double *x, const double *d, double *uc)
     s->n_bad = 0;
     if (s->lq) for (i = 0; i < NW_; ++i) s->w[i] = wbar[i] + s->fast[NUC_ + 3 + i];
     else memcpy(s->w, s->qp_out + NUC_ + 3, sizeof s->w);
-    guess_(s, s->w, ZERO_G_);
+    guess_(s, s->w, ZERO_G_, ZERO_AS_, 0.0);
   }} else {{
     int have = 0;
     s->failures++;
@@ -526,7 +549,7 @@ def _sizes(design, model) -> dict:
     return {"nx": model.nx, "nu_plant": model.nu, "np": model.np_, "ns": len(model.stands), "N": ocp.N, "nu": pm.nu,
             "nv": ocp.nv, "nzh": ocp.nzh, "n_w": ocp.n_w, "ntheta": pm.ntheta, "n_data": ocp.n_data,
             "off_w": ocp.off_w, "off_ric": ocp.off_ric, "nric": ocp.N * ocp.L_ric, "n_delay": design.n_delay,
-            "nact": ocp.N * 2 * pm.nu, "n_fast": f.nnz_out(0), "n_qp": pm.nu + 3 + ocp.n_w, "nS": ocp.nzh ** 2,
+            "nact": ocp.N * ocp.n_act, "n_fast": f.nnz_out(0), "off_sg": pm.nu + 3 + ocp.n_w + ocp.N * pm.nu, "n_qp": pm.nu + 3 + ocp.n_w, "nS": ocp.nzh ** 2,
             "nxo": lo.F.shape[0] if lo is not None else 1, "nxd": max(2 * len(pm.lines), 1),
             "nxi": max(pm.n_int, 1), "npend": max(design.n_delay * pm.nu, 1)}
 
@@ -583,10 +606,11 @@ def export_nmpc(model, controller: str, out, *, preset: str, scenario: str, dt: 
     if e["auto"]:
         tab += [c_array("int", "IUT_", e["iuT"]), c_array("int", "IXI_", e["ixI"])]
     lo_mask = np.asarray(pm.u_lb, float)
-    tab += [c_array("double", "DU_", ocp.Du), c_array("double", "DU_MAX_", np.asarray(pm.du_rate, float) * ocp.dt),
+    tab += [c_array("double", "DU_", ocp.Du), c_array("double", "DU_MAX_", np.asarray(ctrl._du_max, float)),
             c_array("double", "U_LB_", lo_mask), c_array("double", "U_UB_", np.asarray(pm.u_ub, float)),
             c_array("double", "S_TERM_", np.asarray(ctrl.rti.S, float)),
             c_array("double", "ZERO_G_", np.zeros(ocp.N * pm.nu)), c_array("int", "U_INDEX_", pm.u_index),
+            c_array("double", "ZERO_AS_", np.zeros(max(ocp.N * (ocp.nv - pm.nu), 1))),
             c_array("int", "INT_U_", [i if pm.nu == pm.n_int else 0 for i in range(max(pm.n_int, 1))])]
     rows = []
     for k, (flags, tx) in enumerate(trims):
@@ -597,7 +621,7 @@ def export_nmpc(model, controller: str, out, *, preset: str, scenario: str, dt: 
                           f"#define GATE_ {_lit(e['gate'] or 0.0)}", f"#define GATE_RESET_ {e['gate_reset']}",
                           f"#define GATE_MS_RATE_ {_lit(__import__('vibctl.estimation', fromlist=['x']).GATE_MS_RATE)}",
                           f"#define STALE_SAMPLES_ {int(e['stale_samples'] or 0)}",
-                          f"#define NXD_ {2 * len(pm.lines)}", f"#define NXO_ {z['nxo']}", f"#define NACT_ {z['nact']}",
+                          f"#define NXD_ {2 * len(pm.lines)}", f"#define NXO_ {z['nxo']}", f"#define NACT_ {z['nact']}", f"#define OFF_SG_ {z['off_sg']}",
                           f"#define NXI_ {pm.n_int}", f"#define AUX_A_ {_lit(ctrl._aux_a)}",
                           f"#define AUX_B_ {_lit(ctrl._aux_b)}"])
     CN = cname.upper()

@@ -18,7 +18,10 @@ from ...params import ParameterError
 from .ocp import ShootingOCP
 from .qp import NOISY_PLUGINS, QP_SOLVERS, conic_feedback, quiet_stdout
 
-__all__ = ["RTISolver"]
+__all__ = ["RTISolver", "SLACK_ACTIVE"]
+
+SLACK_ACTIVE = 1e-6  # a plan's slack above this (units of its dimensionless row) guesses the soft row
+# active; an interior-point solution leaves inactive rows' slacks at about the QP tolerance
 
 
 class RTISolver:
@@ -93,7 +96,8 @@ class RTISolver:
         self.S = np.zeros(nzh * nzh)  # terminal weight (column-major), see set_terminal
         self.prep.set_input(4, self.S)
         Wst = self.w[:ocp.N * ocp.nw].reshape(ocp.N, ocp.nw)
-        self._U = Wst[:, nzh:nzh + nu]  # views of the plan's inputs and previous inputs
+        self._U = Wst[:, nzh:nzh + nu]  # views of the plan's inputs and previous inputs, slacks
+        self._S = Wst[:, nzh + nu:]
         self._Up = Wst[:, ocp.pm.nz:nzh]
         rng = ocp.uub_s - ocp.ulb_s
         atol = 1e-6 * rng
@@ -222,6 +226,7 @@ class RTISolver:
         if self._lq:
             self.iterations = 0
             np.add(self.wbar, self._fast_dw, out=self.w)
+            self._soft_guess(self._fast_dw)
         elif self.qp is not None:
             self.iterations = self.qp.iterations
             dw = self.qp.step()
@@ -238,14 +243,17 @@ class RTISolver:
             return
         ocp = self.ocp
         nzh, nu = ocp.nzh, ocp.pm.nu
+        pos = self._S > SLACK_ACTIVE
+        if not pos.any():
+            self._acts[:] = 0.0
+            return
         W = np.asarray(dw[:ocp.N * ocp.nw]).reshape(ocp.N, ocp.nw)
         dz, dv = W[:, :nzh], W[:, nzh:]
         C, D, ug, lg, iu, il = self._soft_rows
         y = np.einsum("kij,ki->kj", C, dz) + np.einsum("kij,ki->kj", D, dv)  # the QP's rows at the step
         gap_u = ug[:, iu] - y[:, iu]  # >= 0, 0 where the upper side is active
         gap_l = y[:, il] - lg[:, il]
-        s = self.w[:ocp.N * ocp.nw].reshape(ocp.N, ocp.nw)[:, nzh + nu:]
-        self._acts[:] = np.where(s > 1e-9, np.where(gap_u <= gap_l, 1.0, -1.0), 0.0)
+        self._acts[:] = np.where(pos, np.where(gap_u <= gap_l, 1.0, -1.0), 0.0)
 
     def _set_guess(self, U, Up) -> None:
         """Active-set guess from a plan's inputs ``U`` and previous inputs ``Up`` (scaled, per stage)."""
