@@ -59,11 +59,14 @@ def nmpc_design(model, ctrl, ctx, with_estimator: bool = True) -> NMPCDesign:
     bad = [(k, v) for k, v, ok in (("solver", ctrl.solver, ctrl.solver == "rti"), ("split", ctrl.split, ctrl.split),
                                    ("fast_path", ctrl.fast_path, ctrl.fast_path),
                                    ("time_budget", ctrl.time_budget, ctrl.time_budget is None),
-                                   ("qp_solver", ctrl.qp_solver, ctrl.qp_solver in ("hpipm", QP_NAME))) if not ok]
+                                   ("qp_solver", ctrl.qp_solver, ctrl.qp_solver in ("hpipm", QP_NAME)),
+                                   ("interval", ctrl.interval, ctrl.interval == 1),
+                                   ("reprepare_tol", ctrl.reprepare_tol, ctrl.reprepare_tol == 0.0)) if not ok]
     if bad:
         k, v = bad[0]
         raise ParameterError(f"export of nmpc-drive supports solver='rti', split=True, fast_path=True, "
-                             f"time_budget=None, qp_solver hpipm or qrqp (got {k}={v!r})")
+                             f"time_budget=None, qp_solver hpipm or qrqp, interval=1, reprepare_tol=0 "
+                             f"(got {k}={v!r})")
     ctrl.reset(ctx)
     if with_estimator and ctrl._lines_pending:  # as the first sample with a disturbance estimate does
         ctrl._lines_pending = False
@@ -101,21 +104,26 @@ def lqr_function(ocp, K: np.ndarray, name: str) -> ca.Function:
 
 
 def guess_function(ocp, name: str) -> ca.Function:
-    """``w -> act``: the active-set guess of ``RTISolver.accept`` after a full QP solve, from the plan ``w``.
+    """``(w, qp_data) -> act``: the active-set guess of ``RTISolver.accept`` after a full QP solve.
 
-    Per stage ``[bound (nu), rate (nu), slack (ns), hard row (hard_fix)]``, -1 lower / +1 upper
-    / 0 (``RTISolver._set_guess``): a bound and a rate limit at once keep the tighter (on the
-    same side the rate limit where the rate-limited input stays inside the bound), else the
-    bound; a positive slack (> 1e-9) on its lower soft row where that row has a bound, else the
-    upper; no hard row.  (After the fast path the guess is the fast feedback's own output.)
+    From the plan ``w`` and the QP just solved (``qp_data``, its linearization point and rows),
+    per stage ``[bound (nu), rate (nu), slack (ns), hard row (hard_fix)]``, -1 lower / +1 upper
+    / 0 (``RTISolver._set_guess`` and ``RTISolver._soft_guess``): a bound and a rate limit at
+    once keep the tighter (on the same side the rate limit where the rate-limited input stays
+    inside the bound), else the bound; a slack above ``SLACK_ACTIVE`` on the side of its soft
+    row that holds at the QP step (the smaller gap to its bound); no hard row.  (After the fast
+    path the guess is the fast feedback's own output.)
     """
+    from ..controllers.nmpc.rti import SLACK_ACTIVE
+
     N, nzh, nw, nu, nz = ocp.N, ocp.nzh, ocp.nw, ocp.pm.nu, ocp.pm.nz
-    ns, nhf = ocp.nv - nu, ocp.hard_fix.size
+    ns, nhf, nh, ng = ocp.nv - nu, ocp.hard_fix.size, ocp.hard.size, ocp.ng
     w = ca.SX.sym("w", ocp.n_w)
+    data = ca.SX.sym("qp_data", ocp.n_data)
+    dw = w - data[ocp.off_w:ocp.off_w + ocp.n_w]
     atol = 1e-6 * (ocp.uub_s - ocp.ulb_s)
     lo, hi = ocp.ulb_s + atol, ocp.uub_s - atol
     rlo, rhi = -ocp.du_s + atol, ocp.du_s - atol
-    side = np.where(np.isfinite(ocp.pm.c_lb[ocp.soft]), -1.0, 1.0)
     out = []
     for k in range(N):
         U = w[k * nw + nzh:k * nw + nzh + nu]
@@ -131,8 +139,19 @@ def guess_function(ocp, name: str) -> ca.Function:
             b = ca.if_else(tight, 0, b)
             ab.append(b)
             ar.append(ca.if_else(b != 0, 0, r))
-        out += ab + ar + [ca.if_else(Sl[j] > 1e-9, side[j], 0) for j in range(ns)] + [ca.DM(0)] * nhf
-    return ca.Function(name, [w], [ca.vertcat(*out)], ["w"], ["act"])
+        soft = []
+        if ns:
+            C = ca.reshape(data[ocp.layout["C"][k]:ocp.layout["C"][k] + ng * nzh], ng, nzh)
+            D = ca.reshape(data[ocp.layout["D"][k]:ocp.layout["D"][k] + ng * ocp.nv], ng, ocp.nv)
+            lg = data[ocp.layout["lg"][k]:ocp.layout["lg"][k] + ng]
+            ug = data[ocp.layout["ug"][k]:ocp.layout["ug"][k] + ng]
+            y = ca.mtimes(C, dw[k * nw:k * nw + nzh]) + ca.mtimes(D, dw[k * nw + nzh:(k + 1) * nw])
+            for j in range(ns):
+                iu, il = nh + 2 * j, nh + 2 * j + 1
+                side = ca.if_else(ug[iu] - y[iu] <= y[il] - lg[il], 1, -1)
+                soft.append(ca.if_else(Sl[j] > SLACK_ACTIVE, side, 0))
+        out += ab + ar + soft + [ca.DM(0)] * nhf
+    return ca.Function(name, [w, data], [ca.vertcat(*out)], ["w", "qp_data"], ["act"])
 
 
 def nmpc_functions(design: NMPCDesign, cname: str) -> list:
@@ -307,7 +326,7 @@ static int prepare_(struct_t_ *s, double shift)
 /* active-set guess from the plan w after a full QP solve */
 static void guess_(struct_t_ *s, const double *w)
 {{
-  s->arg[0] = w; s->res[0] = s->act;
+  s->arg[0] = w; s->arg[1] = s->data; s->res[0] = s->act;
   CALL_({cname}_guess);
 }}
 

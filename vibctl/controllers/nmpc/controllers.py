@@ -45,7 +45,8 @@ class _NMPC:
                  weights: dict | None = None, time_budget: float | None = None, qp_iter_max: int = 50,
                  qp_tol: float = 1e-8, hpipm_mode: str = "speed", split: bool = True, fast_path: bool = True,
                  soft_l1: float = 1e3, soft_l2: float = 1e2, codegen: bool = True, ipopt_options: dict | None = None,
-                 line_lead: float = 0.0, slow_sigma: float = 1e3, qp_corrections: int = 3):
+                 line_lead: float = 0.0, slow_sigma: float = 1e3, qp_corrections: int = 3,
+                 reprepare_tol: float = 0.0, interval: int = 1):
         if solver not in SOLVERS:
             raise ParameterError(f"solver={solver!r}; valid: {', '.join(SOLVERS)}")
         if not (isinstance(horizon, (int, np.integer)) and 2 <= horizon <= 500):
@@ -66,6 +67,12 @@ class _NMPC:
             raise ParameterError(f"slow_sigma={slow_sigma!r} N m out of range; valid (0, inf)")
         self.slow_sigma = float(slow_sigma)
         self.qp_corrections = qp_corrections
+        if not (np.isfinite(reprepare_tol) and reprepare_tol >= 0):
+            raise ParameterError(f"reprepare_tol={reprepare_tol!r} out of range; valid [0, inf)")
+        self.reprepare_tol = float(reprepare_tol)
+        if not (isinstance(interval, (int, np.integer)) and not isinstance(interval, bool) and 1 <= interval <= 20):
+            raise ParameterError(f"interval={interval!r} samples out of range; valid integer [1, 20]")
+        self.interval = int(interval)
         self._ready = False
 
     # -- to be provided by the subclasses ------------------------------------------------------
@@ -89,10 +96,11 @@ class _NMPC:
         model, tr = self._ctx.model, self._ctx.trim
         self.dt = float(self._ctx.dt)
         self.pm = pm
-        key = (pm.key, self.horizon, self.dt, self.n_sub, self.soft_l1, self.soft_l2, self.codegen)
+        dt_ocp = self.dt * self.interval  # the shooting interval
+        key = (pm.key, self.horizon, dt_ocp, self.n_sub, self.soft_l1, self.soft_l2, self.codegen)
         ocp = _OCP_CACHE.get(key)
         if ocp is None:
-            ocp = ShootingOCP(pm, self.horizon, self.dt, n_sub=self.n_sub, soft_l1=self.soft_l1,
+            ocp = ShootingOCP(pm, self.horizon, dt_ocp, n_sub=self.n_sub, soft_l1=self.soft_l1,
                               soft_l2=self.soft_l2, codegen=self.codegen)
             _OCP_CACHE[key] = ocp
         self.ocp = ocp
@@ -116,7 +124,8 @@ class _NMPC:
         self._u_applied = np.zeros(pm.nu)
         self._aux = np.zeros(pm.n_aux)  # the controller's own model states: input integrals, line oscillators
         self._xi, self._xd = self._aux[:pm.n_int], self._aux[pm.n_int:]
-        self._pre = NativeFunction(*ocp.predictor(self.n_delay))  # state scaling and delay prediction
+        # state scaling and delay prediction (over the controller's sample, not the shooting interval)
+        self._pre = NativeFunction(*ocp.predictor(self.n_delay, self.dt))
         self._pre.set_input(1, self._aux)
         self._line_obs = (LineObserver(pm.lines, self.dt, sigma_slow=self.slow_sigma, lead=self.line_lead)
                           if pm.lines else None)
@@ -128,6 +137,7 @@ class _NMPC:
         self._prepared = False
         self._plan_ok = False
         self._shift = False
+        self._since_shift = 0  # samples since the plan was last shifted by one shooting interval
         self._p_prep = None
         self._n_bad = 0
 
@@ -236,9 +246,10 @@ class _NMPC:
                 rti.initialize(zh, v0, theta)
                 self._plan_ok = bool(np.all(np.isfinite(rti.w)))
                 self._prepared, self._shift = False, False
+                self._since_shift = 0
             # the split preparation used the previous sample's parameters: prepare again when the
             # schedule changed since (strip events), so the event is seen at its sample
-            p_new = self._p_prep is None or not (self._p_prep == obs.p).all()
+            p_new = self._p_prep is None or self._schedule_changed(obs.p)
             if self._plan_ok and (not self._prepared or not self.split or p_new):
                 tp = time.perf_counter()
                 self._prepared = rti.prepare(theta, shift=self._shift)  # the plan w is unchanged
@@ -273,7 +284,12 @@ class _NMPC:
         else:
             self._u_applied = u
         self._advance_aux(self._u_applied)
-        self._shift = True
+        # the plan moves on by one shooting interval every `interval` samples (in between, the next
+        # QP starts from the same linearization point, at most interval - 1 samples old)
+        self._since_shift += 1
+        self._shift = self._since_shift >= self.interval
+        if self._shift:
+            self._since_shift = 0
         if self.solver == "rti" and self.split and finite and self._plan_ok:
             # preparation of the next sample, after this sample's input is out
             tp = time.perf_counter()
@@ -281,7 +297,7 @@ class _NMPC:
                 self._p_prep = np.array(obs.p, dtype=float)
             else:
                 self._p_prep[:] = obs.p
-            self._prepared = rti.prepare(theta, shift=True)
+            self._prepared = rti.prepare(theta, shift=self._shift)
             t_prep += time.perf_counter() - tp
             if not self._prepared:
                 self._plan_ok = False
@@ -294,6 +310,14 @@ class _NMPC:
         self._t_prep.append(t_prep)
         self._t_step.append(time.perf_counter() - t0)
         return out.copy()
+
+    def _schedule_changed(self, p) -> bool:
+        """Whether ``p`` differs from the schedule of the split preparation by more than
+        ``reprepare_tol`` (relative to ``max(1, |p|)``) in any entry; any change with tolerance 0."""
+        if self.reprepare_tol == 0.0:
+            return not np.array_equal(p, self._p_prep)
+        p = np.asarray(p, float)
+        return bool(np.any(np.abs(p - self._p_prep) > self.reprepare_tol * np.maximum(1.0, np.abs(p))))
 
     def _ipopt_step(self, zh, theta):
         rti, ocp = self.rti, self.ocp
@@ -422,6 +446,16 @@ class NMPCDrive(_NMPC):
         (default): tensions held at their measured values.
     line_lead : samples by which the tooth-line states are advanced (:class:`LineObserver`),
         against the lag of the estimator's disturbance estimate; default 0.
+    reprepare_tol : with the split preparation, the QP is prepared again at the sample when the
+        schedule changed since (a strip event is seen at its sample); changes of at most this
+        fraction of ``max(1, |entry|)`` in every entry (the samples of a load ramp) keep the
+        prepared QP.  Default 0: any change.
+    interval : samples per shooting interval, in [1, 20] (default 1): the OCP's ``horizon``
+        intervals span ``horizon * interval`` samples, its inputs are held over an interval (move
+        blocking: the same prediction time for a fraction of the QP size); the controller still
+        solves a QP every sample from the measured state, and the plan is shifted by one interval
+        every ``interval`` samples.  The input-rate bound and cost apply per interval, the applied
+        input is clipped to the rate bound per sample.
     slow_sigma : process noise (N m per sample) of the slow disturbance part in the
         :class:`LineObserver`, i.e. its bandwidth; default 1e3.
 
@@ -490,6 +524,8 @@ class NMPCTension(_NMPC):
         nonlinear runs 10 damped better than 20 and costs half).
     inputs : plant inputs used (default: looper torques and the pivot's neighbours' speed trims).
     tension_band, looper_range, looper_max, speed_trim_max : see :func:`tension_prediction_model`.
+    hold : plant states (names or kinds) held at their measured values over the horizon: a
+        reduced-order prediction model (see :func:`tension_prediction_model`); default none.
     **kw : other parameters as :class:`NMPCDrive`.
 
     Examples
@@ -502,14 +538,15 @@ class NMPCTension(_NMPC):
 
     def __init__(self, horizon: int = 10, inputs=None, tension_band: float = 0.15,
                  looper_range: float = math.radians(10.0), looper_max: float | None = None,
-                 speed_trim_max: float = 0.02, **kw):
+                 speed_trim_max: float = 0.02, hold=(), **kw):
         super().__init__(horizon=horizon, **kw)
         self.inputs, self.tension_band, self.looper_range = inputs, tension_band, looper_range
         self.looper_max, self.speed_trim_max = looper_max, speed_trim_max
+        self.hold = (hold,) if isinstance(hold, str) else tuple(hold or ())
 
     def _prediction_model(self, model, trim):
         return tension_prediction_model(model, self.inputs, self.weights, self.tension_band, self.looper_range,
-                                        self.looper_max, self.speed_trim_max)
+                                        self.looper_max, self.speed_trim_max, hold=self.hold)
 
     def _disturbance(self, obs):
         return None if obs.d is None else np.asarray(obs.d, float).ravel()

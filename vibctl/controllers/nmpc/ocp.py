@@ -113,28 +113,32 @@ class ShootingOCP:
         self._nlp = None
         self.conic_cache = {}  # CasADi QP-plugin feedback functions built so far (qp.conic_feedback)
 
-    def predictor(self, n_delay: int) -> tuple[ca.Function, object]:
+    def predictor(self, n_delay: int, dt: float | None = None) -> tuple[ca.Function, object]:
         """``(theta, aux, u_applied, pending) -> zh``: the scaled augmented state at the sample the input
-        computed now is applied, and its native library (built once per delay).
+        computed now is applied, and its native library (built once per delay and sample time).
 
         ``z = [theta_x[z_index], aux]`` (the measured plant states of the model, then the controller's
-        own states), scaled with the applied input as ``u_prev``, and propagated through ``F`` with
-        the ``n_delay`` inputs already computed and waiting (``pending``, oldest first, SI units).
+        own states), scaled with the applied input as ``u_prev``, and propagated over ``n_delay``
+        controller samples of ``dt`` s (default: the shooting interval, i.e. :attr:`F`; else
+        :meth:`step_function`) with the inputs already computed and waiting (``pending``, oldest
+        first, SI units).
         """
-        key = int(n_delay)
+        dt = self.dt if dt is None else float(dt)
+        key = (int(n_delay), dt)
         if key not in self._predictors:
-            pm, nu = self.pm, self.pm.nu
+            pm, nu, nd = self.pm, self.pm.nu, key[0]
+            F = self.F if dt == self.dt else self.step_function(dt)
             th = ca.SX.sym("theta", pm.ntheta)
             aux = ca.SX.sym("aux", pm.n_aux)
             ua = ca.SX.sym("u_applied", nu)
-            pend = ca.SX.sym("pending", key * nu)
+            pend = ca.SX.sym("pending", nd * nu)
             z = ca.vertcat(th[[int(i) for i in pm.z_index]], aux)
             zh = ca.vertcat((z - ca.DM(self.z_off)) / ca.DM(self.Dz), ua / ca.DM(self.Du))
-            for j in range(key):
+            for j in range(nd):
                 v = ca.vertcat(pend[j * nu:(j + 1) * nu] / ca.DM(self.Du), ca.DM.zeros(self.nv - nu))
-                zh = self.F(zh, v, th)
-            f = ca.Function(f"nmpc_predict_{key}", [th, aux, ua, pend], [zh], ["theta", "aux", "u_applied", "pending"],
-                            ["zh"])
+                zh = F(zh, v, th)
+            name = f"nmpc_predict_{nd}" if dt == self.dt else f"nmpc_predict_{nd}_dt{round(dt * 1e6)}us"
+            f = ca.Function(name, [th, aux, ua, pend], [zh], ["theta", "aux", "u_applied", "pending"], ["zh"])
             self._predictors[key] = (f, ctypes_library(f, prefix="nmpc_") if self._codegen else None)
         return self._predictors[key]
 
@@ -164,15 +168,7 @@ class ShootingOCP:
         up = Du * zh[nz:]
         u = Du * v[:nu]
         s = v[nu:] if ns else ca.SX(0, 1)
-        h = self.dt / self.n_sub
-        xk = z
-        for _ in range(self.n_sub):  # classic RK4, input and parameters held over the sample
-            k1 = pm.f(xk, u, th)
-            k2 = pm.f(xk + 0.5 * h * k1, u, th)
-            k3 = pm.f(xk + 0.5 * h * k2, u, th)
-            k4 = pm.f(xk + h * k3, u, th)
-            xk = xk + (h / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4)
-        zh_next = ca.vertcat((xk - ca.DM(self.z_off)) / Dz, v[:nu])
+        zh_next = self._rk4(z, u, v, th, self.dt)
         self.F = ca.Function("ocp_F", [zh, v, th], [zh_next], ["zh", "v", "theta"], ["zh_next"])
         r = pm.residual(z, u, up, th, zeq)
         c = pm.constraint(z, u, th)
@@ -235,6 +231,30 @@ class ShootingOCP:
         blk = ca.vertcat(*[ca.vec(pieces[k]) for k in _FIELDS])
         self.stage_qp = ca.Function("ocp_stage_qp", [zh, v, zh1, th, zeq], [blk])
         self.L = int(blk.numel())
+
+    def _rk4(self, z, u, v, th, dt):
+        """Scaled augmented state after ``dt`` s from ``z`` (SI) with ``u`` held: ``n_sub`` classic RK4 steps."""
+        h = dt / self.n_sub
+        xk = z
+        for _ in range(self.n_sub):  # input and parameters held over the step
+            k1 = self.pm.f(xk, u, th)
+            k2 = self.pm.f(xk + 0.5 * h * k1, u, th)
+            k3 = self.pm.f(xk + 0.5 * h * k2, u, th)
+            k4 = self.pm.f(xk + h * k3, u, th)
+            xk = xk + (h / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4)
+        return ca.vertcat((xk - ca.DM(self.z_off)) / ca.DM(self.Dz), v[:self.pm.nu])
+
+    def step_function(self, dt: float) -> ca.Function:
+        """``(zh, v, theta) -> zh_next`` as :attr:`F`, over ``dt`` s instead of the shooting interval."""
+        if not (np.isfinite(dt) and 1e-5 <= dt <= 1.0):
+            raise ParameterError(f"dt={dt!r} s out of range; valid [1e-5, 1] s")
+        zh = ca.SX.sym("zh", self.nzh)
+        v = ca.SX.sym("v", self.nv)
+        th = ca.SX.sym("theta", self.pm.ntheta)
+        z = ca.DM(self.z_off) + ca.DM(self.Dz) * zh[:self.pm.nz]
+        u = ca.DM(self.Du) * v[:self.pm.nu]
+        return ca.Function("ocp_F_step", [zh, v, th], [self._rk4(z, u, v, th, float(dt))], ["zh", "v", "theta"],
+                           ["zh_next"])
 
     def lqr(self, theta: np.ndarray, z_eq: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """LQR of the stage cost linearized at the equilibrium ``z_eq`` under ``theta``.

@@ -20,7 +20,10 @@ from ...params import ParameterError
 from .ocp import ShootingOCP
 from .qp import NOISY_PLUGINS, QP_SOLVERS, conic_feedback, quiet_stdout
 
-__all__ = ["RTISolver"]
+__all__ = ["RTISolver", "SLACK_ACTIVE"]
+
+SLACK_ACTIVE = 1e-6  # a plan's slack above this (units of its dimensionless row) guesses the soft row
+# active; an interior-point solution leaves inactive rows' slacks at about the QP tolerance
 
 
 class RTISolver:
@@ -104,9 +107,19 @@ class RTISolver:
         A2 = self.act.reshape(ocp.N, ocp.n_act)
         self._actb, self._actr = A2[:, :nu], A2[:, nu:2 * nu]
         self._acts, self._acth = A2[:, 2 * nu:2 * nu + ns], A2[:, 2 * nu + ns:]
-        # a positive slack of the plan goes on its lower soft row where that row has a bound, else the upper
-        self._s_side = np.where(np.isfinite(ocp.pm.c_lb[ocp.soft]), -1.0, 1.0)
         self._S = Wst[:, nzh + nu:ocp.nw]  # view of the plan's slacks
+        if ns:  # soft rows' data (row pairs after the hard rows), for the guess after an interior-point solve
+            st = self.data.strides[0]
+            nh, ng = ocp.hard.size, ocp.ng
+            C = np.lib.stride_tricks.as_strided(self.data[ocp.layout["C"][0]:], (ocp.N, nzh, ng),
+                                                (ocp.L * st, ng * st, st), writeable=False)
+            D = np.lib.stride_tricks.as_strided(self.data[ocp.layout["D"][0]:], (ocp.N, ocp.nv, ng),
+                                                (ocp.L * st, ng * st, st), writeable=False)
+            lg = np.lib.stride_tricks.as_strided(self.data[ocp.layout["lg"][0]:], (ocp.N, ng), (ocp.L * st, st),
+                                                 writeable=False)
+            ug = np.lib.stride_tricks.as_strided(self.data[ocp.layout["ug"][0]:], (ocp.N, ng), (ocp.L * st, st),
+                                                 writeable=False)
+            self._soft_rows = (C, D, ug, lg, nh + 2 * np.arange(ns), nh + 2 * np.arange(ns) + 1)  # views
         sh = self._U.shape
         self._m1, self._m2, self._dU = np.zeros(sh), np.zeros(sh), np.zeros(sh)
         self.fast_path = bool(fast_path)
@@ -227,17 +240,33 @@ class RTISolver:
         if self._lq:
             self.iterations = 0
             np.add(self.wbar, self._fast_dw, out=self.w)
-        elif self.qp is not None:
+            self.act[:] = self._fast_next  # the guess at the accepted solution (its check passed)
+            return
+        if self.qp is not None:
             self.iterations = self.qp.iterations
             np.add(self.wbar, self.qp.step(), out=self.w)
         else:
             self.w[:] = self._fb_out[self.ocp.pm.nu + 3:]
-        if self._lq:
-            self.act[:] = self._fast_next  # the guess at the accepted solution (its check passed)
-        else:
-            self._set_guess(self._U, self._Up)
-            self._acts[:] = np.where(self._S > 1e-9, self._s_side, 0.0)
-            self._acth[:] = 0.0
+        self._set_guess(self._U, self._Up)
+        self._soft_guess(self.w - self.wbar)
+        self._acth[:] = 0.0
+
+    def _soft_guess(self, dw) -> None:
+        """Soft-row part of the guess after an interior-point solve, from its step ``dw``: a slack above
+        :data:`SLACK_ACTIVE` is active on the side of its row that holds (the smaller gap to its bound)."""
+        if not self._acts.size:
+            return
+        pos = self._S > SLACK_ACTIVE
+        if not pos.any():
+            self._acts[:] = 0.0
+            return
+        ocp = self.ocp
+        W = np.asarray(dw[:ocp.N * ocp.nw]).reshape(ocp.N, ocp.nw)
+        C, D, ug, lg, iu, il = self._soft_rows
+        y = np.einsum("kij,ki->kj", C, W[:, :ocp.nzh]) + np.einsum("kij,ki->kj", D, W[:, ocp.nzh:])
+        gap_u = ug[:, iu] - y[:, iu]  # >= 0, 0 where the upper side is active
+        gap_l = y[:, il] - lg[:, il]
+        self._acts[:] = np.where(pos, np.where(gap_u <= gap_l, 1.0, -1.0), 0.0)
 
     def _set_guess(self, U, Up) -> None:
         """Input part of the active-set guess from a plan's inputs ``U`` and previous inputs ``Up`` (scaled,
