@@ -132,6 +132,8 @@ from filterpy.kalman import ExtendedKalmanFilter
 
 from .codegen import compiled
 from .controllers.base import Context
+from .ekf_functions import SampleLayout, augmented_rhs, augmented_step_function, ekf_sample, lower_index
+from .ekf_functions import disturbance_matrix as _disturbance_matrix
 from .model import MillModel, stand_tensions
 from .params import ParameterError
 from .sensors import SensorModel
@@ -227,82 +229,6 @@ class EKFTuning:
 
 
 # --------------------------------------------------------------------------- model
-def _disturbance_matrix(model: MillModel) -> np.ndarray:
-    E = np.zeros((model.nx, len(model.stands)))
-    for j, s in enumerate(model.mill.stands):
-        E[model.index(f"{s.name}.omega_L"), j] = -1.0 / s.J_L
-    return E
-
-
-def augmented_rhs(model: MillModel) -> ca.Function:
-    """``f_aug(x, d, u, p, t) = f(x, u, p, t) + E d`` (cached per model).
-
-    ``d`` (N m, one per stand in ``model.stands`` order) is an extra load torque
-    (positive braking): ``E`` holds ``-1 / J_L`` in each stand's ``omega_L`` row.
-
-    Examples
-    --------
-    >>> from vibctl.presets import load_preset
-    >>> from vibctl.model import build_model
-    >>> from vibctl.trim import trim
-    >>> m = build_model(load_preset("csp-f3")); tr = trim(m)
-    >>> f_aug = augmented_rhs(m)
-    >>> dx = np.asarray(f_aug(tr.x, [1000.0], tr.u, tr.p, 0.0) - f_aug(tr.x, [0.0], tr.u, tr.p, 0.0)).ravel()
-    >>> round(float(dx[m.index("F3.omega_L")]), 9)    # -1000 N m / J_L, J_L = 1000 kg m^2
-    -1.0
-    """
-    key = ("ekf_f_aug",)
-    if key not in model._cache:
-        x = ca.SX.sym("x", model.nx)
-        d = ca.SX.sym("d", len(model.stands))
-        u = ca.SX.sym("u", model.nu)
-        p = ca.SX.sym("p", model.np_)
-        t = ca.SX.sym("t")
-        xdot = model.f(x, u, p, t) + ca.mtimes(ca.DM(_disturbance_matrix(model)), d)
-        model._cache[key] = ca.Function("f_aug", [x, d, u, p, t], [xdot], ["x", "d", "u", "p", "t"], ["xdot"])
-    return model._cache[key]
-
-
-def augmented_step_function(model: MillModel, dt: float, n_sub: int = 1) -> ca.Function:
-    """The symbolic (SX, not compiled) EKF prediction behind :func:`augmented_step` (cached).
-
-    The same ``(z, u, p, t) -> (z_next, F)`` function; C generated from it
-    (``casadi.CodeGenerator``) is what :func:`augmented_step` compiles and what
-    :mod:`vibctl.export` writes into an exported controller.
-    """
-    if not (np.isfinite(dt) and dt > 0):
-        raise ParameterError(f"dt={dt!r} s must be finite and > 0")
-    if not (isinstance(n_sub, int) and 1 <= n_sub <= 20):
-        raise ParameterError(f"n_sub={n_sub!r} out of range; valid integer [1, 20]")
-    key = ("ekf_step_sx", float(dt), int(n_sub))
-    if key not in model._cache:
-        ns = len(model.stands)
-        nz = model.nx + ns
-        f_aug = augmented_rhs(model)
-        z = ca.SX.sym("z", nz)
-        u = ca.SX.sym("u", model.nu)
-        p = ca.SX.sym("p", model.np_)
-        t = ca.SX.sym("t")
-        iexc = model.schedule_index("excitation")
-        p_off = ca.vertcat(*[ca.SX(0) if i == iexc else p[i] for i in range(model.np_)])
-        x, d = z[: model.nx], z[model.nx:]
-        h = dt / n_sub
-        xk = x
-        for k in range(n_sub):
-            tk = t + k * h
-            k1 = f_aug(xk, d, u, p_off, tk)
-            k2 = f_aug(xk + 0.5 * h * k1, d, u, p_off, tk + 0.5 * h)
-            k3 = f_aug(xk + 0.5 * h * k2, d, u, p_off, tk + 0.5 * h)
-            k4 = f_aug(xk + h * k3, d, u, p_off, tk + h)
-            xk = xk + (h / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4)
-        for i in model.tension_indices:
-            xk[i] = ca.fmax(xk[i], 0)
-        z_next = ca.vertcat(xk, d)
-        F = ca.densify(ca.jacobian(z_next, z))
-        model._cache[key] = ca.Function("ekf_step", [z, u, p, t], [z_next, F], ["z", "u", "p", "t"], ["z_next", "F"])
-    return model._cache[key]
-
-
 def augmented_step(model: MillModel, dt: float, n_sub: int = 1) -> ca.Function:
     """EKF prediction ``(z, u, p, t) -> (z_next, F)`` with the excitation switched off (cached).
 
@@ -721,7 +647,7 @@ class MillEKF:
 
     def __init__(self, tuning: EKFTuning | None = None, sensors: SensorModel | None = None, n_sub: int = 1,
                  x0=None, d0=None, name: str = "ekf", gate_alpha: float | None = 1e-5, gate_reset: int = 5,
-                 meas_delay_steps: int | None = None, stale_samples: int | None = 2):
+                 meas_delay_steps: int | None = None, stale_samples: int | None = 2, native: bool | None = None):
         if not (isinstance(n_sub, int) and 1 <= n_sub <= 20):
             raise ParameterError(f"n_sub={n_sub!r} out of range; valid integer [1, 20]")
         if gate_alpha is not None and not (np.isfinite(gate_alpha) and 0 < gate_alpha < 0.5):
@@ -743,16 +669,42 @@ class MillEKF:
         if stale_samples is not None and not (isinstance(stale_samples, (int, np.integer)) and stale_samples >= 1):
             raise ParameterError(f"stale_samples={stale_samples!r} out of range; valid integer >= 1 or None")
         self.stale_samples = stale_samples
+        if native is not None and not isinstance(native, (bool, np.bool_)):
+            raise ParameterError(f"native={native!r}; valid True, False or None (native under field conditions)")
+        self.native = native
         self.ekf: DriveEKF | None = None
+        self._nat = None
 
     # -- the textbook symbols, read through to the filter
-    x = property(lambda self: self.ekf.x)
-    P = property(lambda self: self.ekf.P)
+    @property
+    def x(self):
+        """Augmented state estimate at the filter's time, ``(nz, 1)``."""
+        nat = self._nat
+        return self.ekf.x if nat is None else nat.state("z").reshape(-1, 1).copy()
+
+    @property
+    def P(self):
+        """Its covariance ``(nz, nz)``."""
+        nat = self._nat
+        return self.ekf.P if nat is None else nat.state("P")[self._unpack]
+
+    @property
+    def nis(self):
+        """Normalised innovation squared of the last update (NaN if no reading was used)."""
+        nat = self._nat
+        if nat is None:
+            return self.ekf.nis
+        return float(nat.info[2]) if nat.info[3] > 0 else float("nan")
+
     F = property(lambda self: self.ekf.F)
     H = property(lambda self: self.ekf.H)
     Q = property(lambda self: self.ekf.Q)
     R = property(lambda self: self.ekf.R)
-    nis = property(lambda self: self.ekf.nis)
+
+    @property
+    def is_native(self) -> bool:
+        """Whether :meth:`update` runs the compiled one-call sample (else the reference path)."""
+        return self._nat is not None
 
     def reset(self, ctx: Context, y_names) -> None:
         """Build the filter for ``ctx.model`` at ``ctx.dt`` and start it at the trim (or ``x0``)."""
@@ -808,6 +760,54 @@ class MillEKF:
         self._ff_cache = {}
         self.restarts = 0
         self.rejected = 0
+        use = self.native if self.native is not None else getattr(ctx, "conditions", "ideal") == "field"
+        self._nat = self._native_setup(ctx) if use else None
+
+    def _native_setup(self, ctx):
+        """The compiled one-call sample (:func:`vibctl.ekf_functions.ekf_sample`), or ``None`` without one."""
+        from .codegen import native_flags, native_library
+        from .ekf_functions import load_feedforward_function
+
+        model, ekf = self.model, self.ekf
+        nz = self.nx + self.ns
+        h_index = [int(np.argmax(r)) for r in ekf.H]
+        layout = SampleLayout(nz, model.nu, model.np_, len(self.y_names), self.delay)
+        zref = self._ref(None)
+        auto = self._auto is not None
+        key = ("ekf_sample", self.dt, self.n_sub, self.delay, tuple(h_index), ekf.Q.tobytes(), ekf.R.tobytes(),
+               self._bound.tobytes(), zref.tobytes(), self._gate if self.gate_alpha is not None else None,
+               self.gate_reset, self.stale_samples, auto)
+        cache = model._cache
+        if key not in cache:
+            automation = None
+            if auto:
+                automation = {"ff": load_feedforward_function(model, self._trim.x, "mill_ekf_ffwd"),
+                              "iuT": self._iuT, "ixI": self._ixI, "i_sl": self._i_sl}
+            f = ekf_sample(augmented_step_function(model, self.dt, self.n_sub), ekf.Q, h_index, ekf.R, layout,
+                           self._bound, zref, self._gate if self.gate_alpha is not None else None, self.gate_reset,
+                           self.stale_samples, GATE_MS_RATE, automation, name="mill_ekf_sample")
+            lib = native_library(f, native_flags(), codegen_options={"casadi_int": "long long int"})
+            cache[key] = (f, lib)
+        f, lib = cache[key]
+        if lib is None:  # no compiler, unwritable cache: the reference path
+            return None
+        nat = _NativeSample(f, lib, layout)
+        st = nat.cur
+        sl = layout.slices
+        nq = layout.delay + 1
+        st[sl["z"]] = ekf.x[:, 0]
+        st[sl["P"]] = ekf.P.ravel(order="F")[lower_index(nz)]
+        st[sl["U"]] = np.tile(self._trim.u, nq)
+        st[sl["Pq"]] = np.tile(self._trim.p, nq)
+        st[sl["y_last"]] = np.nan
+        st[sl["y2"]] = np.diag(ekf.R)
+        self._flag_table = [[layout.flags(n, new) for new in (False, True)] for n in range(layout.delay + 2)]
+        self._nq = 0
+        self._unpack = _unpack_index(nz)
+        self._yshape = ((len(self.y_names),), (len(self.y_names), 1))
+        self._ushape = ((model.nu,), (model.nu, 1))
+        self._pshape = ((model.np_,), (model.np_, 1))
+        return nat
 
     def _bounds_setup(self, model):
         """Physical bounds of the estimate deviation from the trim (see the class docstring)."""
@@ -845,8 +845,15 @@ class MillEKF:
                 self._trims[key] = solve_trim(self.model, p).x
             except (TrimError, ValueError, np.linalg.LinAlgError):
                 self._trims[key] = self._trim.x
-        self.ekf.x = np.concatenate([self._trims[key], np.zeros(self.ns)]).reshape(-1, 1)
-        self.ekf.P = self._P0.copy()
+        z0 = np.concatenate([self._trims[key], np.zeros(self.ns)])
+        if self._nat is not None:
+            self._nat.state("z")[:] = z0
+            self._nat.state("P")[:] = self._P0.ravel(order="F")[lower_index(z0.size)]
+            self._nat.state("streak")[:] = 0.0
+            self._nq = 0
+        else:
+            self.ekf.x = z0.reshape(-1, 1)
+            self.ekf.P = self._P0.copy()
         self._streak[:] = 0
         self.restarts += 1
 
@@ -904,6 +911,8 @@ class MillEKF:
         ekf = self.ekf
         if ekf is None:
             raise ParameterError("MillEKF.update called before reset(ctx, y_names)")
+        if self._nat is not None:
+            return self._update_native(y, u_prev, p, t)
         z = _column(y, ekf.dim_z, f"y (readings {', '.join(self.y_names)})")
         if self._p_prev is not None:
             u = _column(u_prev, self.model.nu, "u_prev")[:, 0].copy()
@@ -933,6 +942,41 @@ class MillEKF:
             xz = self._pred(xz, self._hist)
         return xz[: self.nx].copy(), xz[self.nx:].copy()
 
+    def _update_native(self, y, u_prev, p, t):
+        """:meth:`update` as one compiled call; the bookkeeping (queue count, restarts) stays here."""
+        nat = self._nat
+        y = np.asarray(y, dtype=float)
+        if y.shape not in self._yshape:
+            _column(y, len(self.y_names), f"y (readings {', '.join(self.y_names)})")  # raises
+        nat.y[:] = y.reshape(-1)
+        new = self._p_prev is not None
+        if new:
+            u = np.asarray(u_prev, dtype=float)
+            if u.shape not in self._ushape:
+                _column(u, self.model.nu, "u_prev")  # raises
+            nat.u[:] = u.reshape(-1)
+            if self._auto is not None:
+                nat.applied[:] = self._auto.applied
+        p = np.asarray(p, dtype=float)
+        if p.shape not in self._pshape:
+            _column(p, self.model.np_, "p")  # raises
+        n = self._nq + new
+        nat.flags[:] = self._flag_table[n][new]
+        rc = nat.run()
+        info = nat.info
+        self.rejected += int(info[1])
+        self._nq = n - (n > self.delay)
+        if rc != 0 or info[0] != 1.0:  # non-finite or out of bounds (NaN fails every comparison)
+            self._restart(p.reshape(-1).copy())
+            out = nat.state("z")
+        else:
+            out = nat.x_est
+        nat.p[:] = p.reshape(-1)
+        nat.t[0] = t
+        self._p_prev = nat.p
+        self._t_prev = float(t)
+        return out[: self.nx].copy(), out[self.nx:].copy()
+
     def _own_feedforward(self, p):
         """The feedforward the prediction model adds to its torque reference under ``p`` (N m per stand)."""
         from .automation import load_feedforward
@@ -948,6 +992,56 @@ class MillEKF:
         r = np.zeros(self.nx + self.ns)
         r[: self.nx] = self._trim.x
         return r
+
+
+def _unpack_index(n: int) -> np.ndarray:
+    """``(n, n)`` positions into a lower-triangle vector (:func:`lower_index`) giving the full symmetric matrix."""
+    k = np.empty(n * n, dtype=int)
+    k[lower_index(n)] = np.arange(n * (n + 1) // 2)
+    M = k.reshape(n, n, order="F")  # valid below the diagonal (column-major positions)
+    i, j = np.indices((n, n))
+    return np.where(i >= j, M, M.T)
+
+
+class _NativeSample:
+    """:func:`vibctl.ekf_functions.ekf_sample` through ``ctypes``, state ping-ponged between two buffers.
+
+    Two :class:`~vibctl.native.NativeFunction` views of the one library read the state
+    from one buffer and write it into the other, alternately: no copy of the state per
+    sample.  ``cur`` is the buffer holding the current state; the sample's inputs
+    (``y``, ``u``, ``p``, ``t``, ``applied``, ``flags``) and outputs (``x_est``,
+    ``info``) are shared.
+    """
+
+    def __init__(self, f: ca.Function, lib, layout: SampleLayout):
+        from .native import NativeFunction
+
+        self.layout = layout
+        self._fa, self._fb = NativeFunction(f, lib), NativeFunction(f, lib)
+        self._s = (np.zeros(layout.size), np.zeros(layout.size))
+        self.y, self.u, self.p, self.t, self.applied, self.flags = self._fa.inputs[1:]
+        self.x_est, self.info = self._fa.outputs[1:]
+        for i, buf in enumerate((self.y, self.u, self.p, self.t, self.applied, self.flags), start=1):
+            self._fb.set_input(i, buf)
+        for i, buf in enumerate((self.x_est, self.info), start=1):
+            self._fb.set_output(i, buf)
+        self._fa.set_input(0, self._s[0])
+        self._fa.set_output(0, self._s[1])
+        self._fb.set_input(0, self._s[1])
+        self._fb.set_output(0, self._s[0])
+        self._k = 0
+        self.cur = self._s[0]
+
+    def state(self, name: str) -> np.ndarray:
+        """View of a part of the current state (:class:`SampleLayout` names)."""
+        return self.cur[self.layout.slices[name]]
+
+    def run(self) -> int:
+        k = self._k
+        rc = (self._fa if k == 0 else self._fb).run()
+        self._k = 1 - k
+        self.cur = self._s[1 - k]
+        return rc
 
 
 class _Predictor:

@@ -1,0 +1,492 @@
+"""The numerics of the mill EKF as CasADi functions: one source for the Python filter and the C export.
+
+:class:`vibctl.estimation.MillEKF` compiles these functions for its native per-sample
+call; :mod:`vibctl.export` generates C from the same functions.  Nothing here holds
+filter state: every function maps inputs to outputs.
+
+* :func:`augmented_rhs`, :func:`augmented_step_function` -- the augmented model
+  ``z = [x; d]`` (one load-torque disturbance per stand) and its RK4 step with the exact
+  Jacobian ``F`` (module docstring of :mod:`vibctl.estimation`);
+* :func:`ekf_predict` -- the prior ``z = phi(z, u, p)``, ``P = F P F' + Q``;
+* :func:`ekf_mean` -- the mean-only prediction (forward prediction through a delay);
+* :func:`ekf_gate` -- innovations and the gate's scale per reading;
+* :func:`ekf_update` -- the measurement update with a 0/1 mask for missing readings
+  (a missing reading's row of ``S`` becomes a unit row, its gain column exactly zero:
+  the reduced update).  ``S = U' U`` by Cholesky and, with ``W = P H' U^-1``,
+  ``K = W U'^-1`` and ``P+ = P - W W'``: the Joseph form ``(I-KH) P (I-KH)' + K R K'``
+  for the optimal gain, symmetric by construction, at a fifth of the operations (the
+  two differ by rounding only);
+* :func:`load_feedforward_function` -- the set-up load-torque feedforward of
+  :func:`vibctl.automation.load_feedforward` (the prediction's torque reference under
+  field conditions);
+* :func:`ekf_sample` -- one whole sample of :class:`~vibctl.estimation.MillEKF` (queue
+  of held inputs through the measurement delay, prediction, stale-reading check,
+  innovation gate, update, bound check, forward prediction) as one function.
+
+Covariances travel as their lower triangle, column-major (:func:`lower_index`).
+"""
+from __future__ import annotations
+
+import casadi as ca
+import numpy as np
+
+from .model import MillModel
+from .params import ParameterError
+
+__all__ = ["augmented_rhs", "augmented_step_function", "disturbance_matrix", "lower_index", "ekf_predict",
+           "ekf_mean", "ekf_gate", "ekf_update", "load_feedforward_function", "ekf_sample", "SampleLayout"]
+
+
+# --------------------------------------------------------------------------- model
+def disturbance_matrix(model: MillModel) -> np.ndarray:
+    """``E`` (nx x n_stands): ``-1 / J_L`` in each stand's ``omega_L`` row (how ``d`` enters)."""
+    E = np.zeros((model.nx, len(model.stands)))
+    for j, s in enumerate(model.mill.stands):
+        E[model.index(f"{s.name}.omega_L"), j] = -1.0 / s.J_L
+    return E
+
+
+def augmented_rhs(model: MillModel) -> ca.Function:
+    """``f_aug(x, d, u, p, t) = f(x, u, p, t) + E d`` (cached per model).
+
+    ``d`` (N m, one per stand in ``model.stands`` order) is an extra load torque
+    (positive braking): ``E`` holds ``-1 / J_L`` in each stand's ``omega_L`` row.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from vibctl.presets import load_preset
+    >>> from vibctl.model import build_model
+    >>> from vibctl.trim import trim
+    >>> m = build_model(load_preset("csp-f3")); tr = trim(m)
+    >>> f_aug = augmented_rhs(m)
+    >>> dx = np.asarray(f_aug(tr.x, [1000.0], tr.u, tr.p, 0.0) - f_aug(tr.x, [0.0], tr.u, tr.p, 0.0)).ravel()
+    >>> round(float(dx[m.index("F3.omega_L")]), 9)    # -1000 N m / J_L, J_L = 1000 kg m^2
+    -1.0
+    """
+    key = ("ekf_f_aug",)
+    if key not in model._cache:
+        x = ca.SX.sym("x", model.nx)
+        d = ca.SX.sym("d", len(model.stands))
+        u = ca.SX.sym("u", model.nu)
+        p = ca.SX.sym("p", model.np_)
+        t = ca.SX.sym("t")
+        xdot = model.f(x, u, p, t) + ca.mtimes(ca.DM(disturbance_matrix(model)), d)
+        model._cache[key] = ca.Function("f_aug", [x, d, u, p, t], [xdot], ["x", "d", "u", "p", "t"], ["xdot"])
+    return model._cache[key]
+
+
+def augmented_step_function(model: MillModel, dt: float, n_sub: int = 1) -> ca.Function:
+    """The symbolic (SX) EKF prediction ``(z, u, p, t) -> (z_next, F)`` (cached per model).
+
+    ``z = [x; d]``; ``z_next`` is ``n_sub`` RK4 substeps of :func:`augmented_rhs` over
+    ``dt`` (s) with ``u``, ``p`` held and ``d`` constant, tensions clipped at zero, the
+    schedule entry ``excitation`` forced to 0; ``F`` (dense) its exact Jacobian.
+    :func:`vibctl.estimation.augmented_step` compiles it; :mod:`vibctl.export` writes
+    C generated from it.
+    """
+    if not (np.isfinite(dt) and dt > 0):
+        raise ParameterError(f"dt={dt!r} s must be finite and > 0")
+    if not (isinstance(n_sub, int) and 1 <= n_sub <= 20):
+        raise ParameterError(f"n_sub={n_sub!r} out of range; valid integer [1, 20]")
+    key = ("ekf_step_sx", float(dt), int(n_sub))
+    if key not in model._cache:
+        ns = len(model.stands)
+        nz = model.nx + ns
+        f_aug = augmented_rhs(model)
+        z = ca.SX.sym("z", nz)
+        u = ca.SX.sym("u", model.nu)
+        p = ca.SX.sym("p", model.np_)
+        t = ca.SX.sym("t")
+        iexc = model.schedule_index("excitation")
+        p_off = ca.vertcat(*[ca.SX(0) if i == iexc else p[i] for i in range(model.np_)])
+        x, d = z[: model.nx], z[model.nx:]
+        h = dt / n_sub
+        xk = x
+        for k in range(n_sub):
+            tk = t + k * h
+            k1 = f_aug(xk, d, u, p_off, tk)
+            k2 = f_aug(xk + 0.5 * h * k1, d, u, p_off, tk + 0.5 * h)
+            k3 = f_aug(xk + 0.5 * h * k2, d, u, p_off, tk + 0.5 * h)
+            k4 = f_aug(xk + h * k3, d, u, p_off, tk + h)
+            xk = xk + (h / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4)
+        for i in model.tension_indices:
+            xk[i] = ca.fmax(xk[i], 0)
+        z_next = ca.vertcat(xk, d)
+        F = ca.densify(ca.jacobian(z_next, z))
+        model._cache[key] = ca.Function("ekf_step", [z, u, p, t], [z_next, F], ["z", "u", "p", "t"], ["z_next", "F"])
+    return model._cache[key]
+
+
+# --------------------------------------------------------------------------- helpers
+def _sym_lower(name: str, n: int):
+    """A symmetric ``n x n`` symbol stored as its lower triangle (column-major), and the full matrix."""
+    low = ca.SX.sym(name, n * (n + 1) // 2)
+    return low, _unpack_lower(low, n)
+
+
+def _unpack_lower(low, n: int):
+    M = ca.SX(n, n)
+    k = 0
+    for j in range(n):
+        for i in range(j, n):
+            M[i, j] = low[k]
+            M[j, i] = low[k]
+            k += 1
+    return M
+
+
+def _lower(M) -> ca.SX:
+    """Lower triangle (column-major) of a square SX matrix as a vector."""
+    n = M.shape[0]
+    return ca.vertcat(*[M[i, j] for j in range(n) for i in range(j, n)])
+
+
+def lower_index(n: int) -> np.ndarray:
+    """Positions of the lower-triangle entries in a column-major ``n x n`` array (for packing in Python)."""
+    return np.array([i + n * j for j in range(n) for i in range(j, n)], dtype=int)
+
+
+def _predict(step_sx: ca.Function, z, P, u, p, t, Q):
+    """Prior mean and covariance ``(phi(z), F P F' + Q)`` as expressions (full ``P``)."""
+    z_next, F = step_sx(z, u, p, t)
+    F = ca.sparsify(F)  # structural zeros of the Jacobian cost nothing below
+    return z_next, ca.mtimes([F, P, F.T]) + ca.DM(Q)
+
+
+def _forward(U, B):
+    """``U'^-1 B`` for upper-triangular ``U`` (forward substitution)."""
+    n = U.shape[0]
+    Y = ca.SX(n, B.shape[1])
+    for i in range(n):
+        acc = B[i, :]
+        for k in range(i):
+            acc = acc - U[k, i] * Y[k, :]
+        Y[i, :] = acc / U[i, i]
+    return Y
+
+
+def _backward(U, Y):
+    """``U^-1 Y`` for upper-triangular ``U`` (back substitution)."""
+    n = U.shape[0]
+    X = ca.SX(n, Y.shape[1])
+    for i in reversed(range(n)):
+        acc = Y[i, :]
+        for k in range(i + 1, n):
+            acc = acc - U[i, k] * X[k, :]
+        X[i, :] = acc / U[i, i]
+    return X
+
+
+def _diagonal_r(R) -> np.ndarray:
+    Rd = np.asarray(R, dtype=float)
+    if not np.allclose(Rd, np.diag(np.diag(Rd)), rtol=0, atol=0):
+        raise ParameterError("the native EKF needs a diagonal measurement covariance R")
+    return np.diag(Rd).copy()
+
+
+def _update(z, P, y, mask, h_index, r):
+    """Masked update (module docstring): ``(z_post, P_post, nis)`` as expressions."""
+    m = len(h_index)
+    nz = z.shape[0]
+    PHt = P[:, h_index]
+    HPHt = P[h_index, h_index]
+    S = ca.SX(m, m)
+    for i in range(m):
+        for j in range(m):
+            if i == j:
+                S[i, i] = mask[i] * mask[i] * (HPHt[i, i] + r[i]) + (1 - mask[i])
+            else:
+                S[i, j] = mask[i] * mask[j] * HPHt[i, j]
+    B = PHt * ca.repmat(mask.T, nz, 1)  # columns of missing readings are zero
+    U = ca.chol(S)  # S = U' U
+    Wt = _forward(U, B.T)  # W = B U^-1, as W' = U'^-1 B'
+    K = _backward(U, Wt).T  # K = B S^-1 = W U'^-1
+    innov = mask * (y - z[h_index])
+    z_post = z + ca.mtimes(K, innov)
+    # Joseph form with the optimal gain: (I-KH) P (I-KH)' + K R K' = P - K S K' = P - W W'
+    P_post = P - ca.mtimes(Wt.T, Wt)
+    v = _forward(U, innov)
+    return z_post, P_post, ca.dot(v, v)
+
+
+# --------------------------------------------------------------------------- the parts
+def ekf_predict(model, step_sx: ca.Function, Q: np.ndarray, name: str) -> ca.Function:
+    """``(z, P, u, p) -> (z_next, P_next)`` with ``P`` as its lower triangle.
+
+    ``step_sx`` is :func:`augmented_step_function`; ``Q`` the process-noise covariance
+    per sample.  The prediction of the mill EKF does not depend on time (the excitation
+    is switched off inside it); a model that does is refused, since the generated step
+    carries no clock.
+    """
+    nz = step_sx.size1_in(0)
+    z = ca.SX.sym("z", nz)
+    u = ca.SX.sym("u", step_sx.size1_in(1))
+    p = ca.SX.sym("p", step_sx.size1_in(2))
+    t = ca.SX.sym("t")
+    z_next, F = step_sx(z, u, p, t)
+    if ca.depends_on(ca.vertcat(z_next, ca.vec(F)), t):
+        raise ParameterError(f"the EKF prediction of preset {model.mill.name} depends on time; export needs a "
+                             "time-invariant prediction")
+    Pl, P = _sym_lower("P", nz)
+    z_next, Pn = _predict(step_sx, z, P, u, p, 0.0, Q)
+    return ca.Function(name, [z, Pl, u, p], [z_next, _lower(Pn)], ["z", "P", "u", "p"], ["z_next", "P_next"])
+
+
+def ekf_mean(step_sx: ca.Function, name: str) -> ca.Function:
+    """``(z, u, p) -> z_next``: the mean-only prediction (forward prediction through a measurement delay)."""
+    z = ca.SX.sym("z", step_sx.size1_in(0))
+    u = ca.SX.sym("u", step_sx.size1_in(1))
+    p = ca.SX.sym("p", step_sx.size1_in(2))
+    z_next, _ = step_sx(z, u, p, 0.0)
+    return ca.Function(name, [z, u, p], [z_next], ["z", "u", "p"], ["z_next"])
+
+
+def ekf_gate(h_index, R: np.ndarray, nz: int, name: str) -> ca.Function:
+    """``(z, P, y, y2) -> (innov, scale)``: innovation ``y - z[h]`` and the gate's scale per reading.
+
+    The scale is the innovation variance ``P_hh + R_hh`` or, when larger, ``y2``, the running
+    mean square of the reading's accepted innovations; the chi-square gate of
+    :class:`~vibctl.estimation.MillEKF` compares ``innov**2`` with ``gate * scale``."""
+    h_index = [int(i) for i in h_index]
+    r = np.diag(np.asarray(R, dtype=float))
+    z = ca.SX.sym("z", nz)
+    Pl, P = _sym_lower("P", nz)
+    y = ca.SX.sym("y", len(h_index))
+    y2 = ca.SX.sym("y2", len(h_index))
+    s = ca.vertcat(*[P[i, i] + r[k] for k, i in enumerate(h_index)])
+    return ca.Function(name, [z, Pl, y, y2], [y - z[h_index], ca.fmax(s, y2)], ["z", "P", "y", "y2"],
+                       ["innov", "scale"])
+
+
+def ekf_update(h_index, R: np.ndarray, nz: int, name: str) -> ca.Function:
+    """``(z, P, y, mask) -> (z_post, P_post, nis)``: update for readings ``y = z[h_index] + v``.
+
+    ``R`` is the (diagonal) measurement covariance; ``mask[i]`` is 1 for a reading
+    present, 0 for a missing one (its ``y[i]`` must be finite, e.g. 0).  ``P`` in and
+    out as its lower triangle; ``P_post = P - W W'`` equals the Joseph form of
+    :class:`~vibctl.estimation.DriveEKF` for the optimal gain (module docstring).
+    """
+    h_index = [int(i) for i in h_index]
+    r = _diagonal_r(R)
+    z = ca.SX.sym("z", nz)
+    Pl, P = _sym_lower("P", nz)
+    y = ca.SX.sym("y", len(h_index))
+    mask = ca.SX.sym("mask", len(h_index))
+    z_post, P_post, nis = _update(z, P, y, mask, h_index, r)
+    return ca.Function(name, [z, Pl, y, mask], [z_post, _lower(P_post), nis],
+                       ["z", "P", "y", "mask"], ["z_post", "P_post", "nis"])
+
+
+def load_feedforward_function(model, x_ref: np.ndarray, name: str, automation_on: bool | None = None) -> ca.Function:
+    """``p -> T_ff``: the set-up load-torque feedforward per stand (N m) of
+    :func:`vibctl.automation.load_feedforward` with the same arguments: the model's
+    ``S.setup_feedforward`` output (speed-loop flag from ``p``, or forced by
+    ``automation_on``), or, for a model without that output, the ``torque_ref`` output
+    with the speed loop opened, the speed integrators at zero and no input."""
+    p = ca.SX.sym("p", model.np_)
+    x = np.array(x_ref, dtype=float).copy()
+    i_sl = model.schedule_index("speed_loop")
+    direct = f"{model.stands[0]}.setup_feedforward" in model.output_names
+    sl = p[i_sl] if automation_on is None else ca.SX(1.0 if automation_on else 0.0)
+    if direct:
+        rows = [model.output_index(f"{s}.setup_feedforward") for s in model.stands]
+    else:
+        sl = ca.SX(0.0)
+        for s in model.stands:
+            x[model.index(f"{s}.speed_int")] = 0.0
+        rows = [model.output_index(f"{s}.torque_ref") for s in model.stands]
+    p_used = ca.vertcat(*[sl if i == i_sl else p[i] for i in range(model.np_)])
+    y = model.y(ca.DM(x), ca.DM.zeros(model.nu), p_used, 0.0)
+    return ca.Function(name, [p], [y[rows]], ["p"], ["T_ff"])
+
+
+# --------------------------------------------------------------------------- one whole sample
+class SampleLayout:
+    """Where the parts of the filter state live in the state vector of :func:`ekf_sample`.
+
+    The state vector ``s`` holds, in this order: ``z`` (nz), ``P`` (lower triangle,
+    ``nz (nz + 1) / 2``), the queue of held inputs ``U`` (``nu x (delay + 1)``,
+    column-major: one column per slot), their schedules ``Pq`` (``np x (delay + 1)``),
+    their start times ``Tq`` (``delay + 1``), and per reading the last finite value
+    ``y_last``, the count of bit-for-bit repeats ``same``, the gate's rejection streak
+    ``streak`` and the running mean square of accepted innovations ``y2``.
+    ``flags`` (input) are ``[predict, active_0..active_D, new_0..new_D]``; ``info``
+    (output) is ``[fine, rejected, nis, accepted]``.
+
+    Parameters
+    ----------
+    nz, nu, np_, ny : sizes of the augmented state, input, schedule and readings.
+    delay : measurement delay in samples (``D``).
+
+    Attributes
+    ----------
+    slices : dict name -> ``slice`` into ``s``; ``size`` the length of ``s``;
+    n_flags : length of ``flags``.
+    """
+
+    def __init__(self, nz: int, nu: int, np_: int, ny: int, delay: int):
+        self.nz, self.nu, self.np_, self.ny, self.delay = int(nz), int(nu), int(np_), int(ny), int(delay)
+        q = self.delay + 1
+        sizes = [("z", nz), ("P", nz * (nz + 1) // 2), ("U", nu * q), ("Pq", np_ * q), ("Tq", q),
+                 ("y_last", ny), ("same", ny), ("streak", ny), ("y2", ny)]
+        self.slices, k = {}, 0
+        for nm, n in sizes:
+            self.slices[nm] = slice(k, k + int(n))
+            k += int(n)
+        self.size = k
+        self.n_flags = 1 + 2 * q
+
+    def flags(self, n_queued: int, new: bool) -> np.ndarray:
+        """``flags`` for ``n_queued`` held intervals after this sample's new one (``new``) is queued."""
+        D = self.delay
+        f = np.zeros(self.n_flags)
+        predict = n_queued > D
+        f[0] = float(predict)
+        for k in range(D + 1):
+            f[1 + k] = float((k >= int(predict)) and k < n_queued)  # forward-prediction slots
+        if new:
+            f[1 + D + 1 + n_queued - 1] = 1.0
+        return f
+
+
+def ekf_sample(step_sx: ca.Function, Q: np.ndarray, h_index, R: np.ndarray, layout: SampleLayout,
+               bound: np.ndarray, zref: np.ndarray, gate: float | None, gate_reset: int,
+               stale_samples: int | None, gate_ms_rate: float, automation: dict | None = None,
+               name: str = "ekf_sample") -> ca.Function:
+    """One sample of :class:`~vibctl.estimation.MillEKF` as one function.
+
+    ``(s, y, u_new, p_new, t_new, applied, flags) -> (s_next, x_est, info)`` with the
+    state vector ``s`` of :class:`SampleLayout`:
+
+    1. the new interval (input ``u_new`` held from ``t_new``, schedule ``p_new``) enters
+       the queue slot ``flags`` name; under field conditions (``automation``) its
+       schedule's speed loop is opened and the basic automation's torque reference that
+       acted (``applied``, N m per stand) less the speed-integrator estimate and the
+       set-up feedforward is added to the torque-trim inputs;
+    2. with ``flags[0]`` the filter predicts through the oldest slot (:func:`ekf_predict`),
+       and the queue moves up by one;
+    3. a reading is used if finite, not repeated bit for bit on ``stale_samples``
+       samples, and (``gate``) its squared innovation is within ``gate`` times its scale
+       (:func:`ekf_gate`), unless rejected ``gate_reset`` times running; the running mean
+       square of accepted innovations moves by ``gate_ms_rate``;
+    4. the masked update (:func:`ekf_update`);
+    5. ``fine`` (``info[0]``): every state finite and within ``bound`` of ``zref``, every
+       variance >= 0 (else the caller restarts the filter);
+    6. ``x_est``: the posterior predicted (mean only) through the active queue slots.
+
+    Parameters
+    ----------
+    step_sx : :func:`augmented_step_function`.
+    Q, R : process and (diagonal) measurement covariance.
+    h_index : the state index of each reading.
+    layout : :class:`SampleLayout`.
+    bound, zref : the physical bounds of the estimate about ``zref`` (``inf`` allowed).
+    gate : the chi-square threshold on the normalized innovation, ``None`` for no gate.
+    gate_reset : consecutive rejections after which a reading is accepted again.
+    stale_samples : repeats that make a reading stale, ``None`` for no check.
+    gate_ms_rate : rate of the running mean square per sample.
+    automation : ``None``, or ``{"ff": p -> T_ff, "iuT": ..., "ixI": ..., "i_sl": ...}``:
+        :func:`load_feedforward_function`, the torque-trim inputs, the speed-integrator
+        states and the speed-loop schedule entry.
+    name : the function's name.
+
+    Returns
+    -------
+    casadi.Function
+    """
+    L = layout
+    nz, nu, np_, m, D = L.nz, L.nu, L.np_, L.ny, L.delay
+    q = D + 1
+    h_index = [int(i) for i in h_index]
+    r = _diagonal_r(R)
+    s = ca.SX.sym("s", L.size)
+    y = ca.SX.sym("y", m)
+    u_new = ca.SX.sym("u_new", nu)
+    p_new = ca.SX.sym("p_new", np_)
+    t_new = ca.SX.sym("t_new")
+    applied = ca.SX.sym("applied", len(automation["iuT"]) if automation else 1)
+    flags = ca.SX.sym("flags", L.n_flags)
+    sl = L.slices
+    z = s[sl["z"]]
+    P = _unpack_lower(s[sl["P"]], nz)
+    U = ca.reshape(s[sl["U"]], nu, q)
+    Pq = ca.reshape(s[sl["Pq"]], np_, q)
+    Tq = s[sl["Tq"]]
+    y_last, same, streak, y2 = s[sl["y_last"]], s[sl["same"]], s[sl["streak"]], s[sl["y2"]]
+    predict, active, new = flags[0], flags[1: 1 + q], flags[1 + q: 1 + 2 * q]
+
+    # 1. the new interval into its slot
+    u_in, p_in = u_new, p_new
+    if automation:
+        i_sl = int(automation["i_sl"])
+        p_in = ca.vertcat(*[ca.SX(0) if i == i_sl else p_new[i] for i in range(np_)])
+        delta = applied - z[[int(i) for i in automation["ixI"]]] - automation["ff"](p_in)
+        u_in = ca.SX(u_new)
+        for j, i in enumerate(automation["iuT"]):
+            u_in[int(i)] = u_new[int(i)] + delta[j]
+    cols_u, cols_p, ts = [], [], []
+    for k in range(q):
+        cols_u.append(ca.if_else(new[k], u_in, U[:, k]))
+        cols_p.append(ca.if_else(new[k], p_in, Pq[:, k]))
+        ts.append(ca.if_else(new[k], t_new, Tq[k]))
+
+    # 2. prior at the readings' time
+    zp, Pp = _predict(step_sx, z, P, cols_u[0], cols_p[0], ts[0], Q)
+    z1 = ca.if_else(predict, zp, z)
+    P1 = ca.if_else(predict, Pp, P)
+    U_next = [ca.if_else(predict, cols_u[min(k + 1, D)], cols_u[k]) for k in range(q)]
+    Pq_next = [ca.if_else(predict, cols_p[min(k + 1, D)], cols_p[k]) for k in range(q)]
+    T_next = [ca.if_else(predict, ts[min(k + 1, D)], ts[k]) for k in range(q)]
+
+    # 3. which readings are used
+    ok = ca.fabs(y) < ca.inf  # finite
+    yc = ca.if_else(ok, y, 0)
+    rejected = ca.SX(0)
+    same_next, y_last_next = same, y_last
+    if stale_samples:
+        rep = ok * (y == y_last)
+        same_next = rep * (same + 1)
+        stale = same_next >= int(stale_samples)
+        y_last_next = ca.if_else(ok, yc, y_last)
+        rejected = rejected + ca.sum1(stale)
+        ok = ok * (1 - stale)
+    streak_next, y2_next = streak, y2
+    if gate is not None:
+        any_ok = ca.sum1(ok) > 0
+        innov = yc - z1[h_index]
+        scale = ca.fmax(ca.vertcat(*[P1[i, i] + r[k] for k, i in enumerate(h_index)]), y2)
+        e2 = innov * innov
+        bad = ok * (1 - (e2 <= float(gate) * scale))
+        lost = bad * (streak + 1 >= int(gate_reset))
+        st = bad * (1 - lost) * (streak + 1)
+        bad = bad * (1 - lost)
+        acc = ok * (1 - bad)
+        y2n = ca.if_else(acc, y2 + float(gate_ms_rate) * (e2 - y2), y2)
+        streak_next = ca.if_else(any_ok, st, streak)
+        y2_next = ca.if_else(any_ok, y2n, y2)
+        rejected = rejected + ca.sum1(bad)
+        ok = ok * (1 - bad)
+
+    # 4. the update
+    z2, P2, nis = _update(z1, P1, yc, ok, h_index, r)
+
+    # 5. within the physical bounds (a NaN fails every comparison)
+    b = np.where(np.isfinite(bound), np.asarray(bound, dtype=float), 1e300)
+    fine = ca.SX(1)
+    for i in range(nz):
+        fine = fine * (ca.fabs(z2[i] - float(zref[i])) <= float(b[i]))
+    for i in range(nz):
+        fine = fine * (P2[i, i] >= 0)
+
+    # 6. forward prediction (mean only) through the active slots
+    zf = z2
+    for k in range(q):
+        zk, _ = step_sx(zf, cols_u[k], cols_p[k], ts[k])
+        zf = ca.if_else(active[k], zk, zf)
+
+    s_next = ca.vertcat(z2, _lower(P2), ca.vertcat(*U_next), ca.vertcat(*Pq_next), ca.vertcat(*T_next),
+                        y_last_next, same_next, streak_next, y2_next)
+    info = ca.vertcat(fine, rejected, nis, ca.sum1(ok))
+    return ca.Function(name, [s, y, u_new, p_new, t_new, applied, flags], [s_next, zf, info],
+                       ["s", "y", "u_new", "p_new", "t_new", "applied", "flags"], ["s_next", "x_est", "info"])
