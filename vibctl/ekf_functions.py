@@ -181,7 +181,7 @@ def _backward(U, Y):
 def _diagonal_r(R) -> np.ndarray:
     Rd = np.asarray(R, dtype=float)
     if not np.allclose(Rd, np.diag(np.diag(Rd)), rtol=0, atol=0):
-        raise ParameterError("the native EKF needs a diagonal measurement covariance R")
+        raise ParameterError("export needs a diagonal measurement covariance R")
     return np.diag(Rd).copy()
 
 
@@ -303,15 +303,24 @@ def load_feedforward_function(model, x_ref: np.ndarray, name: str, automation_on
 
 # --------------------------------------------------------------------------- one whole sample
 class SampleLayout:
-    """Where the parts of the filter state live in the state vector of :func:`ekf_sample`.
+    """Where the parts of the filter state and of the design data live in :func:`ekf_sample`.
 
     The state vector ``s`` holds, in this order: ``z`` (nz), ``P`` (lower triangle,
     ``nz (nz + 1) / 2``), the queue of held inputs ``U`` (``nu x (delay + 1)``,
     column-major: one column per slot), their schedules ``Pq`` (``np x (delay + 1)``),
     their start times ``Tq`` (``delay + 1``), and per reading the last finite value
     ``y_last``, the count of bit-for-bit repeats ``same``, the gate's rejection streak
-    ``streak`` and the running mean square of accepted innovations ``y2``.
-    ``flags`` (input) are ``[predict, active_0..active_D, new_0..new_D]``; ``info``
+    ``streak`` and the running mean square of accepted innovations ``y2``.  The queue
+    holds the ``n`` most recent intervals in its last ``n`` slots, the newest last.
+
+    The design data ``params`` are the process-noise variances ``q`` (diagonal of
+    ``Q``, nz), the measurement-noise variances ``r`` (diagonal of ``R``, ny), the
+    bounds ``bound`` and their centre ``zref`` (nz each; ``1e300`` for no bound), and
+    the scalars ``gate`` (threshold of the squared normalized innovation), ``gate_reset``,
+    ``stale_samples`` and ``gate_ms_rate``: inputs, not constants, so that one compiled
+    function serves every tuning and sensor set.
+
+    ``flags`` (input) are ``[new, predict, active_1..active_D]`` (:meth:`flags`); ``info``
     (output) is ``[fine, rejected, nis, accepted]``.
 
     Parameters
@@ -321,71 +330,95 @@ class SampleLayout:
 
     Attributes
     ----------
-    slices : dict name -> ``slice`` into ``s``; ``size`` the length of ``s``;
-    n_flags : length of ``flags``.
+    slices, param_slices : dict name -> ``slice`` into ``s`` and ``params``;
+    size, n_params, n_flags : lengths of ``s``, ``params`` and ``flags``.
     """
 
     def __init__(self, nz: int, nu: int, np_: int, ny: int, delay: int):
         self.nz, self.nu, self.np_, self.ny, self.delay = int(nz), int(nu), int(np_), int(ny), int(delay)
         q = self.delay + 1
-        sizes = [("z", nz), ("P", nz * (nz + 1) // 2), ("U", nu * q), ("Pq", np_ * q), ("Tq", q),
-                 ("y_last", ny), ("same", ny), ("streak", ny), ("y2", ny)]
-        self.slices, k = {}, 0
+        self.slices, self.size = self._slices([("z", nz), ("P", nz * (nz + 1) // 2), ("U", nu * q),
+                                               ("Pq", np_ * q), ("Tq", q), ("y_last", ny), ("same", ny),
+                                               ("streak", ny), ("y2", ny)])
+        self.param_slices, self.n_params = self._slices([("q", nz), ("r", ny), ("bound", nz), ("zref", nz),
+                                                         ("gate", 1), ("gate_reset", 1), ("stale_samples", 1),
+                                                         ("gate_ms_rate", 1)])
+        self.n_flags = 2 + self.delay
+
+    @staticmethod
+    def _slices(sizes):
+        out, k = {}, 0
         for nm, n in sizes:
-            self.slices[nm] = slice(k, k + int(n))
+            out[nm] = slice(k, k + int(n))
             k += int(n)
-        self.size = k
-        self.n_flags = 1 + 2 * q
+        return out, k
+
+    def params(self, Q, R, bound, zref, gate: float | None, gate_reset: int, stale_samples: int | None,
+               gate_ms_rate: float) -> np.ndarray:
+        """The ``params`` vector (``Q`` and ``R`` must be diagonal; ``inf`` bounds become ``1e300``)."""
+        v = np.zeros(self.n_params)
+        ps = self.param_slices
+        v[ps["q"]] = _diagonal(Q, "Q")
+        v[ps["r"]] = _diagonal(R, "R")
+        b = np.asarray(bound, dtype=float)
+        v[ps["bound"]] = np.where(np.isfinite(b), b, 1e300)
+        v[ps["zref"]] = zref
+        v[ps["gate"]] = np.inf if gate is None else float(gate)
+        v[ps["gate_reset"]] = int(gate_reset)
+        v[ps["stale_samples"]] = np.inf if not stale_samples else int(stale_samples)
+        v[ps["gate_ms_rate"]] = float(gate_ms_rate)
+        return v
 
     def flags(self, n_queued: int, new: bool) -> np.ndarray:
         """``flags`` for ``n_queued`` held intervals after this sample's new one (``new``) is queued."""
         D = self.delay
-        f = np.zeros(self.n_flags)
         predict = n_queued > D
-        f[0] = float(predict)
-        for k in range(D + 1):
-            f[1 + k] = float((k >= int(predict)) and k < n_queued)  # forward-prediction slots
-        if new:
-            f[1 + D + 1 + n_queued - 1] = 1.0
+        left = n_queued - int(predict)  # intervals between the readings' time and now
+        f = np.zeros(self.n_flags)
+        f[0], f[1] = float(new), float(predict)
+        for k in range(1, D + 1):
+            f[1 + k] = float(k >= D + 1 - left)  # forward-prediction slots
         return f
 
 
-def ekf_sample(step_sx: ca.Function, Q: np.ndarray, h_index, R: np.ndarray, layout: SampleLayout,
-               bound: np.ndarray, zref: np.ndarray, gate: float | None, gate_reset: int,
-               stale_samples: int | None, gate_ms_rate: float, automation: dict | None = None,
-               name: str = "ekf_sample") -> ca.Function:
+def _diagonal(M, what: str) -> np.ndarray:
+    M = np.asarray(M, dtype=float)
+    if M.ndim != 2 or np.any(M != np.diag(np.diag(M))):
+        raise ParameterError(f"the one-call EKF sample needs a diagonal {what}")
+    return np.diag(M).copy()
+
+
+def ekf_sample(step_sx: ca.Function, h_index, layout: SampleLayout, gate: bool = True, stale: bool = True,
+               automation: dict | None = None, name: str = "ekf_sample") -> ca.Function:
     """One sample of :class:`~vibctl.estimation.MillEKF` as one function.
 
-    ``(s, y, u_new, p_new, t_new, applied, flags) -> (s_next, x_est, info)`` with the
-    state vector ``s`` of :class:`SampleLayout`:
+    ``(s, y, u_new, p_new, t_new, applied, flags, params) -> (s_next, x_est, info)``
+    with the vectors of :class:`SampleLayout`:
 
-    1. the new interval (input ``u_new`` held from ``t_new``, schedule ``p_new``) enters
-       the queue slot ``flags`` name; under field conditions (``automation``) its
-       schedule's speed loop is opened and the basic automation's torque reference that
-       acted (``applied``, N m per stand) less the speed-integrator estimate and the
-       set-up feedforward is added to the torque-trim inputs;
-    2. with ``flags[0]`` the filter predicts through the oldest slot (:func:`ekf_predict`),
-       and the queue moves up by one;
+    1. with ``flags[0]`` the new interval (input ``u_new`` held from ``t_new``, schedule
+       ``p_new``) enters the queue as its last slot, the others move up by one; under
+       field conditions (``automation``) its schedule's speed loop is opened and the
+       basic automation's torque reference that acted (``applied``, N m per stand) less
+       the speed-integrator estimate and the set-up feedforward is added to the
+       torque-trim inputs;
+    2. with ``flags[1]`` the filter predicts through the first slot (``z = phi(z)``,
+       ``P = F P F' + Q``, as :func:`ekf_predict`);
     3. a reading is used if finite, not repeated bit for bit on ``stale_samples``
-       samples, and (``gate``) its squared innovation is within ``gate`` times its scale
-       (:func:`ekf_gate`), unless rejected ``gate_reset`` times running; the running mean
-       square of accepted innovations moves by ``gate_ms_rate``;
-    4. the masked update (:func:`ekf_update`);
+       samples (``stale``), and (``gate``) its squared innovation is within ``gate``
+       times its scale (as :func:`ekf_gate`), unless rejected ``gate_reset`` times
+       running; the running mean square of accepted innovations moves by ``gate_ms_rate``;
+    4. the masked update (as :func:`ekf_update`);
     5. ``fine`` (``info[0]``): every state finite and within ``bound`` of ``zref``, every
        variance >= 0 (else the caller restarts the filter);
-    6. ``x_est``: the posterior predicted (mean only) through the active queue slots.
+    6. ``x_est``: the posterior predicted (mean only) through the queue slots ``1..D``
+       that ``flags[2:]`` mark active.
 
     Parameters
     ----------
     step_sx : :func:`augmented_step_function`.
-    Q, R : process and (diagonal) measurement covariance.
     h_index : the state index of each reading.
     layout : :class:`SampleLayout`.
-    bound, zref : the physical bounds of the estimate about ``zref`` (``inf`` allowed).
-    gate : the chi-square threshold on the normalized innovation, ``None`` for no gate.
-    gate_reset : consecutive rejections after which a reading is accepted again.
-    stale_samples : repeats that make a reading stale, ``None`` for no check.
-    gate_ms_rate : rate of the running mean square per sample.
+    gate, stale : with the innovation gate / the stale-reading check.
     automation : ``None``, or ``{"ff": p -> T_ff, "iuT": ..., "ixI": ..., "i_sl": ...}``:
         :func:`load_feedforward_function`, the torque-trim inputs, the speed-integrator
         states and the speed-loop schedule entry.
@@ -399,7 +432,6 @@ def ekf_sample(step_sx: ca.Function, Q: np.ndarray, h_index, R: np.ndarray, layo
     nz, nu, np_, m, D = L.nz, L.nu, L.np_, L.ny, L.delay
     q = D + 1
     h_index = [int(i) for i in h_index]
-    r = _diagonal_r(R)
     s = ca.SX.sym("s", L.size)
     y = ca.SX.sym("y", m)
     u_new = ca.SX.sym("u_new", nu)
@@ -407,16 +439,19 @@ def ekf_sample(step_sx: ca.Function, Q: np.ndarray, h_index, R: np.ndarray, layo
     t_new = ca.SX.sym("t_new")
     applied = ca.SX.sym("applied", len(automation["iuT"]) if automation else 1)
     flags = ca.SX.sym("flags", L.n_flags)
-    sl = L.slices
+    par = ca.SX.sym("params", L.n_params)
+    sl, ps = L.slices, L.param_slices
     z = s[sl["z"]]
     P = _unpack_lower(s[sl["P"]], nz)
     U = ca.reshape(s[sl["U"]], nu, q)
     Pq = ca.reshape(s[sl["Pq"]], np_, q)
     Tq = s[sl["Tq"]]
     y_last, same, streak, y2 = s[sl["y_last"]], s[sl["same"]], s[sl["streak"]], s[sl["y2"]]
-    predict, active, new = flags[0], flags[1: 1 + q], flags[1 + q: 1 + 2 * q]
+    new, predict, active = flags[0], flags[1], flags[2:]
+    qd, r, bound, zref = par[ps["q"]], par[ps["r"]], par[ps["bound"]], par[ps["zref"]]
+    g, g_reset, n_stale, rate = (par[ps[k]][0] for k in ("gate", "gate_reset", "stale_samples", "gate_ms_rate"))
 
-    # 1. the new interval into its slot
+    # 1. the new interval into the queue
     u_in, p_in = u_new, p_new
     if automation:
         i_sl = int(automation["i_sl"])
@@ -427,44 +462,40 @@ def ekf_sample(step_sx: ca.Function, Q: np.ndarray, h_index, R: np.ndarray, layo
             u_in[int(i)] = u_new[int(i)] + delta[j]
     cols_u, cols_p, ts = [], [], []
     for k in range(q):
-        cols_u.append(ca.if_else(new[k], u_in, U[:, k]))
-        cols_p.append(ca.if_else(new[k], p_in, Pq[:, k]))
-        ts.append(ca.if_else(new[k], t_new, Tq[k]))
+        last = k == D
+        cols_u.append(ca.if_else(new, u_in if last else U[:, k + 1], U[:, k]))
+        cols_p.append(ca.if_else(new, p_in if last else Pq[:, k + 1], Pq[:, k]))
+        ts.append(ca.if_else(new, t_new if last else Tq[k + 1], Tq[k]))
 
     # 2. prior at the readings' time
-    zp, Pp = _predict(step_sx, z, P, cols_u[0], cols_p[0], ts[0], Q)
-    z1 = ca.if_else(predict, zp, z)
-    P1 = ca.if_else(predict, Pp, P)
-    U_next = [ca.if_else(predict, cols_u[min(k + 1, D)], cols_u[k]) for k in range(q)]
-    Pq_next = [ca.if_else(predict, cols_p[min(k + 1, D)], cols_p[k]) for k in range(q)]
-    T_next = [ca.if_else(predict, ts[min(k + 1, D)], ts[k]) for k in range(q)]
+    z_next, F = step_sx(z, cols_u[0], cols_p[0], ts[0])
+    F = ca.sparsify(F)  # structural zeros of the Jacobian cost nothing below
+    z1 = ca.if_else(predict, z_next, z)
+    P1 = ca.if_else(predict, ca.mtimes([F, P, F.T]) + ca.diag(qd), P)
 
     # 3. which readings are used
     ok = ca.fabs(y) < ca.inf  # finite
     yc = ca.if_else(ok, y, 0)
     rejected = ca.SX(0)
     same_next, y_last_next = same, y_last
-    if stale_samples:
-        rep = ok * (y == y_last)
-        same_next = rep * (same + 1)
-        stale = same_next >= int(stale_samples)
+    if stale:
+        same_next = ok * (y == y_last) * (same + 1)
+        is_stale = same_next >= n_stale
         y_last_next = ca.if_else(ok, yc, y_last)
-        rejected = rejected + ca.sum1(stale)
-        ok = ok * (1 - stale)
+        rejected = rejected + ca.sum1(is_stale)
+        ok = ok * (1 - is_stale)
     streak_next, y2_next = streak, y2
-    if gate is not None:
+    if gate:
         any_ok = ca.sum1(ok) > 0
         innov = yc - z1[h_index]
         scale = ca.fmax(ca.vertcat(*[P1[i, i] + r[k] for k, i in enumerate(h_index)]), y2)
         e2 = innov * innov
-        bad = ok * (1 - (e2 <= float(gate) * scale))
-        lost = bad * (streak + 1 >= int(gate_reset))
-        st = bad * (1 - lost) * (streak + 1)
+        bad = ok * (1 - (e2 <= g * scale))
+        lost = bad * (streak + 1 >= g_reset)  # rejected gate_reset times running: a real change
         bad = bad * (1 - lost)
         acc = ok * (1 - bad)
-        y2n = ca.if_else(acc, y2 + float(gate_ms_rate) * (e2 - y2), y2)
-        streak_next = ca.if_else(any_ok, st, streak)
-        y2_next = ca.if_else(any_ok, y2n, y2)
+        streak_next = ca.if_else(any_ok, bad * (streak + 1), streak)
+        y2_next = ca.if_else(any_ok, ca.if_else(acc, y2 + rate * (e2 - y2), y2), y2)
         rejected = rejected + ca.sum1(bad)
         ok = ok * (1 - bad)
 
@@ -472,21 +503,21 @@ def ekf_sample(step_sx: ca.Function, Q: np.ndarray, h_index, R: np.ndarray, layo
     z2, P2, nis = _update(z1, P1, yc, ok, h_index, r)
 
     # 5. within the physical bounds (a NaN fails every comparison)
-    b = np.where(np.isfinite(bound), np.asarray(bound, dtype=float), 1e300)
     fine = ca.SX(1)
     for i in range(nz):
-        fine = fine * (ca.fabs(z2[i] - float(zref[i])) <= float(b[i]))
-    for i in range(nz):
-        fine = fine * (P2[i, i] >= 0)
+        fine = fine * (ca.fabs(z2[i] - zref[i]) <= bound[i]) * (P2[i, i] >= 0)
 
     # 6. forward prediction (mean only) through the active slots
     zf = z2
-    for k in range(q):
+    for k in range(1, q):
         zk, _ = step_sx(zf, cols_u[k], cols_p[k], ts[k])
-        zf = ca.if_else(active[k], zk, zf)
+        zf = ca.if_else(active[k - 1], zk, zf)
 
-    s_next = ca.vertcat(z2, _lower(P2), ca.vertcat(*U_next), ca.vertcat(*Pq_next), ca.vertcat(*T_next),
+    s_next = ca.vertcat(z2, _lower(P2), ca.vertcat(*cols_u), ca.vertcat(*cols_p), ca.vertcat(*ts),
                         y_last_next, same_next, streak_next, y2_next)
     info = ca.vertcat(fine, rejected, nis, ca.sum1(ok))
-    return ca.Function(name, [s, y, u_new, p_new, t_new, applied, flags], [s_next, zf, info],
-                       ["s", "y", "u_new", "p_new", "t_new", "applied", "flags"], ["s_next", "x_est", "info"])
+    ins = [s, y, u_new, p_new, t_new, applied, flags, par]
+    f = ca.Function(name, ins, [s_next, zf, info])
+    # common subexpressions merged (the same operations, fewer of them: results unchanged)
+    return ca.Function(name, ins, f.call(ins), ["s", "y", "u_new", "p_new", "t_new", "applied", "flags", "params"],
+                       ["s_next", "x_est", "info"], {"cse": True})

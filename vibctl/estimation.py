@@ -772,26 +772,34 @@ class MillEKF:
         nz = self.nx + self.ns
         h_index = [int(np.argmax(r)) for r in ekf.H]
         layout = SampleLayout(nz, model.nu, model.np_, len(self.y_names), self.delay)
-        zref = self._ref(None)
+        try:
+            params = layout.params(ekf.Q, ekf.R, self._bound, self._ref(None), self._gate, self.gate_reset,
+                                   self.stale_samples, GATE_MS_RATE)
+        except ParameterError:  # a full Q or R: the reference path
+            return None
         auto = self._auto is not None
-        key = ("ekf_sample", self.dt, self.n_sub, self.delay, tuple(h_index), ekf.Q.tobytes(), ekf.R.tobytes(),
-               self._bound.tobytes(), zref.tobytes(), self._gate if self.gate_alpha is not None else None,
-               self.gate_reset, self.stale_samples, auto)
+        # the compiled function depends on the model, the sample time and the structure only
+        key = ("ekf_sample", self.dt, self.n_sub, self.delay, tuple(h_index), self.gate_alpha is not None,
+               bool(self.stale_samples), auto,
+               # the set-up feedforward reads the state only in models without a setup_feedforward output
+               tuple(self._trim.x) if auto and f"{model.stands[0]}.setup_feedforward" not in model.output_names
+               else None)
         cache = model._cache
         if key not in cache:
             automation = None
             if auto:
                 automation = {"ff": load_feedforward_function(model, self._trim.x, "mill_ekf_ffwd"),
                               "iuT": self._iuT, "ixI": self._ixI, "i_sl": self._i_sl}
-            f = ekf_sample(augmented_step_function(model, self.dt, self.n_sub), ekf.Q, h_index, ekf.R, layout,
-                           self._bound, zref, self._gate if self.gate_alpha is not None else None, self.gate_reset,
-                           self.stale_samples, GATE_MS_RATE, automation, name="mill_ekf_sample")
+            f = ekf_sample(augmented_step_function(model, self.dt, self.n_sub), h_index, layout,
+                           gate=self.gate_alpha is not None, stale=bool(self.stale_samples), automation=automation,
+                           name="mill_ekf_sample")
             lib = native_library(f, native_flags(), codegen_options={"casadi_int": "long long int"})
             cache[key] = (f, lib)
         f, lib = cache[key]
         if lib is None:  # no compiler, unwritable cache: the reference path
             return None
         nat = _NativeSample(f, lib, layout)
+        nat.params[:] = params
         st = nat.cur
         sl = layout.slices
         nq = layout.delay + 1
@@ -1009,8 +1017,8 @@ class _NativeSample:
     Two :class:`~vibctl.native.NativeFunction` views of the one library read the state
     from one buffer and write it into the other, alternately: no copy of the state per
     sample.  ``cur`` is the buffer holding the current state; the sample's inputs
-    (``y``, ``u``, ``p``, ``t``, ``applied``, ``flags``) and outputs (``x_est``,
-    ``info``) are shared.
+    (``y``, ``u``, ``p``, ``t``, ``applied``, ``flags``, ``params``) and outputs
+    (``x_est``, ``info``) are shared.
     """
 
     def __init__(self, f: ca.Function, lib, layout: SampleLayout):
@@ -1019,9 +1027,9 @@ class _NativeSample:
         self.layout = layout
         self._fa, self._fb = NativeFunction(f, lib), NativeFunction(f, lib)
         self._s = (np.zeros(layout.size), np.zeros(layout.size))
-        self.y, self.u, self.p, self.t, self.applied, self.flags = self._fa.inputs[1:]
+        self.y, self.u, self.p, self.t, self.applied, self.flags, self.params = self._fa.inputs[1:]
         self.x_est, self.info = self._fa.outputs[1:]
-        for i, buf in enumerate((self.y, self.u, self.p, self.t, self.applied, self.flags), start=1):
+        for i, buf in enumerate((self.y, self.u, self.p, self.t, self.applied, self.flags, self.params), start=1):
             self._fb.set_input(i, buf)
         for i, buf in enumerate((self.x_est, self.info), start=1):
             self._fb.set_output(i, buf)
