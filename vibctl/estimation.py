@@ -597,6 +597,18 @@ class MillEKF:
     configuration under field conditions) with the initial covariance, and is
     counted (``estimator_restarts``).
 
+    **One native call per sample.** Under field conditions the whole sample (the queue
+    of held inputs through the delay, prediction with the exact Jacobian and covariance,
+    stale check, gate, masked update, bound check and forward prediction) is
+    :func:`vibctl.ekf_functions.ekf_sample`, compiled once per model structure (the
+    tuning, ``R``, bounds and gate are its data) and called through ``ctypes``; Python
+    keeps the queue count and the restart.  The update there is ``P - W W'`` with a
+    Cholesky factor of ``S`` (the Joseph form for the optimal gain, symmetric by
+    construction), the C export's arithmetic; the reference path (``native=False``:
+    :class:`DriveEKF`, numpy) agrees to rounding (``tests/test_estimation_native.py``).
+    ``x``, ``P`` and ``nis`` read the native state; ``ekf`` then holds ``H``, ``Q``,
+    ``R`` and the initial values, ``F`` is not formed.
+
     Parameters
     ----------
     tuning : :class:`EKFTuning` (process noise, initial covariance).
@@ -617,6 +629,10 @@ class MillEKF:
         samples is a frozen sensor and left out (counted as rejected; integer >= 1, ``None``
         off).  Noisy readings never repeat exactly; a noise-free encoder at an exactly
         constant count rate would, and should set ``None``.
+    native : run each sample as one compiled call (``True``), on the reference path
+        (``False``), or ``None`` (default): compiled under field conditions
+        (``ctx.conditions == "field"``), reference otherwise.  Without a native library
+        (no C compiler, an unwritable cache, a full ``Q`` or ``R``) the reference path runs.
 
     Attributes
     ----------

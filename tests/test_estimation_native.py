@@ -1,0 +1,150 @@
+"""The field EKF's one-call native sample (vibctl.ekf_functions.ekf_sample) against the reference path.
+
+Under field conditions :class:`MillEKF` runs one compiled call per sample; the reference path
+(``native=False``: the filterpy-based :class:`DriveEKF`, numpy gate and queue) is the same filter
+written the textbook way.  Both get the same recorded readings here, so any difference is the
+arithmetic's (Cholesky update ``P - W W'`` against the Joseph form with an inverse, fused
+multiply-adds in the native code).
+"""
+import dataclasses
+import os
+import stat
+
+import numpy as np
+import pytest
+
+from vibctl.codegen import have_compiler
+from vibctl.controllers import SpeedPI
+from vibctl.estimation import MillEKF
+from vibctl.model import build_model
+from vibctl.params import ParameterError
+from vibctl.presets import load_preset
+from vibctl.registry import make_controller
+from vibctl.scenarios import get_scenario
+from vibctl.simulate import simulate
+
+needs_cc = pytest.mark.skipif(not have_compiler(), reason="no C compiler: the native sample cannot be built")
+
+
+class _Recorder:
+    """Wraps an estimator; records what the simulator hands it (and the automation's torque that acted)."""
+
+    def __init__(self, inner):
+        self.inner, self.name, self.calls = inner, inner.name, []
+
+    def reset(self, ctx, y_names):
+        self.ctx, self.y_names = ctx, tuple(y_names)
+        return self.inner.reset(ctx, y_names)
+
+    def update(self, y, u, p, t):
+        auto = self.ctx.automation
+        self.calls.append((np.array(y), np.array(u), np.array(p), float(t),
+                           None if auto is None else np.array(auto.applied, dtype=float)))
+        return self.inner.update(y, u, p, t)
+
+    def stats(self):
+        return self.inner.stats()
+
+
+class _Applied:
+    """Stands in for the basic automation in a replay: only ``applied`` is read by the filter."""
+
+    applied = None
+
+
+FAULTS = ["spike:F3.omega_M@4.3=1000", "dropout:F3.motor_torque@4.4+0.05", "stuck:F2.omega_M@4.9+0.1"]
+
+
+@pytest.fixture(scope="module")
+def field_record(mill_model):
+    c, e = make_controller("lqr-drive+ekf")
+    rec = _Recorder(e)
+    simulate(mill_model, get_scenario("tail-out"), c, estimator=rec, seed=0, conditions="field", faults=FAULTS,
+             duration=1.6)
+    return rec
+
+
+@needs_cc
+def test_native_sample_agrees_with_the_reference_path(mill_model, field_record):
+    rec = field_record
+    auto = _Applied()
+    ctx = dataclasses.replace(rec.ctx, automation=auto)
+    nat, ref = make_controller("lqr-drive+ekf")[1], make_controller("lqr-drive+ekf")[1]
+    nat.native, ref.native = True, False
+    nat.reset(ctx, rec.y_names)
+    ref.reset(ctx, rec.y_names)
+    assert nat.is_native and not ref.is_native
+    nx = mill_model.nx
+    # scale of the augmented state: the model's state scale, the bound's torque unit for d
+    scale = np.concatenate([mill_model.state_scale, nat._bound[nx:] / 3.0])
+    calls = list(rec.calls)
+    # a persistent 1000 rad/s error on every speed reading for 8 samples: gated gate_reset = 5 times,
+    # then accepted as a real change; the estimate leaves its bounds and the filter restarts
+    iw = [i for i, n in enumerate(rec.y_names) if n.endswith("omega_M")]
+    k0 = 1100
+    for k in range(k0, k0 + 8):
+        y = calls[k][0].copy()
+        y[iw] += 1000.0
+        calls[k] = (y,) + calls[k][1:]
+    worst_z = worst_x = worst_P = 0.0
+    for y, u, p, t, applied in calls:
+        auto.applied = applied
+        xa, da = nat.update(y, u, p, t)
+        xb, db = ref.update(y, u, p, t)
+        assert nat.stats() == ref.stats()
+        worst_x = max(worst_x, float(np.max(np.abs(np.r_[xa, da] - np.r_[xb, db]) / scale)))
+        worst_z = max(worst_z, float(np.max(np.abs(nat.x - ref.x)[:, 0] / scale)))
+        Pb = ref.P
+        sd = np.sqrt(np.diag(Pb))
+        worst_P = max(worst_P, float(np.max(np.abs(nat.P - Pb) / np.outer(sd, sd))))
+    st = nat.stats()
+    # every fault was seen: the spike and the stuck encoder are rejected, the forced error restarts
+    assert st["rejected_measurements"] >= 1 + 100 and st["estimator_restarts"] >= 1
+    # rounding only: measured 1.2e-9 of the state scale (at the restart) and 4e-13 of the
+    # standard deviations (covariance); 1e-7 leaves room for other compilers, while a slip
+    # (the forward prediction through the delay left out) shows at 9 state scales
+    assert worst_z <= 1e-7 and worst_x <= 1e-7
+    assert worst_P <= 1e-7
+    assert np.isnan(nat.nis) == np.isnan(ref.nis)
+
+
+@needs_cc
+def test_native_sample_checks_its_inputs(mill_model, field_record):
+    est = make_controller("lqr-drive+ekf")[1]
+    est.reset(dataclasses.replace(field_record.ctx, automation=_Applied()), field_record.y_names)
+    y, u, p, t, _ = field_record.calls[0]
+    assert est.is_native
+    with pytest.raises(ParameterError, match="readings"):
+        est.update(y[:-1], u, p, t)
+    with pytest.raises(ParameterError, match="p has shape"):
+        est.update(y, u, p[:-1], t)
+    with pytest.raises(ParameterError, match="native"):
+        MillEKF(native="yes")
+
+
+def _field_run_without_native(monkeypatch):
+    model = build_model(load_preset("csp-f3"))  # a fresh model: nothing compiled cached in it
+    est = MillEKF()
+    r = simulate(model, get_scenario("steady"), SpeedPI(), estimator=est, conditions="field", duration=0.1)
+    return est, r
+
+
+def test_no_compiler_falls_back_to_the_reference_path(monkeypatch):
+    monkeypatch.setenv("VIBCTL_NO_CODEGEN", "1")
+    est, r = _field_run_without_native(monkeypatch)
+    assert not est.is_native
+    assert r.status == "ok" and np.all(np.isfinite(r["F3.shaft_torque_est"]))
+
+
+@pytest.mark.skipif(os.name != "posix" or os.geteuid() == 0, reason="needs a folder the user cannot write")
+def test_unwritable_cache_falls_back_to_the_reference_path(monkeypatch, tmp_path):
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    ro.chmod(stat.S_IRUSR | stat.S_IXUSR)
+    monkeypatch.setenv("VIBCTL_CACHE", str(ro))
+    try:
+        est, r = _field_run_without_native(monkeypatch)
+    finally:
+        ro.chmod(stat.S_IRWXU)
+    assert not est.is_native
+    assert r.status == "ok" and np.all(np.isfinite(r["F3.shaft_torque_est"]))
