@@ -147,35 +147,49 @@ def lower_index(n: int) -> np.ndarray:
     return np.array([i + n * j for j in range(n) for i in range(j, n)], dtype=int)
 
 
-def _predict(step_sx: ca.Function, z, P, u, p, t, Q):
-    """Prior mean and covariance ``(phi(z), F P F' + Q)`` as expressions (full ``P``)."""
+def _covariance_lower(F, P, q_lower) -> ca.SX:
+    """Lower triangle (column-major) of ``F P F' + Q`` for a sparse ``F``; ``q_lower`` is ``Q``'s.
+
+    With ``G = F P``, entry ``(i, j)`` is ``F[i, :] G[j, :]'`` or, equal by the symmetry of
+    ``P``, ``F[j, :] G[i, :]'``: each entry is summed over the sparser of the two rows of
+    ``F`` (on ``csp-f2-f4`` 4.0k multiply-adds for the triangle instead of 6.0k).
+    """
+    n = F.shape[0]
+    G = ca.mtimes(F, P)
+    sp = F.sparsity()
+    cols = [[] for _ in range(n)]
+    for k, (i, j) in enumerate(zip(sp.row(), sp.get_col())):
+        cols[i].append((j, F.nz[k]))
+    out = []
+    k = 0
+    for j in range(n):
+        for i in range(j, n):
+            a, b = (i, j) if len(cols[i]) <= len(cols[j]) else (j, i)
+            acc = q_lower[k]
+            for c, f in cols[a]:
+                acc = acc + f * G[b, c]
+            out.append(acc)
+            k += 1
+    return ca.vertcat(*out)
+
+
+def _predict(step_sx: ca.Function, z, P, u, p, t, q_lower):
+    """Prior mean and covariance ``(phi(z), lower(F P F' + Q))`` as expressions."""
     z_next, F = step_sx(z, u, p, t)
     F = ca.sparsify(F)  # structural zeros of the Jacobian cost nothing below
-    return z_next, ca.mtimes([F, P, F.T]) + ca.DM(Q)
+    return z_next, _covariance_lower(F, P, q_lower)
 
 
-def _forward(U, B):
-    """``U'^-1 B`` for upper-triangular ``U`` (forward substitution)."""
+def _forward(U, B, inv_diag=None):
+    """``U'^-1 B`` for upper-triangular ``U`` (forward substitution; ``inv_diag``: ``1 / U_ii``)."""
     n = U.shape[0]
     Y = ca.SX(n, B.shape[1])
     for i in range(n):
         acc = B[i, :]
         for k in range(i):
             acc = acc - U[k, i] * Y[k, :]
-        Y[i, :] = acc / U[i, i]
+        Y[i, :] = acc / U[i, i] if inv_diag is None else acc * inv_diag[i]
     return Y
-
-
-def _backward(U, Y):
-    """``U^-1 Y`` for upper-triangular ``U`` (back substitution)."""
-    n = U.shape[0]
-    X = ca.SX(n, Y.shape[1])
-    for i in reversed(range(n)):
-        acc = Y[i, :]
-        for k in range(i + 1, n):
-            acc = acc - U[i, k] * X[k, :]
-        X[i, :] = acc / U[i, i]
-    return X
 
 
 def _diagonal_r(R) -> np.ndarray:
@@ -200,13 +214,14 @@ def _update(z, P, y, mask, h_index, r):
                 S[i, j] = mask[i] * mask[j] * HPHt[i, j]
     B = PHt * ca.repmat(mask.T, nz, 1)  # columns of missing readings are zero
     U = ca.chol(S)  # S = U' U
-    Wt = _forward(U, B.T)  # W = B U^-1, as W' = U'^-1 B'
-    K = _backward(U, Wt).T  # K = B S^-1 = W U'^-1
+    inv_diag = [1.0 / U[i, i] for i in range(m)]
+    Wt = _forward(U, B.T, inv_diag)  # W = B U^-1, as W' = U'^-1 B'
     innov = mask * (y - z[h_index])
-    z_post = z + ca.mtimes(K, innov)
+    v = _forward(U, innov, inv_diag)  # U'^-1 innov
+    # the gain K = B S^-1 = W U'^-1, so K innov = W v
+    z_post = z + ca.mtimes(Wt.T, v)
     # Joseph form with the optimal gain: (I-KH) P (I-KH)' + K R K' = P - K S K' = P - W W'
     P_post = P - ca.mtimes(Wt.T, Wt)
-    v = _forward(U, innov)
     return z_post, P_post, ca.dot(v, v)
 
 
@@ -229,8 +244,9 @@ def ekf_predict(model, step_sx: ca.Function, Q: np.ndarray, name: str) -> ca.Fun
         raise ParameterError(f"the EKF prediction of preset {model.mill.name} depends on time; export needs a "
                              "time-invariant prediction")
     Pl, P = _sym_lower("P", nz)
-    z_next, Pn = _predict(step_sx, z, P, u, p, 0.0, Q)
-    return ca.Function(name, [z, Pl, u, p], [z_next, _lower(Pn)], ["z", "P", "u", "p"], ["z_next", "P_next"])
+    Qd = np.asarray(Q, dtype=float)
+    z_next, Pn = _predict(step_sx, z, P, u, p, 0.0, Qd.ravel(order="F")[lower_index(nz)].tolist())
+    return ca.Function(name, [z, Pl, u, p], [z_next, Pn], ["z", "P", "u", "p"], ["z_next", "P_next"], {"cse": True})
 
 
 def ekf_mean(step_sx: ca.Function, name: str) -> ca.Function:
@@ -239,7 +255,7 @@ def ekf_mean(step_sx: ca.Function, name: str) -> ca.Function:
     u = ca.SX.sym("u", step_sx.size1_in(1))
     p = ca.SX.sym("p", step_sx.size1_in(2))
     z_next, _ = step_sx(z, u, p, 0.0)
-    return ca.Function(name, [z, u, p], [z_next], ["z", "u", "p"], ["z_next"])
+    return ca.Function(name, [z, u, p], [z_next], ["z", "u", "p"], ["z_next"], {"cse": True})
 
 
 def ekf_gate(h_index, R: np.ndarray, nz: int, name: str) -> ca.Function:
@@ -275,7 +291,7 @@ def ekf_update(h_index, R: np.ndarray, nz: int, name: str) -> ca.Function:
     mask = ca.SX.sym("mask", len(h_index))
     z_post, P_post, nis = _update(z, P, y, mask, h_index, r)
     return ca.Function(name, [z, Pl, y, mask], [z_post, _lower(P_post), nis],
-                       ["z", "P", "y", "mask"], ["z_post", "P_post", "nis"])
+                       ["z", "P", "y", "mask"], ["z_post", "P_post", "nis"], {"cse": True})
 
 
 def load_feedforward_function(model, x_ref: np.ndarray, name: str, automation_on: bool | None = None) -> ca.Function:
@@ -468,10 +484,10 @@ def ekf_sample(step_sx: ca.Function, h_index, layout: SampleLayout, gate: bool =
         ts.append(ca.if_else(new, t_new if last else Tq[k + 1], Tq[k]))
 
     # 2. prior at the readings' time
-    z_next, F = step_sx(z, cols_u[0], cols_p[0], ts[0])
-    F = ca.sparsify(F)  # structural zeros of the Jacobian cost nothing below
+    q_lower = [qd[i] if i == j else 0.0 for j in range(nz) for i in range(j, nz)]
+    z_next, Pn = _predict(step_sx, z, P, cols_u[0], cols_p[0], ts[0], q_lower)
     z1 = ca.if_else(predict, z_next, z)
-    P1 = ca.if_else(predict, ca.mtimes([F, P, F.T]) + ca.diag(qd), P)
+    P1 = _unpack_lower(ca.if_else(predict, Pn, s[sl["P"]]), nz)
 
     # 3. which readings are used
     ok = ca.fabs(y) < ca.inf  # finite

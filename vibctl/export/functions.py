@@ -98,4 +98,4 @@ def lqr_law(sz: LawSizes, a_ref: float, state_scale: np.ndarray, name: str, comp
     names = ["x", "ref", "c", "w", "d", "u_off", "moving", "M", "Bc", "lo", "hi", "ffL", "ffH", "ffW", "Kw", "has_ff",
              "Sd", "delay", "Sel", "ref_target", "u_off_target"]
     return ca.Function(name, ins, [u, ref_new, c_new, w_new, uo_new, moving_new, saturated], names,
-                       ["u", "ref_next", "c_next", "w_next", "u_off_next", "moving_next", "saturated"])
+                       ["u", "ref_next", "c_next", "w_next", "u_off_next", "moving_next", "saturated"], {"cse": True})
