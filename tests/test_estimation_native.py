@@ -3,7 +3,7 @@
 Under field conditions :class:`MillEKF` runs one compiled call per sample; the reference path
 (``native=False``: the filterpy-based :class:`DriveEKF`, numpy gate and queue) is the same filter
 written the textbook way.  Both get the same recorded readings here, so any difference is the
-arithmetic's (Cholesky update ``P - W W'`` against the Joseph form with an inverse, fused
+arithmetic's (sequential scalar updates against the Joseph form with an inverse, fused
 multiply-adds in the native code).
 """
 import dataclasses

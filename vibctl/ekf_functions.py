@@ -11,11 +11,11 @@ filter state: every function maps inputs to outputs.
 * :func:`ekf_mean` -- the mean-only prediction (forward prediction through a delay);
 * :func:`ekf_gate` -- innovations and the gate's scale per reading;
 * :func:`ekf_update` -- the measurement update with a 0/1 mask for missing readings
-  (a missing reading's row of ``S`` becomes a unit row, its gain column exactly zero:
-  the reduced update).  ``S = U' U`` by Cholesky and, with ``W = P H' U^-1``,
-  ``K = W U'^-1`` and ``P+ = P - W W'``: the Joseph form ``(I-KH) P (I-KH)' + K R K'``
-  for the optimal gain, symmetric by construction, at a fifth of the operations (the
-  two differ by rounding only);
+  (a missing reading's gain is exactly zero: the reduced update).  The readings are
+  independent (diagonal ``R``), so it is the sequence of scalar updates
+  ``P -= c c' / s`` (``c = P h_i'``, ``s = c_i + r_i``): the Joseph form
+  ``(I-KH) P (I-KH)' + K R K'`` for the optimal gain, symmetric by construction (one
+  triangle), at a small fraction of its operations (the two differ by rounding only);
 * :func:`load_feedforward_function` -- the set-up load-torque feedforward of
   :func:`vibctl.automation.load_feedforward` (the prediction's torque reference under
   field conditions);
@@ -200,18 +200,6 @@ def _predict(step_sx: ca.Function, z, P, u, p, t, q_lower):
     return z_next, _covariance_lower(F, P, q_lower)
 
 
-def _forward(U, B, inv_diag=None):
-    """``U'^-1 B`` for upper-triangular ``U`` (forward substitution; ``inv_diag``: ``1 / U_ii``)."""
-    n = U.shape[0]
-    Y = ca.SX(n, B.shape[1])
-    for i in range(n):
-        acc = B[i, :]
-        for k in range(i):
-            acc = acc - U[k, i] * Y[k, :]
-        Y[i, :] = acc / U[i, i] if inv_diag is None else acc * inv_diag[i]
-    return Y
-
-
 def _diagonal_r(R) -> np.ndarray:
     Rd = np.asarray(R, dtype=float)
     if not np.allclose(Rd, np.diag(np.diag(Rd)), rtol=0, atol=0):
@@ -220,29 +208,37 @@ def _diagonal_r(R) -> np.ndarray:
 
 
 def _update(z, P, y, mask, h_index, r):
-    """Masked update (module docstring): ``(z_post, P_post, nis)`` as expressions."""
-    m = len(h_index)
+    """Masked update (module docstring): ``(z_post, P_post, nis)`` as expressions.
+
+    The readings are independent (diagonal ``R``), so the update is the sequence of
+    scalar updates, one per reading: with ``c = P h_i'`` and ``s = c_i + r_i``,
+    ``z += c (y_i - z_i) / s``, ``P -= c c' / s`` (the Joseph form for the optimal gain,
+    the lower triangle only), ``nis += (y_i - z_i)^2 / s``; equal to the batch update
+    with ``S = H P H' + R`` up to rounding, at 3/4 of its operations.  A missing reading
+    (``mask`` 0) has a zero gain.
+    """
     nz = z.shape[0]
-    PHt = P[:, h_index]
-    HPHt = P[h_index, h_index]
-    S = ca.SX(m, m)
-    for i in range(m):
-        for j in range(m):
-            if i == j:
-                S[i, i] = mask[i] * mask[i] * (HPHt[i, i] + r[i]) + (1 - mask[i])
-            else:
-                S[i, j] = mask[i] * mask[j] * HPHt[i, j]
-    B = PHt * ca.repmat(mask.T, nz, 1)  # columns of missing readings are zero
-    U = ca.chol(S)  # S = U' U
-    inv_diag = [1.0 / U[i, i] for i in range(m)]
-    Wt = _forward(U, B.T, inv_diag)  # W = B U^-1, as W' = U'^-1 B'
-    innov = mask * (y - z[h_index])
-    v = _forward(U, innov, inv_diag)  # U'^-1 innov
-    # the gain K = B S^-1 = W U'^-1, so K innov = W v
-    z_post = z + ca.mtimes(Wt.T, v)
-    # Joseph form with the optimal gain: (I-KH) P (I-KH)' + K R K' = P - K S K' = P - W W'
-    P_post = P - ca.mtimes(Wt.T, Wt)
-    return z_post, P_post, ca.dot(v, v)
+    L = [[P[i, j] for j in range(i + 1)] for i in range(nz)]  # lower triangle, L[i][j] with i >= j
+
+    def col(h):
+        return [L[i][h] if i >= h else L[h][i] for i in range(nz)]
+
+    zs = [z[i] for i in range(nz)]
+    nis = ca.SX(0)
+    for k, h in enumerate(h_index):
+        c = col(h)
+        inv_s = 1.0 / (c[h] + r[k])
+        e = mask[k] * (y[k] - zs[h])
+        g = [mask[k] * inv_s * ci for ci in c]  # gain
+        zs = [zs[i] + g[i] * e for i in range(nz)]
+        L = [[L[i][j] - g[i] * c[j] for j in range(i + 1)] for i in range(nz)]
+        nis = nis + e * e * inv_s
+    Pn = ca.SX(nz, nz)
+    for i in range(nz):
+        for j in range(i + 1):
+            Pn[i, j] = L[i][j]
+            Pn[j, i] = L[i][j]
+    return ca.vertcat(*zs), Pn, nis
 
 
 # --------------------------------------------------------------------------- the parts

@@ -602,9 +602,9 @@ class MillEKF:
     stale check, gate, masked update, bound check and forward prediction) is
     :func:`vibctl.ekf_functions.ekf_sample`, compiled once per model structure (the
     tuning, ``R``, bounds and gate are its data) and called through ``ctypes``; Python
-    keeps the queue count and the restart.  The update there is ``P - W W'`` with a
-    Cholesky factor of ``S`` (the Joseph form for the optimal gain, symmetric by
-    construction), the C export's arithmetic; the reference path (``native=False``:
+    keeps the queue count and the restart.  The update there is the sequence of scalar
+    updates of the independent readings (the Joseph form for the optimal gain, one
+    triangle), the C export's arithmetic; the reference path (``native=False``:
     :class:`DriveEKF`, numpy) agrees to rounding (``tests/test_estimation_native.py``).
     ``x``, ``P`` and ``nis`` read the native state; ``ekf`` then holds ``H``, ``Q``,
     ``R`` and the initial values, ``F`` is not formed.

@@ -6,8 +6,8 @@ with unchanged names and signatures:
 
 * :func:`ekf_predict` -- the EKF prior ``z = phi(z, u, p)``, ``P = F P F' + Q`` on
   :func:`vibctl.ekf_functions.augmented_step_function` (exact Jacobian);
-* :func:`ekf_update` -- the masked measurement update (Cholesky of ``S``, ``P+ = P - W W'``:
-  the Joseph form for the optimal gain, symmetric by construction);
+* :func:`ekf_update` -- the masked measurement update (sequential scalar updates of the
+  independent readings: the Joseph form for the optimal gain, symmetric by construction);
 * :func:`ekf_gate`, :func:`ekf_mean`, :func:`load_feedforward_function`;
 * :func:`ekf_sample` -- one whole sample of the filter (queue through the measurement
   delay, prediction, stale check, gate, update, bound check, forward prediction).
