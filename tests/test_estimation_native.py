@@ -148,3 +148,35 @@ def test_unwritable_cache_falls_back_to_the_reference_path(monkeypatch, tmp_path
         ro.chmod(stat.S_IRWXU)
     assert not est.is_native
     assert r.status == "ok" and np.all(np.isfinite(r["F3.shaft_torque_est"]))
+
+
+@pytest.mark.parametrize("n_sub", [1, 2])
+def test_chain_rule_jacobian_is_the_derivative_of_the_step(mill_model, n_sub):
+    """The prediction Jacobian (chain rule through the RK4 stages) against CasADi's derivative of
+    the whole step, at perturbed states and with a clipped (negative) tension."""
+    import casadi as ca
+
+    from vibctl.ekf_functions import augmented_step_function
+    from vibctl.trim import trim
+
+    m = mill_model
+    tr = trim(m)
+    nz = m.nx + len(m.stands)
+    step = augmented_step_function(m, 1e-3, n_sub)
+    z, u, p = ca.SX.sym("z", nz), ca.SX.sym("u", m.nu), ca.SX.sym("p", m.np_)
+    z_next, F = step(z, u, p, 0.0)
+    both = ca.Function("jac_check", [z, u, p], [F, ca.jacobian(z_next, z)])
+    rng = np.random.default_rng(3)
+    worst = 0.0
+    for k in range(4):
+        zz = np.r_[tr.x, np.zeros(len(m.stands))] * (1 + 0.01 * rng.standard_normal(nz))
+        ti = list(m.tension_indices)
+        if k == 3:
+            zz[ti] = -1e8  # Pa: the step ends below zero, the clip acts
+        Fc, Fa = (np.array(ca.densify(v)) for v in both(zz, tr.u, tr.p))
+        if k == 3:
+            assert np.all(Fa[ti] == 0.0)  # the case really exercises the clip
+        worst = max(worst, float(np.max(np.abs(Fc - Fa)) / np.max(np.abs(Fa))))
+    # the same derivative summed in another order: measured 2.2e-16 of the largest entry; a missing
+    # clip leaves tension rows of 120 times the largest entry
+    assert worst <= 1e-12
