@@ -1,10 +1,10 @@
-"""The field EKF's one-call native sample (vibctl.ekf_functions.ekf_sample) against the reference path.
+"""The field EKF's one-call sample (vibctl.ekf_functions.ekf_sample): compiled, interpreted, reference.
 
-Under field conditions :class:`MillEKF` runs one compiled call per sample; the reference path
-(``native=False``: the filterpy-based :class:`DriveEKF`, numpy gate and queue) is the same filter
-written the textbook way.  Both get the same recorded readings here, so any difference is the
-arithmetic's (sequential scalar updates against the Joseph form with an inverse, fused
-multiply-adds in the native code).
+Under field conditions :class:`MillEKF` runs one compiled call per sample; without a compiler
+CasADi's virtual machine evaluates the same function; the reference path (``native=False``: the
+filterpy-based :class:`DriveEKF`, numpy gate and queue) is the same filter written the textbook
+way.  All get the same recorded readings here: compiled and interpreted must agree bit for bit,
+the reference to rounding (sequential scalar updates against the Joseph form with an inverse).
 """
 import dataclasses
 import os
@@ -122,6 +122,32 @@ def test_native_sample_checks_its_inputs(mill_model, field_record):
         MillEKF(native="yes")
 
 
+@needs_cc
+def test_compiled_and_interpreted_sample_agree_bit_for_bit(field_record):
+    """The library is built without fused multiply-adds: it computes what CasADi's virtual machine
+    computes (the path without a compiler), so runs with and without compiled code agree."""
+    from vibctl.estimation import _NativeSample
+
+    rec = field_record
+    auto = _Applied()
+    ctx = dataclasses.replace(rec.ctx, automation=auto)
+    a, b = make_controller("lqr-drive+ekf")[1], make_controller("lqr-drive+ekf")[1]
+    a.reset(ctx, rec.y_names)
+    b.reset(ctx, rec.y_names)
+    assert a.is_compiled
+    st, par = b._nat.cur.copy(), b._nat.params.copy()
+    b._nat = _NativeSample(b._nat._fa.f, None, b._nat.layout)  # the same function, no library
+    b._nat.cur[:], b._nat.params[:] = st, par
+    assert b.is_native and not b.is_compiled
+    for y, u, p, t, applied in rec.calls[:700]:  # through the spike (4.3 s) and the dropout (4.4 s)
+        auto.applied = applied
+        xa, da = a.update(y, u, p, t)
+        xb, db = b.update(y, u, p, t)
+        assert np.array_equal(np.r_[xa, da], np.r_[xb, db])
+        assert np.array_equal(a._nat.cur, b._nat.cur, equal_nan=True)
+    assert a.stats() == b.stats() and a.stats()["rejected_measurements"] >= 1
+
+
 def _field_run_without_native(monkeypatch):
     model = build_model(load_preset("csp-f3"))  # a fresh model: nothing compiled cached in it
     est = MillEKF()
@@ -129,15 +155,15 @@ def _field_run_without_native(monkeypatch):
     return est, r
 
 
-def test_no_compiler_falls_back_to_the_reference_path(monkeypatch):
+def test_no_compiler_runs_the_sample_interpreted(monkeypatch):
     monkeypatch.setenv("VIBCTL_NO_CODEGEN", "1")
     est, r = _field_run_without_native(monkeypatch)
-    assert not est.is_native
+    assert est.is_native and not est.is_compiled
     assert r.status == "ok" and np.all(np.isfinite(r["F3.shaft_torque_est"]))
 
 
 @pytest.mark.skipif(os.name != "posix" or os.geteuid() == 0, reason="needs a folder the user cannot write")
-def test_unwritable_cache_falls_back_to_the_reference_path(monkeypatch, tmp_path):
+def test_unwritable_cache_runs_the_sample_interpreted(monkeypatch, tmp_path):
     ro = tmp_path / "ro"
     ro.mkdir()
     ro.chmod(stat.S_IRUSR | stat.S_IXUSR)
@@ -146,7 +172,7 @@ def test_unwritable_cache_falls_back_to_the_reference_path(monkeypatch, tmp_path
         est, r = _field_run_without_native(monkeypatch)
     finally:
         ro.chmod(stat.S_IRWXU)
-    assert not est.is_native
+    assert est.is_native and not est.is_compiled
     assert r.status == "ok" and np.all(np.isfinite(r["F3.shaft_torque_est"]))
 
 

@@ -601,8 +601,9 @@ class MillEKF:
     of held inputs through the delay, prediction with the exact Jacobian and covariance,
     stale check, gate, masked update, bound check and forward prediction) is
     :func:`vibctl.ekf_functions.ekf_sample`, compiled once per model structure (the
-    tuning, ``R``, bounds and gate are its data) and called through ``ctypes``; Python
-    keeps the queue count and the restart.  The update there is the sequence of scalar
+    tuning, ``R``, bounds and gate are its data; no fused multiply-adds, so that it
+    computes what CasADi's virtual machine computes, the fallback without a compiler)
+    and called through ``ctypes``; Python keeps the queue count and the restart.  The update there is the sequence of scalar
     updates of the independent readings (the Joseph form for the optimal gain, one
     triangle), the C export's arithmetic; the reference path (``native=False``:
     :class:`DriveEKF`, numpy) agrees to rounding (``tests/test_estimation_native.py``).
@@ -632,7 +633,9 @@ class MillEKF:
     native : run each sample as one compiled call (``True``), on the reference path
         (``False``), or ``None`` (default): compiled under field conditions
         (``ctx.conditions == "field"``), reference otherwise.  Without a native library
-        (no C compiler, an unwritable cache, a full ``Q`` or ``R``) the reference path runs.
+        (no C compiler, an unwritable cache) CasADi's virtual machine evaluates the same
+        function, with the same result bit for bit; a full ``Q`` or ``R`` takes the
+        reference path.
 
     Attributes
     ----------
@@ -719,8 +722,13 @@ class MillEKF:
 
     @property
     def is_native(self) -> bool:
-        """Whether :meth:`update` runs the compiled one-call sample (else the reference path)."""
+        """Whether :meth:`update` runs the one-call sample (else the reference path)."""
         return self._nat is not None
+
+    @property
+    def is_compiled(self) -> bool:
+        """Whether that sample runs as native code (else CasADi's virtual machine evaluates it)."""
+        return self._nat is not None and self._nat.compiled
 
     def reset(self, ctx: Context, y_names) -> None:
         """Build the filter for ``ctx.model`` at ``ctx.dt`` and start it at the trim (or ``x0``)."""
@@ -809,12 +817,13 @@ class MillEKF:
             f = ekf_sample(augmented_step_function(model, self.dt, self.n_sub), h_index, layout,
                            gate=self.gate_alpha is not None, stale=bool(self.stale_samples), automation=automation,
                            name="mill_ekf_sample")
-            lib = native_library(f, native_flags(), codegen_options={"casadi_int": "long long int"})
+            # no contraction into fused multiply-adds: the library computes what CasADi's virtual
+            # machine computes, bit for bit, so runs with and without compiled code agree
+            lib = native_library(f, native_flags() + ("-ffp-contract=off",),
+                                 codegen_options={"casadi_int": "long long int"})
             cache[key] = (f, lib)
         f, lib = cache[key]
-        if lib is None:  # no compiler, unwritable cache: the reference path
-            return None
-        nat = _NativeSample(f, lib, layout)
+        nat = _NativeSample(f, lib, layout)  # lib None (no compiler, unwritable cache): CasADi's VM
         nat.params[:] = params
         st = nat.cur
         sl = layout.slices
@@ -1055,6 +1064,7 @@ class _NativeSample:
         self._fb.set_output(0, self._s[0])
         self._k = 0
         self.cur = self._s[0]
+        self.compiled = self._fa.native
 
     def state(self, name: str) -> np.ndarray:
         """View of a part of the current state (:class:`SampleLayout` names)."""
