@@ -137,15 +137,7 @@ class ShootingOCP:
         up = Du * zh[nz:]
         u = Du * v[:nu]
         s = v[nu:] if ns else ca.SX(0, 1)
-        h = self.dt / self.n_sub
-        xk = z
-        for _ in range(self.n_sub):  # classic RK4, input and parameters held over the sample
-            k1 = pm.f(xk, u, th)
-            k2 = pm.f(xk + 0.5 * h * k1, u, th)
-            k3 = pm.f(xk + 0.5 * h * k2, u, th)
-            k4 = pm.f(xk + h * k3, u, th)
-            xk = xk + (h / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4)
-        zh_next = ca.vertcat((xk - ca.DM(self.z_off)) / Dz, v[:nu])
+        zh_next = self._rk4(z, u, v, th, self.dt)
         self.F = ca.Function("ocp_F", [zh, v, th], [zh_next], ["zh", "v", "theta"], ["zh_next"])
         r = pm.residual(z, u, up, th, zeq)
         c = pm.constraint(z, u, th)
@@ -205,6 +197,30 @@ class ShootingOCP:
         self.stage_qp = ca.Function("ocp_stage_qp", [zh, v, zh1, th, zeq], [blk])
         self.L = int(blk.numel())
 
+    def _rk4(self, z, u, v, th, dt):
+        """Scaled augmented state after ``dt`` s from ``z`` (SI) with ``u`` held: ``n_sub`` classic RK4 steps."""
+        h = dt / self.n_sub
+        xk = z
+        for _ in range(self.n_sub):  # input and parameters held over the step
+            k1 = self.pm.f(xk, u, th)
+            k2 = self.pm.f(xk + 0.5 * h * k1, u, th)
+            k3 = self.pm.f(xk + 0.5 * h * k2, u, th)
+            k4 = self.pm.f(xk + h * k3, u, th)
+            xk = xk + (h / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4)
+        return ca.vertcat((xk - ca.DM(self.z_off)) / ca.DM(self.Dz), v[:self.pm.nu])
+
+    def step_function(self, dt: float) -> ca.Function:
+        """``(zh, v, theta) -> zh_next`` as :attr:`F`, over ``dt`` s instead of the shooting interval."""
+        if not (np.isfinite(dt) and 1e-5 <= dt <= 1.0):
+            raise ParameterError(f"dt={dt!r} s out of range; valid [1e-5, 1] s")
+        zh = ca.SX.sym("zh", self.nzh)
+        v = ca.SX.sym("v", self.nv)
+        th = ca.SX.sym("theta", self.pm.ntheta)
+        z = ca.DM(self.z_off) + ca.DM(self.Dz) * zh[:self.pm.nz]
+        u = ca.DM(self.Du) * v[:self.pm.nu]
+        return ca.Function("ocp_F_step", [zh, v, th], [self._rk4(z, u, v, th, float(dt))], ["zh", "v", "theta"],
+                           ["zh_next"])
+
     def lqr(self, theta: np.ndarray, z_eq: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """LQR of the stage cost linearized at the equilibrium ``z_eq`` under ``theta``.
 
@@ -248,9 +264,14 @@ class ShootingOCP:
         self.off_cost = self.off_w + self.n_w
         # Riccati blocks of the equality-constrained QP for a guessed active set (see :func:`.qp.riccati_active_set`)
         nzh, nu = self.nzh, self.pm.nu
+        ns = self.soft.size
+        # the guess per stage: [bound (nu), rate (nu), soft row (ns)], -1 lower / +1 upper / 0 inactive
+        self.n_act = 2 * nu + ns
         self.ric_sizes = {"K": nu * nzh, "kf": nu, "bh": nzh, "P1": nzh * nzh, "p1": nzh, "act": nu}
         # act: +1 where a fixed input's objective gradient must be <= 0 (upper bound/rate active),
         # -1 where it must be >= 0 (lower), 0 for free inputs
+        if ns:  # slacks ds = Mz dzh + Mu du + m ("Ms" = [Mz, Mu, m]) and the soft-row guess ("as")
+            self.ric_sizes.update({"Ms": ns * (nzh + nu + 1), "as": ns})
         self.L_ric = sum(self.ric_sizes.values())
         self.off_ric = self.off_cost + 1
         self.n_data = self.off_ric + N * self.L_ric
@@ -260,7 +281,8 @@ class ShootingOCP:
         W = ca.MX.sym("w", self.n_w)
         th = ca.MX.sym("theta", self.pm.ntheta)
         sh = ca.MX.sym("shift")
-        act = ca.MX.sym("act", N * 2 * nu)
+        na = self.n_act
+        act = ca.MX.sym("act", N * na)
         Sv = ca.MX.sym("S", nzh * nzh)
         # shift: drop the first stage, extend by simulating the last state with the last input
         Wm = ca.reshape(W[: N * nw], nw, N)
@@ -288,9 +310,9 @@ class ShootingOCP:
         QN = 2 * S + 1e-9 * ca.DM.eye(nzh)
         qN = 2 * S @ (zN - zeq_s)
         cost = ca.sum2(blocks[self.L - 1, :]) + ca.bilin(S, zN - zeq_s, zN - zeq_s)
-        act_s = ca.vertcat(act[2 * nu:], act[(N - 1) * 2 * nu:])
+        act_s = ca.vertcat(act[na:], act[(N - 1) * na:])
         act_b = sh * act_s + (1 - sh) * act
-        ric = riccati_active_set(self, blocks, QN, qN, ca.reshape(act_b, 2 * nu, N))
+        ric = riccati_active_set(self, blocks, QN, qN, ca.reshape(act_b, na, N))
         data = ca.vertcat(ca.vec(blocks), ca.vec(QN), qN, Wb, cost, ca.vec(ric))
         self.prep = ca.Function("nmpc_prep", [W, th, sh, act, Sv], [data], ["w", "theta", "shift", "active", "S"],
                                 ["qp_data"])
@@ -375,6 +397,6 @@ class ShootingOCP:
 
     def cost(self, w: np.ndarray, theta: np.ndarray, S: np.ndarray) -> float:
         """OCP objective at ``w`` (scaled) with terminal weight ``S``."""
-        out = self.prep(w, theta, 0.0, np.zeros(self.N * 2 * self.pm.nu), np.asarray(S, float).ravel(order="F"))
+        out = self.prep(w, theta, 0.0, np.zeros(self.N * self.n_act), np.asarray(S, float).ravel(order="F"))
         return float(np.asarray(out).ravel()[self.off_cost])
 
