@@ -235,6 +235,11 @@ def test_nmpc_export_qp_path_matches_python(f3_model, tmp_path, monkeypatch):
     import vibctl.registry as registry
 
     monkeypatch.setitem(registry.NMPC_EKF_OPTIONS, "qp_corrections", 0)
+    # the input-rate scale this mirror check was measured at (1e5 N m; the default is 1.25e5): with
+    # 285 qrqp solves in 0.5 s, qrqp itself fails on one sample at 1.2e5-1.25e5, in C and in Python
+    # (a property of the solver, not of the export; the default design's own check is the test above)
+    monkeypatch.setitem(registry.NMPC_EKF_OPTIONS, "weights",
+                        dict(registry.NMPC_EKF_OPTIONS["weights"], input_rate=(1.0, 1e5)))
     export_controller(f3_model, "nmpc-drive+ekf", tmp_path, scenario="tail-out", conditions="field")
     doc = check_export(tmp_path, f3_model, scenario="tail-out", seed=0, conditions="field", duration=0.5,
                        rounding_floor=False)

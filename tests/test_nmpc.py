@@ -467,8 +467,9 @@ def test_nmpc_drive_ekf_strip_modulus_mismatch(mill_model):
 
     With the input-rate cost of scale 7e3 N m the NMPC on the EKF's estimate drove the
     speed-tension mode of this plant into a limit cycle that slackened the strip (0.935 of pi,
-    ``strip_slack``); at 1e5 N m, measured seed 0: 0.171, ``ok`` (x1.5: 0.444, ``ok``, in
-    benchmarks/bench_nmpc_field.py).  The bound is the 0.2 target, 0.5 of pi, with ``ok``: a
+    ``strip_slack``); at 1e5 N m the oscillation still grew after the event and the strip went
+    slack at 5.73 s with the native EKF; at 1.25e5 N m, measured seed 0: 0.165, ``ok``, the
+    oscillation levelling off (x1.5: 0.438, ``ok``, in benchmarks/bench_nmpc_field.py).  The bound is the 0.2 target, 0.5 of pi, with ``ok``: a
     limit cycle shows as slack and a ratio near 1, far outside it.
     """
     from vibctl.registry import make_controller

@@ -55,18 +55,23 @@ LQR_EKF_OPTIONS = {"q": 2.0, "feedforward_lead": 11, "input_filter_hz": 26.0}
 # costly: at scale 7e3 N m the slow trim let the speed-tension mode of a plant whose strip
 # modulus differs from the design's (both gaps' E_s x0.5 / x1.5) settle into a limit cycle that
 # slackened the strip (0.935 / 0.445 of pi, strip_slack); scale 1e5 gives 0.171 / 0.444, ok
-# (2e4: 0.463 slack / 0.437; 5e4: 0.320 slack / 0.452; 2e5: 0.161 / 0.479).  A lighter
+# (2e4: 0.463 slack / 0.437; 5e4: 0.320 slack / 0.452; 2e5: 0.164 / 0.465), but on E_s x0.5 the
+# F3-F4 tension oscillation still grows after the event at 1e5 (half peak-to-peak 0.24 -> 0.94e7 Pa
+# over 1 s; with the native EKF's rounding the strip goes slack at 5.73 s); at 1.25e5 it levels off
+# (0.68 -> 0.41e7 Pa): 0.165 / 0.438, ok (1.5e5: 0.167 / 0.456, but HPIPM on 7-10 samples of the
+# nominal run, one of which the C export's qrqp solves differently).  A lighter
 # twist-rate weight; the tooth-line states of the disturbance model advanced by 10 samples
 # against the lag of the EKF's random-walk load-torque estimate; the neighbouring tensions
 # predicted with a soft floor at 30 % of their set points (without it, at 1e5: x1.5 goes slack
 # at 0.347, x0.5 0.153 ok).
 # Measured under field conditions, csp-f2-f4 tail-out, F3 after the event / pi on the same plant,
-# seed 0: 0.052 on the design plant (0.047 at 7e3; benchmarks/bench_nmpc_field.py, with the
-# mismatched plants).
-# Up to 10 active-set corrections of the fast path: on the nominal tail-out run no sample needs
-# more than 6 (0: 56 %, 1: 29 %, 2: 10 %, 3-6: 5 %), so HPIPM's interior point (2.5-3.5 ms here) is
-# not needed; with 3, 17 samples went to it.
-NMPC_EKF_OPTIONS = {"weights": {"input_rate": (1.0, 1e5), "twist_rate": (1.0, 0.01)}, "line_lead": 10.0,
+# seed 0: 0.054 on the design plant (0.052 at 1e5, 0.047 at 7e3; benchmarks/bench_nmpc_field.py,
+# with the mismatched plants: all ok, at most 0.085 outside the E_s cases).
+# Up to 10 active-set corrections of the fast path: at 1e5 on the nominal tail-out run no sample
+# needed more than 6 (0: 56 %, 1: 29 %, 2: 10 %, 3-6: 5 %; with 3, 17 samples went to HPIPM's
+# interior point, 2.5-3.5 ms here); at 1.25e5, 2-13 of 2000 samples need HPIPM on the nominal and
+# the F3 mismatched plants.
+NMPC_EKF_OPTIONS = {"weights": {"input_rate": (1.0, 1.25e5), "twist_rate": (1.0, 0.01)}, "line_lead": 10.0,
                     "tension_floor": 0.3, "qp_tol": 1e-6, "qp_corrections": 10}
 # nmpc-tension on the EKF's estimate, in real time under field conditions: the speed and looper
 # integrals held over the horizon (they move by the integral of small errors in 12 ms: at most
