@@ -62,10 +62,12 @@ def readme_text(meta: dict, model, tables, state_bytes: int | None = None) -> st
                 f"their time and predicts forward), computation delay {meta['comp_delay_steps']} sample(s) "
                 + ("(the command returned at sample k is the one for sample k+1, designed into the LQR)."
                    if meta["comp_delay_steps"] else "(the command returned at sample k acts during sample k)."))
-        gate = ("  A reading repeated bit for bit on 2 samples running (frozen sensor) or outside the innovation "
+        stale = (f"A reading repeated bit for bit on {meta['stale_samples']} samples running (frozen sensor) or "
+                 if meta.get("stale_samples") else "A reading ")
+        gate = (f"  {stale}outside the innovation "
                 "gate (chi-square, 1 dof, on the larger of the predicted innovation variance and the running mean "
-                "square of the accepted innovations) is rejected (`FALLBACK`); a channel rejected on 5 samples "
-                "running is a real change and accepted.")
+                f"square of the accepted innovations) is rejected (`FALLBACK`); a channel rejected on "
+                f"{meta.get('gate_reset', 5)} samples running is a real change and accepted.")
     else:
         cond = (f"`{meta['conditions']}`: the readings are the plant state of the sample; the command returned "
                 "at sample k acts during sample k.")
