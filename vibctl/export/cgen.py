@@ -310,20 +310,7 @@ int {cname}_init(struct_t_ *s)
   return {CN}_OK;
 }}
 
-int {cname}_reset(struct_t_ *s)
-{{
-  return {cname}_init(s);
-}}
-
-int {cname}_set_schedule(struct_t_ *s, const double *p)
-{{
-  int i;
-  for (i = 0; i < NP_; ++i)
-    if (!isfinite(p[i])) return {CN}_FAULT;
-  memcpy(s->p, p, sizeof s->p);
-  return {CN}_OK;
-}}
-
+{reset_schedule}
 int {cname}_step(struct_t_ *s, const double *y, double *u)
 {{
   int i, status = {CN}_OK;
@@ -518,8 +505,26 @@ def source_text(cname, controller, preset, version, numerics, tables, has_ekf, e
                         ncfg=len(tables.configs), debounce=tables.debounce, tables="\n".join(tab),
                         comp=int(tables.comp_delay), ekf_defs=ekf_defs,
                         cfg_rows=",\n".join(rows),
-                        init_ekf=INIT_EKF if has_ekf else "",
+                        init_ekf=INIT_EKF if has_ekf else "", reset_schedule=reset_and_schedule_c(cname, CN),
                         step_ekf=STEP_EKF.format(cname=cname, CN=CN) if has_ekf else STEP_SF)
     rt = rt.replace("struct_t_", f"{cname}_state")
     head = SOURCE_HEAD.format(cname=cname, controller=controller, preset=preset, version=version, casadi=ca.__version__)
     return head + numerics + rt
+
+
+def reset_and_schedule_c(cname: str, CN: str) -> str:
+    """C of ``NAME_reset`` (a fresh init) and ``NAME_set_schedule`` (a finite schedule vector), shared by every export."""
+    return f"""int {cname}_reset(struct_t_ *s)
+{{
+  return {cname}_init(s);
+}}
+
+int {cname}_set_schedule(struct_t_ *s, const double *p)
+{{
+  int i;
+  for (i = 0; i < NP_; ++i)
+    if (!isfinite(p[i])) return {CN}_FAULT;
+  memcpy(s->p, p, sizeof s->p);
+  return {CN}_OK;
+}}
+"""

@@ -23,6 +23,7 @@ import casadi as ca
 import numpy as np
 
 from ..params import ParameterError
+from .cgen import reset_and_schedule_c
 
 __all__ = ["NMPCDesign", "nmpc_design", "nmpc_functions", "restart_trims", "QP_NAME", "NMPC_RUNTIME"]
 
@@ -489,20 +490,7 @@ int {cname}_init(struct_t_ *s)
   return {CN}_OK;
 }}
 
-int {cname}_reset(struct_t_ *s)
-{{
-  return {cname}_init(s);
-}}
-
-int {cname}_set_schedule(struct_t_ *s, const double *p)
-{{
-  int i;
-  for (i = 0; i < NP_; ++i)
-    if (!isfinite(p[i])) return {CN}_FAULT;
-  memcpy(s->p, p, sizeof s->p);
-  return {CN}_OK;
-}}
-
+{reset_schedule}
 int {cname}_prepare(struct_t_ *s)
 {{
   if (!s->prep_due) return {CN}_OK;
@@ -639,7 +627,8 @@ def export_nmpc(model, controller: str, out, *, preset: str, scenario: str, dt: 
                              ncfg=len(trims), comp=comp, max_corr=int(ctrl.rti.max_corrections),
                              has_lines=int(design.line_obs is not None), i_d=int(ctrl._i_stand), ekf_defs=ekf_defs,
                              tables="\n".join(tab), cfg_rows=",\n".join(rows),
-                             init_ekf=INIT_EKF, step_ekf=STEP_EKF.format(cname=cname, CN=CN),
+                             init_ekf=INIT_EKF, reset_schedule=reset_and_schedule_c(cname, CN),
+                             step_ekf=STEP_EKF.format(cname=cname, CN=CN),
                              **{k: v for k, v in z.items() if k not in ("nu_plant",)}, nu_plant=model.nu)
     rt = rt.replace("struct_t_", f"{cname}_state")
     c = SOURCE_HEAD.format(cname=cname, controller=controller, preset=preset, version=__version__,
