@@ -313,6 +313,24 @@ def test_interface_and_bad_input(f3_model):
 # --------------------------------------------------------------------------------------------
 
 
+def _hpipm_and_fast_path(c, zh, theta, corrections):
+    """First input of one prepared QP solved by HPIPM (fast path off) and by the fast path with up to
+    ``corrections`` active-set corrections; both must succeed, the second on the fast path after at
+    least one correction.  Returns ``({False: u_hpipm, True: u_fast}, fast-path solver)``."""
+    from vibctl.controllers.nmpc.rti import RTISolver
+
+    u = {}
+    for k, fast in ((0, False), (corrections, True)):
+        r = RTISolver(c.ocp, iter_max=50, fast_path=fast, max_corrections=k)
+        r.set_terminal(c.S)
+        r.initialize(zh, np.zeros(c.ocp.nv), theta)
+        assert r.prepare(theta, shift=False)
+        u[fast], ok = r.feedback(zh)
+        assert ok
+    assert r._lq and r.n_corrections >= 1  # solved on the fast path, after corrections
+    return u, r
+
+
 def test_active_set_corrections_give_the_qp_solution(mill_model, mill_trim):
     """A guess corrected on the Riccati path reaches the QP's own solution (HPIPM, independent).
 
@@ -323,8 +341,6 @@ def test_active_set_corrections_give_the_qp_solution(mill_model, mill_trim):
     (measured < 1e-9 of the trim range).  From 0.2 rad/s the torque-rate path row is active
     (the guess holds it too, the input fixed on the row).
     """
-    from vibctl.controllers.nmpc.rti import RTISolver
-
     m, tr = mill_model, mill_trim
     c = NMPCDrive()
     c.reset(Context(m, tr, 1e-3))
@@ -332,20 +348,10 @@ def test_active_set_corrections_give_the_qp_solution(mill_model, mill_trim):
     x[m.index("F3.omega_L")] += 0.1
     theta = c.pm.theta(x, tr.p)
     zh = c._state(_obs(m, x, tr.p)).copy()
-    u = {}
-    for k, fast in ((0, False), (5, True)):
-        r = RTISolver(c.ocp, iter_max=50, fast_path=fast, max_corrections=k)
-        r.set_terminal(c.S)
-        r.initialize(zh, np.zeros(c.ocp.nv), theta)
-        assert r.prepare(theta, shift=False)
-        u[fast], ok = r.feedback(zh)
-        assert ok
-        if fast:
-            assert r._lq and r.n_corrections >= 1  # solved on the fast path, after corrections
+    u, r = _hpipm_and_fast_path(c, zh, theta, corrections=5)
     span = c.pm.u_ub[0] - c.pm.u_lb[0]
     assert abs(u[True][0] - u[False][0]) <= 1e-6 * span
     assert abs(u[True][0] - c._du_max[0]) <= 1e-9 * c._du_max[0]  # the first input is on its rate bound
-
 
 
 def test_fast_path_holds_the_tension_floor_with_the_slack(mill_model, mill_trim):
@@ -354,8 +360,6 @@ def test_fast_path_holds_the_tension_floor_with_the_slack(mill_model, mill_trim)
     on its floor row and passes its KKT check (measured: 2 corrections, 30 stages with the slack
     active); HPIPM on the same QP data agrees within its tolerance (1e-8; measured 6e-17 of the
     trim range, so 1e-6 of it as in the test above)."""
-    from vibctl.controllers.nmpc.rti import RTISolver
-
     m, tr = mill_model, mill_trim
     c = NMPCDrive(tension_floor=0.3)
     c.reset(Context(m, tr, 1e-3))
@@ -366,18 +370,9 @@ def test_fast_path_holds_the_tension_floor_with_the_slack(mill_model, mill_trim)
     zh = c._state(_obs(m, x, tr.p)).copy()
     ns = c.ocp.nv - c.pm.nu
     assert ns == 2  # the two gaps next to F3
-    u = {}
-    for k, fast in ((0, False), (10, True)):
-        r = RTISolver(c.ocp, iter_max=50, fast_path=fast, max_corrections=k)
-        r.set_terminal(c.S)
-        r.initialize(zh, np.zeros(c.ocp.nv), theta)
-        assert r.prepare(theta, shift=False)
-        u[fast], ok = r.feedback(zh)
-        assert ok
-        if fast:
-            assert r._lq and r.n_corrections >= 1
-            slack = r.act.reshape(c.ocp.N, c.ocp.n_act)[:, 2 * c.pm.nu:2 * c.pm.nu + ns]
-            assert np.all(slack[:, 0] == -1)  # F2-F3's floor row (lower) holds at every stage
+    u, r = _hpipm_and_fast_path(c, zh, theta, corrections=10)
+    slack = r.act.reshape(c.ocp.N, c.ocp.n_act)[:, 2 * c.pm.nu:2 * c.pm.nu + ns]
+    assert np.all(slack[:, 0] == -1)  # F2-F3's floor row (lower) holds at every stage
     span = c.pm.u_ub[0] - c.pm.u_lb[0]
     assert abs(u[True][0] - u[False][0]) <= 1e-6 * span
 
