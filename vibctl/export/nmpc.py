@@ -562,7 +562,7 @@ def export_nmpc(model, controller: str, out, *, preset: str, scenario: str, dt: 
     from .cgen import header_text
     from .readme import nmpc_readme_text, state_bytes_lp64
     from .tables import run_context
-    from .writer import _write_atomic, ekf_part
+    from .writer import ekf_part, write_export
 
     if not controller.endswith("+ekf"):
         raise ParameterError(f"controller {controller!r}: the export of the NMPC carries its estimator; "
@@ -653,12 +653,7 @@ def export_nmpc(model, controller: str, out, *, preset: str, scenario: str, dt: 
     }
     meta["state_bytes_lp64"] = state_bytes_lp64(fields)
     readme = nmpc_readme_text(meta, model, ctx)
-    _write_atomic(out / f"{cname}.h", h)
-    _write_atomic(out / f"{cname}.c", c)
-    _write_atomic(out / "README.md", readme)
-    import json
-
-    _write_atomic(out / "export.json", json.dumps(meta, indent=1))
+    write_export(out, cname, h, c, readme, meta)
     return meta
 
 

@@ -66,6 +66,14 @@ def _write_atomic(path: Path, text: str) -> None:
     os.replace(part, path)
 
 
+def write_export(out: Path, cname: str, header: str, source: str, readme: str, meta: dict) -> None:
+    """The files of an export folder, each written atomically: ``NAME.h``, ``NAME.c``, ``README.md``, ``export.json``."""
+    _write_atomic(out / f"{cname}.h", header)
+    _write_atomic(out / f"{cname}.c", source)
+    _write_atomic(out / "README.md", readme)
+    _write_atomic(out / "export.json", json.dumps(meta, indent=1))
+
+
 def ekf_part(model, controller: str, ctx, cname: str, dt: float, y_read: tuple):
     """The estimator of an output-feedback export: its CasADi functions (predict, update, gate,
     mean prediction and, under field conditions, the set-up feedforward), its tables and the
@@ -173,8 +181,5 @@ def export_controller(model, controller: str, out, *, preset: str | None = None,
 
     meta["state_bytes_lp64"] = state_bytes_lp64(fields)
     readme = readme_text(meta, model, tables)
-    _write_atomic(out / f"{cname}.h", h)
-    _write_atomic(out / f"{cname}.c", c)
-    _write_atomic(out / "README.md", readme)
-    _write_atomic(out / "export.json", json.dumps(meta, indent=1))
+    write_export(out, cname, h, c, readme, meta)
     return meta
