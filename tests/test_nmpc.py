@@ -313,10 +313,10 @@ def test_interface_and_bad_input(f3_model):
 # --------------------------------------------------------------------------------------------
 
 
-def _hpipm_and_fast_path(c, zh, theta, corrections):
+def _hpipm_and_fast_path(c, zh, theta, corrections, corrected=True):
     """First input of one prepared QP solved by HPIPM (fast path off) and by the fast path with up to
-    ``corrections`` active-set corrections; both must succeed, the second on the fast path after at
-    least one correction.  Returns ``({False: u_hpipm, True: u_fast}, fast-path solver)``."""
+    ``corrections`` active-set corrections; both must succeed, the second on the fast path (after at
+    least one correction with ``corrected``).  Returns ``({False: u_hpipm, True: u_fast}, fast-path solver)``."""
     from vibctl.controllers.nmpc.rti import RTISolver
 
     u = {}
@@ -327,7 +327,9 @@ def _hpipm_and_fast_path(c, zh, theta, corrections):
         assert r.prepare(theta, shift=False)
         u[fast], ok = r.feedback(zh)
         assert ok
-    assert r._lq and r.n_corrections >= 1  # solved on the fast path, after corrections
+    assert r._lq  # solved on the fast path
+    if corrected:
+        assert r.n_corrections >= 1
     return u, r
 
 
@@ -489,8 +491,6 @@ def test_soft_rows_on_the_fast_path_give_the_qp_solution(mill_model, mill_trim):
     the check passes, so the result is the QP's exact minimizer (convexity).  HPIPM's interior
     point on the same data stops within its tolerance (measured 1e-17 of the input ranges).
     """
-    from vibctl.controllers.nmpc.rti import RTISolver
-
     m, tr = mill_model, mill_trim
     c = NMPCTension(hold=("speed_int", "looper_int"))
     c.reset(Context(m, tr, 1e-3))
@@ -498,16 +498,8 @@ def test_soft_rows_on_the_fast_path_give_the_qp_solution(mill_model, mill_trim):
     x[m.index("F3-F4.tension")] += 0.3 * m.mill.gap("F3-F4").sigma_ref
     theta = c.pm.theta(x, tr.p)
     zh = np.concatenate([(x[c.pm.z_index] - c.ocp.z_off) / c.ocp.Dz, np.zeros(c.pm.nu)])
-    u = {}
-    for k, fast in ((0, False), (5, True)):
-        r = RTISolver(c.ocp, iter_max=50, fast_path=fast, max_corrections=k)
-        r.set_terminal(c.S)
-        r.initialize(zh, np.zeros(c.ocp.nv), theta)
-        assert r.prepare(theta, shift=False)
-        u[fast], ok = r.feedback(zh)
-        assert ok
-        if fast:
-            assert r._lq and np.any(r._acts != 0)  # solved on the fast path with soft rows active
+    u, r = _hpipm_and_fast_path(c, zh, theta, corrections=5, corrected=False)
+    assert np.any(r._acts != 0)  # solved on the fast path with soft rows active
     span = c.pm.u_ub - c.pm.u_lb
     assert np.all(np.abs(u[True] - u[False]) <= 1e-6 * span)
 
