@@ -60,14 +60,11 @@ def nmpc_design(model, ctrl, ctx, with_estimator: bool = True) -> NMPCDesign:
     bad = [(k, v) for k, v, ok in (("solver", ctrl.solver, ctrl.solver == "rti"), ("split", ctrl.split, ctrl.split),
                                    ("fast_path", ctrl.fast_path, ctrl.fast_path),
                                    ("time_budget", ctrl.time_budget, ctrl.time_budget is None),
-                                   ("qp_solver", ctrl.qp_solver, ctrl.qp_solver in ("hpipm", QP_NAME)),
-                                   ("interval", ctrl.interval, ctrl.interval == 1),
-                                   ("reprepare_tol", ctrl.reprepare_tol, ctrl.reprepare_tol == 0.0)) if not ok]
+                                   ("qp_solver", ctrl.qp_solver, ctrl.qp_solver in ("hpipm", QP_NAME))) if not ok]
     if bad:
         k, v = bad[0]
         raise ParameterError(f"export of nmpc-drive supports solver='rti', split=True, fast_path=True, "
-                             f"time_budget=None, qp_solver hpipm or qrqp, interval=1, reprepare_tol=0 "
-                             f"(got {k}={v!r})")
+                             f"time_budget=None, qp_solver hpipm or qrqp (got {k}={v!r})")
     ctrl.reset(ctx)
     if with_estimator and ctrl._lines_pending:  # as the first sample with a disturbance estimate does
         ctrl._lines_pending = False
@@ -164,7 +161,8 @@ def nmpc_functions(design: NMPCDesign, cname: str) -> list:
     fs.append(_named(conic_feedback(ocp, QP_NAME, {}), f"{cname}_full_qp"))
     fs.append(lqr_function(ocp, ctrl.K, f"{cname}_lqr"))
     fs.append(guess_function(ocp, f"{cname}_guess"))
-    fs.append(_named(ocp.predictor(design.n_delay)[0], f"{cname}_predict"))
+    # over the controller's sample (the shooting interval is `interval` samples)
+    fs.append(_named(ocp.predictor(design.n_delay, ctrl.dt)[0], f"{cname}_predict"))
     if design.line_obs is not None:
         fs.append(line_observer_function(design.line_obs, f"{cname}_lineobs"))
     return fs
@@ -235,7 +233,8 @@ NMPC_STATE_FIELDS = """\
   double d0;             /* slow part of the load-torque estimate, N m */
   int plan_ok;           /* a plan exists */
   int prepared;          /* the QP of the plan is prepared */
-  int shift;             /* the next preparation shifts the plan */
+  int shift;             /* the next preparation shifts the plan (every INTERVAL_ samples) */
+  int since_shift;       /* samples since the plan was last shifted by one shooting interval */
   int have_prep;         /* p_prep holds a schedule */
   int n_bad;             /* samples in a row without a solved QP */
   int lq;                /* the last solution came from the fast path */
@@ -281,6 +280,9 @@ NMPC_RUNTIME = """
 #define NDELAY_ {n_delay}
 #define HORIZON_ {N}
 #define MAX_CORR_ {max_corr}
+#define INTERVAL_ {interval}
+#define HAS_REPREP_TOL_ {has_tol}
+#define REPREP_TOL_ {tol}
 #define HAS_LINES_ {has_lines}
 #define I_D_ {i_d}
 {ekf_defs}
@@ -413,10 +415,16 @@ static int nmpc_(struct_t_ *s, const double *x, const double *d, double *uc)
       s->plan_ok = finite_(s->w, NW_);
       s->prepared = 0;
       s->shift = 0;
+      s->since_shift = 0;
     }}
     /* the split preparation used the last sample's schedule: prepare again when it changed */
     p_new = !s->have_prep;
+#if HAS_REPREP_TOL_  /* a change above REPREP_TOL_ relative to max(1, |p|) in any entry */
+    for (i = 0; i < NP_ && !p_new; ++i)
+      if (fabs(s->p[i] - s->p_prep[i]) > REPREP_TOL_ * (fabs(s->p[i]) > 1.0 ? fabs(s->p[i]) : 1.0)) p_new = 1;
+#else
     for (i = 0; i < NP_ && !p_new; ++i) if (s->p[i] != s->p_prep[i]) p_new = 1;
+#endif
     if (s->plan_ok && (!s->prepared || p_new)) s->prepared = prepare_(s, s->shift ? 1.0 : 0.0);
     if (s->prepared) ok = feedback_qp_(s, uc);
   }}
@@ -474,7 +482,11 @@ static int nmpc_(struct_t_ *s, const double *x, const double *d, double *uc)
   memcpy(s->u_applied, uc, sizeof s->u_applied);
 #endif
   for (i = 0; i < NXI_; ++i) s->xi[i] = AUX_A_ * s->xi[i] + AUX_B_ * s->u_applied[INT_U_[i]];
-  s->shift = 1;
+  /* the plan moves on by one shooting interval every INTERVAL_ samples (in between, the next QP starts
+     from the same linearization point) */
+  s->since_shift++;
+  s->shift = s->since_shift >= INTERVAL_;
+  if (s->shift) s->since_shift = 0;
   s->prep_due = finite && s->plan_ok;
   if (!s->prep_due) s->prepared = 0;
   return !ok;
@@ -497,7 +509,7 @@ int {cname}_prepare(struct_t_ *s)
   s->prep_due = 0;
   memcpy(s->p_prep, s->p_fb, sizeof s->p_prep);
   s->have_prep = 1;
-  s->prepared = prepare_(s, 1.0);
+  s->prepared = prepare_(s, s->shift ? 1.0 : 0.0);
   if (!s->prepared) {{ s->plan_ok = 0; return {CN}_FALLBACK; }}
   return {CN}_OK;
 }}
@@ -603,7 +615,7 @@ def export_nmpc(model, controller: str, out, *, preset: str, scenario: str, dt: 
     if e["auto"]:
         tab += [c_array("int", "IUT_", e["iuT"]), c_array("int", "IXI_", e["ixI"])]
     lo_mask = np.asarray(pm.u_lb, float)
-    tab += [c_array("double", "DU_", ocp.Du), c_array("double", "DU_MAX_", np.asarray(pm.du_rate, float) * ocp.dt),
+    tab += [c_array("double", "DU_", ocp.Du), c_array("double", "DU_MAX_", np.asarray(ctrl._du_max, float)),
             c_array("double", "U_LB_", lo_mask), c_array("double", "U_UB_", np.asarray(pm.u_ub, float)),
             c_array("double", "S_TERM_", np.asarray(ctrl.rti.S, float)),
             c_array("int", "U_INDEX_", pm.u_index),
@@ -625,6 +637,8 @@ def export_nmpc(model, controller: str, out, *, preset: str, scenario: str, dt: 
     comp = int(getattr(ctx, "comp_delay_steps", 0) or 0)
     rt = NMPC_RUNTIME.format(cname=cname, CN=CN, ny=len(y_read), nz=nz, npl=nz * (nz + 1) // 2, nf=len(fi),
                              ncfg=len(trims), comp=comp, max_corr=int(ctrl.rti.max_corrections),
+                             interval=int(ctrl.interval), has_tol=int(ctrl.reprepare_tol > 0),
+                             tol=_lit(ctrl.reprepare_tol),
                              has_lines=int(design.line_obs is not None), i_d=int(ctrl._i_stand), ekf_defs=ekf_defs,
                              tables="\n".join(tab), cfg_rows=",\n".join(rows),
                              init_ekf=INIT_EKF, reset_schedule=reset_and_schedule_c(cname, CN),
@@ -641,7 +655,8 @@ def export_nmpc(model, controller: str, out, *, preset: str, scenario: str, dt: 
         "comp_delay_steps": comp, "automation_inputs": bool(e["auto"]),
         "configurations": [{"flags": [int(v) for v in f]} for f, _ in trims],
         "flag_names": [model.schedule_names[i] for i in fi],
-        "nmpc": {"stand": ctrl._stand, "horizon": ocp.N, "qp_solver_c": QP_NAME, "qp_solver_python": ctrl.qp_solver,
+        "nmpc": {"stand": ctrl._stand, "horizon": ocp.N, "interval": int(ctrl.interval),
+                 "shooting_interval_s": float(ocp.dt), "reprepare_tol": float(ctrl.reprepare_tol), "qp_solver_c": QP_NAME, "qp_solver_python": ctrl.qp_solver,
                  "max_corrections": int(ctrl.rti.max_corrections), "nzh": ocp.nzh, "nv": ocp.nv, "ng": ocp.ng,
                  "u_name": [model.input_names[i] for i in pm.u_index], "u_lb": [float(v) for v in pm.u_lb],
                  "u_ub": [float(v) for v in pm.u_ub], "lines_rad_s": [float(v) for v in pm.lines],
