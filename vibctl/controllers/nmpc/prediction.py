@@ -302,7 +302,11 @@ def drive_prediction_model(model, stand: str | None = None, weights: dict | None
     # equilibrium with u = 0 from the measured drive state
     res = ca.Function("drive_eq_res", [z, th], [f(z, 0.0, th)])
     guess = ca.Function("drive_eq_guess", [th], [ca.vertcat(xm[idx.tolist()], ca.DM.zeros(1 + 2 * nl))])
-    equilibrium = _levenberg_marquardt(res, guess, th.numel(), z_scale, n_newton)
+    # lam = 1e-6 (as the tension model's): the neighbouring tensions are only weakly determined by the
+    # equilibrium equations; with 1e-9 rounding noise of 1e-13 in theta moved them by 4e-4 of their
+    # scale (csp-f2-f4, hundreds of N m in the command between two evaluations of the same design),
+    # with 1e-6 by 1.5e-7, the equilibrium itself moving by less than that noise did
+    equilibrium = _levenberg_marquardt(res, guess, th.numel(), z_scale, n_newton, lam=1e-6)
     umax = 0.25 * sp.T_M_max if u_max is None else float(u_max)
     if not (math.isfinite(umax) and umax > 0):
         raise ParameterError(f"u_max={u_max!r} N m out of range; valid (0, inf)")
