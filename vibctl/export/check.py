@@ -103,7 +103,7 @@ def _torque_limit(model) -> float:
 
 
 def check_export(folder, model, *, scenario: str = "tail-out", seed: int = 0, duration: float | None = None,
-                 conditions: str = "ideal", rounding_floor: bool = True) -> dict:
+                 conditions: str = "ideal", rounding_floor: bool = True, plant_overrides: dict | None = None) -> dict:
     """Compile, run in the loop against the Python design and write ``folder/check.json``.
 
     Parameters
@@ -117,6 +117,8 @@ def check_export(folder, model, *, scenario: str = "tail-out", seed: int = 0, du
     rounding_floor : for an NMPC export, also run the default Python design with its CasADi
         functions evaluated by CasADi's virtual machine instead of compiled code, and report how
         far rounding alone moves the command (``rounding_floor_Nm``).
+    plant_overrides : ``NAME -> value`` (names as for ``--set``): the simulated plant differs from
+        the design model ``model`` (model mismatch, :func:`vibctl.simulate.simulate`); default none.
 
     Returns
     -------
@@ -141,6 +143,8 @@ def check_export(folder, model, *, scenario: str = "tail-out", seed: int = 0, du
         others = others + (make_controller(f"{name}:codegen=False"),)
     pair = ShadowPair(c, py_ctrl, py_est, others)
     kw = {} if conditions == "ideal" else {"conditions": conditions}
+    if plant_overrides:
+        kw["plant_overrides"] = dict(plant_overrides)
     r = simulate(model, get_scenario(scenario), pair, dt=c.meta["dt"], seed=seed, duration=duration, **kw)
     D = np.array(pair.diff)
     ns_shadow = _skip_first(c.step_ns)
@@ -170,6 +174,7 @@ def check_export(folder, model, *, scenario: str = "tail-out", seed: int = 0, du
         "scenario": scenario,
         "seed": int(seed),
         "conditions": conditions,
+        "plant_overrides": {str(k): float(v) for k, v in (plant_overrides or {}).items()},
         "status": r.status,
         "c_status_counts": {str(k): int(v) for k, v in zip(*np.unique(c.statuses, return_counts=True))},
         "c_counters": c.counters(),
