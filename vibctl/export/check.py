@@ -25,6 +25,7 @@ from ..controllers.base import Observation
 from ..registry import make_controller
 from ..scenarios import get_scenario
 from ..simulate import measurement_names, simulate
+from ..controllers.nmpc.rti import NO_QP
 from .nmpc import SameQPReference
 from .runtime import CFLAGS, compile_check, load
 
@@ -92,6 +93,16 @@ class ShadowPair:
         return self.c.stats()
 
 
+_QP_TEXT = {NO_QP: "no QP solver (qp_solver=none): the fast path and its corrections only, a sample they do "
+                  "not solve gets the shifted previous plan",
+            "qrqp": "the fast path, then CasADi's qrqp (generated C) on the QP"}
+
+
+def _with_setting(spec: str, setting: str) -> str:
+    """``spec`` (``NAME[:KEY=VALUE,...]``) with one more ``KEY=VALUE``."""
+    return f"{spec},{setting}" if ":" in spec else f"{spec}:{setting}"
+
+
 def _skip_first(step_ns) -> np.ndarray:
     """Step times without the first call (cold caches, page faults)."""
     a = np.asarray(step_ns, dtype=float)
@@ -132,15 +143,15 @@ def check_export(folder, model, *, scenario: str = "tail-out", seed: int = 0, du
     py_ctrl, py_est = make_controller(name)
     others = ()
     nm = c.meta.get("nmpc")
-    if nm and nm["qp_solver_c"] != py_ctrl.qp_solver:
-        # beside the default design: the Python design with the C's QP solver where the fast path fails
-
+    if nm and (py_ctrl.qp_solver or NO_QP) != NO_QP:
+        # beside the design: the Python design with the C's algorithm where the fast path fails
+        # (no QP solver, or the fast path then qrqp)
         ctrl2, est2 = make_controller(name)
-        others = ((SameQPReference(ctrl2), est2),)
+        others = ((SameQPReference(ctrl2, nm["qp_solver_c"]), est2),)
     if nm and rounding_floor:
-        # the default design once more, its CasADi functions evaluated by CasADi's virtual machine
+        # the design once more, its CasADi functions evaluated by CasADi's virtual machine
         # instead of the compiled code: what rounding alone does to the command
-        others = others + (make_controller(f"{name}:codegen=False"),)
+        others = others + (make_controller(_with_setting(name, "codegen=False")),)
     pair = ShadowPair(c, py_ctrl, py_est, others)
     kw = {} if conditions == "ideal" else {"conditions": conditions}
     if plant_overrides:
@@ -188,7 +199,8 @@ def check_export(folder, model, *, scenario: str = "tail-out", seed: int = 0, du
             if isinstance(ctrl, SameQPReference):
                 Do = np.array(dd)
                 doc["max_abs_diff_u_same_qp_design"] = float(Do[:, torque_cols].max()) if Do.size and torque_cols else 0.0
-                doc["same_qp_design"] = f"{name} in Python with qp_solver={nm['qp_solver_c']} where the fast path fails"
+                doc["same_qp_design"] = (f"{name} in Python with the C's algorithm where the fast path fails: "
+                                         + _QP_TEXT[nm["qp_solver_c"]])
                 doc["same_qp_design_fallbacks"] = int(ctrl.stats()["fallbacks"])
             elif rounding_floor:
                 Ua, Ub = np.array(pair.u_py), np.array(uu)
@@ -206,7 +218,7 @@ def check_export(folder, model, *, scenario: str = "tail-out", seed: int = 0, du
         st = py_ctrl.stats()
         doc.update({"reference_design": f"{name} in Python, default settings (qp_solver={py_ctrl.qp_solver} where "
                                         "the fast path fails)",
-                    "c_qp_solver": f"{nm['qp_solver_c']} (CasADi, generated C) where the fast path fails",
+                    "c_qp_solver": f"{nm['qp_solver_c']}: " + _QP_TEXT[nm["qp_solver_c"]],
                     "python_qp_fast_path_fraction": st.get("qp_fast_path_fraction"),
                     "python_qp_corrections": st.get("qp_corrections"), "python_fallbacks": st.get("fallbacks"),
                     "c_qp_fast_path_fraction": c.counters()["fast_path"] / max(1, c.counters()["fast_path"]

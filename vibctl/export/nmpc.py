@@ -22,12 +22,16 @@ import math
 import casadi as ca
 import numpy as np
 
+from ..controllers.nmpc.rti import NO_QP
 from ..params import ParameterError
 from .cgen import reset_and_schedule_c
 
 __all__ = ["NMPCDesign", "nmpc_design", "nmpc_functions", "restart_trims", "QP_NAME", "NMPC_RUNTIME"]
 
-QP_NAME = "qrqp"  # the QP solver of the generated code (CasADi's active-set solver, code-generatable)
+QP_NAME = "qrqp"  # CasADi's active-set QP solver (code-generatable): in the generated code for a qrqp design
+# Every other design is generated with no QP solver behind the fast path (qp_solver="none"): the fast
+# path and its corrections only, in bounded time; a sample they do not solve gets the fallback input
+# (the shifted plan).  qrqp on the sparse QP takes 10-60 ms here: not real time at 1 ms.
 
 
 class NMPCDesign:
@@ -60,11 +64,11 @@ def nmpc_design(model, ctrl, ctx, with_estimator: bool = True) -> NMPCDesign:
     bad = [(k, v) for k, v, ok in (("solver", ctrl.solver, ctrl.solver == "rti"), ("split", ctrl.split, ctrl.split),
                                    ("fast_path", ctrl.fast_path, ctrl.fast_path),
                                    ("time_budget", ctrl.time_budget, ctrl.time_budget is None),
-                                   ("qp_solver", ctrl.qp_solver, ctrl.qp_solver in ("hpipm", QP_NAME))) if not ok]
+                                   ("qp_solver", ctrl.qp_solver, ctrl.qp_solver in ("hpipm", QP_NAME, NO_QP, None))) if not ok]
     if bad:
         k, v = bad[0]
         raise ParameterError(f"export of nmpc-drive supports solver='rti', split=True, fast_path=True, "
-                             f"time_budget=None, qp_solver hpipm or qrqp (got {k}={v!r})")
+                             f"time_budget=None, qp_solver hpipm, qrqp or none (got {k}={v!r})")
     ctrl.reset(ctx)
     if with_estimator and ctrl._lines_pending:  # as the first sample with a disturbance estimate does
         ctrl._lines_pending = False
@@ -152,15 +156,23 @@ def guess_function(ocp, name: str) -> ca.Function:
     return ca.Function(name, [w, data], [ca.vertcat(*out)], ["w", "qp_data"], ["act"])
 
 
+def c_qp_solver(ctrl) -> str:
+    """The QP solver of the generated code behind the fast path: qrqp for a design with qrqp, else none
+    (:data:`~vibctl.controllers.nmpc.rti.NO_QP`: the fast path only, real time)."""
+    return QP_NAME if ctrl.qp_solver == QP_NAME else NO_QP
+
+
 def nmpc_functions(design: NMPCDesign, cname: str) -> list:
     """The CasADi functions of the generated NMPC, named ``cname_*`` (see the module docstring)."""
     from ..controllers.nmpc.qp import conic_feedback
 
     ocp, ctrl = design.ocp, design.ctrl
     fs = [_named(getattr(ocp, n), f"{cname}_{n}") for n in ("prep", "fast_feedback", "riccati", "rollout", "F")]
-    fs.append(_named(conic_feedback(ocp, QP_NAME, {}), f"{cname}_full_qp"))
+    if c_qp_solver(ctrl) != NO_QP:
+        fs.append(_named(conic_feedback(ocp, QP_NAME, {}), f"{cname}_full_qp"))
     fs.append(lqr_function(ocp, ctrl.K, f"{cname}_lqr"))
-    fs.append(guess_function(ocp, f"{cname}_guess"))
+    if c_qp_solver(ctrl) != NO_QP:
+        fs.append(guess_function(ocp, f"{cname}_guess"))
     # over the controller's sample (the shooting interval is `interval` samples)
     fs.append(_named(ocp.predictor(design.n_delay, ctrl.dt)[0], f"{cname}_predict"))
     if design.line_obs is not None:
@@ -245,7 +257,7 @@ NMPC_STATE_FIELDS = """\
   long lqr_fallbacks;    /* of which on the LQR law */
   long clipped;          /* samples where clipping changed the input by more than 1e-6 of its scale */
   long fast_path;        /* samples solved by the fast path (Riccati of the guessed active set) */
-  long qp_solves;        /* samples that called the QP solver */
+  long qp_solves;        /* samples the fast path did not solve (handed to the QP solver, if any) */
   long corrections;      /* active-set corrections of the fast path */
   long restarts;         /* estimator restarts */
   long missing_samples;  /* samples with a missing (non-finite) reading */
@@ -281,6 +293,7 @@ NMPC_RUNTIME = """
 #define HORIZON_ {N}
 #define MAX_CORR_ {max_corr}
 #define INTERVAL_ {interval}
+#define HAS_QP_ {has_qp}
 #define HAS_REPREP_TOL_ {has_tol}
 #define REPREP_TOL_ {tol}
 #define HAS_LINES_ {has_lines}
@@ -326,12 +339,14 @@ static int prepare_(struct_t_ *s, double shift)
   return finite_(s->data + OFF_RIC_, NRIC_) && finite_(s->data + OFF_W_, NW_);
 }}
 
+#if HAS_QP_
 /* active-set guess from the plan w after a full QP solve */
 static void guess_(struct_t_ *s, const double *w)
 {{
   s->arg[0] = w; s->arg[1] = s->data; s->res[0] = s->act;
   CALL_({cname}_guess);
 }}
+#endif
 
 /* the prepared QP solved for the state zh: first input (N m) and 1 on success */
 static int feedback_qp_(struct_t_ *s, double *u)
@@ -364,6 +379,9 @@ static int feedback_qp_(struct_t_ *s, double *u)
   }}
   s->lq = 0;
   s->qp_solves++;
+#if !HAS_QP_
+  return 0;  /* no QP solver: not solved within the bound, the fallback input */
+#else
   s->arg[0] = s->data; s->arg[1] = s->zh; s->res[0] = s->qp_out;
   CALL_({cname}_full_qp);
   {{
@@ -373,6 +391,7 @@ static int feedback_qp_(struct_t_ *s, double *u)
   }}
   for (i = 0; i < NUC_; ++i) u[i] = s->qp_out[i];
   return 1;
+#endif
 }}
 
 /* the NMPC of one sample from the estimate x (plant state), d (load torque per stand): input uc (N m);
@@ -435,8 +454,10 @@ static int nmpc_(struct_t_ *s, const double *x, const double *d, double *uc)
       for (i = 0; i < NW_; ++i) s->w[i] = wbar[i] + s->fast[NUC_ + 3 + i];
       memcpy(s->act, s->fast + NUC_ + 3 + NW_, sizeof s->act);  /* the guess at the solution */
     }} else {{
+#if HAS_QP_
       memcpy(s->w, s->qp_out + NUC_ + 3, sizeof s->w);
       guess_(s, s->w);
+#endif
     }}
   }} else {{
     int have = 0;
@@ -558,7 +579,7 @@ def _sizes(design, model) -> dict:
     return {"nx": model.nx, "nu_plant": model.nu, "np": model.np_, "ns": len(model.stands), "N": ocp.N, "nu": pm.nu,
             "nv": ocp.nv, "nzh": ocp.nzh, "n_w": ocp.n_w, "ntheta": pm.ntheta, "n_data": ocp.n_data,
             "off_w": ocp.off_w, "off_ric": ocp.off_ric, "nric": ocp.N * ocp.L_ric, "n_delay": design.n_delay,
-            "nact": ocp.N * ocp.n_act, "na": ocp.n_act, "n_fast": f.nnz_out(0), "n_qp": pm.nu + 3 + ocp.n_w, "nS": ocp.nzh ** 2,
+            "nact": ocp.N * ocp.n_act, "na": ocp.n_act, "n_fast": f.nnz_out(0), "n_qp": pm.nu + 3 + ocp.n_w if c_qp_solver(design.ctrl) != NO_QP else 1, "nS": ocp.nzh ** 2,
             "nxo": lo.F.shape[0] if lo is not None else 1, "nxd": max(2 * len(pm.lines), 1),
             "nxi": max(pm.n_int, 1), "npend": max(design.n_delay * pm.nu, 1)}
 
@@ -576,10 +597,13 @@ def export_nmpc(model, controller: str, out, *, preset: str, scenario: str, dt: 
     from .tables import run_context
     from .writer import ekf_part, write_export
 
-    if not controller.endswith("+ekf"):
+    from .writer import base_name
+
+    base = base_name(controller)
+    if not base.endswith("+ekf"):
         raise ParameterError(f"controller {controller!r}: the export of the NMPC carries its estimator; "
-                             f"use {controller}+ekf")
-    cname = c_identifier(controller)
+                             f"use {base}+ekf")
+    cname = c_identifier(base)
     ctrl, _ = make_controller(controller)
     sc = get_scenario(scenario)
     ctx = run_context(model, sc, dt, ctrl, conditions)
@@ -637,7 +661,7 @@ def export_nmpc(model, controller: str, out, *, preset: str, scenario: str, dt: 
     comp = int(getattr(ctx, "comp_delay_steps", 0) or 0)
     rt = NMPC_RUNTIME.format(cname=cname, CN=CN, ny=len(y_read), nz=nz, npl=nz * (nz + 1) // 2, nf=len(fi),
                              ncfg=len(trims), comp=comp, max_corr=int(ctrl.rti.max_corrections),
-                             interval=int(ctrl.interval), has_tol=int(ctrl.reprepare_tol > 0),
+                             interval=int(ctrl.interval), has_qp=int(c_qp_solver(ctrl) != NO_QP), has_tol=int(ctrl.reprepare_tol > 0),
                              tol=_lit(ctrl.reprepare_tol),
                              has_lines=int(design.line_obs is not None), i_d=int(ctrl._i_stand), ekf_defs=ekf_defs,
                              tables="\n".join(tab), cfg_rows=",\n".join(rows),
@@ -656,7 +680,7 @@ def export_nmpc(model, controller: str, out, *, preset: str, scenario: str, dt: 
         "configurations": [{"flags": [int(v) for v in f]} for f, _ in trims],
         "flag_names": [model.schedule_names[i] for i in fi],
         "nmpc": {"stand": ctrl._stand, "horizon": ocp.N, "interval": int(ctrl.interval),
-                 "shooting_interval_s": float(ocp.dt), "reprepare_tol": float(ctrl.reprepare_tol), "qp_solver_c": QP_NAME, "qp_solver_python": ctrl.qp_solver,
+                 "shooting_interval_s": float(ocp.dt), "reprepare_tol": float(ctrl.reprepare_tol), "qp_solver_c": c_qp_solver(ctrl), "qp_solver_python": ctrl.qp_solver,
                  "max_corrections": int(ctrl.rti.max_corrections), "nzh": ocp.nzh, "nv": ocp.nv, "ng": ocp.ng,
                  "u_name": [model.input_names[i] for i in pm.u_index], "u_lb": [float(v) for v in pm.u_lb],
                  "u_ub": [float(v) for v in pm.u_ub], "lines_rad_s": [float(v) for v in pm.lines],
@@ -706,20 +730,32 @@ class _GeneratedQP:
 
 
 class SameQPReference:
-    """The Python ``nmpc-drive`` design with the generated C's QP solver (``qrqp``) where the fast
-    path fails, instead of HPIPM: every other step of the real-time iteration (fast path,
-    corrections, accept / hold, fallbacks) is the Python controller's own.  The reference of the
-    export check where the QP solvers' tolerances matter (see :func:`vibctl.export.check_export`)."""
+    """The Python ``nmpc-drive`` design with the generated C's algorithm where the fast path fails:
+    no QP solver (``qp_solver="none"``, the shifted plan) or the fast path followed by ``qrqp``
+    (the Python design with ``qp_solver="qrqp"`` has no fast path); every other step of the
+    real-time iteration (fast path, corrections, accept / hold, fallbacks) is the Python
+    controller's own.  The reference of the export check (see :func:`vibctl.export.check_export`).
+
+    Parameters
+    ----------
+    ctrl : a fresh ``nmpc-drive`` controller (:class:`~vibctl.controllers.nmpc.NMPCDrive`).
+    qp_solver : the generated code's, ``"none"`` or ``"qrqp"``.
+    """
 
     speed_loop = True
 
-    def __init__(self, ctrl):
-        self.ctrl = ctrl
-        self.name = ctrl.name + f" (qp {QP_NAME})"
+    def __init__(self, ctrl, qp_solver: str = QP_NAME):
+        if qp_solver not in (NO_QP, QP_NAME):
+            raise ParameterError(f"qp_solver={qp_solver!r}; valid: {NO_QP}, {QP_NAME}")
+        self.ctrl, self.qp_solver = ctrl, qp_solver
+        if qp_solver == NO_QP:
+            ctrl.qp_solver = NO_QP
+        self.name = ctrl.name + f" (qp {qp_solver})"
 
     def reset(self, ctx) -> None:
         nmpc_design(ctx.model, self.ctrl, ctx)  # reset, and the tooth-line model its first sample would switch to
-        self.ctrl.rti.qp = _GeneratedQP(self.ctrl.rti)
+        if self.qp_solver == QP_NAME:
+            self.ctrl.rti.qp = _GeneratedQP(self.ctrl.rti)
 
     def __call__(self, obs):
         return self.ctrl(obs)

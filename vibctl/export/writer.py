@@ -16,15 +16,25 @@ from .cgen import c_identifier, generated_numerics, header_text, source_text, st
 from .functions import ekf_gate, ekf_mean, ekf_predict, ekf_update, load_feedforward_function, lower_index, lqr_law
 from .tables import lqr_tables, run_context
 
-__all__ = ["EXPORTABLE", "export_controller", "check_out_dir", "validate_request"]
+__all__ = ["EXPORTABLE", "export_controller", "check_out_dir", "validate_request", "base_name"]
 
 EXPORTABLE = ("lqr-drive", "lqr-tension", "lqr-drive+ekf", "lqr-tension+ekf", "nmpc-drive+ekf")
 
 
+def base_name(controller: str) -> str:
+    """The controller name of a ``NAME[:KEY=VALUE,...]`` spec (settings checked by the registry)."""
+    if ":" not in controller:
+        return controller
+    from ..registry import parse_controller_spec
+
+    return parse_controller_spec(controller)[0]
+
+
 def validate_request(controller: str, conditions: str) -> None:
-    """ParameterError for a controller name or conditions the export does not take."""
+    """ParameterError for a controller name (``NAME[:KEY=VALUE,...]``) or conditions the export does not take."""
     if conditions not in ("ideal", "field"):
         raise ParameterError(f"conditions={conditions!r}; valid: ideal, field")
+    controller = base_name(controller)
     if controller not in CONTROLLER_NAMES:
         raise ParameterError(f"unknown controller {controller!r}; valid: {', '.join(CONTROLLER_NAMES)}")
     if conditions == "field" and not controller.endswith("+ekf") and controller + "+ekf" in EXPORTABLE:
@@ -113,7 +123,9 @@ def export_controller(model, controller: str, out, *, preset: str | None = None,
     ----------
     model : the design model (:func:`vibctl.model.build_model`).
     controller : one of :data:`EXPORTABLE` (``lqr-drive``, ``lqr-tension``, their ``+ekf`` variants and
-        ``nmpc-drive+ekf``, see :mod:`vibctl.export.nmpc`).
+        ``nmpc-drive+ekf``, see :mod:`vibctl.export.nmpc`), optionally with settings
+        (``NAME:KEY=VALUE,...`` as for :func:`vibctl.registry.make_controller`; the C names stay
+        NAME's).
     out : output folder (created).
     preset : preset name recorded in the files (default ``model.mill.name``).
     scenario : the pass whose set-up the controller starts from (initial trim and strip
@@ -141,12 +153,12 @@ def export_controller(model, controller: str, out, *, preset: str | None = None,
         raise ParameterError(f"dt={dt!r} s out of range; valid [1e-4, 0.05] s")
     out = check_out_dir(out)
     preset = preset or model.mill.name
-    if controller.startswith("nmpc-"):
+    if base_name(controller).startswith("nmpc-"):
         from .nmpc import export_nmpc
 
         return export_nmpc(model, controller, out, preset=preset, scenario=scenario, dt=dt, conditions=conditions)
-    cname = c_identifier(controller)
-    has_ekf = controller.endswith("+ekf")
+    cname = c_identifier(base_name(controller))
+    has_ekf = base_name(controller).endswith("+ekf")
     tables = lqr_tables(model, lambda: make_controller(controller)[0], scenario, dt, conditions)
     sz = tables.sizes
     law = lqr_law(sz, tables.a_ref, tables.state_scale, f"{cname}_law", comp_delay=tables.comp_delay)

@@ -20,7 +20,9 @@ from ...params import ParameterError
 from .ocp import ShootingOCP
 from .qp import NOISY_PLUGINS, QP_SOLVERS, conic_feedback, quiet_stdout
 
-__all__ = ["RTISolver", "SLACK_ACTIVE"]
+__all__ = ["RTISolver", "SLACK_ACTIVE", "NO_QP"]
+
+NO_QP = "none"  # qp_solver: no QP solver behind the fast path (bounded time; a sample it fails is a failure)
 
 SLACK_ACTIVE = 1e-6  # a plan's slack above this (units of its dimensionless row) guesses the soft row
 # active; an interior-point solution leaves inactive rows' slacks at about the QP tolerance
@@ -37,7 +39,11 @@ class RTISolver:
     ----------
     ocp : the transcription.
     qp_solver : ``"hpipm"`` (HPIPM called directly, the default) or a CasADi QP plugin
-        (``"casadi-hpipm"``, ``"qrqp"``, ``"osqp"``, ``"daqp"``, ``"fatrop"``, ``"qpoases"``).
+        (``"casadi-hpipm"``, ``"qrqp"``, ``"osqp"``, ``"daqp"``, ``"fatrop"``, ``"qpoases"``), or
+        ``"none"`` or None (:data:`NO_QP`): the fast path and its corrections only, so a sample costs at most
+        ``max_corrections + 1`` fast feedbacks and ``max_corrections`` Riccati sweeps; where they do
+        not prove the guess right, ``feedback`` fails (the controller applies its fallback, the
+        shifted previous plan).  Needs ``fast_path=True``.
     hpipm_mode, iter_max, tol : HPIPM settings (direct interface).
     max_corrections : active-set corrections of the fast path before the QP solver, in [0, 20]:
         where the guess fails only on input bounds, rate bounds or soft rows (no hard
@@ -53,9 +59,12 @@ class RTISolver:
     def __init__(self, ocp: ShootingOCP, qp_solver: str = "hpipm", hpipm_mode: str = "speed",
                  iter_max: int = 30, tol: float = 1e-8, qp_options: dict | None = None, fast_path: bool = True,
                  max_corrections: int = 0):
-        valid = ("hpipm", "casadi-hpipm") + tuple(s for s in QP_SOLVERS if s != "hpipm")
+        qp_solver = NO_QP if qp_solver is None else qp_solver  # (a settings string's "none" reads as None)
+        valid = ("hpipm", "casadi-hpipm") + tuple(s for s in QP_SOLVERS if s != "hpipm") + (NO_QP,)
         if qp_solver not in valid:
             raise ParameterError(f"qp_solver={qp_solver!r}; valid: {', '.join(valid)}")
+        if qp_solver == NO_QP and not fast_path:
+            raise ParameterError(f"qp_solver={NO_QP!r} needs fast_path=True (there is no other solver)")
         if hpipm_mode not in HPIPM_MODES:
             raise ParameterError(f"hpipm_mode={hpipm_mode!r}; valid: {', '.join(HPIPM_MODES)}")
         if not (isinstance(max_corrections, (int, np.integer)) and 0 <= max_corrections <= 20):
@@ -138,6 +147,8 @@ class RTISolver:
             self.qp = HpipmQP(ocp.N, nzh, ocp.nv, ocp.nv, ocp.ng, self.data, ocp.layout, lg_mask, ug_mask,
                               ubu_mask, mode=hpipm_mode, iter_max=iter_max, tol=tol)
             self._fb = None
+        elif qp_solver == NO_QP:
+            self.qp = self._fb = None
         else:
             name = "hpipm" if qp_solver == "casadi-hpipm" else qp_solver
             opts = dict(qp_options or {})
@@ -180,7 +191,7 @@ class RTISolver:
         """
         ocp = self.ocp
         nu = ocp.pm.nu
-        if self.fast_path and self.qp is not None:
+        if self.fast_path and (self.qp is not None or self.qp_solver == NO_QP):
             f = self.fast
             f.inputs[1][:] = zh0
             out = self._fast_out
@@ -215,6 +226,8 @@ class RTISolver:
                 self.n_corrections += 1
         self._lq = False
         self.n_qp += 1
+        if self.qp_solver == NO_QP:
+            return self.plan_input(), False  # not solved within the bound: the caller's fallback
         if self.qp is not None:
             if not self._loaded:
                 self.qp.load()
