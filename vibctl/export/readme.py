@@ -156,6 +156,22 @@ def nmpc_readme_text(meta: dict, model, ctx) -> str:
              "already computed and not yet applied" if meta["comp_delay_steps"] else
              "the command returned at sample k acts during sample k")
     u_name = ", ".join(f"`{n}`" for n in nm["u_name"])
+    iv = int(nm.get("interval", 1))
+    blocking = (f" (move blocking: the input is held over {iv} samples per interval, the plan shifts by one "
+                f"interval every {iv} samples)" if iv > 1 else "")
+    if nm["qp_solver_c"] == "none":
+        qp_text = ("No QP solver behind it: a sample the fast path does not solve within the corrections "
+                   "gets the fallback command (the shifted previous plan; the LQR law after "
+                   f"{nm['horizon']} such samples in a row) and returns `{CN}_FALLBACK`, so every sample "
+                   "takes bounded time (`c_step_us_max` in `check.json`).  The Python design with "
+                   "`qp_solver=none` does exactly this; `check.json` states which designs the C was "
+                   "compared with and the difference to each.")
+    else:
+        qp_text = (f"Only when that fails CasADi's active-set QP solver `{nm['qp_solver_c']}` (generated C) on "
+                   f"the full QP.  The Python design uses `{nm['qp_solver_python']}` there; `check.json` states "
+                   f"which design the C was compared with and the difference to each.  `{nm['qp_solver_c']}` "
+                   "starts from an empty active set: such a sample takes milliseconds (`c_feedback_us_p99` "
+                   "in `check.json`), more than the sample time; the step is not real time on those samples.")
     return f"""# `{cn}`: {meta['controller']} for preset `{meta['preset']}`
 
 Exported by vibctl {meta['vibctl']} (`vibctl export --preset {meta['preset']} --controller {meta['controller']}
@@ -167,18 +183,15 @@ Compile: `cc -std=c99 -Wall -Wextra -Werror -O1 -c {cn}.c` and link with `-lm`.
   `{cn}_feedback` and, once the command is out, `{cn}_prepare`.
 - **Conditions**: `{meta['conditions']}`: {delay}.
 - **Controller**: real-time-iteration NMPC of stand {nm['stand']}'s torque trim ({u_name},
-  bounds {nm['u_lb'][0]:.6g} .. {nm['u_ub'][0]:.6g} N m), horizon {nm['horizon']} samples of the
-  nonlinear drive model (RK4), tooth-line internal model at
-  {', '.join(f'{w:.6g}' for w in nm['lines_rad_s']) or 'none'} rad/s, terminal weight and fallback gain
-  from the LQR of the same cost at the design point; an EKF estimates the plant state and one
-  extra load torque per stand from the readings.
+  bounds {nm['u_lb'][0]:.6g} .. {nm['u_ub'][0]:.6g} N m), horizon {nm['horizon']} shooting intervals of
+  {nm.get('shooting_interval_s', meta['dt']) * 1e3:g} ms{blocking} of the nonlinear drive model (RK4),
+  tooth-line internal model at {', '.join(f'{w:.6g}' for w in nm['lines_rad_s']) or 'none'} rad/s,
+  terminal weight and fallback gain from the LQR of the same cost at the design point; an EKF
+  estimates the plant state and one extra load torque per stand from the readings.  The command
+  is clipped every sample to its bounds and to the rate bound over one sample.
 - **QP**: every sample first the Riccati solution of the active set guessed from the last plan
-  and its KKT check (up to {nm['max_corrections']} active-set corrections); only when that fails
-  CasADi's active-set QP solver `{nm['qp_solver_c']}` (generated C) on the full QP.  The Python
-  design uses `{nm['qp_solver_python']}` there; `check.json` states which design the C was compared
-  with and the difference to each.  `{nm['qp_solver_c']}` starts from an empty active set: such a
-  sample takes milliseconds (`c_feedback_us_p99` in `check.json`), more than the sample time;
-  the step is not real time on those samples.
+  and its KKT check (up to {nm['max_corrections']} active-set corrections, each one more Riccati
+  sweep). {qp_text}
 - **Memory**: one `{cn}_state` ({meta.get('state_bytes_lp64', 'see check.json')} bytes on an LP64
   target: estimator, plan, prepared QP, work arrays of the generated functions); the design tables
   are `static const` in the object code.
