@@ -143,15 +143,18 @@ def check_export(folder, model, *, scenario: str = "tail-out", seed: int = 0, du
     py_ctrl, py_est = make_controller(name)
     others = ()
     nm = c.meta.get("nmpc")
-    if nm and (py_ctrl.qp_solver or NO_QP) != NO_QP:
-        # beside the design: the Python design with the C's algorithm where the fast path fails
-        # (no QP solver, or the fast path then qrqp)
-        ctrl2, est2 = make_controller(name)
-        others = ((SameQPReference(ctrl2, nm["qp_solver_c"]), est2),)
+    same_alg = bool(nm) and (py_ctrl.qp_solver or NO_QP) != NO_QP
+    if same_alg:
+        # the reference: the Python design with the C's algorithm where the fast path fails (no QP
+        # solver, or the fast path then qrqp); the design as named runs beside it
+        others = ((py_ctrl, py_est),)
+        ref, py_est = make_controller(name)
+        py_ctrl = SameQPReference(ref, nm["qp_solver_c"])
     if nm and rounding_floor:
-        # the design once more, its CasADi functions evaluated by CasADi's virtual machine
+        # the reference once more, its CasADi functions evaluated by CasADi's virtual machine
         # instead of the compiled code: what rounding alone does to the command
-        others = others + (make_controller(_with_setting(name, "codegen=False")),)
+        vm, vm_est = make_controller(_with_setting(name, "codegen=False"))
+        others = others + ((SameQPReference(vm, nm["qp_solver_c"]) if same_alg else vm, vm_est),)
     pair = ShadowPair(c, py_ctrl, py_est, others)
     kw = {} if conditions == "ideal" else {"conditions": conditions}
     if plant_overrides:
@@ -195,19 +198,24 @@ def check_export(folder, model, *, scenario: str = "tail-out", seed: int = 0, du
     }
     doc["c_step_us_p99"] = float(np.percentile(ns, 99) / 1e3)
     if nm:
-        for (ctrl, _), dd, uu in zip(pair.others, pair.other_diff, pair.other_u):
-            if isinstance(ctrl, SameQPReference):
+        for i, ((ctrl, _), dd, uu) in enumerate(zip(pair.others, pair.other_diff, pair.other_u)):
+            if same_alg and i == 0:  # the design as named (its own QP solver where the fast path fails)
                 Do = np.array(dd)
-                doc["max_abs_diff_u_same_qp_design"] = float(Do[:, torque_cols].max()) if Do.size and torque_cols else 0.0
-                doc["same_qp_design"] = (f"{name} in Python with the C's algorithm where the fast path fails: "
-                                         + _QP_TEXT[nm["qp_solver_c"]])
-                doc["same_qp_design_fallbacks"] = int(ctrl.stats()["fallbacks"])
+                st0 = ctrl.stats()
+                doc["max_abs_diff_u_named_design"] = float(Do[:, torque_cols].max()) if Do.size and torque_cols else 0.0
+                doc["named_design"] = (f"{name} in Python as named: qp_solver={ctrl.qp_solver} where the fast path "
+                                       "fails")
+                doc["named_design_fallbacks"] = int(st0["fallbacks"])
+                doc["named_design_qp_solves"] = int(ctrl.rti.n_qp)
+                doc["named_design_samples_differing_1e-6_of_limit"] = int(
+                    (Do[:, torque_cols].max(axis=1) > TOLERANCE_OF_LIMIT * _torque_limit(model)).sum()) if Do.size else 0
             elif rounding_floor:
                 Ua, Ub = np.array(pair.u_py), np.array(uu)
                 doc["rounding_floor_Nm"] = float(np.abs(Ua - Ub)[:, torque_cols].max()) if Ua.size and torque_cols else 0.0
-                doc["rounding_floor_is"] = ("max |u| difference of the default Python design run twice in shadow on the "
-                                            "same readings, its CasADi functions once compiled (native code) and once "
-                                            "evaluated by CasADi's virtual machine: what rounding alone does to the command")
+                doc["rounding_floor_is"] = ("max |u| difference of the reference design run twice in shadow on the "
+                                            "same readings, its CasADi functions once compiled (native code, "
+                                            "-O3 -march=native) and once evaluated by CasADi's virtual machine: what "
+                                            "rounding alone does to the command")
     if c_alone.feedback_ns:  # a split export: the command's latency and the preparation after it
         fb, pr = _skip_first(c_alone.feedback_ns), _skip_first(c_alone.prepare_ns)
         doc.update({"c_feedback_us_median": float(np.median(fb) / 1e3), "c_feedback_us_p99": float(np.percentile(fb, 99) / 1e3),
@@ -216,8 +224,8 @@ def check_export(folder, model, *, scenario: str = "tail-out", seed: int = 0, du
                     "c_step_is": "NAME_feedback + NAME_prepare (= NAME_step)"})
     if nm:
         st = py_ctrl.stats()
-        doc.update({"reference_design": f"{name} in Python, default settings (qp_solver={py_ctrl.qp_solver} where "
-                                        "the fast path fails)",
+        doc.update({"reference_design": (f"{name} in Python with the C's algorithm where the fast path fails: "
+                                         + _QP_TEXT[nm["qp_solver_c"]]) if same_alg else f"{name} in Python as named",
                     "c_qp_solver": f"{nm['qp_solver_c']}: " + _QP_TEXT[nm["qp_solver_c"]],
                     "python_qp_fast_path_fraction": st.get("qp_fast_path_fraction"),
                     "python_qp_corrections": st.get("qp_corrections"), "python_fallbacks": st.get("fallbacks"),
