@@ -179,75 +179,150 @@ def test_configuration_without_gain_falls_back(mill_model, tmp_path):
     assert np.all(np.isfinite(u)) and np.allclose(u[0], 0.0, atol=1e-6)  # at the trim: no trim command
 
 
-@needs_cc
-def test_nmpc_export_matches_python_in_closed_loop(f3_model, tmp_path):
-    """``nmpc-drive+ekf`` under field conditions, csp-f3 tail-out, seed 0: the generated C (real-time
-    iteration, EKF, tooth-line observer, computation-delay prediction) in the loop, the Python design
-    in shadow on the same readings.  Where the fast path fails the C solves the QP with qrqp, the
-    default Python design with HPIPM (tolerance 1e-6); the Python design with qrqp there runs
-    beside it, and so does the default design evaluated by CasADi's VM instead of compiled code
-    (the rounding floor).  The bound is 1e-6 of the 4 MN m limit, 4 N m; a wrong table entry,
-    signal order or skipped preparation gives kN m at once.  The fast path takes the same samples
-    and the same number of active-set corrections in C and Python.
+# The nmpc-drive+ekf design tuned for real time: move blocking, inputs held over 2-sample shooting
+# intervals, 15 intervals (the settings the export is measured with; a no-op once they are the defaults).
+RETUNED = {"interval": 2, "horizon": 15}
 
-    Within rounding: when about 4 % of the samples went to the QP the VM-vs-compiled floor was
-    set by the interior point's rounding (1.6e-4 N m; C against the design 7.6e-5, against the
-    same-QP design 3.6e-6 N m).  Since the fast path holds the tension floor and the hard rows it
-    solves (nearly) every sample here and the floor drops to 3e-8 N m, below the rounding the C
-    and Python estimators and glue differ by (3.6e-6 N m against the same-QP design before,
-    3.8-4.1e-6 N m now: 1e-12 of the limit).  So the C must stay within 10x the floor or within
-    1e-10 of the limit (4e-4 N m, 100x the measured difference and 4x below what the old floor
-    allowed).  The generated QP solver is exercised by the next test."""
-    meta = export_controller(f3_model, "nmpc-drive+ekf", tmp_path, scenario="tail-out", conditions="field")
-    c_src = (tmp_path / "nmpc_drive_ekf.c").read_text()
-    assert set(re.findall(r'#include\s*[<"]([^>"]+)[>"]', c_src)) == {"nmpc_drive_ekf.h", "math.h", "string.h"}
+
+@pytest.fixture
+def retuned(monkeypatch):
+    import vibctl.registry as registry
+
+    for k, v in RETUNED.items():
+        monkeypatch.setitem(registry.NMPC_EKF_OPTIONS, k, v)
+
+
+def _no_dynamic_memory(folder, cname):
+    c_src = (folder / f"{cname}.c").read_text()
+    assert set(re.findall(r'#include\s*[<"]([^>"]+)[>"]', c_src)) == {f"{cname}.h", "math.h", "string.h"}
     assert not re.search(r"\b(malloc|calloc|realloc|free|printf)\s*\(", c_src)
+    return c_src
+
+
+@needs_cc
+def test_nmpc_export_matches_python_in_closed_loop(f3_model, tmp_path, retuned):
+    """``nmpc-drive+ekf`` under field conditions, csp-f3 tail-out, seed 0, the whole run: the generated C
+    (real-time iteration with move blocking, EKF, tooth-line observer, computation-delay prediction)
+    in the loop, the Python design in shadow on the same readings.  Behind the fast path the C has
+    no QP solver (bounded time): the reference is the Python design doing the same
+    (``qp_solver=none``); the design as named (HPIPM there) runs beside it.  The bound is 1e-6 of
+    the 4 MN m limit, 4 N m; a wrong table entry, signal order, skipped preparation or shift gives
+    kN m at once.  Both sides evaluate the same functions in double precision, so the C must stay
+    within 10x the rounding floor (the reference evaluated by CasADi's VM instead of compiled
+    code; measured 3.2e-8 N m, the C 2.9e-8 N m) or 1e-10 of the limit (4e-4 N m); the fast path
+    takes the same samples and the same number of active-set corrections in C and Python."""
+    meta = export_controller(f3_model, "nmpc-drive+ekf", tmp_path, scenario="tail-out", conditions="field")
+    c_src = _no_dynamic_memory(tmp_path, "nmpc_drive_ekf")
+    # no QP solver behind the fast path (bounded time): none generated, and the runtime leaves its call out
+    assert "#define HAS_QP_ 0" in c_src and not re.search(r"\bint nmpc_drive_ekf_full_qp\(", c_src)
+    assert re.search(r"\bint nmpc_drive_ekf_fast_feedback\(", c_src)
     h = (tmp_path / "nmpc_drive_ekf.h").read_text()
     for api in ("int nmpc_drive_ekf_step(nmpc_drive_ekf_state *s, const double *y, double *u)",
                 "int nmpc_drive_ekf_feedback(nmpc_drive_ekf_state *s, const double *y, double *u)",
                 "int nmpc_drive_ekf_prepare(nmpc_drive_ekf_state *s)"):
         assert api in h
-    assert meta["comp_delay_steps"] == 1 and meta["nmpc"]["qp_solver_c"] == "qrqp"
+    assert meta["comp_delay_steps"] == 1 and meta["nmpc"]["qp_solver_c"] == "none"
+    assert meta["nmpc"]["interval"] == 2 and meta["nmpc"]["horizon"] == 15
+    assert "move blocking" in (tmp_path / "README.md").read_text()
     doc = check_export(tmp_path, f3_model, scenario="tail-out", seed=0, conditions="field")
-    assert doc["samples"] == 2000 and doc["status"] == "ok"
+    assert doc["samples"] == 2000 and doc["status"] in ("ok", "solver_fallback")
     assert doc["max_abs_diff_u"] <= 1e-6 * doc["torque_limit_Nm"]
-    assert doc["max_abs_diff_u_same_qp_design"] <= 1e-6 * doc["torque_limit_Nm"]
-    # the C within rounding of the design (see the docstring)
     assert doc["max_abs_diff_u"] <= max(10 * doc["rounding_floor_Nm"], 1e-10 * doc["torque_limit_Nm"])
-    assert "hpipm" in doc["reference_design"] and "qrqp" in doc["same_qp_design"]
+    assert "qp_solver=none" in doc["reference_design"] and "hpipm" in doc["named_design"]
     cc = doc["c_counters"]
-    assert cc["fallbacks"] == doc["python_fallbacks"] == 0
+    assert cc["fallbacks"] == doc["python_fallbacks"] and cc["lqr_fallbacks"] == 0
     assert cc["corrections"] == doc["python_qp_corrections"] > 0
-    assert doc["c_qp_fast_path_fraction"] == doc["python_qp_fast_path_fraction"]
-    assert cc["qp_solves"] < 0.2 * doc["samples"]
+    assert doc["c_qp_fast_path_fraction"] == doc["python_qp_fast_path_fraction"] >= 0.99
     assert doc["state_bytes"] == meta["state_bytes_lp64"]
     assert {"c_feedback_us_median", "c_prepare_us_median", "c_step_us_p99"} <= set(doc)
 
 
+@needs_cc
+def test_nmpc_export_on_the_mill_matches_python(mill_model, tmp_path, retuned):
+    """The default mill (csp-f2-f4, 3 MN m torque limit: bound 3 N m), field tail-out, the whole
+    run.  Here the drive model's equilibrium sets the neighbouring tensions; with too little
+    damping of its weakly determined directions, rounding alone moved the design's command by
+    694 N m (VM against compiled code) and the C's by 419 N m.  Measured now: floor 0.43 N m, C
+    0.47 N m against the reference; the fast path solves every sample."""
+    export_controller(mill_model, "nmpc-drive+ekf", tmp_path, scenario="tail-out", conditions="field")
+    doc = check_export(tmp_path, mill_model, scenario="tail-out", seed=0, conditions="field")
+    assert doc["samples"] == 2000
+    assert doc["rounding_floor_Nm"] <= 1e-6 * doc["torque_limit_Nm"]
+    assert doc["max_abs_diff_u"] <= 1e-6 * doc["torque_limit_Nm"]
+    cc = doc["c_counters"]
+    assert cc["fallbacks"] == doc["python_fallbacks"] and cc["corrections"] == doc["python_qp_corrections"]
+    assert doc["c_qp_fast_path_fraction"] == doc["python_qp_fast_path_fraction"]
+
+
+@needs_cc
+def test_nmpc_export_fallbacks_on_a_mismatched_plant_match_python(mill_model, tmp_path, retuned):
+    """Strip modulus x1.5 on both gaps of csp-f2-f4 (the hardest mismatch for this design): the fast
+    path does not solve about 12 % of the samples; C and the reference (``qp_solver=none``) apply the
+    shifted plan on the same samples (measured 233 of 2000) and the commands stay within the 3 N m
+    bound (measured 0.99 N m; rounding alone, VM against compiled Python, 1.25 N m)."""
+    from vibctl.presets import load_preset
+
+    pre = load_preset("csp-f2-f4")
+    po = {f"{g.name}.E_s": 1.5 * g.E_s for g in pre.gaps}
+    export_controller(mill_model, "nmpc-drive+ekf", tmp_path, scenario="tail-out", conditions="field")
+    doc = check_export(tmp_path, mill_model, scenario="tail-out", seed=0, conditions="field", plant_overrides=po,
+                       rounding_floor=False)
+    assert doc["plant_overrides"] == po
+    cc = doc["c_counters"]
+    assert cc["fallbacks"] == doc["python_fallbacks"] >= 50  # the shifted plan really ran
+    assert cc["lqr_fallbacks"] == 0 and cc["qp_solves"] == cc["fallbacks"]
+    assert doc["c_status_counts"]["1"] >= cc["fallbacks"]  # each such sample returns FALLBACK
+    assert doc["max_abs_diff_u"] <= 1e-6 * doc["torque_limit_Nm"]
+
+
+@needs_cc
+def test_nmpc_export_interval_3_and_reprepare_tol(f3_model, tmp_path, retuned):
+    """Settings in the controller string (``NAME:KEY=VALUE``): three samples per shooting interval and a
+    split preparation kept through schedule changes below 5 %; the C names stay the design's and the
+    commands agree with the Python design's within 1e-6 of the limit over the first 0.5 s."""
+    spec = "nmpc-drive+ekf:interval=3,horizon=10,reprepare_tol=0.05"
+    meta = export_controller(f3_model, spec, tmp_path, scenario="tail-out", conditions="field")
+    assert meta["name"] == "nmpc_drive_ekf" and meta["controller"] == spec
+    assert meta["nmpc"]["interval"] == 3 and meta["nmpc"]["reprepare_tol"] == 0.05
+    assert "#define HAS_REPREP_TOL_ 1" in (tmp_path / "nmpc_drive_ekf.c").read_text()
+    doc = check_export(tmp_path, f3_model, scenario="tail-out", seed=0, conditions="field", duration=0.5,
+                       rounding_floor=False)
+    assert doc["max_abs_diff_u"] <= 1e-6 * doc["torque_limit_Nm"]
+    assert doc["c_counters"]["fallbacks"] == doc["python_fallbacks"]
+
 
 @needs_cc
 def test_nmpc_export_qp_path_matches_python(f3_model, tmp_path, monkeypatch):
-    """The generated QP solver (qrqp) where the fast path fails: the export of ``nmpc-drive+ekf``
-    with no active-set corrections (every sample whose guessed active set fails its KKT check
-    goes to the QP) over the first 0.5 s of the field tail-out run, against the Python design
-    with qrqp there: the same samples go to the QP (measured: 220 of 500), and the commands agree
-    within 1e-6 of the torque limit, 4 N m (the bound of the test above; measured 1.0e-3 N m)."""
+    """A design with ``qp_solver=qrqp``: the generated code solves the QP with qrqp where the fast path
+    fails (not real time: milliseconds per such sample).  No active-set corrections (every sample
+    whose guessed active set fails its KKT check goes to the QP), horizon 30 at 1 ms, over the first
+    0.5 s of the field tail-out run, against the Python design with the fast path then qrqp: the
+    same samples go to the QP (measured 295 of 500) and the commands agree within 1e-6 of the torque
+    limit, 4 N m (measured 1.4e-3 N m).  (qrqp itself can fail on a sample, in C or in Python: with
+    the input-rate scale at 1e5 N m it failed once here in Python and not in C, a property of the
+    solver and its rounding, not of the export.)"""
     import vibctl.registry as registry
 
-    monkeypatch.setitem(registry.NMPC_EKF_OPTIONS, "qp_corrections", 0)
-    # the input-rate scale this mirror check was measured at (1e5 N m; the default is 1.25e5): with
-    # 285 qrqp solves in 0.5 s, qrqp itself fails on one sample at 1.2e5-1.25e5, in C and in Python
-    # (a property of the solver, not of the export; the default design's own check is the test above)
-    monkeypatch.setitem(registry.NMPC_EKF_OPTIONS, "weights",
-                        dict(registry.NMPC_EKF_OPTIONS["weights"], input_rate=(1.0, 1e5)))
-    export_controller(f3_model, "nmpc-drive+ekf", tmp_path, scenario="tail-out", conditions="field")
+    for k, v in {"qp_solver": "qrqp", "qp_corrections": 0, "interval": 1, "horizon": 30}.items():
+        monkeypatch.setitem(registry.NMPC_EKF_OPTIONS, k, v)
+    meta = export_controller(f3_model, "nmpc-drive+ekf", tmp_path, scenario="tail-out", conditions="field")
+    assert meta["nmpc"]["qp_solver_c"] == "qrqp"
     doc = check_export(tmp_path, f3_model, scenario="tail-out", seed=0, conditions="field", duration=0.5,
                        rounding_floor=False)
     cc = doc["c_counters"]
-    assert doc["status"] == "ok" and cc["fallbacks"] == 0
-    assert cc["qp_solves"] > 0  # the generated QP solver really ran
+    assert doc["status"] == "ok" and cc["fallbacks"] == doc["python_fallbacks"] == 0
+    assert cc["qp_solves"] > 0.2 * doc["samples"]  # the generated QP solver really ran
     assert doc["c_qp_fast_path_fraction"] == doc["python_qp_fast_path_fraction"]
-    assert doc["max_abs_diff_u_same_qp_design"] <= 1e-6 * doc["torque_limit_Nm"]
+    assert doc["max_abs_diff_u"] <= 1e-6 * doc["torque_limit_Nm"]
+
+
+def test_no_qp_solver_needs_the_fast_path():
+    from vibctl.controllers.nmpc.rti import RTISolver
+    from vibctl.params import ParameterError
+
+    with pytest.raises(ParameterError, match="needs fast_path=True"):
+        RTISolver(None, "none", fast_path=False)  # refused before the transcription is read
+
 
 def test_nmpc_export_refuses_state_feedback_under_field(capsys, tmp_path):
     rc = main(["export", "--preset", "csp-f3", "--controller", "nmpc-drive", "--conditions", "field",
@@ -256,18 +331,21 @@ def test_nmpc_export_refuses_state_feedback_under_field(capsys, tmp_path):
     assert rc == 2 and len(err.strip().splitlines()) == 1 and "use nmpc-drive+ekf" in err, err
 
 
+
+
 @needs_cc
-def test_nmpc_export_with_sensor_fault_matches_python(f3_model, tmp_path):
+def test_nmpc_export_with_sensor_fault_matches_python(f3_model, tmp_path, retuned):
     """``nmpc-drive+ekf`` (field) with a 1000 rad/s speed spike at 4.5 s on the tail-out clock: the C
     estimator gates the reading as the Python one does, and the NMPC commands stay within the 4 N m
-    target of the Python design's (1e-6 of the torque limit) over the first second of the run."""
+    target of the Python design's (with the C's algorithm behind the fast path, ``qp_solver=none``)
+    over the first second of the run."""
     export_controller(f3_model, "nmpc-drive+ekf", tmp_path, scenario="tail-out", conditions="field")
     c = load(tmp_path)
-    ctrl, est = make_controller("nmpc-drive+ekf")
+    ctrl, est = make_controller("nmpc-drive+ekf:qp_solver=none")
     pair = ShadowPair(c, ctrl, est)
     r = simulate(f3_model, get_scenario("tail-out"), pair, conditions="field", seed=3, duration=1.0,
                  faults=("spike:F3.omega_M@4.5=1000",))
-    assert r.status == "ok"
+    assert r.status in ("ok", "solver_fallback")
     assert c.counters()["rejected"] == est.stats()["rejected_measurements"] >= 1
-    assert c.counters()["fallbacks"] == ctrl.stats()["fallbacks"] == 0
+    assert c.counters()["fallbacks"] == ctrl.stats()["fallbacks"]
     assert np.max(pair.diff) <= 1e-6 * 4e6
