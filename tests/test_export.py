@@ -240,6 +240,9 @@ def test_nmpc_export_qp_path_matches_python(f3_model, tmp_path, monkeypatch):
     # (a property of the solver, not of the export; the default design's own check is the test above)
     monkeypatch.setitem(registry.NMPC_EKF_OPTIONS, "weights",
                         dict(registry.NMPC_EKF_OPTIONS["weights"], input_rate=(1.0, 1e5)))
+    # and the horizon it was measured at (30; the real-time default is 15, where qrqp without
+    # corrections fails on a sample of this window in the same way)
+    monkeypatch.setitem(registry.NMPC_EKF_OPTIONS, "horizon", 30)
     export_controller(f3_model, "nmpc-drive+ekf", tmp_path, scenario="tail-out", conditions="field")
     doc = check_export(tmp_path, f3_model, scenario="tail-out", seed=0, conditions="field", duration=0.5,
                        rounding_floor=False)

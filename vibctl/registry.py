@@ -71,8 +71,16 @@ LQR_EKF_OPTIONS = {"q": 2.0, "feedforward_lead": 11, "input_filter_hz": 26.0}
 # needed more than 6 (0: 56 %, 1: 29 %, 2: 10 %, 3-6: 5 %; with 3, 17 samples went to HPIPM's
 # interior point, 2.5-3.5 ms here); at 1.25e5, 2-13 of 2000 samples need HPIPM on the nominal and
 # the F3 mismatched plants.
+# Real time: horizon 15 at 1 ms (15 ms of prediction; the LQR terminal cost of the same stage cost
+# carries the tail).  Field, csp-f2-f4 tail-out, seed 0, load average ~0.9: full step (EKF +
+# controller) median 0.18 ms, p99 0.41 ms (horizon 30: 0.28 / 0.59 ms), F3 after the event 0.053
+# of pi (horizon 30: 0.054); the mismatch matrix of benchmarks/bench_nmpc_field.py all ok, at most
+# 0.405 (E_s x1.5; x0.5: 0.167).  Horizons 12 / 20 gave the same ratios within 0.01 (12: 0.16 ms
+# but 5 samples to HPIPM, 20: 0.22 ms).  Move blocking (interval 2, horizon 15 or 20; interval 3,
+# horizon 10: the same 30 ms or more of prediction at 0.14-0.20 ms) slackens the strip on the
+# E_s x0.5 plant (0.32-0.42 of pi, strip_slack; input-rate scales 1e5-3.5e5 at interval 2 no better).
 NMPC_EKF_OPTIONS = {"weights": {"input_rate": (1.0, 1.25e5), "twist_rate": (1.0, 0.01)}, "line_lead": 10.0,
-                    "tension_floor": 0.3, "qp_tol": 1e-6, "qp_corrections": 10}
+                    "tension_floor": 0.3, "qp_tol": 1e-6, "qp_corrections": 10, "horizon": 15}
 # nmpc-tension on the EKF's estimate, in real time under field conditions: the speed and looper
 # integrals held over the horizon (they move by the integral of small errors in 12 ms: at most
 # 5.5e-4 of any state's motion on the tail-out run's states; the equilibrium stays the whole
