@@ -85,6 +85,31 @@ def test_rti_iterations_converge_to_ipopt(mill_model, mill_trim, dw, active):
         assert abs(sol.u[0, 0]) < 0.9 * rate
 
 
+def test_tooth_line_model_is_built_in_reset(mill_model, mill_trim):
+    """The switch to the tooth-line disturbance model (first observation with ``obs.d``) uses the
+    solvers built in ``reset``: nothing is built at the sample (it took 16-170 ms there), and the
+    command equals that of a controller given the same lines explicitly (an independent set-up of
+    the same OCP; the same compiled code on the same data, so equal to rounding)."""
+    from vibctl.controllers.nmpc import tooth_line_frequencies
+
+    m, tr = mill_model, mill_trim
+    lines = tooth_line_frequencies(m, m.mill.pivot)
+    assert lines  # csp-f2-f4's F3 has tooth lines
+    x = tr.x.copy()
+    x[m.index("F3.omega_L")] += 0.05
+    d = np.zeros(len(m.stands))
+    d[m.stands.index(m.mill.pivot)] = 2e4  # N m of extra load torque on the pivot
+    obs = Observation(t=0.0, x=x, y=np.zeros(0), y_names=(), p=tr.p, d=d)
+    auto, fixed = NMPCDrive(), NMPCDrive(lines=lines)
+    auto.reset(Context(m, tr, 1e-3))
+    fixed.reset(Context(m, tr, 1e-3))
+    built = auto._with_lines["rti"]
+    assert auto.pm.lines == ()  # no estimate seen yet: the model without lines
+    u = auto(obs)
+    assert auto.rti is built and auto.pm.lines == tuple(lines)
+    np.testing.assert_allclose(u, fixed(obs), rtol=1e-12, atol=1e-9)
+
+
 def test_rti_iterations_converge_to_ipopt_tension(mill_model, mill_trim):
     """The same on the whole-mill tension OCP (23 plant states, soft tension band, 4 inputs)."""
     m, tr = mill_model, mill_trim

@@ -92,43 +92,22 @@ class _NMPC:
         self._iters = []
         self._ready = True
 
-    def _setup(self, pm: PredictionModel) -> None:
-        model, tr = self._ctx.model, self._ctx.trim
-        self.dt = float(self._ctx.dt)
-        self.pm = pm
-        dt_ocp = self.dt * self.interval  # the shooting interval
-        key = (pm.key, self.horizon, dt_ocp, self.n_sub, self.soft_l1, self.soft_l2, self.codegen)
-        ocp = _OCP_CACHE.get(key)
-        if ocp is None:
-            ocp = ShootingOCP(pm, self.horizon, dt_ocp, n_sub=self.n_sub, soft_l1=self.soft_l1,
-                              soft_l2=self.soft_l2, codegen=self.codegen)
-            _OCP_CACHE[key] = ocp
-        self.ocp = ocp
-        # terminal weight and fallback gain: LQR of the same cost at this run's trim
-        self.theta_trim = pm.theta(tr.x, np.asarray(tr.p, float))
-        self.z_trim = np.asarray(pm.equilibrium(self.theta_trim), float).ravel()
-        self.S, self.K = ocp.lqr(self.theta_trim, self.z_trim)
-        self.rti = RTISolver(ocp, self.qp_solver if self.solver == "rti" else "hpipm", hpipm_mode=self.hpipm_mode,
-                             iter_max=self.qp_iter_max, tol=self.qp_tol, fast_path=self.fast_path,
-                             max_corrections=self.qp_corrections)
-        self.rti.set_terminal(self.S)
-        if self.solver == "ipopt":
-            ocp.nlp_solver(self.ipopt_options)
+    def _setup(self, pm: PredictionModel, built: dict | None = None) -> None:
+        """Make ``pm`` the prediction model: its solvers (:meth:`_build`, or ``built`` from an earlier
+        call) and a fresh controller state."""
+        model = self._ctx.model
+        self.__dict__.update(built if built is not None else self._build(pm))
+        ocp = self.ocp
         self._u_full = np.zeros(model.nu)
         self._u_prev = np.zeros(pm.nu)  # the last computed input
         # computation delay: the input computed at sample k is applied during sample k + n_delay;
         # _pending holds the computed inputs not yet applied (applied during k .. k+n_delay-1),
         # _u_applied the one applied during the previous sample
-        self.n_delay = int(getattr(self._ctx, "comp_delay_steps", 0) or 0)
         self._pending = [np.zeros(pm.nu) for _ in range(self.n_delay)]
         self._u_applied = np.zeros(pm.nu)
         self._aux = np.zeros(pm.n_aux)  # the controller's own model states: input integrals, line oscillators
         self._xi, self._xd = self._aux[:pm.n_int], self._aux[pm.n_int:]
-        # state scaling and delay prediction (over the controller's sample, not the shooting interval)
-        self._pre = NativeFunction(*ocp.predictor(self.n_delay, self.dt))
         self._pre.set_input(1, self._aux)
-        self._line_obs = (LineObserver(pm.lines, self.dt, sigma_slow=self.slow_sigma, lead=self.line_lead)
-                          if pm.lines else None)
         a = math.exp(-self.dt / pm.aux_tau)
         self._aux_a, self._aux_b = a, pm.aux_tau * (1 - a)
         self._du_max = pm.du_rate * self.dt
@@ -140,6 +119,36 @@ class _NMPC:
         self._since_shift = 0  # samples since the plan was last shifted by one shooting interval
         self._p_prep = None
         self._n_bad = 0
+
+    def _build(self, pm: PredictionModel) -> dict:
+        """The solvers of prediction model ``pm`` (transcription, terminal weight, RTI, predictor):
+        the costly part of :meth:`_setup`, as attributes."""
+        tr = self._ctx.trim
+        dt = float(self._ctx.dt)
+        dt_ocp = dt * self.interval  # the shooting interval
+        key = (pm.key, self.horizon, dt_ocp, self.n_sub, self.soft_l1, self.soft_l2, self.codegen)
+        ocp = _OCP_CACHE.get(key)
+        if ocp is None:
+            ocp = ShootingOCP(pm, self.horizon, dt_ocp, n_sub=self.n_sub, soft_l1=self.soft_l1,
+                              soft_l2=self.soft_l2, codegen=self.codegen)
+            _OCP_CACHE[key] = ocp
+        # terminal weight and fallback gain: LQR of the same cost at this run's trim
+        theta_trim = pm.theta(tr.x, np.asarray(tr.p, float))
+        z_trim = np.asarray(pm.equilibrium(theta_trim), float).ravel()
+        S, K = ocp.lqr(theta_trim, z_trim)
+        rti = RTISolver(ocp, self.qp_solver if self.solver == "rti" else "hpipm", hpipm_mode=self.hpipm_mode,
+                        iter_max=self.qp_iter_max, tol=self.qp_tol, fast_path=self.fast_path,
+                        max_corrections=self.qp_corrections)
+        rti.set_terminal(S)
+        if self.solver == "ipopt":
+            ocp.nlp_solver(self.ipopt_options)
+        n_delay = int(getattr(self._ctx, "comp_delay_steps", 0) or 0)
+        # state scaling and delay prediction (over the controller's sample, not the shooting interval)
+        pre = NativeFunction(*ocp.predictor(n_delay, dt))
+        line_obs = (LineObserver(pm.lines, dt, sigma_slow=self.slow_sigma, lead=self.line_lead)
+                    if pm.lines else None)
+        return {"dt": dt, "pm": pm, "ocp": ocp, "theta_trim": theta_trim, "z_trim": z_trim, "S": S, "K": K,
+                "rti": rti, "n_delay": n_delay, "_pre": pre, "_line_obs": line_obs}
 
     def _theta(self, obs, observe: bool = True) -> np.ndarray:
         """The parameter vector ``[x, p, d]`` of this sample (a buffer reused every sample)."""
@@ -481,6 +490,7 @@ class NMPCDrive(_NMPC):
         self.rate_bound = bool(rate_bound)
         self.lines = None if lines is None else tuple(lines)
         self._lines_pending = False
+        self._with_lines = None
 
     def _prediction_model(self, model, trim, lines=()):
         self._stand = self.stand or model.mill.pivot
@@ -498,16 +508,22 @@ class NMPCDrive(_NMPC):
     def __call__(self, obs) -> np.ndarray:
         if self._lines_pending and obs.d is not None:
             # a disturbance estimate is there: switch (once) to the model with the tooth-line
-            # internal model; without an estimator the line states would stay zero
+            # internal model; without an estimator the line states would stay zero.  Its solvers
+            # were built in reset: the switch costs no time at the sample
             self._lines_pending = False
-            lines = tooth_line_frequencies(self._ctx.model, self._stand)
-            if lines and self._ready:
-                self._setup(self._prediction_model(self._ctx.model, self._ctx.trim, lines))
+            if self._with_lines is not None and self._ready:
+                self._setup(self._with_lines["pm"], self._with_lines)
+            self._with_lines = None
         return super().__call__(obs)
 
     def reset(self, ctx) -> None:
         self._lines_pending = self.lines is None
         super().reset(ctx)
+        self._with_lines = None
+        if self._lines_pending:
+            lines = tooth_line_frequencies(ctx.model, self._stand)
+            if lines:
+                self._with_lines = self._build(self._prediction_model(ctx.model, ctx.trim, lines))
 
 
 class NMPCTension(_NMPC):
