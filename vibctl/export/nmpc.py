@@ -72,9 +72,14 @@ def nmpc_design(model, ctrl, ctx, with_estimator: bool = True) -> NMPCDesign:
     ctrl.reset(ctx)
     if with_estimator and ctrl._lines_pending:  # as the first sample with a disturbance estimate does
         ctrl._lines_pending = False
-        lines = tooth_line_frequencies(ctx.model, ctrl._stand)
-        if lines:
-            ctrl._setup(ctrl._prediction_model(ctx.model, ctx.trim, lines))
+        built = getattr(ctrl, "_with_lines", None)  # the tooth-line model's solvers, built in reset
+        if built is not None:
+            ctrl._setup(built["pm"], built)
+            ctrl._with_lines = None
+        else:
+            lines = tooth_line_frequencies(ctx.model, ctrl._stand)
+            if lines:
+                ctrl._setup(ctrl._prediction_model(ctx.model, ctx.trim, lines))
     return NMPCDesign(ctrl, ctx)
 
 
