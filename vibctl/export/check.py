@@ -114,7 +114,8 @@ def _torque_limit(model) -> float:
 
 
 def check_export(folder, model, *, scenario: str = "tail-out", seed: int = 0, duration: float | None = None,
-                 conditions: str = "ideal", rounding_floor: bool = True, plant_overrides: dict | None = None) -> dict:
+                 conditions: str = "ideal", rounding_floor: bool = True, plant_overrides: dict | None = None,
+                 tuned_timing: bool | None = None) -> dict:
     """Compile, run in the loop against the Python design and write ``folder/check.json``.
 
     Parameters
@@ -130,6 +131,10 @@ def check_export(folder, model, *, scenario: str = "tail-out", seed: int = 0, du
         far rounding alone moves the command (``rounding_floor_Nm``).
     plant_overrides : ``NAME -> value`` (names as for ``--set``): the simulated plant differs from
         the design model ``model`` (model mismatch, :func:`vibctl.simulate.simulate`); default none.
+    tuned_timing : also time the C compiled for this CPU (the flags of vibctl's own native code,
+        :func:`vibctl.codegen.native_flags`: ``-O3 -march=native``): ``c_step_us_*_cpu_tuned``.
+        The headline step times are those of the portable ``-O1`` build the agreement is checked on.
+        Default: for an NMPC export (its build at -O3 takes about 40 s on csp-f2-f4).
 
     Returns
     -------
@@ -167,6 +172,12 @@ def check_export(folder, model, *, scenario: str = "tail-out", seed: int = 0, du
     c_alone = load(folder)
     simulate(model, get_scenario(scenario), c_alone, dt=c.meta["dt"], seed=seed, duration=duration, **kw)
     ns = _skip_first(c_alone.step_ns)
+    tuned = None
+    if tuned_timing or (tuned_timing is None and c.meta.get("nmpc")):
+        from ..codegen import native_flags
+
+        tuned = load(folder, native_flags())
+        simulate(model, get_scenario(scenario), tuned, dt=c.meta["dt"], seed=seed, duration=duration, **kw)
     limit = _torque_limit(model)
     torque_cols = [i for i, n in enumerate(model.input_names) if n.endswith(("torque_trim", "looper_torque"))]
     speed_cols = [i for i, n in enumerate(model.input_names) if n.endswith("speed_trim")]
@@ -197,6 +208,12 @@ def check_export(folder, model, *, scenario: str = "tail-out", seed: int = 0, du
         "note": "step times on a shared, loaded machine; the first call (cold caches) is left out",
     }
     doc["c_step_us_p99"] = float(np.percentile(ns, 99) / 1e3)
+    if tuned is not None:
+        nt = _skip_first(tuned.step_ns)
+        doc.update({"c_step_us_median_cpu_tuned": float(np.median(nt) / 1e3),
+                    "c_step_us_p99_cpu_tuned": float(np.percentile(nt, 99) / 1e3),
+                    "c_step_us_max_cpu_tuned": float(nt.max() / 1e3), "cflags_cpu_tuned": tuned.cflags,
+                    "cpu_tuned_statuses_equal": bool(list(tuned.statuses) == list(c_alone.statuses))})
     if nm:
         for i, ((ctrl, _), dd, uu) in enumerate(zip(pair.others, pair.other_diff, pair.other_u)):
             if same_alg and i == 0:  # the design as named (its own QP solver where the fast path fails)

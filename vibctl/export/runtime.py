@@ -46,23 +46,30 @@ def _meta(folder: Path) -> dict:
         raise ExportError(f"{str(folder)!r} is not an export folder (no readable export.json)") from None
 
 
-def _compile(src: Path, obj: Path, extra=()) -> None:
-    r = subprocess.run([_cc(), *CFLAGS, *extra, "-c", str(src), "-o", str(obj)], capture_output=True, text=True)
+def _compile(src: Path, obj: Path, extra=(), opt=None) -> None:
+    flags = _flags(opt)
+    r = subprocess.run([_cc(), *flags, *extra, "-c", str(src), "-o", str(obj)], capture_output=True, text=True)
     if r.returncode != 0:
         first = next((ln for ln in r.stderr.splitlines() if "error" in ln), r.stderr.strip()[:200])
-        raise ExportError(f"{src.name} does not compile with {' '.join(CFLAGS)}: {first}")
+        raise ExportError(f"{src.name} does not compile with {' '.join(flags)}: {first}")
 
 
-def _object(src: Path) -> Path:
-    """``src`` compiled with :data:`CFLAGS` and ``-fPIC``, cached by the hash of the folder's sources."""
-    h = hashlib.sha1(" ".join(CFLAGS).encode())
+def _flags(opt) -> tuple[str, ...]:
+    """:data:`CFLAGS`, its optimization level replaced by ``opt`` (a tuple of flags) unless None."""
+    return CFLAGS if opt is None else tuple(f for f in CFLAGS if not f.startswith("-O")) + tuple(opt)
+
+
+def _object(src: Path, opt=None) -> Path:
+    """``src`` compiled with :data:`CFLAGS` (or ``opt``, see :func:`_flags`) and ``-fPIC``, cached by the
+    hash of the folder's sources and the flags."""
+    h = hashlib.sha1(" ".join(_flags(opt)).encode())
     for f in sorted(src.parent.glob("*.[ch]")):
         h.update(f.name.encode() + f.read_bytes())
     obj = cache_dir() / f"export_{src.stem}_{h.hexdigest()[:16]}.o"
     if not obj.exists():
         with tempfile.TemporaryDirectory() as tmp:
             o = Path(tmp) / obj.name
-            _compile(src, o, ("-fPIC",))
+            _compile(src, o, ("-fPIC",), opt)
             fd, part = tempfile.mkstemp(dir=cache_dir(), suffix=".part")
             os.close(fd)
             shutil.copyfile(o, part)
@@ -132,8 +139,9 @@ def _harness(meta) -> str:
     return HARNESS.format(cn=cn, call=call, counters="\n".join(lines))
 
 
-def build_library(folder) -> Path:
-    """Shared library of ``folder``'s controller plus the timing harness (cached by source hash)."""
+def build_library(folder, opt=None) -> Path:
+    """Shared library of ``folder``'s controller plus the timing harness (cached by source hash and flags);
+    ``opt``: optimization flags instead of :data:`CFLAGS`' ``-O1`` (e.g. ``("-O3", "-march=native")``)."""
     folder = Path(folder)
     meta = _meta(folder)
     cn = meta["name"]
@@ -143,7 +151,7 @@ def build_library(folder) -> Path:
     if not (src.exists() and hdr.exists()):
         raise ExportError(f"{str(folder)!r} lacks {cn}.c / {cn}.h")
     harness = _harness(meta)
-    obj = _object(src)
+    obj = _object(src, opt)
     key = hashlib.sha1(obj.name.encode() + harness.encode()).hexdigest()[:16]
     lib = cache_dir() / f"export_{cn}_{key}.so"
     if lib.exists():
@@ -152,7 +160,7 @@ def build_library(folder) -> Path:
         hs = Path(tmp) / f"{cn}_harness.c"
         hs.write_text(harness)
         out = Path(tmp) / lib.name
-        r = subprocess.run([_cc(), *CFLAGS, "-fPIC", "-shared", f"-I{folder}", "-o", str(out), str(obj), str(hs), "-lm"],
+        r = subprocess.run([_cc(), *_flags(opt), "-fPIC", "-shared", f"-I{folder}", "-o", str(out), str(obj), str(hs), "-lm"],
                            capture_output=True, text=True)
         if r.returncode != 0:
             raise ExportError(f"building {cn} failed: {r.stderr.strip().splitlines()[0] if r.stderr else r.returncode}")
@@ -177,6 +185,7 @@ class ExportedController:
     ----------
     name : controller name with ``(C)`` appended.
     meta : the folder's ``export.json``.
+    cflags : the compiler flags of the loaded library.
     state_bytes : ``sizeof(NAME_state)``.
     step_ns : list of the C step times (ns, ``clock_gettime`` around ``NAME_step``, or around
         ``NAME_feedback`` + ``NAME_prepare`` of a split export).
@@ -187,12 +196,13 @@ class ExportedController:
     speed_loop = True
     measurement_only = True  # an exported +ekf controller reads readings only
 
-    def __init__(self, folder):
+    def __init__(self, folder, opt=None):
         folder = Path(folder)
         self.meta = _meta(folder)
         self.folder = folder
+        self.cflags = " ".join(_flags(opt))
         cn = self.meta["name"]
-        self._lib = ctypes.CDLL(str(build_library(folder)))
+        self._lib = ctypes.CDLL(str(build_library(folder, opt)))
         self._lib[f"{cn}_h_size"].restype = ctypes.c_size_t
         self.state_bytes = int(self._lib[f"{cn}_h_size"]())
         self._state = ctypes.create_string_buffer(self.state_bytes)
@@ -258,8 +268,11 @@ class ExportedController:
                 "rejected_measurements": c["rejected"], "saturated_samples": c.get("saturated_samples", c.get("clipped", 0))}
 
 
-def load(folder) -> ExportedController:
+def load(folder, opt=None) -> ExportedController:
     """The exported controller in ``folder`` compiled and loaded (see :class:`ExportedController`).
+
+    ``opt``: optimization flags instead of :data:`CFLAGS`' ``-O1``, e.g. ``("-O3", "-march=native")``
+    for code tuned to this CPU (the warning flags stay).
 
     Examples
     --------
@@ -275,4 +288,4 @@ def load(folder) -> ExportedController:
     >>> r.status                                                          # doctest: +SKIP
     'ok'
     """
-    return ExportedController(folder)
+    return ExportedController(folder, opt)
