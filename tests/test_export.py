@@ -179,19 +179,6 @@ def test_configuration_without_gain_falls_back(mill_model, tmp_path):
     assert np.all(np.isfinite(u)) and np.allclose(u[0], 0.0, atol=1e-6)  # at the trim: no trim command
 
 
-# The nmpc-drive+ekf design tuned for real time: move blocking, inputs held over 2-sample shooting
-# intervals, 15 intervals (the settings the export is measured with; a no-op once they are the defaults).
-RETUNED = {"interval": 2, "horizon": 15}
-
-
-@pytest.fixture
-def retuned(monkeypatch):
-    import vibctl.registry as registry
-
-    for k, v in RETUNED.items():
-        monkeypatch.setitem(registry.NMPC_EKF_OPTIONS, k, v)
-
-
 def _no_dynamic_memory(folder, cname):
     c_src = (folder / f"{cname}.c").read_text()
     assert set(re.findall(r'#include\s*[<"]([^>"]+)[>"]', c_src)) == {f"{cname}.h", "math.h", "string.h"}
@@ -200,17 +187,18 @@ def _no_dynamic_memory(folder, cname):
 
 
 @needs_cc
-def test_nmpc_export_matches_python_in_closed_loop(f3_model, tmp_path, retuned):
+def test_nmpc_export_matches_python_in_closed_loop(f3_model, tmp_path):
     """``nmpc-drive+ekf`` under field conditions, csp-f3 tail-out, seed 0, the whole run: the generated C
-    (real-time iteration with move blocking, EKF, tooth-line observer, computation-delay prediction)
+    (real-time iteration, EKF, tooth-line observer, computation-delay prediction)
     in the loop, the Python design in shadow on the same readings.  Behind the fast path the C has
     no QP solver (bounded time): the reference is the Python design doing the same
     (``qp_solver=none``); the design as named (HPIPM there) runs beside it.  The bound is 1e-6 of
     the 4 MN m limit, 4 N m; a wrong table entry, signal order, skipped preparation or shift gives
     kN m at once.  Both sides evaluate the same functions in double precision, so the C must stay
     within 10x the rounding floor (the reference evaluated by CasADi's VM instead of compiled
-    code; measured 3.2e-8 N m, the C 2.9e-8 N m) or 1e-10 of the limit (4e-4 N m); the fast path
-    takes the same samples and the same number of active-set corrections in C and Python."""
+    code; measured 3.7e-8 N m, the C 3.6e-8 N m) or 1e-10 of the limit (4e-4 N m); the fast path
+    takes the same samples and the same number of active-set corrections in C and Python (it
+    leaves 3 of the 2000 samples to the fallback, measured)."""
     meta = export_controller(f3_model, "nmpc-drive+ekf", tmp_path, scenario="tail-out", conditions="field")
     c_src = _no_dynamic_memory(tmp_path, "nmpc_drive_ekf")
     # no QP solver behind the fast path (bounded time): none generated, and the runtime leaves its call out
@@ -222,9 +210,8 @@ def test_nmpc_export_matches_python_in_closed_loop(f3_model, tmp_path, retuned):
                 "int nmpc_drive_ekf_prepare(nmpc_drive_ekf_state *s)"):
         assert api in h
     assert meta["comp_delay_steps"] == 1 and meta["nmpc"]["qp_solver_c"] == "none"
-    assert meta["nmpc"]["interval"] == 2 and meta["nmpc"]["horizon"] == 15
-    assert "move blocking" in (tmp_path / "README.md").read_text()
-    doc = check_export(tmp_path, f3_model, scenario="tail-out", seed=0, conditions="field")
+    assert meta["nmpc"]["interval"] == 1 and meta["nmpc"]["horizon"] == 15
+    doc = check_export(tmp_path, f3_model, scenario="tail-out", seed=0, conditions="field", tuned_timing=False)
     assert doc["samples"] == 2000 and doc["status"] in ("ok", "solver_fallback")
     assert doc["max_abs_diff_u"] <= 1e-6 * doc["torque_limit_Nm"]
     assert doc["max_abs_diff_u"] <= max(10 * doc["rounding_floor_Nm"], 1e-10 * doc["torque_limit_Nm"])
@@ -238,14 +225,14 @@ def test_nmpc_export_matches_python_in_closed_loop(f3_model, tmp_path, retuned):
 
 
 @needs_cc
-def test_nmpc_export_on_the_mill_matches_python(mill_model, tmp_path, retuned):
+def test_nmpc_export_on_the_mill_matches_python(mill_model, tmp_path):
     """The default mill (csp-f2-f4, 3 MN m torque limit: bound 3 N m), field tail-out, the whole
     run.  Here the drive model's equilibrium sets the neighbouring tensions; with too little
     damping of its weakly determined directions, rounding alone moved the design's command by
-    694 N m (VM against compiled code) and the C's by 419 N m.  Measured now: floor 0.43 N m, C
-    0.47 N m against the reference; the fast path solves every sample."""
+    694 N m (VM against compiled code) and the C's by 419 N m (measured with move blocking, 2
+    samples per interval).  Measured now: floor 0.12 N m, C 0.11 N m against the reference."""
     export_controller(mill_model, "nmpc-drive+ekf", tmp_path, scenario="tail-out", conditions="field")
-    doc = check_export(tmp_path, mill_model, scenario="tail-out", seed=0, conditions="field")
+    doc = check_export(tmp_path, mill_model, scenario="tail-out", seed=0, conditions="field", tuned_timing=False)
     assert doc["samples"] == 2000
     assert doc["rounding_floor_Nm"] <= 1e-6 * doc["torque_limit_Nm"]
     assert doc["max_abs_diff_u"] <= 1e-6 * doc["torque_limit_Nm"]
@@ -255,38 +242,41 @@ def test_nmpc_export_on_the_mill_matches_python(mill_model, tmp_path, retuned):
 
 
 @needs_cc
-def test_nmpc_export_fallbacks_on_a_mismatched_plant_match_python(mill_model, tmp_path, retuned):
-    """Strip modulus x1.5 on both gaps of csp-f2-f4 (the hardest mismatch for this design): the fast
-    path does not solve about 12 % of the samples; C and the reference (``qp_solver=none``) apply the
-    shifted plan on the same samples (measured 233 of 2000) and the commands stay within the 3 N m
-    bound (measured 0.99 N m; rounding alone, VM against compiled Python, 1.25 N m)."""
+def test_nmpc_export_fallbacks_on_a_mismatched_plant_match_python(mill_model, tmp_path):
+    """Strip modulus x1.5 on both gaps of csp-f2-f4 (the hardest mismatch for this design): C and the
+    reference (``qp_solver=none``) apply the shifted plan on the same samples (measured 44 of 2000)
+    and the commands stay within the 3 N m bound or 3x what rounding alone does on this run (VM
+    against compiled Python: measured 1.09 N m, the C 2.60 N m)."""
     from vibctl.presets import load_preset
 
     pre = load_preset("csp-f2-f4")
     po = {f"{g.name}.E_s": 1.5 * g.E_s for g in pre.gaps}
     export_controller(mill_model, "nmpc-drive+ekf", tmp_path, scenario="tail-out", conditions="field")
     doc = check_export(tmp_path, mill_model, scenario="tail-out", seed=0, conditions="field", plant_overrides=po,
-                       rounding_floor=False)
+                       tuned_timing=False)
     assert doc["plant_overrides"] == po
     cc = doc["c_counters"]
-    assert cc["fallbacks"] == doc["python_fallbacks"] >= 50  # the shifted plan really ran
+    assert cc["fallbacks"] == doc["python_fallbacks"] >= 20  # the shifted plan really ran
     assert cc["lqr_fallbacks"] == 0 and cc["qp_solves"] == cc["fallbacks"]
     assert doc["c_status_counts"]["1"] >= cc["fallbacks"]  # each such sample returns FALLBACK
-    assert doc["max_abs_diff_u"] <= 1e-6 * doc["torque_limit_Nm"]
+    assert doc["max_abs_diff_u"] <= max(1e-6 * doc["torque_limit_Nm"], 3 * doc["rounding_floor_Nm"])
 
 
 @needs_cc
-def test_nmpc_export_interval_3_and_reprepare_tol(f3_model, tmp_path, retuned):
-    """Settings in the controller string (``NAME:KEY=VALUE``): three samples per shooting interval and a
-    split preparation kept through schedule changes below 5 %; the C names stay the design's and the
-    commands agree with the Python design's within 1e-6 of the limit over the first 0.5 s."""
+def test_nmpc_export_move_blocking_and_reprepare_tol(f3_model, tmp_path):
+    """Settings in the controller string (``NAME:KEY=VALUE``): move blocking (three samples per shooting
+    interval: the plan shifts every third sample, the command is clipped to the rate bound of one
+    sample) and a split preparation kept through schedule changes below 5 %; the C names stay the
+    design's and the commands agree with the Python design's within 1e-6 of the limit over the
+    first 0.5 s (measured 1.9e-8 N m)."""
     spec = "nmpc-drive+ekf:interval=3,horizon=10,reprepare_tol=0.05"
     meta = export_controller(f3_model, spec, tmp_path, scenario="tail-out", conditions="field")
     assert meta["name"] == "nmpc_drive_ekf" and meta["controller"] == spec
     assert meta["nmpc"]["interval"] == 3 and meta["nmpc"]["reprepare_tol"] == 0.05
     assert "#define HAS_REPREP_TOL_ 1" in (tmp_path / "nmpc_drive_ekf.c").read_text()
+    assert "move blocking" in (tmp_path / "README.md").read_text()
     doc = check_export(tmp_path, f3_model, scenario="tail-out", seed=0, conditions="field", duration=0.5,
-                       rounding_floor=False)
+                       rounding_floor=False, tuned_timing=False)
     assert doc["max_abs_diff_u"] <= 1e-6 * doc["torque_limit_Nm"]
     assert doc["c_counters"]["fallbacks"] == doc["python_fallbacks"]
 
@@ -308,7 +298,7 @@ def test_nmpc_export_qp_path_matches_python(f3_model, tmp_path, monkeypatch):
     meta = export_controller(f3_model, "nmpc-drive+ekf", tmp_path, scenario="tail-out", conditions="field")
     assert meta["nmpc"]["qp_solver_c"] == "qrqp"
     doc = check_export(tmp_path, f3_model, scenario="tail-out", seed=0, conditions="field", duration=0.5,
-                       rounding_floor=False)
+                       rounding_floor=False, tuned_timing=False)
     cc = doc["c_counters"]
     assert doc["status"] == "ok" and cc["fallbacks"] == doc["python_fallbacks"] == 0
     assert cc["qp_solves"] > 0.2 * doc["samples"]  # the generated QP solver really ran
@@ -334,7 +324,7 @@ def test_nmpc_export_refuses_state_feedback_under_field(capsys, tmp_path):
 
 
 @needs_cc
-def test_nmpc_export_with_sensor_fault_matches_python(f3_model, tmp_path, retuned):
+def test_nmpc_export_with_sensor_fault_matches_python(f3_model, tmp_path):
     """``nmpc-drive+ekf`` (field) with a 1000 rad/s speed spike at 4.5 s on the tail-out clock: the C
     estimator gates the reading as the Python one does, and the NMPC commands stay within the 4 N m
     target of the Python design's (with the C's algorithm behind the fast path, ``qp_solver=none``)
