@@ -177,7 +177,9 @@ def nmpc_readme_text(meta: dict, model, ctx) -> str:
 Exported by vibctl {meta['vibctl']} (`vibctl export --preset {meta['preset']} --controller {meta['controller']}
 --conditions {meta['conditions']} --scenario {meta['scenario']}`).
 C99, no dynamic memory, libm only: `{cn}.h`, `{cn}.c`.
-Compile: `cc -std=c99 -Wall -Wextra -Werror -O1 -c {cn}.c` and link with `-lm`.
+Compile: `cc -std=c99 -Wall -Wextra -Werror -O1 -c {cn}.c` and link with `-lm` (the flags of the
+check; built for the drive's CPU, e.g. `-O3 -march=native` here, the step is faster:
+`c_step_us_*_cpu_tuned` in `check.json`).
 
 - **Sample time**: {meta['dt'] * 1e3:g} ms (`{CN}_DT` s). Call `{cn}_step` once per sample, or
   `{cn}_feedback` and, once the command is out, `{cn}_prepare`.
