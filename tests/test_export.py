@@ -39,6 +39,8 @@ def test_c_identifier():
     (["--controller", "pi"], "cannot be exported"),
     (["--controller", "lqr-drive", "--out", "/proc/no/such/dir"], "--out"),
     (["--controller", "lqr-drive", "--scenario", "nope"], "unknown scenario"),
+    (["--controller", "lqr-drive", "--plant-set", "F3.nope=1"], "unknown parameter 'nope'"),
+    (["--controller", "nmpc-drive+ekf:nope=1"], "nope"),
 ])
 def test_bad_export_requests_are_one_line_exit_2(args, word, capsys, tmp_path):
     argv = ["export", "--preset", "csp-f3"] + args

@@ -165,6 +165,8 @@ def _parser():
     e.add_argument("--seed", type=int, default=0)
     e.add_argument("--dt", type=float, default=1e-3)
     e.add_argument("--check", action="store_true", help="compile, run against the Python design -> DIR/check.json")
+    e.add_argument("--plant-set", action="append", default=[], metavar="NAME=VALUE",
+                   help="with --check: change a parameter in the plant only (model mismatch; repeatable)")
     e.add_argument("--out", required=True)
     _common(e)
     pr = sub.add_parser("preset", help="shipped presets as starting points: preset show NAME --json")
@@ -386,15 +388,24 @@ def cmd_export(a):
     from .io import to_jsonable
     from .scenarios import get_scenario
 
+    from .params import ParameterError, parse_overrides
+    from .simulate import plant_model
+
     validate_request(a.controller, a.conditions)
     get_scenario(a.scenario)
+    try:
+        po = parse_overrides(a.plant_set)
+    except ParameterError as err:
+        raise ParameterError(str(err).replace("--set", "--plant-set", 1)) from None
     out = check_out_dir(a.out)
     model = _model(a.preset, a.set, a.strip_grade)
+    plant_model(model, po)  # a bad --plant-set fails before the export
     meta = export_controller(model, a.controller, out, preset=a.preset, scenario=a.scenario, dt=a.dt,
                              conditions=a.conditions)
     doc = {"export": meta}
     if a.check:
-        doc["check"] = check_export(out, model, scenario=a.scenario, seed=a.seed, conditions=a.conditions)
+        doc["check"] = check_export(out, model, scenario=a.scenario, seed=a.seed, conditions=a.conditions,
+                                    plant_overrides=po or None)
     if a.json:
         print(json.dumps(to_jsonable(doc)))
     else:
