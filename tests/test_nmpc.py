@@ -464,9 +464,12 @@ def test_nmpc_drive_ekf_under_field_conditions(mill_model):
     """``nmpc-drive+ekf`` under field conditions: tail-out on csp-f2-f4, F3 after the event.
 
     Readings only (1 sample of measurement delay), 1 sample of computation delay, the detected
-    schedule; ratios to ``pi`` on the same run conditions.  Measured, seeds 0 / 1 / 2: 0.052 /
-    0.049 / 0.045 (``lqr-drive+ekf`` 0.14 at seeds 1 and 2); the bound 0.08 leaves that spread and
-    tuning drift room and is far inside the target 0.35.  No fallbacks, no slack.
+    schedule; ratios to ``pi`` on the same run conditions.  Measured (horizon 15), seeds 0-4:
+    0.053 / 0.051 / 0.047 / 0.053 / 0.052 (``lqr-drive+ekf`` 0.141-0.147; nmpc / lqr 0.34-0.37);
+    the bound 0.08 leaves that spread (0.006) and tuning drift room and is far inside the target
+    0.35.  No fallbacks, no slack.  Real time: a sample whose QP the fast path cannot solve goes
+    to HPIPM's interior point (1.0-1.5 ms, an overrun of the 1 ms sample); seeds 0-4 needed it
+    on 1 / 3 / 6 / 0 / 2 of the 2000 samples, so at most 10 (0.5 %).
     """
     from vibctl.registry import make_controller
 
@@ -479,6 +482,7 @@ def test_nmpc_drive_ekf_under_field_conditions(mill_model):
         rms[name], _ = _osc(r, sc)
         if name == "nmpc-drive+ekf":
             assert r.solver["fallbacks"] == 0 and not r.events
+            assert c.stats()["qp_fast_path_fraction"] >= 1.0 - 10 / r.t.size, c.stats()
     ratio = rms["nmpc-drive+ekf"] / rms["pi"]
     assert ratio <= 0.08, ratio
     assert rms["nmpc-drive+ekf"] <= 1.05 * rms["lqr-drive+ekf"]
@@ -490,9 +494,11 @@ def test_nmpc_drive_ekf_strip_modulus_mismatch(mill_model):
     With the input-rate cost of scale 7e3 N m the NMPC on the EKF's estimate drove the
     speed-tension mode of this plant into a limit cycle that slackened the strip (0.935 of pi,
     ``strip_slack``); at 1e5 N m the oscillation still grew after the event and the strip went
-    slack at 5.73 s with the native EKF; at 1.25e5 N m, measured seed 0: 0.165, ``ok``, the
-    oscillation levelling off (x1.5: 0.438, ``ok``, in benchmarks/bench_nmpc_field.py).  The bound is the 0.2 target, 0.5 of pi, with ``ok``: a
-    limit cycle shows as slack and a ratio near 1, far outside it.
+    slack at 5.73 s with the native EKF; at 1.25e5 N m, measured seed 0: 0.165 at horizon 30,
+    0.167 at the real-time horizon 15, ``ok``, the oscillation levelling off (x1.5: 0.438 / 0.405,
+    ``ok``, in benchmarks/bench_nmpc_field.py; move blocking, 2-3 samples per shooting interval,
+    slackens this plant's strip at 0.32-0.42).  The bound is the 0.2 target, 0.5 of pi, with
+    ``ok``: a limit cycle shows as slack and a ratio near 1, far outside it.
     """
     from vibctl.registry import make_controller
 

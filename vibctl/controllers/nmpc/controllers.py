@@ -446,7 +446,8 @@ class NMPCDrive(_NMPC):
     n_sub : RK4 substeps per prediction sample.
     lines : angular frequencies (rad/s) of the disturbance internal model.  Default
         (``None``): the stand's tooth lines as soon as the observation carries a
-        disturbance estimate ``obs.d`` (with an estimator), none without.
+        disturbance estimate ``obs.d`` (with an estimator), none without; ``reset`` builds
+        the solvers of both, so the switch costs no time at the sample.
     rate_bound : bound the trim's rate (default); ``False`` keeps only its cost.
     soft_l1, soft_l2, codegen : see :class:`ShootingOCP` (slack penalties, native libraries).
     ipopt_options : options of the ``solver="ipopt"`` reference (API only).
