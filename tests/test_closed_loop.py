@@ -61,3 +61,32 @@ def test_cli_closed_loop_modes_pin_the_damping(capsys):
     modes_pi = json.loads(capsys.readouterr().out)["modes"]
     f3_pi = [m for m in modes_pi if m["stand"] == "F3" and 5.0 <= m["freq_hz"] <= 60.0]
     assert min(m["zeta"] for m in f3_pi) < 0.1  # the lightly damped baseline it improves on
+
+
+def test_run_holds_blas_to_one_thread(f3_model):
+    """During a run numpy's and scipy's BLAS run on one thread (worker threads left busy-waiting
+    by a multi-threaded call in the set-up took the core from the timed loop's first ~100 samples
+    under load); the caller's thread counts are back afterwards."""
+    threadpoolctl = pytest.importorskip("threadpoolctl")
+    import scipy.linalg  # noqa: F401  (its BLAS loaded, so that it is in the picture)
+
+    def counts():
+        return [i["num_threads"] for i in threadpoolctl.threadpool_info() if i["user_api"] == "blas"]
+
+    before = counts()
+    ctrl, _ = make_controller("lqr-drive")
+    seen = []
+
+    class Probe:
+        name, speed_loop = ctrl.name, ctrl.speed_loop
+
+        def reset(self, ctx):
+            ctrl.reset(ctx)
+
+        def __call__(self, obs):
+            seen.append(counts())
+            return ctrl(obs)
+
+    simulate(f3_model, get_scenario("impact"), Probe(), duration=0.01)
+    assert seen and all(n == 1 for s in seen for n in s), seen
+    assert counts() == before

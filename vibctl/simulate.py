@@ -17,6 +17,8 @@ faults.
 """
 from __future__ import annotations
 
+import functools
+import threading
 import time
 from dataclasses import dataclass, field
 from typing import Protocol
@@ -42,6 +44,46 @@ CONDITIONS = ("ideal", "field")
 # worst first: the status of a run names the worst event that happened
 STATUS_SEVERITY = ("non_finite_state", "strip_slack", "controller_failure", "estimator_restart", "solver_fallback")
 OVERRUN_SKIP = 10  # the first samples (code loading, caches) do not count as overruns
+
+
+_BLAS = {"controller": None, "depth": 0, "limit": None, "lock": threading.Lock()}
+
+
+def _one_blas_thread(fn):
+    """Run ``fn`` with the BLAS libraries (numpy's and scipy's OpenBLAS) on one thread.
+
+    A closed-loop run's matrices are small; a multi-threaded BLAS call in its set-up leaves the
+    library's worker threads busy-waiting for a while, and on a two-core machine under load they
+    took the core from the first ~100 samples of the timed loop (4 ms preemptions).  The limit
+    holds while any run is inside (nested and concurrent calls share one), the caller's thread
+    counts are restored after; without ``threadpoolctl`` the run is unchanged.
+    """
+
+    @functools.wraps(fn)
+    def run(*args, **kw):
+        b = _BLAS
+        with b["lock"]:
+            if b["depth"] == 0:
+                try:
+                    if b["controller"] is None:
+                        import scipy.linalg  # noqa: F401  (loads scipy's BLAS, so that it is limited too)
+                        from threadpoolctl import ThreadpoolController
+
+                        b["controller"] = ThreadpoolController()
+                    b["limit"] = b["controller"].limit(limits=1, user_api="blas")
+                except ImportError:  # pragma: no cover - threadpoolctl is a dependency
+                    b["limit"] = None
+            b["depth"] += 1
+        try:
+            return fn(*args, **kw)
+        finally:
+            with b["lock"]:
+                b["depth"] -= 1
+                if b["depth"] == 0 and b["limit"] is not None:
+                    b["limit"].restore_original_limits()
+                    b["limit"] = None
+
+    return run
 
 
 class Estimator(Protocol):
@@ -240,6 +282,7 @@ def _stepper(plant: MillModel, dt: float, n_sub: int, faults: FaultInjector):
     return step
 
 
+@_one_blas_thread
 def simulate(model: MillModel, scenario: Scenario, controller, estimator=None, *, dt: float = 1e-3,
              n_sub: int = 4, duration: float | None = None, seed: int = 0, sensors=None,
              x0: np.ndarray | None = None, conditions: str = "ideal", plant_overrides: dict | None = None,
@@ -279,6 +322,12 @@ def simulate(model: MillModel, scenario: Scenario, controller, estimator=None, *
     Raises
     ------
     ParameterError : a bad argument, or a state-feedback controller under ``field``.
+
+    Notes
+    -----
+    The run holds the BLAS libraries to one thread (restored after): their worker threads,
+    left busy-waiting by a multi-threaded call in the set-up, would otherwise compete with the
+    timed sample loop for the cores.
     """
     check_run_args(model, scenario, dt=dt, n_sub=n_sub, duration=duration, seed=seed, x0=x0, conditions=conditions)
     if isinstance(controller, str) or not all(hasattr(controller, a) for a in ("reset", "speed_loop", "__call__")):
