@@ -72,10 +72,11 @@ LQR_EKF_OPTIONS = {"q": 2.0, "feedforward_lead": 11, "input_filter_hz": 26.0}
 # interior point, 2.5-3.5 ms here); at 1.25e5, 2-13 of 2000 samples need HPIPM on the nominal and
 # the F3 mismatched plants.
 # Real time: horizon 15 at 1 ms (15 ms of prediction; the LQR terminal cost of the same stage cost
-# carries the tail).  Field, csp-f2-f4 tail-out, seed 0, load average ~0.9: full step (EKF +
-# controller) median 0.18 ms, p99 0.41 ms (horizon 30: 0.28 / 0.59 ms), F3 after the event 0.053
-# of pi (horizon 30: 0.054); the mismatch matrix of benchmarks/bench_nmpc_field.py all ok, at most
-# 0.405 (E_s x1.5; x0.5: 0.167).  Horizons 12 / 20 gave the same ratios within 0.01 (12: 0.16 ms
+# carries the tail).  Field, csp-f2-f4 tail-out, seed 0, 3 runs at load average 0.9: full step (EKF
+# + controller) median 0.18 ms, p99 0.42 ms, 1 sample per run over 1 ms, the one HPIPM solves
+# (horizon 30: 0.27 / 0.57 ms, 3-4); F3 after the event 0.053 of pi (horizon 30: 0.054; seeds 0-4
+# 0.047-0.053); the mismatch matrix of benchmarks/bench_nmpc_field.py all ok, at most 0.405 (E_s
+# x1.5; x0.5: 0.167).  Horizons 12 / 20 gave the same ratios within 0.01 (12: 0.16 ms
 # but 5 samples to HPIPM, 20: 0.22 ms).  Move blocking (interval 2, horizon 15 or 20; interval 3,
 # horizon 10: the same 30 ms or more of prediction at 0.14-0.20 ms) slackens the strip on the
 # E_s x0.5 plant (0.32-0.42 of pi, strip_slack; input-rate scales 1e5-3.5e5 at interval 2 no better).
