@@ -162,8 +162,9 @@ def nmpc_readme_text(meta: dict, model, ctx) -> str:
     if nm["qp_solver_c"] == "none":
         qp_text = ("No QP solver behind it: a sample the fast path does not solve within the corrections "
                    "gets the fallback command (the shifted previous plan; the LQR law after "
-                   f"{nm['horizon']} such samples in a row) and returns `{CN}_FALLBACK`, so every sample "
-                   "takes bounded time (`c_step_us_max` in `check.json`).  The Python design with "
+                   f"{nm['horizon']} such samples in a row) and returns `{CN}_FALLBACK`, so a sample costs at "
+                   f"most {nm['max_corrections'] + 1} fast feedbacks and {nm['max_corrections']} Riccati "
+                   "sweeps besides the estimator and the preparation.  The Python design with "
                    "`qp_solver=none` does exactly this; `check.json` states which designs the C was "
                    "compared with and the difference to each.")
     else:
