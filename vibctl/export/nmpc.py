@@ -161,6 +161,27 @@ def guess_function(ocp, name: str) -> ca.Function:
     return ca.Function(name, [w, data], [ca.vertcat(*out)], ["w", "qp_data"], ["act"])
 
 
+def riccati_stage_function(ocp, name: str) -> ca.Function:
+    """``(P, p, blk, act) -> (P, p, ric)``: one stage of the active-set Riccati recursion of
+    ``ocp.riccati`` (:func:`~vibctl.controllers.nmpc.qp.riccati_stage`), the cost-to-go dense.
+
+    An active-set correction that changes the guess only up to stage ``k`` leaves the Riccati
+    blocks of the later stages as they are: the generated code repeats the recursion from stage
+    ``k`` down to 0 only, starting from the cost-to-go stored in stage ``k``'s block (the terminal
+    weight for the last stage).  The same stage function on the same inputs as the full sweep:
+    the blocks are those of ``ocp.riccati``, exactly.
+    """
+    from ..controllers.nmpc.qp import riccati_stage
+
+    back, sp_P, sp_p = riccati_stage(ocp)
+    nzh = ocp.nzh
+    P, p = ca.MX.sym("P", nzh, nzh), ca.MX.sym("p", nzh)
+    blk, a = ca.MX.sym("blk", ocp.L), ca.MX.sym("act", ocp.n_act)
+    Pn, pn, ric = back(ca.project(ca.tril(P), sp_P), ca.project(p, sp_p), blk, a)
+    return ca.Function(name, [P, p, blk, a], [ca.densify(ca.tril2symm(Pn)), ca.densify(pn), ca.densify(ric)],
+                       ["P", "p", "blk", "act"], ["P_prev", "p_prev", "ric"])
+
+
 def c_qp_solver(ctrl) -> str:
     """The QP solver of the generated code behind the fast path: qrqp for a design with qrqp, else none
     (:data:`~vibctl.controllers.nmpc.rti.NO_QP`: the fast path only, real time)."""
@@ -172,7 +193,8 @@ def nmpc_functions(design: NMPCDesign, cname: str) -> list:
     from ..controllers.nmpc.qp import conic_feedback
 
     ocp, ctrl = design.ocp, design.ctrl
-    fs = [_named(getattr(ocp, n), f"{cname}_{n}") for n in ("prep", "fast_feedback", "riccati", "rollout", "F")]
+    fs = [_named(getattr(ocp, n), f"{cname}_{n}") for n in ("prep", "fast_feedback", "rollout", "F")]
+    fs.append(riccati_stage_function(ocp, f"{cname}_ric_stage"))
     if c_qp_solver(ctrl) != NO_QP:
         fs.append(_named(conic_feedback(ocp, QP_NAME, {}), f"{cname}_full_qp"))
     fs.append(lqr_function(ocp, ctrl.K, f"{cname}_lqr"))
@@ -240,6 +262,8 @@ NMPC_STATE_FIELDS = """\
   double fast[{n_fast}];   /* fast feedback: [u0, violations (3), dw, next guess] */
   double qp_out[{n_qp}];  /* QP: [u0, violation, dual residual, cost, w] */
   double S[{nS}];       /* terminal weight (design) */
+  double ric_P[{nS2}];   /* cost-to-go of a partial Riccati sweep (dense), two buffers */
+  double ric_p[{nzh2}];
   double xo[{nxo}];       /* tooth-line observer state [d0, c1, s1, ...] */
   double xd[{nxd}];       /* tooth-line states of the prediction */
   double xi[{nxi}];       /* input integrals */
@@ -293,6 +317,10 @@ NMPC_RUNTIME = """
 #define NDATA_ {n_data}
 #define OFF_W_ {off_w}
 #define OFF_RIC_ {off_ric}
+#define OFF_QN_ {off_qn}
+#define NSTAGE_ {nstage}
+#define NRIC1_ {nric1}
+#define OFF_P1_ {off_p1}
 #define NRIC_ {nric}
 #define NDELAY_ {n_delay}
 #define HORIZON_ {N}
@@ -353,10 +381,28 @@ static void guess_(struct_t_ *s, const double *w)
 }}
 #endif
 
+/* the Riccati blocks of stages kmax .. 0 for the guess act (the later ones are unchanged): the
+   recursion of ocp.riccati from the cost-to-go stored in stage kmax's block (the terminal weight
+   after the last stage), copied first since that block is rewritten */
+static void riccati_from_(struct_t_ *s, int kmax)
+{{
+  int k, c = 0;
+  const double *src = kmax == N_ - 1 ? s->data + OFF_QN_ : s->data + OFF_RIC_ + kmax * NRIC1_ + OFF_P1_;
+  memcpy(s->ric_P, src, sizeof(double) * NZH_ * NZH_);
+  memcpy(s->ric_p, src + NZH_ * NZH_, sizeof(double) * NZH_);
+  for (k = kmax; k >= 0; --k, c = 1 - c) {{
+    s->arg[0] = s->ric_P + c * NZH_ * NZH_; s->arg[1] = s->ric_p + c * NZH_;
+    s->arg[2] = s->data + k * NSTAGE_; s->arg[3] = s->act + k * NA_;
+    s->res[0] = s->ric_P + (1 - c) * NZH_ * NZH_; s->res[1] = s->ric_p + (1 - c) * NZH_;
+    s->res[2] = s->data + OFF_RIC_ + k * NRIC1_;
+    CALL_({cname}_ric_stage);
+  }}
+}}
+
 /* the prepared QP solved for the state zh: first input (N m) and 1 on success */
 static int feedback_qp_(struct_t_ *s, double *u)
 {{
-  int k, i;
+  int k, i, kmax;
   if (s->prep_shift) {{ /* the preparation factorized the guess shifted by one stage: make it act */
     memmove(s->act, s->act + NA_, sizeof(double) * (NACT_ - NA_));  /* the last stage repeated */
     s->prep_shift = 0;
@@ -376,10 +422,10 @@ static int feedback_qp_(struct_t_ *s, double *u)
     memcpy(s->act, s->fast + NUC_ + 3 + NW_, sizeof s->act);  /* the corrected guess */
     if (same_(s->act, s->act1, NACT_) || (k && same_(s->act, s->act2, NACT_)))
       break;  /* the guess stalls or cycles: the QP solver */
+    for (kmax = N_ - 1; kmax > 0 && same_(s->act + kmax * NA_, s->act1 + kmax * NA_, NA_); --kmax) {{}}
     memcpy(s->act2, s->act1, sizeof s->act);
     memcpy(s->act1, s->act, sizeof s->act);
-    s->arg[0] = s->data; s->arg[1] = s->act; s->res[0] = s->data + OFF_RIC_;  /* one Riccati sweep */
-    CALL_({cname}_riccati);
+    riccati_from_(s, kmax);  /* one Riccati sweep, from the last stage whose guess changed */
     s->corrections++;
   }}
   s->lq = 0;
@@ -583,7 +629,9 @@ def _sizes(design, model) -> dict:
     f = ocp.fast_feedback
     return {"nx": model.nx, "nu_plant": model.nu, "np": model.np_, "ns": len(model.stands), "N": ocp.N, "nu": pm.nu,
             "nv": ocp.nv, "nzh": ocp.nzh, "n_w": ocp.n_w, "ntheta": pm.ntheta, "n_data": ocp.n_data,
-            "off_w": ocp.off_w, "off_ric": ocp.off_ric, "nric": ocp.N * ocp.L_ric, "n_delay": design.n_delay,
+            "off_w": ocp.off_w, "off_ric": ocp.off_ric, "off_qn": ocp.N * ocp.L, "nstage": ocp.L,
+            "nric1": ocp.L_ric, "off_p1": ocp.ric_sizes["K"] + ocp.ric_sizes["kf"],
+            "nS2": 2 * ocp.nzh ** 2, "nzh2": 2 * ocp.nzh, "nric": ocp.N * ocp.L_ric, "n_delay": design.n_delay,
             "nact": ocp.N * ocp.n_act, "na": ocp.n_act, "n_fast": f.nnz_out(0), "n_qp": pm.nu + 3 + ocp.n_w if c_qp_solver(design.ctrl) != NO_QP else 1, "nS": ocp.nzh ** 2,
             "nxo": lo.F.shape[0] if lo is not None else 1, "nxd": max(2 * len(pm.lines), 1),
             "nxi": max(pm.n_int, 1), "npend": max(design.n_delay * pm.nu, 1)}

@@ -23,7 +23,8 @@ import scipy.sparse
 
 from ...params import ParameterError
 
-__all__ = ["QP_SOLVERS", "available_qp_solvers", "riccati_active_set", "riccati_function", "fast_feedback_function",
+__all__ = ["QP_SOLVERS", "available_qp_solvers", "riccati_active_set", "riccati_stage", "riccati_function",
+           "fast_feedback_function",
            "conic_feedback",
            "NOISY_PLUGINS", "quiet_stdout"]
 
@@ -65,7 +66,19 @@ def riccati_active_set(ocp, blocks, QN, qN, act):
     (fastest), large ones sparse-dense MX matrix products (compact generated code
     for the whole-mill model).
     """
-    N, nzh, nv, nu = ocp.N, ocp.nzh, ocp.nv, ocp.pm.nu
+    back, sp_P, sp_p = riccati_stage(ocp)
+    N = ocp.N
+    rev = list(range(N - 1, -1, -1))
+    _, _, ric = back.mapaccum("ric_back_N", N, 2)(ca.project(ca.tril(QN), sp_P), ca.project(qN, sp_p),
+                                                  blocks[:, rev], act[:, rev])
+    return ric[:, rev]
+
+
+def riccati_stage(ocp):
+    """One stage of the recursion of :func:`riccati_active_set`: ``(back, sp_P, sp_p)`` with
+    ``back(P_l, p, blk, act) -> (P_l, p, ric)`` from the next stage's cost-to-go (``P_l`` the lower
+    triangle on ``sp_P``, ``p`` on ``sp_p``) to this stage's, and the stage's Riccati block."""
+    nzh, nv, nu = ocp.nzh, ocp.nv, ocp.pm.nu
     nz, ns, nh = ocp.pm.nz, nv - nu, ocp.hard.size
     X = ca.SX if nzh <= SCALAR_MAX else ca.MX
     Rs = ca.SX.sym("R", nu, nu)
@@ -138,10 +151,7 @@ def riccati_active_set(ocp, blocks, QN, qN, act):
     # total law dv = (Vz + Vu K) dz + (v0 + Vu k): K, k vanish on fixed rows
     out = ca.densify(ca.vertcat(ca.vec(Vz + ca.mtimes(Vu, K)), v0 + ca.mtimes(Vu, k), ca.vec(P), p, -sgn, ca.vec(Gu)))
     back = ca.Function("ric_back", [P_l, p, blk, a], [Pn, pn, out])
-    rev = list(range(N - 1, -1, -1))
-    _, _, ric = back.mapaccum("ric_back_N", N, 2)(ca.project(ca.tril(QN), sp_P), ca.project(qN, sp_p),
-                                                  blocks[:, rev], act[:, rev])
-    return ric[:, rev]
+    return back, sp_P, sp_p
 
 
 def _cost_to_go_sparsity(ocp):
