@@ -404,6 +404,44 @@ def test_fast_path_holds_the_tension_floor_with_the_slack(mill_model, mill_trim)
     assert abs(u[True][0] - u[False][0]) <= 1e-6 * span
 
 
+def test_condensed_qp_gives_hpipms_solution(mill_model, mill_trim):
+    """The QP condensed onto the stage controls and solved by qrqp (behind the fast path) reaches the
+    solution of HPIPM on the same prepared QP (independent: interior point on the full OCP-structured QP).
+
+    The tension-floor case above (rate bound and floor rows active over the horizon, so both soft
+    rows' slacks matter) with no active-set correction: the zero guess fails its KKT check and the
+    condensed QP solves the sample.  qrqp's active-set solution is exact to rounding and HPIPM stops
+    within its tolerance 1e-8 (measured on field runs: <= 1e-6 N m of 1.2 MN m, 1e-8 of the scaled
+    plan), so 1e-6 of the trim range on the input and 1e-6 on the scaled plan step.
+    """
+    from vibctl.controllers.nmpc.rti import RTISolver
+
+    m, tr = mill_model, mill_trim
+    c = NMPCDrive(tension_floor=0.3, horizon=15)
+    c.reset(Context(m, tr, 1e-3))
+    x = tr.x.copy()
+    x[m.index("F3.omega_L")] += 0.1
+    x[m.index("F2-F3.tension")] *= 0.2
+    theta = c.pm.theta(x, tr.p)
+    zh = c._state(_obs(m, x, tr.p)).copy()
+    u, w = {}, {}
+    for name, fast in (("hpipm", False), ("condensed", True)):
+        r = RTISolver(c.ocp, name, iter_max=50, fast_path=fast, max_corrections=0)
+        r.set_terminal(c.S)
+        r.initialize(zh, np.zeros(c.ocp.nv), theta)
+        assert r.prepare(theta, shift=False)
+        u[name], ok = r.feedback(zh)
+        assert ok and not r._lq  # solved by the QP solver, not the fast path
+        r.accept()
+        w[name] = r.w.copy()
+    span = c.pm.u_ub[0] - c.pm.u_lb[0]
+    assert abs(u["condensed"][0] - u["hpipm"][0]) <= 1e-6 * span
+    assert np.max(np.abs(w["condensed"] - w["hpipm"])) <= 1e-6
+    assert abs(u["hpipm"][0]) > 1e-3 * span  # a QP with a non-trivial solution
+    with pytest.raises(ParameterError, match="fast_path"):
+        RTISolver(c.ocp, "condensed", fast_path=False)
+
+
 class _Delayed:
     """Applies each command ``n`` samples late (a computation delay), and tells the controller or not."""
 

@@ -53,6 +53,7 @@ class _NMPC:
             raise ParameterError(f"horizon={horizon!r} out of range; valid integer [2, 500]")
         if time_budget is not None and not (np.isfinite(time_budget) and time_budget >= 0):
             raise ParameterError(f"time_budget={time_budget!r} s out of range; valid None or [0, inf)")
+        qp_solver = "none" if qp_solver is None else qp_solver  # a settings string's "none" reads as None
         self.horizon, self.solver, self.qp_solver, self.n_sub = int(horizon), solver, qp_solver, n_sub
         self.weights = dict(weights or {})
         self.time_budget = time_budget
@@ -431,7 +432,8 @@ class NMPCDrive(_NMPC):
     stand : the damped stand (default: the mill's pivot).
     horizon : shooting intervals (1 ms each by default), >= 2; 30 by default.
     solver : ``"rti"`` (real time, default), ``"ipopt"`` (reference) or ``"lqr"`` (fallback law only).
-    qp_solver : ``"hpipm"`` (direct, default) or a CasADi QP plugin (see :class:`RTISolver`).
+    qp_solver : ``"hpipm"`` (direct, default), ``"condensed"`` (the QP condensed onto the stage
+        controls, qrqp), ``"none"`` (the fast path only) or a CasADi QP plugin (see :class:`RTISolver`).
     weights : overrides of :data:`DRIVE_WEIGHTS`.
     u_max : torque-trim bound in N m (default ``0.25 T_M_max``).
     torque_margin : torque reference and torque rate kept within this fraction of the drive's limits.

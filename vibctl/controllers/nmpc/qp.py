@@ -25,7 +25,7 @@ from ...params import ParameterError
 
 __all__ = ["QP_SOLVERS", "available_qp_solvers", "riccati_active_set", "riccati_stage", "riccati_function",
            "fast_feedback_function",
-           "conic_feedback",
+           "conic_feedback", "condensed_feedback",
            "NOISY_PLUGINS", "quiet_stdout"]
 
 QP_SOLVERS = ("hpipm", "qrqp", "osqp", "daqp", "fatrop", "qpoases")
@@ -449,3 +449,140 @@ class quiet_stdout:
         os.dup2(self._fd, 1)
         os.close(self._fd)
         os.close(self._null)
+
+
+CONDENSED_QRQP_OPTIONS = {"print_iter": False, "print_header": False, "print_info": False, "max_iter": 200}
+
+
+def condensed_feedback(ocp, options: dict | None = None) -> ca.Function:
+    """``(qp_data, zh0, active, warm) -> [u0, violation, dual residual, cost, w_new]``: the prepared QP
+    condensed onto the stage controls and solved by CasADi's active-set solver ``qrqp``.
+
+    The states are eliminated by the stage dynamics of the loaded QP (``dz_{k+1} = A_k dz_k +
+    B_k dv_k + b_k`` from ``dz_0 = zh0 - zh_bar_0``): the decision variables are the ``N nv``
+    stage controls (inputs and slacks), the Hessian and gradient come from a backward sweep of the
+    cost's adjoint per column block (``O(N^2)`` block products), the path rows become dense
+    lower block-triangular rows in the controls.  ``qrqp`` starts from the bounds active in
+    ``active`` (the fast path's last guess, per stage ``[bound, rate, slack, hard row]``: inputs
+    fixed on a bound, slacks of inactive soft rows at zero, given as the signs of the initial
+    multipliers) where ``warm`` is 1, from no active bound where it is 0.  qrqp has returned
+    "success" from a warm start at a point that violates a row (0.14 on a floor row, with the
+    guess "every slack at zero"): the violation is tested here, and the caller repeats a failed
+    warm-started solve cold.  The full step (states by the dynamics) and the output
+    are laid out as :func:`conic_feedback`'s, the violation and residual those of the condensed QP
+    (the violation includes complementarity: a solve stopped before optimality does not pass as
+    solved).
+    Built once per transcription and options (cached on ``ocp.conic_cache``).
+    """
+    key = ("condensed", repr(sorted((options or {}).items())))
+    if key in ocp.conic_cache:
+        return ocp.conic_cache[key]
+    N, nzh, nv, ng, nu, L = ocp.N, ocp.nzh, ocp.nv, ocp.ng, ocp.pm.nu, ocp.L
+    ns, nh = nv - nu, ocp.hard.size
+    data = ca.MX.sym("qp_data", ocp.n_data)
+    zh0 = ca.MX.sym("zh0", nzh)
+    act = ca.MX.sym("active", N * ocp.n_act)
+    warm = ca.MX.sym("warm")
+    blocks = ca.reshape(data[:N * L], L, N)
+    fld = [{n: ocp.stage_field(blocks[:, k], n) for n in ("A", "B", "b", "Q", "S", "R", "q", "r", "C", "D", "lg", "ug",
+                                                          "lbu", "ubu")} for k in range(N)]
+    QN = ca.reshape(data[N * L:N * L + nzh * nzh], nzh, nzh)
+    qN = data[N * L + nzh * nzh:N * L + nzh * nzh + nzh]
+    Wb = data[ocp.off_w:ocp.off_w + ocp.n_w]
+    dz0 = zh0 - Wb[:nzh]
+    # forward: free response xf_k and the blocks G[k][j] = d dz_k / d dv_j (j < k)
+    xf = [dz0]
+    G = [[]]
+    for k in range(N):
+        A, B = fld[k]["A"], fld[k]["B"]
+        xf.append(ca.mtimes(A, xf[k]) + fld[k]["b"])
+        G.append([ca.mtimes(A, G[k][j]) for j in range(k)] + [B])
+    # gradient at dv = 0: adjoint of the free response
+    lam = ca.mtimes(QN, xf[N]) + qN
+    g = [None] * N
+    for k in range(N - 1, -1, -1):
+        f = fld[k]
+        g[k] = f["r"] + ca.mtimes(f["S"], xf[k]) + ca.mtimes(f["B"].T, lam)
+        if k:
+            lam = ca.mtimes(f["Q"], xf[k]) + f["q"] + ca.mtimes(f["A"].T, lam)
+    # Hessian blocks H[i][j], i >= j: W_k = d lambda_k / d dv_j by a backward sweep from the terminal cost
+    H = [[None] * N for _ in range(N)]
+    for j in range(N):
+        W = ca.mtimes(QN, G[N][j])
+        for i in range(N - 1, j - 1, -1):
+            f = fld[i]
+            BtW = ca.mtimes(f["B"].T, W)
+            if i > j:
+                H[i][j] = ca.mtimes(f["S"], G[i][j]) + BtW
+                W = ca.mtimes(f["Q"], G[i][j]) + ca.mtimes(f["A"].T, W)
+            else:
+                H[i][j] = f["R"] + BtW
+    Hm = ca.blockcat([[H[i][j] if i >= j else H[j][i].T for j in range(N)] for i in range(N)])
+    Hm = 0.5 * (Hm + Hm.T)  # exactly symmetric (the blocks above the diagonal are the transposes)
+    gc = ca.vertcat(*g)
+    # path rows lg - C xf <= C G v + D v_k <= ug - C xf: the rows with a bound (a soft row's free side
+    # is no row), absent bounds infinite
+    lg_f, ug_f = np.isfinite(ocp.g_lb), np.isfinite(ocp.g_ub)
+    keep = [int(i) for i in np.flatnonzero(lg_f | ug_f)]
+    inf_lo = ca.DM(np.where(lg_f, 0.0, -np.inf)[keep])
+    inf_up = ca.DM(np.where(ug_f, 0.0, np.inf)[keep])
+    sel_lo, sel_up = ca.DM(lg_f[keep].astype(float)), ca.DM(ug_f[keep].astype(float))
+    rows, lba, uba = [], [], []
+    for k in range(N):
+        f = fld[k]
+        Ck = f["C"][keep, :]
+        c0 = ca.mtimes(Ck, xf[k])
+        rows.append(ca.horzcat(*([ca.mtimes(Ck, G[k][j]) for j in range(k)] + [f["D"][keep, :]]
+                                 + [ca.MX(len(keep), nv)] * (N - k - 1))))
+        # (the QP data's large finite stand-ins of absent bounds are replaced by infinities)
+        lba.append(ca.if_else(sel_lo, f["lg"][keep] - c0, inf_lo))
+        uba.append(ca.if_else(sel_up, f["ug"][keep] - c0, inf_up))
+    Am = ca.vertcat(*rows)
+    lba, uba = ca.vertcat(*lba), ca.vertcat(*uba)
+    lbx = ca.vertcat(*[fld[k]["lbu"] for k in range(N)])
+    ub_in = ca.DM([1.0] * nu + [0.0] * ns)  # slacks: no upper bound
+    ubx = ca.vertcat(*[ca.if_else(ub_in, fld[k]["ubu"], np.inf) for k in range(N)])
+    # warm start: the guessed active bounds as the signs of the initial multipliers (qrqp: > 0 upper,
+    # < 0 lower): fixed inputs on their bound, slacks of inactive soft rows at zero.  The guessed
+    # active rows (rate, soft, hard) are left out: on the captured samples where the fast path failed
+    # they made qrqp's first KKT system singular on some (no search direction), bounds alone never did
+    Ac = ca.reshape(act, ocp.n_act, N)
+    lx = []
+    for k in range(N):
+        lx += [Ac[:nu, k], -(Ac[2 * nu:2 * nu + ns, k] == 0)] if ns else [Ac[:nu, k]]
+    lam_x0 = warm * ca.vertcat(*lx)
+    # qrqp's variables: the slacks first, then the inputs (the order of the KKT matrix its sparse QR
+    # factorizes at every iteration; this one has the least fill of those tried)
+    perm = [k * nv + i for i in range(nu, nv) for k in range(N)] + [k * nv + i for i in range(nu) for k in range(N)]
+    inv = [int(i) for i in np.argsort(perm)]
+    Hp, gp, Ap = Hm[perm, perm], gc[perm], Am[:, perm]
+    lbp, ubp, lxp = lbx[perm], ubx[perm], lam_x0[perm]
+    ocp.condense = ca.Function("nmpc_condense", [data, zh0, act, warm], [Hp, gp, Ap, lba, uba, lbp, ubp, lxp],
+                               ["qp_data", "zh0", "active", "warm"], ["h", "g", "a", "lba", "uba", "lbx", "ubx", "lam_x0"])
+    opts = {"error_on_fail": False, **CONDENSED_QRQP_OPTIONS, **(options or {})}
+    qp = ca.conic("nmpc_cqp", "qrqp", {"h": Hp.sparsity(), "a": Ap.sparsity()}, opts)
+    ocp.condensed_qp = qp
+    sol = qp(h=Hp, g=gp, a=Ap, lba=lba, uba=uba, lbx=lbp, ubx=ubp, lam_x0=lxp)
+    V = sol["x"][inv]
+    lam_x = sol["lam_x"][inv]
+    AV = ca.mtimes(Am, V)
+    lam_a = sol["lam_a"]
+    # primal violation, and complementarity: a multiplier > 0 (< 0) only on a row or bound at its upper
+    # (lower) bound -- an iterate qrqp stopped at before optimality (iteration limit) fails it
+    viol = ca.mmax(ca.vertcat(ca.fmax(lba - AV, 0), ca.fmax(AV - uba, 0), ca.fmax(lbx - V, 0), ca.fmax(V - ubx, 0),
+                              ca.if_else(lam_a > 0, uba - AV, 0), ca.if_else(lam_a < 0, AV - lba, 0),
+                              ca.if_else(lam_x > 0, ubx - V, 0), ca.if_else(lam_x < 0, V - lbx, 0)))
+    dual = ca.mmax(ca.fabs(ca.mtimes(Hm, V) + gc + ca.mtimes(Am.T, lam_a) + lam_x))
+    # the full step: the states by the stage dynamics
+    z, parts = dz0, []
+    for k in range(N):
+        vk = V[k * nv:(k + 1) * nv]
+        parts += [z, vk]
+        z = ca.mtimes(fld[k]["A"], z) + ca.mtimes(fld[k]["B"], vk) + fld[k]["b"]
+    parts.append(z)
+    Wn = Wb + ca.vertcat(*parts)
+    u0 = ca.DM(ocp.Du) * Wn[nzh:nzh + nu]
+    fn = ca.Function("nmpc_condensed_qp", [data, zh0, act, warm], [ca.vertcat(u0, viol, dual, sol["cost"], Wn)],
+                     ["qp_data", "zh0", "active", "warm"], ["out"])
+    ocp.conic_cache[key] = fn
+    return fn

@@ -18,11 +18,12 @@ import numpy as np
 from ...native import HPIPM_MODES, HpipmQP, NativeFunction
 from ...params import ParameterError
 from .ocp import ShootingOCP
-from .qp import NOISY_PLUGINS, QP_SOLVERS, conic_feedback, quiet_stdout
+from .qp import NOISY_PLUGINS, QP_SOLVERS, condensed_feedback, conic_feedback, quiet_stdout
 
-__all__ = ["RTISolver", "SLACK_ACTIVE", "NO_QP"]
+__all__ = ["RTISolver", "SLACK_ACTIVE", "NO_QP", "CONDENSED_QP"]
 
 NO_QP = "none"  # qp_solver: no QP solver behind the fast path (bounded time; a sample it fails is a failure)
+CONDENSED_QP = "condensed"  # qp_solver: the QP condensed onto the stage controls, qrqp (qp.condensed_feedback)
 
 SLACK_ACTIVE = 1e-6  # a plan's slack above this (units of its dimensionless row) guesses the soft row
 # active; an interior-point solution leaves inactive rows' slacks at about the QP tolerance
@@ -43,7 +44,11 @@ class RTISolver:
         ``"none"`` or None (:data:`NO_QP`): the fast path and its corrections only, so a sample costs at most
         ``max_corrections + 1`` fast feedbacks and ``max_corrections`` Riccati sweeps; where they do
         not prove the guess right, ``feedback`` fails (the controller applies its fallback, the
-        shifted previous plan).  Needs ``fast_path=True``.
+        shifted previous plan).  Needs ``fast_path=True``.  Or ``"condensed"``
+        (:data:`CONDENSED_QP`): behind the fast path, the loaded QP condensed onto the stage
+        controls and solved by CasADi's active-set ``qrqp``, warm-started from the fast path's
+        last guess (:func:`~.qp.condensed_feedback`, compiled; the algorithm the C export
+        generates).  Needs ``fast_path=True``.
     hpipm_mode, iter_max, tol : HPIPM settings (direct interface).
     max_corrections : active-set corrections of the fast path before the QP solver, in [0, 20]:
         where the guess fails only on input bounds, rate bounds or soft rows (no hard
@@ -60,11 +65,11 @@ class RTISolver:
                  iter_max: int = 30, tol: float = 1e-8, qp_options: dict | None = None, fast_path: bool = True,
                  max_corrections: int = 0):
         qp_solver = NO_QP if qp_solver is None else qp_solver  # (a settings string's "none" reads as None)
-        valid = ("hpipm", "casadi-hpipm") + tuple(s for s in QP_SOLVERS if s != "hpipm") + (NO_QP,)
+        valid = ("hpipm", "casadi-hpipm") + tuple(s for s in QP_SOLVERS if s != "hpipm") + (NO_QP, CONDENSED_QP)
         if qp_solver not in valid:
             raise ParameterError(f"qp_solver={qp_solver!r}; valid: {', '.join(valid)}")
-        if qp_solver == NO_QP and not fast_path:
-            raise ParameterError(f"qp_solver={NO_QP!r} needs fast_path=True (there is no other solver)")
+        if qp_solver in (NO_QP, CONDENSED_QP) and not fast_path:
+            raise ParameterError(f"qp_solver={qp_solver!r} needs fast_path=True (it runs behind the fast path)")
         if hpipm_mode not in HPIPM_MODES:
             raise ParameterError(f"hpipm_mode={hpipm_mode!r}; valid: {', '.join(HPIPM_MODES)}")
         if not (isinstance(max_corrections, (int, np.integer)) and 0 <= max_corrections <= 20):
@@ -138,6 +143,7 @@ class RTISolver:
         self._loaded = False
         self.iterations = 0
         self.n_lq = self.n_qp = self.n_corrections = 0
+        self.n_cold = 0  # condensed QP: warm-started solves that failed and were repeated cold
         self._quiet = False
         if qp_solver == "hpipm":
             ns = ocp.nv - nu
@@ -149,6 +155,16 @@ class RTISolver:
             self._fb = None
         elif qp_solver == NO_QP:
             self.qp = self._fb = None
+        elif qp_solver == CONDENSED_QP:
+            self.qp = self._fb = None
+            f = condensed_feedback(ocp)
+            if "condensed" not in ocp.libs and ocp._codegen:
+                from ...native import ctypes_library
+
+                ocp.libs["condensed"] = ctypes_library(f, prefix="nmpc_")
+            self._cqp = NativeFunction(f, ocp.libs.get("condensed"))
+            self._cqp.set_input(0, d)
+            self._cqp.set_input(2, self.act)
         else:
             name = "hpipm" if qp_solver == "casadi-hpipm" else qp_solver
             opts = dict(qp_options or {})
@@ -191,7 +207,7 @@ class RTISolver:
         """
         ocp = self.ocp
         nu = ocp.pm.nu
-        if self.fast_path and (self.qp is not None or self.qp_solver == NO_QP):
+        if self.fast_path and (self.qp is not None or self.qp_solver in (NO_QP, CONDENSED_QP)):
             f = self.fast
             f.inputs[1][:] = zh0
             out = self._fast_out
@@ -228,6 +244,19 @@ class RTISolver:
         self.n_qp += 1
         if self.qp_solver == NO_QP:
             return self.plan_input(), False  # not solved within the bound: the caller's fallback
+        if self.qp_solver == CONDENSED_QP:  # warm start from self.act, the fast path's last guess, then cold
+            c = self._cqp
+            c.inputs[1][:] = zh0
+            out = self._fb_out = c.outputs[0]
+            for warm in (1.0, 0.0):
+                c.inputs[3][0] = warm
+                if c.run() != 0:
+                    out[:] = np.nan
+                ok = bool(np.isfinite(out).all()) and out[nu] < 1e-6 * max(1.0, np.abs(out[nu + 3:]).max())
+                if ok:
+                    break
+                self.n_cold += warm > 0
+            return out[:nu].copy(), ok
         if self.qp is not None:
             if not self._loaded:
                 self.qp.load()
