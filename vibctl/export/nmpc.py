@@ -22,7 +22,7 @@ import math
 import casadi as ca
 import numpy as np
 
-from ..controllers.nmpc.rti import NO_QP
+from ..controllers.nmpc.rti import CONDENSED_QP, NO_QP
 from ..params import ParameterError
 from .cgen import reset_and_schedule_c
 
@@ -64,11 +64,12 @@ def nmpc_design(model, ctrl, ctx, with_estimator: bool = True) -> NMPCDesign:
     bad = [(k, v) for k, v, ok in (("solver", ctrl.solver, ctrl.solver == "rti"), ("split", ctrl.split, ctrl.split),
                                    ("fast_path", ctrl.fast_path, ctrl.fast_path),
                                    ("time_budget", ctrl.time_budget, ctrl.time_budget is None),
-                                   ("qp_solver", ctrl.qp_solver, ctrl.qp_solver in ("hpipm", QP_NAME, NO_QP, None))) if not ok]
+                                   ("qp_solver", ctrl.qp_solver,
+                                    ctrl.qp_solver in ("hpipm", QP_NAME, NO_QP, CONDENSED_QP, None))) if not ok]
     if bad:
         k, v = bad[0]
         raise ParameterError(f"export of nmpc-drive supports solver='rti', split=True, fast_path=True, "
-                             f"time_budget=None, qp_solver hpipm, qrqp or none (got {k}={v!r})")
+                             f"time_budget=None, qp_solver hpipm, condensed, qrqp or none (got {k}={v!r})")
     ctrl.reset(ctx)
     if with_estimator and ctrl._lines_pending:  # as the first sample with a disturbance estimate does
         ctrl._lines_pending = False
@@ -183,19 +184,22 @@ def riccati_stage_function(ocp, name: str) -> ca.Function:
 
 
 def c_qp_solver(ctrl) -> str:
-    """The QP solver of the generated code behind the fast path: qrqp for a design with qrqp, else none
-    (:data:`~vibctl.controllers.nmpc.rti.NO_QP`: the fast path only, real time)."""
-    return QP_NAME if ctrl.qp_solver == QP_NAME else NO_QP
+    """The QP solver of the generated code behind the fast path: the condensed QP
+    (:data:`~vibctl.controllers.nmpc.rti.CONDENSED_QP`) or qrqp on the full QP for a design with
+    that, else none (:data:`~vibctl.controllers.nmpc.rti.NO_QP`: the fast path only, bounded time)."""
+    return ctrl.qp_solver if ctrl.qp_solver in (QP_NAME, CONDENSED_QP) else NO_QP
 
 
 def nmpc_functions(design: NMPCDesign, cname: str) -> list:
     """The CasADi functions of the generated NMPC, named ``cname_*`` (see the module docstring)."""
-    from ..controllers.nmpc.qp import conic_feedback
+    from ..controllers.nmpc.qp import condensed_feedback, conic_feedback
 
     ocp, ctrl = design.ocp, design.ctrl
     fs = [_named(getattr(ocp, n), f"{cname}_{n}") for n in ("prep", "fast_feedback", "rollout", "F")]
     fs.append(riccati_stage_function(ocp, f"{cname}_ric_stage"))
-    if c_qp_solver(ctrl) != NO_QP:
+    if c_qp_solver(ctrl) == CONDENSED_QP:  # (qp_data, zh0, active, warm) -> as conic_feedback's output
+        fs.append(_named(condensed_feedback(ocp), f"{cname}_full_qp"))
+    elif c_qp_solver(ctrl) != NO_QP:
         fs.append(_named(conic_feedback(ocp, QP_NAME, {}), f"{cname}_full_qp"))
     fs.append(lqr_function(ocp, ctrl.K, f"{cname}_lqr"))
     if c_qp_solver(ctrl) != NO_QP:
@@ -327,6 +331,7 @@ NMPC_RUNTIME = """
 #define MAX_CORR_ {max_corr}
 #define INTERVAL_ {interval}
 #define HAS_QP_ {has_qp}
+#define HAS_CQP_ {has_cqp}
 #define HAS_REPREP_TOL_ {has_tol}
 #define REPREP_TOL_ {tol}
 #define HAS_LINES_ {has_lines}
@@ -399,6 +404,17 @@ static void riccati_from_(struct_t_ *s, int kmax)
   }}
 }}
 
+#if HAS_QP_
+/* the QP solver's output solved it: finite, violation below 1e-6 of the plan's size */
+static int qp_solved_(const struct_t_ *s)
+{{
+  int i;
+  double big = 1.0;
+  for (i = NUC_ + 3; i < NUC_ + 3 + NW_; ++i) if (fabs(s->qp_out[i]) > big) big = fabs(s->qp_out[i]);
+  return finite_(s->qp_out, NUC_ + 3 + NW_) && s->qp_out[NUC_] < 1e-6 * big;
+}}
+#endif
+
 /* the prepared QP solved for the state zh: first input (N m) and 1 on success */
 static int feedback_qp_(struct_t_ *s, double *u)
 {{
@@ -433,13 +449,21 @@ static int feedback_qp_(struct_t_ *s, double *u)
 #if !HAS_QP_
   return 0;  /* no QP solver: not solved within the bound, the fallback input */
 #else
+#if HAS_CQP_
+  {{ /* the condensed QP (qrqp on the stage controls): warm-started from the guess act, then cold */
+    double warm;
+    for (warm = 1.0; warm >= 0.0; warm -= 1.0) {{
+      s->arg[0] = s->data; s->arg[1] = s->zh; s->arg[2] = s->act; s->arg[3] = &warm; s->res[0] = s->qp_out;
+      CALL_({cname}_full_qp);
+      if (qp_solved_(s)) break;
+    }}
+    if (warm < 0.0) return 0;
+  }}
+#else
   s->arg[0] = s->data; s->arg[1] = s->zh; s->res[0] = s->qp_out;
   CALL_({cname}_full_qp);
-  {{
-    double big = 1.0;  /* solved: finite, primal violation below 1e-6 of the plan's size */
-    for (i = NUC_ + 3; i < NUC_ + 3 + NW_; ++i) if (fabs(s->qp_out[i]) > big) big = fabs(s->qp_out[i]);
-    if (!finite_(s->qp_out, NUC_ + 3 + NW_) || !(s->qp_out[NUC_] < 1e-6 * big)) return 0;
-  }}
+  if (!qp_solved_(s)) return 0;
+#endif
   for (i = 0; i < NUC_; ++i) u[i] = s->qp_out[i];
   return 1;
 #endif
@@ -714,7 +738,8 @@ def export_nmpc(model, controller: str, out, *, preset: str, scenario: str, dt: 
     comp = int(getattr(ctx, "comp_delay_steps", 0) or 0)
     rt = NMPC_RUNTIME.format(cname=cname, CN=CN, ny=len(y_read), nz=nz, npl=nz * (nz + 1) // 2, nf=len(fi),
                              ncfg=len(trims), comp=comp, max_corr=int(ctrl.rti.max_corrections),
-                             interval=int(ctrl.interval), has_qp=int(c_qp_solver(ctrl) != NO_QP), has_tol=int(ctrl.reprepare_tol > 0),
+                             interval=int(ctrl.interval), has_qp=int(c_qp_solver(ctrl) != NO_QP),
+                             has_cqp=int(c_qp_solver(ctrl) == CONDENSED_QP), has_tol=int(ctrl.reprepare_tol > 0),
                              tol=_lit(ctrl.reprepare_tol),
                              has_lines=int(design.line_obs is not None), i_d=int(ctrl._i_stand), ekf_defs=ekf_defs,
                              tables="\n".join(tab), cfg_rows=",\n".join(rows),

@@ -167,6 +167,13 @@ def nmpc_readme_text(meta: dict, model, ctx) -> str:
                    "sweeps besides the estimator and the preparation.  The Python design with "
                    "`qp_solver=none` does exactly this; `check.json` states which designs the C was "
                    "compared with and the difference to each.")
+    elif nm["qp_solver_c"] == "condensed":
+        qp_text = ("Only when that fails the QP condensed onto the stage controls (the states eliminated by the "
+                   "stage dynamics) and solved by CasADi's active-set QP solver `qrqp` (generated C), "
+                   "warm-started from the fast path's last guess and repeated cold where that fails; a sample "
+                   f"neither solves gets the fallback command and returns `{CN}_FALLBACK`.  The Python design "
+                   "with `qp_solver=condensed` runs the same algorithm; such a sample takes about 1-6 ms here "
+                   "(`c_feedback_us_max` in `check.json`), more than the sample time.")
     else:
         qp_text = (f"Only when that fails CasADi's active-set QP solver `{nm['qp_solver_c']}` (generated C) on "
                    f"the full QP.  The Python design uses `{nm['qp_solver_python']}` there; `check.json` states "
