@@ -308,6 +308,28 @@ def test_nmpc_export_qp_path_matches_python(f3_model, tmp_path, monkeypatch):
     assert doc["max_abs_diff_u"] <= 1e-6 * doc["torque_limit_Nm"]
 
 
+@needs_cc
+def test_nmpc_export_condensed_qp_matches_python(f3_model, tmp_path):
+    """A design with ``qp_solver=condensed``: where the fast path fails, the generated code solves the QP
+    condensed onto the stage controls with qrqp (warm, then cold) as the Python design does, so the
+    check's reference is the design as named.  No active-set corrections (every sample whose guess
+    fails its KKT check goes to the QP), first 0.3 s of the field tail-out run on csp-f3: the same
+    samples go to the QP in C and Python (measured 189 of 300), every one solved (status ok), and the
+    commands agree within 1e-6 of the 4 MN m limit, 4 N m (measured 3.4e-8 N m: rounding)."""
+    spec = "nmpc-drive+ekf:qp_solver=condensed,qp_corrections=0"
+    meta = export_controller(f3_model, spec, tmp_path, scenario="tail-out", conditions="field")
+    assert meta["nmpc"]["qp_solver_c"] == "condensed"
+    assert "#define HAS_CQP_ 1" in (tmp_path / "nmpc_drive_ekf.c").read_text()
+    doc = check_export(tmp_path, f3_model, scenario="tail-out", seed=0, conditions="field", duration=0.3,
+                       rounding_floor=False, tuned_timing=False)
+    cc = doc["c_counters"]
+    assert doc["reference_design"].endswith("as named")
+    assert doc["status"] == "ok" and cc["fallbacks"] == doc["python_fallbacks"] == 0
+    assert cc["qp_solves"] >= 10  # the generated condensed QP really ran
+    assert doc["c_qp_fast_path_fraction"] == doc["python_qp_fast_path_fraction"]
+    assert doc["max_abs_diff_u"] <= 1e-6 * doc["torque_limit_Nm"]
+
+
 def test_no_qp_solver_needs_the_fast_path():
     from vibctl.controllers.nmpc.rti import RTISolver
     from vibctl.params import ParameterError
