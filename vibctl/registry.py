@@ -80,6 +80,10 @@ LQR_EKF_OPTIONS = {"q": 2.0, "feedforward_lead": 11, "input_filter_hz": 26.0}
 # but 5 samples to HPIPM, 20: 0.22 ms).  Move blocking (interval 2, horizon 15 or 20; interval 3,
 # horizon 10: the same 30 ms or more of prediction at 0.14-0.20 ms) slackens the strip on the
 # E_s x0.5 plant (0.32-0.42 of pi, strip_slack; input-rate scales 1e5-3.5e5 at interval 2 no better).
+# Behind the fast path HPIPM (qp_solver default): the condensed QP (qp_solver="condensed", qrqp on
+# the 45 inputs and slacks; the algorithm the C export can generate) took 1.3-12.6 ms per such
+# sample against HPIPM's 1.5-2.2 ms (seeds 0-4, load average 1-1.5) and left 1-4 samples per run
+# unsolved on the E_s x1.5 plant (benchmarks/bench_qp_behind_fast_path.py).
 NMPC_EKF_OPTIONS = {"weights": {"input_rate": (1.0, 1.25e5), "twist_rate": (1.0, 0.01)}, "line_lead": 10.0,
                     "tension_floor": 0.3, "qp_tol": 1e-6, "qp_corrections": 10, "horizon": 15}
 # nmpc-tension on the EKF's estimate, in real time under field conditions: the speed and looper
