@@ -472,13 +472,16 @@ def condensed_feedback(ocp, options: dict | None = None) -> ca.Function:
     are laid out as :func:`conic_feedback`'s, the violation and residual those of the condensed QP
     (the violation includes complementarity: a solve stopped before optimality does not pass as
     solved).
-    Built once per transcription and options (cached on ``ocp.conic_cache``).
+    Built once per transcription and options (cached on ``ocp.conic_cache``).  Measured on
+    ``nmpc-drive+ekf`` (csp-f2-f4, horizon 15: 45 variables, 75 rows): condensing 55 us, qrqp about
+    220 us per iteration (its sparse QR of the whole KKT matrix at every active-set change), 4-12
+    iterations warm-started; see docs/controllers.md.
     """
     key = ("condensed", repr(sorted((options or {}).items())))
     if key in ocp.conic_cache:
         return ocp.conic_cache[key]
-    N, nzh, nv, ng, nu, L = ocp.N, ocp.nzh, ocp.nv, ocp.ng, ocp.pm.nu, ocp.L
-    ns, nh = nv - nu, ocp.hard.size
+    N, nzh, nv, nu, L = ocp.N, ocp.nzh, ocp.nv, ocp.pm.nu, ocp.L
+    ns = nv - nu
     data = ca.MX.sym("qp_data", ocp.n_data)
     zh0 = ca.MX.sym("zh0", nzh)
     act = ca.MX.sym("active", N * ocp.n_act)
@@ -551,22 +554,11 @@ def condensed_feedback(ocp, options: dict | None = None) -> ca.Function:
     for k in range(N):
         lx += [Ac[:nu, k], -(Ac[2 * nu:2 * nu + ns, k] == 0)] if ns else [Ac[:nu, k]]
     lam_x0 = warm * ca.vertcat(*lx)
-    # qrqp's variables: the slacks first, then the inputs (the order of the KKT matrix its sparse QR
-    # factorizes at every iteration; this one has the least fill of those tried)
-    perm = [k * nv + i for i in range(nu, nv) for k in range(N)] + [k * nv + i for i in range(nu) for k in range(N)]
-    inv = [int(i) for i in np.argsort(perm)]
-    Hp, gp, Ap = Hm[perm, perm], gc[perm], Am[:, perm]
-    lbp, ubp, lxp = lbx[perm], ubx[perm], lam_x0[perm]
-    ocp.condense = ca.Function("nmpc_condense", [data, zh0, act, warm], [Hp, gp, Ap, lba, uba, lbp, ubp, lxp],
-                               ["qp_data", "zh0", "active", "warm"], ["h", "g", "a", "lba", "uba", "lbx", "ubx", "lam_x0"])
     opts = {"error_on_fail": False, **CONDENSED_QRQP_OPTIONS, **(options or {})}
-    qp = ca.conic("nmpc_cqp", "qrqp", {"h": Hp.sparsity(), "a": Ap.sparsity()}, opts)
-    ocp.condensed_qp = qp
-    sol = qp(h=Hp, g=gp, a=Ap, lba=lba, uba=uba, lbx=lbp, ubx=ubp, lam_x0=lxp)
-    V = sol["x"][inv]
-    lam_x = sol["lam_x"][inv]
+    qp = ca.conic("nmpc_cqp", "qrqp", {"h": Hm.sparsity(), "a": Am.sparsity()}, opts)
+    sol = qp(h=Hm, g=gc, a=Am, lba=lba, uba=uba, lbx=lbx, ubx=ubx, lam_x0=lam_x0)
+    V, lam_x, lam_a = sol["x"], sol["lam_x"], sol["lam_a"]
     AV = ca.mtimes(Am, V)
-    lam_a = sol["lam_a"]
     # primal violation, and complementarity: a multiplier > 0 (< 0) only on a row or bound at its upper
     # (lower) bound -- an iterate qrqp stopped at before optimality (iteration limit) fails it
     viol = ca.mmax(ca.vertcat(ca.fmax(lba - AV, 0), ca.fmax(AV - uba, 0), ca.fmax(lbx - V, 0), ca.fmax(V - ubx, 0),
