@@ -442,6 +442,14 @@ def test_condensed_qp_gives_hpipms_solution(mill_model, mill_trim):
         RTISolver(c.ocp, "condensed", fast_path=False)
 
 
+def test_no_qp_solver_from_a_settings_string_reads_none():
+    """``qp_solver=none`` in a settings string (parsed as None) is the solver named ``"none"``."""
+    from vibctl.registry import make_controller
+
+    ctrl, _ = make_controller("nmpc-drive+ekf:qp_solver=none")
+    assert ctrl.qp_solver == "none"
+
+
 class _Delayed:
     """Applies each command ``n`` samples late (a computation delay), and tells the controller or not."""
 
