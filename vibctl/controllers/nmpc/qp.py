@@ -24,7 +24,7 @@ import scipy.sparse
 from ...params import ParameterError
 
 __all__ = ["QP_SOLVERS", "available_qp_solvers", "riccati_active_set", "riccati_stage", "riccati_function",
-           "fast_feedback_function",
+           "fast_feedback_function", "exogenous_states", "reduced_qp_function",
            "conic_feedback", "condensed_feedback",
            "NOISY_PLUGINS", "quiet_stdout"]
 
@@ -154,12 +154,9 @@ def riccati_stage(ocp):
     return back, sp_P, sp_p
 
 
-def _cost_to_go_sparsity(ocp):
-    """Sparsity of the cost-to-go ``(P, p)`` the recursion needs: ``P``'s lower triangle, and neither
-    the block of ``P`` nor the entries of ``p`` of the *exogenous* states (no input enters them, they
-    evolve among themselves: the disturbance-line oscillators).  Those entries never reach the gains,
-    the feedforward or the multipliers of the inputs (exactly: the stage blocks' structural zeros)."""
-    nzh = ocp.nzh
+def exogenous_states(ocp) -> np.ndarray:
+    """Mask of the *exogenous* augmented states: no stage control enters them and they evolve among
+    themselves (the disturbance-line oscillators), by the structural sparsity of the dynamics."""
     A = np.array(ocp._stage_sp["A"]) != 0
     B = np.array(ocp._stage_sp["B"]) != 0
     exo = ~B.any(axis=1)
@@ -168,6 +165,16 @@ def _cost_to_go_sparsity(ocp):
         if not drop.any():
             break
         exo &= ~drop
+    return exo
+
+
+def _cost_to_go_sparsity(ocp):
+    """Sparsity of the cost-to-go ``(P, p)`` the recursion needs: ``P``'s lower triangle, and neither
+    the block of ``P`` nor the entries of ``p`` of the exogenous states (:func:`exogenous_states`).
+    Those entries never reach the gains, the feedforward or the multipliers of the inputs (exactly:
+    the stage blocks' structural zeros)."""
+    nzh = ocp.nzh
+    exo = exogenous_states(ocp)
     i, j = np.tril_indices(nzh)
     keep = ~(exo[i] & exo[j])
     sp_P = ca.Sparsity.triplet(nzh, nzh, i[keep].tolist(), j[keep].tolist())
@@ -578,3 +585,60 @@ def condensed_feedback(ocp, options: dict | None = None) -> ca.Function:
                      ["qp_data", "zh0", "active", "warm"], ["out"])
     ocp.conic_cache[key] = fn
     return fn
+
+
+_REDUCED_FIELDS = ("A", "B", "b", "Q", "S", "R", "q", "r", "C", "D", "lg", "ug", "lbu", "ubu")
+
+
+def reduced_qp_function(ocp) -> tuple[ca.Function, dict, np.ndarray]:
+    """The prepared QP without its exogenous states, for HPIPM: ``(f, layout, exo)``.
+
+    The exogenous states (:func:`exogenous_states`, mask ``exo``) evolve autonomously
+    from their part of the initial step, ``de_{k+1} = A_ee de_k + b_e``, so their effect
+    on the other states (``b``), the cost's linear terms (``q``, ``r``, terminal ``q``) and
+    the path rows' bounds (``lg``, ``ug``) is known once the initial state is: the QP in
+    the remaining states alone has the same minimizer (the dropped terms are constant).
+    ``f(qp_data, dx0) -> (reduced_data, de)``: the reduced QP in HPIPM's per-stage layout
+    ``layout`` (the fields of :attr:`.ocp.ShootingOCP.layout` but ``cost``, offsets per
+    stage, the terminal ``Q``, ``q`` after the stages) and the exogenous trajectory
+    ``de = [de_0, ..., de_N]``.
+    """
+    N, nzh, nv, ng, L = ocp.N, ocp.nzh, ocp.nv, ocp.ng, ocp.L
+    exo = exogenous_states(ocp)
+    ie, inn = np.flatnonzero(exo).tolist(), np.flatnonzero(~exo).tolist()
+    ne, nn = len(ie), len(inn)
+    X = ca.SX if nzh <= SCALAR_MAX else ca.MX
+    blk = X.sym("blk", L)
+    de = X.sym("de", ne)
+    A, B, Q, Sm, C = (ocp.stage_field(blk, k) for k in ("A", "B", "Q", "S", "C"))
+    b, q, r, lg, ug = (ocp.stage_field(blk, k) for k in ("b", "q", "r", "lg", "ug"))
+    Ce = ca.mtimes(C[:, ie], de)
+    red = {"A": A[inn, inn], "B": B[inn, :], "b": b[inn] + ca.mtimes(A[inn, ie], de), "Q": Q[inn, inn],
+           "S": Sm[:, inn], "R": ocp.stage_field(blk, "R"), "q": q[inn] + ca.mtimes(Q[inn, ie], de),
+           "r": r + ca.mtimes(Sm[:, ie], de), "C": C[:, inn], "D": ocp.stage_field(blk, "D"), "lg": lg - Ce,
+           "ug": ug - Ce, "lbu": ocp.stage_field(blk, "lbu"), "ubu": ocp.stage_field(blk, "ubu")}
+    de1 = ca.mtimes(A[ie, ie], de) + b[ie]
+    stage = ca.Function("qp_reduce_stage", [de, blk],
+                        [de1, ca.vertcat(*[ca.vec(ca.densify(red[k])) for k in _REDUCED_FIELDS])])
+    sizes = {k: int(red[k].numel()) for k in _REDUCED_FIELDS}
+    Lr = sum(sizes.values())
+    data = ca.MX.sym("qp_data", ocp.n_data)
+    dx0 = ca.MX.sym("dx0", nzh)
+    blocks = ca.reshape(data[:N * L], L, N)
+    de0 = dx0[ie]
+    DE, RB = stage.mapaccum("qp_reduce", N)(de0, blocks)
+    QN = ca.reshape(data[N * L:N * L + nzh * nzh], nzh, nzh)
+    qN = data[N * L + nzh * nzh:N * L + nzh * nzh + nzh]
+    deN = DE[:, N - 1]
+    qNr = qN[inn] + ca.mtimes(QN[inn, ie], deN)
+    out = ca.vertcat(ca.vec(RB), ca.vec(QN[inn, inn]), qNr)
+    f = ca.Function("nmpc_qp_reduce", [data, dx0], [out, ca.vec(ca.horzcat(de0, DE))], ["qp_data", "dx0"],
+                    ["reduced_data", "de"])
+    off, o = {}, 0
+    for k in _REDUCED_FIELDS:
+        off[k] = o
+        o += sizes[k]
+    layout = {k: np.array([j * Lr + off[k] for j in range(N)]) for k in _REDUCED_FIELDS}
+    layout["Q"] = np.append(layout["Q"], N * Lr)
+    layout["q"] = np.append(layout["q"], N * Lr + nn * nn)
+    return f, layout, exo

@@ -18,7 +18,8 @@ import numpy as np
 from ...native import HPIPM_MODES, HpipmQP, NativeFunction
 from ...params import ParameterError
 from .ocp import ShootingOCP
-from .qp import NOISY_PLUGINS, QP_SOLVERS, condensed_feedback, conic_feedback, quiet_stdout
+from .qp import (NOISY_PLUGINS, QP_SOLVERS, condensed_feedback, conic_feedback, exogenous_states, quiet_stdout,
+                 reduced_qp_function)
 
 __all__ = ["RTISolver", "SLACK_ACTIVE", "NO_QP", "CONDENSED_QP"]
 
@@ -150,8 +151,11 @@ class RTISolver:
             lg_mask = (ocp.g_lb > -np.inf).astype(float)
             ug_mask = (ocp.g_ub < np.inf).astype(float)
             ubu_mask = np.concatenate([np.ones(nu), np.zeros(ns)])
-            self.qp = HpipmQP(ocp.N, nzh, ocp.nv, ocp.nv, ocp.ng, self.data, ocp.layout, lg_mask, ug_mask,
-                              ubu_mask, mode=hpipm_mode, iter_max=iter_max, tol=tol)
+            if _ReducedHpipmQP.applies(ocp):
+                self.qp = _ReducedHpipmQP(ocp, self.data, lg_mask, ug_mask, ubu_mask, hpipm_mode, iter_max, tol)
+            else:
+                self.qp = HpipmQP(ocp.N, nzh, ocp.nv, ocp.nv, ocp.ng, self.data, ocp.layout, lg_mask, ug_mask,
+                                  ubu_mask, mode=hpipm_mode, iter_max=iter_max, tol=tol)
             self._fb = None
         elif qp_solver == NO_QP:
             self.qp = self._fb = None
@@ -339,3 +343,71 @@ class RTISolver:
     def plan_input(self) -> np.ndarray:
         """First input of the loaded linearization point (the shifted previous plan), SI units."""
         return self.ocp.Du * self.wbar[self._iu]
+
+
+class _ReducedHpipmQP:
+    """HPIPM on the prepared QP without its exogenous states (:func:`.qp.reduced_qp_function`).
+
+    The interface of :class:`~vibctl.native.HpipmQP` used by :class:`RTISolver`
+    (``load``, ``solve``, ``u0``, ``step``, ``iterations``) on the full QP's data: a
+    solve computes the reduced data for the initial step (one compiled call), loads
+    and solves them; the step is the full one, the exogenous states' part from their
+    propagation.  Same minimizer as HPIPM on the full QP, fewer states per stage.
+    """
+
+    @staticmethod
+    def applies(ocp: ShootingOCP) -> bool:
+        return bool(exogenous_states(ocp).any())
+
+    def __init__(self, ocp: ShootingOCP, data: np.ndarray, lg_mask, ug_mask, ubu_mask, mode: str, iter_max: int,
+                 tol: float):
+        f, layout, exo = reduced_qp_function(ocp)
+        if "qp_reduce" not in ocp.libs and ocp._codegen:
+            from ...native import ctypes_library
+
+            ocp.libs["qp_reduce"] = ctypes_library(f, prefix="nmpc_")
+        self.red = NativeFunction(f, ocp.libs.get("qp_reduce"))
+        self.red.set_input(0, data)
+        N, nzh, nv = ocp.N, ocp.nzh, ocp.nv
+        inn, ie = np.flatnonzero(~exo), np.flatnonzero(exo)
+        nn, ne = inn.size, ie.size
+        self._inn = inn
+        self.qp = HpipmQP(N, nn, nv, nv, ocp.ng, self.red.outputs[0], layout, lg_mask, ug_mask, ubu_mask,
+                          mode=mode, iter_max=iter_max, tol=tol)
+        # the full step from [reduced step, exogenous trajectory]: one gather
+        nr = N * (nn + nv) + nn
+        perm = np.zeros(ocp.n_w, dtype=np.intp)
+        for k in range(N + 1):
+            perm[k * (nzh + nv) + inn] = k * (nn + nv) + np.arange(nn)
+            perm[k * (nzh + nv) + ie] = nr + k * ne + np.arange(ne)
+            if k < N:
+                perm[k * (nzh + nv) + nzh + np.arange(nv)] = k * (nn + nv) + nn + np.arange(nv)
+        self._perm, self._nr = perm, nr
+        self._cat = np.zeros(nr + (N + 1) * ne)
+        self.dw = np.zeros(ocp.n_w)
+
+    def load(self) -> None:
+        """Nothing to do: the reduced data depend on the initial step, :meth:`solve` builds them."""
+
+    def solve(self, dx0: np.ndarray) -> int:
+        """Reduce for the initial step ``dx0`` (full augmented state) and solve; HPIPM status (0: success)."""
+        red = self.red
+        red.inputs[1][:] = dx0
+        if red.run() != 0:
+            return -1
+        self.qp.load()
+        return self.qp.solve(dx0[self._inn])
+
+    def u0(self) -> np.ndarray:
+        return self.qp.u0()
+
+    def step(self) -> np.ndarray:
+        """The whole primal step of the full QP (layout of ``w``)."""
+        self._cat[:self._nr] = self.qp.step()
+        self._cat[self._nr:] = self.red.outputs[1]
+        np.take(self._cat, self._perm, out=self.dw)
+        return self.dw
+
+    @property
+    def iterations(self) -> int:
+        return self.qp.iterations
