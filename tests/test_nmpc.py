@@ -442,6 +442,54 @@ def test_condensed_qp_gives_hpipms_solution(mill_model, mill_trim):
         RTISolver(c.ocp, "condensed", fast_path=False)
 
 
+def test_hpipm_without_the_exogenous_states_gives_the_full_qps_solution(mill_model, mill_trim):
+    """HPIPM on the QP reduced by the exogenous states (the tooth-line oscillators of the disturbance
+    model, propagated outside the QP) reaches the solution of HPIPM on the full QP of the same data.
+
+    The tension-floor case of the tests above with the tooth-line internal model (13 augmented
+    states, 4 of them exogenous) and the line states moved off the plan (a random unit step):
+    both interior points stop within their tolerance 1e-8 of the same minimizer (measured: 6e-11 N m
+    on the input, 2e-11 on the scaled step), so 1e-6 of the trim range on the input and 1e-6 on the
+    scaled plan step, as in the tests above.
+    """
+    from vibctl.controllers.nmpc.prediction import tooth_line_frequencies
+    from vibctl.controllers.nmpc.qp import exogenous_states
+    from vibctl.controllers.nmpc.rti import RTISolver
+    from vibctl.native import HpipmQP
+
+    m, tr = mill_model, mill_trim
+    c = NMPCDrive(tension_floor=0.3, horizon=15, lines=tooth_line_frequencies(m, "F3"))
+    c.reset(Context(m, tr, 1e-3))
+    ocp = c.ocp
+    exo = exogenous_states(ocp)
+    assert exo.sum() == 4 and ocp.nzh == 13  # two lines, two states each
+    x = tr.x.copy()
+    x[m.index("F3.omega_L")] += 0.1
+    x[m.index("F2-F3.tension")] *= 0.2
+    theta = c.pm.theta(x, tr.p)
+    zh = c._state(_obs(m, x, tr.p)).copy()
+    r = RTISolver(ocp, iter_max=50, fast_path=False)
+    assert r.qp.__class__.__name__ == "_ReducedHpipmQP"
+    r.set_terminal(c.S)
+    r.initialize(zh, np.zeros(ocp.nv), theta)
+    assert r.prepare(theta, shift=False)
+    zh[exo] += np.random.default_rng(0).standard_normal(exo.sum())  # the line states off the plan's
+    u, ok = r.feedback(zh)
+    assert ok
+    nu = c.pm.nu
+    full = HpipmQP(ocp.N, ocp.nzh, ocp.nv, ocp.nv, ocp.ng, r.data, ocp.layout, (ocp.g_lb > -np.inf).astype(float),
+                   (ocp.g_ub < np.inf).astype(float), np.concatenate([np.ones(nu), np.zeros(ocp.nv - nu)]),
+                   iter_max=50, tol=1e-8)
+    assert full.solve(zh - r.wbar[:ocp.nzh]) == 0
+    span = c.pm.u_ub[0] - c.pm.u_lb[0]
+    u_full = ocp.Du * (r.wbar[r._iu] + full.u0()[:nu])
+    assert abs(u[0] - u_full[0]) <= 1e-6 * span
+    dw = full.step()
+    assert np.max(np.abs(r.qp.step() - dw)) <= 1e-6
+    assert np.max(np.abs(dw[:ocp.nzh][exo])) > 0.1  # the exogenous states move: their part is not trivial
+    assert abs(u_full[0]) > 1e-3 * span
+
+
 def test_no_qp_solver_from_a_settings_string_reads_none():
     """``qp_solver=none`` in a settings string (parsed as None) is the solver named ``"none"``."""
     from vibctl.registry import make_controller

@@ -165,11 +165,13 @@ class HpipmQP:
     mode : HPIPM mode (``speed_abs``, ``speed``, ``balance``, ``robust``).
     iter_max : interior-point iteration limit (0 forces a failure: used in tests).
     tol : stationarity / equality / inequality / complementarity tolerances.
+    mu0 : initial barrier parameter (None: the mode's default); a value at the scale of the
+        problem's complementarity saves iterations.
     """
 
     def __init__(self, N: int, nx: int, nu: int, nbu: int, ng: int, data: np.ndarray, layout: dict,
                  lg_mask: np.ndarray, ug_mask: np.ndarray, ubu_mask: np.ndarray, mode: str = "speed",
-                 iter_max: int = 30, tol: float = 1e-8):
+                 iter_max: int = 30, tol: float = 1e-8, mu0: float | None = None):
         lib = _hpipm_library()
         if lib is None:  # pragma: no cover
             raise RuntimeError("HPIPM library not found next to CasADi")
@@ -213,6 +215,8 @@ class HpipmQP:
         t = ctypes.c_double(float(tol))
         for fn in ("stat", "eq", "ineq", "comp"):
             getattr(lib, f"d_ocp_qp_ipm_arg_set_tol_{fn}")(ctypes.byref(t), self.arg)
+        if mu0 is not None:
+            lib.d_ocp_qp_ipm_arg_set_mu0(ctypes.byref(ctypes.c_double(float(mu0))), self.arg)
         self.ws = buf(lib.d_ocp_qp_ipm_ws_strsize())
         lib.d_ocp_qp_ipm_ws_create(self.dim, self.arg, self.ws, buf(lib.d_ocp_qp_ipm_ws_memsize(self.dim, self.arg)))
 

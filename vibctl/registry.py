@@ -85,7 +85,8 @@ LQR_EKF_OPTIONS = {"q": 2.0, "feedforward_lead": 11, "input_filter_hz": 26.0}
 # sample against HPIPM's 1.5-2.2 ms (seeds 0-4, load average 1-1.5) and left 1-4 samples per run
 # unsolved on the E_s x1.5 plant (benchmarks/bench_qp_behind_fast_path.py).
 NMPC_EKF_OPTIONS = {"weights": {"input_rate": (1.0, 1.25e5), "twist_rate": (1.0, 0.01)}, "line_lead": 10.0,
-                    "tension_floor": 0.3, "qp_tol": 1e-6, "qp_corrections": 10, "horizon": 15}
+                    "tension_floor": 0.3, "qp_tol": 1e-8, "hpipm_mode": "speed_abs", "hpipm_mu0": 1e3,
+                    "qp_corrections": 10, "horizon": 15}
 # nmpc-tension on the EKF's estimate, in real time under field conditions: the speed and looper
 # integrals held over the horizon (they move by the integral of small errors in 12 ms: at most
 # 5.5e-4 of any state's motion on the tail-out run's states; the equilibrium stays the whole

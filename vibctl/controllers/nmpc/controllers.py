@@ -46,7 +46,7 @@ class _NMPC:
                  qp_tol: float = 1e-8, hpipm_mode: str = "speed", split: bool = True, fast_path: bool = True,
                  soft_l1: float = 1e3, soft_l2: float = 1e2, codegen: bool = True, ipopt_options: dict | None = None,
                  line_lead: float = 0.0, slow_sigma: float = 1e3, qp_corrections: int = 3,
-                 reprepare_tol: float = 0.0, interval: int = 1):
+                 reprepare_tol: float = 0.0, interval: int = 1, hpipm_mu0: float | None = None):
         if solver not in SOLVERS:
             raise ParameterError(f"solver={solver!r}; valid: {', '.join(SOLVERS)}")
         if not (isinstance(horizon, (int, np.integer)) and 2 <= horizon <= 500):
@@ -58,6 +58,7 @@ class _NMPC:
         self.weights = dict(weights or {})
         self.time_budget = time_budget
         self.qp_iter_max, self.qp_tol, self.hpipm_mode = qp_iter_max, qp_tol, hpipm_mode
+        self.hpipm_mu0 = hpipm_mu0
         self.split, self.fast_path = bool(split), bool(fast_path)
         self.soft_l1, self.soft_l2, self.codegen = soft_l1, soft_l2, codegen
         self.ipopt_options = ipopt_options
@@ -139,7 +140,7 @@ class _NMPC:
         S, K = ocp.lqr(theta_trim, z_trim)
         rti = RTISolver(ocp, self.qp_solver if self.solver == "rti" else "hpipm", hpipm_mode=self.hpipm_mode,
                         iter_max=self.qp_iter_max, tol=self.qp_tol, fast_path=self.fast_path,
-                        max_corrections=self.qp_corrections)
+                        max_corrections=self.qp_corrections, hpipm_mu0=self.hpipm_mu0)
         rti.set_terminal(S)
         if self.solver == "ipopt":
             ocp.nlp_solver(self.ipopt_options)
@@ -397,7 +398,7 @@ class _NMPC:
         zh = np.concatenate([(z - ocp.z_off) / ocp.Dz, up / ocp.Du])
         del npl
         rti = RTISolver(ocp, self.qp_solver, hpipm_mode=self.hpipm_mode, iter_max=self.qp_iter_max, tol=self.qp_tol,
-                        fast_path=self.fast_path)
+                        fast_path=self.fast_path, hpipm_mu0=self.hpipm_mu0)
         rti.set_terminal(self.S)
         rti.initialize(zh, np.concatenate([up / ocp.Du, np.zeros(ocp.nv - self.pm.nu)]), theta)
         if method == "ipopt":
@@ -439,7 +440,8 @@ class NMPCDrive(_NMPC):
     torque_margin : torque reference and torque rate kept within this fraction of the drive's limits.
     time_budget : seconds per sample after which the shifted plan is applied instead (None: off,
         so that simulations do not depend on the machine's load).
-    qp_iter_max, qp_tol, hpipm_mode : HPIPM settings.
+    qp_iter_max, qp_tol, hpipm_mode, hpipm_mu0 : HPIPM settings (``hpipm_mu0``: initial barrier
+        parameter, None for the mode's default).
     split : preparation right after the feedback (True) or both in one go per sample.
     fast_path : try the Riccati solution for the active set guessed from the previous plan
         before the interior-point QP solver (same result when its KKT check passes).

@@ -50,7 +50,9 @@ class RTISolver:
         controls and solved by CasADi's active-set ``qrqp``, warm-started from the fast path's
         last guess (:func:`~.qp.condensed_feedback`, compiled; the algorithm the C export
         generates).  Needs ``fast_path=True``.
-    hpipm_mode, iter_max, tol : HPIPM settings (direct interface).
+    hpipm_mode, iter_max, tol, hpipm_mu0 : HPIPM settings (direct interface; ``hpipm_mu0`` the
+        initial barrier parameter, None: the mode's default).  HPIPM solves the QP without
+        its exogenous states (:func:`~.qp.reduced_qp_function`) where there are any.
     max_corrections : active-set corrections of the fast path before the QP solver, in [0, 20]:
         where the guess fails only on input bounds, rate bounds or soft rows (no hard
         path row violated), the guess is corrected (primal-dual active-set step: the
@@ -64,7 +66,7 @@ class RTISolver:
 
     def __init__(self, ocp: ShootingOCP, qp_solver: str = "hpipm", hpipm_mode: str = "speed",
                  iter_max: int = 30, tol: float = 1e-8, qp_options: dict | None = None, fast_path: bool = True,
-                 max_corrections: int = 0):
+                 max_corrections: int = 0, hpipm_mu0: float | None = None):
         qp_solver = NO_QP if qp_solver is None else qp_solver  # (a settings string's "none" reads as None)
         valid = ("hpipm", "casadi-hpipm") + tuple(s for s in QP_SOLVERS if s != "hpipm") + (NO_QP, CONDENSED_QP)
         if qp_solver not in valid:
@@ -77,6 +79,9 @@ class RTISolver:
             raise ParameterError(f"max_corrections={max_corrections!r} out of range; valid integer [0, 20]")
         if not (isinstance(iter_max, (int, np.integer)) and 0 <= iter_max <= 1000):
             raise ParameterError(f"iter_max={iter_max!r} out of range; valid integer [0, 1000]")
+        if hpipm_mu0 is not None and not (isinstance(hpipm_mu0, (int, float, np.floating)) and math.isfinite(hpipm_mu0)
+                                          and hpipm_mu0 > 0):
+            raise ParameterError(f"hpipm_mu0={hpipm_mu0!r} out of range; valid None or (0, inf)")
         self.ocp = ocp
         self.qp_solver = qp_solver
         self.prep = NativeFunction(ocp.prep, ocp.libs.get("prep"))
@@ -152,10 +157,11 @@ class RTISolver:
             ug_mask = (ocp.g_ub < np.inf).astype(float)
             ubu_mask = np.concatenate([np.ones(nu), np.zeros(ns)])
             if _ReducedHpipmQP.applies(ocp):
-                self.qp = _ReducedHpipmQP(ocp, self.data, lg_mask, ug_mask, ubu_mask, hpipm_mode, iter_max, tol)
+                self.qp = _ReducedHpipmQP(ocp, self.data, lg_mask, ug_mask, ubu_mask, hpipm_mode, iter_max, tol,
+                                          hpipm_mu0)
             else:
                 self.qp = HpipmQP(ocp.N, nzh, ocp.nv, ocp.nv, ocp.ng, self.data, ocp.layout, lg_mask, ug_mask,
-                                  ubu_mask, mode=hpipm_mode, iter_max=iter_max, tol=tol)
+                                  ubu_mask, mode=hpipm_mode, iter_max=iter_max, tol=tol, mu0=hpipm_mu0)
             self._fb = None
         elif qp_solver == NO_QP:
             self.qp = self._fb = None
@@ -360,7 +366,7 @@ class _ReducedHpipmQP:
         return bool(exogenous_states(ocp).any())
 
     def __init__(self, ocp: ShootingOCP, data: np.ndarray, lg_mask, ug_mask, ubu_mask, mode: str, iter_max: int,
-                 tol: float):
+                 tol: float, mu0: float | None = None):
         f, layout, exo = reduced_qp_function(ocp)
         if "qp_reduce" not in ocp.libs and ocp._codegen:
             from ...native import ctypes_library
@@ -373,7 +379,7 @@ class _ReducedHpipmQP:
         nn, ne = inn.size, ie.size
         self._inn = inn
         self.qp = HpipmQP(N, nn, nv, nv, ocp.ng, self.red.outputs[0], layout, lg_mask, ug_mask, ubu_mask,
-                          mode=mode, iter_max=iter_max, tol=tol)
+                          mode=mode, iter_max=iter_max, tol=tol, mu0=mu0)
         # the full step from [reduced step, exogenous trajectory]: one gather
         nr = N * (nn + nv) + nn
         perm = np.zeros(ocp.n_w, dtype=np.intp)
@@ -385,6 +391,15 @@ class _ReducedHpipmQP:
         self._perm, self._nr = perm, nr
         self._cat = np.zeros(nr + (N + 1) * ne)
         self.dw = np.zeros(ocp.n_w)
+        # one solve of a trivial QP (unit Hessian, no dynamics, zero initial state) touches HPIPM's code and
+        # workspace once here, not at the first sample that needs it (measured: 0.2-0.4 ms more there)
+        buf = self.qp.data
+        for field, n in (("Q", nn), ("R", nv)):
+            for o in layout[field]:
+                buf[o:o + n * n:n + 1] = 1.0
+        self.qp.load()
+        self.qp.solve(np.zeros(nn))
+        buf[:] = 0.0
 
     def load(self) -> None:
         """Nothing to do: the reduced data depend on the initial step, :meth:`solve` builds them."""
