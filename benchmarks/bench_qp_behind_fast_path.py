@@ -1,6 +1,7 @@
 """The QP behind the NMPC's fast path: HPIPM (the default) against the condensed QP (qrqp).
 
     python benchmarks/bench_qp_behind_fast_path.py --seeds 0 1 2 3 4 --es nom 1.5 0.5   # about 4 min
+    python benchmarks/bench_qp_behind_fast_path.py --seeds 0 1 2 3 4 --es nom 1.5 --qp hpipm   # 40 s
 
 ``nmpc-drive+ekf`` on ``csp-f2-f4``, ``tail-out``, ``conditions="field"``, designed on the nominal
 model; the plant's strip modulus of both gaps as designed (``nom``) or multiplied (``1.5``,
@@ -57,10 +58,12 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, nargs="+", default=[0])
     ap.add_argument("--es", nargs="+", default=["nom"], help="strip-modulus factors of the plant, or nom")
+    ap.add_argument("--qp", nargs="+", default=["hpipm", "condensed"], choices=["hpipm", "condensed"],
+                    help="QP back ends behind the fast path")
     a = ap.parse_args()
     for es in a.es:
         for seed in a.seeds:
-            for q in ("hpipm", "condensed"):
+            for q in a.qp:
                 print(json.dumps(run(seed, es, q)), flush=True)
 
 

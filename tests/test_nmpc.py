@@ -326,7 +326,7 @@ def test_interface_and_bad_input(f3_model):
               "preparation_ms_median"):
         assert k in st
     assert r.solver["fallbacks"] == 0 and r.status == "ok"
-    for bad in (dict(horizon=1), dict(solver="sqp"), dict(time_budget=-1.0)):
+    for bad in (dict(horizon=1), dict(solver="sqp"), dict(time_budget=-1.0), dict(hpipm_mu0=-1.0)):
         with pytest.raises(ParameterError):
             NMPCDrive(**bad)
     with pytest.raises(ParameterError, match="gaps"):

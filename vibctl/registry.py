@@ -83,7 +83,11 @@ LQR_EKF_OPTIONS = {"q": 2.0, "feedforward_lead": 11, "input_filter_hz": 26.0}
 # Behind the fast path HPIPM (qp_solver default): the condensed QP (qp_solver="condensed", qrqp on
 # the 45 inputs and slacks; the algorithm the C export can generate) took 1.3-12.6 ms per such
 # sample against HPIPM's 1.5-2.2 ms (seeds 0-4, load average 1-1.5) and left 1-4 samples per run
-# unsolved on the E_s x1.5 plant (benchmarks/bench_qp_behind_fast_path.py).
+# unsolved on the E_s x1.5 plant (benchmarks/bench_qp_behind_fast_path.py).  HPIPM runs on the QP
+# without the tooth-line states (9 states instead of 13) in speed_abs at tol 1e-8 with mu0 1e3:
+# 6-17 iterations instead of 13-27 at speed / 1e-6, such a sample's feedback median 0.62-0.97 ms
+# instead of 1.56-1.82 ms (seeds 0-4, nominal and E_s x1.5, load average 0.4-0.6); the first input
+# 0.04 N m from HPIPM's at 1e-10 on the E_s x1.5 run's QPs (speed / 1e-6: 3e-4 N m).
 NMPC_EKF_OPTIONS = {"weights": {"input_rate": (1.0, 1.25e5), "twist_rate": (1.0, 0.01)}, "line_lead": 10.0,
                     "tension_floor": 0.3, "qp_tol": 1e-8, "hpipm_mode": "speed_abs", "hpipm_mu0": 1e3,
                     "qp_corrections": 10, "horizon": 15}

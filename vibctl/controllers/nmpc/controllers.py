@@ -58,7 +58,10 @@ class _NMPC:
         self.weights = dict(weights or {})
         self.time_budget = time_budget
         self.qp_iter_max, self.qp_tol, self.hpipm_mode = qp_iter_max, qp_tol, hpipm_mode
-        self.hpipm_mu0 = hpipm_mu0
+        if hpipm_mu0 is not None and not (isinstance(hpipm_mu0, (int, float, np.floating)) and np.isfinite(hpipm_mu0)
+                                          and hpipm_mu0 > 0):
+            raise ParameterError(f"hpipm_mu0={hpipm_mu0!r} out of range; valid None or (0, inf)")
+        self.hpipm_mu0 = None if hpipm_mu0 is None else float(hpipm_mu0)
         self.split, self.fast_path = bool(split), bool(fast_path)
         self.soft_l1, self.soft_l2, self.codegen = soft_l1, soft_l2, codegen
         self.ipopt_options = ipopt_options
