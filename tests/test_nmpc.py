@@ -381,20 +381,25 @@ def test_active_set_corrections_give_the_qp_solution(mill_model, mill_trim):
     assert abs(u[True][0] - c._du_max[0]) <= 1e-9 * c._du_max[0]  # the first input is on its rate bound
 
 
+def _tension_floor_case(m, tr, **kw):
+    """An NMPCDrive with the 30 % tension floor, F3's roll 0.1 rad/s fast and the upstream gap's
+    tension at 20 % of its trim value: (controller, scaled augmented state, theta)."""
+    c = NMPCDrive(tension_floor=0.3, **kw)
+    c.reset(Context(m, tr, 1e-3))
+    x = tr.x.copy()
+    x[m.index("F3.omega_L")] += 0.1
+    x[m.index("F2-F3.tension")] *= 0.2
+    theta = c.pm.theta(x, tr.p)
+    return c, c._state(_obs(m, x, tr.p)).copy(), theta
+
+
 def test_fast_path_holds_the_tension_floor_with_the_slack(mill_model, mill_trim):
     """With the upstream gap's tension at 20 % of its trim value the 30 % tension floor is violated
     over the whole horizon: the slacks must carry it.  The corrected guess puts every stage's slack
     on its floor row and passes its KKT check (measured: 2 corrections, 30 stages with the slack
     active); HPIPM on the same QP data agrees within its tolerance (1e-8; measured 6e-17 of the
     trim range, so 1e-6 of it as in the test above)."""
-    m, tr = mill_model, mill_trim
-    c = NMPCDrive(tension_floor=0.3)
-    c.reset(Context(m, tr, 1e-3))
-    x = tr.x.copy()
-    x[m.index("F3.omega_L")] += 0.1
-    x[m.index("F2-F3.tension")] *= 0.2
-    theta = c.pm.theta(x, tr.p)
-    zh = c._state(_obs(m, x, tr.p)).copy()
+    c, zh, theta = _tension_floor_case(mill_model, mill_trim)
     ns = c.ocp.nv - c.pm.nu
     assert ns == 2  # the two gaps next to F3
     u, r = _hpipm_and_fast_path(c, zh, theta, corrections=10)
@@ -416,14 +421,7 @@ def test_condensed_qp_gives_hpipms_solution(mill_model, mill_trim):
     """
     from vibctl.controllers.nmpc.rti import RTISolver
 
-    m, tr = mill_model, mill_trim
-    c = NMPCDrive(tension_floor=0.3, horizon=15)
-    c.reset(Context(m, tr, 1e-3))
-    x = tr.x.copy()
-    x[m.index("F3.omega_L")] += 0.1
-    x[m.index("F2-F3.tension")] *= 0.2
-    theta = c.pm.theta(x, tr.p)
-    zh = c._state(_obs(m, x, tr.p)).copy()
+    c, zh, theta = _tension_floor_case(mill_model, mill_trim, horizon=15)
     u, w = {}, {}
     for name, fast in (("hpipm", False), ("condensed", True)):
         r = RTISolver(c.ocp, name, iter_max=50, fast_path=fast, max_corrections=0)
