@@ -76,7 +76,7 @@ LQR_EKF_OPTIONS = {"q": 2.0, "feedforward_lead": 11, "input_filter_hz": 26.0}
 # + controller) median 0.18 ms, p99 0.42 ms, 1 sample per run over 1 ms, the one HPIPM solves
 # (horizon 30: 0.27 / 0.57 ms, 3-4); F3 after the event 0.053 of pi (horizon 30: 0.054; seeds 0-4
 # 0.047-0.053); the mismatch matrix of benchmarks/bench_nmpc_field.py all ok, at most 0.405 (E_s
-# x1.5; x0.5: 0.167).  Horizons 12 / 20 gave the same ratios within 0.01 (12: 0.16 ms
+# x1.5; x0.5: 0.167; with HPIPM on the reduced QP below: 0.394 / 0.176).  Horizons 12 / 20 gave the same ratios within 0.01 (12: 0.16 ms
 # but 5 samples to HPIPM, 20: 0.22 ms).  Move blocking (interval 2, horizon 15 or 20; interval 3,
 # horizon 10: the same 30 ms or more of prediction at 0.14-0.20 ms) slackens the strip on the
 # E_s x0.5 plant (0.32-0.42 of pi, strip_slack; input-rate scales 1e5-3.5e5 at interval 2 no better).
