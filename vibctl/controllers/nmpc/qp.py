@@ -183,18 +183,25 @@ def _cost_to_go_sparsity(ocp):
     return sp_P, sp_p
 
 
+def _stage_data(ocp, data):
+    """The prepared QP buffer ``data`` (MX) read as ``(blocks, QN, qN)``: the stage blocks one per
+    column (``L`` by ``N``), the terminal weight and its linear term."""
+    N, nzh, L = ocp.N, ocp.nzh, ocp.L
+    o = N * L
+    return (ca.reshape(data[:o], L, N), ca.reshape(data[o:o + nzh * nzh], nzh, nzh),
+            data[o + nzh * nzh:o + nzh * nzh + nzh])
+
+
 def riccati_function(ocp) -> ca.Function:
     """``(qp_data, active) -> ric``: the Riccati blocks of the prepared QP for another active-set guess.
 
     The backward recursion of :func:`riccati_active_set` on the QP data already in the
     buffer (no new linearization): an active-set correction costs one Riccati sweep.
     """
-    N, nzh, nu, L = ocp.N, ocp.nzh, ocp.pm.nu, ocp.L
+    N = ocp.N
     data = ca.MX.sym("qp_data", ocp.n_data)
     act = ca.MX.sym("active", N * ocp.n_act)
-    blocks = ca.reshape(data[:N * L], L, N)
-    QN = ca.reshape(data[N * L:N * L + nzh * nzh], nzh, nzh)
-    qN = data[N * L + nzh * nzh:N * L + nzh * nzh + nzh]
+    blocks, QN, qN = _stage_data(ocp, data)
     ric = riccati_active_set(ocp, blocks, QN, qN, ca.reshape(act, ocp.n_act, N))
     return ca.Function("nmpc_riccati", [data, act], [ca.vec(ric)], ["qp_data", "active"], ["ric"])
 
@@ -458,6 +465,8 @@ class quiet_stdout:
         os.close(self._null)
 
 
+# the fields of a stage block of the prepared QP (ShootingOCP.stage_field), in HPIPM's order
+STAGE_FIELDS = ("A", "B", "b", "Q", "S", "R", "q", "r", "C", "D", "lg", "ug", "lbu", "ubu")
 CONDENSED_QRQP_OPTIONS = {"print_iter": False, "print_header": False, "print_info": False, "max_iter": 200}
 
 
@@ -487,17 +496,14 @@ def condensed_feedback(ocp, options: dict | None = None) -> ca.Function:
     key = ("condensed", repr(sorted((options or {}).items())))
     if key in ocp.conic_cache:
         return ocp.conic_cache[key]
-    N, nzh, nv, nu, L = ocp.N, ocp.nzh, ocp.nv, ocp.pm.nu, ocp.L
+    N, nzh, nv, nu = ocp.N, ocp.nzh, ocp.nv, ocp.pm.nu
     ns = nv - nu
     data = ca.MX.sym("qp_data", ocp.n_data)
     zh0 = ca.MX.sym("zh0", nzh)
     act = ca.MX.sym("active", N * ocp.n_act)
     warm = ca.MX.sym("warm")
-    blocks = ca.reshape(data[:N * L], L, N)
-    fld = [{n: ocp.stage_field(blocks[:, k], n) for n in ("A", "B", "b", "Q", "S", "R", "q", "r", "C", "D", "lg", "ug",
-                                                          "lbu", "ubu")} for k in range(N)]
-    QN = ca.reshape(data[N * L:N * L + nzh * nzh], nzh, nzh)
-    qN = data[N * L + nzh * nzh:N * L + nzh * nzh + nzh]
+    blocks, QN, qN = _stage_data(ocp, data)
+    fld = [{n: ocp.stage_field(blocks[:, k], n) for n in STAGE_FIELDS} for k in range(N)]
     Wb = data[ocp.off_w:ocp.off_w + ocp.n_w]
     dz0 = zh0 - Wb[:nzh]
     # forward: free response xf_k and the blocks G[k][j] = d dz_k / d dv_j (j < k)
@@ -587,9 +593,6 @@ def condensed_feedback(ocp, options: dict | None = None) -> ca.Function:
     return fn
 
 
-_REDUCED_FIELDS = ("A", "B", "b", "Q", "S", "R", "q", "r", "C", "D", "lg", "ug", "lbu", "ubu")
-
-
 def reduced_qp_function(ocp) -> tuple[ca.Function, dict, np.ndarray]:
     """The prepared QP without its exogenous states, for HPIPM: ``(f, layout, exo)``.
 
@@ -619,26 +622,24 @@ def reduced_qp_function(ocp) -> tuple[ca.Function, dict, np.ndarray]:
            "ug": ug - Ce, "lbu": ocp.stage_field(blk, "lbu"), "ubu": ocp.stage_field(blk, "ubu")}
     de1 = ca.mtimes(A[ie, ie], de) + b[ie]
     stage = ca.Function("qp_reduce_stage", [de, blk],
-                        [de1, ca.vertcat(*[ca.vec(ca.densify(red[k])) for k in _REDUCED_FIELDS])])
-    sizes = {k: int(red[k].numel()) for k in _REDUCED_FIELDS}
+                        [de1, ca.vertcat(*[ca.vec(ca.densify(red[k])) for k in STAGE_FIELDS])])
+    sizes = {k: int(red[k].numel()) for k in STAGE_FIELDS}
     Lr = sum(sizes.values())
     data = ca.MX.sym("qp_data", ocp.n_data)
     dx0 = ca.MX.sym("dx0", nzh)
-    blocks = ca.reshape(data[:N * L], L, N)
+    blocks, QN, qN = _stage_data(ocp, data)
     de0 = dx0[ie]
     DE, RB = stage.mapaccum("qp_reduce", N)(de0, blocks)
-    QN = ca.reshape(data[N * L:N * L + nzh * nzh], nzh, nzh)
-    qN = data[N * L + nzh * nzh:N * L + nzh * nzh + nzh]
     deN = DE[:, N - 1]
     qNr = qN[inn] + ca.mtimes(QN[inn, ie], deN)
     out = ca.vertcat(ca.vec(RB), ca.vec(QN[inn, inn]), qNr)
     f = ca.Function("nmpc_qp_reduce", [data, dx0], [out, ca.vec(ca.horzcat(de0, DE))], ["qp_data", "dx0"],
                     ["reduced_data", "de"])
     off, o = {}, 0
-    for k in _REDUCED_FIELDS:
+    for k in STAGE_FIELDS:
         off[k] = o
         o += sizes[k]
-    layout = {k: np.array([j * Lr + off[k] for j in range(N)]) for k in _REDUCED_FIELDS}
+    layout = {k: np.array([j * Lr + off[k] for j in range(N)]) for k in STAGE_FIELDS}
     layout["Q"] = np.append(layout["Q"], N * Lr)
     layout["q"] = np.append(layout["q"], N * Lr + nn * nn)
     return f, layout, exo
