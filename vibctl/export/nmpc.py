@@ -85,9 +85,13 @@ def nmpc_design(model, ctrl, ctx, with_estimator: bool = True) -> NMPCDesign:
 
 
 def _named(f: ca.Function, name: str) -> ca.Function:
-    """``f`` under another name (its generated C symbol), same inputs and outputs."""
-    ins = [ca.MX.sym(f.name_in(i), f.sparsity_in(i)) for i in range(f.n_in())]
-    return ca.Function(name, ins, f.call(ins), f.name_in(), f.name_out())
+    """``f`` under another name (its generated C symbol), same inputs and outputs: ``f``'s own
+    expression graph (SX or MX), not a call of ``f`` (which would copy every output once more)."""
+    if f.is_a("SXFunction"):
+        ins = f.sx_in()
+        return ca.Function(name, ins, f.call(ins), f.name_in(), f.name_out(), {"cse": True})
+    ins = f.mx_in()
+    return ca.Function(name, ins, f.call(ins, True, False), f.name_in(), f.name_out())
 
 
 def line_observer_function(lo, name: str) -> ca.Function:
@@ -172,15 +176,18 @@ def riccati_stage_function(ocp, name: str) -> ca.Function:
     weight for the last stage).  The same stage function on the same inputs as the full sweep:
     the blocks are those of ``ocp.riccati``, exactly.
     """
-    from ..controllers.nmpc.qp import riccati_stage
+    from ..controllers.nmpc.qp import SCALAR_MAX, riccati_stage
 
     back, sp_P, sp_p = riccati_stage(ocp)
     nzh = ocp.nzh
-    P, p = ca.MX.sym("P", nzh, nzh), ca.MX.sym("p", nzh)
-    blk, a = ca.MX.sym("blk", ocp.L), ca.MX.sym("act", ocp.n_act)
+    # scalar code (the stage's SX inlined, one flat function: no sparse copies around the call)
+    # where the recursion itself is scalar, else the MX call of the stage
+    X = ca.SX if nzh <= SCALAR_MAX else ca.MX
+    P, p = X.sym("P", nzh, nzh), X.sym("p", nzh)
+    blk, a = X.sym("blk", ocp.L), X.sym("act", ocp.n_act)
     Pn, pn, ric = back(ca.project(ca.tril(P), sp_P), ca.project(p, sp_p), blk, a)
     return ca.Function(name, [P, p, blk, a], [ca.densify(ca.tril2symm(Pn)), ca.densify(pn), ca.densify(ric)],
-                       ["P", "p", "blk", "act"], ["P_prev", "p_prev", "ric"])
+                       ["P", "p", "blk", "act"], ["P_prev", "p_prev", "ric"], {"cse": X is ca.SX})
 
 
 def c_qp_solver(ctrl) -> str:

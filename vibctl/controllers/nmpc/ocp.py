@@ -41,6 +41,8 @@ class OCPSolution:
 
 _BIG = 1e10  # stands for an infinite bound in QP data (masked out for HPIPM)
 
+_CSE = {"cse": True}  # CasADi's common-subexpression elimination of an SX function (exact)
+
 _FIELDS = ("A", "B", "b", "Q", "S", "R", "q", "r", "C", "D", "lg", "ug", "lbu", "ubu", "cost")
 
 
@@ -138,7 +140,7 @@ class ShootingOCP:
                 v = ca.vertcat(pend[j * nu:(j + 1) * nu] / ca.DM(self.Du), ca.DM.zeros(self.nv - nu))
                 zh = F(zh, v, th)
             name = f"nmpc_predict_{nd}" if dt == self.dt else f"nmpc_predict_{nd}_dt{round(dt * 1e6)}us"
-            f = ca.Function(name, [th, aux, ua, pend], [zh], ["theta", "aux", "u_applied", "pending"], ["zh"])
+            f = ca.Function(name, [th, aux, ua, pend], [zh], ["theta", "aux", "u_applied", "pending"], ["zh"], _CSE)
             self._predictors[key] = (f, ctypes_library(f, prefix="nmpc_") if self._codegen else None)
         return self._predictors[key]
 
@@ -169,7 +171,9 @@ class ShootingOCP:
         u = Du * v[:nu]
         s = v[nu:] if ns else ca.SX(0, 1)
         zh_next = self._rk4(z, u, v, th, self.dt)
-        self.F = ca.Function("ocp_F", [zh, v, th], [zh_next], ["zh", "v", "theta"], ["zh_next"])
+        # common subexpressions merged ("cse") in every compiled SX function here: the same operations,
+        # fewer of them (identical results), shorter generated code
+        self.F = ca.Function("ocp_F", [zh, v, th], [zh_next], ["zh", "v", "theta"], ["zh_next"], _CSE)
         r = pm.residual(z, u, up, th, zeq)
         c = pm.constraint(z, u, th)
         rows = [c[int(i)] for i in self.hard]
@@ -229,7 +233,7 @@ class ShootingOCP:
         }
         self._sizes = {k: int(pieces[k].numel()) for k in _FIELDS}
         blk = ca.vertcat(*[ca.vec(pieces[k]) for k in _FIELDS])
-        self.stage_qp = ca.Function("ocp_stage_qp", [zh, v, zh1, th, zeq], [blk])
+        self.stage_qp = ca.Function("ocp_stage_qp", [zh, v, zh1, th, zeq], [blk], _CSE)
         self.L = int(blk.numel())
 
     def _rk4(self, z, u, v, th, dt):
@@ -254,7 +258,7 @@ class ShootingOCP:
         z = ca.DM(self.z_off) + ca.DM(self.Dz) * zh[:self.pm.nz]
         u = ca.DM(self.Du) * v[:self.pm.nu]
         return ca.Function("ocp_F_step", [zh, v, th], [self._rk4(z, u, v, th, float(dt))], ["zh", "v", "theta"],
-                           ["zh_next"])
+                           ["zh_next"], _CSE)
 
     def lqr(self, theta: np.ndarray, z_eq: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """LQR of the stage cost linearized at the equilibrium ``z_eq`` under ``theta``.

@@ -68,10 +68,13 @@ def riccati_active_set(ocp, blocks, QN, qN, act):
     """
     back, sp_P, sp_p = riccati_stage(ocp)
     N = ocp.N
-    rev = list(range(N - 1, -1, -1))
-    _, _, ric = back.mapaccum("ric_back_N", N, 2)(ca.project(ca.tril(QN), sp_P), ca.project(qN, sp_p),
-                                                  blocks[:, rev], act[:, rev])
-    return ric[:, rev]
+    # the stages called from the last to the first on their columns of the data as they lie (no
+    # reversed copies of the blocks and the result)
+    P, p = ca.project(ca.tril(QN), sp_P), ca.project(qN, sp_p)
+    ric = [None] * N
+    for k in range(N - 1, -1, -1):
+        P, p, ric[k] = back(P, p, blocks[:, k], act[:, k])
+    return ca.horzcat(*ric)
 
 
 def riccati_stage(ocp):
@@ -150,7 +153,7 @@ def riccati_stage(ocp):
     pn = ca.project(qt + ca.mtimes(At.T, Pb) + ca.mtimes(Sh.T, k), sp_p)
     # total law dv = (Vz + Vu K) dz + (v0 + Vu k): K, k vanish on fixed rows
     out = ca.densify(ca.vertcat(ca.vec(Vz + ca.mtimes(Vu, K)), v0 + ca.mtimes(Vu, k), ca.vec(P), p, -sgn, ca.vec(Gu)))
-    back = ca.Function("ric_back", [P_l, p, blk, a], [Pn, pn, out])
+    back = ca.Function("ric_back", [P_l, p, blk, a], [Pn, pn, out], {"cse": X is ca.SX})
     return back, sp_P, sp_p
 
 
@@ -261,7 +264,8 @@ def fast_feedback_function(ocp) -> ca.Function:
         s_new = X(0, 1)
     a = X.sym("act", ocp.n_act)
     act_next = _next_guess(ocp, a, dz, du, y, lg, ug, lbu, ubu, g_act, s_new, tol)
-    step = ca.Function("fast_step", [dz, blk, rb, a], [dz1, ca.vertcat(dz, dv), viol, dual, viol_gen, act_next])
+    step = ca.Function("fast_step", [dz, blk, rb, a], [dz1, ca.vertcat(dz, dv), viol, dual, viol_gen, act_next],
+                       {"cse": X is ca.SX})
     data = ca.MX.sym("qp_data", ocp.n_data)
     zh0 = ca.MX.sym("zh0", nzh)
     wbar = data[ocp.off_w:ocp.off_w + nzh + nu]
