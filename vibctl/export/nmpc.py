@@ -202,7 +202,7 @@ def nmpc_functions(design: NMPCDesign, cname: str) -> list:
     from ..controllers.nmpc.qp import condensed_feedback, conic_feedback
 
     ocp, ctrl = design.ocp, design.ctrl
-    fs = [_named(getattr(ocp, n), f"{cname}_{n}") for n in ("prep", "fast_feedback", "rollout", "F")]
+    fs = [_named(getattr(ocp, n), f"{cname}_{n}") for n in ("prep_qp", "fast_feedback", "rollout", "F")]
     fs.append(riccati_stage_function(ocp, f"{cname}_ric_stage"))
     if c_qp_solver(ctrl) == CONDENSED_QP:  # (qp_data, zh0, active, warm) -> as conic_feedback's output
         fs.append(_named(condensed_feedback(ocp), f"{cname}_full_qp"))
@@ -269,6 +269,7 @@ NMPC_STATE_FIELDS = """\
   double act[{nact}];     /* guessed active set, per stage [bound, rate, slack, hard row]: -1 / 0 / +1 */
   double act1[{nact}];    /* the guesses one and two corrections back (stall and cycle test) */
   double act2[{nact}];
+  double act_prep[{nact}];  /* the guess the preparation factorizes */
   double data[{n_data}];   /* prepared QP: stage data, terminal cost, linearization point, Riccati blocks */
   double fast[{n_fast}];   /* fast feedback: [u0, violations (3), dw, next guess] */
   double qp_out[{n_qp}];  /* QP: [u0, violation, dual residual, cost, w] */
@@ -373,14 +374,26 @@ static int same_(const double *a, const double *b, int n)
 
 #define CALL_(f) f(s->arg, s->res, s->iw, s->w_work, 0)
 
-/* linearize at the (shifted) plan and build the QP; 1 if the data are finite (a non-finite entry
-   reaches the Riccati blocks: they and the linearization point are tested) */
+static void riccati_from_(struct_t_ *s, int kmax, const double *act);
+
+/* linearize at the (shifted) plan and build the QP, then the Riccati blocks of the guess (shifted
+   by one stage with the plan: the last stage's repeated) in place, by the stage function of the
+   corrections -- ocp.prep of the Python design in two parts, the same operations; 1 if the data
+   are finite (a non-finite entry reaches the Riccati blocks: they and the linearization point are
+   tested) */
 static int prepare_(struct_t_ *s, double shift)
 {{
-  s->arg[0] = s->w; s->arg[1] = s->theta; s->arg[2] = &shift; s->arg[3] = s->act; s->arg[4] = s->S;
+  s->arg[0] = s->w; s->arg[1] = s->theta; s->arg[2] = &shift; s->arg[3] = s->S;
   s->res[0] = s->data;
-  CALL_({cname}_prep);
+  CALL_({cname}_prep_qp);
   s->prep_shift = shift != 0.0;
+  if (s->prep_shift) {{
+    memcpy(s->act_prep, s->act + NA_, sizeof(double) * (NACT_ - NA_));
+    memcpy(s->act_prep + NACT_ - NA_, s->act + NACT_ - NA_, sizeof(double) * NA_);
+  }} else {{
+    memcpy(s->act_prep, s->act, sizeof s->act_prep);
+  }}
+  riccati_from_(s, N_ - 1, s->act_prep);
   return finite_(s->data + OFF_RIC_, NRIC_) && finite_(s->data + OFF_W_, NW_);
 }}
 
@@ -396,7 +409,7 @@ static void guess_(struct_t_ *s, const double *w)
 /* the Riccati blocks of stages kmax .. 0 for the guess act (the later ones are unchanged): the
    recursion of ocp.riccati from the cost-to-go stored in stage kmax's block (the terminal weight
    after the last stage), copied first since that block is rewritten */
-static void riccati_from_(struct_t_ *s, int kmax)
+static void riccati_from_(struct_t_ *s, int kmax, const double *act)
 {{
   int k, c = 0;
   const double *src = kmax == N_ - 1 ? s->data + OFF_QN_ : s->data + OFF_RIC_ + kmax * NRIC1_ + OFF_P1_;
@@ -404,7 +417,7 @@ static void riccati_from_(struct_t_ *s, int kmax)
   memcpy(s->ric_p, src + NZH_ * NZH_, sizeof(double) * NZH_);
   for (k = kmax; k >= 0; --k, c = 1 - c) {{
     s->arg[0] = s->ric_P + c * NZH_ * NZH_; s->arg[1] = s->ric_p + c * NZH_;
-    s->arg[2] = s->data + k * NSTAGE_; s->arg[3] = s->act + k * NA_;
+    s->arg[2] = s->data + k * NSTAGE_; s->arg[3] = act + k * NA_;
     s->res[0] = s->ric_P + (1 - c) * NZH_ * NZH_; s->res[1] = s->ric_p + (1 - c) * NZH_;
     s->res[2] = s->data + OFF_RIC_ + k * NRIC1_;
     CALL_({cname}_ric_stage);
@@ -448,7 +461,7 @@ static int feedback_qp_(struct_t_ *s, double *u)
     for (kmax = N_ - 1; kmax > 0 && same_(s->act + kmax * NA_, s->act1 + kmax * NA_, NA_); --kmax) {{}}
     memcpy(s->act2, s->act1, sizeof s->act);
     memcpy(s->act1, s->act, sizeof s->act);
-    riccati_from_(s, kmax);  /* one Riccati sweep, from the last stage whose guess changed */
+    riccati_from_(s, kmax, s->act);  /* one Riccati sweep, from the last stage whose guess changed */
     s->corrections++;
   }}
   s->lq = 0;

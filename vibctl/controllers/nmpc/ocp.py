@@ -356,9 +356,13 @@ class ShootingOCP:
         act_s = ca.vertcat(act[na:], act[(N - 1) * na:])
         act_b = sh * act_s + (1 - sh) * act
         ric = riccati_active_set(self, blocks, QN, qN, ca.reshape(act_b, na, N))
-        data = ca.vertcat(ca.vec(blocks), ca.vec(QN), qN, Wb, cost, ca.vec(ric))
-        self.prep = ca.Function("nmpc_prep", [W, th, sh, act, Sv], [data], ["w", "theta", "shift", "active", "S"],
-                                ["qp_data"])
+        qp = ca.vertcat(ca.vec(blocks), ca.vec(QN), qN, Wb, cost)
+        self.prep = ca.Function("nmpc_prep", [W, th, sh, act, Sv], [ca.vertcat(qp, ca.vec(ric))],
+                                ["w", "theta", "shift", "active", "S"], ["qp_data"])
+        # the same without the Riccati blocks (the first off_ric entries of qp_data): for a caller that
+        # runs the recursion stage by stage on the data in place (the generated C)
+        self.prep_qp = ca.Function("nmpc_prep_qp", [W, th, sh, Sv], [qp], ["w", "theta", "shift", "S"],
+                                   ["qp_data_head"])
         self.fast_feedback = fast_feedback_function(self)
         self.riccati = riccati_function(self)
 
