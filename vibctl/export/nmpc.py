@@ -1,9 +1,10 @@
 """Export of ``nmpc-drive+ekf``: the real-time NMPC and its EKF as self-contained C99.
 
 The numerics are the CasADi functions the Python design runs (:class:`~vibctl.controllers.nmpc.ocp.ShootingOCP`:
-the preparation ``prep`` -- linearization at the shifted plan, QP data and the Riccati
-factorization of the guessed active set --, the fast feedback, the Riccati sweep of an
-active-set correction, the rollout, the RK4 step ``F``), the QP for the samples where the
+the preparation ``prep`` in two parts -- ``prep_qp``, the linearization at the shifted plan
+and the QP data, then the Riccati factorization of the guessed active set stage by stage in
+place with the stage function of an active-set correction --, the fast feedback, the rollout,
+the RK4 step ``F``), the QP for the samples where the
 fast path fails (:func:`~vibctl.controllers.nmpc.qp.conic_feedback` with CasADi's
 active-set solver ``qrqp``, code-generatable, where the Python design calls HPIPM), and a
 few small functions built here from the design's data: the tooth-line observer

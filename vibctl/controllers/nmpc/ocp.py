@@ -59,7 +59,10 @@ class ShootingOCP:
     ``w`` (shifted by one sample if ``shift = 1``) and returns the QP in HPIPM's
     per-stage layout (dynamics ``A B b``, Gauss-Newton Hessian ``Q S R``, gradient
     ``q r``, path rows ``C D lg ug``, control bounds ``lbu ubu``; see :attr:`layout`)
-    followed by the linearization point ``w_bar`` and its cost.  The same
+    followed by the linearization point ``w_bar`` and its cost (and the Riccati blocks
+    of the guessed active set); ``prep_qp(w, theta, shift, S)`` is the same without the
+    Riccati blocks, for a caller that runs the recursion stage by stage on the data in
+    place (the generated C of :mod:`vibctl.export.nmpc`).  The same
     transcription gives the NLP solved by IPOPT (:meth:`solve_nlp`).
 
     Parameters
