@@ -264,6 +264,41 @@ def test_nmpc_export_fallbacks_on_a_mismatched_plant_match_python(mill_model, tm
     assert doc["max_abs_diff_u"] <= max(1e-6 * doc["torque_limit_Nm"], 3 * doc["rounding_floor_Nm"])
 
 
+@pytest.mark.parametrize("shift", [0.0, 1.0])
+def test_nmpc_export_preparation_in_two_parts_is_ocp_prep(f3_model, shift):
+    """The generated C prepares in two parts: ``ocp.prep_qp`` (the QP data), then the exported
+    Riccati stage from the last stage to the first, in place on the data, for the guess shifted
+    with the plan.  That is ``ocp.prep`` (the Python design's preparation): the same operations
+    in the same order, so the buffers agree to rounding of at most a merged subexpression's
+    order (1e-12 of the entry's size; measured: equal).  Evaluated by CasADi's virtual machine at a
+    plan rolled out from the trim, with a guess that fixes some inputs on bounds and rates."""
+    from vibctl.export.nmpc import nmpc_design, riccati_stage_function
+    from vibctl.export.tables import run_context
+
+    ctrl, _ = make_controller("nmpc-drive+ekf")
+    ctx = run_context(f3_model, get_scenario("tail-out"), 1e-3, ctrl, "field")
+    ocp = nmpc_design(f3_model, ctrl, ctx).ocp
+    N, na, nzh, L, Lr = ocp.N, ocp.n_act, ocp.nzh, ocp.L, ocp.L_ric
+    theta = np.concatenate([ctx.trim.x, ctx.trim.p, [0.0]])[:ocp.pm.ntheta]
+    zh0 = np.asarray(ocp.predictor(0)[0](theta, np.zeros(ocp.pm.n_aux), np.zeros(ocp.pm.nu), np.zeros(0))).ravel()
+    w = np.asarray(ocp.rollout(zh0 + 0.01, np.full(ocp.nv, 0.1), theta)).ravel()
+    act = np.zeros((N, na))
+    act[::3, 0], act[1::4, ocp.pm.nu] = 1.0, -1.0  # bounds and rates on some stages
+    S = np.asarray(ctrl.rti.S, float).ravel(order="F")
+    ref = np.asarray(ocp.prep(w, theta, shift, act.ravel(), S)).ravel()
+    data = np.zeros(ocp.n_data)
+    data[:ocp.off_ric] = np.asarray(ocp.prep_qp(w, theta, shift, S)).ravel()
+    act_b = np.vstack([act[1:], act[-1:]]) if shift else act  # the guess shifted with the plan
+    stage = riccati_stage_function(ocp, "stage")
+    P, p = data[N * L:N * L + nzh * nzh], data[N * L + nzh * nzh:N * L + nzh * nzh + nzh]
+    for k in range(N - 1, -1, -1):
+        P, p, ric = (np.asarray(o).ravel(order="F") for o in stage(P.reshape(nzh, nzh, order="F"), p,
+                                                                  data[k * L:(k + 1) * L], act_b[k]))
+        data[ocp.off_ric + k * Lr:ocp.off_ric + (k + 1) * Lr] = ric
+    assert np.all(np.isfinite(ref)) and np.abs(ref[ocp.off_ric:]).max() > 0
+    np.testing.assert_allclose(data, ref, rtol=1e-12, atol=1e-12 * np.abs(ref).max())
+
+
 @needs_cc
 def test_nmpc_export_move_blocking_and_reprepare_tol(f3_model, tmp_path):
     """Settings in the controller string (``NAME:KEY=VALUE``): move blocking (three samples per shooting
