@@ -92,7 +92,8 @@ def _named(f: ca.Function, name: str) -> ca.Function:
         ins = f.sx_in()
         return ca.Function(name, ins, f.call(ins), f.name_in(), f.name_out(), {"cse": True})
     ins = f.mx_in()
-    return ca.Function(name, ins, f.call(ins, True, False), f.name_in(), f.name_out())
+    # an MX function inlined; any other kind (a map, a solver plugin) called
+    return ca.Function(name, ins, f.call(ins, f.is_a("MXFunction"), False), f.name_in(), f.name_out())
 
 
 def line_observer_function(lo, name: str) -> ca.Function:
