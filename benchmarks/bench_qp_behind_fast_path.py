@@ -58,7 +58,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, nargs="+", default=[0])
     ap.add_argument("--es", nargs="+", default=["nom"], help="strip-modulus factors of the plant, or nom")
-    ap.add_argument("--qp", nargs="+", default=["hpipm", "condensed"], choices=["hpipm", "condensed"],
+    ap.add_argument("--qp", nargs="+", default=["ipm", "hpipm", "condensed"], choices=["ipm", "hpipm", "condensed"],
                     help="QP back ends behind the fast path")
     a = ap.parse_args()
     for es in a.es:

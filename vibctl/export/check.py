@@ -25,7 +25,7 @@ from ..controllers.base import Observation
 from ..registry import make_controller
 from ..scenarios import get_scenario
 from ..simulate import measurement_names, simulate
-from ..controllers.nmpc.rti import CONDENSED_QP, NO_QP
+from ..controllers.nmpc.rti import CONDENSED_QP, IPM_QP, NO_QP
 from .nmpc import SameQPReference
 from .runtime import CFLAGS, compile_check, load
 
@@ -97,7 +97,9 @@ _QP_TEXT = {NO_QP: "no QP solver (qp_solver=none): the fast path and its correct
                   "not solve gets the shifted previous plan",
             "qrqp": "the fast path, then CasADi's qrqp (generated C) on the QP",
             CONDENSED_QP: "the fast path, then the QP condensed onto the stage controls and solved by CasADi's "
-                          "qrqp (generated C), as the Python design with qp_solver=condensed"}
+                          "qrqp (generated C), as the Python design with qp_solver=condensed",
+            IPM_QP: "the fast path, then the Riccati-based interior point (generated C from the Python design's "
+                    "compiled function), as the Python design with qp_solver=ipm"}
 
 
 def _with_setting(spec: str, setting: str) -> str:
@@ -150,8 +152,9 @@ def check_export(folder, model, *, scenario: str = "tail-out", seed: int = 0, du
     py_ctrl, py_est = make_controller(name)
     others = ()
     nm = c.meta.get("nmpc")
-    # the design as named runs the C's algorithm itself with no QP solver or the condensed QP
-    same_alg = bool(nm) and (py_ctrl.qp_solver or NO_QP) not in (NO_QP, CONDENSED_QP)
+    # the design as named runs the C's algorithm itself with no QP solver, the condensed QP or the
+    # interior point; else (HPIPM) the reference is the Python design running the C's algorithm
+    same_alg = bool(nm) and (py_ctrl.qp_solver or NO_QP) not in (NO_QP, CONDENSED_QP, IPM_QP)
     if same_alg:
         # the reference: the Python design with the C's algorithm where the fast path fails (no QP
         # solver, or the fast path then qrqp); the design as named runs beside it

@@ -22,7 +22,7 @@ import math
 import casadi as ca
 import numpy as np
 
-from ..controllers.nmpc.rti import CONDENSED_QP, NO_QP
+from ..controllers.nmpc.rti import CONDENSED_QP, IPM_QP, NO_QP
 from ..params import ParameterError
 from .cgen import reset_and_schedule_c
 
@@ -55,7 +55,7 @@ def nmpc_design(model, ctrl, ctx, with_estimator: bool = True) -> NMPCDesign:
     ParameterError
         For options the generated runtime does not carry (``solver`` other than ``"rti"``,
         ``split=False``, ``fast_path=False``, a ``time_budget``, ``qp_solver`` other than
-        HPIPM or qrqp).
+        HPIPM, the interior point, the condensed QP, qrqp or none).
     """
     from ..controllers.nmpc import NMPCDrive, tooth_line_frequencies
 
@@ -65,11 +65,11 @@ def nmpc_design(model, ctrl, ctx, with_estimator: bool = True) -> NMPCDesign:
                                    ("fast_path", ctrl.fast_path, ctrl.fast_path),
                                    ("time_budget", ctrl.time_budget, ctrl.time_budget is None),
                                    ("qp_solver", ctrl.qp_solver,
-                                    ctrl.qp_solver in ("hpipm", QP_NAME, NO_QP, CONDENSED_QP, None))) if not ok]
+                                    ctrl.qp_solver in ("hpipm", QP_NAME, NO_QP, CONDENSED_QP, IPM_QP, None))) if not ok]
     if bad:
         k, v = bad[0]
         raise ParameterError(f"export of nmpc-drive supports solver='rti', split=True, fast_path=True, "
-                             f"time_budget=None, qp_solver hpipm, condensed, qrqp or none (got {k}={v!r})")
+                             f"time_budget=None, qp_solver ipm, hpipm, condensed, qrqp or none (got {k}={v!r})")
     ctrl.reset(ctx)
     if with_estimator and ctrl._lines_pending:  # as the first sample with a disturbance estimate does
         ctrl._lines_pending = False
@@ -184,21 +184,23 @@ def riccati_stage_function(ocp, name: str) -> ca.Function:
 
 
 def c_qp_solver(ctrl) -> str:
-    """The QP solver of the generated code behind the fast path: the condensed QP
+    """The QP solver of the generated code behind the fast path: the interior point
+    (:data:`~vibctl.controllers.nmpc.rti.IPM_QP`), the condensed QP
     (:data:`~vibctl.controllers.nmpc.rti.CONDENSED_QP`) or qrqp on the full QP for a design with
     that, else none (:data:`~vibctl.controllers.nmpc.rti.NO_QP`: the fast path only, bounded time)."""
-    return ctrl.qp_solver if ctrl.qp_solver in (QP_NAME, CONDENSED_QP) else NO_QP
+    return ctrl.qp_solver if ctrl.qp_solver in (QP_NAME, CONDENSED_QP, IPM_QP) else NO_QP
 
 
 def nmpc_functions(design: NMPCDesign, cname: str) -> list:
     """The CasADi functions of the generated NMPC, named ``cname_*`` (see the module docstring)."""
-    from ..controllers.nmpc.qp import condensed_feedback, conic_feedback
+    from ..controllers.nmpc.qp import conic_feedback
 
     ocp, ctrl = design.ocp, design.ctrl
     fs = [_named(getattr(ocp, n), f"{cname}_{n}") for n in ("prep", "fast_feedback", "rollout", "F")]
     fs.append(riccati_stage_function(ocp, f"{cname}_ric_stage"))
-    if c_qp_solver(ctrl) == CONDENSED_QP:  # (qp_data, zh0, active, warm) -> as conic_feedback's output
-        fs.append(_named(condensed_feedback(ocp), f"{cname}_full_qp"))
+    if c_qp_solver(ctrl) in (CONDENSED_QP, IPM_QP):  # the Python design's own compiled function
+        # (condensed: (qp_data, zh0, active, warm), ipm: (qp_data, zh0)) -> as conic_feedback's output
+        fs.append(_named(ctrl.rti.qp_function, f"{cname}_full_qp"))
     elif c_qp_solver(ctrl) != NO_QP:
         fs.append(_named(conic_feedback(ocp, QP_NAME, {}), f"{cname}_full_qp"))
     fs.append(lqr_function(ocp, ctrl.K, f"{cname}_lqr"))
@@ -758,7 +760,8 @@ def export_nmpc(model, controller: str, out, *, preset: str, scenario: str, dt: 
         "configurations": [{"flags": [int(v) for v in f]} for f, _ in trims],
         "flag_names": [model.schedule_names[i] for i in fi],
         "nmpc": {"stand": ctrl._stand, "horizon": ocp.N, "interval": int(ctrl.interval),
-                 "shooting_interval_s": float(ocp.dt), "reprepare_tol": float(ctrl.reprepare_tol), "qp_solver_c": c_qp_solver(ctrl), "qp_solver_python": ctrl.qp_solver,
+                 "shooting_interval_s": float(ocp.dt), "reprepare_tol": float(ctrl.reprepare_tol), "qp_solver_c": c_qp_solver(ctrl),
+                 "qp_solver_python": ctrl.qp_solver, "qp_iter_max": int(ctrl.qp_iter_max), "qp_tol": float(ctrl.qp_tol),
                  "max_corrections": int(ctrl.rti.max_corrections), "nzh": ocp.nzh, "nv": ocp.nv, "ng": ocp.ng,
                  "u_name": [model.input_names[i] for i in pm.u_index], "u_lb": [float(v) for v in pm.u_lb],
                  "u_ub": [float(v) for v in pm.u_ub], "lines_rad_s": [float(v) for v in pm.lines],

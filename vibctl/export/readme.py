@@ -167,6 +167,15 @@ def nmpc_readme_text(meta: dict, model, ctx) -> str:
                    "sweeps besides the estimator and the preparation.  The Python design with "
                    "`qp_solver=none` does exactly this; `check.json` states which designs the C was "
                    "compared with and the difference to each.")
+    elif nm["qp_solver_c"] == "ipm":
+        qp_text = ("Only when that fails the QP's interior point: Mehrotra's primal-dual predictor-corrector "
+                   "with a Riccati recursion over the horizon per iteration (the QP without its exogenous "
+                   f"tooth-line states), at most {nm.get('qp_iter_max', 50)} iterations to a KKT residual of "
+                   f"{nm.get('qp_tol', 1e-8):g} (scaled), every iteration in the generated code of the "
+                   "Python design's own compiled function; a sample it does not solve gets the fallback "
+                   f"command and returns `{CN}_FALLBACK`.  The Python design with `qp_solver=ipm` (the "
+                   "default) runs the same code; such a sample takes a few hundred microseconds "
+                   "(`c_step_us_max` in `check.json`).")
     elif nm["qp_solver_c"] == "condensed":
         qp_text = ("Only when that fails the QP condensed onto the stage controls (the states eliminated by the "
                    "stage dynamics) and solved by CasADi's active-set QP solver `qrqp` (generated C), "

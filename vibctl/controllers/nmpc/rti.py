@@ -18,13 +18,15 @@ import numpy as np
 from ...native import HPIPM_MODES, HpipmQP, NativeFunction
 from ...params import ParameterError
 from .ocp import ShootingOCP
+from .ipm import IPM_MU0, ipm_feedback_function
 from .qp import (NOISY_PLUGINS, QP_SOLVERS, condensed_feedback, conic_feedback, exogenous_states, quiet_stdout,
                  reduced_qp_function)
 
-__all__ = ["RTISolver", "SLACK_ACTIVE", "NO_QP", "CONDENSED_QP"]
+__all__ = ["RTISolver", "SLACK_ACTIVE", "NO_QP", "CONDENSED_QP", "IPM_QP"]
 
 NO_QP = "none"  # qp_solver: no QP solver behind the fast path (bounded time; a sample it fails is a failure)
 CONDENSED_QP = "condensed"  # qp_solver: the QP condensed onto the stage controls, qrqp (qp.condensed_feedback)
+IPM_QP = "ipm"  # qp_solver: the Riccati-based interior point compiled in one function (ipm.ipm_feedback_function)
 
 SLACK_ACTIVE = 1e-6  # a plan's slack above this (units of its dimensionless row) guesses the soft row
 # active; an interior-point solution leaves inactive rows' slacks at about the QP tolerance
@@ -49,10 +51,15 @@ class RTISolver:
         (:data:`CONDENSED_QP`): behind the fast path, the loaded QP condensed onto the stage
         controls and solved by CasADi's active-set ``qrqp``, warm-started from the fast path's
         last guess (:func:`~.qp.condensed_feedback`, compiled; the algorithm the C export
-        generates).  Needs ``fast_path=True``.
+        generates).  Needs ``fast_path=True``.  Or ``"ipm"`` (:data:`IPM_QP`): the
+        Riccati-based primal-dual interior point of :mod:`.ipm` (Mehrotra's predictor-corrector,
+        HPIPM's algorithm), every iteration and its stopping test in one compiled function, at
+        most ``iter_max`` iterations to ``tol``; the C export generates the same code.
     hpipm_mode, iter_max, tol, hpipm_mu0 : HPIPM settings (direct interface; ``hpipm_mu0`` the
         initial barrier parameter, None: the mode's default).  HPIPM solves the QP without
         its exogenous states (:func:`~.qp.reduced_qp_function`) where there are any.
+        ``iter_max``, ``tol`` and ``hpipm_mu0`` (None: :data:`~.ipm.IPM_MU0`) are also the
+        interior point's (``"ipm"``).
     max_corrections : active-set corrections of the fast path before the QP solver, in [0, 20]:
         where the guess fails only on input bounds, rate bounds or soft rows (no hard
         path row violated), the guess is corrected (primal-dual active-set step: the
@@ -68,7 +75,8 @@ class RTISolver:
                  iter_max: int = 30, tol: float = 1e-8, qp_options: dict | None = None, fast_path: bool = True,
                  max_corrections: int = 0, hpipm_mu0: float | None = None):
         qp_solver = NO_QP if qp_solver is None else qp_solver  # (a settings string's "none" reads as None)
-        valid = ("hpipm", "casadi-hpipm") + tuple(s for s in QP_SOLVERS if s != "hpipm") + (NO_QP, CONDENSED_QP)
+        valid = ("hpipm", "casadi-hpipm") + tuple(s for s in QP_SOLVERS if s != "hpipm") + (NO_QP, CONDENSED_QP,
+                                                                                             IPM_QP)
         if qp_solver not in valid:
             raise ParameterError(f"qp_solver={qp_solver!r}; valid: {', '.join(valid)}")
         if qp_solver in (NO_QP, CONDENSED_QP) and not fast_path:
@@ -151,6 +159,7 @@ class RTISolver:
         self.n_lq = self.n_qp = self.n_corrections = 0
         self.n_cold = 0  # condensed QP: warm-started solves that failed and were repeated cold
         self._quiet = False
+        self.qp_function = None  # the compiled CasADi function behind the fast path ("condensed", "ipm")
         if qp_solver == "hpipm":
             ns = ocp.nv - nu
             lg_mask = (ocp.g_lb > -np.inf).astype(float)
@@ -167,14 +176,14 @@ class RTISolver:
             self.qp = self._fb = None
         elif qp_solver == CONDENSED_QP:
             self.qp = self._fb = None
-            f = condensed_feedback(ocp)
-            if "condensed" not in ocp.libs and ocp._codegen:
-                from ...native import ctypes_library
-
-                ocp.libs["condensed"] = ctypes_library(f, prefix="nmpc_")
-            self._cqp = NativeFunction(f, ocp.libs.get("condensed"))
-            self._cqp.set_input(0, d)
+            self.qp_function = condensed_feedback(ocp)
+            self._cqp = self._native(self.qp_function, "condensed")
             self._cqp.set_input(2, self.act)
+        elif qp_solver == IPM_QP:
+            self.qp = self._fb = None
+            mu0 = IPM_MU0 if hpipm_mu0 is None else float(hpipm_mu0)
+            self.qp_function = ipm_feedback_function(ocp, int(iter_max), float(tol), mu0)
+            self._ipm = self._native(self.qp_function, f"ipm_{int(iter_max)}_{float(tol):g}_{mu0:g}")
         else:
             name = "hpipm" if qp_solver == "casadi-hpipm" else qp_solver
             opts = dict(qp_options or {})
@@ -188,6 +197,17 @@ class RTISolver:
             else:
                 self._fb = conic_feedback(ocp, name, opts)
             self._fb_out = None
+
+    def _native(self, f, key: str):
+        """``f(qp_data, zh0, ...)`` compiled once per transcription and ``key`` (``ocp.libs``), reading
+        the QP buffer."""
+        if key not in self.ocp.libs and self.ocp._codegen:
+            from ...native import ctypes_library
+
+            self.ocp.libs[key] = ctypes_library(f, prefix="nmpc_")
+        nf = NativeFunction(f, self.ocp.libs.get(key))
+        nf.set_input(0, self.data)
+        return nf
 
     def set_terminal(self, S: np.ndarray) -> None:
         """Terminal weight of the QPs prepared from now on (scaled, from :meth:`ShootingOCP.lqr`)."""
@@ -217,7 +237,7 @@ class RTISolver:
         """
         ocp = self.ocp
         nu = ocp.pm.nu
-        if self.fast_path and (self.qp is not None or self.qp_solver in (NO_QP, CONDENSED_QP)):
+        if self.fast_path and (self.qp is not None or self.qp_solver in (NO_QP, CONDENSED_QP, IPM_QP)):
             f = self.fast
             f.inputs[1][:] = zh0
             out = self._fast_out
@@ -266,6 +286,15 @@ class RTISolver:
                 if ok:
                     break
                 self.n_cold += warm > 0
+            return out[:nu].copy(), ok
+        if self.qp_solver == IPM_QP:
+            c = self._ipm
+            c.inputs[1][:] = zh0
+            out = self._fb_out = c.outputs[0]
+            if c.run() != 0:
+                out[:] = np.nan
+            self.iterations = int(out[nu + 1]) if math.isfinite(out[nu + 1]) else 0
+            ok = bool(np.isfinite(out).all()) and out[nu] < 1e-6 * max(1.0, np.abs(out[nu + 3:]).max())
             return out[:nu].copy(), ok
         if self.qp is not None:
             if not self._loaded:
