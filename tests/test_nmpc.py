@@ -488,6 +488,88 @@ def test_hpipm_without_the_exogenous_states_gives_the_full_qps_solution(mill_mod
     assert abs(u_full[0]) > 1e-3 * span
 
 
+@pytest.mark.parametrize("lines", [False, True], ids=["no-lines", "tooth-lines"])
+def test_interior_point_gives_hpipms_solution(mill_model, mill_trim, lines):
+    """The Riccati-based interior point behind the fast path (``qp_solver=ipm``) reaches HPIPM's
+    solution of the same prepared QP (independent: BLASFEO's linear algebra, its own start, steps
+    and stopping test).
+
+    The tension-floor case of the tests above (rate bound and floor rows active over the horizon)
+    with no active-set correction, so the interior point solves the sample; with the tooth-line
+    internal model (4 exogenous states, propagated outside the interior point) moved off the plan
+    by a random unit step, and without (no exogenous state: the reduced QP is the full one).
+    Both stop within their tolerance 1e-8 of the scaled KKT residuals (measured: 1.5e-7 / 2.0e-7 N m
+    on the input of 380 kN m, 2e-7 / 9e-9 on the scaled plan step), so 1e-6 of the trim range on the
+    input and 1e-6 on the scaled plan step, as in the tests above; the interior point within 20
+    iterations (measured 9 here; 8 median, at most 11 on the 101 QPs the fast path failed on in
+    field runs).
+    """
+    from vibctl.controllers.nmpc.prediction import tooth_line_frequencies
+    from vibctl.controllers.nmpc.qp import exogenous_states
+    from vibctl.controllers.nmpc.rti import RTISolver
+
+    m, tr = mill_model, mill_trim
+    c = NMPCDrive(tension_floor=0.3, horizon=15, lines=tooth_line_frequencies(m, "F3") if lines else None)
+    c.reset(Context(m, tr, 1e-3))
+    ocp = c.ocp
+    exo = exogenous_states(ocp)
+    assert exo.sum() == (4 if lines else 0)
+    x = tr.x.copy()
+    x[m.index("F3.omega_L")] += 0.1
+    x[m.index("F2-F3.tension")] *= 0.2
+    theta = c.pm.theta(x, tr.p)
+    zh = c._state(_obs(m, x, tr.p)).copy()
+    u, w = {}, {}
+    for name, fast in (("hpipm", False), ("ipm", True)):
+        r = RTISolver(ocp, name, iter_max=50, fast_path=fast, max_corrections=0)
+        r.set_terminal(c.S)
+        r.initialize(zh, np.zeros(ocp.nv), theta)
+        assert r.prepare(theta, shift=False)
+        z = zh.copy()
+        z[exo] += np.random.default_rng(0).standard_normal(exo.sum())  # the line states off the plan's
+        u[name], ok = r.feedback(z)
+        assert ok and not r._lq  # solved by the QP solver, not the fast path
+        if name == "ipm":
+            assert 1 <= r.iterations <= 20 and r._fb_out[c.pm.nu] <= 1e-8
+        r.accept()
+        w[name] = r.w.copy()
+    span = c.pm.u_ub[0] - c.pm.u_lb[0]
+    assert abs(u["ipm"][0] - u["hpipm"][0]) <= 1e-6 * span
+    assert np.max(np.abs(w["ipm"] - w["hpipm"])) <= 1e-6
+    assert abs(u["hpipm"][0]) > 1e-3 * span  # a QP with a non-trivial solution
+
+
+def test_interior_point_reports_an_infeasible_qp_unsolved(mill_model, mill_trim):
+    """A QP with no feasible point (stage 3's input bounds crossed in the prepared data: lower above
+    upper) is not reported solved: the interior point runs to its iteration limit and its residual
+    grows without bound (measured 1e85 after 25 iterations; the acceptance is 1e-6 of the plan's
+    size), so the controller applies its fallback."""
+    from vibctl.controllers.nmpc.rti import RTISolver
+
+    c, zh, theta = _tension_floor_case(mill_model, mill_trim, horizon=15)
+    ocp = c.ocp
+    r = RTISolver(ocp, "ipm", iter_max=25, fast_path=True, max_corrections=0)
+    r.set_terminal(c.S)
+    r.initialize(zh, np.zeros(ocp.nv), theta)
+    assert r.prepare(theta, shift=False)
+    o_lb, o_ub = ocp._stage_off["lbu"], ocp._stage_off["ubu"]
+    k = 3
+    r.data[k * ocp.L + o_lb] = r.data[k * ocp.L + o_ub] + 1.0  # lbu > ubu for the input at stage k
+    u, ok = r.feedback(zh)
+    assert not ok and r.iterations == 25
+    assert not r._fb_out[c.pm.nu] <= 1e-3  # (also where it overflows: nan compares false)
+
+
+@pytest.mark.parametrize("kw, word", [({"iter_max": 0}, "iter_max"), ({"tol": 0.0}, "tol"),
+                                      ({"mu0": -1.0}, "mu0"), ({"iter_max": 2.5}, "iter_max")])
+def test_interior_point_bad_settings(mill_model, mill_trim, kw, word):
+    from vibctl.controllers.nmpc.ipm import ipm_feedback_function
+
+    c, _, _ = _tension_floor_case(mill_model, mill_trim, horizon=15)
+    with pytest.raises(ParameterError, match=word):
+        ipm_feedback_function(c.ocp, **kw)
+
+
 def test_no_qp_solver_from_a_settings_string_reads_none():
     """``qp_solver=none`` in a settings string (parsed as None) is the solver named ``"none"``."""
     from vibctl.registry import make_controller

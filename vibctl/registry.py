@@ -88,9 +88,14 @@ LQR_EKF_OPTIONS = {"q": 2.0, "feedforward_lead": 11, "input_filter_hz": 26.0}
 # 6-17 iterations instead of 13-27 at speed / 1e-6, such a sample's feedback median 0.62-0.97 ms
 # instead of 1.56-1.82 ms (seeds 0-4, nominal and E_s x1.5, load average 0.4-0.6); the first input
 # 0.04 N m from HPIPM's at 1e-10 on the E_s x1.5 run's QPs (speed / 1e-6: 3e-4 N m).
+# Behind the fast path now the interior point of vibctl.controllers.nmpc.ipm (qp_solver="ipm"):
+# HPIPM's algorithm on the same reduced QP, every iteration in one compiled function, so the C
+# export generates the design as named.  On the 101 QPs the fast path failed on (seeds 0-4, nominal,
+# E_s x0.5 / x1.5) 8 iterations median, at most 11, at ~19 us each; the first input within 3.6 N m of
+# HPIPM's (1e-8 scaled tolerance both).  HPIPM stays selectable (qp_solver=hpipm, its settings below).
 NMPC_EKF_OPTIONS = {"weights": {"input_rate": (1.0, 1.25e5), "twist_rate": (1.0, 0.01)}, "line_lead": 10.0,
-                    "tension_floor": 0.3, "qp_tol": 1e-8, "hpipm_mode": "speed_abs", "hpipm_mu0": 1e3,
-                    "qp_corrections": 10, "horizon": 15}
+                    "tension_floor": 0.3, "qp_solver": "ipm", "qp_tol": 1e-8, "hpipm_mode": "speed_abs",
+                    "hpipm_mu0": 1e3, "qp_corrections": 10, "horizon": 15}
 # nmpc-tension on the EKF's estimate, in real time under field conditions: the speed and looper
 # integrals held over the horizon (they move by the integral of small errors in 12 ms: at most
 # 5.5e-4 of any state's motion on the tail-out run's states; the equilibrium stays the whole
