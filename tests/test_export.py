@@ -191,35 +191,35 @@ def _no_dynamic_memory(folder, cname):
 @needs_cc
 def test_nmpc_export_matches_python_in_closed_loop(f3_model, tmp_path):
     """``nmpc-drive+ekf`` under field conditions, csp-f3 tail-out, seed 0, the whole run: the generated C
-    (real-time iteration, EKF, tooth-line observer, computation-delay prediction)
-    in the loop, the Python design in shadow on the same readings.  Behind the fast path the C has
-    no QP solver (bounded time): the reference is the Python design doing the same
-    (``qp_solver=none``); the design as named (HPIPM there) runs beside it.  The bound is 1e-6 of
-    the 4 MN m limit, 4 N m; a wrong table entry, signal order, skipped preparation or shift gives
-    kN m at once.  Both sides evaluate the same functions in double precision, so the C must stay
-    within 10x the rounding floor (the reference evaluated by CasADi's VM instead of compiled
-    code; measured 3.7e-8 N m, the C 3.6e-8 N m) or 1e-10 of the limit (4e-4 N m); the fast path
-    takes the same samples and the same number of active-set corrections in C and Python (it
-    leaves 3 of the 2000 samples to the fallback, measured)."""
+    (real-time iteration, EKF, tooth-line observer, computation-delay prediction, the interior point
+    behind the fast path) in the loop, the design as named in Python in shadow on the same
+    readings.  The bound is 1e-6 of the 4 MN m limit, 4 N m; a wrong table entry, signal order,
+    skipped preparation or shift gives kN m at once.  Both sides evaluate the same functions in
+    double precision, so the C must stay within 10x the rounding floor (the design evaluated by
+    CasADi's VM instead of compiled code) or 1e-10 of the limit (4e-4 N m); the fast path takes
+    the same samples and the same number of active-set corrections in C and Python, and the
+    interior point solves the same samples (measured 3 of 2000), none left to the fallback."""
     meta = export_controller(f3_model, "nmpc-drive+ekf", tmp_path, scenario="tail-out", conditions="field")
     c_src = _no_dynamic_memory(tmp_path, "nmpc_drive_ekf")
-    # no QP solver behind the fast path (bounded time): none generated, and the runtime leaves its call out
-    assert "#define HAS_QP_ 0" in c_src and not re.search(r"\bint nmpc_drive_ekf_full_qp\(", c_src)
+    # the interior point behind the fast path, generated from the Python design's own function
+    assert "#define HAS_QP_ 1" in c_src and "#define HAS_CQP_ 0" in c_src
+    assert re.search(r"\bint nmpc_drive_ekf_full_qp\(", c_src)
     assert re.search(r"\bint nmpc_drive_ekf_fast_feedback\(", c_src)
     h = (tmp_path / "nmpc_drive_ekf.h").read_text()
     for api in ("int nmpc_drive_ekf_step(nmpc_drive_ekf_state *s, const double *y, double *u)",
                 "int nmpc_drive_ekf_feedback(nmpc_drive_ekf_state *s, const double *y, double *u)",
                 "int nmpc_drive_ekf_prepare(nmpc_drive_ekf_state *s)"):
         assert api in h
-    assert meta["comp_delay_steps"] == 1 and meta["nmpc"]["qp_solver_c"] == "none"
+    assert meta["comp_delay_steps"] == 1 and meta["nmpc"]["qp_solver_c"] == "ipm"
     assert meta["nmpc"]["interval"] == 1 and meta["nmpc"]["horizon"] == 15
     doc = check_export(tmp_path, f3_model, scenario="tail-out", seed=0, conditions="field", tuned_timing=False)
     assert doc["samples"] == 2000 and doc["status"] in ("ok", "solver_fallback")
     assert doc["max_abs_diff_u"] <= 1e-6 * doc["torque_limit_Nm"]
     assert doc["max_abs_diff_u"] <= max(10 * doc["rounding_floor_Nm"], 1e-10 * doc["torque_limit_Nm"])
-    assert "qp_solver=none" in doc["reference_design"] and "hpipm" in doc["named_design"]
+    assert doc["reference_design"].endswith("as named") and "named_design" not in doc
     cc = doc["c_counters"]
-    assert cc["fallbacks"] == doc["python_fallbacks"] and cc["lqr_fallbacks"] == 0
+    assert cc["fallbacks"] == doc["python_fallbacks"] == 0 and cc["lqr_fallbacks"] == 0
+    assert cc["qp_solves"] >= 1  # the generated interior point really ran
     assert cc["corrections"] == doc["python_qp_corrections"] > 0
     assert doc["c_qp_fast_path_fraction"] == doc["python_qp_fast_path_fraction"] >= 0.99
     assert doc["state_bytes"] == meta["state_bytes_lp64"]
@@ -244,11 +244,14 @@ def test_nmpc_export_on_the_mill_matches_python(mill_model, tmp_path):
 
 
 @needs_cc
-def test_nmpc_export_fallbacks_on_a_mismatched_plant_match_python(mill_model, tmp_path):
-    """Strip modulus x1.5 on both gaps of csp-f2-f4 (the hardest mismatch for this design): C and the
-    reference (``qp_solver=none``) apply the shifted plan on the same samples (measured 44 of 2000)
-    and the commands stay within the 3 N m bound or 3x what rounding alone does on this run (VM
-    against compiled Python: measured 1.09 N m, the C 2.60 N m)."""
+def test_nmpc_export_on_a_mismatched_plant_matches_python(mill_model, tmp_path):
+    """Strip modulus x1.5 on both gaps of csp-f2-f4 (the hardest mismatch for this design): the fast path
+    fails on about 1 % of the samples, and the C's interior point solves the same samples as the
+    Python design's (measured 26 of 2000; with no QP solver behind the fast path 44 samples got the
+    shifted plan), none left to the fallback, and the commands stay within the 3 N m bound or 3x
+    what rounding alone does on this run (the design evaluated by CasADi's VM against compiled:
+    measured 2.2 N m, the C 3.1 N m: on this plant the design itself moves by 1e-6 of the limit
+    with rounding)."""
     from vibctl.presets import load_preset
 
     pre = load_preset("csp-f2-f4")
@@ -258,9 +261,9 @@ def test_nmpc_export_fallbacks_on_a_mismatched_plant_match_python(mill_model, tm
                        tuned_timing=False)
     assert doc["plant_overrides"] == po
     cc = doc["c_counters"]
-    assert cc["fallbacks"] == doc["python_fallbacks"] >= 20  # the shifted plan really ran
-    assert cc["lqr_fallbacks"] == 0 and cc["qp_solves"] == cc["fallbacks"]
-    assert doc["c_status_counts"]["1"] >= cc["fallbacks"]  # each such sample returns FALLBACK
+    assert cc["qp_solves"] >= 10  # the interior point really ran
+    assert cc["fallbacks"] == doc["python_fallbacks"] == 0 and cc["lqr_fallbacks"] == 0
+    assert doc["c_qp_fast_path_fraction"] == doc["python_qp_fast_path_fraction"]
     assert doc["max_abs_diff_u"] <= max(1e-6 * doc["torque_limit_Nm"], 3 * doc["rounding_floor_Nm"])
 
 
