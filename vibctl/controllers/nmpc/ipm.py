@@ -25,7 +25,7 @@ import casadi as ca
 import numpy as np
 
 from ...params import ParameterError
-from .qp import STAGE_FIELDS, _stage_data, exogenous_states, reduced_qp_function
+from .qp import STAGE_FIELDS, reduced_qp_function, reduced_step_gather
 
 __all__ = ["IPM_ITER_MAX", "IPM_MU0", "IPM_TOL", "ipm_feedback_function"]
 
@@ -94,8 +94,7 @@ def ipm_feedback_function(ocp, iter_max: int = IPM_ITER_MAX, tol: float = IPM_TO
     N, nzh, nv, nu = ocp.N, ocp.nzh, ocp.nv, ocp.pm.nu
     f_red, _, exo = reduced_qp_function(ocp)
     fld, nn, Lr = _reduced_fields(ocp, exo)
-    inn, ie = np.flatnonzero(~exo), np.flatnonzero(exo)
-    ne = ie.size
+    inn = np.flatnonzero(~exo)
     up = np.flatnonzero(np.isfinite(ocp.g_ub)).tolist()
     lo = np.flatnonzero(np.isfinite(ocp.g_lb)).tolist()
     m = len(up) + len(lo) + nu + nv  # inequality rows per stage
@@ -264,14 +263,7 @@ def ipm_feedback_function(ocp, iter_max: int = IPM_ITER_MAX, tol: float = IPM_TO
     mu = Ek[nE - 1]
     # the whole step: [x_0, v_0, ..., x_N] of the reduced QP, then the exogenous states' trajectory
     cat = ca.vertcat(ca.vec(ca.vertcat(Xs[:, :N], Vs)), Xs[:, N], de)
-    nr = N * (nn + nv) + nn
-    perm = np.zeros(ocp.n_w, dtype=np.int64)
-    for k in range(N + 1):
-        perm[k * (nzh + nv) + inn] = k * (nn + nv) + np.arange(nn)
-        perm[k * (nzh + nv) + ie] = nr + k * ne + np.arange(ne)
-        if k < N:
-            perm[k * (nzh + nv) + nzh + np.arange(nv)] = k * (nn + nv) + nn + np.arange(nv)
-    Wn = Wb + cat[perm.tolist()]
+    Wn = Wb + cat[reduced_step_gather(ocp, exo).tolist()]
     u0 = ca.DM(ocp.Du) * Wn[nzh:nzh + nu]
     fn = ca.Function("nmpc_ipm_qp", [data, zh0], [ca.vertcat(u0, res, n_it, mu, Wn)], ["qp_data", "zh0"], ["out"])
     ocp.conic_cache[key] = fn

@@ -24,7 +24,7 @@ import scipy.sparse
 from ...params import ParameterError
 
 __all__ = ["QP_SOLVERS", "available_qp_solvers", "riccati_active_set", "riccati_stage", "riccati_function",
-           "fast_feedback_function", "exogenous_states", "reduced_qp_function",
+           "fast_feedback_function", "exogenous_states", "reduced_qp_function", "reduced_step_gather",
            "conic_feedback", "condensed_feedback",
            "NOISY_PLUGINS", "quiet_stdout"]
 
@@ -591,6 +591,26 @@ def condensed_feedback(ocp, options: dict | None = None) -> ca.Function:
                      ["qp_data", "zh0", "active", "warm"], ["out"])
     ocp.conic_cache[key] = fn
     return fn
+
+
+def reduced_step_gather(ocp, exo: np.ndarray) -> np.ndarray:
+    """Indices taking ``[reduced step, exogenous trajectory]`` to the full QP's step (layout of ``w``).
+
+    The reduced step is the QP's step without the exogenous states ``exo``
+    (:func:`reduced_qp_function`) in its stage order ``[x_0, v_0, ..., x_{N-1}, v_{N-1}, x_N]``, the
+    exogenous trajectory ``de = [de_0, ..., de_N]`` follows it.
+    """
+    N, nzh, nv = ocp.N, ocp.nzh, ocp.nv
+    inn, ie = np.flatnonzero(~exo), np.flatnonzero(exo)
+    nn, ne = inn.size, ie.size
+    nr = N * (nn + nv) + nn
+    perm = np.zeros(ocp.n_w, dtype=np.intp)
+    for k in range(N + 1):
+        perm[k * (nzh + nv) + inn] = k * (nn + nv) + np.arange(nn)
+        perm[k * (nzh + nv) + ie] = nr + k * ne + np.arange(ne)
+        if k < N:
+            perm[k * (nzh + nv) + nzh + np.arange(nv)] = k * (nn + nv) + nn + np.arange(nv)
+    return perm
 
 
 def reduced_qp_function(ocp) -> tuple[ca.Function, dict, np.ndarray]:

@@ -20,7 +20,7 @@ from ...params import ParameterError
 from .ocp import ShootingOCP
 from .ipm import IPM_MU0, ipm_feedback_function
 from .qp import (NOISY_PLUGINS, QP_SOLVERS, condensed_feedback, conic_feedback, exogenous_states, quiet_stdout,
-                 reduced_qp_function)
+                 reduced_qp_function, reduced_step_gather)
 
 __all__ = ["RTISolver", "SLACK_ACTIVE", "NO_QP", "CONDENSED_QP", "IPM_QP"]
 
@@ -403,22 +403,15 @@ class _ReducedHpipmQP:
             ocp.libs["qp_reduce"] = ctypes_library(f, prefix="nmpc_")
         self.red = NativeFunction(f, ocp.libs.get("qp_reduce"))
         self.red.set_input(0, data)
-        N, nzh, nv = ocp.N, ocp.nzh, ocp.nv
+        N, nv = ocp.N, ocp.nv
         inn, ie = np.flatnonzero(~exo), np.flatnonzero(exo)
         nn, ne = inn.size, ie.size
         self._inn = inn
         self.qp = HpipmQP(N, nn, nv, nv, ocp.ng, self.red.outputs[0], layout, lg_mask, ug_mask, ubu_mask,
                           mode=mode, iter_max=iter_max, tol=tol, mu0=mu0)
         # the full step from [reduced step, exogenous trajectory]: one gather
-        nr = N * (nn + nv) + nn
-        perm = np.zeros(ocp.n_w, dtype=np.intp)
-        for k in range(N + 1):
-            perm[k * (nzh + nv) + inn] = k * (nn + nv) + np.arange(nn)
-            perm[k * (nzh + nv) + ie] = nr + k * ne + np.arange(ne)
-            if k < N:
-                perm[k * (nzh + nv) + nzh + np.arange(nv)] = k * (nn + nv) + nn + np.arange(nv)
-        self._perm, self._nr = perm, nr
-        self._cat = np.zeros(nr + (N + 1) * ne)
+        self._perm, self._nr = reduced_step_gather(ocp, exo), N * (nn + nv) + nn
+        self._cat = np.zeros(self._nr + (N + 1) * ne)
         self.dw = np.zeros(ocp.n_w)
         # one solve of a trivial QP (unit Hessian, no dynamics, zero initial state) touches HPIPM's code and
         # workspace once here, not at the first sample that needs it (measured: 0.2-0.4 ms more there)
