@@ -436,15 +436,18 @@ class NMPCDrive(_NMPC):
     stand : the damped stand (default: the mill's pivot).
     horizon : shooting intervals (1 ms each by default), >= 2; 30 by default.
     solver : ``"rti"`` (real time, default), ``"ipopt"`` (reference) or ``"lqr"`` (fallback law only).
-    qp_solver : ``"hpipm"`` (direct, default), ``"condensed"`` (the QP condensed onto the stage
-        controls, qrqp), ``"none"`` (the fast path only) or a CasADi QP plugin (see :class:`RTISolver`).
+    qp_solver : ``"hpipm"`` (direct, default), ``"ipm"`` (vibctl's Riccati-based interior point in
+        one compiled function, the default of ``nmpc-drive+ekf``), ``"condensed"`` (the QP condensed
+        onto the stage controls, qrqp), ``"none"`` (the fast path only) or a CasADi QP plugin (see
+        :class:`RTISolver`).
     weights : overrides of :data:`DRIVE_WEIGHTS`.
     u_max : torque-trim bound in N m (default ``0.25 T_M_max``).
     torque_margin : torque reference and torque rate kept within this fraction of the drive's limits.
     time_budget : seconds per sample after which the shifted plan is applied instead (None: off,
         so that simulations do not depend on the machine's load).
     qp_iter_max, qp_tol, hpipm_mode, hpipm_mu0 : HPIPM settings (``hpipm_mu0``: initial barrier
-        parameter, None for the mode's default).
+        parameter, None for the mode's default); ``qp_iter_max``, ``qp_tol`` and ``hpipm_mu0``
+        (None: 1e3) are also the interior point's (``qp_solver="ipm"``).
     split : preparation right after the feedback (True) or both in one go per sample.
     fast_path : try the Riccati solution for the active set guessed from the previous plan
         before the interior-point QP solver (same result when its KKT check passes).
