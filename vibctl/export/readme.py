@@ -174,7 +174,7 @@ def nmpc_readme_text(meta: dict, model, ctx) -> str:
                    f"{nm.get('qp_tol', 1e-8):g} (scaled), every iteration in the generated code of the "
                    "Python design's own compiled function; a sample it does not solve gets the fallback "
                    f"command and returns `{CN}_FALLBACK`.  The Python design with `qp_solver=ipm` (the "
-                   "default) runs the same code; such a sample takes a few hundred microseconds "
+                   "default of `nmpc-drive+ekf`) runs the same code; such a sample takes a few hundred microseconds "
                    "(`c_step_us_max` in `check.json`).")
     elif nm["qp_solver_c"] == "condensed":
         qp_text = ("Only when that fails the QP condensed onto the stage controls (the states eliminated by the "
