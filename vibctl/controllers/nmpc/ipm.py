@@ -30,7 +30,7 @@ from .qp import STAGE_FIELDS, reduced_qp_function, reduced_step_gather
 __all__ = ["IPM_ITER_MAX", "IPM_MU0", "IPM_TOL", "ipm_feedback_function"]
 
 IPM_ITER_MAX = 30  # iterations of the interior point at most (a sample's time bound)
-IPM_TOL = 1e-8  # on each scaled KKT residual: stationarity, dynamics, rows, mean complementarity
+IPM_TOL = 1e-8  # on each scaled KKT residual: stationarity (relative), dynamics, rows, mean complementarity
 IPM_MU0 = 1e3  # complementarity of the start (the soft rows' multipliers are of the order of their
 # L1 weight, 1e3): measured on the QPs the fast path failed on (field tail-out), 8 iterations median
 # against 10.5 from unit multipliers
@@ -68,8 +68,9 @@ def ipm_feedback_function(ocp, iter_max: int = IPM_ITER_MAX, tol: float = IPM_TO
     solved by the Riccati-based interior point of this module.
 
     ``u0`` is the first input in SI units, ``residual`` the largest scaled KKT residual at the
-    returned point (stationarity, dynamics, rows with their slacks, mean complementarity: the
-    point is a solution to ``tol`` where it is <= ``tol``), ``iterations`` the iterations taken
+    returned point (stationarity relative to the size of the terms that cancel in it, dynamics,
+    rows with their slacks, mean complementarity: the point is a solution to ``tol`` where it
+    is <= ``tol``), ``iterations`` the iterations taken
     and ``w_new`` the new plan (the linearization point plus the step, layout of ``w``): the
     layout of :func:`~.qp.conic_feedback`'s output with the iterations and the complementarity
     in place of its dual residual and cost.
@@ -182,9 +183,15 @@ def ipm_feedback_function(ocp, iter_max: int = IPM_ITER_MAX, tol: float = IPM_TO
     Z = M.sym("Z", nZ)
     Xs, Vs, Ts, Ls = unpack(Z)
     rP, gX, gV, E = ev(RB, Xs[:, :N], Vs, Ts, Ls, Xs[:, 1:])
-    _, rV = adj_N(ca.mtimes(QN, Xs[:, N]) + qN, RBr, gX[:, rev], gV[:, rev])
+    piN = ca.mtimes(QN, Xs[:, N]) + qN
+    Pi, rV = adj_N(piN, RBr, gX[:, rev], gV[:, rev])
     mu = ca.sum1(ca.sum2(Ts * Ls)) / (m * N)
-    res = ca.mmax(ca.vertcat(ca.vec(ca.fabs(rV)), ca.vec(ca.fabs(rP)), ca.vec(ca.fabs(E)), mu))
+    # stationarity relative to the size of the terms that cancel in it (the gradient, the multipliers
+    # of the dynamics; 1 at least): with the soft rows' 1e3 weights those reach 1e3, and rounding alone
+    # kept it at 4e-8 absolute on some QPs measured, where more iterations only drove t or lambda to 0
+    g_scale = ca.fmax(1.0, ca.fmax(ca.fmax(ca.mmax(ca.fabs(gX)), ca.mmax(ca.fabs(gV))),
+                                   ca.fmax(ca.mmax(ca.fabs(Pi)), ca.mmax(ca.fabs(piN)))))
+    res = ca.mmax(ca.vertcat(ca.mmax(ca.fabs(rV)) / g_scale, ca.vec(ca.fabs(rP)), ca.vec(ca.fabs(E)), mu))
     ev_out = ca.vertcat(ca.vec(rP), ca.vec(gX), ca.vec(gV), ca.vec(E), mu)
     f_res = ca.Function("ipm_residual", [Z, RB, RBr, QN, qN], [ev_out, res])
     nE = int(ev_out.numel())
