@@ -34,6 +34,7 @@ IPM_TOL = 1e-8  # on each scaled KKT residual: stationarity (relative), dynamics
 IPM_MU0 = 1e3  # complementarity of the start (the soft rows' multipliers are of the order of their
 # L1 weight, 1e3): measured on the QPs the fast path failed on (field tail-out), 8 iterations median
 # against 10.5 from unit multipliers
+_STALL = 1e-2  # stop at the complementarity's tol times this with the rest within tol over this
 _STEP_TO_BOUNDARY = 0.995  # fraction of the step to the boundary of t > 0, lambda > 0 taken
 
 
@@ -68,9 +69,9 @@ def ipm_feedback_function(ocp, iter_max: int = IPM_ITER_MAX, tol: float = IPM_TO
     solved by the Riccati-based interior point of this module.
 
     ``u0`` is the first input in SI units, ``residual`` the largest scaled KKT residual at the
-    returned point (stationarity relative to the size of the terms that cancel in it, dynamics,
-    rows with their slacks, mean complementarity: the point is a solution to ``tol`` where it
-    is <= ``tol``), ``iterations`` the iterations taken
+    returned point (stationarity, dynamics, rows with their slacks, mean complementarity: the
+    point is a solution to ``tol`` where it is <= ``tol``; the iteration also stops where the
+    complementarity is below 1e-2 ``tol`` and the rest below 1e2 ``tol``, rounding's floor), ``iterations`` the iterations taken
     and ``w_new`` the new plan (the linearization point plus the step, layout of ``w``): the
     layout of :func:`~.qp.conic_feedback`'s output with the iterations and the complementarity
     in place of its dual residual and cost.
@@ -183,17 +184,16 @@ def ipm_feedback_function(ocp, iter_max: int = IPM_ITER_MAX, tol: float = IPM_TO
     Z = M.sym("Z", nZ)
     Xs, Vs, Ts, Ls = unpack(Z)
     rP, gX, gV, E = ev(RB, Xs[:, :N], Vs, Ts, Ls, Xs[:, 1:])
-    piN = ca.mtimes(QN, Xs[:, N]) + qN
-    Pi, rV = adj_N(piN, RBr, gX[:, rev], gV[:, rev])
+    _, rV = adj_N(ca.mtimes(QN, Xs[:, N]) + qN, RBr, gX[:, rev], gV[:, rev])
     mu = ca.sum1(ca.sum2(Ts * Ls)) / (m * N)
-    # stationarity relative to the size of the terms that cancel in it (the gradient, the multipliers
-    # of the dynamics; 1 at least): with the soft rows' 1e3 weights those reach 1e3, and rounding alone
-    # kept it at 4e-8 absolute on some QPs measured, where more iterations only drove t or lambda to 0
-    g_scale = ca.fmax(1.0, ca.fmax(ca.fmax(ca.mmax(ca.fabs(gX)), ca.mmax(ca.fabs(gV))),
-                                   ca.fmax(ca.mmax(ca.fabs(Pi)), ca.mmax(ca.fabs(piN)))))
-    res = ca.mmax(ca.vertcat(ca.mmax(ca.fabs(rV)) / g_scale, ca.vec(ca.fabs(rP)), ca.vec(ca.fabs(E)), mu))
+    kkt = ca.mmax(ca.vertcat(ca.vec(ca.fabs(rV)), ca.vec(ca.fabs(rP)), ca.vec(ca.fabs(E))))
+    res = ca.fmax(kkt, mu)
+    # the stopping test's value: the KKT residual, or tol where the complementarity is 100x past tol
+    # and the rest within 100 tol: rounding alone held the stationarity at 4e-8 on QPs measured (the
+    # soft rows' 1e3 weights in its terms), where more iterations only drove t or lambda to zero
+    res_stop = ca.if_else(ca.logic_and(mu <= _STALL * tol, kkt <= tol / _STALL), ca.fmin(res, tol), res)
     ev_out = ca.vertcat(ca.vec(rP), ca.vec(gX), ca.vec(gV), ca.vec(E), mu)
-    f_res = ca.Function("ipm_residual", [Z, RB, RBr, QN, qN], [ev_out, res])
+    f_res = ca.Function("ipm_residual", [Z, RB, RBr, QN, qN], [ev_out, res_stop, res])
     nE = int(ev_out.numel())
     Ev = M.sym("ev", nE)  # the iterate's residual evaluation, carried from the iteration before
     o = 0
@@ -234,7 +234,7 @@ def ipm_feedback_function(ocp, iter_max: int = IPM_ITER_MAX, tol: float = IPM_TO
     alpha_p = _STEP_TO_BOUNDARY * max_step(Ts, dTs)
     alpha_d = _STEP_TO_BOUNDARY * max_step(Ls, dLs)
     Zn = pack(Xs + alpha_p * dXs, Vs + alpha_p * dVs, Ts + alpha_p * dTs, Ls + alpha_d * dLs)
-    ev_n, res_n = f_res(Zn, RB, RBr, QN, qN)
+    ev_n, res_n, _ = f_res(Zn, RB, RBr, QN, qN)
     f_step = ca.Function("ipm_iteration", [Z, Ev, RB, RBr, QN, qN], [Zn, ev_n, res_n])
     Zs, Es, rs = M.sym("Z", nZ), M.sym("ev", nE), M.sym("res")
     f_skip = ca.Function("ipm_converged", [Zs, Es, RB, RBr, QN, qN, rs], [Zs, Es, rs])
@@ -260,7 +260,7 @@ def ipm_feedback_function(ocp, iter_max: int = IPM_ITER_MAX, tol: float = IPM_TO
     L0 = mu0 / T0
     Zk = pack(X0, V0, T0, L0)
     RBdr = RBd[:, rev]
-    Ek, res = f_res(Zk, RBd, RBdr, QNd, qNd)
+    Ek, res, _ = f_res(Zk, RBd, RBdr, QNd, qNd)
     n_it = M(0)
     for _ in range(iter_max):
         done = res <= tol
@@ -268,6 +268,7 @@ def ipm_feedback_function(ocp, iter_max: int = IPM_ITER_MAX, tol: float = IPM_TO
         n_it = n_it + (1 - done)
     Xs, Vs, _, _ = unpack(Zk)
     mu = Ek[nE - 1]
+    res = f_res(Zk, RBd, RBdr, QNd, qNd)[2]  # the KKT residual itself at the returned point
     # the whole step: [x_0, v_0, ..., x_N] of the reduced QP, then the exogenous states' trajectory
     cat = ca.vertcat(ca.vec(ca.vertcat(Xs[:, :N], Vs)), Xs[:, N], de)
     Wn = Wb + cat[reduced_step_gather(ocp, exo).tolist()]
