@@ -541,9 +541,10 @@ def test_interior_point_gives_hpipms_solution(mill_model, mill_trim, lines):
 
 def test_interior_point_reports_an_infeasible_qp_unsolved(mill_model, mill_trim):
     """A QP with no feasible point (stage 3's input bounds crossed in the prepared data: lower above
-    upper) is not reported solved: the interior point runs to its iteration limit and its residual
-    grows without bound (measured 1e85 after 25 iterations; the acceptance is 1e-6 of the plan's
-    size), so the controller applies its fallback."""
+    upper) is not reported solved: the interior point's multipliers grow without bound and it stops
+    once the complementarity passes 1e6 of its start, before its iteration limit (measured: 7 of 25
+    iterations, residual 4e15; the acceptance is 1e-6 of the plan's size), so the controller applies
+    its fallback."""
     from vibctl.controllers.nmpc.rti import RTISolver
 
     c, zh, theta = _tension_floor_case(mill_model, mill_trim, horizon=15)
@@ -556,7 +557,7 @@ def test_interior_point_reports_an_infeasible_qp_unsolved(mill_model, mill_trim)
     k = 3
     r.data[k * ocp.L + o_lb] = r.data[k * ocp.L + o_ub] + 1.0  # lbu > ubu for the input at stage k
     u, ok = r.feedback(zh)
-    assert not ok and r.iterations == 25
+    assert not ok and 1 <= r.iterations < 25
     assert not r._fb_out[c.pm.nu] <= 1e-3  # (also where it overflows: nan compares false)
 
 

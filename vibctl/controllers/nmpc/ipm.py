@@ -34,6 +34,7 @@ IPM_TOL = 1e-8  # on each scaled KKT residual: stationarity (relative), dynamics
 IPM_MU0 = 1e3  # complementarity of the start (the soft rows' multipliers are of the order of their
 # L1 weight, 1e3): measured on the QPs the fast path failed on (field tail-out), 8 iterations median
 # against 10.5 from unit multipliers
+_DIVERGED = 1e6  # the iteration stops once the complementarity exceeds mu0 times this (infeasible)
 _STALL = 1e-2  # stop at the complementarity's tol times this with the rest within tol over this
 _STEP_TO_BOUNDARY = 0.995  # fraction of the step to the boundary of t > 0, lambda > 0 taken
 
@@ -71,7 +72,8 @@ def ipm_feedback_function(ocp, iter_max: int = IPM_ITER_MAX, tol: float = IPM_TO
     ``u0`` is the first input in SI units, ``residual`` the largest scaled KKT residual at the
     returned point (stationarity, dynamics, rows with their slacks, mean complementarity: the
     point is a solution to ``tol`` where it is <= ``tol``; the iteration also stops where the
-    complementarity is below 1e-2 ``tol`` and the rest below 1e2 ``tol``, rounding's floor), ``iterations`` the iterations taken
+    complementarity is below 1e-2 ``tol`` and the rest below 1e2 ``tol``, rounding's floor, and
+    where it exceeds 1e6 ``mu0``, the divergence of an infeasible QP), ``iterations`` the iterations taken
     and ``w_new`` the new plan (the linearization point plus the step, layout of ``w``): the
     layout of :func:`~.qp.conic_feedback`'s output with the iterations and the complementarity
     in place of its dual residual and cost.
@@ -263,7 +265,9 @@ def ipm_feedback_function(ocp, iter_max: int = IPM_ITER_MAX, tol: float = IPM_TO
     Ek, res, _ = f_res(Zk, RBd, RBdr, QNd, qNd)
     n_it = M(0)
     for _ in range(iter_max):
-        done = res <= tol
+        # converged, or diverged: the complementarity grown past 1e6 mu0 (multipliers without bound,
+        # the sign of an infeasible QP; measured: 1e28 two iterations later), so stop early
+        done = ca.logic_or(res <= tol, Ek[nE - 1] > _DIVERGED * mu0)
         Zk, Ek, res = f_branch(done, Zk, Ek, RBd, RBdr, QNd, qNd, res)
         n_it = n_it + (1 - done)
     Xs, Vs, _, _ = unpack(Zk)
