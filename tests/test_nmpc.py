@@ -409,6 +409,22 @@ def test_fast_path_holds_the_tension_floor_with_the_slack(mill_model, mill_trim)
     assert abs(u[True][0] - u[False][0]) <= 1e-6 * span
 
 
+def _solved_by_qp(c, zh, theta, qp_solver, fast, z=None):
+    """First input of one QP prepared at ``zh`` and solved for ``z`` (default ``zh``) by ``qp_solver``
+    behind no active-set correction (with ``fast``, the fast path first), which must solve it;
+    returns ``(u, solver)`` with the solution accepted as the plan."""
+    from vibctl.controllers.nmpc.rti import RTISolver
+
+    r = RTISolver(c.ocp, qp_solver, iter_max=50, fast_path=fast, max_corrections=0)
+    r.set_terminal(c.S)
+    r.initialize(zh, np.zeros(c.ocp.nv), theta)
+    assert r.prepare(theta, shift=False)
+    u, ok = r.feedback(zh if z is None else z)
+    assert ok and not r._lq  # solved by the QP solver, not the fast path
+    r.accept()
+    return u, r
+
+
 def test_condensed_qp_gives_hpipms_solution(mill_model, mill_trim):
     """The QP condensed onto the stage controls and solved by qrqp (behind the fast path) reaches the
     solution of HPIPM on the same prepared QP (independent: interior point on the full OCP-structured QP).
@@ -424,13 +440,7 @@ def test_condensed_qp_gives_hpipms_solution(mill_model, mill_trim):
     c, zh, theta = _tension_floor_case(mill_model, mill_trim, horizon=15)
     u, w = {}, {}
     for name, fast in (("hpipm", False), ("condensed", True)):
-        r = RTISolver(c.ocp, name, iter_max=50, fast_path=fast, max_corrections=0)
-        r.set_terminal(c.S)
-        r.initialize(zh, np.zeros(c.ocp.nv), theta)
-        assert r.prepare(theta, shift=False)
-        u[name], ok = r.feedback(zh)
-        assert ok and not r._lq  # solved by the QP solver, not the fast path
-        r.accept()
+        u[name], r = _solved_by_qp(c, zh, theta, name, fast)
         w[name] = r.w.copy()
     span = c.pm.u_ub[0] - c.pm.u_lb[0]
     assert abs(u["condensed"][0] - u["hpipm"][0]) <= 1e-6 * span
@@ -506,7 +516,6 @@ def test_interior_point_gives_hpipms_solution(mill_model, mill_trim, lines):
     """
     from vibctl.controllers.nmpc.prediction import tooth_line_frequencies
     from vibctl.controllers.nmpc.qp import exogenous_states
-    from vibctl.controllers.nmpc.rti import RTISolver
 
     m, tr = mill_model, mill_trim
     c = NMPCDrive(tension_floor=0.3, horizon=15, lines=tooth_line_frequencies(m, "F3") if lines else None)
@@ -520,18 +529,12 @@ def test_interior_point_gives_hpipms_solution(mill_model, mill_trim, lines):
     theta = c.pm.theta(x, tr.p)
     zh = c._state(_obs(m, x, tr.p)).copy()
     u, w = {}, {}
+    z = zh.copy()
+    z[exo] += np.random.default_rng(0).standard_normal(exo.sum())  # the line states off the plan's
     for name, fast in (("hpipm", False), ("ipm", True)):
-        r = RTISolver(ocp, name, iter_max=50, fast_path=fast, max_corrections=0)
-        r.set_terminal(c.S)
-        r.initialize(zh, np.zeros(ocp.nv), theta)
-        assert r.prepare(theta, shift=False)
-        z = zh.copy()
-        z[exo] += np.random.default_rng(0).standard_normal(exo.sum())  # the line states off the plan's
-        u[name], ok = r.feedback(z)
-        assert ok and not r._lq  # solved by the QP solver, not the fast path
+        u[name], r = _solved_by_qp(c, zh, theta, name, fast, z)
         if name == "ipm":
             assert 1 <= r.iterations <= 20 and r._fb_out[c.pm.nu] <= 1e-8
-        r.accept()
         w[name] = r.w.copy()
     span = c.pm.u_ub[0] - c.pm.u_lb[0]
     assert abs(u["ipm"][0] - u["hpipm"][0]) <= 1e-6 * span
