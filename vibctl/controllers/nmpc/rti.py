@@ -184,6 +184,16 @@ class RTISolver:
             mu0 = IPM_MU0 if hpipm_mu0 is None else float(hpipm_mu0)
             self.qp_function = ipm_feedback_function(ocp, int(iter_max), float(tol), mu0)
             self._ipm = self._native(self.qp_function, f"ipm_{int(iter_max)}_{float(tol):g}_{mu0:g}")
+            # one solve of a trivial QP (unit Hessian, unit bounds, no dynamics) touches its code and work
+            # arrays here, not at the first sample that needs it (measured: 40-120 us more there)
+            for field, n, v in (("Q", nzh, 1.0), ("R", ocp.nv, 1.0)):
+                for o in ocp.layout[field]:
+                    d[o:o + n * n:n + 1] = v
+            for field, n, v in (("lbu", ocp.nv, -1.0), ("ubu", ocp.nv, 1.0), ("lg", ocp.ng, -1.0), ("ug", ocp.ng, 1.0)):
+                for o in ocp.layout[field]:
+                    d[o:o + n] = v
+            self._ipm.run()
+            d[:] = 0.0
         else:
             name = "hpipm" if qp_solver == "casadi-hpipm" else qp_solver
             opts = dict(qp_options or {})
