@@ -35,7 +35,8 @@ IPM_MU0 = 1e3  # complementarity of the start (the soft rows' multipliers are of
 # L1 weight, 1e3): measured on the QPs the fast path failed on (field tail-out), 8 iterations median
 # against 10.5 from unit multipliers
 _DIVERGED = 1e6  # the iteration stops once the complementarity exceeds mu0 times this (infeasible)
-_STALL = 1e-2  # stop at the complementarity's tol times this with the rest within tol over this
+_STALL = 1e-2  # stop at the complementarity's tol times this with the rest within _STALL_KKT
+_STALL_KKT = 1e-6  # (the solvers' acceptance of a plan: residual below 1e-6 of its size)
 _STEP_TO_BOUNDARY = 0.995  # fraction of the step to the boundary of t > 0, lambda > 0 taken
 
 
@@ -193,7 +194,7 @@ def ipm_feedback_function(ocp, iter_max: int = IPM_ITER_MAX, tol: float = IPM_TO
     # the stopping test's value: the KKT residual, or tol where the complementarity is 100x past tol
     # and the rest within 100 tol: rounding alone held the stationarity at 4e-8 on QPs measured (the
     # soft rows' 1e3 weights in its terms), where more iterations only drove t or lambda to zero
-    res_stop = ca.if_else(ca.logic_and(mu <= _STALL * tol, kkt <= tol / _STALL), ca.fmin(res, tol), res)
+    res_stop = ca.if_else(ca.logic_and(mu <= _STALL * tol, kkt <= _STALL_KKT), ca.fmin(res, tol), res)
     ev_out = ca.vertcat(ca.vec(rP), ca.vec(gX), ca.vec(gV), ca.vec(E), mu)
     f_res = ca.Function("ipm_residual", [Z, RB, RBr, QN, qN], [ev_out, res_stop, res])
     nE = int(ev_out.numel())
