@@ -17,7 +17,8 @@ QP the fast path hands on is kept (the prepared data and the state) and, after t
 by the interior point (``qp_solver=ipm``: its compiled function) and by HPIPM (the design's
 settings: 1e-8 in ``speed_abs``, mu0 1e3, on the QP without the exogenous states, the reduction
 included in both), alternately, 5 times each; per run the medians over the QPs of each QP's
-fastest solve, the largest, the iterations and the largest difference of the first inputs.
+fastest solve, the largest, the iterations and the largest difference of the first inputs where
+both solved the QP.
 """
 from __future__ import annotations
 
@@ -119,14 +120,15 @@ def alone(seed: int, es: str, repeats: int = 5) -> dict:
         t_h.append(min(th) * 1e6)
         it_i.append(int(out[nu + 1]))
         it_h.append(int(hp.qp.iterations))
-        u_h = ocp.Du * (hp.wbar[ipm._iu] + hp.qp.u0()[:nu])
-        du.append(float(np.abs(out[:nu] - u_h).max()))
+        if ok_i and st == 0:  # the first inputs compared where both solved the QP
+            u_h = ocp.Du * (hp.wbar[ipm._iu] + hp.qp.u0()[:nu])
+            du.append(float(np.abs(out[:nu] - u_h).max()))
     return {"seed": seed, "E_s": es, "qps": len(qps), "ipm_unsolved": bad_i, "hpipm_unsolved": bad_h,
             "ipm_us_median": float(np.median(t_i)), "ipm_us_max": max(t_i),
             "hpipm_us_median": float(np.median(t_h)), "hpipm_us_max": max(t_h),
             "ipm_iterations_median": float(np.median(it_i)), "ipm_iterations_max": max(it_i),
             "hpipm_iterations_median": float(np.median(it_h)), "hpipm_iterations_max": max(it_h),
-            "max_abs_diff_u0_Nm": max(du)}
+            "max_abs_diff_u0_Nm": max(du, default=0.0)}
 
 
 def main() -> None:
