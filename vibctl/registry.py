@@ -90,9 +90,11 @@ LQR_EKF_OPTIONS = {"q": 2.0, "feedforward_lead": 11, "input_filter_hz": 26.0}
 # 0.04 N m from HPIPM's at 1e-10 on the E_s x1.5 run's QPs (speed / 1e-6: 3e-4 N m).
 # Behind the fast path now the interior point of vibctl.controllers.nmpc.ipm (qp_solver="ipm"):
 # HPIPM's algorithm on the same reduced QP, every iteration in one compiled function, so the C
-# export generates the design as named.  On the 101 QPs the fast path failed on (seeds 0-4, nominal,
-# E_s x0.5 / x1.5) 8 iterations median, at most 11, at ~19 us each; the first input within 3.6 N m of
-# HPIPM's (1e-8 scaled tolerance both).  HPIPM stays selectable (qp_solver=hpipm, its settings below).
+# export generates the design as named.  On the 300 QPs the fast path handed on in 15 field runs
+# (seeds 0-4; nominal, E_s x0.5 / x1.5) 8-9 iterations median, at most 13, 120-136 us against
+# HPIPM's 317-488 us (one QP it did not solve); no step over 1 ms in 10 closed-loop runs (HPIPM:
+# 0-5 per run); benchmarks/bench_qp_behind_fast_path.py.  HPIPM stays selectable
+# (qp_solver=hpipm, its settings below).
 NMPC_EKF_OPTIONS = {"weights": {"input_rate": (1.0, 1.25e5), "twist_rate": (1.0, 0.01)}, "line_lead": 10.0,
                     "tension_floor": 0.3, "qp_solver": "ipm", "qp_tol": 1e-8, "hpipm_mode": "speed_abs",
                     "hpipm_mu0": 1e3, "qp_corrections": 10, "horizon": 15}
