@@ -1,9 +1,9 @@
 import sys
 
 try:
-    from .cli import main
+    from .cli import console_main
 except KeyboardInterrupt:  # Ctrl-C while the command is still loading
     print("vibctl: interrupted", file=sys.stderr)
     sys.exit(130)
 
-sys.exit(main())
+console_main()

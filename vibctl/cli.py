@@ -453,5 +453,24 @@ def main(argv=None) -> int:
         return int(e.code or 0)
 
 
+def console_main() -> None:
+    """The ``vibctl`` command (and ``python -m vibctl``): :func:`main` on the command line, exit with
+    its status.
+
+    After Ctrl-C (status 130) the process leaves at once with that status: CPython would otherwise
+    exit by SIGINT itself (status -2 to the caller) where the interrupt arrived inside code run by
+    ``exec`` from a string, as ``dataclasses`` does while a module imports, although vibctl
+    handled it (measured: 1 in 15 interrupts right after ``--out`` was created, none since).
+    """
+    import os
+
+    code = main()
+    if code == 130:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(130)
+    sys.exit(code)
+
+
 if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())
+    console_main()
