@@ -368,6 +368,25 @@ def test_nmpc_export_condensed_qp_matches_python(f3_model, tmp_path):
     assert doc["max_abs_diff_u"] <= 1e-6 * doc["torque_limit_Nm"]
 
 
+@needs_cc
+def test_nmpc_export_of_an_hpipm_design_checks_the_fast_path_alone(f3_model, tmp_path):
+    """A design with HPIPM behind the fast path (a library, not generated): the C has no QP solver
+    there, so the check's reference is the Python design with ``qp_solver=none`` and the design as
+    named runs beside it; over the first 0.3 s of the field tail-out run on csp-f3 the C equals
+    the reference within 1e-6 of the 4 MN m limit and the named design's difference is reported."""
+    spec = "nmpc-drive+ekf:qp_solver=hpipm"
+    meta = export_controller(f3_model, spec, tmp_path, scenario="tail-out", conditions="field")
+    assert meta["nmpc"]["qp_solver_c"] == "none" and meta["nmpc"]["qp_solver_python"] == "hpipm"
+    assert "#define HAS_QP_ 0" in (tmp_path / "nmpc_drive_ekf.c").read_text()
+    doc = check_export(tmp_path, f3_model, scenario="tail-out", seed=0, conditions="field", duration=0.3,
+                       rounding_floor=False, tuned_timing=False)
+    assert "qp_solver=none" in doc["reference_design"] and "hpipm" in doc["named_design"]
+    assert doc["max_abs_diff_u"] <= 1e-6 * doc["torque_limit_Nm"]
+    # where the fast path failed (measured: 1 sample) the C and the reference applied the shifted plan,
+    # the named design solved the QP with HPIPM
+    assert doc["c_counters"]["fallbacks"] == doc["python_fallbacks"] == doc["named_design_qp_solves"] >= 1
+
+
 def test_no_qp_solver_needs_the_fast_path():
     from vibctl.controllers.nmpc.rti import RTISolver
     from vibctl.params import ParameterError
