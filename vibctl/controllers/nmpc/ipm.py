@@ -30,7 +30,7 @@ from .qp import STAGE_FIELDS, reduced_qp_function, reduced_step_gather
 __all__ = ["IPM_ITER_MAX", "IPM_MU0", "IPM_TOL", "ipm_feedback_function"]
 
 IPM_ITER_MAX = 30  # iterations of the interior point at most (a sample's time bound)
-IPM_TOL = 1e-8  # on each scaled KKT residual: stationarity (relative), dynamics, rows, mean complementarity
+IPM_TOL = 1e-8  # on each scaled KKT residual: stationarity, dynamics, rows, mean complementarity
 IPM_MU0 = 1e3  # complementarity of the start (the soft rows' multipliers are of the order of their
 # L1 weight, 1e3): measured on the QPs the fast path failed on (field tail-out), 8 iterations median
 # against 10.5 from unit multipliers
