@@ -4,9 +4,11 @@ The numerics are the CasADi functions the Python design runs (:class:`~vibctl.co
 the preparation ``prep`` in two parts -- ``prep_qp``, the linearization at the shifted plan
 and the QP data, then the Riccati factorization of the guessed active set stage by stage in
 place with the stage function of an active-set correction --, the fast feedback, the rollout,
-the RK4 step ``F``), the QP for the samples where the
-fast path fails (:func:`~vibctl.controllers.nmpc.qp.conic_feedback` with CasADi's
-active-set solver ``qrqp``, code-generatable, where the Python design calls HPIPM), and a
+the RK4 step ``F``), the QP solver for the samples where the fast path fails -- the Python
+design's own compiled function for the interior point
+(:func:`~vibctl.controllers.nmpc.ipm.ipm_feedback_function`, the default) or the condensed
+QP, ``qrqp`` on the full QP for a design with that, none for a design with HPIPM (a library)
+or ``qp_solver=none`` (:func:`c_qp_solver`) --, and a
 few small functions built here from the design's data: the tooth-line observer
 (:class:`~vibctl.controllers.nmpc.observer.LineObserver`), the active-set guess after a full QP
 solve and the LQR fallback law; the state predicted through the computation delay is
@@ -30,9 +32,11 @@ from .cgen import reset_and_schedule_c
 __all__ = ["NMPCDesign", "nmpc_design", "nmpc_functions", "restart_trims", "QP_NAME", "NMPC_RUNTIME"]
 
 QP_NAME = "qrqp"  # CasADi's active-set QP solver (code-generatable): in the generated code for a qrqp design
-# Every other design is generated with no QP solver behind the fast path (qp_solver="none"): the fast
-# path and its corrections only, in bounded time; a sample they do not solve gets the fallback input
-# (the shifted plan).  qrqp on the sparse QP takes 10-60 ms here: not real time at 1 ms.
+# (10-60 ms per such sample here: not real time at 1 ms).  The interior point and the condensed QP are
+# generated from the Python design's own functions; a design with HPIPM behind the fast path (a
+# library) is generated with no QP solver there (as qp_solver="none": the fast path and its
+# corrections only, in bounded time; a sample they do not solve gets the fallback input, the shifted
+# plan).
 
 
 class NMPCDesign:
@@ -276,7 +280,7 @@ NMPC_STATE_FIELDS = """\
   double act_prep[{nact}];  /* the guess the preparation factorizes */
   double data[{n_data}];   /* prepared QP: stage data, terminal cost, linearization point, Riccati blocks */
   double fast[{n_fast}];   /* fast feedback: [u0, violations (3), dw, next guess] */
-  double qp_out[{n_qp}];  /* QP: [u0, violation, dual residual, cost, w] */
+  double qp_out[{n_qp}];  /* QP: [u0, violation (KKT residual), two solver figures, w] */
   double S[{nS}];       /* terminal weight (design) */
   double ric_P[{nS2}];   /* cost-to-go of a partial Riccati sweep (dense), two buffers */
   double ric_p[{nzh2}];
@@ -782,8 +786,9 @@ def export_nmpc(model, controller: str, out, *, preset: str, scenario: str, dt: 
         "configurations": [{"flags": [int(v) for v in f]} for f, _ in trims],
         "flag_names": [model.schedule_names[i] for i in fi],
         "nmpc": {"stand": ctrl._stand, "horizon": ocp.N, "interval": int(ctrl.interval),
-                 "shooting_interval_s": float(ocp.dt), "reprepare_tol": float(ctrl.reprepare_tol), "qp_solver_c": c_qp_solver(ctrl),
-                 "qp_solver_python": ctrl.qp_solver, "qp_iter_max": int(ctrl.qp_iter_max), "qp_tol": float(ctrl.qp_tol),
+                 "shooting_interval_s": float(ocp.dt), "reprepare_tol": float(ctrl.reprepare_tol),
+                 "qp_solver_c": c_qp_solver(ctrl), "qp_solver_python": ctrl.qp_solver,
+                 "qp_iter_max": int(ctrl.qp_iter_max), "qp_tol": float(ctrl.qp_tol),
                  "max_corrections": int(ctrl.rti.max_corrections), "nzh": ocp.nzh, "nv": ocp.nv, "ng": ocp.ng,
                  "u_name": [model.input_names[i] for i in pm.u_index], "u_lb": [float(v) for v in pm.u_lb],
                  "u_ub": [float(v) for v in pm.u_ub], "lines_rad_s": [float(v) for v in pm.lines],
