@@ -177,13 +177,13 @@ class RTISolver:
         elif qp_solver == CONDENSED_QP:
             self.qp = self._fb = None
             self.qp_function = condensed_feedback(ocp)
-            self._cqp = self._native(self.qp_function, "condensed")
+            self._cqp = _qp_data_function(ocp, self.qp_function, "condensed", d)
             self._cqp.set_input(2, self.act)
         elif qp_solver == IPM_QP:
             self.qp = self._fb = None
             mu0 = IPM_MU0 if hpipm_mu0 is None else float(hpipm_mu0)
             self.qp_function = ipm_feedback_function(ocp, int(iter_max), float(tol), mu0)
-            self._ipm = self._native(self.qp_function, f"ipm_{int(iter_max)}_{float(tol):g}_{mu0:g}")
+            self._ipm = _qp_data_function(ocp, self.qp_function, f"ipm_{int(iter_max)}_{float(tol):g}_{mu0:g}", d)
             # one solve of a trivial QP (unit Hessian, unit bounds, no dynamics) touches its code and work
             # arrays here, not at the first sample that needs it (measured: 40-120 us more there)
             for field, n, v in (("Q", nzh, 1.0), ("R", ocp.nv, 1.0)):
@@ -207,17 +207,6 @@ class RTISolver:
             else:
                 self._fb = conic_feedback(ocp, name, opts)
             self._fb_out = None
-
-    def _native(self, f, key: str):
-        """``f(qp_data, zh0, ...)`` compiled once per transcription and ``key`` (``ocp.libs``), reading
-        the QP buffer."""
-        if key not in self.ocp.libs and self.ocp._codegen:
-            from ...native import ctypes_library
-
-            self.ocp.libs[key] = ctypes_library(f, prefix="nmpc_")
-        nf = NativeFunction(f, self.ocp.libs.get(key))
-        nf.set_input(0, self.data)
-        return nf
 
     def set_terminal(self, S: np.ndarray) -> None:
         """Terminal weight of the QPs prepared from now on (scaled, from :meth:`ShootingOCP.lqr`)."""
@@ -390,6 +379,18 @@ class RTISolver:
         return self.ocp.Du * self.wbar[self._iu]
 
 
+def _qp_data_function(ocp: ShootingOCP, f, key: str, data: np.ndarray) -> NativeFunction:
+    """``f(qp_data, ...)`` compiled once per transcription and ``key`` (``ocp.libs``), its first input
+    bound to the QP buffer ``data``."""
+    if key not in ocp.libs and ocp._codegen:
+        from ...native import ctypes_library
+
+        ocp.libs[key] = ctypes_library(f, prefix="nmpc_")
+    nf = NativeFunction(f, ocp.libs.get(key))
+    nf.set_input(0, data)
+    return nf
+
+
 class _ReducedHpipmQP:
     """HPIPM on the prepared QP without its exogenous states (:func:`.qp.reduced_qp_function`).
 
@@ -407,12 +408,7 @@ class _ReducedHpipmQP:
     def __init__(self, ocp: ShootingOCP, data: np.ndarray, lg_mask, ug_mask, ubu_mask, mode: str, iter_max: int,
                  tol: float, mu0: float | None = None):
         f, layout, exo = reduced_qp_function(ocp)
-        if "qp_reduce" not in ocp.libs and ocp._codegen:
-            from ...native import ctypes_library
-
-            ocp.libs["qp_reduce"] = ctypes_library(f, prefix="nmpc_")
-        self.red = NativeFunction(f, ocp.libs.get("qp_reduce"))
-        self.red.set_input(0, data)
+        self.red = _qp_data_function(ocp, f, "qp_reduce", data)
         N, nv = ocp.N, ocp.nv
         inn, ie = np.flatnonzero(~exo), np.flatnonzero(exo)
         nn, ne = inn.size, ie.size
