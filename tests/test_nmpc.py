@@ -329,6 +329,12 @@ def test_interface_and_bad_input(f3_model):
     for bad in (dict(horizon=1), dict(solver="sqp"), dict(time_budget=-1.0), dict(hpipm_mu0=-1.0)):
         with pytest.raises(ParameterError):
             NMPCDrive(**bad)
+    # the QP settings named as the controller's, with the range of its QP solver
+    for bad, msg in ((dict(qp_solver="ipm", qp_iter_max=0), r"qp_iter_max=0 .*\[1, 200\]"),
+                     (dict(qp_iter_max=1001), r"qp_iter_max=1001 .*\[0, 1000\]"),
+                     (dict(qp_tol=0.0), r"qp_tol=0.0 .*\(0, 1e-2\]")):
+        with pytest.raises(ParameterError, match=msg):
+            NMPCDrive(**bad)
     with pytest.raises(ParameterError, match="gaps"):
         NMPCTension().reset(Context(f3_model, trim(f3_model), 1e-3))
 

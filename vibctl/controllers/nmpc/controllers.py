@@ -57,7 +57,14 @@ class _NMPC:
         self.horizon, self.solver, self.qp_solver, self.n_sub = int(horizon), solver, qp_solver, n_sub
         self.weights = dict(weights or {})
         self.time_budget = time_budget
-        self.qp_iter_max, self.qp_tol, self.hpipm_mode = qp_iter_max, qp_tol, hpipm_mode
+        lo_it, hi_it = (1, 200) if qp_solver == "ipm" else (0, 1000)  # the interior point's and HPIPM's ranges
+        if not (isinstance(qp_iter_max, (int, np.integer)) and not isinstance(qp_iter_max, bool)
+                and lo_it <= qp_iter_max <= hi_it):
+            raise ParameterError(f"qp_iter_max={qp_iter_max!r} out of range for qp_solver={qp_solver!r}; "
+                                 f"valid integer [{lo_it}, {hi_it}]")
+        if not (isinstance(qp_tol, (int, float, np.floating)) and 0 < qp_tol <= 1e-2):
+            raise ParameterError(f"qp_tol={qp_tol!r} out of range; valid (0, 1e-2]")
+        self.qp_iter_max, self.qp_tol, self.hpipm_mode = int(qp_iter_max), float(qp_tol), hpipm_mode
         if hpipm_mu0 is not None and not (isinstance(hpipm_mu0, (int, float, np.floating)) and np.isfinite(hpipm_mu0)
                                           and hpipm_mu0 > 0):
             raise ParameterError(f"hpipm_mu0={hpipm_mu0!r} out of range; valid None or (0, inf)")
