@@ -454,7 +454,8 @@ class NMPCDrive(_NMPC):
         so that simulations do not depend on the machine's load).
     qp_iter_max, qp_tol, hpipm_mode, hpipm_mu0 : HPIPM settings (``hpipm_mu0``: initial barrier
         parameter, None for the mode's default); ``qp_iter_max``, ``qp_tol`` and ``hpipm_mu0``
-        (None: 1e3) are also the interior point's (``qp_solver="ipm"``).
+        (None: 1e3) are also the interior point's (``qp_solver="ipm"``).  ``qp_iter_max`` an
+        integer in [1, 200] with the interior point, [0, 1000] otherwise; ``qp_tol`` in (0, 1e-2].
     split : preparation right after the feedback (True) or both in one go per sample.
     fast_path : try the Riccati solution for the active set guessed from the previous plan
         before the interior-point QP solver (same result when its KKT check passes).
