@@ -40,9 +40,10 @@ _STALL_KKT = 1e-6  # (the solvers' acceptance of a plan: residual below 1e-6 of 
 _STEP_TO_BOUNDARY = 0.995  # fraction of the step to the boundary of t > 0, lambda > 0 taken
 
 
-def _reduced_fields(ocp, exo):
-    """``field(rb, name)``: a field of a reduced stage block (column of the reduced QP data) as a
-    matrix, the dynamics and row Jacobians on their structural sparsity (exact)."""
+def _reduced_fields(ocp, exo, layout):
+    """``field(rb, name)``: a field of a reduced stage block (column of the reduced QP data, at the
+    offsets of :func:`~.qp.reduced_qp_function`'s ``layout``) as a matrix, the dynamics and row
+    Jacobians on their structural sparsity (exact); and the block's length."""
     inn = np.flatnonzero(~exo).tolist()
     nn, nv, ng = len(inn), ocp.nv, ocp.ng
     shapes = {"A": (nn, nn), "B": (nn, nv), "b": (nn, 1), "Q": (nn, nn), "S": (nv, nn), "R": (nv, nv),
@@ -53,17 +54,15 @@ def _reduced_fields(ocp, exo):
         Mk = ca.DM(ocp._stage_sp[k], 1.0)
         Mk = Mk[rows, :] if rows is not None else Mk
         sp[k] = (Mk[:, cols] if cols is not None else Mk).sparsity()
-    off, o = {}, 0
-    for k in STAGE_FIELDS:
-        off[k] = o
-        o += shapes[k][0] * shapes[k][1]
+    off = {k: int(layout[k][0]) for k in STAGE_FIELDS}  # within the first stage's block
+    Lr = int(layout["A"][1] - layout["A"][0])  # the stage blocks' stride (horizon >= 2)
 
     def field(rb, name):
         r, c = shapes[name]
         M = ca.reshape(rb[off[name]:off[name] + r * c], r, c)
         return ca.project(M, sp[name]) if name in sp else M
 
-    return field, nn, o
+    return field, nn, Lr
 
 
 def ipm_feedback_function(ocp, iter_max: int = IPM_ITER_MAX, tol: float = IPM_TOL, mu0: float = IPM_MU0) -> ca.Function:
@@ -73,8 +72,8 @@ def ipm_feedback_function(ocp, iter_max: int = IPM_ITER_MAX, tol: float = IPM_TO
     ``u0`` is the first input in SI units, ``residual`` the largest scaled KKT residual at the
     returned point (stationarity, dynamics, rows with their slacks, mean complementarity: the
     point is a solution to ``tol`` where it is <= ``tol``; the iteration also stops where the
-    complementarity is below 1e-2 ``tol`` and the rest below 1e2 ``tol``, rounding's floor, and
-    where it exceeds 1e6 ``mu0``, the divergence of an infeasible QP), ``iterations`` the iterations taken
+    complementarity is below 1e-2 ``tol`` and the rest below 1e-6, rounding's floor, and where
+    it exceeds 1e6 ``mu0``, the divergence of an infeasible QP), ``iterations`` the iterations taken
     and ``w_new`` the new plan (the linearization point plus the step, layout of ``w``): the
     layout of :func:`~.qp.conic_feedback`'s output with the iterations and the complementarity
     in place of its dual residual and cost.
@@ -97,8 +96,8 @@ def ipm_feedback_function(ocp, iter_max: int = IPM_ITER_MAX, tol: float = IPM_TO
     if key in ocp.conic_cache:
         return ocp.conic_cache[key]
     N, nzh, nv, nu = ocp.N, ocp.nzh, ocp.nv, ocp.pm.nu
-    f_red, _, exo = reduced_qp_function(ocp)
-    fld, nn, Lr = _reduced_fields(ocp, exo)
+    f_red, layout, exo = reduced_qp_function(ocp)
+    fld, nn, Lr = _reduced_fields(ocp, exo, layout)
     inn = np.flatnonzero(~exo)
     up = np.flatnonzero(np.isfinite(ocp.g_ub)).tolist()
     lo = np.flatnonzero(np.isfinite(ocp.g_lb)).tolist()
@@ -192,7 +191,7 @@ def ipm_feedback_function(ocp, iter_max: int = IPM_ITER_MAX, tol: float = IPM_TO
     kkt = ca.mmax(ca.vertcat(ca.vec(ca.fabs(rV)), ca.vec(ca.fabs(rP)), ca.vec(ca.fabs(E))))
     res = ca.fmax(kkt, mu)
     # the stopping test's value: the KKT residual, or tol where the complementarity is 100x past tol
-    # and the rest within 100 tol: rounding alone held the stationarity at 4e-8 on QPs measured (the
+    # and the rest within 1e-6 (_STALL_KKT): rounding alone held the stationarity at 4e-8 on QPs measured (the
     # soft rows' 1e3 weights in its terms), where more iterations only drove t or lambda to zero
     res_stop = ca.if_else(ca.logic_and(mu <= _STALL * tol, kkt <= _STALL_KKT), ca.fmin(res, tol), res)
     ev_out = ca.vertcat(ca.vec(rP), ca.vec(gX), ca.vec(gV), ca.vec(E), mu)
