@@ -67,7 +67,7 @@ def alone(seed: int, es: str, repeats: int = 5) -> dict:
     import numpy as np
 
     from vibctl.benchmarks.nmpc import full_step_times
-    from vibctl.controllers.nmpc.rti import RTISolver
+    from vibctl.controllers.nmpc.rti import RTISolver, qp_output_solved
     from vibctl.model import build_model
     from vibctl.presets import load_preset
     from vibctl.scenarios import get_scenario
@@ -113,7 +113,7 @@ def alone(seed: int, es: str, repeats: int = 5) -> dict:
             st = hp.qp.solve(dx0)
             th.append(time.perf_counter() - t0)
         out = f.outputs[0]
-        ok_i = bool(np.isfinite(out).all()) and out[nu] < 1e-6 * max(1.0, np.abs(out[nu + 3:]).max())
+        ok_i = qp_output_solved(out, nu)
         bad_i += not ok_i
         bad_h += st != 0
         t_i.append(min(ti) * 1e6)

@@ -22,7 +22,7 @@ from .ipm import IPM_MU0, ipm_feedback_function
 from .qp import (NOISY_PLUGINS, QP_SOLVERS, condensed_feedback, conic_feedback, exogenous_states, quiet_stdout,
                  reduced_qp_function, reduced_step_gather)
 
-__all__ = ["RTISolver", "SLACK_ACTIVE", "NO_QP", "CONDENSED_QP", "IPM_QP"]
+__all__ = ["RTISolver", "SLACK_ACTIVE", "NO_QP", "CONDENSED_QP", "IPM_QP", "qp_output_solved"]
 
 NO_QP = "none"  # qp_solver: no QP solver behind the fast path (bounded time; a sample it fails is a failure)
 CONDENSED_QP = "condensed"  # qp_solver: the QP condensed onto the stage controls, qrqp (qp.condensed_feedback)
@@ -30,6 +30,13 @@ IPM_QP = "ipm"  # qp_solver: the Riccati-based interior point compiled in one fu
 
 SLACK_ACTIVE = 1e-6  # a plan's slack above this (units of its dimensionless row) guesses the soft row
 # active; an interior-point solution leaves inactive rows' slacks at about the QP tolerance
+
+
+def qp_output_solved(out: np.ndarray, nu: int) -> bool:
+    """Whether a QP solver's output ``[u0 (nu), violation, two figures, w]`` (:func:`~.qp.conic_feedback`,
+    :func:`~.qp.condensed_feedback`, :func:`~.ipm.ipm_feedback_function`) is a solution: finite, its
+    violation (KKT residual) below 1e-6 of the plan's size (at least 1)."""
+    return bool(np.isfinite(out).all()) and out[nu] < 1e-6 * max(1.0, np.abs(out[nu + 3:]).max())
 
 
 class RTISolver:
@@ -281,7 +288,7 @@ class RTISolver:
                 c.inputs[3][0] = warm
                 if c.run() != 0:
                     out[:] = np.nan
-                ok = bool(np.isfinite(out).all()) and out[nu] < 1e-6 * max(1.0, np.abs(out[nu + 3:]).max())
+                ok = qp_output_solved(out, nu)
                 if ok:
                     break
                 self.n_cold += warm > 0
@@ -293,7 +300,7 @@ class RTISolver:
             if c.run() != 0:
                 out[:] = np.nan
             self.iterations = int(out[nu + 1]) if math.isfinite(out[nu + 1]) else 0
-            ok = bool(np.isfinite(out).all()) and out[nu] < 1e-6 * max(1.0, np.abs(out[nu + 3:]).max())
+            ok = qp_output_solved(out, nu)
             return out[:nu].copy(), ok
         if self.qp is not None:
             if not self._loaded:
@@ -312,7 +319,7 @@ class RTISolver:
             out = np.asarray(self._fb(self.data, zh0)).ravel()
         self._fb_out = out
         u = out[:nu]
-        ok = bool(np.isfinite(out).all()) and out[nu] < 1e-6 * max(1.0, np.abs(out[nu + 3:]).max())
+        ok = qp_output_solved(out, nu)
         return u, ok
 
     def accept(self) -> None:
