@@ -1,4 +1,4 @@
-"""EKF step time (and estimation quality) of vibctl's MillEKF against a plain filterpy EKF (see vibctl.benchmarks.ekf).
+"""EKF step time (and estimation quality) of vibctl's MillEKF against a plain filterpy EKF (see vibctl.bench.ekf).
 
     python benchmarks/bench_ekf.py [--quick]    # step-time figures as JSON
     python benchmarks/bench_ekf.py --study      # accuracy, convergence, NEES/NIS, LQR+EKF as JSON (~30 s)
@@ -9,7 +9,7 @@ import argparse
 import json
 import sys
 
-from vibctl.benchmarks.ekf import bench_ekf, ekf_study
+from vibctl.bench.ekf import bench_ekf, ekf_study
 
 
 def main(argv=None) -> int:

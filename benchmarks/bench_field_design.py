@@ -22,13 +22,13 @@ import sys
 import numpy as np
 from scipy.signal import butter, filtfilt
 
-from vibctl.metrics import compute_metrics
-from vibctl.model import build_model
-from vibctl.params import ParameterError
-from vibctl.presets import load_preset
+from vibctl.analysis.metrics import compute_metrics
+from vibctl.plant.model import build_model
+from vibctl.plant.params import ParameterError
+from vibctl.plant.presets import load_preset
 from vibctl.registry import make_controller
-from vibctl.scenarios import get_scenario
-from vibctl.simulate import simulate
+from vibctl.loop.scenarios import get_scenario
+from vibctl.loop.simulate import simulate
 
 MISMATCH = [("F3.K", 0.85), ("F3.K", 1.15), ("F3.J_L", 0.85), ("F3.J_L", 1.15),
             ("E_s", 0.5), ("E_s", 1.5), ("F3.C", 0.5), ("F3.C", 2.0)]
@@ -67,7 +67,7 @@ def tune():
     """The joint tuning of ``lqr-drive+ekf`` (vibctl.registry documents its result)."""
     from vibctl.controllers.lqr import LQRDrive
     from vibctl.controllers.lqg_design import tune_output_feedback
-    from vibctl.trim import trim
+    from vibctl.plant.trim import trim
 
     m = build_model(load_preset("csp-f2-f4"))
     sc = get_scenario("tail-out")

@@ -1,4 +1,4 @@
-"""NMPC step times against do-mpc, horizon scaling, QP back ends, closed-loop ratios (see vibctl.benchmarks.nmpc).
+"""NMPC step times against do-mpc, horizon scaling, QP back ends, closed-loop ratios (see vibctl.bench.nmpc).
 
     python benchmarks/bench_nmpc.py [--quick]    # figures as JSON on stdout
 """
@@ -8,7 +8,7 @@ import argparse
 import json
 import sys
 
-from vibctl.benchmarks.nmpc import bench_nmpc
+from vibctl.bench.nmpc import bench_nmpc
 from vibctl.io import to_jsonable
 
 

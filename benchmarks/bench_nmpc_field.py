@@ -37,10 +37,10 @@ def plant_overrides(preset, name: str, factor: float) -> dict:
 
 def field_case(model, overrides: dict | None, controllers=CONTROLLERS, seed: int = 0) -> dict:
     """Ratios to pi, statuses and step times of ``controllers`` on one plant (tail-out, field)."""
-    from vibctl.metrics import compute_metrics
+    from vibctl.analysis.metrics import compute_metrics
     from vibctl.registry import make_controller
-    from vibctl.scenarios import get_scenario
-    from vibctl.simulate import simulate
+    from vibctl.loop.scenarios import get_scenario
+    from vibctl.loop.simulate import simulate
 
     sc = get_scenario("tail-out")
     out, base = {}, None
@@ -64,8 +64,8 @@ def field_case(model, overrides: dict | None, controllers=CONTROLLERS, seed: int
 def fast_path(model, duration: float = 1.0) -> dict:
     """HPIPM solves of ``nmpc-tension`` (steady, ideal) with and without active-set corrections."""
     from vibctl.controllers.nmpc import NMPCTension
-    from vibctl.scenarios import get_scenario
-    from vibctl.simulate import simulate
+    from vibctl.loop.scenarios import get_scenario
+    from vibctl.loop.simulate import simulate
 
     out = {}
     for k in (0, 3):
@@ -84,8 +84,8 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true", help="nominal plant and the fast-path count only")
     a = ap.parse_args(argv)
-    from vibctl.model import build_model
-    from vibctl.presets import load_preset
+    from vibctl.plant.model import build_model
+    from vibctl.plant.presets import load_preset
 
     preset = load_preset("csp-f2-f4")
     model = build_model(preset)

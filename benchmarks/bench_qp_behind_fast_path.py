@@ -30,11 +30,11 @@ import time
 def run(seed: int, es: str, qp_solver: str) -> dict:
     import numpy as np
 
-    from vibctl.benchmarks.nmpc import _osc, full_step_times
+    from vibctl.bench.nmpc import _osc, full_step_times
     from vibctl.controllers.nmpc.rti import RTISolver
-    from vibctl.model import build_model
-    from vibctl.presets import load_preset
-    from vibctl.scenarios import get_scenario
+    from vibctl.plant.model import build_model
+    from vibctl.plant.presets import load_preset
+    from vibctl.loop.scenarios import get_scenario
 
     pre = load_preset("csp-f2-f4")
     po = None if es == "nom" else {f"{g.name}.E_s": float(es) * g.E_s for g in pre.gaps}
@@ -66,11 +66,11 @@ def run(seed: int, es: str, qp_solver: str) -> dict:
 def alone(seed: int, es: str, repeats: int = 5) -> dict:
     import numpy as np
 
-    from vibctl.benchmarks.nmpc import full_step_times
+    from vibctl.bench.nmpc import full_step_times
     from vibctl.controllers.nmpc.rti import RTISolver, qp_output_solved
-    from vibctl.model import build_model
-    from vibctl.presets import load_preset
-    from vibctl.scenarios import get_scenario
+    from vibctl.plant.model import build_model
+    from vibctl.plant.presets import load_preset
+    from vibctl.loop.scenarios import get_scenario
 
     pre = load_preset("csp-f2-f4")
     po = None if es == "nom" else {f"{g.name}.E_s": float(es) * g.E_s for g in pre.gaps}

@@ -10,8 +10,8 @@ import json
 import math
 import sys
 
-from vibctl.benchmarks import run_benchmarks
-from vibctl.benchmarks.simulation import TARGETS, bench_simulation
+from vibctl.bench import run_benchmarks
+from vibctl.bench.simulation import TARGETS, bench_simulation
 from vibctl.io import to_jsonable
 
 

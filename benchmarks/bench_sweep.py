@@ -1,4 +1,4 @@
-"""Sweep scaling: the same sweep on 1 and 2 Dask workers in one run (see vibctl/benchmarks/sweep.py).
+"""Sweep scaling: the same sweep on 1 and 2 Dask workers in one run (see vibctl/bench/sweep.py).
 
     python benchmarks/bench_sweep.py [--quick] [--json]
 """
@@ -7,7 +7,7 @@ from __future__ import annotations
 import argparse
 import json
 
-from vibctl.benchmarks.sweep import bench_sweep
+from vibctl.bench.sweep import bench_sweep
 from vibctl.io import to_jsonable
 
 

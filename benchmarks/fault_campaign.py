@@ -33,9 +33,9 @@ from pathlib import Path
 
 import numpy as np
 
-from vibctl.params import ParameterError
-from vibctl.scenarios import Scenario, get_scenario
-from vibctl.study import StudySpec, build_cases, run_study
+from vibctl.plant.params import ParameterError
+from vibctl.loop.scenarios import Scenario, get_scenario
+from vibctl.studies.sweep import StudySpec, build_cases, run_study
 
 DESIGNS = ("lqr-drive+ekf", "lqr-tension+ekf", "lqr-combined+ekf", "nmpc-drive+ekf", "nmpc-tension+ekf")
 FAULTS = ("spike:F3.omega_M@5.0=1000", "dropout:F3.motor_torque@5.0+0.1", "stuck:F3.omega_M@5.0+0.5",
@@ -71,9 +71,9 @@ def strip_break(gap="F3-F4", break_s=5.3) -> StripBreak:
 
 
 def _trim_motor_torque() -> float:
-    from vibctl.model import build_model
-    from vibctl.presets import load_preset
-    from vibctl.trim import trim
+    from vibctl.plant.model import build_model
+    from vibctl.plant.presets import load_preset
+    from vibctl.plant.trim import trim
 
     m = build_model(load_preset(PRESET))
     return float(trim(m, get_scenario(SCENARIO).initial_schedule(m)).outputs["F3.motor_torque"])

@@ -12,9 +12,9 @@ import math
 import numpy as np
 import pytest
 
-from vibctl.benchmarks import run_benchmarks
-from vibctl.benchmarks.ratios import interleaved_ratio, speed_ratios
-from vibctl.benchmarks.simulation import bench_simulation
+from vibctl.bench import run_benchmarks
+from vibctl.bench.ratios import interleaved_ratio, speed_ratios
+from vibctl.bench.simulation import bench_simulation
 
 
 @pytest.fixture(scope="module")
@@ -79,9 +79,9 @@ def test_simulator_accuracy_is_that_of_rk4_at_its_step(sim):
 
 
 def test_run_benchmarks_writes_one_document_atomically(tmp_path):
-    suites = (("ratios", "vibctl.benchmarks.ratios", "speed_ratios"),
-              ("nothing", "vibctl.benchmarks.no_such_suite", "bench"),
-              ("no-function", "vibctl.benchmarks.ratios", "no_such_function"))
+    suites = (("ratios", "vibctl.bench.ratios", "speed_ratios"),
+              ("nothing", "vibctl.bench.no_such_suite", "bench"),
+              ("no-function", "vibctl.bench.ratios", "no_such_function"))
     doc = run_benchmarks(tmp_path / "out", quick=True, suites=suites)
     on_disk = json.loads((tmp_path / "out" / "bench.json").read_text())
     assert on_disk == doc
@@ -97,7 +97,7 @@ def test_same_window_same_ocp_against_do_mpc():
     """RTI and vibctl's converged IPOPT against do-mpc on the same 60 samples and OCP (slow: do-mpc builds
     and compiles its collocation NLP, about 1 min)."""
     pytest.importorskip("do_mpc")
-    from vibctl.benchmarks.nmpc import window_comparison
+    from vibctl.bench.nmpc import window_comparison
 
     w = window_comparison(quick=True, repeats=3)
     # DESIGN section 5: >= 20x faster than do-mpc's defaults; measured 300-970x on the loaded machine
@@ -109,7 +109,7 @@ def test_same_window_same_ocp_against_do_mpc():
 @pytest.mark.slow  # two cluster start-ups and 12 closed loops (~25 s on a quiet machine): run with -m slow
 def test_sweep_scaling_quick_form():
     # the quick form of benchmarks/bench_sweep.py: figures present; no timing threshold (machine load)
-    from vibctl.benchmarks.sweep import bench_sweep
+    from vibctl.bench.sweep import bench_sweep
 
     r = bench_sweep(quick=True)
     assert r["sweep_cases"] == 6

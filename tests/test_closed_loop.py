@@ -9,10 +9,10 @@ import pytest
 
 from vibctl.cli import main
 from vibctl.controllers.lqr import LQRDrive, TrueDisturbance
-from vibctl.metrics import compute_metrics
+from vibctl.analysis.metrics import compute_metrics
 from vibctl.registry import LQR_EKF_OPTIONS, make_controller
-from vibctl.scenarios import get_scenario
-from vibctl.simulate import simulate
+from vibctl.loop.scenarios import get_scenario
+from vibctl.loop.simulate import simulate
 
 
 @pytest.fixture(scope="module")

@@ -1,4 +1,4 @@
-"""Shaft-torque EKF (vibctl.estimation): model, boundary, accuracy, convergence, consistency, output feedback.
+"""Shaft-torque EKF (vibctl.estimation.ekf): model, boundary, accuracy, convergence, consistency, output feedback.
 
 Physical facts checked here, with the reason for each tolerance next to it.  Mean shaft torques
 on csp-f2-f4 under ``pi``: F2 2.05e6, F3 1.69e6, F4 0.98e6 N m; the 2 % target of F3 is about
@@ -12,10 +12,11 @@ import pytest
 from filterpy.kalman import ExtendedKalmanFilter
 from scipy.integrate import solve_ivp
 
-from vibctl.codegen import BufferedCall, compiled
+from vibctl.native.build import BufferedCall, compiled
 
-from vibctl.controllers import Context, SpeedPI
-from vibctl.estimation import (
+from vibctl.controllers import SpeedPI
+from vibctl.loop.contracts import Context
+from vibctl.estimation.ekf import (
     DriveEKF,
     EKFTuning,
     MillEKF,
@@ -25,10 +26,10 @@ from vibctl.estimation import (
     expected_load_rate,
     nominal_torques,
 )
-from vibctl.params import ParameterError
-from vibctl.scenarios import get_scenario
-from vibctl.simulate import SensorModel, measurement_names, simulate
-from vibctl.trim import trim
+from vibctl.plant.params import ParameterError
+from vibctl.loop.scenarios import get_scenario
+from vibctl.loop.simulate import SensorModel, measurement_names, simulate
+from vibctl.plant.trim import trim
 
 # 20 seeds: the ensemble mean of 20 chi-square(n) variables has a 95 % band of about +-25 % of n
 # for n = 6 (chi2(120) quantiles / 20 = [4.58, 7.61]) and +-12 % for n = 26: tight enough to catch
@@ -298,7 +299,7 @@ def tail_out_runs(mill_model):
     a lead for the estimate's lag, and a command filter, which the state-feedback loop gets too).
     """
     lqr = pytest.importorskip("vibctl.controllers.lqr")
-    from vibctl.metrics import compute_metrics
+    from vibctl.analysis.metrics import compute_metrics
     from vibctl.registry import LQR_EKF_OPTIONS, make_controller
 
     sc = get_scenario("tail-out")
@@ -425,7 +426,7 @@ def test_mill_ekf_agrees_with_an_independent_integrated_filter(f3_model):
 
 # --------------------------------------------------------------------------- speed
 def test_field_checks_do_not_make_the_filter_slower_than_plain_filterpy():
-    from vibctl.benchmarks.ekf import bench_ekf
+    from vibctl.bench.ekf import bench_ekf
 
     r = bench_ekf(quick=True)
     # the absolute step time (DESIGN target 150 us on one stand) is a benchmark figure

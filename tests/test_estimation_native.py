@@ -1,4 +1,4 @@
-"""The field EKF's one-call sample (vibctl.ekf_functions.ekf_sample): compiled, interpreted, reference.
+"""The field EKF's one-call sample (vibctl.estimation.ekf_numerics.ekf_sample): compiled, interpreted, reference.
 
 Under field conditions :class:`MillEKF` runs one compiled call per sample; without a compiler
 CasADi's virtual machine evaluates the same function; the reference path (``native=False``: the
@@ -13,15 +13,15 @@ import stat
 import numpy as np
 import pytest
 
-from vibctl.codegen import have_compiler
+from vibctl.native.build import have_compiler
 from vibctl.controllers import SpeedPI
-from vibctl.estimation import MillEKF
-from vibctl.model import build_model
-from vibctl.params import ParameterError
-from vibctl.presets import load_preset
+from vibctl.estimation.ekf import MillEKF
+from vibctl.plant.model import build_model
+from vibctl.plant.params import ParameterError
+from vibctl.plant.presets import load_preset
 from vibctl.registry import make_controller
-from vibctl.scenarios import get_scenario
-from vibctl.simulate import simulate
+from vibctl.loop.scenarios import get_scenario
+from vibctl.loop.simulate import simulate
 
 needs_cc = pytest.mark.skipif(not have_compiler(), reason="no C compiler: the native sample cannot be built")
 
@@ -126,7 +126,7 @@ def test_native_sample_checks_its_inputs(mill_model, field_record):
 def test_compiled_and_interpreted_sample_agree_bit_for_bit(field_record):
     """The library is built without fused multiply-adds: it computes what CasADi's virtual machine
     computes (the path without a compiler), so runs with and without compiled code agree."""
-    from vibctl.estimation import _NativeSample
+    from vibctl.estimation.ekf import _NativeSample
 
     rec = field_record
     auto = _Applied()
@@ -182,8 +182,8 @@ def test_chain_rule_jacobian_is_the_derivative_of_the_step(mill_model, n_sub):
     the whole step, at perturbed states and with a clipped (negative) tension."""
     import casadi as ca
 
-    from vibctl.ekf_functions import augmented_step_function
-    from vibctl.trim import trim
+    from vibctl.estimation.ekf_numerics import augmented_step_function
+    from vibctl.plant.trim import trim
 
     m = mill_model
     tr = trim(m)

@@ -17,12 +17,12 @@ import numpy as np
 import pytest
 
 from vibctl.cli import main
-from vibctl.codegen import have_compiler
+from vibctl.native.build import have_compiler
 from vibctl.export import ShadowPair, check_export, export_controller, load
-from vibctl.export.cgen import c_identifier
+from vibctl.export.c_text import c_identifier
 from vibctl.registry import make_controller
-from vibctl.scenarios import get_scenario
-from vibctl.simulate import simulate
+from vibctl.loop.scenarios import get_scenario
+from vibctl.loop.simulate import simulate
 
 needs_cc = pytest.mark.skipif(not have_compiler(), reason="no C compiler (gcc or $CC) on this machine: "
                                                           "the export cannot be compiled and run")
@@ -252,7 +252,7 @@ def test_nmpc_export_on_a_mismatched_plant_matches_python(mill_model, tmp_path):
     what rounding alone does on this run (the design evaluated by CasADi's VM against compiled:
     measured 2.2 N m, the C 3.1 N m: on this plant the design itself moves by 1e-6 of the limit
     with rounding)."""
-    from vibctl.presets import load_preset
+    from vibctl.plant.presets import load_preset
 
     pre = load_preset("csp-f2-f4")
     po = {f"{g.name}.E_s": 1.5 * g.E_s for g in pre.gaps}
@@ -389,7 +389,7 @@ def test_nmpc_export_of_an_hpipm_design_checks_the_fast_path_alone(f3_model, tmp
 
 def test_no_qp_solver_needs_the_fast_path():
     from vibctl.controllers.nmpc.rti import RTISolver
-    from vibctl.params import ParameterError
+    from vibctl.plant.params import ParameterError
 
     with pytest.raises(ParameterError, match="needs fast_path=True"):
         RTISolver(None, "none", fast_path=False)  # refused before the transcription is read

@@ -5,15 +5,15 @@ import numpy as np
 import pytest
 
 from vibctl.cli import main
-from vibctl.controllers.base import SpeedPI
-from vibctl.events import HMD_LAG_S
-from vibctl.faults import parse_fault
-from vibctl.metrics import compute_metrics
-from vibctl.params import ParameterError
+from vibctl.controllers import SpeedPI
+from vibctl.loop.events import HMD_LAG_S
+from vibctl.loop.faults import parse_fault
+from vibctl.analysis.metrics import compute_metrics
+from vibctl.plant.params import ParameterError
 from vibctl.registry import make_controller
-from vibctl.scenarios import get_scenario
-from vibctl.sensors import SensorModel
-from vibctl.simulate import simulate
+from vibctl.loop.scenarios import get_scenario
+from vibctl.loop.sensors import SensorModel
+from vibctl.loop.simulate import simulate
 
 QUIET = SensorModel(omega_noise=0.0, torque_noise=0.0, tension_noise=0.0, angle_noise=0.0, encoder_counts=0,
                     delay_steps=1)

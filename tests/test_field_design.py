@@ -17,12 +17,12 @@ from vibctl.controllers.lqg_design import (input_noise_rms, kalman_design, outpu
                                            output_feedback_modes)
 from vibctl.controllers.lqr import LQRCombined, LQRDrive, LQRTension
 from vibctl.controllers.lqr_design import closed_loop_matrix, design_drive
-from vibctl.estimation import EKFTuning
-from vibctl.metrics import compute_metrics
+from vibctl.estimation.ekf import EKFTuning
+from vibctl.analysis.metrics import compute_metrics
 from vibctl.registry import LQG_LOAD_RW_GAIN, LQR_EKF_OPTIONS, make_controller
-from vibctl.scenarios import get_scenario
-from vibctl.simulate import simulate
-from vibctl.trim import trim
+from vibctl.loop.scenarios import get_scenario
+from vibctl.loop.simulate import simulate
+from vibctl.plant.trim import trim
 
 sys_bench = pytest.importorskip("scipy.signal")
 
@@ -155,7 +155,7 @@ def test_joint_tuning_keeps_its_constraints(f3_model):
     """A small grid on the one-stand model (the csp-f2-f4 tuning behind the registry's settings
     is in benchmarks/bench_field_design.py --tune)."""
     from vibctl.controllers.lqg_design import tune_output_feedback
-    from vibctl.params import ParameterError
+    from vibctl.plant.params import ParameterError
 
     tr = trim(f3_model)
     res = tune_output_feedback(f3_model, tr, noise_limit_Nm=60e3, input_filters_hz=(26.0,), leads=(9, 11),

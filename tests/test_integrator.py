@@ -1,4 +1,4 @@
-"""Numerics of the plant integration (vibctl.model RK4 step, vibctl.simulate) and mass-flow physics.
+"""Numerics of the plant integration (vibctl.plant.model RK4 step, vibctl.loop.simulate) and mass-flow physics.
 
 Errors are measured in each state's physical unit ``model.state_scale`` (1 % of a
 speed, 5 % of a set-point tension, ...), as max |x - x_ref| / scale over states and samples.
@@ -10,12 +10,12 @@ import pytest
 from scipy.integrate import solve_ivp
 
 from vibctl.controllers import NoControl, SpeedPI
-from vibctl.linearize import linearize
-from vibctl.model import build_model
-from vibctl.presets import load_preset
-from vibctl.scenarios import gap_transit_s, get_scenario
-from vibctl.simulate import simulate
-from vibctl.trim import trim
+from vibctl.plant.linearize import linearize
+from vibctl.plant.model import build_model
+from vibctl.plant.presets import load_preset
+from vibctl.loop.scenarios import gap_transit_s, get_scenario
+from vibctl.loop.simulate import simulate
+from vibctl.plant.trim import trim
 
 DT = 1e-3  # s, the simulator's default sample
 

@@ -4,10 +4,10 @@ import numpy as np
 import pytest
 import scipy.signal
 
-from vibctl.linearize import discretize, linearize, modes, to_statespace, torsional_mode
-from vibctl.model import build_model
-from vibctl.presets import load_preset
-from vibctl.trim import trim
+from vibctl.plant.linearize import discretize, linearize, modes, to_statespace, torsional_mode
+from vibctl.plant.model import build_model
+from vibctl.plant.presets import load_preset
+from vibctl.plant.trim import trim
 
 PRESETS = ("csp-f3", "csp-f2-f4")
 
@@ -103,9 +103,9 @@ def test_statespace_export_has_the_same_poles(case):
 
 
 # --------------------------------------------------------------------------
-# modal controllability / observability and the operating envelope (vibctl.modal)
+# modal controllability / observability and the operating envelope (vibctl.analysis.modal)
 # --------------------------------------------------------------------------
-from vibctl.modal import (  # noqa: E402
+from vibctl.analysis.modal import (  # noqa: E402
     modal_controllability,
     modal_observability,
     modal_table,

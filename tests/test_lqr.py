@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import scipy.signal
 
-from vibctl import signals
+from vibctl.analysis import signals
 from vibctl.controllers import SpeedPI
 from vibctl.controllers.lqr import (
     LQRCombined,
@@ -29,16 +29,16 @@ from vibctl.controllers.lqr import (
     tune_for_damping,
 )
 from vibctl.controllers.lqr_design import _tooth_peak
-from vibctl.linearize import linearize, torsional_mode
-from vibctl.metrics import compute_metrics
-from vibctl.modal import operating_points, operating_schedule
-from vibctl.model import build_model
-from vibctl.params import ParameterError
-from vibctl.presets import load_preset
-from vibctl.scenarios import get_scenario
-from vibctl.signals import matrix_pencil_modes
-from vibctl.simulate import simulate
-from vibctl.trim import trim
+from vibctl.plant.linearize import linearize, torsional_mode
+from vibctl.analysis.metrics import compute_metrics
+from vibctl.analysis.modal import operating_points, operating_schedule
+from vibctl.plant.model import build_model
+from vibctl.plant.params import ParameterError
+from vibctl.plant.presets import load_preset
+from vibctl.loop.scenarios import get_scenario
+from vibctl.analysis.signals import matrix_pencil_modes
+from vibctl.loop.simulate import simulate
+from vibctl.plant.trim import trim
 
 DT = 1e-3
 _MODELS = {}
@@ -284,7 +284,7 @@ def test_feedforward_lead_compensates_a_lagging_estimate():
 
 
 def test_output_feedback_with_the_ekf_rejects_the_tooth_lines():
-    from vibctl.estimation import MillEKF
+    from vibctl.estimation.ekf import MillEKF
 
     m, _ = plant("csp-f2-f4")
     sc = get_scenario("tail-out")

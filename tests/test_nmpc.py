@@ -11,13 +11,14 @@ import dataclasses
 import numpy as np
 import pytest
 
-from vibctl.controllers.base import Context, Observation, SpeedPI
+from vibctl.controllers import SpeedPI
+from vibctl.loop.contracts import Context, Observation
 from vibctl.controllers.nmpc import NMPCDrive, NMPCTension, available_qp_solvers
-from vibctl.params import ParameterError
-from vibctl.scenarios import get_scenario
-from vibctl.signals import oscillation_rms
-from vibctl.simulate import simulate
-from vibctl.trim import trim
+from vibctl.plant.params import ParameterError
+from vibctl.loop.scenarios import get_scenario
+from vibctl.analysis.signals import oscillation_rms
+from vibctl.loop.simulate import simulate
+from vibctl.plant.trim import trim
 
 
 def _window(r, scenario, name="after"):
@@ -469,7 +470,7 @@ def test_hpipm_without_the_exogenous_states_gives_the_full_qps_solution(mill_mod
     from vibctl.controllers.nmpc.prediction import tooth_line_frequencies
     from vibctl.controllers.nmpc.qp import exogenous_states
     from vibctl.controllers.nmpc.rti import RTISolver
-    from vibctl.native import HpipmQP
+    from vibctl.native.calls import HpipmQP
 
     m, tr = mill_model, mill_trim
     c = NMPCDrive(tension_floor=0.3, horizon=15, lines=tooth_line_frequencies(m, "F3"))

@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from vibctl.cli import main
-from vibctl.params import ParameterError, apply_overrides
-from vibctl.presets import load_preset
+from vibctl.plant.params import ParameterError, apply_overrides
+from vibctl.plant.presets import load_preset
 
 
 def test_overrides_reach_stands_gaps_and_loopers():

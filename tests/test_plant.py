@@ -3,14 +3,14 @@ import numpy as np
 import pytest
 
 from vibctl.controllers import NoControl, SpeedPI
-from vibctl.linearize import linearize, torsional_mode
-from vibctl.metrics import compute_metrics
-from vibctl.model import build_model
-from vibctl.presets import load_preset, preset_names
-from vibctl.rolling import solve_pass
-from vibctl.scenarios import get_scenario
-from vibctl.simulate import simulate
-from vibctl.trim import trim
+from vibctl.plant.linearize import linearize, torsional_mode
+from vibctl.analysis.metrics import compute_metrics
+from vibctl.plant.model import build_model
+from vibctl.plant.presets import load_preset, preset_names
+from vibctl.plant.rolling import solve_pass
+from vibctl.loop.scenarios import get_scenario
+from vibctl.loop.simulate import simulate
+from vibctl.plant.trim import trim
 
 
 def test_f3_rolling_force_against_measurement():
@@ -78,7 +78,7 @@ TABLE1 = {"F2": (29503.0, 1663.7, 6069.0, 1.45), "F3": (25165.0, 861.8, 6567.0, 
 
 @pytest.fixture(scope="module")
 def mill_trim(mill_model):
-    from vibctl.analysis import linearize_document
+    from vibctl.analysis.closed_loop import linearize_document
 
     return linearize_document(mill_model)["trim"]["stands"]
 
@@ -122,8 +122,8 @@ def test_paper_mode_keeps_the_published_roll_speed(f3_model):
 
 
 def test_strip_grades():
-    from vibctl.grades import GRADES, get_grade
-    from vibctl.params import ParameterError
+    from vibctl.plant.grades import GRADES, get_grade
+    from vibctl.plant.params import ParameterError
 
     F3 = load_preset("csp-f2-f4").stand("F3")
     spah = solve_pass(F3, 60.24e6, 60.15e6, F3.omega_r, grade="SPA-H")
@@ -185,7 +185,7 @@ def test_tail_out_is_not_a_slack_strip():
 
 
 def test_parameter_traps():
-    from vibctl.params import ParameterError
+    from vibctl.plant.params import ParameterError
 
     m = load_preset("csp-f2-f4", {"B": 1.0})
     # a boundary tension is a stress: changing the width leaves F2's back tension at 109.28 MPa
@@ -256,7 +256,7 @@ def test_tail_out_grows_and_bite_shrinks_f3_oscillation(mill_model):
 
 
 def test_presets_document_assumptions():
-    from vibctl.presets import undocumented_values
+    from vibctl.plant.presets import undocumented_values
 
     for name in preset_names():
         # every value a preset sets is named by a note (or listed in its "published" note)

@@ -2,8 +2,8 @@
 import numpy as np
 import pytest
 
-from vibctl.params import ParameterError
-from vibctl.simulate import SensorModel, Sensors
+from vibctl.plant.params import ParameterError
+from vibctl.loop.simulate import SensorModel, Sensors
 
 
 def _readings(model, sensors, x, n=20000, seed=1):
@@ -12,7 +12,7 @@ def _readings(model, sensors, x, n=20000, seed=1):
 
 
 def test_encoder_speed_is_unbiased_with_count_resolution(f3_model):
-    from vibctl.trim import trim
+    from vibctl.plant.trim import trim
 
     x = trim(f3_model).x
     counts = 2**13  # coarse encoder: resolution q = 2 pi / (counts dt) = 0.77 rad/s
@@ -28,7 +28,7 @@ def test_encoder_speed_is_unbiased_with_count_resolution(f3_model):
 
 
 def test_noise_levels_and_seeding(f3_model):
-    from vibctl.trim import trim
+    from vibctl.plant.trim import trim
 
     x = trim(f3_model).x
     s = SensorModel(encoder_counts=0, omega_noise=2e-3, torque_noise=1e4)
@@ -42,7 +42,7 @@ def test_noise_levels_and_seeding(f3_model):
 
 
 def test_torque_gain_error_and_delay(f3_model):
-    from vibctl.trim import trim
+    from vibctl.plant.trim import trim
 
     x = trim(f3_model).x
     names, Y = _readings(f3_model, SensorModel(torque_noise=0.0, torque_gain_error=0.02, delay_steps=2), x, n=10)

@@ -1,4 +1,4 @@
-"""Tests for vibctl.signals.
+"""Tests for vibctl.analysis.signals.
 
 Every numerical assertion compares against an answer obtained independently
 of the code under test (closed-form results, scipy simulations of a linear
@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from scipy import signal
 
-from vibctl import signals as S
+from vibctl.analysis import signals as S
 
 FS = 1000.0          # Hz, sample rate used throughout
 FN = 17.3            # Hz, natural frequency of the test mode

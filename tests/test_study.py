@@ -19,8 +19,8 @@ import numpy as np
 import pytest
 
 from vibctl.cli import main
-from vibctl.params import ParameterError
-from vibctl.study import StudySpec, build_cases, parse_draw, parse_vary, run_case, run_study
+from vibctl.plant.params import ParameterError
+from vibctl.studies.sweep import StudySpec, build_cases, parse_draw, parse_vary, run_case, run_study
 
 DUR = 0.8  # s: impact at 0.5 s, 0.3 s of free decay after it (about 5 cycles at 17 Hz)
 

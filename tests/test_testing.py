@@ -5,7 +5,7 @@ import re
 
 import pytest
 
-from vibctl.params import ParameterError
+from vibctl.plant.params import ParameterError
 from vibctl.testing import assert_damping, assert_reduction
 
 

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from vibctl.cli import main
-from vibctl.params import ParameterError
+from vibctl.plant.params import ParameterError
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -38,10 +38,10 @@ def _one_line(err: str) -> str:
 
 @pytest.mark.parametrize("name", ["csp-f3", "csp-f2-f4"])
 def test_preset_show_round_trips_to_the_same_modes(name, tmp_path, capsys):
-    from vibctl.linearize import linearize, modes
-    from vibctl.model import build_model
-    from vibctl.presets import load_preset
-    from vibctl.trim import trim
+    from vibctl.plant.linearize import linearize, modes
+    from vibctl.plant.model import build_model
+    from vibctl.plant.presets import load_preset
+    from vibctl.plant.trim import trim
 
     rc, out, _ = _cli(["preset", "show", name, "--json"], capsys)
     assert rc == 0
@@ -63,7 +63,7 @@ def test_preset_show_round_trips_to_the_same_modes(name, tmp_path, capsys):
 
 
 def test_toml_preset(tmp_path):
-    from vibctl.presets import load_preset
+    from vibctl.plant.presets import load_preset
 
     p = tmp_path / "one.toml"
     p.write_text('name = "one"\npaper_mode = true\n[[stands]]\nname = "S1"\nJ_L = 900.0\nT_B0 = 1e5\nT_F0 = 1e5\n'
@@ -90,16 +90,16 @@ def test_bad_preset_file_is_one_line_naming_file_and_field(doc, words, tmp_path,
 
 
 def test_schema_page_is_generated_from_the_parameter_table():
-    from vibctl.params import PARAMETER_SPEC
-    from vibctl.presets import schema_markdown
+    from vibctl.plant.params import PARAMETER_SPEC
+    from vibctl.plant.presets import schema_markdown
 
     page = (ROOT / "docs" / "own-mill.md").read_text()
     table = schema_markdown()
-    assert table in page, "docs/own-mill.md: regenerate the table with vibctl.presets.schema_markdown()"
+    assert table in page, "docs/own-mill.md: regenerate the table with vibctl.plant.presets.schema_markdown()"
     for name, (lo, hi, unit, _) in PARAMETER_SPEC.items():
         assert f"`{name}`" in table
     # every field that may be null in a file has its meaning documented
-    from vibctl import params, presets
+    from vibctl.plant import params, presets
 
     assert set(presets._OPTIONAL) == set(params._OPTIONAL)
 
@@ -108,7 +108,7 @@ def test_schema_page_is_generated_from_the_parameter_table():
 
 
 def test_user_scenario_equals_shipped_one_and_names_the_mill(mill_model, tmp_path):
-    from vibctl.scenarios import get_scenario, load_scenario
+    from vibctl.loop.scenarios import get_scenario, load_scenario
 
     p = tmp_path / "bite.json"
     p.write_text(json.dumps({"name": "my-bite", "t_start": 0.64, "duration": 2.0,
@@ -121,7 +121,7 @@ def test_user_scenario_equals_shipped_one_and_names_the_mill(mill_model, tmp_pat
 
 
 def test_threading_scenario_fills_the_mill_stand_by_stand(mill_model):
-    from vibctl.scenarios import Event, Scenario
+    from vibctl.loop.scenarios import Event, Scenario
 
     sc = Scenario("thread", "", t_start=0.0, duration=2.0, events=(
         Event("bite", 0.5, stand="F3"), Event("bite", 1.0, stand="F4"), Event("speed_change", 1.5, size=-0.1)))
@@ -224,7 +224,7 @@ def test_help_lists_names_defaults_and_examples(capsys):
 
 
 def _wobble_scenario(f_hz, amp, stand="F3"):
-    from vibctl.scenarios import Scenario
+    from vibctl.loop.scenarios import Scenario
 
     @dataclasses.dataclass(frozen=True)
     class Wobble(Scenario):
@@ -246,9 +246,9 @@ def test_closed_loop_bode_matches_the_nonlinear_plant(controller, f3_model):
     Measured ratios 0.9987-0.9999 (pi: the continuous model against the sampled simulation;
     lqr-drive: the discrete loop, 1e-6); 1 % allows for the simulator's RK4 substeps.
     """
-    from vibctl.analysis import closed_loop
+    from vibctl.analysis.closed_loop import closed_loop
     from vibctl.registry import make_controller
-    from vibctl.simulate import simulate
+    from vibctl.loop.simulate import simulate
 
     cl = closed_loop(f3_model, controller, inputs=["F3.rolling_force_dist"], outputs=["F3.shaft_torque"])
     assert cl.input_labels == ["F3:rolling_force_dist"] and cl.output_labels == ["F3:shaft_torque"]
@@ -277,7 +277,7 @@ def test_load_torque_disturbance_and_dc_gain(f3_model):
     shaft carries the whole extra torque in steady state (DC gain 1)."""
     import control
 
-    from vibctl.analysis import closed_loop
+    from vibctl.analysis.closed_loop import closed_loop
 
     cl = closed_loop(f3_model, "pi", inputs="F3.load_torque_dist", outputs=["F3.shaft_torque", "F3.omega_L"])
     g = control.dcgain(cl)
@@ -365,10 +365,10 @@ def test_a_folder_never_mixes_runs(tmp_path, capsys):
 def test_divergence_on_the_first_step_writes_files_with_a_status(f3_model, tmp_path):
     from vibctl.cli import _write_run
     from vibctl.registry import make_controller
-    from vibctl.report import write_report
-    from vibctl.scenarios import get_scenario
-    from vibctl.simulate import simulate
-    from vibctl.trim import trim
+    from vibctl.reports.comparison import write_report
+    from vibctl.loop.scenarios import get_scenario
+    from vibctl.loop.simulate import simulate
+    from vibctl.plant.trim import trim
 
     x0 = trim(f3_model).x.copy()
     x0[f3_model.index("F3.omega_M")] = 1e200  # overflows in the first step
@@ -382,8 +382,8 @@ def test_divergence_on_the_first_step_writes_files_with_a_status(f3_model, tmp_p
 
 
 @pytest.mark.parametrize("call, word", [
-    (lambda: __import__("vibctl.model", fromlist=["build_model"]).build_model("csp-f3"), "load_preset"),
-    (lambda: __import__("vibctl.params", fromlist=["StandParams"]).StandParams("F3", K="1e7"), "F3.K"),
+    (lambda: __import__("vibctl.plant.model", fromlist=["build_model"]).build_model("csp-f3"), "load_preset"),
+    (lambda: __import__("vibctl.plant.params", fromlist=["StandParams"]).StandParams("F3", K="1e7"), "F3.K"),
 ])
 def test_api_type_errors_name_what_is_expected(call, word):
     with pytest.raises(TypeError, match=word):
@@ -391,9 +391,9 @@ def test_api_type_errors_name_what_is_expected(call, word):
 
 
 def test_wrong_x0_and_scenario_types(f3_model):
-    from vibctl.controllers.base import SpeedPI
-    from vibctl.scenarios import get_scenario
-    from vibctl.simulate import simulate
+    from vibctl.controllers import SpeedPI
+    from vibctl.loop.scenarios import get_scenario
+    from vibctl.loop.simulate import simulate
 
     with pytest.raises(ParameterError, match=r"x0 has shape \(3,\); expected \(5,\)"):
         simulate(f3_model, get_scenario("steady"), SpeedPI(), x0=[1, 2, 3])
@@ -420,7 +420,7 @@ def test_ctrl_c_is_one_line_and_130(tmp_path):
 
 
 def test_unwritable_and_corrupt_cache(tmp_path):
-    code = ("import casadi as ca\nfrom vibctl.codegen import compiled\nx = ca.SX.sym('x')\n"
+    code = ("import casadi as ca\nfrom vibctl.native.build import compiled\nx = ca.SX.sym('x')\n"
             "g = compiled(ca.Function('cache_probe', [x], [x ** 3]))\nprint(float(g(2.0)), type(g).__name__)\n")
     blocker = tmp_path / "file"
     blocker.write_text("")
@@ -520,8 +520,8 @@ def test_progress_only_on_a_terminal():
 
 
 def test_simulate_rejects_a_controller_name(f3_model):
-    from vibctl.scenarios import get_scenario
-    from vibctl.simulate import simulate
+    from vibctl.loop.scenarios import get_scenario
+    from vibctl.loop.simulate import simulate
 
     with pytest.raises(TypeError, match="make_controller"):
         simulate(f3_model, get_scenario("steady"), "pi")
@@ -530,11 +530,11 @@ def test_simulate_rejects_a_controller_name(f3_model):
 def test_output_feedback_closed_loop_matches_the_design_tools(f3_model):
     """The lqr-drive+ekf loop from closed_loop against lqg_design.load_disturbance_gain (its own
     disturbance injection and frequency sweep of the same loop): equal to rounding (1e-9)."""
-    from vibctl.analysis import closed_loop
-    from vibctl.controllers.base import Context
+    from vibctl.analysis.closed_loop import closed_loop
+    from vibctl.loop.contracts import Context
     from vibctl.controllers.lqg_design import load_disturbance_gain, output_feedback_loop
     from vibctl.registry import make_controller
-    from vibctl.trim import trim
+    from vibctl.plant.trim import trim
 
     cl = closed_loop(f3_model, "lqr-drive+ekf", inputs=["F3.load_torque_dist"], outputs=["F3.shaft_torque"])
     f = np.array([8.0, 17.3, 30.0])

@@ -1,7 +1,7 @@
 import sys
 
 try:
-    from .cli import console_main
+    from vibctl.cli import console_main
 except KeyboardInterrupt:  # Ctrl-C while the command is still loading
     print("vibctl: interrupted", file=sys.stderr)
     sys.exit(130)

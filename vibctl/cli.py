@@ -71,9 +71,9 @@ _EPILOG = """examples:
 
 
 def _names_help():
-    from .presets import preset_names
-    from .registry import CONTROLLER_NAMES
-    from .scenarios import scenario_names
+    from vibctl.plant.presets import preset_names
+    from vibctl.registry import CONTROLLER_NAMES
+    from vibctl.loop.scenarios import scenario_names
 
     return (f"presets: {', '.join(preset_names())} or a preset file (.json/.toml); "
             f"scenarios: {', '.join(scenario_names())} or a scenario file; controllers: "
@@ -95,7 +95,7 @@ def _run_options(p, runs: str) -> None:
 
 
 def _parser():
-    from . import __version__
+    from vibctl import __version__
 
     ap = _Parser(prog="vibctl", description="vibration-suppression controllers for hot strip mills. "
                  + _names_help(), epilog=_EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -180,9 +180,9 @@ def _parser():
 
 
 def _model(preset: str, sets, strip_grade=None):
-    from .model import build_model
-    from .params import parse_overrides
-    from .presets import load_preset
+    from vibctl.plant.model import build_model
+    from vibctl.plant.params import parse_overrides
+    from vibctl.plant.presets import load_preset
 
     ov = parse_overrides(sets)
     if strip_grade is not None:
@@ -192,8 +192,8 @@ def _model(preset: str, sets, strip_grade=None):
 
 def _check_controller(spec: str, conditions: str) -> None:
     """A controller spec that can run under ``conditions`` (ParameterError otherwise)."""
-    from .params import ParameterError
-    from .registry import make_controller
+    from vibctl.plant.params import ParameterError
+    from vibctl.registry import make_controller
 
     ctrl, est = make_controller(spec)
     if conditions == "field" and est is None and not getattr(ctrl, "measurement_only", False):
@@ -204,9 +204,9 @@ def _check_controller(spec: str, conditions: str) -> None:
 
 def _field_kw(a) -> dict:
     """simulate() keywords of the field options, checked before any run (bad values: ParameterError)."""
-    from .faults import parse_faults
-    from .params import ParameterError, parse_overrides
-    from .sensors import sensor_model
+    from vibctl.loop.faults import parse_faults
+    from vibctl.plant.params import ParameterError, parse_overrides
+    from vibctl.loop.sensors import sensor_model
 
     def parsed(items, opt):
         try:
@@ -221,7 +221,7 @@ def _field_kw(a) -> dict:
 
 
 def _checked_model(a, fkw):
-    from .simulate import plant_model
+    from vibctl.loop.simulate import plant_model
 
     model = _model(a.preset, a.set, a.strip_grade)
     plant_model(model, fkw["plant_overrides"])  # a bad --plant-set fails before any run
@@ -229,9 +229,9 @@ def _checked_model(a, fkw):
 
 
 def _run(model, scenario, controller_name, duration, seed, dt, fkw=None, sets=()):
-    from .params import parse_overrides
-    from .registry import make_controller
-    from .simulate import simulate
+    from vibctl.plant.params import parse_overrides
+    from vibctl.registry import make_controller
+    from vibctl.loop.simulate import simulate
 
     ctrl, est = make_controller(controller_name)
     r = simulate(model, scenario, ctrl, estimator=est, dt=dt, duration=duration, seed=seed, **(fkw or {}))
@@ -241,15 +241,15 @@ def _run(model, scenario, controller_name, duration, seed, dt, fkw=None, sets=()
 
 def _scenario(name, model, a):
     """The scenario, checked with the run's arguments against the model before any work."""
-    from .scenarios import get_scenario
-    from .simulate import check_run_args
+    from vibctl.loop.scenarios import get_scenario
+    from vibctl.loop.simulate import check_run_args
 
     sc = get_scenario(name)
     check_run_args(model, sc, dt=a.dt, duration=a.duration, seed=a.seed, conditions=a.conditions)
     if getattr(a, "signals", None):  # patterns checked against the model's signal names before the run
         from types import SimpleNamespace
 
-        from .io import select_signals
+        from vibctl.io import select_signals
 
         names = [*model.output_names, *model.input_names, *(f"{s}.shaft_torque_est" for s in model.stands)]
         select_signals(SimpleNamespace(signals=dict.fromkeys(names)), a.signals)
@@ -257,13 +257,13 @@ def _scenario(name, model, a):
 
 
 def _write_run(result, out: Path, plots: bool = True, fmt: str = "csv", signals=None) -> dict:
-    from .io import save_figure, write_json, write_timeseries
-    from .metrics import compute_metrics
+    from vibctl.io import save_figure, write_json, write_timeseries
+    from vibctl.analysis.metrics import compute_metrics
 
     m = compute_metrics(result)
     write_timeseries(out, result, fmt, signals)
     if plots and result.t.size >= 2:
-        from .plotting import plot_result, plot_spectrum
+        from vibctl.reports.plots import plot_result, plot_spectrum
 
         save_figure(plot_result(result, signals=("shaft_torque", "omega_L", "omega_M", "motor_torque")),
                     out / "timeseries.png")
@@ -275,7 +275,7 @@ def _write_run(result, out: Path, plots: bool = True, fmt: str = "csv", signals=
 
 
 def cmd_simulate(a):
-    from .io import StagedOutput
+    from vibctl.io import StagedOutput
 
     _check_controller(a.controller, a.conditions)  # before any work
     fkw = _field_kw(a)
@@ -285,7 +285,7 @@ def cmd_simulate(a):
         r = _run(model, sc, a.controller, a.duration, a.seed, a.dt, fkw, a.set)
         m = _write_run(r, st.path, plots=not a.no_plots, fmt=a.format, signals=a.signals)
     if a.json:
-        from .io import to_jsonable
+        from vibctl.io import to_jsonable
 
         print(json.dumps(to_jsonable(m)))
     else:
@@ -294,9 +294,9 @@ def cmd_simulate(a):
 
 
 def cmd_compare(a):
-    from .io import StagedOutput, to_jsonable, write_json
-    from .progress import progress
-    from .registry import split_controller_list
+    from vibctl.io import StagedOutput, to_jsonable, write_json
+    from vibctl.progress import progress
+    from vibctl.registry import split_controller_list
 
     names = split_controller_list(a.controllers)
     if not names:
@@ -313,7 +313,7 @@ def cmd_compare(a):
             metrics[n] = _write_run(r, st.path / n, fmt=a.format, signals=a.signals)
             results[n] = r
         doc = {"preset": model.mill.name, "scenario": sc.name, "conditions": a.conditions, "controllers": metrics}
-        from .report import write_report
+        from vibctl.reports.comparison import write_report
 
         write_report(st.path, results, metrics)
         write_json(st.path / "metrics.json", doc)
@@ -325,9 +325,9 @@ def cmd_compare(a):
 
 
 def cmd_linearize(a):
-    from .io import to_jsonable
+    from vibctl.io import to_jsonable
 
-    from .analysis import linearize_document
+    from vibctl.analysis.closed_loop import linearize_document
 
     model = _model(a.preset, a.set, a.strip_grade)
     doc = linearize_document(model, a.scenario, a.controller, a.dt, at=a.at, conditions=a.conditions)
@@ -344,8 +344,8 @@ def cmd_linearize(a):
 
 
 def cmd_bench(a):
-    from .benchmarks import run_benchmarks
-    from .io import StagedOutput, to_jsonable
+    from vibctl.bench import run_benchmarks
+    from vibctl.io import StagedOutput, to_jsonable
 
     with StagedOutput(a.out) as st:
         doc = run_benchmarks(st.path, quick=a.quick, quiet=a.quiet)
@@ -354,7 +354,7 @@ def cmd_bench(a):
 
 
 def cmd_preset(a):
-    from .presets import preset_document, preset_names
+    from vibctl.plant.presets import preset_document, preset_names
 
     if a.action == "list" or not a.name:
         print("\n".join(preset_names()))
@@ -365,7 +365,7 @@ def cmd_preset(a):
 
 
 def cmd_controllers(a):
-    from .registry import CONTROLLER_NAMES, controller_settings
+    from vibctl.registry import CONTROLLER_NAMES, controller_settings
 
     if not a.name:
         print("\n".join(CONTROLLER_NAMES))
@@ -373,7 +373,7 @@ def cmd_controllers(a):
     name = a.name.partition(":")[0]
     st = controller_settings(name)
     if a.json:
-        from .io import to_jsonable
+        from vibctl.io import to_jsonable
 
         print(json.dumps(to_jsonable({"controller": name, "settings": st}), default=repr))
     else:
@@ -383,13 +383,13 @@ def cmd_controllers(a):
 
 
 def cmd_export(a):
-    from .export import check_export, export_controller
-    from .export.writer import check_out_dir, validate_request
-    from .io import to_jsonable
-    from .scenarios import get_scenario
+    from vibctl.export import check_export, export_controller
+    from vibctl.export.writer import check_out_dir, validate_request
+    from vibctl.io import to_jsonable
+    from vibctl.loop.scenarios import get_scenario
 
-    from .params import ParameterError, parse_overrides
-    from .simulate import plant_model
+    from vibctl.plant.params import ParameterError, parse_overrides
+    from vibctl.loop.simulate import plant_model
 
     validate_request(a.controller, a.conditions)
     get_scenario(a.scenario)
@@ -425,14 +425,14 @@ def cmd_export(a):
 
 
 def cmd_sweep(a):
-    from .study import sweep_command
+    from vibctl.studies.sweep import sweep_command
 
     return sweep_command(a)
 
 
 def main(argv=None) -> int:
-    from .params import ParameterError
-    from .trim import TrimError
+    from vibctl.plant.params import ParameterError
+    from vibctl.plant.trim import TrimError
 
     try:
         a = _parser().parse_args(argv)

@@ -63,7 +63,7 @@ def select_signals(result, patterns=None) -> list[str]:
     """Signal names of ``result`` matching any of the glob ``patterns`` (default: every signal).
 
     Examples: ``["F3.*"]``, ``["*.shaft_torque", "*.tension"]``.  A pattern that
-    matches nothing raises :class:`~vibctl.params.ParameterError` listing the signals.
+    matches nothing raises :class:`~vibctl.plant.params.ParameterError` listing the signals.
     """
     import fnmatch
 
@@ -76,7 +76,7 @@ def select_signals(result, patterns=None) -> list[str]:
     for pat in patterns:
         hit = fnmatch.filter(names, pat.strip())
         if not hit:
-            from .params import ParameterError
+            from vibctl.plant.params import ParameterError
 
             raise ParameterError(f"--signals {pat!r} matches no signal; valid: {', '.join(names)}")
         keep.update(hit)
@@ -115,7 +115,7 @@ def write_timeseries_parquet(path, result, signals=None) -> None:
 def write_timeseries(folder, result, format: str = "csv", signals=None) -> Path:
     """Write ``folder/timeseries.csv`` or ``folder/timeseries.parquet``; returns the path."""
     if format not in TIMESERIES_FORMATS:
-        from .params import ParameterError
+        from vibctl.plant.params import ParameterError
 
         raise ParameterError(f"--format {format!r}; valid: {', '.join(TIMESERIES_FORMATS)}")
     path = Path(folder) / f"timeseries.{format}"

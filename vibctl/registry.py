@@ -7,7 +7,7 @@ feedback on the EKF's estimate (e.g. ``lqr-drive+ekf``).
 Settings follow the name as ``NAME:KEY=VALUE,...`` (the same string on the command
 line and in the API): a key is a keyword of the controller class (see its
 docstring), ``weights.FIELD`` / ``limits.FIELD`` for the structured ones and
-``ekf.FIELD`` (an :class:`~vibctl.estimation.EKFTuning` field) for the estimator of a
+``ekf.FIELD`` (an :class:`~vibctl.estimation.ekf.EKFTuning` field) for the estimator of a
 ``+ekf`` variant.  Values are numbers, ``true``/``false`` (or ``1``/``0``), ``none``,
 words, or ``;``-separated lists (``stands=F2;F3``).
 
@@ -21,7 +21,7 @@ import dataclasses
 import inspect
 import re
 
-from .params import ParameterError
+from vibctl.plant.params import ParameterError
 
 __all__ = ["CONTROLLER_NAMES", "make_controller", "controller_names", "parse_controller_spec",
            "controller_settings", "controller_class", "split_controller_list"]
@@ -115,7 +115,7 @@ def _ekf_gain(base: str) -> float:
     return LQG_LOAD_RW_GAIN if base in ("lqr-drive", "lqr-combined") else EKF_LOAD_RW_GAIN
 
 
-_CLASSES = {"none": ("base", "NoControl"), "pi": ("base", "SpeedPI"), "lqr-drive": ("lqr", "LQRDrive"),
+_CLASSES = {"none": ("baseline", "NoControl"), "pi": ("baseline", "SpeedPI"), "lqr-drive": ("lqr", "LQRDrive"),
             "lqr-tension": ("lqr", "LQRTension"), "lqr-combined": ("lqr", "LQRCombined"),
             "nmpc-drive": ("nmpc", "NMPCDrive"), "nmpc-tension": ("nmpc", "NMPCTension")}
 _SEQUENCE_KEYS = {"stands", "lines", "inputs", "hold"}  # always lists, even with one item
@@ -151,12 +151,12 @@ def _keywords(cls) -> dict[str, object]:
 def _nested(base: str) -> dict[str, tuple[str, ...]]:
     """Structured settings: ``PARENT -> valid FIELD names`` (``weights.shaft_torque``)."""
     if base.startswith("lqr-"):
-        from .controllers import lqr
+        from vibctl.controllers import lqr
 
         lim = [p for p in inspect.signature(lqr.input_limits).parameters if p not in ("model", "tr", "inputs")]
         return {"weights": tuple(f.name for f in dataclasses.fields(lqr.LQRWeights)), "limits": tuple(lim)}
     if base.startswith("nmpc-"):
-        from .controllers import nmpc
+        from vibctl.controllers import nmpc
 
         w = nmpc.DRIVE_WEIGHTS if base == "nmpc-drive" else nmpc.TENSION_WEIGHTS
         return {"weights": tuple(w)}
@@ -191,15 +191,15 @@ def controller_settings(name: str) -> dict[str, object]:
     for k, v in kw.items():
         if k in nested:
             if base.startswith("lqr-") and k == "weights":
-                from .controllers.lqr import LQRWeights
+                from vibctl.controllers.lqr import LQRWeights
 
                 defaults = dataclasses.asdict(LQRWeights())
             elif k == "limits":
-                from .controllers.lqr import input_limits
+                from vibctl.controllers.lqr import input_limits
 
                 defaults = {p.name: p.default for p in inspect.signature(input_limits).parameters.values()}
             else:
-                from .controllers import nmpc
+                from vibctl.controllers import nmpc
 
                 defaults = nmpc.DRIVE_WEIGHTS if base == "nmpc-drive" else nmpc.TENSION_WEIGHTS
             for f in nested[k]:
@@ -217,7 +217,7 @@ def controller_settings(name: str) -> dict[str, object]:
                     out[k] = v
         if base == "nmpc-tension":
             out.update(NMPC_TENSION_EKF_OPTIONS)
-        from .estimation import EKFTuning
+        from vibctl.estimation.ekf import EKFTuning
 
         for f in dataclasses.fields(EKFTuning):
             out[f"ekf.{f.name}"] = _ekf_gain(base) if f.name == "load_rw_gain" else f.default
@@ -323,11 +323,11 @@ def _build(name: str, settings: dict):
     ekf = groups.pop("ekf", {})
     for parent, fields in groups.items():
         if parent == "weights" and base.startswith("lqr-"):
-            from .controllers.lqr import LQRWeights
+            from vibctl.controllers.lqr import LQRWeights
 
             kw["weights"] = LQRWeights(**fields)
         elif parent == "weights":
-            from .controllers import nmpc
+            from vibctl.controllers import nmpc
 
             table = nmpc.DRIVE_WEIGHTS if base == "nmpc-drive" else nmpc.TENSION_WEIGHTS
             # one number: the weight at the default scale; two (w;scale): both
@@ -341,7 +341,7 @@ def _build(name: str, settings: dict):
         raise ParameterError(f"controller {name}: {e}") from None
     estimator = None
     if est == "ekf":
-        from .estimation import EKFTuning, MillEKF
+        from vibctl.estimation.ekf import EKFTuning, MillEKF
 
         try:
             estimator = MillEKF(tuning=EKFTuning(**{"load_rw_gain": _ekf_gain(base), **ekf}))
@@ -372,7 +372,7 @@ def make_controller(spec: str):
     >>> make_controller("lqr-drive:qq=1")  # doctest: +ELLIPSIS
     Traceback (most recent call last):
     ...
-    vibctl.params.ParameterError: controller lqr-drive: unknown setting 'qq'; valid: stands, q, weights.shaft_torque, ...
+    vibctl.plant.params.ParameterError: controller lqr-drive: unknown setting 'qq'; valid: stands, q, weights.shaft_torque, ...
     """
     name, settings = parse_controller_spec(spec)
     ctrl, estimator = _build(name, settings)

@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import shlex
 
-from .params import ParameterError
+from vibctl.plant.params import ParameterError
 
 __all__ = ["assert_damping", "assert_reduction", "TORSIONAL_BAND_HZ"]
 
@@ -37,7 +37,7 @@ def _sets(items: dict | None, flag: str) -> str:
 
 def _controller(controller):
     """(controller, estimator, name) from a name / ``NAME:KEY=VALUE`` spec, an object, or a pair."""
-    from .registry import make_controller
+    from vibctl.registry import make_controller
 
     if isinstance(controller, str):
         c, e = make_controller(controller)
@@ -52,9 +52,9 @@ def _controller(controller):
 
 
 def _model_and_preset(preset_or_model, overrides):
-    from .model import MillModel, build_model
-    from .params import apply_overrides
-    from .presets import load_preset
+    from vibctl.plant.model import MillModel, build_model
+    from vibctl.plant.params import apply_overrides
+    from vibctl.plant.presets import load_preset
 
     if isinstance(preset_or_model, MillModel):
         mill = apply_overrides(preset_or_model.mill, overrides) if overrides else preset_or_model.mill
@@ -70,14 +70,14 @@ def assert_damping(preset_or_model, controller, zeta_min: float, *, stand: str =
 
     Parameters
     ----------
-    preset_or_model : preset name (or path) or a :class:`~vibctl.model.MillModel`.
+    preset_or_model : preset name (or path) or a :class:`~vibctl.plant.model.MillModel`.
     controller : ``none``, ``pi``, an LQR name (``lqr-drive``, ``lqr-tension``, ``lqr-combined``, with
         ``+ekf`` and ``NAME:KEY=VALUE`` settings), an LQR controller object, or ``(controller, estimator)``.
     zeta_min : the required damping ratio, in (0, 1).
     stand : the stand whose torsional mode is checked.
     overrides : dict ``NAME -> value`` applied to the model (as ``--set``).
     conditions : ``"ideal"`` or ``"field"``. A spec string is analysed as ``vibctl linearize
-        --controller SPEC --conditions C`` does (:func:`vibctl.analysis.linearize_document`): an
+        --controller SPEC --conditions C`` does (:func:`vibctl.analysis.closed_loop.linearize_document`): an
         ``lqr-*+ekf`` design as its output-feedback loop (estimator, feedforward and, under
         ``field``, one sample each of measurement and computation delay), and the torsional mode
         is the one that document marks. A controller object is analysed as its state-feedback
@@ -108,7 +108,7 @@ def assert_damping(preset_or_model, controller, zeta_min: float, *, stand: str =
     if stand not in model.stands:
         raise ParameterError(f"stand={stand!r}; valid: {', '.join(model.stands)}")
     if isinstance(controller, str):
-        from .analysis import linearize_document
+        from vibctl.analysis.closed_loop import linearize_document
 
         name = controller
         doc = linearize_document(model, "steady", controller, dt, conditions=conditions)
@@ -134,10 +134,10 @@ def assert_damping(preset_or_model, controller, zeta_min: float, *, stand: str =
 
 def _object_damping(model, controller, stand, dt):
     """(zeta, freq_hz, name) of ``stand``'s torsional mode for a controller object (state feedback)."""
-    from .controllers.base import Context
-    from .linearize import linearize, modes
-    from .scenarios import get_scenario
-    from .trim import trim
+    from vibctl.loop.contracts import Context
+    from vibctl.plant.linearize import linearize, modes
+    from vibctl.loop.scenarios import get_scenario
+    from vibctl.plant.trim import trim
 
     ctrl, _, name = _controller(controller)
     tr = trim(model, get_scenario("steady").initial_schedule(model))
@@ -152,7 +152,7 @@ def _object_damping(model, controller, stand, dt):
             raise ParameterError(f"controller {name}: no linear closed loop to analyse; assert_damping takes "
                                  "none, pi and the LQR designs")
     else:
-        from .controllers.lqr import closed_loop_modes
+        from vibctl.controllers.lqr import closed_loop_modes
 
         ctrl.reset(Context(model=model, trim=tr, dt=dt))
         ms = closed_loop_modes(ctrl, model, tr, dt, band_hz=TORSIONAL_BAND_HZ)
@@ -203,11 +203,11 @@ def assert_reduction(preset: str, scenario: str, controller, *, max_ratio: float
     >>> bool(r["ratio"] < 0.6)
     True
     """
-    from .metrics import compute_metrics
-    from .model import build_model
-    from .presets import load_preset
-    from .scenarios import get_scenario
-    from .simulate import simulate
+    from vibctl.analysis.metrics import compute_metrics
+    from vibctl.plant.model import build_model
+    from vibctl.plant.presets import load_preset
+    from vibctl.loop.scenarios import get_scenario
+    from vibctl.loop.simulate import simulate
 
     if not (isinstance(max_ratio, (int, float)) and max_ratio > 0):
         raise ParameterError(f"max_ratio={max_ratio!r} must be > 0")

@@ -1,4 +1,9 @@
-"""Damping controllers behind one small interface (:class:`~vibctl.controllers.base.Controller`)."""
-from .base import Context, Controller, NoControl, Observation, SpeedPI
+"""Damping controllers behind the loop's small interface (:class:`~vibctl.loop.contracts.Controller`).
 
-__all__ = ["Context", "Controller", "Observation", "NoControl", "SpeedPI"]
+The baselines (:mod:`~vibctl.controllers.baseline`), the gain-scheduled LQRs
+(:mod:`~vibctl.controllers.lqr`, designed in :mod:`~vibctl.controllers.lqr_design` and
+:mod:`~vibctl.controllers.lqg_design`) and the real-time NMPCs (:mod:`vibctl.controllers.nmpc`).
+"""
+from vibctl.controllers.baseline import NoControl, SpeedPI
+
+__all__ = ["NoControl", "SpeedPI"]

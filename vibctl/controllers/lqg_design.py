@@ -2,10 +2,10 @@
 
 An output-feedback design is the LQR of :mod:`vibctl.controllers.lqr_design`
 (gain and first-order input filter on the delay-augmented design model) plus
-the Kalman estimator of :mod:`vibctl.estimation` (the EKF's augmented model
+the Kalman estimator of :mod:`vibctl.estimation.ekf` (the EKF's augmented model
 ``z = [x; d]`` with one load-torque disturbance per stand), closed through the
 delays a drive has: ``D`` samples of measurement delay (the estimator runs at
-the readings' time and predicts forward, :class:`~vibctl.estimation.MillEKF`)
+the readings' time and predicts forward, :class:`~vibctl.estimation.ekf.MillEKF`)
 and one sample of computation delay (the command computed at sample ``k`` is
 applied over sample ``k+1``: the input filter's state, so the gain was
 designed for it).
@@ -27,9 +27,9 @@ designed for it).
 
 Examples
 --------
->>> from vibctl.presets import load_preset
->>> from vibctl.model import build_model
->>> from vibctl.trim import trim
+>>> from vibctl.plant.presets import load_preset
+>>> from vibctl.plant.model import build_model
+>>> from vibctl.plant.trim import trim
 >>> from vibctl.controllers.lqr_design import design_drive
 >>> m = build_model(load_preset("csp-f3")); tr = trim(m)
 >>> d = design_drive(m, tr, input_filter_hz=50.0)
@@ -46,9 +46,9 @@ import numpy as np
 import scipy.linalg
 import scipy.signal
 
-from ..params import ParameterError
-from ..linearize import Mode
-from .lqr_design import LQRDesign, _active_states, _zoh
+from vibctl.plant.params import ParameterError
+from vibctl.plant.linearize import Mode
+from vibctl.controllers.lqr_design import LQRDesign, _active_states, _zoh
 
 __all__ = ["KalmanDesign", "kalman_design", "OutputFeedbackLoop", "output_feedback_loop",
            "output_feedback_modes", "input_noise_rms", "load_disturbance_gain", "OutputFeedbackTuning",
@@ -78,15 +78,15 @@ class KalmanDesign:
 
 def kalman_design(model, tr, dt: float = 1e-3, tuning=None, sensors=None, y_names=None,
                   states=None) -> KalmanDesign:
-    """Steady-state Kalman gain of :class:`~vibctl.estimation.MillEKF` linearized at ``tr``.
+    """Steady-state Kalman gain of :class:`~vibctl.estimation.ekf.MillEKF` linearized at ``tr``.
 
     Parameters
     ----------
     model, tr : plant and operating point.
     dt : sample time in s.
-    tuning : :class:`~vibctl.estimation.EKFTuning` (default tuning).
-    sensors : :class:`~vibctl.simulate.SensorModel` (default sensors).
-    y_names : readings (default :func:`vibctl.simulate.measurement_names`).
+    tuning : :class:`~vibctl.estimation.ekf.EKFTuning` (default tuning).
+    sensors : :class:`~vibctl.loop.simulate.SensorModel` (default sensors).
+    y_names : readings (default :func:`vibctl.loop.simulate.measurement_names`).
     states : indices of the plant states in the design (default: the states active under
         ``tr.p``; a gap without strip is decoupled and left out, with its readings).
 
@@ -96,17 +96,17 @@ def kalman_design(model, tr, dt: float = 1e-3, tuning=None, sensors=None, y_name
 
     Examples
     --------
-    >>> from vibctl.presets import load_preset
-    >>> from vibctl.model import build_model
-    >>> from vibctl.trim import trim
+    >>> from vibctl.plant.presets import load_preset
+    >>> from vibctl.plant.model import build_model
+    >>> from vibctl.plant.trim import trim
     >>> m = build_model(load_preset("csp-f3")); tr = trim(m)
     >>> kd = kalman_design(m, tr)
     >>> bool(np.all(np.abs(np.linalg.eigvals(kd.Phi - kd.Phi @ kd.L @ kd.H)) < 1))
     True
     """
-    from ..estimation import EKFTuning, _disturbance_matrix, measurement_noise, process_noise
-    from ..linearize import linearize
-    from ..sensors import measurement_names
+    from vibctl.estimation.ekf import EKFTuning, _disturbance_matrix, measurement_noise, process_noise
+    from vibctl.plant.linearize import linearize
+    from vibctl.loop.sensors import measurement_names
 
     tuning = tuning or EKFTuning()
     y_names = tuple(measurement_names(model) if y_names is None else y_names)
@@ -183,7 +183,7 @@ def output_feedback_loop(model, d: LQRDesign, kalman: KalmanDesign | None = None
     meas_delay_steps : ``D``, integer in [0, 10].
     comp_delay_steps : 0 or 1.
     feedforward_lead : the controller's ``feedforward_lead``.
-    plant : a :class:`~vibctl.linearize.Linearization` of the *plant* (model mismatch);
+    plant : a :class:`~vibctl.plant.linearize.Linearization` of the *plant* (model mismatch);
         default the design's own.
 
     Returns
@@ -335,7 +335,7 @@ def output_feedback_loop(model, d: LQRDesign, kalman: KalmanDesign | None = None
 
 
 def _default_sensors():
-    from ..sensors import SensorModel
+    from vibctl.loop.sensors import SensorModel
 
     return SensorModel()
 
@@ -506,11 +506,11 @@ def tune_output_feedback(model, tr, noise_trim=None, noise_limit_Nm: float = 40e
 
     Raises
     ------
-    vibctl.params.ParameterError
+    vibctl.plant.params.ParameterError
         If no candidate meets the noise limit and the damping.
     """
-    from ..estimation import EKFTuning
-    from .lqr_design import design_drive, min_damping_cl, tooth_lines
+    from vibctl.estimation.ekf import EKFTuning
+    from vibctl.controllers.lqr_design import design_drive, min_damping_cl, tooth_lines
 
     noise_trim = tr if noise_trim is None else noise_trim
     table = []

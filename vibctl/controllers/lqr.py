@@ -34,9 +34,9 @@ The design functions (:func:`~vibctl.controllers.lqr_design.dlqr`,
 
 Examples
 --------
->>> from vibctl.presets import load_preset
->>> from vibctl.model import build_model
->>> from vibctl.trim import trim
+>>> from vibctl.plant.presets import load_preset
+>>> from vibctl.plant.model import build_model
+>>> from vibctl.plant.trim import trim
 >>> m = build_model(load_preset("csp-f3")); tr = trim(m)
 >>> ms = closed_loop_modes(LQRDrive(), m, tr, 1e-3, band_hz=(5, 60))
 >>> bool(max(ms, key=lambda x: x.twist_participation["F3"]).zeta > 0.5)
@@ -50,11 +50,11 @@ import weakref
 
 import numpy as np
 
-from ..params import ParameterError
-from ..trim import Trim, TrimError, trim as solve_trim
-from . import lqr_design
-from .lqr_design import *  # noqa: F401,F403  (the design functions, re-exported)
-from .lqr_design import (FEEDFORWARD_MODES, LQRDesign, LQRWeights, design_combined, design_drive,
+from vibctl.plant.params import ParameterError
+from vibctl.plant.trim import Trim, TrimError, trim as solve_trim
+from vibctl.controllers import lqr_design
+from vibctl.controllers.lqr_design import *  # noqa: F401,F403  (the design functions, re-exported)
+from vibctl.controllers.lqr_design import (FEEDFORWARD_MODES, LQRDesign, LQRWeights, design_combined, design_drive,
                          design_tension, front_tension_offset)
 
 __all__ = list(lqr_design.__all__) + ["LQRDrive", "LQRTension", "LQRCombined", "TrueDisturbance"]
@@ -351,10 +351,10 @@ def _documented(summary: str, extra: str = "", examples: str = ""):
 """, """
     Examples
     --------
-    >>> from vibctl.presets import load_preset
-    >>> from vibctl.model import build_model
-    >>> from vibctl.scenarios import get_scenario
-    >>> from vibctl.simulate import simulate
+    >>> from vibctl.plant.presets import load_preset
+    >>> from vibctl.plant.model import build_model
+    >>> from vibctl.loop.scenarios import get_scenario
+    >>> from vibctl.loop.simulate import simulate
     >>> r = simulate(build_model(load_preset("csp-f3")), get_scenario("impact"), LQRDrive(), duration=0.5)
     >>> r.status
     'ok'

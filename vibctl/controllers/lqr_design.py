@@ -1,7 +1,7 @@
 """Discrete-time LQR design functions for torsional damping (systems in, gains out).
 
 This module owns the *design*: from a model and an operating point (a
-:class:`~vibctl.trim.Trim`) to a gain, python-control style, and the analysis
+:class:`~vibctl.plant.trim.Trim`) to a gain, python-control style, and the analysis
 of the resulting linear closed loop.  It holds no run-time state; the
 controller classes that run these designs in the loop (reference, saturation,
 anti-windup, gain scheduling) live in :mod:`vibctl.controllers.lqr`.
@@ -31,9 +31,9 @@ has no steady trim.
 
 Examples
 --------
->>> from vibctl.presets import load_preset
->>> from vibctl.model import build_model
->>> from vibctl.trim import trim
+>>> from vibctl.plant.presets import load_preset
+>>> from vibctl.plant.model import build_model
+>>> from vibctl.plant.trim import trim
 >>> m = build_model(load_preset("csp-f3")); tr = trim(m)
 >>> d = design_drive(m, tr, dt=1e-3)
 >>> f3 = torsional_mode_cl(d, "F3")
@@ -49,9 +49,9 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.linalg
 
-from ..linearize import Linearization, Mode, linearize, modes, torsional_mode
-from ..params import ParameterError
-from ..trim import Trim, TrimError
+from vibctl.plant.linearize import Linearization, Mode, linearize, modes, torsional_mode
+from vibctl.plant.params import ParameterError
+from vibctl.plant.trim import Trim, TrimError
 
 __all__ = [
     "dlqr",
@@ -433,7 +433,7 @@ def design_lqr(model, tr: Trim, inputs, dt: float = 1e-3, weights: LQRWeights | 
 
     Parameters
     ----------
-    model : :class:`vibctl.model.MillModel`.
+    model : :class:`vibctl.plant.model.MillModel`.
     tr : trim (operating point); its schedule decides which gaps hold strip.
     inputs : input names (e.g. :func:`drive_inputs`, :func:`tension_inputs`).
     dt : sample time in s, in [1e-4, 0.05].
@@ -479,14 +479,14 @@ def design_lqr(model, tr: Trim, inputs, dt: float = 1e-3, weights: LQRWeights | 
 
     Raises
     ------
-    vibctl.trim.TrimError
+    vibctl.plant.trim.TrimError
         If the Riccati equation has no stabilising solution at this operating point.
 
     Examples
     --------
-    >>> from vibctl.presets import load_preset
-    >>> from vibctl.model import build_model
-    >>> from vibctl.trim import trim
+    >>> from vibctl.plant.presets import load_preset
+    >>> from vibctl.plant.model import build_model
+    >>> from vibctl.plant.trim import trim
     >>> m = build_model(load_preset("csp-f3")); tr = trim(m)
     >>> d = design_lqr(m, tr, drive_inputs(m), dt=1e-3)
     >>> d.K.shape   # 5 plant states, 1 shaft-torque filter, 1 input integral
@@ -911,14 +911,14 @@ def closed_loop_modes(controller_or_gain, model, tr: Trim, dt: float = 1e-3, ban
 
     Returns
     -------
-    list of :class:`vibctl.linearize.Mode`, sorted by frequency (controller
+    list of :class:`vibctl.plant.linearize.Mode`, sorted by frequency (controller
     states are named ``ctrl.*``).
 
     Examples
     --------
-    >>> from vibctl.presets import load_preset
-    >>> from vibctl.model import build_model
-    >>> from vibctl.trim import trim
+    >>> from vibctl.plant.presets import load_preset
+    >>> from vibctl.plant.model import build_model
+    >>> from vibctl.plant.trim import trim
     >>> m = build_model(load_preset("csp-f3")); tr = trim(m)
     >>> ms = closed_loop_modes(design_drive(m, tr), m, tr, 1e-3, band_hz=(5, 60))
     >>> bool(max(ms, key=lambda x: x.twist_participation["F3"]).zeta > 0.5)
@@ -1157,9 +1157,9 @@ def tune_for_damping(model, tr: Trim, zeta_target: float = 0.5, design=design_dr
 
     Examples
     --------
-    >>> from vibctl.presets import load_preset
-    >>> from vibctl.model import build_model
-    >>> from vibctl.trim import trim
+    >>> from vibctl.plant.presets import load_preset
+    >>> from vibctl.plant.model import build_model
+    >>> from vibctl.plant.trim import trim
     >>> m = build_model(load_preset("csp-f3")); tr = trim(m)
     >>> res = tune_for_damping(m, tr, 0.5)
     >>> res.reached, round(res.zeta, 2)

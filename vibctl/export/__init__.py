@@ -6,11 +6,11 @@
 * :func:`check_export` compiles it warning-free and runs it in the closed loop on the
   nonlinear plant with the Python design in shadow -> ``DIR/check.json``;
 * :func:`load` returns the compiled C as a controller object for
-  :func:`vibctl.simulate.simulate`.
+  :func:`vibctl.loop.simulate.simulate`.
 """
-from .check import ShadowPair, check_export
-from .runtime import ExportedController, ExportError, compile_check, load
-from .writer import EXPORTABLE, export_controller
+from vibctl.export.check import ShadowPair, check_export
+from vibctl.export.runtime import ExportedController, ExportError, compile_check, load
+from vibctl.export.writer import EXPORTABLE, export_controller
 
 __all__ = ["EXPORTABLE", "export_controller", "check_export", "load", "ExportedController", "ExportError",
            "ShadowPair", "compile_check"]

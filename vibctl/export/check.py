@@ -1,7 +1,7 @@
 """The export check: the compiled C in the closed loop, the Python design in shadow.
 
 :func:`check_export` compiles the folder warning-free, then runs
-:func:`vibctl.simulate.simulate` on the nonlinear plant with the C controller
+:func:`vibctl.loop.simulate.simulate` on the nonlinear plant with the C controller
 applying its commands and the Python controller (and its EKF) fed the same
 readings, schedule and applied commands at every sample, so the two cannot drift
 apart through different histories; a second run with the C controller alone in the
@@ -21,13 +21,13 @@ from pathlib import Path
 
 import numpy as np
 
-from ..controllers.base import Observation
-from ..registry import make_controller
-from ..scenarios import get_scenario
-from ..simulate import measurement_names, simulate
-from ..controllers.nmpc.rti import CONDENSED_QP, IPM_QP, NO_QP
-from .nmpc import SameQPReference
-from .runtime import CFLAGS, compile_check, load
+from vibctl.loop.contracts import Observation
+from vibctl.registry import make_controller
+from vibctl.loop.scenarios import get_scenario
+from vibctl.loop.simulate import measurement_names, simulate
+from vibctl.controllers.nmpc.rti import CONDENSED_QP, IPM_QP, NO_QP
+from vibctl.export.nmpc import SameQPReference
+from vibctl.export.runtime import CFLAGS, compile_check, load
 
 __all__ = ["ShadowPair", "check_export", "TOLERANCE_OF_LIMIT"]
 
@@ -134,9 +134,9 @@ def check_export(folder, model, *, scenario: str = "tail-out", seed: int = 0, du
         functions evaluated by CasADi's virtual machine instead of compiled code, and report how
         far rounding alone moves the command (``rounding_floor_Nm``).
     plant_overrides : ``NAME -> value`` (names as for ``--set``): the simulated plant differs from
-        the design model ``model`` (model mismatch, :func:`vibctl.simulate.simulate`); default none.
+        the design model ``model`` (model mismatch, :func:`vibctl.loop.simulate.simulate`); default none.
     tuned_timing : also time the C compiled for this CPU (the flags of vibctl's own native code,
-        :func:`vibctl.codegen.native_flags`: ``-O3 -march=native``): ``c_step_us_*_cpu_tuned``.
+        :func:`vibctl.native.build.native_flags`: ``-O3 -march=native``): ``c_step_us_*_cpu_tuned``.
         The headline step times are those of the portable ``-O1`` build the agreement is checked on.
         Default: for an NMPC export (its build at -O3 takes about 40 s on csp-f2-f4).
 
@@ -180,7 +180,7 @@ def check_export(folder, model, *, scenario: str = "tail-out", seed: int = 0, du
     ns = _skip_first(c_alone.step_ns)
     tuned = None
     if tuned_timing or (tuned_timing is None and c.meta.get("nmpc")):
-        from ..codegen import native_flags
+        from vibctl.native.build import native_flags
 
         tuned = load(folder, native_flags())
         simulate(model, get_scenario(scenario), tuned, dt=c.meta["dt"], seed=seed, duration=duration, **kw)

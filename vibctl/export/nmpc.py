@@ -25,9 +25,9 @@ import math
 import casadi as ca
 import numpy as np
 
-from ..controllers.nmpc.rti import CONDENSED_QP, IPM_QP, NO_QP
-from ..params import ParameterError
-from .cgen import reset_and_schedule_c
+from vibctl.controllers.nmpc.rti import CONDENSED_QP, IPM_QP, NO_QP
+from vibctl.plant.params import ParameterError
+from vibctl.export.c_text import reset_and_schedule_c
 
 __all__ = ["NMPCDesign", "nmpc_design", "nmpc_functions", "restart_trims", "QP_NAME", "NMPC_RUNTIME"]
 
@@ -62,7 +62,7 @@ def nmpc_design(model, ctrl, ctx, with_estimator: bool = True) -> NMPCDesign:
         ``split=False``, ``fast_path=False``, a ``time_budget``, ``qp_solver`` other than
         HPIPM, the interior point, the condensed QP, qrqp or none).
     """
-    from ..controllers.nmpc import NMPCDrive, tooth_line_frequencies
+    from vibctl.controllers.nmpc import NMPCDrive, tooth_line_frequencies
 
     if not isinstance(ctrl, NMPCDrive):
         raise ParameterError(f"controller {ctrl.name!r} is not nmpc-drive")
@@ -132,7 +132,7 @@ def guess_function(ocp, name: str) -> ca.Function:
     row that holds at the QP step (the smaller gap to its bound); no hard row.  (After the fast
     path the guess is the fast feedback's own output.)
     """
-    from ..controllers.nmpc.rti import SLACK_ACTIVE
+    from vibctl.controllers.nmpc.rti import SLACK_ACTIVE
 
     N, nzh, nw, nu, nz = ocp.N, ocp.nzh, ocp.nw, ocp.pm.nu, ocp.pm.nz
     ns, nhf, nh, ng = ocp.nv - nu, ocp.hard_fix.size, ocp.hard.size, ocp.ng
@@ -182,7 +182,7 @@ def riccati_stage_function(ocp, name: str) -> ca.Function:
     weight for the last stage).  The same stage function on the same inputs as the full sweep:
     the blocks are those of ``ocp.riccati``, exactly.
     """
-    from ..controllers.nmpc.qp import SCALAR_MAX, riccati_stage
+    from vibctl.controllers.nmpc.qp import SCALAR_MAX, riccati_stage
 
     back, sp_P, sp_p = riccati_stage(ocp)
     nzh = ocp.nzh
@@ -206,7 +206,7 @@ def c_qp_solver(ctrl) -> str:
 
 def nmpc_functions(design: NMPCDesign, cname: str) -> list:
     """The CasADi functions of the generated NMPC, named ``cname_*`` (see the module docstring)."""
-    from ..controllers.nmpc.qp import conic_feedback
+    from vibctl.controllers.nmpc.qp import conic_feedback
 
     ocp, ctrl = design.ocp, design.ctrl
     fs = [_named(getattr(ocp, n), f"{cname}_{n}") for n in ("prep_qp", "fast_feedback", "rollout", "F")]
@@ -230,10 +230,10 @@ def restart_trims(model, scenario: str, dt: float, conditions: str, ctx) -> list
     """``(flags, trim_x)`` per strip-presence configuration of the pass and the preset's standard
     passes, the pass's initial one first: the estimator's restart points (``MillEKF._restart``
     solves the trim of the schedule it is told; the export solves it ahead, per configuration)."""
-    from ..controllers.lqr import _flag_indices
-    from ..scenarios import get_scenario
-    from ..trim import TrimError, trim as solve_trim
-    from .tables import STANDARD_PASSES
+    from vibctl.controllers.lqr import _flag_indices
+    from vibctl.loop.scenarios import get_scenario
+    from vibctl.plant.trim import TrimError, trim as solve_trim
+    from vibctl.export.tables import STANDARD_PASSES
 
     fi = _flag_indices(model)
     out, seen = [], set()
@@ -692,17 +692,17 @@ def _sizes(design, model) -> dict:
 def export_nmpc(model, controller: str, out, *, preset: str, scenario: str, dt: float, conditions: str) -> dict:
     """Write ``nmpc-drive+ekf`` designed on ``model`` into ``out`` (see
     :func:`vibctl.export.export_controller`); returns the contents of ``out/export.json``."""
-    from .. import __version__
-    from ..registry import make_controller
-    from ..scenarios import get_scenario
-    from ..simulate import measurement_names
-    from .cgen import INIT_EKF, SOURCE_HEAD, STEP_EKF, _lit, c_array, c_identifier, ekf_fields, generated_numerics
-    from .cgen import header_text
-    from .readme import nmpc_readme_text, state_bytes_lp64
-    from .tables import run_context
-    from .writer import ekf_part, write_export
+    from vibctl import __version__
+    from vibctl.registry import make_controller
+    from vibctl.loop.scenarios import get_scenario
+    from vibctl.loop.simulate import measurement_names
+    from vibctl.export.c_text import INIT_EKF, SOURCE_HEAD, STEP_EKF, _lit, c_array, c_identifier, ekf_fields, generated_numerics
+    from vibctl.export.c_text import header_text
+    from vibctl.export.readme import nmpc_readme_text, state_bytes_lp64
+    from vibctl.export.tables import run_context
+    from vibctl.export.writer import ekf_part, write_export
 
-    from .writer import base_name
+    from vibctl.export.writer import base_name
 
     base = base_name(controller)
     if not base.endswith("+ekf"):
@@ -734,7 +734,7 @@ def export_nmpc(model, controller: str, out, *, preset: str, scenario: str, dt: 
     h = h.replace("estimator restarted or command not finite (u set to 0) */", "estimator restarted */")
     # tables
     trims = restart_trims(model, scenario, dt, conditions, ctx)
-    from ..controllers.lqr import _flag_indices
+    from vibctl.controllers.lqr import _flag_indices
 
     fi = _flag_indices(model)
     tab = [c_array("int", "FLAG_INDEX_", fi), c_array("double", "P_INIT_", ctx.trim.p), c_array("double", "X_INIT_", ctx.trim.x),
@@ -756,7 +756,7 @@ def export_nmpc(model, controller: str, out, *, preset: str, scenario: str, dt: 
     ekf_defs = "\n".join([f"#define DELAY_ {e['delay']}", f"#define HAS_AUTO_ {int(e['auto'])}",
                           f"#define I_SL_ {e['i_sl']}", f"#define HAS_GATE_ {int(e['gate'] is not None)}",
                           f"#define GATE_ {_lit(e['gate'] or 0.0)}", f"#define GATE_RESET_ {e['gate_reset']}",
-                          f"#define GATE_MS_RATE_ {_lit(__import__('vibctl.estimation', fromlist=['x']).GATE_MS_RATE)}",
+                          f"#define GATE_MS_RATE_ {_lit(__import__('vibctl.estimation.ekf', fromlist=['x']).GATE_MS_RATE)}",
                           f"#define STALE_SAMPLES_ {int(e['stale_samples'] or 0)}",
                           f"#define NXD_ {2 * len(pm.lines)}", f"#define NXO_ {z['nxo']}", f"#define NACT_ {z['nact']}",
                           f"#define NA_ {z['na']}",
@@ -810,7 +810,7 @@ class _GeneratedQP:
     calls HPIPM through (``load``, ``solve``, ``u0``, ``step``, ``iterations``)."""
 
     def __init__(self, rti):
-        from ..controllers.nmpc.qp import conic_feedback
+        from vibctl.controllers.nmpc.qp import conic_feedback
 
         self.rti, self.ocp = rti, rti.ocp
         self.f = conic_feedback(self.ocp, QP_NAME, {})

@@ -4,8 +4,8 @@
 ``-std=c99 -Wall -Wextra -Werror``; :func:`load` builds a shared library of the
 exported ``NAME.c`` plus a small timing harness (generated in the cache folder, never
 in the export folder) and returns an :class:`ExportedController`, a controller with
-the :class:`~vibctl.controllers.base.Controller` interface that
-:func:`vibctl.simulate.simulate` runs like any other.
+the :class:`~vibctl.loop.contracts.Controller` interface that
+:func:`vibctl.loop.simulate.simulate` runs like any other.
 """
 from __future__ import annotations
 
@@ -20,8 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..codegen import cache_dir, have_compiler
-from ..params import ParameterError
+from vibctl.native.build import cache_dir, have_compiler
+from vibctl.plant.params import ParameterError
 
 __all__ = ["CFLAGS", "compile_check", "build_library", "load", "ExportedController", "ExportError"]
 
@@ -277,10 +277,10 @@ def load(folder, opt=None) -> ExportedController:
     Examples
     --------
     >>> import tempfile
-    >>> from vibctl.presets import load_preset
-    >>> from vibctl.model import build_model
-    >>> from vibctl.scenarios import get_scenario
-    >>> from vibctl.simulate import simulate
+    >>> from vibctl.plant.presets import load_preset
+    >>> from vibctl.plant.model import build_model
+    >>> from vibctl.loop.scenarios import get_scenario
+    >>> from vibctl.loop.simulate import simulate
     >>> from vibctl.export import export_controller
     >>> m = build_model(load_preset("csp-f3")); d = tempfile.mkdtemp()
     >>> _ = export_controller(m, "lqr-drive", d, scenario="impact")

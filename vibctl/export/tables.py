@@ -18,11 +18,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..controllers.base import Context
-from ..params import ParameterError
-from ..scenarios import get_scenario
-from ..trim import trim as solve_trim
-from .functions import LawSizes
+from vibctl.loop.contracts import Context
+from vibctl.plant.params import ParameterError
+from vibctl.loop.scenarios import get_scenario
+from vibctl.plant.trim import trim as solve_trim
+from vibctl.export.numerics import LawSizes
 
 __all__ = ["ConfigTable", "LQRTables", "lqr_tables", "run_context"]
 
@@ -30,7 +30,7 @@ STANDARD_PASSES = ("steady", "bite", "tail-out", "impact")
 
 
 class _Probe:
-    """Records the :class:`Context` :func:`vibctl.simulate.simulate` builds, and applies nothing."""
+    """Records the :class:`Context` :func:`vibctl.loop.simulate.simulate` builds, and applies nothing."""
 
     measurement_only = True
 
@@ -46,12 +46,12 @@ class _Probe:
 
 
 def run_context(model, scenario, dt: float, controller, conditions: str = "ideal", seed: int = 0) -> Context:
-    """The :class:`Context` :func:`vibctl.simulate.simulate` gives a controller on ``scenario``.
+    """The :class:`Context` :func:`vibctl.loop.simulate.simulate` gives a controller on ``scenario``.
 
     Taken from a one-sample run, so that the initial (under field conditions: detected)
     schedule, its trim, the delays and the basic automation are exactly the simulator's.
     """
-    from ..simulate import simulate
+    from vibctl.loop.simulate import simulate
 
     probe = _Probe(controller.speed_loop)
     kw = {} if conditions == "ideal" else {"conditions": conditions}
@@ -115,7 +115,7 @@ def lqr_tables(model, ctrl_factory, scenario_name: str, dt: float, conditions: s
         For LQR options the generated runtime does not carry (``reference="washout"``,
         an internal model).
     """
-    from ..controllers.lqr import _LQRController, _flag_indices, SCHEDULE_DEBOUNCE
+    from vibctl.controllers.lqr import _LQRController, _flag_indices, SCHEDULE_DEBOUNCE
 
     ctrl = ctrl_factory()
     if not isinstance(ctrl, _LQRController):

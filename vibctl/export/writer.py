@@ -8,13 +8,13 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import __version__
-from ..params import ParameterError
-from ..registry import CONTROLLER_NAMES, make_controller
-from ..simulate import measurement_names
-from .cgen import c_identifier, generated_numerics, header_text, source_text, state_fields
-from .functions import ekf_gate, ekf_mean, ekf_predict, ekf_update, load_feedforward_function, lower_index, lqr_law
-from .tables import lqr_tables, run_context
+from vibctl import __version__
+from vibctl.plant.params import ParameterError
+from vibctl.registry import CONTROLLER_NAMES, make_controller
+from vibctl.loop.simulate import measurement_names
+from vibctl.export.c_text import c_identifier, generated_numerics, header_text, source_text, state_fields
+from vibctl.export.numerics import ekf_gate, ekf_mean, ekf_predict, ekf_update, load_feedforward_function, lower_index, lqr_law
+from vibctl.export.tables import lqr_tables, run_context
 
 __all__ = ["EXPORTABLE", "export_controller", "check_out_dir", "validate_request", "base_name"]
 
@@ -25,7 +25,7 @@ def base_name(controller: str) -> str:
     """The controller name of a ``NAME[:KEY=VALUE,...]`` spec (settings checked by the registry)."""
     if ":" not in controller:
         return controller
-    from ..registry import parse_controller_spec
+    from vibctl.registry import parse_controller_spec
 
     return parse_controller_spec(controller)[0]
 
@@ -48,10 +48,10 @@ def validate_request(controller: str, conditions: str) -> None:
 
 
 def field_available() -> bool:
-    """Whether :func:`vibctl.simulate.simulate` runs field conditions (DESIGN section 6)."""
+    """Whether :func:`vibctl.loop.simulate.simulate` runs field conditions (DESIGN section 6)."""
     import inspect
 
-    from ..simulate import simulate
+    from vibctl.loop.simulate import simulate
 
     return "conditions" in inspect.signature(simulate).parameters
 
@@ -88,7 +88,7 @@ def ekf_part(model, controller: str, ctx, cname: str, dt: float, y_read: tuple):
     """The estimator of an output-feedback export: its CasADi functions (predict, update, gate,
     mean prediction and, under field conditions, the set-up feedforward), its tables and the
     reading names (sensor readings, then the basic automation's torques under field conditions)."""
-    from ..estimation import augmented_step_function
+    from vibctl.estimation.ekf import augmented_step_function
 
     _, est = make_controller(controller)
     est.reset(ctx, y_read)
@@ -121,7 +121,7 @@ def export_controller(model, controller: str, out, *, preset: str | None = None,
 
     Parameters
     ----------
-    model : the design model (:func:`vibctl.model.build_model`).
+    model : the design model (:func:`vibctl.plant.model.build_model`).
     controller : one of :data:`EXPORTABLE` (``lqr-drive``, ``lqr-tension``, their ``+ekf`` variants and
         ``nmpc-drive+ekf``, see :mod:`vibctl.export.nmpc`), optionally with settings
         (``NAME:KEY=VALUE,...`` as for :func:`vibctl.registry.make_controller`; the C names stay
@@ -141,8 +141,8 @@ def export_controller(model, controller: str, out, *, preset: str | None = None,
     Examples
     --------
     >>> import tempfile
-    >>> from vibctl.presets import load_preset
-    >>> from vibctl.model import build_model
+    >>> from vibctl.plant.presets import load_preset
+    >>> from vibctl.plant.model import build_model
     >>> m = build_model(load_preset("csp-f3"))
     >>> meta = export_controller(m, "lqr-drive", tempfile.mkdtemp())
     >>> meta["name"], meta["ny"] == m.nx
@@ -154,7 +154,7 @@ def export_controller(model, controller: str, out, *, preset: str | None = None,
     out = check_out_dir(out)
     preset = preset or model.mill.name
     if base_name(controller).startswith("nmpc-"):
-        from .nmpc import export_nmpc
+        from vibctl.export.nmpc import export_nmpc
 
         return export_nmpc(model, controller, out, preset=preset, scenario=scenario, dt=dt, conditions=conditions)
     cname = c_identifier(base_name(controller))
@@ -189,7 +189,7 @@ def export_controller(model, controller: str, out, *, preset: str | None = None,
         "flag_names": [model.schedule_names[i] for i in tables.flag_index],
         "vibctl": __version__,
     }
-    from .readme import readme_text, state_bytes_lp64
+    from vibctl.export.readme import readme_text, state_bytes_lp64
 
     meta["state_bytes_lp64"] = state_bytes_lp64(fields)
     readme = readme_text(meta, model, tables)

@@ -1,6 +1,6 @@
 """The NMPC controllers the simulator runs: ``nmpc-drive`` (:class:`NMPCDrive`) and ``nmpc-tension`` (:class:`NMPCTension`).
 
-The controller interface (:mod:`vibctl.controllers.base`) around the solvers: at
+The controller interface (:mod:`vibctl.loop.contracts`) around the solvers: at
 ``reset`` the prediction model, its transcription (cached per process, native code
 on disk) and the LQR terminal weight and fallback gain at the run's trim; every
 sample the parameter vector from the observation (measured state, schedule,
@@ -17,12 +17,12 @@ import time
 
 import numpy as np
 
-from ...params import ParameterError
-from ...native import NativeFunction
-from .observer import LineObserver
-from .ocp import OCPSolution, ShootingOCP
-from .prediction import PredictionModel, drive_prediction_model, tension_prediction_model, tooth_line_frequencies
-from .rti import RTISolver
+from vibctl.plant.params import ParameterError
+from vibctl.native.calls import NativeFunction
+from vibctl.controllers.nmpc.observer import LineObserver
+from vibctl.controllers.nmpc.ocp import OCPSolution, ShootingOCP
+from vibctl.controllers.nmpc.prediction import PredictionModel, drive_prediction_model, tension_prediction_model, tooth_line_frequencies
+from vibctl.controllers.nmpc.rti import RTISolver
 
 __all__ = ["NMPCDrive", "NMPCTension", "SOLVERS"]
 

@@ -24,8 +24,8 @@ from __future__ import annotations
 import casadi as ca
 import numpy as np
 
-from ...params import ParameterError
-from .qp import STAGE_FIELDS, reduced_qp_function, reduced_step_gather
+from vibctl.plant.params import ParameterError
+from vibctl.controllers.nmpc.qp import STAGE_FIELDS, reduced_qp_function, reduced_step_gather
 
 __all__ = ["IPM_ITER_MAX", "IPM_MU0", "IPM_TOL", "ipm_feedback_function"]
 

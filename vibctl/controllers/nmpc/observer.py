@@ -13,7 +13,7 @@ import math
 import numpy as np
 import scipy.linalg
 
-from ...params import ParameterError
+from vibctl.plant.params import ParameterError
 
 __all__ = ["LineObserver"]
 

@@ -18,11 +18,11 @@ from dataclasses import dataclass, field
 import casadi as ca
 import numpy as np
 
-from ...native import NativeFunction, ctypes_library
-from ...params import ParameterError
-from ..lqr_design import dlqr
-from .prediction import PredictionModel
-from .qp import fast_feedback_function, riccati_active_set, riccati_function
+from vibctl.native.calls import NativeFunction, ctypes_library
+from vibctl.plant.params import ParameterError
+from vibctl.controllers.lqr_design import dlqr
+from vibctl.controllers.nmpc.prediction import PredictionModel
+from vibctl.controllers.nmpc.qp import fast_feedback_function, riccati_active_set, riccati_function
 
 __all__ = ["ShootingOCP", "OCPSolution"]
 

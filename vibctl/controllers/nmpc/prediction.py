@@ -6,7 +6,7 @@ and softness, the equilibrium solve (compiled Levenberg-Marquardt steps), the in
 bounds and the scaling of the QP variables.  :func:`drive_prediction_model` extracts
 one stand's drive (two inertias, torque lag, speed PI, the load-torque disturbance
 with an internal model of the spindle-tooth lines, :func:`tooth_line_frequencies`)
-from the plant of :func:`vibctl.model.build_model`; :func:`tension_prediction_model`
+from the plant of :func:`vibctl.plant.model.build_model`; :func:`tension_prediction_model`
 is the whole nonlinear mill with the tension actuators as inputs.  The default cost
 weights are :data:`DRIVE_WEIGHTS` and :data:`TENSION_WEIGHTS`.  This module knows
 nothing of the transcription or the solvers.
@@ -20,8 +20,8 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-from ...model import STAND_STATES
-from ...params import ParameterError
+from vibctl.plant.model import STAND_STATES
+from vibctl.plant.params import ParameterError
 
 __all__ = ["PredictionModel", "drive_prediction_model", "tension_prediction_model", "tooth_line_frequencies",
            "DRIVE_WEIGHTS", "TENSION_WEIGHTS", "AUX_TAU", "LINE_SCALE"]
@@ -105,7 +105,7 @@ def _levenberg_marquardt(res: ca.Function, z0: ca.Function, n_theta: int, scale:
 
     Variables and equations are scaled by ``scale`` (z in units of ``scale``, f in
     ``scale`` per second); ``lam`` damps directions the equations leave free (they
-    stay at ``z0``), as the least-squares step of :func:`vibctl.trim.trim` does.
+    stay at ``z0``), as the least-squares step of :func:`vibctl.plant.trim.trim` does.
     The residual Jacobian is sparse scalar code, the normal equations are solved by
     a sparse LDL factorization (compact generated code for the whole-mill model).
     """
@@ -201,7 +201,7 @@ def drive_prediction_model(model, stand: str | None = None, weights: dict | None
 
     Parameters
     ----------
-    model : :class:`vibctl.model.MillModel`.
+    model : :class:`vibctl.plant.model.MillModel`.
     stand : stand name (default: the mill's pivot).
     weights : overrides of :data:`DRIVE_WEIGHTS`.
     u_max : torque-trim bound in N m (default ``0.25 T_M_max``).
@@ -397,7 +397,7 @@ def tension_prediction_model(model, inputs=None, weights: dict | None = None,
 
     Parameters
     ----------
-    model : :class:`vibctl.model.MillModel` with at least one gap.
+    model : :class:`vibctl.plant.model.MillModel` with at least one gap.
     inputs : plant input names (default: every ``G.looper_torque`` and the pivot's neighbours' ``S.speed_trim``).
     weights : overrides of :data:`TENSION_WEIGHTS`.
     tension_band : allowed relative tension deviation (a soft bound on the peak), in (0, 1).
@@ -421,8 +421,8 @@ def tension_prediction_model(model, inputs=None, weights: dict | None = None,
 
     Examples
     --------
-    >>> from vibctl.model import build_model
-    >>> from vibctl.presets import load_preset
+    >>> from vibctl.plant.model import build_model
+    >>> from vibctl.plant.presets import load_preset
     >>> m = build_model(load_preset("csp-f2-f4"))
     >>> tension_prediction_model(m, hold=("speed_int", "looper_int")).nz
     18

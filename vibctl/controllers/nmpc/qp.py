@@ -7,7 +7,7 @@
   and the KKT check that proves the guess right are one compiled call
   (:func:`fast_feedback_function`);
 * HPIPM's OCP-structured interior-point method called directly on the same QP data
-  (:class:`vibctl.native.HpipmQP`), when the guess is wrong;
+  (:class:`vibctl.native.calls.HpipmQP`), when the guess is wrong;
 * CasADi's QP plugins (:data:`QP_SOLVERS`, :func:`conic_feedback`) on the same data
   mapped to a general sparse QP, for comparison.
 
@@ -21,7 +21,7 @@ import casadi as ca
 import numpy as np
 import scipy.sparse
 
-from ...params import ParameterError
+from vibctl.plant.params import ParameterError
 
 __all__ = ["QP_SOLVERS", "available_qp_solvers", "riccati_active_set", "riccati_stage", "riccati_function",
            "fast_feedback_function", "exogenous_states", "reduced_qp_function", "reduced_step_gather",

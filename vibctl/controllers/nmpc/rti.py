@@ -15,11 +15,11 @@ import math
 
 import numpy as np
 
-from ...native import HPIPM_MODES, HpipmQP, NativeFunction
-from ...params import ParameterError
-from .ocp import ShootingOCP
-from .ipm import IPM_MU0, ipm_feedback_function
-from .qp import (NOISY_PLUGINS, QP_SOLVERS, condensed_feedback, conic_feedback, exogenous_states, quiet_stdout,
+from vibctl.native.calls import HPIPM_MODES, HpipmQP, NativeFunction
+from vibctl.plant.params import ParameterError
+from vibctl.controllers.nmpc.ocp import ShootingOCP
+from vibctl.controllers.nmpc.ipm import IPM_MU0, ipm_feedback_function
+from vibctl.controllers.nmpc.qp import (NOISY_PLUGINS, QP_SOLVERS, condensed_feedback, conic_feedback, exogenous_states, quiet_stdout,
                  reduced_qp_function, reduced_step_gather)
 
 __all__ = ["RTISolver", "SLACK_ACTIVE", "NO_QP", "CONDENSED_QP", "IPM_QP", "qp_output_solved"]
@@ -390,7 +390,7 @@ def _qp_data_function(ocp: ShootingOCP, f, key: str, data: np.ndarray) -> Native
     """``f(qp_data, ...)`` compiled once per transcription and ``key`` (``ocp.libs``), its first input
     bound to the QP buffer ``data``."""
     if key not in ocp.libs and ocp._codegen:
-        from ...native import ctypes_library
+        from vibctl.native.calls import ctypes_library
 
         ocp.libs[key] = ctypes_library(f, prefix="nmpc_")
     nf = NativeFunction(f, ocp.libs.get(key))
@@ -401,7 +401,7 @@ def _qp_data_function(ocp: ShootingOCP, f, key: str, data: np.ndarray) -> Native
 class _ReducedHpipmQP:
     """HPIPM on the prepared QP without its exogenous states (:func:`.qp.reduced_qp_function`).
 
-    The interface of :class:`~vibctl.native.HpipmQP` used by :class:`RTISolver`
+    The interface of :class:`~vibctl.native.calls.HpipmQP` used by :class:`RTISolver`
     (``load``, ``solve``, ``u0``, ``step``, ``iterations``) on the full QP's data: a
     solve computes the reduced data for the initial step (one compiled call), loads
     and solves them; the step is the full one, the exogenous states' part from their

@@ -1,0 +1,1 @@
+"""Analysis of runs and designs: signal analysis, metrics, modal analysis, closed-loop linear analysis."""

@@ -1,0 +1,357 @@
+"""Analysis on top of the designs: operating points of a scenario, the linearization document with
+open- or closed-loop modes, and the closed loop of a design as a python-control system.
+
+A disturbance-to-shaft-torque Bode plot of a design in three lines:
+
+>>> import control
+>>> from vibctl.plant.model import build_model
+>>> from vibctl.plant.presets import load_preset
+>>> cl = closed_loop(build_model(load_preset("csp-f3")), "lqr-drive",
+...                  inputs=["F3.load_torque_dist"], outputs=["F3.shaft_torque"])
+>>> cl.name, cl.input_labels, cl.output_labels, cl.dt
+('csp-f3 lqr-drive closed loop', ['F3:load_torque_dist'], ['F3:shaft_torque'], 0.001)
+>>> # control.bode_plot(cl)
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from vibctl.plant.params import ParameterError
+
+__all__ = ["linearize_document", "operating_point", "closed_loop", "torsional_damping"]
+
+
+def operating_point(model, scenario="steady", at: float | None = None):
+    """The trim of ``model`` in the strip configuration of ``scenario`` at time ``at``.
+
+    Parameters
+    ----------
+    model : from :func:`vibctl.plant.model.build_model`.
+    scenario : name, file or :class:`~vibctl.loop.scenarios.Scenario`.
+    at : time in s on the scenario clock, within the scenario's run (default its
+        first sample), e.g. after a tail-out to analyse the post-event mill.
+
+    Returns
+    -------
+    vibctl.plant.trim.Trim
+    """
+    from vibctl.loop.scenarios import get_scenario
+    from vibctl.plant.trim import trim
+
+    sc = get_scenario(scenario)
+    sc.check(model)
+    if at is None:
+        return trim(model, sc.initial_schedule(model))
+    if isinstance(at, bool) or not isinstance(at, (int, float, np.integer, np.floating)):
+        raise TypeError(f"at must be a time in s, got {type(at).__name__} {at!r}")
+    t_end = sc.t_start + sc.duration
+    if not (np.isfinite(at) and sc.t_start <= at <= t_end):
+        raise ParameterError(f"--at {at!r} s is outside scenario {sc.name}: valid [{sc.t_start:g}, {t_end:g}] s "
+                             "(scenario clock)")
+    return trim(model, sc.schedule(model, [float(at)])[:, 0])
+
+
+def _controller(spec):
+    from vibctl.registry import make_controller, parse_controller_spec
+
+    name, _ = parse_controller_spec(spec)
+    ctrl, _ = make_controller(spec)
+    return name.partition("+")[0], ctrl
+
+
+def _linear_design_check(base: str, spec: str):
+    if not (base in ("none", "pi") or base.startswith("lqr-")):
+        raise ParameterError(
+            f"--controller {spec}: no linear closed loop to analyse (nonlinear MPC); "
+            "closed-loop modes are available for none, pi, lqr-drive, lqr-tension, lqr-combined")
+
+
+def _with_speed_loop(model, tr, on: bool):
+    """The operating point with the speed loops open (``none``): re-trimmed, so the motor torque
+    is held as a constant reference."""
+    if on:
+        return tr
+    from vibctl.plant.trim import trim
+
+    p = tr.p.copy()
+    p[model.schedule_index("speed_loop")] = 0.0
+    return trim(model, p)
+
+
+def _output_feedback_modes(model, tr, controller_name, dt, conditions):
+    """Modes of the linear output-feedback loop of an ``lqr-*+ekf`` design, torsional modes marked.
+
+    Under ``field`` the loop holds one sample of measurement and one of computation delay
+    (:func:`vibctl.controllers.lqg_design.output_feedback_loop`); the basic automation's speed
+    PI is the design model's (continuous) one.  A stand's torsional mode is the loop's
+    continuation of the design's torsional mode (with the nominal model the loop's
+    eigenvalues are the LQR's and the Kalman filter's: separation), so estimator, observer
+    and filter modes are never marked.
+    """
+    import numpy as np
+
+    from vibctl.loop.contracts import Context
+    from vibctl.controllers.lqg_design import output_feedback_loop, output_feedback_modes
+    from vibctl.controllers.lqr_design import torsional_mode_cl
+    from vibctl.registry import make_controller
+
+    field = conditions == "field"
+    ctrl, est = make_controller(controller_name)
+    D = 1 if field else 0
+    ctx = Context(model=model, trim=tr, dt=dt, conditions=conditions, meas_delay_steps=D, comp_delay_steps=D)
+    ctrl.reset(ctx)
+    d = ctrl.design
+    loop = output_feedback_loop(model, d, meas_delay_steps=D, comp_delay_steps=D,
+                                feedforward_lead=ctrl.feedforward_lead, tuning=est.tuning)
+    ms = output_feedback_modes(loop, (0.1, 0.5 / dt), stands=model.stands)
+    marks = {}
+    for s in model.stands:
+        sf = torsional_mode_cl(d, s)
+        if np.isfinite(sf.freq_hz) and ms:
+            k = min(range(len(ms)), key=lambda i: abs(ms[i].eigenvalue - sf.eigenvalue))
+            if 5.0 <= ms[k].freq_hz <= 60.0:
+                marks[k] = s
+    return ms, marks
+
+
+def _torsional_marks(ms, stands) -> dict:
+    """Per stand, the 5-60 Hz mode with the largest participation of its twist (index -> stand)."""
+    marks = {}
+    for s in stands:
+        cand = [i for i, m in enumerate(ms) if 5.0 <= m.freq_hz <= 60.0 and m.twist_participation.get(s, 0.0) > 0]
+        if cand:
+            marks[max(cand, key=lambda i: ms[i].twist_participation[s])] = s
+    return marks
+
+
+def linearize_document(model, scenario_name="steady", controller_name=None, dt=1e-3, at: float | None = None,
+                       conditions="ideal") -> dict:
+    """The ``vibctl linearize --json`` document (DESIGN section 4).
+
+    With an ``lqr-*+ekf`` controller the modes are those of the output-feedback loop
+    (estimator and, under ``conditions="field"``, both one-sample delays included).
+
+    Parameters
+    ----------
+    model : plant.
+    scenario_name : scenario (name, file or object) whose schedule sets the operating point.
+    controller_name : controller spec for closed-loop modes (``None``: open loop).
+    dt : controller sample time in s.
+    at : scenario-clock time of the operating point (default the first sample).
+    conditions : ``"ideal"`` or ``"field"`` (delays in the output-feedback loop).
+    """
+    from vibctl.plant.linearize import linearize, modes
+
+    tr = operating_point(model, scenario_name, at)
+    lin = linearize(model, tr)
+    if controller_name:
+        from vibctl.loop.contracts import Context
+        from vibctl.controllers.lqr import closed_loop_modes
+
+        from vibctl.registry import parse_controller_spec
+
+        base, ctrl = _controller(controller_name)
+        _linear_design_check(base, controller_name)
+        if not ctrl.speed_loop:
+            tr = _with_speed_loop(model, tr, False)
+            lin = linearize(model, tr)
+        marks = None
+        if base in ("none", "pi"):
+            ms = modes(lin.A, lin.state_names, 0.1, 500.0, stands=lin.stands)
+        elif parse_controller_spec(controller_name)[0].endswith("+ekf"):
+            ms, marks = _output_feedback_modes(model, tr, controller_name, dt, conditions)
+        else:
+            ctrl.reset(Context(model=model, trim=tr, dt=dt))
+            ms = closed_loop_modes(ctrl, model, tr, dt)
+    else:
+        marks = None
+        ms = modes(lin.A, lin.state_names, 0.1, 500.0, stands=lin.stands)
+    if marks is None:
+        marks = _torsional_marks(ms, model.stands)
+    o = tr.outputs
+    mill = model.mill
+    trim_doc = {
+        "stands": {s: {"rolling_force_N": o[f"{s}.rolling_force"], "shaft_torque_Nm": o[f"{s}.shaft_torque"],
+                       "motor_torque_Nm": o[f"{s}.motor_torque"], "omega_L_rad_s": o[f"{s}.omega_L"],
+                       # roll peripheral speed R w_L, the power through the spindle T_shaft w_L, and the
+                       # force formula's value before the set-up adaptation coefficient
+                       "rolling_velocity_m_s": mill.stand(s).R * o[f"{s}.omega_L"],
+                       "rolling_power_W": o[f"{s}.shaft_torque"] * o[f"{s}.omega_L"],
+                       "rolling_force_raw_N": o[f"{s}.rolling_force_raw"],
+                       "force_adapt": mill.stand(s).force_adapt}
+                   for s in model.stands},
+        "strip_grade": mill.strip_grade,
+        "gaps": {g: {"tension_Pa": o[f"{g}.tension"]} for g in model.gaps},
+        "residual": tr.residual,
+    }
+    return {
+        "preset": model.mill.name,
+        "trim": trim_doc,
+        "states": list(lin.state_names),
+        "inputs": list(lin.input_names),
+        "outputs": list(lin.output_names),
+        "A": lin.A, "B": lin.B, "C": lin.C, "D": lin.D,
+        "disturbances": list(lin.disturbance_names), "Bw": lin.Bw, "Dw": lin.Dw,
+        "at_s": at,
+        "conditions": conditions,
+        "modes": [dict({"freq_hz": m.freq_hz, "zeta": m.zeta, "stand": marks.get(i, m.stand),
+                        "participation": float(m.twist_participation.get(marks.get(i, m.stand), 0.0))},
+                       **({"torsional": True} if i in marks else {})) for i, m in enumerate(ms)],
+    }
+
+
+def closed_loop(model, controller="pi", scenario="steady", at: float | None = None, dt: float = 1e-3,
+                inputs=None, outputs=None, conditions: str = "ideal"):
+    """The closed loop of a design at an operating point as a named ``control.StateSpace``.
+
+    Inputs are the disturbances (``S.load_torque_dist`` in N m, ``S.rolling_force_dist``
+    in N) followed by the plant's trim inputs as additive input disturbances
+    (``S.torque_trim`` ...); outputs are the plant's outputs (``S.shaft_torque`` ...).
+
+    Parameters
+    ----------
+    model : plant.
+    controller : spec (``"pi"``, ``"lqr-drive:q=0.3"``, ...): ``none`` and ``pi`` give the
+        continuous-time plant with its basic automation, an LQR design the discrete
+        loop at ``dt`` (plant ZOH-sampled, controller states included, reference =
+        the trim; gain scheduling and disturbance feedforward are not part of the
+        linear loop), an ``lqr-*+ekf`` design its output-feedback loop (plant, estimator,
+        tooth-line feedforward of the estimated disturbance and, under ``field``, one
+        sample each of measurement and computation delay:
+        :func:`vibctl.controllers.lqg_design.output_feedback_loop`); its disturbance inputs act
+        on the plant only, unknown to the estimator (in a simulation under ``ideal``
+        conditions the estimator knows the schedule, so a scheduled force change is not
+        an unknown disturbance there).
+    scenario, at : operating point (see :func:`operating_point`).
+    dt : controller sample time in s.
+    inputs, outputs : vibctl names to keep (``.`` or ``:`` separated), default all.
+    conditions : ``"ideal"`` or ``"field"`` (the delays of an output-feedback loop).
+
+    Returns
+    -------
+    control.StateSpace
+        Named ``"<preset> <controller> closed loop"``; states carry the vibctl names,
+        input and output labels use ``:`` for their ``.`` (python-control refuses ``.``
+        there: in ``interconnect`` it separates system and signal).
+    """
+    import control
+
+    from vibctl.plant.linearize import _select, linearize, signal_label
+
+    if isinstance(controller, str):
+        spec = controller
+        base, ctrl = _controller(controller)
+    else:
+        raise TypeError(f"controller must be a spec string such as 'lqr-drive', got {type(controller).__name__}")
+    _linear_design_check(base, spec)
+    tr = _with_speed_loop(model, operating_point(model, scenario, at), ctrl.speed_loop)
+    lin = linearize(model, tr)
+    in_names = list(lin.disturbance_names) + list(lin.input_names)
+    Bext = np.hstack([lin.Bw, lin.B])
+    Dext = np.hstack([lin.Dw, lin.D])
+    io = _select(lin.output_names, outputs, "output")
+    ii = _select(in_names, inputs, "input")
+    labels = dict(inputs=[signal_label(in_names[i]) for i in ii], outputs=[signal_label(lin.output_names[i]) for i in io],
+                  name=f"{model.mill.name} {spec} closed loop")
+    if base in ("none", "pi"):
+        return control.ss(lin.A, Bext[:, ii], lin.C[io], Dext[np.ix_(io, ii)],
+                          states=list(lin.state_names), **labels)
+    from vibctl.loop.contracts import Context
+    from vibctl.controllers.lqr_design import _zoh, closed_loop_matrix
+
+    from vibctl.registry import parse_controller_spec
+
+    idx_in = ii
+    if parse_controller_spec(spec)[0].endswith("+ekf"):
+        return _output_feedback_closed_loop(model, spec, tr, lin, Bext, Dext, io, idx_in, dt, conditions, labels)
+    ctrl.reset(Context(model=model, trim=tr, dt=dt))
+    d = ctrl.design_at(model, tr, dt)
+    wo = ctrl.washout_s if ctrl.reference == "washout" else None
+    Acl, znames = closed_loop_matrix(d, wo)
+    n, nz_all = d.n_active, Acl.shape[0]
+    idx = d.state_index
+    _, Bw_d = _zoh(lin.A[np.ix_(idx, idx)], Bext[np.ix_(idx, ii)], d.dt)
+    Bcl = np.zeros((nz_all, len(ii)))
+    Bcl[:n] = Bw_d
+    # applied command on the design inputs: -K z (+ K_x r with a washout reference), or the
+    # delayed / filtered command held in the u_prev block
+    nzd = d.K.shape[1]
+    G = np.zeros((d.K.shape[0], nz_all))
+    if d.delay:
+        G[:, d.blocks["u_prev"]] = np.eye(d.K.shape[0])
+    else:
+        G[:, :nzd] = -d.K
+        if wo:
+            G[:, nzd:] = d.block("x")
+    Cx = np.zeros((len(io), nz_all))
+    Cx[:, :n] = lin.C[np.ix_(io, idx)]
+    Cx += lin.D[np.ix_(io, d.input_index)] @ G
+    Dcl = Dext[np.ix_(io, ii)]
+    return control.ss(Acl, Bcl, Cx, Dcl, d.dt, states=list(znames), **labels)
+
+
+def _output_feedback_closed_loop(model, spec, tr, lin, Bext, Dext, io, ii, dt, conditions, labels):
+    """The output-feedback loop of ``spec`` with the disturbance / input-disturbance columns and
+    the plant outputs (the disturbances act on the plant only: the estimator has to estimate them)."""
+    import control
+
+    from vibctl.loop.contracts import Context
+    from vibctl.controllers.lqg_design import output_feedback_loop
+    from vibctl.controllers.lqr_design import _zoh
+    from vibctl.registry import make_controller
+
+    D = 1 if conditions == "field" else 0
+    ctrl, est = make_controller(spec)
+    ctrl.reset(Context(model=model, trim=tr, dt=dt, conditions=conditions, meas_delay_steps=D, comp_delay_steps=D))
+    d = ctrl.design
+    loop = output_feedback_loop(model, d, meas_delay_steps=D, comp_delay_steps=D,
+                                feedforward_lead=ctrl.feedforward_lead, tuning=est.tuning)
+    N, n, idx = loop.A.shape[0], d.n_active, d.state_index
+    _, Bw_d = _zoh(lin.A[np.ix_(idx, idx)], Bext[np.ix_(idx, ii)], d.dt)
+    B = np.zeros((N, len(ii)))
+    B[:n] = Bw_d  # the loop's first states are the design's active plant states
+    C = np.zeros((len(io), N))
+    C[:, :n] = lin.C[np.ix_(io, idx)]
+    C += lin.D[np.ix_(io, d.input_index)] @ loop.Cu
+    return control.ss(loop.A, B, C, Dext[np.ix_(io, ii)], d.dt, states=list(loop.names),
+                      **labels)
+
+
+def torsional_damping(model, controller="pi", scenario="steady", at: float | None = None, dt: float = 1e-3,
+                      stand: str | None = None, conditions: str = "ideal"):
+    """The torsional mode of ``stand`` (default the pivot) in the closed loop of a design.
+
+    The 5-60 Hz mode with the largest participation of the stand's twist (DESIGN
+    section 5), of the open loop with the basic automation (``none``, ``pi``) or of the
+    discrete LQR loop, or of the output-feedback loop of an ``lqr-*+ekf`` design (with the field
+    delays under ``conditions="field"``); ``None`` if the feedback left no oscillatory mode in
+    the band.
+
+    Returns
+    -------
+    vibctl.plant.linearize.Mode or None
+    """
+    from vibctl.loop.contracts import Context
+    from vibctl.plant.linearize import linearize, modes
+
+    base, ctrl = _controller(controller)
+    _linear_design_check(base, controller)
+    stand = stand or model.mill.pivot
+    tr = _with_speed_loop(model, operating_point(model, scenario, at), ctrl.speed_loop)
+    from vibctl.registry import parse_controller_spec
+
+    if base in ("none", "pi"):
+        lin = linearize(model, tr)
+        ms = modes(lin.A, lin.state_names, 5.0, 60.0, stands=lin.stands)
+    elif parse_controller_spec(controller)[0].endswith("+ekf"):
+        ms, marks = _output_feedback_modes(model, tr, controller, dt, conditions)
+        ks = [k for k, s in marks.items() if s == stand]
+        return ms[ks[0]] if ks else None
+    else:
+        from vibctl.controllers.lqr import closed_loop_modes
+
+        ctrl.reset(Context(model=model, trim=tr, dt=dt))
+        ms = closed_loop_modes(ctrl, model, tr, dt, band_hz=(5.0, 60.0))
+    if not ms:
+        return None
+    return max(ms, key=lambda m: m.twist_participation.get(stand, 0.0))

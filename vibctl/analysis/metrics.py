@@ -1,0 +1,121 @@
+"""Metrics of a run (the ``metrics.json`` of DESIGN section 4).
+
+Per window (``all`` after the start-up transient; ``before`` / ``after`` an event;
+the phases of ``paper-fig4``), per stand:
+
+* ``shaft_torque_mean_Nm``, ``shaft_torque_osc_rms_Nm`` (RMS about the window's
+  trend, a zero-phase 5 Hz low-pass), ``shaft_torque_peak_Nm`` (max |T|),
+  ``taf`` (peak over the steady trim shaft torque), ``dominant_freq_hz`` (Welch
+  peak of the oscillation, 5-100 Hz), ``damping_ratio_est`` (from the free decay
+  of the oscillation where the window has one: Hilbert-envelope fit, or a
+  matrix-pencil modal fit for decays shorter than two cycles; else ``None``),
+  ``motor_torque_peak_Nm`` and, with an estimator, ``shaft_torque_est_rms_err_Nm``;
+
+per gap: ``tension_mean_Pa``, ``tension_dev_rms_Pa`` (RMS about the window mean).
+"""
+from __future__ import annotations
+
+import dataclasses
+
+import math
+
+import numpy as np
+
+from vibctl.analysis import signals
+
+__all__ = ["compute_metrics", "window_metrics", "FREE_DECAY_SCENARIOS"]
+
+TREND_CUTOFF_HZ = 5.0
+FREE_DECAY_SCENARIOS = ("impact",)  # windows after an excitation-free event decay freely
+
+
+def _finite(v):
+    if v is None:
+        return None
+    v = float(v)
+    return v if math.isfinite(v) else None
+
+
+def window_metrics(result, t0: float, t1: float, free_decay: bool = False) -> dict:
+    """Metrics of ``result`` over ``t0 <= t < t1`` (s)."""
+    t = result.t
+    sel = (t >= t0 - 1e-9) & (t < t1 - 1e-9)
+    fs = 1.0 / result.dt
+    out: dict = {}
+    for s in result.model.stands:
+        T = result[f"{s}.shaft_torque"][sel]
+        steady = result.trim.output(f"{s}.shaft_torque")
+        m: dict = {}
+        if T.size < 16:
+            out[s] = m
+            continue
+        osc = T - signals.trend(T, fs, TREND_CUTOFF_HZ) if T.size >= 64 else T - T.mean()
+        m["shaft_torque_mean_Nm"] = float(T.mean())
+        m["shaft_torque_osc_rms_Nm"] = float(np.sqrt(np.mean(osc**2)))
+        m["shaft_torque_peak_Nm"] = float(np.max(np.abs(T)))
+        m["taf"] = _finite(np.max(np.abs(T)) / abs(steady)) if abs(steady) > 1.0 else None
+        try:
+            m["dominant_freq_hz"] = _finite(signals.dominant_frequency(osc, fs, f_min=5.0, f_max=min(100.0, 0.45 * fs)))
+        except ValueError:
+            m["dominant_freq_hz"] = None
+        zeta = None
+        if free_decay:
+            # envelope fit first; a decay too short for it (zeta > ~0.3) by a modal fit
+            try:
+                est = signals.estimate_damping(osc, fs, f_band=(5.0, 60.0))
+                if est is None:
+                    est = signals.free_decay_damping(T, fs, f_band=(5.0, 60.0))
+                zeta = None if est is None else _finite(est.zeta)
+            except ValueError:
+                zeta = None
+        m["damping_ratio_est"] = zeta
+        m["motor_torque_peak_Nm"] = float(np.max(np.abs(result[f"{s}.motor_torque"][sel])))
+        est_name = f"{s}.shaft_torque_est"
+        if est_name in result.signals:
+            e = result[est_name][sel] - T
+            m["shaft_torque_est_rms_err_Nm"] = float(np.sqrt(np.mean(e**2)))
+        out[s] = m
+    for g in result.model.gaps:
+        sig = result[f"{g}.tension"][sel]
+        if sig.size:
+            out[g] = {"tension_mean_Pa": float(sig.mean()), "tension_dev_rms_Pa": float(sig.std())}
+    return out
+
+
+def compute_metrics(result) -> dict:
+    """The ``metrics.json`` document of one run.
+
+    Examples
+    --------
+    >>> from vibctl.plant.presets import load_preset
+    >>> from vibctl.plant.model import build_model
+    >>> from vibctl.loop.scenarios import get_scenario
+    >>> from vibctl.loop.simulate import simulate
+    >>> from vibctl.controllers import SpeedPI
+    >>> r = simulate(build_model(load_preset("csp-f3")), get_scenario("steady"), SpeedPI())
+    >>> sorted(compute_metrics(r)["windows"])
+    ['all']
+    """
+    sc = result.scenario
+    t_end = float(result.t[-1]) + result.dt
+    windows = {}
+    for name, (a, b) in sc.windows(t_end).items():
+        # after an event without excitation the oscillation decays freely (e.g. impact)
+        free = name == "after" and (sc.name in FREE_DECAY_SCENARIOS or sc.excitation == 0)
+        windows[name] = window_metrics(result, a, b, free_decay=free)
+    return {
+        "preset": result.preset,
+        "scenario": sc.name,
+        "controller": result.controller,
+        "status": result.status,
+        "windows": windows,
+        "solver": dict(result.solver),
+        "events": list(result.events),
+        "wall_time_s": float(result.wall_time_s),
+        "conditions": getattr(result, "conditions", "ideal"),
+        "overrides": dict(getattr(result, "overrides", {}) or {}),
+        "plant_overrides": dict(getattr(result, "plant_overrides", {}) or {}),
+        "sensor": dataclasses.asdict(result.sensors) if getattr(result, "sensors", None) is not None else None,
+        "faults": list(getattr(result, "faults", ())),
+        "detections": list(getattr(result, "detections", []) or []),
+    }

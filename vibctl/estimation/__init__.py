@@ -1,0 +1,1 @@
+"""Shaft-torque estimation: the mill EKF and the CasADi functions of its numerics."""

@@ -1,0 +1,203 @@
+"""The mill's basic automation run discretely on measurements (field conditions).
+
+Under ``conditions="ideal"`` the stands' speed PI loops, their load-torque
+feedforward and the looper angle loops live inside the continuous plant
+(:mod:`vibctl.plant.model`) and read the true state and schedule.  Under
+``conditions="field"`` the plant's speed loops are opened (schedule entry
+``speed_loop`` = 0) and :class:`BasicAutomation` does their job at the sample times,
+on what the drive has:
+
+* per stand, the speed PI on the *measured* motor speed (same gains ``Kp``, ``Ki`` and
+  the same back-calculation anti-windup against the torque limit ``T_M_max`` as the
+  plant's PI, time constant ``TAU_AW``), error
+  ``e = omega_ref + speed_trim + looper trim - omega_M measured``, integrated by
+  forward Euler over the sample;
+* the set-up load-torque feedforward, switched by the *detected* schedule
+  (:mod:`vibctl.loop.events`) instead of the true one;
+* per looper gap, the looper angle PI (strip-speed trim of the upstream stand) on
+  the *measured* looper angle, active while the gap is detected full.
+
+Its output is a torque reference per stand (N m): integrator + proportional part +
+feedforward, applied through the plant's ``torque_trim`` input with the same one
+sample of computation delay as the controllers' commands.  The looper motors'
+tension-holding torque feedforward stays in the plant (switched by the true
+``looper_ff`` schedule entry): it is a torque feedforward of the looper drive, not a
+loop closed on measurements.
+
+A missing (NaN) reading is replaced by the last valid one, and so is an implausible
+motor-speed reading (the drive's encoder plausibility check): one that jumps from the
+last accepted value by more than ``SPEED_JUMP_FACTOR`` times the largest change the
+drive can make in one sample, ``2 T_M_max / J_M * dt`` (motor and shaft torque both at
+the limit).  After ``RESYNC_SAMPLES`` consecutive rejections the reading is accepted
+again (a real step, or a sensor that stays off: the loop follows what it is given).
+Rejected readings are counted in :attr:`BasicAutomation.rejected`.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from vibctl.plant.model import TAU_AW
+
+__all__ = ["BasicAutomation", "load_feedforward", "speed_pi_gains", "SPEED_JUMP_FACTOR", "RESYNC_SAMPLES"]
+
+SPEED_JUMP_FACTOR = 5.0
+RESYNC_SAMPLES = 20
+
+
+def load_feedforward(model, P: np.ndarray, x_ref: np.ndarray, automation_on: bool | None = None) -> np.ndarray:
+    """The plant's set-up load-torque feedforward (N m, per stand) for the schedule columns ``P``.
+
+    The set-up rolling torque switched by the strip presence, as the continuous plant
+    adds it to the torque reference: the model's ``S.setup_feedforward`` output where it
+    has one, else what remains of the ``torque_ref`` output with the speed loop opened,
+    the speed integrators at zero and no input.
+
+    Parameters
+    ----------
+    model : :class:`~vibctl.plant.model.MillModel`.
+    P : schedule, shape ``(np,)`` or ``(np, n)``.
+    x_ref : a state vector (the feedforward does not depend on it; the trim's will do).
+    automation_on : evaluate with the basic automation on (True) / off (False); None: as ``P`` says.
+
+    Returns
+    -------
+    numpy.ndarray, shape ``(n_stands, n)`` (or ``(n_stands,)`` for one column).
+    """
+    P = np.asarray(P, dtype=float)
+    one = P.ndim == 1
+    P2 = (P[:, None] if one else P).copy()
+    isl = model.schedule_index("speed_loop")
+    if automation_on is not None:
+        P2[isl] = 1.0 if automation_on else 0.0
+    x = np.array(x_ref, dtype=float).copy()
+    direct = f"{model.stands[0]}.setup_feedforward" in model.output_names
+    if direct:
+        rows = [model.output_index(f"{s}.setup_feedforward") for s in model.stands]
+    else:  # the feedforward does not depend on speed_loop: isolate it in the torque reference
+        P2[isl] = 0.0
+        for s in model.stands:
+            x[model.index(f"{s}.speed_int")] = 0.0
+        rows = [model.output_index(f"{s}.torque_ref") for s in model.stands]
+    n = P2.shape[1]
+    key = ("ff_map", n)
+    if key not in model._cache:
+        model._cache[key] = model.y.map(n)
+    Y = np.asarray(model._cache[key](np.repeat(x[:, None], n, axis=1), np.zeros((model.nu, n)), P2, np.zeros(n)))
+    out = Y[rows]
+    return out[:, 0] if one else out
+
+
+def speed_pi_gains(stand) -> tuple[float, float]:
+    """``(Kp, Ki)`` of a stand's speed PI, as the plant uses them."""
+    g = getattr(stand, "speed_pi_gains", None)
+    return tuple(g()) if callable(g) else (stand.Kp, stand.Ki)
+
+
+class BasicAutomation:
+    """Discrete speed PI, load feedforward and looper angle PI of every stand (see the module docstring).
+
+    Parameters
+    ----------
+    model : the design model (gains, limits and set-up values are read from it).
+    trim : :class:`~vibctl.plant.trim.Trim` the run starts from (initial integrator values).
+    dt : sample time, s.
+    y_names : names of the readings the automation receives.
+    speed_loop : run the speed PI loops (False: feedforward only, as for ``none``).
+
+    Attributes
+    ----------
+    applied : torque reference per stand (N m) that acted on the plant during the last sample
+        (kept current by the simulator; what the drive sent, so an estimator may use it).
+    rejected : implausible speed readings replaced so far.
+
+    Examples
+    --------
+    >>> from vibctl.plant.model import build_model
+    >>> from vibctl.plant.presets import load_preset
+    >>> from vibctl.plant.trim import trim
+    >>> from vibctl.loop.sensors import measurement_names
+    >>> m = build_model(load_preset("csp-f3"))
+    >>> a = BasicAutomation(m, trim(m), 1e-3, measurement_names(m))
+    >>> y = trim(m).x[[m.index(n) for n in measurement_names(m)]]
+    >>> T = a(y, trim(m).p, np.zeros(m.nu))
+    >>> bool(abs(T[0] - a.torque_reference_trim[0]) < 1e-6 * abs(T[0]))
+    True
+    """
+
+    def __init__(self, model, trim, dt: float, y_names, speed_loop: bool = True):
+        self.model = model
+        self.dt = float(dt)
+        self.speed_loop = bool(speed_loop)
+        mill = model.mill
+        names = list(y_names)
+        st = [mill.stand(s) for s in model.stands]
+        self.Kp, self.Ki = (np.array(v, dtype=float) for v in zip(*(speed_pi_gains(s) for s in st)))
+        self.T_max = np.array([s.T_M_max for s in st])
+        self.jump = SPEED_JUMP_FACTOR * 2 * self.T_max / np.array([s.J_M for s in st]) * self.dt  # rad/s per sample
+        self.n_bad = np.zeros(len(st), dtype=int)
+        self.rejected = 0
+        self.iw = np.array([names.index(f"{s}.omega_M") for s in model.stands])
+        self.i_ref = np.array([model.schedule_index(f"{s}.omega_ref") for s in model.stands])
+        self.i_uT = np.array([model.input_index(f"{s}.torque_trim") for s in model.stands])
+        self.i_uw = np.array([model.input_index(f"{s}.speed_trim") for s in model.stands])
+        self.loopers = []
+        for j, g in enumerate(mill.gaps):
+            if g.looper is None or f"{g.name}.looper_angle" not in names:
+                continue
+            up = st[j]
+            k_up = g.looper
+            self.loopers.append(dict(
+                j=j, iy=names.index(f"{g.name}.looper_angle"), ip=model.schedule_index(f"{g.name}.present"),
+                lp=k_up, scale=up.gear_ratio / ((1 + model.slip0[up.name]) * up.R),
+                x=float(trim.x[model.index(f"{g.name}.looper_int")])))
+        self.x_I = np.array([trim.x[model.index(f"{s}.speed_int")] for s in model.stands], dtype=float)
+        self._x_ref = trim.x.copy()
+        self._ff_cache: dict = {}
+        self._y_last = np.asarray(trim.x, dtype=float)[[model.index(n) for n in names]] if all(
+            n in model.state_names for n in names) else np.zeros(len(names))
+        self.torque_reference_trim = self.x_I + self.feedforward(trim.p, self.speed_loop)
+        # the automation's torque reference (N m per stand) that acted during the last sample; the
+        # simulator keeps it current: the plant's torque reference was this + the controller's trim
+        self.applied = self.torque_reference_trim.copy()
+
+    def feedforward(self, p: np.ndarray, automation_on: bool | None = None) -> np.ndarray:
+        """Set-up load-torque feedforward (N m per stand) of the continuous model for the schedule ``p``.
+
+        As ``p``'s ``speed_loop`` entry says (None; on a model whose feedforward belongs to the
+        basic automation, 0 gives none), or with the automation on (True) / off (False); cached.
+        """
+        key = (p.tobytes(), automation_on)
+        v = self._ff_cache.get(key)
+        if v is None:
+            v = self._ff_cache[key] = load_feedforward(self.model, p, self._x_ref, automation_on=automation_on)
+        return v
+
+    def __call__(self, y: np.ndarray, p: np.ndarray, u_ctrl: np.ndarray) -> np.ndarray:
+        """One sample: torque references (N m per stand) from readings ``y``, detected schedule ``p``
+        and the controller's command ``u_ctrl`` of the same sample (its speed trims enter the
+        speed error, its torque trims the saturation check of the anti-windup)."""
+        y = np.where(np.isfinite(y), y, self._y_last)
+        w = y[self.iw]
+        bad = np.abs(w - self._y_last[self.iw]) > self.jump
+        self.n_bad = np.where(bad, self.n_bad + 1, 0)
+        bad &= self.n_bad <= RESYNC_SAMPLES
+        if bad.any():
+            self.rejected += int(bad.sum())
+            y = y.copy()
+            y[self.iw[bad]] = self._y_last[self.iw[bad]]
+        self._y_last = y
+        trim_w = np.zeros(self.x_I.size)
+        for lp in self.loopers:  # looper angle PI -> strip speed trim of the upstream stand
+            pres = p[lp["ip"]]
+            e_th = lp["lp"].theta_ref - y[lp["iy"]]
+            trim_w[lp["j"]] += pres * (lp["lp"].K_p_theta * e_th + lp["x"]) * lp["scale"]
+            lp["x"] += self.dt * pres * lp["lp"].K_i_theta * e_th
+        ff = self.feedforward(p, self.speed_loop)  # the automation's own feedforward on the detected schedule
+        if not self.speed_loop:
+            return self.x_I + ff
+        e = p[self.i_ref] + u_ctrl[self.i_uw] + trim_w - y[self.iw]
+        T_ref = self.x_I + self.Kp * e + ff
+        T_tot = T_ref + u_ctrl[self.i_uT]
+        T_sat = np.clip(T_tot, -self.T_max, self.T_max)
+        self.x_I = self.x_I + self.dt * (self.Ki * e + (T_sat - T_tot) / TAU_AW)
+        return T_ref

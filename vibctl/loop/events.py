@@ -1,0 +1,278 @@
+"""Strip events from measurements: the *detected* schedule of a run under field conditions.
+
+A drive does not know the true schedule (strip presence, load ramps, force factors).
+:class:`EventDetector` builds a schedule vector with the layout of the true one from
+set-up knowledge (the pass schedule: set-up rolling forces, the transit time of a
+strip end through each roll gap, the nominal force factor 1) and from signals a mill
+has:
+
+* **roll-force load cells** on every stand (``LOAD_CELL_NOISE`` = 0.5 % of the set-up
+  force, white, seeded; the same measurement delay as the drive's readings): the
+  force rising through ``BITE_FRACTION`` (50 %) of the set-up force is a head bite,
+  falling through ``TAIL_FRACTION`` (30 %) a tail entering the roll gap;
+* **hot-metal detectors** (HMD) at every stand and at the mill's entry and exit
+  (the boundary tensions): a presence signal that switches when the strip arrives
+  (head: the load starts to rise) or leaves (tail: the load starts to fall), delivered
+  with a detection lag of ``HMD_LAG_S`` = 10 ms (optical HMDs respond in 5-20 ms);
+  the only source for the boundary tensions;
+* **tension load cells** of the loopers (the drive's ``G.tension`` readings): while the
+  upstream stand's tail is passing, a span whose tension reading stays below
+  ``TENSION_LOST_FRACTION`` (2 %, twice the load cell's noise) of its set point for
+  ``TENSION_LOST_SAMPLES`` (3) samples holds no strip any more.
+
+Per stand the detector follows the strip end through the roll gap: on the first
+source that sees a head (or a tail) it starts the set-up load ramp, back-dated to the
+estimated arrival (the detector's nominal lag, or the load cell's delay plus the part
+of the set-up ramp before its threshold), over the set-up transit time
+(:func:`vibctl.loop.scenarios.gap_transit_s`, contact arc over entry speed); the stand is
+empty when the tail's ramp has run out (or the span's tension is lost). A gap holds
+strip while both of its stands do. Detected events go to :attr:`EventDetector.events`
+with the time the detector knew (``t``) and the estimated event time (``t_est``).
+``force_factor`` stays at its set-up value 1; ``omega_ref`` is the speed reference the
+automation itself commands, ``speed_loop`` the design configuration, ``excitation``
+its set-up value.
+
+Examples
+--------
+>>> from vibctl.plant.model import build_model
+>>> from vibctl.plant.presets import load_preset
+>>> m = build_model(load_preset("csp-f2-f4"))
+>>> det = EventDetector(m, dt=1e-3)
+>>> det.hmd_lag_steps
+10
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from vibctl.loop.scenarios import BITE_RAMP_S, LOOPER_RAMP_S, TAIL_RAMP_S
+
+__all__ = ["EventDetector", "setup_forces", "HMD_LAG_S", "LOAD_CELL_NOISE", "BITE_FRACTION", "TAIL_FRACTION"]
+
+HMD_LAG_S = 0.010  # s: hot-metal-detector detection lag (documented range 5-20 ms)
+LOAD_CELL_NOISE = 0.005  # relative to the set-up rolling force
+BITE_FRACTION = 0.5
+TAIL_FRACTION = 0.3
+TENSION_LOST_FRACTION = 0.02  # twice the load cell's noise: the span holds no strip
+TENSION_LOST_SAMPLES = 3
+
+
+def setup_forces(model) -> np.ndarray:
+    """Set-up rolling force per stand (N): the design model's steady force with every stand loaded (cached)."""
+    key = ("setup_forces",)
+    if key not in model._cache:
+        from vibctl.plant.trim import trim
+
+        tr = trim(model)
+        model._cache[key] = np.array([tr.output(f"{s}.rolling_force") for s in model.stands])
+    return model._cache[key]
+
+
+def _transit(model, stand, default):
+    """Set-up time (s) a strip end takes through ``stand``'s roll gap (the scenarios' load ramp)."""
+    try:
+        from vibctl.loop.scenarios import gap_transit_s
+    except ImportError:  # schedules with fixed ramps
+        return default
+    return max(float(gap_transit_s(model, stand)), 1e-3)
+
+
+def _ramp(t, t0, width):
+    r = (t - t0) / width
+    return 0.0 if r <= 0.0 else (1.0 if r >= 1.0 else r)
+
+
+class EventDetector:
+    """Detected strip configuration of one run (stateful; one call per sample).
+
+    Parameters
+    ----------
+    model : the design model (set-up knowledge: pass schedule, set points).
+    dt : sample time, s.
+    delay_steps : measurement delay of the load cells (samples; the sensor model's).
+    hmd_lag_s : hot-metal-detector lag, s, in [0.005, 0.020].
+    rng : numpy Generator for the load-cell noise (default: seeded 0).
+
+    Attributes
+    ----------
+    events : list of ``{"event", "signal", "t", "source", "t_est"}`` detections (s): ``bite``,
+        ``tail_in`` (a tail enters the roll gap), ``tail_out`` (the stand is empty), ``gap_filled``,
+        ``gap_lost``, ``entry_tension_on/lost``, ``exit_tension_on/lost``.
+    """
+
+    def __init__(self, model, dt: float, delay_steps: int = 1, hmd_lag_s: float = HMD_LAG_S, rng=None):
+        from vibctl.plant.params import ParameterError
+
+        if not (0.005 <= hmd_lag_s <= 0.020):
+            raise ParameterError(f"hmd_lag_s={hmd_lag_s!r} out of range; valid [0.005, 0.020] s")
+        self.model = model
+        self.dt = float(dt)
+        self.stands = tuple(model.stands)
+        self.gaps = tuple(model.mill.gaps)
+        self.F_set = setup_forces(model)
+        self.hmd_lag_steps = max(1, int(round(hmd_lag_s / dt)))
+        self.hmd_lag_s = self.hmd_lag_steps * self.dt  # nominal lag, known to the detector
+        self.delay = int(delay_steps)
+        self.rng = rng if rng is not None else np.random.default_rng(0)
+        r = model.schedule_index
+        self.i_load = np.array([r(f"{s}.load") for s in self.stands])
+        self.i_ff = np.array([r(f"{s}.force_factor") for s in self.stands])
+        self.i_wref = np.array([r(f"{s}.omega_ref") for s in self.stands])
+        self.i_pres = np.array([r(f"{g.name}.present") for g in self.gaps], dtype=int)
+        self.i_lff = np.array([r(f"{g.name}.looper_ff") for g in self.gaps], dtype=int)
+        self.i_entry, self.i_exit = r("entry_tension"), r("exit_tension")
+        self.i_speed_loop = r("speed_loop")
+        # set-up transit times of a strip end through each roll gap: the detected load ramps
+        self.T_bite = np.array([_transit(model, s, BITE_RAMP_S) for s in self.stands])
+        self.T_tail = np.array([_transit(model, s, TAIL_RAMP_S) for s in self.stands])
+        self.base = model.nominal_schedule.copy()
+        self.started = False
+        self.events: list[dict] = []
+
+    # ------------------------------------------------------------------ sensors
+    def sense(self, force_true: np.ndarray, p_true: np.ndarray) -> None:
+        """Feed one sample of the true rolling forces (N, per stand) and the true strip presence.
+
+        The detector applies its own sensor models: load-cell noise and delay, the
+        HMD lag.  Nothing else of ``p_true`` is used.
+        """
+        f = np.asarray(force_true, dtype=float) + LOAD_CELL_NOISE * self.F_set * self.rng.standard_normal(self.F_set.size)
+        v = np.concatenate([p_true[self.i_load], [p_true[self.i_entry], p_true[self.i_exit]]])
+        if not self.started:  # the detectors see the strip the moment it arrives or leaves (then lag)
+            self._hmd, self._v_prev = v > 0.5, v
+        self._hmd = np.where(self._hmd, ~(v < self._v_prev - 1e-9), v > self._v_prev + 1e-9)
+        self._v_prev = v
+        hmd = self._hmd.copy()
+        if not self.started:
+            self._f_line = [f] * (self.delay + 1)
+            self._h_line = [hmd] * (self.hmd_lag_steps + 1)
+        self._f_line.append(f)
+        self._f_line.pop(0)
+        self._h_line.append(hmd)
+        self._h_line.pop(0)
+
+    # ------------------------------------------------------------------ detection
+    def _init_state(self):
+        f, h = self._f_line[0], self._h_line[0]
+        n = len(self.stands)
+        self.holding = f > BITE_FRACTION * self.F_set  # strip in the roll gap
+        self.lam0 = self.holding.astype(float)  # detected load at the last edge
+        self.t_edge = np.full(n, -np.inf)
+        self.dir = np.zeros(n, dtype=int)  # +1 head ramping in, -1 tail ramping out, 0 steady
+        self.f_prev = f.copy()
+        self.entry, self.exit = bool(h[n]), bool(h[n + 1])
+        self.t_entry = self.t_exit = -np.inf
+        self.h_prev = h.copy()
+        self.present = np.array([self.holding[j] and self.holding[j + 1] for j in range(len(self.gaps))], dtype=bool)
+        self.t_pres = np.full(len(self.gaps), -np.inf)
+        self.established = self.present.copy()
+        self.low_count = np.zeros(len(self.gaps), dtype=int)
+        self.started = True
+
+    def _lam(self, i, t):
+        if self.dir[i] > 0:
+            return min(1.0, self.lam0[i] + (t - self.t_edge[i]) / self.T_bite[i])
+        if self.dir[i] < 0:
+            return max(0.0, self.lam0[i] - (t - self.t_edge[i]) / self.T_tail[i])
+        return self.lam0[i]
+
+    def _event(self, event, signal, t, source, t_est=None):
+        self.events.append({"event": event, "signal": signal, "t": float(t), "source": source,
+                            "t_est": float(t if t_est is None else t_est)})
+
+    def update(self, t: float, y: np.ndarray, y_names, omega_ref: np.ndarray, speed_loop: float = 1.0) -> np.ndarray:
+        """The detected schedule at sample time ``t`` (s) from the readings ``y`` (names ``y_names``).
+
+        Parameters
+        ----------
+        t : sample time, s.
+        y : the drive's readings (delayed; NaN = missing), used for the tension load cells.
+        y_names : names of ``y``.
+        omega_ref : the automation's motor-speed references per stand (rad/s).
+        speed_loop : design configuration of the basic speed loops (1 on, 0 off).
+
+        Returns
+        -------
+        numpy.ndarray : schedule vector, layout of ``model.schedule_names``.
+        """
+        if getattr(self, "_y_names", None) != tuple(y_names):
+            names = list(y_names)
+            self._y_names = tuple(y_names)
+            self._i_sig = np.array([names.index(f"{g.name}.tension") if f"{g.name}.tension" in names else -1
+                                    for g in self.gaps], dtype=int)
+        sig = np.where(self._i_sig >= 0, np.asarray(y, dtype=float)[self._i_sig], np.nan) if self.gaps else np.zeros(0)
+        if not self.started:
+            self._init_state()
+        f, h = self._f_line[0], self._h_line[0]
+        n = len(self.stands)
+        for i, s in enumerate(self.stands):
+            lam = self._lam(i, t)
+            if self.dir[i] < 0 and lam <= 0.0:  # the tail has passed the roll gap (set-up transit time)
+                self.dir[i], self.lam0[i], self.holding[i] = 0, 0.0, False
+                self._event("tail_out", f"{s}.load", t, "transit")
+            elif self.dir[i] > 0 and lam >= 1.0:
+                self.dir[i], self.lam0[i] = 0, 1.0
+            cell_up = f[i] > BITE_FRACTION * self.F_set[i] >= self.f_prev[i]
+            cell_down = f[i] < TAIL_FRACTION * self.F_set[i] <= self.f_prev[i]
+            hmd_up, hmd_down = h[i] and not self.h_prev[i], self.h_prev[i] and not h[i]
+            if (cell_up or hmd_up) and not self.holding[i]:
+                # back-dated to the estimated arrival: the detector's nominal lag, or the load cell's
+                # delay plus the part of the set-up ramp before the threshold
+                back = self.delay * self.dt + BITE_FRACTION * self.T_bite[i] if cell_up else self.hmd_lag_s
+                self.holding[i], self.dir[i], self.lam0[i], self.t_edge[i] = True, 1, 0.0, t - back
+                self._event("bite", f"{s}.load", t, "load_cell" if cell_up else "hmd", t - back)
+            elif (cell_down or hmd_down) and self.holding[i] and self.dir[i] >= 0:
+                back = self.delay * self.dt + (1 - TAIL_FRACTION) * self.T_tail[i] if cell_down else self.hmd_lag_s
+                self.lam0[i] = self._lam(i, t - back) if self.dir[i] > 0 else 1.0
+                self.dir[i], self.t_edge[i] = -1, t - back
+                self._event("tail_in", f"{s}.load", t, "load_cell" if cell_down else "hmd", t - back)
+        self.f_prev = f.copy()
+        t_h = t - self.hmd_lag_s
+        if h[n] != self.h_prev[n]:
+            self.entry, self.t_entry = bool(h[n]), t_h
+            self._event("entry_tension_" + ("on" if h[n] else "lost"), "entry_tension", t, "hmd", t_h)
+        if h[n + 1] != self.h_prev[n + 1]:
+            self.exit, self.t_exit = bool(h[n + 1]), t_h
+            self._event("exit_tension_" + ("on" if h[n + 1] else "lost"), "exit_tension", t, "hmd", t_h)
+        self.h_prev = h.copy()
+        for j, g in enumerate(self.gaps):
+            if self.present[j] and np.isfinite(sig[j]):
+                if sig[j] >= 0.5 * g.sigma_ref:
+                    self.established[j] = True
+                low = self.established[j] and sig[j] < TENSION_LOST_FRACTION * g.sigma_ref
+                self.low_count[j] = self.low_count[j] + 1 if low else 0
+                if self.low_count[j] >= TENSION_LOST_SAMPLES and self.dir[j] < 0:
+                    # the span has lost its tension while the upstream stand's tail was passing:
+                    # the tail is out (earlier than the set-up transit said)
+                    self.dir[j], self.lam0[j], self.holding[j] = 0, 0.0, False
+                    self._event("tail_out", f"{self.stands[j]}.load", t, "tension_load_cell")
+            pres = bool(self.holding[j] and self.holding[j + 1])
+            if pres != self.present[j]:
+                # filled: from the downstream stand's estimated bite (the looper ramp starts there)
+                self.present[j], self.t_pres[j] = pres, min(t, self.t_edge[j + 1]) if pres else t
+                self.established[j], self.low_count[j] = False, 0
+                self._event("gap_filled" if pres else "gap_lost", f"{g.name}.present", t, "stands", self.t_pres[j])
+        return self._schedule(t, omega_ref, speed_loop)
+
+    def _schedule(self, t, omega_ref, speed_loop):
+        p = self.base.copy()
+        for i in range(len(self.stands)):
+            p[self.i_load[i]] = self._lam(i, t)
+        p[self.i_ff] = 1.0
+        p[self.i_wref] = omega_ref
+        for j in range(len(self.gaps)):
+            p[self.i_pres[j]] = float(self.present[j])
+            p[self.i_lff[j]] = _ramp(t, self.t_pres[j], LOOPER_RAMP_S) if self.present[j] else 0.0
+        p[self.i_entry] = (_ramp(t, self.t_entry, BITE_RAMP_S) if self.entry
+                           else 1.0 - _ramp(t, self.t_entry, TAIL_RAMP_S))
+        p[self.i_exit] = (_ramp(t, self.t_exit, BITE_RAMP_S) if self.exit
+                          else 1.0 - _ramp(t, self.t_exit, TAIL_RAMP_S))
+        p[self.i_speed_loop] = speed_loop
+        return p
+
+    def first(self, event: str, signal: str) -> float | None:
+        """Time (s) of the first detection of ``event`` on ``signal`` (None: not detected)."""
+        for e in self.events:
+            if e["event"] == event and e["signal"] == signal:
+                return e["t"]
+        return None

@@ -1,0 +1,231 @@
+"""Injected faults: sensor faults on the readings, actuator faults on the drives.
+
+A fault is written ``KIND:SIGNAL@T0[+DURATION][=VALUE]`` with times in s on the
+scenario clock (the ``t`` column of a run) and ``SIGNAL`` a measurement name
+(``F3.omega_M``, ``F3.motor_torque``, ``F2-F3.tension``, ``F2-F3.looper_angle``) or,
+for actuator faults, a stand name:
+
+========================  =====================================================  ========
+kind                      what happens from T0 (for DURATION s, default: to the   VALUE
+                          end of the run)
+========================  =====================================================  ========
+``spike``                 one sample (the first at or after T0) reads VALUE       required
+                          added to the truth (no DURATION)
+``dropout``               the reading is missing: NaN is delivered                none
+``stuck``                 the last reading before T0 is repeated                  none
+``bias``                  VALUE is added to the reading                           required
+``gain``                  the reading is multiplied by VALUE                      required
+``torque_limit``          the stand's motor torque limit is scaled by VALUE       required
+``lag``                   the stand's current-loop time constant is scaled by     required
+                          VALUE
+========================  =====================================================  ========
+
+Sensor faults act on the readings as delivered to the estimator and the controllers
+(after the measurement delay); actuator faults change the plant (the design model is
+untouched).
+
+Examples
+--------
+>>> f = parse_fault("spike:F3.omega_M@5.0=1000")
+>>> f.kind, f.signal, f.t0, f.value
+('spike', 'F3.omega_M', 5.0, 1000.0)
+>>> parse_fault("dropout:F3.motor_torque@5.0+0.1").duration
+0.1
+"""
+from __future__ import annotations
+
+import math
+import re
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from vibctl.plant.params import ParameterError
+
+__all__ = ["Fault", "FAULT_KINDS", "SENSOR_FAULTS", "ACTUATOR_FAULTS", "parse_fault", "parse_faults",
+           "FaultInjector"]
+
+SENSOR_FAULTS = ("spike", "dropout", "stuck", "bias", "gain")
+ACTUATOR_FAULTS = ("torque_limit", "lag")
+FAULT_KINDS = SENSOR_FAULTS + ACTUATOR_FAULTS
+_NEEDS_VALUE = ("spike", "bias", "gain", "torque_limit", "lag")
+_ACTUATOR_PARAM = {"torque_limit": "T_M_max", "lag": "tau_T"}
+_SCALE_RANGE = {"torque_limit": (1e-3, 10.0), "lag": (0.01, 100.0)}
+_FORM = "KIND:SIGNAL@T0[+DURATION][=VALUE]"
+_RE = re.compile(r"^(?P<kind>[a-z_]+):(?P<sig>[^@]+)@(?P<t0>[^+=]+)(\+(?P<dur>[^=]+))?(=(?P<val>.+))?$")
+
+
+@dataclass(frozen=True)
+class Fault:
+    """One injected fault (see the module docstring for the kinds).
+
+    Parameters
+    ----------
+    kind : one of :data:`FAULT_KINDS`.
+    signal : measurement name (sensor faults) or stand name (actuator faults).
+    t0 : start, s on the scenario clock.
+    duration : s, or None (to the end of the run; a ``spike`` has none).
+    value : the fault's value (offset, gain or scale), or None where the kind takes none.
+    """
+
+    kind: str
+    signal: str
+    t0: float
+    duration: float | None = None
+    value: float | None = None
+    given: str | None = field(default=None, compare=False, repr=False)  # the spec string as written
+
+    def __post_init__(self):
+        if self.kind not in FAULT_KINDS:
+            raise ParameterError(f"fault kind {self.kind!r} unknown; valid: {', '.join(FAULT_KINDS)}")
+        if not math.isfinite(self.t0):
+            raise ParameterError(f"fault {self.spec}: time T0={self.t0!r} must be finite (s)")
+        if self.duration is not None:
+            if self.kind == "spike":
+                raise ParameterError(f"fault {self.spec}: a spike lasts one sample, no +DURATION ({_FORM})")
+            if not (math.isfinite(self.duration) and self.duration > 0):
+                raise ParameterError(f"fault {self.spec}: DURATION must be > 0 s")
+        if self.kind in _NEEDS_VALUE:
+            if self.value is None or not math.isfinite(self.value):
+                raise ParameterError(f"fault {self.spec}: {self.kind} needs a finite =VALUE ({_FORM})")
+        elif self.value is not None:
+            raise ParameterError(f"fault {self.spec}: {self.kind} takes no =VALUE ({_FORM})")
+        if self.kind in _SCALE_RANGE:
+            lo, hi = _SCALE_RANGE[self.kind]
+            if not lo <= self.value <= hi:
+                raise ParameterError(f"fault {self.spec}: scale {self.value!r} out of range; valid [{lo}, {hi}]")
+
+    @property
+    def spec(self) -> str:
+        """The fault as a ``KIND:SIGNAL@T0[+DURATION][=VALUE]`` string."""
+        s = f"{self.kind}:{self.signal}@{self.t0:g}"
+        if self.duration is not None:
+            s += f"+{self.duration:g}"
+        if self.value is not None:
+            s += f"={self.value:g}"
+        return s
+
+    def __str__(self) -> str:
+        return self.given or self.spec
+
+    @property
+    def actuator(self) -> bool:
+        return self.kind in ACTUATOR_FAULTS
+
+    def active(self, t: float, dt: float) -> bool:
+        """Whether the fault acts at sample time ``t`` (s) of a run sampled at ``dt``."""
+        eps = 1e-9 * max(1.0, abs(self.t0))
+        if t < self.t0 - eps:
+            return False
+        if self.kind == "spike":
+            return t < self.t0 + dt - eps
+        return self.duration is None or t < self.t0 + self.duration - eps
+
+    def plant_override(self, mill) -> dict:
+        """The plant parameter change of an actuator fault, ``{"STAND.NAME": value}``."""
+        par = _ACTUATOR_PARAM[self.kind]
+        return {f"{self.signal}.{par}": getattr(mill.stand(self.signal), par) * self.value}
+
+
+def parse_fault(spec) -> Fault:
+    """Parse one fault ``KIND:SIGNAL@T0[+DURATION][=VALUE]`` (a :class:`Fault` passes through).
+
+    Raises
+    ------
+    ParameterError : one line naming the spec and the valid form.
+    """
+    if isinstance(spec, Fault):
+        return spec
+    if not isinstance(spec, str):
+        raise ParameterError(f"fault {spec!r} must be a string {_FORM} or a Fault")
+    m = _RE.match(spec.strip())
+    if m is None:
+        raise ParameterError(f"fault {spec!r}: expected {_FORM}, e.g. spike:F3.omega_M@5.0=1000")
+    kind = m["kind"]
+    if kind not in FAULT_KINDS:
+        raise ParameterError(f"fault {spec!r}: kind {kind!r} unknown; valid: {', '.join(FAULT_KINDS)}")
+
+    def num(text, what):
+        if text is None:
+            return None
+        try:
+            return float(text)
+        except ValueError:
+            raise ParameterError(f"fault {spec!r}: {what} {text!r} is not a number") from None
+
+    return Fault(kind, m["sig"].strip(), num(m["t0"], "T0"), num(m["dur"], "DURATION"), num(m["val"], "VALUE"),
+                 given=spec.strip())
+
+
+def parse_faults(specs) -> tuple[Fault, ...]:
+    """Parse a sequence of fault specs (strings or :class:`Fault`)."""
+    if specs is None:
+        return ()
+    if isinstance(specs, (str, Fault)):
+        specs = (specs,)
+    return tuple(parse_fault(s) for s in specs)
+
+
+class FaultInjector:
+    """The faults of one run, checked against the plant and the run's time span.
+
+    Parameters
+    ----------
+    faults : parsed :class:`Fault` objects.
+    model : the plant (:class:`~vibctl.plant.model.MillModel`).
+    y_names : the names of the readings.
+    t : the run's sample times (s, scenario clock).
+
+    Raises
+    ------
+    ParameterError : an unknown signal or stand, or a fault time outside the run.
+    """
+
+    def __init__(self, faults, model, y_names, t):
+        self.faults = tuple(faults)
+        self.dt = float(t[1] - t[0]) if len(t) > 1 else 1.0
+        t_a, t_b = float(t[0]), float(t[-1])
+        self.sensor, self.actuator = [], []
+        for f in self.faults:
+            if not (t_a <= f.t0 <= t_b):
+                raise ParameterError(f"fault {f.spec}: T0={f.t0:g} s is outside the run [{t_a:g}, {t_b:g}] s "
+                                     "(times are on the scenario clock)")
+            if f.actuator:
+                if f.signal not in model.stands:
+                    raise ParameterError(f"fault {f.spec}: {f.kind} acts on a stand; valid: {', '.join(model.stands)}")
+                self.actuator.append(f)
+            else:
+                if f.signal not in y_names:
+                    raise ParameterError(f"fault {f.spec}: unknown measurement {f.signal!r}; valid: {', '.join(y_names)}")
+                self.sensor.append((f, list(y_names).index(f.signal)))
+        self._held = {}
+
+    def apply(self, y: np.ndarray, t: float) -> np.ndarray:
+        """The readings ``y`` at sample time ``t`` with the active sensor faults applied (a copy)."""
+        if not self.sensor:
+            return y
+        y = np.array(y, dtype=float)
+        for j, (f, i) in enumerate(self.sensor):
+            if not f.active(t, self.dt):
+                if f.kind == "stuck":
+                    self._held[j] = y[i]  # the last reading before the encoder sticks
+                continue
+            if f.kind == "spike" or f.kind == "bias":
+                y[i] += f.value
+            elif f.kind == "gain":
+                y[i] *= f.value
+            elif f.kind == "dropout":
+                y[i] = np.nan
+            elif f.kind == "stuck":
+                y[i] = self._held.get(j, y[i])
+                self._held[j] = y[i]
+        return y
+
+    def actuator_overrides(self, mill, t: float) -> tuple:
+        """Plant parameter changes of the actuator faults active at ``t``, as a hashable tuple."""
+        ov = {}
+        for f in self.actuator:
+            if f.active(t, self.dt):
+                (k, v), = f.plant_override(mill).items()
+                ov[k] = ov[k] * f.value if k in ov else v  # two faults on one parameter: scales multiply
+        return tuple(sorted(ov.items()))

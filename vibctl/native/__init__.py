@@ -1,0 +1,1 @@
+"""Native code: CasADi functions compiled with the system C compiler, and called through ctypes."""

@@ -1,0 +1,1 @@
+"""The plant: parameters, grades, rolling force, the CasADi model, trim, linearization, presets."""

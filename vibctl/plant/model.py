@@ -1,0 +1,478 @@
+"""The nonlinear mill plant as CasADi functions.
+
+:func:`build_model` turns a :class:`~vibctl.plant.params.MillParams` into a
+:class:`MillModel` whose CasADi functions serve simulation, trim, linearization,
+estimation and optimal control alike:
+
+* ``f(x, u, p, t) -> xdot``     right-hand side,
+* ``y(x, u, p, t) -> y``        named physical outputs (shaft torque, forces, ...),
+* ``step(x, u, p, t) -> x_next`` one sample of RK4 substeps (see :meth:`MillModel.step_function`).
+
+``x`` are the states, ``u`` the actuator trims a damping controller sets, ``p`` the
+*schedule* (strip presence, event factors, excitation switch, speed references)
+which the simulator holds constant over a sample, and ``t`` the time in s (for the
+excitation phases).
+
+Per stand ``S`` (drive, actuator and basic speed PI; design reference sections 2-3)::
+
+    J_M dw_M/dt = n T_M (1 + xi cos w_m t) ... referred:  J_M dw_M/dt = T_M r(t) - T_ML / n - C_M w_M
+    J_L dw_L/dt = T_ML - lambda T_L - C_L w_L
+    d(dtheta)/dt = w_M / n - w_L
+    T_ML = K (1 - dtheta^2 / 6) dtheta + C (1 + gamma dw^2) dw,     dw = w_M / n - w_L
+    T_L  = P R mu + (T_B - T_F) R,   mu = a exp(-b R w_L + c)
+    P    = B l_c' Q_P (K_d - 0.7 s_b - 0.3 s_f) (1 + kappa cos(w_r t) cos(z_a w_r t))
+    tau_T dT_M/dt = sat(T_ref) - T_M,   T_ref = x_I + K_p e + u_T + s lambda T_ff,   dx_I/dt = K_i e,
+    e = s (w_ref + u_w + (looper trim) - w_M),   s: speed_loop (basic automation on), T_ff: set-up
+    load-torque feedforward; P is force_adapt x the formula's force (output S.rolling_force_raw)
+
+Per gap ``G`` between stand i and i+1 (tension stress s in Pa)::
+
+    v_out,i = (1 + f_i(s_b, s_f)) R_i w_L,i,     v_in,i+1 = v_out,i+1 h_i+1 / H_i+1
+    ds/dt = E_s / (L + l(theta)) (v_in,i+1 - v_out,i + l'(theta) dtheta/dt)       (s >= 0)
+    J_lp theta'' = T_lp - s B h l'(theta) - T_w(theta) - D_lp theta'
+    T_lp = s_ref B h l'(theta) + T_w(theta) + u_lp        (tension-holding feedforward)
+
+The arm has end stops at 5 and 45 deg.
+
+with the looper geometry l(theta) of Choi, Rossiter & Fleming (2007), the tension
+torque from virtual work (force times dl/dtheta) and the gravity moment of arm and
+strip.  The angle PI trims the upstream stand's speed (mass-flow loop).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from functools import cached_property
+
+import casadi as ca
+import numpy as np
+
+from vibctl.plant.params import LooperParams, MillParams
+from vibctl.plant.rolling import PassState, forward_slip, solve_pass
+
+__all__ = ["MillModel", "build_model", "looper_strip_length", "STAND_STATES", "GAP_STATES"]
+
+G_ACC = 9.81
+TAU_RELAX = 0.005  # s: a gap without strip relaxes its (numerical) tension state to zero
+TAU_AW = 0.05  # s: back-calculation anti-windup time constant of the speed PI
+LOOPER_THETA_MIN = math.radians(5.0)  # rad: looper arm end stops (working range 5-45 deg)
+LOOPER_THETA_MAX = math.radians(45.0)
+LOOPER_STOP_K = 1e7  # N m/rad: end-stop stiffness
+LOOPER_STOP_D = 2e5  # N m s/rad: end-stop damping (about critical for J_lp ~ 1500 kg m^2)
+
+STAND_STATES = ("twist", "omega_M", "omega_L", "motor_torque", "speed_int")
+LOOPER_STATES = ("looper_angle", "looper_rate", "looper_int")
+GAP_STATES = ("tension",) + LOOPER_STATES
+STAND_INPUTS = ("torque_trim", "speed_trim")
+STAND_SCHEDULE = ("load", "force_factor", "omega_ref")
+GAP_SCHEDULE = ("present", "looper_ff")
+MILL_SCHEDULE = ("entry_tension", "exit_tension", "excitation", "speed_loop")
+
+
+def looper_strip_length(lp: LooperParams, L: float, theta):
+    """Extra strip length taken up by a looper at angle ``theta`` (m).
+
+    Choi, Rossiter & Fleming, "Looper and tension control in hot rolling mills: a
+    survey", J. Process Control 17 (2007) 509-521: the strip runs from the upstream
+    stand over the looper roll (pivot ``a`` downstream, ``H_p`` below the pass
+    line, arm ``R1``, roll radius ``R2``) to the downstream stand.
+    """
+    y = lp.R1 * ca.sin(theta) + lp.R2 - lp.H_p
+    x1 = lp.a + lp.R1 * ca.cos(theta)
+    x2 = L - lp.a - lp.R1 * ca.cos(theta)
+    return ca.sqrt(y**2 + x1**2) + ca.sqrt(y**2 + x2**2) - L
+
+
+@dataclass(frozen=True)
+class MillModel:
+    """Symbolic plant of one mill, built once by :func:`build_model`."""
+
+    mill: MillParams
+    state_names: tuple[str, ...]
+    input_names: tuple[str, ...]
+    schedule_names: tuple[str, ...]
+    output_names: tuple[str, ...]
+    f: ca.Function
+    y: ca.Function
+    passes: dict  # stand -> PassState at the set-point tensions
+    nominal_schedule: np.ndarray
+    input_scale: np.ndarray  # a physically sized unit of each input (Bryson scaling)
+    state_scale: np.ndarray
+    slip0: dict = field(default_factory=dict)
+    _cache: dict = field(default_factory=dict, compare=False, repr=False)
+
+    @property
+    def nx(self) -> int:
+        return len(self.state_names)
+
+    @property
+    def nu(self) -> int:
+        return len(self.input_names)
+
+    @property
+    def np_(self) -> int:
+        return len(self.schedule_names)
+
+    def index(self, name: str) -> int:
+        """Index of a state by its ``STAND.SIGNAL`` name."""
+        return self.state_names.index(name)
+
+    def input_index(self, name: str) -> int:
+        return self.input_names.index(name)
+
+    def schedule_index(self, name: str) -> int:
+        return self.schedule_names.index(name)
+
+    def output_index(self, name: str) -> int:
+        return self.output_names.index(name)
+
+    def schedule(self, **values) -> np.ndarray:
+        """Nominal schedule with entries replaced, e.g. ``schedule(excitation=0)``.
+
+        Keys use ``__`` for the dot and ``_`` for the dash of a name
+        (``F3__load``) or pass a dict as ``schedule(**{"F3.load": 0})``.
+        """
+        p = self.nominal_schedule.copy()
+        for k, v in values.items():
+            p[self.schedule_index(k)] = v
+        return p
+
+    def step_function(self, dt: float, n_sub: int = 4) -> ca.Function:
+        """One controller sample: ``n_sub`` classic RK4 substeps of ``f`` (inputs held); cached."""
+        key = ("step", float(dt), int(n_sub))
+        if key not in self._cache:
+            self._cache[key] = _rk4_step(self, float(dt), int(n_sub))
+        return self._cache[key]
+
+    @cached_property
+    def tension_indices(self) -> tuple[int, ...]:
+        return tuple(self.index(f"{g}.tension") for g in self.gaps)
+
+    @cached_property
+    def stands(self) -> tuple[str, ...]:
+        return self.mill.stand_names
+
+    @cached_property
+    def gaps(self) -> tuple[str, ...]:
+        return self.mill.gap_names
+
+
+class _SymbolList:
+    """Named CasADi symbols declared one by one, with a number attached to each (scale or nominal)."""
+
+    def __init__(self):
+        self.syms, self.names, self.values = [], [], []
+
+    def add(self, name: str, value: float) -> ca.SX:
+        s = ca.SX.sym(name)
+        self.syms.append(s)
+        self.names.append(name)
+        self.values.append(value)
+        return s
+
+
+def _rk4_step(model: MillModel, dt: float, n_sub: int) -> ca.Function:
+    x = ca.SX.sym("x", model.nx)
+    u = ca.SX.sym("u", model.nu)
+    p = ca.SX.sym("p", model.np_)
+    t = ca.SX.sym("t")
+    h = dt / n_sub
+    xk = x
+    for k in range(n_sub):
+        tk = t + k * h
+        k1 = model.f(xk, u, p, tk)
+        k2 = model.f(xk + 0.5 * h * k1, u, p, tk + 0.5 * h)
+        k3 = model.f(xk + 0.5 * h * k2, u, p, tk + 0.5 * h)
+        k4 = model.f(xk + h * k3, u, p, tk + h)
+        xk = xk + (h / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4)
+    # a strip cannot push: tension states are clipped at zero (slack is reported by the simulator)
+    for i in model.tension_indices:
+        xk[i] = ca.fmax(xk[i], 0)
+    return ca.Function("step", [x, u, p, t], [xk], ["x", "u", "p", "t"], ["x_next"])
+
+
+def _boundary_sigma(mill: MillParams) -> tuple[float, float]:
+    first, last = mill.stands[0], mill.stands[-1]
+    return first.sigma_b0, last.sigma_f0
+
+
+def stand_tensions(mill: MillParams) -> dict[str, tuple[float, float]]:
+    """Set-point (back, front) tension stresses of every stand in Pa."""
+    sb0, sf0 = _boundary_sigma(mill)
+    out = {}
+    n = len(mill.stands)
+    for i, s in enumerate(mill.stands):
+        sb = sb0 if i == 0 else mill.gaps[i - 1].sigma_ref
+        sf = sf0 if i == n - 1 else mill.gaps[i].sigma_ref
+        out[s.name] = (sb, sf)
+    return out
+
+
+def nominal_speeds(mill: MillParams) -> tuple[dict[str, float], dict[str, PassState], dict[str, float]]:
+    """Roll speeds (rad/s) by mass flow from the pivot stand, passes and slips at set points."""
+    tens = stand_tensions(mill)
+    pivot = mill.stand(mill.pivot)
+    # pass state at the pivot (speed enters only through the strain rate of K_d)
+    speeds: dict[str, float] = {}
+    passes: dict[str, PassState] = {}
+    slips: dict[str, float] = {}
+    w_piv = pivot.omega_r
+    grade = mill.strip_grade
+    ps = solve_pass(pivot, *tens[pivot.name], w_piv, grade=grade)
+    f_piv = forward_slip(pivot, ps.R_flat, ps.K_d, *tens[pivot.name]) if not mill.paper_mode else 0.0
+    flow = pivot.h * (1 + f_piv) * pivot.R * w_piv  # m^2/s per unit width
+    for s in mill.stands:
+        if s.omega_r is not None:
+            w = s.omega_r
+        else:
+            # fixed point: slip and strain rate depend (weakly) on the speed
+            w = flow / (s.h * s.R)
+            for _ in range(50):
+                ps_i = solve_pass(s, *tens[s.name], w, grade=grade)
+                f_i = forward_slip(s, ps_i.R_flat, ps_i.K_d, *tens[s.name])
+                w_new = flow / (s.h * (1 + f_i) * s.R)
+                if abs(w_new - w) < 1e-12 * w:
+                    break
+                w = w_new
+        speeds[s.name] = w
+        passes[s.name] = solve_pass(s, *tens[s.name], w, grade=grade)
+        slips[s.name] = (
+            0.0 if mill.paper_mode else float(forward_slip(s, passes[s.name].R_flat, passes[s.name].K_d, *tens[s.name]))
+        )
+    return speeds, passes, slips
+
+
+def build_model(mill: MillParams) -> MillModel:
+    """Build the symbolic plant of ``mill`` (see the module docstring for the equations).
+
+    Examples
+    --------
+    >>> from vibctl.plant.presets import load_preset
+    >>> m = build_model(load_preset("csp-f2-f4"))
+    >>> m.nx, m.nu
+    (23, 8)
+    """
+    if not isinstance(mill, MillParams):
+        hint = f" (load it first: build_model(load_preset({mill!r})))" if isinstance(mill, str) else ""
+        raise TypeError(f"build_model expects a MillParams, got {type(mill).__name__}{hint}")
+    stands, gaps = mill.stands, mill.gaps
+    n = len(stands)
+    speeds, passes, slips = nominal_speeds(mill)
+    tens = stand_tensions(mill)
+
+    states, inputs, schedule = _SymbolList(), _SymbolList(), _SymbolList()
+    state, inp, sched = states.add, inputs.add, schedule.add  # (name, scale or nominal value) -> symbol
+
+    t = ca.SX.sym("t")
+    S = {}  # per-stand symbols
+    for s in stands:
+        T_nom = passes[s.name].P * s.R * 0.16 + 1.0
+        S[s.name] = dict(
+            twist=state(f"{s.name}.twist", T_nom / s.K),
+            omega_M=state(f"{s.name}.omega_M", 0.01 * speeds[s.name] * s.gear_ratio),
+            omega_L=state(f"{s.name}.omega_L", 0.01 * speeds[s.name]),
+            T_M=state(f"{s.name}.motor_torque", 0.05 * T_nom),
+            x_I=state(f"{s.name}.speed_int", 0.05 * T_nom),
+        )
+    Gs = {}
+    for g in gaps:
+        d = dict(sigma=state(f"{g.name}.tension", 0.05 * g.sigma_ref))
+        if g.looper is not None:
+            d.update(
+                theta=state(f"{g.name}.looper_angle", math.radians(1.0)),
+                theta_dot=state(f"{g.name}.looper_rate", math.radians(5.0)),
+                x_th=state(f"{g.name}.looper_int", 0.01),
+            )
+        Gs[g.name] = d
+    for s in stands:
+        T_nom = passes[s.name].P * s.R * 0.16
+        S[s.name]["u_T"] = inp(f"{s.name}.torque_trim", 0.05 * T_nom)
+        S[s.name]["u_w"] = inp(f"{s.name}.speed_trim", 0.01 * speeds[s.name] * s.gear_ratio)
+    for g in gaps:
+        if g.looper is not None:
+            Gs[g.name]["u_lp"] = inp(f"{g.name}.looper_torque", 0.1 * g.looper.T_lp_max)
+    for s in stands:
+        S[s.name]["load"] = sched(f"{s.name}.load", 1.0)
+        S[s.name]["force_factor"] = sched(f"{s.name}.force_factor", 1.0)
+        S[s.name]["omega_ref"] = sched(f"{s.name}.omega_ref", speeds[s.name] * s.gear_ratio)
+    for g in gaps:
+        Gs[g.name]["present"] = sched(f"{g.name}.present", 1.0)
+        Gs[g.name]["looper_ff"] = sched(f"{g.name}.looper_ff", 1.0)
+    p_entry = sched("entry_tension", 1.0)
+    p_exit = sched("exit_tension", 1.0)
+    exc = sched("excitation", 1.0)
+    speed_loop = sched("speed_loop", 1.0)
+
+    sb0, sf0 = _boundary_sigma(mill)
+    rhs = {}
+    outs: dict[str, ca.SX] = {}
+
+    # looper geometry and the speed trims they command
+    looper_trim = {s.name: 0 for s in stands}
+    for j, g in enumerate(gaps):
+        d = Gs[g.name]
+        if g.looper is None:
+            d["ell"] = 0
+            d["dell"] = 0
+            continue
+        lp = g.looper
+        th = d["theta"]
+        ell = looper_strip_length(lp, g.L, th)
+        d["ell"] = ell
+        d["dell"] = ca.jacobian(ell, th)
+        up = stands[j]
+        e_th = lp.theta_ref - th
+        dv = d["present"] * (lp.K_p_theta * e_th + d["x_th"])  # strip speed trim, m/s
+        looper_trim[up.name] = dv / ((1 + slips[up.name]) * up.R) * up.gear_ratio
+
+    strip_speed = {}
+    load_ff = {}
+    for i, s in enumerate(stands):
+        # set-up load-torque feedforward of the basic automation (impact-drop compensation): the
+        # set-up model's steady rolling torque for the current strip configuration (schedule only,
+        # no measured state), set-point tensions switched by the presence of strip on each side
+        ps = passes[s.name]
+        sb_set, sf_set = tens[s.name]
+        pb = p_entry if i == 0 else Gs[gaps[i - 1].name]["present"]
+        pf = p_exit if i == n - 1 else Gs[gaps[i].name]["present"]
+        mu0 = s.mu_a * math.exp(-s.mu_b * s.R * speeds[s.name] + s.mu_c)
+        P_set = s.P0 if s.P0 is not None else ps.torque_arm_force * (ps.K_d - 0.7 * sb_set * pb - 0.3 * sf_set * pf)
+        load_ff[s.name] = (P_set * s.R * mu0 + (sb_set * pb * s.B * s.H - sf_set * pf * s.B * s.h) * s.R) / s.gear_ratio
+    for i, s in enumerate(stands):
+        d = S[s.name]
+        lam = d["load"]
+        if i == 0:
+            sig_b = sb0 * p_entry
+        else:
+            sig_b = Gs[gaps[i - 1].name]["sigma"] * Gs[gaps[i - 1].name]["present"]
+        if i == n - 1:
+            sig_f = sf0 * p_exit
+        else:
+            sig_f = Gs[gaps[i].name]["sigma"] * Gs[gaps[i].name]["present"]
+        sig_b_r = sig_b * (1 + exc * s.zeta_B * ca.cos(s.omega_TB * t))
+        sig_f_r = sig_f * (1 + exc * s.zeta_F * ca.cos(s.omega_TF * t))
+        ps = passes[s.name]
+        w_r = speeds[s.name]
+        wL = d["omega_L"]
+        if s.P0 is not None:
+            P_base = s.P0
+        elif mill.paper_mode:
+            # published model: P0 from the force model at the (unrippled) constant tension forces
+            P_base = ps.torque_arm_force * (ps.K_d - 0.7 * sig_b - 0.3 * sig_f)
+        else:
+            K_d = ps.K_d
+            if mill.strain_rate == "instantaneous":
+                K_d = ps.K_d * (ca.fmax(wL, 0.01 * w_r) / w_r) ** 0.15
+            P_base = ps.torque_arm_force * (K_d - 0.7 * sig_b_r - 0.3 * sig_f_r)
+        P = ca.fmax(d["force_factor"] * P_base * (1 + exc * s.kappa * ca.cos(w_r * t) * ca.cos(s.z_a * w_r * t)), 0)
+        P_raw = P / s.force_adapt if s.P0 is None else (
+            ps.torque_arm_force / s.force_adapt * (ps.K_d - 0.7 * sig_b - 0.3 * sig_f))
+        mu = s.mu_a * ca.exp(-s.mu_b * s.R * wL + s.mu_c)
+        T_B = sig_b_r * s.B * s.H
+        T_F = sig_f_r * s.B * s.h
+        T_L = lam * (P * s.R * mu + (T_B - T_F) * s.R)
+        ng = s.gear_ratio
+        dw = d["omega_M"] / ng - wL
+        tw = d["twist"]
+        T_ML = s.K * (1 - tw**2 / 6) * tw + s.C * (1 + s.gamma * dw**2) * dw
+        e = speed_loop * (d["omega_ref"] + d["u_w"] + looper_trim[s.name] - d["omega_M"])
+        # the basic automation (speed_loop = 1: controller pi and above) adds the set-up load-torque
+        # feedforward, switched with the strip presence; without it (controller none) the torque
+        # reference is the constant x_I (+ trim): the published open-loop motor torque
+        T_ff = speed_loop * lam * load_ff[s.name]
+        Kp, Ki = s.speed_pi_gains()
+        T_ref = d["x_I"] + Kp * e + d["u_T"] + T_ff
+        T_ref_sat = ca.fmin(ca.fmax(T_ref, -s.T_M_max), s.T_M_max)
+        dT = ca.fmin(ca.fmax((T_ref_sat - d["T_M"]) / s.tau_T, -s.dT_M_max), s.dT_M_max)
+        dxI = Ki * e + speed_loop * (T_ref_sat - T_ref) / TAU_AW
+        T_mot = d["T_M"] * (1 + exc * s.xi * ca.cos(s.omega_m * t))
+        rhs[d["twist"]] = dw
+        rhs[d["omega_M"]] = (T_mot - T_ML / ng - s.C_M * d["omega_M"]) / s.J_M
+        rhs[d["omega_L"]] = (T_ML - T_L - s.C_L * wL) / s.J_L
+        rhs[d["T_M"]] = dT
+        rhs[d["x_I"]] = dxI
+        if mill.paper_mode:
+            f_slip = 0.0
+        else:
+            f0 = slips[s.name]
+            sb_set, sf_set = tens[s.name]
+            f_sym = forward_slip(s, ps.R_flat, ps.K_d, sig_b, sig_f)
+            f_ref = forward_slip(s, ps.R_flat, ps.K_d, sb_set, sf_set)
+            f_slip = f0 + s.slip_gain * (f_sym - f_ref)
+        v_out = (1 + f_slip) * s.R * wL
+        strip_speed[s.name] = (v_out, v_out * s.h / s.H)
+        pre = s.name + "."
+        outs.update(
+            {
+                pre + "shaft_torque": T_ML,
+                pre + "twist": tw,
+                pre + "omega_M": d["omega_M"],
+                pre + "omega_L": wL,
+                pre + "motor_torque": d["T_M"],
+                pre + "torque_ref": T_ref_sat,
+                pre + "load_torque": T_L,
+                pre + "rolling_force": lam * P,
+                pre + "rolling_force_raw": lam * P_raw,
+                pre + "setup_feedforward": T_ff,
+                pre + "friction": mu,
+                pre + "forward_slip": f_slip,
+                pre + "strip_speed": v_out,
+                pre + "back_tension": sig_b,
+                pre + "front_tension": sig_f,
+            }
+        )
+
+    for j, g in enumerate(gaps):
+        d = Gs[g.name]
+        up, dn = stands[j], stands[j + 1]
+        v_out_up = strip_speed[up.name][0]
+        v_in_dn = strip_speed[dn.name][1]
+        sig = d["sigma"]
+        pres = d["present"]
+        take_up = d["dell"] * d["theta_dot"] if g.looper is not None else 0
+        rate = g.E_s / (g.L + d["ell"]) * (v_in_dn - v_out_up + take_up)
+        rate = ca.if_else(sig > 0, rate, ca.fmax(rate, 0))
+        rhs[sig] = pres * rate - (1 - pres) * sig / TAU_RELAX
+        outs[g.name + ".tension"] = sig
+        outs[g.name + ".tension_force"] = sig * dn.B * up.h
+        if g.looper is not None:
+            lp = g.looper
+            th, thd = d["theta"], d["theta_dot"]
+            A_strip = dn.B * up.h
+            T_w = G_ACC * (0.5 * lp.rho_strip * A_strip * g.L * lp.R1 + lp.m_rG) * ca.cos(th)
+            T_ff = d["looper_ff"] * (g.sigma_ref * A_strip * d["dell"] + T_w)
+            T_lp = ca.fmin(ca.fmax(T_ff + d["u_lp"], -lp.T_lp_max), lp.T_lp_max)
+            T_sig = sig * A_strip * d["dell"]
+            # mechanical end stops of the arm (stiff spring-damper outside the working range)
+            over = ca.fmax(th - LOOPER_THETA_MAX, 0) + ca.fmin(th - LOOPER_THETA_MIN, 0)
+            in_stop = ca.if_else(ca.fabs(over) > 0, 1, 0)
+            T_stop = -LOOPER_STOP_K * over - in_stop * LOOPER_STOP_D * thd
+            acc = (T_lp - T_sig - T_w - lp.D_lp * thd + T_stop) / lp.J_lp
+            rhs[th] = thd
+            rhs[thd] = pres * acc - (1 - pres) * thd / 0.05
+            rhs[d["x_th"]] = pres * lp.K_i_theta * (lp.theta_ref - th)
+            outs[g.name + ".looper_angle"] = th
+            outs[g.name + ".looper_motor_torque"] = T_lp
+
+    x = ca.vertcat(*states.syms)
+    u = ca.vertcat(*inputs.syms) if inputs.syms else ca.SX(0, 1)
+    p = ca.vertcat(*schedule.syms)
+    xdot = ca.vertcat(*[rhs[s] for s in states.syms])
+    onames = tuple(outs)
+    yv = ca.vertcat(*[outs[k] for k in onames])
+    f = ca.Function("f", [x, u, p, t], [xdot], ["x", "u", "p", "t"], ["xdot"])
+    yf = ca.Function("y", [x, u, p, t], [yv], ["x", "u", "p", "t"], ["y"])
+    return MillModel(
+        mill=mill,
+        state_names=tuple(states.names),
+        input_names=tuple(inputs.names),
+        schedule_names=tuple(schedule.names),
+        output_names=onames,
+        f=f,
+        y=yf,
+        passes=passes,
+        nominal_schedule=np.array(schedule.values, dtype=float),
+        input_scale=np.array(inputs.values, dtype=float),
+        state_scale=np.array(states.values, dtype=float),
+        slip0=slips,
+    )

@@ -1,0 +1,188 @@
+"""Steady rolling state (trim) of a mill model, solved with CasADi derivatives.
+
+The trim solves ``f(x, 0, p, 0) = 0`` with the excitation switched off and the
+speed loops closed, by a damped Gauss-Newton iteration on scaled variables whose
+Jacobian is CasADi's exact one.  The least-squares step leaves states that the
+schedule makes irrelevant (a parked looper, a stand without strip) at their
+initial guess instead of failing on a singular Jacobian.  For a gap without a
+looper the tension is held at its set point and the upstream stand's speed
+reference is solved instead.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+
+from vibctl.plant.model import MillModel
+from vibctl.plant.params import ParameterError
+
+__all__ = ["Trim", "TrimError", "trim", "initial_guess"]
+
+
+class TrimError(RuntimeError):
+    """No steady rolling state exists (or none was found) for the given operating point."""
+
+
+@dataclass(frozen=True)
+class Trim:
+    """A steady operating point: states ``x``, inputs ``u`` (zero trims), schedule ``p``."""
+
+    x: np.ndarray
+    u: np.ndarray
+    p: np.ndarray
+    outputs: dict
+    residual: float  # max |f_k| / scale_k at the solution (1/s)
+
+    def output(self, name: str) -> float:
+        return float(self.outputs[name])
+
+
+def _twist_for(K: float, T: float) -> float:
+    tw = T / K
+    for _ in range(30):  # Newton on K (1 - tw^2/6) tw = T
+        g = K * (tw - tw**3 / 6) - T
+        tw -= g / (K * (1 - tw**2 / 2))
+    return tw
+
+
+def initial_guess(model: MillModel, p: np.ndarray) -> np.ndarray:
+    """Physically consistent starting point for the trim iteration."""
+    mill = model.mill
+    x = np.zeros(model.nx)
+    for i, s in enumerate(mill.stands):
+        w_M = p[model.schedule_index(f"{s.name}.omega_ref")]
+        w_L = w_M / s.gear_ratio
+        load = p[model.schedule_index(f"{s.name}.load")]
+        ps = model.passes[s.name]
+        mu = s.mu_a * np.exp(-s.mu_b * s.R * w_L + s.mu_c)
+        T_L = load * ps.P * s.R * mu
+        T_ML = T_L + s.C_L * w_L
+        T_M = T_ML / s.gear_ratio + s.C_M * w_M
+        for nm, v in (("twist", _twist_for(s.K, T_ML)), ("omega_M", w_M), ("omega_L", w_L),
+                      ("motor_torque", T_M), ("speed_int", 0.1 * T_M)):
+            x[model.index(f"{s.name}.{nm}")] = v
+    for g in mill.gaps:
+        pres = p[model.schedule_index(f"{g.name}.present")]
+        x[model.index(f"{g.name}.tension")] = g.sigma_ref * pres
+        if g.looper is not None:
+            x[model.index(f"{g.name}.looper_angle")] = g.looper.theta_ref
+    return x
+
+
+def trim(model: MillModel, p: np.ndarray | None = None, x0: np.ndarray | None = None,
+         tol: float = 1e-9, max_iter: int = 60) -> Trim:
+    """Solve the steady rolling state of ``model`` under schedule ``p``.
+
+    Parameters
+    ----------
+    model : the plant from :func:`vibctl.plant.model.build_model`.
+    p : schedule (defaults to the nominal one); excitation is switched off and the
+        speed loops closed for the solve, whatever ``p`` says.  If ``p`` opens the
+        speed loops (``speed_loop = 0``, controller ``none``), the returned state
+        holds the solved motor torque as the constant torque reference (the
+        speed integrator carries it) and the returned schedule keeps the loops open.
+    x0 : initial guess (default :func:`initial_guess`).
+    tol : accepted scaled residual max |f_k| / scale_k in 1/s.
+
+    Returns
+    -------
+    Trim
+
+    Raises
+    ------
+    TrimError
+        If the iteration does not reach ``tol`` (no steady state at that point).
+
+    Examples
+    --------
+    >>> from vibctl.plant.presets import load_preset
+    >>> from vibctl.plant.model import build_model
+    >>> m = build_model(load_preset("csp-f3"))
+    >>> tr = trim(m)
+    >>> round(tr.output("F3.motor_torque") / 1e6, 2)   # MN m, published T_M0 = 2e6
+    1.73
+    """
+    if not isinstance(model, MillModel):
+        raise TypeError(f"model must be a MillModel from vibctl.plant.model.build_model, got {type(model).__name__}")
+    for nm, v, n in (("p", p, model.np_), ("x0", x0, model.nx)):
+        if v is not None:
+            try:
+                a = np.asarray(v, dtype=float)
+            except (TypeError, ValueError):
+                raise TypeError(f"{nm} must be a vector of {n} numbers, got {v!r}") from None
+            if a.shape != (n,):
+                raise ParameterError(f"{nm} has shape {a.shape}; expected ({n},)")
+    p = model.nominal_schedule.copy() if p is None else np.asarray(p, dtype=float).copy()
+    i_loop = model.schedule_index("speed_loop")
+    open_loop = p[i_loop] < 0.5
+    p[model.schedule_index("excitation")] = 0.0
+    p[i_loop] = 1.0
+    x = initial_guess(model, p) if x0 is None else np.asarray(x0, dtype=float).copy()
+    nu = model.nu
+    # unknown layout: states, except tensions of looper-less present gaps, which swap with
+    # the upstream stand's speed reference
+    swaps = []  # (state index of the held tension, schedule index of the solved speed, set point)
+    for j, g in enumerate(model.mill.gaps):
+        if g.looper is None and p[model.schedule_index(f"{g.name}.present")] > 0.5:
+            swaps.append((model.index(f"{g.name}.tension"),
+                          model.schedule_index(f"{model.mill.stands[j].name}.omega_ref"), g.sigma_ref))
+    xs = ca.SX.sym("x", model.nx)
+    ps = ca.SX.sym("p", model.np_)
+    r = model.f(xs, ca.DM.zeros(nu), ps, 0.0)
+    z_sym = [xs[k] for k in range(model.nx)]
+    for ix, ip, _ in swaps:
+        z_sym[ix] = ps[ip]
+    fr = ca.Function("trim_res", [xs, ps], [r, ca.jacobian(r, ca.vertcat(*z_sym))])
+    scale = model.state_scale.copy()
+    for ix, ip, _ in swaps:
+        scale[ix] = 0.01 * abs(p[ip])
+
+    def unpack():
+        zz = x.copy()
+        for ix, ip, _ in swaps:
+            zz[ix] = p[ip]
+        return zz
+
+    def pack(zz):
+        x[:] = zz
+        for ix, ip, sigma in swaps:
+            p[ip] = zz[ix]
+            x[ix] = sigma
+
+    res = np.inf
+    for it in range(max_iter):
+        rv, J = fr(x, p)
+        rv = np.asarray(rv).ravel() / model.state_scale
+        res = float(np.max(np.abs(rv)))
+        if not np.isfinite(res):
+            break
+        if res < tol:
+            break
+        Js = np.asarray(J) * scale[None, :] / model.state_scale[:, None]
+        dz, *_ = np.linalg.lstsq(Js, -rv, rcond=1e-12)
+        z0 = unpack()
+        step = 1.0
+        for _ in range(20):
+            pack(z0 + step * dz * scale)
+            rn = np.asarray(fr(x, p)[0]).ravel() / model.state_scale
+            if np.all(np.isfinite(rn)) and np.max(np.abs(rn)) < (1 - 0.1 * step) * res + 1e-300:
+                break
+            step *= 0.5
+        else:
+            pack(z0 + step * dz * scale)
+    if not res < tol:
+        raise TrimError(
+            f"no steady rolling state found for preset {model.mill.name} (scaled residual {res:.2e} > {tol:.0e}); "
+            "check speeds, tensions and force (e.g. tension above the deformation resistance)"
+        )
+    if np.any(x[[model.index(f"{g}.tension") for g in model.gaps]] < -1e-6):
+        raise TrimError("the steady state has a negative strip tension: no taut-strip operating point exists")
+    u = np.zeros(nu)
+    if open_loop:  # constant torque reference = the trim motor torque (no feedforward, no PI)
+        for s in model.stands:
+            x[model.index(f"{s}.speed_int")] = x[model.index(f"{s}.motor_torque")]
+        p[i_loop] = 0.0
+    y = np.asarray(model.y(x, u, p, 0.0)).ravel()
+    return Trim(x=x, u=u, p=p, outputs=dict(zip(model.output_names, y)), residual=res)

@@ -1,0 +1,1 @@
+"""Reports: the HTML comparison and study reports, and the plots of runs."""

@@ -1,0 +1,861 @@
+"""Robustness studies: the same closed-loop case over a grid or random draws, on Dask distributed.
+
+A study is a list of :class:`Case` objects, each a pure function of its inputs (preset, design
+overrides, plant overrides, scenario, controller, conditions, faults, sensors, seed, duration,
+sample time).  :func:`run_study` ships every case that is not stored yet to a Dask worker
+(a :class:`~distributed.LocalCluster` by default, or an existing cluster given by its scheduler
+address), where :func:`run_case` builds the design model (cached per worker, so model build and
+native-code compilation are paid once per worker and design, not per case), the controller and
+estimator, runs :func:`vibctl.loop.simulate.simulate` and returns one flat row of headline metrics.
+
+Nothing is lost: each finished case (a failed one too) is stored atomically as
+``DIR/cases/<hash>.json``, keyed by a hash of its inputs, as soon as its result arrives; a rerun
+computes only what is missing.  The table of all rows is written as ``DIR/results.parquet`` and
+``DIR/results.csv``, the bookkeeping as ``DIR/summary.json`` and the robustness plots as
+``DIR/report.html`` (:mod:`vibctl.reports.study`).
+
+Grid factors multiply the plant's value of a parameter (model mismatch: the design stays
+nominal); ``vary_design`` factors change the design model as well (an operating-point study).
+"""
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import itertools
+import json
+import math
+import os
+import re
+import shlex
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Mapping, Sequence
+
+import numpy as np
+
+from vibctl.plant.params import ParameterError
+
+__all__ = ["Vary", "Draw", "Case", "StudySpec", "parse_vary", "parse_draw", "build_cases", "run_case",
+           "run_study", "StudyResult", "case_command", "code_fingerprint", "HEADLINE"]
+
+HEADLINE = "shaft_torque_osc_rms_Nm"  # the metric the ratio to the baseline is taken of
+DEFAULT_PASS_RATIO = 0.5  # pass/fail maps: ratio to the baseline at most this (DESIGN section 5, mismatch)
+_STAND_KEYS = ("shaft_torque_osc_rms_Nm", "shaft_torque_peak_Nm", "shaft_torque_mean_Nm", "taf",
+               "dominant_freq_hz", "damping_ratio_est", "motor_torque_peak_Nm", "shaft_torque_est_rms_err_Nm")
+_SOLVER_KEYS = ("step_time_ms_median", "step_time_ms_p99", "overruns", "failures", "controller_failures", "fallbacks",
+                "estimator_restarts", "rejected_measurements")
+
+
+# ----------------------------------------------------------------------------------------------
+# specifications
+# ----------------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class Vary:
+    """A grid axis: ``n`` factors from ``lo`` to ``hi`` (ends included) multiplying ``name``'s value.
+
+    Examples
+    --------
+    >>> parse_vary("F3.K=0.85:1.15:3").factors
+    (0.85, 1.0, 1.15)
+    """
+
+    name: str
+    lo: float
+    hi: float
+    n: int
+    design: bool = False  # vary the design model too (operating-point sweep)
+
+    @property
+    def factors(self) -> tuple[float, ...]:
+        return tuple(float(round(v, 12)) for v in np.linspace(self.lo, self.hi, self.n))
+
+
+@dataclass(frozen=True)
+class Draw:
+    """A Monte Carlo factor: ``normal`` (``a`` mean, ``b`` standard deviation) or ``uniform`` (``a``..``b``).
+
+    Examples
+    --------
+    >>> parse_draw("F3.J_L=uniform:0.9:1.1").dist
+    'uniform'
+    """
+
+    name: str
+    dist: str
+    a: float
+    b: float
+
+    def sample(self, rng: np.random.Generator, n: int) -> np.ndarray:
+        if self.dist == "normal":
+            return rng.normal(self.a, self.b, n)
+        return rng.uniform(self.a, self.b, n)
+
+
+def _split_spec(text: str, flag: str) -> tuple[str, str]:
+    if not isinstance(text, str) or "=" not in text:
+        raise ParameterError(f"{flag} {text!r}: expected NAME=SPEC, e.g. F3.K=0.85:1.15:3")
+    name, spec = (s.strip() for s in text.split("=", 1))
+    if not name:
+        raise ParameterError(f"{flag} {text!r}: empty parameter name")
+    return name, spec
+
+
+def _num(text: str, what: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise ParameterError(f"{what}={text!r} is not a number") from None
+    if not math.isfinite(v):
+        raise ParameterError(f"{what}={text!r} must be finite")
+    return v
+
+
+def parse_vary(text: str, design: bool = False) -> Vary:
+    """Parse ``NAME=LO:HI:N`` (``--vary``; ``design=True`` for ``--vary-design``)."""
+    flag = "--vary-design" if design else "--vary"
+    name, spec = _split_spec(text, flag)
+    parts = spec.split(":")
+    if len(parts) != 3:
+        raise ParameterError(f"{flag} {text!r}: expected NAME=LO:HI:N (factors LO to HI, N points)")
+    lo, hi = _num(parts[0], f"{flag} {name} LO"), _num(parts[1], f"{flag} {name} HI")
+    try:
+        n = int(parts[2])
+    except ValueError:
+        raise ParameterError(f"{flag} {name}: N={parts[2]!r} must be an integer >= 1") from None
+    if n < 1:
+        raise ParameterError(f"{flag} {name}: N={n} gives an empty grid; valid N >= 1")
+    if n == 1 and lo != hi:
+        raise ParameterError(f"{flag} {name}: N=1 needs LO == HI (got {lo:g}:{hi:g})")
+    if n > 1 and lo == hi:
+        raise ParameterError(f"{flag} {name}: LO == HI with N={n} repeats one point; use N=1")
+    return Vary(name, lo, hi, n, design)
+
+
+def parse_draw(text: str) -> Draw:
+    """Parse ``NAME=normal:MEAN:SD`` or ``NAME=uniform:LO:HI`` (``--draw``)."""
+    name, spec = _split_spec(text, "--draw")
+    parts = spec.split(":")
+    dists = ("normal", "uniform")
+    if len(parts) != 3 or parts[0] not in dists:
+        raise ParameterError(f"--draw {text!r}: unknown distribution; valid normal:MEAN:SD, uniform:LO:HI")
+    a, b = _num(parts[1], f"--draw {name} {parts[0]}"), _num(parts[2], f"--draw {name} {parts[0]}")
+    if parts[0] == "normal" and b < 0:
+        raise ParameterError(f"--draw {name}: SD={b:g} must be >= 0")
+    if parts[0] == "uniform" and not a < b:
+        raise ParameterError(f"--draw {name}: uniform LO={a:g} must be < HI={b:g}")
+    return Draw(name, parts[0], a, b)
+
+
+# ----------------------------------------------------------------------------------------------
+# cases
+# ----------------------------------------------------------------------------------------------
+
+def _items(d) -> tuple:
+    return tuple(sorted((str(k), v) for k, v in dict(d or {}).items()))
+
+
+@dataclass(frozen=True)
+class Case:
+    """One closed-loop run, fully described by its inputs (a pure function of them).
+
+    ``factors`` and ``values`` label the case (the varied parameters' factors and absolute values)
+    and are not part of its identity; every other field is.
+    """
+
+    preset: str
+    scenario: object  # a scenario name, or a Scenario object (API only: no CLI command reproduces it)
+    controller: str
+    conditions: str = "ideal"
+    overrides: tuple = ()  # design model: ((NAME, VALUE), ...)
+    plant_overrides: tuple = ()  # plant only (model mismatch)
+    faults: tuple = ()
+    sensors: tuple = ()
+    seed: int = 0
+    duration: float | None = None
+    dt: float = 1e-3
+    factors: tuple = field(default=(), compare=False)
+    values: tuple = field(default=(), compare=False)
+
+    def identity(self) -> dict:
+        d = {k: getattr(self, k) for k in ("preset", "scenario", "controller", "conditions", "overrides",
+                                          "plant_overrides", "faults", "sensors", "seed", "duration", "dt")}
+        d["overrides"] = [list(p) for p in self.overrides]
+        d["plant_overrides"] = [list(p) for p in self.plant_overrides]
+        d["sensors"] = [list(p) for p in self.sensors]
+        d["faults"] = list(self.faults)
+        if not isinstance(self.scenario, str):
+            d["scenario"] = {"class": type(self.scenario).__qualname__, "repr": repr(self.scenario)}
+        return d
+
+    @property
+    def scenario_name(self) -> str:
+        return self.scenario if isinstance(self.scenario, str) else self.scenario.name
+
+    @property
+    def key(self) -> str:
+        """Hash of the inputs, of the code that computes them (:func:`code_fingerprint`) and of a
+        preset file's content: a stored result is reused only for the same inputs and code."""
+        ident = self.identity()
+        ident["code"] = code_fingerprint()
+        if os.path.isfile(self.preset):
+            ident["preset_sha1"] = hashlib.sha1(Path(self.preset).read_bytes()).hexdigest()
+        return hashlib.sha1(json.dumps(ident, sort_keys=True, default=repr).encode()).hexdigest()[:20]
+
+    @property
+    def plant_key(self) -> str:
+        """Hash of everything but the controller: rows with equal ``plant_key`` share one plant."""
+        ident = self.identity()
+        ident.pop("controller")
+        return hashlib.sha1(json.dumps(ident, sort_keys=True, default=repr).encode()).hexdigest()[:20]
+
+
+_FINGERPRINT: list = []
+
+
+def code_fingerprint() -> str:
+    """Hash of the vibctl version, its Python sources and shipped presets, the CasADi version.
+
+    The reports package is left out (it does not change a case's numbers). Computed once per process.
+    """
+    if not _FINGERPRINT:
+        import casadi
+
+        from vibctl import __version__
+
+        root = Path(__file__).resolve().parents[1]
+        h = hashlib.sha1(f"{__version__} {casadi.__version__}".encode())
+        for p in sorted([*root.rglob("*.py"), *root.rglob("presets/*.json"), *root.rglob("presets/*.toml")]):
+            if p.relative_to(root).parts[0] != "reports" and "__pycache__" not in p.parts:
+                h.update(str(p.relative_to(root)).encode())
+                h.update(p.read_bytes())
+        _FINGERPRINT.append(h.hexdigest()[:16])
+    return _FINGERPRINT[0]
+
+
+def case_command(case: Case, out: str | None = None) -> str:
+    """The ``vibctl simulate`` command that reproduces ``case``."""
+    q = shlex.quote
+    parts = ["vibctl simulate", f"--preset {q(case.preset)}", f"--scenario {q(case.scenario_name)}",
+             f"--controller {q(case.controller)}"]
+    if case.conditions != "ideal":
+        parts.append(f"--conditions {q(case.conditions)}")
+    parts += [f"--set {q(f'{k}={v:.9g}' if isinstance(v, float) else f'{k}={v}')}" for k, v in case.overrides]
+    parts += [f"--plant-set {q(f'{k}={v:.9g}' if isinstance(v, float) else f'{k}={v}')}"
+              for k, v in case.plant_overrides]
+    parts += [f"--fault {q(f)}" for f in case.faults]
+    parts += [f"--sensor {q(f'{k}={v}')}" for k, v in case.sensors]
+    if case.duration is not None:
+        parts.append(f"--duration {case.duration:g}")
+    if case.dt != 1e-3:
+        parts.append(f"--dt {case.dt:g}")
+    parts.append(f"--seed {case.seed}")
+    parts.append(f"--out {q(out or 'out/case-' + case.key[:10])}")
+    if not isinstance(case.scenario, str):
+        parts.append("# scenario object defined in Python: run it with vibctl.studies.sweep.run_case")
+    return " ".join(parts)
+
+
+def _owners(mill, name: str) -> list[tuple[str, float | None]]:
+    """The fully qualified parameters ``name`` addresses in ``mill`` and their values."""
+    from vibctl.plant.params import _LOOPER_PARAMS
+
+    stand_keys = set(f.name for f in dataclasses.fields(mill.stands[0])) - {"name"}
+    gap_keys = {"L", "E_s", "sigma_ref"}
+    loop_keys = set(_LOOPER_PARAMS)
+
+    def gap_value(g, key):
+        if key in gap_keys:
+            return getattr(g, key)
+        return None if g.looper is None else getattr(g.looper, key)
+
+    parts = name.split(".")
+    if len(parts) == 1:
+        if name in stand_keys:
+            return [(f"{s.name}.{name}", getattr(s, name)) for s in mill.stands]
+        if name in gap_keys or name in loop_keys:
+            return [(f"{g.name}.{name}", gap_value(g, name)) for g in mill.gaps
+                    if name in gap_keys or g.looper is not None]
+        return []
+    owner, key = parts[0], parts[-1]
+    for s in mill.stands:
+        if s.name == owner and len(parts) == 2 and key in stand_keys:
+            return [(name, getattr(s, key))]
+    for g in mill.gaps:
+        if g.name == owner and (key in gap_keys or key in loop_keys):
+            return [(f"{owner}.{key}", gap_value(g, key))]
+    return []
+
+
+def _scaled(mill, name: str, factor: float, flag: str) -> tuple[dict, float]:
+    """Overrides that multiply ``name``'s value(s) by ``factor``; and the (common) absolute value."""
+    from vibctl.plant.params import apply_overrides
+
+    owners = _owners(mill, name)
+    if not owners:
+        apply_overrides(mill, {name: 1.0})  # raises the parameter module's error naming valid names
+        raise ParameterError(f"{flag} {name}: unknown parameter in preset {mill.name}")
+    for full, v in owners:
+        if v is None or not isinstance(v, (int, float)):
+            raise ParameterError(f"{flag} {name}: {full} has no numeric value in preset {mill.name} "
+                                 "(derived from the model); set it with --set first")
+        if v == 0:
+            raise ParameterError(f"{flag} {name}: {full} is 0 in preset {mill.name}; a factor cannot vary it")
+    ov = {full: float(v) * factor for full, v in owners}
+    vals = {round(v, 12) for v in ov.values()}
+    return ov, (next(iter(ov.values())) if len(vals) == 1 else float("nan"))
+
+
+@dataclass(frozen=True)
+class StudySpec:
+    """What to sweep (see :func:`build_cases`)."""
+
+    preset: str
+    scenario: object  # name, Scenario, or a sequence of them
+    controllers: Sequence[str]
+    vary: Sequence[Vary] = ()
+    draws: Sequence[Draw] = ()
+    n_draws: int = 0
+    seed: int = 0
+    conditions: str = "ideal"
+    overrides: Mapping = field(default_factory=dict)
+    plant_overrides: Mapping = field(default_factory=dict)
+    faults: Sequence[str] = ()
+    fault_sets: Sequence[Sequence[str]] | None = None  # alternatives crossed with the grid (campaigns)
+    sensors: Mapping = field(default_factory=dict)
+    duration: float | None = None
+    dt: float = 1e-3
+
+
+def _fault_spec(f) -> str:
+    return str(getattr(f, "spec", f))
+
+
+def build_cases(spec: StudySpec) -> list[Case]:
+    """The full factorial of the grid axes (x Monte Carlo draws x fault sets x scenarios), crossed with
+    the controllers. Every case's parameter values are checked against their ranges here, before
+    any case runs.
+
+    Parameters
+    ----------
+    spec : StudySpec
+
+    Returns
+    -------
+    list of Case
+
+    Examples
+    --------
+    >>> cs = build_cases(StudySpec("csp-f3", "impact", ["pi", "lqr-drive"], vary=[parse_vary("K=0.9:1.1:2")]))
+    >>> len(cs), cs[0].plant_overrides, cs[-1].factors
+    (4, (('F3.K', 9900000.0),), (('K', 1.1),))
+    """
+    from vibctl.plant.params import apply_overrides, parse_overrides
+    from vibctl.plant.presets import load_preset
+    from vibctl.registry import make_controller
+    from vibctl.loop.scenarios import get_scenario
+
+    controllers = [c.strip() for c in spec.controllers if c and c.strip()]
+    if not controllers:
+        raise ParameterError("controllers: at least one controller name is needed")
+    if len(set(controllers)) != len(controllers):
+        raise ParameterError(f"controllers: duplicate names in {','.join(controllers)}")
+    for c in controllers:
+        make_controller(c)  # validates name and settings before any case runs
+    from vibctl.loop.scenarios import Scenario
+
+    scenarios = [spec.scenario] if isinstance(spec.scenario, (str, Scenario)) else list(spec.scenario)
+    if not scenarios:
+        raise ParameterError("scenario: at least one scenario is needed")
+    for s in scenarios:
+        if isinstance(s, str):
+            get_scenario(s)
+    if spec.conditions not in ("ideal", "field"):
+        raise ParameterError(f"conditions={spec.conditions!r}; valid: ideal, field")
+    from vibctl.loop.faults import parse_faults
+    from vibctl.loop.sensors import sensor_model
+
+    sensor_model(spec.conditions, dict(spec.sensors or {}) or None)
+    all_faults = [_fault_spec(f) for f in list(spec.faults) + [f for fs in (spec.fault_sets or ()) for f in fs]]
+    for sc in scenarios:
+        t = (get_scenario(sc) if isinstance(sc, str) else sc).times(spec.dt, spec.duration)
+        for f in parse_faults(all_faults):
+            if not t[0] <= f.t0 <= t[-1]:
+                raise ParameterError(f"fault {f.spec}: T0={f.t0:g} s is outside the run [{t[0]:g}, {t[-1]:g}] s "
+                                     f"of scenario {sc} (times are on the scenario clock)")
+    if isinstance(spec.seed, bool) or not isinstance(spec.seed, (int, np.integer)) or not 0 <= spec.seed < 2**63:
+        raise ParameterError(f"seed={spec.seed!r} must be an integer in [0, 2**63)")
+    if spec.draws and (not isinstance(spec.n_draws, int) or spec.n_draws < 1):
+        raise ParameterError(f"draws={spec.n_draws!r}: --draw needs --draws N with N >= 1")
+    if spec.n_draws and not spec.draws:
+        raise ParameterError("--draws N needs at least one --draw NAME=DIST")
+    names = [v.name for v in spec.vary] + [d.name for d in spec.draws]
+    if len(set(names)) != len(names):
+        raise ParameterError(f"a parameter is varied twice: {', '.join(names)}")
+
+    sets = parse_overrides([f"{k}={v}" for k, v in spec.overrides.items()]) if spec.overrides else {}
+    design = load_preset(spec.preset, sets)
+    plant_sets = dict(spec.plant_overrides or {})
+    plant = apply_overrides(design, plant_sets) if plant_sets else design
+
+    # points: list of (labels, design overrides, plant overrides)
+    axes = []
+    for v in spec.vary:
+        pts = []
+        for f in v.factors:
+            flag = "--vary-design" if v.design else "--vary"
+            ov, val = _scaled(design if v.design else plant, v.name, f, flag)
+            pts.append((v.name, f, val, v.design, ov))
+        axes.append(pts)
+    if spec.draws:
+        rng = np.random.default_rng(spec.seed)
+        samples = {d.name: d.sample(rng, spec.n_draws) for d in spec.draws}
+        pts = []
+        for i in range(spec.n_draws):
+            pts.append([(d.name, float(round(samples[d.name][i], 12)), d) for d in spec.draws])
+        draw_points = pts
+    else:
+        draw_points = [[]]
+    base_faults = tuple(_fault_spec(f) for f in spec.faults)
+    fault_sets = [base_faults] if spec.fault_sets is None else [base_faults + tuple(_fault_spec(f) for f in fs)
+                                                                for fs in spec.fault_sets]
+    cases = []
+    seen = set()
+    for combo in itertools.product(*axes) if axes else [()]:
+        for dp in draw_points:
+            d_ov, p_ov, factors, values = dict(sets), dict(plant_sets), [], []
+            for name, f, val, is_design, ov in combo:
+                (d_ov if is_design else p_ov).update(ov)
+                factors.append((name, f))
+                values.append((name, val))
+            for name, f, d in dp:
+                ov, val = _scaled(plant, name, f, "--draw")
+                p_ov.update(ov)
+                factors.append((name, f))
+                values.append((name, val))
+            # range check of every value now, before any case runs
+            try:
+                d_mill = load_preset(spec.preset, d_ov) if d_ov != sets else design
+                apply_overrides(d_mill, p_ov)
+            except ParameterError as e:
+                lab = ", ".join(f"{n}={f:g}" for n, f in factors)
+                raise ParameterError(f"case {lab}: {e}") from None
+            for sc in scenarios:
+                for fs in fault_sets:
+                    for c in controllers:
+                        case = Case(preset=spec.preset, scenario=sc, controller=c, conditions=spec.conditions,
+                                    overrides=_items(d_ov), plant_overrides=_items(p_ov), faults=fs,
+                                    sensors=_items(spec.sensors), seed=int(spec.seed), duration=spec.duration,
+                                    dt=float(spec.dt), factors=tuple(factors), values=tuple(values))
+                        if case.key not in seen:
+                            seen.add(case.key)
+                            cases.append(case)
+    return cases
+
+
+# ----------------------------------------------------------------------------------------------
+# the worker side
+# ----------------------------------------------------------------------------------------------
+
+_DESIGN_MODELS: dict = {}  # per worker process: (preset, overrides) -> MillModel (its compiled code cached on it)
+_MAX_MODELS = 32
+
+
+def _design_model(preset: str, overrides: tuple):
+    key = (preset, overrides)
+    m = _DESIGN_MODELS.get(key)
+    if m is None:
+        from vibctl.plant.model import build_model
+        from vibctl.plant.presets import load_preset
+
+        if len(_DESIGN_MODELS) >= _MAX_MODELS:
+            _DESIGN_MODELS.pop(next(iter(_DESIGN_MODELS)))
+        m = _DESIGN_MODELS[key] = build_model(load_preset(preset, dict(overrides)))
+    return m
+
+
+def _one_line(e: BaseException) -> str:
+    msg = " ".join(str(e).split()) or "(no message)"
+    return f"{type(e).__name__}: {msg}"[:500]
+
+
+def _flatten(metrics: dict, result, pivot: str) -> dict:
+    row: dict = {"status": metrics["status"]}
+    for w, per in metrics["windows"].items():
+        for k in _STAND_KEYS:
+            if k in per.get(pivot, {}):
+                row[f"{w}.{pivot}.{k}"] = per[pivot][k]
+        for g, gm in per.items():
+            if "tension_dev_rms_Pa" in gm:
+                row[f"{w}.{g}.tension_dev_rms_Pa"] = gm["tension_dev_rms_Pa"]
+                mean = gm.get("tension_mean_Pa")
+                row[f"{w}.{g}.tension_dev_rel"] = gm["tension_dev_rms_Pa"] / mean if mean else None
+    solver = dict(metrics.get("solver", {}))
+    st = np.asarray(result.step_times_s, dtype=float) * 1e3
+    if "step_time_ms_p99" not in solver:  # step times cover estimator and controller where the simulator times both
+        solver["step_time_ms_p99"] = float(np.percentile(st, 99)) if st.size else 0.0
+    for k in _SOLVER_KEYS:
+        if k in solver:
+            row[k] = solver[k]
+    row["events"] = ";".join(f"{e.get('event')}@{e.get('t', 0):.3f}" for e in metrics.get("events", []))
+    row["sim_wall_s"] = float(result.wall_time_s)
+    return row
+
+
+def run_case(case: Case) -> dict:
+    """Run one case (on a worker) and return its flat row; a case that raises is a row with
+    ``status`` ``"error"`` and the one-line ``error``.
+
+    Parameters
+    ----------
+    case : Case
+
+    Returns
+    -------
+    dict
+        ``status``, ``error``, headline metrics ``WINDOW.STAND.METRIC`` of the pivot stand,
+        ``WINDOW.GAP.tension_dev_rms_Pa`` / ``tension_dev_rel``, solver figures, ``case_wall_s``.
+    """
+    t0, c0 = time.perf_counter(), time.process_time()
+    try:
+        from vibctl.analysis.metrics import compute_metrics
+        from vibctl.registry import make_controller
+        from vibctl.loop.scenarios import get_scenario
+        from vibctl.loop.simulate import simulate
+
+        model = _design_model(case.preset, case.overrides)  # plants are cached on it (simulate.plant_model)
+        ctrl, est = make_controller(case.controller)
+        sc = get_scenario(case.scenario) if isinstance(case.scenario, str) else case.scenario
+        r = simulate(model, sc, ctrl, est, dt=case.dt, duration=case.duration,
+                     seed=case.seed, conditions=case.conditions, plant_overrides=dict(case.plant_overrides),
+                     faults=list(case.faults), sensors=dict(case.sensors) or None)
+        m = compute_metrics(r)
+        row = _flatten(m, r, model.mill.pivot)
+        row["error"] = ""
+    except Exception as e:  # noqa: BLE001 - a failing case is a row, never a lost sweep
+        row = {"status": "error", "error": _one_line(e)}
+    row["case_wall_s"] = time.perf_counter() - t0
+    row["case_cpu_s"] = time.process_time() - c0
+    row["worker_pid"] = os.getpid()
+    return row
+
+
+_NO_CODEGEN_SET = False  # this module set VIBCTL_NO_CODEGEN in the worker (and may take it back)
+
+
+def _worker_setup(codegen: bool) -> int:
+    """Import the simulation stack once per worker (counted in start-up) and set its code generation."""
+    global _NO_CODEGEN_SET
+    if not codegen and not os.environ.get("VIBCTL_NO_CODEGEN"):
+        os.environ["VIBCTL_NO_CODEGEN"] = "1"
+        _NO_CODEGEN_SET = True
+    elif codegen and _NO_CODEGEN_SET:
+        os.environ.pop("VIBCTL_NO_CODEGEN", None)
+        _NO_CODEGEN_SET = False
+    from vibctl import registry  # noqa: F401
+    from vibctl.analysis import metrics  # noqa: F401
+    from vibctl.loop import simulate  # noqa: F401
+    from vibctl.controllers import lqr  # noqa: F401
+
+    return os.getpid()
+
+
+# ----------------------------------------------------------------------------------------------
+# the client side: storage, engine, table
+# ----------------------------------------------------------------------------------------------
+
+def _case_doc(case: Case, row: dict) -> dict:
+    return {"key": case.key, "case": case.identity(), "factors": [list(p) for p in case.factors],
+            "values": [list(p) for p in case.values], "row": row}
+
+
+def _load_case(path: Path) -> dict | None:
+    try:
+        doc = json.loads(path.read_text())
+        return doc if isinstance(doc, dict) and isinstance(doc.get("row"), dict) else None
+    except (OSError, ValueError):
+        return None  # a damaged entry is recomputed
+
+
+@dataclass
+class StudyResult:
+    """A finished study: the table (pandas DataFrame, one row per case) and the bookkeeping."""
+
+    table: object
+    summary: dict
+    out: Path | None
+    cases: list
+
+    def worst(self, n: int = 5):
+        """The ``n`` worst rows (baseline rows left out): errors and non-``ok`` status first, then by
+        ``ratio`` (descending)."""
+        df = self.table.copy()
+        base = self.summary.get("baseline")
+        if base is not None and (df["controller"] != base).any():
+            df = df[df["controller"] != base]
+        df["_bad"] = (df["status"] != "ok").astype(int)
+        sort = ["_bad", "ratio"] if "ratio" in df else ["_bad"]
+        return df.sort_values(sort, ascending=False, na_position="last").drop(columns="_bad").head(n)
+
+
+def _table(cases: list[Case], rows: dict, baseline: str | None, pivot: str):
+    import pandas as pd
+
+    recs = []
+    for c in cases:
+        r = dict(rows[c.key])
+        rec = {}
+        for (name, f), (_, v) in zip(c.factors, c.values):
+            rec[name] = f
+            rec[f"{name}_value"] = v
+        rec.update(controller=c.controller, scenario=c.scenario_name, conditions=c.conditions,
+                   faults=";".join(c.faults), seed=c.seed, status=r.pop("status"), error=r.pop("error", ""))
+        rec.update(r)
+        rec["case"] = c.key
+        rec["plant"] = c.plant_key
+        rec["command"] = case_command(c)
+        recs.append(rec)
+    df = pd.DataFrame.from_records(recs)
+    if "error" in df:
+        df["error"] = df["error"].fillna("")
+    df["ratio"] = np.nan
+    if baseline is not None and len(df):
+        ratio_cols = [c for c in df.columns if c.endswith(f".{pivot}.{HEADLINE}")]
+        base = df[df["controller"] == baseline].set_index("plant")
+        for col in ratio_cols:
+            w = col.split(".")[0]
+            b = df["plant"].map(base[col]) if col in base else np.nan
+            df[f"{w}.{pivot}.osc_ratio"] = df[col] / b
+        head = f"after.{pivot}.osc_ratio" if f"after.{pivot}.osc_ratio" in df else f"all.{pivot}.osc_ratio"
+        if head in df:
+            df["ratio"] = df[head]
+    return df
+
+
+def _progress(total: int, initial: int):
+    from vibctl.progress import progress_bar
+
+    return progress_bar(total, desc="sweep", initial=initial, unit="case")
+
+
+def _check_scheduler(address: str) -> None:
+    if not re.match(r"^(tcp|tls|inproc|ucx)://[^\s:/]+(:\d+)?$", address or ""):
+        raise ParameterError(f"--scheduler {address!r}: expected an address like tcp://HOST:PORT")
+
+
+def _connect(scheduler: str | None, workers: int | None, codegen: bool):
+    """(client, cluster_or_None, n_workers): a LocalCluster of ``workers`` processes or a connection."""
+    import logging
+
+    from distributed import Client, LocalCluster
+
+    if scheduler:
+        _check_scheduler(scheduler)
+        try:
+            client = Client(scheduler, timeout="5s")
+        except (OSError, TimeoutError) as e:
+            raise ParameterError(f"--scheduler {scheduler}: unreachable ({_one_line(e)})") from None
+        cluster = None
+    else:
+        import warnings
+
+        n = workers or os.cpu_count() or 1
+        with warnings.catch_warnings():  # "port 8787 in use, HTTP server on another port": not the user's concern
+            warnings.filterwarnings("ignore", message=".*already in use.*", category=UserWarning)
+            cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None,
+                                   silence_logs=logging.ERROR)
+        client = Client(cluster)
+    client.run(_worker_setup, codegen)
+    n_workers = len(client.scheduler_info()["workers"])
+    if n_workers < 1:
+        client.close()
+        raise ParameterError(f"--scheduler {scheduler}: the cluster has no workers")
+    return client, cluster, n_workers
+
+
+def run_study(spec: StudySpec | list, out=None, *, workers: int | None = None, scheduler: str | None = None,
+              baseline: str | None = None, retry_failed: bool = False, codegen: bool = True,
+              pass_ratio: float = DEFAULT_PASS_RATIO, report: bool = True, progress: bool = True,
+              client=None) -> StudyResult:
+    """Run every case of ``spec`` that is not stored yet, on Dask; collect the table.
+
+    Parameters
+    ----------
+    spec : StudySpec, or a list of :class:`Case` built by :func:`build_cases`.
+    out : folder for ``cases/``, ``results.parquet``, ``results.csv``, ``summary.json`` and
+        ``report.html`` (None: nothing stored, every case computed).
+    workers : processes of the :class:`~distributed.LocalCluster` (default: the CPU count).
+    scheduler : ``tcp://HOST:PORT`` of an existing cluster (``dask scheduler`` / ``dask worker``).
+    baseline : controller the ``ratio`` columns divide by, on the same plant (default ``pi`` when it
+        is among the controllers; a name not among them is an error).
+    retry_failed : recompute stored cases whose status is ``error``.
+    codegen : compile CasADi functions to native code on the workers (default). ``False`` runs them
+        interpreted: no C compilation per distinct plant (seconds each), per-sample cost of the
+        PI/LQR/EKF loops about the same, NMPC steps slower.
+    pass_ratio : the ratio to the baseline at most which a case passes (report maps).
+    report : write ``report.html``.
+    progress : progress bar on stderr when it is a terminal.
+    client : an open :class:`distributed.Client` to run on (then ``workers`` and ``scheduler`` are
+        not used and the client is left open), e.g. to run several studies on one cluster.
+
+    Returns
+    -------
+    StudyResult
+
+    Examples
+    --------
+    >>> spec = StudySpec("csp-f3", "impact", ["pi", "lqr-drive"], vary=[parse_vary("F3.K=0.9:1.1:2")],
+    ...                  duration=0.8)
+    >>> res = run_study(spec, workers=1, report=False)            # doctest: +SKIP
+    >>> res.table[["F3.K", "controller", "status", "ratio"]]       # doctest: +SKIP
+    """
+    cases = build_cases(spec) if isinstance(spec, StudySpec) else list(spec)
+    if not cases:
+        raise ParameterError("the study has no cases")
+    controllers = list(dict.fromkeys(c.controller for c in cases))
+    if baseline is None:
+        baseline = "pi" if "pi" in controllers else None
+    elif baseline not in controllers:
+        raise ParameterError(f"--baseline {baseline}: not among the controllers ({', '.join(controllers)})")
+    if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int) or workers < 1):
+        raise ParameterError(f"--workers {workers!r}: must be an integer >= 1")
+    if scheduler:
+        _check_scheduler(scheduler)
+    if not (isinstance(pass_ratio, (int, float)) and pass_ratio > 0):
+        raise ParameterError(f"pass_ratio={pass_ratio!r} must be > 0")
+    out = Path(out) if out is not None else None
+    case_dir = None
+    if out is not None:
+        try:
+            case_dir = out / "cases"
+            case_dir.mkdir(parents=True, exist_ok=True)
+            probe = case_dir / ".write-probe"
+            probe.write_text("")
+            probe.unlink()
+        except OSError as e:
+            raise ParameterError(f"--out {out}: not writable ({_one_line(e)})") from None
+
+    rows: dict[str, dict] = {}
+    todo: list[Case] = []
+    cached = 0
+    for c in cases:
+        doc = _load_case(case_dir / f"{c.key}.json") if case_dir else None
+        if doc is not None and not (retry_failed and doc["row"].get("status") == "error"):
+            rows[c.key] = doc["row"]
+            cached += 1
+        else:
+            todo.append(c)
+
+    startup = wall = 0.0
+    n_workers = 0
+    if todo:
+        from distributed import as_completed
+
+        from vibctl.io import write_json
+
+        t_start = time.perf_counter()
+        own = client is None
+        if own:
+            client, cluster, n_workers = _connect(scheduler, workers, codegen)
+        else:
+            cluster = None
+            client.run(_worker_setup, codegen)
+            n_workers = len(client.scheduler_info()["workers"])
+        startup = time.perf_counter() - t_start
+        bar = _progress(len(cases), cached) if progress else None
+        try:
+            t0 = time.perf_counter()
+            futs = {client.submit(run_case, c, key=f"vibctl-case-{c.key}-{time.monotonic_ns()}", pure=False): c
+                    for c in todo}
+            for fut in as_completed(futs):
+                c = futs[fut]
+                try:
+                    row = fut.result()
+                except Exception as e:  # noqa: BLE001 - e.g. a worker lost: the case is a failed row
+                    row = {"status": "error", "error": _one_line(e)}
+                rows[c.key] = row
+                if case_dir is not None:
+                    write_json(case_dir / f"{c.key}.json", _case_doc(c, row))
+                if bar is not None:
+                    bar.update(1)
+            wall = time.perf_counter() - t0
+        finally:
+            if bar is not None:
+                bar.close()
+            if own:
+                client.close()
+                if cluster is not None:
+                    cluster.close()
+
+    from vibctl.plant.presets import load_preset
+
+    pivot = load_preset(cases[0].preset).pivot
+    df = _table(cases, rows, baseline, pivot)
+    summary = {"cases": len(cases), "computed": len(todo), "cached": cached,
+               "failed": int((df["status"] == "error").sum()), "wall_s": wall, "startup_s": startup,
+               "workers": n_workers, "baseline": baseline, "pivot": pivot, "pass_ratio": pass_ratio,
+               "per_case_s_median": float(np.median([rows[c.key].get("case_wall_s", np.nan) for c in todo]))
+               if todo else None,
+               "per_case_cpu_s_median": float(np.median([rows[c.key].get("case_cpu_s", np.nan) for c in todo]))
+               if todo else None,
+               # case-seconds per wall second: how many cases ran at once on average
+               "parallelism": float(sum(rows[c.key].get("case_wall_s", 0.0) for c in todo) / wall) if wall > 0 else None,
+               "varied": list(dict.fromkeys(n for c in cases for n, _ in c.factors)),
+               "controllers": controllers}
+    res = StudyResult(table=df, summary=summary, out=out, cases=cases)
+    if out is not None:
+        _write_outputs(res, report)
+    return res
+
+
+def _write_outputs(res: StudyResult, report: bool) -> None:
+    import io as _io
+
+    from vibctl.io import _atomic, write_json
+
+    out = res.out
+    df = res.table
+
+    def parquet(fh):
+        buf = _io.BytesIO()
+        df.to_parquet(buf, index=False)
+        fh.write(buf.getvalue())
+
+    _atomic(out / "results.parquet", parquet)
+    _atomic(out / "results.csv", lambda fh: fh.write(df.to_csv(index=False).encode()))
+    write_json(out / "summary.json", res.summary)
+    if report:
+        from vibctl.reports.study import write_study_report
+
+        write_study_report(out / "report.html", res)
+
+
+def sweep_command(a) -> int:
+    """``vibctl sweep`` (arguments parsed by :mod:`vibctl.cli`): run, print the summary line or JSON."""
+    from vibctl.io import to_jsonable
+    from vibctl.plant.params import parse_overrides
+
+    from vibctl.registry import split_controller_list
+
+    vary = [parse_vary(v) for v in a.vary] + [parse_vary(v, design=True) for v in a.vary_design]
+    sets = parse_overrides(a.set)
+    if getattr(a, "strip_grade", None):
+        sets["strip_grade"] = a.strip_grade
+    spec = StudySpec(
+        preset=a.preset, scenario=a.scenario, controllers=split_controller_list(a.controllers),
+        vary=vary, draws=[parse_draw(d) for d in a.draw], n_draws=a.draws, seed=a.seed,
+        conditions=a.conditions, overrides=sets, plant_overrides=parse_overrides(a.plant_set),
+        faults=tuple(a.fault), sensors=parse_overrides(a.sensor), duration=a.duration, dt=a.dt)
+    if a.workers is not None and a.workers < 1:
+        raise ParameterError(f"--workers {a.workers}: must be >= 1")
+    res = run_study(spec, a.out, workers=a.workers, scheduler=a.scheduler, baseline=a.baseline,
+                    retry_failed=a.retry_failed, codegen=not a.no_codegen, pass_ratio=a.pass_ratio,
+                    progress=not getattr(a, "quiet", False))
+    s = res.summary
+    if a.json:
+        print(json.dumps(to_jsonable(s)))
+    else:
+        print(f"sweep: {s['cases']} cases ({s['computed']} computed, {s['cached']} cached, {s['failed']} failed) "
+              f"in {s['wall_s']:.1f} s on {s['workers']} worker(s) -> {Path(a.out) / 'report.html'}")
+    return 0
