@@ -15,6 +15,7 @@ markdown_extensions:
   - def_list
 nav:
   - Home: index.md
+  - Architecture: architecture.md
   - Getting started: getting-started.md
   - The model: model.md
   - Scenarios and metrics: scenarios-metrics.md
@@ -27,6 +28,8 @@ nav:
   - Robustness studies: studies.md
   - Pinning a design in tests: testing.md
   - CLI and file formats: cli.md
+  - The CLI and JSON contract: contract.md
+  - Targets: targets.md
   - Notebooks: notebooks.md
   - API reference: api.md
 validation:
