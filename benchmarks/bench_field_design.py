@@ -2,7 +2,7 @@
 
 csp-f2-f4 ``tail-out`` under ``conditions="field"``, designs on the nominal model:
 
-* the model-mismatch matrix of DESIGN section 5 (plant F3.K x0.85/x1.15, F3.J_L x0.85/x1.15,
+* the model-mismatch matrix of docs/targets.md (plant F3.K x0.85/x1.15, F3.J_L x0.85/x1.15,
   E_s x0.5/x1.5, F3.C x0.5/x2): F3's oscillation after the event of each ``+ekf`` LQR design as a
   fraction of ``pi`` on the same plant, and the run's status;
 * the faults: a 1000 rad/s speed spike, a 100 ms torque dropout, a 0.5 s stuck encoder;

@@ -6,7 +6,7 @@
 Every case: preset ``csp-f2-f4``, scenario ``tail-out``, ``conditions="field"``, designs on the
 nominal model, seed 0; the figure is F3's shaft-torque oscillation RMS after the event divided
 by ``pi``'s on the same plant.  The mismatch matrix multiplies the plant's F3.K and F3.J_L by
-0.85 / 1.15, both gaps' E_s by 0.5 / 1.5 and F3.C by 0.5 / 2 (DESIGN section 5, targets for
+0.85 / 1.15, both gaps' E_s by 0.5 / 1.5 and F3.C by 0.5 / 2 (docs/targets.md, targets for
 0.2: ``ok`` and <= 0.5).  Step times are wall clock (estimator + controller, the simulator's
 ``step_time_ms_*``; and the NMPC's own ``nmpc_step_ms_*``): on a shared machine the p99 is set
 by preemption, so compare medians across runs and read p99s with the load.

@@ -7,7 +7,7 @@ Preset ``csp-f2-f4``, scenario ``tail-out`` (the tail leaves F2 at 4.78 s; run 3
 ``nmpc-drive+ekf``, ``nmpc-tension+ekf``) and for the ``pi`` baseline:
 
 * no fault (the reference of the degradation);
-* each fault kind of DESIGN section 6 at 5.0 s: ``spike:F3.omega_M@5.0=1000``,
+* each fault kind of docs/field-conditions.md at 5.0 s: ``spike:F3.omega_M@5.0=1000``,
   ``dropout:F3.motor_torque@5.0+0.1``, ``stuck:F3.omega_M@5.0+0.5``,
   ``bias:F3.motor_torque@5.0=5e4``, ``gain:F3.motor_torque@5.0=0.9``, ``torque_limit:F3@5.0=0.5``,
   ``lag:F3@5.0=4``;

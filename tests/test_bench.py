@@ -62,7 +62,7 @@ def sim():
 
 
 def test_solve_ivp_slower_at_equal_accuracy(sim):
-    # DESIGN section 5: >= 20x against solve_ivp on the Python-called right-hand side at the same
+    # docs/targets.md: >= 20x against solve_ivp on the Python-called right-hand side at the same
     # accuracy; measured 93-100x in the quick form (1 s), 25-141x in full runs depending on load
     assert sim["solve_ivp_speedup"] >= 20.0
     # against the compiled right-hand side solve_ivp needs fewer evaluations than fixed-step RK4:
@@ -100,7 +100,7 @@ def test_same_window_same_ocp_against_do_mpc():
     from vibctl.bench.nmpc import window_comparison
 
     w = window_comparison(quick=True, repeats=3)
-    # DESIGN section 5: >= 20x faster than do-mpc's defaults; measured 300-970x on the loaded machine
+    # docs/targets.md: >= 20x faster than do-mpc's defaults; measured 300-970x on the loaded machine
     assert w["nmpc_vs_dompc_speedup"] >= 20.0
     # the same OCP: RTI and IPOPT agree (measured 0.2 N m of a 1 MN m input range)
     assert w["rti_vs_ipopt_max_input_dev_Nm"] <= 1e-4 * w["dompc_input_range_Nm"]

@@ -35,7 +35,7 @@ def _osc(m, stand="F3", window="after"):
 def test_tail_out_drive_damping_and_output_feedback(tail_out):
     pi, sf, of = (tail_out[n] for n in ("pi", "lqr-drive", "lqr-drive+ekf"))
     assert all(m["status"] == "ok" for m in tail_out.values())
-    # DESIGN 5: damping alone <= 35 % of PI (measured 20.3 %); with the load-torque estimate fed
+    # docs/targets.md: damping alone <= 35 % of PI (measured 20.3 %); with the load-torque estimate fed
     # forward <= 20 % (measured 6.4 %)
     assert _osc(sf) <= 0.35 * _osc(pi)
     assert _osc(of) <= 0.20 * _osc(pi)
@@ -55,7 +55,7 @@ def test_cli_closed_loop_modes_pin_the_damping(capsys):
     assert main(["linearize", "--preset", "csp-f2-f4", "--controller", "lqr-drive", "--json"]) == 0
     modes = json.loads(capsys.readouterr().out)["modes"]
     f3 = [m for m in modes if m["stand"] == "F3" and 5.0 <= m["freq_hz"] <= 60.0]
-    # DESIGN 5: drive-side LQR closed-loop torsional damping >= 0.5 at nominal (measured 0.591, its 21.9 Hz mode)
+    # docs/targets.md: drive-side LQR closed-loop torsional damping >= 0.5 at nominal (measured 0.591, its 21.9 Hz mode)
     assert f3 and min(m["zeta"] for m in f3) >= 0.5
     assert main(["linearize", "--preset", "csp-f2-f4", "--controller", "pi", "--json"]) == 0
     modes_pi = json.loads(capsys.readouterr().out)["modes"]

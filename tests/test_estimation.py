@@ -192,7 +192,7 @@ def test_shaft_torque_error_within_2pct_on_the_mill(mill_model, scenario, window
     assert r.status == "ok"
     for w in windows:
         sel = _window(r, w)
-        # target: RMS error <= 2 % of the stand's mean shaft torque (DESIGN section 5); measured
+        # target: RMS error <= 2 % of the stand's mean shaft torque (docs/targets.md); measured
         # 0.4 % on F3, so the margin covers retuning, not luck
         assert _rms_err_pct(r, "F3", sel) <= 2.0, w
         if w != "after":  # after tail-out F2 runs empty: 2 % of ~0 is no criterion
@@ -324,7 +324,7 @@ def test_output_feedback_keeps_80pct_of_the_state_feedback_reduction(tail_out_ru
     base = tail_out_runs["pi"]
     sf, of = (tail_out_runs[k] for k in pair)
     assert sf < 0.5 * base  # the state-feedback design reduces F3's oscillation a lot (0.20 / 0.042 of PI)
-    # DESIGN section 5: the output-feedback loop keeps >= 80 % of the state-feedback reduction;
+    # docs/targets.md: the output-feedback loop keeps >= 80 % of the state-feedback reduction;
     # measured 99 % (damping only: 0.208 against 0.203 of PI) and 93 % (estimated against true
     # disturbance fed forward: 0.112 against 0.042 of PI)
     assert (base - of) >= 0.8 * (base - sf)
@@ -429,7 +429,7 @@ def test_field_checks_do_not_make_the_filter_slower_than_plain_filterpy():
     from vibctl.bench.ekf import bench_ekf
 
     r = bench_ekf(quick=True)
-    # the absolute step time (DESIGN target 150 us on one stand) is a benchmark figure
+    # the absolute step time (target 150 us on one stand, docs/targets.md) is a benchmark figure
     # (`vibctl bench`: ekf_step_us_median), not a unit test: it depends on the machine's load.
     assert np.isfinite(r["ekf_step_us_median"]) and r["ekf_step_us_median"] > 0.0
     # the same data through filterpy's generic EKF (no gate, no stale check), interleaved sample by

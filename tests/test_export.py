@@ -2,7 +2,7 @@
 
 The closed-loop checks run the compiled C on the nonlinear plant with the Python controller
 (and its EKF) in shadow, fed the same readings, schedule and applied commands: the target is
-a command difference <= 1e-6 of the torque limit over the whole run (DESIGN section 9).  Both
+a command difference <= 1e-6 of the torque limit over the whole run (docs/export.md).  Both
 sides evaluate the same functions in double precision; what is left is rounding (observed
 1e-10 .. 1e-7 N m), so the tolerance has five or more orders of magnitude of margin and still
 fails at once on a wrong table entry, a wrong signal order or a scheduling slip.

@@ -1,4 +1,4 @@
-"""Field conditions (DESIGN section 6): delays, the discrete basic automation, detected events, faults."""
+"""Field conditions (docs/field-conditions.md): delays, the discrete basic automation, detected events, faults."""
 import json
 
 import numpy as np

@@ -1,4 +1,4 @@
-"""The output-feedback LQR design under field conditions (DESIGN sections 5 and 6).
+"""The output-feedback LQR design under field conditions (docs/targets.md, docs/field-conditions.md).
 
 Figures on csp-f2-f4 under --conditions field (benchmarks/bench_field_design.py, seeds 0, 1, 2;
 each run is deterministic per seed): tail-out, F3 oscillation after the event / pi under the same
@@ -95,7 +95,7 @@ def test_predicted_trim_noise_matches_the_field_simulation(mill_model, steady_de
     r = _field(mill_model, "lqr-drive+ekf", "steady", seed=0, duration=2.0)
     assert r.status == "ok"
     meas = _hp_rms(r)
-    # DESIGN 5: <= 50 kN m (measured 38.8 / 39.7 / 35.8 kN m on seeds 0 / 1 / 2)
+    # docs/targets.md: <= 50 kN m (measured 38.8 / 39.7 / 35.8 kN m on seeds 0 / 1 / 2)
     assert meas <= 50e3
     # the linear loop predicts it: within 10 % (seed-to-seed spread of a 1.5 s record +-5 %; the
     # field loop's discrete speed PI is continuous in the linear model)
@@ -106,7 +106,7 @@ def test_field_tail_out_lqr_drive_ekf(mill_model):
     base = _osc(_field(mill_model, "pi"))
     r = _field(mill_model, "lqr-drive+ekf")
     assert r.status == "ok" and r.solver["estimator_restarts"] == 0
-    # DESIGN 5 targets 0.35, aim 0.2; measured 0.144 / 0.144 / 0.141 on seeds 0 / 1 / 2 (spread
+    # docs/targets.md: target 0.35, aim 0.2; measured 0.144 / 0.144 / 0.141 on seeds 0 / 1 / 2 (spread
     # 0.003): the aim is asserted
     assert _osc(r) <= 0.2 * base
 
@@ -118,7 +118,7 @@ def test_spike_is_rejected_and_barely_changes_the_oscillation(mill_model):
     # the spiked reading is gated (the estimator-level count is in MillEKF's doctest; here the
     # count also holds the few borderline readings around the event, which vary from run to run)
     assert r1.solver["rejected_measurements"] >= 1
-    # DESIGN 5: <= 20 % change (measured < 0.1 % on seeds 0-2)
+    # docs/targets.md: <= 20 % change (measured < 0.1 % on seeds 0-2)
     assert abs(_osc(r1) / _osc(r0) - 1.0) <= 0.2
 
 
@@ -135,7 +135,7 @@ def test_mismatch_stiffness_minus_15_percent(mill_model):
     base = _osc(_field(mill_model, "pi", plant_overrides=po))
     r = _field(mill_model, "lqr-drive+ekf", plant_overrides=po)
     assert r.status == "ok"
-    assert _osc(r) <= 0.5 * base  # DESIGN 5; measured 0.162 / 0.162 / 0.158 on seeds 0 / 1 / 2
+    assert _osc(r) <= 0.5 * base  # docs/targets.md; measured 0.162 / 0.162 / 0.158 on seeds 0 / 1 / 2
 
 
 def test_cli_linearize_output_feedback_field(capsys):
@@ -144,7 +144,7 @@ def test_cli_linearize_output_feedback_field(capsys):
     doc = json.loads(capsys.readouterr().out)
     assert doc["conditions"] == "field"
     f3 = [m for m in doc["modes"] if m.get("torsional") and m["stand"] == "F3"]
-    # DESIGN 5: F3's torsional zeta >= 0.5 with estimator and delays in the loop (measured 0.74)
+    # docs/targets.md: F3's torsional zeta >= 0.5 with estimator and delays in the loop (measured 0.74)
     assert len(f3) == 1 and f3[0]["zeta"] >= 0.5 and 5 <= f3[0]["freq_hz"] <= 60
     # the loop holds the estimator and the delays: more modes than the plant's
     assert main(["linearize", "--preset", "csp-f2-f4", "--controller", "lqr-drive", "--json"]) == 0

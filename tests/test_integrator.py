@@ -139,7 +139,7 @@ def test_matched_speeds_hold_tension_without_loopers():
 
 @pytest.mark.parametrize("stand, rel", [("F4", 0.005), ("F3", 0.005), ("F3", -0.005)])
 def test_speed_mismatch_builds_tension_at_Es_over_L(stand, rel):
-    # d(sigma)/dt = E_s / L (v_in,downstream - v_out,upstream) (DESIGN section 3), no looper take-up:
+    # d(sigma)/dt = E_s / L (v_in,downstream - v_out,upstream) (docs/model.md), no looper take-up:
     # start from the trim with one stand's roll and motor speeds stepped by `rel` (twist and shaft
     # torque unchanged) and compare the first sample's slope with the formula
     m = _model("csp-f2-f4", loopers=False)

@@ -68,7 +68,7 @@ def test_one_stand_torsional_mode_is_the_published_one():
     m = build_model(load_preset("csp-f3"))
     lin = linearize(m, trim(m))
     md = torsional_mode(lin, "F3")
-    # DESIGN section 2 checks: ~17.3 Hz, open-loop damping ~0.07 (paper mode with the speed PI: 0.079)
+    # docs/model.md checks: ~17.3 Hz, open-loop damping ~0.07 (paper mode with the speed PI: 0.079)
     assert abs(md.freq_hz - 17.3) < 0.2
     assert 0.05 < md.zeta < 0.1
     # the mode is an eigenvalue of A: |lambda| / 2 pi

@@ -1,5 +1,5 @@
 """LQR designs: gains against independent Riccati solutions, linear damping over the
-operating envelope, and the closed loop on the nonlinear plant (DESIGN section 5)."""
+operating envelope, and the closed loop on the nonlinear plant (docs/targets.md)."""
 import dataclasses
 
 import control
@@ -150,7 +150,7 @@ def test_drive_damps_f3_at_nominal(preset):
     ol = torsional_mode(linearize(m, tr), "F3")
     d = design_drive(m, tr, dt=DT)
     md = torsional_mode_cl(d, "F3")
-    # target 0.5 (DESIGN section 5); measured 0.670 (csp-f3) and 0.938 (csp-f2-f4: its 11.4 Hz closed-loop mode carries the most F3 twist) from 0.079 / 0.070
+    # target 0.5 (docs/targets.md); measured 0.670 (csp-f3) and 0.938 (csp-f2-f4: its 11.4 Hz closed-loop mode carries the most F3 twist) from 0.079 / 0.070
     assert md.zeta >= 0.5 and ol.zeta < 0.1
     # every 5-60 Hz mode F3's twist takes part in (>= 5 %) is damped too (measured >= 0.591)
     assert min_damping_cl(d, "F3") >= 0.5
@@ -226,7 +226,7 @@ def test_impact_free_decay_is_damped_for_every_gamma(preset):
         T = r["F3.shaft_torque"][sel]
         est = signals.estimate_damping(T - signals.trend(T, 1 / r.dt), 1 / r.dt)
         assert est is None or est.zeta >= 0.3
-        # the run's metrics (DESIGN section 4: damping_ratio_est of the free-decay window)
+        # the run's metrics (docs/contract.md: damping_ratio_est of the free-decay window)
         zeta_m = compute_metrics(r)["windows"]["after"]["F3"]["damping_ratio_est"]
         assert zeta_m is not None and zeta_m >= 0.3, (gamma, zeta_m)
 
@@ -320,7 +320,7 @@ def test_tension_channel_adds_damping_within_realistic_inputs():
     d = c.design_at(m, tr, DT)
     assert "F3.torque_trim" not in d.inputs and "F3.speed_trim" not in d.inputs
     dz = torsional_mode_cl(d, "F3").zeta - ol.zeta
-    # target +0.02 (DESIGN section 5). Measured +0.030 with the F3-F4 looper trim at 81 % of its
+    # target +0.02 (docs/targets.md). Measured +0.030 with the F3-F4 looper trim at 81 % of its
     # 1e5 N m limit in the run below: the frequency-weighted input cost keeps the looper out of F3's
     # 17.8 Hz tooth line. The pin is the target itself; the 0.01 margin to the measured value is
     # what the design keeps in hand (without the notch the same looper peak gives only +0.012).

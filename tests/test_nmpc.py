@@ -228,7 +228,7 @@ def test_nmpc_tension_better_than_pi(mill_model):
     assert r.status == "ok" and c.stats()["fallbacks"] == 0
     rms, _ = _osc(r, sc, "all")
     rms_p, _ = _osc(rp, sc, "all")
-    # measured 0.80 of PI: the tension channel is weak by physics (DESIGN section 5), 0.95 leaves
+    # measured 0.80 of PI: the tension channel is weak by physics (docs/targets.md), 0.95 leaves
     # margin yet fails if the damping action is lost
     assert rms < 0.95 * rms_p
     sel = _window(r, sc, "all")
@@ -236,7 +236,7 @@ def test_nmpc_tension_better_than_pi(mill_model):
         ref = m.mill.gap(g).sigma_ref
         dev = np.sqrt(np.mean((r[f"{g}.tension"][sel] / ref - 1) ** 2))
         dev_p = np.sqrt(np.mean((rp[f"{g}.tension"][sel] / ref - 1) ** 2))
-        assert dev <= 0.10  # DESIGN: tension RMS deviation within 10 % in steady (measured 2-5 %)
+        assert dev <= 0.10  # docs/targets.md: tension RMS deviation within 10 % in steady (measured 2-5 %)
         assert dev <= dev_p
     for i, n in enumerate(c.pm.u_names):
         assert np.all(np.abs(r[n]) <= c.pm.u_ub[i] + 1e-6)

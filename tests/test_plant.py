@@ -1,4 +1,4 @@
-"""Physics checks of the plant (DESIGN section 2-3): published data, modes, trim, tension findings."""
+"""Physics checks of the plant (docs/model.md): published data, modes, trim, tension findings."""
 import numpy as np
 import pytest
 

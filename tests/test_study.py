@@ -1,4 +1,4 @@
-"""Robustness studies on Dask (DESIGN section 7): specs, case store, engine, report.
+"""Robustness studies on Dask (docs/studies.md): specs, case store, engine, report.
 
 Sweeps here are tiny (one-stand preset, 0.8 s impact runs, 2 workers) and run the case
 functions interpreted (``codegen=False``): a distinct plant then costs no C compilation.
@@ -139,7 +139,7 @@ def test_sweep_localcluster_store_rerun_retry(sweep_dir, client):
     assert np.allclose(ok["F3.K_value"], ok["F3.K"] * 1.1e7)
     pi, lqr = ok[ok.controller == "pi"], ok[ok.controller == "lqr-drive"]
     assert np.all(pi["ratio"] == 1.0)
-    # lqr-drive is designed for zeta >= 0.5 against the open loop's ~0.07 (DESIGN section 5):
+    # lqr-drive is designed for zeta >= 0.5 against the open loop's ~0.07 (docs/targets.md):
     # its free decay after the impact is several times shorter, far below half the PI oscillation
     assert np.all(lqr["ratio"] < 0.5)
     assert np.all(lqr["after.F3.damping_ratio_est"] > 0.3)

@@ -10,7 +10,7 @@ from vibctl.testing import assert_damping, assert_reduction
 
 
 def test_lqr_drive_damping_pinned_across_stiffness():
-    # DESIGN section 5: drive-side LQR >= 0.5 at nominal, >= 0.3 across the envelope; here the
+    # docs/targets.md: drive-side LQR >= 0.5 at nominal, >= 0.3 across the envelope; here the
     # linear closed loop on the mill preset, nominal and with the spindle 15 % softer / stiffer
     assert assert_damping("csp-f2-f4", "lqr-drive", 0.5) >= 0.5
     for k in (0.85 * 1.1e7, 1.15 * 1.1e7):
@@ -18,7 +18,7 @@ def test_lqr_drive_damping_pinned_across_stiffness():
 
 
 def test_output_feedback_damping_under_field_conditions():
-    # DESIGN section 5 (0.2): the linear loop of lqr-drive+ekf with estimator and both one-sample
+    # docs/targets.md (field conditions): the linear loop of lqr-drive+ekf with estimator and both one-sample
     # delays keeps F3's torsional zeta >= 0.5 (the same loop `vibctl linearize --conditions field` shows)
     zeta = assert_damping("csp-f2-f4", "lqr-drive+ekf", 0.5, conditions="field")
     assert zeta < 1.0
@@ -29,7 +29,7 @@ def test_output_feedback_damping_under_field_conditions():
 
 
 def test_assert_damping_failure_message():
-    # the PI baseline leaves F3's torsional mode lightly damped (open-loop zeta ~ 0.07, DESIGN section 2)
+    # the PI baseline leaves F3's torsional mode lightly damped (open-loop zeta ~ 0.07, docs/model.md)
     with pytest.raises(AssertionError) as e:
         assert_damping("csp-f3", "pi", 0.3, overrides={"F3.C": 2.4e4})
     msg = str(e.value)
@@ -51,7 +51,7 @@ def test_assert_damping_bad_input():
 
 
 def test_lqr_drive_tail_out_reduction_pinned():
-    # DESIGN section 5 (ideal information): lqr-drive <= 0.35 x PI after the tail leaves F2
+    # docs/targets.md (ideal information): lqr-drive <= 0.35 x PI after the tail leaves F2
     r = assert_reduction("csp-f2-f4", "tail-out", "lqr-drive", max_ratio=0.35, conditions="ideal")
     assert r["status"] == r["baseline_status"] == "ok"
     # a limit the design cannot meet: the message carries numbers, case and commands

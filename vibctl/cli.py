@@ -1,4 +1,4 @@
-"""The ``vibctl`` command line (DESIGN section 4).
+"""The ``vibctl`` command line (see docs/contract.md).
 
     vibctl simulate  --preset P --scenario S --controller C [--duration T] [--seed N] --out DIR
     vibctl compare   --preset P --scenario S --controllers C1,C2,... --out DIR
@@ -50,7 +50,7 @@ def _common(p):
 
 
 def _field(p, faults=True):
-    """Conditions, model mismatch, sensors and faults (DESIGN section 6)."""
+    """Conditions, model mismatch, sensors and faults (see docs/field-conditions.md)."""
     p.add_argument("--conditions", choices=("ideal", "field"), default="ideal",
                    help="ideal: true state/schedule, no delays; field: what a drive has")
     if not faults:

@@ -1,4 +1,4 @@
-"""Controller names (DESIGN section 4) and settings to controller and estimator objects.
+"""Controller names (see docs/contract.md) and settings to controller and estimator objects.
 
 ``none``, ``pi``, ``lqr-drive``, ``lqr-tension``, ``lqr-combined``, ``nmpc-drive``,
 ``nmpc-tension``; a state-feedback design with ``+ekf`` appended runs as output

@@ -3,7 +3,7 @@
 A control engineer pins a design with two kinds of checks:
 
 * :func:`assert_damping`: the damping ratio of a stand's torsional mode in the **linear** closed
-  loop (the 5-60 Hz mode with the largest participation of the stand's twist, DESIGN section 5)
+  loop (the 5-60 Hz mode with the largest participation of the stand's twist, docs/targets.md)
   is at least ``zeta_min``;
 * :func:`assert_reduction`: on the **nonlinear** plant, the stand's shaft-torque oscillation RMS
   in a window of a scenario is at most ``max_ratio`` times the baseline controller's on the same

@@ -126,7 +126,7 @@ def _torsional_marks(ms, stands) -> dict:
 
 def linearize_document(model, scenario_name="steady", controller_name=None, dt=1e-3, at: float | None = None,
                        conditions="ideal") -> dict:
-    """The ``vibctl linearize --json`` document (DESIGN section 4).
+    """The ``vibctl linearize --json`` document (see docs/contract.md).
 
     With an ``lqr-*+ekf`` controller the modes are those of the output-feedback loop
     (estimator and, under ``conditions="field"``, both one-sample delays included).
@@ -321,8 +321,8 @@ def torsional_damping(model, controller="pi", scenario="steady", at: float | Non
                       stand: str | None = None, conditions: str = "ideal"):
     """The torsional mode of ``stand`` (default the pivot) in the closed loop of a design.
 
-    The 5-60 Hz mode with the largest participation of the stand's twist (DESIGN
-    section 5), of the open loop with the basic automation (``none``, ``pi``) or of the
+    The 5-60 Hz mode with the largest participation of the stand's twist (see
+    docs/targets.md), of the open loop with the basic automation (``none``, ``pi``) or of the
     discrete LQR loop, or of the output-feedback loop of an ``lqr-*+ekf`` design (with the field
     delays under ``conditions="field"``); ``None`` if the feedback left no oscillatory mode in
     the band.

@@ -1,4 +1,4 @@
-"""Metrics of a run (the ``metrics.json`` of DESIGN section 4).
+"""Metrics of a run (the ``metrics.json`` of docs/contract.md).
 
 Per window (``all`` after the start-up transient; ``before`` / ``after`` an event;
 the phases of ``paper-fig4``), per stand:

@@ -236,7 +236,7 @@ def to_markdown(rows, value: str = "shaft_torque_rate_Nm_s", fmt: str = "{:.2g}"
 # operating envelope
 # --------------------------------------------------------------------------
 class OperatingPoint(NamedTuple):
-    """One point of the DESIGN section 5 envelope.
+    """One point of the operating envelope (docs/targets.md).
 
     ``overrides`` go to :func:`vibctl.plant.presets.load_preset` /
     :func:`vibctl.plant.params.apply_overrides`; ``back_tension`` False means "without
@@ -255,7 +255,7 @@ FORCE_FACTORS = (0.5, 1.0, 1.3)
 
 def operating_points(mill: MillParams, speed_factors=SPEED_FACTORS, force_factors=FORCE_FACTORS,
                      back_tension=(True, False)) -> list[OperatingPoint]:
-    """The operating envelope: roll speed x force x back tension (DESIGN section 5).
+    """The operating envelope: roll speed x force x back tension (docs/targets.md).
 
     Roll speed scales the pivot stand's ``omega_r`` (the others follow by mass
     flow where their ``omega_r`` is None); rolling force sets every stand's

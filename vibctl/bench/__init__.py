@@ -1,4 +1,4 @@
-"""The benchmark suite that ``vibctl bench`` runs (DESIGN section 5, "Speed"), and its runner.
+"""The benchmark suite that ``vibctl bench`` runs (docs/targets.md, "Speed"), and its runner.
 
 Every figure is measured side by side in one process, on the same work for both sides of a
 ratio, and reported as the median over repeated runs (of the per-run median or p99 for step

@@ -1,6 +1,6 @@
 """EKF benchmarks: the step time of :class:`~vibctl.estimation.ekf.MillEKF` against a plain filterpy EKF.
 
-This module owns the estimator's speed figure (DESIGN section 5: EKF step <= 150 us) and
+This module owns the estimator's speed figure (docs/targets.md: EKF step <= 150 us) and
 :func:`ekf_study`, the estimation-quality figures the tests of ``tests/test_estimation.py``
 bound.  For the timing, both filters run the same one-stand model (``csp-f3``), the same compiled
 prediction (:func:`~vibctl.estimation.ekf.augmented_step`), the same ``Q``, ``R``,
@@ -39,7 +39,7 @@ from vibctl.loop.simulate import simulate
 
 __all__ = ["bench_ekf", "ekf_study", "PlainFilterpyEKF", "TARGET_STEP_US"]
 
-TARGET_STEP_US = 150.0  # DESIGN section 5: EKF step on the one-stand model
+TARGET_STEP_US = 150.0  # docs/targets.md: EKF step on the one-stand model
 
 
 class PlainFilterpyEKF(ExtendedKalmanFilter):

@@ -1,6 +1,6 @@
 """NMPC benchmarks: step times, and the do-mpc and IPOPT comparisons on one window and one OCP.
 
-This module owns the speed figures of the NMPC controllers (DESIGN section 5, "Speed", and
+This module owns the speed figures of the NMPC controllers (docs/targets.md, "Speed", and
 the 0.2 targets): how long one sample of :class:`~vibctl.controllers.nmpc.NMPCDrive` and
 :class:`~vibctl.controllers.nmpc.NMPCTension` takes, alone and with the EKF in front of
 it, and how the real-time iteration and vibctl's converged IPOPT path compare with the

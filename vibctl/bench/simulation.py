@@ -1,6 +1,6 @@
 """Simulation benchmarks: the simulator against ``solve_ivp`` at equal accuracy, open and closed loop.
 
-This module owns the figures of the simulator itself (DESIGN section 5, "Speed"):
+This module owns the figures of the simulator itself (docs/targets.md, "Speed"):
 how fast :func:`~vibctl.loop.simulate.simulate` integrates the three-stand mill in open and
 closed loop, and how that compares with :func:`scipy.integrate.solve_ivp` on the same
 right-hand side at the same accuracy, called from Python or compiled.
@@ -71,7 +71,7 @@ N_SUB = 4  # RK4 substeps per sample (the simulator's default)
 REF_RTOL = 1e-13  # solve_ivp reference tolerance (DOP853)
 SOLVE_IVP_METHODS = ("RK45", "DOP853", "LSODA")
 
-# DESIGN section 5: figure -> (comparison, bound)
+# docs/targets.md: figure -> (comparison, bound)
 TARGETS = {
     "sim_open_loop_realtime_factor": (">=", 100.0),
     "solve_ivp_speedup": (">=", 20.0),

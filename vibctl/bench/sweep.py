@@ -1,4 +1,4 @@
-"""Sweep scaling figure: the same sweep on 1 and on 2 Dask workers, in one run (DESIGN section 5).
+"""Sweep scaling figure: the same sweep on 1 and on 2 Dask workers, in one run (docs/targets.md).
 
 The sweep: preset ``csp-f2-f4``, scenario ``tail-out`` (2 s), controllers ``pi`` and
 ``lqr-drive``, plant mismatch ``F3.K`` x 0.85..1.15 (design nominal) under ideal conditions;

@@ -485,7 +485,7 @@ def tune_output_feedback(model, tr, noise_trim=None, noise_limit_Nm: float = 40e
     ``noise_limit_Nm`` and every 5-60 Hz mode in which the target stand's twist
     takes part (participation >= 5 %) has ``zeta >= zeta_min``, at both
     operating points; of those, the one with the smallest predicted tooth-line
-    oscillation ratio to ``pi`` wins (DESIGN section 5: noise <= 50 kN m, ratio <= 0.35).
+    oscillation ratio to ``pi`` wins (docs/targets.md: noise <= 50 kN m, ratio <= 0.35).
 
     Parameters
     ----------

@@ -953,7 +953,7 @@ def torsional_mode_cl(d: LQRDesign, stand: str | None = None, washout_s: float |
     """Closed-loop torsional mode of ``stand`` (default the design's target).
 
     The 5-60 Hz closed-loop mode with the largest twist participation of the
-    stand (DESIGN section 5).  If the feedback has left no oscillatory mode in
+    stand (docs/targets.md).  If the feedback has left no oscillatory mode in
     the band, a placeholder with ``zeta = 1`` and ``freq_hz = nan`` is returned.
     """
     stand = d.stand if stand is None else stand

@@ -1,4 +1,4 @@
-"""Deployable controllers: a designed controller as self-contained C99 (DESIGN section 9).
+"""Deployable controllers: a designed controller as self-contained C99 (see docs/export.md).
 
 * :func:`export_controller` writes ``DIR/NAME.h``, ``DIR/NAME.c``, ``DIR/README.md``
   (and ``DIR/export.json``) from the CasADi functions of the Python design (the LQR designs

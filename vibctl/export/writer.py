@@ -48,7 +48,7 @@ def validate_request(controller: str, conditions: str) -> None:
 
 
 def field_available() -> bool:
-    """Whether :func:`vibctl.loop.simulate.simulate` runs field conditions (DESIGN section 6)."""
+    """Whether :func:`vibctl.loop.simulate.simulate` runs field conditions (see docs/field-conditions.md)."""
     import inspect
 
     from vibctl.loop.simulate import simulate

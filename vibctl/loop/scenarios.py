@@ -28,7 +28,7 @@ A :class:`Scenario` is a list of :class:`Event` s on a clock (``t_start`` to
 A stand is named as in the preset (``"F4"``) or relative to the speed pivot
 (``"pivot"``, ``"pivot+1"``, ``"pivot-1"``; past either end of the mill these
 become ``"exit"`` / ``"entry"``), so one scenario fits every mill.  The shipped
-scenarios are instances (times on the clock of the F3 field record, DESIGN section 3):
+scenarios are instances (times on the clock of the F3 field record, docs/model.md):
 
 * ``steady``: rolling at the set point, excitation on.
 * ``bite``: head bite of the stand after the pivot (F4 at 1.64 s in the F3 record).

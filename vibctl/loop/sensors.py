@@ -17,7 +17,7 @@ from vibctl.plant.params import ParameterError
 
 __all__ = ["SensorModel", "Sensors", "measurement_names", "sensor_model", "FIELD_DELAY_STEPS"]
 
-FIELD_DELAY_STEPS = 1  # samples of measurement delay under conditions="field" (DESIGN section 6)
+FIELD_DELAY_STEPS = 1  # samples of measurement delay under conditions="field" (docs/field-conditions.md)
 
 
 @dataclass(frozen=True)

@@ -8,7 +8,7 @@ as one CasADi ``mapaccum`` call over the whole record.
 The simulator knows controllers and estimators only through their small
 interfaces (:mod:`vibctl.loop.contracts`, :class:`Estimator`).
 
-``conditions="field"`` (DESIGN section 6) gives them what a drive has: delayed
+``conditions="field"`` (docs/field-conditions.md) gives them what a drive has: delayed
 readings (:mod:`vibctl.loop.sensors`), one sample of computation delay, the detected
 schedule (:mod:`vibctl.loop.events`) and the basic automation run discretely on the
 readings (:mod:`vibctl.loop.automation`); ``plant_overrides`` make the plant differ from
@@ -303,8 +303,8 @@ def simulate(model: MillModel, scenario: Scenario, controller, estimator=None, *
     sensors : :class:`SensorModel`, or a dict of its fields changed from the defaults of
         ``conditions`` (see :func:`vibctl.loop.sensors.sensor_model`), or None (the defaults).
     x0 : initial plant state (default: the plant's trim at the scenario's first sample).
-    conditions : ``"ideal"`` (true state and schedule, no delays) or ``"field"`` (DESIGN
-        section 6: readings only, 1 sample of measurement and of computation delay, the
+    conditions : ``"ideal"`` (true state and schedule, no delays) or ``"field"`` (see
+        docs/field-conditions.md: readings only, 1 sample of measurement and of computation delay, the
         detected schedule, the discrete basic automation of :mod:`vibctl.loop.automation`).
     plant_overrides : dict ``NAME -> value``: the plant is the same preset with these values
         changed (model mismatch; ``model`` stays the design model).

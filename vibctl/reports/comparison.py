@@ -44,7 +44,7 @@ def _fmt(v, f, scale=1.0):
 
 
 TF_HALF_WINDOW_S = 0.5  # s: time-frequency maps span the event +/- this (the whole run without an event)
-TF_F_MAX_HZ = 60.0  # Hz: upper edge of the maps (torsional modes 5-60 Hz, DESIGN section 5)
+TF_F_MAX_HZ = 60.0  # Hz: upper edge of the maps (torsional modes 5-60 Hz, docs/targets.md)
 
 
 def _tf_window(r0) -> tuple[float, float]:

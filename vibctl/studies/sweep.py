@@ -40,7 +40,7 @@ __all__ = ["Vary", "Draw", "Case", "StudySpec", "parse_vary", "parse_draw", "bui
            "run_study", "StudyResult", "case_command", "code_fingerprint", "HEADLINE"]
 
 HEADLINE = "shaft_torque_osc_rms_Nm"  # the metric the ratio to the baseline is taken of
-DEFAULT_PASS_RATIO = 0.5  # pass/fail maps: ratio to the baseline at most this (DESIGN section 5, mismatch)
+DEFAULT_PASS_RATIO = 0.5  # pass/fail maps: ratio to the baseline at most this (docs/targets.md, mismatch)
 _STAND_KEYS = ("shaft_torque_osc_rms_Nm", "shaft_torque_peak_Nm", "shaft_torque_mean_Nm", "taf",
                "dominant_freq_hz", "damping_ratio_est", "motor_torque_peak_Nm", "shaft_torque_est_rms_err_Nm")
 _SOLVER_KEYS = ("step_time_ms_median", "step_time_ms_p99", "overruns", "failures", "controller_failures", "fallbacks",

@@ -371,7 +371,7 @@ def _held_states(model, hold) -> list[int]:
 TENSION_WEIGHTS = {
     # stage residuals (weight, physical scale): cost = (weight * value / scale)^2.  Tuned on the
     # nonlinear csp-f2-f4 steady and tail-out runs; the tension channel's authority, not the
-    # weights, limits the damping (DESIGN section 5).
+    # weights, limits the damping (docs/targets.md).
     "shaft_torque": (1.0, 5.0e3),  # N m: pivot-stand shaft-torque deviation from equilibrium
     "twist_rate": (1.0, 0.05),  # rad/s: pivot-stand omega_M / n - omega_L
     "tension": (1.0, 3.0e6),  # Pa: gap tension deviation from its set point (5 % of 60 MPa)
