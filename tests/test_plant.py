@@ -70,7 +70,7 @@ def test_mill_modes_calibrated_to_field(mill_model, f3_model):
     assert 0.0 < f2.zeta < 0.1 and 0.0 < f3.zeta < 0.1
 
 
-# Table 1 of the paper (design reference section 2): force kN, torque per spindle kN m, power kW,
+# Table 1 of the paper (docs/model.md, 'Table 1 and the set-up model'): force kN, torque per spindle kN m, power kW,
 # rolling velocity m/s
 TABLE1 = {"F2": (29503.0, 1663.7, 6069.0, 1.45), "F3": (25165.0, 861.8, 6567.0, 2.87),
           "F4": (16080.0, 296.8, 5241.0, 4.81)}
@@ -108,7 +108,7 @@ def test_table1_torque_ratios_and_raw_forces(mill_trim):
     assert T["F4"] / T["F3"] == pytest.approx(296.8 / 861.8, rel=0.20)
     raw = {s: mill_trim[s]["rolling_force_raw_N"] / (TABLE1[s][0] * 1e3) for s in TABLE1}
     # the raw formula: F3 within 10 % of the measurement (a physics check, no adaptation needed);
-    # F2 far low (its 109 MPa back tension: K_q ~ 0.57, the design reference's ~0.6x at the new speed
+    # F2 far low (its 109 MPa back tension: K_q ~ 0.57, the published ~0.6x at the new speed
     # ~0.66x) and F4 high (~1.1-1.2x): the reason the set-up model adapts per stand
     assert raw["F3"] == pytest.approx(1.0, abs=0.10)
     assert 0.55 < raw["F2"] < 0.75

@@ -10,7 +10,7 @@ looper torque) the number
 
 is the rate at which one unit of input ``j`` changes the mode's amplitude in
 the target stand's shaft torque ``T = c_T x`` (independent of the eigenvector
-normalisation); it is the prototype's measure (prototype-findings section 5).
+normalisation); it is the prototype's measure (docs/tension-channel.md).
 Observability of mode ``k`` by a sensor set ``C_s`` (rows scaled by the sensor
 noise standard deviation of :class:`vibctl.loop.simulate.SensorModel`) is
 

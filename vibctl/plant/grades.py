@@ -1,6 +1,6 @@
 """Strip grades: the deformation-resistance law of each steel grade.
 
-Every grade uses the form of the design reference's law::
+Every grade uses the form of the published model's law (docs/model.md)::
 
     K_d = A exp(-B T) eps^n epsdot^m   [MPa],   T = absolute temperature / 1000 K,
 
@@ -8,7 +8,7 @@ with ``eps`` the relative reduction ``(H - h) / H`` and ``epsdot`` the mean stra
 rate (1/s).  The table below carries the coefficients and their source.
 
 * ``SPA-H`` (default): the weathering steel of the measured passes (Cu-Cr-Ni-P
-  alloyed, "container strip"); coefficients of the design reference (section 2),
+  alloyed, "container strip"); coefficients of the published model (docs/model.md),
   the law the published model uses.
 * ``SPHC``: plain low-carbon hot-rolled sheet (JIS G 3131, C <= 0.15 %, here
   0.05 %).  No published fit of this form exists for it; the coefficients are a
@@ -58,7 +58,7 @@ class Grade:
 GRADES: dict[str, Grade] = {
     "SPA-H": Grade("SPA-H", 5922.5, 2.95, -0.01, 0.15,
                    "weathering steel (Cu-Cr-Ni-P), the measured container-strip passes",
-                   "design reference section 2 (the published model's law)"),
+                   "the published model's law (docs/model.md)"),
     "SPHC": Grade("SPHC", 1610.5, 1.928, 0.269, 0.13,
                   "plain low-carbon hot-rolled sheet, C 0.05 %",
                   "fit of Misaka & Yoshimoto (1967) plain-carbon-steel law, C = 0.05 %, x 1.15 plane strain, "

@@ -13,7 +13,7 @@ estimation and optimal control alike:
 which the simulator holds constant over a sample, and ``t`` the time in s (for the
 excitation phases).
 
-Per stand ``S`` (drive, actuator and basic speed PI; design reference sections 2-3)::
+Per stand ``S`` (drive, actuator and basic speed PI; see docs/model.md)::
 
     J_M dw_M/dt = n T_M (1 + xi cos w_m t) ... referred:  J_M dw_M/dt = T_M r(t) - T_ML / n - C_M w_M
     J_L dw_L/dt = T_ML - lambda T_L - C_L w_L

@@ -1,6 +1,6 @@
 """Immutable, validated parameter objects (SI units throughout).
 
-The canonical names are those of the design reference: a stand is described by
+The canonical names are those of the published model (docs/model.md): a stand is described by
 :class:`StandParams` (``J_M J_L C_M C_L K C gamma R mu_a mu_b mu_c T_M0 xi omega_m
 P0 kappa z_a omega_r T_B0 T_F0 zeta_B zeta_F omega_TB omega_TF`` plus its drive,
 basic automation and pass data), an inter-stand strip span by :class:`GapParams`

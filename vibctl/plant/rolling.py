@@ -3,7 +3,7 @@
 All functions accept floats or CasADi symbols, so the same formulas serve the
 steady pass calculation and the symbolic plant.
 
-Rolling force (design reference section 2)::
+Rolling force (the published model; see docs/model.md)::
 
     P0   = B l_c' Q_P K_d K_q
     l_c' = m p R + sqrt(R dh + (m p R)^2),  m = 8 (1 - nu^2) / (pi E_R),  p = P0 / (B l_c')
