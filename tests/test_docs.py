@@ -7,6 +7,7 @@ docs/controllers.md is extracted and executed, so the interface it teaches stays
 from __future__ import annotations
 
 import importlib.util
+import os
 import re
 import subprocess
 import sys
@@ -17,7 +18,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 DOCS = ROOT / "docs"
 PAGES = ("index.md", "getting-started.md", "model.md", "scenarios-metrics.md", "controllers.md", "cli.md",
-         "notebooks.md", "api.md", "export.md", "own-mill.md")
+         "notebooks.md", "api.md", "export.md", "own-mill.md", "architecture.md", "contract.md", "targets.md")
 
 
 def _need(module: str, why: str):
@@ -30,6 +31,30 @@ def test_pages_exist_and_are_in_nav():
     for page in PAGES:
         assert (DOCS / page).is_file(), page
         assert page in nav, f"{page} missing from the mkdocs.yml nav"
+
+
+_TEXT_SUFFIXES = {".py", ".md", ".ipynb", ".toml", ".yml", ".yaml", ".json", ".txt", ".cfg", ".c", ".h", ".in"}
+_SKIP_DIRS = {".git", ".venv", "site", "__pycache__", "build", "out", ".pytest_cache", ".vibctl_cache", "node_modules"}
+
+
+def _repo_text_files():
+    for top, dirs, files in os.walk(ROOT):
+        dirs[:] = [d for d in dirs if d not in _SKIP_DIRS and not d.endswith(".egg-info")]
+        for f in files:
+            p = Path(top) / f
+            if p.suffix in _TEXT_SUFFIXES or f == "Makefile":
+                yield p
+
+
+def test_no_reference_to_a_document_outside_the_repository():
+    """Every reference names a page in docs/: numbered sections of a design file are not shipped."""
+    pattern = re.compile(r"\bDESIGN(\.md\b| sections? \d| \d)")
+    found = []
+    for p in _repo_text_files():
+        for n, line in enumerate(p.read_text(errors="replace").splitlines(), 1):
+            if pattern.search(line):
+                found.append(f"{p.relative_to(ROOT)}:{n}: {line.strip()[:100]}")
+    assert not found, "point these at the docs page that explains them:\n" + "\n".join(found)
 
 
 def test_mkdocs_build_strict(tmp_path):
