@@ -57,6 +57,21 @@ def test_no_reference_to_a_document_outside_the_repository():
     assert not found, "point these at the docs page that explains them:\n" + "\n".join(found)
 
 
+def test_api_reference_lists_every_module():
+    """docs/api.md has a ``::: vibctl.x.y`` entry for every public module and package of vibctl."""
+    mods = set()
+    for p in (ROOT / "vibctl").rglob("*.py"):
+        parts = list(p.relative_to(ROOT).with_suffix("").parts)
+        if parts[-1] == "__init__":
+            parts.pop()
+        if parts[-1] == "__main__" or any(x.startswith("_") for x in parts):
+            continue
+        mods.add(".".join(parts))
+    listed = set(re.findall(r"^::: ([\w.]+)", (DOCS / "api.md").read_text(), flags=re.M))
+    assert not mods - listed, f"add to docs/api.md: {sorted(mods - listed)}"
+    assert not listed - mods, f"no such module, remove from docs/api.md: {sorted(listed - mods)}"
+
+
 def test_mkdocs_build_strict(tmp_path):
     _need("mkdocs", "the docs builder")
     _need("mkdocstrings", "the API reference plugin, mkdocstrings[python]")
