@@ -46,8 +46,8 @@ def _repo_text_files():
                 yield p
 
 
-def test_no_reference_to_a_document_outside_the_repository():
-    """Every reference names a page in docs/: numbered sections of a design file are not shipped."""
+def test_references_name_docs_pages():
+    """A reference names a page in docs/ (the repository explains itself), never a bare section number."""
     pattern = re.compile(r"\b" + "design".upper() + r"(\.md\b| sections? \d| \d)")
     found = []
     for p in _repo_text_files():
