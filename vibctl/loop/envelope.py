@@ -1,0 +1,123 @@
+"""The operating envelope of a run: the checks that keep a wrecked mill from being called ``ok``.
+
+A run can stay finite and its controller can report no failure while the mill is far from where a
+mill engineer would let it be: a roll turning backwards, a stand off its speed, a tension far off
+its set point, a drive held at its torque limit.  Each check below is a named status with its
+threshold; :func:`envelope_events` returns the checks a run fails, each with the first time it
+fired, and the simulator names the run by the worst of them (see ``STATUS_SEVERITY`` in
+:mod:`vibctl.loop.simulate`).
+
+==========================  ==============================================================  =========
+status                      fires when                                                      threshold
+==========================  ==============================================================  =========
+``roll_reversed``           a stand's roll speed falls below ``-ROLL_REVERSED_FRACTION``    2 %
+                            of its set speed (the roll turns backwards)
+``speed_off``               a loaded stand's roll speed (strip in its gap, no strip end     20 %,
+                            crossing it) stays off its set speed by more than               50 ms
+                            ``SPEED_BAND`` for ``SPEED_HOLD_S`` or longer
+``tension_out_of_band``     the tension of a threaded span (strip in both stands, no strip  x0.5-x2,
+                            end crossing either roll gap) stays outside                     50 ms
+                            ``TENSION_BAND`` times its set point for ``TENSION_HOLD_S``,
+                            once the span has reached its set band after threading
+``torque_saturated``        a drive's torque reference sits at its limit ``T_M_max``        20 % of
+                            (within ``SATURATION_MARGIN``) for more than                    the run
+                            ``SATURATION_SHARE`` of the run's samples
+==========================  ==============================================================  =========
+
+The set speed of a stand is its roll speed at the run's trim (the speed loops hold it); the set
+tension of a span is the span's ``sigma_ref``.  A slack strip (tension at zero) is the separate,
+more specific ``strip_slack`` status of :func:`vibctl.loop.simulate.slack_events`.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["envelope_events", "ENVELOPE_STATUSES", "ROLL_REVERSED_FRACTION", "SPEED_BAND", "SPEED_HOLD_S",
+           "TENSION_BAND", "TENSION_HOLD_S", "SATURATION_MARGIN", "SATURATION_SHARE"]
+
+ENVELOPE_STATUSES = ("roll_reversed", "speed_off", "tension_out_of_band", "torque_saturated")
+ROLL_REVERSED_FRACTION = 0.02  # of the set speed
+SPEED_BAND = 0.2  # relative deviation from the set speed
+SPEED_HOLD_S = 0.05  # s
+TENSION_BAND = (0.5, 2.0)  # times the set tension
+TENSION_HOLD_S = 0.05  # s
+SATURATION_MARGIN = 1e-3  # relative to the torque limit
+SATURATION_SHARE = 0.2  # of the run's samples
+
+
+def _first_held(mask: np.ndarray, n_hold: int) -> int | None:
+    """Index of the first sample at which ``mask`` has been true for ``n_hold`` samples in a row."""
+    if n_hold <= 1:
+        return int(np.argmax(mask)) if mask.any() else None
+    k = np.arange(mask.size)
+    start = np.maximum.accumulate(np.where(mask, -1, k))  # last sample where mask was false
+    run = np.where(mask, k - start, 0)
+    hit = run >= n_hold
+    return int(np.argmax(hit)) if hit.any() else None
+
+
+def envelope_events(model, trim, signals: dict, P: np.ndarray, t: np.ndarray) -> list[dict]:
+    """The envelope checks a run fails, each once, with the first time it fired.
+
+    Parameters
+    ----------
+    model : the simulated plant (:class:`~vibctl.plant.model.MillModel`).
+    trim : its :class:`~vibctl.plant.trim.Trim` at the run's first sample (the set speeds).
+    signals : the run's signals (``F3.omega_L`` in rad/s, ``F2-F3.tension`` in Pa, ``F3.torque_ref``
+        in N m).
+    P : the true schedule per sample (``model.schedule_names`` x samples).
+    t : sample times in s.
+
+    Returns
+    -------
+    list of dict
+        ``{"event", "stand" or "gap", "t", "value", "threshold"}`` per failed check, in the order of
+        ``ENVELOPE_STATUSES``; ``value`` is the worst value seen (relative to the set point where the
+        threshold is relative).
+    """
+    if t.size < 2:
+        return []
+    dt = float(t[1] - t[0])
+    hold = lambda s: max(int(round(s / dt)), 1)  # noqa: E731
+    found = {k: [] for k in ENVELOPE_STATUSES}
+    for s in model.mill.stands:
+        w = np.asarray(signals[f"{s.name}.omega_L"], dtype=float)
+        w_set = abs(float(trim.output(f"{s.name}.omega_L")))
+        if w_set <= 0.0:
+            continue
+        rev = w < -ROLL_REVERSED_FRACTION * w_set
+        if rev.any():
+            k = int(np.argmax(rev))
+            found["roll_reversed"].append({"event": "roll_reversed", "stand": s.name, "t": float(t[k]),
+                                           "value": float(np.min(w) / w_set), "threshold": -ROLL_REVERSED_FRACTION})
+        loaded = P[model.schedule_index(f"{s.name}.load")] >= 1.0 - 1e-9
+        dev = np.where(loaded, np.abs(w - w_set) / w_set, 0.0)
+        k = _first_held(dev > SPEED_BAND, hold(SPEED_HOLD_S))
+        if k is not None:
+            found["speed_off"].append({"event": "speed_off", "stand": s.name, "t": float(t[k]),
+                                       "value": float(np.max(dev)), "threshold": SPEED_BAND})
+        T = np.asarray(signals[f"{s.name}.torque_ref"], dtype=float)
+        sat = np.abs(T) >= (1.0 - SATURATION_MARGIN) * s.T_M_max
+        share = float(np.mean(sat))
+        if share > SATURATION_SHARE:
+            found["torque_saturated"].append({"event": "torque_saturated", "stand": s.name,
+                                              "t": float(t[int(np.argmax(sat))]), "value": share,
+                                              "threshold": SATURATION_SHARE})
+    lo, hi = TENSION_BAND
+    k_all = np.arange(t.size)
+    for g in model.mill.gaps:
+        if g.sigma_ref <= 0.0:
+            continue
+        sig = np.asarray(signals[f"{g.name}.tension"], dtype=float) / g.sigma_ref
+        ends = ((P[model.schedule_index(f"{g.upstream}.load")] < 1.0 - 1e-9)
+                | (P[model.schedule_index(f"{g.downstream}.load")] < 1.0 - 1e-9))
+        threaded = (P[model.schedule_index(f"{g.name}.present")] > 0.5) & ~ends
+        gap_start = np.maximum.accumulate(np.where(threaded, -1, k_all))
+        reached = np.maximum.accumulate(np.where(threaded & (sig >= lo) & (sig <= hi), k_all, -1))
+        out = threaded & (reached > gap_start) & ((sig < lo) | (sig > hi))
+        k = _first_held(out, hold(TENSION_HOLD_S))
+        if k is not None:
+            worst = float(sig[out][np.argmax(np.abs(np.log(np.maximum(sig[out], 1e-12))))])
+            found["tension_out_of_band"].append({"event": "tension_out_of_band", "gap": g.name, "t": float(t[k]),
+                                                 "value": worst, "threshold": list(TENSION_BAND)})
+    return [e for k in ENVELOPE_STATUSES for e in found[k]]
