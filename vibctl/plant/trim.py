@@ -179,6 +179,14 @@ def trim(model: MillModel, p: np.ndarray | None = None, x0: np.ndarray | None = 
         )
     if np.any(x[[model.index(f"{g}.tension") for g in model.gaps]] < -1e-6):
         raise TrimError("the steady state has a negative strip tension: no taut-strip operating point exists")
+    for s in model.mill.stands:
+        tw = float(x[model.index(f"{s.name}.twist")])
+        if 1.0 - tw**2 / 2.0 <= 0.0:  # tangent stiffness of K (1 - tw^2/6) tw
+            raise TrimError(
+                f"the steady state of {s.name} is on the falling branch of the cubic spindle spring (twist "
+                f"{tw:.3g} rad; its stiffness turns negative beyond {np.sqrt(2.0):.3g} rad): {s.name}.K = "
+                f"{s.K:.3g} N m/rad carries at most {s.K * 2.0 * np.sqrt(2.0) / 3.0:.3g} N m, the stand needs "
+                f"{s.K * (1 - tw**2 / 6) * tw:.3g} N m of shaft torque")
     u = np.zeros(nu)
     if open_loop:  # constant torque reference = the trim motor torque (no feedforward, no PI)
         for s in model.stands:
