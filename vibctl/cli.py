@@ -20,8 +20,19 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
+from types import SimpleNamespace
+
+from vibctl import __version__
+from vibctl.io import save_figure, select_signals, StagedOutput, to_jsonable, write_json, write_timeseries
+from vibctl.loop.faults import parse_faults
+from vibctl.loop.scenarios import get_scenario, scenario_names
+from vibctl.plant.params import ParameterError, parse_overrides
+from vibctl.plant.presets import load_preset, preset_document, preset_names
+from vibctl.progress import progress
+from vibctl.registry import CONTROLLER_NAMES, controller_settings, make_controller, split_controller_list
 
 __all__ = ["main"]
 
@@ -71,10 +82,6 @@ _EPILOG = """examples:
 
 
 def _names_help():
-    from vibctl.plant.presets import preset_names
-    from vibctl.registry import CONTROLLER_NAMES
-    from vibctl.loop.scenarios import scenario_names
-
     return (f"presets: {', '.join(preset_names())} or a preset file (.json/.toml); "
             f"scenarios: {', '.join(scenario_names())} or a scenario file; controllers: "
             f"{', '.join(CONTROLLER_NAMES)}, each optionally with settings NAME:KEY=VALUE,... "
@@ -95,8 +102,6 @@ def _run_options(p, runs: str) -> None:
 
 
 def _parser():
-    from vibctl import __version__
-
     ap = _Parser(prog="vibctl", description="vibration-suppression controllers for hot strip mills. "
                  + _names_help(), epilog=_EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--version", action="version", version=f"vibctl {__version__}")
@@ -180,9 +185,7 @@ def _parser():
 
 
 def _model(preset: str, sets, strip_grade=None):
-    from vibctl.plant.model import build_model
-    from vibctl.plant.params import parse_overrides
-    from vibctl.plant.presets import load_preset
+    from vibctl.plant.model import build_model  # deferred: loads CasADi; --help stays light
 
     ov = parse_overrides(sets)
     if strip_grade is not None:
@@ -192,9 +195,6 @@ def _model(preset: str, sets, strip_grade=None):
 
 def _check_controller(spec: str, conditions: str) -> None:
     """A controller spec that can run under ``conditions`` (ParameterError otherwise)."""
-    from vibctl.plant.params import ParameterError
-    from vibctl.registry import make_controller
-
     ctrl, est = make_controller(spec)
     if conditions == "field" and est is None and not getattr(ctrl, "measurement_only", False):
         name, colon, settings = spec.partition(":")
@@ -204,9 +204,7 @@ def _check_controller(spec: str, conditions: str) -> None:
 
 def _field_kw(a) -> dict:
     """simulate() keywords of the field options, checked before any run (bad values: ParameterError)."""
-    from vibctl.loop.faults import parse_faults
-    from vibctl.plant.params import ParameterError, parse_overrides
-    from vibctl.loop.sensors import sensor_model
+    from vibctl.loop.sensors import sensor_model  # deferred: loads CasADi; --help stays light
 
     def parsed(items, opt):
         try:
@@ -221,7 +219,7 @@ def _field_kw(a) -> dict:
 
 
 def _checked_model(a, fkw):
-    from vibctl.loop.simulate import plant_model
+    from vibctl.loop.simulate import plant_model  # deferred: loads CasADi; --help stays light
 
     model = _model(a.preset, a.set, a.strip_grade)
     plant_model(model, fkw["plant_overrides"])  # a bad --plant-set fails before any run
@@ -229,9 +227,7 @@ def _checked_model(a, fkw):
 
 
 def _run(model, scenario, controller_name, duration, seed, dt, fkw=None, sets=()):
-    from vibctl.plant.params import parse_overrides
-    from vibctl.registry import make_controller
-    from vibctl.loop.simulate import simulate
+    from vibctl.loop.simulate import simulate  # deferred: loads CasADi; --help stays light
 
     ctrl, est = make_controller(controller_name)
     r = simulate(model, scenario, ctrl, estimator=est, dt=dt, duration=duration, seed=seed, **(fkw or {}))
@@ -241,29 +237,23 @@ def _run(model, scenario, controller_name, duration, seed, dt, fkw=None, sets=()
 
 def _scenario(name, model, a):
     """The scenario, checked with the run's arguments against the model before any work."""
-    from vibctl.loop.scenarios import get_scenario
-    from vibctl.loop.simulate import check_run_args
+    from vibctl.loop.simulate import check_run_args  # deferred: loads CasADi; --help stays light
 
     sc = get_scenario(name)
     check_run_args(model, sc, dt=a.dt, duration=a.duration, seed=a.seed, conditions=a.conditions)
     if getattr(a, "signals", None):  # patterns checked against the model's signal names before the run
-        from types import SimpleNamespace
-
-        from vibctl.io import select_signals
-
         names = [*model.output_names, *model.input_names, *(f"{s}.shaft_torque_est" for s in model.stands)]
         select_signals(SimpleNamespace(signals=dict.fromkeys(names)), a.signals)
     return sc
 
 
 def _write_run(result, out: Path, plots: bool = True, fmt: str = "csv", signals=None) -> dict:
-    from vibctl.io import save_figure, write_json, write_timeseries
-    from vibctl.analysis.metrics import compute_metrics
+    from vibctl.analysis.metrics import compute_metrics  # deferred: loads scipy; --help stays light
 
     m = compute_metrics(result)
     write_timeseries(out, result, fmt, signals)
     if plots and result.t.size >= 2:
-        from vibctl.reports.plots import plot_result, plot_spectrum
+        from vibctl.reports.plots import plot_result, plot_spectrum  # deferred: matplotlib; --help stays light
 
         save_figure(plot_result(result, signals=("shaft_torque", "omega_L", "omega_M", "motor_torque")),
                     out / "timeseries.png")
@@ -275,8 +265,6 @@ def _write_run(result, out: Path, plots: bool = True, fmt: str = "csv", signals=
 
 
 def cmd_simulate(a):
-    from vibctl.io import StagedOutput
-
     _check_controller(a.controller, a.conditions)  # before any work
     fkw = _field_kw(a)
     model = _checked_model(a, fkw)
@@ -285,8 +273,6 @@ def cmd_simulate(a):
         r = _run(model, sc, a.controller, a.duration, a.seed, a.dt, fkw, a.set)
         m = _write_run(r, st.path, plots=not a.no_plots, fmt=a.format, signals=a.signals)
     if a.json:
-        from vibctl.io import to_jsonable
-
         print(json.dumps(to_jsonable(m)))
     else:
         print(f"{a.preset} {a.scenario} {a.controller} ({a.conditions}): status {m['status']} -> {a.out}")
@@ -294,10 +280,6 @@ def cmd_simulate(a):
 
 
 def cmd_compare(a):
-    from vibctl.io import StagedOutput, to_jsonable, write_json
-    from vibctl.progress import progress
-    from vibctl.registry import split_controller_list
-
     names = split_controller_list(a.controllers)
     if not names:
         raise UsageError("vibctl compare: --controllers needs at least one name")
@@ -313,7 +295,7 @@ def cmd_compare(a):
             metrics[n] = _write_run(r, st.path / n, fmt=a.format, signals=a.signals)
             results[n] = r
         doc = {"preset": model.mill.name, "scenario": sc.name, "conditions": a.conditions, "controllers": metrics}
-        from vibctl.reports.comparison import write_report
+        from vibctl.reports.comparison import write_report  # deferred: matplotlib; --help stays light
 
         write_report(st.path, results, metrics)
         write_json(st.path / "metrics.json", doc)
@@ -325,9 +307,7 @@ def cmd_compare(a):
 
 
 def cmd_linearize(a):
-    from vibctl.io import to_jsonable
-
-    from vibctl.analysis.closed_loop import linearize_document
+    from vibctl.analysis.closed_loop import linearize_document  # deferred: loads CasADi; --help stays light
 
     model = _model(a.preset, a.set, a.strip_grade)
     doc = linearize_document(model, a.scenario, a.controller, a.dt, at=a.at, conditions=a.conditions)
@@ -344,8 +324,7 @@ def cmd_linearize(a):
 
 
 def cmd_bench(a):
-    from vibctl.bench import run_benchmarks
-    from vibctl.io import StagedOutput, to_jsonable
+    from vibctl.bench import run_benchmarks  # deferred: loads CasADi; --help stays light
 
     with StagedOutput(a.out) as st:
         doc = run_benchmarks(st.path, quick=a.quick, quiet=a.quiet)
@@ -354,8 +333,6 @@ def cmd_bench(a):
 
 
 def cmd_preset(a):
-    from vibctl.plant.presets import preset_document, preset_names
-
     if a.action == "list" or not a.name:
         print("\n".join(preset_names()))
         return 0
@@ -365,16 +342,12 @@ def cmd_preset(a):
 
 
 def cmd_controllers(a):
-    from vibctl.registry import CONTROLLER_NAMES, controller_settings
-
     if not a.name:
         print("\n".join(CONTROLLER_NAMES))
         return 0
     name = a.name.partition(":")[0]
     st = controller_settings(name)
     if a.json:
-        from vibctl.io import to_jsonable
-
         print(json.dumps(to_jsonable({"controller": name, "settings": st}), default=repr))
     else:
         for k, v in st.items():
@@ -383,13 +356,9 @@ def cmd_controllers(a):
 
 
 def cmd_export(a):
-    from vibctl.export import check_export, export_controller
-    from vibctl.export.writer import check_out_dir, validate_request
-    from vibctl.io import to_jsonable
-    from vibctl.loop.scenarios import get_scenario
-
-    from vibctl.plant.params import ParameterError, parse_overrides
-    from vibctl.loop.simulate import plant_model
+    from vibctl.export import check_export, export_controller  # deferred: loads CasADi; --help stays light
+    from vibctl.export.writer import check_out_dir, validate_request  # deferred: loads CasADi; --help stays light
+    from vibctl.loop.simulate import plant_model  # deferred: loads CasADi; --help stays light
 
     validate_request(a.controller, a.conditions)
     get_scenario(a.scenario)
@@ -425,14 +394,13 @@ def cmd_export(a):
 
 
 def cmd_sweep(a):
-    from vibctl.studies.sweep import sweep_command
+    from vibctl.studies.sweep import sweep_command  # deferred: loads CasADi; --help stays light
 
     return sweep_command(a)
 
 
 def main(argv=None) -> int:
-    from vibctl.plant.params import ParameterError
-    from vibctl.plant.trim import TrimError
+    from vibctl.plant.trim import TrimError  # deferred: loads CasADi, kept out of `import vibctl.cli`
 
     try:
         a = _parser().parse_args(argv)
@@ -462,8 +430,6 @@ def console_main() -> None:
     ``exec`` from a string, as ``dataclasses`` does while a module imports, although vibctl
     handled it (measured: 1 in 15 interrupts right after ``--out`` was created, none since).
     """
-    import os
-
     code = main()
     if code == 130:
         sys.stdout.flush()

@@ -6,8 +6,12 @@ import math
 import os
 import tempfile
 from pathlib import Path
+import fnmatch
+import shutil
 
 import numpy as np
+
+from vibctl.plant.params import ParameterError
 
 __all__ = ["write_json", "write_text", "write_timeseries_csv", "write_timeseries_parquet", "write_timeseries",
            "select_signals", "save_figure", "to_jsonable", "StagedOutput"]
@@ -65,8 +69,6 @@ def select_signals(result, patterns=None) -> list[str]:
     Examples: ``["F3.*"]``, ``["*.shaft_torque", "*.tension"]``.  A pattern that
     matches nothing raises :class:`~vibctl.plant.params.ParameterError` listing the signals.
     """
-    import fnmatch
-
     names = list(result.signals)
     if not patterns:
         return names
@@ -76,8 +78,6 @@ def select_signals(result, patterns=None) -> list[str]:
     for pat in patterns:
         hit = fnmatch.filter(names, pat.strip())
         if not hit:
-            from vibctl.plant.params import ParameterError
-
             raise ParameterError(f"--signals {pat!r} matches no signal; valid: {', '.join(names)}")
         keep.update(hit)
     return [n for n in names if n in keep]
@@ -100,8 +100,8 @@ def write_timeseries_parquet(path, result, signals=None) -> None:
 
     The file's metadata holds ``preset``, ``scenario``, ``controller`` and ``status``.
     """
-    import pyarrow as pa
-    import pyarrow.parquet as pq
+    import pyarrow as pa  # deferred: pyarrow only for --format parquet
+    import pyarrow.parquet as pq  # deferred: as above
 
     names = select_signals(result, signals)
     cols = {"t": np.asarray(result.t, dtype=float)}
@@ -115,8 +115,6 @@ def write_timeseries_parquet(path, result, signals=None) -> None:
 def write_timeseries(folder, result, format: str = "csv", signals=None) -> Path:
     """Write ``folder/timeseries.csv`` or ``folder/timeseries.parquet``; returns the path."""
     if format not in TIMESERIES_FORMATS:
-        from vibctl.plant.params import ParameterError
-
         raise ParameterError(f"--format {format!r}; valid: {', '.join(TIMESERIES_FORMATS)}")
     path = Path(folder) / f"timeseries.{format}"
     (write_timeseries_csv if format == "csv" else write_timeseries_parquet)(path, result, signals)
@@ -124,7 +122,7 @@ def write_timeseries(folder, result, format: str = "csv", signals=None) -> Path:
 
 
 def save_figure(fig, path) -> None:
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # deferred: matplotlib (~0.5 s) only for figures
 
     _atomic(path, lambda fh: fig.savefig(fh, format=Path(path).suffix[1:] or "png", dpi=110))
     plt.close(fig)
@@ -176,8 +174,6 @@ class StagedOutput:
         return False
 
     def discard(self) -> None:
-        import shutil
-
         shutil.rmtree(self.path, ignore_errors=True)
         for d in self._created:  # folders this run created stay only with a result in them
             try:
@@ -186,8 +182,7 @@ class StagedOutput:
                 break
 
     def commit(self) -> None:
-        import fcntl
-        import shutil
+        import fcntl  # deferred: POSIX only
 
         files = sorted(p.relative_to(self.path) for p in self.path.rglob("*") if p.is_file())
         with open(self.out / ".vibctl.lock", "a") as lock:

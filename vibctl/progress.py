@@ -44,7 +44,7 @@ def progress(items: Iterable[T], desc: str = "", total: int | None = None, quiet
     if not progress_enabled(quiet, stream):
         yield from items
         return
-    from tqdm import tqdm
+    from tqdm import tqdm  # deferred: tqdm only when a bar is shown
 
     bar = tqdm(items, desc=desc, total=total, file=stream, leave=False, dynamic_ncols=True,
                bar_format="{desc}: {n_fmt}/{total_fmt} [{elapsed}<{remaining}] {postfix}")
@@ -82,6 +82,6 @@ def progress_bar(total: int, desc: str = "", initial: int = 0, unit: str = "it",
     stream = sys.stderr if stream is None else stream
     if not progress_enabled(quiet, stream):
         return None
-    from tqdm import tqdm
+    from tqdm import tqdm  # deferred: tqdm only when a bar is shown
 
     return tqdm(total=total, initial=initial, file=stream, unit=unit, desc=desc, dynamic_ncols=True)

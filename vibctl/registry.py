@@ -20,6 +20,7 @@ from __future__ import annotations
 import dataclasses
 import inspect
 import re
+import importlib
 
 from vibctl.plant.params import ParameterError
 
@@ -123,8 +124,6 @@ _SEQUENCE_KEYS = {"stands", "lines", "inputs", "hold"}  # always lists, even wit
 
 def controller_class(name: str):
     """The class behind base name ``name`` (``"lqr-drive"`` -> :class:`~vibctl.controllers.lqr.LQRDrive`)."""
-    import importlib
-
     mod, cls = _CLASSES[name]
     return getattr(importlib.import_module(f".controllers.{mod}", __package__), cls)
 

@@ -25,6 +25,18 @@ from __future__ import annotations
 import shlex
 
 from vibctl.plant.params import ParameterError
+from vibctl.registry import make_controller
+from vibctl.plant.model import build_model, MillModel
+from vibctl.plant.params import apply_overrides
+from vibctl.plant.presets import load_preset
+from vibctl.loop.contracts import Context
+from vibctl.plant.linearize import linearize, modes
+from vibctl.loop.scenarios import get_scenario
+from vibctl.plant.trim import trim
+from vibctl.analysis.metrics import compute_metrics
+from vibctl.loop.simulate import simulate
+from vibctl.analysis.closed_loop import linearize_document
+from vibctl.controllers.lqr import closed_loop_modes
 
 __all__ = ["assert_damping", "assert_reduction", "TORSIONAL_BAND_HZ"]
 
@@ -37,8 +49,6 @@ def _sets(items: dict | None, flag: str) -> str:
 
 def _controller(controller):
     """(controller, estimator, name) from a name / ``NAME:KEY=VALUE`` spec, an object, or a pair."""
-    from vibctl.registry import make_controller
-
     if isinstance(controller, str):
         c, e = make_controller(controller)
         return c, e, controller
@@ -52,10 +62,6 @@ def _controller(controller):
 
 
 def _model_and_preset(preset_or_model, overrides):
-    from vibctl.plant.model import MillModel, build_model
-    from vibctl.plant.params import apply_overrides
-    from vibctl.plant.presets import load_preset
-
     if isinstance(preset_or_model, MillModel):
         mill = apply_overrides(preset_or_model.mill, overrides) if overrides else preset_or_model.mill
         return (build_model(mill) if overrides else preset_or_model), preset_or_model.mill.name
@@ -108,8 +114,6 @@ def assert_damping(preset_or_model, controller, zeta_min: float, *, stand: str =
     if stand not in model.stands:
         raise ParameterError(f"stand={stand!r}; valid: {', '.join(model.stands)}")
     if isinstance(controller, str):
-        from vibctl.analysis.closed_loop import linearize_document
-
         name = controller
         doc = linearize_document(model, "steady", controller, dt, conditions=conditions)
         tors = [m for m in doc["modes"] if m.get("torsional") and m["stand"] == stand]
@@ -134,11 +138,6 @@ def assert_damping(preset_or_model, controller, zeta_min: float, *, stand: str =
 
 def _object_damping(model, controller, stand, dt):
     """(zeta, freq_hz, name) of ``stand``'s torsional mode for a controller object (state feedback)."""
-    from vibctl.loop.contracts import Context
-    from vibctl.plant.linearize import linearize, modes
-    from vibctl.loop.scenarios import get_scenario
-    from vibctl.plant.trim import trim
-
     ctrl, _, name = _controller(controller)
     tr = trim(model, get_scenario("steady").initial_schedule(model))
     if not hasattr(ctrl, "_design"):
@@ -152,8 +151,6 @@ def _object_damping(model, controller, stand, dt):
             raise ParameterError(f"controller {name}: no linear closed loop to analyse; assert_damping takes "
                                  "none, pi and the LQR designs")
     else:
-        from vibctl.controllers.lqr import closed_loop_modes
-
         ctrl.reset(Context(model=model, trim=tr, dt=dt))
         ms = closed_loop_modes(ctrl, model, tr, dt, band_hz=TORSIONAL_BAND_HZ)
     ms = [m for m in ms if not m.stand.startswith("ctrl")]
@@ -203,12 +200,6 @@ def assert_reduction(preset: str, scenario: str, controller, *, max_ratio: float
     >>> bool(r["ratio"] < 0.6)
     True
     """
-    from vibctl.analysis.metrics import compute_metrics
-    from vibctl.plant.model import build_model
-    from vibctl.plant.presets import load_preset
-    from vibctl.loop.scenarios import get_scenario
-    from vibctl.loop.simulate import simulate
-
     if not (isinstance(max_ratio, (int, float)) and max_ratio > 0):
         raise ParameterError(f"max_ratio={max_ratio!r} must be > 0")
     sc = get_scenario(scenario)

@@ -17,6 +17,14 @@ from __future__ import annotations
 import numpy as np
 
 from vibctl.plant.params import ParameterError
+from vibctl.loop.scenarios import get_scenario
+from vibctl.plant.trim import trim
+from vibctl.registry import make_controller, parse_controller_spec
+from vibctl.loop.contracts import Context
+from vibctl.controllers.lqg_design import output_feedback_loop, output_feedback_modes
+from vibctl.controllers.lqr_design import _zoh, closed_loop_matrix, torsional_mode_cl
+from vibctl.plant.linearize import _select, linearize, modes, signal_label
+from vibctl.controllers.lqr import closed_loop_modes
 
 __all__ = ["linearize_document", "operating_point", "closed_loop", "torsional_damping"]
 
@@ -35,9 +43,6 @@ def operating_point(model, scenario="steady", at: float | None = None):
     -------
     vibctl.plant.trim.Trim
     """
-    from vibctl.loop.scenarios import get_scenario
-    from vibctl.plant.trim import trim
-
     sc = get_scenario(scenario)
     sc.check(model)
     if at is None:
@@ -52,8 +57,6 @@ def operating_point(model, scenario="steady", at: float | None = None):
 
 
 def _controller(spec):
-    from vibctl.registry import make_controller, parse_controller_spec
-
     name, _ = parse_controller_spec(spec)
     ctrl, _ = make_controller(spec)
     return name.partition("+")[0], ctrl
@@ -71,8 +74,6 @@ def _with_speed_loop(model, tr, on: bool):
     is held as a constant reference."""
     if on:
         return tr
-    from vibctl.plant.trim import trim
-
     p = tr.p.copy()
     p[model.schedule_index("speed_loop")] = 0.0
     return trim(model, p)
@@ -88,13 +89,6 @@ def _output_feedback_modes(model, tr, controller_name, dt, conditions):
     eigenvalues are the LQR's and the Kalman filter's: separation), so estimator, observer
     and filter modes are never marked.
     """
-    import numpy as np
-
-    from vibctl.loop.contracts import Context
-    from vibctl.controllers.lqg_design import output_feedback_loop, output_feedback_modes
-    from vibctl.controllers.lqr_design import torsional_mode_cl
-    from vibctl.registry import make_controller
-
     field = conditions == "field"
     ctrl, est = make_controller(controller_name)
     D = 1 if field else 0
@@ -140,16 +134,9 @@ def linearize_document(model, scenario_name="steady", controller_name=None, dt=1
     at : scenario-clock time of the operating point (default the first sample).
     conditions : ``"ideal"`` or ``"field"`` (delays in the output-feedback loop).
     """
-    from vibctl.plant.linearize import linearize, modes
-
     tr = operating_point(model, scenario_name, at)
     lin = linearize(model, tr)
     if controller_name:
-        from vibctl.loop.contracts import Context
-        from vibctl.controllers.lqr import closed_loop_modes
-
-        from vibctl.registry import parse_controller_spec
-
         base, ctrl = _controller(controller_name)
         _linear_design_check(base, controller_name)
         if not ctrl.speed_loop:
@@ -234,9 +221,7 @@ def closed_loop(model, controller="pi", scenario="steady", at: float | None = No
         input and output labels use ``:`` for their ``.`` (python-control refuses ``.``
         there: in ``interconnect`` it separates system and signal).
     """
-    import control
-
-    from vibctl.plant.linearize import _select, linearize, signal_label
+    import control  # deferred: python-control takes ~2 s to import
 
     if isinstance(controller, str):
         spec = controller
@@ -256,11 +241,6 @@ def closed_loop(model, controller="pi", scenario="steady", at: float | None = No
     if base in ("none", "pi"):
         return control.ss(lin.A, Bext[:, ii], lin.C[io], Dext[np.ix_(io, ii)],
                           states=list(lin.state_names), **labels)
-    from vibctl.loop.contracts import Context
-    from vibctl.controllers.lqr_design import _zoh, closed_loop_matrix
-
-    from vibctl.registry import parse_controller_spec
-
     idx_in = ii
     if parse_controller_spec(spec)[0].endswith("+ekf"):
         return _output_feedback_closed_loop(model, spec, tr, lin, Bext, Dext, io, idx_in, dt, conditions, labels)
@@ -293,12 +273,7 @@ def closed_loop(model, controller="pi", scenario="steady", at: float | None = No
 def _output_feedback_closed_loop(model, spec, tr, lin, Bext, Dext, io, ii, dt, conditions, labels):
     """The output-feedback loop of ``spec`` with the disturbance / input-disturbance columns and
     the plant outputs (the disturbances act on the plant only: the estimator has to estimate them)."""
-    import control
-
-    from vibctl.loop.contracts import Context
-    from vibctl.controllers.lqg_design import output_feedback_loop
-    from vibctl.controllers.lqr_design import _zoh
-    from vibctl.registry import make_controller
+    import control  # deferred: python-control takes ~2 s to import
 
     D = 1 if conditions == "field" else 0
     ctrl, est = make_controller(spec)
@@ -331,15 +306,10 @@ def torsional_damping(model, controller="pi", scenario="steady", at: float | Non
     -------
     vibctl.plant.linearize.Mode or None
     """
-    from vibctl.loop.contracts import Context
-    from vibctl.plant.linearize import linearize, modes
-
     base, ctrl = _controller(controller)
     _linear_design_check(base, controller)
     stand = stand or model.mill.pivot
     tr = _with_speed_loop(model, operating_point(model, scenario, at), ctrl.speed_loop)
-    from vibctl.registry import parse_controller_spec
-
     if base in ("none", "pi"):
         lin = linearize(model, tr)
         ms = modes(lin.A, lin.state_names, 5.0, 60.0, stands=lin.stands)
@@ -348,8 +318,6 @@ def torsional_damping(model, controller="pi", scenario="steady", at: float | Non
         ks = [k for k, s in marks.items() if s == stand]
         return ms[ks[0]] if ks else None
     else:
-        from vibctl.controllers.lqr import closed_loop_modes
-
         ctrl.reset(Context(model=model, trim=tr, dt=dt))
         ms = closed_loop_modes(ctrl, model, tr, dt, band_hz=(5.0, 60.0))
     if not ms:

@@ -30,12 +30,24 @@ from __future__ import annotations
 
 import math
 from typing import NamedTuple
+import argparse
 
 import numpy as np
 
 from vibctl.plant.linearize import linearize, modes
 from vibctl.plant.params import MillParams, ParameterError
 from vibctl.plant.trim import trim as solve_trim
+from vibctl.loop.simulate import measurement_names, SensorModel, simulate
+from vibctl.loop.scenarios import get_scenario
+from vibctl.controllers.lqr_design import _tooth_peak, design_tension, input_limits, TENSION_WEIGHTS
+from vibctl.controllers import SpeedPI
+from vibctl.controllers.lqr import LQRCombined, LQRDrive, LQRTension, min_damping_cl, torsional_mode_cl, TrueDisturbance
+from vibctl.analysis.metrics import compute_metrics
+from vibctl.plant.model import build_model
+from vibctl.plant.presets import load_preset
+from vibctl.plant.linearize import torsional_mode
+from vibctl.estimation.ekf import MillEKF
+from vibctl.registry import make_controller
 
 __all__ = [
     "SENSOR_SETS",
@@ -125,8 +137,6 @@ def modal_controllability(model, tr=None, inputs=None, stand=None, band_hz=(5.0,
 
 def _sensor_rows(model, lin, sensors):
     """Measurement rows (states) and noise standard deviations per sensor set."""
-    from vibctl.loop.simulate import SensorModel, measurement_names
-
     sm = SensorModel() if sensors is None else sensors
     sets: dict[str, list] = {k: [] for k in SENSOR_SETS}
     for name in measurement_names(model):
@@ -200,7 +210,7 @@ def modal_table(model, points=None, stand=None, inputs=None, band_hz=(5.0, 60.0)
 
 def to_dataframe(rows):
     """Tidy rows as a :class:`pandas.DataFrame`."""
-    import pandas as pd
+    import pandas as pd  # deferred: pandas (~0.7 s) only for tables
 
     return pd.DataFrame(list(rows))
 
@@ -294,8 +304,6 @@ def operating_points(mill: MillParams, speed_factors=SPEED_FACTORS, force_factor
 
 
 def _tail_out_schedule(model) -> np.ndarray:
-    from vibctl.loop.scenarios import get_scenario
-
     sc = get_scenario("tail-out")
     return sc.schedule(model, [sc.event_s + 0.5])[:, 0]  # after every ramp of the event
 
@@ -322,8 +330,6 @@ def authority_rows(rows, model, tr) -> list[dict]:
     :func:`vibctl.controllers.lqr_design.input_limits`: torque headroom of the drive,
     looper torque 1e5 N m, speed trims 2 %).
     """
-    from vibctl.controllers.lqr_design import input_limits
-
     out = []
     for r in rows:
         lo, hi = input_limits(model, tr, [r["channel"]])
@@ -338,15 +344,6 @@ def tension_channel_report(preset: str = "csp-f2-f4", dt: float = 1e-3) -> str:
 
     Reproduce with ``python -m vibctl.analysis.modal --preset csp-f2-f4``.
     """
-    from vibctl.controllers import SpeedPI
-    from vibctl.controllers.lqr import (LQRCombined, LQRDrive, LQRTension, TrueDisturbance, min_damping_cl,
-                                  torsional_mode_cl)
-    from vibctl.analysis.metrics import compute_metrics
-    from vibctl.plant.model import build_model
-    from vibctl.plant.presets import load_preset
-    from vibctl.loop.scenarios import get_scenario
-    from vibctl.loop.simulate import simulate
-
     m = build_model(load_preset(preset))
     if not m.gaps:
         raise ParameterError(f"preset {preset!r} has no strip gaps: the tension channel needs a mill preset")
@@ -380,7 +377,6 @@ def tension_channel_report(preset: str = "csp-f2-f4", dt: float = 1e-3) -> str:
     out += ["### Closed loop", "",
             f"| design | point | {stand} mode (Hz) | zeta | delta zeta vs PI | min zeta ({stand} part. >= 5 %) |",
             "|---|---|---|---|---|---|"]
-    from vibctl.plant.linearize import linearize, torsional_mode
     for label, tr in trims.items():
         ol = torsional_mode(linearize(m, tr), stand)
         out.append(f"| pi | {label} | {ol.freq_hz:.2f} | {ol.zeta:.3f} | | |")
@@ -391,7 +387,6 @@ def tension_channel_report(preset: str = "csp-f2-f4", dt: float = 1e-3) -> str:
                        f"{min_damping_cl(d, stand):.3f} |")
     out.append("")
     # the tension channel's limit: the looper's answer to the tooth lines (linear loop, worst phasing)
-    from vibctl.controllers.lqr_design import TENSION_WEIGHTS, _tooth_peak, design_tension
     tr0 = trims["nominal"]
     ol0 = torsional_mode(linearize(m, tr0), stand)
     out += ["Tension channel at its limit (nominal point, linear loop): the looper's peak answer to the "
@@ -411,8 +406,6 @@ def tension_channel_report(preset: str = "csp-f2-f4", dt: float = 1e-3) -> str:
     rp, tp = simulate(m, st, SpeedPI(), dt=dt), simulate(m, to, SpeedPI(), dt=dt)
     out += [f"| run | scenario | status | {stand} osc RMS (N m) | ratio to pi | tension RMS dev / mean per gap "
             "| peak inputs |", "|---|---|---|---|---|---|---|"]
-    from vibctl.estimation.ekf import MillEKF
-
     runs = [("pi", rp, tp)]
     for name, factory, est in (
             ("lqr-tension", LQRTension, None),
@@ -436,7 +429,6 @@ def tension_channel_report(preset: str = "csp-f2-f4", dt: float = 1e-3) -> str:
                        f"{ten} | {pk or '-'} |")
     out.append("")
     # output feedback under field conditions (measurements only, delays, detected schedule)
-    from vibctl.registry import make_controller
     out += ["Under `--conditions field` (`tail-out`, after the event):", "",
             f"| run | status | {stand} osc RMS (N m) | ratio to pi | peak inputs |", "|---|---|---|---|---|"]
     field = {}
@@ -468,8 +460,6 @@ def tension_channel_report(preset: str = "csp-f2-f4", dt: float = 1e-3) -> str:
 
 
 if __name__ == "__main__":  # pragma: no cover - documentation generator
-    import argparse
-
     ap = argparse.ArgumentParser(description="print the tension-channel study (docs/tension-channel.md)")
     ap.add_argument("--preset", default="csp-f2-f4")
     print(tension_channel_report(ap.parse_args().preset))

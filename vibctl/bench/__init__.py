@@ -28,9 +28,11 @@ from pathlib import Path
 
 import casadi as ca
 import numpy as np
+import scipy
 
 from vibctl.native.build import have_compiler
 from vibctl.io import to_jsonable, write_json
+from vibctl.progress import progress
 
 __all__ = ["run_benchmarks", "SUITES", "machine"]
 
@@ -59,8 +61,6 @@ def machine() -> dict:
                     break
     except OSError:
         pass
-    import scipy
-
     return {"python": platform.python_version(), "platform": platform.platform(), "cpu": cpu,
             "cpus": os.cpu_count(), "casadi": ca.__version__, "numpy": np.__version__, "scipy": scipy.__version__,
             "codegen": bool(have_compiler() and not os.environ.get("VIBCTL_NO_CODEGEN")),
@@ -107,8 +107,6 @@ def run_benchmarks(out_dir, quick: bool = False, suites=SUITES, quiet: bool = Fa
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    from vibctl.progress import progress
-
     answers = {name: _run_suite(module, func, quick)
                for name, module, func in progress(suites, desc="bench", quiet=quiet, label=lambda s: s[0])}
     doc: dict = {}

@@ -24,6 +24,7 @@ import casadi as ca
 import numpy as np
 
 from vibctl.controllers.nmpc import DRIVE_WEIGHTS, NMPCDrive
+from vibctl.native.build import have_compiler
 
 __all__ = ["DoMPCDrive", "WARM_START_OPTIONS"]
 
@@ -81,7 +82,7 @@ class DoMPCDrive:
         self.compile_note = ""
 
     def reset(self, ctx) -> None:
-        import do_mpc
+        import do_mpc  # deferred: do-mpc is the optional bench extra
 
         ref = NMPCDrive(horizon=self.horizon, rate_bound=False, **self.nmpc_kw)
         ref.reset(ctx)  # the same prediction model, trim and terminal weight
@@ -163,8 +164,6 @@ class DoMPCDrive:
         the NLP's C code, compile it, replace the optimizer's solver by IPOPT on the
         library with do-mpc's solver options.
         """
-        from vibctl.native.build import have_compiler
-
         if not have_compiler():
             self.compile_note = "no C compiler: do-mpc's NLP runs in CasADi's virtual machine"
             return

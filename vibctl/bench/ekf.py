@@ -31,11 +31,17 @@ import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter
 
 from vibctl.controllers import SpeedPI
+from vibctl.controllers.lqr import LQRDrive, TrueDisturbance
 from vibctl.estimation.ekf import MillEKF
 from vibctl.plant.model import build_model
 from vibctl.plant.presets import load_preset
 from vibctl.loop.scenarios import get_scenario
 from vibctl.loop.simulate import simulate
+from vibctl.estimation.ekf import consistency_runs, EKFTuning, nominal_torques
+from vibctl.plant.trim import trim
+from vibctl.analysis.metrics import compute_metrics
+from vibctl.loop.simulate import SensorModel
+from vibctl.registry import LQR_EKF_OPTIONS, make_controller
 
 __all__ = ["bench_ekf", "ekf_study", "PlainFilterpyEKF", "TARGET_STEP_US"]
 
@@ -189,9 +195,6 @@ def _window_err(r, stand, window):
 
 
 def _convergence_s(model, n_seconds=0.6):
-    from vibctl.estimation.ekf import nominal_torques
-    from vibctl.plant.trim import trim
-
     sc = get_scenario("steady")
     tr = trim(model, sc.initial_schedule(model))
     x0 = tr.x.copy()
@@ -207,8 +210,6 @@ def _convergence_s(model, n_seconds=0.6):
 
 
 def _nees_nis(model, states=None, **kw):
-    from vibctl.estimation.ekf import consistency_runs
-
     res = consistency_runs(model, get_scenario("steady"), states=states, **kw)
     skip = res.t >= res.t[0] + 0.05
     an, ai = res.nees.mean(0)[skip], res.nis.mean(0)[skip]
@@ -236,10 +237,6 @@ def ekf_study() -> dict:
     -------
     dict
     """
-    from vibctl.estimation.ekf import EKFTuning
-    from vibctl.analysis.metrics import compute_metrics
-    from vibctl.loop.simulate import SensorModel
-
     out: dict = {"rms_err_pct": {}, "convergence": {}, "consistency": {}}
     mill = build_model(load_preset("csp-f2-f4"))
     one = build_model(load_preset("csp-f3"))
@@ -264,12 +261,6 @@ def ekf_study() -> dict:
     c["csp-f3/plant/load_rw_gain=1.5"] = _nees_nis(one, duration=0.5, estimator=MillEKF(tuning=consistent))
     c["csp-f2-f4/plant/F3-states/load_rw_gain=1.5"] = _nees_nis(mill, states=f3, duration=0.5,
                                                                 estimator=MillEKF(tuning=consistent))
-    try:
-        from vibctl.controllers.lqr import LQRDrive, TrueDisturbance
-    except ImportError:  # pragma: no cover - the LQR module is another engineer's
-        return out
-    from vibctl.registry import LQR_EKF_OPTIONS, make_controller
-
     sc = get_scenario("tail-out")
 
     def osc(ctrl, est=None):

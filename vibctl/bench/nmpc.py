@@ -75,6 +75,8 @@ from vibctl.registry import make_controller
 from vibctl.loop.scenarios import get_scenario
 from vibctl.analysis.signals import oscillation_rms
 from vibctl.loop.simulate import simulate
+from vibctl.controllers.lqr import LQRDrive, LQRTension
+from vibctl.bench.dompc import DoMPCDrive
 
 __all__ = ["bench_nmpc", "window_comparison", "full_step_times", "TARGETS"]
 
@@ -217,8 +219,6 @@ def window_comparison(quick: bool = True, repeats: int = 1) -> dict:
     # the same OCP: one RTI per sample against the converged NLP, same closed loop
     out["rti_vs_ipopt_max_input_dev_Nm"] = float(np.max(np.abs(ri[f"{pivot}.torque_trim"] - rn[f"{pivot}.torque_trim"])))
     try:
-        from vibctl.bench.dompc import DoMPCDrive
-
         for best in (False, True):
             d = DoMPCDrive(horizon=30, best=best)
             rd = simulate(one, win, d)
@@ -396,8 +396,6 @@ def bench_nmpc(quick: bool = False) -> dict:
     _mark("full_step")
 
     # --- closed-loop quality on the nonlinear three-stand plant --------------------------------
-    from vibctl.controllers.lqr import LQRDrive, LQRTension
-
     cl = {}
     for scn in ("impact", "tail-out"):
         sc = get_scenario(scn)

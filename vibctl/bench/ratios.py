@@ -28,6 +28,7 @@ from vibctl.plant.presets import load_preset
 from vibctl.loop.scenarios import get_scenario
 from vibctl.loop.simulate import compiled_step, simulate
 from vibctl.plant.trim import trim
+from vibctl.controllers.nmpc import NMPCDrive
 
 __all__ = ["speed_ratios", "interleaved_ratio"]
 
@@ -86,8 +87,6 @@ def _step_ratios(rounds: int) -> dict:
 
 
 def _rti_vs_ipopt(repeats: int) -> dict:
-    from vibctl.controllers.nmpc import NMPCDrive
-
     one = build_model(load_preset("csp-f3"))
     win = dataclasses.replace(get_scenario("impact"), t_start=0.47, duration=0.05)  # 30 quiet, 20 constrained
     rti, ipo = [], []

@@ -53,6 +53,7 @@ import time
 
 import casadi as ca
 import numpy as np
+from scipy.integrate import solve_ivp
 
 from vibctl.native.build import BufferedCall, compiled, have_compiler
 from vibctl.controllers.baseline import NoControl, SpeedPI
@@ -62,6 +63,9 @@ from vibctl.plant.presets import load_preset
 from vibctl.loop.scenarios import get_scenario
 from vibctl.loop.simulate import BLOCK, SensorModel, _block_function, Sensors, compiled_step, simulate
 from vibctl.plant.trim import trim
+from vibctl.controllers.lqr_design import dlqr
+from vibctl.plant.linearize import discretize, linearize
+from vibctl.controllers import lqr
 
 __all__ = ["bench_simulation", "TARGETS", "FixedGainFeedback", "fixed_gain_lqr", "closed_loop_step"]
 
@@ -118,9 +122,6 @@ def fixed_gain_lqr(model: MillModel, tr, dt: float = DT) -> np.ndarray:
     -------
     K : (nu, nx) ndarray, ``u = -K (x - tr.x)``; zero rows for the other inputs.
     """
-    from vibctl.controllers.lqr_design import dlqr
-    from vibctl.plant.linearize import discretize, linearize
-
     Ad, Bd = discretize(linearize(model, tr), dt)
     cols = [model.input_index(f"{s}.torque_trim") for s in model.stands]
     w = np.full(model.nx, 1e-9)
@@ -283,8 +284,6 @@ def _cold_compile_s(model: MillModel) -> float | None:
 
 
 def _bench_solve_ivp(model: MillModel, duration: float, repeats: int, quick: bool) -> dict:
-    from scipy.integrate import solve_ivp
-
     sc = get_scenario("steady")
     ctrl = NoControl()
     # the vibctl side: whole simulate() calls (the model's code is already loaded)
@@ -357,8 +356,6 @@ def _bench_solve_ivp(model: MillModel, duration: float, repeats: int, quick: boo
 def _lqr_controller(model: MillModel):
     """``(controller, note)``: LQRDrive when it exists, else the fixed-gain stand-in."""
     try:
-        from vibctl.controllers import lqr
-
         if hasattr(lqr, "LQRDrive"):
             return lqr.LQRDrive(), "vibctl.controllers.lqr.LQRDrive (state feedback, true state)"
         why = "vibctl.controllers.lqr.LQRDrive does not exist yet"

@@ -21,6 +21,8 @@ from __future__ import annotations
 
 import os
 
+from vibctl.studies.sweep import build_cases, parse_vary, run_study, StudySpec
+
 __all__ = ["bench_sweep", "sweep_spec", "TARGET_SPEEDUP"]
 
 TARGET_SPEEDUP = 1.6
@@ -28,8 +30,6 @@ TARGET_SPEEDUP = 1.6
 
 def sweep_spec(quick: bool = False):
     """The benchmark sweep (see the module docstring)."""
-    from vibctl.studies.sweep import StudySpec, parse_vary
-
     n = 3 if quick else 6
     return StudySpec("csp-f2-f4", "tail-out", ["pi", "lqr-drive"], vary=[parse_vary(f"F3.K=0.85:1.15:{n}")],
                      duration=1.4 if quick else None)  # quick: 0.4 s windows either side of the tail-out
@@ -50,8 +50,6 @@ def bench_sweep(quick: bool = False) -> dict:
         ``sweep_case_s_median``, ``sweep_cases``, ``sweep_startup_s_2_workers``, ``targets``,
         ``details`` (both summaries, load average).
     """
-    from vibctl.studies.sweep import build_cases, run_study
-
     cases = build_cases(sweep_spec(quick))
     runs = {}
     for n in (1, 2):

@@ -49,6 +49,10 @@ import scipy.signal
 from vibctl.plant.params import ParameterError
 from vibctl.plant.linearize import Mode
 from vibctl.controllers.lqr_design import LQRDesign, _active_states, _zoh
+from vibctl.estimation.ekf import _disturbance_matrix, EKFTuning, measurement_noise, process_noise
+from vibctl.plant.linearize import linearize
+from vibctl.loop.sensors import measurement_names, SensorModel
+from vibctl.controllers.lqr_design import design_drive, min_damping_cl, tooth_lines
 
 __all__ = ["KalmanDesign", "kalman_design", "OutputFeedbackLoop", "output_feedback_loop",
            "output_feedback_modes", "input_noise_rms", "load_disturbance_gain", "OutputFeedbackTuning",
@@ -104,10 +108,6 @@ def kalman_design(model, tr, dt: float = 1e-3, tuning=None, sensors=None, y_name
     >>> bool(np.all(np.abs(np.linalg.eigvals(kd.Phi - kd.Phi @ kd.L @ kd.H)) < 1))
     True
     """
-    from vibctl.estimation.ekf import EKFTuning, _disturbance_matrix, measurement_noise, process_noise
-    from vibctl.plant.linearize import linearize
-    from vibctl.loop.sensors import measurement_names
-
     tuning = tuning or EKFTuning()
     y_names = tuple(measurement_names(model) if y_names is None else y_names)
     lin = linearize(model, tr)
@@ -335,8 +335,6 @@ def output_feedback_loop(model, d: LQRDesign, kalman: KalmanDesign | None = None
 
 
 def _default_sensors():
-    from vibctl.loop.sensors import SensorModel
-
     return SensorModel()
 
 
@@ -509,9 +507,6 @@ def tune_output_feedback(model, tr, noise_trim=None, noise_limit_Nm: float = 40e
     vibctl.plant.params.ParameterError
         If no candidate meets the noise limit and the damping.
     """
-    from vibctl.estimation.ekf import EKFTuning
-    from vibctl.controllers.lqr_design import design_drive, min_damping_cl, tooth_lines
-
     noise_trim = tr if noise_trim is None else noise_trim
     table = []
     best = None

@@ -137,6 +137,13 @@ from vibctl.estimation.ekf_numerics import disturbance_matrix as _disturbance_ma
 from vibctl.plant.model import MillModel, stand_tensions
 from vibctl.plant.params import ParameterError
 from vibctl.loop.sensors import SensorModel
+from vibctl.loop.sensors import Sensors
+from vibctl.loop.stepping import compiled_step
+from vibctl.plant.trim import trim as _trim, trim as solve_trim, TrimError
+from vibctl.native.build import native_flags, native_library
+from vibctl.estimation.ekf_numerics import load_feedforward_function
+from vibctl.loop.automation import load_feedforward
+from vibctl.native.calls import NativeFunction
 
 __all__ = [
     "EKFTuning",
@@ -789,9 +796,6 @@ class MillEKF:
 
     def _native_setup(self, ctx):
         """The compiled one-call sample (:func:`vibctl.estimation.ekf_numerics.ekf_sample`), or ``None`` without one."""
-        from vibctl.native.build import native_flags, native_library
-        from vibctl.estimation.ekf_numerics import load_feedforward_function
-
         model, ekf = self.model, self.ekf
         nz = self.nx + self.ns
         h_index = [int(np.argmax(r)) for r in ekf.H]
@@ -870,8 +874,6 @@ class MillEKF:
 
     def _restart(self, p):
         """Reset to the trim of schedule ``p`` (the configuration the estimator was told), P = P0."""
-        from vibctl.plant.trim import TrimError, trim as solve_trim
-
         key = p.tobytes()
         if key not in self._trims:
             try:
@@ -1012,8 +1014,6 @@ class MillEKF:
 
     def _own_feedforward(self, p):
         """The feedforward the prediction model adds to its torque reference under ``p`` (N m per stand)."""
-        from vibctl.loop.automation import load_feedforward
-
         key = p.tobytes()
         v = self._ff_cache.get(key)
         if v is None:
@@ -1047,8 +1047,6 @@ class _NativeSample:
     """
 
     def __init__(self, f: ca.Function, lib, layout: SampleLayout):
-        from vibctl.native.calls import NativeFunction
-
         self.layout = layout
         self._fa, self._fb = NativeFunction(f, lib), NativeFunction(f, lib)
         self._s = (np.zeros(layout.size), np.zeros(layout.size))
@@ -1132,7 +1130,7 @@ class ConsistencyResult:
 
     def chi2_band(self, dof: int, alpha: float = 0.05) -> tuple[float, float]:
         """Two-sided ``1 - alpha`` band of a mean of ``n_runs`` chi-square(dof) variables."""
-        from scipy.stats import chi2
+        from scipy.stats import chi2  # deferred: scipy.stats takes ~1 s to import
 
         n = self.n_runs
         return chi2.ppf(alpha / 2, n * dof) / n, chi2.ppf(1 - alpha / 2, n * dof) / n
@@ -1171,10 +1169,6 @@ def consistency_runs(model: MillModel, scenario, seeds=range(20), duration: floa
     -------
     ConsistencyResult
     """
-    from vibctl.loop.sensors import Sensors
-    from vibctl.loop.stepping import compiled_step
-    from vibctl.plant.trim import trim as _trim
-
     if truth not in ("plant", "model"):
         raise ParameterError(f"truth={truth!r}; valid: plant, model")
     sensors = sensors or SensorModel()

@@ -10,7 +10,8 @@
 """
 from vibctl.export.check import ShadowPair, check_export
 from vibctl.export.runtime import ExportedController, ExportError, compile_check, load
-from vibctl.export.writer import EXPORTABLE, export_controller
+from vibctl.export.controller import export_controller
+from vibctl.export.writer import EXPORTABLE
 
 __all__ = ["EXPORTABLE", "export_controller", "check_export", "load", "ExportedController", "ExportError",
            "ShadowPair", "compile_check"]

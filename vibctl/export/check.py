@@ -28,6 +28,7 @@ from vibctl.loop.simulate import measurement_names, simulate
 from vibctl.controllers.nmpc.rti import CONDENSED_QP, IPM_QP, NO_QP
 from vibctl.export.nmpc import SameQPReference
 from vibctl.export.runtime import CFLAGS, compile_check, load
+from vibctl.native.build import native_flags
 
 __all__ = ["ShadowPair", "check_export", "TOLERANCE_OF_LIMIT"]
 
@@ -180,8 +181,6 @@ def check_export(folder, model, *, scenario: str = "tail-out", seed: int = 0, du
     ns = _skip_first(c_alone.step_ns)
     tuned = None
     if tuned_timing or (tuned_timing is None and c.meta.get("nmpc")):
-        from vibctl.native.build import native_flags
-
         tuned = load(folder, native_flags())
         simulate(model, get_scenario(scenario), tuned, dt=c.meta["dt"], seed=seed, duration=duration, **kw)
     limit = _torque_limit(model)

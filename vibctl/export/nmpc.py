@@ -28,6 +28,19 @@ import numpy as np
 from vibctl.controllers.nmpc.rti import CONDENSED_QP, IPM_QP, NO_QP
 from vibctl.plant.params import ParameterError
 from vibctl.export.c_text import reset_and_schedule_c
+from vibctl.controllers.nmpc import NMPCDrive, tooth_line_frequencies
+from vibctl.controllers.nmpc.rti import SLACK_ACTIVE
+from vibctl.controllers.nmpc.qp import conic_feedback, riccati_stage, SCALAR_MAX
+from vibctl.controllers.lqr import _flag_indices
+from vibctl.loop.scenarios import get_scenario
+from vibctl.plant.trim import trim as solve_trim, TrimError
+from vibctl.export.tables import run_context, STANDARD_PASSES
+from vibctl import __version__
+from vibctl.registry import make_controller
+from vibctl.loop.simulate import measurement_names
+from vibctl.export.c_text import _lit, c_array, c_identifier, ekf_fields, generated_numerics, header_text, INIT_EKF, SOURCE_HEAD, STEP_EKF
+from vibctl.export.readme import nmpc_readme_text, state_bytes_lp64
+from vibctl.export.writer import base_name, ekf_part, write_export
 
 __all__ = ["NMPCDesign", "nmpc_design", "nmpc_functions", "restart_trims", "QP_NAME", "NMPC_RUNTIME"]
 
@@ -62,8 +75,6 @@ def nmpc_design(model, ctrl, ctx, with_estimator: bool = True) -> NMPCDesign:
         ``split=False``, ``fast_path=False``, a ``time_budget``, ``qp_solver`` other than
         HPIPM, the interior point, the condensed QP, qrqp or none).
     """
-    from vibctl.controllers.nmpc import NMPCDrive, tooth_line_frequencies
-
     if not isinstance(ctrl, NMPCDrive):
         raise ParameterError(f"controller {ctrl.name!r} is not nmpc-drive")
     bad = [(k, v) for k, v, ok in (("solver", ctrl.solver, ctrl.solver == "rti"), ("split", ctrl.split, ctrl.split),
@@ -132,8 +143,6 @@ def guess_function(ocp, name: str) -> ca.Function:
     row that holds at the QP step (the smaller gap to its bound); no hard row.  (After the fast
     path the guess is the fast feedback's own output.)
     """
-    from vibctl.controllers.nmpc.rti import SLACK_ACTIVE
-
     N, nzh, nw, nu, nz = ocp.N, ocp.nzh, ocp.nw, ocp.pm.nu, ocp.pm.nz
     ns, nhf, nh, ng = ocp.nv - nu, ocp.hard_fix.size, ocp.hard.size, ocp.ng
     w = ca.SX.sym("w", ocp.n_w)
@@ -182,8 +191,6 @@ def riccati_stage_function(ocp, name: str) -> ca.Function:
     weight for the last stage).  The same stage function on the same inputs as the full sweep:
     the blocks are those of ``ocp.riccati``, exactly.
     """
-    from vibctl.controllers.nmpc.qp import SCALAR_MAX, riccati_stage
-
     back, sp_P, sp_p = riccati_stage(ocp)
     nzh = ocp.nzh
     # scalar code (the stage's SX inlined, one flat function: no sparse copies around the call)
@@ -206,8 +213,6 @@ def c_qp_solver(ctrl) -> str:
 
 def nmpc_functions(design: NMPCDesign, cname: str) -> list:
     """The CasADi functions of the generated NMPC, named ``cname_*`` (see the module docstring)."""
-    from vibctl.controllers.nmpc.qp import conic_feedback
-
     ocp, ctrl = design.ocp, design.ctrl
     fs = [_named(getattr(ocp, n), f"{cname}_{n}") for n in ("prep_qp", "fast_feedback", "rollout", "F")]
     fs.append(riccati_stage_function(ocp, f"{cname}_ric_stage"))
@@ -230,11 +235,6 @@ def restart_trims(model, scenario: str, dt: float, conditions: str, ctx) -> list
     """``(flags, trim_x)`` per strip-presence configuration of the pass and the preset's standard
     passes, the pass's initial one first: the estimator's restart points (``MillEKF._restart``
     solves the trim of the schedule it is told; the export solves it ahead, per configuration)."""
-    from vibctl.controllers.lqr import _flag_indices
-    from vibctl.loop.scenarios import get_scenario
-    from vibctl.plant.trim import TrimError, trim as solve_trim
-    from vibctl.export.tables import STANDARD_PASSES
-
     fi = _flag_indices(model)
     out, seen = [], set()
 
@@ -692,18 +692,6 @@ def _sizes(design, model) -> dict:
 def export_nmpc(model, controller: str, out, *, preset: str, scenario: str, dt: float, conditions: str) -> dict:
     """Write ``nmpc-drive+ekf`` designed on ``model`` into ``out`` (see
     :func:`vibctl.export.export_controller`); returns the contents of ``out/export.json``."""
-    from vibctl import __version__
-    from vibctl.registry import make_controller
-    from vibctl.loop.scenarios import get_scenario
-    from vibctl.loop.simulate import measurement_names
-    from vibctl.export.c_text import INIT_EKF, SOURCE_HEAD, STEP_EKF, _lit, c_array, c_identifier, ekf_fields, generated_numerics
-    from vibctl.export.c_text import header_text
-    from vibctl.export.readme import nmpc_readme_text, state_bytes_lp64
-    from vibctl.export.tables import run_context
-    from vibctl.export.writer import ekf_part, write_export
-
-    from vibctl.export.writer import base_name
-
     base = base_name(controller)
     if not base.endswith("+ekf"):
         raise ParameterError(f"controller {controller!r}: the export of the NMPC carries its estimator; "
@@ -734,8 +722,6 @@ def export_nmpc(model, controller: str, out, *, preset: str, scenario: str, dt: 
     h = h.replace("estimator restarted or command not finite (u set to 0) */", "estimator restarted */")
     # tables
     trims = restart_trims(model, scenario, dt, conditions, ctx)
-    from vibctl.controllers.lqr import _flag_indices
-
     fi = _flag_indices(model)
     tab = [c_array("int", "FLAG_INDEX_", fi), c_array("double", "P_INIT_", ctx.trim.p), c_array("double", "X_INIT_", ctx.trim.x),
            c_array("double", "Z_INIT_", e["z0"]), c_array("double", "P0_", e["P0_lower"]),
@@ -810,8 +796,6 @@ class _GeneratedQP:
     calls HPIPM through (``load``, ``solve``, ``u0``, ``step``, ``iterations``)."""
 
     def __init__(self, rti):
-        from vibctl.controllers.nmpc.qp import conic_feedback
-
         self.rti, self.ocp = rti, rti.ocp
         self.f = conic_feedback(self.ocp, QP_NAME, {})
         self.iterations = 0

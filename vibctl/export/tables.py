@@ -23,6 +23,8 @@ from vibctl.plant.params import ParameterError
 from vibctl.loop.scenarios import get_scenario
 from vibctl.plant.trim import trim as solve_trim
 from vibctl.export.numerics import LawSizes
+from vibctl.loop.simulate import simulate
+from vibctl.controllers.lqr import _flag_indices, _LQRController, SCHEDULE_DEBOUNCE
 
 __all__ = ["ConfigTable", "LQRTables", "lqr_tables", "run_context"]
 
@@ -51,8 +53,6 @@ def run_context(model, scenario, dt: float, controller, conditions: str = "ideal
     Taken from a one-sample run, so that the initial (under field conditions: detected)
     schedule, its trim, the delays and the basic automation are exactly the simulator's.
     """
-    from vibctl.loop.simulate import simulate
-
     probe = _Probe(controller.speed_loop)
     kw = {} if conditions == "ideal" else {"conditions": conditions}
     simulate(model, scenario, probe, dt=dt, duration=dt, seed=seed, **kw)
@@ -115,8 +115,6 @@ def lqr_tables(model, ctrl_factory, scenario_name: str, dt: float, conditions: s
         For LQR options the generated runtime does not carry (``reference="washout"``,
         an internal model).
     """
-    from vibctl.controllers.lqr import _LQRController, _flag_indices, SCHEDULE_DEBOUNCE
-
     ctrl = ctrl_factory()
     if not isinstance(ctrl, _LQRController):
         raise ParameterError(f"controller {ctrl.name!r} is not an LQR design")

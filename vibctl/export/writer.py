@@ -1,6 +1,7 @@
 """Write an exported controller: ``DIR/NAME.h``, ``DIR/NAME.c``, ``DIR/README.md``, ``DIR/export.json``."""
 from __future__ import annotations
 
+import inspect
 import json
 import os
 import tempfile
@@ -8,15 +9,14 @@ from pathlib import Path
 
 import numpy as np
 
-from vibctl import __version__
 from vibctl.plant.params import ParameterError
 from vibctl.registry import CONTROLLER_NAMES, make_controller
-from vibctl.loop.simulate import measurement_names
-from vibctl.export.c_text import c_identifier, generated_numerics, header_text, source_text, state_fields
-from vibctl.export.numerics import ekf_gate, ekf_mean, ekf_predict, ekf_update, load_feedforward_function, lower_index, lqr_law
-from vibctl.export.tables import lqr_tables, run_context
+from vibctl.export.numerics import ekf_gate, ekf_mean, ekf_predict, ekf_update, load_feedforward_function, lower_index
+from vibctl.registry import parse_controller_spec
+from vibctl.loop.simulate import simulate
+from vibctl.estimation.ekf import augmented_step_function
 
-__all__ = ["EXPORTABLE", "export_controller", "check_out_dir", "validate_request", "base_name"]
+__all__ = ["EXPORTABLE", "check_out_dir", "validate_request", "base_name"]
 
 EXPORTABLE = ("lqr-drive", "lqr-tension", "lqr-drive+ekf", "lqr-tension+ekf", "nmpc-drive+ekf")
 
@@ -25,8 +25,6 @@ def base_name(controller: str) -> str:
     """The controller name of a ``NAME[:KEY=VALUE,...]`` spec (settings checked by the registry)."""
     if ":" not in controller:
         return controller
-    from vibctl.registry import parse_controller_spec
-
     return parse_controller_spec(controller)[0]
 
 
@@ -49,10 +47,6 @@ def validate_request(controller: str, conditions: str) -> None:
 
 def field_available() -> bool:
     """Whether :func:`vibctl.loop.simulate.simulate` runs field conditions (see docs/field-conditions.md)."""
-    import inspect
-
-    from vibctl.loop.simulate import simulate
-
     return "conditions" in inspect.signature(simulate).parameters
 
 
@@ -88,8 +82,6 @@ def ekf_part(model, controller: str, ctx, cname: str, dt: float, y_read: tuple):
     """The estimator of an output-feedback export: its CasADi functions (predict, update, gate,
     mean prediction and, under field conditions, the set-up feedforward), its tables and the
     reading names (sensor readings, then the basic automation's torques under field conditions)."""
-    from vibctl.estimation.ekf import augmented_step_function
-
     _, est = make_controller(controller)
     est.reset(ctx, y_read)
     nz = model.nx + len(model.stands)
@@ -113,85 +105,3 @@ def ekf_part(model, controller: str, ctx, cname: str, dt: float, y_read: tuple):
                 "gate_reset": est.gate_reset, "ny": len(y_read),
                 "r_diag": np.diag(est.ekf.R).copy(), "stale_samples": est.stale_samples}
     return functions, ekf_data, y_names
-
-
-def export_controller(model, controller: str, out, *, preset: str | None = None, scenario: str = "tail-out",
-                      dt: float = 1e-3, conditions: str = "ideal") -> dict:
-    """Write ``controller`` designed on ``model`` as self-contained C99 into ``out``.
-
-    Parameters
-    ----------
-    model : the design model (:func:`vibctl.plant.model.build_model`).
-    controller : one of :data:`EXPORTABLE` (``lqr-drive``, ``lqr-tension``, their ``+ekf`` variants and
-        ``nmpc-drive+ekf``, see :mod:`vibctl.export.nmpc`), optionally with settings
-        (``NAME:KEY=VALUE,...`` as for :func:`vibctl.registry.make_controller`; the C names stay
-        NAME's).
-    out : output folder (created).
-    preset : preset name recorded in the files (default ``model.mill.name``).
-    scenario : the pass whose set-up the controller starts from (initial trim and strip
-        configuration) and whose configurations it is scheduled for first.
-    dt : sample time in s.
-    conditions : ``"ideal"`` or ``"field"`` (state-feedback names refused under ``field``).
-
-    Returns
-    -------
-    dict
-        The contents of ``out/export.json`` (names, sizes, signal order).
-
-    Examples
-    --------
-    >>> import tempfile
-    >>> from vibctl.plant.presets import load_preset
-    >>> from vibctl.plant.model import build_model
-    >>> m = build_model(load_preset("csp-f3"))
-    >>> meta = export_controller(m, "lqr-drive", tempfile.mkdtemp())
-    >>> meta["name"], meta["ny"] == m.nx
-    ('lqr_drive', True)
-    """
-    validate_request(controller, conditions)
-    if not (np.isfinite(dt) and 1e-4 <= dt <= 0.05):
-        raise ParameterError(f"dt={dt!r} s out of range; valid [1e-4, 0.05] s")
-    out = check_out_dir(out)
-    preset = preset or model.mill.name
-    if base_name(controller).startswith("nmpc-"):
-        from vibctl.export.nmpc import export_nmpc
-
-        return export_nmpc(model, controller, out, preset=preset, scenario=scenario, dt=dt, conditions=conditions)
-    cname = c_identifier(base_name(controller))
-    has_ekf = base_name(controller).endswith("+ekf")
-    tables = lqr_tables(model, lambda: make_controller(controller)[0], scenario, dt, conditions)
-    sz = tables.sizes
-    law = lqr_law(sz, tables.a_ref, tables.state_scale, f"{cname}_law", comp_delay=tables.comp_delay)
-    functions = [law]
-    ekf_data = None
-    y_read = tuple(measurement_names(model)) if has_ekf else tuple(model.state_names)
-    y_names = y_read
-    if has_ekf:
-        ekf_functions, ekf_data, y_names = ekf_part(model, controller, tables.ctx, cname, dt, y_read)
-        functions = ekf_functions[:4] + [law] + ekf_functions[4:]
-    numerics, work = generated_numerics(cname, functions)
-    fields = state_fields(cname, has_ekf, sz, len(tables.flag_index), work, model.np_, ekf_data)
-    dims = {"ny": len(y_names), "ny_read": len(y_read), "np": model.np_}
-    h = header_text(cname, controller, preset, __version__, dt, len(y_names), model.nu, model.np_, model.nx,
-                    model.nx + len(model.stands) if has_ekf else model.nx, fields)
-    c = source_text(cname, controller, preset, __version__, numerics, tables, has_ekf, ekf_data, dims)
-    meta = {
-        "name": cname, "controller": controller, "preset": preset, "scenario": scenario, "conditions": conditions,
-        "dt": float(dt), "ny": len(y_names), "nu": model.nu, "np": model.np_, "nx": model.nx,
-        "y_names": list(y_names), "u_names": list(model.input_names), "p_names": list(model.schedule_names),
-        "estimator": "ekf" if has_ekf else None,
-        "meas_delay_steps": int(getattr(tables.ctx, "meas_delay_steps", 0) or 0),
-        "comp_delay_steps": int(tables.comp_delay),
-        "automation_inputs": bool(ekf_data and ekf_data["auto"]),
-        "stale_samples": int(ekf_data["stale_samples"] or 0) if ekf_data else 0,
-        "gate_reset": int(ekf_data["gate_reset"]) if ekf_data else 0,
-        "configurations": [{"flags": [int(v) for v in cf.flags], "inputs": list(cf.inputs)} for cf in tables.configs],
-        "flag_names": [model.schedule_names[i] for i in tables.flag_index],
-        "vibctl": __version__,
-    }
-    from vibctl.export.readme import readme_text, state_bytes_lp64
-
-    meta["state_bytes_lp64"] = state_bytes_lp64(fields)
-    readme = readme_text(meta, model, tables)
-    write_export(out, cname, h, c, readme, meta)
-    return meta

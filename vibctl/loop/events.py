@@ -45,7 +45,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from vibctl.loop.scenarios import BITE_RAMP_S, LOOPER_RAMP_S, TAIL_RAMP_S
+from vibctl.loop.scenarios import BITE_RAMP_S, LOOPER_RAMP_S, TAIL_RAMP_S, gap_transit_s
+from vibctl.plant.trim import trim
+from vibctl.plant.params import ParameterError
 
 __all__ = ["EventDetector", "setup_forces", "HMD_LAG_S", "LOAD_CELL_NOISE", "BITE_FRACTION", "TAIL_FRACTION"]
 
@@ -61,8 +63,6 @@ def setup_forces(model) -> np.ndarray:
     """Set-up rolling force per stand (N): the design model's steady force with every stand loaded (cached)."""
     key = ("setup_forces",)
     if key not in model._cache:
-        from vibctl.plant.trim import trim
-
         tr = trim(model)
         model._cache[key] = np.array([tr.output(f"{s}.rolling_force") for s in model.stands])
     return model._cache[key]
@@ -70,10 +70,6 @@ def setup_forces(model) -> np.ndarray:
 
 def _transit(model, stand, default):
     """Set-up time (s) a strip end takes through ``stand``'s roll gap (the scenarios' load ramp)."""
-    try:
-        from vibctl.loop.scenarios import gap_transit_s
-    except ImportError:  # schedules with fixed ramps
-        return default
     return max(float(gap_transit_s(model, stand)), 1e-3)
 
 
@@ -101,8 +97,6 @@ class EventDetector:
     """
 
     def __init__(self, model, dt: float, delay_steps: int = 1, hmd_lag_s: float = HMD_LAG_S, rng=None):
-        from vibctl.plant.params import ParameterError
-
         if not (0.005 <= hmd_lag_s <= 0.020):
             raise ParameterError(f"hmd_lag_s={hmd_lag_s!r} out of range; valid [0.005, 0.020] s")
         self.model = model

@@ -150,7 +150,7 @@ class SimResult:
 
     def to_dataframe(self):
         """All signals as a pandas DataFrame indexed by ``t`` (s)."""
-        import pandas as pd
+        import pandas as pd  # deferred: pandas (~0.7 s) only for tables
 
         df = pd.DataFrame(self.signals)
         df.insert(0, "t", self.t)
@@ -158,7 +158,7 @@ class SimResult:
 
     def plot(self, signals=("shaft_torque", "omega_L", "motor_torque"), stands=None, ax=None):
         """Plot per-stand signals (one axis per signal) and the gap tensions; returns the figure."""
-        from vibctl.reports.plots import plot_result
+        from vibctl.reports.plots import plot_result  # deferred: matplotlib; reports sit above the loop
 
         return plot_result(self, signals=signals, stands=stands, axes=ax)
 

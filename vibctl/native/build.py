@@ -24,6 +24,7 @@ import shutil
 import subprocess
 import tempfile
 from pathlib import Path
+import platform
 
 import casadi as ca
 import numpy as np
@@ -90,8 +91,6 @@ def _cpu_signature() -> str:
             lines = [ln for ln in fh if ln.startswith(("model name", "flags"))][:2]
         return "".join(lines)
     except OSError:  # pragma: no cover
-        import platform
-
         return platform.processor()
 
 

@@ -212,7 +212,7 @@ def to_statespace(lin: Linearization, dt: float | None = None, outputs=None, inp
     >>> sys.input_labels, sys.output_labels
     (['F3:load_torque_dist'], ['F3:shaft_torque'])
     """
-    import control
+    import control  # deferred: python-control takes ~2 s to import
 
     B, D, in_names = lin.B, lin.D, list(lin.input_names)
     if disturbances or (inputs is not None and any(str(i).replace(":", ".") in lin.disturbance_names

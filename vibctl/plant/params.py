@@ -14,8 +14,11 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
+import json
 import math
+import tomllib
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Mapping
 
 __all__ = [
@@ -42,8 +45,6 @@ def read_document(path, what: str) -> dict:
     file, invalid JSON/TOML or a document that is not an object raise a one-line
     :class:`ParameterError` naming the file.
     """
-    from pathlib import Path
-
     p = Path(path)
     try:
         text = p.read_text()
@@ -52,12 +53,8 @@ def read_document(path, what: str) -> dict:
     toml = p.suffix.lower() == ".toml"
     try:
         if toml:
-            import tomllib
-
             d = tomllib.loads(text)
         else:
-            import json
-
             d = json.loads(text)
     except ValueError as e:
         raise ParameterError(f"{what} {p}: not valid {'TOML' if toml else 'JSON'}: {e}") from None
@@ -317,6 +314,49 @@ STRAIN_RATE_MODES = ("setpoint", "instantaneous")
 
 
 @dataclass(frozen=True)
+class Grade:
+    """Coefficients of ``K_d = A exp(-B T) eps^n epsdot^m`` (MPa, ``T`` in 1000 K) and their source."""
+
+    name: str
+    A_MPa: float
+    B: float
+    n: float
+    m: float
+    description: str
+    source: str
+
+    def resistance(self, T_C, eps, eps_dot):
+        """Deformation resistance in Pa at entry temperature ``T_C`` (degC)."""
+        T = (T_C + 273.15) / 1000.0
+        return self.A_MPa * 1e6 * math.exp(-self.B * T) * eps**self.n * eps_dot**self.m
+
+
+GRADES: dict[str, Grade] = {
+    "SPA-H": Grade("SPA-H", 5922.5, 2.95, -0.01, 0.15,
+                   "weathering steel (Cu-Cr-Ni-P), the measured container-strip passes",
+                   "the published model's law (docs/model.md)"),
+    "SPHC": Grade("SPHC", 1610.5, 1.928, 0.269, 0.13,
+                  "plain low-carbon hot-rolled sheet, C 0.05 %",
+                  "fit of Misaka & Yoshimoto (1967) plain-carbon-steel law, C = 0.05 %, x 1.15 plane strain, "
+                  "900-1050 degC, eps 0.2-0.6, 5-100 1/s (within 1.4 %)"),
+}
+DEFAULT_GRADE = "SPA-H"
+
+
+def grade_names() -> tuple[str, ...]:
+    """Names of the strip grades in the table."""
+    return tuple(GRADES)
+
+
+def get_grade(name: str) -> Grade:
+    """The grade called ``name``; :class:`~vibctl.plant.params.ParameterError` naming the valid ones otherwise."""
+    try:
+        return GRADES[name]
+    except (KeyError, TypeError):
+        raise ParameterError(f"unknown strip grade {name!r}; valid: {', '.join(GRADES)}") from None
+
+
+@dataclass(frozen=True)
 class MillParams:
     """A line of stands coupled by strip spans.
 
@@ -368,8 +408,6 @@ class MillParams:
             raise ParameterError(f"{self.pivot}.omega_r (pivot stand) must be given")
         if self.strain_rate not in STRAIN_RATE_MODES:
             raise ParameterError(f"strain_rate={self.strain_rate!r}; valid: {', '.join(STRAIN_RATE_MODES)}")
-        from vibctl.plant.grades import get_grade
-
         get_grade(self.strip_grade)
         if self.paper_mode and len(self.stands) != 1:
             raise ParameterError("paper_mode is the one-stand published model: it needs exactly one stand")

@@ -13,7 +13,13 @@ import html
 import io
 from pathlib import Path
 
+import numpy as np
+
 from vibctl.io import write_text
+from vibctl.analysis import signals as sg
+from vibctl.analysis.closed_loop import linearize_document, torsional_damping
+from vibctl.reports.plots import plot_overlay, plot_spectrum
+from vibctl.loop.scenarios import LOOPER_RAMP_S
 
 __all__ = ["write_report"]
 
@@ -31,7 +37,7 @@ STRIP_SHARE = 0.95  # a stand / gap is shown in a window if it carries strip for
 
 
 def _png(fig) -> str:
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # deferred: matplotlib (~0.5 s) only for figures
 
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=100)
@@ -61,10 +67,7 @@ def plot_time_frequency(results: dict, stand: str, signal: str = "shaft_torque")
     The oscillation is the signal minus its 5 Hz trend (as in the metrics); the maps span the
     scenario's event +/- 0.5 s, so a controller's suppression after the event is visible at a glance.
     """
-    import matplotlib.pyplot as plt
-    import numpy as np
-
-    from vibctl.analysis import signals as sg
+    import matplotlib.pyplot as plt  # deferred: matplotlib (~0.5 s) only for figures
 
     r0 = next(iter(results.values()))
     a, b = _tf_window(r0)
@@ -100,8 +103,6 @@ def closed_loop_poles(result) -> tuple[list, str]:
     Linearized at the schedule of the run's first sample; a controller without a linear closed
     loop (e.g. NMPC) returns ``([], reason)``.
     """
-    from vibctl.analysis.closed_loop import linearize_document
-
     try:
         doc = linearize_document(result.model, result.scenario, result.controller, result.dt)
     except Exception as err:  # noqa: BLE001 - the report must not fail on one design
@@ -113,8 +114,6 @@ def pivot_torsional_zeta(result, at: float | None = None) -> float | None:
     """Damping ratio of the pivot stand's torsional mode (5-60 Hz, largest twist participation)
     of the run's controller at the operating point of scenario time ``at`` (default: the run's
     initial trim); ``None`` without a linear closed loop."""
-    from vibctl.analysis.closed_loop import torsional_damping
-
     try:
         m = torsional_damping(getattr(result, "design_model", None) or result.model, result.controller,
                               result.scenario, at=at, dt=result.dt, conditions=getattr(result, "conditions", "ideal"))
@@ -128,8 +127,7 @@ def plot_pole_map(results: dict, poles: dict | None = None):
 
     The rays are told apart in the legend (no text on the plot, so nothing overlaps).
     """
-    import matplotlib.pyplot as plt
-    import numpy as np
+    import matplotlib.pyplot as plt  # deferred: matplotlib (~0.5 s) only for figures
 
     fig, ax = plt.subplots(figsize=(9, 4.6))
     notes = []
@@ -159,8 +157,6 @@ def plot_pole_map(results: dict, poles: dict | None = None):
 
 def carrying_strip(result, window) -> tuple[list[str], list[str]]:
     """Stands and gaps carrying strip for at least :data:`STRIP_SHARE` of ``window`` (t0, t1) s."""
-    import numpy as np
-
     m = result.model
     t = result.t[(result.t >= window[0]) & (result.t < window[1])]
     if t.size == 0:
@@ -206,8 +202,6 @@ def summary_rows(results: dict, metrics: dict) -> tuple[list[dict], str, str, st
     # zeta in the configuration the window is about: after the event, once its ramps are over
     at = None
     if window == "after":
-        from vibctl.loop.scenarios import LOOPER_RAMP_S
-
         at = min(r0.scenario.event_s + LOOPER_RAMP_S + 0.05, float(r0.t[-1]))
     rows = []
     for name, m in metrics.items():
@@ -249,8 +243,6 @@ def write_report(out_dir, results: dict, metrics: dict) -> Path:
     -------
     Path of the report.
     """
-    from vibctl.reports.plots import plot_overlay, plot_spectrum
-
     out_dir = Path(out_dir)
     r0 = next(iter(results.values()))
     model, sc = r0.model, r0.scenario

@@ -3,6 +3,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from vibctl.analysis import signals as sg
+
 __all__ = ["plot_result", "plot_spectrum", "plot_overlay"]
 
 LABELS = {
@@ -25,10 +27,10 @@ def _eng(ax):
 
 
 def _plt():
-    import matplotlib
+    import matplotlib  # deferred: matplotlib (~0.5 s) only for figures
 
     matplotlib.use("Agg", force=False)
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # deferred: matplotlib (~0.5 s) only for figures
 
     return plt
 
@@ -68,8 +70,6 @@ def plot_result(result, signals=("shaft_torque", "omega_L", "motor_torque"), sta
 
 def plot_spectrum(results, stand="F3", signal="shaft_torque", window=None, ax=None):
     """Welch PSD of a stand's signal for one or several runs (dict name -> result)."""
-    from vibctl.analysis import signals as sg
-
     plt = _plt()
     if ax is None:
         fig, ax = plt.subplots(figsize=(7, 3.2))

@@ -28,7 +28,7 @@ def _finite(a) -> np.ndarray:
 def plot_ratio(table, param: str, baseline: str, pass_ratio: float, ax=None):
     """Ratio to ``baseline`` against the factor of ``param``: per controller the worst over the
     other parameters (line) and every case (dots). Returns the figure."""
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # deferred: matplotlib (~0.5 s) only for figures
 
     fig = None
     if ax is None:
@@ -60,7 +60,7 @@ def plot_ratio(table, param: str, baseline: str, pass_ratio: float, ax=None):
 def plot_ratio_by(table, label: str, baseline: str, pass_ratio: float):
     """Ratio to ``baseline`` per value of a categorical column (``faults``, ``scenario``), one marker
     row per controller (crosses: status not ``ok``). Returns the figure."""
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # deferred: matplotlib (~0.5 s) only for figures
 
     cats = list(dict.fromkeys(table[label].fillna("").replace("", "(none)")))
     fig, ax = plt.subplots(figsize=(9, 0.32 * len(cats) + 1.4))
@@ -92,8 +92,8 @@ def _passes(g, pass_ratio):
 def plot_pass_fail(table, params: list, baseline: str | None, pass_ratio: float):
     """Pass/fail maps per controller over ``params[:2]`` (green pass, red fail, grey error).
     Cells show the ratio (worst over any other parameter). Returns the figure."""
-    import matplotlib.pyplot as plt
-    from matplotlib.colors import ListedColormap
+    import matplotlib.pyplot as plt  # deferred: matplotlib (~0.5 s) only for figures
+    from matplotlib.colors import ListedColormap  # deferred: matplotlib, as above
 
     ctrls = [c for c in dict.fromkeys(table["controller"]) if c != baseline]
     cmap = ListedColormap(["#b0b0b0", "#d9534f", "#5cb85c"])
@@ -181,7 +181,7 @@ def write_study_report(path, res) -> None:
                           "pass": int(_passes(g, pr).sum()) if baseline and c != baseline else "–",
                           "ratio median": float(r.median()) if r.notna().any() else float("nan"),
                           "ratio worst": float(r.max()) if r.notna().any() else float("nan")})
-    import pandas as pd
+    import pandas as pd  # deferred: pandas (~0.7 s) only for tables
 
     parts.append("<h2>Summary</h2>")
     parts.append(

@@ -31,10 +31,27 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Mapping, Sequence
+import logging
+import io as _io
+import warnings
 
 import numpy as np
+import casadi
 
 from vibctl.plant.params import ParameterError
+from vibctl.plant.params import _LOOPER_PARAMS, apply_overrides, parse_overrides
+from vibctl.plant.presets import load_preset
+from vibctl.registry import make_controller, split_controller_list
+from vibctl.loop.scenarios import get_scenario, Scenario
+from vibctl.loop.faults import parse_faults
+from vibctl.loop.sensors import sensor_model
+from vibctl.progress import progress_bar
+from vibctl.io import _atomic, to_jsonable, write_json
+from vibctl import __version__
+from vibctl.plant.model import build_model
+from vibctl.analysis.metrics import compute_metrics
+from vibctl.loop.simulate import simulate
+from vibctl.reports.study import write_study_report
 
 __all__ = ["Vary", "Draw", "Case", "StudySpec", "parse_vary", "parse_draw", "build_cases", "run_case",
            "run_study", "StudyResult", "case_command", "code_fingerprint", "HEADLINE"]
@@ -220,10 +237,6 @@ def code_fingerprint() -> str:
     The reports package is left out (it does not change a case's numbers). Computed once per process.
     """
     if not _FINGERPRINT:
-        import casadi
-
-        from vibctl import __version__
-
         root = Path(__file__).resolve().parents[1]
         h = hashlib.sha1(f"{__version__} {casadi.__version__}".encode())
         for p in sorted([*root.rglob("*.py"), *root.rglob("presets/*.json"), *root.rglob("presets/*.toml")]):
@@ -259,8 +272,6 @@ def case_command(case: Case, out: str | None = None) -> str:
 
 def _owners(mill, name: str) -> list[tuple[str, float | None]]:
     """The fully qualified parameters ``name`` addresses in ``mill`` and their values."""
-    from vibctl.plant.params import _LOOPER_PARAMS
-
     stand_keys = set(f.name for f in dataclasses.fields(mill.stands[0])) - {"name"}
     gap_keys = {"L", "E_s", "sigma_ref"}
     loop_keys = set(_LOOPER_PARAMS)
@@ -290,8 +301,6 @@ def _owners(mill, name: str) -> list[tuple[str, float | None]]:
 
 def _scaled(mill, name: str, factor: float, flag: str) -> tuple[dict, float]:
     """Overrides that multiply ``name``'s value(s) by ``factor``; and the (common) absolute value."""
-    from vibctl.plant.params import apply_overrides
-
     owners = _owners(mill, name)
     if not owners:
         apply_overrides(mill, {name: 1.0})  # raises the parameter module's error naming valid names
@@ -351,11 +360,6 @@ def build_cases(spec: StudySpec) -> list[Case]:
     >>> len(cs), cs[0].plant_overrides, cs[-1].factors
     (4, (('F3.K', 9900000.0),), (('K', 1.1),))
     """
-    from vibctl.plant.params import apply_overrides, parse_overrides
-    from vibctl.plant.presets import load_preset
-    from vibctl.registry import make_controller
-    from vibctl.loop.scenarios import get_scenario
-
     controllers = [c.strip() for c in spec.controllers if c and c.strip()]
     if not controllers:
         raise ParameterError("controllers: at least one controller name is needed")
@@ -363,8 +367,6 @@ def build_cases(spec: StudySpec) -> list[Case]:
         raise ParameterError(f"controllers: duplicate names in {','.join(controllers)}")
     for c in controllers:
         make_controller(c)  # validates name and settings before any case runs
-    from vibctl.loop.scenarios import Scenario
-
     scenarios = [spec.scenario] if isinstance(spec.scenario, (str, Scenario)) else list(spec.scenario)
     if not scenarios:
         raise ParameterError("scenario: at least one scenario is needed")
@@ -373,9 +375,6 @@ def build_cases(spec: StudySpec) -> list[Case]:
             get_scenario(s)
     if spec.conditions not in ("ideal", "field"):
         raise ParameterError(f"conditions={spec.conditions!r}; valid: ideal, field")
-    from vibctl.loop.faults import parse_faults
-    from vibctl.loop.sensors import sensor_model
-
     sensor_model(spec.conditions, dict(spec.sensors or {}) or None)
     all_faults = [_fault_spec(f) for f in list(spec.faults) + [f for fs in (spec.fault_sets or ()) for f in fs]]
     for sc in scenarios:
@@ -466,9 +465,6 @@ def _design_model(preset: str, overrides: tuple):
     key = (preset, overrides)
     m = _DESIGN_MODELS.get(key)
     if m is None:
-        from vibctl.plant.model import build_model
-        from vibctl.plant.presets import load_preset
-
         if len(_DESIGN_MODELS) >= _MAX_MODELS:
             _DESIGN_MODELS.pop(next(iter(_DESIGN_MODELS)))
         m = _DESIGN_MODELS[key] = build_model(load_preset(preset, dict(overrides)))
@@ -519,11 +515,6 @@ def run_case(case: Case) -> dict:
     """
     t0, c0 = time.perf_counter(), time.process_time()
     try:
-        from vibctl.analysis.metrics import compute_metrics
-        from vibctl.registry import make_controller
-        from vibctl.loop.scenarios import get_scenario
-        from vibctl.loop.simulate import simulate
-
         model = _design_model(case.preset, case.overrides)  # plants are cached on it (simulate.plant_model)
         ctrl, est = make_controller(case.controller)
         sc = get_scenario(case.scenario) if isinstance(case.scenario, str) else case.scenario
@@ -556,7 +547,7 @@ def _worker_setup(codegen: bool) -> int:
     from vibctl import registry  # noqa: F401
     from vibctl.analysis import metrics  # noqa: F401
     from vibctl.loop import simulate  # noqa: F401
-    from vibctl.controllers import lqr  # noqa: F401
+    from vibctl.controllers import lqr  # noqa: F401  (the first case's modules, loaded in the start-up)
 
     return os.getpid()
 
@@ -600,7 +591,7 @@ class StudyResult:
 
 
 def _table(cases: list[Case], rows: dict, baseline: str | None, pivot: str):
-    import pandas as pd
+    import pandas as pd  # deferred: pandas (~0.7 s) only for tables
 
     recs = []
     for c in cases:
@@ -634,8 +625,6 @@ def _table(cases: list[Case], rows: dict, baseline: str | None, pivot: str):
 
 
 def _progress(total: int, initial: int):
-    from vibctl.progress import progress_bar
-
     return progress_bar(total, desc="sweep", initial=initial, unit="case")
 
 
@@ -646,9 +635,7 @@ def _check_scheduler(address: str) -> None:
 
 def _connect(scheduler: str | None, workers: int | None, codegen: bool):
     """(client, cluster_or_None, n_workers): a LocalCluster of ``workers`` processes or a connection."""
-    import logging
-
-    from distributed import Client, LocalCluster
+    from distributed import Client, LocalCluster  # deferred: Dask (~0.5 s) only for a study run
 
     if scheduler:
         _check_scheduler(scheduler)
@@ -658,8 +645,6 @@ def _connect(scheduler: str | None, workers: int | None, codegen: bool):
             raise ParameterError(f"--scheduler {scheduler}: unreachable ({_one_line(e)})") from None
         cluster = None
     else:
-        import warnings
-
         n = workers or os.cpu_count() or 1
         with warnings.catch_warnings():  # "port 8787 in use, HTTP server on another port": not the user's concern
             warnings.filterwarnings("ignore", message=".*already in use.*", category=UserWarning)
@@ -750,9 +735,7 @@ def run_study(spec: StudySpec | list, out=None, *, workers: int | None = None, s
     startup = wall = 0.0
     n_workers = 0
     if todo:
-        from distributed import as_completed
-
-        from vibctl.io import write_json
+        from distributed import as_completed  # deferred: Dask (~0.5 s) only for a study run
 
         t_start = time.perf_counter()
         own = client is None
@@ -788,8 +771,6 @@ def run_study(spec: StudySpec | list, out=None, *, workers: int | None = None, s
                 if cluster is not None:
                     cluster.close()
 
-    from vibctl.plant.presets import load_preset
-
     pivot = load_preset(cases[0].preset).pivot
     df = _table(cases, rows, baseline, pivot)
     summary = {"cases": len(cases), "computed": len(todo), "cached": cached,
@@ -810,10 +791,6 @@ def run_study(spec: StudySpec | list, out=None, *, workers: int | None = None, s
 
 
 def _write_outputs(res: StudyResult, report: bool) -> None:
-    import io as _io
-
-    from vibctl.io import _atomic, write_json
-
     out = res.out
     df = res.table
 
@@ -826,18 +803,11 @@ def _write_outputs(res: StudyResult, report: bool) -> None:
     _atomic(out / "results.csv", lambda fh: fh.write(df.to_csv(index=False).encode()))
     write_json(out / "summary.json", res.summary)
     if report:
-        from vibctl.reports.study import write_study_report
-
         write_study_report(out / "report.html", res)
 
 
 def sweep_command(a) -> int:
     """``vibctl sweep`` (arguments parsed by :mod:`vibctl.cli`): run, print the summary line or JSON."""
-    from vibctl.io import to_jsonable
-    from vibctl.plant.params import parse_overrides
-
-    from vibctl.registry import split_controller_list
-
     vary = [parse_vary(v) for v in a.vary] + [parse_vary(v, design=True) for v in a.vary_design]
     sets = parse_overrides(a.set)
     if getattr(a, "strip_grade", None):

@@ -16,6 +16,7 @@ The functions take the :class:`~.ocp.ShootingOCP` whose QP data layout they read
 from __future__ import annotations
 
 import os
+import sys
 
 import casadi as ca
 import numpy as np
@@ -456,8 +457,6 @@ class quiet_stdout:
     """Silence the process's C-level stdout (QP plugins that print) for a block."""
 
     def __enter__(self):
-        import sys
-
         sys.stdout.flush()
         self._fd = os.dup(1)
         self._null = os.open(os.devnull, os.O_WRONLY)

@@ -21,6 +21,7 @@ from vibctl.controllers.nmpc.ocp import ShootingOCP
 from vibctl.controllers.nmpc.ipm import IPM_MU0, ipm_feedback_function
 from vibctl.controllers.nmpc.qp import (NOISY_PLUGINS, QP_SOLVERS, condensed_feedback, conic_feedback, exogenous_states, quiet_stdout,
                  reduced_qp_function, reduced_step_gather)
+from vibctl.native.calls import ctypes_library
 
 __all__ = ["RTISolver", "SLACK_ACTIVE", "NO_QP", "CONDENSED_QP", "IPM_QP", "qp_output_solved"]
 
@@ -390,8 +391,6 @@ def _qp_data_function(ocp: ShootingOCP, f, key: str, data: np.ndarray) -> Native
     """``f(qp_data, ...)`` compiled once per transcription and ``key`` (``ocp.libs``), its first input
     bound to the QP buffer ``data``."""
     if key not in ocp.libs and ocp._codegen:
-        from vibctl.native.calls import ctypes_library
-
         ocp.libs[key] = ctypes_library(f, prefix="nmpc_")
     nf = NativeFunction(f, ocp.libs.get(key))
     nf.set_input(0, data)
