@@ -10,16 +10,13 @@ from pathlib import Path
 import numpy as np
 
 from vibctl.plant.params import ParameterError
-from vibctl.registry import CONTROLLER_NAMES, make_controller
+from vibctl.registry import CONTROLLER_NAMES, EXPORTABLE, make_controller
 from vibctl.export.numerics import ekf_gate, ekf_mean, ekf_predict, ekf_update, load_feedforward_function, lower_index
 from vibctl.registry import parse_controller_spec
 from vibctl.loop.simulate import simulate
 from vibctl.estimation.ekf import augmented_step_function
 
 __all__ = ["EXPORTABLE", "check_out_dir", "validate_request", "base_name"]
-
-EXPORTABLE = ("lqr-drive", "lqr-tension", "lqr-drive+ekf", "lqr-tension+ekf", "nmpc-drive+ekf")
-
 
 def base_name(controller: str) -> str:
     """The controller name of a ``NAME[:KEY=VALUE,...]`` spec (settings checked by the registry)."""
