@@ -29,3 +29,16 @@ def test_a_soft_spindle_on_its_rising_branch_still_trims():
     model = build_model(load_preset("csp-f2-f4", {"F3.K": 2e6}))
     tr = trim(model)
     assert abs(tr.x[model.index("F3.twist")]) < np.sqrt(2.0)
+
+
+def test_field_analysis_of_a_state_feedback_design_is_refused_as_a_field_run_is(capsys):
+    """Under field conditions there is no true state to feed back: ``linearize`` refuses ``lqr-drive`` the
+    way ``simulate`` does (exit 2, one line naming the +ekf design), and so does ``assert_damping``."""
+    import vibctl
+    from vibctl.plant.params import ParameterError
+
+    rc = main(["linearize", "--preset", "csp-f3", "--controller", "lqr-drive:q=0.3", "--conditions", "field"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and "use lqr-drive+ekf:q=0.3" in err[0], err
+    with pytest.raises(ParameterError, match=r"lqr-drive reads the true state.*lqr-drive\+ekf"):
+        vibctl.assert_damping("csp-f3", "lqr-drive", 0.1, conditions="field")

@@ -62,11 +62,18 @@ def _controller(spec):
     return name.partition("+")[0], ctrl
 
 
-def _linear_design_check(base: str, spec: str):
+def _linear_design_check(base: str, spec: str, conditions: str = "ideal"):
     if not (base in ("none", "pi") or base.startswith("lqr-")):
         raise ParameterError(
             f"--controller {spec}: no linear closed loop to analyse (nonlinear MPC); "
             "closed-loop modes are available for none, pi, lqr-drive, lqr-tension, lqr-combined")
+    if conditions not in ("ideal", "field"):
+        raise ParameterError(f"conditions={conditions!r}; valid: ideal, field")
+    if conditions == "field" and base not in ("none", "pi") and not parse_controller_spec(spec)[0].endswith("+ekf"):
+        # the same refusal as a field run's (vibctl.loop.simulate): no true state to feed back
+        name, colon, settings = spec.partition(":")
+        raise ParameterError(f"{spec} reads the true state; under --conditions field use "
+                             f"{name}+ekf{colon}{settings} (or a measurement-only controller: none, pi)")
 
 
 def _with_speed_loop(model, tr, on: bool):
@@ -138,7 +145,7 @@ def linearize_document(model, scenario_name="steady", controller_name=None, dt=1
     lin = linearize(model, tr)
     if controller_name:
         base, ctrl = _controller(controller_name)
-        _linear_design_check(base, controller_name)
+        _linear_design_check(base, controller_name, conditions)
         if not ctrl.speed_loop:
             tr = _with_speed_loop(model, tr, False)
             lin = linearize(model, tr)
@@ -228,7 +235,7 @@ def closed_loop(model, controller="pi", scenario="steady", at: float | None = No
         base, ctrl = _controller(controller)
     else:
         raise TypeError(f"controller must be a spec string such as 'lqr-drive', got {type(controller).__name__}")
-    _linear_design_check(base, spec)
+    _linear_design_check(base, spec, conditions)
     tr = _with_speed_loop(model, operating_point(model, scenario, at), ctrl.speed_loop)
     lin = linearize(model, tr)
     in_names = list(lin.disturbance_names) + list(lin.input_names)
@@ -307,7 +314,7 @@ def torsional_damping(model, controller="pi", scenario="steady", at: float | Non
     vibctl.plant.linearize.Mode or None
     """
     base, ctrl = _controller(controller)
-    _linear_design_check(base, controller)
+    _linear_design_check(base, controller, conditions)
     stand = stand or model.mill.pivot
     tr = _with_speed_loop(model, operating_point(model, scenario, at), ctrl.speed_loop)
     if base in ("none", "pi"):
