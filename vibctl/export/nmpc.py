@@ -40,13 +40,16 @@ QP_NAME = "qrqp"  # CasADi's active-set QP solver (code-generatable): in the gen
 
 
 class NMPCDesign:
-    """The Python ``nmpc-drive`` design as the export reads it: controller, prediction model, transcription."""
+    """The Python ``nmpc-drive`` design as the export reads it: controller, its export description
+    (:class:`~vibctl.controllers.nmpc.description.NMPCExportDescription`), prediction model,
+    transcription."""
 
     def __init__(self, ctrl, ctx):
         self.ctrl, self.ctx = ctrl, ctx
-        self.pm, self.ocp = ctrl.pm, ctrl.ocp
-        self.n_delay = int(ctrl.n_delay)
-        self.line_obs = ctrl._line_obs
+        self.description = d = ctrl.export_description()
+        self.pm, self.ocp = d.pm, d.ocp
+        self.n_delay = int(d.n_delay)
+        self.line_obs = d.line_observer
 
 
 def nmpc_design(model, ctrl, ctx, with_estimator: bool = True) -> NMPCDesign:
@@ -62,7 +65,7 @@ def nmpc_design(model, ctrl, ctx, with_estimator: bool = True) -> NMPCDesign:
         ``split=False``, ``fast_path=False``, a ``time_budget``, ``qp_solver`` other than
         HPIPM, the interior point, the condensed QP, qrqp or none).
     """
-    from vibctl.controllers.nmpc import NMPCDrive, tooth_line_frequencies
+    from vibctl.controllers.nmpc import NMPCDrive
 
     if not isinstance(ctrl, NMPCDrive):
         raise ParameterError(f"controller {ctrl.name!r} is not nmpc-drive")
@@ -76,16 +79,8 @@ def nmpc_design(model, ctrl, ctx, with_estimator: bool = True) -> NMPCDesign:
         raise ParameterError(f"export of nmpc-drive supports solver='rti', split=True, fast_path=True, "
                              f"time_budget=None, qp_solver ipm, hpipm, condensed, qrqp or none (got {k}={v!r})")
     ctrl.reset(ctx)
-    if with_estimator and ctrl._lines_pending:  # as the first sample with a disturbance estimate does
-        ctrl._lines_pending = False
-        built = getattr(ctrl, "_with_lines", None)  # the tooth-line model's solvers, built in reset
-        if built is not None:
-            ctrl._setup(built["pm"], built)
-            ctrl._with_lines = None
-        else:
-            lines = tooth_line_frequencies(ctx.model, ctrl._stand)
-            if lines:
-                ctrl._setup(ctrl._prediction_model(ctx.model, ctx.trim, lines))
+    if with_estimator:  # as the first sample with a disturbance estimate does
+        ctrl.use_line_model()
     return NMPCDesign(ctrl, ctx)
 
 
@@ -106,8 +101,8 @@ def line_observer_function(lo, name: str) -> ca.Function:
     n = lo.F.shape[0]
     x = ca.SX.sym("xo", n)
     y = ca.SX.sym("d")
-    xn = ca.mtimes(ca.DM(lo._M), x) + ca.DM(lo.L) * y
-    lines = xn[1:] if lo._G is None else ca.mtimes(ca.DM(lo._G), xn[1:])
+    xn = ca.mtimes(ca.DM(lo.M), x) + ca.DM(lo.L) * y
+    lines = xn[1:] if lo.G is None else ca.mtimes(ca.DM(lo.G), xn[1:])
     return ca.Function(name, [x, y], [xn, xn[0], lines], ["xo", "d"], ["xo_next", "d0", "xd"])
 
 
@@ -196,31 +191,33 @@ def riccati_stage_function(ocp, name: str) -> ca.Function:
                        ["P", "p", "blk", "act"], ["P_prev", "p_prev", "ric"], {"cse": X is ca.SX})
 
 
-def c_qp_solver(ctrl) -> str:
+def c_qp_solver(design) -> str:
     """The QP solver of the generated code behind the fast path: the interior point
     (:data:`~vibctl.controllers.nmpc.rti.IPM_QP`), the condensed QP
     (:data:`~vibctl.controllers.nmpc.rti.CONDENSED_QP`) or qrqp on the full QP for a design with
-    that, else none (:data:`~vibctl.controllers.nmpc.rti.NO_QP`: the fast path only, bounded time)."""
-    return ctrl.qp_solver if ctrl.qp_solver in (QP_NAME, CONDENSED_QP, IPM_QP) else NO_QP
+    that, else none (:data:`~vibctl.controllers.nmpc.rti.NO_QP`: the fast path only, bounded time);
+    ``design`` an :class:`~vibctl.controllers.nmpc.description.NMPCExportDescription` (or anything
+    with its ``qp_solver``)."""
+    return design.qp_solver if design.qp_solver in (QP_NAME, CONDENSED_QP, IPM_QP) else NO_QP
 
 
 def nmpc_functions(design: NMPCDesign, cname: str) -> list:
     """The CasADi functions of the generated NMPC, named ``cname_*`` (see the module docstring)."""
     from vibctl.controllers.nmpc.qp import conic_feedback
 
-    ocp, ctrl = design.ocp, design.ctrl
+    ocp, d = design.ocp, design.description
     fs = [_named(getattr(ocp, n), f"{cname}_{n}") for n in ("prep_qp", "fast_feedback", "rollout", "F")]
     fs.append(riccati_stage_function(ocp, f"{cname}_ric_stage"))
-    if c_qp_solver(ctrl) in (CONDENSED_QP, IPM_QP):  # the Python design's own compiled function
+    if c_qp_solver(d) in (CONDENSED_QP, IPM_QP):  # the Python design's own compiled function
         # (condensed: (qp_data, zh0, active, warm), ipm: (qp_data, zh0)) -> as conic_feedback's output
-        fs.append(_named(ctrl.rti.qp_function, f"{cname}_full_qp"))
-    elif c_qp_solver(ctrl) != NO_QP:
+        fs.append(_named(d.qp_function, f"{cname}_full_qp"))
+    elif c_qp_solver(d) != NO_QP:
         fs.append(_named(conic_feedback(ocp, QP_NAME, {}), f"{cname}_full_qp"))
-    fs.append(lqr_function(ocp, ctrl.K, f"{cname}_lqr"))
-    if c_qp_solver(ctrl) != NO_QP:
+    fs.append(lqr_function(ocp, d.K, f"{cname}_lqr"))
+    if c_qp_solver(d) != NO_QP:
         fs.append(guess_function(ocp, f"{cname}_guess"))
     # over the controller's sample (the shooting interval is `interval` samples)
-    fs.append(_named(ocp.predictor(design.n_delay, ctrl.dt)[0], f"{cname}_predict"))
+    fs.append(_named(ocp.predictor(design.n_delay, d.dt)[0], f"{cname}_predict"))
     if design.line_obs is not None:
         fs.append(line_observer_function(design.line_obs, f"{cname}_lineobs"))
     return fs
@@ -684,7 +681,7 @@ def _sizes(design, model) -> dict:
             "off_w": ocp.off_w, "off_ric": ocp.off_ric, "off_qn": ocp.N * ocp.L, "nstage": ocp.L,
             "nric1": ocp.L_ric, "off_p1": ocp.ric_sizes["K"] + ocp.ric_sizes["kf"],
             "nS2": 2 * ocp.nzh ** 2, "nzh2": 2 * ocp.nzh, "nric": ocp.N * ocp.L_ric, "n_delay": design.n_delay,
-            "nact": ocp.N * ocp.n_act, "na": ocp.n_act, "n_fast": f.nnz_out(0), "n_qp": pm.nu + 3 + ocp.n_w if c_qp_solver(design.ctrl) != NO_QP else 1, "nS": ocp.nzh ** 2,
+            "nact": ocp.N * ocp.n_act, "na": ocp.n_act, "n_fast": f.nnz_out(0), "n_qp": pm.nu + 3 + ocp.n_w if c_qp_solver(design.description) != NO_QP else 1, "nS": ocp.nzh ** 2,
             "nxo": lo.F.shape[0] if lo is not None else 1, "nxd": max(2 * len(pm.lines), 1),
             "nxi": max(pm.n_int, 1), "npend": max(design.n_delay * pm.nu, 1)}
 
@@ -713,7 +710,7 @@ def export_nmpc(model, controller: str, out, *, preset: str, scenario: str, dt: 
     sc = get_scenario(scenario)
     ctx = run_context(model, sc, dt, ctrl, conditions)
     design = nmpc_design(model, ctrl, ctx)
-    ocp, pm = design.ocp, design.pm
+    ocp, pm, d = design.ocp, design.pm, design.description
     if pm.n_int not in (0, pm.nu) and pm.nu != 1:
         raise ParameterError(f"export needs one input integral per input (got {pm.n_int} for {pm.nu} inputs)")
     y_read = tuple(measurement_names(model))
@@ -744,9 +741,9 @@ def export_nmpc(model, controller: str, out, *, preset: str, scenario: str, dt: 
     if e["auto"]:
         tab += [c_array("int", "IUT_", e["iuT"]), c_array("int", "IXI_", e["ixI"])]
     lo_mask = np.asarray(pm.u_lb, float)
-    tab += [c_array("double", "DU_", ocp.Du), c_array("double", "DU_MAX_", np.asarray(ctrl._du_max, float)),
+    tab += [c_array("double", "DU_", ocp.Du), c_array("double", "DU_MAX_", d.du_max),
             c_array("double", "U_LB_", lo_mask), c_array("double", "U_UB_", np.asarray(pm.u_ub, float)),
-            c_array("double", "S_TERM_", np.asarray(ctrl.rti.S, float)),
+            c_array("double", "S_TERM_", d.S),
             c_array("int", "U_INDEX_", pm.u_index),
             c_array("int", "INT_U_", [i if pm.nu == pm.n_int else 0 for i in range(max(pm.n_int, 1))])]
     rows = []
@@ -760,16 +757,16 @@ def export_nmpc(model, controller: str, out, *, preset: str, scenario: str, dt: 
                           f"#define STALE_SAMPLES_ {int(e['stale_samples'] or 0)}",
                           f"#define NXD_ {2 * len(pm.lines)}", f"#define NXO_ {z['nxo']}", f"#define NACT_ {z['nact']}",
                           f"#define NA_ {z['na']}",
-                          f"#define NXI_ {pm.n_int}", f"#define AUX_A_ {_lit(ctrl._aux_a)}",
-                          f"#define AUX_B_ {_lit(ctrl._aux_b)}"])
+                          f"#define NXI_ {pm.n_int}", f"#define AUX_A_ {_lit(d.aux_a)}",
+                          f"#define AUX_B_ {_lit(d.aux_b)}"])
     CN = cname.upper()
     comp = int(getattr(ctx, "comp_delay_steps", 0) or 0)
     rt = NMPC_RUNTIME.format(cname=cname, CN=CN, ny=len(y_read), nz=nz, npl=nz * (nz + 1) // 2, nf=len(fi),
-                             ncfg=len(trims), comp=comp, max_corr=int(ctrl.rti.max_corrections),
-                             interval=int(ctrl.interval), has_qp=int(c_qp_solver(ctrl) != NO_QP),
-                             has_cqp=int(c_qp_solver(ctrl) == CONDENSED_QP), has_tol=int(ctrl.reprepare_tol > 0),
-                             tol=_lit(ctrl.reprepare_tol),
-                             has_lines=int(design.line_obs is not None), i_d=int(ctrl._i_stand), ekf_defs=ekf_defs,
+                             ncfg=len(trims), comp=comp, max_corr=int(d.max_corrections),
+                             interval=int(d.interval), has_qp=int(c_qp_solver(d) != NO_QP),
+                             has_cqp=int(c_qp_solver(d) == CONDENSED_QP), has_tol=int(d.reprepare_tol > 0),
+                             tol=_lit(d.reprepare_tol),
+                             has_lines=int(design.line_obs is not None), i_d=int(d.i_stand), ekf_defs=ekf_defs,
                              tables="\n".join(tab), cfg_rows=",\n".join(rows),
                              init_ekf=INIT_EKF, reset_schedule=reset_and_schedule_c(cname, CN),
                              step_ekf=STEP_EKF.format(cname=cname, CN=CN),
@@ -785,11 +782,11 @@ def export_nmpc(model, controller: str, out, *, preset: str, scenario: str, dt: 
         "comp_delay_steps": comp, "automation_inputs": bool(e["auto"]),
         "configurations": [{"flags": [int(v) for v in f]} for f, _ in trims],
         "flag_names": [model.schedule_names[i] for i in fi],
-        "nmpc": {"stand": ctrl._stand, "horizon": ocp.N, "interval": int(ctrl.interval),
-                 "shooting_interval_s": float(ocp.dt), "reprepare_tol": float(ctrl.reprepare_tol),
-                 "qp_solver_c": c_qp_solver(ctrl), "qp_solver_python": ctrl.qp_solver,
-                 "qp_iter_max": int(ctrl.qp_iter_max), "qp_tol": float(ctrl.qp_tol),
-                 "max_corrections": int(ctrl.rti.max_corrections), "nzh": ocp.nzh, "nv": ocp.nv, "ng": ocp.ng,
+        "nmpc": {"stand": d.stand, "horizon": ocp.N, "interval": int(d.interval),
+                 "shooting_interval_s": float(ocp.dt), "reprepare_tol": float(d.reprepare_tol),
+                 "qp_solver_c": c_qp_solver(d), "qp_solver_python": d.qp_solver,
+                 "qp_iter_max": int(d.qp_iter_max), "qp_tol": float(d.qp_tol),
+                 "max_corrections": int(d.max_corrections), "nzh": ocp.nzh, "nv": ocp.nv, "ng": ocp.ng,
                  "u_name": [model.input_names[i] for i in pm.u_index], "u_lb": [float(v) for v in pm.u_lb],
                  "u_ub": [float(v) for v in pm.u_ub], "lines_rad_s": [float(v) for v in pm.lines],
                  "split": True},

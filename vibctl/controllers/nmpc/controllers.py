@@ -19,6 +19,7 @@ import numpy as np
 
 from vibctl.plant.params import ParameterError
 from vibctl.native.calls import NativeFunction
+from vibctl.controllers.nmpc.description import NMPCExportDescription
 from vibctl.controllers.nmpc.observer import LineObserver
 from vibctl.controllers.nmpc.ocp import OCPSolution, ShootingOCP
 from vibctl.controllers.nmpc.prediction import PredictionModel, drive_prediction_model, tension_prediction_model, tooth_line_frequencies
@@ -429,6 +430,43 @@ class _NMPC:
         Z, U = ocp.unpack(w)
         return OCPSolution(u=U, z=Z, cost=float(cost), success=bool(ok), iterations=it, w=w)
 
+    # -- export --------------------------------------------------------------------------------
+    def _damped_stand(self) -> tuple[str | None, int | None]:
+        """The stand whose disturbance estimate the controller reads, and its index (none here)."""
+        return None, None
+
+    def export_description(self) -> NMPCExportDescription:
+        """The design in use as the C export generates it (after :meth:`reset`).
+
+        Returns
+        -------
+        NMPCExportDescription
+            The prediction model, transcription, QP function, LQR terminal weight and fallback
+            gain, tooth-line observer and run-time constants of the present set-up (arrays
+            copied, read-only).
+
+        Raises
+        ------
+        RuntimeError
+            Before :meth:`reset`.
+        """
+        if not self._ready:
+            raise RuntimeError(f"{self.name}: call reset(ctx) first")
+        stand, i_stand = self._damped_stand()
+        rti = self.rti
+        S = np.array(rti.S, dtype=float)
+        K = np.array(self.K, dtype=float)
+        du_max = np.array(self._du_max, dtype=float)
+        for a in (S, K, du_max):
+            a.setflags(write=False)
+        return NMPCExportDescription(
+            name=self.name, stand=stand, i_stand=i_stand, solver=self.solver, qp_solver=self.qp_solver,
+            qp_iter_max=self.qp_iter_max, qp_tol=self.qp_tol, split=self.split, fast_path=self.fast_path,
+            time_budget=self.time_budget, max_corrections=int(rti.max_corrections),
+            reprepare_tol=self.reprepare_tol, interval=self.interval, dt=self.dt, n_delay=int(self.n_delay),
+            pm=self.pm, ocp=self.ocp, qp_function=rti.qp_function, K=K, S=S, du_max=du_max,
+            aux_a=self._aux_a, aux_b=self._aux_b, line_observer=self._line_obs)
+
 
 class NMPCDrive(_NMPC):
     """``nmpc-drive``: NMPC of one stand's motor torque trim on its nonlinear drive model.
@@ -523,6 +561,26 @@ class NMPCDrive(_NMPC):
         if obs.d is None:
             return None
         return np.asarray(obs.d, float).ravel()[self._i_stand:self._i_stand + 1]
+
+    def _damped_stand(self) -> tuple[str | None, int | None]:
+        return self._stand, self._i_stand
+
+    def use_line_model(self) -> None:
+        """Switch now (after :meth:`reset`) to the prediction model with the tooth-line internal
+        model, as the first sample with a disturbance estimate does (nothing when ``lines`` was
+        given or the switch was made)."""
+        if not self._lines_pending:
+            return
+        self._lines_pending = False
+        built = self._with_lines  # the tooth-line model's solvers, built in reset
+        if built is not None:
+            self._setup(built["pm"], built)
+            self._with_lines = None
+        else:
+            ctx = self._ctx
+            lines = tooth_line_frequencies(ctx.model, self._stand)
+            if lines:
+                self._setup(self._prediction_model(ctx.model, ctx.trim, lines))
 
     def __call__(self, obs) -> np.ndarray:
         if self._lines_pending and obs.d is not None:

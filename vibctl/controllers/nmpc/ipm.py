@@ -51,7 +51,7 @@ def _reduced_fields(ocp, exo, layout):
               "lbu": (nv, 1), "ubu": (nv, 1)}
     sp = {}
     for k, rows, cols in (("A", inn, inn), ("B", inn, None), ("C", None, inn), ("D", None, None)):
-        Mk = ca.DM(ocp._stage_sp[k], 1.0)
+        Mk = ca.DM(ocp.stage_sparsity[k], 1.0)
         Mk = Mk[rows, :] if rows is not None else Mk
         sp[k] = (Mk[:, cols] if cols is not None else Mk).sparsity()
     off = {k: int(layout[k][0]) for k in STAGE_FIELDS}  # within the first stage's block

@@ -65,6 +65,16 @@ class LineObserver:
         self._xn = np.zeros(n)
         self._G = G if lead else None
 
+    @property
+    def M(self) -> np.ndarray:
+        """One update in one product, ``x+ = M x + L y``: ``M = F - L H F`` (``(n, n)``, dimensionless)."""
+        return self._M
+
+    @property
+    def G(self) -> np.ndarray | None:
+        """Rotation of the line states by ``lead`` samples (``(n - 1, n - 1)``), ``None`` without a lead."""
+        return self._G
+
     def update(self, y: float) -> tuple[float, np.ndarray]:
         """One measurement ``y`` (N m) in: the slow part ``d0`` (N m) and the line states out."""
         xn = self._xn

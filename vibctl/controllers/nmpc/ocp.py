@@ -118,6 +118,18 @@ class ShootingOCP:
         self._nlp = None
         self.conic_cache = {}  # CasADi QP-plugin feedback functions built so far (qp.conic_feedback)
 
+    @property
+    def codegen(self) -> bool:
+        """Whether the transcription's functions run as native libraries (``codegen`` of the constructor)."""
+        return self._codegen
+
+    @property
+    def stage_sparsity(self) -> dict:
+        """Structural sparsity of one stage's QP blocks: ``ca.Sparsity`` per block name
+        (``"A"``, ``"B"`` the dynamics' Jacobians, ``"C"``, ``"D"`` the constraints', ``"Q"``,
+        ``"S"``, ``"R"`` the Gauss-Newton Hessian's), the structure the Riccati recursion exploits."""
+        return self._stage_sp
+
     def predictor(self, n_delay: int, dt: float | None = None) -> tuple[ca.Function, object]:
         """``(theta, aux, u_applied, pending) -> zh``: the scaled augmented state at the sample the input
         computed now is applied, and its native library (built once per delay and sample time).

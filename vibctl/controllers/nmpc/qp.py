@@ -160,8 +160,8 @@ def riccati_stage(ocp):
 def exogenous_states(ocp) -> np.ndarray:
     """Mask of the *exogenous* augmented states: no stage control enters them and they evolve among
     themselves (the disturbance-line oscillators), by the structural sparsity of the dynamics."""
-    A = np.array(ocp._stage_sp["A"]) != 0
-    B = np.array(ocp._stage_sp["B"]) != 0
+    A = np.array(ocp.stage_sparsity["A"]) != 0
+    B = np.array(ocp.stage_sparsity["B"]) != 0
     exo = ~B.any(axis=1)
     while True:
         drop = exo & (A & ~exo[None, :]).any(axis=1)

@@ -389,7 +389,7 @@ class RTISolver:
 def _qp_data_function(ocp: ShootingOCP, f, key: str, data: np.ndarray) -> NativeFunction:
     """``f(qp_data, ...)`` compiled once per transcription and ``key`` (``ocp.libs``), its first input
     bound to the QP buffer ``data``."""
-    if key not in ocp.libs and ocp._codegen:
+    if key not in ocp.libs and ocp.codegen:
         from vibctl.native.calls import ctypes_library
 
         ocp.libs[key] = ctypes_library(f, prefix="nmpc_")
