@@ -148,7 +148,7 @@ def bench_ekf(quick: bool = False) -> dict:
     est = MillEKF()
     est.reset(rec.ctx, rec.y_names)
     ref = est.ekf
-    plain = PlainFilterpyEKF(ref._step, ref.H, ref.Q, ref.R, ref.x, ref.P)
+    plain = PlainFilterpyEKF(ref.step, ref.H, ref.Q, ref.R, ref.x, ref.P)
     H = ref.H
     hj = lambda x: H  # noqa: E731 - filterpy's callables
     hx = lambda x: H @ x  # noqa: E731

@@ -142,6 +142,7 @@ __all__ = [
     "EKFTuning",
     "DriveEKF",
     "MillEKF",
+    "EKFExportDescription",
     "augmented_rhs",
     "augmented_step",
     "augmented_step_function",
@@ -489,6 +490,11 @@ class DriveEKF(ExtendedKalmanFilter):
         self._buf.set_res(0, memoryview(self._z_out))
         self._buf.set_res(1, memoryview(self._F_out))
 
+    @property
+    def step(self) -> ca.Function:
+        """The compiled prediction ``(z, u, p, t) -> (z_next, F)`` the filter was built with."""
+        return self._step
+
     def predict(self, u=0, p=None, t: float = 0.0):
         """Prior ``x = phi(x, u, p, t)``, ``F = dphi/dx`` (exact), ``P = F P F' + Q``.
 
@@ -551,6 +557,61 @@ class DriveEKF(ExtendedKalmanFilter):
             return
         H = self.H[mask]
         self._joseph(z[mask], H, self.R[np.ix_(mask, mask)], H @ self.x)
+
+
+def _frozen(a, dtype=None) -> np.ndarray:
+    """A read-only copy of ``a`` (same values, bit for bit)."""
+    out = np.array(a, dtype=dtype)
+    out.setflags(write=False)
+    return out
+
+
+@dataclass(frozen=True)
+class EKFExportDescription:
+    """A set-up :class:`MillEKF` as the C export generates it (:meth:`MillEKF.export_description`).
+
+    ``nz = nx + n_stands`` is the size of the augmented state (plant states, then one
+    load-torque disturbance per stand, N m); arrays are read-only copies.
+
+    Attributes
+    ----------
+    dt : sample time in s.
+    n_sub : RK4 substeps of the prediction per sample.
+    y_names : the readings, in order (each a plant state).
+    H : measurement matrix ``(ny, nz)`` (one 1 per row: the state read).
+    Q : process-noise covariance per sample ``(nz, nz)`` (state units squared).
+    R : measurement-noise covariance ``(ny, ny)`` (reading units squared).
+    z0 : the augmented estimate the filter starts from at :meth:`MillEKF.reset`, ``(nz,)``.
+    P0 : its covariance ``(nz, nz)``, also the covariance of a restart.
+    bound : physical bound of the estimate's deviation from the trim per augmented state
+        (state units; ``inf`` where unbounded), beyond which the filter restarts.
+    delay : measurement delay in samples.
+    iuT, ixI : plant-input indices of the stands' torque trims and state indices of their
+        speed-PI integrals (the basic automation's torque enters the prediction there).
+    i_sl : schedule index of the speed-loop flag (opened in the prediction under the basic
+        automation).
+    gate : chi-square threshold of the innovation gate on ``y_i^2 / S_ii`` (dimensionless),
+        ``None`` without gating.
+    gate_reset : consecutive rejections of one channel after which it is accepted again.
+    stale_samples : equal consecutive readings taken for a frozen sensor (``None``: off).
+    """
+
+    dt: float
+    n_sub: int
+    y_names: tuple
+    H: np.ndarray
+    Q: np.ndarray
+    R: np.ndarray
+    z0: np.ndarray
+    P0: np.ndarray
+    bound: np.ndarray
+    delay: int
+    iuT: np.ndarray
+    ixI: np.ndarray
+    i_sl: int
+    gate: float | None
+    gate_reset: int
+    stale_samples: int | None
 
 
 class MillEKF:
@@ -765,6 +826,7 @@ class MillEKF:
         self._trim = ctx.trim
         self._trims = {}  # restart states per strip configuration
         self._P0 = self.ekf.P.copy()
+        self._z0 = self.ekf.x[:, 0].copy()
         self._hist: list = []  # (u, p, t) of the intervals since the filter's time, oldest first
         self._p_prev = None
         self._t_prev = 0.0
@@ -786,6 +848,25 @@ class MillEKF:
         self.rejected = 0
         use = self.native if self.native is not None else getattr(ctx, "conditions", "ideal") == "field"
         self._nat = self._native_setup(ctx) if use else None
+
+    def export_description(self) -> EKFExportDescription:
+        """The filter as the C export generates it (after :meth:`reset`): tuning, start, bounds,
+        gate and the indices of the basic automation (see :class:`EKFExportDescription`).
+
+        Raises
+        ------
+        ParameterError
+            Before :meth:`reset`.
+        """
+        ekf = self.ekf
+        if ekf is None:
+            raise ParameterError("MillEKF.export_description called before reset(ctx, y_names)")
+        return EKFExportDescription(
+            dt=self.dt, n_sub=self.n_sub, y_names=self.y_names, H=_frozen(ekf.H), Q=_frozen(ekf.Q),
+            R=_frozen(ekf.R), z0=_frozen(self._z0), P0=_frozen(self._P0), bound=_frozen(self._bound),
+            delay=self.delay, iuT=_frozen(self._iuT), ixI=_frozen(self._ixI), i_sl=self._i_sl,
+            gate=self._gate if self.gate_alpha is not None else None, gate_reset=self.gate_reset,
+            stale_samples=self.stale_samples)
 
     def _native_setup(self, ctx):
         """The compiled one-call sample (:func:`vibctl.estimation.ekf_numerics.ekf_sample`), or ``None`` without one."""

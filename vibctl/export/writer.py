@@ -92,26 +92,27 @@ def ekf_part(model, controller: str, ctx, cname: str, dt: float, y_read: tuple):
 
     _, est = make_controller(controller)
     est.reset(ctx, y_read)
+    d = est.export_description()
     nz = model.nx + len(model.stands)
-    h_index = [int(np.argmax(r)) for r in est.ekf.H]
-    step_sx = augmented_step_function(model, dt, est.n_sub)
-    functions = [ekf_predict(model, step_sx, est.ekf.Q, f"{cname}_ekf_predict"),
-                 ekf_update(h_index, est.ekf.R, nz, f"{cname}_ekf_update"),
-                 ekf_gate(h_index, est.ekf.R, nz, f"{cname}_ekf_gate"),
+    h_index = [int(np.argmax(r)) for r in d.H]
+    step_sx = augmented_step_function(model, dt, d.n_sub)
+    functions = [ekf_predict(model, step_sx, d.Q, f"{cname}_ekf_predict"),
+                 ekf_update(h_index, d.R, nz, f"{cname}_ekf_update"),
+                 ekf_gate(h_index, d.R, nz, f"{cname}_ekf_gate"),
                  ekf_mean(step_sx, f"{cname}_ekf_mean")]
     y_names = y_read
     auto = getattr(ctx, "automation", None)
     if auto is not None:
         # as the estimator evaluates it: auto.feedforward(pp), the speed-loop flag as pp says
-        functions.append(load_feedforward_function(model, auto._x_ref, f"{cname}_ffwd"))
+        functions.append(load_feedforward_function(model, auto.x_ref, f"{cname}_ffwd"))
         y_names = y_read + tuple(f"{s}.automation_torque" for s in model.stands)
     li = lower_index(nz)
-    ekf_data = {"z0": est.ekf.x[:, 0].copy(), "P0_lower": est.ekf.P.ravel(order="F")[li],
-                "zref": np.concatenate([ctx.trim.x, np.zeros(len(model.stands))]), "bound": est._bound.copy(),
-                "h_index": h_index, "iuT": est._iuT, "ixI": est._ixI, "i_sl": est._i_sl, "delay": est.delay,
-                "auto": auto is not None, "gate": est._gate if est.gate_alpha is not None else None,
-                "gate_reset": est.gate_reset, "ny": len(y_read),
-                "r_diag": np.diag(est.ekf.R).copy(), "stale_samples": est.stale_samples}
+    ekf_data = {"z0": d.z0.copy(), "P0_lower": d.P0.ravel(order="F")[li],
+                "zref": np.concatenate([ctx.trim.x, np.zeros(len(model.stands))]), "bound": d.bound.copy(),
+                "h_index": h_index, "iuT": d.iuT, "ixI": d.ixI, "i_sl": d.i_sl, "delay": d.delay,
+                "auto": auto is not None, "gate": d.gate,
+                "gate_reset": d.gate_reset, "ny": len(y_read),
+                "r_diag": np.diag(d.R).copy(), "stale_samples": d.stale_samples}
     return functions, ekf_data, y_names
 
 

@@ -160,6 +160,11 @@ class BasicAutomation:
         # simulator keeps it current: the plant's torque reference was this + the controller's trim
         self.applied = self.torque_reference_trim.copy()
 
+    @property
+    def x_ref(self) -> np.ndarray:
+        """The set-up trim state the load feedforward is evaluated at (``trim.x`` of the constructor)."""
+        return self._x_ref
+
     def feedforward(self, p: np.ndarray, automation_on: bool | None = None) -> np.ndarray:
         """Set-up load-torque feedforward (N m per stand) of the continuous model for the schedule ``p``.
 
