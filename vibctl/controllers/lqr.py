@@ -44,6 +44,7 @@ True
 """
 from __future__ import annotations
 
+import copy
 import dataclasses
 import math
 import weakref
@@ -57,7 +58,8 @@ from vibctl.controllers.lqr_design import *  # noqa: F401,F403  (the design func
 from vibctl.controllers.lqr_design import (FEEDFORWARD_MODES, LQRDesign, LQRWeights, design_combined, design_drive,
                          design_tension, front_tension_offset)
 
-__all__ = list(lqr_design.__all__) + ["LQRDrive", "LQRTension", "LQRCombined", "TrueDisturbance"]
+__all__ = list(lqr_design.__all__) + ["LQRController", "LQRDrive", "LQRTension", "LQRCombined", "TrueDisturbance",
+                                      "LQRExportDescription", "flag_indices"]
 
 
 # --------------------------------------------------------------------------
@@ -68,7 +70,9 @@ REFERENCES = ("trim", "washout")
 SCHEDULE_DEBOUNCE = 2  # samples a new strip configuration must persist before the gain switches
 
 
-def _flag_indices(model) -> np.ndarray:
+def flag_indices(model) -> np.ndarray:
+    """Schedule rows of the strip-presence flags (``load``, ``present``, ``entry_tension``,
+    ``exit_tension`` entries): the gain-scheduling key's rows (cached on ``model``)."""
     key = ("lqr_flag_indices",)
     if key not in model._cache:
         model._cache[key] = np.array([i for i, nm in enumerate(model.schedule_names)
@@ -76,7 +80,50 @@ def _flag_indices(model) -> np.ndarray:
     return model._cache[key]
 
 
-class _LQRController:
+@dataclasses.dataclass(frozen=True)
+class LQRExportDescription:
+    """One design's run-time law as :class:`LQRController` runs it (:meth:`LQRController.export_description`).
+
+    Per sample, with ``e`` the state deviation from the reference on the design's states
+    (``design.state_index``) and ``c`` the controller states (input filter, integrals, delayed
+    command, internal model): ``[v; c+] = M [e; c]``, the command ``v`` saturated to
+    ``[design.lo, design.hi]`` and ``c+ += Bc (v_sat - v)`` (anti-windup).  Arrays are
+    read-only copies.
+
+    Attributes
+    ----------
+    design : the :class:`~vibctl.controllers.lqr_design.LQRDesign` (inputs, bounds, feedforward
+        observer ``ff_L``, ``ff_H``, ``ff_W``, trim).
+    M : the one-product form of the gain law, ``(m + nc, n + nc)`` (SI units of the inputs and states).
+    Bc : input column of the controller states, ``(nc, m)``.
+    nc : number of controller states.
+    Kw : feedforward gain on the tooth-line states predicted ``feedforward_lead`` (plus the
+        context's delays) samples ahead, ``(m, nw)``; ``None`` without feedforward.
+    delayed_command : the controller states holding the delayed command (a slice of ``c``).
+    ref_target : the state reference the controller moves to in this design, ``(nx,)``.
+    u_off_target : the input offset held outside the LQR in this design, ``(nu,)``.
+    a_ref : per-sample rate of the reference's first-order approach, ``1 - exp(-dt / tau)``.
+    """
+
+    design: LQRDesign
+    M: np.ndarray
+    Bc: np.ndarray
+    nc: int
+    Kw: np.ndarray | None
+    delayed_command: slice
+    ref_target: np.ndarray
+    u_off_target: np.ndarray
+    a_ref: float
+
+
+def _frozen(a) -> np.ndarray:
+    """A read-only copy of ``a`` (same values, bit for bit)."""
+    out = np.array(a)
+    out.setflags(write=False)
+    return out
+
+
+class LQRController:
     """Shared runtime: reference, saturation, anti-windup, gain scheduling, feedforward."""
 
     name = "lqr"
@@ -145,7 +192,7 @@ class _LQRController:
     @staticmethod
     def configuration(model, p) -> tuple:
         """Strip-presence configuration of schedule ``p``: the gain-scheduling key (0/1 flags)."""
-        return tuple(int(v) for v in np.asarray(p)[_flag_indices(model)] > 0.5)
+        return tuple(int(v) for v in np.asarray(p)[flag_indices(model)] > 0.5)
 
     @staticmethod
     def settled_schedule(model, p) -> np.ndarray:
@@ -175,7 +222,7 @@ class _LQRController:
         self._ref = ctx.trim.x.copy()  # absolute reference of the state deviation
         self._ref_target = ctx.trim.x.copy()
         self._cfg = self.configuration(model, ctx.trim.p)
-        self._flags_idx = _flag_indices(model)
+        self._flags_idx = flag_indices(model)
         self._flags_prev = ctx.trim.p[self._flags_idx].copy()
         self._flags = (self._flags_prev > 0.5).tobytes()
         self._pending = 0
@@ -300,6 +347,38 @@ class _LQRController:
         """The design in use (after :meth:`reset`; it changes with the strip configuration)."""
         return self._d
 
+    @property
+    def active_configuration(self) -> tuple:
+        """The strip-presence configuration (0/1 flags, :meth:`configuration`) of the design in use."""
+        return self._cfg
+
+    @property
+    def designs_by_configuration(self) -> dict:
+        """The designs of the configurations met since :meth:`reset`, in the order met
+        (configuration -> :class:`~vibctl.controllers.lqr_design.LQRDesign`; a copy)."""
+        return dict(self._by_cfg)
+
+    def share_designs(self, other: "LQRController") -> None:
+        """Use ``other``'s design cache (one design per operating point for both controllers)."""
+        self._designs = other._designs
+
+    def reschedule(self, p, x) -> None:
+        """The gain scheduling of one sample with schedule ``p`` and state ``x``, without a command
+        (no plant: the designs a pass's schedule leads to)."""
+        self._x_last = x
+        self._reschedule(p)
+
+    def export_description(self, design: LQRDesign | None = None) -> LQRExportDescription:
+        """The run-time law of ``design`` (default: the design in use) as this controller would run
+        it, after :meth:`reset`; the controller itself is left as it is."""
+        c = copy.copy(self)
+        c._activate(self._d if design is None else design)
+        d = c._d
+        return LQRExportDescription(design=d, M=_frozen(c._M), Bc=_frozen(c._Bc), nc=c._c.size,
+                                    Kw=_frozen(c._Kw) if d.ff_W is not None else None, delayed_command=c._sd,
+                                    ref_target=_frozen(c._ref_target), u_off_target=_frozen(c._u_off_target),
+                                    a_ref=c._a_ref)
+
     def stats(self) -> dict:
         """``failures``, ``fallbacks`` (configurations without a new design), ``redesigns``, ``saturated_samples``."""
         return dict(self._stats)
@@ -359,7 +438,7 @@ def _documented(summary: str, extra: str = "", examples: str = ""):
     >>> r.status
     'ok'
 """)
-class LQRDrive(_LQRController):
+class LQRDrive(LQRController):
 
     name = "lqr-drive"
 
@@ -381,7 +460,7 @@ class LQRDrive(_LQRController):
         point) with a looper-torque offset, to hold its rolling force (``K_q`` path).
     band : tension band, fraction of the set point, in [0, 0.5].
 """)
-class LQRTension(_LQRController):
+class LQRTension(LQRController):
 
     name = "lqr-tension"
 
@@ -418,7 +497,7 @@ _HELD: "weakref.WeakKeyDictionary[LQRDesign, tuple]" = weakref.WeakKeyDictionary
 
 @_documented("""``lqr-combined``: the drive and tension channels in one LQR.
 """)
-class LQRCombined(_LQRController):
+class LQRCombined(LQRController):
 
     name = "lqr-combined"
 

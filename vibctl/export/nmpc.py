@@ -227,12 +227,12 @@ def restart_trims(model, scenario: str, dt: float, conditions: str, ctx) -> list
     """``(flags, trim_x)`` per strip-presence configuration of the pass and the preset's standard
     passes, the pass's initial one first: the estimator's restart points (``MillEKF._restart``
     solves the trim of the schedule it is told; the export solves it ahead, per configuration)."""
-    from vibctl.controllers.lqr import _flag_indices
+    from vibctl.controllers.lqr import flag_indices
     from vibctl.loop.scenarios import get_scenario
     from vibctl.plant.trim import TrimError, trim as solve_trim
     from vibctl.export.tables import STANDARD_PASSES
 
-    fi = _flag_indices(model)
+    fi = flag_indices(model)
     out, seen = [], set()
 
     def add(p):
@@ -731,9 +731,9 @@ def export_nmpc(model, controller: str, out, *, preset: str, scenario: str, dt: 
     h = h.replace("estimator restarted or command not finite (u set to 0) */", "estimator restarted */")
     # tables
     trims = restart_trims(model, scenario, dt, conditions, ctx)
-    from vibctl.controllers.lqr import _flag_indices
+    from vibctl.controllers.lqr import flag_indices
 
-    fi = _flag_indices(model)
+    fi = flag_indices(model)
     tab = [c_array("int", "FLAG_INDEX_", fi), c_array("double", "P_INIT_", ctx.trim.p), c_array("double", "X_INIT_", ctx.trim.x),
            c_array("double", "Z_INIT_", e["z0"]), c_array("double", "P0_", e["P0_lower"]),
            c_array("double", "R_DIAG_", e["r_diag"]), c_array("double", "ZREF_", e["zref"]),

@@ -14,7 +14,7 @@ with unchanged names and signatures:
 
 The control law is defined here:
 
-* :func:`lqr_law` -- one call of :class:`vibctl.controllers.lqr._LQRController`:
+* :func:`lqr_law` -- one call of :class:`vibctl.controllers.lqr.LQRController`:
   ``[v; c+] = M [x - ref; c]``, the tooth-line feedforward of ``d``, saturation with
   anti-windup, the (optionally delayed) applied command and the reference motion.
   The design matrices are *inputs*: one function serves every gain-scheduled

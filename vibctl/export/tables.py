@@ -8,9 +8,10 @@ and of the other standard events of the preset (``steady``, ``bite``, ``tail-out
 ``impact``).  A configuration outside the table keeps the previous gain at run time
 and reports ``fallback`` (the Python controller's behaviour when a redesign fails).
 
-Every matrix here is read out of the Python controller after its own
-``_activate`` (the one-product form ``M`` of the gain law, the anti-windup column
-``Bc``, the feedforward observer), so the C tables are the Python design, bit for bit.
+Every matrix here is read out of the Python controller's own run-time law
+(:meth:`~vibctl.controllers.lqr.LQRController.export_description`: the one-product form ``M``
+of the gain law, the anti-windup column ``Bc``, the feedforward observer), so the C tables are
+the Python design, bit for bit.
 """
 from __future__ import annotations
 
@@ -102,8 +103,7 @@ class LQRTables:
 def _designs_over(ctrl, ctx, P) -> None:
     """Run the controller's own rescheduling over the schedule columns ``P`` (no plant)."""
     for k in range(P.shape[1]):
-        ctrl._x_last = ctx.trim.x
-        ctrl._reschedule(P[:, k])
+        ctrl.reschedule(P[:, k], ctx.trim.x)
 
 
 def lqr_tables(model, ctrl_factory, scenario_name: str, dt: float, conditions: str = "ideal") -> LQRTables:
@@ -115,10 +115,10 @@ def lqr_tables(model, ctrl_factory, scenario_name: str, dt: float, conditions: s
         For LQR options the generated runtime does not carry (``reference="washout"``,
         an internal model).
     """
-    from vibctl.controllers.lqr import _LQRController, _flag_indices, SCHEDULE_DEBOUNCE
+    from vibctl.controllers.lqr import LQRController, flag_indices, SCHEDULE_DEBOUNCE
 
     ctrl = ctrl_factory()
-    if not isinstance(ctrl, _LQRController):
+    if not isinstance(ctrl, LQRController):
         raise ParameterError(f"controller {ctrl.name!r} is not an LQR design")
     if ctrl.reference != "trim":
         raise ParameterError(f"export supports reference='trim' only (got {ctrl.reference!r})")
@@ -137,29 +137,30 @@ def lqr_tables(model, ctrl_factory, scenario_name: str, dt: float, conditions: s
             except ParameterError:
                 continue
             c2 = ctrl_factory()
-            c2._designs = ctrl._designs  # share the design cache: one design per operating point
+            c2.share_designs(ctrl)  # share the design cache: one design per operating point
             octx = ctx if name == scenario_name else run_context(model, other, dt, c2, conditions)
             c2.reset(octx)
             _designs_over(c2, octx, other.schedule(model, other.times(dt)))
-            for cfg, d in c2._by_cfg.items():
+            for cfg, d in c2.designs_by_configuration.items():
                 if cfg not in by_cfg:
                     by_cfg[cfg] = d
                     order.append(cfg)
-    cfg0 = ctrl._cfg
+    cfg0 = ctrl.active_configuration
     if cfg0 not in by_cfg:
-        by_cfg[cfg0] = ctrl._d
+        by_cfg[cfg0] = ctrl.design
         order.append(cfg0)
     order.remove(cfg0)
     order.insert(0, cfg0)
-    by_cfg[cfg0] = ctrl._by_cfg[cfg0]
+    by_cfg[cfg0] = ctrl.designs_by_configuration[cfg0]
     # read the runtime matrices out of the controller
     acts = []
     for cfg in order:
-        ctrl._activate(by_cfg[cfg])
-        d = ctrl._d
+        law = ctrl.export_description(by_cfg[cfg])
+        d = law.design
         n = d.n_active
-        acts.append((cfg, d, ctrl._M.copy(), ctrl._Bc.copy(), ctrl._c.size, getattr(ctrl, "_Kw", None) if d.ff_W is not None else None,
-                     ctrl._sd, ctrl._ref_target.copy(), ctrl._u_off_target.copy(), n))
+        acts.append((cfg, d, law.M.copy(), law.Bc.copy(), law.nc, law.Kw,
+                     law.delayed_command, law.ref_target.copy(), law.u_off_target.copy(), n))
+    a_ref = ctrl.export_description().a_ref
     nx, nu, ns = model.nx, model.nu, len(model.stands)
     m = max(len(a[1].inputs) for a in acts)
     nc = max(max(a[4] for a in acts), 1)
@@ -193,7 +194,7 @@ def lqr_tables(model, ctrl_factory, scenario_name: str, dt: float, conditions: s
                                    ffL=ffL, ffH=ffH, ffW=ffW, Kw=Kwp, has_ff=has_ff, Sd=Sd, delay=float(d.delay),
                                    Sel=Sel, ref_target=ref_t, u_off_target=uo_t, inputs=d.inputs, trim_p=d.trim.p.copy(),
                                    trim_x=d.trim.x.copy()))
-    return LQRTables(sizes=sizes, configs=configs, flag_index=_flag_indices(model).copy(), debounce=SCHEDULE_DEBOUNCE,
-                     a_ref=float(ctrl._a_ref), state_scale=np.asarray(model.state_scale, dtype=float),
+    return LQRTables(sizes=sizes, configs=configs, flag_index=flag_indices(model).copy(), debounce=SCHEDULE_DEBOUNCE,
+                     a_ref=float(a_ref), state_scale=np.asarray(model.state_scale, dtype=float),
                      x0=ctx.trim.x.copy(), p0=ctx.trim.p.copy(), ctx=ctx,
                      comp_delay=bool(getattr(ctx, "comp_delay_steps", 0)))
