@@ -28,7 +28,7 @@ from vibctl.controllers.lqr import (
     step_within_limits,
     tune_for_damping,
 )
-from vibctl.controllers.lqr_design import _tooth_peak
+from vibctl.controllers.lqr_design import tooth_peak
 from vibctl.plant.linearize import linearize, torsional_mode
 from vibctl.analysis.metrics import compute_metrics
 from vibctl.analysis.modal import operating_points, operating_schedule
@@ -158,7 +158,7 @@ def test_drive_damps_f3_at_nominal(preset):
     # lines stay inside the drive's headroom (csp-f2-f4, F3: step -1.24 / +0.28 MN m, tooth lines
     # 0.38 MN m, against a headroom of -5.7 / +2.25 MN m; worst over the envelope 37 % of it)
     assert step_within_limits(d, m)
-    assert np.all(_tooth_peak(d, m) <= np.minimum(-d.lo, d.hi))
+    assert np.all(tooth_peak(d, m) <= np.minimum(-d.lo, d.hi))
 
 
 @pytest.mark.parametrize("preset", ["csp-f3", "csp-f2-f4"])
@@ -339,7 +339,7 @@ def test_tension_channel_adds_damping_within_realistic_inputs():
     # the linear tooth-forcing prediction of the looper torques matches the nonlinear run
     # (F3-F4 looper peak 8.1e4 N m in the run, predicted 8.0e4; 20 % allows for the ripple lines the
     # linear check omits)
-    pred = dict(zip(d.inputs, _tooth_peak(d, m)))
+    pred = dict(zip(d.inputs, tooth_peak(d, m)))
     for name in ("F2-F3.looper_torque", "F3-F4.looper_torque"):
         assert abs(pred[name] - np.max(np.abs(r[name]))) < 0.2 * pred[name]
     # realistic inputs: looper torque trims within 1e5 N m, speed trims within 2 % of the reference
@@ -368,8 +368,8 @@ def test_input_notch_takes_the_off_mode_tooth_line_out_of_the_looper():
         idx = d.state_index
         e = np.zeros((len(idx), 1))
         e[list(idx).index(m.index("F3.omega_L")), 0] = -1.0 / m.mill.stand("F3").J_L
-        from vibctl.controllers.lqr_design import _applied_input_matrix, _zoh
-        _, Ed = _zoh(d.lin.A[np.ix_(idx, idx)], e, DT)
+        from vibctl.controllers.lqr_design import _applied_input_matrix, zoh
+        _, Ed = zoh(d.lin.A[np.ix_(idx, idx)], e, DT)
         Acl, _ = closed_loop_matrix(d)
         Ez = np.zeros(Acl.shape[0])
         Ez[:len(idx)] = Ed[:, 0]

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 
 __all__ = ["write_json", "write_text", "write_timeseries_csv", "write_timeseries_parquet", "write_timeseries",
-           "select_signals", "save_figure", "to_jsonable", "StagedOutput"]
+           "select_signals", "save_figure", "to_jsonable", "StagedOutput", "write_atomic"]
 
 
 def to_jsonable(obj):
@@ -31,7 +31,9 @@ def to_jsonable(obj):
     return obj
 
 
-def _atomic(path: Path, write):
+def write_atomic(path: Path, write):
+    """Write ``path`` atomically: ``write(fh)`` fills a binary temporary file in the same folder,
+    which then replaces ``path`` (created with its parents; mode as an ordinary file)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix="." + path.name, suffix=".part")
@@ -49,7 +51,7 @@ def _atomic(path: Path, write):
 
 
 def write_text(path, text: str) -> None:
-    _atomic(path, lambda fh: fh.write(text.encode()))
+    write_atomic(path, lambda fh: fh.write(text.encode()))
 
 
 def write_json(path, obj) -> None:
@@ -92,7 +94,7 @@ def write_timeseries_csv(path, result, signals=None) -> None:
         fh.write((",".join(["t"] + names) + "\n").encode())
         np.savetxt(fh, data, delimiter=",", fmt="%.9g")
 
-    _atomic(path, w)
+    write_atomic(path, w)
 
 
 def write_timeseries_parquet(path, result, signals=None) -> None:
@@ -109,7 +111,7 @@ def write_timeseries_parquet(path, result, signals=None) -> None:
     meta = {"preset": str(result.preset), "scenario": str(result.scenario.name), "controller": str(result.controller),
             "status": str(result.status), "units": "SI"}
     table = pa.table(cols).replace_schema_metadata({f"vibctl.{k}": v for k, v in meta.items()})
-    _atomic(path, lambda fh: pq.write_table(table, fh))
+    write_atomic(path, lambda fh: pq.write_table(table, fh))
 
 
 def write_timeseries(folder, result, format: str = "csv", signals=None) -> Path:
@@ -126,7 +128,7 @@ def write_timeseries(folder, result, format: str = "csv", signals=None) -> Path:
 def save_figure(fig, path) -> None:
     import matplotlib.pyplot as plt
 
-    _atomic(path, lambda fh: fig.savefig(fh, format=Path(path).suffix[1:] or "png", dpi=110))
+    write_atomic(path, lambda fh: fig.savefig(fh, format=Path(path).suffix[1:] or "png", dpi=110))
     plt.close(fig)
 
 

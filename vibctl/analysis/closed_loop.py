@@ -236,7 +236,7 @@ def closed_loop(model, controller="pi", scenario="steady", at: float | None = No
     """
     import control
 
-    from vibctl.plant.linearize import _select, linearize, signal_label
+    from vibctl.plant.linearize import select_indices, linearize, signal_label
 
     if isinstance(controller, str):
         spec = controller
@@ -249,15 +249,15 @@ def closed_loop(model, controller="pi", scenario="steady", at: float | None = No
     in_names = list(lin.disturbance_names) + list(lin.input_names)
     Bext = np.hstack([lin.Bw, lin.B])
     Dext = np.hstack([lin.Dw, lin.D])
-    io = _select(lin.output_names, outputs, "output")
-    ii = _select(in_names, inputs, "input")
+    io = select_indices(lin.output_names, outputs, "output")
+    ii = select_indices(in_names, inputs, "input")
     labels = dict(inputs=[signal_label(in_names[i]) for i in ii], outputs=[signal_label(lin.output_names[i]) for i in io],
                   name=f"{model.mill.name} {spec} closed loop")
     if base in ("none", "pi"):
         return control.ss(lin.A, Bext[:, ii], lin.C[io], Dext[np.ix_(io, ii)],
                           states=list(lin.state_names), **labels)
     from vibctl.loop.contracts import Context
-    from vibctl.controllers.lqr_design import _zoh, closed_loop_matrix
+    from vibctl.controllers.lqr_design import zoh, closed_loop_matrix
 
     from vibctl.registry import parse_controller_spec
 
@@ -270,7 +270,7 @@ def closed_loop(model, controller="pi", scenario="steady", at: float | None = No
     Acl, znames = closed_loop_matrix(d, wo)
     n, nz_all = d.n_active, Acl.shape[0]
     idx = d.state_index
-    _, Bw_d = _zoh(lin.A[np.ix_(idx, idx)], Bext[np.ix_(idx, ii)], d.dt)
+    _, Bw_d = zoh(lin.A[np.ix_(idx, idx)], Bext[np.ix_(idx, ii)], d.dt)
     Bcl = np.zeros((nz_all, len(ii)))
     Bcl[:n] = Bw_d
     # applied command on the design inputs: -K z (+ K_x r with a washout reference), or the
@@ -297,7 +297,7 @@ def _output_feedback_closed_loop(model, spec, tr, lin, Bext, Dext, io, ii, dt, c
 
     from vibctl.loop.contracts import Context
     from vibctl.controllers.lqg_design import output_feedback_loop
-    from vibctl.controllers.lqr_design import _zoh
+    from vibctl.controllers.lqr_design import zoh
     from vibctl.registry import make_controller
 
     D = 1 if conditions == "field" else 0
@@ -307,7 +307,7 @@ def _output_feedback_closed_loop(model, spec, tr, lin, Bext, Dext, io, ii, dt, c
     loop = output_feedback_loop(model, d, meas_delay_steps=D, comp_delay_steps=D,
                                 feedforward_lead=ctrl.feedforward_lead, tuning=est.tuning)
     N, n, idx = loop.A.shape[0], d.n_active, d.state_index
-    _, Bw_d = _zoh(lin.A[np.ix_(idx, idx)], Bext[np.ix_(idx, ii)], d.dt)
+    _, Bw_d = zoh(lin.A[np.ix_(idx, idx)], Bext[np.ix_(idx, ii)], d.dt)
     B = np.zeros((N, len(ii)))
     B[:n] = Bw_d  # the loop's first states are the design's active plant states
     C = np.zeros((len(io), N))

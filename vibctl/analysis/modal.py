@@ -391,7 +391,7 @@ def tension_channel_report(preset: str = "csp-f2-f4", dt: float = 1e-3) -> str:
                        f"{min_damping_cl(d, stand):.3f} |")
     out.append("")
     # the tension channel's limit: the looper's answer to the tooth lines (linear loop, worst phasing)
-    from vibctl.controllers.lqr_design import TENSION_WEIGHTS, _tooth_peak, design_tension
+    from vibctl.controllers.lqr_design import TENSION_WEIGHTS, tooth_peak, design_tension
     tr0 = trims["nominal"]
     ol0 = torsional_mode(linearize(m, tr0), stand)
     out += ["Tension channel at its limit (nominal point, linear loop): the looper's peak answer to the "
@@ -404,7 +404,7 @@ def tension_channel_report(preset: str = "csp-f2-f4", dt: float = 1e-3) -> str:
                       ("default (input notch at the off-mode tooth line)", {})):
         d = design_tension(m, tr0, dt=dt, **kw)
         lim = np.minimum(-d.lo, d.hi)
-        pk = ", ".join(f"{n} {100 * u / l:.0f} %" for n, u, l in zip(d.inputs, _tooth_peak(d, m), lim))
+        pk = ", ".join(f"{n} {100 * u / l:.0f} %" for n, u, l in zip(d.inputs, tooth_peak(d, m), lim))
         out.append(f"| {label} | {torsional_mode_cl(d, stand).zeta - ol0.zeta:+.4f} | {pk} |")
     out.append("")
     st, to = get_scenario("steady"), get_scenario("tail-out")

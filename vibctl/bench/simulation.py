@@ -60,7 +60,7 @@ from vibctl.loop.contracts import Context, Observation
 from vibctl.plant.model import MillModel, build_model
 from vibctl.plant.presets import load_preset
 from vibctl.loop.scenarios import get_scenario
-from vibctl.loop.simulate import BLOCK, SensorModel, _block_function, Sensors, compiled_step, simulate
+from vibctl.loop.simulate import BLOCK, SensorModel, block_function, Sensors, compiled_step, simulate
 from vibctl.plant.trim import trim
 
 __all__ = ["bench_simulation", "TARGETS", "FixedGainFeedback", "fixed_gain_lqr", "closed_loop_step"]
@@ -213,7 +213,7 @@ def _steady_schedule(model: MillModel, speed_loop: bool) -> np.ndarray:
 
 def _states_of_run(model: MillModel, x0: np.ndarray, p: np.ndarray, N: int) -> np.ndarray:
     """All states of the simulator's open-loop path (the same compiled blocks), (nx, N+1)."""
-    F = _block_function(model, DT, N_SUB)
+    F = block_function(model, DT, N_SUB)
     nb = -(-N // BLOCK)
     X = np.empty((model.nx, nb * BLOCK + 1))
     X[:, 0] = x0
@@ -255,7 +255,7 @@ def _open_loop_breakdown(model: MillModel, duration: float, ol: dict) -> dict:
     t_trim = time.perf_counter() - t0
     X = np.repeat(tr.x[:, None], t.size, axis=1)
     U = np.zeros((model.nu, t.size))
-    ymap = model._cache.setdefault(("ymap", t.size), model.y.map(t.size))
+    ymap = model.cache.setdefault(("ymap", t.size), model.y.map(t.size))
     t0 = time.perf_counter()
     np.asarray(ymap(X, U, P, t))
     t_y = time.perf_counter() - t0
@@ -392,9 +392,9 @@ def _compiled_law_loop(model: MillModel, K, x_ref, P, t, x0):
 
 def _compiled_closed_loop(model: MillModel):
     key = ("bench_cl_step", DT, N_SUB)
-    if key not in model._cache:
-        model._cache[key] = compiled(closed_loop_step(model, DT, N_SUB))
-    return model._cache[key]
+    if key not in model.cache:
+        model.cache[key] = compiled(closed_loop_step(model, DT, N_SUB))
+    return model.cache[key]
 
 
 def _per_call_us(fn, n: int) -> float:

@@ -48,7 +48,7 @@ import scipy.signal
 
 from vibctl.plant.params import ParameterError
 from vibctl.plant.linearize import Mode
-from vibctl.controllers.lqr_design import LQRDesign, _active_states, _zoh
+from vibctl.controllers.lqr_design import LQRDesign, active_states, zoh
 
 __all__ = ["KalmanDesign", "kalman_design", "OutputFeedbackLoop", "output_feedback_loop",
            "output_feedback_modes", "input_noise_rms", "load_disturbance_gain", "OutputFeedbackTuning",
@@ -104,22 +104,23 @@ def kalman_design(model, tr, dt: float = 1e-3, tuning=None, sensors=None, y_name
     >>> bool(np.all(np.abs(np.linalg.eigvals(kd.Phi - kd.Phi @ kd.L @ kd.H)) < 1))
     True
     """
-    from vibctl.estimation.ekf import EKFTuning, _disturbance_matrix, measurement_noise, process_noise
+    from vibctl.estimation.ekf import EKFTuning, measurement_noise, process_noise
+    from vibctl.estimation.ekf_numerics import disturbance_matrix
     from vibctl.plant.linearize import linearize
     from vibctl.loop.sensors import measurement_names
 
     tuning = tuning or EKFTuning()
     y_names = tuple(measurement_names(model) if y_names is None else y_names)
     lin = linearize(model, tr)
-    idx = _active_states(model, tr.p) if states is None else np.asarray(states, dtype=int)
+    idx = active_states(model, tr.p) if states is None else np.asarray(states, dtype=int)
     nx, ns = len(idx), len(model.stands)
     pos = {int(i): k for k, i in enumerate(idx)}
     y_names = tuple(y for y in y_names if model.index(y) in pos)
     Ac = np.zeros((nx + ns, nx + ns))
     Ac[:nx, :nx] = lin.A[np.ix_(idx, idx)]
-    Ac[:nx, nx:] = _disturbance_matrix(model)[idx]
+    Ac[:nx, nx:] = disturbance_matrix(model)[idx]
     Bc = np.vstack([lin.B[idx], np.zeros((ns, model.nu))])
-    Phi, Gamma = _zoh(Ac, Bc, dt)
+    Phi, Gamma = zoh(Ac, Bc, dt)
     H = np.zeros((len(y_names), nx + ns))
     for i, n in enumerate(y_names):
         H[i, pos[model.index(n)]] = 1.0
@@ -209,7 +210,7 @@ def output_feedback_loop(model, d: LQRDesign, kalman: KalmanDesign | None = None
     n = d.n_active
     nzc = d.Ad.shape[0] - n
     lin = d.lin if plant is None else plant
-    Ap, Bp = _zoh(lin.A[np.ix_(idx, idx)], lin.B[np.ix_(idx, d.input_index)], d.dt)
+    Ap, Bp = zoh(lin.A[np.ix_(idx, idx)], lin.B[np.ix_(idx, d.input_index)], d.dt)
     Hx = kd.H[:, :nx]
     nw = 0 if d.ff_W is None else d.ff_W.shape[0]
     # state layout
@@ -438,7 +439,7 @@ def load_disturbance_gain(loop: OutputFeedbackLoop, model, freqs_hz, stand: str 
     nx = len(idx)
     e = np.zeros((nx, 1))
     e[list(idx).index(model.index(f"{stand}.omega_L")), 0] = -1.0 / model.mill.stand(stand).J_L
-    Ap, Ed = _zoh(lin.A[np.ix_(idx, idx)], e, d.dt)
+    Ap, Ed = zoh(lin.A[np.ix_(idx, idx)], e, d.dt)
     c = lin.C[lin.output_names.index(f"{stand}.shaft_torque")][idx]
     if open_loop:
         A, b, cc = Ap, Ed[:, 0], c

@@ -74,10 +74,10 @@ def flag_indices(model) -> np.ndarray:
     """Schedule rows of the strip-presence flags (``load``, ``present``, ``entry_tension``,
     ``exit_tension`` entries): the gain-scheduling key's rows (cached on ``model``)."""
     key = ("lqr_flag_indices",)
-    if key not in model._cache:
-        model._cache[key] = np.array([i for i, nm in enumerate(model.schedule_names)
+    if key not in model.cache:
+        model.cache[key] = np.array([i for i, nm in enumerate(model.schedule_names)
                                       if nm.split(".")[-1] in _FLAG_SCHEDULE], dtype=int)
-    return model._cache[key]
+    return model.cache[key]
 
 
 @dataclasses.dataclass(frozen=True)

@@ -81,6 +81,9 @@ __all__ = [
     "TENSION_NOTCH",
     "off_mode_tooth_lines_hz",
     "COMBINED_WEIGHTS",
+    "active_states",
+    "zoh",
+    "tooth_peak",
 ]
 
 
@@ -248,7 +251,7 @@ class LQRWeights:
                                    internal_model=q * self.internal_model)
 
 
-def _active_states(model, p) -> np.ndarray:
+def active_states(model, p) -> np.ndarray:
     """Indices of the states that take part in the dynamics under schedule ``p``.
 
     The states of a gap without strip (tension relaxing to zero, parked looper)
@@ -261,7 +264,8 @@ def _active_states(model, p) -> np.ndarray:
     return np.array([i for i in range(model.nx) if i not in drop], dtype=int)
 
 
-def _zoh(A, B, dt):
+def zoh(A, B, dt):
+    """Zero-order-hold discretization over ``dt`` (s) of ``x' = A x + B u``: ``(Ad, Bd)`` (matrix exponential)."""
     n, m = B.shape
     M = np.zeros((n + m, n + m))
     M[:n, :n] = A
@@ -524,8 +528,8 @@ def design_lqr(model, tr: Trim, inputs, dt: float = 1e-3, weights: LQRWeights | 
             raise ParameterError(f"unknown input {nm!r}; valid: {', '.join(model.input_names)}")
     iu = np.array([model.input_index(nm) for nm in inputs], dtype=int)
     lin = linearize(model, tr)
-    idx = _active_states(model, tr.p)
-    Ad, Bd = _zoh(lin.A[np.ix_(idx, idx)], lin.B[np.ix_(idx, iu)], dt)
+    idx = active_states(model, tr.p)
+    Ad, Bd = zoh(lin.A[np.ix_(idx, idx)], lin.B[np.ix_(idx, iu)], dt)
     n, m = Bd.shape
     weighted = _loaded_stands(model, tr.p) if weighted_stands is None else list(weighted_stands)
     shaft, other = _performance_rows(model, lin, idx, weights, stand, weighted)
@@ -588,7 +592,7 @@ def design_lqr(model, tr: Trim, inputs, dt: float = 1e-3, weights: LQRWeights | 
     if nnb:  # nb+ = Wb nb + Gb (applied input in Bryson units); cost on the band-passed input
         for k, f_hz in enumerate(notch):
             w = 2 * math.pi * f_hz
-            Ab, Bb = _zoh(np.array([[0.0, 1.0], [-w * w, -2 * input_notch_zeta * w]]), np.array([[0.0], [1.0]]), dt)
+            Ab, Bb = zoh(np.array([[0.0, 1.0], [-w * w, -2 * input_notch_zeta * w]]), np.array([[0.0], [1.0]]), dt)
             cb = np.array([0.0, 2 * input_notch_zeta * w])
             for j in range(m):
                 sl = slice(snb.start + 2 * (k * m + j), snb.start + 2 * (k * m + j) + 2)
@@ -669,7 +673,7 @@ def _with_feedforward(model, d: LQRDesign, bandwidth_hz: float = 5.0, mode: str 
             continue
         e = np.zeros(model.nx)
         e[model.index(f"{s}.omega_L")] = -1.0 / model.mill.stand(s).J_L
-        _, Ed = _zoh(A, e[idx][:, None], d.dt)
+        _, Ed = zoh(A, e[idx][:, None], d.dt)
         Ws.append(scipy.linalg.block_diag(_resonator(ls, d.dt), np.eye(1)))
         h = np.zeros(2 * ls.size + 1)
         h[0::2] = 1.0  # first component of every oscillator, and the bias
@@ -863,7 +867,7 @@ def closed_loop_matrix(d: LQRDesign, washout_s: float | None = None, plant: Line
     Az = d.Ad
     if plant is not None:
         idx = d.state_index
-        Ad, Bd = _zoh(plant.A[np.ix_(idx, idx)], plant.B[np.ix_(idx, d.input_index)], d.dt)
+        Ad, Bd = zoh(plant.A[np.ix_(idx, idx)], plant.B[np.ix_(idx, d.input_index)], d.dt)
         Az = d.Ad.copy()
         Bz = d.Bd.copy()
         Az[:n, :n] = Ad
@@ -930,8 +934,8 @@ def closed_loop_modes(controller_or_gain, model, tr: Trim, dt: float = 1e-3, ban
         if K.shape != (model.nu, model.nx):
             raise ParameterError(f"gain shape {K.shape} must be (nu, nx) = ({model.nu}, {model.nx})")
         lin = linearize(model, tr)
-        idx = _active_states(model, tr.p)
-        Ad, Bd = _zoh(lin.A[np.ix_(idx, idx)], lin.B[idx], dt)
+        idx = active_states(model, tr.p)
+        Ad, Bd = zoh(lin.A[np.ix_(idx, idx)], lin.B[idx], dt)
         names = tuple(model.state_names[i] for i in idx)
         return _discrete_modes(Ad - Bd @ K[:, idx], dt, names, model.stands, band)
     plant = None
@@ -1065,7 +1069,7 @@ def _step_extremes(d: LQRDesign, model, step_Nm: float, t_end: float = 1.0, wash
     idx = d.state_index
     e = np.zeros((len(idx), 1))
     e[list(idx).index(model.index(f"{d.stand}.omega_L")), 0] = -step_Nm / model.mill.stand(d.stand).J_L
-    _, Ed = _zoh(d.lin.A[np.ix_(idx, idx)], e, d.dt)
+    _, Ed = zoh(d.lin.A[np.ix_(idx, idx)], e, d.dt)
     Acl, _ = closed_loop_matrix(d, washout_s)
     C = _applied_input_matrix(d, washout_s)
     z = np.zeros(Acl.shape[0])
@@ -1093,7 +1097,7 @@ def step_within_limits(d: LQRDesign, model, step_fraction: float = 0.1) -> bool:
     return bool(np.all(umin >= d.lo) and np.all(umax <= d.hi))
 
 
-def _tooth_peak(d: LQRDesign, model) -> np.ndarray:
+def tooth_peak(d: LQRDesign, model) -> np.ndarray:
     """Steady peak |u| (SI, worst-case phasing) of the linear loop under the tooth-force lines.
 
     Each stand with ``kappa > 0`` carries the load-torque lines ``kappa / 2 * P R mu``
@@ -1113,7 +1117,7 @@ def _tooth_peak(d: LQRDesign, model) -> np.ndarray:
         amp = 0.5 * sp.kappa * abs(d.trim.output(f"{s}.rolling_force") * sp.R * d.trim.output(f"{s}.friction"))
         e = np.zeros((len(idx), 1))
         e[list(idx).index(model.index(f"{s}.omega_L")), 0] = -1.0 / sp.J_L
-        _, Ed = _zoh(A, e, d.dt)
+        _, Ed = zoh(A, e, d.dt)
         Ez = np.zeros(nz)
         Ez[:len(idx)] = Ed[:, 0]
         for w in lines:
@@ -1185,7 +1189,7 @@ def tune_for_damping(model, tr: Trim, zeta_target: float = 0.5, design=design_dr
             pk = np.maximum(pk, np.maximum(-umin, umax))
             ok = ok and bool(np.all(umin >= d.lo) and np.all(umax <= d.hi))
         if limit_check in ("tooth", "both"):
-            tp = _tooth_peak(d, model)
+            tp = tooth_peak(d, model)
             pk = np.maximum(pk, tp)
             ok = ok and bool(np.all(tp <= np.minimum(-d.lo, d.hi)))
         return d, md, pk, ok

@@ -133,7 +133,6 @@ from filterpy.kalman import ExtendedKalmanFilter
 from vibctl.native.build import compiled
 from vibctl.loop.contracts import Context
 from vibctl.estimation.ekf_numerics import SampleLayout, augmented_rhs, augmented_step_function, ekf_sample, lower_index
-from vibctl.estimation.ekf_numerics import disturbance_matrix as _disturbance_matrix
 from vibctl.plant.model import MillModel, stand_tensions
 from vibctl.plant.params import ParameterError
 from vibctl.loop.sensors import SensorModel
@@ -240,9 +239,9 @@ def augmented_step(model: MillModel, dt: float, n_sub: int = 1) -> ca.Function:
     Compiled from :func:`augmented_step_function`.
     """
     key = ("ekf_step", float(dt), int(n_sub))
-    if key not in model._cache:
-        model._cache[key] = compiled(augmented_step_function(model, dt, n_sub))
-    return model._cache[key]
+    if key not in model.cache:
+        model.cache[key] = compiled(augmented_step_function(model, dt, n_sub))
+    return model.cache[key]
 
 
 def nominal_torques(model: MillModel) -> dict[str, float]:
@@ -889,7 +888,7 @@ class MillEKF:
                # the set-up feedforward reads the state only in models without a setup_feedforward output
                tuple(self._trim.x) if auto and f"{model.stands[0]}.setup_feedforward" not in model.output_names
                else None)
-        cache = model._cache
+        cache = model.cache
         if key not in cache:
             automation = None
             if auto:

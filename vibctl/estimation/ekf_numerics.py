@@ -66,15 +66,15 @@ def augmented_rhs(model: MillModel) -> ca.Function:
     -1.0
     """
     key = ("ekf_f_aug",)
-    if key not in model._cache:
+    if key not in model.cache:
         x = ca.SX.sym("x", model.nx)
         d = ca.SX.sym("d", len(model.stands))
         u = ca.SX.sym("u", model.nu)
         p = ca.SX.sym("p", model.np_)
         t = ca.SX.sym("t")
         xdot = model.f(x, u, p, t) + ca.mtimes(ca.DM(disturbance_matrix(model)), d)
-        model._cache[key] = ca.Function("f_aug", [x, d, u, p, t], [xdot], ["x", "d", "u", "p", "t"], ["xdot"])
-    return model._cache[key]
+        model.cache[key] = ca.Function("f_aug", [x, d, u, p, t], [xdot], ["x", "d", "u", "p", "t"], ["xdot"])
+    return model.cache[key]
 
 
 def augmented_step_function(model: MillModel, dt: float, n_sub: int = 1) -> ca.Function:
@@ -93,7 +93,7 @@ def augmented_step_function(model: MillModel, dt: float, n_sub: int = 1) -> ca.F
     if not (isinstance(n_sub, int) and 1 <= n_sub <= 20):
         raise ParameterError(f"n_sub={n_sub!r} out of range; valid integer [1, 20]")
     key = ("ekf_step_sx", float(dt), int(n_sub))
-    if key not in model._cache:
+    if key not in model.cache:
         ns = len(model.stands)
         nz = model.nx + ns
         f_aug = augmented_rhs(model)
@@ -137,8 +137,8 @@ def augmented_step_function(model: MillModel, dt: float, n_sub: int = 1) -> ca.F
             xk[i] = ca.fmax(xk[i], 0)
         z_next = ca.vertcat(xk, d)
         F = ca.densify(ca.vertcat(X, ca.horzcat(ca.SX(ns, nx), ca.SX.eye(ns))))
-        model._cache[key] = ca.Function("ekf_step", [z, u, p, t], [z_next, F], ["z", "u", "p", "t"], ["z_next", "F"])
-    return model._cache[key]
+        model.cache[key] = ca.Function("ekf_step", [z, u, p, t], [z_next, F], ["z", "u", "p", "t"], ["z_next", "F"])
+    return model.cache[key]
 
 
 # --------------------------------------------------------------------------- helpers

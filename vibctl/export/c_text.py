@@ -17,7 +17,7 @@ import numpy as np
 from vibctl.estimation.ekf import GATE_MS_RATE
 from vibctl.plant.params import ParameterError
 
-__all__ = ["c_identifier", "generated_numerics", "c_array", "header_text", "source_text", "ekf_fields", "state_fields"]
+__all__ = ["c_identifier", "c_literal", "generated_numerics", "c_array", "header_text", "source_text", "ekf_fields", "state_fields"]
 
 
 def c_identifier(name: str) -> str:
@@ -78,12 +78,16 @@ def generated_numerics(cname: str, functions) -> tuple[str, dict]:
     return src, sizes
 
 
-def _lit(v: float) -> str:
+def c_literal(v: float) -> str:
+    """``v`` as a C double literal that reads back to the same double (ParameterError if not finite)."""
     v = float(v)
     if not math.isfinite(v):
         raise ParameterError(f"design table entry {v!r} is not finite; cannot export")
     r = repr(v)
     return r if ("e" in r or "." in r) else r + ".0"
+
+
+_lit = c_literal  # the short name of the table code below
 
 
 def c_array(ctype: str, name: str, values, per_line: int = 6) -> str:

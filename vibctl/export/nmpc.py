@@ -693,8 +693,8 @@ def export_nmpc(model, controller: str, out, *, preset: str, scenario: str, dt: 
     from vibctl.registry import make_controller
     from vibctl.loop.scenarios import get_scenario
     from vibctl.loop.simulate import measurement_names
-    from vibctl.export.c_text import INIT_EKF, SOURCE_HEAD, STEP_EKF, _lit, c_array, c_identifier, ekf_fields, generated_numerics
-    from vibctl.export.c_text import header_text
+    from vibctl.export.c_text import INIT_EKF, SOURCE_HEAD, STEP_EKF, c_array, c_identifier, ekf_fields, generated_numerics
+    from vibctl.export.c_text import c_literal as _lit, header_text
     from vibctl.export.readme import nmpc_readme_text, state_bytes_lp64
     from vibctl.export.tables import run_context
     from vibctl.export.writer import ekf_part, write_export

@@ -80,9 +80,9 @@ def load_feedforward(model, P: np.ndarray, x_ref: np.ndarray, automation_on: boo
         rows = [model.output_index(f"{s}.torque_ref") for s in model.stands]
     n = P2.shape[1]
     key = ("ff_map", n)
-    if key not in model._cache:
-        model._cache[key] = model.y.map(n)
-    Y = np.asarray(model._cache[key](np.repeat(x[:, None], n, axis=1), np.zeros((model.nu, n)), P2, np.zeros(n)))
+    if key not in model.cache:
+        model.cache[key] = model.y.map(n)
+    Y = np.asarray(model.cache[key](np.repeat(x[:, None], n, axis=1), np.zeros((model.nu, n)), P2, np.zeros(n)))
     out = Y[rows]
     return out[:, 0] if one else out
 

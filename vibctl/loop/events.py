@@ -60,12 +60,12 @@ TENSION_LOST_SAMPLES = 3
 def setup_forces(model) -> np.ndarray:
     """Set-up rolling force per stand (N): the design model's steady force with every stand loaded (cached)."""
     key = ("setup_forces",)
-    if key not in model._cache:
+    if key not in model.cache:
         from vibctl.plant.trim import trim
 
         tr = trim(model)
-        model._cache[key] = np.array([tr.output(f"{s}.rolling_force") for s in model.stands])
-    return model._cache[key]
+        model.cache[key] = np.array([tr.output(f"{s}.rolling_force") for s in model.stands])
+    return model.cache[key]
 
 
 def _transit(model, stand, default):

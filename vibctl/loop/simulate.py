@@ -34,7 +34,7 @@ from vibctl.plant.model import MillModel, build_model
 from vibctl.plant.params import ParameterError, apply_overrides
 from vibctl.loop.scenarios import Scenario
 from vibctl.loop.sensors import SensorModel, Sensors, measurement_names, sensor_model
-from vibctl.loop.stepping import BLOCK, _block_function, _run_blocks, compiled_step, evaluate_outputs  # noqa: F401 (re-exported)
+from vibctl.loop.stepping import BLOCK, block_function, run_blocks, compiled_step, evaluate_outputs  # noqa: F401 (re-exported)
 from vibctl.plant.trim import Trim, trim
 
 __all__ = ["SensorModel", "Sensors", "Estimator", "SimResult", "simulate", "check_run_args", "measurement_names",
@@ -208,9 +208,9 @@ def plant_model(model: MillModel, plant_overrides=None) -> MillModel:
     if not isinstance(plant_overrides, dict):
         raise ParameterError(f"plant_overrides={plant_overrides!r} must be a dict NAME -> value")
     key = ("plant", tuple(sorted((k, str(v)) for k, v in plant_overrides.items())))
-    if key not in model._cache:
-        model._cache[key] = build_model(apply_overrides(model.mill, plant_overrides))
-    return model._cache[key]
+    if key not in model.cache:
+        model.cache[key] = build_model(apply_overrides(model.mill, plant_overrides))
+    return model.cache[key]
 
 
 def _number(name: str, v, unit: str = "") -> float:
@@ -397,7 +397,7 @@ def simulate(model: MillModel, scenario: Scenario, controller, estimator=None, *
     xhat_log = None
     nan_x = np.full(model.nx, np.nan)
     if _zero_input(controller) and estimator is None and not field_ and not inj.actuator:
-        _run_blocks(plant, dt, n_sub, x, P, t, X)
+        run_blocks(plant, dt, n_sub, x, P, t, X)
     else:
         if estimator is not None:
             estimator.reset(ctx, meas.names)

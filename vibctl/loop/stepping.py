@@ -11,7 +11,7 @@ import numpy as np
 from vibctl.native.build import BufferedCall, compiled
 from vibctl.plant.model import MillModel
 
-__all__ = ["BLOCK", "compiled_step", "evaluate_outputs"]
+__all__ = ["BLOCK", "compiled_step", "evaluate_outputs", "block_function", "run_blocks"]
 
 BLOCK = 200  # samples per compiled block of the open-loop path
 
@@ -19,23 +19,24 @@ BLOCK = 200  # samples per compiled block of the open-loop path
 def compiled_step(model: MillModel, dt: float, n_sub: int):
     """The model's sample step compiled to native code (cached per model)."""
     key = ("step_c", float(dt), int(n_sub))
-    if key not in model._cache:
-        model._cache[key] = compiled(model.step_function(dt, n_sub))
-    return model._cache[key]
+    if key not in model.cache:
+        model.cache[key] = compiled(model.step_function(dt, n_sub))
+    return model.cache[key]
 
 
-def _block_function(model: MillModel, dt: float, n_sub: int):
+def block_function(model: MillModel, dt: float, n_sub: int):
+    """``BLOCK`` sample steps in one compiled call (``mapaccum`` of the step, cached per model)."""
     key = ("block_c", float(dt), int(n_sub))
-    if key not in model._cache:
-        model._cache[key] = compiled(model.step_function(dt, n_sub).mapaccum("sim_block", BLOCK))
-    return model._cache[key]
+    if key not in model.cache:
+        model.cache[key] = compiled(model.step_function(dt, n_sub).mapaccum("sim_block", BLOCK))
+    return model.cache[key]
 
 
 def _output_block(model: MillModel):
     key = ("ymap_c", BLOCK)
-    if key not in model._cache:
-        model._cache[key] = BufferedCall(compiled(model.y.map(BLOCK)))
-    return model._cache[key]
+    if key not in model.cache:
+        model.cache[key] = BufferedCall(compiled(model.y.map(BLOCK)))
+    return model.cache[key]
 
 
 def _pad(M: np.ndarray, n: int) -> np.ndarray:
@@ -43,12 +44,12 @@ def _pad(M: np.ndarray, n: int) -> np.ndarray:
     return M if M.shape[1] == n else np.concatenate([M, np.repeat(M[:, -1:], n - M.shape[1], axis=1)], axis=1)
 
 
-def _run_blocks(model: MillModel, dt: float, n_sub: int, x0, P, t, X) -> None:
+def run_blocks(model: MillModel, dt: float, n_sub: int, x0, P, t, X) -> None:
     """Zero-input run: compiled blocks of ``BLOCK`` samples on bound buffers, into ``X``."""
     N = t.size - 1
-    call = model._cache.get(("block_buf", dt, n_sub))
+    call = model.cache.get(("block_buf", dt, n_sub))
     if call is None:
-        call = model._cache[("block_buf", dt, n_sub)] = BufferedCall(_block_function(model, dt, n_sub))
+        call = model.cache[("block_buf", dt, n_sub)] = BufferedCall(block_function(model, dt, n_sub))
     nb = -(-N // BLOCK)
     Ppad = _pad(P[:, :N], nb * BLOCK)
     tpad = t[0] + dt * np.arange(nb * BLOCK)

@@ -22,7 +22,7 @@ from vibctl.plant.params import ParameterError
 from vibctl.plant.trim import Trim
 
 __all__ = ["Linearization", "Mode", "linearize", "modes", "torsional_mode", "discretize", "to_statespace",
-           "signal_label", "disturbance_names", "signal_name"]
+           "signal_label", "disturbance_names", "signal_name", "select_indices"]
 
 
 @dataclass(frozen=True)
@@ -165,7 +165,9 @@ def discretize(lin: Linearization, dt: float) -> tuple[np.ndarray, np.ndarray]:
     return E[:n, :n], E[:n, n:]
 
 
-def _select(names, wanted, what):
+def select_indices(names, wanted, what):
+    """Indices into ``names`` of the signals ``wanted`` (a name, names with ``.`` or ``:``, or
+    ``None`` for all); ParameterError naming the ``what`` for an unknown one."""
     if wanted is None:
         return list(range(len(names)))
     if isinstance(wanted, str):
@@ -219,8 +221,8 @@ def to_statespace(lin: Linearization, dt: float | None = None, outputs=None, inp
                                                    for i in ([inputs] if isinstance(inputs, str) else inputs))):
         B, D = np.hstack([B, lin.Bw]), np.hstack([D, lin.Dw])
         in_names += list(lin.disturbance_names)
-    io = _select(lin.output_names, outputs, "output")
-    ii = _select(in_names, inputs, "input")
+    io = select_indices(lin.output_names, outputs, "output")
+    ii = select_indices(in_names, inputs, "input")
     names = dict(states=list(lin.state_names), inputs=[signal_label(in_names[i]) for i in ii],
                  outputs=[signal_label(lin.output_names[i]) for i in io],
                  name=name or "plant")

@@ -102,6 +102,12 @@ class MillModel:
     _cache: dict = field(default_factory=dict, compare=False, repr=False)
 
     @property
+    def cache(self) -> dict:
+        """The model's cache of what is derived from it (compiled functions, index arrays, ...),
+        shared by the modules that build them; keys are tuples whose first entry names the kind."""
+        return self._cache
+
+    @property
     def nx(self) -> int:
         return len(self.state_names)
 

@@ -25,6 +25,7 @@ __all__ = [
     "GapParams",
     "MillParams",
     "PARAMETER_SPEC",
+    "LOOPER_PARAMS",
     "apply_overrides",
     "parse_overrides",
     "read_document",
@@ -259,7 +260,8 @@ class StandParams:
         return self.sigma_F0 if self.sigma_F0 is not None else self.T_F0 / (self.B * self.h)
 
 
-_LOOPER_PARAMS = "R1 R2 a H_p theta_ref J_lp D_lp m_rG K_p_theta K_i_theta T_lp_max rho_strip".split()
+#: the parameters of :class:`LooperParams` (field names), each checked on construction
+LOOPER_PARAMS = "R1 R2 a H_p theta_ref J_lp D_lp m_rG K_p_theta K_i_theta T_lp_max rho_strip".split()
 
 
 @dataclass(frozen=True)
@@ -286,7 +288,7 @@ class LooperParams:
     rho_strip: float = 7600.0
 
     def __post_init__(self):
-        for n in _LOOPER_PARAMS:
+        for n in LOOPER_PARAMS:
             _check("looper.", n, getattr(self, n))
 
 
@@ -455,7 +457,7 @@ def apply_overrides(mill: MillParams, overrides: Mapping[str, object]) -> MillPa
     mill_kw: dict[str, object] = {}
     stand_names = set(StandParams.__dataclass_fields__) - {"name"}
     gap_names = {"L", "E_s", "sigma_ref"}
-    looper_names = set(_LOOPER_PARAMS)
+    looper_names = set(LOOPER_PARAMS)
 
     def set_stand(sname, key, raw):
         kw = {key: _coerce(f"{sname}.{key}", raw)}

@@ -15,7 +15,7 @@ from pathlib import Path
 
 from vibctl.io import write_text
 
-__all__ = ["write_report"]
+__all__ = ["write_report", "png_base64"]
 
 # (metrics key, column title, format, factor from SI)
 TABLE_KEYS = (
@@ -30,7 +30,8 @@ TABLE_KEYS = (
 STRIP_SHARE = 0.95  # a stand / gap is shown in a window if it carries strip for (nearly) all of it
 
 
-def _png(fig) -> str:
+def png_base64(fig) -> str:
+    """A matplotlib figure as base64 PNG text (for an inline HTML image); the figure is closed."""
     import matplotlib.pyplot as plt
 
     buf = io.BytesIO()
@@ -178,7 +179,7 @@ class _Figures:
 
     def __call__(self, fig, caption: str) -> str:
         self.n += 1
-        return (f'<figure><img src="data:image/png;base64,{_png(fig)}" alt="{html.escape(caption)}"/>'
+        return (f'<figure><img src="data:image/png;base64,{png_base64(fig)}" alt="{html.escape(caption)}"/>'
                 f"<figcaption>Figure {self.n}. {html.escape(caption)}</figcaption></figure>")
 
 

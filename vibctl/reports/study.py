@@ -14,7 +14,7 @@ import html
 import numpy as np
 
 from vibctl.io import write_text
-from vibctl.reports.comparison import _png
+from vibctl.reports.comparison import png_base64
 
 __all__ = ["write_study_report", "plot_ratio", "plot_ratio_by", "plot_pass_fail"]
 
@@ -199,14 +199,14 @@ def write_study_report(path, res) -> None:
     if baseline and labels and any(c != baseline for c in s.get("controllers", [])) and df["ratio"].notna().any():
         parts.append("<h2>Ratio to the baseline per " + " and ".join(labels) + "</h2>")
         for lab in labels:
-            parts.append(f"<img src='data:image/png;base64,{_png(plot_ratio_by(df, lab, baseline, pr))}'>")
+            parts.append(f"<img src='data:image/png;base64,{png_base64(plot_ratio_by(df, lab, baseline, pr))}'>")
     others = [c for c in s.get("controllers", []) if c != baseline]
     if baseline and params and others and df["ratio"].notna().any():
         parts.append("<h2>Ratio to the baseline against each varied parameter</h2>")
         for p in params:
-            parts.append(f"<img src='data:image/png;base64,{_png(plot_ratio(df, p, baseline, pr))}'>")
+            parts.append(f"<img src='data:image/png;base64,{png_base64(plot_ratio(df, p, baseline, pr))}'>")
         parts.append("<h2>Pass/fail maps</h2>")
-        parts.append(f"<img src='data:image/png;base64,{_png(plot_pass_fail(df, params, baseline, pr))}'>")
+        parts.append(f"<img src='data:image/png;base64,{png_base64(plot_pass_fail(df, params, baseline, pr))}'>")
     parts.append("<h2>Worst cases</h2><p>Errors and non-ok status first, then by ratio; each with the command "
                  "that reproduces it.</p>")
     worst = res.worst(N_WORST)

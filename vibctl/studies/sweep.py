@@ -259,11 +259,11 @@ def case_command(case: Case, out: str | None = None) -> str:
 
 def _owners(mill, name: str) -> list[tuple[str, float | None]]:
     """The fully qualified parameters ``name`` addresses in ``mill`` and their values."""
-    from vibctl.plant.params import _LOOPER_PARAMS
+    from vibctl.plant.params import LOOPER_PARAMS
 
     stand_keys = set(f.name for f in dataclasses.fields(mill.stands[0])) - {"name"}
     gap_keys = {"L", "E_s", "sigma_ref"}
-    loop_keys = set(_LOOPER_PARAMS)
+    loop_keys = set(LOOPER_PARAMS)
 
     def gap_value(g, key):
         if key in gap_keys:
@@ -812,7 +812,7 @@ def run_study(spec: StudySpec | list, out=None, *, workers: int | None = None, s
 def _write_outputs(res: StudyResult, report: bool) -> None:
     import io as _io
 
-    from vibctl.io import _atomic, write_json
+    from vibctl.io import write_atomic, write_json
 
     out = res.out
     df = res.table
@@ -822,8 +822,8 @@ def _write_outputs(res: StudyResult, report: bool) -> None:
         df.to_parquet(buf, index=False)
         fh.write(buf.getvalue())
 
-    _atomic(out / "results.parquet", parquet)
-    _atomic(out / "results.csv", lambda fh: fh.write(df.to_csv(index=False).encode()))
+    write_atomic(out / "results.parquet", parquet)
+    write_atomic(out / "results.csv", lambda fh: fh.write(df.to_csv(index=False).encode()))
     write_json(out / "summary.json", res.summary)
     if report:
         from vibctl.reports.study import write_study_report
