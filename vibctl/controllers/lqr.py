@@ -369,8 +369,26 @@ class LQRController:
         self._reschedule(p)
 
     def export_description(self, design: LQRDesign | None = None) -> LQRExportDescription:
-        """The run-time law of ``design`` (default: the design in use) as this controller would run
-        it, after :meth:`reset`; the controller itself is left as it is."""
+        """The run-time law of a design as this controller would run it (after :meth:`reset`).
+
+        Parameters
+        ----------
+        design : one of the designs of :attr:`designs_by_configuration` (or of a controller that
+            shares this one's designs, :meth:`share_designs`); default: the design in use.
+
+        Returns
+        -------
+        LQRExportDescription
+            Its one-product gain law, anti-windup column, feedforward gain and reference targets;
+            the controller itself is left as it is.
+
+        Raises
+        ------
+        RuntimeError
+            Before :meth:`reset`.
+        """
+        if "_d" not in self.__dict__:
+            raise RuntimeError(f"{self.name}: call reset(ctx) first")
         c = copy.copy(self)
         c._activate(self._d if design is None else design)
         d = c._d

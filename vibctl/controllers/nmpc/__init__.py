@@ -53,7 +53,8 @@ The package, one concept a module:
 * :mod:`.rti`: the real-time iteration's runtime (:class:`RTISolver`);
 * :mod:`.qp`: the QP back-ends (active-set Riccati fast path, HPIPM, CasADi plugins);
 * :mod:`.observer`: the tooth-line observer (:class:`LineObserver`);
-* :mod:`.controllers`: the controllers (:class:`NMPCDrive`, :class:`NMPCTension`).
+* :mod:`.controllers`: the controllers (:class:`NMPCDrive`, :class:`NMPCTension`);
+* :mod:`.description`: what the C export generates from a design (:class:`NMPCExportDescription`).
 
 Robustness: if the QP fails (solver status, a non-finite value), the parameters
 are not finite or, with ``time_budget`` set, the step is late, the controller
@@ -74,6 +75,7 @@ from __future__ import annotations
 
 from vibctl.native.calls import HpipmQP, NativeFunction
 from vibctl.controllers.nmpc.controllers import SOLVERS, NMPCDrive, NMPCTension
+from vibctl.controllers.nmpc.description import NMPCExportDescription
 from vibctl.controllers.nmpc.observer import LineObserver
 from vibctl.controllers.nmpc.ocp import OCPSolution, ShootingOCP
 from vibctl.controllers.nmpc.prediction import (DRIVE_WEIGHTS, TENSION_WEIGHTS, PredictionModel, drive_prediction_model,
@@ -99,4 +101,5 @@ __all__ = [
     "SOLVERS",
     "QP_SOLVERS",
     "available_qp_solvers",
+    "NMPCExportDescription",
 ]

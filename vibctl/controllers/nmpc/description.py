@@ -10,8 +10,16 @@ observer and the per-sample constants of its run-time logic.  Handed out by
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:  # annotations only
+    import casadi as ca
+
+    from vibctl.controllers.nmpc.observer import LineObserver
+    from vibctl.controllers.nmpc.ocp import ShootingOCP
+    from vibctl.controllers.nmpc.prediction import PredictionModel
 
 __all__ = ["NMPCExportDescription"]
 
@@ -69,12 +77,12 @@ class NMPCExportDescription:
     interval: int
     dt: float
     n_delay: int
-    pm: object
-    ocp: object
-    qp_function: object
+    pm: PredictionModel
+    ocp: ShootingOCP
+    qp_function: ca.Function | None
     K: np.ndarray
     S: np.ndarray
     du_max: np.ndarray
     aux_a: float
     aux_b: float
-    line_observer: object
+    line_observer: LineObserver | None
