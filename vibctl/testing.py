@@ -134,6 +134,7 @@ def assert_damping(preset_or_model, controller, zeta_min: float, *, stand: str =
 
 def _object_damping(model, controller, stand, dt):
     """(zeta, freq_hz, name) of ``stand``'s torsional mode for a controller object (state feedback)."""
+    from vibctl.controllers.lqr import LQRController
     from vibctl.loop.contracts import Context
     from vibctl.plant.linearize import linearize, modes
     from vibctl.loop.scenarios import get_scenario
@@ -141,7 +142,7 @@ def _object_damping(model, controller, stand, dt):
 
     ctrl, _, name = _controller(controller)
     tr = trim(model, get_scenario("steady").initial_schedule(model))
-    if not hasattr(ctrl, "_design"):
+    if not isinstance(ctrl, LQRController):
         if getattr(ctrl, "name", "") in ("none", "pi"):
             if not ctrl.speed_loop:
                 p = tr.p.copy()
