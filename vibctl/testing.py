@@ -26,6 +26,7 @@ import shlex
 
 from vibctl.plant.params import ParameterError
 from vibctl.registry import make_controller
+from vibctl.controllers.lqr import LQRController
 from vibctl.plant.model import build_model, MillModel
 from vibctl.plant.params import apply_overrides
 from vibctl.plant.presets import load_preset
@@ -140,7 +141,7 @@ def _object_damping(model, controller, stand, dt):
     """(zeta, freq_hz, name) of ``stand``'s torsional mode for a controller object (state feedback)."""
     ctrl, _, name = _controller(controller)
     tr = trim(model, get_scenario("steady").initial_schedule(model))
-    if not hasattr(ctrl, "_design"):
+    if not isinstance(ctrl, LQRController):
         if getattr(ctrl, "name", "") in ("none", "pi"):
             if not ctrl.speed_loop:
                 p = tr.p.copy()

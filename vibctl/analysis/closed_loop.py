@@ -22,8 +22,8 @@ from vibctl.plant.trim import trim
 from vibctl.registry import make_controller, parse_controller_spec
 from vibctl.loop.contracts import Context
 from vibctl.controllers.lqg_design import output_feedback_loop, output_feedback_modes
-from vibctl.controllers.lqr_design import _zoh, closed_loop_matrix, torsional_mode_cl
-from vibctl.plant.linearize import _select, linearize, modes, signal_label
+from vibctl.controllers.lqr_design import zoh, closed_loop_matrix, torsional_mode_cl
+from vibctl.plant.linearize import select_indices, linearize, modes, signal_label
 from vibctl.controllers.lqr import closed_loop_modes
 
 __all__ = ["linearize_document", "operating_point", "closed_loop", "torsional_damping"]
@@ -241,8 +241,8 @@ def closed_loop(model, controller="pi", scenario="steady", at: float | None = No
     in_names = list(lin.disturbance_names) + list(lin.input_names)
     Bext = np.hstack([lin.Bw, lin.B])
     Dext = np.hstack([lin.Dw, lin.D])
-    io = _select(lin.output_names, outputs, "output")
-    ii = _select(in_names, inputs, "input")
+    io = select_indices(lin.output_names, outputs, "output")
+    ii = select_indices(in_names, inputs, "input")
     labels = dict(inputs=[signal_label(in_names[i]) for i in ii], outputs=[signal_label(lin.output_names[i]) for i in io],
                   name=f"{model.mill.name} {spec} closed loop")
     if base in ("none", "pi"):
@@ -257,7 +257,7 @@ def closed_loop(model, controller="pi", scenario="steady", at: float | None = No
     Acl, znames = closed_loop_matrix(d, wo)
     n, nz_all = d.n_active, Acl.shape[0]
     idx = d.state_index
-    _, Bw_d = _zoh(lin.A[np.ix_(idx, idx)], Bext[np.ix_(idx, ii)], d.dt)
+    _, Bw_d = zoh(lin.A[np.ix_(idx, idx)], Bext[np.ix_(idx, ii)], d.dt)
     Bcl = np.zeros((nz_all, len(ii)))
     Bcl[:n] = Bw_d
     # applied command on the design inputs: -K z (+ K_x r with a washout reference), or the
@@ -289,7 +289,7 @@ def _output_feedback_closed_loop(model, spec, tr, lin, Bext, Dext, io, ii, dt, c
     loop = output_feedback_loop(model, d, meas_delay_steps=D, comp_delay_steps=D,
                                 feedforward_lead=ctrl.feedforward_lead, tuning=est.tuning)
     N, n, idx = loop.A.shape[0], d.n_active, d.state_index
-    _, Bw_d = _zoh(lin.A[np.ix_(idx, idx)], Bext[np.ix_(idx, ii)], d.dt)
+    _, Bw_d = zoh(lin.A[np.ix_(idx, idx)], Bext[np.ix_(idx, ii)], d.dt)
     B = np.zeros((N, len(ii)))
     B[:n] = Bw_d  # the loop's first states are the design's active plant states
     C = np.zeros((len(io), N))

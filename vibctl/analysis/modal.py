@@ -39,7 +39,7 @@ from vibctl.plant.params import MillParams, ParameterError
 from vibctl.plant.trim import trim as solve_trim
 from vibctl.loop.simulate import measurement_names, SensorModel, simulate
 from vibctl.loop.scenarios import get_scenario
-from vibctl.controllers.lqr_design import _tooth_peak, design_tension, input_limits, TENSION_WEIGHTS
+from vibctl.controllers.lqr_design import tooth_peak, design_tension, input_limits, TENSION_WEIGHTS
 from vibctl.controllers import SpeedPI
 from vibctl.controllers.lqr import LQRCombined, LQRDrive, LQRTension, min_damping_cl, torsional_mode_cl, TrueDisturbance
 from vibctl.analysis.metrics import compute_metrics
@@ -399,7 +399,7 @@ def tension_channel_report(preset: str = "csp-f2-f4", dt: float = 1e-3) -> str:
                       ("default (input notch at the off-mode tooth line)", {})):
         d = design_tension(m, tr0, dt=dt, **kw)
         lim = np.minimum(-d.lo, d.hi)
-        pk = ", ".join(f"{n} {100 * u / l:.0f} %" for n, u, l in zip(d.inputs, _tooth_peak(d, m), lim))
+        pk = ", ".join(f"{n} {100 * u / l:.0f} %" for n, u, l in zip(d.inputs, tooth_peak(d, m), lim))
         out.append(f"| {label} | {torsional_mode_cl(d, stand).zeta - ol0.zeta:+.4f} | {pk} |")
     out.append("")
     st, to = get_scenario("steady"), get_scenario("tail-out")

@@ -80,9 +80,9 @@ def load_feedforward(model, P: np.ndarray, x_ref: np.ndarray, automation_on: boo
         rows = [model.output_index(f"{s}.torque_ref") for s in model.stands]
     n = P2.shape[1]
     key = ("ff_map", n)
-    if key not in model._cache:
-        model._cache[key] = model.y.map(n)
-    Y = np.asarray(model._cache[key](np.repeat(x[:, None], n, axis=1), np.zeros((model.nu, n)), P2, np.zeros(n)))
+    if key not in model.cache:
+        model.cache[key] = model.y.map(n)
+    Y = np.asarray(model.cache[key](np.repeat(x[:, None], n, axis=1), np.zeros((model.nu, n)), P2, np.zeros(n)))
     out = Y[rows]
     return out[:, 0] if one else out
 
@@ -159,6 +159,11 @@ class BasicAutomation:
         # the automation's torque reference (N m per stand) that acted during the last sample; the
         # simulator keeps it current: the plant's torque reference was this + the controller's trim
         self.applied = self.torque_reference_trim.copy()
+
+    @property
+    def x_ref(self) -> np.ndarray:
+        """The set-up trim state the load feedforward is evaluated at (``trim.x`` of the constructor)."""
+        return self._x_ref
 
     def feedforward(self, p: np.ndarray, automation_on: bool | None = None) -> np.ndarray:
         """Set-up load-torque feedforward (N m per stand) of the continuous model for the schedule ``p``.

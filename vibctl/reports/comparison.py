@@ -21,7 +21,7 @@ from vibctl.analysis.closed_loop import linearize_document, torsional_damping
 from vibctl.reports.plots import plot_overlay, plot_spectrum
 from vibctl.loop.scenarios import LOOPER_RAMP_S
 
-__all__ = ["write_report"]
+__all__ = ["write_report", "png_base64"]
 
 # (metrics key, column title, format, factor from SI)
 TABLE_KEYS = (
@@ -36,7 +36,8 @@ TABLE_KEYS = (
 STRIP_SHARE = 0.95  # a stand / gap is shown in a window if it carries strip for (nearly) all of it
 
 
-def _png(fig) -> str:
+def png_base64(fig) -> str:
+    """A matplotlib figure as base64 PNG text (for an inline HTML image); the figure is closed."""
     import matplotlib.pyplot as plt  # deferred: matplotlib (~0.5 s) only for figures
 
     buf = io.BytesIO()
@@ -174,7 +175,7 @@ class _Figures:
 
     def __call__(self, fig, caption: str) -> str:
         self.n += 1
-        return (f'<figure><img src="data:image/png;base64,{_png(fig)}" alt="{html.escape(caption)}"/>'
+        return (f'<figure><img src="data:image/png;base64,{png_base64(fig)}" alt="{html.escape(caption)}"/>'
                 f"<figcaption>Figure {self.n}. {html.escape(caption)}</figcaption></figure>")
 
 

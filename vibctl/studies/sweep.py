@@ -39,14 +39,14 @@ import numpy as np
 import casadi
 
 from vibctl.plant.params import ParameterError
-from vibctl.plant.params import _LOOPER_PARAMS, apply_overrides, parse_overrides
+from vibctl.plant.params import LOOPER_PARAMS, apply_overrides, parse_overrides
 from vibctl.plant.presets import load_preset
 from vibctl.registry import make_controller, split_controller_list
 from vibctl.loop.scenarios import get_scenario, Scenario
 from vibctl.loop.faults import parse_faults
 from vibctl.loop.sensors import sensor_model
 from vibctl.progress import progress_bar
-from vibctl.io import _atomic, to_jsonable, write_json
+from vibctl.io import write_atomic, to_jsonable, write_json
 from vibctl import __version__
 from vibctl.plant.model import build_model
 from vibctl.analysis.metrics import compute_metrics
@@ -274,7 +274,7 @@ def _owners(mill, name: str) -> list[tuple[str, float | None]]:
     """The fully qualified parameters ``name`` addresses in ``mill`` and their values."""
     stand_keys = set(f.name for f in dataclasses.fields(mill.stands[0])) - {"name"}
     gap_keys = {"L", "E_s", "sigma_ref"}
-    loop_keys = set(_LOOPER_PARAMS)
+    loop_keys = set(LOOPER_PARAMS)
 
     def gap_value(g, key):
         if key in gap_keys:
@@ -799,8 +799,8 @@ def _write_outputs(res: StudyResult, report: bool) -> None:
         df.to_parquet(buf, index=False)
         fh.write(buf.getvalue())
 
-    _atomic(out / "results.parquet", parquet)
-    _atomic(out / "results.csv", lambda fh: fh.write(df.to_csv(index=False).encode()))
+    write_atomic(out / "results.parquet", parquet)
+    write_atomic(out / "results.csv", lambda fh: fh.write(df.to_csv(index=False).encode()))
     write_json(out / "summary.json", res.summary)
     if report:
         write_study_report(out / "report.html", res)
