@@ -6,7 +6,8 @@ held).  Controllers that apply no trim (``none``, ``pi``) without an estimator r
 as one CasADi ``mapaccum`` call over the whole record.
 
 The simulator knows controllers and estimators only through their small
-interfaces (:mod:`vibctl.loop.contracts`, :class:`Estimator`).
+interfaces (:mod:`vibctl.loop.contracts`: :class:`~vibctl.loop.contracts.Controller`,
+:class:`~vibctl.loop.contracts.Estimator`).
 
 ``conditions="field"`` (DESIGN section 6) gives them what a drive has: delayed
 readings (:mod:`vibctl.loop.sensors`), one sample of computation delay, the detected
@@ -21,13 +22,12 @@ import functools
 import threading
 import time
 from dataclasses import dataclass, field
-from typing import Protocol
 
 import numpy as np
 
 from vibctl.loop.automation import BasicAutomation, load_feedforward
 from vibctl.native.build import BufferedCall, compiled
-from vibctl.loop.contracts import Context, Observation
+from vibctl.loop.contracts import Context, Estimator, Observation
 from vibctl.loop.events import EventDetector
 from vibctl.loop.faults import FaultInjector, parse_faults
 from vibctl.plant.model import MillModel, build_model
@@ -84,29 +84,6 @@ def _one_blas_thread(fn):
                     b["limit"] = None
 
     return run
-
-
-class Estimator(Protocol):
-    """State estimator interface (e.g. :class:`vibctl.estimation.ekf.MillEKF`).
-
-    ``reset(ctx, y_names)`` once; then each sample ``update(y, u_prev, p, t)``
-    returns ``(x_hat, d_hat)``: the plant-state estimate and the estimated extra
-    load torque per stand (N m, positive braking the roll; or ``None``).
-
-    ``u_prev`` is the controller's command that acted on the plant during the last
-    sample (under field conditions: the one computed a sample before that).  Under
-    field conditions ``y`` is delayed by ``ctx.meas_delay_steps`` samples and may hold
-    NaN (a missing reading), ``p`` is the detected schedule, and the basic automation's
-    torque (``ctx.automation``, a deterministic function of the readings) adds to the
-    torque trim.  An optional ``stats()`` may report ``restarts`` and
-    ``rejected_measurements``.
-    """
-
-    name: str
-
-    def reset(self, ctx: Context, y_names: tuple) -> None: ...
-
-    def update(self, y: np.ndarray, u_prev: np.ndarray, p: np.ndarray, t: float): ...
 
 
 @dataclass
@@ -295,7 +272,7 @@ def simulate(model: MillModel, scenario: Scenario, controller, estimator=None, *
         estimator are designed on and get in their :class:`~vibctl.loop.contracts.Context`).
     scenario : from :func:`vibctl.loop.scenarios.get_scenario`.
     controller : object with the :class:`~vibctl.loop.contracts.Controller` interface.
-    estimator : optional :class:`Estimator`; the controller then sees its estimate.
+    estimator : optional :class:`~vibctl.loop.contracts.Estimator`; the controller then sees its estimate.
     dt : controller sample time in s, in [1e-4, 0.05].
     n_sub : RK4 substeps per sample, in [1, 100].
     duration : run length in s (default: the scenario's), in (0, 600].
