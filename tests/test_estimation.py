@@ -384,7 +384,7 @@ class _Recorder:
         self.ctx, self.y_names, self.calls = ctx, tuple(y_names), []
         self._x, self._ns = ctx.trim.x.copy(), len(ctx.model.stands)
 
-    def update(self, y, u_prev, p, t):
+    def update(self, y, u_prev, p, t, torque_automation=None):
         self.calls.append((np.array(y), np.array(u_prev), np.array(p), float(t)))
         return self._x, np.zeros(self._ns)
 

@@ -6,7 +6,6 @@ filterpy-based :class:`DriveEKF`, numpy gate and queue) is the same filter writt
 way.  All get the same recorded readings here: compiled and interpreted must agree bit for bit,
 the reference to rounding (sequential scalar updates against the Joseph form with an inverse).
 """
-import dataclasses
 import os
 import stat
 
@@ -27,7 +26,7 @@ needs_cc = pytest.mark.skipif(not have_compiler(), reason="no C compiler: the na
 
 
 class _Recorder:
-    """Wraps an estimator; records what the simulator hands it (and the automation's torque that acted)."""
+    """Wraps an estimator; records what the simulator hands it (with the automation's torque that acted)."""
 
     def __init__(self, inner):
         self.inner, self.name, self.calls = inner, inner.name, []
@@ -36,20 +35,13 @@ class _Recorder:
         self.ctx, self.y_names = ctx, tuple(y_names)
         return self.inner.reset(ctx, y_names)
 
-    def update(self, y, u, p, t):
-        auto = self.ctx.automation
+    def update(self, y, u, p, t, torque_automation=None):
         self.calls.append((np.array(y), np.array(u), np.array(p), float(t),
-                           None if auto is None else np.array(auto.applied, dtype=float)))
-        return self.inner.update(y, u, p, t)
+                           None if torque_automation is None else np.array(torque_automation, dtype=float)))
+        return self.inner.update(y, u, p, t, torque_automation=torque_automation)
 
     def stats(self):
         return self.inner.stats()
-
-
-class _Applied:
-    """Stands in for the basic automation in a replay: only ``applied`` is read by the filter."""
-
-    applied = None
 
 
 FAULTS = ["spike:F3.omega_M@4.3=1000", "dropout:F3.motor_torque@4.4+0.05", "stuck:F2.omega_M@4.9+0.1"]
@@ -67,8 +59,7 @@ def field_record(mill_model):
 @needs_cc
 def test_native_sample_agrees_with_the_reference_path(mill_model, field_record):
     rec = field_record
-    auto = _Applied()
-    ctx = dataclasses.replace(rec.ctx, automation=auto)
+    ctx = rec.ctx
     nat, ref = make_controller("lqr-drive+ekf")[1], make_controller("lqr-drive+ekf")[1]
     nat.native, ref.native = True, False
     nat.reset(ctx, rec.y_names)
@@ -88,9 +79,8 @@ def test_native_sample_agrees_with_the_reference_path(mill_model, field_record):
         calls[k] = (y,) + calls[k][1:]
     worst_z = worst_x = worst_P = 0.0
     for y, u, p, t, applied in calls:
-        auto.applied = applied
-        xa, da = nat.update(y, u, p, t)
-        xb, db = ref.update(y, u, p, t)
+        xa, da = nat.update(y, u, p, t, torque_automation=applied)
+        xb, db = ref.update(y, u, p, t, torque_automation=applied)
         assert nat.stats() == ref.stats()
         worst_x = max(worst_x, float(np.max(np.abs(np.r_[xa, da] - np.r_[xb, db]) / scale)))
         worst_z = max(worst_z, float(np.max(np.abs(nat.x - ref.x)[:, 0] / scale)))
@@ -111,7 +101,7 @@ def test_native_sample_agrees_with_the_reference_path(mill_model, field_record):
 @needs_cc
 def test_native_sample_checks_its_inputs(mill_model, field_record):
     est = make_controller("lqr-drive+ekf")[1]
-    est.reset(dataclasses.replace(field_record.ctx, automation=_Applied()), field_record.y_names)
+    est.reset(field_record.ctx, field_record.y_names)
     y, u, p, t, _ = field_record.calls[0]
     assert est.is_native
     with pytest.raises(ParameterError, match="readings"):
@@ -129,8 +119,7 @@ def test_compiled_and_interpreted_sample_agree_bit_for_bit(field_record):
     from vibctl.estimation.ekf import _NativeSample
 
     rec = field_record
-    auto = _Applied()
-    ctx = dataclasses.replace(rec.ctx, automation=auto)
+    ctx = rec.ctx
     a, b = make_controller("lqr-drive+ekf")[1], make_controller("lqr-drive+ekf")[1]
     a.reset(ctx, rec.y_names)
     b.reset(ctx, rec.y_names)
@@ -140,9 +129,8 @@ def test_compiled_and_interpreted_sample_agree_bit_for_bit(field_record):
     b._nat.cur[:], b._nat.params[:] = st, par
     assert b.is_native and not b.is_compiled
     for y, u, p, t, applied in rec.calls[:700]:  # through the spike (4.3 s) and the dropout (4.4 s)
-        auto.applied = applied
-        xa, da = a.update(y, u, p, t)
-        xb, db = b.update(y, u, p, t)
+        xa, da = a.update(y, u, p, t, torque_automation=applied)
+        xb, db = b.update(y, u, p, t, torque_automation=applied)
         assert np.array_equal(np.r_[xa, da], np.r_[xb, db])
         assert np.array_equal(a._nat.cur, b._nat.cur, equal_nan=True)
     assert a.stats() == b.stats() and a.stats()["rejected_measurements"] >= 1

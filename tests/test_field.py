@@ -331,7 +331,7 @@ class CountingEstimator:
         self.x0, self.idx = ctx.trim.x.copy(), [ctx.model.index(n) for n in y_names]
         self.calls, self.nan_seen = 0, 0
 
-    def update(self, y, u_prev, p, t):
+    def update(self, y, u_prev, p, t, torque_automation=None):
         self.calls += 1
         self.nan_seen += int(np.isnan(y).any())
         x = self.x0.copy()

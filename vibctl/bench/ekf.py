@@ -76,7 +76,7 @@ class _Recorder:
         self._nx, self._ns = ctx.model.nx, len(ctx.model.stands)
         self._x = ctx.trim.x.copy()
 
-    def update(self, y, u_prev, p, t):
+    def update(self, y, u_prev, p, t, torque_automation=None):
         self.calls.append((np.array(y), np.array(u_prev), np.array(p), float(t)))
         return self._x, np.zeros(self._ns)
 

@@ -554,7 +554,7 @@ class DriveEKF(ExtendedKalmanFilter):
 
 
 class MillEKF:
-    """Output feedback for any state-feedback controller: the :class:`~vibctl.loop.simulate.Estimator` interface.
+    """Output feedback for any state-feedback controller: the :class:`~vibctl.loop.contracts.Estimator` interface.
 
     Estimates the plant state and one load-torque disturbance per stand from the
     sensor readings (:func:`vibctl.loop.simulate.measurement_names`) with a
@@ -572,10 +572,11 @@ class MillEKF:
     sample earlier: the controller, not the estimator, owns that delay).
 
     **Basic automation.** Under field conditions the stands' speed PI runs
-    discretely on the readings (``ctx.automation``); the filter then predicts with
-    the model's speed loop opened and the automation's torque reference that
-    acted (``ctx.automation.applied``) added to the torque-trim input, so the
-    motor-torque reference of the prediction is the one the drive received.
+    discretely on the readings (``ctx.automation`` not None); the filter then predicts
+    with the model's speed loop opened and the automation's torque reference that
+    acted (the ``torque_automation`` argument of :meth:`update`) added to the
+    torque-trim input, so the motor-torque reference of the prediction is the one
+    the drive received.
 
     **Faults.** A non-finite reading (dropout) is left out of that sample's
     update, and so is a stale one (a stuck encoder repeats its last value: equal
@@ -776,8 +777,8 @@ class MillEKF:
         self._bounds_setup(model)
         self._pred = _Predictor(self._step_fn)
         # field conditions: the basic automation (discrete speed PI on the readings) replaces
-        # the model's continuous speed loop; its torque reference that acted is known
-        self._auto = getattr(ctx, "automation", None)
+        # the model's continuous speed loop; its torque reference that acted is given to update()
+        self._auto = getattr(ctx, "automation", None) is not None
         self._iuT = np.array([model.input_index(f"{s}.torque_trim") for s in model.stands])
         self._ixI = np.array([model.index(f"{s}.speed_int") for s in model.stands])
         self._i_sl = model.schedule_index("speed_loop")
@@ -801,7 +802,7 @@ class MillEKF:
                                    self.stale_samples, GATE_MS_RATE)
         except ParameterError:  # a full Q or R: the reference path
             return None
-        auto = self._auto is not None
+        auto = self._auto
         # the compiled function depends on the model, the sample time and the structure only
         key = ("ekf_sample", self.dt, self.n_sub, self.delay, tuple(h_index), self.gate_alpha is not None,
                bool(self.stale_samples), auto,
@@ -924,7 +925,7 @@ class MillEKF:
         else:
             ekf.update_partial(np.where(ok[:, None], z, 0.0), ok)
 
-    def update(self, y, u_prev, p, t: float):
+    def update(self, y, u_prev, p, t: float, torque_automation=None):
         """One sample: predict the filter to the readings' time, correct, predict forward to ``t``.
 
         Parameters
@@ -935,25 +936,32 @@ class MillEKF:
         p : schedule at ``t`` (the detected one under field conditions; the excitation
             entry is ignored), used for the prediction over the next sample.
         t : sample time in s.
+        torque_automation : with the basic automation (field conditions, ``ctx.automation`` not
+            None): its torque reference per stand in N m that acted with ``u_prev`` over the last
+            sample, shape ``(n_stands,)``; read from the second update on.  None otherwise.
 
         Returns
         -------
         x_hat : (nx,) plant-state estimate at ``t``.
         d_hat : (n_stands,) extra load torque estimate in N m (positive braking).
+
+        Raises
+        ------
+        ParameterError : a wrong shape, or ``torque_automation`` missing with the basic automation.
         """
         ekf = self.ekf
         if ekf is None:
             raise ParameterError("MillEKF.update called before reset(ctx, y_names)")
         if self._nat is not None:
-            return self._update_native(y, u_prev, p, t)
+            return self._update_native(y, u_prev, p, t, torque_automation)
         z = _column(y, ekf.dim_z, f"y (readings {', '.join(self.y_names)})")
         if self._p_prev is not None:
             u = _column(u_prev, self.model.nu, "u_prev")[:, 0].copy()
             pp = self._p_prev
-            if self._auto is not None:  # the model's speed loop opened, the automation's torque as input
+            if self._auto:  # the model's speed loop opened, the automation's torque as input
                 pp = pp.copy()
                 pp[self._i_sl] = 0.0
-                u[self._iuT] += (np.asarray(self._auto.applied, dtype=float) - ekf.x[self._ixI, 0]
+                u[self._iuT] += (self._torque_automation(torque_automation) - ekf.x[self._ixI, 0]
                                  - self._own_feedforward(pp))
             self._hist.append((u, pp, self._t_prev))
         if len(self._hist) > self.delay:  # the interval that ends at the readings' time
@@ -975,7 +983,7 @@ class MillEKF:
             xz = self._pred(xz, self._hist)
         return xz[: self.nx].copy(), xz[self.nx:].copy()
 
-    def _update_native(self, y, u_prev, p, t):
+    def _update_native(self, y, u_prev, p, t, torque_automation=None):
         """:meth:`update` as one compiled call; the bookkeeping (queue count, restarts) stays here."""
         nat = self._nat
         y = np.asarray(y, dtype=float)
@@ -988,8 +996,8 @@ class MillEKF:
             if u.shape not in self._ushape:
                 _column(u, self.model.nu, "u_prev")  # raises
             nat.u[:] = u.reshape(-1)
-            if self._auto is not None:
-                nat.applied[:] = self._auto.applied
+            if self._auto:
+                nat.applied[:] = self._torque_automation(torque_automation)
         p = np.asarray(p, dtype=float)
         if p.shape not in self._pshape:
             _column(p, self.model.np_, "p")  # raises
@@ -1009,6 +1017,16 @@ class MillEKF:
         self._p_prev = nat.p
         self._t_prev = float(t)
         return out[: self.nx].copy(), out[self.nx:].copy()
+
+    def _torque_automation(self, torque_automation) -> np.ndarray:
+        """The basic automation's torque reference of an update (N m per stand), checked."""
+        if torque_automation is None:
+            raise ParameterError("MillEKF.update needs torque_automation (the basic automation's torque "
+                                 "reference per stand, N m) when reset with ctx.automation")
+        T = np.asarray(torque_automation, dtype=float)
+        if T.shape != self._iuT.shape:
+            raise ParameterError(f"torque_automation has shape {T.shape}; expected {self._iuT.shape} (one per stand)")
+        return T
 
     def _own_feedforward(self, p):
         """The feedforward the prediction model adds to its torque reference under ``p`` (N m per stand)."""

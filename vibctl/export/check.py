@@ -73,8 +73,9 @@ class ShadowPair:
 
     def _shadow(self, ctrl, est, obs) -> np.ndarray:
         if est is not None:
-            xh, d = est.update(obs.y, self._queue[0], obs.p, obs.t)
-            obs = Observation(t=obs.t, x=xh, y=obs.y, y_names=obs.y_names, p=obs.p, d=d)
+            xh, d = est.update(obs.y, self._queue[0], obs.p, obs.t, torque_automation=obs.torque_automation)
+            obs = Observation(t=obs.t, x=xh, y=obs.y, y_names=obs.y_names, p=obs.p, d=d,
+                              torque_automation=obs.torque_automation)
         return np.asarray(ctrl(obs), dtype=float).ravel()
 
     def __call__(self, obs) -> np.ndarray:

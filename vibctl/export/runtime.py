@@ -253,7 +253,7 @@ class ExportedController:
         if self._sf:
             return self.step(obs.x, obs.p)
         if self.meta["automation_inputs"]:  # + the torque the basic automation applied over the last sample
-            return self.step(np.concatenate([obs.y, self._ctx.automation.applied]), obs.p)
+            return self.step(np.concatenate([obs.y, obs.torque_automation]), obs.p)
         return self.step(obs.y, obs.p)
 
     def counters(self) -> dict:

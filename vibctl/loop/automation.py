@@ -106,8 +106,8 @@ class BasicAutomation:
 
     Attributes
     ----------
-    applied : torque reference per stand (N m) that acted on the plant during the last sample
-        (kept current by the simulator; what the drive sent, so an estimator may use it).
+    torque_reference_trim : torque reference per stand (N m) at the trim the automation starts
+        from (integrators and feedforward): what acts before its first sample.
     rejected : implausible speed readings replaced so far.
 
     Examples
@@ -156,9 +156,6 @@ class BasicAutomation:
         self._y_last = np.asarray(trim.x, dtype=float)[[model.index(n) for n in names]] if all(
             n in model.state_names for n in names) else np.zeros(len(names))
         self.torque_reference_trim = self.x_I + self.feedforward(trim.p, self.speed_loop)
-        # the automation's torque reference (N m per stand) that acted during the last sample; the
-        # simulator keeps it current: the plant's torque reference was this + the controller's trim
-        self.applied = self.torque_reference_trim.copy()
 
     def feedforward(self, p: np.ndarray, automation_on: bool | None = None) -> np.ndarray:
         """Set-up load-torque feedforward (N m per stand) of the continuous model for the schedule ``p``.

@@ -383,6 +383,7 @@ def simulate(model: MillModel, scenario: Scenario, controller, estimator=None, *
         u_good = np.zeros(model.nu)
         u_next = np.zeros(model.nu)  # field: computed now, applied next sample
         T_next = auto.torque_reference_trim.copy() if field_ else None
+        T_start = auto.torque_reference_trim.copy() if field_ else None  # what acted before the first sample
         for k in range(N):
             y = inj.apply(meas(x), t[k])
             if field_:
@@ -394,17 +395,18 @@ def simulate(model: MillModel, scenario: Scenario, controller, estimator=None, *
                 det_first = False
                 p_k = det.update(t[k], y, meas.names, P[i_ref, k], float(controller.speed_loop))
                 P_obs[:, k] = p_k
-                auto.applied = T_auto_log[:, k - 1] if k else auto.torque_reference_trim
+                T_acted = T_auto_log[:, k - 1] if k else T_start
             else:
                 p_k = P[:, k]
+                T_acted = None
             c0 = time.perf_counter()
             d = None
             if estimator is not None:
-                xs, d = estimator.update(y, u_prev, p_k, t[k])
+                xs, d = estimator.update(y, u_prev, p_k, t[k], torque_automation=T_acted)
                 xhat_log[:, k] = xs
             else:
                 xs = nan_x if field_ else x
-            obs = Observation(t=t[k], x=xs, y=y, y_names=meas.names, p=p_k, d=d)
+            obs = Observation(t=t[k], x=xs, y=y, y_names=meas.names, p=p_k, d=d, torque_automation=T_acted)
             try:
                 u = np.array(controller(obs), dtype=float).ravel()  # a copy: held over the delay
                 bad = u.shape != (model.nu,) or not np.all(np.isfinite(u))
