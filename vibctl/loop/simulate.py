@@ -3,7 +3,8 @@
 The controller runs at a fixed sample time (default 1 ms); between samples the
 plant is integrated by compiled CasADi RK4 substeps (``n_sub`` per sample, inputs
 held).  Controllers that apply no trim (``none``, ``pi``) without an estimator run
-as one CasADi ``mapaccum`` call over the whole record.
+as compiled CasADi ``mapaccum`` blocks over the whole record (ideal conditions, no
+actuator fault: :func:`vibctl.loop.stepping._run_blocks`).
 
 The simulator knows controllers and estimators only through their small
 interfaces (:mod:`vibctl.loop.contracts`: :class:`~vibctl.loop.contracts.Controller`,
@@ -14,7 +15,39 @@ readings (:mod:`vibctl.loop.sensors`), one sample of computation delay, the dete
 schedule (:mod:`vibctl.loop.events`) and the basic automation run discretely on the
 readings (:mod:`vibctl.loop.automation`); ``plant_overrides`` make the plant differ from
 the design model and ``faults`` (:mod:`vibctl.loop.faults`) inject sensor and actuator
-faults.
+faults.  The conditions object (:mod:`vibctl.loop.conditions`: ``IdealConditions``,
+``FieldConditions``) holds what differs: the boxes marked ``*`` below.
+
+One sample ``k`` of the loop (:func:`_run_samples`)::
+
+    plant state x_k
+        |
+        v
+    sensors* -----> faults* -----> detection* ---------------+   cond.observe(k, x_k)
+    (noise, gain,   (sensor        (field: load cells and    |   -> y_k, p_k, T_a(k-1)
+     encoder,        faults:        HMDs give p_k; ideal:    |
+     delay)          spike, ...)    the true schedule)       v
+                                                         estimator    update(y_k, u_(k-1), p_k, t_k,
+                                                             |               torque_automation=T_a(k-1))
+                                                             |        -> x_hat, d_hat (ideal without
+                                                             v           estimator: the true state)
+                                                         controller   u_k = controller(Observation)
+                                                             |
+                                                             v
+    plant <------- delay* <------- automation* <-------------+   cond.actuate(k, x_k, y_k, p_k, u_k)
+    (RK4, n_sub    (field: u_k,    (field: speed PI, load        -> u_(k-1) (ideal: u_k) and the
+     substeps;      T_a(k) held;    feedforward, looper PI          plant input u_(k-1) + T_a(k-1)
+     actuator       u_(k-1),        on y_k, p_k, u_k -> T_a(k);     on the torque trims
+     faults: lag,   T_a(k-1) act)   ideal: in the plant)
+     torque_limit)
+        |
+        v
+    x_(k+1)
+
+``T_a`` is the basic automation's torque reference per stand (N m); the plant's own speed
+PI and load feedforward are opened under field conditions, and the automation's torque
+reaches the estimator and the controller as an argument
+(:attr:`~vibctl.loop.contracts.Observation.torque_automation`).
 """
 from __future__ import annotations
 
@@ -25,22 +58,21 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from vibctl.loop.automation import BasicAutomation, load_feedforward
-from vibctl.native.build import BufferedCall, compiled
+from vibctl.native.build import BufferedCall
+from vibctl.loop.conditions import CONDITION_TYPES, IdealConditions
 from vibctl.loop.contracts import Context, Estimator, Observation
-from vibctl.loop.events import EventDetector
 from vibctl.loop.faults import FaultInjector, parse_faults
 from vibctl.plant.model import MillModel, build_model
 from vibctl.plant.params import ParameterError, apply_overrides
 from vibctl.loop.scenarios import Scenario
 from vibctl.loop.sensors import SensorModel, Sensors, measurement_names, sensor_model
 from vibctl.loop.stepping import BLOCK, _block_function, _run_blocks, compiled_step, evaluate_outputs  # noqa: F401 (re-exported)
-from vibctl.plant.trim import Trim, trim
+from vibctl.plant.trim import Trim
 
 __all__ = ["SensorModel", "Sensors", "Estimator", "SimResult", "simulate", "check_run_args", "measurement_names",
            "evaluate_outputs", "slack_events", "plant_model", "CONDITIONS", "STATUS_SEVERITY"]
 
-CONDITIONS = ("ideal", "field")
+CONDITIONS = tuple(CONDITION_TYPES)  # ("ideal", "field")
 # worst first: the status of a run names the worst event that happened
 STATUS_SEVERITY = ("non_finite_state", "strip_slack", "controller_failure", "estimator_restart", "solver_fallback")
 OVERRUN_SKIP = 10  # the first samples (code loading, caches) do not count as overruns
@@ -307,169 +339,161 @@ def simulate(model: MillModel, scenario: Scenario, controller, estimator=None, *
     timed sample loop for the cores.
     """
     check_run_args(model, scenario, dt=dt, n_sub=n_sub, duration=duration, seed=seed, x0=x0, conditions=conditions)
-    if isinstance(controller, str) or not all(hasattr(controller, a) for a in ("reset", "speed_loop", "__call__")):
-        raise TypeError(f"controller must be a controller object (name, speed_loop, reset, __call__), got "
-                        f"{type(controller).__name__} {controller!r}; for a name use "
-                        "vibctl.registry.make_controller(name)")
-    field_ = conditions == "field"
-    if field_ and estimator is None and not getattr(controller, "measurement_only", False):
-        name = getattr(controller, "name", type(controller).__name__)
-        raise ParameterError(f"{name} reads the true state; under --conditions field use {name}+ekf "
-                             "(or a measurement-only controller: none, pi)")
+    _check_controller(controller, estimator, conditions)
     fault_list = parse_faults(faults)
     sm = sensor_model(conditions, sensors)
     plant = plant_model(model, plant_overrides)
     t = scenario.times(dt, duration)
-    N = t.size - 1
     P = scenario.schedule(plant, t)
-    i_sl = plant.schedule_index("speed_loop")
-    if not controller.speed_loop or field_:
-        P[i_sl] = 0.0
-    rng = np.random.default_rng(seed)
-    meas = Sensors(plant, sm, dt, rng)
+    meas = Sensors(plant, sm, dt, np.random.default_rng(seed))
     inj = FaultInjector(fault_list, plant, meas.names, t)
-    same = not field_ and plant is model  # the design model's trim is the plant's
-    tr_plant = trim(plant, P[:, 0]) if (x0 is None or same) else None
-    x = tr_plant.x.copy() if x0 is None else np.asarray(x0, dtype=float).copy()
-    det = auto = None
-    P_obs = P
-    if field_:
-        det = EventDetector(model, dt, delay_steps=sm.delay_steps, rng=np.random.default_rng([seed, 1]))
-        i_force = [plant.output_index(f"{s}.rolling_force") for s in plant.stands]
-        i_ref = [plant.schedule_index(f"{s}.omega_ref") for s in plant.stands]
-        y_call = BufferedCall(compiled(plant.y))
-        P_obs = np.zeros((model.np_, N + 1))
-    # the design model's view of the initial configuration (field: detected from the first readings)
-    if field_:
-        y_call.args[0][:], y_call.args[1][:], y_call.args[2][:], y_call.args[3][0] = x, 0.0, P[:, 0], t[0]
-        y_call()
-        det.sense(y_call.res[0][i_force], P[:, 0])
-        det0 = EventDetector(model, dt, delay_steps=sm.delay_steps, rng=np.random.default_rng([seed, 2]))
-        det0.sense(y_call.res[0][i_force], P[:, 0])
-        p_ctx = det0.update(t[0], x[meas.idx], meas.names, P[i_ref, 0], float(controller.speed_loop))
-    else:
-        p_ctx = scenario.schedule(model, t[:1])[:, 0] if plant is not model else P[:, 0]
-        if plant is not model and not controller.speed_loop:
-            p_ctx[i_sl] = 0.0
-    tr = tr_plant if same else trim(model, p_ctx)
-    if field_:
-        auto = BasicAutomation(model, tr, dt, meas.names, speed_loop=controller.speed_loop)
-        ff_true = load_feedforward(plant, P, x)  # the plant's built-in feedforward, replaced by the automation's
-        iuT = np.array([plant.input_index(f"{s}.torque_trim") for s in plant.stands])
-        ixI = np.array([plant.index(f"{s}.speed_int") for s in plant.stands])
-        det_first = True
-    ctx = Context(model=model, trim=tr, dt=dt, conditions=conditions, meas_delay_steps=sm.delay_steps,
-                  comp_delay_steps=1 if field_ else 0, sensors=sm, automation=auto)
+    cond = CONDITION_TYPES[conditions](model, plant, scenario, controller, t, P, meas, inj, seed, x0)
+    ctx = Context(model=model, trim=cond.trim, dt=dt, conditions=conditions, meas_delay_steps=sm.delay_steps,
+                  comp_delay_steps=cond.comp_delay_steps, sensors=sm, automation=cond.automation)
     controller.reset(ctx)
     step = _stepper(plant, dt, n_sub, inj)
-    X = np.full((plant.nx, N + 1), np.nan)
-    U = np.zeros((plant.nu, N + 1))  # the controller's command as applied (after the computation delay)
-    U_plant = U if not field_ else np.zeros((plant.nu, N + 1))  # + the discrete automation
-    T_auto_log = np.zeros((len(plant.stands), N + 1)) if field_ else None
-    X[:, 0] = x
-    step_times = []
-    failures = 0
-    first_error = None
+    X = np.full((plant.nx, t.size), np.nan)
+    X[:, 0] = cond.x0
     t_wall = time.perf_counter()
-    xhat_log = None
-    nan_x = np.full(model.nx, np.nan)
-    if _zero_input(controller) and estimator is None and not field_ and not inj.actuator:
-        _run_blocks(plant, dt, n_sub, x, P, t, X)
+    if _zero_input(controller) and estimator is None and cond.blocks_allowed():
+        _run_blocks(plant, dt, n_sub, cond.x0, P, t, X)
+        xhat_log, step_times, failures, first_error = None, [], 0, None
     else:
-        if estimator is not None:
-            estimator.reset(ctx, meas.names)
-            xhat_log = np.full((model.nx, N + 1), np.nan)
-        u_prev = np.zeros(model.nu)  # the controller command applied during the last sample
-        u_good = np.zeros(model.nu)
-        u_next = np.zeros(model.nu)  # field: computed now, applied next sample
-        T_next = auto.torque_reference_trim.copy() if field_ else None
-        T_start = auto.torque_reference_trim.copy() if field_ else None  # what acted before the first sample
-        for k in range(N):
-            y = inj.apply(meas(x), t[k])
-            if field_:
-                if not det_first:
-                    y_call.args[0][:], y_call.args[1][:] = x, U_plant[:, k - 1]
-                    y_call.args[2][:], y_call.args[3][0] = P[:, k], t[k]
-                    y_call()
-                    det.sense(y_call.res[0][i_force], P[:, k])
-                det_first = False
-                p_k = det.update(t[k], y, meas.names, P[i_ref, k], float(controller.speed_loop))
-                P_obs[:, k] = p_k
-                T_acted = T_auto_log[:, k - 1] if k else T_start
-            else:
-                p_k = P[:, k]
-                T_acted = None
-            c0 = time.perf_counter()
-            d = None
-            if estimator is not None:
-                xs, d = estimator.update(y, u_prev, p_k, t[k], torque_automation=T_acted)
-                xhat_log[:, k] = xs
-            else:
-                xs = nan_x if field_ else x
-            obs = Observation(t=t[k], x=xs, y=y, y_names=meas.names, p=p_k, d=d, torque_automation=T_acted)
-            try:
-                u = np.array(controller(obs), dtype=float).ravel()  # a copy: held over the delay
-                bad = u.shape != (model.nu,) or not np.all(np.isfinite(u))
-            except Exception as e:  # a failing controller: counted, the last good command held
-                bad, first_error = True, first_error or f"{type(e).__name__}: {e}"
-            step_times.append(time.perf_counter() - c0)
-            if bad:
-                failures += 1
-                u = u_good.copy()
-            u_good = u
-            if field_:
-                T_cmd = auto(y, p_k, u)
-                U[:, k], u_next = u_next, u
-                T_auto_log[:, k], T_next = T_next, T_cmd
-                up = U[:, k].copy()
-                up[iuT] += T_auto_log[:, k] - x[ixI] - ff_true[:, k]  # plant PI opened, its feedforward replaced
-                U_plant[:, k] = up
-            else:
-                U[:, k] = u
-            x = step(t[k], x, U_plant[:, k], P[:, k])
-            X[:, k + 1] = x
-            u_prev = U[:, k]
-            if not np.all(np.isfinite(x)):
-                break
-        if xhat_log is not None:
-            xhat_log[:, N] = xhat_log[:, N - 1]
-        if field_:
-            P_obs[:, N] = P_obs[:, N - 1]
-            T_auto_log[:, N] = T_auto_log[:, N - 1]
+        xhat_log, step_times, failures, first_error = _run_samples(cond, controller, estimator, ctx, step, X)
     wall = time.perf_counter() - t_wall
-    finite = np.all(np.isfinite(X), axis=0)
+    # the record: cut at a non-finite state, the outputs evaluated, what the conditions logged
     status_events = []
+    finite = np.all(np.isfinite(X), axis=0)
     if not finite.all():
         last = max(int(np.argmin(finite)), 1)
         status_events.append("non_finite_state")
-        X, U, U_plant, P, t = X[:, :last], U[:, :last], U_plant[:, :last], P[:, :last], t[:last]
+        X, P, t = X[:, :last], P[:, :last], t[:last]
+        cond.truncate(last)
         if xhat_log is not None:
             xhat_log = xhat_log[:, :last]
-        if field_:
-            P_obs, T_auto_log = P_obs[:, :last], T_auto_log[:, :last]
-    for A in {id(U): U, id(U_plant): U_plant}.values():
-        A[:, -1] = A[:, -2] if A.shape[1] > 1 else A[:, -1]
-    Y = evaluate_outputs(plant, X, U_plant, P, t)
+    cond.hold_last_input()
+    Y = evaluate_outputs(plant, X, cond.U_plant, P, t)
     signals = {n: Y[i] for i, n in enumerate(plant.output_names)}
     for i, n in enumerate(plant.input_names):
-        signals[n] = U[i]
-    if field_:
-        for i, s in enumerate(plant.stands):
-            signals[f"{s}.automation_torque"] = T_auto_log[i]
+        signals[n] = cond.U[i]
+    cond.log_signals(signals)
     if xhat_log is not None:
-        Yh = evaluate_outputs(model, xhat_log, U, P_obs if field_ else P, t)
+        Yh = evaluate_outputs(model, xhat_log, cond.U, cond.P_seen, t)
         for s in model.stands:
             signals[f"{s}.shaft_torque_est"] = Yh[model.output_index(f"{s}.shaft_torque")]
     events = slack_events(plant, signals, P, t)
     if events:
         status_events.append("strip_slack")
+    status, solver = _summary(status_events, controller, estimator, step_times, failures, first_error, dt,
+                              fault_list, cond.solver_figures())
+    return SimResult(t=t, signals=signals, preset=plant.mill.name, scenario=scenario, controller=controller.name,
+                     status=status, trim=cond.trim, model=plant, step_times_s=np.asarray(step_times), solver=solver,
+                     events=events, wall_time_s=wall, conditions=conditions, plant_overrides=dict(plant_overrides or {}),
+                     sensors=sm, faults=tuple(str(f) for f in fault_list), **cond.record(),
+                     design_model=model, sample_time_s=float(dt))
+
+
+def _check_controller(controller, estimator, conditions: str) -> None:
+    """A controller object (not a name), and one that reads no state when run without an estimator under field."""
+    if isinstance(controller, str) or not all(hasattr(controller, a) for a in ("reset", "speed_loop", "__call__")):
+        raise TypeError(f"controller must be a controller object (name, speed_loop, reset, __call__), got "
+                        f"{type(controller).__name__} {controller!r}; for a name use "
+                        "vibctl.registry.make_controller(name)")
+    if conditions == "field" and estimator is None and not getattr(controller, "measurement_only", False):
+        name = getattr(controller, "name", type(controller).__name__)
+        raise ParameterError(f"{name} reads the true state; under --conditions field use {name}+ekf "
+                             "(or a measurement-only controller: none, pi)")
+
+
+def _run_samples(cond: IdealConditions, controller, estimator, ctx: Context, step, X: np.ndarray):
+    """The sample loop (the module docstring's diagram), into ``X``; stops after a non-finite state.
+
+    Parameters
+    ----------
+    cond : the run's :class:`~vibctl.loop.conditions.IdealConditions` or
+        :class:`~vibctl.loop.conditions.FieldConditions` (observation, actuation, their logs).
+    controller, estimator : as for :func:`simulate` (``estimator`` may be None).
+    ctx : the run's :class:`~vibctl.loop.contracts.Context`.
+    step : ``(t, x, u, p) -> x_next``, the plant over one sample (:func:`_stepper`).
+    X : plant state per sample, ``(nx, N + 1)``, column 0 set.
+
+    Returns
+    -------
+    xhat_log : the estimator's state estimate per sample ``(nx, N + 1)``, or None without one.
+    step_times : estimator + controller wall time per sample, s.
+    failures : samples whose command was non-finite, of the wrong shape, or raised.
+    first_error : the first exception a controller raised (``"Type: message"``), or None.
+    """
+    model, t, P = ctx.model, cond.t, cond.P
+    N = t.size - 1
+    xhat_log = None
+    if estimator is not None:
+        estimator.reset(ctx, cond.sensors.names)
+        xhat_log = np.full((model.nx, N + 1), np.nan)
+    y_names = cond.sensors.names
+    u_prev = np.zeros(model.nu)  # the controller command applied during the last sample
+    u_good = np.zeros(model.nu)
+    step_times = []
+    failures, first_error = 0, None
+    x = cond.x0
+    for k in range(N):
+        y, p, T_acted = cond.observe(k, x)  # sensors -> faults -> detection
+        c0 = time.perf_counter()
+        d = None
+        if estimator is not None:
+            xs, d = estimator.update(y, u_prev, p, t[k], torque_automation=T_acted)
+            xhat_log[:, k] = xs
+        else:
+            xs = cond.state_seen(x)
+        obs = Observation(t=t[k], x=xs, y=y, y_names=y_names, p=p, d=d, torque_automation=T_acted)
+        try:
+            u = np.array(controller(obs), dtype=float).ravel()  # a copy: held over the delay
+            bad = u.shape != (model.nu,) or not np.all(np.isfinite(u))
+        except Exception as e:  # a failing controller: counted, the last good command held
+            bad, first_error = True, first_error or f"{type(e).__name__}: {e}"
+        step_times.append(time.perf_counter() - c0)
+        if bad:
+            failures += 1
+            u = u_good.copy()
+        u_good = u
+        u_prev, u_plant = cond.actuate(k, x, y, p, u)  # delay -> automation
+        x = step(t[k], x, u_plant, P[:, k])  # the plant over the sample
+        X[:, k + 1] = x
+        if not np.all(np.isfinite(x)):
+            break
+    if xhat_log is not None:
+        xhat_log[:, N] = xhat_log[:, N - 1]
+    cond.finish(N)
+    return xhat_log, step_times, failures, first_error
+
+
+def _summary(status_events: list, controller, estimator, step_times, sim_failures: int, first_error, dt: float,
+             fault_list, figures: dict) -> tuple[str, dict]:
+    """The run's status and solver figures (see :func:`simulate`'s Returns).
+
+    Parameters
+    ----------
+    status_events : events the record showed (``non_finite_state``, ``strip_slack``).
+    controller, estimator : the run's (their optional ``stats()``).
+    step_times : estimator + controller wall time per sample, s.
+    sim_failures : commands the simulator rejected (non-finite, wrong shape, raised).
+    first_error : the first exception a controller raised, or None.
+    dt : sample time, s (an overrun is a step longer).
+    fault_list : the injected faults.
+    figures : the conditions' own figures (:meth:`~vibctl.loop.conditions.IdealConditions.solver_figures`).
+
+    Returns
+    -------
+    status : the worst event (:data:`STATUS_SEVERITY`) or ``"ok"``.
+    solver : dict of figures.
+    """
     stats = dict(getattr(controller, "stats", lambda: {})())
     est_stats = dict(getattr(estimator, "stats", lambda: {})()) if estimator is not None else {}
-    sim_failures = failures  # non-finite / wrong-shape commands and exceptions seen by the simulator
-    failures += int(stats.get("failures", 0))  # + the controller's own (handled) solver failures
+    failures = sim_failures + int(stats.get("failures", 0))  # + the controller's own (handled) solver failures
     fallbacks = int(stats.get("fallbacks", 0))
     restarts = int(est_stats.get("restarts", est_stats.get("estimator_restarts", 0)))
     rejected = int(est_stats.get("rejected_measurements", est_stats.get("rejected", 0)))
+    status_events = list(status_events)
     if sim_failures:
         status_events.append("controller_failure")
     if restarts:
@@ -494,12 +518,6 @@ def simulate(model: MillModel, scenario: Scenario, controller, estimator=None, *
     }
     if first_error:
         solver["controller_error"] = first_error
-    if auto is not None:
-        solver["automation_rejected"] = auto.rejected
+    solver.update(figures)
     solver.update({k: v for k, v in stats.items() if k not in solver})
-    return SimResult(t=t, signals=signals, preset=plant.mill.name, scenario=scenario, controller=controller.name,
-                     status=status, trim=tr, model=plant, step_times_s=np.asarray(step_times), solver=solver,
-                     events=events, wall_time_s=wall, conditions=conditions, plant_overrides=dict(plant_overrides or {}),
-                     sensors=sm, faults=tuple(str(f) for f in fault_list),
-                     detections=list(det.events) if det else [], p_detected=P_obs if field_ else None,
-                     design_model=model, sample_time_s=float(dt))
+    return status, solver

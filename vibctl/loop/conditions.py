@@ -1,0 +1,319 @@
+"""The conditions of a closed-loop run: what is observed, what is actuated, what is logged.
+
+:func:`vibctl.loop.simulate.simulate` runs one sample loop for every run; the conditions
+object decides, per sample,
+
+* what the controller and the estimator observe (:meth:`IdealConditions.observe`): the
+  readings of the sensors through the fault injector, the schedule and the basic
+  automation's torque reference that acted;
+* what reaches the plant (:meth:`IdealConditions.actuate`): the controller's command,
+  through the computation delay and with the basic automation's torque;
+* what is logged besides the plant state (the commands as applied, the plant input, the
+  detected schedule, the automation's torque) and what of it enters the result.
+
+:class:`IdealConditions` (``conditions="ideal"``): the true schedule, no computation
+delay, the stands' speed loops inside the continuous plant.  :class:`FieldConditions`
+(``conditions="field"``, DESIGN section 6): the schedule detected from the readings
+(:mod:`vibctl.loop.events`), one sample of computation delay and the basic automation run
+discretely on the readings (:mod:`vibctl.loop.automation`) in place of the plant's speed
+loops.  Both read the same sensors (:mod:`vibctl.loop.sensors`, the defaults of each
+conditions) through the same fault injector (:mod:`vibctl.loop.faults`).
+"""
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from vibctl.loop.automation import BasicAutomation, load_feedforward
+from vibctl.loop.events import EventDetector
+from vibctl.native.build import BufferedCall, compiled
+from vibctl.plant.trim import trim
+
+if TYPE_CHECKING:  # named for type checkers; not imported at run time
+    from vibctl.loop.faults import FaultInjector
+    from vibctl.loop.scenarios import Scenario
+    from vibctl.loop.sensors import Sensors
+    from vibctl.plant.model import MillModel
+    from vibctl.plant.trim import Trim
+
+__all__ = ["IdealConditions", "FieldConditions", "CONDITION_TYPES"]
+
+
+class IdealConditions:
+    """Ideal conditions: the true schedule and, without an estimator, the true state.
+
+    Setting up (the constructor) opens the plant's speed loops in the schedule ``P`` (in
+    place) when the controller does not keep them, and finds the initial plant state and
+    the design model's trim of the run's :class:`~vibctl.loop.contracts.Context`.
+
+    Parameters
+    ----------
+    model : MillModel
+        The design model.
+    plant : MillModel
+        The simulated plant (``model`` itself, or the same mill with other parameters).
+    scenario : Scenario
+        The run's scenario (for the design model's schedule under model mismatch).
+    controller : object
+        The controller (its ``speed_loop``).
+    t : numpy.ndarray, shape ``(N + 1,)``
+        Sample times, s.
+    P : numpy.ndarray, shape ``(np, N + 1)``
+        The plant's true schedule per sample; changed in place (``speed_loop`` entries).
+    sensors : Sensors
+        The readings of the plant state (:class:`~vibctl.loop.sensors.Sensors`).
+    faults : FaultInjector
+        Sensor and actuator faults (:class:`~vibctl.loop.faults.FaultInjector`).
+    seed : int
+        The run's seed (the event detectors' noise under field conditions).
+    x0 : numpy.ndarray or None
+        Initial plant state (None: the plant's trim at the first sample).
+
+    Attributes
+    ----------
+    x0 : numpy.ndarray, shape ``(nx,)``
+        Initial plant state.
+    trim : Trim
+        The design model's trim at the run's initial schedule (the context's).
+    automation : BasicAutomation or None
+        The discrete basic automation (field conditions only).
+    U : numpy.ndarray, shape ``(nu, N + 1)``
+        The controller's command per sample as applied to the plant (after the computation delay).
+    U_plant : numpy.ndarray, shape ``(nu, N + 1)``
+        The plant input per sample (``U`` plus the basic automation's torque under field conditions).
+    P_seen : numpy.ndarray, shape ``(np, N + 1)``
+        The schedule the controller and estimator were given per sample.
+    """
+
+    name = "ideal"
+    comp_delay_steps = 0  # samples between computing a command and applying it
+    automation: BasicAutomation | None = None
+
+    def __init__(self, model: MillModel, plant: MillModel, scenario: Scenario, controller, t: np.ndarray,
+                 P: np.ndarray, sensors: Sensors, faults: FaultInjector, seed: int, x0: np.ndarray | None):
+        self.model, self.plant, self.t, self.P = model, plant, t, P
+        self.sensors, self.faults = sensors, faults
+        self.speed_loop = bool(controller.speed_loop)
+        i_sl = plant.schedule_index("speed_loop")
+        if not self.speed_loop:
+            P[i_sl] = 0.0
+        same = plant is model  # the design model's trim is the plant's
+        tr_plant = trim(plant, P[:, 0]) if (x0 is None or same) else None
+        self.x0 = tr_plant.x.copy() if x0 is None else np.asarray(x0, dtype=float).copy()
+        if same:
+            self.trim: Trim = tr_plant
+        else:
+            p_ctx = scenario.schedule(model, t[:1])[:, 0]
+            if not self.speed_loop:
+                p_ctx[i_sl] = 0.0
+            self.trim = trim(model, p_ctx)
+        n = t.size
+        self.U = np.zeros((plant.nu, n))
+        self.U_plant = self.U
+        self.P_seen = P
+
+    def blocks_allowed(self) -> bool:
+        """Whether a run without input may be integrated in compiled blocks (no actuator fault)."""
+        return not self.faults.actuator
+
+    def observe(self, k: int, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        """What the estimator and the controller get at sample ``k`` from the plant state ``x``.
+
+        Returns
+        -------
+        y : numpy.ndarray
+            The readings (through the fault injector).
+        p : numpy.ndarray
+            The schedule: the true one.
+        torque_automation : None
+            No basic automation outside the plant.
+        """
+        return self.faults.apply(self.sensors(x), self.t[k]), self.P[:, k], None
+
+    def state_seen(self, x: np.ndarray) -> np.ndarray:
+        """The state a controller without an estimator sees: the true plant state ``x``."""
+        return x
+
+    def actuate(self, k: int, x: np.ndarray, y: np.ndarray, p: np.ndarray, u: np.ndarray
+                ) -> tuple[np.ndarray, np.ndarray]:
+        """The command ``u`` computed at sample ``k`` applied at once.
+
+        Returns
+        -------
+        u_applied : numpy.ndarray
+            The controller's command that acts over the sample (``u``).
+        u_plant : numpy.ndarray
+            The plant input over the sample (``u``).
+        """
+        self.U[:, k] = u
+        return self.U[:, k], self.U[:, k]
+
+    def finish(self, N: int) -> None:
+        """After the last sample ``N - 1``: the logs' last column (none to fill here)."""
+
+    def truncate(self, n: int) -> None:
+        """Keep the first ``n`` samples of the logs (a run stopped by a non-finite state)."""
+        self.U, self.U_plant = self.U[:, :n], self.U_plant[:, :n]
+        self.P_seen = self.P_seen[:, :n]
+
+    def hold_last_input(self) -> None:
+        """The input logs' last column (no command is computed at the last time) holds the one before."""
+        for A in {id(self.U): self.U, id(self.U_plant): self.U_plant}.values():
+            A[:, -1] = A[:, -2] if A.shape[1] > 1 else A[:, -1]
+
+    def log_signals(self, signals: dict) -> None:
+        """Add what these conditions log to the result's ``signals`` (nothing here)."""
+
+    def solver_figures(self) -> dict:
+        """Figures of the conditions for the result's ``solver`` (none here)."""
+        return {}
+
+    def record(self) -> dict:
+        """The result's ``detections`` and ``p_detected`` (none here)."""
+        return {"detections": [], "p_detected": None}
+
+
+class FieldConditions(IdealConditions):
+    """Field conditions (DESIGN section 6): readings only, detected schedule, delay, basic automation.
+
+    Setting up (the constructor) opens the plant's speed loops in ``P`` (the basic automation
+    does their job), detects the initial strip configuration from the first readings (the
+    context's trim is the design model's trim there) and starts the basic automation from it.
+    Parameters and attributes as for :class:`IdealConditions`; besides:
+
+    Attributes
+    ----------
+    automation : BasicAutomation
+        The discrete speed PI, load feedforward and looper PI on the readings.
+    detector : EventDetector
+        The strip-event detection giving the schedule per sample.
+    T_auto : numpy.ndarray, shape ``(n_stands, N + 1)``
+        The basic automation's torque reference per sample as applied (N m).
+    """
+
+    name = "field"
+    comp_delay_steps = 1
+
+    def __init__(self, model: MillModel, plant: MillModel, scenario: Scenario, controller, t: np.ndarray,
+                 P: np.ndarray, sensors: Sensors, faults: FaultInjector, seed: int, x0: np.ndarray | None):
+        self.model, self.plant, self.t, self.P = model, plant, t, P
+        self.sensors, self.faults = sensors, faults
+        self.speed_loop = bool(controller.speed_loop)
+        P[plant.schedule_index("speed_loop")] = 0.0  # the plant's PI opened: the automation runs it
+        self.x0 = trim(plant, P[:, 0]).x.copy() if x0 is None else np.asarray(x0, dtype=float).copy()
+        x = self.x0
+        dt, delay = sensors.dt, sensors.delay  # the sample time, s, and the readings' delay, samples
+        n = t.size
+        self.detector = EventDetector(model, dt, delay_steps=delay,
+                                      rng=np.random.default_rng([seed, 1]))
+        self._i_force = [plant.output_index(f"{s}.rolling_force") for s in plant.stands]
+        self._i_ref = [plant.schedule_index(f"{s}.omega_ref") for s in plant.stands]
+        self._y_call = BufferedCall(compiled(plant.y))
+        self.P_seen = np.zeros((model.np_, n))
+        # the design model's view of the initial configuration, detected from the first readings
+        forces = self._forces(x, 0.0, 0)
+        self.detector.sense(forces, P[:, 0])
+        det0 = EventDetector(model, dt, delay_steps=delay, rng=np.random.default_rng([seed, 2]))
+        det0.sense(forces, P[:, 0])
+        p_ctx = det0.update(t[0], x[sensors.idx], sensors.names, P[self._i_ref, 0], float(self.speed_loop))
+        self.trim = trim(model, p_ctx)
+        self.automation = BasicAutomation(model, self.trim, dt, sensors.names, speed_loop=self.speed_loop)
+        self._ff_true = load_feedforward(plant, P, x)  # the plant's built-in feedforward, replaced by the automation's
+        self._iuT = np.array([plant.input_index(f"{s}.torque_trim") for s in plant.stands])
+        self._ixI = np.array([plant.index(f"{s}.speed_int") for s in plant.stands])
+        self.U = np.zeros((plant.nu, n))
+        self.U_plant = np.zeros((plant.nu, n))
+        self.T_auto = np.zeros((len(plant.stands), n))
+        # held over the computation delay: computed in one sample, applied in the next
+        self._u_next = np.zeros(model.nu)
+        self._T_next = self.automation.torque_reference_trim.copy()
+        self._T_start = self.automation.torque_reference_trim.copy()  # what acted before the first sample
+        self._nan_x = np.full(model.nx, np.nan)
+
+    def _forces(self, x: np.ndarray, u, k: int) -> np.ndarray:
+        """The plant's rolling forces at sample ``k`` (what the load cells sense), N."""
+        c = self._y_call
+        c.args[0][:], c.args[1][:], c.args[2][:], c.args[3][0] = x, u, self.P[:, k], self.t[k]
+        c()
+        return c.res[0][self._i_force]
+
+    def blocks_allowed(self) -> bool:
+        """Never: the basic automation acts every sample."""
+        return False
+
+    def observe(self, k: int, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """What the estimator and the controller get at sample ``k`` from the plant state ``x``.
+
+        Returns
+        -------
+        y : numpy.ndarray
+            The (delayed) readings through the fault injector; NaN for a missing one.
+        p : numpy.ndarray
+            The schedule detected from the load cells and the readings.
+        torque_automation : numpy.ndarray
+            The basic automation's torque reference (N m per stand) that acted over the last
+            sample (before the first: its initial one).
+        """
+        y = self.faults.apply(self.sensors(x), self.t[k])
+        if k:  # the load cells at sample 0 were read when the run was set up
+            self.detector.sense(self._forces(x, self.U_plant[:, k - 1], k), self.P[:, k])
+        p = self.detector.update(self.t[k], y, self.sensors.names, self.P[self._i_ref, k], float(self.speed_loop))
+        self.P_seen[:, k] = p
+        return y, p, (self.T_auto[:, k - 1] if k else self._T_start)
+
+    def state_seen(self, x: np.ndarray) -> np.ndarray:
+        """The state a controller without an estimator sees: none (all NaN)."""
+        return self._nan_x
+
+    def actuate(self, k: int, x: np.ndarray, y: np.ndarray, p: np.ndarray, u: np.ndarray
+                ) -> tuple[np.ndarray, np.ndarray]:
+        """The command ``u`` of sample ``k`` and the basic automation's torque are held one sample;
+        what was computed at sample ``k - 1`` acts now.
+
+        The basic automation runs on the readings ``y`` and the detected schedule ``p`` with the
+        controller's fresh command ``u``.  The plant's speed PI is opened and its built-in load
+        feedforward replaced: the torque trim of the plant input carries the automation's torque
+        reference minus the plant's speed integrator ``x`` and feedforward.
+
+        Returns
+        -------
+        u_applied : numpy.ndarray
+            The controller's command that acts over the sample (computed at ``k - 1``).
+        u_plant : numpy.ndarray
+            The plant input over the sample.
+        """
+        T_cmd = self.automation(y, p, u)
+        self.U[:, k], self._u_next = self._u_next, u
+        self.T_auto[:, k], self._T_next = self._T_next, T_cmd
+        up = self.U[:, k].copy()
+        up[self._iuT] += self.T_auto[:, k] - x[self._ixI] - self._ff_true[:, k]
+        self.U_plant[:, k] = up
+        return self.U[:, k], self.U_plant[:, k]
+
+    def finish(self, N: int) -> None:
+        """After the last sample ``N - 1``: the detected schedule and the automation's torque at ``N``
+        hold the last sample's."""
+        self.P_seen[:, N] = self.P_seen[:, N - 1]
+        self.T_auto[:, N] = self.T_auto[:, N - 1]
+
+    def truncate(self, n: int) -> None:
+        """Keep the first ``n`` samples of the logs (a run stopped by a non-finite state)."""
+        super().truncate(n)
+        self.T_auto = self.T_auto[:, :n]
+
+    def log_signals(self, signals: dict) -> None:
+        """Add ``S.automation_torque`` (N m, the basic automation's torque reference as applied) per stand."""
+        for i, s in enumerate(self.plant.stands):
+            signals[f"{s}.automation_torque"] = self.T_auto[i]
+
+    def solver_figures(self) -> dict:
+        """``automation_rejected``: implausible speed readings the basic automation replaced."""
+        return {"automation_rejected": self.automation.rejected}
+
+    def record(self) -> dict:
+        """The detected events (``{"event", "signal", "t", "source"}``) and the detected schedule per sample."""
+        return {"detections": list(self.detector.events), "p_detected": self.P_seen}
+
+
+CONDITION_TYPES = {"ideal": IdealConditions, "field": FieldConditions}
