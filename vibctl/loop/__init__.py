@@ -1,1 +1,2 @@
-"""The closed loop: its contracts, the simulator, plant stepping, sensors, events, automation, faults, scenarios."""
+"""The closed loop: its contracts, the simulator and its conditions, plant stepping, sensors, events, automation,
+faults, scenarios."""

@@ -31,6 +31,7 @@ from vibctl.native.build import BufferedCall, compiled
 from vibctl.plant.trim import trim
 
 if TYPE_CHECKING:  # named for type checkers; not imported at run time
+    from vibctl.loop.contracts import Controller
     from vibctl.loop.faults import FaultInjector
     from vibctl.loop.scenarios import Scenario
     from vibctl.loop.sensors import Sensors
@@ -55,8 +56,8 @@ class IdealConditions:
         The simulated plant (``model`` itself, or the same mill with other parameters).
     scenario : Scenario
         The run's scenario (for the design model's schedule under model mismatch).
-    controller : object
-        The controller (its ``speed_loop``).
+    controller : Controller
+        The run's controller (its ``speed_loop``).
     t : numpy.ndarray, shape ``(N + 1,)``
         Sample times, s.
     P : numpy.ndarray, shape ``(np, N + 1)``
@@ -90,7 +91,7 @@ class IdealConditions:
     comp_delay_steps = 0  # samples between computing a command and applying it
     automation: BasicAutomation | None = None
 
-    def __init__(self, model: MillModel, plant: MillModel, scenario: Scenario, controller, t: np.ndarray,
+    def __init__(self, model: MillModel, plant: MillModel, scenario: Scenario, controller: Controller, t: np.ndarray,
                  P: np.ndarray, sensors: Sensors, faults: FaultInjector, seed: int, x0: np.ndarray | None):
         self.model, self.plant, self.t, self.P = model, plant, t, P
         self.sensors, self.faults = sensors, faults
@@ -195,7 +196,7 @@ class FieldConditions(IdealConditions):
     name = "field"
     comp_delay_steps = 1
 
-    def __init__(self, model: MillModel, plant: MillModel, scenario: Scenario, controller, t: np.ndarray,
+    def __init__(self, model: MillModel, plant: MillModel, scenario: Scenario, controller: Controller, t: np.ndarray,
                  P: np.ndarray, sensors: Sensors, faults: FaultInjector, seed: int, x0: np.ndarray | None):
         self.model, self.plant, self.t, self.P = model, plant, t, P
         self.sensors, self.faults = sensors, faults
