@@ -206,8 +206,7 @@ class FieldConditions(IdealConditions):
         x = self.x0
         dt, delay = sensors.dt, sensors.delay  # the sample time, s, and the readings' delay, samples
         n = t.size
-        self.detector = EventDetector(model, dt, delay_steps=delay,
-                                      rng=np.random.default_rng([seed, 1]))
+        self.detector = EventDetector(model, dt, delay_steps=delay, rng=np.random.default_rng([seed, 1]))
         self._i_force = [plant.output_index(f"{s}.rolling_force") for s in plant.stands]
         self._i_ref = [plant.schedule_index(f"{s}.omega_ref") for s in plant.stands]
         self._y_call = BufferedCall(compiled(plant.y))
