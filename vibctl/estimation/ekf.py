@@ -778,7 +778,7 @@ class MillEKF:
         self._pred = _Predictor(self._step_fn)
         # field conditions: the basic automation (discrete speed PI on the readings) replaces
         # the model's continuous speed loop; its torque reference that acted is given to update()
-        self._auto = getattr(ctx, "automation", None) is not None
+        self._with_automation = getattr(ctx, "automation", None) is not None
         self._iuT = np.array([model.input_index(f"{s}.torque_trim") for s in model.stands])
         self._ixI = np.array([model.index(f"{s}.speed_int") for s in model.stands])
         self._i_sl = model.schedule_index("speed_loop")
@@ -802,7 +802,7 @@ class MillEKF:
                                    self.stale_samples, GATE_MS_RATE)
         except ParameterError:  # a full Q or R: the reference path
             return None
-        auto = self._auto
+        auto = self._with_automation
         # the compiled function depends on the model, the sample time and the structure only
         key = ("ekf_sample", self.dt, self.n_sub, self.delay, tuple(h_index), self.gate_alpha is not None,
                bool(self.stale_samples), auto,
@@ -958,7 +958,7 @@ class MillEKF:
         if self._p_prev is not None:
             u = _column(u_prev, self.model.nu, "u_prev")[:, 0].copy()
             pp = self._p_prev
-            if self._auto:  # the model's speed loop opened, the automation's torque as input
+            if self._with_automation:  # the model's speed loop opened, the automation's torque as input
                 pp = pp.copy()
                 pp[self._i_sl] = 0.0
                 u[self._iuT] += (self._torque_automation(torque_automation) - ekf.x[self._ixI, 0]
@@ -996,7 +996,7 @@ class MillEKF:
             if u.shape not in self._ushape:
                 _column(u, self.model.nu, "u_prev")  # raises
             nat.u[:] = u.reshape(-1)
-            if self._auto:
+            if self._with_automation:
                 nat.applied[:] = self._torque_automation(torque_automation)
         p = np.asarray(p, dtype=float)
         if p.shape not in self._pshape:
