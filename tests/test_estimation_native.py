@@ -108,6 +108,12 @@ def test_native_sample_checks_its_inputs(mill_model, field_record):
         est.update(y[:-1], u, p, t)
     with pytest.raises(ParameterError, match="p has shape"):
         est.update(y, u, p[:-1], t)
+    est.update(y, u, p, t)  # the first update predicts nothing: no automation torque read yet
+    y1, u1, p1, t1, T1 = field_record.calls[1]
+    with pytest.raises(ParameterError, match="needs torque_automation"):
+        est.update(y1, u1, p1, t1)
+    with pytest.raises(ParameterError, match="torque_automation has shape"):
+        est.update(y1, u1, p1, t1, torque_automation=T1[:-1])
     with pytest.raises(ParameterError, match="native"):
         MillEKF(native="yes")
 

@@ -352,6 +352,48 @@ def test_estimator_stats_reach_solver_and_status(mill_model):
     assert "F3.shaft_torque_est" in r.signals
 
 
+class TorqueProbe(Probe):
+    """:class:`Probe` that also records the basic automation's torque it is given."""
+
+    def reset(self, ctx):
+        super().reset(ctx)
+        self.torques = []
+
+    def __call__(self, obs):
+        self.torques.append(None if obs.torque_automation is None else np.array(obs.torque_automation))
+        return super().__call__(obs)
+
+
+class TorqueEstimator(CountingEstimator):
+    """:class:`CountingEstimator` that records the basic automation's torque it is given."""
+
+    def reset(self, ctx, y_names):
+        super().reset(ctx, y_names)
+        self.torques = []
+
+    def update(self, y, u_prev, p, t, torque_automation=None):
+        self.torques.append(None if torque_automation is None else np.array(torque_automation))
+        return super().update(y, u_prev, p, t)
+
+
+@pytest.mark.parametrize("conditions", ["ideal", "field"])
+def test_automation_torque_is_passed_to_estimator_and_controller(mill_model, conditions):
+    """Under field conditions the estimator (``update(..., torque_automation=...)``) and the controller
+    (``Observation.torque_automation``) are given the basic automation's torque reference that acted over
+    the last sample: the logged ``S.automation_torque`` of the sample before (at the first sample the
+    automation's initial reference, logged there too).  Under ideal conditions: None."""
+    c, e = TorqueProbe(t_step=0.05), TorqueEstimator()
+    r = simulate(mill_model, get_scenario("steady"), c, e, duration=0.1, conditions=conditions)
+    assert len(e.torques) == len(c.torques) == 100
+    if conditions == "ideal":
+        assert all(T is None for T in e.torques + c.torques)
+        return
+    T_log = np.array([r[f"{s}.automation_torque"] for s in mill_model.stands])
+    expect = np.concatenate([T_log[:, :1], T_log[:, :-2]], axis=1).T  # sample k: the column k - 1
+    assert np.array_equal(np.array(e.torques), expect) and np.array_equal(np.array(c.torques), expect)
+    assert np.ptp(T_log[0]) > 0  # the automation acted (the step at 0.05 s is answered by the speed PI)
+
+
 def test_cli_compare_under_field(tmp_path, capsys):
     out = tmp_path / "cmp"
     assert main(["compare", "--preset", "csp-f2-f4", "--scenario", "tail-out", "--controllers", "none,pi",
