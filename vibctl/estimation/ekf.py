@@ -997,7 +997,8 @@ class MillEKF:
                 _column(u, self.model.nu, "u_prev")  # raises
             nat.u[:] = u.reshape(-1)
             if self._with_automation:
-                nat.applied[:] = self._torque_automation(torque_automation)
+                T = torque_automation
+                nat.applied[:] = T if getattr(T, "shape", None) == self._iuT.shape else self._torque_automation(T)
         p = np.asarray(p, dtype=float)
         if p.shape not in self._pshape:
             _column(p, self.model.np_, "p")  # raises
@@ -1019,7 +1020,7 @@ class MillEKF:
         return out[: self.nx].copy(), out[self.nx:].copy()
 
     def _torque_automation(self, torque_automation) -> np.ndarray:
-        """The basic automation's torque reference of an update (N m per stand), checked."""
+        """The basic automation's torque reference of an update (N m per stand) as an array, checked."""
         if torque_automation is None:
             raise ParameterError("MillEKF.update needs torque_automation (the basic automation's torque "
                                  "reference per stand, N m) when reset with ctx.automation")
