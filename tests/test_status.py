@@ -42,3 +42,65 @@ def test_field_analysis_of_a_state_feedback_design_is_refused_as_a_field_run_is(
     assert rc == 2 and len(err) == 1 and "use lqr-drive+ekf:q=0.3" in err[0], err
     with pytest.raises(ParameterError, match=r"lqr-drive reads the true state.*lqr-drive\+ekf"):
         vibctl.assert_damping("csp-f3", "lqr-drive", 0.1, conditions="field")
+
+
+@pytest.fixture(scope="module")
+def f2f4():
+    return build_model(load_preset("csp-f2-f4"))
+
+
+def test_a_wrecked_run_is_not_ok(f2f4):
+    """lqr-drive designed on the nominal mill, run on a plant whose F3 spindle is 0.3x as stiff: the design
+    drives F3's roll backwards (to about -0.3 of its set speed, against the check's -0.02) within 50 ms and
+    the mill leaves its operating point.  The run is named by the worst check, with the time it fired."""
+    import vibctl
+
+    c, _ = vibctl.make_controller("lqr-drive")
+    r = vibctl.simulate(f2f4, vibctl.get_scenario("impact"), c, plant_overrides={"F3.K": 3.3e6})
+    assert r.status == "roll_reversed"
+    fired = {e["event"] for e in r.events}
+    assert {"roll_reversed", "speed_off", "tension_out_of_band"} <= fired
+    rev = next(e for e in r.events if e["event"] == "roll_reversed")
+    assert rev["stand"] == "F3" and rev["value"] < -0.1 and r.t[0] <= rev["t"] <= r.t[-1]
+    m = vibctl.compute_metrics(r)
+    assert m["status"] == "roll_reversed" and any(e["event"] == "roll_reversed" for e in m["events"])
+
+
+class ConstantTrim:
+    """A controller that commands a constant F3 torque trim (N m), whatever it observes."""
+
+    speed_loop = True
+
+    def __init__(self, value):
+        self.value, self.name = value, f"trim={value:g}"
+
+    def reset(self, ctx):
+        self.u = np.zeros(ctx.model.nu)
+        self.u[ctx.model.input_names.index("F3.torque_trim")] = self.value
+
+    def __call__(self, obs):
+        return self.u
+
+
+@pytest.mark.parametrize("value", [1e7, 1e30])
+def test_commands_beyond_the_drive_are_clipped_counted_and_not_ok(f2f4, value):
+    """A trim of 1e7 or 1e30 N m on F3 (limit 4 MN m): every command is clipped to the drive's range and
+    counted, and the run is not ok (the overload slackens the strip and drives F3 off its speed)."""
+    import vibctl
+    from vibctl.loop.envelope import ActuatorRange
+
+    r = vibctl.simulate(f2f4, vibctl.get_scenario("impact"), ConstantTrim(value))
+    assert r.solver["clipped_commands"] == r.t.size - 1  # every sample's command
+    assert r.status != "ok"
+    assert any(e["event"] == "speed_off" and e["stand"] == "F3" for e in r.events)
+    lo, hi = ActuatorRange(f2f4)(np.zeros(f2f4.np_))
+    i = f2f4.input_names.index("F3.torque_trim")
+    assert hi[i] == f2f4.mill.stand("F3").T_M_max and lo[i] == -hi[i]
+
+
+def test_assert_reduction_fails_on_a_wrecked_run_with_its_status():
+    import vibctl
+
+    with pytest.raises(AssertionError, match="roll_reversed"):
+        vibctl.assert_reduction("csp-f2-f4", "impact", "lqr-drive", max_ratio=0.9, conditions="ideal",
+                                plant_overrides={"F3.K": 3.3e6})

@@ -25,14 +25,26 @@ status                      fires when                                          
 ==========================  ==============================================================  =========
 
 The set speed of a stand is its roll speed at the run's trim (the speed loops hold it); the set
-tension of a span is the span's ``sigma_ref``.  A slack strip (tension at zero) is the separate,
+tension of a span is the span's ``sigma_ref``.
+
+A command beyond what the actuator can do is clipped to its range before it reaches the plant
+(:class:`ActuatorRange`) and counted; a run with any clipped command is ``command_clipped``:
+
+=========================  ========================================================================
+input                      range
+=========================  ========================================================================
+``S.torque_trim``          ``+-T_M_max`` of the stand (a trim cannot add more than the drive's
+                           full torque to the speed loop's reference, which is itself limited)
+``S.speed_trim``           ``+-SPEED_TRIM_RANGE`` (20 %) of the stand's speed reference
+``G.looper_torque``        ``+-T_lp_max`` of the span's looper motor
+=========================  ========================================================================  A slack strip (tension at zero) is the separate,
 more specific ``strip_slack`` status of :func:`vibctl.loop.simulate.slack_events`.
 """
 from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["envelope_events", "ENVELOPE_STATUSES", "ROLL_REVERSED_FRACTION", "SPEED_BAND", "SPEED_HOLD_S",
+__all__ = ["envelope_events", "ActuatorRange", "SPEED_TRIM_RANGE", "ENVELOPE_STATUSES", "ROLL_REVERSED_FRACTION", "SPEED_BAND", "SPEED_HOLD_S",
            "TENSION_BAND", "TENSION_HOLD_S", "SATURATION_MARGIN", "SATURATION_SHARE"]
 
 ENVELOPE_STATUSES = ("roll_reversed", "speed_off", "tension_out_of_band", "torque_saturated")
@@ -43,6 +55,40 @@ TENSION_BAND = (0.5, 2.0)  # times the set tension
 TENSION_HOLD_S = 0.05  # s
 SATURATION_MARGIN = 1e-3  # relative to the torque limit
 SATURATION_SHARE = 0.2  # of the run's samples
+SPEED_TRIM_RANGE = 0.2  # of the speed reference
+
+
+class ActuatorRange:
+    """The range of every plant input (see the module docstring): ``lo, hi = ActuatorRange(model)(p)``.
+
+    Parameters
+    ----------
+    model : the simulated plant (:class:`~vibctl.plant.model.MillModel`); its inputs in
+        ``model.input_names`` order.
+    """
+
+    def __init__(self, model):
+        n = len(model.input_names)
+        self.lo, self.hi = np.full(n, -np.inf), np.full(n, np.inf)
+        speed, ref = [], []
+        for i, name in enumerate(model.input_names):
+            owner, sig = name.rsplit(".", 1)
+            if sig == "torque_trim":
+                self.hi[i] = model.mill.stand(owner).T_M_max
+            elif sig == "looper_torque":
+                self.hi[i] = model.mill.gap(owner).looper.T_lp_max
+            elif sig == "speed_trim":
+                speed.append(i)
+                ref.append(model.schedule_index(f"{owner}.omega_ref"))
+            self.lo[i] = -self.hi[i]
+        self._speed, self._ref = np.asarray(speed, dtype=int), np.asarray(ref, dtype=int)
+
+    def __call__(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Lower and upper bounds of the inputs at the schedule ``p`` (N m, rad/s)."""
+        if self._speed.size:
+            w = SPEED_TRIM_RANGE * np.abs(p[self._ref])
+            self.hi[self._speed], self.lo[self._speed] = w, -w
+        return self.lo, self.hi
 
 
 def _first_held(mask: np.ndarray, n_hold: int) -> int | None:

@@ -66,6 +66,7 @@ from vibctl.plant.model import MillModel, build_model
 from vibctl.plant.params import ParameterError, apply_overrides
 from vibctl.loop.scenarios import Scenario
 from vibctl.loop.sensors import SensorModel, Sensors, measurement_names, sensor_model
+from vibctl.loop.envelope import ActuatorRange, envelope_events
 from vibctl.loop.stepping import BLOCK, block_function, run_blocks, compiled_step, evaluate_outputs  # noqa: F401 (re-exported)
 from vibctl.plant.trim import Trim
 
@@ -74,7 +75,8 @@ __all__ = ["SensorModel", "Sensors", "Estimator", "SimResult", "simulate", "chec
 
 CONDITIONS = tuple(CONDITION_TYPES)  # ("ideal", "field")
 # worst first: the status of a run names the worst event that happened
-STATUS_SEVERITY = ("non_finite_state", "strip_slack", "controller_failure", "estimator_restart", "solver_fallback")
+STATUS_SEVERITY = ("non_finite_state", "roll_reversed", "strip_slack", "tension_out_of_band", "speed_off",
+                   "torque_saturated", "command_clipped", "controller_failure", "estimator_restart", "solver_fallback")
 OVERRUN_SKIP = 10  # the first samples (code loading, caches) do not count as overruns
 
 
@@ -325,8 +327,12 @@ def simulate(model: MillModel, scenario: Scenario, controller, estimator=None, *
     SimResult
         ``solver`` holds ``step_time_ms_median/p95/p99/max`` (estimator + controller per
         sample), ``overruns``, ``failures``, ``fallbacks``, ``estimator_restarts``,
-        ``rejected_measurements`` and ``faults``; ``status`` names the worst event
-        (:data:`STATUS_SEVERITY`) or is ``"ok"``.
+        ``rejected_measurements``, ``clipped_commands`` and ``faults``; ``status`` names the worst
+        event (:data:`STATUS_SEVERITY`) or is ``"ok"``: a non-finite state, the operating-envelope
+        checks of :mod:`vibctl.loop.envelope` (a roll turning backwards, a loaded stand off its
+        speed, a tension out of its band, a drive held at its torque limit), a slack strip, commands
+        beyond the actuators' range (clipped), controller failures, estimator restarts, solver
+        fallbacks.  ``events`` lists each with the time it first happened.
 
     Raises
     ------
@@ -357,9 +363,10 @@ def simulate(model: MillModel, scenario: Scenario, controller, estimator=None, *
     t_wall = time.perf_counter()
     if _zero_input(controller) and estimator is None and cond.blocks_allowed():
         run_blocks(plant, dt, n_sub, cond.x0, P, t, X)
-        xhat_log, step_times, failures, first_error = None, [], 0, None
+        xhat_log, step_times, failures, first_error, clipped = None, [], 0, None, 0
     else:
-        xhat_log, step_times, failures, first_error = _run_samples(cond, controller, estimator, ctx, step, X)
+        xhat_log, step_times, failures, first_error, clipped = _run_samples(cond, controller, estimator, ctx, step,
+                                                                            X)
     wall = time.perf_counter() - t_wall
     # the record: cut at a non-finite state, the outputs evaluated, what the conditions logged
     status_events = []
@@ -384,8 +391,13 @@ def simulate(model: MillModel, scenario: Scenario, controller, estimator=None, *
     events = slack_events(plant, signals, P, t)
     if events:
         status_events.append("strip_slack")
+    envelope = envelope_events(plant, cond.trim, signals, P, t)  # the operating envelope (vibctl.loop.envelope)
+    events += envelope
+    status_events += [e["event"] for e in envelope]
+    if clipped:
+        status_events.append("command_clipped")
     status, solver = _summary(status_events, controller, estimator, step_times, failures, first_error, dt,
-                              fault_list, cond.solver_figures())
+                              fault_list, {**cond.solver_figures(), "clipped_commands": clipped})
     return SimResult(t=t, signals=signals, preset=plant.mill.name, scenario=scenario, controller=controller.name,
                      status=status, trim=cond.trim, model=plant, step_times_s=np.asarray(step_times), solver=solver,
                      events=events, wall_time_s=wall, conditions=conditions, plant_overrides=dict(plant_overrides or {}),
@@ -423,6 +435,8 @@ def _run_samples(cond: IdealConditions, controller, estimator, ctx: Context, ste
     step_times : estimator + controller wall time per sample, s.
     failures : samples whose command was non-finite, of the wrong shape, or raised.
     first_error : the first exception a controller raised (``"Type: message"``), or None.
+    clipped : samples whose command was beyond the actuators' range (:class:`~vibctl.loop.envelope.ActuatorRange`)
+        and was clipped to it.
     """
     model, t, P = ctx.model, cond.t, cond.P
     N = t.size - 1
@@ -434,7 +448,8 @@ def _run_samples(cond: IdealConditions, controller, estimator, ctx: Context, ste
     u_prev = np.zeros(model.nu)  # the controller command applied during the last sample
     u_good = np.zeros(model.nu)
     step_times = []
-    failures, first_error = 0, None
+    failures, first_error, clipped = 0, None, 0
+    actuator_range = ActuatorRange(cond.plant)
     x = cond.x0
     for k in range(N):
         y, p, T_acted = cond.observe(k, x)  # sensors -> faults -> detection
@@ -455,6 +470,10 @@ def _run_samples(cond: IdealConditions, controller, estimator, ctx: Context, ste
         if bad:
             failures += 1
             u = u_good.copy()
+        lo, hi = actuator_range(P[:, k])
+        if np.any(u < lo) or np.any(u > hi):  # beyond the actuator: clipped and counted
+            clipped += 1
+            u = np.clip(u, lo, hi)
         u_good = u
         u_prev, u_plant = cond.actuate(k, x, y, p, u)  # delay -> automation
         x = step(t[k], x, u_plant, P[:, k])  # the plant over the sample
@@ -464,7 +483,7 @@ def _run_samples(cond: IdealConditions, controller, estimator, ctx: Context, ste
     if xhat_log is not None:
         xhat_log[:, N] = xhat_log[:, N - 1]
     cond.finish(N)
-    return xhat_log, step_times, failures, first_error
+    return xhat_log, step_times, failures, first_error, clipped
 
 
 def _summary(status_events: list, controller, estimator, step_times, sim_failures: int, first_error, dt: float,
@@ -473,7 +492,8 @@ def _summary(status_events: list, controller, estimator, step_times, sim_failure
 
     Parameters
     ----------
-    status_events : events the record showed (``non_finite_state``, ``strip_slack``).
+    status_events : events the record showed (``non_finite_state``, ``strip_slack``, the envelope's
+        checks of :mod:`vibctl.loop.envelope`, ``command_clipped``).
     controller, estimator : the run's (their optional ``stats()``).
     step_times : estimator + controller wall time per sample, s.
     sim_failures : commands the simulator rejected (non-finite, wrong shape, raised).
