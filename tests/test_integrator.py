@@ -223,8 +223,9 @@ def test_large_speed_trim_slackens_the_strip_and_is_reported():
     m = _model("csp-f2-f4")
     r = simulate(m, get_scenario("steady"), _SpeedTrimStep("F3", 0.30, 0.5), duration=1.5)
     assert r.status == "strip_slack"
-    assert [e["gap"] for e in r.events] == ["F3-F4"]
-    assert r.events[0]["t"] > 0.5
+    slack = [e for e in r.events if e["event"] == "strip_slack"]
+    assert [e["gap"] for e in slack] == ["F3-F4"]
+    assert slack[0]["t"] > 0.5
     for v in r.signals.values():
         assert np.all(np.isfinite(v))
     sig = r["F3-F4.tension"]

@@ -84,8 +84,9 @@ class ConstantTrim:
 
 @pytest.mark.parametrize("value", [1e7, 1e30])
 def test_commands_beyond_the_drive_are_clipped_counted_and_not_ok(f2f4, value):
-    """A trim of 1e7 or 1e30 N m on F3 (limit 4 MN m): every command is clipped to the drive's range and
-    counted, and the run is not ok (the overload slackens the strip and drives F3 off its speed)."""
+    """A trim of 1e7 or 1e30 N m on F3 (torque limit 4 MN m, so no trim beyond 8 MN m can act): every command
+    is clipped to that range and counted, and the run is not ok (the overload slackens the strip and drives
+    F3 off its speed, to about 4x its set speed)."""
     import vibctl
     from vibctl.loop.envelope import ActuatorRange
 
@@ -95,7 +96,7 @@ def test_commands_beyond_the_drive_are_clipped_counted_and_not_ok(f2f4, value):
     assert any(e["event"] == "speed_off" and e["stand"] == "F3" for e in r.events)
     lo, hi = ActuatorRange(f2f4)(np.zeros(f2f4.np_))
     i = f2f4.input_names.index("F3.torque_trim")
-    assert hi[i] == f2f4.mill.stand("F3").T_M_max and lo[i] == -hi[i]
+    assert hi[i] == 2 * f2f4.mill.stand("F3").T_M_max and lo[i] == -hi[i]
 
 
 def test_assert_reduction_fails_on_a_wrecked_run_with_its_status():

@@ -12,13 +12,16 @@ status                      fires when                                          
 ==========================  ==============================================================  =========
 ``roll_reversed``           a stand's roll speed falls below ``-ROLL_REVERSED_FRACTION``    2 %
                             of its set speed (the roll turns backwards)
-``speed_off``               a loaded stand's roll speed (strip in its gap, no strip end     20 %,
-                            crossing it) stays off its set speed by more than               50 ms
-                            ``SPEED_BAND`` for ``SPEED_HOLD_S`` or longer
+``speed_off``               a loaded stand's roll speed (strip in its gap, no strip end     50 %,
+                            crossing it), its mean over the last ``TREND_S`` (0.1 s),       50 ms
+                            stays off its set speed by more than ``SPEED_BAND`` for
+                            ``SPEED_HOLD_S`` or longer
 ``tension_out_of_band``     the tension of a threaded span (strip in both stands, no strip  x0.5-x2,
-                            end crossing either roll gap) stays outside                     50 ms
-                            ``TENSION_BAND`` times its set point for ``TENSION_HOLD_S``,
-                            once the span has reached its set band after threading
+                            end crossing either roll gap), its mean over the last           50 ms
+                            ``TREND_S``, stays outside ``TENSION_BAND`` times its set
+                            point for ``TENSION_HOLD_S``, once the span is established
+                            (inside the band for ``ESTABLISHED_S``, 0.1 s, since it
+                            threaded)
 ``torque_saturated``        a drive's torque reference sits at its limit ``T_M_max``        20 % of
                             (within ``SATURATION_MARGIN``) for more than                    the run
                             ``SATURATION_SHARE`` of the run's samples
@@ -33,8 +36,9 @@ A command beyond what the actuator can do is clipped to its range before it reac
 =========================  ========================================================================
 input                      range
 =========================  ========================================================================
-``S.torque_trim``          ``+-T_M_max`` of the stand (a trim cannot add more than the drive's
-                           full torque to the speed loop's reference, which is itself limited)
+``S.torque_trim``          ``+-2 T_M_max`` of the stand (the torque reference, the speed loop's
+                           part plus the trim, is limited to ``+-T_M_max``: a larger trim can
+                           never act)
 ``S.speed_trim``           ``+-SPEED_TRIM_RANGE`` (20 %) of the stand's speed reference
 ``G.looper_torque``        ``+-T_lp_max`` of the span's looper motor
 =========================  ========================================================================  A slack strip (tension at zero) is the separate,
@@ -45,17 +49,29 @@ from __future__ import annotations
 import numpy as np
 
 __all__ = ["envelope_events", "ActuatorRange", "SPEED_TRIM_RANGE", "ENVELOPE_STATUSES", "ROLL_REVERSED_FRACTION", "SPEED_BAND", "SPEED_HOLD_S",
-           "TENSION_BAND", "TENSION_HOLD_S", "SATURATION_MARGIN", "SATURATION_SHARE"]
+           "TENSION_BAND", "TENSION_HOLD_S", "TREND_S", "ESTABLISHED_S", "SATURATION_MARGIN", "SATURATION_SHARE"]
 
 ENVELOPE_STATUSES = ("roll_reversed", "speed_off", "tension_out_of_band", "torque_saturated")
 ROLL_REVERSED_FRACTION = 0.02  # of the set speed
-SPEED_BAND = 0.2  # relative deviation from the set speed
+SPEED_BAND = 0.5  # relative deviation from the set speed: the one-stand published mill (csp-f3) dips by up
+# to 35 % (0.1 s mean) on impact's 10 % force step under the shipped drive-side designs (20 % under pi)
 SPEED_HOLD_S = 0.05  # s
 TENSION_BAND = (0.5, 2.0)  # times the set tension
 TENSION_HOLD_S = 0.05  # s
 SATURATION_MARGIN = 1e-3  # relative to the torque limit
 SATURATION_SHARE = 0.2  # of the run's samples
 SPEED_TRIM_RANGE = 0.2  # of the speed reference
+TREND_S = 0.1  # s: the speed and tension checks read the mean over the last TREND_S (the torsional and
+# tension oscillations, 14-20 Hz, average out; a set-point excursion does not)
+ESTABLISHED_S = 0.1  # s in the tension band before a span counts as established after threading
+
+
+def _trend(x: np.ndarray, n: int) -> np.ndarray:
+    """Causal moving mean of ``x`` over ``n`` samples (over the samples so far at the start)."""
+    c = np.cumsum(np.concatenate(([0.0], x)))
+    k = np.arange(1, x.size + 1)
+    lo = np.maximum(k - n, 0)
+    return (c[k] - c[lo]) / (k - lo)
 
 
 class ActuatorRange:
@@ -74,7 +90,7 @@ class ActuatorRange:
         for i, name in enumerate(model.input_names):
             owner, sig = name.rsplit(".", 1)
             if sig == "torque_trim":
-                self.hi[i] = model.mill.stand(owner).T_M_max
+                self.hi[i] = 2.0 * model.mill.stand(owner).T_M_max
             elif sig == "looper_torque":
                 self.hi[i] = model.mill.gap(owner).looper.T_lp_max
             elif sig == "speed_trim":
@@ -137,7 +153,7 @@ def envelope_events(model, trim, signals: dict, P: np.ndarray, t: np.ndarray) ->
             found["roll_reversed"].append({"event": "roll_reversed", "stand": s.name, "t": float(t[k]),
                                            "value": float(np.min(w) / w_set), "threshold": -ROLL_REVERSED_FRACTION})
         loaded = P[model.schedule_index(f"{s.name}.load")] >= 1.0 - 1e-9
-        dev = np.where(loaded, np.abs(w - w_set) / w_set, 0.0)
+        dev = np.where(loaded, np.abs(_trend(w, hold(TREND_S)) - w_set) / w_set, 0.0)
         k = _first_held(dev > SPEED_BAND, hold(SPEED_HOLD_S))
         if k is not None:
             found["speed_off"].append({"event": "speed_off", "stand": s.name, "t": float(t[k]),
@@ -154,13 +170,16 @@ def envelope_events(model, trim, signals: dict, P: np.ndarray, t: np.ndarray) ->
     for g in model.mill.gaps:
         if g.sigma_ref <= 0.0:
             continue
-        sig = np.asarray(signals[f"{g.name}.tension"], dtype=float) / g.sigma_ref
+        sig = _trend(np.asarray(signals[f"{g.name}.tension"], dtype=float), hold(TREND_S)) / g.sigma_ref
         ends = ((P[model.schedule_index(f"{g.upstream}.load")] < 1.0 - 1e-9)
                 | (P[model.schedule_index(f"{g.downstream}.load")] < 1.0 - 1e-9))
         threaded = (P[model.schedule_index(f"{g.name}.present")] > 0.5) & ~ends
-        gap_start = np.maximum.accumulate(np.where(threaded, -1, k_all))
-        reached = np.maximum.accumulate(np.where(threaded & (sig >= lo) & (sig <= hi), k_all, -1))
-        out = threaded & (reached > gap_start) & ((sig < lo) | (sig > hi))
+        inside = threaded & (sig >= lo) & (sig <= hi)
+        gap_start = np.maximum.accumulate(np.where(threaded, -1, k_all))  # last sample without strip
+        start_in = np.maximum.accumulate(np.where(inside, -1, k_all))  # last sample outside the band
+        settled = inside & ((k_all - start_in >= hold(ESTABLISHED_S)) | (start_in < 0))  # or in band from the start
+        established = np.maximum.accumulate(np.where(settled, k_all, -1))
+        out = threaded & (established > gap_start) & ((sig < lo) | (sig > hi))
         k = _first_held(out, hold(TENSION_HOLD_S))
         if k is not None:
             worst = float(sig[out][np.argmax(np.abs(np.log(np.maximum(sig[out], 1e-12))))])
