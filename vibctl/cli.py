@@ -22,6 +22,7 @@ import argparse
 import json
 import os
 import sys
+import warnings
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -399,14 +400,35 @@ def cmd_sweep(a):
     return sweep_command(a)
 
 
+def _one_line_warnings() -> None:
+    """Inside ``warnings.catch_warnings()``: a run-span warning is one line on stderr, once per text."""
+    from vibctl.loop.scenarios import RunSpanWarning
+
+    shown, default = set(), warnings.showwarning
+
+    def show(message, category, filename, lineno, file=None, line=None):
+        if not issubclass(category, RunSpanWarning):
+            return default(message, category, filename, lineno, file, line)
+        if str(message) not in shown:
+            shown.add(str(message))
+            print(f"vibctl: warning: {message}", file=sys.stderr)
+
+    warnings.simplefilter("always", RunSpanWarning)
+    warnings.showwarning = show
+
+
 def main(argv=None) -> int:
     from vibctl.plant.trim import TrimError  # deferred: loads CasADi, kept out of `import vibctl.cli`
 
     try:
         a = _parser().parse_args(argv)
-        return {"simulate": cmd_simulate, "compare": cmd_compare, "linearize": cmd_linearize,
-                "bench": cmd_bench, "export": cmd_export, "sweep": cmd_sweep, "preset": cmd_preset,
-                "controllers": cmd_controllers}[a.cmd](a)
+        if getattr(a, "out", None) is not None and not a.out.strip():
+            raise UsageError(f"vibctl {a.cmd}: --out is empty; name a result folder, e.g. --out out/run")
+        with warnings.catch_warnings():
+            _one_line_warnings()
+            return {"simulate": cmd_simulate, "compare": cmd_compare, "linearize": cmd_linearize,
+                    "bench": cmd_bench, "export": cmd_export, "sweep": cmd_sweep, "preset": cmd_preset,
+                    "controllers": cmd_controllers}[a.cmd](a)
     except (UsageError, ParameterError, TrimError) as e:
         print(f"vibctl: error: {e}".replace("vibctl: error: vibctl", "vibctl"), file=sys.stderr)
         return 2

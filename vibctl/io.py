@@ -76,6 +76,9 @@ def select_signals(result, patterns=None) -> list[str]:
         return names
     if isinstance(patterns, str):
         patterns = [p for p in patterns.split(",") if p.strip()]
+        if not patterns:
+            raise ParameterError("--signals selects no signal; give comma-separated glob patterns, e.g. "
+                                 "'F3.*,*.tension' (or leave --signals out for every signal)")
     keep = set()
     for pat in patterns:
         hit = fnmatch.filter(names, pat.strip())

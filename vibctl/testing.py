@@ -215,6 +215,8 @@ def assert_reduction(preset: str, scenario: str, controller, *, max_ratio: float
         m = compute_metrics(r)
         if window not in m["windows"]:
             raise ParameterError(f"window={window!r} not in scenario {scenario}; valid: {', '.join(m['windows'])}")
+        if "absent" in m["windows"][window]:
+            raise ParameterError(f"window={window!r} is absent: {m['windows'][window]['absent']}")
         runs[role] = (name, m["status"], m["windows"][window][stand]["shaft_torque_osc_rms_Nm"])
     (cn, cs, cv), (bn, bs, bv) = runs["controller"], runs["baseline"]
     ratio = cv / bv if bv > 0 else float("inf")

@@ -1,7 +1,8 @@
 """Metrics of a run (the ``metrics.json`` of docs/contract.md).
 
 Per window (``all`` after the start-up transient; ``before`` / ``after`` an event;
-the phases of ``paper-fig4``), per stand:
+the phases of ``paper-fig4``), per stand (a window the run does not reach, cut short
+before its event, is ``{"absent": REASON}``):
 
 * ``shaft_torque_mean_Nm``, ``shaft_torque_osc_rms_Nm`` (RMS about the window's
   trend, a zero-phase 5 Hz low-pass), ``shaft_torque_peak_Nm`` (max |T|),
@@ -103,6 +104,8 @@ def compute_metrics(result) -> dict:
         # after an event without excitation the oscillation decays freely (e.g. impact)
         free = name == "after" and (sc.name in FREE_DECAY_SCENARIOS or sc.excitation == 0)
         windows[name] = window_metrics(result, a, b, free_decay=free)
+    for name, reason in sc.absent_windows(t_end).items():  # a run cut short before its event
+        windows.setdefault(name, {"absent": reason})
     return {
         "preset": result.preset,
         "scenario": sc.name,

@@ -201,7 +201,7 @@ def window_comparison(quick: bool = True, repeats: int = 1) -> dict:
     """
     one = build_model(load_preset("csp-f3"))
     impact = get_scenario("impact")
-    win = dataclasses.replace(impact, t_start=WINDOW_START_S, duration=0.06 if quick else 0.2)
+    win = dataclasses.replace(impact, t_start=WINDOW_START_S, duration=0.06 if quick else 0.2, settle_s=0.0)
     pivot = one.mill.pivot
     out: dict = {"window_s": [win.t_start, win.t_start + win.duration]}
     rti_runs, rn = [], None
@@ -349,8 +349,8 @@ def bench_nmpc(quick: bool = False) -> dict:
 
     # --- QP back ends: the constraint-active samples around the force step ----------------------
     qs = {}
-    probe = dataclasses.replace(impact, t_start=0.49, duration=0.03)  # the event at its 10th sample
-    window = dataclasses.replace(impact, t_start=0.45, duration=0.15 if not quick else 0.07)
+    probe = dataclasses.replace(impact, t_start=0.49, duration=0.03, settle_s=0.0)  # the event at its 10th sample
+    window = dataclasses.replace(impact, t_start=0.45, duration=0.15 if not quick else 0.07, settle_s=0.0)
     cases = [("hpipm-direct", dict(qp_solver="hpipm")),
              ("hpipm-direct-no-fast-path", dict(qp_solver="hpipm", fast_path=False))]
     cases += [(s, dict(qp_solver="casadi-hpipm" if s == "hpipm" else s)) for s in available_qp_solvers()]

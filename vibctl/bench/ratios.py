@@ -88,7 +88,7 @@ def _step_ratios(rounds: int) -> dict:
 
 def _rti_vs_ipopt(repeats: int) -> dict:
     one = build_model(load_preset("csp-f3"))
-    win = dataclasses.replace(get_scenario("impact"), t_start=0.47, duration=0.05)  # 30 quiet, 20 constrained
+    win = dataclasses.replace(get_scenario("impact"), t_start=0.47, duration=0.05, settle_s=0.0)  # 30 quiet, 20 constrained
     rti, ipo = [], []
     simulate(one, win, NMPCDrive(horizon=30, rate_bound=False, solver="ipopt"), duration=0.002)  # build outside
     for _ in range(max(1, repeats)):  # alternate whole window runs: load changes hit both

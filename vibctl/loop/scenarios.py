@@ -51,6 +51,7 @@ directly from the classes:
 from __future__ import annotations
 
 import re
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -59,7 +60,7 @@ import numpy as np
 from vibctl.plant.params import ParameterError, read_document
 
 __all__ = ["Event", "Scenario", "SCENARIOS", "EVENT_KINDS", "get_scenario", "scenario_names", "load_scenario",
-           "gap_transit_s"]
+           "gap_transit_s", "RunSpanWarning"]
 
 SETTLE_S = 0.2  # s: start-up transient excluded from every window
 BITE_RAMP_S = 0.010
@@ -70,7 +71,13 @@ SPEED_RAMP_S = 0.5
 EVENT_KINDS = ("bite", "tail_out", "load_step", "speed_change", "tension")
 _KIND_TEXT = {"bite": "head bite at", "tail_out": "tail-out at", "load_step": "rolling-force step at",
               "speed_change": "speed change at", "tension": "boundary tension at"}
+_EVENT_NOUN = {"bite": "head bite", "tail_out": "tail-out", "load_step": "rolling-force step",
+               "speed_change": "speed change", "tension": "boundary-tension switch"}
 _STAND_REF = re.compile(r"^pivot([+-]\d+)?$")
+
+
+class RunSpanWarning(UserWarning):
+    """A run cut short (``duration``) before some of its scenario's events: their windows are absent."""
 
 
 def _ramp(t, t0, width):
@@ -175,6 +182,10 @@ class Scenario:
     excitation : 1 with the roll-gap / motor / tension excitation on, 0 off.
     phases : ``((name, t0, t1), ...)`` extra analysis windows.
     one_stand : the scenario needs a one-stand preset.
+    settle_s : start-up transient in s excluded from every window, in [0, duration)
+        (default :data:`SETTLE_S`; 0 for a short timing window around an event).
+
+    Events, ``event_s`` and phases lie inside the run (see :meth:`check_span`).
     """
 
     name: str
@@ -186,6 +197,7 @@ class Scenario:
     phases: tuple = field(default=())
     events: tuple = field(default=())
     one_stand: bool = False
+    settle_s: float = SETTLE_S
 
     def __post_init__(self):
         if not isinstance(self.name, str) or not self.name:
@@ -196,6 +208,10 @@ class Scenario:
                 raise ParameterError(f"scenario {self.name}: {nm}={v!r} must be a finite number of s")
         if not 0 < self.duration <= 600:
             raise ParameterError(f"scenario {self.name}: duration={self.duration!r} s out of range; valid (0, 600] s")
+        if isinstance(self.settle_s, bool) or not isinstance(self.settle_s, (int, float, np.integer, np.floating)) \
+                or not (np.isfinite(self.settle_s) and 0 <= self.settle_s < self.duration):
+            raise ParameterError(f"scenario {self.name}: settle_s={self.settle_s!r} s out of range; valid "
+                                 f"[0, duration={self.duration:g}) s")
         if not (np.isfinite(self.excitation) and 0 <= self.excitation <= 1):
             raise ParameterError(f"scenario {self.name}: excitation={self.excitation!r}; valid [0, 1]")
         evs = tuple(self.events)
@@ -232,6 +248,15 @@ class Scenario:
                 tails.setdefault(k, e.t)
         head0 = min(bites) - 1 if bites else n
         tail0 = min(tails) - 1 if tails else -2
+        for k, tt in tails.items():  # the tail leaves a stand only after the head has reached it
+            if k <= head0:
+                continue
+            tb = min((t for kk, t in bites.items() if kk >= k), default=None)
+            if tb is None or tt <= tb:
+                where = model.mill.stand_names[k] if 0 <= k < n else "entry"
+                after = "never bites it" if tb is None else f"bites it at {tb:g} s"
+                raise ParameterError(f"scenario {self.name}: tail_out event at {tt:g} s: the tail leaves {where} "
+                                     f"before its head arrives (the head {after}); a tail-out follows the bite")
         return head0, tail0, bites, tails
 
     def schedule(self, model, t) -> np.ndarray:
@@ -312,16 +337,93 @@ class Scenario:
 
     def windows(self, t_end: float) -> dict[str, tuple[float, float]]:
         """Analysis windows ``name -> (t0, t1)`` in s on the scenario clock."""
-        t0 = self.t_start + SETTLE_S
+        t0 = self.t_start + self.settle_s
         w = {"all": (t0, t_end)}
         if self.event_s is not None and t_end > self.event_s:
             half = min(self.event_s - t0, t_end - self.event_s)
             w["before"] = (self.event_s - half, self.event_s)
             w["after"] = (self.event_s, self.event_s + half)
         for name, a, b in self.phases:
-            if a < t_end:
-                w[name] = (max(a + SETTLE_S, t0), min(b, t_end))
+            if max(a + self.settle_s, t0) < min(b, t_end):
+                w[name] = (max(a + self.settle_s, t0), min(b, t_end))
         return w
+
+    def _event_text(self, t: float) -> str:
+        kinds = [e.kind for e in self.events if e.t == t]
+        return f"{_EVENT_NOUN[kinds[0]]} at {t:.2f} s" if kinds else f"event at event_s={t:.2f} s"
+
+    def absent_windows(self, t_end: float) -> dict[str, str]:
+        """Windows a run ending at ``t_end`` (s) does not reach: ``name -> reason`` (one line).
+
+        >>> get_scenario("tail-out").absent_windows(4.08)["after"]
+        'the run ends at 4.08 s, before the tail-out at 4.78 s'
+        """
+        out = {}
+        if self.event_s is not None and t_end <= self.event_s:
+            out["before"] = out["after"] = f"the run ends at {t_end:.2f} s, before the {self._event_text(self.event_s)}"
+        t0 = self.t_start + self.settle_s
+        for name, a, b in self.phases:
+            if not max(a + self.settle_s, t0) < min(b, t_end):
+                out[name] = f"the run ends at {t_end:.2f} s, before phase {name} ({a:.2f} .. {b:.2f} s)"
+        return out
+
+    def check_span(self, dt: float, duration: float | None = None) -> list[str]:
+        """Check the events, ``event_s`` and phases against the run ``t_start .. t_start + duration``.
+
+        Every event lies after the settle time and before the end of the scenario
+        (``t_start + settle_s < t < t_start + self.duration``), so does ``event_s``; a phase
+        ``(name, t0, t1)`` has ``t0 < t1`` inside the run; the clock advances by ``dt`` at
+        ``t_start``.  A problem is one :class:`~vibctl.plant.params.ParameterError` naming the
+        event and the run's span.  A ``duration`` shorter than the scenario's that ends the run
+        before some events is no error: one :class:`RunSpanWarning` names them (their windows
+        are absent from the metrics, :meth:`absent_windows`).
+
+        Returns
+        -------
+        list of str
+            The warnings' texts (empty for a run that reaches every event).
+        """
+        t0 = float(self.t_start)
+        t1 = t0 + float(self.duration)
+        run = f"the run {t0:g} .. {t1:g} s of scenario {self.name}"
+        T = float(self.duration if duration is None else duration)
+        eps = np.finfo(float).eps
+        if not (t0 + dt > t0 and np.spacing(max(abs(t0), abs(t0 + T))) <= 1e-6 * dt):
+            lim = 1e-6 * dt / eps / 2
+            raise ParameterError(f"scenario {self.name}: t_start={t0:g} s: the clock does not advance by dt={dt:g} s "
+                                 f"there; valid |t_start| <= {lim:.3g} s")
+        lo = t0 + float(self.settle_s)
+        valid = f"valid event times ({lo:g}, {t1:g}) s"
+        for e in self.events:
+            what = f"{e.kind} event at {e.t:g} s"
+            if e.t < t0:
+                raise ParameterError(f"{what} is before the start of {run}; {valid}")
+            if e.t == t0:
+                raise ParameterError(f"{what} is at the start of {run} (the run is trimmed in it); {valid}")
+            if e.t <= lo:
+                raise ParameterError(f"{what} is inside the settle time ({self.settle_s:g} s) of {run}; {valid}")
+            if e.t >= t1:
+                raise ParameterError(f"{what} is after the end of {run}; {valid}")
+        if self.event_s is not None and not lo < self.event_s < t1:
+            raise ParameterError(f"event_s={self.event_s:g} s is outside {run} (after its settle time); "
+                                 f"valid ({lo:g}, {t1:g}) s")
+        for name, a, b in self.phases:
+            if not a < b:
+                raise ParameterError(f"phase {name} [{a:g}, {b:g}] s of scenario {self.name} ends before it starts; "
+                                     f"valid: t0 < t1 inside {t0:g} .. {t1:g} s")
+            if a < t0 or b > t1 + 1e-9 * max(1.0, abs(t1)):
+                raise ParameterError(f"phase {name} [{a:g}, {b:g}] s is outside {run}; valid inside {t0:g} .. {t1:g} s")
+        t_run = t0 + T
+        late = [e for e in self.events if e.t >= t_run]
+        if not late:
+            return []
+        absent = self.absent_windows(t_run)
+        more = f" and {len(late) - 1} later event(s)" if len(late) > 1 else ""
+        text = (f"scenario {self.name}: the run ends at {t_run:.2f} s, before the {_EVENT_NOUN[late[0].kind]} at "
+                f"{late[0].t:.2f} s{more}"
+                + (f" (windows {', '.join(absent)} absent)" if absent else ""))
+        warnings.warn(text, RunSpanWarning, stacklevel=3)
+        return [text]
 
     def check(self, model) -> None:
         """Raise :class:`~vibctl.plant.params.ParameterError` if the scenario does not fit ``model``."""
@@ -379,7 +481,7 @@ def scenario_names() -> tuple[str, ...]:
 
 
 _SCENARIO_FIELDS = ("name", "description", "t_start", "duration", "event_s", "excitation", "phases", "events",
-                    "one_stand")
+                    "one_stand", "settle_s")
 _EVENT_FIELDS = ("kind", "t", "stand", "size", "ramp_s")
 
 

@@ -256,6 +256,7 @@ def check_run_args(model, scenario, dt: float = 1e-3, n_sub: int = 4, duration: 
             raise ParameterError(f"x0 has shape {x0.shape}; expected ({model.nx},): one value per model.state_names")
         if not np.all(np.isfinite(x0)):
             raise ParameterError("x0 must be finite")
+    scenario.check_span(dt, duration)
     scenario.check(model)
 
 

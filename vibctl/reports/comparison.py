@@ -193,7 +193,7 @@ def summary_rows(results: dict, metrics: dict) -> tuple[list[dict], str, str, st
     r0 = next(iter(results.values()))
     stand = r0.model.mill.pivot
     first = next(iter(metrics.values()))["windows"]
-    window = "after" if "after" in first else "all"
+    window = "after" if "absent" not in first.get("after", {"absent": ""}) else "all"
     base = "pi" if "pi" in metrics else next(iter(metrics))
 
     def osc(name):
@@ -270,7 +270,10 @@ def write_report(out_dir, results: dict, metrics: dict) -> Path:
     parts.append("</table>")
     parts.append(_conditions_html(r0))
     parts.append("<p>Windows: " + ", ".join(f"{k} [{a:.2f}, {b:.2f}) s" for k, (a, b) in wins.items()) + ".</p>")
-    for wname in next(iter(metrics.values()))["windows"]:
+    for wname, wm in next(iter(metrics.values()))["windows"].items():
+        if "absent" in wm:  # the run ends before the window
+            parts.append(f"<h2>Window {html.escape(wname)}</h2><p>Absent: {html.escape(wm['absent'])}.</p>")
+            continue
         a, b = wins.get(wname, (r0.t[0], t_end))
         stands, gaps = carrying_strip(r0, (a, b))
         empty = [s for s in model.stands if s not in stands] + [g for g in model.gaps if g not in gaps]
