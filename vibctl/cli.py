@@ -360,8 +360,12 @@ def cmd_export(a):
     from vibctl.export import check_export, export_controller  # deferred: loads CasADi; --help stays light
     from vibctl.export.writer import check_out_dir, validate_request  # deferred: loads CasADi; --help stays light
     from vibctl.loop.simulate import plant_model  # deferred: loads CasADi; --help stays light
+    from vibctl.export.folder import earlier_export_files  # deferred: as above
 
     validate_request(a.controller, a.conditions)
+    if a.plant_set and not a.check:
+        raise UsageError("vibctl export: --plant-set changes the plant of the check only; add --check or drop "
+                         "--plant-set")
     get_scenario(a.scenario)
     try:
         po = parse_overrides(a.plant_set)
@@ -370,12 +374,13 @@ def cmd_export(a):
     out = check_out_dir(a.out)
     model = _model(a.preset, a.set, a.strip_grade)
     plant_model(model, po)  # a bad --plant-set fails before the export
-    meta = export_controller(model, a.controller, out, preset=a.preset, scenario=a.scenario, dt=a.dt,
-                             conditions=a.conditions)
-    doc = {"export": meta}
-    if a.check:
-        doc["check"] = check_export(out, model, scenario=a.scenario, seed=a.seed, conditions=a.conditions,
-                                    plant_overrides=po or None)
+    with StagedOutput(out, previous=earlier_export_files) as st:  # replaces an earlier export whole
+        meta = export_controller(model, a.controller, st.path, preset=a.preset, scenario=a.scenario, dt=a.dt,
+                                 conditions=a.conditions)
+        doc = {"export": meta}
+        if a.check:
+            doc["check"] = check_export(st.path, model, scenario=a.scenario, seed=a.seed, conditions=a.conditions,
+                                        plant_overrides=po or None)
     if a.json:
         print(json.dumps(to_jsonable(doc)))
     else:

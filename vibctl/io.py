@@ -14,7 +14,7 @@ import numpy as np
 from vibctl.plant.params import ParameterError
 
 __all__ = ["write_json", "write_text", "write_timeseries_csv", "write_timeseries_parquet", "write_timeseries",
-           "select_signals", "save_figure", "to_jsonable", "StagedOutput", "write_atomic"]
+           "select_signals", "save_figure", "to_jsonable", "StagedOutput", "write_atomic", "remove_stale_staging"]
 
 
 def to_jsonable(obj):
@@ -136,6 +136,27 @@ def save_figure(fig, path) -> None:
 MANIFEST = ".vibctl-run.json"  # the files of the last run written into an output folder
 
 
+def _running(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # a process of another user
+        return True
+    return True
+
+
+def remove_stale_staging(out) -> list[Path]:
+    """Remove the ``.staging-PID-*`` folders in ``out`` whose process no longer runs; returns them."""
+    gone = []
+    for d in Path(out).glob(".staging-*"):
+        pid = d.name.split("-")[1]
+        if d.is_dir() and pid.isdigit() and int(pid) != os.getpid() and not _running(int(pid)):
+            shutil.rmtree(d, ignore_errors=True)
+            gone.append(d)
+    return gone
+
+
 class StagedOutput:
     """An output folder filled by one run at a time: files are staged, then moved into place.
 
@@ -145,10 +166,15 @@ class StagedOutput:
     previous run into ``out`` (listed in its manifest; other files are left alone)
     and moves the new ones in under a lock, so a folder never mixes two runs.
     :meth:`discard` (or leaving a ``with`` block by an exception) removes the stage.
+    A staging folder is named after its process (``.staging-PID-*``); one left by a
+    process that no longer runs (killed while writing) is removed when the next run starts.
 
     Parameters
     ----------
     out : the output folder.
+    previous : optional ``previous(out) -> [relative names]``: files of an earlier result in
+        ``out`` not listed in a manifest (e.g. an export written before manifests), removed too
+        at :meth:`commit` (called under the lock).
 
     Examples
     --------
@@ -160,13 +186,15 @@ class StagedOutput:
     ['.vibctl-run.json', '.vibctl.lock', 'a.txt']
     """
 
-    def __init__(self, out):
+    def __init__(self, out, previous=None):
         self.out = Path(out)
+        self.previous = previous
         if self.out.exists() and not self.out.is_dir():
             raise NotADirectoryError(20, "exists and is not a folder", str(self.out))
         self._created = [p for p in (self.out, *self.out.parents) if not p.exists()]
         self.out.mkdir(parents=True, exist_ok=True)
-        self.path = Path(tempfile.mkdtemp(dir=self.out, prefix=".staging-"))
+        remove_stale_staging(self.out)
+        self.path = Path(tempfile.mkdtemp(dir=self.out, prefix=f".staging-{os.getpid()}-"))
 
     def __enter__(self) -> "StagedOutput":
         return self
@@ -196,6 +224,8 @@ class StagedOutput:
                 old = json.loads((self.out / MANIFEST).read_text()).get("files", [])
             except (OSError, ValueError):
                 old = []
+            if self.previous is not None:
+                old = [*old, *(r for r in self.previous(self.out) if r not in old)]
             for rel in old:
                 p = self.out / rel
                 if p.is_file() and ".." not in Path(rel).parts:
