@@ -363,9 +363,6 @@ def cmd_export(a):
     from vibctl.export.folder import earlier_export_files  # deferred: as above
 
     validate_request(a.controller, a.conditions)
-    if a.plant_set and not a.check:
-        raise UsageError("vibctl export: --plant-set changes the plant of the check only; add --check or drop "
-                         "--plant-set")
     get_scenario(a.scenario)
     try:
         po = parse_overrides(a.plant_set)
@@ -374,6 +371,9 @@ def cmd_export(a):
     out = check_out_dir(a.out)
     model = _model(a.preset, a.set, a.strip_grade)
     plant_model(model, po)  # a bad --plant-set fails before the export
+    if po and not a.check:
+        raise UsageError("vibctl export: --plant-set changes the plant of the check only; add --check or drop "
+                         "--plant-set")
     with StagedOutput(out, previous=earlier_export_files) as st:  # replaces an earlier export whole
         meta = export_controller(model, a.controller, st.path, preset=a.preset, scenario=a.scenario, dt=a.dt,
                                  conditions=a.conditions)
