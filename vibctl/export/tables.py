@@ -15,13 +15,14 @@ the Python design, bit for bit.
 """
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
 
 from vibctl.loop.contracts import Context
 from vibctl.plant.params import ParameterError
-from vibctl.loop.scenarios import get_scenario
+from vibctl.loop.scenarios import RunSpanWarning, get_scenario
 from vibctl.export.numerics import LawSizes
 from vibctl.loop.simulate import simulate
 from vibctl.controllers.lqr import flag_indices, LQRController, SCHEDULE_DEBOUNCE
@@ -55,7 +56,9 @@ def run_context(model, scenario, dt: float, controller, conditions: str = "ideal
     """
     probe = _Probe(controller.speed_loop)
     kw = {} if conditions == "ideal" else {"conditions": conditions}
-    simulate(model, scenario, probe, dt=dt, duration=dt, seed=seed, **kw)
+    with warnings.catch_warnings():  # one sample on purpose: the run ends before the scenario's events
+        warnings.simplefilter("ignore", RunSpanWarning)
+        simulate(model, scenario, probe, dt=dt, duration=dt, seed=seed, **kw)
     return probe.ctx
 
 
