@@ -171,7 +171,8 @@ def test_study_rows_and_check_of_absent_windows():
                                             "after": {"absent": "the run ends at 0.30 s, before the x"}}}
     row = _flatten(metrics, type("R", (), {"step_times_s": [1e-4], "wall_time_s": 0.1})(), "F3")
     assert row["all.F3.shaft_torque_osc_rms_Nm"] == 1.0 and not any(k.startswith("after.") for k in row)
-    with pytest.raises(ParameterError, match="window='after' is absent: the run ends at 0.30 s"):
+    with pytest.raises(ParameterError, match="window='after' is absent: the run ends at 0.30 s"), \
+            pytest.warns(RunSpanWarning):
         assert_reduction("csp-f3", "impact", "lqr-drive", max_ratio=1.0, duration=0.3, window="after",
                          conditions="ideal")
 
