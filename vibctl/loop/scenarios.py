@@ -422,7 +422,7 @@ class Scenario:
         text = (f"scenario {self.name}: the run ends at {t_run:.2f} s, before the {_EVENT_NOUN[late[0].kind]} at "
                 f"{late[0].t:.2f} s{more}"
                 + (f" (windows {', '.join(absent)} absent)" if absent else ""))
-        warnings.warn(text, RunSpanWarning, stacklevel=4)
+        warnings.warn(text, RunSpanWarning, stacklevel=5)
         return [text]
 
     def check(self, model) -> None:
