@@ -120,6 +120,15 @@ def test_cli_scenario_outside_its_run_is_one_line_exit_2(doc, word, capsys, tmp_
     assert not out.exists()
 
 
+def test_sweep_of_a_scenario_outside_its_run_fails_before_any_case(capsys, tmp_path):
+    sc = _scenario_file(tmp_path, {"t_start": 0, "duration": 1, "events": [{"kind": "load_step", "t": 1.5,
+                                                                            "size": 0.1}]})
+    out = tmp_path / "o"
+    _one_line_error(capsys, ["sweep", "--preset", "csp-f3", "--scenario", sc, "--controllers", "pi", "--out",
+                             str(out)], "load_step event at 1.5 s is after the end of the run 0 .. 1 s")
+    assert not list(out.glob("cases/*.json"))
+
+
 def test_shipped_scenario_cut_short_warns_and_marks_windows_absent(capsys, tmp_path):
     out = tmp_path / "run"
     rc = main(["simulate", "--preset", "csp-f2-f4", "--scenario", "tail-out", "--duration", "0.3", "--no-plots",

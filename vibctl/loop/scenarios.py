@@ -489,7 +489,7 @@ def load_scenario(path) -> Scenario:
     """Read a scenario file (JSON, or TOML with ``[[events]]`` tables).
 
     Fields: ``name`` (default the file name), ``description``, ``t_start`` (s),
-    ``duration`` (s), ``excitation`` (0-1, default 1), ``event_s``, ``phases``
+    ``duration`` (s), ``settle_s`` (s, default 0.2), ``excitation`` (0-1, default 1), ``event_s``, ``phases``
     (``[[name, t0, t1], ...]``) and ``events``: a list of ``{"kind", "t", "stand",
     "size", "ramp_s"}`` (see :class:`Event`).  A problem is one
     :class:`~vibctl.plant.params.ParameterError` naming the file and the field.

@@ -379,6 +379,7 @@ def build_cases(spec: StudySpec) -> list[Case]:
     all_faults = [_fault_spec(f) for f in list(spec.faults) + [f for fs in (spec.fault_sets or ()) for f in fs]]
     for sc in scenarios:
         t = (get_scenario(sc) if isinstance(sc, str) else sc).times(spec.dt, spec.duration)
+        (get_scenario(sc) if isinstance(sc, str) else sc).check_span(spec.dt, spec.duration)  # before any case
         for f in parse_faults(all_faults):
             if not t[0] <= f.t0 <= t[-1]:
                 raise ParameterError(f"fault {f.spec}: T0={f.t0:g} s is outside the run [{t[0]:g}, {t[-1]:g}] s "
