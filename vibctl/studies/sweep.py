@@ -42,7 +42,7 @@ from vibctl.plant.params import ParameterError
 from vibctl.plant.params import LOOPER_PARAMS, apply_overrides, parse_overrides
 from vibctl.plant.presets import load_preset
 from vibctl.registry import make_controller, split_controller_list
-from vibctl.loop.scenarios import get_scenario, Scenario
+from vibctl.loop.scenarios import get_scenario, RunSpanWarning, Scenario
 from vibctl.loop.faults import parse_faults
 from vibctl.loop.sensors import sensor_model
 from vibctl.progress import progress_bar
@@ -519,9 +519,11 @@ def run_case(case: Case) -> dict:
         model = _design_model(case.preset, case.overrides)  # plants are cached on it (simulate.plant_model)
         ctrl, est = make_controller(case.controller)
         sc = get_scenario(case.scenario) if isinstance(case.scenario, str) else case.scenario
-        r = simulate(model, sc, ctrl, est, dt=case.dt, duration=case.duration,
-                     seed=case.seed, conditions=case.conditions, plant_overrides=dict(case.plant_overrides),
-                     faults=list(case.faults), sensors=dict(case.sensors) or None)
+        with warnings.catch_warnings():  # a run cut short: warned once by the sweep's checks
+            warnings.simplefilter("ignore", RunSpanWarning)
+            r = simulate(model, sc, ctrl, est, dt=case.dt, duration=case.duration,
+                         seed=case.seed, conditions=case.conditions, plant_overrides=dict(case.plant_overrides),
+                         faults=list(case.faults), sensors=dict(case.sensors) or None)
         m = compute_metrics(r)
         row = _flatten(m, r, model.mill.pivot)
         row["error"] = ""
