@@ -144,6 +144,12 @@ def test_shipped_scenario_cut_short_warns_and_marks_windows_absent(capsys, tmp_p
     assert "F3" in w["all"]
 
 
+def test_bad_input_of_a_run_cut_short_is_the_only_line(capsys, tmp_path):
+    _one_line_error(capsys, ["simulate", "--preset", "csp-f2-f4", "--scenario", "tail-out", "--duration", "0.1",
+                             "--no-plots", "--fault", "spike:F3.omega_M@3.0=1000", "--out", str(tmp_path / "r")],
+                    "outside the run")
+
+
 def test_compare_cut_short_writes_its_report(capsys, tmp_path):
     out = tmp_path / "cmp"
     rc = main(["compare", "--preset", "csp-f3", "--scenario", "paper-fig4", "--controllers", "pi,lqr-drive",

@@ -405,21 +405,22 @@ def cmd_sweep(a):
     return sweep_command(a)
 
 
-def _one_line_warnings() -> None:
-    """Inside ``warnings.catch_warnings()``: a run-span warning is one line on stderr, once per text."""
+def _one_line_warnings() -> list[str]:
+    """Inside ``warnings.catch_warnings()``: the texts of the run-span warnings, once each, for one
+    line each on stderr once the command has run (bad input is then the only line)."""
     from vibctl.loop.scenarios import RunSpanWarning
 
-    shown, default = set(), warnings.showwarning
+    shown, default = [], warnings.showwarning
 
     def show(message, category, filename, lineno, file=None, line=None):
         if not issubclass(category, RunSpanWarning):
             return default(message, category, filename, lineno, file, line)
         if str(message) not in shown:
-            shown.add(str(message))
-            print(f"vibctl: warning: {message}", file=sys.stderr)
+            shown.append(str(message))
 
     warnings.simplefilter("always", RunSpanWarning)
     warnings.showwarning = show
+    return shown
 
 
 def main(argv=None) -> int:
@@ -430,10 +431,13 @@ def main(argv=None) -> int:
         if getattr(a, "out", None) is not None and not a.out.strip():
             raise UsageError(f"vibctl {a.cmd}: --out is empty; name a result folder, e.g. --out out/run")
         with warnings.catch_warnings():
-            _one_line_warnings()
-            return {"simulate": cmd_simulate, "compare": cmd_compare, "linearize": cmd_linearize,
-                    "bench": cmd_bench, "export": cmd_export, "sweep": cmd_sweep, "preset": cmd_preset,
-                    "controllers": cmd_controllers}[a.cmd](a)
+            notes = _one_line_warnings()
+            rc = {"simulate": cmd_simulate, "compare": cmd_compare, "linearize": cmd_linearize,
+                  "bench": cmd_bench, "export": cmd_export, "sweep": cmd_sweep, "preset": cmd_preset,
+                  "controllers": cmd_controllers}[a.cmd](a)
+        for n in notes:
+            print(f"vibctl: warning: {n}", file=sys.stderr)
+        return rc
     except (UsageError, ParameterError, TrimError) as e:
         print(f"vibctl: error: {e}".replace("vibctl: error: vibctl", "vibctl"), file=sys.stderr)
         return 2
