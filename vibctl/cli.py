@@ -22,6 +22,7 @@ import argparse
 import json
 import os
 import sys
+import warnings
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -359,6 +360,7 @@ def cmd_export(a):
     from vibctl.export import check_export, export_controller  # deferred: loads CasADi; --help stays light
     from vibctl.export.writer import check_out_dir, validate_request  # deferred: loads CasADi; --help stays light
     from vibctl.loop.simulate import plant_model  # deferred: loads CasADi; --help stays light
+    from vibctl.export.folder import earlier_export_files  # deferred: as above
 
     validate_request(a.controller, a.conditions)
     get_scenario(a.scenario)
@@ -369,12 +371,16 @@ def cmd_export(a):
     out = check_out_dir(a.out)
     model = _model(a.preset, a.set, a.strip_grade)
     plant_model(model, po)  # a bad --plant-set fails before the export
-    meta = export_controller(model, a.controller, out, preset=a.preset, scenario=a.scenario, dt=a.dt,
-                             conditions=a.conditions)
-    doc = {"export": meta}
-    if a.check:
-        doc["check"] = check_export(out, model, scenario=a.scenario, seed=a.seed, conditions=a.conditions,
-                                    plant_overrides=po or None)
+    if po and not a.check:
+        raise UsageError("vibctl export: --plant-set changes the plant of the check only; add --check or drop "
+                         "--plant-set")
+    with StagedOutput(out, previous=earlier_export_files) as st:  # replaces an earlier export whole
+        meta = export_controller(model, a.controller, st.path, preset=a.preset, scenario=a.scenario, dt=a.dt,
+                                 conditions=a.conditions)
+        doc = {"export": meta}
+        if a.check:
+            doc["check"] = check_export(st.path, model, scenario=a.scenario, seed=a.seed, conditions=a.conditions,
+                                        plant_overrides=po or None)
     if a.json:
         print(json.dumps(to_jsonable(doc)))
     else:
@@ -399,14 +405,39 @@ def cmd_sweep(a):
     return sweep_command(a)
 
 
+def _one_line_warnings() -> list[str]:
+    """Inside ``warnings.catch_warnings()``: the texts of the run-span warnings, once each, for one
+    line each on stderr once the command has run (bad input is then the only line)."""
+    from vibctl.loop.scenarios import RunSpanWarning
+
+    shown, default = [], warnings.showwarning
+
+    def show(message, category, filename, lineno, file=None, line=None):
+        if not issubclass(category, RunSpanWarning):
+            return default(message, category, filename, lineno, file, line)
+        if str(message) not in shown:
+            shown.append(str(message))
+
+    warnings.simplefilter("always", RunSpanWarning)
+    warnings.showwarning = show
+    return shown
+
+
 def main(argv=None) -> int:
     from vibctl.plant.trim import TrimError  # deferred: loads CasADi, kept out of `import vibctl.cli`
 
     try:
         a = _parser().parse_args(argv)
-        return {"simulate": cmd_simulate, "compare": cmd_compare, "linearize": cmd_linearize,
-                "bench": cmd_bench, "export": cmd_export, "sweep": cmd_sweep, "preset": cmd_preset,
-                "controllers": cmd_controllers}[a.cmd](a)
+        if getattr(a, "out", None) is not None and not a.out.strip():
+            raise UsageError(f"vibctl {a.cmd}: --out is empty; name a result folder, e.g. --out out/run")
+        with warnings.catch_warnings():
+            notes = _one_line_warnings()
+            rc = {"simulate": cmd_simulate, "compare": cmd_compare, "linearize": cmd_linearize,
+                  "bench": cmd_bench, "export": cmd_export, "sweep": cmd_sweep, "preset": cmd_preset,
+                  "controllers": cmd_controllers}[a.cmd](a)
+        for n in notes:
+            print(f"vibctl: warning: {n}", file=sys.stderr)
+        return rc
     except (UsageError, ParameterError, TrimError) as e:
         print(f"vibctl: error: {e}".replace("vibctl: error: vibctl", "vibctl"), file=sys.stderr)
         return 2
