@@ -73,6 +73,11 @@ _KIND_TEXT = {"bite": "head bite at", "tail_out": "tail-out at", "load_step": "r
 _STAND_REF = re.compile(r"^pivot([+-]\d+)?$")
 
 
+def _is_number(v) -> bool:
+    """A real number (not a bool, not text): what a time, size or factor field must be."""
+    return isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, (bool, np.bool_))
+
+
 def _ramp(t, t0, width):
     if width <= 0:
         return (t >= t0).astype(float)
@@ -126,17 +131,19 @@ class Event:
         if self.stand is not None and not isinstance(self.stand, str):
             raise ParameterError(f"{self.kind} event: stand={self.stand!r} must be a stand name")
         if self.kind in ("load_step", "speed_change", "tension"):
-            if self.size is None or isinstance(self.size, bool) or not np.isfinite(float(self.size)):
-                raise ParameterError(f"{self.kind} event at {self.t:g} s needs a finite size")
             lo, hi = {"load_step": (-0.9, 2.0), "speed_change": (-0.5, 0.5), "tension": (0.0, 1.0)}[self.kind]
+            if not _is_number(self.size) or not np.isfinite(self.size):
+                raise ParameterError(f"{self.kind} event at {self.t:g} s: size={self.size!r} must be a number in "
+                                     f"[{lo:g}, {hi:g}]")
             if not lo <= float(self.size) <= hi:
                 raise ParameterError(f"{self.kind} event: size={self.size!r} out of range; valid [{lo:g}, {hi:g}]")
         elif self.size is not None:
             raise ParameterError(f"{self.kind} event: size is not used (only load_step, speed_change, tension)")
         if self.kind == "tension" and self.stand not in ("entry", "exit"):
             raise ParameterError(f"tension event: stand must be 'entry' or 'exit', got {self.stand!r}")
-        if self.ramp_s is not None and not (np.isfinite(self.ramp_s) and 0 <= self.ramp_s <= 60):
-            raise ParameterError(f"{self.kind} event: ramp_s={self.ramp_s!r} out of range; valid [0, 60] s")
+        if self.ramp_s is not None and not (_is_number(self.ramp_s) and np.isfinite(self.ramp_s)
+                                            and 0 <= self.ramp_s <= 60):
+            raise ParameterError(f"{self.kind} event: ramp_s={self.ramp_s!r} must be a number in [0, 60] s")
 
 
 def _resolve(model, ref: str | None, kind: str) -> int | None:
@@ -196,8 +203,13 @@ class Scenario:
                 raise ParameterError(f"scenario {self.name}: {nm}={v!r} must be a finite number of s")
         if not 0 < self.duration <= 600:
             raise ParameterError(f"scenario {self.name}: duration={self.duration!r} s out of range; valid (0, 600] s")
-        if not (np.isfinite(self.excitation) and 0 <= self.excitation <= 1):
-            raise ParameterError(f"scenario {self.name}: excitation={self.excitation!r}; valid [0, 1]")
+        if not (_is_number(self.excitation) and np.isfinite(self.excitation) and 0 <= self.excitation <= 1):
+            raise ParameterError(f"scenario {self.name}: excitation={self.excitation!r} must be a number in [0, 1]")
+        if self.event_s is not None and not (_is_number(self.event_s) and np.isfinite(self.event_s)):
+            raise ParameterError(f"scenario {self.name}: event_s={self.event_s!r} must be a finite time in s "
+                                 "(or absent: the first event)")
+        if not isinstance(self.one_stand, (bool, np.bool_)):
+            raise ParameterError(f"scenario {self.name}: one_stand={self.one_stand!r} must be true or false")
         evs = tuple(self.events)
         if not all(isinstance(e, Event) for e in evs):
             raise TypeError(f"scenario {self.name}: events must be Event objects")

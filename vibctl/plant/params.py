@@ -48,17 +48,27 @@ def read_document(path, what: str) -> dict:
     """
     p = Path(path)
     try:
-        text = p.read_text()
+        raw = p.read_bytes()
     except OSError as e:
         raise ParameterError(f"{what} {p}: {e.strerror or e}") from None
+    try:
+        text = raw.decode("utf-8-sig")
+    except UnicodeDecodeError as e:
+        line = raw[:e.start].count(b"\n") + 1
+        raise ParameterError(f"{what} {p}: not UTF-8 text (byte 0x{raw[e.start]:02x} at line {line}, offset "
+                             f"{e.start}); save the file as UTF-8") from None
     toml = p.suffix.lower() == ".toml"
+    kind = "TOML" if toml else "JSON"
     try:
         if toml:
             d = tomllib.loads(text)
         else:
             d = json.loads(text)
+    except RecursionError:
+        raise ParameterError(f"{what} {p}: not valid {kind}: nested too deeply (a preset or scenario needs a "
+                             "few levels)") from None
     except ValueError as e:
-        raise ParameterError(f"{what} {p}: not valid {'TOML' if toml else 'JSON'}: {e}") from None
+        raise ParameterError(f"{what} {p}: not valid {kind}: {e}") from None
     return d
 
 
