@@ -22,6 +22,8 @@ True
 """
 from __future__ import annotations
 
+import math
+import numbers
 import shlex
 
 from vibctl.plant.params import ParameterError
@@ -111,6 +113,10 @@ def assert_damping(preset_or_model, controller, zeta_min: float, *, stand: str =
         raise ParameterError(f"zeta_min={zeta_min!r} out of range; valid (0, 1)")
     if conditions not in ("ideal", "field"):
         raise ParameterError(f"conditions={conditions!r}; valid: ideal, field")
+    if isinstance(dt, bool) or not isinstance(dt, numbers.Real):
+        raise TypeError(f"dt={dt!r} must be a number (float, s) in [1e-4, 0.05], not {type(dt).__name__}")
+    if not (math.isfinite(dt) and 1e-4 <= dt <= 0.05):
+        raise ParameterError(f"dt={dt!r} s out of range; valid [1e-4, 0.05] s")
     model, preset = _model_and_preset(preset_or_model, overrides)
     if stand not in model.stands:
         raise ParameterError(f"stand={stand!r}; valid: {', '.join(model.stands)}")

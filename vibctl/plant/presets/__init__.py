@@ -233,6 +233,11 @@ def load_preset(name, overrides: Mapping[str, object] | None = None) -> MillPara
     >>> load_preset(path) == load_preset("csp-f3")
     True
     """
+    if overrides is not None and not isinstance(overrides, Mapping):
+        hint = " (parse NAME=VALUE strings with vibctl.plant.params.parse_overrides)" \
+            if isinstance(overrides, (str, list, tuple)) else ""
+        raise TypeError(f"overrides must be a mapping NAME -> value, e.g. {{'F3.K': 1e7}}, not "
+                        f"{type(overrides).__name__}{hint}")
     d, src = _read(name)
     mill = _build(d, src)
     return apply_overrides(mill, overrides) if overrides else mill
