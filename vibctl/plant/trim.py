@@ -10,12 +10,13 @@ reference is solved instead.
 """
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import casadi as ca
 import numpy as np
 
-from vibctl.plant.model import MillModel
+from vibctl.plant.model import MillModel, build_model
 from vibctl.plant.params import ParameterError
 
 __all__ = ["Trim", "TrimError", "trim", "initial_guess"]
@@ -71,6 +72,33 @@ def initial_guess(model: MillModel, p: np.ndarray) -> np.ndarray:
     return x
 
 
+def _relaxed_trim(model: MillModel, p, tol: float, max_iter: int) -> np.ndarray | None:
+    """The closed-loop steady state of ``model`` with its torque and torque-rate limits lifted
+    (None if there is none, or the limits are already lifted).
+
+    The rate limit does not act in a steady state, but a tight one clips the torque equation and
+    leaves the iteration without a gradient: the state found without it starts the real trim.  A
+    torque limit below the steady state's motor torque is a :class:`TrimError` naming both."""
+    mill = model.mill
+    lifted = dataclasses.replace(mill, stands=tuple(
+        dataclasses.replace(s, T_M_max=1e9, dT_M_max=1e12) for s in mill.stands))
+    if lifted == mill:
+        return None
+    q = model.nominal_schedule.copy() if p is None else np.asarray(p, dtype=float).copy()
+    q[model.schedule_index("speed_loop")] = 1.0
+    try:
+        tr = trim(build_model(lifted), q, tol=tol, max_iter=max_iter)
+    except TrimError:
+        return None
+    for s in mill.stands:
+        T = tr.output(f"{s.name}.motor_torque")
+        if abs(T) > s.T_M_max:
+            raise TrimError(f"{s.name}.T_M_max={s.T_M_max:.6g} N m is below the motor torque of the steady rolling "
+                            f"state, {abs(T):.4g} N m: the torque limit must exceed it (or lower the load: speeds, "
+                            "tensions, force)")
+    return tr.x
+
+
 def trim(model: MillModel, p: np.ndarray | None = None, x0: np.ndarray | None = None,
          tol: float = 1e-9, max_iter: int = 60) -> Trim:
     """Solve the steady rolling state of ``model`` under schedule ``p``.
@@ -114,6 +142,7 @@ def trim(model: MillModel, p: np.ndarray | None = None, x0: np.ndarray | None = 
                 raise TypeError(f"{nm} must be a vector of {n} numbers, got {v!r}") from None
             if a.shape != (n,):
                 raise ParameterError(f"{nm} has shape {a.shape}; expected ({n},)")
+    p_given = p
     p = model.nominal_schedule.copy() if p is None else np.asarray(p, dtype=float).copy()
     i_loop = model.schedule_index("speed_loop")
     open_loop = p[i_loop] < 0.5
@@ -161,18 +190,40 @@ def trim(model: MillModel, p: np.ndarray | None = None, x0: np.ndarray | None = 
         if res < tol:
             break
         Js = np.asarray(J) * scale[None, :] / model.state_scale[:, None]
-        dz, *_ = np.linalg.lstsq(Js, -rv, rcond=1e-12)
+        # rows equilibrated: a tiny inertia (F3.J_M = 1e-3 kg m^2) makes its speed row 1e7 times
+        # the others, past lstsq's rcond, which then drops the direction the twist needs
+        rn = np.max(np.abs(Js), axis=1)
+        rn[rn == 0] = 1.0
+        dz, *_ = np.linalg.lstsq(Js / rn[:, None], -rv / rn, rcond=1e-12)
         z0 = unpack()
         step = 1.0
+        res_w = float(np.max(np.abs(rv / rn)))  # the decrease is judged on the equilibrated rows
         for _ in range(20):
             pack(z0 + step * dz * scale)
-            rn = np.asarray(fr(x, p)[0]).ravel() / model.state_scale
-            if np.all(np.isfinite(rn)) and np.max(np.abs(rn)) < (1 - 0.1 * step) * res + 1e-300:
+            r_new = np.asarray(fr(x, p)[0]).ravel() / model.state_scale
+            if np.all(np.isfinite(r_new)) and np.max(np.abs(r_new / rn)) < (1 - 0.1 * step) * res_w + 1e-300:
                 break
             step *= 0.5
         else:
             pack(z0 + step * dz * scale)
-    if not res < tol:
+    rv, J = fr(x, p)
+    rv = np.asarray(rv).ravel() / model.state_scale
+    res = float(np.max(np.abs(rv)))
+    converged = res < tol
+    if np.isfinite(res) and not converged:
+        # the rounding floor of each rate: a tiny inertia turns the rounding error of torques of
+        # MN m into rates far above tol although the state is steady to machine precision
+        floor = 64 * np.finfo(float).eps * (np.abs(np.asarray(J)) @ np.abs(unpack())) / model.state_scale
+        converged = bool(np.all(np.abs(rv) <= tol + floor))
+    saturated = [s.name for s in model.mill.stands
+                 if abs(x[model.index(f"{s.name}.motor_torque")]) >= s.T_M_max * (1 - 1e-9)]
+    if saturated and converged:  # a state on the torque limit is not the operating point (speed off its set point)
+        _relaxed_trim(model, p_given, tol, max_iter)  # raises, naming the limit and the torque needed
+        raise TrimError(f"the steady state has the motor torque of {', '.join(saturated)} on its limit T_M_max")
+    if not converged:
+        found = _relaxed_trim(model, p_given, tol, max_iter)
+        if found is not None:
+            return trim(model, p_given, found, tol, max_iter)
         raise TrimError(
             f"no steady rolling state found for preset {model.mill.name} (scaled residual {res:.2e} > {tol:.0e}); "
             "check speeds, tensions and force (e.g. tension above the deformation resistance)"
