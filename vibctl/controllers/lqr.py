@@ -55,7 +55,7 @@ from vibctl.plant.params import ParameterError
 from vibctl.plant.trim import Trim, TrimError, trim as solve_trim
 from vibctl.controllers import lqr_design
 from vibctl.controllers.lqr_design import *  # noqa: F401,F403  (the design functions, re-exported)
-from vibctl.controllers.lqr_design import (FEEDFORWARD_MODES, LQRDesign, LQRWeights, design_combined, design_drive,
+from vibctl.controllers.lqr_design import (FEEDFORWARD_MODES, LQRDesign, LQRWeights, check_limits, design_combined, design_drive,
                          design_tension, front_tension_offset)
 
 __all__ = list(lqr_design.__all__) + ["LQRController", "LQRDrive", "LQRTension", "LQRCombined", "TrueDisturbance",
@@ -137,11 +137,18 @@ class LQRController:
                  schedule: bool = True, limits: dict | None = None):
         if reference not in REFERENCES:
             raise ParameterError(f"reference={reference!r}; valid: {', '.join(REFERENCES)}")
-        for nm, v in (("ref_tau_s", ref_tau_s), ("washout_s", washout_s)):
+        for nm, v, opt in (("q", q, False), ("ref_tau_s", ref_tau_s, False), ("washout_s", washout_s, False),
+                           ("input_integral_s", input_integral_s, True),
+                           ("shaft_torque_hp_hz", shaft_torque_hp_hz, True),
+                           ("input_filter_hz", input_filter_hz, True)):
+            unit = {"q": "", "input_filter_hz": " Hz", "shaft_torque_hp_hz": " Hz"}.get(nm, " s")
+            if v is None and opt:
+                continue
+            if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)):
+                raise ParameterError(f"{nm}={v!r} must be a number in (0, inf){unit}" + (" or none" if opt else ""))
             if not (np.isfinite(v) and v > 0):
-                raise ParameterError(f"{nm}={v!r} out of range; valid (0, inf) s")
-        if not (np.isfinite(q) and q > 0):
-            raise ParameterError(f"q={q!r} out of range; valid (0, inf)")
+                raise ParameterError(f"{nm}={v!r} out of range; valid (0, inf){unit}" + (" or none" if opt else ""))
+        check_limits(**dict(limits or {}))
         self.q = float(q)
         self.weights = weights
         self.reference = reference

@@ -165,6 +165,26 @@ def _first_output(tr: Trim, *names) -> float:
     raise KeyError(f"trim has none of the outputs {names}")
 
 
+_LIMIT_RANGES = {"torque_limit": ("(0, inf) N m or none", 0.0, np.inf, True),
+                 "speed_trim_limit": ("(0, 0.2] (fraction of speed)", 0.0, 0.2, False),
+                 "looper_torque_limit": ("(0, inf) N m", 0.0, np.inf, False)}
+
+
+def check_limits(**limits) -> None:
+    """Refuse an :func:`input_limits` keyword of the wrong type or out of its range (a zero or
+    negative limit would leave the trim no authority), naming it and the valid range."""
+    for k, v in limits.items():
+        if k not in _LIMIT_RANGES:
+            continue  # input_limits itself names an unknown keyword
+        text, lo, hi, optional = _LIMIT_RANGES[k]
+        if v is None and optional:
+            continue
+        if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)):
+            raise ParameterError(f"limits.{k}={v!r} must be a number in {text}")
+        if not (np.isfinite(v) and lo < v <= hi):
+            raise ParameterError(f"limits.{k}={v!r} out of range; valid {text}")
+
+
 def input_limits(model, tr: Trim, inputs, torque_limit=None, speed_trim_limit=0.02,
                  looper_torque_limit=1e5) -> tuple[np.ndarray, np.ndarray]:
     """Lower and upper bounds of the trims ``inputs`` at the trim ``tr``.
@@ -179,10 +199,8 @@ def input_limits(model, tr: Trim, inputs, torque_limit=None, speed_trim_limit=0.
     -------
     lo, hi : ndarray, shape (len(inputs),)
     """
-    if not (0 < speed_trim_limit <= 0.2):
-        raise ParameterError(f"speed_trim_limit={speed_trim_limit!r} out of range; valid (0, 0.2] (fraction of speed)")
-    if not (looper_torque_limit > 0):
-        raise ParameterError(f"looper_torque_limit={looper_torque_limit!r} out of range; valid (0, inf) N m")
+    check_limits(torque_limit=torque_limit, speed_trim_limit=speed_trim_limit,
+                 looper_torque_limit=looper_torque_limit)
     lo, hi = [], []
     for n in inputs:
         owner, sig = n.rsplit(".", 1)

@@ -9,7 +9,8 @@ the library from the cache in milliseconds.  Without a C compiler the original
 The cache folder is ``$VIBCTL_CACHE`` or ``~/.cache/vibctl``.  Every library is
 published with a ``.sha256`` record (size and SHA-256); an entry that does not match
 its record (truncated, corrupt, or from an interrupted copy) is rebuilt instead of
-loaded, and an unwritable cache folder means the uncompiled functions are used.
+loaded, and an unwritable default cache folder means the uncompiled functions are used
+(a ``VIBCTL_CACHE`` that is empty, a file or not writable is an error naming it).
 
 This module and :mod:`vibctl.native.calls` are the one place that builds and loads native
 code: here the C is generated and compiled (:func:`native_library`, with
@@ -33,10 +34,29 @@ __all__ = ["compiled", "native_library", "native_flags", "cache_dir", "have_comp
 
 
 def cache_dir() -> Path:
-    """The native-code cache folder (created); raises ``OSError`` if it cannot be created."""
-    d = Path(os.environ.get("VIBCTL_CACHE", Path.home() / ".cache" / "vibctl"))
-    d.mkdir(parents=True, exist_ok=True)
-    return d
+    """The native-code cache folder (created, absolute); raises ``OSError`` if the default one
+    cannot be created, and a :class:`~vibctl.plant.params.ParameterError` naming ``VIBCTL_CACHE``
+    if that is set but empty, not a folder, or not a writable one."""
+    raw = os.environ.get("VIBCTL_CACHE")
+    if raw is None:
+        d = Path.home() / ".cache" / "vibctl"
+        d.mkdir(parents=True, exist_ok=True)
+        return d
+    from vibctl.plant.params import ParameterError  # deferred: no import cycle through vibctl.plant
+
+    valid = "valid: a writable folder, or unset for ~/.cache/vibctl"
+    if not raw.strip():
+        raise ParameterError(f"VIBCTL_CACHE is set but empty; {valid}")
+    d = Path(raw).expanduser()
+    try:
+        d.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        what = "is not a folder" if d.exists() else \
+            f"cannot be created ({e.strerror or e})"
+        raise ParameterError(f"VIBCTL_CACHE={raw} {what}; {valid}") from None
+    if not os.access(d, os.W_OK | os.X_OK):
+        raise ParameterError(f"VIBCTL_CACHE={raw} is not writable; {valid}")
+    return d.resolve()
 
 
 def _writable_cache() -> Path | None:
