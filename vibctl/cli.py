@@ -337,6 +337,7 @@ def cmd_preset(a):
         print("\n".join(preset_names()))
         return 0
     doc = preset_document(a.name)
+    load_preset(a.name)  # a preset file is checked, not only printed
     print(json.dumps(doc, indent=2) if a.json else json.dumps(doc, indent=2))
     return 0
 

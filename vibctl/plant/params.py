@@ -16,6 +16,7 @@ import dataclasses
 import difflib
 import json
 import math
+import re
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -144,6 +145,8 @@ _STAND_PARAMS = (
     "B H h T_entry_C E_R nu_R mu_s slip_gain force_scale force_adapt"
 ).split()
 _OPTIONAL = ("P0", "omega_r", "sigma_B0", "sigma_F0", "Kp", "Ki")
+_STAND_NAME = re.compile(r"[A-Za-z][A-Za-z0-9_]*")
+_RESERVED_STAND_NAMES = ("pivot", "entry", "exit")  # the scenarios' relative stand references
 
 # Speed-PI tuning rule of the basic automation: crossover SPEED_PI_CROSSOVER on the rigid
 # drive inertia, PI zero at SPEED_PI_ZERO (a quarter of the crossover).
@@ -235,6 +238,10 @@ class StandParams:
     def __post_init__(self):
         if not isinstance(self.name, str) or not self.name:
             raise ParameterError(f"stand name {self.name!r} must be a non-empty string")
+        if not _STAND_NAME.fullmatch(self.name) or self.name.lower() in _RESERVED_STAND_NAMES:
+            # "." separates STAND.NAME and "-" joins a gap's stands (F2-F3): neither may be in a name
+            raise ParameterError(f"stand name {self.name!r}: valid names are a letter followed by letters, digits "
+                                 f"or _ (e.g. F3), not {', '.join(_RESERVED_STAND_NAMES)}")
         owner = f"{self.name}."
         for n in _STAND_PARAMS:
             _check(owner, n, getattr(self, n), optional=n in _OPTIONAL)

@@ -148,7 +148,8 @@ def _values(src: str, where: str, d, cls, skip=()) -> dict:
             v = None
         elif k in PARAMETER_SPEC and not (isinstance(v, (int, float)) and not isinstance(v, bool)):
             lo, hi, unit, _ = PARAMETER_SPEC[k]
-            raise ParameterError(f"{src}: {where}.{k}={v!r} must be a number in {unit}")
+            rng = f"[{'-inf' if lo is None else f'{lo:g}'}, {'inf' if hi is None else f'{hi:g}'}] {unit}"
+            raise ParameterError(f"{src}: {where}.{k}={v!r} must be a number in {rng}, not {type(v).__name__}")
         out[k] = v
     return out
 
