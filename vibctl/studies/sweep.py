@@ -60,6 +60,12 @@ HEADLINE = "shaft_torque_osc_rms_Nm"  # the metric the ratio to the baseline is 
 DEFAULT_PASS_RATIO = 0.5  # pass/fail maps: ratio to the baseline at most this (docs/targets.md, mismatch)
 _STAND_KEYS = ("shaft_torque_osc_rms_Nm", "shaft_torque_peak_Nm", "shaft_torque_mean_Nm", "taf",
                "dominant_freq_hz", "damping_ratio_est", "motor_torque_peak_Nm", "shaft_torque_est_rms_err_Nm")
+# at most this many cases in a study, checked before the grid is built: at about a second per case
+# on a few workers 10^5 cases are a day of computing and a results table of 10^5 rows; a larger
+# study is better split into several (or given coarser axes)
+MAX_CASES = 100_000
+# s: a scheduler address must complete the Dask handshake (and say it is a scheduler) this soon
+HANDSHAKE_TIMEOUT_S = 10.0
 _SOLVER_KEYS = ("step_time_ms_median", "step_time_ms_p99", "overruns", "failures", "controller_failures", "fallbacks",
                 "estimator_restarts", "rejected_measurements")
 
@@ -143,6 +149,9 @@ def parse_vary(text: str, design: bool = False) -> Vary:
         raise ParameterError(f"{flag} {name}: N={parts[2]!r} must be an integer >= 1") from None
     if n < 1:
         raise ParameterError(f"{flag} {name}: N={n} gives an empty grid; valid N >= 1")
+    if n > MAX_CASES:
+        raise ParameterError(f"{flag} {name}: N={n} points; valid N <= {MAX_CASES} (a study has at most "
+                             f"{MAX_CASES} cases: split it or use coarser axes)")
     if n == 1 and lo != hi:
         raise ParameterError(f"{flag} {name}: N=1 needs LO == HI (got {lo:g}:{hi:g})")
     if n > 1 and lo == hi:
@@ -392,6 +401,13 @@ def build_cases(spec: StudySpec) -> list[Case]:
     names = [v.name for v in spec.vary] + [d.name for d in spec.draws]
     if len(set(names)) != len(names):
         raise ParameterError(f"a parameter is varied twice: {', '.join(names)}")
+    n_cases = math.prod(v.n for v in spec.vary) * max(int(spec.n_draws or 0), 1) * len(controllers) \
+        * len(scenarios) * (1 if spec.fault_sets is None else len(spec.fault_sets))
+    if n_cases > MAX_CASES:
+        sizes = " x ".join([*(f"{v.name} {v.n}" for v in spec.vary), *([f"draws {spec.n_draws}"] if spec.draws else []),
+                            f"controllers {len(controllers)}", f"scenarios {len(scenarios)}"])
+        raise ParameterError(f"the study has {n_cases} cases ({sizes}); valid at most {MAX_CASES} (at about a "
+                             "second per case: split it or use coarser axes and fewer --draws)")
 
     sets = parse_overrides([f"{k}={v}" for k, v in spec.overrides.items()]) if spec.overrides else {}
     design = load_preset(spec.preset, sets)
@@ -633,12 +649,56 @@ def _check_scheduler(address: str) -> None:
         raise ParameterError(f"--scheduler {address!r}: expected an address like tcp://HOST:PORT")
 
 
+def _probe_scheduler(address: str, timeout: float | None = None) -> None:
+    """Refuse ``address`` unless a Dask scheduler answers there within ``timeout`` s
+    (:data:`HANDSHAKE_TIMEOUT_S`): the Dask handshake and an ``identity`` reply of type Scheduler.
+
+    ``distributed.Client(timeout=...)`` bounds the TCP connect only: a server that accepts and never
+    answers would hold it forever, and one that answers with other bytes fails it deep inside."""
+    import asyncio
+    import threading
+
+    from distributed.comm import CommClosedError, connect  # deferred: Dask only for a study run
+
+    timeout = HANDSHAKE_TIMEOUT_S if timeout is None else timeout
+    outcome: dict = {}
+
+    async def probe():
+        comm = await connect(address, timeout=min(5.0, timeout))  # the TCP connect, as Client(timeout="5s")
+        try:
+            await comm.write({"op": "identity", "reply": True})
+            return await comm.read()
+        finally:
+            comm.abort()
+
+    def run():  # a thread of its own: works under a running event loop too (notebooks)
+        try:
+            outcome["reply"] = asyncio.run(asyncio.wait_for(probe(), timeout))
+        except BaseException as e:  # noqa: BLE001 - reported below as one line
+            outcome["error"] = e
+
+    th = threading.Thread(target=run, name="vibctl-scheduler-probe", daemon=True)
+    th.start()
+    th.join(timeout + 2.0)
+    err = outcome.get("error")
+    if th.is_alive() or isinstance(err, (asyncio.TimeoutError, TimeoutError)):
+        raise ParameterError(f"--scheduler {address}: no Dask scheduler answered within {timeout:g} s (the "
+                             "handshake timed out)")
+    if isinstance(err, OSError) and not isinstance(err, CommClosedError):
+        raise ParameterError(f"--scheduler {address}: unreachable ({_one_line(err)})")
+    reply = outcome.get("reply")
+    if err is not None or not (isinstance(reply, dict) and reply.get("type") == "Scheduler"):
+        raise ParameterError(f"--scheduler {address}: something answers, but not a Dask scheduler (its handshake "
+                             "or identity reply is not Dask's)")
+
+
 def _connect(scheduler: str | None, workers: int | None, codegen: bool):
     """(client, cluster_or_None, n_workers): a LocalCluster of ``workers`` processes or a connection."""
     from distributed import Client, LocalCluster  # deferred: Dask (~0.5 s) only for a study run
 
     if scheduler:
         _check_scheduler(scheduler)
+        _probe_scheduler(scheduler)
         try:
             client = Client(scheduler, timeout="5s")
         except (OSError, TimeoutError) as e:
