@@ -128,6 +128,10 @@ class LQRController:
 
     name = "lqr"
     speed_loop = True
+    # s: the longest sample time the designs support (measured, docs/controllers.md "Sample
+    # time"): the torsional modes of the shipped presets reach 36 Hz, above the Nyquist
+    # frequency of a longer sample (33 Hz at 15 ms), which then aliases them
+    DT_MAX = 0.01
 
     def __init__(self, q: float = 1.0, weights: LQRWeights | None = None, reference: str = "trim",
                  ref_tau_s: float = 0.2, washout_s: float = 0.5, input_integral_s: float | None = 0.1,
@@ -218,6 +222,8 @@ class LQRController:
         """Design at ``ctx.trim`` (ZOH at ``ctx.dt``) and clear the controller states."""
         self._model = model = ctx.model
         self._dt = float(ctx.dt)
+        if not 1e-4 <= self._dt <= self.DT_MAX:
+            raise ParameterError(f"{type(self).name} supports dt in [1e-4, {self.DT_MAX:g}] s; got dt={self._dt:g} s")
         comp = int(getattr(ctx, "comp_delay_steps", 0) or 0)
         if comp not in (0, 1):
             raise ParameterError(f"comp_delay_steps={comp!r} not supported by {self.name}; valid 0 or 1 samples")

@@ -620,6 +620,11 @@ class EKFExportDescription:
     stale_samples: int | None
 
 
+# s: the longest sample time the +ekf variants support (measured, docs/controllers.md "Sample
+# time"): at 10 ms lqr-drive+ekf, lqr-combined+ekf and nmpc-drive+ekf slacken the strip
+EKF_DT_MAX = 0.005
+
+
 class MillEKF:
     """Output feedback for any state-feedback controller: the :class:`~vibctl.loop.simulate.Estimator` interface.
 
@@ -802,6 +807,9 @@ class MillEKF:
         model = ctx.model
         self.model = model
         self.dt = float(ctx.dt)
+        if not 1e-4 <= self.dt <= EKF_DT_MAX:
+            raise ParameterError(f"the EKF of a +ekf controller supports dt in [1e-4, {EKF_DT_MAX:g}] s; got "
+                                 f"dt={self.dt:g} s")
         self.y_names = tuple(y_names)
         nx, ns = model.nx, len(model.stands)
         self.nx, self.ns = nx, ns

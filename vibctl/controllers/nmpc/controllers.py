@@ -41,6 +41,9 @@ class _NMPC:
 
     name = "nmpc"
     speed_loop = True
+    # s: the longest sample time supported (measured, docs/controllers.md "Sample time"): at
+    # 10 ms the loops fall back to the LQR or slacken the strip, at 50 ms the terminal LQR fails
+    DT_MAX = 0.005
 
     def __init__(self, horizon: int = 30, solver: str = "rti", qp_solver: str = "hpipm", n_sub: int = 1,
                  weights: dict | None = None, time_budget: float | None = None, qp_iter_max: int = 50,
@@ -98,6 +101,8 @@ class _NMPC:
     # -- interface -----------------------------------------------------------------------------
     def reset(self, ctx) -> None:
         """Build (or fetch from the caches) the prediction model, transcription and solvers."""
+        if not 1e-4 <= float(ctx.dt) <= self.DT_MAX:
+            raise ParameterError(f"{type(self).name} supports dt in [1e-4, {self.DT_MAX:g}] s; got dt={ctx.dt:g} s")
         self._ctx = ctx
         self._setup(self._prediction_model(ctx.model, ctx.trim))
         self._t_step, self._t_fb, self._t_prep = [], [], []
