@@ -387,3 +387,53 @@ def test_study_size_capped_before_building(capsys, tmp_path, extra, words):
 def test_study_size_cap_through_the_command(tmp_path):
     err = _command_error(*_SWEEP, "--draw", "F3.K=normal:1:0.05", "--draws", "100000000", "--out", tmp_path / "o")
     assert "at most 100000" in err
+
+
+# ----------------------------------------------------------------------------------------------
+# 2. sample times the designs do not support
+# ----------------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("controller, limit", [
+    ("nmpc-drive", "nmpc-drive supports dt in [1e-4, 0.005] s"),
+    ("nmpc-tension", "nmpc-tension supports dt in [1e-4, 0.005] s"),
+    ("lqr-drive", "lqr-drive supports dt in [1e-4, 0.01] s"),
+    ("lqr-tension", "lqr-tension supports dt in [1e-4, 0.01] s"),
+    ("lqr-combined:q=2", "lqr-combined supports dt in [1e-4, 0.01] s"),
+])
+def test_design_names_its_dt_range(capsys, tmp_path, controller, limit):
+    err = _cli_error(capsys, "simulate", "--preset", "csp-f2-f4", "--scenario", "impact", "--controller", controller,
+                     "--dt", "0.05", "--out", tmp_path / "o", "--no-plots")
+    assert limit in err and "dt=0.05 s" in err
+    assert "LinAlgError" not in err and "shaft_torque_hp_hz" not in err and "input_filter_hz" not in err
+
+
+def test_ekf_names_its_dt_range(tmp_path, f3_model):
+    from vibctl.loop.scenarios import get_scenario
+    from vibctl.loop.simulate import simulate
+    from vibctl.registry import make_controller
+
+    c, est = make_controller("lqr-drive+ekf")
+    with pytest.raises(ParameterError, match=r"EKF of a \+ekf controller supports dt in \[1e-4, 0.005\] s"):
+        simulate(f3_model, get_scenario("impact"), c, estimator=est, dt=0.0075, duration=0.3)
+
+
+def test_dt_range_through_the_command(tmp_path):
+    err = _command_error("simulate", "--preset", "csp-f3", "--scenario", "impact", "--controller", "nmpc-drive",
+                         "--dt", "0.05", "--no-plots", "--out", tmp_path / "o")
+    assert "nmpc-drive supports dt in [1e-4, 0.005] s" in err
+
+
+def test_supported_dt_still_runs(capsys, tmp_path):
+    rc = main(["simulate", "--preset", "csp-f3", "--scenario", "impact", "--controller", "lqr-drive", "--dt", "0.01",
+               "--duration", "0.6", "--no-plots", "--out", str(tmp_path / "o")])
+    assert rc == 0, capsys.readouterr().err
+
+
+def test_lqr_design_names_dt_with_the_filter():
+    from vibctl.controllers.lqr_design import design_drive
+    from vibctl.plant.model import build_model
+    from vibctl.plant.trim import trim
+
+    m = build_model(load_preset("csp-f3"))
+    with pytest.raises(ParameterError, match=r"shaft_torque_hp_hz=3.0 out of range at dt=0.05 s"):
+        design_drive(m, trim(m), dt=0.05, shaft_torque_hp_hz=3.0)

@@ -424,9 +424,9 @@ def test_unwritable_and_corrupt_cache(tmp_path):
             "g = compiled(ca.Function('cache_probe', [x], [x ** 3]))\nprint(float(g(2.0)), type(g).__name__)\n")
     blocker = tmp_path / "file"
     blocker.write_text("")
-    env = dict(os.environ, VIBCTL_CACHE=str(blocker / "cache"))  # cannot be created
+    env = dict(os.environ, VIBCTL_CACHE=str(blocker / "cache"))  # cannot be created: an error naming it
     r = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
-    assert r.returncode == 0 and r.stdout.startswith("8.0"), r.stderr
+    assert r.returncode != 0 and "ParameterError: VIBCTL_CACHE=" in r.stderr and "cannot be created" in r.stderr
     cache = tmp_path / "cache"
     env["VIBCTL_CACHE"] = str(cache)
     r = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)

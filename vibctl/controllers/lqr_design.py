@@ -518,18 +518,19 @@ def design_lqr(model, tr: Trim, inputs, dt: float = 1e-3, weights: LQRWeights | 
         raise ParameterError(f"dt={dt!r} s out of range; valid [1e-4, 0.05] s")
     if input_filter_hz is not None:
         if not (np.isfinite(input_filter_hz) and 0 < input_filter_hz < 0.5 / dt):
-            raise ParameterError(f"input_filter_hz={input_filter_hz!r} out of range; "
+            raise ParameterError(f"input_filter_hz={input_filter_hz!r} out of range at dt={dt:g} s; "
                                  f"valid (0, {0.5 / dt:g}) Hz or None")
         if delay:
             raise ParameterError("input_filter_hz and delay exclude each other (the filter output is one sample old)")
     if input_integral_s is not None and not (np.isfinite(input_integral_s) and input_integral_s > 0):
         raise ParameterError(f"input_integral_s={input_integral_s!r} out of range; valid (0, inf) s or None")
     if shaft_torque_hp_hz is not None and not (np.isfinite(shaft_torque_hp_hz) and 0 < shaft_torque_hp_hz < 0.1 / dt):
-        raise ParameterError(f"shaft_torque_hp_hz={shaft_torque_hp_hz!r} out of range; "
+        raise ParameterError(f"shaft_torque_hp_hz={shaft_torque_hp_hz!r} out of range at dt={dt:g} s; "
                              f"valid (0, {0.1 / dt:g}) Hz or None")
     notch = np.zeros(0) if input_notch_hz is None else np.asarray(input_notch_hz, dtype=float).ravel()
     if not (np.all(np.isfinite(notch)) and np.all(notch > 0) and np.all(notch < 0.5 / dt)):
-        raise ParameterError(f"input_notch_hz={input_notch_hz!r} out of range; valid frequencies in (0, {0.5 / dt:g}) Hz")
+        raise ParameterError(f"input_notch_hz={input_notch_hz!r} out of range at dt={dt:g} s; valid frequencies in "
+                             f"(0, {0.5 / dt:g}) Hz")
     if not (np.isfinite(input_notch_weight) and input_notch_weight >= 0):
         raise ParameterError(f"input_notch_weight={input_notch_weight!r} out of range; valid [0, inf)")
     if not (np.isfinite(input_notch_zeta) and 0 < input_notch_zeta <= 0.5):
