@@ -437,3 +437,13 @@ def test_lqr_design_names_dt_with_the_filter():
     m = build_model(load_preset("csp-f3"))
     with pytest.raises(ParameterError, match=r"shaft_torque_hp_hz=3.0 out of range at dt=0.05 s"):
         design_drive(m, trim(m), dt=0.05, shaft_torque_hp_hz=3.0)
+
+
+@pytest.mark.parametrize("controllers, limit", [("pi,nmpc-drive", "controller nmpc-drive supports dt in [1e-4, 0.005] s"),
+                                                ("lqr-drive+ekf", "controller lqr-drive+ekf supports dt in [1e-4, 0.005] s"),
+                                                ("lqr-drive", "controller lqr-drive supports dt in [1e-4, 0.01] s")])
+def test_sweep_checks_dt_before_any_case(capsys, tmp_path, controllers, limit):
+    err = _cli_error(capsys, "sweep", "--preset", "csp-f3", "--scenario", "impact", "--controllers", controllers,
+                     "--dt", "0.02", "--out", tmp_path / "o")
+    assert limit in err
+    assert not list((tmp_path / "o").glob("cases/*.json"))

@@ -736,6 +736,8 @@ class MillEKF:
     (1, 0)
     """
 
+    DT_MAX = EKF_DT_MAX  # s: the longest sample time supported
+
     def __init__(self, tuning: EKFTuning | None = None, sensors: SensorModel | None = None, n_sub: int = 1,
                  x0=None, d0=None, name: str = "ekf", gate_alpha: float | None = 1e-5, gate_reset: int = 5,
                  meas_delay_steps: int | None = None, stale_samples: int | None = 2, native: bool | None = None):
@@ -807,8 +809,8 @@ class MillEKF:
         model = ctx.model
         self.model = model
         self.dt = float(ctx.dt)
-        if not 1e-4 <= self.dt <= EKF_DT_MAX:
-            raise ParameterError(f"the EKF of a +ekf controller supports dt in [1e-4, {EKF_DT_MAX:g}] s; got "
+        if not 1e-4 <= self.dt <= self.DT_MAX:
+            raise ParameterError(f"the EKF of a +ekf controller supports dt in [1e-4, {self.DT_MAX:g}] s; got "
                                  f"dt={self.dt:g} s")
         self.y_names = tuple(y_names)
         nx, ns = model.nx, len(model.stands)

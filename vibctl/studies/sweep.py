@@ -375,7 +375,11 @@ def build_cases(spec: StudySpec) -> list[Case]:
     if len(set(controllers)) != len(controllers):
         raise ParameterError(f"controllers: duplicate names in {','.join(controllers)}")
     for c in controllers:
-        make_controller(c)  # validates name and settings before any case runs
+        ctrl, est = make_controller(c)  # validates name and settings before any case runs
+        dt_max = min(getattr(ctrl, "DT_MAX", 0.05), getattr(est, "DT_MAX", 0.05))
+        if isinstance(spec.dt, (int, float)) and not isinstance(spec.dt, bool) and 1e-4 <= spec.dt <= 0.05 \
+                and spec.dt > dt_max:  # the sample time each design supports (docs/controllers.md)
+            raise ParameterError(f"controller {c} supports dt in [1e-4, {dt_max:g}] s; got --dt {spec.dt:g}")
     scenarios = [spec.scenario] if isinstance(spec.scenario, (str, Scenario)) else list(spec.scenario)
     if not scenarios:
         raise ParameterError("scenario: at least one scenario is needed")
