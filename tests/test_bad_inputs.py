@@ -447,3 +447,17 @@ def test_sweep_checks_dt_before_any_case(capsys, tmp_path, controllers, limit):
                      "--dt", "0.02", "--out", tmp_path / "o")
     assert limit in err
     assert not list((tmp_path / "o").glob("cases/*.json"))
+
+
+@pytest.mark.parametrize("fields, words", [
+    ({"events": 5}, ("events=5", "must be a list")),
+    ({"duration": "2"}, ("duration='2'", "(0, 600]")),
+    ({"description": 5}, ("description=5", "string")),
+])
+def test_more_scenario_fields(tmp_path, fields, words):
+    from vibctl.loop.scenarios import load_scenario
+
+    with pytest.raises(ParameterError) as e:
+        load_scenario(_scenario(tmp_path, "more", **fields))
+    for w in words:
+        assert w in str(e.value)

@@ -200,7 +200,8 @@ class Scenario:
         for nm in ("t_start", "duration"):
             v = getattr(self, nm)
             if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)) or not np.isfinite(v):
-                raise ParameterError(f"scenario {self.name}: {nm}={v!r} must be a finite number of s")
+                raise ParameterError(f"scenario {self.name}: {nm}={v!r} must be a finite number of s"
+                                     + (" in (0, 600]" if nm == "duration" else ""))
         if not 0 < self.duration <= 600:
             raise ParameterError(f"scenario {self.name}: duration={self.duration!r} s out of range; valid (0, 600] s")
         if not (_is_number(self.excitation) and np.isfinite(self.excitation) and 0 <= self.excitation <= 1):
@@ -208,6 +209,8 @@ class Scenario:
         if self.event_s is not None and not (_is_number(self.event_s) and np.isfinite(self.event_s)):
             raise ParameterError(f"scenario {self.name}: event_s={self.event_s!r} must be a finite time in s "
                                  "(or absent: the first event)")
+        if not isinstance(self.description, str):
+            raise ParameterError(f"scenario {self.name}: description={self.description!r} must be a string")
         if not isinstance(self.one_stand, (bool, np.bool_)):
             raise ParameterError(f"scenario {self.name}: one_stand={self.one_stand!r} must be true or false")
         evs = tuple(self.events)
@@ -420,6 +423,9 @@ def load_scenario(path) -> Scenario:
         if k not in _SCENARIO_FIELDS:
             raise ParameterError(f"scenario file {p}: unknown field {k!r}; valid: {', '.join(_SCENARIO_FIELDS)}")
     events = []
+    if not isinstance(d.get("events", []), list):
+        raise ParameterError(f"scenario file {p}: events={d['events']!r} must be a list of objects with "
+                             f"{', '.join(_EVENT_FIELDS)}")
     for i, e in enumerate(d.get("events", [])):
         if not isinstance(e, dict):
             raise ParameterError(f"scenario file {p}: events[{i}] must be an object with {', '.join(_EVENT_FIELDS)}")
