@@ -217,13 +217,12 @@ def trim(model: MillModel, p: np.ndarray | None = None, x0: np.ndarray | None = 
         converged = bool(np.all(np.abs(rv) <= tol + floor))
     saturated = [s.name for s in model.mill.stands
                  if abs(x[model.index(f"{s.name}.motor_torque")]) >= s.T_M_max * (1 - 1e-9)]
-    if saturated and converged:  # a state on the torque limit is not the operating point (speed off its set point)
-        _relaxed_trim(model, p_given, tol, max_iter)  # raises, naming the limit and the torque needed
-        raise TrimError(f"the steady state has the motor torque of {', '.join(saturated)} on its limit T_M_max")
-    if not converged:
-        found = _relaxed_trim(model, p_given, tol, max_iter)
-        if found is not None:
+    if saturated or not converged:  # a state on the torque limit is not the operating point (speed off its set point)
+        found = _relaxed_trim(model, p_given, tol, max_iter)  # raises on a torque limit below the torque needed
+        if found is not None and x0 is None:  # start from the state without the limits (once)
             return trim(model, p_given, found, tol, max_iter)
+        if converged:
+            raise TrimError(f"the steady state has the motor torque of {', '.join(saturated)} on its limit T_M_max")
         raise TrimError(
             f"no steady rolling state found for preset {model.mill.name} (scaled residual {res:.2e} > {tol:.0e}); "
             "check speeds, tensions and force (e.g. tension above the deformation resistance)"
