@@ -55,7 +55,7 @@ from vibctl.plant.params import ParameterError
 from vibctl.plant.trim import Trim, TrimError, trim as solve_trim
 from vibctl.controllers import lqr_design
 from vibctl.controllers.lqr_design import *  # noqa: F401,F403  (the design functions, re-exported)
-from vibctl.controllers.lqr_design import (FEEDFORWARD_MODES, LQRDesign, LQRWeights, design_combined, design_drive,
+from vibctl.controllers.lqr_design import (FEEDFORWARD_MODES, LQRDesign, LQRWeights, check_limits, design_combined, design_drive,
                          design_tension, front_tension_offset)
 
 __all__ = list(lqr_design.__all__) + ["LQRController", "LQRDrive", "LQRTension", "LQRCombined", "TrueDisturbance",
@@ -128,6 +128,10 @@ class LQRController:
 
     name = "lqr"
     speed_loop = True
+    # s: the longest sample time the designs support (measured, docs/controllers.md "Sample
+    # time"): the torsional modes of the shipped presets reach 36 Hz, above the Nyquist
+    # frequency of a longer sample (33 Hz at 15 ms), which then aliases them
+    DT_MAX = 0.01
 
     def __init__(self, q: float = 1.0, weights: LQRWeights | None = None, reference: str = "trim",
                  ref_tau_s: float = 0.2, washout_s: float = 0.5, input_integral_s: float | None = 0.1,
@@ -137,11 +141,18 @@ class LQRController:
                  schedule: bool = True, limits: dict | None = None):
         if reference not in REFERENCES:
             raise ParameterError(f"reference={reference!r}; valid: {', '.join(REFERENCES)}")
-        for nm, v in (("ref_tau_s", ref_tau_s), ("washout_s", washout_s)):
+        for nm, v, opt in (("q", q, False), ("ref_tau_s", ref_tau_s, False), ("washout_s", washout_s, False),
+                           ("input_integral_s", input_integral_s, True),
+                           ("shaft_torque_hp_hz", shaft_torque_hp_hz, True),
+                           ("input_filter_hz", input_filter_hz, True)):
+            unit = {"q": "", "input_filter_hz": " Hz", "shaft_torque_hp_hz": " Hz"}.get(nm, " s")
+            if v is None and opt:
+                continue
+            if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)):
+                raise ParameterError(f"{nm}={v!r} must be a number in (0, inf){unit}" + (" or none" if opt else ""))
             if not (np.isfinite(v) and v > 0):
-                raise ParameterError(f"{nm}={v!r} out of range; valid (0, inf) s")
-        if not (np.isfinite(q) and q > 0):
-            raise ParameterError(f"q={q!r} out of range; valid (0, inf)")
+                raise ParameterError(f"{nm}={v!r} out of range; valid (0, inf){unit}" + (" or none" if opt else ""))
+        check_limits(**dict(limits or {}))
         self.q = float(q)
         self.weights = weights
         self.reference = reference
@@ -211,6 +222,8 @@ class LQRController:
         """Design at ``ctx.trim`` (ZOH at ``ctx.dt``) and clear the controller states."""
         self._model = model = ctx.model
         self._dt = float(ctx.dt)
+        if not 1e-4 <= self._dt <= self.DT_MAX:
+            raise ParameterError(f"{type(self).name} supports dt in [1e-4, {self.DT_MAX:g}] s; got dt={self._dt:g} s")
         comp = int(getattr(ctx, "comp_delay_steps", 0) or 0)
         if comp not in (0, 1):
             raise ParameterError(f"comp_delay_steps={comp!r} not supported by {self.name}; valid 0 or 1 samples")

@@ -165,6 +165,26 @@ def _first_output(tr: Trim, *names) -> float:
     raise KeyError(f"trim has none of the outputs {names}")
 
 
+_LIMIT_RANGES = {"torque_limit": ("(0, inf) N m or none", 0.0, np.inf, True),
+                 "speed_trim_limit": ("(0, 0.2] (fraction of speed)", 0.0, 0.2, False),
+                 "looper_torque_limit": ("(0, inf) N m", 0.0, np.inf, False)}
+
+
+def check_limits(**limits) -> None:
+    """Refuse an :func:`input_limits` keyword of the wrong type or out of its range (a zero or
+    negative limit would leave the trim no authority), naming it and the valid range."""
+    for k, v in limits.items():
+        if k not in _LIMIT_RANGES:
+            continue  # input_limits itself names an unknown keyword
+        text, lo, hi, optional = _LIMIT_RANGES[k]
+        if v is None and optional:
+            continue
+        if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)):
+            raise ParameterError(f"limits.{k}={v!r} must be a number in {text}")
+        if not (np.isfinite(v) and lo < v <= hi):
+            raise ParameterError(f"limits.{k}={v!r} out of range; valid {text}")
+
+
 def input_limits(model, tr: Trim, inputs, torque_limit=None, speed_trim_limit=0.02,
                  looper_torque_limit=1e5) -> tuple[np.ndarray, np.ndarray]:
     """Lower and upper bounds of the trims ``inputs`` at the trim ``tr``.
@@ -179,10 +199,8 @@ def input_limits(model, tr: Trim, inputs, torque_limit=None, speed_trim_limit=0.
     -------
     lo, hi : ndarray, shape (len(inputs),)
     """
-    if not (0 < speed_trim_limit <= 0.2):
-        raise ParameterError(f"speed_trim_limit={speed_trim_limit!r} out of range; valid (0, 0.2] (fraction of speed)")
-    if not (looper_torque_limit > 0):
-        raise ParameterError(f"looper_torque_limit={looper_torque_limit!r} out of range; valid (0, inf) N m")
+    check_limits(torque_limit=torque_limit, speed_trim_limit=speed_trim_limit,
+                 looper_torque_limit=looper_torque_limit)
     lo, hi = [], []
     for n in inputs:
         owner, sig = n.rsplit(".", 1)
@@ -500,18 +518,19 @@ def design_lqr(model, tr: Trim, inputs, dt: float = 1e-3, weights: LQRWeights | 
         raise ParameterError(f"dt={dt!r} s out of range; valid [1e-4, 0.05] s")
     if input_filter_hz is not None:
         if not (np.isfinite(input_filter_hz) and 0 < input_filter_hz < 0.5 / dt):
-            raise ParameterError(f"input_filter_hz={input_filter_hz!r} out of range; "
+            raise ParameterError(f"input_filter_hz={input_filter_hz!r} out of range at dt={dt:g} s; "
                                  f"valid (0, {0.5 / dt:g}) Hz or None")
         if delay:
             raise ParameterError("input_filter_hz and delay exclude each other (the filter output is one sample old)")
     if input_integral_s is not None and not (np.isfinite(input_integral_s) and input_integral_s > 0):
         raise ParameterError(f"input_integral_s={input_integral_s!r} out of range; valid (0, inf) s or None")
     if shaft_torque_hp_hz is not None and not (np.isfinite(shaft_torque_hp_hz) and 0 < shaft_torque_hp_hz < 0.1 / dt):
-        raise ParameterError(f"shaft_torque_hp_hz={shaft_torque_hp_hz!r} out of range; "
+        raise ParameterError(f"shaft_torque_hp_hz={shaft_torque_hp_hz!r} out of range at dt={dt:g} s; "
                              f"valid (0, {0.1 / dt:g}) Hz or None")
     notch = np.zeros(0) if input_notch_hz is None else np.asarray(input_notch_hz, dtype=float).ravel()
     if not (np.all(np.isfinite(notch)) and np.all(notch > 0) and np.all(notch < 0.5 / dt)):
-        raise ParameterError(f"input_notch_hz={input_notch_hz!r} out of range; valid frequencies in (0, {0.5 / dt:g}) Hz")
+        raise ParameterError(f"input_notch_hz={input_notch_hz!r} out of range at dt={dt:g} s; valid frequencies in "
+                             f"(0, {0.5 / dt:g}) Hz")
     if not (np.isfinite(input_notch_weight) and input_notch_weight >= 0):
         raise ParameterError(f"input_notch_weight={input_notch_weight!r} out of range; valid [0, inf)")
     if not (np.isfinite(input_notch_zeta) and 0 < input_notch_zeta <= 0.5):

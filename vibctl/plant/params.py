@@ -16,6 +16,7 @@ import dataclasses
 import difflib
 import json
 import math
+import re
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -48,17 +49,27 @@ def read_document(path, what: str) -> dict:
     """
     p = Path(path)
     try:
-        text = p.read_text()
+        raw = p.read_bytes()
     except OSError as e:
         raise ParameterError(f"{what} {p}: {e.strerror or e}") from None
+    try:
+        text = raw.decode("utf-8-sig")
+    except UnicodeDecodeError as e:
+        line = raw[:e.start].count(b"\n") + 1
+        raise ParameterError(f"{what} {p}: not UTF-8 text (byte 0x{raw[e.start]:02x} at line {line}, offset "
+                             f"{e.start}); save the file as UTF-8") from None
     toml = p.suffix.lower() == ".toml"
+    kind = "TOML" if toml else "JSON"
     try:
         if toml:
             d = tomllib.loads(text)
         else:
             d = json.loads(text)
+    except RecursionError:
+        raise ParameterError(f"{what} {p}: not valid {kind}: nested too deeply (a preset or scenario needs a "
+                             "few levels)") from None
     except ValueError as e:
-        raise ParameterError(f"{what} {p}: not valid {'TOML' if toml else 'JSON'}: {e}") from None
+        raise ParameterError(f"{what} {p}: not valid {kind}: {e}") from None
     return d
 
 
@@ -134,6 +145,8 @@ _STAND_PARAMS = (
     "B H h T_entry_C E_R nu_R mu_s slip_gain force_scale force_adapt"
 ).split()
 _OPTIONAL = ("P0", "omega_r", "sigma_B0", "sigma_F0", "Kp", "Ki")
+_STAND_NAME = re.compile(r"[A-Za-z][A-Za-z0-9_]*")
+_RESERVED_STAND_NAMES = ("pivot", "entry", "exit")  # the scenarios' relative stand references
 
 # Speed-PI tuning rule of the basic automation: crossover SPEED_PI_CROSSOVER on the rigid
 # drive inertia, PI zero at SPEED_PI_ZERO (a quarter of the crossover).
@@ -225,6 +238,10 @@ class StandParams:
     def __post_init__(self):
         if not isinstance(self.name, str) or not self.name:
             raise ParameterError(f"stand name {self.name!r} must be a non-empty string")
+        if not _STAND_NAME.fullmatch(self.name) or self.name.lower() in _RESERVED_STAND_NAMES:
+            # "." separates STAND.NAME and "-" joins a gap's stands (F2-F3): neither may be in a name
+            raise ParameterError(f"stand name {self.name!r}: valid names are a letter followed by letters, digits "
+                                 f"or _ (e.g. F3), not {', '.join(_RESERVED_STAND_NAMES)}")
         owner = f"{self.name}."
         for n in _STAND_PARAMS:
             _check(owner, n, getattr(self, n), optional=n in _OPTIONAL)

@@ -148,7 +148,8 @@ def _values(src: str, where: str, d, cls, skip=()) -> dict:
             v = None
         elif k in PARAMETER_SPEC and not (isinstance(v, (int, float)) and not isinstance(v, bool)):
             lo, hi, unit, _ = PARAMETER_SPEC[k]
-            raise ParameterError(f"{src}: {where}.{k}={v!r} must be a number in {unit}")
+            rng = f"[{'-inf' if lo is None else f'{lo:g}'}, {'inf' if hi is None else f'{hi:g}'}] {unit}"
+            raise ParameterError(f"{src}: {where}.{k}={v!r} must be a number in {rng}, not {type(v).__name__}")
         out[k] = v
     return out
 
@@ -233,6 +234,11 @@ def load_preset(name, overrides: Mapping[str, object] | None = None) -> MillPara
     >>> load_preset(path) == load_preset("csp-f3")
     True
     """
+    if overrides is not None and not isinstance(overrides, Mapping):
+        hint = " (parse NAME=VALUE strings with vibctl.plant.params.parse_overrides)" \
+            if isinstance(overrides, (str, list, tuple)) else ""
+        raise TypeError(f"overrides must be a mapping NAME -> value, e.g. {{'F3.K': 1e7}}, not "
+                        f"{type(overrides).__name__}{hint}")
     d, src = _read(name)
     mill = _build(d, src)
     return apply_overrides(mill, overrides) if overrides else mill
