@@ -63,13 +63,13 @@ def field_case(model, overrides: dict | None, controllers=CONTROLLERS, seed: int
 
 def fast_path(model, duration: float = 1.0) -> dict:
     """HPIPM solves of ``nmpc-tension`` (steady, ideal) with and without active-set corrections."""
-    from vibctl.controllers.nmpc import NMPCTension
+    from vibctl.controllers.nmpc import NMPCTension, QPSettings
     from vibctl.loop.scenarios import get_scenario
     from vibctl.loop.simulate import simulate
 
     out = {}
     for k in (0, 3):
-        c = NMPCTension(qp_corrections=k)
+        c = NMPCTension(qp=QPSettings(qp_corrections=k))
         simulate(model, get_scenario("steady"), c, duration=duration)
         st = c.stats()
         out[f"corrections_{k}"] = {"hpipm_fraction": 1.0 - st["qp_fast_path_fraction"],

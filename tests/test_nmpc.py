@@ -13,7 +13,8 @@ import pytest
 
 from vibctl.controllers import SpeedPI
 from vibctl.loop.contracts import Context, Observation
-from vibctl.controllers.nmpc import NMPCDrive, NMPCTension, available_qp_solvers
+from vibctl.controllers.nmpc import (NMPCDrive, NMPCTension, OCPSettings, QPSettings, RuntimeSettings,
+                                     available_qp_solvers)
 from vibctl.plant.params import ParameterError
 from vibctl.loop.scenarios import get_scenario
 from vibctl.analysis.signals import oscillation_rms
@@ -144,13 +145,13 @@ def test_rti_closed_loop_matches_ipopt(mill_model):
     larger).
     """
     m, sc = mill_model, get_scenario("impact")
-    ref = simulate(m, sc, NMPCDrive(solver="ipopt"), duration=0.56)
+    ref = simulate(m, sc, NMPCDrive(runtime=RuntimeSettings(solver="ipopt")), duration=0.56)
     T0 = abs(ref.trim.output("F3.shaft_torque"))
     u_ref = ref["F3.torque_trim"]
     span = np.ptp(u_ref)
     assert span > 1e6  # the transient uses the trim range: a real test of the constrained path
     for split, tol_u, tol_T in ((False, 1e-3, 1e-5), (True, 0.08, 1e-3)):
-        r = simulate(m, sc, NMPCDrive(split=split), duration=0.56)
+        r = simulate(m, sc, NMPCDrive(runtime=RuntimeSettings(split=split)), duration=0.56)
         assert r.status == "ok"
         assert np.max(np.abs(r["F3.torque_trim"] - u_ref)) <= tol_u * span
         assert np.max(np.abs(r["F3.shaft_torque"] - ref["F3.shaft_torque"])) <= tol_T * T0
@@ -279,9 +280,9 @@ def test_forced_failure_falls_back(mill_model, how):
     m, sc = mill_model, get_scenario("impact")
     n = 700
     if how == "iterations":
-        c = NMPCDrive(qp_iter_max=0, fast_path=False)
+        c = NMPCDrive(qp=QPSettings(qp_iter_max=0), runtime=RuntimeSettings(fast_path=False))
     elif how == "deadline":
-        c = NMPCDrive(time_budget=0.0)
+        c = NMPCDrive(runtime=RuntimeSettings(time_budget=0.0))
     else:
         c = _Poison(NMPCDrive(), 500, 520)
     r = simulate(m, sc, c, duration=n * 1e-3)
@@ -312,7 +313,7 @@ def test_qp_plugins_agree_with_direct_hpipm(f3_model):
     for s in ("qrqp", "casadi-hpipm"):
         if s.replace("casadi-", "") not in available_qp_solvers():
             continue
-        r = simulate(m, sc, NMPCDrive(qp_solver=s), duration=0.56)
+        r = simulate(m, sc, NMPCDrive(qp=QPSettings(qp_solver=s)), duration=0.56)
         assert r.status == "ok"
         assert np.max(np.abs(r["F3.torque_trim"] - u0)) <= 1e-4 * span  # both solve the QP to 1e-8
 
@@ -327,17 +328,48 @@ def test_interface_and_bad_input(f3_model):
               "preparation_ms_median"):
         assert k in st
     assert r.solver["fallbacks"] == 0 and r.status == "ok"
-    for bad in (dict(horizon=1), dict(solver="sqp"), dict(time_budget=-1.0), dict(hpipm_mu0=-1.0)):
+    for cls, bad in ((OCPSettings, dict(horizon=1)), (RuntimeSettings, dict(solver="sqp")),
+                     (RuntimeSettings, dict(time_budget=-1.0)), (QPSettings, dict(hpipm_mu0=-1.0))):
         with pytest.raises(ParameterError):
-            NMPCDrive(**bad)
+            cls(**bad)
     # the QP settings named as the controller's, with the range of its QP solver
     for bad, msg in ((dict(qp_solver="ipm", qp_iter_max=0), r"qp_iter_max=0 .*\[1, 200\]"),
                      (dict(qp_iter_max=1001), r"qp_iter_max=1001 .*\[0, 1000\]"),
                      (dict(qp_tol=0.0), r"qp_tol=0.0 .*\(0, 1e-2\]")):
         with pytest.raises(ParameterError, match=msg):
-            NMPCDrive(**bad)
+            NMPCDrive(qp=QPSettings(**bad))
     with pytest.raises(ParameterError, match="gaps"):
         NMPCTension().reset(Context(f3_model, trim(f3_model), 1e-3))
+
+
+def test_settings_groups_flat_keywords_and_settings_strings():
+    """The settings come in three frozen groups; a flat keyword given to the constructor is a
+    TypeError naming its group; a settings string keeps the flat names, routed to the groups from
+    the class's defaults (nmpc-tension's horizon 10)."""
+    from vibctl.registry import controller_settings, make_controller
+
+    with pytest.raises(TypeError, match=r"horizon is now OCPSettings\(horizon=\.\.\.\): pass ocp=OCPSettings\(horizon=20\)"):
+        NMPCDrive(horizon=20)
+    with pytest.raises(TypeError, match=r"pass ocp=OCPSettings\(interval=3\), qp=QPSettings\(qp_solver='ipm'\)"):
+        NMPCTension(qp_solver="ipm", interval=3)
+    with pytest.raises(TypeError, match="unexpected keyword argument 'horizn'"):
+        NMPCDrive(horizn=20)
+    with pytest.raises(TypeError, match=r"qp must be QPSettings\(\.\.\.\), got dict"):
+        NMPCDrive(qp={"qp_solver": "ipm"})
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        NMPCDrive().ocp_settings.horizon = 20
+    assert NMPCTension().ocp_settings == OCPSettings(horizon=10) and NMPCDrive().ocp_settings == OCPSettings()
+    c, _ = make_controller("nmpc-tension:interval=2,qp_corrections=5,fast_path=false")
+    assert c.ocp_settings == OCPSettings(horizon=10, interval=2)
+    assert c.qp_settings == QPSettings(qp_corrections=5) and c.runtime_settings == RuntimeSettings(fast_path=False)
+    c, _ = make_controller("nmpc-drive+ekf:horizon=20")
+    assert (c.ocp_settings.horizon, c.ocp_settings.line_lead, c.qp_settings.qp_solver, c.qp_settings.hpipm_mu0,
+            c.qp_settings.qp_corrections) == (20, 10.0, "ipm", 1e3, 10)
+    st = controller_settings("nmpc-tension")
+    assert st["horizon"] == 10 and st["qp_solver"] == "hpipm" and st["reprepare_tol"] == 0.0
+    assert not {"ocp", "qp", "runtime", "ipopt_options"} & set(st)
+    with pytest.raises(ParameterError, match=r"horizon=1 out of range; valid integer \[2, 500\]"):
+        make_controller("nmpc-drive:horizon=1")
 
 
 # --------------------------------------------------------------------------------------------
@@ -391,7 +423,7 @@ def test_active_set_corrections_give_the_qp_solution(mill_model, mill_trim):
 def _tension_floor_case(m, tr, **kw):
     """An NMPCDrive with the 30 % tension floor, F3's roll 0.1 rad/s fast and the upstream gap's
     tension at 20 % of its trim value: (controller, scaled augmented state, theta)."""
-    c = NMPCDrive(tension_floor=0.3, **kw)
+    c = NMPCDrive(tension_floor=0.3, ocp=OCPSettings(**kw))
     c.reset(Context(m, tr, 1e-3))
     x = tr.x.copy()
     x[m.index("F3.omega_L")] += 0.1
@@ -473,7 +505,7 @@ def test_hpipm_without_the_exogenous_states_gives_the_full_qps_solution(mill_mod
     from vibctl.native.calls import HpipmQP
 
     m, tr = mill_model, mill_trim
-    c = NMPCDrive(tension_floor=0.3, horizon=15, lines=tooth_line_frequencies(m, "F3"))
+    c = NMPCDrive(tension_floor=0.3, ocp=OCPSettings(horizon=15), lines=tooth_line_frequencies(m, "F3"))
     c.reset(Context(m, tr, 1e-3))
     ocp = c.ocp
     exo = exogenous_states(ocp)
@@ -525,7 +557,7 @@ def test_interior_point_gives_hpipms_solution(mill_model, mill_trim, lines):
     from vibctl.controllers.nmpc.qp import exogenous_states
 
     m, tr = mill_model, mill_trim
-    c = NMPCDrive(tension_floor=0.3, horizon=15, lines=tooth_line_frequencies(m, "F3") if lines else None)
+    c = NMPCDrive(tension_floor=0.3, ocp=OCPSettings(horizon=15), lines=tooth_line_frequencies(m, "F3") if lines else None)
     c.reset(Context(m, tr, 1e-3))
     ocp = c.ocp
     exo = exogenous_states(ocp)
@@ -586,7 +618,7 @@ def test_no_qp_solver_from_a_settings_string_reads_none():
     from vibctl.registry import make_controller
 
     ctrl, _ = make_controller("nmpc-drive+ekf:qp_solver=none")
-    assert ctrl.qp_solver == "none"
+    assert ctrl.qp_settings.qp_solver == "none"
 
 
 class _Delayed:
@@ -810,7 +842,7 @@ def test_shooting_interval_of_several_samples(mill_model, mill_trim):
     c, _ = make_controller("nmpc-tension+ekf")
     c.reset(Context(m, tr, 1e-3))
     ocp = c.ocp
-    assert c.interval == 3 and abs(ocp.dt - 3e-3) < 1e-15
+    assert c.ocp_settings.interval == 3 and abs(ocp.dt - 3e-3) < 1e-15
     x = tr.x.copy()
     x[m.index("F3-F4.tension")] *= 1.05
     theta = c.pm.theta(x, tr.p)
@@ -830,4 +862,4 @@ def test_shooting_interval_of_several_samples(mill_model, mill_trim):
     assert c.pm.n_aux == 0 and np.allclose(zp, z, rtol=0, atol=1e-12)
     for bad in (0, 21, 1.5, True):
         with pytest.raises(ParameterError, match="interval"):
-            NMPCTension(interval=bad)
+            NMPCTension(ocp=OCPSettings(interval=bad))

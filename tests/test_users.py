@@ -170,7 +170,7 @@ def test_controller_settings_reach_the_objects():
     assert c.feedforward_lead == LQR_EKF_OPTIONS["feedforward_lead"]  # the output-feedback default stays
     assert e.tuning.load_rw_gain == 7.0
     c, _ = make_controller("nmpc-drive:horizon=12,weights.shaft_torque=2")
-    assert c.horizon == 12 and c.weights["shaft_torque"][0] == 2.0
+    assert c.ocp_settings.horizon == 12 and c.ocp_settings.weights["shaft_torque"][0] == 2.0
 
 
 @pytest.mark.parametrize("spec, words", [

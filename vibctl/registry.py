@@ -105,8 +105,10 @@ def controller_class(name: str):
     return getattr(_module(name), CONTROLLERS[name].cls)
 
 
-def _keywords(cls) -> dict[str, object]:
-    """Constructor keywords of ``cls`` and of the bases it forwards ``**kw`` to, with their defaults."""
+def _keywords(cls, expand: bool = True) -> dict[str, object]:
+    """Constructor keywords of ``cls`` and of the bases it forwards ``**kw`` to, with their defaults
+    (a settings group's, a keyword of ``cls.settings_groups``, as its fields' unless not ``expand``)."""
+    groups = getattr(cls, "settings_groups", {}) if expand else {}
     out: dict[str, object] = {}
     for c in cls.__mro__:
         init = c.__dict__.get("__init__")
@@ -118,7 +120,11 @@ def _keywords(cls) -> dict[str, object]:
             if p.kind in (p.VAR_KEYWORD, p.VAR_POSITIONAL):
                 forwards = True
                 continue
-            out.setdefault(p.name, p.default)
+            if p.name in groups and dataclasses.is_dataclass(p.default):
+                for f in dataclasses.fields(p.default):
+                    out.setdefault(f.name, getattr(p.default, f.name))
+            else:
+                out.setdefault(p.name, p.default)
         if not forwards:
             break
     return out
@@ -288,6 +294,13 @@ def _build(name: str, settings: dict):
                              **{f: (v if isinstance(v, tuple) else (float(v), table[f][1])) for f, v in fields.items()}}
         else:
             kw[parent] = fields
+    groups = getattr(cls, "settings_groups", {})
+    if groups:  # flat settings to their group: horizon=20 -> ocp=OCPSettings(horizon=20) (from the class's default)
+        defaults = _keywords(cls, expand=False)
+        for key, group in groups.items():
+            fields = {f.name: kw.pop(f.name) for f in dataclasses.fields(group) if f.name in kw}
+            if fields:
+                kw[key] = dataclasses.replace(defaults[key], **fields)
     try:
         ctrl = cls(**kw)
     except TypeError as e:

@@ -23,7 +23,7 @@ import warnings
 import casadi as ca
 import numpy as np
 
-from vibctl.controllers.nmpc import DRIVE_WEIGHTS, NMPCDrive
+from vibctl.controllers.nmpc import DRIVE_WEIGHTS, NMPCDrive, OCPSettings
 from vibctl.native.build import have_compiler
 
 __all__ = ["DoMPCDrive", "WARM_START_OPTIONS"]
@@ -54,7 +54,8 @@ class DoMPCDrive:
     best : ``False`` do-mpc's defaults; ``True`` the NLP compiled to C (``compile_nlp``,
         needs a C compiler; without one the figure notes it) and IPOPT warm-started
         (:data:`WARM_START_OPTIONS`).
-    **nmpc_kw : further :class:`~vibctl.controllers.nmpc.NMPCDrive` settings of the OCP.
+    **nmpc_kw : further :class:`~vibctl.controllers.nmpc.NMPCDrive` keywords (``qp=``, ``runtime=``; the OCP is
+        ``OCPSettings(horizon=horizon)``).
 
     Attributes
     ----------
@@ -84,7 +85,7 @@ class DoMPCDrive:
     def reset(self, ctx) -> None:
         import do_mpc  # deferred: do-mpc is the optional bench extra
 
-        ref = NMPCDrive(horizon=self.horizon, rate_bound=False, **self.nmpc_kw)
+        ref = NMPCDrive(ocp=OCPSettings(horizon=self.horizon), rate_bound=False, **self.nmpc_kw)
         ref.reset(ctx)  # the same prediction model, trim and terminal weight
         self.ref = ref
         pm, ocp = ref.pm, ref.ocp
@@ -109,7 +110,7 @@ class DoMPCDrive:
         S = ref.S[:nz, :nz] / np.outer(ocp.Dz, ocp.Dz)  # terminal weight in SI units
         dzv = z - zeq
         mpc.set_objective(lterm=ca.sumsqr(r), mterm=ca.bilin(ca.DM(S), dzv, dzv))
-        w_du = ref.weights.get("input_rate", DRIVE_WEIGHTS["input_rate"])
+        w_du = ref.ocp_settings.weights.get("input_rate", DRIVE_WEIGHTS["input_rate"])
         mpc.set_rterm(u=(w_du[0] / w_du[1]) ** 2)
         mpc.bounds["lower", "_u", "u"] = pm.u_lb
         mpc.bounds["upper", "_u", "u"] = pm.u_ub

@@ -68,7 +68,7 @@ import casadi as ca
 import numpy as np
 
 from vibctl.controllers.baseline import SpeedPI
-from vibctl.controllers.nmpc import NMPCDrive, NMPCTension, available_qp_solvers
+from vibctl.controllers.nmpc import NMPCDrive, NMPCTension, OCPSettings, QPSettings, RuntimeSettings, available_qp_solvers
 from vibctl.plant.model import build_model
 from vibctl.plant.presets import load_preset
 from vibctl.registry import make_controller
@@ -206,13 +206,14 @@ def window_comparison(quick: bool = True, repeats: int = 1) -> dict:
     out: dict = {"window_s": [win.t_start, win.t_start + win.duration]}
     rti_runs, rn = [], None
     for _ in range(repeats):
-        rn = simulate(one, win, NMPCDrive(horizon=30, rate_bound=False))
+        rn = simulate(one, win, NMPCDrive(ocp=OCPSettings(horizon=30), rate_bound=False))
         rti_runs.append(_step_ms(rn))
     out["nmpc_window_step_ms_median"], out["nmpc_window_step_ms_p99"] = _median_of_runs(rti_runs)
     out["dompc_window_nmpc_step_ms_median"] = out["nmpc_window_step_ms_median"]  # its name in 0.1
     ip_runs, ri = [], None
     for _ in range(1 if quick else 2):
-        ri = simulate(one, win, NMPCDrive(horizon=30, rate_bound=False, solver="ipopt"))
+        ri = simulate(one, win, NMPCDrive(ocp=OCPSettings(horizon=30), rate_bound=False,
+                                          runtime=RuntimeSettings(solver="ipopt")))
         ip_runs.append(_step_ms(ri))
     out["ipopt_window_step_ms_median"], out["ipopt_window_step_ms_p99"] = _median_of_runs(ip_runs)
     out["details"] = {"rti_runs_ms": rti_runs, "ipopt_runs_ms": ip_runs, "ipopt_status": ri.status}
@@ -312,7 +313,7 @@ def bench_nmpc(quick: bool = False) -> dict:
     # --- one-stand drive NMPC: the headline figure -----------------------------------------
     runs, all_stats = [], []
     for _ in range(repeats):
-        c = NMPCDrive(horizon=30)
+        c = NMPCDrive(ocp=OCPSettings(horizon=30))
         r = simulate(one, impact, c, duration=dur)  # quiet samples, the force step, the free decay
         runs.append(_step_ms(r))
         all_stats.append(c.stats())
@@ -337,7 +338,7 @@ def bench_nmpc(quick: bool = False) -> dict:
     # --- horizon scaling and where the time goes ---------------------------------------------
     hs = {}
     for N in (10, 20, 30, 50):
-        c = NMPCDrive(horizon=N)
+        c = NMPCDrive(ocp=OCPSettings(horizon=N))
         r = simulate(one, impact, c, duration=0.4 if quick else 1.0)
         s = c.stats()
         hs[str(N)] = {"step_ms_median": _step_ms(r)[0], "step_ms_p99": _step_ms(r)[1],
@@ -351,17 +352,18 @@ def bench_nmpc(quick: bool = False) -> dict:
     qs = {}
     probe = dataclasses.replace(impact, t_start=0.49, duration=0.03)  # the event at its 10th sample
     window = dataclasses.replace(impact, t_start=0.45, duration=0.15 if not quick else 0.07)
-    cases = [("hpipm-direct", dict(qp_solver="hpipm")),
-             ("hpipm-direct-no-fast-path", dict(qp_solver="hpipm", fast_path=False))]
-    cases += [(s, dict(qp_solver="casadi-hpipm" if s == "hpipm" else s)) for s in available_qp_solvers()]
+    cases = [("hpipm-direct", dict(qp=QPSettings(qp_solver="hpipm"))),
+             ("hpipm-direct-no-fast-path",
+              dict(qp=QPSettings(qp_solver="hpipm"), runtime=RuntimeSettings(fast_path=False)))]
+    cases += [(s, dict(qp=QPSettings(qp_solver="casadi-hpipm" if s == "hpipm" else s))) for s in available_qp_solvers()]
     ref_u = {}
     for label, kw in cases:
         try:
-            c = NMPCDrive(horizon=30, **kw)
+            c = NMPCDrive(ocp=OCPSettings(horizon=30), **kw)
             r = simulate(one, probe, c)
             sc_used = probe
             if _step_ms(r)[0] < 5.0:  # fast enough for the longer window
-                c = NMPCDrive(horizon=30, **kw)
+                c = NMPCDrive(ocp=OCPSettings(horizon=30), **kw)
                 r = simulate(one, window, c)
                 sc_used = window
             u = r[f"{one.mill.pivot}.torque_trim"]
@@ -433,11 +435,11 @@ def bench_nmpc(quick: bool = False) -> dict:
     if not quick:
         sc = get_scenario("impact")
         kw = dict(duration=0.56)  # 60 ms after the force step: the constraint-active transient
-        rb = simulate(mill, sc, NMPCDrive(solver="ipopt"), **kw)
+        rb = simulate(mill, sc, NMPCDrive(runtime=RuntimeSettings(solver="ipopt")), **kw)
         ub, Tb = rb["F3.torque_trim"], rb["F3.shaft_torque"]
         rv = {"input_range_Nm": float(np.ptp(ub)), "ipopt_step_ms_median": _step_ms(rb)[0]}
         for split in (True, False):
-            ra = simulate(mill, sc, NMPCDrive(split=split), **kw)
+            ra = simulate(mill, sc, NMPCDrive(runtime=RuntimeSettings(split=split)), **kw)
             rv[f"split={split}"] = {"max_input_dev_Nm": float(np.max(np.abs(ra["F3.torque_trim"] - ub))),
                                     "max_shaft_torque_dev_Nm": float(np.max(np.abs(ra["F3.shaft_torque"] - Tb)))}
         out["rti_vs_ipopt"] = rv

@@ -28,7 +28,7 @@ from vibctl.plant.presets import load_preset
 from vibctl.loop.scenarios import get_scenario
 from vibctl.loop.simulate import compiled_step, simulate
 from vibctl.plant.trim import trim
-from vibctl.controllers.nmpc import NMPCDrive
+from vibctl.controllers.nmpc import NMPCDrive, OCPSettings, RuntimeSettings
 
 __all__ = ["speed_ratios", "interleaved_ratio"]
 
@@ -90,11 +90,13 @@ def _rti_vs_ipopt(repeats: int) -> dict:
     one = build_model(load_preset("csp-f3"))
     win = dataclasses.replace(get_scenario("impact"), t_start=0.47, duration=0.05)  # 30 quiet, 20 constrained
     rti, ipo = [], []
-    simulate(one, win, NMPCDrive(horizon=30, rate_bound=False, solver="ipopt"), duration=0.002)  # build outside
+    simulate(one, win, NMPCDrive(ocp=OCPSettings(horizon=30), rate_bound=False,
+                                runtime=RuntimeSettings(solver="ipopt")), duration=0.002)  # build outside
     for _ in range(max(1, repeats)):  # alternate whole window runs: load changes hit both
-        rti.append(float(np.median(simulate(one, win, NMPCDrive(horizon=30, rate_bound=False)).step_times_s)))
-        ipo.append(float(np.median(simulate(one, win, NMPCDrive(horizon=30, rate_bound=False,
-                                                                solver="ipopt")).step_times_s)))
+        rti.append(float(np.median(simulate(one, win, NMPCDrive(ocp=OCPSettings(horizon=30),
+                                                                rate_bound=False)).step_times_s)))
+        ipo.append(float(np.median(simulate(one, win, NMPCDrive(ocp=OCPSettings(horizon=30), rate_bound=False,
+                                                                runtime=RuntimeSettings(solver="ipopt"))).step_times_s)))
     r = [b / a for a, b in zip(rti, ipo)]
     return {"ratio": float(np.median(r)), "rti_ms": float(np.median(rti) * 1e3),
             "ipopt_ms": float(np.median(ipo) * 1e3), "ratios": r, "window_s": [win.t_start, win.t_start + win.duration]}

@@ -156,7 +156,7 @@ def check_export(folder, model, *, scenario: str = "tail-out", seed: int = 0, du
     nm = c.meta.get("nmpc")
     # the design as named runs the C's algorithm itself with no QP solver, the condensed QP or the
     # interior point; else (HPIPM) the reference is the Python design running the C's algorithm
-    same_alg = bool(nm) and (py_ctrl.qp_solver or NO_QP) not in (NO_QP, CONDENSED_QP, IPM_QP)
+    same_alg = bool(nm) and (py_ctrl.qp_settings.qp_solver or NO_QP) not in (NO_QP, CONDENSED_QP, IPM_QP)
     if same_alg:
         # the reference: the Python design with the C's algorithm where the fast path fails (no QP
         # solver, or the fast path then qrqp); the design as named runs beside it
@@ -226,7 +226,7 @@ def check_export(folder, model, *, scenario: str = "tail-out", seed: int = 0, du
                 Do = np.array(dd)
                 st0 = ctrl.stats()
                 doc["max_abs_diff_u_named_design"] = float(Do[:, torque_cols].max()) if Do.size and torque_cols else 0.0
-                doc["named_design"] = (f"{name} in Python as named: qp_solver={ctrl.qp_solver} where the fast path "
+                doc["named_design"] = (f"{name} in Python as named: qp_solver={ctrl.qp_settings.qp_solver} where the fast path "
                                        "fails")
                 doc["named_design_fallbacks"] = int(st0["fallbacks"])
                 doc["named_design_qp_solves"] = int(ctrl.rti.n_qp)

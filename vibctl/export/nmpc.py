@@ -20,6 +20,7 @@ command (``NAME_prepare``; ``NAME_step`` = ``NAME_feedback`` + ``NAME_prepare``)
 """
 from __future__ import annotations
 
+import dataclasses
 
 import casadi as ca
 import numpy as np
@@ -79,11 +80,12 @@ def nmpc_design(model, ctrl, ctx, with_estimator: bool = True) -> NMPCDesign:
     """
     if not isinstance(ctrl, NMPCDrive):
         raise ParameterError(f"controller {ctrl.name!r} is not nmpc-drive")
-    bad = [(k, v) for k, v, ok in (("solver", ctrl.solver, ctrl.solver == "rti"), ("split", ctrl.split, ctrl.split),
-                                   ("fast_path", ctrl.fast_path, ctrl.fast_path),
-                                   ("time_budget", ctrl.time_budget, ctrl.time_budget is None),
-                                   ("qp_solver", ctrl.qp_solver,
-                                    ctrl.qp_solver in ("hpipm", QP_NAME, NO_QP, CONDENSED_QP, IPM_QP, None))) if not ok]
+    rs, qps = ctrl.runtime_settings, ctrl.qp_settings
+    bad = [(k, v) for k, v, ok in (("solver", rs.solver, rs.solver == "rti"), ("split", rs.split, rs.split),
+                                   ("fast_path", rs.fast_path, rs.fast_path),
+                                   ("time_budget", rs.time_budget, rs.time_budget is None),
+                                   ("qp_solver", qps.qp_solver,
+                                    qps.qp_solver in ("hpipm", QP_NAME, NO_QP, CONDENSED_QP, IPM_QP, None))) if not ok]
     if bad:
         k, v = bad[0]
         raise ParameterError(f"export of nmpc-drive supports solver='rti', split=True, fast_path=True, "
@@ -837,7 +839,7 @@ class SameQPReference:
             raise ParameterError(f"qp_solver={qp_solver!r}; valid: {NO_QP}, {QP_NAME}")
         self.ctrl, self.qp_solver = ctrl, qp_solver
         if qp_solver == NO_QP:
-            ctrl.qp_solver = NO_QP
+            ctrl.qp_settings = dataclasses.replace(ctrl.qp_settings, qp_solver=NO_QP)
         self.name = ctrl.name + f" (qp {qp_solver})"
 
     def reset(self, ctx) -> None:

@@ -54,6 +54,7 @@ The package, one concept a module:
 * :mod:`.qp`: the QP back-ends (active-set Riccati fast path, HPIPM, CasADi plugins);
 * :mod:`.observer`: the tooth-line observer (:class:`LineObserver`);
 * :mod:`.controllers`: the controllers (:class:`NMPCDrive`, :class:`NMPCTension`);
+* :mod:`.settings`: their settings (:class:`OCPSettings`, :class:`QPSettings`, :class:`RuntimeSettings`);
 * :mod:`.description`: what the C export generates from a design (:class:`NMPCExportDescription`).
 
 Robustness: if the QP fails (solver status, a non-finite value), the parameters
@@ -67,8 +68,8 @@ In closed loop: ``simulate(model, get_scenario("impact"), NMPCDrive())``
 
 Examples
 --------
->>> c = NMPCDrive(horizon=30)
->>> c.name, c.solver, c.qp_solver
+>>> c = NMPCDrive(ocp=OCPSettings(horizon=30))
+>>> c.name, c.runtime_settings.solver, c.qp_settings.qp_solver
 ('nmpc-drive', 'rti', 'hpipm')
 """
 from __future__ import annotations
@@ -82,10 +83,14 @@ from vibctl.controllers.nmpc.prediction import (DRIVE_WEIGHTS, TENSION_WEIGHTS, 
                          tension_prediction_model, tooth_line_frequencies)
 from vibctl.controllers.nmpc.qp import QP_SOLVERS, available_qp_solvers
 from vibctl.controllers.nmpc.rti import RTISolver
+from vibctl.controllers.nmpc.settings import OCPSettings, QPSettings, RuntimeSettings
 
 __all__ = [
     "NMPCDrive",
     "NMPCTension",
+    "OCPSettings",
+    "QPSettings",
+    "RuntimeSettings",
     "PredictionModel",
     "drive_prediction_model",
     "tension_prediction_model",

@@ -24,12 +24,26 @@ from vibctl.controllers.nmpc.observer import LineObserver
 from vibctl.controllers.nmpc.ocp import OCPSolution, ShootingOCP
 from vibctl.controllers.nmpc.prediction import PredictionModel, drive_prediction_model, tension_prediction_model, tooth_line_frequencies
 from vibctl.controllers.nmpc.rti import RTISolver
+from vibctl.controllers.nmpc.settings import (SETTINGS_GROUPS, SOLVERS, OCPSettings, QPSettings, RuntimeSettings,
+                                              settings_group)
 
 __all__ = ["NMPCDrive", "NMPCTension", "SOLVERS"]
 
 
-SOLVERS = ("rti", "ipopt", "lqr")
 _OCP_CACHE: dict = {}  # in-process cache of transcriptions (their native libraries are cached on disk)
+
+
+def _flat_keywords(cls_name: str, flat: dict) -> None:
+    """Raise the TypeError of keywords given flat that are now fields of a settings group (or unknown)."""
+    unknown = [k for k in flat if settings_group(k) is None]
+    if unknown:
+        raise TypeError(f"{cls_name}.__init__() got an unexpected keyword argument {unknown[0]!r}")
+    by_group = {g: [k for k in flat if settings_group(k) == g] for g in SETTINGS_GROUPS}
+    by_group = {g: ks for g, ks in by_group.items() if ks}
+    names = ", ".join(f"{k} is now {SETTINGS_GROUPS[g].__name__}({k}=...)" for g, ks in by_group.items() for k in ks)
+    how = ", ".join(f"{g}={SETTINGS_GROUPS[g].__name__}({', '.join(f'{k}={flat[k]!r}' for k in ks)})"
+                    for g, ks in by_group.items())
+    raise TypeError(f"{cls_name}: {names}: pass {how}")
 
 
 def _percentile(a, q):
@@ -41,51 +55,17 @@ class _NMPC:
 
     name = "nmpc"
     speed_loop = True
+    settings_groups = SETTINGS_GROUPS  # constructor keyword -> settings class (flat names routed by the registry)
 
-    def __init__(self, horizon: int = 30, solver: str = "rti", qp_solver: str = "hpipm", n_sub: int = 1,
-                 weights: dict | None = None, time_budget: float | None = None, qp_iter_max: int = 50,
-                 qp_tol: float = 1e-8, hpipm_mode: str = "speed", split: bool = True, fast_path: bool = True,
-                 soft_l1: float = 1e3, soft_l2: float = 1e2, codegen: bool = True, ipopt_options: dict | None = None,
-                 line_lead: float = 0.0, slow_sigma: float = 1e3, qp_corrections: int = 3,
-                 reprepare_tol: float = 0.0, interval: int = 1, hpipm_mu0: float | None = None):
-        if solver not in SOLVERS:
-            raise ParameterError(f"solver={solver!r}; valid: {', '.join(SOLVERS)}")
-        if not (isinstance(horizon, (int, np.integer)) and 2 <= horizon <= 500):
-            raise ParameterError(f"horizon={horizon!r} out of range; valid integer [2, 500]")
-        if time_budget is not None and not (np.isfinite(time_budget) and time_budget >= 0):
-            raise ParameterError(f"time_budget={time_budget!r} s out of range; valid None or [0, inf)")
-        qp_solver = "none" if qp_solver is None else qp_solver  # a settings string's "none" reads as None
-        self.horizon, self.solver, self.qp_solver, self.n_sub = int(horizon), solver, qp_solver, n_sub
-        self.weights = dict(weights or {})
-        self.time_budget = time_budget
-        lo_it, hi_it = (1, 200) if qp_solver == "ipm" else (0, 1000)  # the interior point's and HPIPM's ranges
-        if not (isinstance(qp_iter_max, (int, np.integer)) and not isinstance(qp_iter_max, bool)
-                and lo_it <= qp_iter_max <= hi_it):
-            raise ParameterError(f"qp_iter_max={qp_iter_max!r} out of range for qp_solver={qp_solver!r}; "
-                                 f"valid integer [{lo_it}, {hi_it}]")
-        if not (isinstance(qp_tol, (int, float, np.floating)) and 0 < qp_tol <= 1e-2):
-            raise ParameterError(f"qp_tol={qp_tol!r} out of range; valid (0, 1e-2]")
-        self.qp_iter_max, self.qp_tol, self.hpipm_mode = int(qp_iter_max), float(qp_tol), hpipm_mode
-        if hpipm_mu0 is not None and not (isinstance(hpipm_mu0, (int, float, np.floating)) and np.isfinite(hpipm_mu0)
-                                          and hpipm_mu0 > 0):
-            raise ParameterError(f"hpipm_mu0={hpipm_mu0!r} out of range; valid None or (0, inf)")
-        self.hpipm_mu0 = None if hpipm_mu0 is None else float(hpipm_mu0)
-        self.split, self.fast_path = bool(split), bool(fast_path)
-        self.soft_l1, self.soft_l2, self.codegen = soft_l1, soft_l2, codegen
-        self.ipopt_options = ipopt_options
-        if not (np.isfinite(line_lead) and 0 <= line_lead <= 1000):
-            raise ParameterError(f"line_lead={line_lead!r} samples out of range; valid [0, 1000]")
-        self.line_lead = float(line_lead)
-        if not (np.isfinite(slow_sigma) and slow_sigma > 0):
-            raise ParameterError(f"slow_sigma={slow_sigma!r} N m out of range; valid (0, inf)")
-        self.slow_sigma = float(slow_sigma)
-        self.qp_corrections = qp_corrections
-        if not (np.isfinite(reprepare_tol) and reprepare_tol >= 0):
-            raise ParameterError(f"reprepare_tol={reprepare_tol!r} out of range; valid [0, inf)")
-        self.reprepare_tol = float(reprepare_tol)
-        if not (isinstance(interval, (int, np.integer)) and not isinstance(interval, bool) and 1 <= interval <= 20):
-            raise ParameterError(f"interval={interval!r} samples out of range; valid integer [1, 20]")
-        self.interval = int(interval)
+    def __init__(self, ocp: OCPSettings = OCPSettings(), qp: QPSettings = QPSettings(),
+                 runtime: RuntimeSettings = RuntimeSettings(), **flat):
+        if flat:  # the keywords of before the settings groups
+            _flat_keywords(type(self).__name__, flat)
+        for key, value in (("ocp", ocp), ("qp", qp), ("runtime", runtime)):
+            cls = SETTINGS_GROUPS[key]
+            if not isinstance(value, cls):
+                raise TypeError(f"{type(self).__name__}: {key} must be {cls.__name__}(...), got {type(value).__name__}")
+        self.ocp_settings, self.qp_settings, self.runtime_settings = ocp, qp, runtime
         self._ready = False
 
     # -- to be provided by the subclasses ------------------------------------------------------
@@ -138,27 +118,28 @@ class _NMPC:
         the costly part of :meth:`_setup`, as attributes."""
         tr = self._ctx.trim
         dt = float(self._ctx.dt)
-        dt_ocp = dt * self.interval  # the shooting interval
-        key = (pm.key, self.horizon, dt_ocp, self.n_sub, self.soft_l1, self.soft_l2, self.codegen)
+        oc, qs, rs = self.ocp_settings, self.qp_settings, self.runtime_settings
+        dt_ocp = dt * oc.interval  # the shooting interval
+        key = (pm.key, oc.horizon, dt_ocp, oc.n_sub, oc.soft_l1, oc.soft_l2, rs.codegen)
         ocp = _OCP_CACHE.get(key)
         if ocp is None:
-            ocp = ShootingOCP(pm, self.horizon, dt_ocp, n_sub=self.n_sub, soft_l1=self.soft_l1,
-                              soft_l2=self.soft_l2, codegen=self.codegen)
+            ocp = ShootingOCP(pm, oc.horizon, dt_ocp, n_sub=oc.n_sub, soft_l1=oc.soft_l1,
+                              soft_l2=oc.soft_l2, codegen=rs.codegen)
             _OCP_CACHE[key] = ocp
         # terminal weight and fallback gain: LQR of the same cost at this run's trim
         theta_trim = pm.theta(tr.x, np.asarray(tr.p, float))
         z_trim = np.asarray(pm.equilibrium(theta_trim), float).ravel()
         S, K = ocp.lqr(theta_trim, z_trim)
-        rti = RTISolver(ocp, self.qp_solver if self.solver == "rti" else "hpipm", hpipm_mode=self.hpipm_mode,
-                        iter_max=self.qp_iter_max, tol=self.qp_tol, fast_path=self.fast_path,
-                        max_corrections=self.qp_corrections, hpipm_mu0=self.hpipm_mu0)
+        rti = RTISolver(ocp, qs.qp_solver if rs.solver == "rti" else "hpipm", hpipm_mode=qs.hpipm_mode,
+                        iter_max=qs.qp_iter_max, tol=qs.qp_tol, fast_path=rs.fast_path,
+                        max_corrections=qs.qp_corrections, hpipm_mu0=qs.hpipm_mu0)
         rti.set_terminal(S)
-        if self.solver == "ipopt":
-            ocp.nlp_solver(self.ipopt_options)
+        if rs.solver == "ipopt":
+            ocp.nlp_solver(rs.ipopt_options)
         n_delay = int(getattr(self._ctx, "comp_delay_steps", 0) or 0)
         # state scaling and delay prediction (over the controller's sample, not the shooting interval)
         pre = NativeFunction(*ocp.predictor(n_delay, dt))
-        line_obs = (LineObserver(pm.lines, dt, sigma_slow=self.slow_sigma, lead=self.line_lead)
+        line_obs = (LineObserver(pm.lines, dt, sigma_slow=oc.slow_sigma, lead=oc.line_lead)
                     if pm.lines else None)
         return {"dt": dt, "pm": pm, "ocp": ocp, "theta_trim": theta_trim, "z_trim": z_trim, "S": S, "K": K,
                 "rti": rti, "n_delay": n_delay, "_pre": pre, "_line_obs": line_obs}
@@ -234,7 +215,7 @@ class _NMPC:
     def _fallback(self, zh, theta) -> np.ndarray:
         self.fallbacks += 1
         u = None
-        if self._n_bad <= self.horizon and self._plan_ok and self.solver != "lqr":
+        if self._n_bad <= self.ocp_settings.horizon and self._plan_ok and self.runtime_settings.solver != "lqr":
             u = self.rti.plan_input()  # the shifted previous plan
             if not np.all(np.isfinite(u)):
                 u = None
@@ -252,15 +233,16 @@ class _NMPC:
         theta = self._theta(obs)
         zh = self._predicted_state(theta)
         rti, ocp = self.rti, self.ocp
+        solver, split = self.runtime_settings.solver, self.runtime_settings.split
         finite = math.isfinite(theta.sum() + zh.sum())
         t_fb = t_prep = 0.0
         ok = False
         u = None
-        if self.solver == "lqr":
+        if solver == "lqr":
             if finite:
                 u = self._lqr(zh, theta)
                 ok = bool(np.all(np.isfinite(u)))
-        elif finite and self.solver == "ipopt":
+        elif finite and solver == "ipopt":
             u, ok = self._ipopt_step(zh, theta)
         elif finite:
             if not self._plan_ok:  # (re)start: a plan that holds the last input
@@ -272,7 +254,7 @@ class _NMPC:
             # the split preparation used the previous sample's parameters: prepare again when the
             # schedule changed since (strip events), so the event is seen at its sample
             p_new = self._p_prep is None or self._schedule_changed(obs.p)
-            if self._plan_ok and (not self._prepared or not self.split or p_new):
+            if self._plan_ok and (not self._prepared or not split or p_new):
                 tp = time.perf_counter()
                 self._prepared = rti.prepare(theta, shift=self._shift)  # the plan w is unchanged
                 t_prep += time.perf_counter() - tp
@@ -280,20 +262,21 @@ class _NMPC:
                 tf = time.perf_counter()
                 u, ok = rti.feedback(zh)
                 t_fb = time.perf_counter() - tf
-                if ok and self.time_budget is not None and time.perf_counter() - t0 > self.time_budget:
+                budget = self.runtime_settings.time_budget
+                if ok and budget is not None and time.perf_counter() - t0 > budget:
                     ok = False  # late: the shifted plan is applied instead
                     self.deadline_misses += 1
         if ok:
             self._n_bad = 0
-            if self.solver == "rti":
+            if solver == "rti":
                 rti.accept()
                 self._iters.append(rti.iterations)
         else:
-            if self.solver != "lqr":
+            if solver != "lqr":
                 self.failures += 1
             self._n_bad += 1
             u = self._fallback(zh, theta)
-            if self.solver == "rti":
+            if solver == "rti":
                 if self._prepared:
                     rti.hold()  # the shifted previous plan stays the plan
                 else:
@@ -309,10 +292,10 @@ class _NMPC:
         # the plan moves on by one shooting interval every `interval` samples (in between, the next
         # QP starts from the same linearization point, at most interval - 1 samples old)
         self._since_shift += 1
-        self._shift = self._since_shift >= self.interval
+        self._shift = self._since_shift >= self.ocp_settings.interval
         if self._shift:
             self._since_shift = 0
-        if self.solver == "rti" and self.split and finite and self._plan_ok:
+        if solver == "rti" and split and finite and self._plan_ok:
             # preparation of the next sample, after this sample's input is out
             tp = time.perf_counter()
             if self._p_prep is None:
@@ -323,7 +306,7 @@ class _NMPC:
             t_prep += time.perf_counter() - tp
             if not self._prepared:
                 self._plan_ok = False
-        elif self.split:
+        elif split:
             self._prepared = False
         out = self._u_full
         out[:] = 0.0
@@ -336,10 +319,11 @@ class _NMPC:
     def _schedule_changed(self, p) -> bool:
         """Whether ``p`` differs from the schedule of the split preparation by more than
         ``reprepare_tol`` (relative to ``max(1, |p|)``) in any entry; any change with tolerance 0."""
-        if self.reprepare_tol == 0.0:
+        tol = self.runtime_settings.reprepare_tol
+        if tol == 0.0:
             return not np.array_equal(p, self._p_prep)
         p = np.asarray(p, float)
-        return bool(np.any(np.abs(p - self._p_prep) > self.reprepare_tol * np.maximum(1.0, np.abs(p))))
+        return bool(np.any(np.abs(p - self._p_prep) > tol * np.maximum(1.0, np.abs(p))))
 
     def _ipopt_step(self, zh, theta):
         rti, ocp = self.rti, self.ocp
@@ -349,7 +333,7 @@ class _NMPC:
             rti.initialize(zh, np.concatenate([self._u_prev / ocp.Du, np.zeros(ocp.nv - self.pm.nu)]), theta)
             w0 = rti.w.copy()
         rti.wbar[:] = w0  # the shifted plan (fallback input)
-        w, _, ok, it = ocp.solve_nlp(zh, theta, w0, self.S, self.ipopt_options)
+        w, _, ok, it = ocp.solve_nlp(zh, theta, w0, self.S, self.runtime_settings.ipopt_options)
         ok = ok and bool(np.all(np.isfinite(w)))
         if ok:
             rti.w[:] = w
@@ -362,6 +346,7 @@ class _NMPC:
 
     def stats(self) -> dict:
         """Failures, fallbacks and timing (ms) of the run so far."""
+        solver = self.runtime_settings.solver
         st = np.asarray(self._t_step) * 1e3
         fb = np.asarray(self._t_fb) * 1e3
         pr = np.asarray(self._t_prep) * 1e3
@@ -371,9 +356,9 @@ class _NMPC:
             "lqr_fallbacks": int(self.lqr_fallbacks),
             "deadline_misses": int(self.deadline_misses),
             "clipped": int(self.clipped),
-            "solver_name": self.solver,
-            "qp_solver": self.qp_solver if self.solver == "rti" else ("ipopt" if self.solver == "ipopt" else "none"),
-            "horizon": self.horizon,
+            "solver_name": solver,
+            "qp_solver": self.qp_settings.qp_solver if solver == "rti" else ("ipopt" if solver == "ipopt" else "none"),
+            "horizon": self.ocp_settings.horizon,
             "nmpc_step_ms_median": float(np.median(st)) if st.size else 0.0,
             "nmpc_step_ms_p99": _percentile(st, 99),
             "nmpc_step_ms_max": float(st.max()) if st.size else 0.0,
@@ -383,7 +368,7 @@ class _NMPC:
             "preparation_ms_p99": _percentile(pr, 99),
             "overruns": int(np.sum(st > 1e3 * getattr(self, "dt", 1e-3))),
         }
-        if self._ready and self.solver == "rti":
+        if self._ready and solver == "rti":
             n = self.rti.n_lq + self.rti.n_qp
             out["qp_fast_path_fraction"] = float(self.rti.n_lq / n) if n else 0.0
             out["qp_corrections"] = int(self.rti.n_corrections)
@@ -408,12 +393,13 @@ class _NMPC:
         z = np.concatenate([np.asarray(obs.x)[pm.z_index], np.zeros(pm.n_aux)])
         zh = np.concatenate([(z - ocp.z_off) / ocp.Dz, up / ocp.Du])
         del npl
-        rti = RTISolver(ocp, self.qp_solver, hpipm_mode=self.hpipm_mode, iter_max=self.qp_iter_max, tol=self.qp_tol,
-                        fast_path=self.fast_path, hpipm_mu0=self.hpipm_mu0)
+        qs = self.qp_settings
+        rti = RTISolver(ocp, qs.qp_solver, hpipm_mode=qs.hpipm_mode, iter_max=qs.qp_iter_max, tol=qs.qp_tol,
+                        fast_path=self.runtime_settings.fast_path, hpipm_mu0=qs.hpipm_mu0)
         rti.set_terminal(self.S)
         rti.initialize(zh, np.concatenate([up / ocp.Du, np.zeros(ocp.nv - self.pm.nu)]), theta)
         if method == "ipopt":
-            w, cost, ok, it = ocp.solve_nlp(zh, theta, rti.w.copy(), self.S, self.ipopt_options)
+            w, cost, ok, it = ocp.solve_nlp(zh, theta, rti.w.copy(), self.S, self.runtime_settings.ipopt_options)
         elif method == "rti":
             ok = True
             for _ in range(int(iterations)):
@@ -459,11 +445,12 @@ class _NMPC:
         du_max = np.array(self._du_max, dtype=float)
         for a in (S, K, du_max):
             a.setflags(write=False)
+        qs, rs = self.qp_settings, self.runtime_settings
         return NMPCExportDescription(
-            name=self.name, stand=stand, i_stand=i_stand, solver=self.solver, qp_solver=self.qp_solver,
-            qp_iter_max=self.qp_iter_max, qp_tol=self.qp_tol, split=self.split, fast_path=self.fast_path,
-            time_budget=self.time_budget, max_corrections=int(rti.max_corrections),
-            reprepare_tol=self.reprepare_tol, interval=self.interval, dt=self.dt, n_delay=int(self.n_delay),
+            name=self.name, stand=stand, i_stand=i_stand, solver=rs.solver, qp_solver=qs.qp_solver,
+            qp_iter_max=qs.qp_iter_max, qp_tol=qs.qp_tol, split=rs.split, fast_path=rs.fast_path,
+            time_budget=rs.time_budget, max_corrections=int(rti.max_corrections),
+            reprepare_tol=rs.reprepare_tol, interval=self.ocp_settings.interval, dt=self.dt, n_delay=int(self.n_delay),
             pm=self.pm, ocp=self.ocp, qp_function=rti.qp_function, K=K, S=S, du_max=du_max,
             aux_a=self._aux_a, aux_b=self._aux_b, line_observer=self._line_obs)
 
@@ -479,51 +466,63 @@ class NMPCDrive(_NMPC):
     Parameters
     ----------
     stand : the damped stand (default: the mill's pivot).
-    horizon : shooting intervals (1 ms each by default), >= 2; 30 by default.
-    solver : ``"rti"`` (real time, default), ``"ipopt"`` (reference) or ``"lqr"`` (fallback law only).
-    qp_solver : ``"hpipm"`` (direct, default), ``"ipm"`` (vibctl's Riccati-based interior point in
-        one compiled function, the default of ``nmpc-drive+ekf``), ``"condensed"`` (the QP condensed
-        onto the stage controls, qrqp), ``"none"`` (the fast path only) or a CasADi QP plugin (see
-        :class:`RTISolver`).
-    weights : overrides of :data:`DRIVE_WEIGHTS`.
     u_max : torque-trim bound in N m (default ``0.25 T_M_max``).
     torque_margin : torque reference and torque rate kept within this fraction of the drive's limits.
-    time_budget : seconds per sample after which the shifted plan is applied instead (None: off,
-        so that simulations do not depend on the machine's load).
-    qp_iter_max, qp_tol, hpipm_mode, hpipm_mu0 : HPIPM settings (``hpipm_mu0``: initial barrier
-        parameter, None for the mode's default); ``qp_iter_max``, ``qp_tol`` and ``hpipm_mu0``
-        (None: 1e3) are also the interior point's (``qp_solver="ipm"``).  ``qp_iter_max`` an
-        integer in [1, 200] with the interior point, [0, 1000] otherwise; ``qp_tol`` in (0, 1e-2].
-    split : preparation right after the feedback (True) or both in one go per sample.
-    fast_path : try the Riccati solution for the active set guessed from the previous plan
-        before the interior-point QP solver (same result when its KKT check passes).
-    qp_corrections : active-set corrections of that guess before the QP solver (see
-        :class:`~vibctl.controllers.nmpc.rti.RTISolver`, ``max_corrections``), default 3.
-    n_sub : RK4 substeps per prediction sample.
     lines : angular frequencies (rad/s) of the disturbance internal model.  Default
         (``None``): the stand's tooth lines as soon as the observation carries a
         disturbance estimate ``obs.d`` (with an estimator), none without; ``reset`` builds
         the solvers of both, so the switch costs no time at the sample.
     rate_bound : bound the trim's rate (default); ``False`` keeps only its cost.
-    soft_l1, soft_l2, codegen : see :class:`ShootingOCP` (slack penalties, native libraries).
-    ipopt_options : options of the ``solver="ipopt"`` reference (API only).
     tension_floor : predict the neighbouring gaps' tensions and keep them above this fraction
         of their set points by a soft constraint (see :func:`drive_prediction_model`); None
         (default): tensions held at their measured values.
-    line_lead : samples by which the tooth-line states are advanced (:class:`LineObserver`),
-        against the lag of the estimator's disturbance estimate; default 0.
-    reprepare_tol : with the split preparation, the QP is prepared again at the sample when the
-        schedule changed since (a strip event is seen at its sample); changes of at most this
-        fraction of ``max(1, |entry|)`` in every entry (the samples of a load ramp) keep the
-        prepared QP.  Default 0: any change.
-    interval : samples per shooting interval, in [1, 20] (default 1): the OCP's ``horizon``
-        intervals span ``horizon * interval`` samples, its inputs are held over an interval (move
-        blocking: the same prediction time for a fraction of the QP size); the controller still
-        solves a QP every sample from the measured state, and the plan is shifted by one interval
-        every ``interval`` samples.  The input-rate bound and cost apply per interval, the applied
-        input is clipped to the rate bound per sample.
-    slow_sigma : process noise (N m per sample) of the slow disturbance part in the
-        :class:`LineObserver`, i.e. its bandwidth; default 1e3.
+    ocp : :class:`~.settings.OCPSettings`, the optimal control problem (the controller's
+        ``ocp_settings``):
+
+        horizon : shooting intervals (1 ms each by default), an integer in [2, 500]; 30 by default.
+        interval : samples per shooting interval, in [1, 20] (default 1): the OCP's ``horizon``
+            intervals span ``horizon * interval`` samples, its inputs are held over an interval (move
+            blocking: the same prediction time for a fraction of the QP size); the controller still
+            solves a QP every sample from the measured state, and the plan is shifted by one interval
+            every ``interval`` samples.  The input-rate bound and cost apply per interval, the applied
+            input is clipped to the rate bound per sample.
+        n_sub : RK4 substeps per prediction sample.
+        weights : overrides of :data:`DRIVE_WEIGHTS`.
+        soft_l1, soft_l2 : see :class:`ShootingOCP` (slack penalties).
+        line_lead : samples by which the tooth-line states are advanced (:class:`LineObserver`),
+            against the lag of the estimator's disturbance estimate; default 0.
+        slow_sigma : process noise (N m per sample) of the slow disturbance part in the
+            :class:`LineObserver`, i.e. its bandwidth; default 1e3.
+    qp : :class:`~.settings.QPSettings`, the QP solver behind the fast path (``qp_settings``):
+
+        qp_solver : ``"hpipm"`` (direct, default), ``"ipm"`` (vibctl's Riccati-based interior point in
+            one compiled function, the default of ``nmpc-drive+ekf``), ``"condensed"`` (the QP condensed
+            onto the stage controls, qrqp), ``"none"`` (the fast path only) or a CasADi QP plugin (see
+            :class:`RTISolver`).
+        qp_iter_max, qp_tol, hpipm_mode, hpipm_mu0 : HPIPM settings (``hpipm_mu0``: initial barrier
+            parameter, None for the mode's default); ``qp_iter_max``, ``qp_tol`` and ``hpipm_mu0``
+            (None: 1e3) are also the interior point's (``qp_solver="ipm"``).  ``qp_iter_max`` an
+            integer in [1, 200] with the interior point, [0, 1000] otherwise; ``qp_tol`` in (0, 1e-2].
+        qp_corrections : active-set corrections of the fast path's guess before the QP solver (see
+            :class:`~vibctl.controllers.nmpc.rti.RTISolver`, ``max_corrections``), default 3.
+    runtime : :class:`~.settings.RuntimeSettings`, how the OCP is run every sample (``runtime_settings``):
+
+        solver : ``"rti"`` (real time, default), ``"ipopt"`` (reference) or ``"lqr"`` (fallback law only).
+        split : preparation right after the feedback (True) or both in one go per sample.
+        fast_path : try the Riccati solution for the active set guessed from the previous plan
+            before the interior-point QP solver (same result when its KKT check passes).
+        reprepare_tol : with the split preparation, the QP is prepared again at the sample when the
+            schedule changed since (a strip event is seen at its sample); changes of at most this
+            fraction of ``max(1, |entry|)`` in every entry (the samples of a load ramp) keep the
+            prepared QP.  Default 0: any change.
+        time_budget : seconds per sample after which the shifted plan is applied instead (None: off,
+            so that simulations do not depend on the machine's load).
+        codegen : see :class:`ShootingOCP` (native libraries).
+        ipopt_options : options of the ``solver="ipopt"`` reference (API only).
+
+    A settings string keeps the flat names (``nmpc-drive:horizon=20,qp_solver=ipm``,
+    :mod:`vibctl.registry`); given directly to the constructor they are a TypeError naming their
+    group.
 
     With ``ctx.comp_delay_steps`` samples of computation delay (``conditions="field"``)
     the state is predicted to the sample the input is applied in, with the inputs
@@ -531,17 +530,21 @@ class NMPCDrive(_NMPC):
 
     Examples
     --------
-    >>> c = NMPCDrive(horizon=30)
-    >>> c.name, c.speed_loop
-    ('nmpc-drive', True)
+    >>> c = NMPCDrive(ocp=OCPSettings(horizon=20), qp=QPSettings(qp_solver="ipm"))
+    >>> c.name, c.speed_loop, c.ocp_settings.horizon, c.qp_settings.qp_solver
+    ('nmpc-drive', True, 20, 'ipm')
+    >>> NMPCDrive(horizon=20)  # doctest: +ELLIPSIS
+    Traceback (most recent call last):
+    ...
+    TypeError: NMPCDrive: horizon is now OCPSettings(horizon=...): pass ocp=OCPSettings(horizon=20)
     """
 
     name = "nmpc-drive"
 
-    def __init__(self, stand: str | None = None, horizon: int = 30, u_max: float | None = None,
+    def __init__(self, stand: str | None = None, *, u_max: float | None = None,
                  torque_margin: float = 0.95, lines=None, rate_bound: bool = True,
                  tension_floor: float | None = None, **kw):
-        super().__init__(horizon=horizon, **kw)
+        super().__init__(**kw)
         self.stand, self.u_max, self.torque_margin = stand, u_max, torque_margin
         self.tension_floor = tension_floor
         self.rate_bound = bool(rate_bound)
@@ -554,8 +557,8 @@ class NMPCDrive(_NMPC):
         self._i_stand = model.stands.index(self._stand) if self._stand in model.stands else 0
         if self.lines is not None:
             lines = self.lines
-        return drive_prediction_model(model, self._stand, self.weights, self.u_max, self.torque_margin, lines,
-                                      self.rate_bound, tension_floor=self.tension_floor)
+        return drive_prediction_model(model, self._stand, self.ocp_settings.weights, self.u_max, self.torque_margin,
+                                      lines, self.rate_bound, tension_floor=self.tension_floor)
 
     def _disturbance(self, obs):
         if obs.d is None:
@@ -613,12 +616,13 @@ class NMPCTension(_NMPC):
 
     Parameters
     ----------
-    horizon : shooting intervals, >= 2 (default 10: the LQR terminal cost carries the tail; on the
-        nonlinear runs 10 damped better than 20 and costs half).
     inputs : plant inputs used (default: looper torques and the pivot's neighbours' speed trims).
     tension_band, looper_range, looper_max, speed_trim_max : see :func:`tension_prediction_model`.
     hold : plant states (names or kinds) held at their measured values over the horizon: a
         reduced-order prediction model (see :func:`tension_prediction_model`); default none.
+    ocp : :class:`~.settings.OCPSettings`, default ``OCPSettings(horizon=10)``: horizon 10 shooting
+        intervals (the LQR terminal cost carries the tail; on the nonlinear runs 10 damped better
+        than 20 and costs half); pass ``horizon`` with any other OCP setting.
     **kw : other parameters as :class:`NMPCDrive`.
 
     Examples
@@ -629,17 +633,17 @@ class NMPCTension(_NMPC):
 
     name = "nmpc-tension"
 
-    def __init__(self, horizon: int = 10, inputs=None, tension_band: float = 0.15,
+    def __init__(self, *, inputs=None, tension_band: float = 0.15,
                  looper_range: float = math.radians(10.0), looper_max: float | None = None,
-                 speed_trim_max: float = 0.02, hold=(), **kw):
-        super().__init__(horizon=horizon, **kw)
+                 speed_trim_max: float = 0.02, hold=(), ocp: OCPSettings = OCPSettings(horizon=10), **kw):
+        super().__init__(ocp=ocp, **kw)
         self.inputs, self.tension_band, self.looper_range = inputs, tension_band, looper_range
         self.looper_max, self.speed_trim_max = looper_max, speed_trim_max
         self.hold = (hold,) if isinstance(hold, str) else tuple(hold or ())
 
     def _prediction_model(self, model, trim):
-        return tension_prediction_model(model, self.inputs, self.weights, self.tension_band, self.looper_range,
-                                        self.looper_max, self.speed_trim_max, hold=self.hold)
+        return tension_prediction_model(model, self.inputs, self.ocp_settings.weights, self.tension_band,
+                                        self.looper_range, self.looper_max, self.speed_trim_max, hold=self.hold)
 
     def _disturbance(self, obs):
         return None if obs.d is None else np.asarray(obs.d, float).ravel()

@@ -1,0 +1,177 @@
+"""The NMPC controllers' settings in three groups: the OCP, the QP behind the fast path, the runtime.
+
+:class:`OCPSettings` is the optimal control problem (prediction horizon and shooting interval,
+integration, cost weights, soft-constraint penalties, the disturbance model of the prediction),
+:class:`QPSettings` the QP solver behind the fast path (which solver, its iteration limit,
+tolerance and barrier settings, the fast path's active-set corrections before it),
+:class:`RuntimeSettings` how the controller runs the OCP every sample (the real-time iteration or
+a reference, the split preparation, the fast path, the re-preparation at schedule changes, the
+time budget, native code).  Each is frozen and checks its values on construction (a
+:class:`~vibctl.plant.params.ParameterError` naming the setting and its valid range); a changed
+copy is ``dataclasses.replace(s, horizon=20)``.
+
+A settings string (:mod:`vibctl.registry`) keeps the flat names (``nmpc-drive:horizon=20,qp_solver=ipm``):
+every field name is unique over the three groups (:data:`SETTINGS_GROUPS`).
+
+>>> OCPSettings(horizon=20).horizon, QPSettings(qp_solver=None).qp_solver
+(20, 'none')
+>>> RuntimeSettings(solver="sqp")  # doctest: +ELLIPSIS
+Traceback (most recent call last):
+...
+vibctl.plant.params.ParameterError: solver='sqp'; valid: rti, ipopt, lqr
+"""
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from vibctl.plant.params import ParameterError
+
+__all__ = ["OCPSettings", "QPSettings", "RuntimeSettings", "SETTINGS_GROUPS", "SOLVERS", "settings_group"]
+
+SOLVERS = ("rti", "ipopt", "lqr")
+
+
+def _set(obj, name, value) -> None:
+    object.__setattr__(obj, name, value)  # normalizing a frozen dataclass's field in __post_init__
+
+
+@dataclasses.dataclass(frozen=True)
+class OCPSettings:
+    """The optimal control problem.
+
+    Parameters
+    ----------
+    horizon : shooting intervals, an integer in [2, 500] (default 30; :class:`~.NMPCTension`'s
+        default is ``OCPSettings(horizon=10)``).
+    interval : samples per shooting interval, an integer in [1, 20] (default 1): move blocking.
+    n_sub : RK4 substeps per prediction sample.
+    weights : overrides of the controller's cost weights (``DRIVE_WEIGHTS`` / ``TENSION_WEIGHTS``).
+    soft_l1, soft_l2 : linear and quadratic penalties of the soft constraints' slacks.
+    line_lead : samples by which the tooth-line states are advanced, in [0, 1000] (default 0).
+    slow_sigma : process noise (N m per sample) of the slow disturbance part, in (0, inf).
+    """
+
+    horizon: int = 30
+    interval: int = 1
+    n_sub: int = 1
+    weights: dict | None = None
+    soft_l1: float = 1e3
+    soft_l2: float = 1e2
+    line_lead: float = 0.0
+    slow_sigma: float = 1e3
+
+    def __post_init__(self):
+        h = self.horizon
+        if not (isinstance(h, (int, np.integer)) and 2 <= h <= 500):
+            raise ParameterError(f"horizon={h!r} out of range; valid integer [2, 500]")
+        _set(self, "horizon", int(h))
+        iv = self.interval
+        if not (isinstance(iv, (int, np.integer)) and not isinstance(iv, bool) and 1 <= iv <= 20):
+            raise ParameterError(f"interval={iv!r} samples out of range; valid integer [1, 20]")
+        _set(self, "interval", int(iv))
+        _set(self, "weights", dict(self.weights or {}))
+        if not (np.isfinite(self.line_lead) and 0 <= self.line_lead <= 1000):
+            raise ParameterError(f"line_lead={self.line_lead!r} samples out of range; valid [0, 1000]")
+        _set(self, "line_lead", float(self.line_lead))
+        if not (np.isfinite(self.slow_sigma) and self.slow_sigma > 0):
+            raise ParameterError(f"slow_sigma={self.slow_sigma!r} N m out of range; valid (0, inf)")
+        _set(self, "slow_sigma", float(self.slow_sigma))
+
+
+@dataclasses.dataclass(frozen=True)
+class QPSettings:
+    """The QP solver behind the fast path.
+
+    Parameters
+    ----------
+    qp_solver : ``"hpipm"`` (default), ``"ipm"``, ``"condensed"``, ``"none"`` (None reads as
+        ``"none"``) or a CasADi QP plugin (see :class:`~.rti.RTISolver`).
+    qp_iter_max : iteration limit, an integer in [1, 200] with the interior point
+        (``qp_solver="ipm"``), [0, 1000] otherwise (default 50).
+    qp_tol : tolerance, in (0, 1e-2] (default 1e-8).
+    hpipm_mode : HPIPM's mode (default ``"speed"``).
+    hpipm_mu0 : initial barrier parameter of HPIPM and the interior point, None or in (0, inf)
+        (None: the mode's default; the interior point's 1e3).
+    qp_corrections : active-set corrections of the fast path's guess before the QP solver
+        (:class:`~.rti.RTISolver`'s ``max_corrections``), default 3.
+    """
+
+    qp_solver: str | None = "hpipm"
+    qp_iter_max: int = 50
+    qp_tol: float = 1e-8
+    hpipm_mode: str = "speed"
+    hpipm_mu0: float | None = None
+    qp_corrections: int = 3
+
+    def __post_init__(self):
+        qp_solver = "none" if self.qp_solver is None else self.qp_solver  # a settings string's "none" reads as None
+        _set(self, "qp_solver", qp_solver)
+        it, tol, mu0 = self.qp_iter_max, self.qp_tol, self.hpipm_mu0
+        lo_it, hi_it = (1, 200) if qp_solver == "ipm" else (0, 1000)  # the interior point's and HPIPM's ranges
+        if not (isinstance(it, (int, np.integer)) and not isinstance(it, bool) and lo_it <= it <= hi_it):
+            raise ParameterError(f"qp_iter_max={it!r} out of range for qp_solver={qp_solver!r}; "
+                                 f"valid integer [{lo_it}, {hi_it}]")
+        if not (isinstance(tol, (int, float, np.floating)) and 0 < tol <= 1e-2):
+            raise ParameterError(f"qp_tol={tol!r} out of range; valid (0, 1e-2]")
+        _set(self, "qp_iter_max", int(it))
+        _set(self, "qp_tol", float(tol))
+        if mu0 is not None and not (isinstance(mu0, (int, float, np.floating)) and np.isfinite(mu0) and mu0 > 0):
+            raise ParameterError(f"hpipm_mu0={mu0!r} out of range; valid None or (0, inf)")
+        _set(self, "hpipm_mu0", None if mu0 is None else float(mu0))
+
+
+@dataclasses.dataclass(frozen=True)
+class RuntimeSettings:
+    """How the controller runs the OCP every sample.
+
+    Parameters
+    ----------
+    solver : ``"rti"`` (real time, default), ``"ipopt"`` (reference) or ``"lqr"`` (fallback law only).
+    split : preparation right after the feedback (True) or both in one go per sample.
+    fast_path : try the Riccati solution for the active set guessed from the previous plan before
+        the QP solver.
+    reprepare_tol : with the split preparation, schedule changes of at most this fraction of
+        ``max(1, |entry|)`` keep the prepared QP; in [0, inf), default 0 (any change re-prepares).
+    time_budget : seconds per sample after which the shifted plan is applied instead, None
+        (default: off) or in [0, inf).
+    codegen : native libraries of the transcription's functions (see :class:`~.ocp.ShootingOCP`).
+    ipopt_options : options of the ``solver="ipopt"`` reference (API only).
+    """
+
+    solver: str = "rti"
+    split: bool = True
+    fast_path: bool = True
+    reprepare_tol: float = 0.0
+    time_budget: float | None = None
+    codegen: bool = True
+    ipopt_options: dict | None = None
+
+    def __post_init__(self):
+        if self.solver not in SOLVERS:
+            raise ParameterError(f"solver={self.solver!r}; valid: {', '.join(SOLVERS)}")
+        tb = self.time_budget
+        if tb is not None and not (np.isfinite(tb) and tb >= 0):
+            raise ParameterError(f"time_budget={tb!r} s out of range; valid None or [0, inf)")
+        _set(self, "split", bool(self.split))
+        _set(self, "fast_path", bool(self.fast_path))
+        if not (np.isfinite(self.reprepare_tol) and self.reprepare_tol >= 0):
+            raise ParameterError(f"reprepare_tol={self.reprepare_tol!r} out of range; valid [0, inf)")
+        _set(self, "reprepare_tol", float(self.reprepare_tol))
+
+
+# constructor keyword -> its settings class (the NMPC controllers' ocp=, qp=, runtime=)
+SETTINGS_GROUPS = {"ocp": OCPSettings, "qp": QPSettings, "runtime": RuntimeSettings}
+
+
+def settings_group(name: str) -> str | None:
+    """The constructor keyword (``"ocp"``, ``"qp"``, ``"runtime"``) whose settings have field ``name``, else None.
+
+    >>> settings_group("qp_corrections"), settings_group("stand")
+    ('qp', None)
+    """
+    for group, cls in SETTINGS_GROUPS.items():
+        if name in {f.name for f in dataclasses.fields(cls)}:
+            return group
+    return None
