@@ -463,6 +463,10 @@ class NMPCDrive(_NMPC):
     strip tensions, looper states and neighbours held at their measured values and
     the estimated load-torque disturbance (``obs.d``) held over the horizon.
 
+    The solver settings come in three groups (``ocp``, ``qp``, ``runtime`` below); a settings
+    string of :mod:`vibctl.registry` keeps their flat names (``nmpc-drive:horizon=20,qp_solver=ipm``),
+    given directly to the constructor they are a TypeError naming their group.
+
     Parameters
     ----------
     stand : the damped stand (default: the mill's pivot).
@@ -519,10 +523,6 @@ class NMPCDrive(_NMPC):
             so that simulations do not depend on the machine's load).
         codegen : see :class:`ShootingOCP` (native libraries).
         ipopt_options : options of the ``solver="ipopt"`` reference (API only).
-
-    A settings string keeps the flat names (``nmpc-drive:horizon=20,qp_solver=ipm``,
-    :mod:`vibctl.registry`); given directly to the constructor they are a TypeError naming their
-    group.
 
     With ``ctx.comp_delay_steps`` samples of computation delay (``conditions="field"``)
     the state is predicted to the sample the input is applied in, with the inputs
