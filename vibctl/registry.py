@@ -6,9 +6,10 @@ feedback on the EKF's estimate (e.g. ``lqr-drive+ekf``).
 
 Settings follow the name as ``NAME:KEY=VALUE,...`` (the same string on the command
 line and in the API): a key is a keyword of the controller class (see its
-docstring), ``weights.FIELD`` / ``limits.FIELD`` for the structured ones and
-``ekf.FIELD`` (an :class:`~vibctl.estimation.ekf.EKFTuning` field) for the estimator of a
-``+ekf`` variant.  Values are numbers, ``true``/``false`` (or ``1``/``0``), ``none``,
+docstring; for the NMPC a field of its settings groups, by its flat name),
+``weights.FIELD`` / ``limits.FIELD`` for the structured ones and ``ekf.FIELD`` (an
+:class:`~vibctl.estimation.ekf.EKFTuning` field) for the estimator of a ``+ekf``
+variant.  Values are numbers, ``true``/``false`` (or ``1``/``0``), ``none``,
 words, or ``;``-separated lists (``stands=F2;F3``).
 
 >>> c, e = make_controller("lqr-drive+ekf:q=0.3,feedforward=0")
