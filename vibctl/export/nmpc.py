@@ -12,7 +12,7 @@ or ``qp_solver=none`` (:func:`c_qp_solver`) --, and a
 few small functions built here from the design's data: the tooth-line observer
 (:class:`~vibctl.controllers.nmpc.observer.LineObserver`), the active-set guess after a full QP
 solve and the LQR fallback law; the state predicted through the computation delay is
-``ShootingOCP.predictor``.  The glue (:data:`NMPC_RUNTIME`) mirrors the
+``ShootingOCP.predictor``.  The glue (the C template :data:`NMPC_RUNTIME`) mirrors the
 per-sample logic of :class:`vibctl.controllers.nmpc.controllers._NMPC` with
 ``solver="rti"``: theta and the predicted scaled state, fast path with active-set corrections, the QP when it fails, accept / hold, the fallbacks
 (shifted plan, LQR law, previous input), clipping, and the split preparation after the
@@ -28,6 +28,7 @@ import numpy as np
 from vibctl.controllers.nmpc.rti import CONDENSED_QP, IPM_QP, NO_QP
 from vibctl.plant.params import ParameterError
 from vibctl.export.c_text import reset_and_schedule_c
+from vibctl.export.templating import fill, template
 
 __all__ = ["NMPCDesign", "nmpc_design", "nmpc_functions", "restart_trims", "QP_NAME", "NMPC_RUNTIME"]
 
@@ -265,414 +266,9 @@ def restart_trims(model, scenario: str, dt: float, conditions: str, ctx) -> list
     return out
 
 
-NMPC_STATE_FIELDS = """\
-  double p[{np}];        /* schedule in use */
-  double u_prev[{nu_plant}];   /* command returned by the last call (plant input vector) */
-  double u_act[{nu_plant}];    /* command that acted during the last sample */
-  double theta[{ntheta}];   /* NMPC parameters of the sample: [x_hat, p, d0] */
-  double zh[{nzh}];      /* scaled augmented state (predicted through the computation delay) */
-  double zh_tmp[{nzh}];
-  double v[{nv}];        /* stage controls [u, slacks] of a prediction step */
-  double w[{n_w}];      /* the plan (scaled) */
-  double act[{nact}];     /* guessed active set, per stage [bound, rate, slack, hard row]: -1 / 0 / +1 */
-  double act1[{nact}];    /* the guesses one and two corrections back (stall and cycle test) */
-  double act2[{nact}];
-  double act_prep[{nact}];  /* the guess the preparation factorizes */
-  double data[{n_data}];   /* prepared QP: stage data, terminal cost, linearization point, Riccati blocks */
-  double fast[{n_fast}];   /* fast feedback: [u0, violations (3), dw, next guess] */
-  double qp_out[{n_qp}];  /* QP: [u0, violation (KKT residual), two solver figures, w] */
-  double S[{nS}];       /* terminal weight (design) */
-  double ric_P[{nS2}];   /* cost-to-go of a partial Riccati sweep (dense), two buffers */
-  double ric_p[{nzh2}];
-  double xo[{nxo}];       /* tooth-line observer state [d0, c1, s1, ...] */
-  double xd[{nxd}];       /* tooth-line states of the prediction */
-  double xi[{nxi}];       /* input integrals */
-  double uc[{nu}];       /* the NMPC's last computed input (N m) */
-  double u_applied[{nu}];  /* its input applied during this sample */
-  double pending[{npend}];  /* computed inputs not yet applied (computation delay) */
-  double p_prep[{np}];   /* schedule of the last preparation */
-  double d0;             /* slow part of the load-torque estimate, N m */
-  int plan_ok;           /* a plan exists */
-  int prepared;          /* the QP of the plan is prepared */
-  int shift;             /* the next preparation shifts the plan (every INTERVAL_ samples) */
-  int since_shift;       /* samples since the plan was last shifted by one shooting interval */
-  int have_prep;         /* p_prep holds a schedule */
-  int n_bad;             /* samples in a row without a solved QP */
-  int lq;                /* the last solution came from the fast path */
-  int prep_due;          /* the preparation of the next sample is due */
-  int prep_shift;        /* the loaded QP's guess is act shifted by one stage */
-  long failures;         /* samples whose QP failed or was not tried */
-  long fallbacks;        /* samples on a fallback input (shifted plan, LQR law, previous input) */
-  long lqr_fallbacks;    /* of which on the LQR law */
-  long clipped;          /* samples where clipping changed the input by more than 1e-6 of its scale */
-  long fast_path;        /* samples solved by the fast path (Riccati of the guessed active set) */
-  long qp_solves;        /* samples the fast path did not solve (handed to the QP solver, if any) */
-  long corrections;      /* active-set corrections of the fast path */
-  long restarts;         /* estimator restarts */
-  long missing_samples;  /* samples with a missing (non-finite) reading */
-  const double *arg[{arg}];
-  double *res[{res}];
-  int iw[{iw}];
-  double w_work[{w}];"""
-
-
-NMPC_RUNTIME = """
-/* ---------------------------------------------------------------- design tables */
-#define NX_ {nx}
-#define NU_ {nu_plant}
-#define NY_ {ny}
-#define NP_ {np}
-#define NS_ {ns}
-#define NZ_ {nz}
-#define NPL_ {npl}
-#define NF_ {nf}
-#define NCFG_ {ncfg}
-#define COMP_DELAY_ {comp}
-#define N_ {N}
-#define NUC_ {nu}
-#define NV_ {nv}
-#define NZH_ {nzh}
-#define NW_ {n_w}
-#define NTH_ {ntheta}
-#define NDATA_ {n_data}
-#define OFF_W_ {off_w}
-#define OFF_RIC_ {off_ric}
-#define OFF_QN_ {off_qn}
-#define NSTAGE_ {nstage}
-#define NRIC1_ {nric1}
-#define OFF_P1_ {off_p1}
-#define NRIC_ {nric}
-#define NDELAY_ {n_delay}
-#define HORIZON_ {N}
-#define MAX_CORR_ {max_corr}
-#define INTERVAL_ {interval}
-#define HAS_QP_ {has_qp}
-#define HAS_CQP_ {has_cqp}
-#define HAS_REPREP_TOL_ {has_tol}
-#define REPREP_TOL_ {tol}
-#define HAS_LINES_ {has_lines}
-#define I_D_ {i_d}
-{ekf_defs}
-{tables}
-typedef struct {{
-  const int *flags;
-  const double *trim_x;
-}} cfg_t_;
-
-static const cfg_t_ CFG_[NCFG_] = {{
-{cfg_rows}
-}};
-
-/* ---------------------------------------------------------------- runtime */
-static int finite_(const double *a, int n)
-{{
-  int i;
-  for (i = 0; i < n; ++i)
-    if (!isfinite(a[i])) return 0;
-  return 1;
-}}
-
-static int same_(const double *a, const double *b, int n)
-{{
-  int i;
-  for (i = 0; i < n; ++i)
-    if (a[i] != b[i]) return 0;
-  return 1;
-}}
-
-#define CALL_(f) f(s->arg, s->res, s->iw, s->w_work, 0)
-
-static void riccati_from_(struct_t_ *s, int kmax, const double *act);
-
-/* linearize at the (shifted) plan and build the QP, then the Riccati blocks of the guess (shifted
-   by one stage with the plan: the last stage's repeated) in place, by the stage function of the
-   corrections -- ocp.prep of the Python design in two parts, the same operations; 1 if the data
-   are finite (a non-finite entry reaches the Riccati blocks: they and the linearization point are
-   tested) */
-static int prepare_(struct_t_ *s, double shift)
-{{
-  s->arg[0] = s->w; s->arg[1] = s->theta; s->arg[2] = &shift; s->arg[3] = s->S;
-  s->res[0] = s->data;
-  CALL_({cname}_prep_qp);
-  s->prep_shift = shift != 0.0;
-  if (s->prep_shift) {{
-    memcpy(s->act_prep, s->act + NA_, sizeof(double) * (NACT_ - NA_));
-    memcpy(s->act_prep + NACT_ - NA_, s->act + NACT_ - NA_, sizeof(double) * NA_);
-  }} else {{
-    memcpy(s->act_prep, s->act, sizeof s->act_prep);
-  }}
-  riccati_from_(s, N_ - 1, s->act_prep);
-  return finite_(s->data + OFF_RIC_, NRIC_) && finite_(s->data + OFF_W_, NW_);
-}}
-
-#if HAS_QP_
-/* active-set guess from the plan w after a full QP solve */
-static void guess_(struct_t_ *s, const double *w)
-{{
-  s->arg[0] = w; s->arg[1] = s->data; s->res[0] = s->act;
-  CALL_({cname}_guess);
-}}
-#endif
-
-/* the Riccati blocks of stages kmax .. 0 for the guess act (the later ones are unchanged): the
-   recursion of ocp.riccati from the cost-to-go stored in stage kmax's block (the terminal weight
-   after the last stage), copied first since that block is rewritten */
-static void riccati_from_(struct_t_ *s, int kmax, const double *act)
-{{
-  int k, c = 0;
-  const double *src = kmax == N_ - 1 ? s->data + OFF_QN_ : s->data + OFF_RIC_ + kmax * NRIC1_ + OFF_P1_;
-  memcpy(s->ric_P, src, sizeof(double) * NZH_ * NZH_);
-  memcpy(s->ric_p, src + NZH_ * NZH_, sizeof(double) * NZH_);
-  for (k = kmax; k >= 0; --k, c = 1 - c) {{
-    s->arg[0] = s->ric_P + c * NZH_ * NZH_; s->arg[1] = s->ric_p + c * NZH_;
-    s->arg[2] = s->data + k * NSTAGE_; s->arg[3] = act + k * NA_;
-    s->res[0] = s->ric_P + (1 - c) * NZH_ * NZH_; s->res[1] = s->ric_p + (1 - c) * NZH_;
-    s->res[2] = s->data + OFF_RIC_ + k * NRIC1_;
-    CALL_({cname}_ric_stage);
-  }}
-}}
-
-#if HAS_QP_
-/* the QP solver's output solved it: finite, violation below 1e-6 of the plan's size */
-static int qp_solved_(const struct_t_ *s)
-{{
-  int i;
-  double big = 1.0;
-  for (i = NUC_ + 3; i < NUC_ + 3 + NW_; ++i) if (fabs(s->qp_out[i]) > big) big = fabs(s->qp_out[i]);
-  return finite_(s->qp_out, NUC_ + 3 + NW_) && s->qp_out[NUC_] < 1e-6 * big;
-}}
-#endif
-
-/* the prepared QP solved for the state zh: first input (N m) and 1 on success */
-static int feedback_qp_(struct_t_ *s, double *u)
-{{
-  int k, i, kmax;
-  if (s->prep_shift) {{ /* the preparation factorized the guess shifted by one stage: make it act */
-    memmove(s->act, s->act + NA_, sizeof(double) * (NACT_ - NA_));  /* the last stage repeated */
-    s->prep_shift = 0;
-  }}
-  memcpy(s->act1, s->act, sizeof s->act1);
-  for (k = 0; k <= MAX_CORR_; ++k) {{ /* fast path: Riccati of the guessed active set and its KKT check */
-    s->arg[0] = s->data; s->arg[1] = s->zh; s->arg[2] = s->act; s->res[0] = s->fast;
-    CALL_({cname}_fast_feedback);
-    if (s->fast[NUC_] <= 0.0 && s->fast[NUC_ + 1] <= 0.0) {{
-      if (!finite_(s->fast, NUC_)) break;
-      for (i = 0; i < NUC_; ++i) u[i] = s->fast[i];
-      s->lq = 1;
-      s->fast_path++;
-      return 1;
-    }}
-    if (k == MAX_CORR_ || s->fast[NUC_ + 2] > 0.0) break;  /* a hard row it cannot hold: the QP solver */
-    memcpy(s->act, s->fast + NUC_ + 3 + NW_, sizeof s->act);  /* the corrected guess */
-    if (same_(s->act, s->act1, NACT_) || (k && same_(s->act, s->act2, NACT_)))
-      break;  /* the guess stalls or cycles: the QP solver */
-    for (kmax = N_ - 1; kmax > 0 && same_(s->act + kmax * NA_, s->act1 + kmax * NA_, NA_); --kmax) {{}}
-    memcpy(s->act2, s->act1, sizeof s->act);
-    memcpy(s->act1, s->act, sizeof s->act);
-    riccati_from_(s, kmax, s->act);  /* one Riccati sweep, from the last stage whose guess changed */
-    s->corrections++;
-  }}
-  s->lq = 0;
-  s->qp_solves++;
-#if !HAS_QP_
-  return 0;  /* no QP solver: not solved within the bound, the fallback input */
-#else
-#if HAS_CQP_
-  {{ /* the condensed QP (qrqp on the stage controls): warm-started from the guess act, then cold */
-    double warm;
-    for (warm = 1.0; warm >= 0.0; warm -= 1.0) {{
-      s->arg[0] = s->data; s->arg[1] = s->zh; s->arg[2] = s->act; s->arg[3] = &warm; s->res[0] = s->qp_out;
-      CALL_({cname}_full_qp);
-      if (qp_solved_(s)) break;
-    }}
-    if (warm < 0.0) return 0;
-  }}
-#else
-  s->arg[0] = s->data; s->arg[1] = s->zh; s->res[0] = s->qp_out;
-  CALL_({cname}_full_qp);
-  if (!qp_solved_(s)) return 0;
-#endif
-  for (i = 0; i < NUC_; ++i) u[i] = s->qp_out[i];
-  return 1;
-#endif
-}}
-
-/* the NMPC of one sample from the estimate x (plant state), d (load torque per stand): input uc (N m);
-   returns 1 on a fallback input */
-static int nmpc_(struct_t_ *s, const double *x, const double *d, double *uc)
-{{
-  int i, finite, ok = 0, p_new;
-  double dd = d[I_D_];
-  /* theta = [x, p, d0]; the tooth-line observer on the load-torque estimate */
-  for (i = 0; i < NX_; ++i) s->theta[i] = x[i];
-  for (i = 0; i < NP_; ++i) s->theta[NX_ + i] = s->p[i];
-#if HAS_LINES_
-  if (!isfinite(dd)) {{
-    for (i = 0; i < NXD_; ++i) s->xd[i] = 0.0;  /* no usable estimate: no line prediction */
-  }} else {{
-    double xo_n[NXO_];
-    s->arg[0] = s->xo; s->arg[1] = &dd; s->res[0] = xo_n; s->res[1] = &s->d0; s->res[2] = s->xd;
-    CALL_({cname}_lineobs);
-    memcpy(s->xo, xo_n, sizeof xo_n);
-    dd = s->d0;
-  }}
-#endif
-  s->theta[NX_ + NP_] = dd;
-  /* scaled augmented state, predicted through the computation delay with the inputs waiting
-     (one generated function: ShootingOCP.predictor) */
-  {{
-    double aux[NXI_ + NXD_ + 1];
-    for (i = 0; i < NXI_; ++i) aux[i] = s->xi[i];
-    for (i = 0; i < NXD_; ++i) aux[NXI_ + i] = s->xd[i];
-    s->arg[0] = s->theta; s->arg[1] = aux; s->arg[2] = s->u_applied; s->arg[3] = s->pending; s->res[0] = s->zh;
-    CALL_({cname}_predict);
-  }}
-  finite = finite_(s->theta, NTH_) && finite_(s->zh, NZH_);
-  if (finite) {{
-    if (!s->plan_ok) {{ /* (re)start: a plan that holds the last input */
-      for (i = 0; i < NV_; ++i) s->v[i] = i < NUC_ ? s->uc[i] / DU_[i] : 0.0;
-      s->arg[0] = s->zh; s->arg[1] = s->v; s->arg[2] = s->theta; s->res[0] = s->w;
-      CALL_({cname}_rollout);
-      for (i = 0; i < NACT_; ++i) s->act[i] = 0.0;
-      s->plan_ok = finite_(s->w, NW_);
-      s->prepared = 0;
-      s->shift = 0;
-      s->since_shift = 0;
-    }}
-    /* the split preparation used the last sample's schedule: prepare again when it changed */
-    p_new = !s->have_prep;
-#if HAS_REPREP_TOL_  /* a change above REPREP_TOL_ relative to max(1, |p|) in any entry */
-    for (i = 0; i < NP_ && !p_new; ++i)
-      if (fabs(s->p[i] - s->p_prep[i]) > REPREP_TOL_ * (fabs(s->p[i]) > 1.0 ? fabs(s->p[i]) : 1.0)) p_new = 1;
-#else
-    for (i = 0; i < NP_ && !p_new; ++i) if (s->p[i] != s->p_prep[i]) p_new = 1;
-#endif
-    if (s->plan_ok && (!s->prepared || p_new)) s->prepared = prepare_(s, s->shift ? 1.0 : 0.0);
-    if (s->prepared) ok = feedback_qp_(s, uc);
-  }}
-  if (ok) {{ /* the solution becomes the plan; its active bounds the next guess */
-    const double *wbar = s->data + OFF_W_;
-    s->n_bad = 0;
-    if (s->lq) {{
-      for (i = 0; i < NW_; ++i) s->w[i] = wbar[i] + s->fast[NUC_ + 3 + i];
-      memcpy(s->act, s->fast + NUC_ + 3 + NW_, sizeof s->act);  /* the guess at the solution */
-    }} else {{
-#if HAS_QP_
-      memcpy(s->w, s->qp_out + NUC_ + 3, sizeof s->w);
-      guess_(s, s->w);
-#endif
-    }}
-  }} else {{
-    int have = 0;
-    s->failures++;
-    s->n_bad++;
-    s->fallbacks++;
-    if (s->n_bad <= HORIZON_ && s->plan_ok) {{ /* the shifted previous plan */
-      const double *wbar = s->data + OFF_W_;
-      for (i = 0; i < NUC_; ++i) uc[i] = DU_[i] * wbar[NZH_ + i];
-      have = finite_(uc, NUC_);
-    }}
-    if (!have && finite_(s->theta, NTH_)) {{ /* the LQR law */
-      s->lqr_fallbacks++;
-      s->arg[0] = s->zh; s->arg[1] = s->theta; s->res[0] = uc;
-      CALL_({cname}_lqr);
-      have = finite_(uc, NUC_);
-    }}
-    if (!have) for (i = 0; i < NUC_; ++i) uc[i] = s->uc[i];  /* the previous input */
-    if (s->prepared) {{ /* hold: the shifted previous plan stays the plan */
-      memcpy(s->w, s->data + OFF_W_, sizeof s->w);
-      for (i = 0; i < NACT_; ++i) s->act[i] = 0.0;
-    }} else {{
-      s->plan_ok = 0;
-    }}
-  }}
-  {{ /* clip to the rate bound and the input bounds; never non-finite */
-    int changed = 0;
-    for (i = 0; i < NUC_; ++i) {{
-      double v = isfinite(uc[i]) ? uc[i] : s->uc[i], lo = s->uc[i] - DU_MAX_[i], hi = s->uc[i] + DU_MAX_[i];
-      v = v < lo ? lo : (v > hi ? hi : v);
-      v = v < U_LB_[i] ? U_LB_[i] : (v > U_UB_[i] ? U_UB_[i] : v);
-      if (!(fabs(v - uc[i]) <= 1e-6 * DU_[i])) changed = 1;
-      uc[i] = v;
-    }}
-    if (changed) s->clipped++;
-  }}
-  memcpy(s->uc, uc, sizeof s->uc);
-#if NDELAY_ > 0
-  memcpy(s->u_applied, s->pending, sizeof s->u_applied);  /* applied during this sample */
-  memmove(s->pending, s->pending + NUC_, sizeof(double) * NUC_ * (NDELAY_ - 1));
-  memcpy(s->pending + NUC_ * (NDELAY_ - 1), uc, sizeof(double) * NUC_);
-#else
-  memcpy(s->u_applied, uc, sizeof s->u_applied);
-#endif
-  for (i = 0; i < NXI_; ++i) s->xi[i] = AUX_A_ * s->xi[i] + AUX_B_ * s->u_applied[INT_U_[i]];
-  /* the plan moves on by one shooting interval every INTERVAL_ samples (in between, the next QP starts
-     from the same linearization point) */
-  s->since_shift++;
-  s->shift = s->since_shift >= INTERVAL_;
-  if (s->shift) s->since_shift = 0;
-  s->prep_due = finite && s->plan_ok;
-  if (!s->prep_due) s->prepared = 0;
-  return !ok;
-}}
-
-int {cname}_init(struct_t_ *s)
-{{
-  int i;
-  memset(s, 0, sizeof *s);
-{init_ekf}
-  memcpy(s->p, P_INIT_, sizeof s->p);
-  memcpy(s->S, S_TERM_, sizeof s->S);
-  return {CN}_OK;
-}}
-
-{reset_schedule}
-int {cname}_prepare(struct_t_ *s)
-{{
-  if (!s->prep_due) return {CN}_OK;
-  s->prep_due = 0;
-  memcpy(s->p_prep, s->p_fb, sizeof s->p_prep);
-  s->have_prep = 1;
-  s->prepared = prepare_(s, s->shift ? 1.0 : 0.0);
-  if (!s->prepared) {{ s->plan_ok = 0; return {CN}_FALLBACK; }}
-  return {CN}_OK;
-}}
-
-int {cname}_feedback(struct_t_ *s, const double *y, double *u)
-{{
-  int i, status = {CN}_OK;
-  const double *x, *d;
-  double uc[NUC_];
-  if (s->prep_due) {cname}_prepare(s);  /* the last sample's preparation, if it was not called */
-{step_ekf}
-  memcpy(s->p_fb, s->p, sizeof s->p_fb);
-  if (nmpc_(s, x, d, uc) && status == {CN}_OK) status = {CN}_FALLBACK;
-  for (i = 0; i < NU_; ++i) u[i] = 0.0;
-  for (i = 0; i < NUC_; ++i) u[U_INDEX_[i]] = uc[i];
-  /* the command that acts during the next sample: this one, or under a computation delay the last one */
-  memcpy(s->u_act, COMP_DELAY_ ? s->u_prev : u, sizeof s->u_act);
-  memcpy(s->u_prev, u, sizeof s->u_prev);
-  return status;
-}}
-
-int {cname}_step(struct_t_ *s, const double *y, double *u)
-{{
-  int status = {cname}_feedback(s, y, u);
-  int st2 = {cname}_prepare(s);
-  return status == {CN}_OK ? st2 : status;
-}}
-"""
-
-
-EXTRA_API = """\
-/* The step split at the command: {cname}_feedback (readings -> command, the latency-critical
-   part) and {cname}_prepare (linearization and QP set-up of the next sample, to call once the
-   command is out, before the next sample); {cname}_step = {cname}_feedback + {cname}_prepare.
-   A {cname}_prepare left out is made up at the start of the next {cname}_feedback. */
-int {cname}_feedback({cname}_state *s, const double *y, double *u);
-int {cname}_prepare({cname}_state *s);
-
-"""
+NMPC_RUNTIME = "nmpc_runtime.c.in"
+"""The template file (in ``vibctl/export/templates``) of the generated NMPC's runtime: tables, the
+per-sample logic, init / reset / schedule / prepare / feedback / step."""
 
 
 def _sizes(design, model) -> dict:
@@ -696,7 +292,7 @@ def export_nmpc(model, controller: str, out, *, preset: str, scenario: str, dt: 
     from vibctl.registry import make_controller
     from vibctl.loop.scenarios import get_scenario
     from vibctl.loop.simulate import measurement_names
-    from vibctl.export.c_text import INIT_EKF, SOURCE_HEAD, STEP_EKF, _lit, c_array, c_identifier, ekf_fields, generated_numerics
+    from vibctl.export.c_text import _lit, c_array, c_identifier, ekf_fields, generated_numerics, source_head
     from vibctl.export.c_text import header_text
     from vibctl.export.readme import nmpc_readme_text, state_bytes_lp64
     from vibctl.export.tables import run_context
@@ -722,13 +318,13 @@ def export_nmpc(model, controller: str, out, *, preset: str, scenario: str, dt: 
     numerics, work = generated_numerics(cname, functions)
     z = _sizes(design, model)
     fields = ekf_fields(model.nx + len(model.stands), model.nu, len(model.stands), model.np_, e)
-    fields += NMPC_STATE_FIELDS.format(**z, **work).splitlines()
+    fields += fill("nmpc_state_fields.h.in", **z, **work).splitlines()
     fields.append(f"  double p_fb[{model.np_}];     /* schedule of the last feedback */")
     fields = "\n".join(fields)
     nz = model.nx + len(model.stands)
     h = header_text(cname, controller, preset, __version__, dt, len(y_names), model.nu, model.np_, model.nx, nz,
                     fields)
-    h = h.replace("\n#endif\n", "\n" + EXTRA_API.format(cname=cname) + "#endif\n")
+    h = h.replace("\n#endif\n", "\n" + fill("nmpc_api.h.in", cname=cname) + "\n\n#endif\n")
     h = h.replace("a reading missing or no gain for the configuration */",
                   "a reading missing or rejected, or the QP failed (fallback input) */")
     h = h.replace("estimator restarted or command not finite (u set to 0) */", "estimator restarted */")
@@ -764,19 +360,18 @@ def export_nmpc(model, controller: str, out, *, preset: str, scenario: str, dt: 
                           f"#define AUX_B_ {_lit(ctrl._aux_b)}"])
     CN = cname.upper()
     comp = int(getattr(ctx, "comp_delay_steps", 0) or 0)
-    rt = NMPC_RUNTIME.format(cname=cname, CN=CN, ny=len(y_read), nz=nz, npl=nz * (nz + 1) // 2, nf=len(fi),
+    rt = fill(NMPC_RUNTIME, cname=cname, CN=CN, ny=len(y_read), nz=nz, npl=nz * (nz + 1) // 2, nf=len(fi),
                              ncfg=len(trims), comp=comp, max_corr=int(ctrl.rti.max_corrections),
                              interval=int(ctrl.interval), has_qp=int(c_qp_solver(ctrl) != NO_QP),
                              has_cqp=int(c_qp_solver(ctrl) == CONDENSED_QP), has_tol=int(ctrl.reprepare_tol > 0),
                              tol=_lit(ctrl.reprepare_tol),
                              has_lines=int(design.line_obs is not None), i_d=int(ctrl._i_stand), ekf_defs=ekf_defs,
                              tables="\n".join(tab), cfg_rows=",\n".join(rows),
-                             init_ekf=INIT_EKF, reset_schedule=reset_and_schedule_c(cname, CN),
-                             step_ekf=STEP_EKF.format(cname=cname, CN=CN),
+                             init_ekf=template("ekf_init.c.in"), reset_schedule=reset_and_schedule_c(cname, CN),
+                             step_ekf=fill("ekf_step.c.in", cname=cname, CN=CN),
                              **{k: v for k, v in z.items() if k not in ("nu_plant",)}, nu_plant=model.nu)
     rt = rt.replace("struct_t_", f"{cname}_state")
-    c = SOURCE_HEAD.format(cname=cname, controller=controller, preset=preset, version=__version__,
-                           casadi=ca.__version__) + numerics + rt
+    c = source_head(cname, controller, preset, __version__) + numerics + "\n" + rt + "\n"
     meta = {
         "name": cname, "controller": controller, "preset": preset, "scenario": scenario, "conditions": conditions,
         "dt": float(dt), "ny": len(y_names), "nu": model.nu, "np": model.np_, "nx": model.nx,

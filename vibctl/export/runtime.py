@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
+from vibctl.export.templating import fill
 from vibctl.native.build import cache_dir, have_compiler
 from vibctl.plant.params import ParameterError
 
@@ -92,37 +93,6 @@ def compile_check(folder) -> list[str]:
     return [f.name for f in files]
 
 
-HARNESS = """\
-#define _POSIX_C_SOURCE 199309L
-#include <time.h>
-#include <stddef.h>
-#include "{cn}.h"
-size_t {cn}_h_size(void) {{ return sizeof({cn}_state); }}
-static double ns_(const struct timespec *a, const struct timespec *b)
-{{
-  return (double)(b->tv_sec - a->tv_sec) * 1e9 + (double)(b->tv_nsec - a->tv_nsec);
-}}
-int {cn}_h_step({cn}_state *s, const double *y, const double *p, double *u, double *ns)
-{{
-  struct timespec a, b, c;
-  int r;
-  if (p) {cn}_set_schedule(s, p);
-  clock_gettime(CLOCK_MONOTONIC, &a);
-{call}
-  ns[0] = ns_(&a, &c);
-  ns[1] = ns_(&a, &b);
-  ns[2] = ns_(&b, &c);
-  return r;
-}}
-void {cn}_h_counters(const {cn}_state *s, long *out)
-{{
-{counters}
-}}
-"""
-
-_CALL_STEP = "  r = {cn}_step(s, y, u);\n  clock_gettime(CLOCK_MONOTONIC, &b);\n  c = b;"
-_CALL_SPLIT = ("  r = {cn}_feedback(s, y, u);\n  clock_gettime(CLOCK_MONOTONIC, &b);\n"
-               "  {{ int r2 = {cn}_prepare(s); if (r == 0) r = r2; }}\n  clock_gettime(CLOCK_MONOTONIC, &c);")
 COUNTERS = ("restarts", "missing_samples", "fallbacks", "switches", "saturated_samples", "rejected")
 
 
@@ -135,8 +105,8 @@ def _harness(meta) -> str:
     names = _counter_names(meta)
     lines = [f"  out[{i}] = " + ("0" if (n == "rejected" and not meta["estimator"]) else f"s->{n}") + ";"
              for i, n in enumerate(names)]
-    call = (_CALL_SPLIT if meta.get("split_api") else _CALL_STEP).format(cn=cn)
-    return HARNESS.format(cn=cn, call=call, counters="\n".join(lines))
+    call = fill("harness_split.c.in" if meta.get("split_api") else "harness_step.c.in", cn=cn)
+    return fill("harness.c.in", cn=cn, call=call, counters="\n".join(lines)) + "\n"
 
 
 def build_library(folder, opt=None) -> Path:
