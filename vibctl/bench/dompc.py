@@ -156,14 +156,15 @@ class DoMPCDrive:
         self.iterations = []
 
     def _compile(self, mpc) -> None:
-        """What do-mpc's ``compile_nlp`` does (its own ``gcc -O1`` command), in a temporary folder.
+        """What do-mpc's ``compile_nlp`` does (its own ``gcc -O1`` command: ``cflags("dompc")``, which
+        ``$VIBCTL_CFLAGS`` replaces), in a temporary folder.
 
         do-mpc 5.1's ``compile_nlp`` generates and compiles the C code, then fails on a
         missing import before loading it; the same three steps are done here: generate
         the NLP's C code, compile it, replace the optimizer's solver by IPOPT on the
         library with do-mpc's solver options.
         """
-        from vibctl.native.build import have_compiler
+        from vibctl.native.build import cflags, have_compiler
 
         if not have_compiler():
             self.compile_note = "no C compiler: do-mpc's NLP runs in CasADi's virtual machine"
@@ -173,14 +174,16 @@ class DoMPCDrive:
         with tempfile.TemporaryDirectory() as d, contextlib.chdir(d):
             lib = os.path.join(d, "dompc_nlp.so")
             mpc.S.generate_dependencies("dompc_nlp.c")
-            cmd = ["gcc", "-fPIC", "-shared", "-O1", "dompc_nlp.c", "-o", lib, "-lm"]
+            flags = cflags("dompc")
+            cmd = ["gcc", "-fPIC", "-shared", *flags, "dompc_nlp.c", "-o", lib, "-lm"]
             done = subprocess.run(cmd, capture_output=True, text=True)
             if done.returncode != 0:
                 raise RuntimeError(f"compiling do-mpc's NLP failed: {done.stderr.strip()[:300]}")
             mpc.S = ca.nlpsol("solver_compiled", "ipopt", lib, mpc.settings.nlpsol_opts)
         self.compiled = True
         self.compile_s = time.perf_counter() - t0
-        self.compile_note = "do-mpc's NLP generated to C, gcc -O1 (do-mpc compile_nlp's command), IPOPT on the library"
+        self.compile_note = (f"do-mpc's NLP generated to C, gcc {' '.join(flags)} (do-mpc compile_nlp's command"
+                             f"{'' if flags == ('-O1',) else ' with $VIBCTL_CFLAGS'}), IPOPT on the library")
 
     def __call__(self, obs) -> np.ndarray:
         z = np.concatenate([np.asarray(obs.x)[self.pm.z_index], self._xi])

@@ -789,7 +789,7 @@ class MillEKF:
 
     def _native_setup(self, ctx):
         """The compiled one-call sample (:func:`vibctl.estimation.ekf_numerics.ekf_sample`), or ``None`` without one."""
-        from vibctl.native.build import native_flags, native_library
+        from vibctl.native.build import cflags, native_library
         from vibctl.estimation.ekf_numerics import load_feedforward_function
 
         model, ekf = self.model, self.ekf
@@ -817,9 +817,9 @@ class MillEKF:
             f = ekf_sample(augmented_step_function(model, self.dt, self.n_sub), h_index, layout,
                            gate=self.gate_alpha is not None, stale=bool(self.stale_samples), automation=automation,
                            name="mill_ekf_sample")
-            # no contraction into fused multiply-adds: the library computes what CasADi's virtual
-            # machine computes, bit for bit, so runs with and without compiled code agree
-            lib = native_library(f, native_flags() + ("-ffp-contract=off",),
+            # no contraction into fused multiply-adds ("exact": -ffp-contract=off): the library computes
+            # what CasADi's virtual machine computes, bit for bit, so runs with and without compiled code agree
+            lib = native_library(f, cflags("exact"),
                                  codegen_options={"casadi_int": "long long int"})
             cache[key] = (f, lib)
         f, lib = cache[key]

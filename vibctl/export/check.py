@@ -27,7 +27,7 @@ from vibctl.loop.scenarios import get_scenario
 from vibctl.loop.simulate import measurement_names, simulate
 from vibctl.controllers.nmpc.rti import CONDENSED_QP, IPM_QP, NO_QP
 from vibctl.export.nmpc import SameQPReference
-from vibctl.export.runtime import CFLAGS, compile_check, load
+from vibctl.export.runtime import compile_check, load
 
 __all__ = ["ShadowPair", "check_export", "TOLERANCE_OF_LIMIT"]
 
@@ -210,7 +210,7 @@ def check_export(folder, model, *, scenario: str = "tail-out", seed: int = 0, du
         "c_status_counts": {str(k): int(v) for k, v in zip(*np.unique(c.statuses, return_counts=True))},
         "c_counters": c.counters(),
         "compiled": compiled,
-        "cflags": " ".join(CFLAGS),
+        "cflags": c.cflags,
         "note": "step times on a shared, loaded machine; the first call (cold caches) is left out",
     }
     doc["c_step_us_p99"] = float(np.percentile(ns, 99) / 1e3)

@@ -21,15 +21,19 @@ from pathlib import Path
 import numpy as np
 
 from vibctl.export.templating import fill
-from vibctl.native.build import cache_dir, have_compiler
+from vibctl.native.build import cache_dir, cflags, have_compiler
 from vibctl.plant.params import ParameterError
 
 __all__ = ["CFLAGS", "compile_check", "build_library", "load", "ExportedController", "ExportError"]
 
-CFLAGS = ("-std=c99", "-Wall", "-Wextra", "-Werror", "-O1")
-"""Flags of the check.  ``-O1``: the generated code is long straight-line arithmetic; ``-O2``
-compiles it about six times slower (nearly two minutes for ``lqr-drive+ekf`` on ``csp-f2-f4``)
-for the same step time (15.6 vs 14.9 us best case, measured here)."""
+STRICT_CFLAGS = ("-std=c99", "-Wall", "-Wextra", "-Werror")
+"""The strictness flags of every build of an export (a warning is an error)."""
+CFLAGS = STRICT_CFLAGS + ("-O1",)
+"""Default flags of the check: :data:`STRICT_CFLAGS` and ``cflags("export")``
+(:func:`vibctl.native.build.cflags`; ``$VIBCTL_CFLAGS`` replaces the ``-O1``).  ``-O1``: the
+generated code is long straight-line arithmetic; ``-O2`` compiles it about six times slower
+(nearly two minutes for ``lqr-drive+ekf`` on ``csp-f2-f4``) for the same step time (15.6 vs
+14.9 us best case, measured here)."""
 
 
 class ExportError(ParameterError):
@@ -56,8 +60,8 @@ def _compile(src: Path, obj: Path, extra=(), opt=None) -> None:
 
 
 def _flags(opt) -> tuple[str, ...]:
-    """:data:`CFLAGS`, its optimization level replaced by ``opt`` (a tuple of flags) unless None."""
-    return CFLAGS if opt is None else tuple(f for f in CFLAGS if not f.startswith("-O")) + tuple(opt)
+    """:data:`STRICT_CFLAGS` and ``opt`` (a tuple of optimization flags), by default ``cflags("export")``."""
+    return STRICT_CFLAGS + (cflags("export") if opt is None else tuple(opt))
 
 
 def _object(src: Path, opt=None) -> Path:

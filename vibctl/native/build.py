@@ -3,7 +3,8 @@
 :func:`compiled` generates C for a ``casadi.Function``, hashes the source, builds a
 shared library once per source (``gcc -O2``) in the cache folder and loads it back
 with ``casadi.external``.  A second process (or test) with the same function gets
-the library from the cache in milliseconds.  Without a C compiler the original
+the library from the cache in milliseconds.  The optimization flags of every native build come
+from :func:`cflags` (``$VIBCTL_CFLAGS`` replaces them all).  Without a C compiler the original
 (interpreted) function is returned, so nothing breaks, only slower.
 
 The cache folder is ``$VIBCTL_CACHE`` or ``~/.cache/vibctl``.  Every library is
@@ -12,14 +13,16 @@ its record (truncated, corrupt, or from an interrupted copy) is rebuilt instead 
 loaded, and an unwritable cache folder means the uncompiled functions are used.
 
 This module and :mod:`vibctl.native.calls` are the one place that builds and loads native
-code: here the C is generated and compiled (:func:`native_library`, with
-:func:`native_flags` for code tuned to this CPU); :mod:`vibctl.native.calls` calls such
+code: here the C is generated and compiled (:func:`native_library`, with the flags of
+:func:`cflags`; :func:`native_flags` for code tuned to this CPU); :mod:`vibctl.native.calls` calls such
 libraries, and the HPIPM solver shipped with CasADi, through ``ctypes``.
 """
 from __future__ import annotations
 
+import functools
 import hashlib
 import os
+import shlex
 import shutil
 import subprocess
 import tempfile
@@ -28,7 +31,30 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
-__all__ = ["compiled", "native_library", "native_flags", "cache_dir", "have_compiler", "verified", "BufferedCall"]
+from vibctl.plant.params import ParameterError
+
+__all__ = ["compiled", "native_library", "native_flags", "cflags", "CFLAGS_ENV", "CFlagsError", "cache_dir",
+           "have_compiler", "verified", "BufferedCall"]
+
+CFLAGS_ENV = "VIBCTL_CFLAGS"
+"""The environment variable whose flags replace the optimization flags of every native build."""
+
+_DEFAULT_FLAGS = {
+    "default": ("-O2",),        # simulation steps, the EKF's step (compiled)
+    "tuned": ("-O3", "-march=native"),  # code tuned to this CPU: NMPC functions, the field EKF's sample
+    "export": ("-O1",),         # the export check's build of an exported controller (see vibctl.export.runtime)
+    "dompc": ("-O1",),          # do-mpc's NLP in the benchmark (do-mpc compile_nlp's own command)
+}
+# the field EKF's sample must compute what CasADi's virtual machine computes, bit for bit: no
+# contraction into fused multiply-adds, whatever the optimization flags (last: it wins)
+_EXACT = ("-ffp-contract=off",)
+# flags that change what the build produces (not how well it is optimized), or drop IEEE NaN / Inf
+# semantics the generated code tests with isfinite
+_REFUSED = ("-o", "-c", "-S", "-E", "-x", "-shared", "-Ofast", "-ffast-math", "-ffinite-math-only")
+
+
+class CFlagsError(ParameterError):
+    """``$VIBCTL_CFLAGS`` is not a set of compiler flags the native builds can use."""
 
 
 def cache_dir() -> Path:
@@ -95,20 +121,104 @@ def _cpu_signature() -> str:
         return platform.processor()
 
 
+def _cpu_define(flags: tuple[str, ...]) -> tuple[str, ...]:
+    """``flags`` plus, for code tied to this CPU (``-march=native``, ``-mcpu=native``, ``-mtune=native``),
+    a define carrying a hash of the CPU's model and flags: it goes into the cache key of :func:`native_library`."""
+    if not any(f in ("-march=native", "-mcpu=native", "-mtune=native") for f in flags):
+        return flags
+    sig = hashlib.sha1(_cpu_signature().encode()).hexdigest()[:8]
+    return flags + (f"-DVIBCTL_CPU_{sig}",)
+
+
+@functools.lru_cache(maxsize=None)
+def _env_flags(value: str, cc: str) -> tuple[str, ...]:
+    """The flags of ``$VIBCTL_CFLAGS`` = ``value``, checked (once per value and compiler)."""
+    def bad(why):
+        return CFlagsError(f"{CFLAGS_ENV}={value!r}: {why}")
+
+    try:
+        flags = tuple(shlex.split(value))
+    except ValueError as e:
+        raise bad(f"cannot be split into flags ({e})") from None
+    for f in flags:
+        if not f.startswith("-") or f == "-":
+            raise bad(f"{f!r} is not a compiler flag (flags start with '-')")
+        if f in _REFUSED:
+            raise bad(f"{f} is not allowed (it changes what is built or drops NaN/Inf semantics); "
+                      "set optimization and tuning flags only, e.g. '-O2' or '-O3 -march=native'")
+    if shutil.which(cc) is not None:  # the compiler must take them (a build that fails would fall back silently)
+        with tempfile.TemporaryDirectory() as tmp:
+            src = Path(tmp) / "probe.c"
+            src.write_text("double vibctl_probe(double x) { return 2.0 * x + 1.0; }\n")
+            r = subprocess.run([cc, *flags, "-fPIC", "-c", str(src), "-o", str(Path(tmp) / "probe.o")],
+                               capture_output=True, text=True)
+        if r.returncode != 0:
+            lines = r.stderr.strip().splitlines()
+            first = next((ln for ln in lines if "error" in ln), lines[0] if lines else f"exit {r.returncode}")
+            raise bad(f"{cc} rejects it: {first.strip()}")
+    return flags
+
+
+def cflags(kind: str = "default") -> tuple[str, ...]:
+    """The optimization and tuning flags of a native build of CasADi functions, one source for all.
+
+    ``kind`` names the build:
+
+    ``"default"``
+        ``-O2``: :func:`compiled` and :func:`native_library` unless told otherwise (the
+        simulation's plant step, the EKF's step).
+    ``"tuned"``
+        ``-O3 -march=native`` (:func:`native_flags`): code tuned to this CPU (the NMPC's functions,
+        the export check's ``cpu_tuned`` timing).
+    ``"exact"``
+        ``"tuned"`` followed by ``-ffp-contract=off``: the field EKF's one-call sample, which must
+        compute what CasADi's virtual machine computes, bit for bit.
+    ``"export"``
+        ``-O1``: the export check's build of an exported controller (:mod:`vibctl.export.runtime`
+        adds its ``-std=c99 -Wall -Wextra -Werror``).
+    ``"dompc"``
+        ``-O1``: do-mpc's NLP in the benchmark (the command of do-mpc's ``compile_nlp``).
+
+    The environment variable ``VIBCTL_CFLAGS`` (e.g. ``"-O2"`` or ``"-O3 -march=native
+    -ffp-contract=fast"``), when set and not blank, replaces these flags for every kind; the
+    export's strictness flags and the ``"exact"`` build's ``-ffp-contract=off`` stay (the latter
+    last, so it wins).  The flags are part of every build's cache key, so a different set never
+    reuses a library built with another; with ``-march=native`` (``-mcpu``, ``-mtune``) a define
+    naming this CPU joins them, as for ``"tuned"``.  A value that is not a list of flags, names a
+    flag that changes what is built (``-o``, ``-c``, ``-shared``, ...) or drops NaN / Inf semantics
+    (``-Ofast``, ``-ffast-math``, ``-ffinite-math-only``), or that the compiler (``$CC``, default
+    ``gcc``) rejects raises :class:`CFlagsError`, one line naming ``VIBCTL_CFLAGS``.
+
+    Examples
+    --------
+    >>> cflags("exact")[-1]
+    '-ffp-contract=off'
+    """
+    if kind not in _DEFAULT_FLAGS and kind != "exact":
+        raise ValueError(f"kind={kind!r}; valid: {', '.join([*_DEFAULT_FLAGS, 'exact'])}")
+    value = os.environ.get(CFLAGS_ENV, "")
+    if value.strip():
+        base = _cpu_define(_env_flags(value, os.environ.get("CC", "gcc")))
+    else:
+        base = _cpu_define(_DEFAULT_FLAGS["tuned" if kind == "exact" else kind])
+    return base + _EXACT if kind == "exact" else base
+
+
 def native_flags() -> tuple[str, ...]:
-    """Compiler flags for code tuned to this CPU (``-O3 -march=native``).
+    """Compiler flags for code tuned to this CPU: ``cflags("tuned")`` (``-O3 -march=native``, or
+    ``$VIBCTL_CFLAGS``).
 
     ``-march=native`` code is tied to the CPU it was built on: a define carrying a
     hash of the CPU's model and flags goes into the cache key of :func:`native_library`.
     """
-    sig = hashlib.sha1(_cpu_signature().encode()).hexdigest()[:8]
-    return ("-O3", "-march=native", f"-DVIBCTL_CPU_{sig}")
+    return cflags("tuned")
 
 
-def native_library(f: ca.Function, flags: tuple[str, ...] = ("-O2",), codegen_options: dict | None = None,
+def native_library(f: ca.Function, flags: tuple[str, ...] | None = None, codegen_options: dict | None = None,
                    prefix: str = "") -> Path | None:
     """Shared library of the C code CasADi generates for ``f``, built once with gcc and cached.
 
+    ``flags``: the optimization flags, default ``cflags("default")`` (``-O2`` or ``$VIBCTL_CFLAGS``).
     The cache key is the hash of the generated source, the flags and the CasADi
     version; a library is published atomically (no half-written file in the cache).
     If ``flags`` contain ``-march=native`` and the build fails, it is retried
@@ -117,6 +227,8 @@ def native_library(f: ca.Function, flags: tuple[str, ...] = ("-O2",), codegen_op
     """
     if not have_compiler() or os.environ.get("VIBCTL_NO_CODEGEN"):
         return None
+    if flags is None:
+        flags = cflags("default")
     try:
         cg = ca.CodeGenerator(f.name() + ".c", {"with_header": False, **(codegen_options or {})})
         cg.add(f)
@@ -150,8 +262,8 @@ def native_library(f: ca.Function, flags: tuple[str, ...] = ("-O2",), codegen_op
     return lib
 
 
-def compiled(f: ca.Function, flags: tuple[str, ...] = ("-O2",)) -> ca.Function:
-    """Native-code version of ``f`` with the same name, inputs and outputs.
+def compiled(f: ca.Function, flags: tuple[str, ...] | None = None) -> ca.Function:
+    """Native-code version of ``f`` with the same name, inputs and outputs (``flags``: see :func:`native_library`).
 
     Falls back to ``f`` itself (interpreted) where no library can be built.
 
