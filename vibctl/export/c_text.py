@@ -187,7 +187,6 @@ def source_text(cname, controller, preset, version, numerics, tables, has_ekf, e
                         init_ekf=template("ekf_init.c.in") if has_ekf else "",
                         reset_schedule=reset_and_schedule_c(cname, CN),
                         step_ekf=fill("ekf_step.c.in", cname=cname, CN=CN) if has_ekf else template("sf_step.c.in"))
-    rt = rt.replace("struct_t_", f"{cname}_state")
     return source_head(cname, controller, preset, version) + numerics + "\n" + rt + "\n"
 
 

@@ -370,7 +370,6 @@ def export_nmpc(model, controller: str, out, *, preset: str, scenario: str, dt: 
                              init_ekf=template("ekf_init.c.in"), reset_schedule=reset_and_schedule_c(cname, CN),
                              step_ekf=fill("ekf_step.c.in", cname=cname, CN=CN),
                              **{k: v for k, v in z.items() if k not in ("nu_plant",)}, nu_plant=model.nu)
-    rt = rt.replace("struct_t_", f"{cname}_state")
     c = source_head(cname, controller, preset, __version__) + numerics + "\n" + rt + "\n"
     meta = {
         "name": cname, "controller": controller, "preset": preset, "scenario": scenario, "conditions": conditions,

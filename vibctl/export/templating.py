@@ -33,7 +33,7 @@ def fill(name: str, **values) -> str:
     Examples
     --------
     >>> fill("reset_schedule.c.in", cname="ctl", CN="CTL").splitlines()[0]
-    'int ctl_reset(struct_t_ *s)'
+    'int ctl_reset(ctl_state *s)'
     """
     def sub(mt):
         try:
