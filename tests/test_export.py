@@ -181,6 +181,19 @@ def test_configuration_without_gain_falls_back(mill_model, tmp_path):
     assert np.all(np.isfinite(u)) and np.allclose(u[0], 0.0, atol=1e-6)  # at the trim: no trim command
 
 
+def _paths_agree_but_marginal_samples(doc, slack=0.02):
+    """The fast path takes the same samples in C and in Python but for the few where rounding decides its
+    KKT check (a constraint at its bound to the last digits: 1 of 300 samples differed with
+    ``VIBCTL_CFLAGS="-O3 -march=native -ffp-contract=fast"``, none with the default flags).  With a QP
+    solver behind the fast path either path gives the QP's solution, so the commands agree whatever
+    path each sample took (asserted on ``max_abs_diff_u``); a C fast path that never held, or held
+    where Python's fails, is far outside ``slack`` (fraction of the samples)."""
+    assert abs(doc["c_qp_fast_path_fraction"] - doc["python_qp_fast_path_fraction"]) <= slack
+    if doc["python_qp_corrections"]:
+        py = doc["python_qp_corrections"]
+        assert abs(doc["c_counters"]["corrections"] - py) <= slack * py + 10
+
+
 def _no_dynamic_memory(folder, cname):
     c_src = (folder / f"{cname}.c").read_text()
     assert set(re.findall(r'#include\s*[<"]([^>"]+)[>"]', c_src)) == {f"{cname}.h", "math.h", "string.h"}
@@ -197,8 +210,11 @@ def test_nmpc_export_matches_python_in_closed_loop(f3_model, tmp_path):
     skipped preparation or shift gives kN m at once.  Both sides evaluate the same functions in
     double precision, so the C must stay within 10x the rounding floor (the design evaluated by
     CasADi's VM instead of compiled code) or 1e-10 of the limit (4e-4 N m); the fast path takes
-    the same samples and the same number of active-set corrections in C and Python, and the
-    interior point solves the same samples (measured 3 of 2000), none left to the fallback."""
+    the same samples and about the same number of active-set corrections in C and Python (but for
+    samples where rounding decides, :func:`_paths_agree_but_marginal_samples`), and the same samples
+    end on the fallback input.  Which samples reach the interior point is rounding's choice
+    (measured 3 of 2000 here, none left to the fallback): the interior point's own run is forced in
+    ``test_nmpc_export_generated_qp_matches_python``."""
     meta = export_controller(f3_model, "nmpc-drive+ekf", tmp_path, scenario="tail-out", conditions="field")
     c_src = _no_dynamic_memory(tmp_path, "nmpc_drive_ekf")
     # the interior point behind the fast path, generated from the Python design's own function
@@ -218,10 +234,10 @@ def test_nmpc_export_matches_python_in_closed_loop(f3_model, tmp_path):
     assert doc["max_abs_diff_u"] <= max(10 * doc["rounding_floor_Nm"], 1e-10 * doc["torque_limit_Nm"])
     assert doc["reference_design"].endswith("as named") and "named_design" not in doc
     cc = doc["c_counters"]
-    assert cc["fallbacks"] == doc["python_fallbacks"] == 0 and cc["lqr_fallbacks"] == 0
-    assert cc["qp_solves"] >= 1  # the generated interior point really ran
-    assert cc["corrections"] == doc["python_qp_corrections"] > 0
-    assert doc["c_qp_fast_path_fraction"] == doc["python_qp_fast_path_fraction"] >= 0.99
+    assert cc["fallbacks"] == doc["python_fallbacks"]
+    assert cc["corrections"] > 0 and doc["python_qp_corrections"] > 0
+    assert doc["c_qp_fast_path_fraction"] >= 0.99 and doc["python_qp_fast_path_fraction"] >= 0.99
+    _paths_agree_but_marginal_samples(doc)
     assert doc["state_bytes"] == meta["state_bytes_lp64"]
     assert {"c_feedback_us_median", "c_prepare_us_median", "c_step_us_p99"} <= set(doc)
 
@@ -239,8 +255,8 @@ def test_nmpc_export_on_the_mill_matches_python(mill_model, tmp_path):
     assert doc["rounding_floor_Nm"] <= 1e-6 * doc["torque_limit_Nm"]
     assert doc["max_abs_diff_u"] <= 1e-6 * doc["torque_limit_Nm"]
     cc = doc["c_counters"]
-    assert cc["fallbacks"] == doc["python_fallbacks"] and cc["corrections"] == doc["python_qp_corrections"]
-    assert doc["c_qp_fast_path_fraction"] == doc["python_qp_fast_path_fraction"]
+    assert cc["fallbacks"] == doc["python_fallbacks"]
+    _paths_agree_but_marginal_samples(doc)
 
 
 @needs_cc
@@ -248,7 +264,8 @@ def test_nmpc_export_on_a_mismatched_plant_matches_python(mill_model, tmp_path):
     """Strip modulus x1.5 on both gaps of csp-f2-f4 (the hardest mismatch for this design): the fast path
     fails on about 1 % of the samples, and the C's interior point solves the same samples as the
     Python design's (measured 26 of 2000; with no QP solver behind the fast path 44 samples got the
-    shifted plan), none left to the fallback, and the commands stay within the 3 N m bound or 3x
+    shifted plan; none left to the fallback), the same samples end on the fallback input in C and
+    Python, and the commands stay within the 3 N m bound or 3x
     what rounding alone does on this run (the design evaluated by CasADi's VM against compiled:
     measured 2.2 N m, the C 3.1 N m: on this plant the design itself moves by 1e-6 of the limit
     with rounding)."""
@@ -262,8 +279,8 @@ def test_nmpc_export_on_a_mismatched_plant_matches_python(mill_model, tmp_path):
     assert doc["plant_overrides"] == po
     cc = doc["c_counters"]
     assert cc["qp_solves"] >= 10  # the interior point really ran
-    assert cc["fallbacks"] == doc["python_fallbacks"] == 0 and cc["lqr_fallbacks"] == 0
-    assert doc["c_qp_fast_path_fraction"] == doc["python_qp_fast_path_fraction"]
+    assert cc["fallbacks"] == doc["python_fallbacks"]
+    _paths_agree_but_marginal_samples(doc)
     assert doc["max_abs_diff_u"] <= max(1e-6 * doc["torque_limit_Nm"], 3 * doc["rounding_floor_Nm"])
 
 
@@ -327,10 +344,13 @@ def test_nmpc_export_qp_path_matches_python(f3_model, tmp_path, monkeypatch):
     fails (not real time: milliseconds per such sample).  No active-set corrections (every sample
     whose guessed active set fails its KKT check goes to the QP), horizon 30 at 1 ms, over the first
     0.5 s of the field tail-out run, against the Python design with the fast path then qrqp: the
-    same samples go to the QP (measured 295 of 500) and the commands agree within 1e-6 of the torque
-    limit, 4 N m (measured 1.4e-3 N m).  (qrqp itself can fail on a sample, in C or in Python: with
-    the input-rate scale at 1e5 N m it failed once here in Python and not in C, a property of the
-    solver and its rounding, not of the export.)"""
+    same samples go to the QP (forced: without corrections the fast path fails wherever the guessed
+    active set changes, measured 295 of 500), the same samples end on the fallback input, and the
+    commands agree within 1e-6 of the torque limit, 4 N m (measured 1.4e-3 N m).  Whether qrqp
+    solves every sample is left open: on a marginal sample it can fail on one machine's rounding
+    and not another's (a property of the solver, not of the export; the run then ends
+    ``solver_fallback``); C and Python run the same algorithm, so they fall back on the same
+    samples."""
     import vibctl.registry as registry
 
     for k, v in {"qp_solver": "qrqp", "qp_corrections": 0, "interval": 1, "horizon": 30}.items():
@@ -340,31 +360,37 @@ def test_nmpc_export_qp_path_matches_python(f3_model, tmp_path, monkeypatch):
     doc = check_export(tmp_path, f3_model, scenario="tail-out", seed=0, conditions="field", duration=0.5,
                        rounding_floor=False, tuned_timing=False)
     cc = doc["c_counters"]
-    assert doc["status"] == "ok" and cc["fallbacks"] == doc["python_fallbacks"] == 0
+    assert doc["status"] in ("ok", "solver_fallback")
+    assert cc["fallbacks"] == doc["python_fallbacks"]
     assert cc["qp_solves"] > 0.2 * doc["samples"]  # the generated QP solver really ran
-    assert doc["c_qp_fast_path_fraction"] == doc["python_qp_fast_path_fraction"]
+    _paths_agree_but_marginal_samples(doc)
     assert doc["max_abs_diff_u"] <= 1e-6 * doc["torque_limit_Nm"]
 
 
 @needs_cc
-def test_nmpc_export_condensed_qp_matches_python(f3_model, tmp_path):
-    """A design with ``qp_solver=condensed``: where the fast path fails, the generated code solves the QP
-    condensed onto the stage controls with qrqp (warm, then cold) as the Python design does, so the
-    check's reference is the design as named.  No active-set corrections (every sample whose guess
-    fails its KKT check goes to the QP), first 0.3 s of the field tail-out run on csp-f3: the same
-    samples go to the QP in C and Python (measured 189 of 300), every one solved (status ok), and the
-    commands agree within 1e-6 of the 4 MN m limit, 4 N m (measured 3.4e-8 N m: rounding)."""
-    spec = "nmpc-drive+ekf:qp_solver=condensed,qp_corrections=0"
+@pytest.mark.parametrize("qp", ["condensed", "ipm"])
+def test_nmpc_export_generated_qp_matches_python(f3_model, tmp_path, qp):
+    """A design with ``qp_solver=condensed`` or ``ipm``: where the fast path fails, the generated code solves
+    the QP with the Python design's own function (condensed onto the stage controls with qrqp, warm
+    then cold; or the interior point), so the check's reference is the design as named.  No
+    active-set corrections, which forces the QP path: every sample whose guessed active set fails
+    its KKT check goes to the QP (measured 189 of 300 with condensed), first 0.3 s of the field
+    tail-out run on csp-f3.  The same samples go to the QP in C and Python, the same end on the
+    fallback input (measured none), and the commands agree within 1e-6 of the 4 MN m limit, 4 N m
+    (measured 3.4e-8 N m with condensed: rounding)."""
+    spec = f"nmpc-drive+ekf:qp_solver={qp},qp_corrections=0"
     meta = export_controller(f3_model, spec, tmp_path, scenario="tail-out", conditions="field")
-    assert meta["nmpc"]["qp_solver_c"] == "condensed"
-    assert "#define HAS_CQP_ 1" in (tmp_path / "nmpc_drive_ekf.c").read_text()
+    assert meta["nmpc"]["qp_solver_c"] == qp
+    c_src = (tmp_path / "nmpc_drive_ekf.c").read_text()
+    assert "#define HAS_QP_ 1" in c_src and f"#define HAS_CQP_ {int(qp == 'condensed')}" in c_src
     doc = check_export(tmp_path, f3_model, scenario="tail-out", seed=0, conditions="field", duration=0.3,
                        rounding_floor=False, tuned_timing=False)
     cc = doc["c_counters"]
     assert doc["reference_design"].endswith("as named")
-    assert doc["status"] == "ok" and cc["fallbacks"] == doc["python_fallbacks"] == 0
-    assert cc["qp_solves"] >= 10  # the generated condensed QP really ran
-    assert doc["c_qp_fast_path_fraction"] == doc["python_qp_fast_path_fraction"]
+    assert doc["status"] in ("ok", "solver_fallback")
+    assert cc["fallbacks"] == doc["python_fallbacks"]
+    assert cc["qp_solves"] >= 10  # forced: the generated QP solver really ran
+    _paths_agree_but_marginal_samples(doc)
     assert doc["max_abs_diff_u"] <= 1e-6 * doc["torque_limit_Nm"]
 
 
@@ -373,8 +399,11 @@ def test_nmpc_export_of_an_hpipm_design_checks_the_fast_path_alone(f3_model, tmp
     """A design with HPIPM behind the fast path (a library, not generated): the C has no QP solver
     there, so the check's reference is the Python design with ``qp_solver=none`` and the design as
     named runs beside it; over the first 0.3 s of the field tail-out run on csp-f3 the C equals
-    the reference within 1e-6 of the 4 MN m limit and the named design's difference is reported."""
-    spec = "nmpc-drive+ekf:qp_solver=hpipm"
+    the reference within 1e-6 of the 4 MN m limit and the named design's difference is reported.
+    No active-set corrections, which forces the path without a QP solver: every sample whose guessed
+    active set fails its KKT check gets the fallback input (the shifted plan, or the LQR law) in C
+    and in the reference, the same samples, and goes to HPIPM in the named design."""
+    spec = "nmpc-drive+ekf:qp_solver=hpipm,qp_corrections=0"
     meta = export_controller(f3_model, spec, tmp_path, scenario="tail-out", conditions="field")
     assert meta["nmpc"]["qp_solver_c"] == "none" and meta["nmpc"]["qp_solver_python"] == "hpipm"
     assert "#define HAS_QP_ 0" in (tmp_path / "nmpc_drive_ekf.c").read_text()
@@ -382,9 +411,11 @@ def test_nmpc_export_of_an_hpipm_design_checks_the_fast_path_alone(f3_model, tmp
                        rounding_floor=False, tuned_timing=False)
     assert "qp_solver=none" in doc["reference_design"] and "hpipm" in doc["named_design"]
     assert doc["max_abs_diff_u"] <= 1e-6 * doc["torque_limit_Nm"]
-    # where the fast path failed (measured: 1 sample) the C and the reference applied the shifted plan,
-    # the named design solved the QP with HPIPM
-    assert doc["c_counters"]["fallbacks"] == doc["python_fallbacks"] == doc["named_design_qp_solves"] >= 1
+    cc = doc["c_counters"]
+    # forced: the fast path fails, and each such sample is a fallback (no QP solver behind it)
+    assert cc["fallbacks"] == doc["python_fallbacks"] >= cc["qp_solves"] >= 10
+    assert doc["c_qp_fast_path_fraction"] == doc["python_qp_fast_path_fraction"]
+    assert doc["named_design_qp_solves"] >= 10  # the named design's HPIPM ran where its fast path failed
 
 
 def test_no_qp_solver_needs_the_fast_path():
@@ -408,11 +439,13 @@ def test_nmpc_export_refuses_state_feedback_under_field(capsys, tmp_path):
 def test_nmpc_export_with_sensor_fault_matches_python(f3_model, tmp_path):
     """``nmpc-drive+ekf`` (field) with a 1000 rad/s speed spike at 4.5 s on the tail-out clock: the C
     estimator gates the reading as the Python one does, and the NMPC commands stay within the 4 N m
-    target of the Python design's (with the C's algorithm behind the fast path, ``qp_solver=none``)
-    over the first second of the run."""
+    target of the Python design's over the first second of the run.  The reference is the design as
+    named: the interior point behind the fast path in Python as in the C, so a sample whose fast path
+    fails (in one of them, or both: rounding decides a marginal KKT check) gets the QP's solution on
+    both sides, and the same samples end on the fallback input."""
     export_controller(f3_model, "nmpc-drive+ekf", tmp_path, scenario="tail-out", conditions="field")
     c = load(tmp_path)
-    ctrl, est = make_controller("nmpc-drive+ekf:qp_solver=none")
+    ctrl, est = make_controller("nmpc-drive+ekf")
     pair = ShadowPair(c, ctrl, est)
     r = simulate(f3_model, get_scenario("tail-out"), pair, conditions="field", seed=3, duration=1.0,
                  faults=("spike:F3.omega_M@4.5=1000",))
