@@ -54,6 +54,7 @@ def test_flags_are_part_of_the_cache_key(monkeypatch, tmp_path):
     ("O2", "not a compiler flag"),
     ("-O2 -ffast-math", "-ffast-math is not allowed"),
     ("-O2 -o out.so", "-o is not allowed"),
+    ("-O2 -oout.so", "-oout.so is not allowed"),
     pytest.param("-march=no-such-cpu", "rejects it", marks=needs_cc),
 ])
 def test_invalid_value_is_one_line_naming_the_variable(monkeypatch, value, word):

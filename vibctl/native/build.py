@@ -143,7 +143,7 @@ def _env_flags(value: str, cc: str) -> tuple[str, ...]:
     for f in flags:
         if not f.startswith("-") or f == "-":
             raise bad(f"{f!r} is not a compiler flag (flags start with '-')")
-        if f in _REFUSED:
+        if f in _REFUSED or (f.startswith("-o") and len(f) > 2):  # also -oFILE
             raise bad(f"{f} is not allowed (it changes what is built or drops NaN/Inf semantics); "
                       "set optimization and tuning flags only, e.g. '-O2' or '-O3 -march=native'")
     if shutil.which(cc) is not None:  # the compiler must take them (a build that fails would fall back silently)
