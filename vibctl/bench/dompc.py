@@ -24,7 +24,7 @@ import casadi as ca
 import numpy as np
 
 from vibctl.controllers.nmpc import DRIVE_WEIGHTS, NMPCDrive, OCPSettings
-from vibctl.native.build import have_compiler
+from vibctl.native.build import cflags, have_compiler
 
 __all__ = ["DoMPCDrive", "WARM_START_OPTIONS"]
 
@@ -158,7 +158,8 @@ class DoMPCDrive:
         self.iterations = []
 
     def _compile(self, mpc) -> None:
-        """What do-mpc's ``compile_nlp`` does (its own ``gcc -O1`` command), in a temporary folder.
+        """What do-mpc's ``compile_nlp`` does (its own ``gcc -O1`` command: ``cflags("dompc")``, which
+        ``$VIBCTL_CFLAGS`` replaces), in a temporary folder.
 
         do-mpc 5.1's ``compile_nlp`` generates and compiles the C code, then fails on a
         missing import before loading it; the same three steps are done here: generate
@@ -173,14 +174,16 @@ class DoMPCDrive:
         with tempfile.TemporaryDirectory() as d, contextlib.chdir(d):
             lib = os.path.join(d, "dompc_nlp.so")
             mpc.S.generate_dependencies("dompc_nlp.c")
-            cmd = ["gcc", "-fPIC", "-shared", "-O1", "dompc_nlp.c", "-o", lib, "-lm"]
+            flags = cflags("dompc")
+            cmd = ["gcc", "-fPIC", "-shared", *flags, "dompc_nlp.c", "-o", lib, "-lm"]
             done = subprocess.run(cmd, capture_output=True, text=True)
             if done.returncode != 0:
                 raise RuntimeError(f"compiling do-mpc's NLP failed: {done.stderr.strip()[:300]}")
             mpc.S = ca.nlpsol("solver_compiled", "ipopt", lib, mpc.settings.nlpsol_opts)
         self.compiled = True
         self.compile_s = time.perf_counter() - t0
-        self.compile_note = "do-mpc's NLP generated to C, gcc -O1 (do-mpc compile_nlp's command), IPOPT on the library"
+        self.compile_note = (f"do-mpc's NLP generated to C, gcc {' '.join(flags)} (do-mpc compile_nlp's command"
+                             f"{'' if flags == ('-O1',) else ' with $VIBCTL_CFLAGS'}), IPOPT on the library")
 
     def __call__(self, obs) -> np.ndarray:
         z = np.concatenate([np.asarray(obs.x)[self.pm.z_index], self._xi])

@@ -20,15 +20,20 @@ from pathlib import Path
 
 import numpy as np
 
-from vibctl.native.build import cache_dir, have_compiler
+from vibctl.export.templating import fill
+from vibctl.native.build import cache_dir, cflags, have_compiler
 from vibctl.plant.params import ParameterError
 
 __all__ = ["CFLAGS", "compile_check", "build_library", "load", "ExportedController", "ExportError"]
 
-CFLAGS = ("-std=c99", "-Wall", "-Wextra", "-Werror", "-O1")
-"""Flags of the check.  ``-O1``: the generated code is long straight-line arithmetic; ``-O2``
-compiles it about six times slower (nearly two minutes for ``lqr-drive+ekf`` on ``csp-f2-f4``)
-for the same step time (15.6 vs 14.9 us best case, measured here)."""
+STRICT_CFLAGS = ("-std=c99", "-Wall", "-Wextra", "-Werror")
+"""The strictness flags of every build of an export (a warning is an error)."""
+CFLAGS = STRICT_CFLAGS + ("-O1",)
+"""Default flags of the check: :data:`STRICT_CFLAGS` and ``cflags("export")``
+(:func:`vibctl.native.build.cflags`; ``$VIBCTL_CFLAGS`` replaces the ``-O1``).  ``-O1``: the
+generated code is long straight-line arithmetic; ``-O2`` compiles it about six times slower
+(nearly two minutes for ``lqr-drive+ekf`` on ``csp-f2-f4``) for the same step time (15.6 vs
+14.9 us best case, measured here)."""
 
 
 class ExportError(ParameterError):
@@ -55,8 +60,8 @@ def _compile(src: Path, obj: Path, extra=(), opt=None) -> None:
 
 
 def _flags(opt) -> tuple[str, ...]:
-    """:data:`CFLAGS`, its optimization level replaced by ``opt`` (a tuple of flags) unless None."""
-    return CFLAGS if opt is None else tuple(f for f in CFLAGS if not f.startswith("-O")) + tuple(opt)
+    """:data:`STRICT_CFLAGS` and ``opt`` (a tuple of optimization flags), by default ``cflags("export")``."""
+    return STRICT_CFLAGS + (cflags("export") if opt is None else tuple(opt))
 
 
 def _object(src: Path, opt=None) -> Path:
@@ -92,37 +97,6 @@ def compile_check(folder) -> list[str]:
     return [f.name for f in files]
 
 
-HARNESS = """\
-#define _POSIX_C_SOURCE 199309L
-#include <time.h>
-#include <stddef.h>
-#include "{cn}.h"
-size_t {cn}_h_size(void) {{ return sizeof({cn}_state); }}
-static double ns_(const struct timespec *a, const struct timespec *b)
-{{
-  return (double)(b->tv_sec - a->tv_sec) * 1e9 + (double)(b->tv_nsec - a->tv_nsec);
-}}
-int {cn}_h_step({cn}_state *s, const double *y, const double *p, double *u, double *ns)
-{{
-  struct timespec a, b, c;
-  int r;
-  if (p) {cn}_set_schedule(s, p);
-  clock_gettime(CLOCK_MONOTONIC, &a);
-{call}
-  ns[0] = ns_(&a, &c);
-  ns[1] = ns_(&a, &b);
-  ns[2] = ns_(&b, &c);
-  return r;
-}}
-void {cn}_h_counters(const {cn}_state *s, long *out)
-{{
-{counters}
-}}
-"""
-
-_CALL_STEP = "  r = {cn}_step(s, y, u);\n  clock_gettime(CLOCK_MONOTONIC, &b);\n  c = b;"
-_CALL_SPLIT = ("  r = {cn}_feedback(s, y, u);\n  clock_gettime(CLOCK_MONOTONIC, &b);\n"
-               "  {{ int r2 = {cn}_prepare(s); if (r == 0) r = r2; }}\n  clock_gettime(CLOCK_MONOTONIC, &c);")
 COUNTERS = ("restarts", "missing_samples", "fallbacks", "switches", "saturated_samples", "rejected")
 
 
@@ -135,8 +109,8 @@ def _harness(meta) -> str:
     names = _counter_names(meta)
     lines = [f"  out[{i}] = " + ("0" if (n == "rejected" and not meta["estimator"]) else f"s->{n}") + ";"
              for i, n in enumerate(names)]
-    call = (_CALL_SPLIT if meta.get("split_api") else _CALL_STEP).format(cn=cn)
-    return HARNESS.format(cn=cn, call=call, counters="\n".join(lines))
+    call = fill("harness_split.c.in" if meta.get("split_api") else "harness_step.c.in", cn=cn)
+    return fill("harness.c.in", cn=cn, call=call, counters="\n".join(lines)) + "\n"
 
 
 def build_library(folder, opt=None) -> Path:
