@@ -180,32 +180,38 @@ def trim(model: MillModel, p: np.ndarray | None = None, x0: np.ndarray | None = 
             p[ip] = zz[ix]
             x[ix] = sigma
 
-    res = np.inf
-    for it in range(max_iter):
-        rv, J = fr(x, p)
-        rv = np.asarray(rv).ravel() / model.state_scale
-        res = float(np.max(np.abs(rv)))
-        if not np.isfinite(res):
-            break
-        if res < tol:
-            break
-        Js = np.asarray(J) * scale[None, :] / model.state_scale[:, None]
-        # rows equilibrated: a tiny inertia (F3.J_M = 1e-3 kg m^2) makes its speed row 1e7 times
-        # the others, past lstsq's rcond, which then drops the direction the twist needs
-        rn = np.max(np.abs(Js), axis=1)
-        rn[rn == 0] = 1.0
-        dz, *_ = np.linalg.lstsq(Js / rn[:, None], -rv / rn, rcond=1e-12)
-        z0 = unpack()
-        step = 1.0
-        res_w = float(np.max(np.abs(rv / rn)))  # the decrease is judged on the equilibrated rows
-        for _ in range(20):
-            pack(z0 + step * dz * scale)
-            r_new = np.asarray(fr(x, p)[0]).ravel() / model.state_scale
-            if np.all(np.isfinite(r_new)) and np.max(np.abs(r_new / rn)) < (1 - 0.1 * step) * res_w + 1e-300:
+    def newton(equilibrate: bool) -> float:
+        """Damped Gauss-Newton from the current point; the last scaled residual."""
+        res = np.inf
+        for _ in range(max_iter):
+            rv, J = fr(x, p)
+            rv = np.asarray(rv).ravel() / model.state_scale
+            res = float(np.max(np.abs(rv)))
+            if not np.isfinite(res) or res < tol:
                 break
-            step *= 0.5
-        else:
-            pack(z0 + step * dz * scale)
+            Js = np.asarray(J) * scale[None, :] / model.state_scale[:, None]
+            # rows equilibrated (the second attempt): a tiny inertia (F3.J_M = 1e-3 kg m^2) makes its
+            # speed row 1e7 times the others, past lstsq's rcond, which then drops a direction needed
+            rn = np.max(np.abs(Js), axis=1) if equilibrate else np.ones(Js.shape[0])
+            rn[rn == 0] = 1.0
+            dz, *_ = np.linalg.lstsq(Js / rn[:, None], -rv / rn, rcond=1e-12)
+            z0 = unpack()
+            step = 1.0
+            res_w = float(np.max(np.abs(rv / rn)))  # the decrease is judged on the (equilibrated) rows
+            for _ in range(20):
+                pack(z0 + step * dz * scale)
+                r_new = np.asarray(fr(x, p)[0]).ravel() / model.state_scale
+                if np.all(np.isfinite(r_new)) and np.max(np.abs(r_new / rn)) < (1 - 0.1 * step) * res_w + 1e-300:
+                    break
+                step *= 0.5
+            else:
+                pack(z0 + step * dz * scale)
+        return res
+
+    z_start = unpack()
+    if not newton(False) < tol:
+        pack(z_start)
+        newton(True)
     rv, J = fr(x, p)
     rv = np.asarray(rv).ravel() / model.state_scale
     res = float(np.max(np.abs(rv)))
