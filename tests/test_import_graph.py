@@ -157,7 +157,7 @@ def test_the_graph_sees_a_cycle_and_an_upward_import():
     """The checks above would fail on the faults they look for; a new module must join the table."""
     g = {"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": set()}
     assert _cycles(g) == [["a", "b", "c"]]
-    assert _layer("vibctl.plant.params") == _layer("vibctl.plant.grades") < _layer("vibctl.cli")
+    assert _layer("vibctl.plant.params") == _layer("vibctl.plant.rolling") < _layer("vibctl.cli")
     assert _layer("vibctl.controllers.nmpc.qp") == _layer("vibctl.controllers") == _layer("vibctl.loop.simulate")
     assert _layer("vibctl.loop.events") < _layer("vibctl.loop.simulate")
     try:

@@ -122,7 +122,7 @@ def test_paper_mode_keeps_the_published_roll_speed(f3_model):
 
 
 def test_strip_grades():
-    from vibctl.plant.grades import GRADES, get_grade
+    from vibctl.plant.params import GRADES, get_grade
     from vibctl.plant.params import ParameterError
 
     F3 = load_preset("csp-f2-f4").stand("F3")

@@ -1,1 +1,1 @@
-"""The plant: parameters, grades, rolling force, the CasADi model, trim, linearization, presets."""
+"""The plant: parameters (with the strip grades), rolling force, the CasADi model, trim, linearization, presets."""

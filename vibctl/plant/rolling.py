@@ -22,7 +22,7 @@ from dataclasses import dataclass
 
 import casadi as ca
 
-from vibctl.plant.grades import DEFAULT_GRADE, get_grade
+from vibctl.plant.params import DEFAULT_GRADE, get_grade
 from vibctl.plant.params import ParameterError, StandParams
 
 __all__ = [
@@ -65,7 +65,7 @@ def strain_rate(N_rpm, R, H, eps):
 
 
 def deformation_resistance(T_C, eps, eps_dot, grade: str = DEFAULT_GRADE):
-    """Deformation resistance K_d in Pa of strip grade ``grade`` (:mod:`vibctl.plant.grades`)."""
+    """Deformation resistance K_d in Pa of strip grade ``grade`` (:class:`vibctl.plant.params.Grade`)."""
     return get_grade(grade).resistance(T_C, eps, eps_dot)
 
 
@@ -111,7 +111,7 @@ def solve_pass(stand: StandParams, sigma_b: float, sigma_f: float, omega_L: floa
     sigma_b, sigma_f : back and front tension stress, Pa.
     omega_L : roll speed, rad/s (enters through the strain rate).
     tol : relative tolerance of the flattening fixed point.
-    grade : strip grade (:func:`vibctl.plant.grades.grade_names`).
+    grade : strip grade (:func:`vibctl.plant.params.grade_names`).
 
     Returns
     -------

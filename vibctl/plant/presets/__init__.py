@@ -32,7 +32,7 @@ _TOP = {"name": "preset name (default: the file name)", "description": "one line
         "paper_mode": "true: the one-stand published model (frozen force, constant tension forces)",
         "pivot": "the speed-pivot stand (default: the middle stand)",
         "strain_rate": f"deformation-resistance strain rate: {' or '.join(STRAIN_RATE_MODES)}",
-        "strip_grade": "steel grade of the strip (vibctl.plant.grades.GRADES)",
+        "strip_grade": "steel grade of the strip (vibctl.plant.params.GRADES)",
         "stand_defaults": "stand fields shared by every stand (a stand's own value wins)",
         "stands": "list of stands in rolling order, each {\"name\": ..., stand fields}",
         "gap_defaults": "gap fields shared by every gap, with an optional \"looper\" object",
