@@ -35,6 +35,7 @@ import numpy as np
 
 from vibctl.plant.params import ParameterError
 from vibctl.loop.scenarios import Scenario, get_scenario
+from vibctl.loop.simulate import STATUS_SEVERITY
 from vibctl.studies.sweep import StudySpec, build_cases, run_study
 
 DESIGNS = ("lqr-drive+ekf", "lqr-tension+ekf", "lqr-combined+ekf", "nmpc-drive+ekf", "nmpc-tension+ekf")
@@ -127,7 +128,7 @@ def summarize(res, labels) -> dict:
             "worst_design": str(worst["controller"]),
             "ratio_to_pi_worst": float(g["ratio"].max()) if g["ratio"].notna().any() else None,
         }
-    named = {"ok", "controller_failure", "estimator_restart", "solver_fallback", "strip_slack", "non_finite_state"}
+    named = {"ok", *STATUS_SEVERITY}
     designs = df[df["controller"] != "pi"]
     return {
         "faults_tried": len(per_fault) - ("none" in per_fault),
