@@ -4,7 +4,7 @@ The controller runs at a fixed sample time (default 1 ms); between samples the
 plant is integrated by compiled CasADi RK4 substeps (``n_sub`` per sample, inputs
 held).  Controllers that apply no trim (``none``, ``pi``) without an estimator run
 as compiled CasADi ``mapaccum`` blocks over the whole record (ideal conditions, no
-actuator fault: :func:`vibctl.loop.stepping._run_blocks`).
+actuator fault: :func:`vibctl.loop.stepping.run_blocks`).
 
 The simulator knows controllers and estimators only through their small
 interfaces (:mod:`vibctl.loop.contracts`: :class:`~vibctl.loop.contracts.Controller`,
@@ -31,7 +31,8 @@ One sample ``k`` of the loop (:func:`_run_samples`)::
                                                              |               torque_automation=T_a(k-1))
                                                              |        -> x_hat, d_hat (ideal without
                                                              v           estimator: the true state)
-                                                         controller   u_k = controller(Observation)
+                                                         controller   u_k = controller(Observation),
+                                                             |        clipped to the actuators' range
                                                              |
                                                              v
     plant <------- delay* <------- automation* <-------------+   cond.actuate(k, x_k, y_k, p_k, u_k)
