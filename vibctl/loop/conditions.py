@@ -85,6 +85,8 @@ class IdealConditions:
         The plant input per sample (``U`` plus the basic automation's torque under field conditions).
     P_seen : numpy.ndarray, shape ``(np, N + 1)``
         The schedule the controller and estimator were given per sample.
+    Y : numpy.ndarray, shape ``(len(sensors.names), N + 1)``
+        The readings as delivered per sample (after the fault injector; NaN where none was taken).
     """
 
     name = "ideal"
@@ -113,6 +115,7 @@ class IdealConditions:
         self.U = np.zeros((plant.nu, n))
         self.U_plant = self.U
         self.P_seen = P
+        self.Y, self.n_read, self.seed = np.full((len(sensors.names), n), np.nan), 0, seed
 
     def blocks_allowed(self) -> bool:
         """Whether a run without input may be integrated in compiled blocks (no actuator fault)."""
@@ -130,7 +133,30 @@ class IdealConditions:
         torque_automation : None
             No basic automation outside the plant.
         """
-        return self.faults.apply(self.sensors(x), self.t[k]), self.P[:, k], None
+        return self.delivered(k, self.faults.apply(self.sensors(x), self.t[k])), self.P[:, k], None
+
+    def delivered(self, k: int, y: np.ndarray) -> np.ndarray:
+        """Log the readings ``y`` delivered at sample ``k`` (into :attr:`Y`); returns ``y``."""
+        self.Y[:, k], self.n_read = y, k + 1
+        return y
+
+    def observe_states(self, X: np.ndarray) -> None:
+        """The readings of a run integrated in blocks (no sample loop): :meth:`observe` of the states
+        ``X`` (one column per sample) in order, but the last, as the sample loop would have delivered them."""
+        for k in range(X.shape[1] - 1):
+            self.observe(k, X[:, k])
+
+    def readings(self, signals: dict) -> dict:
+        """What the mill's data acquisition records besides the commands: the readings as delivered
+        (``NAME -> array``, the sensors' names) and a strain-gauge shaft torque ``S.shaft_torque`` per
+        stand from the run's ``signals`` (:meth:`~vibctl.loop.sensors.Sensors.gauge`, seeded from the
+        run's seed), over the samples that were read (all but the last of a run that was not cut)."""
+        n = self.n_read
+        out = {name: self.Y[i, :n].copy() for i, name in enumerate(self.sensors.names)}
+        rng = np.random.default_rng([self.seed, 3])
+        for s in self.plant.stands:
+            out[f"{s}.shaft_torque"] = self.sensors.gauge(np.asarray(signals[f"{s}.shaft_torque"][:n], float), rng)
+        return out
 
     def state_seen(self, x: np.ndarray) -> np.ndarray:
         """The state a controller without an estimator sees: the true plant state ``x``."""
@@ -157,6 +183,7 @@ class IdealConditions:
         """Keep the first ``n`` samples of the logs (a run stopped by a non-finite state)."""
         self.U, self.U_plant = self.U[:, :n], self.U_plant[:, :n]
         self.P_seen = self.P_seen[:, :n]
+        self.Y, self.n_read = self.Y[:, :n], min(self.n_read, n)
 
     def hold_last_input(self) -> None:
         """The input logs' last column (no command is computed at the last time) holds the one before."""
@@ -211,6 +238,7 @@ class FieldConditions(IdealConditions):
         self._i_ref = [plant.schedule_index(f"{s}.omega_ref") for s in plant.stands]
         self._y_call = BufferedCall(compiled(plant.y))
         self.P_seen = np.zeros((model.np_, n))
+        self.Y, self.n_read, self.seed = np.full((len(sensors.names), n), np.nan), 0, seed
         # the design model's view of the initial configuration, detected from the first readings
         forces = self._forces(x, 0.0, 0)
         self.detector.sense(forces, P[:, 0])
@@ -255,7 +283,7 @@ class FieldConditions(IdealConditions):
             The basic automation's torque reference (N m per stand) that acted over the last
             sample (before the first: its initial one).
         """
-        y = self.faults.apply(self.sensors(x), self.t[k])
+        y = self.delivered(k, self.faults.apply(self.sensors(x), self.t[k]))
         if k:  # the load cells at sample 0 were read when the run was set up
             self.detector.sense(self._forces(x, self.U_plant[:, k - 1], k), self.P[:, k])
         p = self.detector.update(self.t[k], y, self.sensors.names, self.P[self._i_ref, k], float(self.speed_loop))

@@ -33,7 +33,10 @@ class SensorModel:
       (flux / temperature error of the torque-from-current model; default 0);
     * gap tension from looper load cells: ``tension_noise`` relative to the set point;
     * looper angle from its encoder: ``angle_noise`` (rad);
-    * ``delay_steps`` whole samples of measurement delay.
+    * ``delay_steps`` whole samples of measurement delay;
+    * a strain gauge on each stand's spindle (recorded by the data acquisition, not read by the
+      estimator or the controller): the shaft torque plus white noise ``gauge_noise`` (N m),
+      undelayed, from its own random stream (:meth:`Sensors.gauge`).
     """
 
     omega_noise: float = 2e-3
@@ -43,9 +46,10 @@ class SensorModel:
     angle_noise: float = 1e-3
     delay_steps: int = 0
     torque_gain_error: float = 0.0
+    gauge_noise: float = 2e4
 
     def __post_init__(self):
-        for n in ("omega_noise", "torque_noise", "tension_noise", "angle_noise"):
+        for n in ("omega_noise", "torque_noise", "tension_noise", "angle_noise", "gauge_noise"):
             v = getattr(self, n)
             if not (np.isfinite(v) and v >= 0):
                 raise ParameterError(f"sensor {n}={v!r} must be finite and >= 0")
@@ -101,6 +105,7 @@ class Sensors:
         self.rng = rng
         self.buf: list[np.ndarray] = []
         self.delay = sensors.delay_steps
+        self.gauge_noise = sensors.gauge_noise
 
     def _quantize(self, a):
         return np.floor(a / self.q_angle) * self.q_angle if self.q_angle else a
@@ -121,6 +126,12 @@ class Sensors:
         if len(self.buf) > self.delay + 1:
             self.buf.pop(0)
         return self.buf[0]
+
+    def gauge(self, shaft_torque: np.ndarray, rng) -> np.ndarray:
+        """Strain-gauge readings of one stand's shaft torque per sample (N m): ``shaft_torque`` plus
+        white noise ``gauge_noise`` drawn from ``rng`` (a stream of its own, so that the readings
+        above draw the same noise with or without the gauge)."""
+        return shaft_torque + self.gauge_noise * rng.standard_normal(np.shape(shaft_torque))
 
 
 def sensor_model(conditions: str = "ideal", sensors=None) -> SensorModel:

@@ -145,6 +145,7 @@ class SimResult:
     p_detected: np.ndarray | None = field(default=None, repr=False)  # field: detected schedule per sample
     design_model: MillModel | None = field(default=None, repr=False)
     sample_time_s: float | None = None  # the controller sample time (kept for runs cut to one sample)
+    readings: dict | None = field(default=None, repr=False)  # as delivered, and the gauges (conditions.readings)
 
     def __getitem__(self, name: str) -> np.ndarray:
         try:
@@ -364,6 +365,7 @@ def simulate(model: MillModel, scenario: Scenario, controller, estimator=None, *
     t_wall = time.perf_counter()
     if _zero_input(controller) and estimator is None and cond.blocks_allowed():
         run_blocks(plant, dt, n_sub, cond.x0, P, t, X)
+        cond.observe_states(X)  # the readings the sample loop would have delivered
         xhat_log, step_times, failures, first_error, clipped = None, [], 0, None, 0
     else:
         xhat_log, step_times, failures, first_error, clipped = _run_samples(cond, controller, estimator, ctx, step,
@@ -403,7 +405,7 @@ def simulate(model: MillModel, scenario: Scenario, controller, estimator=None, *
                      status=status, trim=cond.trim, model=plant, step_times_s=np.asarray(step_times), solver=solver,
                      events=events, wall_time_s=wall, conditions=conditions, plant_overrides=dict(plant_overrides or {}),
                      sensors=sm, faults=tuple(str(f) for f in fault_list), **cond.record(),
-                     design_model=model, sample_time_s=float(dt))
+                     design_model=model, sample_time_s=float(dt), readings=cond.readings(signals))
 
 
 def _check_controller(controller, estimator, conditions: str) -> None:
