@@ -6,10 +6,12 @@
     vibctl bench     --out DIR [--quick]
     vibctl export    --preset P --controller C [--conditions field] [--check] --out DIR
     vibctl sweep     --preset P --scenario S --controllers C1,C2 [--vary NAME=LO:HI:N ...] --out DIR
+    vibctl record    FILE [--map COLUMN=NAME[*SCALE] ...] [--preset P] [--require NAMES]
     vibctl preset show NAME --json;  vibctl controllers [NAME];  vibctl --version
 
 ``simulate`` and ``compare`` also take ``--conditions ideal|field``, ``--plant-set NAME=VALUE``,
-``--sensor NAME=VALUE`` and ``--fault SPEC`` (all repeatable but the first).
+``--sensor NAME=VALUE`` and ``--fault SPEC`` (all repeatable but the first); ``simulate --record
+FILE`` (.csv or .parquet) also writes what the data acquisition would record (docs/records.md).
 
 Every command takes ``--set NAME=VALUE`` (repeatable) and ``--json``.  Bad input
 (and any error writing ``--out``) exits with status 2 and one line on stderr naming
@@ -113,6 +115,8 @@ def _parser():
     s.add_argument("--controller", default="pi", help=_H_CONTROLLER + " (default: pi)")
     _run_options(s, "run")
     s.add_argument("--no-plots", action="store_true", help="no PNG plots")
+    s.add_argument("--record", default=None, metavar="FILE",
+                   help="also write the run as the data acquisition records it (.csv or .parquet; docs/records.md)")
     _output(s)
     _field(s)
     _common(s)
@@ -179,6 +183,13 @@ def _parser():
     pr.add_argument("action", choices=["show", "list"])
     pr.add_argument("name", nargs="?", help="preset name or file")
     _common(pr)
+    rc = sub.add_parser("record", help="read a measured record (CSV or Parquet) and check it (docs/records.md)")
+    rc.add_argument("file", help="record file: column t (s) and channels named as vibctl signals")
+    rc.add_argument("--map", action="append", default=[], metavar="COLUMN=NAME[*SCALE]",
+                    help="rename a column and scale its unit, e.g. Drehzahl_F3=F3.omega_M*0.10472 (repeatable)")
+    rc.add_argument("--require", default="", metavar="NAMES", help="comma-separated channels that must be present")
+    rc.add_argument("--preset", default=None, help="check names and units against this preset's trim")
+    _common(rc)
     co = sub.add_parser("controllers", help="controller names, or one controller's settings and defaults")
     co.add_argument("name", nargs="?", help="controller name, e.g. lqr-drive+ekf")
     _common(co)
@@ -267,12 +278,18 @@ def _write_run(result, out: Path, plots: bool = True, fmt: str = "csv", signals=
 
 def cmd_simulate(a):
     _check_controller(a.controller, a.conditions)  # before any work
+    if a.record is not None and Path(a.record).suffix.lower() not in (".csv", ".parquet"):
+        raise UsageError(f"vibctl simulate: --record {a.record}: a record file ends in .csv or .parquet")
     fkw = _field_kw(a)
     model = _checked_model(a, fkw)
     sc = _scenario(a.scenario, model, a)
     with StagedOutput(a.out) as st:
         r = _run(model, sc, a.controller, a.duration, a.seed, a.dt, fkw, a.set)
         m = _write_run(r, st.path, plots=not a.no_plots, fmt=a.format, signals=a.signals)
+        if a.record is not None:
+            from vibctl.records import simulated_record, write_record  # deferred: --help stays light
+
+            write_record(a.record, simulated_record(r))
     if a.json:
         print(json.dumps(to_jsonable(m)))
     else:
@@ -340,6 +357,27 @@ def cmd_preset(a):
     doc = preset_document(a.name)
     load_preset(a.name)  # a preset file is checked, not only printed
     print(json.dumps(doc, indent=2) if a.json else json.dumps(doc, indent=2))
+    return 0
+
+
+def cmd_record(a):
+    from vibctl.records import RecordWarning, load  # deferred: --help stays light
+
+    preset = _model(a.preset, a.set, a.strip_grade) if a.preset else None
+    require = [n.strip() for n in a.require.split(",") if n.strip()]
+    with warnings.catch_warnings(record=True) as seen:
+        warnings.simplefilter("always", RecordWarning)
+        rec = load(a.file, a.map, require=require, preset=preset)
+    notes = [str(w.message) for w in seen if issubclass(w.category, RecordWarning)]
+    if a.json:
+        print(json.dumps(to_jsonable({"file": rec.source, "samples": int(rec.t.size), "dt": rec.dt,
+                                      "duration": rec.duration, "channels": list(rec.names),
+                                      "map": [list(m) for m in rec.map], "warnings": notes})))
+    else:
+        print(f"{rec.source}: {rec.t.size} samples at dt={rec.dt:.6g} s ({rec.duration:.6g} s), "
+              f"{len(rec.names)} channels: {', '.join(rec.names)}")
+    for n in notes:
+        print(f"vibctl: warning: {n}", file=sys.stderr)
     return 0
 
 
@@ -435,7 +473,7 @@ def main(argv=None) -> int:
             notes = _one_line_warnings()
             rc = {"simulate": cmd_simulate, "compare": cmd_compare, "linearize": cmd_linearize,
                   "bench": cmd_bench, "export": cmd_export, "sweep": cmd_sweep, "preset": cmd_preset,
-                  "controllers": cmd_controllers}[a.cmd](a)
+                  "controllers": cmd_controllers, "record": cmd_record}[a.cmd](a)
         for n in notes:
             print(f"vibctl: warning: {n}", file=sys.stderr)
         return rc
