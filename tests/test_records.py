@@ -1,6 +1,7 @@
 """Records: reading and checking measured files, and the simulator's records read by the same code."""
 from __future__ import annotations
 
+import re
 import subprocess
 import sys
 import warnings
@@ -166,7 +167,7 @@ def test_column_map_with_scale(tmp_path):
 def test_bad_csv_is_one_line(tmp_path, capsys, content, word):
     p = tmp_path / "bad.csv"
     p.write_bytes(content)
-    with pytest.raises(RecordError, match=word) as e:
+    with pytest.raises(RecordError, match=re.escape(word)) as e:
         load(p)
     assert "\n" not in str(e.value) and str(p) in str(e.value)
     assert main(["record", str(p)]) == 2
@@ -273,7 +274,7 @@ def test_cli_simulate_record_and_map(tmp_path, capsys, mill_model):
     assert rec.is_file() and (tmp_path / "run" / "metrics.json").is_file()
     assert main(["record", str(rec), "--preset", "csp-f2-f4", "--require", "F3.shaft_torque,F3.omega_M"]) == 0
     out = capsys.readouterr().out
-    assert "99 samples at dt=0.001 s" in out and "F3.shaft_torque" in out
+    assert "100 samples at dt=0.001 s" in out and "F3.shaft_torque" in out
     # a user's column names and units: rpm and kN m, mapped back
     import pandas as pd
 

@@ -199,7 +199,11 @@ def _read_columns(path: Path) -> tuple[dict, dict]:
     import pandas as pd  # deferred: pandas only for CSV records
 
     try:
-        df = pd.read_csv(path, encoding="utf-8", skipinitialspace=True, comment="#")
+        with warnings.catch_warnings():
+            warnings.simplefilter("error", pd.errors.ParserWarning)  # more fields in a row than the header
+            df = pd.read_csv(path, encoding="utf-8", skipinitialspace=True, comment="#", index_col=False)
+    except pd.errors.ParserWarning:
+        raise RecordError(f"{path}: not a CSV table (a row has more fields than the header)") from None
     except UnicodeDecodeError as e:
         raise RecordError(f"{path}: not a UTF-8 text file (byte 0x{e.object[e.start]:02x} at offset {e.start}); "
                           "save the CSV as UTF-8") from None
