@@ -24,6 +24,7 @@ nav:
   - Adding a controller: controllers.md
   - Tension channel: tension-channel.md
   - Your own mill: own-mill.md
+  - Records: records.md
   - Exported controllers (C): export.md
   - Robustness studies: studies.md
   - Pinning a design in tests: testing.md

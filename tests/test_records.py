@@ -111,7 +111,8 @@ def test_unit_1000x_off_the_preset_names_the_factor(tmp_path, mill_model):
     with pytest.raises(RecordError) as e:
         load(p, {"kNm_F3": "F3.motor_torque"}, preset=mill_model)
     msg = str(e.value)
-    assert str(p) in msg and "kNm_F3" in msg and "1000x below" in msg and "kN m?" in msg
+    assert str(p) in msg and "kNm_F3" in msg and "kN m?" in msg
+    assert "F3.motor_torque is 1.8e3, 1000x below the preset's trim torque 1.8e6 N m" in msg
     assert "--map kNm_F3=F3.motor_torque*1000" in msg
     r = load(p, {"kNm_F3": "F3.motor_torque*1000"}, preset=mill_model)  # the suggested map passes
     assert r["F3.motor_torque"][0] == pytest.approx(1.83e6)

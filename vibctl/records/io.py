@@ -306,6 +306,15 @@ RPM = 60.0 / (2.0 * math.pi)  # rad/s -> rpm
 _OFF = 10 ** 1.5  # a channel this far from its preset's value is in the wrong unit
 
 
+def _short(x: float) -> str:
+    """Two significant digits, an exponent without sign padding: 1.8e3, 0.45, 7.5."""
+    s = f"{x:.2g}"
+    if "e" in s:
+        m, e = s.split("e")
+        s = f"{m}e{int(e)}"
+    return s
+
+
 def _preset_model(preset):
     """The plant model of ``preset`` (a name or file, a MillParams, or a MillModel)."""
     from vibctl.plant.model import MillModel, build_model  # deferred: loads CasADi, only with a preset
@@ -362,8 +371,8 @@ def _check_units(path: Path, model, columns: dict, scales: dict, signals: dict) 
             hint = hints.get(factor, "")
         if fix is not None:
             scale = f"{s * fix:.6g}"
-            raise RecordError(f"{path}: column {col!r}: {name} is {level:.2g}, {why} the preset's {what} "
-                              f"{ref:.2g} {unit}: {hint + '? ' if hint else ''}use --map {col}={name}*{scale}")
+            raise RecordError(f"{path}: column {col!r}: {name} is {_short(level)}, {why} the preset's {what} "
+                              f"{_short(ref)} {unit}: {hint + '? ' if hint else ''}use --map {col}={name}*{scale}")
 
 
 # --- load ------------------------------------------------------------------------------------
