@@ -303,3 +303,20 @@ def test_cli_record_bad_suffix_before_any_work(tmp_path, capsys):
             "--record", str(tmp_path / "daq.xlsx")]
     assert main(args) == 2
     assert "--record" in capsys.readouterr().err and not (tmp_path / "run").exists()
+
+
+def test_readings_of_a_run_in_blocks_are_those_of_the_sample_loop(mill_model):
+    from vibctl.loop.scenarios import get_scenario
+    from vibctl.loop.simulate import simulate
+    from vibctl.registry import make_controller
+
+    runs = []
+    for blocks in (True, False):
+        ctrl = make_controller("pi")[0]
+        if not blocks:
+            ctrl.zero_input = False  # the same zero command, computed per sample
+        runs.append(simulate(mill_model, get_scenario("steady"), ctrl, duration=0.05, seed=2,
+                             sensors={"encoder_counts": 0}))
+    assert runs[0].step_times_s.size == 0 and runs[1].step_times_s.size == 50  # blocks, then the sample loop
+    for k, v in runs[0].readings.items():
+        np.testing.assert_allclose(v, runs[1].readings[k], rtol=1e-9, atol=1e-9, err_msg=k)
