@@ -320,3 +320,18 @@ def test_readings_of_a_run_in_blocks_are_those_of_the_sample_loop(mill_model):
     assert runs[0].step_times_s.size == 0 and runs[1].step_times_s.size == 50  # blocks, then the sample loop
     for k, v in runs[0].readings.items():
         np.testing.assert_allclose(v, runs[1].readings[k], rtol=1e-9, atol=1e-9, err_msg=k)
+
+
+def test_semicolon_csv_with_decimal_commas_and_parquet_timestamps(tmp_path):
+    p = tmp_path / "de.csv"
+    p.write_text("# Messung F3\nZeit;Drehzahl_F3\n0,000;600,5\n0,001;601,0\n0,002;600,0\n", encoding="utf-8")
+    r = load(p, ["Zeit=t", "Drehzahl_F3=F3.omega_M*0.10472"])
+    np.testing.assert_allclose(r["F3.omega_M"], np.array([600.5, 601.0, 600.0]) * 0.10472)
+    assert r.dt == pytest.approx(1e-3)
+    import pandas as pd
+
+    stamps = pd.Timestamp("2026-12-24 10:00") + pd.to_timedelta(np.arange(50) * 2, unit="ms")
+    q = tmp_path / "ts.parquet"
+    pd.DataFrame({"t": stamps, "F3.omega_M": np.ones(50)}).to_parquet(q)
+    r = load(q)
+    assert r.t[0] == 0.0 and r.dt == pytest.approx(2e-3)

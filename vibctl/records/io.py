@@ -198,10 +198,12 @@ def _read_columns(path: Path) -> tuple[dict, dict]:
         return cols, meta
     import pandas as pd  # deferred: pandas only for CSV records
 
+    sep, decimal = _separator(path)
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("error", pd.errors.ParserWarning)  # more fields in a row than the header
-            df = pd.read_csv(path, encoding="utf-8", skipinitialspace=True, comment="#", index_col=False)
+            df = pd.read_csv(path, encoding="utf-8", skipinitialspace=True, comment="#", index_col=False,
+                             sep=sep, decimal=decimal)
     except pd.errors.ParserWarning:
         raise RecordError(f"{path}: not a CSV table (a row has more fields than the header)") from None
     except UnicodeDecodeError as e:
@@ -215,6 +217,18 @@ def _read_columns(path: Path) -> tuple[dict, dict]:
         raise RecordError(f"{path}: a column without a name in the header (column "
                           f"{[str(c).startswith('Unnamed:') for c in df.columns].index(True) + 1})")
     return {str(c): df[c].to_numpy() for c in df.columns}, {}
+
+
+def _separator(path: Path) -> tuple[str, str]:
+    """The field separator of a CSV file from its first line that is not a comment (``,``, ``;`` or a
+    tab; the most frequent) and its decimal mark (``,`` in a ``;``-separated file, else ``.``)."""
+    with open(path, "rb") as fh:
+        for raw in fh:
+            if raw.strip() and not raw.lstrip().startswith(b"#"):
+                counts = {s: raw.count(s.encode()) for s in (",", ";", "\t")}
+                sep = max(counts, key=counts.get)
+                return sep, ("," if sep == ";" else ".")
+    return ",", "."
 
 
 def _first_line(e: BaseException) -> str:
@@ -431,6 +445,8 @@ def load(path, map=None, *, require=(), preset=None) -> Record:
         raise RecordError(f"{path}: no time column 't' (s); columns: {', '.join(raw)}; "
                           "map one with --map COLUMN=t (or COLUMN=t*0.001 for ms)")
     tcol, traw = values.pop("t")
+    if traw.dtype.kind == "M":  # timestamps: seconds from the first sample
+        traw = (traw - traw[0]) / np.timedelta64(1, "ns") * 1e-9
     t = _numeric(path, tcol, traw) * scales["t"]
     dt = _check_time(path, tcol, t)
     signals = {}
