@@ -335,3 +335,12 @@ def test_semicolon_csv_with_decimal_commas_and_parquet_timestamps(tmp_path):
     pd.DataFrame({"t": stamps, "F3.omega_M": np.ones(50)}).to_parquet(q)
     r = load(q)
     assert r.t[0] == 0.0 and r.dt == pytest.approx(2e-3)
+
+
+def test_an_idle_stand_is_no_unit_error(tmp_path, mill_model):
+    t = _t()
+    p = _csv(tmp_path / "idle.csv", {"t": t, "F3.motor_torque": 3e4 + 0 * t, "F3.omega_M": 7.4 + 0 * t})
+    assert load(p, preset=mill_model)["F3.motor_torque"][0] == 3e4  # 1.6 % of the trim torque
+    q = _csv(tmp_path / "mnm.csv", {"t": t, "F3.shaft_torque": 1.76 + 0 * t})
+    with pytest.raises(RecordError, match=r"1000000x below .*MN m\? use --map F3.shaft_torque=F3.shaft_torque\*1e6"):
+        load(q, preset=mill_model)

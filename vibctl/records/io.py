@@ -317,12 +317,14 @@ _UNITS = {
     "rolling_force": ("trim rolling force", "N", {1e-3: "kN", 1e-6: "MN"}),
 }
 RPM = 60.0 / (2.0 * math.pi)  # rad/s -> rpm
-_OFF = 10 ** 1.5  # a channel this far from its preset's value is in the wrong unit
+# a channel whose level is within half a decade of 1e3, 1e6, ... (or 1e-3, ...) times its preset's value is
+# in the wrong unit; a smaller ratio may be a stand running empty, and is left alone
+_UNIT_DECADES = 0.5
 
 
-def _short(x: float) -> str:
-    """Two significant digits, an exponent without sign padding: 1.8e3, 0.45, 7.5."""
-    s = f"{x:.2g}"
+def _short(x: float, digits: int = 2) -> str:
+    """``digits`` significant digits, an exponent without sign padding: 1.8e3, 0.45, 7.5, 1e6."""
+    s = f"{x:.{digits}g}"
     if "e" in s:
         m, e = s.split("e")
         s = f"{m}e{int(e)}"
@@ -378,13 +380,13 @@ def _check_units(path: Path, model, columns: dict, scales: dict, signals: dict) 
         fix = None
         if kind.startswith("omega") and abs(r / RPM - 1) < 0.25:
             fix, why, hint = 1 / RPM, f"{r:.3g}x above", "rpm"
-        elif r < 1 / _OFF or r > _OFF:
-            factor = 10.0 ** round(math.log10(r))
+        elif round(math.log10(r) / 3) and abs(math.log10(r) - 3 * round(math.log10(r) / 3)) < _UNIT_DECADES:
+            factor = 10.0 ** (3 * round(math.log10(r) / 3))
             fix = 1 / factor
             why = f"{1 / factor:.0f}x below" if factor < 1 else f"{factor:.0f}x above"
             hint = hints.get(factor, "")
         if fix is not None:
-            scale = f"{s * fix:.6g}"
+            scale = _short(s * fix, 6)
             raise RecordError(f"{path}: column {col!r}: {name} is {_short(level)}, {why} the preset's {what} "
                               f"{_short(ref)} {unit}: {hint + '? ' if hint else ''}use --map {col}={name}*{scale}")
 
