@@ -303,6 +303,9 @@ def test_cli_record_bad_suffix_before_any_work(tmp_path, capsys):
             "--record", str(tmp_path / "daq.xlsx")]
     assert main(args) == 2
     assert "--record" in capsys.readouterr().err and not (tmp_path / "run").exists()
+    args[-1] = str(tmp_path / "no" / "daq.csv")
+    assert main(args) == 2
+    assert "no folder" in capsys.readouterr().err and not (tmp_path / "run").exists()
 
 
 def test_readings_of_a_run_in_blocks_are_those_of_the_sample_loop(mill_model):

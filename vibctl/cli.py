@@ -280,6 +280,8 @@ def cmd_simulate(a):
     _check_controller(a.controller, a.conditions)  # before any work
     if a.record is not None and Path(a.record).suffix.lower() not in (".csv", ".parquet"):
         raise UsageError(f"vibctl simulate: --record {a.record}: a record file ends in .csv or .parquet")
+    if a.record is not None and not Path(a.record).resolve().parent.is_dir():
+        raise UsageError(f"vibctl simulate: --record {a.record}: no folder {Path(a.record).parent}")
     fkw = _field_kw(a)
     model = _checked_model(a, fkw)
     sc = _scenario(a.scenario, model, a)

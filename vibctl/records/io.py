@@ -58,6 +58,8 @@ class Record:
         The file it was read from ("" for one made in memory).
     map : tuple of (column, name, scale)
         The column map applied (the file's column, the channel it became, the factor applied).
+    meta : Mapping[str, str]
+        A Parquet file's ``vibctl.*`` metadata (a simulated record's preset, scenario, controller, ...).
     """
 
     t: np.ndarray
