@@ -347,3 +347,16 @@ def test_an_idle_stand_is_no_unit_error(tmp_path, mill_model):
     q = _csv(tmp_path / "mnm.csv", {"t": t, "F3.shaft_torque": 1.76 + 0 * t})
     with pytest.raises(RecordError, match=r"1000000x below .*MN m\? use --map F3.shaft_torque=F3.shaft_torque\*1e6"):
         load(q, preset=mill_model)
+
+
+def test_cli_record_warns_of_nan_runs_in_one_line_each(tmp_path, capsys):
+    t = _t()
+    w = np.ones_like(t)
+    w[5:8] = np.nan
+    p = _csv(tmp_path / "nan.csv", {"t": t, "F3.omega_M": w, "Status": 0 * t})
+    assert main(["record", str(p), "--json"]) == 0
+    cap = capsys.readouterr()
+    lines = cap.err.strip().splitlines()
+    assert len(lines) == 2 and all(n.startswith("vibctl: warning: ") for n in lines)
+    assert "Status" in lines[0] and "F3.omega_M at t=0.005 s (row 6) for 3 samples" in lines[1]
+    assert '"samples": 200' in cap.out
