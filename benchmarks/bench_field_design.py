@@ -20,9 +20,8 @@ import json
 import sys
 
 import numpy as np
-from scipy.signal import butter, filtfilt
 
-from vibctl.analysis.metrics import compute_metrics
+from vibctl.analysis.metrics import compute_metrics, hf_rms
 from vibctl.plant.model import build_model
 from vibctl.plant.params import ParameterError
 from vibctl.plant.presets import load_preset
@@ -40,11 +39,12 @@ def osc_after(r, stand="F3"):
     return compute_metrics(r)["windows"]["after"][stand]["shaft_torque_osc_rms_Nm"]
 
 
-def trim_noise_hp(r, signal="F3.torque_trim", drop_s=0.5, corner_hz=30.0):
-    """RMS (N m) of ``signal`` above ``corner_hz``: 4th-order Butterworth high-pass, filtfilt."""
-    k = r.t >= r.t[0] + drop_s
-    b, a = butter(4, corner_hz, btype="high", fs=1.0 / r.dt)
-    return float(np.sqrt(np.mean(filtfilt(b, a, r[signal][k]) ** 2)))
+def trim_noise_hp(r, signal="F3.torque_trim"):
+    """RMS (N m) of ``signal`` above 30 Hz over the run (``vibctl.analysis.metrics.hf_rms``)."""
+    v, why = hf_rms(r, signal)
+    if v is None:
+        raise ValueError(why)
+    return v
 
 
 def scaled_overrides(model, name, factor):

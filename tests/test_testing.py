@@ -70,3 +70,26 @@ def test_assert_reduction_controller_object_and_window():
     assert 0 < r["ratio"] < 0.6
     with pytest.raises(ParameterError, match="window"):
         assert_reduction("csp-f3", "steady", "lqr-drive", max_ratio=0.5, conditions="ideal", duration=0.5)
+
+
+def test_assert_reduction_trim_noise_budget():
+    # csp-f2-f4 steady under field conditions: lqr-drive+ekf keeps its torque-trim command within the
+    # drives' 50 kN m above 30 Hz (about 39 kN m on F3, docs/output-feedback.md); a bound below what it
+    # carries fails, naming the stand and both numbers
+    from vibctl.testing import TRIM_NOISE_BUDGET_NM
+
+    r = assert_reduction("csp-f2-f4", "steady", "lqr-drive+ekf", max_ratio=0.5, window="all",
+                         max_trim_noise_Nm=TRIM_NOISE_BUDGET_NM)
+    assert set(r["trim_noise_Nm"]) == {"F2", "F3", "F4"}
+    f3 = r["trim_noise_Nm"]["F3"]
+    assert 20e3 < f3 <= 50e3 and max(r["trim_noise_Nm"].values()) == f3
+    bound = 0.8 * f3
+    with pytest.raises(AssertionError) as e:
+        assert_reduction("csp-f2-f4", "steady", "lqr-drive+ekf", max_ratio=0.5, window="all",
+                         max_trim_noise_Nm=bound)
+    msg = str(e.value)
+    assert f"max_trim_noise_Nm = {bound:g} N m" in msg and f"F3 {f3:.4g} N m" in msg
+    assert "vibctl simulate --preset csp-f2-f4 --scenario steady --controller lqr-drive+ekf" in msg
+    with pytest.raises(ParameterError, match="max_trim_noise_Nm"):
+        assert_reduction("csp-f2-f4", "steady", "lqr-drive+ekf", max_ratio=0.5, window="all",
+                         max_trim_noise_Nm=-1.0)

@@ -7,7 +7,9 @@ A control engineer pins a design with two kinds of checks:
   is at least ``zeta_min``;
 * :func:`assert_reduction`: on the **nonlinear** plant, the stand's shaft-torque oscillation RMS
   in a window of a scenario is at most ``max_ratio`` times the baseline controller's on the same
-  plant, same conditions, same seed.
+  plant, same conditions, same seed; with ``max_trim_noise_Nm`` also the controller's torque-trim
+  command above 30 Hz (``torque_trim_hf_rms_Nm`` of ``metrics.json``) is within that bound on
+  every stand it drives (the drives' budget is 50 kN m, ``TRIM_NOISE_BUDGET_NM``).
 
 A failure raises :class:`AssertionError` whose message gives the measured number, the limit,
 the case and the ``vibctl`` command that reproduces it.  On success the measured figures are
@@ -26,6 +28,8 @@ import math
 import numbers
 import shlex
 
+import numpy as np
+
 from vibctl.plant.params import ParameterError
 from vibctl.registry import make_controller
 from vibctl.controllers.lqr import LQRController
@@ -36,12 +40,12 @@ from vibctl.loop.contracts import Context
 from vibctl.plant.linearize import linearize, modes
 from vibctl.loop.scenarios import get_scenario
 from vibctl.plant.trim import trim
-from vibctl.analysis.metrics import compute_metrics
+from vibctl.analysis.metrics import compute_metrics, TRIM_NOISE_BUDGET_NM
 from vibctl.loop.simulate import simulate
 from vibctl.analysis.closed_loop import linearize_document
 from vibctl.controllers.lqr import closed_loop_modes
 
-__all__ = ["assert_damping", "assert_reduction", "TORSIONAL_BAND_HZ"]
+__all__ = ["assert_damping", "assert_reduction", "TORSIONAL_BAND_HZ", "TRIM_NOISE_BUDGET_NM"]
 
 TORSIONAL_BAND_HZ = (5.0, 60.0)
 
@@ -168,7 +172,7 @@ def _object_damping(model, controller, stand, dt):
 def assert_reduction(preset: str, scenario: str, controller, *, max_ratio: float, baseline="pi",
                      window: str = "after", stand: str = "F3", conditions: str = "field", overrides=None,
                      plant_overrides=None, seed: int = 0, duration: float | None = None,
-                     require_ok: bool = True) -> dict:
+                     require_ok: bool = True, max_trim_noise_Nm: float | None = None) -> dict:
     """Assert that ``controller`` reduces ``stand``'s oscillation to at most ``max_ratio`` x the baseline's.
 
     Both run on the nonlinear plant through ``scenario`` with the same conditions, plant,
@@ -189,16 +193,24 @@ def assert_reduction(preset: str, scenario: str, controller, *, max_ratio: float
     seed : sensor-noise seed (the same for both runs).
     duration : run length in s (default: the scenario's).
     require_ok : also fail when a run's status is not ``ok``.
+    max_trim_noise_Nm : if given (N m, > 0), also fail when the controller's torque-trim noise
+        above 30 Hz (``torque_trim_hf_rms_Nm`` in ``window``, the first 0.5 s of the run not
+        counted) exceeds it on any stand whose torque trim the controller commands; the
+        drives' budget is :data:`TRIM_NOISE_BUDGET_NM` (50 kN m).  A window too short for the
+        filter is a ``ParameterError`` quoting the reason.
 
     Returns
     -------
     dict
-        ``ratio``, ``value_Nm``, ``baseline_Nm``, ``status``, ``baseline_status``.
+        ``ratio``, ``value_Nm``, ``baseline_Nm``, ``status``, ``baseline_status``; with
+        ``max_trim_noise_Nm`` also ``trim_noise_Nm`` (stand -> torque-trim noise, N m, of the
+        stands the controller drives).
 
     Raises
     ------
-    AssertionError : ratio above ``max_ratio`` (or a status not ``ok``); the message gives the
-        numbers, the case and the two ``vibctl simulate`` commands.
+    AssertionError : ratio above ``max_ratio`` (or a status not ``ok``, or trim noise above
+        ``max_trim_noise_Nm``); the message gives the numbers, the case and the two
+        ``vibctl simulate`` commands.
 
     Examples
     --------
@@ -209,6 +221,10 @@ def assert_reduction(preset: str, scenario: str, controller, *, max_ratio: float
     """
     if not (isinstance(max_ratio, (int, float)) and max_ratio > 0):
         raise ParameterError(f"max_ratio={max_ratio!r} must be > 0")
+    if max_trim_noise_Nm is not None and not (isinstance(max_trim_noise_Nm, numbers.Real)
+                                              and not isinstance(max_trim_noise_Nm, bool)
+                                              and math.isfinite(max_trim_noise_Nm) and max_trim_noise_Nm > 0):
+        raise ParameterError(f"max_trim_noise_Nm={max_trim_noise_Nm!r} must be a finite number > 0 (N m)")
     sc = get_scenario(scenario)
     model = build_model(load_preset(preset, overrides or None))
     if stand not in model.stands:
@@ -224,6 +240,8 @@ def assert_reduction(preset: str, scenario: str, controller, *, max_ratio: float
         if "absent" in m["windows"][window]:
             raise ParameterError(f"window={window!r} is absent: {m['windows'][window]['absent']}")
         runs[role] = (name, m["status"], m["windows"][window][stand]["shaft_torque_osc_rms_Nm"])
+        if role == "controller":
+            noise = _trim_noise(r, m["windows"][window], window) if max_trim_noise_Nm is not None else {}
     (cn, cs, cv), (bn, bs, bv) = runs["controller"], runs["baseline"]
     ratio = cv / bv if bv > 0 else float("inf")
 
@@ -234,6 +252,16 @@ def assert_reduction(preset: str, scenario: str, controller, *, max_ratio: float
                 + (f" --duration {duration:g}" if duration is not None else "") + f" --out out/{name.replace(':', '_')}")
 
     bad_status = require_ok and (cs != "ok" or bs != "ok")
+    noisy = {s_: v for s_, v in noise.items() if not v <= max_trim_noise_Nm}
+    if noisy:
+        raise AssertionError(
+            f"torque-trim noise above 30 Hz in window {window!r} exceeds max_trim_noise_Nm = {max_trim_noise_Nm:g} N m: "
+            + ", ".join(f"{s_} {v:.4g} N m" for s_, v in noisy.items())
+            + f" ({cn}, status {cs}; every driven stand: "
+            + ", ".join(f"{s_} {v:.4g}" for s_, v in noise.items())
+            + f" N m; oscillation ratio {ratio:.4f}); case: preset {preset}, scenario {scenario}, conditions "
+            f"{conditions}, overrides {dict(overrides or {})}, plant_overrides {dict(plant_overrides or {})}, "
+            f"seed {seed}; reproduce: {cmd(cn)}")
     if not ratio <= max_ratio or bad_status:
         what = (f"ratio = {ratio:.4f} > max_ratio = {max_ratio:g}" if not ratio <= max_ratio
                 else f"status {cs!r} / baseline {bs!r} (ratio {ratio:.4f} <= {max_ratio:g})")
@@ -242,5 +270,24 @@ def assert_reduction(preset: str, scenario: str, controller, *, max_ratio: float
             f"(status {cs}) vs {bn} {bv:.4g} N m (status {bs}); case: preset {preset}, scenario {scenario}, "
             f"conditions {conditions}, overrides {dict(overrides or {})}, plant_overrides "
             f"{dict(plant_overrides or {})}, seed {seed}; reproduce: {cmd(cn)} ; {cmd(bn)}")
-    return {"ratio": float(ratio), "value_Nm": float(cv), "baseline_Nm": float(bv), "status": cs,
-            "baseline_status": bs}
+    out = {"ratio": float(ratio), "value_Nm": float(cv), "baseline_Nm": float(bv), "status": cs,
+           "baseline_status": bs}
+    if max_trim_noise_Nm is not None:
+        out["trim_noise_Nm"] = dict(noise)
+    return out
+
+
+def _trim_noise(result, per_stand: dict, window: str) -> dict:
+    """``stand -> torque_trim_hf_rms_Nm`` in the window for the stands whose torque trim the run commands."""
+    out = {}
+    for s in result.model.stands:
+        name = f"{s}.torque_trim"
+        if name not in result.signals or not np.any(np.asarray(result[name]) != 0.0):
+            continue  # the controller does not drive this stand's torque trim
+        m = per_stand.get(s, {})
+        v = m.get("torque_trim_hf_rms_Nm")
+        if v is None:
+            raise ParameterError(f"window={window!r}: no torque-trim noise for {s}: "
+                                 f"{m.get('hf_rms_absent', 'the window is too short')}")
+        out[s] = float(v)
+    return out

@@ -10,7 +10,11 @@ before its event, is ``{"absent": REASON}``):
   peak of the oscillation, 5-100 Hz), ``damping_ratio_est`` (from the free decay
   of the oscillation where the window has one: Hilbert-envelope fit, or a
   matrix-pencil modal fit for decays shorter than two cycles; else ``None``),
-  ``motor_torque_peak_Nm`` and, with an estimator, ``shaft_torque_est_rms_err_Nm``;
+  ``motor_torque_peak_Nm``, with an estimator ``shaft_torque_est_rms_err_Nm``, and the
+  noise above 30 Hz ``torque_trim_hf_rms_Nm`` (the stand's torque-trim command) and
+  ``motor_torque_hf_rms_Nm`` (:func:`hf_rms`: the samples of the window from 0.5 s after the
+  start of the run on, a 4th-order Butterworth high-pass at 30 Hz forward-backward; ``None``
+  with ``hf_rms_absent`` giving the reason when that part of the window is too short);
 
 per gap: ``tension_mean_Pa``, ``tension_dev_rms_Pa`` (RMS about the window mean).
 """
@@ -21,13 +25,21 @@ import dataclasses
 import math
 
 import numpy as np
+from scipy.signal import butter, filtfilt
 
 from vibctl.analysis import signals
 
-__all__ = ["compute_metrics", "window_metrics", "FREE_DECAY_SCENARIOS"]
+__all__ = ["compute_metrics", "window_metrics", "hf_rms", "FREE_DECAY_SCENARIOS", "HF_CORNER_HZ", "HF_ORDER",
+           "HF_DROP_S", "TRIM_NOISE_BUDGET_NM"]
 
 TREND_CUTOFF_HZ = 5.0
 FREE_DECAY_SCENARIOS = ("impact",)  # windows after an excitation-free event decay freely
+# the noise above the torsional band: RMS of a signal through a high-pass run forward and backward
+HF_CORNER_HZ = 30.0  # Butterworth corner (Hz)
+HF_ORDER = 4  # Butterworth order
+HF_DROP_S = 0.5  # s from the start of the run never counted (the start-up of estimator and filter)
+HF_MIN_PERIODS = 3.0  # the counted part of a window holds at least 3 periods of the corner (0.1 s)
+TRIM_NOISE_BUDGET_NM = 50e3  # the drives' budget for the torque-trim command above 30 Hz (N m RMS)
 
 
 def _finite(v):
@@ -35,6 +47,50 @@ def _finite(v):
         return None
     v = float(v)
     return v if math.isfinite(v) else None
+
+
+def hf_rms(result, signal: str, t0: float | None = None, t1: float | None = None) -> tuple[float | None, str | None]:
+    """RMS of ``result[signal]`` above :data:`HF_CORNER_HZ` over ``t0 <= t < t1`` (s): ``(value, None)``,
+    or ``(None, REASON)`` when the part counted is too short for the filter.
+
+    The part counted is the window without the first :data:`HF_DROP_S` of the run (a window that
+    starts later is counted whole); it is filtered alone (:data:`HF_ORDER`-th order Butterworth
+    high-pass, ``scipy.signal.filtfilt`` with its default padding) and must hold at least
+    :data:`HF_MIN_PERIODS` periods of the corner and more samples than the filter's padding.
+    ``t0`` / ``t1`` default to the start / the end of the run.
+    """
+    t = result.t
+    if t.size == 0:
+        return None, "the run has no samples"
+    fs = 1.0 / result.dt
+    if HF_CORNER_HZ >= 0.5 * fs:
+        return None, f"sample rate {fs:g} Hz: the {HF_CORNER_HZ:g} Hz corner is not below Nyquist"
+    lo = float(t[0]) + HF_DROP_S
+    a = lo if t0 is None else max(float(t0), lo)
+    b = float(t[-1]) + result.dt if t1 is None else float(t1)
+    sel = (t >= a - 1e-9) & (t < b - 1e-9)
+    n = int(sel.sum())
+    bb, aa = butter(HF_ORDER, HF_CORNER_HZ, btype="high", fs=fs)
+    need = max(3 * max(len(aa), len(bb)) + 1, int(math.ceil(HF_MIN_PERIODS * fs / HF_CORNER_HZ)))
+    if n < need:
+        return None, (f"{n} samples from {a:.3f} s (the first {HF_DROP_S:g} s of the run dropped) to {b:.3f} s; "
+                      f"the {HF_CORNER_HZ:g} Hz high-pass needs at least {need}")
+    x = np.asarray(result[signal], float)[sel]
+    if not np.all(np.isfinite(x)):
+        return None, f"{signal} is not finite in {a:.3f} .. {b:.3f} s"
+    return float(np.sqrt(np.mean(filtfilt(bb, aa, x) ** 2))), None
+
+
+def _hf_metrics(result, stand: str, t0: float, t1: float) -> dict:
+    out, reason = {}, None
+    for key, sig in (("torque_trim_hf_rms_Nm", "torque_trim"), ("motor_torque_hf_rms_Nm", "motor_torque")):
+        name = f"{stand}.{sig}"
+        v, why = hf_rms(result, name, t0, t1) if name in result.signals else (None, f"no signal {name}")
+        out[key] = v
+        reason = reason or why
+    if reason:
+        out["hf_rms_absent"] = reason
+    return out
 
 
 def window_metrics(result, t0: float, t1: float, free_decay: bool = False) -> dict:
@@ -75,6 +131,7 @@ def window_metrics(result, t0: float, t1: float, free_decay: bool = False) -> di
         if est_name in result.signals:
             e = result[est_name][sel] - T
             m["shaft_torque_est_rms_err_Nm"] = float(np.sqrt(np.mean(e**2)))
+        m.update(_hf_metrics(result, s, t0, t1))
         out[s] = m
     for g in result.model.gaps:
         sig = result[f"{g}.tension"][sel]

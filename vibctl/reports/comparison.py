@@ -2,7 +2,8 @@
 
 The summary gives per controller the pivot stand's oscillation after the event as a
 percentage of the baseline's (``pi`` when it is in the comparison), the damping ratio
-of the pivot's closed-loop torsional mode, the peak shaft torque, the run status and
+of the pivot's closed-loop torsional mode, the torque-trim noise above 30 Hz (pivot and
+worst stand, against the 50 kN m budget), the peak shaft torque, the run status and
 the conditions.  Tables and plots use engineering units (MN m, MPa, Hz) and show, in
 each window, only the stands and gaps that carry strip there.
 """
@@ -18,6 +19,7 @@ import numpy as np
 from vibctl.io import write_text
 from vibctl.analysis import signals as sg
 from vibctl.analysis.closed_loop import linearize_document, torsional_damping
+from vibctl.analysis.metrics import TRIM_NOISE_BUDGET_NM
 from vibctl.reports.plots import plot_overlay, plot_spectrum
 from vibctl.loop.scenarios import LOOPER_RAMP_S
 
@@ -32,6 +34,8 @@ TABLE_KEYS = (
     ("damping_ratio_est", "ζ est", "{:.3f}", 1.0),
     ("motor_torque_peak_Nm", "motor peak (MN m)", "{:.3f}", 1e-6),
     ("shaft_torque_est_rms_err_Nm", "est. err RMS (MN m)", "{:.4f}", 1e-6),
+    ("torque_trim_hf_rms_Nm", "trim &gt;30 Hz RMS (kN m)", "{:.1f}", 1e-3),
+    ("motor_torque_hf_rms_Nm", "motor &gt;30 Hz RMS (kN m)", "{:.1f}", 1e-3),
 )
 STRIP_SHARE = 0.95  # a stand / gap is shown in a window if it carries strip for (nearly) all of it
 
@@ -187,8 +191,9 @@ figure{margin:0.5em 0 1.5em 0}figcaption{font-size:0.9em;color:#444;max-width:10
 
 
 def summary_rows(results: dict, metrics: dict) -> tuple[list[dict], str, str, str]:
-    """The summary: per controller ``{"controller", "pct_of_baseline", "zeta", "peak_Nm", "status",
-    "conditions"}``, with the baseline name, the window, the stand and the scenario time of the
+    """The summary: per controller ``{"controller", "pct_of_baseline", "zeta", "peak_Nm", "trim_hf_Nm",
+    "trim_hf_worst_Nm", "trim_hf_worst_stand", "status", "conditions"}`` (the torque-trim noise above
+    30 Hz of the pivot and of the stand where it is largest, in the same window), with the baseline name, the window, the stand and the scenario time of the
     operating point of ``zeta`` (None: the initial trim) they refer to."""
     r0 = next(iter(results.values()))
     stand = r0.model.mill.pivot
@@ -207,9 +212,14 @@ def summary_rows(results: dict, metrics: dict) -> tuple[list[dict], str, str, st
     rows = []
     for name, m in metrics.items():
         o = osc(name)
+        w = m["windows"].get(window, {})
+        hf = {s: w[s]["torque_trim_hf_rms_Nm"] for s in r0.model.stands
+              if w.get(s, {}).get("torque_trim_hf_rms_Nm") is not None}
+        worst = max(hf, key=hf.get) if hf else None
         rows.append({"controller": name, "pct_of_baseline": None if (o is None or not b) else 100.0 * o / b,
                      "zeta": pivot_torsional_zeta(results[name], at) if name in results else None,
-                     "peak_Nm": m["windows"].get(window, {}).get(stand, {}).get("shaft_torque_peak_Nm"),
+                     "peak_Nm": w.get(stand, {}).get("shaft_torque_peak_Nm"),
+                     "trim_hf_Nm": hf.get(stand), "trim_hf_worst_Nm": hf.get(worst), "trim_hf_worst_stand": worst,
                      "status": m.get("status", ""), "conditions": m.get("conditions", "ideal")})
     return rows, base, window, stand, at
 
@@ -259,13 +269,22 @@ def write_report(out_dir, results: dict, metrics: dict) -> Path:
              f"[{wa:.2f}, {wb:.2f}) s; oscillation = RMS of the shaft torque about its 5 Hz trend, "
              f"as % of <b>{html.escape(base)}</b>. ζ: damping ratio of {html.escape(stand)}'s closed-loop torsional "
              + ("mode at the initial trim" if at is None else f"mode in the configuration at {at:.2f} s (after the event)")
-             + " (linear analysis; – where the design has no linear closed loop).</p>",
+             + " (linear analysis; – where the design has no linear closed loop). Trim noise: RMS of the "
+             "torque-trim command above 30 Hz in the same window (the first 0.5 s of the run not counted; "
+             f"{html.escape(stand)} and the stand where it is largest), against the drives' budget of "
+             f"<b>{TRIM_NOISE_BUDGET_NM / 1e3:g} kN m</b>.</p>",
              "<table class='summary'><tr><th>controller</th><th>oscillation (% of "
-             f"{html.escape(base)})</th><th>ζ</th><th>peak shaft torque (MN m)</th><th>status</th>"
+             f"{html.escape(base)})</th><th>trim noise {html.escape(stand)} (kN m)</th>"
+             "<th>trim noise, worst stand (kN m)</th><th>ζ</th><th>peak shaft torque (MN m)</th><th>status</th>"
              "<th>conditions</th></tr>"]
     for row in rows:
+        worst = row["trim_hf_worst_Nm"]
+        over = worst is not None and worst > TRIM_NOISE_BUDGET_NM
+        worst_txt = "–" if worst is None else (f"{worst / 1e3:.1f} ({html.escape(row['trim_hf_worst_stand'])})"
+                                               + (", over budget" if over else ""))
         parts.append(f"<tr><td>{html.escape(row['controller'])}</td><td>{_fmt(row['pct_of_baseline'], '{:.0f} %')}"
-                     f"</td><td>{_fmt(row['zeta'], '{:.3f}')}</td><td>{_fmt(row['peak_Nm'], '{:.3f}', 1e-6)}</td>"
+                     f"</td><td>{_fmt(row['trim_hf_Nm'], '{:.1f}', 1e-3)}</td><td>{worst_txt}</td>"
+                     f"<td>{_fmt(row['zeta'], '{:.3f}')}</td><td>{_fmt(row['peak_Nm'], '{:.3f}', 1e-6)}</td>"
                      f"<td>{html.escape(str(row['status']))}</td><td>{html.escape(str(row['conditions']))}</td></tr>")
     parts.append("</table>")
     parts.append(_conditions_html(r0))

@@ -59,7 +59,8 @@ __all__ = ["Vary", "Draw", "Case", "StudySpec", "parse_vary", "parse_draw", "bui
 HEADLINE = "shaft_torque_osc_rms_Nm"  # the metric the ratio to the baseline is taken of
 DEFAULT_PASS_RATIO = 0.5  # pass/fail maps: ratio to the baseline at most this (docs/targets.md, mismatch)
 _STAND_KEYS = ("shaft_torque_osc_rms_Nm", "shaft_torque_peak_Nm", "shaft_torque_mean_Nm", "taf",
-               "dominant_freq_hz", "damping_ratio_est", "motor_torque_peak_Nm", "shaft_torque_est_rms_err_Nm")
+               "dominant_freq_hz", "damping_ratio_est", "motor_torque_peak_Nm", "shaft_torque_est_rms_err_Nm",
+               "torque_trim_hf_rms_Nm", "motor_torque_hf_rms_Nm")
 # at most this many cases in a study, checked before the grid is built: at about a second per case
 # on a few workers 10^5 cases are a day of computing and a results table of 10^5 rows; a larger
 # study is better split into several (or given coarser axes)
@@ -503,6 +504,10 @@ def _flatten(metrics: dict, result, pivot: str) -> dict:
         for k in _STAND_KEYS:
             if k in per.get(pivot, {}):
                 row[f"{w}.{pivot}.{k}"] = per[pivot][k]
+        hf = [sm["torque_trim_hf_rms_Nm"] for sm in per.values()
+              if isinstance(sm, dict) and sm.get("torque_trim_hf_rms_Nm") is not None]
+        if hf:  # the torque-trim noise above 30 Hz of the stand where it is largest
+            row[f"{w}.torque_trim_hf_rms_max_Nm"] = max(hf)
         for g, gm in per.items():
             if "tension_dev_rms_Pa" in gm:
                 row[f"{w}.{g}.tension_dev_rms_Pa"] = gm["tension_dev_rms_Pa"]

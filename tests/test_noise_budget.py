@@ -1,0 +1,61 @@
+"""The noise budget: torque-trim command and motor torque above 30 Hz in metrics.json."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.signal import butter, filtfilt
+
+from vibctl.analysis.metrics import HF_CORNER_HZ, HF_DROP_S, HF_ORDER, TRIM_NOISE_BUDGET_NM, compute_metrics, hf_rms
+from vibctl.loop.scenarios import get_scenario
+from vibctl.loop.simulate import simulate
+from vibctl.registry import make_controller
+
+
+@pytest.fixture(scope="module")
+def steady_lqr(mill_model):
+    c, e = make_controller("lqr-drive+ekf")
+    return simulate(mill_model, get_scenario("steady"), c, estimator=e, seed=0, conditions="field")
+
+
+def test_lqr_drive_meets_trim_noise_budget(steady_lqr):
+    # pinned: csp-f2-f4 steady, field conditions, seed 0: F3's torque trim about 39 kN m above
+    # 30 Hz against the 50 kN m budget (docs/output-feedback.md), every stand within it
+    w = compute_metrics(steady_lqr)["windows"]["all"]
+    assert steady_lqr.status == "ok"
+    assert w["F3"]["torque_trim_hf_rms_Nm"] <= TRIM_NOISE_BUDGET_NM == 50e3
+    assert w["F3"]["torque_trim_hf_rms_Nm"] > 20e3  # the figure measures the design's noise, not nothing
+    assert all(w[s]["torque_trim_hf_rms_Nm"] <= TRIM_NOISE_BUDGET_NM for s in ("F2", "F3", "F4"))
+    assert 0 < w["F3"]["motor_torque_hf_rms_Nm"] < 50e3
+    assert "hf_rms_absent" not in w["F3"]
+
+
+def test_hf_rms_method(steady_lqr):
+    # one method: the first 0.5 s of the run dropped, 4th-order Butterworth high-pass at 30 Hz, forward-backward
+    r = steady_lqr
+    assert (HF_CORNER_HZ, HF_ORDER, HF_DROP_S) == (30.0, 4, 0.5)
+    k = r.t >= r.t[0] + 0.5 - 1e-9
+    b, a = butter(4, 30.0, btype="high", fs=1.0 / r.dt)
+    ref = float(np.sqrt(np.mean(filtfilt(b, a, r["F3.torque_trim"][k]) ** 2)))
+    v, why = hf_rms(r, "F3.torque_trim")
+    assert why is None and v == pytest.approx(ref, rel=1e-12)
+    # the all window (from 0.2 s) is counted from 0.5 s on: the same figure
+    assert compute_metrics(r)["windows"]["all"]["F3"]["torque_trim_hf_rms_Nm"] == pytest.approx(ref, rel=1e-12)
+    # a window inside the dropped start, or too short for the filter: None with the reason
+    v, why = hf_rms(r, "F3.torque_trim", 0.2, 0.45)
+    assert v is None and "first 0.5 s of the run dropped" in why
+    v, why = hf_rms(r, "F3.torque_trim", 1.0, 1.05)
+    assert v is None and "needs at least 100" in why
+    v, _ = hf_rms(r, "F3.torque_trim", 1.0, 1.1)
+    assert v is not None and v > 0
+
+
+def test_short_run_hf_null_with_reason(mill_model):
+    # a run of 0.6 s: its all window holds 0.1 s after the dropped start (just enough); a run of 0.55 s does not
+    c, e = make_controller("pi")
+    r = simulate(mill_model, get_scenario("steady"), c, estimator=e, duration=0.55, conditions="field")
+    m = compute_metrics(r)["windows"]["all"]["F3"]
+    assert m["torque_trim_hf_rms_Nm"] is None and m["motor_torque_hf_rms_Nm"] is None
+    assert "the 30 Hz high-pass needs" in m["hf_rms_absent"]
+    r = simulate(mill_model, get_scenario("steady"), c, estimator=e, duration=0.6, conditions="field")
+    m = compute_metrics(r)["windows"]["all"]["F3"]
+    assert m["torque_trim_hf_rms_Nm"] == 0.0 and m["motor_torque_hf_rms_Nm"] > 0
