@@ -215,7 +215,8 @@ def summary_rows(results: dict, metrics: dict) -> tuple[list[dict], str, str, st
         w = m["windows"].get(window, {})
         hf = {s: w[s]["torque_trim_hf_rms_Nm"] for s in r0.model.stands
               if w.get(s, {}).get("torque_trim_hf_rms_Nm") is not None}
-        worst = max(hf, key=hf.get) if hf else None
+        driven = {s: v for s, v in hf.items() if v > 0.0}  # a stand without trim command has exactly 0
+        worst = max(driven, key=driven.get) if driven else None
         rows.append({"controller": name, "pct_of_baseline": None if (o is None or not b) else 100.0 * o / b,
                      "zeta": pivot_torsional_zeta(results[name], at) if name in results else None,
                      "peak_Nm": w.get(stand, {}).get("shaft_torque_peak_Nm"),
@@ -280,7 +281,7 @@ def write_report(out_dir, results: dict, metrics: dict) -> Path:
     for row in rows:
         worst = row["trim_hf_worst_Nm"]
         over = worst is not None and worst > TRIM_NOISE_BUDGET_NM
-        worst_txt = "–" if worst is None else (f"{worst / 1e3:.1f} ({html.escape(row['trim_hf_worst_stand'])})"
+        worst_txt = "– (no trim command)" if worst is None else (f"{worst / 1e3:.1f} ({html.escape(row['trim_hf_worst_stand'])})"
                                                + (", over budget" if over else ""))
         parts.append(f"<tr><td>{html.escape(row['controller'])}</td><td>{_fmt(row['pct_of_baseline'], '{:.0f} %')}"
                      f"</td><td>{_fmt(row['trim_hf_Nm'], '{:.1f}', 1e-3)}</td><td>{worst_txt}</td>"
