@@ -59,3 +59,20 @@ def test_short_run_hf_null_with_reason(mill_model):
     r = simulate(mill_model, get_scenario("steady"), c, estimator=e, duration=0.6, conditions="field")
     m = compute_metrics(r)["windows"]["all"]["F3"]
     assert m["torque_trim_hf_rms_Nm"] == 0.0 and m["motor_torque_hf_rms_Nm"] > 0
+
+
+def test_comparison_summary_and_field_bench_use_the_metric(steady_lqr):
+    # the comparison summary and benchmarks/bench_field_design.py read the one method
+    import importlib.util
+    from pathlib import Path
+
+    from vibctl.reports.comparison import summary_rows
+
+    rows, *_ = summary_rows({"lqr-drive+ekf": steady_lqr}, {"lqr-drive+ekf": compute_metrics(steady_lqr)})
+    v, _ = hf_rms(steady_lqr, "F3.torque_trim")
+    assert rows[0]["trim_hf_Nm"] == v and rows[0]["trim_hf_worst_stand"] == "F3" and rows[0]["trim_hf_worst_Nm"] == v
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_field_design.py"
+    spec = importlib.util.spec_from_file_location("bench_field_design", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    assert mod.trim_noise_hp(steady_lqr) == v

@@ -143,6 +143,11 @@ def test_sweep_localcluster_store_rerun_retry(sweep_dir, client):
     # its free decay after the impact is several times shorter, far below half the PI oscillation
     assert np.all(lqr["ratio"] < 0.5)
     assert np.all(lqr["after.F3.damping_ratio_est"] > 0.3)
+    # the torque-trim noise above 30 Hz: 0 where the controller commands no trim (pi), > 0 under lqr-drive
+    assert {"all.F3.torque_trim_hf_rms_Nm", "all.torque_trim_hf_rms_max_Nm", "all.F3.motor_torque_hf_rms_Nm"} \
+        <= set(df.columns)
+    assert np.all(pi["all.torque_trim_hf_rms_max_Nm"] == 0.0)
+    assert np.all(lqr["all.torque_trim_hf_rms_max_Nm"] >= lqr["all.F3.torque_trim_hf_rms_Nm"])
     assert set(df.loc[df.status == "error", "ratio"].isna()) == {True}
     for f in ("results.parquet", "results.csv", "summary.json", "report.html"):
         assert (sweep_dir / f).stat().st_size > 0
