@@ -412,11 +412,18 @@ def simulate(model: MillModel, scenario: Scenario, controller, estimator=None, *
 
 
 def _check_controller(controller, estimator, conditions: str) -> None:
-    """A controller object (not a name), and one that reads no state when run without an estimator under field."""
+    """A controller object (not a name), an estimator object or None, and a controller that reads no state when
+    run without an estimator under field."""
     if isinstance(controller, str) or not all(hasattr(controller, a) for a in ("reset", "speed_loop", "__call__")):
-        raise TypeError(f"controller must be a controller object (name, speed_loop, reset, __call__), got "
+        raise TypeError(f"controller must be a controller object with the Controller interface of "
+                        f"vibctl.loop.contracts (name, speed_loop, reset, __call__), got "
                         f"{type(controller).__name__} {controller!r}; for a name use "
                         "vibctl.registry.make_controller(name)")
+    if estimator is not None and (isinstance(estimator, str)
+                                  or not all(callable(getattr(estimator, a, None)) for a in ("reset", "update"))):
+        raise TypeError(f"estimator must be None or an object with the Estimator interface of vibctl.loop.contracts "
+                        f"(reset, update), got {type(estimator).__name__} {estimator!r}; e.g. the second item of "
+                        "vibctl.registry.make_controller('lqr-drive+ekf')")
     if conditions == "field" and estimator is None and not getattr(controller, "measurement_only", False):
         name = getattr(controller, "name", type(controller).__name__)
         raise ParameterError(f"{name} reads the true state; under --conditions field use {name}+ekf "
