@@ -6,10 +6,27 @@ the integrator cannot follow, a damaged library in the cache and Ctrl-C while fu
 """
 from __future__ import annotations
 
+import subprocess
+import sys
+from pathlib import Path
+
 import pytest
 
 from vibctl.cli import main
 from vibctl.plant.params import ParameterError
+
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _command_error(*argv, env=None, timeout=120) -> str:
+    """The installed command (``python -m vibctl``): status 2 and one line on stderr."""
+    r = subprocess.run([sys.executable, "-m", "vibctl", *map(str, argv)], capture_output=True, text=True,
+                       timeout=timeout, cwd=ROOT, env=env)
+    err = r.stderr.strip()
+    assert r.returncode == 2, err
+    assert len(err.splitlines()) == 1 and "Traceback" not in err, err
+    return err
 
 
 def _cli_error(capsys, *argv) -> str:
@@ -45,3 +62,54 @@ def test_controller_that_is_not_a_controller_is_named(f3_model, controller):
     _, est = make_controller("lqr-drive+ekf")
     with pytest.raises(TypeError, match=r"^controller must be a controller object .*make_controller"):
         simulate(f3_model, get_scenario("impact"), controller, estimator=est, duration=0.05)
+
+
+# ----------------------------------------------------------------------------------------------
+# the EKF's sample-time limit in the linear analyses, as in a run
+# ----------------------------------------------------------------------------------------------
+
+EKF_LIMIT = r"the EKF of a +ekf controller supports dt in [1e-4, 0.005] s; got dt=0.008 s"
+
+
+@pytest.mark.parametrize("conditions", ["ideal", "field"])
+def test_linearize_refuses_an_ekf_design_beyond_its_dt(capsys, conditions):
+    err = _cli_error(capsys, "linearize", "--preset", "csp-f2-f4", "--controller", "lqr-drive+ekf", "--dt", "0.008",
+                     "--conditions", conditions, "--json")
+    assert EKF_LIMIT in err
+    assert capsys.readouterr().out == ""
+
+
+def test_linearize_ekf_dt_through_the_command():
+    err = _command_error("linearize", "--preset", "csp-f3", "--controller", "lqr-drive+ekf", "--dt", "0.008")
+    assert EKF_LIMIT in err
+
+
+def test_linear_analyses_refuse_an_ekf_design_beyond_its_dt(f3_model):
+    from vibctl.analysis.closed_loop import closed_loop, linearize_document, torsional_damping
+    from vibctl.testing import assert_damping
+
+    for call in (lambda: linearize_document(f3_model, "steady", "lqr-drive+ekf:q=0.5", 0.008),
+                 lambda: closed_loop(f3_model, "lqr-combined+ekf", dt=0.008),
+                 lambda: torsional_damping(f3_model, "lqr-drive+ekf", dt=0.008, conditions="field"),
+                 lambda: assert_damping("csp-f3", "lqr-drive+ekf", 0.1, dt=0.008)):
+        with pytest.raises(ParameterError) as e:
+            call()
+        assert EKF_LIMIT in str(e.value)
+
+
+def test_the_ekf_dt_limit_is_the_runs(f3_model):
+    from vibctl.loop.scenarios import get_scenario
+    from vibctl.loop.simulate import simulate
+    from vibctl.registry import make_controller
+
+    c, est = make_controller("lqr-drive+ekf")
+    with pytest.raises(ParameterError) as e:
+        simulate(f3_model, get_scenario("impact"), c, estimator=est, dt=0.008, duration=0.3)
+    assert EKF_LIMIT in str(e.value)
+
+
+def test_linearize_of_an_ekf_design_at_its_longest_dt_still_runs(f3_model):
+    from vibctl.analysis.closed_loop import linearize_document
+
+    doc = linearize_document(f3_model, "steady", "lqr-drive+ekf", 0.005)
+    assert any(m.get("torsional") for m in doc["modes"])

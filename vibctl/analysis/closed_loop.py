@@ -62,7 +62,7 @@ def _controller(spec):
     return name.partition("+")[0], ctrl
 
 
-def _linear_design_check(base: str, spec: str, conditions: str = "ideal"):
+def _linear_design_check(base: str, spec: str, conditions: str = "ideal", dt: float | None = None):
     if not (base in ("none", "pi") or base.startswith("lqr-")):
         raise ParameterError(
             f"--controller {spec}: no linear closed loop to analyse (nonlinear MPC); "
@@ -74,6 +74,11 @@ def _linear_design_check(base: str, spec: str, conditions: str = "ideal"):
         name, colon, settings = spec.partition(":")
         raise ParameterError(f"{spec} reads the true state; under --conditions field use "
                              f"{name}+ekf{colon}{settings} (or a measurement-only controller: none, pi)")
+    if dt is not None:  # the estimator's sample-time limit, as a run's estimator refuses it (MillEKF.reset)
+        _, est = make_controller(spec)
+        check_dt = getattr(est, "check_dt", None)
+        if check_dt is not None:
+            check_dt(dt)
 
 
 def _with_speed_loop(model, tr, on: bool):
@@ -145,7 +150,7 @@ def linearize_document(model, scenario_name="steady", controller_name=None, dt=1
     lin = linearize(model, tr)
     if controller_name:
         base, ctrl = _controller(controller_name)
-        _linear_design_check(base, controller_name, conditions)
+        _linear_design_check(base, controller_name, conditions, dt)
         if not ctrl.speed_loop:
             tr = _with_speed_loop(model, tr, False)
             lin = linearize(model, tr)
@@ -235,7 +240,7 @@ def closed_loop(model, controller="pi", scenario="steady", at: float | None = No
         base, ctrl = _controller(controller)
     else:
         raise TypeError(f"controller must be a spec string such as 'lqr-drive', got {type(controller).__name__}")
-    _linear_design_check(base, spec, conditions)
+    _linear_design_check(base, spec, conditions, dt)
     tr = _with_speed_loop(model, operating_point(model, scenario, at), ctrl.speed_loop)
     lin = linearize(model, tr)
     in_names = list(lin.disturbance_names) + list(lin.input_names)
@@ -314,7 +319,7 @@ def torsional_damping(model, controller="pi", scenario="steady", at: float | Non
     vibctl.plant.linearize.Mode or None
     """
     base, ctrl = _controller(controller)
-    _linear_design_check(base, controller, conditions)
+    _linear_design_check(base, controller, conditions, dt)
     stand = stand or model.mill.pivot
     tr = _with_speed_loop(model, operating_point(model, scenario, at), ctrl.speed_loop)
     if base in ("none", "pi"):

@@ -805,14 +805,20 @@ class MillEKF:
         """Whether that sample runs as native code (else CasADi's virtual machine evaluates it)."""
         return self._nat is not None and self._nat.compiled
 
+    @classmethod
+    def check_dt(cls, dt: float) -> None:
+        """Refuse a sample time ``dt`` (s) the filter does not support (ParameterError naming the range);
+        the simulator's runs (:meth:`reset`) and the linear analyses of a ``+ekf`` design both check it."""
+        if not 1e-4 <= float(dt) <= cls.DT_MAX:
+            raise ParameterError(f"the EKF of a +ekf controller supports dt in [1e-4, {cls.DT_MAX:g}] s; got "
+                                 f"dt={float(dt):g} s")
+
     def reset(self, ctx: Context, y_names) -> None:
         """Build the filter for ``ctx.model`` at ``ctx.dt`` and start it at the trim (or ``x0``)."""
         model = ctx.model
         self.model = model
         self.dt = float(ctx.dt)
-        if not 1e-4 <= self.dt <= self.DT_MAX:
-            raise ParameterError(f"the EKF of a +ekf controller supports dt in [1e-4, {self.DT_MAX:g}] s; got "
-                                 f"dt={self.dt:g} s")
+        self.check_dt(self.dt)
         self.y_names = tuple(y_names)
         nx, ns = model.nx, len(model.stands)
         self.nx, self.ns = nx, ns
