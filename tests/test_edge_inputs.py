@@ -113,3 +113,56 @@ def test_linearize_of_an_ekf_design_at_its_longest_dt_still_runs(f3_model):
 
     doc = linearize_document(f3_model, "steady", "lqr-drive+ekf", 0.005)
     assert any(m.get("torsional") for m in doc["modes"])
+
+
+# ----------------------------------------------------------------------------------------------
+# analysis windows too short for the sample time
+# ----------------------------------------------------------------------------------------------
+
+def test_short_windows_are_absent_with_their_reason(f3_model):
+    from vibctl.analysis.metrics import ShortWindowWarning, compute_metrics
+    from vibctl.loop.scenarios import get_scenario
+    from vibctl.loop.simulate import simulate
+    from vibctl.registry import make_controller
+
+    r = simulate(f3_model, get_scenario("impact"), make_controller("pi")[0], dt=0.05)
+    with pytest.warns(ShortWindowWarning, match=r"windows before, after absent .* dt=0.05 s"):
+        m = compute_metrics(r)
+    assert m["status"] == "ok"
+    for w in ("before", "after"):
+        assert set(m["windows"][w]) == {"absent"}
+        assert "6 samples at dt=0.05 s" in m["windows"][w]["absent"] and "need 16" in m["windows"][w]["absent"]
+    assert m["windows"]["all"]["F3"]["shaft_torque_osc_rms_Nm"] > 0
+
+
+@pytest.mark.parametrize("controller", ["pi", "none"])
+def test_short_windows_on_the_command_line(capsys, tmp_path, controller):
+    import json
+
+    rc = main(["simulate", "--preset", "csp-f3", "--scenario", "impact", "--controller", controller, "--dt", "0.05",
+               "--no-plots", "--out", str(tmp_path / "o")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 0, err
+    assert len(err) == 1 and err[0].startswith("vibctl: warning: scenario impact: windows before, after absent"), err
+    m = json.loads((tmp_path / "o" / "metrics.json").read_text())
+    assert "absent" in m["windows"]["before"] and "absent" in m["windows"]["after"]
+
+
+def test_short_windows_through_the_command(tmp_path):
+    r = subprocess.run([sys.executable, "-m", "vibctl", "compare", "--preset", "csp-f3", "--scenario", "impact",
+                        "--controllers", "none,pi", "--dt", "0.05", "--quiet", "--out", str(tmp_path / "c")],
+                       capture_output=True, text=True, timeout=300, cwd=ROOT)
+    err = r.stderr.strip().splitlines()
+    assert r.returncode == 0, r.stderr
+    assert len(err) == 1 and "windows before, after absent" in err[0] and "Traceback" not in r.stderr, err
+    assert (tmp_path / "c" / "report.html").is_file()
+
+
+def test_a_normal_dt_keeps_its_windows(capsys, tmp_path):
+    import json
+
+    rc = main(["simulate", "--preset", "csp-f3", "--scenario", "impact", "--controller", "pi", "--dt", "0.01",
+               "--no-plots", "--out", str(tmp_path / "o")])
+    assert rc == 0 and "warning" not in capsys.readouterr().err
+    m = json.loads((tmp_path / "o" / "metrics.json").read_text())
+    assert "shaft_torque_osc_rms_Nm" in m["windows"]["after"]["F3"]

@@ -2,7 +2,8 @@
 
 Per window (``all`` after the start-up transient; ``before`` / ``after`` an event;
 the phases of ``paper-fig4``), per stand (a window the run does not reach, cut short
-before its event, is ``{"absent": REASON}``):
+before its event or holding fewer than 16 samples at a long sample time, is ``{"absent": REASON}``,
+the latter with a :class:`ShortWindowWarning`):
 
 * ``shaft_torque_mean_Nm``, ``shaft_torque_osc_rms_Nm`` (RMS about the window's
   trend, a zero-phase 5 Hz low-pass), ``shaft_torque_peak_Nm`` (max |T|),
@@ -19,15 +20,22 @@ from __future__ import annotations
 import dataclasses
 
 import math
+import warnings
 
 import numpy as np
 
 from vibctl.analysis import signals
+from vibctl.loop.scenarios import RunSpanWarning
 
-__all__ = ["compute_metrics", "window_metrics", "FREE_DECAY_SCENARIOS"]
+__all__ = ["compute_metrics", "window_metrics", "FREE_DECAY_SCENARIOS", "MIN_WINDOW_SAMPLES", "ShortWindowWarning"]
 
 TREND_CUTOFF_HZ = 5.0
 FREE_DECAY_SCENARIOS = ("impact",)  # windows after an excitation-free event decay freely
+MIN_WINDOW_SAMPLES = 16  # a window's metrics need this many samples
+
+
+class ShortWindowWarning(RunSpanWarning):
+    """A window holding fewer than :data:`MIN_WINDOW_SAMPLES` samples at the run's sample time: absent."""
 
 
 def _finite(v):
@@ -47,7 +55,7 @@ def window_metrics(result, t0: float, t1: float, free_decay: bool = False) -> di
         T = result[f"{s}.shaft_torque"][sel]
         steady = result.trim.output(f"{s}.shaft_torque")
         m: dict = {}
-        if T.size < 16:
+        if T.size < MIN_WINDOW_SAMPLES:
             out[s] = m
             continue
         osc = T - signals.trend(T, fs, TREND_CUTOFF_HZ) if T.size >= 64 else T - T.mean()
@@ -99,13 +107,23 @@ def compute_metrics(result) -> dict:
     """
     sc = result.scenario
     t_end = float(result.t[-1]) + result.dt
-    windows = {}
+    windows, short = {}, {}
     for name, (a, b) in sc.windows(t_end).items():
         # after an event without excitation the oscillation decays freely (e.g. impact)
         free = name == "after" and (sc.name in FREE_DECAY_SCENARIOS or sc.excitation == 0)
+        n = int(np.sum((result.t >= a - 1e-9) & (result.t < b - 1e-9)))
+        if n < MIN_WINDOW_SAMPLES:  # too few samples at a long dt: absent, with the dt that would fill it
+            short[name] = (b - a) / MIN_WINDOW_SAMPLES
+            windows[name] = {"absent": f"the window {a:.4g}-{b:.4g} s holds {n} samples at dt={result.dt:g} s; "
+                                       f"its metrics need {MIN_WINDOW_SAMPLES} (dt <= {short[name]:.2g} s)"}
+            continue
         windows[name] = window_metrics(result, a, b, free_decay=free)
     for name, reason in sc.absent_windows(t_end).items():  # a run cut short before its event
         windows.setdefault(name, {"absent": reason})
+    if short:  # one line for the run
+        warnings.warn(f"scenario {sc.name}: windows {', '.join(short)} absent from the metrics: fewer than "
+                      f"{MIN_WINDOW_SAMPLES} samples at dt={result.dt:g} s (dt <= {min(short.values()):.2g} s fills "
+                      "them)", ShortWindowWarning, stacklevel=2)
     return {
         "preset": result.preset,
         "scenario": sc.name,
