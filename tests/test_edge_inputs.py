@@ -166,3 +166,50 @@ def test_a_normal_dt_keeps_its_windows(capsys, tmp_path):
     assert rc == 0 and "warning" not in capsys.readouterr().err
     m = json.loads((tmp_path / "o" / "metrics.json").read_text())
     assert "shaft_torque_osc_rms_Nm" in m["windows"]["after"]["F3"]
+
+
+# ----------------------------------------------------------------------------------------------
+# a plant mode too fast for the RK4 substep
+# ----------------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("conditions", ["ideal", "field"])  # compiled blocks, and the sample loop
+def test_a_mode_beyond_the_rk4_step_is_refused_with_the_n_sub_needed(conditions):
+    from vibctl.loop.scenarios import get_scenario
+    from vibctl.loop.simulate import simulate
+    from vibctl.plant.model import build_model
+    from vibctl.plant.presets import load_preset
+    from vibctl.registry import make_controller
+
+    m = build_model(load_preset("csp-f3", {"F3.J_M": 0.1}))
+    with pytest.raises(ParameterError) as e:
+        simulate(m, get_scenario("impact"), make_controller("pi")[0], duration=0.3, conditions=conditions)
+    msg = str(e.value)
+    assert "beyond the RK4 step: dt=0.001 s / n_sub=4" in msg and "needs n_sub >= 79 at dt=0.001 s" in msg, msg
+    assert "1/s" in msg and "\n" not in msg
+
+
+def test_the_n_sub_named_resolves_the_mode():
+    from vibctl.loop.scenarios import get_scenario
+    from vibctl.loop.simulate import simulate
+    from vibctl.plant.model import build_model
+    from vibctl.plant.presets import load_preset
+    from vibctl.registry import make_controller
+
+    m = build_model(load_preset("csp-f3", {"F3.J_M": 0.1}))
+    r = simulate(m, get_scenario("impact"), make_controller("pi")[0], duration=0.1, n_sub=79)
+    assert r.status != "non_finite_state"
+
+
+def test_a_tiny_motor_inertia_on_the_command_line(capsys, tmp_path):
+    err = _cli_error(capsys, "simulate", "--preset", "csp-f3", "--scenario", "impact", "--set", "F3.J_M=0.001",
+                     "--no-plots", "--out", tmp_path / "o")
+    assert "beyond the RK4 step: dt=0.001 s / n_sub=4" in err
+    assert "no dt in [0.0001, 0.05] s with n_sub <= 100 resolves it" in err and "check the plant's parameters" in err
+    assert not (tmp_path / "o" / "metrics.json").exists()
+
+
+def test_a_tiny_motor_inertia_through_the_command(tmp_path):
+    err = _command_error("simulate", "--preset", "csp-f3", "--scenario", "impact", "--set", "F3.J_M=0.1",
+                         "--dt", "0.0001", "--no-plots", "--out", tmp_path / "o")
+    assert "dt=0.0001 s / n_sub=4" in err and "needs n_sub >= 8 at dt=0.0001 s" in err
+    assert not (tmp_path / "o" / "metrics.json").exists()

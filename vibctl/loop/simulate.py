@@ -69,6 +69,7 @@ from vibctl.loop.scenarios import Scenario
 from vibctl.loop.sensors import SensorModel, Sensors, measurement_names, sensor_model
 from vibctl.loop.envelope import ActuatorRange, envelope_events
 from vibctl.loop.stepping import BLOCK, block_function, run_blocks, compiled_step, evaluate_outputs  # noqa: F401 (re-exported)
+from vibctl.loop.stepping import check_step_resolves
 from vibctl.plant.trim import Trim
 
 __all__ = ["SensorModel", "Sensors", "Estimator", "SimResult", "simulate", "check_run_args", "measurement_names",
@@ -339,7 +340,9 @@ def simulate(model: MillModel, scenario: Scenario, controller, estimator=None, *
 
     Raises
     ------
-    ParameterError : a bad argument, or a state-feedback controller under ``field``.
+    ParameterError : a bad argument, a state-feedback controller under ``field``, or a plant whose fastest
+        mode the RK4 substep ``dt / n_sub`` cannot follow (checked once the state went non-finite:
+        :func:`vibctl.loop.stepping.check_step_resolves`).
 
     Notes
     -----
@@ -378,6 +381,7 @@ def simulate(model: MillModel, scenario: Scenario, controller, estimator=None, *
     status_events = []
     finite = np.all(np.isfinite(X), axis=0)
     if not finite.all():
+        check_step_resolves(plant, P[:, 0], dt, n_sub)  # an integrator step too long for the plant: refused
         last = max(int(np.argmin(finite)), 1)
         status_events.append("non_finite_state")
         X, P, t = X[:, :last], P[:, :last], t[:last]

@@ -10,10 +10,15 @@ import numpy as np
 
 from vibctl.native.build import BufferedCall, compiled
 from vibctl.plant.model import MillModel
+from vibctl.plant.params import ParameterError
 
-__all__ = ["BLOCK", "compiled_step", "evaluate_outputs", "block_function", "run_blocks"]
+__all__ = ["BLOCK", "compiled_step", "evaluate_outputs", "block_function", "run_blocks", "check_step_resolves",
+           "RK4_STABLE"]
 
 BLOCK = 200  # samples per compiled block of the open-loop path
+# classic RK4 is stable for h |lambda| up to 2.785 on the negative real axis and 2.828 on the imaginary
+# axis; the smaller bound holds for any eigenvalue in the left half plane within that radius
+RK4_STABLE = 2.78
 
 
 def compiled_step(model: MillModel, dt: float, n_sub: int):
@@ -88,3 +93,47 @@ def evaluate_outputs(model: MillModel, X, U, P, t) -> np.ndarray:
         call()
         Y[:, sl] = yo
     return Y[:, :n]
+
+
+def check_step_resolves(model: MillModel, p: np.ndarray, dt: float, n_sub: int, dt_range=(1e-4, 0.05),
+                        n_sub_max: int = 100) -> None:
+    """Refuse (ParameterError) a plant whose fastest mode the RK4 substep ``h = dt / n_sub`` cannot follow.
+
+    The eigenvalues of the plant linearized at its trim under the schedule ``p``
+    (:func:`vibctl.plant.linearize.linearize`); ``max |lambda| h > RK4_STABLE`` makes the
+    integration unstable, so the state of such a run grows without bound.  The line names the
+    mode (its frequency, or its rate for a real one, and the state that dominates it), ``dt``
+    and ``n_sub``, and the ``n_sub`` or ``dt`` that would resolve it.  A plant that does not
+    trim, or whose fastest mode the step resolves, passes (the caller keeps its own finding).
+    """
+    from vibctl.plant.linearize import linearize  # deferred: scipy; only a run that went non-finite needs it
+    from vibctl.plant.trim import TrimError, trim
+
+    try:
+        A = linearize(model, trim(model, np.asarray(p, dtype=float))).A
+        w, V = np.linalg.eig(A)
+    except (TrimError, np.linalg.LinAlgError, ParameterError):
+        return
+    if not np.all(np.isfinite(w)) or w.size == 0:
+        return
+    i = int(np.argmax(np.abs(w)))
+    lam, h = complex(w[i]), float(dt) / int(n_sub)
+    if abs(lam) * h <= RK4_STABLE:
+        return
+    state = model.state_names[int(np.argmax(np.abs(V[:, i])))]
+    what = f"mode at {abs(lam.imag) / (2 * np.pi):.3g} Hz" if abs(lam.imag) > 1e-6 * abs(lam) else "real mode"
+    h_max = RK4_STABLE / abs(lam)
+    n_need = int(np.ceil(float(dt) / h_max))
+    fixes = []
+    if n_need <= n_sub_max:
+        fixes.append(f"n_sub >= {n_need} at dt={float(dt):g} s")
+    if h_max * n_sub >= dt_range[0]:
+        fixes.append(f"dt <= {h_max * n_sub:.3g} s at n_sub={int(n_sub)}")
+    if not fixes and h_max * n_sub_max >= dt_range[0]:
+        fixes.append(f"n_sub={n_sub_max} with dt <= {h_max * n_sub_max:.3g} s")
+    fix = ("needs " + " or ".join(fixes) if fixes else
+           f"no dt in [{dt_range[0]:g}, {dt_range[1]:g}] s with n_sub <= {n_sub_max} resolves it "
+           f"(h <= {h_max:.3g} s); check the plant's parameters")
+    raise ParameterError(f"the plant's fastest {what} (|lambda| = {abs(lam):.3g} 1/s, {state}) is beyond the "
+                         f"RK4 step: dt={float(dt):g} s / n_sub={int(n_sub)} gives |lambda| h = {abs(lam) * h:.3g} > "
+                         f"{RK4_STABLE:g}; {fix}")
