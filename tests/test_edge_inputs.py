@@ -213,3 +213,48 @@ def test_a_tiny_motor_inertia_through_the_command(tmp_path):
                          "--dt", "0.0001", "--no-plots", "--out", tmp_path / "o")
     assert "dt=0.0001 s / n_sub=4" in err and "needs n_sub >= 8 at dt=0.0001 s" in err
     assert not (tmp_path / "o" / "metrics.json").exists()
+
+
+# ----------------------------------------------------------------------------------------------
+# a damaged export library in the cache
+# ----------------------------------------------------------------------------------------------
+
+def test_a_truncated_export_library_is_rebuilt(f3_model, tmp_path, monkeypatch):
+    from vibctl.export import export_controller
+    from vibctl.export.runtime import build_library, load
+    from vibctl.native.build import verified
+
+    monkeypatch.setenv("VIBCTL_CACHE", str(tmp_path / "cache"))  # a library this process never loaded
+    export_controller(f3_model, "lqr-drive", tmp_path / "x", scenario="impact")
+    lib = build_library(tmp_path / "x")
+    size = lib.stat().st_size
+    assert verified(lib)
+    with open(lib, "r+b") as fh:
+        fh.truncate(size // 3)
+    assert not verified(lib)
+    assert build_library(tmp_path / "x") == lib and lib.stat().st_size == size and verified(lib)
+    obj = next((tmp_path / "cache").glob("export_*.o"))
+    obj.write_bytes(obj.read_bytes()[:100])  # a damaged object too: rebuilt before it is linked
+    lib.unlink()
+    assert verified(build_library(tmp_path / "x")) and verified(obj)
+    assert load(tmp_path / "x").state_bytes > 0
+
+
+def test_export_check_after_the_cached_library_was_truncated(tmp_path):
+    import json
+    import os
+
+    env = {**os.environ, "VIBCTL_CACHE": str(tmp_path / "cache")}
+    argv = [sys.executable, "-m", "vibctl", "export", "--preset", "csp-f3", "--controller", "lqr-drive",
+            "--scenario", "impact", "--check", "--out", str(tmp_path / "x")]
+    r = subprocess.run(argv, capture_output=True, text=True, timeout=300, cwd=ROOT, env=env)
+    assert r.returncode == 0, r.stderr
+    check = tmp_path / "x" / "check.json"
+    first = check.stat().st_mtime_ns
+    (lib,) = (tmp_path / "cache").glob("export_*.so")
+    with open(lib, "r+b") as fh:
+        fh.truncate(4096)  # loaded as it is, the library's code pages lie beyond its end: SIGBUS
+    r = subprocess.run(argv, capture_output=True, text=True, timeout=300, cwd=ROOT, env=env)
+    assert r.returncode == 0 and "Traceback" not in r.stderr, (r.returncode, r.stderr)
+    assert check.stat().st_mtime_ns > first and json.loads(check.read_text())["within_tolerance"]
+    assert lib.stat().st_size > 4096

@@ -13,7 +13,6 @@ import ctypes
 import hashlib
 import json
 import os
-import shutil
 import subprocess
 import tempfile
 from pathlib import Path
@@ -21,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from vibctl.export.templating import fill
-from vibctl.native.build import cache_dir, cflags, have_compiler
+from vibctl.native.build import cache_dir, cflags, have_compiler, publish, verified
 from vibctl.plant.params import ParameterError
 
 __all__ = ["CFLAGS", "compile_check", "build_library", "load", "ExportedController", "ExportError"]
@@ -66,19 +65,17 @@ def _flags(opt) -> tuple[str, ...]:
 
 def _object(src: Path, opt=None) -> Path:
     """``src`` compiled with :data:`CFLAGS` (or ``opt``, see :func:`_flags`) and ``-fPIC``, cached by the
-    hash of the folder's sources and the flags."""
+    hash of the folder's sources and the flags, with the integrity record of the native libraries (a
+    damaged copy, e.g. truncated, is rebuilt: :func:`vibctl.native.build.verified`)."""
     h = hashlib.sha1(" ".join(_flags(opt)).encode())
     for f in sorted(src.parent.glob("*.[ch]")):
         h.update(f.name.encode() + f.read_bytes())
     obj = cache_dir() / f"export_{src.stem}_{h.hexdigest()[:16]}.o"
-    if not obj.exists():
+    if not (obj.exists() and verified(obj)):
         with tempfile.TemporaryDirectory() as tmp:
             o = Path(tmp) / obj.name
             _compile(src, o, ("-fPIC",), opt)
-            fd, part = tempfile.mkstemp(dir=cache_dir(), suffix=".part")
-            os.close(fd)
-            shutil.copyfile(o, part)
-            os.replace(part, obj)
+            publish(o, obj)
     return obj
 
 
@@ -114,7 +111,8 @@ def _harness(meta) -> str:
 
 
 def build_library(folder, opt=None) -> Path:
-    """Shared library of ``folder``'s controller plus the timing harness (cached by source hash and flags);
+    """Shared library of ``folder``'s controller plus the timing harness (cached by source hash and flags,
+    with the integrity record of the native libraries: a damaged copy is rebuilt, never loaded);
     ``opt``: optimization flags instead of :data:`CFLAGS`' ``-O1`` (e.g. ``("-O3", "-march=native")``)."""
     folder = Path(folder)
     meta = _meta(folder)
@@ -128,7 +126,7 @@ def build_library(folder, opt=None) -> Path:
     obj = _object(src, opt)
     key = hashlib.sha1(obj.name.encode() + harness.encode()).hexdigest()[:16]
     lib = cache_dir() / f"export_{cn}_{key}.so"
-    if lib.exists():
+    if lib.exists() and verified(lib):
         return lib
     with tempfile.TemporaryDirectory() as tmp:
         hs = Path(tmp) / f"{cn}_harness.c"
@@ -138,10 +136,7 @@ def build_library(folder, opt=None) -> Path:
                            capture_output=True, text=True)
         if r.returncode != 0:
             raise ExportError(f"building {cn} failed: {r.stderr.strip().splitlines()[0] if r.stderr else r.returncode}")
-        fd, part = tempfile.mkstemp(dir=cache_dir(), suffix=".part")
-        os.close(fd)
-        shutil.copyfile(out, part)
-        os.replace(part, lib)
+        publish(out, lib)
     return lib
 
 

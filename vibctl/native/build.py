@@ -36,7 +36,7 @@ import numpy as np
 from vibctl.plant.params import ParameterError
 
 __all__ = ["compiled", "native_library", "native_flags", "cflags", "CFLAGS_ENV", "CFlagsError", "cache_dir",
-           "have_compiler", "verified", "BufferedCall"]
+           "have_compiler", "verified", "publish", "BufferedCall"]
 
 CFLAGS_ENV = "VIBCTL_CFLAGS"
 """The environment variable whose flags replace the optimization flags of every native build."""
@@ -125,6 +125,12 @@ def _publish(src: Path, lib: Path) -> None:
     with os.fdopen(fd, "w") as fh:
         fh.write(_digest(lib) + "\n")
     os.replace(part, lib.with_name(lib.name + ".sha256"))
+
+
+def publish(src: Path, lib: Path) -> None:
+    """Copy the built file ``src`` into the cache as ``lib`` with its size and SHA-256 record (both
+    replaced atomically), so that :func:`verified` finds a damaged copy later (e.g. a truncated one)."""
+    _publish(Path(src), Path(lib))
 
 
 def have_compiler() -> bool:
