@@ -258,3 +258,109 @@ def test_export_check_after_the_cached_library_was_truncated(tmp_path):
     assert r.returncode == 0 and "Traceback" not in r.stderr, (r.returncode, r.stderr)
     assert check.stat().st_mtime_ns > first and json.loads(check.read_text())["within_tolerance"]
     assert lib.stat().st_size > 4096
+
+
+# ----------------------------------------------------------------------------------------------
+# Ctrl-C that CasADi (or a caller catching Exception) swallows or converts
+# ----------------------------------------------------------------------------------------------
+
+def _sigint_now():
+    import os
+    import signal
+
+    os.kill(os.getpid(), signal.SIGINT)
+
+
+class _InterruptedOnce:
+    """A controller that, at its fifth sample, gets a Ctrl-C and handles it the way CasADi code may:
+    converted into another error (``convert``) or swallowed."""
+
+    def __init__(self, inner, convert):
+        self.inner, self.convert, self.k = inner, convert, 0
+        self.name, self.speed_loop = inner.name, inner.speed_loop
+        self.measurement_only = getattr(inner, "measurement_only", False)
+
+    def reset(self, ctx):
+        self.inner.reset(ctx)
+
+    def __call__(self, obs):
+        self.k += 1
+        if self.k == 5:
+            try:
+                _sigint_now()
+            except KeyboardInterrupt:
+                if self.convert is not None:
+                    raise self.convert("KeyboardInterrupt") from None
+        return self.inner(obs)
+
+
+@pytest.mark.parametrize("convert", [None, RuntimeError, SystemError])
+def test_a_swallowed_interrupt_in_the_sample_loop_ends_the_run(capsys, tmp_path, monkeypatch, convert):
+    import vibctl.cli as cli
+    from vibctl.registry import make_controller
+
+    def make(spec):
+        c, e = make_controller(spec)
+        return _InterruptedOnce(c, convert), e
+
+    monkeypatch.setattr(cli, "make_controller", make)
+    rc = main(["simulate", "--preset", "csp-f3", "--scenario", "impact", "--controller", "lqr-drive",
+               "--duration", "0.3", "--no-plots", "--out", str(tmp_path / "o")])
+    err = capsys.readouterr().err.strip()
+    assert rc == 130 and err == "vibctl: interrupted", err
+    assert not (tmp_path / "o").exists()
+
+
+@pytest.mark.parametrize("convert", [None, SystemError])
+def test_a_swallowed_interrupt_before_the_files_are_written(capsys, tmp_path, monkeypatch, convert):
+    import vibctl.analysis.metrics as metrics
+
+    real = metrics.compute_metrics
+
+    def compute(result):
+        try:
+            _sigint_now()
+        except KeyboardInterrupt:
+            if convert is not None:
+                raise convert("<built-in function ...> returned a result with an exception set") from None
+        return real(result)
+
+    monkeypatch.setattr(metrics, "compute_metrics", compute)
+    rc = main(["simulate", "--preset", "csp-f3", "--scenario", "impact", "--duration", "0.3", "--no-plots",
+               "--out", str(tmp_path / "o")])
+    err = capsys.readouterr().err.strip()
+    assert rc == 130 and err == "vibctl: interrupted", err
+    assert not (tmp_path / "o").exists()
+
+
+def test_the_handler_is_put_back_after_the_command(tmp_path):
+    import signal
+
+    before = signal.getsignal(signal.SIGINT)
+    assert main(["controllers"]) == 0
+    assert signal.getsignal(signal.SIGINT) is before
+
+
+@pytest.mark.parametrize("delay", [0.2, 0.5, 1.0])
+def test_ctrl_c_while_functions_compile(tmp_path, delay):
+    import os
+    import signal
+    import time
+
+    env = {**os.environ, "VIBCTL_CACHE": str(tmp_path / "cache")}  # fresh: the run starts by compiling
+    out = tmp_path / "run"
+    p = subprocess.Popen([sys.executable, "-m", "vibctl", "simulate", "--preset", "csp-f2-f4", "--scenario",
+                          "tail-out", "--controller", "lqr-drive+ekf", "--conditions", "field", "--no-plots",
+                          "--out", str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT,
+                         env=env, start_new_session=True)
+    try:
+        time.sleep(delay)
+        os.killpg(p.pid, signal.SIGINT)  # as a terminal's Ctrl-C: to the compilers too
+        _, err = p.communicate(timeout=60)
+    finally:
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGKILL)
+            p.wait()
+    assert p.returncode == 130, err
+    assert err.strip().splitlines()[-1:] == ["vibctl: interrupted"] and "Traceback" not in err, err
+    assert not out.exists() or not any(f.name in ("metrics.json", "timeseries.csv") for f in out.rglob("*"))

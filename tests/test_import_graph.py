@@ -17,7 +17,8 @@ PACKAGE = ROOT / "vibctl"
 # bottom first; a module belongs to the layer of its longest listed prefix (docs/architecture.md,
 # "The layers as the tests check them")
 LAYERS = (
-    ("bottom", ("vibctl", "vibctl.plant", "vibctl.native", "vibctl.io", "vibctl.progress", "vibctl.records")),
+    ("bottom", ("vibctl", "vibctl.plant", "vibctl.native", "vibctl.io", "vibctl.progress", "vibctl.records",
+                "vibctl.interrupts")),
     ("loop parts", ("vibctl.loop",)),  # but loop.simulate, below
     ("closed loop", ("vibctl.loop.simulate", "vibctl.controllers", "vibctl.estimation")),
     ("names", ("vibctl.registry",)),

@@ -28,7 +28,7 @@ import warnings
 from pathlib import Path
 from types import SimpleNamespace
 
-from vibctl import __version__
+from vibctl import __version__, interrupts
 from vibctl.io import save_figure, select_signals, StagedOutput, to_jsonable, write_json, write_timeseries
 from vibctl.loop.faults import parse_faults
 from vibctl.loop.scenarios import get_scenario, scenario_names
@@ -464,9 +464,15 @@ def _one_line_warnings() -> list[str]:
     return shown
 
 
+def _interrupted() -> int:
+    print("vibctl: interrupted", file=sys.stderr)
+    return 130
+
+
 def main(argv=None) -> int:
     from vibctl.plant.trim import TrimError  # deferred: loads CasADi, kept out of `import vibctl.cli`
 
+    previous = interrupts.install()  # Ctrl-C noted where CasADi swallows or converts it (vibctl.interrupts)
     try:
         a = _parser().parse_args(argv)
         if getattr(a, "out", None) is not None and not a.out.strip():
@@ -476,21 +482,31 @@ def main(argv=None) -> int:
             rc = {"simulate": cmd_simulate, "compare": cmd_compare, "linearize": cmd_linearize,
                   "bench": cmd_bench, "export": cmd_export, "sweep": cmd_sweep, "preset": cmd_preset,
                   "controllers": cmd_controllers, "record": cmd_record}[a.cmd](a)
+        interrupts.check()
         for n in notes:
             print(f"vibctl: warning: {n}", file=sys.stderr)
         return rc
     except (UsageError, ParameterError, TrimError) as e:
+        if interrupts.interrupted():  # e.g. a native build cut short by the Ctrl-C
+            return _interrupted()
         print(f"vibctl: error: {e}".replace("vibctl: error: vibctl", "vibctl"), file=sys.stderr)
         return 2
     except OSError as e:  # --out, preset files, caches: one line naming the file
+        if interrupts.interrupted():
+            return _interrupted()
         where = f" {e.filename}" if getattr(e, "filename", None) else ""
         print(f"vibctl: error:{where} {e.strerror or e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print("vibctl: interrupted", file=sys.stderr)
-        return 130
+        return _interrupted()
     except SystemExit as e:  # --help, --version
         return int(e.code or 0)
+    except Exception:  # an interrupt CasADi turned into a RuntimeError or SystemError
+        if not interrupts.interrupted():
+            raise
+        return _interrupted()
+    finally:
+        interrupts.restore(previous)
 
 
 def console_main() -> None:

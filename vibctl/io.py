@@ -11,6 +11,7 @@ import shutil
 
 import numpy as np
 
+from vibctl import interrupts
 from vibctl.plant.params import ParameterError
 
 __all__ = ["write_json", "write_text", "write_timeseries_csv", "write_timeseries_parquet", "write_timeseries",
@@ -217,6 +218,9 @@ class StagedOutput:
     def commit(self) -> None:
         import fcntl  # deferred: POSIX only
 
+        if interrupts.interrupted():  # a Ctrl-C that code run since swallowed: the run is not complete
+            self.discard()
+            raise KeyboardInterrupt
         files = sorted(p.relative_to(self.path) for p in self.path.rglob("*") if p.is_file())
         with open(self.out / ".vibctl.lock", "a") as lock:
             fcntl.flock(lock, fcntl.LOCK_EX)

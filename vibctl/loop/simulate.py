@@ -59,6 +59,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from vibctl import interrupts
 from vibctl.native.build import BufferedCall
 from vibctl.loop.conditions import CONDITION_TYPES, IdealConditions
 from vibctl.loop.contracts import Context, Estimator, Observation
@@ -372,6 +373,7 @@ def simulate(model: MillModel, scenario: Scenario, controller, estimator=None, *
         t_read = time.perf_counter()
         cond.observe_states(X)  # the readings the sample loop would have delivered (not in the wall time)
         t_wall += time.perf_counter() - t_read
+        interrupts.check()  # a Ctrl-C swallowed inside the compiled blocks
         xhat_log, step_times, failures, first_error, clipped = None, [], 0, None, 0
     else:
         xhat_log, step_times, failures, first_error, clipped = _run_samples(cond, controller, estimator, ctx, step,
@@ -469,6 +471,7 @@ def _run_samples(cond: IdealConditions, controller, estimator, ctx: Context, ste
     actuator_range = ActuatorRange(cond.plant)
     x = cond.x0
     for k in range(N):
+        interrupts.check()  # a Ctrl-C swallowed by CasADi or by a controller's failure count ends the run
         y, p, T_acted = cond.observe(k, x)  # sensors -> faults -> detection
         c0 = time.perf_counter()
         d = None
