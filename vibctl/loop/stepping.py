@@ -112,8 +112,8 @@ def check_step_resolves(model: MillModel, p: np.ndarray, dt: float, n_sub: int, 
     try:
         A = linearize(model, trim(model, np.asarray(p, dtype=float))).A
         w, V = np.linalg.eig(A)
-    except (TrimError, np.linalg.LinAlgError, ParameterError):
-        return
+    except (TrimError, np.linalg.LinAlgError, ParameterError, RuntimeError):  # no trim to analyse: the run's
+        return  # own finding (non_finite_state) stands
     if not np.all(np.isfinite(w)) or w.size == 0:
         return
     i = int(np.argmax(np.abs(w)))
