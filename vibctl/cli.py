@@ -291,6 +291,7 @@ def cmd_simulate(a):
         if a.record is not None:
             from vibctl.records import simulated_record, write_record  # deferred: --help stays light
 
+            interrupts.check()  # a Ctrl-C swallowed during the run: no record either
             write_record(a.record, simulated_record(r))
     if a.json:
         print(json.dumps(to_jsonable(m)))
