@@ -305,10 +305,10 @@ def test_a_swallowed_interrupt_in_the_sample_loop_ends_the_run(capsys, tmp_path,
 
     monkeypatch.setattr(cli, "make_controller", make)
     rc = main(["simulate", "--preset", "csp-f3", "--scenario", "impact", "--controller", "lqr-drive",
-               "--duration", "0.3", "--no-plots", "--out", str(tmp_path / "o")])
+               "--duration", "0.3", "--no-plots", "--out", str(tmp_path / "o"), "--record", str(tmp_path / "r.csv")])
     err = capsys.readouterr().err.strip()
     assert rc == 130 and err == "vibctl: interrupted", err
-    assert not (tmp_path / "o").exists()
+    assert not (tmp_path / "o").exists() and not (tmp_path / "r.csv").exists()
 
 
 @pytest.mark.parametrize("convert", [None, SystemError])
