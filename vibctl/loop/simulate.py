@@ -59,6 +59,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from vibctl import interrupts
 from vibctl.native.build import BufferedCall
 from vibctl.loop.conditions import CONDITION_TYPES, IdealConditions
 from vibctl.loop.contracts import Context, Estimator, Observation
@@ -69,6 +70,7 @@ from vibctl.loop.scenarios import Scenario
 from vibctl.loop.sensors import SensorModel, Sensors, measurement_names, sensor_model
 from vibctl.loop.envelope import ActuatorRange, envelope_events
 from vibctl.loop.stepping import BLOCK, block_function, run_blocks, compiled_step, evaluate_outputs  # noqa: F401 (re-exported)
+from vibctl.loop.stepping import check_step_resolves
 from vibctl.plant.trim import Trim
 
 __all__ = ["SensorModel", "Sensors", "Estimator", "SimResult", "simulate", "check_run_args", "measurement_names",
@@ -339,7 +341,9 @@ def simulate(model: MillModel, scenario: Scenario, controller, estimator=None, *
 
     Raises
     ------
-    ParameterError : a bad argument, or a state-feedback controller under ``field``.
+    ParameterError : a bad argument, a state-feedback controller under ``field``, or a plant whose fastest
+        mode the RK4 substep ``dt / n_sub`` cannot follow (checked once the state went non-finite:
+        :func:`vibctl.loop.stepping.check_step_resolves`).
 
     Notes
     -----
@@ -369,6 +373,7 @@ def simulate(model: MillModel, scenario: Scenario, controller, estimator=None, *
         t_read = time.perf_counter()
         cond.observe_states(X)  # the readings the sample loop would have delivered (not in the wall time)
         t_wall += time.perf_counter() - t_read
+        interrupts.check()  # a Ctrl-C swallowed inside the compiled blocks
         xhat_log, step_times, failures, first_error, clipped = None, [], 0, None, 0
     else:
         xhat_log, step_times, failures, first_error, clipped = _run_samples(cond, controller, estimator, ctx, step,
@@ -378,6 +383,7 @@ def simulate(model: MillModel, scenario: Scenario, controller, estimator=None, *
     status_events = []
     finite = np.all(np.isfinite(X), axis=0)
     if not finite.all():
+        check_step_resolves(plant, P[:, 0], dt, n_sub)  # an integrator step too long for the plant: refused
         last = max(int(np.argmin(finite)), 1)
         status_events.append("non_finite_state")
         X, P, t = X[:, :last], P[:, :last], t[:last]
@@ -412,11 +418,18 @@ def simulate(model: MillModel, scenario: Scenario, controller, estimator=None, *
 
 
 def _check_controller(controller, estimator, conditions: str) -> None:
-    """A controller object (not a name), and one that reads no state when run without an estimator under field."""
+    """A controller object (not a name), an estimator object or None, and a controller that reads no state when
+    run without an estimator under field."""
     if isinstance(controller, str) or not all(hasattr(controller, a) for a in ("reset", "speed_loop", "__call__")):
-        raise TypeError(f"controller must be a controller object (name, speed_loop, reset, __call__), got "
+        raise TypeError(f"controller must be a controller object with the Controller interface of "
+                        f"vibctl.loop.contracts (name, speed_loop, reset, __call__), got "
                         f"{type(controller).__name__} {controller!r}; for a name use "
                         "vibctl.registry.make_controller(name)")
+    if estimator is not None and (isinstance(estimator, str)
+                                  or not all(callable(getattr(estimator, a, None)) for a in ("reset", "update"))):
+        raise TypeError(f"estimator must be None or an object with the Estimator interface of vibctl.loop.contracts "
+                        f"(reset, update), got {type(estimator).__name__} {estimator!r}; e.g. the second item of "
+                        "vibctl.registry.make_controller('lqr-drive+ekf')")
     if conditions == "field" and estimator is None and not getattr(controller, "measurement_only", False):
         name = getattr(controller, "name", type(controller).__name__)
         raise ParameterError(f"{name} reads the true state; under --conditions field use {name}+ekf "
@@ -458,6 +471,7 @@ def _run_samples(cond: IdealConditions, controller, estimator, ctx: Context, ste
     actuator_range = ActuatorRange(cond.plant)
     x = cond.x0
     for k in range(N):
+        interrupts.check()  # a Ctrl-C swallowed by CasADi or by a controller's failure count ends the run
         y, p, T_acted = cond.observe(k, x)  # sensors -> faults -> detection
         c0 = time.perf_counter()
         d = None
