@@ -19,6 +19,7 @@ import pytest
 from vibctl.cli import main
 from vibctl.native.build import have_compiler
 from vibctl.export import ShadowPair, check_export, export_controller, load
+from vibctl.export.check import BOUND_FLOOR, BOUND_LIMIT, tolerance_verdict
 from vibctl.export.c_text import c_identifier
 from vibctl.registry import make_controller
 from vibctl.loop.scenarios import get_scenario
@@ -79,6 +80,50 @@ def test_ekf_export_matches_python_in_closed_loop(f3_model, tmp_path):
     assert doc["max_abs_diff_u"] <= 1e-6 * doc["torque_limit_Nm"]
     assert doc["c_counters"]["switches"] == 1  # the gain really switched at tail-out, in C as in Python
     assert doc["state_bytes"] == json.loads((tmp_path / "export.json").read_text())["state_bytes_lp64"]
+
+
+# the E_s x1.5 plant of docs/export.md: csp-f2-f4's torque limit 3e6 N m, nmpc-drive+ekf's C 3.08 N m
+# from its design, the design 2.19 N m from itself when only its rounding changes
+@pytest.mark.parametrize("diff, floor, within, bound", [
+    (3.08, 2.19, True, BOUND_FLOOR),    # above 1e-6 of the limit (3 N m), below 2x the floor (4.38 N m)
+    (4.50, 2.19, False, BOUND_FLOOR),   # above 2x the floor
+    (2.90, 2.19, True, BOUND_FLOOR),    # below both: the larger bound is named
+    (2.90, 0.20, True, BOUND_LIMIT),    # a small floor: 1e-6 of the limit applies
+    (3.08, 0.20, False, BOUND_LIMIT),
+    (3.08, 1.50, False, BOUND_LIMIT),   # a tie (2x 1.5 = 3 N m): the limit's bound
+])
+def test_check_verdict_against_the_rounding_floor(diff, floor, within, bound):
+    v = tolerance_verdict(diff, 3e6, floor)
+    assert v["within_tolerance"] is within and v["tolerance_bound"] == bound
+    assert v["tolerance_of_limit_Nm"] == pytest.approx(3.0) and v["tolerance_of_floor_Nm"] == pytest.approx(2 * floor)
+    assert v["tolerance_Nm"] == max(v["tolerance_of_limit_Nm"], v["tolerance_of_floor_Nm"])
+    assert v["rounding_floor_measured"] is True and "rounding_floor_absent" not in v
+
+
+def test_check_verdict_without_a_measured_floor_keeps_the_limit():
+    v = tolerance_verdict(3.08, 3e6, None, "not measured: rounding_floor=False")
+    assert v["within_tolerance"] is False and v["tolerance_bound"] == BOUND_LIMIT
+    assert v["tolerance_Nm"] == pytest.approx(3.0) and v["tolerance_of_floor_Nm"] is None
+    assert v["rounding_floor_measured"] is False and "rounding_floor=False" in v["rounding_floor_absent"]
+    assert tolerance_verdict(2.9, 3e6)["within_tolerance"] is True
+
+
+@needs_cc
+def test_check_json_names_the_bound_it_applied(f3_model, tmp_path, capsys):
+    """A real check (csp-f3, lqr-drive+ekf): the verdict's keys in check.json agree with its numbers;
+    an LQR check measures no rounding floor, so 1e-6 of the limit applies and the JSON says so."""
+    out = tmp_path / "x"
+    assert main(["export", "--preset", "csp-f3", "--controller", "lqr-drive+ekf", "--check", "--out", str(out)]) == 0
+    line = capsys.readouterr().out
+    doc = json.loads((out / "check.json").read_text())
+    assert {"tolerance_Nm", "tolerance_bound", "tolerance_of_limit_Nm", "tolerance_of_floor_Nm",
+            "rounding_floor_measured", "rounding_floor_absent", "within_tolerance"} <= set(doc)
+    assert doc["rounding_floor_measured"] is False and "rounding_floor_Nm" not in doc
+    assert doc["tolerance_of_floor_Nm"] is None and doc["tolerance_bound"] == BOUND_LIMIT
+    assert doc["tolerance_of_limit_Nm"] == pytest.approx(1e-6 * doc["torque_limit_Nm"])
+    assert doc["tolerance_Nm"] == doc["tolerance_of_limit_Nm"]
+    assert doc["within_tolerance"] is (doc["max_abs_diff_u"] <= doc["tolerance_Nm"]) is True
+    assert f"bound: {BOUND_LIMIT}" in line and "rounding floor not measured" in line, line
 
 
 @needs_cc

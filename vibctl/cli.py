@@ -398,6 +398,13 @@ def cmd_controllers(a):
     return 0
 
 
+def _bound_text(c: dict) -> str:
+    """The export check's bound that applied, and the numbers behind both bounds (part of one line)."""
+    floor = (f"rounding floor {c['rounding_floor_Nm']:.3g} N m" if c.get("rounding_floor_measured")
+             else "rounding floor not measured")
+    return f"bound: {c['tolerance_bound']}; 1e-6 of the limit {c['tolerance_of_limit_Nm']:.3g} N m, {floor}"
+
+
 def cmd_export(a):
     from vibctl.export import check_export, export_controller  # deferred: loads CasADi; --help stays light
     from vibctl.export.writer import check_out_dir, validate_request  # deferred: loads CasADi; --help stays light
@@ -429,14 +436,14 @@ def cmd_export(a):
         msg = f"{a.controller} -> {out / (meta['name'] + '.c')}"
         if a.check:
             c = doc["check"]
-            msg += (f"; check: max |u_C - u_py| {c['max_abs_diff_u']:.3g} N m, C step {c['c_step_us_median']:.1f} us "
-                    f"median, {c['state_bytes']} bytes")
+            msg += (f"; check: max |u_C - u_py| {c['max_abs_diff_u']:.3g} N m "
+                    f"{'<=' if c['within_tolerance'] else '>'} {c['tolerance_Nm']:.3g} N m ({_bound_text(c)}), "
+                    f"C step {c['c_step_us_median']:.1f} us median, {c['state_bytes']} bytes")
         print(msg)
     if a.check and not doc["check"]["within_tolerance"]:
         c = doc["check"]
-        floor = f"; rounding floor of the design {c['rounding_floor_Nm']:.3g} N m" if "rounding_floor_Nm" in c else ""
         print(f"vibctl export: check failed: max |u_C - u_py| {c['max_abs_diff_u']:.3g} N m > "
-              f"{c['tolerance_Nm']:.3g} N m{floor} (see {out / 'check.json'})", file=sys.stderr)
+              f"{c['tolerance_Nm']:.3g} N m ({_bound_text(c)}) (see {out / 'check.json'})", file=sys.stderr)
         return 1
     return 0
 

@@ -10,7 +10,9 @@ difference between the C and the Python torque commands -- torque trims and loop
 torques -- over the run, N m; the speed trims are reported apart, rad/s), ``c_step_us_median``,
 ``c_step_us_max`` (``clock_gettime`` around ``NAME_step``, C alone in the loop; the
 median with the shadow interleaved is ``c_step_us_median_with_shadow``),
-``state_bytes`` (``sizeof`` of the state struct), and the figures they assume.
+``state_bytes`` (``sizeof`` of the state struct), and the figures they assume.  The verdict
+``within_tolerance`` (:func:`tolerance_verdict`): ``max_abs_diff_u`` at most the larger of 1e-6 of
+the torque limit and twice the design's own rounding floor, where that floor was measured.
 """
 from __future__ import annotations
 
@@ -30,9 +32,52 @@ from vibctl.export.nmpc import SameQPReference
 from vibctl.export.runtime import compile_check, load
 from vibctl.native.build import native_flags
 
-__all__ = ["ShadowPair", "check_export", "TOLERANCE_OF_LIMIT"]
+__all__ = ["ShadowPair", "check_export", "tolerance_verdict", "TOLERANCE_OF_LIMIT", "FLOOR_FACTOR",
+           "BOUND_LIMIT", "BOUND_FLOOR"]
 
 TOLERANCE_OF_LIMIT = 1e-6  # target: C command within 1e-6 of the torque limit of the Python one
+FLOOR_FACTOR = 2.0  # or within this many times what rounding alone moves the Python design itself
+BOUND_LIMIT = "1e-6 of the torque limit"
+BOUND_FLOOR = "2x the design's rounding floor"
+
+
+def tolerance_verdict(max_abs_diff_Nm: float, torque_limit_Nm: float, rounding_floor_Nm: float | None = None,
+                      floor_absent: str | None = None) -> dict:
+    """The check's verdict from its measured numbers: the ``check.json`` keys of the tolerance.
+
+    The C passes when its largest torque-command difference from the Python design is at most
+    ``max(TOLERANCE_OF_LIMIT * torque_limit_Nm, FLOOR_FACTOR * rounding_floor_Nm)``: a design whose
+    command moves by ``rounding_floor_Nm`` when only its rounding changes cannot be asked to agree
+    with its C closer than that.  ``rounding_floor_Nm=None`` (not measured; ``floor_absent`` says
+    why) leaves the bound of the limit alone.
+
+    Returns
+    -------
+    dict
+        ``within_tolerance``; ``tolerance_Nm`` (the bound applied); ``tolerance_bound``
+        (:data:`BOUND_LIMIT` or :data:`BOUND_FLOOR`: the one that applied, the limit's on a tie);
+        ``tolerance_of_limit_Nm``; ``tolerance_of_floor_Nm`` (``None`` when the floor was not
+        measured); ``rounding_floor_measured`` and, when not measured, ``rounding_floor_absent``.
+
+    Examples
+    --------
+    >>> v = tolerance_verdict(3.08, 3e6, 2.19)
+    >>> v["within_tolerance"], v["tolerance_bound"], round(v["tolerance_Nm"], 2)
+    (True, "2x the design's rounding floor", 4.38)
+    >>> tolerance_verdict(3.08, 3e6, None, "rounding_floor=False")["within_tolerance"]
+    False
+    """
+    d, limit = float(max_abs_diff_Nm), TOLERANCE_OF_LIMIT * float(torque_limit_Nm)
+    floor = None if rounding_floor_Nm is None else FLOOR_FACTOR * float(rounding_floor_Nm)
+    by_floor = floor is not None and floor > limit
+    bound = floor if by_floor else limit
+    doc = {"within_tolerance": bool(d <= bound), "tolerance_Nm": bound,
+           "tolerance_bound": BOUND_FLOOR if by_floor else BOUND_LIMIT,
+           "tolerance_of_limit_Nm": limit, "tolerance_of_floor_Nm": floor,
+           "rounding_floor_measured": floor is not None}
+    if floor is None:
+        doc["rounding_floor_absent"] = floor_absent or "not measured"
+    return doc
 
 
 class ShadowPair:
@@ -197,7 +242,7 @@ def check_export(folder, model, *, scenario: str = "tail-out", seed: int = 0, du
         "c_step_us_p90": float(np.percentile(ns, 90) / 1e3),
         "max_abs_diff_speed_trim_rad_s": float(D[:, speed_cols].max()) if D.size and speed_cols else 0.0,
         "torque_limit_Nm": limit,
-        "tolerance_Nm": TOLERANCE_OF_LIMIT * limit,
+        "tolerance_Nm": TOLERANCE_OF_LIMIT * limit,  # the verdict's keys are set below, with the floor
         "within_tolerance": bool(dT <= TOLERANCE_OF_LIMIT * limit),
         "samples": int(D.shape[0]),
         "controller": name,
@@ -239,6 +284,9 @@ def check_export(folder, model, *, scenario: str = "tail-out", seed: int = 0, du
                                             "same readings, its CasADi functions once compiled (native code, "
                                             "-O3 -march=native) and once evaluated by CasADi's virtual machine: what "
                                             "rounding alone does to the command")
+    floor_absent = ("not measured: an LQR export (only an NMPC export's check runs its design a second time, "
+                    "evaluated by CasADi's virtual machine)" if not nm else "not measured: rounding_floor=False")
+    doc.update(tolerance_verdict(dT, limit, doc.get("rounding_floor_Nm"), floor_absent))
     if c_alone.feedback_ns:  # a split export: the command's latency and the preparation after it
         fb, pr = _skip_first(c_alone.feedback_ns), _skip_first(c_alone.prepare_ns)
         doc.update({"c_feedback_us_median": float(np.median(fb) / 1e3), "c_feedback_us_p99": float(np.percentile(fb, 99) / 1e3),
