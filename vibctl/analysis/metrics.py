@@ -7,7 +7,9 @@ the latter with a :class:`ShortWindowWarning`):
 
 * ``shaft_torque_mean_Nm``, ``shaft_torque_osc_rms_Nm`` (RMS about the window's
   trend, a zero-phase 5 Hz low-pass), ``shaft_torque_peak_Nm`` (max |T|),
-  ``taf`` (peak over the steady trim shaft torque), ``dominant_freq_hz`` (Welch
+  ``taf`` (peak over the steady trim shaft torque; for a stand the strip bites inside the window,
+  over its loaded steady torque after the event), ``shaft_torque_overshoot_Nm`` (peak minus the
+  steady shaft torque after the event: :func:`steady_after_event`), ``dominant_freq_hz`` (Welch
   peak of the oscillation, 5-100 Hz), ``damping_ratio_est`` (from the free decay
   of the oscillation where the window has one: Hilbert-envelope fit, or a
   matrix-pencil modal fit for decays shorter than two cycles; else ``None``),
@@ -33,7 +35,8 @@ from vibctl.analysis import signals
 from vibctl.loop.scenarios import RunSpanWarning
 
 __all__ = ["compute_metrics", "window_metrics", "hf_rms", "FREE_DECAY_SCENARIOS", "HF_CORNER_HZ", "HF_ORDER",
-           "HF_DROP_S", "TRIM_NOISE_BUDGET_NM", "MIN_WINDOW_SAMPLES", "ShortWindowWarning"]
+           "HF_DROP_S", "TRIM_NOISE_BUDGET_NM", "MIN_WINDOW_SAMPLES", "ShortWindowWarning", "steady_after_event",
+           "STEADY_TAIL_S"]
 
 TREND_CUTOFF_HZ = 5.0
 FREE_DECAY_SCENARIOS = ("impact",)  # windows after an excitation-free event decay freely
@@ -44,6 +47,7 @@ HF_ORDER = 4  # Butterworth order
 HF_DROP_S = 0.5  # s from the start of the run never counted (the start-up of estimator and filter)
 HF_MIN_PERIODS = 3.0  # the counted part of a window holds at least 3 periods of the corner (0.1 s)
 TRIM_NOISE_BUDGET_NM = 50e3  # the drives' budget for the torque-trim command above 30 Hz (N m RMS)
+STEADY_TAIL_S = 0.2  # s: the steady torque after an event is the mean over the window's last 0.2 s
 
 
 class ShortWindowWarning(RunSpanWarning):
@@ -101,6 +105,29 @@ def _hf_metrics(result, stand: str, t0: float, t1: float) -> dict:
     return out
 
 
+def steady_after_event(result, stand: str, t0: float, t1: float) -> tuple[float, bool]:
+    """The steady shaft torque of ``stand`` (N m) the window ``t0 <= t < t1`` (s) settles to, and
+    whether the strip bites ``stand`` inside the window.
+
+    With events of the run's scenario inside the window: the mean of ``STAND.shaft_torque`` over
+    the window's last :data:`STEADY_TAIL_S` (from the last such event on if that is later), i.e.
+    what the stand carries once the event is over (for a biting stand its loaded torque); without
+    one: the stand's trim shaft torque (the steady state the run starts in).
+    """
+    sc = getattr(result, "scenario", None)
+    inside = [(e, k) for e, k in (sc.resolved(result.model) if sc is not None else ())
+              if t0 - 1e-9 <= e.t < t1 - 1e-9]
+    if not inside:
+        return float(result.trim.output(f"{stand}.shaft_torque")), False
+    names = result.model.mill.stand_names
+    bitten = any(e.kind == "bite" and k is not None and 0 <= k < len(names) and names[k] == stand for e, k in inside)
+    t = result.t
+    a = max(t1 - STEADY_TAIL_S, max(e.t for e, _ in inside))
+    tail = (t >= a - 1e-9) & (t < t1 - 1e-9)
+    T = np.asarray(result[f"{stand}.shaft_torque"], float)[tail]
+    return (float(T.mean()) if T.size else float("nan")), bitten
+
+
 def window_metrics(result, t0: float, t1: float, free_decay: bool = False) -> dict:
     """Metrics of ``result`` over ``t0 <= t < t1`` (s)."""
     t = result.t
@@ -110,6 +137,9 @@ def window_metrics(result, t0: float, t1: float, free_decay: bool = False) -> di
     for s in result.model.stands:
         T = result[f"{s}.shaft_torque"][sel]
         steady = result.trim.output(f"{s}.shaft_torque")
+        after, bitten = steady_after_event(result, s, t0, t1)
+        if bitten:  # the torque amplification of a bite: over the loaded stand's torque, not the empty one's
+            steady = after
         m: dict = {}
         if T.size < MIN_WINDOW_SAMPLES:
             out[s] = m
@@ -119,6 +149,7 @@ def window_metrics(result, t0: float, t1: float, free_decay: bool = False) -> di
         m["shaft_torque_osc_rms_Nm"] = float(np.sqrt(np.mean(osc**2)))
         m["shaft_torque_peak_Nm"] = float(np.max(np.abs(T)))
         m["taf"] = _finite(np.max(np.abs(T)) / abs(steady)) if abs(steady) > 1.0 else None
+        m["shaft_torque_overshoot_Nm"] = _finite(np.max(np.abs(T)) - abs(after))
         try:
             m["dominant_freq_hz"] = _finite(signals.dominant_frequency(osc, fs, f_min=5.0, f_max=min(100.0, 0.45 * fs)))
         except ValueError:
