@@ -45,6 +45,7 @@ _PUBLIC = {
     "compute_metrics": "vibctl.analysis.metrics",
     "closed_loop": "vibctl.analysis.closed_loop",
     "linearize_document": "vibctl.analysis.closed_loop",
+    "analyze": "vibctl.analysis.field",
     "write_report": "vibctl.reports.comparison",
     "export_controller": "vibctl.export",
     "check_export": "vibctl.export",

@@ -7,6 +7,7 @@
     vibctl export    --preset P --controller C [--conditions field] [--check] --out DIR
     vibctl sweep     --preset P --scenario S --controllers C1,C2 [--vary NAME=LO:HI:N ...] --out DIR
     vibctl record    FILE [--map COLUMN=NAME[*SCALE] ...] [--preset P] [--require NAMES]
+    vibctl analyze   RECORD [--preset P] [--map COLUMN=NAME[*SCALE] ...] [--channels NAMES] --out DIR
     vibctl preset show NAME --json;  vibctl controllers [NAME];  vibctl --version
 
 ``simulate`` and ``compare`` also take ``--conditions ideal|field``, ``--plant-set NAME=VALUE``,
@@ -190,6 +191,17 @@ def _parser():
     rc.add_argument("--require", default="", metavar="NAMES", help="comma-separated channels that must be present")
     rc.add_argument("--preset", default=None, help="check names and units against this preset's trim")
     _common(rc)
+    an = sub.add_parser("analyze", help="field analysis of a record: events, modes, damping -> DIR/metrics.json, "
+                        "DIR/report.html (docs/analyze.md)")
+    an.add_argument("file", help="record file (.csv or .parquet; docs/records.md)")
+    an.add_argument("--map", action="append", default=[], metavar="COLUMN=NAME[*SCALE]",
+                    help="rename a column and scale its unit (repeatable)")
+    an.add_argument("--preset", default=None, help="check the record against this preset and set its torsional "
+                    "modes beside the measured ones")
+    an.add_argument("--channels", default="", metavar="NAMES",
+                    help="comma-separated channels to analyse (default: every S.shaft_torque and S.motor_torque)")
+    an.add_argument("--out", required=True, help="result folder (created; checked writable before the analysis)")
+    _common(an)
     co = sub.add_parser("controllers", help="controller names, or one controller's settings and defaults")
     co.add_argument("name", nargs="?", help="controller name, e.g. lqr-drive+ekf")
     _common(co)
@@ -384,6 +396,30 @@ def cmd_record(a):
     return 0
 
 
+def cmd_analyze(a):
+    from vibctl.analysis.field import analyze, check_record  # deferred: loads scipy; --help stays light
+    from vibctl.records import RecordWarning, load  # deferred: --help stays light
+
+    preset = _model(a.preset, a.set, a.strip_grade) if a.preset else None
+    channels = [n.strip() for n in a.channels.split(",") if n.strip()]
+    with warnings.catch_warnings(record=True) as seen:
+        warnings.simplefilter("always", RecordWarning)
+        rec = load(a.file, a.map, require=channels, preset=preset)
+    check_record(rec, channels)  # before any work
+    with StagedOutput(a.out) as st:
+        res = analyze(rec, preset=preset, channels=channels or None)
+        res.write(st.path)
+    doc = res.document
+    if a.json:
+        print(json.dumps(to_jsonable(doc)))
+    else:
+        ev = ", ".join(f"{e['event']} {e['stand']} at {e['t']:.3f} s" for e in doc["events"]) or "no event"
+        print(f"{rec.source}: {ev} -> {Path(a.out) / 'report.html'}")
+    for n in dict.fromkeys(str(w.message) for w in seen if issubclass(w.category, RecordWarning)):
+        print(f"vibctl: warning: {n}", file=sys.stderr)
+    return 0
+
+
 def cmd_controllers(a):
     if not a.name:
         print("\n".join(CONTROLLER_NAMES))
@@ -482,7 +518,8 @@ def main(argv=None) -> int:
             notes = _one_line_warnings()
             rc = {"simulate": cmd_simulate, "compare": cmd_compare, "linearize": cmd_linearize,
                   "bench": cmd_bench, "export": cmd_export, "sweep": cmd_sweep, "preset": cmd_preset,
-                  "controllers": cmd_controllers, "record": cmd_record}[a.cmd](a)
+                  "controllers": cmd_controllers, "record": cmd_record,
+                  "analyze": cmd_analyze}[a.cmd](a)
         interrupts.check()
         for n in notes:
             print(f"vibctl: warning: {n}", file=sys.stderr)

@@ -39,7 +39,7 @@ from vibctl.loop.events import BITE_FRACTION, TAIL_FRACTION
 from vibctl.loop.scenarios import SETTLE_S
 from vibctl.records.io import Record, RecordError, load
 
-__all__ = ["analyze", "detect_events", "channel_metrics", "FieldAnalysis", "TORQUE_SIGNALS", "STEP_WINDOW_S",
+__all__ = ["analyze", "check_record", "detect_events", "channel_metrics", "FieldAnalysis", "TORQUE_SIGNALS", "STEP_WINDOW_S",
            "STEP_FRACTION", "DECAY_RATIO", "HALF_POWER_BINS", "MIN_ANALYSIS_S", "DAMPING_BAND_HZ"]
 
 TORQUE_SIGNALS = ("shaft_torque", "motor_torque")  # the channels analysed, per stand
@@ -349,7 +349,9 @@ def _model_modes(model, stands) -> dict:
     return out
 
 
-def _check(record: Record, channels, settle_s: float) -> list[str]:
+def check_record(record: Record, channels=None, settle_s: float = SETTLE_S) -> list[str]:
+    """The torque channels of ``record``; :class:`~vibctl.records.io.RecordError` (one line) for a record
+    :func:`analyze` cannot take: no torque channel, a missing one of ``channels``, too short a record."""
     src = record.source or "record"
     torque = [n for n in record.names if n.partition(".")[2] in TORQUE_SIGNALS]
     if not torque:
@@ -401,7 +403,7 @@ def analyze(record, preset=None, map=None, *, channels=None, settle_s: float = S
             preset if isinstance(preset, MillParams) else load_preset(str(preset)))
     if not isinstance(record, Record):
         record = load(record, map, preset=model)
-    torque = _check(record, channels, settle_s)
+    torque = check_record(record, channels, settle_s)
     chosen = list(channels) if channels else torque
     fs = 1.0 / record.dt
     t = record.t
