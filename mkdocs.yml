@@ -25,6 +25,7 @@ nav:
   - Tension channel: tension-channel.md
   - Your own mill: own-mill.md
   - Records: records.md
+  - Field analysis of a record: analyze.md
   - Exported controllers (C): export.md
   - Robustness studies: studies.md
   - Pinning a design in tests: testing.md
