@@ -114,3 +114,11 @@ def test_bad_input_is_one_line(tail_out, tmp_path, capsys, case, word):
     if case in ("short", "torque"):
         with pytest.raises(RecordError):
             vibctl.analyze(args[0])
+
+
+def test_head_bite_found(tmp_path):
+    rec, sim = _simulate(tmp_path, "bite")
+    ev = vibctl.analyze(rec).document["events"][0]
+    det = next(e for e in sim["detections"] if e["event"] == "bite")
+    assert (ev["event"], ev["stand"]) == ("bite", "F4")
+    assert abs(ev["t"] - 1.64) <= 0.005 and abs(ev["t"] - det["t_est"]) <= 0.01
