@@ -59,7 +59,7 @@ from vibctl.controllers.lqr_design import (FEEDFORWARD_MODES, LQRDesign, LQRWeig
                          design_tension, front_tension_offset)
 
 __all__ = list(lqr_design.__all__) + ["LQRController", "LQRDrive", "LQRTension", "LQRCombined", "TrueDisturbance",
-                                      "LQRExportDescription", "flag_indices"]
+                                      "LQRExportDescription", "DriveLimit", "flag_indices"]
 
 
 # --------------------------------------------------------------------------
@@ -68,6 +68,12 @@ __all__ = list(lqr_design.__all__) + ["LQRController", "LQRDrive", "LQRTension",
 _FLAG_SCHEDULE = ("load", "present", "entry_tension", "exit_tension")
 REFERENCES = ("trim", "washout")
 SCHEDULE_DEBOUNCE = 2  # samples a new strip configuration must persist before the gain switches
+# the drive's torque limit seen in its readings (field conditions, DriveLimit): a stand's measured
+# motor torque this far (fraction of the design's T_M_max) below its current loop's response to
+# the torque reference that acted, on this many samples in a row, is held at a lower limit
+LIMIT_MARGIN = 0.1
+LIMIT_SAMPLES = 3
+LIMIT_RELAX_S = 2.0  # s: time constant of the held limit's return to the design's T_M_max
 
 
 def flag_indices(model) -> np.ndarray:
@@ -121,6 +127,78 @@ def _frozen(a) -> np.ndarray:
     out = np.array(a)
     out.setflags(write=False)
     return out
+
+class DriveLimit:
+    """The drives' torque limits as their readings show them (field conditions).
+
+    The design knows each stand's torque limit ``T_M_max``; a drive may deliver less (a
+    converter derated in the mill).  Per stand, a first-order model of the current loop
+    (``tau_T``, rate limit ``dT_M_max``) follows the torque reference that acted (the basic
+    automation's plus the controller's own torque trim, clipped to ``+-T_M_max``), aligned with
+    the readings' delay.  When the measured motor torque stays ``LIMIT_MARGIN * T_M_max``
+    below that response (above it, for the lower limit) on ``LIMIT_SAMPLES`` samples in a row,
+    the drive is at a limit of its own: the limit is held at the reading and relaxes back to
+    ``T_M_max`` with time constant ``LIMIT_RELAX_S`` (a reading beyond the held limit moves it
+    out at once).  :meth:`bounds` are the torque-trim bounds that keep the drive's reference
+    within the held limits.  Only the controller's own commands and the readings are used.
+    """
+
+    def __init__(self, model, dt: float, delay: int, y_names):
+        st = [model.mill.stand(s) for s in model.stands]
+        names = list(y_names)
+        self.iy = np.array([names.index(f"{s}.motor_torque") for s in model.stands])
+        self.iu = np.array([model.input_index(f"{s}.torque_trim") for s in model.stands])
+        self.T_max = np.array([s.T_M_max for s in st])
+        self.a = np.array([1.0 - math.exp(-dt / s.tau_T) for s in st])
+        self.rate = np.array([s.dT_M_max for s in st]) * dt
+        self.margin = LIMIT_MARGIN * self.T_max
+        self.relax = 1.0 - math.exp(-dt / LIMIT_RELAX_S)
+        self.delay = int(delay)
+        self.hi, self.lo = self.T_max.copy(), -self.T_max
+        self.n_hi = np.zeros(len(st), dtype=int)
+        self.n_lo = np.zeros(len(st), dtype=int)
+        self.T_hat = None  # the current loop's response per sample, the newest last
+        self.u = [np.zeros(len(st)), np.zeros(len(st))]  # own torque trims returned, the newest last
+        self.limited = False
+
+    def update(self, y, torque_automation) -> None:
+        """One sample's readings ``y`` and the automation's torque reference that acted."""
+        T = np.asarray(y, dtype=float)[self.iy]
+        if self.T_hat is None:
+            if not np.isfinite(T).all():
+                return
+            self.T_hat = [T.copy() for _ in range(self.delay + 1)]
+        # the reference that acted over the last sample: the automation's and the trim returned two samples ago
+        R = np.clip(np.asarray(torque_automation, dtype=float) + self.u[0], -self.T_max, self.T_max)
+        last = self.T_hat[-1]
+        nxt = last + np.clip(self.a * (R - last), -self.rate, self.rate)
+        self.T_hat = self.T_hat[1:] + [np.where(np.isfinite(nxt), nxt, last)]
+        resp = self.T_hat[0]  # at the readings' time
+        ok = np.isfinite(T)
+        hi = ok & (resp - T > self.margin)
+        lo = ok & (T - resp > self.margin)
+        self.n_hi = np.where(hi, self.n_hi + 1, 0)
+        self.n_lo = np.where(lo, self.n_lo + 1, 0)
+        if self.limited:  # back toward the design's limits; a reading beyond a held limit moves it out
+            self.hi += self.relax * (self.T_max - self.hi)
+            self.lo += self.relax * (-self.T_max - self.lo)
+            self.hi = np.where(ok & (T > self.hi), np.minimum(T, self.T_max), self.hi)
+            self.lo = np.where(ok & (T < self.lo), np.maximum(T, -self.T_max), self.lo)
+        at_hi, at_lo = self.n_hi >= LIMIT_SAMPLES, self.n_lo >= LIMIT_SAMPLES
+        if at_hi.any() or at_lo.any():
+            self.hi = np.where(at_hi, np.minimum(self.hi, np.maximum(T, 0.0)), self.hi)
+            self.lo = np.where(at_lo, np.maximum(self.lo, np.minimum(T, 0.0)), self.lo)
+            self.limited = True
+
+    def returned(self, u) -> None:
+        """The command the controller returned this sample (full input vector)."""
+        self.u = [self.u[1], np.asarray(u, dtype=float)[self.iu]]
+
+    def bounds(self, torque_automation, stand_index):
+        """Torque-trim bounds ``(lo, hi)`` of the stands ``stand_index`` that keep the drive's
+        reference within the held limits, given the automation's latest torque reference."""
+        Ta = np.asarray(torque_automation, dtype=float)[stand_index]
+        return self.lo[stand_index] - Ta, self.hi[stand_index] - Ta
 
 
 class LQRController:
@@ -242,6 +320,8 @@ class LQRController:
         self._by_cfg = {self._cfg: self.design_at(model, ctx.trim, self._dt)}
         self._c = None
         self._u_off = np.zeros(model.nu)
+        self._limit = None  # DriveLimit, made at the first observation with the automation's torque
+        self._meas_delay = int(getattr(ctx, "meas_delay_steps", 0) or 0)
         self._activate(self._by_cfg[self._cfg])
         self._a_ref = 1.0 - math.exp(-self._dt / (self.washout_s if self.reference == "washout" else self.ref_tau_s))
 
@@ -265,6 +345,10 @@ class LQRController:
         self._sd = slice(d.blocks["u_prev"].start - n, d.blocks["u_prev"].stop - n)
         self._sxi = slice(d.blocks["xi"].start - n, d.blocks["xi"].stop - n)
         self._Kxi_pinv = np.linalg.pinv(d.block("xi")) if d.n_xi else None
+        # the design's torque trims: their rows of the command and their stands
+        jT = [j for j, nm in enumerate(d.inputs) if nm.endswith(".torque_trim")]
+        self._jT = np.array(jT, dtype=int)
+        self._sT = np.array([list(self._model.stands).index(d.inputs[j].rsplit(".", 1)[0]) for j in jT], dtype=int)
         self._w = np.zeros(d.ff_W.shape[0]) if d.ff_W is not None else None
         if d.ff_W is not None:  # act on the line states predicted `feedforward_lead` samples ahead
             self._Kw = d.ff_gain @ np.linalg.matrix_power(d.ff_W, self.feedforward_lead + self._lead_extra)
@@ -331,7 +415,18 @@ class LQRController:
                 v -= dv
                 c_new -= self._Bc @ dv
                 self._w = d.ff_W @ w
-        vs = np.minimum(np.maximum(v, d.lo), d.hi)
+        lo, hi = d.lo, d.hi
+        Ta = obs.torque_automation
+        if Ta is not None and self._jT.size:  # field: a drive at a torque limit of its own
+            lim = self._drive_limit(obs)
+            if lim is not None:
+                lim.update(obs.y, Ta)
+                if lim.limited:
+                    a, b = lim.bounds(Ta, self._sT)
+                    lo, hi = lo.copy(), hi.copy()
+                    lo[self._jT] = np.clip(a, d.lo[self._jT], d.hi[self._jT])
+                    hi[self._jT] = np.clip(b, d.lo[self._jT], d.hi[self._jT])
+        vs = np.minimum(np.maximum(v, lo), hi)
         dv = vs - v
         if dv.any():  # saturated: controller states follow the applied command (no windup)
             self._stats["saturated_samples"] += 1
@@ -353,7 +448,19 @@ class LQRController:
                 self._ref_moving = False
         u = self._u_off.copy()
         u[d.input_index] += applied
+        if self._limit:
+            self._limit.returned(u)
         return u
+
+    def _drive_limit(self, obs):
+        """The :class:`DriveLimit` of the run (``None`` without motor-torque readings)."""
+        if self._limit is None:
+            names = tuple(obs.y_names or ())
+            if all(f"{s}.motor_torque" in names for s in self._model.stands):
+                self._limit = DriveLimit(self._model, self._dt, self._meas_delay, names)
+            else:
+                self._limit = False
+        return self._limit or None
 
     @property
     def design(self) -> LQRDesign:
