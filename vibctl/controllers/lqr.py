@@ -72,6 +72,7 @@ SCHEDULE_DEBOUNCE = 2  # samples a new strip configuration must persist before t
 # motor torque this far (fraction of the design's T_M_max) below its current loop's response to
 # the torque reference that acted, on this many samples in a row, is held at a lower limit
 LIMIT_MARGIN = 0.1
+LIMIT_MARGIN_HELD = 0.02  # the same test once a limit is held (the reading stays at it)
 LIMIT_SAMPLES = 3
 LIMIT_RELAX_S = 2.0  # s: time constant of the held limit's return to the design's T_M_max
 
@@ -152,6 +153,7 @@ class DriveLimit:
         self.a = np.array([1.0 - math.exp(-dt / s.tau_T) for s in st])
         self.rate = np.array([s.dT_M_max for s in st]) * dt
         self.margin = LIMIT_MARGIN * self.T_max
+        self.margin_held = LIMIT_MARGIN_HELD * self.T_max
         self.relax = 1.0 - math.exp(-dt / LIMIT_RELAX_S)
         self.delay = int(delay)
         self.hi, self.lo = self.T_max.copy(), -self.T_max
@@ -175,8 +177,9 @@ class DriveLimit:
         self.T_hat = self.T_hat[1:] + [np.where(np.isfinite(nxt), nxt, last)]
         resp = self.T_hat[0]  # at the readings' time
         ok = np.isfinite(T)
-        hi = ok & (resp - T > self.margin)
-        lo = ok & (T - resp > self.margin)
+        margin = self.margin_held if self.limited else self.margin
+        hi = ok & (resp - T > margin)
+        lo = ok & (T - resp > margin)
         self.n_hi = np.where(hi, self.n_hi + 1, 0)
         self.n_lo = np.where(lo, self.n_lo + 1, 0)
         if self.limited:  # back toward the design's limits; a reading beyond a held limit moves it out
