@@ -1079,6 +1079,10 @@ class MillEKF:
         xz = ekf.x[:, 0]
         if self._hist:  # forward prediction through the measurement delay (mean only)
             xz = self._pred(xz, self._hist)
+            if not np.isfinite(xz).all():  # the prediction left the model's domain: restart
+                self._restart(p_now)
+                self._hist.clear()
+                xz = ekf.x[:, 0]
         return xz[: self.nx].copy(), xz[self.nx:].copy()
 
     def _update_native(self, y, u_prev, p, t, torque_automation=None):
@@ -1106,7 +1110,9 @@ class MillEKF:
         info = nat.info
         self.rejected += int(info[1])
         self._nq = n - (n > self.delay)
-        if rc != 0 or info[0] != 1.0:  # non-finite or out of bounds (NaN fails every comparison)
+        # non-finite or out of bounds (NaN fails every comparison), or a forward prediction through
+        # the delay that left the model's domain (the posterior within bounds, the prediction not finite)
+        if rc != 0 or info[0] != 1.0 or not np.isfinite(nat.x_est).all():
             self._restart(p.reshape(-1).copy())
             out = nat.state("z")
         else:
