@@ -129,6 +129,50 @@ def test_dropout_and_stuck_encoder_end_finite_with_a_named_status(mill_model, fa
     assert np.all(np.isfinite(r["F3.shaft_torque"])) and np.all(np.isfinite(r["F3.torque_trim"]))
 
 
+def test_halved_torque_limit_keeps_the_command_finite(mill_model):
+    # F3's drive delivers half its torque limit from 5.0 s (2 MN m against 1.83 MN m of rolling
+    # torque), the design does not know it: before the drive-limit bounds of the LQRs, 67
+    # non-finite commands and tension_out_of_band (docs/output-feedback.md "A drive at a limit
+    # of its own"); measured since: ok, 0 restarts, 0.42 of pi on the same plant
+    fault = ["torque_limit:F3@5.0=0.5"]
+    base = _osc(_field(mill_model, "pi", faults=fault))
+    r = _field(mill_model, "lqr-drive+ekf", faults=fault)
+    assert r.solver["controller_failures"] == 0
+    assert np.all(np.isfinite(r["F3.torque_trim"])) and np.all(np.isfinite(r["F3.shaft_torque_est"]))
+    assert r.status == "ok" and r.solver["estimator_restarts"] == 0
+    assert _osc(r) <= 2.0 * base
+
+
+def test_drive_limit_holds_a_pinned_drive_only(mill_model):
+    from vibctl.controllers.lqr import DriveLimit
+    from vibctl.loop.sensors import measurement_names
+
+    names = measurement_names(mill_model)
+    iT = [names.index(f"{s}.motor_torque") for s in mill_model.stands]
+    T_max = np.array([mill_model.mill.stand(s).T_M_max for s in mill_model.stands])
+    ref = np.array([1e6, 1.8e6, 0.6e6])
+    for pinned in (False, True):
+        lim = DriveLimit(mill_model, 1e-3, 1, names)
+        y = np.zeros(len(names))
+        a = 1.0 - np.exp(-1e-3 / mill_model.mill.stand("F3").tau_T)
+        T, R = ref.copy(), ref.copy()
+        for k in range(40):
+            Ta = ref + (1.2e6 if k >= 10 else 0.0) * np.array([0.0, 1.0, 0.0])  # F3's reference steps up
+            y[iT] = T  # the reading is one sample old
+            T = T + a * (R - T)  # the current loop on the reference that acted
+            R = Ta
+            if pinned:
+                T[1] = min(T[1], 2.0e6)  # the drive stops at 2 MN m
+            lim.update(y, Ta)
+            lim.returned(np.zeros(mill_model.nu))
+        if pinned:
+            assert lim.limited and abs(lim.hi[1] - 2.0e6) < 0.05e6 and np.all(lim.hi[[0, 2]] == T_max[[0, 2]])
+            lo, hi = lim.bounds(Ta, np.array([1]))
+            assert abs(hi[0] - (lim.hi[1] - Ta[1])) < 1e-6 and lo[0] < 0
+        else:
+            assert not lim.limited and np.all(lim.hi == T_max)
+
+
 def test_mismatch_stiffness_minus_15_percent(mill_model):
     """One case of the mismatch matrix (all cases: benchmarks/bench_field_design.py)."""
     po = {"F3.K": 0.85 * mill_model.mill.stand("F3").K}

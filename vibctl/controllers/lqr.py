@@ -178,8 +178,8 @@ class DriveLimit:
         resp = self.T_hat[0]  # at the readings' time
         ok = np.isfinite(T)
         margin = self.margin_held if self.limited else self.margin
-        hi = ok & (resp - T > margin)
-        lo = ok & (T - resp > margin)
+        hi = ok & (T > 0) & (resp - T > margin)  # short of a positive response: at the upper limit
+        lo = ok & (T < 0) & (T - resp > margin)
         self.n_hi = np.where(hi, self.n_hi + 1, 0)
         self.n_lo = np.where(lo, self.n_lo + 1, 0)
         if self.limited:  # back toward the design's limits; a reading beyond a held limit moves it out
@@ -189,8 +189,8 @@ class DriveLimit:
             self.lo = np.where(ok & (T < self.lo), np.maximum(T, -self.T_max), self.lo)
         at_hi, at_lo = self.n_hi >= LIMIT_SAMPLES, self.n_lo >= LIMIT_SAMPLES
         if at_hi.any() or at_lo.any():
-            self.hi = np.where(at_hi, np.minimum(self.hi, np.maximum(T, 0.0)), self.hi)
-            self.lo = np.where(at_lo, np.maximum(self.lo, np.minimum(T, 0.0)), self.lo)
+            self.hi = np.where(at_hi, np.minimum(self.hi, T), self.hi)
+            self.lo = np.where(at_lo, np.maximum(self.lo, T), self.lo)
             self.limited = True
 
     def returned(self, u) -> None:
