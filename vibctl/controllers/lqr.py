@@ -136,12 +136,14 @@ class DriveLimit:
     converter derated in the mill).  Per stand, a first-order model of the current loop
     (``tau_T``, rate limit ``dT_M_max``) follows the torque reference that acted (the basic
     automation's plus the controller's own torque trim, clipped to ``+-T_M_max``), aligned with
-    the readings' delay.  When the measured motor torque stays ``LIMIT_MARGIN * T_M_max``
-    below that response (above it, for the lower limit) on ``LIMIT_SAMPLES`` samples in a row,
-    the drive is at a limit of its own: the limit is held at the reading and relaxes back to
-    ``T_M_max`` with time constant ``LIMIT_RELAX_S`` (a reading beyond the held limit moves it
-    out at once).  :meth:`bounds` are the torque-trim bounds that keep the drive's reference
-    within the held limits.  Only the controller's own commands and the readings are used.
+    the readings' delay.  When a positive motor-torque reading stays ``LIMIT_MARGIN * T_M_max``
+    below that response (a negative one above it, for the lower limit) on ``LIMIT_SAMPLES``
+    samples in a row, the drive is at a limit of its own: the limit is held at the reading,
+    tightened by later readings ``LIMIT_MARGIN_HELD * T_M_max`` short of the response, and
+    relaxes back to ``T_M_max`` with time constant ``LIMIT_RELAX_S`` (a reading beyond the held
+    limit moves it out at once).  :meth:`bounds` are the torque-trim bounds that keep the
+    drive's reference within the held limits.  Only the controller's own commands and the
+    readings are used (docs/output-feedback.md, "A drive at a limit of its own").
     """
 
     def __init__(self, model, dt: float, delay: int, y_names):
