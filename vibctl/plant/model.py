@@ -19,6 +19,8 @@ Per stand ``S`` (drive, actuator and basic speed PI; see docs/model.md)::
     J_L dw_L/dt = T_ML - lambda T_L - C_L w_L
     d(dtheta)/dt = w_M / n - w_L
     T_ML = K (1 - dtheta^2 / 6) dtheta + C (1 + gamma dw^2) dw,     dw = w_M / n - w_L
+           (with a spindle clearance b = backlash_rad > 0: dtheta -> dz(dtheta) = dtheta - clip(dtheta,
+           -b/2, b/2), dw -> dz'(dtheta) dw, dz smoothed over 1 % of b)
     T_L  = P R mu + (T_B - T_F) R,   mu = a exp(-b R w_L + c)
     P    = B l_c' Q_P (K_d - 0.7 s_b - 0.3 s_f) (1 + kappa cos(w_r t) cos(z_a w_r t))
     tau_T dT_M/dt = sat(T_ref) - T_M,   T_ref = x_I + K_p e + u_T + s lambda T_ff,   dx_I/dt = K_i e,
@@ -195,6 +197,28 @@ def _rk4_step(model: MillModel, dt: float, n_sub: int) -> ca.Function:
     for i in model.tension_indices:
         xk[i] = ca.fmax(xk[i], 0)
     return ca.Function("step", [x, u, p, t], [xk], ["x", "u", "p", "t"], ["x_next"])
+
+
+#: smoothing width of the spindle-clearance dead zone, as a fraction of the clearance
+BACKLASH_SMOOTHING = 0.01
+
+
+def _softplus(z):
+    """``log(1 + exp(z))`` without overflow."""
+    return ca.fmax(z, 0) + ca.log1p(ca.exp(-ca.fabs(z)))
+
+
+def _dead_zone(tw, b: float):
+    """Twist beyond a clearance of total width ``b``: ``tw - clip(tw, -b/2, b/2)``, smoothed by softplus
+    over ``BACKLASH_SMOOTHING * b`` (exact to ``e * exp(-|tw - b/2| / e)`` away from the edges)."""
+    e = BACKLASH_SMOOTHING * b
+    return e * (_softplus((tw - b / 2) / e) - _softplus((-tw - b / 2) / e))
+
+
+def _dead_zone_slope(tw, b: float):
+    """``d _dead_zone / d tw``: 1 in contact, 0 inside the clearance (logistic edges)."""
+    e = BACKLASH_SMOOTHING * b
+    return 1 + 0.5 * (ca.tanh((tw - b / 2) / (2 * e)) - ca.tanh((tw + b / 2) / (2 * e)))
 
 
 def _boundary_sigma(mill: MillParams) -> tuple[float, float]:
@@ -380,7 +404,12 @@ def build_model(mill: MillParams) -> MillModel:
         ng = s.gear_ratio
         dw = d["omega_M"] / ng - wL
         tw = d["twist"]
-        T_ML = s.K * (1 - tw**2 / 6) * tw + s.C * (1 + s.gamma * dw**2) * dw
+        if s.backlash_rad > 0:
+            # spindle clearance: spring and damper act on the twist beyond it (smooth dead zone)
+            tw_e, dw_e = _dead_zone(tw, s.backlash_rad), _dead_zone_slope(tw, s.backlash_rad) * dw
+            T_ML = s.K * (1 - tw_e**2 / 6) * tw_e + s.C * (1 + s.gamma * dw_e**2) * dw_e
+        else:
+            T_ML = s.K * (1 - tw**2 / 6) * tw + s.C * (1 + s.gamma * dw**2) * dw
         e = speed_loop * (d["omega_ref"] + d["u_w"] + looper_trim[s.name] - d["omega_M"])
         # the basic automation (speed_loop = 1: controller pi and above) adds the set-up load-torque
         # feedforward, switched with the strip presence; without it (controller none) the torque

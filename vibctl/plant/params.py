@@ -120,6 +120,7 @@ PARAMETER_SPEC: dict[str, tuple[float | None, float | None, str, str]] = {
     "slip_gain": (0.0, 100.0, "-", "multiplier on the tension sensitivity of forward slip"),
     "force_scale": (0.05, 5.0, "-", "multiplier on the modelled rolling force (operating envelope)"),
     "force_adapt": (0.2, 5.0, "-", "set-up model force adaptation coefficient (measured / formula force)"),
+    "backlash_rad": (0.0, 0.05, "rad", "total spindle clearance (dead zone in the twist; 0: no backlash)"),
     # --- gap ---
     "L": (0.5, 50.0, "m", "inter-stand distance"),
     "E_s": (1e8, 3e11, "Pa", "effective strip modulus in the span"),
@@ -142,7 +143,7 @@ PARAMETER_SPEC: dict[str, tuple[float | None, float | None, str, str]] = {
 _STAND_PARAMS = (
     "J_M J_L C_M C_L K C gamma R mu_a mu_b mu_c T_M0 xi omega_m P0 kappa z_a omega_r T_B0 T_F0 "
     "zeta_B zeta_F omega_TB omega_TF sigma_B0 sigma_F0 tau_T T_M_max dT_M_max Kp Ki gear_ratio "
-    "B H h T_entry_C E_R nu_R mu_s slip_gain force_scale force_adapt"
+    "B H h T_entry_C E_R nu_R mu_s slip_gain force_scale force_adapt backlash_rad"
 ).split()
 _OPTIONAL = ("P0", "omega_r", "sigma_B0", "sigma_F0", "Kp", "Ki")
 _STAND_NAME = re.compile(r"[A-Za-z][A-Za-z0-9_]*")
@@ -182,7 +183,9 @@ class StandParams:
     (``sigma_B0``/``sigma_F0``, Pa, the mill presets), never both: a stress stays
     what it is when the width ``B`` or a thickness changes.  ``force_adapt`` is the
     set-up model's force adaptation coefficient: the rolling force is
-    ``force_adapt`` times the formula's (the raw force).
+    ``force_adapt`` times the formula's (the raw force).  ``backlash_rad`` is the
+    total clearance of the spindle's tooth couplings: the spring and damper act
+    only on the twist beyond it (0, the default: no backlash, the published model).
 
     Examples
     --------
@@ -234,6 +237,7 @@ class StandParams:
     slip_gain: float = 1.0
     force_scale: float = 1.0
     force_adapt: float = 1.0
+    backlash_rad: float = 0.0
 
     def __post_init__(self):
         if not isinstance(self.name, str) or not self.name:

@@ -61,7 +61,10 @@ def initial_guess(model: MillModel, p: np.ndarray) -> np.ndarray:
         T_L = load * ps.P * s.R * mu
         T_ML = T_L + s.C_L * w_L
         T_M = T_ML / s.gear_ratio + s.C_M * w_M
-        for nm, v in (("twist", _twist_for(s.K, T_ML)), ("omega_M", w_M), ("omega_L", w_L),
+        tw0 = _twist_for(s.K, T_ML)
+        if s.backlash_rad > 0:  # the steady twist lies on the loaded side of the spindle clearance
+            tw0 += np.copysign(s.backlash_rad / 2, T_ML)
+        for nm, v in (("twist", tw0), ("omega_M", w_M), ("omega_L", w_L),
                       ("motor_torque", T_M), ("speed_int", 0.1 * T_M)):
             x[model.index(f"{s.name}.{nm}")] = v
     for g in mill.gaps:
