@@ -149,7 +149,9 @@ class OutputFeedbackLoop:
     plant states (the design's active states), ``meas.*`` (readings in the delay line),
     ``est.*`` (estimator), ``uhist.*`` (applied inputs the estimator replays),
     ``ctrl.*`` (controller), ``hist.*`` (past plant states, read by nothing: they
-    define the error coordinates ``T`` of the modal analysis).
+    define the error coordinates ``T`` of the modal analysis).  ``plant_input`` is where the
+    applied inputs enter the plant rows (``A`` holds ``plant_input @ Cu``): the loop broken at the
+    plant's inputs is ``A - plant_input @ Cu`` from ``plant_input`` to ``Cu``.
     """
 
     A: np.ndarray
@@ -160,6 +162,7 @@ class OutputFeedbackLoop:
     design: LQRDesign
     kalman: KalmanDesign
     error_coordinates: np.ndarray  # T: s_err = T s (copies of plant signals as errors)
+    plant_input: np.ndarray | None = None  # Bu: where the applied inputs Cu s enter s+ (the plant rows)
 
 
 def output_feedback_loop(model, d: LQRDesign, kalman: KalmanDesign | None = None, meas_delay_steps: int = 1,
@@ -332,7 +335,9 @@ def output_feedback_loop(model, d: LQRDesign, kalman: KalmanDesign | None = None
     for k in range(D):  # meas[k]: the reading taken at k-D+k = x_{k-1-(D-1-k)}
         r0 = sl["meas"].start + k * ny
         T[r0:r0 + ny, xh[D - 1 - k]:xh[D - 1 - k] + nx] -= Hx
-    return OutputFeedbackLoop(A, Bw, Cu, tuple(names), d.dt, d, kd, T)
+    Bu = np.zeros((N, m))
+    Bu[sl["x"]] = Bp
+    return OutputFeedbackLoop(A, Bw, Cu, tuple(names), d.dt, d, kd, T, Bu)
 
 
 def _default_sensors():

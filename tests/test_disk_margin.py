@@ -1,0 +1,73 @@
+"""Disk margins of the linear loops at the drives' torque inputs (``vibctl linearize --json``)."""
+import json
+import math
+
+import numpy as np
+import pytest
+
+from vibctl.analysis.closed_loop import disk_margin
+
+
+@pytest.mark.parametrize("k", [0.2, 0.5, 0.8])
+def test_scalar_delay_loop_closed_form(k):
+    # L(z) = k / z: |S - T| = |z - k| / |z + k| on the unit circle, largest at z = -1 (Nyquist):
+    # alpha = 2 (1 - k) / (1 + k)
+    dm = disk_margin([[0.0]], [[1.0]], [[k]], dt=1e-3)
+    assert dm["alpha"] == pytest.approx(2 * (1 - k) / (1 + k), rel=1e-9)
+    assert dm["freq_hz"] == pytest.approx(500.0, rel=1e-9)
+    a = dm["alpha"] / 2
+    assert dm["gain_margin_db"] == pytest.approx(20 * math.log10((1 + a) / (1 - a)), rel=1e-12)
+    assert dm["phase_margin_deg"] == pytest.approx(math.degrees(2 * math.atan(a)), rel=1e-12)
+
+
+def test_continuous_loop_against_the_sensitivity_by_hand():
+    # L(s) = k / (s (s + 1)): S - T = (s^2 + s - k) / (s^2 + s + k); its peak on a fine grid
+    k = 2.0
+    A, B, C = [[0.0, 1.0], [0.0, -1.0]], [[0.0], [1.0]], [[k, 0.0]]
+    w = np.linspace(1e-3, 20.0, 200001)
+    s = 1j * w
+    peak = np.max(np.abs((s**2 + s - k) / (s**2 + s + k)))
+    dm = disk_margin(A, B, C)
+    assert dm["alpha"] == pytest.approx(2 / peak, rel=1e-6)
+    assert dm["freq_hz"] * 2 * math.pi == pytest.approx(w[np.argmax(np.abs((s**2 + s - k) / (s**2 + s + k)))], rel=1e-3)
+
+
+def test_decoupled_loops_take_the_smaller_margin():
+    # two independent delay loops k1 / z, k2 / z: the multi-loop margin is the worse one
+    dm = disk_margin(np.zeros((2, 2)), np.eye(2), np.diag([0.3, 0.6]), dt=1e-3)
+    assert dm["alpha"] == pytest.approx(2 * 0.4 / 1.6, rel=1e-6)
+
+
+def test_coupled_margin_is_stability_under_the_disk():
+    # a coupled 2x2 loop: inside the disk every simultaneous complex gain keeps the loop stable,
+    # just outside it one does (the definition, checked on the closed-loop eigenvalues)
+    rng = np.random.default_rng(0)
+    A = np.diag([0.5, -0.3, 0.8]) + 0.05 * rng.standard_normal((3, 3))
+    B = rng.standard_normal((3, 2))
+    C = 0.3 * rng.standard_normal((2, 3))
+    dm = disk_margin(A, B, C, dt=1e-3)
+    assert np.max(np.abs(np.linalg.eigvals(A - B @ C))) < 1
+
+    def worst(radius):
+        out = 0.0
+        for p1 in np.linspace(0, 2 * np.pi, 73):
+            for p2 in np.linspace(0, 2 * np.pi, 73):
+                for r1, r2 in ((radius, radius), (radius, 0.0), (0.0, radius)):
+                    d = np.array([r1 * np.exp(1j * p1), r2 * np.exp(1j * p2)])
+                    f = np.diag((1 + d / 2) / (1 - d / 2))
+                    out = max(out, np.max(np.abs(np.linalg.eigvals(A - B @ f @ C))))
+        return out
+
+    assert worst(0.98 * dm["alpha"]) < 1.0
+    assert worst(1.05 * dm["alpha"]) > 1.0
+
+
+def test_linearize_json_reports_the_disk_margin_of_lqr_drive_ekf(capsys):
+    from vibctl.cli import main
+
+    rc = main(["linearize", "--preset", "csp-f3", "--controller", "lqr-drive+ekf", "--json"])
+    d = json.loads(capsys.readouterr().out)
+    assert rc == 0
+    dm = d["disk_margin"]
+    assert set(dm) >= {"alpha", "freq_hz", "gain_margin_db", "phase_margin_deg", "inputs"}
+    assert dm["inputs"] == ["F3.torque_trim"] and 0 < dm["alpha"] <= 2 and dm["freq_hz"] > 0
