@@ -2,7 +2,7 @@
 ``disk_margin``).
 
 csp-f2-f4, the drive-side output-feedback designs under ``conditions="field"`` (and the
-state-feedback ``lqr-drive`` under ideal conditions for comparison), at the first sample of
+``lqr-drive+ekf`` without the delays and the state-feedback ``lqr-drive`` under ideal conditions for comparison), at the first sample of
 ``steady`` and of ``tail-out`` and after the tail-out (``--at`` the scenario's end).  The NMPC has
 no linear loop to break (``vibctl linearize`` refuses it).
 
@@ -20,7 +20,7 @@ from vibctl.loop.scenarios import get_scenario
 from vibctl.plant.model import build_model
 from vibctl.plant.presets import load_preset
 
-CASES = (("lqr-drive+ekf", "field"), ("lqr-combined+ekf", "field"), ("lqr-drive", "ideal"))
+CASES = (("lqr-drive+ekf", "field"), ("lqr-combined+ekf", "field"), ("lqr-drive+ekf", "ideal"), ("lqr-drive", "ideal"))
 
 
 def main() -> int:

@@ -71,3 +71,8 @@ def test_linearize_json_reports_the_disk_margin_of_lqr_drive_ekf(capsys):
     dm = d["disk_margin"]
     assert set(dm) >= {"alpha", "freq_hz", "gain_margin_db", "phase_margin_deg", "inputs"}
     assert dm["inputs"] == ["F3.torque_trim"] and 0 < dm["alpha"] <= 2 and dm["freq_hz"] > 0
+
+
+def test_unstable_loop_has_no_margin():
+    # L(z) = -1.5 / z closes to the pole z = 1.5
+    assert disk_margin([[0.0]], [[1.0]], [[-1.5]], dt=1e-3)["alpha"] == 0.0

@@ -210,13 +210,15 @@ def disk_margin(A, B, C, D=None, dt: float | None = None, omega=None) -> dict:
     ----------
     A, B, C, D : the loop (``m`` inputs, ``m`` outputs); ``D`` default zero.
     dt : sample time in s (``None``: continuous time).
-    omega : frequencies in rad/s (default 800 log-spaced up to the Nyquist frequency, or
-        1e-2..1e4 rad/s), refined around the minimum.
+    omega : frequencies in rad/s (default: 2000 log-spaced from 1e-2 rad/s up to the Nyquist
+        frequency, or 1e4 rad/s in continuous time, with the closed-loop pole frequencies, then
+        finer grids between the neighbours of the eight highest peaks, twice).
 
     Returns
     -------
     dict ``{"alpha", "freq_hz", "gain_margin_db", "phase_margin_deg"}`` (``alpha`` capped at 2:
-    the margin of a loop that does not respond at all).
+    the margin of a loop that does not respond at all; 0 at frequency 0 when the nominal closed
+    loop is unstable already).
 
     Examples
     --------
@@ -228,10 +230,13 @@ def disk_margin(A, B, C, D=None, dt: float | None = None, omega=None) -> dict:
     m = B.shape[1]
     D = np.zeros((m, m)) if D is None else np.atleast_2d(np.asarray(D, dtype=float))
     w_max = np.pi / dt if dt else 1e4
+    poles = np.linalg.eigvals(A - B @ np.linalg.solve(np.eye(m) + D, C))
+    # (a pole on the boundary, such as an uncontrollable integrator, within rounding, is not unstable)
+    if (np.max(np.abs(poles)) > 1 + 1e-9) if dt else (np.max(poles.real) > 1e-9 * max(1.0, np.max(np.abs(poles)))):
+        return {"alpha": 0.0, "freq_hz": 0.0, "gain_margin_db": 0.0, "phase_margin_deg": 0.0}
     if omega is None:
-        # a log grid, then finer grids between the neighbours of the highest local peaks
-        # the peaks of S lie near the closed-loop poles: their frequencies join the grid
-        poles = np.linalg.eigvals(A - B @ np.linalg.solve(np.eye(m) + D, C))
+        # a log grid with the closed-loop pole frequencies (the peaks of S lie near them), then
+        # finer grids between the neighbours of the highest local peaks
         wp = np.abs(np.angle(poles)) / dt if dt else np.abs(poles.imag)
         w = np.unique(np.concatenate([np.logspace(-2, np.log10(w_max), 2000), wp[(wp > 1e-2) & (wp <= w_max)]]))
         cand_w, cand_M = [w], [_sensitivity_balanced(A, B, C, D, dt, w)]
@@ -284,14 +289,15 @@ def _state_feedback_input_maps(d, lin, washout_s):
     return Acl, Bu, Cu
 
 
-def input_disk_margin(A, Bu, Cu, input_names, dt: float) -> dict:
+def input_disk_margin(A, Bu, Cu, input_names, dt: float) -> dict | None:
     """Disk margins of a discrete closed loop ``s+ = A s`` broken at the drives' torque inputs.
 
     ``Bu`` is where the applied inputs ``Cu s`` enter the plant (``A`` contains ``Bu Cu``).
     Broken at the inputs named ``*.torque_trim`` (the others stay closed), the loop is
     ``L = -Cu_t (zI - (A - Bu_t Cu_t))^-1 Bu_t``.  Returns the multi-loop margin
     (:func:`disk_margin`: every torque input perturbed at once) with ``"inputs"``, and
-    ``"loop_at_a_time"``: per input, the margin with only that loop broken.
+    ``"loop_at_a_time"``: per input, the margin with only that loop broken (None without a
+    torque input).
     """
     sel = [i for i, nm in enumerate(input_names) if nm.endswith(".torque_trim")]
     if not sel:
@@ -304,7 +310,7 @@ def input_disk_margin(A, Bu, Cu, input_names, dt: float) -> dict:
     out = margin(sel)
     out["inputs"] = [input_names[i] for i in sel]
     if len(sel) > 1:
-        out["loop_at_a_time"] = {input_names[i]: {k: v for k, v in margin([i]).items()} for i in sel}
+        out["loop_at_a_time"] = {input_names[i]: margin([i]) for i in sel}
     return out
 
 
