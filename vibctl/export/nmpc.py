@@ -215,8 +215,13 @@ def nmpc_functions(design: NMPCDesign, cname: str) -> list:
     ocp, d = design.ocp, design.description
     fs = [_named(getattr(ocp, n), f"{cname}_{n}") for n in ("prep_qp", "fast_feedback", "rollout", "F")]
     fs.append(riccati_stage_function(ocp, f"{cname}_ric_stage"))
-    if c_qp_solver(d) in (CONDENSED_QP, IPM_QP):  # the Python design's own compiled function
-        # (condensed: (qp_data, zh0, active, warm), ipm: (qp_data, zh0)) -> as conic_feedback's output
+    if c_qp_solver(d) == CONDENSED_QP:  # the Python design's own compiled functions: qrqp on the condensed
+        # QP (qp_data, zh0, active, warm) and the interior point behind it (qp_data, zh0); cname_full_qp
+        # (templates/nmpc_cqp.c.in) calls them as the Python design does
+        fs.append(_named(d.qp_function, f"{cname}_cqp"))
+        fs.append(_named(d.qp_backup_function, f"{cname}_cqp_ipm"))
+    elif c_qp_solver(d) == IPM_QP:  # the Python design's own compiled function
+        # (qp_data, zh0) -> as conic_feedback's output
         fs.append(_named(d.qp_function, f"{cname}_full_qp"))
     elif c_qp_solver(d) != NO_QP:
         fs.append(_named(conic_feedback(ocp, QP_NAME, {}), f"{cname}_full_qp"))
@@ -267,6 +272,9 @@ def restart_trims(model, scenario: str, dt: float, conditions: str, ctx) -> list
 NMPC_RUNTIME = "nmpc_runtime.c.in"
 """The template file (in ``vibctl/export/templates``) of the generated NMPC's runtime: tables, the
 per-sample logic, init / reset / schedule / prepare / feedback / step."""
+NMPC_CQP = "nmpc_cqp.c.in"
+"""The template file of ``cname_full_qp`` for ``qp_solver=condensed``: qrqp on the condensed QP, a failed
+solve's output made not finite, the interior point where the cold solve fails too."""
 
 
 def _sizes(design, model) -> dict:
@@ -354,6 +362,8 @@ def export_nmpc(model, controller: str, out, *, preset: str, scenario: str, dt: 
                              init_ekf=template("ekf_init.c.in"), reset_schedule=reset_and_schedule_c(cname, CN),
                              step_ekf=fill("ekf_step.c.in", cname=cname, CN=CN),
                              **{k: v for k, v in z.items() if k not in ("nu_plant",)}, nu_plant=model.nu)
+    if c_qp_solver(d) == CONDENSED_QP:
+        numerics += "\n" + fill(NMPC_CQP, cname=cname, nu=pm.nu, n_qp=z["n_qp"]) + "\n"
     c = source_head(cname, controller, preset, __version__) + numerics + "\n" + rt + "\n"
     meta = {
         "name": cname, "controller": controller, "preset": preset, "scenario": scenario, "conditions": conditions,

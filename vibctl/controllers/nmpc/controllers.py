@@ -457,7 +457,8 @@ class _NMPC:
             time_budget=rs.time_budget, max_corrections=int(rti.max_corrections),
             reprepare_tol=rs.reprepare_tol, interval=self.ocp_settings.interval, dt=self.dt, n_delay=int(self.n_delay),
             pm=self.pm, ocp=self.ocp, qp_function=rti.qp_function, K=K, S=S, du_max=du_max,
-            aux_a=self._aux_a, aux_b=self._aux_b, line_observer=self._line_obs)
+            aux_a=self._aux_a, aux_b=self._aux_b, line_observer=self._line_obs,
+            qp_backup_function=rti.qp_backup_function)
 
 
 class NMPCDrive(_NMPC):

@@ -60,6 +60,8 @@ class NMPCExportDescription:
         ``xi+ = aux_a xi + aux_b u`` (``aux_a`` dimensionless, ``aux_b`` in s).
     line_observer : the tooth-line observer (:class:`~.observer.LineObserver`, its matrices
         ``F``, ``L``, ``M``, ``G``), ``None`` without tooth lines.
+    qp_backup_function : for ``qp_solver`` ``"condensed"``, the interior point's compiled function
+        (``"ipm"``'s) that solves the QP where qrqp fails warm and cold (``None`` otherwise).
     """
 
     name: str
@@ -86,3 +88,4 @@ class NMPCExportDescription:
     aux_a: float
     aux_b: float
     line_observer: LineObserver | None
+    qp_backup_function: ca.Function | None = None

@@ -59,7 +59,9 @@ class RTISolver:
         (:data:`CONDENSED_QP`): behind the fast path, the loaded QP condensed onto the stage
         controls and solved by CasADi's active-set ``qrqp``, warm-started from the fast path's
         last guess (:func:`~.qp.condensed_feedback`, compiled; the algorithm the C export
-        generates).  Needs ``fast_path=True``.  Or ``"ipm"`` (:data:`IPM_QP`): the
+        generates), then cold; where both fail (a failed solve's output is not finite), the
+        interior point of ``"ipm"`` on the same QP (``iter_max`` clipped to [1, 200]).  Needs
+        ``fast_path=True``.  Or ``"ipm"`` (:data:`IPM_QP`): the
         Riccati-based primal-dual interior point of :mod:`.ipm` (Mehrotra's predictor-corrector,
         HPIPM's algorithm), every iteration and its stopping test in one compiled function, at
         most ``iter_max`` iterations to ``tol``; the C export generates the same code.
@@ -168,6 +170,8 @@ class RTISolver:
         self.n_cold = 0  # condensed QP: warm-started solves that failed and were repeated cold
         self._quiet = False
         self.qp_function = None  # the compiled CasADi function behind the fast path ("condensed", "ipm")
+        self.qp_backup_function = None  # "condensed": the interior point where qrqp fails warm and cold
+        self.n_backup = 0  # condensed QP: samples qrqp failed warm and cold, handed to the interior point
         if qp_solver == "hpipm":
             ns = ocp.nv - nu
             lg_mask = (ocp.g_lb > -np.inf).astype(float)
@@ -187,6 +191,12 @@ class RTISolver:
             self.qp_function = condensed_feedback(ocp)
             self._cqp = _qp_data_function(ocp, self.qp_function, "condensed", d)
             self._cqp.set_input(2, self.act)
+            # where qrqp fails warm and cold (it can cycle on a degenerate QP, and which such QPs it
+            # solves is rounding's choice): the interior point on the same QP (the C export's too)
+            mu0 = IPM_MU0 if hpipm_mu0 is None else float(hpipm_mu0)
+            it = min(max(int(iter_max), 1), 200)
+            self.qp_backup_function = ipm_feedback_function(ocp, it, float(tol), mu0)
+            self._cqp_ipm = _qp_data_function(ocp, self.qp_backup_function, f"ipm_{it}_{float(tol):g}_{mu0:g}", d)
         elif qp_solver == IPM_QP:
             self.qp = self._fb = None
             mu0 = IPM_MU0 if hpipm_mu0 is None else float(hpipm_mu0)
@@ -293,6 +303,14 @@ class RTISolver:
                 if ok:
                     break
                 self.n_cold += warm > 0
+            if not ok:  # qrqp failed warm and cold: the interior point on the same QP
+                self.n_backup += 1
+                c = self._cqp_ipm
+                c.inputs[1][:] = zh0
+                out = self._fb_out = c.outputs[0]
+                if c.run() != 0:
+                    out[:] = np.nan
+                ok = qp_output_solved(out, nu)
             return out[:nu].copy(), ok
         if self.qp_solver == IPM_QP:
             c = self._ipm
