@@ -179,8 +179,9 @@ def nmpc_readme_text(meta: dict, model, ctx) -> str:
     elif nm["qp_solver_c"] == "condensed":
         qp_text = ("Only when that fails the QP condensed onto the stage controls (the states eliminated by the "
                    "stage dynamics) and solved by CasADi's active-set QP solver `qrqp` (generated C), "
-                   "warm-started from the fast path's last guess and repeated cold where that fails; a sample "
-                   f"neither solves gets the fallback command and returns `{CN}_FALLBACK`.  The Python design "
+                   "warm-started from the fast path's last guess and repeated cold where that fails, then the "
+                   "interior point of `qp_solver=ipm` (generated C) on the same QP where qrqp fails both; a sample "
+                   f"none solves gets the fallback command and returns `{CN}_FALLBACK`.  The Python design "
                    "with `qp_solver=condensed` runs the same algorithm; such a sample takes about 1-6 ms here "
                    "(`c_feedback_us_max` in `check.json`), more than the sample time.")
     else:
