@@ -489,6 +489,28 @@ def test_condensed_qp_gives_hpipms_solution(mill_model, mill_trim):
         RTISolver(c.ocp, "condensed", fast_path=False)
 
 
+def test_condensed_qp_a_failed_qrqp_solve_goes_to_the_interior_point(mill_model, mill_trim):
+    """A qrqp solve that fails returns nonzero and leaves its output as it was (compiled code): that
+    output is not accepted, even where it would pass the solved test (here zeros, violation 0).  Where
+    qrqp fails warm and cold the interior point solves the same QP: HPIPM's solution, as above."""
+    from vibctl.controllers.nmpc.rti import RTISolver
+
+    c, zh, theta = _tension_floor_case(mill_model, mill_trim, horizon=15)
+    u_h, _ = _solved_by_qp(c, zh, theta, "hpipm", False)
+    r = RTISolver(c.ocp, "condensed", iter_max=50, fast_path=True, max_corrections=0)
+    r.set_terminal(c.S)
+    r.initialize(zh, np.zeros(c.ocp.nv), theta)
+    assert r.prepare(theta, shift=False)
+    r._cqp.outputs[0][:] = 0.0  # a stale output that passes the solved test
+    r._cqp.run = lambda: 1  # qrqp fails, warm and cold
+    u, ok = r.feedback(zh)
+    assert ok and not r._lq and r.n_cold == 1 and r.n_backup == 1
+    span = c.pm.u_ub[0] - c.pm.u_lb[0]
+    assert abs(u[0] - u_h[0]) <= 1e-6 * span
+    r.accept()
+    assert np.all(np.isfinite(r.w))
+
+
 def test_hpipm_without_the_exogenous_states_gives_the_full_qps_solution(mill_model, mill_trim):
     """HPIPM on the QP reduced by the exogenous states (the tooth-line oscillators of the disturbance
     model, propagated outside the QP) reaches the solution of HPIPM on the full QP of the same data.
