@@ -8,37 +8,18 @@ from __future__ import annotations
 
 import json
 import socket
-import subprocess
-import sys
 import threading
 import time
 from pathlib import Path
 
 import pytest
 
+from cli_errors import cli_error, command_error
 from vibctl.cli import main
 from vibctl.plant.params import ParameterError, StandParams
 from vibctl.plant.presets import load_preset, preset_document
 
 ROOT = Path(__file__).resolve().parents[1]
-
-
-def _cli_error(capsys, *argv) -> str:
-    rc = main([str(a) for a in argv])
-    err = capsys.readouterr().err.strip()
-    assert rc == 2, err
-    assert len(err.splitlines()) == 1 and "Traceback" not in err, err
-    return err
-
-
-def _command_error(*argv, env=None, timeout=120) -> str:
-    """The installed command (``python -m vibctl``): status 2 and one line on stderr."""
-    r = subprocess.run([sys.executable, "-m", "vibctl", *map(str, argv)], capture_output=True, text=True,
-                       timeout=timeout, cwd=ROOT, env=env)
-    err = r.stderr.strip()
-    assert r.returncode == 2, err
-    assert len(err.splitlines()) == 1 and "Traceback" not in err, err
-    return err
 
 
 def _scenario(tmp_path, name, **fields):
@@ -65,25 +46,25 @@ def test_binary_preset_file_is_one_line(capsys, tmp_path):
     p.write_bytes(b"\x89PNG\r\n\x1a\n\x00\xff\xfe")
     with pytest.raises(ParameterError, match=r"preset file .*image\.json: not UTF-8"):
         load_preset(p)
-    assert "not UTF-8" in _cli_error(capsys, "preset", "show", p)
+    assert "not UTF-8" in cli_error(capsys, "preset", "show", p)
 
 
 def test_latin1_preset_names_file_and_line(capsys, latin1_preset):
-    err = _cli_error(capsys, "preset", "show", latin1_preset, "--json")
+    err = cli_error(capsys, "preset", "show", latin1_preset, "--json")
     assert "latin1.json" in err and "not UTF-8" in err and "0xfc" in err and "UTF-8" in err
-    err = _cli_error(capsys, "linearize", "--preset", latin1_preset)
+    err = cli_error(capsys, "linearize", "--preset", latin1_preset)
     assert "preset file" in err and "not UTF-8" in err
 
 
 def test_latin1_preset_through_the_command(latin1_preset):
-    err = _command_error("preset", "show", latin1_preset)
+    err = command_error("preset", "show", latin1_preset)
     assert "latin1.json" in err and "not UTF-8" in err
 
 
 def test_latin1_scenario_file(capsys, tmp_path):
     p = tmp_path / "mine.json"
     p.write_bytes('{"description": "Stoß", "t_start": 0, "duration": 1}'.encode("latin-1"))
-    err = _cli_error(capsys, "simulate", "--preset", "csp-f3", "--scenario", p, "--out", tmp_path / "o")
+    err = cli_error(capsys, "simulate", "--preset", "csp-f3", "--scenario", p, "--out", tmp_path / "o")
     assert "scenario file" in err and "mine.json" in err and "not UTF-8" in err
 
 
@@ -93,9 +74,9 @@ def test_deeply_nested_documents(capsys, tmp_path, suffix, depth):
     p = tmp_path / f"deep{suffix}"
     body = "[" * depth + "]" * depth
     p.write_text(body if suffix == ".json" else f"a = {body}\n")
-    err = _cli_error(capsys, "preset", "show", p)
+    err = cli_error(capsys, "preset", "show", p)
     assert "nested too deeply" in err and p.name in err
-    err = _cli_error(capsys, "simulate", "--preset", "csp-f3", "--scenario", p, "--out", tmp_path / "o")
+    err = cli_error(capsys, "simulate", "--preset", "csp-f3", "--scenario", p, "--out", tmp_path / "o")
     assert "scenario file" in err and "nested too deeply" in err
 
 
@@ -117,7 +98,7 @@ def test_deep_objects_in_json(tmp_path):
 ])
 def test_scenario_fields_of_the_wrong_type(capsys, tmp_path, fields, words):
     p = _scenario(tmp_path, "typed", **fields)
-    err = _cli_error(capsys, "simulate", "--preset", "csp-f2-f4", "--scenario", p, "--out", tmp_path / "o")
+    err = cli_error(capsys, "simulate", "--preset", "csp-f2-f4", "--scenario", p, "--out", tmp_path / "o")
     assert "scenario file" in err and "typed.json" in err, err
     for w in words:
         assert w in err, err
@@ -126,7 +107,7 @@ def test_scenario_fields_of_the_wrong_type(capsys, tmp_path, fields, words):
 
 def test_scenario_type_error_through_the_command(tmp_path):
     p = _scenario(tmp_path, "typed", event_s="x")
-    err = _command_error("simulate", "--preset", "csp-f3", "--scenario", p, "--out", tmp_path / "o")
+    err = command_error("simulate", "--preset", "csp-f3", "--scenario", p, "--out", tmp_path / "o")
     assert "event_s='x'" in err
 
 
@@ -146,7 +127,7 @@ def test_stand_names_that_break_the_naming(capsys, tmp_path, name):
     d["gaps"][0]["downstream"] = d["gaps"][1]["upstream"] = name
     p = tmp_path / "names.json"
     p.write_text(json.dumps(d))
-    err = _cli_error(capsys, "preset", "show", p)
+    err = cli_error(capsys, "preset", "show", p)
     assert "stand" in err and "gap" not in err.split(":")[-1], err
     if name:
         assert "letter followed by letters, digits or _" in err
@@ -178,12 +159,12 @@ def test_assert_damping_names_dt(dt, exc):
 
 @pytest.mark.parametrize("value", ["nan", "inf", "abc", "", "-1"])
 def test_lqr_q_named_with_its_range(capsys, value):
-    err = _cli_error(capsys, "linearize", "--preset", "csp-f3", "--controller", f"lqr-drive:q={value}")
+    err = cli_error(capsys, "linearize", "--preset", "csp-f3", "--controller", f"lqr-drive:q={value}")
     assert "q=" in err and "(0, inf)" in err and "ufunc" not in err
 
 
 def test_lqr_q_through_the_command():
-    err = _command_error("linearize", "--preset", "csp-f3", "--controller", "lqr-drive:q=nan")
+    err = command_error("linearize", "--preset", "csp-f3", "--controller", "lqr-drive:q=nan")
     assert "q='nan'" in err and "(0, inf)" in err
 
 
@@ -194,7 +175,7 @@ def test_lqr_q_through_the_command():
     ("input_integral_s=abc", ("input_integral_s='abc'", "(0, inf) s or none")),
 ])
 def test_lqr_limits_refused(capsys, setting, words):
-    err = _cli_error(capsys, "linearize", "--preset", "csp-f3", "--controller", f"lqr-drive:{setting}")
+    err = cli_error(capsys, "linearize", "--preset", "csp-f3", "--controller", f"lqr-drive:{setting}")
     for w in words:
         assert w in err, err
 
@@ -207,7 +188,7 @@ def test_positive_torque_limit_still_accepted():
 
 
 def test_torque_limit_below_trim_names_both_torques(capsys):
-    err = _cli_error(capsys, "linearize", "--preset", "csp-f3", "--set", "F3.T_M_max=1e6")
+    err = cli_error(capsys, "linearize", "--preset", "csp-f3", "--set", "F3.T_M_max=1e6")
     assert "F3.T_M_max=1e+06 N m" in err and "1.73e+06 N m" in err and "check speeds" not in err
 
 
@@ -271,7 +252,7 @@ def test_vibctl_cache_through_the_command(tmp_path):
     f.write_text("")
     for value, word in (("", "empty"), (str(f), "is not a folder")):
         env = {**os.environ, "VIBCTL_CACHE": value}
-        err = _command_error("simulate", "--preset", "csp-f3", "--scenario", "steady", "--controller", "lqr-drive",
+        err = command_error("simulate", "--preset", "csp-f3", "--scenario", "steady", "--controller", "lqr-drive",
                              "--duration", "0.2", "--no-plots", "--out", tmp_path / "o", env=env)
         assert "VIBCTL_CACHE" in err and word in err
     assert not list(ROOT.glob("*.so"))
@@ -334,7 +315,7 @@ def test_scheduler_that_is_not_dask(capsys, tmp_path, short_handshake, reply, wo
     srv = _Server(reply)
     try:
         t0 = time.monotonic()
-        err = _cli_error(capsys, *_SWEEP, "--scheduler", f"tcp://127.0.0.1:{srv.port}", "--out", tmp_path / "o")
+        err = cli_error(capsys, *_SWEEP, "--scheduler", f"tcp://127.0.0.1:{srv.port}", "--out", tmp_path / "o")
         assert time.monotonic() - t0 < 30
     finally:
         srv.close()
@@ -353,7 +334,7 @@ def test_http_server_as_scheduler(capsys, tmp_path, short_handshake):
     th = threading.Thread(target=srv.serve_forever, daemon=True)
     th.start()
     try:
-        err = _cli_error(capsys, *_SWEEP, "--scheduler", f"tcp://127.0.0.1:{srv.server_address[1]}",
+        err = cli_error(capsys, *_SWEEP, "--scheduler", f"tcp://127.0.0.1:{srv.server_address[1]}",
                          "--out", tmp_path / "o")
     finally:
         srv.shutdown()
@@ -364,7 +345,7 @@ def test_http_server_as_scheduler(capsys, tmp_path, short_handshake):
 def test_garbage_scheduler_through_the_command(tmp_path):
     srv = _Server(b"\xff" * 64)
     try:
-        err = _command_error(*_SWEEP, "--scheduler", f"tcp://127.0.0.1:{srv.port}", "--out", tmp_path / "o",
+        err = command_error(*_SWEEP, "--scheduler", f"tcp://127.0.0.1:{srv.port}", "--out", tmp_path / "o",
                              timeout=60)
     finally:
         srv.close()
@@ -378,14 +359,14 @@ def test_garbage_scheduler_through_the_command(tmp_path):
 ])
 def test_study_size_capped_before_building(capsys, tmp_path, extra, words):
     t0 = time.monotonic()
-    err = _cli_error(capsys, *_SWEEP, *extra, "--out", tmp_path / "o")
+    err = cli_error(capsys, *_SWEEP, *extra, "--out", tmp_path / "o")
     assert time.monotonic() - t0 < 20
     for w in words:
         assert w in err, err
 
 
 def test_study_size_cap_through_the_command(tmp_path):
-    err = _command_error(*_SWEEP, "--draw", "F3.K=normal:1:0.05", "--draws", "100000000", "--out", tmp_path / "o")
+    err = command_error(*_SWEEP, "--draw", "F3.K=normal:1:0.05", "--draws", "100000000", "--out", tmp_path / "o")
     assert "at most 100000" in err
 
 
@@ -401,7 +382,7 @@ def test_study_size_cap_through_the_command(tmp_path):
     ("lqr-combined:q=2", "lqr-combined supports dt in [1e-4, 0.01] s"),
 ])
 def test_design_names_its_dt_range(capsys, tmp_path, controller, limit):
-    err = _cli_error(capsys, "simulate", "--preset", "csp-f2-f4", "--scenario", "impact", "--controller", controller,
+    err = cli_error(capsys, "simulate", "--preset", "csp-f2-f4", "--scenario", "impact", "--controller", controller,
                      "--dt", "0.05", "--out", tmp_path / "o", "--no-plots")
     assert limit in err and "dt=0.05 s" in err
     assert "LinAlgError" not in err and "shaft_torque_hp_hz" not in err and "input_filter_hz" not in err
@@ -418,7 +399,7 @@ def test_ekf_names_its_dt_range(tmp_path, f3_model):
 
 
 def test_dt_range_through_the_command(tmp_path):
-    err = _command_error("simulate", "--preset", "csp-f3", "--scenario", "impact", "--controller", "nmpc-drive",
+    err = command_error("simulate", "--preset", "csp-f3", "--scenario", "impact", "--controller", "nmpc-drive",
                          "--dt", "0.05", "--no-plots", "--out", tmp_path / "o")
     assert "nmpc-drive supports dt in [1e-4, 0.005] s" in err
 
@@ -443,7 +424,7 @@ def test_lqr_design_names_dt_with_the_filter():
                                                 ("lqr-drive+ekf", "controller lqr-drive+ekf supports dt in [1e-4, 0.005] s"),
                                                 ("lqr-drive", "controller lqr-drive supports dt in [1e-4, 0.01] s")])
 def test_sweep_checks_dt_before_any_case(capsys, tmp_path, controllers, limit):
-    err = _cli_error(capsys, "sweep", "--preset", "csp-f3", "--scenario", "impact", "--controllers", controllers,
+    err = cli_error(capsys, "sweep", "--preset", "csp-f3", "--scenario", "impact", "--controllers", controllers,
                      "--dt", "0.02", "--out", tmp_path / "o")
     assert limit in err
     assert not list((tmp_path / "o").glob("cases/*.json"))

@@ -12,29 +12,12 @@ from pathlib import Path
 
 import pytest
 
+from cli_errors import cli_error, command_error
 from vibctl.cli import main
 from vibctl.plant.params import ParameterError
 
 
 ROOT = Path(__file__).resolve().parents[1]
-
-
-def _command_error(*argv, env=None, timeout=120) -> str:
-    """The installed command (``python -m vibctl``): status 2 and one line on stderr."""
-    r = subprocess.run([sys.executable, "-m", "vibctl", *map(str, argv)], capture_output=True, text=True,
-                       timeout=timeout, cwd=ROOT, env=env)
-    err = r.stderr.strip()
-    assert r.returncode == 2, err
-    assert len(err.splitlines()) == 1 and "Traceback" not in err, err
-    return err
-
-
-def _cli_error(capsys, *argv) -> str:
-    rc = main([str(a) for a in argv])
-    err = capsys.readouterr().err.strip()
-    assert rc == 2, err
-    assert len(err.splitlines()) == 1 and "Traceback" not in err, err
-    return err
 
 
 # ----------------------------------------------------------------------------------------------
@@ -73,14 +56,14 @@ EKF_LIMIT = r"the EKF of a +ekf controller supports dt in [1e-4, 0.005] s; got d
 
 @pytest.mark.parametrize("conditions", ["ideal", "field"])
 def test_linearize_refuses_an_ekf_design_beyond_its_dt(capsys, conditions):
-    err = _cli_error(capsys, "linearize", "--preset", "csp-f2-f4", "--controller", "lqr-drive+ekf", "--dt", "0.008",
+    err = cli_error(capsys, "linearize", "--preset", "csp-f2-f4", "--controller", "lqr-drive+ekf", "--dt", "0.008",
                      "--conditions", conditions, "--json")
     assert EKF_LIMIT in err
     assert capsys.readouterr().out == ""
 
 
 def test_linearize_ekf_dt_through_the_command():
-    err = _command_error("linearize", "--preset", "csp-f3", "--controller", "lqr-drive+ekf", "--dt", "0.008")
+    err = command_error("linearize", "--preset", "csp-f3", "--controller", "lqr-drive+ekf", "--dt", "0.008")
     assert EKF_LIMIT in err
 
 
@@ -201,7 +184,7 @@ def test_the_n_sub_named_resolves_the_mode():
 
 
 def test_a_tiny_motor_inertia_on_the_command_line(capsys, tmp_path):
-    err = _cli_error(capsys, "simulate", "--preset", "csp-f3", "--scenario", "impact", "--set", "F3.J_M=0.001",
+    err = cli_error(capsys, "simulate", "--preset", "csp-f3", "--scenario", "impact", "--set", "F3.J_M=0.001",
                      "--no-plots", "--out", tmp_path / "o")
     assert "beyond the RK4 step: dt=0.001 s / n_sub=4" in err
     assert "no dt in [0.0001, 0.05] s with n_sub <= 100 resolves it" in err and "check the plant's parameters" in err
@@ -209,7 +192,7 @@ def test_a_tiny_motor_inertia_on_the_command_line(capsys, tmp_path):
 
 
 def test_a_tiny_motor_inertia_through_the_command(tmp_path):
-    err = _command_error("simulate", "--preset", "csp-f3", "--scenario", "impact", "--set", "F3.J_M=0.1",
+    err = command_error("simulate", "--preset", "csp-f3", "--scenario", "impact", "--set", "F3.J_M=0.1",
                          "--dt", "0.0001", "--no-plots", "--out", tmp_path / "o")
     assert "dt=0.0001 s / n_sub=4" in err and "needs n_sub >= 8 at dt=0.0001 s" in err
     assert not (tmp_path / "o" / "metrics.json").exists()

@@ -371,19 +371,26 @@ def cmd_preset(a):
         return 0
     doc = preset_document(a.name)
     load_preset(a.name)  # a preset file is checked, not only printed
-    print(json.dumps(doc, indent=2) if a.json else json.dumps(doc, indent=2))
+    print(json.dumps(doc, indent=2))
     return 0
 
 
-def cmd_record(a):
+def _load_record(a, names: str):
+    """The record of ``a.file`` (``--map``, ``--preset``), the channels ``names`` (comma-separated)
+    required: ``(record, preset model or None, channels, the loader's warnings)``."""
     from vibctl.records import RecordWarning, load  # deferred: --help stays light
 
     preset = _model(a.preset, a.set, a.strip_grade) if a.preset else None
-    require = [n.strip() for n in a.require.split(",") if n.strip()]
+    channels = [n.strip() for n in names.split(",") if n.strip()]
     with warnings.catch_warnings(record=True) as seen:
         warnings.simplefilter("always", RecordWarning)
-        rec = load(a.file, a.map, require=require, preset=preset)
-    notes = [str(w.message) for w in seen if issubclass(w.category, RecordWarning)]
+        rec = load(a.file, a.map, require=channels, preset=preset)
+    notes = list(dict.fromkeys(str(w.message) for w in seen if issubclass(w.category, RecordWarning)))
+    return rec, preset, channels, notes
+
+
+def cmd_record(a):
+    rec, _, _, notes = _load_record(a, a.require)
     if a.json:
         print(json.dumps(to_jsonable({"file": rec.source, "samples": int(rec.t.size), "dt": rec.dt,
                                       "duration": rec.duration, "channels": list(rec.names),
@@ -398,13 +405,8 @@ def cmd_record(a):
 
 def cmd_analyze(a):
     from vibctl.analysis.field import analyze, check_record  # deferred: loads scipy; --help stays light
-    from vibctl.records import RecordWarning, load  # deferred: --help stays light
 
-    preset = _model(a.preset, a.set, a.strip_grade) if a.preset else None
-    channels = [n.strip() for n in a.channels.split(",") if n.strip()]
-    with warnings.catch_warnings(record=True) as seen:
-        warnings.simplefilter("always", RecordWarning)
-        rec = load(a.file, a.map, require=channels, preset=preset)
+    rec, preset, channels, notes = _load_record(a, a.channels)
     check_record(rec, channels)  # before any work
     with StagedOutput(a.out) as st:
         res = analyze(rec, preset=preset, channels=channels or None)
@@ -415,7 +417,7 @@ def cmd_analyze(a):
     else:
         ev = ", ".join(f"{e['event']} {e['stand']} at {e['t']:.3f} s" for e in doc["events"]) or "no event"
         print(f"{rec.source}: {ev} -> {Path(a.out) / 'report.html'}")
-    for n in dict.fromkeys(str(w.message) for w in seen if issubclass(w.category, RecordWarning)):
+    for n in notes:
         print(f"vibctl: warning: {n}", file=sys.stderr)
     return 0
 
