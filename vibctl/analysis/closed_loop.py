@@ -22,7 +22,7 @@ from vibctl.plant.trim import trim
 from vibctl.registry import make_controller, parse_controller_spec
 from vibctl.loop.contracts import Context
 from vibctl.controllers.lqg_design import output_feedback_loop, output_feedback_modes
-from vibctl.controllers.lqr_design import zoh, closed_loop_matrix, torsional_mode_cl
+from vibctl.controllers.lqr_design import zoh, closed_loop_matrix, torsional_mode_cl, active_states
 from vibctl.plant.linearize import select_indices, linearize, modes, signal_label
 from vibctl.controllers.lqr import closed_loop_modes
 
@@ -525,3 +525,92 @@ def torsional_damping(model, controller="pi", scenario="steady", at: float | Non
     if not ms:
         return None
     return max(ms, key=lambda m: m.twist_participation.get(stand, 0.0))
+
+
+def _is_nmpc(base: str) -> bool:
+    return base.startswith("nmpc-")
+
+
+def nmpc_feedback_gain(ctrl, model, tr, dt: float = 1e-3, h: float = 1e-4) -> dict:
+    """The NMPC's feedback law linearized at the trim ``tr``: its fast path's first input.
+
+    The controller is reset at ``tr`` (ideal conditions, no computation delay) and run one sample
+    at the trim, which prepares the QP of the trim; then the first-stage input of the fast
+    path (the Riccati solution of the guessed active set, the unconstrained feedback at the trim)
+    is differentiated by central differences of step ``h`` (scaled units) along each entry of the
+    scaled augmented state ``zh = [(z - z_offset) / z_scale, u_prev / u_scale]``.
+
+    Returns
+    -------
+    dict with ``K`` (SI, ``du_0 = K dzh`` with ``dzh`` scaled: ``(nu, nzh)``), ``u0`` (the fast
+    path's input at the trim, N m), ``desc`` (:meth:`export_description`), ``zh0``.
+    """
+    from vibctl.loop.contracts import Observation
+
+    ctrl.reset(Context(model=model, trim=tr, dt=dt))
+    desc = ctrl.export_description()
+    pm, ocp = desc.pm, desc.ocp
+    obs = Observation(t=0.0, x=np.asarray(tr.x, float).copy(), y=np.zeros(0), y_names=(),
+                      p=np.asarray(tr.p, float).copy(), d=None)
+    ctrl(obs)  # prepares the QP at the trim
+    z0 = np.concatenate([np.asarray(tr.x, float)[pm.z_index], np.zeros(pm.n_aux)])
+    zh0 = np.concatenate([(z0 - ocp.z_off) / ocp.Dz, np.zeros(pm.nu)])
+    u0, ok = ctrl.rti.feedback(zh0.copy())
+    if not ok:
+        raise ParameterError(f"{desc.name}: the fast path does not solve the QP at the trim")
+    K = np.zeros((pm.nu, zh0.size))
+    for j in range(zh0.size):
+        e = np.zeros_like(zh0)
+        e[j] = h
+        up, _ = ctrl.rti.feedback(zh0 + e)
+        um, _ = ctrl.rti.feedback(zh0 - e)
+        K[:, j] = (up - um) / (2 * h)
+    return {"K": K, "u0": np.asarray(u0, float), "desc": desc, "zh0": zh0}
+
+
+def nmpc_closed_loop(ctrl, model, tr, dt: float = 1e-3):
+    """The discrete state-feedback loop of the NMPC's linearized feedback law (ideal conditions).
+
+    States: the plant's active states, the controller's input integrals (and tooth-line states,
+    held at zero) and the last input (the input-rate reference).  Returns ``(Acl, names, gain)``.
+    """
+    g = nmpc_feedback_gain(ctrl, model, tr, dt)
+    K, desc = g["K"], g["desc"]
+    pm, ocp = desc.pm, desc.ocp
+    nx_z = len(pm.z_index)
+    nu, n_aux = pm.nu, pm.n_aux
+    lin = linearize(model, tr)
+    idx = active_states(model, tr.p)
+    Ad, Bd = zoh(lin.A[np.ix_(idx, idx)], lin.B[idx][:, pm.u_index], dt)
+    n = len(idx)
+    pos = {int(s): i for i, s in enumerate(idx)}
+    # u = Kx dx + Ka aux + Ku u_prev (SI)
+    Kx = np.zeros((nu, n))
+    for c, s in enumerate(pm.z_index):
+        if int(s) in pos:
+            Kx[:, pos[int(s)]] += K[:, c] / ocp.Dz[c]
+    Ka = K[:, nx_z:nx_z + n_aux] / ocp.Dz[nx_z:nx_z + n_aux]
+    Ku = K[:, nx_z + n_aux:] / ocp.Du
+    N = n + n_aux + nu
+    G = np.hstack([Kx, Ka, Ku])  # u as a function of the loop state
+    Acl = np.zeros((N, N))
+    Acl[:n, :n] = Ad
+    Acl[:n] += Bd @ G
+    a, b = desc.aux_a, desc.aux_b
+    for i in range(pm.n_int):  # leaky integrals of the inputs (the tooth-line states stay at zero)
+        Acl[n + i, n + i] = a
+        Acl[n + i] += b * G[i]
+    Acl[n + n_aux:] = G
+    names = tuple(model.state_names[i] for i in idx) + tuple(f"ctrl.aux{i}" for i in range(n_aux)) \
+        + tuple(f"ctrl.u_prev{i}" for i in range(nu))
+    return Acl, names, g
+
+
+def nmpc_modes(ctrl, model, tr, dt: float = 1e-3, band_hz=(0.1, None)):
+    """Modes of :func:`nmpc_closed_loop` (discrete eigenvalues mapped by ``s = ln(z) / dt``)."""
+    Acl, names, _ = nmpc_closed_loop(ctrl, model, tr, dt)
+    lam, V = np.linalg.eig(Acl)
+    s = np.log(np.where(np.abs(lam) < 1e-300, 1e-300, lam).astype(complex)) / dt
+    Ac = (V @ np.diag(s) @ np.linalg.inv(V)).real  # same eigenvectors: the participations carry over
+    f_max = 0.5 / dt if band_hz[1] is None else band_hz[1]
+    return modes(Ac, names, band_hz[0], f_max, stands=model.stands)
