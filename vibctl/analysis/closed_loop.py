@@ -27,7 +27,7 @@ from vibctl.plant.linearize import select_indices, linearize, modes, signal_labe
 from vibctl.controllers.lqr import closed_loop_modes
 
 __all__ = ["linearize_document", "operating_point", "closed_loop", "torsional_damping", "disk_margin",
-           "input_disk_margin"]
+           "input_disk_margin", "nmpc_feedback_gain", "nmpc_closed_loop", "nmpc_modes"]
 
 
 def operating_point(model, scenario="steady", at: float | None = None):
@@ -64,12 +64,16 @@ def _controller(spec):
 
 
 def _linear_design_check(base: str, spec: str, conditions: str = "ideal", dt: float | None = None):
-    if not (base in ("none", "pi") or base.startswith("lqr-")):
+    if not (base in ("none", "pi") or base.startswith("lqr-") or base == "nmpc-drive"):
         raise ParameterError(
             f"--controller {spec}: no linear closed loop to analyse (nonlinear MPC); "
-            "closed-loop modes are available for none, pi, lqr-drive, lqr-tension, lqr-combined")
+            "closed-loop modes are available for none, pi, lqr-drive, lqr-tension, lqr-combined, nmpc-drive")
     if conditions not in ("ideal", "field"):
         raise ParameterError(f"conditions={conditions!r}; valid: ideal, field")
+    if base == "nmpc-drive" and conditions != "ideal":
+        # the NMPC's linearized law is analysed as state feedback without delays
+        raise ParameterError(f"--controller {spec}: the NMPC's linearized loop is the ideal state-feedback loop; "
+                             "use --conditions ideal")
     if conditions == "field" and base not in ("none", "pi") and not parse_controller_spec(spec)[0].endswith("+ekf"):
         # the same refusal as a field run's (vibctl.loop.simulate): no true state to feed back
         name, colon, settings = spec.partition(":")
@@ -319,7 +323,9 @@ def linearize_document(model, scenario_name="steady", controller_name=None, dt=1
     """The ``vibctl linearize --json`` document (see docs/contract.md).
 
     With an ``lqr-*+ekf`` controller the modes are those of the output-feedback loop
-    (estimator and, under ``conditions="field"``, both one-sample delays included).
+    (estimator and, under ``conditions="field"``, both one-sample delays included); with
+    ``nmpc-drive`` (and ``nmpc-drive+ekf``) those of its fast-path gain at the trim as ideal
+    state feedback (:func:`nmpc_closed_loop`: no estimator, no delays).
 
     Parameters
     ----------
@@ -342,6 +348,8 @@ def linearize_document(model, scenario_name="steady", controller_name=None, dt=1
         marks = None
         if base in ("none", "pi"):
             ms = modes(lin.A, lin.state_names, 0.1, 500.0, stands=lin.stands)
+        elif base == "nmpc-drive":  # its fast-path gain at the trim, as state feedback (nmpc_closed_loop)
+            ms = nmpc_modes(ctrl, model, tr, dt)
         elif parse_controller_spec(controller_name)[0].endswith("+ekf"):
             ms, marks, dm = _output_feedback_modes(model, tr, controller_name, dt, conditions)
         else:
@@ -501,8 +509,9 @@ def torsional_damping(model, controller="pi", scenario="steady", at: float | Non
     The 5-60 Hz mode with the largest participation of the stand's twist (see
     docs/targets.md), of the open loop with the basic automation (``none``, ``pi``) or of the
     discrete LQR loop, or of the output-feedback loop of an ``lqr-*+ekf`` design (with the field
-    delays under ``conditions="field"``); ``None`` if the feedback left no oscillatory mode in
-    the band.
+    delays under ``conditions="field"``), or of ``nmpc-drive``'s linearized fast path as ideal
+    state feedback (:func:`nmpc_closed_loop`; with ``+ekf`` too: the estimator is not in that
+    loop); ``None`` if the feedback left no oscillatory mode in the band.
 
     Returns
     -------
@@ -515,6 +524,8 @@ def torsional_damping(model, controller="pi", scenario="steady", at: float | Non
     if base in ("none", "pi"):
         lin = linearize(model, tr)
         ms = modes(lin.A, lin.state_names, 5.0, 60.0, stands=lin.stands)
+    elif base == "nmpc-drive":
+        ms = nmpc_modes(ctrl, model, tr, dt, band_hz=(5.0, 60.0))
     elif parse_controller_spec(controller)[0].endswith("+ekf"):
         ms, marks, _ = _output_feedback_modes(model, tr, controller, dt, conditions, margin=False)
         ks = [k for k, s in marks.items() if s == stand]
