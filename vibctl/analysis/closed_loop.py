@@ -70,6 +70,9 @@ def _linear_design_check(base: str, spec: str, conditions: str = "ideal", dt: fl
             "closed-loop modes are available for none, pi, lqr-drive, lqr-tension, lqr-combined, nmpc-drive")
     if conditions not in ("ideal", "field"):
         raise ParameterError(f"conditions={conditions!r}; valid: ideal, field")
+    if base == "nmpc-drive" and parse_controller_spec(spec)[0].endswith("+ekf"):
+        raise ParameterError(f"--controller {spec}: the estimator is not in the NMPC's linearized loop; "
+                             "nmpc-drive gives that loop as ideal state feedback")
     if base == "nmpc-drive" and conditions != "ideal":
         # the NMPC's linearized law is analysed as state feedback without delays
         raise ParameterError(f"--controller {spec}: the NMPC's linearized loop is the ideal state-feedback loop; "
@@ -324,8 +327,8 @@ def linearize_document(model, scenario_name="steady", controller_name=None, dt=1
 
     With an ``lqr-*+ekf`` controller the modes are those of the output-feedback loop
     (estimator and, under ``conditions="field"``, both one-sample delays included); with
-    ``nmpc-drive`` (and ``nmpc-drive+ekf``) those of its fast-path gain at the trim as ideal
-    state feedback (:func:`nmpc_closed_loop`: no estimator, no delays).
+    ``nmpc-drive`` those of its fast-path gain at the trim as ideal state feedback
+    (:func:`nmpc_closed_loop`: no estimator, no delays; the document's ``loop`` says so).
 
     Parameters
     ----------
@@ -338,7 +341,7 @@ def linearize_document(model, scenario_name="steady", controller_name=None, dt=1
     """
     tr = operating_point(model, scenario_name, at)
     lin = linearize(model, tr)
-    dm = None
+    dm = loop = None
     if controller_name:
         base, ctrl = _controller(controller_name)
         _linear_design_check(base, controller_name, conditions, dt)
@@ -350,6 +353,7 @@ def linearize_document(model, scenario_name="steady", controller_name=None, dt=1
             ms = modes(lin.A, lin.state_names, 0.1, 500.0, stands=lin.stands)
         elif base == "nmpc-drive":  # its fast-path gain at the trim, as state feedback (nmpc_closed_loop)
             ms = nmpc_modes(ctrl, model, tr, dt)
+            loop = "state feedback (ideal): the NMPC's fast-path gain at the trim"
         elif parse_controller_spec(controller_name)[0].endswith("+ekf"):
             ms, marks, dm = _output_feedback_modes(model, tr, controller_name, dt, conditions)
         else:
@@ -392,6 +396,7 @@ def linearize_document(model, scenario_name="steady", controller_name=None, dt=1
         "modes": [dict({"freq_hz": m.freq_hz, "zeta": m.zeta, "stand": marks.get(i, m.stand),
                         "participation": float(m.twist_participation.get(marks.get(i, m.stand), 0.0))},
                        **({"torsional": True} if i in marks else {})) for i, m in enumerate(ms)],
+        **({"loop": loop} if loop is not None else {}),
         # the LQR loops broken at the controlled drives' torque inputs (input_disk_margin)
         **({"disk_margin": dm} if dm is not None else {}),
     }
@@ -510,8 +515,7 @@ def torsional_damping(model, controller="pi", scenario="steady", at: float | Non
     docs/targets.md), of the open loop with the basic automation (``none``, ``pi``) or of the
     discrete LQR loop, or of the output-feedback loop of an ``lqr-*+ekf`` design (with the field
     delays under ``conditions="field"``), or of ``nmpc-drive``'s linearized fast path as ideal
-    state feedback (:func:`nmpc_closed_loop`; with ``+ekf`` too: the estimator is not in that
-    loop); ``None`` if the feedback left no oscillatory mode in the band.
+    state feedback (:func:`nmpc_closed_loop`); ``None`` if the feedback left no oscillatory mode in the band.
 
     Returns
     -------
