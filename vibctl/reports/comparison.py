@@ -270,7 +270,7 @@ def write_report(out_dir, results: dict, metrics: dict) -> Path:
              f"[{wa:.2f}, {wb:.2f}) s; oscillation = RMS of the shaft torque about its 5 Hz trend, "
              f"as % of <b>{html.escape(base)}</b>. ζ: damping ratio of {html.escape(stand)}'s closed-loop torsional "
              + ("mode at the initial trim" if at is None else f"mode in the configuration at {at:.2f} s (after the event)")
-             + " (linear analysis; – where the design has no linear closed loop). Trim noise: RMS of the "
+             + " (linear analysis; – where the design has no linear closed loop or no mode in the band). Trim noise: RMS of the "
              "torque-trim command above 30 Hz in the same window (the first 0.5 s of the run not counted; "
              f"{html.escape(stand)} and the stand where it is largest), against the drives' budget of "
              f"<b>{TRIM_NOISE_BUDGET_NM / 1e3:g} kN m</b>.</p>",
