@@ -44,8 +44,8 @@ def test_assert_damping_bad_input():
         assert_damping("csp-f3", "lqr-drive", 1.5)
     with pytest.raises(ParameterError, match="F7"):
         assert_damping("csp-f3", "lqr-drive", 0.5, stand="F7")
-    with pytest.raises(ParameterError, match="nonlinear MPC"):
-        assert_damping("csp-f3", "nmpc-drive", 0.5)
+    with pytest.raises(ParameterError, match="estimator is not in"):
+        assert_damping("csp-f3", "nmpc-drive+ekf", 0.5)
     with pytest.raises(TypeError, match="controller"):
         assert_damping("csp-f3", 42, 0.5)
 
