@@ -380,6 +380,7 @@ class LQRController:
         if self._pending < SCHEDULE_DEBOUNCE:
             return
         self._pending = 0
+        old_flags = np.frombuffer(self._flags, dtype=bool)
         self._flags = key
         cfg = tuple(int(f) for f in dest)
         if cfg not in self._by_cfg:
@@ -398,6 +399,18 @@ class LQRController:
         # the reference moves on smoothly; states new to the design start at their present value
         new = np.setdiff1d(self._d.state_index, d_old.state_index)
         self._ref[new] = self._x_last[new]
+        # a stand that bites: its shaft twist follows the load within the shaft's period, so its
+        # reference goes to the loaded trim's twist at once (docs/output-feedback.md, "Head bite")
+        for i in self._bite_twist(old_flags, dest):
+            self._ref[i] = self._ref_target[i]
+
+    def _bite_twist(self, old_flags, dest):
+        """State rows of the shaft twists of the stands whose ``load`` flag rises from ``old_flags`` to ``dest``."""
+        names = self._model.schedule_names
+        return [self._model.index(f"{names[r].rsplit('.', 1)[0]}.twist")
+                for r, was, now in zip(self._flags_idx, old_flags, dest)
+                if now and not was and names[r].endswith(".load")
+                and f"{names[r].rsplit('.', 1)[0]}.twist" in self._model.state_names]
 
     def __call__(self, obs) -> np.ndarray:
         x = obs.x
