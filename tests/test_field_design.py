@@ -210,3 +210,18 @@ def test_joint_tuning_keeps_its_constraints(f3_model):
     with pytest.raises(ParameterError, match="no candidate"):
         tune_output_feedback(f3_model, tr, noise_limit_Nm=1.0, input_filters_hz=(26.0,), leads=(9,),
                              load_rw_gains=(1.5,))
+
+
+def test_head_bite_keeps_the_f3_f4_tension_in_band(mill_model):
+    # F4's head bite (bite, 1.64 s): the twist reference of the biting stand goes to the loaded
+    # trim at the switch; before, a 0.083 rad twist error drove F4 to 20.35 rad/s and the F3-F4
+    # tension to 0.39 of its set point, tension_out_of_band (docs/output-feedback.md "Head bite")
+    r = _field(mill_model, "lqr-drive+ekf", scen="bite")
+    assert r.status == "ok" and not r.events
+    sigma = mill_model.mill.gap("F3-F4").sigma_ref
+    i0 = np.searchsorted(r.t, 2.1)
+    n = int(round(0.1 / r.dt))
+    trend = np.convolve(r["F3-F4.tension"][i0 - n:], np.ones(n) / n, mode="valid") / sigma
+    assert 0.8 < trend.min() and trend.max() < 1.3
+    i1 = np.searchsorted(r.t, 1.64)
+    assert np.max(np.abs(r["F4.shaft_torque"][i1:])) < 1.027e6
