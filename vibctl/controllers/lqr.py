@@ -401,16 +401,25 @@ class LQRController:
         self._ref[new] = self._x_last[new]
         # a stand that bites: its shaft twist follows the load within the shaft's period, so its
         # reference goes to the loaded trim's twist at once (docs/output-feedback.md, "Head bite")
-        for i in self._bite_twist(old_flags, dest):
-            self._ref[i] = self._ref_target[i]
+        if self._d is not d_old:
+            for i in self.bite_twist(self._model, old_flags, dest):
+                self._ref[i] = self._ref_target[i]
 
-    def _bite_twist(self, old_flags, dest):
+    @staticmethod
+    def bite_twist_rows(model) -> np.ndarray:
+        """Per strip-presence flag (:func:`flag_indices`), the state row of the shaft twist whose
+        reference goes to the new trim when the flag rises (a stand's ``load``), else -1."""
+        names = model.schedule_names
+        rows = []
+        for r in flag_indices(model):
+            tw = f"{names[r].rsplit('.', 1)[0]}.twist"
+            rows.append(model.index(tw) if names[r].endswith(".load") and tw in model.state_names else -1)
+        return np.array(rows, dtype=int)
+
+    @classmethod
+    def bite_twist(cls, model, old_flags, dest):
         """State rows of the shaft twists of the stands whose ``load`` flag rises from ``old_flags`` to ``dest``."""
-        names = self._model.schedule_names
-        return [self._model.index(f"{names[r].rsplit('.', 1)[0]}.twist")
-                for r, was, now in zip(self._flags_idx, old_flags, dest)
-                if now and not was and names[r].endswith(".load")
-                and f"{names[r].rsplit('.', 1)[0]}.twist" in self._model.state_names]
+        return [int(i) for i, was, now in zip(cls.bite_twist_rows(model), old_flags, dest) if now and not was and i >= 0]
 
     def __call__(self, obs) -> np.ndarray:
         x = obs.x
