@@ -152,6 +152,7 @@ def source_text(cname, controller, preset, version, numerics, tables, has_ekf, e
     nz = sz.nx + sz.ns
     tab = []
     tab.append(c_array("int", "FLAG_INDEX_", tables.flag_index))
+    tab.append(c_array("int", "BITE_TWIST_", tables.bite_twist))
     tab.append(c_array("double", "P_INIT_", tables.p0))
     tab.append(c_array("double", "X_INIT_", tables.x0))
     ekf_defs = ""

@@ -100,6 +100,7 @@ class LQRTables:
     p0: np.ndarray  # initial schedule
     ctx: Context = None  # the run context the design was made in
     comp_delay: bool = False
+    bite_twist: np.ndarray = None  # per flag: the twist's state row snapped to the new trim when it rises, -1: none
 
 
 def _designs_over(ctrl, ctx, P) -> None:
@@ -197,4 +198,5 @@ def lqr_tables(model, ctrl_factory, scenario_name: str, dt: float, conditions: s
     return LQRTables(sizes=sizes, configs=configs, flag_index=flag_indices(model).copy(), debounce=SCHEDULE_DEBOUNCE,
                      a_ref=float(a_ref), state_scale=np.asarray(model.state_scale, dtype=float),
                      x0=ctx.trim.x.copy(), p0=ctx.trim.p.copy(), ctx=ctx,
-                     comp_delay=bool(getattr(ctx, "comp_delay_steps", 0)))
+                     comp_delay=bool(getattr(ctx, "comp_delay_steps", 0)),
+                     bite_twist=LQRController.bite_twist_rows(model))
