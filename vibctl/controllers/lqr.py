@@ -380,6 +380,7 @@ class LQRController:
         if self._pending < SCHEDULE_DEBOUNCE:
             return
         self._pending = 0
+        old_flags = np.frombuffer(self._flags, dtype=bool)
         self._flags = key
         cfg = tuple(int(f) for f in dest)
         if cfg not in self._by_cfg:
@@ -398,6 +399,27 @@ class LQRController:
         # the reference moves on smoothly; states new to the design start at their present value
         new = np.setdiff1d(self._d.state_index, d_old.state_index)
         self._ref[new] = self._x_last[new]
+        # a stand that bites: its shaft twist follows the load within the shaft's period, so its
+        # reference goes to the loaded trim's twist at once (docs/output-feedback.md, "Head bite")
+        if self._d is not d_old:
+            for i in self.bite_twist(self._model, old_flags, dest):
+                self._ref[i] = self._ref_target[i]
+
+    @staticmethod
+    def bite_twist_rows(model) -> np.ndarray:
+        """Per strip-presence flag (:func:`flag_indices`), the state row of the shaft twist whose
+        reference goes to the new trim when the flag rises (a stand's ``load``), else -1."""
+        names = model.schedule_names
+        rows = []
+        for r in flag_indices(model):
+            tw = f"{names[r].rsplit('.', 1)[0]}.twist"
+            rows.append(model.index(tw) if names[r].endswith(".load") and tw in model.state_names else -1)
+        return np.array(rows, dtype=int)
+
+    @classmethod
+    def bite_twist(cls, model, old_flags, dest):
+        """State rows of the shaft twists of the stands whose ``load`` flag rises from ``old_flags`` to ``dest``."""
+        return [int(i) for i, was, now in zip(cls.bite_twist_rows(model), old_flags, dest) if now and not was and i >= 0]
 
     def __call__(self, obs) -> np.ndarray:
         x = obs.x
