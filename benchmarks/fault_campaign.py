@@ -23,6 +23,9 @@ runs ending ``ok`` or with a named status, non-finite commands (the simulator's
 ``controller_failures``: non-finite or wrong-shape commands and exceptions; must be 0), and per
 fault the worst degradation: the F3 shaft-torque oscillation RMS after the event over the same
 design's no-fault run.
+
+The exit status is 1 when a target is missed: an error, a non-finite command or a run that left the
+plant non-finite.
 """
 from __future__ import annotations
 
@@ -136,6 +139,7 @@ def summarize(res, labels) -> dict:
         "runs_ok": int((designs["status"] == "ok").sum()),
         "runs_named_status": int(designs["status"].isin(named - {"ok"}).sum()),
         "runs_error": int((designs["status"] == "error").sum()),
+        "runs_non_finite_state": int((designs["status"] == "non_finite_state").sum()),
         "non_finite_commands": int(designs.get("controller_failures", 0).fillna(0).sum()),
         "per_fault": per_fault,
         "errors": designs.loc[designs["status"] == "error", ["controller", "fault", "error"]].to_dict("records"),
@@ -165,7 +169,12 @@ def main(argv=None) -> int:
         print(f"{f:42s} {st:46s} {wd:>11s}  {v['worst_design']}")
     for e in doc["errors"]:
         print(f"error: {e['controller']} / {e['fault']}: {e['error']}")
-    return 0
+    # the campaign's targets: no error, no non-finite command, no run that left the plant non-finite
+    broken = doc["runs_error"] + doc["non_finite_commands"] + doc["runs_non_finite_state"]
+    if broken:
+        print(f"targets missed: {doc['runs_error']} errors, {doc['non_finite_commands']} non-finite commands, "
+              f"{doc['runs_non_finite_state']} runs ending non_finite_state")
+    return 1 if broken else 0
 
 
 if __name__ == "__main__":
