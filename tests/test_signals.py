@@ -181,7 +181,7 @@ def test_oscillation_rms_of_ramp_plus_sine():
     x = 5.0 + 20.0 * t + amp * np.sin(2 * np.pi * 23.0 * t)
     # The oscillation's RMS is A / sqrt(2). The trend filter leaks
     # |H|^2 = 1/(1+(23/5)^4) = 0.2 % of the sine and the ends add a little
-    # transient; the brief's 2 % bound is generous.
+    # transient; the required 2 % bound is generous.
     assert S.oscillation_rms(x, FS) == pytest.approx(amp / np.sqrt(2), rel=0.02)
     # The trend itself is the ramp (away from the ends, where the 0.2 %
     # leakage of the 2-unit sine is ~0.005).
@@ -236,7 +236,7 @@ def test_log_decrement_exact_decay(zeta, kind):
     x = free_decay(zeta, kind)
     # Noise-free: the peaks of e^{-sigma t} cos(wd t + phi) are exactly one
     # damped period apart with exact amplitude ratio, so only the local peak
-    # interpolation errs (< 0.1 %). The brief's 10 % is asserted, and 1 % too.
+    # interpolation errs (< 0.1 %). The required 10 % is asserted, and 1 % too.
     z = S.log_decrement(x, FS)
     assert abs(z - zeta) <= zeta_tol(zeta)
     assert z == pytest.approx(zeta, rel=0.01)
@@ -263,7 +263,7 @@ def test_damping_with_noise_and_band(zeta):
     x = 50.0 + 3.0 * t + free_decay(zeta, "initial") + 0.01 * rng.standard_normal(t.size)
     # 1 % noise (SNR 40 dB at the start): Monte-Carlo over 20 seeds gave
     # Hilbert errors < 1.4 % and log-decrement (light damping only) < 7 %,
-    # so 10 % relative is asserted (stricter than the brief's 0.01 absolute).
+    # so 10 % relative is asserted (stricter than the required 0.01 absolute).
     z, f = S.hilbert_damping(x, FS, f_band=(5.0, 60.0))
     assert z == pytest.approx(zeta, rel=0.1)
     assert f == pytest.approx(FN, rel=0.01)
@@ -358,7 +358,7 @@ def test_half_power_from_random_response():
     u = np.random.default_rng(0).standard_normal(400_000)
     y = signal.lfilter(num.ravel(), den, u)
     # Welch estimate of a white-noise driven response: 40 Monte-Carlo seeds
-    # gave mean error 0.3 %, std 3.3 %, worst 8.5 %; the brief's 15 % is > 4 sigma.
+    # gave mean error 0.3 %, std 3.3 %, worst 8.5 %; the required 15 % is > 4 sigma.
     z = S.half_power_damping_from_signal(y, FS, f_band=(5.0, 60.0), nperseg=2048)
     assert z == pytest.approx(zeta, rel=0.15)
 
