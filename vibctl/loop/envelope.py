@@ -48,7 +48,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["envelope_events", "ActuatorRange", "SPEED_TRIM_RANGE", "ENVELOPE_STATUSES", "ROLL_REVERSED_FRACTION", "SPEED_BAND", "SPEED_HOLD_S",
+__all__ = ["envelope_events", "span_threaded", "ActuatorRange", "SPEED_TRIM_RANGE", "ENVELOPE_STATUSES", "ROLL_REVERSED_FRACTION", "SPEED_BAND", "SPEED_HOLD_S",
            "TENSION_BAND", "TENSION_HOLD_S", "TREND_S", "ESTABLISHED_S", "SATURATION_MARGIN", "SATURATION_SHARE"]
 
 ENVELOPE_STATUSES = ("roll_reversed", "speed_off", "tension_out_of_band", "torque_saturated")
@@ -118,6 +118,21 @@ def _first_held(mask: np.ndarray, n_hold: int) -> int | None:
     return int(np.argmax(hit)) if hit.any() else None
 
 
+def span_threaded(model, P: np.ndarray, gap) -> tuple[np.ndarray, np.ndarray]:
+    """Per sample, whether the span ``gap`` is threaded (strip present, no strip end crossing the roll
+    gap of either of its stands), and the last sample before it that was not (-1: none).
+
+    Parameters
+    ----------
+    model : the simulated plant; P : its schedule per sample; gap : one of ``model.mill.gaps``.
+    """
+    ends = ((P[model.schedule_index(f"{gap.upstream}.load")] < 1.0 - 1e-9)
+            | (P[model.schedule_index(f"{gap.downstream}.load")] < 1.0 - 1e-9))
+    threaded = (P[model.schedule_index(f"{gap.name}.present")] > 0.5) & ~ends
+    k = np.arange(threaded.size)
+    return threaded, np.maximum.accumulate(np.where(threaded, -1, k))
+
+
 def envelope_events(model, trim, signals: dict, P: np.ndarray, t: np.ndarray) -> list[dict]:
     """The envelope checks a run fails, each once, with the first time it fired.
 
@@ -171,11 +186,8 @@ def envelope_events(model, trim, signals: dict, P: np.ndarray, t: np.ndarray) ->
         if g.sigma_ref <= 0.0:
             continue
         sig = _trend(np.asarray(signals[f"{g.name}.tension"], dtype=float), hold(TREND_S)) / g.sigma_ref
-        ends = ((P[model.schedule_index(f"{g.upstream}.load")] < 1.0 - 1e-9)
-                | (P[model.schedule_index(f"{g.downstream}.load")] < 1.0 - 1e-9))
-        threaded = (P[model.schedule_index(f"{g.name}.present")] > 0.5) & ~ends
+        threaded, gap_start = span_threaded(model, P, g)
         inside = threaded & (sig >= lo) & (sig <= hi)
-        gap_start = np.maximum.accumulate(np.where(threaded, -1, k_all))  # last sample without strip
         start_in = np.maximum.accumulate(np.where(inside, -1, k_all))  # last sample outside the band
         settled = inside & ((k_all - start_in >= hold(ESTABLISHED_S)) | (start_in < 0))  # or in band from the start
         established = np.maximum.accumulate(np.where(settled, k_all, -1))

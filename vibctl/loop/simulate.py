@@ -68,7 +68,7 @@ from vibctl.plant.model import MillModel, build_model
 from vibctl.plant.params import ParameterError, apply_overrides
 from vibctl.loop.scenarios import Scenario
 from vibctl.loop.sensors import SensorModel, Sensors, measurement_names, sensor_model
-from vibctl.loop.envelope import ActuatorRange, envelope_events
+from vibctl.loop.envelope import ActuatorRange, envelope_events, span_threaded
 from vibctl.loop.stepping import BLOCK, block_function, run_blocks, compiled_step, evaluate_outputs  # noqa: F401 (re-exported)
 from vibctl.loop.stepping import check_step_resolves
 from vibctl.plant.trim import Trim
@@ -190,10 +190,7 @@ def slack_events(model: MillModel, signals: dict, P: np.ndarray, t: np.ndarray) 
     dt = float(t[1] - t[0]) if t.size > 1 else 1.0
     for g in model.mill.gaps:
         sig = signals[f"{g.name}.tension"]
-        ends = ((P[model.schedule_index(f"{g.upstream}.load")] < 1.0 - 1e-9)
-                | (P[model.schedule_index(f"{g.downstream}.load")] < 1.0 - 1e-9))
-        pres = (P[model.schedule_index(f"{g.name}.present")] > 0.5) & ~ends
-        gap_start = np.maximum.accumulate(np.where(pres, -1, k))  # last sample without strip
+        pres, gap_start = span_threaded(model, P, g)
         run = np.where(pres, k - gap_start, 0)
         hit = np.maximum.accumulate(np.where(pres & (sig >= 0.5 * g.sigma_ref), k, -1))
         slack = pres & (hit > gap_start) & (run * dt >= 0.05) & (sig <= 1e-3 * g.sigma_ref)
