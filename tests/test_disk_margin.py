@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from vibctl.analysis.closed_loop import disk_margin
+from vibctl.analysis.margins import disk_margin
 
 
 @pytest.mark.parametrize("k", [0.2, 0.5, 0.8])
