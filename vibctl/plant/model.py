@@ -49,10 +49,11 @@ from functools import cached_property
 import casadi as ca
 import numpy as np
 
-from vibctl.plant.params import LooperParams, MillParams
+from vibctl.plant.params import LOOPER_PARAMS, LooperParams, MillParams, ParameterError, StandParams, apply_overrides
 from vibctl.plant.rolling import PassState, forward_slip, solve_pass
 
-__all__ = ["MillModel", "build_model", "looper_strip_length", "STAND_STATES", "GAP_STATES"]
+__all__ = ["MillModel", "build_model", "looper_strip_length", "STAND_STATES", "GAP_STATES", "ParametricModel",
+           "parametric_model", "parameter_target"]
 
 G_ACC = 9.81
 TAU_RELAX = 0.005  # s: a gap without strip relaxes its (numerical) tension state to zero
@@ -285,17 +286,65 @@ def build_model(mill: MillParams) -> MillModel:
     if not isinstance(mill, MillParams):
         hint = f" (load it first: build_model(load_preset({mill!r})))" if isinstance(mill, str) else ""
         raise TypeError(f"build_model expects a MillParams, got {type(mill).__name__}{hint}")
-    stands, gaps = mill.stands, mill.gaps
-    n = len(stands)
+    eq = _equations(mill, mill)
+    f = ca.Function("f", [eq.x, eq.u, eq.p, eq.t], [eq.xdot], ["x", "u", "p", "t"], ["xdot"])
+    yf = ca.Function("y", [eq.x, eq.u, eq.p, eq.t], [eq.yv], ["x", "u", "p", "t"], ["y"])
+    return MillModel(
+        mill=mill,
+        state_names=eq.state_names,
+        input_names=eq.input_names,
+        schedule_names=eq.schedule_names,
+        output_names=eq.output_names,
+        f=f,
+        y=yf,
+        passes=eq.passes,
+        nominal_schedule=eq.nominal_schedule,
+        input_scale=eq.input_scale,
+        state_scale=eq.state_scale,
+        slip0=eq.slips,
+    )
+
+
+@dataclass(frozen=True)
+class _Equations:
+    """The symbols and expressions of the plant's equations (what :func:`build_model` wraps)."""
+
+    x: ca.SX
+    u: ca.SX
+    p: ca.SX
+    t: ca.SX
+    xdot: ca.SX
+    yv: ca.SX
+    state_names: tuple
+    input_names: tuple
+    schedule_names: tuple
+    output_names: tuple
+    passes: dict
+    slips: dict
+    nominal_schedule: np.ndarray
+    input_scale: np.ndarray
+    state_scale: np.ndarray
+
+
+def _equations(mill: MillParams, view) -> _Equations:
+    """The plant's equations of ``mill``, their parameters read from ``view``.
+
+    ``view`` is ``mill`` itself (:func:`build_model`) or a :class:`_ParameterView` of it whose
+    chosen attributes are CasADi symbols (:func:`parametric_model`).  What the trim and the
+    rolling model compute numerically from the parameters (passes, set-point speeds, slips), the
+    scales and the nominal schedule come from ``mill``'s numbers.
+    """
     speeds, passes, slips = nominal_speeds(mill)
     tens = stand_tensions(mill)
+    stands, gaps = view.stands, view.gaps
+    n = len(stands)
 
     states, inputs, schedule = _SymbolList(), _SymbolList(), _SymbolList()
     state, inp, sched = states.add, inputs.add, schedule.add  # (name, scale or nominal value) -> symbol
 
     t = ca.SX.sym("t")
     S = {}  # per-stand symbols
-    for s in stands:
+    for s in mill.stands:  # declarations: the scales are numbers of the preset
         T_nom = passes[s.name].P * s.R * 0.16 + 1.0
         S[s.name] = dict(
             twist=state(f"{s.name}.twist", T_nom / s.K),
@@ -305,7 +354,7 @@ def build_model(mill: MillParams) -> MillModel:
             x_I=state(f"{s.name}.speed_int", 0.05 * T_nom),
         )
     Gs = {}
-    for g in gaps:
+    for g in mill.gaps:
         d = dict(sigma=state(f"{g.name}.tension", 0.05 * g.sigma_ref))
         if g.looper is not None:
             d.update(
@@ -314,18 +363,18 @@ def build_model(mill: MillParams) -> MillModel:
                 x_th=state(f"{g.name}.looper_int", 0.01),
             )
         Gs[g.name] = d
-    for s in stands:
+    for s in mill.stands:
         T_nom = passes[s.name].P * s.R * 0.16
         S[s.name]["u_T"] = inp(f"{s.name}.torque_trim", 0.05 * T_nom)
         S[s.name]["u_w"] = inp(f"{s.name}.speed_trim", 0.01 * speeds[s.name] * s.gear_ratio)
-    for g in gaps:
+    for g in mill.gaps:
         if g.looper is not None:
             Gs[g.name]["u_lp"] = inp(f"{g.name}.looper_torque", 0.1 * g.looper.T_lp_max)
-    for s in stands:
+    for s in mill.stands:
         S[s.name]["load"] = sched(f"{s.name}.load", 1.0)
         S[s.name]["force_factor"] = sched(f"{s.name}.force_factor", 1.0)
         S[s.name]["omega_ref"] = sched(f"{s.name}.omega_ref", speeds[s.name] * s.gear_ratio)
-    for g in gaps:
+    for g in mill.gaps:
         Gs[g.name]["present"] = sched(f"{g.name}.present", 1.0)
         Gs[g.name]["looper_ff"] = sched(f"{g.name}.looper_ff", 1.0)
     p_entry = sched("entry_tension", 1.0)
@@ -365,7 +414,7 @@ def build_model(mill: MillParams) -> MillModel:
         sb_set, sf_set = tens[s.name]
         pb = p_entry if i == 0 else Gs[gaps[i - 1].name]["present"]
         pf = p_exit if i == n - 1 else Gs[gaps[i].name]["present"]
-        mu0 = s.mu_a * math.exp(-s.mu_b * s.R * speeds[s.name] + s.mu_c)
+        mu0 = s.mu_a * ca.exp(-s.mu_b * s.R * speeds[s.name] + s.mu_c)  # ca: mu_b may be a symbol
         P_set = s.P0 if s.P0 is not None else ps.torque_arm_force * (ps.K_d - 0.7 * sb_set * pb - 0.3 * sf_set * pf)
         load_ff[s.name] = (P_set * s.R * mu0 + (sb_set * pb * s.B * s.H - sf_set * pf * s.B * s.h) * s.R) / s.gear_ratio
     for i, s in enumerate(stands):
@@ -495,19 +544,215 @@ def build_model(mill: MillParams) -> MillModel:
     xdot = ca.vertcat(*[rhs[s] for s in states.syms])
     onames = tuple(outs)
     yv = ca.vertcat(*[outs[k] for k in onames])
-    f = ca.Function("f", [x, u, p, t], [xdot], ["x", "u", "p", "t"], ["xdot"])
-    yf = ca.Function("y", [x, u, p, t], [yv], ["x", "u", "p", "t"], ["y"])
-    return MillModel(
-        mill=mill,
+    return _Equations(
+        x=x, u=u, p=p, t=t, xdot=xdot, yv=yv,
         state_names=tuple(states.names),
         input_names=tuple(inputs.names),
         schedule_names=tuple(schedule.names),
         output_names=onames,
-        f=f,
-        y=yf,
         passes=passes,
+        slips=slips,
         nominal_schedule=np.array(schedule.values, dtype=float),
         input_scale=np.array(inputs.values, dtype=float),
         state_scale=np.array(states.values, dtype=float),
-        slip0=slips,
     )
+
+
+class _ParameterView:
+    """A parameter object (stand, gap, looper, mill) whose chosen attributes read as CasADi symbols.
+
+    Every other attribute reads through to the object; its methods and properties run on the view
+    (``speed_pi_gains`` with a symbolic ``J_L``), and ``children`` replace attributes holding
+    parameter objects (a mill's stands and gaps, a gap's looper) by their views.
+    """
+
+    def __init__(self, obj, symbols: dict, children: dict | None = None):
+        self._obj, self._symbols, self._children = obj, dict(symbols), dict(children or {})
+
+    def __getattr__(self, name: str):
+        if name.startswith("_"):
+            raise AttributeError(name)
+        if name in self._symbols:
+            return self._symbols[name]
+        if name in self._children:
+            return self._children[name]
+        member = getattr(type(self._obj), name, None)
+        if isinstance(member, property):
+            return member.fget(self)
+        if callable(member):
+            return member.__get__(self)
+        return getattr(self._obj, name)
+
+
+@dataclass(frozen=True)
+class ParametricModel:
+    """The plant's equations with chosen parameters as a CasADi parameter vector ``theta``.
+
+    Made by :func:`parametric_model`.  ``f(x, u, p, t, theta) -> xdot`` and
+    ``y(x, u, p, t, theta) -> y`` are :func:`build_model`'s ``f`` and ``y`` with the parameters
+    ``names`` (``--set`` names, ``F3.K``) read from ``theta``; at ``theta = nominal`` they are the
+    preset's.  ``model`` is :func:`build_model` of the same mill (names, indices, scales).
+    """
+
+    model: MillModel
+    names: tuple[str, ...]
+    nominal: np.ndarray
+    f: ca.Function
+    y: ca.Function
+
+    def step_function(self, dt: float, n_sub: int = 4) -> ca.Function:
+        """``(x, u, p, t, theta) -> x_next``: ``n_sub`` classic RK4 substeps (as
+        :meth:`MillModel.step_function`, tension states clipped at zero); cached."""
+        key = ("parametric_step", self.names, float(dt), int(n_sub))
+        cache = self.model.cache
+        if key not in cache:
+            m = self.model
+            x, u = ca.SX.sym("x", m.nx), ca.SX.sym("u", m.nu)
+            p, t, th = ca.SX.sym("p", m.np_), ca.SX.sym("t"), ca.SX.sym("theta", len(self.names))
+            h = float(dt) / int(n_sub)
+            xk = x
+            for k in range(int(n_sub)):
+                tk = t + k * h
+                k1 = self.f(xk, u, p, tk, th)
+                k2 = self.f(xk + 0.5 * h * k1, u, p, tk + 0.5 * h, th)
+                k3 = self.f(xk + 0.5 * h * k2, u, p, tk + 0.5 * h, th)
+                k4 = self.f(xk + h * k3, u, p, tk + h, th)
+                xk = xk + (h / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4)
+            for i in m.tension_indices:
+                xk[i] = ca.fmax(xk[i], 0)
+            cache[key] = ca.Function("step_theta", [x, u, p, t, th], [xk], ["x", "u", "p", "t", "theta"],
+                                     ["x_next"])
+        return cache[key]
+
+
+def parameter_target(mill: MillParams, name: str) -> tuple[str, str, str]:
+    """Where the ``--set`` name ``name`` lives: ``(kind, owner, attribute)``, kind ``"stand"``,
+    ``"gap"`` or ``"looper"`` (``F3.K`` -> ``("stand", "F3", "K")``, ``F2-F3.E_s`` ->
+    ``("gap", "F2-F3", "E_s")``, ``F2-F3.J_lp`` or ``F2-F3.looper.J_lp`` -> ``("looper", "F2-F3",
+    "J_lp")``).
+
+    Raises
+    ------
+    ParameterError
+        An unknown name (the message of :func:`~vibctl.plant.params.apply_overrides`), a bare name
+        (every stand: name one), or a parameter without a number in the preset (``P0`` unset).
+    """
+    if not isinstance(name, str) or not name.strip():
+        raise ParameterError(f"parameter name {name!r}: expected STAND.NAME or GAP.NAME, e.g. F3.K or F2-F3.E_s")
+    parts = name.split(".")
+    if len(parts) == 1:
+        if name not in StandParams.__dataclass_fields__:
+            apply_overrides(mill, {name: 1.0})  # an unknown name: its one-line error
+        raise ParameterError(f"parameter {name!r} names no stand or gap; name one, e.g. "
+                             f"{mill.stands[len(mill.stands) // 2].name}.{name}")
+    owner, attr = parts[0], parts[-1]
+    if owner in mill.stand_names and len(parts) == 2 and attr in StandParams.__dataclass_fields__ \
+            and attr != "name":
+        kind, value = "stand", getattr(mill.stand(owner), attr)
+    elif owner in mill.gap_names and attr in ("L", "E_s", "sigma_ref") and len(parts) == 2:
+        kind, value = "gap", getattr(mill.gap(owner), attr)
+    elif owner in mill.gap_names and attr in LOOPER_PARAMS and (len(parts) == 2 or parts[1] == "looper") \
+            and len(parts) in (2, 3):
+        lp = mill.gap(owner).looper
+        if lp is None:
+            raise ParameterError(f"{name}: gap {owner} has no looper")
+        kind, value = "looper", getattr(lp, attr)
+    else:
+        apply_overrides(mill, {name: 1.0})  # raises the one-line error naming what is valid
+        raise ParameterError(f"unknown parameter {name!r}; expected STAND.NAME or GAP.NAME, e.g. F3.K")
+    if value is None:
+        raise ParameterError(f"{name} has no value in preset {mill.name} (it is derived); give it one with "
+                             f"--set {name}=VALUE first")
+    return kind, owner, attr
+
+
+def parametric_model(mill: MillParams, names) -> ParametricModel:
+    """The equations of :func:`build_model` with the parameters ``names`` as a symbol vector ``theta``.
+
+    The same code builds the equations (:func:`_equations`), evaluated with a view of the parameter
+    objects whose chosen attributes are CasADi symbols: the equations are written once.
+
+    Parameters
+    ----------
+    mill : the preset.
+    names : ``--set`` names of stand, gap or looper parameters (``F3.K``, ``F3.C``, ``F3.J_L``,
+        ``F3.tau_T``, ``F3.mu_b``, ``F2-F3.E_s``, ``F2-F3.J_lp``, ...), each once.
+
+    Returns
+    -------
+    ParametricModel
+        ``f(x, u, p, t, theta)``, ``y(x, u, p, t, theta)``, the ``names`` and their preset values
+        (``nominal``).
+
+    Notes
+    -----
+    What the trim and the rolling model compute numerically from the parameters stays at the
+    preset's numbers: the passes (rolling force coefficient, deformation resistance, flattened
+    radius), the set-point speeds by mass flow and the set-point slips (:func:`nominal_speeds`), the
+    state and input scales and the nominal schedule.  Of the names one would fit this touches:
+
+    * the friction law (``S.mu_a``, ``S.mu_b``, ``S.mu_c``): the load torque follows ``theta``, the
+      set-point speeds and forces do not depend on it (the rolling model has its own Coulomb
+      friction ``mu_s``);
+    * ``S.mu_s``, ``S.slip_gain``: the slip's tension sensitivity follows ``theta``, the set-point
+      slip ``f0`` (by which the speeds are set) stays the preset's;
+    * the pass and geometry values (``S.R``, ``S.H``, ``S.h``, ``S.B``, ``S.E_R``,
+      ``S.T_entry_C``, ``S.force_scale``): their effect through the pass stays the preset's; a
+      name the rolling model reads as a number (``S.H``, ``S.h``) cannot be a symbol and is refused.
+
+    It is acceptable for a fit from records of steady rolling: the set-point values fix the
+    operating point the record was taken at (speeds from the speed references, forces from the
+    pass schedule), and a fit (:func:`vibctl.identification.fit.identify`) starts from the record's
+    own steady state, so a parameter that moves the steady load torque (``mu_b``: the steady
+    friction) is determined by what it does to the dynamics around it.
+    Stand parameters that select a branch of the equations (``S.backlash_rad``, ``S.P0``) and the
+    boundary tensions of the line's first and last stand are refused.
+
+    Examples
+    --------
+    >>> from vibctl.plant.presets import load_preset
+    >>> pm = parametric_model(load_preset("csp-f2-f4"), ["F3.K", "F3.J_L"])
+    >>> pm.names, pm.f.name_in()
+    (('F3.K', 'F3.J_L'), ['x', 'u', 'p', 't', 'theta'])
+    """
+    if not isinstance(mill, MillParams):
+        raise TypeError(f"parametric_model expects a MillParams, got {type(mill).__name__}")
+    if isinstance(names, str):
+        names = [n for n in names.split(",") if n.strip()]
+    names = tuple(str(n).strip() for n in names)
+    if not names:
+        raise ParameterError("parametric_model: no parameter names given; e.g. ['F3.K', 'F3.J_L']")
+    if len(set(names)) != len(names):
+        raise ParameterError(f"parameter names given twice: {', '.join(sorted({n for n in names if names.count(n) > 1}))}")
+    symbols: dict = {}
+    nominal = []
+    theta = []
+    for n in names:
+        kind, owner, attr = parameter_target(mill, n)
+        if attr in ("backlash_rad", "P0", "sigma_B0", "sigma_F0", "T_B0", "T_F0", "gear_ratio"):
+            raise ParameterError(f"{n}: {attr} selects how the equations are built (or the boundary tension); "
+                                 "it cannot be fitted as a symbol")
+        obj = mill.stand(owner) if kind == "stand" else mill.gap(owner) if kind == "gap" else mill.gap(owner).looper
+        sym = ca.SX.sym(n)
+        symbols.setdefault((kind, owner), {})[attr] = sym
+        theta.append(sym)
+        nominal.append(float(getattr(obj, attr)))
+    stand_views = tuple(_ParameterView(s, symbols.get(("stand", s.name), {})) for s in mill.stands)
+    gap_views = []
+    for g in mill.gaps:
+        children = {}
+        if g.looper is not None:
+            children["looper"] = _ParameterView(g.looper, symbols.get(("looper", g.name), {}))
+        gap_views.append(_ParameterView(g, symbols.get(("gap", g.name), {}), children))
+    view = _ParameterView(mill, {}, {"stands": stand_views, "gaps": tuple(gap_views)})
+    try:
+        eq = _equations(mill, view)
+    except (TypeError, RuntimeError) as e:  # a parameter read as a number (math.*, a branch on its value)
+        raise ParameterError(f"parameters {', '.join(names)}: one of them is read as a number by the model "
+                             f"(rolling model or a branch), it cannot be a symbol ({str(e).splitlines()[0][:120]})"
+                             ) from None
+    th = ca.vertcat(*theta)
+    args, arg_names = [eq.x, eq.u, eq.p, eq.t, th], ["x", "u", "p", "t", "theta"]
+    f = ca.Function("f_theta", args, [eq.xdot], arg_names, ["xdot"])
+    y = ca.Function("y_theta", args, [eq.yv], arg_names, ["y"])
+    return ParametricModel(model=build_model(mill), names=names, nominal=np.array(nominal), f=f, y=y)

@@ -16,6 +16,7 @@ import dataclasses
 import difflib
 import json
 import math
+import numbers
 import re
 import tomllib
 from dataclasses import dataclass, field
@@ -155,6 +156,12 @@ SPEED_PI_CROSSOVER = 8.0  # rad/s
 SPEED_PI_ZERO = 2.0  # rad/s
 
 
+def _number(v):
+    """``v`` as a float; a symbolic value (the CasADi symbols of
+    :func:`vibctl.plant.model.parametric_model`) is returned as it is."""
+    return float(v) if isinstance(v, numbers.Real) else v
+
+
 def _check(owner: str, name: str, value, optional: bool = False) -> None:
     if value is None and optional:
         return
@@ -265,7 +272,7 @@ class StandParams:
         """
         kp = self.Kp if self.Kp is not None else SPEED_PI_CROSSOVER * (self.J_M + self.J_L / self.gear_ratio**2)
         ki = self.Ki if self.Ki is not None else SPEED_PI_ZERO * kp
-        return float(kp), float(ki)
+        return _number(kp), _number(ki)
 
     @property
     def sigma_b0(self) -> float:
