@@ -1,0 +1,1 @@
+"""Identification of a mill's plant from its records (docs/identification.md)."""

@@ -1,0 +1,129 @@
+"""Self-contained HTML report of an identification (``vibctl identify``): the parameter table
+(preset, fitted, standard error, 95 % interval, determined or why not), the correlations, the fit
+per channel, the measured channels against the fitted and the preset model's simulations, and the
+spectra of the residuals.
+"""
+from __future__ import annotations
+
+import html
+from pathlib import Path
+
+import numpy as np
+
+from vibctl.io import write_text
+from vibctl.reports.comparison import png_base64
+
+__all__ = ["write_identification_report", "plot_channels", "plot_residual_spectra"]
+
+_CSS = """body{font-family:sans-serif;max-width:1250px;margin:1em auto;color:#222}
+table{border-collapse:collapse;margin:0.4em 0 1em 0}td,th{border:1px solid #bbb;padding:3px 8px;text-align:right}
+th{background:#eee}td:first-child,th:first-child{text-align:left}
+figure{margin:0.5em 0 1.5em 0}figcaption{font-size:0.9em;color:#444;max-width:1000px}"""
+
+
+def _plt():
+    import matplotlib  # deferred: matplotlib (~0.5 s) only for figures
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt  # deferred: matplotlib (~0.5 s) only for figures
+
+    return plt
+
+
+def _scale(ch: str) -> tuple[float, str]:
+    sig = ch.partition(".")[2]
+    return {"omega_M": (1.0, "rad/s"), "motor_torque": (1e-6, "MN m"), "shaft_torque": (1e-6, "MN m"),
+            "tension": (1e-6, "MPa"), "looper_angle": (57.29577951308232, "deg")}.get(sig, (1.0, ""))
+
+
+def plot_channels(ident, source: str):
+    """Measured channels of one record against the fitted and the preset model's simulations."""
+    plt = _plt()
+    sims = ident.simulated[source]["channels"]
+    rec = ident.simulated[source]["record"]
+    chans = list(sims)
+    fig, axes = plt.subplots(len(chans), 1, figsize=(9, 1.7 * len(chans) + 0.6), sharex=True, squeeze=False)
+    t = np.asarray(rec.t)
+    for ax, ch in zip(axes[:, 0], chans):
+        fitted, preset, d = sims[ch]
+        k, unit = _scale(ch)
+        y = np.asarray(rec[ch], float)
+        ax.plot(t, y * k, color="0.6", lw=0.6, label="measured")
+        ax.plot(t[d:], preset[d:] * k, color="tab:orange", lw=0.8, label="preset model")
+        ax.plot(t[d:], fitted[d:] * k, color="tab:blue", lw=0.8, label="identified model")
+        ax.set_ylabel(f"{ch}\n{unit}", fontsize=8)
+    axes[0, 0].legend(fontsize=7, loc="upper right", ncol=3)
+    axes[-1, 0].set_xlabel("t (s)")
+    fig.tight_layout()
+    return fig
+
+
+def plot_residual_spectra(ident, source: str):
+    """Amplitude spectra of the residuals (measured minus simulated), fitted and preset model, per channel."""
+    plt = _plt()
+    sims = ident.simulated[source]["channels"]
+    rec = ident.simulated[source]["record"]
+    chans = list(sims)
+    fig, axes = plt.subplots(len(chans), 1, figsize=(9, 1.6 * len(chans) + 0.6), sharex=True, squeeze=False)
+    for ax, ch in zip(axes[:, 0], chans):
+        fitted, preset, d = sims[ch]
+        k, unit = _scale(ch)
+        y = np.asarray(rec[ch], float)
+        for sim, color, label in ((preset, "tab:orange", "preset model"), (fitted, "tab:blue", "identified model")):
+            r = (y - sim)[d:]
+            r = np.where(np.isfinite(r), r, 0.0)
+            r = r - r.mean()
+            n = r.size
+            w = np.hanning(n)
+            A = 2.0 * np.abs(np.fft.rfft(r * w)) / np.sum(w)
+            f = np.fft.rfftfreq(n, rec.dt)
+            ax.semilogy(f, A * k + 1e-30, color=color, lw=0.7, label=label)
+        ax.set_xlim(0, min(100.0, 0.5 / rec.dt))
+        ax.set_ylabel(f"{ch}\n{unit}", fontsize=8)
+    axes[0, 0].legend(fontsize=7, loc="upper right")
+    axes[-1, 0].set_xlabel("f (Hz)")
+    fig.tight_layout()
+    return fig
+
+
+def write_identification_report(out_dir, ident) -> Path:
+    """``out_dir/report.html`` of the :class:`~vibctl.identification.fit.Identification` ``ident``."""
+    plt = _plt()
+    doc = ident.document()
+    e = html.escape
+    parts = [f"<!doctype html><html><head><meta charset='utf-8'><title>identification {e(doc['preset'])}</title>"
+             f"<style>{_CSS}</style></head><body>",
+             f"<h1>Identification of {e(doc['preset'])}</h1>",
+             f"<p>{e(ident.summary().splitlines()[0])}; records: {e(', '.join(doc['records']))}</p>",
+             "<h2>Parameters</h2><table><tr><th>parameter</th><th>preset</th><th>fitted</th><th>std. error</th>"
+             "<th>rel.</th><th>95 % interval</th><th>in the identified preset</th></tr>"]
+    for n, v in doc["parameters"].items():
+        state = "fitted value" if v["determined"] else f"preset value: not determined ({e(v['reason'] or '')})"
+        parts.append(f"<tr><td>{e(n)}</td><td>{v['preset']:.6g}</td><td>{v['estimate']:.6g}</td>"
+                     f"<td>{v['std_error']:.3g}</td><td>{100 * v['relative_std_error']:.3g} %</td>"
+                     f"<td>{v['ci95'][0]:.6g} .. {v['ci95'][1]:.6g}</td><td>{state}</td></tr>")
+    parts.append("</table><h2>Correlations</h2><table><tr><th></th>"
+                 + "".join(f"<th>{e(n)}</th>" for n in doc["fit"]) + "</tr>")
+    for i, n in enumerate(doc["fit"]):
+        parts.append(f"<tr><td>{e(n)}</td>" + "".join(f"<td>{c:+.3f}</td>" for c in doc["correlation"]["matrix"][i])
+                     + "</tr>")
+    parts.append("</table><h2>Fit per channel</h2>")
+    for src, chans in doc["channels"].items():
+        parts.append(f"<h3>{e(src)}</h3><table><tr><th>channel</th><th>normalised RMS error</th>"
+                     "<th>residual RMS</th><th>noise level</th><th>delay (samples)</th></tr>")
+        for c, v in chans.items():
+            nr = "–" if v["nrmse"] is None else f"{v['nrmse']:.3g}"
+            parts.append(f"<tr><td>{e(c)}</td><td>{nr}</td><td>{v['residual_rms']:.3g}</td><td>{v['noise']:.3g}</td>"
+                         f"<td>{v['delay_steps']}</td></tr>")
+        parts.append("</table>")
+        for fig, cap in ((plot_channels(ident, src), "Measured channels (grey) against the preset model (orange) and "
+                          "the identified model (blue), both driven by the record's commands."),
+                         (plot_residual_spectra(ident, src), "Amplitude spectra of the residuals, preset and "
+                          "identified model: what the identified model leaves should be the sensors' flat noise.")):
+            parts.append(f"<figure><img src='data:image/png;base64,{png_base64(fig)}'><figcaption>{e(cap)}"
+                         "</figcaption></figure>")
+            plt.close(fig)
+    parts.append("</body></html>")
+    path = Path(out_dir) / "report.html"
+    write_text(path, "\n".join(parts))
+    return path
