@@ -46,6 +46,8 @@ _PUBLIC = {
     "closed_loop": "vibctl.analysis.closed_loop",
     "linearize_document": "vibctl.analysis.closed_loop",
     "analyze": "vibctl.analysis.field",
+    "identify": "vibctl.identification.fit",
+    "Identification": "vibctl.identification.fit",
     "write_report": "vibctl.reports.comparison",
     "export_controller": "vibctl.export",
     "check_export": "vibctl.export",

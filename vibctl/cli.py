@@ -8,6 +8,7 @@
     vibctl sweep     --preset P --scenario S --controllers C1,C2 [--vary NAME=LO:HI:N ...] --out DIR
     vibctl record    FILE [--map COLUMN=NAME[*SCALE] ...] [--preset P] [--require NAMES]
     vibctl analyze   RECORD [--preset P] [--map COLUMN=NAME[*SCALE] ...] [--channels NAMES] --out DIR
+    vibctl identify  --preset P --records R1 [R2 ...] --fit NAME[,NAME...] [--map ...] --out DIR
     vibctl preset show NAME --json;  vibctl controllers [NAME];  vibctl --version
 
 ``simulate`` and ``compare`` also take ``--conditions ideal|field``, ``--plant-set NAME=VALUE``,
@@ -202,6 +203,22 @@ def _parser():
                     help="comma-separated channels to analyse (default: every S.shaft_torque and S.motor_torque)")
     an.add_argument("--out", required=True, help="result folder (created; checked writable before the analysis)")
     _common(an)
+    idf = sub.add_parser("identify", help="grey-box fit of plant parameters to field records -> DIR/identified.json, "
+                         "DIR/identification.json, DIR/report.html (docs/identification.md)")
+    idf.add_argument("--preset", required=True, help=_H_PRESET + "; the fit starts from its values")
+    idf.add_argument("--records", nargs="+", required=True, metavar="FILE",
+                     help="field records of steady rolling (.csv or .parquet; docs/records.md)")
+    idf.add_argument("--fit", required=True, metavar="NAME[,NAME...]",
+                     help="the parameters fitted, --set names, e.g. F3.K,F3.J_L,F3.C")
+    idf.add_argument("--map", action="append", default=[], metavar="COLUMN=NAME[*SCALE]",
+                     help="rename a column and scale its unit (repeatable; every record)")
+    idf.add_argument("--channels", default="", metavar="NAMES",
+                     help="comma-separated measured channels compared (default: every S.omega_M, S.motor_torque, "
+                     "S.shaft_torque, G.tension, G.looper_angle of the record)")
+    idf.add_argument("--delay-steps", type=int, default=None, metavar="N",
+                     help="samples by which the drive's readings lag the plant (default: the record's, else estimated)")
+    idf.add_argument("--out", required=True, help="result folder (created; checked writable before the fit)")
+    _common(idf)
     co = sub.add_parser("controllers", help="controller names, or one controller's settings and defaults")
     co.add_argument("name", nargs="?", help="controller name, e.g. lqr-drive+ekf")
     _common(co)
@@ -422,6 +439,32 @@ def cmd_analyze(a):
     return 0
 
 
+def cmd_identify(a):
+    from vibctl.identification.fit import check_fit_request, identify  # deferred: loads CasADi
+    from vibctl.records import RecordWarning, load  # deferred: --help stays light
+
+    if a.delay_steps is not None and not 0 <= a.delay_steps <= 100:
+        raise UsageError(f"vibctl identify: --delay-steps {a.delay_steps}: valid an integer in [0, 100] (samples)")
+    model = _model(a.preset, a.set, a.strip_grade)
+    channels = [c.strip() for c in a.channels.split(",") if c.strip()] or None
+    with warnings.catch_warnings(record=True) as seen:
+        warnings.simplefilter("always", RecordWarning)
+        recs = [load(f, a.map, require=channels or (), preset=model) for f in a.records]
+    notes = list(dict.fromkeys(str(w.message) for w in seen if issubclass(w.category, RecordWarning)))
+    check_fit_request(model, recs, a.fit, channels)  # before any work
+    with StagedOutput(a.out) as st:
+        res = identify(model, recs, a.fit, channels, delay_steps=a.delay_steps, check=False)
+        res.write(st.path)
+    if a.json:
+        print(json.dumps(to_jsonable(res.document())))
+    else:
+        print(res.summary())
+        print(f"-> {Path(a.out) / 'identified.json'}, {Path(a.out) / 'report.html'}")
+    for n in notes:
+        print(f"vibctl: warning: {n}", file=sys.stderr)
+    return 0
+
+
 def cmd_controllers(a):
     if not a.name:
         print("\n".join(CONTROLLER_NAMES))
@@ -528,7 +571,7 @@ def main(argv=None) -> int:
             rc = {"simulate": cmd_simulate, "compare": cmd_compare, "linearize": cmd_linearize,
                   "bench": cmd_bench, "export": cmd_export, "sweep": cmd_sweep, "preset": cmd_preset,
                   "controllers": cmd_controllers, "record": cmd_record,
-                  "analyze": cmd_analyze}[a.cmd](a)
+                  "analyze": cmd_analyze, "identify": cmd_identify}[a.cmd](a)
         interrupts.check()
         for n in notes:
             print(f"vibctl: warning: {n}", file=sys.stderr)

@@ -15,8 +15,9 @@ commands:
 * **what it is compared with**: measured channels only, ``S.omega_M``, ``S.motor_torque``,
   ``S.shaft_torque`` (a strain gauge), ``G.tension``, ``G.looper_angle``.  The drive's readings
   lag the plant by ``delay_steps`` samples (estimated from the record when not given: the lag of
-  0-3 samples with the smallest residual, re-estimated once after the fit); the strain gauge is
-  not delayed.  Missing values (NaN) are left out.
+  0-3 samples with the smallest residual, see :func:`identify`); the strain gauge is
+  not delayed.  Missing values (NaN) are left out.  Give the delay where it is known: from a
+  record with little excitation the estimate can trade a sample of lag against the parameters.
 * **weights**: each channel's residual is divided by its noise level, estimated from the record
   itself as the robust standard deviation of its second difference
   (``1.4826 MAD(d2 y) / sqrt(6)``: white noise of standard deviation s has a second difference of
@@ -611,7 +612,7 @@ def _stack(problems, Ys, jac=None, nz=0):
     return (r, np.concatenate(js, axis=0)) if jac is not None else r
 
 
-def _lm(problems, nz: int, max_iter: int, estimate_delay: bool):
+def _lm(problems, nz: int, max_iter: int, estimate_delay: bool, z0=None):
     """Levenberg-Marquardt on the stacked weighted residuals; returns z, r, J, iterations.
 
     Ends when a step lowers the cost by less than :data:`CHI2_TOL` times the residual variance
@@ -619,7 +620,7 @@ def _lm(problems, nz: int, max_iter: int, estimate_delay: bool):
     :data:`STEP_TOL`.  With ``estimate_delay`` the readings' delay is chosen again (0-3 samples,
     the smallest residual) at every accepted point, from the simulation already made there.
     """
-    z = np.zeros(nz)
+    z = np.zeros(nz) if z0 is None else np.array(z0, dtype=float)
     m = sum(int(np.isfinite(pr.Y).sum()) for pr in problems)
 
     def full(zz):
@@ -698,7 +699,10 @@ def identify(model_or_mill, records, fit, channels=None, *, map=None, delay_step
     channels : measured channels compared (default every ``S.omega_M``, ``S.motor_torque``,
         ``S.shaft_torque``, ``G.tension``, ``G.looper_angle`` in the record).
     map : the column map of record files.
-    delay_steps : samples by which the drive's readings lag the plant (None: estimated, 0-3).
+    delay_steps : samples by which the drive's readings lag the plant and the commands (None: the
+        records' ``delay_steps`` metadata, which a simulated Parquet record carries, else estimated:
+        the lag of 0-3 samples with the smallest residual at each accepted iterate, then the lags
+        one either side, each fitted again, the lowest cost chosen).
     n_sub : RK4 substeps per sample of the model's simulation (2: the fastest pole of the presets'
         plant with the speed loops open, the torque loop's 1 / tau_T = 333 1/s, gives |lambda| h =
         0.17 at 1 kHz, where RK4's error is below 1e-6 of that mode per step).
@@ -728,6 +732,13 @@ def identify(model_or_mill, records, fit, channels=None, *, map=None, delay_step
         mill, names, pm, recs, chans = req["mill"], req["names"], req["parametric"], req["records"], req["channels"]
     if delay_steps is not None and not (isinstance(delay_steps, (int, np.integer)) and 0 <= delay_steps <= 100):
         raise ParameterError(f"delay_steps={delay_steps!r} must be an integer in [0, 100] (samples)")
+    if delay_steps is None:  # a simulated Parquet record names its readings' delay
+        known = {r.meta.get("delay_steps") for r in recs}
+        if len(known) == 1 and None not in known:
+            try:
+                delay_steps = int(next(iter(known)))
+            except ValueError:
+                delay_steps = None
     npar = len(names)
     free = list(range(npar))
     theta_fixed = pm.nominal.copy()
@@ -747,6 +758,22 @@ def identify(model_or_mill, records, fit, channels=None, *, map=None, delay_step
                 pr.delay = int(delay_steps)
         z, r, J, it = _lm(problems, nz, max_iter, delay_steps is None)
         iterations += it
+        if delay_steps is None:  # the delay next to the one chosen, each with its own fit: the lowest cost wins
+            chosen = [pr.delay for pr in problems]
+            best = (float(r @ r), chosen, z, r, J)
+            for step in (-1, 1):
+                trial = [min(max(d + step, 0), 3) for d in chosen]
+                if trial == chosen:
+                    continue
+                for pr, d in zip(problems, trial):
+                    pr.delay = d
+                zt, rt, Jt, it = _lm(problems, nz, max_iter, False, z0=z)
+                iterations += it
+                if float(rt @ rt) < best[0]:
+                    best = (float(rt @ rt), trial, zt, rt, Jt)
+            _, chosen, z, r, J = best
+            for pr, d in zip(problems, chosen):
+                pr.delay = d
         m_res = r.size
         s2 = float(r @ r) / max(m_res - nz, 1)
         cov = s2 * np.linalg.pinv(J.T @ J)
@@ -783,12 +810,10 @@ def identify(model_or_mill, records, fit, channels=None, *, map=None, delay_step
     # fit per channel, and the simulations for the report (fitted and preset)
     z_final = np.array([math.log(est[i] / pm.nominal[i]) for i in free]) if free else np.zeros(0)
     if free != built:  # the last fit freed what is now held: its simulation again without them
+        delays = [pr.delay for pr in problems]
         problems = [_build_problem(pm, free, theta_fixed, r, c, n_sub, excitation) for r, c in zip(recs, chans)]
-    if delay_steps is None:
-        _estimate_delay(problems, z_final)
-    else:
-        for pr in problems:
-            pr.delay = int(delay_steps)
+        for pr, d in zip(problems, delays):
+            pr.delay = d
     chan_doc, sims = {}, {}
     for k, pr in enumerate(problems):
         Yf = np.asarray(pr.sim(z_final))

@@ -40,4 +40,6 @@ def simulated_record(result) -> Record:
             signals[name] = np.asarray(result.signals[name][:n], dtype=float)
     meta = {"preset": str(result.preset), "scenario": str(result.scenario.name), "controller": str(result.controller),
             "conditions": str(result.conditions), "status": str(result.status), "units": "SI", "simulated": "1"}
+    if getattr(result, "sensors", None) is not None:  # the readings' lag behind the plant and the commands, samples
+        meta["delay_steps"] = str(int(result.sensors.delay_steps))
     return Record(t=np.asarray(result.t[:n], dtype=float), signals=signals, dt=result.dt, source="", meta=meta)
