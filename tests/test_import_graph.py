@@ -19,7 +19,7 @@ PACKAGE = ROOT / "vibctl"
 LAYERS = (
     ("bottom", ("vibctl", "vibctl.plant", "vibctl.native", "vibctl.io", "vibctl.progress", "vibctl.records",
                 "vibctl.interrupts")),
-    ("loop parts", ("vibctl.loop",)),  # but loop.simulate, below
+    ("loop parts", ("vibctl.loop", "vibctl.identification")),  # but loop.simulate, below
     ("closed loop", ("vibctl.loop.simulate", "vibctl.controllers", "vibctl.estimation")),
     ("names", ("vibctl.registry",)),
     ("analysis", ("vibctl.analysis",)),

@@ -8,11 +8,14 @@
     vibctl sweep     --preset P --scenario S --controllers C1,C2 [--vary NAME=LO:HI:N ...] --out DIR
     vibctl record    FILE [--map COLUMN=NAME[*SCALE] ...] [--preset P] [--require NAMES]
     vibctl analyze   RECORD [--preset P] [--map COLUMN=NAME[*SCALE] ...] [--channels NAMES] --out DIR
+    vibctl experiment --preset P --stand S --signal prbs|multisine --amplitude A --band LO:HI --duration T --out DIR
     vibctl preset show NAME --json;  vibctl controllers [NAME];  vibctl --version
 
 ``simulate`` and ``compare`` also take ``--conditions ideal|field``, ``--plant-set NAME=VALUE``,
 ``--sensor NAME=VALUE`` and ``--fault SPEC`` (all repeatable but the first); ``simulate --record
-FILE`` (.csv or .parquet) also writes what the data acquisition would record (docs/records.md).
+FILE`` (.csv or .parquet) also writes what the data acquisition would record (docs/records.md);
+``simulate --experiment DIR`` runs the identification experiment ``vibctl experiment`` wrote
+(steady rolling plus its torque-trim injection; docs/identification.md).
 
 Every command takes ``--set NAME=VALUE`` (repeatable) and ``--json``.  Bad input
 (and any error writing ``--out``) exits with status 2 and one line on stderr naming
@@ -97,11 +100,12 @@ _H_SCENARIO = "shipped scenario name or scenario file (.json/.toml; see docs 'Yo
 _H_CONTROLLER = "controller NAME or NAME:KEY=VALUE,... e.g. lqr-drive+ekf:q=0.3,feedforward=0"
 
 
-def _run_options(p, runs: str) -> None:
+def _run_options(p, runs: str, dt_default: str = "1e-3") -> None:
     """Run length, seed, sample time and result folder of ``simulate`` and ``compare``."""
     p.add_argument("--duration", type=float, default=None, help="run length in s (default: the scenario's)")
     p.add_argument("--seed", type=int, default=0, help="sensor-noise seed (default 0)")
-    p.add_argument("--dt", type=float, default=1e-3, help="controller sample time, s (default 1e-3)")
+    p.add_argument("--dt", type=float, default=None if runs == "run" else 1e-3,
+                   help=f"controller sample time, s (default {dt_default})")
     p.add_argument("--out", required=True, help=f"result folder (created; checked writable before the {runs})")
 
 
@@ -112,9 +116,12 @@ def _parser():
     sub = ap.add_subparsers(dest="cmd", required=True, parser_class=_Parser)
     s = sub.add_parser("simulate", help="one closed-loop run on the nonlinear plant")
     s.add_argument("--preset", required=True, help=_H_PRESET)
-    s.add_argument("--scenario", required=True, help=_H_SCENARIO)
+    s.add_argument("--scenario", default=None, help=_H_SCENARIO + "; with --experiment the base (default steady)")
     s.add_argument("--controller", default="pi", help=_H_CONTROLLER + " (default: pi)")
-    _run_options(s, "run")
+    s.add_argument("--experiment", default=None, metavar="DIR",
+                   help="play the identification experiment `vibctl experiment` wrote to DIR (steady rolling plus "
+                   "its torque-trim injection; docs/identification.md)")
+    _run_options(s, "run", dt_default="1e-3, or the experiment's")
     s.add_argument("--no-plots", action="store_true", help="no PNG plots")
     s.add_argument("--record", default=None, metavar="FILE",
                    help="also write the run as the data acquisition records it (.csv or .parquet; docs/records.md)")
@@ -202,6 +209,19 @@ def _parser():
                     help="comma-separated channels to analyse (default: every S.shaft_torque and S.motor_torque)")
     an.add_argument("--out", required=True, help="result folder (created; checked writable before the analysis)")
     _common(an)
+    ex = sub.add_parser("experiment", help="an identification experiment: a torque-trim PRBS or multisine within "
+                        "the drive's headroom and a twist budget -> DIR/excitation.csv, DIR/experiment.json "
+                        "(docs/identification.md)")
+    ex.add_argument("--preset", required=True, help=_H_PRESET)
+    ex.add_argument("--stand", required=True, help="the stand whose torque trim carries the excitation")
+    ex.add_argument("--signal", required=True, choices=("prbs", "multisine"), help="the excitation signal")
+    ex.add_argument("--amplitude", required=True, type=float, metavar="A", help="peak torque trim, N m")
+    ex.add_argument("--band", required=True, metavar="LO:HI", help="the band excited, Hz, e.g. 5:60")
+    ex.add_argument("--duration", required=True, type=float, metavar="T", help="the excitation's length, s")
+    ex.add_argument("--dt", type=float, default=None, help="sample time, s (default 1e-3, the controller's)")
+    ex.add_argument("--seed", type=int, default=0, help="PRBS register seed (default 0)")
+    ex.add_argument("--out", required=True, help="result folder (written whole or not at all)")
+    _common(ex)
     co = sub.add_parser("controllers", help="controller names, or one controller's settings and defaults")
     co.add_argument("name", nargs="?", help="controller name, e.g. lqr-drive+ekf")
     _common(co)
@@ -288,15 +308,81 @@ def _write_run(result, out: Path, plots: bool = True, fmt: str = "csv", signals=
     return m
 
 
+def _band(text: str) -> tuple[float, float]:
+    """``--band LO:HI`` in Hz."""
+    lo, colon, hi = text.partition(":")
+    try:
+        if not colon:
+            raise ValueError
+        return float(lo), float(hi)
+    except ValueError:
+        raise UsageError(f"vibctl experiment: --band {text}: expected LO:HI in Hz, e.g. 5:60") from None
+
+
+def cmd_experiment(a):
+    from vibctl.identification.experiment import design_experiment  # deferred: loads CasADi; --help stays light
+
+    band = _band(a.band)
+    model = _model(a.preset, a.set, a.strip_grade)
+    try:
+        exp = design_experiment(model, a.stand, signal=a.signal, amplitude_Nm=a.amplitude, band_Hz=band,
+                                duration_s=a.duration, dt=a.dt, seed=a.seed)
+    except ParameterError as e:  # the API's parameter names as the command line's options
+        text = str(e)
+        for api, opt in (("amplitude_Nm=", "--amplitude "), ("band_Hz=", "--band "), ("duration_s=", "--duration "),
+                         ("stand=", "--stand "), ("dt=", "--dt "), ("seed=", "--seed "), ("amplitude_Nm", "--amplitude"),
+                         ("band_Hz", "--band"), ("duration_s", "--duration")):
+            text = text.replace(api, opt)
+        raise ParameterError(f"vibctl experiment: {text}") from None
+    with StagedOutput(a.out) as st:
+        exp.write(st.path)
+    doc = exp.document()
+    if a.json:
+        print(json.dumps(to_jsonable(doc)))
+    else:
+        c = doc["checks"]
+        print(f"{exp.stand} {exp.signal} +-{exp.amplitude_Nm:.4g} N m, {exp.band_Hz[0]:g}-{exp.band_Hz[1]:g} Hz, "
+              f"{exp.duration_s:g} s: predicted twist change {c['twist_fraction']:.1%} of the steady twist (budget "
+              f"{c['twist_budget']:.0%}), {exp.amplitude_Nm / c['headroom_Nm']:.1%} of the headroom -> "
+              f"{Path(a.out) / 'excitation.csv'}")
+    return 0
+
+
+def _experiment_scenario(a):
+    """``simulate --experiment DIR``: the experiment's scenario on the base ``--scenario`` (default steady),
+    ``a.dt`` set to the experiment's sample time where not given."""
+    from vibctl.identification.experiment import load_experiment  # deferred: loads CasADi; --help stays light
+
+    exp = load_experiment(a.experiment)
+    if a.dt is None:
+        a.dt = exp.dt
+    return exp, exp.scenario(a.scenario or "steady")
+
+
 def cmd_simulate(a):
     _check_controller(a.controller, a.conditions)  # before any work
+    if a.scenario is None and a.experiment is None:
+        raise UsageError("vibctl simulate: give --scenario NAME (or --experiment DIR)")
+    exp = None
+    if a.experiment is not None:
+        try:
+            exp, scenario = _experiment_scenario(a)
+        except ParameterError as e:
+            raise ParameterError(f"vibctl simulate: --experiment {a.experiment}: {e}") from None
+    else:
+        scenario = a.scenario
+    if a.dt is None:
+        a.dt = 1e-3
     if a.record is not None and Path(a.record).suffix.lower() not in (".csv", ".parquet"):
         raise UsageError(f"vibctl simulate: --record {a.record}: a record file ends in .csv or .parquet")
     if a.record is not None and not Path(a.record).resolve().parent.is_dir():
         raise UsageError(f"vibctl simulate: --record {a.record}: no folder {Path(a.record).parent}")
     fkw = _field_kw(a)
     model = _checked_model(a, fkw)
-    sc = _scenario(a.scenario, model, a)
+    if exp is not None and exp.preset != model.mill.name:
+        raise UsageError(f"vibctl simulate: --experiment {a.experiment} was designed on preset {exp.preset}, not "
+                         f"{model.mill.name}; run it with that --preset (a changed plant: --plant-set)")
+    sc = _scenario(scenario, model, a)
     with StagedOutput(a.out) as st:
         r = _run(model, sc, a.controller, a.duration, a.seed, a.dt, fkw, a.set)
         m = _write_run(r, st.path, plots=not a.no_plots, fmt=a.format, signals=a.signals)
@@ -308,7 +394,7 @@ def cmd_simulate(a):
     if a.json:
         print(json.dumps(to_jsonable(m)))
     else:
-        print(f"{a.preset} {a.scenario} {a.controller} ({a.conditions}): status {m['status']} -> {a.out}")
+        print(f"{a.preset} {sc.name} {a.controller} ({a.conditions}): status {m['status']} -> {a.out}")
     return 0
 
 
@@ -528,7 +614,7 @@ def main(argv=None) -> int:
             rc = {"simulate": cmd_simulate, "compare": cmd_compare, "linearize": cmd_linearize,
                   "bench": cmd_bench, "export": cmd_export, "sweep": cmd_sweep, "preset": cmd_preset,
                   "controllers": cmd_controllers, "record": cmd_record,
-                  "analyze": cmd_analyze}[a.cmd](a)
+                  "analyze": cmd_analyze, "experiment": cmd_experiment}[a.cmd](a)
         interrupts.check()
         for n in notes:
             print(f"vibctl: warning: {n}", file=sys.stderr)

@@ -38,6 +38,11 @@ scenarios are instances (times on the clock of the F3 field record, docs/model.m
 * ``paper-fig4``: one stand, three 2 s phases: both tensions, no back tension,
   no front tension (the published tension cases).
 
+A scenario may carry an :class:`Injection`: sampled sequences (input name -> values, from a
+starting time) that the simulator adds to the controller's command before it is actuated, with
+any controller and under ideal and field conditions: an identification experiment
+(:mod:`vibctl.identification.experiment`) is steady rolling plus one.
+
 A scenario of one's own comes from :func:`load_scenario` (a JSON or TOML file) or
 directly from the classes:
 
@@ -59,7 +64,7 @@ import numpy as np
 
 from vibctl.plant.params import ParameterError, read_document
 
-__all__ = ["Event", "Scenario", "SCENARIOS", "EVENT_KINDS", "get_scenario", "scenario_names", "load_scenario",
+__all__ = ["Event", "Injection", "Scenario", "SCENARIOS", "EVENT_KINDS", "get_scenario", "scenario_names", "load_scenario",
            "gap_transit_s", "RunSpanWarning"]
 
 SETTLE_S = 0.2  # s: start-up transient excluded from every window
@@ -153,6 +158,128 @@ class Event:
             raise ParameterError(f"{self.kind} event: ramp_s={self.ramp_s!r} must be a number in [0, 60] s")
 
 
+INJECTION_HOLD_TOL = 1e-6  # of a sample: a run's sample time this close to a sequence sample counts as on it
+
+
+@dataclass(frozen=True)
+class Injection:
+    """Sampled sequences added to the controller's command before it is actuated.
+
+    Sample ``j`` of a sequence acts from ``t_start + j * dt`` to ``t_start + (j + 1) * dt`` (held); before
+    ``t_start`` and after the last sample it adds nothing.  The simulator adds it to whatever the
+    controller commands (``pi``, ``lqr-drive+ekf``, ...), under ideal and field conditions alike; the
+    sum is the command sent (the result's ``S.torque_trim``, the record's).
+
+    Parameters
+    ----------
+    signals : ``{input name: values}`` or ``((input name, values), ...)``; input names of the model
+        (``model.input_names``: ``F3.torque_trim`` in N m, ``F3.speed_trim`` in rad/s,
+        ``F2-F3.looper_torque`` in N m), values finite, all sequences of one length.
+    t_start : time of the first sample on the scenario clock, s.
+    dt : the sequences' sample time, s (a whole multiple of the run's sample time, so that no sample
+        is skipped).
+
+    Examples
+    --------
+    >>> inj = Injection({"F3.torque_trim": [5e3, 1e4, -1e4]}, t_start=0.2, dt=1e-3)
+    >>> inj.values_at("F3.torque_trim", [0.1, 0.2, 0.2015, 0.2025, 0.203]).tolist()
+    [0.0, 5000.0, 10000.0, -10000.0, 0.0]
+    """
+
+    signals: tuple
+    t_start: float
+    dt: float
+
+    def __post_init__(self):
+        items = self.signals.items() if isinstance(self.signals, dict) else self.signals
+        try:
+            items = [(k, v) for k, v in items]
+        except (TypeError, ValueError):
+            raise ParameterError("injection: signals must be {input name: values}") from None
+        if not items:
+            raise ParameterError("injection: signals is empty; give at least one {input name: values}")
+        out, n = [], None
+        for k, v in items:
+            if not isinstance(k, str) or not k:
+                raise ParameterError(f"injection: input name {k!r} must be a model input name such as F3.torque_trim")
+            try:
+                a = np.asarray(v, dtype=float).ravel()
+            except (TypeError, ValueError):
+                raise ParameterError(f"injection {k}: values must be numbers") from None
+            if a.size == 0 or not np.all(np.isfinite(a)):
+                raise ParameterError(f"injection {k}: values must be a non-empty sequence of finite numbers")
+            if n is not None and a.size != n:
+                raise ParameterError(f"injection {k}: {a.size} samples; every sequence needs the same length ({n})")
+            n = a.size
+            out.append((k, tuple(float(x) for x in a)))
+        if len({k for k, _ in out}) != len(out):
+            raise ParameterError("injection: an input name appears twice")
+        object.__setattr__(self, "signals", tuple(out))
+        for nm in ("t_start", "dt"):
+            v = getattr(self, nm)
+            if not _is_number(v) or not np.isfinite(v):
+                raise ParameterError(f"injection: {nm}={v!r} must be a finite number of s")
+            object.__setattr__(self, nm, float(v))
+        if not 0 < self.dt <= 1.0:
+            raise ParameterError(f"injection: dt={self.dt!r} s out of range; valid (0, 1] s")
+
+    def __repr__(self) -> str:
+        return (f"Injection({', '.join(self.names)}: {self.samples} samples at dt={self.dt:g} s from "
+                f"{self.t_start:g} s)")
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        """The input names."""
+        return tuple(k for k, _ in self.signals)
+
+    @property
+    def samples(self) -> int:
+        """Samples per sequence."""
+        return len(self.signals[0][1])
+
+    @property
+    def t_end(self) -> float:
+        """End of the last sample's hold, s."""
+        return self.t_start + self.samples * self.dt
+
+    def sequence(self, name: str) -> np.ndarray:
+        """The values of input ``name``."""
+        for k, v in self.signals:
+            if k == name:
+                return np.array(v)
+        raise ParameterError(f"injection: no input {name!r}; have {', '.join(self.names)}")
+
+    def values_at(self, name: str, t) -> np.ndarray:
+        """What input ``name`` gets at the times ``t`` (s): the held sample, 0 outside the sequence."""
+        t = np.atleast_1d(np.asarray(t, dtype=float))
+        v = self.sequence(name)
+        j = np.floor((t - self.t_start) / self.dt + INJECTION_HOLD_TOL).astype(np.int64)
+        inside = (j >= 0) & (j < v.size)
+        return np.where(inside, v[np.clip(j, 0, v.size - 1)], 0.0)
+
+    def matrix(self, model, t) -> np.ndarray:
+        """The injection on every input of ``model`` at the times ``t``: shape ``(model.nu, len(t))``."""
+        t = np.atleast_1d(np.asarray(t, dtype=float))
+        U = np.zeros((model.nu, t.size))
+        self.check(model)
+        for k in self.names:
+            U[model.input_index(k)] = self.values_at(k, t)
+        return U
+
+    def check(self, model) -> None:
+        """Every input name is one of ``model``'s (ParameterError naming the valid ones)."""
+        for k in self.names:
+            if k not in model.input_names:
+                raise ParameterError(f"injection: unknown input {k!r}; valid: {', '.join(model.input_names)}")
+
+    def check_dt(self, dt: float) -> None:
+        """The run's sample time ``dt`` (s) divides the sequences' (no sample skipped)."""
+        r = self.dt / dt
+        if r < 1 - INJECTION_HOLD_TOL or abs(r - round(r)) > INJECTION_HOLD_TOL * max(1.0, r):
+            raise ParameterError(f"injection sampled at dt={self.dt:g} s: the run's dt={dt:g} s must divide it "
+                                 f"(valid dt: {self.dt:g} s / N)")
+
+
 def _resolve(model, ref: str | None, kind: str) -> int | None:
     """Stand index of a reference: 0..n-1, -1 for ``entry``, n for ``exit``; None: every stand."""
     names = model.mill.stand_names
@@ -191,6 +318,7 @@ class Scenario:
     one_stand : the scenario needs a one-stand preset.
     settle_s : start-up transient in s excluded from every window, in [0, duration)
         (default :data:`SETTLE_S`; 0 for a short timing window around an event).
+    injection : an :class:`Injection` added to the controller's command, or None.
 
     Events, ``event_s`` and phases lie inside the run (see :meth:`check_span`).
     """
@@ -205,6 +333,7 @@ class Scenario:
     events: tuple = field(default=())
     one_stand: bool = False
     settle_s: float = SETTLE_S
+    injection: Injection | None = None
 
     def __post_init__(self):
         if not isinstance(self.name, str) or not self.name:
@@ -228,6 +357,9 @@ class Scenario:
             raise ParameterError(f"scenario {self.name}: description={self.description!r} must be a string")
         if not isinstance(self.one_stand, (bool, np.bool_)):
             raise ParameterError(f"scenario {self.name}: one_stand={self.one_stand!r} must be true or false")
+        if self.injection is not None and not isinstance(self.injection, Injection):
+            raise TypeError(f"scenario {self.name}: injection must be an Injection or None, "
+                            f"got {type(self.injection).__name__}")
         evs = tuple(self.events)
         if not all(isinstance(e, Event) for e in evs):
             raise TypeError(f"scenario {self.name}: events must be Event objects")
@@ -427,6 +559,11 @@ class Scenario:
                                      f"valid: t0 < t1 inside {t0:g} .. {t1:g} s")
             if a < t0 or b > t1 + 1e-9 * max(1.0, abs(t1)):
                 raise ParameterError(f"phase {name} [{a:g}, {b:g}] s is outside {run}; valid inside {t0:g} .. {t1:g} s")
+        if self.injection is not None:
+            self.injection.check_dt(dt)
+            if not t0 <= self.injection.t_start < t1:
+                raise ParameterError(f"injection starting at {self.injection.t_start:g} s is outside {run}; "
+                                     f"valid [{t0:g}, {t1:g}) s")
         t_run = t0 + T
         late = [e for e in self.events if e.t >= t_run]
         if not late:
@@ -447,6 +584,8 @@ class Scenario:
                 f"(got {model.mill.name})")
         self._strip(model)
         self.schedule(model, [self.t_start])
+        if self.injection is not None:
+            self.injection.check(model)
 
     def event_labels(self, model) -> list[tuple[float, str]]:
         """``(t, text)`` of every event with the mill's own stand names, e.g. ``(4.78, "tail-out at F2")``."""

@@ -31,7 +31,8 @@ One sample ``k`` of the loop (:func:`_run_samples`)::
                                                              |               torque_automation=T_a(k-1))
                                                              |        -> x_hat, d_hat (ideal without
                                                              v           estimator: the true state)
-                                                         controller   u_k = controller(Observation),
+                                                         controller   u_k = controller(Observation)
+                                                             |        + the scenario's injection,
                                                              |        clipped to the actuators' range
                                                              |
                                                              v
@@ -344,6 +345,11 @@ def simulate(model: MillModel, scenario: Scenario, controller, estimator=None, *
 
     Notes
     -----
+    A scenario's :class:`~vibctl.loop.scenarios.Injection` is added to the controller's command
+    every sample before the actuator range and the actuation; the result's input signals
+    (``S.torque_trim``, ...) are the commands sent, the injection included.  A run with an
+    injection steps sample by sample (no compiled blocks).
+
     The run holds the BLAS libraries to one thread (restored after): their worker threads,
     left busy-waiting by a multi-threaded call in the set-up, would otherwise compete with the
     timed sample loop for the cores.
@@ -365,7 +371,8 @@ def simulate(model: MillModel, scenario: Scenario, controller, estimator=None, *
     X = np.full((plant.nx, t.size), np.nan)
     X[:, 0] = cond.x0
     t_wall = time.perf_counter()
-    if _zero_input(controller) and estimator is None and cond.blocks_allowed():
+    U_inj = None if scenario.injection is None else scenario.injection.matrix(plant, t)
+    if _zero_input(controller) and estimator is None and cond.blocks_allowed() and U_inj is None:
         run_blocks(plant, dt, n_sub, cond.x0, P, t, X)
         t_read = time.perf_counter()
         cond.observe_states(X)  # the readings the sample loop would have delivered (not in the wall time)
@@ -374,7 +381,7 @@ def simulate(model: MillModel, scenario: Scenario, controller, estimator=None, *
         xhat_log, step_times, failures, first_error, clipped = None, [], 0, None, 0
     else:
         xhat_log, step_times, failures, first_error, clipped = _run_samples(cond, controller, estimator, ctx, step,
-                                                                            X)
+                                                                            X, U_inj)
     wall = time.perf_counter() - t_wall
     # the record: cut at a non-finite state, the outputs evaluated, what the conditions logged
     status_events = []
@@ -433,7 +440,8 @@ def _check_controller(controller, estimator, conditions: str) -> None:
                              "(or a measurement-only controller: none, pi)")
 
 
-def _run_samples(cond: IdealConditions, controller, estimator, ctx: Context, step, X: np.ndarray):
+def _run_samples(cond: IdealConditions, controller, estimator, ctx: Context, step, X: np.ndarray,
+                 U_inj: np.ndarray | None = None):
     """The sample loop (the module docstring's diagram), into ``X``; stops after a non-finite state.
 
     Parameters
@@ -444,6 +452,9 @@ def _run_samples(cond: IdealConditions, controller, estimator, ctx: Context, ste
     ctx : the run's :class:`~vibctl.loop.contracts.Context`.
     step : ``(t, x, u, p) -> x_next``, the plant over one sample (:func:`_stepper`).
     X : plant state per sample, ``(nx, N + 1)``, column 0 set.
+    U_inj : the scenario's injection per input and sample ``(nu, N + 1)``
+        (:class:`~vibctl.loop.scenarios.Injection`), added to the controller's command before the
+        actuator range and the actuation (None: none).
 
     Returns
     -------
@@ -488,10 +499,12 @@ def _run_samples(cond: IdealConditions, controller, estimator, ctx: Context, ste
             failures += 1
             u = u_good.copy()
         lo, hi = actuator_range(P[:, k])
+        if U_inj is not None:  # the command sent: the controller's plus the injection
+            u_ctrl, u = u, u + U_inj[:, k]
         if np.any(u < lo) or np.any(u > hi):  # beyond the actuator: clipped and counted
             clipped += 1
             u = np.clip(u, lo, hi)
-        u_good = u
+        u_good = u if U_inj is None else np.clip(u_ctrl, lo, hi)  # a failure holds the controller's own
         u_prev, u_plant = cond.actuate(k, x, y, p, u)  # delay -> automation
         x = step(t[k], x, u_plant, P[:, k])  # the plant over the sample
         X[:, k + 1] = x
