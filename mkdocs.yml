@@ -26,7 +26,7 @@ nav:
   - Your own mill: own-mill.md
   - Records: records.md
   - Field analysis of a record: analyze.md
-  - Identification experiments: identification.md
+  - Identification: identification.md
   - Exported controllers (C): export.md
   - Robustness studies: studies.md
   - Pinning a design in tests: testing.md
