@@ -476,7 +476,7 @@ class Identification:
     @property
     def intervals95(self) -> np.ndarray:
         """95 % intervals ``(lo, hi)`` per parameter, from the log scale: ``estimate exp(+-1.96 sigma_log)``."""
-        s = np.sqrt(np.maximum(np.diag(self.covariance), 0.0))
+        s = np.minimum(np.sqrt(np.maximum(np.diag(self.covariance), 0.0)), 300.0)  # exp of more is inf anyway
         return np.column_stack([self.estimate * np.exp(-Z95 * s), self.estimate * np.exp(Z95 * s)])
 
     def is_determined(self, name: str) -> bool:
@@ -788,16 +788,21 @@ def identify(model_or_mill, records, fit, channels=None, *, map=None, delay_step
             first = np.eye(npar)
             first[np.ix_(free, free)] = corr
         # the parameters the data do not determine: held at the preset's value, the others fitted again
+        # first the pairs the data cannot tell apart (the one with the larger error of each held), then,
+        # once none is left, the parameters the data leave too uncertain
         bad = {}
-        for a, i in enumerate(free):
-            if se[a] > MAX_RELATIVE_SE:
-                bad[i] = f"relative standard error {100 * se[a]:.3g} % > {100 * MAX_RELATIVE_SE:.0f} %"
-        for a, i in enumerate(free):
-            for b, k in enumerate(free):
-                if b > a and abs(corr[a, b]) > MAX_CORRELATION and i not in bad and k not in bad:
-                    worse = i if se[a] >= se[b] else k
-                    bad[worse] = (f"correlation {corr[a, b]:+.4f} with {names[k if worse == i else i]} "
-                                  f"(|r| > {MAX_CORRELATION})")
+        pairs = sorted(((abs(corr[a, b]), a, b) for a in range(nz) for b in range(a + 1, nz)
+                        if abs(corr[a, b]) > MAX_CORRELATION), reverse=True)
+        for _, a, b in pairs:
+            i, k = free[a], free[b]
+            if i in bad or k in bad:
+                continue
+            worse, other = (i, k) if se[a] >= se[b] else (k, i)
+            bad[worse] = f"correlation {corr[a, b]:+.4f} with {names[other]} (|r| > {MAX_CORRELATION})"
+        if not bad:
+            for a, i in enumerate(free):
+                if se[a] > MAX_RELATIVE_SE:
+                    bad[i] = f"relative standard error {100 * se[a]:.3g} % > {100 * MAX_RELATIVE_SE:.0f} %"
         if not bad:
             break
         for i, why in bad.items():

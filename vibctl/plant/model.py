@@ -696,9 +696,9 @@ def parametric_model(mill: MillParams, names) -> ParametricModel:
       friction ``mu_s``);
     * ``S.mu_s``, ``S.slip_gain``: the slip's tension sensitivity follows ``theta``, the set-point
       slip ``f0`` (by which the speeds are set) stays the preset's;
-    * the pass and geometry values (``S.R``, ``S.H``, ``S.h``, ``S.B``, ``S.E_R``,
-      ``S.T_entry_C``, ``S.force_scale``): their effect through the pass stays the preset's; a
-      name the rolling model reads as a number (``S.H``, ``S.h``) cannot be a symbol and is refused.
+    * the pass and geometry values (``S.R``, ``S.H``, ``S.h``, ``S.B``): the torques, strip speeds
+      and slip sensitivity follow ``theta``, the rolling force and the set-point speeds stay the
+      preset's.
 
     It is acceptable for a fit from records of steady rolling: the set-point values fix the
     operating point the record was taken at (speeds from the speed references, forces from the
@@ -751,8 +751,24 @@ def parametric_model(mill: MillParams, names) -> ParametricModel:
         raise ParameterError(f"parameters {', '.join(names)}: one of them is read as a number by the model "
                              f"(rolling model or a branch), it cannot be a symbol ({str(e).splitlines()[0][:120]})"
                              ) from None
+    both = ca.vertcat(eq.xdot, eq.yv)
+    for n, sym in zip(names, theta):
+        if not ca.depends_on(both, sym):
+            raise ParameterError(f"{n} enters the model only through what the rolling model computes at the set "
+                                 "point (the passes, speeds and slips stay the preset's numbers): it cannot be fitted")
     th = ca.vertcat(*theta)
     args, arg_names = [eq.x, eq.u, eq.p, eq.t, th], ["x", "u", "p", "t", "theta"]
     f = ca.Function("f_theta", args, [eq.xdot], arg_names, ["xdot"])
     y = ca.Function("y_theta", args, [eq.yv], arg_names, ["y"])
-    return ParametricModel(model=build_model(mill), names=names, nominal=np.array(nominal), f=f, y=y)
+    model = build_model(mill)
+    # a value read as a number (float() of a symbol is NaN, silently): the equations differ from build_model's
+    from vibctl.plant.trim import initial_guess  # deferred: trim imports this module
+
+    x_g, u_0, p_n = initial_guess(model, model.nominal_schedule), np.zeros(model.nu), model.nominal_schedule
+    for mine, theirs in ((f, model.f), (y, model.y)):
+        a = np.asarray(mine(x_g, u_0, p_n, 0.1, np.array(nominal))).ravel()
+        b = np.asarray(theirs(x_g, u_0, p_n, 0.1)).ravel()
+        if not np.array_equal(np.isnan(a), np.isnan(b)):
+            raise ParameterError(f"parameters {', '.join(names)}: one of them is read as a number by the model, "
+                                 "it cannot be a symbol")
+    return ParametricModel(model=model, names=names, nominal=np.array(nominal), f=f, y=y)

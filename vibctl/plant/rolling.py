@@ -182,9 +182,9 @@ def forward_slip(stand: StandParams, R_flat: float, K_d: float, sigma_b, sigma_f
     """
     s = stand
     dh = s.H - s.h
-    r = math.sqrt(R_flat / s.h)
-    alpha = math.sqrt(dh / R_flat)
-    H1 = 2.0 * r * math.atan(r * alpha)
+    r = _sqrt(R_flat / s.h)  # _sqrt, _atan: the stand's values may be symbols (parametric_model)
+    alpha = _sqrt(dh / R_flat)
+    H1 = 2.0 * r * _atan(r * alpha)
     k = K_d
     Hn = 0.5 * H1 - _log((s.H / s.h) * (1.0 - sigma_f / k) / (1.0 - sigma_b / k)) / (2.0 * s.mu_s)
     return _tan(Hn / (2.0 * r)) ** 2

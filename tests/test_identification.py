@@ -1,0 +1,200 @@
+"""The grey-box fit (``vibctl identify``): the parametric model, the accuracy on a plant the fit does
+not know, the parameters the data do not determine, its files and its refusals."""
+from __future__ import annotations
+
+import json
+import time
+
+import numpy as np
+import pytest
+
+from cli_errors import cli_error
+from vibctl.identification import design_experiment
+from vibctl.identification.fit import identify
+from vibctl.loop.scenarios import Scenario
+from vibctl.loop.simulate import simulate
+from vibctl.plant.linearize import linearize, torsional_mode
+from vibctl.plant.model import build_model, parametric_model
+from vibctl.plant.params import ParameterError, apply_overrides
+from vibctl.plant.presets import load_preset
+from vibctl.plant.trim import trim
+from vibctl.records import Record, simulated_record, write_record
+from vibctl.registry import make_controller
+
+FIT = ["F3.K", "F3.J_L", "F3.C"]
+FACTORS = {"F3.K": 0.88, "F3.J_L": 1.07, "F3.C": 1.6}
+
+
+@pytest.fixture(scope="module")
+def truth(mill_model):
+    f3 = mill_model.mill.stand("F3")
+    return {n: FACTORS[n] * getattr(f3, n.split(".")[1]) for n in FIT}
+
+
+@pytest.fixture(scope="module")
+def excited(mill_model, truth, tmp_path_factory):
+    """A 2 s PRBS on F3's torque trim in steady rolling, 5 % of the rated torque, on a plant that differs
+    from the preset (F3.K x0.88, F3.J_L x1.07, F3.C x1.6), pi under field conditions, default sensors."""
+    f3 = mill_model.mill.stand("F3")
+    ex = design_experiment(mill_model, "F3", signal="prbs", amplitude_Nm=0.05 * f3.T_M0, band_Hz=(5, 60),
+                           duration_s=2.0)
+    ctrl, _ = make_controller("pi")
+    run = simulate(mill_model, ex.scenario(), ctrl, conditions="field", plant_overrides=truth, seed=0)
+    assert run.status == "ok"
+    path = tmp_path_factory.mktemp("records") / "exc.parquet"
+    write_record(path, simulated_record(run))
+    return path
+
+
+@pytest.fixture(scope="module")
+def fitted(mill_model, excited):
+    t0 = time.process_time()  # one core's time: the fit runs on one thread
+    res = identify(mill_model, [excited], FIT)
+    return res, time.process_time() - t0
+
+
+def test_parametric_model_is_build_models_equations(mill_model):
+    mill = mill_model.mill
+    names = ["F3.K", "F3.J_L", "F3.C", "F3.tau_T", "F3.mu_b", "F2-F3.E_s", "F2-F3.J_lp"]
+    pm = parametric_model(mill, names)
+    tr = trim(mill_model)
+    args = (tr.x, np.zeros(mill_model.nu), tr.p, 0.37)
+    # at the preset's values: the same numbers, bit for bit (one equation code, same operations)
+    assert np.array_equal(np.asarray(pm.f(*args, pm.nominal)), np.asarray(mill_model.f(*args)))
+    assert np.array_equal(np.asarray(pm.y(*args, pm.nominal)), np.asarray(mill_model.y(*args)))
+    # elsewhere: the model built from the changed preset (the speed PI follows J_L by the tuning rule in
+    # both); to rounding: the symbols are multiplied in another order
+    theta = pm.nominal * np.array([0.88, 1.07, 1.6, 1.3, 1.2, 0.8, 1.4])
+    other = build_model(apply_overrides(mill, dict(zip(names, theta))))
+    a, b = np.asarray(pm.f(*args, theta)).ravel(), np.asarray(other.f(*args)).ravel()
+    assert np.allclose(a, b, rtol=1e-12, atol=1e-12 * np.max(np.abs(b)))
+    a, b = np.asarray(pm.y(*args, theta)).ravel(), np.asarray(other.y(*args)).ravel()
+    assert np.allclose(a, b, rtol=1e-12, atol=1e-9)
+
+
+@pytest.mark.parametrize("name, words", [("F3.Kx", "unknown parameter"), ("K", "names no stand"),
+                                         ("F3.T_entry_C", "only through"), ("F3.P0", "no value"),
+                                         ("F3.backlash_rad", "cannot be fitted"), ("F9.K", "unknown stand")])
+def test_parametric_model_refuses(mill_model, name, words):
+    with pytest.raises(ParameterError, match=words):
+        parametric_model(mill_model.mill, [name])
+
+
+@pytest.mark.slow  # the 2 s experiment's three-parameter fit: about 10 s of one core, more under load
+def test_fit_on_a_plant_it_does_not_know(fitted, truth):
+    res, cpu_s = fitted
+    est = dict(zip(res.names, res.estimate))
+    # the accuracy asked of a 2 s experiment (the fit reaches about 0.1 %: docs/identification.md)
+    assert est["F3.K"] == pytest.approx(truth["F3.K"], rel=0.02)
+    assert est["F3.J_L"] == pytest.approx(truth["F3.J_L"], rel=0.03)
+    assert est["F3.C"] == pytest.approx(truth["F3.C"], rel=0.30)
+    ci = res.intervals95
+    for i, n in enumerate(res.names):
+        assert res.determined[n] is None
+        assert ci[i, 0] < truth[n] < ci[i, 1], (n, ci[i], truth[n])
+        # a real interval: wider than rounding, narrower than the accuracy asked
+        assert 1e-5 < res.relative_std_errors[i] < 0.02
+    # three parameters from 2.2 s at 1 kHz within 30 s of one core
+    assert cpu_s <= 30.0
+
+
+@pytest.mark.slow  # the 2 s experiment's three-parameter fit: about 10 s of one core, more under load
+def test_identified_torsional_mode(fitted, mill_model, truth):
+    res, _ = fitted
+    mode = lambda mill: torsional_mode(linearize(m := build_model(mill), trim(m)), "F3")  # noqa: E731
+    true, ident, preset = mode(apply_overrides(mill_model.mill, truth)), mode(res.preset()), mode(mill_model.mill)
+    assert abs(preset.freq_hz / true.freq_hz - 1) > 0.05  # the preset's mode is far off: the test can fail
+    assert ident.freq_hz == pytest.approx(true.freq_hz, rel=0.005)
+    assert abs(ident.zeta - true.zeta) < 0.01
+
+
+@pytest.mark.slow  # the 2 s experiment's three-parameter fit: about 10 s of one core, more under load
+def test_files_and_draws(fitted, tmp_path):
+    res, _ = fitted
+    res.write(tmp_path)
+    ident = load_preset(tmp_path / "identified.json")  # the preset loader takes it
+    assert ident.stand("F3").K == pytest.approx(res.value("F3.K"), rel=1e-12)
+    assert "exc.parquet" in ident.notes["F3.K"] and "standard error" in ident.notes["F3.K"]
+    doc = json.loads((tmp_path / "identification.json").read_text())
+    p = doc["parameters"]["F3.J_L"]
+    assert p["determined"] and p["ci95"][0] < p["estimate"] < p["ci95"][1]
+    assert len(doc["correlation"]["matrix"]) == 3 and doc["correlation"]["matrix"][0][0] == pytest.approx(1.0)
+    assert set(next(iter(doc["channels"].values()))) >= {"F3.shaft_torque", "F3.omega_M", "F3-F4.tension"}
+    assert (tmp_path / "report.html").read_text().count("data:image/png;base64") == 2
+    draws = res.draws(400, seed=1, as_overrides=True)
+    z = np.log([[d[n] for n in res.names] for d in draws])
+    # the draws' spread is the covariance's (400 draws: the sample std within 20 % of sigma)
+    assert np.allclose(z.std(axis=0), np.sqrt(np.diag(res.covariance)), rtol=0.2)
+    assert res.draws(2, seed=3)[0].stand("F3").K != res.mill.stand("F3").K
+
+
+@pytest.mark.slow  # the 2 s experiment's three-parameter fit: about 10 s of one core, more under load
+def test_a_product_is_not_determined(mill_model, excited):
+    # the friction law mu = mu_a exp(-mu_b R w + mu_c) sees mu_a and mu_c only as the product mu_a e^mu_c
+    res = identify(mill_model, [excited], ["F3.mu_a", "F3.mu_c"], channels=["F3.omega_M", "F3.motor_torque",
+                                                                             "F3.shaft_torque"], max_iter=4)
+    assert abs(res.correlation[0, 1]) > 0.99
+    held = [n for n in res.names if res.determined[n] is not None]
+    assert len(held) == 1 and "correlation" in res.determined[held[0]]
+    mill = res.preset()
+    assert getattr(mill.stand("F3"), held[0].split(".")[1]) == getattr(mill_model.mill.stand("F3"),
+                                                                       held[0].split(".")[1])
+    assert "not determined" in mill.notes[held[0]]
+
+
+@pytest.fixture(scope="module")
+def k_record(mill_model, tmp_path_factory):
+    """A 1.2 s PRBS of 100 kN m on F3's torque trim on a plant whose F3.K is 0.88 times the preset's."""
+    ex = design_experiment(mill_model, "F3", signal="prbs", amplitude_Nm=1e5, band_Hz=(5, 60), duration_s=1.0)
+    ctrl, _ = make_controller("pi")
+    run = simulate(mill_model, ex.scenario(), ctrl, conditions="field", seed=1,
+                   plant_overrides={"F3.K": 0.88 * mill_model.mill.stand("F3").K})
+    path = tmp_path_factory.mktemp("records") / "k.parquet"
+    write_record(path, simulated_record(run))
+    return path
+
+
+def test_fit_one_parameter(mill_model, k_record):
+    true_K = 0.88 * mill_model.mill.stand("F3").K
+    res = identify(mill_model, k_record, "F3.K", channels=["F3.omega_M", "F3.motor_torque", "F3.shaft_torque"])
+    assert res.determined["F3.K"] is None
+    # 2 % is what the 2 s experiment is asked for; from 1 s the fit reaches about 0.2 %
+    assert res.value("F3.K") == pytest.approx(true_K, rel=0.02)
+    lo, hi = res.intervals95[0]
+    assert lo < true_K < hi and hi / lo < 1.05
+    assert res.channels[str(k_record)]["F3.shaft_torque"]["delay_steps"] == 0  # the gauge is not delayed
+    assert res.channels[str(k_record)]["F3.omega_M"]["delay_steps"] == 1  # the field readings' delay (metadata)
+
+
+def test_identify_refuses_bad_input(capsys, k_record, tmp_path, mill_model):
+    excited = k_record
+    out = tmp_path / "out"
+    base = ["identify", "--preset", "csp-f2-f4", "--records", excited, "--out", out]
+    assert "unknown parameter 'Kx'" in cli_error(capsys, *base, "--fit", "F3.Kx")
+    assert "F3.foo" in cli_error(capsys, *base, "--fit", "F3.K", "--channels", "F3.foo")
+    rec = simulated_record_slice(excited, 150)
+    short = tmp_path / "short.parquet"
+    write_record(short, rec)
+    err = cli_error(capsys, "identify", "--preset", "csp-f2-f4", "--records", short, "--fit", "F3.K", "--out", out)
+    assert "too short" in err
+    no_auto = tmp_path / "ideal.parquet"
+    write_record(no_auto, Record(t=rec.t, signals={k: v for k, v in rec.signals.items()
+                                                   if not k.endswith("automation_torque")}, dt=rec.dt))
+    err = cli_error(capsys, "identify", "--preset", "csp-f2-f4", "--records", no_auto, "--fit", "F3.K", "--out", out)
+    assert "F2.automation_torque" in err
+    # steady rolling without the roll-gap and motor excitation: nothing in F3's torsional band but noise
+    ctrl, _ = make_controller("pi")
+    quiet = Scenario("quiet", "steady rolling, no excitation", t_start=0.0, duration=1.5, excitation=0.0)
+    run = simulate(mill_model, quiet, ctrl, conditions="field", seed=2)
+    path = tmp_path / "quiet.parquet"
+    write_record(path, simulated_record(run))
+    err = cli_error(capsys, "identify", "--preset", "csp-f2-f4", "--records", path, "--fit", "F3.C", "--out", out)
+    assert "not identifiable" in err and "F3's torsional band" in err
+    assert not out.exists()  # nothing written
+
+
+def simulated_record_slice(path, n):
+    from vibctl.records import load
+
+    rec = load(path)
+    return Record(t=rec.t[:n], signals={k: v[:n] for k, v in rec.signals.items()}, dt=rec.dt, meta=dict(rec.meta))
