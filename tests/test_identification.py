@@ -182,6 +182,12 @@ def test_identify_refuses_bad_input(capsys, k_record, tmp_path, mill_model):
                                                    if not k.endswith("automation_torque")}, dt=rec.dt))
     err = cli_error(capsys, "identify", "--preset", "csp-f2-f4", "--records", no_auto, "--fit", "F3.K", "--out", out)
     assert "F2.automation_torque" in err
+    fast = tmp_path / "fast.parquet"  # a record taken at another speed than the preset's
+    full = simulated_record_slice(excited, 10**6)
+    write_record(fast, Record(t=full.t, signals={k: v * (1.05 if k.endswith("omega_M") else 1.0)
+                                                 for k, v in full.signals.items()}, dt=full.dt, meta=dict(full.meta)))
+    err = cli_error(capsys, "identify", "--preset", "csp-f2-f4", "--records", fast, "--fit", "F3.K", "--out", out)
+    assert "F2.omega_M starts at" in err and "+5.0 %" in err
     # steady rolling without the roll-gap and motor excitation: nothing in F3's torsional band but noise
     ctrl, _ = make_controller("pi")
     quiet = Scenario("quiet", "steady rolling, no excitation", t_start=0.0, duration=1.5, excitation=0.0)
@@ -198,3 +204,18 @@ def simulated_record_slice(path, n):
 
     rec = load(path)
     return Record(t=rec.t[:n], signals={k: v[:n] for k, v in rec.signals.items()}, dt=rec.dt, meta=dict(rec.meta))
+
+
+def test_identify_command(capsys, k_record, tmp_path):
+    from vibctl.cli import main
+
+    out = tmp_path / "fit"
+    rc = main(["identify", "--preset", "csp-f2-f4", "--records", str(k_record), "--fit", "F3.K", "--channels",
+               "F3.omega_M,F3.motor_torque,F3.shaft_torque", "--out", str(out), "--json"])
+    doc = json.loads(capsys.readouterr().out)
+    assert rc == 0
+    assert sorted(p.name for p in out.iterdir() if not p.name.startswith(".")) == ["identification.json",
+                                                                               "identified.json", "report.html"]
+    assert doc == json.loads((out / "identification.json").read_text())
+    assert doc["parameters"]["F3.K"]["determined"]
+    assert load_preset(out / "identified.json").stand("F3").K == pytest.approx(doc["parameters"]["F3.K"]["value"])

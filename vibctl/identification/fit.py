@@ -73,7 +73,8 @@ DRIFT_BAND = (0.7, 1.4)  # the torsional band searched for excitation, as factor
 Z95 = 1.959963984540054
 STEP_TOL = 1e-5  # a step below this in every log parameter (a relative change of 1e-5) ends the iteration
 CHI2_TOL = 0.01  # a step lowering the cost by less than this times the residual variance ends the iteration
-STAND_MODE_PARAMS = ("K", "C", "J_L", "J_M", "C_M", "C_L", "gamma", "tau_T", "mu_a", "mu_b", "mu_c")
+START_S = 0.05  # s: the record's start, whose mean speed is checked against the preset's set point
+SPEED_TOLERANCE = 0.02  # relative: a record starting further from the set-point speed is refused
 
 
 # --- the request ---------------------------------------------------------------------------------
@@ -184,7 +185,9 @@ def check_fit_request(model_or_mill, records, fit, channels=None, map=None) -> d
     is in log scale), a missing measured or command channel (``S.automation_torque`` of every
     stand), a record too short (fewer than :data:`MIN_PERIODS` periods of the slowest torsional
     mode of a stand whose parameter is fitted, or 200 samples), a sample time the torsional band
-    does not fit under, a record with a strip event, and a stand parameter fitted from a record
+    does not fit under, a record whose motor speeds start more than :data:`SPEED_TOLERANCE` off the
+    preset's set point (the fit starts from the preset's steady state), a record with a strip
+    event, and a stand parameter fitted from a record
     with no excitation in that stand's torsional band: the band RMS (0.7-1.4 times the preset's
     torsional frequency) of the stand's strain gauge (else its motor torque) must exceed
     :data:`EXCITATION_RATIO` times what the channel's noise level alone puts in the band.
@@ -213,9 +216,25 @@ def check_fit_request(model_or_mill, records, fit, channels=None, map=None) -> d
     fit_stands = sorted({parameter_target(mill, n)[1] for n in names if parameter_target(mill, n)[0] == "stand"},
                         key=mill.stand_names.index)
     f_t = _torsional_frequencies(model, fit_stands) if fit_stands else {}
+    from vibctl.plant.trim import trim  # deferred: as above
+
+    p_open = model.nominal_schedule.copy()
+    p_open[model.schedule_index("speed_loop")] = 0.0
+    x_trim = trim(model, p_open).x
     chans_of = []
     for r in recs:
         src = r.source or "record"
+        for s in mill.stand_names:  # the record was taken at the preset's operating point
+            c = f"{s}.omega_M"
+            if c in r.signals:
+                w = r[c][:max(2, int(round(START_S / r.dt)))]
+                w = float(np.mean(w[np.isfinite(w)])) if np.isfinite(w).any() else float("nan")
+                w0 = float(x_trim[model.index(c)])
+                if np.isfinite(w) and abs(w / w0 - 1) > SPEED_TOLERANCE:
+                    raise RecordError(f"{src}: {c} starts at {w:.4g} rad/s, the preset's set point is {w0:.4g} rad/s "
+                                      f"({100 * (w / w0 - 1):+.1f} %, more than {100 * SPEED_TOLERANCE:g} %): the fit "
+                                      "starts from the preset's steady state; set the preset's speed (--set "
+                                      f"{mill.pivot}.omega_r=...) or its pass to the record's")
         chans = list(channels) if channels else _default_channels(mill, r)
         for c in chans:
             if c not in r.signals:
