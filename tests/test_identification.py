@@ -11,7 +11,7 @@ import pytest
 from cli_errors import cli_error
 from vibctl.identification import design_experiment
 from vibctl.identification.fit import identify
-from vibctl.loop.scenarios import Scenario
+from vibctl.loop.scenarios import Scenario, get_scenario
 from vibctl.loop.simulate import simulate
 from vibctl.plant.linearize import linearize, torsional_mode
 from vibctl.plant.model import build_model, parametric_model
@@ -219,3 +219,20 @@ def test_identify_command(capsys, k_record, tmp_path):
     assert doc == json.loads((out / "identification.json").read_text())
     assert doc["parameters"]["F3.K"]["determined"]
     assert load_preset(out / "identified.json").stand("F3").K == pytest.approx(doc["parameters"]["F3.K"]["value"])
+
+
+@pytest.mark.slow  # a 2 s tail-out run and a three-parameter fit with the event's time searched: about 20 s
+def test_fit_from_a_passive_tail_out(mill_model, truth):
+    ctrl, _ = make_controller("pi")
+    sc = get_scenario("tail-out")
+    rec = simulated_record(simulate(mill_model, sc, ctrl, conditions="field", plant_overrides=truth, seed=0))
+    res = identify(mill_model, rec, FIT)
+    (ev,) = next(iter(res.events.values()))
+    assert ev["event"] == "tail_out" and ev["stand"] == "F2"
+    # the scheduled time: nearer the scenario's than the detected one, and within a sample of it
+    assert abs(ev["t"] - 4.78) <= min(abs(ev["t_detected"] - 4.78), 1e-3)
+    mode = lambda mill: torsional_mode(linearize(m := build_model(mill), trim(m)), "F3")  # noqa: E731
+    f_true, f_id = mode(apply_overrides(mill_model.mill, truth)).freq_hz, mode(res.preset()).freq_hz
+    assert f_id == pytest.approx(f_true, rel=0.01)  # the 1 % asked of a passive tail-out record
+    ci = res.intervals95
+    assert all(ci[i, 0] < truth[n] < ci[i, 1] for i, n in enumerate(res.names))

@@ -214,7 +214,8 @@ def _parser():
                          "DIR/identification.json, DIR/report.html (docs/identification.md)")
     idf.add_argument("--preset", required=True, help=_H_PRESET + "; the fit starts from its values")
     idf.add_argument("--records", nargs="+", required=True, metavar="FILE",
-                     help="field records of steady rolling (.csv or .parquet; docs/records.md)")
+                     help="field records of steady rolling, at most one bite or tail-out each (.csv or .parquet; "
+                     "docs/records.md)")
     idf.add_argument("--fit", required=True, metavar="NAME[,NAME...]",
                      help="the parameters fitted, --set names, e.g. F3.K,F3.J_L,F3.C")
     idf.add_argument("--map", action="append", default=[], metavar="COLUMN=NAME[*SCALE]",

@@ -23,9 +23,14 @@ commands:
   (``1.4826 MAD(d2 y) / sqrt(6)``: white noise of standard deviation s has a second difference of
   standard deviation ``sqrt(6) s``, while a 20 Hz oscillation sampled at 1 kHz is attenuated
   ``(2 pi 0.02)^2 = 0.016`` times by it).
-* **schedule**: a record of steady rolling (strip in every stand throughout; events detected by
-  :func:`vibctl.analysis.field.detect_events` are refused), the preset's nominal schedule with the
-  speed loops open, the excitation (ripple) terms on, the record's own clock.
+* **schedule**: a record of steady rolling, with at most one head bite or tail-out (detected by
+  :func:`vibctl.analysis.field.detect_events`): the schedule of the scenario with that event
+  (:class:`vibctl.loop.scenarios.Scenario`, the strip's presence, the stand's load ramp over the
+  strip end's transit), the speed loops open, the excitation (ripple) terms on, on the record's own
+  clock.  The event's time is searched (golden section, :data:`EVENT_SEARCH_S`) for the smallest
+  cost around the detected time before the fit and around that after it: a strip end is the
+  largest excitation of a record, and a detection a few samples off would be fitted by the
+  parameters.
 * **initial state**: the preset's trim at that schedule, with each stand's twist and motor torque
   solved (three Newton steps, symbolic in ``theta``) so that the model is at rest at the first
   sample for every ``theta``; the difference between that motor torque and the recorded torque
@@ -75,6 +80,8 @@ STEP_TOL = 1e-5  # a step below this in every log parameter (a relative change o
 CHI2_TOL = 0.01  # a step lowering the cost by less than this times the residual variance ends the iteration
 START_S = 0.05  # s: the record's start, whose mean speed is checked against the preset's set point
 SPEED_TOLERANCE = 0.02  # relative: a record starting further from the set-point speed is refused
+EVENT_MARGIN_S = 0.3  # s of steady rolling a record needs before a strip event (a tail-out's ramp is 0.1 s)
+EVENT_SEARCH_S = (0.01, 0.003)  # s: the event time is searched +- this around the detected one, then the fitted one
 
 
 # --- the request ---------------------------------------------------------------------------------
@@ -186,8 +193,9 @@ def check_fit_request(model_or_mill, records, fit, channels=None, map=None) -> d
     stand), a record too short (fewer than :data:`MIN_PERIODS` periods of the slowest torsional
     mode of a stand whose parameter is fitted, or 200 samples), a sample time the torsional band
     does not fit under, a record whose motor speeds start more than :data:`SPEED_TOLERANCE` off the
-    preset's set point (the fit starts from the preset's steady state), a record with a strip
-    event, and a stand parameter fitted from a record
+    preset's set point (the fit starts from the preset's steady state), a record with more than one
+    strip event (bite, tail-out) or one within :data:`EVENT_MARGIN_S` of its start, and a stand
+    parameter fitted from a record
     with no excitation in that stand's torsional band: the band RMS (0.7-1.4 times the preset's
     torsional frequency) of the stand's strain gauge (else its motor torque) must exceed
     :data:`EXCITATION_RATIO` times what the channel's noise level alone puts in the band.
@@ -260,14 +268,15 @@ def check_fit_request(model_or_mill, records, fit, channels=None, map=None) -> d
             span = f"{MIN_PERIODS} periods of the {min(f_t.values()):.3g} Hz torsional mode, " if f_t else ""
             raise RecordError(f"{src}: too short to fit: {r.t.size} samples ({r.duration:.4g} s); the fit needs "
                               f"{span}at least {need} samples")
-        from vibctl.analysis.field import detect_events  # deferred: scipy
-
-        ev = [e for e in detect_events(r) if e["event"] in ("bite", "tail_out")]
-        if ev:
-            e = ev[0]
-            raise RecordError(f"{src}: a {e['event'].replace('_', '-')} of {e['stand']} at {e['t']:.3f} s; the fit "
-                              "takes records of steady rolling (strip in every stand throughout): cut the record "
-                              "before the event")
+        ev = strip_events(r)
+        if len(ev) > 1:
+            raise RecordError(f"{src}: {len(ev)} strip events ({', '.join(e['event'] + ' ' + e['stand'] for e in ev)}); "
+                              "the fit takes a record of steady rolling with at most one bite or tail-out: cut the "
+                              "record between them")
+        if ev and ev[0]["t"] - float(r.t[0]) < EVENT_MARGIN_S:
+            raise RecordError(f"{src}: the {ev[0]['event'].replace('_', '-')} of {ev[0]['stand']} at "
+                              f"{ev[0]['t']:.3f} s is within {EVENT_MARGIN_S:g} s of the record's start; the fit "
+                              "starts from steady rolling: keep the record's steady part before the event")
         for s in fit_stands:
             ch = f"{s}.shaft_torque" if f"{s}.shaft_torque" in r.signals else f"{s}.motor_torque"
             if ch not in r.signals:
@@ -301,9 +310,18 @@ class _RecordProblem:
     Y: np.ndarray  # measured (nc, N)
     sigma: np.ndarray  # noise level per channel
     reading: np.ndarray  # bool per channel: delayed by the drive's readings
-    sim: ca.Function  # z -> Ysim (nc, N)
-    sim_jac: ca.Function  # z -> Ysim, dvec(Ysim)/dz
+    sim_fun: ca.Function  # (z, P) -> Ysim (nc, N)
+    sim_jac_fun: ca.Function  # (z, P) -> Ysim, dvec(Ysim)/dz
+    P: np.ndarray  # the schedule per sample (np, N)
+    scenario_of: object  # event times -> the record's scenario (None: no strip event)
+    event_times: tuple = ()  # the strip events' times, s (detected, then refined)
     delay: int = 0
+
+    def sim(self, z):
+        return self.sim_fun(z, self.P)
+
+    def sim_jac(self, z):
+        return self.sim_jac_fun(z, self.P)
 
     def residual(self, Ysim: np.ndarray, delay: int | None = None) -> np.ndarray:
         """Weighted residuals (nc, N) with NaN where nothing is compared."""
@@ -349,15 +367,41 @@ def _hold(x: np.ndarray) -> np.ndarray:
     return x
 
 
+def strip_events(record: Record) -> list[dict]:
+    """The record's head bites and tail-outs (:func:`vibctl.analysis.field.detect_events`): ``{"event", "stand",
+    "t"}``, ``t`` the scenario's event time (a bite's load ramp starts at it, a tail-out's ends at it)."""
+    from vibctl.analysis.field import detect_events  # deferred: scipy
+
+    return [{"event": e["event"], "stand": e["stand"], "t": float(e["t"])} for e in detect_events(record)
+            if e["event"] in ("bite", "tail_out")]
+
+
+def _scenario_of(model: MillModel, rec: Record, events: list[dict], excitation: float):
+    """Event times -> the record's schedule (np, N): the scenario of its strip events, speed loops open."""
+    from vibctl.loop.scenarios import Event, Scenario  # deferred: the loop's schedules
+
+    def schedule(times) -> np.ndarray:
+        evs = tuple(Event(e["event"], float(tt), stand=e["stand"]) for e, tt in zip(events, times))
+        sc = Scenario("record", "the record's strip events", t_start=float(rec.t[0]),
+                      duration=max(rec.duration, rec.dt), events=evs, excitation=excitation)
+        P = sc.schedule(model, np.asarray(rec.t, float))
+        P[model.schedule_index("speed_loop")] = 0.0
+        return P
+
+    return schedule
+
+
 def _build_problem(pm: ParametricModel, free: list[int], theta_fixed: np.ndarray, rec: Record, channels: list[str],
-                   n_sub: int, excitation: float) -> _RecordProblem:
+                   n_sub: int, excitation: float, events=None) -> _RecordProblem:
     m = pm.model
     from vibctl.plant.trim import trim  # deferred: numpy only until here
 
     N = rec.t.size
-    p = m.nominal_schedule.copy()
-    p[m.schedule_index("speed_loop")] = 0.0
-    p[m.schedule_index("excitation")] = excitation
+    events = strip_events(rec) if events is None else events
+    schedule = _scenario_of(m, rec, events, excitation)
+    times = tuple(e["t"] for e in events)
+    P = schedule(times)
+    p = P[:, 0].copy()
     tr = trim(m, p)
     # the commands: torque reference = automation torque + torque trim (speed loops open), looper torques
     U = np.zeros((m.nu, N))
@@ -369,8 +413,8 @@ def _build_problem(pm: ParametricModel, free: list[int], theta_fixed: np.ndarray
     for g in m.mill.gaps:
         if g.looper is not None and f"{g.name}.looper_torque" in rec.signals:
             U[m.input_index(f"{g.name}.looper_torque")] = _hold(rec[f"{g.name}.looper_torque"])
-    P = np.repeat(p[:, None], N, axis=1)
     T = np.asarray(rec.t, float)
+    Psym = ca.MX.sym("P", m.np_, N)
 
     nz = len(free)
     z = ca.MX.sym("z", nz)
@@ -418,14 +462,14 @@ def _build_problem(pm: ParametricModel, free: list[int], theta_fixed: np.ndarray
     Umx = ca.DM(U) + ca.repmat(offset, 1, N)
     step = pm.step_function(rec.dt, n_sub)
     F = step.mapaccum("simulate", N - 1)
-    X = F(x0, Umx[:, :N - 1], ca.DM(P[:, :N - 1]), ca.DM(T[None, :N - 1]), ca.repmat(th, 1, N - 1))
+    X = F(x0, Umx[:, :N - 1], Psym[:, :N - 1], ca.DM(T[None, :N - 1]), ca.repmat(th, 1, N - 1))
     Xall = ca.horzcat(x0, X)
     rows = [m.output_index(c) for c in channels]
     ymap = pm.y.map(N)
-    Yall = ymap(Xall, Umx, ca.DM(P), ca.DM(T[None, :]), ca.repmat(th, 1, N))
+    Yall = ymap(Xall, Umx, Psym, ca.DM(T[None, :]), ca.repmat(th, 1, N))
     Ysim = ca.vertcat(*[Yall[r, :] for r in rows])
-    sim = ca.Function("identify_sim", [z], [Ysim])
-    sim_jac = ca.Function("identify_sim_jac", [z], [Ysim, ca.jacobian(ca.vec(Ysim), z)])
+    sim = ca.Function("identify_sim", [z, Psym], [Ysim])
+    sim_jac = ca.Function("identify_sim_jac", [z, Psym], [Ysim, ca.jacobian(ca.vec(Ysim), z)])
     Y = np.array([np.asarray(rec[c], float) for c in channels])
     sigma = np.array([noise_level(y) for y in Y])
     for i, c in enumerate(channels):
@@ -433,8 +477,8 @@ def _build_problem(pm: ParametricModel, free: list[int], theta_fixed: np.ndarray
             level = float(np.nanstd(Y[i])) or 1.0
             sigma[i] = 1e-6 * level
     reading = np.array([c.partition(".")[2] in READING_SIGNALS for c in channels])
-    return _RecordProblem(record=rec, channels=list(channels), Y=Y, sigma=sigma, reading=reading, sim=sim,
-                          sim_jac=sim_jac)
+    return _RecordProblem(record=rec, channels=list(channels), Y=Y, sigma=sigma, reading=reading, sim_fun=sim,
+                          sim_jac_fun=sim_jac, P=P, scenario_of=schedule if events else None, event_times=times)
 
 
 # --- the result ----------------------------------------------------------------------------------
@@ -467,6 +511,9 @@ class Identification:
         Name to ``None`` (determined) or the reason it is not.
     channels : dict
         Per record file, per channel: ``{"nrmse", "noise", "residual_rms", "delay_steps"}``.
+    events : dict
+        Per record file, its strip event (a bite or tail-out): ``[{"event", "stand", "t_detected", "t"}]``,
+        ``t`` the time the fit scheduled it at (s).
     records : list of Record
     iterations, cost, wall_time_s : the solver's figures.
     """
@@ -481,6 +528,7 @@ class Identification:
     correlation: np.ndarray
     determined: dict
     channels: dict
+    events: dict
     records: list
     iterations: int = 0
     cost: float = 0.0
@@ -564,6 +612,7 @@ class Identification:
             "correlation": {"names": list(self.names), "matrix": self.correlation.tolist()},
             "covariance_log": {"names": list(self.names), "matrix": self.covariance.tolist()},
             "channels": self.channels,
+            "events": self.events,
             "solver": {"method": "Levenberg-Marquardt on the simulation error, CasADi derivatives",
                        "iterations": int(self.iterations), "cost": float(self.cost),
                        "wall_time_s": float(self.wall_time_s)},
@@ -697,6 +746,45 @@ def _lm(problems, nz: int, max_iter: int, estimate_delay: bool, z0=None):
     return z, r, J, it
 
 
+def _refine_events(problems, z, span_s: float) -> float:
+    """Each record's strip-event times moved, one by one, to the smallest cost at ``z`` within
+    ``+- span_s`` (golden-section search; the detector's time is within a few samples, the schedule's
+    ramp is sampled, so the cost is smooth between them).  Returns the largest move, s."""
+    moved = 0.0
+    g = (math.sqrt(5.0) - 1.0) / 2.0
+    for pr in problems:
+        if pr.scenario_of is None:
+            continue
+        times = list(pr.event_times)
+        for j in range(len(times)):
+            def cost(tt, j=j):
+                trial = list(times)
+                trial[j] = tt
+                pr.P = pr.scenario_of(trial)
+                return float(np.nansum(pr.residual(np.asarray(pr.sim(z))) ** 2))
+
+            a, b = times[j] - span_s, times[j] + span_s
+            c, d = b - g * (b - a), a + g * (b - a)
+            fc, fd = cost(c), cost(d)
+            for _ in range(14):  # the interval shrinks to 0.0012 of its width
+                if fc < fd:
+                    b, d, fd = d, c, fc
+                    c = b - g * (b - a)
+                    fc = cost(c)
+                else:
+                    a, c, fc = c, d, fd
+                    d = a + g * (b - a)
+                    fd = cost(d)
+            best = c if fc < fd else d
+            if cost(times[j]) <= min(fc, fd):
+                best = times[j]
+            moved = max(moved, abs(best - times[j]))
+            times[j] = best
+        pr.event_times = tuple(times)
+        pr.P = pr.scenario_of(times)
+    return moved
+
+
 def _estimate_delay(problems, z) -> None:
     """Each record's readings' delay (0-3 samples): the one with the smallest residual at ``z``."""
     for pr in problems:
@@ -775,8 +863,12 @@ def identify(model_or_mill, records, fit, channels=None, *, map=None, delay_step
         else:
             for pr in problems:
                 pr.delay = int(delay_steps)
+        _refine_events(problems, np.zeros(nz), EVENT_SEARCH_S[0])
         z, r, J, it = _lm(problems, nz, max_iter, delay_steps is None)
         iterations += it
+        if _refine_events(problems, z, EVENT_SEARCH_S[1]) > 0.0:
+            z, r, J, it = _lm(problems, nz, max_iter, delay_steps is None, z0=z)
+            iterations += it
         if delay_steps is None:  # the delay next to the one chosen, each with its own fit: the lowest cost wins
             chosen = [pr.delay for pr in problems]
             best = (float(r @ r), chosen, z, r, J)
@@ -834,11 +926,11 @@ def identify(model_or_mill, records, fit, channels=None, *, map=None, delay_step
     # fit per channel, and the simulations for the report (fitted and preset)
     z_final = np.array([math.log(est[i] / pm.nominal[i]) for i in free]) if free else np.zeros(0)
     if free != built:  # the last fit freed what is now held: its simulation again without them
-        delays = [pr.delay for pr in problems]
+        old = problems
         problems = [_build_problem(pm, free, theta_fixed, r, c, n_sub, excitation) for r, c in zip(recs, chans)]
-        for pr, d in zip(problems, delays):
-            pr.delay = d
-    chan_doc, sims = {}, {}
+        for pr, o in zip(problems, old):
+            pr.delay, pr.event_times, pr.P = o.delay, o.event_times, o.P
+    chan_doc, sims, events_doc = {}, {}, {}
     for k, pr in enumerate(problems):
         Yf = np.asarray(pr.sim(z_final))
         Y0 = np.asarray(pr.sim(np.zeros(len(free))))
@@ -846,6 +938,9 @@ def identify(model_or_mill, records, fit, channels=None, *, map=None, delay_step
         key = pr.record.source or f"record {k}"
         chan_doc[key] = {}
         sims[key] = {"record": pr.record, "channels": {}}
+        detected = strip_events(pr.record) if pr.event_times else []
+        events_doc[key] = [{"event": e["event"], "stand": e["stand"], "t_detected": e["t"], "t": float(tt)}
+                           for e, tt in zip(detected, pr.event_times)]
         for i, c in enumerate(pr.channels):
             y = pr.Y[i]
             res = R[i] * pr.sigma[i]
@@ -859,5 +954,5 @@ def identify(model_or_mill, records, fit, channels=None, *, map=None, delay_step
     cost = float(sum(np.nansum(pr.residual(np.asarray(pr.sim(z_final))) ** 2) for pr in problems))
     return Identification(mill=mill, names=tuple(names), nominal=pm.nominal.copy(), estimate=est, values=values,
                           std_errors=se_full, covariance=cov_full, correlation=first, determined=determined,
-                          channels=chan_doc, records=recs, iterations=iterations, cost=cost,
+                          channels=chan_doc, events=events_doc, records=recs, iterations=iterations, cost=cost,
                           wall_time_s=time.perf_counter() - t_wall, simulated=sims)
