@@ -180,15 +180,21 @@ def test_cli_experiment_and_simulate(tmp_path, capsys, prbs):
     out = tmp_path / "exp"
     rc = main(["experiment", "--preset", "csp-f2-f4", "--stand", "F3", "--signal", "prbs", "--amplitude", str(A_NM),
                "--band", "5:60", "--duration", "2", "--out", str(out)])
-    assert rc == 0, capsys.readouterr().err
+    cap = capsys.readouterr()
+    assert rc == 0, cap.err
+    assert "predicted twist change 2.5% of the steady twist" in cap.out
     doc = json.loads((out / "experiment.json").read_text())
     assert doc["signal"] == "prbs" and doc["band_Hz"] == [5.0, 60.0] and doc["checks"]["twist_budget"] == TWIST_BUDGET
     exp = load_experiment(out)
     assert np.array_equal(exp.trim_Nm, prbs.trim_Nm) and exp.dt == prbs.dt  # every digit written
     rec_path = tmp_path / "r.csv"
     rc = main(["simulate", "--preset", "csp-f2-f4", "--experiment", str(out), "--conditions", "field", "--duration",
-               "0.4", "--record", str(rec_path), "--no-plots", "--out", str(tmp_path / "run")])
-    assert rc == 0, capsys.readouterr().err
+               "0.4", "--record", str(rec_path), "--plant-set", "F3.K=9.68e6", "--no-plots", "--json", "--out",
+               str(tmp_path / "run")])
+    cap = capsys.readouterr()
+    assert rc == 0, cap.err
+    m = json.loads(cap.out)
+    assert m["scenario"] == "steady+prbs" and float(m["plant_overrides"]["F3.K"]) == 9.68e6
     rec = load(rec_path)
     want = exp.scenario().injection.values_at("F3.torque_trim", rec.t - rec.dt)  # field: one sample of delay
     assert np.allclose(rec["F3.torque_trim"], want, rtol=1e-9, atol=0)  # the record's 10 digits

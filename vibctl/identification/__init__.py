@@ -8,5 +8,7 @@ record and the linearized model's beside it.  See docs/identification.md.
 from __future__ import annotations
 
 from vibctl.identification.experiment import Experiment, design_experiment, load_experiment
+from vibctl.identification.frf import FRF, Resonance, excitation_lines_Hz, measured_frf, model_frf, resonance
 
-__all__ = ["Experiment", "design_experiment", "load_experiment"]
+__all__ = ["Experiment", "design_experiment", "load_experiment", "FRF", "Resonance", "measured_frf", "model_frf",
+           "resonance", "excitation_lines_Hz"]
