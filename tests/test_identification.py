@@ -120,7 +120,16 @@ def test_files_and_draws(fitted, tmp_path):
     assert p["determined"] and p["ci95"][0] < p["estimate"] < p["ci95"][1]
     assert len(doc["correlation"]["matrix"]) == 3 and doc["correlation"]["matrix"][0][0] == pytest.approx(1.0)
     assert set(next(iter(doc["channels"].values()))) >= {"F3.shaft_torque", "F3.omega_M", "F3-F4.tension"}
-    assert (tmp_path / "report.html").read_text().count("data:image/png;base64") == 2
+    assert (tmp_path / "report.html").read_text().count("data:image/png;base64") == 3  # histories, residuals, FRF
+    # around the torsional mode (15-24 Hz: the true 18.5 Hz and the preset's 20.0 Hz), where coherent, the
+    # measured frequency response lies nearer the identified model's than the preset's
+    (frf,) = res.frf.values()
+    meas, ch = frf["measured"], "F3.shaft_torque"
+    good = (meas.coherence[ch] > 0.7) & (meas.f_Hz >= 15.0) & (meas.f_Hz <= 24.0)
+    misfit = {k: float(np.mean(np.abs(np.log(meas.magnitude(ch)[good] / frf[k].magnitude(ch)[good]))))
+              for k in ("preset", "identified")}
+    assert good.sum() >= 10 and misfit["identified"] < 0.5 * misfit["preset"], misfit
+    assert set(doc["frf"][str(next(iter(res.frf)))]) == {"measured", "preset", "identified"}
     draws = res.draws(400, seed=1, as_overrides=True)
     z = np.log([[d[n] for n in res.names] for d in draws])
     # the draws' spread is the covariance's (400 draws: the sample std within 20 % of sigma)

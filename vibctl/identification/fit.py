@@ -535,6 +535,8 @@ class Identification:
     wall_time_s: float = 0.0
     # record key -> {"record": Record, "channels": {channel: (fitted, preset simulation as read, delay)}}
     simulated: dict = field(default_factory=dict, repr=False)
+    # record key -> {"measured", "preset", "identified"} FRFs (vibctl.identification.frf), or {"none": why}
+    frf: dict = field(default_factory=dict, repr=False)
 
     @property
     def relative_std_errors(self) -> np.ndarray:
@@ -613,6 +615,8 @@ class Identification:
             "covariance_log": {"names": list(self.names), "matrix": self.covariance.tolist()},
             "channels": self.channels,
             "events": self.events,
+            "frf": {k: ({"none": v["none"]} if "none" in v else {kind: f.document() for kind, f in v.items()})
+                    for k, v in self.frf.items()},
             "solver": {"method": "Levenberg-Marquardt on the simulation error, CasADi derivatives",
                        "iterations": int(self.iterations), "cost": float(self.cost),
                        "wall_time_s": float(self.wall_time_s)},
@@ -785,6 +789,42 @@ def _refine_events(problems, z, span_s: float) -> float:
     return moved
 
 
+def _frfs(model: MillModel, mill: MillParams, names, determined, est, recs, delay: int) -> dict:
+    """Per record with a torque-trim injection: the measured frequency response (H1, coherence) from the
+    trim to the stand's strain gauge and motor speed, the preset model's and the identified model's
+    (:mod:`vibctl.identification.frf`); ``{"measured", "preset", "identified"}`` FRFs, or ``{"none": why}``."""
+    from vibctl.identification.frf import excitation_lines_Hz, measured_frf, model_frf  # deferred: scipy
+    from vibctl.plant.model import build_model  # deferred: as above
+
+    ov = {n: float(v) for n, v in zip(names, est) if determined[n] is None}
+    ident = build_model(apply_overrides(mill, ov)) if ov else model
+    out = {}
+    for k, rec in enumerate(recs):
+        key = rec.source or f"record {k}"
+        trims = [(float(np.nanstd(rec[f"{s}.torque_trim"])), s) for s in mill.stand_names
+                 if f"{s}.torque_trim" in rec.signals]
+        trims = [ts for ts in trims if ts[0] > 0]
+        if not trims:
+            out[key] = {"none": "no torque-trim injection in the record"}
+            continue
+        stand = max(trims)[1]
+        u = np.asarray(rec[f"{stand}.torque_trim"], float)
+        on = np.flatnonzero(np.isfinite(u) & (u != 0))
+        outputs = tuple(c for c in (f"{stand}.shaft_torque", f"{stand}.omega_M") if c in rec.signals)
+        try:
+            meas = measured_frf(rec, f"{stand}.torque_trim", outputs, band_Hz=(5.0, 60.0),
+                                t_span=(float(rec.t[on[0]]), float(rec.t[on[-1]])),
+                                lines_Hz=excitation_lines_Hz(model, 0.5 / rec.dt))
+            sensors = {"delay_steps": int(delay)}
+            base = model_frf(model, f"{stand}.torque_trim", outputs, meas.f_Hz, dt=rec.dt, sensors=sensors)
+            fitted = model_frf(ident, f"{stand}.torque_trim", outputs, meas.f_Hz, dt=rec.dt, sensors=sensors)
+        except (ParameterError, ValueError) as e:
+            out[key] = {"none": str(e).splitlines()[0]}
+            continue
+        out[key] = {"measured": meas, "preset": base, "identified": fitted}
+    return out
+
+
 def _estimate_delay(problems, z) -> None:
     """Each record's readings' delay (0-3 samples): the one with the smallest residual at ``z``."""
     for pr in problems:
@@ -952,7 +992,9 @@ def identify(model_or_mill, records, fit, channels=None, *, map=None, delay_step
             d = pr.delay if pr.reading[i] else 0
             sims[key]["channels"][c] = (np.roll(Yf[i], d), np.roll(Y0[i], d), d)
     cost = float(sum(np.nansum(pr.residual(np.asarray(pr.sim(z_final))) ** 2) for pr in problems))
+    frfs = _frfs(pm.model, mill, names, determined, est, recs, delay_steps if delay_steps is not None else
+                 (problems[0].delay if problems else 0))
     return Identification(mill=mill, names=tuple(names), nominal=pm.nominal.copy(), estimate=est, values=values,
                           std_errors=se_full, covariance=cov_full, correlation=first, determined=determined,
                           channels=chan_doc, events=events_doc, records=recs, iterations=iterations, cost=cost,
-                          wall_time_s=time.perf_counter() - t_wall, simulated=sims)
+                          wall_time_s=time.perf_counter() - t_wall, simulated=sims, frf=frfs)

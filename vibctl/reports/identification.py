@@ -1,7 +1,8 @@
 """Self-contained HTML report of an identification (``vibctl identify``): the parameter table
 (preset, fitted, standard error, 95 % interval, determined or why not), the correlations, the fit
-per channel, the measured channels against the fitted and the preset model's simulations, and the
-spectra of the residuals.
+per channel, the measured channels against the fitted and the preset model's simulations, the
+spectra of the residuals, and the measured frequency response from an injected torque trim beside the
+preset and the identified model's.
 """
 from __future__ import annotations
 
@@ -13,7 +14,7 @@ import numpy as np
 from vibctl.io import write_text
 from vibctl.reports.comparison import png_base64
 
-__all__ = ["write_identification_report", "plot_channels", "plot_residual_spectra"]
+__all__ = ["write_identification_report", "plot_channels", "plot_residual_spectra", "plot_frf"]
 
 _CSS = """body{font-family:sans-serif;max-width:1250px;margin:1em auto;color:#222}
 table{border-collapse:collapse;margin:0.4em 0 1em 0}td,th{border:1px solid #bbb;padding:3px 8px;text-align:right}
@@ -86,6 +87,34 @@ def plot_residual_spectra(ident, source: str):
     return fig
 
 
+def plot_frf(ident, source: str):
+    """The measured frequency response (magnitude, coherence shaded) beside the preset model's and the
+    identified model's, per output; None without one."""
+    d = ident.frf.get(source, {})
+    if "measured" not in d:
+        return None
+    plt = _plt()
+    meas = d["measured"]
+    outs = list(meas.outputs)
+    fig, axes = plt.subplots(len(outs), 1, figsize=(9, 2.4 * len(outs) + 0.6), sharex=True, squeeze=False)
+    for ax, o in zip(axes[:, 0], outs):
+        ax.semilogy(meas.f_Hz, meas.magnitude(o), color="0.4", lw=1.0, label="measured (H1)")
+        ax.semilogy(d["preset"].f_Hz, d["preset"].magnitude(o), color="tab:orange", lw=0.9, label="preset model")
+        ax.semilogy(d["identified"].f_Hz, d["identified"].magnitude(o), color="tab:blue", lw=0.9,
+                    label="identified model")
+        ax2 = ax.twinx()
+        ax2.fill_between(meas.f_Hz, meas.coherence[o], color="0.85", step="mid", zorder=0)
+        ax2.set_ylim(0, 1)
+        ax2.set_ylabel("coherence", fontsize=7)
+        ax.set_zorder(ax2.get_zorder() + 1)
+        ax.patch.set_visible(False)
+        ax.set_ylabel(f"|{o} / {meas.input}|\n{meas.units[o]}", fontsize=7)
+    axes[0, 0].legend(fontsize=7, loc="upper right")
+    axes[-1, 0].set_xlabel("f (Hz)")
+    fig.tight_layout()
+    return fig
+
+
 def write_identification_report(out_dir, ident) -> Path:
     """``out_dir/report.html`` of the :class:`~vibctl.identification.fit.Identification` ``ident``."""
     plt = _plt()
@@ -116,10 +145,17 @@ def write_identification_report(out_dir, ident) -> Path:
             parts.append(f"<tr><td>{e(c)}</td><td>{nr}</td><td>{v['residual_rms']:.3g}</td><td>{v['noise']:.3g}</td>"
                          f"<td>{v['delay_steps']}</td></tr>")
         parts.append("</table>")
-        for fig, cap in ((plot_channels(ident, src), "Measured channels (grey) against the preset model (orange) and "
-                          "the identified model (blue), both driven by the record's commands."),
-                         (plot_residual_spectra(ident, src), "Amplitude spectra of the residuals, preset and "
-                          "identified model: what the identified model leaves should be the sensors' flat noise.")):
+        figs = [(plot_channels(ident, src), "Measured channels (grey) against the preset model (orange) and "
+                 "the identified model (blue), both driven by the record's commands."),
+                (plot_residual_spectra(ident, src), "Amplitude spectra of the residuals, preset and "
+                 "identified model: what the identified model leaves should be the sensors' flat noise.")]
+        ff = plot_frf(ident, src)
+        if ff is not None:
+            figs.append((ff, "Frequency response from the injected torque trim: measured (H1, coherence shaded) "
+                         "against the preset model's and the identified model's linearization at the trim."))
+        elif src in ident.frf:
+            parts.append(f"<p>No frequency response: {e(ident.frf[src].get('none', ''))}.</p>")
+        for fig, cap in figs:
             parts.append(f"<figure><img src='data:image/png;base64,{png_base64(fig)}'><figcaption>{e(cap)}"
                          "</figcaption></figure>")
             plt.close(fig)
