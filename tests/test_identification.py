@@ -245,3 +245,31 @@ def test_fit_from_a_passive_tail_out(mill_model, truth):
     assert f_id == pytest.approx(f_true, rel=0.01)  # the 1 % asked of a passive tail-out record
     ci = res.intervals95
     assert all(ci[i, 0] < truth[n] < ci[i, 1] for i, n in enumerate(res.names))
+
+
+def test_sweep_draws_from_an_identification(tmp_path, capsys):
+    from vibctl.studies.sweep import StudySpec, build_cases, load_draw_from
+
+    est = {"F3.K": 9.7e6, "F3.J_L": 1070.0, "F3.C": 2e4}
+    sd = np.array([0.01, 0.02, 3.0])  # of the logarithms; F3.C is not determined
+    corr = np.array([[1.0, 0.9, 0.0], [0.9, 1.0, 0.0], [0.0, 0.0, 1.0]])
+    cov = corr * np.outer(sd, sd)
+    doc = {"parameters": {n: {"estimate": v, "determined": n != "F3.C"} for n, v in est.items()},
+           "covariance_log": {"names": list(est), "matrix": cov.tolist()}}
+    (tmp_path / "identification.json").write_text(json.dumps(doc))
+    jd = load_draw_from(tmp_path)
+    assert jd.names == ("F3.K", "F3.J_L")  # the undetermined one stays at the preset's value
+    cases = build_cases(StudySpec("csp-f2-f4", "steady", ["pi"], n_draws=400, seed=2, draw_from=jd))
+    assert len(cases) == 400
+    z = np.log([[dict(c.plant_overrides)[n] for n in jd.names] for c in cases])
+    assert all("F3.C" not in dict(c.plant_overrides) for c in cases)
+    # 400 draws: the mean within 3 standard errors, the spread within 20 %, the correlation within 0.05
+    assert np.all(np.abs(z.mean(axis=0) - np.log([est["F3.K"], est["F3.J_L"]])) < 3 * sd[:2] / 20)
+    assert np.allclose(z.std(axis=0), sd[:2], rtol=0.2)
+    assert abs(np.corrcoef(z.T)[0, 1] - 0.9) < 0.05
+    with pytest.raises(ParameterError, match="--draw-from"):
+        load_draw_from(tmp_path / "missing.json")
+    out = tmp_path / "sweep"
+    err = cli_error(capsys, "sweep", "--preset", "csp-f2-f4", "--scenario", "steady", "--controllers", "pi",
+                    "--draw-from", tmp_path / "missing.json", "--draws", "2", "--out", out)
+    assert "--draw-from" in err and "missing.json" in err and not out.exists()

@@ -158,6 +158,9 @@ def _parser():
                    help="factor grid on the design model and the plant")
     w.add_argument("--draw", action="append", default=[], metavar="NAME=normal:MEAN:SD|uniform:LO:HI")
     w.add_argument("--draws", type=int, default=0, help="Monte Carlo draws")
+    w.add_argument("--draw-from", default=None, metavar="FILE",
+                   help="draw the parameters an identification determined from its estimate (vibctl identify's "
+                   "DIR/identification.json, or DIR), with --draws N")
     w.add_argument("--seed", type=int, default=0, help="draw and sensor-noise seed")
     w.add_argument("--duration", type=float, default=None, help="s")
     w.add_argument("--dt", type=float, default=1e-3)

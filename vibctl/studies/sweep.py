@@ -53,7 +53,7 @@ from vibctl.analysis.metrics import compute_metrics
 from vibctl.loop.simulate import simulate
 from vibctl.reports.study import write_study_report
 
-__all__ = ["Vary", "Draw", "Case", "StudySpec", "parse_vary", "parse_draw", "build_cases", "run_case",
+__all__ = ["Vary", "Draw", "JointDraw", "load_draw_from", "Case", "StudySpec", "parse_vary", "parse_draw", "build_cases", "run_case",
            "run_study", "StudyResult", "case_command", "code_fingerprint", "HEADLINE"]
 
 HEADLINE = "shaft_torque_osc_rms_Nm"  # the metric the ratio to the baseline is taken of
@@ -115,6 +115,49 @@ class Draw:
         if self.dist == "normal":
             return rng.normal(self.a, self.b, n)
         return rng.uniform(self.a, self.b, n)
+
+
+@dataclass(frozen=True)
+class JointDraw:
+    """Monte Carlo values of several parameters drawn together: their logarithms normal with mean
+    ``mean_log`` and covariance ``cov_log`` (the estimate of an identification, ``vibctl identify``'s
+    ``identification.json``: :func:`load_draw_from`)."""
+
+    names: tuple
+    mean_log: tuple
+    cov_log: tuple  # rows
+    source: str = ""
+
+    def sample_values(self, rng: np.random.Generator, n: int) -> np.ndarray:
+        """``n`` draws of the values (not factors), shape ``(n, len(names))``."""
+        return np.exp(rng.multivariate_normal(np.array(self.mean_log, float), np.array(self.cov_log, float), size=n,
+                                              method="eigh"))
+
+
+def load_draw_from(path) -> JointDraw:
+    """The determined parameters of an ``identification.json`` (``vibctl identify``) as a :class:`JointDraw`:
+    their estimates and the covariance of their logarithms (``--draw-from FILE``).  A parameter the
+    records did not determine is left out (it stays at the preset's value)."""
+    p = Path(path)
+    if p.is_dir():
+        p = p / "identification.json"
+    try:
+        doc = json.loads(p.read_text())
+        params, cov = doc["parameters"], doc["covariance_log"]
+        order = list(cov["names"])
+        names = [n for n in order if params[n]["determined"]]
+        idx = [order.index(n) for n in names]
+        mean = tuple(math.log(float(params[n]["estimate"])) for n in names)
+        C = np.array(cov["matrix"], float)[np.ix_(idx, idx)]
+    except OSError as e:
+        raise ParameterError(f"--draw-from {path}: {e.strerror or e}") from None
+    except (ValueError, KeyError, TypeError) as e:
+        raise ParameterError(f"--draw-from {path}: not an identification.json of vibctl identify ({e})") from None
+    if not names:
+        raise ParameterError(f"--draw-from {path}: no parameter the records determined; nothing to draw")
+    if not (np.all(np.isfinite(C)) and np.all(np.linalg.eigvalsh(C) > -1e-12 * max(1.0, float(np.abs(C).max())))):
+        raise ParameterError(f"--draw-from {path}: the covariance of {', '.join(names)} is not a covariance")
+    return JointDraw(tuple(names), mean, tuple(tuple(r) for r in C.tolist()), str(p))
 
 
 def _split_spec(text: str, flag: str) -> tuple[str, str]:
@@ -337,6 +380,7 @@ class StudySpec:
     draws: Sequence[Draw] = ()
     n_draws: int = 0
     seed: int = 0
+    draw_from: JointDraw | None = None  # parameters drawn together (an identification's estimate)
     conditions: str = "ideal"
     overrides: Mapping = field(default_factory=dict)
     plant_overrides: Mapping = field(default_factory=dict)
@@ -400,17 +444,19 @@ def build_cases(spec: StudySpec) -> list[Case]:
                                      f"of scenario {sc} (times are on the scenario clock)")
     if isinstance(spec.seed, bool) or not isinstance(spec.seed, (int, np.integer)) or not 0 <= spec.seed < 2**63:
         raise ParameterError(f"seed={spec.seed!r} must be an integer in [0, 2**63)")
-    if spec.draws and (not isinstance(spec.n_draws, int) or spec.n_draws < 1):
-        raise ParameterError(f"draws={spec.n_draws!r}: --draw needs --draws N with N >= 1")
-    if spec.n_draws and not spec.draws:
-        raise ParameterError("--draws N needs at least one --draw NAME=DIST")
-    names = [v.name for v in spec.vary] + [d.name for d in spec.draws]
+    drawn = bool(spec.draws) or spec.draw_from is not None
+    if drawn and (not isinstance(spec.n_draws, int) or spec.n_draws < 1):
+        raise ParameterError(f"draws={spec.n_draws!r}: --draw and --draw-from need --draws N with N >= 1")
+    if spec.n_draws and not drawn:
+        raise ParameterError("--draws N needs at least one --draw NAME=DIST or --draw-from FILE")
+    names = [v.name for v in spec.vary] + [d.name for d in spec.draws] + \
+        list(spec.draw_from.names if spec.draw_from is not None else ())
     if len(set(names)) != len(names):
         raise ParameterError(f"a parameter is varied twice: {', '.join(names)}")
     n_cases = math.prod(v.n for v in spec.vary) * max(int(spec.n_draws or 0), 1) * len(controllers) \
         * len(scenarios) * (1 if spec.fault_sets is None else len(spec.fault_sets))
     if n_cases > MAX_CASES:
-        sizes = " x ".join([*(f"{v.name} {v.n}" for v in spec.vary), *([f"draws {spec.n_draws}"] if spec.draws else []),
+        sizes = " x ".join([*(f"{v.name} {v.n}" for v in spec.vary), *([f"draws {spec.n_draws}"] if drawn else []),
                             f"controllers {len(controllers)}", f"scenarios {len(scenarios)}"])
         raise ParameterError(f"the study has {n_cases} cases ({sizes}); valid at most {MAX_CASES} (at about a "
                              "second per case: split it or use coarser axes and fewer --draws)")
@@ -429,12 +475,16 @@ def build_cases(spec: StudySpec) -> list[Case]:
             ov, val = _scaled(design if v.design else plant, v.name, f, flag)
             pts.append((v.name, f, val, v.design, ov))
         axes.append(pts)
-    if spec.draws:
+    if drawn:
         rng = np.random.default_rng(spec.seed)
         samples = {d.name: d.sample(rng, spec.n_draws) for d in spec.draws}
+        if spec.draw_from is not None:  # values drawn together, as factors on the plant's
+            V = spec.draw_from.sample_values(rng, spec.n_draws)
+            for j, n in enumerate(spec.draw_from.names):
+                samples[n] = V[:, j] / _scaled(plant, n, 1.0, "--draw-from")[1]
         pts = []
         for i in range(spec.n_draws):
-            pts.append([(d.name, float(round(samples[d.name][i], 12)), d) for d in spec.draws])
+            pts.append([(n, float(round(samples[n][i], 12)), None) for n in samples])
         draw_points = pts
     else:
         draw_points = [[]]
@@ -887,6 +937,7 @@ def sweep_command(a) -> int:
     spec = StudySpec(
         preset=a.preset, scenario=a.scenario, controllers=split_controller_list(a.controllers),
         vary=vary, draws=[parse_draw(d) for d in a.draw], n_draws=a.draws, seed=a.seed,
+        draw_from=load_draw_from(a.draw_from) if getattr(a, "draw_from", None) else None,
         conditions=a.conditions, overrides=sets, plant_overrides=parse_overrides(a.plant_set),
         faults=tuple(a.fault), sensors=parse_overrides(a.sensor), duration=a.duration, dt=a.dt)
     if a.workers is not None and a.workers < 1:
