@@ -61,7 +61,7 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
-from vibctl.plant.model import MillModel, ParametricModel, parametric_model
+from vibctl.plant.model import MillModel, ParametricModel, parameter_target, parametric_model
 from vibctl.plant.params import MillParams, ParameterError, apply_overrides
 from vibctl.records.io import Record, RecordError
 
@@ -74,7 +74,7 @@ MAX_RELATIVE_SE = 0.5  # a relative standard error above this: not determined
 MAX_CORRELATION = 0.99  # |correlation| with another parameter above this: not determined
 MIN_PERIODS = 20  # a record spans at least this many periods of the slowest torsional mode fitted
 EXCITATION_RATIO = 3.0  # band RMS of the response over the noise's share of the band, at least
-DRIFT_BAND = (0.7, 1.4)  # the torsional band searched for excitation, as factors of the preset's frequency
+TORSIONAL_BAND = (0.7, 1.4)  # the torsional band searched for excitation, as factors of the preset's frequency
 Z95 = 1.959963984540054
 STEP_TOL = 1e-5  # a step below this in every log parameter (a relative change of 1e-5) ends the iteration
 CHI2_TOL = 0.01  # a step lowering the cost by less than this times the residual variance ends the iteration
@@ -195,17 +195,15 @@ def check_fit_request(model_or_mill, records, fit, channels=None, map=None) -> d
     does not fit under, a record whose motor speeds start more than :data:`SPEED_TOLERANCE` off the
     preset's set point (the fit starts from the preset's steady state), a record with more than one
     strip event (bite, tail-out) or one within :data:`EVENT_MARGIN_S` of its start, and a stand
-    parameter fitted from a record
-    with no excitation in that stand's torsional band: the band RMS (0.7-1.4 times the preset's
+    parameter fitted from a record with no excitation in that stand's torsional band: the band RMS (0.7-1.4 times the preset's
     torsional frequency) of the stand's strain gauge (else its motor torque) must exceed
     :data:`EXCITATION_RATIO` times what the channel's noise level alone puts in the band.
 
     Returns
     -------
-    dict : ``{"mill", "records", "names", "channels", "torsional_hz"}`` as checked.
+    dict : ``{"mill", "records", "names", "channels", "torsional_hz", "parametric", "model"}`` as checked
+        (the parametric model of :func:`~vibctl.plant.model.parametric_model`, the preset's model).
     """
-    from vibctl.plant.model import build_model, parameter_target  # deferred: CasADi already loaded
-
     mill = _mill_of(model_or_mill)
     names = _fit_names(fit)
     for n in names:
@@ -260,9 +258,9 @@ def check_fit_request(model_or_mill, records, fit, channels=None, map=None) -> d
         if not 1e-4 <= r.dt <= 0.05:
             raise RecordError(f"{src}: sample time {r.dt:g} s out of range; valid [1e-4, 0.05] s")
         f_max = max(f_t.values()) if f_t else 0.0
-        if f_max and DRIFT_BAND[1] * f_max >= 0.5 / r.dt:
+        if f_max and TORSIONAL_BAND[1] * f_max >= 0.5 / r.dt:
             raise RecordError(f"{src}: sample time {r.dt:g} s is too long for the torsional band up to "
-                              f"{DRIFT_BAND[1] * f_max:.3g} Hz (Nyquist {0.5 / r.dt:.3g} Hz)")
+                              f"{TORSIONAL_BAND[1] * f_max:.3g} Hz (Nyquist {0.5 / r.dt:.3g} Hz)")
         need = max(200, int(math.ceil(MIN_PERIODS / min(f_t.values()) / r.dt))) if f_t else 200
         if r.t.size < need:
             span = f"{MIN_PERIODS} periods of the {min(f_t.values()):.3g} Hz torsional mode, " if f_t else ""
@@ -283,7 +281,7 @@ def check_fit_request(model_or_mill, records, fit, channels=None, map=None) -> d
                 raise RecordError(f"{src}: no {s}.shaft_torque or {s}.motor_torque: the fit of "
                                   f"{', '.join(n for n in names if n.startswith(s + '.'))} needs the response of "
                                   f"{s}'s torsional mode")
-            lo, hi = DRIFT_BAND[0] * f_t[s], DRIFT_BAND[1] * f_t[s]
+            lo, hi = TORSIONAL_BAND[0] * f_t[s], TORSIONAL_BAND[1] * f_t[s]
             x = r[ch]
             band = _band_rms(x, r.dt, lo, hi)
             sig = noise_level(x)
@@ -296,7 +294,7 @@ def check_fit_request(model_or_mill, records, fit, channels=None, map=None) -> d
                     f"record an experiment that excites it (a torque-trim injection, vibctl experiment)")
         chans_of.append(chans)
     return {"mill": mill, "records": recs, "names": names, "channels": chans_of, "torsional_hz": f_t,
-            "parametric": pm, "model": model if isinstance(model, MillModel) else build_model(mill)}
+            "parametric": pm, "model": model}
 
 
 # --- one record's simulation -----------------------------------------------------------------------
