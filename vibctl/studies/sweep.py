@@ -54,7 +54,8 @@ from vibctl.loop.simulate import simulate
 from vibctl.reports.study import write_study_report
 
 __all__ = ["Vary", "Draw", "Case", "StudySpec", "parse_vary", "parse_draw", "build_cases", "run_case",
-           "run_study", "StudyResult", "case_command", "code_fingerprint", "HEADLINE"]
+           "run_study", "StudyResult", "case_command", "code_fingerprint", "HEADLINE", "COUNT_COLUMNS",
+           "typed_table"]
 
 HEADLINE = "shaft_torque_osc_rms_Nm"  # the metric the ratio to the baseline is taken of
 DEFAULT_PASS_RATIO = 0.5  # pass/fail maps: ratio to the baseline at most this (docs/targets.md, mismatch)
@@ -69,6 +70,9 @@ MAX_CASES = 100_000
 HANDSHAKE_TIMEOUT_S = 10.0
 _SOLVER_KEYS = ("step_time_ms_median", "step_time_ms_p99", "overruns", "failures", "controller_failures", "fallbacks",
                 "estimator_restarts", "rejected_measurements")
+# the table's count columns: nullable integers (``Int64``: a case that raised has none)
+COUNT_COLUMNS = ("seed", "overruns", "failures", "controller_failures", "fallbacks", "estimator_restarts",
+                 "rejected_measurements", "worker_pid")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -607,13 +611,13 @@ class StudyResult:
     cases: list
 
     def worst(self, n: int = 5):
-        """The ``n`` worst rows (baseline rows left out): errors and non-``ok`` status first, then by
-        ``ratio`` (descending)."""
+        """The ``n`` worst rows (baseline rows left out): errors first, then the other non-``ok``
+        statuses, then by ``ratio`` (descending)."""
         df = self.table.copy()
         base = self.summary.get("baseline")
         if base is not None and (df["controller"] != base).any():
             df = df[df["controller"] != base]
-        df["_bad"] = (df["status"] != "ok").astype(int)
+        df["_bad"] = (df["status"] != "ok").astype(int) + (df["status"] == "error").astype(int)
         sort = ["_bad", "ratio"] if "ratio" in df else ["_bad"]
         return df.sort_values(sort, ascending=False, na_position="last").drop(columns="_bad").head(n)
 
@@ -628,7 +632,7 @@ def _table(cases: list[Case], rows: dict, baseline: str | None, pivot: str):
         for (name, f), (_, v) in zip(c.factors, c.values):
             rec[name] = f
             rec[f"{name}_value"] = v
-        rec.update(controller=c.controller, scenario=c.scenario_name, conditions=c.conditions,
+        rec.update(preset=c.preset, controller=c.controller, scenario=c.scenario_name, conditions=c.conditions,
                    faults=";".join(c.faults), seed=c.seed, status=r.pop("status"), error=r.pop("error", ""))
         rec.update(r)
         rec["case"] = c.key
@@ -649,7 +653,52 @@ def _table(cases: list[Case], rows: dict, baseline: str | None, pivot: str):
         head = f"after.{pivot}.osc_ratio" if f"after.{pivot}.osc_ratio" in df else f"all.{pivot}.osc_ratio"
         if head in df:
             df["ratio"] = df[head]
-    return df
+    return typed_table(df)
+
+
+def typed_table(df):
+    """The study table with its column types fixed (as stored in ``results.parquet``).
+
+    Every text column (names, statuses, labels, commands, hashes) becomes a ``category``; the
+    count columns (:data:`COUNT_COLUMNS`, and any other column of whole numbers that came in as
+    integers) nullable ``Int64``; every other numeric column ``float64``.
+
+    Parameters
+    ----------
+    df : pandas.DataFrame, one row per case.
+
+    Returns
+    -------
+    pandas.DataFrame
+        A new frame, the same columns and rows.
+    """
+    import pandas as pd  # deferred: pandas (~0.7 s) only for tables
+
+    out = {}
+    for name in df.columns:
+        col = df[name]
+        if isinstance(col.dtype, pd.CategoricalDtype):
+            out[name] = col
+            continue
+        vals = col.dropna()
+        if name in COUNT_COLUMNS or pd.api.types.is_integer_dtype(col.dtype):
+            num = pd.to_numeric(col, errors="coerce")
+            whole = vals.empty or bool(np.all(np.mod(num.dropna().to_numpy(float), 1.0) == 0.0))
+            out[name] = num.astype("Int64") if whole and num.notna().sum() == len(vals) else num.astype("float64")
+        elif pd.api.types.is_bool_dtype(col.dtype):
+            out[name] = col
+        elif pd.api.types.is_numeric_dtype(col.dtype):
+            out[name] = col.astype("float64")
+        elif len(vals) and all(isinstance(v, str) for v in vals):
+            out[name] = col.astype("category")
+        elif len(vals) and all(isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, bool)
+                               for v in vals):
+            out[name] = pd.to_numeric(col).astype("float64")
+        elif not len(vals):  # a column no case filled: numbers missing
+            out[name] = pd.Series(np.nan, index=col.index, dtype="float64")
+        else:
+            out[name] = col
+    return pd.DataFrame(out, index=df.index)
 
 
 def _progress(total: int, initial: int):
