@@ -263,3 +263,90 @@ def test_killed_sweep_keeps_finished_cases(tmp_path):
     assert rc == 0
     s = json.loads((out / "summary.json").read_text())
     assert s["cached"] >= len(stored) and s["computed"] == 12 - s["cached"]
+
+
+def _dask_process(*args, env):
+    bindir = Path(sys.executable).parent
+    return subprocess.Popen([str(bindir / "dask"), *args], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            env=env)
+
+
+@pytest.mark.slow  # ~40 s on 2 busy cores: a scheduler and two workers start, 8 cases, one case rerun
+def test_sweep_survives_a_worker_killed_mid_sweep(tmp_path):
+    """A scheduler with two separate worker processes (no nanny: the process killed is the worker);
+    one is SIGKILLed while it runs a case. Dask reruns its lost cases on the other: every case is
+    in the results exactly once, and the killed worker's last case comes from the survivor."""
+    import threading
+
+    from distributed import Client
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    addr = f"tcp://127.0.0.1:{port}"
+    env = dict(os.environ, VIBCTL_NO_CODEGEN="1")
+    procs = [_dask_process("scheduler", "--host", "127.0.0.1", "--port", str(port), "--no-dashboard", env=env)]
+    workers = [_dask_process("worker", addr, "--nthreads", "1", "--no-nanny", "--no-dashboard", env=env)
+               for _ in range(2)]
+    procs += workers
+    spec = StudySpec("csp-f3", "impact", ["pi", "lqr-drive"], vary=[parse_vary("F3.K=0.9:1.1:4")], duration=DUR)
+    expected = {c.key for c in build_cases(spec)}
+    out = tmp_path / "killed-worker"
+    try:
+        with Client(addr, timeout="30s") as watch:
+            watch.wait_for_workers(2, timeout=60)
+            w_addr = next(a for a, pid in watch.run(os.getpid).items() if pid == workers[0].pid)
+            outcome = {}
+
+            def sweep():
+                try:
+                    outcome["res"] = run_study(spec, out, scheduler=addr, codegen=False, report=False,
+                                               progress=False)
+                except BaseException as e:  # noqa: BLE001 - re-raised by the test below
+                    outcome["error"] = e
+
+            th = threading.Thread(target=sweep, daemon=True)
+            th.start()
+            victim = workers[0]
+            deadline = time.time() + 120
+            in_flight = []
+            while True:  # two cases stored, and the victim busy with a case
+                assert th.is_alive(), outcome
+                assert time.time() < deadline, "the sweep did not get going"
+                in_flight = [k for k in watch.processing(workers=[w_addr]).get(w_addr, ())
+                             if str(k).startswith("vibctl-case-")]
+                if len(list((out / "cases").glob("*.json"))) >= 2 and in_flight:
+                    break
+                time.sleep(0.02)
+            stored_before = {p.stem for p in (out / "cases").glob("*.json")}
+            victim.send_signal(signal.SIGKILL)
+            victim.wait(10)
+            th.join(180)
+            assert not th.is_alive(), "the sweep did not finish after the worker was killed"
+        assert "error" not in outcome, outcome.get("error")
+        res = outcome["res"]
+        df = res.table
+        # every case once: the keys of the results are the study's, none twice, none missing
+        assert len(df) == len(expected) == 8
+        assert df["case"].is_unique and set(df["case"]) == expected
+        assert "error" not in set(df["status"]) and res.summary["failed"] == 0  # no case lost as an error row
+        assert {p.stem for p in (out / "cases").glob("*.json")} == expected
+        # the case the victim was running when killed was run again, on the survivor
+        lost = [k for k in expected if any(str(f).startswith(f"vibctl-case-{k}-") for f in in_flight)]
+        assert lost and all(k not in stored_before for k in lost)
+        pid = dict(zip(df["case"], df["worker_pid"]))
+        assert all(pid[k] == workers[1].pid for k in lost)
+        assert set(df["worker_pid"]) <= {victim.pid, workers[1].pid}
+        # the victim computed nothing after its death: its rows are the ones stored before the kill (and
+        # at most one whose result arrived in the milliseconds between listing the store and the kill)
+        assert len({k for k in expected if pid[k] == victim.pid} - stored_before) <= 1
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.send_signal(signal.SIGINT)
+        for p in procs:
+            try:
+                p.wait(20)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
