@@ -125,7 +125,7 @@ def summarize(res, labels) -> dict:
         worst = g.loc[g["degradation"].idxmax()] if g["degradation"].notna().any() else g.iloc[0]
         per_fault[fault] = {
             "runs": int(len(g)),
-            "status": {str(k): int(v) for k, v in g["status"].value_counts().items()},
+            "status": {str(k): int(v) for k, v in g["status"].value_counts().items() if v},
             "non_finite_commands": int(g.get("controller_failures", 0).fillna(0).sum()),
             "worst_degradation": float(worst["degradation"]) if np.isfinite(worst["degradation"]) else None,
             "worst_design": str(worst["controller"]),

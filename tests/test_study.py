@@ -153,7 +153,13 @@ def test_sweep_localcluster_store_rerun_retry(sweep_dir, client):
         assert (sweep_dir / f).stat().st_size > 0
     import pandas as pd
 
-    assert len(pd.read_parquet(sweep_dir / "results.parquet")) == 8
+    stored = pd.read_parquet(sweep_dir / "results.parquet")
+    assert len(stored) == 8
+    # typed columns read back (tests/test_study_scale.py has the full list): names and statuses
+    # categorical, counts nullable integers (NA on the raised cases), metrics float64
+    assert all(isinstance(stored[c].dtype, pd.CategoricalDtype) for c in ("controller", "status", "scenario"))
+    assert stored["failures"].dtype == "Int64" and stored.loc[stored.status == "error", "failures"].isna().all()
+    assert stored["after.F3.shaft_torque_osc_rms_Nm"].dtype == "float64"
     html = (sweep_dir / "report.html").read_text()
     assert html.index("Summary") < html.index("Worst cases") and "vibctl simulate" in html
 
