@@ -63,7 +63,7 @@ def test_linearized_zeta_matches_impact_decay(mill):
     assert any(x.get("torsional") and x["stand"] == "F3" and abs(x["zeta"] - mode.zeta) < 1e-9 for x in doc["modes"])
 
 
-def test_nmpc_with_estimator_is_refused(mill):
+def test_nmpc_without_estimator_under_field_is_refused(mill):
     m, _ = mill
-    with pytest.raises(ParameterError, match="estimator is not in"):
-        torsional_damping(m, "nmpc-drive+ekf")
+    with pytest.raises(ParameterError, match="use --conditions ideal"):
+        torsional_damping(m, "nmpc-drive", conditions="field")

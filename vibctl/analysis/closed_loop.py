@@ -23,12 +23,13 @@ from vibctl.registry import make_controller, parse_controller_spec
 from vibctl.loop.contracts import Context
 from vibctl.controllers.lqg_design import output_feedback_loop, output_feedback_modes
 from vibctl.controllers.lqr_design import zoh, closed_loop_matrix, torsional_mode_cl, active_states
-from vibctl.plant.linearize import select_indices, linearize, modes, signal_label
+from vibctl.plant.linearize import Mode, select_indices, linearize, modes, signal_label
 from vibctl.controllers.lqr import closed_loop_modes
 from vibctl.analysis.margins import input_disk_margin
 
 __all__ = ["linearize_document", "operating_point", "closed_loop", "torsional_damping", "nmpc_feedback_gain",
-           "nmpc_closed_loop", "nmpc_modes"]
+           "nmpc_closed_loop", "nmpc_modes", "nmpc_output_feedback_loop", "nmpc_output_feedback_modes",
+           "nmpc_torsional_mode"]
 
 
 def operating_point(model, scenario="steady", at: float | None = None):
@@ -64,20 +65,24 @@ def _controller(spec):
     return name.partition("+")[0], ctrl
 
 
+def _with_ekf(spec: str) -> bool:
+    return parse_controller_spec(spec)[0].endswith("+ekf")
+
+
 def _linear_design_check(base: str, spec: str, conditions: str = "ideal", dt: float | None = None):
-    if not (base in ("none", "pi") or base.startswith("lqr-") or base == "nmpc-drive"):
+    nmpc_ekf = _is_nmpc(base) and _with_ekf(spec)
+    if not (base in ("none", "pi") or base.startswith("lqr-") or base == "nmpc-drive" or nmpc_ekf):
         raise ParameterError(
             f"--controller {spec}: no linear closed loop to analyse (nonlinear MPC); "
-            "closed-loop modes are available for none, pi, lqr-drive, lqr-tension, lqr-combined, nmpc-drive")
+            "closed-loop modes are available for none, pi, lqr-drive, lqr-tension, lqr-combined, nmpc-drive "
+            "(and every +ekf variant, nmpc-tension+ekf too)")
     if conditions not in ("ideal", "field"):
         raise ParameterError(f"conditions={conditions!r}; valid: ideal, field")
-    if base == "nmpc-drive" and parse_controller_spec(spec)[0].endswith("+ekf"):
-        raise ParameterError(f"--controller {spec}: the estimator is not in the NMPC's linearized loop; "
-                             "nmpc-drive gives that loop as ideal state feedback")
-    if base == "nmpc-drive" and conditions != "ideal":
-        # the NMPC's linearized law is analysed as state feedback without delays
-        raise ParameterError(f"--controller {spec}: the NMPC's linearized loop is the ideal state-feedback loop; "
-                             "use --conditions ideal")
+    if base == "nmpc-drive" and not nmpc_ekf and conditions != "ideal":
+        # without the estimator the NMPC's linearized law is analysed as state feedback without delays
+        raise ParameterError(f"--controller {spec}: the NMPC's linearized loop without an estimator is the ideal "
+                             f"state-feedback loop; use --conditions ideal (or {spec.partition(':')[0]}+ekf "
+                             "for the loop with the estimator and the field delays)")
     if conditions == "field" and base not in ("none", "pi") and not parse_controller_spec(spec)[0].endswith("+ekf"):
         # the same refusal as a field run's (vibctl.loop.simulate): no true state to feed back
         name, colon, settings = spec.partition(":")
@@ -181,7 +186,7 @@ def linearize_document(model, scenario_name="steady", controller_name=None, dt=1
     """
     tr = operating_point(model, scenario_name, at)
     lin = linearize(model, tr)
-    dm = loop = None
+    dm = loop = torsional = None
     if controller_name:
         base, ctrl = _controller(controller_name)
         _linear_design_check(base, controller_name, conditions, dt)
@@ -191,6 +196,20 @@ def linearize_document(model, scenario_name="steady", controller_name=None, dt=1
         marks = None
         if base in ("none", "pi"):
             ms = modes(lin.A, lin.state_names, 0.1, 500.0, stands=lin.stands)
+        elif _is_nmpc(base) and _with_ekf(controller_name):  # with the estimator (nmpc_output_feedback_loop)
+            ms = nmpc_output_feedback_modes(controller_name, model, tr, dt, conditions)
+            tm, share = nmpc_torsional_mode(controller_name, model, tr, dt, conditions)
+            loop = ("output feedback: the NMPC's fast-path gain at the trim on the EKF's steady-state Kalman "
+                    "filter" + (", one sample each of measurement and computation delay" if conditions == "field"
+                                else ", no delays"))
+            marks = {}
+            if tm is not None:
+                torsional = {"stand": tm.stand, "freq_hz": tm.freq_hz, "zeta": tm.zeta, "energy_share": share,
+                             "pole": "pair" if tm.eigenvalue.imag else "real"}
+                if tm.eigenvalue.imag and ms:
+                    k = min(range(len(ms)), key=lambda i: abs(ms[i].eigenvalue - tm.eigenvalue))
+                    if abs(ms[k].eigenvalue - tm.eigenvalue) < 1e-6 * abs(tm.eigenvalue):
+                        marks[k] = tm.stand
         elif base == "nmpc-drive":  # its fast-path gain at the trim, as state feedback (nmpc_closed_loop)
             ms = nmpc_modes(ctrl, model, tr, dt)
             loop = "state feedback (ideal): the NMPC's fast-path gain at the trim"
@@ -237,6 +256,8 @@ def linearize_document(model, scenario_name="steady", controller_name=None, dt=1
                         "participation": float(m.twist_participation.get(marks.get(i, m.stand), 0.0))},
                        **({"torsional": True} if i in marks else {})) for i, m in enumerate(ms)],
         **({"loop": loop} if loop is not None else {}),
+        # an nmpc-*+ekf design: the pivot's torsional mode (nmpc_torsional_mode), a real pole when overdamped
+        **({"torsional_mode": torsional} if torsional is not None else {}),
         # the LQR loops broken at the controlled drives' torque inputs (input_disk_margin)
         **({"disk_margin": dm} if dm is not None else {}),
     }
@@ -284,6 +305,9 @@ def closed_loop(model, controller="pi", scenario="steady", at: float | None = No
     else:
         raise TypeError(f"controller must be a spec string such as 'lqr-drive', got {type(controller).__name__}")
     _linear_design_check(base, spec, conditions, dt)
+    if _is_nmpc(base):
+        raise ParameterError(f"controller {spec}: no state-space closed loop of an NMPC design here; its modes: "
+                             "torsional_damping, linearize_document (vibctl linearize --controller)")
     tr = _with_speed_loop(model, operating_point(model, scenario, at), ctrl.speed_loop)
     lin = linearize(model, tr)
     in_names = list(lin.disturbance_names) + list(lin.input_names)
@@ -368,6 +392,8 @@ def torsional_damping(model, controller="pi", scenario="steady", at: float | Non
     if base in ("none", "pi"):
         lin = linearize(model, tr)
         ms = modes(lin.A, lin.state_names, 5.0, 60.0, stands=lin.stands)
+    elif _is_nmpc(base) and _with_ekf(controller):
+        return nmpc_torsional_mode(controller, model, tr, dt, conditions, stand=stand)[0]
     elif base == "nmpc-drive":
         ms = nmpc_modes(ctrl, model, tr, dt, band_hz=(5.0, 60.0))
     elif parse_controller_spec(controller)[0].endswith("+ekf"):
@@ -386,14 +412,27 @@ def _is_nmpc(base: str) -> bool:
     return base.startswith("nmpc-")
 
 
-def nmpc_feedback_gain(ctrl, model, tr, dt: float = 1e-3, h: float = 1e-4) -> dict:
+def nmpc_feedback_gain(ctrl, model, tr, dt: float = 1e-3, h: float = 1e-4, conditions: str = "ideal",
+                       estimator: bool = False) -> dict:
     """The NMPC's feedback law linearized at the trim ``tr``: its fast path's first input.
 
-    The controller is reset at ``tr`` (ideal conditions, no computation delay) and run one sample
-    at the trim, which prepares the QP of the trim; then the first-stage input of the fast
-    path (the Riccati solution of the guessed active set, the unconstrained feedback at the trim)
-    is differentiated by central differences of step ``h`` (scaled units) along each entry of the
-    scaled augmented state ``zh = [(z - z_offset) / z_scale, u_prev / u_scale]``.
+    The controller is reset at ``tr`` and run one sample at the trim, which prepares the QP of
+    the trim; then the first-stage input of the fast path (the Riccati solution of the guessed
+    active set, the unconstrained feedback at the trim) is differentiated by central differences
+    of step ``h`` (scaled units) along each entry of the scaled augmented state
+    ``zh = [(z - z_offset) / z_scale, u_prev / u_scale]``.
+
+    Parameters
+    ----------
+    ctrl : an NMPC controller (``nmpc-drive``, ``nmpc-tension``).
+    model, tr : design model and operating point.
+    dt : sample time in s.
+    h : difference step (scaled units).
+    conditions : ``"ideal"`` (no delays) or ``"field"`` (the controller set up for one sample of
+        measurement and one of computation delay, as in a field run: it predicts its state through
+        the computation delay).
+    estimator : set up as behind an estimator (the sample at the trim carries a zero disturbance
+        estimate: ``nmpc-drive`` then uses its prediction model with the tooth-line internal model).
 
     Returns
     -------
@@ -402,12 +441,13 @@ def nmpc_feedback_gain(ctrl, model, tr, dt: float = 1e-3, h: float = 1e-4) -> di
     """
     from vibctl.loop.contracts import Observation
 
-    ctrl.reset(Context(model=model, trim=tr, dt=dt))
+    D = 1 if conditions == "field" else 0
+    ctrl.reset(Context(model=model, trim=tr, dt=dt, conditions=conditions, meas_delay_steps=D, comp_delay_steps=D))
+    obs = Observation(t=0.0, x=np.asarray(tr.x, float).copy(), y=np.zeros(0), y_names=(),
+                      p=np.asarray(tr.p, float).copy(), d=np.zeros(len(model.stands)) if estimator else None)
+    ctrl(obs)  # prepares the QP at the trim (behind an estimator: with the prediction model it then uses)
     desc = ctrl.export_description()
     pm, ocp = desc.pm, desc.ocp
-    obs = Observation(t=0.0, x=np.asarray(tr.x, float).copy(), y=np.zeros(0), y_names=(),
-                      p=np.asarray(tr.p, float).copy(), d=None)
-    ctrl(obs)  # prepares the QP at the trim
     z0 = np.concatenate([np.asarray(tr.x, float)[pm.z_index], np.zeros(pm.n_aux)])
     zh0 = np.concatenate([(z0 - ocp.z_off) / ocp.Dz, np.zeros(pm.nu)])
     u0, ok = ctrl.rti.feedback(zh0.copy())
@@ -423,13 +463,15 @@ def nmpc_feedback_gain(ctrl, model, tr, dt: float = 1e-3, h: float = 1e-4) -> di
     return {"K": K, "u0": np.asarray(u0, float), "desc": desc, "zh0": zh0}
 
 
-def nmpc_closed_loop(ctrl, model, tr, dt: float = 1e-3):
+def nmpc_closed_loop(ctrl, model, tr, dt: float = 1e-3, estimator: bool = False):
     """The discrete state-feedback loop of the NMPC's linearized feedback law (ideal conditions).
 
     States: the plant's active states, the controller's input integrals (and tooth-line states,
     held at zero) and the last input (the input-rate reference).  Returns ``(Acl, names, gain)``.
+    ``estimator=True``: the gain of the controller as it runs behind an estimator
+    (:func:`nmpc_feedback_gain`), its tooth-line states held at zero too.
     """
-    g = nmpc_feedback_gain(ctrl, model, tr, dt)
+    g = nmpc_feedback_gain(ctrl, model, tr, dt, estimator=estimator)
     K, desc = g["K"], g["desc"]
     pm, ocp = desc.pm, desc.ocp
     nx_z = len(pm.z_index)
@@ -469,3 +511,219 @@ def nmpc_modes(ctrl, model, tr, dt: float = 1e-3, band_hz=(0.1, None)):
     Ac = (V @ np.diag(s) @ np.linalg.inv(V)).real  # same eigenvectors: the participations carry over
     f_max = 0.5 / dt if band_hz[1] is None else band_hz[1]
     return modes(Ac, names, band_hz[0], f_max, stands=model.stands)
+
+
+def nmpc_output_feedback_loop(spec: str, model, tr, dt: float = 1e-3, conditions: str = "field",
+                              with_open: bool = False):
+    """The linear loop of an ``nmpc-*+ekf`` design: plant, delays, estimator and the NMPC's
+    fast-path gain at the trim.
+
+    Closed as the ``lqr-*+ekf`` loops are (:func:`vibctl.controllers.lqg_design.output_feedback_loop`:
+    the plant ZOH-sampled with its continuous speed PI, the EKF as its steady-state Kalman filter at
+    the trim, under ``field`` one sample of measurement delay and one of computation delay), with
+    the NMPC's sample in place of the LQR's, linearized at the trim as the controller runs it:
+    the EKF's state and disturbance estimates; for ``nmpc-drive`` the tooth-line observer on the
+    damped stand's disturbance estimate (:class:`~vibctl.controllers.nmpc.observer.LineObserver`,
+    its ``M``, ``L``, ``G``); the prediction through the computation delay with the input computed
+    and not yet applied (the Jacobian of :meth:`~vibctl.controllers.nmpc.ocp.ShootingOCP.predictor`);
+    the fast-path gain on that state (:func:`nmpc_feedback_gain`, the QP prepared at the trim);
+    the input integrals (``aux_a``, ``aux_b``). Left out, as bounds are: the QP's own dependence on
+    the measured parameters between preparations (held at the trim).
+
+    Parameters
+    ----------
+    spec : controller spec (``"nmpc-drive+ekf"``, ``"nmpc-tension+ekf"``, with settings).
+    model, tr : design model and operating point.
+    dt : sample time in s.
+    conditions : ``"ideal"`` (no delays) or ``"field"``.
+    with_open : also return the loop's matrix with the NMPC's gain zero (the plant, the
+        estimator and the controller's own states, the loop open): the loop's matrix is affine in
+        the gain, ``A(a) = A_open + a (A - A_open)`` with the gain scaled by ``a``.
+
+    Returns
+    -------
+    vibctl.controllers.lqg_design.OutputFeedbackLoop, or ``(loop, A_open)`` with ``with_open``
+        ``design`` is None; ``Cu`` maps the loop state to the applied inputs ``u_index`` of the
+        prediction model (SI); the loop's states are named as the LQG loop's (``ctrl.*`` for the
+        NMPC's own states).
+    """
+    import casadi as ca  # deferred: as the controllers import it
+
+    from vibctl.controllers.lqg_design import OutputFeedbackLoop, kalman_design
+
+    ctrl, est = make_controller(spec)
+    D = 1 if conditions == "field" else 0
+    g = nmpc_feedback_gain(ctrl, model, tr, dt, conditions=conditions, estimator=True)
+    K, desc = g["K"], g["desc"]
+    pm, ocp = desc.pm, desc.ocp
+    nd = int(desc.n_delay)
+    idx = active_states(model, tr.p)
+    kd = kalman_design(model, tr, dt, tuning=getattr(est, "tuning", None), states=idx)
+    nx, ns = len(idx), len(model.stands)
+    ne, ny = nx + ns, kd.H.shape[0]
+    nu, n_int, n_aux = pm.nu, pm.n_int, pm.n_aux
+    lo = desc.line_observer
+    n_lo = 0 if lo is None else lo.M.shape[0]
+    n_d = pm.ntheta - pm.n_x - pm.n_p  # disturbance entries of theta: the damped stand's, or every stand's
+    lin = linearize(model, tr)
+    Ap, Bp = zoh(lin.A[np.ix_(idx, idx)], lin.B[idx][:, pm.u_index], dt)
+    Hx = kd.H[:, :nx]
+    Gam_u = kd.Gamma[:, pm.u_index]
+    # the predictor's Jacobians at the trim (theta = [x, p, d], aux, u_applied, pending)
+    f, _ = ocp.predictor(nd, dt)
+    th0 = np.concatenate([np.asarray(tr.x, float), np.asarray(tr.p, float), np.zeros(n_d)])
+    syms = [ca.MX.sym("theta", pm.ntheta), ca.MX.sym("aux", n_aux), ca.MX.sym("ua", nu), ca.MX.sym("pend", nd * nu)]
+    out = f(*syms)
+    jac = ca.Function("nmpc_predictor_jacobian", syms, [ca.jacobian(out, v) for v in syms])
+    J = [np.asarray(j, float) for j in jac(th0, np.zeros(n_aux), np.zeros(nu), np.zeros(nd * nu))]
+    J_th, J_aux, J_ua, J_pend = J[0], J[1], J[2], J[3] if nd else np.zeros((K.shape[1], 0))
+    J_x = J_th[:, idx]  # the estimate of the active states (the others stay at the trim)
+    J_d = J_th[:, pm.n_x + pm.n_p:]
+    sizes = [("x", nx), ("meas", ny * D), ("est", ne), ("uh", nu * (D + 1)), ("lo", n_lo), ("xi", n_int),
+             ("pend", nu * nd), ("ua", nu), ("xh", nx * (D + 1))]
+    sl, k0 = {}, 0
+    for nm, sz in sizes:
+        sl[nm] = slice(k0, k0 + sz)
+        k0 += sz
+    N = k0
+    I = np.eye(N)
+
+    def rows(name):
+        return I[sl[name]]
+
+    # the estimator, as in output_feedback_loop (noise left out: the modes only)
+    uh = [rows("uh")[j * nu:(j + 1) * nu] for j in range(D + 1)]
+    reading = rows("meas")[:ny] if D else Hx @ rows("x")
+    zm = kd.Phi @ rows("est") + Gam_u @ uh[0]
+    zp = zm + kd.L @ (reading - kd.H @ zm)
+    zf = zp
+    for j in range(1, D + 1):
+        zf = kd.Phi @ zf + Gam_u @ uh[j]
+    d_hat = zf[nx:]
+    # the NMPC's sample
+    if desc.i_stand is not None:
+        d_in = d_hat[desc.i_stand:desc.i_stand + 1]
+    else:
+        d_in = d_hat[:n_d]
+    if lo is not None:
+        lo_new = lo.M @ rows("lo") + np.outer(lo.L, d_in[0])
+        d_theta = lo_new[:1]
+        xd = lo_new[1:] if lo.G is None else lo.G @ lo_new[1:]
+    else:
+        lo_new = np.zeros((0, N))
+        d_theta = d_in
+        xd = np.zeros((n_aux - n_int, N))
+    aux = np.vstack([rows("xi"), xd])
+    dzh = J_x @ zf[:nx] + J_d @ d_theta + J_aux @ aux + J_ua @ rows("ua")
+    if nd:
+        dzh = dzh + J_pend @ rows("pend")
+
+    def loop_matrix(gain):
+        v = gain @ dzh  # the input computed now (N m)
+        if nd:
+            u_now = rows("pend")[:nu]  # computed nd samples ago, applied over this sample
+            pend_new = np.vstack([rows("pend")[nu:], v])
+        else:
+            u_now, pend_new = v, np.zeros((0, N))
+        A = np.zeros((N, N))
+        A[sl["x"]] = Ap @ rows("x") + Bp @ u_now
+        if D:
+            sm = sl["meas"]
+            A[sm.start:sm.start + ny * (D - 1)] = rows("meas")[ny:]
+            A[sm.stop - ny:sm.stop] = Hx @ rows("x")
+        A[sl["est"]] = zp
+        su = sl["uh"]
+        A[su.start:su.stop - nu] = rows("uh")[nu:]
+        A[su.stop - nu:su.stop] = u_now
+        A[sl["lo"]] = lo_new
+        A[sl["xi"]] = desc.aux_a * rows("xi") + desc.aux_b * u_now[:n_int]
+        A[sl["pend"]] = pend_new
+        A[sl["ua"]] = u_now
+        sh = sl["xh"]
+        A[sh.start:sh.start + nx] = rows("x")
+        A[sh.start + nx:sh.stop] = rows("xh")[:nx * D]
+        return A, u_now
+
+    A, u_now = loop_matrix(K)
+    A_open, _ = loop_matrix(np.zeros_like(K))
+    pnames = [model.state_names[i] for i in idx]
+    names = list(pnames)
+    names += [f"meas.{k}.{y}" for k in range(D) for y in kd.y_names]
+    names += [f"est.{s}" for s in kd.state_names]
+    names += [f"uhist.{j}.{model.input_names[i]}" for j in range(D + 1) for i in pm.u_index]
+    names += [f"ctrl.line{k}" for k in range(n_lo)] + [f"ctrl.int{k}" for k in range(n_int)]
+    names += [f"ctrl.pending{k}" for k in range(nu * nd)] + [f"ctrl.u_applied{k}" for k in range(nu)]
+    names += [f"hist.{j}.{x}" for j in range(D + 1) for x in pnames]
+    # error coordinates (as output_feedback_loop): estimates, delayed readings, replayed inputs as errors
+    T = np.eye(N)
+    xh = [sl["xh"].start + j * nx for j in range(D + 1)]
+    T[sl["est"].start + np.arange(nx), xh[D] + np.arange(nx)] = -1.0
+    for k in range(D):
+        r0 = sl["meas"].start + k * ny
+        T[r0:r0 + ny, xh[D - 1 - k]:xh[D - 1 - k] + nx] -= Hx
+    Bu = np.zeros((N, nu))
+    Bu[sl["x"]] = Bp
+    loop = OutputFeedbackLoop(A, np.zeros((N, 0)), u_now, tuple(names), dt, None, kd, T, Bu)
+    return (loop, A_open) if with_open else loop
+
+
+def nmpc_output_feedback_modes(spec: str, model, tr, dt: float = 1e-3, conditions: str = "field",
+                               band_hz=(0.1, None)):
+    """Modes of :func:`nmpc_output_feedback_loop` (error coordinates, as the LQG loops')."""
+    from vibctl.controllers.lqg_design import output_feedback_modes
+
+    loop = nmpc_output_feedback_loop(spec, model, tr, dt, conditions)
+    f_max = 0.5 / dt if band_hz[1] is None else band_hz[1]
+    return output_feedback_modes(loop, (band_hz[0], f_max), stands=model.stands)
+
+
+def nmpc_torsional_mode(spec: str, model, tr, dt: float = 1e-3, conditions: str = "field",
+                        stand: str | None = None, band_hz=(5.0, 60.0)):
+    """The torsional mode of ``stand`` (default the pivot) in :func:`nmpc_output_feedback_loop`.
+
+    The loop's pole in ``band_hz`` (an oscillatory pair, or a real pole: an overdamped mode, ``zeta``
+    1) that carries the largest share of the energy ``sum_k y_k^2`` of the stand's shaft-torque
+    response to a load-torque impulse on its roll (an initial roll-speed step, unknown to the
+    estimator): the mode a tail-out or an impact rings in. (The twist participation that marks the
+    LQG loops' modes does not do here: the NMPC's high gain on the drive's states splits the
+    torsional pair into real poles and leaves the twist's participation spread over several
+    poles of a few per cent each.)
+
+    Returns
+    -------
+    (vibctl.plant.linearize.Mode, float)
+        The mode and its share of the response energy in the band (0..1).
+    """
+    stand = stand or model.mill.pivot
+    loop = nmpc_output_feedback_loop(spec, model, tr, dt, conditions)
+    idx = [int(i) for i in active_states(model, tr.p)]
+    lin = linearize(model, tr)
+    N = loop.A.shape[0]
+    c = np.zeros(N)
+    c[:len(idx)] = lin.C[list(lin.output_names).index(f"{stand}.shaft_torque"), idx]
+    s0 = np.zeros(N)
+    s0[idx.index(model.index(f"{stand}.omega_L"))] = 1.0
+    import scipy.linalg  # deferred: as the design modules
+
+    lam, W, V = scipy.linalg.eig(loop.A, left=True, right=True)
+    best, total = None, 0.0
+    for k, z in enumerate(lam):
+        if abs(z) < 1e-9 or z.imag < -1e-12:
+            continue
+        s = np.log(complex(z)) / dt
+        f = abs(s) / (2 * np.pi)
+        if not band_hz[0] <= f <= band_hz[1] or abs(z) >= 1.0:
+            continue
+        v = V[:, k]
+        w = W[:, k] / np.conj(np.vdot(W[:, k], v))
+        r = (c @ v) * (np.conj(w) @ s0)
+        pair = z.imag > 1e-12
+        e = abs(r) ** 2 / (1.0 - abs(z) ** 2) * (2.0 if pair else 1.0)
+        total += e
+        if best is None or e > best[0]:
+            best = (e, s, f, v, w, pair)
+    if best is None:
+        return None, 0.0
+    e, s, f, v, w, pair = best
+    zeta = float(-s.real / abs(s)) if pair else 1.0
+    return Mode(complex(s) if pair else complex(s.real, 0.0), float(f), zeta, stand, {}, {}, v, w), float(e / total)
