@@ -22,7 +22,7 @@ LAYERS = (
     ("loop parts", ("vibctl.loop", "vibctl.identification")),  # but loop.simulate, below
     ("closed loop", ("vibctl.loop.simulate", "vibctl.controllers", "vibctl.estimation")),
     ("names", ("vibctl.registry",)),
-    ("analysis", ("vibctl.analysis",)),
+    ("analysis", ("vibctl.analysis", "vibctl.identification.fit")),
     ("uses runs", ("vibctl.studies", "vibctl.bench", "vibctl.reports", "vibctl.export")),
     ("top", ("vibctl.testing", "vibctl.cli", "vibctl.__main__")),
 )

@@ -8,6 +8,7 @@
     vibctl sweep     --preset P --scenario S --controllers C1,C2 [--vary NAME=LO:HI:N ...] --out DIR
     vibctl record    FILE [--map COLUMN=NAME[*SCALE] ...] [--preset P] [--require NAMES]
     vibctl analyze   RECORD [--preset P] [--map COLUMN=NAME[*SCALE] ...] [--channels NAMES] --out DIR
+    vibctl identify  --preset P --records R1 [R2 ...] --fit NAME[,NAME...] [--map ...] --out DIR
     vibctl experiment --preset P --stand S --signal prbs|multisine --amplitude A --band LO:HI --duration T --out DIR
     vibctl preset show NAME --json;  vibctl controllers [NAME];  vibctl --version
 
@@ -157,6 +158,9 @@ def _parser():
                    help="factor grid on the design model and the plant")
     w.add_argument("--draw", action="append", default=[], metavar="NAME=normal:MEAN:SD|uniform:LO:HI")
     w.add_argument("--draws", type=int, default=0, help="Monte Carlo draws")
+    w.add_argument("--draw-from", default=None, metavar="FILE",
+                   help="draw the parameters an identification determined from its estimate (vibctl identify's "
+                   "DIR/identification.json, or DIR), with --draws N")
     w.add_argument("--seed", type=int, default=0, help="draw and sensor-noise seed")
     w.add_argument("--duration", type=float, default=None, help="s")
     w.add_argument("--dt", type=float, default=1e-3)
@@ -209,6 +213,23 @@ def _parser():
                     help="comma-separated channels to analyse (default: every S.shaft_torque and S.motor_torque)")
     an.add_argument("--out", required=True, help="result folder (created; checked writable before the analysis)")
     _common(an)
+    idf = sub.add_parser("identify", help="grey-box fit of plant parameters to field records -> DIR/identified.json, "
+                         "DIR/identification.json, DIR/report.html (docs/identification.md)")
+    idf.add_argument("--preset", required=True, help=_H_PRESET + "; the fit starts from its values")
+    idf.add_argument("--records", nargs="+", required=True, metavar="FILE",
+                     help="field records of steady rolling, at most one bite or tail-out each (.csv or .parquet; "
+                     "docs/records.md)")
+    idf.add_argument("--fit", required=True, metavar="NAME[,NAME...]",
+                     help="the parameters fitted, --set names, e.g. F3.K,F3.J_L,F3.C")
+    idf.add_argument("--map", action="append", default=[], metavar="COLUMN=NAME[*SCALE]",
+                     help="rename a column and scale its unit (repeatable; every record)")
+    idf.add_argument("--channels", default="", metavar="NAMES",
+                     help="comma-separated measured channels compared (default: every S.omega_M, S.motor_torque, "
+                     "S.shaft_torque, G.tension, G.looper_angle of the record)")
+    idf.add_argument("--delay-steps", type=int, default=None, metavar="N",
+                     help="samples by which the drive's readings lag the plant (default: the record's, else estimated)")
+    idf.add_argument("--out", required=True, help="result folder (created; checked writable before the fit)")
+    _common(idf)
     ex = sub.add_parser("experiment", help="an identification experiment: a torque-trim PRBS or multisine within "
                         "the drive's headroom and a twist budget -> DIR/excitation.csv, DIR/experiment.json "
                         "(docs/identification.md)")
@@ -508,6 +529,32 @@ def cmd_analyze(a):
     return 0
 
 
+def cmd_identify(a):
+    from vibctl.identification.fit import check_fit_request, identify  # deferred: loads CasADi
+    from vibctl.records import RecordWarning, load  # deferred: --help stays light
+
+    if a.delay_steps is not None and not 0 <= a.delay_steps <= 100:
+        raise UsageError(f"vibctl identify: --delay-steps {a.delay_steps}: valid an integer in [0, 100] (samples)")
+    model = _model(a.preset, a.set, a.strip_grade)
+    channels = [c.strip() for c in a.channels.split(",") if c.strip()] or None
+    with warnings.catch_warnings(record=True) as seen:
+        warnings.simplefilter("always", RecordWarning)
+        recs = [load(f, a.map, require=channels or (), preset=model) for f in a.records]
+    notes = list(dict.fromkeys(str(w.message) for w in seen if issubclass(w.category, RecordWarning)))
+    check_fit_request(model, recs, a.fit, channels)  # before any work
+    with StagedOutput(a.out) as st:
+        res = identify(model, recs, a.fit, channels, delay_steps=a.delay_steps, check=False)
+        res.write(st.path)
+    if a.json:
+        print(json.dumps(to_jsonable(res.document())))
+    else:
+        print(res.summary())
+        print(f"-> {Path(a.out) / 'identified.json'}, {Path(a.out) / 'report.html'}")
+    for n in notes:
+        print(f"vibctl: warning: {n}", file=sys.stderr)
+    return 0
+
+
 def cmd_controllers(a):
     if not a.name:
         print("\n".join(CONTROLLER_NAMES))
@@ -614,7 +661,7 @@ def main(argv=None) -> int:
             rc = {"simulate": cmd_simulate, "compare": cmd_compare, "linearize": cmd_linearize,
                   "bench": cmd_bench, "export": cmd_export, "sweep": cmd_sweep, "preset": cmd_preset,
                   "controllers": cmd_controllers, "record": cmd_record,
-                  "analyze": cmd_analyze, "experiment": cmd_experiment}[a.cmd](a)
+                  "analyze": cmd_analyze, "experiment": cmd_experiment, "identify": cmd_identify}[a.cmd](a)
         interrupts.check()
         for n in notes:
             print(f"vibctl: warning: {n}", file=sys.stderr)

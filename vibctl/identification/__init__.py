@@ -3,7 +3,9 @@
 :mod:`~vibctl.identification.experiment` designs a torque-trim excitation (PRBS or multisine)
 within the drive's headroom and a twist budget and the scenario that plays it on the simulator;
 :mod:`~vibctl.identification.frf` reads the measured frequency response (H1 with coherence) from a
-record and the linearized model's beside it.  See docs/identification.md.
+record and the linearized model's beside it; :mod:`~vibctl.identification.fit` fits named plant
+parameters to field records (:func:`~vibctl.identification.fit.identify`).  See
+docs/identification.md.
 """
 from __future__ import annotations
 
