@@ -38,6 +38,11 @@ LQR_EKF_OPTIONS = {"q": 2.0, "feedforward_lead": 11, "input_filter_hz": 26.0}
 NMPC_EKF_OPTIONS = {"weights": {"input_rate": (1.0, 1.25e5), "twist_rate": (1.0, 0.01)}, "line_lead": 10.0,
                     "tension_floor": 0.3, "qp_solver": "ipm", "qp_tol": 1e-8, "hpipm_mode": "speed_abs",
                     "hpipm_mu0": 1e3, "qp_corrections": 10, "horizon": 15}
+# lqr-tension+ekf damps through the neighbours' drives (docs/tension-channel.md, "Through the
+# neighbouring drives"); `neighbour_torque=0,input_filter_hz=none,ekf.load_rw_gain=5` is the
+# loopers-and-speed-trims design shipped before
+LQR_TENSION_EKF_OPTIONS = {"neighbour_torque": True, "feedforward_lead": 16, "input_filter_hz": 40.0}
+LQR_TENSION_LOAD_RW_GAIN = 1.5
 NMPC_TENSION_EKF_OPTIONS = {"hold": ("speed_int", "looper_int"), "interval": 3, "horizon": 4, "reprepare_tol": 0.05}
 
 
@@ -69,7 +74,8 @@ CONTROLLERS: dict[str, ControllerEntry] = {
     "pi": ControllerEntry("baseline", "SpeedPI"),
     "lqr-drive": ControllerEntry("lqr", "LQRDrive", "lqr", ekf=True, ekf_options=LQR_EKF_OPTIONS,
                                  ekf_load_rw_gain=LQG_LOAD_RW_GAIN, export=("", "+ekf")),
-    "lqr-tension": ControllerEntry("lqr", "LQRTension", "lqr", ekf=True, export=("", "+ekf")),
+    "lqr-tension": ControllerEntry("lqr", "LQRTension", "lqr", ekf=True, ekf_options=LQR_TENSION_EKF_OPTIONS,
+                                   ekf_load_rw_gain=LQR_TENSION_LOAD_RW_GAIN, export=("", "+ekf")),
     "lqr-combined": ControllerEntry("lqr", "LQRCombined", "lqr", ekf=True, ekf_options=LQR_EKF_OPTIONS,
                                     ekf_load_rw_gain=LQG_LOAD_RW_GAIN),
     "nmpc-drive": ControllerEntry("nmpc", "NMPCDrive", "nmpc", "DRIVE_WEIGHTS", ekf=True,

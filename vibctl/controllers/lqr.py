@@ -615,11 +615,16 @@ class LQRDrive(LQRController):
         return design_drive(model, tr, dt=dt, q=self.q, weights=self.weights, stands=self.stands, **self._kw())
 
 
-@_documented("""``lqr-tension``: LQR on the looper torques and the other stands' speed trims.
+@_documented("""``lqr-tension``: LQR on the looper torques, the other stands' speed trims and optionally the neighbours' torques.
 
     Never the target stand's own drive.  Limits: looper torque within +-1e5 N m
     (and the looper motor's headroom), speed trims within +-2 %.
 """, """    loopers, speed_trims : which tension-channel inputs to use.
+    neighbour_torque : also the motor-torque trims of the target stand's neighbours (for F3:
+        F2 and F4), with every loaded stand's oscillation in the cost
+        (:data:`~vibctl.controllers.lqr_design.NEIGHBOUR_WEIGHTS`) and the LQ-optimal feedforward
+        of ``obs.d`` at the tooth lines (``feedforward="lq"``) by default; their bounds are the
+        drives' headroom, narrowed by :class:`DriveLimit` under field conditions.
     hold_force : after a configuration change that removes the target stand's back
         tension, raise its front tension by up to ``band`` (fraction of the set
         point) with a looper-torque offset, to hold its rolling force (``K_q`` path).
@@ -629,18 +634,20 @@ class LQRTension(LQRController):
 
     name = "lqr-tension"
 
-    def __init__(self, *args, loopers: bool = True, speed_trims: bool = True, hold_force: bool = True,
-                 band: float = 0.1, **kw):
-        kw.setdefault("feedforward", False)
+    def __init__(self, *args, loopers: bool = True, speed_trims: bool = True, neighbour_torque: bool = False,
+                 hold_force: bool = True, band: float = 0.1, **kw):
+        # the tooth lines' feedforward needs a drive: LQ-optimal through the neighbours' torques
+        kw.setdefault("feedforward", "lq" if neighbour_torque else False)
         super().__init__(*args, **kw)
         if not (0 <= band <= 0.5):
             raise ParameterError(f"band={band!r} out of range; valid [0, 0.5] (fraction of the tension set point)")
         self.loopers, self.speed_trims = bool(loopers), bool(speed_trims)
+        self.neighbour_torque = bool(neighbour_torque)
         self.hold_force, self.band = bool(hold_force), float(band)
 
     def _design(self, model, tr, dt):
         d = design_tension(model, tr, dt=dt, q=self.q, weights=self.weights, loopers=self.loopers,
-                           speed_trims=self.speed_trims, **self._kw())
+                           speed_trims=self.speed_trims, neighbour_torque=self.neighbour_torque, **self._kw())
         off = front_tension_offset(model, d, self.band) if (self.hold_force and self.band > 0) else None
         if off is None:
             return d

@@ -64,6 +64,7 @@ __all__ = [
     "lqr_gain",
     "drive_inputs",
     "tension_inputs",
+    "neighbour_stands",
     "tooth_lines",
     "input_limits",
     "closed_loop_matrix",
@@ -78,6 +79,7 @@ __all__ = [
     "FEEDFORWARD_MODES",
     "DRIVE_WEIGHTS",
     "TENSION_WEIGHTS",
+    "NEIGHBOUR_WEIGHTS",
     "TENSION_NOTCH",
     "off_mode_tooth_lines_hz",
     "COMBINED_WEIGHTS",
@@ -122,17 +124,37 @@ def drive_inputs(model, stands=None) -> tuple[str, ...]:
     return tuple(f"{s}.torque_trim" for s in stands)
 
 
-def tension_inputs(model, stand=None, loopers=True, speed_trims=True) -> tuple[str, ...]:
+def neighbour_stands(model, stand=None) -> tuple[str, ...]:
+    """The stands next to ``stand`` (default the pivot) in rolling order: the one before and the one after."""
+    stand = _target_stand(model, stand)
+    names = list(model.stands)
+    i = names.index(stand)
+    return tuple(names[j] for j in (i - 1, i + 1) if 0 <= j < len(names))
+
+
+def tension_inputs(model, stand=None, loopers=True, speed_trims=True, neighbour_torque=False) -> tuple[str, ...]:
     """Tension-channel inputs acting on ``stand`` (default the pivot).
 
-    The looper torques of every gap (``loopers``) and the speed-reference trims of
-    the stands other than ``stand`` (``speed_trims``); never the target stand's
-    own drive.
+    The speed-reference trims of the stands other than ``stand`` (``speed_trims``),
+    the motor-torque trims of its neighbours (``neighbour_torque``,
+    :func:`neighbour_stands`: for F3 ``F2.torque_trim``, ``F4.torque_trim``; they move
+    the tensions of the gaps next to ``stand`` through the neighbours' roll speeds) and
+    the looper torques of every gap (``loopers``); never the target stand's own drive.
+
+    Examples
+    --------
+    >>> from vibctl.plant.presets import load_preset
+    >>> from vibctl.plant.model import build_model
+    >>> m = build_model(load_preset("csp-f2-f4"))
+    >>> tension_inputs(m, neighbour_torque=True, speed_trims=False)
+    ('F2.torque_trim', 'F4.torque_trim', 'F2-F3.looper_torque', 'F3-F4.looper_torque')
     """
     stand = _target_stand(model, stand)
     names = []
     if speed_trims:
         names += [f"{s}.speed_trim" for s in model.stands if s != stand]
+    if neighbour_torque:
+        names += [f"{s}.torque_trim" for s in neighbour_stands(model, stand)]
     if loopers:
         names += [f"{g.name}.looper_torque" for g in model.mill.gaps if g.looper is not None]
     if not names:
@@ -242,7 +264,8 @@ class LQRWeights:
     input : weight on every input (unit 5 % of ``T_M0`` for a torque trim, else ``input_scale``).
     internal_model : weight on the internal-model states (1 unit = one period's growth of a
         1 % shaft-torque line).
-    target_factor : multiplier of the drive weights on the target stand (others get 1).
+    target_factor : multiplier of the drive weights on the target stand.
+    other_factor : multiplier of the drive weights on the other weighted stands.
     """
 
     shaft_torque: float = 10.0
@@ -253,6 +276,7 @@ class LQRWeights:
     input: float = 1.0
     internal_model: float = 1.0
     target_factor: float = 1.0
+    other_factor: float = 1.0
 
     def __post_init__(self):
         for f in dataclasses.fields(self):
@@ -406,7 +430,7 @@ def _performance_rows(model, lin, idx, weights: LQRWeights, stand, weighted_stan
     shaft, other = [], []
     for s in weighted_stands:
         sp = model.mill.stand(s)
-        f = weights.target_factor if s == stand else 1.0
+        f = weights.target_factor if s == stand else weights.other_factor
         w_unit = _velocity_unit(model, s)
         if weights.shaft_torque > 0:
             shaft.append((_output_rows(lin, idx, [f"{s}.shaft_torque"])[0] / _torque_unit(model, s),
@@ -810,28 +834,44 @@ def off_mode_tooth_lines_hz(model, tr: Trim, stand: str | None = None, clearance
 TENSION_NOTCH = dict(input_notch_weight=30.0, input_notch_zeta=0.02)
 
 
+#: Tension-channel weights with the neighbours' motor-torque trims among the inputs
+#: (``design_tension(..., neighbour_torque=True)``): the drive weights and the gaps' tensions on
+#: every loaded stand, the target stand's drive terms x3 and the other stands' x4.  The
+#: neighbours' drives move their own shafts as much as the target's tensions, so their
+#: oscillation is in the cost; these factors are the point of the measured trade-off
+#: (docs/tension-channel.md, "Through the neighbouring drives") where F3 reaches 0.5 of ``pi``
+#: after tail-out under field conditions on csp-f2-f4 with F4's oscillation about 3x its ``pi`` level.
+NEIGHBOUR_WEIGHTS = LQRWeights(shaft_torque=10.0, twist_rate=16.0, roll_speed=16.0, tension=1.0, target_factor=3.0,
+                               other_factor=4.0)
+
+
 def design_tension(model, tr: Trim, dt: float = 1e-3, q: float = 1.0, weights: LQRWeights | None = None,
                    loopers: bool = True, speed_trims: bool = True, notch_off_mode_lines: bool = True,
-                   **kw) -> LQRDesign:
-    """Tension-channel design: looper torques and the other stands' speed trims (see :func:`tension_inputs`).
+                   neighbour_torque: bool = False, **kw) -> LQRDesign:
+    """Tension-channel design: looper torques, the other stands' speed trims and, with
+    ``neighbour_torque``, the neighbours' motor-torque trims (see :func:`tension_inputs`).
 
-    The drive terms of the cost weight the target stand only (``weighted_stands``
-    defaults to it: the tension inputs cannot usefully damp the neighbours' modes),
-    and with ``notch_off_mode_lines`` the inputs are expensive at the target
-    stand's tooth lines beside its mode (:func:`off_mode_tooth_lines_hz`,
-    :data:`TENSION_NOTCH`), so the limited looper torque goes to the mode.
-    Other keywords go to :func:`design_lqr`.
+    Without the neighbours' torques the drive terms of the cost weight the target stand
+    only (``weighted_stands`` defaults to it: loopers and speed trims cannot usefully damp
+    the neighbours' modes) with :data:`TENSION_WEIGHTS`; with them, every loaded stand
+    (the neighbours' drives move their own modes as much as the target's, so their
+    oscillation must be in the cost) with :data:`NEIGHBOUR_WEIGHTS`.  With
+    ``notch_off_mode_lines`` the inputs are expensive at the target stand's tooth lines
+    beside its mode (:func:`off_mode_tooth_lines_hz`, :data:`TENSION_NOTCH`), so the
+    limited looper torque goes to the mode.  Other keywords go to :func:`design_lqr`.
     """
-    w = (TENSION_WEIGHTS if weights is None else weights).scaled(q)
+    default = NEIGHBOUR_WEIGHTS if neighbour_torque else TENSION_WEIGHTS
+    w = (default if weights is None else weights).scaled(q)
     stand = kw.pop("stand", None)
     target = _target_stand(model, stand)
-    kw.setdefault("weighted_stands", [target])
+    if not neighbour_torque:
+        kw.setdefault("weighted_stands", [target])
     if notch_off_mode_lines and kw.get("input_notch_hz") is None:
         kw["input_notch_hz"] = off_mode_tooth_lines_hz(model, tr, target)
         for k, v in TENSION_NOTCH.items():
             kw.setdefault(k, v)
-    return design_lqr(model, tr, tension_inputs(model, stand, loopers, speed_trims), dt=dt, weights=w,
-                      stand=stand, **kw)
+    return design_lqr(model, tr, tension_inputs(model, stand, loopers, speed_trims, neighbour_torque), dt=dt,
+                      weights=w, stand=stand, **kw)
 
 
 def design_combined(model, tr: Trim, dt: float = 1e-3, q: float = 1.0, weights: LQRWeights | None = None,
