@@ -24,6 +24,7 @@ from vibctl.controllers.nmpc.observer import LineObserver
 from vibctl.controllers.nmpc.ocp import OCPSolution, ShootingOCP
 from vibctl.controllers.nmpc.prediction import PredictionModel, drive_prediction_model, tension_prediction_model, tooth_line_frequencies
 from vibctl.controllers.nmpc.rti import RTISolver
+from vibctl.controllers.lqr_design import input_limits, tension_inputs
 from vibctl.controllers.nmpc.settings import (SETTINGS_GROUPS, SOLVERS, OCPSettings, QPSettings, RuntimeSettings,
                                               settings_group)
 
@@ -613,7 +614,7 @@ class NMPCDrive(_NMPC):
 
 
 class NMPCTension(_NMPC):
-    """``nmpc-tension``: NMPC of the looper torques and the neighbours' speed trims on the whole mill.
+    """``nmpc-tension``: NMPC of the looper torques, the neighbours' speed trims (and torques) on the whole mill.
 
     The prediction model (:func:`tension_prediction_model`) is the full nonlinear
     multi-stand plant (excitation off) with the pivot stand's torsional motion, the
@@ -623,6 +624,9 @@ class NMPCTension(_NMPC):
     Parameters
     ----------
     inputs : plant inputs used (default: looper torques and the pivot's neighbours' speed trims).
+    neighbour_torque : also the pivot's neighbours' motor-torque trims (within their drives'
+        headroom at the trim) and their shaft torques in the cost (see
+        :func:`tension_prediction_model`).
     tension_band, looper_range, looper_max, speed_trim_max : see :func:`tension_prediction_model`.
     hold : plant states (names or kinds) held at their measured values over the horizon: a
         reduced-order prediction model (see :func:`tension_prediction_model`); default none.
@@ -641,15 +645,23 @@ class NMPCTension(_NMPC):
 
     def __init__(self, *, inputs=None, tension_band: float = 0.15,
                  looper_range: float = math.radians(10.0), looper_max: float | None = None,
-                 speed_trim_max: float = 0.02, hold=(), ocp: OCPSettings = OCPSettings(horizon=10), **kw):
+                 speed_trim_max: float = 0.02, hold=(), neighbour_torque: bool = False,
+                 ocp: OCPSettings = OCPSettings(horizon=10), **kw):
         super().__init__(ocp=ocp, **kw)
+        self.neighbour_torque = bool(neighbour_torque)
         self.inputs, self.tension_band, self.looper_range = inputs, tension_band, looper_range
         self.looper_max, self.speed_trim_max = looper_max, speed_trim_max
         self.hold = (hold,) if isinstance(hold, str) else tuple(hold or ())
 
     def _prediction_model(self, model, trim):
+        torque_max = None
+        if self.neighbour_torque:  # the neighbours' drives: their symmetric headroom at this run's trim
+            names = tension_inputs(model, loopers=False, speed_trims=False, neighbour_torque=True)
+            lo, hi = input_limits(model, trim, names)
+            torque_max = {n: float(min(-a, b)) for n, a, b in zip(names, lo, hi)}
         return tension_prediction_model(model, self.inputs, self.ocp_settings.weights, self.tension_band,
-                                        self.looper_range, self.looper_max, self.speed_trim_max, hold=self.hold)
+                                        self.looper_range, self.looper_max, self.speed_trim_max, hold=self.hold,
+                                        neighbour_torque=self.neighbour_torque, torque_max=torque_max)
 
     def _disturbance(self, obs):
         return None if obs.d is None else np.asarray(obs.d, float).ravel()

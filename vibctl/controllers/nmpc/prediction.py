@@ -378,6 +378,8 @@ TENSION_WEIGHTS = {
     "looper_angle": (1.0, 0.05),  # rad: looper angle deviation from its set point
     "looper_input": (1.0, 2.0e4),  # N m: looper torque trim
     "speed_input": (1.0, 0.01),  # fraction of the stand's speed reference: speed trim
+    "torque_input": (1.0, 1.0e5),  # N m: a neighbour's motor-torque trim (neighbour_torque)
+    "neighbour_shaft_torque": (1.0, 1.0e3),  # N m: a neighbour's shaft-torque deviation (neighbour_torque)
     "input_rate": (1.0, 0.05),  # per sample, as a fraction of the input's bound
     "regularization": 1e-3,
 }
@@ -386,14 +388,17 @@ TENSION_WEIGHTS = {
 def tension_prediction_model(model, inputs=None, weights: dict | None = None,
                              tension_band: float = 0.15, looper_range: float = math.radians(10.0),
                              looper_max: float | None = None, speed_trim_max: float = 0.02,
-                             n_newton: int = 2, hold=()) -> PredictionModel:
+                             n_newton: int = 2, hold=(), neighbour_torque: bool = False,
+                             torque_max=None) -> PredictionModel:
     """Whole-mill prediction model for :class:`NMPCTension` (``model.f`` with the excitation off).
 
     The inputs are the loopers' torque trims and the speed-reference trims of the
     pivot stand's neighbours (the tension actuators; the pivot's own motor is not
-    used).  The cost weighs the pivot stand's torsional motion, the gap tensions
-    and looper angles against their set points, input size and rate; the tension
-    band and the looper angle range are soft constraints.
+    used), with ``neighbour_torque`` also the neighbours' motor-torque trims.  The cost
+    weighs the pivot stand's torsional motion, the gap tensions and looper angles
+    against their set points (with ``neighbour_torque`` also the neighbours' shaft-torque
+    deviations from their equilibrium), input size and rate; the tension band and the
+    looper angle range are soft constraints.
 
     Parameters
     ----------
@@ -414,6 +419,10 @@ def tension_prediction_model(model, inputs=None, weights: dict | None = None,
         (``"speed_int"``: that state of every stand or gap).  Default ``()``: every state
         predicted.  States the cost, the constraints or the inputs act on directly cannot be
         held (the pivot's torsional states, gap tensions and looper angles and rates).
+    neighbour_torque : also the pivot's neighbours' ``S.torque_trim`` as inputs (default inputs
+        only) and their shaft torques in the cost (``neighbour_shaft_torque``).
+    torque_max : ``{input name: bound in N m}`` of the torque-trim inputs (the drive's headroom
+        at the trim); default ``T_M_max / 2`` of the stand.
 
     Returns
     -------
@@ -442,7 +451,10 @@ def tension_prediction_model(model, inputs=None, weights: dict | None = None,
     if inputs is None:
         inputs = [f"{g.name}.looper_torque" for g in mill.gaps if g.looper is not None]
         inputs += [f"{names[j]}.speed_trim" for j in (ip - 1, ip + 1) if 0 <= j < len(names)]
+        if neighbour_torque:
+            inputs += [f"{names[j]}.torque_trim" for j in (ip - 1, ip + 1) if 0 <= j < len(names)]
     inputs = list(inputs)
+    torque_max = dict(torque_max or {})
     for n in inputs:
         if n not in model.input_names:
             raise ParameterError(f"unknown input {n!r}; valid: {', '.join(model.input_names)}")
@@ -478,6 +490,15 @@ def tension_prediction_model(model, inputs=None, weights: dict | None = None,
     zs = lambda name: z[pos[model.index(name)]]  # noqa: E731
     res = [wt("shaft_torque") * (T_ML - T_ML_eq),
            wt("twist_rate") * (zs(f"{mill.pivot}.omega_M") / piv.gear_ratio - zs(f"{mill.pivot}.omega_L"))]
+    if neighbour_torque:
+        # the neighbours' shaft torques against their equilibrium (their drives move them)
+        x_eq = _sub_expr(xm, idx, [zeq[j] for j in range(nz)])
+        y_eq = model.y(x_eq, ca.DM.zeros(nu_p), p0, 0.0)
+        for j in (ip - 1, ip + 1):
+            if 0 <= j < len(names):
+                k = model.output_index(f"{names[j]}.shaft_torque")
+                load = p[model.schedule_index(f"{names[j]}.load")]
+                res.append(wt("neighbour_shaft_torque") * load * (yv[k] - y_eq[k]))
     cons = []
     for g in mill.gaps:
         pres = p[model.schedule_index(f"{g.name}.present")]
@@ -496,6 +517,11 @@ def tension_prediction_model(model, inputs=None, weights: dict | None = None,
             bound = min(1e5, 0.5 * lp.T_lp_max) if looper_max is None else float(looper_max)
             unit = w["looper_input"][1]
             rate = 100.0 * bound  # full trim in 10 ms (the looper's current loop is fast)
+        elif kind == "torque_trim":
+            sp = mill.stand(owner)
+            bound = float(torque_max.get(n, 0.5 * sp.T_M_max))
+            unit = w["torque_input"][1]
+            rate = sp.dT_M_max  # the drive's own torque rate
         else:
             w_ref = model.nominal_schedule[model.schedule_index(f"{owner}.omega_ref")]
             bound = speed_trim_max * w_ref
@@ -508,7 +534,8 @@ def tension_prediction_model(model, inputs=None, weights: dict | None = None,
         du_rate.append(rate)
         u_unit.append(unit)
     u_unit = np.array(u_unit)
-    w_in = np.array([w["looper_input"][0] if n.endswith("looper_torque") else w["speed_input"][0] for n in inputs])
+    w_in = np.array([w["looper_input"][0] if n.endswith("looper_torque") else
+                     w["torque_input"][0] if n.endswith("torque_trim") else w["speed_input"][0] for n in inputs])
     res += [w_in * u / ca.DM(u_unit)]
     res += [w["input_rate"][0] / w["input_rate"][1] * (u - up) / ca.DM(np.array(u_ub))]
     res += [w["regularization"] * (z - zeq) / ca.DM(z_scale)]
@@ -529,7 +556,8 @@ def tension_prediction_model(model, inputs=None, weights: dict | None = None,
         equilibrium = ca.Function("equilibrium", [TH], [equilibrium(TH)[idx.tolist()]], ["theta"], ["z_eq"])
     z_off = np.zeros(nz)
     key = hashlib.sha1(repr((model.mill, inputs, w, tension_band, looper_range, looper_max, speed_trim_max,
-                             n_newton) + ((tuple(i_held),) if i_held else ())).encode()).hexdigest()
+                             n_newton) + ((tuple(i_held),) if i_held else ())
+                            + ((True, tuple(sorted(torque_max.items()))) if neighbour_torque else ())).encode()).hexdigest()
     nc = int(c.numel())
     return PredictionModel(
         name="tension",
