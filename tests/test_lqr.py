@@ -426,3 +426,75 @@ def test_bad_input_raises_parameter_error():
         LQRDrive(reference="bogus")
     with pytest.raises(ParameterError, match="tension-channel"):
         design_tension(m, tr)  # one stand: no looper, no neighbour
+
+
+# --------------------------------------------------------------------------
+# tension channel through the neighbouring drives
+# --------------------------------------------------------------------------
+def test_neighbour_torques_raise_the_tension_channels_damping_of_f3():
+    """With the neighbours' motor-torque trims among its inputs the tension channel adds several
+    times the damping of the loopers and speed trims alone, without touching F3's own drive."""
+    from vibctl.controllers.lqr_design import tension_inputs
+    m, tr = plant("csp-f2-f4")
+    sc = get_scenario("tail-out")
+    after = trim(m, sc.schedule(m, [sc.event_s + 0.5])[:, 0])
+    assert tension_inputs(m, loopers=False, speed_trims=False, neighbour_torque=True) == ("F2.torque_trim",
+                                                                                          "F4.torque_trim")
+    for point in (tr, after):
+        ol = torsional_mode(linearize(m, point), "F3").zeta
+        old = LQRTension().design_at(m, point, DT)
+        new = LQRTension(neighbour_torque=True).design_at(m, point, DT)
+        assert not any(n.startswith("F3.") for n in new.inputs)
+        assert {"F2.torque_trim", "F4.torque_trim"} <= set(new.inputs)
+        # the neighbours' trims are bounded by their drives' headroom at this trim
+        j = [new.inputs.index(n) for n in ("F2.torque_trim", "F4.torque_trim")]
+        lo, hi = input_limits(m, point, ["F2.torque_trim", "F4.torque_trim"])
+        assert np.allclose(new.lo[j], lo) and np.allclose(new.hi[j], hi)
+        gain_old = torsional_mode_cl(old, "F3").zeta - ol
+        gain_new = torsional_mode_cl(new, "F3").zeta - ol
+        # measured +0.030 / +0.141 nominal, +0.031 / +0.145 after tail-out (zeta 0.100 -> 0.211 and
+        # 0.092 -> 0.206). F4's torque trim moves F3's mode 7x faster than the F3-F4 looper at their
+        # limits (docs/tension-channel.md), but F4's own shaft is in the cost; 3x the old increment
+        # is the pin, 35 % below the measured 4.7x
+        assert gain_old > 0.02 and gain_new > 3.0 * gain_old
+        # every stand's oscillation in the cost: F4's mode is damped too (open loop 0.124, measured 0.42)
+        assert torsional_mode_cl(new, "F4").zeta > torsional_mode(linearize(m, point), "F4").zeta
+
+
+@pytest.mark.slow
+def test_tension_channel_through_the_neighbours_meets_the_field_tail_out_targets():
+    """lqr-tension+ekf under field conditions on csp-f2-f4 (docs/tension-channel.md): F3 after
+    tail-out at most half of pi's, the neighbours at most 3x their pi level and 5 % of their mean
+    shaft torque in every window they roll, the tensions within 10 %, the neighbours' trim noise
+    within the 50 kN m budget, F3's own drive untouched."""
+    from vibctl.analysis.metrics import TRIM_NOISE_BUDGET_NM
+    from vibctl.registry import make_controller
+    m, _ = plant("csp-f2-f4")
+
+    def run(spec, scenario):
+        c, e = make_controller(spec)
+        r = simulate(m, get_scenario(scenario), c, estimator=e, seed=0, conditions="field")
+        return r, compute_metrics(r)["windows"]
+
+    _, pw = run("pi", "tail-out")
+    r, w = run("lqr-tension+ekf", "tail-out")
+    assert r.status == "ok"
+    osc = lambda win, s, ws: win[ws][s]["shaft_torque_osc_rms_Nm"]  # noqa: E731
+    # target 0.5 (aim 0.4); measured 0.493 (seeds 1, 2: 0.487, 0.480)
+    assert osc(w, "F3", "after") <= 0.5 * osc(pw, "F3", "after")
+    # F2 rolls before the event only (its strip leaves it); measured F4 x2.56 / 2.86 / 2.44, F2 x0.89
+    for s, wins in (("F2", ("before",)), ("F4", ("all", "before", "after"))):
+        for ws in wins:
+            assert osc(w, s, ws) <= 3.0 * osc(pw, s, ws), (s, ws)
+            assert osc(w, s, ws) <= 0.05 * abs(w[ws][s]["shaft_torque_mean_Nm"]), (s, ws)  # measured <= 2.3 %
+    # target 10 % RMS; measured F3-F4 5.5 % before, 7.6 % after (pi 8.3 / 11.4). F2-F3 is checked in
+    # `steady` below: in `before` the tail runs out of F2 through that span (pi 17.8 % there)
+    for ws in ("before", "after"):
+        assert w[ws]["F3-F4"]["tension_dev_rms_Pa"] <= 0.10 * w[ws]["F3-F4"]["tension_mean_Pa"], ws
+    assert not np.any(r["F3.torque_trim"]) and not np.any(r["F3.speed_trim"])
+    rs, ws_ = run("lqr-tension+ekf", "steady")
+    assert rs.status == "ok"
+    for g in m.gaps:  # measured 0.5 % / 5.1 % (pi 1.3 / 8.1)
+        assert ws_["all"][g]["tension_dev_rms_Pa"] <= 0.10 * ws_["all"][g]["tension_mean_Pa"], g
+    for s in ("F2", "F4"):  # measured 6.1 / 27.4 kN m
+        assert ws_["all"][s]["torque_trim_hf_rms_Nm"] <= TRIM_NOISE_BUDGET_NM, s

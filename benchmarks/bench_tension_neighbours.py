@@ -1,0 +1,180 @@
+"""Tension-based damping through the neighbouring drives: the trade-off, the authority, a limited F3.
+
+csp-f2-f4 under ``conditions="field"`` (seed 0 unless ``--seeds``), ``lqr-tension+ekf`` (the
+neighbours' motor-torque trims among the tension-channel inputs, docs/tension-channel.md):
+
+1. **Trade-off.** The weight factor of the other stands' drive terms
+   (``weights.other_factor``) moves from 0 (F3 alone in the cost) to 20, the other weights the
+   shipped :data:`~vibctl.controllers.lqr_design.NEIGHBOUR_WEIGHTS`; per point F3's
+   shaft-torque oscillation after tail-out as a ratio to ``pi``'s, the neighbours' largest
+   ratio to their ``pi`` level over the windows where they roll (F4: ``all``, ``before``,
+   ``after``; F2: ``before``) and, from ``steady``, the neighbours' torque-trim noise
+   (``torque_trim_hf_rms_Nm``).  The loopers-and-speed-trims design and, with ``--nmpc``,
+   ``nmpc-tension+ekf:neighbour_torque=1`` at a few weights are drawn beside.  Writes the plot
+   ``--png`` (default ``docs/tension-neighbours.png``).
+2. **Authority per channel.** Per tension-channel input the rate at which it moves F3's
+   torsional mode at its limit (:func:`vibctl.analysis.modal.modal_controllability`,
+   :func:`~vibctl.analysis.modal.authority_rows`), nominal and after tail-out.
+3. **F3's own drive at its limit.** ``tail-out`` with F3's motor torque limit scaled from the
+   start of the run to 0.5 (2 MN m) and 0.47 (1.88 MN m: the peak of the motor torque F3 needs
+   under ``pi`` after tail-out, so no headroom above it) for ``pi``, ``lqr-drive+ekf`` and
+   ``lqr-tension+ekf``.
+
+Run: ``PYTHONPATH=. .venv/bin/python benchmarks/bench_tension_neighbours.py [--nmpc] [--png PATH]``
+(about 1 min; ``--nmpc`` adds about 2 min); prints markdown tables.
+"""
+from __future__ import annotations
+
+import argparse
+import math
+from pathlib import Path
+
+import numpy as np
+
+from vibctl.analysis.metrics import compute_metrics
+from vibctl.analysis.modal import authority_rows, modal_controllability
+from vibctl.controllers.lqr_design import tension_inputs
+from vibctl.loop.scenarios import get_scenario
+from vibctl.loop.simulate import simulate
+from vibctl.plant.model import build_model
+from vibctl.plant.presets import load_preset
+from vibctl.plant.trim import trim
+from vibctl.registry import make_controller
+
+SHIPPED = "lqr-tension+ekf"
+OLD = "lqr-tension+ekf:neighbour_torque=0,input_filter_hz=none,ekf.load_rw_gain=5"
+SHIPPED_WEIGHTS = "weights.tension=100,weights.target_factor=2"  # with other_factor 4.5: NEIGHBOUR_WEIGHTS
+FACTORS = (0.0, 1.0, 2.0, 3.0, 4.5, 6.0, 10.0, 20.0)
+NMPC = tuple(f"nmpc-tension+ekf:neighbour_torque=1,weights.shaft_torque={a},weights.neighbour_shaft_torque={b}"
+             for a, b in ((4.0, 0.5), (4.0, 1.0), (2.0, 0.5), (2.0, 1.0)))
+FAULTS = ("torque_limit:F3@3.8=0.5", "torque_limit:F3@3.8=0.47")
+# where a stand rolls in tail-out: F2 loses its strip at the event
+ROLLING = {"F2": ("before",), "F4": ("all", "before", "after")}
+
+
+def windows(model, spec, scenario, seed, faults=()):
+    c, e = make_controller(spec)
+    r = simulate(model, get_scenario(scenario), c, estimator=e, seed=seed, conditions="field", faults=faults)
+    return r.status, compute_metrics(r)["windows"]
+
+
+def osc(w, window, stand):
+    return w[window][stand]["shaft_torque_osc_rms_Nm"]
+
+
+def point(model, spec, pi, seed):
+    """Figures of one design: F3's ratio after tail-out, the neighbours' worst ratio, trim noise."""
+    st_t, wt = windows(model, spec, "tail-out", seed)
+    st_s, ws = windows(model, spec, "steady", seed)
+    f3 = osc(wt, "after", "F3") / osc(pi["tail-out"], "after", "F3")
+    nb = {s: max(osc(wt, w, s) / osc(pi["tail-out"], w, s) for w in ws_) for s, ws_ in ROLLING.items()}
+    hf = {s: (ws["all"][s]["torque_trim_hf_rms_Nm"] or 0.0) for s in ROLLING}
+    pct = max(100 * osc(wt, w, s) / abs(wt[w][s]["shaft_torque_mean_Nm"]) for s, ws_ in ROLLING.items() for w in ws_)
+    ten = wt["after"]["F3-F4"]["tension_dev_rms_Pa"] / wt["after"]["F3-F4"]["tension_mean_Pa"]
+    return {"spec": spec, "F3": f3, "nb": nb, "hf": hf, "pct": pct, "ten": ten, "status": f"{st_t}/{st_s}"}
+
+
+def trade_off(model, seed, nmpc):
+    pi = {sc: windows(model, "pi", sc, seed)[1] for sc in ("tail-out", "steady")}
+    # a weights.FIELD setting starts from LQRWeights(): the shipped NEIGHBOUR_WEIGHTS spelled out
+    rows = [point(model, f"{SHIPPED}:{SHIPPED_WEIGHTS},weights.other_factor={f:g}", pi, seed) for f in FACTORS]
+    ref = [point(model, OLD, pi, seed), point(model, SHIPPED, pi, seed)]
+    extra = [point(model, s, pi, seed) for s in NMPC] if nmpc else []
+    return rows, ref, extra
+
+
+def _row(p, label):
+    return (f"| {label} | {p['F3']:.3f} | {p['nb']['F4']:.2f} | {p['nb']['F2']:.2f} | {p['pct']:.1f} % | "
+            f"{100 * p['ten']:.1f} % | {p['hf']['F2'] / 1e3:.1f} / {p['hf']['F4'] / 1e3:.1f} | {p['status']} |")
+
+
+def trade_off_table(rows, ref, extra) -> str:
+    out = ["| design | F3 after tail-out / pi | F4 worst window / pi | F2 before / pi | neighbours' osc, % of mean "
+           "shaft torque (worst) | F3-F4 tension RMS dev after | trim HF RMS in steady, F2 / F4 (kN m) | status |",
+           "|---|---|---|---|---|---|---|---|"]
+    out += [_row(p, f"`other_factor={p['spec'].rsplit('=', 1)[1]}`") for p in rows]
+    out += [_row(ref[0], "loopers and speed trims (`neighbour_torque=0`)"), _row(ref[1], f"`{SHIPPED}` (shipped)")]
+    out += [_row(p, "`" + p["spec"].replace("nmpc-tension+ekf:neighbour_torque=1,", "nmpc ").replace("weights.", "")
+                 + "`") for p in extra]
+    return "\n".join(out)
+
+
+def plot(rows, ref, extra, path):
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, ax = plt.subplots(figsize=(6.4, 4.2))
+    nb = [max(p["nb"].values()) for p in rows]
+    ax.plot(nb, [p["F3"] for p in rows], "o-", label="lqr-tension+ekf, other_factor 0 ... 20")
+    for p, x in zip(rows, nb):
+        ax.annotate(p["spec"].rsplit("=", 1)[1], (x, p["F3"]), textcoords="offset points", xytext=(4, 4), fontsize=7)
+    ax.plot([max(ref[0]["nb"].values())], [ref[0]["F3"]], "s", label="loopers and speed trims")
+    ax.plot([max(ref[1]["nb"].values())], [ref[1]["F3"]], "*", ms=12, label="shipped")
+    if extra:
+        ax.plot([max(p["nb"].values()) for p in extra], [p["F3"] for p in extra], "^", label="nmpc-tension+ekf")
+    ax.axhline(0.5, ls="--", lw=0.8, color="k")
+    ax.axvline(3.0, ls="--", lw=0.8, color="k")
+    ax.set_xscale("log")
+    ax.set_xlabel("neighbours' oscillation / pi (worst stand and window)")
+    ax.set_ylabel("F3 oscillation after tail-out / pi")
+    ax.set_title("csp-f2-f4 tail-out, field conditions")
+    ax.grid(True, which="both", lw=0.3)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def authority(model) -> str:
+    inputs = tension_inputs(model, neighbour_torque=True)
+    sc = get_scenario("tail-out")
+    points = [("nominal", trim(model)), ("after tail-out", trim(model, sc.schedule(model, [sc.event_s + 0.5])[:, 0]))]
+    head = "| point | F3 mode | " + " | ".join(f"`{n}`" for n in inputs) + " |"
+    out = ["Rate at which each tension-channel input, at its limit, moves F3's torsional mode "
+           "(F3 shaft-torque amplitude, N m/s; in brackets: relative to the F3-F4 looper)", "", head,
+           "|---|---|" + "---|" * len(inputs)]
+    for label, tr in points:
+        rows = authority_rows(modal_controllability(model, tr, inputs=inputs, stand="F3"), model, tr)
+        f3 = max({r["mode_freq_hz"]: r for r in rows}.values(), key=lambda r: r["twist_participation"])
+        mine = {r["channel"]: r["shaft_torque_rate_at_limit_Nm_s"] for r in rows if r["mode_freq_hz"] == f3["mode_freq_hz"]}
+        ref = mine.get("F3-F4.looper_torque", math.nan)
+        cells = [f"{mine[n]:.2g}" + (f" ({mine[n] / ref:.2g}x)" if ref > 0 and mine[n] > 0 else "") for n in inputs]
+        out.append(f"| {label} | {f3['mode_freq_hz']:.2f} Hz | " + " | ".join(cells) + " |")
+    return "\n".join(out)
+
+
+def limited_f3(model, seed) -> str:
+    out = [f"`tail-out` with F3's motor torque limit scaled (`torque_limit:F3`), field conditions, seed {seed}:", "",
+           "| fault | design | status | F3 osc after (N m) | ratio to pi (same fault) | F4 / pi | F3 motor torque after "
+           "(N m) |", "|---|---|---|---|---|---|---|"]
+    for fault in FAULTS:
+        runs = {}
+        for spec in ("pi", "lqr-drive+ekf", SHIPPED):
+            c, e = make_controller(spec)
+            r = simulate(model, get_scenario("tail-out"), c, estimator=e, seed=seed, conditions="field", faults=(fault,))
+            runs[spec] = (r, compute_metrics(r)["windows"])
+        pw = runs["pi"][1]
+        for spec, (r, w) in runs.items():
+            T = r["F3.motor_torque"][r.t >= get_scenario("tail-out").event_s]
+            out.append(f"| `{fault}` | `{spec}` | {r.status} | {osc(w, 'after', 'F3'):.4g} | "
+                       f"{osc(w, 'after', 'F3') / osc(pw, 'after', 'F3'):.3f} | "
+                       f"{osc(w, 'after', 'F4') / osc(pw, 'after', 'F4'):.2f} | {T.min():.3g} .. {T.max():.3g} |")
+    return "\n".join(out)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--nmpc", action="store_true", help="also nmpc-tension+ekf:neighbour_torque=1 at a few weights")
+    ap.add_argument("--png", default=str(Path(__file__).resolve().parents[1] / "docs" / "tension-neighbours.png"))
+    a = ap.parse_args(argv)
+    model = build_model(load_preset("csp-f2-f4"))
+    print(authority(model), "\n", flush=True)
+    rows, ref, extra = trade_off(model, a.seed, a.nmpc)
+    print(trade_off_table(rows, ref, extra), "\n", flush=True)
+    plot(rows, ref, extra, a.png)
+    print(limited_f3(model, a.seed))
+
+
+if __name__ == "__main__":
+    main()
