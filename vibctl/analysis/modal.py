@@ -432,7 +432,10 @@ def tension_channel_report(preset: str = "csp-f2-f4", dt: float = 1e-3) -> str:
     out += ["Under `--conditions field` (`tail-out`, after the event):", "",
             f"| run | status | {stand} osc RMS (N m) | ratio to pi | peak inputs |", "|---|---|---|---|---|"]
     field = {}
-    for name in ("pi", "lqr-tension+ekf"):
+    # the shipped lqr-tension+ekf damps through the neighbours' drives; beside it the loopers-and-
+    # speed-trims design it replaced
+    for name in ("pi", "lqr-tension+ekf:neighbour_torque=0,input_filter_hz=none,ekf.load_rw_gain=5",
+                 "lqr-tension+ekf"):
         c, e = make_controller(name)
         field[name] = simulate(m, to, c, estimator=e, dt=dt, conditions="field")
     for name, r in field.items():
