@@ -885,3 +885,44 @@ def test_shooting_interval_of_several_samples(mill_model, mill_trim):
     for bad in (0, 21, 1.5, True):
         with pytest.raises(ParameterError, match="interval"):
             NMPCTension(ocp=OCPSettings(interval=bad))
+
+
+def test_tension_prediction_model_with_the_neighbours_torques(mill_model, mill_trim):
+    """``neighbour_torque=True``: the pivot's neighbours' torque trims join the inputs within the
+    given headroom (never the pivot's own drive), and a neighbour's shaft-torque deviation costs."""
+    from vibctl.controllers.lqr_design import input_limits
+    from vibctl.controllers.nmpc import tension_prediction_model
+
+    m, tr = mill_model, mill_trim
+    names = ["F2.torque_trim", "F4.torque_trim"]
+    lo, hi = input_limits(m, tr, names)
+    bound = {n: float(min(-a, b)) for n, a, b in zip(names, lo, hi)}
+    base = tension_prediction_model(m)
+    pm = tension_prediction_model(m, neighbour_torque=True, torque_max=bound)
+    assert set(pm.u_names) == set(base.u_names) | set(names)
+    assert not any(n.startswith("F3.") for n in pm.u_names)
+    for n in names:
+        j = pm.u_names.index(n)
+        assert pm.u_lb[j] == -bound[n] and pm.u_ub[j] == bound[n]
+    # one shaft-torque row per neighbour, and that row sees F4's twist (its weight over its scale)
+    th = pm.theta(tr.x, tr.p)
+    z = tr.x[pm.z_index].copy()
+    zeq = z.copy()
+    u0 = np.zeros(pm.nu)
+    r0 = np.asarray(pm.residual(z, u0, u0, th, zeq)).ravel()
+    r_base = np.asarray(base.residual(z, np.zeros(base.nu), np.zeros(base.nu), base.theta(tr.x, tr.p), zeq)).ravel()
+    assert r0.size == r_base.size + 2 + 2 * 2  # two shaft-torque rows; two inputs' size and rate rows
+    k = list(pm.z_names).index("F4.twist")
+    z[k] += 1e3 / m.mill.stand("F4").K  # about 1 kN m of F4 shaft torque
+    r1 = np.asarray(pm.residual(z, u0, u0, th, zeq)).ravel()
+    # the F4 row is the plant's own shaft-torque change (model.y; not exactly K * twist: the shaft's
+    # characteristic) over the 1e3 N m scale; the only row that moves with F4's twist besides the
+    # small regularization of the state
+    x1 = tr.x.copy()
+    x1[m.index("F4.twist")] = z[k]
+    i_T = m.output_index("F4.shaft_torque")
+    u_full = np.zeros(m.nu)
+    dT = float(np.asarray(m.y(x1, u_full, tr.p, 0.0)).ravel()[i_T] - np.asarray(m.y(tr.x, u_full, tr.p, 0.0)).ravel()[i_T])
+    d = np.abs(r1 - r0)
+    assert np.max(d) == pytest.approx(dT / 1e3, rel=1e-9)
+    assert np.sort(d)[-2] < 1e-2 * np.max(d)
