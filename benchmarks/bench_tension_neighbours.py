@@ -103,6 +103,7 @@ def plot(rows, ref, extra, path):
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    import matplotlib.ticker
     fig, ax = plt.subplots(figsize=(6.4, 4.2))
     nb = [max(p["nb"].values()) for p in rows]
     ax.plot(nb, [p["F3"] for p in rows], "o-", label="lqr-tension+ekf, other_factor 0 ... 20")
@@ -115,6 +116,9 @@ def plot(rows, ref, extra, path):
     ax.axhline(0.5, ls="--", lw=0.8, color="k")
     ax.axvline(3.0, ls="--", lw=0.8, color="k")
     ax.set_xscale("log")
+    ax.set_xticks([1, 1.5, 2, 3, 4, 6])
+    ax.xaxis.set_major_formatter(matplotlib.ticker.FormatStrFormatter("%g"))
+    ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
     ax.set_xlabel("neighbours' oscillation / pi (worst stand and window)")
     ax.set_ylabel("F3 oscillation after tail-out / pi")
     ax.set_title("csp-f2-f4 tail-out, field conditions")
