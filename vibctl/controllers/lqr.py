@@ -629,16 +629,18 @@ class LQRDrive(LQRController):
         tension, raise its front tension by up to ``band`` (fraction of the set
         point) with a looper-torque offset, to hold its rolling force (``K_q`` path).
     band : tension band, fraction of the set point, in [0, 0.5].
+    feedforward : as above; default ``None``: ``"lq"`` with ``neighbour_torque``, else ``False``.
 """)
 class LQRTension(LQRController):
 
     name = "lqr-tension"
 
     def __init__(self, *args, loopers: bool = True, speed_trims: bool = True, neighbour_torque: bool = False,
-                 hold_force: bool = True, band: float = 0.1, **kw):
+                 hold_force: bool = True, band: float = 0.1, feedforward=None, **kw):
         # the tooth lines' feedforward needs a drive: LQ-optimal through the neighbours' torques
-        kw.setdefault("feedforward", "lq" if neighbour_torque else False)
-        super().__init__(*args, **kw)
+        if feedforward is None:
+            feedforward = "lq" if neighbour_torque else False
+        super().__init__(*args, feedforward=feedforward, **kw)
         if not (0 <= band <= 0.5):
             raise ParameterError(f"band={band!r} out of range; valid [0, 0.5] (fraction of the tension set point)")
         self.loopers, self.speed_trims = bool(loopers), bool(speed_trims)
