@@ -43,8 +43,8 @@ from vibctl.registry import make_controller
 
 SHIPPED = "lqr-tension+ekf"
 OLD = "lqr-tension+ekf:neighbour_torque=0,input_filter_hz=none,ekf.load_rw_gain=5"
-SHIPPED_WEIGHTS = "weights.tension=100,weights.target_factor=2"  # with other_factor 4: NEIGHBOUR_WEIGHTS
-FACTORS = (0.0, 1.0, 2.0, 3.0, 4.0, 6.0, 10.0, 20.0)
+SHIPPED_WEIGHTS = "weights.tension=100,weights.target_factor=3"  # with other_factor 1.3: NEIGHBOUR_WEIGHTS
+FACTORS = (0.0, 0.5, 1.0, 1.3, 2.0, 3.0, 6.0, 20.0)
 NMPC = tuple(f"nmpc-tension+ekf:neighbour_torque=1,weights.shaft_torque={a},weights.neighbour_shaft_torque={b}"
              for a, b in ((4.0, 0.5), (4.0, 1.0), (2.0, 0.5), (2.0, 1.0)))
 FAULTS = ("torque_limit:F3@3.8=0.5", "torque_limit:F3@3.8=0.47")

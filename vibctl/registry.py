@@ -41,7 +41,7 @@ NMPC_EKF_OPTIONS = {"weights": {"input_rate": (1.0, 1.25e5), "twist_rate": (1.0,
 # lqr-tension+ekf damps through the neighbours' drives (docs/tension-channel.md, "Through the
 # neighbouring drives"); `neighbour_torque=0,input_filter_hz=none,ekf.load_rw_gain=5` is the
 # loopers-and-speed-trims design shipped before
-LQR_TENSION_EKF_OPTIONS = {"neighbour_torque": True, "feedforward_lead": 16, "input_filter_hz": 80.0}
+LQR_TENSION_EKF_OPTIONS = {"neighbour_torque": True, "input_filter_hz": 80.0}
 LQR_TENSION_LOAD_RW_GAIN = 1.5
 NMPC_TENSION_EKF_OPTIONS = {"hold": ("speed_int", "looper_int"), "interval": 3, "horizon": 4, "reprepare_tol": 0.05}
 

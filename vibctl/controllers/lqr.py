@@ -622,24 +622,22 @@ class LQRDrive(LQRController):
 """, """    loopers, speed_trims : which tension-channel inputs to use.
     neighbour_torque : also the motor-torque trims of the target stand's neighbours (for F3:
         F2 and F4), with every loaded stand's oscillation in the cost
-        (:data:`~vibctl.controllers.lqr_design.NEIGHBOUR_WEIGHTS`) and the LQ-optimal feedforward
-        of ``obs.d`` at the tooth lines (``feedforward="lq"``) by default; their bounds are the
+        (:data:`~vibctl.controllers.lqr_design.NEIGHBOUR_WEIGHTS`); their bounds are the
         drives' headroom, narrowed by :class:`DriveLimit` under field conditions.
     hold_force : after a configuration change that removes the target stand's back
         tension, raise its front tension by up to ``band`` (fraction of the set
         point) with a looper-torque offset, to hold its rolling force (``K_q`` path).
     band : tension band, fraction of the set point, in [0, 0.5].
-    feedforward : as above; default ``None``: ``"lq"`` with ``neighbour_torque``, else ``False``.
+    feedforward : as above; default ``False`` (with ``neighbour_torque``, ``"lq"`` feeds the tooth
+        lines forward through the neighbours' torques: measured no better after tail-out, and its
+        observer in the loop leaves a lightly damped F3 mode, docs/tension-channel.md).
 """)
 class LQRTension(LQRController):
 
     name = "lqr-tension"
 
     def __init__(self, *args, loopers: bool = True, speed_trims: bool = True, neighbour_torque: bool = False,
-                 hold_force: bool = True, band: float = 0.1, feedforward=None, **kw):
-        # the tooth lines' feedforward needs a drive: LQ-optimal through the neighbours' torques
-        if feedforward is None:
-            feedforward = "lq" if neighbour_torque else False
+                 hold_force: bool = True, band: float = 0.1, feedforward=False, **kw):
         super().__init__(*args, feedforward=feedforward, **kw)
         if not (0 <= band <= 0.5):
             raise ParameterError(f"band={band!r} out of range; valid [0, 0.5] (fraction of the tension set point)")

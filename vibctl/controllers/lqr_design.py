@@ -836,14 +836,14 @@ TENSION_NOTCH = dict(input_notch_weight=30.0, input_notch_zeta=0.02)
 
 #: Tension-channel weights with the neighbours' motor-torque trims among the inputs
 #: (``design_tension(..., neighbour_torque=True)``): the drive weights on every loaded stand, the
-#: target stand's drive terms x2 and the other stands' x4, the gaps' tensions 100.  The
+#: target stand's drive terms x3 and the other stands' x1.3, the gaps' tensions 100.  The
 #: neighbours' drives move their own shafts as much as the target's tensions, so their
 #: oscillation is in the cost; a stiff tension weight keeps the gap from swinging at the
 #: neighbours' expense.  The point of the measured trade-off (docs/tension-channel.md, "Through
 #: the neighbouring drives") where, under field conditions on csp-f2-f4, F3 is at 0.47 of ``pi``
-#: after tail-out with F4's oscillation at most 2.8x its ``pi`` level.
-NEIGHBOUR_WEIGHTS = LQRWeights(shaft_torque=10.0, twist_rate=16.0, roll_speed=16.0, tension=100.0, target_factor=2.0,
-                               other_factor=4.0)
+#: after tail-out with F4's oscillation at most 2.7x its ``pi`` level.
+NEIGHBOUR_WEIGHTS = LQRWeights(shaft_torque=10.0, twist_rate=16.0, roll_speed=16.0, tension=100.0, target_factor=3.0,
+                               other_factor=1.3)
 
 
 def design_tension(model, tr: Trim, dt: float = 1e-3, q: float = 1.0, weights: LQRWeights | None = None,
