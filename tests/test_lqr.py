@@ -452,12 +452,12 @@ def test_neighbour_torques_raise_the_tension_channels_damping_of_f3():
         assert np.allclose(new.lo[j], lo) and np.allclose(new.hi[j], hi)
         gain_old = torsional_mode_cl(old, "F3").zeta - ol
         gain_new = torsional_mode_cl(new, "F3").zeta - ol
-        # measured +0.030 / +0.113 nominal, +0.031 / +0.116 after tail-out (zeta 0.100 -> 0.213 and
-        # 0.092 -> 0.208). F4's torque trim moves F3's mode 7x faster than the F3-F4 looper at their
+        # measured +0.030 / +0.162 nominal, +0.031 / +0.166 after tail-out (zeta 0.100 -> 0.262 and
+        # 0.092 -> 0.258). F4's torque trim moves F3's mode 7x faster than the F3-F4 looper at their
         # limits (docs/tension-channel.md), but F4's own shaft is in the cost; 3x the old increment
-        # is the pin, 20 % below the measured 3.7-3.8x
+        # is the pin, 45 % below the measured 5.4x
         assert gain_old > 0.02 and gain_new > 3.0 * gain_old
-        # every stand's oscillation in the cost: F4's mode is damped too (open loop 0.124, measured 0.41)
+        # every stand's oscillation in the cost: F4's mode is damped too (open loop 0.124, measured 0.29)
         assert torsional_mode_cl(new, "F4").zeta > torsional_mode(linearize(m, point), "F4").zeta
 
 
@@ -480,21 +480,21 @@ def test_tension_channel_through_the_neighbours_meets_the_field_tail_out_targets
     r, w = run("lqr-tension+ekf", "tail-out")
     assert r.status == "ok"
     osc = lambda win, s, ws: win[ws][s]["shaft_torque_osc_rms_Nm"]  # noqa: E731
-    # target 0.5 (aim 0.4); measured 0.472 (seeds 1, 2: 0.466, 0.458)
+    # target 0.5 (aim 0.4); measured 0.469 (seeds 1, 2: 0.457, 0.450)
     assert osc(w, "F3", "after") <= 0.5 * osc(pw, "F3", "after")
-    # F2 rolls before the event only (its strip leaves it); measured F4 x2.50 / 2.83 / 2.38, F2 x0.89
+    # F2 rolls before the event only (its strip leaves it); measured F4 x2.33 / 2.74 / 2.24, F2 x0.89
     for s, wins in (("F2", ("before",)), ("F4", ("all", "before", "after"))):
         for ws in wins:
             assert osc(w, s, ws) <= 3.0 * osc(pw, s, ws), (s, ws)
             assert osc(w, s, ws) <= 0.05 * abs(w[ws][s]["shaft_torque_mean_Nm"]), (s, ws)  # measured <= 2.3 %
-    # target 10 % RMS; measured F3-F4 5.6 % before, 7.6 % after (pi 8.3 / 11.4). F2-F3 is checked in
+    # target 10 % RMS; measured F3-F4 5.9 % before, 7.8 % after (pi 8.3 / 11.4). F2-F3 is checked in
     # `steady` below: in `before` the tail runs out of F2 through that span (pi 17.8 % there)
     for ws in ("before", "after"):
         assert w[ws]["F3-F4"]["tension_dev_rms_Pa"] <= 0.10 * w[ws]["F3-F4"]["tension_mean_Pa"], ws
     assert not np.any(r["F3.torque_trim"]) and not np.any(r["F3.speed_trim"])
     rs, ws_ = run("lqr-tension+ekf", "steady")
     assert rs.status == "ok"
-    for g in m.gaps:  # measured 0.5 % / 5.1 % (pi 1.3 / 8.1)
+    for g in m.gaps:  # measured 0.5 % / 5.5 % (pi 1.3 / 8.1)
         assert ws_["all"][g]["tension_dev_rms_Pa"] <= 0.10 * ws_["all"][g]["tension_mean_Pa"], g
-    for s in ("F2", "F4"):  # measured 7.9 / 37.0 kN m
+    for s in ("F2", "F4"):  # measured 4.4 / 42.7 kN m
         assert ws_["all"][s]["torque_trim_hf_rms_Nm"] <= TRIM_NOISE_BUDGET_NM, s
