@@ -440,10 +440,11 @@ def test_fast_path_holds_the_tension_floor_with_the_slack(mill_model, mill_trim)
     trim range, so 1e-6 of it as in the test above)."""
     c, zh, theta = _tension_floor_case(mill_model, mill_trim)
     ns = c.ocp.nv - c.pm.nu
-    assert ns == 2  # the two gaps next to F3
+    assert ns == 4  # the torque and torque-rate limits, then the two gaps next to F3
     u, r = _hpipm_and_fast_path(c, zh, theta, corrections=10)
     slack = r.act.reshape(c.ocp.N, c.ocp.n_act)[:, 2 * c.pm.nu:2 * c.pm.nu + ns]
-    assert np.all(slack[:, 0] == -1)  # F2-F3's floor row (lower) holds at every stage
+    assert np.all(slack[:, 2] == -1)  # F2-F3's floor row (lower) holds at every stage
+    assert np.all(slack[:, :2] == 0)  # the limits are met: their slacks stay at zero
     span = c.pm.u_ub[0] - c.pm.u_lb[0]
     assert abs(u[True][0] - u[False][0]) <= 1e-6 * span
 
@@ -570,8 +571,11 @@ def test_interior_point_gives_hpipms_solution(mill_model, mill_trim, lines):
     internal model (4 exogenous states, propagated outside the interior point) moved off the plan
     by a random unit step, and without (no exogenous state: the reduced QP is the full one).
     Both stop within their tolerance 1e-8 of the scaled KKT residuals (measured: 1.5e-7 / 2.0e-7 N m
-    on the input of 380 kN m, 2e-7 / 9e-9 on the scaled plan step), so 1e-6 of the trim range on the
-    input and 1e-6 on the scaled plan step, as in the tests above; the interior point within 20
+    on the input of 380 kN m), so 1e-6 of the trim range on the input; on the scaled plan step 1e-5
+    (measured 2e-7 / 1.8e-6: the interior point's stopping test is on the mean complementarity, and
+    the torque and torque-rate rows' slacks, at zero here, add pairs near zero to that mean, so the
+    floor rows' and the input bounds' pairs stop further from it; the exact active-set solution is
+    2e-10 from HPIPM's, 1.8e-6 from the interior point's); the interior point within 20
     iterations (measured 9 here; 8 median, at most 11 on the 101 QPs the fast path failed on in
     field runs).
     """
@@ -599,7 +603,7 @@ def test_interior_point_gives_hpipms_solution(mill_model, mill_trim, lines):
         w[name] = r.w.copy()
     span = c.pm.u_ub[0] - c.pm.u_lb[0]
     assert abs(u["ipm"][0] - u["hpipm"][0]) <= 1e-6 * span
-    assert np.max(np.abs(w["ipm"] - w["hpipm"])) <= 1e-6
+    assert np.max(np.abs(w["ipm"] - w["hpipm"])) <= 1e-5
     assert abs(u["hpipm"][0]) > 1e-3 * span  # a QP with a non-trivial solution
 
 

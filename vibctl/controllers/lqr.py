@@ -199,6 +199,13 @@ class DriveLimit:
         """The command the controller returned this sample (full input vector)."""
         self.u = [self.u[1], np.asarray(u, dtype=float)[self.iu]]
 
+    def following(self, stand_index) -> tuple[np.ndarray, np.ndarray]:
+        """Per stand of ``stand_index``: whether its readings show the torque short of the current
+        loop's response this sample, below a positive response (``above``: it cannot rise) and above
+        a negative one (``below``: it cannot fall) by the detection margin -- the first samples of a
+        limit the design does not know, before :data:`LIMIT_SAMPLES` of them hold it."""
+        return self.n_hi[stand_index] > 0, self.n_lo[stand_index] > 0
+
     def bounds(self, torque_automation, stand_index):
         """Torque-trim bounds ``(lo, hi)`` of the stands ``stand_index`` that keep the drive's
         reference within the held limits, given the automation's latest torque reference."""
@@ -260,7 +267,7 @@ class LQRController:
 
     @staticmethod
     def _zero_stats():
-        return {"failures": 0, "fallbacks": 0, "redesigns": 0, "saturated_samples": 0}
+        return {"failures": 0, "fallbacks": 0, "redesigns": 0, "saturated_samples": 0, "integrals_held": 0}
 
     # --- design ------------------------------------------------------
     def _design(self, model, tr, dt) -> LQRDesign:  # pragma: no cover - overridden
@@ -349,6 +356,7 @@ class LQRController:
         self._sl = slice(0, len(idx)) if np.array_equal(idx, np.arange(len(idx))) else idx
         self._sd = slice(d.blocks["u_prev"].start - n, d.blocks["u_prev"].stop - n)
         self._sxi = slice(d.blocks["xi"].start - n, d.blocks["xi"].stop - n)
+        self._sq = slice(d.blocks["q"].start - n, d.blocks["q"].stop - n)  # the input integrals
         self._Kxi_pinv = np.linalg.pinv(d.block("xi")) if d.n_xi else None
         # the design's torque trims: their rows of the command and their stands
         jT = [j for j, nm in enumerate(d.inputs) if nm.endswith(".torque_trim")]
@@ -444,15 +452,21 @@ class LQRController:
                 self._w = d.ff_W @ w
         lo, hi = d.lo, d.hi
         Ta = obs.torque_automation
-        if Ta is not None and self._jT.size:  # field: a drive at a torque limit of its own
+        stuck = None
+        if Ta is not None and self._jT.size:  # field: the drive's torque reference within its limits
             lim = self._drive_limit(obs)
             if lim is not None:
                 lim.update(obs.y, Ta)
-                if lim.limited:
-                    a, b = lim.bounds(Ta, self._sT)
+                # the trims that keep the automation's reference plus the trim within the drive's limits:
+                # the design's T_M_max, or the limit held from the readings (DriveLimit); a trim beyond
+                # them would not act (the drive clips its reference), so it is clipped here and the
+                # controller states follow the clipped command
+                a, b = lim.bounds(Ta, self._sT)
+                if lim.limited or (b < d.hi[self._jT]).any() or (a > d.lo[self._jT]).any():
                     lo, hi = lo.copy(), hi.copy()
                     lo[self._jT] = np.clip(a, d.lo[self._jT], d.hi[self._jT])
                     hi[self._jT] = np.clip(b, d.lo[self._jT], d.hi[self._jT])
+                stuck = lim.following(self._sT)
         vs = np.minimum(np.maximum(v, lo), hi)
         dv = vs - v
         if dv.any():  # saturated: controller states follow the applied command (no windup)
@@ -460,6 +474,8 @@ class LQRController:
             c_new += self._Bc @ dv
             if d.n_xi:  # back-calculation: move the internal model toward the saturated command
                 c_new[self._sxi] -= self._Kxi_pinv @ dv
+        if stuck is not None and self._sq.stop > self._sq.start:
+            self._hold_integrals(c_new, *stuck)
         if self._comp_delay:  # the simulator applies this command during the next sample
             applied = c_new[self._sd].copy()
         else:
@@ -478,6 +494,19 @@ class LQRController:
         if self._limit:
             self._limit.returned(u)
         return u
+
+    def _hold_integrals(self, c_new, above, below) -> None:
+        """Conditional integration of the torque trims' input integrals (anti-windup): while a drive's
+        readings show its torque not following (``above``: short of a rising response, ``below``: of a
+        falling one; :meth:`DriveLimit.following`), the integral of its trim keeps its value where it
+        would move on in that direction -- the trim does not act, so it is not integrated."""
+        q0, q1 = self._c[self._sq], c_new[self._sq]
+        j = self._jT
+        hold = (above & (q1[j] > q0[j])) | (below & (q1[j] < q0[j]))
+        if hold.any():
+            jj = j[hold]
+            q1[jj] = q0[jj]
+            self._stats["integrals_held"] += 1
 
     def _drive_limit(self, obs):
         """The :class:`DriveLimit` of the run (``None`` without motor-torque readings)."""

@@ -87,6 +87,8 @@ class _NMPC:
         self._setup(self._prediction_model(ctx.model, ctx.trim))
         self._t_step, self._t_fb, self._t_prep = [], [], []
         self.failures = self.fallbacks = self.lqr_fallbacks = self.deadline_misses = self.clipped = 0
+        self.slack_active = 0  # samples whose accepted solution has a slack above SLACK_ACTIVE
+        self.limit_slack_active = 0  # ... a slack of a limit row (torque, torque rate) above SLACK_ACTIVE
         self._iters = []
         self._ready = True
 
@@ -125,11 +127,11 @@ class _NMPC:
         dt = float(self._ctx.dt)
         oc, qs, rs = self.ocp_settings, self.qp_settings, self.runtime_settings
         dt_ocp = dt * oc.interval  # the shooting interval
-        key = (pm.key, oc.horizon, dt_ocp, oc.n_sub, oc.soft_l1, oc.soft_l2, rs.codegen)
+        key = (pm.key, oc.horizon, dt_ocp, oc.n_sub, oc.soft_l1, oc.soft_l2, oc.limit_l1, rs.codegen)
         ocp = _OCP_CACHE.get(key)
         if ocp is None:
             ocp = ShootingOCP(pm, oc.horizon, dt_ocp, n_sub=oc.n_sub, soft_l1=oc.soft_l1,
-                              soft_l2=oc.soft_l2, codegen=rs.codegen)
+                              soft_l2=oc.soft_l2, codegen=rs.codegen, limit_l1=oc.limit_l1)
             _OCP_CACHE[key] = ocp
         # terminal weight and fallback gain: LQR of the same cost at this run's trim
         theta_trim = pm.theta(tr.x, np.asarray(tr.p, float))
@@ -276,6 +278,10 @@ class _NMPC:
             if solver == "rti":
                 rti.accept()
                 self._iters.append(rti.iterations)
+            if rti.slack_active():
+                self.slack_active += 1
+                if rti.slack_active(limits=True):
+                    self.limit_slack_active += 1
         else:
             if solver != "lqr":
                 self.failures += 1
@@ -361,6 +367,8 @@ class _NMPC:
             "lqr_fallbacks": int(self.lqr_fallbacks),
             "deadline_misses": int(self.deadline_misses),
             "clipped": int(self.clipped),
+            "slack_active": int(self.slack_active),
+            "limit_slack_active": int(self.limit_slack_active),
             "solver_name": solver,
             "qp_solver": self.qp_settings.qp_solver if solver == "rti" else ("ipopt" if solver == "ipopt" else "none"),
             "horizon": self.ocp_settings.horizon,
@@ -499,6 +507,9 @@ class NMPCDrive(_NMPC):
         n_sub : RK4 substeps per prediction sample.
         weights : overrides of :data:`DRIVE_WEIGHTS`.
         soft_l1, soft_l2 : see :class:`ShootingOCP` (slack penalties).
+        limit_l1 : the exact penalty of the torque and torque-rate rows' slacks (default 1e5): the
+            QP stays feasible when the drive saturates; ``stats()["limit_slack_active"]`` counts the
+            samples whose solution uses one of those slacks (``"slack_active"`` any slack).
         line_lead : samples by which the tooth-line states are advanced (:class:`LineObserver`),
             against the lag of the estimator's disturbance estimate; default 0.
         slow_sigma : process noise (N m per sample) of the slow disturbance part in the

@@ -73,26 +73,36 @@ class ShootingOCP:
     n_sub : RK4 substeps per sample, in [1, 20].
     soft_l1, soft_l2 : exact (L1) and quadratic penalties on the slacks, per unit of the
         dimensionless constraint row.
+    limit_l1 : the L1 penalty of the slacks of the limit rows (``pm.c_limit``: the drive's torque
+        and torque rate), in (0, inf), default 1e5: above any multiplier those rows take while the
+        limits can be met (the exact penalty: the solution is then the hard-constrained one, the
+        slack zero), and still a solution that violates them least when they cannot (a saturated
+        drive).  Their quadratic penalty is ``soft_l2``.
     codegen : build native libraries (gcc) of the preparation and helper functions.
     """
 
     def __init__(self, pm: PredictionModel, horizon: int, dt: float, n_sub: int = 1, soft_l1: float = 1e3,
-                 soft_l2: float = 1e2, codegen: bool = True):
+                 soft_l2: float = 1e2, codegen: bool = True, limit_l1: float = 1e5):
         if not (isinstance(horizon, (int, np.integer)) and 2 <= horizon <= 500):
             raise ParameterError(f"horizon={horizon!r} out of range; valid integer [2, 500]")
         if not (isinstance(n_sub, (int, np.integer)) and 1 <= n_sub <= 20):
             raise ParameterError(f"n_sub={n_sub!r} out of range; valid integer [1, 20]")
         if not (np.isfinite(dt) and 1e-5 <= dt <= 1.0):
             raise ParameterError(f"dt={dt!r} s out of range; valid [1e-5, 1] s")
-        for name, v in (("soft_l1", soft_l1), ("soft_l2", soft_l2)):
+        for name, v in (("soft_l1", soft_l1), ("soft_l2", soft_l2), ("limit_l1", limit_l1)):
             if not (np.isfinite(v) and v > 0):
                 raise ParameterError(f"{name}={v!r} out of range; valid (0, inf)")
         self.pm, self.N, self.dt, self.n_sub = pm, int(horizon), float(dt), int(n_sub)
-        self.soft_l1, self.soft_l2 = float(soft_l1), float(soft_l2)
+        self.soft_l1, self.soft_l2, self.limit_l1 = float(soft_l1), float(soft_l2), float(limit_l1)
         nz, nu = pm.nz, pm.nu
         self.soft = np.flatnonzero(pm.c_soft)
         self.hard = np.flatnonzero(~pm.c_soft)
         ns = self.soft.size
+        c_limit = np.zeros(np.size(pm.c_lb), bool) if pm.c_limit is None else np.asarray(pm.c_limit, bool)
+        if (c_limit & ~np.asarray(pm.c_soft, bool)).any():  # pragma: no cover - model bookkeeping
+            raise ParameterError(f"{pm.name}: a limit row (c_limit) must be soft (c_soft)")
+        self.limit_slack = c_limit[self.soft]  # per slack: its row is a limit (exact penalty limit_l1)
+        self.slack_l1 = np.where(self.limit_slack, self.limit_l1, self.soft_l1)  # L1 penalty per slack
         self.nzh = nz + nu  # augmented state
         self.nv = nu + ns  # stage controls
         self.nw = self.nzh + self.nv
@@ -107,7 +117,8 @@ class ShootingOCP:
         self._build_prep()
         if self.prep.nnz_out(0) != self.n_data:  # pragma: no cover - layout bookkeeping
             raise RuntimeError("internal error: QP data layout does not match the preparation function")
-        self.key = hashlib.sha1(repr((pm.key, self.N, self.dt, self.n_sub, self.soft_l1, self.soft_l2)).encode()
+        self.key = hashlib.sha1(repr((pm.key, self.N, self.dt, self.n_sub, self.soft_l1, self.soft_l2,
+                                      self.limit_l1, tuple(self.limit_slack))).encode()
                                 ).hexdigest()[:16]
         self.libs = {}
         self._codegen = bool(codegen)
@@ -204,7 +215,8 @@ class ShootingOCP:
             ub.append(self.du_s[j])
         G = ca.vertcat(*rows)
         self.g_lb, self.g_ub = np.array(lb, float), np.array(ub, float)
-        slack_cost = self.soft_l1 * ca.sum1(s) + self.soft_l2 * ca.sumsqr(s) if ns else ca.SX(0)
+        l1 = ca.DM(self.slack_l1) if ns else None
+        slack_cost = ca.dot(l1, s) + self.soft_l2 * ca.sumsqr(s) if ns else ca.SX(0)
         stage_cost = ca.sumsqr(r) + slack_cost
         self.stage_r = ca.Function("ocp_r", [zh, v, th, zeq], [r])
         self.stage_nlp = ca.Function("ocp_stage", [zh, v, th, zeq], [zh_next, G, stage_cost])
@@ -217,7 +229,7 @@ class ShootingOCP:
         g = 2 * Jr.T @ r
         if ns:
             H = H + ca.diag(ca.vertcat(ca.SX.zeros(self.nzh + nu), 2 * self.soft_l2 * ca.SX.ones(ns)))
-            g = g + ca.vertcat(ca.SX.zeros(self.nzh + nu), self.soft_l1 + 2 * self.soft_l2 * s)
+            g = g + ca.vertcat(ca.SX.zeros(self.nzh + nu), l1 + 2 * self.soft_l2 * s)
         nzh = self.nzh
         big = lambda a: ca.DM(np.clip(a, -_BIG, _BIG))  # noqa: E731
         lbu = ca.vertcat(ca.DM(self.ulb_s) - v[:nu], -s) if ns else ca.DM(self.ulb_s) - v[:nu]
@@ -319,11 +331,22 @@ class ShootingOCP:
         # Riccati blocks of the equality-constrained QP for a guessed active set (see :func:`.qp.riccati_active_set`)
         nzh, nu = self.nzh, self.pm.nu
         nv, ns = self.nv, self.nv - nu
-        # hard path rows the fast path can hold: with one input, the rows it enters (the input is then
-        # fixed by the row); other hard rows are left to the QP solver
+        # path rows the fast path can hold: with one input, the hard rows it enters (the input is then
+        # fixed by the row), and the upper and lower rows of each limit row's slack that it enters (held
+        # with the slack at zero: the exact penalty's solution while the limit can be met); other hard
+        # rows are left to the QP solver.  hard_fix_slack: the slack of each such row, -1 for a hard row
         Dsp = np.array(self._stage_sp["D"])
-        self.hard_fix = (np.flatnonzero(Dsp[:self.hard.size, 0] != 0) if nu == 1
-                         else np.zeros(0, dtype=int))
+        nh = self.hard.size
+        hf = list(np.flatnonzero(Dsp[:nh, 0] != 0)) if nu == 1 else []
+        hfs = [-1] * len(hf)
+        if nu == 1:
+            for j in np.flatnonzero(self.limit_slack):
+                for i in (nh + 2 * j, nh + 2 * j + 1):  # the upper row c - s <= ub, the lower c + s >= lb
+                    if Dsp[i, 0] != 0:
+                        hf.append(i)
+                        hfs.append(int(j))
+        self.hard_fix = np.array(hf, dtype=int)
+        self.hard_fix_slack = np.array(hfs, dtype=int)
         # active-set guess per stage: [input bound (nu), input rate (nu), slack (ns), hard row (hard_fix)]
         self.n_act = 2 * nu + ns + self.hard_fix.size
         self.ric_sizes = {"K": nv * nzh, "kf": nv, "P1": nzh * nzh, "p1": nzh, "act": nu, "Gu": ns * nu}
@@ -429,8 +452,14 @@ class ShootingOCP:
         self._nlp_ubx = np.concatenate([ubx.ravel(), np.full(nzh, np.inf)])
         # bound_relax_factor 0: IPOPT's default relaxes bounds by 1e-8, which the L1 slack
         # penalty would turn into a (tiny) cost advantage over the exact solution
-        opts = {"ipopt": {"print_level": 0, "tol": 1e-10, "acceptable_tol": 1e-8, "max_iter": 500,
-                          "sb": "yes", "bound_relax_factor": 0.0},
+        # tol: IPOPT's stopping test is on its error scaled by the multipliers' size; a slack's bound
+        # multiplier is about its L1 penalty (the limit rows' limit_l1, 1e5), and with tol 1e-10 the
+        # solution stopped 6e-9 (scaled) from the exact one on the first input, the limits inactive
+        # (2e-11 with the soft rows' 1e3 alone); the tolerance scaled down by the largest penalty
+        # over 1e3 gives 8e-11 again
+        big = float(self.slack_l1.max()) if self.slack_l1.size else 1e3
+        opts = {"ipopt": {"print_level": 0, "tol": 1e-10 * min(1.0, 1e3 / big), "acceptable_tol": 1e-8,
+                          "max_iter": 500, "sb": "yes", "bound_relax_factor": 0.0},
                 "print_time": False, "error_on_fail": False, "expand": True}
         if options:
             opts["ipopt"].update(options)

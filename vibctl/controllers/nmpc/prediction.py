@@ -40,6 +40,10 @@ class PredictionModel:
     residual : ``(z, u, u_prev, theta, z_eq) -> r``, weighted, dimensionless; the stage cost is ``||r||^2``.
     constraint : ``(z, u, theta) -> c``, dimensionless rows with bounds ``c_lb``, ``c_ub``;
         rows with ``c_soft`` are softened by slacks.
+    c_limit : None, or the rows (among the soft ones) that are limits of the plant (the drive's
+        torque and torque rate): softened with the exact penalty ``limit_l1``
+        (:class:`~.ocp.ShootingOCP`), so that their solution is the hard-constrained one
+        whenever that exists, and the QP stays feasible when the drive cannot meet them.
     equilibrium : ``theta -> z_eq``, the steady state of ``f`` with ``u = 0``.
     u_lb, u_ub, du_rate : input bounds (input units) and the largest input rate (input units per s).
     z_scale, z_offset, u_scale : scaling of the QP variables ``z = z_offset + z_scale * z_s``.
@@ -80,6 +84,7 @@ class PredictionModel:
     aux_tau: float = 1.0  # time constant of the input integrals: d(xi)/dt = u - xi / aux_tau (s)
     n_int: int = 0  # number of input integrals among the aux states
     lines: tuple = ()  # disturbance internal model: angular frequencies (rad/s), two states each
+    c_limit: np.ndarray | None = None  # soft rows with the exact (limit) penalty, see the docstring
 
     @property
     def nz(self) -> int:
@@ -320,7 +325,10 @@ def drive_prediction_model(model, stand: str | None = None, weights: dict | None
         constraint=constraint,
         c_lb=np.concatenate([-np.ones(2), -np.ones(len(gaps))]),
         c_ub=np.concatenate([np.ones(2), np.full(len(gaps), np.inf)]),
-        c_soft=np.arange(n_c) >= 2,
+        # every row soft: the torque and torque-rate limits by the exact penalty (a QP stays
+        # feasible when the drive saturates), the tension floors by the ordinary one
+        c_soft=np.ones(n_c, dtype=bool),
+        c_limit=np.arange(n_c) < 2,
         equilibrium=equilibrium,
         u_lb=np.array([-umax]),
         u_ub=np.array([umax]),

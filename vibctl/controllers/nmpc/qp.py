@@ -110,12 +110,15 @@ def riccati_stage(ocp):
     sgn = lo_b + lo_r - hi_b - hi_r  # -sign of the admissible objective gradient
     hf = [int(i) for i in ocp.hard_fix]
     if hf:  # one input, fixed by an active hard row: du = (bound - C_r dzh) / D_r
+        # (a limit row's: with its slack held at zero, ds = lbu_s, which enters the row by D_s)
         ah = a[2 * nu + ns:]
         lo_h, hi_h = ah * (ah - 1) / 2, ah * (ah + 1) / 2
         sel = lo_h + hi_h
         Dh = D[hf, 0]
         den = Dh * sel + (1 - sel)
         l = l + ca.sum1((lo_h * lg[hf] + hi_h * ug[hf]) / den)
+        if ns and (ocp.hard_fix_slack >= 0).any():
+            l = l - ca.sum1(sel * ca.mtimes(D[hf, nu:], lbu[nu:]) / den)
         Lz = Lz - ca.mtimes((sel / den).T, C[hf, :])
         e = e - ca.sum1(sel)
         sgn = sgn + ca.sum1((lo_h - hi_h) * ca.sign(Dh))
@@ -250,8 +253,16 @@ def fast_feedback_function(ocp) -> ca.Function:
     if ns:  # an active soft row's multiplier is the slack's gradient; it acts on u through the row
         gu = gu + ca.mtimes(ca.reshape(f["Gu"], ns, nu).T, grad[nu:])
     g_act = f["act"] * gu  # > 0: a fixed input's bound multiplier has the wrong sign
-    dual = ca.mmax(ca.vertcat(g_act, -grad[nu:])) - tol  # slack gradients: bound or row multipliers >= 0
     hf = [int(i) for i in ocp.hard_fix]
+    a = X.sym("act", ocp.n_act)
+    d_parts = [g_act, -grad[nu:]]  # slack gradients: bound or row multipliers >= 0
+    lim = [(k, int(j)) for k, j in enumerate(ocp.hard_fix_slack) if j >= 0]
+    if lim:  # a limit row held with its slack at zero: its multiplier |gu / D_u| at most the slack's
+        # gradient (else the slack would pay: the exact penalty's solution is not the held one)
+        ah = a[2 * nu + ns:]
+        for k, j in lim:
+            d_parts.append(ca.fabs(ah[k]) * (ca.fabs(gu[0]) - ca.fabs(D[hf[k], 0]) * grad[nu + j]))
+    dual = ca.mmax(ca.vertcat(*d_parts)) - tol
     h_left = [i for i in range(nh) if i not in hf]  # hard rows the guess cannot hold
     viol_gen = (ca.mmax(ca.vertcat(lg[h_left] - y[h_left], y[h_left] - ug[h_left])) - tol) if h_left else X(-tol)
     if ns:  # slack each soft row needs at the trial (z, u): lower row lb - c, upper row c - ub
@@ -263,7 +274,6 @@ def fast_feedback_function(ocp) -> ca.Function:
             + ca.if_else(need_up > tol, 1.0, 0.0) * (need_up > need_lo)
     else:
         s_new = X(0, 1)
-    a = X.sym("act", ocp.n_act)
     act_next = _next_guess(ocp, a, dz, du, y, lg, ug, lbu, ubu, g_act, s_new, tol)
     step = ca.Function("fast_step", [dz, blk, rb, a], [dz1, ca.vertcat(dz, dv), viol, dual, viol_gen, act_next],
                        {"cse": X is ca.SX})
@@ -314,6 +324,9 @@ def _next_guess(ocp, a, dz, du, y, lg, ug, lbu, ubu, g_act, s_new, tol):
     if hf:
         ah = a[2 * nu + ns:]
         h = flag(y[hf], lg[hf], ug[hf], tol)
+        hs = [int(j) for j in ocp.hard_fix_slack]
+        # a limit row whose slack is on it (the guess's) is held by the slack, not by the input
+        h = ca.vertcat(*[h[i] * (a[2 * nu + j] == 0) if j >= 0 else h[i] for i, j in enumerate(hs)])
         new = [ca.logic_and(h[i] != 0, h[i] != ah[i]) for i in range(len(hf))]
         st_new = new[0]
         first = [new[0]]
@@ -325,7 +338,14 @@ def _next_guess(ocp, a, dz, du, y, lg, ug, lbu, ubu, g_act, s_new, tol):
                                                               ca.logic_and(1 - st_new, free_br)) * ah[i]
                                for i in range(len(hf))])
         keep = (1 - st_new) * (1 - rel[0])
-        parts = [fb * keep, fr * keep, s_new, ah_next * (1 - rel[0])]
+        ah_next = ah_next * (1 - rel[0])
+        if ns and any(j >= 0 for j in hs):  # a held limit row's slack stays at zero
+            held = [0] * ns
+            for i, j in enumerate(hs):
+                if j >= 0:
+                    held[j] = held[j] + ca.fabs(ah_next[i])
+            s_new = ca.vertcat(*[s_new[j] * (held[j] == 0) for j in range(ns)])
+        parts = [fb * keep, fr * keep, s_new, ah_next]
     return ca.vertcat(*parts)
 
 
@@ -412,6 +432,11 @@ def conic_feedback(ocp, qp_solver: str, options: dict | None = None) -> ca.Funct
         "fatrop": {"fatrop": {"print_level": 0}},
         "qpoases": {"printLevel": "none", "sparse": True},
     }
+    if qp_solver == "qrqp" and ocp.limit_slack.any():
+        # qrqp's dual-residual tolerance is absolute (1e-8): the limit slacks' gradient is their penalty
+        # (limit_l1, 1e5), on which rounding alone leaves more (measured: 43 of 560 samples of csp-f3
+        # impact unsolved, every one solved with 1e-8 of the penalty)
+        defaults["qrqp"]["dual_inf_tol"] = 1e-8 * max(1.0, ocp.limit_l1)
     for k, val in {**defaults.get(qp_solver, {}), **(options or {})}.items():
         opts[k] = {**opts[k], **val} if isinstance(val, dict) and isinstance(opts.get(k), dict) else val
     qp = ca.conic("nmpc_qp_" + qp_solver, qp_solver, {"h": H_sp, "a": A_sp}, opts)

@@ -395,6 +395,13 @@ class RTISolver:
             self._actb[tight] = 0.0
         self._actr[self._actb != 0] = 0.0
 
+    def slack_active(self, limits: bool = False) -> bool:
+        """Whether the plan (after :meth:`accept`) has a slack above :data:`SLACK_ACTIVE`: a soft row is
+        violated somewhere on the horizon; with ``limits``, a limit row's (``pm.c_limit``: the drive
+        cannot meet its torque or torque-rate limit)."""
+        S = self._S[:, self.ocp.limit_slack] if limits else self._S
+        return bool(S.size) and bool((S > SLACK_ACTIVE).any())
+
     def hold(self) -> None:
         """Keep the linearization point (the shifted old plan) as the plan (after a failed QP)."""
         self.w[:] = self.wbar

@@ -49,6 +49,13 @@ class OCPSettings:
     n_sub : RK4 substeps per prediction sample.
     weights : overrides of the controller's cost weights (``DRIVE_WEIGHTS`` / ``TENSION_WEIGHTS``).
     soft_l1, soft_l2 : linear and quadratic penalties of the soft constraints' slacks.
+    limit_l1 : the exact (L1) penalty of the slacks of the drive's torque and torque-rate rows,
+        in (0, inf) (default 1e5, per unit of the row: the row is the torque reference over
+        ``torque_margin * T_M_max``, the torque rate over ``torque_margin * dT_M_max``).  Above
+        the multipliers those rows take while the limits can be met, so the solution is the
+        hard-constrained one then (slacks zero); when the drive cannot meet them (it saturates,
+        its limit is lower than the design believes) the QP stays feasible and violates them
+        least.  Their quadratic penalty is ``soft_l2``.
     line_lead : samples by which the tooth-line states are advanced, in [0, 1000] (default 0).
     slow_sigma : process noise (N m per sample) of the slow disturbance part, in (0, inf).
     """
@@ -59,6 +66,7 @@ class OCPSettings:
     weights: dict | None = None
     soft_l1: float = 1e3
     soft_l2: float = 1e2
+    limit_l1: float = 1e5
     line_lead: float = 0.0
     slow_sigma: float = 1e3
 
@@ -78,6 +86,12 @@ class OCPSettings:
         if not (np.isfinite(self.slow_sigma) and self.slow_sigma > 0):
             raise ParameterError(f"slow_sigma={self.slow_sigma!r} N m out of range; valid (0, inf)")
         _set(self, "slow_sigma", float(self.slow_sigma))
+        for name in ("soft_l1", "soft_l2", "limit_l1"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, bool)
+                    and np.isfinite(v) and v > 0):
+                raise ParameterError(f"{name}={v!r} out of range; valid (0, inf)")
+            _set(self, name, float(v))
 
 
 @dataclasses.dataclass(frozen=True)
