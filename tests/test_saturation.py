@@ -183,7 +183,7 @@ def test_drive_side_designs_on_a_saturating_drive(mill_model, case):
 def test_lqr_input_integrals_hold_while_the_torque_does_not_follow(mill_model):
     """``torque_limit:F3@5.0=0.5``: the drive delivers half its torque from 5.0 s, which the design
     does not know; its readings show the torque short of the current loop's response and the
-    integral of F3's trim stops moving in that direction (measured: 86 samples held, before and
+    integral of F3's trim stops moving in that direction (measured: 51 samples held, before and
     while the DriveLimit holds the limit).  Nominal, no integral is ever held."""
     _, st, _ = _run(mill_model, "lqr-drive+ekf", faults=("torque_limit:F3@5.0=0.5",))
     assert st["integrals_held"] > 10, st

@@ -5,8 +5,10 @@ prediction model extracted from the plant of :func:`vibctl.plant.model.build_mod
 
     min   sum_k ||r(z_k, u_k, u_{k-1})||^2 + rho_1 1's_k + rho_2 ||s_k||^2 + ||zh_N - zh_eq||^2_S
     s.t.  z_{k+1} = F(z_k, u_k)                    (RK4 of the nonlinear model, 1 ms)
-          lb <= c(z_k, u_k) <= ub                  (hard: torque reference, torque rate)
-          lb - s_k <= c_soft(z_k, u_k) <= ub + s_k (soft: tension band, looper angle)
+          lb <= c(z_k, u_k) <= ub                  (hard rows, if a model has any)
+          lb - s_k <= c_soft(z_k, u_k) <= ub + s_k (soft: tension band, looper angle, tension floor;
+                                                     the drive's torque reference and torque rate
+                                                     with the exact penalty rho_1 = limit_l1)
           u_min <= u_k <= u_max,  |u_k - u_{k-1}| <= du_max,  s_k >= 0
           z_0 = measured state
 

@@ -211,7 +211,8 @@ def drive_prediction_model(model, stand: str | None = None, weights: dict | None
     weights : overrides of :data:`DRIVE_WEIGHTS`.
     u_max : torque-trim bound in N m (default ``0.25 T_M_max``).
     torque_margin : the torque reference and the torque rate are kept within this
-        fraction of the drive's ``T_M_max`` and ``dT_M_max``, in (0, 1].
+        fraction of the drive's ``T_M_max`` and ``dT_M_max``, in (0, 1]: two soft rows with
+        the exact penalty (``c_limit``; a drive that cannot meet them leaves the QP feasible).
     lines : angular frequencies (rad/s) of the disturbance internal model (default the
         stand's tooth lines, :func:`tooth_line_frequencies`; ``()`` for none).
     rate_bound : bound the trim's change per sample by ``torque_margin * dT_M_max * dt``
