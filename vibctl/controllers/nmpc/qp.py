@@ -52,7 +52,8 @@ def riccati_active_set(ocp, blocks, QN, qN, act):
     The guess, per stage ``act = [bound (nu), rate (nu), slack (ns), hard row
     (ocp.hard_fix)]`` with -1 lower / +1 upper / 0 inactive, fixes inputs at their
     bounds, at the rate bound relative to the previous input or (one input) on an
-    active hard path row (affine laws in the augmented state), and each
+    active hard path row or limit row (``ocp.hard_fix``; a limit row's slack then at zero: the
+    exact penalty's solution while the limit can be met; affine laws in the augmented state), and each
     slack either at zero (0) or on its soft row (-1: the lower row ``c + s >= lb``
     holds with equality, so ``s = lb - c``; +1: the upper row ``c - s <= ub``): an
     affine law in the state and the inputs.  Every other inequality is dropped.  The
@@ -300,7 +301,9 @@ def _next_guess(ocp, a, dz, du, y, lg, ug, lbu, ubu, g_act, s_new, tol):
     takes the stage (it is tighter than what fixed the input, which the trial meets with
     equality), a hard row that fixed the input stays unless a bound or rate is now hit;
     fixed inputs whose multiplier has the wrong sign (``g_act`` > tol) are released;
-    each slack goes to the soft row the trial violates (``s_new``).  At a solution whose
+    each slack goes to the soft row the trial violates (``s_new``), but a limit row's is held by the
+    input while it can be (its slack stays at zero; a limit row whose slack is on it is not held by
+    the input).  At a solution whose
     KKT check passed this is the guess for the next sample's (shifted) QP.
     """
     nu, nz, ng = ocp.pm.nu, ocp.pm.nz, ocp.ng
