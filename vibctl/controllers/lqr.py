@@ -354,6 +354,14 @@ class LQRController:
         jT = [j for j, nm in enumerate(d.inputs) if nm.endswith(".torque_trim")]
         self._jT = np.array(jT, dtype=int)
         self._sT = np.array([list(self._model.stands).index(d.inputs[j].rsplit(".", 1)[0]) for j in jT], dtype=int)
+        # looper torques of gaps without strip in this configuration (a lost or broken strip): held at
+        # zero, the design's states of that gap are out of it (lqr_design.active_states), so neither
+        # a looper nor a speed trim acts on the gap's tension
+        self._dead = np.array([j for j, nm in enumerate(d.inputs) if nm.endswith(".looper_torque")
+                               and d.trim.p[self._model.schedule_index(nm.rsplit(".", 1)[0] + ".present")] < 0.5],
+                              dtype=int)
+        if self._dead.size and self._sd.stop > self._sd.start:
+            self._c[self._sd.start + self._dead] = 0.0
         self._w = np.zeros(d.ff_W.shape[0]) if d.ff_W is not None else None
         if d.ff_W is not None:  # act on the line states predicted `feedforward_lead` samples ahead
             self._Kw = d.ff_gain @ np.linalg.matrix_power(d.ff_W, self.feedforward_lead + self._lead_extra)
@@ -453,6 +461,9 @@ class LQRController:
                     lo, hi = lo.copy(), hi.copy()
                     lo[self._jT] = np.clip(a, d.lo[self._jT], d.hi[self._jT])
                     hi[self._jT] = np.clip(b, d.lo[self._jT], d.hi[self._jT])
+        if self._dead.size:
+            lo, hi = lo.copy(), hi.copy()
+            lo[self._dead] = hi[self._dead] = 0.0
         vs = np.minimum(np.maximum(v, lo), hi)
         dv = vs - v
         if dv.any():  # saturated: controller states follow the applied command (no windup)
@@ -464,6 +475,10 @@ class LQRController:
             applied = c_new[self._sd].copy()
         else:
             applied = self._c[self._sd].copy() if d.delay else vs
+        if self._dead.size:
+            applied[self._dead] = 0.0
+            if self._sd.stop > self._sd.start:
+                c_new[self._sd.start + self._dead] = 0.0
         self._c = c_new
         if self._ref_moving:
             target = x if self.reference == "washout" else self._ref_target
@@ -475,6 +490,7 @@ class LQRController:
                 self._ref_moving = False
         u = self._u_off.copy()
         u[d.input_index] += applied
+        u[d.input_index[self._dead]] = 0.0  # nor the offset held outside the LQR
         if self._limit:
             self._limit.returned(u)
         return u

@@ -11,6 +11,10 @@ object decides, per sample,
 * what is logged besides the plant state (the commands as applied, the plant input, the
   detected schedule, the automation's torque) and what of it enters the result.
 
+Under field conditions the looper drives' tension feedforward (the plant's ``G.looper_ff``
+schedule rows, changed in place) follows the detected schedule one sample late (the
+computation delay of the basic automation), not the true strip presence.
+
 :class:`IdealConditions` (``conditions="ideal"``): the true schedule, no computation
 delay, the stands' speed loops inside the continuous plant.  :class:`FieldConditions`
 (``conditions="field"``, see docs/field-conditions.md): the schedule detected from the readings
@@ -233,7 +237,14 @@ class FieldConditions(IdealConditions):
         x = self.x0
         dt, delay = sensors.dt, sensors.delay  # the sample time, s, and the readings' delay, samples
         n = t.size
-        self.detector = EventDetector(model, dt, delay_steps=delay, rng=np.random.default_rng([seed, 1]))
+        sm = sensors.sensor_model
+        self.detector = EventDetector(model, dt, delay_steps=delay, rng=np.random.default_rng([seed, 1]),
+                                      hmd_lag_range_s=(sm.hmd_lag_min_s, sm.hmd_lag_max_s),
+                                      lag_rng=np.random.default_rng([seed, 4]))
+        # the looper drives' tension feedforward switches on the detected schedule (one sample of
+        # computation delay, as the automation's torque): the plant's looper_ff rows are what they apply
+        self._i_lff = np.array([plant.schedule_index(f"{g.name}.looper_ff") for g in plant.mill.gaps], dtype=int)
+        self._lff_next = P[self._i_lff, 0].copy()
         self._i_force = [plant.output_index(f"{s}.rolling_force") for s in plant.stands]
         self._i_ref = [plant.schedule_index(f"{s}.omega_ref") for s in plant.stands]
         self._y_call = BufferedCall(compiled(plant.y))
@@ -288,6 +299,7 @@ class FieldConditions(IdealConditions):
             self.detector.sense(self._forces(x, self.U_plant[:, k - 1], k), self.P[:, k])
         p = self.detector.update(self.t[k], y, self.sensors.names, self.P[self._i_ref, k], float(self.speed_loop))
         self.P_seen[:, k] = p
+        self.P[self._i_lff, k], self._lff_next = self._lff_next, p[self._i_lff]
         return y, p, (self.T_auto[:, k - 1] if k else self._T_start)
 
     def state_seen(self, x: np.ndarray) -> np.ndarray:
@@ -320,9 +332,10 @@ class FieldConditions(IdealConditions):
         return self.U[:, k], self.U_plant[:, k]
 
     def finish(self, N: int) -> None:
-        """After the last sample ``N - 1``: the detected schedule and the automation's torque at ``N``
-        hold the last sample's."""
+        """After the last sample ``N - 1``: the detected schedule, the looper feedforward and the
+        automation's torque at ``N`` hold the last sample's."""
         self.P_seen[:, N] = self.P_seen[:, N - 1]
+        self.P[self._i_lff, N] = self._lff_next
         self.T_auto[:, N] = self.T_auto[:, N - 1]
 
     def truncate(self, n: int) -> None:

@@ -13,12 +13,21 @@ has:
 * **hot-metal detectors** (HMD) at every stand and at the mill's entry and exit
   (the boundary tensions): a presence signal that switches when the strip arrives
   (head: the load starts to rise) or leaves (tail: the load starts to fall), delivered
-  with a detection lag of ``HMD_LAG_S`` = 10 ms (optical HMDs respond in 5-20 ms);
-  the only source for the boundary tensions;
+  after a detection lag drawn per switching in ``[hmd_lag_min_s, hmd_lag_max_s]``
+  (optical HMDs respond in 5-20 ms; the sensor model's bounds, 5-20 ms under field
+  conditions) from the run's seeded generator; the detection knows only the nominal
+  lag ``HMD_LAG_S`` = 10 ms and back-dates by it, so an HMD's estimated event time is
+  off by the drawn lag's distance from the nominal (at most 10 ms, and the rounding
+  of the lag to whole samples); the only source for the boundary tensions;
 * **tension load cells** of the loopers (the drive's ``G.tension`` readings): while the
   upstream stand's tail is passing, a span whose tension reading stays below
   ``TENSION_LOST_FRACTION`` (2 %, twice the load cell's noise) of its set point for
-  ``TENSION_LOST_SAMPLES`` (3) samples holds no strip any more.
+  ``TENSION_LOST_SAMPLES`` (3) samples holds no strip any more.  The same collapse of an
+  established tension while both stands' HMDs still see metal and neither stand's strip
+  end is passing is a **strip break** (event ``strip_break``): the gap holds no strip
+  from then on (until one of its stands is empty and the gap fills again), estimated to
+  have parted when the relaxing tension (``TAU_RELAX`` of the plant, from the set point)
+  crossed the threshold, the load cell's delay and the count before the detection.
 
 Per stand the detector follows the strip end through the roll gap: on the first
 source that sees a head (or a tail) it starts the set-up load ramp, back-dated to the
@@ -28,6 +37,8 @@ of the set-up ramp before its threshold), over the set-up transit time
 empty when the tail's ramp has run out (or the span's tension is lost). A gap holds
 strip while both of its stands do. Detected events go to :attr:`EventDetector.events`
 with the time the detector knew (``t``) and the estimated event time (``t_est``).
+The drawn HMD lags are logged in :attr:`EventDetector.hmd_lags` (the sensor model's
+truth, for the record; the detection does not read them).
 ``force_factor`` stays at its set-up value 1; ``omega_ref`` is the speed reference the
 automation itself commands, ``speed_loop`` the design configuration, ``excitation``
 its set-up value.
@@ -43,20 +54,31 @@ Examples
 """
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from vibctl.loop.scenarios import BITE_RAMP_S, LOOPER_RAMP_S, TAIL_RAMP_S, gap_transit_s
+from vibctl.loop.sensors import HMD_LAG_RANGE_S, HMD_LAG_S
+from vibctl.plant.model import TAU_RELAX
 from vibctl.plant.trim import trim
 from vibctl.plant.params import ParameterError
 
-__all__ = ["EventDetector", "setup_forces", "HMD_LAG_S", "LOAD_CELL_NOISE", "BITE_FRACTION", "TAIL_FRACTION"]
+__all__ = ["EventDetector", "setup_forces", "HMD_LAG_S", "LOAD_CELL_NOISE", "BITE_FRACTION", "TAIL_FRACTION",
+           "TENSION_LOST_FRACTION", "TENSION_LOST_SAMPLES", "break_detection_delay_s"]
 
-HMD_LAG_S = 0.010  # s: hot-metal-detector detection lag (documented range 5-20 ms)
 LOAD_CELL_NOISE = 0.005  # relative to the set-up rolling force
 BITE_FRACTION = 0.5
 TAIL_FRACTION = 0.3
 TENSION_LOST_FRACTION = 0.02  # twice the load cell's noise: the span holds no strip
 TENSION_LOST_SAMPLES = 3
+
+
+def break_detection_delay_s(dt: float, delay_steps: int) -> float:
+    """Time (s) from a strip break to its detection, as the detection estimates it: the plant's
+    tension relaxing from its set point (``TAU_RELAX``) through ``TENSION_LOST_FRACTION``, the load
+    cell's delay of ``delay_steps`` samples and the ``TENSION_LOST_SAMPLES - 1`` samples of the count."""
+    return TAU_RELAX * math.log(1.0 / TENSION_LOST_FRACTION) + (delay_steps + TENSION_LOST_SAMPLES - 1) * dt
 
 
 def setup_forces(model) -> np.ndarray:
@@ -86,19 +108,32 @@ class EventDetector:
     model : the design model (set-up knowledge: pass schedule, set points).
     dt : sample time, s.
     delay_steps : measurement delay of the load cells (samples; the sensor model's).
-    hmd_lag_s : hot-metal-detector lag, s, in [0.005, 0.020].
+    hmd_lag_s : nominal hot-metal-detector lag, s, in [0.005, 0.020]: what the detection back-dates by.
     rng : numpy Generator for the load-cell noise (default: seeded 0).
+    hmd_lag_range_s : ``(lo, hi)``, s: the detectors' actual lag, drawn uniformly per switching
+        (default: ``(hmd_lag_s, hmd_lag_s)``, a fixed lag, no draws).
+    lag_rng : numpy Generator of the drawn lags (default: seeded 0; used only when ``lo < hi``).
 
     Attributes
     ----------
     events : list of ``{"event", "signal", "t", "source", "t_est"}`` detections (s): ``bite``,
         ``tail_in`` (a tail enters the roll gap), ``tail_out`` (the stand is empty), ``gap_filled``,
-        ``gap_lost``, ``entry_tension_on/lost``, ``exit_tension_on/lost``.
+        ``gap_lost``, ``strip_break``, ``entry_tension_on/lost``, ``exit_tension_on/lost``.
+    hmd_lags : ``{"channel", "k_switch", "lag_s", "k_delivered"}`` per switching of a detector
+        (``channel`` a stand name, ``entry`` or ``exit``; ``k_switch`` the sample (index of the run)
+        at which the strip end arrived, ``lag_s`` the drawn lag, s, ``k_delivered`` the sample at
+        which the detection saw it).
     """
 
-    def __init__(self, model, dt: float, delay_steps: int = 1, hmd_lag_s: float = HMD_LAG_S, rng=None):
-        if not (0.005 <= hmd_lag_s <= 0.020):
-            raise ParameterError(f"hmd_lag_s={hmd_lag_s!r} out of range; valid [0.005, 0.020] s")
+    def __init__(self, model, dt: float, delay_steps: int = 1, hmd_lag_s: float = HMD_LAG_S, rng=None,
+                 hmd_lag_range_s=None, lag_rng=None):
+        lo_ok, hi_ok = HMD_LAG_RANGE_S
+        if not (lo_ok <= hmd_lag_s <= hi_ok):
+            raise ParameterError(f"hmd_lag_s={hmd_lag_s!r} out of range; valid [{lo_ok:g}, {hi_ok:g}] s")
+        lo, hi = (hmd_lag_s, hmd_lag_s) if hmd_lag_range_s is None else (float(v) for v in hmd_lag_range_s)
+        if not (lo_ok <= lo <= hi <= hi_ok):
+            raise ParameterError(f"hmd_lag_range_s={hmd_lag_range_s!r} out of range; valid lo <= hi in "
+                                 f"[{lo_ok:g}, {hi_ok:g}] s")
         self.model = model
         self.dt = float(dt)
         self.stands = tuple(model.stands)
@@ -106,6 +141,10 @@ class EventDetector:
         self.F_set = setup_forces(model)
         self.hmd_lag_steps = max(1, int(round(hmd_lag_s / dt)))
         self.hmd_lag_s = self.hmd_lag_steps * self.dt  # nominal lag, known to the detector
+        self.lag_range_s = (lo, hi)
+        self.lag_rng = lag_rng if lag_rng is not None else np.random.default_rng(0)
+        self.hmd_lags: list[dict] = []
+        self._k = 0  # samples sensed
         self.delay = int(delay_steps)
         self.rng = rng if rng is not None else np.random.default_rng(0)
         r = model.schedule_index
@@ -134,16 +173,32 @@ class EventDetector:
         v = np.concatenate([p_true[self.i_load], [p_true[self.i_entry], p_true[self.i_exit]]])
         if not self.started:  # the detectors see the strip the moment it arrives or leaves (then lag)
             self._hmd, self._v_prev = v > 0.5, v
+        raw_prev = self._hmd
         self._hmd = np.where(self._hmd, ~(v < self._v_prev - 1e-9), v > self._v_prev + 1e-9)
         self._v_prev = v
-        hmd = self._hmd.copy()
         if not self.started:
             self._f_line = [f] * (self.delay + 1)
-            self._h_line = [hmd] * (self.hmd_lag_steps + 1)
+            self._h_out = self._hmd.copy()  # what the detectors deliver
+            self._h_due = [[] for _ in range(self._hmd.size)]  # per channel: (sample due, value) in order
         self._f_line.append(f)
         self._f_line.pop(0)
-        self._h_line.append(hmd)
-        self._h_line.pop(0)
+        k = self._k
+        lo, hi = self.lag_range_s
+        for c in np.flatnonzero(self._hmd != raw_prev) if self.started else ():
+            lag = self.lag_rng.uniform(lo, hi) if hi > lo else self.hmd_lag_s
+            steps = max(1, int(round(lag / self.dt)))
+            self._h_due[c].append((k + steps, bool(self._hmd[c])))
+            self.hmd_lags.append({"channel": self._channel(c), "k_switch": k, "lag_s": float(lag),
+                                  "k_delivered": k + steps})
+        for c, due in enumerate(self._h_due):  # in order of the switchings: a later one waits for the earlier
+            while due and due[0][0] <= k:
+                self._h_out[c] = due.pop(0)[1]
+        self._h_line = [self._h_out.copy()]
+        self._k = k + 1
+
+    def _channel(self, c: int) -> str:
+        n = len(self.stands)
+        return self.stands[c] if c < n else ("entry" if c == n else "exit")
 
     # ------------------------------------------------------------------ detection
     def _init_state(self):
@@ -161,6 +216,8 @@ class EventDetector:
         self.t_pres = np.full(len(self.gaps), -np.inf)
         self.established = self.present.copy()
         self.low_count = np.zeros(len(self.gaps), dtype=int)
+        self.broken = np.zeros(len(self.gaps), dtype=bool)  # a detected strip break, until a stand empties
+        self.t_break_est = np.full(len(self.gaps), np.nan)
         self.started = True
 
     def _lam(self, i, t):
@@ -240,12 +297,22 @@ class EventDetector:
                     # the tail is out (earlier than the set-up transit said)
                     self.dir[j], self.lam0[j], self.holding[j] = 0, 0.0, False
                     self._event("tail_out", f"{self.stands[j]}.load", t, "tension_load_cell")
-            pres = bool(self.holding[j] and self.holding[j + 1])
+                elif (self.low_count[j] >= TENSION_LOST_SAMPLES and self.dir[j] >= 0 and self.dir[j + 1] >= 0
+                      and h[j] and h[j + 1] and self.holding[j] and self.holding[j + 1]):
+                    # the tension collapsed while both stands' detectors see metal and no strip end is
+                    # passing either roll gap: the strip has parted in the span
+                    self.broken[j] = True
+                    self.t_break_est[j] = t - break_detection_delay_s(self.dt, self.delay)
+                    self._event("strip_break", f"{g.name}.present", t, "tension_load_cell", self.t_break_est[j])
+            if self.broken[j] and not (self.holding[j] and self.holding[j + 1]):
+                self.broken[j] = False  # a stand is empty: the next strip may fill the gap again
+            pres = bool(self.holding[j] and self.holding[j + 1] and not self.broken[j])
             if pres != self.present[j]:
                 # filled: from the downstream stand's estimated bite (the looper ramp starts there)
                 self.present[j], self.t_pres[j] = pres, min(t, self.t_edge[j + 1]) if pres else t
                 self.established[j], self.low_count[j] = False, 0
-                self._event("gap_filled" if pres else "gap_lost", f"{g.name}.present", t, "stands", self.t_pres[j])
+                self._event("gap_filled" if pres else "gap_lost", f"{g.name}.present", t,
+                            "strip_break" if self.broken[j] else "stands", self.t_pres[j])
         return self._schedule(t, omega_ref, speed_loop)
 
     def _schedule(self, t, omega_ref, speed_loop):

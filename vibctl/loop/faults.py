@@ -18,11 +18,21 @@ kind                      what happens from T0 (for DURATION s, default: to the 
 ``torque_limit``          the stand's motor torque limit is scaled by VALUE       required
 ``lag``                   the stand's current-loop time constant is scaled by     required
                           VALUE
+``break``                 the strip parts in gap SIGNAL (a gap name, ``F3-F4``):  none
+                          its tension is gone for the rest of the run (no
+                          DURATION)
 ========================  =====================================================  ========
 
 Sensor faults act on the readings as delivered to the estimator and the controllers
 (after the measurement delay); actuator faults change the plant (the design model is
-untouched).
+untouched).  A strip break changes the plant's schedule: from T0 on the gap's
+``present`` entry is 0 (the span's tension relaxes to zero, the stands on both sides
+lose that tension at once) and so is its looper's tension feedforward under ideal
+conditions (under field conditions the looper drive switches it on the detected
+schedule, :mod:`vibctl.loop.conditions`); both stands keep rolling their pieces
+(their ``load`` stays).  The plant omits what follows a real break: no cobble, no
+loss of the pieces' mass flow, the looper arm parked where it was (a gap without
+strip holds its looper still).  The gap must hold strip at T0.
 
 Examples
 --------
@@ -31,6 +41,8 @@ Examples
 ('spike', 'F3.omega_M', 5.0, 1000.0)
 >>> parse_fault("dropout:F3.motor_torque@5.0+0.1").duration
 0.1
+>>> parse_fault("break:F3-F4@5.3").strip_break
+True
 """
 from __future__ import annotations
 
@@ -42,12 +54,13 @@ import numpy as np
 
 from vibctl.plant.params import ParameterError
 
-__all__ = ["Fault", "FAULT_KINDS", "SENSOR_FAULTS", "ACTUATOR_FAULTS", "parse_fault", "parse_faults",
+__all__ = ["Fault", "FAULT_KINDS", "SENSOR_FAULTS", "ACTUATOR_FAULTS", "STRIP_FAULTS", "parse_fault", "parse_faults",
            "FaultInjector"]
 
 SENSOR_FAULTS = ("spike", "dropout", "stuck", "bias", "gain")
 ACTUATOR_FAULTS = ("torque_limit", "lag")
-FAULT_KINDS = SENSOR_FAULTS + ACTUATOR_FAULTS
+STRIP_FAULTS = ("break",)
+FAULT_KINDS = SENSOR_FAULTS + ACTUATOR_FAULTS + STRIP_FAULTS
 _NEEDS_VALUE = ("spike", "bias", "gain", "torque_limit", "lag")
 _ACTUATOR_PARAM = {"torque_limit": "T_M_max", "lag": "tau_T"}
 _SCALE_RANGE = {"torque_limit": (1e-3, 10.0), "lag": (0.01, 100.0)}
@@ -62,7 +75,7 @@ class Fault:
     Parameters
     ----------
     kind : one of :data:`FAULT_KINDS`.
-    signal : measurement name (sensor faults) or stand name (actuator faults).
+    signal : measurement name (sensor faults), stand name (actuator faults) or gap name (``break``).
     t0 : start, s on the scenario clock.
     duration : s, or None (to the end of the run; a ``spike`` has none).
     value : the fault's value (offset, gain or scale), or None where the kind takes none.
@@ -83,6 +96,9 @@ class Fault:
         if self.duration is not None:
             if self.kind == "spike":
                 raise ParameterError(f"fault {self.spec}: a spike lasts one sample, no +DURATION ({_FORM})")
+            if self.kind == "break":
+                raise ParameterError(f"fault {self.spec}: a broken strip stays broken, no +DURATION "
+                                     "(break:GAP@T0, e.g. break:F3-F4@5.3)")
             if not (math.isfinite(self.duration) and self.duration > 0):
                 raise ParameterError(f"fault {self.spec}: DURATION must be > 0 s")
         if self.kind in _NEEDS_VALUE:
@@ -111,6 +127,11 @@ class Fault:
     @property
     def actuator(self) -> bool:
         return self.kind in ACTUATOR_FAULTS
+
+    @property
+    def strip_break(self) -> bool:
+        """Whether the fault parts the strip of a gap (``break``)."""
+        return self.kind in STRIP_FAULTS
 
     def active(self, t: float, dt: float) -> bool:
         """Whether the fault acts at sample time ``t`` (s) of a run sampled at ``dt``."""
@@ -176,21 +197,33 @@ class FaultInjector:
     y_names : the names of the readings.
     t : the run's sample times (s, scenario clock).
 
+    Attributes
+    ----------
+    breaks : the ``break`` faults, in order of their time.
+
     Raises
     ------
-    ParameterError : an unknown signal or stand, or a fault time outside the run.
+    ParameterError : an unknown signal, stand or gap, or a fault time outside the run.
     """
 
     def __init__(self, faults, model, y_names, t):
         self.faults = tuple(faults)
         self.dt = float(t[1] - t[0]) if len(t) > 1 else 1.0
         t_a, t_b = float(t[0]), float(t[-1])
-        self.sensor, self.actuator = [], []
+        self.sensor, self.actuator, self.breaks = [], [], []
+        gaps = tuple(g.name for g in model.mill.gaps)
         for f in self.faults:
             if not (t_a <= f.t0 <= t_b):
                 raise ParameterError(f"fault {f.spec}: T0={f.t0:g} s is outside the run [{t_a:g}, {t_b:g}] s "
                                      "(times are on the scenario clock)")
-            if f.actuator:
+            if f.strip_break:
+                if f.signal not in gaps:
+                    raise ParameterError(f"fault {f.spec}: break acts on a gap; valid: {', '.join(gaps) or 'none'}")
+                if not f.t0 > t_a:
+                    raise ParameterError(f"fault {f.spec}: T0={f.t0:g} s is the run's first sample (the run is "
+                                         f"trimmed there); valid ({t_a:g}, {t_b:g}] s")
+                self.breaks.append(f)
+            elif f.actuator:
                 if f.signal not in model.stands:
                     raise ParameterError(f"fault {f.spec}: {f.kind} acts on a stand; valid: {', '.join(model.stands)}")
                 self.actuator.append(f)
@@ -199,6 +232,27 @@ class FaultInjector:
                     raise ParameterError(f"fault {f.spec}: unknown measurement {f.signal!r}; valid: {', '.join(y_names)}")
                 self.sensor.append((f, list(y_names).index(f.signal)))
         self._held = {}
+
+    def break_strip(self, model, P: np.ndarray, t: np.ndarray) -> None:
+        """The strip breaks in the plant's schedule ``P`` (``(np, len(t))``, changed in place).
+
+        From the first sample at or after a break's T0 on, its gap's ``present`` and
+        ``looper_ff`` entries are 0.
+
+        Raises
+        ------
+        ParameterError : the gap holds no strip at T0 (one line naming the fault).
+        """
+        t = np.asarray(t, dtype=float)
+        for f in sorted(self.breaks, key=lambda f: f.t0):
+            eps = 1e-9 * max(1.0, abs(f.t0))
+            k = int(np.searchsorted(t, f.t0 - eps))
+            i_p = model.schedule_index(f"{f.signal}.present")
+            if P[i_p, k] < 0.5:
+                raise ParameterError(f"fault {f.spec}: gap {f.signal} holds no strip at T0={f.t0:g} s "
+                                     "(a break needs strip in the gap: both stands rolling it)")
+            P[i_p, k:] = 0.0
+            P[model.schedule_index(f"{f.signal}.looper_ff"), k:] = 0.0
 
     def apply(self, y: np.ndarray, t: float) -> np.ndarray:
         """The readings ``y`` at sample time ``t`` with the active sensor faults applied (a copy)."""

@@ -15,9 +15,12 @@ import numpy as np
 from vibctl.plant.model import MillModel
 from vibctl.plant.params import ParameterError
 
-__all__ = ["SensorModel", "Sensors", "measurement_names", "sensor_model", "FIELD_DELAY_STEPS"]
+__all__ = ["SensorModel", "Sensors", "measurement_names", "sensor_model", "FIELD_DELAY_STEPS", "HMD_LAG_S",
+           "HMD_LAG_RANGE_S"]
 
 FIELD_DELAY_STEPS = 1  # samples of measurement delay under conditions="field" (docs/field-conditions.md)
+HMD_LAG_S = 0.010  # s: nominal hot-metal-detector lag (what the event detection back-dates by)
+HMD_LAG_RANGE_S = (0.005, 0.020)  # s: the lag an optical hot-metal detector shows per event
 
 
 @dataclass(frozen=True)
@@ -36,7 +39,12 @@ class SensorModel:
     * ``delay_steps`` whole samples of measurement delay;
     * a strain gauge on each stand's spindle (recorded by the data acquisition, not read by the
       estimator or the controller): the shaft torque plus white noise ``gauge_noise`` (N m),
-      undelayed, from its own random stream (:meth:`Sensors.gauge`).
+      undelayed, from its own random stream (:meth:`Sensors.gauge`);
+    * the hot-metal detectors of the event detection (:mod:`vibctl.loop.events`): each
+      switching of a detector is delivered after a lag drawn uniformly in
+      ``[hmd_lag_min_s, hmd_lag_max_s]`` (s, within [0.005, 0.020]) from the run's seeded
+      generator, per event; equal bounds give a fixed lag.  Default: the nominal
+      :data:`HMD_LAG_S` (10 ms); under ``conditions="field"`` :data:`HMD_LAG_RANGE_S` (5-20 ms).
     """
 
     omega_noise: float = 2e-3
@@ -47,6 +55,8 @@ class SensorModel:
     delay_steps: int = 0
     torque_gain_error: float = 0.0
     gauge_noise: float = 2e4
+    hmd_lag_min_s: float = HMD_LAG_S
+    hmd_lag_max_s: float = HMD_LAG_S
 
     def __post_init__(self):
         for n in ("omega_noise", "torque_noise", "tension_noise", "angle_noise", "gauge_noise"):
@@ -59,6 +69,14 @@ class SensorModel:
             raise ParameterError(f"sensor torque_gain_error={self.torque_gain_error!r} must be in [-0.2, 0.2]")
         if not (isinstance(self.delay_steps, int) and 0 <= self.delay_steps <= 100):
             raise ParameterError(f"sensor delay_steps={self.delay_steps!r} must be an integer in [0, 100]")
+        lo, hi = HMD_LAG_RANGE_S
+        for n in ("hmd_lag_min_s", "hmd_lag_max_s"):
+            v = getattr(self, n)
+            if not (np.isfinite(v) and lo <= v <= hi):
+                raise ParameterError(f"sensor {n}={v!r} out of range; valid [{lo:g}, {hi:g}] s")
+        if self.hmd_lag_min_s > self.hmd_lag_max_s:
+            raise ParameterError(f"sensor hmd_lag_min_s={self.hmd_lag_min_s!r} must be <= "
+                                 f"hmd_lag_max_s={self.hmd_lag_max_s!r} (s)")
 
 
 def measurement_names(model: MillModel) -> tuple[str, ...]:
@@ -81,6 +99,7 @@ class Sensors:
 
     def __init__(self, model: MillModel, sensors: SensorModel, dt: float, rng):
         self.names = measurement_names(model)
+        self.sensor_model = sensors
         self.idx = np.array([model.index(n) for n in self.names])
         self.dt = dt
         std = []
@@ -140,7 +159,8 @@ def sensor_model(conditions: str = "ideal", sensors=None) -> SensorModel:
     Parameters
     ----------
     conditions : ``"ideal"`` (default: no measurement delay) or ``"field"``
-        (``FIELD_DELAY_STEPS`` = 1 sample of measurement delay by default).
+        (``FIELD_DELAY_STEPS`` = 1 sample of measurement delay, hot-metal-detector lags drawn in
+        :data:`HMD_LAG_RANGE_S` by default).
     sensors : None (the defaults of ``conditions``), a :class:`SensorModel` (used as
         given), or a dict ``NAME -> value`` of :class:`SensorModel` fields changed from
         the defaults of ``conditions`` (values may be strings, as from ``--sensor``).
@@ -158,7 +178,11 @@ def sensor_model(conditions: str = "ideal", sensors=None) -> SensorModel:
     """
     if isinstance(sensors, SensorModel):
         return sensors
-    base = SensorModel(delay_steps=FIELD_DELAY_STEPS if conditions == "field" else 0)
+    if conditions == "field":
+        base = SensorModel(delay_steps=FIELD_DELAY_STEPS, hmd_lag_min_s=HMD_LAG_RANGE_S[0],
+                           hmd_lag_max_s=HMD_LAG_RANGE_S[1])
+    else:
+        base = SensorModel()
     if sensors is None:
         return base
     if not isinstance(sensors, dict):

@@ -78,8 +78,11 @@ __all__ = ["SensorModel", "Sensors", "Estimator", "SimResult", "simulate", "chec
 
 CONDITIONS = tuple(CONDITION_TYPES)  # ("ideal", "field")
 # worst first: the status of a run names the worst event that happened
+# (a strip break, a fault of the mill, ranks below what a design does about it: the run names the
+# harm a design let happen over the break itself)
 STATUS_SEVERITY = ("non_finite_state", "roll_reversed", "strip_slack", "tension_out_of_band", "speed_off",
-                   "torque_saturated", "command_clipped", "controller_failure", "estimator_restart", "solver_fallback")
+                   "torque_saturated", "command_clipped", "controller_failure", "strip_break", "estimator_restart",
+                   "solver_fallback")
 OVERRUN_SKIP = 10  # the first samples (code loading, caches) do not count as overruns
 
 
@@ -357,6 +360,7 @@ def simulate(model: MillModel, scenario: Scenario, controller, estimator=None, *
     P = scenario.schedule(plant, t)
     meas = Sensors(plant, sm, dt, np.random.default_rng(seed))
     inj = FaultInjector(fault_list, plant, meas.names, t)
+    inj.break_strip(plant, P, t)  # a strip break is the plant's schedule: its gap without strip from T0
     cond = CONDITION_TYPES[conditions](model, plant, scenario, controller, t, P, meas, inj, seed, x0)
     ctx = Context(model=model, trim=cond.trim, dt=dt, conditions=conditions, meas_delay_steps=sm.delay_steps,
                   comp_delay_steps=cond.comp_delay_steps, sensors=sm, automation=cond.automation)
@@ -405,6 +409,10 @@ def simulate(model: MillModel, scenario: Scenario, controller, estimator=None, *
     status_events += [e["event"] for e in envelope]
     if clipped:
         status_events.append("command_clipped")
+    breaks = _break_events(inj, cond.record()["detections"])
+    if breaks:
+        events += breaks
+        status_events.append("strip_break")
     status, solver = _summary(status_events, controller, estimator, step_times, failures, first_error, dt,
                               fault_list, {**cond.solver_figures(), "clipped_commands": clipped})
     return SimResult(t=t, signals=signals, preset=plant.mill.name, scenario=scenario, controller=controller.name,
@@ -412,6 +420,22 @@ def simulate(model: MillModel, scenario: Scenario, controller, estimator=None, *
                      events=events, wall_time_s=wall, conditions=conditions, plant_overrides=dict(plant_overrides or {}),
                      sensors=sm, faults=tuple(str(f) for f in fault_list), **cond.record(),
                      design_model=model, sample_time_s=float(dt), readings=cond.readings(signals))
+
+
+def _break_events(inj: FaultInjector, detections: list) -> list[dict]:
+    """``strip_break`` events of the run: per ``break`` fault ``{"event", "gap", "t", "t_detected",
+    "t_est"}`` (s; the fault's time, the detection's first ``strip_break`` or ``gap_lost`` of that gap
+    at or after it and its estimated event time; None where the detection gave none or none ran)."""
+    out = []
+    for f in inj.breaks:
+        det = [e for e in detections if e["signal"] == f"{f.signal}.present" and e["t"] >= f.t0 - 1e-9
+               and e["event"] in ("strip_break", "gap_lost")]
+        first = min(det, key=lambda e: (e["t"], e["event"] != "strip_break")) if det else None
+        out.append({"event": "strip_break", "gap": f.signal, "t": float(f.t0),
+                    "t_detected": None if first is None else first["t"],
+                    "t_est": None if first is None else first["t_est"],
+                    "detected_as": None if first is None else first["event"]})
+    return out
 
 
 def _check_controller(controller, estimator, conditions: str) -> None:

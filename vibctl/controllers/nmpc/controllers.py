@@ -98,6 +98,13 @@ class _NMPC:
         ocp = self.ocp
         self._u_full = np.zeros(model.nu)
         self._u_prev = np.zeros(pm.nu)  # the last computed input
+        # looper torques among the inputs, with their gap's presence row: held at zero while the
+        # schedule says the gap holds no strip (lost or broken): nothing to hold tension on
+        names = [model.input_names[i] for i in pm.u_index]
+        rows = [j for j, nm in enumerate(names) if nm.endswith(".looper_torque")]
+        self._looper_rows = np.array(rows, dtype=int)
+        self._looper_present = np.array([model.schedule_index(names[j].rsplit(".", 1)[0] + ".present")
+                                         for j in rows], dtype=int)
         # computation delay: the input computed at sample k is applied during sample k + n_delay;
         # _pending holds the computed inputs not yet applied (applied during k .. k+n_delay-1),
         # _u_applied the one applied during the previous sample
@@ -287,6 +294,11 @@ class _NMPC:
                 else:
                     self._plan_ok = False
         u = self._safe(np.asarray(u, float))
+        if self._looper_rows.size:
+            dead = np.asarray(obs.p)[self._looper_present] < 0.5
+            if dead.any():
+                u = u.copy()
+                u[self._looper_rows[dead]] = 0.0
         self._u_prev = u
         if self.n_delay:
             self._pending.append(u)
