@@ -11,10 +11,16 @@ Preset ``csp-f2-f4``, scenario ``tail-out`` (the tail leaves F2 at 4.78 s; run 3
   ``dropout:F3.motor_torque@5.0+0.1``, ``stuck:F3.omega_M@5.0+0.5``,
   ``bias:F3.motor_torque@5.0=5e4``, ``gain:F3.motor_torque@5.0=0.9``, ``torque_limit:F3@5.0=0.5``,
   ``lag:F3@5.0=4``;
-* strip break: the strip between F3 and F4 breaks at 5.3 s (that gap's tension is lost mid-pass,
-  the looper feedforward with it), on top of the tail-out;
+* strip break: ``break:F3-F4@5.3``, the strip between F3 and F4 parts at 5.3 s (that gap's tension
+  is lost mid-pass while both stands keep rolling), on top of the tail-out: detected from the tension
+  load cell while both hot-metal detectors see metal, the designs rescheduled on the configuration
+  without that gap;
 * actuator saturation: the plant's F3 torque limit at 1.05 x its trim motor torque for the
   whole run (the design believes the nominal limit), so every damping trim beyond 5 % saturates;
+* spindle backlash on the plant only: ``F3.backlash_rad`` = 1 mrad and 5 mrad;
+* hot-metal-detector lag at either end of its spread (every switching 5 ms, or 20 ms, late; the
+  detection back-dates by the nominal 10 ms): ``--sensor hmd_lag_min_s=... hmd_lag_max_s=...``
+  (every other case draws the lag per event in 5-20 ms, the field default);
 * solver time-out (NMPC designs): ``time_budget`` 20 us per sample, below any real step, so
   every late step falls back to the shifted plan (``NAME:time_budget=...`` controller setting).
 
@@ -31,47 +37,29 @@ from __future__ import annotations
 
 import argparse
 import sys
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from vibctl.plant.params import ParameterError
-from vibctl.loop.scenarios import Scenario, get_scenario
+from vibctl.loop.scenarios import get_scenario
 from vibctl.loop.simulate import STATUS_SEVERITY
 from vibctl.studies.sweep import StudySpec, build_cases, run_study
 
 DESIGNS = ("lqr-drive+ekf", "lqr-tension+ekf", "lqr-combined+ekf", "nmpc-drive+ekf", "nmpc-tension+ekf")
 FAULTS = ("spike:F3.omega_M@5.0=1000", "dropout:F3.motor_torque@5.0+0.1", "stuck:F3.omega_M@5.0+0.5",
           "bias:F3.motor_torque@5.0=5e4", "gain:F3.motor_torque@5.0=0.9", "torque_limit:F3@5.0=0.5",
-          "lag:F3@5.0=4")
+          "lag:F3@5.0=4", "break:F3-F4@5.3")
+# plant-only changes: label -> plant overrides (None: the saturation case, from the trim)
+PLANT_CASES = {"saturation": None, "backlash:F3.backlash_rad=0.001": {"F3.backlash_rad": 1e-3},
+               "backlash:F3.backlash_rad=0.005": {"F3.backlash_rad": 5e-3}}
+# sensor changes: label -> sensor model fields
+SENSOR_CASES = {"hmd_lag:5ms": {"hmd_lag_min_s": 0.005, "hmd_lag_max_s": 0.005},
+                "hmd_lag:20ms": {"hmd_lag_min_s": 0.020, "hmd_lag_max_s": 0.020}}
 PRESET, SCENARIO = "csp-f2-f4", "tail-out"
 SATURATION_MARGIN = 1.05  # plant torque limit / trim motor torque
 TIME_BUDGET_S = 2e-5
 METRIC = "after.F3.shaft_torque_osc_rms_Nm"
-
-
-@dataclass(frozen=True)
-class StripBreak(Scenario):
-    """``base`` with the strip of ``gap`` broken at ``break_s`` (its tension and looper feedforward gone)."""
-
-    base: Scenario | None = None
-    gap: str = "F3-F4"
-    break_s: float = 5.3
-
-    def schedule(self, model, t):
-        P = self.base.schedule(model, t)
-        intact = (np.atleast_1d(np.asarray(t, dtype=float)) < self.break_s).astype(float)
-        for sig in ("present", "looper_ff"):
-            P[model.schedule_index(f"{self.gap}.{sig}")] *= intact
-        return P
-
-
-def strip_break(gap="F3-F4", break_s=5.3) -> StripBreak:
-    b = get_scenario(SCENARIO)
-    return StripBreak(name="tail-out+strip-break", description=f"{b.description}; strip {gap} breaks at {break_s} s",
-                      t_start=b.t_start, duration=b.duration, event_s=b.event_s, excitation=b.excitation,
-                      base=b, gap=gap, break_s=break_s)
 
 
 def _trim_motor_torque() -> float:
@@ -83,22 +71,38 @@ def _trim_motor_torque() -> float:
     return float(trim(m, get_scenario(SCENARIO).initial_schedule(m)).outputs["F3.motor_torque"])
 
 
-def campaign_cases(designs=DESIGNS, faults=FAULTS):
-    """(cases, labels): the campaign as study cases, each labelled by its fault."""
+def campaign_cases(designs=DESIGNS, faults=FAULTS, plant_cases=PLANT_CASES, sensor_cases=SENSOR_CASES,
+                   timeout=True, duration=None):
+    """(cases, labels): the campaign as study cases, each labelled by its fault.
+
+    Parameters
+    ----------
+    designs : the ``+ekf`` designs (``pi`` runs besides, the baseline).
+    faults : fault specs, one run per spec.
+    plant_cases : label -> plant overrides (``saturation``: None, from the trim).
+    sensor_cases : label -> sensor model fields.
+    timeout : add the solver time-out of the NMPC designs.
+    duration : run length in s (None: the scenario's 2 s).
+    """
     from vibctl.registry import make_controller
 
     ctrls = ["pi", *designs]
     groups = []  # (label, cases)
-    fs = build_cases(StudySpec(PRESET, SCENARIO, ctrls, conditions="field", fault_sets=[(), *[(f,) for f in faults]]))
+    kw = dict(conditions="field", duration=duration)
+    fs = build_cases(StudySpec(PRESET, SCENARIO, ctrls, fault_sets=[(), *[(f,) for f in faults]], **kw))
     for c in fs:
         groups.append((c.faults[0] if c.faults else "none", c))
-    for c in build_cases(StudySpec(PRESET, strip_break(), ctrls, conditions="field")):
-        groups.append(("strip_break:F3-F4@5.3", c))
-    tm = SATURATION_MARGIN * _trim_motor_torque()
-    for c in build_cases(StudySpec(PRESET, SCENARIO, ctrls, conditions="field", plant_overrides={"F3.T_M_max": tm})):
-        groups.append((f"saturation:F3.T_M_max={tm:.4g}", c))
-    timeout = []
-    for d in designs:
+    for label, po in plant_cases.items():
+        if po is None:
+            tm = SATURATION_MARGIN * _trim_motor_torque()
+            label, po = f"saturation:F3.T_M_max={tm:.4g}", {"F3.T_M_max": tm}
+        for c in build_cases(StudySpec(PRESET, SCENARIO, ctrls, plant_overrides=po, **kw)):
+            groups.append((label, c))
+    for label, sm in sensor_cases.items():
+        for c in build_cases(StudySpec(PRESET, SCENARIO, ctrls, sensors=sm, **kw)):
+            groups.append((label, c))
+    specs = []
+    for d in designs if timeout else ():
         if d.startswith("nmpc-"):
             spec = f"{d}:time_budget={TIME_BUDGET_S:g}"
             try:
@@ -106,12 +110,33 @@ def campaign_cases(designs=DESIGNS, faults=FAULTS):
             except ParameterError as e:
                 print(f"solver time-out on {d} not run: {e}", file=sys.stderr)
                 continue
-            timeout.append(spec)
-    if timeout:
-        for c in build_cases(StudySpec(PRESET, SCENARIO, ["pi", *timeout], conditions="field")):
+            specs.append(spec)
+    if specs:
+        for c in build_cases(StudySpec(PRESET, SCENARIO, ["pi", *specs], **kw)):
             if c.controller != "pi":
                 groups.append((f"solver_timeout:time_budget={TIME_BUDGET_S:g}", c))
     return [c for _, c in groups], {c.key: lab for lab, c in groups}
+
+
+def target_misses(rows) -> list[str]:
+    """The campaign's targets missed by ``rows`` (flat rows of :func:`vibctl.studies.sweep.run_case`, or
+    the study table's records): an error, a non-finite command (``controller_failures``), a run that
+    left the plant non-finite, or a status that is neither ``ok`` nor named (:data:`STATUS_SEVERITY`)."""
+    named = {"ok", *STATUS_SEVERITY}
+    out = []
+    for r in rows:
+        who = f"{r.get('controller', '?')} / {r.get('faults', '') or 'no fault'}"
+        st = r.get("status")
+        if st == "error":
+            out.append(f"{who}: error {r.get('error', '')}")
+        elif st == "non_finite_state":
+            out.append(f"{who}: the plant went non-finite")
+        elif st not in named:
+            out.append(f"{who}: status {st!r} is not a named one")
+        cf = r.get("controller_failures", 0)
+        if cf == cf and cf:  # (NaN: no figure)
+            out.append(f"{who}: {int(cf)} non-finite or failed commands")
+    return out
 
 
 def summarize(res, labels) -> dict:
@@ -147,6 +172,17 @@ def summarize(res, labels) -> dict:
     }
 
 
+def markdown_table(doc) -> str:
+    """The worst degradation per fault as a Markdown table (docs/field-conditions.md)."""
+    lines = ["| fault | runs: status | worst degradation (design) | worst ratio to `pi` |", "|---|---|---|---|"]
+    for f, v in doc["per_fault"].items():
+        st = ", ".join(f"`{k}` {n}" for k, n in v["status"].items())
+        wd = "–" if v["worst_degradation"] is None else f"{v['worst_degradation']:.2f} (`{v['worst_design']}`)"
+        wr = "–" if v["ratio_to_pi_worst"] is None else f"{v['ratio_to_pi_worst']:.2f}"
+        lines.append(f"| `{f}` | {st} | {wd} | {wr} |")
+    return "\n".join(lines)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", required=True)
@@ -169,6 +205,8 @@ def main(argv=None) -> int:
         print(f"{f:42s} {st:46s} {wd:>11s}  {v['worst_design']}")
     for e in doc["errors"]:
         print(f"error: {e['controller']} / {e['fault']}: {e['error']}")
+    print()
+    print(markdown_table(doc))
     # the campaign's targets: no error, no non-finite command, no run that left the plant non-finite
     broken = doc["runs_error"] + doc["non_finite_commands"] + doc["runs_non_finite_state"]
     if broken:

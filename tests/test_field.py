@@ -12,7 +12,7 @@ from vibctl.analysis.metrics import compute_metrics
 from vibctl.plant.params import ParameterError
 from vibctl.registry import make_controller
 from vibctl.loop.scenarios import get_scenario
-from vibctl.loop.sensors import SensorModel
+from vibctl.loop.sensors import HMD_LAG_RANGE_S, SensorModel
 from vibctl.loop.simulate import simulate
 
 QUIET = SensorModel(omega_noise=0.0, torque_noise=0.0, tension_noise=0.0, angle_noise=0.0, encoder_counts=0,
@@ -147,21 +147,26 @@ def test_event_detection_within_documented_lag(mill_model, scenario, signal, eve
 
 
 def test_boundary_tension_from_hot_metal_detector(f3_model):
-    # one stand: no load cell sees the exit tension, only the detector (lag 10 ms, + 1 sample)
+    # one stand: no load cell sees the exit tension, only the detector (its lag drawn in 5-20 ms,
+    # + 1 sample); the estimated event time is the detection back-dated by the nominal 10 ms
     sc = get_scenario("bite")
     r = simulate(f3_model, sc, SpeedPI(), conditions="field", duration=1.2)
     hit = [e for e in r.detections if e["signal"] == "exit_tension"]
     assert len(hit) == 1 and hit[0]["source"] == "hmd"
-    assert HMD_LAG_S <= hit[0]["t"] - 1.64 <= HMD_LAG_S + 1e-3 + 1e-9
+    lo, hi = HMD_LAG_RANGE_S
+    assert lo - 1e-9 <= hit[0]["t"] - 1.64 <= hi + 1e-3 + 1e-9
+    assert hit[0]["t_est"] == pytest.approx(hit[0]["t"] - HMD_LAG_S, abs=1e-12)
 
 
 def _check_detection(mill_model, sc, r, signal, event, t_event):
     hits = [e for e in r.detections if e["event"] == event and e["signal"] == signal]
     assert len(hits) == 1, r.detections  # detected once, no chatter
     lag = hits[0]["t"] - t_event
-    # never before the event; no later than the hot-metal detector's lag plus one sample of
-    # measurement delay and one of sampling (the load cells usually see it first)
-    assert 0.0 <= lag <= HMD_LAG_S + 2e-3 + 1e-9
+    # no later than the hot-metal detector's longest lag plus one sample of measurement delay and
+    # one of sampling (the load cells usually see it first); a detection timed from the detector's
+    # nominal lag is early by at most that lag minus the shortest drawn one (5 ms)
+    lo, hi = HMD_LAG_RANGE_S
+    assert lo - HMD_LAG_S - 1e-9 <= lag <= hi + 2e-3 + 1e-9
     # the detected schedule is not the true one: until the detector has seen the strip end, the true
     # load has moved (by >= 5 %: 9 of the 113 ms tail transit of F2, half of F4's 9 ms bite ramp)
     # and the detected one has not
@@ -425,4 +430,5 @@ def test_missing_tension_readings_do_not_fake_a_tail_out(mill_model):
     r = simulate(mill_model, get_scenario("tail-out"), SpeedPI(), conditions="field", duration=1.2,
                  faults=["dropout:F2-F3.tension@4.2+0.5"])
     lost = [e for e in r.detections if e["event"] == "gap_lost" and e["signal"] == "F2-F3.present"]
-    assert len(lost) == 1 and 4.78 <= lost[0]["t"] <= 4.78 + HMD_LAG_S + 2e-3
+    lo, hi = HMD_LAG_RANGE_S  # the detector's drawn lag against the nominal it back-dates by
+    assert len(lost) == 1 and 4.78 + lo - HMD_LAG_S - 1e-9 <= lost[0]["t"] <= 4.78 + hi + 2e-3

@@ -409,7 +409,7 @@ def simulate(model: MillModel, scenario: Scenario, controller, estimator=None, *
     status_events += [e["event"] for e in envelope]
     if clipped:
         status_events.append("command_clipped")
-    breaks = _break_events(inj, cond.record()["detections"])
+    breaks = _break_events(inj, cond.record()["detections"], t if cond.name == "ideal" else None)
     if breaks:
         events += breaks
         status_events.append("strip_break")
@@ -422,12 +422,20 @@ def simulate(model: MillModel, scenario: Scenario, controller, estimator=None, *
                      design_model=model, sample_time_s=float(dt), readings=cond.readings(signals))
 
 
-def _break_events(inj: FaultInjector, detections: list) -> list[dict]:
+def _break_events(inj: FaultInjector, detections: list, t_true=None) -> list[dict]:
     """``strip_break`` events of the run: per ``break`` fault ``{"event", "gap", "t", "t_detected",
-    "t_est"}`` (s; the fault's time, the detection's first ``strip_break`` or ``gap_lost`` of that gap
-    at or after it and its estimated event time; None where the detection gave none or none ran)."""
+    "t_est", "detected_as"}`` (s; the fault's time, the detection's first ``strip_break`` or
+    ``gap_lost`` of that gap at or after it, its estimated event time and which of the two; None
+    where the detection gave none).  ``t_true``: the run's sample times under ideal conditions, where
+    the controllers see the true schedule (detected at the break's first sample, as ``schedule``)."""
     out = []
     for f in inj.breaks:
+        if t_true is not None:
+            k = int(np.searchsorted(t_true, f.t0 - 1e-9 * max(1.0, abs(f.t0))))
+            tk = float(t_true[min(k, t_true.size - 1)])
+            out.append({"event": "strip_break", "gap": f.signal, "t": float(f.t0), "t_detected": tk, "t_est": tk,
+                        "detected_as": "schedule"})
+            continue
         det = [e for e in detections if e["signal"] == f"{f.signal}.present" and e["t"] >= f.t0 - 1e-9
                and e["event"] in ("strip_break", "gap_lost")]
         first = min(det, key=lambda e: (e["t"], e["event"] != "strip_break")) if det else None
