@@ -22,12 +22,14 @@ has:
 * **tension load cells** of the loopers (the drive's ``G.tension`` readings): while the
   upstream stand's tail is passing, a span whose tension reading stays below
   ``TENSION_LOST_FRACTION`` (2 %, twice the load cell's noise) of its set point for
-  ``TENSION_LOST_SAMPLES`` (3) samples holds no strip any more.  The same collapse of an
-  established tension while both stands' HMDs still see metal and neither stand's strip
-  end is passing is a **strip break** (event ``strip_break``): the gap holds no strip
-  from then on (until one of its stands is empty and the gap fills again), estimated to
-  have parted when the relaxing tension (``TAU_RELAX`` of the plant, from the set point)
-  crossed the threshold, the load cell's delay and the count before the detection.
+  ``TENSION_LOST_SAMPLES`` (3) samples holds no strip any more.  An established tension
+  below ``BREAK_FRACTION`` (10 %, ten times the load cell's noise) of its set point for
+  ``TENSION_LOST_SAMPLES`` samples while both stands' HMDs still see metal and neither
+  stand's strip end is passing is a **strip break** (event ``strip_break``): the gap holds
+  no strip from then on (until one of its stands is empty and the gap fills again),
+  estimated to have parted when the relaxing tension (``TAU_RELAX`` of the plant, from the
+  set point) crossed the threshold, the load cell's delay and the count before the
+  detection (:func:`break_detection_delay_s`).
 
 Per stand the detector follows the strip end through the roll gap: on the first
 source that sees a head (or a tail) it starts the set-up load ramp, back-dated to the
@@ -65,20 +67,21 @@ from vibctl.plant.trim import trim
 from vibctl.plant.params import ParameterError
 
 __all__ = ["EventDetector", "setup_forces", "HMD_LAG_S", "LOAD_CELL_NOISE", "BITE_FRACTION", "TAIL_FRACTION",
-           "TENSION_LOST_FRACTION", "TENSION_LOST_SAMPLES", "break_detection_delay_s"]
+           "TENSION_LOST_FRACTION", "TENSION_LOST_SAMPLES", "BREAK_FRACTION", "break_detection_delay_s"]
 
 LOAD_CELL_NOISE = 0.005  # relative to the set-up rolling force
 BITE_FRACTION = 0.5
 TAIL_FRACTION = 0.3
 TENSION_LOST_FRACTION = 0.02  # twice the load cell's noise: the span holds no strip
 TENSION_LOST_SAMPLES = 3
+BREAK_FRACTION = 0.1  # a strip break: an established tension below 10 % of its set point (10 x the noise)
 
 
 def break_detection_delay_s(dt: float, delay_steps: int) -> float:
     """Time (s) from a strip break to its detection, as the detection estimates it: the plant's
-    tension relaxing from its set point (``TAU_RELAX``) through ``TENSION_LOST_FRACTION``, the load
+    tension relaxing from its set point (``TAU_RELAX``) through ``BREAK_FRACTION``, the load
     cell's delay of ``delay_steps`` samples and the ``TENSION_LOST_SAMPLES - 1`` samples of the count."""
-    return TAU_RELAX * math.log(1.0 / TENSION_LOST_FRACTION) + (delay_steps + TENSION_LOST_SAMPLES - 1) * dt
+    return TAU_RELAX * math.log(1.0 / BREAK_FRACTION) + (delay_steps + TENSION_LOST_SAMPLES - 1) * dt
 
 
 def setup_forces(model) -> np.ndarray:
@@ -216,6 +219,7 @@ class EventDetector:
         self.t_pres = np.full(len(self.gaps), -np.inf)
         self.established = self.present.copy()
         self.low_count = np.zeros(len(self.gaps), dtype=int)
+        self.break_count = np.zeros(len(self.gaps), dtype=int)
         self.broken = np.zeros(len(self.gaps), dtype=bool)  # a detected strip break, until a stand empties
         self.t_break_est = np.full(len(self.gaps), np.nan)
         self.started = True
@@ -292,12 +296,14 @@ class EventDetector:
                     self.established[j] = True
                 low = self.established[j] and sig[j] < TENSION_LOST_FRACTION * g.sigma_ref
                 self.low_count[j] = self.low_count[j] + 1 if low else 0
+                brk = self.established[j] and sig[j] < BREAK_FRACTION * g.sigma_ref
+                self.break_count[j] = self.break_count[j] + 1 if brk else 0
                 if self.low_count[j] >= TENSION_LOST_SAMPLES and self.dir[j] < 0:
                     # the span has lost its tension while the upstream stand's tail was passing:
                     # the tail is out (earlier than the set-up transit said)
                     self.dir[j], self.lam0[j], self.holding[j] = 0, 0.0, False
                     self._event("tail_out", f"{self.stands[j]}.load", t, "tension_load_cell")
-                elif (self.low_count[j] >= TENSION_LOST_SAMPLES and self.dir[j] >= 0 and self.dir[j + 1] >= 0
+                elif (self.break_count[j] >= TENSION_LOST_SAMPLES and self.dir[j] >= 0 and self.dir[j + 1] >= 0
                       and h[j] and h[j + 1] and self.holding[j] and self.holding[j + 1]):
                     # the tension collapsed while both stands' detectors see metal and no strip end is
                     # passing either roll gap: the strip has parted in the span
@@ -310,7 +316,7 @@ class EventDetector:
             if pres != self.present[j]:
                 # filled: from the downstream stand's estimated bite (the looper ramp starts there)
                 self.present[j], self.t_pres[j] = pres, min(t, self.t_edge[j + 1]) if pres else t
-                self.established[j], self.low_count[j] = False, 0
+                self.established[j], self.low_count[j], self.break_count[j] = False, 0, 0
                 self._event("gap_filled" if pres else "gap_lost", f"{g.name}.present", t,
                             "strip_break" if self.broken[j] else "stands", self.t_pres[j])
         return self._schedule(t, omega_ref, speed_loop)
