@@ -20,9 +20,10 @@ on what the drive has:
 Its output is a torque reference per stand (N m): integrator + proportional part +
 feedforward, applied through the plant's ``torque_trim`` input with the same one
 sample of computation delay as the controllers' commands.  The looper motors'
-tension-holding torque feedforward stays in the plant (switched by the true
-``looper_ff`` schedule entry): it is a torque feedforward of the looper drive, not a
-loop closed on measurements.
+tension-holding torque feedforward stays in the plant (a torque feedforward of the looper
+drive, not a loop closed on measurements), switched under field conditions by the
+*detected* ``looper_ff`` schedule entry with the same one sample of computation delay
+(:class:`vibctl.loop.conditions.FieldConditions` writes it into the plant's schedule).
 
 A missing (NaN) reading is replaced by the last valid one, and so is an implausible
 motor-speed reading (the drive's encoder plausibility check): one that jumps from the
