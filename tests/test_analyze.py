@@ -45,7 +45,9 @@ def test_tail_out_found_where_it_happened(tail_out):
     assert (ev["event"], ev["stand"]) == ("tail_out", "F2")
     assert abs(ev["t"] - 4.78) <= 5 * dt  # the scenario's tail-out
     det = next(e for e in sim["detections"] if e["event"] == "tail_out")  # the drive's detector of the run
-    assert abs(ev["t"] - det["t"]) <= 5 * dt
+    # the drive's detector times the tail from its hot-metal detector, whose lag (drawn in 5-20 ms
+    # per event) it back-dates by the nominal 10 ms: off by up to 10 ms more
+    assert abs(ev["t"] - det["t"]) <= 5 * dt + 0.010
     assert set(res.document["windows"]) == {"all", "before", "after"}
 
 

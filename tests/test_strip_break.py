@@ -254,3 +254,23 @@ def test_campaign_subset_meets_its_targets():
     assert fc.target_misses(rows) == []
     # and the helper does see a miss
     assert fc.target_misses([{"status": "error", "error": "x"}, {"status": "ok", "controller_failures": 2}])
+
+
+# ---------------------------------------------------------------- as a scenario event
+def test_break_as_a_scenario_event_is_the_fault(mill_model, pi_break):
+    from vibctl.loop.scenarios import Event, Scenario
+
+    b = get_scenario("tail-out")
+    sc = Scenario("tail-out+break", "", t_start=b.t_start, duration=b.duration, event_s=b.event_s,
+                  events=(*b.events, Event("strip_break", T_BREAK, stand=GAP)))
+    assert sc.describe(mill_model).endswith(f"strip break in {GAP} at 5.30 s")
+    r = simulate(mill_model, sc, SpeedPI(), conditions="field", duration=DURATION)
+    assert r.status == "strip_break" and [e["t_detected"] for e in r.events] == [e["t_detected"] for e in pi_break.events]
+    for k in ("F3.shaft_torque", f"{GAP}.tension", f"{GAP}.looper_motor_torque"):
+        assert np.array_equal(r[k], pi_break[k]), k  # the same plant schedule, the same run
+    with pytest.raises(ParameterError, match="unknown gap 'F3-F9'"):
+        Scenario("x", "", t_start=b.t_start, duration=b.duration,
+                 events=(Event("strip_break", T_BREAK, stand="F3-F9"),)).check(mill_model)
+    with pytest.raises(ParameterError, match="gap F2-F3 holds no strip then"):
+        Scenario("x", "", t_start=b.t_start, duration=b.duration,
+                 events=(*b.events, Event("strip_break", 5.0, stand="F2-F3"))).check(mill_model)

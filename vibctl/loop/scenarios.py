@@ -24,6 +24,10 @@ A :class:`Scenario` is a list of :class:`Event` s on a clock (``t_start`` to
   (default 0.5 s).
 * ``tension``: the boundary tension at ``entry`` / ``exit`` is switched to
   ``size`` (1 on, 0 off) as a step.
+* ``strip_break`` in the gap ``stand`` (a gap name, ``"F3-F4"``): the strip parts there; the
+  gap holds no strip (``present`` and ``looper_ff`` 0) from the event on while both stands
+  keep rolling their pieces: the same as the fault ``break:GAP@T``
+  (:mod:`vibctl.loop.faults`; the gap must hold strip at the event).
 
 A stand is named as in the preset (``"F4"``) or relative to the speed pivot
 (``"pivot"``, ``"pivot+1"``, ``"pivot-1"``; past either end of the mill these
@@ -50,6 +54,7 @@ directly from the classes:
 """
 from __future__ import annotations
 
+import dataclasses
 import re
 import warnings
 from dataclasses import dataclass, field
@@ -68,11 +73,11 @@ LOOPER_RAMP_S = 0.3
 TAIL_RAMP_S = 0.010
 SPEED_RAMP_S = 0.5
 
-EVENT_KINDS = ("bite", "tail_out", "load_step", "speed_change", "tension")
+EVENT_KINDS = ("bite", "tail_out", "load_step", "speed_change", "tension", "strip_break")
 _KIND_TEXT = {"bite": "head bite at", "tail_out": "tail-out at", "load_step": "rolling-force step at",
-              "speed_change": "speed change at", "tension": "boundary tension at"}
+              "speed_change": "speed change at", "tension": "boundary tension at", "strip_break": "strip break in"}
 _EVENT_NOUN = {"bite": "head bite", "tail_out": "tail-out", "load_step": "rolling-force step",
-               "speed_change": "speed change", "tension": "boundary-tension switch"}
+               "speed_change": "speed change", "tension": "boundary-tension switch", "strip_break": "strip break"}
 _STAND_REF = re.compile(r"^pivot([+-]\d+)?$")
 
 
@@ -117,7 +122,8 @@ class Event:
     kind : one of :data:`EVENT_KINDS`.
     t : event time in s on the scenario clock.
     stand : stand name, ``"pivot"``, ``"pivot+N"`` / ``"pivot-N"``, ``"entry"`` or
-        ``"exit"`` (default: ``"pivot"``; every stand for ``speed_change``).
+        ``"exit"`` (default: ``"pivot"``; every stand for ``speed_change``); for ``strip_break``
+        the gap's name (``"F3-F4"``, required).
     size : ``load_step``: relative force step (e.g. 0.1); ``speed_change``: relative
         speed change (e.g. -0.05); ``tension``: new boundary tension factor (0 or 1).
     ramp_s : ramp time in s (``speed_change`` only; default 0.5 s).
@@ -146,6 +152,8 @@ class Event:
                 raise ParameterError(f"{self.kind} event: size={self.size!r} out of range; valid [{lo:g}, {hi:g}]")
         elif self.size is not None:
             raise ParameterError(f"{self.kind} event: size is not used (only load_step, speed_change, tension)")
+        if self.kind == "strip_break" and self.stand is None:
+            raise ParameterError(f"strip_break event at {self.t:g} s: stand must name the gap, e.g. 'F3-F4'")
         if self.kind == "tension" and self.stand not in ("entry", "exit"):
             raise ParameterError(f"tension event: stand must be 'entry' or 'exit', got {self.stand!r}")
         if self.ramp_s is not None and not (_is_number(self.ramp_s) and np.isfinite(self.ramp_s)
@@ -157,6 +165,11 @@ def _resolve(model, ref: str | None, kind: str) -> int | None:
     """Stand index of a reference: 0..n-1, -1 for ``entry``, n for ``exit``; None: every stand."""
     names = model.mill.stand_names
     n = len(names)
+    if kind == "strip_break":  # a gap, not a stand
+        gaps = model.mill.gap_names
+        if ref not in gaps:
+            raise ParameterError(f"strip_break event: unknown gap {ref!r}; valid: {', '.join(gaps) or 'none'}")
+        return None
     if ref is None:
         return None if kind == "speed_change" else names.index(model.mill.pivot)
     if ref == "entry":
@@ -343,6 +356,18 @@ class Scenario:
             elif e.kind == "tension":
                 r = row("entry_tension" if e.stand == "entry" else "exit_tension")
                 P[r] = np.where(t >= e.t, float(e.size), P[r])
+        breaks = [e for e in self.events if e.kind == "strip_break"]  # last: a break cuts what the ends set up
+        if breaks:
+            plain = dataclasses.replace(self, events=tuple(e for e in self.events if e.kind != "strip_break"))
+        for e in breaks:
+            ip = row(f"{e.stand}.present")
+            earlier = any(b.stand == e.stand and b.t < e.t for b in breaks)
+            if earlier or plain.schedule(model, [e.t])[ip, 0] < 0.5:
+                raise ParameterError(f"strip_break event at {e.t:g} s: gap {e.stand} holds no strip then "
+                                     "(a break needs strip in the gap: both stands rolling it)")
+            after = t >= e.t - 1e-9 * max(1.0, abs(e.t))
+            for r in (ip, row(f"{e.stand}.looper_ff")):
+                P[r] = np.where(after, 0.0, P[r])
         return P
 
     def initial_schedule(self, model) -> np.ndarray:
@@ -454,6 +479,8 @@ class Scenario:
         out = []
         for e, k in self.resolved(model):
             where = "every stand" if k is None else ("entry" if k < 0 else "exit" if k >= len(names) else names[k])
+            if e.kind == "strip_break":
+                where = e.stand
             if e.kind == "bite" and k >= len(names):
                 where = f"the stand after {names[-1]}"
             if e.kind == "tail_out" and k < 0:

@@ -63,7 +63,7 @@ from vibctl import interrupts
 from vibctl.native.build import BufferedCall
 from vibctl.loop.conditions import CONDITION_TYPES, IdealConditions
 from vibctl.loop.contracts import Context, Estimator, Observation
-from vibctl.loop.faults import FaultInjector, parse_faults
+from vibctl.loop.faults import Fault, FaultInjector, parse_faults
 from vibctl.plant.model import MillModel, build_model
 from vibctl.plant.params import ParameterError, apply_overrides
 from vibctl.loop.scenarios import Scenario
@@ -409,7 +409,8 @@ def simulate(model: MillModel, scenario: Scenario, controller, estimator=None, *
     status_events += [e["event"] for e in envelope]
     if clipped:
         status_events.append("command_clipped")
-    breaks = _break_events(inj, cond.record()["detections"], t if cond.name == "ideal" else None)
+    parted = [*inj.breaks, *(Fault("break", e.stand, float(e.t)) for e in scenario.events if e.kind == "strip_break")]
+    breaks = _break_events(parted, cond.record()["detections"], t if cond.name == "ideal" else None)
     if breaks:
         events += breaks
         status_events.append("strip_break")
@@ -422,14 +423,15 @@ def simulate(model: MillModel, scenario: Scenario, controller, estimator=None, *
                      design_model=model, sample_time_s=float(dt), readings=cond.readings(signals))
 
 
-def _break_events(inj: FaultInjector, detections: list, t_true=None) -> list[dict]:
-    """``strip_break`` events of the run: per ``break`` fault ``{"event", "gap", "t", "t_detected",
+def _break_events(parted, detections: list, t_true=None) -> list[dict]:
+    """``strip_break`` events of the run: per strip break (``parted``: the ``break`` faults and the
+    scenario's ``strip_break`` events as :class:`~vibctl.loop.faults.Fault`) ``{"event", "gap", "t", "t_detected",
     "t_est", "detected_as"}`` (s; the fault's time, the detection's first ``strip_break`` or
     ``gap_lost`` of that gap at or after it, its estimated event time and which of the two; None
     where the detection gave none).  ``t_true``: the run's sample times under ideal conditions, where
     the controllers see the true schedule (detected at the break's first sample, as ``schedule``)."""
     out = []
-    for f in inj.breaks:
+    for f in sorted(parted, key=lambda f: f.t0):
         if t_true is not None:
             k = int(np.searchsorted(t_true, f.t0 - 1e-9 * max(1.0, abs(f.t0))))
             tk = float(t_true[min(k, t_true.size - 1)])
