@@ -355,20 +355,34 @@ class LQRController:
         self._jT = np.array(jT, dtype=int)
         self._sT = np.array([list(self._model.stands).index(d.inputs[j].rsplit(".", 1)[0]) for j in jT], dtype=int)
         # looper torques of gaps without strip in this configuration (a lost or broken strip): held at
-        # zero, the design's states of that gap are out of it (lqr_design.active_states), so neither
-        # a looper nor a speed trim acts on the gap's tension
-        self._dead = np.array([j for j, nm in enumerate(d.inputs) if nm.endswith(".looper_torque")
-                               and d.trim.p[self._model.schedule_index(nm.rsplit(".", 1)[0] + ".present")] < 0.5],
-                              dtype=int)
-        if self._dead.size and self._sd.stop > self._sd.start:
-            self._c[self._sd.start + self._dead] = 0.0
+        # zero (their rows of the gain law, of its delayed command and of the feedforward, and their
+        # offset); the design's states of that gap are out of it (lqr_design.active_states), so
+        # neither a looper nor a speed trim acts on the gap's tension
+        dead = self.dead_inputs(self._model, d)
+        self._dead_u = d.input_index[dead]
+        if dead.size:
+            self._M[dead] = 0.0
+            if self._sd.stop > self._sd.start:
+                rows = self._sd.start + dead
+                self._M[m + rows] = 0.0
+                self._Bc = self._Bc.copy()  # (a view of the design's matrices otherwise)
+                self._Bc[rows] = 0.0
+                self._c[rows] = 0.0
         self._w = np.zeros(d.ff_W.shape[0]) if d.ff_W is not None else None
         if d.ff_W is not None:  # act on the line states predicted `feedforward_lead` samples ahead
             self._Kw = d.ff_gain @ np.linalg.matrix_power(d.ff_W, self.feedforward_lead + self._lead_extra)
+            self._Kw[dead] = 0.0
         du, dx = self._offset(d)
         self._u_off_target = du
         self._ref_target = d.trim.x + dx
         self._ref_moving = True
+
+    @staticmethod
+    def dead_inputs(model, d: LQRDesign) -> np.ndarray:
+        """Positions in ``d.inputs`` of the inputs held at zero in ``d``'s configuration: the looper
+        torques of gaps without strip there (a strip lost or broken)."""
+        return np.array([j for j, nm in enumerate(d.inputs) if nm.endswith(".looper_torque")
+                         and d.trim.p[model.schedule_index(nm.rsplit(".", 1)[0] + ".present")] < 0.5], dtype=int)
 
     def _offset(self, d: LQRDesign):
         """Input offset (full ``nu``) held outside the LQR and the state shift it causes (full ``nx``)."""
@@ -461,9 +475,6 @@ class LQRController:
                     lo, hi = lo.copy(), hi.copy()
                     lo[self._jT] = np.clip(a, d.lo[self._jT], d.hi[self._jT])
                     hi[self._jT] = np.clip(b, d.lo[self._jT], d.hi[self._jT])
-        if self._dead.size:
-            lo, hi = lo.copy(), hi.copy()
-            lo[self._dead] = hi[self._dead] = 0.0
         vs = np.minimum(np.maximum(v, lo), hi)
         dv = vs - v
         if dv.any():  # saturated: controller states follow the applied command (no windup)
@@ -475,10 +486,6 @@ class LQRController:
             applied = c_new[self._sd].copy()
         else:
             applied = self._c[self._sd].copy() if d.delay else vs
-        if self._dead.size:
-            applied[self._dead] = 0.0
-            if self._sd.stop > self._sd.start:
-                c_new[self._sd.start + self._dead] = 0.0
         self._c = c_new
         if self._ref_moving:
             target = x if self.reference == "washout" else self._ref_target
@@ -488,9 +495,9 @@ class LQRController:
                 self._ref[:] = target
                 self._u_off[:] = self._u_off_target
                 self._ref_moving = False
+        self._u_off[self._dead_u] = 0.0  # nor the offset held outside the LQR
         u = self._u_off.copy()
         u[d.input_index] += applied
-        u[d.input_index[self._dead]] = 0.0  # nor the offset held outside the LQR
         if self._limit:
             self._limit.returned(u)
         return u
@@ -666,6 +673,13 @@ class LQRTension(LQRController):
                                 hi=np.maximum(d.hi - np.maximum(du, 0.0), 0.0))
         _HELD[d] = off
         return d
+
+    @staticmethod
+    def dead_inputs(model, d: LQRDesign) -> np.ndarray:
+        """Positions in ``d.inputs`` of the inputs held at zero in ``d``'s configuration: the looper
+        torques of gaps without strip there (a strip lost or broken)."""
+        return np.array([j for j, nm in enumerate(d.inputs) if nm.endswith(".looper_torque")
+                         and d.trim.p[model.schedule_index(nm.rsplit(".", 1)[0] + ".present")] < 0.5], dtype=int)
 
     def _offset(self, d: LQRDesign):
         return _HELD.get(d) or super()._offset(d)

@@ -176,12 +176,12 @@ def source_text(cname, controller, preset, version, numerics, tables, has_ekf, e
     rows = []
     for k, c in enumerate(tables.configs):
         for nm in ("M", "Bc", "lo", "hi", "ffL", "ffH", "ffW", "Kw", "Sd", "Sel", "ref_target", "u_off_target",
-                   "trim_x"):
+                   "trim_x", "live"):
             tab.append(c_array("double", f"{nm}_{k}_", getattr(c, nm)))
         tab.append(c_array("int", f"FLAGS_{k}_", c.flags))
         tab.append(c_array("int", f"ACTIVE_{k}_", c.active))
         rows.append(f"  {{FLAGS_{k}_, {c.nc}, ACTIVE_{k}_, M_{k}_, Bc_{k}_, lo_{k}_, hi_{k}_, ffL_{k}_, ffH_{k}_, ffW_{k}_, "
-                    f"Kw_{k}_, Sd_{k}_, Sel_{k}_, ref_target_{k}_, u_off_target_{k}_, trim_x_{k}_, {_lit(c.has_ff)}, "
+                    f"Kw_{k}_, Sd_{k}_, Sel_{k}_, ref_target_{k}_, u_off_target_{k}_, trim_x_{k}_, live_{k}_, {_lit(c.has_ff)}, "
                     f"{_lit(c.delay)}}}")
     CN = cname.upper()
     rt = fill("lqr_runtime.c.in", cname=cname, CN=CN, nx=sz.nx, nu=sz.nu, ny=dims["ny_read"], np=dims["np"], ns=sz.ns, nz=nz,

@@ -52,7 +52,8 @@ def lqr_law(sz: LawSizes, a_ref: float, state_scale: np.ndarray, name: str, comp
     ``M`` ((m + nc) x (nx + nc)), ``Bc``, ``lo``, ``hi``, ``ffL``, ``ffH``, ``ffW``,
     ``Kw``, ``has_ff``, ``Sd`` (picks the delayed command out of ``c``), ``delay``,
     ``Sel`` (design inputs into the plant input vector), ``ref_target``,
-    ``u_off_target``.
+    ``u_off_target``, ``live`` (per plant input 0/1: 0 for an input held at zero in this
+    configuration, a looper of a gap without strip; its offset is zeroed).
 
     Outputs: ``u`` (plant input vector), the next ``ref``, ``c``, ``w``, ``u_off``,
     ``moving`` and ``saturated`` (1 if a command was clipped).  With ``comp_delay`` (a
@@ -65,7 +66,7 @@ def lqr_law(sz: LawSizes, a_ref: float, state_scale: np.ndarray, name: str, comp
     M, Bc, lo, hi = S("M", m + nc, nx + nc), S("Bc", nc, m), S("lo", m), S("hi", m)
     ffL, ffH, ffW, Kw, has_ff = S("ffL", nw, ns), S("ffH", ns, nw), S("ffW", nw, nw), S("Kw", m, nw), S("has_ff")
     Sd, delay, Sel = S("Sd", m, nc), S("delay"), S("Sel", nu, m)
-    ref_target, u_off_target = S("ref_target", nx), S("u_off_target", nu)
+    ref_target, u_off_target, live = S("ref_target", nx), S("u_off_target", nu), S("live", nu)
     yv = ca.mtimes(M, ca.vertcat(x - ref, c))
     v, c_new = yv[:m], yv[m:]
     # tooth-line feedforward of d
@@ -90,12 +91,12 @@ def lqr_law(sz: LawSizes, a_ref: float, state_scale: np.ndarray, name: str, comp
     done = ca.mmax(ca.fabs(ref1 - ref_target) / ca.DM(state_scale)) < 1e-9
     mv = moving > 0.5
     ref_new = ca.if_else(mv, ca.if_else(done, ref_target, ref1), ref)
-    uo_new = ca.if_else(mv, ca.if_else(done, u_off_target, uo1), u_off)
+    uo_new = live * ca.if_else(mv, ca.if_else(done, u_off_target, uo1), u_off)
     moving_new = ca.if_else(mv, 1 - done, 0)
     u = uo_new + ca.mtimes(Sel, applied)
     ins = [x, ref, c, w, d, u_off, moving, M, Bc, lo, hi, ffL, ffH, ffW, Kw, has_ff, Sd, delay, Sel, ref_target,
-           u_off_target]
+           u_off_target, live]
     names = ["x", "ref", "c", "w", "d", "u_off", "moving", "M", "Bc", "lo", "hi", "ffL", "ffH", "ffW", "Kw", "has_ff",
-             "Sd", "delay", "Sel", "ref_target", "u_off_target"]
+             "Sd", "delay", "Sel", "ref_target", "u_off_target", "live"]
     return ca.Function(name, ins, [u, ref_new, c_new, w_new, uo_new, moving_new, saturated], names,
                        ["u", "ref_next", "c_next", "w_next", "u_off_next", "moving_next", "saturated"], {"cse": True})

@@ -86,6 +86,7 @@ class ConfigTable:
     inputs: tuple
     trim_p: np.ndarray  # schedule the design was made at
     trim_x: np.ndarray  # its trim state (the estimator's restart point in this configuration)
+    live: np.ndarray  # per plant input 0/1: 0 for an input held at zero (a looper of a gap without strip)
 
 
 @dataclass
@@ -191,10 +192,12 @@ def lqr_tables(model, ctrl_factory, scenario_name: str, dt: float, conditions: s
         Sel[d.input_index, np.arange(mi)] = 1.0
         active = np.zeros(nx)
         active[d.state_index] = 1.0
+        live = np.ones(nu)
+        live[d.input_index[LQRController.dead_inputs(model, d)]] = 0.0
         configs.append(ConfigTable(flags=np.array(cfg, dtype=int), nc=nci, active=active, M=Mp, Bc=Bp, lo=lo, hi=hi,
                                    ffL=ffL, ffH=ffH, ffW=ffW, Kw=Kwp, has_ff=has_ff, Sd=Sd, delay=float(d.delay),
                                    Sel=Sel, ref_target=ref_t, u_off_target=uo_t, inputs=d.inputs, trim_p=d.trim.p.copy(),
-                                   trim_x=d.trim.x.copy()))
+                                   trim_x=d.trim.x.copy(), live=live))
     return LQRTables(sizes=sizes, configs=configs, flag_index=flag_indices(model).copy(), debounce=SCHEDULE_DEBOUNCE,
                      a_ref=float(a_ref), state_scale=np.asarray(model.state_scale, dtype=float),
                      x0=ctx.trim.x.copy(), p0=ctx.trim.p.copy(), ctx=ctx,
