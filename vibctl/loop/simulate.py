@@ -64,7 +64,7 @@ from vibctl import interrupts
 from vibctl.native.build import BufferedCall
 from vibctl.loop.conditions import CONDITION_TYPES, IdealConditions
 from vibctl.loop.contracts import Context, Estimator, Observation
-from vibctl.loop.faults import FaultInjector, parse_faults
+from vibctl.loop.faults import Fault, FaultInjector, parse_faults
 from vibctl.plant.model import MillModel, build_model
 from vibctl.plant.params import ParameterError, apply_overrides
 from vibctl.loop.scenarios import Scenario
@@ -79,8 +79,11 @@ __all__ = ["SensorModel", "Sensors", "Estimator", "SimResult", "simulate", "chec
 
 CONDITIONS = tuple(CONDITION_TYPES)  # ("ideal", "field")
 # worst first: the status of a run names the worst event that happened
+# (a strip break, a fault of the mill, ranks below what a design does about it: the run names the
+# harm a design let happen over the break itself)
 STATUS_SEVERITY = ("non_finite_state", "roll_reversed", "strip_slack", "tension_out_of_band", "speed_off",
-                   "torque_saturated", "command_clipped", "controller_failure", "estimator_restart", "solver_fallback")
+                   "torque_saturated", "command_clipped", "controller_failure", "strip_break", "estimator_restart",
+                   "solver_fallback")
 OVERRUN_SKIP = 10  # the first samples (code loading, caches) do not count as overruns
 
 
@@ -363,6 +366,7 @@ def simulate(model: MillModel, scenario: Scenario, controller, estimator=None, *
     P = scenario.schedule(plant, t)
     meas = Sensors(plant, sm, dt, np.random.default_rng(seed))
     inj = FaultInjector(fault_list, plant, meas.names, t)
+    inj.break_strip(plant, P, t)  # a strip break is the plant's schedule: its gap without strip from T0
     cond = CONDITION_TYPES[conditions](model, plant, scenario, controller, t, P, meas, inj, seed, x0)
     ctx = Context(model=model, trim=cond.trim, dt=dt, conditions=conditions, meas_delay_steps=sm.delay_steps,
                   comp_delay_steps=cond.comp_delay_steps, sensors=sm, automation=cond.automation)
@@ -412,6 +416,11 @@ def simulate(model: MillModel, scenario: Scenario, controller, estimator=None, *
     status_events += [e["event"] for e in envelope]
     if clipped:
         status_events.append("command_clipped")
+    parted = [*inj.breaks, *(Fault("break", e.stand, float(e.t)) for e in scenario.events if e.kind == "strip_break")]
+    breaks = _break_events(parted, cond.record()["detections"], t if cond.name == "ideal" else None)
+    if breaks:
+        events += breaks
+        status_events.append("strip_break")
     status, solver = _summary(status_events, controller, estimator, step_times, failures, first_error, dt,
                               fault_list, {**cond.solver_figures(), "clipped_commands": clipped})
     return SimResult(t=t, signals=signals, preset=plant.mill.name, scenario=scenario, controller=controller.name,
@@ -419,6 +428,31 @@ def simulate(model: MillModel, scenario: Scenario, controller, estimator=None, *
                      events=events, wall_time_s=wall, conditions=conditions, plant_overrides=dict(plant_overrides or {}),
                      sensors=sm, faults=tuple(str(f) for f in fault_list), **cond.record(),
                      design_model=model, sample_time_s=float(dt), readings=cond.readings(signals))
+
+
+def _break_events(parted, detections: list, t_true=None) -> list[dict]:
+    """``strip_break`` events of the run: per strip break (``parted``: the ``break`` faults and the
+    scenario's ``strip_break`` events as :class:`~vibctl.loop.faults.Fault`) ``{"event", "gap", "t", "t_detected",
+    "t_est", "detected_as"}`` (s; the fault's time, the detection's first ``strip_break`` or
+    ``gap_lost`` of that gap at or after it, its estimated event time and which of the two; None
+    where the detection gave none).  ``t_true``: the run's sample times under ideal conditions, where
+    the controllers see the true schedule (detected at the break's first sample, as ``schedule``)."""
+    out = []
+    for f in sorted(parted, key=lambda f: f.t0):
+        if t_true is not None:
+            k = int(np.searchsorted(t_true, f.t0 - 1e-9 * max(1.0, abs(f.t0))))
+            tk = float(t_true[min(k, t_true.size - 1)])
+            out.append({"event": "strip_break", "gap": f.signal, "t": float(f.t0), "t_detected": tk, "t_est": tk,
+                        "detected_as": "schedule"})
+            continue
+        det = [e for e in detections if e["signal"] == f"{f.signal}.present" and e["t"] >= f.t0 - 1e-9
+               and e["event"] in ("strip_break", "gap_lost")]
+        first = min(det, key=lambda e: (e["t"], e["event"] != "strip_break")) if det else None
+        out.append({"event": "strip_break", "gap": f.signal, "t": float(f.t0),
+                    "t_detected": None if first is None else first["t"],
+                    "t_est": None if first is None else first["t_est"],
+                    "detected_as": None if first is None else first["event"]})
+    return out
 
 
 def _check_controller(controller, estimator, conditions: str) -> None:
