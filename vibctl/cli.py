@@ -649,7 +649,10 @@ def _interrupted() -> int:
 
 
 def main(argv=None) -> int:
-    from vibctl.plant.trim import TrimError  # deferred: loads CasADi, kept out of `import vibctl.cli`
+    try:
+        from vibctl.plant.trim import TrimError  # deferred: loads CasADi, kept out of `import vibctl.cli`
+    except KeyboardInterrupt:  # Ctrl-C while CasADi loads, before the handler below is installed
+        return _interrupted()
 
     previous = interrupts.install()  # Ctrl-C noted where CasADi swallows or converts it (vibctl.interrupts)
     try:
