@@ -17,8 +17,14 @@ minus the steady torque after the bite of the ``pi`` run (``metrics.json``'s
 ``t_act`` is given relative to the bite (``--leads`` in s before the bite; negative: after it, e.g.
 -0.006 for the load cell's detection 6 ms after the bite).
 
-Run: ``PYTHONPATH=. .venv/bin/python benchmarks/bench_bite_bound.py [--leads -0.006,0,0.01,0.02]
-[--bands 0.05,0.10,0.15]``; prints one line per case and a JSON summary (about 1 min).
+``--pulse lead,on,brake`` evaluates one simple shape on the same linear drive: the two-pulse
+impact-drop feedforward (``two_pulse``) added to ``pi``'s command, ``+T_M_max`` for ``on`` s from
+``lead`` s before the predicted bite, then ``-T_M_max`` for ``brake`` s, with the prediction
+-3..3 ms off the bite.
+
+Run: ``PYTHONPATH=. .venv/bin/python benchmarks/bench_bite_bound.py [--leads=-0.006,0,0.01,0.02]
+[--bands=0.05,0.10,0.15] [--pulse=0.012,0.008,0.018]``; prints one line per case and a JSON
+summary (about 15 s).
 """
 from __future__ import annotations
 
@@ -88,17 +94,48 @@ def bound(s, t, T_L, T_ref_pi, x0, t_act, band, w_ref):
     return replay, float(res.x[-1])
 
 
+def replay(s, t, T_L, T_ref, x0):
+    """Peak shaft torque (N m) and motor-speed range (rad/s) of the linear drive under ``T_ref``,
+    held within ``T_M_max`` and the rate ``tau_T dT_M_max`` of the motor torque."""
+    Ad, Bd, Cs = drive_matrices(s, float(t[1] - t[0]))
+    x = np.array(x0, dtype=float)
+    Ts, W = np.zeros(t.size), np.zeros(t.size)
+    rate = s.tau_T * s.dT_M_max
+    for k in range(t.size):
+        Ts[k], W[k] = Cs @ x, x[1]
+        u = min(max(T_ref[k], -s.T_M_max, x[3] - rate), s.T_M_max, x[3] + rate)
+        x = Ad @ x + Bd[:, 0] * u + Bd[:, 1] * T_L[k]
+    return float(Ts.max()), float(W.min()), float(W.max())
+
+
+def two_pulse(t, t_bite, lead, on, brake, amp):
+    """Impact-drop feedforward (N m): ``+amp`` for ``on`` s from ``lead`` s before ``t_bite``, then
+    ``-amp`` for ``brake`` s (the motor pre-accelerated before the head arrives, braked through the impact)."""
+    t0 = t_bite - lead
+    return amp * (((t >= t0) & (t < t0 + on)).astype(float) - ((t >= t0 + on) & (t < t0 + on + brake)).astype(float))
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--leads", default="-0.006,0,0.01,0.02", help="command free from this long before the bite, s")
     ap.add_argument("--bands", default="0.05,0.10,0.15", help="motor speed band, fraction of its reference")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--pulse", default="0.012,0.008,0.018", help="two-pulse feedforward on pi's command: "
+                    "lead, on, brake (s), amplitude T_M_max; evaluated with bite-time errors of -3..3 ms")
     a = ap.parse_args(argv)
     try:
         leads = [float(v) for v in a.leads.split(",")]
         bands = [float(v) for v in a.bands.split(",")]
     except ValueError:
         print("error: --leads and --bands take comma-separated numbers", file=sys.stderr)
+        return 2
+    try:
+        lead_p, on_p, brake_p = (float(v) for v in a.pulse.split(","))
+    except ValueError:
+        print("error: --pulse takes three numbers: lead,on,brake (s)", file=sys.stderr)
+        return 2
+    if not (0 < lead_p <= 0.05 and 0 < on_p <= 0.05 and 0 <= brake_p <= 0.05):
+        print("error: --pulse lead in (0, 0.05] s, on in (0, 0.05] s, brake in [0, 0.05] s", file=sys.stderr)
         return 2
     if any(not (-0.02 <= v <= 0.04) for v in leads) or any(not (0.0 < v <= 0.5) for v in bands):
         print("error: --leads in [-0.02, 0.04] s, --bands in (0, 0.5]", file=sys.stderr)
@@ -119,14 +156,23 @@ def main(argv=None):
            "steady_after_Nm": steady, "cases": []}
     for lead in leads:
         for band in bands:
-            replay, z = bound(s, t, sig["load_torque"], sig["torque_ref"], x0, T_BITE_S - lead, band, w_ref)
-            case = {"lead_s": lead, "band": band, "replay_peak_Nm": replay, "bound_peak_Nm": z,
+            rp, z = bound(s, t, sig["load_torque"], sig["torque_ref"], x0, T_BITE_S - lead, band, w_ref)
+            case = {"lead_s": lead, "band": band, "replay_peak_Nm": rp, "bound_peak_Nm": z,
                     "bound_overshoot_Nm": None if z is None else z - steady,
                     "max_ratio": None if z is None else w["shaft_torque_overshoot_Nm"] / (z - steady)}
             out["cases"].append(case)
             print(f"lead {lead * 1e3:+5.1f} ms band {band:4.2f}: peak >= {z / 1e6:.3f} MN m, "
                   f"overshoot >= {(z - steady) / 1e6:.3f} MN m, ratio to pi <= {case['max_ratio']:.2f}"
                   if z is not None else f"lead {lead * 1e3:+5.1f} ms band {band:4.2f}: infeasible", flush=True)
+    out["pulse"] = {"lead_s": lead_p, "on_s": on_p, "brake_s": brake_p, "amp_Nm": s.T_M_max, "cases": []}
+    for err in (-0.003, -0.002, -0.001, 0.0, 0.001, 0.002, 0.003):
+        ff = two_pulse(t, T_BITE_S + err, lead_p, on_p, brake_p, s.T_M_max)
+        pk, wmin, wmax = replay(s, t, sig["load_torque"], sig["torque_ref"] + ff, x0)
+        ratio = w["shaft_torque_overshoot_Nm"] / (pk - steady)
+        out["pulse"]["cases"].append({"timing_error_s": err, "peak_Nm": pk, "ratio": ratio,
+                                      "omega_M_min": wmin, "omega_M_max": wmax})
+        print(f"two-pulse, predicted bite {err * 1e3:+4.1f} ms off: peak {pk / 1e6:.3f} MN m, ratio to pi "
+              f"{ratio:.2f}, F4 motor {wmin:.2f}-{wmax:.2f} rad/s", flush=True)
     print(json.dumps(out, indent=1))
     return 0
 

@@ -53,3 +53,17 @@ def test_bite_lead_lowers_the_bound_and_the_motor_alone_is_weak():
     assert z0 - steady > 0.6 * (replay - steady)
     # 20 ms ahead it can pre-accelerate: the bound drops by at least 10 % of the open-loop overshoot
     assert z20 < z0 - 0.1 * (replay - steady)
+
+
+def test_two_pulse_feedforward_timed_on_the_bite():
+    s, t, T_L, T_ref, x0, t_bite, w = _case()
+    steady = 0.6e6 + s.C_L * w
+    pk0, _, _ = bb.replay(s, t, T_L, T_ref, x0)
+    pk, w_min, w_max = bb.replay(s, t, T_L, T_ref + bb.two_pulse(t, t_bite, 0.012, 0.008, 0.018, s.T_M_max), x0)
+    # pre-accelerated 12 ms ahead and braked through the impact, the overshoot falls by more than
+    # 1.45x (measured 1.55x) with the motor within 15 % of its speed
+    assert (pk0 - steady) / (pk - steady) > 1.45
+    assert 0.85 * w < w_min and w_max < 1.15 * w
+    # the same shape 20 ms off the bite is out of phase with the impact: no longer 1.45x
+    pk_off, _, _ = bb.replay(s, t, T_L, T_ref + bb.two_pulse(t, t_bite + 0.020, 0.012, 0.008, 0.018, s.T_M_max), x0)
+    assert (pk0 - steady) / (pk_off - steady) < 1.45
