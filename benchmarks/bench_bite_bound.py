@@ -20,7 +20,10 @@ minus the steady torque after the bite of the ``pi`` run (``metrics.json``'s
 ``--pulse lead,on,brake`` evaluates one simple shape on the same linear drive: the two-pulse
 impact-drop feedforward (``two_pulse``) added to ``pi``'s command, ``+T_M_max`` for ``on`` s from
 ``lead`` s before the predicted bite, then ``-T_M_max`` for ``brake`` s, with the prediction
--3..3 ms off the bite.
+-3..3 ms off the bite, and then in the closed loop: ``pi`` plus that feedforward on F4's torque
+trim, timed on the scenario's bite -2..2 ms off (``PulseOnPI``: an experiment on what a predictor
+of that accuracy is worth; no shipped design is given the bite time), without and with 1 mrad of
+F4 backlash.
 
 Run: ``PYTHONPATH=. .venv/bin/python benchmarks/bench_bite_bound.py [--leads=-0.006,0,0.01,0.02]
 [--bands=0.05,0.10,0.15] [--pulse=0.012,0.008,0.018]``; prints one line per case and a JSON
@@ -37,6 +40,7 @@ import scipy.linalg as sl
 from scipy.optimize import linprog
 
 from vibctl.analysis.metrics import compute_metrics
+from vibctl.controllers.baseline import SpeedPI
 from vibctl.loop.scenarios import get_scenario
 from vibctl.loop.simulate import simulate
 from vibctl.plant.model import build_model
@@ -115,6 +119,27 @@ def two_pulse(t, t_bite, lead, on, brake, amp):
     return amp * (((t >= t0) & (t < t0 + on)).astype(float) - ((t >= t0 + on) & (t < t0 + on + brake)).astype(float))
 
 
+class PulseOnPI(SpeedPI):
+    """``pi`` plus the two-pulse feedforward on ``stand``'s torque trim, timed on a given bite time
+    ``t_bite`` (s): what a predictor with that timing would be worth (an experiment, no design)."""
+
+    zero_input = False
+
+    def __init__(self, t_bite, lead, on, brake, stand=STAND):
+        self.t_bite, self.shape, self.stand = float(t_bite), (lead, on, brake), stand
+
+    def reset(self, ctx):
+        super().reset(ctx)
+        self.u = np.zeros(ctx.model.nu)
+        self.i = ctx.model.input_index(f"{self.stand}.torque_trim")
+        self.amp = ctx.model.mill.stand(self.stand).T_M_max
+
+    def __call__(self, obs):
+        u = self.u.copy()
+        u[self.i] = two_pulse(np.array([obs.t]), self.t_bite, *self.shape, self.amp)[0]
+        return u
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--leads", default="-0.006,0,0.01,0.02", help="command free from this long before the bite, s")
@@ -173,6 +198,20 @@ def main(argv=None):
                                       "omega_M_min": wmin, "omega_M_max": wmax})
         print(f"two-pulse, predicted bite {err * 1e3:+4.1f} ms off: peak {pk / 1e6:.3f} MN m, ratio to pi "
               f"{ratio:.2f}, F4 motor {wmin:.2f}-{wmax:.2f} rad/s", flush=True)
+    out["pulse"]["closed_loop"] = []
+    for bl in (0.0, 1e-3):
+        po = {f"{STAND}.backlash_rad": bl} if bl > 0 else None
+        ref = compute_metrics(simulate(model, get_scenario("bite"), SpeedPI(), seed=a.seed, conditions="field",
+                                       plant_overrides=po))["windows"]["all"][STAND]["shaft_torque_overshoot_Nm"]
+        for err in (-0.002, -0.001, 0.0, 0.001, 0.002):
+            rr = simulate(model, get_scenario("bite"), PulseOnPI(T_BITE_S + err, lead_p, on_p, brake_p), seed=a.seed,
+                          conditions="field", plant_overrides=po)
+            ov = compute_metrics(rr)["windows"]["all"][STAND]["shaft_torque_overshoot_Nm"]
+            out["pulse"]["closed_loop"].append({"backlash_rad": bl, "timing_error_s": err, "overshoot_Nm": ov,
+                                                "pi_overshoot_Nm": ref, "ratio": ref / ov, "status": rr.status})
+            print(f"closed loop (pi + two-pulse, {STAND}.backlash_rad={bl:g}), bite time given {err * 1e3:+4.1f} ms "
+                  f"off: overshoot {ov / 1e6:.3f} MN m against pi's {ref / 1e6:.3f}, ratio {ref / ov:.2f}, {rr.status}",
+                  flush=True)
     print(json.dumps(out, indent=1))
     return 0
 
