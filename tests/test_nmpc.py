@@ -707,12 +707,14 @@ def test_nmpc_drive_ekf_under_field_conditions(mill_model):
     """``nmpc-drive+ekf`` under field conditions: tail-out on csp-f2-f4, F3 after the event.
 
     Readings only (1 sample of measurement delay), 1 sample of computation delay, the detected
-    schedule; ratios to ``pi`` on the same run conditions.  Measured (horizon 15), seeds 0-4:
-    0.053 / 0.051 / 0.047 / 0.053 / 0.052 (``lqr-drive+ekf`` 0.141-0.147; nmpc / lqr 0.34-0.37);
-    the bound 0.08 leaves that spread (0.006) and tuning drift room and is far inside the target
-    0.35.  No fallbacks, no slack.  Real time: a sample whose QP the fast path cannot solve goes
-    to HPIPM's interior point (1.0-1.5 ms, an overrun of the 1 ms sample); seeds 0-4 needed it
-    on 1 / 3 / 6 / 0 / 2 of the 2000 samples, so at most 10 (0.5 %).
+    schedule; ratios to ``pi`` on the same run conditions.  Measured (horizon 15, the tuning held to
+    the 50 kN m trim-noise budget: ``registry.NMPC_EKF_OPTIONS``, ``NMPC_LOAD_RW_GAIN``), seeds 0-4:
+    0.062 / 0.061 / 0.057 / 0.060 / 0.062 (``lqr-drive+ekf`` 0.141-0.147; nmpc / lqr 0.40-0.43;
+    before the noise retune 0.047-0.053 with 405-422 kN m of trim noise).  The bound 0.10 is the
+    ratio's aim within the budget and leaves the seeds' spread (0.005) and tuning drift room; the
+    target is 0.15 and ``lqr-drive+ekf``'s own ratio, asserted too.  No fallbacks, no slack.  Real
+    time: a sample whose QP the fast path cannot solve goes to the interior point behind it (an
+    overrun of the 1 ms sample); at most 10 of the 2000 samples (0.5 %; measured 0 on seeds 0-4).
     """
     from vibctl.registry import make_controller
 
@@ -727,8 +729,8 @@ def test_nmpc_drive_ekf_under_field_conditions(mill_model):
             assert r.solver["fallbacks"] == 0 and not r.events
             assert c.stats()["qp_fast_path_fraction"] >= 1.0 - 10 / r.t.size, c.stats()
     ratio = rms["nmpc-drive+ekf"] / rms["pi"]
-    assert ratio <= 0.08, ratio
-    assert rms["nmpc-drive+ekf"] <= 1.05 * rms["lqr-drive+ekf"]
+    assert ratio <= 0.10, ratio
+    assert rms["nmpc-drive+ekf"] <= rms["lqr-drive+ekf"]
 
 
 def test_nmpc_drive_ekf_strip_modulus_mismatch(mill_model):
@@ -740,7 +742,11 @@ def test_nmpc_drive_ekf_strip_modulus_mismatch(mill_model):
     slack at 5.73 s with the native EKF; at 1.25e5 N m, measured seed 0: 0.165 at horizon 30,
     0.167 at the real-time horizon 15, ``ok``, the oscillation levelling off (x1.5: 0.438 / 0.405,
     ``ok``, in benchmarks/bench_nmpc_field.py; move blocking, 2-3 samples per shooting interval,
-    slackens this plant's strip at 0.32-0.42).  The bound is the 0.2 target, 0.5 of pi, with
+    slackens this plant's strip at 0.32-0.42).  Held to the trim-noise budget, a costlier input
+    rate or a slower load estimate alone slackens it again (input-rate scale 2e4-8e4 N m, or the
+    EKF's load random-walk gain 0.5-2, at the twist-rate scale 0.01 rad/s); the shipped tuning
+    lightens the twist-rate weight with them (scale 0.12 rad/s, input rate 4e4 N m, load gain 3):
+    0.235, ``ok`` (x1.5: 0.142).  The bound is the 0.2 target, 0.5 of pi, with
     ``ok``: a limit cycle shows as slack and a ratio near 1, far outside it.
     """
     from vibctl.registry import make_controller

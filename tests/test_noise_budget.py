@@ -76,3 +76,19 @@ def test_comparison_summary_and_field_bench_use_the_metric(steady_lqr):
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     assert mod.trim_noise_hp(steady_lqr) == v
+
+
+def test_nmpc_drive_ekf_meets_trim_noise_budget(mill_model):
+    # pinned: csp-f2-f4 steady, field conditions, seed 0: F3's torque trim 25.4 kN m above 30 Hz
+    # (seeds 1 / 2: 25.9 / 23.6; 421 before the retune of registry.NMPC_EKF_OPTIONS and
+    # NMPC_LOAD_RW_GAIN), the only driven stand.  The bound is the budget itself: the figure has
+    # half of it to spare, so tuning drift fails here before the budget is spent; the lower bound
+    # keeps the figure a measurement of the trim (a design that stops acting would pass the budget)
+    c, e = make_controller("nmpc-drive+ekf")
+    r = simulate(mill_model, get_scenario("steady"), c, estimator=e, seed=0, conditions="field")
+    w = compute_metrics(r)["windows"]["all"]
+    assert r.status == "ok"
+    assert w["F3"]["torque_trim_hf_rms_Nm"] <= TRIM_NOISE_BUDGET_NM == 50e3
+    assert w["F3"]["torque_trim_hf_rms_Nm"] > 10e3
+    assert all(w[s]["torque_trim_hf_rms_Nm"] <= TRIM_NOISE_BUDGET_NM for s in ("F2", "F3", "F4"))
+    assert all(w[s]["torque_trim_hf_rms_Nm"] == 0.0 for s in ("F2", "F4"))  # F3's drive only

@@ -34,8 +34,9 @@ __all__ = ["CONTROLLER_NAMES", "CONTROLLERS", "ControllerEntry", "EXPORTABLE", "
 # gave, is in docs/controllers.md ("How the shipped tunings were chosen").
 EKF_LOAD_RW_GAIN = 5.0
 LQG_LOAD_RW_GAIN = 1.0
+NMPC_LOAD_RW_GAIN = 3.0
 LQR_EKF_OPTIONS = {"q": 2.0, "feedforward_lead": 11, "input_filter_hz": 26.0}
-NMPC_EKF_OPTIONS = {"weights": {"input_rate": (1.0, 1.25e5), "twist_rate": (1.0, 0.01)}, "line_lead": 10.0,
+NMPC_EKF_OPTIONS = {"weights": {"input_rate": (1.0, 4.0e4), "twist_rate": (1.0, 0.12)}, "line_lead": 10.0,
                     "tension_floor": 0.3, "qp_solver": "ipm", "qp_tol": 1e-8, "hpipm_mode": "speed_abs",
                     "hpipm_mu0": 1e3, "qp_corrections": 10, "horizon": 15}
 NMPC_TENSION_EKF_OPTIONS = {"hold": ("speed_int", "looper_int"), "interval": 3, "horizon": 4, "reprepare_tol": 0.05}
@@ -73,7 +74,8 @@ CONTROLLERS: dict[str, ControllerEntry] = {
     "lqr-combined": ControllerEntry("lqr", "LQRCombined", "lqr", ekf=True, ekf_options=LQR_EKF_OPTIONS,
                                     ekf_load_rw_gain=LQG_LOAD_RW_GAIN),
     "nmpc-drive": ControllerEntry("nmpc", "NMPCDrive", "nmpc", "DRIVE_WEIGHTS", ekf=True,
-                                  ekf_options=NMPC_EKF_OPTIONS, export=("+ekf",)),
+                                  ekf_options=NMPC_EKF_OPTIONS, ekf_load_rw_gain=NMPC_LOAD_RW_GAIN,
+                                  export=("+ekf",)),
     "nmpc-tension": ControllerEntry("nmpc", "NMPCTension", "nmpc", "TENSION_WEIGHTS", ekf=True,
                                     ekf_options=NMPC_TENSION_EKF_OPTIONS),
 }
