@@ -226,6 +226,15 @@ def test_configuration_without_gain_falls_back(mill_model, tmp_path):
     assert np.all(np.isfinite(u)) and np.allclose(u[0], 0.0, atol=1e-6)  # at the trim: no trim command
 
 
+# nmpc-drive+ekf as tuned before it was held to the trim-noise budget (input-rate scale 1.25e5 N m,
+# twist-rate scale 0.01 rad/s, EKF load random-walk gain 5): its noisy trim rides the rate bound, so
+# the guessed active set keeps changing and the tests below that need the corrections, the QP
+# behind the fast path or the fallback really get them.  The shipped tuning's trim stays off its
+# bounds on these runs (measured: no correction and no QP solve on csp-f3's field tail-out).
+RATE_BOUND_TUNING = {"weights": {"input_rate": (1.0, 1.25e5), "twist_rate": (1.0, 0.01)}}
+RATE_BOUND_SETTINGS = "weights.input_rate=1;1.25e5,weights.twist_rate=1;0.01,ekf.load_rw_gain=5"
+
+
 def _paths_agree_but_marginal_samples(doc, slack=0.02):
     """The fast path takes the same samples in C and in Python but for the few where rounding decides its
     KKT check (a constraint at its bound to the last digits: 1 of 300 samples differed with
@@ -258,7 +267,9 @@ def test_nmpc_export_matches_python_in_closed_loop(f3_model, tmp_path):
     the same samples and about the same number of active-set corrections in C and Python (but for
     samples where rounding decides, :func:`_paths_agree_but_marginal_samples`), and the same samples
     end on the fallback input.  Which samples reach the interior point is rounding's choice
-    (measured 3 of 2000 here, none left to the fallback): the interior point's own run is forced in
+    (measured none of 2000 here with the shipped tuning, whose trim stays off its bounds, and no
+    correction; 3 with :data:`RATE_BOUND_TUNING`): the corrections and the interior point's own
+    run are forced in ``test_nmpc_export_on_a_mismatched_plant_matches_python`` and
     ``test_nmpc_export_generated_qp_matches_python``."""
     meta = export_controller(f3_model, "nmpc-drive+ekf", tmp_path, scenario="tail-out", conditions="field")
     c_src = _no_dynamic_memory(tmp_path, "nmpc_drive_ekf")
@@ -280,7 +291,7 @@ def test_nmpc_export_matches_python_in_closed_loop(f3_model, tmp_path):
     assert doc["reference_design"].endswith("as named") and "named_design" not in doc
     cc = doc["c_counters"]
     assert cc["fallbacks"] == doc["python_fallbacks"]
-    assert cc["corrections"] > 0 and doc["python_qp_corrections"] > 0
+    assert cc["corrections"] == doc["python_qp_corrections"] == 0  # the shipped trim keeps its active set
     assert doc["c_qp_fast_path_fraction"] >= 0.99 and doc["python_qp_fast_path_fraction"] >= 0.99
     _paths_agree_but_marginal_samples(doc)
     assert doc["state_bytes"] == meta["state_bytes_lp64"]
@@ -306,7 +317,8 @@ def test_nmpc_export_on_the_mill_matches_python(mill_model, tmp_path):
 
 @needs_cc
 def test_nmpc_export_on_a_mismatched_plant_matches_python(mill_model, tmp_path):
-    """Strip modulus x1.5 on both gaps of csp-f2-f4 (the hardest mismatch for this design): the fast path
+    """Strip modulus x1.5 on both gaps of csp-f2-f4 (the hardest mismatch for this design), the design
+    with :data:`RATE_BOUND_TUNING` (forced: the corrections and the interior point run): the fast path
     fails on about 1 % of the samples, and the C's interior point solves the same samples as the
     Python design's (measured 26 of 2000; with no QP solver behind the fast path 44 samples got the
     shifted plan; none left to the fallback), the same samples end on the fallback input in C and
@@ -318,12 +330,14 @@ def test_nmpc_export_on_a_mismatched_plant_matches_python(mill_model, tmp_path):
 
     pre = load_preset("csp-f2-f4")
     po = {f"{g.name}.E_s": 1.5 * g.E_s for g in pre.gaps}
-    export_controller(mill_model, "nmpc-drive+ekf", tmp_path, scenario="tail-out", conditions="field")
+    export_controller(mill_model, f"nmpc-drive+ekf:{RATE_BOUND_SETTINGS}", tmp_path, scenario="tail-out",
+                      conditions="field")
     doc = check_export(tmp_path, mill_model, scenario="tail-out", seed=0, conditions="field", plant_overrides=po,
                        tuned_timing=False)
     assert doc["plant_overrides"] == po
     cc = doc["c_counters"]
     assert cc["qp_solves"] >= 10  # the interior point really ran
+    assert cc["corrections"] > 0 and doc["python_qp_corrections"] > 0
     assert cc["fallbacks"] == doc["python_fallbacks"]
     _paths_agree_but_marginal_samples(doc)
     assert doc["max_abs_diff_u"] <= max(1e-6 * doc["torque_limit_Nm"], 3 * doc["rounding_floor_Nm"])
@@ -390,7 +404,7 @@ def test_nmpc_export_qp_path_matches_python(f3_model, tmp_path, monkeypatch):
     whose guessed active set fails its KKT check goes to the QP), horizon 30 at 1 ms, over the first
     0.5 s of the field tail-out run, against the Python design with the fast path then qrqp: the
     same samples go to the QP (forced: without corrections the fast path fails wherever the guessed
-    active set changes, measured 295 of 500), the same samples end on the fallback input, and the
+    active set changes, and :data:`RATE_BOUND_TUNING` changes it; measured 295 of 500), the same samples end on the fallback input, and the
     commands agree within 1e-6 of the torque limit, 4 N m (measured 1.4e-3 N m).  Whether qrqp
     solves every sample is left open: on a marginal sample it can fail on one machine's rounding
     and not another's (a property of the solver, not of the export; the run then ends
@@ -398,8 +412,10 @@ def test_nmpc_export_qp_path_matches_python(f3_model, tmp_path, monkeypatch):
     samples."""
     import vibctl.registry as registry
 
-    for k, v in {"qp_solver": "qrqp", "qp_corrections": 0, "interval": 1, "horizon": 30}.items():
+    for k, v in {"qp_solver": "qrqp", "qp_corrections": 0, "interval": 1, "horizon": 30, **RATE_BOUND_TUNING}.items():
         monkeypatch.setitem(registry.NMPC_EKF_OPTIONS, k, v)
+    monkeypatch.setitem(registry.CONTROLLERS, "nmpc-drive",
+                        dataclasses.replace(registry.CONTROLLERS["nmpc-drive"], ekf_load_rw_gain=5.0))
     meta = export_controller(f3_model, "nmpc-drive+ekf", tmp_path, scenario="tail-out", conditions="field")
     assert meta["nmpc"]["qp_solver_c"] == "qrqp"
     doc = check_export(tmp_path, f3_model, scenario="tail-out", seed=0, conditions="field", duration=0.5,
@@ -418,12 +434,12 @@ def test_nmpc_export_generated_qp_matches_python(f3_model, tmp_path, qp):
     """A design with ``qp_solver=condensed`` or ``ipm``: where the fast path fails, the generated code solves
     the QP with the Python design's own function (condensed onto the stage controls with qrqp, warm
     then cold; or the interior point), so the check's reference is the design as named.  No
-    active-set corrections, which forces the QP path: every sample whose guessed active set fails
-    its KKT check goes to the QP (measured 189 of 300 with condensed), first 0.3 s of the field
+    active-set corrections and :data:`RATE_BOUND_TUNING`, which force the QP path: every sample whose
+    guessed active set fails its KKT check goes to the QP (measured 189 of 300 with condensed), first 0.3 s of the field
     tail-out run on csp-f3.  The same samples go to the QP in C and Python, the same end on the
     fallback input (measured none), and the commands agree within 1e-6 of the 4 MN m limit, 4 N m
     (measured 3.4e-8 N m with condensed: rounding)."""
-    spec = f"nmpc-drive+ekf:qp_solver={qp},qp_corrections=0"
+    spec = f"nmpc-drive+ekf:qp_solver={qp},qp_corrections=0,{RATE_BOUND_SETTINGS}"
     meta = export_controller(f3_model, spec, tmp_path, scenario="tail-out", conditions="field")
     assert meta["nmpc"]["qp_solver_c"] == qp
     c_src = (tmp_path / "nmpc_drive_ekf.c").read_text()
@@ -445,10 +461,10 @@ def test_nmpc_export_of_an_hpipm_design_checks_the_fast_path_alone(f3_model, tmp
     there, so the check's reference is the Python design with ``qp_solver=none`` and the design as
     named runs beside it; over the first 0.3 s of the field tail-out run on csp-f3 the C equals
     the reference within 1e-6 of the 4 MN m limit and the named design's difference is reported.
-    No active-set corrections, which forces the path without a QP solver: every sample whose guessed
+    No active-set corrections and :data:`RATE_BOUND_TUNING`, which force the path without a QP solver: every sample whose guessed
     active set fails its KKT check gets the fallback input (the shifted plan, or the LQR law) in C
     and in the reference, the same samples, and goes to HPIPM in the named design."""
-    spec = "nmpc-drive+ekf:qp_solver=hpipm,qp_corrections=0"
+    spec = f"nmpc-drive+ekf:qp_solver=hpipm,qp_corrections=0,{RATE_BOUND_SETTINGS}"
     meta = export_controller(f3_model, spec, tmp_path, scenario="tail-out", conditions="field")
     assert meta["nmpc"]["qp_solver_c"] == "none" and meta["nmpc"]["qp_solver_python"] == "hpipm"
     assert "#define HAS_QP_ 0" in (tmp_path / "nmpc_drive_ekf.c").read_text()
