@@ -44,8 +44,11 @@ def test_assert_damping_bad_input():
         assert_damping("csp-f3", "lqr-drive", 1.5)
     with pytest.raises(ParameterError, match="F7"):
         assert_damping("csp-f3", "lqr-drive", 0.5, stand="F7")
-    with pytest.raises(ParameterError, match="estimator is not in"):
-        assert_damping("csp-f3", "nmpc-drive+ekf", 0.5)
+    with pytest.raises(ParameterError, match="conditions='lab'; valid: ideal, field"):
+        assert_damping("csp-f3", "lqr-drive", 0.5, conditions="lab")
+    # the NMPC without an estimator has no field loop to analyse: refused, pointing at +ekf
+    with pytest.raises(ParameterError, match="nmpc-drive\\+ekf"):
+        assert_damping("csp-f3", "nmpc-drive", 0.5, conditions="field")
     with pytest.raises(TypeError, match="controller"):
         assert_damping("csp-f3", 42, 0.5)
 
