@@ -27,7 +27,7 @@ import numpy as np
 
 from vibctl.loop.automation import BasicAutomation, load_feedforward
 from vibctl.loop.events import EventDetector
-from vibctl.native.build import BufferedCall, compiled
+from vibctl.loop.stepping import output_call
 from vibctl.plant.trim import trim
 
 if TYPE_CHECKING:  # named for type checkers; not imported at run time
@@ -236,7 +236,7 @@ class FieldConditions(IdealConditions):
         self.detector = EventDetector(model, dt, delay_steps=delay, rng=np.random.default_rng([seed, 1]))
         self._i_force = [plant.output_index(f"{s}.rolling_force") for s in plant.stands]
         self._i_ref = [plant.schedule_index(f"{s}.omega_ref") for s in plant.stands]
-        self._y_call = BufferedCall(compiled(plant.y))
+        self._y_call = output_call(plant)  # compiled once per mill structure (vibctl.loop.stepping)
         self.P_seen = np.zeros((model.np_, n))
         self.Y, self.n_read, self.seed = np.full((len(sensors.names), n), np.nan), 0, seed
         # the design model's view of the initial configuration, detected from the first readings

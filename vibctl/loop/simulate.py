@@ -4,7 +4,9 @@ The controller runs at a fixed sample time (default 1 ms); between samples the
 plant is integrated by compiled CasADi RK4 substeps (``n_sub`` per sample, inputs
 held).  Controllers that apply no trim (``none``, ``pi``) without an estimator run
 as compiled CasADi ``mapaccum`` blocks over the whole record (ideal conditions, no
-actuator fault: :func:`vibctl.loop.stepping.run_blocks`).
+actuator fault: :func:`vibctl.loop.stepping.run_blocks`).  The plant's compiled functions take
+its numbers as an input: every plant of a mill structure (a study's drawn, varied or faulted
+plants, the design model itself) runs one native library (:mod:`vibctl.loop.stepping`).
 
 The simulator knows controllers and estimators only through their small
 interfaces (:mod:`vibctl.loop.contracts`: :class:`~vibctl.loop.contracts.Controller`,
@@ -61,7 +63,6 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from vibctl import interrupts
-from vibctl.native.build import BufferedCall
 from vibctl.loop.conditions import CONDITION_TYPES, IdealConditions
 from vibctl.loop.contracts import Context, Estimator, Observation
 from vibctl.loop.faults import FaultInjector, parse_faults
@@ -71,7 +72,7 @@ from vibctl.loop.scenarios import Scenario
 from vibctl.loop.sensors import SensorModel, Sensors, measurement_names, sensor_model
 from vibctl.loop.envelope import ActuatorRange, envelope_events, span_threaded
 from vibctl.loop.stepping import BLOCK, block_function, run_blocks, compiled_step, evaluate_outputs  # noqa: F401 (re-exported)
-from vibctl.loop.stepping import check_step_resolves
+from vibctl.loop.stepping import check_step_resolves, step_call
 from vibctl.plant.trim import Trim
 
 __all__ = ["SensorModel", "Sensors", "Estimator", "SimResult", "simulate", "check_run_args", "measurement_names",
@@ -280,7 +281,7 @@ def _stepper(plant: MillModel, dt: float, n_sub: int, faults: FaultInjector):
     def get(ov):
         if ov not in calls:
             m = plant if not ov else plant_model(plant, dict(ov))
-            calls[ov] = BufferedCall(compiled_step(m, dt, n_sub))
+            calls[ov] = step_call(m, dt, n_sub)
         return calls[ov]
 
     def step(t, x, u, p):

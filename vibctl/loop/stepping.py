@@ -1,19 +1,32 @@
 """Compiled plant stepping of the simulator: one sample, whole zero-input blocks, the output map.
 
-The model's sample step (``n_sub`` RK4 substeps, :meth:`vibctl.plant.model.MillModel.step_function`)
-compiled to native code and cached per model; zero-input runs as ``mapaccum`` blocks of
-``BLOCK`` samples on bound buffers; named outputs evaluated in compiled blocks.
+The plant's sample step (``n_sub`` RK4 substeps, :meth:`vibctl.plant.model.MillModel.step_function`),
+its zero-input runs as ``mapaccum`` blocks of ``BLOCK`` samples and its named outputs (single and in
+blocks) are compiled once per mill *structure*, not once per plant: the functions take the plant's
+numbers (what its parameters, trim and rolling model give) as their last input
+(:mod:`vibctl.native.lifting`), so every plant of a study (drawn, varied, faulted) runs the same
+native library with its own vector, and computes what its own compiled functions compute, bit for
+bit.  :func:`step_call`, :func:`output_call`, :func:`run_blocks` and :func:`evaluate_outputs` are
+what the simulator calls.  With ``$VIBCTL_PER_PLANT_CODE`` set (not ``0``) they compile each
+plant's own functions instead (the reference).  :func:`compiled_step` and :func:`block_function`
+are the per-model compiled step and block (the estimator's truth model, the benchmarks).
 """
 from __future__ import annotations
+
+import os
 
 import numpy as np
 
 from vibctl.native.build import BufferedCall, compiled
+from vibctl.native.lifting import LiftError, lift, lifted_function
 from vibctl.plant.model import MillModel
 from vibctl.plant.params import ParameterError
 
 __all__ = ["BLOCK", "compiled_step", "evaluate_outputs", "block_function", "run_blocks", "check_step_resolves",
-           "RK4_STABLE"]
+           "RK4_STABLE", "step_call", "output_call", "structure_function", "PER_PLANT_ENV", "per_plant_code"]
+
+PER_PLANT_ENV = "VIBCTL_PER_PLANT_CODE"
+"""The environment variable that makes the simulator compile each plant's own functions (set, not ``0``)."""
 
 BLOCK = 200  # samples per compiled block of the open-loop path
 # classic RK4 is stable for h |lambda| up to 2.785 on the negative real axis and 2.828 on the imaginary
@@ -37,10 +50,87 @@ def block_function(model: MillModel, dt: float, n_sub: int):
     return model.cache[key]
 
 
-def _output_block(model: MillModel):
-    key = ("ymap_c", BLOCK)
+def per_plant_code() -> bool:
+    """Whether ``$VIBCTL_PER_PLANT_CODE`` asks for each plant's own compiled functions."""
+    return os.environ.get(PER_PLANT_ENV, "").strip() not in ("", "0")
+
+
+def _lifted(model: MillModel, base: str, dt: float, n_sub: int):
+    """The plant's ``base`` function (``"step"`` or ``"y"``) lifted: its numbers and signature (cached)."""
+    key = ("lifted", base, float(dt), int(n_sub))
     if key not in model.cache:
-        model.cache[key] = BufferedCall(compiled(model.y.map(BLOCK)))
+        model.cache[key] = lift(model.step_function(dt, n_sub) if base == "step" else model.y)
+    return model.cache[key]
+
+
+_STRUCTURE_CODE: dict = {}  # per process: (signature, kind) -> compiled function of every plant of a structure
+
+
+def structure_function(model: MillModel, kind: str, dt: float = 0.0, n_sub: int = 0):
+    """The compiled function ``kind`` of ``model``'s structure and the plant's numbers for it.
+
+    ``kind``: ``"step"`` ``(x, u, p, t, c) -> x_next``; ``"block"`` its ``mapaccum`` over ``BLOCK``
+    samples (``c`` repeated per sample); ``"y"`` the outputs ``(x, u, p, t, c) -> y``; ``"ymap"``
+    the outputs mapped over ``BLOCK`` samples (``c`` repeated).  Compiled once per structure (the
+    signature of :func:`vibctl.native.lifting.lift`) and process, its native library once per
+    structure in the cache folder.  Returns ``(function, c)``, or ``(None, None)`` where the
+    plant's function cannot take its numbers as an input (:class:`~vibctl.native.lifting.LiftError`).
+    """
+    if kind not in ("step", "block", "y", "ymap"):
+        raise ValueError(f"kind={kind!r}; valid: step, block, y, ymap")
+    base = "step" if kind in ("step", "block") else "y"
+    lf = _lifted(model, base, dt if base == "step" else 0.0, n_sub if base == "step" else 0)
+    key = (lf.signature, kind)
+    f = _STRUCTURE_CODE.get(key)
+    if f is None:
+        try:
+            g = lifted_function(lf)
+        except LiftError:
+            return None, None
+        if kind == "block":
+            g = g.mapaccum(g.name() + "_block", BLOCK)
+        elif kind == "ymap":
+            g = g.map(BLOCK)
+        f = _STRUCTURE_CODE[key] = compiled(g)
+    return f, lf.constants
+
+
+def _bound(model: MillModel, kind: str, dt: float = 0.0, n_sub: int = 0) -> BufferedCall | None:
+    """A :class:`BufferedCall` of the structure's function ``kind`` with the plant's numbers (its last
+    input, repeated per sample in a block) filled in; the caller writes the others."""
+    f, c = structure_function(model, kind, dt, n_sub)
+    if f is None:
+        return None
+    call = BufferedCall(f)
+    call.args[-1][:] = np.tile(c, BLOCK if kind in ("block", "ymap") else 1)
+    return call
+
+
+def step_call(model: MillModel, dt: float, n_sub: int) -> BufferedCall:
+    """The plant's compiled sample step on bound buffers: write ``args[0..3]`` (``x``, ``u``, ``p``,
+    ``t``), call, read ``res[0]`` (the next state); the structure's step with the plant's numbers
+    bound, or the plant's own under ``$VIBCTL_PER_PLANT_CODE``."""
+    call = None if per_plant_code() else _bound(model, "step", dt, n_sub)
+    return call if call is not None else BufferedCall(compiled_step(model, dt, n_sub))
+
+
+def output_call(model: MillModel) -> BufferedCall:
+    """The plant's compiled outputs ``y(x, u, p, t)`` on bound buffers (as :func:`step_call`)."""
+    call = None if per_plant_code() else _bound(model, "y")
+    if call is None:
+        key = ("y_c",)
+        if key not in model.cache:
+            model.cache[key] = compiled(model.y)
+        call = BufferedCall(model.cache[key])
+    return call
+
+
+def _output_block(model: MillModel):
+    per = per_plant_code()
+    key = ("ymap_c", BLOCK, per)
+    if key not in model.cache:
+        call = None if per else _bound(model, "ymap")
+        model.cache[key] = call if call is not None else BufferedCall(compiled(model.y.map(BLOCK)))
     return model.cache[key]
 
 
@@ -52,13 +142,16 @@ def _pad(M: np.ndarray, n: int) -> np.ndarray:
 def run_blocks(model: MillModel, dt: float, n_sub: int, x0, P, t, X) -> None:
     """Zero-input run: compiled blocks of ``BLOCK`` samples on bound buffers, into ``X``."""
     N = t.size - 1
-    call = model.cache.get(("block_buf", dt, n_sub))
+    per = per_plant_code()
+    key = ("block_buf", dt, n_sub, per)
+    call = model.cache.get(key)
     if call is None:
-        call = model.cache[("block_buf", dt, n_sub)] = BufferedCall(block_function(model, dt, n_sub))
+        call = None if per else _bound(model, "block", dt, n_sub)
+        call = model.cache[key] = call if call is not None else BufferedCall(block_function(model, dt, n_sub))
     nb = -(-N // BLOCK)
     Ppad = _pad(P[:, :N], nb * BLOCK)
     tpad = t[0] + dt * np.arange(nb * BLOCK)
-    xa, ua, pa, ta = call.args
+    xa, ua, pa, ta = call.args[:4]
     xo = call.res[0].reshape((model.nx, BLOCK), order="F")
     ua[:] = 0.0
     xa[:] = x0

@@ -36,7 +36,7 @@ import numpy as np
 from vibctl.plant.params import ParameterError
 
 __all__ = ["compiled", "native_library", "native_flags", "cflags", "CFLAGS_ENV", "CFlagsError", "cache_dir",
-           "have_compiler", "verified", "publish", "BufferedCall"]
+           "have_compiler", "verified", "publish", "BufferedCall", "build_count"]
 
 CFLAGS_ENV = "VIBCTL_CFLAGS"
 """The environment variable whose flags replace the optimization flags of every native build."""
@@ -57,6 +57,14 @@ _REFUSED = ("-o", "-c", "-S", "-E", "-x", "-shared", "-Ofast", "-ffast-math", "-
 
 class CFlagsError(ParameterError):
     """``$VIBCTL_CFLAGS`` is not a set of compiler flags the native builds can use."""
+
+
+_BUILDS = [0]  # libraries this process compiled (a cache hit is not a build)
+
+
+def build_count() -> int:
+    """How many shared libraries :func:`native_library` compiled in this process (cache hits excluded)."""
+    return _BUILDS[0]
 
 
 def cache_dir() -> Path:
@@ -280,6 +288,7 @@ def native_library(f: ca.Function, flags: tuple[str, ...] | None = None, codegen
         ok = build(flags) or ("-march=native" in flags and build(tuple(x for x in flags if x != "-march=native")))
         if not ok:
             return None
+        _BUILDS[0] += 1
         try:
             _publish(tmp_lib, lib)
         except OSError:  # e.g. the cache filled up or became read-only meanwhile
