@@ -11,7 +11,7 @@ import pytest
 from cli_errors import cli_error
 from vibctl.identification import design_experiment
 from vibctl.identification.fit import identify
-from vibctl.loop.scenarios import Scenario
+from vibctl.loop.scenarios import Scenario, get_scenario
 from vibctl.loop.simulate import simulate
 from vibctl.plant.linearize import linearize, torsional_mode
 from vibctl.plant.model import build_model, parametric_model
@@ -120,7 +120,16 @@ def test_files_and_draws(fitted, tmp_path):
     assert p["determined"] and p["ci95"][0] < p["estimate"] < p["ci95"][1]
     assert len(doc["correlation"]["matrix"]) == 3 and doc["correlation"]["matrix"][0][0] == pytest.approx(1.0)
     assert set(next(iter(doc["channels"].values()))) >= {"F3.shaft_torque", "F3.omega_M", "F3-F4.tension"}
-    assert (tmp_path / "report.html").read_text().count("data:image/png;base64") == 2
+    assert (tmp_path / "report.html").read_text().count("data:image/png;base64") == 3  # histories, residuals, FRF
+    # around the torsional mode (15-24 Hz: the true 18.5 Hz and the preset's 20.0 Hz), where coherent, the
+    # measured frequency response lies nearer the identified model's than the preset's
+    (frf,) = res.frf.values()
+    meas, ch = frf["measured"], "F3.shaft_torque"
+    good = (meas.coherence[ch] > 0.7) & (meas.f_Hz >= 15.0) & (meas.f_Hz <= 24.0)
+    misfit = {k: float(np.mean(np.abs(np.log(meas.magnitude(ch)[good] / frf[k].magnitude(ch)[good]))))
+              for k in ("preset", "identified")}
+    assert good.sum() >= 10 and misfit["identified"] < 0.5 * misfit["preset"], misfit
+    assert set(doc["frf"][str(next(iter(res.frf)))]) == {"measured", "preset", "identified"}
     draws = res.draws(400, seed=1, as_overrides=True)
     z = np.log([[d[n] for n in res.names] for d in draws])
     # the draws' spread is the covariance's (400 draws: the sample std within 20 % of sigma)
@@ -219,3 +228,48 @@ def test_identify_command(capsys, k_record, tmp_path):
     assert doc == json.loads((out / "identification.json").read_text())
     assert doc["parameters"]["F3.K"]["determined"]
     assert load_preset(out / "identified.json").stand("F3").K == pytest.approx(doc["parameters"]["F3.K"]["value"])
+
+
+@pytest.mark.slow  # a 2 s tail-out run and a three-parameter fit with the event's time searched: about 20 s
+def test_fit_from_a_passive_tail_out(mill_model, truth):
+    ctrl, _ = make_controller("pi")
+    sc = get_scenario("tail-out")
+    rec = simulated_record(simulate(mill_model, sc, ctrl, conditions="field", plant_overrides=truth, seed=0))
+    res = identify(mill_model, rec, FIT)
+    (ev,) = next(iter(res.events.values()))
+    assert ev["event"] == "tail_out" and ev["stand"] == "F2"
+    # the scheduled time: nearer the scenario's than the detected one, and within a sample of it
+    assert abs(ev["t"] - 4.78) <= min(abs(ev["t_detected"] - 4.78), 1e-3)
+    mode = lambda mill: torsional_mode(linearize(m := build_model(mill), trim(m)), "F3")  # noqa: E731
+    f_true, f_id = mode(apply_overrides(mill_model.mill, truth)).freq_hz, mode(res.preset()).freq_hz
+    assert f_id == pytest.approx(f_true, rel=0.01)  # the 1 % asked of a passive tail-out record
+    ci = res.intervals95
+    assert all(ci[i, 0] < truth[n] < ci[i, 1] for i, n in enumerate(res.names))
+
+
+def test_sweep_draws_from_an_identification(tmp_path, capsys):
+    from vibctl.studies.sweep import StudySpec, build_cases, load_draw_from
+
+    est = {"F3.K": 9.7e6, "F3.J_L": 1070.0, "F3.C": 2e4}
+    sd = np.array([0.01, 0.02, 3.0])  # of the logarithms; F3.C is not determined
+    corr = np.array([[1.0, 0.9, 0.0], [0.9, 1.0, 0.0], [0.0, 0.0, 1.0]])
+    cov = corr * np.outer(sd, sd)
+    doc = {"parameters": {n: {"estimate": v, "determined": n != "F3.C"} for n, v in est.items()},
+           "covariance_log": {"names": list(est), "matrix": cov.tolist()}}
+    (tmp_path / "identification.json").write_text(json.dumps(doc))
+    jd = load_draw_from(tmp_path)
+    assert jd.names == ("F3.K", "F3.J_L")  # the undetermined one stays at the preset's value
+    cases = build_cases(StudySpec("csp-f2-f4", "steady", ["pi"], n_draws=400, seed=2, draw_from=jd))
+    assert len(cases) == 400
+    z = np.log([[dict(c.plant_overrides)[n] for n in jd.names] for c in cases])
+    assert all("F3.C" not in dict(c.plant_overrides) for c in cases)
+    # 400 draws: the mean within 3 standard errors, the spread within 20 %, the correlation within 0.05
+    assert np.all(np.abs(z.mean(axis=0) - np.log([est["F3.K"], est["F3.J_L"]])) < 3 * sd[:2] / 20)
+    assert np.allclose(z.std(axis=0), sd[:2], rtol=0.2)
+    assert abs(np.corrcoef(z.T)[0, 1] - 0.9) < 0.05
+    with pytest.raises(ParameterError, match="--draw-from"):
+        load_draw_from(tmp_path / "missing.json")
+    out = tmp_path / "sweep"
+    err = cli_error(capsys, "sweep", "--preset", "csp-f2-f4", "--scenario", "steady", "--controllers", "pi",
+                    "--draw-from", tmp_path / "missing.json", "--draws", "2", "--out", out)
+    assert "--draw-from" in err and "missing.json" in err and not out.exists()

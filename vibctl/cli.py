@@ -158,6 +158,9 @@ def _parser():
                    help="factor grid on the design model and the plant")
     w.add_argument("--draw", action="append", default=[], metavar="NAME=normal:MEAN:SD|uniform:LO:HI")
     w.add_argument("--draws", type=int, default=0, help="Monte Carlo draws")
+    w.add_argument("--draw-from", default=None, metavar="FILE",
+                   help="draw the parameters an identification determined from its estimate (vibctl identify's "
+                   "DIR/identification.json, or DIR), with --draws N")
     w.add_argument("--seed", type=int, default=0, help="draw and sensor-noise seed")
     w.add_argument("--duration", type=float, default=None, help="s")
     w.add_argument("--dt", type=float, default=1e-3)
@@ -214,7 +217,8 @@ def _parser():
                          "DIR/identification.json, DIR/report.html (docs/identification.md)")
     idf.add_argument("--preset", required=True, help=_H_PRESET + "; the fit starts from its values")
     idf.add_argument("--records", nargs="+", required=True, metavar="FILE",
-                     help="field records of steady rolling (.csv or .parquet; docs/records.md)")
+                     help="field records of steady rolling, at most one bite or tail-out each (.csv or .parquet; "
+                     "docs/records.md)")
     idf.add_argument("--fit", required=True, metavar="NAME[,NAME...]",
                      help="the parameters fitted, --set names, e.g. F3.K,F3.J_L,F3.C")
     idf.add_argument("--map", action="append", default=[], metavar="COLUMN=NAME[*SCALE]",

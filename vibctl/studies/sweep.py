@@ -53,8 +53,9 @@ from vibctl.analysis.metrics import compute_metrics
 from vibctl.loop.simulate import simulate
 from vibctl.reports.study import write_study_report
 
-__all__ = ["Vary", "Draw", "Case", "StudySpec", "parse_vary", "parse_draw", "build_cases", "run_case",
-           "run_study", "StudyResult", "case_command", "code_fingerprint", "HEADLINE"]
+__all__ = ["Vary", "Draw", "JointDraw", "load_draw_from", "Case", "StudySpec", "parse_vary", "parse_draw",
+           "build_cases", "run_case", "run_study", "StudyResult", "case_command", "code_fingerprint", "HEADLINE",
+           "COUNT_COLUMNS", "typed_table"]
 
 HEADLINE = "shaft_torque_osc_rms_Nm"  # the metric the ratio to the baseline is taken of
 DEFAULT_PASS_RATIO = 0.5  # pass/fail maps: ratio to the baseline at most this (docs/targets.md, mismatch)
@@ -69,6 +70,9 @@ MAX_CASES = 100_000
 HANDSHAKE_TIMEOUT_S = 10.0
 _SOLVER_KEYS = ("step_time_ms_median", "step_time_ms_p99", "overruns", "failures", "controller_failures", "fallbacks",
                 "estimator_restarts", "rejected_measurements")
+# the table's count columns: nullable integers (``Int64``: a case that raised has none)
+COUNT_COLUMNS = ("seed", "overruns", "failures", "controller_failures", "fallbacks", "estimator_restarts",
+                 "rejected_measurements", "worker_pid")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -115,6 +119,49 @@ class Draw:
         if self.dist == "normal":
             return rng.normal(self.a, self.b, n)
         return rng.uniform(self.a, self.b, n)
+
+
+@dataclass(frozen=True)
+class JointDraw:
+    """Monte Carlo values of several parameters drawn together: their logarithms normal with mean
+    ``mean_log`` and covariance ``cov_log`` (the estimate of an identification, ``vibctl identify``'s
+    ``identification.json``: :func:`load_draw_from`)."""
+
+    names: tuple
+    mean_log: tuple
+    cov_log: tuple  # rows
+    source: str = ""
+
+    def sample_values(self, rng: np.random.Generator, n: int) -> np.ndarray:
+        """``n`` draws of the values (not factors), shape ``(n, len(names))``."""
+        return np.exp(rng.multivariate_normal(np.array(self.mean_log, float), np.array(self.cov_log, float), size=n,
+                                              method="eigh"))
+
+
+def load_draw_from(path) -> JointDraw:
+    """The determined parameters of an ``identification.json`` (``vibctl identify``) as a :class:`JointDraw`:
+    their estimates and the covariance of their logarithms (``--draw-from FILE``).  A parameter the
+    records did not determine is left out (it stays at the preset's value)."""
+    p = Path(path)
+    if p.is_dir():
+        p = p / "identification.json"
+    try:
+        doc = json.loads(p.read_text())
+        params, cov = doc["parameters"], doc["covariance_log"]
+        order = list(cov["names"])
+        names = [n for n in order if params[n]["determined"]]
+        idx = [order.index(n) for n in names]
+        mean = tuple(math.log(float(params[n]["estimate"])) for n in names)
+        C = np.array(cov["matrix"], float)[np.ix_(idx, idx)]
+    except OSError as e:
+        raise ParameterError(f"--draw-from {path}: {e.strerror or e}") from None
+    except (ValueError, KeyError, TypeError) as e:
+        raise ParameterError(f"--draw-from {path}: not an identification.json of vibctl identify ({e})") from None
+    if not names:
+        raise ParameterError(f"--draw-from {path}: no parameter the records determined; nothing to draw")
+    if not (np.all(np.isfinite(C)) and np.all(np.linalg.eigvalsh(C) > -1e-12 * max(1.0, float(np.abs(C).max())))):
+        raise ParameterError(f"--draw-from {path}: the covariance of {', '.join(names)} is not a covariance")
+    return JointDraw(tuple(names), mean, tuple(tuple(r) for r in C.tolist()), str(p))
 
 
 def _split_spec(text: str, flag: str) -> tuple[str, str]:
@@ -337,6 +384,7 @@ class StudySpec:
     draws: Sequence[Draw] = ()
     n_draws: int = 0
     seed: int = 0
+    draw_from: JointDraw | None = None  # parameters drawn together (an identification's estimate)
     conditions: str = "ideal"
     overrides: Mapping = field(default_factory=dict)
     plant_overrides: Mapping = field(default_factory=dict)
@@ -400,17 +448,19 @@ def build_cases(spec: StudySpec) -> list[Case]:
                                      f"of scenario {sc} (times are on the scenario clock)")
     if isinstance(spec.seed, bool) or not isinstance(spec.seed, (int, np.integer)) or not 0 <= spec.seed < 2**63:
         raise ParameterError(f"seed={spec.seed!r} must be an integer in [0, 2**63)")
-    if spec.draws and (not isinstance(spec.n_draws, int) or spec.n_draws < 1):
-        raise ParameterError(f"draws={spec.n_draws!r}: --draw needs --draws N with N >= 1")
-    if spec.n_draws and not spec.draws:
-        raise ParameterError("--draws N needs at least one --draw NAME=DIST")
-    names = [v.name for v in spec.vary] + [d.name for d in spec.draws]
+    drawn = bool(spec.draws) or spec.draw_from is not None
+    if drawn and (not isinstance(spec.n_draws, int) or spec.n_draws < 1):
+        raise ParameterError(f"draws={spec.n_draws!r}: --draw and --draw-from need --draws N with N >= 1")
+    if spec.n_draws and not drawn:
+        raise ParameterError("--draws N needs at least one --draw NAME=DIST or --draw-from FILE")
+    names = [v.name for v in spec.vary] + [d.name for d in spec.draws] + \
+        list(spec.draw_from.names if spec.draw_from is not None else ())
     if len(set(names)) != len(names):
         raise ParameterError(f"a parameter is varied twice: {', '.join(names)}")
     n_cases = math.prod(v.n for v in spec.vary) * max(int(spec.n_draws or 0), 1) * len(controllers) \
         * len(scenarios) * (1 if spec.fault_sets is None else len(spec.fault_sets))
     if n_cases > MAX_CASES:
-        sizes = " x ".join([*(f"{v.name} {v.n}" for v in spec.vary), *([f"draws {spec.n_draws}"] if spec.draws else []),
+        sizes = " x ".join([*(f"{v.name} {v.n}" for v in spec.vary), *([f"draws {spec.n_draws}"] if drawn else []),
                             f"controllers {len(controllers)}", f"scenarios {len(scenarios)}"])
         raise ParameterError(f"the study has {n_cases} cases ({sizes}); valid at most {MAX_CASES} (at about a "
                              "second per case: split it or use coarser axes and fewer --draws)")
@@ -429,12 +479,16 @@ def build_cases(spec: StudySpec) -> list[Case]:
             ov, val = _scaled(design if v.design else plant, v.name, f, flag)
             pts.append((v.name, f, val, v.design, ov))
         axes.append(pts)
-    if spec.draws:
+    if drawn:
         rng = np.random.default_rng(spec.seed)
         samples = {d.name: d.sample(rng, spec.n_draws) for d in spec.draws}
+        if spec.draw_from is not None:  # values drawn together, as factors on the plant's
+            V = spec.draw_from.sample_values(rng, spec.n_draws)
+            for j, n in enumerate(spec.draw_from.names):
+                samples[n] = V[:, j] / _scaled(plant, n, 1.0, "--draw-from")[1]
         pts = []
         for i in range(spec.n_draws):
-            pts.append([(d.name, float(round(samples[d.name][i], 12)), d) for d in spec.draws])
+            pts.append([(n, float(round(samples[n][i], 12)), None) for n in samples])
         draw_points = pts
     else:
         draw_points = [[]]
@@ -607,13 +661,13 @@ class StudyResult:
     cases: list
 
     def worst(self, n: int = 5):
-        """The ``n`` worst rows (baseline rows left out): errors and non-``ok`` status first, then by
-        ``ratio`` (descending)."""
+        """The ``n`` worst rows (baseline rows left out): errors first, then the other non-``ok``
+        statuses, then by ``ratio`` (descending)."""
         df = self.table.copy()
         base = self.summary.get("baseline")
         if base is not None and (df["controller"] != base).any():
             df = df[df["controller"] != base]
-        df["_bad"] = (df["status"] != "ok").astype(int)
+        df["_bad"] = (df["status"] != "ok").astype(int) + (df["status"] == "error").astype(int)
         sort = ["_bad", "ratio"] if "ratio" in df else ["_bad"]
         return df.sort_values(sort, ascending=False, na_position="last").drop(columns="_bad").head(n)
 
@@ -628,7 +682,7 @@ def _table(cases: list[Case], rows: dict, baseline: str | None, pivot: str):
         for (name, f), (_, v) in zip(c.factors, c.values):
             rec[name] = f
             rec[f"{name}_value"] = v
-        rec.update(controller=c.controller, scenario=c.scenario_name, conditions=c.conditions,
+        rec.update(preset=c.preset, controller=c.controller, scenario=c.scenario_name, conditions=c.conditions,
                    faults=";".join(c.faults), seed=c.seed, status=r.pop("status"), error=r.pop("error", ""))
         rec.update(r)
         rec["case"] = c.key
@@ -649,7 +703,52 @@ def _table(cases: list[Case], rows: dict, baseline: str | None, pivot: str):
         head = f"after.{pivot}.osc_ratio" if f"after.{pivot}.osc_ratio" in df else f"all.{pivot}.osc_ratio"
         if head in df:
             df["ratio"] = df[head]
-    return df
+    return typed_table(df)
+
+
+def typed_table(df):
+    """The study table with its column types fixed (as stored in ``results.parquet``).
+
+    Every text column (names, statuses, labels, commands, hashes) becomes a ``category``; the
+    count columns (:data:`COUNT_COLUMNS`, and any other column of whole numbers that came in as
+    integers) nullable ``Int64``; every other numeric column ``float64``.
+
+    Parameters
+    ----------
+    df : pandas.DataFrame, one row per case.
+
+    Returns
+    -------
+    pandas.DataFrame
+        A new frame, the same columns and rows.
+    """
+    import pandas as pd  # deferred: pandas (~0.7 s) only for tables
+
+    out = {}
+    for name in df.columns:
+        col = df[name]
+        if isinstance(col.dtype, pd.CategoricalDtype):
+            out[name] = col
+            continue
+        vals = col.dropna()
+        if name in COUNT_COLUMNS or pd.api.types.is_integer_dtype(col.dtype):
+            num = pd.to_numeric(col, errors="coerce")
+            whole = vals.empty or bool(np.all(np.mod(num.dropna().to_numpy(float), 1.0) == 0.0))
+            out[name] = num.astype("Int64") if whole and num.notna().sum() == len(vals) else num.astype("float64")
+        elif pd.api.types.is_bool_dtype(col.dtype):
+            out[name] = col
+        elif pd.api.types.is_numeric_dtype(col.dtype):
+            out[name] = col.astype("float64")
+        elif len(vals) and all(isinstance(v, str) for v in vals):
+            out[name] = col.astype("category")
+        elif len(vals) and all(isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, bool)
+                               for v in vals):
+            out[name] = pd.to_numeric(col).astype("float64")
+        elif not len(vals):  # a column no case filled: numbers missing
+            out[name] = pd.Series(np.nan, index=col.index, dtype="float64")
+        else:
+            out[name] = col
+    return pd.DataFrame(out, index=df.index)
 
 
 def _progress(total: int, initial: int):
@@ -887,6 +986,7 @@ def sweep_command(a) -> int:
     spec = StudySpec(
         preset=a.preset, scenario=a.scenario, controllers=split_controller_list(a.controllers),
         vary=vary, draws=[parse_draw(d) for d in a.draw], n_draws=a.draws, seed=a.seed,
+        draw_from=load_draw_from(a.draw_from) if getattr(a, "draw_from", None) else None,
         conditions=a.conditions, overrides=sets, plant_overrides=parse_overrides(a.plant_set),
         faults=tuple(a.fault), sensors=parse_overrides(a.sensor), duration=a.duration, dt=a.dt)
     if a.workers is not None and a.workers < 1:
