@@ -24,7 +24,9 @@ SCRIPT = r"""
 import json, os, sys
 import numpy as np
 from vibctl.native.build import build_count
-from vibctl.studies.sweep import StudySpec, build_cases, parse_draw, run_case, _design_model
+from vibctl.studies.sweep import StudySpec, build_cases, parse_draw, run_case
+from vibctl.plant.model import build_model
+from vibctl.plant.presets import load_preset
 from vibctl.loop.simulate import simulate
 from vibctl.loop.scenarios import get_scenario
 from vibctl.registry import make_controller
@@ -41,21 +43,25 @@ for case in cases:  # the sweep's worker function, case after case on one worker
     builds.append(build_count() - b0)
     statuses.append(row["status"])
 # three of the plants again, each with its own compiled functions (the per-plant build)
-model = _design_model(cases[0].preset, cases[0].overrides)
-worst, exact = 0.0, True
+model = build_model(load_preset(cases[0].preset))  # the design model (nominal: --draw varies the plant only)
+worst, exact, per_plant_builds = 0.0, True, []
 for case in cases[:3]:
     runs = []
     for per in ("", "1"):
         os.environ["VIBCTL_PER_PLANT_CODE"] = per
         ctrl, est = make_controller(case.controller)
+        b0 = build_count()
         runs.append(simulate(model, get_scenario(case.scenario), ctrl, est, duration=case.duration, seed=case.seed,
                              conditions=case.conditions, plant_overrides=dict(case.plant_overrides)))
+        if per:
+            per_plant_builds.append(build_count() - b0)
     a, b = runs
     for k, v in b.signals.items():
         x, y = np.asarray(a.signals[k], float), np.asarray(v, float)
         exact &= bool(np.array_equal(x, y))
         worst = max(worst, float(np.max(np.abs(x - y)) / max(np.max(np.abs(y)), 1e-300)))
 print(json.dumps({"builds": builds, "statuses": statuses, "worst": worst, "exact": exact,
+                  "per_plant_builds": per_plant_builds,
                   "n_plants": len({c.plant_overrides for c in cases})}))
 """
 
@@ -79,6 +85,8 @@ def test_twenty_plants_compile_once(tmp_path, conditions, controller):
     # the first case compiles the plant's functions of the structure; the 19 other plants reuse them
     assert out["builds"][0] >= 1
     assert out["builds"][1:] == [0] * 19, out["builds"]
+    # the former path, forced for three of the plants, compiles for each of them (what the above saves)
+    assert all(n >= 1 for n in out["per_plant_builds"]), out["per_plant_builds"]
     # the structure's code with a plant's numbers performs the plant's own operations in the same order:
     # equal to the per-plant build; 1e-9 relative is the bound the study's results are held to
     assert out["worst"] <= 1e-9, out["worst"]
