@@ -11,7 +11,8 @@ structure's functions (the default: compiled once, the plant's numbers an input)
 the same native cache, which holds the design's libraries (the EKF's, the controller's: built by a
 nominal run beforehand) and no plant library of the structure path; a third run repeats the
 structure path on its now warm cache.  Reported: wall time of each sweep (as the sweep reports it),
-per case, the libraries each built, the ratio per-plant / structure, and whether the rows agree.
+per case, the median case, the libraries each built, the ratios per-plant / structure, and whether
+the rows agree.
 
     python benchmarks/bench_compile_once.py [--draws 6] [--json OUT.json]
 """
@@ -101,6 +102,7 @@ def main(argv=None) -> int:
         "runs": [{k: v for k, v in r.items() if k != "rows"} for r in (per, struct, warm)],
         "ratio_per_case_per_plant_over_structure": round(per["per_case_s"] / struct["per_case_s"], 2),
         "ratio_per_case_per_plant_over_structure_warm": round(per["per_case_s"] / warm["per_case_s"], 2),
+        "ratio_case_median_per_plant_over_structure": round(per["case_wall_s_median"] / struct["case_wall_s_median"], 2),
         "rows_max_rel_diff": diff,
         "metrics_compared": len(metric_cols),
     }
