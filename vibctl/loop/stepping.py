@@ -96,13 +96,13 @@ def structure_function(model: MillModel, kind: str, dt: float = 0.0, n_sub: int 
 
 
 def _bound(model: MillModel, kind: str, dt: float = 0.0, n_sub: int = 0) -> BufferedCall | None:
-    """A :class:`BufferedCall` of the structure's function ``kind`` with the plant's numbers (its last
-    input, repeated per sample in a block) filled in; the caller writes the others."""
+    """A :class:`BufferedCall` of the structure's one-sample function ``kind`` (``"step"``, ``"y"``) with the
+    plant's numbers (its last input) filled in; the caller writes the others."""
     f, c = structure_function(model, kind, dt, n_sub)
     if f is None:
         return None
     call = BufferedCall(f)
-    call.args[-1][:] = np.tile(c, BLOCK if kind in ("block", "ymap") else 1)
+    call.args[-1][:] = c
     return call
 
 
@@ -125,12 +125,34 @@ def output_call(model: MillModel) -> BufferedCall:
     return call
 
 
+_BLOCK_CALLS: dict = {}  # per process: (signature, kind, dt, n_sub) -> one BufferedCall of a block function
+
+
+def _block_call(model: MillModel, kind: str, dt: float = 0.0, n_sub: int = 0) -> BufferedCall | None:
+    """The structure's block function ``kind`` (``"block"``, ``"ymap"``) on buffers shared by every plant of
+    the structure in this process, the plant's numbers written in (a block's buffers are large: one set
+    per structure, not per plant)."""
+    f, c = structure_function(model, kind, dt, n_sub)
+    if f is None:
+        return None
+    base = "step" if kind == "block" else "y"
+    key = (_lifted(model, base, dt if base == "step" else 0.0, n_sub if base == "step" else 0).signature, kind,
+           float(dt), int(n_sub))
+    call = _BLOCK_CALLS.get(key)
+    if call is None:
+        call = _BLOCK_CALLS[key] = BufferedCall(f)
+    call.args[-1][:] = np.tile(c, BLOCK)
+    return call
+
+
 def _output_block(model: MillModel):
-    per = per_plant_code()
-    key = ("ymap_c", BLOCK, per)
+    if not per_plant_code():
+        call = _block_call(model, "ymap")
+        if call is not None:
+            return call
+    key = ("ymap_c", BLOCK)
     if key not in model.cache:
-        call = None if per else _bound(model, "ymap")
-        model.cache[key] = call if call is not None else BufferedCall(compiled(model.y.map(BLOCK)))
+        model.cache[key] = BufferedCall(compiled(model.y.map(BLOCK)))
     return model.cache[key]
 
 
@@ -142,12 +164,11 @@ def _pad(M: np.ndarray, n: int) -> np.ndarray:
 def run_blocks(model: MillModel, dt: float, n_sub: int, x0, P, t, X) -> None:
     """Zero-input run: compiled blocks of ``BLOCK`` samples on bound buffers, into ``X``."""
     N = t.size - 1
-    per = per_plant_code()
-    key = ("block_buf", dt, n_sub, per)
-    call = model.cache.get(key)
+    call = None if per_plant_code() else _block_call(model, "block", dt, n_sub)
     if call is None:
-        call = None if per else _bound(model, "block", dt, n_sub)
-        call = model.cache[key] = call if call is not None else BufferedCall(block_function(model, dt, n_sub))
+        call = model.cache.get(("block_buf", dt, n_sub))
+        if call is None:
+            call = model.cache[("block_buf", dt, n_sub)] = BufferedCall(block_function(model, dt, n_sub))
     nb = -(-N // BLOCK)
     Ppad = _pad(P[:, :N], nb * BLOCK)
     tpad = t[0] + dt * np.arange(nb * BLOCK)
