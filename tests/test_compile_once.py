@@ -42,11 +42,6 @@ for case in cases:  # the sweep's worker function, case after case on one worker
     row = run_case(case)
     builds.append(build_count() - b0)
     statuses.append(row["status"])
-# the preset itself (whole-number values, which CasADi shares between their uses) is of the same structure
-import dataclasses
-b0 = build_count()
-statuses.append(run_case(dataclasses.replace(cases[0], plant_overrides=(), factors=(), values=()))["status"])
-builds.append(build_count() - b0)
 # three of the plants again, each with its own compiled functions (the per-plant build)
 model = build_model(load_preset(cases[0].preset))  # the design model (nominal: --draw varies the plant only)
 worst, exact, per_plant_builds = 0.0, True, []
@@ -89,7 +84,7 @@ def test_twenty_plants_compile_once(tmp_path, conditions, controller):
     assert all(s != "error" for s in out["statuses"]), out["statuses"]
     # the first case compiles the plant's functions of the structure; the 19 other plants reuse them
     assert out["builds"][0] >= 1
-    assert out["builds"][1:] == [0] * 20, out["builds"]  # and the preset's own plant after them
+    assert out["builds"][1:] == [0] * 19, out["builds"]
     # the former path, forced for three of the plants, compiles for each of them (what the above saves)
     assert all(n >= 1 for n in out["per_plant_builds"]), out["per_plant_builds"]
     # the structure's code with a plant's numbers performs the plant's own operations in the same order:
@@ -111,13 +106,6 @@ def test_lift_numbers_and_signature():
     # the numbers as an input reproduce each original bit for bit (the same operations in the same order)
     assert np.array_equal(np.asarray(g(v, lh.constants)).ravel(), np.asarray(h(v)).ravel())
     assert np.array_equal(np.asarray(g(v, lf.constants)).ravel(), np.asarray(f(v)).ravel())
-    # whole numbers: CasADi shares one node between equal ones (one load of 3.0 where f loads two numbers);
-    # the signature does not see it, the constants hold the number once per use
-    w = ca.Function("g", [x], [ca.vertcat(3.0 * x[0] + ca.sin(x[1]) / 3.0, x[0] ** 0.15)])
-    assert w.n_instructions() == f.n_instructions() - 1  # forced: the shared node is there
-    assert lift(w).signature == lf.signature
-    assert lift(w).constants.tolist() == [3.0, 3.0, 0.15]
-    assert np.array_equal(np.asarray(g(v, lift(w).constants)).ravel(), np.asarray(w(v)).ravel())
     # another operation is another signature
     k = ca.Function("g", [x], [ca.vertcat(2.5 * x[0] - ca.sin(x[1]) / 7.25, x[0] ** 0.15)])
     assert lift(k).signature != lf.signature

@@ -8,9 +8,8 @@ of the same mill structure (stands, gaps, loopers, the options that select a bra
 equations: backlash on or off, ``paper_mode``, ``strain_rate``, pinned force or gains) differ only
 in these numbers.
 
-:func:`lift` reads the numbers of ``f(a_0, ..., a_{n-1})`` into a vector ``c`` (one entry per use of a
-number) and a *signature* of everything else (the operations and their wiring, hashed);
-:func:`lifted_function`
+:func:`lift` reads the numbers of ``f(a_0, ..., a_{n-1})`` into a vector ``c`` and a
+*signature* of everything else (the operations and their wiring, hashed); :func:`lifted_function`
 gives, once per signature and process, ``g(a_0, ..., a_{n-1}, c)``: the same operations in the
 same order with the numbers read from ``c``, so ``g(..., c)`` equals ``f(...)`` bit for bit, and
 its generated C is the same for every plant of the structure (one native library:
@@ -52,33 +51,6 @@ class Lifted:
     function: ca.Function
 
 
-def _program(f: ca.Function):
-    """``f``'s algorithm in a form that does not depend on how CasADi shared its numbers.
-
-    Yields ``(op, operands, out)`` per operation (constants and input reads folded into the operands):
-    an operand is ``("o", j)`` (the result of operation ``j``), ``("i", i, nz)`` (input ``i``, nonzero
-    ``nz``) or ``("c", value)`` (a number, one per use: CasADi shares a node between equal
-    integer-valued numbers, so one plant's graph may load a number once that another's loads twice);
-    ``out`` is ``(j, nz)`` for an output, else None.
-    """
-    src: dict = {}
-    n_ops = 0
-    op_const, op_input, op_output = ca.OP_CONST, ca.OP_INPUT, ca.OP_OUTPUT
-    for k in range(f.n_instructions()):
-        op = f.instruction_id(k)
-        o = f.instruction_output(k)
-        if op == op_const:
-            src[o[0]] = ("c", f.instruction_constant(k))
-        elif op == op_input:
-            src[o[0]] = ("i", *f.instruction_input(k))
-        elif op == op_output:
-            yield op, (src[f.instruction_input(k)[0]],), tuple(o)
-        else:
-            yield op, tuple(src[w] for w in f.instruction_input(k)), None
-            src[o[0]] = ("o", n_ops)
-            n_ops += 1
-
-
 def lift(f: ca.Function) -> Lifted:
     """The numbers of the SX function ``f`` and the signature of its operations.
 
@@ -89,7 +61,6 @@ def lift(f: ca.Function) -> Lifted:
     Returns
     -------
     Lifted
-        ``constants``: one entry per use of a number, in the order of the operations.
 
     Examples
     --------
@@ -107,11 +78,14 @@ def lift(f: ca.Function) -> Lifted:
     for j in range(f.n_out()):
         h.update(f"out {f.sparsity_out(j).serialize()};".encode())
     consts = []
-    for op, operands, out in _program(f):
-        for a in operands:
-            if a[0] == "c":
-                consts.append(a[1])
-        h.update(repr((op, tuple(a if a[0] != "c" else "c" for a in operands), out)).encode())
+    op_const = ca.OP_CONST
+    for k in range(f.n_instructions()):
+        op = f.instruction_id(k)
+        if op == op_const:
+            consts.append(f.instruction_constant(k))
+            h.update(f"{op} {f.instruction_output(k)};".encode())
+        else:
+            h.update(f"{op} {f.instruction_input(k)} {f.instruction_output(k)};".encode())
     return Lifted(signature=h.hexdigest()[:20], constants=np.array(consts, dtype=float), function=f)
 
 
@@ -132,24 +106,22 @@ def lifted_function(lf: Lifted) -> ca.Function:
     ins = [ca.SX.sym(f.name_in(i), f.sparsity_in(i)) for i in range(f.n_in())]
     c = ca.SX.sym("c", lf.constants.size)
     outs = [[None] * f.nnz_out(j) for j in range(f.n_out())]
-    res_ops: list = []
-    n_c = 0
-
-    def operand(a):
-        nonlocal n_c
-        if a[0] == "o":
-            return res_ops[a[1]]
-        if a[0] == "i":
-            return ins[a[1]].nz[a[2]]
-        n_c += 1
-        return c[n_c - 1]
-
-    for op, operands, out in _program(f):
-        args = [operand(a) for a in operands]
-        if out is not None:
-            outs[out[0]][out[1]] = args[0]
+    w: list = [None] * f.sz_w()
+    j = 0
+    for k in range(f.n_instructions()):
+        op = f.instruction_id(k)
+        o = f.instruction_output(k)
+        if op == ca.OP_CONST:
+            w[o[0]] = c[j]
+            j += 1
+        elif op == ca.OP_INPUT:
+            i, nz = f.instruction_input(k)
+            w[o[0]] = ins[i].nz[nz]
+        elif op == ca.OP_OUTPUT:
+            outs[o[0]][o[1]] = w[f.instruction_input(k)[0]]
         else:
-            res_ops.append(ca.SX.unary(op, args[0]) if len(args) == 1 else ca.SX.binary(op, args[0], args[1]))
+            a = f.instruction_input(k)
+            w[o[0]] = ca.SX.unary(op, w[a[0]]) if len(a) == 1 else ca.SX.binary(op, w[a[0]], w[a[1]])
     res = [ca.SX(f.sparsity_out(jj), ca.vertcat(*v)) if v else ca.SX(f.sparsity_out(jj))
            for jj, v in enumerate(outs)]
     g = ca.Function(f.name() + "_lifted", [*ins, c], res, [*f.name_in(), "c"], f.name_out())
