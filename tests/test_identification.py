@@ -273,3 +273,58 @@ def test_sweep_draws_from_an_identification(tmp_path, capsys):
     err = cli_error(capsys, "sweep", "--preset", "csp-f2-f4", "--scenario", "steady", "--controllers", "pi",
                     "--draw-from", tmp_path / "missing.json", "--draws", "2", "--out", out)
     assert "--draw-from" in err and "missing.json" in err and not out.exists()
+
+
+@pytest.mark.parametrize("gap, factor, injected", [("F2-F3", 0.8, False), ("F3-F4", 1.25, True)],
+                         ids=["F2-F3-passive-steady", "F3-F4-torque-trim-on-F3"])
+def test_strip_modulus_from_tension_and_speeds(mill_model, gap, factor, injected):
+    # A gap's tension integrates the speed difference of its two stands, scaled by E_s / L: the tension's
+    # response to the stands' speed differences reads E_s. Passive steady rolling (the roll-gap and motor
+    # lines move the speeds), or a torque trim on F3, which moves both of its gaps' tensions.
+    mill = mill_model.mill
+    (g,) = [g for i, g in enumerate(mill.gaps) if f"{mill.stands[i].name}-{mill.stands[i + 1].name}" == gap]
+    true_E = factor * g.E_s
+    name = f"{gap}.E_s"
+    if injected:
+        f3 = mill.stand("F3")
+        sc = design_experiment(mill_model, "F3", signal="prbs", amplitude_Nm=0.05 * f3.T_M0, band_Hz=(5, 60),
+                               duration_s=2.0).scenario()
+    else:
+        sc = get_scenario("steady")
+    ctrl, _ = make_controller("pi")
+    run = simulate(mill_model, sc, ctrl, conditions="field", plant_overrides={name: true_E}, seed=0)
+    up, down = gap.split("-")
+    res = identify(mill_model, simulated_record(run), [name],
+                   channels=[f"{gap}.tension", f"{up}.omega_M", f"{down}.omega_M"])
+    assert res.determined[name] is None
+    assert abs(g.E_s / true_E - 1) > 0.15  # the preset's value is outside the accuracy asked: the test can fail
+    # the 15 % asked of a gap's modulus; the fit reaches about 0.2 % (docs/identification.md)
+    assert res.value(name) == pytest.approx(true_E, rel=0.15)
+    lo, hi = res.intervals95[0]
+    assert lo < true_E < hi, (lo, true_E, hi)
+
+
+@pytest.mark.slow  # the fit above plus two lqr-drive+ekf tail-out runs, each compiling its EKF: about 90 s
+def test_design_on_the_identified_preset(fitted, mill_model, truth):
+    from vibctl.analysis.metrics import compute_metrics
+
+    res, _ = fitted
+    sc = get_scenario("tail-out")
+
+    def ratio_to_pi(design_mill):
+        # the design made on design_mill, run on the true plant (plant_overrides: the true values)
+        m = build_model(design_mill)
+        rms = {}
+        for name in ("pi", "lqr-drive+ekf"):
+            ctrl, est = make_controller(name)
+            r = simulate(m, sc, ctrl, estimator=est, conditions="field", plant_overrides=truth, seed=0)
+            assert r.status == "ok"
+            rms[name] = compute_metrics(r)["windows"]["after"]["F3"]["shaft_torque_osc_rms_Nm"]
+        return rms["lqr-drive+ekf"] / rms["pi"]
+
+    true_ratio = ratio_to_pi(apply_overrides(mill_model.mill, truth))
+    ident_ratio = ratio_to_pi(res.preset())
+    # the 10 % asked of the design on the identified preset (measured: within 0.1 %; the design on the
+    # preset's own values is about 7 % off: docs/identification.md)
+    assert ident_ratio == pytest.approx(true_ratio, rel=0.10)
+    assert true_ratio < 0.5  # the design damps: its ratio is a real one, not 1 +- noise
