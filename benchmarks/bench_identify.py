@@ -6,9 +6,12 @@ conditions with the default sensor model, the record from ``simulated_record``; 
 F3.K, F3.J_L, F3.C from the preset's values.  Per seed: each estimate's error and relative standard
 error, whether the true value is inside the 95 % interval, F3's torsional frequency and damping of
 the identified and the true plant's linearization, and the fit's wall and CPU time.
-``--passive`` fits the same plant's steady record without the injection.
+``--passive`` fits the same plant's steady record without the injection.  ``--design``: per seed, also
+``lqr-drive+ekf`` (field conditions) designed on the true values, on the identified preset and on the
+preset's own values, each run with its own ``pi`` baseline through ``tail-out`` on the true plant: F3's
+shaft-torque oscillation RMS after the tail-out as a ratio to ``pi``'s (the design's accuracy).
 
-Run: ``PYTHONPATH=. .venv/bin/python benchmarks/bench_identify.py [--seeds 0,1,2,3] [--passive]``;
+Run: ``PYTHONPATH=. .venv/bin/python benchmarks/bench_identify.py [--seeds 0,1,2,3] [--passive] [--design]``;
 prints one line per parameter and a JSON summary.
 """
 from __future__ import annotations
@@ -17,6 +20,7 @@ import argparse
 import json
 import time
 
+from vibctl.analysis.metrics import compute_metrics
 from vibctl.identification import design_experiment
 from vibctl.identification.fit import identify
 from vibctl.loop.scenarios import get_scenario
@@ -38,10 +42,24 @@ def _mode(mill):
     return float(md.freq_hz), float(md.zeta)
 
 
+def _ratio_to_pi(design_mill, truth: dict, seed: int) -> float:
+    """``lqr-drive+ekf`` designed on ``design_mill``, run through ``tail-out`` on the true plant
+    (``truth``), field conditions: F3's oscillation RMS after the tail-out over ``pi``'s."""
+    m = build_model(design_mill)
+    rms = {}
+    for name in ("pi", "lqr-drive+ekf"):
+        ctrl, est = make_controller(name)
+        r = simulate(m, get_scenario("tail-out"), ctrl, estimator=est, conditions="field", plant_overrides=truth,
+                     seed=seed)
+        rms[name] = compute_metrics(r)["windows"]["after"]["F3"]["shaft_torque_osc_rms_Nm"]
+    return rms["lqr-drive+ekf"] / rms["pi"]
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", default="0,1,2,3")
     ap.add_argument("--passive", action="store_true", help="no injection: the steady record alone")
+    ap.add_argument("--design", action="store_true", help="also the lqr-drive+ekf design's ratio to pi")
     a = ap.parse_args(argv)
     mill = load_preset("csp-f2-f4")
     model = build_model(mill)
@@ -75,6 +93,14 @@ def main(argv=None) -> int:
                   f"inside 95 %: {p['inside_ci95']}")
         print(f"seed {seed} F3 mode {f_id:.4f} Hz against {f_true:.4f} Hz ({100 * row['f_error']:+.3f} %), zeta "
               f"{z_id:.4f} against {z_true:.4f}; fit {wall:.1f} s wall, {cpu:.1f} s CPU, {res.iterations} iterations")
+        if a.design:
+            row["design_ratio_to_pi"] = {k: _ratio_to_pi(dm, truth, seed) for k, dm in
+                                         (("true", apply_overrides(mill, truth)), ("identified", res.preset()),
+                                          ("preset", mill))}
+            d = row["design_ratio_to_pi"]
+            print(f"seed {seed} lqr-drive+ekf / pi after the tail-out, designed on the true values {d['true']:.4f}, "
+                  f"the identified preset {d['identified']:.4f} ({100 * (d['identified'] / d['true'] - 1):+.2f} %), "
+                  f"the preset {d['preset']:.4f} ({100 * (d['preset'] / d['true'] - 1):+.2f} %)")
         out.append(row)
     print(json.dumps({"passive": a.passive, "runs": out}))
     return 0
