@@ -324,7 +324,7 @@ def test_design_on_the_identified_preset(fitted, mill_model, truth):
 
     true_ratio = ratio_to_pi(apply_overrides(mill_model.mill, truth))
     ident_ratio = ratio_to_pi(res.preset())
-    # the 10 % asked of the design on the identified preset (measured: within 0.1 %; the design on the
-    # preset's own values is about 7 % off: docs/identification.md)
+    # the 10 % asked of the design on the identified preset (measured: within 0.2 % over seeds 0-3; the
+    # design on the preset's own values is about 7 % off: docs/identification.md)
     assert ident_ratio == pytest.approx(true_ratio, rel=0.10)
     assert true_ratio < 0.5  # the design damps: its ratio is a real one, not 1 +- noise
