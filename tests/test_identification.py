@@ -328,3 +328,16 @@ def test_design_on_the_identified_preset(fitted, mill_model, truth):
     # design on the preset's own values is about 7 % off: docs/identification.md)
     assert ident_ratio == pytest.approx(true_ratio, rel=0.10)
     assert true_ratio < 0.5  # the design damps: its ratio is a real one, not 1 +- noise
+
+
+def test_a_parquet_records_delay_is_used(mill_model, k_record):
+    # a simulated Parquet record names its readings' delay (metadata vibctl.delay_steps): the fit from the file
+    # takes it, so it runs as with the delay given (the same iterations, the same estimate) and estimates none
+    from vibctl.records import load
+
+    assert load(k_record).meta["vibctl.delay_steps"] == "1"
+    chans = ["F3.omega_M", "F3.motor_torque", "F3.shaft_torque"]
+    from_file = identify(mill_model, k_record, "F3.K", channels=chans, max_iter=3)
+    given = identify(mill_model, k_record, "F3.K", channels=chans, max_iter=3, delay_steps=1)
+    assert from_file.iterations == given.iterations
+    assert np.array_equal(from_file.estimate, given.estimate)

@@ -877,8 +877,8 @@ def identify(model_or_mill, records, fit, channels=None, *, map=None, delay_step
         mill, names, pm, recs, chans = req["mill"], req["names"], req["parametric"], req["records"], req["channels"]
     if delay_steps is not None and not (isinstance(delay_steps, (int, np.integer)) and 0 <= delay_steps <= 100):
         raise ParameterError(f"delay_steps={delay_steps!r} must be an integer in [0, 100] (samples)")
-    if delay_steps is None:  # a simulated Parquet record names its readings' delay
-        known = {r.meta.get("delay_steps") for r in recs}
+    if delay_steps is None:  # a simulated record names its readings' delay (a Parquet file: vibctl.delay_steps)
+        known = {r.meta.get("delay_steps", r.meta.get("vibctl.delay_steps")) for r in recs}
         if len(known) == 1 and None not in known:
             try:
                 delay_steps = int(next(iter(known)))
