@@ -304,7 +304,7 @@ def test_strip_modulus_from_tension_and_speeds(mill_model, gap, factor, injected
     assert lo < true_E < hi, (lo, true_E, hi)
 
 
-@pytest.mark.slow  # the fit above plus two lqr-drive+ekf tail-out runs, each compiling its EKF: about 90 s
+@pytest.mark.slow  # the fit plus two pairs of tail-out runs, each new design compiled once: 35-90 s
 def test_design_on_the_identified_preset(fitted, mill_model, truth):
     from vibctl.analysis.metrics import compute_metrics
 
