@@ -1,5 +1,6 @@
 """Strip break (``break:GAP@T``), its detection, the looper feedforward on the detected schedule and the
 hot-metal detectors' lag spread (docs/field-conditions.md)."""
+import dataclasses
 import importlib.util
 import math
 from pathlib import Path
@@ -274,3 +275,41 @@ def test_break_as_a_scenario_event_is_the_fault(mill_model, pi_break):
     with pytest.raises(ParameterError, match="gap F2-F3 holds no strip then"):
         Scenario("x", "", t_start=b.t_start, duration=b.duration,
                  events=(*b.events, Event("strip_break", 5.0, stand="F2-F3"))).check(mill_model)
+
+
+# ---------------------------------------------------------------- the LQR drive designs over a break
+def test_broken_configuration_found_only_between_loaded_stands(mill_model):
+    from vibctl.controllers.lqr import LQRDrive
+    from vibctl.plant.trim import trim as solve_trim
+
+    m = mill_model
+    ctrl = LQRDrive()
+    p = get_scenario("tail-out").schedule(m, np.array([3.78]))[:, 0]
+    q = ctrl.settled_schedule(m, p)
+    design = ctrl.design_at(m, solve_trim(m, q), 1e-3)
+    assert ctrl.broken_gaps(m, design) == []  # every gap holds strip between loaded stands
+    q[m.schedule_index(f"{GAP}.present")] = 0.0  # the strip parts between two stands still rolling
+    q[m.schedule_index(f"{GAP}.looper_ff")] = 0.0
+    assert LQRDrive.broken_gaps(m, dataclasses.replace(design, trim=solve_trim(m, q))) == [GAP]
+    q[m.schedule_index("F3.load")] = 0.0  # F3 empty as well: a tail-out, no break
+    assert LQRDrive.broken_gaps(m, dataclasses.replace(design, trim=solve_trim(m, q))) == []
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["lqr-drive+ekf", "lqr-combined+ekf"])
+def test_lqr_drive_designs_do_no_harm_over_a_break(mill_model, pi_break, name):
+    r, ctrl = _run(mill_model, name)
+    assert r.status == "strip_break"
+    k = r.t >= T_BREAK
+    w_min = float(np.min(r["F3.omega_L"][k]))
+    w_pi = float(np.min(pi_break["F3.omega_L"][k]))
+    # F3 (set speed 7.4 rad/s) stays at or above the basic automation's own lowest roll speed
+    # (4.55 rad/s): measured 5.10-5.11 rad/s, the dip of the samples before the detection (with the
+    # trims acting on the EKF's estimate the designs drove it to 0.19 / 0.04 rad/s)
+    assert w_min >= w_pi, (w_min, w_pi)
+    # from the gain switch on (SCHEDULE_DEBOUNCE = 2 samples after the detection, acting one sample
+    # later) every trim of the design is held at zero: no design acts on the broken configuration
+    t_det = next(e["t"] for e in r.detections if e["event"] == "strip_break")
+    k_det = int(np.searchsorted(r.t, t_det - 1e-9))
+    for inp in ctrl.design.inputs:
+        assert np.all(r[inp][k_det + 3:] == 0.0), inp

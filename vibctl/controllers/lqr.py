@@ -367,6 +367,8 @@ class LQRController:
         # offset); the design's states of that gap are out of it (lqr_design.active_states), so
         # neither a looper nor a speed trim acts on the gap's tension
         dead = self.dead_inputs(self._model, d)
+        if self.broken_gaps(self._model, d):  # no operating point of the design: every trim held at zero
+            dead = np.arange(m, dtype=int)
         self._dead_u = d.input_index[dead]
         if dead.size:
             self._M[dead] = 0.0
@@ -391,6 +393,15 @@ class LQRController:
         torques of gaps without strip there (a strip lost or broken)."""
         return np.array([j for j, nm in enumerate(d.inputs) if nm.endswith(".looper_torque")
                          and d.trim.p[model.schedule_index(nm.rsplit(".", 1)[0] + ".present")] < 0.5], dtype=int)
+
+    @staticmethod
+    def broken_gaps(model, d: LQRDesign) -> list:
+        """The gaps without strip between two loaded stands in ``d``'s configuration: a strip
+        break (a tail leaving empties its stand as the gap is lost, so a planned configuration has
+        none)."""
+        p = d.trim.p
+        return [g.name for g in model.mill.gaps if p[model.schedule_index(f"{g.name}.present")] < 0.5
+                and all(p[model.schedule_index(f"{s}.load")] > 0.5 for s in (g.upstream, g.downstream))]
 
     def _offset(self, d: LQRDesign):
         """Input offset (full ``nu``) held outside the LQR and the state shift it causes (full ``nx``)."""
