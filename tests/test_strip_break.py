@@ -295,7 +295,6 @@ def test_broken_configuration_found_only_between_loaded_stands(mill_model):
     assert LQRDrive.broken_gaps(m, dataclasses.replace(design, trim=solve_trim(m, q))) == []
 
 
-@pytest.mark.slow
 @pytest.mark.parametrize("name", ["lqr-drive+ekf", "lqr-combined+ekf"])
 def test_lqr_drive_designs_do_no_harm_over_a_break(mill_model, pi_break, name):
     r, ctrl = _run(mill_model, name)
