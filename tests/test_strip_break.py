@@ -290,7 +290,10 @@ def test_broken_configuration_found_only_between_loaded_stands(mill_model):
     assert ctrl.broken_gaps(m, design) == []  # every gap holds strip between loaded stands
     q[m.schedule_index(f"{GAP}.present")] = 0.0  # the strip parts between two stands still rolling
     q[m.schedule_index(f"{GAP}.looper_ff")] = 0.0
-    assert LQRDrive.broken_gaps(m, dataclasses.replace(design, trim=solve_trim(m, q))) == [GAP]
+    broken = dataclasses.replace(design, trim=solve_trim(m, q))
+    assert LQRDrive.broken_gaps(m, broken) == [GAP]
+    assert np.array_equal(LQRDrive.held_inputs(m, broken), np.arange(len(design.inputs)))  # every trim held
+    assert LQRDrive.held_inputs(m, design).size == 0
     q[m.schedule_index("F3.load")] = 0.0  # F3 empty as well: a tail-out, no break
     assert LQRDrive.broken_gaps(m, dataclasses.replace(design, trim=solve_trim(m, q))) == []
 

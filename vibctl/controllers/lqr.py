@@ -365,10 +365,9 @@ class LQRController:
         # looper torques of gaps without strip in this configuration (a lost or broken strip): held at
         # zero (their rows of the gain law, of its delayed command and of the feedforward, and their
         # offset); the design's states of that gap are out of it (lqr_design.active_states), so
-        # neither a looper nor a speed trim acts on the gap's tension
-        dead = self.dead_inputs(self._model, d)
-        if self.broken_gaps(self._model, d):  # no operating point of the design: every trim held at zero
-            dead = np.arange(m, dtype=int)
+        # neither a looper nor a speed trim acts on the gap's tension; in a configuration with a broken
+        # gap every input is held so (held_inputs)
+        dead = self.held_inputs(self._model, d)
         self._dead_u = d.input_index[dead]
         if dead.size:
             self._M[dead] = 0.0
@@ -393,6 +392,16 @@ class LQRController:
         torques of gaps without strip there (a strip lost or broken)."""
         return np.array([j for j, nm in enumerate(d.inputs) if nm.endswith(".looper_torque")
                          and d.trim.p[model.schedule_index(nm.rsplit(".", 1)[0] + ".present")] < 0.5], dtype=int)
+
+    @classmethod
+    def held_inputs(cls, model, d: LQRDesign) -> np.ndarray:
+        """Positions in ``d.inputs`` held at zero in ``d``'s configuration: :meth:`dead_inputs`, or
+        every input when the configuration has a broken gap (:meth:`broken_gaps`): no operating
+        point of the design, whose states the EKF mispredicted until the break was detected
+        (docs/field-conditions.md, "Strip break"), so the basic automation alone rolls on."""
+        if cls.broken_gaps(model, d):
+            return np.arange(len(d.inputs), dtype=int)
+        return cls.dead_inputs(model, d)
 
     @staticmethod
     def broken_gaps(model, d: LQRDesign) -> list:

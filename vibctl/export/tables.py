@@ -193,7 +193,7 @@ def lqr_tables(model, ctrl_factory, scenario_name: str, dt: float, conditions: s
         active = np.zeros(nx)
         active[d.state_index] = 1.0
         live = np.ones(nu)
-        live[d.input_index[LQRController.dead_inputs(model, d)]] = 0.0
+        live[d.input_index[LQRController.held_inputs(model, d)]] = 0.0
         configs.append(ConfigTable(flags=np.array(cfg, dtype=int), nc=nci, active=active, M=Mp, Bc=Bp, lo=lo, hi=hi,
                                    ffL=ffL, ffH=ffH, ffW=ffW, Kw=Kwp, has_ff=has_ff, Sd=Sd, delay=float(d.delay),
                                    Sel=Sel, ref_target=ref_t, u_off_target=uo_t, inputs=d.inputs, trim_p=d.trim.p.copy(),
