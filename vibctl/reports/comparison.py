@@ -115,16 +115,42 @@ def closed_loop_poles(result) -> tuple[list, str]:
     return [m for m in doc["modes"] if 0.5 <= m["freq_hz"] <= 100.0], ""
 
 
-def pivot_torsional_zeta(result, at: float | None = None) -> float | None:
-    """Damping ratio of the pivot stand's torsional mode (5-60 Hz, largest twist participation)
-    of the run's controller at the operating point of scenario time ``at`` (default: the run's
-    initial trim); ``None`` without a linear closed loop."""
+def pivot_torsional_mode(result, at: float | None = None):
+    """The pivot stand's torsional mode (5-60 Hz, largest twist participation; for an
+    ``nmpc-*+ekf`` design the pole carrying most of the shaft torque's response, possibly a real
+    pole: an overdamped mode with ``zeta`` 1 and ``eigenvalue.imag == 0``) of the run's controller
+    at the operating point of scenario time ``at`` (default: the run's initial trim).
+
+    Returns
+    -------
+    vibctl.plant.linearize.Mode or None
+        ``None`` without a linear closed loop or without a mode in the band.
+    """
     try:
-        m = torsional_damping(getattr(result, "design_model", None) or result.model, result.controller,
-                              result.scenario, at=at, dt=result.dt, conditions=getattr(result, "conditions", "ideal"))
+        return torsional_damping(getattr(result, "design_model", None) or result.model, result.controller,
+                                 result.scenario, at=at, dt=result.dt, conditions=getattr(result, "conditions", "ideal"))
     except Exception:  # noqa: BLE001 - e.g. NMPC: no linear closed loop
         return None
+
+
+def pivot_torsional_zeta(result, at: float | None = None) -> float | None:
+    """Damping ratio of :func:`pivot_torsional_mode`; ``None`` without a linear closed loop."""
+    m = pivot_torsional_mode(result, at)
     return None if m is None else float(m.zeta)
+
+
+def _zeta_html(row) -> str:
+    """The summary's ζ cell: the damping ratio, or the real pole (overdamped) with its frequency |s| / 2π."""
+    if row.get("zeta_real_pole"):
+        return f"overdamped (real pole, {row['zeta_freq_hz']:.1f} Hz)"
+    return _fmt(row.get("zeta"), "{:.3f}")
+
+
+def _others_html(row) -> str:
+    """The summary's other-stands cell: the worst stand and its oscillation over the baseline's."""
+    if row.get("others_worst_stand") is None:
+        return "–"
+    return f"{html.escape(row['others_worst_stand'])} ×{row['others_worst_ratio']:.2f}"
 
 
 def plot_pole_map(results: dict, poles: dict | None = None):
@@ -190,21 +216,31 @@ figure{margin:0.5em 0 1.5em 0}figcaption{font-size:0.9em;color:#444;max-width:10
 .summary{font-size:1.05em}.summary td{padding:4px 10px}"""
 
 
-def summary_rows(results: dict, metrics: dict) -> tuple[list[dict], str, str, str]:
-    """The summary: per controller ``{"controller", "pct_of_baseline", "zeta", "peak_Nm", "trim_hf_Nm",
-    "trim_hf_worst_Nm", "trim_hf_worst_stand", "status", "conditions"}`` (the torque-trim noise above
-    30 Hz of the pivot and of the stand where it is largest, in the same window), with the baseline name, the window, the stand and the scenario time of the
-    operating point of ``zeta`` (None: the initial trim) they refer to."""
+def summary_rows(results: dict, metrics: dict) -> tuple[list[dict], str, str, str, float | None]:
+    """The summary: per controller ``{"controller", "pct_of_baseline", "others_worst_ratio",
+    "others_worst_stand", "zeta", "zeta_real_pole", "zeta_freq_hz", "peak_Nm", "trim_hf_Nm",
+    "trim_hf_worst_Nm", "trim_hf_worst_stand", "status", "conditions"}``, with the baseline name,
+    the window, the stand (the pivot) and the scenario time of the operating point of ``zeta``
+    (None: the initial trim) they refer to.
+
+    ``others_worst_ratio`` is, over the stands other than the pivot, the largest ratio of the
+    stand's oscillation (``shaft_torque_osc_rms_Nm`` in the window) to the baseline's on the same
+    stand in the same window, ``others_worst_stand`` that stand (both ``None`` with no such stand
+    or no baseline figure). ``zeta_real_pole`` tells the pivot's torsional mode is a real pole
+    (overdamped: ``zeta`` 1), ``zeta_freq_hz`` is its frequency ``|s| / 2 pi``. ``trim_hf_*`` are
+    the torque-trim noise above 30 Hz of the pivot and of the stand where it is largest, in the
+    same window."""
     r0 = next(iter(results.values()))
     stand = r0.model.mill.pivot
     first = next(iter(metrics.values()))["windows"]
     window = "after" if "absent" not in first.get("after", {"absent": ""}) else "all"
     base = "pi" if "pi" in metrics else next(iter(metrics))
 
-    def osc(name):
-        return metrics[name]["windows"].get(window, {}).get(stand, {}).get("shaft_torque_osc_rms_Nm")
+    def osc(name, s=stand):
+        return metrics[name]["windows"].get(window, {}).get(s, {}).get("shaft_torque_osc_rms_Nm")
 
     b = osc(base)
+    others = [s for s in r0.model.stands if s != stand]
     # zeta in the configuration the window is about: after the event, once its ramps are over
     at = None
     if window == "after":
@@ -217,8 +253,15 @@ def summary_rows(results: dict, metrics: dict) -> tuple[list[dict], str, str, st
               if w.get(s, {}).get("torque_trim_hf_rms_Nm") is not None}
         driven = {s: v for s, v in hf.items() if v > 0.0}  # a stand without trim command has exactly 0
         worst = max(driven, key=driven.get) if driven else None
+        ratios = {s: osc(name, s) / osc(base, s) for s in others
+                  if osc(name, s) is not None and osc(base, s)}  # a baseline of exactly 0 gives no ratio
+        other = max(ratios, key=ratios.get) if ratios else None
+        mode = pivot_torsional_mode(results[name], at) if name in results else None
         rows.append({"controller": name, "pct_of_baseline": None if (o is None or not b) else 100.0 * o / b,
-                     "zeta": pivot_torsional_zeta(results[name], at) if name in results else None,
+                     "others_worst_ratio": None if other is None else ratios[other], "others_worst_stand": other,
+                     "zeta": None if mode is None else float(mode.zeta),
+                     "zeta_real_pole": None if mode is None else bool(mode.eigenvalue.imag == 0.0),
+                     "zeta_freq_hz": None if mode is None else float(mode.freq_hz),
                      "peak_Nm": w.get(stand, {}).get("shaft_torque_peak_Nm"),
                      "trim_hf_Nm": hf.get(stand), "trim_hf_worst_Nm": hf.get(worst), "trim_hf_worst_stand": worst,
                      "status": m.get("status", ""), "conditions": m.get("conditions", "ideal")})
@@ -273,9 +316,13 @@ def write_report(out_dir, results: dict, metrics: dict) -> Path:
              + " (linear analysis; – where the design has no linear closed loop or no mode in the band). Trim noise: RMS of the "
              "torque-trim command above 30 Hz in the same window (the first 0.5 s of the run not counted; "
              f"{html.escape(stand)} and the stand where it is largest), against the drives' budget of "
-             f"<b>{TRIM_NOISE_BUDGET_NM / 1e3:g} kN m</b>.</p>",
+             f"<b>{TRIM_NOISE_BUDGET_NM / 1e3:g} kN m</b>. Other stands: over the stands other than "
+             f"{html.escape(stand)}, the largest ratio of a stand's oscillation to {html.escape(base)}'s on the "
+             "same stand in the same window, and that stand (above ×1: worse there than "
+             f"{html.escape(base)}). ζ of a real pole: the mode is overdamped (frequency |s|/2π).</p>",
              "<table class='summary'><tr><th>controller</th><th>oscillation (% of "
-             f"{html.escape(base)})</th><th>trim noise {html.escape(stand)} (kN m)</th>"
+             f"{html.escape(base)})</th><th>other stands' oscillation, worst (× their {html.escape(base)} level)</th>"
+             f"<th>trim noise {html.escape(stand)} (kN m)</th>"
              "<th>trim noise, worst stand (kN m)</th><th>ζ</th><th>peak shaft torque (MN m)</th><th>status</th>"
              "<th>conditions</th></tr>"]
     for row in rows:
@@ -284,8 +331,9 @@ def write_report(out_dir, results: dict, metrics: dict) -> Path:
         worst_txt = "– (no trim command)" if worst is None else (f"{worst / 1e3:.1f} ({html.escape(row['trim_hf_worst_stand'])})"
                                                + (", over budget" if over else ""))
         parts.append(f"<tr><td>{html.escape(row['controller'])}</td><td>{_fmt(row['pct_of_baseline'], '{:.0f} %')}"
-                     f"</td><td>{_fmt(row['trim_hf_Nm'], '{:.1f}', 1e-3)}</td><td>{worst_txt}</td>"
-                     f"<td>{_fmt(row['zeta'], '{:.3f}')}</td><td>{_fmt(row['peak_Nm'], '{:.3f}', 1e-6)}</td>"
+                     f"</td><td>{_others_html(row)}</td>"
+                     f"<td>{_fmt(row['trim_hf_Nm'], '{:.1f}', 1e-3)}</td><td>{worst_txt}</td>"
+                     f"<td>{_zeta_html(row)}</td><td>{_fmt(row['peak_Nm'], '{:.3f}', 1e-6)}</td>"
                      f"<td>{html.escape(str(row['status']))}</td><td>{html.escape(str(row['conditions']))}</td></tr>")
     parts.append("</table>")
     parts.append(_conditions_html(r0))

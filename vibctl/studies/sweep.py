@@ -951,6 +951,8 @@ def run_study(spec: StudySpec | list, out=None, *, workers: int | None = None, s
                if todo else None,
                "per_case_cpu_s_median": float(np.median([rows[c.key].get("case_cpu_s", np.nan) for c in todo]))
                if todo else None,
+               # throughput: cases computed (the cached ones not counted) per wall second
+               "cases_per_s": float(len(todo) / wall) if todo and wall > 0 else None,
                # case-seconds per wall second: how many cases ran at once on average
                "parallelism": float(sum(rows[c.key].get("case_wall_s", 0.0) for c in todo) / wall) if wall > 0 else None,
                "varied": list(dict.fromkeys(n for c in cases for n, _ in c.factors)),
