@@ -151,6 +151,10 @@ def test_sweep_localcluster_store_rerun_retry(sweep_dir, client):
     assert set(df.loc[df.status == "error", "ratio"].isna()) == {True}
     for f in ("results.parquet", "results.csv", "summary.json", "report.html"):
         assert (sweep_dir / f).stat().st_size > 0
+    # throughput as written: the 8 computed cases over the measured wall time (same two floats divided)
+    written = json.loads((sweep_dir / "summary.json").read_text())
+    assert written["cases_per_s"] > 0 and written["wall_s"] > 0
+    assert written["cases_per_s"] == pytest.approx(8 / written["wall_s"], rel=1e-12)
     import pandas as pd
 
     stored = pd.read_parquet(sweep_dir / "results.parquet")
@@ -166,6 +170,7 @@ def test_sweep_localcluster_store_rerun_retry(sweep_dir, client):
     # nothing changed: nothing computed, the same numbers
     again = run_study(_spec(), sweep_dir, codegen=False, client=client)
     assert (again.summary["computed"], again.summary["cached"]) == (0, 8)
+    assert again.summary["cases_per_s"] is None  # nothing computed: no throughput to state
     col = "after.F3.shaft_torque_osc_rms_Nm"
     assert again.table[col].equals(df[col])
     # a lost case file is recomputed, and gives the same result (a case is a pure function)
