@@ -319,7 +319,8 @@ def write_report(out_dir, results: dict, metrics: dict) -> Path:
              f"<b>{TRIM_NOISE_BUDGET_NM / 1e3:g} kN m</b>. Other stands: over the stands other than "
              f"{html.escape(stand)}, the largest ratio of a stand's oscillation to {html.escape(base)}'s on the "
              "same stand in the same window, and that stand (above ×1: worse there than "
-             f"{html.escape(base)}). ζ of a real pole: the mode is overdamped (frequency |s|/2π).</p>",
+             f"{html.escape(base)}; every stand counts, also one without strip in the window and so not in "
+             "its table). ζ of a real pole: the mode is overdamped (frequency |s|/2π).</p>",
              "<table class='summary'><tr><th>controller</th><th>oscillation (% of "
              f"{html.escape(base)})</th><th>other stands' oscillation, worst (× their {html.escape(base)} level)</th>"
              f"<th>trim noise {html.escape(stand)} (kN m)</th>"
