@@ -17,7 +17,7 @@ import os
 
 import numpy as np
 
-from vibctl.native.build import BufferedCall, compiled
+from vibctl.native.build import BufferedCall, cflags, compiled
 from vibctl.native.lifting import LiftError, lift, lifted_function
 from vibctl.plant.model import MillModel
 from vibctl.plant.params import ParameterError
@@ -80,7 +80,9 @@ def structure_function(model: MillModel, kind: str, dt: float = 0.0, n_sub: int 
         raise ValueError(f"kind={kind!r}; valid: step, block, y, ymap")
     base = "step" if kind in ("step", "block") else "y"
     lf = _lifted(model, base, dt if base == "step" else 0.0, n_sub if base == "step" else 0)
-    key = (lf.signature, kind)
+    # the native build's settings are part of the key: a changed (or invalid) VIBCTL_CFLAGS or
+    # VIBCTL_NO_CODEGEN reaches the build, as it did when every plant compiled its own code
+    key = (lf.signature, kind, cflags(), bool(os.environ.get("VIBCTL_NO_CODEGEN")))
     f = _STRUCTURE_CODE.get(key)
     if f is None:
         try:
