@@ -29,6 +29,7 @@ nav:
   - Identification: identification.md
   - Exported controllers (C): export.md
   - Robustness studies: studies.md
+  - Robustness over the uncertainty box: robustness.md
   - Pinning a design in tests: testing.md
   - CLI and file formats: cli.md
   - The CLI and JSON contract: contract.md

@@ -19,7 +19,7 @@ ROOT = Path(__file__).resolve().parents[1]
 DOCS = ROOT / "docs"
 PAGES = ("index.md", "getting-started.md", "model.md", "scenarios-metrics.md", "controllers.md", "cli.md",
          "notebooks.md", "api.md", "export.md", "own-mill.md", "architecture.md", "contract.md", "targets.md", "records.md",
-         "analyze.md", "identification.md")
+         "analyze.md", "identification.md", "robustness.md")
 
 
 def _need(module: str, why: str):

@@ -156,7 +156,8 @@ def _parser():
                    help="plant factor grid (design nominal); several: full factorial")
     w.add_argument("--vary-design", action="append", default=[], metavar="NAME=LO:HI:N",
                    help="factor grid on the design model and the plant")
-    w.add_argument("--draw", action="append", default=[], metavar="NAME=normal:MEAN:SD|uniform:LO:HI")
+    w.add_argument("--draw", action="append", default=[], metavar="NAME=normal:MEAN:SD|uniform:LO:HI|loguniform:LO:HI",
+                   help="a Monte Carlo factor of a plant parameter, or sensor.FIELD (the drawn value of a sensor-model field)")
     w.add_argument("--draws", type=int, default=0, help="Monte Carlo draws")
     w.add_argument("--draw-from", default=None, metavar="FILE",
                    help="draw the parameters an identification determined from its estimate (vibctl identify's "

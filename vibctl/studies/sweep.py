@@ -44,7 +44,7 @@ from vibctl.plant.presets import load_preset
 from vibctl.registry import make_controller, split_controller_list
 from vibctl.loop.scenarios import get_scenario, RunSpanWarning, Scenario
 from vibctl.loop.faults import parse_faults
-from vibctl.loop.sensors import sensor_model
+from vibctl.loop.sensors import SensorModel, sensor_model
 from vibctl.progress import progress_bar
 from vibctl.io import write_atomic, to_jsonable, write_json
 from vibctl import __version__
@@ -57,6 +57,7 @@ __all__ = ["Vary", "Draw", "JointDraw", "load_draw_from", "Case", "StudySpec", "
            "build_cases", "run_case", "run_study", "StudyResult", "case_command", "code_fingerprint", "HEADLINE",
            "COUNT_COLUMNS", "typed_table"]
 
+SENSOR_PREFIX = "sensor."  # a --draw of a sensor-model field: the drawn value itself (not a factor), e.g. a gain error
 HEADLINE = "shaft_torque_osc_rms_Nm"  # the metric the ratio to the baseline is taken of
 DEFAULT_PASS_RATIO = 0.5  # pass/fail maps: ratio to the baseline at most this (docs/targets.md, mismatch)
 _STAND_KEYS = ("shaft_torque_osc_rms_Nm", "shaft_torque_peak_Nm", "shaft_torque_mean_Nm", "taf",
@@ -102,7 +103,8 @@ class Vary:
 
 @dataclass(frozen=True)
 class Draw:
-    """A Monte Carlo factor: ``normal`` (``a`` mean, ``b`` standard deviation) or ``uniform`` (``a``..``b``).
+    """A Monte Carlo factor: ``normal`` (``a`` mean, ``b`` standard deviation), ``uniform`` (``a``..``b``) or
+    ``loguniform`` (``a``..``b``, its logarithm uniform: as likely x0.5 as x2 for ``0.5:2``).
 
     Examples
     --------
@@ -118,6 +120,8 @@ class Draw:
     def sample(self, rng: np.random.Generator, n: int) -> np.ndarray:
         if self.dist == "normal":
             return rng.normal(self.a, self.b, n)
+        if self.dist == "loguniform":
+            return np.exp(rng.uniform(math.log(self.a), math.log(self.b), n))
         return rng.uniform(self.a, self.b, n)
 
 
@@ -208,17 +212,26 @@ def parse_vary(text: str, design: bool = False) -> Vary:
 
 
 def parse_draw(text: str) -> Draw:
-    """Parse ``NAME=normal:MEAN:SD`` or ``NAME=uniform:LO:HI`` (``--draw``)."""
+    """Parse ``NAME=normal:MEAN:SD``, ``NAME=uniform:LO:HI`` or ``NAME=loguniform:LO:HI`` (``--draw``);
+    ``NAME`` a plant parameter (the draw a factor on its value) or ``sensor.FIELD`` (the drawn value is
+    that :class:`~vibctl.loop.sensors.SensorModel` field, e.g. ``sensor.torque_gain_error=uniform:-0.05:0.05``)."""
     name, spec = _split_spec(text, "--draw")
     parts = spec.split(":")
-    dists = ("normal", "uniform")
+    dists = ("normal", "uniform", "loguniform")
     if len(parts) != 3 or parts[0] not in dists:
-        raise ParameterError(f"--draw {text!r}: unknown distribution; valid normal:MEAN:SD, uniform:LO:HI")
+        raise ParameterError(f"--draw {text!r}: unknown distribution; valid normal:MEAN:SD, uniform:LO:HI, "
+                             "loguniform:LO:HI")
     a, b = _num(parts[1], f"--draw {name} {parts[0]}"), _num(parts[2], f"--draw {name} {parts[0]}")
     if parts[0] == "normal" and b < 0:
         raise ParameterError(f"--draw {name}: SD={b:g} must be >= 0")
-    if parts[0] == "uniform" and not a < b:
-        raise ParameterError(f"--draw {name}: uniform LO={a:g} must be < HI={b:g}")
+    if parts[0] in ("uniform", "loguniform") and not a < b:
+        raise ParameterError(f"--draw {name}: {parts[0]} LO={a:g} must be < HI={b:g}")
+    if parts[0] == "loguniform" and not a > 0:
+        raise ParameterError(f"--draw {name}: loguniform LO={a:g} must be > 0")
+    if name.startswith(SENSOR_PREFIX):
+        fields = [f.name for f in dataclasses.fields(SensorModel) if f.type in ("float", float)]
+        if name[len(SENSOR_PREFIX):] not in fields:
+            raise ParameterError(f"--draw {name}: unknown sensor field; valid {', '.join(SENSOR_PREFIX + f for f in fields)}")
     return Draw(name, parts[0], a, b)
 
 
@@ -311,8 +324,9 @@ def case_command(case: Case, out: str | None = None) -> str:
              f"--controller {q(case.controller)}"]
     if case.conditions != "ideal":
         parts.append(f"--conditions {q(case.conditions)}")
-    parts += [f"--set {q(f'{k}={v:.9g}' if isinstance(v, float) else f'{k}={v}')}" for k, v in case.overrides]
-    parts += [f"--plant-set {q(f'{k}={v:.9g}' if isinstance(v, float) else f'{k}={v}')}"
+    # floats as repr: the shortest text that reads back as the same number, so a drawn case reruns exactly
+    parts += [f"--set {q(f'{k}={v!r}' if isinstance(v, float) else f'{k}={v}')}" for k, v in case.overrides]
+    parts += [f"--plant-set {q(f'{k}={v!r}' if isinstance(v, float) else f'{k}={v}')}"
               for k, v in case.plant_overrides]
     parts += [f"--fault {q(f)}" for f in case.faults]
     parts += [f"--sensor {q(f'{k}={v}')}" for k, v in case.sensors]
@@ -504,7 +518,13 @@ def build_cases(spec: StudySpec) -> list[Case]:
                 (d_ov if is_design else p_ov).update(ov)
                 factors.append((name, f))
                 values.append((name, val))
+            sens = dict(spec.sensors or {})
             for name, f, d in dp:
+                if name.startswith(SENSOR_PREFIX):  # a sensor-model field: the drawn value is the setting
+                    sens[name[len(SENSOR_PREFIX):]] = f
+                    factors.append((name, f))
+                    values.append((name, f))
+                    continue
                 ov, val = _scaled(plant, name, f, "--draw")
                 p_ov.update(ov)
                 factors.append((name, f))
@@ -513,6 +533,7 @@ def build_cases(spec: StudySpec) -> list[Case]:
             try:
                 d_mill = load_preset(spec.preset, d_ov) if d_ov != sets else design
                 apply_overrides(d_mill, p_ov)
+                sensor_model(spec.conditions, sens or None)
             except ParameterError as e:
                 lab = ", ".join(f"{n}={f:g}" for n, f in factors)
                 raise ParameterError(f"case {lab}: {e}") from None
@@ -521,7 +542,7 @@ def build_cases(spec: StudySpec) -> list[Case]:
                     for c in controllers:
                         case = Case(preset=spec.preset, scenario=sc, controller=c, conditions=spec.conditions,
                                     overrides=_items(d_ov), plant_overrides=_items(p_ov), faults=fs,
-                                    sensors=_items(spec.sensors), seed=int(spec.seed), duration=spec.duration,
+                                    sensors=_items(sens), seed=int(spec.seed), duration=spec.duration,
                                     dt=float(spec.dt), factors=tuple(factors), values=tuple(values))
                         if case.key not in seen:
                             seen.add(case.key)

@@ -1,0 +1,119 @@
+"""Monte Carlo over the uncertainty box of the shipped mill, every output-feedback (+ekf) design.
+
+    python benchmarks/box_study.py --draws N [--workers W] [--designs D1,D2] [--seed S] --out DIR
+
+Preset ``csp-f2-f4``, scenario ``tail-out``, ``--conditions field``. Every draw is one plant (and one
+torque-reading gain error) drawn from :data:`BOX`; on it run ``pi`` and each design of ``--designs``
+(default :data:`DESIGNS`), the ratio of F3's shaft-torque oscillation after the event to ``pi``'s on
+the same drawn plant (the study's ``ratio``). The box and the reasons for its ranges are in
+docs/robustness.md. The study is ``vibctl sweep`` with the draws of :func:`box_draws`:
+
+    vibctl sweep --preset csp-f2-f4 --scenario tail-out --conditions field \\
+        --controllers pi,lqr-drive+ekf,... --draw F3.K=uniform:0.85:1.15 ... --draws N --out DIR
+
+Written: the study's ``DIR/results.*``, ``summary.json``, ``report.html`` and ``DIR/box.json``
+(per design: draws, share ``ok``, worst and median ratio, draws above :data:`PASS_RATIO`, the
+worst draws with the command reproducing each). Exit status 1 when a drive-side design
+(:data:`DRIVE_SIDE`) ends not ``ok`` or above :data:`PASS_RATIO` in some draw.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from vibctl.plant.params import ParameterError
+from vibctl.studies.sweep import StudySpec, build_cases, parse_draw, run_study
+
+PRESET, SCENARIO, CONDITIONS = "csp-f2-f4", "tail-out", "field"
+DESIGNS = ("lqr-drive+ekf", "lqr-combined+ekf", "nmpc-drive+ekf", "lqr-tension+ekf", "nmpc-tension+ekf")
+DRIVE_SIDE = ("lqr-drive+ekf", "lqr-combined+ekf", "nmpc-drive+ekf")
+PASS_RATIO = 0.5  # a design passes a draw: status ok and at most this ratio to pi (docs/targets.md)
+# the uncertainty box: NAME -> (draw spec, why that range); docs/robustness.md holds the same table
+BOX = {
+    "F3.K": ("uniform:0.85:1.15", "spindle stiffness: FE / maker's figure vs coupling wear and play"),
+    "F3.J_L": ("uniform:0.85:1.15", "roll-side inertia: work-roll diameter over the campaign, roll change"),
+    "F3.C": ("loguniform:0.5:2", "spindle damping: the least known parameter, known to a factor of 2"),
+    "F2-F3.E_s": ("uniform:0.5:1.5", "effective strip modulus of the gap: strip temperature, grade, width"),
+    "F3-F4.E_s": ("uniform:0.5:1.5", "effective strip modulus of the gap: strip temperature, grade, width"),
+    "F3.mu_b": ("uniform:0.5:1.5", "friction-law slope: lubrication, roll wear, scale"),
+    "sensor.torque_gain_error": ("uniform:-0.05:0.05", "torque-from-current model: flux and temperature "
+                                 "error, +-5 % (every drive's motor-torque reading)"),
+    "tau_T": ("uniform:0.67:1.67", "current-loop time constant of every drive: converter tuning, "
+              "2-5 ms around the nominal 3 ms"),
+}
+
+
+def box_draws():
+    """The :class:`~vibctl.studies.sweep.Draw` list of :data:`BOX`."""
+    return [parse_draw(f"{n}={spec}") for n, (spec, _) in BOX.items()]
+
+
+def box_spec(n_draws: int, designs=DESIGNS, seed: int = 0, duration: float | None = None) -> StudySpec:
+    """The study: ``pi`` and ``designs`` on ``n_draws`` plants drawn from :data:`BOX` with ``seed``."""
+    return StudySpec(PRESET, SCENARIO, ["pi", *designs], draws=box_draws(), n_draws=n_draws, seed=seed,
+                     conditions=CONDITIONS, duration=duration)
+
+
+def summarize(res, n_worst: int = 5) -> dict:
+    """Per design: draws, share ``ok``, worst / median ratio to pi, draws above :data:`PASS_RATIO`,
+    the worst draws (not ``ok`` first, then by ratio) with their drawn values and commands."""
+    df = res.table
+    per = {}
+    names = list(BOX)
+    for d, g in df[df["controller"] != "pi"].groupby("controller", sort=False, observed=True):
+        r = g["ratio"].astype(float)
+        bad = (g["status"] != "ok") | ~(r <= PASS_RATIO)
+        w = g.assign(_bad=(g["status"] != "ok").astype(int)).sort_values(["_bad", "ratio"], ascending=False,
+                                                                        na_position="first")
+        per[str(d)] = {
+            "draws": int(len(g)),
+            "ok_share": float((g["status"] == "ok").mean()),
+            "ratio_worst": float(r.max()) if r.notna().any() else None,
+            "ratio_median": float(r.median()) if r.notna().any() else None,
+            "above_pass_ratio": int((r > PASS_RATIO).sum()),
+            "failed_draws": int(bad.sum()),
+            "worst": [{"status": str(row["status"]), "ratio": float(row["ratio"]),
+                       "draw": {n: float(row[n]) for n in names}, "command": str(row["command"])}
+                      for _, row in w.head(n_worst).iterrows()],
+        }
+    return {"preset": PRESET, "scenario": SCENARIO, "conditions": CONDITIONS, "pass_ratio": PASS_RATIO,
+            "box": {n: {"draw": s, "why": why} for n, (s, why) in BOX.items()}, "designs": per,
+            "summary": res.summary}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--out", required=True)
+    ap.add_argument("--draws", type=int, default=500)
+    ap.add_argument("--workers", type=int, default=None)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--designs", default=",".join(DESIGNS))
+    a = ap.parse_args(argv)
+    try:
+        designs = [d.strip() for d in a.designs.split(",") if d.strip()]
+        cases = build_cases(box_spec(a.draws, designs, a.seed))
+        res = run_study(cases, a.out, workers=a.workers, baseline="pi")
+    except ParameterError as e:
+        print(f"box_study: {e}", file=sys.stderr)
+        return 2
+    doc = summarize(res)
+    from vibctl.io import write_json
+
+    write_json(Path(a.out) / "box.json", doc)
+    print(f"{'design':20s} {'draws':>5s} {'ok':>6s} {'worst':>7s} {'median':>7s} {'>0.5':>5s}")
+    for d, v in doc["designs"].items():
+        fmt = lambda x: "–" if x is None or not np.isfinite(x) else f"{x:.3f}"  # noqa: E731
+        print(f"{d:20s} {v['draws']:5d} {v['ok_share']:6.1%} {fmt(v['ratio_worst']):>7s} "
+              f"{fmt(v['ratio_median']):>7s} {v['above_pass_ratio']:5d}")
+    for d, v in doc["designs"].items():
+        for w in v["worst"][:3]:
+            print(f"{d} {w['status']} ratio {w['ratio']:.3f}: {w['command']}")
+    failed = sum(v["failed_draws"] for d, v in doc["designs"].items() if d in DRIVE_SIDE)
+    return 1 if failed else 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
