@@ -36,7 +36,7 @@ EKF_LOAD_RW_GAIN = 5.0
 LQG_LOAD_RW_GAIN = 1.0
 NMPC_LOAD_RW_GAIN = 3.0
 LQR_EKF_OPTIONS = {"q": 2.0, "feedforward_lead": 11, "input_filter_hz": 26.0}
-NMPC_EKF_OPTIONS = {"weights": {"input_rate": (1.0, 4.0e4), "twist_rate": (1.0, 0.12)}, "line_lead": 10.0,
+NMPC_EKF_OPTIONS = {"weights": {"input_rate": (1.0, 6.0e4), "twist_rate": (1.0, 0.12)}, "line_lead": 10.0,
                     "tension_floor": 0.3, "qp_solver": "ipm", "qp_tol": 1e-8, "hpipm_mode": "speed_abs",
                     "hpipm_mu0": 1e3, "qp_corrections": 10, "horizon": 15}
 # lqr-tension+ekf damps through the neighbours' drives (docs/tension-channel.md, "Through the
