@@ -14,17 +14,18 @@ from vibctl.analysis.metrics import TREND_CUTOFF_HZ
 from vibctl.io import write_text
 from vibctl.reports.comparison import png_base64
 
-__all__ = ["write_field_report", "plot_histories", "plot_spectra", "plot_maps"]
+__all__ = ["write_field_report", "plot_histories", "plot_spectra", "plot_maps", "pyplot", "REPORT_CSS"]
 
 MAP_HALF_WINDOW_S = 0.5  # s: the maps span the first event +/- this (the whole record without an event)
 MAP_F_MAX_HZ = 60.0  # Hz: upper edge of the maps (the torsional band)
-_CSS = """body{font-family:sans-serif;max-width:1250px;margin:1em auto;color:#222}
+REPORT_CSS = """body{font-family:sans-serif;max-width:1250px;margin:1em auto;color:#222}
 table{border-collapse:collapse;margin:0.4em 0 1em 0}td,th{border:1px solid #bbb;padding:3px 8px;text-align:right}
 th{background:#eee}td:first-child,th:first-child{text-align:left}
 figure{margin:0.5em 0 1.5em 0}figcaption{font-size:0.9em;color:#444;max-width:1000px}"""
 
 
-def _plt():
+def pyplot():
+    """matplotlib.pyplot on the Agg back-end, loaded on first use."""
     import matplotlib  # deferred: matplotlib (~0.5 s) only for figures
 
     matplotlib.use("Agg", force=False)
@@ -52,7 +53,7 @@ def _x(analysis, ch):
 
 def plot_histories(analysis):
     """The torque channels per stand (MN m) against time, the detected events as dashed lines."""
-    plt = _plt()
+    plt = pyplot()
     rec = analysis.record
     stands = list(analysis.document["modes"])
     fig, axes = plt.subplots(len(stands), 1, figsize=(9, 2.1 * len(stands) + 0.5), sharex=True, squeeze=False)
@@ -72,7 +73,7 @@ def plot_histories(analysis):
 
 def plot_spectra(analysis):
     """Welch PSD of each torque channel's oscillation (window ``all``), model modes as dotted lines."""
-    plt = _plt()
+    plt = pyplot()
     rec = analysis.record
     fs = 1.0 / rec.dt
     a, b = analysis.windows["all"]
@@ -106,7 +107,7 @@ def _map_span(analysis):
 def plot_maps(analysis, kind: str = "wigner-ville"):
     """One row per torque channel: the smoothed pseudo Wigner-Ville (``kind="wigner-ville"``) or
     spectrogram (``kind="spectrogram"``) map of its oscillation about the 5 Hz trend, 0-60 Hz."""
-    plt = _plt()
+    plt = pyplot()
     rec = analysis.record
     fs = 1.0 / rec.dt
     a, b = _map_span(analysis)
@@ -209,7 +210,7 @@ def write_field_report(out_dir, analysis) -> Path:
                                                              "torque channel's oscillation around the first event."))
     parts.append(figure(plot_maps(analysis, "spectrogram"), "Spectrogram (0.2 s Hann windows) of the same."))
     doc = ("<!doctype html><html><head><meta charset='utf-8'><title>vibctl field analysis: "
-           f"{name}</title><style>{_CSS}</style></head><body>" + "\n".join(parts) + "</body></html>")
+           f"{name}</title><style>{REPORT_CSS}</style></head><body>" + "\n".join(parts) + "</body></html>")
     path = out_dir / "report.html"
     write_text(path, doc)
     return path

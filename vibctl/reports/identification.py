@@ -13,22 +13,9 @@ import numpy as np
 
 from vibctl.io import write_text
 from vibctl.reports.comparison import png_base64
+from vibctl.reports.field import REPORT_CSS, pyplot
 
 __all__ = ["write_identification_report", "plot_channels", "plot_residual_spectra", "plot_frf"]
-
-_CSS = """body{font-family:sans-serif;max-width:1250px;margin:1em auto;color:#222}
-table{border-collapse:collapse;margin:0.4em 0 1em 0}td,th{border:1px solid #bbb;padding:3px 8px;text-align:right}
-th{background:#eee}td:first-child,th:first-child{text-align:left}
-figure{margin:0.5em 0 1.5em 0}figcaption{font-size:0.9em;color:#444;max-width:1000px}"""
-
-
-def _plt():
-    import matplotlib  # deferred: matplotlib (~0.5 s) only for figures
-
-    matplotlib.use("Agg", force=False)
-    import matplotlib.pyplot as plt  # deferred: matplotlib (~0.5 s) only for figures
-
-    return plt
 
 
 def _scale(ch: str) -> tuple[float, str]:
@@ -39,7 +26,7 @@ def _scale(ch: str) -> tuple[float, str]:
 
 def plot_channels(ident, source: str):
     """Measured channels of one record against the fitted and the preset model's simulations."""
-    plt = _plt()
+    plt = pyplot()
     sims = ident.simulated[source]["channels"]
     rec = ident.simulated[source]["record"]
     chans = list(sims)
@@ -61,7 +48,7 @@ def plot_channels(ident, source: str):
 
 def plot_residual_spectra(ident, source: str):
     """Amplitude spectra of the residuals (measured minus simulated), fitted and preset model, per channel."""
-    plt = _plt()
+    plt = pyplot()
     sims = ident.simulated[source]["channels"]
     rec = ident.simulated[source]["record"]
     chans = list(sims)
@@ -93,7 +80,7 @@ def plot_frf(ident, source: str):
     d = ident.frf.get(source, {})
     if "measured" not in d:
         return None
-    plt = _plt()
+    plt = pyplot()
     meas = d["measured"]
     outs = list(meas.outputs)
     fig, axes = plt.subplots(len(outs), 1, figsize=(9, 2.4 * len(outs) + 0.6), sharex=True, squeeze=False)
@@ -117,11 +104,11 @@ def plot_frf(ident, source: str):
 
 def write_identification_report(out_dir, ident) -> Path:
     """``out_dir/report.html`` of the :class:`~vibctl.identification.fit.Identification` ``ident``."""
-    plt = _plt()
+    plt = pyplot()
     doc = ident.document()
     e = html.escape
     parts = [f"<!doctype html><html><head><meta charset='utf-8'><title>identification {e(doc['preset'])}</title>"
-             f"<style>{_CSS}</style></head><body>",
+             f"<style>{REPORT_CSS}</style></head><body>",
              f"<h1>Identification of {e(doc['preset'])}</h1>",
              f"<p>{e(ident.summary().splitlines()[0])}; records: {e(', '.join(doc['records']))}</p>",
              "<h2>Parameters</h2><table><tr><th>parameter</th><th>preset</th><th>fitted</th><th>std. error</th>"
