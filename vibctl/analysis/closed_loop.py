@@ -21,7 +21,7 @@ from vibctl.loop.scenarios import get_scenario
 from vibctl.plant.trim import trim
 from vibctl.registry import make_controller, parse_controller_spec
 from vibctl.loop.contracts import Context
-from vibctl.controllers.lqg_design import output_feedback_loop, output_feedback_modes
+from vibctl.controllers.lqg_design import block_layout, output_feedback_loop, output_feedback_modes
 from vibctl.controllers.lqr_design import zoh, closed_loop_matrix, torsional_mode_cl, active_states
 from vibctl.plant.linearize import Mode, select_indices, linearize, modes, signal_label
 from vibctl.controllers.lqr import closed_loop_modes
@@ -581,15 +581,7 @@ def nmpc_output_feedback_loop(spec: str, model, tr, dt: float = 1e-3, conditions
     J_d = J_th[:, pm.n_x + pm.n_p:]
     sizes = [("x", nx), ("meas", ny * D), ("est", ne), ("uh", nu * (D + 1)), ("lo", n_lo), ("xi", n_int),
              ("pend", nu * nd), ("ua", nu), ("xh", nx * (D + 1))]
-    sl, k0 = {}, 0
-    for nm, sz in sizes:
-        sl[nm] = slice(k0, k0 + sz)
-        k0 += sz
-    N = k0
-    I = np.eye(N)
-
-    def rows(name):
-        return I[sl[name]]
+    sl, N, rows = block_layout(sizes)
 
     # the estimator, as in output_feedback_loop (noise left out: the modes only)
     uh = [rows("uh")[j * nu:(j + 1) * nu] for j in range(D + 1)]

@@ -55,7 +55,7 @@ from vibctl.plant.linearize import linearize
 from vibctl.loop.sensors import measurement_names, SensorModel
 from vibctl.controllers.lqr_design import design_drive, min_damping_cl, tooth_lines
 
-__all__ = ["KalmanDesign", "kalman_design", "OutputFeedbackLoop", "output_feedback_loop",
+__all__ = ["block_layout", "KalmanDesign", "kalman_design", "OutputFeedbackLoop", "output_feedback_loop",
            "output_feedback_modes", "input_noise_rms", "load_disturbance_gain", "OutputFeedbackTuning",
            "tune_output_feedback"]
 
@@ -80,6 +80,32 @@ class KalmanDesign:
     state_names: tuple
     state_index: np.ndarray  # plant states (indices into model.state_names)
 
+
+def block_layout(sizes):
+    """Named consecutive blocks of a stacked vector (the state of a sampled closed loop).
+
+    Parameters
+    ----------
+    sizes : sequence of ``(name, length)`` in stacking order.
+
+    Returns
+    -------
+    (slices, n, rows)
+        ``slices[name]`` the block's slice, ``n`` the stacked length, ``rows(name)`` the block's
+        rows of the ``n x n`` identity (the matrix that selects the block).
+
+    Examples
+    --------
+    >>> sl, n, rows = block_layout([("x", 2), ("u", 1)])
+    >>> sl["u"], n, rows("u").tolist()
+    (slice(2, 3, None), 3, [[0.0, 0.0, 1.0]])
+    """
+    slices, k0 = {}, 0
+    for name, size in sizes:
+        slices[name] = slice(k0, k0 + size)
+        k0 += size
+    eye = np.eye(k0)
+    return slices, k0, lambda name: eye[slices[name]]
 
 def kalman_design(model, tr, dt: float = 1e-3, tuning=None, sensors=None, y_names=None,
                   states=None) -> KalmanDesign:
@@ -226,15 +252,7 @@ def output_feedback_loop(model, d: LQRDesign, kalman: KalmanDesign | None = None
     nr = len(spd) if s_r > 0 else 0
     sizes = [("x", nx), ("meas", ny * D), ("est", ne), ("uh", m * (D + 1)), ("c", nzc), ("w", nw), ("rq", nr),
              ("xh", nx * (D + 1))]
-    sl, k0 = {}, 0
-    for nm, sz in sizes:
-        sl[nm] = slice(k0, k0 + sz)
-        k0 += sz
-    N = k0
-    I = np.eye(N)
-
-    def rows(name):
-        return I[sl[name]]
+    sl, N, rows = block_layout(sizes)
 
     # the applied input over sample k: the filter / delay state (or, without one, the new command)
     c_rows = rows("c")

@@ -24,18 +24,22 @@ def _scale(ch: str) -> tuple[float, str]:
             "tension": (1e-6, "MPa"), "looper_angle": (57.29577951308232, "deg")}.get(sig, (1.0, ""))
 
 
-def plot_channels(ident, source: str):
-    """Measured channels of one record against the fitted and the preset model's simulations."""
-    plt = pyplot()
+def _channel_panels(ident, source: str, row_height_in: float):
+    """One panel per fitted channel of record ``source``: ``(fig, axes, t, panels)``, ``panels`` a list
+    of ``(axes, channel, measured, (fitted, preset, delay_samples))``."""
     sims = ident.simulated[source]["channels"]
     rec = ident.simulated[source]["record"]
-    chans = list(sims)
-    fig, axes = plt.subplots(len(chans), 1, figsize=(9, 1.7 * len(chans) + 0.6), sharex=True, squeeze=False)
-    t = np.asarray(rec.t)
-    for ax, ch in zip(axes[:, 0], chans):
-        fitted, preset, d = sims[ch]
+    fig, axes = pyplot().subplots(len(sims), 1, figsize=(9, row_height_in * len(sims) + 0.6), sharex=True,
+                                  squeeze=False)
+    panels = [(ax, ch, np.asarray(rec[ch], float), sims[ch]) for ax, ch in zip(axes[:, 0], sims)]
+    return fig, axes, np.asarray(rec.t), panels
+
+
+def plot_channels(ident, source: str):
+    """Measured channels of one record against the fitted and the preset model's simulations."""
+    fig, axes, t, panels = _channel_panels(ident, source, 1.7)
+    for ax, ch, y, (fitted, preset, d) in panels:
         k, unit = _scale(ch)
-        y = np.asarray(rec[ch], float)
         ax.plot(t, y * k, color="0.6", lw=0.6, label="measured")
         ax.plot(t[d:], preset[d:] * k, color="tab:orange", lw=0.8, label="preset model")
         ax.plot(t[d:], fitted[d:] * k, color="tab:blue", lw=0.8, label="identified model")
@@ -48,15 +52,10 @@ def plot_channels(ident, source: str):
 
 def plot_residual_spectra(ident, source: str):
     """Amplitude spectra of the residuals (measured minus simulated), fitted and preset model, per channel."""
-    plt = pyplot()
-    sims = ident.simulated[source]["channels"]
-    rec = ident.simulated[source]["record"]
-    chans = list(sims)
-    fig, axes = plt.subplots(len(chans), 1, figsize=(9, 1.6 * len(chans) + 0.6), sharex=True, squeeze=False)
-    for ax, ch in zip(axes[:, 0], chans):
-        fitted, preset, d = sims[ch]
+    fig, axes, _, panels = _channel_panels(ident, source, 1.6)
+    dt = ident.simulated[source]["record"].dt  # s
+    for ax, ch, y, (fitted, preset, d) in panels:
         k, unit = _scale(ch)
-        y = np.asarray(rec[ch], float)
         for sim, color, label in ((preset, "tab:orange", "preset model"), (fitted, "tab:blue", "identified model")):
             r = (y - sim)[d:]
             r = np.where(np.isfinite(r), r, 0.0)
@@ -64,9 +63,9 @@ def plot_residual_spectra(ident, source: str):
             n = r.size
             w = np.hanning(n)
             A = 2.0 * np.abs(np.fft.rfft(r * w)) / np.sum(w)
-            f = np.fft.rfftfreq(n, rec.dt)
+            f = np.fft.rfftfreq(n, dt)
             ax.semilogy(f, A * k + 1e-30, color=color, lw=0.7, label=label)
-        ax.set_xlim(0, min(100.0, 0.5 / rec.dt))
+        ax.set_xlim(0, min(100.0, 0.5 / dt))
         ax.set_ylabel(f"{ch}\n{unit}", fontsize=8)
     axes[0, 0].legend(fontsize=7, loc="upper right")
     axes[-1, 0].set_xlabel("f (Hz)")
