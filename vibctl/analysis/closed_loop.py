@@ -14,6 +14,8 @@ A disturbance-to-shaft-torque Bode plot of a design in three lines:
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 from vibctl.plant.params import ParameterError
@@ -29,7 +31,7 @@ from vibctl.analysis.margins import input_disk_margin
 
 __all__ = ["linearize_document", "operating_point", "closed_loop", "torsional_damping", "nmpc_feedback_gain",
            "nmpc_closed_loop", "nmpc_modes", "nmpc_output_feedback_loop", "nmpc_output_feedback_modes",
-           "nmpc_torsional_mode"]
+           "nmpc_torsional_mode", "damping_grid", "DampingGrid"]
 
 
 def operating_point(model, scenario="steady", at: float | None = None):
@@ -105,9 +107,12 @@ def _with_speed_loop(model, tr, on: bool):
     return trim(model, p)
 
 
-def _output_feedback_modes(model, tr, controller_name, dt, conditions, margin: bool = True):
+def _output_feedback_modes(model, tr, controller_name, dt, conditions, margin: bool = True, plant=None):
     """Modes of the linear output-feedback loop of an ``lqr-*+ekf`` design, torsional modes marked,
     and its disk margin at the drives' torque inputs (:func:`input_disk_margin`).
+
+    ``plant``: a :class:`~vibctl.plant.linearize.Linearization` of another plant (model mismatch:
+    the design and its estimator stay those of ``model`` at ``tr``).
 
     Under ``field`` the loop holds one sample of measurement and one of computation delay
     (:func:`vibctl.controllers.lqg_design.output_feedback_loop`); the basic automation's speed
@@ -123,7 +128,7 @@ def _output_feedback_modes(model, tr, controller_name, dt, conditions, margin: b
     ctrl.reset(ctx)
     d = ctrl.design
     loop = output_feedback_loop(model, d, meas_delay_steps=D, comp_delay_steps=D,
-                                feedforward_lead=ctrl.feedforward_lead, tuning=est.tuning)
+                                feedforward_lead=ctrl.feedforward_lead, tuning=est.tuning, plant=plant)
     ms = output_feedback_modes(loop, (0.1, 0.5 / dt), stands=model.stands)
     dm = input_disk_margin(loop.A, loop.plant_input, loop.Cu, d.inputs, loop.dt) if margin else None
     marks = {}
@@ -719,3 +724,490 @@ def nmpc_torsional_mode(spec: str, model, tr, dt: float = 1e-3, conditions: str 
     e, s, f, v, w, pair = best
     zeta = float(-s.real / abs(s)) if pair else 1.0
     return Mode(complex(s) if pair else complex(s.real, 0.0), float(f), zeta, stand, {}, {}, v, w), float(e / total)
+
+
+# ----------------------------------------------------------------------------------------------
+# the linear closed loop of one design over a grid of plants
+# ----------------------------------------------------------------------------------------------
+
+#: plants per chunk of the batched eigenvalue problems (bounds the memory: a chunk of 82-state
+#: loops is 1000 x 82 x 82 doubles, 54 MB)
+GRID_CHUNK = 1000
+#: the batched trim's accepted scaled residual max |f_k| / scale_k (1/s), as :func:`vibctl.plant.trim.trim`
+GRID_TRIM_TOL = 1e-9
+GRID_TRIM_ITER = 20
+
+
+@dataclass(frozen=True)
+class DampingGrid:
+    """The torsional mode of one design's linear closed loop on each of ``N`` plants
+    (:func:`damping_grid`).
+
+    ``values[i, j]`` is plant ``i``'s value of ``names[j]``; ``zeta``, ``freq_hz`` the damping ratio
+    and undamped natural frequency (Hz) of ``stand``'s torsional mode in the loop of the design on
+    that plant (NaN where ``status`` is not ``"ok"``); ``growth_per_s`` the loop's largest pole
+    growth rate in 1/s (``max Re s`` of the continuous loop of ``none``/``pi``, ``max ln|z| / dt`` of
+    a discrete one; NaN without a trim), ``stable`` ``growth_per_s < 1e-6`` (a state held at zero rate,
+    the open speed loops' integrators under ``none``, counts as stable); ``status`` ``"ok"``,
+    ``"no_trim"`` (no steady rolling state: ``error`` says why) or ``"no_mode"`` (no torsional mode of
+    the stand in 5-60 Hz); ``trim_fallbacks`` how many plants the batched trim handed to
+    :func:`vibctl.plant.trim.trim`.
+    """
+
+    names: tuple
+    values: np.ndarray
+    zeta: np.ndarray
+    freq_hz: np.ndarray
+    growth_per_s: np.ndarray
+    status: tuple
+    error: tuple
+    stand: str
+    controller: str
+    conditions: str
+    method: str
+    trim_fallbacks: int = 0
+
+    @property
+    def stable(self) -> np.ndarray:
+        """Per plant: every pole of the loop stable (``growth_per_s < 1e-6``)."""
+        return self.growth_per_s < GRID_STABLE_GROWTH
+
+
+#: 1/s: a loop whose largest pole growth rate is below this is stable (a held state's pole at
+#: exactly zero rate, the open speed loops' integrators under ``none``, computes as +-1e-12)
+GRID_STABLE_GROWTH = 1e-6
+
+
+def _grid_inputs(model, controller, plants, stand, conditions, dt, method):
+    """Validated ``(spec, base, names, values (N, k), stand)`` of :func:`damping_grid`; one-line errors."""
+    from vibctl.plant.model import MillModel
+
+    if not isinstance(model, MillModel):
+        raise TypeError(f"model must be a MillModel (vibctl.plant.model.build_model), got {type(model).__name__}")
+    if not isinstance(controller, str):
+        raise TypeError(f"controller must be a spec string such as 'lqr-drive+ekf', got {type(controller).__name__}")
+    if method not in ("batched", "per-plant"):
+        raise ParameterError(f"method={method!r}; valid: batched, per-plant")
+    if isinstance(dt, bool) or not isinstance(dt, (int, float, np.integer, np.floating)) \
+            or not (np.isfinite(dt) and 1e-4 <= dt <= 0.05):
+        raise ParameterError(f"dt={dt!r} s out of range; valid [1e-4, 0.05] s")
+    base, _ = _controller(controller)
+    if not (base in ("none", "pi") or base.startswith("lqr-")):
+        raise ParameterError(f"controller {controller}: the damping grid takes none, pi and the LQR designs "
+                             "(lqr-drive, lqr-tension, lqr-combined, each with +ekf)")
+    _linear_design_check(base, controller, conditions, dt)
+    stand = model.mill.pivot if stand is None else stand
+    if stand not in model.stands:
+        raise ParameterError(f"stand={stand!r}; valid: {', '.join(model.stands)}")
+    if not hasattr(plants, "items") or not plants:
+        raise ParameterError("plants must be a mapping NAME -> values (one value per plant), e.g. "
+                             "{'F3.K': [1.0e7, 1.1e7]}")
+    names = tuple(str(n) for n in plants)
+    cols = []
+    for n in names:
+        try:
+            v = np.asarray(plants[n], dtype=float).ravel()
+        except (TypeError, ValueError):
+            raise ParameterError(f"plants[{n!r}]: expected numbers, got {plants[n]!r:.60}") from None
+        if v.size == 0 or not np.all(np.isfinite(v)):
+            raise ParameterError(f"plants[{n!r}]: expected a non-empty vector of finite numbers")
+        cols.append(v)
+    N = cols[0].size
+    if any(c.size != N for c in cols):
+        raise ParameterError("plants: every parameter needs one value per plant; got lengths "
+                             + ", ".join(f"{n} {c.size}" for n, c in zip(names, cols)))
+    values = np.column_stack(cols)
+    from vibctl.plant.params import apply_overrides
+
+    for row in (values.min(axis=0), values.max(axis=0)):  # every value in its range (the box's corners)
+        apply_overrides(model.mill, dict(zip(names, row.tolist())))
+    return controller, base, names, values, stand
+
+
+def damping_grid(model, controller: str, plants, *, stand: str | None = None, conditions: str = "ideal",
+                 dt: float = 1e-3, scenario="steady", method: str = "batched") -> DampingGrid:
+    """The damping ratio and frequency of a stand's torsional mode in one design's linear closed loop
+    on each of many plants.
+
+    The design is made once, on ``model`` at the operating point of ``scenario`` (controller and
+    estimator fixed, as commissioned); each plant is ``model``'s mill with the values of ``plants``
+    (model mismatch, as ``vibctl sweep --vary``/``--draw`` and ``--plant-set``), trimmed at the same
+    schedule and linearized there; the loop is the one :func:`linearize_document` analyses, with the
+    plant's matrices in place of the design model's:
+
+    * ``none``, ``pi``: the continuous plant with its basic automation (``none``: the speed loops open,
+      the torque reference held); the torsional mode is the 5-60 Hz mode with the largest
+      participation of the stand's twist;
+    * ``lqr-*``: the discrete state-feedback loop (:func:`~vibctl.controllers.lqr_design.closed_loop_matrix`
+      with ``plant``), the same rule;
+    * ``lqr-*+ekf``: the output-feedback loop (:func:`~vibctl.controllers.lqg_design.output_feedback_loop`
+      with ``plant``: estimator, feedforward and, under ``field``, one sample each of measurement and
+      computation delay); the torsional mode is the loop's pole nearest the design's own torsional
+      pole, kept if within 5-60 Hz (as the linearization document marks it).
+
+    ``method="batched"`` trims the plants by a Newton iteration mapped over them (CasADi
+    :func:`~vibctl.plant.model.parametric_model` with the names as its parameter vector, the
+    Jacobians exact; a plant it does not bring below the residual 1e-9 goes to
+    :func:`~vibctl.plant.trim.trim`), takes ``A``, ``B`` of every plant from one mapped Jacobian
+    call, discretizes them (batched matrix exponential), stacks the loops as ``(N, n, n)`` arrays and
+    computes their eigenvalues batched (the loop's plant-state history, which nothing reads, left
+    out: it adds poles at ``z = 0`` only).  ``method="per-plant"`` builds, trims and analyses each
+    plant on its own with the single-plant functions (the reference of the batched path; slow).
+
+    Parameters
+    ----------
+    model : the design model (:func:`vibctl.plant.model.build_model`).
+    controller : ``none``, ``pi``, ``lqr-drive``, ``lqr-tension``, ``lqr-combined``, each with
+        ``+ekf`` and ``NAME:KEY=VALUE`` settings.
+    plants : mapping ``NAME -> values``: ``--set`` names of the parameters that differ (``F3.K``,
+        ``F3.J_L``, ``F3.C``, ``F2-F3.E_s``, ``F3.mu_b``, ...) and their absolute values, one per
+        plant (all of the same length ``N``).  Names of what the rolling model computes at the set
+        point (the passes, speeds and slips: ``S.R``, ``S.h``, ...) are refused by the batched path.
+    stand : the stand whose torsional mode is reported (default the pivot).
+    conditions : ``"ideal"`` or ``"field"`` (the delays of an output-feedback loop).
+    dt : controller sample time in s.
+    scenario : scenario (name, file or object) whose first sample sets the operating point.
+    method : ``"batched"`` (default) or ``"per-plant"``.
+
+    Returns
+    -------
+    DampingGrid
+
+    Raises
+    ------
+    vibctl.plant.params.ParameterError
+        A controller without a linear loop here (NMPC), ``conditions``, ``dt``, ``stand`` or a value
+        out of its parameter's range (one line naming it).
+
+    Examples
+    --------
+    >>> from vibctl.plant.model import build_model
+    >>> from vibctl.plant.presets import load_preset
+    >>> m = build_model(load_preset("csp-f3"))
+    >>> g = damping_grid(m, "lqr-drive", {"F3.K": [0.9 * 1.1e7, 1.1e7, 1.1 * 1.1e7]})
+    >>> g.status, bool(g.zeta.min() > 0.3)
+    (('ok', 'ok', 'ok'), True)
+    """
+    spec, base, names, values, stand = _grid_inputs(model, controller, plants, stand, conditions, dt, method)
+    if method == "per-plant":
+        return _grid_per_plant(model, spec, base, names, values, stand, conditions, float(dt), scenario)
+    return _grid_batched(model, spec, base, names, values, stand, conditions, float(dt), scenario)
+
+
+def _design_loop(model, spec, base, tr, dt, conditions):
+    """The design's loop at the design model: ``(kind, A0, Cu, Sx_index, names, target_s, dt_or_None)``.
+
+    ``kind`` ``"continuous"`` (none, pi: the plant itself), ``"state"`` (lqr-*) or ``"output"``
+    (lqr-*+ekf); the loop's plant rows are ``A[:nx] = Ad Sx + Bd Cu`` with ``Sx`` the selection of
+    the plant states (the first ``nx`` of the loop state)."""
+    if base in ("none", "pi"):
+        return "continuous", None, None, None, None, None
+    ctrl, est = make_controller(spec)
+    if _with_ekf(spec):
+        D = 1 if conditions == "field" else 0
+        ctrl.reset(Context(model=model, trim=tr, dt=dt, conditions=conditions, meas_delay_steps=D, comp_delay_steps=D))
+        d = ctrl.design
+        loop = output_feedback_loop(model, d, meas_delay_steps=D, comp_delay_steps=D,
+                                    feedforward_lead=ctrl.feedforward_lead, tuning=est.tuning)
+        keep = np.array([i for i, n in enumerate(loop.names) if not n.startswith("hist.")], dtype=int)
+        A0, Cu = loop.A, loop.Cu
+        names = tuple(loop.names[i] for i in keep)
+        A0, Cu = A0[np.ix_(keep, keep)], Cu[:, keep]
+        return "output", A0, Cu, d, names, None
+    ctrl.reset(Context(model=model, trim=tr, dt=dt))
+    d = ctrl.design_at(model, tr, dt)
+    wo = ctrl.washout_s if ctrl.reference == "washout" else None
+    Acl, _, Cu = _state_feedback_input_maps(d, d.lin, wo)
+    names = tuple(closed_loop_matrix(d, wo)[1])
+    return "state", Acl, Cu, d, names, wo
+
+
+def _grid_per_plant(model, spec, base, names, values, stand, conditions, dt, scenario):
+    """:func:`damping_grid` plant by plant with the single-plant functions (the reference)."""
+    from vibctl.plant.model import build_model
+    from vibctl.plant.params import apply_overrides
+    from vibctl.plant.trim import TrimError
+
+    tr0 = _with_speed_loop(model, operating_point(model, scenario), True)
+    kind, A0, Cu, d, lnames, wo = _design_loop(model, spec, base, tr0, dt, conditions)
+    N = values.shape[0]
+    zeta, freq = np.full(N, np.nan), np.full(N, np.nan)
+    growth = np.full(N, np.nan)
+    status, error = [], []
+    speed_loop = make_controller(spec)[0].speed_loop
+    for i in range(N):
+        plant = build_model(apply_overrides(model.mill, dict(zip(names, values[i].tolist()))))
+        try:
+            trp = _with_speed_loop(plant, operating_point(plant, scenario), speed_loop)
+        except TrimError as e:
+            status.append("no_trim")
+            error.append(" ".join(str(e).split()))
+            continue
+        lin = linearize(plant, trp)
+        if kind == "continuous":
+            ms = modes(lin.A, lin.state_names, 0.1, 500.0, stands=lin.stands)
+            marks = _torsional_marks(ms, model.stands)
+            growth[i] = float(np.max(np.linalg.eigvals(lin.A).real))
+            m = next((ms[k] for k, s in marks.items() if s == stand), None)
+        elif kind == "state":
+            Acl, _ = closed_loop_matrix(d, wo, plant=lin)
+            growth[i] = float(np.log(np.max(np.abs(np.linalg.eigvals(Acl))))) / dt
+            m = torsional_mode_cl(d, stand, wo, (5.0, 60.0), plant=lin)
+            m = m if np.isfinite(m.freq_hz) else None
+        else:
+            ms, marks, _ = _output_feedback_modes(model, tr0, spec, dt, conditions, margin=False, plant=lin)
+            D = 1 if conditions == "field" else 0
+            ctrl, est = make_controller(spec)
+            ctrl.reset(Context(model=model, trim=tr0, dt=dt, conditions=conditions, meas_delay_steps=D,
+                               comp_delay_steps=D))
+            loop = output_feedback_loop(model, ctrl.design, meas_delay_steps=D, comp_delay_steps=D,
+                                        feedforward_lead=ctrl.feedforward_lead, tuning=est.tuning, plant=lin)
+            growth[i] = float(np.log(np.max(np.abs(np.linalg.eigvals(loop.A))))) / dt
+            m = next((ms[k] for k, s in marks.items() if s == stand), None)
+        if m is None:
+            status.append("no_mode")
+            error.append(f"no torsional mode of {stand} in 5-60 Hz")
+            continue
+        zeta[i], freq[i] = m.zeta, m.freq_hz
+        status.append("ok")
+        error.append("")
+    return DampingGrid(names, values, zeta, freq, growth, tuple(status), tuple(error), stand, spec, conditions,
+                       "per-plant", 0)
+
+
+def _grid_functions(model, names):
+    """The parametric model of ``names`` and its mapped-able CasADi functions (cached on ``model``):
+    ``(pm, residual_and_jacobian(x, p, theta; swaps), linearization(x, p, theta))``."""
+    key = ("damping_grid", names)
+    if key in model.cache:
+        return model.cache[key]
+    import casadi as ca  # deferred: as the design modules
+
+    from vibctl.plant.model import build_model, parametric_model
+    from vibctl.plant.params import apply_overrides
+
+    pm = parametric_model(model.mill, names)
+    # the batched trim and linearization read the equations with theta; a name whose value also moves
+    # what the rolling model computes at the set point (passes, speeds, slips) differs there from its
+    # own plant's model: refused (checked at a changed value against build_model of that plant)
+    probe = pm.nominal * 1.1
+    other = build_model(apply_overrides(model.mill, dict(zip(names, probe.tolist()))))
+    from vibctl.plant.trim import initial_guess
+
+    xg = initial_guess(other, other.nominal_schedule)
+    a = np.asarray(pm.f(xg, np.zeros(model.nu), other.nominal_schedule, 0.1, probe)).ravel()
+    b = np.asarray(other.f(xg, np.zeros(model.nu), other.nominal_schedule, 0.1)).ravel()
+    if not (np.array_equal(other.nominal_schedule, model.nominal_schedule)
+            and np.allclose(a, b, rtol=1e-10, atol=1e-10 * float(np.max(np.abs(b))))):
+        raise ParameterError(f"damping_grid: {', '.join(names)}: one of them moves what the rolling model computes "
+                             "at the set point (passes, speeds, slips), which the batched trim holds at the "
+                             "preset's; use method='per-plant' for it")
+    x = ca.SX.sym("x", model.nx)
+    p = ca.SX.sym("p", model.np_)
+    u = ca.SX.sym("u", model.nu)
+    th = ca.SX.sym("theta", len(names))
+    f = pm.f(x, u, p, 0.0, th)
+    lin = ca.Function("grid_linearization", [x, p, th],
+                      [ca.substitute(ca.jacobian(f, x), u, ca.DM.zeros(model.nu)),
+                       ca.substitute(ca.jacobian(f, u), u, ca.DM.zeros(model.nu))])
+    r = pm.f(x, ca.DM.zeros(model.nu), p, 0.0, th)
+    out = model.cache[key] = (pm, x, p, th, r, lin)
+    return out
+
+
+def _trim_swaps(model, p):
+    """As :func:`vibctl.plant.trim.trim`: (held tension state, solved speed-reference schedule entry,
+    set point) of every present gap without a looper."""
+    swaps = []
+    for j, g in enumerate(model.mill.gaps):
+        if g.looper is None and p[model.schedule_index(f"{g.name}.present")] > 0.5:
+            swaps.append((model.index(f"{g.name}.tension"),
+                          model.schedule_index(f"{model.mill.stands[j].name}.omega_ref"), g.sigma_ref))
+    return swaps
+
+
+def _map_call(fun, n, *args):
+    """``fun`` mapped over the ``n`` columns of its arguments (one call), outputs as numpy arrays."""
+    return [np.asarray(o) for o in fun.map(n)(*args)]
+
+
+def _batched_trims(model, names, values, p0, x0, scenario):
+    """Trim every plant: Newton on ``f(x, 0, p, 0; theta) = 0`` mapped over the plants, from the
+    design's trim, in :func:`~vibctl.plant.trim.trim`'s scaled unknowns; the plants it does not
+    settle go to :func:`~vibctl.plant.trim.trim`.  Returns ``(X (nx, N), P (np, N), errors, fallbacks)``."""
+    import casadi as ca
+
+    from vibctl.plant.model import build_model
+    from vibctl.plant.params import apply_overrides
+    from vibctl.plant.trim import TrimError
+
+    pm, x, p, th, r, _ = _grid_functions(model, names)
+    N = values.shape[0]
+    p0 = np.asarray(p0, float).copy()
+    p0[model.schedule_index("excitation")] = 0.0
+    p0[model.schedule_index("speed_loop")] = 1.0
+    swaps = _trim_swaps(model, p0)
+    key = ("damping_grid_trim", names, tuple(swaps))
+    if key not in model.cache:
+        z = [x[k] for k in range(model.nx)]
+        for ix, ip, _ in swaps:
+            z[ix] = p[ip]
+        model.cache[key] = ca.Function("grid_trim", [x, p, th], [r, ca.jacobian(r, ca.vertcat(*z))])
+    fr = model.cache[key]
+    X = np.repeat(np.asarray(x0, float)[:, None], N, axis=1)
+    P = np.repeat(p0[:, None], N, axis=1)
+    TH = values.T.copy()
+    ss = model.state_scale
+    scale = ss.copy()
+    for ix, ip, _ in swaps:
+        scale[ix] = 0.01 * abs(p0[ip])
+    todo = np.arange(N)
+    res = np.full(N, np.inf)
+    nx = model.nx
+    for _ in range(GRID_TRIM_ITER):
+        R, J = _map_call(fr, todo.size, X[:, todo], P[:, todo], TH[:, todo])
+        Rs = R / ss[:, None]
+        res[todo] = np.max(np.abs(Rs), axis=0)
+        go = np.isfinite(res[todo]) & (res[todo] >= GRID_TRIM_TOL)
+        if not go.any():
+            break
+        todo, Rs, J = todo[go], Rs[:, go], J.reshape(nx, -1, nx)[:, go]
+        Js = J.transpose(1, 0, 2) * scale[None, None, :] / ss[None, :, None]
+        try:
+            dz = np.linalg.solve(Js, -Rs.T[..., None])[..., 0].T * scale[:, None]
+        except np.linalg.LinAlgError:  # a singular Jacobian: those plants to the per-plant trim
+            break
+        for ix, ip, _ in swaps:  # the solved speed references in place of the held tensions
+            P[ip, todo] += dz[ix]
+            dz[ix] = 0.0
+        X[:, todo] += dz
+    bad = ~(res < GRID_TRIM_TOL)
+    # what trim() refuses as an operating point: a motor torque on its limit, a negative tension, a
+    # twist on the falling branch of the spindle spring (the per-plant trim then says which)
+    for s in model.mill.stands:
+        j = names.index(f"{s.name}.T_M_max") if f"{s.name}.T_M_max" in names else None
+        t_max = values[:, j] if j is not None else s.T_M_max
+        bad |= np.abs(X[model.index(f"{s.name}.motor_torque")]) >= t_max * (1 - 1e-9)
+        bad |= 1.0 - X[model.index(f"{s.name}.twist")] ** 2 / 2.0 <= 0.0
+    for g in model.gaps:
+        bad |= X[model.index(f"{g}.tension")] < -1e-6
+    errors = {}
+    for i in np.flatnonzero(bad):
+        plant = build_model(apply_overrides(model.mill, dict(zip(names, values[i].tolist()))))
+        try:
+            tr = operating_point(plant, scenario)
+        except TrimError as e:
+            errors[int(i)] = " ".join(str(e).split())
+            X[:, i], P[:, i] = np.nan, np.nan
+            continue
+        X[:, i], P[:, i] = tr.x, tr.p
+    return X, P, errors, int(bad.sum())
+
+
+def _batched_modes(kind, Acl, dt, stand_row, target_s):
+    """Per loop of the stack ``Acl`` (chunk, n, n): (zeta, freq_hz, growth_per_s) of the torsional mode.
+
+    ``continuous``/``state``: the 5-60 Hz mode (of those with ``Im s > 1e-9``) with the largest
+    participation ``|v_i w_i|`` (``w^H v = 1``, normalised over the states) of the twist state
+    ``stand_row``; ``output``: the pole nearest ``target_s`` among those with ``Im z > 1e-12``,
+    ``|z| >= 1e-9`` in 0.1 Hz to Nyquist, kept if within 5-60 Hz."""
+    M = Acl.shape[0]
+    if kind == "output":
+        z = np.linalg.eigvals(Acl)
+        growth = np.log(np.max(np.abs(z), axis=1)) / dt
+        ok = (np.abs(z) >= 1e-9) & (z.imag > 1e-12)
+        s = np.log(np.where(ok, z, 1.0).astype(complex)) / dt
+        f = np.abs(s) / (2 * np.pi)
+        ok &= (f >= 0.1) & (f <= 0.5 / dt)
+        dist = np.where(ok, np.abs(s - target_s), np.inf)
+        k = np.argmin(dist, axis=1)
+        sk, fk = s[np.arange(M), k], f[np.arange(M), k]
+        found = np.isfinite(dist[np.arange(M), k]) & (fk >= 5.0) & (fk <= 60.0)
+    else:
+        lam, V = np.linalg.eig(Acl)
+        if kind == "state":
+            lam = np.where(np.abs(lam) < 1e-300, 1e-300, lam)
+            s = np.log(lam.astype(complex)) / dt
+            growth = np.max(np.log(np.abs(lam)), axis=1) / dt
+        else:
+            s = lam.astype(complex)
+            growth = np.max(s.real, axis=1)
+        Vinv = np.linalg.inv(V)
+        part = np.abs(V * np.swapaxes(Vinv, 1, 2))  # [b, i, k] = |v_ik w*_ik|
+        part = part / part.sum(axis=1, keepdims=True)
+        tw = part[:, stand_row, :]
+        f = np.abs(s) / (2 * np.pi)
+        ok = (s.imag > 1e-9) & (f >= 5.0) & (f <= 60.0) & (tw > 0)
+        score = np.where(ok, tw, -1.0)
+        k = np.argmax(score, axis=1)
+        sk, fk = s[np.arange(M), k], f[np.arange(M), k]
+        found = score[np.arange(M), k] > 0
+    zeta = np.where(found, -sk.real / np.abs(sk), np.nan)
+    return zeta, np.where(found, fk, np.nan), growth
+
+
+def _grid_batched(model, spec, base, names, values, stand, conditions, dt, scenario):
+    import scipy.linalg  # deferred: as the design modules
+
+    tr0 = _with_speed_loop(model, operating_point(model, scenario), True)
+    kind, A0, Cu, d, lnames, _ = _design_loop(model, spec, base, tr0, dt, conditions)
+    _, _, _, _, _, linf = _grid_functions(model, names)
+    X, P, errors, fallbacks = _batched_trims(model, names, values, tr0.p, tr0.x, scenario)
+    speed_loop = make_controller(spec)[0].speed_loop
+    if not speed_loop:  # controller none: the motor torque held as the torque reference (trim's open loop)
+        for s in model.stands:
+            X[model.index(f"{s}.speed_int")] = X[model.index(f"{s}.motor_torque")]
+        P[model.schedule_index("speed_loop")] = 0.0
+    N, nx = values.shape[0], model.nx
+    zeta, freq, growth = np.full(N, np.nan), np.full(N, np.nan), np.full(N, np.nan)
+    good = np.flatnonzero(np.all(np.isfinite(X), axis=0))
+    target = None
+    if kind == "continuous":
+        row = model.index(f"{stand}.twist")
+    else:
+        idx, iu = d.state_index, d.input_index
+        n, m = len(idx), len(iu)
+        # the loop's plant rows are Ad Sx + Bd Cu: checked on the design's own plant
+        Ad0, Bd0 = zoh(d.lin.A[np.ix_(idx, idx)], d.lin.B[np.ix_(idx, iu)], dt)
+        top = Bd0 @ Cu
+        top[:, :n] += Ad0
+        if not np.allclose(top, A0[:n], rtol=0, atol=1e-9 * max(1.0, float(np.abs(A0[:n]).max()))):
+            raise RuntimeError("damping_grid: the design loop's plant rows are not Ad x + Bd u (loop layout changed)")
+        row = list(lnames).index(f"{stand}.twist") if f"{stand}.twist" in lnames else None
+        if kind == "output":
+            sf = torsional_mode_cl(d, stand)
+            target = sf.eigenvalue if np.isfinite(sf.freq_hz) else None
+    for c0 in range(0, good.size, GRID_CHUNK):
+        sel = good[c0:c0 + GRID_CHUNK]
+        A, B = _map_call(linf, sel.size, X[:, sel], P[:, sel], values[sel].T)
+        A = A.reshape(nx, sel.size, nx).transpose(1, 0, 2)
+        B = B.reshape(nx, sel.size, model.nu).transpose(1, 0, 2)
+        if kind == "continuous":
+            Acl = A
+        else:
+            Mz = np.zeros((sel.size, n + m, n + m))
+            Mz[:, :n, :n] = A[:, idx][:, :, idx]
+            Mz[:, :n, n:] = B[:, idx][:, :, iu]
+            E = scipy.linalg.expm(Mz * dt)
+            Acl = np.repeat(A0[None], sel.size, axis=0)
+            Acl[:, :n, :] = E[:, :n, n:] @ Cu
+            Acl[:, :n, :n] += E[:, :n, :n]
+        if row is None or (kind == "output" and target is None):
+            z_, f_ = np.full(sel.size, np.nan), np.full(sel.size, np.nan)
+            _, _, g_ = _batched_modes(kind, Acl, dt, 0, 0j)
+        else:
+            z_, f_, g_ = _batched_modes(kind, Acl, dt, row, target)
+        zeta[sel], freq[sel], growth[sel] = z_, f_, g_
+    status, error = [], []
+    for i in range(N):
+        if i in errors:
+            status.append("no_trim")
+            error.append(errors[i])
+        elif not np.isfinite(zeta[i]):
+            status.append("no_mode")
+            error.append(f"no torsional mode of {stand} in 5-60 Hz")
+        else:
+            status.append("ok")
+            error.append("")
+    return DampingGrid(names, values, zeta, freq, growth, tuple(status), tuple(error), stand, spec, conditions,
+                       "batched", fallbacks)
