@@ -1177,6 +1177,19 @@ def _grid_batched(model, spec, base, names, values, stand, conditions, dt, scena
         if kind == "output":
             sf = torsional_mode_cl(d, stand)
             target = sf.eigenvalue if np.isfinite(sf.freq_hz) else None
+            # the loop's structural poles at z = 0 (the delay lines, the readings' rounding memory)
+            # deflated, in the nominal loop's balanced coordinates (a diagonal similarity t: the SI
+            # states span many decades, which an orthogonal basis would mix): U0 spans the vectors
+            # the balanced A0 and the plant rows' inputs [Sx; Cu] map to zero, so A(p) U0 = 0 for
+            # every plant and, with [U1 U0] orthonormal, the eigenvalues of A(p) are those of
+            # U1' A(p) U1 and k zeros (which the torsional pick skips anyway)
+            _, (t, _) = scipy.linalg.matrix_balance(A0, permute=False, separate=True)
+            A0b, Cub, tx = A0 * t[None, :] / t[:, None], Cu * t[None, :], t[:n]
+            U0 = scipy.linalg.null_space(np.vstack([A0b, np.eye(n, A0.shape[0]) * t[None, :], Cub]))
+            U1 = scipy.linalg.null_space(U0.T) if U0.shape[1] else np.eye(A0.shape[0])
+            P1 = U1[:n]
+            C0 = U1.T @ A0b @ U1 - P1.T @ (A0b[:n] @ U1)
+            CuU = Cub @ U1
     for c0 in range(0, good.size, GRID_CHUNK):
         sel = good[c0:c0 + GRID_CHUNK]
         A, B = _map_call(linf, sel.size, X[:, sel], P[:, sel], values[sel].T)
@@ -1189,9 +1202,14 @@ def _grid_batched(model, spec, base, names, values, stand, conditions, dt, scena
             Mz[:, :n, :n] = A[:, idx][:, :, idx]
             Mz[:, :n, n:] = B[:, idx][:, :, iu]
             E = scipy.linalg.expm(Mz * dt)
-            Acl = np.repeat(A0[None], sel.size, axis=0)
-            Acl[:, :n, :] = E[:, :n, n:] @ Cu
-            Acl[:, :n, :n] += E[:, :n, :n]
+            if kind == "output":  # U1' A(p) U1 with the (balanced) plant rows Ad Sx + Bd Cu
+                Adb = E[:, :n, :n] * (tx[None, None, :] / tx[None, :, None])
+                Bdb = E[:, :n, n:] / tx[None, :, None]
+                Acl = C0[None] + P1.T[None] @ (Adb @ P1[None] + Bdb @ CuU[None])
+            else:
+                Acl = np.repeat(A0[None], sel.size, axis=0)
+                Acl[:, :n, :] = E[:, :n, n:] @ Cu
+                Acl[:, :n, :n] += E[:, :n, :n]
         if row is None or (kind == "output" and target is None):
             z_, f_ = np.full(sel.size, np.nan), np.full(sel.size, np.nan)
             _, _, g_ = _batched_modes(kind, Acl, dt, 0, 0j)
