@@ -1008,8 +1008,8 @@ def _grid_functions(model, names):
     th = ca.SX.sym("theta", len(names))
     f = pm.f(x, u, p, 0.0, th)
     lin = ca.Function("grid_linearization", [x, p, th],
-                      [ca.substitute(ca.jacobian(f, x), u, ca.DM.zeros(model.nu)),
-                       ca.substitute(ca.jacobian(f, u), u, ca.DM.zeros(model.nu))])
+                      [ca.densify(ca.substitute(ca.jacobian(f, x), u, ca.DM.zeros(model.nu))),
+                       ca.densify(ca.substitute(ca.jacobian(f, u), u, ca.DM.zeros(model.nu)))])
     r = pm.f(x, ca.DM.zeros(model.nu), p, 0.0, th)
     out = model.cache[key] = (pm, x, p, th, r, lin)
     return out
@@ -1027,8 +1027,24 @@ def _trim_swaps(model, p):
 
 
 def _map_call(fun, n, *args):
-    """``fun`` mapped over the ``n`` columns of its arguments (one call), outputs as numpy arrays."""
-    return [np.asarray(o) for o in fun.map(n)(*args)]
+    """``fun`` (dense outputs) mapped over the ``n`` columns of its arguments in one call; output ``k``
+    as an ``(n, rows_k, cols_k)`` array (written in place through CasADi's buffer interface: no
+    conversion of a large DM)."""
+    fm = fun.map(n)
+    buf, run = fm.buffer()
+    keep = []
+    for i, a in enumerate(args):
+        a = np.ascontiguousarray(np.asarray(a, float).T)  # (n, rows): CasADi's column-major (rows, n)
+        keep.append(a)
+        buf.set_arg(i, memoryview(a))
+    outs = []
+    for k in range(fun.n_out()):
+        r, c = fun.size1_out(k), fun.size2_out(k)
+        o = np.empty((n * c, r))
+        buf.set_res(k, memoryview(o))
+        outs.append(o)
+    run()
+    return [o.reshape(n, fun.size2_out(k), fun.size1_out(k)).transpose(0, 2, 1) for k, o in enumerate(outs)]
 
 
 def _batched_trims(model, names, values, p0, x0, scenario):
@@ -1052,7 +1068,7 @@ def _batched_trims(model, names, values, p0, x0, scenario):
         z = [x[k] for k in range(model.nx)]
         for ix, ip, _ in swaps:
             z[ix] = p[ip]
-        model.cache[key] = ca.Function("grid_trim", [x, p, th], [r, ca.jacobian(r, ca.vertcat(*z))])
+        model.cache[key] = ca.Function("grid_trim", [x, p, th], [r, ca.densify(ca.jacobian(r, ca.vertcat(*z)))])
     fr = model.cache[key]
     X = np.repeat(np.asarray(x0, float)[:, None], N, axis=1)
     P = np.repeat(p0[:, None], N, axis=1)
@@ -1066,13 +1082,13 @@ def _batched_trims(model, names, values, p0, x0, scenario):
     nx = model.nx
     for _ in range(GRID_TRIM_ITER):
         R, J = _map_call(fr, todo.size, X[:, todo], P[:, todo], TH[:, todo])
-        Rs = R / ss[:, None]
+        Rs = R[:, :, 0].T / ss[:, None]
         res[todo] = np.max(np.abs(Rs), axis=0)
         go = np.isfinite(res[todo]) & (res[todo] >= GRID_TRIM_TOL)
         if not go.any():
             break
-        todo, Rs, J = todo[go], Rs[:, go], J.reshape(nx, -1, nx)[:, go]
-        Js = J.transpose(1, 0, 2) * scale[None, None, :] / ss[None, :, None]
+        todo, Rs, J = todo[go], Rs[:, go], J[go]
+        Js = J * scale[None, None, :] / ss[None, :, None]
         try:
             dz = np.linalg.solve(Js, -Rs.T[..., None])[..., 0].T * scale[:, None]
         except np.linalg.LinAlgError:  # a singular Jacobian: those plants to the per-plant trim
@@ -1193,8 +1209,6 @@ def _grid_batched(model, spec, base, names, values, stand, conditions, dt, scena
     for c0 in range(0, good.size, GRID_CHUNK):
         sel = good[c0:c0 + GRID_CHUNK]
         A, B = _map_call(linf, sel.size, X[:, sel], P[:, sel], values[sel].T)
-        A = A.reshape(nx, sel.size, nx).transpose(1, 0, 2)
-        B = B.reshape(nx, sel.size, model.nu).transpose(1, 0, 2)
         if kind == "continuous":
             Acl = A
         else:
