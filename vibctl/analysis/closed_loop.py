@@ -825,7 +825,7 @@ def _grid_inputs(model, controller, plants, stand, conditions, dt, method):
 
 
 def damping_grid(model, controller: str, plants, *, stand: str | None = None, conditions: str = "ideal",
-                 dt: float = 1e-3, scenario="steady", method: str = "batched") -> DampingGrid:
+                 dt: float = 1e-3, scenario="steady", method: str = "batched", threads: int = 1) -> DampingGrid:
     """The damping ratio and frequency of a stand's torsional mode in one design's linear closed loop
     on each of many plants.
 
@@ -868,6 +868,8 @@ def damping_grid(model, controller: str, plants, *, stand: str | None = None, co
     dt : controller sample time in s.
     scenario : scenario (name, file or object) whose first sample sets the operating point.
     method : ``"batched"`` (default) or ``"per-plant"``.
+    threads : threads the batched path spreads its chunks of ``GRID_CHUNK`` plants over (numpy's
+        eigenvalue and matrix routines run in parallel; the CasADi calls one at a time), >= 1.
 
     Returns
     -------
@@ -889,9 +891,11 @@ def damping_grid(model, controller: str, plants, *, stand: str | None = None, co
     (('ok', 'ok', 'ok'), True)
     """
     spec, base, names, values, stand = _grid_inputs(model, controller, plants, stand, conditions, dt, method)
+    if isinstance(threads, bool) or not isinstance(threads, (int, np.integer)) or not 1 <= threads <= 64:
+        raise ParameterError(f"threads={threads!r}; valid integer [1, 64]")
     if method == "per-plant":
         return _grid_per_plant(model, spec, base, names, values, stand, conditions, float(dt), scenario)
-    return _grid_batched(model, spec, base, names, values, stand, conditions, float(dt), scenario)
+    return _grid_batched(model, spec, base, names, values, stand, conditions, float(dt), scenario, threads)
 
 
 def _design_loop(model, spec, base, tr, dt, conditions):
@@ -1026,11 +1030,15 @@ def _trim_swaps(model, p):
     return swaps
 
 
-def _map_call(fun, n, *args):
-    """``fun`` (dense outputs) mapped over the ``n`` columns of its arguments in one call; output ``k``
-    as an ``(n, rows_k, cols_k)`` array (written in place through CasADi's buffer interface: no
-    conversion of a large DM)."""
-    fm = fun.map(n)
+def _map_call(model, fun, *args):
+    """``fun`` (dense outputs) mapped over the columns of its arguments in one call; output ``k`` as
+    an ``(n, rows_k, cols_k)`` array, written in place through CasADi's buffer interface (no
+    conversion of a large DM).  The mapped function is made once per size (cached on ``model``)."""
+    n = np.shape(args[0])[1]
+    key = ("damping_grid_map", id(fun), n)
+    if key not in model.cache:
+        model.cache[key] = (fun, fun.map(n))
+    fm = model.cache[key][1]
     buf, run = fm.buffer()
     keep = []
     for i, a in enumerate(args):
@@ -1039,15 +1047,28 @@ def _map_call(fun, n, *args):
         buf.set_arg(i, memoryview(a))
     outs = []
     for k in range(fun.n_out()):
-        r, c = fun.size1_out(k), fun.size2_out(k)
-        o = np.empty((n * c, r))
+        o = np.empty((n * fun.size2_out(k), fun.size1_out(k)))
         buf.set_res(k, memoryview(o))
         outs.append(o)
     run()
     return [o.reshape(n, fun.size2_out(k), fun.size1_out(k)).transpose(0, 2, 1) for k, o in enumerate(outs)]
 
 
-def _batched_trims(model, names, values, p0, x0, scenario):
+def _chunks(idx):
+    return [idx[c:c + GRID_CHUNK] for c in range(0, len(idx), GRID_CHUNK)]
+
+
+def _run_chunks(work, chunks, threads: int):
+    """``work(chunk)`` for every chunk, on ``threads`` threads (numpy's linear algebra releases the GIL)."""
+    if threads <= 1 or len(chunks) <= 1:
+        return [work(c) for c in chunks]
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(max_workers=threads) as ex:
+        return list(ex.map(work, chunks))
+
+
+def _batched_trims(model, names, values, p0, x0, scenario, threads=1):
     """Trim every plant: Newton on ``f(x, 0, p, 0; theta) = 0`` mapped over the plants, from the
     design's trim, in :func:`~vibctl.plant.trim.trim`'s scaled unknowns; the plants it does not
     settle go to :func:`~vibctl.plant.trim.trim`.  Returns ``(X (nx, N), P (np, N), errors, fallbacks)``."""
@@ -1077,26 +1098,29 @@ def _batched_trims(model, names, values, p0, x0, scenario):
     scale = ss.copy()
     for ix, ip, _ in swaps:
         scale[ix] = 0.01 * abs(p0[ip])
-    todo = np.arange(N)
     res = np.full(N, np.inf)
-    nx = model.nx
-    for _ in range(GRID_TRIM_ITER):
-        R, J = _map_call(fr, todo.size, X[:, todo], P[:, todo], TH[:, todo])
-        Rs = R[:, :, 0].T / ss[:, None]
-        res[todo] = np.max(np.abs(Rs), axis=0)
-        go = np.isfinite(res[todo]) & (res[todo] >= GRID_TRIM_TOL)
-        if not go.any():
-            break
-        todo, Rs, J = todo[go], Rs[:, go], J[go]
-        Js = J * scale[None, None, :] / ss[None, :, None]
-        try:
-            dz = np.linalg.solve(Js, -Rs.T[..., None])[..., 0].T * scale[:, None]
-        except np.linalg.LinAlgError:  # a singular Jacobian: those plants to the per-plant trim
-            break
-        for ix, ip, _ in swaps:  # the solved speed references in place of the held tensions
-            P[ip, todo] += dz[ix]
-            dz[ix] = 0.0
-        X[:, todo] += dz
+
+    def newton(sel):  # one chunk of plants; a converged plant is left as it is
+        for _ in range(GRID_TRIM_ITER):
+            R, J = _map_call(model, fr, X[:, sel], P[:, sel], TH[:, sel])
+            Rs = R[:, :, 0].T / ss[:, None]
+            res[sel] = np.max(np.abs(Rs), axis=0)
+            go = np.isfinite(res[sel]) & (res[sel] >= GRID_TRIM_TOL)
+            if not go.any():
+                return
+            cols = sel[go]
+            Js = J[go] * scale[None, None, :] / ss[None, :, None]
+            try:
+                dz = np.linalg.solve(Js, -Rs[:, go].T[..., None])[..., 0].T * scale[:, None]
+            except np.linalg.LinAlgError:  # a singular Jacobian: the chunk's open plants to the per-plant trim
+                res[cols] = np.inf
+                return
+            for ix, ip, _ in swaps:  # the solved speed references in place of the held tensions
+                P[ip, cols] += dz[ix]
+                dz[ix] = 0.0
+            X[:, cols] += dz
+
+    _run_chunks(newton, _chunks(np.arange(N)), threads)
     bad = ~(res < GRID_TRIM_TOL)
     # what trim() refuses as an operating point: a motor torque on its limit, a negative tension, a
     # twist on the falling branch of the spindle spring (the per-plant trim then says which)
@@ -1162,13 +1186,13 @@ def _batched_modes(kind, Acl, dt, stand_row, target_s):
     return zeta, np.where(found, fk, np.nan), growth
 
 
-def _grid_batched(model, spec, base, names, values, stand, conditions, dt, scenario):
+def _grid_batched(model, spec, base, names, values, stand, conditions, dt, scenario, threads):
     import scipy.linalg  # deferred: as the design modules
 
     tr0 = _with_speed_loop(model, operating_point(model, scenario), True)
     kind, A0, Cu, d, lnames, _ = _design_loop(model, spec, base, tr0, dt, conditions)
     _, _, _, _, _, linf = _grid_functions(model, names)
-    X, P, errors, fallbacks = _batched_trims(model, names, values, tr0.p, tr0.x, scenario)
+    X, P, errors, fallbacks = _batched_trims(model, names, values, tr0.p, tr0.x, scenario, threads)
     speed_loop = make_controller(spec)[0].speed_loop
     if not speed_loop:  # controller none: the motor torque held as the torque reference (trim's open loop)
         for s in model.stands:
@@ -1206,9 +1230,9 @@ def _grid_batched(model, spec, base, names, values, stand, conditions, dt, scena
             P1 = U1[:n]
             C0 = U1.T @ A0b @ U1 - P1.T @ (A0b[:n] @ U1)
             CuU = Cub @ U1
-    for c0 in range(0, good.size, GRID_CHUNK):
-        sel = good[c0:c0 + GRID_CHUNK]
-        A, B = _map_call(linf, sel.size, X[:, sel], P[:, sel], values[sel].T)
+
+    def work(sel):
+        A, B = _map_call(model, linf, X[:, sel], P[:, sel], values[sel].T)
         if kind == "continuous":
             Acl = A
         else:
@@ -1225,11 +1249,12 @@ def _grid_batched(model, spec, base, names, values, stand, conditions, dt, scena
                 Acl[:, :n, :] = E[:, :n, n:] @ Cu
                 Acl[:, :n, :n] += E[:, :n, :n]
         if row is None or (kind == "output" and target is None):
-            z_, f_ = np.full(sel.size, np.nan), np.full(sel.size, np.nan)
             _, _, g_ = _batched_modes(kind, Acl, dt, 0, 0j)
+            zeta[sel], freq[sel], growth[sel] = np.nan, np.nan, g_
         else:
-            z_, f_, g_ = _batched_modes(kind, Acl, dt, row, target)
-        zeta[sel], freq[sel], growth[sel] = z_, f_, g_
+            zeta[sel], freq[sel], growth[sel] = _batched_modes(kind, Acl, dt, row, target)
+
+    _run_chunks(work, _chunks(good), threads)
     status, error = [], []
     for i in range(N):
         if i in errors:
