@@ -171,6 +171,9 @@ def _parser():
     w.add_argument("--scheduler", default=None, metavar="tcp://HOST:PORT", help="join an existing cluster")
     w.add_argument("--retry-failed", action="store_true")
     w.add_argument("--no-codegen", action="store_true", help="interpreted CasADi on the workers")
+    w.add_argument("--linear", action="store_true",
+                   help="no runs: per plant the damping ratio and frequency of the pivot's torsional mode in "
+                   "each design's linear closed loop (batched; --workers: threads)")
     w.add_argument("--quiet", action="store_true", help="no progress on stderr")
     w.add_argument("--out", required=True)
     _field(w)

@@ -5,6 +5,8 @@ A control engineer pins a design with two kinds of checks:
 * :func:`assert_damping`: the damping ratio of a stand's torsional mode in the **linear** closed
   loop (the 5-60 Hz mode with the largest participation of the stand's twist, docs/targets.md)
   is at least ``zeta_min``;
+* :func:`assert_damping_grid`: the same on each of many plants (model mismatch: the design made
+  once on the nominal model), batched (:func:`vibctl.analysis.closed_loop.damping_grid`);
 * :func:`assert_reduction`: on the **nonlinear** plant, the stand's shaft-torque oscillation RMS
   in a window of a scenario is at most ``max_ratio`` times the baseline controller's on the same
   plant, same conditions, same seed; with ``max_trim_noise_Nm`` also the controller's torque-trim
@@ -42,10 +44,10 @@ from vibctl.loop.scenarios import get_scenario
 from vibctl.plant.trim import trim
 from vibctl.analysis.metrics import compute_metrics, TRIM_NOISE_BUDGET_NM
 from vibctl.loop.simulate import simulate
-from vibctl.analysis.closed_loop import linearize_document
+from vibctl.analysis.closed_loop import linearize_document, damping_grid
 from vibctl.controllers.lqr import closed_loop_modes
 
-__all__ = ["assert_damping", "assert_reduction", "TORSIONAL_BAND_HZ", "TRIM_NOISE_BUDGET_NM"]
+__all__ = ["assert_damping", "assert_damping_grid", "assert_reduction", "TORSIONAL_BAND_HZ", "TRIM_NOISE_BUDGET_NM"]
 
 TORSIONAL_BAND_HZ = (5.0, 60.0)
 
@@ -145,6 +147,76 @@ def assert_damping(preset_or_model, controller, zeta_min: float, *, stand: str =
             f"({freq:.2f} Hz; preset {preset}, controller {name}, overrides {dict(overrides or {})}, "
             f"conditions {conditions}); reproduce: {cmd}")
     return zeta
+
+
+def assert_damping_grid(preset_or_model, controller: str, zeta_min: float, plants, *, stand: str = "F3",
+                        overrides=None, conditions: str = "ideal", dt: float = 1e-3, threads: int = 1):
+    """Assert that ``stand``'s torsional mode has damping ratio >= ``zeta_min`` in the linear closed loop
+    of one design on every plant of a grid, and that every such loop is stable.
+
+    The design (controller and estimator) is made once on the nominal model, as commissioned; each
+    plant differs from it by the values of ``plants`` (model mismatch); the loops are those of
+    :func:`assert_damping` with the plant's matrices, computed batched
+    (:func:`vibctl.analysis.closed_loop.damping_grid`: 10^4 plants in seconds).
+
+    Parameters
+    ----------
+    preset_or_model : preset name (or path) or a :class:`~vibctl.plant.model.MillModel` (the design model).
+    controller : spec string: ``none``, ``pi``, ``lqr-drive``, ``lqr-tension``, ``lqr-combined``, with
+        ``+ekf`` and ``NAME:KEY=VALUE`` settings.
+    zeta_min : the required damping ratio, in (0, 1).
+    plants : mapping ``NAME -> values``: the plants' absolute values of ``--set`` names (``F3.K``,
+        ``F3.J_L``, ``F3.C``, ``F2-F3.E_s``, ``F3.mu_b``, ...), one per plant.
+    stand : the stand whose torsional mode is checked.
+    overrides : dict ``NAME -> value`` applied to the design model and every plant (as ``--set``).
+    conditions : ``"ideal"`` or ``"field"`` (the output-feedback loop's delays).
+    dt : controller sample time (s).
+    threads : threads of the batched computation.
+
+    Returns
+    -------
+    vibctl.analysis.closed_loop.DampingGrid
+        Every plant's damping ratio and frequency.
+
+    Raises
+    ------
+    AssertionError : a plant's damping ratio is below ``zeta_min``, its loop unstable, or it has no
+        trim or no torsional mode (message: how many of the plants, the worst one's values, its
+        damping and frequency, and the ``vibctl sweep --linear`` command that reproduces it).
+
+    Examples
+    --------
+    >>> g = assert_damping_grid("csp-f3", "lqr-drive", 0.3, {"F3.K": [1.0e7, 1.1e7, 1.2e7]})
+    >>> len(g.zeta)
+    3
+    """
+    if not (isinstance(zeta_min, (int, float)) and not isinstance(zeta_min, bool) and 0 < zeta_min < 1):
+        raise ParameterError(f"zeta_min={zeta_min!r} out of range; valid (0, 1)")
+    if not isinstance(controller, str):
+        raise TypeError(f"controller={controller!r}: assert_damping_grid takes a spec string, e.g. 'lqr-drive+ekf'")
+    model, preset = _model_and_preset(preset_or_model, overrides)
+    g = damping_grid(model, controller, plants, stand=stand, conditions=conditions, dt=dt, threads=threads)
+    status = np.array(g.status)
+    bad = (status != "ok") | ~g.stable | ~(np.nan_to_num(g.zeta, nan=-1.0) >= zeta_min)
+    if not bad.any():
+        return g
+    # the worst plant: no trim / no mode first, then unstable, then the smallest damping ratio
+    rank = np.where(status != "ok", -3.0, np.where(~g.stable, -2.0, np.nan_to_num(g.zeta, nan=-1.0)))
+    w = int(np.argmin(rank))
+    vals = dict(zip(g.names, (float(v) for v in g.values[w])))
+    what = (g.error[w] if status[w] != "ok" else
+            f"unstable loop (growth {g.growth_per_s[w]:.4g} 1/s; zeta {g.zeta[w]:.4f})" if not g.stable[w]
+            else f"zeta = {g.zeta[w]:.4f} < zeta_min = {zeta_min:g} ({g.freq_hz[w]:.2f} Hz)")
+    cond = f" --conditions {conditions}" if conditions != "ideal" else ""
+    cmd = (f"vibctl sweep --linear --preset {shlex.quote(preset)} --scenario steady --controllers "
+           f"{shlex.quote(controller)}{cond}{_sets(overrides, '--set')}"
+           + "".join(f" --plant-set {shlex.quote(f'{k}={v!r}')}" for k, v in vals.items())
+           + (f" --dt {dt:g}" if dt != 1e-3 else "") + " --out out/worst-plant")
+    raise AssertionError(
+        f"{stand} torsional mode on {int(bad.sum())} of {bad.size} plants below zeta_min = {zeta_min:g} or "
+        f"unstable (smallest zeta {np.nanmin(g.zeta) if np.isfinite(g.zeta).any() else float('nan'):.4f}); worst "
+        f"plant {vals}: {what}; preset {preset}, controller {controller}, overrides {dict(overrides or {})}, "
+        f"conditions {conditions}; reproduce: {cmd}")
 
 
 def _object_damping(model, controller, stand, dt):

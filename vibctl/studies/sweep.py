@@ -55,7 +55,7 @@ from vibctl.reports.study import write_study_report
 
 __all__ = ["Vary", "Draw", "JointDraw", "load_draw_from", "Case", "StudySpec", "parse_vary", "parse_draw",
            "build_cases", "run_case", "run_study", "StudyResult", "case_command", "code_fingerprint", "HEADLINE",
-           "COUNT_COLUMNS", "typed_table"]
+           "COUNT_COLUMNS", "typed_table", "linear_study", "LINEAR_MAX_PLANTS"]
 
 SENSOR_PREFIX = "sensor."  # a --draw of a sensor-model field: the drawn value itself (not a factor), e.g. a gain error
 HEADLINE = "shaft_torque_osc_rms_Nm"  # the metric the ratio to the baseline is taken of
@@ -67,6 +67,9 @@ _STAND_KEYS = ("shaft_torque_osc_rms_Nm", "shaft_torque_peak_Nm", "shaft_torque_
 # on a few workers 10^5 cases are a day of computing and a results table of 10^5 rows; a larger
 # study is better split into several (or given coarser axes)
 MAX_CASES = 100_000
+# plants of a linear study (--linear): at about 1 ms per plant 10^6 plants are a quarter of an hour and a
+# table of 10^6 rows per controller
+LINEAR_MAX_PLANTS = 1_000_000
 # s: a scheduler address must complete the Dask handshake (and say it is a scheduler) this soon
 HANDSHAKE_TIMEOUT_S = 10.0
 _SOLVER_KEYS = ("step_time_ms_median", "step_time_ms_p99", "overruns", "failures", "controller_failures", "fallbacks",
@@ -1000,6 +1003,154 @@ def _write_outputs(res: StudyResult, report: bool) -> None:
         write_study_report(out / "report.html", res)
 
 
+def _linear_plants(spec: StudySpec):
+    """The plants of a linear study: ``(plants NAME -> values, factors NAME -> factors, labels)``: the
+    full factorial of the ``--vary`` axes times the ``--draw``/``--draw-from`` draws (as
+    :func:`build_cases`), every plant with the ``--plant-set`` values."""
+    if any(v.design for v in spec.vary):
+        raise ParameterError("--vary-design changes the design model; the linear mode analyses one design on "
+                             "many plants: use --vary (or run one linear study per design)")
+    if any(d.name.startswith(SENSOR_PREFIX) for d in spec.draws):
+        raise ParameterError("--draw sensor.*: the linear mode has no sensor model (its loops are linear, noise-free)")
+    if spec.faults or spec.fault_sets:
+        raise ParameterError("--fault: the linear mode analyses the loop at the operating point; faults need runs")
+    if spec.sensors:
+        raise ParameterError("--sensor: the linear mode has no sensor model (its loops are linear, noise-free)")
+    drawn = bool(spec.draws) or spec.draw_from is not None
+    if drawn and (isinstance(spec.n_draws, bool) or not isinstance(spec.n_draws, int) or spec.n_draws < 1):
+        raise ParameterError(f"draws={spec.n_draws!r}: --draw and --draw-from need --draws N with N >= 1")
+    if spec.n_draws and not drawn:
+        raise ParameterError("--draws N needs at least one --draw NAME=DIST or --draw-from FILE")
+    if isinstance(spec.seed, bool) or not isinstance(spec.seed, (int, np.integer)) or not 0 <= spec.seed < 2**63:
+        raise ParameterError(f"seed={spec.seed!r} must be an integer in [0, 2**63)")
+    names = [v.name for v in spec.vary] + [d.name for d in spec.draws] + \
+        list(spec.draw_from.names if spec.draw_from is not None else ())
+    if len(set(names)) != len(names):
+        raise ParameterError(f"a parameter is varied twice: {', '.join(names)}")
+    n_plants = math.prod(v.n for v in spec.vary) * max(int(spec.n_draws or 0), 1)
+    if n_plants > LINEAR_MAX_PLANTS:
+        raise ParameterError(f"the linear study has {n_plants} plants; valid at most {LINEAR_MAX_PLANTS}")
+    sets = parse_overrides([f"{k}={v}" for k, v in spec.overrides.items()]) if spec.overrides else {}
+    plant_sets = dict(spec.plant_overrides or {})
+    plant = apply_overrides(load_preset(spec.preset, sets), plant_sets)
+    grids = [np.array(v.factors) for v in spec.vary]
+    mesh = [g.ravel() for g in np.meshgrid(*grids, indexing="ij")] if grids else []
+    reps = max(int(spec.n_draws or 0), 1)
+    factors = {v.name: np.repeat(f, reps) for v, f in zip(spec.vary, mesh)}
+    if drawn:
+        rng = np.random.default_rng(spec.seed)
+        n_grid = math.prod(v.n for v in spec.vary)
+        samples = {d.name: d.sample(rng, spec.n_draws) for d in spec.draws}
+        if spec.draw_from is not None:
+            V = spec.draw_from.sample_values(rng, spec.n_draws)
+            for j, n in enumerate(spec.draw_from.names):
+                samples[n] = V[:, j] / _scaled(plant, n, 1.0, "--draw-from")[1]
+        for n, f in samples.items():
+            factors[n] = np.tile(np.round(f, 12), n_grid)
+    plants = {}
+    for k, v in plant_sets.items():
+        if not isinstance(v, (int, float)) or isinstance(v, bool):
+            raise ParameterError(f"--plant-set {k}={v}: the linear mode takes numeric plant values")
+        plants[k] = np.full(n_plants, float(v))
+    for n, f in factors.items():
+        flag = "--vary" if n in {v.name for v in spec.vary} else "--draw"
+        base, _ = _scaled(plant, n, 1.0, flag)
+        for full, b in base.items():
+            plants[full] = b * f
+    if not plants:
+        raise ParameterError("the linear mode needs plants: --vary NAME=LO:HI:N, --draw NAME=DIST --draws N, "
+                             "--draw-from FILE --draws N or --plant-set NAME=VALUE")
+    return plants, factors, n_plants
+
+
+def linear_study(spec: StudySpec, out=None, *, threads: int = 1, stand: str | None = None):
+    """The linear mode of a study (``vibctl sweep --linear``): per plant and controller the damping
+    ratio and frequency of the pivot's (or ``stand``'s) torsional mode in the design's linear closed
+    loop (:func:`vibctl.analysis.closed_loop.damping_grid`, batched), no runs.
+
+    The plants are those :func:`build_cases` would run (``--vary`` grid x ``--draw`` draws, with
+    ``--plant-set``); each design is made once on the design model (``--set``) at the operating point
+    of the scenario's first sample.
+
+    Parameters
+    ----------
+    spec : StudySpec (``faults``, ``sensors``, ``vary_design`` and ``sensor.*`` draws are refused).
+    out : folder for ``results.parquet``, ``results.csv`` and ``summary.json`` (None: nothing stored).
+    threads : threads of the batched eigenvalue computation.
+    stand : the stand (default the preset's pivot).
+
+    Returns
+    -------
+    StudyResult
+        ``table`` one row per plant and controller: each varied name's factor and ``_value``,
+        ``controller``, ``conditions``, ``stand``, ``zeta``, ``freq_hz``, ``growth_per_s``, ``stable``,
+        ``status``, ``error``; ``summary`` with ``mode`` ``"linear"``, ``plants``, ``cases``,
+        ``wall_s``, ``plants_per_s`` and per controller ``zeta_min``, ``zeta_median``, ``unstable``,
+        ``no_trim``, ``no_mode``.
+    """
+    import pandas as pd  # deferred: pandas (~0.7 s) only for tables
+
+    from vibctl.analysis.closed_loop import damping_grid
+
+    controllers = [c.strip() for c in spec.controllers if c and c.strip()]
+    if not controllers:
+        raise ParameterError("controllers: at least one controller name is needed")
+    if len(set(controllers)) != len(controllers):
+        raise ParameterError(f"controllers: duplicate names in {','.join(controllers)}")
+    if not isinstance(spec.scenario, (str, Scenario)):
+        raise ParameterError("the linear mode takes one scenario (its first sample is the operating point)")
+    if isinstance(spec.scenario, str):
+        get_scenario(spec.scenario)
+    for c in controllers:
+        make_controller(c)
+    plants, factors, n_plants = _linear_plants(spec)
+    sets = parse_overrides([f"{k}={v}" for k, v in spec.overrides.items()]) if spec.overrides else {}
+    model = build_model(load_preset(spec.preset, sets))
+    t0 = time.perf_counter()
+    grids = [damping_grid(model, c, plants, stand=stand, conditions=spec.conditions, dt=spec.dt,
+                          scenario=spec.scenario, threads=threads) for c in controllers]
+    wall = time.perf_counter() - t0
+    frames = []
+    for g in grids:
+        cols = {}
+        for n, f in factors.items():
+            cols[n] = f
+            full = _owners(model.mill, n)
+            vals = [plants[k] for k, _ in full if k in plants]
+            cols[f"{n}_value"] = vals[0] if len(vals) == 1 else np.full(n_plants, np.nan)
+        for k, v in plants.items():
+            if k not in cols and k not in factors:
+                cols[f"{k}_value"] = v
+        cols.update(preset=spec.preset, controller=g.controller, conditions=g.conditions, stand=g.stand,
+                    zeta=g.zeta, freq_hz=g.freq_hz, growth_per_s=g.growth_per_s, stable=g.stable,
+                    status=list(g.status), error=list(g.error))
+        frames.append(pd.DataFrame(cols))
+    df = typed_table(pd.concat(frames, ignore_index=True))
+    per = {}
+    for g in grids:
+        st = np.array(g.status)
+        per[g.controller] = {
+            "zeta_min": float(np.nanmin(g.zeta)) if np.isfinite(g.zeta).any() else None,
+            "zeta_median": float(np.nanmedian(g.zeta)) if np.isfinite(g.zeta).any() else None,
+            "unstable": int((~g.stable & (st != "no_trim")).sum()), "no_trim": int((st == "no_trim").sum()),
+            "no_mode": int((st == "no_mode").sum()), "trim_fallbacks": int(g.trim_fallbacks)}
+    summary = {"mode": "linear", "plants": int(n_plants), "cases": int(n_plants * len(controllers)),
+               "computed": int(n_plants * len(controllers)), "cached": 0,
+               "failed": int(sum(v["no_trim"] for v in per.values())), "wall_s": wall,
+               "plants_per_s": float(n_plants * len(controllers) / wall) if wall > 0 else None,
+               "threads": int(threads), "stand": grids[0].stand, "conditions": spec.conditions,
+               "varied": list(factors), "controllers": controllers, "per_controller": per}
+    out = Path(out) if out is not None else None
+    res = StudyResult(table=df, summary=summary, out=out, cases=[])
+    if out is not None:
+        try:
+            out.mkdir(parents=True, exist_ok=True)
+        except OSError as e:
+            raise ParameterError(f"--out {out}: not writable ({_one_line(e)})") from None
+        _write_outputs(res, report=False)
+    return res
+
+
 def sweep_command(a) -> int:
     """``vibctl sweep`` (arguments parsed by :mod:`vibctl.cli`): run, print the summary line or JSON."""
     vary = [parse_vary(v) for v in a.vary] + [parse_vary(v, design=True) for v in a.vary_design]
@@ -1014,6 +1165,19 @@ def sweep_command(a) -> int:
         faults=tuple(a.fault), sensors=parse_overrides(a.sensor), duration=a.duration, dt=a.dt)
     if a.workers is not None and a.workers < 1:
         raise ParameterError(f"--workers {a.workers}: must be >= 1")
+    if getattr(a, "linear", False):
+        if a.scheduler:
+            raise ParameterError("--scheduler: the linear mode runs in this process (batched); drop --scheduler")
+        res = linear_study(spec, a.out, threads=min(a.workers or os.cpu_count() or 1, 64))
+        s = res.summary
+        if a.json:
+            print(json.dumps(to_jsonable(s)))
+        else:
+            worst = ", ".join(f"{c} zeta_min {v['zeta_min']:.4f}" if v["zeta_min"] is not None else f"{c} no mode"
+                              for c, v in s["per_controller"].items())
+            print(f"sweep --linear: {s['plants']} plants x {len(s['controllers'])} controller(s) in {s['wall_s']:.2f} s "
+                  f"({worst}) -> {Path(a.out) / 'results.parquet'}")
+        return 0
     res = run_study(spec, a.out, workers=a.workers, scheduler=a.scheduler, baseline=a.baseline,
                     retry_failed=a.retry_failed, codegen=not a.no_codegen, pass_ratio=a.pass_ratio,
                     progress=not getattr(a, "quiet", False))
