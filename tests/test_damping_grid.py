@@ -132,3 +132,13 @@ def test_sweep_linear_refuses_runs_only_options(capsys, tmp_path):
     assert "needs plants" in cli_error(capsys, *base)
     assert "damping grid takes" in cli_error(capsys, *base[:7], "nmpc-drive", *base[8:], "--vary", "F3.K=0.9:1.1:2")
     assert not (tmp_path / "x").exists()
+
+
+def test_set_point_parameter_needs_the_per_plant_path(f3_model):
+    """The roll radius moves the set-point speeds the batched trim holds at the preset's: refused there
+    (one line naming the way out), analysed by the per-plant path."""
+    R = f3_model.mill.stand("F3").R
+    with pytest.raises(ParameterError, match="method='per-plant'"):
+        damping_grid(f3_model, "pi", {"F3.R": [1.05 * R]})
+    g = damping_grid(f3_model, "pi", {"F3.R": [1.05 * R]}, method="per-plant")
+    assert g.status == ("ok",) and 0 < g.zeta[0] < 1

@@ -979,9 +979,10 @@ def _grid_per_plant(model, spec, base, names, values, stand, conditions, dt, sce
                        "per-plant", 0)
 
 
-def _grid_functions(model, names):
+def _grid_functions(model, names, values=None):
     """The parametric model of ``names`` and its mapped-able CasADi functions (cached on ``model``):
-    ``(pm, residual_and_jacobian(x, p, theta; swaps), linearization(x, p, theta))``."""
+    ``(pm, x, p, theta, residual, linearization(x, p, theta))``; ``values`` (plants x names, in
+    range) give the plant the equations are checked against."""
     key = ("damping_grid", names)
     if key in model.cache:
         return model.cache[key]
@@ -993,8 +994,12 @@ def _grid_functions(model, names):
     pm = parametric_model(model.mill, names)
     # the batched trim and linearization read the equations with theta; a name whose value also moves
     # what the rolling model computes at the set point (passes, speeds, slips) differs there from its
-    # own plant's model: refused (checked at a changed value against build_model of that plant)
+    # own plant's model: refused (checked on the plants' corner farthest from the preset, a valid
+    # value, against build_model of that plant)
     probe = pm.nominal * 1.1
+    if values is not None:
+        lo, hi = values.min(axis=0), values.max(axis=0)
+        probe = np.where(np.abs(hi - pm.nominal) >= np.abs(lo - pm.nominal), hi, lo)
     other = build_model(apply_overrides(model.mill, dict(zip(names, probe.tolist()))))
     from vibctl.plant.trim import initial_guess
 
@@ -1078,7 +1083,7 @@ def _batched_trims(model, names, values, p0, x0, scenario, threads=1):
     from vibctl.plant.params import apply_overrides
     from vibctl.plant.trim import TrimError
 
-    pm, x, p, th, r, _ = _grid_functions(model, names)
+    pm, x, p, th, r, _ = _grid_functions(model, names, values)
     N = values.shape[0]
     p0 = np.asarray(p0, float).copy()
     p0[model.schedule_index("excitation")] = 0.0
@@ -1191,7 +1196,7 @@ def _grid_batched(model, spec, base, names, values, stand, conditions, dt, scena
 
     tr0 = _with_speed_loop(model, operating_point(model, scenario), True)
     kind, A0, Cu, d, lnames, _ = _design_loop(model, spec, base, tr0, dt, conditions)
-    _, _, _, _, _, linf = _grid_functions(model, names)
+    _, _, _, _, _, linf = _grid_functions(model, names, values)
     X, P, errors, fallbacks = _batched_trims(model, names, values, tr0.p, tr0.x, scenario, threads)
     speed_loop = make_controller(spec)[0].speed_loop
     if not speed_loop:  # controller none: the motor torque held as the torque reference (trim's open loop)
