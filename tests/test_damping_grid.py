@@ -142,3 +142,22 @@ def test_set_point_parameter_needs_the_per_plant_path(f3_model):
         damping_grid(f3_model, "pi", {"F3.R": [1.05 * R]})
     g = damping_grid(f3_model, "pi", {"F3.R": [1.05 * R]}, method="per-plant")
     assert g.status == ("ok",) and 0 < g.zeta[0] < 1
+
+
+def test_chunks_on_threads_give_the_same_numbers(mill_model, drawn, monkeypatch):
+    """Chunks of 2 plants spread over 2 threads (the last chunk shorter): the same numbers (each plant
+    is computed by the same operations whatever its chunk; 1e-13 leaves room for a BLAS kernel that
+    depends on the batch size)."""
+    one = damping_grid(mill_model, "lqr-drive+ekf", drawn, conditions="field")
+    monkeypatch.setattr(cl, "GRID_CHUNK", 2)
+    two = damping_grid(mill_model, "lqr-drive+ekf", drawn, conditions="field", threads=2)
+    np.testing.assert_allclose(two.zeta, one.zeta, rtol=1e-13, atol=0)
+    np.testing.assert_allclose(two.freq_hz, one.freq_hz, rtol=1e-13, atol=0)
+
+
+def test_assert_damping_grid_bad_input(mill_model):
+    K = {"F3.K": [mill_model.mill.stand("F3").K]}
+    with pytest.raises(ParameterError, match="zeta_min"):
+        assert_damping_grid(mill_model, "pi", 1.5, K)
+    with pytest.raises(TypeError, match="spec string"):
+        assert_damping_grid(mill_model, object(), 0.5, K)
