@@ -161,3 +161,15 @@ def test_assert_damping_grid_bad_input(mill_model):
         assert_damping_grid(mill_model, "pi", 1.5, K)
     with pytest.raises(TypeError, match="spec string"):
         assert_damping_grid(mill_model, object(), 0.5, K)
+
+
+@pytest.mark.parametrize("controller, conditions", [("pi", "ideal"), ("lqr-drive", "ideal"),
+                                                    ("lqr-drive+ekf", "field")])
+def test_nominal_plant_is_the_linearization_documents(mill_model, controller, conditions):
+    """On the design's own plant the grid's mode is the one `vibctl linearize --controller C` marks
+    (vibctl.testing.assert_damping reads it from that document)."""
+    from vibctl.testing import assert_damping
+
+    g = damping_grid(mill_model, controller, {"F3.K": [mill_model.mill.stand("F3").K]}, conditions=conditions)
+    zeta = assert_damping(mill_model, controller, 0.01, conditions=conditions)
+    assert abs(g.zeta[0] - zeta) < 1e-9  # the same loop and pick; rounding of the two eigen-solvers only
