@@ -16,6 +16,10 @@ computes only what is missing.  The table of all rows is written as ``DIR/result
 
 Grid factors multiply the plant's value of a parameter (model mismatch: the design stays
 nominal); ``vary_design`` factors change the design model as well (an operating-point study).
+
+:func:`linear_study` (``vibctl sweep --linear``) runs no case: per plant of the same grid or draws it
+reports the damping of the pivot's torsional mode in each design's linear closed loop, batched in this
+process (:func:`vibctl.analysis.closed_loop.damping_grid`).
 """
 from __future__ import annotations
 
