@@ -1203,7 +1203,7 @@ def _grid_batched(model, spec, base, names, values, stand, conditions, dt, scena
         for s in model.stands:
             X[model.index(f"{s}.speed_int")] = X[model.index(f"{s}.motor_torque")]
         P[model.schedule_index("speed_loop")] = 0.0
-    N, nx = values.shape[0], model.nx
+    N = values.shape[0]
     zeta, freq, growth = np.full(N, np.nan), np.full(N, np.nan), np.full(N, np.nan)
     good = np.flatnonzero(np.all(np.isfinite(X), axis=0))
     target = None
