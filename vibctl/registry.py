@@ -68,20 +68,21 @@ class ControllerEntry:
     ekf_options: Mapping[str, object] = field(default_factory=dict)
     ekf_load_rw_gain: float = EKF_LOAD_RW_GAIN
     export: tuple[str, ...] = ()
+    bite: bool = False
 
 
 CONTROLLERS: dict[str, ControllerEntry] = {
     "none": ControllerEntry("baseline", "NoControl"),
     "pi": ControllerEntry("baseline", "SpeedPI"),
     "lqr-drive": ControllerEntry("lqr", "LQRDrive", "lqr", ekf=True, ekf_options=LQR_EKF_OPTIONS,
-                                 ekf_load_rw_gain=LQG_LOAD_RW_GAIN, export=("", "+ekf")),
+                                 ekf_load_rw_gain=LQG_LOAD_RW_GAIN, export=("", "+ekf"), bite=True),
     "lqr-tension": ControllerEntry("lqr", "LQRTension", "lqr", ekf=True, ekf_options=LQR_TENSION_EKF_OPTIONS,
                                    ekf_load_rw_gain=LQR_TENSION_LOAD_RW_GAIN, export=("", "+ekf")),
     "lqr-combined": ControllerEntry("lqr", "LQRCombined", "lqr", ekf=True, ekf_options=LQR_EKF_OPTIONS,
-                                    ekf_load_rw_gain=LQG_LOAD_RW_GAIN),
+                                    ekf_load_rw_gain=LQG_LOAD_RW_GAIN, bite=True),
     "nmpc-drive": ControllerEntry("nmpc", "NMPCDrive", "nmpc", "DRIVE_WEIGHTS", ekf=True,
                                   ekf_options=NMPC_EKF_OPTIONS, ekf_load_rw_gain=NMPC_LOAD_RW_GAIN,
-                                  export=("+ekf",)),
+                                  export=("+ekf",), bite=True),
     "nmpc-tension": ControllerEntry("nmpc", "NMPCTension", "nmpc", "TENSION_WEIGHTS", ekf=True,
                                     ekf_options=NMPC_TENSION_EKF_OPTIONS),
 }
@@ -196,7 +197,14 @@ def controller_settings(name: str) -> dict[str, object]:
                 out[k] = v
         for f in dataclasses.fields(_estimation().EKFTuning):
             out[f"ekf.{f.name}"] = _ekf_gain(base) if f.name == "load_rw_gain" else f.default
+        if CONTROLLERS[base].bite:
+            for f in dataclasses.fields(_bite().BiteSettings):
+                out[f"bite.{f.name}"] = f.default
     return out
+
+
+def _bite():
+    return importlib.import_module(".controllers.bite", __package__)
 
 
 _NUMBER = re.compile(r"[+-]?(\d+(\.\d*)?|\.\d+)([eE][+-]?\d+)?$")
@@ -293,6 +301,7 @@ def _build(name: str, settings: dict):
         else:
             kw[k] = v
     ekf = groups.pop("ekf", {})
+    bite = groups.pop("bite", {})
     for parent, fields in groups.items():
         if parent == "weights" and entry.family == "lqr":
             kw["weights"] = _module(base).LQRWeights(**fields)
@@ -321,6 +330,10 @@ def _build(name: str, settings: dict):
             estimator = ekf_mod.MillEKF(tuning=ekf_mod.EKFTuning(**{"load_rw_gain": _ekf_gain(base), **ekf}))
         except TypeError as e:
             raise ParameterError(f"controller {name}: ekf settings: {e}") from None
+        if entry.bite:
+            bs = _bite().BiteSettings(**bite)
+            if bs.on:  # the head-bite feedforward composed with the design (vibctl.controllers.bite)
+                ctrl = _bite().BiteFeedforward(ctrl, bs)
     return ctrl, estimator
 
 

@@ -30,7 +30,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from vibctl.loop.automation import BasicAutomation, load_feedforward
-from vibctl.loop.events import EventDetector
+from vibctl.loop.events import EventDetector, heads_in_flight
 from vibctl.loop.stepping import output_call
 from vibctl.plant.trim import trim
 
@@ -120,6 +120,14 @@ class IdealConditions:
         self.U_plant = self.U
         self.P_seen = P
         self.Y, self.n_read, self.seed = np.full((len(sensors.names), n), np.nan), 0, seed
+        # the heads on their way to a stand at the start: their true upstream bites (head-end tracking)
+        self._known = tuple(heads_in_flight(plant, model, scenario, P, self.x0, float(t[0]), sensors.dt, exact=True))
+
+    def events_known(self, k: int) -> tuple:
+        """The strip events known at sample ``k`` (:attr:`~vibctl.loop.contracts.Observation.events`):
+        here the true upstream bites of the heads in flight at the start (``head_track``,
+        :func:`~vibctl.loop.events.heads_in_flight`)."""
+        return self._known
 
     def blocks_allowed(self) -> bool:
         """Whether a run without input may be integrated in compiled blocks (no actuator fault)."""
@@ -257,6 +265,11 @@ class FieldConditions(IdealConditions):
         det0.sense(forces, P[:, 0])
         p_ctx = det0.update(t[0], x[sensors.idx], sensors.names, P[self._i_ref, 0], float(self.speed_loop))
         self.trim = trim(model, p_ctx)
+        # head-end tracking: the upstream load cells' and hot-metal detectors' detections of the heads in
+        # flight at the start, before the run (a generator of their own: the other draws stay as they are)
+        self.detector.events[:0] = heads_in_flight(
+            plant, model, scenario, P, x, float(t[0]), dt, delay_steps=delay, rng=np.random.default_rng([seed, 5]),
+            hmd_lag_range_s=(sm.hmd_lag_min_s, sm.hmd_lag_max_s))
         self.automation = BasicAutomation(model, self.trim, dt, sensors.names, speed_loop=self.speed_loop)
         self._ff_true = load_feedforward(plant, P, x)  # the plant's built-in feedforward, replaced by the automation's
         self._iuT = np.array([plant.input_index(f"{s}.torque_trim") for s in plant.stands])
@@ -301,6 +314,11 @@ class FieldConditions(IdealConditions):
         self.P_seen[:, k] = p
         self.P[self._i_lff, k], self._lff_next = self._lff_next, p[self._i_lff]
         return y, p, (self.T_auto[:, k - 1] if k else self._T_start)
+
+    def events_known(self, k: int) -> tuple:
+        """The strip events detected up to sample ``k``: the event detection's (``head_track`` of the
+        heads in flight at the start first)."""
+        return tuple(e for e in self.detector.events if e["t"] <= self.t[k] + 1e-9)
 
     def state_seen(self, x: np.ndarray) -> np.ndarray:
         """The state a controller without an estimator sees: none (all NaN)."""

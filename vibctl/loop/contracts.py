@@ -109,6 +109,14 @@ class Observation:
         order of ``ctx.model.stands``) that acted on the plant over the last sample, added
         there to the controller's torque trim (before the first sample: the automation's
         initial torque reference).  None under ideal conditions.
+    events : tuple of dict
+        The strip events known by this sample (``{"event", "signal", "t", "source", "t_est"}``, times
+        in s: ``t`` when it was known, ``t_est`` when it happened): under field conditions the event
+        detection's (:class:`~vibctl.loop.events.EventDetector`), the first of them ``head_track``:
+        a head on its way to ``stand``, seen biting the stand before it (``signal``) by that stand's
+        load cell and hot-metal detector before the run
+        (:func:`~vibctl.loop.events.heads_in_flight`); under ideal conditions only ``head_track``
+        with the true time (source ``"schedule"``).
     """
 
     t: float
@@ -118,6 +126,7 @@ class Observation:
     p: np.ndarray
     d: np.ndarray | None = None
     torque_automation: np.ndarray | None = None
+    events: tuple = ()
 
 
 @runtime_checkable

@@ -66,7 +66,7 @@ from vibctl.plant.model import TAU_RELAX
 from vibctl.plant.trim import trim
 from vibctl.plant.params import ParameterError
 
-__all__ = ["EventDetector", "setup_forces", "HMD_LAG_S", "LOAD_CELL_NOISE", "BITE_FRACTION", "TAIL_FRACTION",
+__all__ = ["EventDetector", "setup_forces", "head_flight_s", "heads_in_flight", "HMD_LAG_S", "LOAD_CELL_NOISE", "BITE_FRACTION", "TAIL_FRACTION",
            "TENSION_LOST_FRACTION", "TENSION_LOST_SAMPLES", "BREAK_FRACTION", "break_detection_delay_s"]
 
 LOAD_CELL_NOISE = 0.005  # relative to the set-up rolling force
@@ -82,6 +82,85 @@ def break_detection_delay_s(dt: float, delay_steps: int) -> float:
     tension relaxing from its set point (``TAU_RELAX``) through ``BREAK_FRACTION``, the load
     cell's delay of ``delay_steps`` samples and the ``TENSION_LOST_SAMPLES - 1`` samples of the count."""
     return TAU_RELAX * math.log(1.0 / BREAK_FRACTION) + (delay_steps + TENSION_LOST_SAMPLES - 1) * dt
+
+
+def head_flight_s(model, upstream: str, downstream: str, omega_L: float) -> float:
+    """Time (s) a strip head takes from its bite at ``upstream`` to its bite at ``downstream``.
+
+    Through the upstream roll gap at its set-up transit time (:func:`gap_transit_s`), then at the
+    upstream stand's exit speed ``(1 + f) R omega_L`` (``f`` the model's forward slip of the pass,
+    ``omega_L`` the roll speed, rad/s) over the span ``L`` less the downstream stand's contact arc
+    (the head bites where the arc begins).
+    """
+    s = model.mill.stand(upstream)
+    gap = next(g for g in model.mill.gaps if g.upstream == upstream and g.downstream == downstream)
+    v_out = (1.0 + model.slip0[upstream]) * s.R * omega_L
+    return float(gap_transit_s(model, upstream) + (gap.L - model.passes[downstream].l_c) / v_out)
+
+
+def heads_in_flight(plant, model, scenario, P: np.ndarray, x0: np.ndarray, t0: float, dt: float,
+                    delay_steps: int = 1, rng=None, hmd_lag_range_s=None, exact: bool = False) -> list[dict]:
+    """Detections of the strip heads already on their way to a stand when a run starts (head-end tracking).
+
+    A stand empty at the first sample (``P``: the plant's true schedule, first column) that the
+    scenario has bitten later while the stand before it rolls holds a head in flight: it bit the
+    upstream stand at ``t_b - head_flight_s`` (the plant's pass and trim roll speed ``x0``, before the
+    run), when the upstream stand's load cell (``LOAD_CELL_NOISE``, its ``delay_steps``, the set-up
+    load ramp over the plant's transit time; the same rule as :class:`EventDetector`: through
+    ``BITE_FRACTION`` of the set-up force, back-dated by the delay and the ramp's part before the
+    threshold) and its hot-metal detector (a lag drawn uniformly in ``hmd_lag_range_s``, back-dated by
+    the nominal ``HMD_LAG_S``) saw it, on the run's sample grid continued backwards.  ``rng`` draws
+    the noise and the lags (a generator of its own: the run's other draws stay as they are).
+
+    Returns
+    -------
+    list of dict
+        Per head and source: ``{"event": "head_track", "signal": "UP.load", "t", "source", "t_est",
+        "t_true", "stand"}``: ``t`` when it was known (s, before the run), ``t_est`` the estimated bite
+        at the upstream stand ``UP``, ``t_true`` the plant's, ``stand`` the stand the head flies to;
+        ``source`` ``"load_cell"`` or ``"hmd"`` (``exact``: one ``"schedule"`` detection, the true time).
+    """
+    rng = rng if rng is not None else np.random.default_rng(0)
+    lo, hi = (HMD_LAG_S, HMD_LAG_S) if hmd_lag_range_s is None else (float(v) for v in hmd_lag_range_s)
+    names = list(plant.mill.stand_names)
+    out = []
+    F_set = setup_forces(model)
+    bites = {}
+    for e, k in scenario.resolved(plant):
+        if e.kind == "bite" and k is not None and 1 <= k < len(names):
+            bites.setdefault(k, float(e.t))
+    for k, t_b in sorted(bites.items()):
+        up, down = names[k - 1], names[k]
+        if not (P[plant.schedule_index(f"{down}.load"), 0] == 0.0 and P[plant.schedule_index(f"{up}.load"), 0] > 0.5
+                and t_b > t0):
+            continue
+        t_up = t_b - head_flight_s(plant, up, down, float(x0[plant.index(f"{up}.omega_L")]))
+        base = {"event": "head_track", "signal": f"{up}.load", "t_true": float(t_up), "stand": down}
+        if exact:
+            out.append({**base, "t": float(t_up), "source": "schedule", "t_est": float(t_up)})
+            continue
+        # the load cell on the grid t0 + j dt (j < 0), from the last sample before the head on
+        T_up = max(float(gap_transit_s(plant, up)), 1e-3)
+        T_set = max(float(gap_transit_s(model, up)), 1e-3)
+        j = math.floor((t_up - t0) / dt) - 1
+        i_up = names.index(up)
+        f_prev = -np.inf
+        while True:
+            tj = t0 + j * dt
+            f = F_set[i_up] * (_ramp(tj, t_up, T_up) + LOAD_CELL_NOISE * rng.standard_normal())
+            if f > BITE_FRACTION * F_set[i_up] >= f_prev:
+                t_known = tj + delay_steps * dt
+                out.append({**base, "t": float(t_known), "source": "load_cell",
+                            "t_est": float(t_known - delay_steps * dt - BITE_FRACTION * T_set)})
+                break
+            f_prev, j = f, j + 1
+        lag = rng.uniform(lo, hi) if hi > lo else HMD_LAG_S
+        k_sw = math.ceil((t_up - t0) / dt - 1e-9)  # the first sample with the head at the stand
+        t_known = t0 + (k_sw + max(1, int(round(lag / dt)))) * dt
+        nominal = max(1, int(round(HMD_LAG_S / dt))) * dt
+        out.append({**base, "t": float(t_known), "source": "hmd", "t_est": float(t_known - nominal),
+                    "lag_s": float(lag)})
+    return out
 
 
 def setup_forces(model) -> np.ndarray:

@@ -523,7 +523,8 @@ def _run_samples(cond: IdealConditions, controller, estimator, ctx: Context, ste
             xhat_log[:, k] = xs
         else:
             xs = cond.state_seen(x)
-        obs = Observation(t=t[k], x=xs, y=y, y_names=y_names, p=p, d=d, torque_automation=T_acted)
+        obs = Observation(t=t[k], x=xs, y=y, y_names=y_names, p=p, d=d, torque_automation=T_acted,
+                          events=cond.events_known(k))
         try:
             u = np.array(controller(obs), dtype=float).ravel()  # a copy: held over the delay
             bad = u.shape != (model.nu,) or not np.all(np.isfinite(u))
