@@ -42,6 +42,7 @@ def test_c_identifier():
     (["--controller", "lqr-drive", "--scenario", "nope"], "unknown scenario"),
     (["--controller", "lqr-drive", "--plant-set", "F3.nope=1"], "unknown parameter 'nope'"),
     (["--controller", "nmpc-drive+ekf:nope=1"], "nope"),
+    (["--controller", "lqr-drive+ekf:bite.on=1", "--conditions", "field"], "head-bite feedforward (bite.on) is not exported"),
 ])
 def test_bad_export_requests_are_one_line_exit_2(args, word, capsys, tmp_path):
     argv = ["export", "--preset", "csp-f3"] + args

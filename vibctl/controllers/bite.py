@@ -4,14 +4,17 @@ A stand that is empty while the stand before it rolls is waiting for a strip hea
 was seen biting the upstream stand (:attr:`~vibctl.loop.contracts.Observation.events`,
 ``head_track``: the upstream load cell's detection, or its hot-metal detector's); from there
 :class:`HeadTracker` follows it through the upstream roll gap (its set-up transit time) and over
-the span at the upstream stand's exit speed ``(1 + f) R omega_M / i`` from the *measured* motor
-speed (the design model's forward slip ``f``, roll radius ``R``, gear ratio ``i``; before the first
-reading the first reading's speed: the mill ran steady), and predicts the bite when the head has
-covered the span less the biting stand's contact arc (:func:`~vibctl.loop.events.head_flight_s`'s
-geometry).  Its error: the detection's (load cell: a sample and the noise; hot-metal detector:
-the drawn lag's distance from the nominal, -5..+10 ms under field conditions) plus the speed
-reading's (noise and encoder over the flight, and the roll's speed differing from the motor's by
-the twist's rate).
+the span at the upstream stand's exit speed ``(1 + f) R omega / i`` (the design model's forward
+slip ``f``, roll radius ``R``, gear ratio ``i``) from the motor speed ``omega``: the basic
+automation's speed reference (``speed="reference"``, the default) or the motor-speed reading
+(``"measured"``; before the first reading the first reading's speed: the mill ran steady), and
+predicts the bite when the head has covered the span less the biting stand's contact arc
+(:func:`~vibctl.loop.events.head_flight_s`'s geometry).  Its error: the detection's (load cell: a
+sample and the noise; hot-metal detector: the drawn lag's distance from the nominal, -5..+10 ms
+under field conditions) plus the speed's.  The plant's bite is the scenario's: its head flies at
+the trim speed whatever the upstream stand does, so the measured speed errs by a design's own
+speed offset there (``lqr-drive+ekf`` runs F3 0.5 % below its reference before the bite: +5 ms),
+while a real head would follow it (docs/field-conditions.md, "Head-bite feedforward").
 
 :class:`BiteFeedforward` composes a design with the feedforward: the design's command plus, on the
 biting stand's torque trim, the impact-drop pulse of ``benchmarks/bench_bite_bound.py``'s optimum
@@ -78,7 +81,7 @@ class BiteSettings:
     brake_s: float = 0.018
     gain: float = 5.0
     source: str = "load_cell"
-    speed: str = "measured"
+    speed: str = "reference"
     shift_s: float = 0.0
 
     def __post_init__(self):
@@ -138,7 +141,7 @@ class HeadTracker:
     """
 
     def __init__(self, model, stand: str, dt: float, delay_steps: int = 0, source: str = "load_cell",
-                 speed: str = "measured"):
+                 speed: str = "reference"):
         names = list(model.mill.stand_names)
         k = names.index(stand)
         if k == 0:

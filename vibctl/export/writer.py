@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from vibctl.plant.params import ParameterError
-from vibctl.registry import CONTROLLER_NAMES, EXPORTABLE, make_controller
+from vibctl.registry import CONTROLLER_NAMES, EXPORTABLE, make_controller, parse_controller_spec
 from vibctl.export.numerics import ekf_gate, ekf_mean, ekf_predict, ekf_update, load_feedforward_function, lower_index
 from vibctl.registry import parse_controller_spec
 from vibctl.loop.simulate import simulate
@@ -29,7 +29,7 @@ def validate_request(controller: str, conditions: str) -> None:
     """ParameterError for a controller name (``NAME[:KEY=VALUE,...]``) or conditions the export does not take."""
     if conditions not in ("ideal", "field"):
         raise ParameterError(f"conditions={conditions!r}; valid: ideal, field")
-    controller = base_name(controller)
+    spec, controller = controller, base_name(controller)
     if controller not in CONTROLLER_NAMES:
         raise ParameterError(f"unknown controller {controller!r}; valid: {', '.join(CONTROLLER_NAMES)}")
     if conditions == "field" and not controller.endswith("+ekf") and controller + "+ekf" in EXPORTABLE:
@@ -37,6 +37,9 @@ def validate_request(controller: str, conditions: str) -> None:
                              f"state to act on; use {controller}+ekf")
     if controller not in EXPORTABLE:
         raise ParameterError(f"controller {controller!r} cannot be exported; exportable: {', '.join(EXPORTABLE)}")
+    if parse_controller_spec(spec)[1].get("bite.on"):
+        raise ParameterError(f"controller {spec!r}: the head-bite feedforward (bite.on) is not exported; "
+                             f"export {controller} without it")
     if conditions == "field" and not field_available():
         raise ParameterError("conditions='field' needs the field simulator (event detection from measurements), "
                              "which this build does not have; valid here: ideal")

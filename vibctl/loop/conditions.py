@@ -121,7 +121,8 @@ class IdealConditions:
         self.P_seen = P
         self.Y, self.n_read, self.seed = np.full((len(sensors.names), n), np.nan), 0, seed
         # the heads on their way to a stand at the start: their true upstream bites (head-end tracking)
-        self._known = tuple(heads_in_flight(plant, model, scenario, P, self.x0, float(t[0]), sensors.dt, exact=True))
+        self._known = tuple({k: v for k, v in e.items() if k != "t_true"} for e in heads_in_flight(
+            plant, model, scenario, P, self.x0, float(t[0]), sensors.dt, exact=True))
 
     def events_known(self, k: int) -> tuple:
         """The strip events known at sample ``k`` (:attr:`~vibctl.loop.contracts.Observation.events`):
@@ -267,9 +268,10 @@ class FieldConditions(IdealConditions):
         self.trim = trim(model, p_ctx)
         # head-end tracking: the upstream load cells' and hot-metal detectors' detections of the heads in
         # flight at the start, before the run (a generator of their own: the other draws stay as they are)
-        self.detector.events[:0] = heads_in_flight(
+        # (the plant's truth, t_true and the drawn lag_s, stays out of the detections)
+        self.detector.events[:0] = [{k: v for k, v in e.items() if k not in ("t_true", "lag_s")} for e in heads_in_flight(
             plant, model, scenario, P, x, float(t[0]), dt, delay_steps=delay, rng=np.random.default_rng([seed, 5]),
-            hmd_lag_range_s=(sm.hmd_lag_min_s, sm.hmd_lag_max_s))
+            hmd_lag_range_s=(sm.hmd_lag_min_s, sm.hmd_lag_max_s))]
         self.automation = BasicAutomation(model, self.trim, dt, sensors.names, speed_loop=self.speed_loop)
         self._ff_true = load_feedforward(plant, P, x)  # the plant's built-in feedforward, replaced by the automation's
         self._iuT = np.array([plant.input_index(f"{s}.torque_trim") for s in plant.stands])
