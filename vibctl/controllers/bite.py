@@ -206,6 +206,8 @@ class BiteFeedforward:
         ``stand -> {"t_pred", "t_start", "amp_Nm", "fired"}`` of the last run (the frozen prediction, s).
     """
 
+    zero_input = False  # it applies a torque trim whatever the design does
+
     def __init__(self, design, settings: BiteSettings):
         self.design, self.settings = design, settings
         self.predictions: dict = {}

@@ -124,7 +124,6 @@ def heads_in_flight(plant, model, scenario, P: np.ndarray, x0: np.ndarray, t0: f
     lo, hi = (HMD_LAG_S, HMD_LAG_S) if hmd_lag_range_s is None else (float(v) for v in hmd_lag_range_s)
     names = list(plant.mill.stand_names)
     out = []
-    F_set = setup_forces(model)
     bites = {}
     for e, k in scenario.resolved(plant):
         if e.kind == "bite" and k is not None and 1 <= k < len(names):
@@ -144,8 +143,9 @@ def heads_in_flight(plant, model, scenario, P: np.ndarray, x0: np.ndarray, t0: f
         T_set = max(float(gap_transit_s(model, up)), 1e-3)
         j = math.floor((t_up - t0) / dt) - 1
         i_up = names.index(up)
+        F_set = setup_forces(model)
         f_prev = -np.inf
-        while True:
+        for _ in range(int(T_up / dt) + 1000):  # the ramp is up within T_up: a crossing well before the cap
             tj = t0 + j * dt
             f = F_set[i_up] * (_ramp(tj, t_up, T_up) + LOAD_CELL_NOISE * rng.standard_normal())
             if f > BITE_FRACTION * F_set[i_up] >= f_prev:
