@@ -4,7 +4,8 @@ import pytest
 
 from vibctl.analysis.metrics import compute_metrics
 from vibctl.controllers.bite import BiteFeedforward, BiteSettings, bite_pulse
-from vibctl.loop.events import head_flight_s, heads_in_flight
+from vibctl.loop.events import bite_forces, head_flight_s, heads_in_flight, setup_forces
+from vibctl.loop.scenarios import gap_transit_s
 from vibctl.loop.scenarios import get_scenario
 from vibctl.loop.simulate import simulate
 from vibctl.plant.model import build_model
@@ -35,21 +36,33 @@ def _heads(model, scenario, seed=0, **kw):
     P = sc.schedule(model, t[:1])
     x0 = trim(model, P[:, 0]).x
     return heads_in_flight(model, model, sc, P, x0, float(t[0]), 1e-3, delay_steps=1,
-                           rng=np.random.default_rng([seed, 5]), **kw)
+                           rng=np.random.default_rng([seed, 5]),
+                           bite_force=bite_forces(model, x0, P[:, 0]), **kw)
 
 
 def test_head_detections_bound_their_errors(model):
-    # the upstream (F3) bite of the head flying to F4, before the run: the load cell's estimate is
-    # off by at most one sample of the threshold crossing (1 ms) plus the noise's shift of it
-    # (0.5 % of the force over F3's ~30 ms ramp: 0.15 ms a sigma; 0.5 ms is > 3 sigma); the
-    # hot-metal detector's by the drawn lag (5-20 ms, whole samples) less the nominal 10 ms and the
-    # sample the switching falls in: within [-5, +11] ms
+    # the upstream (F3) bite of the head flying to F4, before the run. F3 bites with no strip
+    # tension yet, so its force is above the set-up force and the load cell crosses 50 % of it
+    # before half the ramp: the detection's estimate (the set-up rule) is early. Back-dated by the
+    # ramp's fraction at the crossing at the bite force (the tracker's rule), it is off by at most
+    # one sample of the crossing (1 ms) plus the noise's shift of it (0.5 % of the force over F3's
+    # ~30 ms ramp: 0.15 ms a sigma; 0.5 ms is > 3 sigma). The hot-metal detector's by the drawn lag
+    # (5-20 ms, whole samples) less the nominal 10 ms and the sample the switching falls in:
+    # within [-5, +11] ms
+    sc = get_scenario("bite")
+    x0 = trim(model, sc.schedule(model, [sc.t_start])[:, 0]).x
+    F_bite = bite_forces(model, x0, sc.schedule(model, [sc.t_start])[:, 0])["F3"]
+    F_set = setup_forces(model)[model.stands.index("F3")]
+    assert F_bite > F_set
+    lam = 0.5 * F_set / F_bite
+    T = gap_transit_s(model, "F3")
     for seed in range(5):
         ev = _heads(model, "bite", seed, hmd_lag_range_s=(0.005, 0.020))
         lc = next(e for e in ev if e["source"] == "load_cell")
         hmd = next(e for e in ev if e["source"] == "hmd")
         assert lc["stand"] == "F4" and lc["signal"] == "F3.load"
-        assert abs(lc["t_est"] - lc["t_true"]) <= 1.5e-3
+        assert lc["t_est"] < lc["t_true"]
+        assert abs(lc["t"] - 1e-3 - lam * T - lc["t_true"]) <= 1.5e-3
         assert -5e-3 - 1e-9 <= hmd["t_est"] - hmd["t_true"] <= 11e-3 + 1e-9
         # the truth: the head's flight at F3's trim roll speed ends at the scenario's bite
         w = trim(model, get_scenario("bite").schedule(model, [0.64])[:, 0]).output("F3.omega_L")
@@ -129,3 +142,22 @@ def test_settings_default_off_and_bad_values(model):
             make_controller(f"lqr-drive+ekf:{bad}")
     with pytest.raises(ParameterError, match="unknown setting 'bite.on'"):
         make_controller("lqr-tension+ekf:bite.on=1")
+
+
+def test_prediction_from_a_bite_inside_the_run(model):
+    # the head bites F3 at 0.5 s inside the run (F3 and F4 empty at the start) and F4 after the
+    # flight at F3's trim roll speed: the tracker starts from the event detection's F3 bite (load
+    # cell, back-dated at the bite force) and predicts F4's within 2 ms (the load cell's <= 1.5 ms
+    # and the reference speed's exact flight). The run's status is the plant's own at F3's
+    # tensionless start (pi alone ends the same): only the prediction is asserted
+    from vibctl.loop.scenarios import Event, Scenario
+    w = trim(model).output("F3.omega_L")
+    t_f4 = round(0.5 + head_flight_s(model, "F3", "F4", w), 4)
+    sc = Scenario("two-bites", "", t_start=0.0, duration=t_f4 + 0.1,
+                  events=(Event("bite", 0.5, stand="F3"), Event("bite", t_f4, stand="F4")))
+    c, e = make_controller("pi")
+    c = BiteFeedforward(c, BiteSettings(on=True))
+    simulate(model, sc, c, estimator=e, seed=0, conditions="field")
+    p = c.predictions["F4"]
+    assert p["fired"] and abs(p["t_start"] - 0.5) <= 1.5e-3
+    assert abs(p["t_pred"] - t_f4) <= 2e-3

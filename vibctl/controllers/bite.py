@@ -1,8 +1,9 @@
 """Head-bite feedforward: head-end tracking predicts a stand's bite, a torque pulse meets it.
 
-A stand that is empty while the stand before it rolls is waiting for a strip head. The head
-was seen biting the upstream stand (:attr:`~vibctl.loop.contracts.Observation.events`,
-``head_track``: the upstream load cell's detection, or its hot-metal detector's); from there
+A stand that is empty at the start is waiting for a strip head. The head was seen biting the
+upstream stand (:attr:`~vibctl.loop.contracts.Observation.events`: ``head_track``, the upstream
+load cell's detection or its hot-metal detector's before the run; or, for a head that bites the
+upstream stand during the run, the event detection's ``bite`` there, its first source); from there
 :class:`HeadTracker` follows it through the upstream roll gap (its set-up transit time) and over
 the span at the upstream stand's exit speed ``(1 + f) R omega / i`` (the design model's forward
 slip ``f``, roll radius ``R``, gear ratio ``i``) from the motor speed ``omega``: the basic
@@ -39,6 +40,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from vibctl.loop.events import BITE_FRACTION, bite_forces, setup_forces
 from vibctl.loop.scenarios import gap_transit_s
 from vibctl.plant.params import ParameterError
 from vibctl.plant.trim import trim
@@ -153,6 +155,7 @@ class HeadTracker:
         self.distance_m = float(gap.L - model.passes[stand].l_c)
         self.transit_s = float(gap_transit_s(model, self.up))
         self.dt, self.delay, self.source, self.speed = float(dt), int(delay_steps), source, speed
+        self.lam_cross = 0.5  # the load ramp's fraction at the load cell's threshold (set by BiteFeedforward)
         self.i_ref = model.schedule_index(f"{self.up}.omega_ref")
         self.t_start = None
         self._dist = None  # m covered by the reading time of the last reading
@@ -164,9 +167,14 @@ class HeadTracker:
         returns the predicted bite time (s) or None (no head tracked)."""
         if self.t_start is None:
             for e in obs.events:
-                if e["event"] == "head_track" and e.get("stand") == self.stand and \
-                        e["source"] in (self.source, "schedule"):
-                    self.t_start = float(e["t_est"])
+                if (e["event"] == "head_track" and e.get("stand") == self.stand
+                        and e["source"] in (self.source, "schedule")) or \
+                        (e["event"] == "bite" and e["signal"] == f"{self.up}.load"):
+                    # a head tracked from before the run, or the upstream stand's bite detected in it;
+                    # a load cell's crossing back-dated by the part of the ramp before it at the
+                    # force of a bite (no strip tension yet), not at the set-up force
+                    self.t_start = (e["t"] - self.delay * self.dt - self.lam_cross * self.transit_s
+                                    if e["source"] == "load_cell" else float(e["t_est"]))
                     break
             if self.t_start is None:
                 return None
@@ -233,9 +241,13 @@ class BiteFeedforward:
         self.predictions = {}
         names = list(m.mill.stand_names)
         load = {s: float(ctx.trim.p[m.schedule_index(f"{s}.load")]) for s in names}
+        forces = bite_forces(m, ctx.trim.x, ctx.trim.p) if any(load[s] < 0.5 for s in names[1:]) else {}
         for k, s in enumerate(names[1:], start=1):
-            if load[s] < 0.5 and load[names[k - 1]] > 0.5:  # empty, its upstream stand rolling: a head may come
+            if load[s] < 0.5:  # empty: a head may come from the stand before
                 tr = HeadTracker(m, s, ctx.dt, ctx.meas_delay_steps, self.settings.source, self.settings.speed)
+                # the design model's force of the upstream stand at a bite (no tension) through the
+                # detection's threshold: the ramp's fraction at the crossing
+                tr.lam_cross = min(1.0, BITE_FRACTION * setup_forces(m)[names.index(tr.up)] / forces[tr.up])
                 amp = min(self.settings.gain * predicted_load_torque(m, s), m.mill.stand(s).T_M_max)
                 self._trackers[s] = {"tracker": tr, "i_u": m.input_index(f"{s}.torque_trim"),
                                      "i_load": m.schedule_index(f"{s}.load"), "amp": amp, "frozen": None,

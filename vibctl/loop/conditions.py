@@ -30,7 +30,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from vibctl.loop.automation import BasicAutomation, load_feedforward
-from vibctl.loop.events import EventDetector, heads_in_flight
+from vibctl.loop.events import EventDetector, bite_forces, heads_in_flight
 from vibctl.loop.stepping import output_call
 from vibctl.plant.trim import trim
 
@@ -271,7 +271,7 @@ class FieldConditions(IdealConditions):
         # (the plant's truth, t_true and the drawn lag_s, stays out of the detections)
         self.detector.events[:0] = [{k: v for k, v in e.items() if k not in ("t_true", "lag_s")} for e in heads_in_flight(
             plant, model, scenario, P, x, float(t[0]), dt, delay_steps=delay, rng=np.random.default_rng([seed, 5]),
-            hmd_lag_range_s=(sm.hmd_lag_min_s, sm.hmd_lag_max_s))]
+            hmd_lag_range_s=(sm.hmd_lag_min_s, sm.hmd_lag_max_s), bite_force=lambda s: bite_forces(plant, x, P[:, 0], t[0])[s])]
         self.automation = BasicAutomation(model, self.trim, dt, sensors.names, speed_loop=self.speed_loop)
         self._ff_true = load_feedforward(plant, P, x)  # the plant's built-in feedforward, replaced by the automation's
         self._iuT = np.array([plant.input_index(f"{s}.torque_trim") for s in plant.stands])

@@ -62,11 +62,12 @@ import numpy as np
 
 from vibctl.loop.scenarios import BITE_RAMP_S, LOOPER_RAMP_S, TAIL_RAMP_S, gap_transit_s
 from vibctl.loop.sensors import HMD_LAG_RANGE_S, HMD_LAG_S
+from vibctl.loop.stepping import output_call
 from vibctl.plant.model import TAU_RELAX
 from vibctl.plant.trim import trim
 from vibctl.plant.params import ParameterError
 
-__all__ = ["EventDetector", "setup_forces", "head_flight_s", "heads_in_flight", "HMD_LAG_S", "LOAD_CELL_NOISE", "BITE_FRACTION", "TAIL_FRACTION",
+__all__ = ["EventDetector", "setup_forces", "head_flight_s", "heads_in_flight", "bite_forces", "HMD_LAG_S", "LOAD_CELL_NOISE", "BITE_FRACTION", "TAIL_FRACTION",
            "TENSION_LOST_FRACTION", "TENSION_LOST_SAMPLES", "BREAK_FRACTION", "break_detection_delay_s"]
 
 LOAD_CELL_NOISE = 0.005  # relative to the set-up rolling force
@@ -98,8 +99,28 @@ def head_flight_s(model, upstream: str, downstream: str, omega_L: float) -> floa
     return float(gap_transit_s(model, upstream) + (gap.L - model.passes[downstream].l_c) / v_out)
 
 
+def bite_forces(model, x: np.ndarray, p: np.ndarray, t: float = 0.0) -> dict:
+    """Rolling force (N) per stand of ``model`` fully in the strip before any strip tension (a head
+    biting it, its gaps just filling): the model's output at the state ``x`` with every gap's tension
+    0 and the schedule ``p`` with the stand's ``load`` 1 and no boundary tension."""
+    c = output_call(model)
+    x = np.array(x, dtype=float)
+    for g in model.mill.gaps:
+        x[model.index(f"{g.name}.tension")] = 0.0
+    out = {}
+    for s in model.stands:
+        q = np.array(p, dtype=float)
+        q[model.schedule_index(f"{s}.load")] = 1.0
+        q[model.schedule_index("entry_tension")] = q[model.schedule_index("exit_tension")] = 0.0
+        c.args[0][:], c.args[1][:], c.args[2][:], c.args[3][0] = x, 0.0, q, t
+        c()
+        out[s] = float(c.res[0][model.output_index(f"{s}.rolling_force")])
+    return out
+
+
 def heads_in_flight(plant, model, scenario, P: np.ndarray, x0: np.ndarray, t0: float, dt: float,
-                    delay_steps: int = 1, rng=None, hmd_lag_range_s=None, exact: bool = False) -> list[dict]:
+                    delay_steps: int = 1, rng=None, hmd_lag_range_s=None, exact: bool = False,
+                    bite_force=None) -> list[dict]:
     """Detections of the strip heads already on their way to a stand when a run starts (head-end tracking).
 
     A stand empty at the first sample (``P``: the plant's true schedule, first column) that the
@@ -109,8 +130,13 @@ def heads_in_flight(plant, model, scenario, P: np.ndarray, x0: np.ndarray, t0: f
     load ramp over the plant's transit time; the same rule as :class:`EventDetector`: through
     ``BITE_FRACTION`` of the set-up force, back-dated by the delay and the ramp's part before the
     threshold) and its hot-metal detector (a lag drawn uniformly in ``hmd_lag_range_s``, back-dated by
-    the nominal ``HMD_LAG_S``) saw it, on the run's sample grid continued backwards.  ``rng`` draws
-    the noise and the lags (a generator of its own: the run's other draws stay as they are).
+    the nominal ``HMD_LAG_S``) saw it, on the run's sample grid continued backwards.  The load cell
+    reads ``lambda * bite_force[UP]`` (a mapping or a callable of the stand's name) through the
+    ramp ``lambda`` (N; the plant's force with the
+    stand fully in the strip and no strip tension yet, the gaps filling; default the set-up force),
+    so a force above the set-up one crosses the threshold before half the ramp, which the
+    detection's rule does not know.  ``rng`` draws the noise and the lags (a generator of its own:
+    the run's other draws stay as they are).
 
     Returns
     -------
@@ -147,7 +173,9 @@ def heads_in_flight(plant, model, scenario, P: np.ndarray, x0: np.ndarray, t0: f
         f_prev = -np.inf
         for _ in range(int(T_up / dt) + 1000):  # the ramp is up within T_up: a crossing well before the cap
             tj = t0 + j * dt
-            f = F_set[i_up] * (_ramp(tj, t_up, T_up) + LOAD_CELL_NOISE * rng.standard_normal())
+            F_bite = F_set[i_up] if bite_force is None else float(
+                bite_force(up) if callable(bite_force) else bite_force[up])
+            f = F_bite * _ramp(tj, t_up, T_up) + F_set[i_up] * LOAD_CELL_NOISE * rng.standard_normal()
             if f > BITE_FRACTION * F_set[i_up] >= f_prev:
                 t_known = tj + delay_steps * dt
                 out.append({**base, "t": float(t_known), "source": "load_cell",
