@@ -103,9 +103,10 @@ def test_pulse_shape():
 @pytest.mark.parametrize("backlash", [0.0, 1e-3])
 def test_feedforward_on_pi_lowers_f4_overshoot(model, backlash):
     # the same pulse composed with pi (measurement-only, a fast run): pi's own overshoot is the
-    # reference; the two-pulse feedforward timed on a perfect bite gave 1.63x on this plant
-    # (benchmarks/bench_bite_bound.py), the tracked prediction is 0.5 ms late (above), where the
-    # bound's replay loses < 0.1: at least 1.45x
+    # reference. The two-pulse feedforward at 3 MN m timed on the true bite gave 1.63x on this
+    # plant (benchmarks/bench_bite_bound.py); here its amplitude is 5 x the 0.52 MN m predicted load
+    # torque (2.6 MN m) on a prediction < 1 ms late: 1.55x measured, 1.45x (the target) leaves 6 %
+    # for what a change of the plant's noise could move
     ref = _overshoot(model, "pi", backlash)
     c, e = make_controller("pi")
     c = BiteFeedforward(c, BiteSettings(on=True))
