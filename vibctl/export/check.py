@@ -149,6 +149,38 @@ _QP_TEXT = {NO_QP: "no QP solver (qp_solver=none): the fast path and its correct
                     "compiled function), as the Python design with qp_solver=ipm"}
 
 
+WORK_REPS = 5  # repetitions of each step of the timing run for c_work_us_* (the least time)
+
+
+def flops_figures(meta: dict, doc: dict) -> dict:
+    """The ``check.json`` keys of the floating-point operations per sample (counted from the
+    generated functions' CasADi algorithms, :func:`vibctl.controllers.nmpc.budget.operation_count`)
+    and the rate they ran at here, from an NMPC export's ``export.json`` ``meta``."""
+    nm = meta["nmpc"]
+    b, ekf = nm.get("budget"), nm.get("flops_ekf")
+    if not b:
+        return {}
+    k = int(nm.get("qp_iter_max_c", b["qp_iter_max"]))
+    fast_only = b["predict"] + b["prep"] + b["fast"] + (ekf or 0)
+    worst = b["fixed"] + (b["qp_base"] + k * b["qp_iter"] if b["qp_iter"] and k else 0)
+    if b["limit"] is not None:  # where no QP fits, the corrections stop at the budget (one sweep and feedback over)
+        worst = min(worst, max(b["limit"], b["predict"] + 2 * b["prep"] + b["fast"]))
+    worst += ekf or 0
+    out = {"flops_per_sample": {
+        "fast_path_sample": int(fast_only), "ekf": ekf, "predict": b["predict"], "preparation": b["prep"],
+        "fast_feedback": b["fast"], "correction": b["ric"] + b["fast"], "qp_setup": b["qp_base"],
+        "qp_iteration": b["qp_iter"], "qp_iterations_c": k,
+        "worst_case": int(worst), "worst_case_without_budget": int(
+            b["fixed"] + (ekf or 0) + (b["qp_base"] + b["qp_iter_max"] * b["qp_iter"] if b["qp_iter"] else 0)),
+        "budget": b["limit"],
+        "counted_as": "arithmetic operations of the generated functions' CasADi algorithms (SX: one per "
+                      "elementary operation; MX: called functions, elementwise operations by their nonzeros, "
+                      "products as multiply-adds; conditional calls by their costlier branch)"}}
+    if doc.get("c_work_us_median"):
+        out["c_flop_rate_fast_path_sample"] = fast_only / (doc["c_work_us_median"] * 1e-6)
+    return out
+
+
 def _with_setting(spec: str, setting: str) -> str:
     """``spec`` (``NAME[:KEY=VALUE,...]``) with one more ``KEY=VALUE``."""
     return f"{spec},{setting}" if ":" in spec else f"{spec}:{setting}"
@@ -223,6 +255,8 @@ def check_export(folder, model, *, scenario: str = "tail-out", seed: int = 0, du
     # timing run: the C controller alone in the loop (as on a drive); with the Python design
     # interleaved, its memory traffic evicts the C step's code and data between samples
     c_alone = load(folder)
+    if nm:
+        c_alone.work_reps = WORK_REPS
     simulate(model, get_scenario(scenario), c_alone, dt=c.meta["dt"], seed=seed, duration=duration, **kw)
     ns = _skip_first(c_alone.step_ns)
     tuned = None
@@ -259,6 +293,15 @@ def check_export(folder, model, *, scenario: str = "tail-out", seed: int = 0, du
         "note": "step times on a shared, loaded machine; the first call (cold caches) is left out",
     }
     doc["c_step_us_p99"] = float(np.percentile(ns, 99) / 1e3)
+    doc["c_step_us_p999"] = float(np.percentile(ns, 99.9) / 1e3)
+    if c_alone.work_ns:  # each step's work repeated from a copy of its state: the machine's interruptions left out
+        wk = _skip_first(c_alone.work_ns)
+        doc.update({"c_work_us_median": float(np.median(wk) / 1e3), "c_work_us_p999": float(np.percentile(wk, 99.9) / 1e3),
+                    "c_work_us_max": float(wk.max() / 1e3),
+                    "c_work_is": f"per sample the least of {WORK_REPS} repetitions of NAME_step from a copy of the "
+                                 "state before it (warm caches), the first sample left out"})
+    if nm:
+        doc.update(flops_figures(c.meta, doc))
     if tuned is not None:
         nt = _skip_first(tuned.step_ns)
         doc.update({"c_step_us_median_cpu_tuned": float(np.median(nt) / 1e3),
@@ -300,6 +343,7 @@ def check_export(folder, model, *, scenario: str = "tail-out", seed: int = 0, du
                     "c_qp_solver": f"{nm['qp_solver_c']}: " + _QP_TEXT[nm["qp_solver_c"]],
                     "python_qp_fast_path_fraction": st.get("qp_fast_path_fraction"),
                     "python_qp_corrections": st.get("qp_corrections"), "python_fallbacks": st.get("fallbacks"),
+                    "python_deadline_misses": st.get("deadline_misses"),
                     "c_qp_fast_path_fraction": c.counters()["fast_path"] / max(1, c.counters()["fast_path"]
                                                                                + c.counters()["qp_solves"])})
     fd, part = tempfile.mkstemp(dir=folder, suffix=".part")

@@ -30,6 +30,8 @@ from vibctl.plant.params import ParameterError
 from vibctl.export.c_text import reset_and_schedule_c
 from vibctl.controllers.nmpc import NMPCDrive
 from vibctl.controllers.nmpc.rti import SLACK_ACTIVE
+from vibctl.controllers.nmpc.ipm import IPM_MU0, ipm_feedback_function
+from vibctl.controllers.nmpc.budget import operation_count
 from vibctl.controllers.nmpc.qp import conic_feedback, riccati_stage, SCALAR_MAX
 from vibctl.controllers.lqr import flag_indices
 from vibctl.loop.scenarios import get_scenario
@@ -85,12 +87,14 @@ def nmpc_design(model, ctrl, ctx, with_estimator: bool = True) -> NMPCDesign:
     bad = [(k, v) for k, v, ok in (("solver", rs.solver, rs.solver == "rti"), ("split", rs.split, rs.split),
                                    ("fast_path", rs.fast_path, rs.fast_path),
                                    ("time_budget", rs.time_budget, rs.time_budget is None),
+                                   ("deadline_clock", rs.deadline_clock, rs.deadline_clock in ("flops", "off")),
                                    ("qp_solver", qps.qp_solver,
                                     qps.qp_solver in ("hpipm", QP_NAME, NO_QP, CONDENSED_QP, IPM_QP, None))) if not ok]
     if bad:
         k, v = bad[0]
         raise ParameterError(f"export of nmpc-drive supports solver='rti', split=True, fast_path=True, "
-                             f"time_budget=None, qp_solver ipm, hpipm, condensed, qrqp or none (got {k}={v!r})")
+                             f"time_budget=None, deadline_clock flops or off, qp_solver ipm, hpipm, condensed, qrqp or none "
+                             f"(got {k}={v!r})")
     ctrl.reset(ctx)
     if with_estimator:  # as the first sample with a disturbance estimate does
         ctrl.use_line_model()
@@ -210,6 +214,32 @@ def c_qp_solver(design) -> str:
     return design.qp_solver if design.qp_solver in (QP_NAME, CONDENSED_QP, IPM_QP) else NO_QP
 
 
+def budget_qp_iterations(d) -> int:
+    """The interior-point iterations of the generated code: the design's ``qp_iter_max``, or fewer
+    where the per-sample operation budget cuts them (:attr:`~vibctl.controllers.nmpc.budget.SampleBudget.qp_iterations`)."""
+    b = d.budget
+    if b is None or b.limit is None or c_qp_solver(d) != IPM_QP:
+        return int(d.qp_iter_max)
+    return int(b.qp_iterations)
+
+
+def budget_defines(d) -> str:
+    """The C ``#define`` lines of the per-sample operation budget (``HAS_BUDGET_ 0`` without one)."""
+    b = d.budget
+    if b is None or b.limit is None:
+        return "#define HAS_BUDGET_ 0\n#define QP_CUT_ 0\n#define QP_NONE_FITS_ 0\n#define BUDGET_LIMIT_ 0.0\n" \
+               "#define OPS_PREDICT_ 0.0\n#define OPS_PREP_ 0.0\n#define OPS_FAST_ 0.0\n#define OPS_RIC_ 0.0\n" \
+               "#define OPS_QP_RESERVE_ 0.0\n#define OPS_QP_BASE_ 0.0\n#define OPS_QP_ITER_ 0.0\n#define QP_ITER_K_ 0"
+    ipm = c_qp_solver(d) == IPM_QP
+    k = b.qp_iterations if ipm else int(d.qp_iter_max)
+    rows = [("HAS_BUDGET_", 1), ("QP_CUT_", int(ipm and k < d.qp_iter_max)), ("QP_NONE_FITS_", int(ipm and k == 0)),
+            ("BUDGET_LIMIT_", _lit(float(b.limit))), ("OPS_PREDICT_", _lit(float(b.predict))),
+            ("OPS_PREP_", _lit(float(b.prep))), ("OPS_FAST_", _lit(float(b.fast))), ("OPS_RIC_", _lit(float(b.ric))),
+            ("OPS_QP_RESERVE_", _lit(float(b.qp_reserve if ipm else 0))), ("OPS_QP_BASE_", _lit(float(b.qp_base))),
+            ("OPS_QP_ITER_", _lit(float(b.qp_iter))), ("QP_ITER_K_", int(k))]
+    return "\n".join(f"#define {n} {v}" for n, v in rows)
+
+
 def nmpc_functions(design: NMPCDesign, cname: str) -> list:
     """The CasADi functions of the generated NMPC, named ``cname_*`` (see the module docstring)."""
     ocp, d = design.ocp, design.description
@@ -221,8 +251,13 @@ def nmpc_functions(design: NMPCDesign, cname: str) -> list:
         fs.append(_named(d.qp_function, f"{cname}_cqp"))
         fs.append(_named(d.qp_backup_function, f"{cname}_cqp_ipm"))
     elif c_qp_solver(d) == IPM_QP:  # the Python design's own compiled function
-        # (qp_data, zh0) -> as conic_feedback's output
-        fs.append(_named(d.qp_function, f"{cname}_full_qp"))
+        # (qp_data, zh0) -> as conic_feedback's output; under an operation budget that cuts its
+        # iterations, the same function with the budget's iterations (the rest are skipped anyway)
+        k = budget_qp_iterations(d)
+        mu0 = design.ctrl.qp_settings.hpipm_mu0
+        qf = d.qp_function if k >= d.qp_iter_max else ipm_feedback_function(
+            ocp, max(k, 1), float(d.qp_tol), IPM_MU0 if mu0 is None else float(mu0))
+        fs.append(_named(qf, f"{cname}_full_qp"))
     elif c_qp_solver(d) != NO_QP:
         fs.append(_named(conic_feedback(ocp, QP_NAME, {}), f"{cname}_full_qp"))
     fs.append(lqr_function(ocp, d.K, f"{cname}_lqr"))
@@ -357,7 +392,8 @@ def export_nmpc(model, controller: str, out, *, preset: str, scenario: str, dt: 
                              interval=int(d.interval), has_qp=int(c_qp_solver(d) != NO_QP),
                              has_cqp=int(c_qp_solver(d) == CONDENSED_QP), has_tol=int(d.reprepare_tol > 0),
                              tol=_lit(d.reprepare_tol),
-                             has_lines=int(design.line_obs is not None), i_d=int(d.i_stand), ekf_defs=ekf_defs,
+                             has_lines=int(design.line_obs is not None), i_d=int(d.i_stand),
+                             ekf_defs=ekf_defs + "\n" + budget_defines(d),
                              tables="\n".join(tab), cfg_rows=",\n".join(rows),
                              init_ekf=template("ekf_init.c.in"), reset_schedule=reset_and_schedule_c(cname, CN),
                              step_ekf=fill("ekf_step.c.in", cname=cname, CN=CN),
@@ -380,9 +416,12 @@ def export_nmpc(model, controller: str, out, *, preset: str, scenario: str, dt: 
                  "max_corrections": int(d.max_corrections), "nzh": ocp.nzh, "nv": ocp.nv, "ng": ocp.ng,
                  "u_name": [model.input_names[i] for i in pm.u_index], "u_lb": [float(v) for v in pm.u_lb],
                  "u_ub": [float(v) for v in pm.u_ub], "lines_rad_s": [float(v) for v in pm.lines],
-                 "split": True},
+                 "split": True, "deadline_clock": d.deadline_clock,
+                 "budget": None if d.budget is None else d.budget.as_dict(),
+                 "qp_iter_max_c": budget_qp_iterations(d),
+                 "flops_ekf": int(sum(operation_count(f) for f in ekf_functions))},
         "counters": ["restarts", "missing_samples", "fallbacks", "lqr_fallbacks", "failures", "clipped",
-                     "fast_path", "qp_solves", "corrections", "rejected"],
+                     "fast_path", "qp_solves", "corrections", "rejected", "deadline_misses"],
         "split_api": True,
         "vibctl": __version__,
     }

@@ -107,7 +107,10 @@ def _harness(meta) -> str:
     lines = [f"  out[{i}] = " + ("0" if (n == "rejected" and not meta["estimator"]) else f"s->{n}") + ";"
              for i, n in enumerate(names)]
     call = fill("harness_split.c.in" if meta.get("split_api") else "harness_step.c.in", cn=cn)
-    return fill("harness.c.in", cn=cn, call=call, counters="\n".join(lines)) + "\n"
+    text = fill("harness.c.in", cn=cn, call=call, counters="\n".join(lines)) + "\n"
+    if meta.get("split_api"):  # the NMPC: a step's work repeated from a copy of the state (ExportedController.work_reps)
+        text += fill("harness_repeat.c.in", cn=cn, nu=meta["nu"]) + "\n"
+    return text
 
 
 def build_library(folder, opt=None) -> Path:
@@ -160,6 +163,9 @@ class ExportedController:
         ``NAME_feedback`` + ``NAME_prepare`` of a split export).
     feedback_ns, prepare_ns : a split export's (``meta["split_api"]``) feedback and preparation times (ns).
     statuses : list of the step return codes.
+    work_reps : with a split export, repeat each step this many times from a copy of the state
+        before it (default 0: not) and record the least time in ``work_ns``: the step's work without
+        the machine's interruptions (warm caches).
     """
 
     speed_loop = True
@@ -186,6 +192,8 @@ class ExportedController:
         self.feedback_ns: list[float] = []
         self.prepare_ns: list[float] = []
         self.statuses: list[int] = []
+        self.work_reps = 0
+        self.work_ns: list[float] = []
         self._sf = self.meta["estimator"] is None
 
     def reset(self, ctx) -> None:
@@ -202,6 +210,7 @@ class ExportedController:
         self._ctx = ctx
         self._init(self._state)
         self.step_ns, self.statuses, self.feedback_ns, self.prepare_ns = [], [], [], []
+        self.work_ns = []
 
     def step(self, y, p=None) -> np.ndarray:
         """One C step: readings ``y`` (and schedule ``p``) -> command (a new array)."""
@@ -209,6 +218,11 @@ class ExportedController:
         if y.shape != (self.meta["ny"],):
             raise ParameterError(f"y has shape {y.shape}; expected ({self.meta['ny']},)")
         pp = None if p is None else np.ascontiguousarray(p, dtype=float)
+        if self.work_reps:
+            work = self._lib[f"{self.meta['name']}_h_work_ns"]
+            work.restype = ctypes.c_double
+            self.work_ns.append(float(work(self._state, y.ctypes.data_as(_dp),
+                                           None if pp is None else pp.ctypes.data_as(_dp), int(self.work_reps))))
         st = self._step(self._state, y.ctypes.data_as(_dp), None if pp is None else pp.ctypes.data_as(_dp),
                         self._u.ctypes.data_as(_dp), self._ns)
         self.step_ns.append(self._ns[0])

@@ -57,10 +57,13 @@ The package, one concept a module:
 * :mod:`.observer`: the tooth-line observer (:class:`LineObserver`);
 * :mod:`.controllers`: the controllers (:class:`NMPCDrive`, :class:`NMPCTension`);
 * :mod:`.settings`: their settings (:class:`OCPSettings`, :class:`QPSettings`, :class:`RuntimeSettings`);
-* :mod:`.description`: what the C export generates from a design (:class:`NMPCExportDescription`).
+* :mod:`.description`: what the C export generates from a design (:class:`NMPCExportDescription`);
+* :mod:`.budget`: the per-sample operation budget (:func:`~.budget.operation_count`, :class:`~.budget.SampleBudget`).
 
 Robustness: if the QP fails (solver status, a non-finite value), the parameters
-are not finite or, with ``time_budget`` set, the step is late, the controller
+are not finite, the per-sample budget (``deadline``, ``deadline_clock``, ``flop_rate``
+of :class:`RuntimeSettings`) stops the corrections or the QP solver, or, with
+``time_budget`` set, the step is late, the controller
 applies the previous plan's input for this sample while the plan lasts, else the
 LQR law; each such sample counts in ``stats()["fallbacks"]``.  The returned input is
 always finite and inside the input and rate bounds.

@@ -23,7 +23,8 @@ from vibctl.controllers.nmpc.description import NMPCExportDescription
 from vibctl.controllers.nmpc.observer import LineObserver
 from vibctl.controllers.nmpc.ocp import OCPSolution, ShootingOCP
 from vibctl.controllers.nmpc.prediction import PredictionModel, drive_prediction_model, tension_prediction_model, tooth_line_frequencies
-from vibctl.controllers.nmpc.rti import RTISolver
+from vibctl.controllers.nmpc.rti import IPM_QP, RTISolver
+from vibctl.controllers.nmpc.budget import sample_budget
 from vibctl.controllers.lqr_design import input_limits, tension_inputs
 from vibctl.controllers.nmpc.settings import (SETTINGS_GROUPS, SOLVERS, OCPSettings, QPSettings, RuntimeSettings,
                                               settings_group)
@@ -91,6 +92,9 @@ class _NMPC:
         self.slack_active = 0  # samples whose accepted solution has a slack above SLACK_ACTIVE
         self.limit_slack_active = 0  # ... a slack of a limit row (torque, torque rate) above SLACK_ACTIVE
         self._iters = []
+        self._ops_max = 0
+        rs = self.runtime_settings
+        self._wall_budget = rs.deadline * float(ctx.dt) if rs.deadline_clock == "wall" else None
         self._ready = True
 
     def _setup(self, pm: PredictionModel, built: dict | None = None) -> None:
@@ -153,7 +157,13 @@ class _NMPC:
             ocp.nlp_solver(rs.ipopt_options)
         n_delay = int(getattr(self._ctx, "comp_delay_steps", 0) or 0)
         # state scaling and delay prediction (over the controller's sample, not the shooting interval)
-        pre = NativeFunction(*ocp.predictor(n_delay, dt))
+        pre_f = ocp.predictor(n_delay, dt)
+        pre = NativeFunction(*pre_f)
+        # the per-sample budget: operation counts of the compiled calls (the bound with "flops")
+        limit = rs.deadline * dt * rs.flop_rate if rs.deadline_clock == "flops" else None
+        if rs.solver == "rti" and rs.deadline_clock != "off":
+            rti.budget = sample_budget(ocp, pre_f[0], rti.qp_function if rti.qp_solver == IPM_QP else None,
+                                       qs.qp_iter_max, limit, qs.qp_corrections)
         line_obs = (LineObserver(pm.lines, dt, sigma_slow=oc.slow_sigma, lead=oc.line_lead)
                     if pm.lines else None)
         return {"dt": dt, "pm": pm, "ocp": ocp, "theta_trim": theta_trim, "z_trim": z_trim, "S": S, "K": K,
@@ -221,6 +231,18 @@ class _NMPC:
         counts the samples where clipping changed the input by more than 1e-6 of its scale.
         """
         pm, up = self.pm, self._u_prev
+        if u.size == 1:  # one input: the same comparisons on floats (np.maximum / np.minimum's for finite values)
+            u0, up0, du0 = float(u[0]), float(up[0]), float(self._du_max[0])
+            v0 = u0 if math.isfinite(u0) else up0
+            lo, hi = up0 - du0, up0 + du0
+            lb, ub = float(pm.u_lb[0]), float(pm.u_ub[0])
+            lo = lo if lo >= lb else lb
+            hi = hi if hi <= ub else ub
+            v0 = v0 if v0 >= lo else lo
+            v0 = v0 if v0 <= hi else hi
+            if not abs(v0 - u0) <= float(self._clip_tol[0]):
+                self.clipped += 1
+            return np.array([v0])
         v = u if math.isfinite(u.sum()) else np.where(np.isfinite(u), u, up)
         v = np.minimum(np.maximum(v, np.maximum(up - self._du_max, pm.u_lb)), np.minimum(up + self._du_max, pm.u_ub))
         if not (np.abs(v - u) <= self._clip_tol).all():
@@ -269,18 +291,32 @@ class _NMPC:
             # the split preparation used the previous sample's parameters: prepare again when the
             # schedule changed since (strip events), so the event is seen at its sample
             p_new = self._p_prep is None or self._schedule_changed(obs.p)
+            bud = rti.budget
+            if bud is not None:  # the sample's budget: the prediction and the next preparation first
+                rti.ops = bud.predict + bud.prep
+                rti.budget_hit = False
+                if self._wall_budget is not None:
+                    rti.wall_deadline = t0 + self._wall_budget
             if self._plan_ok and (not self._prepared or not split or p_new):
                 tp = time.perf_counter()
                 self._prepared = rti.prepare(theta, shift=self._shift)  # the plan w is unchanged
                 t_prep += time.perf_counter() - tp
+                if bud is not None:
+                    rti.ops += bud.prep
             if self._prepared:
                 tf = time.perf_counter()
                 u, ok = rti.feedback(zh)
                 t_fb = time.perf_counter() - tf
                 budget = self.runtime_settings.time_budget
-                if ok and budget is not None and time.perf_counter() - t0 > budget:
+                if bud is not None and rti.budget_hit:
+                    self.deadline_misses += 1  # the budget stopped the corrections or the QP solver
+                elif ok and (rti.wall_deadline is not None or budget is not None) and \
+                        time.perf_counter() - t0 > min(budget if budget is not None else math.inf,
+                                                       self._wall_budget if self._wall_budget is not None else math.inf):
                     ok = False  # late: the shifted plan is applied instead
                     self.deadline_misses += 1
+        if rti.budget is not None and rti.ops > self._ops_max:
+            self._ops_max = rti.ops
         if ok:
             self._n_bad = 0
             if solver == "rti":
@@ -345,7 +381,7 @@ class _NMPC:
         ``reprepare_tol`` (relative to ``max(1, |p|)``) in any entry; any change with tolerance 0."""
         tol = self.runtime_settings.reprepare_tol
         if tol == 0.0:
-            return not np.array_equal(p, self._p_prep)
+            return bool((p != self._p_prep).any())  # np.array_equal's test (a NaN entry is a change), shapes equal
         p = np.asarray(p, float)
         return bool(np.any(np.abs(p - self._p_prep) > tol * np.maximum(1.0, np.abs(p))))
 
@@ -400,6 +436,15 @@ class _NMPC:
             out["qp_corrections"] = int(self.rti.n_corrections)
         if self._iters:
             out["iterations_mean"] = float(np.mean(self._iters))
+        if self._ready and solver == "rti":
+            rs, bud = self.runtime_settings, self.rti.budget
+            out["deadline_clock"] = rs.deadline_clock
+            out["deadline_s"] = rs.deadline * self.dt
+            if bud is not None:
+                out["sample_flops_max"] = int(self._ops_max)
+                if bud.limit is not None:
+                    out["deadline_flops"] = float(bud.limit)
+                    out["deadline_qp_iterations"] = int(bud.qp_iterations)
         return out
 
     # -- analysis ------------------------------------------------------------------------------
@@ -479,7 +524,7 @@ class _NMPC:
             reprepare_tol=rs.reprepare_tol, interval=self.ocp_settings.interval, dt=self.dt, n_delay=int(self.n_delay),
             pm=self.pm, ocp=self.ocp, qp_function=rti.qp_function, K=K, S=S, du_max=du_max,
             aux_a=self._aux_a, aux_b=self._aux_b, line_observer=self._line_obs,
-            qp_backup_function=rti.qp_backup_function)
+            qp_backup_function=rti.qp_backup_function, budget=rti.budget, deadline_clock=rs.deadline_clock)
 
 
 class NMPCDrive(_NMPC):
@@ -656,6 +701,9 @@ class NMPCTension(_NMPC):
     ocp : :class:`~.settings.OCPSettings`, default ``OCPSettings(horizon=10)``: horizon 10 shooting
         intervals (the LQR terminal cost carries the tail; on the nonlinear runs 10 damped better
         than 20 and costs half); pass ``horizon`` with any other OCP setting.
+    runtime : :class:`~.settings.RuntimeSettings`, default ``RuntimeSettings(deadline_clock="off")``:
+        no per-sample budget (the whole-mill model's preparation alone is above the default
+        operation budget: 2.6 million operations per sample on csp-f2-f4 against 1.6 million).
     **kw : other parameters as :class:`NMPCDrive`.
 
     Examples
@@ -669,8 +717,9 @@ class NMPCTension(_NMPC):
     def __init__(self, *, inputs=None, tension_band: float = 0.15,
                  looper_range: float = math.radians(10.0), looper_max: float | None = None,
                  speed_trim_max: float = 0.02, hold=(), neighbour_torque: bool = False,
-                 ocp: OCPSettings = OCPSettings(horizon=10), **kw):
-        super().__init__(ocp=ocp, **kw)
+                 ocp: OCPSettings = OCPSettings(horizon=10),
+                 runtime: RuntimeSettings = RuntimeSettings(deadline_clock="off"), **kw):
+        super().__init__(ocp=ocp, runtime=runtime, **kw)
         self.neighbour_torque = bool(neighbour_torque)
         self.inputs, self.tension_band, self.looper_range = inputs, tension_band, looper_range
         self.looper_max, self.speed_trim_max = looper_max, speed_trim_max

@@ -62,6 +62,9 @@ class NMPCExportDescription:
         ``F``, ``L``, ``M``, ``G``), ``None`` without tooth lines.
     qp_backup_function : for ``qp_solver`` ``"condensed"``, the interior point's compiled function
         (``"ipm"``'s) that solves the QP where qrqp fails warm and cold (``None`` otherwise).
+    budget : the per-sample operation budget and counts (:class:`~.budget.SampleBudget`; ``None``
+        with ``deadline_clock="off"``).
+    deadline_clock : ``"flops"``, ``"wall"`` or ``"off"`` (:class:`~.settings.RuntimeSettings`).
     """
 
     name: str
@@ -89,3 +92,5 @@ class NMPCExportDescription:
     aux_b: float
     line_observer: LineObserver | None
     qp_backup_function: ca.Function | None = None
+    budget: object | None = None
+    deadline_clock: str = "flops"

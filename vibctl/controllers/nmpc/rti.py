@@ -12,6 +12,7 @@ plan after a failure.
 from __future__ import annotations
 
 import math
+import time
 
 import numpy as np
 
@@ -169,6 +170,12 @@ class RTISolver:
         self.n_lq = self.n_qp = self.n_corrections = 0
         self.n_cold = 0  # condensed QP: warm-started solves that failed and were repeated cold
         self._quiet = False
+        # the per-sample budget (:mod:`.budget`): set by the controller; ops counts the sample's
+        # operations, wall_deadline the perf_counter time of a wall-clock budget, budget_hit where it stopped
+        self.budget = None
+        self.ops = 0
+        self.wall_deadline = None
+        self.budget_hit = False
         self.qp_function = None  # the compiled CasADi function behind the fast path ("condensed", "ipm")
         self.qp_backup_function = None  # "condensed": the interior point where qrqp fails warm and cold
         self.n_backup = 0  # condensed QP: samples qrqp failed warm and cold, handed to the interior point
@@ -267,9 +274,12 @@ class RTISolver:
                 self._prep_shift = False
             else:
                 a1[:] = self.act
+            bud = self.budget
             for k in range(self.max_corrections + 1):
                 if f.run() != 0:
                     break
+                if bud is not None:
+                    self.ops += bud.fast
                 if out[nu] <= 0.0 and out[nu + 1] <= 0.0:
                     u = out[:nu].copy()
                     if math.isfinite(u.sum()):
@@ -279,6 +289,8 @@ class RTISolver:
                     break
                 if k == self.max_corrections or out[nu + 2] > 0.0:
                     break  # a hard path row is violated: the guess cannot hold it, the QP solver does
+                if self._out_of_budget(bud.ric + bud.fast + bud.qp_reserve if bud is not None else 0):
+                    break  # the next correction does not fit in the sample's budget: the QP solver (if it fits)
                 self.act[:] = self._fast_next  # the corrected guess (computed with the trial)
                 if np.array_equal(self.act, a1) or (k and np.array_equal(self.act, a2)):
                     break  # the guess stalls or cycles (e.g. a bound and a rate limit both active): the QP solver
@@ -286,11 +298,18 @@ class RTISolver:
                 a1[:] = self.act
                 if self.ric.run() != 0:
                     break
+                if bud is not None:
+                    self.ops += bud.ric
                 self.n_corrections += 1
         self._lq = False
         self.n_qp += 1
         if self.qp_solver == NO_QP:
             return self.plan_input(), False  # not solved within the bound: the caller's fallback
+        bud = self.budget
+        k_qp = bud.qp_iterations if bud is not None and self.qp_solver == IPM_QP else None
+        if k_qp == 0 or self._out_of_budget(0):
+            self.budget_hit = True  # no QP solve fits in the sample's budget: the caller's fallback
+            return self.plan_input(), False
         if self.qp_solver == CONDENSED_QP:  # warm start from self.act, the fast path's last guess, then cold
             c = self._cqp
             c.inputs[1][:] = zh0
@@ -320,6 +339,11 @@ class RTISolver:
                 out[:] = np.nan
             self.iterations = int(out[nu + 1]) if math.isfinite(out[nu + 1]) else 0
             ok = qp_output_solved(out, nu)
+            if k_qp is not None and k_qp < bud.qp_iter_max:
+                self.ops += bud.qp_base + min(self.iterations, k_qp) * bud.qp_iter
+                if self.iterations >= k_qp:  # cut at the budget's k_qp iterations (the C stops there)
+                    self.budget_hit = True
+                    return self.plan_input(), False
             return out[:nu].copy(), ok
         if self.qp is not None:
             if not self._loaded:
@@ -340,6 +364,16 @@ class RTISolver:
         u = out[:nu]
         ok = qp_output_solved(out, nu)
         return u, ok
+
+    def _out_of_budget(self, more: int) -> bool:
+        """Whether ``more`` operations (the operation budget) or any more time (the wall-clock
+        budget) exceed the sample's budget; sets :attr:`budget_hit` where they do."""
+        bud = self.budget
+        hit = ((bud is not None and bud.limit is not None and self.ops + more > bud.limit)
+               or (self.wall_deadline is not None and time.perf_counter() > self.wall_deadline))
+        if hit:
+            self.budget_hit = True
+        return hit
 
     def accept(self) -> None:
         """The solved QP step becomes the plan; its active input bounds the next guess."""

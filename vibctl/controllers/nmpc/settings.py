@@ -28,9 +28,13 @@ import numpy as np
 
 from vibctl.plant.params import ParameterError
 
-__all__ = ["OCPSettings", "QPSettings", "RuntimeSettings", "SETTINGS_GROUPS", "SOLVERS", "settings_group"]
+__all__ = ["OCPSettings", "QPSettings", "RuntimeSettings", "SETTINGS_GROUPS", "SOLVERS", "DEADLINE_CLOCKS", "FLOP_RATE",
+           "settings_group"]
 
 SOLVERS = ("rti", "ipopt", "lqr")
+DEADLINE_CLOCKS = ("flops", "wall", "off")
+FLOP_RATE = 2e9  # flop/s the default budget assumes: about what the exported C (-O1) reaches on the
+# development machine (docs/export.md, "A bounded sample"); a drive's CPU sets its own
 
 
 def _set(obj, name, value) -> None:
@@ -150,6 +154,17 @@ class RuntimeSettings:
         ``max(1, |entry|)`` keep the prepared QP; in [0, inf), default 0 (any change re-prepares).
     time_budget : seconds per sample after which the shifted plan is applied instead, None
         (default: off) or in [0, inf).
+    deadline : the per-sample budget as a fraction of the sample time, in [0, 10] (default 0.8).
+        Where it is spent, the fast path's corrections stop and the QP solver is not run or its
+        iterations are cut: the sample's command is the fallback (shifted plan, LQR law), counted
+        in ``stats()["deadline_misses"]``.
+    deadline_clock : how the budget is counted: ``"flops"`` (default) the floating-point operations
+        of the sample's compiled calls against ``deadline * dt * flop_rate`` -- deterministic, the
+        same decisions on every machine and in the exported C; ``"wall"`` the wall time of the
+        sample against ``deadline * dt`` -- the real-time form, which depends on the machine's
+        load; ``"off"`` no budget.
+    flop_rate : floating-point operations per second the ``"flops"`` budget assumes, in (0, inf)
+        (default :data:`FLOP_RATE`): the drive CPU's rate on the generated code.
     codegen : native libraries of the transcription's functions (see :class:`~.ocp.ShootingOCP`).
     ipopt_options : options of the ``solver="ipopt"`` reference (API only).
     """
@@ -159,6 +174,9 @@ class RuntimeSettings:
     fast_path: bool = True
     reprepare_tol: float = 0.0
     time_budget: float | None = None
+    deadline: float = 0.8
+    deadline_clock: str = "flops"
+    flop_rate: float = FLOP_RATE
     codegen: bool = True
     ipopt_options: dict | None = None
 
@@ -168,6 +186,18 @@ class RuntimeSettings:
         tb = self.time_budget
         if tb is not None and not (np.isfinite(tb) and tb >= 0):
             raise ParameterError(f"time_budget={tb!r} s out of range; valid None or [0, inf)")
+        dl = self.deadline
+        if not (isinstance(dl, (int, float, np.integer, np.floating)) and not isinstance(dl, bool)
+                and np.isfinite(dl) and 0 <= dl <= 10):
+            raise ParameterError(f"deadline={dl!r} of the sample time out of range; valid [0, 10]")
+        _set(self, "deadline", float(dl))
+        if self.deadline_clock not in DEADLINE_CLOCKS:
+            raise ParameterError(f"deadline_clock={self.deadline_clock!r}; valid: {', '.join(DEADLINE_CLOCKS)}")
+        fr = self.flop_rate
+        if not (isinstance(fr, (int, float, np.integer, np.floating)) and not isinstance(fr, bool)
+                and np.isfinite(fr) and fr > 0):
+            raise ParameterError(f"flop_rate={fr!r} flop/s out of range; valid (0, inf)")
+        _set(self, "flop_rate", float(fr))
         _set(self, "split", bool(self.split))
         _set(self, "fast_path", bool(self.fast_path))
         if not (np.isfinite(self.reprepare_tol) and self.reprepare_tol >= 0):
