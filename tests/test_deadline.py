@@ -176,3 +176,15 @@ def test_exported_c_misses_the_same_samples(mill_model, tmp_path):
     assert doc["max_abs_diff_u"] <= 1e-6 * doc["torque_limit_Nm"]
     f = doc["flops_per_sample"]
     assert f["worst_case"] <= f["budget"] + f["ekf"] < f["worst_case_without_budget"]
+
+
+def test_wall_clock_budget_of_zero_misses_every_sample(f3_model):
+    """``deadline_clock=wall`` with ``deadline=0``: every sample is past its budget once its feedback
+    is computed (any elapsed time exceeds zero), so every sample is a miss on the fallback command."""
+    c = NMPCDrive(runtime=RuntimeSettings(deadline_clock="wall", deadline=0.0))
+    n = 100
+    r = simulate(f3_model, get_scenario("impact"), c, duration=n * 1e-3)
+    st = c.stats()
+    assert st["deadline_clock"] == "wall" and "deadline_flops" not in st
+    assert st["deadline_misses"] == st["fallbacks"] == n
+    assert r.status == "solver_fallback" and np.all(np.isfinite(r["F3.torque_trim"]))

@@ -162,7 +162,7 @@ class RuntimeSettings:
         of the sample's compiled calls against ``deadline * dt * flop_rate`` -- deterministic, the
         same decisions on every machine and in the exported C; ``"wall"`` the wall time of the
         sample against ``deadline * dt`` -- the real-time form, which depends on the machine's
-        load; ``"off"`` no budget.
+        load; ``"off"`` (or None, False) no budget.
     flop_rate : floating-point operations per second the ``"flops"`` budget assumes, in (0, inf)
         (default :data:`FLOP_RATE`): the drive CPU's rate on the generated code.
     codegen : native libraries of the transcription's functions (see :class:`~.ocp.ShootingOCP`).
@@ -191,6 +191,8 @@ class RuntimeSettings:
                 and np.isfinite(dl) and 0 <= dl <= 10):
             raise ParameterError(f"deadline={dl!r} of the sample time out of range; valid [0, 10]")
         _set(self, "deadline", float(dl))
+        if self.deadline_clock is None or self.deadline_clock is False:  # a settings string's "off" / "none"
+            _set(self, "deadline_clock", "off")
         if self.deadline_clock not in DEADLINE_CLOCKS:
             raise ParameterError(f"deadline_clock={self.deadline_clock!r}; valid: {', '.join(DEADLINE_CLOCKS)}")
         fr = self.flop_rate
