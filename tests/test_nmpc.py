@@ -345,7 +345,7 @@ def test_interface_and_bad_input(f3_model):
 def test_settings_groups_flat_keywords_and_settings_strings():
     """The settings come in three frozen groups; a flat keyword given to the constructor is a
     TypeError naming its group; a settings string keeps the flat names, routed to the groups from
-    the class's defaults (nmpc-tension's horizon 10)."""
+    the class's defaults (nmpc-tension's horizon 10 and its budget off)."""
     from vibctl.registry import controller_settings, make_controller
 
     with pytest.raises(TypeError, match=r"horizon is now OCPSettings\(horizon=\.\.\.\): pass ocp=OCPSettings\(horizon=20\)"):
@@ -361,7 +361,9 @@ def test_settings_groups_flat_keywords_and_settings_strings():
     assert NMPCTension().ocp_settings == OCPSettings(horizon=10) and NMPCDrive().ocp_settings == OCPSettings()
     c, _ = make_controller("nmpc-tension:interval=2,qp_corrections=5,fast_path=false")
     assert c.ocp_settings == OCPSettings(horizon=10, interval=2)
-    assert c.qp_settings == QPSettings(qp_corrections=5) and c.runtime_settings == RuntimeSettings(fast_path=False)
+    # nmpc-tension's runtime default has no per-sample budget (deadline_clock="off")
+    assert c.qp_settings == QPSettings(qp_corrections=5)
+    assert c.runtime_settings == RuntimeSettings(fast_path=False, deadline_clock="off")
     c, _ = make_controller("nmpc-drive+ekf:horizon=20")
     assert (c.ocp_settings.horizon, c.ocp_settings.line_lead, c.qp_settings.qp_solver, c.qp_settings.hpipm_mu0,
             c.qp_settings.qp_corrections) == (20, 10.0, "ipm", 1e3, 10)
