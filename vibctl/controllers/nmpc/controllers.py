@@ -178,9 +178,9 @@ class _NMPC:
             elif observe:
                 d0, xd = self._line_obs.update(d[0])
                 self._xd[:] = xd
-                d = (d0,)
+                d = d0  # one entry: a float fills it
             else:
-                d = (self._line_obs.x[0],)
+                d = float(self._line_obs.x[0])
         th, pm = self._th, self.pm
         th[:pm.n_x] = obs.x
         th[pm.n_x:pm.n_x + pm.n_p] = obs.p
@@ -215,8 +215,12 @@ class _NMPC:
     def _advance_aux(self, u) -> None:
         """Exact zero-order-hold update of the input integrals ``d(xi)/dt = u - xi / tau``."""
         if self.pm.n_int:
-            self._xi *= self._aux_a
-            self._xi += self._aux_b * u
+            xi = self._xi
+            if xi.size == 1 and u.size == 1:  # the same two roundings on floats
+                xi[0] = xi[0] * self._aux_a + self._aux_b * float(u[0])
+                return
+            xi *= self._aux_a
+            xi += self._aux_b * u
 
     def _lqr(self, zh, theta) -> np.ndarray:
         ocp = self.ocp
