@@ -80,6 +80,9 @@ def _field(p, faults=True):
                    help="a SensorModel field, e.g. omega_noise=0.01 or delay_steps=2 (repeatable)")
     p.add_argument("--fault", action="append", default=[], metavar="SPEC",
                    help="KIND:SIGNAL@T0[+DURATION][=VALUE], e.g. spike:F3.omega_M@5.0=1000 (repeatable)")
+    p.add_argument("--loop", choices=("auto", "per_sample", "compiled"), default="auto",
+                   help="the sample loop: auto (compiled where the run supports it), per_sample (Python per "
+                        "sample), compiled (refused where not supported); solver.loop names the one used")
 
 
 _EPILOG = """examples:
@@ -281,7 +284,7 @@ def _field_kw(a) -> dict:
     sensors = parsed(a.sensor, "--sensor")
     sensor_model(a.conditions, sensors)
     return {"conditions": a.conditions, "plant_overrides": parsed(a.plant_set, "--plant-set"), "sensors": sensors,
-            "faults": parse_faults(a.fault)}
+            "faults": parse_faults(a.fault), "loop": getattr(a, "loop", "auto")}
 
 
 def _checked_model(a, fkw):

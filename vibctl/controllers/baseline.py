@@ -5,7 +5,7 @@ import numpy as np
 
 from vibctl.loop.contracts import Context, Observation
 
-__all__ = ["NoControl", "SpeedPI"]
+__all__ = ["NoControl", "SpeedPI", "ZeroTrimProgram"]
 
 
 class _ZeroTrim:
@@ -22,6 +22,33 @@ class _ZeroTrim:
 
     def stats(self) -> dict:
         return {"failures": 0, "fallbacks": 0}
+
+    def compiled_sample(self, ctx: Context, estimate: bool = False) -> "ZeroTrimProgram":
+        """The sample as CasADi (the compiled closed loop): no state, no trim."""
+        return ZeroTrimProgram(ctx.model)
+
+
+class ZeroTrimProgram:
+    """The sample of ``none`` and ``pi`` as a CasADi function: ``(s, x, d, p, skip) -> (s, 0, 0, 0)``
+    (no state, no trim, no decision); the program interface of :mod:`vibctl.loop.compiled`."""
+
+    def __init__(self, model):
+        import casadi as ca  # deferred: the baselines' own path does not need CasADi
+
+        s, x, d, p, skip = (ca.SX.sym(n, k) for n, k in (("s", 0), ("x", model.nx), ("d", len(model.stands)),
+                                                          ("p", model.np_), ("skip", 1)))
+        self.function = ca.Function("zero_trim_sample", [s, x, d, p, skip],
+                                    [s, ca.SX.zeros(model.nu), ca.SX(0), ca.SX(0)],
+                                    ["s", "x", "d", "p", "skip"], ["s_next", "u", "event", "saturated"])
+
+    def state(self) -> np.ndarray:
+        return np.zeros(0)
+
+    def decide(self, s, x, p) -> "ZeroTrimProgram":  # pragma: no cover - never asked: no event
+        return self
+
+    def finish(self, s, saturated_samples: int) -> None:
+        """Nothing to write back."""
 
 
 class NoControl(_ZeroTrim):

@@ -59,7 +59,8 @@ from vibctl.controllers.lqr_design import (FEEDFORWARD_MODES, LQRDesign, LQRWeig
                          design_tension, front_tension_offset)
 
 __all__ = list(lqr_design.__all__) + ["LQRController", "LQRDrive", "LQRTension", "LQRCombined", "TrueDisturbance",
-                                      "LQRExportDescription", "DriveLimit", "flag_indices"]
+                                      "LQRExportDescription", "DriveLimit", "flag_indices",
+                                      "LQRSampleProgram"]
 
 
 # --------------------------------------------------------------------------
@@ -620,6 +621,13 @@ class LQRController:
         """``failures``, ``fallbacks`` (configurations without a new design), ``redesigns``, ``saturated_samples``."""
         return dict(self._stats)
 
+    def compiled_sample(self, ctx, estimate: bool = False):
+        """This controller's sample as CasADi (:class:`LQRSampleProgram`), after :meth:`reset`; None where the
+        sample needs Python (field conditions: the drive-limit logic runs there)."""
+        if getattr(ctx, "conditions", "ideal") != "ideal" or getattr(ctx, "automation", None) is not None:
+            return None
+        return LQRSampleProgram(self, estimate)
+
 
 _PARAMS_DOC = """
     Parameters
@@ -788,3 +796,135 @@ class TrueDisturbance:
 
     def stats(self) -> dict:
         return dict(getattr(self.inner, "stats", dict)())
+
+
+class LQRSampleProgram:
+    """One sample of an :class:`LQRController` as a CasADi function (the compiled closed loop).
+
+    ``function(s, x, d, p, skip) -> (s_next, u, event, saturated)``: the controller's call
+    (:meth:`LQRController.__call__`) on the state vector ``s`` (:meth:`state`: reference,
+    input offset, controller states, feedforward line states, the reference's moving flag,
+    the last strip-presence flags and the debounce count), the state seen ``x``, the
+    disturbance estimate ``d`` (``n_stands``; read only with ``estimate``), the schedule
+    ``p`` and ``skip`` (1: the gain scheduling of this sample was done by :meth:`decide`).
+    ``event`` is 1 where the gain scheduling would act (a new strip configuration, or its
+    debounce): the caller then hands the sample to :meth:`decide` in Python and runs it again
+    with ``skip``.  Ideal conditions only (the drive-limit logic of the field runs on Python).
+
+    Parameters
+    ----------
+    controller : the reset :class:`LQRController` (its design in use).
+    estimate : whether the observation carries ``d`` (an estimator runs).
+    """
+
+    def __init__(self, controller: "LQRController", estimate: bool):
+        import casadi as ca  # deferred: the controllers' numpy path does not need CasADi
+
+        c = controller
+        self.controller, self.estimate = c, bool(estimate)
+        model, d = c._model, c._d
+        nx, nu, ns = model.nx, model.nu, len(model.stands)
+        nc, m = c._c.size, c._m
+        nw = 0 if c._w is None else c._w.size
+        nf = c._flags_idx.size
+        self._sizes = (nx, nu, nc, nw, 1, nf, 1)
+        s = ca.SX.sym("s", sum(self._sizes))
+        x, dd, p, skip = ca.SX.sym("x", nx), ca.SX.sym("d", ns), ca.SX.sym("p", model.np_), ca.SX.sym("skip")
+        parts, k = [], 0
+        for n in self._sizes:
+            parts.append(s[k:k + n])
+            k += n
+        ref, u_off, cs, w, moving, fprev, pending = parts
+        event = ca.SX(0)
+        fprev_n, pending_n = fprev, pending
+        if c.schedule:
+            v = p[[int(i) for i in c._flags_idx]]
+            dv = v - fprev
+            dest = ca.if_else(dv < -1e-12, 0, ca.if_else(dv > 1e-12, 1, v > 0.5))
+            flags = np.frombuffer(c._flags, dtype=bool).astype(float)
+            differs = ca.sum1(dest != ca.DM(flags)) > 0
+            event = differs * (1 - skip)
+            fprev_n = v
+            pending_n = ca.if_else(skip, pending, 0)
+        idx = d.state_index
+        e = (x - ref)[[int(i) for i in idx]]
+        y = ca.mtimes(ca.DM(c._M), ca.vertcat(e, cs))
+        v, c_new = y[:m], y[m:]
+        w_n = w
+        if nw and self.estimate:
+            finite = ca.sum1(dd - dd == 0) == ns  # NaN or inf give NaN
+            w1 = w + ca.mtimes(ca.DM(d.ff_L), dd - ca.mtimes(ca.DM(d.ff_H), w))
+            dvf = ca.mtimes(ca.DM(c._Kw), w1)
+            v = ca.if_else(finite, v - dvf, v)
+            c_new = ca.if_else(finite, c_new - ca.mtimes(ca.DM(c._Bc), dvf), c_new)
+            w_n = ca.if_else(finite, ca.mtimes(ca.DM(d.ff_W), w1), w)
+        vs = ca.fmin(ca.fmax(v, ca.DM(d.lo)), ca.DM(d.hi))
+        dvs = vs - v
+        saturated = ca.sum1(dvs != 0) > 0
+        c_new = c_new + ca.mtimes(ca.DM(c._Bc), dvs)
+        if d.n_xi:
+            sxi = list(range(c._sxi.start, c._sxi.stop))
+            c_new[sxi] = c_new[sxi] - ca.mtimes(ca.DM(c._Kxi_pinv), dvs)
+        sd = list(range(c._sd.start, c._sd.stop))
+        if c._comp_delay:
+            applied = c_new[sd]
+        else:
+            applied = cs[sd] if d.delay else vs
+        target = x if c.reference == "washout" else ca.DM(c._ref_target)
+        ref_m = ref + c._a_ref * (target - ref)
+        uoff_m = u_off + c._a_ref * (ca.DM(c._u_off_target) - u_off)
+        if c.reference == "trim":
+            done = ca.mmax(ca.fabs(ref_m - target) / ca.DM(model.state_scale)) < 1e-9
+            ref_m = ca.if_else(done, target, ref_m)
+            uoff_m = ca.if_else(done, ca.DM(c._u_off_target), uoff_m)
+            moving_m = 1 - done
+        else:
+            moving_m = ca.SX(1)
+        ref_n = ca.if_else(moving, ref_m, ref)
+        uoff_n = ca.if_else(moving, uoff_m, u_off)
+        moving_n = ca.if_else(moving, moving_m, moving)
+        for j in c._dead_u:
+            uoff_n[int(j)] = 0
+        u = ca.SX(uoff_n)
+        for j, i in enumerate(d.input_index):
+            u[int(i)] = uoff_n[int(i)] + applied[j]
+        s_next = ca.vertcat(ref_n, uoff_n, c_new, w_n, moving_n, fprev_n, pending_n)
+        self.function = ca.Function("lqr_sample", [s, x, dd, p, skip], [s_next, u, event, saturated],
+                                    ["s", "x", "d", "p", "skip"], ["s_next", "u", "event", "saturated"])
+
+    def state(self) -> np.ndarray:
+        """The controller's state as the vector ``s`` of :attr:`function`."""
+        c = self.controller
+        w = np.zeros(0) if (c._w is None) else c._w
+        return np.concatenate([c._ref, c._u_off, c._c, w, [float(c._ref_moving)], c._flags_prev,
+                               [float(c._pending)]])
+
+    def load(self, s: np.ndarray) -> None:
+        """Write the state vector ``s`` into the controller (the per-sample path goes on from it)."""
+        c = self.controller
+        parts, k = [], 0
+        for n in self._sizes:
+            parts.append(np.array(s[k:k + n], dtype=float))
+            k += n
+        c._ref, c._u_off, c._c = parts[0], parts[1], parts[2]
+        if c._w is not None:
+            c._w = parts[3]
+        c._ref_moving = bool(parts[4][0])
+        c._flags_prev = parts[5]
+        c._pending = int(round(parts[6][0]))
+
+    def decide(self, s: np.ndarray, x: np.ndarray, p: np.ndarray) -> "LQRSampleProgram":
+        """The gain scheduling of one sample in Python from the state ``s`` (``event`` was 1), with the
+        state seen ``x`` and schedule ``p``; returns the program of the design then in use, whose
+        :meth:`state` goes on (run the sample again with ``skip``)."""
+        self.load(s)
+        c = self.controller
+        c._x_last = np.asarray(x, dtype=float)
+        c._reschedule(np.asarray(p, dtype=float))
+        return LQRSampleProgram(c, self.estimate)
+
+    def finish(self, s: np.ndarray, saturated_samples: int) -> None:
+        """After the compiled samples: the state ``s`` written back and the saturated samples counted."""
+        self.load(s)
+        self.controller._stats["saturated_samples"] += int(saturated_samples)
+

@@ -148,6 +148,7 @@ __all__ = [
     "EKFTuning",
     "DriveEKF",
     "MillEKF",
+    "EKFSampleProgram",
     "EKFExportDescription",
     "augmented_rhs",
     "augmented_step",
@@ -964,6 +965,19 @@ class MillEKF:
             b[self.nx + list(model.stands).index(s)] = 3.0 * T[s]
         self._bound = b
 
+    def compiled_sample(self, ctx):
+        """This filter's sample as CasADi (:class:`EKFSampleProgram`), right after :meth:`reset`.
+
+        The program is the one-call sample (:func:`vibctl.estimation.ekf_numerics.ekf_sample`) the filter
+        runs (``native``: under field conditions by default).  None on the reference path (ideal
+        conditions by default, a full ``Q`` or ``R``): its numpy arithmetic is not the one-call
+        sample's, and the two differ beyond rounding on a run's record."""
+        if self.ekf is None:
+            raise ParameterError("MillEKF.compiled_sample called before reset(ctx, y_names)")
+        if self._nat is None:  # the reference path (numpy): its arithmetic is not the one-call sample's
+            return None
+        return EKFSampleProgram(self)
+
     def stats(self) -> dict:
         """``estimator_restarts`` (resets to a bounded state) and ``rejected_measurements`` (gated readings)."""
         return {"estimator_restarts": int(getattr(self, "restarts", 0)),
@@ -1183,6 +1197,8 @@ class _NativeSample:
         self._fb.set_output(0, self._s[0])
         self._k = 0
         self.cur = self._s[0]
+        self.function = f
+        self.lib = lib
         self.compiled = self._fa.native
 
     def state(self, name: str) -> np.ndarray:
@@ -1195,6 +1211,64 @@ class _NativeSample:
         self._k = 1 - k
         self.cur = self._s[1 - k]
         return rc
+
+
+class EKFSampleProgram:
+    """One sample of a :class:`MillEKF` as a CasADi function (the compiled closed loop).
+
+    ``function(s, y, u_new, p_new, t_new, applied, flags, params) -> (s_next, x_est, info)``: the
+    filter's one-call sample (:func:`~vibctl.estimation.ekf_numerics.ekf_sample`), its native library
+    where there is one (the per-sample path's, bit for bit), with ``params`` its design data and
+    ``flags`` (:meth:`flags`) the queue's per sample.  ``p_new``, ``t_new`` are the schedule and time
+    of the previous update (the interval that starts there), ``applied`` the basic automation's torque
+    that acted (field; else one zero).  Where ``info[0]`` is not 1 or ``x_est`` is not finite Python
+    would restart the filter: the caller stops there.
+
+    Parameters
+    ----------
+    ekf : the reset :class:`MillEKF` on its one-call sample.
+    """
+
+    def __init__(self, ekf: "MillEKF"):
+        self.ekf = ekf
+        nat = ekf._nat
+        f = nat.function
+        self.function = f if nat.lib is None else ca.external(f.name(), str(nat.lib))
+        self.params = nat.params.copy()
+        self.nx = ekf.nx
+
+    def state(self) -> np.ndarray:
+        """The filter's state vector (the one-call sample's ``s``)."""
+        return self.ekf._nat.cur.copy()
+
+    def flags(self, n: int) -> np.ndarray:
+        """The queue flags of the next ``n`` updates, ``(n, n_flags)`` (no restart among them)."""
+        e = self.ekf
+        nq, new = e._nq, e._p_prev is not None
+        out = np.empty((n, e._nat.layout.n_flags))
+        for k in range(n):
+            m = nq + new
+            out[k] = e._flag_table[m][new]
+            nq, new = m - (m > e.delay), True
+        return out
+
+    def advance(self, s: np.ndarray, n: int, rejected: int, p_last: np.ndarray, t_last: float) -> None:
+        """After ``n`` compiled updates: the state ``s``, the rejected readings, the last schedule and time."""
+        if n <= 0:
+            return
+        e = self.ekf
+        nat = e._nat
+        nq, new = e._nq, e._p_prev is not None
+        for _ in range(n):
+            m = nq + new
+            nq, new = m - (m > e.delay), True
+        e._nq = nq
+        nat.cur[:] = s
+        e.rejected += int(rejected)
+        nat.p[:] = p_last
+        nat.t[0] = t_last
+        e._p_prev = nat.p
+        e._t_prev = float(t_last)
 
 
 class _Predictor:

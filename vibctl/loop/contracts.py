@@ -19,6 +19,17 @@ marks a controller that reads no state (allowed without an estimator under
 ``conditions="field"``); ``zero_input = True`` one that never applies a trim (the
 simulator may then integrate the record in compiled blocks).
 
+Optionally, ``compiled_sample(ctx, estimate) -> program`` (after ``reset``; None where the
+sample needs Python) offers the controller's sample as CasADi for the compiled loop
+(:mod:`vibctl.loop.compiled`): the program has ``function(s, x, d, p, skip) -> (s_next, u, event,
+saturated)`` on a state vector ``s``, ``state()`` (the controller's state as ``s``),
+``decide(s, x, p) -> program`` (what Python decides at a sample whose ``event`` is 1, e.g. a gain
+switch; the sample then runs again with ``skip`` 1) and ``finish(s, saturated_samples)`` (the
+state and counts written back).  An estimator may offer ``compiled_sample(ctx) -> program`` (after
+``reset``) with ``function(s, y, u_new, p_new, t_new, applied, flags, params) -> (s_next, x_est,
+info)``, ``params``, ``state()``, ``flags(n)`` and ``advance(s, n, rejected, p_last, t_last)``
+(see :class:`vibctl.estimation.ekf.EKFSampleProgram`).  The simulator knows both only through these.
+
 An estimator (:class:`Estimator`) is reset once with the :class:`Context` and the names of
 the readings, then updated every sample, before the controller, with the readings, the
 input that acted over the last sample, the schedule, the time and the basic automation's

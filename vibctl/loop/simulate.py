@@ -63,6 +63,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from vibctl import interrupts
+from vibctl.loop.compiled import LOOPS, CompiledLoopStop, run_compiled, unsupported
 from vibctl.loop.conditions import CONDITION_TYPES, IdealConditions
 from vibctl.loop.contracts import Context, Estimator, Observation
 from vibctl.loop.faults import Fault, FaultInjector, parse_faults
@@ -76,7 +77,7 @@ from vibctl.loop.stepping import check_step_resolves, step_call
 from vibctl.plant.trim import Trim
 
 __all__ = ["SensorModel", "Sensors", "Estimator", "SimResult", "simulate", "check_run_args", "measurement_names",
-           "evaluate_outputs", "slack_events", "plant_model", "CONDITIONS", "STATUS_SEVERITY"]
+           "evaluate_outputs", "slack_events", "plant_model", "CONDITIONS", "STATUS_SEVERITY", "LOOPS"]
 
 CONDITIONS = tuple(CONDITION_TYPES)  # ("ideal", "field")
 # worst first: the status of a run names the worst event that happened
@@ -304,7 +305,7 @@ def _stepper(plant: MillModel, dt: float, n_sub: int, faults: FaultInjector):
 def simulate(model: MillModel, scenario: Scenario, controller, estimator=None, *, dt: float = 1e-3,
              n_sub: int = 4, duration: float | None = None, seed: int = 0, sensors=None,
              x0: np.ndarray | None = None, conditions: str = "ideal", plant_overrides: dict | None = None,
-             faults=()) -> SimResult:
+             faults=(), loop: str = "auto") -> SimResult:
     """Run ``controller`` (and ``estimator``) on the plant through ``scenario``.
 
     Parameters
@@ -328,6 +329,11 @@ def simulate(model: MillModel, scenario: Scenario, controller, estimator=None, *
         changed (model mismatch; ``model`` stays the design model).
     faults : fault specs ``KIND:SIGNAL@T0[+DURATION][=VALUE]`` or :class:`vibctl.loop.faults.Fault`
         objects (times on the scenario clock).
+    loop : ``"auto"`` (default: the compiled loop where the run supports it, else the per-sample
+        loop), ``"per_sample"`` (one Python iteration per sample) or ``"compiled"`` (the compiled
+        loop of :mod:`vibctl.loop.compiled`; a run it does not support is refused).  Either loop
+        gives the same record (to rounding); ``solver["loop"]`` names the one used (``"blocks"``,
+        ``"compiled"``, ``"per_sample"``) and ``solver["loop_reason"]`` why not the compiled one.
 
     Returns
     -------
@@ -377,13 +383,36 @@ def simulate(model: MillModel, scenario: Scenario, controller, estimator=None, *
     X[:, 0] = cond.x0
     t_wall = time.perf_counter()
     U_inj = None if scenario.injection is None else scenario.injection.matrix(plant, t)
-    if _zero_input(controller) and estimator is None and cond.blocks_allowed() and U_inj is None:
+    if loop not in LOOPS:
+        raise ParameterError(f"loop={loop!r} unknown; valid: {', '.join(LOOPS)}")
+    loop_used, loop_reason, loop_figures = "per_sample", None, {}
+    if loop != "per_sample" and not (_zero_input(controller) and estimator is None and cond.blocks_allowed()
+                                     and U_inj is None):
+        loop_reason = unsupported(cond, controller, estimator, meas, inj, conditions)
+        if loop_reason is not None and loop == "compiled":
+            raise ParameterError(f"loop='compiled' not available for this run: {loop_reason}; use loop='auto'")
+    elif loop == "per_sample":
+        loop_reason = "loop=per_sample"
+    if loop != "per_sample" and _zero_input(controller) and estimator is None and cond.blocks_allowed() \
+            and U_inj is None:
+        loop_used = "blocks"
         run_blocks(plant, dt, n_sub, cond.x0, P, t, X)
         t_read = time.perf_counter()
         cond.observe_states(X)  # the readings the sample loop would have delivered (not in the wall time)
         t_wall += time.perf_counter() - t_read
         interrupts.check()  # a Ctrl-C swallowed inside the compiled blocks
         xhat_log, step_times, failures, first_error, clipped = None, [], 0, None, 0
+    elif loop != "per_sample" and loop_reason is None:
+        try:
+            xhat_log, step_times, failures, first_error, clipped, loop_figures = run_compiled(
+                cond, controller, estimator, ctx, X, U_inj, ActuatorRange(plant), dt, n_sub, meas)
+            loop_used = "compiled"
+        except CompiledLoopStop as e:  # the case again on the per-sample loop: never a half-compiled record
+            r = simulate(model, scenario, controller, estimator, dt=dt, n_sub=n_sub, duration=duration, seed=seed,
+                         sensors=sensors, x0=x0, conditions=conditions, plant_overrides=plant_overrides,
+                         faults=faults, loop="per_sample")
+            r.solver["loop_reason"] = f"the compiled loop stopped at sample {e.sample}: {e.reason}"
+            return r
     else:
         xhat_log, step_times, failures, first_error, clipped = _run_samples(cond, controller, estimator, ctx, step,
                                                                             X, U_inj)
@@ -423,7 +452,9 @@ def simulate(model: MillModel, scenario: Scenario, controller, estimator=None, *
         events += breaks
         status_events.append("strip_break")
     status, solver = _summary(status_events, controller, estimator, step_times, failures, first_error, dt,
-                              fault_list, {**cond.solver_figures(), "clipped_commands": clipped})
+                              fault_list, {**cond.solver_figures(), "clipped_commands": clipped, "loop": loop_used,
+                                           "loop_reason": loop_reason,
+                                           **{f"loop_{k}": v for k, v in loop_figures.items()}})
     return SimResult(t=t, signals=signals, preset=plant.mill.name, scenario=scenario, controller=controller.name,
                      status=status, trim=cond.trim, model=plant, step_times_s=np.asarray(step_times), solver=solver,
                      events=events, wall_time_s=wall, conditions=conditions, plant_overrides=dict(plant_overrides or {}),

@@ -1,0 +1,92 @@
+"""The compiled closed loop (vibctl.loop.compiled) computes what the per-sample loop computes.
+
+Each path is forced by ``simulate(..., loop=...)``; the runs use the same seed.  The tolerance:
+both loops run the same plant step (the same native library) and the same filter sample (the
+per-sample path's one-call library), so they differ only in how the controller's gain law is
+summed (numpy's BLAS against CasADi's virtual machine): rounding, 1e-16 relative per sample, which
+a stable loop keeps far below 1e-9 of each signal's range.  The encoders' count quantization in an
+estimator's feedback turns a rounding difference into a whole count once the angle lies at a
+count's edge, so the runs with an estimator read encoders without quantization (``encoder_counts=0``,
+the speed noise kept): there the loops agree to rounding on every signal.
+"""
+import numpy as np
+import pytest
+
+from vibctl.loop.scenarios import get_scenario
+from vibctl.loop.simulate import simulate
+from vibctl.plant.params import ParameterError
+from vibctl.registry import make_controller
+
+RTOL = 1e-9  # relative to each signal's range (see the module docstring)
+
+
+def _run(model, scenario, name, loop, native=None, **kw):
+    ctrl, est = make_controller(name)
+    if est is not None and native is not None:
+        est.native = native
+    return simulate(model, get_scenario(scenario), ctrl, est, loop=loop, **kw)
+
+
+def _worst(a, b) -> tuple[float, str]:
+    assert a.t.size == b.t.size
+    worst, name = 0.0, ""
+    for k, v in a.signals.items():
+        rng = float(np.ptp(v)) or 1.0
+        d = float(np.max(np.abs(v - b.signals[k]))) / rng
+        if not d <= worst:  # NaN counts as worst
+            worst, name = d, k
+    return worst, name
+
+
+def test_lqr_ideal_equals_per_sample_with_reschedule(mill_model):
+    # tail-out: F2 empties, the gain scheduling switches the design twice (decided in Python)
+    a = _run(mill_model, "tail-out", "lqr-drive", "per_sample", duration=1.2)
+    b = _run(mill_model, "tail-out", "lqr-drive", "compiled", duration=1.2)
+    assert a.solver["loop"] == "per_sample" and b.solver["loop"] == "compiled"
+    assert b.solver["loop_python_samples"] >= 2  # the switch and its debounce ran in Python
+    assert b.solver["redesigns"] == a.solver["redesigns"] >= 1
+    worst, name = _worst(a, b)
+    assert worst < RTOL, (name, worst)
+    assert a.status == b.status
+    for k in a.readings:  # the readings (sensors, seeded noise, encoder counts) as delivered
+        np.testing.assert_allclose(b.readings[k], a.readings[k], rtol=0, atol=RTOL * (np.ptp(a.readings[k]) or 1))
+
+
+def test_lqr_ekf_ideal_equals_per_sample(mill_model):
+    kw = dict(duration=1.2, sensors={"encoder_counts": 0})
+    a = _run(mill_model, "tail-out", "lqr-drive+ekf", "per_sample", native=True, **kw)
+    b = _run(mill_model, "tail-out", "lqr-drive+ekf", "compiled", native=True, **kw)
+    assert b.solver["loop"] == "compiled"
+    worst, name = _worst(a, b)
+    assert worst < RTOL, (name, worst)
+    assert b.solver["rejected_measurements"] == a.solver["rejected_measurements"]
+    assert b.solver["estimator_restarts"] == 0
+
+
+def test_auto_falls_back_with_reason(mill_model):
+    # field conditions: the per-sample loop, and the reason named
+    r = _run(mill_model, "tail-out", "lqr-drive+ekf", "auto", conditions="field", duration=0.05)
+    assert r.solver["loop"] == "per_sample" and "field" in r.solver["loop_reason"]
+    # the filter's reference path (ideal default): stopped at sample 0, the case on the per-sample loop
+    r = _run(mill_model, "tail-out", "lqr-drive+ekf", "auto", duration=0.05)
+    assert r.solver["loop"] == "per_sample" and "sample 0" in r.solver["loop_reason"]
+
+
+def test_compiled_refused_where_not_supported(mill_model):
+    with pytest.raises(ParameterError, match="loop='compiled'"):
+        _run(mill_model, "tail-out", "lqr-drive+ekf", "compiled", conditions="field", duration=0.05)
+    with pytest.raises(ParameterError, match="loop="):
+        _run(mill_model, "tail-out", "lqr-drive", "fast", duration=0.05)
+
+
+def test_estimator_restart_falls_back(f3_model):
+    # a speed spike the gate lets through after gate_reset samples would restart the filter only on a
+    # bound breach; force a restart instead with an initial estimate far out of its bounds
+    ctrl, est = make_controller("lqr-drive+ekf")
+    est.native = True
+    est.x0 = None
+    est.d0 = np.full(len(f3_model.stands), 1e12)  # a disturbance estimate beyond its bound: restart at once
+    r = simulate(f3_model, get_scenario("impact"), ctrl, est, loop="compiled", duration=0.05)
+    assert r.solver["loop"] == "per_sample"
+    assert "restart" in r.solver["loop_reason"] and "sample 0" in r.solver["loop_reason"]
+    assert r.solver["estimator_restarts"] >= 1
