@@ -1234,6 +1234,7 @@ class EKFSampleProgram:
         nat = ekf._nat
         f = nat.function
         self.function = f if nat.lib is None else ca.external(f.name(), str(nat.lib))
+        self.key = (f.name(), str(nat.lib), id(f))  # what the function computes (one library per source)
         self.params = nat.params.copy()
         self.nx = ekf.nx
 

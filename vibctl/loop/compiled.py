@@ -32,7 +32,7 @@ measurement delay under ideal conditions.
 """
 from __future__ import annotations
 
-import os
+import hashlib
 import time
 
 import casadi as ca
@@ -49,6 +49,8 @@ MAPACCUM_BASE = 4  # the chunk as nested mapaccums of 4 (a flat one of 250 takes
 LOOPS = ("auto", "per_sample", "compiled")
 
 _TIMES = {"compile_s": 0.0}
+_CHUNKS: dict = {}  # per process: the chunk functions by what they compute (oldest dropped first)
+CHUNK_CACHE = 32
 
 
 class CompiledLoopStop(RuntimeError):
@@ -242,13 +244,26 @@ def run_compiled(cond, controller, estimator, ctx, X: np.ndarray, U_inj, actuato
     state = np.concatenate([x0, np.zeros(plant.nu), angle0, aq0, es0, prog.state()])
     ny = len(sensors.names)
     cache = {}
+    fs, c_plant = _plant_step(plant, dt, n_sub)
+    # what the chunk function depends on besides the controller's sample: one key per value, so that
+    # a run like an earlier one in this process (a benchmark's repeat, a study's nominal plant) builds nothing
+    base_key = (id(fs), None if c_plant is None else hashlib.sha1(c_plant.tobytes()).hexdigest(), float(dt),
+                int(n_sub), _sensor_function(sensors, plant.nx, dt).serialize(),
+                None if est_prog is None else (est_prog.key, est_prog.params.tobytes()))
 
     def loop_call(p_):
         key = id(p_.function)
         if key not in cache:
-            f, sizes, (_, nxz) = _loop_function(plant, dt, n_sub, sensors, p_, est_prog)
-            cache[key] = (*_chunk_call(f), sizes, nxz, p_)
-        return cache[key]
+            full = (base_key, hashlib.sha1(p_.function.serialize().encode()).hexdigest())
+            hit = _CHUNKS.get(full)
+            if hit is None:
+                f, sizes, (_, nxz) = _loop_function(plant, dt, n_sub, sensors, p_, est_prog)
+                hit = (*_chunk_call(f), sizes, nxz)
+                if len(_CHUNKS) >= CHUNK_CACHE:
+                    _CHUNKS.pop(next(iter(_CHUNKS)))
+                _CHUNKS[full] = hit
+            cache[key] = hit
+        return (*cache[key], p_)
 
     call, consts, sizes, nxz, _ = loop_call(prog)
     offs = np.cumsum((0,) + sizes)

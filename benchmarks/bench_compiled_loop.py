@@ -1,0 +1,102 @@
+"""The compiled closed loop against the per-sample loop: wall time per run, in the same process.
+
+Cases (``csp-f2-f4`` ``tail-out``, 2 s of mill time, seed 0), each run on ``loop="per_sample"`` and
+``loop="auto"`` in interleaved rounds (so a change of machine load scales both sides):
+
+* ``field lqr-drive+ekf``: the target case.  Field conditions take the per-sample loop on both
+  sides today (the event detection and the basic automation are Python): the ratio is ~1 and
+  ``loop`` / ``loop_reason`` say so;
+* ``ideal lqr-drive+ekf`` with the filter on its one-call sample (``MillEKF(native=True)``, the
+  field default): compiled;
+* ``ideal lqr-drive``: compiled (state feedback).
+
+Reported per case: the loop each side used, the median wall time of the run (``simulate`` from
+call to return: set-up, loop, outputs; and ``wall_time_s``: the loop alone), their ratios, the
+largest difference of any signal relative to its range, and the first run's extra time (building
+the chunk functions: ``compile_s``; no C is compiled by the compiled loop itself, it calls the
+per-sample loop's native plant and filter code).
+
+    python benchmarks/bench_compiled_loop.py [--repeats 3] [--json OUT.json]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+
+import numpy as np
+
+
+def _case(model, scenario, name, conditions, native, loop):
+    from vibctl.loop.simulate import simulate
+    from vibctl.registry import make_controller
+
+    ctrl, est = make_controller(name)
+    if est is not None and native is not None:
+        est.native = native
+    t0 = time.perf_counter()
+    r = simulate(model, scenario, ctrl, est, conditions=conditions, loop=loop)
+    return r, time.perf_counter() - t0
+
+
+def _worst(a, b) -> float:
+    return max(float(np.max(np.abs(v - b.signals[k]))) / (float(np.ptp(v)) or 1.0) for k, v in a.signals.items())
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--json", default=None, metavar="OUT.json")
+    a = ap.parse_args(argv)
+    if a.repeats < 1:
+        print("bench_compiled_loop: --repeats must be an integer >= 1", file=sys.stderr)
+        return 2
+    from vibctl.loop.compiled import compile_seconds
+    from vibctl.loop.scenarios import get_scenario
+    from vibctl.plant.model import build_model
+    from vibctl.plant.presets import load_preset
+
+    model = build_model(load_preset("csp-f2-f4"))
+    sc = get_scenario("tail-out")
+    cases = [("field lqr-drive+ekf", "lqr-drive+ekf", "field", None),
+             ("ideal lqr-drive+ekf (native filter)", "lqr-drive+ekf", "ideal", True),
+             ("ideal lqr-drive", "lqr-drive", "ideal", None)]
+    out = {"preset": "csp-f2-f4", "scenario": "tail-out", "repeats": a.repeats, "load_average": os.getloadavg(),
+           "cases": {}}
+    for label, name, cond, native in cases:
+        c0 = compile_seconds()
+        first, t_first = _case(model, sc, name, cond, native, "auto")  # builds what the compiled loop needs
+        build_s = compile_seconds() - c0
+        per, comp = [], []
+        for _ in range(a.repeats):
+            per.append(_case(model, sc, name, cond, native, "per_sample"))
+            comp.append(_case(model, sc, name, cond, native, "auto"))
+        rp, rc = per[0][0], comp[0][0]
+        med = lambda runs, i: float(np.median([(w if i else r.wall_time_s) for r, w in runs]))  # noqa: E731
+        row = {"loop_per_sample": rp.solver["loop"], "loop_auto": rc.solver["loop"],
+               "loop_reason": rc.solver.get("loop_reason"),
+               "run_s_per_sample": med(per, 1), "run_s_auto": med(comp, 1),
+               "loop_s_per_sample": med(per, 0), "loop_s_auto": med(comp, 0),
+               "first_run_s": t_first, "compile_s": build_s, "worst_signal_difference": _worst(rp, rc),
+               "status": [rp.status, rc.status]}
+        row["ratio_run"] = row["run_s_per_sample"] / row["run_s_auto"]
+        row["ratio_loop"] = row["loop_s_per_sample"] / row["loop_s_auto"]
+        out["cases"][label] = row
+        print(f"{label:38s} loop {row['loop_per_sample']}/{row['loop_auto']:10s} run {row['run_s_per_sample']:.3f} s"
+              f" / {row['run_s_auto']:.3f} s = {row['ratio_run']:.1f}x  loop {row['loop_s_per_sample']:.3f} s / "
+              f"{row['loop_s_auto']:.3f} s = {row['ratio_loop']:.1f}x  build {build_s:.2f} s  "
+              f"diff {row['worst_signal_difference']:.1e}" + (f"  ({row['loop_reason']})" if row["loop_reason"] else ""),
+              flush=True)
+    print(f"load average {out['load_average']}")
+    if a.json:
+        from vibctl.io import write_atomic
+
+        text = json.dumps(out, indent=2).encode()
+        write_atomic(a.json, lambda fh: fh.write(text))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
