@@ -12,6 +12,8 @@ the speed noise kept): there the loops agree to rounding on every signal.
 import numpy as np
 import pytest
 
+pytestmark = pytest.mark.filterwarnings("ignore::vibctl.loop.scenarios.RunSpanWarning")  # short runs
+
 from vibctl.loop.scenarios import get_scenario
 from vibctl.loop.simulate import simulate
 from vibctl.plant.params import ParameterError
@@ -52,6 +54,28 @@ def test_lqr_ideal_equals_per_sample_with_reschedule(mill_model):
         np.testing.assert_allclose(b.readings[k], a.readings[k], rtol=0, atol=RTOL * (np.ptp(a.readings[k]) or 1))
 
 
+@pytest.mark.parametrize("name", ["lqr-tension", "lqr-combined"])
+def test_tension_channel_designs_equal_per_sample(mill_model, name):
+    # looper torques and speed trims (their range follows the schedule), the held front-tension offset
+    a = _run(mill_model, "tail-out", name, "per_sample", duration=1.0)
+    b = _run(mill_model, "tail-out", name, "compiled", duration=1.0)
+    assert b.solver["loop"] == "compiled"
+    worst, sig = _worst(a, b)
+    assert worst < RTOL, (sig, worst)
+
+
+def test_strip_break_equals_per_sample(mill_model):
+    # a break is the plant's schedule: every input held in the broken configuration (decided in Python)
+    kw = dict(duration=0.8, faults=("break:F3-F4@4.0",))
+    a = _run(mill_model, "tail-out", "lqr-drive", "per_sample", **kw)
+    b = _run(mill_model, "tail-out", "lqr-drive", "compiled", **kw)
+    assert b.solver["loop"] == "compiled" and b.solver["loop_python_samples"] >= 1
+    assert a.status == b.status == "strip_break"
+    worst, sig = _worst(a, b)
+    assert worst < RTOL, (sig, worst)
+    assert a.events == b.events
+
+
 def test_lqr_ekf_ideal_equals_per_sample(mill_model):
     kw = dict(duration=1.2, sensors={"encoder_counts": 0})
     a = _run(mill_model, "tail-out", "lqr-drive+ekf", "per_sample", native=True, **kw)
@@ -90,3 +114,24 @@ def test_estimator_restart_falls_back(f3_model):
     assert r.solver["loop"] == "per_sample"
     assert "restart" in r.solver["loop_reason"] and "sample 0" in r.solver["loop_reason"]
     assert r.solver["estimator_restarts"] >= 1
+
+
+def test_cli_loop_option(capsys, tmp_path):
+    import json
+
+    from cli_errors import cli_error
+    from vibctl.cli import main
+
+    out = tmp_path / "field"
+    err = cli_error(capsys, "simulate", "--preset", "csp-f3", "--scenario", "impact", "--controller", "lqr-drive+ekf",
+                    "--conditions", "field", "--loop", "compiled", "--duration", "0.05", "--out", out)
+    assert "loop='compiled'" in err and "field" in err
+    assert not out.exists()  # refused before anything was written
+    err = cli_error(capsys, "simulate", "--preset", "csp-f3", "--scenario", "impact", "--controller", "lqr-drive",
+                    "--loop", "fast", "--out", tmp_path / "bad")
+    assert "--loop" in err
+    rc = main(["simulate", "--preset", "csp-f3", "--scenario", "impact", "--controller", "lqr-drive", "--loop",
+               "per_sample", "--duration", "0.05", "--no-plots", "--json", "--out", str(tmp_path / "ok")])
+    assert rc == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["solver"]["loop"] == "per_sample" and doc["solver"]["loop_reason"] == "loop=per_sample"
