@@ -1,6 +1,6 @@
 """The compiled closed loop against the per-sample loop: wall time per run, in the same process.
 
-Cases (``csp-f2-f4`` ``tail-out``, 2 s of mill time, seed 0), each run on ``loop="per_sample"`` and
+Cases (``csp-f2-f4``, ``tail-out`` or ``steady`` at their default length, seed 0), each run on ``loop="per_sample"`` and
 ``loop="auto"`` in interleaved rounds (so a change of machine load scales both sides):
 
 * ``field lqr-drive+ekf``: the target case.  Field conditions take the per-sample loop on both
@@ -8,7 +8,9 @@ Cases (``csp-f2-f4`` ``tail-out``, 2 s of mill time, seed 0), each run on ``loop
   ``loop`` / ``loop_reason`` say so;
 * ``ideal lqr-drive+ekf`` with the filter on its one-call sample (``MillEKF(native=True)``, the
   field default): compiled;
-* ``ideal lqr-drive``: compiled (state feedback).
+* ``ideal lqr-drive``: compiled (state feedback);
+* the same two on ``steady`` (no strip event: no gain switch, whose redesign in Python both loops
+  pay on ``tail-out``): the compiled chunks' own speed.
 
 Reported per case: the loop each side used, the median wall time of the run (``simulate`` from
 call to return: set-up, loop, outputs; and ``wall_time_s``: the loop alone), their ratios, the
@@ -59,13 +61,15 @@ def main(argv=None) -> int:
     from vibctl.plant.presets import load_preset
 
     model = build_model(load_preset("csp-f2-f4"))
-    sc = get_scenario("tail-out")
-    cases = [("field lqr-drive+ekf", "lqr-drive+ekf", "field", None),
-             ("ideal lqr-drive+ekf (native filter)", "lqr-drive+ekf", "ideal", True),
-             ("ideal lqr-drive", "lqr-drive", "ideal", None)]
-    out = {"preset": "csp-f2-f4", "scenario": "tail-out", "repeats": a.repeats, "load_average": os.getloadavg(),
+    cases = [("field lqr-drive+ekf", "lqr-drive+ekf", "field", None, "tail-out"),
+             ("ideal lqr-drive+ekf (native filter)", "lqr-drive+ekf", "ideal", True, "tail-out"),
+             ("ideal lqr-drive", "lqr-drive", "ideal", None, "tail-out"),
+             ("steady ideal lqr-drive+ekf (native)", "lqr-drive+ekf", "ideal", True, "steady"),
+             ("steady ideal lqr-drive", "lqr-drive", "ideal", None, "steady")]
+    out = {"preset": "csp-f2-f4", "repeats": a.repeats, "load_average": os.getloadavg(),
            "cases": {}}
-    for label, name, cond, native in cases:
+    for label, name, cond, native, scen in cases:
+        sc = get_scenario(scen)
         c0 = compile_seconds()
         first, t_first = _case(model, sc, name, cond, native, "auto")  # builds what the compiled loop needs
         build_s = compile_seconds() - c0

@@ -40,6 +40,7 @@ class ZeroTrimProgram:
         self.function = ca.Function("zero_trim_sample", [s, x, d, p, skip],
                                     [s, ca.SX.zeros(model.nu), ca.SX(0), ca.SX(0)],
                                     ["s", "x", "d", "p", "skip"], ["s_next", "u", "event", "saturated"])
+        self.key = f"zero_trim {model.nx} {model.nu} {len(model.stands)} {model.np_}"
 
     def state(self) -> np.ndarray:
         return np.zeros(0)

@@ -818,16 +818,40 @@ class LQRSampleProgram:
     """
 
     def __init__(self, controller: "LQRController", estimate: bool):
-        import casadi as ca  # deferred: the controllers' numpy path does not need CasADi
+        import hashlib
 
         c = controller
         self.controller, self.estimate = c, bool(estimate)
         model, d = c._model, c._d
-        nx, nu, ns = model.nx, model.nu, len(model.stands)
-        nc, m = c._c.size, c._m
+        nc = c._c.size
         nw = 0 if c._w is None else c._w.size
-        nf = c._flags_idx.size
-        self._sizes = (nx, nu, nc, nw, 1, nf, 1)
+        self._sizes = (model.nx, model.nu, nc, nw, 1, c._flags_idx.size, 1)
+        self._function = None
+        # what the function computes: every number and choice it is built from (a cache key)
+        h = hashlib.sha1(repr((self._sizes, self.estimate, c.schedule, c.reference, c._comp_delay, bool(d.delay),
+                               int(d.n_xi), c._flags, c._a_ref, c._m)).encode())
+        for a in (c._flags_idx, c._M, c._Bc, d.lo, d.hi, d.state_index, d.input_index, c._dead_u, c._ref_target,
+                  c._u_off_target, model.state_scale, *((d.ff_L, d.ff_H, d.ff_W, c._Kw) if nw else ()),
+                  *((c._Kxi_pinv,) if d.n_xi else ())):
+            h.update(np.ascontiguousarray(a, dtype=float).tobytes())
+        h.update(repr((c._sd, c._sxi)).encode())
+        self.key = h.hexdigest()
+
+    @property
+    def function(self):
+        """The CasADi function (built at the first use)."""
+        if self._function is None:
+            self._function = self._build()
+        return self._function
+
+    def _build(self):
+        import casadi as ca  # deferred: the controllers' numpy path does not need CasADi
+
+        c = self.controller
+        model, d = c._model, c._d
+        nx, nu, ns = model.nx, model.nu, len(model.stands)
+        m = c._m
+        nw = self._sizes[3]
         s = ca.SX.sym("s", sum(self._sizes))
         x, dd, p, skip = ca.SX.sym("x", nx), ca.SX.sym("d", ns), ca.SX.sym("p", model.np_), ca.SX.sym("skip")
         parts, k = [], 0
@@ -889,8 +913,8 @@ class LQRSampleProgram:
         for j, i in enumerate(d.input_index):
             u[int(i)] = uoff_n[int(i)] + applied[j]
         s_next = ca.vertcat(ref_n, uoff_n, c_new, w_n, moving_n, fprev_n, pending_n)
-        self.function = ca.Function("lqr_sample", [s, x, dd, p, skip], [s_next, u, event, saturated],
-                                    ["s", "x", "d", "p", "skip"], ["s_next", "u", "event", "saturated"])
+        return ca.Function("lqr_sample", [s, x, dd, p, skip], [s_next, u, event, saturated],
+                           ["s", "x", "d", "p", "skip"], ["s_next", "u", "event", "saturated"])
 
     def state(self) -> np.ndarray:
         """The controller's state as the vector ``s`` of :attr:`function`."""
@@ -919,8 +943,11 @@ class LQRSampleProgram:
         :meth:`state` goes on (run the sample again with ``skip``)."""
         self.load(s)
         c = self.controller
+        design, flags = c._d, c._flags
         c._x_last = np.asarray(x, dtype=float)
         c._reschedule(np.asarray(p, dtype=float))
+        if c._d is design and c._flags == flags:  # the debounce's first sample: the same law goes on
+            return self
         return LQRSampleProgram(c, self.estimate)
 
     def finish(self, s: np.ndarray, saturated_samples: int) -> None:

@@ -224,13 +224,23 @@ def run_compiled(cond, controller, estimator, ctx, X: np.ndarray, U_inj, actuato
     if prog is None:
         raise CompiledLoopStop(0, f"controller {controller.name} offers no compiled sample for this run")
     phase, noise = _sensor_noise(sensors, N)
-    lo_all = np.empty((plant.nu, N))
-    hi_all = np.empty((plant.nu, N))
-    for k in range(N):
-        lo_all[:, k], hi_all[:, k] = actuator_range(P[:, k])
+    # the actuators' range per sample: one call where the schedule changes, held in between
+    lo_all, hi_all = np.empty((plant.nu, N)), np.empty((plant.nu, N))
+    starts = np.concatenate([[0], 1 + np.flatnonzero(np.any(P[:, 1:N] != P[:, :N - 1], axis=0)), [N]])
+    for j0, j1 in zip(starts[:-1], starts[1:]):
+        lo_r, hi_r = actuator_range(P[:, j0])
+        lo_all[:, j0:j1], hi_all[:, j0:j1] = lo_r[:, None], hi_r[:, None]
     inj_all = np.zeros((plant.nu, N)) if U_inj is None else U_inj[:, :N]
     P_prev = np.concatenate([np.zeros((P.shape[0], 1)), P[:, :N - 1]], axis=1)
     t_prev = np.concatenate([[0.0], t[:N - 1]])
+
+    def rows(M):
+        """Samples as rows (a chunk's columns are one contiguous slice), padded by the last sample."""
+        R = np.ascontiguousarray(np.asarray(M, dtype=float).T)
+        return np.concatenate([R, np.repeat(R[-1:], CHUNK, axis=0)]) if R.shape[0] else np.zeros((N + CHUNK, 0))
+
+    seq = [rows(noise.T), rows(P[:, :N]), rows(t[None, :N]), rows(lo_all), rows(hi_all),
+           rows(inj_all), None, None, rows(P_prev), rows(t_prev[None, :])]
     # the loop state at sample 0
     x0 = cond.x0
     nw_all = int(np.sum(sensors.is_speed)) if sensors.q_angle else 0
@@ -252,9 +262,9 @@ def run_compiled(cond, controller, estimator, ctx, X: np.ndarray, U_inj, actuato
                 None if est_prog is None else (est_prog.key, est_prog.params.tobytes()))
 
     def loop_call(p_):
-        key = id(p_.function)
+        key = getattr(p_, "key", None) or hashlib.sha1(p_.function.serialize().encode()).hexdigest()
         if key not in cache:
-            full = (base_key, hashlib.sha1(p_.function.serialize().encode()).hexdigest())
+            full = (base_key, key)
             hit = _CHUNKS.get(full)
             if hit is None:
                 f, sizes, (_, nxz) = _loop_function(plant, dt, n_sub, sensors, p_, est_prog)
@@ -279,28 +289,18 @@ def run_compiled(cond, controller, estimator, ctx, X: np.ndarray, U_inj, actuato
         interrupts.check()
         call, consts, sizes, nxz, _ = loop_call(prog)
         n = min(CHUNK, N - k0)
-        sl = slice(k0, k0 + n)
-
-        def cols(M, fill=None):
-            out = np.zeros((M.shape[0], CHUNK)) if fill is None else fill
-            out[:, :n] = M[:, sl]
-            if n < CHUNK:
-                out[:, n:] = M[:, sl][:, -1:] if n else 0.0
-            return out.ravel(order="F")
 
         a = call.args
         a[0][:] = state
-        a[1][:] = cols(noise.T)
-        a[2][:] = cols(P[:, :N])
-        a[3][:] = cols(t[None, :N])
-        a[4][:] = cols(lo_all)
-        a[5][:] = cols(hi_all)
-        a[6][:] = cols(inj_all)
-        a[7][:] = cols(skip[None, :])
-        if est_prog is not None:
-            a[8][:] = est_prog.flags(CHUNK).T.ravel(order="F")
-        a[9][:] = cols(P_prev)
-        a[10][:] = cols(t_prev[None, :])
+        skip_rows = np.concatenate([skip[k0:k0 + n], np.zeros(CHUNK - n)])
+        for i, R in enumerate(seq, start=1):
+            if i == 7:
+                a[i][:] = skip_rows
+            elif i == 8:
+                if est_prog is not None:
+                    a[i][:] = est_prog.flags(CHUNK).ravel()
+            else:
+                a[i][:] = R[k0:k0 + CHUNK].ravel()
         if consts is not None:
             a[11][:] = consts
         call()
