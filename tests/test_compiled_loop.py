@@ -91,9 +91,11 @@ def test_auto_falls_back_with_reason(mill_model):
     # field conditions: the per-sample loop, and the reason named
     r = _run(mill_model, "tail-out", "lqr-drive+ekf", "auto", conditions="field", duration=0.05)
     assert r.solver["loop"] == "per_sample" and "field" in r.solver["loop_reason"]
-    # the filter's reference path (ideal default): stopped at sample 0, the case on the per-sample loop
+    # the filter's reference path (ideal default): known before any sample, the per-sample loop goes on
     r = _run(mill_model, "tail-out", "lqr-drive+ekf", "auto", duration=0.05)
-    assert r.solver["loop"] == "per_sample" and "sample 0" in r.solver["loop_reason"]
+    assert r.solver["loop"] == "per_sample" and "reference path" in r.solver["loop_reason"]
+    with pytest.raises(ParameterError, match="reference path"):
+        _run(mill_model, "tail-out", "lqr-drive+ekf", "compiled", duration=0.05)
 
 
 def test_compiled_refused_where_not_supported(mill_model):

@@ -57,9 +57,10 @@ class CompiledLoopStop(RuntimeError):
     """The compiled path stopped at a sample it does not follow (``sample``, ``reason``): the case runs
     on the per-sample loop."""
 
-    def __init__(self, sample: int, reason: str):
+    def __init__(self, sample: int, reason: str, clean: bool = False):
         super().__init__(f"sample {sample}: {reason}")
         self.sample, self.reason = int(sample), reason
+        self.clean = bool(clean)  # raised before any sample (nothing of the run consumed): go on per sample
 
 
 def compile_seconds() -> float:
@@ -218,11 +219,12 @@ def run_compiled(cond, controller, estimator, ctx, X: np.ndarray, U_inj, actuato
         estimator.reset(ctx, sensors.names)
         est_prog = estimator.compiled_sample(ctx)
         if est_prog is None:
-            raise CompiledLoopStop(0, f"estimator {estimator.name} offers no compiled sample for this run")
+            raise CompiledLoopStop(0, f"estimator {estimator.name} offers no compiled sample for this run (its "
+                                      "reference path: the ideal default; native=True has one)", clean=True)
         xhat_log = np.full((model.nx, N + 1), np.nan)
     prog = controller.compiled_sample(ctx, estimate=estimator is not None)
     if prog is None:
-        raise CompiledLoopStop(0, f"controller {controller.name} offers no compiled sample for this run")
+        raise CompiledLoopStop(0, f"controller {controller.name} offers no compiled sample for this run", clean=True)
     phase, noise = _sensor_noise(sensors, N)
     # the actuators' range per sample: one call where the schedule changes, held in between
     lo_all, hi_all = np.empty((plant.nu, N)), np.empty((plant.nu, N))

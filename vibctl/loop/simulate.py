@@ -48,6 +48,18 @@ One sample ``k`` of the loop (:func:`_run_samples`)::
         v
     x_(k+1)
 
+The same sample runs compiled (``loop="auto"``, the default, where the run supports it;
+:mod:`vibctl.loop.compiled`): under ideal conditions without faults, sensors -> estimator ->
+controller -> range -> plant is one CasADi function of the loop state and the sample's inputs
+(the run's noise drawn before the run, ``p_k``, ``t_k``, the injection), ``mapaccum``-ed over
+chunks of samples; Python runs only between chunks, where the gain scheduling decides a new
+strip configuration (``decide``: the chunk ends there, the sample runs again with the decision
+made)::
+
+    [S_k, inputs_k ... S_(k+249), inputs_(k+249)] --(one compiled call)--> x, u, y, x_hat per sample
+            ^                                                                   |
+            +------ Python: an event at sample j? decide, S_j, go on from j <---+
+
 ``T_a`` is the basic automation's torque reference per stand (N m); the plant's own speed
 PI and load feedforward are opened under field conditions, and the automation's torque
 reaches the estimator and the controller as an argument
@@ -402,20 +414,29 @@ def simulate(model: MillModel, scenario: Scenario, controller, estimator=None, *
         t_wall += time.perf_counter() - t_read
         interrupts.check()  # a Ctrl-C swallowed inside the compiled blocks
         xhat_log, step_times, failures, first_error, clipped = None, [], 0, None, 0
-    elif loop != "per_sample" and loop_reason is None:
-        try:
-            xhat_log, step_times, failures, first_error, clipped, loop_figures = run_compiled(
-                cond, controller, estimator, ctx, X, U_inj, ActuatorRange(plant), dt, n_sub, meas)
-            loop_used = "compiled"
-        except CompiledLoopStop as e:  # the case again on the per-sample loop: never a half-compiled record
-            r = simulate(model, scenario, controller, estimator, dt=dt, n_sub=n_sub, duration=duration, seed=seed,
-                         sensors=sensors, x0=x0, conditions=conditions, plant_overrides=plant_overrides,
-                         faults=faults, loop="per_sample")
-            r.solver["loop_reason"] = f"the compiled loop stopped at sample {e.sample}: {e.reason}"
-            return r
     else:
-        xhat_log, step_times, failures, first_error, clipped = _run_samples(cond, controller, estimator, ctx, step,
-                                                                            X, U_inj)
+        compiled_run = None
+        if loop != "per_sample" and loop_reason is None:
+            try:
+                compiled_run = run_compiled(cond, controller, estimator, ctx, X, U_inj, ActuatorRange(plant), dt,
+                                            n_sub, meas)
+                loop_used = "compiled"
+            except CompiledLoopStop as e:
+                if not e.clean:  # the case again on the per-sample loop: never a half-compiled record
+                    r = simulate(model, scenario, controller, estimator, dt=dt, n_sub=n_sub, duration=duration,
+                                 seed=seed, sensors=sensors, x0=x0, conditions=conditions,
+                                 plant_overrides=plant_overrides, faults=faults, loop="per_sample")
+                    r.solver["loop_reason"] = f"the compiled loop stopped at sample {e.sample}: {e.reason}"
+                    return r
+                loop_reason = e.reason  # before any sample: the per-sample loop goes on from here
+                if loop == "compiled":
+                    raise ParameterError(f"loop='compiled' not available for this run: {e.reason}; "
+                                         "use loop='auto'") from None
+        if compiled_run is not None:
+            xhat_log, step_times, failures, first_error, clipped, loop_figures = compiled_run
+        else:
+            xhat_log, step_times, failures, first_error, clipped = _run_samples(cond, controller, estimator, ctx,
+                                                                                step, X, U_inj)
     wall = time.perf_counter() - t_wall
     # the record: cut at a non-finite state, the outputs evaluated, what the conditions logged
     status_events = []
