@@ -137,3 +137,16 @@ def test_cli_loop_option(capsys, tmp_path):
     assert rc == 0
     doc = json.loads(capsys.readouterr().out)
     assert doc["solver"]["loop"] == "per_sample" and doc["solver"]["loop_reason"] == "loop=per_sample"
+
+
+def test_compiled_loop_builds_no_native_code(mill_model):
+    # the compiled loop calls the per-sample loop's native code (the structure's plant step, the filter's
+    # sample): a plant of the same structure with other numbers runs without building a library
+    from vibctl.native.build import build_count
+
+    _run(mill_model, "tail-out", "lqr-drive+ekf", "per_sample", native=True, duration=0.05)  # libraries in place
+    b0 = build_count()
+    r = _run(mill_model, "tail-out", "lqr-drive+ekf", "compiled", native=True, duration=0.3,
+             plant_overrides={"F3.K": 9.0e6, "F3.J_L": 2.6e4})
+    assert r.solver["loop"] == "compiled"
+    assert build_count() == b0
