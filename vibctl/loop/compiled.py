@@ -305,7 +305,11 @@ def run_compiled(cond, controller, estimator, ctx, X: np.ndarray, U_inj, actuato
                 a[i][:] = R[k0:k0 + CHUNK].ravel()
         if consts is not None:
             a[11][:] = consts
-        call()
+        try:
+            call()
+        except RuntimeError as e:  # CasADi's evaluation failed: this case on the per-sample loop
+            raise CompiledLoopStop(k0, f"the compiled chunk from sample {k0} failed ({str(e).splitlines()[0][:120]})") \
+                from None
         chunks += 1
         Sx = call.res[0].reshape((-1, CHUNK), order="F")[:, :n]
         O = call.res[1].reshape((-1, CHUNK), order="F")[:, :n]
