@@ -150,3 +150,18 @@ def test_compiled_loop_builds_no_native_code(mill_model):
              plant_overrides={"F3.K": 9.0e6, "F3.J_L": 2.6e4})
     assert r.solver["loop"] == "compiled"
     assert build_count() == b0
+
+
+def test_zero_trim_sample_equals_per_sample(mill_model):
+    # pi computed per sample (not in the open-loop blocks): its sample has no state and no output of its own
+    runs = {}
+    for loop in ("per_sample", "compiled"):
+        ctrl = make_controller("pi")[0]
+        ctrl.zero_input = False
+        runs[loop] = simulate(mill_model, get_scenario("steady"), ctrl, duration=0.3, seed=2, loop=loop)
+    a, b = runs["per_sample"], runs["compiled"]
+    assert b.solver["loop"] == "compiled"
+    worst, sig = _worst(a, b)
+    assert worst < RTOL, (sig, worst)
+    for k in a.readings:
+        np.testing.assert_allclose(b.readings[k], a.readings[k], rtol=0, atol=RTOL * (np.ptp(a.readings[k]) or 1))

@@ -179,7 +179,7 @@ def _loop_function(plant, dt: float, n_sub: int, sensors, ctrl_prog, est_prog):
     S_n = ca.vertcat(x_n, u, angle_n, aq, se_n, sc_n)
     outs = ca.vertcat(y, xz, u, event_c, event_e, bad, saturated, clipped, rejected)
     ins = [S, noise, p, t, lo, hi, inj, skip, flags, p_prev, t_prev]
-    return ca.Function("loop_sample", ins, [S_n, outs]), sizes, (ny, nxz)
+    return ca.Function("loop_sample", ins, [ca.densify(S_n), ca.densify(outs)]), sizes, (ny, nxz)
 
 
 def _chunk_call(f: ca.Function):
