@@ -19,6 +19,14 @@ the chunk functions: ``compile_s``; no C is compiled by the compiled loop itself
 per-sample loop's native plant and filter code).
 
     python benchmarks/bench_compiled_loop.py [--repeats 3] [--json OUT.json]
+
+Measured (2 cores, load average 10-12, 3 repeats; loop times, per-sample / compiled): field
+lqr-drive+ekf tail-out 0.94 s / 0.89 s (both per-sample); ideal tail-out lqr-drive+ekf (native
+filter) 0.388 / 0.195 s = 2.0x, lqr-drive 0.210 / 0.110 s = 1.9x (each with two gain switches whose
+redesign, ~0.05 s each, both loops run in Python); steady lqr-drive+ekf 0.302 / 0.098 s = 3.1x,
+lqr-drive 0.146 / 0.042 s = 3.5x.  Building the chunk functions: 0.04-0.05 s a run's first time,
+nothing after.  The compiled loop's floor is the native plant step and filter sample it calls
+(about 24 and 49 us a sample at load 15; CasADi's virtual machine adds ~20 us for the rest).
 """
 from __future__ import annotations
 
