@@ -182,14 +182,14 @@ def _loop_function(plant, dt: float, n_sub: int, sensors, ctrl_prog, est_prog):
     return ca.Function("loop_sample", ins, [ca.densify(S_n), ca.densify(outs)]), sizes, (ny, nxz)
 
 
-def _chunk_call(f: ca.Function):
-    """The ``mapaccum`` over :data:`CHUNK` samples of the loop's sample ``f`` on bound buffers.  Its heavy
-    parts (the plant's step, the filter's sample) are the per-sample loop's native code, called from
-    CasADi's virtual machine; nothing is compiled here."""
+def _chunk_function(f: ca.Function) -> ca.Function:
+    """The ``mapaccum`` over :data:`CHUNK` samples of the loop's sample ``f``.  Its heavy parts (the
+    plant's step, the filter's sample) are the per-sample loop's native code, called from CasADi's
+    virtual machine; nothing is compiled here."""
     t0 = time.perf_counter()
-    call = BufferedCall(f.mapaccum("loop_chunk", CHUNK, [0], [0], {"base": MAPACCUM_BASE}))
+    g = f.mapaccum("loop_chunk", CHUNK, [0], [0], {"base": MAPACCUM_BASE})
     _TIMES["compile_s"] += time.perf_counter() - t0
-    return call, None
+    return g
 
 
 def run_compiled(cond, controller, estimator, ctx, X: np.ndarray, U_inj, actuator_range, dt: float, n_sub: int,
@@ -270,11 +270,12 @@ def run_compiled(cond, controller, estimator, ctx, X: np.ndarray, U_inj, actuato
             hit = _CHUNKS.get(full)
             if hit is None:
                 f, sizes, (_, nxz) = _loop_function(plant, dt, n_sub, sensors, p_, est_prog)
-                hit = (*_chunk_call(f), sizes, nxz)
+                hit = (_chunk_function(f), sizes, nxz)
                 if len(_CHUNKS) >= CHUNK_CACHE:
                     _CHUNKS.pop(next(iter(_CHUNKS)))
                 _CHUNKS[full] = hit
-            cache[key] = hit
+            # the function is shared, its buffers are this run's (concurrent runs of one process)
+            cache[key] = (BufferedCall(hit[0]), None, *hit[1:])
         return (*cache[key], p_)
 
     call, consts, sizes, nxz, _ = loop_call(prog)
