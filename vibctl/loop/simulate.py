@@ -48,6 +48,18 @@ One sample ``k`` of the loop (:func:`_run_samples`)::
         v
     x_(k+1)
 
+The same sample runs compiled (``loop="auto"``, the default, where the run supports it;
+:mod:`vibctl.loop.compiled`): under ideal conditions without faults, sensors -> estimator ->
+controller -> range -> plant is one CasADi function of the loop state and the sample's inputs
+(the run's noise drawn before the run, ``p_k``, ``t_k``, the injection), ``mapaccum``-ed over
+chunks of samples; Python runs only between chunks, where the gain scheduling decides a new
+strip configuration (``decide``: the chunk ends there, the sample runs again with the decision
+made)::
+
+    [S_k, inputs_k ... S_(k+249), inputs_(k+249)] --(one compiled call)--> x, u, y, x_hat per sample
+            ^                                                                   |
+            +------ Python: an event at sample j? decide, S_j, go on from j <---+
+
 ``T_a`` is the basic automation's torque reference per stand (N m); the plant's own speed
 PI and load feedforward are opened under field conditions, and the automation's torque
 reaches the estimator and the controller as an argument
@@ -63,6 +75,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from vibctl import interrupts
+from vibctl.loop.compiled import LOOPS, CompiledLoopStop, run_compiled, unsupported
 from vibctl.loop.conditions import CONDITION_TYPES, IdealConditions
 from vibctl.loop.contracts import Context, Estimator, Observation
 from vibctl.loop.faults import Fault, FaultInjector, parse_faults
@@ -76,7 +89,7 @@ from vibctl.loop.stepping import check_step_resolves, step_call
 from vibctl.plant.trim import Trim
 
 __all__ = ["SensorModel", "Sensors", "Estimator", "SimResult", "simulate", "check_run_args", "measurement_names",
-           "evaluate_outputs", "slack_events", "plant_model", "CONDITIONS", "STATUS_SEVERITY"]
+           "evaluate_outputs", "slack_events", "plant_model", "CONDITIONS", "STATUS_SEVERITY", "LOOPS"]
 
 CONDITIONS = tuple(CONDITION_TYPES)  # ("ideal", "field")
 # worst first: the status of a run names the worst event that happened
@@ -304,7 +317,7 @@ def _stepper(plant: MillModel, dt: float, n_sub: int, faults: FaultInjector):
 def simulate(model: MillModel, scenario: Scenario, controller, estimator=None, *, dt: float = 1e-3,
              n_sub: int = 4, duration: float | None = None, seed: int = 0, sensors=None,
              x0: np.ndarray | None = None, conditions: str = "ideal", plant_overrides: dict | None = None,
-             faults=()) -> SimResult:
+             faults=(), loop: str = "auto") -> SimResult:
     """Run ``controller`` (and ``estimator``) on the plant through ``scenario``.
 
     Parameters
@@ -328,6 +341,11 @@ def simulate(model: MillModel, scenario: Scenario, controller, estimator=None, *
         changed (model mismatch; ``model`` stays the design model).
     faults : fault specs ``KIND:SIGNAL@T0[+DURATION][=VALUE]`` or :class:`vibctl.loop.faults.Fault`
         objects (times on the scenario clock).
+    loop : ``"auto"`` (default: the compiled loop where the run supports it, else the per-sample
+        loop), ``"per_sample"`` (one Python iteration per sample) or ``"compiled"`` (the compiled
+        loop of :mod:`vibctl.loop.compiled`; a run it does not support is refused).  Either loop
+        gives the same record (to rounding); ``solver["loop"]`` names the one used (``"blocks"``,
+        ``"compiled"``, ``"per_sample"``) and ``solver["loop_reason"]`` why not the compiled one.
 
     Returns
     -------
@@ -377,7 +395,19 @@ def simulate(model: MillModel, scenario: Scenario, controller, estimator=None, *
     X[:, 0] = cond.x0
     t_wall = time.perf_counter()
     U_inj = None if scenario.injection is None else scenario.injection.matrix(plant, t)
-    if _zero_input(controller) and estimator is None and cond.blocks_allowed() and U_inj is None:
+    if loop not in LOOPS:
+        raise ParameterError(f"loop={loop!r} unknown; valid: {', '.join(LOOPS)}")
+    loop_used, loop_reason, loop_figures = "per_sample", None, {}
+    if loop != "per_sample" and not (_zero_input(controller) and estimator is None and cond.blocks_allowed()
+                                     and U_inj is None):
+        loop_reason = unsupported(cond, controller, estimator, meas, inj, conditions)
+        if loop_reason is not None and loop == "compiled":
+            raise ParameterError(f"loop='compiled' not available for this run: {loop_reason}; use loop='auto'")
+    elif loop == "per_sample":
+        loop_reason = "loop=per_sample"
+    if loop != "per_sample" and _zero_input(controller) and estimator is None and cond.blocks_allowed() \
+            and U_inj is None:
+        loop_used = "blocks"
         run_blocks(plant, dt, n_sub, cond.x0, P, t, X)
         t_read = time.perf_counter()
         cond.observe_states(X)  # the readings the sample loop would have delivered (not in the wall time)
@@ -385,8 +415,28 @@ def simulate(model: MillModel, scenario: Scenario, controller, estimator=None, *
         interrupts.check()  # a Ctrl-C swallowed inside the compiled blocks
         xhat_log, step_times, failures, first_error, clipped = None, [], 0, None, 0
     else:
-        xhat_log, step_times, failures, first_error, clipped = _run_samples(cond, controller, estimator, ctx, step,
-                                                                            X, U_inj)
+        compiled_run = None
+        if loop != "per_sample" and loop_reason is None:
+            try:
+                compiled_run = run_compiled(cond, controller, estimator, ctx, X, U_inj, ActuatorRange(plant), dt,
+                                            n_sub, meas)
+                loop_used = "compiled"
+            except CompiledLoopStop as e:
+                if not e.clean:  # the case again on the per-sample loop: never a half-compiled record
+                    r = simulate(model, scenario, controller, estimator, dt=dt, n_sub=n_sub, duration=duration,
+                                 seed=seed, sensors=sensors, x0=x0, conditions=conditions,
+                                 plant_overrides=plant_overrides, faults=faults, loop="per_sample")
+                    r.solver["loop_reason"] = f"the compiled loop stopped at sample {e.sample}: {e.reason}"
+                    return r
+                loop_reason = e.reason  # before any sample: the per-sample loop goes on from here
+                if loop == "compiled":
+                    raise ParameterError(f"loop='compiled' not available for this run: {e.reason}; "
+                                         "use loop='auto'") from None
+        if compiled_run is not None:
+            xhat_log, step_times, failures, first_error, clipped, loop_figures = compiled_run
+        else:
+            xhat_log, step_times, failures, first_error, clipped = _run_samples(cond, controller, estimator, ctx,
+                                                                                step, X, U_inj)
     wall = time.perf_counter() - t_wall
     # the record: cut at a non-finite state, the outputs evaluated, what the conditions logged
     status_events = []
@@ -423,7 +473,9 @@ def simulate(model: MillModel, scenario: Scenario, controller, estimator=None, *
         events += breaks
         status_events.append("strip_break")
     status, solver = _summary(status_events, controller, estimator, step_times, failures, first_error, dt,
-                              fault_list, {**cond.solver_figures(), "clipped_commands": clipped})
+                              fault_list, {**cond.solver_figures(), "clipped_commands": clipped, "loop": loop_used,
+                                           "loop_reason": loop_reason,
+                                           **{f"loop_{k}": v for k, v in loop_figures.items()}})
     return SimResult(t=t, signals=signals, preset=plant.mill.name, scenario=scenario, controller=controller.name,
                      status=status, trim=cond.trim, model=plant, step_times_s=np.asarray(step_times), solver=solver,
                      events=events, wall_time_s=wall, conditions=conditions, plant_overrides=dict(plant_overrides or {}),
