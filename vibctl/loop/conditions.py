@@ -115,6 +115,8 @@ class IdealConditions:
             if not self.speed_loop:
                 p_ctx[i_sl] = 0.0
             self.trim = trim(model, p_ctx)
+        # the plant's states as the design model names them (a plant with drive-train options has more)
+        self._seen = None if plant.state_names == model.state_names else plant.states_of(model)
         n = t.size
         self.U = np.zeros((plant.nu, n))
         self.U_plant = self.U
@@ -163,8 +165,9 @@ class IdealConditions:
         return out
 
     def state_seen(self, x: np.ndarray) -> np.ndarray:
-        """The state a controller without an estimator sees: the true plant state ``x``."""
-        return x
+        """The state a controller without an estimator sees: the true plant state ``x`` (the design
+        model's states of it, by name, when the plant has drive-train states the design has not)."""
+        return x if self._seen is None else x[self._seen]
 
     def actuate(self, k: int, x: np.ndarray, y: np.ndarray, p: np.ndarray, u: np.ndarray
                 ) -> tuple[np.ndarray, np.ndarray]:

@@ -52,7 +52,7 @@ import numpy as np
 from vibctl.plant.params import LOOPER_PARAMS, LooperParams, MillParams, ParameterError, StandParams, apply_overrides
 from vibctl.plant.rolling import PassState, forward_slip, solve_pass
 
-__all__ = ["MillModel", "build_model", "looper_strip_length", "STAND_STATES", "GAP_STATES", "ParametricModel",
+__all__ = ["MillModel", "build_model", "looper_strip_length", "STAND_STATES", "GAP_STATES", "DRIVE_TRAIN_STATES", "ParametricModel",
            "parametric_model", "parameter_target"]
 
 G_ACC = 9.81
@@ -64,6 +64,9 @@ LOOPER_STOP_K = 1e7  # N m/rad: end-stop stiffness
 LOOPER_STOP_D = 2e5  # N m s/rad: end-stop damping (about critical for J_lp ~ 1500 kg m^2)
 
 STAND_STATES = ("twist", "omega_M", "omega_L", "motor_torque", "speed_int")
+#: a stand's states of the drive-train options, after every other state: ``motor_twist`` and ``omega_S``
+#: with ``J_S > 0`` (three inertias), ``motor_torque_rate`` with ``torque_loop_hz > 0``
+DRIVE_TRAIN_STATES = ("motor_twist", "omega_S", "motor_torque_rate")
 LOOPER_STATES = ("looper_angle", "looper_rate", "looper_int")
 GAP_STATES = ("tension",) + LOOPER_STATES
 STAND_INPUTS = ("torque_trim", "speed_trim")
@@ -125,6 +128,25 @@ class MillModel:
     def index(self, name: str) -> int:
         """Index of a state by its ``STAND.SIGNAL`` name."""
         return self.state_names.index(name)
+
+    def states_of(self, design: "MillModel") -> np.ndarray:
+        """Indices into this model's states of ``design``'s states, by name (a plant with drive-train
+        options has the design model's states and its own after them); cached.
+
+        Raises
+        ------
+        ParameterError
+            ``design`` has a state this model has not (a design model with a drive-train option the
+            plant lacks).
+        """
+        key = ("states_of", design.state_names)
+        if key not in self._cache:
+            missing = [n for n in design.state_names if n not in self.state_names]
+            if missing:
+                raise ParameterError(f"the design model's states {', '.join(missing)} are not the plant's: the "
+                                     "design model has a drive-train option (J_S, torque_loop_hz) the plant lacks")
+            self._cache[key] = np.array([self.state_names.index(n) for n in design.state_names], dtype=int)
+        return self._cache[key]
 
     def input_index(self, name: str) -> int:
         return self.input_names.index(name)
@@ -363,6 +385,13 @@ def _equations(mill: MillParams, view) -> _Equations:
                 x_th=state(f"{g.name}.looper_int", 0.01),
             )
         Gs[g.name] = d
+    for s in mill.stands:  # drive-train options: their states follow all others (the default layout unchanged)
+        T_nom = passes[s.name].P * s.R * 0.16 + 1.0
+        if s.J_S > 0:
+            S[s.name]["tw_S"] = state(f"{s.name}.motor_twist", T_nom / s.K_S)
+            S[s.name]["omega_S"] = state(f"{s.name}.omega_S", 0.01 * speeds[s.name])
+        if s.torque_loop_hz > 0:
+            S[s.name]["r_T"] = state(f"{s.name}.motor_torque_rate", 0.05 * T_nom * 2 * math.pi * s.torque_loop_hz)
     for s in mill.stands:
         T_nom = passes[s.name].P * s.R * 0.16
         S[s.name]["u_T"] = inp(f"{s.name}.torque_trim", 0.05 * T_nom)
@@ -451,8 +480,15 @@ def _equations(mill: MillParams, view) -> _Equations:
         T_F = sig_f_r * s.B * s.h
         T_L = lam * (P * s.R * mu + (T_B - T_F) * s.R)
         ng = s.gear_ratio
-        dw = d["omega_M"] / ng - wL
-        tw = d["twist"]
+        three = "omega_S" in d  # three inertias: motor - motor-side shaft - J_S - spindle - roll
+        if three:
+            # the twist state stays the whole train's (motor to roll); the spindle's is what the motor-side
+            # shaft does not take
+            dw = d["omega_S"] - wL
+            tw = d["twist"] - d["tw_S"]
+        else:
+            dw = d["omega_M"] / ng - wL
+            tw = d["twist"]
         if s.backlash_rad > 0:
             # spindle clearance: spring and damper act on the twist beyond it (smooth dead zone)
             tw_e, dw_e = _dead_zone(tw, s.backlash_rad), _dead_zone_slope(tw, s.backlash_rad) * dw
@@ -467,11 +503,25 @@ def _equations(mill: MillParams, view) -> _Equations:
         Kp, Ki = s.speed_pi_gains()
         T_ref = d["x_I"] + Kp * e + d["u_T"] + T_ff
         T_ref_sat = ca.fmin(ca.fmax(T_ref, -s.T_M_max), s.T_M_max)
-        dT = ca.fmin(ca.fmax((T_ref_sat - d["T_M"]) / s.tau_T, -s.dT_M_max), s.dT_M_max)
+        if "r_T" in d:
+            # second-order torque loop: T_M'' + 2 zeta w_T T_M' + w_T^2 T_M = w_T^2 sat(T_ref), the rate limited
+            w_T = 2 * math.pi * s.torque_loop_hz
+            dT = ca.fmin(ca.fmax(d["r_T"], -s.dT_M_max), s.dT_M_max)
+            rhs[d["r_T"]] = w_T**2 * (T_ref_sat - d["T_M"]) - 2 * s.torque_loop_zeta * w_T * d["r_T"]
+        else:
+            dT = ca.fmin(ca.fmax((T_ref_sat - d["T_M"]) / s.tau_T, -s.dT_M_max), s.dT_M_max)
         dxI = Ki * e + speed_loop * (T_ref_sat - T_ref) / TAU_AW
         T_mot = d["T_M"] * (1 + exc * s.xi * ca.cos(s.omega_m * t))
-        rhs[d["twist"]] = dw
-        rhs[d["omega_M"]] = (T_mot - T_ML / ng - s.C_M * d["omega_M"]) / s.J_M
+        if three:
+            dw_S = d["omega_M"] / ng - d["omega_S"]
+            T_MS = s.K_S * d["tw_S"] + s.C_S * dw_S  # motor-side shaft (linear, no clearance)
+            rhs[d["twist"]] = d["omega_M"] / ng - wL
+            rhs[d["tw_S"]] = dw_S
+            rhs[d["omega_M"]] = (T_mot - T_MS / ng - s.C_M * d["omega_M"]) / s.J_M
+            rhs[d["omega_S"]] = (T_MS - T_ML) / s.J_S
+        else:
+            rhs[d["twist"]] = dw
+            rhs[d["omega_M"]] = (T_mot - T_ML / ng - s.C_M * d["omega_M"]) / s.J_M
         rhs[d["omega_L"]] = (T_ML - T_L - s.C_L * wL) / s.J_L
         rhs[d["T_M"]] = dT
         rhs[d["x_I"]] = dxI
@@ -489,7 +539,7 @@ def _equations(mill: MillParams, view) -> _Equations:
         outs.update(
             {
                 pre + "shaft_torque": T_ML,
-                pre + "twist": tw,
+                pre + "twist": d["twist"],
                 pre + "omega_M": d["omega_M"],
                 pre + "omega_L": wL,
                 pre + "motor_torque": d["T_M"],
@@ -505,6 +555,8 @@ def _equations(mill: MillParams, view) -> _Equations:
                 pre + "front_tension": sig_f,
             }
         )
+        if three:
+            outs.update({pre + "spindle_twist": tw, pre + "motor_shaft_torque": T_MS, pre + "omega_S": d["omega_S"]})
 
     for j, g in enumerate(gaps):
         d = Gs[g.name]
@@ -729,7 +781,7 @@ def parametric_model(mill: MillParams, names) -> ParametricModel:
     theta = []
     for n in names:
         kind, owner, attr = parameter_target(mill, n)
-        if attr in ("backlash_rad", "P0", "sigma_B0", "sigma_F0", "T_B0", "T_F0", "gear_ratio"):
+        if attr in ("backlash_rad", "J_S", "torque_loop_hz", "P0", "sigma_B0", "sigma_F0", "T_B0", "T_F0", "gear_ratio"):
             raise ParameterError(f"{n}: {attr} selects how the equations are built (or the boundary tension); "
                                  "it cannot be fitted as a symbol")
         obj = mill.stand(owner) if kind == "stand" else mill.gap(owner) if kind == "gap" else mill.gap(owner).looper

@@ -122,6 +122,11 @@ PARAMETER_SPEC: dict[str, tuple[float | None, float | None, str, str]] = {
     "force_scale": (0.05, 5.0, "-", "multiplier on the modelled rolling force (operating envelope)"),
     "force_adapt": (0.2, 5.0, "-", "set-up model force adaptation coefficient (measured / formula force)"),
     "backlash_rad": (0.0, 0.05, "rad", "total spindle clearance (dead zone in the twist; 0: no backlash)"),
+    "J_S": (0.0, 1e7, "kg m^2", "intermediate (pinion / gear) inertia of a three-inertia drive train (0: two inertias)"),
+    "K_S": (0.0, 1e12, "N m/rad", "motor-side shaft stiffness, motor to intermediate inertia (with J_S > 0)"),
+    "C_S": (0.0, 1e9, "N m s/rad", "motor-side shaft damping, motor to intermediate inertia (with J_S > 0)"),
+    "torque_loop_hz": (0.0, 5000.0, "Hz", "natural frequency of a second-order torque loop (0: first-order lag tau_T)"),
+    "torque_loop_zeta": (0.05, 2.0, "-", "damping ratio of the second-order torque loop"),
     # --- gap ---
     "L": (0.5, 50.0, "m", "inter-stand distance"),
     "E_s": (1e8, 3e11, "Pa", "effective strip modulus in the span"),
@@ -144,7 +149,8 @@ PARAMETER_SPEC: dict[str, tuple[float | None, float | None, str, str]] = {
 _STAND_PARAMS = (
     "J_M J_L C_M C_L K C gamma R mu_a mu_b mu_c T_M0 xi omega_m P0 kappa z_a omega_r T_B0 T_F0 "
     "zeta_B zeta_F omega_TB omega_TF sigma_B0 sigma_F0 tau_T T_M_max dT_M_max Kp Ki gear_ratio "
-    "B H h T_entry_C E_R nu_R mu_s slip_gain force_scale force_adapt backlash_rad"
+    "B H h T_entry_C E_R nu_R mu_s slip_gain force_scale force_adapt backlash_rad J_S K_S C_S torque_loop_hz "
+    "torque_loop_zeta"
 ).split()
 _OPTIONAL = ("P0", "omega_r", "sigma_B0", "sigma_F0", "Kp", "Ki")
 _STAND_NAME = re.compile(r"[A-Za-z][A-Za-z0-9_]*")
@@ -154,6 +160,8 @@ _RESERVED_STAND_NAMES = ("pivot", "entry", "exit")  # the scenarios' relative st
 # drive inertia, PI zero at SPEED_PI_ZERO (a quarter of the crossover).
 SPEED_PI_CROSSOVER = 8.0  # rad/s
 SPEED_PI_ZERO = 2.0  # rad/s
+TWO_MASS_K_MIN = 1.0  # N m/rad: smallest motor-side stiffness of a three-inertia drive train (as K's)
+TORQUE_LOOP_HZ_MIN = 5.0  # Hz: slowest second-order torque loop (a drive's current loop is far faster)
 
 
 def _number(v):
@@ -193,6 +201,12 @@ class StandParams:
     ``force_adapt`` times the formula's (the raw force).  ``backlash_rad`` is the
     total clearance of the spindle's tooth couplings: the spring and damper act
     only on the twist beyond it (0, the default: no backlash, the published model).
+    ``J_S > 0`` makes the drive train three inertias (motor, intermediate ``J_S``, roll): the
+    motor-side shaft ``K_S``, ``C_S`` joins motor and intermediate inertia, the spindle ``K``,
+    ``C`` (with its clearance) intermediate inertia and roll; ``J_S = 0`` (default) is the
+    published two-inertia train.  ``torque_loop_hz > 0`` makes the torque loop a second-order
+    lag (natural frequency ``torque_loop_hz``, damping ``torque_loop_zeta``) in place of the
+    first-order lag ``tau_T`` (``torque_loop_hz = 0``, default).  See docs/model.md.
 
     Examples
     --------
@@ -245,6 +259,11 @@ class StandParams:
     force_scale: float = 1.0
     force_adapt: float = 1.0
     backlash_rad: float = 0.0
+    J_S: float = 0.0
+    K_S: float = 0.0
+    C_S: float = 0.0
+    torque_loop_hz: float = 0.0
+    torque_loop_zeta: float = 0.7
 
     def __post_init__(self):
         if not isinstance(self.name, str) or not self.name:
@@ -258,6 +277,13 @@ class StandParams:
             _check(owner, n, getattr(self, n), optional=n in _OPTIONAL)
         if not self.h < self.H:
             raise ParameterError(f"{owner}h={self.h:g} m must be smaller than {owner}H={self.H:g} m (exit < entry)")
+        if isinstance(self.J_S, numbers.Real) and self.J_S > 0 and isinstance(self.K_S, numbers.Real) \
+                and not self.K_S >= TWO_MASS_K_MIN:
+            raise ParameterError(f"{owner}K_S={self.K_S!r} with {owner}J_S={self.J_S:g} kg m^2: a three-inertia drive "
+                                 f"train needs a motor-side stiffness; valid range [{TWO_MASS_K_MIN:g}, 1e12] N m/rad")
+        if isinstance(self.torque_loop_hz, numbers.Real) and 0 < self.torque_loop_hz < TORQUE_LOOP_HZ_MIN:
+            raise ParameterError(f"{owner}torque_loop_hz={self.torque_loop_hz!r} is out of range; valid 0 (first-order "
+                                 f"lag tau_T) or [{TORQUE_LOOP_HZ_MIN:g}, 5000] Hz")
         for stress, force in (("sigma_B0", "T_B0"), ("sigma_F0", "T_F0")):
             if getattr(self, stress) is not None and getattr(self, force) != 0:
                 raise ParameterError(
@@ -267,10 +293,12 @@ class StandParams:
     def speed_pi_gains(self) -> tuple[float, float]:
         """Speed-PI gains ``(Kp, Ki)``: the pinned values, else the tuning rule.
 
-        Rule: crossover 8 rad/s on the rigid drive inertia ``J_M + J_L / n^2``
-        (``Kp = 8 (J_M + J_L/n^2)``), PI zero at 2 rad/s (``Ki = 2 Kp``).
+        Rule: crossover 8 rad/s on the rigid drive inertia ``J_M + J_S + J_L / n^2``
+        (``Kp = 8 (J_M + J_S + J_L/n^2)``; ``J_S`` the intermediate inertia of a three-inertia
+        drive train, 0 by default), PI zero at 2 rad/s (``Ki = 2 Kp``).
         """
-        kp = self.Kp if self.Kp is not None else SPEED_PI_CROSSOVER * (self.J_M + self.J_L / self.gear_ratio**2)
+        kp = self.Kp if self.Kp is not None else SPEED_PI_CROSSOVER * (self.J_M + self.J_S
+                                                                        + self.J_L / self.gear_ratio**2)
         ki = self.Ki if self.Ki is not None else SPEED_PI_ZERO * kp
         return _number(kp), _number(ki)
 
@@ -554,12 +582,14 @@ def apply_overrides(mill: MillParams, overrides: Mapping[str, object]) -> MillPa
     gap_names = {"L", "E_s", "sigma_ref"}
     looper_names = set(LOOPER_PARAMS)
 
+    pending: dict[str, dict] = {}  # a stand's changes, made together (J_S needs its K_S)
+
     def set_stand(sname, key, raw):
         kw = {key: _coerce(f"{sname}.{key}", raw)}
         if key in _EXCLUSIVE and kw[key] is not None:
             other, cleared = _EXCLUSIVE[key]
             kw[other] = cleared
-        stands[sname] = dataclasses.replace(stands[sname], **kw)
+        pending.setdefault(sname, {}).update(kw)
 
     def set_gap(gname, key, raw):
         g = gaps[gname]
@@ -606,4 +636,6 @@ def apply_overrides(mill: MillParams, overrides: Mapping[str, object]) -> MillPa
                 valid = stand_names if owner in stands else gap_names | looper_names
                 raise ParameterError(f"unknown parameter {key!r} in {full!r}{_suggest(key, valid)}; "
                                      f"valid names: {' '.join(sorted(valid))}")
+    for sname, kw in pending.items():
+        stands[sname] = dataclasses.replace(stands[sname], **kw)
     return dataclasses.replace(mill, stands=tuple(stands.values()), gaps=tuple(gaps.values()), **mill_kw)

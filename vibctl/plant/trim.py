@@ -64,6 +64,11 @@ def initial_guess(model: MillModel, p: np.ndarray) -> np.ndarray:
         tw0 = _twist_for(s.K, T_ML)
         if s.backlash_rad > 0:  # the steady twist lies on the loaded side of the spindle clearance
             tw0 += np.copysign(s.backlash_rad / 2, T_ML)
+        if s.J_S > 0:  # three inertias: the motor-side shaft carries the spindle's torque too
+            tw_S = T_ML / s.K_S
+            tw0 += tw_S
+            x[model.index(f"{s.name}.motor_twist")] = tw_S
+            x[model.index(f"{s.name}.omega_S")] = w_L
         for nm, v in (("twist", tw0), ("omega_M", w_M), ("omega_L", w_L),
                       ("motor_torque", T_M), ("speed_int", 0.1 * T_M)):
             x[model.index(f"{s.name}.{nm}")] = v
