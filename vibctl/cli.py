@@ -147,6 +147,8 @@ def _parser():
                     help="scenario clock time (s) of the operating point (default: the scenario's first sample)")
     lz.add_argument("--dt", type=float, default=1e-3, help="controller sample time, s (default 1e-3)")
     _field(lz, faults=False)
+    lz.add_argument("--plant-set", action="append", default=[], metavar="NAME=VALUE",
+                    help="change a parameter in the plant only: the design's loop on that plant (repeatable)")
     _common(lz)
     w = sub.add_parser("sweep", help="robustness study on Dask: grid / Monte Carlo over plant parameters")
     w.add_argument("--preset", required=True)
@@ -450,8 +452,22 @@ def cmd_compare(a):
 def cmd_linearize(a):
     from vibctl.analysis.closed_loop import linearize_document  # deferred: loads CasADi; --help stays light
 
+    from vibctl.loop.simulate import plant_model  # deferred: loads CasADi; --help stays light
+
+    try:
+        po = {k: float(v) if v.lower() not in ("none", "null", "model") else v
+              for k, v in parse_overrides(a.plant_set).items()}
+    except ValueError:
+        po = parse_overrides(a.plant_set)  # not a number: apply_overrides names it below
+    except ParameterError as err:
+        raise ParameterError(str(err).replace("--set", "--plant-set", 1)) from None
     model = _model(a.preset, a.set, a.strip_grade)
-    doc = linearize_document(model, a.scenario, a.controller, a.dt, at=a.at, conditions=a.conditions)
+    try:
+        plant_model(model, po)  # a bad --plant-set fails before any work
+    except ParameterError as err:
+        raise ParameterError(f"--plant-set: {err}") from None
+    doc = linearize_document(model, a.scenario, a.controller, a.dt, at=a.at, conditions=a.conditions,
+                             plant_overrides=po or None)
     if a.json:
         print(json.dumps(to_jsonable(doc)))
     else:
@@ -461,6 +477,9 @@ def cmd_linearize(a):
         for m in doc["modes"]:
             if 5 <= m["freq_hz"] <= 60:
                 print(f"mode {m['freq_hz']:7.2f} Hz  zeta {m['zeta']:6.3f}  {m['stand']}")
+        for m in doc.get("drive_train_modes", []):
+            print(f"{m['kind']} mode {m['freq_hz']:7.2f} Hz  zeta {m['zeta']:6.3f}  {m['stand']} (plant alone: "
+                  f"{m['open_loop_freq_hz']:.2f} Hz, zeta {m['open_loop_zeta']:.3f})")
     return 0
 
 

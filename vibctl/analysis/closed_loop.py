@@ -27,7 +27,7 @@ from vibctl.plant.linearize import Mode, select_indices, linearize, modes, signa
 from vibctl.controllers.lqr import closed_loop_modes
 from vibctl.analysis.margins import input_disk_margin
 
-__all__ = ["linearize_document", "operating_point", "closed_loop", "torsional_damping", "nmpc_feedback_gain",
+__all__ = ["linearize_document", "drive_train_modes", "DRIVE_TRAIN_MODE_STATES", "operating_point", "closed_loop", "torsional_damping", "nmpc_feedback_gain",
            "nmpc_closed_loop", "nmpc_modes", "nmpc_output_feedback_loop", "nmpc_output_feedback_modes",
            "nmpc_torsional_mode"]
 
@@ -105,7 +105,7 @@ def _with_speed_loop(model, tr, on: bool):
     return trim(model, p)
 
 
-def _output_feedback_modes(model, tr, controller_name, dt, conditions, margin: bool = True):
+def _output_feedback_modes(model, tr, controller_name, dt, conditions, margin: bool = True, plant=None):
     """Modes of the linear output-feedback loop of an ``lqr-*+ekf`` design, torsional modes marked,
     and its disk margin at the drives' torque inputs (:func:`input_disk_margin`).
 
@@ -123,7 +123,7 @@ def _output_feedback_modes(model, tr, controller_name, dt, conditions, margin: b
     ctrl.reset(ctx)
     d = ctrl.design
     loop = output_feedback_loop(model, d, meas_delay_steps=D, comp_delay_steps=D,
-                                feedforward_lead=ctrl.feedforward_lead, tuning=est.tuning)
+                                feedforward_lead=ctrl.feedforward_lead, tuning=est.tuning, plant=plant)
     ms = output_feedback_modes(loop, (0.1, 0.5 / dt), stands=model.stands)
     dm = input_disk_margin(loop.A, loop.plant_input, loop.Cu, d.inputs, loop.dt) if margin else None
     marks = {}
@@ -133,7 +133,48 @@ def _output_feedback_modes(model, tr, controller_name, dt, conditions, margin: b
             k = min(range(len(ms)), key=lambda i: abs(ms[i].eigenvalue - sf.eigenvalue))
             if 5.0 <= ms[k].freq_hz <= 60.0:
                 marks[k] = s
-    return ms, marks, dm
+    return (ms, marks, dm) if plant is None else (ms, marks, dm, loop.names)
+
+
+#: the states of a drive-train option by the mode they carry: ``shaft`` (the second shaft mode of a
+#: three-inertia train) and ``torque_loop`` (a second-order torque loop's own pair)
+DRIVE_TRAIN_MODE_STATES = {"shaft": ("motor_twist", "omega_S"), "torque_loop": ("motor_torque_rate",)}
+
+
+def _state_share(m: Mode, names, wanted) -> float:
+    """The participation |w_i v_i| (normalised to sum 1) of the states ``wanted`` in mode ``m``."""
+    part = np.abs(np.conj(m.left) * m.right)
+    part = part / part.sum()
+    return float(sum(part[i] for i, n in enumerate(names) if n in wanted))
+
+
+def drive_train_modes(ms, names, open_ms, open_names, stands) -> list[dict]:
+    """Per stand and drive-train option of the plant, the loop's mode that carries it.
+
+    ``ms`` are the loop's modes on the state ``names``, ``open_ms`` the plant's own (open-loop: its
+    basic automation only) on ``open_names``. A mode carries a stand's option when its states
+    (:data:`DRIVE_TRAIN_MODE_STATES`) take the largest participation among the oscillatory modes;
+    an option whose pair is real in the plant (an overdamped torque loop) or in the loop is left out.
+
+    Returns
+    -------
+    list of dict
+        ``{"stand", "kind", "freq_hz", "zeta", "participation", "open_loop_freq_hz", "open_loop_zeta"}``.
+    """
+    out = []
+    for s in stands:
+        for kind, states in DRIVE_TRAIN_MODE_STATES.items():
+            wanted = {f"{s}.{n}" for n in states}
+            if not wanted & set(open_names):
+                continue
+            shares = [_state_share(m, names, wanted) for m in ms]
+            o_shares = [_state_share(m, open_names, wanted) for m in open_ms]
+            if not shares or not o_shares or max(shares) < 0.05 or max(o_shares) < 0.05:
+                continue  # not oscillatory (a real pair) in the loop or in the plant
+            m, mo = ms[int(np.argmax(shares))], open_ms[int(np.argmax(o_shares))]
+            out.append({"stand": s, "kind": kind, "freq_hz": m.freq_hz, "zeta": m.zeta,
+                        "participation": max(shares), "open_loop_freq_hz": mo.freq_hz, "open_loop_zeta": mo.zeta})
+    return out
 
 
 def _torsional_marks(ms, stands) -> dict:
@@ -167,7 +208,7 @@ def _state_feedback_input_maps(d, lin, washout_s):
 
 
 def linearize_document(model, scenario_name="steady", controller_name=None, dt=1e-3, at: float | None = None,
-                       conditions="ideal") -> dict:
+                       conditions="ideal", plant_overrides=None) -> dict:
     """The ``vibctl linearize --json`` document (see docs/contract.md).
 
     With an ``lqr-*+ekf`` controller the modes are those of the output-feedback loop
@@ -183,22 +224,44 @@ def linearize_document(model, scenario_name="steady", controller_name=None, dt=1
     dt : controller sample time in s.
     at : scenario-clock time of the operating point (default the first sample).
     conditions : ``"ideal"`` or ``"field"`` (delays in the output-feedback loop).
+    plant_overrides : dict ``NAME -> value`` (``--plant-set``): the loop is the design (on ``model``)
+        on this plant (its linearization at its own trim under the same schedule); the document's
+        ``A``..``D``, ``states`` and open-loop modes are the plant's, ``drive_train_modes`` reports
+        the loop's mode of each drive-train option the plant has (:func:`drive_train_modes`).
+        Closed loops of ``none``, ``pi`` and the ``+ekf`` designs only.
     """
+    from vibctl.loop.simulate import plant_model  # deferred: the run layer's cache of plants
+
+    plant = plant_model(model, plant_overrides)
     tr = operating_point(model, scenario_name, at)
-    lin = linearize(model, tr)
+    tr_p = tr if plant is model else operating_point(plant, scenario_name, at)
+    lin = linearize(plant, tr_p)
     dm = loop = torsional = None
+    lin_loop = None if plant is model else lin  # the true plant of the loop (None: the design model)
+    loop_names = lin.state_names
     if controller_name:
         base, ctrl = _controller(controller_name)
         _linear_design_check(base, controller_name, conditions, dt)
+        if plant is not model and not (base in ("none", "pi") or _with_ekf(controller_name)):
+            raise ParameterError(f"--controller {controller_name} with --plant-set: the loop on a changed plant is "
+                                 "analysed for none, pi and the +ekf designs (they act on readings only)")
         if not ctrl.speed_loop:
             tr = _with_speed_loop(model, tr, False)
-            lin = linearize(model, tr)
+            tr_p = tr if plant is model else _with_speed_loop(plant, tr_p, False)
+            lin = linearize(plant, tr_p)
+            lin_loop = None if plant is model else lin
         marks = None
         if base in ("none", "pi"):
             ms = modes(lin.A, lin.state_names, 0.1, 500.0, stands=lin.stands)
         elif _is_nmpc(base) and _with_ekf(controller_name):  # with the estimator (nmpc_output_feedback_loop)
-            ms = nmpc_output_feedback_modes(controller_name, model, tr, dt, conditions)
-            tm, share = nmpc_torsional_mode(controller_name, model, tr, dt, conditions)
+            if lin_loop is None:
+                ms = nmpc_output_feedback_modes(controller_name, model, tr, dt, conditions)
+            else:
+                from vibctl.controllers.lqg_design import output_feedback_modes as _of_modes
+
+                nl = nmpc_output_feedback_loop(controller_name, model, tr, dt, conditions, plant=lin_loop)
+                ms, loop_names = _of_modes(nl, (0.1, 0.5 / dt), stands=model.stands), nl.names
+            tm, share = nmpc_torsional_mode(controller_name, model, tr, dt, conditions, plant=lin_loop)
             loop = ("output feedback: the NMPC's fast-path gain at the trim on the EKF's steady-state Kalman "
                     "filter" + (", one sample each of measurement and computation delay" if conditions == "field"
                                 else ", no delays"))
@@ -214,7 +277,11 @@ def linearize_document(model, scenario_name="steady", controller_name=None, dt=1
             ms = nmpc_modes(ctrl, model, tr, dt)
             loop = "state feedback (ideal): the NMPC's fast-path gain at the trim"
         elif parse_controller_spec(controller_name)[0].endswith("+ekf"):
-            ms, marks, dm = _output_feedback_modes(model, tr, controller_name, dt, conditions)
+            if lin_loop is None:
+                ms, marks, dm = _output_feedback_modes(model, tr, controller_name, dt, conditions)
+            else:
+                ms, marks, dm, loop_names = _output_feedback_modes(model, tr, controller_name, dt, conditions,
+                                                                   plant=lin_loop)
         else:
             ctrl.reset(Context(model=model, trim=tr, dt=dt))
             ms = closed_loop_modes(ctrl, model, tr, dt)
@@ -226,8 +293,13 @@ def linearize_document(model, scenario_name="steady", controller_name=None, dt=1
         ms = modes(lin.A, lin.state_names, 0.1, 500.0, stands=lin.stands)
     if marks is None:
         marks = _torsional_marks(ms, model.stands)
+    dtm = None
+    if plant is not model:
+        open_ms = modes(lin.A, lin.state_names, 0.1, 0.5 / dt, stands=lin.stands)
+        dtm = drive_train_modes(ms, loop_names, open_ms, lin.state_names, model.stands)
+    tr = tr_p  # the document's trim and matrices are the plant's
     o = tr.outputs
-    mill = model.mill
+    mill = plant.mill
     trim_doc = {
         "stands": {s: {"rolling_force_N": o[f"{s}.rolling_force"], "shaft_torque_Nm": o[f"{s}.shaft_torque"],
                        "motor_torque_Nm": o[f"{s}.motor_torque"], "omega_L_rad_s": o[f"{s}.omega_L"],
@@ -260,6 +332,9 @@ def linearize_document(model, scenario_name="steady", controller_name=None, dt=1
         **({"torsional_mode": torsional} if torsional is not None else {}),
         # the LQR loops broken at the controlled drives' torque inputs (input_disk_margin)
         **({"disk_margin": dm} if dm is not None else {}),
+        # the design on a changed plant (--plant-set): what was changed, the modes of its drive-train options
+        **({"plant_overrides": {str(k): v for k, v in plant_overrides.items()}, "drive_train_modes": dtm}
+           if dtm is not None else {}),
     }
 
 
@@ -514,7 +589,7 @@ def nmpc_modes(ctrl, model, tr, dt: float = 1e-3, band_hz=(0.1, None)):
 
 
 def nmpc_output_feedback_loop(spec: str, model, tr, dt: float = 1e-3, conditions: str = "field",
-                              with_open: bool = False):
+                              with_open: bool = False, plant=None):
     """The linear loop of an ``nmpc-*+ekf`` design: plant, delays, estimator and the NMPC's
     fast-path gain at the trim.
 
@@ -539,6 +614,9 @@ def nmpc_output_feedback_loop(spec: str, model, tr, dt: float = 1e-3, conditions
     with_open : also return the loop's matrix with the NMPC's gain zero (the plant, the
         estimator and the controller's own states, the loop open): the loop's matrix is affine in
         the gain, ``A(a) = A_open + a (A - A_open)`` with the gain scaled by ``a``.
+    plant : a :class:`~vibctl.plant.linearize.Linearization` of the true plant (default the design
+        model's at ``tr``): the design on a plant it does not know
+        (:func:`vibctl.controllers.lqg_design.loop_plant`).
 
     Returns
     -------
@@ -549,7 +627,7 @@ def nmpc_output_feedback_loop(spec: str, model, tr, dt: float = 1e-3, conditions
     """
     import casadi as ca  # deferred: as the controllers import it
 
-    from vibctl.controllers.lqg_design import OutputFeedbackLoop, kalman_design
+    from vibctl.controllers.lqg_design import OutputFeedbackLoop, kalman_design, loop_plant
 
     ctrl, est = make_controller(spec)
     D = 1 if conditions == "field" else 0
@@ -565,9 +643,10 @@ def nmpc_output_feedback_loop(spec: str, model, tr, dt: float = 1e-3, conditions
     lo = desc.line_observer
     n_lo = 0 if lo is None else lo.M.shape[0]
     n_d = pm.ntheta - pm.n_x - pm.n_p  # disturbance entries of theta: the damped stand's, or every stand's
-    lin = linearize(model, tr)
-    Ap, Bp = zoh(lin.A[np.ix_(idx, idx)], lin.B[idx][:, pm.u_index], dt)
-    Hx = kd.H[:, :nx]
+    lin = linearize(model, tr) if plant is None else plant
+    lp = loop_plant(model, idx, pm.u_index, dt, lin, kd.y_names)
+    Ap, Bp, Hx = lp.Ad, lp.Bd, lp.Hx
+    nxp = len(lp.names)  # the plant's loop states: the design's, then the plant's own
     Gam_u = kd.Gamma[:, pm.u_index]
     # the predictor's Jacobians at the trim (theta = [x, p, d], aux, u_applied, pending)
     f, _ = ocp.predictor(nd, dt)
@@ -579,8 +658,8 @@ def nmpc_output_feedback_loop(spec: str, model, tr, dt: float = 1e-3, conditions
     J_th, J_aux, J_ua, J_pend = J[0], J[1], J[2], J[3] if nd else np.zeros((K.shape[1], 0))
     J_x = J_th[:, idx]  # the estimate of the active states (the others stay at the trim)
     J_d = J_th[:, pm.n_x + pm.n_p:]
-    sizes = [("x", nx), ("meas", ny * D), ("est", ne), ("uh", nu * (D + 1)), ("lo", n_lo), ("xi", n_int),
-             ("pend", nu * nd), ("ua", nu), ("xh", nx * (D + 1))]
+    sizes = [("x", nxp), ("meas", ny * D), ("est", ne), ("uh", nu * (D + 1)), ("lo", n_lo), ("xi", n_int),
+             ("pend", nu * nd), ("ua", nu), ("xh", nxp * (D + 1))]
     sl, N, rows = block_layout(sizes)
 
     # the estimator, as in output_feedback_loop (noise left out: the modes only)
@@ -632,13 +711,13 @@ def nmpc_output_feedback_loop(spec: str, model, tr, dt: float = 1e-3, conditions
         A[sl["pend"]] = pend_new
         A[sl["ua"]] = u_now
         sh = sl["xh"]
-        A[sh.start:sh.start + nx] = rows("x")
-        A[sh.start + nx:sh.stop] = rows("xh")[:nx * D]
+        A[sh.start:sh.start + nxp] = rows("x")
+        A[sh.start + nxp:sh.stop] = rows("xh")[:nxp * D]
         return A, u_now
 
     A, u_now = loop_matrix(K)
     A_open, _ = loop_matrix(np.zeros_like(K))
-    pnames = [model.state_names[i] for i in idx]
+    pnames = list(lp.names)
     names = list(pnames)
     names += [f"meas.{k}.{y}" for k in range(D) for y in kd.y_names]
     names += [f"est.{s}" for s in kd.state_names]
@@ -648,11 +727,11 @@ def nmpc_output_feedback_loop(spec: str, model, tr, dt: float = 1e-3, conditions
     names += [f"hist.{j}.{x}" for j in range(D + 1) for x in pnames]
     # error coordinates (as output_feedback_loop): estimates, delayed readings, replayed inputs as errors
     T = np.eye(N)
-    xh = [sl["xh"].start + j * nx for j in range(D + 1)]
+    xh = [sl["xh"].start + j * nxp for j in range(D + 1)]
     T[sl["est"].start + np.arange(nx), xh[D] + np.arange(nx)] = -1.0
     for k in range(D):
         r0 = sl["meas"].start + k * ny
-        T[r0:r0 + ny, xh[D - 1 - k]:xh[D - 1 - k] + nx] -= Hx
+        T[r0:r0 + ny, xh[D - 1 - k]:xh[D - 1 - k] + nxp] -= Hx
     Bu = np.zeros((N, nu))
     Bu[sl["x"]] = Bp
     loop = OutputFeedbackLoop(A, np.zeros((N, 0)), u_now, tuple(names), dt, None, kd, T, Bu)
@@ -660,17 +739,18 @@ def nmpc_output_feedback_loop(spec: str, model, tr, dt: float = 1e-3, conditions
 
 
 def nmpc_output_feedback_modes(spec: str, model, tr, dt: float = 1e-3, conditions: str = "field",
-                               band_hz=(0.1, None)):
-    """Modes of :func:`nmpc_output_feedback_loop` (error coordinates, as the LQG loops')."""
+                               band_hz=(0.1, None), plant=None):
+    """Modes of :func:`nmpc_output_feedback_loop` (error coordinates, as the LQG loops'); ``plant``:
+    a linearization of the true plant, as there."""
     from vibctl.controllers.lqg_design import output_feedback_modes
 
-    loop = nmpc_output_feedback_loop(spec, model, tr, dt, conditions)
+    loop = nmpc_output_feedback_loop(spec, model, tr, dt, conditions, plant=plant)
     f_max = 0.5 / dt if band_hz[1] is None else band_hz[1]
     return output_feedback_modes(loop, (band_hz[0], f_max), stands=model.stands)
 
 
 def nmpc_torsional_mode(spec: str, model, tr, dt: float = 1e-3, conditions: str = "field",
-                        stand: str | None = None, band_hz=(5.0, 60.0)):
+                        stand: str | None = None, band_hz=(5.0, 60.0), plant=None):
     """The torsional mode of ``stand`` (default the pivot) in :func:`nmpc_output_feedback_loop`.
 
     The loop's pole in ``band_hz`` (an oscillatory pair, or a real pole: an overdamped mode, ``zeta``
@@ -681,20 +761,23 @@ def nmpc_torsional_mode(spec: str, model, tr, dt: float = 1e-3, conditions: str 
     torsional pair into real poles and leaves the twist's participation spread over several
     poles of a few per cent each.)
 
+    ``plant``: a linearization of the true plant, as for :func:`nmpc_output_feedback_loop`.
+
     Returns
     -------
     (vibctl.plant.linearize.Mode, float)
         The mode and its share of the response energy in the band (0..1).
     """
     stand = stand or model.mill.pivot
-    loop = nmpc_output_feedback_loop(spec, model, tr, dt, conditions)
-    idx = [int(i) for i in active_states(model, tr.p)]
-    lin = linearize(model, tr)
+    loop = nmpc_output_feedback_loop(spec, model, tr, dt, conditions, plant=plant)
+    lin = linearize(model, tr) if plant is None else plant
+    pnames = list(loop.names[:next(i for i, n in enumerate(loop.names) if n.startswith(("meas.", "est.")))])
+    idx = [list(lin.state_names).index(n) for n in pnames]
     N = loop.A.shape[0]
     c = np.zeros(N)
     c[:len(idx)] = lin.C[list(lin.output_names).index(f"{stand}.shaft_torque"), idx]
     s0 = np.zeros(N)
-    s0[idx.index(model.index(f"{stand}.omega_L"))] = 1.0
+    s0[pnames.index(f"{stand}.omega_L")] = 1.0
     import scipy.linalg  # deferred: as the design modules
 
     lam, W, V = scipy.linalg.eig(loop.A, left=True, right=True)

@@ -55,7 +55,8 @@ from vibctl.plant.linearize import linearize
 from vibctl.loop.sensors import measurement_names, SensorModel
 from vibctl.controllers.lqr_design import design_drive, min_damping_cl, tooth_lines
 
-__all__ = ["block_layout", "KalmanDesign", "kalman_design", "OutputFeedbackLoop", "output_feedback_loop",
+__all__ = ["block_layout", "KalmanDesign", "kalman_design", "OutputFeedbackLoop", "output_feedback_loop", "LoopPlant",
+           "loop_plant",
            "output_feedback_modes", "input_noise_rms", "load_disturbance_gain", "OutputFeedbackTuning",
            "tune_output_feedback"]
 
@@ -191,6 +192,50 @@ class OutputFeedbackLoop:
     plant_input: np.ndarray | None = None  # Bu: where the applied inputs Cu s enter s+ (the plant rows)
 
 
+@dataclass(frozen=True)
+class LoopPlant:
+    """The plant block of a sampled linear loop (:func:`loop_plant`).
+
+    ``Ad``, ``Bd``: the ZOH-sampled plant on its loop states ``names`` (the design's active states
+    first, then the plant's drive-train states the design model has not), driven by the design's
+    inputs; ``Hx``: the readings ``y_names`` as a map of those states; ``index``: the states' indices
+    into the plant's linearization.
+    """
+
+    Ad: np.ndarray
+    Bd: np.ndarray
+    Hx: np.ndarray
+    names: tuple
+    index: np.ndarray
+
+
+def loop_plant(model, idx, input_index, dt: float, lin, y_names) -> LoopPlant:
+    """The plant block of a sampled loop: ``lin`` (a :class:`~vibctl.plant.linearize.Linearization` of
+    the design model ``model`` or of a plant of the same mill) on the design's active states ``idx``,
+    the inputs ``input_index``, ZOH at ``dt``, its readings ``y_names`` (state names).
+
+    A plant with states the design model has not (a three-inertia drive train, a second-order
+    torque loop: the design model's states are a subset of its states by name) keeps them after the
+    design's: the design's controller and estimator act on the readings only, so the loop is the
+    design on the true plant.
+    """
+    dnames = [model.state_names[i] for i in idx]
+    if tuple(lin.state_names) == tuple(model.state_names):
+        names, pidx = dnames, np.asarray(idx, dtype=int)
+    else:
+        missing = [n for n in dnames if n not in lin.state_names]
+        if missing or tuple(lin.input_names) != tuple(model.input_names):
+            raise ParameterError(f"the plant lacks the design model's states {', '.join(missing) or '(inputs differ)'}"
+                                 ": a plant of the same mill with drive-train options (J_S, torque_loop_hz) only")
+        names = dnames + [n for n in lin.state_names if n not in model.state_names]
+        pidx = np.array([lin.state_names.index(n) for n in names], dtype=int)
+    Ad, Bd = zoh(lin.A[np.ix_(pidx, pidx)], lin.B[np.ix_(pidx, np.asarray(input_index, dtype=int))], dt)
+    Hx = np.zeros((len(y_names), len(names)))
+    for i, y in enumerate(y_names):
+        Hx[i, names.index(y)] = 1.0
+    return LoopPlant(Ad, Bd, Hx, tuple(names), pidx)
+
+
 def output_feedback_loop(model, d: LQRDesign, kalman: KalmanDesign | None = None, meas_delay_steps: int = 1,
                          comp_delay_steps: int = 1, feedforward_lead: int = 0, plant=None, **kalman_kw
                          ) -> OutputFeedbackLoop:
@@ -213,8 +258,8 @@ def output_feedback_loop(model, d: LQRDesign, kalman: KalmanDesign | None = None
     meas_delay_steps : ``D``, integer in [0, 10].
     comp_delay_steps : 0 or 1.
     feedforward_lead : the controller's ``feedforward_lead``.
-    plant : a :class:`~vibctl.plant.linearize.Linearization` of the *plant* (model mismatch);
-        default the design's own.
+    plant : a :class:`~vibctl.plant.linearize.Linearization` of the *plant* (model mismatch, a plant
+        with drive-train states the design model has not: :func:`loop_plant`); default the design's own.
 
     Returns
     -------
@@ -239,8 +284,9 @@ def output_feedback_loop(model, d: LQRDesign, kalman: KalmanDesign | None = None
     n = d.n_active
     nzc = d.Ad.shape[0] - n
     lin = d.lin if plant is None else plant
-    Ap, Bp = zoh(lin.A[np.ix_(idx, idx)], lin.B[np.ix_(idx, d.input_index)], d.dt)
-    Hx = kd.H[:, :nx]
+    lp = loop_plant(model, idx, d.input_index, d.dt, lin, kd.y_names)
+    Ap, Bp, Hx = lp.Ad, lp.Bd, lp.Hx
+    nxp = len(lp.names)  # the plant's loop states: the design's, then the plant's own
     nw = 0 if d.ff_W is None else d.ff_W.shape[0]
     # state layout
     # encoder speed readings: count differences, noise (r_{k-1} - r_k) / dt with r the rounding
@@ -250,8 +296,8 @@ def output_feedback_loop(model, d: LQRDesign, kalman: KalmanDesign | None = None
     q_ang = 2 * math.pi / sens.encoder_counts if sens.encoder_counts else 0.0
     s_r = q_ang / math.sqrt(12.0) / d.dt
     nr = len(spd) if s_r > 0 else 0
-    sizes = [("x", nx), ("meas", ny * D), ("est", ne), ("uh", m * (D + 1)), ("c", nzc), ("w", nw), ("rq", nr),
-             ("xh", nx * (D + 1))]
+    sizes = [("x", nxp), ("meas", ny * D), ("est", ne), ("uh", m * (D + 1)), ("c", nzc), ("w", nw), ("rq", nr),
+             ("xh", nxp * (D + 1))]
     sl, N, rows = block_layout(sizes)
 
     # the applied input over sample k: the filter / delay state (or, without one, the new command)
@@ -333,9 +379,9 @@ def output_feedback_loop(model, d: LQRDesign, kalman: KalmanDesign | None = None
         Bw[sl["rq"], ny + np.arange(nr)] = s_r
     # plant-state history x_{k-1} .. x_{k-D-1} (read by nothing: it only defines the errors below)
     sh = sl["xh"]
-    A[sh.start:sh.start + nx] = rows("x")
-    A[sh.start + nx:sh.stop] = rows("xh")[:nx * D]
-    pnames = [model.state_names[i] for i in idx]
+    A[sh.start:sh.start + nxp] = rows("x")
+    A[sh.start + nxp:sh.stop] = rows("xh")[:nxp * D]
+    pnames = list(lp.names)
     names = list(pnames)
     names += [f"meas.{k}.{y}" for k in range(D) for y in kd.y_names]
     names += [f"est.{s}" for s in kd.state_names]
@@ -348,11 +394,11 @@ def output_feedback_loop(model, d: LQRDesign, kalman: KalmanDesign | None = None
     # as differences from the plant signals they copy (the eigenvalues are unchanged; the
     # participation of a plant mode then lies in the plant and controller states)
     T = np.eye(N)
-    xh = [sh.start + j * nx for j in range(D + 1)]  # x_{k-1-j}
+    xh = [sh.start + j * nxp for j in range(D + 1)]  # x_{k-1-j}
     T[sl["est"].start + np.arange(nx), xh[D] + np.arange(nx)] = -1.0  # the estimate of x_{k-D-1}
     for k in range(D):  # meas[k]: the reading taken at k-D+k = x_{k-1-(D-1-k)}
         r0 = sl["meas"].start + k * ny
-        T[r0:r0 + ny, xh[D - 1 - k]:xh[D - 1 - k] + nx] -= Hx
+        T[r0:r0 + ny, xh[D - 1 - k]:xh[D - 1 - k] + nxp] -= Hx
     Bu = np.zeros((N, m))
     Bu[sl["x"]] = Bp
     return OutputFeedbackLoop(A, Bw, Cu, tuple(names), d.dt, d, kd, T, Bu)

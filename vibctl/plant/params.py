@@ -293,11 +293,11 @@ class StandParams:
     def speed_pi_gains(self) -> tuple[float, float]:
         """Speed-PI gains ``(Kp, Ki)``: the pinned values, else the tuning rule.
 
-        Rule: crossover 8 rad/s on the rigid drive inertia ``J_M + J_S + J_L / n^2``
-        (``Kp = 8 (J_M + J_S + J_L/n^2)``; ``J_S`` the intermediate inertia of a three-inertia
-        drive train, 0 by default), PI zero at 2 rad/s (``Ki = 2 Kp``).
+        Rule: crossover 8 rad/s on the rigid drive inertia ``J_M + (J_S + J_L) / n^2``
+        (``Kp = 8 (J_M + (J_S + J_L)/n^2)``; ``J_S`` the intermediate inertia of a three-inertia
+        drive train, on the spindle side of the gear, 0 by default), PI zero at 2 rad/s (``Ki = 2 Kp``).
         """
-        kp = self.Kp if self.Kp is not None else SPEED_PI_CROSSOVER * (self.J_M + self.J_S
+        kp = self.Kp if self.Kp is not None else SPEED_PI_CROSSOVER * (self.J_M + self.J_S / self.gear_ratio**2
                                                                         + self.J_L / self.gear_ratio**2)
         ki = self.Ki if self.Ki is not None else SPEED_PI_ZERO * kp
         return _number(kp), _number(ki)
