@@ -136,3 +136,41 @@ def test_bad_option_is_one_line_naming_it_and_its_range(item, text):
 def test_linearize_refuses_a_bad_plant_option_in_one_line(capsys):
     err = cli_error(capsys, "linearize", "--preset", "csp-f2-f4", "--plant-set", "F3.torque_loop_hz=1", "--json")
     assert "--plant-set" in err and "F3.torque_loop_hz" in err and "[5, 5000] Hz" in err
+
+
+def test_design_loop_on_a_plant_with_a_second_shaft_mode_reports_it():
+    from vibctl.analysis.closed_loop import linearize_document
+
+    m = build_model(load_preset("csp-f3"))
+    po = {"F3.J_S": 1200.0, "F3.J_M": 10800.0, "F3.K_S": 3.5e8, "F3.C_S": 1e3}
+    doc = linearize_document(m, "steady", "pi", 1e-3, plant_overrides=po)
+    (dm,) = doc["drive_train_modes"]
+    assert (dm["stand"], dm["kind"]) == ("F3", "shaft")
+    # pi is the plant's own speed loop: the loop's mode is the plant's, inside 60-120 Hz for this train
+    assert dm["freq_hz"] == pytest.approx(dm["open_loop_freq_hz"], rel=1e-9) and 60 < dm["freq_hz"] < 120
+    assert doc["states"][-2:] == ["F3.motor_twist", "F3.omega_S"]
+    fb = linearize_document(m, "steady", "lqr-drive+ekf", 1e-3, plant_overrides=po, conditions="field")
+    (dl,) = fb["drive_train_modes"]
+    # the design knows nothing of the mode: it stays within a few per cent of the plant's frequency,
+    # and a stable loop (zeta > 0) is what the design must not lose
+    assert dl["freq_hz"] == pytest.approx(dm["freq_hz"], rel=0.1) and dl["zeta"] > 0
+    nominal = linearize_document(m, "steady", "lqr-drive+ekf", 1e-3, conditions="field")
+    assert "drive_train_modes" not in nominal
+
+
+def test_state_feedback_run_on_a_plant_with_drive_train_states():
+    from vibctl.loop.scenarios import get_scenario
+    from vibctl.loop.simulate import simulate
+    from vibctl.registry import make_controller
+
+    m = build_model(load_preset("csp-f3"))
+    c, _ = make_controller("lqr-drive")
+    po = {"F3.J_S": 1200.0, "F3.K_S": 3.5e8, "F3.torque_loop_hz": 150.0}
+    r = simulate(m, get_scenario("steady"), c, duration=0.3, plant_overrides=po)
+    r0 = simulate(m, get_scenario("steady"), c, duration=0.3)
+    assert r.status == "ok" and np.all(np.isfinite(r.signals["F3.motor_shaft_torque"]))
+    # the design sees the plant's states named as its own (a wrong state would be a torque error of
+    # MN m): the published excitation's shaft-torque swing is the nominal plant's within 20 %
+    # (the extra mode and the faster torque loop change it by a few per cent)
+    swing, swing0 = (np.ptp(x.signals["F3.shaft_torque"]) for x in (r, r0))
+    assert swing == pytest.approx(swing0, rel=0.2)
