@@ -14,7 +14,8 @@ csp-f2-f4, every design on the nominal (two-inertia, first-order torque lag) mod
   damping ``--torque-zeta`` 0.7) on the same stands.
 
 Per case and design: the linear loop of the design on that plant (``linearize_document`` with
-``plant_overrides``: the loop's mode of the option, its ``zeta``; the pivot's torsional mode), and
+``plant_overrides``: the loop's mode of the option, its ``zeta``; the loop's least-damped mode; the
+pivot's torsional mode; the disk margin of the LQR loops), and
 the nonlinear field ``tail-out`` run: F3's shaft-torque oscillation after the event as a ratio to
 ``pi``'s on the same plant, and the run's status.
 
@@ -91,7 +92,9 @@ def linear_figures(model, name: str, po: dict) -> dict:
     if tors is None:
         marked = [m for m in doc["modes"] if m.get("torsional") and m["stand"] == model.mill.pivot]
         tors = marked[0] if marked else None
+    least = min(doc["modes"], key=lambda m: m["zeta"]) if doc["modes"] else None
     return {"drive_train_modes": doc["drive_train_modes"],
+            "least_damped": None if least is None else {"freq_hz": least["freq_hz"], "zeta": least["zeta"]},
             "torsional_zeta": None if tors is None else tors["zeta"],
             "torsional_hz": None if tors is None else tors["freq_hz"],
             "disk_margin": (doc.get("disk_margin") or {}).get("alpha")}
@@ -143,7 +146,9 @@ def main(argv=None) -> int:
             lf = linear_figures(model, name, po)
             ms = [m for m in lf["drive_train_modes"] if m["kind"] == kind]
             zs = ", ".join(f"{m['stand']} {m['freq_hz']:.1f} Hz zeta {m['zeta']:.4f}" for m in ms) or "-"
+            ld = lf["least_damped"]
             print(f"{kind} {f:g} Hz on {a.stands}  {name}: ratio {osc / osc_pi:.3f}, {st}; loop mode {zs}; "
+                  f"least damped {ld['freq_hz']:.1f} Hz zeta {ld['zeta']:.4f}; "
                   f"torsional zeta {lf['torsional_zeta']}; disk margin {lf['disk_margin']} "
                   f"({time.perf_counter() - t0:.0f} s)", flush=True)
             out.append({"kind": kind, "f_hz": f, "stands": stands, "controller": name, "osc_after_Nm": osc,
