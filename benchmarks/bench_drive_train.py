@@ -101,10 +101,12 @@ def linear_figures(model, name: str, po: dict) -> dict:
 
 
 def run_one(model, name: str, po: dict, seed: int):
-    """F3's shaft-torque oscillation after the tail-out (N m) and the run's status."""
+    """F3's shaft-torque oscillation after the tail-out (N m; NaN when the run was cut before that window)
+    and the run's status."""
     c, e = make_controller(name)
     r = simulate(model, get_scenario("tail-out"), c, estimator=e, seed=seed, conditions="field", plant_overrides=po)
-    return compute_metrics(r)["windows"]["after"]["F3"]["shaft_torque_osc_rms_Nm"], r.status
+    after = compute_metrics(r)["windows"].get("after", {}).get("F3")
+    return (float("nan") if after is None else after["shaft_torque_osc_rms_Nm"]), r.status
 
 
 def main(argv=None) -> int:
