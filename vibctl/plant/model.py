@@ -27,6 +27,13 @@ Per stand ``S`` (drive, actuator and basic speed PI; see docs/model.md)::
     e = s (w_ref + u_w + (looper trim) - w_M),   s: speed_loop (basic automation on), T_ff: set-up
     load-torque feedforward; P is force_adapt x the formula's force (output S.rolling_force_raw)
 
+Drive-train options of a stand (default off; their states after every other state, docs/model.md)::
+
+    J_S > 0 (three inertias):  J_M dw_M/dt = T_M r(t) - T_MS / n - C_M w_M,   J_S dw_S/dt = T_MS - T_ML,
+        d(dtheta_S)/dt = w_M / n - w_S,   T_MS = K_S dtheta_S + C_S (w_M / n - w_S),
+        T_ML on the spindle's twist dtheta - dtheta_S and rate w_S - w_L (dtheta stays the whole train's)
+    torque_loop_hz > 0:  dT_M/dt = clip(r_T, +-dT_M_max),  dr_T/dt = w_T^2 (sat(T_ref) - T_M) - 2 zeta_T w_T r_T
+
 Per gap ``G`` between stand i and i+1 (tension stress s in Pa)::
 
     v_out,i = (1 + f_i(s_b, s_f)) R_i w_L,i,     v_in,i+1 = v_out,i+1 h_i+1 / H_i+1
