@@ -156,6 +156,10 @@ def test_design_loop_on_a_plant_with_a_second_shaft_mode_reports_it():
     assert dl["freq_hz"] == pytest.approx(dm["freq_hz"], rel=0.1) and dl["zeta"] > 0
     nominal = linearize_document(m, "steady", "lqr-drive+ekf", 1e-3, conditions="field")
     assert "drive_train_modes" not in nominal
+    # the option on the design model itself (--set): the open loop reports the plant's mode as it is
+    own = linearize_document(build_model(apply_overrides(load_preset("csp-f3"), po)), "steady")
+    (do,) = own["drive_train_modes"]
+    assert do["freq_hz"] == pytest.approx(do["open_loop_freq_hz"], rel=1e-12) and own["plant_overrides"] == {}
 
 
 def test_state_feedback_run_on_a_plant_with_drive_train_states():

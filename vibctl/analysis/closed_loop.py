@@ -24,6 +24,7 @@ from vibctl.loop.contracts import Context
 from vibctl.controllers.lqg_design import block_layout, output_feedback_loop, output_feedback_modes
 from vibctl.controllers.lqr_design import zoh, closed_loop_matrix, torsional_mode_cl, active_states
 from vibctl.plant.linearize import Mode, select_indices, linearize, modes, signal_label
+from vibctl.plant.model import DRIVE_TRAIN_STATES
 from vibctl.controllers.lqr import closed_loop_modes
 from vibctl.analysis.margins import input_disk_margin
 
@@ -237,7 +238,10 @@ def linearize_document(model, scenario_name="steady", controller_name=None, dt=1
     tr_p = tr if plant is model else operating_point(plant, scenario_name, at)
     lin = linearize(plant, tr_p)
     dm = loop = torsional = None
-    lin_loop = None if plant is model else lin  # the true plant of the loop (None: the design model)
+    # the true plant of the loop (None: the design model's own); given explicitly when the plant has
+    # drive-train states, so that the loop's state names come back for drive_train_modes
+    has_dt = any(n.split(".", 1)[1] in DRIVE_TRAIN_STATES for n in plant.state_names)
+    lin_loop = None if plant is model and not has_dt else lin
     loop_names = lin.state_names
     if controller_name:
         base, ctrl = _controller(controller_name)
@@ -249,7 +253,7 @@ def linearize_document(model, scenario_name="steady", controller_name=None, dt=1
             tr = _with_speed_loop(model, tr, False)
             tr_p = tr if plant is model else _with_speed_loop(plant, tr_p, False)
             lin = linearize(plant, tr_p)
-            lin_loop = None if plant is model else lin
+            lin_loop = None if plant is model and not has_dt else lin
         marks = None
         if base in ("none", "pi"):
             ms = modes(lin.A, lin.state_names, 0.1, 500.0, stands=lin.stands)
@@ -274,7 +278,7 @@ def linearize_document(model, scenario_name="steady", controller_name=None, dt=1
                     if abs(ms[k].eigenvalue - tm.eigenvalue) < 1e-6 * abs(tm.eigenvalue):
                         marks[k] = tm.stand
         elif base == "nmpc-drive":  # its fast-path gain at the trim, as state feedback (nmpc_closed_loop)
-            ms = nmpc_modes(ctrl, model, tr, dt)
+            ms, loop_names = nmpc_modes(ctrl, model, tr, dt), None
             loop = "state feedback (ideal): the NMPC's fast-path gain at the trim"
         elif parse_controller_spec(controller_name)[0].endswith("+ekf"):
             if lin_loop is None:
@@ -284,7 +288,7 @@ def linearize_document(model, scenario_name="steady", controller_name=None, dt=1
                                                                    plant=lin_loop)
         else:
             ctrl.reset(Context(model=model, trim=tr, dt=dt))
-            ms = closed_loop_modes(ctrl, model, tr, dt)
+            ms, loop_names = closed_loop_modes(ctrl, model, tr, dt), None  # (a state-feedback loop's own names)
             d = ctrl.design_at(model, tr, dt)
             wo = ctrl.washout_s if ctrl.reference == "washout" else None
             dm = input_disk_margin(*_state_feedback_input_maps(d, d.lin, wo), d.inputs, d.dt)
@@ -294,7 +298,7 @@ def linearize_document(model, scenario_name="steady", controller_name=None, dt=1
     if marks is None:
         marks = _torsional_marks(ms, model.stands)
     dtm = None
-    if plant is not model:
+    if (plant is not model or has_dt) and loop_names is not None:
         open_ms = modes(lin.A, lin.state_names, 0.1, 0.5 / dt, stands=lin.stands)
         dtm = drive_train_modes(ms, loop_names, open_ms, lin.state_names, model.stands)
     tr = tr_p  # the document's trim and matrices are the plant's
@@ -333,7 +337,7 @@ def linearize_document(model, scenario_name="steady", controller_name=None, dt=1
         # the LQR loops broken at the controlled drives' torque inputs (input_disk_margin)
         **({"disk_margin": dm} if dm is not None else {}),
         # the design on a changed plant (--plant-set): what was changed, the modes of its drive-train options
-        **({"plant_overrides": {str(k): v for k, v in plant_overrides.items()}, "drive_train_modes": dtm}
+        **({"plant_overrides": {str(k): v for k, v in (plant_overrides or {}).items()}, "drive_train_modes": dtm}
            if dtm is not None else {}),
     }
 
