@@ -13,12 +13,18 @@ docs/robustness.md. The study is ``vibctl sweep`` with the draws of :func:`box_d
 
 Written: the study's ``DIR/results.*``, ``summary.json``, ``report.html`` and ``DIR/box.json``
 (per design: draws, share ``ok``, worst and median ratio, draws above :data:`PASS_RATIO`, the
-worst draws with the command reproducing each). Exit status 1 when a drive-side design
-(:data:`DRIVE_SIDE`) ends not ``ok`` or above :data:`PASS_RATIO` in some draw.
+worst draws with the command reproducing each). With ``--package-data`` also the short summary
+the comparison report shows beside the ratios (:func:`package_summary`, written to
+:data:`PACKAGE_DATA`, ``vibctl/reports/data/box_results.json``: per design the share ``ok``, the
+worst ratio and its draw's command, with the date, commit, draws and seed of the study). Exit
+status 1 when a drive-side design (:data:`DRIVE_SIDE`) ends not ``ok`` or above
+:data:`PASS_RATIO` in some draw.
 """
 from __future__ import annotations
 
 import argparse
+import datetime
+import subprocess
 import sys
 from pathlib import Path
 
@@ -30,6 +36,7 @@ from vibctl.studies.sweep import StudySpec, build_cases, parse_draw, run_study
 PRESET, SCENARIO, CONDITIONS = "csp-f2-f4", "tail-out", "field"
 DESIGNS = ("lqr-drive+ekf", "lqr-combined+ekf", "nmpc-drive+ekf", "lqr-tension+ekf", "nmpc-tension+ekf")
 DRIVE_SIDE = ("lqr-drive+ekf", "lqr-combined+ekf", "nmpc-drive+ekf")
+PACKAGE_DATA = Path(__file__).resolve().parents[1] / "vibctl" / "reports" / "data" / "box_results.json"
 PASS_RATIO = 0.5  # a design passes a draw: status ok and at most this ratio to pi (docs/targets.md)
 # the uncertainty box: NAME -> (draw spec, why that range); docs/robustness.md holds the same table
 BOX = {
@@ -84,6 +91,40 @@ def summarize(res, n_worst: int = 5) -> dict:
             "summary": res.summary}
 
 
+def _commit() -> str:
+    """The repository's commit (``git rev-parse --short HEAD``, ``+dirty`` with local changes), else ``"unknown"``."""
+    root = Path(__file__).resolve().parents[1]
+    try:
+        head = subprocess.run(["git", "-C", str(root), "rev-parse", "--short", "HEAD"], capture_output=True,
+                              text=True, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
+                               capture_output=True, text=True, check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+    return head + ("+dirty" if dirty else "")
+
+
+def package_summary(doc: dict, n_draws: int, seed: int, commit: str, date: str) -> dict:
+    """The short box summary the comparison report shows (:data:`PACKAGE_DATA`).
+
+    Per design of ``doc`` (:func:`summarize`): draws, share ``ok``, worst ratio to ``pi``, draws
+    failed, and the worst draw (status, ratio, the ``vibctl simulate`` command); with the study's
+    ``n_draws``, ``seed``, the ``commit`` and ``date`` (ISO, UTC) it was run on.
+    """
+    designs = {}
+    for d, v in doc["designs"].items():
+        w = v["worst"][0] if v["worst"] else None
+        designs[d] = {"draws": v["draws"], "ok_share": v["ok_share"], "ratio_worst": v["ratio_worst"],
+                      "ratio_median": v["ratio_median"], "failed_draws": v["failed_draws"],
+                      "worst": None if w is None else {"status": w["status"], "ratio": w["ratio"],
+                                                       "command": w["command"]}}
+    return {"preset": doc["preset"], "scenario": doc["scenario"], "conditions": doc["conditions"],
+            "pass_ratio": doc["pass_ratio"], "draws": int(n_draws), "seed": int(seed), "commit": commit,
+            "date": date, "command": f"python benchmarks/box_study.py --draws {n_draws} --seed {seed} "
+                                     f"--designs {','.join(doc['designs'])} --package-data --out DIR",
+            "designs": designs}
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", required=True)
@@ -91,6 +132,8 @@ def main(argv=None) -> int:
     ap.add_argument("--workers", type=int, default=None)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--designs", default=",".join(DESIGNS))
+    ap.add_argument("--package-data", action="store_true",
+                    help=f"also write the report's box summary {PACKAGE_DATA.relative_to(PACKAGE_DATA.parents[3])}")
     a = ap.parse_args(argv)
     try:
         designs = [d.strip() for d in a.designs.split(",") if d.strip()]
@@ -103,6 +146,9 @@ def main(argv=None) -> int:
     from vibctl.io import write_json
 
     write_json(Path(a.out) / "box.json", doc)
+    if a.package_data:
+        date = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d")
+        write_json(PACKAGE_DATA, package_summary(doc, a.draws, a.seed, _commit(), date))
     print(f"{'design':20s} {'draws':>5s} {'ok':>6s} {'worst':>7s} {'median':>7s} {'>0.5':>5s}")
     for d, v in doc["designs"].items():
         fmt = lambda x: "–" if x is None or not np.isfinite(x) else f"{x:.3f}"  # noqa: E731
