@@ -10,7 +10,8 @@ neighbours' motor-torque trims among the tension-channel inputs, docs/tension-ch
    ratio to their ``pi`` level over the windows where they roll (F4: ``all``, ``before``,
    ``after``; F2: ``before``) and, from ``steady``, the neighbours' torque-trim noise
    (``torque_trim_hf_rms_Nm``).  The loopers-and-speed-trims design and, with ``--nmpc``,
-   ``nmpc-tension+ekf:neighbour_torque=1`` at a few weights are drawn beside.  Writes the plot
+   ``nmpc-tension+ekf:neighbour_torque=1`` (the pivot's tooth lines predicted, at a few neighbour
+   weights, and one point with the disturbance held over the horizon) are drawn beside.  Writes the plot
    ``--png`` (default ``docs/tension-neighbours.png``).
 2. **Authority per channel.** Per tension-channel input the rate at which it moves F3's
    torsional mode at its limit (:func:`vibctl.analysis.modal.modal_controllability`,
@@ -45,8 +46,14 @@ SHIPPED = "lqr-tension+ekf"
 OLD = "lqr-tension+ekf:neighbour_torque=0,input_filter_hz=none,ekf.load_rw_gain=5"
 SHIPPED_WEIGHTS = "weights.tension=100,weights.target_factor=3"  # with other_factor 1.3: NEIGHBOUR_WEIGHTS
 FACTORS = (0.0, 0.5, 1.0, 1.3, 2.0, 3.0, 6.0, 20.0)
-NMPC = tuple(f"nmpc-tension+ekf:neighbour_torque=1,weights.shaft_torque={a},weights.neighbour_shaft_torque={b}"
-             for a, b in ((4.0, 0.5), (4.0, 1.0), (2.0, 0.5), (2.0, 1.0)))
+# nmpc-tension+ekf through the neighbours' drives: with the pivot's tooth lines predicted
+# (tooth_lines, line_lead), the EKF's load gain of lqr-tension+ekf and an input-rate weight, at a
+# few neighbour weights; and, for comparison, the disturbance held over the horizon
+NMPC_LINES = ("nmpc-tension+ekf:neighbour_torque=1,tooth_lines=1,line_lead=10,ekf.load_rw_gain=1.5,"
+              "weights.input_rate=2.5,weights.shaft_torque=4")
+NMPC_NEIGHBOUR = (1.0, 2.0, 2.5, 4.0)
+NMPC_HELD = "nmpc-tension+ekf:neighbour_torque=1,weights.shaft_torque=4,weights.neighbour_shaft_torque=1"
+NMPC = tuple(f"{NMPC_LINES},weights.neighbour_shaft_torque={b:g}" for b in NMPC_NEIGHBOUR) + (NMPC_HELD,)
 FAULTS = ("torque_limit:F3@3.8=0.5", "torque_limit:F3@3.8=0.47")
 # where a stand rolls in tail-out: F2 loses its strip at the event
 ROLLING = {"F2": ("before",), "F4": ("all", "before", "after")}
@@ -94,8 +101,13 @@ def trade_off_table(rows, ref, extra) -> str:
            "|---|---|---|---|---|---|---|---|"]
     out += [_row(p, f"`other_factor={p['spec'].rsplit('=', 1)[1]}`") for p in rows]
     out += [_row(ref[0], "loopers and speed trims (`neighbour_torque=0`)"), _row(ref[1], f"`{SHIPPED}` (shipped)")]
-    out += [_row(p, "`" + p["spec"].replace("nmpc-tension+ekf:neighbour_torque=1,", "nmpc ").replace("weights.", "")
-                 + "`") for p in extra]
+    for p in extra:
+        if p["spec"].startswith(NMPC_LINES):
+            label = f"nmpc, tooth lines, `neighbour_shaft_torque={p['spec'].rsplit('=', 1)[1]}`"
+        else:
+            label = "nmpc, disturbance held, `" + p["spec"].replace("nmpc-tension+ekf:neighbour_torque=1,", "").replace(
+                "weights.", "") + "`"
+        out.append(_row(p, label))
     return "\n".join(out)
 
 
@@ -111,8 +123,17 @@ def plot(rows, ref, extra, path):
         ax.annotate(p["spec"].rsplit("=", 1)[1], (x, p["F3"]), textcoords="offset points", xytext=(4, 4), fontsize=7)
     ax.plot([max(ref[0]["nb"].values())], [ref[0]["F3"]], "s", label="loopers and speed trims")
     ax.plot([max(ref[1]["nb"].values())], [ref[1]["F3"]], "*", ms=12, label="shipped")
-    if extra:
-        ax.plot([max(p["nb"].values()) for p in extra], [p["F3"] for p in extra], "^", label="nmpc-tension+ekf")
+    lines = [p for p in extra if p["spec"].startswith(NMPC_LINES)]
+    held = [p for p in extra if not p["spec"].startswith(NMPC_LINES)]
+    if lines:
+        nb_l = [max(p["nb"].values()) for p in lines]
+        ax.plot(nb_l, [p["F3"] for p in lines], "^-", label="nmpc-tension+ekf, tooth lines, neighbour weight 1 ... 4")
+        for p, x in zip(lines, nb_l):
+            ax.annotate(p["spec"].rsplit("=", 1)[1], (x, p["F3"]), textcoords="offset points", xytext=(4, -10),
+                        fontsize=7)
+    if held:
+        ax.plot([max(p["nb"].values()) for p in held], [p["F3"] for p in held], "v",
+                label="nmpc-tension+ekf, disturbance held")
     ax.axhline(0.5, ls="--", lw=0.8, color="k")
     ax.axvline(3.0, ls="--", lw=0.8, color="k")
     ax.set_xscale("log")

@@ -84,3 +84,44 @@ def test_drawn_case_reruns_from_its_command(tmp_path, capsys, monkeypatch):
     for c, r in rows.items():
         assert rerun[c][0] == r["status"]
     assert rerun["lqr-drive+ekf"][1] / rerun["pi"][1] == pytest.approx(ratio, rel=1e-9)
+
+
+def _fake_study(rows):
+    import pandas as pd
+    from types import SimpleNamespace
+
+    df = pd.DataFrame([{**{n: 1.0 for n in box_study.BOX}, **r} for r in rows])
+    return SimpleNamespace(table=df, summary={})
+
+
+def test_package_summary_names_the_worst_draw_and_its_command():
+    # three draws of one design: a failed run ranks first even with a smaller ratio
+    res = _fake_study([
+        {"controller": "pi", "ratio": 1.0, "status": "ok", "command": "vibctl simulate pi"},
+        {"controller": "lqr-drive+ekf", "ratio": 0.2, "status": "ok", "command": "cmd-a"},
+        {"controller": "lqr-drive+ekf", "ratio": 0.7, "status": "ok", "command": "cmd-b"},
+        {"controller": "lqr-drive+ekf", "ratio": 0.4, "status": "roll_reversed", "command": "cmd-c"},
+    ])
+    doc = box_study.package_summary(box_study.summarize(res), 3, 5, "abc1234", "2026-12-24")
+    d = doc["designs"]["lqr-drive+ekf"]
+    assert set(doc["designs"]) == {"lqr-drive+ekf"}  # pi is the reference, not a row
+    assert d["draws"] == 3 and d["ok_share"] == pytest.approx(2 / 3, rel=1e-12)
+    assert d["ratio_worst"] == 0.7 and d["failed_draws"] == 2  # 0.7 > 0.5 and the roll_reversed run
+    assert d["worst"] == {"status": "roll_reversed", "ratio": 0.4, "command": "cmd-c"}
+    assert (doc["draws"], doc["seed"], doc["commit"], doc["date"]) == (3, 5, "abc1234", "2026-12-24")
+    assert "--draws 3 --seed 5" in doc["command"]
+
+
+def test_packaged_box_summary_covers_every_ekf_design():
+    from vibctl.reports.comparison import box_results, box_table_html
+
+    box = box_results()
+    assert box is not None and box["preset"] == box_study.PRESET and box["draws"] >= 1
+    assert set(box["designs"]) == set(box_study.DESIGNS)
+    for d, v in box["designs"].items():
+        assert 0.0 <= v["ok_share"] <= 1.0 and v["draws"] == box["draws"], d
+        assert v["worst"]["command"].startswith("vibctl simulate --preset csp-f2-f4"), d
+    text = box_table_html(["pi", "lqr-drive+ekf", "lqr-drive"], "csp-f2-f4")
+    v = box["designs"]["lqr-drive+ekf"]
+    assert f"<td>{100 * v['ok_share']:.1f} %</td>" in text and "Not in the box study: lqr-drive." in text
+    assert box_table_html(["pi"], "csp-f3") == ""  # another mill: not its box

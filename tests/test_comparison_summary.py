@@ -76,3 +76,20 @@ def test_overdamped_pivot_mode_is_named_not_printed_as_zeta_one(field_comparison
     summary = html.split("<table class='summary'>", 1)[1].split("</table>", 1)[0]
     assert f"<td>overdamped (real pole, {row['zeta_freq_hz']:.1f} Hz)</td>" in summary
     assert "<td>1.000</td>" not in summary
+
+
+def test_the_box_studys_worst_draw_stands_beside_the_ratios(field_comparison):
+    from html import escape
+
+    from vibctl.reports.comparison import box_results
+
+    *_, html = field_comparison
+    box = box_results()
+    assert box is not None  # the packaged summary of benchmarks/box_study.py --package-data
+    # the box section follows the summary, before the first window's tables
+    head = html.split("<h2>Window", 1)[0]
+    assert "<h2 id='box'>Uncertainty box</h2>" in head and f"<b>{box['draws']} draws</b>" in head
+    for name in CONTROLLERS[1:]:
+        w = box["designs"][name]["worst"]
+        assert f"<td>{name}</td><td>{box['draws']}</td>" in head
+        assert escape(w["command"]) in head

@@ -936,3 +936,39 @@ def test_tension_prediction_model_with_the_neighbours_torques(mill_model, mill_t
     d = np.abs(r1 - r0)
     assert np.max(d) == pytest.approx(dT / 1e3, rel=1e-9)
     assert np.sort(d)[-2] < 1e-2 * np.max(d)
+
+
+def test_tension_prediction_model_predicts_the_pivots_tooth_lines(mill_model, mill_trim):
+    """With ``lines`` the tension model carries the pivot's tooth lines as oscillators whose sum
+    loads the pivot's roll (the forcing the EKF sees in its load estimate): each line rotates at
+    its frequency and one of 1e4 N m decelerates F3's roll by 1e4 / J_L."""
+    from vibctl.controllers.nmpc.prediction import tension_prediction_model, tooth_line_frequencies
+
+    m, tr = mill_model, mill_trim
+    lines = tooth_line_frequencies(m, "F3")
+    assert len(lines) == 2
+    pm0 = tension_prediction_model(m, hold=("speed_int", "looper_int"), neighbour_torque=True)
+    pm = tension_prediction_model(m, hold=("speed_int", "looper_int"), neighbour_torque=True, lines=lines)
+    assert pm.nz == pm0.nz + 4 and pm.n_aux == 4 and pm.lines == lines
+    assert pm.line_d_index == m.stands.index("F3") and pm.key != pm0.key
+    th = pm.theta(tr.x, np.asarray(tr.p, float))
+    zeq = np.asarray(pm.equilibrium(th), float).ravel()
+    assert np.all(zeq[-4:] == 0.0)  # the lines have no equilibrium of their own: zero
+    # without line states the two models agree (the same plant equations, model.f)
+    z0 = zeq.copy()
+    u0 = np.zeros(pm.nu)
+    f0 = np.asarray(pm0.f(zeq[:pm0.nz], u0, th), float).ravel()
+    f1 = np.asarray(pm.f(z0, u0, th), float).ravel()
+    np.testing.assert_allclose(f1[:pm0.nz], f0, rtol=0, atol=1e-9 * np.max(np.abs(f0)))
+    z1 = z0.copy()
+    z1[pm0.nz] = 1e4  # line 1: c = 1e4 N m, s = 0
+    z1[pm0.nz + 3] = 2e4  # line 2: c = 0, s = 2e4 N m
+    f2 = np.asarray(pm.f(z1, u0, th), float).ravel()
+    j = list(pm.z_names).index("F3.omega_L")
+    J_L = m.mill.stand("F3").J_L
+    # only line cosines load the roll (c is the line's value); the difference is exact arithmetic
+    assert f2[j] - f1[j] == pytest.approx(-1e4 / J_L, rel=1e-9)
+    others = np.delete(np.arange(pm0.nz), j)
+    np.testing.assert_allclose(f2[others], f1[others], rtol=0, atol=1e-9 * np.max(np.abs(f0)))
+    w1, w2 = lines
+    np.testing.assert_allclose(f2[pm0.nz:], [0.0, -w1 * 1e4, w2 * 2e4, 0.0], rtol=1e-12)

@@ -4,14 +4,19 @@ The summary gives per controller the pivot stand's oscillation after the event a
 percentage of the baseline's (``pi`` when it is in the comparison), the damping ratio
 of the pivot's closed-loop torsional mode, the torque-trim noise above 30 Hz (pivot and
 worst stand, against the 50 kN m budget), the peak shaft torque, the run status and
-the conditions.  Tables and plots use engineering units (MN m, MPa, Hz) and show, in
-each window, only the stands and gaps that carry strip there.
+the conditions.  Beside it, for the mill of the uncertainty box, the box study's figures per
+design (share ``ok``, worst ratio and the command of the worst draw), read from the packaged
+summary ``vibctl/reports/data/box_results.json`` that ``benchmarks/box_study.py --package-data``
+writes: the report never runs the box itself.  Tables and plots use engineering units (MN m,
+MPa, Hz) and show, in each window, only the stands and gaps that carry strip there.
 """
 from __future__ import annotations
 
 import base64
 import html
 import io
+import json
+from importlib import resources
 from pathlib import Path
 
 import numpy as np
@@ -23,7 +28,8 @@ from vibctl.analysis.metrics import TRIM_NOISE_BUDGET_NM
 from vibctl.reports.plots import plot_overlay, plot_spectrum
 from vibctl.loop.scenarios import LOOPER_RAMP_S
 
-__all__ = ["write_report", "png_base64"]
+__all__ = ["write_report", "png_base64", "box_results", "box_table_html"]
+BOX_RESULTS = ("data", "box_results.json")  # packaged summary of benchmarks/box_study.py, under vibctl/reports
 
 # (metrics key, column title, format, factor from SI)
 TABLE_KEYS = (
@@ -268,6 +274,57 @@ def summary_rows(results: dict, metrics: dict) -> tuple[list[dict], str, str, st
     return rows, base, window, stand, at
 
 
+def box_results() -> dict | None:
+    """The packaged box-study summary (``vibctl/reports/data/box_results.json``), ``None`` when absent.
+
+    Written by ``benchmarks/box_study.py --package-data``: ``preset``, ``scenario``,
+    ``conditions``, ``pass_ratio``, ``draws``, ``seed``, ``commit``, ``date``, ``command`` and per
+    design ``draws``, ``ok_share``, ``ratio_worst``, ``ratio_median``, ``failed_draws`` and
+    ``worst`` (``status``, ``ratio``, ``command`` of the worst draw).
+    """
+    f = resources.files("vibctl.reports").joinpath(*BOX_RESULTS)
+    if not f.is_file():
+        return None
+    return json.loads(f.read_text(encoding="utf-8"))
+
+
+def box_table_html(controllers, preset: str, box: dict | None = None) -> str:
+    """The report's uncertainty-box section: per controller of ``controllers`` in the study,
+    draws, share ``ok``, worst and median ratio to ``pi`` and the worst draw with its command.
+
+    ``box`` defaults to :func:`box_results`; empty text when there is none or ``preset`` is not
+    the box's mill (the box is drawn around that mill's parameters).
+    """
+    box = box_results() if box is None else box
+    if not box or box.get("preset") != preset:
+        return ""
+    e = html.escape
+    names = [c for c in controllers if c in box["designs"]]
+    missing = [c for c in controllers if c not in box["designs"] and c != "pi"]
+    out = ["<h2 id='box'>Uncertainty box</h2>",
+           f"<p>Monte Carlo over the uncertainty box of {e(box['preset'])} (every entry drawn at once; "
+           f"docs/robustness.md), scenario {e(box['scenario'])}, {e(box['conditions'])} conditions: "
+           f"<b>{box['draws']} draws</b>, seed {box['seed']}, run on {e(box['date'])} at commit "
+           f"{e(box['commit'])} (<code>{e(box['command'])}</code>; this report does not run it). Ratio: "
+           f"the pivot's oscillation after the event over <code>pi</code>'s on the same drawn plant; a draw "
+           f"fails when the run does not end ok or the ratio exceeds {box['pass_ratio']:g}.</p>"]
+    if names:
+        out.append("<table><tr><th>controller</th><th>draws</th><th>ok</th><th>worst ratio to pi</th>"
+                   "<th>median ratio</th><th>draws failed</th><th>worst draw</th><th>its command</th></tr>")
+        for c in names:
+            v = box["designs"][c]
+            w = v.get("worst")
+            wtxt = "–" if w is None else f"{e(w['status'])}, ratio {_fmt(w['ratio'], '{:.3f}')}"
+            cmd = "–" if w is None else f"<code>{e(w['command'])}</code>"
+            out.append(f"<tr><td>{e(c)}</td><td>{v['draws']}</td><td>{100 * v['ok_share']:.1f} %</td>"
+                       f"<td>{_fmt(v['ratio_worst'], '{:.3f}')}</td><td>{_fmt(v['ratio_median'], '{:.3f}')}</td>"
+                       f"<td>{v['failed_draws']}</td><td>{wtxt}</td><td>{cmd}</td></tr>")
+        out.append("</table>")
+    if missing:
+        out.append(f"<p>Not in the box study: {e(', '.join(missing))}.</p>")
+    return "\n".join(out)
+
+
 def _conditions_html(r) -> str:
     """One paragraph stating the conditions of the runs (information, delays, mismatch, faults)."""
     cond = getattr(r, "conditions", "ideal")
@@ -338,6 +395,9 @@ def write_report(out_dir, results: dict, metrics: dict) -> Path:
                      f"<td>{html.escape(str(row['status']))}</td><td>{html.escape(str(row['conditions']))}</td></tr>")
     parts.append("</table>")
     parts.append(_conditions_html(r0))
+    box = box_table_html(list(results), r0.preset)
+    if box:
+        parts.append(box)
     parts.append("<p>Windows: " + ", ".join(f"{k} [{a:.2f}, {b:.2f}) s" for k, (a, b) in wins.items()) + ".</p>")
     for wname, wm in next(iter(metrics.values()))["windows"].items():
         if "absent" in wm:  # the run ends before the window

@@ -165,12 +165,14 @@ class _NMPC:
         if self._line_obs is not None:
             if d is None or not math.isfinite(d.sum()):
                 self._xd[:] = 0.0  # no (usable) disturbance estimate: no line prediction
-            elif observe:
-                d0, xd = self._line_obs.update(d[0])
-                self._xd[:] = xd
-                d = (d0,)
             else:
-                d = (self._line_obs.x[0],)
+                k = self.pm.line_d_index  # the entry the lines belong to: replaced by its slow part
+                d = np.array(d, dtype=float)
+                if observe:
+                    d[k], xd = self._line_obs.update(d[k])
+                    self._xd[:] = xd
+                else:
+                    d[k] = self._line_obs.x[0]
         th, pm = self._th, self.pm
         th[:pm.n_x] = obs.x
         th[pm.n_x:pm.n_x + pm.n_p] = obs.p
@@ -653,6 +655,14 @@ class NMPCTension(_NMPC):
     tension_band, looper_range, looper_max, speed_trim_max : see :func:`tension_prediction_model`.
     hold : plant states (names or kinds) held at their measured values over the horizon: a
         reduced-order prediction model (see :func:`tension_prediction_model`); default none.
+    tooth_lines : predict the pivot's tooth lines (:func:`tooth_line_frequencies`) with an
+        internal model started from the estimated load torque (``lines`` of
+        :func:`tension_prediction_model`; the :class:`LineObserver` with ``line_lead`` and
+        ``slow_sigma`` of the OCP settings); default ``False``: the estimated disturbance is
+        held over the horizon.  Without a disturbance estimate (no estimator) the line states
+        stay zero.
+    lines : angular frequencies (rad/s) of that internal model instead of the pivot's tooth
+        lines (with ``tooth_lines``; e.g. one of them only).
     ocp : :class:`~.settings.OCPSettings`, default ``OCPSettings(horizon=10)``: horizon 10 shooting
         intervals (the LQR terminal cost carries the tail; on the nonlinear runs 10 damped better
         than 20 and costs half); pass ``horizon`` with any other OCP setting.
@@ -669,9 +679,11 @@ class NMPCTension(_NMPC):
     def __init__(self, *, inputs=None, tension_band: float = 0.15,
                  looper_range: float = math.radians(10.0), looper_max: float | None = None,
                  speed_trim_max: float = 0.02, hold=(), neighbour_torque: bool = False,
-                 ocp: OCPSettings = OCPSettings(horizon=10), **kw):
+                 tooth_lines: bool = False, lines=None, ocp: OCPSettings = OCPSettings(horizon=10), **kw):
         super().__init__(ocp=ocp, **kw)
         self.neighbour_torque = bool(neighbour_torque)
+        self.tooth_lines = bool(tooth_lines)
+        self.lines = None if lines is None else tuple(float(x) for x in lines)
         self.inputs, self.tension_band, self.looper_range = inputs, tension_band, looper_range
         self.looper_max, self.speed_trim_max = looper_max, speed_trim_max
         self.hold = (hold,) if isinstance(hold, str) else tuple(hold or ())
@@ -682,9 +694,11 @@ class NMPCTension(_NMPC):
             names = tension_inputs(model, loopers=False, speed_trims=False, neighbour_torque=True)
             lo, hi = input_limits(model, trim, names)
             torque_max = {n: float(min(-a, b)) for n, a, b in zip(names, lo, hi)}
+        lines = ((tooth_line_frequencies(model, model.mill.pivot) if self.lines is None else self.lines)
+                 if self.tooth_lines else ())
         return tension_prediction_model(model, self.inputs, self.ocp_settings.weights, self.tension_band,
                                         self.looper_range, self.looper_max, self.speed_trim_max, hold=self.hold,
-                                        neighbour_torque=self.neighbour_torque, torque_max=torque_max)
+                                        neighbour_torque=self.neighbour_torque, torque_max=torque_max, lines=lines)
 
     def _disturbance(self, obs):
         return None if obs.d is None else np.asarray(obs.d, float).ravel()

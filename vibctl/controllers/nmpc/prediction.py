@@ -55,6 +55,8 @@ class PredictionModel:
         controller, holds the operating point, while the oscillating damping action stays
         cheap), then two oscillator states per disturbance line (initialized by a
         :class:`LineObserver` from the estimated load-torque disturbance).
+    line_d_index : the entry of ``d`` (a stand's load-torque disturbance) the line oscillators
+        belong to: the :class:`LineObserver` splits that entry into its slow part and the lines.
     """
 
     name: str
@@ -84,6 +86,7 @@ class PredictionModel:
     aux_tau: float = 1.0  # time constant of the input integrals: d(xi)/dt = u - xi / aux_tau (s)
     n_int: int = 0  # number of input integrals among the aux states
     lines: tuple = ()  # disturbance internal model: angular frequencies (rad/s), two states each
+    line_d_index: int = 0  # the entry of the disturbance d whose lines the oscillators model
     c_limit: np.ndarray | None = None  # soft rows with the exact (limit) penalty, see the docstring
 
     @property
@@ -398,7 +401,7 @@ def tension_prediction_model(model, inputs=None, weights: dict | None = None,
                              tension_band: float = 0.15, looper_range: float = math.radians(10.0),
                              looper_max: float | None = None, speed_trim_max: float = 0.02,
                              n_newton: int = 2, hold=(), neighbour_torque: bool = False,
-                             torque_max=None) -> PredictionModel:
+                             torque_max=None, lines=()) -> PredictionModel:
     """Whole-mill prediction model for :class:`NMPCTension` (``model.f`` with the excitation off).
 
     The inputs are the loopers' torque trims and the speed-reference trims of the
@@ -432,6 +435,13 @@ def tension_prediction_model(model, inputs=None, weights: dict | None = None,
         only) and their shaft torques in the cost (``neighbour_shaft_torque``).
     torque_max : ``{input name: bound in N m}`` of the torque-trim inputs (the drive's headroom
         at the trim); default ``T_M_max / 2`` of the stand.
+    lines : angular frequencies (rad/s) of an internal model of the pivot's load-torque
+        disturbance lines (its tooth lines, :func:`tooth_line_frequencies`), as in
+        :func:`drive_prediction_model`: harmonic oscillators, two states each appended to ``z``
+        and started from a :class:`LineObserver`'s split of the pivot's estimated load torque,
+        added to the pivot's load torque over the horizon, so that the predicted oscillation
+        holds the tooth forcing the design must answer.  Default ``()``: the disturbance is
+        held over the horizon.
 
     Returns
     -------
@@ -474,7 +484,13 @@ def tension_prediction_model(model, inputs=None, weights: dict | None = None,
     i_held = _held_states(model, hold)
     idx = np.array([i for i in range(nx) if i not in i_held])  # plant states predicted
     pos = {int(i): j for j, i in enumerate(idx)}  # plant state index -> entry of z
-    nz, nu = idx.size, len(inputs)
+    lines = tuple(float(x) for x in (lines or ()))
+    for x in lines:
+        if not (math.isfinite(x) and 0 < x < math.pi / 1e-4):
+            raise ParameterError(f"lines: {x!r} rad/s out of range; valid (0, pi / 1e-4)")
+    nl = len(lines)
+    npl = idx.size  # plant states predicted; then two oscillator states per line
+    nz, nu = npl + 2 * nl, len(inputs)
     n_d = len(names)
     z = ca.SX.sym("z", nz)
     u = ca.SX.sym("u", nu)
@@ -484,24 +500,31 @@ def tension_prediction_model(model, inputs=None, weights: dict | None = None,
     xm, p, d = th[:nx], th[nx:nx + np_], th[nx + np_:]
     p0 = _sub_expr(p, [model.schedule_index("excitation")], [0.0])
     u_full = _sub_expr(ca.SX.zeros(nu_p), iu, [u[i] for i in range(nu)])
-    x_full = _sub_expr(xm, idx, [z[j] for j in range(nz)])  # held states: their measured values
+    x_full = _sub_expr(xm, idx, [z[j] for j in range(npl)])  # held states: their measured values
     xdot = model.f(x_full, u_full, p0, 0.0)
     wl = [model.index(f"{s.name}.omega_L") for s in mill.stands]
     xdot = _sub_expr(xdot, wl, [xdot[j] - d[i] / mill.stands[i].J_L for i, j in enumerate(wl)])[idx.tolist()]
-    f = ca.Function("tension_f", [z, u, th], [xdot], ["z", "u", "theta"], ["zdot"])
     piv = mill.stand(mill.pivot)
+    if nl:  # the pivot's disturbance lines: c' = w s, s' = -w c, their sum added to its load torque
+        j_wl = pos[model.index(f"{mill.pivot}.omega_L")]
+        xdot[j_wl] -= sum(z[npl + 2 * i] for i in range(nl)) / piv.J_L
+        osc = []
+        for i, w_l in enumerate(lines):
+            osc += [w_l * z[npl + 2 * i + 1], -w_l * z[npl + 2 * i]]
+        xdot = ca.vertcat(xdot, *osc)
+    f = ca.Function("tension_f", [z, u, th], [xdot], ["z", "u", "theta"], ["zdot"])
     yv = model.y(x_full, u_full, p0, 0.0)
     i_T = model.output_index(f"{mill.pivot}.shaft_torque")
     T_ML = yv[i_T]
-    T_ML_eq = model.y(_sub_expr(xm, idx, [zeq[j] for j in range(nz)]), ca.DM.zeros(nu_p), p0, 0.0)[i_T]
-    z_scale = np.asarray(model.state_scale)[idx]
+    T_ML_eq = model.y(_sub_expr(xm, idx, [zeq[j] for j in range(npl)]), ca.DM.zeros(nu_p), p0, 0.0)[i_T]
+    z_scale = np.concatenate([np.asarray(model.state_scale)[idx], np.full(2 * nl, LINE_SCALE)])
     wt = lambda k: w[k][0] / w[k][1]  # noqa: E731
     zs = lambda name: z[pos[model.index(name)]]  # noqa: E731
     res = [wt("shaft_torque") * (T_ML - T_ML_eq),
            wt("twist_rate") * (zs(f"{mill.pivot}.omega_M") / piv.gear_ratio - zs(f"{mill.pivot}.omega_L"))]
     if neighbour_torque:
         # the neighbours' shaft torques against their equilibrium (their drives move them)
-        x_eq = _sub_expr(xm, idx, [zeq[j] for j in range(nz)])
+        x_eq = _sub_expr(xm, idx, [zeq[j] for j in range(npl)])
         y_eq = model.y(x_eq, ca.DM.zeros(nu_p), p0, 0.0)
         for j in (ip - 1, ip + 1):
             if 0 <= j < len(names):
@@ -547,7 +570,7 @@ def tension_prediction_model(model, inputs=None, weights: dict | None = None,
                      w["torque_input"][0] if n.endswith("torque_trim") else w["speed_input"][0] for n in inputs])
     res += [w_in * u / ca.DM(u_unit)]
     res += [w["input_rate"][0] / w["input_rate"][1] * (u - up) / ca.DM(np.array(u_ub))]
-    res += [w["regularization"] * (z - zeq) / ca.DM(z_scale)]
+    res += [w["regularization"] * (z[:npl] - zeq[:npl]) / ca.DM(z_scale[:npl])]  # not the (uncontrollable) lines
     r = ca.vertcat(*res)
     residual = ca.Function("tension_r", [z, u, up, th, zeq], [r], ["z", "u", "u_prev", "theta", "z_eq"], ["r"])
     c = ca.vertcat(*cons)
@@ -560,13 +583,15 @@ def tension_prediction_model(model, inputs=None, weights: dict | None = None,
     resf = ca.Function("tension_eq_res", [xa, th], [xdot_a])
     guess = ca.Function("tension_eq_guess", [th], [xm])
     equilibrium = _levenberg_marquardt(resf, guess, th.numel(), np.asarray(model.state_scale), n_newton, lam=1e-6)
-    if i_held:
+    if i_held or nl:
         TH = ca.MX.sym("theta", th.numel())
-        equilibrium = ca.Function("equilibrium", [TH], [equilibrium(TH)[idx.tolist()]], ["theta"], ["z_eq"])
+        equilibrium = ca.Function("equilibrium", [TH], [ca.vertcat(equilibrium(TH)[idx.tolist()], ca.MX.zeros(2 * nl))],
+                                  ["theta"], ["z_eq"])
     z_off = np.zeros(nz)
     key = hashlib.sha1(repr((model.mill, inputs, w, tension_band, looper_range, looper_max, speed_trim_max,
                              n_newton) + ((tuple(i_held),) if i_held else ())
-                            + ((True, tuple(sorted(torque_max.items()))) if neighbour_torque else ())).encode()).hexdigest()
+                            + ((True, tuple(sorted(torque_max.items()))) if neighbour_torque else ())
+                            + ((("lines",) + lines) if nl else ())).encode()).hexdigest()
     nc = int(c.numel())
     return PredictionModel(
         name="tension",
@@ -585,13 +610,17 @@ def tension_prediction_model(model, inputs=None, weights: dict | None = None,
         u_scale=np.array(u_ub) * 0.1,
         z_index=idx,
         u_index=iu,
-        z_names=tuple(model.state_names[i] for i in idx),
+        z_names=tuple(model.state_names[i] for i in idx)
+        + tuple(f"{mill.pivot}.line{i}_{c}" for i in range(nl) for c in ("cos", "sin")),
         u_names=tuple(inputs),
         n_x=nx,
         n_p=np_,
         n_d=n_d,
         n_u_plant=nu_p,
         key=key[:16],
+        n_aux=2 * nl,
+        lines=lines,
+        line_d_index=ip,
     )
 
 
