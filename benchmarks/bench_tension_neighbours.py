@@ -22,7 +22,7 @@ neighbours' motor-torque trims among the tension-channel inputs, docs/tension-ch
    ``lqr-tension+ekf``.
 
 Run: ``PYTHONPATH=. .venv/bin/python benchmarks/bench_tension_neighbours.py [--nmpc] [--png PATH]``
-(about 1 min; ``--nmpc`` adds about 2 min); prints markdown tables.
+(about 1 min; ``--nmpc`` adds about 3 min, 8 min on a busy machine); prints markdown tables.
 """
 from __future__ import annotations
 

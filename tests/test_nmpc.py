@@ -972,3 +972,35 @@ def test_tension_prediction_model_predicts_the_pivots_tooth_lines(mill_model, mi
     np.testing.assert_allclose(f2[others], f1[others], rtol=0, atol=1e-9 * np.max(np.abs(f0)))
     w1, w2 = lines
     np.testing.assert_allclose(f2[pm0.nz:], [0.0, -w1 * 1e4, w2 * 2e4, 0.0], rtol=1e-12)
+
+
+NMPC_TENSION_LINES = ("nmpc-tension+ekf:neighbour_torque=1,tooth_lines=1,line_lead=10,ekf.load_rw_gain=1.5,"
+                      "weights.input_rate=2.5,weights.shaft_torque=4,weights.neighbour_shaft_torque=2")
+
+
+@pytest.mark.slow
+def test_nmpc_tension_with_the_tooth_lines_damps_f3_through_the_neighbours(mill_model):
+    """``nmpc-tension+ekf`` through the neighbours' drives with F3's tooth lines predicted, field
+    conditions, tail-out (docs/tension-channel.md, "The NMPC through the neighbours"): F3 below half
+    of pi's after the event with F4 near 3x its pi level, where the same design with the disturbance
+    held over the horizon reached 0.526 at F4 x3.31; F3's own drive untouched."""
+    from vibctl.analysis.metrics import compute_metrics
+    from vibctl.registry import make_controller
+
+    def run(spec):
+        c, e = make_controller(spec)
+        r = simulate(mill_model, get_scenario("tail-out"), c, estimator=e, seed=0, conditions="field")
+        return r, compute_metrics(r)["windows"]
+
+    _, pw = run("pi")
+    r, w = run(NMPC_TENSION_LINES)
+    assert r.status == "ok"
+    osc = lambda win, s, ws: win[ws][s]["shaft_torque_osc_rms_Nm"]  # noqa: E731
+    # measured 0.484: below the held-disturbance design's 0.526 and the 0.5 of lqr-tension+ekf's target
+    assert osc(w, "F3", "after") <= 0.5 * osc(pw, "F3", "after")
+    # measured F4 x2.89 / x3.04 / x2.99 (all / before / after): 3.2 bounds it below the held design's x3.31
+    for ws in ("all", "before", "after"):
+        assert osc(w, "F4", ws) <= 3.2 * osc(pw, "F4", ws), ws
+        assert osc(w, "F4", ws) <= 0.05 * abs(w[ws]["F4"]["shaft_torque_mean_Nm"]), ws  # measured <= 1.9 %
+    assert w["after"]["F3-F4"]["tension_dev_rms_Pa"] <= 0.10 * w["after"]["F3-F4"]["tension_mean_Pa"]  # 7.4 %
+    assert not np.any(r["F3.torque_trim"]) and not np.any(r["F3.speed_trim"])
