@@ -83,6 +83,8 @@ def unsupported(cond, controller, estimator, sensors, faults, conditions: str) -
         return "field conditions run on the per-sample loop (detection and automation not compiled)"
     if faults.sensor or faults.actuator:
         return "sensor and actuator faults run on the per-sample loop"
+    if cond.plant.state_names != cond.model.state_names:
+        return "a plant with states the design model does not have (drive-train options) runs on the per-sample loop"
     if sensors.delay:
         return "a measurement delay under ideal conditions runs on the per-sample loop"
     if not callable(getattr(controller, "compiled_sample", None)):
