@@ -22,7 +22,8 @@ LAYERS = (
     ("loop parts", ("vibctl.loop", "vibctl.identification")),  # but loop.simulate, below
     ("closed loop", ("vibctl.loop.simulate", "vibctl.controllers", "vibctl.estimation")),
     ("names", ("vibctl.registry",)),
-    ("analysis", ("vibctl.analysis", "vibctl.identification.fit")),
+    ("analysis", ("vibctl.analysis", "vibctl.identification.fit", "vibctl.identification.fit_problem",
+                  "vibctl.identification.fit_solver", "vibctl.identification.fit_result")),
     ("uses runs", ("vibctl.studies", "vibctl.bench", "vibctl.reports", "vibctl.export")),
     ("top", ("vibctl.testing", "vibctl.cli", "vibctl.__main__")),
 )
