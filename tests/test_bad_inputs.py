@@ -298,9 +298,9 @@ class _Server:
 
 @pytest.fixture()
 def short_handshake(monkeypatch):
-    from vibctl.studies import sweep
+    from vibctl.studies import runner
 
-    monkeypatch.setattr(sweep, "HANDSHAKE_TIMEOUT_S", 2.0)
+    monkeypatch.setattr(runner, "HANDSHAKE_TIMEOUT_S", 2.0)
 
 
 _SWEEP = ("sweep", "--preset", "csp-f3", "--scenario", "impact", "--controllers", "pi")

@@ -24,6 +24,7 @@ LAYERS = (
     ("names", ("vibctl.registry",)),
     ("analysis", ("vibctl.analysis", "vibctl.identification.fit", "vibctl.identification.fit_problem",
                   "vibctl.identification.fit_solver", "vibctl.identification.fit_result")),
+    # studies: sweep, spec, cases, runner, store, linear
     ("uses runs", ("vibctl.studies", "vibctl.bench", "vibctl.reports", "vibctl.export")),
     ("top", ("vibctl.testing", "vibctl.cli", "vibctl.__main__")),
 )

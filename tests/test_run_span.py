@@ -179,7 +179,7 @@ def test_simulate_warns_a_run_cut_short(f3_model):
 
 
 def test_study_rows_and_check_of_absent_windows():
-    from vibctl.studies.sweep import _flatten
+    from vibctl.studies.runner import _flatten
     from vibctl.testing import assert_reduction
 
     metrics = {"status": "ok", "windows": {"all": {"F3": {"shaft_torque_osc_rms_Nm": 1.0}},
