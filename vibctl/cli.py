@@ -196,6 +196,9 @@ def _parser():
     e.add_argument("--check", action="store_true", help="compile, run against the Python design -> DIR/check.json")
     e.add_argument("--plant-set", action="append", default=[], metavar="NAME=VALUE",
                    help="with --check: change a parameter in the plant only (model mismatch; repeatable)")
+    e.add_argument("--fault", action="append", default=[], metavar="SPEC",
+                   help="with --check: a fault in the check's runs, KIND:SIGNAL@T0[+DURATION][=VALUE], "
+                        "e.g. torque_limit:F3@5.0=0.5 (repeatable)")
     e.add_argument("--out", required=True)
     _common(e)
     pr = sub.add_parser("preset", help="shipped presets as starting points: preset show NAME --json")
@@ -601,13 +604,21 @@ def cmd_export(a):
     if po and not a.check:
         raise UsageError("vibctl export: --plant-set changes the plant of the check only; add --check or drop "
                          "--plant-set")
+    faults = parse_faults(a.fault)
+    if faults and not a.check:
+        raise UsageError("vibctl export: --fault acts in the runs of the check only; add --check or drop --fault")
+    if faults:  # a fault on an unknown signal or outside the run fails before the export
+        from vibctl.loop.faults import FaultInjector  # deferred: as above
+        from vibctl.loop.sensors import measurement_names  # deferred: as above
+
+        FaultInjector(faults, model, measurement_names(model), get_scenario(a.scenario).times(a.dt))
     with StagedOutput(out, previous=earlier_export_files) as st:  # replaces an earlier export whole
         meta = export_controller(model, a.controller, st.path, preset=a.preset, scenario=a.scenario, dt=a.dt,
                                  conditions=a.conditions)
         doc = {"export": meta}
         if a.check:
             doc["check"] = check_export(st.path, model, scenario=a.scenario, seed=a.seed, conditions=a.conditions,
-                                        plant_overrides=po or None)
+                                        plant_overrides=po or None, faults=faults)
     if a.json:
         print(json.dumps(to_jsonable(doc)))
     else:

@@ -95,8 +95,10 @@ class LQRExportDescription:
     Per sample, with ``e`` the state deviation from the reference on the design's states
     (``design.state_index``) and ``c`` the controller states (input filter, integrals, delayed
     command, internal model): ``[v; c+] = M [e; c]``, the command ``v`` saturated to
-    ``[design.lo, design.hi]`` and ``c+ += Bc (v_sat - v)`` (anti-windup).  Arrays are
-    read-only copies.
+    ``[design.lo, design.hi]`` and ``c+ += Bc (v_sat - v)`` (anti-windup).  With the basic
+    automation's torque in the observation (field conditions) the bounds of ``torque_rows`` are
+    narrowed to the drive's limits (:meth:`DriveLimit.bounds`) and their ``input_integrals`` are
+    held while the drive does not follow (:meth:`DriveLimit.following`).  Arrays are read-only copies.
 
     Attributes
     ----------
@@ -111,6 +113,11 @@ class LQRExportDescription:
     ref_target : the state reference the controller moves to in this design, ``(nx,)``.
     u_off_target : the input offset held outside the LQR in this design, ``(nu,)``.
     a_ref : per-sample rate of the reference's first-order approach, ``1 - exp(-dt / tau)``.
+    torque_rows : positions in ``design.inputs`` of the motor-torque trims, ``(k,)`` int (their drives'
+        :class:`DriveLimit` bounds and held integrals act on these rows).
+    torque_stands : the stand (index in ``model.stands``) of each of ``torque_rows``.
+    input_integrals : the controller states holding the input integrals, one per input (a slice
+        of ``c``; empty without ``input_integral_s``).
     """
 
     design: LQRDesign
@@ -122,6 +129,9 @@ class LQRExportDescription:
     ref_target: np.ndarray
     u_off_target: np.ndarray
     a_ref: float
+    torque_rows: np.ndarray = None
+    torque_stands: np.ndarray = None
+    input_integrals: slice = None
 
 
 def _frozen(a) -> np.ndarray:
@@ -615,7 +625,8 @@ class LQRController:
         return LQRExportDescription(design=d, M=_frozen(c._M), Bc=_frozen(c._Bc), nc=c._c.size,
                                     Kw=_frozen(c._Kw) if d.ff_W is not None else None, delayed_command=c._sd,
                                     ref_target=_frozen(c._ref_target), u_off_target=_frozen(c._u_off_target),
-                                    a_ref=c._a_ref)
+                                    a_ref=c._a_ref, torque_rows=_frozen(c._jT), torque_stands=_frozen(c._sT),
+                                    input_integrals=c._sq)
 
     def stats(self) -> dict:
         """``failures``, ``fallbacks`` (configurations without a new design), ``redesigns``, ``saturated_samples``."""

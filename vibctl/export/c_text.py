@@ -16,6 +16,7 @@ import casadi as ca
 import numpy as np
 
 from vibctl.estimation.ekf import GATE_MS_RATE
+from vibctl.controllers.lqr import LIMIT_SAMPLES
 from vibctl.plant.params import ParameterError
 from vibctl.export.templating import fill, template
 
@@ -122,16 +123,19 @@ def ekf_fields(nz: int, nu: int, ns: int, np_: int, ekf: dict) -> list[str]:
                 ny=ekf["ny"], ns=ns).splitlines()
 
 
-def state_fields(cname: str, has_ekf: bool, sz, nf: int, work: dict, np_: int, ekf: dict | None = None) -> str:
+def state_fields(cname: str, has_ekf: bool, sz, nf: int, work: dict, np_: int, ekf: dict | None = None,
+                 drive_limit=None) -> str:
     """Member declarations of ``NAME_state``: estimator, controller states, counters, CasADi work arrays.
 
     ``sz`` are the padded law sizes, ``nf`` the number of strip-presence flags, ``work``
     the work sizes of :func:`generated_numerics`, ``np_`` the schedule length, ``ekf``
-    the estimator set-up (``delay``, ``ny``) of an output-feedback export.
+    the estimator set-up (``delay``, ``ny``) of an output-feedback export, ``drive_limit`` the
+    :class:`~vibctl.controllers.lqr.DriveLimit` of a field export (:func:`vibctl.export.tables.drive_limit`).
     """
     f = ekf_fields(sz.nx + sz.ns, sz.nu, sz.ns, np_, ekf) if has_ekf else []
-    f += fill("lqr_state_fields.h.in", np=np_, nu=sz.nu, nx=sz.nx, nc=sz.nc, nw=sz.nw, nf=nf,
-              ntmp=2 * sz.nx + sz.nc + sz.nw + 2 * sz.nu + 2, **work).splitlines()
+    n_resp = (drive_limit.delay + 1 if drive_limit is not None else 1) * sz.ns
+    f += fill("lqr_state_fields.h.in", np=np_, nu=sz.nu, nx=sz.nx, nc=sz.nc, nw=sz.nw, nf=nf, ns=sz.ns, m=sz.m,
+              ndl_resp=n_resp, ndl_u=2 * sz.ns, ntmp=2 * sz.nx + sz.nc + sz.nw + 2 * sz.nu + 2, **work).splitlines()
     return "\n".join(f)
 
 
@@ -141,12 +145,15 @@ def source_head(cname, controller, preset, version) -> str:
                 casadi=ca.__version__) + "\n\n"
 
 
-def source_text(cname, controller, preset, version, numerics, tables, has_ekf, ekf_data, dims) -> str:
+def source_text(cname, controller, preset, version, numerics, tables, has_ekf, ekf_data, dims,
+                drive_limit=None) -> str:
     """The whole ``NAME.c``: the generated ``numerics``, the design ``tables`` and the runtime template.
 
     ``ekf_data`` holds the estimator's tables (initial state and covariance, bounds,
     reading indices, gate, delays) of an output-feedback export; ``dims`` the reading
-    counts (``ny_read``: sensor readings) and the schedule length ``np``.
+    counts (``ny_read``: sensor readings) and the schedule length ``np``; ``drive_limit`` the
+    :class:`~vibctl.controllers.lqr.DriveLimit` whose limits, current-loop model and margins become
+    the drive-limit tables (``None``: the design's bounds alone, no integral held).
     """
     sz = tables.sizes
     nz = sz.nx + sz.ns
@@ -173,6 +180,7 @@ def source_text(cname, controller, preset, version, numerics, tables, has_ekf, e
                               f"#define STALE_SAMPLES_ {int(e['stale_samples'] or 0)}"])
     else:
         tab.append(c_array("double", "ZERO_D_", np.zeros(sz.ns)))
+    tab.append(_drive_limit_tables(drive_limit, sz.ns))
     rows = []
     for k, c in enumerate(tables.configs):
         for nm in ("M", "Bc", "lo", "hi", "ffL", "ffH", "ffW", "Kw", "Sd", "Sel", "ref_target", "u_off_target",
@@ -180,9 +188,11 @@ def source_text(cname, controller, preset, version, numerics, tables, has_ekf, e
             tab.append(c_array("double", f"{nm}_{k}_", getattr(c, nm)))
         tab.append(c_array("int", f"FLAGS_{k}_", c.flags))
         tab.append(c_array("int", f"ACTIVE_{k}_", c.active))
+        tab.append(c_array("int", f"JT_{k}_", c.torque_rows))
+        tab.append(c_array("int", f"ST_{k}_", c.torque_stands))
         rows.append(f"  {{FLAGS_{k}_, {c.nc}, ACTIVE_{k}_, M_{k}_, Bc_{k}_, lo_{k}_, hi_{k}_, ffL_{k}_, ffH_{k}_, ffW_{k}_, "
                     f"Kw_{k}_, Sd_{k}_, Sel_{k}_, ref_target_{k}_, u_off_target_{k}_, trim_x_{k}_, live_{k}_, {_lit(c.has_ff)}, "
-                    f"{_lit(c.delay)}}}")
+                    f"{_lit(c.delay)}, JT_{k}_, ST_{k}_, {len(c.torque_rows)}, {int(c.q_start)}}}")
     CN = cname.upper()
     rt = fill("lqr_runtime.c.in", cname=cname, CN=CN, nx=sz.nx, nu=sz.nu, ny=dims["ny_read"], np=dims["np"], ns=sz.ns, nz=nz,
                         npl=nz * (nz + 1) // 2, m=sz.m, nc=sz.nc, nw=sz.nw, nf=len(tables.flag_index),
@@ -193,6 +203,25 @@ def source_text(cname, controller, preset, version, numerics, tables, has_ekf, e
                         reset_schedule=reset_and_schedule_c(cname, CN),
                         step_ekf=fill("ekf_step.c.in", cname=cname, CN=CN) if has_ekf else template("sf_step.c.in"))
     return source_head(cname, controller, preset, version) + numerics + "\n" + rt + "\n"
+
+
+def _drive_limit_tables(lim, ns: int) -> str:
+    """C tables and macros of the drives' torque limits as their readings show them: the arrays and
+    constants of ``lim`` (a :class:`~vibctl.controllers.lqr.DriveLimit`), exact literals; ``HAS_DL_ 0``
+    without one."""
+    if lim is None:
+        return "#define HAS_DL_ 0\n#define DL_DELAY_ 0\n"
+    out = ["#define HAS_DL_ 1", f"#define DL_DELAY_ {int(lim.delay)}", f"#define DL_SAMPLES_ {int(LIMIT_SAMPLES)}",
+           f"#define DL_RELAX_ {_lit(lim.relax)}", ""]
+    text = "\n".join(out)
+    for nm, v in (("DL_IY_", lim.iy), ("DL_IU_", lim.iu)):
+        text += c_array("int", nm, v)
+    for nm, v in (("DL_TMAX_", lim.T_max), ("DL_A_", lim.a), ("DL_RATE_", lim.rate), ("DL_MARGIN_", lim.margin),
+                  ("DL_MARGIN_HELD_", lim.margin_held)):
+        if np.asarray(v).shape != (ns,):
+            raise ParameterError(f"drive-limit table {nm} has shape {np.asarray(v).shape}; expected ({ns},)")
+        text += c_array("double", nm, v)
+    return text
 
 
 def reset_and_schedule_c(cname: str, CN: str) -> str:

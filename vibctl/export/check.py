@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from vibctl.loop.contracts import Observation
+from vibctl.loop.faults import parse_faults
 from vibctl.registry import make_controller
 from vibctl.loop.scenarios import get_scenario
 from vibctl.loop.simulate import measurement_names, simulate
@@ -198,7 +199,7 @@ def _torque_limit(model) -> float:
 
 def check_export(folder, model, *, scenario: str = "tail-out", seed: int = 0, duration: float | None = None,
                  conditions: str = "ideal", rounding_floor: bool = True, plant_overrides: dict | None = None,
-                 tuned_timing: bool | None = None) -> dict:
+                 tuned_timing: bool | None = None, faults=()) -> dict:
     """Compile, run in the loop against the Python design and write ``folder/check.json``.
 
     Parameters
@@ -214,6 +215,8 @@ def check_export(folder, model, *, scenario: str = "tail-out", seed: int = 0, du
         far rounding alone moves the command (``rounding_floor_Nm``).
     plant_overrides : ``NAME -> value`` (names as for ``--set``): the simulated plant differs from
         the design model ``model`` (model mismatch, :func:`vibctl.loop.simulate.simulate`); default none.
+    faults : fault specs (``KIND:SIGNAL@T0[+DURATION][=VALUE]``, :mod:`vibctl.loop.faults`) of every run
+        of the check, e.g. ``torque_limit:F3@5.0=0.5`` (a drive that delivers half its torque).
     tuned_timing : also time the C compiled for this CPU (the flags of vibctl's own native code,
         :func:`vibctl.native.build.native_flags`: ``-O3 -march=native``): ``c_step_us_*_cpu_tuned``.
         The headline step times are those of the portable ``-O1`` build the agreement is checked on.
@@ -249,6 +252,8 @@ def check_export(folder, model, *, scenario: str = "tail-out", seed: int = 0, du
     kw = {} if conditions == "ideal" else {"conditions": conditions}
     if plant_overrides:
         kw["plant_overrides"] = dict(plant_overrides)
+    if faults:
+        kw["faults"] = tuple(str(f) for f in parse_faults(faults))
     r = simulate(model, get_scenario(scenario), pair, dt=c.meta["dt"], seed=seed, duration=duration, **kw)
     D = np.array(pair.diff)
     ns_shadow = _skip_first(c.step_ns)
@@ -285,6 +290,7 @@ def check_export(folder, model, *, scenario: str = "tail-out", seed: int = 0, du
         "seed": int(seed),
         "conditions": conditions,
         "plant_overrides": {str(k): float(v) for k, v in (plant_overrides or {}).items()},
+        "faults": list(kw.get("faults", ())),
         "status": r.status,
         "c_status_counts": {str(k): int(v) for k, v in zip(*np.unique(c.statuses, return_counts=True))},
         "c_counters": c.counters(),
@@ -327,6 +333,10 @@ def check_export(folder, model, *, scenario: str = "tail-out", seed: int = 0, du
                                             "same readings, its CasADi functions once compiled (native code, "
                                             "-O3 -march=native) and once evaluated by CasADi's virtual machine: what "
                                             "rounding alone does to the command")
+    if not nm:  # the LQR's own counts beside the C's (c_counters): clipped commands, held integrals
+        st = py_ctrl.stats()
+        doc["python_saturated_samples"] = int(st["saturated_samples"])
+        doc["python_integrals_held"] = int(st["integrals_held"])
     floor_absent = ("not measured: an LQR export (only an NMPC export's check runs its design a second time, "
                     "evaluated by CasADi's virtual machine)" if not nm else "not measured: rounding_floor=False")
     doc.update(tolerance_verdict(dT, limit, doc.get("rounding_floor_Nm"), floor_absent))

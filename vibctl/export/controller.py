@@ -11,7 +11,7 @@ from vibctl.export.c_text import c_identifier, generated_numerics, header_text, 
 from vibctl.export.numerics import lqr_law
 from vibctl.export.nmpc import export_nmpc
 from vibctl.export.readme import readme_text, state_bytes_lp64
-from vibctl.export.tables import lqr_tables
+from vibctl.export.tables import drive_limit, lqr_tables
 from vibctl.export.writer import EXPORTABLE, base_name, check_out_dir, ekf_part, validate_request, write_export
 
 __all__ = ["EXPORTABLE", "export_controller"]
@@ -70,11 +70,15 @@ def export_controller(model, controller: str, out, *, preset: str | None = None,
         ekf_functions, ekf_data, y_names = ekf_part(model, controller, tables.ctx, cname, dt, y_read)
         functions = ekf_functions[:4] + [law] + ekf_functions[4:]
     numerics, work = generated_numerics(cname, functions)
-    fields = state_fields(cname, has_ekf, sz, len(tables.flag_index), work, model.np_, ekf_data)
+    # under field conditions the drives' own torque limits from their readings, as the Python design
+    # holds them (its DriveLimit), bound the torque trims, and their integrals are held while a drive
+    # does not follow
+    limit = drive_limit(model, tables, y_read) if has_ekf else None
+    fields = state_fields(cname, has_ekf, sz, len(tables.flag_index), work, model.np_, ekf_data, limit)
     dims = {"ny": len(y_names), "ny_read": len(y_read), "np": model.np_}
     h = header_text(cname, controller, preset, __version__, dt, len(y_names), model.nu, model.np_, model.nx,
                     model.nx + len(model.stands) if has_ekf else model.nx, fields)
-    c = source_text(cname, controller, preset, __version__, numerics, tables, has_ekf, ekf_data, dims)
+    c = source_text(cname, controller, preset, __version__, numerics, tables, has_ekf, ekf_data, dims, limit)
     meta = {
         "name": cname, "controller": controller, "preset": preset, "scenario": scenario, "conditions": conditions,
         "dt": float(dt), "ny": len(y_names), "nu": model.nu, "np": model.np_, "nx": model.nx,
@@ -85,6 +89,7 @@ def export_controller(model, controller: str, out, *, preset: str | None = None,
         "automation_inputs": bool(ekf_data and ekf_data["auto"]),
         "stale_samples": int(ekf_data["stale_samples"] or 0) if ekf_data else 0,
         "gate_reset": int(ekf_data["gate_reset"]) if ekf_data else 0,
+        "drive_limit": limit is not None,
         "configurations": [{"flags": [int(v) for v in cf.flags], "inputs": list(cf.inputs)} for cf in tables.configs],
         "flag_names": [model.schedule_names[i] for i in tables.flag_index],
         "vibctl": __version__,

@@ -94,7 +94,7 @@ def compile_check(folder) -> list[str]:
     return [f.name for f in files]
 
 
-COUNTERS = ("restarts", "missing_samples", "fallbacks", "switches", "saturated_samples", "rejected")
+COUNTERS = ("restarts", "missing_samples", "fallbacks", "switches", "saturated_samples", "rejected", "integrals_held")
 
 
 def _counter_names(meta) -> tuple[str, ...]:
@@ -248,7 +248,8 @@ class ExportedController:
     def stats(self) -> dict:
         c = self.counters()
         return {"failures": c.get("failures", 0), "fallbacks": c["fallbacks"], "estimator_restarts": c["restarts"],
-                "rejected_measurements": c["rejected"], "saturated_samples": c.get("saturated_samples", c.get("clipped", 0))}
+                "rejected_measurements": c["rejected"], "saturated_samples": c.get("saturated_samples", c.get("clipped", 0)),
+                "integrals_held": c.get("integrals_held", 0)}
 
 
 def load(folder, opt=None) -> ExportedController:

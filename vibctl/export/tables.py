@@ -25,9 +25,9 @@ from vibctl.plant.params import ParameterError
 from vibctl.loop.scenarios import RunSpanWarning, get_scenario
 from vibctl.export.numerics import LawSizes
 from vibctl.loop.simulate import simulate
-from vibctl.controllers.lqr import flag_indices, LQRController, SCHEDULE_DEBOUNCE
+from vibctl.controllers.lqr import DriveLimit, flag_indices, LQRController, SCHEDULE_DEBOUNCE
 
-__all__ = ["ConfigTable", "LQRTables", "lqr_tables", "run_context"]
+__all__ = ["ConfigTable", "LQRTables", "lqr_tables", "run_context", "drive_limit"]
 
 STANDARD_PASSES = ("steady", "bite", "tail-out", "impact")
 
@@ -87,6 +87,9 @@ class ConfigTable:
     trim_p: np.ndarray  # schedule the design was made at
     trim_x: np.ndarray  # its trim state (the estimator's restart point in this configuration)
     live: np.ndarray  # per plant input 0/1: 0 for an input held at zero (a looper of a gap without strip)
+    torque_rows: np.ndarray = None  # positions in `inputs` of the motor-torque trims
+    torque_stands: np.ndarray = None  # their stands (index in model.stands)
+    q_start: int = -1  # first controller state of the input integrals (one per input), -1: none
 
 
 @dataclass
@@ -161,7 +164,7 @@ def lqr_tables(model, ctrl_factory, scenario_name: str, dt: float, conditions: s
         d = law.design
         n = d.n_active
         acts.append((cfg, d, law.M.copy(), law.Bc.copy(), law.nc, law.Kw,
-                     law.delayed_command, law.ref_target.copy(), law.u_off_target.copy(), n))
+                     law.delayed_command, law.ref_target.copy(), law.u_off_target.copy(), n, law))
     a_ref = ctrl.export_description().a_ref
     nx, nu, ns = model.nx, model.nu, len(model.stands)
     m = max(len(a[1].inputs) for a in acts)
@@ -169,7 +172,7 @@ def lqr_tables(model, ctrl_factory, scenario_name: str, dt: float, conditions: s
     nw = max(max((a[1].ff_W.shape[0] if a[1].ff_W is not None else 0) for a in acts), 1)
     sizes = LawSizes(nx, nu, ns, m, nc, nw)
     configs = []
-    for cfg, d, M, Bc, nci, Kw, sd, ref_t, uo_t, n in acts:
+    for cfg, d, M, Bc, nci, Kw, sd, ref_t, uo_t, n, law in acts:
         mi = len(d.inputs)
         Mp = np.zeros((m + nc, nx + nc))
         cols = np.concatenate([d.state_index, nx + np.arange(nci)])
@@ -197,9 +200,28 @@ def lqr_tables(model, ctrl_factory, scenario_name: str, dt: float, conditions: s
         configs.append(ConfigTable(flags=np.array(cfg, dtype=int), nc=nci, active=active, M=Mp, Bc=Bp, lo=lo, hi=hi,
                                    ffL=ffL, ffH=ffH, ffW=ffW, Kw=Kwp, has_ff=has_ff, Sd=Sd, delay=float(d.delay),
                                    Sel=Sel, ref_target=ref_t, u_off_target=uo_t, inputs=d.inputs, trim_p=d.trim.p.copy(),
-                                   trim_x=d.trim.x.copy(), live=live))
+                                   trim_x=d.trim.x.copy(), live=live,
+                                   torque_rows=np.array(law.torque_rows, dtype=int),
+                                   torque_stands=np.array(law.torque_stands, dtype=int),
+                                   q_start=(law.input_integrals.start
+                                            if law.input_integrals.stop > law.input_integrals.start else -1)))
     return LQRTables(sizes=sizes, configs=configs, flag_index=flag_indices(model).copy(), debounce=SCHEDULE_DEBOUNCE,
                      a_ref=float(a_ref), state_scale=np.asarray(model.state_scale, dtype=float),
                      x0=ctx.trim.x.copy(), p0=ctx.trim.p.copy(), ctx=ctx,
                      comp_delay=bool(getattr(ctx, "comp_delay_steps", 0)),
                      bite_twist=LQRController.bite_twist_rows(model))
+
+
+def drive_limit(model, tables: LQRTables, y_names) -> DriveLimit | None:
+    """The :class:`~vibctl.controllers.lqr.DriveLimit` the Python controller makes in the run
+    context of ``tables`` with the readings ``y_names`` (its limits, current-loop model and margins
+    are the exported C's drive-limit tables), or ``None`` where it makes none: no basic automation's
+    torque in the observation (ideal conditions), a stand's motor torque not read, or no design with
+    a motor-torque trim."""
+    ctx = tables.ctx
+    names = tuple(y_names)
+    if getattr(ctx, "automation", None) is None or not all(f"{s}.motor_torque" in names for s in model.stands):
+        return None
+    if not any(len(cf.torque_rows) for cf in tables.configs):
+        return None
+    return DriveLimit(model, float(ctx.dt), int(getattr(ctx, "meas_delay_steps", 0) or 0), names)
