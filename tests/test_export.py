@@ -43,6 +43,9 @@ def test_c_identifier():
     (["--controller", "lqr-drive", "--plant-set", "F3.nope=1"], "unknown parameter 'nope'"),
     (["--controller", "nmpc-drive+ekf:nope=1"], "nope"),
     (["--controller", "lqr-drive+ekf:bite.on=1", "--conditions", "field"], "head-bite feedforward (bite.on) is not exported"),
+    (["--controller", "lqr-drive+ekf", "--fault", "torque_limit:F3@0.5=0.5"], "--fault acts in the runs of the check"),
+    (["--controller", "lqr-drive+ekf", "--check", "--fault", "torque_limit:F9@5.0=0.5"], "acts on a stand"),
+    (["--controller", "lqr-drive+ekf", "--check", "--fault", "torque_limit:F3@99=0.5"], "outside the run"),
 ])
 def test_bad_export_requests_are_one_line_exit_2(args, word, capsys, tmp_path):
     argv = ["export", "--preset", "csp-f3"] + args
@@ -207,6 +210,50 @@ def test_field_export_with_frozen_sensor_matches_python(f3_model, tmp_path):
     # (a healthy noisy reading never repeats bit for bit, so nothing else is counted)
     assert c.counters()["rejected"] == est.stats()["rejected_measurements"] >= 40
     assert np.max(pair.diff) <= 1e-6 * 4e6
+
+
+@pytest.fixture(scope="module")
+def field_lqr_drive_export(mill_model, tmp_path_factory):
+    """``lqr-drive+ekf`` exported for field conditions on csp-f2-f4 (tail-out): one folder for the
+    saturated-drive checks below."""
+    out = tmp_path_factory.mktemp("lqr_drive_field")
+    meta = export_controller(mill_model, "lqr-drive+ekf", out, scenario="tail-out", conditions="field")
+    return out, meta
+
+
+def _saturating_limit_Nm(model) -> float:
+    """F3's torque limit at 1.05 x its trim motor torque on tail-out: every damping trim of more than 5 % of
+    the trim torque saturates the drive, whose design believes its nominal limit."""
+    from vibctl.plant.trim import trim
+
+    tr = trim(model, get_scenario("tail-out").initial_schedule(model))
+    return 1.05 * float(tr.outputs["F3.motor_torque"])
+
+
+@needs_cc
+@pytest.mark.parametrize("case", ["plant_limit", "torque_limit_fault"])
+def test_field_lqr_export_on_a_saturating_drive_matches_python(mill_model, field_lqr_drive_export, case):
+    """A drive that delivers less than the design's torque limit: F3's plant limit at 1.05 x its trim
+    motor torque for the whole run, or halved at 5.0 s (``torque_limit:F3@5.0=0.5``).  The C holds the
+    drive's limit from its readings and the integral of its trim while the torque does not follow, as
+    the Python design does, so the commands agree to rounding (1e-6 of the 3 MN m limit; without this
+    the C differed by 2.08 MN m on the first case, the Python trim clipped to the held limit and the C's
+    not)."""
+    out, meta = field_lqr_drive_export
+    assert meta["drive_limit"] is True and meta["automation_inputs"]
+    kw = ({"plant_overrides": {"F3.T_M_max": _saturating_limit_Nm(mill_model)}} if case == "plant_limit"
+          else {"faults": ("torque_limit:F3@5.0=0.5",)})
+    doc = check_export(out, mill_model, scenario="tail-out", conditions="field", seed=0, **kw)
+    assert doc["within_tolerance"] and doc["max_abs_diff_u"] <= 1e-6 * 3e6, doc["max_abs_diff_u"]
+    assert doc["faults"] == list(kw.get("faults", ()))
+    cc = doc["c_counters"]
+    # the path is really taken: integrals held (measured 89 and 48 samples) and, on the whole-run limit,
+    # the trim clipped to the held limit on most samples (1108; 88 with the design's bounds alone);
+    # C and Python count alike up to a sample where rounding decides a comparison at its threshold
+    assert cc["integrals_held"] > 10 and abs(cc["integrals_held"] - doc["python_integrals_held"]) <= 2, doc
+    assert abs(cc["saturated_samples"] - doc["python_saturated_samples"]) <= 2, doc
+    if case == "plant_limit":
+        assert cc["saturated_samples"] > 500, cc
 
 
 @needs_cc

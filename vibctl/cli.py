@@ -631,8 +631,10 @@ def cmd_export(a):
         print(msg)
     if a.check and not doc["check"]["within_tolerance"]:
         c = doc["check"]
+        where = (f" on {c['samples_beyond_tolerance']} of {c['samples']} samples, the largest at "
+                 f"t = {c['max_abs_diff_u_t_s']:.4g} s" if c.get("max_abs_diff_u_t_s") is not None else "")
         print(f"vibctl export: check failed: max |u_C - u_py| {c['max_abs_diff_u']:.3g} N m > "
-              f"{c['tolerance_Nm']:.3g} N m ({_bound_text(c)}) (see {out / 'check.json'})", file=sys.stderr)
+              f"{c['tolerance_Nm']:.3g} N m{where} ({_bound_text(c)}) (see {out / 'check.json'})", file=sys.stderr)
         return 1
     return 0
 

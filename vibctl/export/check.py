@@ -97,6 +97,7 @@ class ShadowPair:
         self.name = c_controller.name
         self.diff: list[np.ndarray] = []
         self.u_py: list[np.ndarray] = []
+        self.t: list[float] = []  # the sample times of diff (s, scenario clock)
         self.other_diff: list[list[np.ndarray]] = [[] for _ in self.others]
         self.other_u: list[list[np.ndarray]] = [[] for _ in self.others]
 
@@ -116,7 +117,7 @@ class ShadowPair:
         self.other_u = [[] for _ in self.others]
         # the command that acted during the last sample (a computation delay postpones it)
         self._queue = [np.zeros(ctx.model.nu)] * (1 + int(getattr(ctx, "comp_delay_steps", 0) or 0))
-        self.diff, self.u_py = [], []
+        self.diff, self.u_py, self.t = [], [], []
 
     def _shadow(self, ctrl, est, obs) -> np.ndarray:
         if est is not None:
@@ -130,6 +131,7 @@ class ShadowPair:
         u_p = self._shadow(self.py, self.est, obs)
         self.diff.append(np.abs(u_c - u_p))
         self.u_py.append(u_p)
+        self.t.append(float(obs.t))
         for i, (ctrl, est) in enumerate(self.others):
             u_o = self._shadow(ctrl, est, obs)
             self.other_u[i].append(u_o)
@@ -340,6 +342,11 @@ def check_export(folder, model, *, scenario: str = "tail-out", seed: int = 0, du
     floor_absent = ("not measured: an LQR export (only an NMPC export's check runs its design a second time, "
                     "evaluated by CasADi's virtual machine)" if not nm else "not measured: rounding_floor=False")
     doc.update(tolerance_verdict(dT, limit, doc.get("rounding_floor_Nm"), floor_absent))
+    # where the C is furthest from the design, and on how many samples beyond the bound: one sample
+    # that a discrete decision split (a solve one side converged and the other not) from a drift
+    Dt = D[:, torque_cols].max(axis=1) if D.size and torque_cols else np.zeros(0)
+    doc["max_abs_diff_u_t_s"] = float(pair.t[int(np.argmax(Dt))]) if Dt.size else None
+    doc["samples_beyond_tolerance"] = int((Dt > doc["tolerance_Nm"]).sum())
     if c_alone.feedback_ns:  # a split export: the command's latency and the preparation after it
         fb, pr = _skip_first(c_alone.feedback_ns), _skip_first(c_alone.prepare_ns)
         doc.update({"c_feedback_us_median": float(np.median(fb) / 1e3), "c_feedback_us_p99": float(np.percentile(fb, 99) / 1e3),

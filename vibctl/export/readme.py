@@ -72,6 +72,12 @@ def readme_text(meta: dict, model, tables, state_bytes: int | None = None) -> st
         cond = (f"`{meta['conditions']}`: the readings are the plant state of the sample; the command returned "
                 "at sample k acts during sample k.")
         gate = ""
+    drive_limit = ("\n\nThe drives' own torque limits: a motor-torque reading short of the current loop's response to "
+                   "the torque reference that acted (the automation's torque, the last readings, plus the trim) on "
+                   "several samples in a row holds that drive's limit at the reading; the torque trim is clipped so "
+                   "that the automation's reference plus the trim stays within it, and the trim's input integral is "
+                   "held while the torque does not follow (as the Python design, docs/export.md)."
+                   if meta.get("drive_limit") else "")
     y_desc = ("the sensor readings of one sample (a missing reading is passed as NaN: it is left out of "
               "that sample's estimator update and the step returns `FALLBACK`)" if ekf else
               "the full plant state (state feedback; order below)")
@@ -106,7 +112,8 @@ was missing, or the strip configuration has no designed gain and the previous on
 `{CN}_FAULT` (2: the estimate left its physical bounds and the estimator restarted at the trim
 of the configuration the schedule names with the initial covariance, or the command was not
 finite and is returned as zeros).{gate}  Counters in the state: `restarts`, `missing_samples`, `fallbacks`, `switches`
-(gain switches), `saturated_samples`{', `rejected` (gated readings)' if ekf else ''}.
+(gain switches), `saturated_samples`{', `rejected` (gated readings)' if ekf else ''}, `integrals_held` (samples with a
+torque trim's input integral held while its drive's torque did not follow{'' if meta.get('drive_limit') else '; 0: this export has no drive-limit model'}).{drive_limit}
 
 The schedule `p` is the strip-presence and set-up information of the pass (what the mill's
 tracking and pass schedule know); the controller keeps the last one given and starts from the
