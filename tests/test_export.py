@@ -562,3 +562,19 @@ def test_nmpc_export_with_sensor_fault_matches_python(f3_model, tmp_path):
     assert c.counters()["rejected"] == est.stats()["rejected_measurements"] >= 1
     assert c.counters()["fallbacks"] == ctrl.stats()["fallbacks"]
     assert np.max(pair.diff) <= 1e-6 * 4e6
+
+
+def test_a_twin_that_falls_back_elsewhere_is_no_rounding_floor():
+    """The NMPC check's floor run (the design evaluated by CasADi's virtual machine) is a floor of rounding
+    only where it made the same discrete decisions as the reference on every sample: a fallback one side
+    and not the other puts a whole step of the plan between them (7.4e5 N m on csp-f2-f4's saturated
+    field plant with the earlier tuning), and twice that would pass any C.  Equal totals on other samples
+    are a split too."""
+    from vibctl.export.check import DISCRETE_DECISIONS, decisions, decisions_split
+
+    assert decisions({"fallbacks": 2, "failures": 2, "saturated_samples": 9}) == (2, 2, 0)
+    assert len(DISCRETE_DECISIONS) == 3
+    ref = [(0, 0, 0), (1, 1, 0), (1, 1, 0), (1, 1, 0)]
+    assert decisions_split(ref, ref).size == 0
+    assert decisions_split(ref, [(0, 0, 0), (0, 0, 0), (0, 0, 0), (1, 1, 0)]).tolist() == [1, 3]  # same total
+    assert decisions_split(ref, [(0, 0, 0), (1, 1, 0), (2, 2, 0), (2, 2, 0)]).tolist() == [2]

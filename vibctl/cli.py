@@ -582,7 +582,8 @@ def cmd_controllers(a):
 def _bound_text(c: dict) -> str:
     """The export check's bound that applied, and the numbers behind both bounds (part of one line)."""
     floor = (f"rounding floor {c['rounding_floor_Nm']:.3g} N m" if c.get("rounding_floor_measured")
-             else "rounding floor not measured")
+             else f"no rounding floor: its twin took other discrete decisions, {c['rounding_floor_Nm']:.3g} N m apart"
+             if c.get("rounding_floor_split") else "rounding floor not measured")
     return f"bound: {c['tolerance_bound']}; 1e-6 of the limit {c['tolerance_of_limit_Nm']:.3g} N m, {floor}"
 
 

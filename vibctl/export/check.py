@@ -12,7 +12,8 @@ torques -- over the run, N m; the speed trims are reported apart, rad/s), ``c_st
 median with the shadow interleaved is ``c_step_us_median_with_shadow``),
 ``state_bytes`` (``sizeof`` of the state struct), and the figures they assume.  The verdict
 ``within_tolerance`` (:func:`tolerance_verdict`): ``max_abs_diff_u`` at most the larger of 1e-6 of
-the torque limit and twice the design's own rounding floor, where that floor was measured.
+the torque limit and twice the design's own rounding floor, where that floor was measured and is
+one (:func:`decisions_split`: the design's twin made the same discrete decisions).
 """
 from __future__ import annotations
 
@@ -34,12 +35,16 @@ from vibctl.export.runtime import compile_check, load
 from vibctl.native.build import native_flags
 
 __all__ = ["ShadowPair", "check_export", "tolerance_verdict", "TOLERANCE_OF_LIMIT", "FLOOR_FACTOR",
-           "BOUND_LIMIT", "BOUND_FLOOR"]
+           "BOUND_LIMIT", "BOUND_FLOOR", "DISCRETE_DECISIONS",
+           "decisions", "decisions_split"]
 
 TOLERANCE_OF_LIMIT = 1e-6  # target: C command within 1e-6 of the torque limit of the Python one
 FLOOR_FACTOR = 2.0  # or within this many times what rounding alone moves the Python design itself
 BOUND_LIMIT = "1e-6 of the torque limit"
 BOUND_FLOOR = "2x the design's rounding floor"
+# an NMPC design's counts of the discrete decisions of its samples: a twin whose counts differ from the
+# reference's took another path somewhere, so their difference is no rounding floor
+DISCRETE_DECISIONS = ("fallbacks", "failures", "lqr_fallbacks")
 
 
 def tolerance_verdict(max_abs_diff_Nm: float, torque_limit_Nm: float, rounding_floor_Nm: float | None = None,
@@ -81,6 +86,32 @@ def tolerance_verdict(max_abs_diff_Nm: float, torque_limit_Nm: float, rounding_f
     return doc
 
 
+def decisions(stats: dict) -> tuple:
+    """The counts of :data:`DISCRETE_DECISIONS` in a controller's ``stats()`` (0 where it has none)."""
+    return tuple(int(stats.get(k, 0)) for k in DISCRETE_DECISIONS)
+
+
+def decisions_split(reference, twin) -> np.ndarray:
+    """The samples (indices) on which two runs of a design made other discrete decisions.
+
+    ``reference``, ``twin``: per sample the cumulative counts of :data:`DISCRETE_DECISIONS` after it
+    (:func:`decisions`, rows = samples).  Two runs whose commands differ by rounding alone make the same
+    decisions on every sample; a run that fell back where the other did not (an interior-point solve
+    that converged in one and stalled in the other) differs there by a whole step of the plan, which is
+    no floor of rounding.
+
+    Examples
+    --------
+    >>> decisions_split([(0, 0, 0), (1, 1, 0), (1, 1, 0)], [(0, 0, 0), (0, 0, 0), (1, 1, 0)]).tolist()
+    [1, 2]
+    """
+    a, b = np.asarray(reference, dtype=int), np.asarray(twin, dtype=int)
+    if a.size == 0 or a.shape != b.shape:
+        return np.zeros(0, dtype=int)
+    z = np.zeros((1, a.shape[1]), dtype=int)
+    return np.flatnonzero((np.diff(a, axis=0, prepend=z) != np.diff(b, axis=0, prepend=z)).any(axis=1))
+
+
 class ShadowPair:
     """Applies the C controller's command; runs the Python controller (and estimator) in shadow.
 
@@ -98,6 +129,10 @@ class ShadowPair:
         self.diff: list[np.ndarray] = []
         self.u_py: list[np.ndarray] = []
         self.t: list[float] = []  # the sample times of diff (s, scenario clock)
+        # per sample the counts of the discrete decisions (decisions()) of the C, the Python design, the others
+        self.dec_c: list[tuple] = []
+        self.dec_py: list[tuple] = []
+        self.other_dec: list[list[tuple]] = [[] for _ in self.others]
         self.other_diff: list[list[np.ndarray]] = [[] for _ in self.others]
         self.other_u: list[list[np.ndarray]] = [[] for _ in self.others]
 
@@ -118,6 +153,7 @@ class ShadowPair:
         # the command that acted during the last sample (a computation delay postpones it)
         self._queue = [np.zeros(ctx.model.nu)] * (1 + int(getattr(ctx, "comp_delay_steps", 0) or 0))
         self.diff, self.u_py, self.t = [], [], []
+        self.dec_c, self.dec_py, self.other_dec = [], [], [[] for _ in self.others]
 
     def _shadow(self, ctrl, est, obs) -> np.ndarray:
         if est is not None:
@@ -132,8 +168,11 @@ class ShadowPair:
         self.diff.append(np.abs(u_c - u_p))
         self.u_py.append(u_p)
         self.t.append(float(obs.t))
+        self.dec_c.append(decisions(self.c.counters()) if hasattr(self.c, "counters") else ())
+        self.dec_py.append(decisions(self.py.stats()) if hasattr(self.py, "stats") else ())
         for i, (ctrl, est) in enumerate(self.others):
             u_o = self._shadow(ctrl, est, obs)
+            self.other_dec[i].append(decisions(ctrl.stats()) if hasattr(ctrl, "stats") else ())
             self.other_u[i].append(u_o)
             self.other_diff[i].append(np.abs(u_c - u_o))
         self._queue = self._queue[1:] + [u_c]
@@ -335,18 +374,35 @@ def check_export(folder, model, *, scenario: str = "tail-out", seed: int = 0, du
                                             "same readings, its CasADi functions once compiled (native code, "
                                             "-O3 -march=native) and once evaluated by CasADi's virtual machine: what "
                                             "rounding alone does to the command")
+                # rounding may also tip a discrete decision (an interior-point solve that converges in one
+                # twin and not in the other: a fallback, the shifted plan): then the difference is no floor
+                # of rounding's continuous effect, and the bound of the floor would excuse any C
+                split = decisions_split(pair.dec_py, pair.other_dec[i])
+                if split.size:
+                    doc["rounding_floor_split"] = {"samples": int(split.size), "first_t_s": float(pair.t[split[0]])}
     if not nm:  # the LQR's own counts beside the C's (c_counters): clipped commands, held integrals
         st = py_ctrl.stats()
         doc["python_saturated_samples"] = int(st["saturated_samples"])
         doc["python_integrals_held"] = int(st["integrals_held"])
     floor_absent = ("not measured: an LQR export (only an NMPC export's check runs its design a second time, "
                     "evaluated by CasADi's virtual machine)" if not nm else "not measured: rounding_floor=False")
-    doc.update(tolerance_verdict(dT, limit, doc.get("rounding_floor_Nm"), floor_absent))
+    floor_Nm = doc.get("rounding_floor_Nm")
+    if "rounding_floor_split" in doc:
+        floor_Nm = None
+        floor_absent = ("not a rounding floor: the reference design and its twin evaluated by CasADi's virtual "
+                        f"machine took other discrete decisions on {doc['rounding_floor_split']['samples']} "
+                        f"sample(s), the first at t = {doc['rounding_floor_split']['first_t_s']:.4g} s (a fallback one "
+                        f"side and not the other), {doc['rounding_floor_Nm']:.3g} N m apart")
+    doc.update(tolerance_verdict(dT, limit, floor_Nm, floor_absent))
     # where the C is furthest from the design, and on how many samples beyond the bound: one sample
     # that a discrete decision split (a solve one side converged and the other not) from a drift
     Dt = D[:, torque_cols].max(axis=1) if D.size and torque_cols else np.zeros(0)
     doc["max_abs_diff_u_t_s"] = float(pair.t[int(np.argmax(Dt))]) if Dt.size else None
     doc["samples_beyond_tolerance"] = int((Dt > doc["tolerance_Nm"]).sum())
+    if nm:  # the samples on which the C and the Python design made other discrete decisions (fallbacks, failed solves)
+        cs = decisions_split(pair.dec_py, pair.dec_c)
+        doc["decisions_differ_samples"] = int(cs.size)
+        doc["decisions_differ_first_t_s"] = float(pair.t[cs[0]]) if cs.size else None
     if c_alone.feedback_ns:  # a split export: the command's latency and the preparation after it
         fb, pr = _skip_first(c_alone.feedback_ns), _skip_first(c_alone.prepare_ns)
         doc.update({"c_feedback_us_median": float(np.median(fb) / 1e3), "c_feedback_us_p99": float(np.percentile(fb, 99) / 1e3),
