@@ -572,9 +572,10 @@ def test_a_twin_that_falls_back_elsewhere_is_no_rounding_floor():
     are a split too."""
     from vibctl.export.check import DISCRETE_DECISIONS, decisions, decisions_split
 
-    assert decisions({"fallbacks": 2, "failures": 2, "saturated_samples": 9}) == (2, 2, 0)
-    assert len(DISCRETE_DECISIONS) == 3
-    ref = [(0, 0, 0), (1, 1, 0), (1, 1, 0), (1, 1, 0)]
+    assert DISCRETE_DECISIONS[:2] == ("fallbacks", "failures")
+    assert decisions({"fallbacks": 2, "failures": 2, "saturated_samples": 9})[:2] == (2, 2)
+    assert sum(decisions({"saturated_samples": 9, "integrals_held": 3})) == 0  # counts of no decision
+    ref = [(0, 0), (1, 1), (1, 1), (1, 1)]
     assert decisions_split(ref, ref).size == 0
-    assert decisions_split(ref, [(0, 0, 0), (0, 0, 0), (0, 0, 0), (1, 1, 0)]).tolist() == [1, 3]  # same total
-    assert decisions_split(ref, [(0, 0, 0), (1, 1, 0), (2, 2, 0), (2, 2, 0)]).tolist() == [2]
+    assert decisions_split(ref, [(0, 0), (0, 0), (0, 0), (1, 1)]).tolist() == [1, 3]  # the same total
+    assert decisions_split(ref, [(0, 0), (1, 1), (2, 2), (2, 2)]).tolist() == [2]

@@ -44,7 +44,7 @@ BOUND_LIMIT = "1e-6 of the torque limit"
 BOUND_FLOOR = "2x the design's rounding floor"
 # an NMPC design's counts of the discrete decisions of its samples: a twin whose counts differ from the
 # reference's took another path somewhere, so their difference is no rounding floor
-DISCRETE_DECISIONS = ("fallbacks", "failures", "lqr_fallbacks")
+DISCRETE_DECISIONS = ("fallbacks", "failures", "lqr_fallbacks", "deadline_misses")
 
 
 def tolerance_verdict(max_abs_diff_Nm: float, torque_limit_Nm: float, rounding_floor_Nm: float | None = None,
