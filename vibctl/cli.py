@@ -198,6 +198,9 @@ def _parser():
     e.add_argument("--check", action="store_true", help="compile, run against the Python design -> DIR/check.json")
     e.add_argument("--plant-set", action="append", default=[], metavar="NAME=VALUE",
                    help="with --check: change a parameter in the plant only (model mismatch; repeatable)")
+    e.add_argument("--fault", action="append", default=[], metavar="SPEC",
+                   help="with --check: a fault in the check's runs, KIND:SIGNAL@T0[+DURATION][=VALUE], "
+                        "e.g. torque_limit:F3@5.0=0.5 (repeatable)")
     e.add_argument("--out", required=True)
     _common(e)
     pr = sub.add_parser("preset", help="shipped presets as starting points: preset show NAME --json")
@@ -598,7 +601,8 @@ def cmd_controllers(a):
 def _bound_text(c: dict) -> str:
     """The export check's bound that applied, and the numbers behind both bounds (part of one line)."""
     floor = (f"rounding floor {c['rounding_floor_Nm']:.3g} N m" if c.get("rounding_floor_measured")
-             else "rounding floor not measured")
+             else f"no rounding floor: its twin took other discrete decisions, {c['rounding_floor_Nm']:.3g} N m apart"
+             if c.get("rounding_floor_split") else "rounding floor not measured")
     return f"bound: {c['tolerance_bound']}; 1e-6 of the limit {c['tolerance_of_limit_Nm']:.3g} N m, {floor}"
 
 
@@ -620,13 +624,21 @@ def cmd_export(a):
     if po and not a.check:
         raise UsageError("vibctl export: --plant-set changes the plant of the check only; add --check or drop "
                          "--plant-set")
+    faults = parse_faults(a.fault)
+    if faults and not a.check:
+        raise UsageError("vibctl export: --fault acts in the runs of the check only; add --check or drop --fault")
+    if faults:  # a fault on an unknown signal or outside the run fails before the export
+        from vibctl.loop.faults import FaultInjector  # deferred: as above
+        from vibctl.loop.sensors import measurement_names  # deferred: as above
+
+        FaultInjector(faults, model, measurement_names(model), get_scenario(a.scenario).times(a.dt))
     with StagedOutput(out, previous=earlier_export_files) as st:  # replaces an earlier export whole
         meta = export_controller(model, a.controller, st.path, preset=a.preset, scenario=a.scenario, dt=a.dt,
                                  conditions=a.conditions)
         doc = {"export": meta}
         if a.check:
             doc["check"] = check_export(st.path, model, scenario=a.scenario, seed=a.seed, conditions=a.conditions,
-                                        plant_overrides=po or None)
+                                        plant_overrides=po or None, faults=faults)
     if a.json:
         print(json.dumps(to_jsonable(doc)))
     else:
@@ -639,8 +651,10 @@ def cmd_export(a):
         print(msg)
     if a.check and not doc["check"]["within_tolerance"]:
         c = doc["check"]
+        where = (f" on {c['samples_beyond_tolerance']} of {c['samples']} samples, the largest at "
+                 f"t = {c['max_abs_diff_u_t_s']:.4g} s" if c.get("max_abs_diff_u_t_s") is not None else "")
         print(f"vibctl export: check failed: max |u_C - u_py| {c['max_abs_diff_u']:.3g} N m > "
-              f"{c['tolerance_Nm']:.3g} N m ({_bound_text(c)}) (see {out / 'check.json'})", file=sys.stderr)
+              f"{c['tolerance_Nm']:.3g} N m{where} ({_bound_text(c)}) (see {out / 'check.json'})", file=sys.stderr)
         return 1
     return 0
 
