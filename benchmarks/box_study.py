@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from vibctl.plant.params import ParameterError
+from vibctl.registry import split_controller_list
 from vibctl.studies.sweep import StudySpec, build_cases, parse_draw, run_study
 
 PRESET, SCENARIO, CONDITIONS = "csp-f2-f4", "tail-out", "field"
@@ -93,7 +94,7 @@ def main(argv=None) -> int:
     ap.add_argument("--designs", default=",".join(DESIGNS))
     a = ap.parse_args(argv)
     try:
-        designs = [d.strip() for d in a.designs.split(",") if d.strip()]
+        designs = split_controller_list(a.designs)  # a spec's own settings may hold commas
         cases = build_cases(box_spec(a.draws, designs, a.seed))
         res = run_study(cases, a.out, workers=a.workers, baseline="pi")
     except ParameterError as e:

@@ -76,3 +76,18 @@ def test_linearize_json_reports_the_disk_margin_of_lqr_drive_ekf(capsys):
 def test_unstable_loop_has_no_margin():
     # L(z) = -1.5 / z closes to the pole z = 1.5
     assert disk_margin([[0.0]], [[1.0]], [[-1.5]], dt=1e-3)["alpha"] == 0.0
+
+
+@pytest.mark.slow
+def test_output_feedback_lqr_keeps_a_disk_margin_of_half_at_the_torque_inputs():
+    """csp-f2-f4 ``lqr-drive+ekf`` under field conditions (both delays), broken at the three drives'
+    torque inputs at once: the estimator's input-side process noise (loop-transfer recovery) holds
+    the margin at 0.618 (docs/output-feedback.md, "Disk margins"; 0.128 with the earlier tuning)."""
+    from vibctl.analysis.closed_loop import linearize_document
+    from vibctl.plant.model import build_model
+    from vibctl.plant.presets import load_preset
+
+    dm = linearize_document(build_model(load_preset("csp-f2-f4")), "steady", "lqr-drive+ekf",
+                            conditions="field")["disk_margin"]
+    # docs/targets.md: alpha >= 0.5 (a gain margin of +-4.4 dB and a phase margin of +-28 deg at once)
+    assert dm["alpha"] >= 0.5

@@ -19,7 +19,7 @@ from vibctl.controllers.lqr import LQRCombined, LQRDrive, LQRTension
 from vibctl.controllers.lqr_design import closed_loop_matrix, design_drive
 from vibctl.estimation.ekf import EKFTuning
 from vibctl.analysis.metrics import compute_metrics
-from vibctl.registry import LQG_LOAD_RW_GAIN, LQR_EKF_OPTIONS, make_controller
+from vibctl.registry import LQG_EKF_TUNING, LQR_EKF_OPTIONS, make_controller
 from vibctl.loop.scenarios import get_scenario
 from vibctl.loop.simulate import simulate
 from vibctl.plant.trim import trim
@@ -57,7 +57,7 @@ def test_controller_classes_have_numpydoc():
 
 def test_kalman_gain_solves_the_riccati_equation(mill_model, steady_design):
     tr, _ = steady_design
-    kd = kalman_design(mill_model, tr, tuning=EKFTuning(load_rw_gain=LQG_LOAD_RW_GAIN))
+    kd = kalman_design(mill_model, tr, tuning=EKFTuning(**LQG_EKF_TUNING))
     Phi, H, Q, R, P = kd.Phi, kd.H, kd.Q, kd.R, kd.P
     # independent check of scipy's solution (solved in scaled coordinates): the DARE residual
     S = H @ P @ H.T + R
@@ -74,7 +74,7 @@ def test_loop_eigenvalues_are_lqr_and_kalman_eigenvalues(mill_model, steady_desi
     tr, d = steady_design
     loop = output_feedback_loop(mill_model, d, meas_delay_steps=1, comp_delay_steps=1,
                                 feedforward_lead=LQR_EKF_OPTIONS["feedforward_lead"],
-                                tuning=EKFTuning(load_rw_gain=LQG_LOAD_RW_GAIN))
+                                tuning=EKFTuning(**LQG_EKF_TUNING))
     ev = np.linalg.eigvals(loop.A)
     kd = loop.kalman
     ref = np.concatenate([np.linalg.eigvals(closed_loop_matrix(d)[0]),
@@ -90,7 +90,7 @@ def test_predicted_trim_noise_matches_the_field_simulation(mill_model, steady_de
     tr, d = steady_design
     loop = output_feedback_loop(mill_model, d, meas_delay_steps=1, comp_delay_steps=1,
                                 feedforward_lead=LQR_EKF_OPTIONS["feedforward_lead"],
-                                tuning=EKFTuning(load_rw_gain=LQG_LOAD_RW_GAIN))
+                                tuning=EKFTuning(**LQG_EKF_TUNING))
     pred = input_noise_rms(loop, "F3.torque_trim", 30.0, n_freq=600)
     r = _field(mill_model, "lqr-drive+ekf", "steady", seed=0, duration=2.0)
     assert r.status == "ok"
@@ -225,3 +225,32 @@ def test_head_bite_keeps_the_f3_f4_tension_in_band(mill_model):
     assert 0.8 < trend.min() and trend.max() < 1.3
     i1 = np.searchsorted(r.t, 1.64)
     assert np.max(np.abs(r["F4.shaft_torque"][i1:])) < 1.027e6
+
+
+def test_lqr_drive_ekf_holds_a_torque_reading_that_reads_high(mill_model):
+    """A motor-torque reading 3.75 % high on every drive (the torque-from-current model's gain
+    error): with the reading trusted as its white noise, the estimator read the bias as load
+    and the tensions drifted out (``roll_reversed``, docs/robustness.md); the shipped estimator
+    trusts the reading 100x less and stays ``ok``."""
+    sens = {"torque_gain_error": 0.0375}
+    base = _osc(_field(mill_model, "pi", sensors=sens))
+    r = _field(mill_model, "lqr-drive+ekf", sensors=sens)
+    assert r.status == "ok"
+    # docs/robustness.md: at most 0.5 of pi on the same plant in every box draw; measured 0.135
+    # here (0.146 of the earlier tuning on the nominal readings), so 0.2 leaves room for noise
+    assert _osc(r) <= 0.2 * base
+
+
+def test_torque_reading_scale_scales_the_reading_in_r_and_is_checked():
+    from vibctl.estimation.ekf import measurement_noise
+    from vibctl.plant.model import build_model
+    from vibctl.plant.presets import load_preset
+    from vibctl.plant.params import ParameterError
+
+    m = build_model(load_preset("csp-f3"))
+    y = ("F3.omega_M", "F3.motor_torque")
+    R1, R100 = measurement_noise(m, y), measurement_noise(m, y, torque_scale=100.0)
+    # the speed reading is untouched, the torque reading's variance is 100**2 times (exact powers)
+    assert R100[0, 0] == R1[0, 0] and R100[1, 1] == pytest.approx(1e4 * R1[1, 1], rel=1e-12)
+    with pytest.raises(ParameterError, match="torque_reading_scale"):
+        EKFTuning(torque_reading_scale=0.0)

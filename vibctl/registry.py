@@ -33,9 +33,14 @@ __all__ = ["CONTROLLER_NAMES", "CONTROLLERS", "ControllerEntry", "EXPORTABLE", "
 # The +ekf defaults below were chosen on measured closed loops; how, and what the alternatives
 # gave, is in docs/controllers.md ("How the shipped tunings were chosen").
 EKF_LOAD_RW_GAIN = 5.0
-LQG_LOAD_RW_GAIN = 1.0
+LQG_LOAD_RW_GAIN = 1.5
 NMPC_LOAD_RW_GAIN = 3.0
-LQR_EKF_OPTIONS = {"q": 2.0, "feedforward_lead": 11, "input_filter_hz": 26.0}
+LQR_EKF_OPTIONS = {"q": 2.0, "feedforward_lead": 12, "input_filter_hz": 20.0}
+# the estimator of lqr-drive+ekf and lqr-combined+ekf (docs/output-feedback.md, "Robust over the
+# box"): input-side process noise on the motor torque (loop-transfer recovery at the torque
+# inputs) and a motor-torque reading trusted 100x less than its white noise (a reading-gain error
+# of a few per cent is read as no load)
+LQG_EKF_TUNING = {"load_rw_gain": LQG_LOAD_RW_GAIN, "actuator": 0.015, "torque_reading_scale": 100.0}
 NMPC_EKF_OPTIONS = {"weights": {"input_rate": (1.0, 6.0e4), "twist_rate": (1.0, 0.12)}, "line_lead": 10.0,
                     "tension_floor": 0.3, "qp_solver": "ipm", "qp_tol": 1e-8, "hpipm_mode": "speed_abs",
                     "hpipm_mu0": 1e3, "qp_corrections": 10, "horizon": 15}
@@ -56,7 +61,8 @@ class ControllerEntry:
     ``weights.FIELD`` of :class:`~vibctl.controllers.lqr.LQRWeights` and ``limits.FIELD`` of
     :func:`~vibctl.controllers.lqr.input_limits`; ``"nmpc"``: ``weights.FIELD`` of the module's
     table ``weight_table``); ``ekf`` whether ``NAME+ekf`` exists, with the class keywords
-    ``ekf_options`` and the EKF load random-walk gain ``ekf_load_rw_gain`` as its defaults;
+    ``ekf_options`` and the EKF load random-walk gain ``ekf_load_rw_gain`` as its defaults (and
+    ``ekf_tuning``, further :class:`~vibctl.estimation.ekf.EKFTuning` fields of its estimator);
     ``export`` the variants the C export writes (``""`` for NAME, ``"+ekf"`` for NAME+ekf).
     """
 
@@ -68,17 +74,18 @@ class ControllerEntry:
     ekf_options: Mapping[str, object] = field(default_factory=dict)
     ekf_load_rw_gain: float = EKF_LOAD_RW_GAIN
     export: tuple[str, ...] = ()
+    ekf_tuning: Mapping[str, float] = field(default_factory=dict)
 
 
 CONTROLLERS: dict[str, ControllerEntry] = {
     "none": ControllerEntry("baseline", "NoControl"),
     "pi": ControllerEntry("baseline", "SpeedPI"),
     "lqr-drive": ControllerEntry("lqr", "LQRDrive", "lqr", ekf=True, ekf_options=LQR_EKF_OPTIONS,
-                                 ekf_load_rw_gain=LQG_LOAD_RW_GAIN, export=("", "+ekf")),
+                                 ekf_load_rw_gain=LQG_LOAD_RW_GAIN, export=("", "+ekf"), ekf_tuning=LQG_EKF_TUNING),
     "lqr-tension": ControllerEntry("lqr", "LQRTension", "lqr", ekf=True, ekf_options=LQR_TENSION_EKF_OPTIONS,
                                    ekf_load_rw_gain=LQR_TENSION_LOAD_RW_GAIN, export=("", "+ekf")),
     "lqr-combined": ControllerEntry("lqr", "LQRCombined", "lqr", ekf=True, ekf_options=LQR_EKF_OPTIONS,
-                                    ekf_load_rw_gain=LQG_LOAD_RW_GAIN),
+                                    ekf_load_rw_gain=LQG_LOAD_RW_GAIN, ekf_tuning=LQG_EKF_TUNING),
     "nmpc-drive": ControllerEntry("nmpc", "NMPCDrive", "nmpc", "DRIVE_WEIGHTS", ekf=True,
                                   ekf_options=NMPC_EKF_OPTIONS, ekf_load_rw_gain=NMPC_LOAD_RW_GAIN,
                                   export=("+ekf",)),
@@ -107,6 +114,11 @@ def _module(base: str):
 def _ekf_gain(base: str) -> float:
     """Default EKF load random-walk gain of ``base+ekf``."""
     return CONTROLLERS[base].ekf_load_rw_gain
+
+
+def _ekf_defaults(base: str) -> dict:
+    """The :class:`~vibctl.estimation.ekf.EKFTuning` fields ``base+ekf`` sets (the rest: the class's)."""
+    return {"load_rw_gain": _ekf_gain(base), **CONTROLLERS[base].ekf_tuning}
 
 
 def controller_class(name: str):
@@ -174,7 +186,7 @@ def controller_settings(name: str) -> dict[str, object]:
     --------
     >>> s = controller_settings("lqr-drive+ekf")
     >>> s["q"], s["feedforward_lead"], "weights.shaft_torque" in s, s["ekf.load_rw_gain"]
-    (2.0, 11, True, 1.0)
+    (2.0, 12, True, 1.5)
     """
     if name not in CONTROLLER_NAMES:
         raise ParameterError(f"unknown controller {name!r}; valid: {', '.join(CONTROLLER_NAMES)}")
@@ -194,8 +206,9 @@ def controller_settings(name: str) -> dict[str, object]:
                 out.update({f"{k}.{f}": x for f, x in v.items()})
             else:
                 out[k] = v
+        own = _ekf_defaults(base)
         for f in dataclasses.fields(_estimation().EKFTuning):
-            out[f"ekf.{f.name}"] = _ekf_gain(base) if f.name == "load_rw_gain" else f.default
+            out[f"ekf.{f.name}"] = own.get(f.name, f.default)
     return out
 
 
@@ -318,7 +331,7 @@ def _build(name: str, settings: dict):
     if est == "ekf":
         ekf_mod = _estimation()
         try:
-            estimator = ekf_mod.MillEKF(tuning=ekf_mod.EKFTuning(**{"load_rw_gain": _ekf_gain(base), **ekf}))
+            estimator = ekf_mod.MillEKF(tuning=ekf_mod.EKFTuning(**{**_ekf_defaults(base), **ekf}))
         except TypeError as e:
             raise ParameterError(f"controller {name}: ekf settings: {e}") from None
     return ctrl, estimator

@@ -152,7 +152,7 @@ def kalman_design(model, tr, dt: float = 1e-3, tuning=None, sensors=None, y_name
         H[i, pos[model.index(n)]] = 1.0
     sel = np.concatenate([idx, model.nx + np.arange(ns)])
     Q = process_noise(model, tuning, dt)[np.ix_(sel, sel)]
-    R = measurement_noise(model, y_names, sensors, dt)
+    R = measurement_noise(model, y_names, sensors, dt, tuning.torque_reading_scale)
     # scaled coordinates: the SI problem spans many decades
     sc = np.sqrt(np.maximum(np.diag(Q), 1e-300))
     sy = np.sqrt(np.diag(R))

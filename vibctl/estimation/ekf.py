@@ -221,6 +221,7 @@ class EKFTuning:
     p0_looper_angle: float = 0.02
     p0_looper_rate: float = 0.02
     p0_looper_int: float = 0.01
+    torque_reading_scale: float = 1.0
 
     def __post_init__(self):
         for fld in fields(self):
@@ -233,6 +234,9 @@ class EKFTuning:
                 ok = False
             if not ok:
                 raise ParameterError(f"EKFTuning.{fld.name}={v!r} must be a finite number >= 0")
+        if not self.torque_reading_scale > 0:
+            raise ParameterError(f"EKFTuning.torque_reading_scale={self.torque_reading_scale!r} out of range; "
+                                 "valid (0, inf)")
 
 
 # --------------------------------------------------------------------------- model
@@ -396,7 +400,7 @@ def initial_covariance(model: MillModel, tuning: EKFTuning) -> np.ndarray:
 
 
 def measurement_noise(model: MillModel, y_names, sensors: SensorModel | None = None,
-                      dt: float = 1e-3) -> np.ndarray:
+                      dt: float = 1e-3, torque_scale: float = 1.0) -> np.ndarray:
     """Diagonal measurement covariance ``R`` of the readings ``y_names`` of a :class:`SensorModel`.
 
     Parameters
@@ -405,6 +409,8 @@ def measurement_noise(model: MillModel, y_names, sensors: SensorModel | None = N
     y_names : reading names (``S.omega_M``, ``S.motor_torque``, ``G.tension``, ``G.looper_angle``).
     sensors : the sensor model (default :class:`SensorModel()`).
     dt : sample time in s (sets the encoder quantum ``2 pi / (counts dt)``).
+    torque_scale : multiple of ``torque_noise`` taken as the motor-torque readings' standard
+        deviation (:attr:`EKFTuning.torque_reading_scale`), in (0, inf).
 
     Returns
     -------
@@ -428,7 +434,7 @@ def measurement_noise(model: MillModel, y_names, sensors: SensorModel | None = N
             q = 2 * math.pi / (sensors.encoder_counts * dt) if sensors.encoder_counts else 0.0
             var.append(sensors.omega_noise**2 + q**2 / 12.0)
         elif sig == "motor_torque":
-            var.append(sensors.torque_noise**2)
+            var.append((torque_scale * sensors.torque_noise) ** 2)
         elif sig == "tension":
             var.append((sensors.tension_noise * model.mill.gap(owner).sigma_ref) ** 2)
         elif sig == "looper_angle":
@@ -842,7 +848,7 @@ class MillEKF:
         self.ekf = DriveEKF(
             self._step_fn, H,
             Q=process_noise(model, self.tuning, self.dt),
-            R=measurement_noise(model, self.y_names, sensors, self.dt),
+            R=measurement_noise(model, self.y_names, sensors, self.dt, self.tuning.torque_reading_scale),
             x0=np.concatenate([x0, d0]),
             P0=initial_covariance(model, self.tuning),
         )
