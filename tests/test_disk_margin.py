@@ -89,5 +89,5 @@ def test_output_feedback_lqr_keeps_a_disk_margin_of_half_at_the_torque_inputs():
 
     dm = linearize_document(build_model(load_preset("csp-f2-f4")), "steady", "lqr-drive+ekf",
                             conditions="field")["disk_margin"]
-    # docs/targets.md: alpha >= 0.5 (a gain margin of +-4.4 dB and a phase margin of +-28 deg at once)
+    # the target of docs/output-feedback.md, alpha >= 0.5: +-4.4 dB of gain and +-28 deg of phase at once
     assert dm["alpha"] >= 0.5
