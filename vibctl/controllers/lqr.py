@@ -160,6 +160,7 @@ class DriveLimit:
         self.relax = 1.0 - math.exp(-dt / LIMIT_RELAX_S)
         self.delay = int(delay)
         self.hi, self.lo = self.T_max.copy(), -self.T_max
+        self._neg_T_max, self._neg_rate = -self.T_max, -self.rate  # the clip bounds, per run
         self.n_hi = np.zeros(len(st), dtype=int)
         self.n_lo = np.zeros(len(st), dtype=int)
         self.T_hat = None  # the current loop's response per sample, the newest last
@@ -174,10 +175,11 @@ class DriveLimit:
                 return
             self.T_hat = [T.copy() for _ in range(self.delay + 1)]
         # the reference that acted over the last sample: the automation's and the trim returned two samples ago
-        R = np.clip(np.asarray(torque_automation, dtype=float) + self.u[0], -self.T_max, self.T_max)
+        R = np.minimum(np.maximum(np.asarray(torque_automation, dtype=float) + self.u[0], self._neg_T_max), self.T_max)
         last = self.T_hat[-1]
-        nxt = last + np.clip(self.a * (R - last), -self.rate, self.rate)
-        self.T_hat = self.T_hat[1:] + [np.where(np.isfinite(nxt), nxt, last)]
+        nxt = last + np.minimum(np.maximum(self.a * (R - last), self._neg_rate), self.rate)
+        self.T_hat.pop(0)
+        self.T_hat.append(np.where(np.isfinite(nxt), nxt, last))
         resp = self.T_hat[0]  # at the readings' time
         ok = np.isfinite(T)
         margin = self.margin_held if self.limited else self.margin
@@ -363,6 +365,7 @@ class LQRController:
         jT = [j for j, nm in enumerate(d.inputs) if nm.endswith(".torque_trim")]
         self._jT = np.array(jT, dtype=int)
         self._sT = np.array([list(self._model.stands).index(d.inputs[j].rsplit(".", 1)[0]) for j in jT], dtype=int)
+        self._lo_T, self._hi_T = d.lo[self._jT], d.hi[self._jT]  # the design's bounds of those trims
         # looper torques of gaps without strip in this configuration (a lost or broken strip): held at
         # zero (their rows of the gain law, of its delayed command and of the feedforward, and their
         # offset); the design's states of that gap are out of it (lqr_design.active_states), so
@@ -505,10 +508,11 @@ class LQRController:
                 # them would not act (the drive clips its reference), so it is clipped here and the
                 # controller states follow the clipped command
                 a, b = lim.bounds(Ta, self._sT)
-                if lim.limited or (b < d.hi[self._jT]).any() or (a > d.lo[self._jT]).any():
+                lo_T, hi_T = self._lo_T, self._hi_T
+                if lim.limited or (b < hi_T).any() or (a > lo_T).any():
                     lo, hi = lo.copy(), hi.copy()
-                    lo[self._jT] = np.clip(a, d.lo[self._jT], d.hi[self._jT])
-                    hi[self._jT] = np.clip(b, d.lo[self._jT], d.hi[self._jT])
+                    lo[self._jT] = np.minimum(np.maximum(a, lo_T), hi_T)
+                    hi[self._jT] = np.minimum(np.maximum(b, lo_T), hi_T)
                 stuck = lim.following(self._sT)
         vs = np.minimum(np.maximum(v, lo), hi)
         dv = vs - v

@@ -151,6 +151,17 @@ class BasicAutomation:
                 j=j, iy=names.index(f"{g.name}.looper_angle"), ip=model.schedule_index(f"{g.name}.present"),
                 lp=k_up, scale=up.gear_ratio / ((1 + model.slip0[up.name]) * up.R),
                 x=float(trim.x[model.index(f"{g.name}.looper_int")])))
+        # the looper PIs as arrays (one entry per looper of self.loopers, in order): per run
+        lps = self.loopers
+        self._lp_j = np.array([lp["j"] for lp in lps], dtype=int)
+        self._lp_iy = np.array([lp["iy"] for lp in lps], dtype=int)
+        self._lp_ip = np.array([lp["ip"] for lp in lps], dtype=int)
+        self._lp_theta_ref = np.array([lp["lp"].theta_ref for lp in lps], dtype=float)
+        self._lp_Kp = np.array([lp["lp"].K_p_theta for lp in lps], dtype=float)
+        self._lp_Ki = np.array([lp["lp"].K_i_theta for lp in lps], dtype=float)
+        self._lp_scale = np.array([lp["scale"] for lp in lps], dtype=float)
+        self.x_looper = np.array([lp.pop("x") for lp in lps], dtype=float)  # the looper PIs' integrators
+        self._neg_T_max = -self.T_max
         self.x_I = np.array([trim.x[model.index(f"{s}.speed_int")] for s in model.stands], dtype=float)
         self._x_ref = trim.x.copy()
         self._ff_cache: dict = {}
@@ -190,17 +201,17 @@ class BasicAutomation:
             y[self.iw[bad]] = self._y_last[self.iw[bad]]
         self._y_last = y
         trim_w = np.zeros(self.x_I.size)
-        for lp in self.loopers:  # looper angle PI -> strip speed trim of the upstream stand
-            pres = p[lp["ip"]]
-            e_th = lp["lp"].theta_ref - y[lp["iy"]]
-            trim_w[lp["j"]] += pres * (lp["lp"].K_p_theta * e_th + lp["x"]) * lp["scale"]
-            lp["x"] += self.dt * pres * lp["lp"].K_i_theta * e_th
+        if self._lp_j.size:  # looper angle PI -> strip speed trim of the upstream stand (one per gap)
+            pres = p[self._lp_ip]
+            e_th = self._lp_theta_ref - y[self._lp_iy]
+            trim_w[self._lp_j] += pres * (self._lp_Kp * e_th + self.x_looper) * self._lp_scale
+            self.x_looper = self.x_looper + self.dt * pres * self._lp_Ki * e_th
         ff = self.feedforward(p, self.speed_loop)  # the automation's own feedforward on the detected schedule
         if not self.speed_loop:
             return self.x_I + ff
         e = p[self.i_ref] + u_ctrl[self.i_uw] + trim_w - y[self.iw]
         T_ref = self.x_I + self.Kp * e + ff
         T_tot = T_ref + u_ctrl[self.i_uT]
-        T_sat = np.clip(T_tot, -self.T_max, self.T_max)
+        T_sat = np.minimum(np.maximum(T_tot, self._neg_T_max), self.T_max)
         self.x_I = self.x_I + self.dt * (self.Ki * e + (T_sat - T_tot) / TAU_AW)
         return T_ref

@@ -278,17 +278,21 @@ class FieldConditions(IdealConditions):
         self._ixI = np.array([plant.index(f"{s}.speed_int") for s in plant.stands])
         self.U = np.zeros((plant.nu, n))
         self.U_plant = np.zeros((plant.nu, n))
+        self._u_plant_last = np.zeros(plant.nu)  # the plant input of the last sample actuated
         self.T_auto = np.zeros((len(plant.stands), n))
         # held over the computation delay: computed in one sample, applied in the next
         self._u_next = np.zeros(model.nu)
         self._T_next = self.automation.torque_reference_trim.copy()
         self._T_start = self.automation.torque_reference_trim.copy()  # what acted before the first sample
         self._nan_x = np.full(model.nx, np.nan)
+        # the events known at the last sample asked (events_known): (events seen, sample, tuple, any later)
+        self._known_cache = (-1, -1, (), True)
 
-    def _forces(self, x: np.ndarray, u, k: int) -> np.ndarray:
-        """The plant's rolling forces at sample ``k`` (what the load cells sense), N."""
+    def _forces(self, x: np.ndarray, u, k: int, p: np.ndarray | None = None) -> np.ndarray:
+        """The plant's rolling forces at sample ``k`` (what the load cells sense), N (``p``: the
+        plant's schedule column ``k`` when the caller has it)."""
         c = self._y_call
-        c.args[0][:], c.args[1][:], c.args[2][:], c.args[3][0] = x, u, self.P[:, k], self.t[k]
+        c.args[0][:], c.args[1][:], c.args[2][:], c.args[3][0] = x, u, self.P[:, k] if p is None else p, self.t[k]
         c()
         return c.res[0][self._i_force]
 
@@ -309,10 +313,12 @@ class FieldConditions(IdealConditions):
             The basic automation's torque reference (N m per stand) that acted over the last
             sample (before the first: its initial one).
         """
-        y = self.delivered(k, self.faults.apply(self.sensors(x), self.t[k]))
+        t_k = self.t[k]
+        y = self.delivered(k, self.faults.apply(self.sensors(x), t_k))
+        p_true = self.P[:, k]
         if k:  # the load cells at sample 0 were read when the run was set up
-            self.detector.sense(self._forces(x, self.U_plant[:, k - 1], k), self.P[:, k])
-        p = self.detector.update(self.t[k], y, self.sensors.names, self.P[self._i_ref, k], float(self.speed_loop))
+            self.detector.sense(self._forces(x, self._u_plant_last, k, p_true), p_true)
+        p = self.detector.update(t_k, y, self.sensors.names, p_true[self._i_ref], float(self.speed_loop))
         self.P_seen[:, k] = p
         self.P[self._i_lff, k], self._lff_next = self._lff_next, p[self._i_lff]
         return y, p, (self.T_auto[:, k - 1] if k else self._T_start)
@@ -320,7 +326,12 @@ class FieldConditions(IdealConditions):
     def events_known(self, k: int) -> tuple:
         """The strip events detected up to sample ``k``: the event detection's (``head_track`` of the
         heads in flight at the start first)."""
-        return tuple(e for e in self.detector.events if e["t"] <= self.t[k] + 1e-9)
+        events = self.detector.events
+        n_seen, k_seen, known, later = self._known_cache
+        if len(events) != n_seen or later or k < k_seen:  # else: no new event, none still ahead
+            known = tuple(e for e in events if e["t"] <= self.t[k] + 1e-9)
+            self._known_cache = (len(events), k, known, len(known) < len(events))
+        return known
 
     def state_seen(self, x: np.ndarray) -> np.ndarray:
         """The state a controller without an estimator sees: none (all NaN)."""
@@ -344,12 +355,15 @@ class FieldConditions(IdealConditions):
             The plant input over the sample.
         """
         T_cmd = self.automation(y, p, u)
-        self.U[:, k], self._u_next = self._u_next, u
-        self.T_auto[:, k], self._T_next = self._T_next, T_cmd
-        up = self.U[:, k].copy()
-        up[self._iuT] += self.T_auto[:, k] - x[self._ixI] - self._ff_true[:, k]
+        u_applied, T_applied = self._u_next, self._T_next  # computed at k - 1
+        self._u_next, self._T_next = u, T_cmd
+        self.U[:, k] = u_applied
+        self.T_auto[:, k] = T_applied
+        up = u_applied.copy()
+        up[self._iuT] += T_applied - x[self._ixI] - self._ff_true[:, k]
         self.U_plant[:, k] = up
-        return self.U[:, k], self.U_plant[:, k]
+        self._u_plant_last = up  # what the load cells of the next sample see the plant driven by
+        return u_applied, up
 
     def finish(self, N: int) -> None:
         """After the last sample ``N - 1``: the detected schedule, the looper feedforward and the

@@ -268,6 +268,11 @@ class EventDetector:
         # set-up transit times of a strip end through each roll gap: the detected load ramps
         self.T_bite = np.array([_transit(model, s, BITE_RAMP_S) for s in self.stands])
         self.T_tail = np.array([_transit(model, s, TAIL_RAMP_S) for s in self.stands])
+        # per-run constants of the sample's detection (the same products the thresholds are written as)
+        self._noise_scale = LOAD_CELL_NOISE * self.F_set  # N: the load cells' noise level per stand
+        self._bite_force = BITE_FRACTION * self.F_set  # N: a head's threshold per stand
+        self._tail_force = TAIL_FRACTION * self.F_set  # N: a tail's threshold per stand
+        self._i_hmd = np.concatenate([self.i_load, [self.i_entry, self.i_exit]]).astype(int)  # detector channels
         self.base = model.nominal_schedule.copy()
         self.started = False
         self.events: list[dict] = []
@@ -279,8 +284,8 @@ class EventDetector:
         The detector applies its own sensor models: load-cell noise and delay, the
         HMD lag.  Nothing else of ``p_true`` is used.
         """
-        f = np.asarray(force_true, dtype=float) + LOAD_CELL_NOISE * self.F_set * self.rng.standard_normal(self.F_set.size)
-        v = np.concatenate([p_true[self.i_load], [p_true[self.i_entry], p_true[self.i_exit]]])
+        f = np.asarray(force_true, dtype=float) + self._noise_scale * self.rng.standard_normal(self.F_set.size)
+        v = p_true[self._i_hmd]
         if not self.started:  # the detectors see the strip the moment it arrives or leaves (then lag)
             self._hmd, self._v_prev = v > 0.5, v
         raw_prev = self._hmd
@@ -300,9 +305,10 @@ class EventDetector:
             self._h_due[c].append((k + steps, bool(self._hmd[c])))
             self.hmd_lags.append({"channel": self._channel(c), "k_switch": k, "lag_s": float(lag),
                                   "k_delivered": k + steps})
-        for c, due in enumerate(self._h_due):  # in order of the switchings: a later one waits for the earlier
-            while due and due[0][0] <= k:
-                self._h_out[c] = due.pop(0)[1]
+        if any(self._h_due):
+            for c, due in enumerate(self._h_due):  # in order of the switchings: a later one waits for the earlier
+                while due and due[0][0] <= k:
+                    self._h_out[c] = due.pop(0)[1]
         self._h_line = [self._h_out.copy()]
         self._k = k + 1
 
@@ -338,6 +344,13 @@ class EventDetector:
             return max(0.0, self.lam0[i] - (t - self.t_edge[i]) / self.T_tail[i])
         return self.lam0[i]
 
+    def _lams(self, t) -> np.ndarray:
+        """:meth:`_lam` of every stand at ``t`` (the same arithmetic, one array)."""
+        # (a steady stand's t_edge may be -inf: its ramps are +-inf, clipped, and not taken)
+        up = np.minimum(1.0, self.lam0 + (t - self.t_edge) / self.T_bite)
+        down = np.maximum(0.0, self.lam0 - (t - self.t_edge) / self.T_tail)
+        return np.where(self.dir > 0, up, np.where(self.dir < 0, down, self.lam0))
+
     def _event(self, event, signal, t, source, t_est=None):
         self.events.append({"event": event, "signal": signal, "t": float(t), "source": source,
                             "t_est": float(t if t_est is None else t_est)})
@@ -357,9 +370,10 @@ class EventDetector:
         -------
         numpy.ndarray : schedule vector, layout of ``model.schedule_names``.
         """
-        if getattr(self, "_y_names", None) != tuple(y_names):
+        if y_names is not getattr(self, "_y_names_given", None) and getattr(self, "_y_names", None) != tuple(y_names):
             names = list(y_names)
             self._y_names = tuple(y_names)
+            self._y_names_given = y_names  # the same names object next sample: no look-up again
             self._i_sig = np.array([names.index(f"{g.name}.tension") if f"{g.name}.tension" in names else -1
                                     for g in self.gaps], dtype=int)
         sig = np.where(self._i_sig >= 0, np.asarray(y, dtype=float)[self._i_sig], np.nan) if self.gaps else np.zeros(0)
@@ -367,15 +381,21 @@ class EventDetector:
             self._init_state()
         f, h = self._f_line[0], self._h_line[0]
         n = len(self.stands)
-        for i, s in enumerate(self.stands):
+        # the stands with something to do this sample: a strip end ramping through, or a load cell or
+        # detector edge (a steady stand without an edge changes nothing below)
+        cells_up = (f > self._bite_force) & (self._bite_force >= self.f_prev)
+        cells_down = (f < self._tail_force) & (self._tail_force <= self.f_prev)
+        hmd_edge = h[:n] != self.h_prev[:n]
+        busy = np.flatnonzero((self.dir != 0) | cells_up | cells_down | hmd_edge)
+        for i in busy.tolist():
+            s = self.stands[i]
             lam = self._lam(i, t)
             if self.dir[i] < 0 and lam <= 0.0:  # the tail has passed the roll gap (set-up transit time)
                 self.dir[i], self.lam0[i], self.holding[i] = 0, 0.0, False
                 self._event("tail_out", f"{s}.load", t, "transit")
             elif self.dir[i] > 0 and lam >= 1.0:
                 self.dir[i], self.lam0[i] = 0, 1.0
-            cell_up = f[i] > BITE_FRACTION * self.F_set[i] >= self.f_prev[i]
-            cell_down = f[i] < TAIL_FRACTION * self.F_set[i] <= self.f_prev[i]
+            cell_up, cell_down = cells_up[i], cells_down[i]
             hmd_up, hmd_down = h[i] and not self.h_prev[i], self.h_prev[i] and not h[i]
             if (cell_up or hmd_up) and not self.holding[i]:
                 # back-dated to the estimated arrival: the detector's nominal lag, or the load cell's
@@ -430,8 +450,7 @@ class EventDetector:
 
     def _schedule(self, t, omega_ref, speed_loop):
         p = self.base.copy()
-        for i in range(len(self.stands)):
-            p[self.i_load[i]] = self._lam(i, t)
+        p[self.i_load] = self._lams(t)
         p[self.i_ff] = 1.0
         p[self.i_wref] = omega_ref
         for j in range(len(self.gaps)):

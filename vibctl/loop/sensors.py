@@ -117,6 +117,7 @@ class Sensors:
                 std.append(sensors.angle_noise)
         self.std = np.array(std)
         self.is_speed = np.array([k == "omega_M" for k in kinds])
+        self._i_speed = np.flatnonzero(self.is_speed)  # the speed readings' positions (the same entries)
         self.gain = np.where([k == "motor_torque" for k in kinds], 1.0 + sensors.torque_gain_error, 1.0)
         self.q_angle = 2 * np.pi / sensors.encoder_counts if sensors.encoder_counts else 0.0
         self.angle = None  # true encoder angles (rad), integrated from the motor speeds
@@ -132,13 +133,13 @@ class Sensors:
     def __call__(self, x: np.ndarray) -> np.ndarray:
         y = x[self.idx] * self.gain
         if self.q_angle:
-            w = y[self.is_speed]
+            w = y[self._i_speed]
             if self.angle is None:  # start with a random sub-count phase
                 self.angle = self.rng.uniform(0.0, self.q_angle, w.size) - w * self.dt
                 self.angle_q_prev = self._quantize(self.angle)
             self.angle = self.angle + w * self.dt
             aq = self._quantize(self.angle)
-            y[self.is_speed] = (aq - self.angle_q_prev) / self.dt  # backward difference of counts
+            y[self._i_speed] = (aq - self.angle_q_prev) / self.dt  # backward difference of counts
             self.angle_q_prev = aq
         y = y + self.std * self.rng.standard_normal(y.size)
         self.buf.append(y)
