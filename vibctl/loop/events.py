@@ -270,8 +270,13 @@ class EventDetector:
         self.T_tail = np.array([_transit(model, s, TAIL_RAMP_S) for s in self.stands])
         # per-run constants of the sample's detection (the same products the thresholds are written as)
         self._noise_scale = LOAD_CELL_NOISE * self.F_set  # N: the load cells' noise level per stand
-        self._bite_force = BITE_FRACTION * self.F_set  # N: a head's threshold per stand
-        self._tail_force = TAIL_FRACTION * self.F_set  # N: a tail's threshold per stand
+        self._bite_force_list = (BITE_FRACTION * self.F_set).tolist()  # N: a head's threshold per stand
+        self._tail_force_list = (TAIL_FRACTION * self.F_set).tolist()  # N: a tail's threshold per stand
+        # N: per gap, the tension thresholds of the detection (established, lost, broken)
+        self._sigma_half = [0.5 * g.sigma_ref for g in self.gaps]
+        self._sigma_lost = [TENSION_LOST_FRACTION * g.sigma_ref for g in self.gaps]
+        self._sigma_break = [BREAK_FRACTION * g.sigma_ref for g in self.gaps]
+        self._i_load_list = self.i_load.tolist()
         self._i_hmd = np.concatenate([self.i_load, [self.i_entry, self.i_exit]]).astype(int)  # detector channels
         self.base = model.nominal_schedule.copy()
         self.started = False
@@ -299,7 +304,8 @@ class EventDetector:
         self._f_line.pop(0)
         k = self._k
         lo, hi = self.lag_range_s
-        for c in np.flatnonzero(self._hmd != raw_prev) if self.started else ():
+        switched = [c for c, (a, b) in enumerate(zip(self._hmd.tolist(), raw_prev.tolist())) if a != b]
+        for c in switched if self.started else ():
             lag = self.lag_rng.uniform(lo, hi) if hi > lo else self.hmd_lag_s
             steps = max(1, int(round(lag / self.dt)))
             self._h_due[c].append((k + steps, bool(self._hmd[c])))
@@ -344,13 +350,6 @@ class EventDetector:
             return max(0.0, self.lam0[i] - (t - self.t_edge[i]) / self.T_tail[i])
         return self.lam0[i]
 
-    def _lams(self, t) -> np.ndarray:
-        """:meth:`_lam` of every stand at ``t`` (the same arithmetic, one array)."""
-        # (a steady stand's t_edge may be -inf: its ramps are +-inf, clipped, and not taken)
-        up = np.minimum(1.0, self.lam0 + (t - self.t_edge) / self.T_bite)
-        down = np.maximum(0.0, self.lam0 - (t - self.t_edge) / self.T_tail)
-        return np.where(self.dir > 0, up, np.where(self.dir < 0, down, self.lam0))
-
     def _event(self, event, signal, t, source, t_est=None):
         self.events.append({"event": event, "signal": signal, "t": float(t), "source": source,
                             "t_est": float(t if t_est is None else t_est)})
@@ -376,18 +375,23 @@ class EventDetector:
             self._y_names_given = y_names  # the same names object next sample: no look-up again
             self._i_sig = np.array([names.index(f"{g.name}.tension") if f"{g.name}.tension" in names else -1
                                     for g in self.gaps], dtype=int)
-        sig = np.where(self._i_sig >= 0, np.asarray(y, dtype=float)[self._i_sig], np.nan) if self.gaps else np.zeros(0)
+            self._sig_all = bool((self._i_sig >= 0).all())  # every gap has its tension reading
+        y = np.asarray(y, dtype=float)
+        sig = (y[self._i_sig] if self._sig_all else np.where(self._i_sig >= 0, y[self._i_sig], np.nan)).tolist()
         if not self.started:
             self._init_state()
         f, h = self._f_line[0], self._h_line[0]
         n = len(self.stands)
-        # the stands with something to do this sample: a strip end ramping through, or a load cell or
-        # detector edge (a steady stand without an edge changes nothing below)
-        cells_up = (f > self._bite_force) & (self._bite_force >= self.f_prev)
-        cells_down = (f < self._tail_force) & (self._tail_force <= self.f_prev)
-        hmd_edge = h[:n] != self.h_prev[:n]
-        busy = np.flatnonzero((self.dir != 0) | cells_up | cells_down | hmd_edge)
-        for i in busy.tolist():
+        # per stand, as Python numbers: the load cell's threshold crossings and the detector's edges
+        fl, fpl, hl, hpl = f.tolist(), self.f_prev.tolist(), h.tolist(), self.h_prev.tolist()
+        bite_force, tail_force = self._bite_force_list, self._tail_force_list
+        ramping = self.dir.tolist()
+        for i in range(n):
+            cell_up = fl[i] > bite_force[i] >= fpl[i]
+            cell_down = fl[i] < tail_force[i] <= fpl[i]
+            hmd_up, hmd_down = hl[i] and not hpl[i], hpl[i] and not hl[i]
+            if not (ramping[i] or cell_up or cell_down or hmd_up or hmd_down):
+                continue  # a steady stand without an edge: nothing changes
             s = self.stands[i]
             lam = self._lam(i, t)
             if self.dir[i] < 0 and lam <= 0.0:  # the tail has passed the roll gap (set-up transit time)
@@ -395,8 +399,6 @@ class EventDetector:
                 self._event("tail_out", f"{s}.load", t, "transit")
             elif self.dir[i] > 0 and lam >= 1.0:
                 self.dir[i], self.lam0[i] = 0, 1.0
-            cell_up, cell_down = cells_up[i], cells_down[i]
-            hmd_up, hmd_down = h[i] and not self.h_prev[i], self.h_prev[i] and not h[i]
             if (cell_up or hmd_up) and not self.holding[i]:
                 # back-dated to the estimated arrival: the detector's nominal lag, or the load cell's
                 # delay plus the part of the set-up ramp before the threshold
@@ -410,20 +412,20 @@ class EventDetector:
                 self._event("tail_in", f"{s}.load", t, "load_cell" if cell_down else "hmd", t - back)
         self.f_prev = f.copy()
         t_h = t - self.hmd_lag_s
-        if h[n] != self.h_prev[n]:
-            self.entry, self.t_entry = bool(h[n]), t_h
-            self._event("entry_tension_" + ("on" if h[n] else "lost"), "entry_tension", t, "hmd", t_h)
-        if h[n + 1] != self.h_prev[n + 1]:
-            self.exit, self.t_exit = bool(h[n + 1]), t_h
-            self._event("exit_tension_" + ("on" if h[n + 1] else "lost"), "exit_tension", t, "hmd", t_h)
+        if hl[n] != hpl[n]:
+            self.entry, self.t_entry = bool(hl[n]), t_h
+            self._event("entry_tension_" + ("on" if hl[n] else "lost"), "entry_tension", t, "hmd", t_h)
+        if hl[n + 1] != hpl[n + 1]:
+            self.exit, self.t_exit = bool(hl[n + 1]), t_h
+            self._event("exit_tension_" + ("on" if hl[n + 1] else "lost"), "exit_tension", t, "hmd", t_h)
         self.h_prev = h.copy()
         for j, g in enumerate(self.gaps):
-            if self.present[j] and np.isfinite(sig[j]):
-                if sig[j] >= 0.5 * g.sigma_ref:
+            if self.present[j] and math.isfinite(sig[j]):
+                if sig[j] >= self._sigma_half[j]:
                     self.established[j] = True
-                low = self.established[j] and sig[j] < TENSION_LOST_FRACTION * g.sigma_ref
+                low = self.established[j] and sig[j] < self._sigma_lost[j]
                 self.low_count[j] = self.low_count[j] + 1 if low else 0
-                brk = self.established[j] and sig[j] < BREAK_FRACTION * g.sigma_ref
+                brk = self.established[j] and sig[j] < self._sigma_break[j]
                 self.break_count[j] = self.break_count[j] + 1 if brk else 0
                 if self.low_count[j] >= TENSION_LOST_SAMPLES and self.dir[j] < 0:
                     # the span has lost its tension while the upstream stand's tail was passing:
@@ -450,7 +452,8 @@ class EventDetector:
 
     def _schedule(self, t, omega_ref, speed_loop):
         p = self.base.copy()
-        p[self.i_load] = self._lams(t)
+        for i, row in enumerate(self._i_load_list):
+            p[row] = self._lam(i, t)
         p[self.i_ff] = 1.0
         p[self.i_wref] = omega_ref
         for j in range(len(self.gaps)):
