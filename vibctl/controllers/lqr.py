@@ -166,6 +166,7 @@ class DriveLimit:
         self.T_hat = None  # the current loop's response per sample, the newest last
         self.u = [np.zeros(len(st)), np.zeros(len(st))]  # own torque trims returned, the newest last
         self.limited = False
+        self.short = False  # whether a stand's reading was short of its response in the last update
 
     def update(self, y, torque_automation) -> None:
         """One sample's readings ``y`` and the automation's torque reference that acted."""
@@ -183,17 +184,23 @@ class DriveLimit:
         resp = self.T_hat[0]  # at the readings' time
         ok = np.isfinite(T)
         margin = self.margin_held if self.limited else self.margin
-        hi = ok & (T > 0) & (resp - T > margin)  # short of a positive response: at the upper limit
-        lo = ok & (T < 0) & (T - resp > margin)
-        self.n_hi = np.where(hi, self.n_hi + 1, 0)
-        self.n_lo = np.where(lo, self.n_lo + 1, 0)
+        # (a missing reading, NaN, compares False: neither)
+        hi = (T > 0) & (resp - T > margin)  # short of a positive response: at the upper limit
+        lo = (T < 0) & (T - resp > margin)
+        self.short = bool((hi | lo).any())
+        if self.short:
+            self.n_hi = np.where(hi, self.n_hi + 1, 0)
+            self.n_lo = np.where(lo, self.n_lo + 1, 0)
+        else:  # no stand short of its response: every count starts again
+            self.n_hi = np.zeros(self.n_hi.size, dtype=int)
+            self.n_lo = np.zeros(self.n_lo.size, dtype=int)
         if self.limited:  # back toward the design's limits; a reading beyond a held limit moves it out
             self.hi += self.relax * (self.T_max - self.hi)
             self.lo += self.relax * (-self.T_max - self.lo)
             self.hi = np.where(ok & (T > self.hi), np.minimum(T, self.T_max), self.hi)
             self.lo = np.where(ok & (T < self.lo), np.maximum(T, -self.T_max), self.lo)
-        at_hi, at_lo = self.n_hi >= LIMIT_SAMPLES, self.n_lo >= LIMIT_SAMPLES
-        if at_hi.any() or at_lo.any():
+        at_hi, at_lo = self.n_hi >= LIMIT_SAMPLES, self.n_lo >= LIMIT_SAMPLES  # (counts this sample: short)
+        if self.short and (at_hi.any() or at_lo.any()):
             self.hi = np.where(at_hi, np.minimum(self.hi, T), self.hi)
             self.lo = np.where(at_lo, np.maximum(self.lo, T), self.lo)
             self.limited = True
@@ -521,7 +528,7 @@ class LQRController:
             c_new += self._Bc @ dv
             if d.n_xi:  # back-calculation: move the internal model toward the saturated command
                 c_new[self._sxi] -= self._Kxi_pinv @ dv
-        if stuck is not None and self._sq.stop > self._sq.start:
+        if stuck is not None and lim.short and self._sq.stop > self._sq.start:  # (not short: nothing held)
             self._hold_integrals(c_new, *stuck)
         if self._comp_delay:  # the simulator applies this command during the next sample
             applied = c_new[self._sd].copy()

@@ -193,12 +193,15 @@ class BasicAutomation:
         y = np.where(np.isfinite(y), y, self._y_last)
         w = y[self.iw]
         bad = np.abs(w - self._y_last[self.iw]) > self.jump
-        self.n_bad = np.where(bad, self.n_bad + 1, 0)
-        bad &= self.n_bad <= RESYNC_SAMPLES
         if bad.any():
-            self.rejected += int(bad.sum())
-            y = y.copy()
-            y[self.iw[bad]] = self._y_last[self.iw[bad]]
+            self.n_bad = np.where(bad, self.n_bad + 1, 0)
+            bad &= self.n_bad <= RESYNC_SAMPLES
+            if bad.any():
+                self.rejected += int(bad.sum())
+                y = y.copy()
+                y[self.iw[bad]] = self._y_last[self.iw[bad]]
+        elif self.n_bad.any():  # every speed reading plausible: the counts start again
+            self.n_bad = np.zeros(self.n_bad.size, dtype=int)
         self._y_last = y
         trim_w = np.zeros(self.x_I.size)
         if self._lp_j.size:  # looper angle PI -> strip speed trim of the upstream stand (one per gap)

@@ -568,35 +568,36 @@ def _run_samples(cond: IdealConditions, controller, estimator, ctx: Context, ste
     for k in range(N):
         interrupts.check()  # a Ctrl-C swallowed by CasADi or by a controller's failure count ends the run
         y, p, T_acted = cond.observe(k, x)  # sensors -> faults -> detection
+        t_k, p_true = t[k], P[:, k]
         c0 = time.perf_counter()
         d = None
         if estimator is not None:
-            xs, d = estimator.update(y, u_prev, p, t[k], torque_automation=T_acted)
+            xs, d = estimator.update(y, u_prev, p, t_k, torque_automation=T_acted)
             xhat_log[:, k] = xs
         else:
             xs = cond.state_seen(x)
-        obs = Observation(t=t[k], x=xs, y=y, y_names=y_names, p=p, d=d, torque_automation=T_acted,
+        obs = Observation(t=t_k, x=xs, y=y, y_names=y_names, p=p, d=d, torque_automation=T_acted,
                           events=cond.events_known(k))
         try:
             u = np.array(controller(obs), dtype=float).ravel()  # a copy: held over the delay
-            bad = u.shape != (model.nu,) or not np.all(np.isfinite(u))
+            bad = u.shape != (model.nu,) or not np.isfinite(u).all()
         except Exception as e:  # a failing controller: counted, the last good command held
             bad, first_error = True, first_error or f"{type(e).__name__}: {e}"
         step_times.append(time.perf_counter() - c0)
         if bad:
             failures += 1
             u = u_good.copy()
-        lo, hi = actuator_range(P[:, k])
+        lo, hi = actuator_range(p_true)
         if U_inj is not None:  # the command sent: the controller's plus the injection
             u_ctrl, u = u, u + U_inj[:, k]
-        if np.any(u < lo) or np.any(u > hi):  # beyond the actuator: clipped and counted
+        if ((u < lo) | (u > hi)).any():  # beyond the actuator: clipped and counted
             clipped += 1
             u = np.clip(u, lo, hi)
         u_good = u if U_inj is None else np.clip(u_ctrl, lo, hi)  # a failure holds the controller's own
         u_prev, u_plant = cond.actuate(k, x, y, p, u)  # delay -> automation
-        x = step(t[k], x, u_plant, P[:, k])  # the plant over the sample
+        x = step(t_k, x, u_plant, p_true)  # the plant over the sample
         X[:, k + 1] = x
-        if not np.all(np.isfinite(x)):
+        if not np.isfinite(x).all():
             break
     if xhat_log is not None:
         xhat_log[:, N] = xhat_log[:, N - 1]
