@@ -1,0 +1,99 @@
+"""The per-sample closed loop under field conditions: loop time per sample, interleaved across two trees.
+
+Case: ``csp-f2-f4`` ``tail-out`` (2 s, 2000 samples), ``conditions="field"``, seed 0, each controller
+after a warm-up run (code loading).  Per run: the loop's wall time (``SimResult.wall_time_s``) and the
+process's CPU time of the whole ``simulate`` call (``time.process_time``: what the run itself used,
+less sensitive to the other users of a loaded machine than the wall time); the median over
+``--repeats`` runs, per sample in us.
+
+Before/after a change of the loop, the same script runs against two source trees in alternating
+rounds (so a change of machine load hits both sides alike), and the ratio is formed of the medians::
+
+    python benchmarks/bench_field_loop.py [--repeats 5] [--controllers lqr-drive+ekf,nmpc-drive+ekf]
+    python benchmarks/bench_field_loop.py --against OLD_TREE [--rounds 3]   # OLD_TREE / this tree
+
+``--against`` runs this script with ``PYTHONPATH`` set to each tree in turn, ``--rounds`` times.
+
+Measured (2 cores shared with other users, load average 3-6; 4 rounds x 3 runs; the tree before the
+per-run structures of the field loop against after; median loop us/sample, CPU us/sample):
+see the figures in the commit that added them (docs/targets.md keeps no field-loop target).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import time
+import warnings
+
+
+def measure(controllers, repeats: int) -> dict:
+    """``{controller: {"loop_us_per_sample", "cpu_us_per_sample", "samples", "status"}}`` (medians)."""
+    from vibctl.loop.scenarios import get_scenario
+    from vibctl.loop.simulate import simulate
+    from vibctl.plant.model import build_model
+    from vibctl.plant.presets import load_preset
+    from vibctl.registry import make_controller
+
+    warnings.filterwarnings("ignore")  # the scenario's span warnings of the short warm-up run
+    model = build_model(load_preset("csp-f2-f4"))
+    sc = get_scenario("tail-out")
+    out = {}
+    for name in controllers:
+        ctrl, est = make_controller(name)
+        simulate(model, sc, ctrl, est, conditions="field", duration=0.2)  # warm-up: code loading
+        loop, cpu, r = [], [], None
+        for _ in range(repeats):
+            ctrl, est = make_controller(name)
+            c0 = time.process_time()
+            r = simulate(model, sc, ctrl, est, conditions="field")
+            cpu.append(time.process_time() - c0)
+            loop.append(r.wall_time_s)
+        n = r.t.size - 1
+        out[name] = {"loop_us_per_sample": statistics.median(loop) / n * 1e6,
+                     "cpu_us_per_sample": statistics.median(cpu) / n * 1e6, "samples": n, "status": r.status,
+                     "loop": r.solver.get("loop")}
+    return out
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--controllers", default="lqr-drive+ekf,nmpc-drive+ekf")
+    ap.add_argument("--against", metavar="OLD_TREE", help="a source tree to compare with, interleaved")
+    ap.add_argument("--rounds", type=int, default=3)
+    a = ap.parse_args(argv)
+    if a.repeats < 1 or a.rounds < 1:
+        print("bench_field_loop: --repeats and --rounds must be integers >= 1", file=sys.stderr)
+        return 2
+    names = [c for c in a.controllers.split(",") if c]
+    if not a.against:
+        print(json.dumps(measure(names, a.repeats), indent=2))
+        return 0
+    here = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    trees = {"old": os.path.abspath(a.against), "new": here}
+    runs = {"old": [], "new": []}
+    for _ in range(a.rounds):
+        for side, tree in trees.items():
+            env = {**os.environ, "PYTHONPATH": tree}
+            p = subprocess.run([sys.executable, os.path.abspath(__file__), "--repeats", str(a.repeats),
+                                "--controllers", ",".join(names)], env=env, cwd=tree, capture_output=True,
+                               text=True, check=True)
+            runs[side].append(json.loads(p.stdout))
+    res = {"trees": trees, "rounds": a.rounds, "repeats": a.repeats, "load_average": os.getloadavg(), "cases": {}}
+    for name in names:
+        case = {}
+        for key in ("loop_us_per_sample", "cpu_us_per_sample"):
+            old = statistics.median(r[name][key] for r in runs["old"])
+            new = statistics.median(r[name][key] for r in runs["new"])
+            case[key] = {"old": old, "new": new, "old_over_new": old / new}
+        res["cases"][name] = case
+    print(json.dumps(res, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
