@@ -516,11 +516,12 @@ class LQRController:
                 # controller states follow the clipped command
                 a, b = lim.bounds(Ta, self._sT)
                 lo_T, hi_T = self._lo_T, self._hi_T
-                if lim.limited or (b < hi_T).any() or (a > lo_T).any():
+                if lim.limited or ((b < hi_T) | (a > lo_T)).any():
                     lo, hi = lo.copy(), hi.copy()
                     lo[self._jT] = np.minimum(np.maximum(a, lo_T), hi_T)
                     hi[self._jT] = np.minimum(np.maximum(b, lo_T), hi_T)
-                stuck = lim.following(self._sT)
+                if lim.short:  # a drive's torque short of its response: its integral may be held
+                    stuck = lim.following(self._sT)
         vs = np.minimum(np.maximum(v, lo), hi)
         dv = vs - v
         if dv.any():  # saturated: controller states follow the applied command (no windup)
@@ -528,7 +529,7 @@ class LQRController:
             c_new += self._Bc @ dv
             if d.n_xi:  # back-calculation: move the internal model toward the saturated command
                 c_new[self._sxi] -= self._Kxi_pinv @ dv
-        if stuck is not None and lim.short and self._sq.stop > self._sq.start:  # (not short: nothing held)
+        if stuck is not None and self._sq.stop > self._sq.start:
             self._hold_integrals(c_new, *stuck)
         if self._comp_delay:  # the simulator applies this command during the next sample
             applied = c_new[self._sd].copy()
@@ -543,7 +544,8 @@ class LQRController:
                 self._ref[:] = target
                 self._u_off[:] = self._u_off_target
                 self._ref_moving = False
-        self._u_off[self._dead_u] = 0.0  # nor the offset held outside the LQR
+        if self._dead_u.size:
+            self._u_off[self._dead_u] = 0.0  # nor the offset held outside the LQR
         u = self._u_off.copy()
         u[d.input_index] += applied
         if self._limit:
