@@ -32,6 +32,14 @@ time the median of repeated runs:
   sample's cost.  ``sim_closed_loop_realtime_factor`` is the same run as simulated
   seconds per wall second, next to the open-loop factor.
 
+* ``sim_field_lqr_ekf_loop_us_per_sample``, ``sim_field_nmpc_ekf_loop_us_per_sample``: the
+  per-sample loop under field conditions (``tail-out``, 2 s, ``lqr-drive+ekf`` and
+  ``nmpc-drive+ekf``; sensors, faults, event detection, basic automation, estimator, controller,
+  plant step), ``SimResult.wall_time_s`` per sample in us, the median of the repeated runs after a
+  warm-up run; ``sim_field_over_ideal_lqr_ekf_loop`` divides the ``lqr-drive+ekf`` figure by the same
+  design's ideal run on the per-sample loop (``loop="per_sample"``, same scenario): what field
+  conditions cost a sample, measured in one process.
+
 A measurement-only variant shows what a further step would give:
 ``sim_linear_law_10s_wall_s_compiled_step`` (one compiled call per sample that also
 evaluates ``u = -K (x - x_trim)``, no Python controller).
@@ -50,6 +58,7 @@ import os
 import statistics
 import tempfile
 import time
+import warnings
 
 import casadi as ca
 import numpy as np
@@ -66,6 +75,7 @@ from vibctl.plant.trim import trim
 from vibctl.controllers.lqr_design import dlqr
 from vibctl.plant.linearize import discretize, linearize
 from vibctl.controllers import lqr
+from vibctl.registry import make_controller
 
 __all__ = ["bench_simulation", "TARGETS", "FixedGainFeedback", "fixed_gain_lqr", "closed_loop_step"]
 
@@ -466,6 +476,31 @@ def _bench_lqr(model: MillModel, duration: float, repeats: int) -> dict:
     return out
 
 
+def _bench_field(repeats: int) -> dict:
+    """The per-sample loop under field conditions on ``tail-out`` (see the module docstring), us/sample."""
+    model = build_model(load_preset(PRESET))
+    sc = get_scenario("tail-out")
+    out = {}
+    for key, name, conditions in (("field_lqr_ekf", "lqr-drive+ekf", "field"),
+                                  ("ideal_lqr_ekf", "lqr-drive+ekf", "ideal"),
+                                  ("field_nmpc_ekf", "nmpc-drive+ekf", "field")):
+        def run(duration=None):
+            ctrl, est = make_controller(name)
+            return simulate(model, sc, ctrl, est, dt=DT, n_sub=N_SUB, duration=duration, conditions=conditions,
+                            loop="per_sample")
+
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # the warm-up run ends before the scenario's tail-out
+            run(0.2)  # warm-up: code loading
+        loops, r = [], None
+        for _ in range(max(1, repeats)):
+            r = run()
+            loops.append(r.wall_time_s)
+        out[key] = {"controller": name, "conditions": conditions, "samples": r.t.size - 1, "status": r.status,
+                    "loop_us_per_sample": statistics.median(loops) / (r.t.size - 1) * 1e6}
+    return out
+
+
 # --------------------------------------------------------------------------- public
 def bench_simulation(quick: bool = False) -> dict:
     """Simulation speed and accuracy figures (see the module docstring).
@@ -492,6 +527,7 @@ def bench_simulation(quick: bool = False) -> dict:
     ol["breakdown_s"] = _open_loop_breakdown(model, T, ol)
     iv = _bench_solve_ivp(model, T, reps, quick)
     lq = _bench_lqr(model, T, reps)
+    fl = _bench_field(reps)
     scale10 = 10.0 / T
     cb, cf = iv["chosen"][iv["best_plain"]], iv["chosen"][iv["best_fast"]]
     figs = {
@@ -510,6 +546,10 @@ def bench_simulation(quick: bool = False) -> dict:
         "sim_lqr_10s_wall_s": lq["wall_s"] * scale10,
         "sim_closed_loop_realtime_factor": T / lq["wall_s"],
         "sim_linear_law_10s_wall_s_compiled_step": lq["compiled_law_loop_wall_s"] * scale10,
+        "sim_field_lqr_ekf_loop_us_per_sample": fl["field_lqr_ekf"]["loop_us_per_sample"],
+        "sim_field_nmpc_ekf_loop_us_per_sample": fl["field_nmpc_ekf"]["loop_us_per_sample"],
+        "sim_field_over_ideal_lqr_ekf_loop": (fl["field_lqr_ekf"]["loop_us_per_sample"]
+                                              / fl["ideal_lqr_ekf"]["loop_us_per_sample"]),
     }
     notes = {
         "common": (f"{PRESET}, scenario steady (excitation on), dt={DT:g} s, {N_SUB} RK4 substeps, "
@@ -532,6 +572,11 @@ def bench_simulation(quick: bool = False) -> dict:
                                             "compiled plant step); the open-loop figure runs compiled blocks"),
         "sim_linear_law_10s_wall_s_compiled_step": "one compiled call per sample evaluating u = -K (x - x_trim) "
                                                    "and the RK4 step (no sensors), bound buffers",
+        "sim_field_lqr_ekf_loop_us_per_sample": ("tail-out (2 s), conditions=field, the per-sample loop's "
+                                                 "wall_time_s per sample (sensors, faults, detection, automation, "
+                                                 "estimator, controller, plant step), median of the repeats"),
+        "sim_field_over_ideal_lqr_ekf_loop": ("lqr-drive+ekf tail-out: the field loop's time per sample over the "
+                                              "ideal run's on loop='per_sample', same process"),
     }
     targets = {}
     for k, (op, bound) in TARGETS.items():
@@ -542,6 +587,7 @@ def bench_simulation(quick: bool = False) -> dict:
         "pi": pi,
         "solve_ivp": {k: v for k, v in iv.items()},
         "lqr": lq,
+        "field": fl,
         "duration_s": T,
         "repeats": reps,
         "quick": quick,
