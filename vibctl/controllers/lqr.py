@@ -182,7 +182,6 @@ class DriveLimit:
         self.T_hat.pop(0)
         self.T_hat.append(np.where(np.isfinite(nxt), nxt, last))
         resp = self.T_hat[0]  # at the readings' time
-        ok = np.isfinite(T)
         margin = self.margin_held if self.limited else self.margin
         # (a missing reading, NaN, compares False: neither)
         hi = (T > 0) & (resp - T > margin)  # short of a positive response: at the upper limit
@@ -195,12 +194,15 @@ class DriveLimit:
             self.n_hi = np.zeros(self.n_hi.size, dtype=int)
             self.n_lo = np.zeros(self.n_lo.size, dtype=int)
         if self.limited:  # back toward the design's limits; a reading beyond a held limit moves it out
+            ok = np.isfinite(T)
             self.hi += self.relax * (self.T_max - self.hi)
             self.lo += self.relax * (-self.T_max - self.lo)
             self.hi = np.where(ok & (T > self.hi), np.minimum(T, self.T_max), self.hi)
             self.lo = np.where(ok & (T < self.lo), np.maximum(T, -self.T_max), self.lo)
-        at_hi, at_lo = self.n_hi >= LIMIT_SAMPLES, self.n_lo >= LIMIT_SAMPLES  # (counts this sample: short)
-        if self.short and (at_hi.any() or at_lo.any()):
+        if not self.short:  # a count of LIMIT_SAMPLES needs a stand short this sample
+            return
+        at_hi, at_lo = self.n_hi >= LIMIT_SAMPLES, self.n_lo >= LIMIT_SAMPLES
+        if at_hi.any() or at_lo.any():
             self.hi = np.where(at_hi, np.minimum(self.hi, T), self.hi)
             self.lo = np.where(at_lo, np.maximum(self.lo, T), self.lo)
             self.limited = True
