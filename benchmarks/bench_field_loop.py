@@ -4,7 +4,8 @@ Case: ``csp-f2-f4`` ``tail-out`` (2 s, 2000 samples), ``conditions="field"``, se
 after a warm-up run (code loading).  Per run: the loop's wall time (``SimResult.wall_time_s``) and the
 process's CPU time of the whole ``simulate`` call (``time.process_time``: what the run itself used,
 less sensitive to the other users of a loaded machine than the wall time); the median over
-``--repeats`` runs, per sample in us.
+``--repeats`` runs, per sample in us, and the fastest run's loop time (the convention of
+:mod:`timeit`: on a machine shared with others the least disturbed run is the code's own cost).
 
 Before/after a change of the loop, the same script runs against two source trees in alternating
 rounds (so a change of machine load hits both sides alike), and the ratio is formed of the medians::
@@ -54,7 +55,8 @@ def measure(controllers, repeats: int) -> dict:
             loop.append(r.wall_time_s)
         n = r.t.size - 1
         out[name] = {"loop_us_per_sample": statistics.median(loop) / n * 1e6,
-                     "cpu_us_per_sample": statistics.median(cpu) / n * 1e6, "samples": n, "status": r.status,
+                     "cpu_us_per_sample": statistics.median(cpu) / n * 1e6,
+                     "loop_us_per_sample_fastest": min(loop) / n * 1e6, "samples": n, "status": r.status,
                      "loop": r.solver.get("loop")}
     return out
 
@@ -86,9 +88,10 @@ def main(argv=None) -> int:
     res = {"trees": trees, "rounds": a.rounds, "repeats": a.repeats, "load_average": os.getloadavg(), "cases": {}}
     for name in names:
         case = {}
-        for key in ("loop_us_per_sample", "cpu_us_per_sample"):
-            old = statistics.median(r[name][key] for r in runs["old"])
-            new = statistics.median(r[name][key] for r in runs["new"])
+        for key in ("loop_us_per_sample", "cpu_us_per_sample", "loop_us_per_sample_fastest"):
+            pick = min if key.endswith("_fastest") else statistics.median  # the fastest run of all rounds
+            old = pick(r[name][key] for r in runs["old"])
+            new = pick(r[name][key] for r in runs["new"])
             case[key] = {"old": old, "new": new, "old_over_new": old / new}
         res["cases"][name] = case
     print(json.dumps(res, indent=2))
