@@ -92,7 +92,8 @@ def main(argv=None) -> int:
             pick = min if key.endswith("_fastest") else statistics.median  # the fastest run of all rounds
             old = pick(r[name][key] for r in runs["old"])
             new = pick(r[name][key] for r in runs["new"])
-            case[key] = {"old": old, "new": new, "old_over_new": old / new}
+            case[key] = {"old": old, "new": new, "old_over_new": old / new,
+                         "per_round": {side: [r[name][key] for r in runs[side]] for side in runs}}
         res["cases"][name] = case
     print(json.dumps(res, indent=2))
     return 0
