@@ -8,16 +8,24 @@ less sensitive to the other users of a loaded machine than the wall time); the m
 :mod:`timeit`: on a machine shared with others the least disturbed run is the code's own cost).
 
 Before/after a change of the loop, the same script runs against two source trees in alternating
-rounds (so a change of machine load hits both sides alike), and the ratio is formed of the medians::
+rounds (so a change of machine load hits both sides alike); the ratios are formed of the medians
+over the rounds and of the fastest run of all rounds::
 
     python benchmarks/bench_field_loop.py [--repeats 5] [--controllers lqr-drive+ekf,nmpc-drive+ekf]
     python benchmarks/bench_field_loop.py --against OLD_TREE [--rounds 3]   # OLD_TREE / this tree
 
 ``--against`` runs this script with ``PYTHONPATH`` set to each tree in turn, ``--rounds`` times.
 
-Measured (2 cores shared with other users, load average 3-6; 4 rounds x 3 runs; the tree before the
-per-run structures of the field loop against after; median loop us/sample, CPU us/sample):
-see the figures in the commit that added them (docs/targets.md keeps no field-loop target).
+Measured (2 cores shared with other users, load average 1.4-5; the loop before its per-run
+structures (old) against after (new), the same two trees, interleaved; us per sample of the loop):
+
+* ``lqr-drive+ekf``, 6 rounds x 3 runs: fastest run 238.5 old / 185.5 new = **1.29x**; the rounds
+  of low load (1, 5, 6) 243-247 old / 186-196 new; medians over all rounds 247.8 / 233.6 = 1.06x
+  (rounds 2-4 on a busier machine: 249-361 old, 271-305 new);
+* ``nmpc-drive+ekf``, 5 rounds x 3 runs: fastest run 266.8 / 228.6 = **1.17x**; medians 378.9 /
+  321.4 = 1.18x (its controller, ~140 us a sample, is unchanged).
+
+Results are unchanged bit for bit (``benchmarks/pin_runs.py`` against the old tree's pins: 0).
 """
 from __future__ import annotations
 
