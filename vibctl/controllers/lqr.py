@@ -170,11 +170,13 @@ class DriveLimit:
         self.relax = 1.0 - math.exp(-dt / LIMIT_RELAX_S)
         self.delay = int(delay)
         self.hi, self.lo = self.T_max.copy(), -self.T_max
+        self._neg_T_max, self._neg_rate = -self.T_max, -self.rate  # the clip bounds, per run
         self.n_hi = np.zeros(len(st), dtype=int)
         self.n_lo = np.zeros(len(st), dtype=int)
         self.T_hat = None  # the current loop's response per sample, the newest last
         self.u = [np.zeros(len(st)), np.zeros(len(st))]  # own torque trims returned, the newest last
         self.limited = False
+        self.short = False  # whether a stand's reading was short of its response in the last update
 
     def update(self, y, torque_automation) -> None:
         """One sample's readings ``y`` and the automation's torque reference that acted."""
@@ -184,22 +186,31 @@ class DriveLimit:
                 return
             self.T_hat = [T.copy() for _ in range(self.delay + 1)]
         # the reference that acted over the last sample: the automation's and the trim returned two samples ago
-        R = np.clip(np.asarray(torque_automation, dtype=float) + self.u[0], -self.T_max, self.T_max)
+        R = np.minimum(np.maximum(np.asarray(torque_automation, dtype=float) + self.u[0], self._neg_T_max), self.T_max)
         last = self.T_hat[-1]
-        nxt = last + np.clip(self.a * (R - last), -self.rate, self.rate)
-        self.T_hat = self.T_hat[1:] + [np.where(np.isfinite(nxt), nxt, last)]
+        nxt = last + np.minimum(np.maximum(self.a * (R - last), self._neg_rate), self.rate)
+        self.T_hat.pop(0)
+        self.T_hat.append(np.where(np.isfinite(nxt), nxt, last))
         resp = self.T_hat[0]  # at the readings' time
-        ok = np.isfinite(T)
         margin = self.margin_held if self.limited else self.margin
-        hi = ok & (T > 0) & (resp - T > margin)  # short of a positive response: at the upper limit
-        lo = ok & (T < 0) & (T - resp > margin)
-        self.n_hi = np.where(hi, self.n_hi + 1, 0)
-        self.n_lo = np.where(lo, self.n_lo + 1, 0)
+        # (a missing reading, NaN, compares False: neither)
+        hi = (T > 0) & (resp - T > margin)  # short of a positive response: at the upper limit
+        lo = (T < 0) & (T - resp > margin)
+        self.short = bool((hi | lo).any())
+        if self.short:
+            self.n_hi = np.where(hi, self.n_hi + 1, 0)
+            self.n_lo = np.where(lo, self.n_lo + 1, 0)
+        else:  # no stand short of its response: every count starts again
+            self.n_hi = np.zeros(self.n_hi.size, dtype=int)
+            self.n_lo = np.zeros(self.n_lo.size, dtype=int)
         if self.limited:  # back toward the design's limits; a reading beyond a held limit moves it out
+            ok = np.isfinite(T)
             self.hi += self.relax * (self.T_max - self.hi)
             self.lo += self.relax * (-self.T_max - self.lo)
             self.hi = np.where(ok & (T > self.hi), np.minimum(T, self.T_max), self.hi)
             self.lo = np.where(ok & (T < self.lo), np.maximum(T, -self.T_max), self.lo)
+        if not self.short:  # a count of LIMIT_SAMPLES needs a stand short this sample
+            return
         at_hi, at_lo = self.n_hi >= LIMIT_SAMPLES, self.n_lo >= LIMIT_SAMPLES
         if at_hi.any() or at_lo.any():
             self.hi = np.where(at_hi, np.minimum(self.hi, T), self.hi)
@@ -373,6 +384,7 @@ class LQRController:
         jT = [j for j, nm in enumerate(d.inputs) if nm.endswith(".torque_trim")]
         self._jT = np.array(jT, dtype=int)
         self._sT = np.array([list(self._model.stands).index(d.inputs[j].rsplit(".", 1)[0]) for j in jT], dtype=int)
+        self._lo_T, self._hi_T = d.lo[self._jT], d.hi[self._jT]  # the design's bounds of those trims
         # looper torques of gaps without strip in this configuration (a lost or broken strip): held at
         # zero (their rows of the gain law, of its delayed command and of the feedforward, and their
         # offset); the design's states of that gap are out of it (lqr_design.active_states), so
@@ -515,11 +527,13 @@ class LQRController:
                 # them would not act (the drive clips its reference), so it is clipped here and the
                 # controller states follow the clipped command
                 a, b = lim.bounds(Ta, self._sT)
-                if lim.limited or (b < d.hi[self._jT]).any() or (a > d.lo[self._jT]).any():
+                lo_T, hi_T = self._lo_T, self._hi_T
+                if lim.limited or ((b < hi_T) | (a > lo_T)).any():
                     lo, hi = lo.copy(), hi.copy()
-                    lo[self._jT] = np.clip(a, d.lo[self._jT], d.hi[self._jT])
-                    hi[self._jT] = np.clip(b, d.lo[self._jT], d.hi[self._jT])
-                stuck = lim.following(self._sT)
+                    lo[self._jT] = np.minimum(np.maximum(a, lo_T), hi_T)
+                    hi[self._jT] = np.minimum(np.maximum(b, lo_T), hi_T)
+                if lim.short:  # a drive's torque short of its response: its integral may be held
+                    stuck = lim.following(self._sT)
         vs = np.minimum(np.maximum(v, lo), hi)
         dv = vs - v
         if dv.any():  # saturated: controller states follow the applied command (no windup)
@@ -542,7 +556,8 @@ class LQRController:
                 self._ref[:] = target
                 self._u_off[:] = self._u_off_target
                 self._ref_moving = False
-        self._u_off[self._dead_u] = 0.0  # nor the offset held outside the LQR
+        if self._dead_u.size:
+            self._u_off[self._dead_u] = 0.0  # nor the offset held outside the LQR
         u = self._u_off.copy()
         u[d.input_index] += applied
         if self._limit:
