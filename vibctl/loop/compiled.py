@@ -68,6 +68,11 @@ def compile_seconds() -> float:
     return float(_TIMES["compile_s"])
 
 
+def _defined_in(cls, name: str):
+    """The class of ``cls``'s method resolution order that defines ``name``."""
+    return next((c for c in cls.__mro__ if name in vars(c)), None)
+
+
 def unsupported(cond, controller, estimator, sensors, faults, conditions: str) -> str | None:
     """Why a run cannot take the compiled path (one phrase), or None where it can.
 
@@ -89,6 +94,10 @@ def unsupported(cond, controller, estimator, sensors, faults, conditions: str) -
         return "a measurement delay under ideal conditions runs on the per-sample loop"
     if not callable(getattr(controller, "compiled_sample", None)):
         return f"controller {getattr(controller, 'name', type(controller).__name__)} offers no compiled sample"
+    if _defined_in(type(controller), "__call__") is not _defined_in(type(controller), "compiled_sample"):
+        # a subclass that changes the Python sample (a probe, a test double) but inherits the compiled
+        # one: the compiled sample would not be what the controller does
+        return f"controller {type(controller).__name__} overrides its Python sample, not its compiled one"
     if estimator is not None and not callable(getattr(estimator, "compiled_sample", None)):
         return f"estimator {getattr(estimator, 'name', type(estimator).__name__)} offers no compiled sample"
     return None
