@@ -59,6 +59,15 @@ def _tan(x):
     return ca.tan(x) if _is_sym(x) else math.tan(x)
 
 
+def _clip(x, lo, hi):
+    return ca.fmin(ca.fmax(x, lo), hi) if _is_sym(x) or _is_sym(lo) or _is_sym(hi) else min(max(x, lo), hi)
+
+
+#: the largest tension-to-deformation-resistance ratio the neutral-point formula takes: at ``k`` the
+#: strip between the stands would yield; beyond it the log of the formula has no value
+SIGMA_RATIO_MAX = 0.999
+
+
 def strain_rate(N_rpm, R, H, eps):
     """Mean strain rate in the roll gap (1/s) for roll speed ``N_rpm`` (rev/min)."""
     return (math.pi * N_rpm / 30.0) * _sqrt(R / H) / _sqrt(eps) * _log(1.0 / (1.0 - eps))
@@ -179,6 +188,13 @@ def forward_slip(stand: StandParams, R_flat: float, K_d: float, sigma_b, sigma_f
     ``H_n = H(alpha)/2 - ln[(H/h) (1 - sigma_f/k) / (1 - sigma_b/k)] / (2 mu_s)``
     with ``H(phi) = 2 sqrt(R'/h) atan(sqrt(R'/h) phi)``, ``k = K_d`` and
     ``f = tan^2(H_n / (2 sqrt(R'/h)))``.
+
+    Each tension ratio ``sigma/k`` is held within ``(-1/SIGMA_RATIO_MAX, SIGMA_RATIO_MAX)``
+    (:data:`SIGMA_RATIO_MAX`): at ``k`` the strip between the stands would yield, and beyond it
+    the formula's log has no value.  The bound never acts with tensions anywhere near their set
+    points; it keeps an overpulled stand's equations finite (a stand stalled at a fraction of
+    its torque while its neighbour pulls), so that the run ends with the status its tensions and
+    speeds name, not a non-finite state.
     """
     s = stand
     dh = s.H - s.h
@@ -186,5 +202,7 @@ def forward_slip(stand: StandParams, R_flat: float, K_d: float, sigma_b, sigma_f
     alpha = _sqrt(dh / R_flat)
     H1 = 2.0 * r * _atan(r * alpha)
     k = K_d
-    Hn = 0.5 * H1 - _log((s.H / s.h) * (1.0 - sigma_f / k) / (1.0 - sigma_b / k)) / (2.0 * s.mu_s)
+    rf = _clip(sigma_f / k, -1.0 / SIGMA_RATIO_MAX, SIGMA_RATIO_MAX)
+    rb = _clip(sigma_b / k, -1.0 / SIGMA_RATIO_MAX, SIGMA_RATIO_MAX)
+    Hn = 0.5 * H1 - _log((s.H / s.h) * (1.0 - rf) / (1.0 - rb)) / (2.0 * s.mu_s)
     return _tan(Hn / (2.0 * r)) ** 2
