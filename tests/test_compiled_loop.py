@@ -144,7 +144,11 @@ def test_compiled_loop_builds_no_native_code(mill_model):
     # sample): a plant of the same structure with other numbers runs without building a library
     from vibctl.native.build import build_count
 
-    _run(mill_model, "tail-out", "lqr-drive+ekf", "per_sample", native=True, duration=0.05)  # libraries in place
+    # libraries in place for the structure of a changed plant: a number equal to another one of the plant
+    # (the preset's F3.K) is one constant of the function, a drawn number its own, so the preset and a
+    # changed plant are two structures (vibctl.native.lifting); the test draws two changed plants
+    _run(mill_model, "tail-out", "lqr-drive+ekf", "per_sample", native=True, duration=0.05,
+         plant_overrides={"F3.K": 9.4e6, "F3.J_L": 2.5e4})
     b0 = build_count()
     r = _run(mill_model, "tail-out", "lqr-drive+ekf", "compiled", native=True, duration=0.3,
              plant_overrides={"F3.K": 9.0e6, "F3.J_L": 2.6e4})
