@@ -204,12 +204,13 @@ def _chunk_function(f: ca.Function) -> ca.Function:
 
 
 def run_compiled(cond, controller, estimator, ctx, X: np.ndarray, U_inj, actuator_range, dt: float, n_sub: int,
-                 sensors):
+                 sensors, tear=None):
     """The sample loop of :func:`vibctl.loop.simulate.simulate` in compiled chunks, into ``X``.
 
     Parameters as for the simulator's per-sample loop; ``actuator_range`` the plant's
     :class:`~vibctl.loop.envelope.ActuatorRange`, ``sensors`` the run's
-    :class:`~vibctl.loop.sensors.Sensors` (its generator is drawn as the per-sample loop would).
+    :class:`~vibctl.loop.sensors.Sensors` (its generator is drawn as the per-sample loop would),
+    ``tear`` the run's :meth:`vibctl.loop.faults.StripTear.first` (or None: no gap can tear).
     The controller is reset; the estimator (if any) is reset here.
 
     Returns
@@ -219,8 +220,8 @@ def run_compiled(cond, controller, estimator, ctx, X: np.ndarray, U_inj, actuato
 
     Raises
     ------
-    CompiledLoopStop : a sample this path does not follow (an estimator restart, a controller failure),
-        or a program not offered: the caller runs the case on the per-sample loop.
+    CompiledLoopStop : a sample this path does not follow (an estimator restart, a controller failure,
+        a strip tearing), or a program not offered: the caller runs the case on the per-sample loop.
     """
     model, plant, t, P = ctx.model, cond.plant, cond.t, cond.P
     N = t.size - 1
@@ -348,6 +349,10 @@ def run_compiled(cond, controller, estimator, ctx, X: np.ndarray, U_inj, actuato
                 est_prog.advance(new_state[offs[4]:offs[5]], keep, int(np.sum(O[iu + plant.nu + 5, :keep])),
                                  P[:, k0 + keep - 1], float(t[k0 + keep - 1]))
             state = new_state
+        if tear is not None and keep:
+            hit = tear(X, P, k0 + 1, k0 + 1 + keep)
+            if hit is not None:  # the plant's schedule changes there: the case on the per-sample loop
+                raise CompiledLoopStop(hit[0], "the strip tears (not followed by the compiled loop)")
         if k_nf < k_stop and k_nf < n:  # the plant left the finite numbers: the per-sample loop stops too
             k0 = N + 1
             break

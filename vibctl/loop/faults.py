@@ -52,10 +52,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from vibctl.plant.model import tear_strengths
 from vibctl.plant.params import ParameterError
 
 __all__ = ["Fault", "FAULT_KINDS", "SENSOR_FAULTS", "ACTUATOR_FAULTS", "STRIP_FAULTS", "parse_fault", "parse_faults",
-           "FaultInjector"]
+           "FaultInjector", "part_strip", "StripTear"]
 
 SENSOR_FAULTS = ("spike", "dropout", "stuck", "bias", "gain")
 ACTUATOR_FAULTS = ("torque_limit", "lag")
@@ -251,8 +252,7 @@ class FaultInjector:
             if P[i_p, k] < 0.5:
                 raise ParameterError(f"fault {f.spec}: gap {f.signal} holds no strip at T0={f.t0:g} s "
                                      "(a break needs strip in the gap: both stands rolling it)")
-            P[i_p, k:] = 0.0
-            P[model.schedule_index(f"{f.signal}.looper_ff"), k:] = 0.0
+            part_strip(model, P, f.signal, k)
 
     def apply(self, y: np.ndarray, t: float) -> np.ndarray:
         """The readings ``y`` at sample time ``t`` with the active sensor faults applied (a copy)."""
@@ -283,3 +283,71 @@ class FaultInjector:
                 (k, v), = f.plant_override(mill).items()
                 ov[k] = ov[k] * f.value if k in ov else v  # two faults on one parameter: scales multiply
         return tuple(sorted(ov.items()))
+
+
+def part_strip(model, P: np.ndarray, gap: str, k: int) -> None:
+    """The strip of ``gap`` parts at sample ``k``: from ``k`` on its ``present`` and ``looper_ff``
+    entries of the plant's schedule ``P`` (``(np, N + 1)``, changed in place) are 0 (a ``break``
+    fault and a tear alike)."""
+    P[model.schedule_index(f"{gap}.present"), k:] = 0.0
+    P[model.schedule_index(f"{gap}.looper_ff"), k:] = 0.0
+
+
+class StripTear:
+    """The strip tearing by itself: a span whose true tension exceeds its strength parts.
+
+    Every sample the simulator compares each gap's tension state (Pa) with its tear strength
+    (:func:`vibctl.plant.model.tear_strengths`, ``G.sigma_tear``); at the first sample ``k`` where
+    a gap holding strip (``present`` >= 0.5) is above it, the strip parts there exactly as under
+    the fault ``break:G@t_k`` (:func:`part_strip`), and the tear is recorded.
+
+    Parameters
+    ----------
+    model : the plant (:class:`~vibctl.plant.model.MillModel`).
+    t : the run's sample times (s).
+
+    Attributes
+    ----------
+    tears : ``(gap, k, sigma_Pa, sigma_tear_Pa)`` per tear, in order.
+    """
+
+    def __init__(self, model, t):
+        self.model, self.t = model, np.asarray(t, dtype=float)
+        self.strength = tear_strengths(model)
+        gaps = tuple(g.name for g in model.mill.gaps)
+        self.active = np.isfinite(self.strength)
+        self._gaps = [g for g, a in zip(gaps, self.active) if a]
+        self._i_x = np.array([model.index(f"{g}.tension") for g in self._gaps], dtype=int)
+        self._i_p = np.array([model.schedule_index(f"{g}.present") for g in self._gaps], dtype=int)
+        self._s = self.strength[self.active]
+        self.tears = []
+
+    @property
+    def any(self) -> bool:
+        """Whether any gap can tear."""
+        return bool(self._gaps)
+
+    def first(self, X: np.ndarray, P: np.ndarray, k_a: int, k_b: int):
+        """The first sample ``k`` in ``[k_a, k_b)`` where a gap holding strip is above its strength,
+        and the gap's index among the tearing gaps, or None."""
+        if not self._gaps or k_b <= k_a:
+            return None
+        over = (X[self._i_x, k_a:k_b] > self._s[:, None]) & (P[self._i_p, k_a:k_b] >= 0.5)
+        hit = np.flatnonzero(over.any(axis=0))
+        if not hit.size:
+            return None
+        k = k_a + int(hit[0])
+        return k, int(np.flatnonzero(over[:, hit[0]])[0])
+
+    def check(self, X: np.ndarray, P: np.ndarray, k_a: int, k_b: int | None = None):
+        """Tear the strip of every gap above its strength at the first such sample in ``[k_a, k_b)``
+        (default: ``k_a`` only) from that sample on (``P`` changed in place); returns the sample or None."""
+        hit = self.first(X, P, k_a, k_a + 1 if k_b is None else k_b)
+        if hit is None:
+            return None
+        k = hit[0]
+        for j, g in enumerate(self._gaps):
+            if X[self._i_x[j], k] > self._s[j] and P[self._i_p[j], k] >= 0.5:
+                part_strip(self.model, P, g, k)
+                self.tears.append((g, k, float(X[self._i_x[j], k]), float(self._s[j])))
+        return k

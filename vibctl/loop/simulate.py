@@ -78,7 +78,7 @@ from vibctl import interrupts
 from vibctl.loop.compiled import LOOPS, CompiledLoopStop, run_compiled, unsupported
 from vibctl.loop.conditions import CONDITION_TYPES, IdealConditions
 from vibctl.loop.contracts import Context, Estimator, Observation
-from vibctl.loop.faults import Fault, FaultInjector, parse_faults
+from vibctl.loop.faults import Fault, FaultInjector, StripTear, parse_faults
 from vibctl.plant.model import MillModel, build_model
 from vibctl.plant.params import ParameterError, apply_overrides
 from vibctl.loop.scenarios import Scenario
@@ -386,6 +386,7 @@ def simulate(model: MillModel, scenario: Scenario, controller, estimator=None, *
     meas = Sensors(plant, sm, dt, np.random.default_rng(seed))
     inj = FaultInjector(fault_list, plant, meas.names, t)
     inj.break_strip(plant, P, t)  # a strip break is the plant's schedule: its gap without strip from T0
+    tear = StripTear(plant, t)  # a span pulled beyond its strength parts as under a break (checked per sample)
     cond = CONDITION_TYPES[conditions](model, plant, scenario, controller, t, P, meas, inj, seed, x0)
     ctx = Context(model=model, trim=cond.trim, dt=dt, conditions=conditions, meas_delay_steps=sm.delay_steps,
                   comp_delay_steps=cond.comp_delay_steps, sensors=sm, automation=cond.automation)
@@ -409,6 +410,10 @@ def simulate(model: MillModel, scenario: Scenario, controller, estimator=None, *
             and U_inj is None:
         loop_used = "blocks"
         run_blocks(plant, dt, n_sub, cond.x0, P, t, X)
+        k_tear = tear.check(X, P, 1, t.size) if tear.any else None
+        while k_tear is not None:  # the blocks again from the tear, the strip parted from there on
+            run_blocks(plant, dt, n_sub, X[:, k_tear].copy(), P[:, k_tear:], t[k_tear:], X[:, k_tear:])
+            k_tear = tear.check(X, P, k_tear + 1, t.size)
         t_read = time.perf_counter()
         cond.observe_states(X)  # the readings the sample loop would have delivered (not in the wall time)
         t_wall += time.perf_counter() - t_read
@@ -419,7 +424,7 @@ def simulate(model: MillModel, scenario: Scenario, controller, estimator=None, *
         if loop != "per_sample" and loop_reason is None:
             try:
                 compiled_run = run_compiled(cond, controller, estimator, ctx, X, U_inj, ActuatorRange(plant), dt,
-                                            n_sub, meas)
+                                            n_sub, meas, tear=tear.first if tear.any else None)
                 loop_used = "compiled"
             except CompiledLoopStop as e:
                 if not e.clean:  # the case again on the per-sample loop: never a half-compiled record
@@ -436,7 +441,7 @@ def simulate(model: MillModel, scenario: Scenario, controller, estimator=None, *
             xhat_log, step_times, failures, first_error, clipped, loop_figures = compiled_run
         else:
             xhat_log, step_times, failures, first_error, clipped = _run_samples(cond, controller, estimator, ctx,
-                                                                                step, X, U_inj)
+                                                                                step, X, U_inj, tear)
     wall = time.perf_counter() - t_wall
     # the record: cut at a non-finite state, the outputs evaluated, what the conditions logged
     status_events = []
@@ -467,7 +472,11 @@ def simulate(model: MillModel, scenario: Scenario, controller, estimator=None, *
     status_events += [e["event"] for e in envelope]
     if clipped:
         status_events.append("command_clipped")
-    parted = [*inj.breaks, *(Fault("break", e.stand, float(e.t)) for e in scenario.events if e.kind == "strip_break")]
+    parted = [*((f, "fault", {}) for f in inj.breaks),
+              *((Fault("break", e.stand, float(e.t)), "scenario", {}) for e in scenario.events
+                if e.kind == "strip_break"),
+              *((Fault("break", g, float(t[k])), "strip_tear", {"sigma_Pa": sig, "sigma_tear_Pa": lim})
+                for g, k, sig, lim in tear.tears if k < t.size)]
     breaks = _break_events(parted, cond.record()["detections"], t if cond.name == "ideal" else None)
     if breaks:
         events += breaks
@@ -484,27 +493,29 @@ def simulate(model: MillModel, scenario: Scenario, controller, estimator=None, *
 
 
 def _break_events(parted, detections: list, t_true=None) -> list[dict]:
-    """``strip_break`` events of the run: per strip break (``parted``: the ``break`` faults and the
-    scenario's ``strip_break`` events as :class:`~vibctl.loop.faults.Fault`) ``{"event", "gap", "t", "t_detected",
-    "t_est", "detected_as"}`` (s; the fault's time, the detection's first ``strip_break`` or
+    """``strip_break`` events of the run: per strip break (``parted``: ``(fault, cause, extra)`` of the
+    ``break`` faults, the scenario's ``strip_break`` events and the tears, each as a
+    :class:`~vibctl.loop.faults.Fault`; ``cause`` ``"fault"``, ``"scenario"`` or ``"strip_tear"``, ``extra``
+    the tear's ``sigma_Pa`` and ``sigma_tear_Pa``) ``{"event", "gap", "t", "cause", "t_detected",
+    "t_est", "detected_as", **extra}`` (s; the break's time, the detection's first ``strip_break`` or
     ``gap_lost`` of that gap at or after it, its estimated event time and which of the two; None
     where the detection gave none).  ``t_true``: the run's sample times under ideal conditions, where
     the controllers see the true schedule (detected at the break's first sample, as ``schedule``)."""
     out = []
-    for f in sorted(parted, key=lambda f: f.t0):
+    for f, cause, extra in sorted(parted, key=lambda c: c[0].t0):
         if t_true is not None:
             k = int(np.searchsorted(t_true, f.t0 - 1e-9 * max(1.0, abs(f.t0))))
             tk = float(t_true[min(k, t_true.size - 1)])
-            out.append({"event": "strip_break", "gap": f.signal, "t": float(f.t0), "t_detected": tk, "t_est": tk,
-                        "detected_as": "schedule"})
+            out.append({"event": "strip_break", "gap": f.signal, "t": float(f.t0), "cause": cause, "t_detected": tk,
+                        "t_est": tk, "detected_as": "schedule", **extra})
             continue
         det = [e for e in detections if e["signal"] == f"{f.signal}.present" and e["t"] >= f.t0 - 1e-9
                and e["event"] in ("strip_break", "gap_lost")]
         first = min(det, key=lambda e: (e["t"], e["event"] != "strip_break")) if det else None
-        out.append({"event": "strip_break", "gap": f.signal, "t": float(f.t0),
+        out.append({"event": "strip_break", "gap": f.signal, "t": float(f.t0), "cause": cause,
                     "t_detected": None if first is None else first["t"],
                     "t_est": None if first is None else first["t_est"],
-                    "detected_as": None if first is None else first["event"]})
+                    "detected_as": None if first is None else first["event"], **extra})
     return out
 
 
@@ -528,7 +539,7 @@ def _check_controller(controller, estimator, conditions: str) -> None:
 
 
 def _run_samples(cond: IdealConditions, controller, estimator, ctx: Context, step, X: np.ndarray,
-                 U_inj: np.ndarray | None = None):
+                 U_inj: np.ndarray | None = None, tear: StripTear | None = None):
     """The sample loop (the module docstring's diagram), into ``X``; stops after a non-finite state.
 
     Parameters
@@ -551,6 +562,7 @@ def _run_samples(cond: IdealConditions, controller, estimator, ctx: Context, ste
     first_error : the first exception a controller raised (``"Type: message"``), or None.
     clipped : samples whose command was beyond the actuators' range (:class:`~vibctl.loop.envelope.ActuatorRange`)
         and was clipped to it.
+    tear : the run's :class:`~vibctl.loop.faults.StripTear` (checked on each new state; None: never).
     """
     model, t, P = ctx.model, cond.t, cond.P
     N = t.size - 1
@@ -599,6 +611,8 @@ def _run_samples(cond: IdealConditions, controller, estimator, ctx: Context, ste
         X[:, k + 1] = x
         if not np.isfinite(x).all():
             break
+        if tear is not None and tear.any:
+            tear.check(X, P, k + 1)  # a span above its strength parts from sample k + 1 on
     if xhat_log is not None:
         xhat_log[:, N] = xhat_log[:, N - 1]
     cond.finish(N)

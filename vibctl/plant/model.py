@@ -60,10 +60,11 @@ from vibctl.plant.params import LOOPER_PARAMS, LooperParams, MillParams, Paramet
 from vibctl.plant.rolling import PassState, forward_slip, solve_pass
 
 __all__ = ["MillModel", "build_model", "looper_strip_length", "STAND_STATES", "GAP_STATES", "DRIVE_TRAIN_STATES", "ParametricModel",
-           "parametric_model", "parameter_target"]
+           "parametric_model", "parameter_target", "tear_strengths", "TEAR_FACTOR"]
 
 G_ACC = 9.81
 TAU_RELAX = 0.005  # s: a gap without strip relaxes its (numerical) tension state to zero
+TEAR_FACTOR = 3**0.5 / 2  # a span's tear strength per Pa of its downstream stand's K_d (tear_strengths)
 TAU_AW = 0.05  # s: back-calculation anti-windup time constant of the speed PI
 LOOPER_THETA_MIN = math.radians(5.0)  # rad: looper arm end stops (working range 5-45 deg)
 LOOPER_THETA_MAX = math.radians(45.0)
@@ -300,6 +301,35 @@ def nominal_speeds(mill: MillParams) -> tuple[dict[str, float], dict[str, PassSt
             0.0 if mill.paper_mode else float(forward_slip(s, passes[s.name].R_flat, passes[s.name].K_d, *tens[s.name]))
         )
     return speeds, passes, slips
+
+
+def tear_strengths(model: MillModel) -> np.ndarray:
+    """The tension stress (Pa) at which each gap's strip tears, in ``model.mill.gaps`` order (inf: never).
+
+    A gap's ``sigma_tear`` where given (0 or inf: the strip never tears); by default
+    ``TEAR_FACTOR * K_d`` of the gap's downstream stand at the trim (``model.passes``).  Reason:
+    ``K_d`` is the strip's plane-strain deformation resistance, which under von Mises is
+    ``2 / sqrt(3)`` times its uniaxial flow stress; the span's strip is pulled uniaxially and, hot
+    steel hardening hardly at all, necks and parts once its tension reaches that flow stress,
+    ``sqrt(3) / 2 K_d``.  The downstream stand's ``K_d`` is taken at its entry temperature, the
+    temperature of the strip in the span (the upstream stand's is at the hotter entry of its own
+    pass); its strain-rate term is the pass's, where a neck strains faster than the span's
+    elastic strip.  For csp-f2-f4 this gives 232 MPa in F2-F3 and 280 MPa in F3-F4 (set points
+    60 MPa); csp-f1-f6's F1-F2 holds 189 MPa at a 109 MPa set point.
+
+    Examples
+    --------
+    >>> from vibctl.plant.presets import load_preset
+    >>> [round(s / 1e6) for s in tear_strengths(build_model(load_preset("csp-f2-f4")))]
+    [232, 280]
+    """
+    out = np.empty(len(model.mill.gaps))
+    for j, g in enumerate(model.mill.gaps):
+        if g.sigma_tear is None:
+            out[j] = TEAR_FACTOR * model.passes[g.downstream].K_d
+        else:
+            out[j] = math.inf if g.sigma_tear in (0.0, math.inf) else float(g.sigma_tear)
+    return out
 
 
 def build_model(mill: MillParams) -> MillModel:

@@ -131,6 +131,7 @@ PARAMETER_SPEC: dict[str, tuple[float | None, float | None, str, str]] = {
     "L": (0.5, 50.0, "m", "inter-stand distance"),
     "E_s": (1e8, 3e11, "Pa", "effective strip modulus in the span"),
     "sigma_ref": (0.0, 1e9, "Pa", "tension stress set point"),
+    "sigma_tear": (0.0, 1e10, "Pa", "tension stress at which the span's strip tears (None: derived; 0 or inf: never)"),
     # --- looper (Choi et al. 2007 geometry) ---
     "R1": (0.05, 5.0, "m", "looper arm length"),
     "R2": (0.0, 1.0, "m", "looper roll radius"),
@@ -347,7 +348,13 @@ class LooperParams:
 
 @dataclass(frozen=True)
 class GapParams:
-    """Strip span between stands ``upstream`` and ``downstream``."""
+    """Strip span between stands ``upstream`` and ``downstream``.
+
+    ``sigma_tear`` (Pa) is the tension stress at which the span's strip tears (the simulator
+    checks the plant's tension against it every sample, :func:`vibctl.plant.model.tear_strengths`):
+    None (default) derives it from the downstream stand's deformation resistance at the trim,
+    0 or ``inf`` means the strip never tears.
+    """
 
     upstream: str
     downstream: str
@@ -355,11 +362,14 @@ class GapParams:
     E_s: float = 1.5e10
     sigma_ref: float = 60e6
     looper: LooperParams | None = field(default_factory=LooperParams)
+    sigma_tear: float | None = None
 
     def __post_init__(self):
         owner = f"{self.name}."
         for n in ("L", "E_s", "sigma_ref"):
             _check(owner, n, getattr(self, n))
+        if self.sigma_tear is not None and self.sigma_tear != math.inf:  # inf: the strip never tears
+            _check(owner, "sigma_tear", self.sigma_tear)
         if self.looper is not None and self.looper.a + self.looper.R1 >= self.L:
             raise ParameterError(f"{owner}looper a + R1 must be shorter than L={self.L:g} m")
 
@@ -579,7 +589,7 @@ def apply_overrides(mill: MillParams, overrides: Mapping[str, object]) -> MillPa
     gaps = {g.name: g for g in mill.gaps}
     mill_kw: dict[str, object] = {}
     stand_names = set(StandParams.__dataclass_fields__) - {"name"}
-    gap_names = {"L", "E_s", "sigma_ref"}
+    gap_names = {"L", "E_s", "sigma_ref", "sigma_tear"}
     looper_names = set(LOOPER_PARAMS)
 
     pending: dict[str, dict] = {}  # a stand's changes, made together (J_S needs its K_S)
