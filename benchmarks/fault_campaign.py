@@ -15,6 +15,9 @@ Preset ``csp-f2-f4``, scenario ``tail-out`` (the tail leaves F2 at 4.78 s; run 3
   is lost mid-pass while both stands keep rolling), on top of the tail-out: detected from the tension
   load cell while both hot-metal detectors see metal, the designs rescheduled on the configuration
   without that gap;
+* stalled stand: ``torque_limit:F3@3.9=0.15``, F3 held at 15 % of its torque limit from 3.9 s
+  while F4 pulls: the F3-F4 tension climbs past the strip's strength (``F3-F4.sigma_tear``,
+  280 MPa) and the strip tears by itself (a ``strip_break`` event with ``cause`` ``strip_tear``);
 * actuator saturation: the plant's F3 torque limit at 1.05 x its trim motor torque for the
   whole run (the design believes the nominal limit), so every damping trim beyond 5 % saturates;
 * spindle backlash on the plant only: ``F3.backlash_rad`` = 1 mrad and 5 mrad;
@@ -49,7 +52,7 @@ from vibctl.studies.sweep import StudySpec, build_cases, run_study
 DESIGNS = ("lqr-drive+ekf", "lqr-tension+ekf", "lqr-combined+ekf", "nmpc-drive+ekf", "nmpc-tension+ekf")
 FAULTS = ("spike:F3.omega_M@5.0=1000", "dropout:F3.motor_torque@5.0+0.1", "stuck:F3.omega_M@5.0+0.5",
           "bias:F3.motor_torque@5.0=5e4", "gain:F3.motor_torque@5.0=0.9", "torque_limit:F3@5.0=0.5",
-          "lag:F3@5.0=4", "break:F3-F4@5.3")
+          "lag:F3@5.0=4", "break:F3-F4@5.3", "torque_limit:F3@3.9=0.15")
 # plant-only changes: label -> plant overrides (None: the saturation case, from the trim)
 PLANT_CASES = {"saturation": None, "backlash:F3.backlash_rad=0.001": {"F3.backlash_rad": 1e-3},
                "backlash:F3.backlash_rad=0.005": {"F3.backlash_rad": 5e-3}}

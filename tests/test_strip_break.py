@@ -87,7 +87,7 @@ def test_break_detected_as_its_own_event(mill_model, pi_break):
     assert abs(hits[0]["t_est"] - T_BREAK) <= 2e-3
     assert t_det <= T_BREAK + break_detection_delay_s(1e-3, 1) + 2e-3
     ev = [e for e in r.events if e["event"] == "strip_break"]
-    assert ev == [{"event": "strip_break", "gap": GAP, "t": T_BREAK, "t_detected": t_det, "t_est": hits[0]["t_est"],
+    assert ev == [{"event": "strip_break", "gap": GAP, "t": T_BREAK, "cause": "fault", "t_detected": t_det, "t_est": hits[0]["t_est"],
                    "detected_as": "strip_break"}]
     # both stands keep rolling their pieces; the detected schedule drops the gap, keeps the stands
     k = int(np.searchsorted(r.t, t_det)) + 1

@@ -131,7 +131,7 @@ PARAMETER_SPEC: dict[str, tuple[float | None, float | None, str, str]] = {
     "L": (0.5, 50.0, "m", "inter-stand distance"),
     "E_s": (1e8, 3e11, "Pa", "effective strip modulus in the span"),
     "sigma_ref": (0.0, 1e9, "Pa", "tension stress set point"),
-    "sigma_tear": (0.0, 1e10, "Pa", "tension stress at which the span's strip tears (None: derived; 0 or inf: never)"),
+    "sigma_tear": (0.0, 1e10, "Pa", "tension stress at which the span's strip tears (0 or inf: never)"),
     # --- looper (Choi et al. 2007 geometry) ---
     "R1": (0.05, 5.0, "m", "looper arm length"),
     "R2": (0.0, 1.0, "m", "looper roll radius"),

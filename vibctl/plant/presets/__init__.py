@@ -41,7 +41,8 @@ _TOP = {"name": "preset name (default: the file name)", "description": "one line
 # may be null (JSON) / "none" (TOML), with the meaning given in the schema
 _OPTIONAL = {"P0": "from the rolling-force model", "omega_r": "by mass flow from the pivot",
              "sigma_B0": "the force T_B0 is used", "sigma_F0": "the force T_F0 is used",
-             "Kp": "follows the inertias", "Ki": "follows the inertias"}
+             "Kp": "follows the inertias", "Ki": "follows the inertias",
+             "sigma_tear": "sqrt(3)/2 of the downstream stand's K_d"}
 
 
 def preset_names() -> tuple[str, ...]:
