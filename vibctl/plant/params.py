@@ -153,7 +153,7 @@ _STAND_PARAMS = (
     "B H h T_entry_C E_R nu_R mu_s slip_gain force_scale force_adapt backlash_rad J_S K_S C_S torque_loop_hz "
     "torque_loop_zeta"
 ).split()
-_OPTIONAL = ("P0", "omega_r", "sigma_B0", "sigma_F0", "Kp", "Ki")
+_OPTIONAL = ("P0", "omega_r", "sigma_B0", "sigma_F0", "Kp", "Ki", "sigma_tear")
 _STAND_NAME = re.compile(r"[A-Za-z][A-Za-z0-9_]*")
 _RESERVED_STAND_NAMES = ("pivot", "entry", "exit")  # the scenarios' relative stand references
 
