@@ -49,7 +49,7 @@ import scipy.signal
 from vibctl.plant.params import ParameterError
 from vibctl.plant.linearize import Mode
 from vibctl.controllers.lqr_design import LQRDesign, active_states, zoh
-from vibctl.estimation.ekf import EKFTuning, measurement_noise, process_noise
+from vibctl.estimation.ekf import EKFTuning, measurement_noise, process_noise, torque_bias_stands
 from vibctl.estimation.ekf_numerics import disturbance_matrix
 from vibctl.plant.linearize import linearize
 from vibctl.loop.sensors import measurement_names, SensorModel
@@ -143,16 +143,22 @@ def kalman_design(model, tr, dt: float = 1e-3, tuning=None, sensors=None, y_name
     nx, ns = len(idx), len(model.stands)
     pos = {int(i): k for k, i in enumerate(idx)}
     y_names = tuple(y for y in y_names if model.index(y) in pos)
-    Ac = np.zeros((nx + ns, nx + ns))
+    # the reading-bias states (EKFTuning.torque_bias_rw > 0): constant in the model, read with T_M
+    bias = torque_bias_stands(model, y_names, tuning)
+    nb = len(bias)
+    Ac = np.zeros((nx + ns + nb, nx + ns + nb))
     Ac[:nx, :nx] = lin.A[np.ix_(idx, idx)]
-    Ac[:nx, nx:] = disturbance_matrix(model)[idx]
-    Bc = np.vstack([lin.B[idx], np.zeros((ns, model.nu))])
+    Ac[:nx, nx:nx + ns] = disturbance_matrix(model)[idx]
+    Bc = np.vstack([lin.B[idx], np.zeros((ns + nb, model.nu))])
     Phi, Gamma = zoh(Ac, Bc, dt)
-    H = np.zeros((len(y_names), nx + ns))
+    H = np.zeros((len(y_names), nx + ns + nb))
     for i, n in enumerate(y_names):
         H[i, pos[model.index(n)]] = 1.0
-    sel = np.concatenate([idx, model.nx + np.arange(ns)])
-    Q = process_noise(model, tuning, dt)[np.ix_(sel, sel)]
+        owner, sig = n.split(".", 1)
+        if sig == "motor_torque" and owner in bias:
+            H[i, nx + ns + bias.index(owner)] = 1.0
+    sel = np.concatenate([idx, model.nx + np.arange(ns + nb)])
+    Q = process_noise(model, tuning, dt, y_names)[np.ix_(sel, sel)]
     R = measurement_noise(model, y_names, sensors, dt, tuning.torque_reading_scale)
     # scaled coordinates: the SI problem spans many decades
     sc = np.sqrt(np.maximum(np.diag(Q), 1e-300))
@@ -162,7 +168,8 @@ def kalman_design(model, tr, dt: float = 1e-3, tuning=None, sensors=None, y_name
     Ps = scipy.linalg.solve_discrete_are(Phs.T, Hs.T, Q / np.outer(sc, sc), R / np.outer(sy, sy))
     P = Ps * np.outer(sc, sc)
     L = P @ H.T @ np.linalg.inv(H @ P @ H.T + R)
-    names = tuple(model.state_names[i] for i in idx) + tuple(f"{s}.load_disturbance" for s in model.stands)
+    names = (tuple(model.state_names[i] for i in idx) + tuple(f"{s}.load_disturbance" for s in model.stands)
+             + tuple(f"{s}.torque_bias" for s in bias))
     return KalmanDesign(Phi, Gamma, H, Q, R, P, L, y_names, names, idx)
 
 
@@ -278,7 +285,7 @@ def output_feedback_loop(model, d: LQRDesign, kalman: KalmanDesign | None = None
     D = int(meas_delay_steps)
     idx = d.state_index
     nx, ns = len(idx), len(model.stands)
-    ne = nx + ns
+    ne = kd.Phi.shape[0]  # plant states, load disturbances, reading biases (if any)
     ny = kd.H.shape[0]
     m = len(d.inputs)
     n = d.n_active
@@ -338,8 +345,8 @@ def output_feedback_loop(model, d: LQRDesign, kalman: KalmanDesign | None = None
     if nw:
         lead = feedforward_lead + D + comp_delay_steps
         Kw = d.ff_gain @ np.linalg.matrix_power(d.ff_W, lead)
-        dh = zf[nx:]
-        Bdh = Bw_zf[nx:]
+        dh = zf[nx:nx + ns]
+        Bdh = Bw_zf[nx:nx + ns]
         w_post = rows("w") + d.ff_L @ (dh - d.ff_H @ rows("w"))
         Bw_post = d.ff_L @ Bdh
         v = v - Kw @ w_post

@@ -132,7 +132,8 @@ from filterpy.kalman import ExtendedKalmanFilter
 
 from vibctl.native.build import compiled
 from vibctl.loop.contracts import Context
-from vibctl.estimation.ekf_numerics import SampleLayout, augmented_rhs, augmented_step_function, ekf_sample, lower_index
+from vibctl.estimation.ekf_numerics import (SampleLayout, augmented_rhs, augmented_step_function, bias_step_function,
+                                            ekf_sample, lower_index)
 from vibctl.plant.model import MillModel, stand_tensions
 from vibctl.plant.params import ParameterError
 from vibctl.loop.sensors import SensorModel
@@ -158,6 +159,7 @@ __all__ = [
     "initial_covariance",
     "nominal_torques",
     "expected_load_rate",
+    "torque_bias_stands",
     "ConsistencyResult",
     "consistency_runs",
 ]
@@ -197,6 +199,14 @@ class EKFTuning:
     p0_motor_torque, p0_speed_int, p0_load : initial std / T_nom (1).
     p0_tension : initial std / sigma_ref (1).
     p0_looper_angle, p0_looper_rate, p0_looper_int : initial std (rad, rad/s, m/s).
+    torque_reading_scale : multiple of the sensor's torque noise taken as the motor-torque
+        readings' standard deviation (1), in (0, inf).
+    torque_bias_rw : random-walk increment per sample / T_nom (1) of a bias state per
+        motor-torque reading (``y = T_M + b``: a gain error ``g`` of the torque-from-current
+        model reads ``g T_M`` too much, which the bias takes instead of ``d``); 0 (default)
+        leaves the bias states out (:func:`torque_bias_stands`).
+    p0_torque_bias : initial std of the bias / T_nom (1); 0.05 covers a 5 % gain error at
+        nominal torque.
     """
 
     load_rw: float | None = None
@@ -223,6 +233,8 @@ class EKFTuning:
     p0_looper_rate: float = 0.02
     p0_looper_int: float = 0.01
     torque_reading_scale: float = 1.0
+    torque_bias_rw: float = 0.0
+    p0_torque_bias: float = 0.05
 
     def __post_init__(self):
         for fld in fields(self):
@@ -241,18 +253,32 @@ class EKFTuning:
 
 
 # --------------------------------------------------------------------------- model
-def augmented_step(model: MillModel, dt: float, n_sub: int = 1) -> ca.Function:
+def torque_bias_stands(model: MillModel, y_names, tuning: EKFTuning) -> tuple:
+    """The stands whose motor-torque reading gets a bias state (in ``y_names`` order); none if
+    ``tuning.torque_bias_rw`` is 0."""
+    if not tuning.torque_bias_rw > 0:
+        return ()
+    out = []
+    for n in y_names:
+        owner, sig = _kind(n)
+        if sig == "motor_torque" and owner in model.stands:
+            out.append(owner)
+    return tuple(out)
+
+
+def augmented_step(model: MillModel, dt: float, n_sub: int = 1, n_bias: int = 0) -> ca.Function:
     """EKF prediction ``(z, u, p, t) -> (z_next, F)`` with the excitation switched off (cached).
 
     ``z = [x; d]``; ``z_next`` is ``n_sub`` RK4 substeps of :func:`augmented_rhs`
     over ``dt`` (s) with ``u``, ``p`` held and ``d`` constant, tensions clipped at
     zero; ``F`` (dense, ``nz x nz``) its exact Jacobian with respect to ``z``.
     The schedule entry ``excitation`` of ``p`` is ignored (forced to 0).
-    Compiled from :func:`augmented_step_function`.
+    Compiled from :func:`augmented_step_function`; ``n_bias`` reading-bias states held
+    constant are appended to ``z`` (:func:`~vibctl.estimation.ekf_numerics.bias_step_function`).
     """
-    key = ("ekf_step", float(dt), int(n_sub))
+    key = ("ekf_step", float(dt), int(n_sub)) + ((int(n_bias),) if n_bias else ())
     if key not in model.cache:
-        model.cache[key] = compiled(augmented_step_function(model, dt, n_sub))
+        model.cache[key] = compiled(bias_step_function(augmented_step_function(model, dt, n_sub), n_bias))
     return model.cache[key]
 
 
@@ -322,7 +348,7 @@ def _state_stds(model: MillModel, stand_table, gap_table) -> list[float]:
     return std
 
 
-def process_noise(model: MillModel, tuning: EKFTuning, dt: float) -> np.ndarray:
+def process_noise(model: MillModel, tuning: EKFTuning, dt: float, y_names=None) -> np.ndarray:
     """Diagonal process-noise covariance ``Q`` of the augmented state (module docstring).
 
     Parameters
@@ -330,11 +356,14 @@ def process_noise(model: MillModel, tuning: EKFTuning, dt: float) -> np.ndarray:
     model : the plant.
     tuning : :class:`EKFTuning`.
     dt : sample time in s; the per-1 ms variances scale with ``dt / 1 ms``.
+    y_names : the readings; given, the bias states of :func:`torque_bias_stands` follow ``d``
+        (increment ``torque_bias_rw T_nom``).
 
     Returns
     -------
-    ndarray, shape (nx + n_stands, nx + n_stands)
-        ``Q`` in SI units squared (states in ``model.state_names`` order, then ``d``).
+    ndarray, shape (nz, nz)
+        ``Q`` in SI units squared (states in ``model.state_names`` order, then ``d``, then the
+        biases; ``nz = nx + n_stands + n_bias``).
     """
     Tn = nominal_torques(model)
 
@@ -363,20 +392,24 @@ def process_noise(model: MillModel, tuning: EKFTuning, dt: float) -> np.ndarray:
         std += [max(tuning.load_rw_gain * rate[s] * DT_REF, tuning.load_rw_floor * Tn[s]) for s in model.stands]
     else:
         std += [tuning.load_rw * Tn[s] for s in model.stands]
+    if y_names is not None:
+        std += [tuning.torque_bias_rw * Tn[s] for s in torque_bias_stands(model, y_names, tuning)]
     return np.diag(np.square(std) * (dt / DT_REF))
 
 
-def initial_covariance(model: MillModel, tuning: EKFTuning) -> np.ndarray:
+def initial_covariance(model: MillModel, tuning: EKFTuning, y_names=None) -> np.ndarray:
     """Diagonal initial covariance ``P0`` of the augmented state (module docstring).
 
     Parameters
     ----------
     model : the plant.
     tuning : :class:`EKFTuning`.
+    y_names : the readings; given, the bias states of :func:`torque_bias_stands` follow ``d``
+        (std ``p0_torque_bias T_nom``).
 
     Returns
     -------
-    ndarray, shape (nx + n_stands, nx + n_stands)
+    ndarray, shape (nz, nz)
     """
     Tn = nominal_torques(model)
 
@@ -397,6 +430,8 @@ def initial_covariance(model: MillModel, tuning: EKFTuning) -> np.ndarray:
         "looper_int": lambda g: tuning.p0_looper_int,
     }
     std = _state_stds(model, stand_table, gap_table) + [tuning.p0_load * Tn[s] for s in model.stands]
+    if y_names is not None:
+        std += [tuning.p0_torque_bias * Tn[s] for s in torque_bias_stands(model, y_names, tuning)]
     return np.diag(np.square(std))
 
 
@@ -829,13 +864,24 @@ class MillEKF:
         self.y_names = tuple(y_names)
         nx, ns = model.nx, len(model.stands)
         self.nx, self.ns = nx, ns
-        self.state_names = tuple(model.state_names) + tuple(f"{s}.load_disturbance" for s in model.stands)
-        H = np.zeros((len(self.y_names), nx + ns))
-        for i, n in enumerate(self.y_names):
+        for n in self.y_names:
             if n not in model.state_names:
                 raise ParameterError(f"measurement {n!r} is not a state of preset {model.mill.name}; "
                                      f"valid: {', '.join(model.state_names)}")
+        self.bias_stands = torque_bias_stands(model, self.y_names, self.tuning)
+        nb = len(self.bias_stands)
+        self.nb, self.nz = nb, nx + ns + nb
+        self.state_names = (tuple(model.state_names) + tuple(f"{s}.load_disturbance" for s in model.stands)
+                            + tuple(f"{s}.torque_bias" for s in self.bias_stands))
+        H = np.zeros((len(self.y_names), self.nz))
+        self._bias_index = [-1] * len(self.y_names)
+        for i, n in enumerate(self.y_names):
             H[i, model.index(n)] = 1.0
+            owner, sig = _kind(n)
+            if sig == "motor_torque" and owner in self.bias_stands:
+                j = nx + ns + self.bias_stands.index(owner)
+                H[i, j] = 1.0
+                self._bias_index[i] = j
         x0 = ctx.trim.x if self.x0 is None else self.x0
         d0 = np.zeros(ns) if self.d0 is None else self.d0
         if x0.shape != (nx,):
@@ -845,13 +891,13 @@ class MillEKF:
         sensors = self.sensors or getattr(ctx, "sensors", None) or SensorModel()
         D = self.meas_delay_steps
         self.delay = int(getattr(ctx, "meas_delay_steps", 0) or 0) if D is None else int(D)
-        self._step_fn = augmented_step(model, self.dt, self.n_sub)
+        self._step_fn = augmented_step(model, self.dt, self.n_sub, nb)
         self.ekf = DriveEKF(
             self._step_fn, H,
-            Q=process_noise(model, self.tuning, self.dt),
+            Q=process_noise(model, self.tuning, self.dt, self.y_names),
             R=measurement_noise(model, self.y_names, sensors, self.dt, self.tuning.torque_reading_scale),
-            x0=np.concatenate([x0, d0]),
-            P0=initial_covariance(model, self.tuning),
+            x0=np.concatenate([x0, d0, np.zeros(nb)]),
+            P0=initial_covariance(model, self.tuning, self.y_names),
         )
         self._trim = ctx.trim
         self._trims = {}  # restart states per strip configuration
@@ -891,6 +937,9 @@ class MillEKF:
         ekf = self.ekf
         if ekf is None:
             raise ParameterError("MillEKF.export_description called before reset(ctx, y_names)")
+        if self.nb:
+            raise ParameterError("the C export has no torque-reading bias states: export needs "
+                                 f"EKFTuning.torque_bias_rw=0 (got {self.tuning.torque_bias_rw:g})")
         return EKFExportDescription(
             dt=self.dt, n_sub=self.n_sub, y_names=self.y_names, H=_frozen(ekf.H), Q=_frozen(ekf.Q),
             R=_frozen(ekf.R), z0=_frozen(self._z0), P0=_frozen(self._P0), bound=_frozen(self._bound),
@@ -901,7 +950,7 @@ class MillEKF:
     def _native_setup(self, ctx):
         """The compiled one-call sample (:func:`vibctl.estimation.ekf_numerics.ekf_sample`), or ``None`` without one."""
         model, ekf = self.model, self.ekf
-        nz = self.nx + self.ns
+        nz = self.nz
         h_index = [int(np.argmax(r)) for r in ekf.H]
         layout = SampleLayout(nz, model.nu, model.np_, len(self.y_names), self.delay)
         try:
@@ -912,7 +961,7 @@ class MillEKF:
         auto = self._with_automation
         # the compiled function depends on the model, the sample time and the structure only
         key = ("ekf_sample", self.dt, self.n_sub, self.delay, tuple(h_index), self.gate_alpha is not None,
-               bool(self.stale_samples), auto,
+               bool(self.stale_samples), auto, tuple(self._bias_index),
                # the set-up feedforward reads the state only in models without a setup_feedforward output
                tuple(self._trim.x) if auto and f"{model.stands[0]}.setup_feedforward" not in model.output_names
                else None)
@@ -922,9 +971,10 @@ class MillEKF:
             if auto:
                 automation = {"ff": load_feedforward_function(model, self._trim.x, "mill_ekf_ffwd"),
                               "iuT": self._iuT, "ixI": self._ixI, "i_sl": self._i_sl}
-            f = ekf_sample(augmented_step_function(model, self.dt, self.n_sub), h_index, layout,
-                           gate=self.gate_alpha is not None, stale=bool(self.stale_samples), automation=automation,
-                           name="mill_ekf_sample")
+            f = ekf_sample(bias_step_function(augmented_step_function(model, self.dt, self.n_sub), self.nb),
+                           h_index, layout, gate=self.gate_alpha is not None, stale=bool(self.stale_samples),
+                           automation=automation, name="mill_ekf_sample",
+                           bias_index=self._bias_index if self.nb else None)
             # no contraction into fused multiply-adds ("exact": -ffp-contract=off): the library computes
             # what CasADi's virtual machine computes, bit for bit, so runs with and without compiled code agree
             lib = native_library(f, cflags("exact"),
@@ -954,7 +1004,7 @@ class MillEKF:
         """Physical bounds of the estimate deviation from the trim (see the class docstring)."""
         tr = self._trim
         T = nominal_torques(model)
-        b = np.full(self.nx + self.ns, np.inf)
+        b = np.full(self.nz, np.inf)
         for s in model.stands:
             sp = model.mill.stand(s)
             # torque scale: the largest of the nominal rolling torque, the trim shaft torque
@@ -969,6 +1019,8 @@ class MillEKF:
             b[model.index(f"{s}.omega_M")] = dw * sp.gear_ratio
             b[model.index(f"{s}.twist")] = 3.0 * T[s] / sp.K
             b[self.nx + list(model.stands).index(s)] = 3.0 * T[s]
+            if s in self.bias_stands:  # a reading bias beyond 3 torque units is no gain error
+                b[self.nx + self.ns + self.bias_stands.index(s)] = 3.0 * T[s]
         self._bound = b
 
     def compiled_sample(self, ctx):
@@ -997,7 +1049,7 @@ class MillEKF:
                 self._trims[key] = solve_trim(self.model, p).x
             except (TrimError, ValueError, np.linalg.LinAlgError):
                 self._trims[key] = self._trim.x
-        z0 = np.concatenate([self._trims[key], np.zeros(self.ns)])
+        z0 = np.concatenate([self._trims[key], np.zeros(self.nz - self.nx)])
         if self._nat is not None:
             self._nat.state("z")[:] = z0
             self._nat.state("P")[:] = self._P0.ravel(order="F")[lower_index(z0.size)]
@@ -1103,7 +1155,7 @@ class MillEKF:
                 self._restart(p_now)
                 self._hist.clear()
                 xz = ekf.x[:, 0]
-        return xz[: self.nx].copy(), xz[self.nx:].copy()
+        return xz[: self.nx].copy(), xz[self.nx:self.nx + self.ns].copy()
 
     def _update_native(self, y, u_prev, p, t, torque_automation=None):
         """:meth:`update` as one compiled call; the bookkeeping (queue count, restarts) stays here."""
@@ -1141,7 +1193,7 @@ class MillEKF:
         nat.t[0] = t
         self._p_prev = nat.p
         self._t_prev = float(t)
-        return out[: self.nx].copy(), out[self.nx:].copy()
+        return out[: self.nx].copy(), out[self.nx:self.nx + self.ns].copy()
 
     def _torque_automation(self, torque_automation) -> np.ndarray:
         """The basic automation's torque reference of an update (N m per stand) as an array, checked."""
@@ -1163,7 +1215,7 @@ class MillEKF:
 
     def _ref(self, p):
         """Centre of the physical bounds: the trim (speeds), zero disturbance."""
-        r = np.zeros(self.nx + self.ns)
+        r = np.zeros(self.nz)
         r[: self.nx] = self._trim.x
         return r
 
@@ -1373,6 +1425,9 @@ def consistency_runs(model: MillModel, scenario, seeds=range(20), duration: floa
     """
     if truth not in ("plant", "model"):
         raise ParameterError(f"truth={truth!r}; valid: plant, model")
+    if estimator is not None and estimator.tuning.torque_bias_rw > 0:
+        raise ParameterError("consistency_runs has no truth for the torque-reading bias states; "
+                             "valid: EKFTuning.torque_bias_rw=0")
     sensors = sensors or SensorModel()
     est = estimator if estimator is not None else MillEKF(sensors=sensors)
     t = scenario.times(dt, duration)

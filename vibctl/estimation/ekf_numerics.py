@@ -34,7 +34,7 @@ import numpy as np
 from vibctl.plant.model import MillModel
 from vibctl.plant.params import ParameterError
 
-__all__ = ["augmented_rhs", "augmented_step_function", "disturbance_matrix", "lower_index", "ekf_predict",
+__all__ = ["augmented_rhs", "augmented_step_function", "bias_step_function", "disturbance_matrix", "lower_index", "ekf_predict",
            "ekf_mean", "ekf_gate", "ekf_update", "load_feedforward_function", "ekf_sample", "SampleLayout"]
 
 
@@ -141,6 +141,27 @@ def augmented_step_function(model: MillModel, dt: float, n_sub: int = 1) -> ca.F
     return model.cache[key]
 
 
+def bias_step_function(step_sx: ca.Function, n_bias: int) -> ca.Function:
+    """``step_sx`` with ``n_bias`` reading-bias states appended, held constant: ``(z, u, p, t) -> (z_next, F)``.
+
+    The biases (N m, one per motor-torque reading) are random walks: the prediction leaves
+    them unchanged (``F`` holds an identity block for them), they enter only the readings
+    (``y = T_M + b``).  ``n_bias = 0`` returns ``step_sx`` itself.
+    """
+    nb = int(n_bias)
+    if nb == 0:
+        return step_sx
+    nz = step_sx.size1_in(0)
+    z = ca.SX.sym("z", nz + nb)
+    u = ca.SX.sym("u", step_sx.size1_in(1))
+    p = ca.SX.sym("p", step_sx.size1_in(2))
+    t = ca.SX.sym("t")
+    zn, F = step_sx(z[:nz], u, p, t)
+    F_ext = ca.densify(ca.vertcat(ca.horzcat(F, ca.SX(nz, nb)), ca.horzcat(ca.SX(nb, nz), ca.SX.eye(nb))))
+    return ca.Function(step_sx.name() + "_bias", [z, u, p, t], [ca.vertcat(zn, z[nz:]), F_ext],
+                       ["z", "u", "p", "t"], ["z_next", "F"])
+
+
 # --------------------------------------------------------------------------- helpers
 def _sym_lower(name: str, n: int):
     """A symmetric ``n x n`` symbol stored as its lower triangle (column-major), and the full matrix."""
@@ -210,7 +231,7 @@ def _diagonal_r(R) -> np.ndarray:
     return np.diag(Rd).copy()
 
 
-def _update(z, P, y, mask, h_index, r):
+def _update(z, P, y, mask, h_index, r, bias_index=None):
     """Masked update (module docstring): ``(z_post, P_post, nis)`` as expressions.
 
     The readings are independent (diagonal ``R``), so the update is the sequence of
@@ -218,7 +239,8 @@ def _update(z, P, y, mask, h_index, r):
     ``z += c (y_i - z_i) / s``, ``P -= c c' / s`` (the Joseph form for the optimal gain,
     the lower triangle only), ``nis += (y_i - z_i)^2 / s``; equal to the batch update
     with ``S = H P H' + R`` up to rounding, at 3/4 of its operations.  A missing reading
-    (``mask`` 0) has a zero gain.
+    (``mask`` 0) has a zero gain.  ``bias_index[k] >= 0`` (default none) makes reading ``k``
+    the sum of states ``h_index[k]`` and ``bias_index[k]`` (a reading with a bias state).
     """
     nz = z.shape[0]
     L = [[P[i, j] for j in range(i + 1)] for i in range(nz)]  # lower triangle, L[i][j] with i >= j
@@ -229,9 +251,15 @@ def _update(z, P, y, mask, h_index, r):
     zs = [z[i] for i in range(nz)]
     nis = ca.SX(0)
     for k, h in enumerate(h_index):
-        c = col(h)
-        inv_s = 1.0 / (c[h] + r[k])
-        e = mask[k] * (y[k] - zs[h])
+        b = bias_index[k] if bias_index else -1
+        if b < 0:
+            c = col(h)
+            inv_s = 1.0 / (c[h] + r[k])
+            e = mask[k] * (y[k] - zs[h])
+        else:  # the reading is state h plus its bias state b: h_i has two ones
+            c = [ci + cb for ci, cb in zip(col(h), col(b))]
+            inv_s = 1.0 / (c[h] + c[b] + r[k])
+            e = mask[k] * (y[k] - zs[h] - zs[b])
         g = [mask[k] * inv_s * ci for ci in c]  # gain
         zs = [zs[i] + g[i] * e for i in range(nz)]
         L = [[L[i][j] - g[i] * c[j] for j in range(i + 1)] for i in range(nz)]
@@ -424,7 +452,7 @@ def _diagonal(M, what: str) -> np.ndarray:
 
 
 def ekf_sample(step_sx: ca.Function, h_index, layout: SampleLayout, gate: bool = True, stale: bool = True,
-               automation: dict | None = None, name: str = "ekf_sample") -> ca.Function:
+               automation: dict | None = None, name: str = "ekf_sample", bias_index=None) -> ca.Function:
     """One sample of :class:`~vibctl.estimation.ekf.MillEKF` as one function.
 
     ``(s, y, u_new, p_new, t_new, applied, flags, params) -> (s_next, x_est, info)``
@@ -458,6 +486,8 @@ def ekf_sample(step_sx: ca.Function, h_index, layout: SampleLayout, gate: bool =
         :func:`load_feedforward_function`, the torque-trim inputs, the speed-integrator
         states and the speed-loop schedule entry.
     name : the function's name.
+    bias_index : per reading the index of its bias state, or -1 (default: none); a reading
+        with one is the sum of its state and the bias (:func:`bias_step_function`).
 
     Returns
     -------
@@ -522,8 +552,14 @@ def ekf_sample(step_sx: ca.Function, h_index, layout: SampleLayout, gate: bool =
     streak_next, y2_next = streak, y2
     if gate:
         any_ok = ca.sum1(ok) > 0
-        innov = yc - z1[h_index]
-        scale = ca.fmax(ca.vertcat(*[P1[i, i] + r[k] for k, i in enumerate(h_index)]), y2)
+        bi = list(bias_index) if bias_index is not None else [-1] * m
+        if all(b < 0 for b in bi):
+            innov = yc - z1[h_index]
+            scale = ca.fmax(ca.vertcat(*[P1[i, i] + r[k] for k, i in enumerate(h_index)]), y2)
+        else:
+            innov = yc - ca.vertcat(*[z1[i] if b < 0 else z1[i] + z1[b] for i, b in zip(h_index, bi)])
+            scale = ca.fmax(ca.vertcat(*[P1[i, i] + r[k] if b < 0 else P1[i, i] + 2 * P1[i, b] + P1[b, b] + r[k]
+                                         for k, (i, b) in enumerate(zip(h_index, bi))]), y2)
         e2 = innov * innov
         bad = ok * (1 - (e2 <= g * scale))
         lost = bad * (streak + 1 >= g_reset)  # rejected gate_reset times running: a real change
@@ -535,7 +571,7 @@ def ekf_sample(step_sx: ca.Function, h_index, layout: SampleLayout, gate: bool =
         ok = ok * (1 - bad)
 
     # 4. the update
-    z2, P2, nis = _update(z1, P1, yc, ok, h_index, r)
+    z2, P2, nis = _update(z1, P1, yc, ok, h_index, r, bias_index)
 
     # 5. within the physical bounds (a NaN fails every comparison)
     fine = ca.SX(1)

@@ -179,7 +179,7 @@ def _loop_function(plant, dt: float, n_sub: int, sensors, ctrl_prog, est_prog):
         se_n, xz, info = fe(se, y, u_prev, p_prev, t_prev, ca.DM.zeros(fe.nnz_in(5)), flags, ca.DM(est_prog.params))
         event_e = (1 - (info[0] == 1) + (ca.sum1(xz - xz == 0) < xz.size1())) > 0
         rejected = info[1]
-        xs, d = xz[:nx], xz[nx:]
+        xs, d = xz[:nx], xz[nx:nx + fc.nnz_in(2)]  # reading-bias states, if any, follow d
         nxz = fe.nnz_out(1)
     else:
         xz, xs, d, nxz = ca.MX(0, 1), x, ca.MX.zeros(fc.nnz_in(2)), 0
