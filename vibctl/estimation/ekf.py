@@ -30,6 +30,14 @@ through a zero-copy CasADi function buffer.  The measurements are states, so
 ``H`` is a 0/1 selection matrix.  One RK4 step per 1 ms sample is enough: 2 and
 4 substeps change the shaft-torque estimate by < 1e-4 of its error.
 
+**Torque-reading bias** (``EKFTuning.torque_bias_rw > 0``, off by default): one more state
+``b_S`` (N m) per motor-torque reading, appended after ``d``; the reading is ``T_M + b`` and the
+prediction holds ``b`` (a random walk).  A gain error ``g`` of the torque-from-current model
+reads ``g T_M`` too much; without ``b`` the filter takes it for load.  ``b`` is told from ``d``
+because the current loop ties ``T_M`` to the torque reference the filter knows; on csp-f2-f4 under
+field conditions a +5 % gain error is estimated within 4 % of ``g T_M`` after 3 s
+(docs/output-feedback.md "The torque reading's bias state").  The C export refuses it.
+
 **Filter** (:class:`DriveEKF`, a filterpy ``ExtendedKalmanFilter``; textbook
 symbols ``x, P, F, H, Q, R, K, S, y``)::
 
