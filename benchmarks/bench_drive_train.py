@@ -14,8 +14,8 @@ csp-f2-f4, every design on the nominal (two-inertia, first-order torque lag) mod
   damping ``--torque-zeta`` 0.7) on the same stands.
 
 Per case and design: the linear loop of the design on that plant (``linearize_document`` with
-``plant_overrides``: the loop's mode of the option, its ``zeta``; the loop's least-damped mode; the
-pivot's torsional mode; the disk margin of the LQR loops), and
+``plant_overrides``: the loop's mode of the option, its ``zeta``; the loop's least-damped mode above 1 Hz; the
+pivot's torsional mode; the disk margin at the torque inputs), and
 the nonlinear field ``tail-out`` run: F3's shaft-torque oscillation after the event as a ratio to
 ``pi``'s on the same plant, and the run's status.
 
@@ -39,7 +39,7 @@ from vibctl.loop.scenarios import get_scenario
 from vibctl.loop.simulate import simulate
 from vibctl.plant.model import build_model
 from vibctl.plant.presets import load_preset
-from vibctl.registry import make_controller
+from vibctl.registry import make_controller, split_controller_list
 
 DESIGNS = ("lqr-drive+ekf", "lqr-combined+ekf", "nmpc-drive+ekf")
 
@@ -92,7 +92,9 @@ def linear_figures(model, name: str, po: dict) -> dict:
     if tors is None:
         marked = [m for m in doc["modes"] if m.get("torsional") and m["stand"] == model.mill.pivot]
         tors = marked[0] if marked else None
-    least = min(doc["modes"], key=lambda m: m["zeta"]) if doc["modes"] else None
+    # the least-damped mode above 1 Hz (the NMPC loop's slow 0.12 Hz pair is left out, as in docs/model.md)
+    fast = [m for m in doc["modes"] if m["freq_hz"] > 1.0]
+    least = min(fast, key=lambda m: m["zeta"]) if fast else None
     return {"drive_train_modes": doc["drive_train_modes"],
             "least_damped": None if least is None else {"freq_hz": least["freq_hz"], "zeta": least["zeta"]},
             "torsional_zeta": None if tors is None else tors["zeta"],
@@ -142,7 +144,7 @@ def main(argv=None) -> int:
               f"({time.perf_counter() - t0:.0f} s)", flush=True)
         out.append({"kind": kind, "f_hz": f, "stands": stands, "controller": "pi", "osc_after_Nm": osc_pi,
                     "ratio": 1.0, "status": st_pi, **lf})
-        for name in a.designs.split(","):
+        for name in split_controller_list(a.designs):
             t0 = time.perf_counter()
             osc, st = run_one(model, name, po, a.seed)
             lf = linear_figures(model, name, po)

@@ -23,7 +23,7 @@ from vibctl.loop.scenarios import get_scenario
 from vibctl.loop.simulate import simulate
 from vibctl.plant.model import build_model
 from vibctl.plant.presets import load_preset
-from vibctl.registry import make_controller
+from vibctl.registry import make_controller, split_controller_list
 
 DESIGNS = ("lqr-drive+ekf", "lqr-combined+ekf", "nmpc-drive+ekf", "lqr-tension+ekf", "nmpc-tension+ekf", "pi")
 
@@ -52,7 +52,7 @@ def main(argv=None):
     seeds = [int(s) for s in a.seeds.split(",")]
     model = build_model(load_preset("csp-f2-f4"))
     rec = {}
-    for name in a.designs.split(","):
+    for name in split_controller_list(a.designs):
         for seed in seeds:
             figs, status = measure(model, name, seed)
             rec.setdefault(name, {})[seed] = {"status": status, "stands": figs}

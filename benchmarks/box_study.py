@@ -158,7 +158,7 @@ def main(argv=None) -> int:
     for d, v in doc["designs"].items():
         for w in v["worst"][:3]:
             print(f"{d} {w['status']} ratio {w['ratio']:.3f}: {w['command']}")
-    failed = sum(v["failed_draws"] for d, v in doc["designs"].items() if d in DRIVE_SIDE)
+    failed = sum(v["failed_draws"] for d, v in doc["designs"].items() if d.split(":", 1)[0] in DRIVE_SIDE)
     return 1 if failed else 0
 
 

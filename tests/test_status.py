@@ -105,3 +105,54 @@ def test_assert_reduction_fails_on_a_wrecked_run_with_its_status():
     with pytest.raises(AssertionError, match="roll_reversed"):
         vibctl.assert_reduction("csp-f2-f4", "impact", "lqr-drive", max_ratio=0.9, conditions="ideal",
                                 plant_overrides={"F3.K": 3.3e6})
+
+
+def _osc_signals(model, t, amp_of_t, f_hz=55.0):
+    """Every stand's shaft torque: a 1.8 MN m steady part plus a sine of amplitude ``amp_of_t`` (N m)."""
+    x = 1.8e6 + amp_of_t * np.sin(2 * np.pi * f_hz * t)
+    return {f"{s}.shaft_torque": x for s in model.stands}
+
+
+def test_a_growing_shaft_oscillation_is_named_and_a_ring_down_is_not(f2f4):
+    """oscillation_events on constructed signals (4 s at 1 kHz, a 55 Hz sine, well above the check's 30 Hz
+    corner, so the high-pass keeps it within a few per cent): an amplitude growing from 30 kN m to a
+    280 kN m limit cycle (rms 21 -> 200 kN m, 9.4x against the threshold's 3x) fires on every stand; a
+    ring-down after an event at 3.6 s (the last window's second half far below its first) and a
+    constant 30 kN m oscillation (ratio 1) do not; a growth to 100 kN m amplitude (rms 71 kN m, below the
+    100 kN m floor) does not either."""
+    from vibctl.loop.envelope import OSC_FLOOR_NM, OSC_GROWTH, oscillation_events
+
+    t = np.arange(4000) * 1e-3
+    grow = 3e4 + 2.5e5 * np.clip((t - 0.5) / 1.5, 0.0, 1.0)
+    ev = oscillation_events(f2f4, _osc_signals(f2f4, t, grow), t)
+    assert [e["stand"] for e in ev] == list(f2f4.stands)
+    assert all(e["event"] == "oscillation_growing" and e["value"] > 2 * OSC_GROWTH for e in ev), ev
+    assert all(e["rms_last_Nm"] > OSC_FLOOR_NM for e in ev)
+    ring = 3e4 + 5e5 * np.where(t >= 3.6, np.exp(-(t - 3.6) / 0.05), 0.0)
+    assert oscillation_events(f2f4, _osc_signals(f2f4, t, ring), t) == []
+    assert oscillation_events(f2f4, _osc_signals(f2f4, t, np.full_like(t, 3e4)), t) == []
+    small = 1e4 + 9e4 * np.clip((t - 0.5) / 1.5, 0.0, 1.0)
+    assert oscillation_events(f2f4, _osc_signals(f2f4, t, small), t) == []
+
+
+@pytest.mark.slow
+def test_a_destabilised_second_shaft_mode_ends_oscillation_growing(f2f4):
+    """The earlier nmpc-drive+ekf estimator (the motor torque trusted as a clean reading, no input-side
+    noise) on a plant whose F3 has a second shaft mode at 60 Hz: its loop holds that mode at zeta -0.007
+    and in a 4 s field steady run the motor-side shaft torque above 30 Hz grows from about 29 to about
+    200 kN m rms (a limit cycle from 2 s on). No envelope check trips; the run is named by the growth."""
+    import sys
+    from pathlib import Path
+
+    import vibctl
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    from bench_drive_train import second_mode_overrides
+
+    po = second_mode_overrides(f2f4.mill, ["F3"], 60.0)
+    c, e = vibctl.make_controller("nmpc-drive+ekf:ekf.actuator=1e-4,ekf.torque_reading_scale=1")
+    r = vibctl.simulate(f2f4, vibctl.get_scenario("steady"), c, estimator=e, seed=0, conditions="field",
+                        plant_overrides=po, duration=4.0)
+    assert r.status == "oscillation_growing", (r.status, r.events)
+    ev = [x for x in r.events if x["event"] == "oscillation_growing"]
+    assert [x["stand"] for x in ev] == ["F3"]

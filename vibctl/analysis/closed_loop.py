@@ -31,7 +31,7 @@ from vibctl.controllers.lqr import closed_loop_modes
 from vibctl.analysis.margins import input_disk_margin
 
 __all__ = ["linearize_document", "drive_train_modes", "DRIVE_TRAIN_MODE_STATES", "operating_point", "closed_loop", "torsional_damping", "nmpc_feedback_gain",
-           "nmpc_closed_loop", "nmpc_modes", "nmpc_output_feedback_loop", "nmpc_output_feedback_modes",
+           "nmpc_closed_loop", "nmpc_input_disk_margin", "nmpc_modes", "nmpc_output_feedback_loop", "nmpc_output_feedback_modes",
            "nmpc_torsional_mode", "damping_grid", "DampingGrid"]
 
 
@@ -263,13 +263,13 @@ def linearize_document(model, scenario_name="steady", controller_name=None, dt=1
         if base in ("none", "pi"):
             ms = modes(lin.A, lin.state_names, 0.1, 500.0, stands=lin.stands)
         elif _is_nmpc(base) and _with_ekf(controller_name):  # with the estimator (nmpc_output_feedback_loop)
-            if lin_loop is None:
-                ms = nmpc_output_feedback_modes(controller_name, model, tr, dt, conditions)
-            else:
-                from vibctl.controllers.lqg_design import output_feedback_modes as _of_modes
+            from vibctl.controllers.lqg_design import output_feedback_modes as _of_modes
 
-                nl = nmpc_output_feedback_loop(controller_name, model, tr, dt, conditions, plant=lin_loop)
-                ms, loop_names = _of_modes(nl, (0.1, 0.5 / dt), stands=model.stands), nl.names
+            nl = nmpc_output_feedback_loop(controller_name, model, tr, dt, conditions, plant=lin_loop)
+            ms = _of_modes(nl, (0.1, 0.5 / dt), stands=model.stands)
+            if lin_loop is not None:
+                loop_names = nl.names
+            dm = nmpc_input_disk_margin(nl)
             tm, share = nmpc_torsional_mode(controller_name, model, tr, dt, conditions, plant=lin_loop)
             loop = ("output feedback: the NMPC's fast-path gain at the trim on the EKF's steady-state Kalman "
                     "filter" + (", one sample each of measurement and computation delay" if conditions == "field"
@@ -743,6 +743,29 @@ def nmpc_output_feedback_loop(spec: str, model, tr, dt: float = 1e-3, conditions
     Bu[sl["x"]] = Bp
     loop = OutputFeedbackLoop(A, np.zeros((N, 0)), u_now, tuple(names), dt, None, kd, T, Bu)
     return (loop, A_open) if with_open else loop
+
+
+NMPC_MARGIN_SLOW_HZ = 1.0  # the NMPC loops' disk margin: the band above this frequency (Hz)
+
+
+def nmpc_input_disk_margin(loop) -> dict | None:
+    """Disk margin of an ``nmpc-*+ekf`` design's linear loop (:func:`nmpc_output_feedback_loop`)
+    broken at the controlled drives' torque inputs (:func:`input_disk_margin`).
+
+    The loop is broken where the applied inputs enter the plant (``loop.plant_input``); the
+    controller's own copies of what it applied (the estimator's replay, the input integrals)
+    stay closed, as in the ``lqr-*+ekf`` loops. The inputs are named by the loop's replayed-input
+    states (``uhist.0.<input>``, in the order of ``loop.Cu``). None when the design commands no
+    torque trim.
+
+    The margin is taken above :data:`NMPC_MARGIN_SLOW_HZ` (1 Hz): the linear loop of
+    ``nmpc-drive+ekf`` holds a slow pole pair at 0.12 Hz outside the unit circle (the QP's
+    dependence on the measured parameters held at the trim; the nonlinear runs do not show it),
+    which would make the margin of the whole loop 0 at every setting; ``"slow_unstable_poles"``
+    counts such poles and ``"band_hz"`` gives the band.
+    """
+    names = [n[len("uhist.0."):] for n in loop.names if n.startswith("uhist.0.")]
+    return input_disk_margin(loop.A, loop.plant_input, loop.Cu, names, loop.dt, slow_hz=NMPC_MARGIN_SLOW_HZ)
 
 
 def nmpc_output_feedback_modes(spec: str, model, tr, dt: float = 1e-3, conditions: str = "field",

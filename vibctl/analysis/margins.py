@@ -73,7 +73,7 @@ def _sensitivity_balanced(A, B, C, D, dt, omega):
     return out
 
 
-def disk_margin(A, B, C, D=None, dt: float | None = None, omega=None) -> dict:
+def disk_margin(A, B, C, D=None, dt: float | None = None, omega=None, slow_hz: float | None = None) -> dict:
     """Symmetric (balanced, skew 0) disk margin of the loop ``L = C (zI - A)^-1 B + D`` closed by
     negative unit feedback.
 
@@ -91,6 +91,10 @@ def disk_margin(A, B, C, D=None, dt: float | None = None, omega=None) -> dict:
     omega : frequencies in rad/s (default: 2000 log-spaced from 1e-2 rad/s up to the Nyquist
         frequency, or 1e4 rad/s in continuous time, with the closed-loop pole frequencies, then
         finer grids between the neighbours of the eight highest peaks, twice).
+    slow_hz : with a frequency in Hz, the margin in the band above it only: closed-loop poles
+        below ``slow_hz`` (modulus, as ``|ln z| / (2 pi dt)``) are not checked for stability and the
+        default grid starts at ``2 pi slow_hz``; the result then holds ``"slow_unstable_poles"``
+        (how many poles below the band lie outside the unit circle) and ``"band_hz"``.
 
     Returns
     -------
@@ -109,14 +113,26 @@ def disk_margin(A, B, C, D=None, dt: float | None = None, omega=None) -> dict:
     D = np.zeros((m, m)) if D is None else np.atleast_2d(np.asarray(D, dtype=float))
     w_max = np.pi / dt if dt else 1e4
     poles = np.linalg.eigvals(A - B @ np.linalg.solve(np.eye(m) + D, C))
+    w_min = 1e-2
+    extra = {}
+    if slow_hz is not None:
+        w_min = 2 * np.pi * float(slow_hz)
+        s_poles = np.log(poles.astype(complex) + 1e-300) / dt if dt else poles.astype(complex)
+        slow = np.abs(s_poles) < w_min
+        unstable = (np.abs(poles) > 1 + 1e-9) if dt else (poles.real > 1e-9 * max(1.0, np.max(np.abs(poles))))
+        extra = {"slow_unstable_poles": int(np.count_nonzero(slow & unstable)),
+                 "band_hz": [float(slow_hz), float(w_max / (2 * np.pi))]}
+        poles = poles[~slow]
     # (a pole on the boundary, such as an uncontrollable integrator, within rounding, is not unstable)
-    if (np.max(np.abs(poles)) > 1 + 1e-9) if dt else (np.max(poles.real) > 1e-9 * max(1.0, np.max(np.abs(poles)))):
-        return {"alpha": 0.0, "freq_hz": 0.0, "gain_margin_db": 0.0, "phase_margin_deg": 0.0}
+    if len(poles) and ((np.max(np.abs(poles)) > 1 + 1e-9) if dt
+                       else (np.max(poles.real) > 1e-9 * max(1.0, np.max(np.abs(poles))))):
+        return {"alpha": 0.0, "freq_hz": 0.0, "gain_margin_db": 0.0, "phase_margin_deg": 0.0, **extra}
     if omega is None:
         # a log grid with the closed-loop pole frequencies (the peaks of S lie near them), then
         # finer grids between the neighbours of the highest local peaks
         wp = np.abs(np.angle(poles)) / dt if dt else np.abs(poles.imag)
-        w = np.unique(np.concatenate([np.logspace(-2, np.log10(w_max), 2000), wp[(wp > 1e-2) & (wp <= w_max)]]))
+        w = np.unique(np.concatenate([np.logspace(np.log10(w_min), np.log10(w_max), 2000),
+                                      wp[(wp > w_min) & (wp <= w_max)]]))
         cand_w, cand_M = [w], [_sensitivity_balanced(A, B, C, D, dt, w)]
         for _ in range(2):
             ww, MM = cand_w[-1], cand_M[-1]
@@ -144,10 +160,10 @@ def disk_margin(A, B, C, D=None, dt: float | None = None, omega=None) -> dict:
     a = alpha / 2
     gm = float("inf") if a >= 1 else 20 * np.log10((1 + a) / (1 - a))
     return {"alpha": float(alpha), "freq_hz": float(w[k_best] / (2 * np.pi)), "gain_margin_db": float(gm),
-            "phase_margin_deg": float(np.degrees(2 * np.arctan(a)))}
+            "phase_margin_deg": float(np.degrees(2 * np.arctan(a))), **extra}
 
 
-def input_disk_margin(A, Bu, Cu, input_names, dt: float) -> dict | None:
+def input_disk_margin(A, Bu, Cu, input_names, dt: float, slow_hz: float | None = None) -> dict | None:
     """Disk margins of a discrete closed loop ``s+ = A s`` broken at the drives' torque inputs.
 
     ``Bu`` is where the applied inputs ``Cu s`` enter the plant (``A`` contains ``Bu Cu``).
@@ -155,7 +171,7 @@ def input_disk_margin(A, Bu, Cu, input_names, dt: float) -> dict | None:
     ``L = -Cu_t (zI - (A - Bu_t Cu_t))^-1 Bu_t``.  Returns the multi-loop margin
     (:func:`disk_margin`: every torque input perturbed at once) with ``"inputs"``, and
     ``"loop_at_a_time"``: per input, the margin with only that loop broken (None without a
-    torque input).
+    torque input).  ``slow_hz``: the margin above that frequency only (:func:`disk_margin`).
     """
     sel = [i for i, nm in enumerate(input_names) if nm.endswith(".torque_trim")]
     if not sel:
@@ -163,7 +179,7 @@ def input_disk_margin(A, Bu, Cu, input_names, dt: float) -> dict | None:
 
     def margin(cols):
         B, C = Bu[:, cols], Cu[cols]
-        return disk_margin(A - B @ C, B, -C, dt=dt)
+        return disk_margin(A - B @ C, B, -C, dt=dt, slow_hz=slow_hz)
 
     out = margin(sel)
     out["inputs"] = [input_names[i] for i in sel]

@@ -30,6 +30,16 @@ status                      fires when                                          
 The set speed of a stand is its roll speed at the run's trim (the speed loops hold it); the set
 tension of a span is the span's ``sigma_ref``.
 
+A run whose shaft torque oscillates and grows without tripping any of these checks (a drive-train
+mode the loop destabilises, held at a limit cycle by the strip's nonlinearities) is
+``oscillation_growing`` (:func:`oscillation_events`): a stand's shaft-torque RMS (the motor-side shaft's, ``S.motor_shaft_torque``, on a plant with a
+second shaft mode) above
+``OSC_CORNER_HZ`` (30 Hz, 4th-order Butterworth high-pass, forward-backward, per window) over the
+run's last ``OSC_WINDOW_S`` (0.5 s) more than ``OSC_GROWTH`` (3) times that over its first
+(after the first ``OSC_DROP_S``, 0.1 s, of the run), above ``OSC_FLOOR_NM`` (100 kN m), and not
+decaying within the last window (its second half's RMS at least ``OSC_HOLD`` (0.8) of its first
+half's): a ring-down after an event is not a growing oscillation.
+
 A command beyond what the actuator can do is clipped to its range before it reaches the plant
 (:class:`ActuatorRange`) and counted; a run with any clipped command is ``command_clipped``:
 
@@ -47,8 +57,10 @@ more specific ``strip_slack`` status of :func:`vibctl.loop.simulate.slack_events
 from __future__ import annotations
 
 import numpy as np
+from scipy.signal import butter, filtfilt
 
-__all__ = ["envelope_events", "span_threaded", "ActuatorRange", "SPEED_TRIM_RANGE", "ENVELOPE_STATUSES", "ROLL_REVERSED_FRACTION", "SPEED_BAND", "SPEED_HOLD_S",
+__all__ = ["envelope_events", "oscillation_events", "OSC_CORNER_HZ", "OSC_WINDOW_S", "OSC_DROP_S", "OSC_GROWTH",
+           "OSC_FLOOR_NM", "OSC_HOLD", "span_threaded", "ActuatorRange", "SPEED_TRIM_RANGE", "ENVELOPE_STATUSES", "ROLL_REVERSED_FRACTION", "SPEED_BAND", "SPEED_HOLD_S",
            "TENSION_BAND", "TENSION_HOLD_S", "TREND_S", "ESTABLISHED_S", "SATURATION_MARGIN", "SATURATION_SHARE"]
 
 ENVELOPE_STATUSES = ("roll_reversed", "speed_off", "tension_out_of_band", "torque_saturated")
@@ -61,6 +73,12 @@ TENSION_HOLD_S = 0.05  # s
 SATURATION_MARGIN = 1e-3  # relative to the torque limit
 SATURATION_SHARE = 0.2  # of the run's samples
 SPEED_TRIM_RANGE = 0.2  # of the speed reference
+OSC_CORNER_HZ = 30.0  # Hz: the growing-oscillation check's high-pass (above the torsional modes' 8-20 Hz)
+OSC_WINDOW_S = 0.5  # s: its first and last windows
+OSC_DROP_S = 0.1  # s: the start of the run left out (the loop settling from the trim)
+OSC_GROWTH = 3.0  # the last window's RMS over the first's
+OSC_FLOOR_NM = 1.0e5  # N m: the last window's RMS at least this (2-5 % of a stand's rated torque)
+OSC_HOLD = 0.8  # the last window's second half against its first half: not a ring-down
 TREND_S = 0.1  # s: the speed and tension checks read the mean over the last TREND_S (the torsional and
 # tension oscillations, 14-20 Hz, average out; a set-point excursion does not)
 ESTABLISHED_S = 0.1  # s in the tension band before a span counts as established after threading
@@ -198,3 +216,52 @@ def envelope_events(model, trim, signals: dict, P: np.ndarray, t: np.ndarray) ->
             found["tension_out_of_band"].append({"event": "tension_out_of_band", "gap": g.name, "t": float(t[k]),
                                                  "value": worst, "threshold": list(TENSION_BAND)})
     return [e for k in ENVELOPE_STATUSES for e in found[k]]
+
+
+def oscillation_events(model, signals: dict, t: np.ndarray) -> list[dict]:
+    """Stands whose shaft-torque oscillation grows over the run (``oscillation_growing``).
+
+    Parameters
+    ----------
+    model : the simulated plant (its stands).
+    signals : the run's signals (``F3.shaft_torque``, or ``F3.motor_shaft_torque`` when present, in N m).
+    t : sample times in s (uniform).
+
+    Returns
+    -------
+    list of dict
+        ``{"event": "oscillation_growing", "stand", "t", "value", "threshold"}`` per stand that
+        fires: ``t`` the last window's start, ``value`` its high-pass RMS over the first window's,
+        ``threshold`` :data:`OSC_GROWTH`; ``"rms_first_Nm"`` and ``"rms_last_Nm"``.  Empty for a run
+        shorter than :data:`OSC_DROP_S` plus two windows.
+    """
+    if t.size < 2:
+        return []
+    dt = float(t[1] - t[0])
+    n_w = int(round(OSC_WINDOW_S / dt))
+    n_0 = int(round(OSC_DROP_S / dt))
+    if t.size < n_0 + 2 * n_w or OSC_CORNER_HZ >= 0.5 / dt:
+        return []
+    b, a = butter(4, OSC_CORNER_HZ, btype="high", fs=1.0 / dt)
+
+    def rms(x):
+        return float(np.sqrt(np.mean(filtfilt(b, a, x) ** 2)))
+
+    out = []
+    for s in model.mill.stands:
+        key = f"{s.name}.motor_shaft_torque" if f"{s.name}.motor_shaft_torque" in signals else f"{s.name}.shaft_torque"
+        x = np.asarray(signals[key], dtype=float)
+        if not np.all(np.isfinite(x)):
+            continue
+        first, last = x[n_0:n_0 + n_w], x[-n_w:]
+        r0, r1 = rms(first), rms(last)
+        if r1 <= OSC_FLOOR_NM or r1 <= OSC_GROWTH * r0:
+            continue
+        h = n_w // 2
+        y = filtfilt(b, a, last)
+        if np.sqrt(np.mean(y[h:] ** 2)) < OSC_HOLD * np.sqrt(np.mean(y[:h] ** 2)):
+            continue
+        out.append({"event": "oscillation_growing", "stand": s.name, "t": float(t[-n_w]),
+                    "value": r1 / max(r0, 1e-300), "threshold": OSC_GROWTH,
+                    "rms_first_Nm": r0, "rms_last_Nm": r1})
+    return out

@@ -83,7 +83,7 @@ from vibctl.plant.model import MillModel, build_model
 from vibctl.plant.params import ParameterError, apply_overrides
 from vibctl.loop.scenarios import Scenario
 from vibctl.loop.sensors import SensorModel, Sensors, measurement_names, sensor_model
-from vibctl.loop.envelope import ActuatorRange, envelope_events, span_threaded
+from vibctl.loop.envelope import ActuatorRange, envelope_events, oscillation_events, span_threaded
 from vibctl.loop.stepping import BLOCK, block_function, run_blocks, compiled_step, evaluate_outputs  # noqa: F401 (re-exported)
 from vibctl.loop.stepping import check_step_resolves, step_call
 from vibctl.plant.trim import Trim
@@ -96,7 +96,7 @@ CONDITIONS = tuple(CONDITION_TYPES)  # ("ideal", "field")
 # (a strip break, a fault of the mill, ranks below what a design does about it: the run names the
 # harm a design let happen over the break itself)
 STATUS_SEVERITY = ("non_finite_state", "roll_reversed", "strip_slack", "tension_out_of_band", "speed_off",
-                   "torque_saturated", "command_clipped", "controller_failure", "strip_break", "estimator_restart",
+                   "oscillation_growing", "torque_saturated", "command_clipped", "controller_failure", "strip_break", "estimator_restart",
                    "solver_fallback")
 OVERRUN_SKIP = 10  # the first samples (code loading, caches) do not count as overruns
 
@@ -465,6 +465,9 @@ def simulate(model: MillModel, scenario: Scenario, controller, estimator=None, *
     envelope = envelope_events(plant, cond.trim, signals, P, t)  # the operating envelope (vibctl.loop.envelope)
     events += envelope
     status_events += [e["event"] for e in envelope]
+    growing = oscillation_events(plant, signals, t)  # a shaft-torque oscillation growing over the run
+    events += growing
+    status_events += [e["event"] for e in growing[:1]]
     if clipped:
         status_events.append("command_clipped")
     parted = [*inj.breaks, *(Fault("break", e.stand, float(e.t)) for e in scenario.events if e.kind == "strip_break")]
