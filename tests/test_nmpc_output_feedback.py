@@ -109,3 +109,21 @@ def test_drive_design_is_overdamped_on_the_nonlinear_plant(mill):
     assert np.abs(y_nl).max() == pytest.approx(np.abs(y_lin).max(), rel=0.15)  # the first swing (2 % measured; 7 % with the earlier tuning)
     b_nl, b_lin = sg.bandpass(y_nl, 1000.0, 5.0, 60.0), sg.bandpass(y_lin, 1000.0, 5.0, 60.0)
     assert np.corrcoef(b_nl[:300], b_lin[:300])[0, 1] > 0.85
+
+
+def test_nmpc_loop_reports_its_disk_margin_and_input_side_noise_raises_it():
+    """linearize_document of nmpc-drive+ekf (csp-f2-f4 tail-out before the event, field) holds the disk
+    margin at F3's torque input, taken above 1 Hz (the linear loop's slow 0.12 Hz pair lies outside the
+    unit circle and is counted, not checked). The shipped estimator trusts its model of the command's
+    effect: a margin of about 0.15 near 34 Hz (below 0.3: a phase margin under 17 deg). Input-side
+    process noise with the reading trusted 100x less recovers the state feedback's input margin:
+    about 0.76 (above 0.5, the disk-margin target). The bounds sit far from both values so the
+    margin's frequency grid does not decide them."""
+    m = build_model(load_preset("csp-f2-f4"))
+    doc = linearize_document(m, "tail-out", "nmpc-drive+ekf", conditions="field")
+    dm = doc["disk_margin"]
+    assert dm["inputs"] == ["F3.torque_trim"] and dm["band_hz"][0] == 1.0 and dm["slow_unstable_poles"] == 2
+    assert 0.05 < dm["alpha"] < 0.3 and 20.0 < dm["freq_hz"] < 50.0, dm
+    robust = linearize_document(m, "tail-out", "nmpc-drive+ekf:ekf.actuator=0.015,ekf.torque_reading_scale=100",
+                                conditions="field")["disk_margin"]
+    assert robust["alpha"] > 0.5, robust
