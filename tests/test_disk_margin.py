@@ -91,3 +91,20 @@ def test_output_feedback_lqr_keeps_a_disk_margin_of_half_at_the_torque_inputs():
                             conditions="field")["disk_margin"]
     # the target of docs/output-feedback.md, alpha >= 0.5: +-4.4 dB of gain and +-28 deg of phase at once
     assert dm["alpha"] >= 0.5
+
+
+def test_slow_band_leaves_out_a_slow_unstable_pole_and_keeps_the_fast_margin():
+    """The loop L(z) = k/z (k = 0.5, dt = 1 ms: alpha = 2 (1 - k)/(1 + k) = 2/3 at Nyquist) beside a
+    decoupled state with a pole at z = 1.0005 (a 0.08 Hz-scale divergence, |ln z| / (2 pi dt) = 0.08 Hz):
+    the closed loop is unstable, so the whole-loop margin is 0; above 1 Hz the margin is the loop's
+    own 2/3 (to 1e-9: the closed form sits on the grid's Nyquist point) and the slow pole is counted."""
+    from vibctl.analysis.margins import disk_margin
+
+    k, dt = 0.5, 1e-3
+    A = np.array([[0.0, 0.0], [0.0, 1.0005]])
+    B = np.array([[1.0], [0.0]])
+    C = np.array([[k, 0.0]])
+    assert disk_margin(A, B, C, dt=dt)["alpha"] == 0.0
+    dm = disk_margin(A, B, C, dt=dt, slow_hz=1.0)
+    assert dm["slow_unstable_poles"] == 1 and dm["band_hz"][0] == 1.0 and abs(dm["band_hz"][1] - 500.0) < 1e-9
+    assert abs(dm["alpha"] - 2 * (1 - k) / (1 + k)) < 1e-9, dm
