@@ -602,6 +602,11 @@ class NMPCDrive(_NMPC):
             prepared QP.  Default 0: any change.
         time_budget : seconds per sample after which the shifted plan is applied instead (None: off,
             so that simulations do not depend on the machine's load).
+        deadline, deadline_clock, flop_rate : the per-sample budget (:class:`RuntimeSettings`): a
+            fraction of the sample time (default 0.8), counted in floating-point operations at
+            ``flop_rate`` flop/s (``"flops"``, default: the same decisions on every machine), in wall
+            time (``"wall"``) or ``"off"``; a sample over it applies the fast path's or the fallback's
+            command and counts in ``deadline_misses``.
         codegen : see :class:`ShootingOCP` (native libraries).
         ipopt_options : options of the ``solver="ipopt"`` reference (API only).
 
