@@ -42,7 +42,7 @@ def test_c_identifier():
     (["--controller", "lqr-drive", "--scenario", "nope"], "unknown scenario"),
     (["--controller", "lqr-drive", "--plant-set", "F3.nope=1"], "unknown parameter 'nope'"),
     (["--controller", "nmpc-drive+ekf:nope=1"], "nope"),
-    (["--controller", "lqr-drive+ekf:bite.on=1", "--conditions", "field"], "head-bite feedforward (bite.on) is not exported"),
+    (["--controller", "nmpc-drive+ekf:bite.on=1", "--conditions", "field"], "head-bite feedforward (bite.on) is not exported"),
     (["--controller", "lqr-drive+ekf", "--fault", "torque_limit:F3@0.5=0.5"], "--fault acts in the runs of the check"),
     (["--controller", "lqr-drive+ekf", "--check", "--fault", "torque_limit:F9@5.0=0.5"], "acts on a stand"),
     (["--controller", "lqr-drive+ekf", "--check", "--fault", "torque_limit:F3@99=0.5"], "outside the run"),
@@ -579,3 +579,29 @@ def test_a_twin_that_falls_back_elsewhere_is_no_rounding_floor():
     assert decisions_split(ref, ref).size == 0
     assert decisions_split(ref, [(0, 0), (0, 0), (0, 0), (1, 1)]).tolist() == [1, 3]  # the same total
     assert decisions_split(ref, [(0, 0), (1, 1), (2, 2), (2, 2)]).tolist() == [2]
+
+
+@needs_cc
+def test_field_bite_feedforward_export_matches_python(mill_model, tmp_path):
+    """``lqr-drive+ekf:bite.on=1`` exported for field conditions on csp-f2-f4 ``bite``: the C tracks the
+    head from F3's load-cell detection, predicts F4's bite and adds the same pre-load and brake pulse
+    on F4's torque trim as the Python feedforward, on the same sample (a pulse one sample early or late
+    would differ by its amplitude, MN m)."""
+    spec = "lqr-drive+ekf:bite.on=1"
+    meta = export_controller(mill_model, spec, tmp_path, scenario="bite", conditions="field")
+    assert meta["bite"]["stands"] == ["F4"]
+    amp = meta["bite"]["amp_Nm"][0]
+    c = load(tmp_path)
+    ctrl, est = make_controller(spec)
+    pair = ShadowPair(c, ctrl, est)
+    sc = get_scenario("bite")
+    t_bite = min(e.t for e in sc.events if e.kind == "bite")
+    r = simulate(mill_model, sc, pair, conditions="field", seed=0, duration=t_bite + 0.2)
+    assert r.status == "ok"
+    assert ctrl.predictions["F4"]["fired"]
+    i = mill_model.input_names.index("F4.torque_trim")
+    u = np.array(pair.u_py)[:, i]
+    # the pulse is in the command: +amp then -amp on top of the design's own trim (far below amp)
+    assert u.max() - u.min() >= 1.5 * amp
+    # the C within 1e-6 of the torque limit of the Python command on every sample, pulse included
+    assert np.max(pair.diff) <= 1e-6 * min(s.T_M_max for s in mill_model.mill.stands)

@@ -256,6 +256,22 @@ class BiteFeedforward:
         self._i_speed = None
         self._t_ahead = ctx.comp_delay_steps * ctx.dt  # a command computed now acts from this much later
 
+    def tracked(self) -> tuple:
+        """The stands the feedforward waits for since the last :meth:`reset`, each a dict of the
+        constants its tracking and pulse run on (the export writes them as tables): ``stand``,
+        ``up`` (names), ``i_u`` (the torque trim's input index), ``i_load``, ``i_ref`` (schedule
+        indices of the stand's load flag and the upstream speed reference), ``v_per_omega`` (m/s per
+        rad/s), ``distance_m``, ``transit_s``, ``lam_cross``, ``delay_steps``, ``dt`` (s), ``amp_Nm``
+        and ``t_ahead_s`` (the computation delay, s)."""
+        out = []
+        for s, d in self._trackers.items():
+            tr = d["tracker"]
+            out.append({"stand": s, "up": tr.up, "i_u": int(d["i_u"]), "i_load": int(d["i_load"]),
+                        "i_ref": int(tr.i_ref), "v_per_omega": float(tr.v_per_omega), "distance_m": tr.distance_m,
+                        "transit_s": tr.transit_s, "lam_cross": float(tr.lam_cross), "delay_steps": tr.delay,
+                        "dt": tr.dt, "amp_Nm": float(d["amp"]), "t_ahead_s": float(self._t_ahead)})
+        return tuple(out)
+
     def __call__(self, obs):
         u = self.design(obs)
         if not self._trackers:

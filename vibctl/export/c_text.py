@@ -20,7 +20,7 @@ from vibctl.controllers.lqr import LIMIT_SAMPLES
 from vibctl.plant.params import ParameterError
 from vibctl.export.templating import fill, template
 
-__all__ = ["c_identifier", "c_literal", "generated_numerics", "c_array", "header_text", "source_head", "source_text",
+__all__ = ["bite_tables", "bite_c", "BITE_SOURCES", "c_identifier", "c_literal", "generated_numerics", "c_array", "header_text", "source_head", "source_text",
            "ekf_fields", "state_fields"]
 
 
@@ -108,11 +108,13 @@ def c_array(ctype: str, name: str, values, per_line: int = 6) -> str:
     return f"static const {ctype} {name}[{len(items)}] = {{\n  " + ",\n  ".join(lines) + "\n};\n"
 
 
-def header_text(cname, controller, preset, version, dt, ny, nu, np_, nx, nz, fields) -> str:
-    """The whole ``NAME.h``: sizes, status codes, the state struct (``fields`` from :func:`state_fields`), the API."""
+def header_text(cname, controller, preset, version, dt, ny, nu, np_, nx, nz, fields, bite: bool = False) -> str:
+    """The whole ``NAME.h``: sizes, status codes, the state struct (``fields`` from :func:`state_fields`), the API
+    (with ``bite`` the head-bite feedforward's clock and head events)."""
     return fill("header.h.in", cname=cname, CN=cname.upper(), controller=controller, preset=preset,
                 version=version, dt_ms=f"{dt * 1e3:g}", dt=repr(float(dt)), ny=ny, nu=nu, np=np_, nx=nx, nz=nz,
-                guard=cname.upper() + "_H", fields=fields) + "\n"
+                guard=cname.upper() + "_H", fields=fields,
+                bite_api=fill("bite_api.h.in", cname=cname) if bite else "") + "\n"
 
 
 def ekf_fields(nz: int, nu: int, ns: int, np_: int, ekf: dict) -> list[str]:
@@ -124,18 +126,21 @@ def ekf_fields(nz: int, nu: int, ns: int, np_: int, ekf: dict) -> list[str]:
 
 
 def state_fields(cname: str, has_ekf: bool, sz, nf: int, work: dict, np_: int, ekf: dict | None = None,
-                 drive_limit=None) -> str:
+                 drive_limit=None, bite=None) -> str:
     """Member declarations of ``NAME_state``: estimator, controller states, counters, CasADi work arrays.
 
     ``sz`` are the padded law sizes, ``nf`` the number of strip-presence flags, ``work``
     the work sizes of :func:`generated_numerics`, ``np_`` the schedule length, ``ekf``
     the estimator set-up (``delay``, ``ny``) of an output-feedback export, ``drive_limit`` the
-    :class:`~vibctl.controllers.lqr.DriveLimit` of a field export (:func:`vibctl.export.tables.drive_limit`).
+    :class:`~vibctl.controllers.lqr.DriveLimit` of a field export (:func:`vibctl.export.tables.drive_limit`),
+    ``bite`` the head-bite feedforward's tables (:func:`bite_tables`; ``None``: none).
     """
     f = ekf_fields(sz.nx + sz.ns, sz.nu, sz.ns, np_, ekf) if has_ekf else []
     n_resp = (drive_limit.delay + 1 if drive_limit is not None else 1) * sz.ns
     f += fill("lqr_state_fields.h.in", np=np_, nu=sz.nu, nx=sz.nx, nc=sz.nc, nw=sz.nw, nf=nf, ns=sz.ns, m=sz.m,
               ndl_resp=n_resp, ndl_u=2 * sz.ns, ntmp=2 * sz.nx + sz.nc + sz.nw + 2 * sz.nu + 2, **work).splitlines()
+    if bite is not None:
+        f += fill("bite_fields.h.in", nb=len(bite["stands"])).splitlines()
     return "\n".join(f)
 
 
@@ -146,14 +151,16 @@ def source_head(cname, controller, preset, version) -> str:
 
 
 def source_text(cname, controller, preset, version, numerics, tables, has_ekf, ekf_data, dims,
-                drive_limit=None) -> str:
+                drive_limit=None, bite=None) -> str:
     """The whole ``NAME.c``: the generated ``numerics``, the design ``tables`` and the runtime template.
 
     ``ekf_data`` holds the estimator's tables (initial state and covariance, bounds,
     reading indices, gate, delays) of an output-feedback export; ``dims`` the reading
     counts (``ny_read``: sensor readings) and the schedule length ``np``; ``drive_limit`` the
     :class:`~vibctl.controllers.lqr.DriveLimit` whose limits, current-loop model and margins become
-    the drive-limit tables (``None``: the design's bounds alone, no integral held).
+    the drive-limit tables (``None``: the design's bounds alone, no integral held); ``bite`` the
+    head-bite feedforward's tables (:func:`bite_tables`; ``None``: none), its pulse added to the
+    command after the design's law and bounds, in the command the estimator predicts with.
     """
     sz = tables.sizes
     nz = sz.nx + sz.ns
@@ -201,7 +208,9 @@ def source_text(cname, controller, preset, version, numerics, tables, has_ekf, e
                         cfg_rows=",\n".join(rows),
                         init_ekf=template("ekf_init.c.in") if has_ekf else "",
                         reset_schedule=reset_and_schedule_c(cname, CN),
-                        step_ekf=fill("ekf_step.c.in", cname=cname, CN=CN) if has_ekf else template("sf_step.c.in"))
+                        step_ekf=fill("ekf_step.c.in", cname=cname, CN=CN) if has_ekf else template("sf_step.c.in"),
+                        bite_code=bite_c(cname, CN, bite) if bite is not None else "",
+                        bite_call="  bite_step_(s, y, u_n);\n" if bite is not None else "")
     return source_head(cname, controller, preset, version) + numerics + "\n" + rt + "\n"
 
 
@@ -227,3 +236,46 @@ def _drive_limit_tables(lim, ns: int) -> str:
 def reset_and_schedule_c(cname: str, CN: str) -> str:
     """C of ``NAME_reset`` (a fresh init) and ``NAME_set_schedule`` (a finite schedule vector), shared by every export."""
     return fill("reset_schedule.c.in", cname=cname, CN=CN) + "\n"
+
+
+BITE_SOURCES = ("load_cell", "hmd", "schedule")  # the source codes of NAME_head_event, in order
+
+
+def bite_tables(ff, y_names, stand_names) -> dict:
+    """The tables of a head-bite feedforward ``ff`` (a :class:`~vibctl.controllers.bite.BiteFeedforward`
+    reset on the export's set-up): its settings and, per stand it waits for
+    (:meth:`~vibctl.controllers.bite.BiteFeedforward.tracked`), the constants of its tracking and
+    pulse; ``y_names`` the readings in the C's order (the upstream motor speed's index), ``stand_names``
+    the mill's stands (a stand's number in ``NAME_head_event``)."""
+    st, tr = ff.settings, ff.tracked()
+    names, stands = list(y_names), list(stand_names)
+    return {"settings": st, "stands": [d["stand"] for d in tr],
+            "stand_index": [stands.index(d["stand"]) for d in tr],
+            "i_u": [d["i_u"] for d in tr], "i_load": [d["i_load"] for d in tr], "i_ref": [d["i_ref"] for d in tr],
+            "i_speed": [names.index(f"{d['up']}.omega_M") if f"{d['up']}.omega_M" in names else -1 for d in tr],
+            "v_per_omega": [d["v_per_omega"] for d in tr], "distance_m": [d["distance_m"] for d in tr],
+            "transit_s": [d["transit_s"] for d in tr], "lam_cross": [d["lam_cross"] for d in tr],
+            "amp_Nm": [d["amp_Nm"] for d in tr],
+            "delay_steps": tr[0]["delay_steps"] if tr else 0, "dt": tr[0]["dt"] if tr else 0.0,
+            "t_ahead_s": tr[0]["t_ahead_s"] if tr else 0.0}
+
+
+def bite_c(cname: str, CN: str, bite: dict) -> str:
+    """C of the head-bite feedforward (template ``bite_ff.c.in``) with its tables (:func:`bite_tables`):
+    ``NAME_set_clock``, ``NAME_head_event`` and the pulse added in ``NAME_step``."""
+    st, n = bite["settings"], len(bite["stands"])
+    pad = (lambda v: list(v) if n else [0])  # C has no empty arrays: one unused entry
+    tab = [f"#define BT_N_ {n}", f"#define BT_LOAD_CELL_ 0", f"#define BT_SCHEDULE_ 2",
+           f"#define BT_SOURCE_ {BITE_SOURCES.index(st.source)}", f"#define BT_MEASURED_ {int(st.speed == 'measured')}",
+           f"#define BT_DELAY_ {int(bite['delay_steps'])}", f"#define BT_DT_ {c_literal(bite['dt'])}",
+           f"#define BT_AHEAD_ {c_literal(bite['t_ahead_s'])}", f"#define BT_LEAD_ {c_literal(st.lead_s)}",
+           f"#define BT_ON_ {c_literal(st.on_s)}", f"#define BT_BRAKE_ {c_literal(st.brake_s)}",
+           f"#define BT_SHIFT_ {c_literal(st.shift_s)}", ""]
+    text = "\n".join(tab)
+    for nm, key in (("BT_STAND_", "stand_index"), ("BT_IU_", "i_u"), ("BT_ILOAD_", "i_load"), ("BT_IREF_", "i_ref"),
+                    ("BT_ISPEED_", "i_speed")):
+        text += c_array("int", nm, pad(bite[key]))
+    for nm, key in (("BT_VPO_", "v_per_omega"), ("BT_DIST_", "distance_m"), ("BT_TRANSIT_", "transit_s"),
+                    ("BT_LAM_", "lam_cross"), ("BT_AMP_", "amp_Nm")):
+        text += c_array("double", nm, pad(bite[key]))
+    return fill("bite_ff.c.in", cname=cname, CN=CN, bite_tables=text)

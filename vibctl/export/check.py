@@ -159,7 +159,7 @@ class ShadowPair:
         if est is not None:
             xh, d = est.update(obs.y, self._queue[0], obs.p, obs.t, torque_automation=obs.torque_automation)
             obs = Observation(t=obs.t, x=xh, y=obs.y, y_names=obs.y_names, p=obs.p, d=d,
-                              torque_automation=obs.torque_automation)
+                              torque_automation=obs.torque_automation, events=obs.events)
         return np.asarray(ctrl(obs), dtype=float).ravel()
 
     def __call__(self, obs) -> np.ndarray:

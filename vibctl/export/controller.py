@@ -6,8 +6,9 @@ import numpy as np
 from vibctl import __version__
 from vibctl.plant.params import ParameterError
 from vibctl.registry import make_controller
+from vibctl.controllers.bite import BiteFeedforward
 from vibctl.loop.simulate import measurement_names
-from vibctl.export.c_text import c_identifier, generated_numerics, header_text, source_text, state_fields
+from vibctl.export.c_text import bite_tables, c_identifier, generated_numerics, header_text, source_text, state_fields
 from vibctl.export.numerics import lqr_law
 from vibctl.export.nmpc import export_nmpc
 from vibctl.export.readme import readme_text, state_bytes_lp64
@@ -15,6 +16,10 @@ from vibctl.export.tables import drive_limit, lqr_tables
 from vibctl.export.writer import EXPORTABLE, base_name, check_out_dir, ekf_part, validate_request, write_export
 
 __all__ = ["EXPORTABLE", "export_controller"]
+
+
+def _design(ctrl):
+    return ctrl.design if isinstance(ctrl, BiteFeedforward) else ctrl
 
 
 def export_controller(model, controller: str, out, *, preset: str | None = None, scenario: str = "tail-out",
@@ -59,7 +64,8 @@ def export_controller(model, controller: str, out, *, preset: str | None = None,
         return export_nmpc(model, controller, out, preset=preset, scenario=scenario, dt=dt, conditions=conditions)
     cname = c_identifier(base_name(controller))
     has_ekf = base_name(controller).endswith("+ekf")
-    tables = lqr_tables(model, lambda: make_controller(controller)[0], scenario, dt, conditions)
+    # the design's own tables (a design composed with the head-bite feedforward: the design inside)
+    tables = lqr_tables(model, lambda: _design(make_controller(controller)[0]), scenario, dt, conditions)
     sz = tables.sizes
     law = lqr_law(sz, tables.a_ref, tables.state_scale, f"{cname}_law", comp_delay=tables.comp_delay)
     functions = [law]
@@ -74,11 +80,17 @@ def export_controller(model, controller: str, out, *, preset: str | None = None,
     # holds them (its DriveLimit), bound the torque trims, and their integrals are held while a drive
     # does not follow
     limit = drive_limit(model, tables, y_read) if has_ekf else None
-    fields = state_fields(cname, has_ekf, sz, len(tables.flag_index), work, model.np_, ekf_data, limit)
+    bite = None
+    ff = make_controller(controller)[0]
+    if isinstance(ff, BiteFeedforward):
+        # the head-bite feedforward on the export's set-up: the stands it waits for, their constants
+        ff.reset(tables.ctx)
+        bite = bite_tables(ff, y_names, model.mill.stand_names)
+    fields = state_fields(cname, has_ekf, sz, len(tables.flag_index), work, model.np_, ekf_data, limit, bite)
     dims = {"ny": len(y_names), "ny_read": len(y_read), "np": model.np_}
     h = header_text(cname, controller, preset, __version__, dt, len(y_names), model.nu, model.np_, model.nx,
-                    model.nx + len(model.stands) if has_ekf else model.nx, fields)
-    c = source_text(cname, controller, preset, __version__, numerics, tables, has_ekf, ekf_data, dims, limit)
+                    model.nx + len(model.stands) if has_ekf else model.nx, fields, bite is not None)
+    c = source_text(cname, controller, preset, __version__, numerics, tables, has_ekf, ekf_data, dims, limit, bite)
     meta = {
         "name": cname, "controller": controller, "preset": preset, "scenario": scenario, "conditions": conditions,
         "dt": float(dt), "ny": len(y_names), "nu": model.nu, "np": model.np_, "nx": model.nx,
@@ -90,6 +102,8 @@ def export_controller(model, controller: str, out, *, preset: str | None = None,
         "stale_samples": int(ekf_data["stale_samples"] or 0) if ekf_data else 0,
         "gate_reset": int(ekf_data["gate_reset"]) if ekf_data else 0,
         "drive_limit": limit is not None,
+        "bite": None if bite is None else {"stands": list(bite["stands"]), "amp_Nm": [float(a) for a in bite["amp_Nm"]],
+                                           "source": bite["settings"].source, "speed": bite["settings"].speed},
         "configurations": [{"flags": [int(v) for v in cf.flags], "inputs": list(cf.inputs)} for cf in tables.configs],
         "flag_names": [model.schedule_names[i] for i in tables.flag_index],
         "vibctl": __version__,

@@ -19,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
+from vibctl.export.c_text import BITE_SOURCES
 from vibctl.export.templating import fill
 from vibctl.native.build import cache_dir, cflags, have_compiler, publish, verified
 from vibctl.plant.params import ParameterError
@@ -209,6 +210,7 @@ class ExportedController:
                                  "automation's torque); run it with conditions='field'")
         self._ctx = ctx
         self._init(self._state)
+        self._events_seen = set()
         self.step_ns, self.statuses, self.feedback_ns, self.prepare_ns = [], [], [], []
         self.work_ns = []
 
@@ -232,7 +234,31 @@ class ExportedController:
         self.statuses.append(int(st))
         return self._u.copy()
 
+    def _bite_inputs(self, obs) -> None:
+        """The head-bite feedforward's inputs of the sample: the clock, then each strip event not yet
+        handed over (a head tracked to a stand, the bite of the stand before it detected in the run)."""
+        self._lib[f"{self.meta['name']}_set_clock"](self._state, ctypes.c_double(float(obs.t)))
+        names = list(self._ctx.model.mill.stand_names)
+        event = self._lib[f"{self.meta['name']}_head_event"]
+        for e in obs.events:
+            if id(e) in self._events_seen:
+                continue
+            self._events_seen.add(id(e))
+            src = e.get("source")
+            if e.get("event") == "head_track" and e.get("stand") in names and src in BITE_SOURCES:
+                k, in_run = names.index(e["stand"]), 0
+            elif e.get("event") == "bite" and str(e.get("signal", "")).endswith(".load") \
+                    and e["signal"][:-5] in names[:-1]:
+                k, in_run = names.index(e["signal"][:-5]) + 1, 1
+            else:
+                continue
+            code = BITE_SOURCES.index(src) if src in BITE_SOURCES else 1
+            t = float(e["t"]) if src == "load_cell" else float(e["t_est"])
+            event(self._state, int(k), int(code), int(in_run), ctypes.c_double(t))
+
     def __call__(self, obs) -> np.ndarray:
+        if self.meta.get("bite"):
+            self._bite_inputs(obs)
         if self._sf:
             return self.step(obs.x, obs.p)
         if self.meta["automation_inputs"]:  # + the torque the basic automation applied over the last sample
