@@ -2,7 +2,8 @@
 
 csp-f2-f4 ``bite`` under ``conditions="field"``: F4's ``shaft_torque_overshoot_Nm``
 (``metrics.json``, window ``all``) of ``pi`` and of each drive-side design without and with
-``bite.on=1`` (:mod:`vibctl.controllers.bite`), the ratio ``pi``'s over the design's, per seed and
+the feedforward (``bite.on=0`` / ``bite.on=1``, :mod:`vibctl.controllers.bite`; on by default for
+the LQR designs), the ratio ``pi``'s over the design's, per seed and
 with and without spindle backlash on F4's plant (``--plant-set F4.backlash_rad=...``); the timing
 sensitivity: the feedforward's prediction shifted by ``--shifts`` (``bite.shift_s``); and the
 prediction's error against the plant's bite (the scenario's, 1.64 s) for each tracking start
@@ -75,7 +76,7 @@ def main(argv=None):
         for bl in backlash:
             ref, _, _ = overshoot(model, "pi", seed, bl)
             for d in designs:
-                cases = [(d, 0.0), (f"{d}:bite.on=1", 0.0)] + [(f"{d}:bite.on=1,bite.shift_s={s:g}", s) for s in shifts]
+                cases = [(f"{d}:bite.on=0", 0.0), (f"{d}:bite.on=1", 0.0)] + [(f"{d}:bite.on=1,bite.shift_s={s:g}", s) for s in shifts]
                 for spec, shift in cases:
                     ov, status, _ = overshoot(model, spec, seed, bl)
                     row = {"seed": seed, "backlash_rad": bl, "design": d, "spec": spec, "shift_s": shift,

@@ -12,7 +12,7 @@ from vibctl.plant.model import build_model
 from vibctl.plant.params import ParameterError
 from vibctl.plant.presets import load_preset
 from vibctl.plant.trim import trim
-from vibctl.registry import make_controller
+from vibctl.registry import controller_settings, make_controller
 
 T_BITE = 1.64  # the scenario's bite of F4 (the plant's true bite: its load ramp starts there)
 
@@ -122,20 +122,25 @@ def test_feedforward_on_pi_lowers_f4_overshoot(model, backlash):
 def test_feedforward_lowers_f4_overshoot_past_the_target(model, backlash):
     # lqr-drive+ekf alone lowers F4's overshoot ~1.2x against pi (the bound of a command acting on
     # the load cell's detection: 1.10-1.30x); with the feedforward at least 1.45x (the published
-    # field result; measured 1.84x without and with 1 mrad of backlash at seed 0, so the bound has
+    # field result; measured 1.83x without and with 1 mrad of backlash on seeds 0-2, so the bound has
     # a margin of 20 % for the seeds' noise), and more than the design does without it
     ref = _overshoot(model, "pi", backlash)
-    off = _overshoot(model, "lqr-drive+ekf", backlash)
-    on = _overshoot(model, "lqr-drive+ekf:bite.on=1", backlash)
+    off = _overshoot(model, "lqr-drive+ekf:bite.on=0", backlash)
+    on = _overshoot(model, "lqr-drive+ekf", backlash)  # on by default
     assert ref / on >= 1.45
     assert on < off
 
 
-def test_settings_default_off_and_bad_values(model):
-    c, _ = make_controller("lqr-drive+ekf")
-    assert not isinstance(c, BiteFeedforward)  # off by default: the design as it was
-    c, _ = make_controller("nmpc-drive+ekf:bite.on=1")
-    assert isinstance(c, BiteFeedforward) and c.name == "nmpc-drive+ekf:bite.on=1"
+def test_settings_defaults_and_bad_values(model):
+    # on by default for the LQR drive-side designs (their C export carries it), off for the NMPC
+    for spec in ("lqr-drive+ekf", "lqr-combined+ekf", "nmpc-drive+ekf:bite.on=1"):
+        c, _ = make_controller(spec)
+        assert isinstance(c, BiteFeedforward) and c.settings.on and c.name == spec
+    for spec in ("lqr-drive+ekf:bite.on=0", "nmpc-drive+ekf", "lqr-drive"):
+        c, _ = make_controller(spec)
+        assert not isinstance(c, BiteFeedforward)  # the design as it was
+    assert controller_settings("lqr-drive+ekf")["bite.on"] is True
+    assert controller_settings("nmpc-drive+ekf")["bite.on"] is False
     for bad, word in (("bite.lead_s=-0.01", "bite.lead_s"), ("bite.gain=11", "bite.gain"),
                       ("bite.source=camera", "bite.source"), ("bite.speed=fast", "bite.speed"),
                       ("bite.shift_s=0.1", "bite.shift_s")):

@@ -583,11 +583,11 @@ def test_a_twin_that_falls_back_elsewhere_is_no_rounding_floor():
 
 @needs_cc
 def test_field_bite_feedforward_export_matches_python(mill_model, tmp_path):
-    """``lqr-drive+ekf:bite.on=1`` exported for field conditions on csp-f2-f4 ``bite``: the C tracks the
+    """``lqr-drive+ekf`` (``bite.on`` by default) exported for field conditions on csp-f2-f4 ``bite``: the C tracks the
     head from F3's load-cell detection, predicts F4's bite and adds the same pre-load and brake pulse
     on F4's torque trim as the Python feedforward, on the same sample (a pulse one sample early or late
     would differ by its amplitude, MN m)."""
-    spec = "lqr-drive+ekf:bite.on=1"
+    spec = "lqr-drive+ekf"  # the feedforward on by default
     meta = export_controller(mill_model, spec, tmp_path, scenario="bite", conditions="field")
     assert meta["bite"]["stands"] == ["F4"]
     amp = meta["bite"]["amp_Nm"][0]
@@ -596,7 +596,7 @@ def test_field_bite_feedforward_export_matches_python(mill_model, tmp_path):
     pair = ShadowPair(c, ctrl, est)
     sc = get_scenario("bite")
     t_bite = min(e.t for e in sc.events if e.kind == "bite")
-    r = simulate(mill_model, sc, pair, conditions="field", seed=0, duration=t_bite + 0.2)
+    r = simulate(mill_model, sc, pair, conditions="field", seed=0, duration=t_bite - sc.t_start + 0.03)  # the pulse ends 15 ms after the bite
     assert r.status == "ok"
     assert ctrl.predictions["F4"]["fired"]
     i = mill_model.input_names.index("F4.torque_trim")
@@ -605,3 +605,10 @@ def test_field_bite_feedforward_export_matches_python(mill_model, tmp_path):
     assert u.max() - u.min() >= 1.5 * amp
     # the C within 1e-6 of the torque limit of the Python command on every sample, pulse included
     assert np.max(pair.diff) <= 1e-6 * min(s.T_M_max for s in mill_model.mill.stands)
+
+
+def test_export_without_a_waiting_stand_has_no_bite_code(mill_model, field_lqr_drive_export):
+    # tail-out: every stand loaded, no head to wait for: the C as without the feedforward
+    out, meta = field_lqr_drive_export
+    assert meta["bite"] is None
+    assert "head_event" not in (out / "lqr_drive_ekf.h").read_text()

@@ -63,7 +63,9 @@ class ControllerEntry:
     table ``weight_table``); ``ekf`` whether ``NAME+ekf`` exists, with the class keywords
     ``ekf_options`` and the EKF load random-walk gain ``ekf_load_rw_gain`` as its defaults (and
     ``ekf_tuning``, further :class:`~vibctl.estimation.ekf.EKFTuning` fields of its estimator);
-    ``export`` the variants the C export writes (``""`` for NAME, ``"+ekf"`` for NAME+ekf).
+    ``export`` the variants the C export writes (``""`` for NAME, ``"+ekf"`` for NAME+ekf); ``bite``
+    whether NAME+ekf takes the head-bite feedforward's ``bite.*`` settings
+    (:mod:`vibctl.controllers.bite`), ``bite_on`` its default ``bite.on``.
     """
 
     module: str
@@ -76,6 +78,7 @@ class ControllerEntry:
     export: tuple[str, ...] = ()
     bite: bool = False
     ekf_tuning: Mapping[str, float] = field(default_factory=dict)
+    bite_on: bool = False
 
 
 CONTROLLERS: dict[str, ControllerEntry] = {
@@ -83,11 +86,12 @@ CONTROLLERS: dict[str, ControllerEntry] = {
     "pi": ControllerEntry("baseline", "SpeedPI"),
     "lqr-drive": ControllerEntry("lqr", "LQRDrive", "lqr", ekf=True, ekf_options=LQR_EKF_OPTIONS,
                                  ekf_load_rw_gain=LQG_LOAD_RW_GAIN, export=("", "+ekf"), ekf_tuning=LQG_EKF_TUNING,
-                                 bite=True),
+                                 bite=True, bite_on=True),
     "lqr-tension": ControllerEntry("lqr", "LQRTension", "lqr", ekf=True, ekf_options=LQR_TENSION_EKF_OPTIONS,
                                    ekf_load_rw_gain=LQR_TENSION_LOAD_RW_GAIN, export=("", "+ekf")),
     "lqr-combined": ControllerEntry("lqr", "LQRCombined", "lqr", ekf=True, ekf_options=LQR_EKF_OPTIONS,
-                                    ekf_load_rw_gain=LQG_LOAD_RW_GAIN, ekf_tuning=LQG_EKF_TUNING, bite=True),
+                                    ekf_load_rw_gain=LQG_LOAD_RW_GAIN, ekf_tuning=LQG_EKF_TUNING, bite=True,
+                                    bite_on=True),
     "nmpc-drive": ControllerEntry("nmpc", "NMPCDrive", "nmpc", "DRIVE_WEIGHTS", ekf=True,
                                   ekf_options=NMPC_EKF_OPTIONS, ekf_load_rw_gain=NMPC_LOAD_RW_GAIN,
                                   export=("+ekf",), bite=True),
@@ -213,7 +217,7 @@ def controller_settings(name: str) -> dict[str, object]:
             out[f"ekf.{f.name}"] = own.get(f.name, f.default)
         if CONTROLLERS[base].bite:
             for f in dataclasses.fields(_bite().BiteSettings):
-                out[f"bite.{f.name}"] = f.default
+                out[f"bite.{f.name}"] = CONTROLLERS[base].bite_on if f.name == "on" else f.default
     return out
 
 
@@ -345,7 +349,7 @@ def _build(name: str, settings: dict):
         except TypeError as e:
             raise ParameterError(f"controller {name}: ekf settings: {e}") from None
         if entry.bite:
-            bs = _bite().BiteSettings(**bite)
+            bs = _bite().BiteSettings(**{"on": entry.bite_on, **bite})
             if bs.on:  # the head-bite feedforward composed with the design (vibctl.controllers.bite)
                 ctrl = _bite().BiteFeedforward(ctrl, bs)
     return ctrl, estimator

@@ -58,7 +58,8 @@ class BiteSettings:
     Parameters
     ----------
     on : bool
-        Add the feedforward (default off).
+        Add the feedforward (default off here; the registry's default per design:
+        on for ``lqr-drive+ekf`` and ``lqr-combined+ekf``, off for ``nmpc-drive+ekf``).
     lead_s : float
         The pulse starts this long before the predicted bite, s, in (0, 0.05].
     on_s : float
@@ -255,6 +256,16 @@ class BiteFeedforward:
                 self.predictions[s] = {"t_pred": None, "t_start": None, "amp_Nm": amp, "fired": False}
         self._i_speed = None
         self._t_ahead = ctx.comp_delay_steps * ctx.dt  # a command computed now acts from this much later
+
+    def compiled_sample(self, ctx, estimate: bool = False):
+        """The design's compiled sample (:mod:`vibctl.loop.compiled`) where no head is in flight to an
+        empty stand (the feedforward then adds nothing); None while one is (the sample runs in Python)."""
+        if getattr(self, "_trackers", None) is None:
+            self.reset(ctx)
+        if self._trackers:
+            return None
+        own = getattr(self.design, "compiled_sample", None)
+        return own(ctx, estimate=estimate) if callable(own) else None
 
     def tracked(self) -> tuple:
         """The stands the feedforward waits for since the last :meth:`reset`, each a dict of the

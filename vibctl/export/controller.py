@@ -85,7 +85,8 @@ def export_controller(model, controller: str, out, *, preset: str | None = None,
     if isinstance(ff, BiteFeedforward):
         # the head-bite feedforward on the export's set-up: the stands it waits for, their constants
         ff.reset(tables.ctx)
-        bite = bite_tables(ff, y_names, model.mill.stand_names)
+        if ff.tracked():  # else no stand waits for a head on this pass: the C without it
+            bite = bite_tables(ff, y_names, model.mill.stand_names)
     fields = state_fields(cname, has_ekf, sz, len(tables.flag_index), work, model.np_, ekf_data, limit, bite)
     dims = {"ny": len(y_names), "ny_read": len(y_read), "np": model.np_}
     h = header_text(cname, controller, preset, __version__, dt, len(y_names), model.nu, model.np_, model.nx,
