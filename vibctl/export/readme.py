@@ -49,6 +49,21 @@ def _table(names, values=None) -> str:
     return "\n".join(rows)
 
 
+def _bite_text(cn: str, meta: dict) -> str:
+    """The README's paragraph on the head-bite feedforward of an export that carries it (else empty)."""
+    b = meta.get("bite")
+    if not b:
+        return ""
+    amps = ", ".join(f"{s} {a / 1e6:.3g} MN m" for s, a in zip(b["stands"], b["amp_Nm"]))
+    return (f"\n\nThe head-bite feedforward waits for a head at {', '.join(b['stands'])} (pulse {amps}; tracked from "
+            f"the stand before's {b['source']} on its speed {b['speed']}). Before each `{cn}_step` call "
+            f"`{cn}_set_clock(&ctl, t_s)` with the mill's clock of the sample, and hand each head detection over once, "
+            f"in that clock: `{cn}_head_event(&ctl, stand, source, in_run, t_s)` (`stand` the number of the stand the "
+            f"head flies to, 0 the first; `source` 0 the load cell of the stand before, `t_s` when its detection was "
+            f"known; 1 its hot-metal detector, `t_s` the estimated bite there; 2 the schedule's; `in_run` 1 for that "
+            f"stand's bite detected during the pass). `bt_fired` counts the pulses started.")
+
+
 def readme_text(meta: dict, model, tables, state_bytes: int | None = None) -> str:
     cn = meta["name"]
     CN = cn.upper()
@@ -113,7 +128,7 @@ was missing, or the strip configuration has no designed gain and the previous on
 of the configuration the schedule names with the initial covariance, or the command was not
 finite and is returned as zeros).{gate}  Counters in the state: `restarts`, `missing_samples`, `fallbacks`, `switches`
 (gain switches), `saturated_samples`{', `rejected` (gated readings)' if ekf else ''}, `integrals_held` (samples with a
-torque trim's input integral held while its drive's torque did not follow{'' if meta.get('drive_limit') else '; 0: this export has no drive-limit model'}).{drive_limit}
+torque trim's input integral held while its drive's torque did not follow{'' if meta.get('drive_limit') else '; 0: this export has no drive-limit model'}).{drive_limit}{_bite_text(cn, meta)}
 
 The schedule `p` is the strip-presence and set-up information of the pass (what the mill's
 tracking and pass schedule know); the controller keeps the last one given and starts from the

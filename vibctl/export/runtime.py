@@ -152,7 +152,10 @@ class ExportedController:
 
     ``__call__(obs)`` hands the schedule ``obs.p`` to ``NAME_set_schedule`` and the
     readings ``obs.y`` (state feedback: ``obs.x``) to ``NAME_step``; use it with
-    ``estimator=None`` (an exported ``+ekf`` controller carries its own estimator).
+    ``estimator=None`` (an exported ``+ekf`` controller carries its own estimator).  An export with
+    the head-bite feedforward (``meta["bite"]``) gets ``obs.t`` by ``NAME_set_clock`` first and each
+    strip event of ``obs.events`` once by ``NAME_head_event`` (a ``head_track`` to a stand, the
+    bite of the stand before it detected in the run).
 
     Attributes
     ----------
