@@ -582,12 +582,14 @@ def test_a_twin_that_falls_back_elsewhere_is_no_rounding_floor():
 
 
 @needs_cc
-def test_field_bite_feedforward_export_matches_python(mill_model, tmp_path):
-    """``lqr-drive+ekf`` (``bite.on`` by default) exported for field conditions on csp-f2-f4 ``bite``: the C tracks the
-    head from F3's load-cell detection, predicts F4's bite and adds the same pre-load and brake pulse
-    on F4's torque trim as the Python feedforward, on the same sample (a pulse one sample early or late
-    would differ by its amplitude, MN m)."""
-    spec = "lqr-drive+ekf"  # the feedforward on by default
+@pytest.mark.parametrize("spec", ["lqr-drive+ekf", "lqr-drive+ekf:bite.source=hmd,bite.speed=measured"])
+def test_field_bite_feedforward_export_matches_python(mill_model, tmp_path, spec):
+    """``lqr-drive+ekf`` (``bite.on`` by default) exported for field conditions on csp-f2-f4 ``bite``:
+    the C tracks the head from F3's load-cell detection, predicts F4's bite and adds the same
+    pre-load and brake pulse on F4's torque trim as the Python feedforward, on the same sample (a
+    pulse one sample early or late would differ by its amplitude, MN m).  Also tracked from F3's hot-metal detector on F3's
+    motor-speed reading (the C's other branches: the estimated bite taken as it is, the reading's
+    delay)."""
     meta = export_controller(mill_model, spec, tmp_path, scenario="bite", conditions="field")
     assert meta["bite"]["stands"] == ["F4"]
     amp = meta["bite"]["amp_Nm"][0]
