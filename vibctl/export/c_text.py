@@ -3,7 +3,7 @@
 The numerics (EKF prediction with its exact Jacobian, the Joseph update, the gain law)
 come from ``casadi.CodeGenerator`` on the functions of :mod:`vibctl.export.numerics`;
 the runtime around them (state struct, init / reset / step, schedule selection, restart
-and missing-reading handling) is C in the template files of ``vibctl/export/templates``
+and missing-reading handling, the head-bite feedforward's tracker and pulse) is C in the template files of ``vibctl/export/templates``
 (package data, read by :mod:`vibctl.export.templating`), filled with the design tables of
 :mod:`vibctl.export.tables`.
 """
@@ -20,8 +20,8 @@ from vibctl.controllers.lqr import LIMIT_SAMPLES
 from vibctl.plant.params import ParameterError
 from vibctl.export.templating import fill, template
 
-__all__ = ["bite_tables", "bite_c", "BITE_SOURCES", "c_identifier", "c_literal", "generated_numerics", "c_array", "header_text", "source_head", "source_text",
-           "ekf_fields", "state_fields"]
+__all__ = ["bite_tables", "bite_c", "BITE_SOURCES", "c_identifier", "c_literal", "generated_numerics", "c_array",
+           "header_text", "source_head", "source_text", "ekf_fields", "state_fields"]
 
 
 def c_identifier(name: str) -> str:
