@@ -42,7 +42,6 @@ def test_c_identifier():
     (["--controller", "lqr-drive", "--scenario", "nope"], "unknown scenario"),
     (["--controller", "lqr-drive", "--plant-set", "F3.nope=1"], "unknown parameter 'nope'"),
     (["--controller", "nmpc-drive+ekf:nope=1"], "nope"),
-    (["--controller", "nmpc-drive+ekf:bite.on=1", "--conditions", "field"], "head-bite feedforward (bite.on) is not exported"),
     (["--controller", "lqr-drive+ekf", "--fault", "torque_limit:F3@0.5=0.5"], "--fault acts in the runs of the check"),
     (["--controller", "lqr-drive+ekf", "--check", "--fault", "torque_limit:F9@5.0=0.5"], "acts on a stand"),
     (["--controller", "lqr-drive+ekf", "--check", "--fault", "torque_limit:F3@99=0.5"], "outside the run"),
@@ -607,6 +606,21 @@ def test_field_bite_feedforward_export_matches_python(mill_model, tmp_path, spec
     assert u.max() - u.min() >= 1.5 * amp
     # the C within 1e-6 of the torque limit of the Python command on every sample, pulse included
     assert np.max(pair.diff) <= 1e-6 * min(s.T_M_max for s in mill_model.mill.stands)
+
+
+@needs_cc
+@pytest.mark.slow
+def test_nmpc_bite_feedforward_export_matches_python(mill_model, tmp_path):
+    """``nmpc-drive+ekf:bite.on=1`` on csp-f2-f4 ``bite`` (field, seed 0): the C's pulse on F4 is the
+    Python's (a pulse missing or a sample off would differ by its 2.62 MN m), the same samples fall back,
+    and the commands agree within the check's bound (measured 1.24e4 N m against a rounding floor of
+    3.19e4 N m: after the bite the design itself moves that much when only its rounding changes)."""
+    meta = export_controller(mill_model, "nmpc-drive+ekf:bite.on=1", tmp_path, scenario="bite", conditions="field")
+    assert meta["bite"]["stands"] == ["F4"]
+    doc = check_export(tmp_path, mill_model, scenario="bite", seed=0, conditions="field", tuned_timing=False)
+    assert doc["within_tolerance"] and doc["decisions_differ_samples"] == 0
+    assert doc["c_counters"]["fallbacks"] == doc["python_fallbacks"]
+    assert doc["max_abs_diff_u"] < 0.05 * meta["bite"]["amp_Nm"][0]
 
 
 def test_export_without_a_waiting_stand_has_no_bite_code(mill_model, field_lqr_drive_export):

@@ -31,6 +31,7 @@ from vibctl.loop.scenarios import get_scenario
 from vibctl.loop.simulate import measurement_names, simulate
 from vibctl.controllers.nmpc.rti import CONDENSED_QP, IPM_QP, NO_QP
 from vibctl.export.nmpc import SameQPReference
+from vibctl.controllers.bite import BiteFeedforward
 from vibctl.export.runtime import compile_check, load
 from vibctl.native.build import native_flags
 
@@ -223,6 +224,14 @@ def flops_figures(meta: dict, doc: dict) -> dict:
     return out
 
 
+def _same_qp(ctrl, qp_solver: str):
+    """:class:`SameQPReference` of an NMPC design; a design composed with the head-bite feedforward
+    composed again around the reference (the pulse added to its command as to the design's)."""
+    if isinstance(ctrl, BiteFeedforward):
+        return BiteFeedforward(SameQPReference(ctrl.design, qp_solver), ctrl.settings)
+    return SameQPReference(ctrl, qp_solver)
+
+
 def _with_setting(spec: str, setting: str) -> str:
     """``spec`` (``NAME[:KEY=VALUE,...]``) with one more ``KEY=VALUE``."""
     return f"{spec},{setting}" if ":" in spec else f"{spec}:{setting}"
@@ -283,12 +292,12 @@ def check_export(folder, model, *, scenario: str = "tail-out", seed: int = 0, du
         # solver, or the fast path then qrqp); the design as named runs beside it
         others = ((py_ctrl, py_est),)
         ref, py_est = make_controller(name)
-        py_ctrl = SameQPReference(ref, nm["qp_solver_c"])
+        py_ctrl = _same_qp(ref, nm["qp_solver_c"])
     if nm and rounding_floor:
         # the reference once more, its CasADi functions evaluated by CasADi's virtual machine
         # instead of the compiled code: what rounding alone does to the command
         vm, vm_est = make_controller(_with_setting(name, "codegen=False"))
-        others = others + ((SameQPReference(vm, nm["qp_solver_c"]) if same_alg else vm, vm_est),)
+        others = others + ((_same_qp(vm, nm["qp_solver_c"]) if same_alg else vm, vm_est),)
     pair = ShadowPair(c, py_ctrl, py_est, others)
     kw = {} if conditions == "ideal" else {"conditions": conditions}
     if plant_overrides:

@@ -40,7 +40,9 @@ from vibctl.export.tables import run_context, STANDARD_PASSES
 from vibctl import __version__
 from vibctl.registry import make_controller
 from vibctl.loop.simulate import measurement_names
-from vibctl.export.c_text import c_array, c_identifier, c_literal as _lit, ekf_fields, generated_numerics, header_text, source_head
+from vibctl.export.c_text import (bite_c, bite_tables, c_array, c_identifier, c_literal as _lit, ekf_fields,
+                                  generated_numerics, header_text, source_head)
+from vibctl.controllers.bite import BiteFeedforward
 from vibctl.export.readme import nmpc_readme_text, state_bytes_lp64
 from vibctl.export.writer import base_name, ekf_part, write_export
 from vibctl.export.templating import fill, template
@@ -335,8 +337,14 @@ def export_nmpc(model, controller: str, out, *, preset: str, scenario: str, dt: 
                              f"use {base}+ekf")
     cname = c_identifier(base)
     ctrl, _ = make_controller(controller)
+    ff = ctrl if isinstance(ctrl, BiteFeedforward) else None  # the head-bite feedforward: the design inside
+    ctrl = ff.design if ff is not None else ctrl
     sc = get_scenario(scenario)
     ctx = run_context(model, sc, dt, ctrl, conditions)
+    bite = None
+    if ff is not None:  # the stands it waits for on this pass and their constants (none: the C without it)
+        ff.reset(ctx)
+        bite = bite_tables(ff, measurement_names(model), model.mill.stand_names) if ff.tracked() else None
     design = nmpc_design(model, ctrl, ctx)
     ocp, pm, d = design.ocp, design.pm, design.description
     if pm.n_int not in (0, pm.nu) and pm.nu != 1:
@@ -349,10 +357,12 @@ def export_nmpc(model, controller: str, out, *, preset: str, scenario: str, dt: 
     fields = ekf_fields(model.nx + len(model.stands), model.nu, len(model.stands), model.np_, e)
     fields += fill("nmpc_state_fields.h.in", **z, **work).splitlines()
     fields.append(f"  double p_fb[{model.np_}];     /* schedule of the last feedback */")
+    if bite is not None:
+        fields += fill("bite_fields.h.in", nb=len(bite["stands"])).splitlines()
     fields = "\n".join(fields)
     nz = model.nx + len(model.stands)
     h = header_text(cname, controller, preset, __version__, dt, len(y_names), model.nu, model.np_, model.nx, nz,
-                    fields)
+                    fields, bite is not None)
     h = h.replace("\n#endif\n", "\n" + fill("nmpc_api.h.in", cname=cname) + "\n\n#endif\n")
     h = h.replace("a reading missing or no gain for the configuration */",
                   "a reading missing or rejected, or the QP failed (fallback input) */")
@@ -397,6 +407,8 @@ def export_nmpc(model, controller: str, out, *, preset: str, scenario: str, dt: 
                              tables="\n".join(tab), cfg_rows=",\n".join(rows),
                              init_ekf=template("ekf_init.c.in"), reset_schedule=reset_and_schedule_c(cname, CN),
                              step_ekf=fill("ekf_step.c.in", cname=cname, CN=CN),
+                             bite_code=bite_c(cname, CN, bite) if bite is not None else "",
+                             bite_call="  bite_step_(s, y, u);\n" if bite is not None else "",
                              **{k: v for k, v in z.items() if k not in ("nu_plant",)}, nu_plant=model.nu)
     if c_qp_solver(d) == CONDENSED_QP:
         numerics += "\n" + fill(NMPC_CQP, cname=cname, nu=pm.nu, n_qp=z["n_qp"]) + "\n"
@@ -409,6 +421,8 @@ def export_nmpc(model, controller: str, out, *, preset: str, scenario: str, dt: 
         "comp_delay_steps": comp, "automation_inputs": bool(e["auto"]),
         "configurations": [{"flags": [int(v) for v in f]} for f, _ in trims],
         "flag_names": [model.schedule_names[i] for i in fi],
+        "bite": None if bite is None else {"stands": list(bite["stands"]), "amp_Nm": [float(a) for a in bite["amp_Nm"]],
+                                           "source": bite["settings"].source, "speed": bite["settings"].speed},
         "nmpc": {"stand": d.stand, "horizon": ocp.N, "interval": int(d.interval),
                  "shooting_interval_s": float(ocp.dt), "reprepare_tol": float(d.reprepare_tol),
                  "qp_solver_c": c_qp_solver(d), "qp_solver_python": d.qp_solver,

@@ -61,7 +61,8 @@ def _bite_text(cn: str, meta: dict) -> str:
             f"in that clock: `{cn}_head_event(&ctl, stand, source, in_run, t_s)` (`stand` the number of the stand the "
             f"head flies to, 0 the first; `source` 0 the load cell of the stand before, `t_s` when its detection was "
             f"known; 1 its hot-metal detector, `t_s` the estimated bite there; 2 the schedule's; `in_run` 1 for that "
-            f"stand's bite detected during the pass). `bt_fired` counts the pulses started.")
+            f"stand's bite detected during the pass). `bt_fired` counts the pulses started; the pulse is in the "
+            f"command returned.")
 
 
 def readme_text(meta: dict, model, tables, state_bytes: int | None = None) -> str:
@@ -256,7 +257,7 @@ The step returns `{CN}_OK` (0), `{CN}_FALLBACK` (1: a reading was missing or rej
 QP failed and the command is the shifted previous plan's, the LQR law's or the previous
 command) or `{CN}_FAULT` (2: the estimate left its physical bounds and the estimator restarted
 at the trim of the configuration the schedule names).  The command is always finite and within
-the input and rate bounds.  Counters in the state: {', '.join(f'`{c}`' for c in meta['counters'])}.
+the input and rate bounds.  Counters in the state: {', '.join(f'`{c}`' for c in meta['counters'])}.{_bite_text(cn, meta)}
 
 ## Readings `y` ({meta['ny']}): the sensor readings of one sample (NaN: missing)
 

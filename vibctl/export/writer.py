@@ -37,9 +37,6 @@ def validate_request(controller: str, conditions: str) -> None:
                              f"state to act on; use {controller}+ekf")
     if controller not in EXPORTABLE:
         raise ParameterError(f"controller {controller!r} cannot be exported; exportable: {', '.join(EXPORTABLE)}")
-    if controller.startswith("nmpc-") and parse_controller_spec(spec)[1].get("bite.on"):
-        raise ParameterError(f"controller {spec!r}: the NMPC's head-bite feedforward (bite.on) is not exported; "
-                             f"export {controller} without it (the LQR designs' is)")
     if conditions == "field" and not field_available():
         raise ParameterError("conditions='field' needs the field simulator (event detection from measurements), "
                              "which this build does not have; valid here: ideal")
