@@ -2,8 +2,7 @@
 
 csp-f2-f4 ``bite`` under ``conditions="field"``: F4's ``shaft_torque_overshoot_Nm``
 (``metrics.json``, window ``all``) of ``pi`` and of each drive-side design without and with
-the feedforward (``bite.on=0`` / ``bite.on=1``, :mod:`vibctl.controllers.bite`; on by default for
-the LQR designs), the ratio ``pi``'s over the design's, per seed and
+the feedforward (``bite.on=0`` / ``bite.on=1``, :mod:`vibctl.controllers.bite`; on by default), the ratio ``pi``'s over the design's, per seed and
 with and without spindle backlash on F4's plant (``--plant-set F4.backlash_rad=...``); the timing
 sensitivity: the feedforward's prediction shifted by ``--shifts`` (``bite.shift_s``); and the
 prediction's error against the plant's bite (the scenario's, 1.64 s) for each tracking start

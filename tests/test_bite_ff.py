@@ -132,15 +132,14 @@ def test_feedforward_lowers_f4_overshoot_past_the_target(model, backlash):
 
 
 def test_settings_defaults_and_bad_values(model):
-    # on by default for the LQR drive-side designs (their C export carries it), off for the NMPC
-    for spec in ("lqr-drive+ekf", "lqr-combined+ekf", "nmpc-drive+ekf:bite.on=1"):
+    # on by default for the three drive-side designs; bite.on=0 and the state-feedback names: the design as it was
+    for spec in ("lqr-drive+ekf", "lqr-combined+ekf", "nmpc-drive+ekf"):
         c, _ = make_controller(spec)
         assert isinstance(c, BiteFeedforward) and c.settings.on and c.name == spec
-    for spec in ("lqr-drive+ekf:bite.on=0", "nmpc-drive+ekf", "lqr-drive"):
+        assert controller_settings(spec)["bite.on"] is True
+    for spec in ("lqr-drive+ekf:bite.on=0", "nmpc-drive+ekf:bite.on=0", "lqr-drive"):
         c, _ = make_controller(spec)
-        assert not isinstance(c, BiteFeedforward)  # the design as it was
-    assert controller_settings("lqr-drive+ekf")["bite.on"] is True
-    assert controller_settings("nmpc-drive+ekf")["bite.on"] is False
+        assert not isinstance(c, BiteFeedforward)
     for bad, word in (("bite.lead_s=-0.01", "bite.lead_s"), ("bite.gain=11", "bite.gain"),
                       ("bite.source=camera", "bite.source"), ("bite.speed=fast", "bite.speed"),
                       ("bite.shift_s=0.1", "bite.shift_s")):

@@ -94,7 +94,7 @@ CONTROLLERS: dict[str, ControllerEntry] = {
                                     bite_on=True),
     "nmpc-drive": ControllerEntry("nmpc", "NMPCDrive", "nmpc", "DRIVE_WEIGHTS", ekf=True,
                                   ekf_options=NMPC_EKF_OPTIONS, ekf_load_rw_gain=NMPC_LOAD_RW_GAIN,
-                                  export=("+ekf",), bite=True),
+                                  export=("+ekf",), bite=True, bite_on=True),
     "nmpc-tension": ControllerEntry("nmpc", "NMPCTension", "nmpc", "TENSION_WEIGHTS", ekf=True,
                                     ekf_options=NMPC_TENSION_EKF_OPTIONS),
 }

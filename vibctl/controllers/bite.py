@@ -58,8 +58,8 @@ class BiteSettings:
     Parameters
     ----------
     on : bool
-        Add the feedforward (default off here; the registry's default per design:
-        on for ``lqr-drive+ekf`` and ``lqr-combined+ekf``, off for ``nmpc-drive+ekf``).
+        Add the feedforward (default off here; on by default for the registry's
+        ``lqr-drive+ekf``, ``lqr-combined+ekf`` and ``nmpc-drive+ekf``).
     lead_s : float
         The pulse starts this long before the predicted bite, s, in (0, 0.05].
     on_s : float
