@@ -211,6 +211,7 @@ class BiteFeedforward:
 
     Attributes
     ----------
+    inner : the design composed (its other attributes, ``design`` among them, read through this object).
     predictions : dict
         ``stand -> {"t_pred", "t_start", "amp_Nm", "fired"}`` of the last run (the frozen prediction, s).
     """
@@ -218,24 +219,24 @@ class BiteFeedforward:
     zero_input = False  # it applies a torque trim whatever the design does
 
     def __init__(self, design, settings: BiteSettings):
-        self.design, self.settings = design, settings
+        self.inner, self.settings = design, settings
         self.predictions: dict = {}
 
     def __getattr__(self, name):  # the design's own attributes (speed_loop, stats, gains, ...)
-        if name in ("design", "settings"):
+        if name in ("inner", "settings"):
             raise AttributeError(name)
-        return getattr(self.design, name)
+        return getattr(self.inner, name)
 
     @property
     def name(self):
-        return self.design.name
+        return self.inner.name
 
     @name.setter
     def name(self, value):
-        self.design.name = value
+        self.inner.name = value
 
     def reset(self, ctx) -> None:
-        self.design.reset(ctx)
+        self.inner.reset(ctx)
         m = ctx.model
         self._ctx = ctx
         self._trackers = {}
@@ -264,7 +265,7 @@ class BiteFeedforward:
             self.reset(ctx)
         if self._trackers:
             return None
-        own = getattr(self.design, "compiled_sample", None)
+        own = getattr(self.inner, "compiled_sample", None)
         return own(ctx, estimate=estimate) if callable(own) else None
 
     def tracked(self) -> tuple:
@@ -284,7 +285,7 @@ class BiteFeedforward:
         return tuple(out)
 
     def __call__(self, obs):
-        u = self.design(obs)
+        u = self.inner(obs)
         if not self._trackers:
             return u
         if self._i_speed is None or self._y_names != obs.y_names:

@@ -228,7 +228,7 @@ def _same_qp(ctrl, qp_solver: str):
     """:class:`SameQPReference` of an NMPC design; a design composed with the head-bite feedforward
     composed again around the reference (the pulse added to its command as to the design's)."""
     if isinstance(ctrl, BiteFeedforward):
-        return BiteFeedforward(SameQPReference(ctrl.design, qp_solver), ctrl.settings)
+        return BiteFeedforward(SameQPReference(ctrl.inner, qp_solver), ctrl.settings)
     return SameQPReference(ctrl, qp_solver)
 
 

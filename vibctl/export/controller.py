@@ -19,7 +19,7 @@ __all__ = ["EXPORTABLE", "export_controller"]
 
 
 def _design(ctrl):
-    return ctrl.design if isinstance(ctrl, BiteFeedforward) else ctrl
+    return ctrl.inner if isinstance(ctrl, BiteFeedforward) else ctrl
 
 
 def export_controller(model, controller: str, out, *, preset: str | None = None, scenario: str = "tail-out",

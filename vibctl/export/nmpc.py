@@ -338,7 +338,7 @@ def export_nmpc(model, controller: str, out, *, preset: str, scenario: str, dt: 
     cname = c_identifier(base)
     ctrl, _ = make_controller(controller)
     ff = ctrl if isinstance(ctrl, BiteFeedforward) else None  # the head-bite feedforward: the design inside
-    ctrl = ff.design if ff is not None else ctrl
+    ctrl = ff.inner if ff is not None else ctrl
     sc = get_scenario(scenario)
     ctx = run_context(model, sc, dt, ctrl, conditions)
     bite = None
