@@ -103,7 +103,8 @@ def test_zero_budget_gives_the_fallback_and_counts_the_misses(mill_model):
     r0 = simulate(mill_model, sc, ctrl, estimator=est, conditions="field", seed=0, duration=0.7)
     st0 = r0.solver
     assert st0["deadline_misses"] == 0 and st0["qp_corrections"] > 0 and st0["fallbacks"] == 0
-    ctrl, est = make_controller("nmpc-drive+ekf:deadline=0")
+    # bite.on=0: the NMPC object itself, whose fallback the spy records (no head in flight on impact)
+    ctrl, est = make_controller("nmpc-drive+ekf:deadline=0,bite.on=0")
     spy = _Spy(ctrl)
     r = simulate(mill_model, sc, spy, estimator=est, conditions="field", seed=0, duration=0.7)
     st = r.solver
