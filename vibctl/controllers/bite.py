@@ -58,7 +58,8 @@ class BiteSettings:
     Parameters
     ----------
     on : bool
-        Add the feedforward (default off).
+        Add the feedforward (default off here; on by default for the registry's
+        ``lqr-drive+ekf``, ``lqr-combined+ekf`` and ``nmpc-drive+ekf``).
     lead_s : float
         The pulse starts this long before the predicted bite, s, in (0, 0.05].
     on_s : float
@@ -210,6 +211,7 @@ class BiteFeedforward:
 
     Attributes
     ----------
+    inner : the design composed (its other attributes, ``design`` among them, read through this object).
     predictions : dict
         ``stand -> {"t_pred", "t_start", "amp_Nm", "fired"}`` of the last run (the frozen prediction, s).
     """
@@ -217,24 +219,24 @@ class BiteFeedforward:
     zero_input = False  # it applies a torque trim whatever the design does
 
     def __init__(self, design, settings: BiteSettings):
-        self.design, self.settings = design, settings
+        self.inner, self.settings = design, settings
         self.predictions: dict = {}
 
     def __getattr__(self, name):  # the design's own attributes (speed_loop, stats, gains, ...)
-        if name in ("design", "settings"):
+        if name in ("inner", "settings"):
             raise AttributeError(name)
-        return getattr(self.design, name)
+        return getattr(self.inner, name)
 
     @property
     def name(self):
-        return self.design.name
+        return self.inner.name
 
     @name.setter
     def name(self, value):
-        self.design.name = value
+        self.inner.name = value
 
     def reset(self, ctx) -> None:
-        self.design.reset(ctx)
+        self.inner.reset(ctx)
         m = ctx.model
         self._ctx = ctx
         self._trackers = {}
@@ -256,8 +258,34 @@ class BiteFeedforward:
         self._i_speed = None
         self._t_ahead = ctx.comp_delay_steps * ctx.dt  # a command computed now acts from this much later
 
+    def compiled_sample(self, ctx, estimate: bool = False):
+        """The design's compiled sample (:mod:`vibctl.loop.compiled`) where no head is in flight to an
+        empty stand (the feedforward then adds nothing); None while one is (the sample runs in Python)."""
+        if getattr(self, "_trackers", None) is None:
+            self.reset(ctx)
+        if self._trackers:
+            return None
+        own = getattr(self.inner, "compiled_sample", None)
+        return own(ctx, estimate=estimate) if callable(own) else None
+
+    def tracked(self) -> tuple:
+        """The stands the feedforward waits for since the last :meth:`reset`, each a dict of the
+        constants its tracking and pulse run on (the export writes them as tables): ``stand``,
+        ``up`` (names), ``i_u`` (the torque trim's input index), ``i_load``, ``i_ref`` (schedule
+        indices of the stand's load flag and the upstream speed reference), ``v_per_omega`` (m/s per
+        rad/s), ``distance_m``, ``transit_s``, ``lam_cross``, ``delay_steps``, ``dt`` (s), ``amp_Nm``
+        and ``t_ahead_s`` (the computation delay, s)."""
+        out = []
+        for s, d in self._trackers.items():
+            tr = d["tracker"]
+            out.append({"stand": s, "up": tr.up, "i_u": int(d["i_u"]), "i_load": int(d["i_load"]),
+                        "i_ref": int(tr.i_ref), "v_per_omega": float(tr.v_per_omega), "distance_m": tr.distance_m,
+                        "transit_s": tr.transit_s, "lam_cross": float(tr.lam_cross), "delay_steps": tr.delay,
+                        "dt": tr.dt, "amp_Nm": float(d["amp"]), "t_ahead_s": float(self._t_ahead)})
+        return tuple(out)
+
     def __call__(self, obs):
-        u = self.design(obs)
+        u = self.inner(obs)
         if not self._trackers:
             return u
         if self._i_speed is None or self._y_names != obs.y_names:
