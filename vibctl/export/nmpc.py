@@ -83,6 +83,8 @@ def nmpc_design(model, ctrl, ctx, with_estimator: bool = True) -> NMPCDesign:
         ``split=False``, ``fast_path=False``, a ``time_budget``, ``qp_solver`` other than
         HPIPM, the interior point, the condensed QP, qrqp or none).
     """
+    if isinstance(ctrl, BiteFeedforward):  # the head-bite feedforward composed around it: its design
+        ctrl = ctrl.inner
     if not isinstance(ctrl, NMPCDrive):
         raise ParameterError(f"controller {ctrl.name!r} is not nmpc-drive")
     rs, qps = ctrl.runtime_settings, ctrl.qp_settings
