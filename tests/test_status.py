@@ -51,21 +51,19 @@ def f2f4():
 
 def test_a_wrecked_run_is_not_ok(f2f4):
     """lqr-drive designed on the nominal mill, run on a plant whose F3 spindle is 0.3x as stiff: the design
-    stalls F3's roll (to below 1 % of its set speed: the deformation torque opposes a reversing roll, so it
-    stops there rather than turning backwards) within 50 ms, F3-F4's tension runs to about 4x its set point
-    and the mill leaves its operating point.  The run is named by the worst check, with the time it fired."""
+    drives F3's roll backwards (to about -0.3 of its set speed, against the check's -0.02) within 50 ms and
+    the mill leaves its operating point.  The run is named by the worst check, with the time it fired."""
     import vibctl
 
     c, _ = vibctl.make_controller("lqr-drive")
     r = vibctl.simulate(f2f4, vibctl.get_scenario("impact"), c, plant_overrides={"F3.K": 3.3e6})
-    assert r.status == "tension_out_of_band"
+    assert r.status == "roll_reversed"
     fired = {e["event"] for e in r.events}
-    assert {"speed_off", "tension_out_of_band"} <= fired
-    band = next(e for e in r.events if e["event"] == "tension_out_of_band" and e["gap"] == "F3-F4")
-    assert band["value"] > 2.0 and r.t[0] <= band["t"] <= r.t[-1]  # the band's upper edge is 2x the set point
-    assert r["F3.omega_L"].min() < 0.01 * r["F3.omega_L"][0]
+    assert {"roll_reversed", "speed_off", "tension_out_of_band"} <= fired
+    rev = next(e for e in r.events if e["event"] == "roll_reversed")
+    assert rev["stand"] == "F3" and rev["value"] < -0.1 and r.t[0] <= rev["t"] <= r.t[-1]
     m = vibctl.compute_metrics(r)
-    assert m["status"] == "tension_out_of_band" and any(e["event"] == "tension_out_of_band" for e in m["events"])
+    assert m["status"] == "roll_reversed" and any(e["event"] == "roll_reversed" for e in m["events"])
 
 
 class ConstantTrim:
@@ -104,7 +102,7 @@ def test_commands_beyond_the_drive_are_clipped_counted_and_not_ok(f2f4, value):
 def test_assert_reduction_fails_on_a_wrecked_run_with_its_status():
     import vibctl
 
-    with pytest.raises(AssertionError, match="tension_out_of_band"):
+    with pytest.raises(AssertionError, match="roll_reversed"):
         vibctl.assert_reduction("csp-f2-f4", "impact", "lqr-drive", max_ratio=0.9, conditions="ideal",
                                 plant_overrides={"F3.K": 3.3e6})
 

@@ -66,7 +66,6 @@ G_ACC = 9.81
 TAU_RELAX = 0.005  # s: a gap without strip relaxes its (numerical) tension state to zero
 TEAR_FACTOR = 3**0.5 / 2  # a span's tear strength per Pa of its downstream stand's K_d (tear_strengths)
 TAU_AW = 0.05  # s: back-calculation anti-windup time constant of the speed PI
-REVERSAL_SPEED = 0.05  # rad/s: roll speed over which the deformation torque turns with a reversing roll
 LOOPER_THETA_MIN = math.radians(5.0)  # rad: looper arm end stops (working range 5-45 deg)
 LOOPER_THETA_MAX = math.radians(45.0)
 LOOPER_STOP_K = 1e7  # N m/rad: end-stop stiffness
@@ -516,11 +515,7 @@ def _equations(mill: MillParams, view) -> _Equations:
         mu = s.mu_a * ca.exp(-s.mu_b * s.R * wL + s.mu_c)
         T_B = sig_b_r * s.B * s.H
         T_F = sig_f_r * s.B * s.h
-        # the deformation torque opposes the roll's turning: on a reversed roll (a stalled stand whose
-        # strip tore) the falling friction law is held at its standstill value and the torque turns
-        # with the speed (tanh over REVERSAL_SPEED; exactly 1 above 20 of it: normal rolling unchanged)
-        mu_turn = s.mu_a * ca.exp(-s.mu_b * s.R * ca.fmax(wL, 0) + s.mu_c) * ca.tanh(wL / REVERSAL_SPEED)
-        T_L = lam * (P * s.R * mu_turn + (T_B - T_F) * s.R)
+        T_L = lam * (P * s.R * mu + (T_B - T_F) * s.R)
         ng = s.gear_ratio
         three = "omega_S" in d  # three inertias: motor - motor-side shaft - J_S - spindle - roll
         if three:
