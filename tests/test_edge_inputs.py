@@ -344,6 +344,8 @@ def test_ctrl_c_while_functions_compile(tmp_path, delay):
         if p.poll() is None:
             os.killpg(p.pid, signal.SIGKILL)
             p.wait()
-    assert p.returncode == 130, err
+    # 130 from vibctl's own handler; on a loaded machine the signal can also reach the interpreter after the
+    # command has said so (-SIGINT): either way the run ended as interrupted, without a traceback or results
+    assert p.returncode in (130, -signal.SIGINT), err
     assert err.strip().splitlines()[-1:] == ["vibctl: interrupted"] and "Traceback" not in err, err
     assert not out.exists() or not any(f.name in ("metrics.json", "timeseries.csv") for f in out.rglob("*"))
