@@ -110,7 +110,8 @@ def _with_speed_loop(model, tr, on: bool):
 
 def _output_feedback_modes(model, tr, controller_name, dt, conditions, margin: bool = True, plant=None):
     """Modes of the linear output-feedback loop of an ``lqr-*+ekf`` design, torsional modes marked,
-    its disk margin at the drives' torque inputs (:func:`input_disk_margin`) and the loop's state names.
+    its disk margin at the drives' torque inputs (:func:`input_disk_margin`) and the loop itself
+    (:func:`~vibctl.controllers.lqg_design.output_feedback_loop`).
 
     ``plant``: a :class:`~vibctl.plant.linearize.Linearization` of another plant (model mismatch:
     the design and its estimator stay those of ``model`` at ``tr``).
@@ -139,7 +140,7 @@ def _output_feedback_modes(model, tr, controller_name, dt, conditions, margin: b
             k = min(range(len(ms)), key=lambda i: abs(ms[i].eigenvalue - sf.eigenvalue))
             if 5.0 <= ms[k].freq_hz <= 60.0:
                 marks[k] = s
-    return ms, marks, dm, loop.names
+    return ms, marks, dm, loop
 
 
 #: the states of a drive-train option by the mode they carry: ``shaft`` (the second shaft mode of a
@@ -286,9 +287,9 @@ def linearize_document(model, scenario_name="steady", controller_name=None, dt=1
             ms, loop_names = nmpc_modes(ctrl, model, tr, dt), None
             loop = "state feedback (ideal): the NMPC's fast-path gain at the trim"
         elif parse_controller_spec(controller_name)[0].endswith("+ekf"):
-            ms, marks, dm, of_names = _output_feedback_modes(model, tr, controller_name, dt, conditions,
-                                                             plant=lin_loop)
-            loop_names = loop_names if lin_loop is None else of_names
+            ms, marks, dm, of_loop = _output_feedback_modes(model, tr, controller_name, dt, conditions,
+                                                            plant=lin_loop)
+            loop_names = loop_names if lin_loop is None else of_loop.names
         else:
             ctrl.reset(Context(model=model, trim=tr, dt=dt))
             ms, loop_names = closed_loop_modes(ctrl, model, tr, dt), None  # (a state-feedback loop's own names)
@@ -1067,13 +1068,7 @@ def _grid_per_plant(model, spec, base, names, values, stand, conditions, dt, sce
             m = torsional_mode_cl(d, stand, wo, (5.0, 60.0), plant=lin)
             m = m if np.isfinite(m.freq_hz) else None
         else:
-            ms, marks, _, _ = _output_feedback_modes(model, tr0, spec, dt, conditions, margin=False, plant=lin)
-            D = 1 if conditions == "field" else 0
-            ctrl, est = make_controller(spec)
-            ctrl.reset(Context(model=model, trim=tr0, dt=dt, conditions=conditions, meas_delay_steps=D,
-                               comp_delay_steps=D))
-            loop = output_feedback_loop(model, ctrl.design, meas_delay_steps=D, comp_delay_steps=D,
-                                        feedforward_lead=ctrl.feedforward_lead, tuning=est.tuning, plant=lin)
+            ms, marks, _, loop = _output_feedback_modes(model, tr0, spec, dt, conditions, margin=False, plant=lin)
             growth[i] = float(np.log(np.max(np.abs(np.linalg.eigvals(loop.A))))) / dt
             m = next((ms[k] for k, s in marks.items() if s == stand), None)
         if m is None:
