@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 import vibctl.analysis.closed_loop as cl
+import vibctl.analysis.damping_grid_batched as batched
 from vibctl.analysis.closed_loop import damping_grid
 from vibctl.cli import main
 from vibctl.plant.params import ParameterError
@@ -55,7 +56,7 @@ def test_grid_equals_single_plant_path(mill_model, drawn, controller, conditions
 def test_trim_fallback_gives_the_same_plants(mill_model, drawn, monkeypatch):
     """With no Newton iteration allowed every plant goes to trim(): the same numbers."""
     ref = damping_grid(mill_model, "pi", drawn)
-    monkeypatch.setattr(cl, "GRID_TRIM_ITER", 0)
+    monkeypatch.setattr(batched, "GRID_TRIM_ITER", 0)
     g = damping_grid(mill_model, "pi", drawn)
     assert g.trim_fallbacks == 3
     np.testing.assert_allclose(g.zeta, ref.zeta, rtol=0, atol=1e-9)  # trim tolerance 1e-9, same linearization
@@ -149,7 +150,7 @@ def test_chunks_on_threads_give_the_same_numbers(mill_model, drawn, monkeypatch)
     is computed by the same operations whatever its chunk; 1e-13 leaves room for a BLAS kernel that
     depends on the batch size)."""
     one = damping_grid(mill_model, "lqr-drive+ekf", drawn, conditions="field")
-    monkeypatch.setattr(cl, "GRID_CHUNK", 2)
+    monkeypatch.setattr(batched, "GRID_CHUNK", 2)
     two = damping_grid(mill_model, "lqr-drive+ekf", drawn, conditions="field", threads=2)
     np.testing.assert_allclose(two.zeta, one.zeta, rtol=1e-13, atol=0)
     np.testing.assert_allclose(two.freq_hz, one.freq_hz, rtol=1e-13, atol=0)

@@ -22,6 +22,9 @@ LAYERS = (
     ("loop parts", ("vibctl.loop", "vibctl.identification")),  # but loop.simulate, below
     ("closed loop", ("vibctl.loop.simulate", "vibctl.controllers", "vibctl.estimation")),
     ("names", ("vibctl.registry",)),
+    # analysis: signals (signal_checks, spectra, signal_filters, decay_damping, half_power, matrix_pencil,
+    # drive_figures), metrics, modal, margins, closed_loop (linear_setup, design_loops, nmpc_loop, mode_marks,
+    # linearization_document, damping_grid, damping_grid_batched), field
     ("analysis", ("vibctl.analysis", "vibctl.identification.fit", "vibctl.identification.fit_problem",
                   "vibctl.identification.fit_solver", "vibctl.identification.fit_result")),
     # studies: sweep, spec, cases, runner, store, linear

@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 from scipy import signal
 
+from vibctl.analysis import decay_damping
 from vibctl.analysis import signals as S
 
 FS = 1000.0          # Hz, sample rate used throughout
@@ -295,9 +296,9 @@ def test_estimate_damping_exact_decay(zeta, kind):
 
 def test_estimate_damping_falls_back_to_log_decrement(monkeypatch):
     def broken(*args, **kwargs):
-        raise S._NoDecay("forced failure")
+        raise decay_damping._NoDecay("forced failure")
 
-    monkeypatch.setattr(S, "_hilbert_fit", broken)
+    monkeypatch.setattr(decay_damping, "_hilbert_fit", broken)
     est = S.estimate_damping(free_decay(0.02, "impulse"), FS)
     assert est.method == "log_decrement"
     assert abs(est.zeta - 0.02) <= zeta_tol(0.02)
