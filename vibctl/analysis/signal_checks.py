@@ -1,9 +1,9 @@
 """Input checks shared by the signal-analysis functions (:mod:`vibctl.analysis.signals`).
 
-Every function of :mod:`~vibctl.analysis.spectra`, :mod:`~vibctl.analysis.signal_filters`,
+The functions of :mod:`~vibctl.analysis.spectra`, :mod:`~vibctl.analysis.signal_filters`,
 :mod:`~vibctl.analysis.decay_damping`, :mod:`~vibctl.analysis.half_power`,
-:mod:`~vibctl.analysis.matrix_pencil` and :mod:`~vibctl.analysis.drive_figures` passes its arguments
-through these before any work: a record becomes a finite 1-D float array of at least
+:mod:`~vibctl.analysis.matrix_pencil` and :mod:`~vibctl.analysis.drive_figures` check their
+arguments with these before any work: a record becomes a finite 1-D float array of at least
 :data:`MIN_SAMPLES` samples, a sample rate a finite ``fs > 0`` in Hz, a band a pair
 ``0 < f_lo < f_hi < fs/2`` in Hz.  Bad input raises :class:`ValueError` with one line that starts
 with the offending parameter's name and states its valid range.
