@@ -390,7 +390,7 @@ def tension_channel_report(preset: str = "csp-f2-f4", dt: float = 1e-3) -> str:
     tr0 = trims["nominal"]
     ol0 = torsional_mode(linearize(m, tr0), stand)
     out += ["Tension channel at its limit (nominal point, linear loop): the looper's peak answer to the "
-            f"tooth lines, worst phasing, per cent of its 1e5 N m limit.", "",
+            "tooth lines, worst phasing, per cent of its 1e5 N m limit.", "",
             "| lqr-tension design | delta zeta | peak inputs, % of limit |", "|---|---|---|"]
     for label, kw in (("weights / 3, drive terms on every stand, no input notch",
                        dict(weights=TENSION_WEIGHTS.scaled(1 / 3), weighted_stands=list(m.stands),
