@@ -150,10 +150,13 @@ def test_strip_grades():
 
 
 def test_none_is_the_constant_published_motor_torque(f3_model):
-    # paper-fig4 switches both tensions: under none (ripple xi = 0) the motor torque must not move at
-    # all (0.1 ran a set-up feedforward here too: 0.29 MN m steps); round-off only
+    # under none (ripple xi = 0) the motor torque is the trim's constant: a paper-fig4 without the
+    # per-case set-up torque switches both tensions and the motor torque must not move at all; round-off only
+    import dataclasses
+
     m = build_model(load_preset("csp-f3", {"xi": 0.0}))
-    r = simulate(m, get_scenario("paper-fig4"), NoControl())
+    constant = dataclasses.replace(get_scenario("paper-fig4"), setup_torque=False)
+    r = simulate(m, constant, NoControl())
     T = r["F3.motor_torque"]
     assert np.ptp(T) < 1e-6 * T[0]
     assert T[0] == pytest.approx(r.trim.output("F3.shaft_torque") + 1e4 * r.trim.output("F3.omega_M"), rel=1e-6)
@@ -161,6 +164,32 @@ def test_none_is_the_constant_published_motor_torque(f3_model):
     r = simulate(build_model(load_preset("csp-f2-f4")), get_scenario("tail-out"), SpeedPI())
     ff = r["F2.setup_feedforward"]
     assert ff[0] == pytest.approx(r.trim.output("F2.load_torque"), rel=0.01) and ff[-1] == 0.0
+
+
+def test_paper_fig4_runs_each_tension_case_at_its_operating_point():
+    # paper-fig4 (setup_torque): under none the constant motor torque of each tension case is that case's
+    # set-up torque, so F3 keeps rolling forward at its set speed.  With one torque for all three cases the
+    # open loop decelerated (no back tension: +45 kN m of load) and ran backwards (no front tension: +290 kN m)
+    from vibctl.loop.automation import load_feedforward
+
+    m = build_model(load_preset("csp-f3", {"xi": 0.0}))
+    sc = get_scenario("paper-fig4")
+    r = simulate(m, sc, NoControl())
+    assert r.status == "ok"
+    T, t, w = r["F3.motor_torque"], r.t, r["F3.omega_L"]
+    w_r = m.mill.stand("F3").omega_r
+    ff = load_feedforward(m, sc.schedule(m, t), r.trim.x, automation_on=True)[0]
+    for name, a, b in sc.phases:
+        k = (t > a + 0.05) & (t < b)  # after the drive's 3 ms torque lag has settled the step
+        # constant within a case (round-off only), at the trim torque plus the case's set-up torque change
+        assert np.ptp(T[k]) < 1e-6 * T[0], name
+        assert T[k].mean() == pytest.approx(T[0] + ff[k].mean() - ff[0], rel=1e-6), name
+        # the mean roll speed stays at its set point: 2 % covers the mean shift of the +-30 % tooth-excited
+        # speed oscillation on the falling friction law (measured within 0.9 %)
+        assert w[k & (t > a + 0.2)].mean() == pytest.approx(w_r, rel=0.02), name
+    # the published kappa excites a +-30 % roll-speed oscillation; it never comes near a stall
+    assert w.min() > 0.4 * w_r  # measured 0.61
+    assert T[t > 4.05].mean() > T[t < 2].mean() + 2.5e5  # no front tension: +292 kN m of set-up torque
 
 
 def test_emptied_stand_holds_its_threading_speed(mill_model):

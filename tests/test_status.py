@@ -50,20 +50,28 @@ def f2f4():
 
 
 def test_a_wrecked_run_is_not_ok(f2f4):
-    """lqr-drive designed on the nominal mill, run on a plant whose F3 spindle is 0.3x as stiff: the design
-    drives F3's roll backwards (to about -0.3 of its set speed, against the check's -0.02) within 50 ms and
-    the mill leaves its operating point.  The run is named by the worst check, with the time it fired."""
+    """lqr-drive designed on the nominal mill, run on a plant whose F3 spindle is 0.3x as stiff: within 50 ms
+    the design stalls F3's roll (measured: down to 4 % of its set speed, inside the stall zone of the
+    roll-gap torque, STALL_SPEED) and F3-F4's tension runs to about 4x its set point: the mill leaves its
+    operating point.  The deformation torque opposes the roll's turning, so the stalled roll does not run
+    backwards.  The run is named by the worst check, with the time it fired."""
     import vibctl
+    from vibctl.loop.envelope import ROLL_REVERSED_FRACTION
+    from vibctl.plant.model import STALL_SPEED
 
     c, _ = vibctl.make_controller("lqr-drive")
     r = vibctl.simulate(f2f4, vibctl.get_scenario("impact"), c, plant_overrides={"F3.K": 3.3e6})
-    assert r.status == "roll_reversed"
+    assert r.status == "tension_out_of_band"
     fired = {e["event"] for e in r.events}
-    assert {"roll_reversed", "speed_off", "tension_out_of_band"} <= fired
-    rev = next(e for e in r.events if e["event"] == "roll_reversed")
-    assert rev["stand"] == "F3" and rev["value"] < -0.1 and r.t[0] <= rev["t"] <= r.t[-1]
+    assert {"speed_off", "tension_out_of_band"} <= fired and "roll_reversed" not in fired
+    band = next(e for e in r.events if e["event"] == "tension_out_of_band" and e["gap"] == "F3-F4")
+    assert band["value"] > 2.0 and r.t[0] <= band["t"] <= r.t[-1]  # the band's upper edge is 2x the set point
+    w = r["F3.omega_L"]
+    # the stall zone is reached (the reversing-roll branch of the torque law runs) and the roll stays
+    # above the reversal check's -2 % of its set speed
+    assert w.min() < STALL_SPEED and w.min() > -ROLL_REVERSED_FRACTION * w[0]
     m = vibctl.compute_metrics(r)
-    assert m["status"] == "roll_reversed" and any(e["event"] == "roll_reversed" for e in m["events"])
+    assert m["status"] == "tension_out_of_band" and any(e["event"] == "tension_out_of_band" for e in m["events"])
 
 
 class ConstantTrim:
@@ -102,7 +110,7 @@ def test_commands_beyond_the_drive_are_clipped_counted_and_not_ok(f2f4, value):
 def test_assert_reduction_fails_on_a_wrecked_run_with_its_status():
     import vibctl
 
-    with pytest.raises(AssertionError, match="roll_reversed"):
+    with pytest.raises(AssertionError, match="tension_out_of_band"):
         vibctl.assert_reduction("csp-f2-f4", "impact", "lqr-drive", max_ratio=0.9, conditions="ideal",
                                 plant_overrides={"F3.K": 3.3e6})
 

@@ -40,7 +40,9 @@ scenarios are instances (times on the clock of the F3 field record, docs/model.m
 * ``impact``: excitation off, a 10 % rolling-force step on the pivot stand at
   0.5 s, then free decay (the damping test).
 * ``paper-fig4``: one stand, three 2 s phases: both tensions, no back tension,
-  no front tension (the published tension cases).
+  no front tension (the published tension cases), each case at its own operating point
+  (``setup_torque``: under ``none`` the constant motor torque is re-set to each case's steady
+  torque; with the torque of the first case kept, the open loop's roll ran backwards).
 
 A scenario may carry an :class:`Injection`: sampled sequences (input name -> values, from a
 starting time) that the simulator adds to the controller's command before it is actuated, with
@@ -332,6 +334,12 @@ class Scenario:
     settle_s : start-up transient in s excluded from every window, in [0, duration)
         (default :data:`SETTLE_S`; 0 for a short timing window around an event).
     injection : an :class:`Injection` added to the controller's command, or None.
+    setup_torque : with the speed loops open (controller ``none``), re-set the constant motor torque at
+        every change of the strip configuration to the set-up rolling torque of the new one (the
+        load-torque feedforward the basic automation switches with its loops closed), so that each
+        configuration is run at its own operating point; False (default): the trim's motor torque
+        throughout, the open loop as published.  No effect with the speed loops closed (``pi`` and
+        the designs built on it carry that feedforward already).
 
     Events, ``event_s`` and phases lie inside the run (see :meth:`check_span`).
     """
@@ -347,6 +355,7 @@ class Scenario:
     one_stand: bool = False
     settle_s: float = SETTLE_S
     injection: Injection | None = None
+    setup_torque: bool = False
 
     def __post_init__(self):
         if not isinstance(self.name, str) or not self.name:
@@ -368,8 +377,9 @@ class Scenario:
                                  "(or absent: the first event)")
         if not isinstance(self.description, str):
             raise ParameterError(f"scenario {self.name}: description={self.description!r} must be a string")
-        if not isinstance(self.one_stand, (bool, np.bool_)):
-            raise ParameterError(f"scenario {self.name}: one_stand={self.one_stand!r} must be true or false")
+        for nm in ("one_stand", "setup_torque"):
+            if not isinstance(getattr(self, nm), (bool, np.bool_)):
+                raise ParameterError(f"scenario {self.name}: {nm}={getattr(self, nm)!r} must be true or false")
         if self.injection is not None and not isinstance(self.injection, Injection):
             raise TypeError(f"scenario {self.name}: injection must be an Injection or None, "
                             f"got {type(self.injection).__name__}")
@@ -647,7 +657,7 @@ SCENARIOS = {
                        t_start=0.0, duration=2.0, excitation=0.0,
                        events=(Event("load_step", 0.5, stand="pivot", size=0.1),)),
     "paper-fig4": Scenario("paper-fig4", "one stand: both tensions / no back tension / no front tension",
-                           t_start=0.0, duration=6.0, one_stand=True,
+                           t_start=0.0, duration=6.0, one_stand=True, setup_torque=True,
                            phases=(("both", 0.0, 2.0), ("no_back", 2.0, 4.0), ("no_front", 4.0, 6.0)),
                            events=(Event("tension", 2.0, stand="entry", size=0.0),
                                    Event("tension", 4.0, stand="entry", size=1.0),
@@ -661,7 +671,7 @@ def scenario_names() -> tuple[str, ...]:
 
 
 _SCENARIO_FIELDS = ("name", "description", "t_start", "duration", "event_s", "excitation", "phases", "events",
-                    "one_stand", "settle_s")
+                    "one_stand", "settle_s", "setup_torque")
 _EVENT_FIELDS = ("kind", "t", "stand", "size", "ramp_s")
 
 
@@ -669,7 +679,8 @@ def load_scenario(path) -> Scenario:
     """Read a scenario file (JSON, or TOML with ``[[events]]`` tables).
 
     Fields: ``name`` (default the file name), ``description``, ``t_start`` (s),
-    ``duration`` (s), ``settle_s`` (s, default 0.2), ``excitation`` (0-1, default 1), ``event_s``, ``phases``
+    ``duration`` (s), ``settle_s`` (s, default 0.2), ``excitation`` (0-1, default 1), ``setup_torque``
+    (true/false, default false: see :class:`Scenario`), ``event_s``, ``phases``
     (``[[name, t0, t1], ...]``) and ``events``: a list of ``{"kind", "t", "stand",
     "size", "ramp_s"}`` (see :class:`Event`).  A problem is one
     :class:`~vibctl.plant.params.ParameterError` naming the file and the field.

@@ -75,6 +75,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from vibctl import interrupts
+from vibctl.loop.automation import load_feedforward
 from vibctl.loop.compiled import LOOPS, CompiledLoopStop, run_compiled, unsupported
 from vibctl.loop.conditions import CONDITION_TYPES, IdealConditions
 from vibctl.loop.contracts import Context, Estimator, Observation
@@ -313,6 +314,37 @@ def _stepper(plant: MillModel, dt: float, n_sub: int, faults: FaultInjector):
     return step
 
 
+def setup_torque_steps(model: MillModel, plant: MillModel, scenario: Scenario, controller, P: np.ndarray,
+                       x_ref: np.ndarray) -> np.ndarray | None:
+    """The torque trims (N m) that re-set an open loop's motor torque per strip configuration, or None.
+
+    For a scenario with ``setup_torque`` run by a controller without the speed loops (``none``): per
+    stand and sample, the set-up rolling torque of the sample's strip configuration less that of the
+    first sample's (the trim's), :func:`~vibctl.loop.automation.load_feedforward` of the design model
+    ``model`` with the basic automation on.  Added to the command like an injection, it makes the
+    constant motor torque of each configuration its own steady torque at the set speed.
+
+    Parameters
+    ----------
+    model : the design model (its set-up values).
+    plant : the plant run (its input layout).
+    scenario, controller : the run's.
+    P : the plant's schedule per sample, shape ``(np, N + 1)``.
+    x_ref : a state vector (the feedforward does not depend on it).
+
+    Returns
+    -------
+    numpy.ndarray of shape ``(plant.nu, N + 1)``, or None (no ``setup_torque``, or speed loops closed).
+    """
+    if not scenario.setup_torque or controller.speed_loop:
+        return None
+    ff = load_feedforward(model, P, x_ref, automation_on=True)
+    U = np.zeros((plant.nu, P.shape[1]))
+    for i, s in enumerate(model.stands):
+        U[plant.input_index(f"{s}.torque_trim")] = ff[i] - ff[i, 0]
+    return U
+
+
 @_one_blas_thread
 def simulate(model: MillModel, scenario: Scenario, controller, estimator=None, *, dt: float = 1e-3,
              n_sub: int = 4, duration: float | None = None, seed: int = 0, sensors=None,
@@ -370,7 +402,8 @@ def simulate(model: MillModel, scenario: Scenario, controller, estimator=None, *
     A scenario's :class:`~vibctl.loop.scenarios.Injection` is added to the controller's command
     every sample before the actuator range and the actuation; the result's input signals
     (``S.torque_trim``, ...) are the commands sent, the injection included.  A run with an
-    injection steps sample by sample (no compiled blocks).
+    injection steps sample by sample (no compiled blocks).  A scenario with ``setup_torque`` run
+    with the speed loops open adds :func:`setup_torque_steps` the same way.
 
     The run holds the BLAS libraries to one thread (restored after): their worker threads,
     left busy-waiting by a multi-threaded call in the set-up, would otherwise compete with the
@@ -396,6 +429,9 @@ def simulate(model: MillModel, scenario: Scenario, controller, estimator=None, *
     X[:, 0] = cond.x0
     t_wall = time.perf_counter()
     U_inj = None if scenario.injection is None else scenario.injection.matrix(plant, t)
+    U_setup = setup_torque_steps(model, plant, scenario, controller, P, cond.trim.x)
+    if U_setup is not None:
+        U_inj = U_setup if U_inj is None else U_inj + U_setup
     if loop not in LOOPS:
         raise ParameterError(f"loop={loop!r} unknown; valid: {', '.join(LOOPS)}")
     loop_used, loop_reason, loop_figures = "per_sample", None, {}

@@ -21,7 +21,7 @@ Per stand ``S`` (drive, actuator and basic speed PI; see docs/model.md)::
     T_ML = K (1 - dtheta^2 / 6) dtheta + C (1 + gamma dw^2) dw,     dw = w_M / n - w_L
            (with a spindle clearance b = backlash_rad > 0: dtheta -> dz(dtheta) = dtheta - clip(dtheta,
            -b/2, b/2), dw -> dz'(dtheta) dw, dz smoothed over 1 % of b)
-    T_L  = P R mu + (T_B - T_F) R,   mu = a exp(-b R w_L + c)
+    T_L  = P R mu g(w_L) + (T_B - T_F) R,   mu = a exp(-b R |w_L| + c),   g = turning_sign (1 for w_L >= STALL_SPEED)
     P    = B l_c' Q_P (K_d - 0.7 s_b - 0.3 s_f) (1 + kappa cos(w_r t) cos(z_a w_r t))
     tau_T dT_M/dt = sat(T_ref) - T_M,   T_ref = x_I + K_p e + u_T + s lambda T_ff,   dx_I/dt = K_i e,
     e = s (w_ref + u_w + (looper trim) - w_M),   s: speed_loop (basic automation on), T_ff: set-up
@@ -60,12 +60,16 @@ from vibctl.plant.params import LOOPER_PARAMS, LooperParams, MillParams, Paramet
 from vibctl.plant.rolling import PassState, forward_slip, solve_pass
 
 __all__ = ["MillModel", "build_model", "looper_strip_length", "STAND_STATES", "GAP_STATES", "DRIVE_TRAIN_STATES", "ParametricModel",
-           "parametric_model", "parameter_target", "tear_strengths", "TEAR_FACTOR"]
+           "parametric_model", "parameter_target", "tear_strengths", "TEAR_FACTOR", "STALL_SPEED",
+           "turning_sign"]
 
 G_ACC = 9.81
 TAU_RELAX = 0.005  # s: a gap without strip relaxes its (numerical) tension state to zero
 TEAR_FACTOR = 3**0.5 / 2  # a span's tear strength per Pa of its downstream stand's K_d (tear_strengths)
 TAU_AW = 0.05  # s: back-calculation anti-windup time constant of the speed PI
+#: rad/s: roll speed below which the roll-gap deformation torque turns with a stalling or reversing roll
+#: (:func:`turning_sign`); at and above it the torque law is the forward-rolling one exactly
+STALL_SPEED = 0.5
 LOOPER_THETA_MIN = math.radians(5.0)  # rad: looper arm end stops (working range 5-45 deg)
 LOOPER_THETA_MAX = math.radians(45.0)
 LOOPER_STOP_K = 1e7  # N m/rad: end-stop stiffness
@@ -81,6 +85,23 @@ STAND_INPUTS = ("torque_trim", "speed_trim")
 STAND_SCHEDULE = ("load", "force_factor", "omega_ref")
 GAP_SCHEDULE = ("present", "looper_ff")
 MILL_SCHEDULE = ("entry_tension", "exit_tension", "excitation", "speed_loop")
+
+
+def turning_sign(omega, speed: float = STALL_SPEED):
+    """Smooth sign of a roll speed ``omega`` (rad/s): the direction the roll-gap deformation torque opposes.
+
+    ``g(x) = x (3 - x^2) / 2`` of ``x = clip(omega / speed, -1, 1)``: odd, continuously differentiable
+    (slope ``1.5 / speed`` at standstill, 0 at ``|omega| = speed``) and exactly ``+1`` / ``-1`` for
+    ``|omega| >= speed``, so a roll turning forward faster than ``speed`` (every set point) sees the
+    forward-rolling torque law bit for bit.  Floats or CasADi symbols.
+
+    Examples
+    --------
+    >>> [float(turning_sign(w)) for w in (-2.0, -0.25, 0.0, 0.25, 0.5, 7.45)]
+    [-1.0, -0.6875, 0.0, 0.6875, 1.0, 1.0]
+    """
+    x = ca.fmin(ca.fmax(omega / speed, -1.0), 1.0)
+    return x * (3.0 - x * x) / 2.0
 
 
 def looper_strip_length(lp: LooperParams, L: float, theta):
@@ -512,10 +533,18 @@ def _equations(mill: MillParams, view) -> _Equations:
         P = ca.fmax(d["force_factor"] * P_base * (1 + exc * s.kappa * ca.cos(w_r * t) * ca.cos(s.z_a * w_r * t)), 0)
         P_raw = P / s.force_adapt if s.P0 is None else (
             ps.torque_arm_force / s.force_adapt * (ps.K_d - 0.7 * sig_b - 0.3 * sig_f))
-        mu = s.mu_a * ca.exp(-s.mu_b * s.R * wL + s.mu_c)
+        # the friction law falls with the roll's speed whichever way it turns, and the deformation torque
+        # P R mu opposes the turning (turning_sign).  From STALL_SPEED up |w_L| = w_L and the sign is 1:
+        # there the forward-rolling law is taken as it is (if_else), so that a roll turning forward sees
+        # its values and derivatives bit for bit; at STALL_SPEED the two agree to the first derivative
+        mu_fwd = s.mu_a * ca.exp(-s.mu_b * s.R * wL + s.mu_c)
+        mu_any = s.mu_a * ca.exp(-s.mu_b * s.R * ca.fabs(wL) + s.mu_c)
+        rolling = wL >= STALL_SPEED
+        mu = ca.if_else(rolling, mu_fwd, mu_any)  # output S.friction
+        mu_turn = ca.if_else(rolling, mu_fwd, mu_any * turning_sign(wL))
         T_B = sig_b_r * s.B * s.H
         T_F = sig_f_r * s.B * s.h
-        T_L = lam * (P * s.R * mu + (T_B - T_F) * s.R)
+        T_L = lam * (P * s.R * mu_turn + (T_B - T_F) * s.R)
         ng = s.gear_ratio
         three = "omega_S" in d  # three inertias: motor - motor-side shaft - J_S - spindle - roll
         if three:
