@@ -91,6 +91,7 @@ def test_deep_objects_in_json(tmp_path):
     ({"event_s": "x"}, ("event_s='x'", "time in s")),
     ({"excitation": "1"}, ("excitation='1'", "[0, 1]")),
     ({"one_stand": "yes"}, ("one_stand='yes'", "true or false")),
+    ({"setup_torque": 1}, ("setup_torque=1", "true or false")),
     ({"events": [{"kind": "speed_change", "t": 0.5, "size": "0.1"}]}, ("events[0]", "size='0.1'", "[-0.5, 0.5]")),
     ({"events": [{"kind": "load_step", "t": 0.5, "size": "0.1"}]}, ("size='0.1'", "[-0.9, 2]")),
     ({"events": [{"kind": "speed_change", "t": 0.5, "size": 0.1, "ramp_s": "0.2"}]},

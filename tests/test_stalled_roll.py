@@ -107,3 +107,29 @@ def test_stalled_stand_ends_finite_with_a_named_status(mill_model):
     for s in mill_model.stands:
         v = r[f"{s}.omega_L"]
         assert np.max(np.abs(v)) < 4 * abs(v[0]), s
+
+
+def test_setup_torque_from_a_scenario_file_and_only_with_the_speed_loops_open(f3_model, tmp_path):
+    # a scenario file's setup_torque reaches the run; with the speed loops closed (pi) it adds nothing
+    import json
+
+    from vibctl.controllers import NoControl, SpeedPI
+    from vibctl.loop.scenarios import load_scenario
+    from vibctl.loop.simulate import setup_torque_steps
+
+    doc = {"name": "no-front", "t_start": 0.0, "duration": 1.0, "setup_torque": True,
+           "events": [{"kind": "tension", "t": 0.5, "stand": "exit", "size": 0.0}]}
+    (tmp_path / "nf.json").write_text(json.dumps(doc))
+    sc = load_scenario(tmp_path / "nf.json")
+    assert sc.setup_torque is True
+    t = sc.times(1e-3)
+    P = sc.schedule(f3_model, t)
+    tr = trim(f3_model, P[:, 0])
+    assert setup_torque_steps(f3_model, f3_model, sc, SpeedPI(), P, tr.x) is None
+    U = setup_torque_steps(f3_model, f3_model, sc, NoControl(), P, tr.x)
+    dT = U[f3_model.input_index("F3.torque_trim")]
+    # zero before the switch; after it the front tension's torque T_F0 R plus its K_q share of P R mu
+    # (measured 292 kN m in csp-f3: more than T_F0 R = 146 kN m alone, less than 3x it)
+    s = f3_model.mill.stand("F3")
+    assert np.all(dT[t < 0.5] == 0.0)
+    assert s.T_F0 * s.R < dT[-1] < 3 * s.T_F0 * s.R and np.ptp(dT[t > 0.5]) == 0.0

@@ -89,7 +89,7 @@ from vibctl.loop.stepping import BLOCK, block_function, run_blocks, compiled_ste
 from vibctl.loop.stepping import check_step_resolves, step_call
 from vibctl.plant.trim import Trim
 
-__all__ = ["SensorModel", "Sensors", "Estimator", "SimResult", "simulate", "check_run_args", "measurement_names",
+__all__ = ["SensorModel", "Sensors", "Estimator", "SimResult", "simulate", "setup_torque_steps", "check_run_args", "measurement_names",
            "evaluate_outputs", "slack_events", "plant_model", "CONDITIONS", "STATUS_SEVERITY", "LOOPS"]
 
 CONDITIONS = tuple(CONDITION_TYPES)  # ("ideal", "field")
