@@ -21,7 +21,8 @@ Per stand ``S`` (drive, actuator and basic speed PI; see docs/model.md)::
     T_ML = K (1 - dtheta^2 / 6) dtheta + C (1 + gamma dw^2) dw,     dw = w_M / n - w_L
            (with a spindle clearance b = backlash_rad > 0: dtheta -> dz(dtheta) = dtheta - clip(dtheta,
            -b/2, b/2), dw -> dz'(dtheta) dw, dz smoothed over 1 % of b)
-    T_L  = P R mu g(w_L) + (T_B - T_F) R,   mu = a exp(-b R |w_L| + c),   g = turning_sign (1 for w_L >= STALL_SPEED)
+    T_L  = P R mu g(w_L) + (T_B - T_F) R,   mu = a exp(-b R |w_L| + c)
+           (g = turning_sign: the deformation torque opposes the roll's turning; g = 1 from STALL_SPEED up)
     P    = B l_c' Q_P (K_d - 0.7 s_b - 0.3 s_f) (1 + kappa cos(w_r t) cos(z_a w_r t))
     tau_T dT_M/dt = sat(T_ref) - T_M,   T_ref = x_I + K_p e + u_T + s lambda T_ff,   dx_I/dt = K_i e,
     e = s (w_ref + u_w + (looper trim) - w_M),   s: speed_loop (basic automation on), T_ff: set-up
