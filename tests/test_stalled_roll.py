@@ -19,8 +19,9 @@ def test_turning_sign_is_an_odd_smooth_step_exact_beyond_the_stall_speed():
     # exactly +-1 from the stall speed on (the forward law is then taken as it is), 0 at standstill
     assert g[0] == -1.0 and g[1] == -1.0 and g[3] == 0.0 and g[5] == 1.0 and g[6] == 1.0 and g[7] == 1.0
     assert g[2] == -g[4] and 0 < g[4] < 1
-    # continuously differentiable: central differences either side of the joins at +-STALL_SPEED and at 0
-    # agree with the analytic slope (0 at the joins, 1.5 / STALL_SPEED at 0) to O(h^2), h = 1e-6 rad/s
+    # continuously differentiable: central differences across the joins at +-STALL_SPEED and at 0 agree
+    # with the analytic slope (0 at the joins, 1.5 / STALL_SPEED at 0) to 1e-5: h = 1e-6 rad/s, and the
+    # one-sided curvature at a join (-3 / STALL_SPEED^2) leaves 0.75 h / STALL_SPEED^2 = 3e-6 there
     h = 1e-6
     for x0, slope in ((STALL_SPEED, 0.0), (-STALL_SPEED, 0.0), (0.0, 1.5 / STALL_SPEED)):
         d = (float(turning_sign(x0 + h)) - float(turning_sign(x0 - h))) / (2 * h)
