@@ -134,3 +134,19 @@ def test_setup_torque_from_a_scenario_file_and_only_with_the_speed_loops_open(f3
     s = f3_model.mill.stand("F3")
     assert np.all(dT[t < 0.5] == 0.0)
     assert s.T_F0 * s.R < dT[-1] < 3 * s.T_F0 * s.R and np.ptp(dT[t > 0.5]) == 0.0
+
+
+@pytest.mark.filterwarnings("ignore::UserWarning")  # cut before the no_front switch: its window absent
+def test_setup_torque_is_the_same_record_on_either_loop(f3_model):
+    # the set-up torque steps go in with the command (like an injection): the compiled loop and the
+    # per-sample loop give one record, to 1e-9 of each signal's size (the pins' tolerance: rounding)
+    from vibctl.controllers import NoControl
+
+    sc = get_scenario("paper-fig4")
+    a = simulate(f3_model, sc, NoControl(), duration=2.5)
+    b = simulate(f3_model, sc, NoControl(), duration=2.5, loop="per_sample")
+    assert a.solver["loop"] == "compiled" and b.solver["loop"] == "per_sample"
+    assert np.ptp(a["F3.torque_trim"]) > 4e4  # the no_back step (45 kN m) is in the run
+    for n, v in a.signals.items():
+        scale = max(float(np.nanmax(np.abs(v))), 1e-30)
+        assert np.allclose(v, b.signals[n], rtol=1e-9, atol=1e-9 * scale), n
