@@ -169,7 +169,7 @@ def test_none_is_the_constant_published_motor_torque(f3_model):
 def test_paper_fig4_runs_each_tension_case_at_its_operating_point():
     # paper-fig4 (setup_torque): under none the constant motor torque of each tension case is that case's
     # set-up torque, so F3 keeps rolling forward at its set speed.  With one torque for all three cases the
-    # open loop decelerated (no back tension: +45 kN m of load) and ran backwards (no front tension: +290 kN m)
+    # open loop decelerates (no back tension: +45 kN m of load) and stalls (no front tension: +292 kN m)
     from vibctl.loop.automation import load_feedforward
 
     m = build_model(load_preset("csp-f3", {"xi": 0.0}))

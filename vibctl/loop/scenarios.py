@@ -42,7 +42,7 @@ scenarios are instances (times on the clock of the F3 field record, docs/model.m
 * ``paper-fig4``: one stand, three 2 s phases: both tensions, no back tension,
   no front tension (the published tension cases), each case at its own operating point
   (``setup_torque``: under ``none`` the constant motor torque is re-set to each case's steady
-  torque; with the torque of the first case kept, the open loop's roll ran backwards).
+  torque; with the first case's torque kept, the later cases' heavier load stalls the open loop's roll).
 
 A scenario may carry an :class:`Injection`: sampled sequences (input name -> values, from a
 starting time) that the simulator adds to the controller's command before it is actuated, with
