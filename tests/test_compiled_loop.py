@@ -169,3 +169,27 @@ def test_zero_trim_sample_equals_per_sample(mill_model):
     assert worst < RTOL, (sig, worst)
     for k in a.readings:
         np.testing.assert_allclose(b.readings[k], a.readings[k], rtol=0, atol=RTOL * (np.ptp(a.readings[k]) or 1))
+
+
+@pytest.mark.parametrize("name, sensors", [("lqr-drive+ekf", {"encoder_counts": 0, "delay_steps": 1}),
+                                           ("pi", {"delay_steps": 2})])
+def test_measurement_delay_equals_per_sample(mill_model, name, sensors):
+    # the readings' delay line inside the chunk: the filter reads them one sample late (its queue), pi's
+    # readings (counts quantized, noise seeded) are logged two samples late
+    runs = {}
+    for loop in ("per_sample", "compiled"):
+        ctrl, est = make_controller(name)
+        if est is not None:
+            est.native = True
+        if name == "pi":
+            ctrl.zero_input = False  # computed per sample, not in the open-loop blocks
+        runs[loop] = simulate(mill_model, get_scenario("tail-out"), ctrl, est, duration=0.6, sensors=sensors, loop=loop)
+    a, b = runs["per_sample"], runs["compiled"]
+    assert b.solver["loop"] == "compiled"
+    worst, sig = _worst(a, b)
+    assert worst < RTOL, (sig, worst)
+    for k in a.readings:
+        np.testing.assert_allclose(b.readings[k], a.readings[k], rtol=0, atol=RTOL * (np.ptp(a.readings[k]) or 1))
+    # the delay is in the record: the first readings repeat the first sample's
+    y = a.readings[f"{mill_model.stands[0]}.motor_torque"]
+    assert y[0] == y[sensors["delay_steps"]]

@@ -648,11 +648,10 @@ class LQRController:
         return dict(self._stats)
 
     def compiled_sample(self, ctx, estimate: bool = False):
-        """This controller's sample as CasADi (:class:`LQRSampleProgram`), after :meth:`reset`; None where the
-        sample needs Python (field conditions: the drive-limit logic runs there)."""
-        if getattr(ctx, "conditions", "ideal") != "ideal" or getattr(ctx, "automation", None) is not None:
-            return None
-        return LQRSampleProgram(self, estimate)
+        """This controller's sample as CasADi (:class:`LQRSampleProgram`), after :meth:`reset`; under field
+        conditions (the basic automation's torque observed) with the drive-limit logic
+        (:class:`DriveLimit`) in it."""
+        return LQRSampleProgram(self, estimate, field=getattr(ctx, "automation", None) is not None)
 
 
 _PARAMS_DOC = """
@@ -835,27 +834,52 @@ class LQRSampleProgram:
     ``p`` and ``skip`` (1: the gain scheduling of this sample was done by :meth:`decide`).
     ``event`` is 1 where the gain scheduling would act (a new strip configuration, or its
     debounce): the caller then hands the sample to :meth:`decide` in Python and runs it again
-    with ``skip``.  Ideal conditions only (the drive-limit logic of the field runs on Python).
+    with ``skip``.
+
+    With ``field`` (the basic automation's torque observed) the function is
+    ``(s, x, d, p, skip, y, Ta) -> (s_next, u, event, saturated, held)``: the readings ``y`` and the
+    automation's torque ``Ta`` that acted feed the drive-limit logic (:class:`DriveLimit`, its state
+    appended to ``s``: started, the response line, the last two torque trims returned, the counts,
+    the held limits, limited) and its bounds of the torque trims; ``held`` is 1 where the
+    conditional integration held an input integral.
 
     Parameters
     ----------
     controller : the reset :class:`LQRController` (its design in use).
     estimate : whether the observation carries ``d`` (an estimator runs).
+    field : whether the observation carries the automation's torque (field conditions).
     """
 
-    def __init__(self, controller: "LQRController", estimate: bool):
+    def __init__(self, controller: "LQRController", estimate: bool, field: bool = False):
         import hashlib
 
         c = controller
-        self.controller, self.estimate = c, bool(estimate)
+        self.controller, self.estimate, self.field = c, bool(estimate), bool(field)
         model, d = c._model, c._d
         nc = c._c.size
         nw = 0 if c._w is None else c._w.size
         self._sizes = (model.nx, model.nu, nc, nw, 1, c._flags_idx.size, 1)
+        if self.field and c._jT.size and c._limit is None:  # as the first observation makes it
+            from types import SimpleNamespace
+
+            from vibctl.loop.sensors import measurement_names  # the readings the simulator delivers
+
+            c._drive_limit(SimpleNamespace(y_names=measurement_names(model)))
+        lim = c._limit if (self.field and c._jT.size) else None
+        self._lim = lim or None
+        # the readings the field sample reads (the motor torques of the drive-limit logic)
+        self.reading_rows = tuple(int(i) for i in self._lim.iy) if self._lim is not None else ()
+        ns = len(model.stands)
+        self._lim_sizes = (1, (lim.delay + 1) * ns, 2 * ns, ns, ns, ns, ns, 1) if self._lim is not None else ()
         self._function = None
         # what the function computes: every number and choice it is built from (a cache key)
         h = hashlib.sha1(repr((self._sizes, self.estimate, c.schedule, c.reference, c._comp_delay, bool(d.delay),
-                               int(d.n_xi), c._flags, c._a_ref, c._m)).encode())
+                               int(d.n_xi), c._flags, c._a_ref, c._m, self.field, self._lim_sizes,
+                               (c._sq.start, c._sq.stop))).encode())
+        if self._lim is not None:
+            for a in (lim.iy, lim.iu, lim.T_max, lim.a, lim.rate, lim.margin, lim.margin_held, [lim.relax],
+                      c._jT, c._sT, c._lo_T, c._hi_T):
+                h.update(np.ascontiguousarray(a, dtype=float).tobytes())
         for a in (c._flags_idx, c._M, c._Bc, d.lo, d.hi, d.state_index, d.input_index, c._dead_u, c._ref_target,
                   c._u_off_target, model.state_scale, *((d.ff_L, d.ff_H, d.ff_W, c._Kw) if nw else ()),
                   *((c._Kxi_pinv,) if d.n_xi else ())):
@@ -878,13 +902,14 @@ class LQRSampleProgram:
         nx, nu, ns = model.nx, model.nu, len(model.stands)
         m = c._m
         nw = self._sizes[3]
-        s = ca.SX.sym("s", sum(self._sizes))
+        s = ca.SX.sym("s", sum(self._sizes) + sum(self._lim_sizes))
         x, dd, p, skip = ca.SX.sym("x", nx), ca.SX.sym("d", ns), ca.SX.sym("p", model.np_), ca.SX.sym("skip")
+        yr, Ta = ca.SX.sym("y", self._lim.iy.size if self._lim is not None else 0), ca.SX.sym("Ta", ns)
         parts, k = [], 0
-        for n in self._sizes:
+        for n in self._sizes + self._lim_sizes:
             parts.append(s[k:k + n])
             k += n
-        ref, u_off, cs, w, moving, fprev, pending = parts
+        ref, u_off, cs, w, moving, fprev, pending = parts[:7]
         event = ca.SX(0)
         fprev_n, pending_n = fprev, pending
         if c.schedule:
@@ -908,13 +933,27 @@ class LQRSampleProgram:
             v = ca.if_else(finite, v - dvf, v)
             c_new = ca.if_else(finite, c_new - ca.mtimes(ca.DM(c._Bc), dvf), c_new)
             w_n = ca.if_else(finite, ca.mtimes(ca.DM(d.ff_W), w1), w)
-        vs = ca.fmin(ca.fmax(v, ca.DM(d.lo)), ca.DM(d.hi))
+        lo, hi = ca.DM(d.lo), ca.DM(d.hi)
+        lim_n, held = [], ca.SX(0)
+        if self._lim is not None:  # the drive's torque reference within its limits (LQRController.__call__)
+            lim_n, (a, b), above, below = self._drive_limit(ca, parts[7:], yr, Ta)
+            lo, hi = ca.SX(lo), ca.SX(hi)
+            jT = [int(j) for j in c._jT]
+            lo[jT] = ca.fmin(ca.fmax(a, ca.DM(c._lo_T)), ca.DM(c._hi_T))
+            hi[jT] = ca.fmin(ca.fmax(b, ca.DM(c._lo_T)), ca.DM(c._hi_T))
+        vs = ca.fmin(ca.fmax(v, lo), hi)
         dvs = vs - v
         saturated = ca.sum1(dvs != 0) > 0
         c_new = c_new + ca.mtimes(ca.DM(c._Bc), dvs)
         if d.n_xi:
             sxi = list(range(c._sxi.start, c._sxi.stop))
             c_new[sxi] = c_new[sxi] - ca.mtimes(ca.DM(c._Kxi_pinv), dvs)
+        if self._lim is not None and c._sq.stop > c._sq.start:  # LQRController._hold_integrals
+            rows = [c._sq.start + int(j) for j in c._jT]
+            q0, q1 = cs[rows], c_new[rows]
+            hold = ca.fmax(above * (q1 > q0), below * (q1 < q0))
+            c_new[rows] = ca.if_else(hold, q0, q1)
+            held = ca.sum1(hold) > 0
         sd = list(range(c._sd.start, c._sd.stop))
         if c._comp_delay:
             applied = c_new[sd]
@@ -938,16 +977,66 @@ class LQRSampleProgram:
         u = ca.SX(uoff_n)
         for j, i in enumerate(d.input_index):
             u[int(i)] = uoff_n[int(i)] + applied[j]
-        s_next = ca.vertcat(ref_n, uoff_n, c_new, w_n, moving_n, fprev_n, pending_n)
-        return ca.Function("lqr_sample", [s, x, dd, p, skip], [s_next, u, event, saturated],
-                           ["s", "x", "d", "p", "skip"], ["s_next", "u", "event", "saturated"])
+        if self._lim is not None:  # DriveLimit.returned
+            lim_n[2] = ca.vertcat(lim_n[2][ns:], u[[int(i) for i in self._lim.iu]])
+        s_next = ca.vertcat(ref_n, uoff_n, c_new, w_n, moving_n, fprev_n, pending_n, *lim_n)
+        if not self.field:
+            return ca.Function("lqr_sample", [s, x, dd, p, skip], [s_next, u, event, saturated],
+                               ["s", "x", "d", "p", "skip"], ["s_next", "u", "event", "saturated"])
+        return ca.Function("lqr_field_sample", [s, x, dd, p, skip, yr, Ta], [s_next, u, event, saturated, held],
+                           ["s", "x", "d", "p", "skip", "y", "Ta"], ["s_next", "u", "event", "saturated", "held"])
+
+    def _drive_limit(self, ca, parts, yr, Ta):
+        """:meth:`DriveLimit.update` and :meth:`DriveLimit.bounds` as CasADi: the next limit state (its
+        parts, the returned trims not yet shifted), the bounds ``(a, b)`` of the design's torque trims and
+        the stands' ``following`` flags ``(above, below)`` of those trims."""
+        lim, c = self._lim, self.controller
+        ns = lim.T_max.size
+        started, T_hat, u_ret, n_hi, n_lo, l_hi, l_lo, limited = parts
+        T = yr
+        fin = ca.sum1(ca.fabs(T) < np.inf) == ns
+        go = ca.fmax(started, fin)  # before the first finite readings nothing moves
+        line = [ca.if_else(started, T_hat[i * ns:(i + 1) * ns], T) for i in range(lim.delay + 1)]
+        Tmax, ntm = ca.DM(lim.T_max), ca.DM(-lim.T_max)
+        R = ca.fmin(ca.fmax(Ta + u_ret[:ns], ntm), Tmax)
+        last = line[-1]
+        nxt = last + ca.fmin(ca.fmax(ca.DM(lim.a) * (R - last), ca.DM(-lim.rate)), ca.DM(lim.rate))
+        line = line[1:] + [ca.if_else(ca.fabs(nxt) < np.inf, nxt, last)]
+        resp = line[0]
+        margin = ca.if_else(limited, ca.DM(lim.margin_held), ca.DM(lim.margin))
+        hi = (T > 0) * (resp - T > margin)
+        lo = (T < 0) * (T - resp > margin)
+        n_hi_n = ca.if_else(hi, n_hi + 1, 0)
+        n_lo_n = ca.if_else(lo, n_lo + 1, 0)
+        ok = ca.fabs(T) < np.inf
+        r_hi = l_hi + lim.relax * (Tmax - l_hi)
+        r_lo = l_lo + lim.relax * (ntm - l_lo)
+        r_hi = ca.if_else(ok * (T > r_hi), ca.fmin(T, Tmax), r_hi)
+        r_lo = ca.if_else(ok * (T < r_lo), ca.fmax(T, ntm), r_lo)
+        h1, l1 = ca.if_else(limited, r_hi, l_hi), ca.if_else(limited, r_lo, l_lo)
+        at_hi, at_lo = n_hi_n >= LIMIT_SAMPLES, n_lo_n >= LIMIT_SAMPLES
+        h1 = ca.if_else(at_hi, ca.fmin(h1, T), h1)
+        l1 = ca.if_else(at_lo, ca.fmax(l1, T), l1)
+        lim_n = ca.fmax(limited, ca.sum1(at_hi) + ca.sum1(at_lo) > 0)
+        keep = lambda new, old: ca.if_else(go, new, old)  # noqa: E731
+        state = [go, keep(ca.vertcat(*line), T_hat), u_ret, keep(n_hi_n, n_hi), keep(n_lo_n, n_lo),
+                 keep(h1, l_hi), keep(l1, l_lo), keep(lim_n, limited)]
+        sT = [int(i) for i in c._sT]
+        Ts = Ta[sT]
+        return state, (state[6][sT] - Ts, state[5][sT] - Ts), state[3][sT] > 0, state[4][sT] > 0
 
     def state(self) -> np.ndarray:
         """The controller's state as the vector ``s`` of :attr:`function`."""
         c = self.controller
         w = np.zeros(0) if (c._w is None) else c._w
-        return np.concatenate([c._ref, c._u_off, c._c, w, [float(c._ref_moving)], c._flags_prev,
-                               [float(c._pending)]])
+        own = [c._ref, c._u_off, c._c, w, [float(c._ref_moving)], c._flags_prev, [float(c._pending)]]
+        lim = self._lim
+        if lim is not None:
+            started = lim.T_hat is not None
+            line = np.concatenate(lim.T_hat) if started else np.zeros((lim.delay + 1) * lim.T_max.size)
+            own += [[float(started)], line, lim.u[0], lim.u[1], lim.n_hi, lim.n_lo, lim.hi, lim.lo,
+                    [float(lim.limited)]]
+        return np.concatenate(own).astype(float)
 
     def load(self, s: np.ndarray) -> None:
         """Write the state vector ``s`` into the controller (the per-sample path goes on from it)."""
@@ -962,6 +1051,17 @@ class LQRSampleProgram:
         c._ref_moving = bool(parts[4][0])
         c._flags_prev = parts[5]
         c._pending = int(round(parts[6][0]))
+        lim = self._lim
+        if lim is not None:
+            ls, ns = [], lim.T_max.size
+            for n in self._lim_sizes:
+                ls.append(np.array(s[k:k + n], dtype=float))
+                k += n
+            line = ls[1]
+            lim.T_hat = [line[i * ns:(i + 1) * ns].copy() for i in range(lim.delay + 1)] if ls[0][0] else None
+            lim.u = [ls[2][:ns].copy(), ls[2][ns:].copy()]
+            lim.n_hi, lim.n_lo = np.round(ls[3]).astype(int), np.round(ls[4]).astype(int)
+            lim.hi, lim.lo, lim.limited = ls[5], ls[6], bool(ls[7][0])
 
     def decide(self, s: np.ndarray, x: np.ndarray, p: np.ndarray) -> "LQRSampleProgram":
         """The gain scheduling of one sample in Python from the state ``s`` (``event`` was 1), with the
@@ -974,10 +1074,12 @@ class LQRSampleProgram:
         c._reschedule(np.asarray(p, dtype=float))
         if c._d is design and c._flags == flags:  # the debounce's first sample: the same law goes on
             return self
-        return LQRSampleProgram(c, self.estimate)
+        return LQRSampleProgram(c, self.estimate, field=self.field)
 
-    def finish(self, s: np.ndarray, saturated_samples: int) -> None:
-        """After the compiled samples: the state ``s`` written back and the saturated samples counted."""
+    def finish(self, s: np.ndarray, saturated_samples: int, held_samples: int = 0) -> None:
+        """After the compiled samples: the state ``s`` written back, the saturated samples and those whose
+        input integrals were held counted."""
         self.load(s)
         self.controller._stats["saturated_samples"] += int(saturated_samples)
+        self.controller._stats["integrals_held"] += int(held_samples)
 

@@ -39,7 +39,8 @@ import numpy as np
 
 from vibctl.plant.model import TAU_AW
 
-__all__ = ["BasicAutomation", "load_feedforward", "speed_pi_gains", "SPEED_JUMP_FACTOR", "RESYNC_SAMPLES"]
+__all__ = ["BasicAutomation", "AutomationProgram", "load_feedforward", "speed_pi_gains", "SPEED_JUMP_FACTOR",
+           "RESYNC_SAMPLES"]
 
 SPEED_JUMP_FACTOR = 5.0
 RESYNC_SAMPLES = 20
@@ -218,3 +219,80 @@ class BasicAutomation:
         T_sat = np.minimum(np.maximum(T_tot, self._neg_T_max), self.T_max)
         self.x_I = self.x_I + self.dt * (self.Ki * e + (T_sat - T_tot) / TAU_AW)
         return T_ref
+
+
+class AutomationProgram:
+    """One sample of a :class:`BasicAutomation` as a CasADi function (the compiled closed loop,
+    :mod:`vibctl.loop.compiled`).
+
+    ``function(a, y, p, u, ff) -> (a_next, T_ref, rejected)``: :meth:`BasicAutomation.__call__` on the
+    state vector ``a`` (:meth:`state`: speed integrators, looper integrators, the last accepted
+    readings, the implausible-reading counts), the readings ``y`` (NaN: missing), the detected
+    schedule ``p``, the controller's command ``u`` and the automation's feedforward ``ff`` of ``p``
+    (:meth:`feedforward`, N m per stand), the same operations in the same order.
+
+    Parameters
+    ----------
+    automation : the run's :class:`BasicAutomation` (its state at the first compiled sample).
+    """
+
+    def __init__(self, automation: BasicAutomation):
+        import casadi as ca  # deferred: the per-sample automation does not need CasADi
+
+        a = self.automation = automation
+        ns, nl, ny = a.x_I.size, a.x_looper.size, a._y_last.size
+        self._sizes = (ns, nl, ny, ns)
+        S = ca.SX.sym("a", sum(self._sizes))
+        y, p, u, ff = ca.SX.sym("y", ny), ca.SX.sym("p", a.model.np_), ca.SX.sym("u", a.model.nu), ca.SX.sym("ff", ns)
+        x_I, x_lp, y_last, n_bad = S[:ns], S[ns:ns + nl], S[ns + nl:ns + nl + ny], S[ns + nl + ny:]
+        yv = ca.if_else(ca.fabs(y) < np.inf, y, y_last)  # a missing (or infinite) reading: the last one
+        yv = ca.vertcat(*[yv[i] for i in range(ny)])
+        iw = [int(i) for i in a.iw]
+        w = yv[iw]
+        bad = ca.fabs(w - y_last[iw]) > ca.DM(a.jump)
+        n_bad_n = ca.if_else(bad, n_bad + 1, 0)
+        bad = bad * (n_bad_n <= RESYNC_SAMPLES)
+        rejected = ca.sum1(bad)
+        w_ok = ca.if_else(bad, y_last[iw], w)
+        for j, i in enumerate(iw):
+            yv[i] = w_ok[j]
+        trim_w = [ca.SX(0)] * ns
+        x_lp_n = x_lp
+        if nl:
+            pres = p[[int(i) for i in a._lp_ip]]
+            e_th = ca.DM(a._lp_theta_ref) - yv[[int(i) for i in a._lp_iy]]
+            v = pres * (ca.DM(a._lp_Kp) * e_th + x_lp) * ca.DM(a._lp_scale)
+            for m, j in enumerate(a._lp_j):
+                trim_w[int(j)] = trim_w[int(j)] + v[m]
+            x_lp_n = x_lp + a.dt * pres * ca.DM(a._lp_Ki) * e_th
+        trim_w = ca.vertcat(*trim_w)
+        if not a.speed_loop:
+            T_ref, x_I_n = x_I + ff, x_I
+        else:
+            e = p[[int(i) for i in a.i_ref]] + u[[int(i) for i in a.i_uw]] + trim_w - yv[iw]
+            T_ref = x_I + ca.DM(a.Kp) * e + ff
+            T_tot = T_ref + u[[int(i) for i in a.i_uT]]
+            T_sat = ca.fmin(ca.fmax(T_tot, ca.DM(a._neg_T_max)), ca.DM(a.T_max))
+            x_I_n = x_I + a.dt * (ca.DM(a.Ki) * e + (T_sat - T_tot) / TAU_AW)
+        self.function = ca.Function("automation_sample", [S, y, p, u, ff],
+                                    [ca.vertcat(x_I_n, x_lp_n, yv, n_bad_n), T_ref, rejected],
+                                    ["a", "y", "p", "u", "ff"], ["a_next", "T_ref", "rejected"])
+
+    def state(self) -> np.ndarray:
+        """The automation's state as the vector ``a`` of :attr:`function`."""
+        a = self.automation
+        return np.concatenate([a.x_I, a.x_looper, a._y_last, a.n_bad.astype(float)])
+
+    def feedforward(self, P: np.ndarray) -> np.ndarray:
+        """The automation's feedforward (N m per stand) for the detected schedules ``P`` (``(np, n)``),
+        ``(n_stands, n)``: :meth:`BasicAutomation.feedforward` of each column."""
+        a = self.automation
+        return load_feedforward(a.model, P, a.x_ref, automation_on=a.speed_loop)
+
+    def finish(self, s: np.ndarray, rejected: int) -> None:
+        """After the compiled samples: the state ``s`` written back and the rejected readings counted."""
+        a = self.automation
+        ns, nl, ny, _ = self._sizes
+        a.x_I, a.x_looper = s[:ns].copy(), s[ns:ns + nl].copy()
+        a._y_last, a.n_bad = s[ns + nl:ns + nl + ny].copy(), np.round(s[ns + nl + ny:]).astype(int)
+        a.rejected += int(rejected)

@@ -3,14 +3,15 @@
 :func:`run_compiled` is the simulator's compiled path (``loop="compiled"``, and ``"auto"`` where it
 applies): one sample of the loop of :func:`vibctl.loop.simulate.simulate`'s drawing -- sensors
 (the run's seeded noise drawn before the run, in the order the per-sample sensors draw it; the
-encoders' count quantization), estimator, controller, the scenario's injection, the actuators'
-range and the plant's RK4 substeps -- is one CasADi function
+encoders' count quantization; the measurement delay as a line of the last readings), estimator,
+controller, the scenario's injection, the actuators' range and the plant's RK4 substeps -- is one
+CasADi function
 
-    ``(S_k, noise_k, p_k, t_k, lo_k, hi_k, inj_k, skip_k, flags_k, p_(k-1), t_(k-1)) -> (S_(k+1), outputs_k)``
+    ``(S_k, noise_k, p_k, t_k, lo_k, hi_k, inj_k, skip_k, flags_k, p_(k-1), t_(k-1), p_plant_k, ...) -> (S_(k+1), outputs_k)``
 
-of the loop state ``S`` (plant state, the command that acted, the encoders' angles, the
-estimator's and the controller's state vectors), and its ``mapaccum`` over :data:`CHUNK` samples
-is one call from Python.  The heavy parts are the per-sample loop's own native code: the plant's
+of the loop state ``S`` (plant state, the command that acted, the encoders' angles, the readings'
+delay line, the estimator's and the controller's state vectors), and its ``mapaccum`` over
+:data:`CHUNK` samples is one call from Python.  The heavy parts are the per-sample loop's own native code: the plant's
 step of its mill structure (:func:`vibctl.loop.stepping.structure_function`, the plant's numbers an
 input: one library per structure) and the filter's one-call sample; CasADi's virtual machine runs
 the rest (sensors, the controller's gain law, the command's range), so nothing new is compiled to
@@ -27,8 +28,7 @@ controller failure): the run then raises :class:`CompiledLoopStop` naming the sa
 simulator runs the case on the per-sample loop (never a record that mixes the two).
 
 :func:`unsupported` names why a run cannot take this path (None where it can): field conditions
-(the event detection and the basic automation are Python), sensor and actuator faults, a
-measurement delay under ideal conditions.
+(the event detection and the basic automation are Python), sensor and actuator faults.
 """
 from __future__ import annotations
 
@@ -88,10 +88,11 @@ def unsupported(cond, controller, estimator, sensors, faults, conditions: str) -
         return "field conditions run on the per-sample loop (detection and automation not compiled)"
     if faults.sensor or faults.actuator:
         return "sensor and actuator faults run on the per-sample loop"
+    reason = faults.compiled_reason()
+    if reason is not None:
+        return reason
     if cond.plant.state_names != cond.model.state_names:
         return "a plant with states the design model does not have (drive-train options) runs on the per-sample loop"
-    if sensors.delay:
-        return "a measurement delay under ideal conditions runs on the per-sample loop"
     if not callable(getattr(controller, "compiled_sample", None)):
         return f"controller {getattr(controller, 'name', type(controller).__name__)} offers no compiled sample"
     if _defined_in(type(controller), "__call__") is not _defined_in(type(controller), "compiled_sample"):
@@ -152,45 +153,100 @@ def _plant_step(plant, dt: float, n_sub: int):
     return compiled_step(plant, dt, n_sub), None
 
 
-def _loop_function(plant, dt: float, n_sub: int, sensors, ctrl_prog, est_prog):
-    """The loop's one-sample MX function (calling the plant's and the filter's native code) and the sizes
-    of its state's parts."""
+class _Spec:
+    """What one sample of the loop is built from besides the controller's program: the plant's step,
+    the sensors (their delay), the faults on the readings, the estimator's program and, under field
+    conditions, the basic automation's program and the actuation's rows."""
+
+    def __init__(self, plant, dt, n_sub, sensors, faults, est_prog, auto_prog, act):
+        self.plant, self.dt, self.n_sub, self.sensors, self.faults = plant, float(dt), int(n_sub), sensors, faults
+        self.est_prog, self.auto_prog, self.act = est_prog, auto_prog, act
+        self.field = auto_prog is not None
+        self.ny = len(sensors.names)
+        self.nw = int(np.sum(sensors.is_speed)) if sensors.q_angle else 0
+        self.delay = int(sensors.delay)
+        self.nf = len(faults.sensor)
+        self.ns = len(plant.stands)
+        self.na = auto_prog.function.nnz_in(0) if self.field else 0
+
+    def readings(self) -> ca.Function:
+        """``(x, angle, aq_prev, noise, active) -> (raw, y, angle_next, aq)``: the sensors' reading of
+        the sample and that reading with the active faults applied."""
+        nx = self.plant.nx
+        x, angle, aq, noise = ca.SX.sym("x", nx), ca.SX.sym("angle", self.nw), ca.SX.sym("aq", self.nw), \
+            ca.SX.sym("n", self.ny)
+        active = ca.SX.sym("active", self.nf)
+        raw, angle_n, aq_n = _sensor_function(self.sensors, nx, self.dt)(x, angle, aq, noise)
+        y = self.faults.apply_compiled(raw, active) if self.nf else raw
+        return ca.Function("loop_readings", [x, angle, aq, noise, active], [raw, y, angle_n, aq_n])
+
+
+def _loop_function(spec: _Spec, plant, ctrl_prog):
+    """The loop's one-sample MX function on ``plant`` (calling the plant's and the filter's native code)
+    and the sizes of its state's parts."""
     nx, nu, np_ = plant.nx, plant.nu, plant.np_
-    ny = len(sensors.names)
-    nw = int(np.sum(sensors.is_speed)) if sensors.q_angle else 0
+    ny, nw, ns, d = spec.ny, spec.nw, spec.ns, spec.delay
     fc = ctrl_prog.function
     ncs = fc.nnz_in(0)
+    est_prog = spec.est_prog
     fe = est_prog.function if est_prog is not None else None
     nes = fe.nnz_in(0) if fe is not None else 0
     nflags = fe.nnz_in(6) if fe is not None else 0
-    sizes = (nx, nu, nw, nw, nes, ncs)
+    nf_ = ns if spec.field else 0
+    sizes = (nx, nu, nw, nw, d * ny, spec.na, nu if spec.field else 0, nf_, nf_, nes, ncs)
     S = ca.MX.sym("S", sum(sizes))
     parts, k = [], 0
     for n in sizes:
         parts.append(S[k:k + n])
         k += n
-    x, u_prev, angle, aq_prev, se, sc = parts
+    x, u_prev, angle, aq_prev, buf, a_s, u_next, T_next, T_acted, se, sc = parts
     noise, p, t = ca.MX.sym("noise", ny), ca.MX.sym("p", np_), ca.MX.sym("t")
     lo, hi, inj, skip = ca.MX.sym("lo", nu), ca.MX.sym("hi", nu), ca.MX.sym("inj", nu), ca.MX.sym("skip")
     flags, p_prev, t_prev = ca.MX.sym("flags", nflags), ca.MX.sym("p_prev", np_), ca.MX.sym("t_prev")
-    y, angle_n, aq = _sensor_function(sensors, nx, dt)(x, angle, aq_prev, noise)
+    p_plant, active = ca.MX.sym("p_plant", np_), ca.MX.sym("active", spec.nf)
+    ff_auto, ff_true = ca.MX.sym("ff_auto", nf_), ca.MX.sym("ff_true", nf_)
+    raw, _, angle_n, aq = spec.readings()(x, angle, aq_prev, noise, ca.DM.zeros(spec.nf))
+    if d:  # the delay line: the reading taken d samples ago (the first one until then)
+        y_del, buf_n = buf[:ny], ca.vertcat(buf[ny:], raw)
+    else:
+        y_del, buf_n = raw, buf
+    y = spec.faults.apply_compiled(y_del, active) if spec.nf else y_del
     se_n, event_e, rejected = se, ca.MX(0), ca.MX(0)
     if fe is not None:
-        se_n, xz, info = fe(se, y, u_prev, p_prev, t_prev, ca.DM.zeros(fe.nnz_in(5)), flags, ca.DM(est_prog.params))
-        event_e = (1 - (info[0] == 1) + (ca.sum1(xz - xz == 0) < xz.size1())) > 0
+        applied = T_acted if (spec.field and fe.nnz_in(5) == ns) else ca.DM.zeros(fe.nnz_in(5))
+        se_n, xz, info = fe(se, y, u_prev, p_prev, t_prev, applied, flags, ca.DM(est_prog.params))
+        event_e = (1 - (info[0] == 1) + (ca.sum1(ca.fabs(xz) < np.inf) < xz.size1())) > 0
         rejected = info[1]
-        xs, d = xz[:nx], xz[nx:nx + fc.nnz_in(2)]  # reading-bias states, if any, follow d
+        xs, dd = xz[:nx], xz[nx:nx + fc.nnz_in(2)]  # reading-bias states, if any, follow d
         nxz = fe.nnz_out(1)
     else:
-        xz, xs, d, nxz = ca.MX(0, 1), x, ca.MX.zeros(fc.nnz_in(2)), 0
-    sc_n, u, event_c, saturated = fc(sc, xs, d, p, skip)
-    u, bad, clipped = _command_function(nu)(u, inj, lo, hi)
-    fs, c = _plant_step(plant, dt, n_sub)
-    x_n = fs(x, u, p, t) if c is None else fs(x, u, p, t, ca.DM(c))
-    S_n = ca.vertcat(x_n, u, angle_n, aq, se_n, sc_n)
-    outs = ca.vertcat(y, xz, u, event_c, event_e, bad, saturated, clipped, rejected)
-    ins = [S, noise, p, t, lo, hi, inj, skip, flags, p_prev, t_prev]
-    return ca.Function("loop_sample", ins, [ca.densify(S_n), ca.densify(outs)]), sizes, (ny, nxz)
+        xz, xs, dd, nxz = ca.MX(0, 1), x, ca.MX.zeros(fc.nnz_in(2)), 0
+    held = ca.MX(0)
+    if fc.n_in() == 7:  # a field sample: the readings and the automation's torque that acted
+        rows = [int(i) for i in getattr(ctrl_prog, "reading_rows", ())]
+        sc_n, u, event_c, saturated, held = fc(sc, xs, dd, p, skip, y[rows] if rows else ca.MX(0, 1), T_acted)
+    else:
+        sc_n, u, event_c, saturated = fc(sc, xs, dd, p, skip)
+    bad = ca.sum1(ca.fabs(u) < np.inf) < nu  # a non-finite command: the per-sample loop holds the last good one
+    u, _, clipped = _command_function(nu)(u, inj, lo, hi)
+    fs, c = _plant_step(plant, spec.dt, spec.n_sub)
+    if spec.field:  # FieldConditions.actuate: the command and the automation's torque one sample late
+        a_n, T_cmd, rej_a = spec.auto_prog.function(a_s, y, p, u, ff_auto)
+        iuT, ixI = spec.act["torque_inputs"], spec.act["speed_integrals"]
+        add = T_next - x[[int(i) for i in ixI]] - ff_true
+        up = ca.vertcat(*[u_next[i] for i in range(nu)])
+        for j, i in enumerate(iuT):
+            up[int(i)] = up[int(i)] + add[j]
+        x_n = fs(x, up, p_plant, t) if c is None else fs(x, up, p_plant, t, ca.DM(c))
+        S_n = ca.vertcat(x_n, u_next, angle_n, aq, buf_n, a_n, u, T_cmd, T_next, se_n, sc_n)
+        outs = ca.vertcat(y, xz, u_next, event_c, event_e, bad, saturated, clipped, rejected, held, T_next, up,
+                          rej_a)
+    else:
+        x_n = fs(x, u, p_plant, t) if c is None else fs(x, u, p_plant, t, ca.DM(c))
+        S_n = ca.vertcat(x_n, u, angle_n, aq, buf_n, se_n, sc_n)
+        outs = ca.vertcat(y, xz, u, event_c, event_e, bad, saturated, clipped, rejected, held)
+    ins = [S, noise, p, t, lo, hi, inj, skip, flags, p_prev, t_prev, p_plant, active, ff_auto, ff_true]
+    return ca.Function("loop_sample", ins, [ca.densify(S_n), ca.densify(outs)]), sizes, nxz
 
 
 def _chunk_function(f: ca.Function) -> ca.Function:
@@ -203,20 +259,42 @@ def _chunk_function(f: ca.Function) -> ca.Function:
     return g
 
 
+def _segments(faults, plant, t: np.ndarray, N: int) -> list:
+    """The samples ``[k_a, k_b)`` over which the actuator faults' plant changes stay the same, with them:
+    ``[(k_a, k_b, overrides)]`` covering ``0 .. N``."""
+    if not faults.actuator:
+        return [(0, N, ())]
+    ov = [faults.actuator_overrides(plant.mill, float(t[k])) for k in range(N)]
+    out, ka = [], 0
+    for k in range(1, N + 1):
+        if k == N or ov[k] != ov[ka]:
+            out.append((ka, k, ov[ka]))
+            ka = k
+    return out
+
+
 def run_compiled(cond, controller, estimator, ctx, X: np.ndarray, U_inj, actuator_range, dt: float, n_sub: int,
-                 sensors, tear=None):
+                 sensors, tear=None, faults=None, plant_for=None):
     """The sample loop of :func:`vibctl.loop.simulate.simulate` in compiled chunks, into ``X``.
 
     Parameters as for the simulator's per-sample loop; ``actuator_range`` the plant's
     :class:`~vibctl.loop.envelope.ActuatorRange`, ``sensors`` the run's
     :class:`~vibctl.loop.sensors.Sensors` (its generator is drawn as the per-sample loop would),
-    ``tear`` the run's :meth:`vibctl.loop.faults.StripTear.first` (or None: no gap can tear).
+    ``tear`` the run's :meth:`vibctl.loop.faults.StripTear.first` (or None: no gap can tear),
+    ``faults`` the run's :class:`~vibctl.loop.faults.FaultInjector` (None: the conditions'),
+    ``plant_for`` ``overrides -> plant`` (the plant under active actuator faults; None: none).
     The controller is reset; the estimator (if any) is reset here.
+
+    Under field conditions a chunk runs on the detected schedule the event detection would give if it
+    saw nothing new (:meth:`~vibctl.loop.conditions.FieldConditions.schedule_ahead`); after the chunk the
+    detection itself runs on the chunk's readings and load cells, sample by sample, and at the first
+    sample where it gives another schedule the chunk is cut there and the loop goes on from that sample
+    with the schedule detected.
 
     Returns
     -------
     ``(xhat_log, step_times, failures, first_error, clipped, figures)`` as the per-sample loop, with
-    ``figures``: ``{"chunks", "python_samples", "compile_s"}``.
+    ``figures``: ``{"chunks", "python_samples"}``.
 
     Raises
     ------
@@ -224,7 +302,9 @@ def run_compiled(cond, controller, estimator, ctx, X: np.ndarray, U_inj, actuato
         a strip tearing), or a program not offered: the caller runs the case on the per-sample loop.
     """
     model, plant, t, P = ctx.model, cond.plant, cond.t, cond.P
+    faults = cond.faults if faults is None else faults
     N = t.size - 1
+    field = cond.automation is not None
     est_prog = None
     xhat_log = None
     if estimator is not None:
@@ -237,6 +317,12 @@ def run_compiled(cond, controller, estimator, ctx, X: np.ndarray, U_inj, actuato
     prog = controller.compiled_sample(ctx, estimate=estimator is not None)
     if prog is None:
         raise CompiledLoopStop(0, f"controller {controller.name} offers no compiled sample for this run", clean=True)
+    auto_prog = act = None
+    if field:
+        from vibctl.loop.automation import AutomationProgram  # (the loop's parts; imported where used)
+
+        auto_prog, act = AutomationProgram(cond.automation), cond.actuation_constants()
+    spec = _Spec(plant, dt, n_sub, sensors, faults, est_prog, auto_prog, act)
     phase, noise = _sensor_noise(sensors, N)
     # the actuators' range per sample: one call where the schedule changes, held in between
     lo_all, hi_all = np.empty((plant.nu, N)), np.empty((plant.nu, N))
@@ -245,79 +331,116 @@ def run_compiled(cond, controller, estimator, ctx, X: np.ndarray, U_inj, actuato
         lo_r, hi_r = actuator_range(P[:, j0])
         lo_all[:, j0:j1], hi_all[:, j0:j1] = lo_r[:, None], hi_r[:, None]
     inj_all = np.zeros((plant.nu, N)) if U_inj is None else U_inj[:, :N]
-    P_prev = np.concatenate([np.zeros((P.shape[0], 1)), P[:, :N - 1]], axis=1)
+    active_all = faults.sensor_active(t[:N]) if spec.nf else np.zeros((0, N))
     t_prev = np.concatenate([[0.0], t[:N - 1]])
+    ny = spec.ny
 
     def rows(M):
         """Samples as rows (a chunk's columns are one contiguous slice), padded by the last sample."""
         R = np.ascontiguousarray(np.asarray(M, dtype=float).T)
         return np.concatenate([R, np.repeat(R[-1:], CHUNK, axis=0)]) if R.shape[0] else np.zeros((N + CHUNK, 0))
 
-    seq = [rows(noise.T), rows(P[:, :N]), rows(t[None, :N]), rows(lo_all), rows(hi_all),
-           rows(inj_all), None, None, rows(P_prev), rows(t_prev[None, :])]
+    fixed = {1: rows(noise.T), 3: rows(t[None, :N]), 4: rows(lo_all), 5: rows(hi_all), 6: rows(inj_all),
+             10: rows(t_prev[None, :]), 12: rows(active_all)}
+    if not field:
+        P_prev = np.concatenate([np.zeros((P.shape[0], 1)), P[:, :N - 1]], axis=1)
+        fixed.update({2: rows(P[:, :N]), 9: rows(P_prev), 11: rows(P[:, :N])})
+    else:
+        fixed[14] = rows(act["feedforward"][:, :N])
     # the loop state at sample 0
     x0 = cond.x0
-    nw_all = int(np.sum(sensors.is_speed)) if sensors.q_angle else 0
-    if nw_all:
+    if spec.nw:
         w0 = (x0[sensors.idx] * sensors.gain)[sensors.is_speed]
         angle0 = phase - w0 * sensors.dt
         aq0 = np.floor(angle0 / sensors.q_angle) * sensors.q_angle
     else:
         angle0 = aq0 = np.zeros(0)
+    rf = spec.readings()
+    raw0, y0 = (np.asarray(v, dtype=float).ravel() for v in rf(x0, angle0, aq0, noise[0], active_all[:, 0])[:2])
     es0 = est_prog.state() if est_prog is not None else np.zeros(0)
-    state = np.concatenate([x0, np.zeros(plant.nu), angle0, aq0, es0, prog.state()])
-    ny = len(sensors.names)
+    parts0 = [x0, np.zeros(plant.nu), angle0, aq0, np.tile(raw0, spec.delay)]
+    kd = 0  # field: the samples before kd are detected (cond.P_seen), the later ones ahead
+    if field:
+        T0 = act["torque_start"]
+        parts0 += [auto_prog.state(), np.zeros(plant.nu), T0, T0]
+        cond.detect(0, x0, y0, np.zeros(plant.nu))  # the first detection (no load cells: read at the set-up)
+        kd = 1
+        i_lff = act["looper_ff_rows"]
+    state = np.concatenate(parts0 + [es0, prog.state()])
     cache = {}
-    fs, c_plant = _plant_step(plant, dt, n_sub)
-    # what the chunk function depends on besides the controller's sample: one key per value, so that
-    # a run like an earlier one in this process (a benchmark's repeat, a study's nominal plant) builds nothing
-    base_key = (id(fs), None if c_plant is None else hashlib.sha1(c_plant.tobytes()).hexdigest(), float(dt),
-                int(n_sub), _sensor_function(sensors, plant.nx, dt).serialize(),
-                None if est_prog is None else (est_prog.key, est_prog.params.tobytes()))
+    segments = _segments(faults, plant, t, N)
+    seg_plants = {ov: (plant if not ov else plant_for(ov)) for _, _, ov in segments}
+    # what the chunk function depends on besides the controller's sample and the plant: one key per value,
+    # so that a run like an earlier one in this process (a benchmark's repeat, a study's nominal plant)
+    # builds nothing
+    base_key = (float(dt), int(n_sub), rf.serialize(), spec.delay, field,
+                None if est_prog is None else (est_prog.key, est_prog.params.tobytes()),
+                None if auto_prog is None else (auto_prog.function.serialize(),
+                                                *(np.asarray(act[k]).tobytes() for k in
+                                                  ("torque_inputs", "speed_integrals"))))
 
-    def loop_call(p_):
+    def loop_call(p_, ov):
         key = getattr(p_, "key", None) or hashlib.sha1(p_.function.serialize().encode()).hexdigest()
-        if key not in cache:
-            full = (base_key, key)
+        pl = seg_plants[ov]
+        fs, c_plant = _plant_step(pl, dt, n_sub)
+        pkey = (id(fs), None if c_plant is None else hashlib.sha1(c_plant.tobytes()).hexdigest())
+        if (key, pkey) not in cache:
+            full = (base_key, pkey, key)
             hit = _CHUNKS.get(full)
             if hit is None:
-                f, sizes, (_, nxz) = _loop_function(plant, dt, n_sub, sensors, p_, est_prog)
+                t0 = time.perf_counter()
+                f, sizes, nxz = _loop_function(spec, pl, p_)
+                _TIMES["compile_s"] += time.perf_counter() - t0
                 hit = (_chunk_function(f), sizes, nxz)
                 if len(_CHUNKS) >= CHUNK_CACHE:
                     _CHUNKS.pop(next(iter(_CHUNKS)))
                 _CHUNKS[full] = hit
             # the function is shared, its buffers are this run's (concurrent runs of one process)
-            cache[key] = (BufferedCall(hit[0]), None, *hit[1:])
-        return (*cache[key], p_)
+            cache[(key, pkey)] = (BufferedCall(hit[0]), *hit[1:])
+        return cache[(key, pkey)]
 
-    call, consts, sizes, nxz, _ = loop_call(prog)
+    seg = 0
+    call, sizes, nxz = loop_call(prog, segments[0][2])
     offs = np.cumsum((0,) + sizes)
+    i_se, i_sc, i_a = (offs[9], offs[10]), (offs[10], offs[11]), (offs[5], offs[6])
     skip = np.zeros(N)
     k0 = 0
-    clipped = 0
-    saturated = 0
+    counts = {"clipped": 0, "saturated": 0, "held": 0, "rejected_auto": 0}
     chunks = 0
     python_samples = 0
-    step_times = []
+    iu = ny + nxz
+    nu, ns = plant.nu, spec.ns
     t_loop = time.perf_counter()
     while k0 < N:
         interrupts.check()
-        call, consts, sizes, nxz, _ = loop_call(prog)
-        n = min(CHUNK, N - k0)
-
+        while segments[seg][1] <= k0:
+            seg += 1
+        call, sizes, nxz = loop_call(prog, segments[seg][2])
+        n = min(CHUNK, N - k0, segments[seg][1] - k0)
         a = call.args
         a[0][:] = state
         skip_rows = np.concatenate([skip[k0:k0 + n], np.zeros(CHUNK - n)])
-        for i, R in enumerate(seq, start=1):
-            if i == 7:
-                a[i][:] = skip_rows
-            elif i == 8:
-                if est_prog is not None:
-                    a[i][:] = est_prog.flags(CHUNK).ravel()
-            else:
-                a[i][:] = R[k0:k0 + CHUNK].ravel()
-        if consts is not None:
-            a[11][:] = consts
+        a[7][:] = skip_rows
+        if est_prog is not None:
+            a[8][:] = est_prog.flags(CHUNK).ravel()
+        for i, R in fixed.items():
+            a[i][:] = R[k0:k0 + CHUNK].ravel()
+        if field:  # the detected schedule: as detected before kd, ahead from there
+            kb = min(k0 + CHUNK, N)
+            Pd = np.empty((P.shape[0], CHUNK))
+            Pd[:, :kd - k0] = cond.P_seen[:, k0:kd]
+            if kb > kd:
+                Pd[:, kd - k0:kb - k0] = cond.schedule_ahead(kd, kb)
+            Pd[:, kb - k0:] = Pd[:, kb - k0 - 1:kb - k0]
+            Pprev = np.concatenate([cond.P_seen[:, k0 - 1:k0] if k0 else np.zeros((P.shape[0], 1)), Pd[:, :-1]], axis=1)
+            Pplant = P[:, k0:k0 + CHUNK].copy()
+            if Pplant.shape[1] < CHUNK:
+                Pplant = np.concatenate([Pplant, np.repeat(Pplant[:, -1:], CHUNK - Pplant.shape[1], axis=1)], axis=1)
+            Pplant[np.ix_(i_lff, np.arange(kd - k0, CHUNK))] = Pprev[np.ix_(i_lff, np.arange(kd - k0, CHUNK))]
+            a[2][:] = Pd.ravel(order="F")
+            a[9][:] = Pprev.ravel(order="F")
+            a[11][:] = Pplant.ravel(order="F")
+            a[13][:] = auto_prog.feedforward(Pd).ravel(order="F")
         try:
             call()
         except RuntimeError as e:  # CasADi's evaluation failed: this case on the per-sample loop
@@ -326,38 +449,60 @@ def run_compiled(cond, controller, estimator, ctx, X: np.ndarray, U_inj, actuato
         chunks += 1
         Sx = call.res[0].reshape((-1, CHUNK), order="F")[:, :n]
         O = call.res[1].reshape((-1, CHUNK), order="F")[:, :n]
-        iu = ny + nxz
-        ev_c, ev_e, bad = O[iu + plant.nu], O[iu + plant.nu + 1], O[iu + plant.nu + 2]
+        ev_c, ev_e, bad = O[iu + nu], O[iu + nu + 1], O[iu + nu + 2]
         stop = np.flatnonzero((ev_c > 0) | (ev_e > 0) | (bad > 0))
         xn = Sx[:plant.nx]
         nonfinite = np.flatnonzero(~np.all(np.isfinite(xn), axis=0))
         k_stop = int(stop[0]) if stop.size else n
         k_nf = int(nonfinite[0]) if nonfinite.size else n
         keep = min(k_stop, k_nf + 1)  # a non-finite state is kept (the record is cut there)
+        ends = k_nf < k_stop and k_nf < n  # the plant left the finite numbers: the per-sample loop stops too
+        if field:
+            # the event detection on the chunk's samples, up to the last one whose readings and load cells
+            # come from kept samples; cut at the first whose detected schedule is not the one ahead
+            last = k0 + (keep - 1 if (ends or keep == n) else keep)
+            ks = slice(k0, k0 + n)
+            X[:, k0 + 1:k0 + 1 + n] = xn
+            cond.Y[:, ks] = O[:ny]
+            cond.U_plant[:, ks] = O[iu + nu + 7 + ns:iu + nu + 7 + ns + nu]
+            for k in range(kd, last + 1):
+                p_k = cond.detect(k, X[:, k], cond.Y[:, k], cond.U_plant[:, k - 1])
+                kd = k + 1
+                if not np.array_equal(p_k, Pd[:, k - k0]):
+                    if k - k0 < keep:
+                        keep, ends = k - k0, False
+                    break
         if keep:
             ks = slice(k0, k0 + keep)
             X[:, k0 + 1:k0 + 1 + keep] = xn[:, :keep]
             cond.Y[:, ks] = O[:ny, :keep]
             cond.n_read = k0 + keep
-            cond.U[:, ks] = O[iu:iu + plant.nu, :keep]
+            cond.U[:, ks] = O[iu:iu + nu, :keep]
+            if field:
+                cond.T_auto[:, ks] = O[iu + nu + 7:iu + nu + 7 + ns, :keep]
+                cond.U_plant[:, ks] = O[iu + nu + 7 + ns:iu + nu + 7 + ns + nu, :keep]
+                counts["rejected_auto"] += int(np.sum(O[iu + nu + 7 + ns + nu, :keep]))
             if xhat_log is not None:
                 xhat_log[:, ks] = O[ny:ny + model.nx, :keep]
-            clipped += int(np.sum(O[iu + plant.nu + 4, :keep] > 0))
-            saturated += int(np.sum(O[iu + plant.nu + 3, :keep] > 0))
+            counts["clipped"] += int(np.sum(O[iu + nu + 4, :keep] > 0))
+            counts["saturated"] += int(np.sum(O[iu + nu + 3, :keep] > 0))
+            counts["held"] += int(np.sum(O[iu + nu + 6, :keep] > 0))
             new_state = Sx[:, keep - 1].copy()
             if est_prog is not None:
-                est_prog.advance(new_state[offs[4]:offs[5]], keep, int(np.sum(O[iu + plant.nu + 5, :keep])),
-                                 P[:, k0 + keep - 1], float(t[k0 + keep - 1]))
+                p_last = cond.P_seen[:, k0 + keep - 1] if field else P[:, k0 + keep - 1]
+                est_prog.advance(new_state[i_se[0]:i_se[1]], keep, int(np.sum(O[iu + nu + 5, :keep])),
+                                 p_last, float(t[k0 + keep - 1]))
             state = new_state
         if tear is not None and keep:
             hit = tear(X, P, k0 + 1, k0 + 1 + keep)
             if hit is not None:  # the plant's schedule changes there: the case on the per-sample loop
                 raise CompiledLoopStop(hit[0], "the strip tears (not followed by the compiled loop)")
-        if k_nf < k_stop and k_nf < n:  # the plant left the finite numbers: the per-sample loop stops too
+        if ends:
             k0 = N + 1
             break
+        k_cut = keep  # where this chunk's kept samples end
         k0 += keep
-        if k_stop < n:
+        if k_cut == k_stop and k_stop < n:
             k = k0
             if bad[k_stop] > 0:
                 raise CompiledLoopStop(k, "the controller's command was not finite")
@@ -365,18 +510,29 @@ def run_compiled(cond, controller, estimator, ctx, X: np.ndarray, U_inj, actuato
                 raise CompiledLoopStop(k, "the estimator restarts (not followed by the compiled loop)")
             # the gain scheduling of sample k in Python, then the sample again with its decision made
             xs = O[ny:ny + model.nx, k_stop] if est_prog is not None else state[:plant.nx]
-            prog = prog.decide(state[offs[5]:offs[6]], xs, P[:, k])
-            call, consts, sizes, nxz, _ = loop_call(prog)
-            state = np.concatenate([state[:offs[5]], prog.state()])
+            prog = prog.decide(state[i_sc[0]:i_sc[1]], xs, cond.P_seen[:, k] if field else P[:, k])
+            call, sizes, nxz = loop_call(prog, segments[seg][2])
+            state = np.concatenate([state[:i_sc[0]], prog.state()])
             offs = np.cumsum((0,) + sizes)
+            i_sc = (offs[10], offs[11])
             skip[k] = 1.0
             python_samples += 1
     wall = time.perf_counter() - t_loop
-    prog.finish(state[offs[5]:offs[6]], saturated)
+    _finish(prog, state[i_sc[0]:i_sc[1]], counts)
+    if auto_prog is not None:
+        auto_prog.finish(state[i_a[0]:i_a[1]], counts["rejected_auto"])
     n_done = min(k0, N)
     step_times = [wall / max(n_done, 1)] * n_done
     if xhat_log is not None and N >= 1:
         xhat_log[:, N] = xhat_log[:, N - 1]
     cond.finish(N)
     figures = {"chunks": chunks, "python_samples": python_samples}
-    return xhat_log, step_times, 0, None, clipped, figures
+    return xhat_log, step_times, 0, None, counts["clipped"], figures
+
+
+def _finish(prog, s, counts) -> None:
+    """The controller's program written back (its held-integral count where it takes one)."""
+    if counts["held"]:
+        prog.finish(s, counts["saturated"], counts["held"])
+    else:
+        prog.finish(s, counts["saturated"])

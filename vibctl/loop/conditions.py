@@ -316,15 +316,37 @@ class FieldConditions(IdealConditions):
             The basic automation's torque reference (N m per stand) that acted over the last
             sample (before the first: its initial one).
         """
-        t_k = self.t[k]
-        y = self.delivered(k, self.faults.apply(self.sensors(x), t_k))
+        y = self.delivered(k, self.faults.apply(self.sensors(x), self.t[k]))
+        p = self.detect(k, x, y, self._u_plant_last)
+        return y, p, (self.T_auto[:, k - 1] if k else self._T_start)
+
+    def detect(self, k: int, x: np.ndarray, y: np.ndarray, u_plant_last: np.ndarray) -> np.ndarray:
+        """The event detection of sample ``k``: the load cells read at the plant state ``x`` driven by
+        ``u_plant_last`` (the plant input of sample ``k - 1``), the readings ``y`` as delivered; logs the
+        detected schedule (:attr:`P_seen`) and switches the looper feedforward of the plant's schedule
+        (one sample late).  Returns the detected schedule."""
         p_true = self.P[:, k]
         if k:  # the load cells at sample 0 were read when the run was set up
-            self.detector.sense(self._forces(x, self._u_plant_last, k, p_true), p_true)
-        p = self.detector.update(t_k, y, self.sensors.names, p_true[self._i_ref], float(self.speed_loop))
+            self.detector.sense(self._forces(x, u_plant_last, k, p_true), p_true)
+        p = self.detector.update(self.t[k], y, self.sensors.names, p_true[self._i_ref], float(self.speed_loop))
         self.P_seen[:, k] = p
         self.P[self._i_lff, k], self._lff_next = self._lff_next, p[self._i_lff]
-        return y, p, (self.T_auto[:, k - 1] if k else self._T_start)
+        return p
+
+    def schedule_ahead(self, k0: int, k1: int) -> np.ndarray:
+        """The detected schedules of samples ``k0 .. k1 - 1`` if the detection sees nothing new before
+        them (:meth:`~vibctl.loop.events.EventDetector.schedule_ahead`), ``(np, k1 - k0)``."""
+        return self.detector.schedule_ahead(self.t[k0:k1], self.P[self._i_ref, k0:k1], float(self.speed_loop))
+
+    def actuation_constants(self) -> dict:
+        """What the actuation of a sample reads besides the command (for the compiled loop,
+        :mod:`vibctl.loop.compiled`): ``feedforward`` (the plant's built-in load feedforward per stand and
+        sample it replaces, N m), ``torque_start`` (the automation's torque before the first sample, N m),
+        ``torque_inputs`` (the plant inputs of the stands' torque trims), ``speed_integrals`` (the plant
+        states of their speed-PI integrals) and ``looper_ff_rows`` (the schedule rows the looper
+        feedforward switches on the detected schedule)."""
+        return {"feedforward": self._ff_true, "torque_start": self._T_start.copy(), "torque_inputs": self._iuT.copy(),
+                "speed_integrals": self._ixI.copy(), "looper_ff_rows": self._i_lff.copy()}
 
     def events_known(self, k: int) -> tuple:
         """The strip events detected up to sample ``k``: the event detection's (``head_track`` of the

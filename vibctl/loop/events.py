@@ -466,6 +466,47 @@ class EventDetector:
         p[self.i_speed_loop] = speed_loop
         return p
 
+    def schedule_ahead(self, t: np.ndarray, omega_ref: np.ndarray, speed_loop: float = 1.0) -> np.ndarray:
+        """The schedules :meth:`update` would return at the sample times ``t`` if it detected nothing
+        new until then (the load, looper and boundary ramps running on), without changing the detector.
+
+        Parameters
+        ----------
+        t : sample times, s, shape ``(n,)``.
+        omega_ref : the automation's motor-speed references per stand and sample (rad/s), ``(n_stands, n)``.
+        speed_loop : as for :meth:`update`.
+
+        Returns
+        -------
+        numpy.ndarray, shape ``(np, n)``: per sample the schedule vector, the same numbers as
+        :meth:`update`'s (the same operations on each sample's time).
+        """
+        t = np.asarray(t, dtype=float)
+        if not self.started:
+            raise RuntimeError("EventDetector.schedule_ahead before the first update")
+
+        def ramp(t0, width):
+            r = (t - t0) / width
+            return np.where(r <= 0.0, 0.0, np.where(r >= 1.0, 1.0, r))
+
+        P = np.repeat(self.base[:, None], t.size, axis=1)
+        for i, row in enumerate(self._i_load_list):
+            if self.dir[i] > 0:
+                P[row] = np.minimum(1.0, self.lam0[i] + (t - self.t_edge[i]) / self.T_bite[i])
+            elif self.dir[i] < 0:
+                P[row] = np.maximum(0.0, self.lam0[i] - (t - self.t_edge[i]) / self.T_tail[i])
+            else:
+                P[row] = self.lam0[i]
+        P[self.i_ff] = 1.0
+        P[self.i_wref] = omega_ref
+        for j in range(len(self.gaps)):
+            P[self.i_pres[j]] = float(self.present[j])
+            P[self.i_lff[j]] = ramp(self.t_pres[j], LOOPER_RAMP_S) if self.present[j] else 0.0
+        P[self.i_entry] = ramp(self.t_entry, BITE_RAMP_S) if self.entry else 1.0 - ramp(self.t_entry, TAIL_RAMP_S)
+        P[self.i_exit] = ramp(self.t_exit, BITE_RAMP_S) if self.exit else 1.0 - ramp(self.t_exit, TAIL_RAMP_S)
+        P[self.i_speed_loop] = speed_loop
+        return P
+
     def first(self, event: str, signal: str) -> float | None:
         """Time (s) of the first detection of ``event`` on ``signal`` (None: not detected)."""
         for e in self.events:

@@ -55,11 +55,12 @@ import numpy as np
 from vibctl.plant.model import tear_strengths
 from vibctl.plant.params import ParameterError
 
-__all__ = ["Fault", "FAULT_KINDS", "SENSOR_FAULTS", "ACTUATOR_FAULTS", "STRIP_FAULTS", "parse_fault", "parse_faults",
+__all__ = ["Fault", "FAULT_KINDS", "SENSOR_FAULTS", "COMPILED_SENSOR_FAULTS", "ACTUATOR_FAULTS", "STRIP_FAULTS", "parse_fault", "parse_faults",
            "FaultInjector", "part_strip", "StripTear"]
 
 SENSOR_FAULTS = ("spike", "dropout", "stuck", "bias", "gain")
 ACTUATOR_FAULTS = ("torque_limit", "lag")
+COMPILED_SENSOR_FAULTS = ("spike", "dropout", "bias", "gain")  # the sensor faults the compiled loop follows
 STRIP_FAULTS = ("break",)
 FAULT_KINDS = SENSOR_FAULTS + ACTUATOR_FAULTS + STRIP_FAULTS
 _NEEDS_VALUE = ("spike", "bias", "gain", "torque_limit", "lag")
@@ -273,6 +274,40 @@ class FaultInjector:
             elif f.kind == "stuck":
                 y[i] = self._held.get(j, y[i])
                 self._held[j] = y[i]
+        return y
+
+    def compiled_reason(self) -> str | None:
+        """Why the compiled loop (:mod:`vibctl.loop.compiled`) cannot follow these faults, or None: a
+        ``stuck`` reading (it holds a value the loop would carry as a state of its own) runs on the
+        per-sample loop; the other sensor faults are :meth:`apply_compiled`, the actuator faults a
+        change of the plant between samples."""
+        stuck = [str(f) for f, _ in self.sensor if f.kind not in COMPILED_SENSOR_FAULTS]
+        if stuck:
+            return f"the fault {stuck[0]} (a stuck reading) runs on the per-sample loop"
+        return None
+
+    def sensor_active(self, t: np.ndarray) -> np.ndarray:
+        """Per sensor fault (in order) and sample time ``t`` (s), 1.0 where it acts, ``(n_faults, len(t))``."""
+        return np.array([[float(f.active(float(tk), self.dt)) for tk in t] for f, _ in self.sensor]).reshape(
+            len(self.sensor), len(t))
+
+    def apply_compiled(self, y, active):
+        """:meth:`apply` as CasADi: the readings ``y`` (an SX or MX vector) with the faults whose entry of
+        ``active`` (:meth:`sensor_active` of the sample) is 1 applied, in order (``stuck`` excluded,
+        :meth:`compiled_reason`)."""
+        import casadi as ca  # deferred: the per-sample faults do not need CasADi
+
+        y = ca.vertcat(*[y[i] for i in range(y.size1())])
+        for j, (f, i) in enumerate(self.sensor):
+            if f.kind in ("spike", "bias"):
+                v = y[i] + f.value
+            elif f.kind == "gain":
+                v = y[i] * f.value
+            elif f.kind == "dropout":
+                v = ca.DM(np.nan)
+            else:  # pragma: no cover - refused by compiled_reason
+                raise ValueError(f"fault {f} is not compiled")
+            y[i] = ca.if_else(active[j], v, y[i])
         return y
 
     def actuator_overrides(self, mill, t: float) -> tuple:
