@@ -88,9 +88,12 @@ def test_lqr_ekf_ideal_equals_per_sample(mill_model):
 
 
 def test_auto_falls_back_with_reason(mill_model):
-    # field conditions: the per-sample loop, and the reason named
+    # field conditions with quantized encoders and a gain law summed by CasADi: the per-sample loop, the
+    # reason named; loop="compiled" runs it compiled
     r = _run(mill_model, "tail-out", "lqr-drive+ekf", "auto", conditions="field", duration=0.05)
-    assert r.solver["loop"] == "per_sample" and "field" in r.solver["loop_reason"]
+    assert r.solver["loop"] == "per_sample" and "counts" in r.solver["loop_reason"]
+    r = _run(mill_model, "tail-out", "lqr-drive+ekf", "compiled", conditions="field", duration=0.05)
+    assert r.solver["loop"] == "compiled"
     # the filter's reference path (ideal default): known before any sample, the per-sample loop goes on
     r = _run(mill_model, "tail-out", "lqr-drive+ekf", "auto", duration=0.05)
     assert r.solver["loop"] == "per_sample" and "reference path" in r.solver["loop_reason"]
@@ -99,8 +102,9 @@ def test_auto_falls_back_with_reason(mill_model):
 
 
 def test_compiled_refused_where_not_supported(mill_model):
-    with pytest.raises(ParameterError, match="loop='compiled'"):
-        _run(mill_model, "tail-out", "lqr-drive+ekf", "compiled", conditions="field", duration=0.05)
+    with pytest.raises(ParameterError, match="loop='compiled'.*fault"):
+        _run(mill_model, "tail-out", "lqr-drive+ekf", "compiled", conditions="field", duration=0.05,
+             faults=("stuck:F3.omega_M@3.8",))
     with pytest.raises(ParameterError, match="loop="):
         _run(mill_model, "tail-out", "lqr-drive", "fast", duration=0.05)
 
@@ -126,8 +130,9 @@ def test_cli_loop_option(capsys, tmp_path):
 
     out = tmp_path / "field"
     err = cli_error(capsys, "simulate", "--preset", "csp-f3", "--scenario", "impact", "--controller", "lqr-drive+ekf",
-                    "--conditions", "field", "--loop", "compiled", "--duration", "0.05", "--out", out)
-    assert "loop='compiled'" in err and "field" in err
+                    "--conditions", "field", "--loop", "compiled", "--duration", "0.05", "--fault",
+                    "stuck:F3.omega_M@0.01", "--out", out)
+    assert "loop='compiled'" in err and "fault" in err
     assert not out.exists()  # refused before anything was written
     err = cli_error(capsys, "simulate", "--preset", "csp-f3", "--scenario", "impact", "--controller", "lqr-drive",
                     "--loop", "fast", "--out", tmp_path / "bad")
@@ -193,3 +198,49 @@ def test_measurement_delay_equals_per_sample(mill_model, name, sensors):
     # the delay is in the record: the first readings repeat the first sample's
     y = a.readings[f"{mill_model.stands[0]}.motor_torque"]
     assert y[0] == y[sensors["delay_steps"]]
+
+
+def _field_pair(model, name, **kw):
+    """The same field run on both loops (``auto`` must take the compiled one)."""
+    runs = {}
+    for loop in ("per_sample", "auto"):
+        ctrl, est = make_controller(name)
+        runs[loop] = simulate(model, get_scenario("tail-out"), ctrl, est, conditions="field", loop=loop, seed=3, **kw)
+    a, b = runs["per_sample"], runs["auto"]
+    assert a.solver["loop"] == "per_sample" and b.solver["loop"] == "compiled", b.solver["loop_reason"]
+    return a, b
+
+
+def _same_field_record(a, b):
+    worst, sig = _worst(a, b)
+    assert worst < RTOL, (sig, worst)
+    for k in a.readings:
+        np.testing.assert_allclose(b.readings[k], a.readings[k], rtol=0, atol=RTOL * (np.ptp(a.readings[k]) or 1))
+    # the event detection ran on the same readings and load cells: the same events at the same samples
+    assert a.detections == b.detections and len(a.detections) >= 2
+    np.testing.assert_array_equal(b.p_detected, a.p_detected)
+    assert a.status == b.status
+    for k in ("automation_rejected", "rejected_measurements", "clipped_commands", "saturated_samples",
+              "integrals_held", "redesigns"):
+        assert b.solver.get(k) == a.solver.get(k), k
+
+
+def test_field_pi_equals_per_sample(mill_model):
+    # tail-out under field conditions: the detected schedule (load cells, hot-metal detectors, tension
+    # load cells), the basic automation on the quantized, seeded, delayed readings, one sample of
+    # computation delay; pi's sample is Python's bit for bit, so auto takes the compiled loop
+    a, b = _field_pair(mill_model, "pi", duration=1.2)
+    _same_field_record(a, b)
+    from vibctl.loop.compiled import CHUNK
+
+    assert b.solver["loop_chunks"] > -(-(b.t.size - 1) // CHUNK)  # the detection cut chunks where it saw the tail
+    assert any(e["event"] == "tail_in" for e in a.detections)
+
+
+def test_field_lqr_ekf_equals_per_sample(mill_model):
+    # the filter reads the delayed readings and the automation's torque, the LQR's drive-limit logic
+    # reads the motor torques, the gain scheduling switches on the detected schedule (decided in Python);
+    # without count quantization the two loops differ by the gain law's rounding only
+    a, b = _field_pair(mill_model, "lqr-drive+ekf", duration=1.2, sensors={"encoder_counts": 0})
+    _same_field_record(a, b)
+    assert b.solver["loop_python_samples"] >= 1 and b.solver["redesigns"] >= 1

@@ -30,7 +30,10 @@ class _ZeroTrim:
 
 class ZeroTrimProgram:
     """The sample of ``none`` and ``pi`` as a CasADi function: ``(s, x, d, p, skip) -> (s, 0, 0, 0)``
-    (no state, no trim, no decision); the program interface of :mod:`vibctl.loop.compiled`."""
+    (no state, no trim, no decision); the program interface of :mod:`vibctl.loop.compiled`.  ``bitwise``:
+    the compiled sample is the Python one bit for bit (no sums to round)."""
+
+    bitwise = True
 
     def __init__(self, model):
         import casadi as ca  # deferred: the baselines' own path does not need CasADi

@@ -18,6 +18,21 @@ the rest (sensors, the controller's gain law, the command's range), so nothing n
 C and a study compiles nothing more than its per-sample runs would (:func:`compile_seconds`: the
 wall time of building the chunk functions).
 
+Under field conditions the sample also holds the basic automation
+(:class:`~vibctl.loop.automation.AutomationProgram`) and the actuation's one sample of computation
+delay (the command and the automation's torque of sample ``k`` act over ``k + 1``), and the
+controller's program reads the readings and the automation's torque (the LQR's drive-limit logic).
+The event detection stays Python: a chunk runs on the schedule the detection would give if it saw
+nothing new (its ramps running on, :meth:`~vibctl.loop.events.EventDetector.schedule_ahead`); after
+the chunk the detection itself (:meth:`~vibctl.loop.conditions.FieldConditions.detect`) reads the
+chunk's readings and load cells sample by sample, and at the first sample whose detected schedule
+differs from the one run the samples before are kept and the chunk starts again there with the
+schedule detected.  The records are the per-sample loop's to rounding.  Where rounding can become
+more -- the LQR's gain law summed by CasADi, not numpy, on readings whose encoder counts are
+quantized: a rounding difference crosses a count once in a while and the two records part --
+``loop="auto"`` keeps a field run on the per-sample loop (:data:`FIELD_COUNTS_REASON`); the
+baselines' sample has no sums (``bitwise``) and ``encoder_counts=0`` none to cross.
+
 The controller and the estimator offer their sample through ``compiled_sample`` (the optional
 part of the interfaces, :mod:`vibctl.loop.contracts`): a program object with the CasADi
 ``function``, its ``state()`` vector and what Python decides.  A chunk ends at the first sample
@@ -27,8 +42,8 @@ is run again with ``skip``), or what this path does not follow (an estimator res
 controller failure): the run then raises :class:`CompiledLoopStop` naming the sample, and the
 simulator runs the case on the per-sample loop (never a record that mixes the two).
 
-:func:`unsupported` names why a run cannot take this path (None where it can): field conditions
-(the event detection and the basic automation are Python), sensor and actuator faults.
+:func:`unsupported` names why a run cannot take this path (None where it can): sensor and actuator
+faults, a plant with states the design model lacks, a controller or estimator without a compiled sample.
 """
 from __future__ import annotations
 
@@ -42,7 +57,7 @@ from vibctl import interrupts
 from vibctl.loop.stepping import compiled_step, per_plant_code, structure_function
 from vibctl.native.build import BufferedCall
 
-__all__ = ["CHUNK", "LOOPS", "CompiledLoopStop", "unsupported", "run_compiled", "compile_seconds"]
+__all__ = ["CHUNK", "LOOPS", "FIELD_COUNTS_REASON", "CompiledLoopStop", "unsupported", "run_compiled", "compile_seconds"]
 
 CHUNK = 250  # samples per compiled call
 MAPACCUM_BASE = 4  # the chunk as nested mapaccums of 4 (a flat one of 250 takes ~0.1 s to build)
@@ -51,6 +66,11 @@ LOOPS = ("auto", "per_sample", "compiled")
 _TIMES = {"compile_s": 0.0}
 _CHUNKS: dict = {}  # per process: the chunk functions by what they compute (oldest dropped first)
 CHUNK_CACHE = 32
+
+
+FIELD_COUNTS_REASON = ("field conditions with the encoders' counts quantized: the compiled gain law's rounding "
+                       "(CasADi's sums, not numpy's) can cross a count and the records part; the per-sample loop "
+                       "(loop='compiled' runs it compiled, encoder_counts=0 takes it by default)")
 
 
 class CompiledLoopStop(RuntimeError):
@@ -84,8 +104,6 @@ def unsupported(cond, controller, estimator, sensors, faults, conditions: str) -
     faults : the run's :class:`~vibctl.loop.faults.FaultInjector`.
     conditions : ``"ideal"`` or ``"field"``.
     """
-    if conditions != "ideal":
-        return "field conditions run on the per-sample loop (detection and automation not compiled)"
     if faults.sensor or faults.actuator:
         return "sensor and actuator faults run on the per-sample loop"
     reason = faults.compiled_reason()
@@ -274,7 +292,7 @@ def _segments(faults, plant, t: np.ndarray, N: int) -> list:
 
 
 def run_compiled(cond, controller, estimator, ctx, X: np.ndarray, U_inj, actuator_range, dt: float, n_sub: int,
-                 sensors, tear=None, faults=None, plant_for=None):
+                 sensors, tear=None, faults=None, plant_for=None, exact_only: bool = False):
     """The sample loop of :func:`vibctl.loop.simulate.simulate` in compiled chunks, into ``X``.
 
     Parameters as for the simulator's per-sample loop; ``actuator_range`` the plant's
@@ -282,7 +300,9 @@ def run_compiled(cond, controller, estimator, ctx, X: np.ndarray, U_inj, actuato
     :class:`~vibctl.loop.sensors.Sensors` (its generator is drawn as the per-sample loop would),
     ``tear`` the run's :meth:`vibctl.loop.faults.StripTear.first` (or None: no gap can tear),
     ``faults`` the run's :class:`~vibctl.loop.faults.FaultInjector` (None: the conditions'),
-    ``plant_for`` ``overrides -> plant`` (the plant under active actuator faults; None: none).
+    ``plant_for`` ``overrides -> plant`` (the plant under active actuator faults; None: none),
+    ``exact_only`` (``loop="auto"``): refuse a field run whose record may differ from the per-sample
+    loop's beyond rounding (:data:`FIELD_COUNTS_REASON`).
     The controller is reset; the estimator (if any) is reset here.
 
     Under field conditions a chunk runs on the detected schedule the event detection would give if it
@@ -317,6 +337,8 @@ def run_compiled(cond, controller, estimator, ctx, X: np.ndarray, U_inj, actuato
     prog = controller.compiled_sample(ctx, estimate=estimator is not None)
     if prog is None:
         raise CompiledLoopStop(0, f"controller {controller.name} offers no compiled sample for this run", clean=True)
+    if exact_only and field and sensors.q_angle and not getattr(prog, "bitwise", False):
+        raise CompiledLoopStop(0, FIELD_COUNTS_REASON, clean=True)
     auto_prog = act = None
     if field:
         from vibctl.loop.automation import AutomationProgram  # (the loop's parts; imported where used)

@@ -425,7 +425,7 @@ def simulate(model: MillModel, scenario: Scenario, controller, estimator=None, *
             try:
                 compiled_run = run_compiled(cond, controller, estimator, ctx, X, U_inj, ActuatorRange(plant), dt,
                                             n_sub, meas, tear=tear.first if tear.any else None, faults=inj,
-                                            plant_for=lambda ov: plant_model(plant, dict(ov)))
+                                            plant_for=lambda ov: plant_model(plant, dict(ov)), exact_only=loop == "auto")
                 loop_used = "compiled"
             except CompiledLoopStop as e:
                 if not e.clean:  # the case again on the per-sample loop: never a half-compiled record
