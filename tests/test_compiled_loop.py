@@ -214,8 +214,8 @@ def _field_pair(model, name, **kw):
 def _same_field_record(a, b):
     worst, sig = _worst(a, b)
     assert worst < RTOL, (sig, worst)
-    for k in a.readings:
-        np.testing.assert_allclose(b.readings[k], a.readings[k], rtol=0, atol=RTOL * (np.ptp(a.readings[k]) or 1))
+    for k, v in a.readings.items():  # (a dropout reads NaN on both: equal)
+        np.testing.assert_allclose(b.readings[k], v, rtol=0, atol=RTOL * ((np.nanmax(v) - np.nanmin(v)) or 1))
     # the event detection ran on the same readings and load cells: the same events at the same samples
     assert a.detections == b.detections and len(a.detections) >= 2
     np.testing.assert_array_equal(b.p_detected, a.p_detected)
@@ -244,3 +244,23 @@ def test_field_lqr_ekf_equals_per_sample(mill_model):
     a, b = _field_pair(mill_model, "lqr-drive+ekf", duration=1.2, sensors={"encoder_counts": 0})
     _same_field_record(a, b)
     assert b.solver["loop_python_samples"] >= 1 and b.solver["redesigns"] >= 1
+
+
+def test_field_faults_equal_per_sample(mill_model):
+    # sensor faults on the delivered readings (a speed spike the automation rejects, a tension dropout,
+    # a torque reading's gain and bias) and an actuator fault (F3's torque limit halved for 0.3 s: the
+    # plant changes between chunks); the filter, the drive-limit logic and the automation read them
+    faults = ("spike:F3.omega_M@4.5=1000", "dropout:F2-F3.tension@4.6+0.05", "gain:F4.motor_torque@4.0+0.5=1.1",
+              "bias:F3.motor_torque@4.3=2e4", "torque_limit:F3@4.3+0.3=0.5")
+    a, b = _field_pair(mill_model, "lqr-drive+ekf", duration=1.2, sensors={"encoder_counts": 0}, faults=faults)
+    _same_field_record(a, b)
+    assert a.solver["automation_rejected"] >= 1  # the spike reached the automation's plausibility check
+    k = np.searchsorted(a.t, 4.6 + 1e-9)
+    assert np.isnan(b.readings["F2-F3.tension"][k]) and np.isnan(a.readings["F2-F3.tension"][k])
+
+
+def test_field_pi_lag_fault_equals_per_sample(mill_model):
+    # the current loop's time constant doubled from 4.2 s to the end: the run's last chunks step the faulted
+    # plant; counts quantized (pi's sample is Python's bit for bit)
+    a, b = _field_pair(mill_model, "pi", duration=1.0, faults=("lag:F2@4.2=2", "gain:F3.motor_torque@4.0=0.9"))
+    _same_field_record(a, b)

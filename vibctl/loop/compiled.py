@@ -104,8 +104,6 @@ def unsupported(cond, controller, estimator, sensors, faults, conditions: str) -
     faults : the run's :class:`~vibctl.loop.faults.FaultInjector`.
     conditions : ``"ideal"`` or ``"field"``.
     """
-    if faults.sensor or faults.actuator:
-        return "sensor and actuator faults run on the per-sample loop"
     reason = faults.compiled_reason()
     if reason is not None:
         return reason
