@@ -39,7 +39,7 @@ import time
 import numpy as np
 
 
-def _case(model, scenario, name, conditions, native, loop):
+def _case(model, scenario, name, conditions, native, loop, sensors=None):
     from vibctl.loop.simulate import simulate
     from vibctl.registry import make_controller
 
@@ -47,7 +47,7 @@ def _case(model, scenario, name, conditions, native, loop):
     if est is not None and native is not None:
         est.native = native
     t0 = time.perf_counter()
-    r = simulate(model, scenario, ctrl, est, conditions=conditions, loop=loop)
+    r = simulate(model, scenario, ctrl, est, conditions=conditions, loop=loop, sensors=sensors)
     return r, time.perf_counter() - t0
 
 
@@ -69,25 +69,29 @@ def main(argv=None) -> int:
     from vibctl.plant.presets import load_preset
 
     model = build_model(load_preset("csp-f2-f4"))
-    cases = [("field lqr-drive+ekf", "lqr-drive+ekf", "field", None, "tail-out"),
-             ("ideal lqr-drive+ekf (native filter)", "lqr-drive+ekf", "ideal", True, "tail-out"),
-             ("ideal lqr-drive", "lqr-drive", "ideal", None, "tail-out"),
-             ("steady ideal lqr-drive+ekf (native)", "lqr-drive+ekf", "ideal", True, "steady"),
-             ("steady ideal lqr-drive", "lqr-drive", "ideal", None, "steady")]
+    no_counts = {"encoder_counts": 0}
+    # (label, controller, conditions, native filter, scenario, sensors, the loop against the per-sample one)
+    cases = [("field lqr-drive+ekf, encoder_counts=0", "lqr-drive+ekf", "field", None, "tail-out", no_counts, "auto"),
+             ("field lqr-drive+ekf, loop=compiled", "lqr-drive+ekf", "field", None, "tail-out", None, "compiled"),
+             ("field pi", "pi", "field", None, "tail-out", None, "auto"),
+             ("ideal lqr-drive+ekf (native filter)", "lqr-drive+ekf", "ideal", True, "tail-out", None, "auto"),
+             ("ideal lqr-drive", "lqr-drive", "ideal", None, "tail-out", None, "auto"),
+             ("steady ideal lqr-drive+ekf (native)", "lqr-drive+ekf", "ideal", True, "steady", None, "auto"),
+             ("steady ideal lqr-drive", "lqr-drive", "ideal", None, "steady", None, "auto")]
     out = {"preset": "csp-f2-f4", "repeats": a.repeats, "load_average": os.getloadavg(),
            "cases": {}}
-    for label, name, cond, native, scen in cases:
+    for label, name, cond, native, scen, sens, fast in cases:
         sc = get_scenario(scen)
         c0 = compile_seconds()
-        first, t_first = _case(model, sc, name, cond, native, "auto")  # builds what the compiled loop needs
+        first, t_first = _case(model, sc, name, cond, native, fast, sens)  # builds what the compiled loop needs
         build_s = compile_seconds() - c0
         per, comp = [], []
         for _ in range(a.repeats):
-            per.append(_case(model, sc, name, cond, native, "per_sample"))
-            comp.append(_case(model, sc, name, cond, native, "auto"))
+            per.append(_case(model, sc, name, cond, native, "per_sample", sens))
+            comp.append(_case(model, sc, name, cond, native, fast, sens))
         rp, rc = per[0][0], comp[0][0]
         med = lambda runs, i: float(np.median([(w if i else r.wall_time_s) for r, w in runs]))  # noqa: E731
-        row = {"loop_per_sample": rp.solver["loop"], "loop_auto": rc.solver["loop"],
+        row = {"loop_per_sample": rp.solver["loop"], "loop_auto": rc.solver["loop"], "loop_asked": fast,
                "loop_reason": rc.solver.get("loop_reason"),
                "run_s_per_sample": med(per, 1), "run_s_auto": med(comp, 1),
                "loop_s_per_sample": med(per, 0), "loop_s_auto": med(comp, 0),

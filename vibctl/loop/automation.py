@@ -225,11 +225,11 @@ class AutomationProgram:
     """One sample of a :class:`BasicAutomation` as a CasADi function (the compiled closed loop,
     :mod:`vibctl.loop.compiled`).
 
-    ``function(a, y, p, u, ff) -> (a_next, T_ref, rejected)``: :meth:`BasicAutomation.__call__` on the
+    ``function(a, y, p, u) -> (a_next, T_ref, rejected)``: :meth:`BasicAutomation.__call__` on the
     state vector ``a`` (:meth:`state`: speed integrators, looper integrators, the last accepted
     readings, the implausible-reading counts), the readings ``y`` (NaN: missing), the detected
-    schedule ``p``, the controller's command ``u`` and the automation's feedforward ``ff`` of ``p``
-    (:meth:`feedforward`, N m per stand), the same operations in the same order.
+    schedule ``p`` (its feedforward evaluated as :func:`load_feedforward` does) and the
+    controller's command ``u``, the same operations in the same order.
 
     Parameters
     ----------
@@ -243,7 +243,8 @@ class AutomationProgram:
         ns, nl, ny = a.x_I.size, a.x_looper.size, a._y_last.size
         self._sizes = (ns, nl, ny, ns)
         S = ca.SX.sym("a", sum(self._sizes))
-        y, p, u, ff = ca.SX.sym("y", ny), ca.SX.sym("p", a.model.np_), ca.SX.sym("u", a.model.nu), ca.SX.sym("ff", ns)
+        y, p, u = ca.SX.sym("y", ny), ca.SX.sym("p", a.model.np_), ca.SX.sym("u", a.model.nu)
+        ff = self._feedforward(ca, p)
         x_I, x_lp, y_last, n_bad = S[:ns], S[ns:ns + nl], S[ns + nl:ns + nl + ny], S[ns + nl + ny:]
         yv = ca.if_else(ca.fabs(y) < np.inf, y, y_last)  # a missing (or infinite) reading: the last one
         yv = ca.vertcat(*[yv[i] for i in range(ny)])
@@ -274,20 +275,33 @@ class AutomationProgram:
             T_tot = T_ref + u[[int(i) for i in a.i_uT]]
             T_sat = ca.fmin(ca.fmax(T_tot, ca.DM(a._neg_T_max)), ca.DM(a.T_max))
             x_I_n = x_I + a.dt * (ca.DM(a.Ki) * e + (T_sat - T_tot) / TAU_AW)
-        self.function = ca.Function("automation_sample", [S, y, p, u, ff],
+        self.function = ca.Function("automation_sample", [S, y, p, u],
                                     [ca.vertcat(x_I_n, x_lp_n, yv, n_bad_n), T_ref, rejected],
-                                    ["a", "y", "p", "u", "ff"], ["a_next", "T_ref", "rejected"])
+                                    ["a", "y", "p", "u"], ["a_next", "T_ref", "rejected"])
+
+    def _feedforward(self, ca, p):
+        """:meth:`BasicAutomation.feedforward` of the schedule ``p`` (SX) as :func:`load_feedforward`
+        evaluates it: the model's outputs at the set-up state, no input, the speed-loop entry set."""
+        a = self.automation
+        model = a.model
+        isl = model.schedule_index("speed_loop")
+        x = np.array(a.x_ref, dtype=float).copy()
+        direct = f"{model.stands[0]}.setup_feedforward" in model.output_names
+        on = 1.0 if a.speed_loop else 0.0
+        if direct:
+            rows = [model.output_index(f"{s}.setup_feedforward") for s in model.stands]
+        else:
+            on = 0.0
+            for s in model.stands:
+                x[model.index(f"{s}.speed_int")] = 0.0
+            rows = [model.output_index(f"{s}.torque_ref") for s in model.stands]
+        p2 = ca.vertcat(*[p[i] if i != isl else ca.SX(on) for i in range(model.np_)])
+        return model.y(ca.DM(x), ca.DM.zeros(model.nu), p2, 0)[rows]
 
     def state(self) -> np.ndarray:
         """The automation's state as the vector ``a`` of :attr:`function`."""
         a = self.automation
         return np.concatenate([a.x_I, a.x_looper, a._y_last, a.n_bad.astype(float)])
-
-    def feedforward(self, P: np.ndarray) -> np.ndarray:
-        """The automation's feedforward (N m per stand) for the detected schedules ``P`` (``(np, n)``),
-        ``(n_stands, n)``: :meth:`BasicAutomation.feedforward` of each column."""
-        a = self.automation
-        return load_feedforward(a.model, P, a.x_ref, automation_on=a.speed_loop)
 
     def finish(self, s: np.ndarray, rejected: int) -> None:
         """After the compiled samples: the state ``s`` written back and the rejected readings counted."""

@@ -220,7 +220,7 @@ def _loop_function(spec: _Spec, plant, ctrl_prog):
     lo, hi, inj, skip = ca.MX.sym("lo", nu), ca.MX.sym("hi", nu), ca.MX.sym("inj", nu), ca.MX.sym("skip")
     flags, p_prev, t_prev = ca.MX.sym("flags", nflags), ca.MX.sym("p_prev", np_), ca.MX.sym("t_prev")
     p_plant, active = ca.MX.sym("p_plant", np_), ca.MX.sym("active", spec.nf)
-    ff_auto, ff_true = ca.MX.sym("ff_auto", nf_), ca.MX.sym("ff_true", nf_)
+    ff_true = ca.MX.sym("ff_true", nf_)
     raw, _, angle_n, aq = spec.readings()(x, angle, aq_prev, noise, ca.DM.zeros(spec.nf))
     if d:  # the delay line: the reading taken d samples ago (the first one until then)
         y_del, buf_n = buf[:ny], ca.vertcat(buf[ny:], raw)
@@ -247,7 +247,7 @@ def _loop_function(spec: _Spec, plant, ctrl_prog):
     u, _, clipped = _command_function(nu)(u, inj, lo, hi)
     fs, c = _plant_step(plant, spec.dt, spec.n_sub)
     if spec.field:  # FieldConditions.actuate: the command and the automation's torque one sample late
-        a_n, T_cmd, rej_a = spec.auto_prog.function(a_s, y, p, u, ff_auto)
+        a_n, T_cmd, rej_a = spec.auto_prog.function(a_s, y, p, u)
         iuT, ixI = spec.act["torque_inputs"], spec.act["speed_integrals"]
         add = T_next - x[[int(i) for i in ixI]] - ff_true
         up = ca.vertcat(*[u_next[i] for i in range(nu)])
@@ -261,7 +261,7 @@ def _loop_function(spec: _Spec, plant, ctrl_prog):
         x_n = fs(x, u, p_plant, t) if c is None else fs(x, u, p_plant, t, ca.DM(c))
         S_n = ca.vertcat(x_n, u, angle_n, aq, buf_n, se_n, sc_n)
         outs = ca.vertcat(y, xz, u, event_c, event_e, bad, saturated, clipped, rejected, held)
-    ins = [S, noise, p, t, lo, hi, inj, skip, flags, p_prev, t_prev, p_plant, active, ff_auto, ff_true]
+    ins = [S, noise, p, t, lo, hi, inj, skip, flags, p_prev, t_prev, p_plant, active, ff_true]
     return ca.Function("loop_sample", ins, [ca.densify(S_n), ca.densify(outs)]), sizes, nxz
 
 
@@ -366,7 +366,7 @@ def run_compiled(cond, controller, estimator, ctx, X: np.ndarray, U_inj, actuato
         P_prev = np.concatenate([np.zeros((P.shape[0], 1)), P[:, :N - 1]], axis=1)
         fixed.update({2: rows(P[:, :N]), 9: rows(P_prev), 11: rows(P[:, :N])})
     else:
-        fixed[14] = rows(act["feedforward"][:, :N])
+        fixed[13] = rows(act["feedforward"][:, :N])
     # the loop state at sample 0
     x0 = cond.x0
     if spec.nw:
@@ -460,7 +460,6 @@ def run_compiled(cond, controller, estimator, ctx, X: np.ndarray, U_inj, actuato
             a[2][:] = Pd.ravel(order="F")
             a[9][:] = Pprev.ravel(order="F")
             a[11][:] = Pplant.ravel(order="F")
-            a[13][:] = auto_prog.feedforward(Pd).ravel(order="F")
         try:
             call()
         except RuntimeError as e:  # CasADi's evaluation failed: this case on the per-sample loop
@@ -485,8 +484,9 @@ def run_compiled(cond, controller, estimator, ctx, X: np.ndarray, U_inj, actuato
             X[:, k0 + 1:k0 + 1 + n] = xn
             cond.Y[:, ks] = O[:ny]
             cond.U_plant[:, ks] = O[iu + nu + 7 + ns:iu + nu + 7 + ns + nu]
+            F = cond.load_cell_forces(X[:, kd:last + 1], cond.U_plant[:, kd - 1:last], kd) if last >= kd else None
             for k in range(kd, last + 1):
-                p_k = cond.detect(k, X[:, k], cond.Y[:, k], cond.U_plant[:, k - 1])
+                p_k = cond.detect(k, X[:, k], cond.Y[:, k], cond.U_plant[:, k - 1], forces=F[:, k - kd])
                 kd = k + 1
                 if not np.array_equal(p_k, Pd[:, k - k0]):
                     if k - k0 < keep:

@@ -31,7 +31,7 @@ import numpy as np
 
 from vibctl.loop.automation import BasicAutomation, load_feedforward
 from vibctl.loop.events import EventDetector, bite_forces, heads_in_flight
-from vibctl.loop.stepping import output_call
+from vibctl.loop.stepping import evaluate_outputs, output_call
 from vibctl.plant.trim import trim
 
 if TYPE_CHECKING:  # named for type checkers; not imported at run time
@@ -320,18 +320,28 @@ class FieldConditions(IdealConditions):
         p = self.detect(k, x, y, self._u_plant_last)
         return y, p, (self.T_auto[:, k - 1] if k else self._T_start)
 
-    def detect(self, k: int, x: np.ndarray, y: np.ndarray, u_plant_last: np.ndarray) -> np.ndarray:
+    def detect(self, k: int, x: np.ndarray, y: np.ndarray, u_plant_last: np.ndarray,
+               forces: np.ndarray | None = None) -> np.ndarray:
         """The event detection of sample ``k``: the load cells read at the plant state ``x`` driven by
-        ``u_plant_last`` (the plant input of sample ``k - 1``), the readings ``y`` as delivered; logs the
-        detected schedule (:attr:`P_seen`) and switches the looper feedforward of the plant's schedule
-        (one sample late).  Returns the detected schedule."""
+        ``u_plant_last`` (the plant input of sample ``k - 1``; or their ``forces`` so computed, N per
+        stand, :meth:`load_cell_forces`), the readings ``y`` as delivered; logs the detected schedule
+        (:attr:`P_seen`) and switches the looper feedforward of the plant's schedule (one sample late).
+        Returns the detected schedule."""
         p_true = self.P[:, k]
         if k:  # the load cells at sample 0 were read when the run was set up
-            self.detector.sense(self._forces(x, u_plant_last, k, p_true), p_true)
+            self.detector.sense(self._forces(x, u_plant_last, k, p_true) if forces is None else forces, p_true)
         p = self.detector.update(self.t[k], y, self.sensors.names, p_true[self._i_ref], float(self.speed_loop))
         self.P_seen[:, k] = p
         self.P[self._i_lff, k], self._lff_next = self._lff_next, p[self._i_lff]
         return p
+
+    def load_cell_forces(self, X: np.ndarray, U_last: np.ndarray, k0: int) -> np.ndarray:
+        """The rolling forces the load cells sense at samples ``k0 .. k0 + n - 1`` (N, ``(n_stands, n)``):
+        the plant's outputs at the states ``X`` (``(nx, n)``) driven by the plant inputs of the samples
+        before, ``U_last`` (``(nu, n)``), on the plant's schedule as it is before those samples' detection
+        (the same numbers as :meth:`detect` computes one sample at a time)."""
+        n = X.shape[1]
+        return evaluate_outputs(self.plant, X, U_last, self.P[:, k0:k0 + n], self.t[k0:k0 + n])[self._i_force]
 
     def schedule_ahead(self, k0: int, k1: int) -> np.ndarray:
         """The detected schedules of samples ``k0 .. k1 - 1`` if the detection sees nothing new before
