@@ -264,3 +264,13 @@ def test_field_pi_lag_fault_equals_per_sample(mill_model):
     # plant; counts quantized (pi's sample is Python's bit for bit)
     a, b = _field_pair(mill_model, "pi", duration=1.0, faults=("lag:F2@4.2=2", "gain:F3.motor_torque@4.0=0.9"))
     _same_field_record(a, b)
+
+
+def test_field_detection_counts_equal_per_sample(mill_model):
+    # a strip break in F3-F4: the detection counts the tension load cell's low samples (passed in bulk by
+    # the compiled loop) until the break and, later, the tail's lost tension are detected
+    a, b = _field_pair(mill_model, "pi", duration=1.2, faults=("break:F3-F4@4.3",))
+    _same_field_record(a, b)
+    sources = {(e["event"], e["source"]) for e in a.detections}
+    assert {("strip_break", "tension_load_cell"), ("tail_out", "tension_load_cell")} <= sources
+    assert a.status == "strip_break"

@@ -484,14 +484,24 @@ def run_compiled(cond, controller, estimator, ctx, X: np.ndarray, U_inj, actuato
             X[:, k0 + 1:k0 + 1 + n] = xn
             cond.Y[:, ks] = O[:ny]
             cond.U_plant[:, ks] = O[iu + nu + 7 + ns:iu + nu + 7 + ns + nu]
+            kf = kd
             F = cond.load_cell_forces(X[:, kd:last + 1], cond.U_plant[:, kd - 1:last], kd) if last >= kd else None
-            for k in range(kd, last + 1):
-                p_k = cond.detect(k, X[:, k], cond.Y[:, k], cond.U_plant[:, k - 1], forces=F[:, k - kd])
+            k = kd
+            while k <= last:
+                # the samples the detection passes without a change, while its schedule ahead is the one run
+                same = np.all(cond.schedule_ahead(k, last + 1) == Pd[:, k - k0:last + 1 - k0], axis=0)
+                q = int(np.argmin(same)) if not same.all() else last + 1 - k
+                k += cond.detect_quiet(k, F[:, k - kf:k - kf + q], cond.Y[:, k:k + q]) if q else 0
+                kd = k
+                if k > last:
+                    break
+                p_k = cond.detect(k, X[:, k], cond.Y[:, k], cond.U_plant[:, k - 1], forces=F[:, k - kf])
                 kd = k + 1
                 if not np.array_equal(p_k, Pd[:, k - k0]):
                     if k - k0 < keep:
                         keep, ends = k - k0, False
                     break
+                k += 1
         if keep:
             ks = slice(k0, k0 + keep)
             X[:, k0 + 1:k0 + 1 + keep] = xn[:, :keep]

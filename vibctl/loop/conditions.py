@@ -335,6 +335,22 @@ class FieldConditions(IdealConditions):
         self.P[self._i_lff, k], self._lff_next = self._lff_next, p[self._i_lff]
         return p
 
+    def detect_quiet(self, k0: int, forces: np.ndarray, Y: np.ndarray) -> int:
+        """:meth:`detect` of the samples ``k0, k0 + 1, ...`` at once while the detection sees nothing on
+        them (:meth:`~vibctl.loop.events.EventDetector.advance_quiet`): ``forces`` their load cells'
+        forces (N, ``(n_stands, n)``, :meth:`load_cell_forces`), ``Y`` their readings as delivered.
+        Logs their detected schedule (:meth:`schedule_ahead`) and switches the looper feedforward as
+        :meth:`detect`; returns how many samples were passed."""
+        n = forces.shape[1]
+        m = self.detector.advance_quiet(forces, self.P[:, k0:k0 + n], self.t[k0:k0 + n], Y)
+        if m:
+            Pm = self.schedule_ahead(k0, k0 + m)
+            self.P_seen[:, k0:k0 + m] = Pm
+            self.P[self._i_lff, k0] = self._lff_next
+            self.P[self._i_lff, k0 + 1:k0 + m] = Pm[self._i_lff, :m - 1]
+            self._lff_next = Pm[self._i_lff, m - 1].copy()
+        return m
+
     def load_cell_forces(self, X: np.ndarray, U_last: np.ndarray, k0: int) -> np.ndarray:
         """The rolling forces the load cells sense at samples ``k0 .. k0 + n - 1`` (N, ``(n_stands, n)``):
         the plant's outputs at the states ``X`` (``(nx, n)``) driven by the plant inputs of the samples

@@ -466,6 +466,101 @@ class EventDetector:
         p[self.i_speed_loop] = speed_loop
         return p
 
+    def advance_quiet(self, force_true: np.ndarray, p_true: np.ndarray, t: np.ndarray, y: np.ndarray) -> int:
+        """:meth:`sense` and :meth:`update` of the next samples at once, as long as the detection sees
+        nothing on them (no threshold crossed, no detector switching or delivered, no ramp ending, no
+        span's tension lost or broken): the state afterwards is the one those calls would leave (the
+        load cells' noise drawn in the same order, the tension counts, the delay lines), and
+        :meth:`update` would have returned :meth:`schedule_ahead` on each.
+
+        Parameters
+        ----------
+        force_true : the true rolling forces per stand and sample, N, ``(n_stands, n)``.
+        p_true : the true schedule per sample, ``(np, n)`` (its strip presence reaches the detectors).
+        t : the sample times, s, ``(n,)``.
+        y : the readings per sample as delivered, ``(len(y_names), n)`` (the names of the last update).
+
+        Returns
+        -------
+        int : how many of the samples were passed (0 .. n); the next one needs :meth:`sense` and
+        :meth:`update`.
+        """
+        n = t.size
+        if not self.started or n == 0:
+            return 0
+        ns = self.F_set.size
+        state = self.rng.bit_generator.state
+        F = force_true + self._noise_scale[:, None] * self.rng.standard_normal((n, ns)).T
+        self.rng.bit_generator.state = state  # drawn again below, as many as passed
+        quiet = np.ones(n, dtype=bool)
+        # the hot-metal detectors: no switching, nothing due to be delivered
+        V = p_true[self._i_hmd]
+        Vp = np.concatenate([self._v_prev[:, None], V[:, :-1]], axis=1)
+        sw = np.where(self._hmd[:, None], V < Vp - 1e-9, V > Vp + 1e-9)
+        quiet &= ~sw.any(axis=0)
+        due = [d[0][0] for d in self._h_due if d]
+        if due:
+            quiet &= self._k + np.arange(n) < min(due)
+        # the load cells (delayed): no threshold crossed, no ramp ending
+        S = np.concatenate([np.array(self._f_line).T, F], axis=1)
+        D, Dp = S[:, 1:n + 1], S[:, :n]
+        bite, tail = (BITE_FRACTION * self.F_set)[:, None], (TAIL_FRACTION * self.F_set)[:, None]
+        quiet &= ~(((D > bite) & (bite >= Dp)) | ((D < tail) & (tail <= Dp))).any(axis=0)
+        for i in range(ns):
+            if self.dir[i] > 0:
+                quiet &= ~(np.minimum(1.0, self.lam0[i] + (t - self.t_edge[i]) / self.T_bite[i]) >= 1.0)
+            elif self.dir[i] < 0:
+                quiet &= ~(np.maximum(0.0, self.lam0[i] - (t - self.t_edge[i]) / self.T_tail[i]) <= 0.0)
+        m = int(np.argmin(quiet)) if not quiet.all() else n
+        # the spans: nothing changes while the counts stay below their thresholds
+        h = self._h_line[0]
+        counts = []
+        for j in range(len(self.gaps)):
+            pres = bool(self.holding[j] and self.holding[j + 1] and not self.broken[j])
+            if pres != bool(self.present[j]) or (self.broken[j] and not (self.holding[j] and self.holding[j + 1])):
+                return 0  # the next update changes the span (never met after an update: kept for safety)
+            est, low, brk = bool(self.established[j]), int(self.low_count[j]), int(self.break_count[j])
+            if self.present[j]:
+                i_y = int(self._i_sig[j])
+                sig = y[i_y, :m].tolist() if i_y >= 0 else [math.nan] * m
+                half, lost, br = self._sigma_half[j], self._sigma_lost[j], self._sigma_break[j]
+                may_break = (self.dir[j] >= 0 and self.dir[j + 1] >= 0 and bool(h[j]) and bool(h[j + 1])
+                             and self.holding[j] and self.holding[j + 1])
+                for k, v in enumerate(sig):
+                    if not math.isfinite(v):
+                        continue
+                    est = est or v >= half
+                    low = low + 1 if (est and v < lost) else 0
+                    brk = brk + 1 if (est and v < br) else 0
+                    if (low >= TENSION_LOST_SAMPLES and self.dir[j] < 0) or (brk >= TENSION_LOST_SAMPLES and may_break):
+                        m = k
+                        break
+            counts.append((est, low, brk))
+        if len(counts) < len(self.gaps) or m < n:  # a span stopped early: its counts again over the m samples
+            counts = []
+            for j in range(len(self.gaps)):
+                est, low, brk = bool(self.established[j]), int(self.low_count[j]), int(self.break_count[j])
+                i_y = int(self._i_sig[j])
+                if self.present[j] and i_y >= 0:
+                    for v in y[i_y, :m].tolist():
+                        if math.isfinite(v):
+                            est = est or v >= self._sigma_half[j]
+                            low = low + 1 if (est and v < self._sigma_lost[j]) else 0
+                            brk = brk + 1 if (est and v < self._sigma_break[j]) else 0
+                counts.append((est, low, brk))
+        if m == 0:
+            return 0
+        self.rng.standard_normal((m, ns))  # the load cells' noise of the samples passed
+        for j, (est, low, brk) in enumerate(counts):
+            self.established[j], self.low_count[j], self.break_count[j] = est, low, brk
+        line = S[:, m:m + self.delay + 1]
+        self._f_line = [line[:, i].copy() for i in range(line.shape[1])]
+        self.f_prev = S[:, m].copy()
+        self._v_prev = V[:, m - 1].copy()
+        self._h_line = [self._h_out.copy()]
+        self._k += m
+        return m
+
     def schedule_ahead(self, t: np.ndarray, omega_ref: np.ndarray, speed_loop: float = 1.0) -> np.ndarray:
         """The schedules :meth:`update` would return at the sample times ``t`` if it detected nothing
         new until then (the load, looper and boundary ramps running on), without changing the detector.
