@@ -54,6 +54,7 @@ import casadi as ca
 import numpy as np
 
 from vibctl import interrupts
+from vibctl.loop.automation import AutomationProgram
 from vibctl.loop.stepping import compiled_step, per_plant_code, structure_function
 from vibctl.native.build import BufferedCall
 
@@ -339,8 +340,6 @@ def run_compiled(cond, controller, estimator, ctx, X: np.ndarray, U_inj, actuato
         raise CompiledLoopStop(0, FIELD_COUNTS_REASON, clean=True)
     auto_prog = act = None
     if field:
-        from vibctl.loop.automation import AutomationProgram  # (the loop's parts; imported where used)
-
         auto_prog, act = AutomationProgram(cond.automation), cond.actuation_constants()
     spec = _Spec(plant, dt, n_sub, sensors, faults, est_prog, auto_prog, act)
     phase, noise = _sensor_noise(sensors, N)
