@@ -274,3 +274,20 @@ def test_field_detection_counts_equal_per_sample(mill_model):
     sources = {(e["event"], e["source"]) for e in a.detections}
     assert {("strip_break", "tension_load_cell"), ("tail_out", "tension_load_cell")} <= sources
     assert a.status == "strip_break"
+
+
+def test_ideal_faults_equal_per_sample(mill_model):
+    # ideal conditions: an actuator fault (the plant changes between chunks) and a sensor fault (the
+    # readings logged, the state fed back) on the default loop, which takes the compiled one
+    faults = ("torque_limit:F3@4.3+0.3=0.5", "bias:F3.motor_torque@4.3=2e4")
+    a = _run(mill_model, "tail-out", "lqr-drive", "per_sample", duration=1.2, faults=faults)
+    b = _run(mill_model, "tail-out", "lqr-drive", "auto", duration=1.2, faults=faults)
+    assert b.solver["loop"] == "compiled"
+    worst, sig = _worst(a, b)
+    assert worst < RTOL, (sig, worst)
+    for k in a.readings:
+        np.testing.assert_allclose(b.readings[k], a.readings[k], rtol=0, atol=RTOL * (np.ptp(a.readings[k]) or 1))
+    # the bias is in the readings: their mean offset over the fault's 0.9 s is 2e4 N m, within 3e3 (the
+    # reading's noise, 1e4 N m white, averages to 1e4 / sqrt(900) ~ 330 N m; the gain error is 0)
+    w = slice(int(np.searchsorted(a.t, 4.3 + 1e-9)), a.t.size - 1)
+    assert abs(np.mean(b.readings["F3.motor_torque"][w] - b.signals["F3.motor_torque"][w]) - 2e4) < 3e3

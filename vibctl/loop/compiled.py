@@ -42,8 +42,11 @@ is run again with ``skip``), or what this path does not follow (an estimator res
 controller failure): the run then raises :class:`CompiledLoopStop` naming the sample, and the
 simulator runs the case on the per-sample loop (never a record that mixes the two).
 
-:func:`unsupported` names why a run cannot take this path (None where it can): sensor and actuator
-faults, a plant with states the design model lacks, a controller or estimator without a compiled sample.
+The sensor faults ``spike``, ``dropout``, ``bias`` and ``gain`` act on the delivered readings inside
+the chunk (:meth:`~vibctl.loop.faults.FaultInjector.apply_compiled`); the actuator faults change the
+plant between chunks (a chunk ends where a faulted plant starts or stops).  :func:`unsupported` names
+why a run cannot take this path (None where it can): a ``stuck`` reading, a plant with states the
+design model lacks, a controller or estimator without a compiled sample.
 """
 from __future__ import annotations
 
@@ -152,9 +155,10 @@ def _sensor_function(sensors, nx: int, dt: float) -> ca.Function:
 
 
 def _command_function(nu: int) -> ca.Function:
-    """``(u, inj, lo, hi) -> (u_sent, bad, clipped)``: the injection added, the actuators' range."""
+    """``(u, inj, lo, hi) -> (u_sent, bad, clipped)``: the injection added, the actuators' range; ``bad``
+    where the controller's command is not finite (the per-sample loop then holds the last good one)."""
     u, inj, lo, hi = (ca.SX.sym(n, nu) for n in ("u", "inj", "lo", "hi"))
-    bad = ca.sum1(u - u == 0) < nu  # a non-finite command: the per-sample loop holds the last good one
+    bad = ca.sum1(ca.fabs(u) < np.inf) < nu  # (u - u == 0 would be simplified to 1)
     v = u + inj
     clipped = ca.sum1((v < lo) + (v > hi)) > 0
     return ca.Function("loop_command", [u, inj, lo, hi], [ca.fmin(ca.fmax(v, lo), hi), bad, clipped])
@@ -244,8 +248,7 @@ def _loop_function(spec: _Spec, plant, ctrl_prog):
         sc_n, u, event_c, saturated, held = fc(sc, xs, dd, p, skip, y[rows] if rows else ca.MX(0, 1), T_acted)
     else:
         sc_n, u, event_c, saturated = fc(sc, xs, dd, p, skip)
-    bad = ca.sum1(ca.fabs(u) < np.inf) < nu  # a non-finite command: the per-sample loop holds the last good one
-    u, _, clipped = _command_function(nu)(u, inj, lo, hi)
+    u, bad, clipped = _command_function(nu)(u, inj, lo, hi)
     fs, c = _plant_step(plant, spec.dt, spec.n_sub)
     if spec.field:  # FieldConditions.actuate: the command and the automation's torque one sample late
         a_n, T_cmd, rej_a = spec.auto_prog.function(a_s, y, p, u)

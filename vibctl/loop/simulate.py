@@ -49,16 +49,18 @@ One sample ``k`` of the loop (:func:`_run_samples`)::
     x_(k+1)
 
 The same sample runs compiled (``loop="auto"``, the default, where the run supports it;
-:mod:`vibctl.loop.compiled`): under ideal conditions without faults, sensors -> estimator ->
-controller -> range -> plant is one CasADi function of the loop state and the sample's inputs
-(the run's noise drawn before the run, ``p_k``, ``t_k``, the injection), ``mapaccum``-ed over
-chunks of samples; Python runs only between chunks, where the gain scheduling decides a new
-strip configuration (``decide``: the chunk ends there, the sample runs again with the decision
-made)::
+:mod:`vibctl.loop.compiled`): sensors (delay line included) -> faults -> estimator -> controller
+-> range -> (field: automation, computation delay) -> plant is one CasADi function of the loop
+state and the sample's inputs (the run's noise drawn before the run, ``p_k``, ``t_k``, the
+injection, the faults' flags), ``mapaccum``-ed over chunks of samples; Python runs only between
+chunks, where the gain scheduling decides a new strip configuration (``decide``: the chunk ends
+there, the sample runs again with the decision made) and, under field conditions, the event
+detection reads the chunk's readings (the chunk ran on the schedule detected ahead; where the
+detection gives another one, the chunk is cut there)::
 
     [S_k, inputs_k ... S_(k+249), inputs_(k+249)] --(one compiled call)--> x, u, y, x_hat per sample
             ^                                                                   |
-            +------ Python: an event at sample j? decide, S_j, go on from j <---+
+            +-- Python: detection / an event at sample j? decide, S_j, go on from j <--+
 
 ``T_a`` is the basic automation's torque reference per stand (N m); the plant's own speed
 PI and load feedforward are opened under field conditions, and the automation's torque
