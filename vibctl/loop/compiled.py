@@ -203,69 +203,98 @@ class _Spec:
 
 
 def _loop_function(spec: _Spec, plant, ctrl_prog):
-    """The loop's one-sample MX function on ``plant`` (calling the plant's and the filter's native code)
-    and the sizes of its state's parts."""
+    """The loop's one-sample MX function on ``plant`` and the sizes of its state's parts: four calls, the
+    sample's SX before the filter (readings, delay line, faults), the filter's native code, the SX after
+    it (controller, command, automation, actuation) and the plant's native step."""
     nx, nu, np_ = plant.nx, plant.nu, plant.np_
-    ny, nw, ns, d = spec.ny, spec.nw, spec.ns, spec.delay
+    ny, nw, ns, d, nf = spec.ny, spec.nw, spec.ns, spec.delay, spec.nf
     fc = ctrl_prog.function
     ncs = fc.nnz_in(0)
     est_prog = spec.est_prog
     fe = est_prog.function if est_prog is not None else None
     nes = fe.nnz_in(0) if fe is not None else 0
     nflags = fe.nnz_in(6) if fe is not None else 0
+    nxz = fe.nnz_out(1) if fe is not None else 0
     nf_ = ns if spec.field else 0
     sizes = (nx, nu, nw, nw, d * ny, spec.na, nu if spec.field else 0, nf_, nf_, nes, ncs)
-    S = ca.MX.sym("S", sum(sizes))
-    parts, k = [], 0
-    for n in sizes:
-        parts.append(S[k:k + n])
-        k += n
-    x, u_prev, angle, aq_prev, buf, a_s, u_next, T_next, T_acted, se, sc = parts
-    noise, p, t = ca.MX.sym("noise", ny), ca.MX.sym("p", np_), ca.MX.sym("t")
-    lo, hi, inj, skip = ca.MX.sym("lo", nu), ca.MX.sym("hi", nu), ca.MX.sym("inj", nu), ca.MX.sym("skip")
-    flags, p_prev, t_prev = ca.MX.sym("flags", nflags), ca.MX.sym("p_prev", np_), ca.MX.sym("t_prev")
-    p_plant, active = ca.MX.sym("p_plant", np_), ca.MX.sym("active", spec.nf)
-    ff_true = ca.MX.sym("ff_true", nf_)
-    raw, _, angle_n, aq = spec.readings()(x, angle, aq_prev, noise, ca.DM.zeros(spec.nf))
+    # before the filter
+    x, angle, aq_prev, buf = ca.SX.sym("x", nx), ca.SX.sym("angle", nw), ca.SX.sym("aq", nw), ca.SX.sym("buf", d * ny)
+    noise, active = ca.SX.sym("noise", ny), ca.SX.sym("active", nf)
+    raw, _, angle_n, aq = spec.readings()(x, angle, aq_prev, noise, ca.DM.zeros(nf))
     if d:  # the delay line: the reading taken d samples ago (the first one until then)
         y_del, buf_n = buf[:ny], ca.vertcat(buf[ny:], raw)
     else:
         y_del, buf_n = raw, buf
-    y = spec.faults.apply_compiled(y_del, active) if spec.nf else y_del
-    se_n, event_e, rejected = se, ca.MX(0), ca.MX(0)
+    y = spec.faults.apply_compiled(y_del, active) if nf else y_del
+    pre = ca.Function("loop_pre", [x, angle, aq_prev, buf, noise, active], [y, angle_n, aq, buf_n])
+    # after the filter
+    ys, xz, info = ca.SX.sym("y", ny), ca.SX.sym("xz", nxz), ca.SX.sym("info", fe.nnz_out(2) if fe is not None else 0)
+    u_prev, a_s, u_next, T_next, T_acted, sc = (ca.SX.sym(n, k) for n, k in (
+        ("u_prev", nu), ("a", spec.na), ("u_next", nu if spec.field else 0), ("T_next", nf_), ("T_acted", nf_),
+        ("sc", ncs)))
+    p, skip, lo, hi, inj, ff_true = (ca.SX.sym(n, k) for n, k in (("p", np_), ("skip", 1), ("lo", nu), ("hi", nu),
+                                                                 ("inj", nu), ("ff_true", nf_)))
+    event_e, rejected = ca.SX(0), ca.SX(0)
     if fe is not None:
-        applied = T_acted if (spec.field and fe.nnz_in(5) == ns) else ca.DM.zeros(fe.nnz_in(5))
-        se_n, xz, info = fe(se, y, u_prev, p_prev, t_prev, applied, flags, ca.DM(est_prog.params))
-        event_e = (1 - (info[0] == 1) + (ca.sum1(ca.fabs(xz) < np.inf) < xz.size1())) > 0
+        event_e = (1 - (info[0] == 1) + (ca.sum1(ca.fabs(xz) < np.inf) < nxz)) > 0
         rejected = info[1]
         xs, dd = xz[:nx], xz[nx:nx + fc.nnz_in(2)]  # reading-bias states, if any, follow d
-        nxz = fe.nnz_out(1)
     else:
-        xz, xs, dd, nxz = ca.MX(0, 1), x, ca.MX.zeros(fc.nnz_in(2)), 0
-    held = ca.MX(0)
+        xs, dd = x, ca.SX.zeros(fc.nnz_in(2))
+    held = ca.SX(0)
     if fc.n_in() == 7:  # a field sample: the readings and the automation's torque that acted
         rows = [int(i) for i in getattr(ctrl_prog, "reading_rows", ())]
-        sc_n, u, event_c, saturated, held = fc(sc, xs, dd, p, skip, y[rows] if rows else ca.MX(0, 1), T_acted)
+        sc_n, u, event_c, saturated, held = fc(sc, xs, dd, p, skip, ys[rows] if rows else ca.SX(0, 1), T_acted)
     else:
         sc_n, u, event_c, saturated = fc(sc, xs, dd, p, skip)
     u, bad, clipped = _command_function(nu)(u, inj, lo, hi)
-    fs, c = _plant_step(plant, spec.dt, spec.n_sub)
+    flags_out = [event_c, event_e, bad, saturated, clipped, rejected, held]
     if spec.field:  # FieldConditions.actuate: the command and the automation's torque one sample late
-        a_n, T_cmd, rej_a = spec.auto_prog.function(a_s, y, p, u)
+        a_n, T_cmd, rej_a = spec.auto_prog.function(a_s, ys, p, u)
         iuT, ixI = spec.act["torque_inputs"], spec.act["speed_integrals"]
         add = T_next - x[[int(i) for i in ixI]] - ff_true
         up = ca.vertcat(*[u_next[i] for i in range(nu)])
         for j, i in enumerate(iuT):
             up[int(i)] = up[int(i)] + add[j]
-        x_n = fs(x, up, p_plant, t) if c is None else fs(x, up, p_plant, t, ca.DM(c))
-        S_n = ca.vertcat(x_n, u_next, angle_n, aq, buf_n, a_n, u, T_cmd, T_next, se_n, sc_n)
-        outs = ca.vertcat(y, xz, u_next, event_c, event_e, bad, saturated, clipped, rejected, held, T_next, up,
-                          rej_a)
+        state_n = [u_next, a_n, u, T_cmd, T_next]
+        tail = ca.vertcat(u_next, *flags_out, T_next, up, rej_a)
     else:
-        x_n = fs(x, u, p_plant, t) if c is None else fs(x, u, p_plant, t, ca.DM(c))
-        S_n = ca.vertcat(x_n, u, angle_n, aq, buf_n, se_n, sc_n)
-        outs = ca.vertcat(y, xz, u, event_c, event_e, bad, saturated, clipped, rejected, held)
-    ins = [S, noise, p, t, lo, hi, inj, skip, flags, p_prev, t_prev, p_plant, active, ff_true]
+        up = u
+        state_n = [u]
+        tail = ca.vertcat(u, *flags_out)
+    post = ca.Function("loop_post", [x, ys, xz, info, u_next, T_next, T_acted, a_s, sc, p, skip, lo, hi, inj, ff_true],
+                       [up, ca.vertcat(*state_n), sc_n, tail])
+    # the sample: the four calls
+    S = ca.MX.sym("S", sum(sizes))
+    parts, k = [], 0
+    for n in sizes:
+        parts.append(S[k:k + n])
+        k += n
+    mx, mu_prev, mangle, maq, mbuf, ma, mu_next, mT_next, mT_acted, mse, msc = parts
+    m_noise, m_p, m_t = ca.MX.sym("noise", ny), ca.MX.sym("p", np_), ca.MX.sym("t")
+    m_lo, m_hi, m_inj, m_skip = ca.MX.sym("lo", nu), ca.MX.sym("hi", nu), ca.MX.sym("inj", nu), ca.MX.sym("skip")
+    m_flags, m_p_prev, m_t_prev = ca.MX.sym("flags", nflags), ca.MX.sym("p_prev", np_), ca.MX.sym("t_prev")
+    m_p_plant, m_active = ca.MX.sym("p_plant", np_), ca.MX.sym("active", nf)
+    m_ff_true = ca.MX.sym("ff_true", nf_)
+    m_y, m_angle_n, m_aq, m_buf_n = pre(mx, mangle, maq, mbuf, m_noise, m_active)
+    if fe is not None:
+        applied = mT_acted if (spec.field and fe.nnz_in(5) == ns) else ca.DM.zeros(fe.nnz_in(5))
+        m_se_n, m_xz, m_info = fe(mse, m_y, mu_prev, m_p_prev, m_t_prev, applied, m_flags, ca.DM(est_prog.params))
+    else:
+        m_se_n, m_xz, m_info = mse, ca.MX(0, 1), ca.MX(0, 1)
+    m_up, m_state, m_sc_n, m_tail = post(mx, m_y, m_xz, m_info, mu_next, mT_next, mT_acted, ma, msc, m_p, m_skip, m_lo,
+                                         m_hi, m_inj, m_ff_true)
+    fs, c = _plant_step(plant, spec.dt, spec.n_sub)
+    x_n = fs(mx, m_up, m_p_plant, m_t) if c is None else fs(mx, m_up, m_p_plant, m_t, ca.DM(c))
+    if spec.field:  # the state's order: x, u_prev, angle, aq, buf, a, u_next, T_next, T_acted, se, sc
+        nu_, na = nu, spec.na
+        st = m_state
+        S_n = ca.vertcat(x_n, st[:nu_], m_angle_n, m_aq, m_buf_n, st[nu_:nu_ + na], st[nu_ + na:],
+                         m_se_n, m_sc_n)
+    else:
+        S_n = ca.vertcat(x_n, m_state, m_angle_n, m_aq, m_buf_n, m_se_n, m_sc_n)
+    outs = ca.vertcat(m_y, m_xz, m_tail)
+    ins = [S, m_noise, m_p, m_t, m_lo, m_hi, m_inj, m_skip, m_flags, m_p_prev, m_t_prev, m_p_plant, m_active, m_ff_true]
     return ca.Function("loop_sample", ins, [ca.densify(S_n), ca.densify(outs)]), sizes, nxz
 
 
