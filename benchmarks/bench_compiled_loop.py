@@ -3,9 +3,12 @@
 Cases (``csp-f2-f4``, ``tail-out`` or ``steady`` at their default length, seed 0), each run on ``loop="per_sample"`` and
 ``loop="auto"`` in interleaved rounds (so a change of machine load scales both sides):
 
-* ``field lqr-drive+ekf``: the target case.  Field conditions take the per-sample loop on both
-  sides today (the event detection and the basic automation are Python): the ratio is ~1 and
-  ``loop`` / ``loop_reason`` say so;
+* ``field lqr-drive+ekf, encoder_counts=0``: the target case on ``loop="auto"``, which takes the
+  compiled loop (the event detection in Python between chunks; the records agree to rounding);
+* ``field lqr-drive+ekf, loop=compiled``: the default sensors, whose encoder counts turn the gain
+  law's rounding into a count now and then (``auto`` keeps this run per sample): forced compiled,
+  its largest signal difference is that of two realizations of the noise;
+* ``field pi``: the baseline's sample is Python's bit for bit, counts quantized, ``auto``;
 * ``ideal lqr-drive+ekf`` with the filter on its one-call sample (``MillEKF(native=True)``, the
   field default): compiled;
 * ``ideal lqr-drive``: compiled (state feedback);
@@ -20,13 +23,18 @@ per-sample loop's native plant and filter code).
 
     python benchmarks/bench_compiled_loop.py [--repeats 3] [--json OUT.json]
 
-Measured (2 cores, load average 10-12, 3 repeats; loop times, per-sample / compiled): field
-lqr-drive+ekf tail-out 0.94 s / 0.89 s (both per-sample); ideal tail-out lqr-drive+ekf (native
-filter) 0.388 / 0.195 s = 2.0x, lqr-drive 0.210 / 0.110 s = 1.9x (each with two gain switches whose
-redesign, ~0.05 s each, both loops run in Python); steady lqr-drive+ekf 0.302 / 0.098 s = 3.1x,
-lqr-drive 0.146 / 0.042 s = 3.5x.  Building the chunk functions: 0.04-0.05 s a run's first time,
-nothing after.  The compiled loop's floor is the native plant step and filter sample it calls
-(about 24 and 49 us a sample at load 15; CasADi's virtual machine adds ~20 us for the rest).
+Measured (2 cores shared, load average 6.0-6.3, 3 repeats; loop times, per-sample / compiled):
+field tail-out lqr-drive+ekf with encoder_counts=0 0.938 / 0.332 s = 2.8x (run 1.024 / 0.425 s,
+difference 2.4e-13), forced compiled with the counts 1.416 / 0.427 s = 3.3x (difference 2.1e-2:
+a count crossed), pi 0.652 / 0.133 s = 4.9x (run 0.737 / 0.205 s, difference 0); ideal tail-out
+lqr-drive+ekf (native filter) 0.754 / 0.373 s = 2.0x, lqr-drive 0.411 / 0.225 s = 1.8x (each with
+two gain switches whose redesign, ~0.05 s each, both loops run in Python); steady lqr-drive+ekf
+0.592 / 0.193 s = 3.1x, lqr-drive 0.239 / 0.063 s = 3.8x.  Building the chunk functions: 0.07 s
+(pi) to 0.23-0.28 s (lqr-drive+ekf: four designs) a run's first time, nothing after.  The
+compiled loop's floor is the native plant step and filter sample it calls (9 and 21 us a sample
+at load 6; the rest of a field lqr-drive+ekf sample, CasADi's virtual machine, ~35 us); of a field
+lqr-drive+ekf run's compiled loop the redesigns at the gain switches take ~0.1 s (Python, in both
+loops).
 """
 from __future__ import annotations
 
