@@ -102,9 +102,9 @@ def test_auto_falls_back_with_reason(mill_model):
 
 
 def test_compiled_refused_where_not_supported(mill_model):
-    with pytest.raises(ParameterError, match="loop='compiled'.*fault"):
+    with pytest.raises(ParameterError, match="loop='compiled'.*drive-train"):  # a plant with states of its own
         _run(mill_model, "tail-out", "lqr-drive+ekf", "compiled", conditions="field", duration=0.05,
-             faults=("stuck:F3.omega_M@3.8",))
+             plant_overrides={"F3.torque_loop_hz": 200.0})
     with pytest.raises(ParameterError, match="loop="):
         _run(mill_model, "tail-out", "lqr-drive", "fast", duration=0.05)
 
@@ -130,9 +130,9 @@ def test_cli_loop_option(capsys, tmp_path):
 
     out = tmp_path / "field"
     err = cli_error(capsys, "simulate", "--preset", "csp-f3", "--scenario", "impact", "--controller", "lqr-drive+ekf",
-                    "--conditions", "field", "--loop", "compiled", "--duration", "0.05", "--fault",
-                    "stuck:F3.omega_M@0.01", "--out", out)
-    assert "loop='compiled'" in err and "fault" in err
+                    "--conditions", "field", "--loop", "compiled", "--duration", "0.05", "--plant-set",
+                    "F3.torque_loop_hz=200", "--out", out)
+    assert "loop='compiled'" in err and "drive-train" in err
     assert not out.exists()  # refused before anything was written
     err = cli_error(capsys, "simulate", "--preset", "csp-f3", "--scenario", "impact", "--controller", "lqr-drive",
                     "--loop", "fast", "--out", tmp_path / "bad")
@@ -248,15 +248,18 @@ def test_field_lqr_ekf_equals_per_sample(mill_model):
 
 def test_field_faults_equal_per_sample(mill_model):
     # sensor faults on the delivered readings (a speed spike the automation rejects, a tension dropout,
-    # a torque reading's gain and bias) and an actuator fault (F3's torque limit halved for 0.3 s: the
+    # a torque reading's gain and bias, a stuck encoder) and an actuator fault (F3's torque limit halved for 0.3 s: the
     # plant changes between chunks); the filter, the drive-limit logic and the automation read them
     faults = ("spike:F3.omega_M@4.5=1000", "dropout:F2-F3.tension@4.6+0.05", "gain:F4.motor_torque@4.0+0.5=1.1",
-              "bias:F3.motor_torque@4.3=2e4", "torque_limit:F3@4.3+0.3=0.5")
+              "bias:F3.motor_torque@4.3=2e4", "torque_limit:F3@4.3+0.3=0.5", "stuck:F2.omega_M@4.75+0.1")
     a, b = _field_pair(mill_model, "lqr-drive+ekf", duration=1.2, sensors={"encoder_counts": 0}, faults=faults)
     _same_field_record(a, b)
     assert a.solver["automation_rejected"] >= 1  # the spike reached the automation's plausibility check
-    k = np.searchsorted(a.t, 4.6 + 1e-9)
+    k = np.searchsorted(a.t, 4.6 - 1e-9)  # the first sample of the dropout
     assert np.isnan(b.readings["F2-F3.tension"][k]) and np.isnan(a.readings["F2-F3.tension"][k])
+    k = np.searchsorted(a.t, 4.75 - 1e-9)  # the stuck encoder repeats its last reading for 0.1 s
+    w = b.readings["F2.omega_M"][k - 1:k + 100]
+    assert np.all(w == w[0]) and b.readings["F2.omega_M"][k + 100] != w[0]
 
 
 def test_field_pi_lag_fault_equals_per_sample(mill_model):

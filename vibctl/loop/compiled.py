@@ -42,11 +42,11 @@ is run again with ``skip``), or what this path does not follow (an estimator res
 controller failure): the run then raises :class:`CompiledLoopStop` naming the sample, and the
 simulator runs the case on the per-sample loop (never a record that mixes the two).
 
-The sensor faults ``spike``, ``dropout``, ``bias`` and ``gain`` act on the delivered readings inside
-the chunk (:meth:`~vibctl.loop.faults.FaultInjector.apply_compiled`); the actuator faults change the
-plant between chunks (a chunk ends where a faulted plant starts or stops).  :func:`unsupported` names
-why a run cannot take this path (None where it can): a ``stuck`` reading, a plant with states the
-design model lacks, a controller or estimator without a compiled sample.
+The sensor faults act on the delivered readings inside the chunk
+(:meth:`~vibctl.loop.faults.FaultInjector.apply_compiled`, a ``stuck`` reading's held value a state of
+the loop); the actuator faults change the plant between chunks (a chunk ends where a faulted plant
+starts or stops).  :func:`unsupported` names why a run cannot take this path (None where it can): a
+plant with states the design model lacks, a controller or estimator without a compiled sample.
 """
 from __future__ import annotations
 
@@ -187,19 +187,20 @@ class _Spec:
         self.nw = int(np.sum(sensors.is_speed)) if sensors.q_angle else 0
         self.delay = int(sensors.delay)
         self.nf = len(faults.sensor)
+        self.nh = faults.compiled_state_size  # the stuck faults' held readings
         self.ns = len(plant.stands)
         self.na = auto_prog.function.nnz_in(0) if self.field else 0
 
     def readings(self) -> ca.Function:
-        """``(x, angle, aq_prev, noise, active) -> (raw, y, angle_next, aq)``: the sensors' reading of
-        the sample and that reading with the active faults applied."""
+        """``(x, angle, aq_prev, noise, active, held) -> (raw, y, angle_next, aq, held_next)``: the sensors'
+        reading of the sample and that reading with the active faults applied."""
         nx = self.plant.nx
         x, angle, aq, noise = ca.SX.sym("x", nx), ca.SX.sym("angle", self.nw), ca.SX.sym("aq", self.nw), \
             ca.SX.sym("n", self.ny)
-        active = ca.SX.sym("active", self.nf)
+        active, held = ca.SX.sym("active", self.nf), ca.SX.sym("held", self.nh)
         raw, angle_n, aq_n = _sensor_function(self.sensors, nx, self.dt)(x, angle, aq, noise)
-        y = self.faults.apply_compiled(raw, active) if self.nf else raw
-        return ca.Function("loop_readings", [x, angle, aq, noise, active], [raw, y, angle_n, aq_n])
+        y, held_n = self.faults.apply_compiled(raw, active, held) if self.nf else (raw, held)
+        return ca.Function("loop_readings", [x, angle, aq, noise, active, held], [raw, y, angle_n, aq_n, held_n])
 
 
 def _loop_function(spec: _Spec, plant, ctrl_prog):
@@ -216,17 +217,17 @@ def _loop_function(spec: _Spec, plant, ctrl_prog):
     nflags = fe.nnz_in(6) if fe is not None else 0
     nxz = fe.nnz_out(1) if fe is not None else 0
     nf_ = ns if spec.field else 0
-    sizes = (nx, nu, nw, nw, d * ny, spec.na, nu if spec.field else 0, nf_, nf_, nes, ncs)
+    sizes = (nx, nu, nw, nw, d * ny, spec.nh, spec.na, nu if spec.field else 0, nf_, nf_, nes, ncs)
     # before the filter
     x, angle, aq_prev, buf = ca.SX.sym("x", nx), ca.SX.sym("angle", nw), ca.SX.sym("aq", nw), ca.SX.sym("buf", d * ny)
-    noise, active = ca.SX.sym("noise", ny), ca.SX.sym("active", nf)
-    raw, _, angle_n, aq = spec.readings()(x, angle, aq_prev, noise, ca.DM.zeros(nf))
+    noise, active, held = ca.SX.sym("noise", ny), ca.SX.sym("active", nf), ca.SX.sym("held", spec.nh)
+    raw, _, angle_n, aq, _ = spec.readings()(x, angle, aq_prev, noise, ca.DM.zeros(nf), ca.DM.zeros(spec.nh))
     if d:  # the delay line: the reading taken d samples ago (the first one until then)
         y_del, buf_n = buf[:ny], ca.vertcat(buf[ny:], raw)
     else:
         y_del, buf_n = raw, buf
-    y = spec.faults.apply_compiled(y_del, active) if nf else y_del
-    pre = ca.Function("loop_pre", [x, angle, aq_prev, buf, noise, active], [y, angle_n, aq, buf_n])
+    y, held_n = spec.faults.apply_compiled(y_del, active, held) if nf else (y_del, held)
+    pre = ca.Function("loop_pre", [x, angle, aq_prev, buf, noise, active, held], [y, angle_n, aq, buf_n, held_n])
     # after the filter
     ys, xz, info = ca.SX.sym("y", ny), ca.SX.sym("xz", nxz), ca.SX.sym("info", fe.nnz_out(2) if fe is not None else 0)
     u_prev, a_s, u_next, T_next, T_acted, sc = (ca.SX.sym(n, k) for n, k in (
@@ -270,13 +271,13 @@ def _loop_function(spec: _Spec, plant, ctrl_prog):
     for n in sizes:
         parts.append(S[k:k + n])
         k += n
-    mx, mu_prev, mangle, maq, mbuf, ma, mu_next, mT_next, mT_acted, mse, msc = parts
+    mx, mu_prev, mangle, maq, mbuf, mheld, ma, mu_next, mT_next, mT_acted, mse, msc = parts
     m_noise, m_p, m_t = ca.MX.sym("noise", ny), ca.MX.sym("p", np_), ca.MX.sym("t")
     m_lo, m_hi, m_inj, m_skip = ca.MX.sym("lo", nu), ca.MX.sym("hi", nu), ca.MX.sym("inj", nu), ca.MX.sym("skip")
     m_flags, m_p_prev, m_t_prev = ca.MX.sym("flags", nflags), ca.MX.sym("p_prev", np_), ca.MX.sym("t_prev")
     m_p_plant, m_active = ca.MX.sym("p_plant", np_), ca.MX.sym("active", nf)
     m_ff_true = ca.MX.sym("ff_true", nf_)
-    m_y, m_angle_n, m_aq, m_buf_n = pre(mx, mangle, maq, mbuf, m_noise, m_active)
+    m_y, m_angle_n, m_aq, m_buf_n, m_held_n = pre(mx, mangle, maq, mbuf, m_noise, m_active, mheld)
     if fe is not None:
         applied = mT_acted if (spec.field and fe.nnz_in(5) == ns) else ca.DM.zeros(fe.nnz_in(5))
         m_se_n, m_xz, m_info = fe(mse, m_y, mu_prev, m_p_prev, m_t_prev, applied, m_flags, ca.DM(est_prog.params))
@@ -286,13 +287,13 @@ def _loop_function(spec: _Spec, plant, ctrl_prog):
                                          m_hi, m_inj, m_ff_true)
     fs, c = _plant_step(plant, spec.dt, spec.n_sub)
     x_n = fs(mx, m_up, m_p_plant, m_t) if c is None else fs(mx, m_up, m_p_plant, m_t, ca.DM(c))
-    if spec.field:  # the state's order: x, u_prev, angle, aq, buf, a, u_next, T_next, T_acted, se, sc
+    if spec.field:  # the state's order: x, u_prev, angle, aq, buf, held, a, u_next, T_next, T_acted, se, sc
         nu_, na = nu, spec.na
         st = m_state
-        S_n = ca.vertcat(x_n, st[:nu_], m_angle_n, m_aq, m_buf_n, st[nu_:nu_ + na], st[nu_ + na:],
+        S_n = ca.vertcat(x_n, st[:nu_], m_angle_n, m_aq, m_buf_n, m_held_n, st[nu_:nu_ + na], st[nu_ + na:],
                          m_se_n, m_sc_n)
     else:
-        S_n = ca.vertcat(x_n, m_state, m_angle_n, m_aq, m_buf_n, m_se_n, m_sc_n)
+        S_n = ca.vertcat(x_n, m_state, m_angle_n, m_aq, m_buf_n, m_held_n, m_se_n, m_sc_n)
     outs = ca.vertcat(m_y, m_xz, m_tail)
     ins = [S, m_noise, m_p, m_t, m_lo, m_hi, m_inj, m_skip, m_flags, m_p_prev, m_t_prev, m_p_plant, m_active, m_ff_true]
     return ca.Function("loop_sample", ins, [ca.densify(S_n), ca.densify(outs)]), sizes, nxz
@@ -407,9 +408,10 @@ def run_compiled(cond, controller, estimator, ctx, X: np.ndarray, U_inj, actuato
     else:
         angle0 = aq0 = np.zeros(0)
     rf = spec.readings()
-    raw0, y0 = (np.asarray(v, dtype=float).ravel() for v in rf(x0, angle0, aq0, noise[0], active_all[:, 0])[:2])
+    raw0, y0 = (np.asarray(v, dtype=float).ravel() for v in rf(x0, angle0, aq0, noise[0], active_all[:, 0],
+                                                                  np.zeros(spec.nh))[:2])
     es0 = est_prog.state() if est_prog is not None else np.zeros(0)
-    parts0 = [x0, np.zeros(plant.nu), angle0, aq0, np.tile(raw0, spec.delay)]
+    parts0 = [x0, np.zeros(plant.nu), angle0, aq0, np.tile(raw0, spec.delay), np.zeros(spec.nh)]
     kd = 0  # field: the samples before kd are detected (cond.P_seen), the later ones ahead
     if field:
         T0 = act["torque_start"]
@@ -453,7 +455,7 @@ def run_compiled(cond, controller, estimator, ctx, X: np.ndarray, U_inj, actuato
     seg = 0
     call, sizes, nxz = loop_call(prog, segments[0][2])
     offs = np.cumsum((0,) + sizes)
-    i_se, i_sc, i_a = (offs[9], offs[10]), (offs[10], offs[11]), (offs[5], offs[6])
+    i_se, i_sc, i_a = (offs[10], offs[11]), (offs[11], offs[12]), (offs[6], offs[7])
     skip = np.zeros(N)
     k0 = 0
     counts = {"clipped": 0, "saturated": 0, "held": 0, "rejected_auto": 0}
@@ -575,7 +577,7 @@ def run_compiled(cond, controller, estimator, ctx, X: np.ndarray, U_inj, actuato
             call, sizes, nxz = loop_call(prog, segments[seg][2])
             state = np.concatenate([state[:i_sc[0]], prog.state()])
             offs = np.cumsum((0,) + sizes)
-            i_sc = (offs[10], offs[11])
+            i_sc = (offs[11], offs[12])
             skip[k] = 1.0
             python_samples += 1
     wall = time.perf_counter() - t_loop

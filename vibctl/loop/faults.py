@@ -60,7 +60,7 @@ __all__ = ["Fault", "FAULT_KINDS", "SENSOR_FAULTS", "COMPILED_SENSOR_FAULTS", "A
 
 SENSOR_FAULTS = ("spike", "dropout", "stuck", "bias", "gain")
 ACTUATOR_FAULTS = ("torque_limit", "lag")
-COMPILED_SENSOR_FAULTS = ("spike", "dropout", "bias", "gain")  # the sensor faults the compiled loop follows
+COMPILED_SENSOR_FAULTS = SENSOR_FAULTS  # the sensor faults the compiled loop follows (all)
 STRIP_FAULTS = ("break",)
 FAULT_KINDS = SENSOR_FAULTS + ACTUATOR_FAULTS + STRIP_FAULTS
 _NEEDS_VALUE = ("spike", "bias", "gain", "torque_limit", "lag")
@@ -277,38 +277,48 @@ class FaultInjector:
         return y
 
     def compiled_reason(self) -> str | None:
-        """Why the compiled loop (:mod:`vibctl.loop.compiled`) cannot follow these faults, or None: a
-        ``stuck`` reading (it holds a value the loop would carry as a state of its own) runs on the
-        per-sample loop; the other sensor faults are :meth:`apply_compiled`, the actuator faults a
-        change of the plant between samples."""
-        stuck = [str(f) for f, _ in self.sensor if f.kind not in COMPILED_SENSOR_FAULTS]
-        if stuck:
-            return f"the fault {stuck[0]} (a stuck reading) runs on the per-sample loop"
-        return None
+        """Why the compiled loop (:mod:`vibctl.loop.compiled`) cannot follow these faults, or None: every
+        sensor fault is :meth:`apply_compiled`, the actuator faults a change of the plant between samples."""
+        other = [str(f) for f, _ in self.sensor if f.kind not in COMPILED_SENSOR_FAULTS]
+        return f"the fault {other[0]} runs on the per-sample loop" if other else None
 
     def sensor_active(self, t: np.ndarray) -> np.ndarray:
         """Per sensor fault (in order) and sample time ``t`` (s), 1.0 where it acts, ``(n_faults, len(t))``."""
         return np.array([[float(f.active(float(tk), self.dt)) for tk in t] for f, _ in self.sensor]).reshape(
             len(self.sensor), len(t))
 
-    def apply_compiled(self, y, active):
+    @property
+    def compiled_state_size(self) -> int:
+        """The entries of :meth:`apply_compiled`'s state: per ``stuck`` fault the reading held and whether
+        one was taken."""
+        return 2 * sum(f.kind == "stuck" for f, _ in self.sensor)
+
+    def apply_compiled(self, y, active, held):
         """:meth:`apply` as CasADi: the readings ``y`` (an SX or MX vector) with the faults whose entry of
-        ``active`` (:meth:`sensor_active` of the sample) is 1 applied, in order (``stuck`` excluded,
-        :meth:`compiled_reason`)."""
+        ``active`` (:meth:`sensor_active` of the sample) is 1 applied, in order; ``held`` the state of the
+        ``stuck`` faults (:attr:`compiled_state_size`, zeros before the first sample).  Returns the
+        readings and the next state."""
         import casadi as ca  # deferred: the per-sample faults do not need CasADi
 
         y = ca.vertcat(*[y[i] for i in range(y.size1())])
+        held_n, m = [], 0
         for j, (f, i) in enumerate(self.sensor):
+            if f.kind == "stuck":  # the last reading before it sticks, repeated (none taken: the reading)
+                value, has = held[m], held[m + 1]
+                y[i] = ca.if_else(active[j] * has, value, y[i])
+                held_n += [y[i], ca.SX(1) if isinstance(y, ca.SX) else ca.MX(1)]
+                m += 2
+                continue
             if f.kind in ("spike", "bias"):
                 v = y[i] + f.value
             elif f.kind == "gain":
                 v = y[i] * f.value
             elif f.kind == "dropout":
                 v = ca.DM(np.nan)
-            else:  # pragma: no cover - refused by compiled_reason
+            else:  # pragma: no cover - every sensor kind is handled above
                 raise ValueError(f"fault {f} is not compiled")
             y[i] = ca.if_else(active[j], v, y[i])
-        return y
+        return y, (ca.vertcat(*held_n) if held_n else held)
 
     def actuator_overrides(self, mill, t: float) -> tuple:
         """Plant parameter changes of the actuator faults active at ``t``, as a hashable tuple."""
