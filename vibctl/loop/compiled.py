@@ -7,13 +7,19 @@ encoders' count quantization; the measurement delay as a line of the last readin
 controller, the scenario's injection, the actuators' range and the plant's RK4 substeps -- is one
 CasADi function
 
-    ``(S_k, noise_k, p_k, t_k, lo_k, hi_k, inj_k, skip_k, flags_k, p_(k-1), t_(k-1), p_plant_k, ...) -> (S_(k+1), outputs_k)``
+    ``(S_k, noise_k, p_k, t_k, lo_k, hi_k, inj_k, skip_k, flags_k, p_(k-1), t_(k-1), p_plant_k, active_k,
+    ff_k) -> (S_(k+1), outputs_k)``
 
 of the loop state ``S`` (plant state, the command that acted, the encoders' angles, the readings'
-delay line, the estimator's and the controller's state vectors), and its ``mapaccum`` over
-:data:`CHUNK` samples is one call from Python.  The heavy parts are the per-sample loop's own native code: the plant's
-step of its mill structure (:func:`vibctl.loop.stepping.structure_function`, the plant's numbers an
-input: one library per structure) and the filter's one-call sample; CasADi's virtual machine runs
+delay line, the estimator's and the controller's state vectors; ``p_k`` the schedule the estimator
+and the controller see, ``p_plant_k`` the plant's, ``active_k`` the sensor faults acting, ``ff_k``
+the plant's load feedforward the basic automation replaces), and its ``mapaccum`` over
+:data:`CHUNK` samples is one call from Python.  The sample is four calls: an SX function before the
+filter (readings, delay line, faults), the filter's native sample, an SX function after it
+(controller, command, automation, actuation) and the plant's native step.  The heavy parts are the
+per-sample loop's own native code: the plant's step of its mill structure
+(:func:`vibctl.loop.stepping.structure_function`, the plant's numbers an input: one library per
+structure) and the filter's one-call sample; CasADi's virtual machine runs
 the rest (sensors, the controller's gain law, the command's range), so nothing new is compiled to
 C and a study compiles nothing more than its per-sample runs would (:func:`compile_seconds`: the
 wall time of building the chunk functions).
@@ -24,10 +30,12 @@ delay (the command and the automation's torque of sample ``k`` act over ``k + 1`
 controller's program reads the readings and the automation's torque (the LQR's drive-limit logic).
 The event detection stays Python: a chunk runs on the schedule the detection would give if it saw
 nothing new (its ramps running on, :meth:`~vibctl.loop.events.EventDetector.schedule_ahead`); after
-the chunk the detection itself (:meth:`~vibctl.loop.conditions.FieldConditions.detect`) reads the
-chunk's readings and load cells sample by sample, and at the first sample whose detected schedule
-differs from the one run the samples before are kept and the chunk starts again there with the
-schedule detected.  The records are the per-sample loop's to rounding.  Where rounding can become
+the chunk the detection itself reads the chunk's readings and load cells (their forces one mapped
+output call): the samples on which it sees nothing in bulk
+(:meth:`~vibctl.loop.conditions.FieldConditions.detect_quiet`), the others one by one
+(:meth:`~vibctl.loop.conditions.FieldConditions.detect`); at the first sample whose detected
+schedule differs from the one run the samples before are kept and the chunk starts again there with
+the schedule detected.  The records are the per-sample loop's to rounding.  Where rounding can become
 more -- the LQR's gain law summed by CasADi, not numpy, on readings whose encoder counts are
 quantized: a rounding difference crosses a count once in a while and the two records part --
 ``loop="auto"`` keeps a field run on the per-sample loop (:data:`FIELD_COUNTS_REASON`); the
@@ -61,7 +69,8 @@ from vibctl.loop.automation import AutomationProgram
 from vibctl.loop.stepping import compiled_step, per_plant_code, structure_function
 from vibctl.native.build import BufferedCall
 
-__all__ = ["CHUNK", "LOOPS", "FIELD_COUNTS_REASON", "CompiledLoopStop", "unsupported", "run_compiled", "compile_seconds"]
+__all__ = ["CHUNK", "LOOPS", "FIELD_COUNTS_REASON", "CompiledLoopStop", "unsupported", "run_compiled",
+           "compile_seconds"]
 
 CHUNK = 250  # samples per compiled call
 MAPACCUM_BASE = 4  # the chunk as nested mapaccums of 4 (a flat one of 250 takes ~0.1 s to build)

@@ -55,7 +55,8 @@ import numpy as np
 from vibctl.plant.model import tear_strengths
 from vibctl.plant.params import ParameterError
 
-__all__ = ["Fault", "FAULT_KINDS", "SENSOR_FAULTS", "COMPILED_SENSOR_FAULTS", "ACTUATOR_FAULTS", "STRIP_FAULTS", "parse_fault", "parse_faults",
+__all__ = ["Fault", "FAULT_KINDS", "SENSOR_FAULTS", "COMPILED_SENSOR_FAULTS", "ACTUATOR_FAULTS", "STRIP_FAULTS",
+           "parse_fault", "parse_faults",
            "FaultInjector", "part_strip", "StripTear"]
 
 SENSOR_FAULTS = ("spike", "dropout", "stuck", "bias", "gain")
