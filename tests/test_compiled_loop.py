@@ -88,9 +88,12 @@ def test_lqr_ekf_ideal_equals_per_sample(mill_model):
 
 
 def test_auto_falls_back_with_reason(mill_model):
-    # field conditions: the per-sample loop, and the reason named
+    # field conditions with quantized encoders and a gain law summed by CasADi: the per-sample loop, the
+    # reason named; loop="compiled" runs it compiled
     r = _run(mill_model, "tail-out", "lqr-drive+ekf", "auto", conditions="field", duration=0.05)
-    assert r.solver["loop"] == "per_sample" and "field" in r.solver["loop_reason"]
+    assert r.solver["loop"] == "per_sample" and "counts" in r.solver["loop_reason"]
+    r = _run(mill_model, "tail-out", "lqr-drive+ekf", "compiled", conditions="field", duration=0.05)
+    assert r.solver["loop"] == "compiled"
     # the filter's reference path (ideal default): known before any sample, the per-sample loop goes on
     r = _run(mill_model, "tail-out", "lqr-drive+ekf", "auto", duration=0.05)
     assert r.solver["loop"] == "per_sample" and "reference path" in r.solver["loop_reason"]
@@ -99,8 +102,9 @@ def test_auto_falls_back_with_reason(mill_model):
 
 
 def test_compiled_refused_where_not_supported(mill_model):
-    with pytest.raises(ParameterError, match="loop='compiled'"):
-        _run(mill_model, "tail-out", "lqr-drive+ekf", "compiled", conditions="field", duration=0.05)
+    with pytest.raises(ParameterError, match="loop='compiled'.*drive-train"):  # a plant with states of its own
+        _run(mill_model, "tail-out", "lqr-drive+ekf", "compiled", conditions="field", duration=0.05,
+             plant_overrides={"F3.torque_loop_hz": 200.0})
     with pytest.raises(ParameterError, match="loop="):
         _run(mill_model, "tail-out", "lqr-drive", "fast", duration=0.05)
 
@@ -126,8 +130,9 @@ def test_cli_loop_option(capsys, tmp_path):
 
     out = tmp_path / "field"
     err = cli_error(capsys, "simulate", "--preset", "csp-f3", "--scenario", "impact", "--controller", "lqr-drive+ekf",
-                    "--conditions", "field", "--loop", "compiled", "--duration", "0.05", "--out", out)
-    assert "loop='compiled'" in err and "field" in err
+                    "--conditions", "field", "--loop", "compiled", "--duration", "0.05", "--plant-set",
+                    "F3.torque_loop_hz=200", "--out", out)
+    assert "loop='compiled'" in err and "drive-train" in err
     assert not out.exists()  # refused before anything was written
     err = cli_error(capsys, "simulate", "--preset", "csp-f3", "--scenario", "impact", "--controller", "lqr-drive",
                     "--loop", "fast", "--out", tmp_path / "bad")
@@ -169,3 +174,123 @@ def test_zero_trim_sample_equals_per_sample(mill_model):
     assert worst < RTOL, (sig, worst)
     for k in a.readings:
         np.testing.assert_allclose(b.readings[k], a.readings[k], rtol=0, atol=RTOL * (np.ptp(a.readings[k]) or 1))
+
+
+@pytest.mark.parametrize("name, sensors", [("lqr-drive+ekf", {"encoder_counts": 0, "delay_steps": 1}),
+                                           ("pi", {"delay_steps": 2})])
+def test_measurement_delay_equals_per_sample(mill_model, name, sensors):
+    # the readings' delay line inside the chunk: the filter reads them one sample late (its queue), pi's
+    # readings (counts quantized, noise seeded) are logged two samples late
+    runs = {}
+    for loop in ("per_sample", "compiled"):
+        ctrl, est = make_controller(name)
+        if est is not None:
+            est.native = True
+        if name == "pi":
+            ctrl.zero_input = False  # computed per sample, not in the open-loop blocks
+        runs[loop] = simulate(mill_model, get_scenario("tail-out"), ctrl, est, duration=0.6, sensors=sensors, loop=loop)
+    a, b = runs["per_sample"], runs["compiled"]
+    assert b.solver["loop"] == "compiled"
+    worst, sig = _worst(a, b)
+    assert worst < RTOL, (sig, worst)
+    for k in a.readings:
+        np.testing.assert_allclose(b.readings[k], a.readings[k], rtol=0, atol=RTOL * (np.ptp(a.readings[k]) or 1))
+    # the delay is in the record: the first readings repeat the first sample's
+    y = a.readings[f"{mill_model.stands[0]}.motor_torque"]
+    assert y[0] == y[sensors["delay_steps"]]
+
+
+def _field_pair(model, name, **kw):
+    """The same field run on both loops (``auto`` must take the compiled one)."""
+    runs = {}
+    for loop in ("per_sample", "auto"):
+        ctrl, est = make_controller(name)
+        runs[loop] = simulate(model, get_scenario("tail-out"), ctrl, est, conditions="field", loop=loop, seed=3, **kw)
+    a, b = runs["per_sample"], runs["auto"]
+    assert a.solver["loop"] == "per_sample" and b.solver["loop"] == "compiled", b.solver["loop_reason"]
+    return a, b
+
+
+def _same_field_record(a, b):
+    worst, sig = _worst(a, b)
+    assert worst < RTOL, (sig, worst)
+    for k, v in a.readings.items():  # (a dropout reads NaN on both: equal)
+        np.testing.assert_allclose(b.readings[k], v, rtol=0, atol=RTOL * ((np.nanmax(v) - np.nanmin(v)) or 1))
+    # the event detection ran on the same readings and load cells: the same events at the same samples
+    assert a.detections == b.detections and len(a.detections) >= 2
+    np.testing.assert_array_equal(b.p_detected, a.p_detected)
+    assert a.status == b.status
+    for k in ("automation_rejected", "rejected_measurements", "clipped_commands", "saturated_samples",
+              "integrals_held", "redesigns"):
+        assert b.solver.get(k) == a.solver.get(k), k
+
+
+def test_field_pi_equals_per_sample(mill_model):
+    # tail-out under field conditions: the detected schedule (load cells, hot-metal detectors, tension
+    # load cells), the basic automation on the quantized, seeded, delayed readings, one sample of
+    # computation delay; pi's sample is Python's bit for bit, so auto takes the compiled loop
+    a, b = _field_pair(mill_model, "pi", duration=1.2)
+    _same_field_record(a, b)
+    from vibctl.loop.compiled import CHUNK
+
+    assert b.solver["loop_chunks"] > -(-(b.t.size - 1) // CHUNK)  # the detection cut chunks where it saw the tail
+    assert any(e["event"] == "tail_in" for e in a.detections)
+
+
+def test_field_lqr_ekf_equals_per_sample(mill_model):
+    # the filter reads the delayed readings and the automation's torque, the LQR's drive-limit logic
+    # reads the motor torques, the gain scheduling switches on the detected schedule (decided in Python);
+    # without count quantization the two loops differ by the gain law's rounding only
+    a, b = _field_pair(mill_model, "lqr-drive+ekf", duration=1.2, sensors={"encoder_counts": 0})
+    _same_field_record(a, b)
+    assert b.solver["loop_python_samples"] >= 1 and b.solver["redesigns"] >= 1
+
+
+def test_field_faults_equal_per_sample(mill_model):
+    # sensor faults on the delivered readings (a speed spike the automation rejects, a tension dropout,
+    # a torque reading's gain and bias, a stuck encoder) and an actuator fault (F3's torque limit halved for 0.3 s: the
+    # plant changes between chunks); the filter, the drive-limit logic and the automation read them
+    faults = ("spike:F3.omega_M@4.5=1000", "dropout:F2-F3.tension@4.6+0.05", "gain:F4.motor_torque@4.0+0.5=1.1",
+              "bias:F3.motor_torque@4.3=2e4", "torque_limit:F3@4.3+0.3=0.5", "stuck:F2.omega_M@4.75+0.1")
+    a, b = _field_pair(mill_model, "lqr-drive+ekf", duration=1.2, sensors={"encoder_counts": 0}, faults=faults)
+    _same_field_record(a, b)
+    assert a.solver["automation_rejected"] >= 1  # the spike reached the automation's plausibility check
+    k = np.searchsorted(a.t, 4.6 - 1e-9)  # the first sample of the dropout
+    assert np.isnan(b.readings["F2-F3.tension"][k]) and np.isnan(a.readings["F2-F3.tension"][k])
+    k = np.searchsorted(a.t, 4.75 - 1e-9)  # the stuck encoder repeats its last reading for 0.1 s
+    w = b.readings["F2.omega_M"][k - 1:k + 100]
+    assert np.all(w == w[0]) and b.readings["F2.omega_M"][k + 100] != w[0]
+
+
+def test_field_pi_lag_fault_equals_per_sample(mill_model):
+    # the current loop's time constant doubled from 4.2 s to the end: the run's last chunks step the faulted
+    # plant; counts quantized (pi's sample is Python's bit for bit)
+    a, b = _field_pair(mill_model, "pi", duration=1.0, faults=("lag:F2@4.2=2", "gain:F3.motor_torque@4.0=0.9"))
+    _same_field_record(a, b)
+
+
+def test_field_detection_counts_equal_per_sample(mill_model):
+    # a strip break in F3-F4: the detection counts the tension load cell's low samples (passed in bulk by
+    # the compiled loop) until the break and, later, the tail's lost tension are detected
+    a, b = _field_pair(mill_model, "pi", duration=1.2, faults=("break:F3-F4@4.3",))
+    _same_field_record(a, b)
+    sources = {(e["event"], e["source"]) for e in a.detections}
+    assert {("strip_break", "tension_load_cell"), ("tail_out", "tension_load_cell")} <= sources
+    assert a.status == "strip_break"
+
+
+def test_ideal_faults_equal_per_sample(mill_model):
+    # ideal conditions: an actuator fault (the plant changes between chunks) and a sensor fault (the
+    # readings logged, the state fed back) on the default loop, which takes the compiled one
+    faults = ("torque_limit:F3@4.3+0.3=0.5", "bias:F3.motor_torque@4.3=2e4")
+    a = _run(mill_model, "tail-out", "lqr-drive", "per_sample", duration=1.2, faults=faults)
+    b = _run(mill_model, "tail-out", "lqr-drive", "auto", duration=1.2, faults=faults)
+    assert b.solver["loop"] == "compiled"
+    worst, sig = _worst(a, b)
+    assert worst < RTOL, (sig, worst)
+    for k in a.readings:
+        np.testing.assert_allclose(b.readings[k], a.readings[k], rtol=0, atol=RTOL * (np.ptp(a.readings[k]) or 1))
+    # the bias is in the readings: their mean offset over the fault's 0.9 s is 2e4 N m, within 3e3 (the
+    # reading's noise, 1e4 N m white, averages to 1e4 / sqrt(900) ~ 330 N m; the gain error is 0)
+    w = slice(int(np.searchsorted(a.t, 4.3 + 1e-9)), a.t.size - 1)
+    assert abs(np.mean(b.readings["F3.motor_torque"][w] - b.signals["F3.motor_torque"][w]) - 2e4) < 3e3

@@ -3,19 +3,43 @@
 :func:`run_compiled` is the simulator's compiled path (``loop="compiled"``, and ``"auto"`` where it
 applies): one sample of the loop of :func:`vibctl.loop.simulate.simulate`'s drawing -- sensors
 (the run's seeded noise drawn before the run, in the order the per-sample sensors draw it; the
-encoders' count quantization), estimator, controller, the scenario's injection, the actuators'
-range and the plant's RK4 substeps -- is one CasADi function
+encoders' count quantization; the measurement delay as a line of the last readings), estimator,
+controller, the scenario's injection, the actuators' range and the plant's RK4 substeps -- is one
+CasADi function
 
-    ``(S_k, noise_k, p_k, t_k, lo_k, hi_k, inj_k, skip_k, flags_k, p_(k-1), t_(k-1)) -> (S_(k+1), outputs_k)``
+    ``(S_k, noise_k, p_k, t_k, lo_k, hi_k, inj_k, skip_k, flags_k, p_(k-1), t_(k-1), p_plant_k, active_k,
+    ff_k) -> (S_(k+1), outputs_k)``
 
-of the loop state ``S`` (plant state, the command that acted, the encoders' angles, the
-estimator's and the controller's state vectors), and its ``mapaccum`` over :data:`CHUNK` samples
-is one call from Python.  The heavy parts are the per-sample loop's own native code: the plant's
-step of its mill structure (:func:`vibctl.loop.stepping.structure_function`, the plant's numbers an
-input: one library per structure) and the filter's one-call sample; CasADi's virtual machine runs
+of the loop state ``S`` (plant state, the command that acted, the encoders' angles, the readings'
+delay line, the estimator's and the controller's state vectors; ``p_k`` the schedule the estimator
+and the controller see, ``p_plant_k`` the plant's, ``active_k`` the sensor faults acting, ``ff_k``
+the plant's load feedforward the basic automation replaces), and its ``mapaccum`` over
+:data:`CHUNK` samples is one call from Python.  The sample is four calls: an SX function before the
+filter (readings, delay line, faults), the filter's native sample, an SX function after it
+(controller, command, automation, actuation) and the plant's native step.  The heavy parts are the
+per-sample loop's own native code: the plant's step of its mill structure
+(:func:`vibctl.loop.stepping.structure_function`, the plant's numbers an input: one library per
+structure) and the filter's one-call sample; CasADi's virtual machine runs
 the rest (sensors, the controller's gain law, the command's range), so nothing new is compiled to
 C and a study compiles nothing more than its per-sample runs would (:func:`compile_seconds`: the
 wall time of building the chunk functions).
+
+Under field conditions the sample also holds the basic automation
+(:class:`~vibctl.loop.automation.AutomationProgram`) and the actuation's one sample of computation
+delay (the command and the automation's torque of sample ``k`` act over ``k + 1``), and the
+controller's program reads the readings and the automation's torque (the LQR's drive-limit logic).
+The event detection stays Python: a chunk runs on the schedule the detection would give if it saw
+nothing new (its ramps running on, :meth:`~vibctl.loop.events.EventDetector.schedule_ahead`); after
+the chunk the detection itself reads the chunk's readings and load cells (their forces one mapped
+output call): the samples on which it sees nothing in bulk
+(:meth:`~vibctl.loop.conditions.FieldConditions.detect_quiet`), the others one by one
+(:meth:`~vibctl.loop.conditions.FieldConditions.detect`); at the first sample whose detected
+schedule differs from the one run the samples before are kept and the chunk starts again there with
+the schedule detected.  The records are the per-sample loop's to rounding.  Where rounding can become
+more -- the LQR's gain law summed by CasADi, not numpy, on readings whose encoder counts are
+quantized: a rounding difference crosses a count once in a while and the two records part --
+``loop="auto"`` keeps a field run on the per-sample loop (:data:`FIELD_COUNTS_REASON`); the
+baselines' sample has no sums (``bitwise``) and ``encoder_counts=0`` none to cross.
 
 The controller and the estimator offer their sample through ``compiled_sample`` (the optional
 part of the interfaces, :mod:`vibctl.loop.contracts`): a program object with the CasADi
@@ -26,9 +50,11 @@ is run again with ``skip``), or what this path does not follow (an estimator res
 controller failure): the run then raises :class:`CompiledLoopStop` naming the sample, and the
 simulator runs the case on the per-sample loop (never a record that mixes the two).
 
-:func:`unsupported` names why a run cannot take this path (None where it can): field conditions
-(the event detection and the basic automation are Python), sensor and actuator faults, a
-measurement delay under ideal conditions.
+The sensor faults act on the delivered readings inside the chunk
+(:meth:`~vibctl.loop.faults.FaultInjector.apply_compiled`, a ``stuck`` reading's held value a state of
+the loop); the actuator faults change the plant between chunks (a chunk ends where a faulted plant
+starts or stops).  :func:`unsupported` names why a run cannot take this path (None where it can): a
+plant with states the design model lacks, a controller or estimator without a compiled sample.
 """
 from __future__ import annotations
 
@@ -39,10 +65,12 @@ import casadi as ca
 import numpy as np
 
 from vibctl import interrupts
+from vibctl.loop.automation import AutomationProgram
 from vibctl.loop.stepping import compiled_step, per_plant_code, structure_function
 from vibctl.native.build import BufferedCall
 
-__all__ = ["CHUNK", "LOOPS", "CompiledLoopStop", "unsupported", "run_compiled", "compile_seconds"]
+__all__ = ["CHUNK", "LOOPS", "FIELD_COUNTS_REASON", "CompiledLoopStop", "unsupported", "run_compiled",
+           "compile_seconds"]
 
 CHUNK = 250  # samples per compiled call
 MAPACCUM_BASE = 4  # the chunk as nested mapaccums of 4 (a flat one of 250 takes ~0.1 s to build)
@@ -51,6 +79,11 @@ LOOPS = ("auto", "per_sample", "compiled")
 _TIMES = {"compile_s": 0.0}
 _CHUNKS: dict = {}  # per process: the chunk functions by what they compute (oldest dropped first)
 CHUNK_CACHE = 32
+
+
+FIELD_COUNTS_REASON = ("field conditions with the encoders' counts quantized: the compiled gain law's rounding "
+                       "(CasADi's sums, not numpy's) can cross a count and the records part; the per-sample loop "
+                       "(loop='compiled' runs it compiled, encoder_counts=0 takes it by default)")
 
 
 class CompiledLoopStop(RuntimeError):
@@ -84,14 +117,11 @@ def unsupported(cond, controller, estimator, sensors, faults, conditions: str) -
     faults : the run's :class:`~vibctl.loop.faults.FaultInjector`.
     conditions : ``"ideal"`` or ``"field"``.
     """
-    if conditions != "ideal":
-        return "field conditions run on the per-sample loop (detection and automation not compiled)"
-    if faults.sensor or faults.actuator:
-        return "sensor and actuator faults run on the per-sample loop"
+    reason = faults.compiled_reason()
+    if reason is not None:
+        return reason
     if cond.plant.state_names != cond.model.state_names:
         return "a plant with states the design model does not have (drive-train options) runs on the per-sample loop"
-    if sensors.delay:
-        return "a measurement delay under ideal conditions runs on the per-sample loop"
     if not callable(getattr(controller, "compiled_sample", None)):
         return f"controller {getattr(controller, 'name', type(controller).__name__)} offers no compiled sample"
     if _defined_in(type(controller), "__call__") is not _defined_in(type(controller), "compiled_sample"):
@@ -134,9 +164,10 @@ def _sensor_function(sensors, nx: int, dt: float) -> ca.Function:
 
 
 def _command_function(nu: int) -> ca.Function:
-    """``(u, inj, lo, hi) -> (u_sent, bad, clipped)``: the injection added, the actuators' range."""
+    """``(u, inj, lo, hi) -> (u_sent, bad, clipped)``: the injection added, the actuators' range; ``bad``
+    where the controller's command is not finite (the per-sample loop then holds the last good one)."""
     u, inj, lo, hi = (ca.SX.sym(n, nu) for n in ("u", "inj", "lo", "hi"))
-    bad = ca.sum1(u - u == 0) < nu  # a non-finite command: the per-sample loop holds the last good one
+    bad = ca.sum1(ca.fabs(u) < np.inf) < nu  # (u - u == 0 would be simplified to 1)
     v = u + inj
     clipped = ca.sum1((v < lo) + (v > hi)) > 0
     return ca.Function("loop_command", [u, inj, lo, hi], [ca.fmin(ca.fmax(v, lo), hi), bad, clipped])
@@ -152,45 +183,129 @@ def _plant_step(plant, dt: float, n_sub: int):
     return compiled_step(plant, dt, n_sub), None
 
 
-def _loop_function(plant, dt: float, n_sub: int, sensors, ctrl_prog, est_prog):
-    """The loop's one-sample MX function (calling the plant's and the filter's native code) and the sizes
-    of its state's parts."""
+class _Spec:
+    """What one sample of the loop is built from besides the controller's program: the plant's step,
+    the sensors (their delay), the faults on the readings, the estimator's program and, under field
+    conditions, the basic automation's program and the actuation's rows."""
+
+    def __init__(self, plant, dt, n_sub, sensors, faults, est_prog, auto_prog, act):
+        self.plant, self.dt, self.n_sub, self.sensors, self.faults = plant, float(dt), int(n_sub), sensors, faults
+        self.est_prog, self.auto_prog, self.act = est_prog, auto_prog, act
+        self.field = auto_prog is not None
+        self.ny = len(sensors.names)
+        self.nw = int(np.sum(sensors.is_speed)) if sensors.q_angle else 0
+        self.delay = int(sensors.delay)
+        self.nf = len(faults.sensor)
+        self.nh = faults.compiled_state_size  # the stuck faults' held readings
+        self.ns = len(plant.stands)
+        self.na = auto_prog.function.nnz_in(0) if self.field else 0
+
+    def readings(self) -> ca.Function:
+        """``(x, angle, aq_prev, noise, active, held) -> (raw, y, angle_next, aq, held_next)``: the sensors'
+        reading of the sample and that reading with the active faults applied."""
+        nx = self.plant.nx
+        x, angle, aq, noise = ca.SX.sym("x", nx), ca.SX.sym("angle", self.nw), ca.SX.sym("aq", self.nw), \
+            ca.SX.sym("n", self.ny)
+        active, held = ca.SX.sym("active", self.nf), ca.SX.sym("held", self.nh)
+        raw, angle_n, aq_n = _sensor_function(self.sensors, nx, self.dt)(x, angle, aq, noise)
+        y, held_n = self.faults.apply_compiled(raw, active, held) if self.nf else (raw, held)
+        return ca.Function("loop_readings", [x, angle, aq, noise, active, held], [raw, y, angle_n, aq_n, held_n])
+
+
+def _loop_function(spec: _Spec, plant, ctrl_prog):
+    """The loop's one-sample MX function on ``plant`` and the sizes of its state's parts: four calls, the
+    sample's SX before the filter (readings, delay line, faults), the filter's native code, the SX after
+    it (controller, command, automation, actuation) and the plant's native step."""
     nx, nu, np_ = plant.nx, plant.nu, plant.np_
-    ny = len(sensors.names)
-    nw = int(np.sum(sensors.is_speed)) if sensors.q_angle else 0
+    ny, nw, ns, d, nf = spec.ny, spec.nw, spec.ns, spec.delay, spec.nf
     fc = ctrl_prog.function
     ncs = fc.nnz_in(0)
+    est_prog = spec.est_prog
     fe = est_prog.function if est_prog is not None else None
     nes = fe.nnz_in(0) if fe is not None else 0
     nflags = fe.nnz_in(6) if fe is not None else 0
-    sizes = (nx, nu, nw, nw, nes, ncs)
+    nxz = fe.nnz_out(1) if fe is not None else 0
+    nf_ = ns if spec.field else 0
+    sizes = (nx, nu, nw, nw, d * ny, spec.nh, spec.na, nu if spec.field else 0, nf_, nf_, nes, ncs)
+    # before the filter
+    x, angle, aq_prev, buf = ca.SX.sym("x", nx), ca.SX.sym("angle", nw), ca.SX.sym("aq", nw), ca.SX.sym("buf", d * ny)
+    noise, active, held = ca.SX.sym("noise", ny), ca.SX.sym("active", nf), ca.SX.sym("held", spec.nh)
+    raw, _, angle_n, aq, _ = spec.readings()(x, angle, aq_prev, noise, ca.DM.zeros(nf), ca.DM.zeros(spec.nh))
+    if d:  # the delay line: the reading taken d samples ago (the first one until then)
+        y_del, buf_n = buf[:ny], ca.vertcat(buf[ny:], raw)
+    else:
+        y_del, buf_n = raw, buf
+    y, held_n = spec.faults.apply_compiled(y_del, active, held) if nf else (y_del, held)
+    pre = ca.Function("loop_pre", [x, angle, aq_prev, buf, noise, active, held], [y, angle_n, aq, buf_n, held_n])
+    # after the filter
+    ys, xz, info = ca.SX.sym("y", ny), ca.SX.sym("xz", nxz), ca.SX.sym("info", fe.nnz_out(2) if fe is not None else 0)
+    u_prev, a_s, u_next, T_next, T_acted, sc = (ca.SX.sym(n, k) for n, k in (
+        ("u_prev", nu), ("a", spec.na), ("u_next", nu if spec.field else 0), ("T_next", nf_), ("T_acted", nf_),
+        ("sc", ncs)))
+    p, skip, lo, hi, inj, ff_true = (ca.SX.sym(n, k) for n, k in (("p", np_), ("skip", 1), ("lo", nu), ("hi", nu),
+                                                                 ("inj", nu), ("ff_true", nf_)))
+    event_e, rejected = ca.SX(0), ca.SX(0)
+    if fe is not None:
+        event_e = (1 - (info[0] == 1) + (ca.sum1(ca.fabs(xz) < np.inf) < nxz)) > 0
+        rejected = info[1]
+        xs, dd = xz[:nx], xz[nx:nx + fc.nnz_in(2)]  # reading-bias states, if any, follow d
+    else:
+        xs, dd = x, ca.SX.zeros(fc.nnz_in(2))
+    held = ca.SX(0)
+    if fc.n_in() == 7:  # a field sample: the readings and the automation's torque that acted
+        rows = [int(i) for i in getattr(ctrl_prog, "reading_rows", ())]
+        sc_n, u, event_c, saturated, held = fc(sc, xs, dd, p, skip, ys[rows] if rows else ca.SX(0, 1), T_acted)
+    else:
+        sc_n, u, event_c, saturated = fc(sc, xs, dd, p, skip)
+    u, bad, clipped = _command_function(nu)(u, inj, lo, hi)
+    flags_out = [event_c, event_e, bad, saturated, clipped, rejected, held]
+    if spec.field:  # FieldConditions.actuate: the command and the automation's torque one sample late
+        a_n, T_cmd, rej_a = spec.auto_prog.function(a_s, ys, p, u)
+        iuT, ixI = spec.act["torque_inputs"], spec.act["speed_integrals"]
+        add = T_next - x[[int(i) for i in ixI]] - ff_true
+        up = ca.vertcat(*[u_next[i] for i in range(nu)])
+        for j, i in enumerate(iuT):
+            up[int(i)] = up[int(i)] + add[j]
+        state_n = [u_next, a_n, u, T_cmd, T_next]
+        tail = ca.vertcat(u_next, *flags_out, T_next, up, rej_a)
+    else:
+        up = u
+        state_n = [u]
+        tail = ca.vertcat(u, *flags_out)
+    post = ca.Function("loop_post", [x, ys, xz, info, u_next, T_next, T_acted, a_s, sc, p, skip, lo, hi, inj, ff_true],
+                       [up, ca.vertcat(*state_n), sc_n, tail])
+    # the sample: the four calls
     S = ca.MX.sym("S", sum(sizes))
     parts, k = [], 0
     for n in sizes:
         parts.append(S[k:k + n])
         k += n
-    x, u_prev, angle, aq_prev, se, sc = parts
-    noise, p, t = ca.MX.sym("noise", ny), ca.MX.sym("p", np_), ca.MX.sym("t")
-    lo, hi, inj, skip = ca.MX.sym("lo", nu), ca.MX.sym("hi", nu), ca.MX.sym("inj", nu), ca.MX.sym("skip")
-    flags, p_prev, t_prev = ca.MX.sym("flags", nflags), ca.MX.sym("p_prev", np_), ca.MX.sym("t_prev")
-    y, angle_n, aq = _sensor_function(sensors, nx, dt)(x, angle, aq_prev, noise)
-    se_n, event_e, rejected = se, ca.MX(0), ca.MX(0)
+    mx, mu_prev, mangle, maq, mbuf, mheld, ma, mu_next, mT_next, mT_acted, mse, msc = parts
+    m_noise, m_p, m_t = ca.MX.sym("noise", ny), ca.MX.sym("p", np_), ca.MX.sym("t")
+    m_lo, m_hi, m_inj, m_skip = ca.MX.sym("lo", nu), ca.MX.sym("hi", nu), ca.MX.sym("inj", nu), ca.MX.sym("skip")
+    m_flags, m_p_prev, m_t_prev = ca.MX.sym("flags", nflags), ca.MX.sym("p_prev", np_), ca.MX.sym("t_prev")
+    m_p_plant, m_active = ca.MX.sym("p_plant", np_), ca.MX.sym("active", nf)
+    m_ff_true = ca.MX.sym("ff_true", nf_)
+    m_y, m_angle_n, m_aq, m_buf_n, m_held_n = pre(mx, mangle, maq, mbuf, m_noise, m_active, mheld)
     if fe is not None:
-        se_n, xz, info = fe(se, y, u_prev, p_prev, t_prev, ca.DM.zeros(fe.nnz_in(5)), flags, ca.DM(est_prog.params))
-        event_e = (1 - (info[0] == 1) + (ca.sum1(xz - xz == 0) < xz.size1())) > 0
-        rejected = info[1]
-        xs, d = xz[:nx], xz[nx:nx + fc.nnz_in(2)]  # reading-bias states, if any, follow d
-        nxz = fe.nnz_out(1)
+        applied = mT_acted if (spec.field and fe.nnz_in(5) == ns) else ca.DM.zeros(fe.nnz_in(5))
+        m_se_n, m_xz, m_info = fe(mse, m_y, mu_prev, m_p_prev, m_t_prev, applied, m_flags, ca.DM(est_prog.params))
     else:
-        xz, xs, d, nxz = ca.MX(0, 1), x, ca.MX.zeros(fc.nnz_in(2)), 0
-    sc_n, u, event_c, saturated = fc(sc, xs, d, p, skip)
-    u, bad, clipped = _command_function(nu)(u, inj, lo, hi)
-    fs, c = _plant_step(plant, dt, n_sub)
-    x_n = fs(x, u, p, t) if c is None else fs(x, u, p, t, ca.DM(c))
-    S_n = ca.vertcat(x_n, u, angle_n, aq, se_n, sc_n)
-    outs = ca.vertcat(y, xz, u, event_c, event_e, bad, saturated, clipped, rejected)
-    ins = [S, noise, p, t, lo, hi, inj, skip, flags, p_prev, t_prev]
-    return ca.Function("loop_sample", ins, [ca.densify(S_n), ca.densify(outs)]), sizes, (ny, nxz)
+        m_se_n, m_xz, m_info = mse, ca.MX(0, 1), ca.MX(0, 1)
+    m_up, m_state, m_sc_n, m_tail = post(mx, m_y, m_xz, m_info, mu_next, mT_next, mT_acted, ma, msc, m_p, m_skip, m_lo,
+                                         m_hi, m_inj, m_ff_true)
+    fs, c = _plant_step(plant, spec.dt, spec.n_sub)
+    x_n = fs(mx, m_up, m_p_plant, m_t) if c is None else fs(mx, m_up, m_p_plant, m_t, ca.DM(c))
+    if spec.field:  # the state's order: x, u_prev, angle, aq, buf, held, a, u_next, T_next, T_acted, se, sc
+        nu_, na = nu, spec.na
+        st = m_state
+        S_n = ca.vertcat(x_n, st[:nu_], m_angle_n, m_aq, m_buf_n, m_held_n, st[nu_:nu_ + na], st[nu_ + na:],
+                         m_se_n, m_sc_n)
+    else:
+        S_n = ca.vertcat(x_n, m_state, m_angle_n, m_aq, m_buf_n, m_held_n, m_se_n, m_sc_n)
+    outs = ca.vertcat(m_y, m_xz, m_tail)
+    ins = [S, m_noise, m_p, m_t, m_lo, m_hi, m_inj, m_skip, m_flags, m_p_prev, m_t_prev, m_p_plant, m_active, m_ff_true]
+    return ca.Function("loop_sample", ins, [ca.densify(S_n), ca.densify(outs)]), sizes, nxz
 
 
 def _chunk_function(f: ca.Function) -> ca.Function:
@@ -203,20 +318,44 @@ def _chunk_function(f: ca.Function) -> ca.Function:
     return g
 
 
+def _segments(faults, plant, t: np.ndarray, N: int) -> list:
+    """The samples ``[k_a, k_b)`` over which the actuator faults' plant changes stay the same, with them:
+    ``[(k_a, k_b, overrides)]`` covering ``0 .. N``."""
+    if not faults.actuator:
+        return [(0, N, ())]
+    ov = [faults.actuator_overrides(plant.mill, float(t[k])) for k in range(N)]
+    out, ka = [], 0
+    for k in range(1, N + 1):
+        if k == N or ov[k] != ov[ka]:
+            out.append((ka, k, ov[ka]))
+            ka = k
+    return out
+
+
 def run_compiled(cond, controller, estimator, ctx, X: np.ndarray, U_inj, actuator_range, dt: float, n_sub: int,
-                 sensors, tear=None):
+                 sensors, tear=None, faults=None, plant_for=None, exact_only: bool = False):
     """The sample loop of :func:`vibctl.loop.simulate.simulate` in compiled chunks, into ``X``.
 
     Parameters as for the simulator's per-sample loop; ``actuator_range`` the plant's
     :class:`~vibctl.loop.envelope.ActuatorRange`, ``sensors`` the run's
     :class:`~vibctl.loop.sensors.Sensors` (its generator is drawn as the per-sample loop would),
-    ``tear`` the run's :meth:`vibctl.loop.faults.StripTear.first` (or None: no gap can tear).
+    ``tear`` the run's :meth:`vibctl.loop.faults.StripTear.first` (or None: no gap can tear),
+    ``faults`` the run's :class:`~vibctl.loop.faults.FaultInjector` (None: the conditions'),
+    ``plant_for`` ``overrides -> plant`` (the plant under active actuator faults; None: none),
+    ``exact_only`` (``loop="auto"``): refuse a field run whose record may differ from the per-sample
+    loop's beyond rounding (:data:`FIELD_COUNTS_REASON`).
     The controller is reset; the estimator (if any) is reset here.
+
+    Under field conditions a chunk runs on the detected schedule the event detection would give if it
+    saw nothing new (:meth:`~vibctl.loop.conditions.FieldConditions.schedule_ahead`); after the chunk the
+    detection itself runs on the chunk's readings and load cells, sample by sample, and at the first
+    sample where it gives another schedule the chunk is cut there and the loop goes on from that sample
+    with the schedule detected.
 
     Returns
     -------
     ``(xhat_log, step_times, failures, first_error, clipped, figures)`` as the per-sample loop, with
-    ``figures``: ``{"chunks", "python_samples", "compile_s"}``.
+    ``figures``: ``{"chunks", "python_samples"}``.
 
     Raises
     ------
@@ -224,7 +363,9 @@ def run_compiled(cond, controller, estimator, ctx, X: np.ndarray, U_inj, actuato
         a strip tearing), or a program not offered: the caller runs the case on the per-sample loop.
     """
     model, plant, t, P = ctx.model, cond.plant, cond.t, cond.P
+    faults = cond.faults if faults is None else faults
     N = t.size - 1
+    field = cond.automation is not None
     est_prog = None
     xhat_log = None
     if estimator is not None:
@@ -237,6 +378,12 @@ def run_compiled(cond, controller, estimator, ctx, X: np.ndarray, U_inj, actuato
     prog = controller.compiled_sample(ctx, estimate=estimator is not None)
     if prog is None:
         raise CompiledLoopStop(0, f"controller {controller.name} offers no compiled sample for this run", clean=True)
+    if exact_only and field and sensors.q_angle and not getattr(prog, "bitwise", False):
+        raise CompiledLoopStop(0, FIELD_COUNTS_REASON, clean=True)
+    auto_prog = act = None
+    if field:
+        auto_prog, act = AutomationProgram(cond.automation), cond.actuation_constants()
+    spec = _Spec(plant, dt, n_sub, sensors, faults, est_prog, auto_prog, act)
     phase, noise = _sensor_noise(sensors, N)
     # the actuators' range per sample: one call where the schedule changes, held in between
     lo_all, hi_all = np.empty((plant.nu, N)), np.empty((plant.nu, N))
@@ -245,79 +392,116 @@ def run_compiled(cond, controller, estimator, ctx, X: np.ndarray, U_inj, actuato
         lo_r, hi_r = actuator_range(P[:, j0])
         lo_all[:, j0:j1], hi_all[:, j0:j1] = lo_r[:, None], hi_r[:, None]
     inj_all = np.zeros((plant.nu, N)) if U_inj is None else U_inj[:, :N]
-    P_prev = np.concatenate([np.zeros((P.shape[0], 1)), P[:, :N - 1]], axis=1)
+    active_all = faults.sensor_active(t[:N]) if spec.nf else np.zeros((0, N))
     t_prev = np.concatenate([[0.0], t[:N - 1]])
+    ny = spec.ny
 
     def rows(M):
         """Samples as rows (a chunk's columns are one contiguous slice), padded by the last sample."""
         R = np.ascontiguousarray(np.asarray(M, dtype=float).T)
         return np.concatenate([R, np.repeat(R[-1:], CHUNK, axis=0)]) if R.shape[0] else np.zeros((N + CHUNK, 0))
 
-    seq = [rows(noise.T), rows(P[:, :N]), rows(t[None, :N]), rows(lo_all), rows(hi_all),
-           rows(inj_all), None, None, rows(P_prev), rows(t_prev[None, :])]
+    fixed = {1: rows(noise.T), 3: rows(t[None, :N]), 4: rows(lo_all), 5: rows(hi_all), 6: rows(inj_all),
+             10: rows(t_prev[None, :]), 12: rows(active_all)}
+    if not field:
+        P_prev = np.concatenate([np.zeros((P.shape[0], 1)), P[:, :N - 1]], axis=1)
+        fixed.update({2: rows(P[:, :N]), 9: rows(P_prev), 11: rows(P[:, :N])})
+    else:
+        fixed[13] = rows(act["feedforward"][:, :N])
     # the loop state at sample 0
     x0 = cond.x0
-    nw_all = int(np.sum(sensors.is_speed)) if sensors.q_angle else 0
-    if nw_all:
+    if spec.nw:
         w0 = (x0[sensors.idx] * sensors.gain)[sensors.is_speed]
         angle0 = phase - w0 * sensors.dt
         aq0 = np.floor(angle0 / sensors.q_angle) * sensors.q_angle
     else:
         angle0 = aq0 = np.zeros(0)
+    rf = spec.readings()
+    raw0, y0 = (np.asarray(v, dtype=float).ravel() for v in rf(x0, angle0, aq0, noise[0], active_all[:, 0],
+                                                                  np.zeros(spec.nh))[:2])
     es0 = est_prog.state() if est_prog is not None else np.zeros(0)
-    state = np.concatenate([x0, np.zeros(plant.nu), angle0, aq0, es0, prog.state()])
-    ny = len(sensors.names)
+    parts0 = [x0, np.zeros(plant.nu), angle0, aq0, np.tile(raw0, spec.delay), np.zeros(spec.nh)]
+    kd = 0  # field: the samples before kd are detected (cond.P_seen), the later ones ahead
+    if field:
+        T0 = act["torque_start"]
+        parts0 += [auto_prog.state(), np.zeros(plant.nu), T0, T0]
+        cond.detect(0, x0, y0, np.zeros(plant.nu))  # the first detection (no load cells: read at the set-up)
+        kd = 1
+        i_lff = act["looper_ff_rows"]
+    state = np.concatenate(parts0 + [es0, prog.state()])
     cache = {}
-    fs, c_plant = _plant_step(plant, dt, n_sub)
-    # what the chunk function depends on besides the controller's sample: one key per value, so that
-    # a run like an earlier one in this process (a benchmark's repeat, a study's nominal plant) builds nothing
-    base_key = (id(fs), None if c_plant is None else hashlib.sha1(c_plant.tobytes()).hexdigest(), float(dt),
-                int(n_sub), _sensor_function(sensors, plant.nx, dt).serialize(),
-                None if est_prog is None else (est_prog.key, est_prog.params.tobytes()))
+    segments = _segments(faults, plant, t, N)
+    seg_plants = {ov: (plant if not ov else plant_for(ov)) for _, _, ov in segments}
+    # what the chunk function depends on besides the controller's sample and the plant: one key per value,
+    # so that a run like an earlier one in this process (a benchmark's repeat, a study's nominal plant)
+    # builds nothing
+    base_key = (float(dt), int(n_sub), rf.serialize(), spec.delay, field,
+                None if est_prog is None else (est_prog.key, est_prog.params.tobytes()),
+                None if auto_prog is None else (auto_prog.function.serialize(),
+                                                *(np.asarray(act[k]).tobytes() for k in
+                                                  ("torque_inputs", "speed_integrals"))))
 
-    def loop_call(p_):
+    def loop_call(p_, ov):
         key = getattr(p_, "key", None) or hashlib.sha1(p_.function.serialize().encode()).hexdigest()
-        if key not in cache:
-            full = (base_key, key)
+        pl = seg_plants[ov]
+        fs, c_plant = _plant_step(pl, dt, n_sub)
+        pkey = (id(fs), None if c_plant is None else hashlib.sha1(c_plant.tobytes()).hexdigest())
+        if (key, pkey) not in cache:
+            full = (base_key, pkey, key)
             hit = _CHUNKS.get(full)
             if hit is None:
-                f, sizes, (_, nxz) = _loop_function(plant, dt, n_sub, sensors, p_, est_prog)
+                t0 = time.perf_counter()
+                f, sizes, nxz = _loop_function(spec, pl, p_)
+                _TIMES["compile_s"] += time.perf_counter() - t0
                 hit = (_chunk_function(f), sizes, nxz)
                 if len(_CHUNKS) >= CHUNK_CACHE:
                     _CHUNKS.pop(next(iter(_CHUNKS)))
                 _CHUNKS[full] = hit
             # the function is shared, its buffers are this run's (concurrent runs of one process)
-            cache[key] = (BufferedCall(hit[0]), None, *hit[1:])
-        return (*cache[key], p_)
+            cache[(key, pkey)] = (BufferedCall(hit[0]), *hit[1:])
+        return cache[(key, pkey)]
 
-    call, consts, sizes, nxz, _ = loop_call(prog)
+    seg = 0
+    call, sizes, nxz = loop_call(prog, segments[0][2])
     offs = np.cumsum((0,) + sizes)
+    i_se, i_sc, i_a = (offs[10], offs[11]), (offs[11], offs[12]), (offs[6], offs[7])
     skip = np.zeros(N)
     k0 = 0
-    clipped = 0
-    saturated = 0
+    counts = {"clipped": 0, "saturated": 0, "held": 0, "rejected_auto": 0}
     chunks = 0
     python_samples = 0
-    step_times = []
+    iu = ny + nxz
+    nu, ns = plant.nu, spec.ns
     t_loop = time.perf_counter()
     while k0 < N:
         interrupts.check()
-        call, consts, sizes, nxz, _ = loop_call(prog)
-        n = min(CHUNK, N - k0)
-
+        while segments[seg][1] <= k0:
+            seg += 1
+        call, sizes, nxz = loop_call(prog, segments[seg][2])
+        n = min(CHUNK, N - k0, segments[seg][1] - k0)
         a = call.args
         a[0][:] = state
         skip_rows = np.concatenate([skip[k0:k0 + n], np.zeros(CHUNK - n)])
-        for i, R in enumerate(seq, start=1):
-            if i == 7:
-                a[i][:] = skip_rows
-            elif i == 8:
-                if est_prog is not None:
-                    a[i][:] = est_prog.flags(CHUNK).ravel()
-            else:
-                a[i][:] = R[k0:k0 + CHUNK].ravel()
-        if consts is not None:
-            a[11][:] = consts
+        a[7][:] = skip_rows
+        if est_prog is not None:
+            a[8][:] = est_prog.flags(CHUNK).ravel()
+        for i, R in fixed.items():
+            a[i][:] = R[k0:k0 + CHUNK].ravel()
+        if field:  # the detected schedule: as detected before kd, ahead from there
+            kb = min(k0 + CHUNK, N)
+            Pd = np.empty((P.shape[0], CHUNK))
+            Pd[:, :kd - k0] = cond.P_seen[:, k0:kd]
+            if kb > kd:
+                Pd[:, kd - k0:kb - k0] = cond.schedule_ahead(kd, kb)
+            Pd[:, kb - k0:] = Pd[:, kb - k0 - 1:kb - k0]
+            Pprev = np.concatenate([cond.P_seen[:, k0 - 1:k0] if k0 else np.zeros((P.shape[0], 1)), Pd[:, :-1]], axis=1)
+            Pplant = P[:, k0:k0 + CHUNK].copy()
+            if Pplant.shape[1] < CHUNK:
+                Pplant = np.concatenate([Pplant, np.repeat(Pplant[:, -1:], CHUNK - Pplant.shape[1], axis=1)], axis=1)
+            Pplant[np.ix_(i_lff, np.arange(kd - k0, CHUNK))] = Pprev[np.ix_(i_lff, np.arange(kd - k0, CHUNK))]
+            a[2][:] = Pd.ravel(order="F")
+            a[9][:] = Pprev.ravel(order="F")
+            a[11][:] = Pplant.ravel(order="F")
         try:
             call()
         except RuntimeError as e:  # CasADi's evaluation failed: this case on the per-sample loop
@@ -326,38 +510,71 @@ def run_compiled(cond, controller, estimator, ctx, X: np.ndarray, U_inj, actuato
         chunks += 1
         Sx = call.res[0].reshape((-1, CHUNK), order="F")[:, :n]
         O = call.res[1].reshape((-1, CHUNK), order="F")[:, :n]
-        iu = ny + nxz
-        ev_c, ev_e, bad = O[iu + plant.nu], O[iu + plant.nu + 1], O[iu + plant.nu + 2]
+        ev_c, ev_e, bad = O[iu + nu], O[iu + nu + 1], O[iu + nu + 2]
         stop = np.flatnonzero((ev_c > 0) | (ev_e > 0) | (bad > 0))
         xn = Sx[:plant.nx]
         nonfinite = np.flatnonzero(~np.all(np.isfinite(xn), axis=0))
         k_stop = int(stop[0]) if stop.size else n
         k_nf = int(nonfinite[0]) if nonfinite.size else n
         keep = min(k_stop, k_nf + 1)  # a non-finite state is kept (the record is cut there)
+        ends = k_nf < k_stop and k_nf < n  # the plant left the finite numbers: the per-sample loop stops too
+        if field:
+            # the event detection on the chunk's samples, up to the last one whose readings and load cells
+            # come from kept samples; cut at the first whose detected schedule is not the one ahead
+            last = k0 + (keep - 1 if (ends or keep == n) else keep)
+            ks = slice(k0, k0 + n)
+            X[:, k0 + 1:k0 + 1 + n] = xn
+            cond.Y[:, ks] = O[:ny]
+            cond.U_plant[:, ks] = O[iu + nu + 7 + ns:iu + nu + 7 + ns + nu]
+            kf = kd
+            F = cond.load_cell_forces(X[:, kd:last + 1], cond.U_plant[:, kd - 1:last], kd) if last >= kd else None
+            k = kd
+            while k <= last:
+                # the samples the detection passes without a change, while its schedule ahead is the one run
+                same = np.all(cond.schedule_ahead(k, last + 1) == Pd[:, k - k0:last + 1 - k0], axis=0)
+                q = int(np.argmin(same)) if not same.all() else last + 1 - k
+                k += cond.detect_quiet(k, F[:, k - kf:k - kf + q], cond.Y[:, k:k + q]) if q else 0
+                kd = k
+                if k > last:
+                    break
+                p_k = cond.detect(k, X[:, k], cond.Y[:, k], cond.U_plant[:, k - 1], forces=F[:, k - kf])
+                kd = k + 1
+                if not np.array_equal(p_k, Pd[:, k - k0]):
+                    if k - k0 < keep:
+                        keep, ends = k - k0, False
+                    break
+                k += 1
         if keep:
             ks = slice(k0, k0 + keep)
             X[:, k0 + 1:k0 + 1 + keep] = xn[:, :keep]
             cond.Y[:, ks] = O[:ny, :keep]
             cond.n_read = k0 + keep
-            cond.U[:, ks] = O[iu:iu + plant.nu, :keep]
+            cond.U[:, ks] = O[iu:iu + nu, :keep]
+            if field:
+                cond.T_auto[:, ks] = O[iu + nu + 7:iu + nu + 7 + ns, :keep]
+                cond.U_plant[:, ks] = O[iu + nu + 7 + ns:iu + nu + 7 + ns + nu, :keep]
+                counts["rejected_auto"] += int(np.sum(O[iu + nu + 7 + ns + nu, :keep]))
             if xhat_log is not None:
                 xhat_log[:, ks] = O[ny:ny + model.nx, :keep]
-            clipped += int(np.sum(O[iu + plant.nu + 4, :keep] > 0))
-            saturated += int(np.sum(O[iu + plant.nu + 3, :keep] > 0))
+            counts["clipped"] += int(np.sum(O[iu + nu + 4, :keep] > 0))
+            counts["saturated"] += int(np.sum(O[iu + nu + 3, :keep] > 0))
+            counts["held"] += int(np.sum(O[iu + nu + 6, :keep] > 0))
             new_state = Sx[:, keep - 1].copy()
             if est_prog is not None:
-                est_prog.advance(new_state[offs[4]:offs[5]], keep, int(np.sum(O[iu + plant.nu + 5, :keep])),
-                                 P[:, k0 + keep - 1], float(t[k0 + keep - 1]))
+                p_last = cond.P_seen[:, k0 + keep - 1] if field else P[:, k0 + keep - 1]
+                est_prog.advance(new_state[i_se[0]:i_se[1]], keep, int(np.sum(O[iu + nu + 5, :keep])),
+                                 p_last, float(t[k0 + keep - 1]))
             state = new_state
         if tear is not None and keep:
             hit = tear(X, P, k0 + 1, k0 + 1 + keep)
             if hit is not None:  # the plant's schedule changes there: the case on the per-sample loop
                 raise CompiledLoopStop(hit[0], "the strip tears (not followed by the compiled loop)")
-        if k_nf < k_stop and k_nf < n:  # the plant left the finite numbers: the per-sample loop stops too
+        if ends:
             k0 = N + 1
             break
+        k_cut = keep  # where this chunk's kept samples end
         k0 += keep
-        if k_stop < n:
+        if k_cut == k_stop and k_stop < n:
             k = k0
             if bad[k_stop] > 0:
                 raise CompiledLoopStop(k, "the controller's command was not finite")
@@ -365,18 +582,29 @@ def run_compiled(cond, controller, estimator, ctx, X: np.ndarray, U_inj, actuato
                 raise CompiledLoopStop(k, "the estimator restarts (not followed by the compiled loop)")
             # the gain scheduling of sample k in Python, then the sample again with its decision made
             xs = O[ny:ny + model.nx, k_stop] if est_prog is not None else state[:plant.nx]
-            prog = prog.decide(state[offs[5]:offs[6]], xs, P[:, k])
-            call, consts, sizes, nxz, _ = loop_call(prog)
-            state = np.concatenate([state[:offs[5]], prog.state()])
+            prog = prog.decide(state[i_sc[0]:i_sc[1]], xs, cond.P_seen[:, k] if field else P[:, k])
+            call, sizes, nxz = loop_call(prog, segments[seg][2])
+            state = np.concatenate([state[:i_sc[0]], prog.state()])
             offs = np.cumsum((0,) + sizes)
+            i_sc = (offs[11], offs[12])
             skip[k] = 1.0
             python_samples += 1
     wall = time.perf_counter() - t_loop
-    prog.finish(state[offs[5]:offs[6]], saturated)
+    _finish(prog, state[i_sc[0]:i_sc[1]], counts)
+    if auto_prog is not None:
+        auto_prog.finish(state[i_a[0]:i_a[1]], counts["rejected_auto"])
     n_done = min(k0, N)
     step_times = [wall / max(n_done, 1)] * n_done
     if xhat_log is not None and N >= 1:
         xhat_log[:, N] = xhat_log[:, N - 1]
     cond.finish(N)
     figures = {"chunks": chunks, "python_samples": python_samples}
-    return xhat_log, step_times, 0, None, clipped, figures
+    return xhat_log, step_times, 0, None, counts["clipped"], figures
+
+
+def _finish(prog, s, counts) -> None:
+    """The controller's program written back (its held-integral count where it takes one)."""
+    if counts["held"]:
+        prog.finish(s, counts["saturated"], counts["held"])
+    else:
+        prog.finish(s, counts["saturated"])
