@@ -49,7 +49,19 @@ NMPC_EKF_OPTIONS = {"weights": {"input_rate": (1.0, 6.0e4), "twist_rate": (1.0, 
 # loopers-and-speed-trims design shipped before
 LQR_TENSION_EKF_OPTIONS = {"neighbour_torque": True, "input_filter_hz": 80.0}
 LQR_TENSION_LOAD_RW_GAIN = 1.5
-NMPC_TENSION_EKF_OPTIONS = {"hold": ("speed_int", "looper_int"), "interval": 3, "horizon": 4, "reprepare_tol": 0.05}
+# nmpc-tension+ekf damps through the neighbours' drives too, with F3's tooth lines predicted
+# (docs/tension-channel.md, "The NMPC through the neighbours"); the loopers-and-speed-trims design
+# shipped before is NMPC_TENSION_FORMER
+NMPC_TENSION_EKF_OPTIONS = {"hold": ("speed_int", "looper_int"), "interval": 3, "horizon": 4, "reprepare_tol": 0.05,
+                            "neighbour_torque": True, "tooth_lines": True, "line_lead": 11.0, "line_sigma": 100.0,
+                            "weights": {"input_rate": (2.5, 0.05), "shaft_torque": (4.0, 5.0e3),
+                                        "neighbour_shaft_torque": (1.2, 1.0e3), "neighbour_roll_speed": (2.0, 0.05),
+                                        "looper_angle": (0.1, 0.05)}}
+NMPC_TENSION_LOAD_RW_GAIN = 1.5
+# as LQG_EKF_TUNING: input-side process noise on the motor torque, the torque readings trusted less
+NMPC_TENSION_EKF_TUNING = {"actuator": 0.015, "torque_reading_scale": 100.0}
+NMPC_TENSION_FORMER = ("nmpc-tension+ekf:neighbour_torque=0,tooth_lines=0,weights.input_rate=1,weights.shaft_torque=1,"
+                       "weights.looper_angle=1,ekf.load_rw_gain=5,ekf.actuator=1e-4,ekf.torque_reading_scale=1")
 
 
 @dataclass(frozen=True)
@@ -96,7 +108,8 @@ CONTROLLERS: dict[str, ControllerEntry] = {
                                   ekf_options=NMPC_EKF_OPTIONS, ekf_load_rw_gain=NMPC_LOAD_RW_GAIN,
                                   export=("+ekf",), bite=True, bite_on=True),
     "nmpc-tension": ControllerEntry("nmpc", "NMPCTension", "nmpc", "TENSION_WEIGHTS", ekf=True,
-                                    ekf_options=NMPC_TENSION_EKF_OPTIONS),
+                                    ekf_options=NMPC_TENSION_EKF_OPTIONS, ekf_load_rw_gain=NMPC_TENSION_LOAD_RW_GAIN,
+                                    ekf_tuning=NMPC_TENSION_EKF_TUNING),
 }
 
 _BASE = tuple(CONTROLLERS)

@@ -164,7 +164,8 @@ class _NMPC:
         if rs.solver == "rti" and rs.deadline_clock != "off":
             rti.budget = sample_budget(ocp, pre_f[0], rti.qp_function if rti.qp_solver == IPM_QP else None,
                                        qs.qp_iter_max, limit, qs.qp_corrections)
-        line_obs = (LineObserver(pm.lines, dt, sigma_slow=oc.slow_sigma, lead=oc.line_lead)
+        line_obs = (LineObserver(pm.lines, dt, sigma_slow=oc.slow_sigma, sigma_line=oc.line_sigma,
+                                 lead=oc.line_lead)
                     if pm.lines else None)
         return {"dt": dt, "pm": pm, "ocp": ocp, "theta_trim": theta_trim, "z_trim": z_trim, "S": S, "K": K,
                 "rti": rti, "n_delay": n_delay, "_pre": pre, "_line_obs": line_obs}
@@ -578,6 +579,8 @@ class NMPCDrive(_NMPC):
             against the lag of the estimator's disturbance estimate; default 0.
         slow_sigma : process noise (N m per sample) of the slow disturbance part in the
             :class:`LineObserver`, i.e. its bandwidth; default 1e3.
+        line_sigma : process noise (N m per sample) of each line state in the
+            :class:`LineObserver` (the lines' bandwidth); default 300.
     qp : :class:`~.settings.QPSettings`, the QP solver behind the fast path (``qp_settings``):
 
         qp_solver : ``"hpipm"`` (direct, default), ``"ipm"`` (vibctl's Riccati-based interior point in

@@ -386,12 +386,17 @@ TENSION_WEIGHTS = {
     # weights, limits the damping (docs/targets.md).
     "shaft_torque": (1.0, 5.0e3),  # N m: pivot-stand shaft-torque deviation from equilibrium
     "twist_rate": (1.0, 0.05),  # rad/s: pivot-stand omega_M / n - omega_L
+    "roll_speed": (0.0, 0.05),  # rad/s: pivot-stand roll-speed deviation (weight 0: not in the cost)
     "tension": (1.0, 3.0e6),  # Pa: gap tension deviation from its set point (5 % of 60 MPa)
     "looper_angle": (1.0, 0.05),  # rad: looper angle deviation from its set point
     "looper_input": (1.0, 2.0e4),  # N m: looper torque trim
     "speed_input": (1.0, 0.01),  # fraction of the stand's speed reference: speed trim
     "torque_input": (1.0, 1.0e5),  # N m: a neighbour's motor-torque trim (neighbour_torque)
     "neighbour_shaft_torque": (1.0, 1.0e3),  # N m: a neighbour's shaft-torque deviation (neighbour_torque)
+    # rad/s: a neighbour's omega_M / n - omega_L and its roll-speed deviation (neighbour_torque;
+    # weight 0, the default, leaves the term out of the cost)
+    "neighbour_twist_rate": (0.0, 0.05),
+    "neighbour_roll_speed": (0.0, 0.05),
     "input_rate": (1.0, 0.05),  # per sample, as a fraction of the input's bound
     "regularization": 1e-3,
 }
@@ -522,15 +527,24 @@ def tension_prediction_model(model, inputs=None, weights: dict | None = None,
     zs = lambda name: z[pos[model.index(name)]]  # noqa: E731
     res = [wt("shaft_torque") * (T_ML - T_ML_eq),
            wt("twist_rate") * (zs(f"{mill.pivot}.omega_M") / piv.gear_ratio - zs(f"{mill.pivot}.omega_L"))]
+    x_eq = _sub_expr(xm, idx, [zeq[j] for j in range(npl)])
+    if w["roll_speed"][0] > 0:
+        i_L = model.index(f"{mill.pivot}.omega_L")
+        res.append(wt("roll_speed") * (x_full[i_L] - x_eq[i_L]))
     if neighbour_torque:
         # the neighbours' shaft torques against their equilibrium (their drives move them)
-        x_eq = _sub_expr(xm, idx, [zeq[j] for j in range(npl)])
         y_eq = model.y(x_eq, ca.DM.zeros(nu_p), p0, 0.0)
         for j in (ip - 1, ip + 1):
             if 0 <= j < len(names):
                 k = model.output_index(f"{names[j]}.shaft_torque")
                 load = p[model.schedule_index(f"{names[j]}.load")]
                 res.append(wt("neighbour_shaft_torque") * load * (yv[k] - y_eq[k]))
+                nb = mill.stands[j]
+                i_M, i_L = model.index(f"{nb.name}.omega_M"), model.index(f"{nb.name}.omega_L")
+                if w["neighbour_twist_rate"][0] > 0:
+                    res.append(wt("neighbour_twist_rate") * load * (x_full[i_M] / nb.gear_ratio - x_full[i_L]))
+                if w["neighbour_roll_speed"][0] > 0:
+                    res.append(wt("neighbour_roll_speed") * load * (x_full[i_L] - x_eq[i_L]))
     cons = []
     for g in mill.gaps:
         pres = p[model.schedule_index(f"{g.name}.present")]

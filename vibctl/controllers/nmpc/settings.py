@@ -62,6 +62,8 @@ class OCPSettings:
         least.  Their quadratic penalty is ``soft_l2``.
     line_lead : samples by which the tooth-line states are advanced, in [0, 1000] (default 0).
     slow_sigma : process noise (N m per sample) of the slow disturbance part, in (0, inf).
+    line_sigma : process noise (N m per sample) of each line state, in (0, inf) (default 300;
+        lower: a narrower, slower line observer that passes less estimation noise to the lines).
     """
 
     horizon: int = 30
@@ -73,6 +75,7 @@ class OCPSettings:
     limit_l1: float = 1e5
     line_lead: float = 0.0
     slow_sigma: float = 1e3
+    line_sigma: float = 3e2
 
     def __post_init__(self):
         h = self.horizon
@@ -90,6 +93,9 @@ class OCPSettings:
         if not (np.isfinite(self.slow_sigma) and self.slow_sigma > 0):
             raise ParameterError(f"slow_sigma={self.slow_sigma!r} N m out of range; valid (0, inf)")
         _set(self, "slow_sigma", float(self.slow_sigma))
+        if not (np.isfinite(self.line_sigma) and self.line_sigma > 0):
+            raise ParameterError(f"line_sigma={self.line_sigma!r} N m out of range; valid (0, inf)")
+        _set(self, "line_sigma", float(self.line_sigma))
         for name in ("soft_l1", "soft_l2", "limit_l1"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, bool)
