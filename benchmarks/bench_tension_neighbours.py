@@ -11,7 +11,8 @@ neighbours' motor-torque trims among the tension-channel inputs, docs/tension-ch
    ``after``; F2: ``before``) and, from ``steady``, the neighbours' torque-trim noise
    (``torque_trim_hf_rms_Nm``).  The loopers-and-speed-trims design and, with ``--nmpc``,
    ``nmpc-tension+ekf:neighbour_torque=1`` (the pivot's tooth lines predicted, at a few neighbour
-   weights, and one point with the disturbance held over the horizon) are drawn beside.  Writes the plot
+   weights, and one point with the disturbance held over the horizon) and the shipped
+   ``nmpc-tension+ekf`` at a few neighbour weights are drawn beside.  Writes the plot
    ``--png`` (default ``docs/tension-neighbours.png``).
 2. **Authority per channel.** Per tension-channel input the rate at which it moves F3's
    torsional mode at its limit (:func:`vibctl.analysis.modal.modal_controllability`,
@@ -49,11 +50,20 @@ FACTORS = (0.0, 0.5, 1.0, 1.3, 2.0, 3.0, 6.0, 20.0)
 # nmpc-tension+ekf through the neighbours' drives: with the pivot's tooth lines predicted
 # (tooth_lines, line_lead), the EKF's load gain of lqr-tension+ekf and an input-rate weight, at a
 # few neighbour weights; and, for comparison, the disturbance held over the horizon
+# (the shipped default's other settings reset: these are the points measured before it)
+FORMER = ("line_sigma=300,weights.neighbour_roll_speed=0,weights.looper_angle=1,ekf.actuator=1e-4,"
+          "ekf.torque_reading_scale=1")
 NMPC_LINES = ("nmpc-tension+ekf:neighbour_torque=1,tooth_lines=1,line_lead=10,ekf.load_rw_gain=1.5,"
-              "weights.input_rate=2.5,weights.shaft_torque=4")
+              f"weights.input_rate=2.5,weights.shaft_torque=4,{FORMER}")
 NMPC_NEIGHBOUR = (1.0, 2.0, 2.5, 4.0)
-NMPC_HELD = "nmpc-tension+ekf:neighbour_torque=1,weights.shaft_torque=4,weights.neighbour_shaft_torque=1"
+NMPC_HELD = ("nmpc-tension+ekf:neighbour_torque=1,tooth_lines=0,ekf.load_rw_gain=5,weights.input_rate=1,"
+             f"weights.shaft_torque=4,weights.neighbour_shaft_torque=1,{FORMER}")
 NMPC = tuple(f"{NMPC_LINES},weights.neighbour_shaft_torque={b:g}" for b in NMPC_NEIGHBOUR) + (NMPC_HELD,)
+# the shipped nmpc-tension+ekf (its neighbours' roll speeds in the cost, a slower line observer, the
+# EKF's input-side motor-torque noise) at a few neighbour shaft-torque weights (shipped: 1.2)
+NMPC_SHIPPED = "nmpc-tension+ekf"
+NMPC_NEW_NEIGHBOUR = (0.9, 1.2, 1.6, 2.2)
+NMPC_NEW = tuple(f"{NMPC_SHIPPED}:weights.neighbour_shaft_torque={b:g}" for b in NMPC_NEW_NEIGHBOUR)
 FAULTS = ("torque_limit:F3@3.8=0.5", "torque_limit:F3@3.8=0.47")
 # where a stand rolls in tail-out: F2 loses its strip at the event
 ROLLING = {"F2": ("before",), "F4": ("all", "before", "after")}
@@ -86,7 +96,7 @@ def trade_off(model, seed, nmpc):
     # a weights.FIELD setting starts from LQRWeights(): the shipped NEIGHBOUR_WEIGHTS spelled out
     rows = [point(model, f"{SHIPPED}:{SHIPPED_WEIGHTS},weights.other_factor={f:g}", pi, seed) for f in FACTORS]
     ref = [point(model, OLD, pi, seed), point(model, SHIPPED, pi, seed)]
-    extra = [point(model, s, pi, seed) for s in NMPC] if nmpc else []
+    extra = [point(model, s, pi, seed) for s in NMPC + NMPC_NEW] if nmpc else []
     return rows, ref, extra
 
 
@@ -102,11 +112,13 @@ def trade_off_table(rows, ref, extra) -> str:
     out += [_row(p, f"`other_factor={p['spec'].rsplit('=', 1)[1]}`") for p in rows]
     out += [_row(ref[0], "loopers and speed trims (`neighbour_torque=0`)"), _row(ref[1], f"`{SHIPPED}` (shipped)")]
     for p in extra:
-        if p["spec"].startswith(NMPC_LINES):
+        if p["spec"].startswith(NMPC_SHIPPED + ":weights."):
+            w = p["spec"].rsplit("=", 1)[1]
+            label = f"`{NMPC_SHIPPED}`" + (" (shipped)" if float(w) == 1.2 else f", `neighbour_shaft_torque={w}`")
+        elif p["spec"].startswith(NMPC_LINES):
             label = f"nmpc, tooth lines, `neighbour_shaft_torque={p['spec'].rsplit('=', 1)[1]}`"
         else:
-            label = "nmpc, disturbance held, `" + p["spec"].replace("nmpc-tension+ekf:neighbour_torque=1,", "").replace(
-                "weights.", "") + "`"
+            label = "nmpc, disturbance held, `shaft_torque=4,neighbour_shaft_torque=1`"
         out.append(_row(p, label))
     return "\n".join(out)
 
@@ -124,17 +136,25 @@ def plot(rows, ref, extra, path):
     ax.plot([max(ref[0]["nb"].values())], [ref[0]["F3"]], "s", label="loopers and speed trims")
     ax.plot([max(ref[1]["nb"].values())], [ref[1]["F3"]], "*", ms=12, label="shipped")
     lines = [p for p in extra if p["spec"].startswith(NMPC_LINES)]
-    held = [p for p in extra if not p["spec"].startswith(NMPC_LINES)]
+    new = [p for p in extra if p["spec"].startswith(NMPC_SHIPPED + ":weights.")]
+    held = [p for p in extra if p not in lines and p not in new]
     if lines:
         nb_l = [max(p["nb"].values()) for p in lines]
         ax.plot(nb_l, [p["F3"] for p in lines], "^-", label="nmpc-tension+ekf, tooth lines, neighbour weight 1 ... 4")
         for p, x in zip(lines, nb_l):
             ax.annotate(p["spec"].rsplit("=", 1)[1], (x, p["F3"]), textcoords="offset points", xytext=(4, -10),
                         fontsize=7)
+    if new:
+        nb_n = [max(p["nb"].values()) for p in new]
+        ax.plot(nb_n, [p["F3"] for p in new], "D-", label="nmpc-tension+ekf (shipped: 1.2), neighbour weight 0.9 ... 2.2")
+        for p, x in zip(new, nb_n):
+            ax.annotate(p["spec"].rsplit("=", 1)[1], (x, p["F3"]), textcoords="offset points", xytext=(4, -10),
+                        fontsize=7)
     if held:
         ax.plot([max(p["nb"].values()) for p in held], [p["F3"] for p in held], "v",
                 label="nmpc-tension+ekf, disturbance held")
     ax.axhline(0.5, ls="--", lw=0.8, color="k")
+    ax.axhline(0.45, ls=":", lw=0.8, color="k")
     ax.axvline(3.0, ls="--", lw=0.8, color="k")
     ax.set_xscale("log")
     ax.set_xticks([1, 1.5, 2, 3, 4, 6])
@@ -174,7 +194,7 @@ def limited_f3(model, seed) -> str:
            "(N m) |", "|---|---|---|---|---|---|---|"]
     for fault in FAULTS:
         runs = {}
-        for spec in ("pi", "lqr-drive+ekf", SHIPPED):
+        for spec in ("pi", "lqr-drive+ekf", SHIPPED, NMPC_SHIPPED):
             c, e = make_controller(spec)
             r = simulate(model, get_scenario("tail-out"), c, estimator=e, seed=seed, conditions="field", faults=(fault,))
             runs[spec] = (r, compute_metrics(r)["windows"])

@@ -837,7 +837,9 @@ def test_reduced_tension_prediction_model(mill_model, mill_trim):
 
 
 def test_nmpc_tension_ekf_under_field_conditions(mill_model):
-    """``nmpc-tension+ekf`` under field conditions on its real-time QP: tail-out on csp-f2-f4, F3 after the event.
+    """The loopers-and-speed-trims ``nmpc-tension+ekf`` (``registry.NMPC_TENSION_FORMER``, the default
+    before the neighbours' drives) under field conditions on its real-time QP: tail-out on
+    csp-f2-f4, F3 after the event.
 
     Registry settings (integrals held, 4 shooting intervals of 3 samples).  Measured, seeds 0 / 1 / 2:
     0.814 / 0.809 / 0.809 of ``pi``; the bound 0.83 leaves that spread and some tuning drift room
@@ -845,11 +847,11 @@ def test_nmpc_tension_ekf_under_field_conditions(mill_model):
     path is a count, not a timing: measured 0.999 / 0.999 / 1.000 (0.78 before the soft rows were
     part of the guess); below 0.99 the interior-point solves would dominate the step time's p99.
     """
-    from vibctl.registry import make_controller
+    from vibctl.registry import NMPC_TENSION_FORMER, make_controller
 
     sc = get_scenario("tail-out")
     rms = {}
-    for name in ("pi", "nmpc-tension+ekf"):
+    for name in ("pi", NMPC_TENSION_FORMER):
         c, e = make_controller(name)
         r = simulate(mill_model, sc, c, e, conditions="field", seed=1)
         assert r.status == "ok", (name, r.status)
@@ -857,7 +859,7 @@ def test_nmpc_tension_ekf_under_field_conditions(mill_model):
     st = c.stats()
     assert r.solver["fallbacks"] == 0 and not r.events
     assert st["qp_fast_path_fraction"] >= 0.99, st
-    assert rms["nmpc-tension+ekf"] / rms["pi"] <= 0.83
+    assert rms[NMPC_TENSION_FORMER] / rms["pi"] <= 0.83
 
 
 def test_shooting_interval_of_several_samples(mill_model, mill_trim):
@@ -870,10 +872,10 @@ def test_shooting_interval_of_several_samples(mill_model, mill_trim):
     change over the interval), and the step function over the interval itself is the
     transcription's (exact: the same expression).
     """
-    from vibctl.registry import make_controller
+    from vibctl.registry import NMPC_TENSION_FORMER, make_controller
 
     m, tr = mill_model, mill_trim
-    c, _ = make_controller("nmpc-tension+ekf")
+    c, _ = make_controller(NMPC_TENSION_FORMER)  # without line states (n_aux 0, below)
     c.reset(Context(m, tr, 1e-3))
     ocp = c.ocp
     assert c.ocp_settings.interval == 3 and abs(ocp.dt - 3e-3) < 1e-15
@@ -940,6 +942,51 @@ def test_tension_prediction_model_with_the_neighbours_torques(mill_model, mill_t
     assert np.sort(d)[-2] < 1e-2 * np.max(d)
 
 
+def test_tension_prediction_model_weighs_the_neighbours_roll_speed(mill_model, mill_trim):
+    """``neighbour_roll_speed`` / ``neighbour_twist_rate`` (and the pivot's ``roll_speed``): one row
+    per loaded neighbour when the weight is above 0, none at the default 0; the roll-speed row is
+    the roll's speed deviation from its equilibrium over the scale, times the weight."""
+    from vibctl.controllers.nmpc import tension_prediction_model
+
+    m, tr = mill_model, mill_trim
+    base = tension_prediction_model(m, neighbour_torque=True)
+    w = {"neighbour_roll_speed": (2.0, 0.05), "neighbour_twist_rate": (1.0, 0.05), "roll_speed": (0.5, 0.05)}
+    pm = tension_prediction_model(m, neighbour_torque=True, weights=w)
+    th = pm.theta(tr.x, tr.p)
+    z = tr.x[pm.z_index].copy()
+    zeq = z.copy()
+    u0 = np.zeros(pm.nu)
+    r0 = np.asarray(pm.residual(z, u0, u0, th, zeq)).ravel()
+    rb = np.asarray(base.residual(z, u0, u0, th, zeq)).ravel()
+    assert r0.size == rb.size + 2 * 2 + 1  # two rows per neighbour (F2, F4), one for the pivot
+    assert pm.key != base.key
+    k = list(pm.z_names).index("F4.omega_L")
+    dw = 0.01  # rad/s
+    z[k] += dw
+    d = np.abs(np.asarray(pm.residual(z, u0, u0, th, zeq)).ravel() - r0)
+    # F4's roll speed moves its roll-speed row by 2 * 0.01 / 0.05 = 0.4 and its twist-rate row by
+    # 1 * 0.01 / 0.05 = 0.2 (exact arithmetic up to rounding); F4's load factor is 1 at the trim
+    assert np.sum(np.isclose(d, 2.0 * dw / 0.05, rtol=1e-9)) == 1
+    assert np.sum(np.isclose(d, 1.0 * dw / 0.05, rtol=1e-9)) == 1
+
+
+def test_line_observer_noise_is_a_setting():
+    """``line_sigma`` (the line states' process noise) reaches the :class:`LineObserver`: a lower
+    value is a narrower observer (a smaller gain on the lines), and it is validated."""
+    from vibctl.controllers.nmpc import LineObserver
+    from vibctl.registry import make_controller
+
+    c, _ = make_controller("nmpc-tension+ekf")
+    assert c.ocp_settings.line_sigma == 100.0 and c.tooth_lines
+    lines = (2 * np.pi * 17.8, 2 * np.pi * 20.2)
+    narrow = LineObserver(lines, 1e-3, sigma_line=100.0)
+    wide = LineObserver(lines, 1e-3, sigma_line=300.0)
+    assert np.linalg.norm(narrow.L[1:]) < np.linalg.norm(wide.L[1:])
+    for bad in (0.0, -1.0, float("nan"), float("inf")):
+        with pytest.raises(ParameterError, match="line_sigma"):
+            OCPSettings(line_sigma=bad)
+
+
 def test_tension_prediction_model_predicts_the_pivots_tooth_lines(mill_model, mill_trim):
     """With ``lines`` the tension model carries the pivot's tooth lines as oscillators whose sum
     loads the pivot's roll (the forcing the EKF sees in its load estimate): each line rotates at
@@ -976,16 +1023,13 @@ def test_tension_prediction_model_predicts_the_pivots_tooth_lines(mill_model, mi
     np.testing.assert_allclose(f2[pm0.nz:], [0.0, -w1 * 1e4, w2 * 2e4, 0.0], rtol=1e-12)
 
 
-NMPC_TENSION_LINES = ("nmpc-tension+ekf:neighbour_torque=1,tooth_lines=1,line_lead=10,ekf.load_rw_gain=1.5,"
-                      "weights.input_rate=2.5,weights.shaft_torque=4,weights.neighbour_shaft_torque=2")
-
-
 @pytest.mark.slow
-def test_nmpc_tension_with_the_tooth_lines_damps_f3_through_the_neighbours(mill_model):
-    """``nmpc-tension+ekf`` through the neighbours' drives with F3's tooth lines predicted, field
-    conditions, tail-out (docs/tension-channel.md, "The NMPC through the neighbours"): F3 below half
-    of pi's after the event with F4 near 3x its pi level, where the same design with the disturbance
-    held over the horizon reached 0.526 at F4 x3.31; F3's own drive untouched."""
+def test_nmpc_tension_ekf_damps_f3_through_the_neighbours(mill_model):
+    """The shipped ``nmpc-tension+ekf`` (the neighbours' drives, F3's tooth lines predicted; field
+    conditions, tail-out; docs/tension-channel.md, "The NMPC through the neighbours") meets its
+    targets: F3 after the event at most 0.45 of pi's with every neighbour within 3x its pi level and
+    5 % of its mean shaft torque in every window where it rolls, the F3-F4 tension within 10 % RMS
+    of its set point, the neighbours' motor torque within their limits, F3's own drive untouched."""
     from vibctl.analysis.metrics import compute_metrics
     from vibctl.registry import make_controller
 
@@ -995,14 +1039,24 @@ def test_nmpc_tension_with_the_tooth_lines_damps_f3_through_the_neighbours(mill_
         return r, compute_metrics(r)["windows"]
 
     _, pw = run("pi")
-    r, w = run(NMPC_TENSION_LINES)
+    r, w = run("nmpc-tension+ekf")
     assert r.status == "ok"
     osc = lambda win, s, ws: win[ws][s]["shaft_torque_osc_rms_Nm"]  # noqa: E731
-    # measured 0.484: below the held-disturbance design's 0.526 and the 0.5 of lqr-tension+ekf's target
-    assert osc(w, "F3", "after") <= 0.5 * osc(pw, "F3", "after")
-    # measured F4 x2.89 / x3.04 / x2.99 (all / before / after): 3.2 bounds it below the held design's x3.31
-    for ws in ("all", "before", "after"):
-        assert osc(w, "F4", ws) <= 3.2 * osc(pw, "F4", ws), ws
-        assert osc(w, "F4", ws) <= 0.05 * abs(w[ws]["F4"]["shaft_torque_mean_Nm"]), ws  # measured <= 1.9 %
-    assert w["after"]["F3-F4"]["tension_dev_rms_Pa"] <= 0.10 * w["after"]["F3-F4"]["tension_mean_Pa"]  # 7.4 %
+    # the targets themselves are the bounds: measured 0.443 (seeds 1, 2: 0.439, 0.437), the former
+    # default (loopers and speed trims) 0.815
+    assert osc(w, "F3", "after") <= 0.45 * osc(pw, "F3", "after")
+    # measured F4 x2.86 / x2.96 / x2.97 (all / before / after; seeds 1, 2 at most x2.98) and at most
+    # 1.8 % of its mean shaft torque; F2 x1.07 before the event (where it rolls), 2.6 %
+    for s_, windows in (("F4", ("all", "before", "after")), ("F2", ("before",))):
+        for ws in windows:
+            assert osc(w, s_, ws) <= 3.0 * osc(pw, s_, ws), (s_, ws)
+            assert osc(w, s_, ws) <= 0.05 * abs(w[ws][s_]["shaft_torque_mean_Nm"]), (s_, ws)
+    g = mill_model.mill.gap("F3-F4")
+    t = w["after"]["F3-F4"]
+    # measured 7.5 % RMS about the set point (7.4 % about the mean)
+    assert np.hypot(t["tension_dev_rms_Pa"], t["tension_mean_Pa"] - g.sigma_ref) <= 0.10 * g.sigma_ref
+    # the neighbours' drives never reach their limit (which the plant would clip): measured peaks
+    # F2 6.75 MN m (84 % of 8), F4 1.56 MN m (52 % of 3)
+    for s_ in ("F2", "F4"):
+        assert np.max(np.abs(r[f"{s_}.motor_torque"])) <= 0.9 * mill_model.mill.stand(s_).T_M_max, s_
     assert not np.any(r["F3.torque_trim"]) and not np.any(r["F3.speed_trim"])

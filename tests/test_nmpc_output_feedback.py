@@ -73,21 +73,25 @@ def test_ideal_loop_holds_the_state_feedback_poles(mill):
 
 
 def test_tension_design_zeta_matches_nonlinear_decay(mill):
-    """nmpc-tension+ekf: F3's mode (~20 Hz, zeta ~0.09, almost all of the response's energy) against
+    """nmpc-tension+ekf with the loopers and speed trims (``registry.NMPC_TENSION_FORMER``; the
+    linearization does not yet take the tension model's tooth lines, whose observer reads the pivot's
+    entry of every stand's disturbance estimate): F3's mode (~20 Hz, zeta ~0.09, almost all of the response's energy) against
     the free decay of the nonlinear response. The decay estimator reads the linear loop's own response
     within 0.005 of the mode (one mode dominates); the nonlinear response reads 0.008 below it
     (measured; the QP prepared every 3rd sample at the moving state, the noise's cross terms):
     tolerance 0.025, a quarter of the mode's zeta."""
+    from vibctl.registry import NMPC_TENSION_FORMER
+
     m, tr = mill
-    mode, share = nmpc_torsional_mode("nmpc-tension+ekf", m, tr, conditions="field")
+    mode, share = nmpc_torsional_mode(NMPC_TENSION_FORMER, m, tr, conditions="field")
     assert mode is not None and share > 0.9 and 15.0 < mode.freq_hz < 25.0
-    y_nl, y_lin = _impulse_responses(m, tr, "nmpc-tension+ekf")
+    y_nl, y_lin = _impulse_responses(m, tr, NMPC_TENSION_FORMER)
     est_lin = sg.free_decay_damping(y_lin, 1000.0)
     est_nl = sg.free_decay_damping(y_nl, 1000.0)
     assert abs(est_lin.zeta - mode.zeta) < 0.005, (est_lin, mode.zeta)
     assert abs(est_nl.zeta - mode.zeta) < 0.025, (est_nl, mode.zeta)
     assert abs(est_nl.freq_hz - mode.freq_hz) < 1.0
-    assert torsional_damping(m, "nmpc-tension+ekf", "steady", conditions="field").zeta == pytest.approx(mode.zeta)
+    assert torsional_damping(m, NMPC_TENSION_FORMER, "steady", conditions="field").zeta == pytest.approx(mode.zeta)
 
 
 def test_drive_design_is_overdamped_on_the_nonlinear_plant(mill):
