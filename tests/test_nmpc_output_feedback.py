@@ -131,3 +131,13 @@ def test_nmpc_loop_reports_its_disk_margin_and_input_side_noise_raises_it():
     robust = linearize_document(m, "tail-out", "nmpc-drive+ekf:ekf.actuator=0.015,ekf.torque_reading_scale=100",
                                 conditions="field")["disk_margin"]
     assert robust["alpha"] > 0.5, robust
+
+
+def test_tension_design_with_neighbour_lines_builds_its_loop(mill):
+    """The shipped nmpc-tension+ekf predicts F3's tooth lines on the pivot's entry of every stand's
+    disturbance estimate; its linear loop takes the other entries as estimated. The loop exists and
+    its F3 mode sits in the torsional band (15-25 Hz) with positive damping: a wrong entry or a
+    dropped disturbance would fail to build (the matrix shapes) or move the mode out of the band."""
+    m, tr = mill
+    mode, share = nmpc_torsional_mode("nmpc-tension+ekf", m, tr, conditions="field")
+    assert mode is not None and 15.0 < mode.freq_hz < 25.0 and mode.zeta > 0.0 and share > 0.5

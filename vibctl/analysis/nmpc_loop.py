@@ -257,9 +257,10 @@ def nmpc_output_feedback_loop(spec: str, model, tr, dt: float = 1e-3, conditions
         d_in = d_hat[desc.i_stand:desc.i_stand + 1]
     else:
         d_in = d_hat[:n_d]
-    if lo is not None:
-        lo_new = lo.M @ rows("lo") + np.outer(lo.L, d_in[0])
-        d_theta = lo_new[:1]
+    if lo is not None:  # the lines' entry of the disturbance replaced by its slow part, the others as estimated
+        k = int(pm.line_d_index)
+        lo_new = lo.M @ rows("lo") + np.outer(lo.L, d_in[k])
+        d_theta = np.vstack([d_in[:k], lo_new[:1], d_in[k + 1:]])
         xd = lo_new[1:] if lo.G is None else lo.G @ lo_new[1:]
     else:
         lo_new = np.zeros((0, N))
