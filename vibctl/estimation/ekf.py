@@ -1169,21 +1169,27 @@ class MillEKF:
         """:meth:`update` as one compiled call; the bookkeeping (queue count, restarts) stays here."""
         nat = self._nat
         y = np.asarray(y, dtype=float)
-        if y.shape not in self._yshape:
-            _column(y, len(self.y_names), f"y (readings {', '.join(self.y_names)})")  # raises
-        nat.y[:] = y.reshape(-1)
+        if y.shape != self._yshape[0]:  # a column (m, 1), else the shape's error
+            if y.shape not in self._yshape:
+                _column(y, len(self.y_names), f"y (readings {', '.join(self.y_names)})")  # raises
+            y = y.reshape(-1)
+        nat.y[:] = y
         new = self._p_prev is not None
         if new:
             u = np.asarray(u_prev, dtype=float)
-            if u.shape not in self._ushape:
-                _column(u, self.model.nu, "u_prev")  # raises
-            nat.u[:] = u.reshape(-1)
+            if u.shape != self._ushape[0]:
+                if u.shape not in self._ushape:
+                    _column(u, self.model.nu, "u_prev")  # raises
+                u = u.reshape(-1)
+            nat.u[:] = u
             if self._with_automation:
                 T = torque_automation
                 nat.applied[:] = T if getattr(T, "shape", None) == self._iuT.shape else self._torque_automation(T)
         p = np.asarray(p, dtype=float)
-        if p.shape not in self._pshape:
-            _column(p, self.model.np_, "p")  # raises
+        if p.shape != self._pshape[0]:
+            if p.shape not in self._pshape:
+                _column(p, self.model.np_, "p")  # raises
+            p = p.reshape(-1)
         n = self._nq + new
         nat.flags[:] = self._flag_table[n][new]
         rc = nat.run()
@@ -1192,12 +1198,12 @@ class MillEKF:
         self._nq = n - (n > self.delay)
         # non-finite or out of bounds (NaN fails every comparison), or a forward prediction through
         # the delay that left the model's domain (the posterior within bounds, the prediction not finite)
-        if rc != 0 or info[0] != 1.0 or not np.isfinite(nat.x_est).all():
-            self._restart(p.reshape(-1).copy())
+        if rc != 0 or info[0] != 1.0 or not _all_finite(nat.x_est):
+            self._restart(p.copy())
             out = nat.state("z")
         else:
             out = nat.x_est
-        nat.p[:] = p.reshape(-1)
+        nat.p[:] = p
         nat.t[0] = t
         self._p_prev = nat.p
         self._t_prev = float(t)
@@ -1226,6 +1232,12 @@ class MillEKF:
         r = np.zeros(self.nz)
         r[: self.nx] = self._trim.x
         return r
+
+
+def _all_finite(a: np.ndarray) -> bool:
+    """``np.isfinite(a).all()``: by one sum where it is finite (a non-finite entry makes every partial
+    sum it enters inf or NaN), entry by entry where it is not (a sum of finite entries can overflow)."""
+    return math.isfinite(np.add.reduce(a)) or bool(np.isfinite(a).all())
 
 
 def _unpack_index(n: int) -> np.ndarray:
@@ -1273,7 +1285,7 @@ class _NativeSample:
 
     def run(self) -> int:
         k = self._k
-        rc = (self._fa if k == 0 else self._fb).run()
+        rc = self._fb.run() if k else self._fa.run()
         self._k = 1 - k
         self.cur = self._s[1 - k]
         return rc

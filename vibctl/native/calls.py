@@ -12,6 +12,7 @@ the one place that builds and loads native code.
 from __future__ import annotations
 
 import ctypes
+import functools
 import os
 from pathlib import Path
 
@@ -92,9 +93,13 @@ class NativeFunction:
         getattr(self._lib, f"{name}_incref")()
         self._fn = getattr(self._lib, name)
         self._fn.restype = ctypes.c_int
-        self._fn.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_int]
-        self._args = (ctypes.addressof(self._arg), ctypes.addressof(self._res), self._iw.ctypes.data,
-                      self._w.ctypes.data, 0)
+        # the arguments as ctypes objects made once (no argtypes: no conversion per call); the pointer
+        # tables they point to are fixed, set_input / set_output change their entries
+        self._args = (ctypes.c_void_p(ctypes.addressof(self._arg)), ctypes.c_void_p(ctypes.addressof(self._res)),
+                      ctypes.c_void_p(self._iw.ctypes.data), ctypes.c_void_p(self._w.ctypes.data), ctypes.c_int(0))
+        # the evaluation is the library's entry point bound to its arguments: an instance attribute
+        # in front of the method :meth:`run`, one call and no Python frame per evaluation
+        self.run = functools.partial(self._fn, *self._args)
 
     def set_input(self, i: int, buf: np.ndarray) -> None:
         """Make input ``i`` read from ``buf`` (float64, contiguous, right size): no copy per call."""
@@ -113,8 +118,12 @@ class NativeFunction:
             table[i] = _ptr(buf)
 
     def run(self) -> int:
-        """Evaluate with the current input buffers; returns 0 on success."""
-        if self.native:
+        """Evaluate with the current input buffers; returns 0 on success.
+
+        With a native library an instance's ``run`` is the library's entry point bound to the
+        buffers (set in ``__init__``); this method is the CasADi function's call without one.
+        """
+        if self.native:  # pragma: no cover - shadowed by the bound entry point
             return self._fn(*self._args)
         try:
             out = self.f.call([ca.DM(a) for a in self.inputs])

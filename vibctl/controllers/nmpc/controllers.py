@@ -52,6 +52,10 @@ def _percentile(a, q):
     return float(np.percentile(a, q)) if len(a) else 0.0
 
 
+_sum = np.add.reduce  # ndarray.sum's reduction without its Python wrapper (the same sum, bit for bit)
+_any = np.logical_or.reduce  # ndarray.any's, the same way
+
+
 class _NMPC:
     """Common machinery of :class:`NMPCDrive` and :class:`NMPCTension` (see :mod:`vibctl.controllers.nmpc`)."""
 
@@ -123,8 +127,21 @@ class _NMPC:
         a = math.exp(-self.dt / pm.aux_tau)
         self._aux_a, self._aux_b = a, pm.aux_tau * (1 - a)
         self._du_max = pm.du_rate * self.dt
+        # the parameter vector [x, p, d], a buffer the predictor and the preparation read in place
         self._th = np.zeros(pm.ntheta)
+        n_xp = pm.n_x + pm.n_p
+        self._th_x, self._th_p, self._th_d = self._th[:pm.n_x], self._th[pm.n_x:n_xp], self._th[n_xp:]
+        self._pre.set_input(0, self._th)
+        self.rti.prep.set_input(1, self._th)
+        self.rti.fast.set_input(1, self._pre.outputs[0])  # the fast feedback reads the predicted state in place
         self._clip_tol = 1e-6 * ocp.Du
+        # one input: the clipping's constants as floats (see _safe)
+        self._safe_1 = ((float(self._du_max[0]), float(pm.u_lb[0]), float(pm.u_ub[0]), float(self._clip_tol[0]))
+                        if pm.nu == 1 else None)
+        # where the input lands in the plant's inputs: a slice for consecutive indices
+        ui = np.asarray(pm.u_index, dtype=int).ravel()
+        self._u_slot = (slice(int(ui[0]), int(ui[0]) + ui.size)
+                        if ui.size and np.array_equal(ui, np.arange(ui[0], ui[0] + ui.size)) else ui)
         self._prepared = False
         self._plan_ok = False
         self._shift = False
@@ -172,22 +189,20 @@ class _NMPC:
     def _theta(self, obs, observe: bool = True) -> np.ndarray:
         """The parameter vector ``[x, p, d]`` of this sample (a buffer reused every sample)."""
         d = self._disturbance(obs)
+        th_d = self._th_d
+        th_d[:] = 0.0 if d is None else d
         if self._line_obs is not None:
-            if d is None or not math.isfinite(d.sum()):
+            if d is None or not math.isfinite(_sum(d)):
                 self._xd[:] = 0.0  # no (usable) disturbance estimate: no line prediction
             else:
                 k = self.pm.line_d_index  # the entry the lines belong to: replaced by its slow part
-                d = np.array(d, dtype=float)
                 if observe:
-                    d[k], xd = self._line_obs.update(d[k])
-                    self._xd[:] = xd
+                    th_d[k] = self._line_obs.update_into(th_d[k], self._xd)
                 else:
-                    d[k] = self._line_obs.x[0]
-        th, pm = self._th, self.pm
-        th[:pm.n_x] = obs.x
-        th[pm.n_x:pm.n_x + pm.n_p] = obs.p
-        th[pm.n_x + pm.n_p:] = 0.0 if d is None else d
-        return th
+                    th_d[k] = self._line_obs.x[0]
+        self._th_x[:] = obs.x
+        self._th_p[:] = obs.p
+        return self._th
 
     def _state(self, obs) -> np.ndarray:
         """Scaled augmented state ``[z, u_applied]`` of the observation now (no delay prediction)."""
@@ -205,11 +220,14 @@ class _NMPC:
         input-rate reference), else the applied one.
         """
         pre = self._pre
-        pre.inputs[0][:] = theta
+        if theta is not pre.inputs[0]:  # (the controller's own buffer is bound, _setup)
+            pre.inputs[0][:] = theta
         pre.inputs[2][:] = self._u_applied
-        nu = self.pm.nu
-        for j, u in enumerate(self._pending):
-            pre.inputs[3][j * nu:(j + 1) * nu] = u
+        if self._pending:
+            nu = self.pm.nu
+            pend = pre.inputs[3]
+            for j, u in enumerate(self._pending):
+                pend[j * nu:(j + 1) * nu] = u
         if pre.run() != 0:
             pre.outputs[0][:] = np.nan
         return pre.outputs[0]
@@ -237,16 +255,16 @@ class _NMPC:
         counts the samples where clipping changed the input by more than 1e-6 of its scale.
         """
         pm, up = self.pm, self._u_prev
-        if u.size == 1:  # one input: the same comparisons on floats (np.maximum / np.minimum's for finite values)
-            u0, up0, du0 = float(u[0]), float(up[0]), float(self._du_max[0])
+        if u.size == 1 and self._safe_1 is not None:  # one input: the same comparisons on floats
+            du0, lb, ub, tol = self._safe_1  # (np.maximum / np.minimum's for finite values)
+            u0, up0 = float(u[0]), float(up[0])
             v0 = u0 if math.isfinite(u0) else up0
             lo, hi = up0 - du0, up0 + du0
-            lb, ub = float(pm.u_lb[0]), float(pm.u_ub[0])
             lo = lo if lo >= lb else lb
             hi = hi if hi <= ub else ub
             v0 = v0 if v0 >= lo else lo
             v0 = v0 if v0 <= hi else hi
-            if not abs(v0 - u0) <= float(self._clip_tol[0]):
+            if not abs(v0 - u0) <= tol:
                 self.clipped += 1
             return np.array([v0])
         v = u if math.isfinite(u.sum()) else np.where(np.isfinite(u), u, up)
@@ -276,8 +294,9 @@ class _NMPC:
         theta = self._theta(obs)
         zh = self._predicted_state(theta)
         rti, ocp = self.rti, self.ocp
-        solver, split = self.runtime_settings.solver, self.runtime_settings.split
-        finite = math.isfinite(theta.sum() + zh.sum())
+        rs = self.runtime_settings
+        solver, split = rs.solver, rs.split
+        finite = math.isfinite(_sum(theta) + _sum(zh))
         t_fb = t_prep = 0.0
         ok = False
         u = None
@@ -313,7 +332,7 @@ class _NMPC:
                 tf = time.perf_counter()
                 u, ok = rti.feedback(zh)
                 t_fb = time.perf_counter() - tf
-                budget = self.runtime_settings.time_budget
+                budget = rs.time_budget
                 if bud is not None and rti.budget_hit:
                     self.deadline_misses += 1  # the budget stopped the corrections or the QP solver
                 elif ok and (rti.wall_deadline is not None or budget is not None) and \
@@ -328,7 +347,7 @@ class _NMPC:
             if solver == "rti":
                 rti.accept()
                 self._iters.append(rti.iterations)
-            if rti.slack_active():
+            if rti.slack_active():  # (one reduction over the plan's slacks)
                 self.slack_active += 1
                 if rti.slack_active(limits=True):
                     self.limit_slack_active += 1
@@ -374,9 +393,8 @@ class _NMPC:
                 self._plan_ok = False
         elif split:
             self._prepared = False
-        out = self._u_full
-        out[:] = 0.0
-        out[self.pm.u_index] = u
+        out = self._u_full  # zero but at the controller's inputs (_setup), which are written every sample
+        out[self._u_slot] = u
         self._t_fb.append(t_fb)
         self._t_prep.append(t_prep)
         self._t_step.append(time.perf_counter() - t0)
@@ -387,7 +405,7 @@ class _NMPC:
         ``reprepare_tol`` (relative to ``max(1, |p|)``) in any entry; any change with tolerance 0."""
         tol = self.runtime_settings.reprepare_tol
         if tol == 0.0:
-            return bool((p != self._p_prep).any())  # np.array_equal's test (a NaN entry is a change), shapes equal
+            return bool(_any(p != self._p_prep, axis=None))  # np.array_equal's test (a NaN entry is a change), shapes equal
         p = np.asarray(p, float)
         return bool(np.any(np.abs(p - self._p_prep) > tol * np.maximum(1.0, np.abs(p))))
 
@@ -680,7 +698,7 @@ class NMPCDrive(_NMPC):
             if self._with_lines is not None and self._ready:
                 self._setup(self._with_lines["pm"], self._with_lines)
             self._with_lines = None
-        return super().__call__(obs)
+        return _NMPC.__call__(self, obs)
 
     def reset(self, ctx) -> None:
         self._lines_pending = self.lines is None

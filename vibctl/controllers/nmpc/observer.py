@@ -63,6 +63,7 @@ class LineObserver:
         self._M = F - np.outer(self.L, self.H @ F)  # x+ = M x + L y: prediction and correction in one product
         self.x = np.zeros(n)
         self._xn = np.zeros(n)
+        self._Ly = np.zeros(n)  # L * y of the update (a buffer reused every sample)
         self._G = G if lead else None
 
     @property
@@ -77,9 +78,25 @@ class LineObserver:
 
     def update(self, y: float) -> tuple[float, np.ndarray]:
         """One measurement ``y`` (N m) in: the slow part ``d0`` (N m) and the line states out."""
-        xn = self._xn
-        np.dot(self._M, self.x, out=xn)
-        xn += self.L * float(y)
-        self._xn, self.x = self.x, xn
+        xn = self._advance(y)
         lines = xn[1:] if self._G is None else self._G @ xn[1:]
         return float(xn[0]), lines
+
+    def update_into(self, y: float, lines: np.ndarray) -> float:
+        """:meth:`update` with the line states written into ``lines`` (``(n - 1,)`` float64, contiguous;
+        the same products, no array made per sample); returns the slow part ``d0`` (N m)."""
+        xn = self._advance(y)
+        if self._G is None:
+            lines[:] = xn[1:]
+        else:
+            np.dot(self._G, xn[1:], out=lines)
+        return float(xn[0])
+
+    def _advance(self, y: float) -> np.ndarray:
+        """``x+ = M x + L y`` into the spare buffer, which becomes ``x``; returns it."""
+        xn = self._xn
+        np.dot(self._M, self.x, out=xn)
+        np.multiply(self.L, float(y), out=self._Ly)
+        xn += self._Ly
+        self._xn, self.x = self.x, xn
+        return xn

@@ -30,6 +30,9 @@ NO_QP = "none"  # qp_solver: no QP solver behind the fast path (bounded time; a 
 CONDENSED_QP = "condensed"  # qp_solver: the QP condensed onto the stage controls, qrqp (qp.condensed_feedback)
 IPM_QP = "ipm"  # qp_solver: the Riccati-based interior point compiled in one function (ipm.ipm_feedback_function)
 
+_sum = np.add.reduce  # ndarray.sum's reduction without its Python wrapper (the same sum, bit for bit)
+_max = np.maximum.reduce
+
 SLACK_ACTIVE = 1e-6  # a plan's slack above this (units of its dimensionless row) guesses the soft row
 # active; an interior-point solution leaves inactive rows' slacks at about the QP tolerance
 
@@ -126,6 +129,8 @@ class RTISolver:
         self.act = np.zeros(ocp.N * ocp.n_act)
         self.fast.set_input(2, self.act)
         self._act_1, self._act_2 = np.zeros_like(self.act), np.zeros_like(self.act)
+        na = ocp.n_act  # the guess shifted by one stage: views of both buffers (feedback)
+        self._shift_views = (self._act_1[:-na], self.act[na:], self._act_1[-na:], self.act[-na:])
         self.prep.set_input(3, self.act)
         # active-set corrections: a new Riccati sweep on the loaded QP for a corrected guess
         self.ric = NativeFunction(ocp.riccati, ocp.libs.get("riccati"))
@@ -245,13 +250,14 @@ class RTISolver:
     def prepare(self, theta: np.ndarray, shift: bool = True) -> bool:
         """Linearize at the (shifted) plan and build the QP; False if the data are not finite."""
         p = self.prep
-        p.inputs[1][:] = theta
+        if theta is not p.inputs[1]:  # (a controller may bind its parameter buffer, NativeFunction.set_input)
+            p.inputs[1][:] = theta
         p.inputs[2][0] = 1.0 if shift else 0.0
         self._prep_shift = bool(shift)
         self._loaded = False
         # a non-finite QP entry reaches the Riccati blocks (every field the solvers read enters them,
         # with symbolic selectors: 0 * nan is nan); one sum over them and the linearization point tests it
-        return p.run() == 0 and math.isfinite(self._ric_view.sum() + self.wbar.sum())
+        return p.run() == 0 and math.isfinite(_sum(self._ric_view) + _sum(self.wbar))
 
     def feedback(self, zh0: np.ndarray) -> tuple[np.ndarray, bool]:
         """Solve the prepared QP for the state ``zh0``: first input (SI units) and success.
@@ -263,13 +269,14 @@ class RTISolver:
         nu = ocp.pm.nu
         if self.fast_path and (self.qp is not None or self.qp_solver in (NO_QP, CONDENSED_QP, IPM_QP)):
             f = self.fast
-            f.inputs[1][:] = zh0
+            if zh0 is not f.inputs[1]:  # (a controller may bind its predicted state, NativeFunction.set_input)
+                f.inputs[1][:] = zh0
             out = self._fast_out
             a1, a2 = self._act_1, self._act_2  # the guesses one and two corrections back
             if self._prep_shift:  # the preparation factorized the guess shifted by one stage
-                na = ocp.n_act
-                a1[:-na] = self.act[na:]
-                a1[-na:] = self.act[-na:]
+                head, tail, last, act_last = self._shift_views  # a1[:-na], act[na:], a1[-na:], act[-na:]
+                head[:] = tail
+                last[:] = act_last
                 self.act[:] = a1  # from now on the guess of the loaded QP, stage by stage
                 self._prep_shift = False
             else:
@@ -282,7 +289,7 @@ class RTISolver:
                     self.ops += bud.fast
                 if out[nu] <= 0.0 and out[nu + 1] <= 0.0:
                     u = out[:nu].copy()
-                    if math.isfinite(u.sum()):
+                    if math.isfinite(_sum(u)):
                         self._lq = True
                         self.n_lq += 1
                         return u, True
@@ -434,7 +441,10 @@ class RTISolver:
         violated somewhere on the horizon; with ``limits``, a limit row's (``pm.c_limit``: the drive
         cannot meet its torque or torque-rate limit)."""
         S = self._S[:, self.ocp.limit_slack] if limits else self._S
-        return bool(S.size) and bool((S > SLACK_ACTIVE).any())
+        if not S.size:
+            return False
+        m = _max(S, axis=None)  # one reduction; NaN where a slack is NaN, then the entries one by one
+        return bool(m > SLACK_ACTIVE) if m == m else bool((S > SLACK_ACTIVE).any())
 
     def hold(self) -> None:
         """Keep the linearization point (the shifted old plan) as the plan (after a failed QP)."""
