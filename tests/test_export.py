@@ -127,6 +127,9 @@ def test_check_json_names_the_bound_it_applied(f3_model, tmp_path, capsys):
     assert doc["tolerance_Nm"] == doc["tolerance_of_limit_Nm"]
     assert doc["within_tolerance"] is (doc["max_abs_diff_u"] <= doc["tolerance_Nm"]) is True
     assert f"bound: {BOUND_LIMIT}" in line and "rounding floor not measured" in line, line
+    # the step's tail beside its median, as check.json has it (no work-alone figure: an LQR step is not repeated)
+    assert f"p99.9 {doc['c_step_us_p999']:.1f} us, max {doc['c_step_us_max']:.1f} us" in line, line
+    assert "work alone" not in line and "c_work_us_max" not in doc
 
 
 @needs_cc
@@ -343,6 +346,10 @@ def test_nmpc_export_matches_python_in_closed_loop(f3_model, tmp_path):
     _paths_agree_but_marginal_samples(doc)
     assert doc["state_bytes"] == meta["state_bytes_lp64"]
     assert {"c_feedback_us_median", "c_prepare_us_median", "c_step_us_p99"} <= set(doc)
+    # beside the step times, whose tail a shared machine's preemption sets: the steps' work alone (each
+    # step repeated from a copy of its state, the least time), and its 99.9th percentile
+    assert {"c_step_us_p999", "c_work_us_median", "c_work_us_p999", "c_work_us_max", "c_work_is"} <= set(doc)
+    assert 0.0 < doc["c_work_us_median"] <= doc["c_work_us_max"] and np.isfinite(doc["c_work_us_max"])
 
 
 @needs_cc

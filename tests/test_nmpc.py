@@ -273,6 +273,69 @@ class _Poison:
         return self.inner.stats()
 
 
+def test_schedule_change_test_is_the_entrywise_comparison():
+    """The split preparation is repeated where the schedule changed: tested by the bytes first (the
+    same bytes, the same schedule but for NaN entries), it answers as ``(p != p_prep).any()`` on every
+    case where bytes and values disagree: NaN (equal bytes, unequal values), -0.0 against 0.0 (unequal
+    bytes, equal values), a float32 schedule, another shape."""
+    c = NMPCDrive()
+    c._p_prep, c._p_prep_bytes = None, b""  # as reset leaves them
+    base = np.array([1.0, 0.0, 2.5, -3.0])
+    nan = base.copy()
+    nan[2] = np.nan
+    neg = base.copy()
+    neg[1] = -0.0
+    cases = [base, nan, neg, base + 1e-12, base.astype(np.float32), base.reshape(4, 1)[:, 0], np.r_[base, 1.0]]
+    for kept in (base, nan, neg):
+        c._keep_schedule(kept)
+        for p in cases:
+            if p.shape != kept.shape:
+                continue  # (the schedule keeps its size over a run)
+            assert c._schedule_changed(p) is bool((p != c._p_prep).any()), (kept, p)
+    c._keep_schedule(nan)
+    assert c._schedule_changed(nan.copy()) is True  # a NaN entry always counts as a change
+    c._keep_schedule(base.astype(np.float32))  # not float64: kept by value, compared entry by entry
+    assert c._p_prep.dtype == np.float64 and c._schedule_changed(base) is False
+
+
+def test_preparation_finiteness_test_is_the_sums(mill_model):
+    """A preparation whose QP data are not finite fails (the controller falls back). Tested first by
+    the squares' sum of the linearization point and the Riccati blocks (one BLAS product), it answers
+    as the sum of both on finite data whose squares overflow (1e200: the sum is finite, so is the
+    test), on a sum that overflows (two entries of 1e308) and on NaN and inf entries."""
+    import math
+    c = NMPCDrive()
+    simulate(mill_model, get_scenario("impact"), c, duration=0.005)
+    rti = c.rti
+    assert rti._check_view is not None and rti._check_view.size >= rti._ric_view.size + rti.wbar.size
+    run = rti.prep.run
+    for entries in ((), (1e200,), (1e308, 1e308), (np.nan,), (np.inf,), (-np.inf, 1.0)):
+        def poisoned(entries=entries):
+            rc = run()
+            for i, v in enumerate(entries):
+                rti._ric_view[7 + 100 * i] = v
+            return rc
+        rti.prep.run = poisoned
+        ok = rti.prepare(c._th, shift=False)
+        assert ok is math.isfinite(rti._ric_view.sum() + rti.wbar.sum()), entries
+        assert ok is (entries in ((), (1e200,))), entries
+    rti.prep.run = run
+
+
+def test_line_observer_in_place_update_is_the_update():
+    """:meth:`LineObserver.update_into` (the controller's sample, no arrays made) gives the slow part and
+    line states of :meth:`LineObserver.update` bit for bit, with and without a lead."""
+    from vibctl.controllers.nmpc import LineObserver
+    rng = np.random.default_rng(0)
+    for lead in (0.0, 10.0):
+        a, b = LineObserver((310.0, 620.0), 1e-3, lead=lead), LineObserver((310.0, 620.0), 1e-3, lead=lead)
+        lines = np.zeros(4)
+        for y in rng.normal(0.0, 5e4, 200):
+            d0, la = a.update(y)
+            assert b.update_into(y, lines) == d0 and np.array_equal(lines, la)
+        assert np.array_equal(a.x, b.x)
+
+
 @pytest.mark.parametrize("how", ["iterations", "poison", "deadline"])
 def test_forced_failure_falls_back(mill_model, how):
     """A QP that cannot succeed (zero iterations), a poisoned parameter or a zero time budget

@@ -606,6 +606,15 @@ def _bound_text(c: dict) -> str:
     return f"bound: {c['tolerance_bound']}; 1e-6 of the limit {c['tolerance_of_limit_Nm']:.3g} N m, {floor}"
 
 
+def _step_tail_text(c: dict) -> str:
+    """The C step's tail beside its median (part of one line): p99.9 and max of the timed steps, and the
+    largest step's work without the machine's interruptions where the check measured it (NMPC)."""
+    text = f", p99.9 {c['c_step_us_p999']:.1f} us, max {c['c_step_us_max']:.1f} us" if "c_step_us_p999" in c else ""
+    if c.get("c_work_us_max") is not None:
+        text += f" (work alone: max {c['c_work_us_max']:.1f} us)"
+    return text
+
+
 def cmd_export(a):
     from vibctl.export import check_export, export_controller  # deferred: loads CasADi; --help stays light
     from vibctl.export.writer import check_out_dir, validate_request  # deferred: loads CasADi; --help stays light
@@ -647,7 +656,7 @@ def cmd_export(a):
             c = doc["check"]
             msg += (f"; check: max |u_C - u_py| {c['max_abs_diff_u']:.3g} N m "
                     f"{'<=' if c['within_tolerance'] else '>'} {c['tolerance_Nm']:.3g} N m ({_bound_text(c)}), "
-                    f"C step {c['c_step_us_median']:.1f} us median, {c['state_bytes']} bytes")
+                    f"C step {c['c_step_us_median']:.1f} us median{_step_tail_text(c)}, {c['state_bytes']} bytes")
         print(msg)
     if a.check and not doc["check"]["within_tolerance"]:
         c = doc["check"]

@@ -198,7 +198,8 @@ def nmpc_readme_text(meta: dict, model, ctx) -> str:
                    "Python design's own compiled function; a sample it does not solve gets the fallback "
                    f"command and returns `{CN}_FALLBACK`.  The Python design with `qp_solver=ipm` (the "
                    "default of `nmpc-drive+ekf`) runs the same code; such a sample takes a few hundred microseconds "
-                   "(`c_step_us_max` in `check.json`).")
+                   "(`c_work_us_max` in `check.json`: the slowest step's work alone; `c_step_us_max` and "
+                   "`c_step_us_p999` add the interruptions of the machine the check ran on).")
     elif nm["qp_solver_c"] == "condensed":
         qp_text = ("Only when that fails the QP condensed onto the stage controls (the states eliminated by the "
                    "stage dynamics) and solved by CasADi's active-set QP solver `qrqp` (generated C), "

@@ -56,6 +56,11 @@ _sum = np.add.reduce  # ndarray.sum's reduction without its Python wrapper (the 
 _any = np.logical_or.reduce  # ndarray.any's, the same way
 
 
+def _float_bytes(a) -> bytes | None:
+    """The bytes of a float64 array (equal bytes and shapes: equal bit for bit), None for anything else."""
+    return a.tobytes() if type(a) is np.ndarray and a.dtype == np.float64 else None
+
+
 class _NMPC:
     """Common machinery of :class:`NMPCDrive` and :class:`NMPCTension` (see :mod:`vibctl.controllers.nmpc`)."""
 
@@ -147,6 +152,7 @@ class _NMPC:
         self._shift = False
         self._since_shift = 0  # samples since the plan was last shifted by one shooting interval
         self._p_prep = None
+        self._p_prep_bytes, self._p_prep_nan = b"", False  # its bytes, and whether it holds a NaN
         self._n_bad = 0
 
     def _build(self, pm: PredictionModel) -> dict:
@@ -383,10 +389,7 @@ class _NMPC:
         if solver == "rti" and split and finite and self._plan_ok:
             # preparation of the next sample, after this sample's input is out
             tp = time.perf_counter()
-            if self._p_prep is None:
-                self._p_prep = np.array(obs.p, dtype=float)
-            else:
-                self._p_prep[:] = obs.p
+            self._keep_schedule(obs.p)
             self._prepared = rti.prepare(theta, shift=self._shift)
             t_prep += time.perf_counter() - tp
             if not self._prepared:
@@ -400,11 +403,24 @@ class _NMPC:
         self._t_step.append(time.perf_counter() - t0)
         return out.copy()
 
+    def _keep_schedule(self, p) -> None:
+        """Keep ``p`` as the schedule of the split preparation (``_p_prep``; a copy, and its bytes)."""
+        pb = _float_bytes(p)
+        if pb is None or pb != self._p_prep_bytes:  # (the same bytes: the same schedule, bit for bit)
+            if self._p_prep is None:
+                self._p_prep = np.array(p, dtype=float)
+            else:
+                self._p_prep[:] = p
+            self._p_prep_bytes = b"" if pb is None else pb
+            self._p_prep_nan = bool(np.isnan(self._p_prep).any())
+
     def _schedule_changed(self, p) -> bool:
         """Whether ``p`` differs from the schedule of the split preparation by more than
         ``reprepare_tol`` (relative to ``max(1, |p|)``) in any entry; any change with tolerance 0."""
         tol = self.runtime_settings.reprepare_tol
         if tol == 0.0:
+            if _float_bytes(p) == self._p_prep_bytes and p.shape == self._p_prep.shape:
+                return self._p_prep_nan  # the same bits: equal but where an entry is NaN
             return bool(_any(p != self._p_prep, axis=None))  # np.array_equal's test (a NaN entry is a change), shapes equal
         p = np.asarray(p, float)
         return bool(np.any(np.abs(p - self._p_prep) > tol * np.maximum(1.0, np.abs(p))))

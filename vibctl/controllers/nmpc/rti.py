@@ -129,14 +129,17 @@ class RTISolver:
         self.act = np.zeros(ocp.N * ocp.n_act)
         self.fast.set_input(2, self.act)
         self._act_1, self._act_2 = np.zeros_like(self.act), np.zeros_like(self.act)
-        na = ocp.n_act  # the guess shifted by one stage: views of both buffers (feedback)
-        self._shift_views = (self._act_1[:-na], self.act[na:], self._act_1[-na:], self.act[-na:])
+        na = ocp.n_act  # the guess shifted by one stage: views (feedback)
+        self._shift_views = (self.act[:-na], self.act[na:])
         self.prep.set_input(3, self.act)
         # active-set corrections: a new Riccati sweep on the loaded QP for a corrected guess
         self.ric = NativeFunction(ocp.riccati, ocp.libs.get("riccati"))
         self.ric.set_input(0, d)
         self.ric.set_input(1, self.act)
         self._ric_view = d[ocp.off_ric:ocp.off_ric + ocp.N * ocp.L_ric]
+        # one view from the linearization point to the end of the Riccati blocks (the cost between them)
+        self._check_view = (d[ocp.off_w:ocp.off_ric + ocp.N * ocp.L_ric] if ocp.off_w + ocp.n_w <= ocp.off_ric
+                            else None)
         self.ric.set_output(0, self._ric_view)
         self.max_corrections = int(max_corrections)
         self.S = np.zeros(nzh * nzh)  # terminal weight (column-major), see set_terminal
@@ -256,8 +259,13 @@ class RTISolver:
         self._prep_shift = bool(shift)
         self._loaded = False
         # a non-finite QP entry reaches the Riccati blocks (every field the solvers read enters them,
-        # with symbolic selectors: 0 * nan is nan); one sum over them and the linearization point tests it
-        return p.run() == 0 and math.isfinite(_sum(self._ric_view) + _sum(self.wbar))
+        # with symbolic selectors: 0 * nan is nan); one sum over them and the linearization point tests it.
+        # First the squares' sum of the view over both (one BLAS product): finite, every entry is finite
+        # and below 1e154, so is that sum; else the sum itself decides
+        if p.run() != 0:
+            return False
+        v = self._check_view
+        return (v is not None and math.isfinite(np.dot(v, v))) or math.isfinite(_sum(self._ric_view) + _sum(self.wbar))
 
     def feedback(self, zh0: np.ndarray) -> tuple[np.ndarray, bool]:
         """Solve the prepared QP for the state ``zh0``: first input (SI units) and success.
@@ -274,10 +282,9 @@ class RTISolver:
             out = self._fast_out
             a1, a2 = self._act_1, self._act_2  # the guesses one and two corrections back
             if self._prep_shift:  # the preparation factorized the guess shifted by one stage
-                head, tail, last, act_last = self._shift_views  # a1[:-na], act[na:], a1[-na:], act[-na:]
-                head[:] = tail
-                last[:] = act_last
-                self.act[:] = a1  # from now on the guess of the loaded QP, stage by stage
+                head, tail = self._shift_views  # act[:-na], act[na:]: the last stage's guess kept
+                head[:] = tail  # (numpy copies overlapping views as if through a temporary)
+                a1[:] = self.act  # from now on the guess of the loaded QP, stage by stage
                 self._prep_shift = False
             else:
                 a1[:] = self.act
