@@ -322,6 +322,22 @@ def test_preparation_finiteness_test_is_the_sums(mill_model):
     rti.prep.run = run
 
 
+def test_finiteness_of_the_parameters_is_the_sums():
+    """The sample's finiteness test of the parameters and the predicted state answers as
+    ``isfinite(a.sum() + b.sum())`` (the squares' sums first): on finite data, data whose squares
+    overflow but whose sum does not, sums that overflow, NaN and inf entries."""
+    import math
+    from vibctl.controllers.nmpc.controllers import _finite_sum
+    rng = np.random.default_rng(1)
+    for va, vb in ((None, None), (1e200, None), (1e308, 1e308), (np.nan, None), (None, np.inf), (np.inf, -np.inf)):
+        a, b = rng.normal(0.0, 1e6, 41), rng.normal(0.0, 1.0, 13)
+        if va is not None:
+            a[3] = va
+        if vb is not None:
+            (b if va is None else a)[5] = vb
+        assert _finite_sum(a, b) is math.isfinite(a.sum() + b.sum()), (va, vb)
+
+
 def test_line_observer_in_place_update_is_the_update():
     """:meth:`LineObserver.update_into` (the controller's sample, no arrays made) gives the slow part and
     line states of :meth:`LineObserver.update` bit for bit, with and without a lead."""

@@ -56,6 +56,12 @@ _sum = np.add.reduce  # ndarray.sum's reduction without its Python wrapper (the 
 _any = np.logical_or.reduce  # ndarray.any's, the same way
 
 
+def _finite_sum(a: np.ndarray, b: np.ndarray) -> bool:
+    """``math.isfinite(a.sum() + b.sum())``, first by the squares' sums (two BLAS products): finite, every
+    entry is finite and below 1e154, so is the sum; else the sums themselves decide."""
+    return math.isfinite(np.dot(a, a) + np.dot(b, b)) or math.isfinite(_sum(a) + _sum(b))
+
+
 def _float_bytes(a) -> bytes | None:
     """The bytes of a float64 array (equal bytes and shapes: equal bit for bit), None for anything else."""
     return a.tobytes() if type(a) is np.ndarray and a.dtype == np.float64 else None
@@ -198,7 +204,7 @@ class _NMPC:
         th_d = self._th_d
         th_d[:] = 0.0 if d is None else d
         if self._line_obs is not None:
-            if d is None or not math.isfinite(_sum(d)):
+            if d is None or not math.isfinite(float(d[0]) if d.size == 1 else _sum(d)):
                 self._xd[:] = 0.0  # no (usable) disturbance estimate: no line prediction
             else:
                 k = self.pm.line_d_index  # the entry the lines belong to: replaced by its slow part
@@ -302,7 +308,7 @@ class _NMPC:
         rti, ocp = self.rti, self.ocp
         rs = self.runtime_settings
         solver, split = rs.solver, rs.split
-        finite = math.isfinite(_sum(theta) + _sum(zh))
+        finite = _finite_sum(theta, zh)
         t_fb = t_prep = 0.0
         ok = False
         u = None
