@@ -23,6 +23,8 @@ from vibctl.plant.model import build_model
 from vibctl.plant.presets import load_preset
 from vibctl.registry import make_controller
 
+# nmpc-drive+ekf before its estimator was retuned for the disk margin (docs/controllers.md)
+EARLIER_NMPC = "nmpc-drive+ekf:ekf.actuator=1e-4,ekf.torque_reading_scale=1,ekf.load_rw_gain=3,weights.input_rate=1;6e4"
 DW_RAD_S = 0.2  # F3 roll-speed step: ~15 kN m of shaft torque swing, 2x the noise's
 DUR_S = 0.6  # s: the F3 mode of nmpc-tension+ekf (20 Hz, zeta 0.09) decays to 1/e in 0.09 s
 
@@ -114,16 +116,15 @@ def test_drive_design_is_overdamped_on_the_nonlinear_plant(mill):
 def test_nmpc_loop_reports_its_disk_margin_and_input_side_noise_raises_it():
     """linearize_document of nmpc-drive+ekf (csp-f2-f4 tail-out before the event, field) holds the disk
     margin at F3's torque input, taken above 1 Hz (the linear loop's slow 0.12 Hz pair lies outside the
-    unit circle and is counted, not checked). The shipped estimator trusts its model of the command's
-    effect: a margin of about 0.15 near 34 Hz (below 0.3: a phase margin under 17 deg). Input-side
-    process noise with the reading trusted 100x less recovers the state feedback's input margin:
-    about 0.76 (above 0.5, the disk-margin target). The bounds sit far from both values so the
-    margin's frequency grid does not decide them."""
+    unit circle and is counted, not checked). The shipped estimator has input-side process noise and
+    the reading trusted 100x less (registry.NMPC_EKF_TUNING): about 0.87 near 35 Hz (above 0.5, the
+    disk-margin target). The earlier estimator, which trusts its model of the command's effect (the
+    setting below), gives about 0.15 near 34 Hz (below 0.3: a phase margin under 17 deg). The bounds
+    sit far from both values so the margin's frequency grid does not decide them."""
     m = build_model(load_preset("csp-f2-f4"))
     doc = linearize_document(m, "tail-out", "nmpc-drive+ekf", conditions="field")
     dm = doc["disk_margin"]
     assert dm["inputs"] == ["F3.torque_trim"] and dm["band_hz"][0] == 1.0 and dm["slow_unstable_poles"] == 2
-    assert 0.05 < dm["alpha"] < 0.3 and 20.0 < dm["freq_hz"] < 50.0, dm
-    robust = linearize_document(m, "tail-out", "nmpc-drive+ekf:ekf.actuator=0.015,ekf.torque_reading_scale=100",
-                                conditions="field")["disk_margin"]
-    assert robust["alpha"] > 0.5, robust
+    assert dm["alpha"] > 0.5 and 20.0 < dm["freq_hz"] < 50.0, dm
+    earlier = linearize_document(m, "tail-out", EARLIER_NMPC, conditions="field")["disk_margin"]
+    assert 0.05 < earlier["alpha"] < 0.3, earlier

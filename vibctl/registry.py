@@ -34,14 +34,20 @@ __all__ = ["CONTROLLER_NAMES", "CONTROLLERS", "ControllerEntry", "EXPORTABLE", "
 # gave, is in docs/controllers.md ("How the shipped tunings were chosen").
 EKF_LOAD_RW_GAIN = 5.0
 LQG_LOAD_RW_GAIN = 1.5
-NMPC_LOAD_RW_GAIN = 3.0
+NMPC_LOAD_RW_GAIN = 2.25
 LQR_EKF_OPTIONS = {"q": 2.0, "feedforward_lead": 12, "input_filter_hz": 20.0}
 # the estimator of lqr-drive+ekf and lqr-combined+ekf (docs/output-feedback.md, "Robust over the
 # box"): input-side process noise on the motor torque (loop-transfer recovery at the torque
 # inputs) and a motor-torque reading trusted 100x less than its white noise (a reading-gain error
 # of a few per cent is read as no load)
 LQG_EKF_TUNING = {"load_rw_gain": LQG_LOAD_RW_GAIN, "actuator": 0.015, "torque_reading_scale": 100.0}
-NMPC_EKF_OPTIONS = {"weights": {"input_rate": (1.0, 6.0e4), "twist_rate": (1.0, 0.12)}, "line_lead": 10.0,
+# the estimator of nmpc-drive+ekf (docs/controllers.md, "nmpc-drive+ekf"): input-side process noise and the
+# motor-torque reading trusted 100x less, the loop-transfer recovery at F3's torque input of LQG_EKF_TUNING
+# (disk margin 0.15 -> 0.87; it holds the unmodelled drive-train dynamics of docs/model.md), with a cheaper
+# input rate (7e4 N m) and load gain 2.25 for the soft strip; the design before it is the setting
+# `nmpc-drive+ekf:ekf.actuator=1e-4,ekf.torque_reading_scale=1,ekf.load_rw_gain=3,weights.input_rate=1;6e4`
+NMPC_EKF_TUNING = {"actuator": 0.02, "torque_reading_scale": 100.0}
+NMPC_EKF_OPTIONS = {"weights": {"input_rate": (1.0, 7.0e4), "twist_rate": (1.0, 0.12)}, "line_lead": 10.0,
                     "tension_floor": 0.3, "qp_solver": "ipm", "qp_tol": 1e-8, "hpipm_mode": "speed_abs",
                     "hpipm_mu0": 1e3, "qp_corrections": 10, "horizon": 15}
 # lqr-tension+ekf damps through the neighbours' drives (docs/tension-channel.md, "Through the
@@ -94,7 +100,7 @@ CONTROLLERS: dict[str, ControllerEntry] = {
                                     bite_on=True),
     "nmpc-drive": ControllerEntry("nmpc", "NMPCDrive", "nmpc", "DRIVE_WEIGHTS", ekf=True,
                                   ekf_options=NMPC_EKF_OPTIONS, ekf_load_rw_gain=NMPC_LOAD_RW_GAIN,
-                                  export=("+ekf",), bite=True, bite_on=True),
+                                  ekf_tuning=NMPC_EKF_TUNING, export=("+ekf",), bite=True, bite_on=True),
     "nmpc-tension": ControllerEntry("nmpc", "NMPCTension", "nmpc", "TENSION_WEIGHTS", ekf=True,
                                     ekf_options=NMPC_TENSION_EKF_OPTIONS),
 }
