@@ -126,7 +126,8 @@ def _ipm_room_for(ctrl_spec: str, iterations: int, model) -> float:
 
 # the tuning of test_export.py's RATE_BOUND_SETTINGS without corrections: the fast path fails wherever
 # the guessed active set changes, so the interior point runs on many samples
-QP_SPEC = "nmpc-drive+ekf:weights.input_rate=1;1.25e5,weights.twist_rate=1;0.01,ekf.load_rw_gain=5,qp_corrections=0"
+QP_SPEC = ("nmpc-drive+ekf:weights.input_rate=1;1.25e5,weights.twist_rate=1;0.01,ekf.load_rw_gain=5,"
+           "ekf.actuator=1e-4,ekf.torque_reading_scale=1,qp_corrections=0")
 
 
 def test_interior_point_cut_by_the_budget(mill_model):

@@ -274,12 +274,14 @@ def test_configuration_without_gain_falls_back(mill_model, tmp_path):
 
 
 # nmpc-drive+ekf as tuned before it was held to the trim-noise budget (input-rate scale 1.25e5 N m,
-# twist-rate scale 0.01 rad/s, EKF load random-walk gain 5): its noisy trim rides the rate bound, so
+# twist-rate scale 0.01 rad/s, EKF load random-walk gain 5, the estimator trusting its model of the
+# command and the torque reading: actuator noise 1e-4, reading scale 1): its noisy trim rides the rate bound, so
 # the guessed active set keeps changing and the tests below that need the corrections, the QP
 # behind the fast path or the fallback really get them.  The shipped tuning's trim stays off its
 # bounds on these runs (measured: no correction and no QP solve on csp-f3's field tail-out).
 RATE_BOUND_TUNING = {"weights": {"input_rate": (1.0, 1.25e5), "twist_rate": (1.0, 0.01)}}
-RATE_BOUND_SETTINGS = "weights.input_rate=1;1.25e5,weights.twist_rate=1;0.01,ekf.load_rw_gain=5"
+RATE_BOUND_SETTINGS = ("weights.input_rate=1;1.25e5,weights.twist_rate=1;0.01,ekf.load_rw_gain=5,"
+                       "ekf.actuator=1e-4,ekf.torque_reading_scale=1")
 
 
 def _paths_agree_but_marginal_samples(doc, slack=0.02):
@@ -462,7 +464,7 @@ def test_nmpc_export_qp_path_matches_python(f3_model, tmp_path, monkeypatch):
     for k, v in {"qp_solver": "qrqp", "qp_corrections": 0, "interval": 1, "horizon": 30, **RATE_BOUND_TUNING}.items():
         monkeypatch.setitem(registry.NMPC_EKF_OPTIONS, k, v)
     monkeypatch.setitem(registry.CONTROLLERS, "nmpc-drive",
-                        dataclasses.replace(registry.CONTROLLERS["nmpc-drive"], ekf_load_rw_gain=5.0))
+                        dataclasses.replace(registry.CONTROLLERS["nmpc-drive"], ekf_load_rw_gain=5.0, ekf_tuning={}))
     meta = export_controller(f3_model, "nmpc-drive+ekf", tmp_path, scenario="tail-out", conditions="field")
     assert meta["nmpc"]["qp_solver_c"] == "qrqp"
     doc = check_export(tmp_path, f3_model, scenario="tail-out", seed=0, conditions="field", duration=0.5,

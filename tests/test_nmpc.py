@@ -710,11 +710,13 @@ def test_nmpc_drive_ekf_under_field_conditions(mill_model):
 
     Readings only (1 sample of measurement delay), 1 sample of computation delay, the detected
     schedule; ratios to ``pi`` on the same run conditions.  Measured (horizon 15, the tuning held to
-    the 50 kN m trim-noise budget: ``registry.NMPC_EKF_OPTIONS``, ``NMPC_LOAD_RW_GAIN``), seeds 0-4:
-    0.062 / 0.061 / 0.057 / 0.060 / 0.062 (``lqr-drive+ekf`` 0.141-0.147; nmpc / lqr 0.40-0.43;
-    before the noise retune 0.047-0.053 with 405-422 kN m of trim noise).  The bound 0.10 is the
-    ratio's aim within the budget and leaves the seeds' spread (0.005) and tuning drift room; the
-    target is 0.15 and ``lqr-drive+ekf``'s own ratio, asserted too.  No fallbacks, no slack.  Real
+    the 50 kN m trim-noise budget with the robust estimator: ``registry.NMPC_EKF_OPTIONS``,
+    ``NMPC_LOAD_RW_GAIN``, ``NMPC_EKF_TUNING``), seeds 0-4: 0.096 / 0.089 / 0.099 / 0.095 / 0.084
+    (``lqr-drive+ekf`` 0.129-0.135; before the estimator retune 0.088 on seed 0, before the noise
+    retune 0.047-0.053 with 405-422 kN m of trim noise).  This test runs seed 1 (0.089).  The
+    bound 0.10 is the ratio's aim within the budget; it leaves seed 1 about 10 % of room for drift
+    (the seeds spread by 0.015), and the target is 0.15 and ``lqr-drive+ekf``'s own ratio, asserted
+    too.  No fallbacks, no slack.  Real
     time: a sample whose QP the fast path cannot solve goes to the interior point behind it (an
     overrun of the 1 ms sample); at most 10 of the 2000 samples (0.5 %; measured 0 on seeds 0-4).
     """
@@ -748,7 +750,9 @@ def test_nmpc_drive_ekf_strip_modulus_mismatch(mill_model):
     rate or a slower load estimate alone slackens it again (input-rate scale 2e4-8e4 N m, or the
     EKF's load random-walk gain 0.5-2, at the twist-rate scale 0.01 rad/s); the shipped tuning
     lightens the twist-rate weight with them (scale 0.12 rad/s, input rate 4e4 N m, load gain 3):
-    0.235, ``ok`` (x1.5: 0.142).  The bound is the 0.2 target, 0.5 of pi, with
+    0.235, ``ok`` (x1.5: 0.142).  With the robust estimator (the torque reading trusted 100x less,
+    input-side noise) at input rate 6e4 N m the strip goes slack (0.354-0.365); the shipped input
+    rate 7e4 N m with load gain 2.25: 0.304, ``ok`` (x1.5: 0.242).  The bound is the 0.2 target, 0.5 of pi, with
     ``ok``: a limit cycle shows as slack and a ratio near 1, far outside it.
     """
     from vibctl.registry import make_controller

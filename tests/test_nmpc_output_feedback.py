@@ -94,13 +94,14 @@ def test_tension_design_zeta_matches_nonlinear_decay(mill):
 
 def test_drive_design_is_overdamped_on_the_nonlinear_plant(mill):
     """nmpc-drive+ekf: the largest share of F3's response is an overdamped (real) pole (7.88 Hz,
-    58 % measured); the rest of the 5-60 Hz band holds a 27 Hz pair (zeta 0.51), a 12.9 Hz pair
-    (zeta 0.37) and the tooth-line model's two lightly damped pairs at small shares, so no single
+    56 % measured; 58 % before the robust estimator); the rest of the 5-60 Hz band holds damped
+    pairs and the tooth-line model's two lightly damped pairs at small shares, so no single
     decay rate is there to read. What is checked on the nonlinear plant is the loop the figure
     comes from: band-passed (5-60 Hz, the torsional band), the nonlinear response follows the
-    linear loop's over the first 0.3 s (correlation 0.913 measured, 0.945 with the earlier noisier
-    tuning; the noise's cross terms are ~1-2 kN m of a 14 kN m peak, the RTI's QP moves with the
-    state: > 0.85), as the tension design's does (0.992 measured)."""
+    linear loop's over the first 0.3 s (correlation 0.894 measured, 0.913 before the robust
+    estimator, 0.945 with the earlier noisier tuning; the noise's cross terms are ~1-2 kN m of a
+    14 kN m peak, the RTI's QP moves with the state: > 0.85), as the tension design's does (0.992
+    measured)."""
     m, tr = mill
     mode, share = nmpc_torsional_mode("nmpc-drive+ekf", m, tr, conditions="field")
     assert mode is not None and mode.zeta == 1.0 and mode.eigenvalue.imag == 0.0 and 0.2 < share < 0.9
@@ -108,7 +109,7 @@ def test_drive_design_is_overdamped_on_the_nonlinear_plant(mill):
     assert doc["loop"].startswith("output feedback") and doc["torsional_mode"]["pole"] == "real"
     assert doc["torsional_mode"]["zeta"] == 1.0 and doc["torsional_mode"]["stand"] == "F3"
     y_nl, y_lin = _impulse_responses(m, tr, "nmpc-drive+ekf")
-    assert np.abs(y_nl).max() == pytest.approx(np.abs(y_lin).max(), rel=0.15)  # the first swing (2 % measured; 7 % with the earlier tuning)
+    assert np.abs(y_nl).max() == pytest.approx(np.abs(y_lin).max(), rel=0.15)  # the first swing (3.4 % measured; 2 % before the robust estimator, 7 % with the earlier tuning)
     b_nl, b_lin = sg.bandpass(y_nl, 1000.0, 5.0, 60.0), sg.bandpass(y_lin, 1000.0, 5.0, 60.0)
     assert np.corrcoef(b_nl[:300], b_lin[:300])[0, 1] > 0.85
 

@@ -151,20 +151,32 @@ def _saturation_case():
     return {"F3.T_M_max": fc.SATURATION_MARGIN * fc._trim_motor_torque()}
 
 
+# nmpc-drive+ekf before its estimator was retuned for the disk margin (docs/controllers.md): its EKF
+# trusts the torque reading, so it sees the saturated drive and the QP meets the limit rows
+EARLIER_NMPC = "ekf.actuator=1e-4,ekf.torque_reading_scale=1,ekf.load_rw_gain=3,weights.input_rate=1;6e4"
+
+
 def test_nmpc_saturated_drive_hardly_falls_back(mill_model):
     """The campaign's saturation case (F3's plant limit 1.05 x its trim motor torque, the design
-    believing 4 MN m): with hard torque rows 1918 of 2000 QPs were infeasible (fallbacks); now the
-    limit slacks carry the rows the drive cannot meet (measured: 1154 samples with a limit slack,
-    0 fallbacks).  At most 20 (1 % of the run).  The interior point runs unbounded here
-    (``deadline_clock=off``), so that a fallback can only be an infeasible or failed QP; under the
-    default per-sample budget the saturated samples' QPs need more interior-point iterations than
-    the budget leaves (measured: 909 deadline misses, each one the sample's fast-path or LQR
-    command) and the oscillation stays below ``pi``'s (71.5 against 79.9 kN m)."""
-    osc, st, _ = _run(mill_model, "nmpc-drive+ekf:deadline_clock=off", plant_overrides=_saturation_case())
+    believing 4 MN m).  The earlier estimator, trusting the torque reading, shows the QP the drive
+    short of its reference: with hard torque rows 1918 of 2000 QPs were infeasible (fallbacks); now
+    the limit slacks carry the rows the drive cannot meet (measured: 1153 samples with a limit
+    slack, 0 fallbacks).  At most 20 (1 % of the run).  The interior point runs unbounded here
+    (``deadline_clock=off``), so that a fallback can only be an infeasible or failed QP.  The
+    shipped estimator trusts the reading 100x less and predicts the torque from the command: its
+    QP never meets a limit row here (measured: 0 limit slacks, 0 fallbacks, 0 deadline misses
+    under the default budget, against 909 of the earlier design) and F3's oscillation after
+    tail-out is 46.3 kN m against ``pi``'s 79.9 (the earlier design 79.3, ``strip_slack``): below
+    ``pi``'s, the campaign's bound being 2x it."""
+    osc, st, _ = _run(mill_model, f"nmpc-drive+ekf:deadline_clock=off,{EARLIER_NMPC}", plant_overrides=_saturation_case())
     assert st["fallbacks"] <= 20, st
     assert st["deadline_misses"] == 0, st
     assert st["limit_slack_active"] > 1000  # the limits could not be met on most samples
     assert np.isfinite(osc)
+    pi, _, _ = _run(mill_model, "pi", plant_overrides=_saturation_case())
+    osc, st, _ = _run(mill_model, "nmpc-drive+ekf", plant_overrides=_saturation_case())
+    assert st["fallbacks"] <= 20 and st["deadline_misses"] <= 20, st
+    assert osc < pi, (osc, pi)
 
 
 @pytest.mark.slow
@@ -174,8 +186,8 @@ def test_drive_side_designs_on_a_saturating_drive(mill_model, case):
     faulted plant, and the NMPC's QPs fail on at most 20 samples (1 % of the run).  ``saturation``:
     the campaign's plant limit at 1.05 x the trim motor torque; ``torque_limit``: the limit halved
     at 5.0 s (``torque_limit:F3@5.0=0.5``).  Measured (N m, pi 79630 in both): saturation
-    lqr-drive+ekf 38940, lqr-combined+ekf 37994, nmpc-drive+ekf 80609 (7 fallbacks); torque_limit
-    33724, 35496, 51656 (0 fallbacks)."""
+    lqr-drive+ekf 38940, lqr-combined+ekf 37994, nmpc-drive+ekf 46254 (0 fallbacks; the earlier
+    nmpc-drive+ekf 80609, 7 fallbacks); torque_limit 33724, 35496, 29972 (0 fallbacks)."""
     kw = {"plant_overrides": _saturation_case()} if case == "saturation" else {"faults": ("torque_limit:F3@5.0=0.5",)}
     pi, _, _ = _run(mill_model, "pi", **kw)
     for design in ("lqr-drive+ekf", "lqr-combined+ekf", "nmpc-drive+ekf"):
