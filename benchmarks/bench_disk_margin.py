@@ -1,10 +1,11 @@
-"""Disk margins of the linear LQR loops at the drives' torque inputs (``vibctl linearize --json``'s
+"""Disk margins of the linear loops at the drives' torque inputs (``vibctl linearize --json``'s
 ``disk_margin``).
 
 csp-f2-f4, the drive-side output-feedback designs under ``conditions="field"`` (and the
 ``lqr-drive+ekf`` without the delays and the state-feedback ``lqr-drive`` under ideal conditions for comparison), at the first sample of
-``steady`` and of ``tail-out`` and after the tail-out (``--at`` the scenario's end).  The NMPC has
-no linear loop to break (``vibctl linearize`` refuses it).
+``steady`` and of ``tail-out`` and after the tail-out (``--at`` the scenario's end).  ``nmpc-drive+ekf``'s
+loop is its fast-path gain at the trim with the estimator and both delays, broken at F3's torque
+input, its margin taken above 1 Hz (``vibctl.analysis.closed_loop.nmpc_input_disk_margin``).
 
 Run: ``PYTHONPATH=. .venv/bin/python benchmarks/bench_disk_margin.py``; prints one line per loop and
 a JSON summary.
@@ -20,7 +21,8 @@ from vibctl.loop.scenarios import get_scenario
 from vibctl.plant.model import build_model
 from vibctl.plant.presets import load_preset
 
-CASES = (("lqr-drive+ekf", "field"), ("lqr-combined+ekf", "field"), ("lqr-drive+ekf", "ideal"), ("lqr-drive", "ideal"))
+CASES = (("lqr-drive+ekf", "field"), ("lqr-combined+ekf", "field"), ("nmpc-drive+ekf", "field"), ("lqr-drive+ekf", "ideal"),
+         ("lqr-drive", "ideal"))
 
 
 def main() -> int:
