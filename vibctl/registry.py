@@ -33,14 +33,19 @@ __all__ = ["CONTROLLER_NAMES", "CONTROLLERS", "ControllerEntry", "EXPORTABLE", "
 # The +ekf defaults below were chosen on measured closed loops; how, and what the alternatives
 # gave, is in docs/controllers.md ("How the shipped tunings were chosen").
 EKF_LOAD_RW_GAIN = 5.0
-LQG_LOAD_RW_GAIN = 1.5
+LQG_LOAD_RW_GAIN = 2.5
 NMPC_LOAD_RW_GAIN = 3.0
-LQR_EKF_OPTIONS = {"q": 2.0, "feedforward_lead": 12, "input_filter_hz": 20.0}
+LQR_EKF_OPTIONS = {"q": 2.0, "feedforward_lead": 10, "input_filter_hz": 20.0}
+# lqr-drive+ekf also weights the gaps' tensions (LQRWeights.tension 1, as lqr-combined): it holds the
+# F3-F4 tension of a soft strip through the tail-out (docs/output-feedback.md, "A soft strip")
+LQR_DRIVE_EKF_OPTIONS = {**LQR_EKF_OPTIONS, "weights": {"tension": 1.0}}
 # the estimator of lqr-drive+ekf and lqr-combined+ekf (docs/output-feedback.md, "Robust over the
-# box"): input-side process noise on the motor torque (loop-transfer recovery at the torque
-# inputs) and a motor-torque reading trusted 100x less than its white noise (a reading-gain error
-# of a few per cent is read as no load)
-LQG_EKF_TUNING = {"load_rw_gain": LQG_LOAD_RW_GAIN, "actuator": 0.015, "torque_reading_scale": 100.0}
+# box" and "A soft strip"): input-side process noise on the motor torque (loop-transfer recovery at
+# the torque inputs), a motor-torque reading trusted 100x less than its white noise (a reading-gain
+# error of a few per cent is read as no load) and tension process noise for the strip modulus
+# (E_s x0.5-1.5 of the box: the tension follows its reading, not the nominal strip's model)
+LQG_EKF_TUNING = {"load_rw_gain": LQG_LOAD_RW_GAIN, "actuator": 0.065, "torque_reading_scale": 100.0,
+                  "tension": 4e-3}
 NMPC_EKF_OPTIONS = {"weights": {"input_rate": (1.0, 6.0e4), "twist_rate": (1.0, 0.12)}, "line_lead": 10.0,
                     "tension_floor": 0.3, "qp_solver": "ipm", "qp_tol": 1e-8, "hpipm_mode": "speed_abs",
                     "hpipm_mu0": 1e3, "qp_corrections": 10, "horizon": 15}
@@ -84,7 +89,7 @@ class ControllerEntry:
 CONTROLLERS: dict[str, ControllerEntry] = {
     "none": ControllerEntry("baseline", "NoControl"),
     "pi": ControllerEntry("baseline", "SpeedPI"),
-    "lqr-drive": ControllerEntry("lqr", "LQRDrive", "lqr", ekf=True, ekf_options=LQR_EKF_OPTIONS,
+    "lqr-drive": ControllerEntry("lqr", "LQRDrive", "lqr", ekf=True, ekf_options=LQR_DRIVE_EKF_OPTIONS,
                                  ekf_load_rw_gain=LQG_LOAD_RW_GAIN, export=("", "+ekf"), ekf_tuning=LQG_EKF_TUNING,
                                  bite=True, bite_on=True),
     "lqr-tension": ControllerEntry("lqr", "LQRTension", "lqr", ekf=True, ekf_options=LQR_TENSION_EKF_OPTIONS,
@@ -192,7 +197,7 @@ def controller_settings(name: str) -> dict[str, object]:
     --------
     >>> s = controller_settings("lqr-drive+ekf")
     >>> s["q"], s["feedforward_lead"], "weights.shaft_torque" in s, s["ekf.load_rw_gain"]
-    (2.0, 12, True, 1.5)
+    (2.0, 10, True, 2.5)
     """
     if name not in CONTROLLER_NAMES:
         raise ParameterError(f"unknown controller {name!r}; valid: {', '.join(CONTROLLER_NAMES)}")
@@ -320,9 +325,14 @@ def _build(name: str, settings: dict):
             kw[k] = v
     ekf = groups.pop("ekf", {})
     bite = groups.pop("bite", {})
+    # an lqr +ekf variant's own weights (ekf_options "weights": {FIELD: value}): the defaults of its
+    # weights.FIELD settings
+    lqr_weights = kw.pop("weights") if entry.family == "lqr" and isinstance(kw.get("weights"), dict) else None
+    if lqr_weights is not None and "weights" not in groups:
+        kw["weights"] = _module(base).LQRWeights(**lqr_weights)
     for parent, fields in groups.items():
         if parent == "weights" and entry.family == "lqr":
-            kw["weights"] = _module(base).LQRWeights(**fields)
+            kw["weights"] = _module(base).LQRWeights(**{**(lqr_weights or {}), **fields})
         elif parent == "weights":
             table = getattr(_module(base), entry.weight_table)
             # one number: the weight at the default scale; two (w;scale): both
