@@ -19,7 +19,8 @@ from vibctl.controllers.lqr import LQRCombined, LQRDrive, LQRTension
 from vibctl.controllers.lqr_design import closed_loop_matrix, design_drive
 from vibctl.estimation.ekf import EKFTuning
 from vibctl.analysis.metrics import compute_metrics
-from vibctl.registry import LQG_EKF_TUNING, LQR_EKF_OPTIONS, make_controller
+from vibctl.controllers.lqr_design import LQRWeights
+from vibctl.registry import LQG_EKF_TUNING, LQR_DRIVE_EKF_OPTIONS, LQR_EKF_OPTIONS, make_controller
 from vibctl.loop.scenarios import get_scenario
 from vibctl.loop.simulate import simulate
 from vibctl.plant.trim import trim
@@ -46,7 +47,7 @@ def _hp_rms(r, sig="F3.torque_trim"):
 def steady_design(mill_model):
     tr = trim(mill_model, get_scenario("steady").initial_schedule(mill_model))
     d = design_drive(mill_model, tr, q=LQR_EKF_OPTIONS["q"], input_filter_hz=LQR_EKF_OPTIONS["input_filter_hz"],
-                     feedforward="cancel")
+                     weights=LQRWeights(**LQR_DRIVE_EKF_OPTIONS["weights"]), feedforward="cancel")
     return tr, d
 
 
@@ -95,7 +96,8 @@ def test_predicted_trim_noise_matches_the_field_simulation(mill_model, steady_de
     r = _field(mill_model, "lqr-drive+ekf", "steady", seed=0, duration=2.0)
     assert r.status == "ok"
     meas = _hp_rms(r)
-    # docs/targets.md: <= 50 kN m (measured 38.8 / 39.7 / 35.8 kN m on seeds 0 / 1 / 2)
+    # docs/targets.md: <= 50 kN m (measured 47.2 kN m on seed 0, the largest of the driven stands;
+    # docs/output-feedback.md "A soft strip")
     assert meas <= 50e3
     # the linear loop predicts it: within 10 % (seed-to-seed spread of a 1.5 s record +-5 %; the
     # field loop's discrete speed PI is continuous in the linear model)
@@ -106,8 +108,8 @@ def test_field_tail_out_lqr_drive_ekf(mill_model):
     base = _osc(_field(mill_model, "pi"))
     r = _field(mill_model, "lqr-drive+ekf")
     assert r.status == "ok" and r.solver["estimator_restarts"] == 0
-    # docs/targets.md: target 0.35, aim 0.2; measured 0.144 / 0.144 / 0.141 on seeds 0 / 1 / 2 (spread
-    # 0.003): the aim is asserted
+    # docs/targets.md: target 0.35, aim 0.2; measured 0.145 on seed 0 (earlier tunings 0.135-0.144,
+    # seed-to-seed spread 0.003): the aim is asserted
     assert _osc(r) <= 0.2 * base
 
 
@@ -237,7 +239,8 @@ def test_lqr_drive_ekf_holds_a_torque_reading_that_reads_high(mill_model):
     r = _field(mill_model, "lqr-drive+ekf", sensors=sens)
     assert r.status == "ok"
     # docs/robustness.md: at most 0.5 of pi on the same plant in every box draw; measured 0.135
-    # here (0.146 of the earlier tuning on the nominal readings), so 0.2 leaves room for noise
+    # here before the soft-strip retuning (0.146 of the earlier tuning on the nominal readings),
+    # so 0.2 leaves room for noise
     assert _osc(r) <= 0.2 * base
 
 

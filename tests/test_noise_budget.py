@@ -18,8 +18,9 @@ def steady_lqr(mill_model):
 
 
 def test_lqr_drive_meets_trim_noise_budget(steady_lqr):
-    # pinned: csp-f2-f4 steady, field conditions, seed 0: F3's torque trim about 39 kN m above
-    # 30 Hz against the 50 kN m budget (docs/output-feedback.md), every stand within it
+    # pinned: csp-f2-f4 steady, field conditions, seed 0: the largest driven stand's torque trim
+    # 47.2 kN m above 30 Hz against the 50 kN m budget (docs/output-feedback.md, "A soft strip";
+    # about 39 kN m before the estimator's tension noise), every stand within it
     w = compute_metrics(steady_lqr)["windows"]["all"]
     assert steady_lqr.status == "ok"
     assert w["F3"]["torque_trim_hf_rms_Nm"] <= TRIM_NOISE_BUDGET_NM == 50e3
