@@ -40,6 +40,14 @@ def _worst(a, b) -> tuple[float, str]:
     return worst, name
 
 
+def _same_record(a, b):
+    """Every signal within RTOL of its range, every reading as delivered (a dropout reads NaN on both)."""
+    worst, sig = _worst(a, b)
+    assert worst < RTOL, (sig, worst)
+    for k, v in a.readings.items():
+        np.testing.assert_allclose(b.readings[k], v, rtol=0, atol=RTOL * ((np.nanmax(v) - np.nanmin(v)) or 1))
+
+
 def test_lqr_ideal_equals_per_sample_with_reschedule(mill_model):
     # tail-out: F2 empties, the gain scheduling switches the design twice (decided in Python)
     a = _run(mill_model, "tail-out", "lqr-drive", "per_sample", duration=1.2)
@@ -47,11 +55,8 @@ def test_lqr_ideal_equals_per_sample_with_reschedule(mill_model):
     assert a.solver["loop"] == "per_sample" and b.solver["loop"] == "compiled"
     assert b.solver["loop_python_samples"] >= 2  # the switch and its debounce ran in Python
     assert b.solver["redesigns"] == a.solver["redesigns"] >= 1
-    worst, name = _worst(a, b)
-    assert worst < RTOL, (name, worst)
+    _same_record(a, b)  # the readings: sensors, seeded noise, encoder counts as delivered
     assert a.status == b.status
-    for k in a.readings:  # the readings (sensors, seeded noise, encoder counts) as delivered
-        np.testing.assert_allclose(b.readings[k], a.readings[k], rtol=0, atol=RTOL * (np.ptp(a.readings[k]) or 1))
 
 
 @pytest.mark.parametrize("name", ["lqr-tension", "lqr-combined"])
@@ -170,10 +175,7 @@ def test_zero_trim_sample_equals_per_sample(mill_model):
         runs[loop] = simulate(mill_model, get_scenario("steady"), ctrl, duration=0.3, seed=2, loop=loop)
     a, b = runs["per_sample"], runs["compiled"]
     assert b.solver["loop"] == "compiled"
-    worst, sig = _worst(a, b)
-    assert worst < RTOL, (sig, worst)
-    for k in a.readings:
-        np.testing.assert_allclose(b.readings[k], a.readings[k], rtol=0, atol=RTOL * (np.ptp(a.readings[k]) or 1))
+    _same_record(a, b)
 
 
 @pytest.mark.parametrize("name, sensors", [("lqr-drive+ekf", {"encoder_counts": 0, "delay_steps": 1}),
@@ -191,10 +193,7 @@ def test_measurement_delay_equals_per_sample(mill_model, name, sensors):
         runs[loop] = simulate(mill_model, get_scenario("tail-out"), ctrl, est, duration=0.6, sensors=sensors, loop=loop)
     a, b = runs["per_sample"], runs["compiled"]
     assert b.solver["loop"] == "compiled"
-    worst, sig = _worst(a, b)
-    assert worst < RTOL, (sig, worst)
-    for k in a.readings:
-        np.testing.assert_allclose(b.readings[k], a.readings[k], rtol=0, atol=RTOL * (np.ptp(a.readings[k]) or 1))
+    _same_record(a, b)
     # the delay is in the record: the first readings repeat the first sample's
     y = a.readings[f"{mill_model.stands[0]}.motor_torque"]
     assert y[0] == y[sensors["delay_steps"]]
@@ -212,10 +211,7 @@ def _field_pair(model, name, **kw):
 
 
 def _same_field_record(a, b):
-    worst, sig = _worst(a, b)
-    assert worst < RTOL, (sig, worst)
-    for k, v in a.readings.items():  # (a dropout reads NaN on both: equal)
-        np.testing.assert_allclose(b.readings[k], v, rtol=0, atol=RTOL * ((np.nanmax(v) - np.nanmin(v)) or 1))
+    _same_record(a, b)
     # the event detection ran on the same readings and load cells: the same events at the same samples
     assert a.detections == b.detections and len(a.detections) >= 2
     np.testing.assert_array_equal(b.p_detected, a.p_detected)
@@ -286,10 +282,7 @@ def test_ideal_faults_equal_per_sample(mill_model):
     a = _run(mill_model, "tail-out", "lqr-drive", "per_sample", duration=1.2, faults=faults)
     b = _run(mill_model, "tail-out", "lqr-drive", "auto", duration=1.2, faults=faults)
     assert b.solver["loop"] == "compiled"
-    worst, sig = _worst(a, b)
-    assert worst < RTOL, (sig, worst)
-    for k in a.readings:
-        np.testing.assert_allclose(b.readings[k], a.readings[k], rtol=0, atol=RTOL * (np.ptp(a.readings[k]) or 1))
+    _same_record(a, b)
     # the bias is in the readings: their mean offset over the fault's 0.9 s is 2e4 N m, within 3e3 (the
     # reading's noise, 1e4 N m white, averages to 1e4 / sqrt(900) ~ 330 N m; the gain error is 0)
     w = slice(int(np.searchsorted(a.t, 4.3 + 1e-9)), a.t.size - 1)
