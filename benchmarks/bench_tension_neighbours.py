@@ -138,18 +138,19 @@ def plot(rows, ref, extra, path):
     lines = [p for p in extra if p["spec"].startswith(NMPC_LINES)]
     new = [p for p in extra if p["spec"].startswith(NMPC_SHIPPED + ":weights.")]
     held = [p for p in extra if p not in lines and p not in new]
-    if lines:
-        nb_l = [max(p["nb"].values()) for p in lines]
-        ax.plot(nb_l, [p["F3"] for p in lines], "^-", label="nmpc-tension+ekf, tooth lines, neighbour weight 1 ... 4")
-        for p, x in zip(lines, nb_l):
+
+    def weight_curve(points, marker, label):
+        """One curve over the neighbour weight, each point labelled with its weight."""
+        if not points:
+            return
+        nb = [max(p["nb"].values()) for p in points]
+        ax.plot(nb, [p["F3"] for p in points], marker, label=label)
+        for p, x in zip(points, nb):
             ax.annotate(p["spec"].rsplit("=", 1)[1], (x, p["F3"]), textcoords="offset points", xytext=(4, -10),
                         fontsize=7)
-    if new:
-        nb_n = [max(p["nb"].values()) for p in new]
-        ax.plot(nb_n, [p["F3"] for p in new], "D-", label="nmpc-tension+ekf (shipped: 1.2), neighbour weight 0.9 ... 2.2")
-        for p, x in zip(new, nb_n):
-            ax.annotate(p["spec"].rsplit("=", 1)[1], (x, p["F3"]), textcoords="offset points", xytext=(4, -10),
-                        fontsize=7)
+
+    weight_curve(lines, "^-", "nmpc-tension+ekf, tooth lines, neighbour weight 1 ... 4")
+    weight_curve(new, "D-", "nmpc-tension+ekf (shipped: 1.2), neighbour weight 0.9 ... 2.2")
     if held:
         ax.plot([max(p["nb"].values()) for p in held], [p["F3"] for p in held], "v",
                 label="nmpc-tension+ekf, disturbance held")
