@@ -16,10 +16,12 @@ pytestmark = pytest.mark.filterwarnings("ignore::vibctl.loop.scenarios.RunSpanWa
 
 from vibctl.loop.scenarios import get_scenario
 from vibctl.loop.simulate import simulate
+from vibctl.native.build import have_compiler
 from vibctl.plant.params import ParameterError
 from vibctl.registry import make_controller
 
 RTOL = 1e-9  # relative to each signal's range (see the module docstring)
+needs_cc = pytest.mark.skipif(not have_compiler(), reason="no C compiler (gcc or $CC) on this machine")
 
 
 def _run(model, scenario, name, loop, native=None, **kw):
@@ -149,10 +151,12 @@ def test_cli_loop_option(capsys, tmp_path):
     assert doc["solver"]["loop"] == "per_sample" and doc["solver"]["loop_reason"] == "loop=per_sample"
 
 
-def test_compiled_loop_builds_no_native_code(mill_model):
-    # the compiled loop calls the per-sample loop's native code (the structure's plant step, the filter's
+def test_compiled_loop_builds_no_native_code(mill_model, monkeypatch):
+    # the VM chunk calls the per-sample loop's native code (the structure's plant step, the filter's
     # sample): a plant of the same structure with other numbers runs without building a library
     from vibctl.native.build import build_count
+
+    monkeypatch.setenv("VIBCTL_CHUNK", "vm")
 
     # libraries in place for the structure of a changed plant: a number equal to another one of the plant
     # (the preset's F3.K) is one constant of the function, a drawn number its own, so the preset and a
@@ -162,8 +166,44 @@ def test_compiled_loop_builds_no_native_code(mill_model):
     b0 = build_count()
     r = _run(mill_model, "tail-out", "lqr-drive+ekf", "compiled", native=True, duration=0.3,
              plant_overrides={"F3.K": 9.0e6, "F3.J_L": 2.6e4})
-    assert r.solver["loop"] == "compiled"
+    assert r.solver["loop"] == "compiled" and r.solver["loop_chunk"] == "vm"
     assert build_count() == b0
+
+
+@needs_cc
+def test_c_chunk_compiles_once_for_two_plants(mill_model, monkeypatch):
+    # the C chunk: the plant's numbers, the filter's design data and the controller's gains are inputs of
+    # the one library, so a second drawn plant (its own trim, filter and LQR design) builds nothing; its
+    # record is the per-sample loop's (both run the same plant step and filter libraries; the controller's
+    # and the sensors' SX compiled without fused multiply-adds compute what CasADi's VM computes)
+    from vibctl.native.build import build_count
+
+    monkeypatch.delenv("VIBCTL_CHUNK", raising=False)
+    monkeypatch.delenv("VIBCTL_NO_CODEGEN", raising=False)
+    kw = dict(native=True, duration=0.3, sensors={"encoder_counts": 0})
+    a = _run(mill_model, "steady", "lqr-drive+ekf", "compiled", plant_overrides={"F3.K": 9.4e6, "F3.J_L": 2.5e4}, **kw)
+    assert a.solver["loop"] == "compiled" and a.solver["loop_chunk"] == "c", a.solver.get("loop_chunk_reason")
+    b0 = build_count()  # the first plant: at most the chunk's library built (the cache may hold it)
+    over = {"F3.K": 9.0e6, "F3.J_L": 2.6e4}
+    b = _run(mill_model, "steady", "lqr-drive+ekf", "compiled", plant_overrides=over, **kw)
+    assert b.solver["loop_chunk"] == "c" and build_count() == b0
+    ref = _run(mill_model, "steady", "lqr-drive+ekf", "per_sample", plant_overrides=over, **kw)
+    _same_record(ref, b)
+    assert not np.array_equal(a.signals["F3.shaft_torque"], b.signals["F3.shaft_torque"])  # two plants indeed
+
+
+def test_vm_chunk_setting(mill_model, monkeypatch):
+    # VIBCTL_CHUNK=vm: the VM chunk, named; its record is the C chunk's (both within rounding of the
+    # per-sample loop); a value out of range is one line naming the setting
+    runs = {}
+    for chunk in ("vm", "c"):
+        monkeypatch.setenv("VIBCTL_CHUNK", chunk)
+        runs[chunk] = _run(mill_model, "tail-out", "lqr-drive", "compiled", duration=0.4)
+    assert runs["vm"].solver["loop_chunk"] == "vm" and "VIBCTL_CHUNK=vm" in runs["vm"].solver["loop_chunk_reason"]
+    _same_record(runs["vm"], runs["c"])
+    monkeypatch.setenv("VIBCTL_CHUNK", "gpu")
+    with pytest.raises(ParameterError, match="VIBCTL_CHUNK='gpu'; valid: c, vm"):
+        _run(mill_model, "tail-out", "lqr-drive", "compiled", duration=0.05)
 
 
 def test_zero_trim_sample_equals_per_sample(mill_model):

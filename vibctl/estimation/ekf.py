@@ -1300,7 +1300,8 @@ class EKFSampleProgram:
     ``flags`` (:meth:`flags`) the queue's per sample.  ``p_new``, ``t_new`` are the schedule and time
     of the previous update (the interval that starts there), ``applied`` the basic automation's torque
     that acted (field; else one zero).  Where ``info[0]`` is not 1 or ``x_est`` is not finite Python
-    would restart the filter: the caller stops there.
+    would restart the filter: the caller stops there.  ``library`` is the native library ``function`` is
+    loaded from (None: the function is the SX sample itself).
 
     Parameters
     ----------
@@ -1312,6 +1313,7 @@ class EKFSampleProgram:
         nat = ekf._nat
         f = nat.function
         self.function = f if nat.lib is None else ca.external(f.name(), str(nat.lib))
+        self.library = nat.lib  # the native library of ``function`` (None: CasADi's VM runs it)
         self.key = (f.name(), str(nat.lib), id(f))  # what the function computes (one library per source)
         self.params = nat.params.copy()
         self.nx = ekf.nx

@@ -59,6 +59,7 @@ plant with states the design model lacks, a controller or estimator without a co
 from __future__ import annotations
 
 import hashlib
+import os
 import time
 
 import casadi as ca
@@ -67,12 +68,17 @@ import numpy as np
 from vibctl import interrupts
 from vibctl.loop.automation import AutomationProgram
 from vibctl.loop.stepping import compiled_step, per_plant_code, structure_function
-from vibctl.native.build import BufferedCall
+from vibctl.native.build import BufferedCall, have_compiler, library_of
+from vibctl.native.chunk import NativeChunk, chunk_library
+from vibctl.native.lifting import LiftError, lift, lifted_function
+from vibctl.plant.params import ParameterError
 
-__all__ = ["CHUNK", "LOOPS", "FIELD_COUNTS_REASON", "CompiledLoopStop", "unsupported", "run_compiled",
+__all__ = ["CHUNK", "CHUNK_C", "CHUNK_ENV", "LOOPS", "FIELD_COUNTS_REASON", "CompiledLoopStop", "unsupported",
+           "run_compiled", "chunk_path",
            "compile_seconds"]
 
-CHUNK = 250  # samples per compiled call
+CHUNK = 250  # samples per compiled call (the VM chunk)
+CHUNK_C = 250  # at most, samples per call of the C chunk (it stops where Python decides)
 MAPACCUM_BASE = 4  # the chunk as nested mapaccums of 4 (a flat one of 250 takes ~0.1 s to build)
 LOOPS = ("auto", "per_sample", "compiled")
 
@@ -212,10 +218,17 @@ class _Spec:
         return ca.Function("loop_readings", [x, angle, aq, noise, active, held], [raw, y, angle_n, aq_n, held_n])
 
 
-def _loop_function(spec: _Spec, plant, ctrl_prog):
+def _loop_function(spec: _Spec, plant, ctrl_prog, native: bool = False):
     """The loop's one-sample MX function on ``plant`` and the sizes of its state's parts: four calls, the
     sample's SX before the filter (readings, delay line, faults), the filter's native code, the SX after
-    it (controller, command, automation, actuation) and the plant's native step."""
+    it (controller, command, automation, actuation) and the plant's native step.
+
+    With ``native`` (the C chunk) the four calls are SX functions with their numbers as an input
+    (:mod:`vibctl.native.lifting`; the filter's sample and the structure's step from their symbolic
+    sources) and the function takes one more input, ``c``, all those numbers: returns
+    ``(function, sizes, nxz, c, signature)``, ``signature`` naming what the function computes but for
+    ``c`` (:class:`~vibctl.native.lifting.LiftError` where a part cannot take its numbers as an input).
+    Without: ``(function, sizes, nxz, None, None)``."""
     nx, nu, np_ = plant.nx, plant.nu, plant.np_
     ny, nw, ns, d, nf = spec.ny, spec.nw, spec.ns, spec.delay, spec.nf
     fc = ctrl_prog.function
@@ -274,6 +287,12 @@ def _loop_function(spec: _Spec, plant, ctrl_prog):
         tail = ca.vertcat(u, *flags_out)
     post = ca.Function("loop_post", [x, ys, xz, info, u_next, T_next, T_acted, a_s, sc, p, skip, lo, hi, inj, ff_true],
                        [up, ca.vertcat(*state_n), sc_n, tail])
+    if native:
+        calls, c_vals, c_sig, externals = _native_parts(spec, plant, pre, post, fe, est_prog)
+        m_c = ca.MX.sym("c", c_vals.size)
+        pre, fe_call, post, fs_n = (calls[i](m_c) for i in range(4))
+    else:
+        fe_call = fe
     # the sample: the four calls
     S = ca.MX.sym("S", sum(sizes))
     parts, k = [], 0
@@ -289,13 +308,17 @@ def _loop_function(spec: _Spec, plant, ctrl_prog):
     m_y, m_angle_n, m_aq, m_buf_n, m_held_n = pre(mx, mangle, maq, mbuf, m_noise, m_active, mheld)
     if fe is not None:
         applied = mT_acted if (spec.field and fe.nnz_in(5) == ns) else ca.DM.zeros(fe.nnz_in(5))
-        m_se_n, m_xz, m_info = fe(mse, m_y, mu_prev, m_p_prev, m_t_prev, applied, m_flags, ca.DM(est_prog.params))
+        m_se_n, m_xz, m_info = fe_call(mse, m_y, mu_prev, m_p_prev, m_t_prev, applied, m_flags,
+                                       ca.DM(est_prog.params))
     else:
         m_se_n, m_xz, m_info = mse, ca.MX(0, 1), ca.MX(0, 1)
     m_up, m_state, m_sc_n, m_tail = post(mx, m_y, m_xz, m_info, mu_next, mT_next, mT_acted, ma, msc, m_p, m_skip, m_lo,
                                          m_hi, m_inj, m_ff_true)
-    fs, c = _plant_step(plant, spec.dt, spec.n_sub)
-    x_n = fs(mx, m_up, m_p_plant, m_t) if c is None else fs(mx, m_up, m_p_plant, m_t, ca.DM(c))
+    if native:
+        x_n = fs_n(mx, m_up, m_p_plant, m_t)
+    else:
+        fs, c = _plant_step(plant, spec.dt, spec.n_sub)
+        x_n = fs(mx, m_up, m_p_plant, m_t) if c is None else fs(mx, m_up, m_p_plant, m_t, ca.DM(c))
     if spec.field:  # the state's order: x, u_prev, angle, aq, buf, held, a, u_next, T_next, T_acted, se, sc
         nu_, na = nu, spec.na
         st = m_state
@@ -305,7 +328,59 @@ def _loop_function(spec: _Spec, plant, ctrl_prog):
         S_n = ca.vertcat(x_n, m_state, m_angle_n, m_aq, m_buf_n, m_held_n, m_se_n, m_sc_n)
     outs = ca.vertcat(m_y, m_xz, m_tail)
     ins = [S, m_noise, m_p, m_t, m_lo, m_hi, m_inj, m_skip, m_flags, m_p_prev, m_t_prev, m_p_plant, m_active, m_ff_true]
-    return ca.Function("loop_sample", ins, [ca.densify(S_n), ca.densify(outs)]), sizes, nxz
+    if native:
+        f = ca.Function("loop_sample_c", ins + [m_c], [ca.densify(S_n), ca.densify(outs)])
+        sig = hashlib.sha1(repr((c_sig, sizes, nxz, [f.nnz_in(i) for i in range(f.n_in())],
+                                 [f.nnz_out(j) for j in range(f.n_out())], spec.field)).encode()).hexdigest()
+        return f, sizes, nxz, c_vals, sig, externals
+    return ca.Function("loop_sample", ins, [ca.densify(S_n), ca.densify(outs)]), sizes, nxz, None, None, None
+
+
+def _native_parts(spec: _Spec, plant, pre, post, fe, est_prog):
+    """The sample's four calls with their numbers as an input, for the C chunk.
+
+    The SX before and after the filter with their numbers as an input (:mod:`vibctl.native.lifting`,
+    compiled into the chunk's library), the filter's sample and the plant's step the per-sample loop's own
+    libraries (their numbers, the filter's design data and the plant's, inputs already).  Returns
+    ``(calls, c, signature, externals)``: ``calls[i](m_c)`` the i-th call (readings, filter, controller,
+    plant step) as a function of the MX inputs it had, reading its numbers from the slice of ``m_c``
+    (the function's input ``c``) that holds them; ``c`` those numbers; ``signature`` what the calls
+    compute but for ``c``; ``externals`` ``[(name, library)]`` of the filter and the step."""
+    lp, lq = lift(pre), lift(post)
+    g_pre, g_post = lifted_function(lp), lifted_function(lq)
+    externals = []
+    sig_fe = None
+    c_par = np.zeros(0)
+    if fe is not None:
+        lib = getattr(est_prog, "library", None)
+        if lib is None:
+            raise LiftError("the filter's sample has no native library")
+        externals.append((fe.name(), lib))
+        c_par = np.asarray(est_prog.params, dtype=float)
+        sig_fe = (fe.name(), str(lib))
+    fs, c_step = _plant_step(plant, spec.dt, spec.n_sub)
+    lib = library_of(fs)
+    if lib is None:
+        raise LiftError("the plant's step has no native library")
+    externals.append((fs.name(), lib))
+    c_step = np.zeros(0) if c_step is None else np.asarray(c_step, dtype=float)
+    pieces = [lp.constants, c_par, lq.constants, c_step]
+    offs = np.cumsum([0] + [v.size for v in pieces])
+
+    def part(j):
+        return lambda m_c: m_c[int(offs[j]):int(offs[j + 1])]
+
+    c_pre, c_p, c_post, c_s = (part(j) for j in range(4))
+    with_c = c_step.size > 0
+    calls = (lambda m_c: (lambda *a: g_pre(*a, c_pre(m_c))),
+             lambda m_c: (lambda *a: fe(*a[:-1], c_p(m_c))),  # the design data an input, not a constant
+             lambda m_c: (lambda *a: g_post(*a, c_post(m_c))),
+             lambda m_c: (lambda *a: fs(*a, c_s(m_c)) if with_c else fs(*a)))
+    # the libraries' names and sizes are what the chunk's source holds of them (their code is called)
+    sizes_ext = [(fn.name(), [fn.nnz_in(i) for i in range(fn.n_in())], [fn.nnz_out(i) for i in range(fn.n_out())],
+                  fn.sz_arg(), fn.sz_res(), fn.sz_iw(), fn.sz_w()) for fn in ([fe] if fe is not None else []) + [fs]]
+    sig = (lp.signature, lq.signature, sig_fe is not None, sizes_ext, tuple(v.size for v in pieces))
+    return calls, np.concatenate(pieces), sig, externals
 
 
 def _chunk_function(f: ca.Function) -> ca.Function:
@@ -316,6 +391,108 @@ def _chunk_function(f: ca.Function) -> ca.Function:
     g = f.mapaccum("loop_chunk", CHUNK, [0], [0], {"base": MAPACCUM_BASE})
     _TIMES["compile_s"] += time.perf_counter() - t0
     return g
+
+
+class _VMChunk:
+    """The chunk in CasADi's virtual machine: the ``mapaccum`` of :data:`CHUNK` samples on bound buffers."""
+
+    kind = "vm"
+    length = CHUNK
+
+    def __init__(self, f: ca.Function):
+        self.call = BufferedCall(f)
+
+    def bind_fixed(self, fixed: dict) -> None:
+        """The per-sample inputs known before the run (``{input: (samples + CHUNK, nnz)}``)."""
+        self.fixed = fixed
+
+    def run(self, k0: int, n: int, state: np.ndarray, dyn: dict):
+        """Samples ``k0 .. k0 + n - 1`` from ``state`` (``dyn``: this chunk's other inputs, a row per sample of
+        the chunk): ``(states, outputs, n)``, a column per sample."""
+        a = self.call.args
+        a[0][:] = state
+        for i, R in self.fixed.items():
+            a[i][:] = R[k0:k0 + CHUNK].ravel()
+        for i, R in dyn.items():
+            a[i][:] = R.ravel()
+        self.call()
+        Sx = self.call.res[0].reshape((-1, CHUNK), order="F")[:, :n]
+        O = self.call.res[1].reshape((-1, CHUNK), order="F")[:, :n]
+        return Sx, O, n
+
+
+class _CChunk:
+    """The chunk compiled to C (:class:`~vibctl.native.chunk.NativeChunk`): up to :data:`CHUNK_C` samples, the
+    loop stopping after the first sample where Python decides or the plant's state is not finite; the
+    numbers of the plant, the filter and the controller an input."""
+
+    kind = "c"
+    length = None
+
+    def __init__(self, f: ca.Function, lib, c: np.ndarray, externals):
+        self.length = CHUNK_C
+        self.chunk = NativeChunk(f, lib, CHUNK_C, externals)
+        self.c = np.ascontiguousarray(c, dtype=float)
+        self.chunk.bind(f.n_in() - 1, self.c, per_sample=False)
+
+    def bind_fixed(self, fixed: dict) -> None:
+        for i, R in fixed.items():
+            self.chunk.bind(i, R)
+
+    def run(self, k0: int, n: int, state: np.ndarray, dyn: dict):
+        ch = self.chunk
+        ch.bind(0, state, per_sample=False)
+        for i, R in dyn.items():
+            ch.bind(i, R, origin=k0)
+        done = ch(k0, n)
+        return ch.S[:done].T, ch.O[:done].T, done
+
+
+CHUNK_ENV = "VIBCTL_CHUNK"
+"""The environment variable choosing the compiled loop's chunk: ``c`` (default where a C compiler exists) or
+``vm`` (CasADi's virtual machine)."""
+
+
+def chunk_path() -> tuple[str, str | None]:
+    """The chunk the compiled loop runs: ``("c", None)``, or ``("vm", why not C)``.
+
+    The C chunk (the whole sample compiled, :mod:`vibctl.native.chunk`) by default where a C compiler
+    exists; ``$VIBCTL_CHUNK=vm`` asks for CasADi's virtual machine, as does ``VIBCTL_NO_CODEGEN``.  A
+    run falls back to the VM chunk, naming why, where its sample cannot be compiled whole.
+    """
+    raw = os.environ.get(CHUNK_ENV, "").strip().lower()
+    if raw not in ("", "c", "vm"):
+        raise ParameterError(f"{CHUNK_ENV}={os.environ[CHUNK_ENV]!r}; valid: c, vm, or unset (c where a compiler "
+                             "exists)")
+    if raw == "vm":
+        return "vm", f"{CHUNK_ENV}=vm"
+    if os.environ.get("VIBCTL_NO_CODEGEN"):
+        return "vm", "VIBCTL_NO_CODEGEN is set"
+    if not have_compiler():
+        return "vm", "no C compiler"
+    return "c", None
+
+
+_C_LIBS: dict = {}  # per process: the C chunk's signature -> (sample function, library)
+
+
+def _c_chunk(spec: _Spec, plant, ctrl_prog):
+    """The C chunk's entry ``("c", function, sizes, nxz, library, c)`` and None, or ``(None, why not)``."""
+    try:
+        f, sizes, nxz, c, sig, externals = _loop_function(spec, plant, ctrl_prog, native=True)
+    except LiftError as e:
+        return None, f"the sample cannot be compiled whole ({str(e)[:120]})"
+    hit = _C_LIBS.get(sig)
+    if hit is None:
+        iu = spec.ny + nxz
+        lib = chunk_library(f, (iu + plant.nu, iu + plant.nu + 1, iu + plant.nu + 2), plant.nx,
+                            [name for name, _ in externals])
+        if lib is None:
+            return None, "the C chunk's library could not be built"
+        if len(_C_LIBS) >= CHUNK_CACHE:
+            _C_LIBS.pop(next(iter(_C_LIBS)))
+        hit = _C_LIBS[sig] = (f, lib)
+    return ("c", hit[0], sizes, nxz, hit[1], c, externals), None
 
 
 def _segments(faults, plant, t: np.ndarray, N: int) -> list:
@@ -448,19 +625,28 @@ def run_compiled(cond, controller, estimator, ctx, X: np.ndarray, U_inj, actuato
         pkey = (id(fs), None if c_plant is None else hashlib.sha1(c_plant.tobytes()).hexdigest())
         if (key, pkey) not in cache:
             full = (base_key, pkey, key)
-            hit = _CHUNKS.get(full)
+            hit = _CHUNKS.get(full + (path[0],))
             if hit is None:
                 t0 = time.perf_counter()
-                f, sizes, nxz = _loop_function(spec, pl, p_)
+                if path[0] == "c":
+                    hit, why = _c_chunk(spec, pl, p_)
+                    if hit is None:  # this design or plant cannot be compiled whole: the VM chunk, said why
+                        path[0], path[1] = "vm", why
+                if hit is None:
+                    f, sizes, nxz = _loop_function(spec, pl, p_)[:3]
+                    hit = ("vm", _chunk_function(f), sizes, nxz, None, None, None)
                 _TIMES["compile_s"] += time.perf_counter() - t0
-                hit = (_chunk_function(f), sizes, nxz)
                 if len(_CHUNKS) >= CHUNK_CACHE:
                     _CHUNKS.pop(next(iter(_CHUNKS)))
-                _CHUNKS[full] = hit
+                _CHUNKS[full + (hit[0],)] = hit
             # the function is shared, its buffers are this run's (concurrent runs of one process)
-            cache[(key, pkey)] = (BufferedCall(hit[0]), *hit[1:])
+            kind, f, sizes, nxz, lib, c, externals = hit
+            runner = _CChunk(f, lib, c, externals) if kind == "c" else _VMChunk(f)
+            runner.bind_fixed(fixed)
+            cache[(key, pkey)] = (runner, sizes, nxz)
         return cache[(key, pkey)]
 
+    path = list(chunk_path())  # the C chunk, or the VM chunk and why
     seg = 0
     call, sizes, nxz = loop_call(prog, segments[0][2])
     offs = np.cumsum((0,) + sizes)
@@ -478,38 +664,31 @@ def run_compiled(cond, controller, estimator, ctx, X: np.ndarray, U_inj, actuato
         while segments[seg][1] <= k0:
             seg += 1
         call, sizes, nxz = loop_call(prog, segments[seg][2])
-        n = min(CHUNK, N - k0, segments[seg][1] - k0)
-        a = call.args
-        a[0][:] = state
-        skip_rows = np.concatenate([skip[k0:k0 + n], np.zeros(CHUNK - n)])
-        a[7][:] = skip_rows
+        L = call.length
+        n = min(L, N - k0, segments[seg][1] - k0)
+        dyn = {7: np.concatenate([skip[k0:k0 + n], np.zeros(L - n)])}
         if est_prog is not None:
-            a[8][:] = est_prog.flags(CHUNK).ravel()
-        for i, R in fixed.items():
-            a[i][:] = R[k0:k0 + CHUNK].ravel()
+            fl = est_prog.flags(n)
+            dyn[8] = np.concatenate([fl, np.repeat(fl[-1:], L - n, axis=0)]) if L > n else fl
         if field:  # the detected schedule: as detected before kd, ahead from there
-            kb = min(k0 + CHUNK, N)
-            Pd = np.empty((P.shape[0], CHUNK))
+            kb = min(k0 + L, N)
+            Pd = np.empty((P.shape[0], L))
             Pd[:, :kd - k0] = cond.P_seen[:, k0:kd]
             if kb > kd:
                 Pd[:, kd - k0:kb - k0] = cond.schedule_ahead(kd, kb)
             Pd[:, kb - k0:] = Pd[:, kb - k0 - 1:kb - k0]
             Pprev = np.concatenate([cond.P_seen[:, k0 - 1:k0] if k0 else np.zeros((P.shape[0], 1)), Pd[:, :-1]], axis=1)
-            Pplant = P[:, k0:k0 + CHUNK].copy()
-            if Pplant.shape[1] < CHUNK:
-                Pplant = np.concatenate([Pplant, np.repeat(Pplant[:, -1:], CHUNK - Pplant.shape[1], axis=1)], axis=1)
-            Pplant[np.ix_(i_lff, np.arange(kd - k0, CHUNK))] = Pprev[np.ix_(i_lff, np.arange(kd - k0, CHUNK))]
-            a[2][:] = Pd.ravel(order="F")
-            a[9][:] = Pprev.ravel(order="F")
-            a[11][:] = Pplant.ravel(order="F")
+            Pplant = P[:, k0:k0 + L].copy()
+            if Pplant.shape[1] < L:
+                Pplant = np.concatenate([Pplant, np.repeat(Pplant[:, -1:], L - Pplant.shape[1], axis=1)], axis=1)
+            Pplant[np.ix_(i_lff, np.arange(kd - k0, L))] = Pprev[np.ix_(i_lff, np.arange(kd - k0, L))]
+            dyn[2], dyn[9], dyn[11] = Pd.T.copy(), Pprev.T.copy(), Pplant.T.copy()  # samples as rows
         try:
-            call()
-        except RuntimeError as e:  # CasADi's evaluation failed: this case on the per-sample loop
+            Sx, O, n = call.run(k0, n, state, dyn)
+        except RuntimeError as e:  # the evaluation failed: this case on the per-sample loop
             raise CompiledLoopStop(k0, f"the compiled chunk from sample {k0} failed ({str(e).splitlines()[0][:120]})") \
                 from None
         chunks += 1
-        Sx = call.res[0].reshape((-1, CHUNK), order="F")[:, :n]
-        O = call.res[1].reshape((-1, CHUNK), order="F")[:, :n]
         ev_c, ev_e, bad = O[iu + nu], O[iu + nu + 1], O[iu + nu + 2]
         stop = np.flatnonzero((ev_c > 0) | (ev_e > 0) | (bad > 0))
         xn = Sx[:plant.nx]
@@ -598,7 +777,7 @@ def run_compiled(cond, controller, estimator, ctx, X: np.ndarray, U_inj, actuato
     if xhat_log is not None and N >= 1:
         xhat_log[:, N] = xhat_log[:, N - 1]
     cond.finish(N)
-    figures = {"chunks": chunks, "python_samples": python_samples}
+    figures = {"chunks": chunks, "python_samples": python_samples, "chunk": path[0], "chunk_reason": path[1]}
     return xhat_log, step_times, 0, None, counts["clipped"], figures
 
 

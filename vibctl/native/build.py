@@ -36,7 +36,7 @@ import numpy as np
 from vibctl.plant.params import ParameterError
 
 __all__ = ["compiled", "native_library", "native_flags", "cflags", "CFLAGS_ENV", "CFlagsError", "cache_dir",
-           "have_compiler", "verified", "publish", "BufferedCall", "build_count"]
+           "have_compiler", "verified", "publish", "BufferedCall", "build_count", "library_of"]
 
 CFLAGS_ENV = "VIBCTL_CFLAGS"
 """The environment variable whose flags replace the optimization flags of every native build."""
@@ -248,10 +248,12 @@ def native_flags() -> tuple[str, ...]:
 
 
 def native_library(f: ca.Function, flags: tuple[str, ...] | None = None, codegen_options: dict | None = None,
-                   prefix: str = "") -> Path | None:
+                   prefix: str = "", extra_source: str = "") -> Path | None:
     """Shared library of the C code CasADi generates for ``f``, built once with gcc and cached.
 
     ``flags``: the optimization flags, default ``cflags("default")`` (``-O2`` or ``$VIBCTL_CFLAGS``).
+    ``extra_source``: C appended to CasADi's source (functions of the library's own that call ``f``,
+    e.g. :mod:`vibctl.native.chunk`'s loop over samples); it is part of the source hashed.
     The cache key is the hash of the generated source, the flags and the CasADi
     version; a library is published atomically (no half-written file in the cache).
     If ``flags`` contain ``-march=native`` and the build fails, it is retried
@@ -265,7 +267,7 @@ def native_library(f: ca.Function, flags: tuple[str, ...] | None = None, codegen
     try:
         cg = ca.CodeGenerator(f.name() + ".c", {"with_header": False, **(codegen_options or {})})
         cg.add(f)
-        src = cg.dump()
+        src = cg.dump() + extra_source
     except Exception:  # noqa: BLE001 - a function CasADi cannot generate stays interpreted
         return None
     key = hashlib.sha1((src + " ".join(flags) + ca.__version__).encode()).hexdigest()[:16]
@@ -310,7 +312,22 @@ def compiled(f: ca.Function, flags: tuple[str, ...] | None = None) -> ca.Functio
     9.0
     """
     lib = native_library(f, flags)
-    return f if lib is None else ca.external(f.name(), str(lib))
+    if lib is None:
+        return f
+    g = ca.external(f.name(), str(lib))
+    if len(_LIBRARY_OF) >= 256:
+        _LIBRARY_OF.pop(next(iter(_LIBRARY_OF)))
+    _LIBRARY_OF[id(g)] = (g, lib)
+    return g
+
+
+_LIBRARY_OF: dict = {}  # per process: id of a function compiled() returned -> (function, its library)
+
+
+def library_of(f: ca.Function) -> Path | None:
+    """The library :func:`compiled` loaded ``f`` from (None: ``f`` is not such a function, or is an older one)."""
+    hit = _LIBRARY_OF.get(id(f))
+    return hit[1] if hit is not None and hit[0] is f else None
 
 
 class BufferedCall:
