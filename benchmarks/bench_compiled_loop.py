@@ -67,11 +67,21 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--json", default=None, metavar="OUT.json")
+    ap.add_argument("--cold-cache", action="store_true",
+                    help="an empty native cache (a temporary folder): the first runs compile every library, the C "
+                         "chunk's one-off compile time is measured")
+    ap.add_argument("--cases", default=None, metavar="I,J", help="only these cases (0-based indices)")
     a = ap.parse_args(argv)
     if a.repeats < 1:
         print("bench_compiled_loop: --repeats must be an integer >= 1", file=sys.stderr)
         return 2
+    if a.cold_cache:
+        import tempfile
+
+        tmp = tempfile.TemporaryDirectory(prefix="vibctl-bench-cache-")
+        os.environ["VIBCTL_CACHE"] = tmp.name
     from vibctl.loop.compiled import compile_seconds
+    from vibctl.native.build import build_count
     from vibctl.loop.scenarios import get_scenario
     from vibctl.plant.model import build_model
     from vibctl.plant.presets import load_preset
@@ -86,34 +96,65 @@ def main(argv=None) -> int:
              ("ideal lqr-drive", "lqr-drive", "ideal", None, "tail-out", None, "auto"),
              ("steady ideal lqr-drive+ekf (native)", "lqr-drive+ekf", "ideal", True, "steady", None, "auto"),
              ("steady ideal lqr-drive", "lqr-drive", "ideal", None, "steady", None, "auto")]
-    out = {"preset": "csp-f2-f4", "repeats": a.repeats, "load_average": os.getloadavg(),
-           "cases": {}}
-    for label, name, cond, native, scen, sens, fast in cases:
-        sc = get_scenario(scen)
-        c0 = compile_seconds()
-        first, t_first = _case(model, sc, name, cond, native, fast, sens)  # builds what the compiled loop needs
-        build_s = compile_seconds() - c0
-        per, comp = [], []
-        for _ in range(a.repeats):
-            per.append(_case(model, sc, name, cond, native, "per_sample", sens))
-            comp.append(_case(model, sc, name, cond, native, fast, sens))
-        rp, rc = per[0][0], comp[0][0]
-        med = lambda runs, i: float(np.median([(w if i else r.wall_time_s) for r, w in runs]))  # noqa: E731
-        row = {"loop_per_sample": rp.solver["loop"], "loop_auto": rc.solver["loop"], "loop_asked": fast,
-               "loop_reason": rc.solver.get("loop_reason"),
-               "run_s_per_sample": med(per, 1), "run_s_auto": med(comp, 1),
-               "loop_s_per_sample": med(per, 0), "loop_s_auto": med(comp, 0),
-               "first_run_s": t_first, "compile_s": build_s, "worst_signal_difference": _worst(rp, rc),
-               "status": [rp.status, rc.status]}
-        row["ratio_run"] = row["run_s_per_sample"] / row["run_s_auto"]
-        row["ratio_loop"] = row["loop_s_per_sample"] / row["loop_s_auto"]
-        out["cases"][label] = row
-        print(f"{label:38s} loop {row['loop_per_sample']}/{row['loop_auto']:10s} run {row['run_s_per_sample']:.3f} s"
-              f" / {row['run_s_auto']:.3f} s = {row['ratio_run']:.1f}x  loop {row['loop_s_per_sample']:.3f} s / "
-              f"{row['loop_s_auto']:.3f} s = {row['ratio_loop']:.1f}x  build {build_s:.2f} s  "
-              f"diff {row['worst_signal_difference']:.1e}" + (f"  ({row['loop_reason']})" if row["loop_reason"] else ""),
-              flush=True)
-    print(f"load average {out['load_average']}")
+    if a.cases is not None:
+        try:
+            pick = [int(v) for v in a.cases.split(",")]
+            if not all(0 <= v < len(cases) for v in pick):
+                raise ValueError
+        except ValueError:
+            print(f"bench_compiled_loop: --cases must be indices 0..{len(cases) - 1} separated by commas",
+                  file=sys.stderr)
+            return 2
+        cases = [cases[v] for v in pick]
+    out = {"preset": "csp-f2-f4", "repeats": a.repeats, "cold_cache": a.cold_cache, "load_average_start": os.getloadavg(), "cases": {}}
+    chunk_env = os.environ.get("VIBCTL_CHUNK")
+    try:
+        for label, name, cond, native, scen, sens, fast in cases:
+            sc = get_scenario(scen)
+            build = {}
+            for chunk in ("vm", "c"):  # the first run of each chunk builds what it needs (C: its library)
+                os.environ["VIBCTL_CHUNK"] = chunk
+                c0, b0 = compile_seconds(), build_count()
+                first, t_first = _case(model, sc, name, cond, native, fast, sens)
+                build[chunk] = {"first_run_s": t_first, "compile_s": compile_seconds() - c0,
+                                "libraries_built": build_count() - b0, "chunk": first.solver.get("loop_chunk"),
+                                "chunk_reason": first.solver.get("loop_chunk_reason")}
+            runs = {"per_sample": [], "vm": [], "c": []}
+            for _ in range(a.repeats):  # interleaved rounds: a change of the machine's load scales every side
+                runs["per_sample"].append(_case(model, sc, name, cond, native, "per_sample", sens))
+                for chunk in ("vm", "c"):
+                    os.environ["VIBCTL_CHUNK"] = chunk
+                    runs[chunk].append(_case(model, sc, name, cond, native, fast, sens))
+            rp = runs["per_sample"][0][0]
+            med = lambda rs, i: float(np.median([(w if i else r.wall_time_s) for r, w in rs]))  # noqa: E731
+            row = {"loop_asked": fast, "loop_per_sample": rp.solver["loop"]}
+            for k in ("per_sample", "vm", "c"):
+                r = runs[k][0][0]
+                row[k] = {"loop": r.solver["loop"], "chunk": r.solver.get("loop_chunk"),
+                          "loop_reason": r.solver.get("loop_reason"), "run_s": med(runs[k], 1),
+                          "loop_s": med(runs[k], 0), "status": r.status,
+                          "worst_signal_difference": _worst(rp, r) if k != "per_sample" else 0.0}
+                if k != "per_sample":
+                    row[k]["ratio_run"] = row["per_sample"]["run_s"] / row[k]["run_s"]
+                    row[k]["ratio_loop"] = row["per_sample"]["loop_s"] / row[k]["loop_s"]
+                    row[k].update(build[k])
+            row["c_vs_vm_difference"] = _worst(runs["vm"][0][0], runs["c"][0][0])
+            out["cases"][label] = row
+            ps, vm, cc = row["per_sample"], row["vm"], row["c"]
+            print(f"{label:38s} per-sample run {ps['run_s']:.3f} s loop {ps['loop_s']:.3f} s | "
+                  f"VM ({vm['loop']}) run {vm['run_s']:.3f} s = {vm['ratio_run']:.1f}x loop {vm['loop_s']:.3f} s = "
+                  f"{vm['ratio_loop']:.1f}x | C ({cc['loop']}/{cc['chunk']}) run {cc['run_s']:.3f} s = "
+                  f"{cc['ratio_run']:.1f}x loop {cc['loop_s']:.3f} s = {cc['ratio_loop']:.1f}x | C build "
+                  f"{cc['compile_s']:.2f} s ({cc['libraries_built']} libraries) | diff VM {vm['worst_signal_difference']:.1e}"
+                  f" C {cc['worst_signal_difference']:.1e} C-VM {row['c_vs_vm_difference']:.1e}"
+                  + (f"  ({cc['loop_reason']})" if cc["loop_reason"] else ""), flush=True)
+    finally:
+        if chunk_env is None:
+            os.environ.pop("VIBCTL_CHUNK", None)
+        else:
+            os.environ["VIBCTL_CHUNK"] = chunk_env
+    out["load_average_end"] = os.getloadavg()
+    print(f"load average {out['load_average_start']} -> {out['load_average_end']}")
     if a.json:
         from vibctl.io import write_atomic
 

@@ -13,16 +13,27 @@ CasADi function
 of the loop state ``S`` (plant state, the command that acted, the encoders' angles, the readings'
 delay line, the estimator's and the controller's state vectors; ``p_k`` the schedule the estimator
 and the controller see, ``p_plant_k`` the plant's, ``active_k`` the sensor faults acting, ``ff_k``
-the plant's load feedforward the basic automation replaces), and its ``mapaccum`` over
-:data:`CHUNK` samples is one call from Python.  The sample is four calls: an SX function before the
+the plant's load feedforward the basic automation replaces), and a chunk of up to :data:`CHUNK`
+samples is one call from Python.  The sample is four calls: an SX function before the
 filter (readings, delay line, faults), the filter's native sample, an SX function after it
 (controller, command, automation, actuation) and the plant's native step.  The heavy parts are the
 per-sample loop's own native code: the plant's step of its mill structure
 (:func:`vibctl.loop.stepping.structure_function`, the plant's numbers an input: one library per
-structure) and the filter's one-call sample; CasADi's virtual machine runs
-the rest (sensors, the controller's gain law, the command's range), so nothing new is compiled to
-C and a study compiles nothing more than its per-sample runs would (:func:`compile_seconds`: the
-wall time of building the chunk functions).
+structure) and the filter's one-call sample.
+
+Two chunks run that sample (:func:`chunk_path`).  The C chunk (the default where a C compiler
+exists): the two SX functions with their numbers lifted to an input (:mod:`vibctl.native.lifting`:
+the sensors' gains, the controller's gains and matrices, the automation's numbers) compiled with the
+sample's wiring and a C loop over the chunk's samples into one library
+(:mod:`vibctl.native.chunk`, ``cflags("exact")``: no fused multiply-adds, so each operation is the
+virtual machine's), calling the filter's and the plant's libraries through pointers; the loop stops
+after the first sample where Python decides.  Every number (the plant's, the filter's design data,
+the controller's) is one input vector, so the library is one per mill structure and design shape:
+a study over drawn plants compiles it once.  The VM chunk (``VIBCTL_CHUNK=vm``, no compiler,
+``VIBCTL_NO_CODEGEN``, or a sample that cannot be lifted): CasADi's virtual machine runs the
+sample's ``mapaccum`` over :data:`CHUNK` samples, nothing new compiled.  The two give the same
+records bit for bit; ``solver["loop_chunk"]`` names the one that ran and ``loop_chunk_reason`` why
+not C (:func:`compile_seconds`: the wall time of building the chunk functions and libraries).
 
 Under field conditions the sample also holds the basic automation
 (:class:`~vibctl.loop.automation.AutomationProgram`) and the actuation's one sample of computation
@@ -384,9 +395,9 @@ def _native_parts(spec: _Spec, plant, pre, post, fe, est_prog):
 
 
 def _chunk_function(f: ca.Function) -> ca.Function:
-    """The ``mapaccum`` over :data:`CHUNK` samples of the loop's sample ``f``.  Its heavy parts (the
-    plant's step, the filter's sample) are the per-sample loop's native code, called from CasADi's
-    virtual machine; nothing is compiled here."""
+    """The VM chunk: the ``mapaccum`` over :data:`CHUNK` samples of the loop's sample ``f``.  Its heavy
+    parts (the plant's step, the filter's sample) are the per-sample loop's native code, called from
+    CasADi's virtual machine; nothing is compiled here."""
     t0 = time.perf_counter()
     g = f.mapaccum("loop_chunk", CHUNK, [0], [0], {"base": MAPACCUM_BASE})
     _TIMES["compile_s"] += time.perf_counter() - t0
@@ -532,10 +543,12 @@ def run_compiled(cond, controller, estimator, ctx, X: np.ndarray, U_inj, actuato
     Returns
     -------
     ``(xhat_log, step_times, failures, first_error, clipped, figures)`` as the per-sample loop, with
-    ``figures``: ``{"chunks", "python_samples"}``.
+    ``figures``: ``{"chunks", "python_samples", "chunk", "chunk_reason"}`` (the chunk that ran, ``"c"``
+    or ``"vm"``, and why not C; see :func:`chunk_path`).
 
     Raises
     ------
+    ParameterError : ``$VIBCTL_CHUNK`` out of range (before any sample).
     CompiledLoopStop : a sample this path does not follow (an estimator restart, a controller failure,
         a strip tearing), or a program not offered: the caller runs the case on the per-sample loop.
     """
