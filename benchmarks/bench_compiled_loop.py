@@ -59,6 +59,9 @@ def _case(model, scenario, name, conditions, native, loop, sensors=None):
     return r, time.perf_counter() - t0
 
 
+PARTS = ("setup", "build", "inputs", "chunks", "detect", "record", "decide")  # solver["loop_<part>_s"]
+
+
 def _worst(a, b) -> float:
     return max(float(np.max(np.abs(v - b.signals[k]))) / (float(np.ptp(v)) or 1.0) for k, v in a.signals.items())
 
@@ -134,7 +137,9 @@ def main(argv=None) -> int:
                           "loop_reason": r.solver.get("loop_reason"), "run_s": med(runs[k], 1),
                           "loop_s": med(runs[k], 0), "status": r.status,
                           "worst_signal_difference": _worst(rp, r) if k != "per_sample" else 0.0}
-                if k != "per_sample":
+                if k != "per_sample":  # where the compiled loop's time went (medians over the repeats)
+                    row[k]["seconds"] = {p: float(np.median([r_.solver.get(f"loop_{p}_s", np.nan) for r_, _ in runs[k]]))
+                                         for p in PARTS}
                     row[k]["ratio_run"] = row["per_sample"]["run_s"] / row[k]["run_s"]
                     row[k]["ratio_loop"] = row["per_sample"]["loop_s"] / row[k]["loop_s"]
                     row[k].update(build[k])
@@ -148,6 +153,9 @@ def main(argv=None) -> int:
                   f"{cc['compile_s']:.2f} s ({cc['libraries_built']} libraries) | diff VM {vm['worst_signal_difference']:.1e}"
                   f" C {cc['worst_signal_difference']:.1e} C-VM {row['c_vs_vm_difference']:.1e}"
                   + (f"  ({cc['loop_reason']})" if cc["loop_reason"] else ""), flush=True)
+            for k in ("vm", "c"):
+                print(f"{'':38s}   {k} loop's time: " + ", ".join(f"{p} {row[k]['seconds'][p]:.3f}" for p in PARTS)
+                      + " s", flush=True)
     finally:
         if chunk_env is None:
             os.environ.pop("VIBCTL_CHUNK", None)

@@ -1331,6 +1331,9 @@ class EKFSampleProgram:
             m = nq + new
             out[k] = e._flag_table[m][new]
             nq, new = m - (m > e.delay), True
+            if nq == e.delay:  # the queue full: every later update has the flags of a full queue
+                out[k + 1:] = e._flag_table[e.delay + 1][True]
+                break
         return out
 
     def advance(self, s: np.ndarray, n: int, rejected: int, p_last: np.ndarray, t_last: float) -> None:
@@ -1339,10 +1342,10 @@ class EKFSampleProgram:
             return
         e = self.ekf
         nat = e._nat
-        nq, new = e._nq, e._p_prev is not None
-        for _ in range(n):
-            m = nq + new
-            nq, new = m - (m > e.delay), True
+        m = e._nq + (e._p_prev is not None)
+        nq = m - (m > e.delay)
+        if n > 1:  # each later update queues one more reading, up to a full queue
+            nq = min(nq + n - 1, e.delay) if nq <= e.delay else nq
         e._nq = nq
         nat.cur[:] = s
         e.rejected += int(rejected)

@@ -552,6 +552,8 @@ def run_compiled(cond, controller, estimator, ctx, X: np.ndarray, U_inj, actuato
     CompiledLoopStop : a sample this path does not follow (an estimator restart, a controller failure,
         a strip tearing), or a program not offered: the caller runs the case on the per-sample loop.
     """
+    t_start, build0 = time.perf_counter(), _TIMES["compile_s"]
+    path = list(chunk_path())  # the C chunk, or the VM chunk and why (a bad setting: before any work)
     model, plant, t, P = ctx.model, cond.plant, cond.t, cond.P
     faults = cond.faults if faults is None else faults
     N = t.size - 1
@@ -631,7 +633,17 @@ def run_compiled(cond, controller, estimator, ctx, X: np.ndarray, U_inj, actuato
                                                 *(np.asarray(act[k]).tobytes() for k in
                                                   ("torque_inputs", "speed_integrals"))))
 
+    seen = {}  # (program, overrides) -> their entry of cache (no hashing per chunk)
+
     def loop_call(p_, ov):
+        hit = seen.get((id(p_), ov))
+        if hit is not None and hit[0] is p_:
+            return hit[1]
+        out = _loop_call(p_, ov)
+        seen[(id(p_), ov)] = (p_, out)
+        return out
+
+    def _loop_call(p_, ov):
         key = getattr(p_, "key", None) or hashlib.sha1(p_.function.serialize().encode()).hexdigest()
         pl = seg_plants[ov]
         fs, c_plant = _plant_step(pl, dt, n_sub)
@@ -659,7 +671,6 @@ def run_compiled(cond, controller, estimator, ctx, X: np.ndarray, U_inj, actuato
             cache[(key, pkey)] = (runner, sizes, nxz)
         return cache[(key, pkey)]
 
-    path = list(chunk_path())  # the C chunk, or the VM chunk and why
     seg = 0
     call, sizes, nxz = loop_call(prog, segments[0][2])
     offs = np.cumsum((0,) + sizes)
@@ -672,6 +683,19 @@ def run_compiled(cond, controller, estimator, ctx, X: np.ndarray, U_inj, actuato
     iu = ny + nxz
     nu, ns = plant.nu, spec.ns
     t_loop = time.perf_counter()
+    # where the run's time goes (s): set-up, building functions and libraries, each chunk's inputs, the
+    # chunks' calls, the event detection, the record's assembly, Python's decisions (gain scheduling)
+    secs = dict.fromkeys(("setup", "build", "inputs", "chunks", "detect", "record", "decide"), 0.0)
+    mark = [t_start, build0]
+
+    def lap(part):
+        """The time since the last lap to ``part``, what was spent building functions to ``build``."""
+        now, b = time.perf_counter(), _TIMES["compile_s"]
+        secs[part] += (now - mark[0]) - (b - mark[1])
+        secs["build"] += b - mark[1]
+        mark[0], mark[1] = now, b
+
+    lap("setup")
     while k0 < N:
         interrupts.check()
         while segments[seg][1] <= k0:
@@ -696,12 +720,14 @@ def run_compiled(cond, controller, estimator, ctx, X: np.ndarray, U_inj, actuato
                 Pplant = np.concatenate([Pplant, np.repeat(Pplant[:, -1:], L - Pplant.shape[1], axis=1)], axis=1)
             Pplant[np.ix_(i_lff, np.arange(kd - k0, L))] = Pprev[np.ix_(i_lff, np.arange(kd - k0, L))]
             dyn[2], dyn[9], dyn[11] = Pd.T.copy(), Pprev.T.copy(), Pplant.T.copy()  # samples as rows
+        lap("inputs")
         try:
             Sx, O, n = call.run(k0, n, state, dyn)
         except RuntimeError as e:  # the evaluation failed: this case on the per-sample loop
             raise CompiledLoopStop(k0, f"the compiled chunk from sample {k0} failed ({str(e).splitlines()[0][:120]})") \
                 from None
         chunks += 1
+        lap("chunks")
         ev_c, ev_e, bad = O[iu + nu], O[iu + nu + 1], O[iu + nu + 2]
         stop = np.flatnonzero((ev_c > 0) | (ev_e > 0) | (bad > 0))
         xn = Sx[:plant.nx]
@@ -736,6 +762,7 @@ def run_compiled(cond, controller, estimator, ctx, X: np.ndarray, U_inj, actuato
                         keep, ends = k - k0, False
                     break
                 k += 1
+            lap("detect")
         if keep:
             ks = slice(k0, k0 + keep)
             X[:, k0 + 1:k0 + 1 + keep] = xn[:, :keep]
@@ -761,6 +788,7 @@ def run_compiled(cond, controller, estimator, ctx, X: np.ndarray, U_inj, actuato
             hit = tear(X, P, k0 + 1, k0 + 1 + keep)
             if hit is not None:  # the plant's schedule changes there: the case on the per-sample loop
                 raise CompiledLoopStop(hit[0], "the strip tears (not followed by the compiled loop)")
+        lap("record")
         if ends:
             k0 = N + 1
             break
@@ -781,6 +809,7 @@ def run_compiled(cond, controller, estimator, ctx, X: np.ndarray, U_inj, actuato
             i_sc = (offs[11], offs[12])
             skip[k] = 1.0
             python_samples += 1
+            lap("decide")
     wall = time.perf_counter() - t_loop
     _finish(prog, state[i_sc[0]:i_sc[1]], counts)
     if auto_prog is not None:
@@ -790,7 +819,8 @@ def run_compiled(cond, controller, estimator, ctx, X: np.ndarray, U_inj, actuato
     if xhat_log is not None and N >= 1:
         xhat_log[:, N] = xhat_log[:, N - 1]
     cond.finish(N)
-    figures = {"chunks": chunks, "python_samples": python_samples, "chunk": path[0], "chunk_reason": path[1]}
+    figures = {"chunks": chunks, "python_samples": python_samples, "chunk": path[0], "chunk_reason": path[1],
+               **{f"{k}_s": round(v, 6) for k, v in secs.items()}}
     return xhat_log, step_times, 0, None, counts["clipped"], figures
 
 
