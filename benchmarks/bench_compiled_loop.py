@@ -15,26 +15,40 @@ Cases (``csp-f2-f4``, ``tail-out`` or ``steady`` at their default length, seed 0
 * the same two on ``steady`` (no strip event: no gain switch, whose redesign in Python both loops
   pay on ``tail-out``): the compiled chunks' own speed.
 
-Reported per case: the loop each side used, the median wall time of the run (``simulate`` from
-call to return: set-up, loop, outputs; and ``wall_time_s``: the loop alone), their ratios, the
-largest difference of any signal relative to its range, and the first run's extra time (building
-the chunk functions: ``compile_s``; no C is compiled by the compiled loop itself, it calls the
-per-sample loop's native plant and filter code).
+Reported per case, each on the per-sample loop, on the VM chunk (``VIBCTL_CHUNK=vm``: CasADi's
+virtual machine runs the sample's ``mapaccum``) and on the C chunk (the default: the sample and the
+loop over the chunk's samples compiled, ``vibctl.native.chunk``), in interleaved rounds: the loop
+each side used, the median wall time of the run (``simulate`` from call to return: set-up, loop,
+outputs; and ``wall_time_s``: the loop alone), the ratios to the per-sample loop, the largest
+difference of any signal relative to its range (against the per-sample loop, and C against VM),
+where the compiled loop's time went (``solver["loop_<part>_s"]``: set-up, building, each chunk's
+inputs, the chunks' calls, the detection, the record, Python's decisions) and, apart, each chunk's
+first run: its extra time (``compile_s``: building the chunk's functions and, for C, compiling its
+libraries: one per mill structure and design shape) and the libraries it compiled.
 
-    python benchmarks/bench_compiled_loop.py [--repeats 3] [--json OUT.json]
+    python benchmarks/bench_compiled_loop.py [--repeats 3] [--json OUT.json] [--cold-cache] [--cases 0,2]
 
-Measured (2 cores shared, load average 6.0-6.3, 3 repeats; loop times, per-sample / compiled):
-field tail-out lqr-drive+ekf with encoder_counts=0 0.938 / 0.332 s = 2.8x (run 1.024 / 0.425 s,
-difference 2.4e-13), forced compiled with the counts 1.416 / 0.427 s = 3.3x (difference 2.1e-2:
-a count crossed), pi 0.652 / 0.133 s = 4.9x (run 0.737 / 0.205 s, difference 0); ideal tail-out
-lqr-drive+ekf (native filter) 0.754 / 0.373 s = 2.0x, lqr-drive 0.411 / 0.225 s = 1.8x (each with
-two gain switches whose redesign, ~0.05 s each, both loops run in Python); steady lqr-drive+ekf
-0.592 / 0.193 s = 3.1x, lqr-drive 0.239 / 0.063 s = 3.8x.  Building the chunk functions: 0.07 s
-(pi) to 0.23-0.28 s (lqr-drive+ekf: four designs) a run's first time, nothing after.  The
-compiled loop's floor is the native plant step and filter sample it calls (9 and 21 us a sample
-at load 6; the rest of a field lqr-drive+ekf sample, CasADi's virtual machine, ~35 us); of a field
-lqr-drive+ekf run's compiled loop the redesigns at the gain switches take ~0.1 s (Python, in both
-loops).
+``--cold-cache`` runs on an empty native cache (a temporary folder), so the C chunk's one-off
+compile is measured even where an earlier run left its libraries in the cache.
+
+Measured (2 cores shared, load average 12-13.5 while measured: every time about twice a quiet
+machine's; 3 repeats; run times per-sample / VM / C, the ratios of the C chunk):
+field tail-out lqr-drive+ekf with encoder_counts=0 2.111 / 0.764 / 0.543 s (C 3.9x, its loop
+0.398 s against 1.943 s = 4.9x; VM 2.8x, loop 3.2x), forced compiled with the counts 4.1x (loop
+5.2x), field pi 4.3x (loop 6.3x), ideal tail-out lqr-drive+ekf (native filter) 2.6x (loop 3.0x),
+lqr-drive 2.0x (loop 2.4x), steady lqr-drive+ekf 3.2x (loop 4.2x), lqr-drive 2.8x (loop 4.8x).  C
+and VM records equal bit for bit in every case; against the per-sample loop 2.1e-13 (field,
+encoder_counts=0) and 3.7e-13 (ideal lqr-drive), and a count crossed where the encoders' counts
+feed an estimator (2-4e-2: two realizations of the noise).  Where the C chunk's loop time of the
+field lqr-drive+ekf case went: chunks 0.197 s (2246 samples computed for 2000 kept: the samples a
+detected event cuts off), Python's decisions 0.130 s (the redesigns at the gain switches, as on
+the per-sample loop), detection 0.049 s (the load cells' forces of the chunk's samples, the
+detector), set-up 0.037 s, each chunk's inputs 0.002 s; the VM chunk's calls took 0.366 s.  The C
+chunk's sample: 40 us (at load 12, 250 samples repeated, fastest of 5) against the VM chunk's 55
+us; the filter's and the plant's native code it calls, ~21 + 9 us at load 6, is its floor.  The C
+chunk's first build (three libraries for the four designs of tail-out, a few seconds each):
+9.4 s, pi 0.9 s; a plant of the same structure with its own design builds nothing
+(tests/test_compiled_loop.py).
 """
 from __future__ import annotations
 
