@@ -234,12 +234,13 @@ def _loop_function(spec: _Spec, plant, ctrl_prog, native: bool = False):
     sample's SX before the filter (readings, delay line, faults), the filter's native code, the SX after
     it (controller, command, automation, actuation) and the plant's native step.
 
-    With ``native`` (the C chunk) the four calls are SX functions with their numbers as an input
-    (:mod:`vibctl.native.lifting`; the filter's sample and the structure's step from their symbolic
-    sources) and the function takes one more input, ``c``, all those numbers: returns
-    ``(function, sizes, nxz, c, signature)``, ``signature`` naming what the function computes but for
-    ``c`` (:class:`~vibctl.native.lifting.LiftError` where a part cannot take its numbers as an input).
-    Without: ``(function, sizes, nxz, None, None)``."""
+    With ``native`` (the C chunk) the SX before and after the filter take their numbers as an input
+    (:mod:`vibctl.native.lifting`), the filter's sample and the plant's step are their own libraries'
+    functions (:func:`_native_parts`), and the function takes one more input, ``c``, all those numbers
+    with the filter's design data and the plant's: returns ``(function, sizes, nxz, c, signature,
+    externals)``, ``signature`` naming what the function computes but for ``c`` and ``externals`` the
+    libraries it calls (:class:`~vibctl.native.lifting.LiftError` where a part cannot be compiled so).
+    Without: ``(function, sizes, nxz, None, None, None)``."""
     nx, nu, np_ = plant.nx, plant.nu, plant.np_
     ny, nw, ns, d, nf = spec.ny, spec.nw, spec.ns, spec.delay, spec.nf
     fc = ctrl_prog.function
@@ -438,10 +439,9 @@ class _CChunk:
     numbers of the plant, the filter and the controller an input."""
 
     kind = "c"
-    length = None
 
     def __init__(self, f: ca.Function, lib, c: np.ndarray, externals):
-        self.length = CHUNK_C
+        self.length = CHUNK_C  # read at each run (a setting of the module)
         self.chunk = NativeChunk(f, lib, CHUNK_C, externals)
         self.c = np.ascontiguousarray(c, dtype=float)
         self.chunk.bind(f.n_in() - 1, self.c, per_sample=False)
@@ -488,7 +488,8 @@ _C_LIBS: dict = {}  # per process: the C chunk's signature -> (sample function, 
 
 
 def _c_chunk(spec: _Spec, plant, ctrl_prog):
-    """The C chunk's entry ``("c", function, sizes, nxz, library, c)`` and None, or ``(None, why not)``."""
+    """The C chunk's entry ``("c", function, sizes, nxz, library, c, externals)`` and None, or ``(None, why
+    not)``: its library built once per signature and process (on disk once per source)."""
     try:
         f, sizes, nxz, c, sig, externals = _loop_function(spec, plant, ctrl_prog, native=True)
     except LiftError as e:

@@ -143,7 +143,7 @@ def chunk_library(f: ca.Function, stop_rows, n_finite: int, externals=()) -> Pat
                           extra_source=chunk_source(f, stop_rows, n_finite, externals))
 
 
-def path_name(dll) -> str:
+def _path_name(dll) -> str:
     """The file a ``ctypes`` library was loaded from."""
     return str(getattr(dll, "_name", dll))
 
@@ -185,7 +185,7 @@ class NativeChunk:
                     self._ext[5 * j + m] = ctypes.cast(getattr(dll, name + suffix), ctypes.c_void_p).value
                 except AttributeError:
                     if not suffix:
-                        raise ValueError(f"{path_name(dll)} has no function {name}") from None
+                        raise ValueError(f"{_path_name(dll)} has no function {name}") from None
                     self._ext[5 * j + m] = None
         self._base = (ctypes.c_void_p * self.n_in)()
         self._stride = np.zeros(self.n_in, dtype=np.int64)
