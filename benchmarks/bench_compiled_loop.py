@@ -15,26 +15,40 @@ Cases (``csp-f2-f4``, ``tail-out`` or ``steady`` at their default length, seed 0
 * the same two on ``steady`` (no strip event: no gain switch, whose redesign in Python both loops
   pay on ``tail-out``): the compiled chunks' own speed.
 
-Reported per case: the loop each side used, the median wall time of the run (``simulate`` from
-call to return: set-up, loop, outputs; and ``wall_time_s``: the loop alone), their ratios, the
-largest difference of any signal relative to its range, and the first run's extra time (building
-the chunk functions: ``compile_s``; no C is compiled by the compiled loop itself, it calls the
-per-sample loop's native plant and filter code).
+Reported per case, each on the per-sample loop, on the VM chunk (``VIBCTL_CHUNK=vm``: CasADi's
+virtual machine runs the sample's ``mapaccum``) and on the C chunk (the default: the sample and the
+loop over the chunk's samples compiled, ``vibctl.native.chunk``), in interleaved rounds: the loop
+each side used, the median wall time of the run (``simulate`` from call to return: set-up, loop,
+outputs; and ``wall_time_s``: the loop alone), the ratios to the per-sample loop, the largest
+difference of any signal relative to its range (against the per-sample loop, and C against VM),
+where the compiled loop's time went (``solver["loop_<part>_s"]``: set-up, building, each chunk's
+inputs, the chunks' calls, the detection, the record, Python's decisions) and, apart, each chunk's
+first run: its extra time (``compile_s``: building the chunk's functions and, for C, compiling its
+libraries: one per mill structure and design shape) and the libraries it compiled.
 
-    python benchmarks/bench_compiled_loop.py [--repeats 3] [--json OUT.json]
+    python benchmarks/bench_compiled_loop.py [--repeats 3] [--json OUT.json] [--cold-cache] [--cases 0,2]
 
-Measured (2 cores shared, load average 6.0-6.3, 3 repeats; loop times, per-sample / compiled):
-field tail-out lqr-drive+ekf with encoder_counts=0 0.938 / 0.332 s = 2.8x (run 1.024 / 0.425 s,
-difference 2.4e-13), forced compiled with the counts 1.416 / 0.427 s = 3.3x (difference 2.1e-2:
-a count crossed), pi 0.652 / 0.133 s = 4.9x (run 0.737 / 0.205 s, difference 0); ideal tail-out
-lqr-drive+ekf (native filter) 0.754 / 0.373 s = 2.0x, lqr-drive 0.411 / 0.225 s = 1.8x (each with
-two gain switches whose redesign, ~0.05 s each, both loops run in Python); steady lqr-drive+ekf
-0.592 / 0.193 s = 3.1x, lqr-drive 0.239 / 0.063 s = 3.8x.  Building the chunk functions: 0.07 s
-(pi) to 0.23-0.28 s (lqr-drive+ekf: four designs) a run's first time, nothing after.  The
-compiled loop's floor is the native plant step and filter sample it calls (9 and 21 us a sample
-at load 6; the rest of a field lqr-drive+ekf sample, CasADi's virtual machine, ~35 us); of a field
-lqr-drive+ekf run's compiled loop the redesigns at the gain switches take ~0.1 s (Python, in both
-loops).
+``--cold-cache`` runs on an empty native cache (a temporary folder), so the C chunk's one-off
+compile is measured even where an earlier run left its libraries in the cache.
+
+Measured (2 cores shared, load average 12-13.5 while measured: every time about twice a quiet
+machine's; 3 repeats; run times per-sample / VM / C, the ratios of the C chunk):
+field tail-out lqr-drive+ekf with encoder_counts=0 2.111 / 0.764 / 0.543 s (C 3.9x, its loop
+0.398 s against 1.943 s = 4.9x; VM 2.8x, loop 3.2x), forced compiled with the counts 4.1x (loop
+5.2x), field pi 4.3x (loop 6.3x), ideal tail-out lqr-drive+ekf (native filter) 2.6x (loop 3.0x),
+lqr-drive 2.0x (loop 2.4x), steady lqr-drive+ekf 3.2x (loop 4.2x), lqr-drive 2.8x (loop 4.8x).  C
+and VM records equal bit for bit in every case; against the per-sample loop 2.1e-13 (field,
+encoder_counts=0) and 3.7e-13 (ideal lqr-drive), and a count crossed where the encoders' counts
+feed an estimator (2-4e-2: two realizations of the noise).  Where the C chunk's loop time of the
+field lqr-drive+ekf case went: chunks 0.197 s (2246 samples computed for 2000 kept: the samples a
+detected event cuts off), Python's decisions 0.130 s (the redesigns at the gain switches, as on
+the per-sample loop), detection 0.049 s (the load cells' forces of the chunk's samples, the
+detector), set-up 0.037 s, each chunk's inputs 0.002 s; the VM chunk's calls took 0.366 s.  The C
+chunk's sample: 40 us (at load 12, 250 samples repeated, fastest of 5) against the VM chunk's 55
+us; the filter's and the plant's native code it calls, ~21 + 9 us at load 6, is its floor.  The C
+chunk's first build (three libraries for the four designs of tail-out, a few seconds each):
+9.4 s, pi 0.9 s; a plant of the same structure with its own design builds nothing
+(tests/test_compiled_loop.py).
 """
 from __future__ import annotations
 
@@ -59,6 +73,9 @@ def _case(model, scenario, name, conditions, native, loop, sensors=None):
     return r, time.perf_counter() - t0
 
 
+PARTS = ("setup", "build", "inputs", "chunks", "detect", "record", "decide")  # solver["loop_<part>_s"]
+
+
 def _worst(a, b) -> float:
     return max(float(np.max(np.abs(v - b.signals[k]))) / (float(np.ptp(v)) or 1.0) for k, v in a.signals.items())
 
@@ -67,11 +84,21 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--json", default=None, metavar="OUT.json")
+    ap.add_argument("--cold-cache", action="store_true",
+                    help="an empty native cache (a temporary folder): the first runs compile every library, the C "
+                         "chunk's one-off compile time is measured")
+    ap.add_argument("--cases", default=None, metavar="I,J", help="only these cases (0-based indices)")
     a = ap.parse_args(argv)
     if a.repeats < 1:
         print("bench_compiled_loop: --repeats must be an integer >= 1", file=sys.stderr)
         return 2
+    if a.cold_cache:
+        import tempfile
+
+        tmp = tempfile.TemporaryDirectory(prefix="vibctl-bench-cache-")
+        os.environ["VIBCTL_CACHE"] = tmp.name
     from vibctl.loop.compiled import compile_seconds
+    from vibctl.native.build import build_count
     from vibctl.loop.scenarios import get_scenario
     from vibctl.plant.model import build_model
     from vibctl.plant.presets import load_preset
@@ -86,34 +113,70 @@ def main(argv=None) -> int:
              ("ideal lqr-drive", "lqr-drive", "ideal", None, "tail-out", None, "auto"),
              ("steady ideal lqr-drive+ekf (native)", "lqr-drive+ekf", "ideal", True, "steady", None, "auto"),
              ("steady ideal lqr-drive", "lqr-drive", "ideal", None, "steady", None, "auto")]
-    out = {"preset": "csp-f2-f4", "repeats": a.repeats, "load_average": os.getloadavg(),
-           "cases": {}}
-    for label, name, cond, native, scen, sens, fast in cases:
-        sc = get_scenario(scen)
-        c0 = compile_seconds()
-        first, t_first = _case(model, sc, name, cond, native, fast, sens)  # builds what the compiled loop needs
-        build_s = compile_seconds() - c0
-        per, comp = [], []
-        for _ in range(a.repeats):
-            per.append(_case(model, sc, name, cond, native, "per_sample", sens))
-            comp.append(_case(model, sc, name, cond, native, fast, sens))
-        rp, rc = per[0][0], comp[0][0]
-        med = lambda runs, i: float(np.median([(w if i else r.wall_time_s) for r, w in runs]))  # noqa: E731
-        row = {"loop_per_sample": rp.solver["loop"], "loop_auto": rc.solver["loop"], "loop_asked": fast,
-               "loop_reason": rc.solver.get("loop_reason"),
-               "run_s_per_sample": med(per, 1), "run_s_auto": med(comp, 1),
-               "loop_s_per_sample": med(per, 0), "loop_s_auto": med(comp, 0),
-               "first_run_s": t_first, "compile_s": build_s, "worst_signal_difference": _worst(rp, rc),
-               "status": [rp.status, rc.status]}
-        row["ratio_run"] = row["run_s_per_sample"] / row["run_s_auto"]
-        row["ratio_loop"] = row["loop_s_per_sample"] / row["loop_s_auto"]
-        out["cases"][label] = row
-        print(f"{label:38s} loop {row['loop_per_sample']}/{row['loop_auto']:10s} run {row['run_s_per_sample']:.3f} s"
-              f" / {row['run_s_auto']:.3f} s = {row['ratio_run']:.1f}x  loop {row['loop_s_per_sample']:.3f} s / "
-              f"{row['loop_s_auto']:.3f} s = {row['ratio_loop']:.1f}x  build {build_s:.2f} s  "
-              f"diff {row['worst_signal_difference']:.1e}" + (f"  ({row['loop_reason']})" if row["loop_reason"] else ""),
-              flush=True)
-    print(f"load average {out['load_average']}")
+    if a.cases is not None:
+        try:
+            pick = [int(v) for v in a.cases.split(",")]
+            if not all(0 <= v < len(cases) for v in pick):
+                raise ValueError
+        except ValueError:
+            print(f"bench_compiled_loop: --cases must be indices 0..{len(cases) - 1} separated by commas",
+                  file=sys.stderr)
+            return 2
+        cases = [cases[v] for v in pick]
+    out = {"preset": "csp-f2-f4", "repeats": a.repeats, "cold_cache": a.cold_cache, "load_average_start": os.getloadavg(), "cases": {}}
+    chunk_env = os.environ.get("VIBCTL_CHUNK")
+    try:
+        for label, name, cond, native, scen, sens, fast in cases:
+            sc = get_scenario(scen)
+            build = {}
+            for chunk in ("vm", "c"):  # the first run of each chunk builds what it needs (C: its library)
+                os.environ["VIBCTL_CHUNK"] = chunk
+                c0, b0 = compile_seconds(), build_count()
+                first, t_first = _case(model, sc, name, cond, native, fast, sens)
+                build[chunk] = {"first_run_s": t_first, "compile_s": compile_seconds() - c0,
+                                "libraries_built": build_count() - b0, "chunk": first.solver.get("loop_chunk"),
+                                "chunk_reason": first.solver.get("loop_chunk_reason")}
+            runs = {"per_sample": [], "vm": [], "c": []}
+            for _ in range(a.repeats):  # interleaved rounds: a change of the machine's load scales every side
+                runs["per_sample"].append(_case(model, sc, name, cond, native, "per_sample", sens))
+                for chunk in ("vm", "c"):
+                    os.environ["VIBCTL_CHUNK"] = chunk
+                    runs[chunk].append(_case(model, sc, name, cond, native, fast, sens))
+            rp = runs["per_sample"][0][0]
+            med = lambda rs, i: float(np.median([(w if i else r.wall_time_s) for r, w in rs]))  # noqa: E731
+            row = {"loop_asked": fast, "loop_per_sample": rp.solver["loop"]}
+            for k in ("per_sample", "vm", "c"):
+                r = runs[k][0][0]
+                row[k] = {"loop": r.solver["loop"], "chunk": r.solver.get("loop_chunk"),
+                          "loop_reason": r.solver.get("loop_reason"), "run_s": med(runs[k], 1),
+                          "loop_s": med(runs[k], 0), "status": r.status,
+                          "worst_signal_difference": _worst(rp, r) if k != "per_sample" else 0.0}
+                if k != "per_sample":  # where the compiled loop's time went (medians over the repeats)
+                    row[k]["seconds"] = {p: float(np.median([r_.solver.get(f"loop_{p}_s", np.nan) for r_, _ in runs[k]]))
+                                         for p in PARTS}
+                    row[k]["ratio_run"] = row["per_sample"]["run_s"] / row[k]["run_s"]
+                    row[k]["ratio_loop"] = row["per_sample"]["loop_s"] / row[k]["loop_s"]
+                    row[k].update(build[k])
+            row["c_vs_vm_difference"] = _worst(runs["vm"][0][0], runs["c"][0][0])
+            out["cases"][label] = row
+            ps, vm, cc = row["per_sample"], row["vm"], row["c"]
+            print(f"{label:38s} per-sample run {ps['run_s']:.3f} s loop {ps['loop_s']:.3f} s | "
+                  f"VM ({vm['loop']}) run {vm['run_s']:.3f} s = {vm['ratio_run']:.1f}x loop {vm['loop_s']:.3f} s = "
+                  f"{vm['ratio_loop']:.1f}x | C ({cc['loop']}/{cc['chunk']}) run {cc['run_s']:.3f} s = "
+                  f"{cc['ratio_run']:.1f}x loop {cc['loop_s']:.3f} s = {cc['ratio_loop']:.1f}x | C build "
+                  f"{cc['compile_s']:.2f} s ({cc['libraries_built']} libraries) | diff VM {vm['worst_signal_difference']:.1e}"
+                  f" C {cc['worst_signal_difference']:.1e} C-VM {row['c_vs_vm_difference']:.1e}"
+                  + (f"  ({cc['loop_reason']})" if cc["loop_reason"] else ""), flush=True)
+            for k in ("vm", "c"):
+                print(f"{'':38s}   {k} loop's time: " + ", ".join(f"{p} {row[k]['seconds'][p]:.3f}" for p in PARTS)
+                      + " s", flush=True)
+    finally:
+        if chunk_env is None:
+            os.environ.pop("VIBCTL_CHUNK", None)
+        else:
+            os.environ["VIBCTL_CHUNK"] = chunk_env
+    out["load_average_end"] = os.getloadavg()
+    print(f"load average {out['load_average_start']} -> {out['load_average_end']}")
     if a.json:
         from vibctl.io import write_atomic
 

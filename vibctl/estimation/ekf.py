@@ -1300,7 +1300,8 @@ class EKFSampleProgram:
     ``flags`` (:meth:`flags`) the queue's per sample.  ``p_new``, ``t_new`` are the schedule and time
     of the previous update (the interval that starts there), ``applied`` the basic automation's torque
     that acted (field; else one zero).  Where ``info[0]`` is not 1 or ``x_est`` is not finite Python
-    would restart the filter: the caller stops there.
+    would restart the filter: the caller stops there.  ``library`` is the native library ``function`` is
+    loaded from (None: the function is the SX sample itself).
 
     Parameters
     ----------
@@ -1312,6 +1313,7 @@ class EKFSampleProgram:
         nat = ekf._nat
         f = nat.function
         self.function = f if nat.lib is None else ca.external(f.name(), str(nat.lib))
+        self.library = nat.lib  # the native library of ``function`` (None: CasADi's VM runs it)
         self.key = (f.name(), str(nat.lib), id(f))  # what the function computes (one library per source)
         self.params = nat.params.copy()
         self.nx = ekf.nx
@@ -1329,6 +1331,9 @@ class EKFSampleProgram:
             m = nq + new
             out[k] = e._flag_table[m][new]
             nq, new = m - (m > e.delay), True
+            if nq == e.delay:  # the queue full: every later update has the flags of a full queue
+                out[k + 1:] = e._flag_table[e.delay + 1][True]
+                break
         return out
 
     def advance(self, s: np.ndarray, n: int, rejected: int, p_last: np.ndarray, t_last: float) -> None:
@@ -1337,10 +1342,10 @@ class EKFSampleProgram:
             return
         e = self.ekf
         nat = e._nat
-        nq, new = e._nq, e._p_prev is not None
-        for _ in range(n):
-            m = nq + new
-            nq, new = m - (m > e.delay), True
+        m = e._nq + (e._p_prev is not None)
+        nq = m - (m > e.delay)
+        if n > 1:  # each later update queues one more reading, up to a full queue
+            nq = min(nq + n - 1, e.delay) if nq <= e.delay else nq
         e._nq = nq
         nat.cur[:] = s
         e.rejected += int(rejected)
