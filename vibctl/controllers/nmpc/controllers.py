@@ -110,6 +110,7 @@ class _NMPC:
         self._ops_max = 0
         rs = self.runtime_settings
         self._wall_budget = rs.deadline * float(ctx.dt) if rs.deadline_clock == "wall" else None
+        self._solver, self._split = rs.solver, rs.split  # (read every sample)
         self._ready = True
 
     def _setup(self, pm: PredictionModel, built: dict | None = None) -> None:
@@ -128,10 +129,14 @@ class _NMPC:
         self._looper_present = np.array([model.schedule_index(names[j].rsplit(".", 1)[0] + ".present")
                                          for j in rows], dtype=int)
         # computation delay: the input computed at sample k is applied during sample k + n_delay;
-        # _pending holds the computed inputs not yet applied (applied during k .. k+n_delay-1),
-        # _u_applied the one applied during the previous sample
-        self._pending = [np.zeros(pm.nu) for _ in range(self.n_delay)]
-        self._u_applied = np.zeros(pm.nu)
+        # _pending holds the computed inputs not yet applied (applied during k .. k+n_delay-1, oldest
+        # first, one after the other), _u_applied the one applied during the previous sample: both the
+        # predictor's input buffers, which it reads in place (no copy per sample)
+        pre = self._pre
+        self._pending, self._u_applied = pre.inputs[3], pre.inputs[2]
+        self._pending[:] = 0.0
+        self._u_applied[:] = 0.0
+        self._nu = pm.nu
         self._aux = np.zeros(pm.n_aux)  # the controller's own model states: input integrals, line oscillators
         self._xi, self._xd = self._aux[:pm.n_int], self._aux[pm.n_int:]
         self._pre.set_input(1, self._aux)
@@ -153,6 +158,9 @@ class _NMPC:
         ui = np.asarray(pm.u_index, dtype=int).ravel()
         self._u_slot = (slice(int(ui[0]), int(ui[0]) + ui.size)
                         if ui.size and np.array_equal(ui, np.arange(ui[0], ui[0] + ui.size)) else ui)
+        bud = self.rti.budget
+        self._ops_start = bud.predict + bud.prep if bud is not None else 0  # a sample's operations before its QP
+        self._interval = self.ocp_settings.interval
         self._prepared = False
         self._plan_ok = False
         self._shift = False
@@ -229,18 +237,12 @@ class _NMPC:
         With ``n_delay`` samples of computation delay, the measured state (in ``theta``) and the
         controller's own states are propagated through the prediction model with the inputs
         already computed and waiting to be applied (one compiled call,
-        :meth:`ShootingOCP.predictor`); the result's ``u_prev`` is the last computed input (the
-        input-rate reference), else the applied one.
+        :meth:`ShootingOCP.predictor`, reading the applied and the waiting inputs in place); the
+        result's ``u_prev`` is the last computed input (the input-rate reference), else the applied one.
         """
         pre = self._pre
-        if theta is not pre.inputs[0]:  # (the controller's own buffer is bound, _setup)
+        if theta is not self._th:  # (the controller's own buffer is bound, _setup)
             pre.inputs[0][:] = theta
-        pre.inputs[2][:] = self._u_applied
-        if self._pending:
-            nu = self.pm.nu
-            pend = pre.inputs[3]
-            for j, u in enumerate(self._pending):
-                pend[j * nu:(j + 1) * nu] = u
         if pre.run() != 0:
             pre.outputs[0][:] = np.nan
         return pre.outputs[0]
@@ -306,9 +308,8 @@ class _NMPC:
             raise RuntimeError(f"{self.name}: call reset(ctx) before the first sample")
         theta = self._theta(obs)
         zh = self._predicted_state(theta)
-        rti, ocp = self.rti, self.ocp
-        rs = self.runtime_settings
-        solver, split = rs.solver, rs.split
+        rti = self.rti
+        solver, split = self._solver, self._split
         finite = _finite_sum(theta, zh)
         t_fb = t_prep = 0.0
         ok = False
@@ -321,6 +322,7 @@ class _NMPC:
             u, ok = self._ipopt_step(zh, theta)
         elif finite:
             if not self._plan_ok:  # (re)start: a plan that holds the last input
+                ocp = self.ocp
                 v0 = np.concatenate([self._u_prev / ocp.Du, np.zeros(ocp.nv - self.pm.nu)])
                 rti.initialize(zh, v0, theta)
                 self._plan_ok = bool(np.all(np.isfinite(rti.w)))
@@ -331,7 +333,7 @@ class _NMPC:
             p_new = self._p_prep is None or self._schedule_changed(obs.p)
             bud = rti.budget
             if bud is not None:  # the sample's budget: the prediction and the next preparation first
-                rti.ops = bud.predict + bud.prep
+                rti.ops = self._ops_start
                 rti.budget_hit = False
                 if self._wall_budget is not None:
                     rti.wall_deadline = t0 + self._wall_budget
@@ -345,7 +347,7 @@ class _NMPC:
                 tf = time.perf_counter()
                 u, ok = rti.feedback(zh)
                 t_fb = time.perf_counter() - tf
-                budget = rs.time_budget
+                budget = self.runtime_settings.time_budget
                 if bud is not None and rti.budget_hit:
                     self.deadline_misses += 1  # the budget stopped the corrections or the QP solver
                 elif ok and (rti.wall_deadline is not None or budget is not None) and \
@@ -381,16 +383,20 @@ class _NMPC:
                 u = u.copy()
                 u[self._looper_rows[dead]] = 0.0
         self._u_prev = u
-        if self.n_delay:
-            self._pending.append(u)
-            self._u_applied = self._pending.pop(0)  # applied during this sample
+        ua, pend = self._u_applied, self._pending
+        if pend.size:  # the oldest waiting input is applied during this sample, u waits
+            nu = self._nu
+            ua[:] = pend[:nu]
+            if pend.size > nu:
+                pend[:-nu] = pend[nu:]  # (numpy copies overlapping views as if through a temporary)
+            pend[-nu:] = u
         else:
-            self._u_applied = u
-        self._advance_aux(self._u_applied)
+            ua[:] = u
+        self._advance_aux(ua)
         # the plan moves on by one shooting interval every `interval` samples (in between, the next
         # QP starts from the same linearization point, at most interval - 1 samples old)
         self._since_shift += 1
-        self._shift = self._since_shift >= self.ocp_settings.interval
+        self._shift = self._since_shift >= self._interval
         if self._shift:
             self._since_shift = 0
         if solver == "rti" and split and finite and self._plan_ok:

@@ -85,11 +85,17 @@ class LineObserver:
     def update_into(self, y: float, lines: np.ndarray) -> float:
         """:meth:`update` with the line states written into ``lines`` (``(n - 1,)`` float64, contiguous;
         the same products, no array made per sample); returns the slow part ``d0`` (N m)."""
-        xn = self._advance(y)
-        if self._G is None:
+        xn = self._xn  # (_advance's products, without its call)
+        np.dot(self._M, self.x, out=xn)
+        Ly = self._Ly
+        np.multiply(self.L, float(y), out=Ly)
+        xn += Ly
+        self._xn, self.x = self.x, xn
+        G = self._G
+        if G is None:
             lines[:] = xn[1:]
         else:
-            np.dot(self._G, xn[1:], out=lines)
+            np.dot(G, xn[1:], out=lines)
         return float(xn[0])
 
     def _advance(self, y: float) -> np.ndarray:

@@ -240,6 +240,10 @@ class RTISolver:
             else:
                 self._fb = conic_feedback(ocp, name, opts)
             self._fb_out = None
+        self._nu = nu
+        # whether the fast path runs in front of the QP solver (HPIPM's, or a compiled one; a CasADi
+        # plugin's solves the QP on its own)
+        self._fast_first = self.qp is not None or qp_solver in (NO_QP, CONDENSED_QP, IPM_QP)
 
     def set_terminal(self, S: np.ndarray) -> None:
         """Terminal weight of the QPs prepared from now on (scaled, from :meth:`ShootingOCP.lqr`)."""
@@ -273,9 +277,8 @@ class RTISolver:
         First the compiled fast feedback: forward pass of the Riccati solution for the
         guessed active set and its KKT check; if that fails, the QP solver.
         """
-        ocp = self.ocp
-        nu = ocp.pm.nu
-        if self.fast_path and (self.qp is not None or self.qp_solver in (NO_QP, CONDENSED_QP, IPM_QP)):
+        nu = self._nu
+        if self.fast_path and self._fast_first:
             f = self.fast
             if zh0 is not f.inputs[1]:  # (a controller may bind its predicted state, NativeFunction.set_input)
                 f.inputs[1][:] = zh0
@@ -296,7 +299,7 @@ class RTISolver:
                     self.ops += bud.fast
                 if out[nu] <= 0.0 and out[nu + 1] <= 0.0:
                     u = out[:nu].copy()
-                    if math.isfinite(_sum(u)):
+                    if math.isfinite(out[0] if nu == 1 else _sum(u)):
                         self._lq = True
                         self.n_lq += 1
                         return u, True
@@ -360,6 +363,7 @@ class RTISolver:
                     return self.plan_input(), False
             return out[:nu].copy(), ok
         if self.qp is not None:
+            ocp = self.ocp
             if not self._loaded:
                 self.qp.load()
                 self._loaded = True
