@@ -174,6 +174,7 @@ __all__ = [
 
 DT_REF = 1e-3  # s: the sample time the per-sample tuning values refer to
 GATE_MS_RATE = 0.02  # per sample: the innovation gate's running mean square (about 50 samples)
+_sum = np.add.reduce  # ndarray.sum's reduction without its Python wrapper (the same sum, bit for bit)
 
 
 @dataclass(frozen=True)
@@ -1006,6 +1007,8 @@ class MillEKF:
         self._yshape = ((len(self.y_names),), (len(self.y_names), 1))
         self._ushape = ((model.nu,), (model.nu, 1))
         self._pshape = ((model.np_,), (model.np_, 1))
+        self._flags_of = None  # the (queue count, new) whose flags are in nat.flags
+        self._out_x, self._out_d = slice(0, self.nx), slice(self.nx, self.nx + self.ns)
         return nat
 
     def _bounds_setup(self, model):
@@ -1191,23 +1194,25 @@ class MillEKF:
                 _column(p, self.model.np_, "p")  # raises
             p = p.reshape(-1)
         n = self._nq + new
-        nat.flags[:] = self._flag_table[n][new]
+        if self._flags_of != (n, new):  # (the same queue count as the last sample's: the same flags)
+            nat.flags[:] = self._flag_table[n][new]
+            self._flags_of = (n, new)
         rc = nat.run()
         info = nat.info
-        self.rejected += int(info[1])
+        if info[1]:
+            self.rejected += int(info[1])
         self._nq = n - (n > self.delay)
         # non-finite or out of bounds (NaN fails every comparison), or a forward prediction through
         # the delay that left the model's domain (the posterior within bounds, the prediction not finite)
-        if rc != 0 or info[0] != 1.0 or not _all_finite(nat.x_est):
+        out = nat.x_est
+        if rc != 0 or info[0] != 1.0 or not (math.isfinite(_sum(out)) or _all_finite(out)):
             self._restart(p.copy())
             out = nat.state("z")
-        else:
-            out = nat.x_est
         nat.p[:] = p
         nat.t[0] = t
         self._p_prev = nat.p
         self._t_prev = float(t)
-        return out[: self.nx].copy(), out[self.nx:self.nx + self.ns].copy()
+        return out[self._out_x].copy(), out[self._out_d].copy()
 
     def _torque_automation(self, torque_automation) -> np.ndarray:
         """The basic automation's torque reference of an update (N m per stand) as an array, checked."""

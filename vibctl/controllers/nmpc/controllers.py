@@ -67,6 +67,9 @@ def _float_bytes(a) -> bytes | None:
     return a.tobytes() if type(a) is np.ndarray and a.dtype == np.float64 else None
 
 
+_NO_BYTES = object()  # a schedule's bytes not taken yet (_float_bytes computes them)
+
+
 class _NMPC:
     """Common machinery of :class:`NMPCDrive` and :class:`NMPCTension` (see :mod:`vibctl.controllers.nmpc`)."""
 
@@ -314,6 +317,7 @@ class _NMPC:
         t_fb = t_prep = 0.0
         ok = False
         u = None
+        pb = _NO_BYTES
         if solver == "lqr":
             if finite:
                 u = self._lqr(zh, theta)
@@ -330,7 +334,11 @@ class _NMPC:
                 self._since_shift = 0
             # the split preparation used the previous sample's parameters: prepare again when the
             # schedule changed since (strip events), so the event is seen at its sample
-            p_new = self._p_prep is None or self._schedule_changed(obs.p)
+            if self._p_prep is None:
+                p_new = True
+            else:  # (the schedule's bytes, taken once for this test and the preparation's record below)
+                pb = _float_bytes(obs.p)
+                p_new = self._schedule_changed(obs.p, pb)
             bud = rti.budget
             if bud is not None:  # the sample's budget: the prediction and the next preparation first
                 rti.ops = self._ops_start
@@ -402,7 +410,7 @@ class _NMPC:
         if solver == "rti" and split and finite and self._plan_ok:
             # preparation of the next sample, after this sample's input is out
             tp = time.perf_counter()
-            self._keep_schedule(obs.p)
+            self._keep_schedule(obs.p, pb)
             self._prepared = rti.prepare(theta, shift=self._shift)
             t_prep += time.perf_counter() - tp
             if not self._prepared:
@@ -416,9 +424,11 @@ class _NMPC:
         self._t_step.append(time.perf_counter() - t0)
         return out.copy()
 
-    def _keep_schedule(self, p) -> None:
-        """Keep ``p`` as the schedule of the split preparation (``_p_prep``; a copy, and its bytes)."""
-        pb = _float_bytes(p)
+    def _keep_schedule(self, p, pb=_NO_BYTES) -> None:
+        """Keep ``p`` as the schedule of the split preparation (``_p_prep``; a copy, and its bytes ``pb``
+        where the caller has them, :func:`_float_bytes`)."""
+        if pb is _NO_BYTES:
+            pb = _float_bytes(p)
         if pb is None or pb != self._p_prep_bytes:  # (the same bytes: the same schedule, bit for bit)
             if self._p_prep is None:
                 self._p_prep = np.array(p, dtype=float)
@@ -427,12 +437,15 @@ class _NMPC:
             self._p_prep_bytes = b"" if pb is None else pb
             self._p_prep_nan = bool(np.isnan(self._p_prep).any())
 
-    def _schedule_changed(self, p) -> bool:
+    def _schedule_changed(self, p, pb=_NO_BYTES) -> bool:
         """Whether ``p`` differs from the schedule of the split preparation by more than
-        ``reprepare_tol`` (relative to ``max(1, |p|)``) in any entry; any change with tolerance 0."""
+        ``reprepare_tol`` (relative to ``max(1, |p|)``) in any entry; any change with tolerance 0
+        (``pb``: ``p``'s bytes where the caller has them, :func:`_float_bytes`)."""
         tol = self.runtime_settings.reprepare_tol
         if tol == 0.0:
-            if _float_bytes(p) == self._p_prep_bytes and p.shape == self._p_prep.shape:
+            if pb is _NO_BYTES:
+                pb = _float_bytes(p)
+            if pb == self._p_prep_bytes and p.shape == self._p_prep.shape:
                 return self._p_prep_nan  # the same bits: equal but where an entry is NaN
             return bool(_any(p != self._p_prep, axis=None))  # np.array_equal's test (a NaN entry is a change), shapes equal
         p = np.asarray(p, float)
