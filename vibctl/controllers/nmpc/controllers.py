@@ -57,9 +57,10 @@ _any = np.logical_or.reduce  # ndarray.any's, the same way
 
 
 def _finite_sum(a: np.ndarray, b: np.ndarray) -> bool:
-    """``math.isfinite(a.sum() + b.sum())``, first by the squares' sums (two BLAS products): finite, every
-    entry is finite and below 1e154, so is the sum; else the sums themselves decide."""
-    return math.isfinite(np.dot(a, a) + np.dot(b, b)) or math.isfinite(_sum(a) + _sum(b))
+    """``math.isfinite(a.sum() + b.sum())``, first by the squares' sums (two dot products, ``@``: the
+    matmul ufunc, without ``np.dot``'s Python dispatch): finite, every entry is finite and below 1e154,
+    so is the sum; else the sums themselves decide."""
+    return math.isfinite(a @ a + b @ b) or math.isfinite(_sum(a) + _sum(b))
 
 
 def _float_bytes(a) -> bytes | None:
@@ -709,9 +710,13 @@ class NMPCDrive(_NMPC):
                                       lines, self.rate_bound, tension_floor=self.tension_floor)
 
     def _disturbance(self, obs):
-        if obs.d is None:
+        d = obs.d
+        if d is None:
             return None
-        return np.asarray(obs.d, float).ravel()[self._i_stand:self._i_stand + 1]
+        if type(d) is not np.ndarray or d.dtype != np.float64 or d.ndim != 1:
+            d = np.asarray(d, float).ravel()
+        i = self._i_stand
+        return d[i:i + 1]
 
     def _damped_stand(self) -> tuple[str | None, int | None]:
         return self._stand, self._i_stand

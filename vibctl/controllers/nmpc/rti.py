@@ -264,12 +264,12 @@ class RTISolver:
         self._loaded = False
         # a non-finite QP entry reaches the Riccati blocks (every field the solvers read enters them,
         # with symbolic selectors: 0 * nan is nan); one sum over them and the linearization point tests it.
-        # First the squares' sum of the view over both (one BLAS product): finite, every entry is finite
-        # and below 1e154, so is that sum; else the sum itself decides
+        # First the squares' sum of the view over both (one dot product, ``@``): finite, every entry is
+        # finite and below 1e154, so is that sum; else the sum itself decides
         if p.run() != 0:
             return False
         v = self._check_view
-        return (v is not None and math.isfinite(np.dot(v, v))) or math.isfinite(_sum(self._ric_view) + _sum(self.wbar))
+        return (v is not None and math.isfinite(v @ v)) or math.isfinite(_sum(self._ric_view) + _sum(self.wbar))
 
     def feedback(self, zh0: np.ndarray) -> tuple[np.ndarray, bool]:
         """Solve the prepared QP for the state ``zh0``: first input (SI units) and success.
