@@ -52,6 +52,7 @@ def _percentile(a, q):
     return float(np.percentile(a, q)) if len(a) else 0.0
 
 
+_clock = time.perf_counter  # (the sample's clock, one global lookup per reading)
 _sum = np.add.reduce  # ndarray.sum's reduction without its Python wrapper (the same sum, bit for bit)
 _any = np.logical_or.reduce  # ndarray.any's, the same way
 
@@ -130,6 +131,7 @@ class _NMPC:
         names = [model.input_names[i] for i in pm.u_index]
         rows = [j for j, nm in enumerate(names) if nm.endswith(".looper_torque")]
         self._looper_rows = np.array(rows, dtype=int)
+        self._loopers = bool(rows)
         self._looper_present = np.array([model.schedule_index(names[j].rsplit(".", 1)[0] + ".present")
                                          for j in rows], dtype=int)
         # computation delay: the input computed at sample k is applied during sample k + n_delay;
@@ -307,7 +309,7 @@ class _NMPC:
         return u
 
     def __call__(self, obs) -> np.ndarray:
-        t0 = time.perf_counter()
+        t0 = _clock()
         if not self._ready:
             raise RuntimeError(f"{self.name}: call reset(ctx) before the first sample")
         theta = self._theta(obs)
@@ -347,20 +349,20 @@ class _NMPC:
                 if self._wall_budget is not None:
                     rti.wall_deadline = t0 + self._wall_budget
             if self._plan_ok and (not self._prepared or not split or p_new):
-                tp = time.perf_counter()
+                tp = _clock()
                 self._prepared = rti.prepare(theta, shift=self._shift)  # the plan w is unchanged
-                t_prep += time.perf_counter() - tp
+                t_prep += _clock() - tp
                 if bud is not None:
                     rti.ops += bud.prep
             if self._prepared:
-                tf = time.perf_counter()
+                tf = _clock()
                 u, ok = rti.feedback(zh)
-                t_fb = time.perf_counter() - tf
+                t_fb = _clock() - tf
                 budget = self.runtime_settings.time_budget
                 if bud is not None and rti.budget_hit:
                     self.deadline_misses += 1  # the budget stopped the corrections or the QP solver
                 elif ok and (rti.wall_deadline is not None or budget is not None) and \
-                        time.perf_counter() - t0 > min(budget if budget is not None else math.inf,
+                        _clock() - t0 > min(budget if budget is not None else math.inf,
                                                        self._wall_budget if self._wall_budget is not None else math.inf):
                     ok = False  # late: the shifted plan is applied instead
                     self.deadline_misses += 1
@@ -386,7 +388,7 @@ class _NMPC:
                 else:
                     self._plan_ok = False
         u = self._safe(np.asarray(u, float))
-        if self._looper_rows.size:
+        if self._loopers:
             dead = np.asarray(obs.p)[self._looper_present] < 0.5
             if dead.any():
                 u = u.copy()
@@ -410,10 +412,10 @@ class _NMPC:
             self._since_shift = 0
         if solver == "rti" and split and finite and self._plan_ok:
             # preparation of the next sample, after this sample's input is out
-            tp = time.perf_counter()
+            tp = _clock()
             self._keep_schedule(obs.p, pb)
             self._prepared = rti.prepare(theta, shift=self._shift)
-            t_prep += time.perf_counter() - tp
+            t_prep += _clock() - tp
             if not self._prepared:
                 self._plan_ok = False
         elif split:
@@ -422,7 +424,7 @@ class _NMPC:
         out[self._u_slot] = u
         self._t_fb.append(t_fb)
         self._t_prep.append(t_prep)
-        self._t_step.append(time.perf_counter() - t0)
+        self._t_step.append(_clock() - t0)
         return out.copy()
 
     def _keep_schedule(self, p, pb=_NO_BYTES) -> None:
