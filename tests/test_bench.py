@@ -118,3 +118,24 @@ def test_sweep_scaling_quick_form():
     assert r["details"]["results_identical"]  # the engine does not change the physics
     # two workers really ran cases at the same time (case-seconds per wall second above one worker's)
     assert r["sweep_parallelism_2_workers"] > 1.2, r["sweep_parallelism_2_workers"]
+
+
+def test_full_step_times_on_the_cpu_clock():
+    """``full_step_times(clock="cpu")`` times each call by the simulating thread's CPU time (the
+    steadier figure of ``benchmarks/bench_nmpc_step.py --clock cpu``); an unknown clock is refused."""
+    import time
+
+    from vibctl.bench.nmpc import full_step_times
+    from vibctl.loop.scenarios import get_scenario
+    from vibctl.plant.model import build_model
+    from vibctl.plant.presets import load_preset
+
+    model, sc = build_model(load_preset("csp-f3")), get_scenario("impact")
+    t0 = time.perf_counter()
+    st, r = full_step_times(model, sc, "pi", clock="cpu", duration=0.05, loop="per_sample")  # (a call per sample)
+    wall = time.perf_counter() - t0
+    assert st.size == r.t.size - 1 and np.all(st >= 0.0)
+    # one thread's CPU time cannot exceed the wall time it ran in: the run's holds every call
+    assert st.sum() <= wall
+    with pytest.raises(ValueError, match="clock='sundial'"):
+        full_step_times(model, sc, "pi", clock="sundial", duration=0.05)

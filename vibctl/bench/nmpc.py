@@ -78,7 +78,7 @@ from vibctl.loop.simulate import simulate
 from vibctl.controllers.lqr import LQRDrive, LQRTension
 from vibctl.bench.dompc import DoMPCDrive
 
-__all__ = ["bench_nmpc", "window_comparison", "full_step_times", "TARGETS"]
+__all__ = ["bench_nmpc", "window_comparison", "full_step_times", "CLOCKS", "TARGETS"]
 
 TARGETS = {
     "nmpc_drive_step_ms_median": ("<=", 0.3),
@@ -97,10 +97,12 @@ class _Timed:
 
     Controllers are timed on ``__call__``, estimators on ``update``; every other
     attribute is the wrapped object's, so the simulator sees the same interface.
+    ``clock`` reads the time in s (default ``time.perf_counter``, wall time).
     """
 
-    def __init__(self, inner, method: str):
+    def __init__(self, inner, method: str, clock=time.perf_counter):
         self._inner, self._method, self.times_s = inner, method, []
+        self._clock = clock
         self.name = inner.name
 
     def reset(self, *args, **kw):
@@ -108,9 +110,10 @@ class _Timed:
         return self._inner.reset(*args, **kw)
 
     def _timed(self, *args, **kw):
-        t0 = time.perf_counter()
+        clock = self._clock
+        t0 = clock()
         out = getattr(self._inner, self._method)(*args, **kw)
-        self.times_s.append(time.perf_counter() - t0)
+        self.times_s.append(clock() - t0)
         return out
 
     def __call__(self, *args, **kw):
@@ -128,8 +131,13 @@ def _conditions_kw() -> dict:
     return {"conditions": "field"} if "conditions" in inspect.signature(simulate).parameters else {}
 
 
-def full_step_times(model, scenario, name: str, split: bool = False, **sim_kw):
-    """Per-sample wall time (s) of estimator update plus controller call of controller ``name``.
+CLOCKS = {"wall": time.perf_counter, "cpu": time.thread_time}
+"""The clocks of :func:`full_step_times`: wall time, or the CPU time of the calling thread (the time
+another process takes the core away is not counted: steadier on a loaded machine)."""
+
+
+def full_step_times(model, scenario, name: str, split: bool = False, clock: str = "wall", **sim_kw):
+    """Per-sample time (s) of estimator update plus controller call of controller ``name``.
 
     Parameters
     ----------
@@ -138,6 +146,8 @@ def full_step_times(model, scenario, name: str, split: bool = False, **sim_kw):
         arguments.
 
     split : also return the estimator's and the controller's part.
+    clock : ``"wall"`` (default, ``time.perf_counter``) or ``"cpu"`` (``time.thread_time``, see
+        :data:`CLOCKS`).
 
     Returns
     -------
@@ -145,9 +155,11 @@ def full_step_times(model, scenario, name: str, split: bool = False, **sim_kw):
     result : the :class:`~vibctl.loop.simulate.SimResult` of the run.
     parts : with ``split``, ``(estimator_times, controller_times)`` in s.
     """
+    if clock not in CLOCKS:
+        raise ValueError(f"clock={clock!r}; valid: {', '.join(CLOCKS)}")
     ctrl, est = make_controller(name)
-    tc = _Timed(ctrl, "__call__")
-    te = None if est is None else _Timed(est, "update")
+    tc = _Timed(ctrl, "__call__", CLOCKS[clock])
+    te = None if est is None else _Timed(est, "update", CLOCKS[clock])
     r = simulate(model, scenario, tc, estimator=te, **sim_kw)
     c = np.asarray(tc.times_s)
     e = np.zeros_like(c) if te is None else np.asarray(te.times_s)
