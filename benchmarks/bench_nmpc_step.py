@@ -99,7 +99,10 @@ def main(argv=None) -> int:
         ap.error(f"--runs and --rounds must be integers >= 1; got --runs {a.runs}, --rounds {a.rounds}")
     if a.against is not None and not (a.against / "vibctl" / "__init__.py").is_file():
         ap.error(f"--against {a.against}: not a vibctl checkout (no vibctl/__init__.py)")
-    doc = measure(a.runs, a.clock) if a.against is None else against(a.against.resolve(), a.rounds, a.runs, a.clock)
+    if a.against is None:
+        doc = measure(a.runs, a.clock)
+    else:
+        doc = against(a.against.resolve(), a.rounds, a.runs, a.clock)
     json.dump(doc, sys.stdout, indent=2)
     sys.stdout.write("\n")
     return 0
