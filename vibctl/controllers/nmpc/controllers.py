@@ -52,19 +52,24 @@ def _percentile(a, q):
     return float(np.percentile(a, q)) if len(a) else 0.0
 
 
+_clock = time.perf_counter  # (the sample's clock, one global lookup per reading)
 _sum = np.add.reduce  # ndarray.sum's reduction without its Python wrapper (the same sum, bit for bit)
 _any = np.logical_or.reduce  # ndarray.any's, the same way
 
 
 def _finite_sum(a: np.ndarray, b: np.ndarray) -> bool:
-    """``math.isfinite(a.sum() + b.sum())``, first by the squares' sums (two BLAS products): finite, every
-    entry is finite and below 1e154, so is the sum; else the sums themselves decide."""
-    return math.isfinite(np.dot(a, a) + np.dot(b, b)) or math.isfinite(_sum(a) + _sum(b))
+    """``math.isfinite(a.sum() + b.sum())``, first by the squares' sums (two dot products, ``@``: the
+    matmul ufunc, without ``np.dot``'s Python dispatch): finite, every entry is finite and below 1e154,
+    so is the sum; else the sums themselves decide."""
+    return math.isfinite(a @ a + b @ b) or math.isfinite(_sum(a) + _sum(b))
 
 
 def _float_bytes(a) -> bytes | None:
     """The bytes of a float64 array (equal bytes and shapes: equal bit for bit), None for anything else."""
     return a.tobytes() if type(a) is np.ndarray and a.dtype == np.float64 else None
+
+
+_NO_BYTES = object()  # a schedule's bytes not taken yet (_float_bytes computes them)
 
 
 class _NMPC:
@@ -110,6 +115,7 @@ class _NMPC:
         self._ops_max = 0
         rs = self.runtime_settings
         self._wall_budget = rs.deadline * float(ctx.dt) if rs.deadline_clock == "wall" else None
+        self._solver, self._split = rs.solver, rs.split  # (read every sample)
         self._ready = True
 
     def _setup(self, pm: PredictionModel, built: dict | None = None) -> None:
@@ -125,13 +131,18 @@ class _NMPC:
         names = [model.input_names[i] for i in pm.u_index]
         rows = [j for j, nm in enumerate(names) if nm.endswith(".looper_torque")]
         self._looper_rows = np.array(rows, dtype=int)
+        self._loopers = bool(rows)
         self._looper_present = np.array([model.schedule_index(names[j].rsplit(".", 1)[0] + ".present")
                                          for j in rows], dtype=int)
         # computation delay: the input computed at sample k is applied during sample k + n_delay;
-        # _pending holds the computed inputs not yet applied (applied during k .. k+n_delay-1),
-        # _u_applied the one applied during the previous sample
-        self._pending = [np.zeros(pm.nu) for _ in range(self.n_delay)]
-        self._u_applied = np.zeros(pm.nu)
+        # _pending holds the computed inputs not yet applied (applied during k .. k+n_delay-1, oldest
+        # first, one after the other), _u_applied the one applied during the previous sample: both the
+        # predictor's input buffers, which it reads in place (no copy per sample)
+        pre = self._pre
+        self._pending, self._u_applied = pre.inputs[3], pre.inputs[2]
+        self._pending[:] = 0.0
+        self._u_applied[:] = 0.0
+        self._nu = pm.nu
         self._aux = np.zeros(pm.n_aux)  # the controller's own model states: input integrals, line oscillators
         self._xi, self._xd = self._aux[:pm.n_int], self._aux[pm.n_int:]
         self._pre.set_input(1, self._aux)
@@ -153,6 +164,9 @@ class _NMPC:
         ui = np.asarray(pm.u_index, dtype=int).ravel()
         self._u_slot = (slice(int(ui[0]), int(ui[0]) + ui.size)
                         if ui.size and np.array_equal(ui, np.arange(ui[0], ui[0] + ui.size)) else ui)
+        bud = self.rti.budget
+        self._ops_start = bud.predict + bud.prep if bud is not None else 0  # a sample's operations before its QP
+        self._interval = self.ocp_settings.interval
         self._prepared = False
         self._plan_ok = False
         self._shift = False
@@ -229,18 +243,12 @@ class _NMPC:
         With ``n_delay`` samples of computation delay, the measured state (in ``theta``) and the
         controller's own states are propagated through the prediction model with the inputs
         already computed and waiting to be applied (one compiled call,
-        :meth:`ShootingOCP.predictor`); the result's ``u_prev`` is the last computed input (the
-        input-rate reference), else the applied one.
+        :meth:`ShootingOCP.predictor`, reading the applied and the waiting inputs in place); the
+        result's ``u_prev`` is the last computed input (the input-rate reference), else the applied one.
         """
         pre = self._pre
-        if theta is not pre.inputs[0]:  # (the controller's own buffer is bound, _setup)
+        if theta is not self._th:  # (the controller's own buffer is bound, _setup)
             pre.inputs[0][:] = theta
-        pre.inputs[2][:] = self._u_applied
-        if self._pending:
-            nu = self.pm.nu
-            pend = pre.inputs[3]
-            for j, u in enumerate(self._pending):
-                pend[j * nu:(j + 1) * nu] = u
         if pre.run() != 0:
             pre.outputs[0][:] = np.nan
         return pre.outputs[0]
@@ -301,18 +309,18 @@ class _NMPC:
         return u
 
     def __call__(self, obs) -> np.ndarray:
-        t0 = time.perf_counter()
+        t0 = _clock()
         if not self._ready:
             raise RuntimeError(f"{self.name}: call reset(ctx) before the first sample")
         theta = self._theta(obs)
         zh = self._predicted_state(theta)
-        rti, ocp = self.rti, self.ocp
-        rs = self.runtime_settings
-        solver, split = rs.solver, rs.split
+        rti = self.rti
+        solver, split = self._solver, self._split
         finite = _finite_sum(theta, zh)
         t_fb = t_prep = 0.0
         ok = False
         u = None
+        pb = _NO_BYTES
         if solver == "lqr":
             if finite:
                 u = self._lqr(zh, theta)
@@ -321,6 +329,7 @@ class _NMPC:
             u, ok = self._ipopt_step(zh, theta)
         elif finite:
             if not self._plan_ok:  # (re)start: a plan that holds the last input
+                ocp = self.ocp
                 v0 = np.concatenate([self._u_prev / ocp.Du, np.zeros(ocp.nv - self.pm.nu)])
                 rti.initialize(zh, v0, theta)
                 self._plan_ok = bool(np.all(np.isfinite(rti.w)))
@@ -328,28 +337,32 @@ class _NMPC:
                 self._since_shift = 0
             # the split preparation used the previous sample's parameters: prepare again when the
             # schedule changed since (strip events), so the event is seen at its sample
-            p_new = self._p_prep is None or self._schedule_changed(obs.p)
+            if self._p_prep is None:
+                p_new = True
+            else:  # (the schedule's bytes, taken once for this test and the preparation's record below)
+                pb = _float_bytes(obs.p)
+                p_new = self._schedule_changed(obs.p, pb)
             bud = rti.budget
             if bud is not None:  # the sample's budget: the prediction and the next preparation first
-                rti.ops = bud.predict + bud.prep
+                rti.ops = self._ops_start
                 rti.budget_hit = False
                 if self._wall_budget is not None:
                     rti.wall_deadline = t0 + self._wall_budget
             if self._plan_ok and (not self._prepared or not split or p_new):
-                tp = time.perf_counter()
+                tp = _clock()
                 self._prepared = rti.prepare(theta, shift=self._shift)  # the plan w is unchanged
-                t_prep += time.perf_counter() - tp
+                t_prep += _clock() - tp
                 if bud is not None:
                     rti.ops += bud.prep
             if self._prepared:
-                tf = time.perf_counter()
+                tf = _clock()
                 u, ok = rti.feedback(zh)
-                t_fb = time.perf_counter() - tf
-                budget = rs.time_budget
+                t_fb = _clock() - tf
+                budget = self.runtime_settings.time_budget
                 if bud is not None and rti.budget_hit:
                     self.deadline_misses += 1  # the budget stopped the corrections or the QP solver
                 elif ok and (rti.wall_deadline is not None or budget is not None) and \
-                        time.perf_counter() - t0 > min(budget if budget is not None else math.inf,
+                        _clock() - t0 > min(budget if budget is not None else math.inf,
                                                        self._wall_budget if self._wall_budget is not None else math.inf):
                     ok = False  # late: the shifted plan is applied instead
                     self.deadline_misses += 1
@@ -375,30 +388,34 @@ class _NMPC:
                 else:
                     self._plan_ok = False
         u = self._safe(np.asarray(u, float))
-        if self._looper_rows.size:
+        if self._loopers:
             dead = np.asarray(obs.p)[self._looper_present] < 0.5
             if dead.any():
                 u = u.copy()
                 u[self._looper_rows[dead]] = 0.0
         self._u_prev = u
-        if self.n_delay:
-            self._pending.append(u)
-            self._u_applied = self._pending.pop(0)  # applied during this sample
+        ua, pend = self._u_applied, self._pending
+        if pend.size:  # the oldest waiting input is applied during this sample, u waits
+            nu = self._nu
+            ua[:] = pend[:nu]
+            if pend.size > nu:
+                pend[:-nu] = pend[nu:]  # (numpy copies overlapping views as if through a temporary)
+            pend[-nu:] = u
         else:
-            self._u_applied = u
-        self._advance_aux(self._u_applied)
+            ua[:] = u
+        self._advance_aux(ua)
         # the plan moves on by one shooting interval every `interval` samples (in between, the next
         # QP starts from the same linearization point, at most interval - 1 samples old)
         self._since_shift += 1
-        self._shift = self._since_shift >= self.ocp_settings.interval
+        self._shift = self._since_shift >= self._interval
         if self._shift:
             self._since_shift = 0
         if solver == "rti" and split and finite and self._plan_ok:
             # preparation of the next sample, after this sample's input is out
-            tp = time.perf_counter()
-            self._keep_schedule(obs.p)
+            tp = _clock()
+            self._keep_schedule(obs.p, pb)
             self._prepared = rti.prepare(theta, shift=self._shift)
-            t_prep += time.perf_counter() - tp
+            t_prep += _clock() - tp
             if not self._prepared:
                 self._plan_ok = False
         elif split:
@@ -407,12 +424,14 @@ class _NMPC:
         out[self._u_slot] = u
         self._t_fb.append(t_fb)
         self._t_prep.append(t_prep)
-        self._t_step.append(time.perf_counter() - t0)
+        self._t_step.append(_clock() - t0)
         return out.copy()
 
-    def _keep_schedule(self, p) -> None:
-        """Keep ``p`` as the schedule of the split preparation (``_p_prep``; a copy, and its bytes)."""
-        pb = _float_bytes(p)
+    def _keep_schedule(self, p, pb=_NO_BYTES) -> None:
+        """Keep ``p`` as the schedule of the split preparation (``_p_prep``; a copy, and its bytes ``pb``
+        where the caller has them, :func:`_float_bytes`)."""
+        if pb is _NO_BYTES:
+            pb = _float_bytes(p)
         if pb is None or pb != self._p_prep_bytes:  # (the same bytes: the same schedule, bit for bit)
             if self._p_prep is None:
                 self._p_prep = np.array(p, dtype=float)
@@ -421,12 +440,15 @@ class _NMPC:
             self._p_prep_bytes = b"" if pb is None else pb
             self._p_prep_nan = bool(np.isnan(self._p_prep).any())
 
-    def _schedule_changed(self, p) -> bool:
+    def _schedule_changed(self, p, pb=_NO_BYTES) -> bool:
         """Whether ``p`` differs from the schedule of the split preparation by more than
-        ``reprepare_tol`` (relative to ``max(1, |p|)``) in any entry; any change with tolerance 0."""
+        ``reprepare_tol`` (relative to ``max(1, |p|)``) in any entry; any change with tolerance 0
+        (``pb``: ``p``'s bytes where the caller has them, :func:`_float_bytes`)."""
         tol = self.runtime_settings.reprepare_tol
         if tol == 0.0:
-            if _float_bytes(p) == self._p_prep_bytes and p.shape == self._p_prep.shape:
+            if pb is _NO_BYTES:
+                pb = _float_bytes(p)
+            if pb == self._p_prep_bytes and p.shape == self._p_prep.shape:
                 return self._p_prep_nan  # the same bits: equal but where an entry is NaN
             return bool(_any(p != self._p_prep, axis=None))  # np.array_equal's test (a NaN entry is a change), shapes equal
         p = np.asarray(p, float)
@@ -690,9 +712,13 @@ class NMPCDrive(_NMPC):
                                       lines, self.rate_bound, tension_floor=self.tension_floor)
 
     def _disturbance(self, obs):
-        if obs.d is None:
+        d = obs.d
+        if d is None:
             return None
-        return np.asarray(obs.d, float).ravel()[self._i_stand:self._i_stand + 1]
+        if type(d) is not np.ndarray or d.dtype != np.float64 or d.ndim != 1:
+            d = np.asarray(d, float).ravel()
+        i = self._i_stand
+        return d[i:i + 1]
 
     def _damped_stand(self) -> tuple[str | None, int | None]:
         return self._stand, self._i_stand
