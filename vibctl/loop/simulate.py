@@ -92,7 +92,7 @@ from vibctl.loop.stepping import check_step_resolves, step_call
 from vibctl.plant.trim import Trim
 
 __all__ = ["SensorModel", "Sensors", "Estimator", "SimResult", "simulate", "setup_torque_steps", "check_run_args", "measurement_names",
-           "evaluate_outputs", "slack_events", "plant_model", "CONDITIONS", "STATUS_SEVERITY", "LOOPS"]
+           "evaluate_outputs", "slack_events", "plant_model", "PLANT_CACHE", "CONDITIONS", "STATUS_SEVERITY", "LOOPS"]
 
 CONDITIONS = tuple(CONDITION_TYPES)  # ("ideal", "field")
 # worst first: the status of a run names the worst event that happened
@@ -101,6 +101,8 @@ CONDITIONS = tuple(CONDITION_TYPES)  # ("ideal", "field")
 STATUS_SEVERITY = ("non_finite_state", "roll_reversed", "strip_slack", "tension_out_of_band", "speed_off",
                    "oscillation_growing", "torque_saturated", "command_clipped", "controller_failure", "strip_break", "estimator_restart",
                    "solver_fallback")
+# plants with other values kept per design model (plant_model): a drawn plant's model is about 1.4 MB
+PLANT_CACHE = 16
 OVERRUN_SKIP = 10  # the first samples (code loading, caches) do not count as overruns
 
 
@@ -225,7 +227,8 @@ def _zero_input(controller) -> bool:
 
 
 def plant_model(model: MillModel, plant_overrides=None) -> MillModel:
-    """The simulated plant: ``model`` itself, or the same mill with ``plant_overrides`` applied (cached).
+    """The simulated plant: ``model`` itself, or the same mill with ``plant_overrides`` applied (cached:
+    the last :data:`PLANT_CACHE` plants of ``model``, so that a study of 10^4 drawn plants holds a few).
 
     Parameters
     ----------
@@ -241,9 +244,14 @@ def plant_model(model: MillModel, plant_overrides=None) -> MillModel:
     if not isinstance(plant_overrides, dict):
         raise ParameterError(f"plant_overrides={plant_overrides!r} must be a dict NAME -> value")
     key = ("plant", tuple(sorted((k, str(v)) for k, v in plant_overrides.items())))
-    if key not in model.cache:
-        model.cache[key] = build_model(apply_overrides(model.mill, plant_overrides))
-    return model.cache[key]
+    cache = model.cache
+    if key not in cache:
+        order = cache.setdefault("plant_order", [])  # the plants cached on this model, oldest first
+        while len(order) >= PLANT_CACHE:
+            cache.pop(order.pop(0), None)
+        cache[key] = build_model(apply_overrides(model.mill, plant_overrides))
+        order.append(key)
+    return cache[key]
 
 
 def _number(name: str, v, unit: str = "") -> float:

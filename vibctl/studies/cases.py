@@ -19,6 +19,7 @@ import casadi
 import numpy as np
 
 from vibctl import __version__
+from vibctl.loop.compiled import LOOPS
 from vibctl.loop.faults import parse_faults
 from vibctl.loop.scenarios import Scenario, get_scenario
 from vibctl.loop.sensors import sensor_model
@@ -52,6 +53,7 @@ class Case:
     seed: int = 0
     duration: float | None = None
     dt: float = 1e-3
+    loop: str = "auto"  # the sample loop (``simulate``'s ``loop``); part of the identity only where not "auto"
     factors: tuple = field(default=(), compare=False)
     values: tuple = field(default=(), compare=False)
 
@@ -62,6 +64,8 @@ class Case:
         d["plant_overrides"] = [list(p) for p in self.plant_overrides]
         d["sensors"] = [list(p) for p in self.sensors]
         d["faults"] = list(self.faults)
+        if self.loop != "auto":  # the default loop keeps the keys of the cases stored before the option
+            d["loop"] = self.loop
         if not isinstance(self.scenario, str):
             d["scenario"] = {"class": type(self.scenario).__qualname__, "repr": repr(self.scenario)}
         return d
@@ -124,6 +128,8 @@ def case_command(case: Case, out: str | None = None) -> str:
         parts.append(f"--duration {case.duration:g}")
     if case.dt != 1e-3:
         parts.append(f"--dt {case.dt:g}")
+    if case.loop != "auto":
+        parts.append(f"--loop {q(case.loop)}")
     parts.append(f"--seed {case.seed}")
     parts.append(f"--out {q(out or 'out/case-' + case.key[:10])}")
     if not isinstance(case.scenario, str):
@@ -220,6 +226,8 @@ def build_cases(spec: StudySpec) -> list[Case]:
             get_scenario(s)
     if spec.conditions not in ("ideal", "field"):
         raise ParameterError(f"conditions={spec.conditions!r}; valid: ideal, field")
+    if spec.loop not in LOOPS:
+        raise ParameterError(f"--loop {spec.loop!r}: unknown; valid {', '.join(LOOPS)}")
     sensor_model(spec.conditions, dict(spec.sensors or {}) or None)
     all_faults = [_fault_spec(f) for f in list(spec.faults) + [f for fs in (spec.fault_sets or ()) for f in fs]]
     for sc in scenarios:
@@ -312,7 +320,7 @@ def build_cases(spec: StudySpec) -> list[Case]:
                         case = Case(preset=spec.preset, scenario=sc, controller=c, conditions=spec.conditions,
                                     overrides=_items(d_ov), plant_overrides=_items(p_ov), faults=fs,
                                     sensors=_items(sens), seed=int(spec.seed), duration=spec.duration,
-                                    dt=float(spec.dt), factors=tuple(factors), values=tuple(values))
+                                    dt=float(spec.dt), loop=spec.loop, factors=tuple(factors), values=tuple(values))
                         if case.key not in seen:
                             seen.add(case.key)
                             cases.append(case)

@@ -1,5 +1,8 @@
 """The Dask side of a study: :func:`run_case`, one case run on a worker into a flat row of headline
-metrics (the design model cached per worker process), :func:`worker_setup`, a worker's start-up, and
+metrics (the design model cached per worker process, and the controllers and estimators made on it:
+a controller's designs per operating point are kept across the cases it runs), :func:`run_cases`,
+several cases in one Dask task, :func:`worker_figures`, what a worker compiled in its first case and
+after it, :func:`worker_setup`, a worker's start-up, and
 the cluster a study runs on (:func:`connect_cluster`: a LocalCluster, or a scheduler address checked
 and its Dask handshake probed first within :data:`HANDSHAKE_TIMEOUT_S`).
 """
@@ -22,8 +25,13 @@ from vibctl.plant.presets import load_preset
 from vibctl.registry import make_controller
 from vibctl.studies.cases import Case
 
-__all__ = ["run_case", "worker_setup", "connect_cluster", "check_scheduler", "one_line", "HANDSHAKE_TIMEOUT_S"]
+__all__ = ["run_case", "run_cases", "worker_figures", "worker_setup", "batch_size", "connect_cluster", "close_cluster", "check_scheduler", "one_line", "HANDSHAKE_TIMEOUT_S"]
 
+# cases per Dask task at most: a task costs the scheduler and the client a few ms, so 10^4 one-case tasks
+# are a minute of their time on the cores the cases run on; 16 cases (16 to 30 s of work today) keep
+# a result arriving every few seconds and a lost worker's batch short
+BATCH_MAX = 16
+BATCHES_PER_WORKER = 4  # at least this many tasks per worker, so that the last ones spread over all
 # s: a scheduler address must complete the Dask handshake (and say it is a scheduler) this soon
 HANDSHAKE_TIMEOUT_S = 10.0
 _STAND_KEYS = ("shaft_torque_osc_rms_Nm", "shaft_torque_peak_Nm", "shaft_torque_mean_Nm", "taf",
@@ -45,6 +53,46 @@ def _design_model(preset: str, overrides: tuple):
             _DESIGN_MODELS.pop(next(iter(_DESIGN_MODELS)))
         m = _DESIGN_MODELS[key] = build_model(load_preset(preset, dict(overrides)))
     return m
+
+
+_IDLE: dict = {}  # per worker process: (controller spec, id(design model)) -> [(model, controller, estimator), ...]
+_MAX_IDLE = 4  # idle pairs kept per controller and design model (one per thread of a worker is enough)
+
+
+def _take_controller(spec: str, model):
+    """A ``(controller, estimator)`` of ``spec`` for a run on ``model``: an idle pair that ran on this very
+    model before (its designs per operating point cached on it: ``simulate`` resets both, so the run is
+    the same as on a new pair), else a new one.  A pair is used by one run at a time."""
+    idle = _IDLE.get((spec, id(model)), [])
+    while idle:
+        m, ctrl, est = idle.pop()
+        if m is model:
+            return ctrl, est
+    return make_controller(spec)
+
+
+def _give_back(spec: str, model, ctrl, est) -> None:
+    idle = _IDLE.setdefault((spec, id(model)), [])
+    if len(idle) < _MAX_IDLE:
+        idle.append((model, ctrl, est))
+
+
+_FIGURES = {"cases": 0, "builds_first": 0, "compile_s_first": 0.0, "builds_after": 0, "compile_s_after": 0.0}
+
+
+def _compile_marks() -> tuple[int, float]:
+    from vibctl.loop.compiled import compile_seconds
+    from vibctl.native.build import build_count
+
+    return build_count(), compile_seconds()
+
+
+def worker_figures() -> dict:
+    """What this worker process compiled: ``{"pid", "cases", "builds_first", "compile_s_first",
+    "builds_after", "compile_s_after"}``, the native libraries built (:func:`vibctl.native.build.build_count`)
+    and the seconds spent building compiled loops (:func:`vibctl.loop.compiled.compile_seconds`) up to the end
+    of its first case and after it (``client.run(worker_figures)``)."""
+    return {"pid": os.getpid(), **_FIGURES}
 
 
 def one_line(e: BaseException) -> str:
@@ -95,15 +143,18 @@ def run_case(case: Case) -> dict:
         ``WINDOW.GAP.tension_dev_rms_Pa`` / ``tension_dev_rel``, solver figures, ``case_wall_s``.
     """
     t0, c0 = time.perf_counter(), time.process_time()
+    b0, s0 = _compile_marks()
     try:
         model = _design_model(case.preset, case.overrides)  # plants are cached on it (simulate.plant_model)
-        ctrl, est = make_controller(case.controller)
+        ctrl, est = _take_controller(case.controller, model)
         sc = get_scenario(case.scenario) if isinstance(case.scenario, str) else case.scenario
         with warnings.catch_warnings():  # a run cut short: warned once by the sweep's checks
             warnings.simplefilter("ignore", RunSpanWarning)
             r = simulate(model, sc, ctrl, est, dt=case.dt, duration=case.duration,
                          seed=case.seed, conditions=case.conditions, plant_overrides=dict(case.plant_overrides),
-                         faults=list(case.faults), sensors=dict(case.sensors) or None)
+                         faults=list(case.faults), sensors=dict(case.sensors) or None,
+                         loop=getattr(case, "loop", "auto"))
+        _give_back(case.controller, model, ctrl, est)  # only after a run that ended normally
         m = compute_metrics(r)
         row = _flatten(m, r, model.mill.pivot)
         row["error"] = ""
@@ -112,7 +163,17 @@ def run_case(case: Case) -> dict:
     row["case_wall_s"] = time.perf_counter() - t0
     row["case_cpu_s"] = time.process_time() - c0
     row["worker_pid"] = os.getpid()
+    b1, s1 = _compile_marks()
+    part = "first" if _FIGURES["cases"] == 0 else "after"
+    _FIGURES["cases"] += 1
+    _FIGURES[f"builds_{part}"] += b1 - b0
+    _FIGURES[f"compile_s_{part}"] += s1 - s0
     return row
+
+
+def run_cases(cases: list) -> list[dict]:
+    """:func:`run_case` of each of ``cases`` in turn (one Dask task for several short cases): their rows."""
+    return [run_case(c) for c in cases]
 
 
 _NO_CODEGEN_SET = False  # this module set VIBCTL_NO_CODEGEN in the worker (and may take it back)
@@ -133,6 +194,32 @@ def worker_setup(codegen: bool) -> int:
     from vibctl.controllers import lqr  # noqa: F401  (the first case's modules, loaded in the start-up)
 
     return os.getpid()
+
+
+def batch_size(n_cases: int, n_workers: int) -> int:
+    """Cases per Dask task for ``n_cases`` on ``n_workers``: at most :data:`BATCH_MAX`, and at least
+    :data:`BATCHES_PER_WORKER` tasks per worker (one case per task for a small study)."""
+    return int(max(1, min(BATCH_MAX, n_cases // max(1, n_workers * BATCHES_PER_WORKER))))
+
+
+def close_cluster(client, cluster, timeout_s: float = 30.0) -> None:
+    """Close a study's own cluster in order, so that nothing is printed: the workers first (each closes
+    while the scheduler still answers it: no heartbeat meets a closed scheduler), then the client, then
+    the scheduler (``cluster``; None when the client joined a cluster it does not own)."""
+    from distributed import Status  # deferred: Dask only for a study run
+
+    if cluster is not None:
+        try:
+            cluster.scale(0)  # the workers close themselves; their nannies end
+            t_end = time.monotonic() + timeout_s
+            while time.monotonic() < t_end and (client.scheduler_info().get("workers")
+                                                or any(w.status != Status.closed for w in cluster.workers.values())):
+                time.sleep(0.05)
+        except Exception:  # noqa: BLE001 - the close below still runs
+            pass
+    client.close()
+    if cluster is not None:
+        cluster.close()
 
 
 def check_scheduler(address: str) -> None:

@@ -201,3 +201,4 @@ class StudySpec:
     sensors: Mapping = field(default_factory=dict)
     duration: float | None = None
     dt: float = 1e-3
+    loop: str = "auto"  # the sample loop of every case (``simulate``'s ``loop``: auto, per_sample, compiled)

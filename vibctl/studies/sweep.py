@@ -43,15 +43,15 @@ from vibctl.registry import split_controller_list
 # the parts of a study, their public names also importable from here
 from vibctl.studies.cases import Case, build_cases, case_command, code_fingerprint
 from vibctl.studies.linear import LINEAR_MAX_PLANTS, linear_study
-from vibctl.studies.runner import (HANDSHAKE_TIMEOUT_S, check_scheduler, connect_cluster, one_line,  # noqa: F401
-                                   run_case, worker_setup)
+from vibctl.studies.runner import (HANDSHAKE_TIMEOUT_S, batch_size, check_scheduler, close_cluster,  # noqa: F401
+                                   connect_cluster, one_line, run_case, run_cases, worker_figures, worker_setup)
 from vibctl.studies.spec import (MAX_CASES, SENSOR_PREFIX, Draw, JointDraw, StudySpec, Vary,  # noqa: F401
                                  load_draw_from, parse_draw, parse_vary)
 from vibctl.studies.store import (COUNT_COLUMNS, HEADLINE, StudyResult, case_doc, load_case,  # noqa: F401
                                   study_table, typed_table, write_outputs)
 
 __all__ = ["Vary", "Draw", "JointDraw", "load_draw_from", "Case", "StudySpec", "parse_vary", "parse_draw",
-           "build_cases", "run_case", "run_study", "StudyResult", "case_command", "code_fingerprint", "HEADLINE",
+           "build_cases", "run_case", "run_cases", "run_study", "StudyResult", "case_command", "code_fingerprint", "HEADLINE",
            "COUNT_COLUMNS", "typed_table", "linear_study", "LINEAR_MAX_PLANTS"]
 
 DEFAULT_PASS_RATIO = 0.5  # pass/fail maps: ratio to the baseline at most this (docs/targets.md, mismatch)
@@ -136,6 +136,7 @@ def run_study(spec: StudySpec | list, out=None, *, workers: int | None = None, s
 
     startup = wall = 0.0
     n_workers = 0
+    compiles = None
     if todo:
         from distributed import as_completed  # deferred: Dask (~0.5 s) only for a study run
 
@@ -151,27 +152,31 @@ def run_study(spec: StudySpec | list, out=None, *, workers: int | None = None, s
         bar = _progress(len(cases), cached) if progress else None
         try:
             t0 = time.perf_counter()
-            futs = {client.submit(run_case, c, key=f"vibctl-case-{c.key}-{time.monotonic_ns()}", pure=False): c
-                    for c in todo}
+            size = batch_size(len(todo), n_workers)
+            futs = {client.submit(run_cases, todo[i:i + size], key=f"vibctl-cases-{todo[i].key}-{time.monotonic_ns()}",
+                                  pure=False): todo[i:i + size] for i in range(0, len(todo), size)}
             for fut in as_completed(futs):
-                c = futs[fut]
+                batch = futs[fut]
                 try:
-                    row = fut.result()
-                except Exception as e:  # noqa: BLE001 - e.g. a worker lost: the case is a failed row
-                    row = {"status": "error", "error": one_line(e)}
-                rows[c.key] = row
-                if case_dir is not None:
-                    write_json(case_dir / f"{c.key}.json", case_doc(c, row))
+                    got = fut.result()
+                except Exception as e:  # noqa: BLE001 - e.g. a worker lost: its cases are failed rows
+                    got = [{"status": "error", "error": one_line(e)}] * len(batch)
+                for c, row in zip(batch, got):
+                    rows[c.key] = row
+                    if case_dir is not None:
+                        write_json(case_dir / f"{c.key}.json", case_doc(c, row))
                 if bar is not None:
-                    bar.update(1)
+                    bar.update(len(batch))
             wall = time.perf_counter() - t0
+            try:  # what each worker compiled in its first case and after it
+                compiles = sorted(client.run(worker_figures).values(), key=lambda f: f["pid"])
+            except Exception:  # noqa: BLE001 - a worker gone by now: the figures are left out
+                compiles = None
         finally:
             if bar is not None:
                 bar.close()
             if own:
-                client.close()
-                if cluster is not None:
-                    cluster.close()
+                close_cluster(client, cluster)
 
     pivot = load_preset(cases[0].preset).pivot
     df = study_table(cases, rows, baseline, pivot)
@@ -186,6 +191,10 @@ def run_study(spec: StudySpec | list, out=None, *, workers: int | None = None, s
                "cases_per_s": float(len(todo) / wall) if todo and wall > 0 else None,
                # case-seconds per wall second: how many cases ran at once on average
                "parallelism": float(sum(rows[c.key].get("case_wall_s", 0.0) for c in todo) / wall) if wall > 0 else None,
+               "batch_size": batch_size(len(todo), n_workers) if todo else None,
+               # per worker: native libraries built and compiled-loop seconds in its first case and after it
+               "worker_compiles": compiles,
+               "builds_after_first_case": None if compiles is None else int(sum(f["builds_after"] for f in compiles)),
                "varied": list(dict.fromkeys(n for c in cases for n, _ in c.factors)),
                "controllers": controllers}
     res = StudyResult(table=df, summary=summary, out=out, cases=cases)
@@ -205,7 +214,8 @@ def sweep_command(a) -> int:
         vary=vary, draws=[parse_draw(d) for d in a.draw], n_draws=a.draws, seed=a.seed,
         draw_from=load_draw_from(a.draw_from) if getattr(a, "draw_from", None) else None,
         conditions=a.conditions, overrides=sets, plant_overrides=parse_overrides(a.plant_set),
-        faults=tuple(a.fault), sensors=parse_overrides(a.sensor), duration=a.duration, dt=a.dt)
+        faults=tuple(a.fault), sensors=parse_overrides(a.sensor), duration=a.duration, dt=a.dt,
+        loop=getattr(a, "loop", "auto"))
     if a.workers is not None and a.workers < 1:
         raise ParameterError(f"--workers {a.workers}: must be >= 1")
     if getattr(a, "linear", False):
