@@ -24,7 +24,7 @@ per gap: ``tension_mean_Pa``, ``tension_dev_rms_Pa`` (RMS about the window mean)
 from __future__ import annotations
 
 import dataclasses
-
+import functools
 import math
 import warnings
 
@@ -61,6 +61,16 @@ def _finite(v):
     return v if math.isfinite(v) else None
 
 
+@functools.lru_cache(maxsize=8)
+def _hf_filter(fs: float) -> tuple:
+    """The :data:`HF_ORDER`-th order Butterworth high-pass at :data:`HF_CORNER_HZ` for sample rate ``fs``
+    (Hz): ``(b, a)``, made once per rate."""
+    bb, aa = butter(HF_ORDER, HF_CORNER_HZ, btype="high", fs=fs)
+    bb.setflags(write=False)
+    aa.setflags(write=False)
+    return bb, aa
+
+
 def hf_rms(result, signal: str, t0: float | None = None, t1: float | None = None) -> tuple[float | None, str | None]:
     """RMS of ``result[signal]`` above :data:`HF_CORNER_HZ` over ``t0 <= t < t1`` (s): ``(value, None)``,
     or ``(None, REASON)`` when the part counted is too short for the filter.
@@ -82,7 +92,7 @@ def hf_rms(result, signal: str, t0: float | None = None, t1: float | None = None
     b = float(t[-1]) + result.dt if t1 is None else float(t1)
     sel = (t >= a - 1e-9) & (t < b - 1e-9)
     n = int(sel.sum())
-    bb, aa = butter(HF_ORDER, HF_CORNER_HZ, btype="high", fs=fs)
+    bb, aa = _hf_filter(fs)
     need = max(3 * max(len(aa), len(bb)) + 1, int(math.ceil(HF_MIN_PERIODS * fs / HF_CORNER_HZ)))
     if n < need:
         return None, (f"{n} samples from {a:.3f} s (the first {HF_DROP_S:g} s of the run dropped) to {b:.3f} s; "
@@ -128,13 +138,20 @@ def steady_after_event(result, stand: str, t0: float, t1: float) -> tuple[float,
     return (float(T.mean()) if T.size else float("nan")), bitten
 
 
-def window_metrics(result, t0: float, t1: float, free_decay: bool = False) -> dict:
-    """Metrics of ``result`` over ``t0 <= t < t1`` (s)."""
+def window_metrics(result, t0: float, t1: float, free_decay: bool = False, stands=None) -> dict:
+    """Metrics of ``result`` over ``t0 <= t < t1`` (s).
+
+    ``stands``: the stands whose metrics are all computed (None: every stand); each other stand gets
+    only its noise above 30 Hz (``torque_trim_hf_rms_Nm``, ``motor_torque_hf_rms_Nm``), the same
+    numbers as in its full metrics (a study's row reads no more of it)."""
     t = result.t
     sel = (t >= t0 - 1e-9) & (t < t1 - 1e-9)
     fs = 1.0 / result.dt
     out: dict = {}
     for s in result.model.stands:
+        if stands is not None and s not in stands:
+            out[s] = _hf_metrics(result, s, t0, t1) if int(sel.sum()) >= MIN_WINDOW_SAMPLES else {}
+            continue
         T = result[f"{s}.shaft_torque"][sel]
         steady = result.trim.output(f"{s}.shaft_torque")
         after, bitten = steady_after_event(result, s, t0, t1)
@@ -179,8 +196,9 @@ def window_metrics(result, t0: float, t1: float, free_decay: bool = False) -> di
     return out
 
 
-def compute_metrics(result) -> dict:
-    """The ``metrics.json`` document of one run.
+def compute_metrics(result, stands=None) -> dict:
+    """The ``metrics.json`` document of one run (``stands``: as for :func:`window_metrics`, the
+    stands whose metrics are all computed; None, the default: every stand).
 
     Examples
     --------
@@ -205,7 +223,7 @@ def compute_metrics(result) -> dict:
             windows[name] = {"absent": f"the window {a:.4g}-{b:.4g} s holds {n} samples at dt={result.dt:g} s; "
                                        f"its metrics need {MIN_WINDOW_SAMPLES} (dt <= {short[name]:.2g} s)"}
             continue
-        windows[name] = window_metrics(result, a, b, free_decay=free)
+        windows[name] = window_metrics(result, a, b, free_decay=free, stands=stands)
     for name, reason in sc.absent_windows(t_end).items():  # a run cut short before its event
         windows.setdefault(name, {"absent": reason})
     if short:  # one line for the run

@@ -80,12 +80,15 @@ def load_feedforward(model, P: np.ndarray, x_ref: np.ndarray, automation_on: boo
         for s in model.stands:
             x[model.index(f"{s}.speed_int")] = 0.0
         rows = [model.output_index(f"{s}.torque_ref") for s in model.stands]
+    inverse = None
+    if P2.shape[1] > 1:  # a schedule holds few distinct columns: each evaluated once (column by column as before)
+        P2, inverse = np.unique(P2, axis=1, return_inverse=True)
     n = P2.shape[1]
     key = ("ff_map", n)
     if key not in model.cache:
         model.cache[key] = model.y.map(n)
     Y = np.asarray(model.cache[key](np.repeat(x[:, None], n, axis=1), np.zeros((model.nu, n)), P2, np.zeros(n)))
-    out = Y[rows]
+    out = Y[rows] if inverse is None else Y[rows][:, inverse.ravel()]
     return out[:, 0] if one else out
 
 

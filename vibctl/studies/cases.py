@@ -77,12 +77,17 @@ class Case:
     @property
     def key(self) -> str:
         """Hash of the inputs, of the code that computes them (:func:`code_fingerprint`) and of a
-        preset file's content: a stored result is reused only for the same inputs and code."""
-        ident = self.identity()
-        ident["code"] = code_fingerprint()
-        if os.path.isfile(self.preset):
-            ident["preset_sha1"] = hashlib.sha1(Path(self.preset).read_bytes()).hexdigest()
-        return hashlib.sha1(json.dumps(ident, sort_keys=True, default=repr).encode()).hexdigest()[:20]
+        preset file's content: a stored result is reused only for the same inputs and code.  Computed
+        once per case object (a study reads it several times per case)."""
+        k = self.__dict__.get("_key")
+        if k is None:
+            ident = self.identity()
+            ident["code"] = code_fingerprint()
+            if os.path.isfile(self.preset):
+                ident["preset_sha1"] = hashlib.sha1(Path(self.preset).read_bytes()).hexdigest()
+            k = hashlib.sha1(json.dumps(ident, sort_keys=True, default=repr).encode()).hexdigest()[:20]
+            object.__setattr__(self, "_key", k)  # a cache, not a field: equality and the hash stay the fields'
+        return k
 
     @property
     def plant_key(self) -> str:

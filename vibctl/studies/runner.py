@@ -155,7 +155,7 @@ def run_case(case: Case) -> dict:
                          faults=list(case.faults), sensors=dict(case.sensors) or None,
                          loop=getattr(case, "loop", "auto"))
         _give_back(case.controller, model, ctrl, est)  # only after a run that ended normally
-        m = compute_metrics(r)
+        m = compute_metrics(r, stands=(model.mill.pivot,))  # the row: the pivot's metrics, the others' noise
         row = _flatten(m, r, model.mill.pivot)
         row["error"] = ""
     except Exception as e:  # noqa: BLE001 - a failing case is a row, never a lost sweep

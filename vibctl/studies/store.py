@@ -13,11 +13,11 @@ from pathlib import Path
 
 import numpy as np
 
-from vibctl.io import write_atomic, write_json
+from vibctl.io import to_jsonable, write_atomic, write_json, write_text
 from vibctl.reports.study import write_study_report
 from vibctl.studies.cases import Case, case_command
 
-__all__ = ["StudyResult", "typed_table", "study_table", "case_doc", "load_case", "write_outputs", "HEADLINE",
+__all__ = ["StudyResult", "typed_table", "study_table", "case_doc", "load_case", "store_case", "write_outputs", "HEADLINE",
            "COUNT_COLUMNS"]
 
 HEADLINE = "shaft_torque_osc_rms_Nm"  # the metric the ratio to the baseline is taken of
@@ -30,6 +30,12 @@ def case_doc(case: Case, row: dict) -> dict:
     """The stored document of ``case`` and its ``row``: ``{"key", "case", "factors", "values", "row"}``."""
     return {"key": case.key, "case": case.identity(), "factors": [list(p) for p in case.factors],
             "values": [list(p) for p in case.values], "row": row}
+
+
+def store_case(case_dir: Path, case: Case, row: dict) -> None:
+    """Store ``case`` and its ``row`` atomically as ``case_dir/<key>.json`` (one line: the compact JSON
+    is written by the C encoder, about 5x faster than an indented one, for 10^4 cases a study)."""
+    write_text(case_dir / f"{case.key}.json", json.dumps(to_jsonable(case_doc(case, row)), allow_nan=False) + "\n")
 
 
 def load_case(path: Path) -> dict | None:

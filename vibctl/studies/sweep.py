@@ -35,7 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
-from vibctl.io import to_jsonable, write_json
+from vibctl.io import to_jsonable
 from vibctl.plant.params import ParameterError, parse_overrides
 from vibctl.plant.presets import load_preset
 from vibctl.progress import progress_bar
@@ -48,7 +48,7 @@ from vibctl.studies.runner import (HANDSHAKE_TIMEOUT_S, batch_size, check_schedu
 from vibctl.studies.spec import (MAX_CASES, SENSOR_PREFIX, Draw, JointDraw, StudySpec, Vary,  # noqa: F401
                                  load_draw_from, parse_draw, parse_vary)
 from vibctl.studies.store import (COUNT_COLUMNS, HEADLINE, StudyResult, case_doc, load_case,  # noqa: F401
-                                  study_table, typed_table, write_outputs)
+                                  store_case, study_table, typed_table, write_outputs)
 
 __all__ = ["Vary", "Draw", "JointDraw", "load_draw_from", "Case", "StudySpec", "parse_vary", "parse_draw",
            "build_cases", "run_case", "run_cases", "run_study", "StudyResult", "case_command", "code_fingerprint", "HEADLINE",
@@ -164,7 +164,7 @@ def run_study(spec: StudySpec | list, out=None, *, workers: int | None = None, s
                 for c, row in zip(batch, got):
                     rows[c.key] = row
                     if case_dir is not None:
-                        write_json(case_dir / f"{c.key}.json", case_doc(c, row))
+                        store_case(case_dir, c, row)
                 if bar is not None:
                     bar.update(len(batch))
             wall = time.perf_counter() - t0
