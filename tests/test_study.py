@@ -361,3 +361,97 @@ def test_sweep_survives_a_worker_killed_mid_sweep(tmp_path):
             except subprocess.TimeoutExpired:
                 p.kill()
                 p.wait()
+
+
+def test_loop_option_reaches_cases_and_commands():
+    base = StudySpec("csp-f3", "impact", ["pi"], vary=[parse_vary("F3.K=0.9:1.1:2")], duration=DUR)
+    auto = build_cases(base)
+    comp = build_cases(StudySpec(**{**base.__dict__, "loop": "compiled"}))
+    assert [c.loop for c in comp] == ["compiled"] * 2
+    # the default loop keeps a case's identity (its stored result stays valid); another loop is another case
+    assert "loop" not in auto[0].identity() and comp[0].identity()["loop"] == "compiled"
+    assert {c.key for c in auto}.isdisjoint(c.key for c in comp)
+    from vibctl.studies.sweep import case_command
+
+    assert "--loop compiled" in case_command(comp[0]) and "--loop" not in case_command(auto[0])
+    with pytest.raises(ParameterError, match="--loop"):
+        build_cases(StudySpec(**{**base.__dict__, "loop": "fast"}))
+
+
+def test_batch_size_spreads_cases_over_workers():
+    from vibctl.studies.runner import BATCH_MAX, BATCHES_PER_WORKER, batch_size
+
+    assert batch_size(8, 2) == 1  # a small study: one case per task
+    assert batch_size(10_000, 2) == BATCH_MAX  # 625 tasks instead of 10^4
+    for n, w in ((40, 2), (100, 3), (10_000, 2), (7, 8)):
+        b = batch_size(n, w)
+        # every task at most BATCH_MAX cases, and at least BATCHES_PER_WORKER tasks per worker where there are
+        assert 1 <= b <= BATCH_MAX and (-(-n // b) >= BATCHES_PER_WORKER * w or b == 1)
+
+
+def test_sweep_cli_compiled_loop_quiet_shutdown(tmp_path, capfd):
+    # two workers, the compiled loop: nothing built after each worker's first case, and the cluster
+    # closes without a word on stderr (no heartbeat traceback)
+    out = tmp_path / "c"
+    rc = main(["sweep", "--preset", "csp-f3", "--scenario", "impact", "--controllers", "pi,lqr-drive",
+               "--vary", "F3.K=0.9:1.1:3", "--duration", str(DUR), "--workers", "2", "--loop", "compiled",
+               "--quiet", "--json", "--out", str(out)])
+    cap = capfd.readouterr()
+    assert rc == 0, cap.err
+    assert cap.err.strip() == "", cap.err
+    s = json.loads(cap.out)
+    assert (s["cases"], s["failed"]) == (6, 0) and s["batch_size"] == 1
+    assert len(s["worker_compiles"]) == 2 and s["builds_after_first_case"] == 0
+    assert sum(f["cases"] for f in s["worker_compiles"]) == 6
+    import pandas as pd
+
+    df = pd.read_csv(out / "results.csv")
+    assert all("--loop compiled" in c for c in df["command"])
+
+
+def test_pivot_only_metrics_are_the_full_metrics_numbers():
+    from vibctl.analysis.metrics import compute_metrics
+    from vibctl.controllers import SpeedPI
+    from vibctl.loop.scenarios import get_scenario
+    from vibctl.loop.simulate import simulate
+    from vibctl.plant.model import build_model
+    from vibctl.plant.presets import load_preset
+
+    r = simulate(build_model(load_preset("csp-f2-f4")), get_scenario("steady"), SpeedPI(), duration=DUR,
+                 plant_overrides={"F3.K": 1.0e7})
+    full, part = compute_metrics(r), compute_metrics(r, stands=("F3",))
+    hf = ("torque_trim_hf_rms_Nm", "motor_torque_hf_rms_Nm")
+    for w, per in full["windows"].items():
+        # the same functions on the same samples: the very same numbers, not merely close ones
+        assert part["windows"][w]["F3"] == per["F3"]
+        for s in ("F2", "F4"):
+            assert {k: part["windows"][w][s][k] for k in hf} == {k: per[s][k] for k in hf}
+            assert "shaft_torque_osc_rms_Nm" not in part["windows"][w][s]  # what the study's row does not read
+        for g in ("F2-F3", "F3-F4"):
+            assert part["windows"][w][g] == per[g]
+
+
+def test_feedforward_per_distinct_column_and_plant_cache_bounded():
+    from vibctl.loop.automation import load_feedforward
+    from vibctl.loop.scenarios import get_scenario
+    from vibctl.loop.simulate import PLANT_CACHE, plant_model
+    from vibctl.plant.model import build_model
+    from vibctl.plant.presets import load_preset
+
+    model = build_model(load_preset("csp-f2-f4"))
+    sc = get_scenario("tail-out")
+    t = sc.times(1e-3, None)
+    P = sc.schedule(model, t)
+    x = np.zeros(model.nx)
+    ff = load_feedforward(model, P, x)
+    assert ff.shape == (3, t.size)
+    cols = np.unique(P, axis=1)
+    assert cols.shape[1] < t.size // 5  # the schedule holds few distinct columns (its ramps and steps)
+    # every column evaluated on its own (the one-column path): the same arithmetic, the same numbers
+    for k in (0, 500, 1000, 1500, t.size - 1):
+        assert np.array_equal(ff[:, k], load_feedforward(model, P[:, k], x))
+    # the drawn plants cached on the design model: the last PLANT_CACHE of them, the newest the same object
+    plants = [plant_model(model, {"F3.K": 1.0e7 + i}) for i in range(PLANT_CACHE + 4)]
+    assert sum(1 for k in model.cache if isinstance(k, tuple) and k[0] == "plant") == PLANT_CACHE
+    assert plant_model(model, {"F3.K": 1.0e7 + PLANT_CACHE + 3}) is plants[-1]
+    assert plant_model(model, {"F3.K": 1.0e7}) is not plants[0]  # dropped, built again

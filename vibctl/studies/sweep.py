@@ -150,6 +150,7 @@ def run_study(spec: StudySpec | list, out=None, *, workers: int | None = None, s
             n_workers = len(client.scheduler_info()["workers"])
         startup = time.perf_counter() - t_start
         bar = _progress(len(cases), cached) if progress else None
+        futs: dict = {}
         try:
             t0 = time.perf_counter()
             size = batch_size(len(todo), n_workers)
@@ -167,6 +168,7 @@ def run_study(spec: StudySpec | list, out=None, *, workers: int | None = None, s
                         store_case(case_dir, c, row)
                 if bar is not None:
                     bar.update(len(batch))
+            fut = None  # noqa: F841 - the last result released too
             wall = time.perf_counter() - t0
             try:  # what each worker compiled in its first case and after it
                 compiles = sorted(client.run(worker_figures).values(), key=lambda f: f["pid"])
@@ -175,6 +177,7 @@ def run_study(spec: StudySpec | list, out=None, *, workers: int | None = None, s
         finally:
             if bar is not None:
                 bar.close()
+            futs.clear()  # the results released first: closing a worker then moves nothing to another
             if own:
                 close_cluster(client, cluster)
 
