@@ -81,6 +81,10 @@ def study(n: int, workers: int, loop: str, out: Path) -> dict:
         float(sum(f["compile_s_after"] for f in s["worker_compiles"])),
         "case_s_median": float(np.median(case_s)), "case_s_mean": float(np.mean(case_s)),
         "case_cpu_s_median": float(df["case_cpu_s"].median()),
+        "case_cpu_s_mean": float(df["case_cpu_s"].mean()),
+        # what the workers would do on free cores: one case per CPU-second of a case on each (a bound
+        # from the cases' own CPU time; on a loaded machine the wall rate is below it)
+        "cpu_bound_cases_per_s": float(workers / df["case_cpu_s"].mean()),
         "sim_wall_s_median": float(df["sim_wall_s"].median()),
         # worker-seconds per case that no case used: Dask's task handling, results, idle ends
         "dask_overhead_s_per_case": float((workers * wall - case_s.sum()) / max(len(case_s), 1)),
@@ -193,6 +197,7 @@ def main(argv=None) -> int:
           f"{s['cases_per_s']:.3f} cases/s (command {s['command_wall_s']:.1f} s: start-up {s['startup_s']:.1f} s, "
           f"files {s['files_s']:.1f} s); batch {s['batch_size']} cases per task")
     print(f"median case {s['case_s_median']:.3f} s (cpu {s['case_cpu_s_median']:.3f} s, loop {s['sim_wall_s_median']:.3f} s); "
+          f"cases per CPU-second of the workers' cases x {a.workers}: {s['cpu_bound_cases_per_s']:.3f} cases/s; "
           f"Dask overhead {s['dask_overhead_s_per_case'] * 1e3:.1f} ms per case; parallelism {s['parallelism']:.2f}")
     for f in s["worker_compiles"] or []:
         print(f"worker {f['pid']}: {f['cases']} cases; first case {f['builds_first']} libraries, "

@@ -107,6 +107,22 @@ def _relaxed_trim(model: MillModel, p, tol: float, max_iter: int) -> np.ndarray 
     return tr.x
 
 
+def _residual_function(model: MillModel, swaps: tuple) -> ca.Function:
+    """``(x, p) -> (f(x, 0, p, 0), d f / d z)`` of the trim's Newton iteration, ``z`` the states with the
+    ``swaps`` ``(state index, schedule index)`` solved for in their place; made once per model and
+    layout (cached on the model: a study trims the design model at every case's start)."""
+    key = ("trim_res", swaps)
+    if key not in model.cache:
+        xs = ca.SX.sym("x", model.nx)
+        ps = ca.SX.sym("p", model.np_)
+        r = model.f(xs, ca.DM.zeros(model.nu), ps, 0.0)
+        z_sym = [xs[k] for k in range(model.nx)]
+        for ix, ip in swaps:
+            z_sym[ix] = ps[ip]
+        model.cache[key] = ca.Function("trim_res", [xs, ps], [r, ca.jacobian(r, ca.vertcat(*z_sym))])
+    return model.cache[key]
+
+
 def trim(model: MillModel, p: np.ndarray | None = None, x0: np.ndarray | None = None,
          tol: float = 1e-9, max_iter: int = 60) -> Trim:
     """Solve the steady rolling state of ``model`` under schedule ``p``.
@@ -165,13 +181,7 @@ def trim(model: MillModel, p: np.ndarray | None = None, x0: np.ndarray | None = 
         if g.looper is None and p[model.schedule_index(f"{g.name}.present")] > 0.5:
             swaps.append((model.index(f"{g.name}.tension"),
                           model.schedule_index(f"{model.mill.stands[j].name}.omega_ref"), g.sigma_ref))
-    xs = ca.SX.sym("x", model.nx)
-    ps = ca.SX.sym("p", model.np_)
-    r = model.f(xs, ca.DM.zeros(nu), ps, 0.0)
-    z_sym = [xs[k] for k in range(model.nx)]
-    for ix, ip, _ in swaps:
-        z_sym[ix] = ps[ip]
-    fr = ca.Function("trim_res", [xs, ps], [r, ca.jacobian(r, ca.vertcat(*z_sym))])
+    fr = _residual_function(model, tuple((ix, ip) for ix, ip, _ in swaps))
     scale = model.state_scale.copy()
     for ix, ip, _ in swaps:
         scale[ix] = 0.01 * abs(p[ip])
