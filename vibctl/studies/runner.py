@@ -25,7 +25,8 @@ from vibctl.plant.presets import load_preset
 from vibctl.registry import make_controller
 from vibctl.studies.cases import Case
 
-__all__ = ["run_case", "run_cases", "worker_figures", "worker_setup", "batch_size", "connect_cluster", "close_cluster", "check_scheduler", "one_line", "HANDSHAKE_TIMEOUT_S"]
+__all__ = ["run_case", "run_cases", "worker_figures", "worker_setup", "batch_size", "connect_cluster", "close_cluster",
+           "check_scheduler", "one_line", "HANDSHAKE_TIMEOUT_S", "BATCH_MAX", "BATCHES_PER_WORKER"]
 
 # cases per Dask task at most: a task costs the scheduler and the client a few ms, so 10^4 one-case tasks
 # are a minute of their time on the cores the cases run on; 16 cases (16 to 30 s of work today) keep
