@@ -7,6 +7,9 @@ sample time).  :func:`run_study` ships every case that is not stored yet to a Da
 address), where :func:`run_case` builds the design model (cached per worker, so model build and
 native-code compilation are paid once per worker and design, not per case), the controller and
 estimator, runs :func:`vibctl.loop.simulate.simulate` and returns one flat row of headline metrics.
+Several cases go to one Dask task (:func:`~vibctl.studies.runner.batch_size`), a worker keeps the
+controllers it made per design model (their designs per operating point), and the study's own
+cluster is closed workers first (:func:`~vibctl.studies.runner.close_cluster`).
 
 Nothing is lost: each finished case (a failed one too) is stored atomically as
 ``DIR/cases/<hash>.json``, keyed by a hash of its inputs, as soon as its result arrives; a rerun
