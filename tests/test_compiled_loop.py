@@ -1,13 +1,14 @@
 """The compiled closed loop (vibctl.loop.compiled) computes what the per-sample loop computes.
 
 Each path is forced by ``simulate(..., loop=...)``; the runs use the same seed.  The tolerance:
-both loops run the same plant step (the same native library) and the same filter sample (the
-per-sample path's one-call library), so they differ only in how the controller's gain law is
-summed (numpy's BLAS against CasADi's virtual machine): rounding, 1e-16 relative per sample, which
-a stable loop keeps far below 1e-9 of each signal's range.  The encoders' count quantization in an
-estimator's feedback turns a rounding difference into a whole count once the angle lies at a
-count's edge, so the runs with an estimator read encoders without quantization (``encoder_counts=0``,
-the speed noise kept): there the loops agree to rounding on every signal.
+both loops run the same plant step (the same native library), the same filter sample (the
+per-sample path's one-call library) and the same controller sample (the LQR's per-sample call
+evaluates the CasADi function the chunk runs), so what is left is rounding that differs between
+the two, 1e-16 relative per sample, which a stable loop keeps far below 1e-9 of each signal's range.
+The encoders' count quantization in an estimator's feedback turns a rounding difference into a
+whole count once an angle lies at a count's edge (the records then part by percent of a range, two
+realizations of the same noise): the runs with the default, quantized encoders show that no such
+difference is left, on the 1e-9 bound.
 """
 import numpy as np
 import pytest
@@ -17,6 +18,7 @@ pytestmark = pytest.mark.filterwarnings("ignore::vibctl.loop.scenarios.RunSpanWa
 from vibctl.loop.scenarios import get_scenario
 from vibctl.loop.simulate import simulate
 from vibctl.plant.params import ParameterError
+from vibctl.controllers.lqr import LQRDrive
 from vibctl.registry import make_controller
 
 RTOL = 1e-9  # relative to each signal's range (see the module docstring)
@@ -82,7 +84,8 @@ def test_strip_break_equals_per_sample(mill_model):
 
 
 def test_lqr_ekf_ideal_equals_per_sample(mill_model):
-    kw = dict(duration=1.2, sensors={"encoder_counts": 0})
+    # the default sensors: the encoders' counts quantized in the filter's feedback
+    kw = dict(duration=1.2)
     a = _run(mill_model, "tail-out", "lqr-drive+ekf", "per_sample", native=True, **kw)
     b = _run(mill_model, "tail-out", "lqr-drive+ekf", "compiled", native=True, **kw)
     assert b.solver["loop"] == "compiled"
@@ -92,12 +95,31 @@ def test_lqr_ekf_ideal_equals_per_sample(mill_model):
     assert b.solver["estimator_restarts"] == 0
 
 
+class _RoundsOtherwise(LQRDrive):
+    """An LQR whose compiled program does not claim to be its Python sample bit for bit (``bitwise``)."""
+
+    def __call__(self, obs):
+        return super().__call__(obs)
+
+    def compiled_sample(self, ctx, estimate=False):
+        prog = super().compiled_sample(ctx, estimate)
+        prog.bitwise = False
+        return prog
+
+
 def test_auto_falls_back_with_reason(mill_model):
-    # field conditions with quantized encoders and a gain law summed by CasADi: the per-sample loop, the
-    # reason named; loop="compiled" runs it compiled
+    # field conditions with quantized encoders and a controller program not bitwise: the per-sample loop,
+    # the reason named; loop="compiled" runs it compiled
+    runs = {}
+    for loop in ("auto", "compiled"):
+        ctrl, est = make_controller("lqr-drive+ekf")
+        ctrl.inner.__class__ = _RoundsOtherwise
+        runs[loop] = simulate(mill_model, get_scenario("tail-out"), ctrl, est, conditions="field", duration=0.05,
+                              loop=loop)
+    assert runs["auto"].solver["loop"] == "per_sample" and "counts" in runs["auto"].solver["loop_reason"]
+    assert runs["compiled"].solver["loop"] == "compiled"
+    # the LQR's own program is bitwise: auto takes the compiled loop with the counts quantized
     r = _run(mill_model, "tail-out", "lqr-drive+ekf", "auto", conditions="field", duration=0.05)
-    assert r.solver["loop"] == "per_sample" and "counts" in r.solver["loop_reason"]
-    r = _run(mill_model, "tail-out", "lqr-drive+ekf", "compiled", conditions="field", duration=0.05)
     assert r.solver["loop"] == "compiled"
     # the filter's reference path (ideal default): known before any sample, the per-sample loop goes on
     r = _run(mill_model, "tail-out", "lqr-drive+ekf", "auto", duration=0.05)
@@ -233,11 +255,14 @@ def test_field_pi_equals_per_sample(mill_model):
     assert any(e["event"] == "tail_in" for e in a.detections)
 
 
-def test_field_lqr_ekf_equals_per_sample(mill_model):
-    # the filter reads the delayed readings and the automation's torque, the LQR's drive-limit logic
-    # reads the motor torques, the gain scheduling switches on the detected schedule (decided in Python);
-    # without count quantization the two loops differ by the gain law's rounding only
-    a, b = _field_pair(mill_model, "lqr-drive+ekf", duration=1.2, sensors={"encoder_counts": 0})
+@pytest.mark.parametrize("name", ["lqr-drive+ekf", "lqr-combined+ekf"])
+def test_field_lqr_ekf_equals_per_sample(mill_model, name):
+    # the filter reads the delayed readings (the encoders' counts quantized, the default sensors) and the
+    # automation's torque, the LQR's drive-limit logic reads the motor torques, the gain scheduling
+    # switches on the detected schedule (decided in Python).  Were the gain law summed otherwise on the
+    # two loops, a count would cross differently within the run's first 0.5 s and part the records
+    # (by 2e-2 of a range over the scenario)
+    a, b = _field_pair(mill_model, name, duration=1.2)
     _same_field_record(a, b)
     assert b.solver["loop_python_samples"] >= 1 and b.solver["redesigns"] >= 1
 
@@ -248,7 +273,7 @@ def test_field_faults_equal_per_sample(mill_model):
     # plant changes between chunks); the filter, the drive-limit logic and the automation read them
     faults = ("spike:F3.omega_M@4.5=1000", "dropout:F2-F3.tension@4.6+0.05", "gain:F4.motor_torque@4.0+0.5=1.1",
               "bias:F3.motor_torque@4.3=2e4", "torque_limit:F3@4.3+0.3=0.5", "stuck:F2.omega_M@4.75+0.1")
-    a, b = _field_pair(mill_model, "lqr-drive+ekf", duration=1.2, sensors={"encoder_counts": 0}, faults=faults)
+    a, b = _field_pair(mill_model, "lqr-drive+ekf", duration=1.2, faults=faults)  # the counts quantized
     _same_field_record(a, b)
     assert a.solver["automation_rejected"] >= 1  # the spike reached the automation's plausibility check
     k = np.searchsorted(a.t, 4.6 - 1e-9)  # the first sample of the dropout

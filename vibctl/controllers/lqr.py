@@ -76,6 +76,8 @@ LIMIT_MARGIN = 0.1
 LIMIT_MARGIN_HELD = 0.02  # the same test once a limit is held (the reading stays at it)
 LIMIT_SAMPLES = 3
 LIMIT_RELAX_S = 2.0  # s: time constant of the held limit's return to the design's T_M_max
+FUNCTION_CACHE = 64  # the sample functions of LQRSampleProgram kept per process, by their key (oldest dropped)
+_FUNCTIONS: dict = {}
 
 
 def flag_indices(model) -> np.ndarray:
@@ -355,6 +357,7 @@ class LQRController:
         self._c = None
         self._u_off = np.zeros(model.nu)
         self._limit = None  # DriveLimit, made at the first observation with the automation's torque
+        self._sample = None  # the LQRSampleProgram of the design in use, made at the first sample
         self._meas_delay = int(getattr(ctx, "meas_delay_steps", 0) or 0)
         self._activate(self._by_cfg[self._cfg])
         self._a_ref = 1.0 - math.exp(-self._dt / (self.washout_s if self.reference == "washout" else self.ref_tau_s))
@@ -362,6 +365,7 @@ class LQRController:
     def _activate(self, d: LQRDesign):
         old = self._c
         self._d = d
+        self._sample = None  # the sample's function is the design's
         n, m = d.n_active, len(d.inputs)
         c = np.zeros(d.Ad.shape[0] - n)
         if old is not None and old.shape == c.shape:
@@ -495,87 +499,49 @@ class LQRController:
         return [int(i) for i, was, now in zip(cls.bite_twist_rows(model), old_flags, dest) if now and not was and i >= 0]
 
     def __call__(self, obs) -> np.ndarray:
-        x = obs.x
-        self._x_last = x
-        if self.schedule:
-            self._reschedule(obs.p)
-        d = self._d
-        m = self._m
-        ec = self._ec
-        ne = ec.size - self._c.size
-        ec[:ne] = (x - self._ref)[self._sl]
-        ec[ne:] = self._c
-        y = self._M @ ec
-        v, c_new = y[:m], y[m:]
-        if self._w is not None and obs.d is not None:
-            dd = np.asarray(obs.d, dtype=float).ravel()
-            if dd.shape == (len(self._model.stands),) and np.isfinite(dd).all():
-                w = self._w + d.ff_L @ (dd - d.ff_H @ self._w)
-                dv = self._Kw @ w
-                v -= dv
-                c_new -= self._Bc @ dv
-                self._w = d.ff_W @ w
-        lo, hi = d.lo, d.hi
-        Ta = obs.torque_automation
-        stuck = None
-        if Ta is not None and self._jT.size:  # field: the drive's torque reference within its limits
-            lim = self._drive_limit(obs)
-            if lim is not None:
-                lim.update(obs.y, Ta)
-                # the trims that keep the automation's reference plus the trim within the drive's limits:
-                # the design's T_M_max, or the limit held from the readings (DriveLimit); a trim beyond
-                # them would not act (the drive clips its reference), so it is clipped here and the
-                # controller states follow the clipped command
-                a, b = lim.bounds(Ta, self._sT)
-                lo_T, hi_T = self._lo_T, self._hi_T
-                if lim.limited or ((b < hi_T) | (a > lo_T)).any():
-                    lo, hi = lo.copy(), hi.copy()
-                    lo[self._jT] = np.minimum(np.maximum(a, lo_T), hi_T)
-                    hi[self._jT] = np.minimum(np.maximum(b, lo_T), hi_T)
-                if lim.short:  # a drive's torque short of its response: its integral may be held
-                    stuck = lim.following(self._sT)
-        vs = np.minimum(np.maximum(v, lo), hi)
-        dv = vs - v
-        if dv.any():  # saturated: controller states follow the applied command (no windup)
-            self._stats["saturated_samples"] += 1
-            c_new += self._Bc @ dv
-            if d.n_xi:  # back-calculation: move the internal model toward the saturated command
-                c_new[self._sxi] -= self._Kxi_pinv @ dv
-        if stuck is not None and self._sq.stop > self._sq.start:
-            self._hold_integrals(c_new, *stuck)
-        if self._comp_delay:  # the simulator applies this command during the next sample
-            applied = c_new[self._sd].copy()
-        else:
-            applied = self._c[self._sd].copy() if d.delay else vs
-        self._c = c_new
-        if self._ref_moving:
-            target = x if self.reference == "washout" else self._ref_target
-            self._ref += self._a_ref * (target - self._ref)
-            self._u_off += self._a_ref * (self._u_off_target - self._u_off)
-            if self.reference == "trim" and np.max(np.abs(self._ref - target) / self._model.state_scale) < 1e-9:
-                self._ref[:] = target
-                self._u_off[:] = self._u_off_target
-                self._ref_moving = False
-        if self._dead_u.size:
-            self._u_off[self._dead_u] = 0.0  # nor the offset held outside the LQR
-        u = self._u_off.copy()
-        u[d.input_index] += applied
-        if self._limit:
-            self._limit.returned(u)
-        return u
+        """The command of one sample (full input vector), from the observation ``obs``.
 
-    def _hold_integrals(self, c_new, above, below) -> None:
-        """Conditional integration of the torque trims' input integrals (anti-windup): while a drive's
-        readings show its torque not following (``above``: short of a rising response, ``below``: of a
-        falling one; :meth:`DriveLimit.following`), the integral of its trim keeps its value where it
-        would move on in that direction -- the trim does not act, so it is not integrated."""
-        q0, q1 = self._c[self._sq], c_new[self._sq]
-        j = self._jT
-        hold = (above & (q1[j] > q0[j])) | (below & (q1[j] < q0[j]))
-        if hold.any():
-            jj = j[hold]
-            q1[jj] = q0[jj]
+        The sample is evaluated by the CasADi function of this controller's
+        :class:`LQRSampleProgram` (the one the compiled closed loop runs, :mod:`vibctl.loop.compiled`),
+        called on bound buffers: the gain law's sums, the feedforward, the drive-limit logic and the
+        command's bounds in the same operations and order on both loops, so the two compute the same
+        doubles.  A sample whose ``event`` is 1 (a new strip configuration) runs the gain scheduling in
+        Python (:meth:`LQRSampleProgram.decide`) and the function again with it done.  A state seen
+        that is not finite gives a non-finite command and leaves the controller's states as they were
+        (the simulator counts a failure and holds its last good command).
+        """
+        x = np.asarray(obs.x, dtype=float)
+        self._x_last = x
+        if not np.isfinite(x).all():
+            return np.full(self._model.nu, np.nan)
+        Ta = obs.torque_automation
+        field = Ta is not None
+        if field and self._jT.size and self._limit is None:
+            self._drive_limit(obs)  # its readings' rows from the observation's names
+        prog = self._sample
+        if prog is None or prog.field != field or prog.estimate != (obs.d is not None):
+            prog = self._sample = LQRSampleProgram(self, obs.d is not None, field=field)
+        call = prog.call()
+        a = call.args
+        a[0][:] = prog.state()
+        prog.bind(call, x, obs.d, obs.p, obs.y, Ta)
+        a[4][0] = 0.0
+        call()
+        if call.res[2][0] > 0:  # the gain scheduling acts: decided in Python, the sample again
+            prog = self._sample = prog.decide(a[0].copy(), x, obs.p)
+            call = prog.call()
+            a = call.args
+            a[0][:] = prog.state()
+            prog.bind(call, x, obs.d, obs.p, obs.y, Ta)
+            a[4][0] = 1.0
+            call()
+        r = call.res
+        prog.load(r[0])
+        if r[3][0] > 0:
+            self._stats["saturated_samples"] += 1
+        if field and r[4][0] > 0:
             self._stats["integrals_held"] += 1
+        return r[1].copy()
 
     def _drive_limit(self, obs):
         """The :class:`DriveLimit` of the run (``None`` without motor-torque readings)."""
@@ -843,12 +809,17 @@ class LQRSampleProgram:
     the held limits, limited) and its bounds of the torque trims; ``held`` is 1 where the
     conditional integration held an input integral.
 
+    The per-sample controller evaluates its sample through this function too (:meth:`call`,
+    :meth:`bind`; :meth:`LQRController.__call__`), so both loops compute the same doubles: ``bitwise``.
+
     Parameters
     ----------
     controller : the reset :class:`LQRController` (its design in use).
     estimate : whether the observation carries ``d`` (an estimator runs).
     field : whether the observation carries the automation's torque (field conditions).
     """
+
+    bitwise = True
 
     def __init__(self, controller: "LQRController", estimate: bool, field: bool = False):
         import hashlib
@@ -869,13 +840,15 @@ class LQRSampleProgram:
         self._lim = lim or None
         # the readings the field sample reads (the motor torques of the drive-limit logic)
         self.reading_rows = tuple(int(i) for i in self._lim.iy) if self._lim is not None else ()
+        self._rows = np.array(self.reading_rows, dtype=int)
+        self._call = None
         ns = len(model.stands)
         self._lim_sizes = (1, (lim.delay + 1) * ns, 2 * ns, ns, ns, ns, ns, 1) if self._lim is not None else ()
         self._function = None
         # what the function computes: every number and choice it is built from (a cache key)
-        h = hashlib.sha1(repr((self._sizes, self.estimate, c.schedule, c.reference, c._comp_delay, bool(d.delay),
-                               int(d.n_xi), c._flags, c._a_ref, c._m, self.field, self._lim_sizes,
-                               (c._sq.start, c._sq.stop))).encode())
+        h = hashlib.sha1(repr((self._sizes, model.np_, len(model.stands), self.estimate, c.schedule, c.reference,
+                               c._comp_delay, bool(d.delay), int(d.n_xi), c._flags, c._a_ref, c._m, self.field,
+                               self._lim_sizes, (c._sq.start, c._sq.stop))).encode())
         if self._lim is not None:
             for a in (lim.iy, lim.iu, lim.T_max, lim.a, lim.rate, lim.margin, lim.margin_held, [lim.relax],
                       c._jT, c._sT, c._lo_T, c._hi_T):
@@ -889,10 +862,45 @@ class LQRSampleProgram:
 
     @property
     def function(self):
-        """The CasADi function (built at the first use)."""
+        """The CasADi function (built at the first use; one per :attr:`key` in a process)."""
         if self._function is None:
-            self._function = self._build()
+            f = _FUNCTIONS.get(self.key)
+            if f is None:
+                f = self._build()
+                if len(_FUNCTIONS) >= FUNCTION_CACHE:
+                    _FUNCTIONS.pop(next(iter(_FUNCTIONS)))
+                _FUNCTIONS[self.key] = f
+            self._function = f
         return self._function
+
+    def call(self):
+        """:attr:`function` on bound buffers (:class:`~vibctl.native.build.BufferedCall`, made at the first
+        use, this program's own): the per-sample loop's call of the sample (:meth:`LQRController.__call__`)."""
+        if self._call is None:
+            from vibctl.native.build import BufferedCall  # deferred: CasADi
+
+            self._call = BufferedCall(self.function)
+        return self._call
+
+    def bind(self, call, x, d, p, y=None, Ta=None) -> None:
+        """Write one sample's observation into ``call``'s arguments (not ``s`` and ``skip``): the state seen
+        ``x``, the disturbance estimate ``d`` (where the program reads one: NaN for one missing, not finite
+        or not one per stand, which the function then does not feed forward, as the observation without
+        it), the schedule ``p`` and, under field conditions, the readings ``y`` (their rows of the
+        drive-limit logic) and the automation's torque ``Ta``."""
+        a = call.args
+        a[1][:] = x
+        if self.estimate:
+            dd = None if d is None else np.asarray(d, dtype=float).ravel()
+            if dd is not None and dd.shape == a[2].shape:
+                a[2][:] = dd
+            else:
+                a[2][:] = np.nan
+        a[3][:] = p
+        if self.field:
+            if self._rows.size:
+                a[5][:] = np.asarray(y, dtype=float)[self._rows]
+            a[6][:] = Ta
 
     def _build(self):
         import casadi as ca  # deferred: the controllers' numpy path does not need CasADi
@@ -948,7 +956,11 @@ class LQRSampleProgram:
         if d.n_xi:
             sxi = list(range(c._sxi.start, c._sxi.stop))
             c_new[sxi] = c_new[sxi] - ca.mtimes(ca.DM(c._Kxi_pinv), dvs)
-        if self._lim is not None and c._sq.stop > c._sq.start:  # LQRController._hold_integrals
+        if self._lim is not None and c._sq.stop > c._sq.start:
+            # conditional integration of the torque trims' input integrals (anti-windup): while a drive's
+            # readings show its torque not following (DriveLimit.following: above, short of a rising
+            # response; below, of a falling one), the integral of its trim keeps its value where it would
+            # move on in that direction -- the trim does not act, so it is not integrated
             rows = [c._sq.start + int(j) for j in c._jT]
             q0, q1 = cs[rows], c_new[rows]
             hold = ca.fmax(above * (q1 > q0), below * (q1 < q0))

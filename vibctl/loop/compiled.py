@@ -35,11 +35,14 @@ output call): the samples on which it sees nothing in bulk
 (:meth:`~vibctl.loop.conditions.FieldConditions.detect_quiet`), the others one by one
 (:meth:`~vibctl.loop.conditions.FieldConditions.detect`); at the first sample whose detected
 schedule differs from the one run the samples before are kept and the chunk starts again there with
-the schedule detected.  The records are the per-sample loop's to rounding.  Where rounding can become
-more -- the LQR's gain law summed by CasADi, not numpy, on readings whose encoder counts are
-quantized: a rounding difference crosses a count once in a while and the two records part --
-``loop="auto"`` keeps a field run on the per-sample loop (:data:`FIELD_COUNTS_REASON`); the
-baselines' sample has no sums (``bitwise``) and ``encoder_counts=0`` none to cross.
+the schedule detected.  The records are the per-sample loop's to rounding, and bit for bit where the
+controller's program is ``bitwise`` (its Python sample computes the same doubles): the baselines'
+sample (no sums) and the LQR designs' (:class:`~vibctl.controllers.lqr.LQRSampleProgram`: the
+per-sample controller calls the same CasADi function, so the gain law is summed in one order on both
+loops).  A program without ``bitwise`` may round otherwise than its Python sample; on readings whose
+encoder counts are quantized such a difference crosses a count once in a while and the two records
+part, so ``loop="auto"`` keeps its field runs on the per-sample loop (:data:`FIELD_COUNTS_REASON`;
+``encoder_counts=0`` leaves no count to cross).
 
 The controller and the estimator offer their sample through ``compiled_sample`` (the optional
 part of the interfaces, :mod:`vibctl.loop.contracts`): a program object with the CasADi
@@ -81,8 +84,8 @@ _CHUNKS: dict = {}  # per process: the chunk functions by what they compute (old
 CHUNK_CACHE = 32
 
 
-FIELD_COUNTS_REASON = ("field conditions with the encoders' counts quantized: the compiled gain law's rounding "
-                       "(CasADi's sums, not numpy's) can cross a count and the records part; the per-sample loop "
+FIELD_COUNTS_REASON = ("field conditions with the encoders' counts quantized and a controller program not bitwise: "
+                       "its compiled sample's rounding can cross a count and the records part; the per-sample loop "
                        "(loop='compiled' runs it compiled, encoder_counts=0 takes it by default)")
 
 
