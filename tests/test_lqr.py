@@ -498,3 +498,35 @@ def test_tension_channel_through_the_neighbours_meets_the_field_tail_out_targets
         assert ws_["all"][g]["tension_dev_rms_Pa"] <= 0.10 * ws_["all"][g]["tension_mean_Pa"], g
     for s in ("F2", "F4"):  # measured 4.4 / 42.7 kN m
         assert ws_["all"][s]["torque_trim_hf_rms_Nm"] <= TRIM_NOISE_BUDGET_NM, s
+
+
+def test_sample_is_the_one_product_law_and_a_non_finite_state_holds_the_states():
+    # the per-sample call evaluates the compiled loop's CasADi function (LQRSampleProgram); its command is
+    # the design's one-product law [v; c+] = M [e; c] (export_description), here summed by numpy
+    from vibctl.loop.contracts import Context, Observation
+
+    m = build_model(load_preset("csp-f3"))
+    tr = trim(m)
+    a, b = LQRDrive(), LQRDrive()
+    for c in (a, b):
+        c.reset(Context(m, tr, 1e-3))
+    desc = a.export_description()
+    d = desc.design
+    x = tr.x + 1e-4 * m.state_scale * np.random.default_rng(0).standard_normal(m.nx)  # within the bounds
+
+    def obs(state):
+        return Observation(t=0.0, x=state, y=np.zeros(0), y_names=(), p=tr.p)
+
+    u = a(obs(x))
+    v = desc.M[:len(d.inputs)] @ np.concatenate([(x - tr.x)[d.state_index], np.zeros(desc.nc)])
+    assert np.all((v > d.lo) & (v < d.hi))  # unsaturated: the command is v itself
+    # the two sums differ in order only: ~1e-16 per term of some 20 terms, 1e-12 of the largest leaves margin
+    np.testing.assert_allclose(u[d.input_index], v, rtol=0, atol=1e-12 * np.max(np.abs(v)))
+    assert a.stats()["saturated_samples"] == 0
+    # a state seen that is not finite: a non-finite command (the simulator's failure), the states kept, so
+    # the next sample is the one a controller that never saw it computes (the same function, same inputs)
+    b(obs(x))
+    bad = x.copy()
+    bad[3] = np.nan
+    assert np.isnan(a(obs(bad))).all()
+    np.testing.assert_array_equal(a(obs(x)), b(obs(x)))

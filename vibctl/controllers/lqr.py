@@ -157,6 +157,9 @@ class DriveLimit:
     limit moves it out at once).  :meth:`bounds` are the torque-trim bounds that keep the
     drive's reference within the held limits.  Only the controller's own commands and the
     readings are used (docs/output-feedback.md, "A drive at a limit of its own").
+
+    The controller's sample runs this logic as CasADi (:class:`LQRSampleProgram`, on both loops);
+    :meth:`update` is the same logic in numpy, and the object holds its state between samples.
     """
 
     def __init__(self, model, dt: float, delay: int, y_names):
@@ -903,7 +906,7 @@ class LQRSampleProgram:
             a[6][:] = Ta
 
     def _build(self):
-        import casadi as ca  # deferred: the controllers' numpy path does not need CasADi
+        import casadi as ca  # deferred: importing the controllers needs no CasADi
 
         c = self.controller
         model, d = c._model, c._d
