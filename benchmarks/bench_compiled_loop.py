@@ -79,8 +79,8 @@ def main(argv=None) -> int:
     model = build_model(load_preset("csp-f2-f4"))
     no_counts = {"encoder_counts": 0}
     # (label, controller, conditions, native filter, scenario, sensors, the loop against the per-sample one)
-    cases = [("field lqr-drive+ekf, encoder_counts=0", "lqr-drive+ekf", "field", None, "tail-out", no_counts, "auto"),
-             ("field lqr-drive+ekf, loop=compiled", "lqr-drive+ekf", "field", None, "tail-out", None, "compiled"),
+    cases = [("field lqr-drive+ekf", "lqr-drive+ekf", "field", None, "tail-out", None, "auto"),
+             ("field lqr-drive+ekf, encoder_counts=0", "lqr-drive+ekf", "field", None, "tail-out", no_counts, "auto"),
              ("field pi", "pi", "field", None, "tail-out", None, "auto"),
              ("ideal lqr-drive+ekf (native filter)", "lqr-drive+ekf", "ideal", True, "tail-out", None, "auto"),
              ("ideal lqr-drive", "lqr-drive", "ideal", None, "tail-out", None, "auto"),

@@ -292,6 +292,13 @@ class LQRController:
         self._designs: dict = {}
         self._stats = self._zero_stats()
 
+    def __getstate__(self):
+        # a copy (copy, deepcopy, pickle) makes its sample's program, function and buffers again at its
+        # next sample
+        state = self.__dict__.copy()
+        state["_sample"] = None
+        return state
+
     @staticmethod
     def _zero_stats():
         return {"failures": 0, "fallbacks": 0, "redesigns": 0, "saturated_samples": 0, "integrals_held": 0}
