@@ -3,11 +3,11 @@
 Cases (``csp-f2-f4``, ``tail-out`` or ``steady`` at their default length, seed 0), each run on ``loop="per_sample"`` and
 ``loop="auto"`` in interleaved rounds (so a change of machine load scales both sides):
 
-* ``field lqr-drive+ekf, encoder_counts=0``: the target case on ``loop="auto"``, which takes the
-  compiled loop (the event detection in Python between chunks; the records agree to rounding);
-* ``field lqr-drive+ekf, loop=compiled``: the default sensors, whose encoder counts turn the gain
-  law's rounding into a count now and then (``auto`` keeps this run per sample): forced compiled,
-  its largest signal difference is that of two realizations of the noise;
+* ``field lqr-drive+ekf``: the target case, the default sensors (encoder counts quantized in the
+  filter's feedback), on ``loop="auto"``, which takes the compiled loop (the event detection in
+  Python between chunks; the per-sample LQR evaluates the same CasADi sample, the records agree bit
+  for bit);
+* ``field lqr-drive+ekf, encoder_counts=0``: the same without the count quantization;
 * ``field pi``: the baseline's sample is Python's bit for bit, counts quantized, ``auto``;
 * ``ideal lqr-drive+ekf`` with the filter on its one-call sample (``MillEKF(native=True)``, the
   field default): compiled;
@@ -23,18 +23,18 @@ per-sample loop's native plant and filter code).
 
     python benchmarks/bench_compiled_loop.py [--repeats 3] [--json OUT.json]
 
-Measured (2 cores shared, load average 6.0-6.3, 3 repeats; loop times, per-sample / compiled):
-field tail-out lqr-drive+ekf with encoder_counts=0 0.938 / 0.332 s = 2.8x (run 1.024 / 0.425 s,
-difference 2.4e-13), forced compiled with the counts 1.416 / 0.427 s = 3.3x (difference 2.1e-2:
-a count crossed), pi 0.652 / 0.133 s = 4.9x (run 0.737 / 0.205 s, difference 0); ideal tail-out
-lqr-drive+ekf (native filter) 0.754 / 0.373 s = 2.0x, lqr-drive 0.411 / 0.225 s = 1.8x (each with
-two gain switches whose redesign, ~0.05 s each, both loops run in Python); steady lqr-drive+ekf
-0.592 / 0.193 s = 3.1x, lqr-drive 0.239 / 0.063 s = 3.8x.  Building the chunk functions: 0.07 s
-(pi) to 0.23-0.28 s (lqr-drive+ekf: four designs) a run's first time, nothing after.  The
-compiled loop's floor is the native plant step and filter sample it calls (9 and 21 us a sample
-at load 6; the rest of a field lqr-drive+ekf sample, CasADi's virtual machine, ~35 us); of a field
-lqr-drive+ekf run's compiled loop the redesigns at the gain switches take ~0.1 s (Python, in both
-loops).
+Measured (2 cores shared, load average 13.4-13.8, 3 repeats; run times, per-sample / auto):
+field tail-out lqr-drive+ekf with the default sensors 2.438 / 0.949 s = 2.6x (loops 2.251 / 0.771 s;
+before the per-sample LQR called the compiled sample, auto ran this case per sample: 2.506 s at
+load 4), encoder_counts=0 2.319 / 0.871 s = 2.7x, pi 1.004 / 0.341 s = 2.9x; ideal tail-out
+lqr-drive+ekf (native filter) 0.984 / 0.544 s = 1.8x, lqr-drive 1.080 / 0.457 s = 2.4x (each with
+two gain switches whose redesign both loops run in Python); steady lqr-drive+ekf 0.988 / 0.349 s
+= 2.8x, lqr-drive 0.522 / 0.193 s = 2.7x.  The largest signal difference is 0 in every case (before,
+with the gain law summed by numpy per sample: 2.4e-2 with the counts, a count crossed; 2.1e-13
+without).  Building the chunk functions: 0.06 s (pi) to 0.3-0.6 s (lqr-drive+ekf: four designs) a
+run's first time, nothing after.  The compiled loop's floor is the native plant step and filter
+sample it calls; of a field lqr-drive+ekf run's compiled loop the redesigns at the gain switches
+take ~0.1 s (Python, in both loops).
 """
 from __future__ import annotations
 
