@@ -3,11 +3,11 @@
 Cases (``csp-f2-f4``, ``tail-out`` or ``steady`` at their default length, seed 0), each run on ``loop="per_sample"`` and
 ``loop="auto"`` in interleaved rounds (so a change of machine load scales both sides):
 
-* ``field lqr-drive+ekf, encoder_counts=0``: the target case on ``loop="auto"``, which takes the
-  compiled loop (the event detection in Python between chunks; the records agree to rounding);
-* ``field lqr-drive+ekf, loop=compiled``: the default sensors, whose encoder counts turn the gain
-  law's rounding into a count now and then (``auto`` keeps this run per sample): forced compiled,
-  its largest signal difference is that of two realizations of the noise;
+* ``field lqr-drive+ekf``: the target case, the default sensors (encoder counts quantized in the
+  filter's feedback), on ``loop="auto"``, which takes the compiled loop (the event detection in
+  Python between chunks; the per-sample LQR evaluates the same CasADi sample, the records agree bit
+  for bit);
+* ``field lqr-drive+ekf, encoder_counts=0``: the same without the count quantization;
 * ``field pi``: the baseline's sample is Python's bit for bit, counts quantized, ``auto``;
 * ``ideal lqr-drive+ekf`` with the filter on its one-call sample (``MillEKF(native=True)``, the
   field default): compiled;
@@ -49,6 +49,10 @@ us; the filter's and the plant's native code it calls, ~21 + 9 us at load 6, is 
 chunk's first build (three libraries for the four designs of tail-out, a few seconds each):
 9.4 s, pi 0.9 s; a plant of the same structure with its own design builds nothing
 (tests/test_compiled_loop.py).
+With the per-sample LQR evaluating the chunk's own CasADi sample, the default-sensors case (counts
+quantized) runs on ``auto`` compiled and equal to the per-sample loop bit for bit (before: 2.4e-2
+of a range, a count crossed); measured before the C chunk (VM chunk, load 13.8): 2.438 / 0.949 s
+= 2.6x, largest signal difference 0 in every case.
 """
 from __future__ import annotations
 
@@ -106,8 +110,8 @@ def main(argv=None) -> int:
     model = build_model(load_preset("csp-f2-f4"))
     no_counts = {"encoder_counts": 0}
     # (label, controller, conditions, native filter, scenario, sensors, the loop against the per-sample one)
-    cases = [("field lqr-drive+ekf, encoder_counts=0", "lqr-drive+ekf", "field", None, "tail-out", no_counts, "auto"),
-             ("field lqr-drive+ekf, loop=compiled", "lqr-drive+ekf", "field", None, "tail-out", None, "compiled"),
+    cases = [("field lqr-drive+ekf", "lqr-drive+ekf", "field", None, "tail-out", None, "auto"),
+             ("field lqr-drive+ekf, encoder_counts=0", "lqr-drive+ekf", "field", None, "tail-out", no_counts, "auto"),
              ("field pi", "pi", "field", None, "tail-out", None, "auto"),
              ("ideal lqr-drive+ekf (native filter)", "lqr-drive+ekf", "ideal", True, "tail-out", None, "auto"),
              ("ideal lqr-drive", "lqr-drive", "ideal", None, "tail-out", None, "auto"),
