@@ -44,7 +44,7 @@ from vibctl.plant.trim import trim
 from vibctl.registry import make_controller
 
 SHIPPED = "lqr-tension+ekf"
-OLD = "lqr-tension+ekf:neighbour_torque=0,input_filter_hz=none,ekf.load_rw_gain=5"
+OLD = "lqr-tension+ekf:neighbour_torque=0,input_filter_hz=none,ekf.load_rw_gain=5,band=0.1"
 SHIPPED_WEIGHTS = "weights.tension=100,weights.target_factor=3"  # with other_factor 1.3: NEIGHBOUR_WEIGHTS
 FACTORS = (0.0, 0.5, 1.0, 1.3, 2.0, 3.0, 6.0, 20.0)
 # nmpc-tension+ekf through the neighbours' drives: with the pivot's tooth lines predicted

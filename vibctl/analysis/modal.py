@@ -434,7 +434,7 @@ def tension_channel_report(preset: str = "csp-f2-f4", dt: float = 1e-3) -> str:
     field = {}
     # the shipped lqr-tension+ekf damps through the neighbours' drives; beside it the loopers-and-
     # speed-trims design it replaced
-    for name in ("pi", "lqr-tension+ekf:neighbour_torque=0,input_filter_hz=none,ekf.load_rw_gain=5",
+    for name in ("pi", "lqr-tension+ekf:neighbour_torque=0,input_filter_hz=none,ekf.load_rw_gain=5,band=0.1",
                  "lqr-tension+ekf"):
         c, e = make_controller(name)
         field[name] = simulate(m, to, c, estimator=e, dt=dt, conditions="field")

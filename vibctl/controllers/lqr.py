@@ -54,6 +54,7 @@ import numpy as np
 from vibctl.plant.params import ParameterError
 from vibctl.plant.trim import Trim, TrimError, trim as solve_trim
 from vibctl.controllers import lqr_design
+from vibctl.controllers.tail import NeighbourEnds, TailBrake
 from vibctl.controllers.lqr_design import *  # noqa: F401,F403  (the design functions, re-exported)
 from vibctl.controllers.lqr_design import (FEEDFORWARD_MODES, LQRDesign, LQRWeights, check_limits, design_combined, design_drive,
                          design_tension, front_tension_offset)
@@ -240,6 +241,7 @@ class LQRController:
 
     name = "lqr"
     speed_loop = True
+    _ends = None  # LQRTension: its neighbours' torque trims through a strip end (vibctl.controllers.tail)
     # s: the longest sample time the designs support (measured, docs/controllers.md "Sample
     # time"): the torsional modes of the shipped presets reach 36 Hz, above the Nyquist
     # frequency of a longer sample (33 Hz at 15 ms), which then aliases them
@@ -534,6 +536,14 @@ class LQRController:
                     hi[self._jT] = np.minimum(np.maximum(b, lo_T), hi_T)
                 if lim.short:  # a drive's torque short of its response: its integral may be held
                     stuck = lim.following(self._sT)
+        brake = None
+        if self._ends is not None:  # neighbours' torque trims released while a strip end passes (tail.py)
+            free, brake = self._ends.update(obs.p)
+            if free.any():
+                jr = np.array([j for j, nm in enumerate(d.inputs) if nm in self._ends_free(free)], dtype=int)
+                if jr.size:
+                    lo, hi = lo.copy(), hi.copy()
+                    lo[jr] = hi[jr] = 0.0  # held at zero as a saturated command (the states follow)
         vs = np.minimum(np.maximum(v, lo), hi)
         dv = vs - v
         if dv.any():  # saturated: controller states follow the applied command (no windup)
@@ -560,6 +570,8 @@ class LQRController:
             self._u_off[self._dead_u] = 0.0  # nor the offset held outside the LQR
         u = self._u_off.copy()
         u[d.input_index] += applied
+        if brake is not None:
+            u[self._ends_plant] += brake  # the tail brake, outside the LQR as the held offset
         if self._limit:
             self._limit.returned(u)
         return u
@@ -651,6 +663,8 @@ class LQRController:
         """This controller's sample as CasADi (:class:`LQRSampleProgram`), after :meth:`reset`; under field
         conditions (the basic automation's torque observed) with the drive-limit logic
         (:class:`DriveLimit`) in it."""
+        if self._ends is not None:  # the strip ends at the neighbours are decided in Python
+            return None
         return LQRSampleProgram(self, estimate, field=getattr(ctx, "automation", None) is not None)
 
 
@@ -742,13 +756,27 @@ class LQRTension(LQRController):
     name = "lqr-tension"
 
     def __init__(self, *args, loopers: bool = True, speed_trims: bool = True, neighbour_torque: bool = False,
-                 hold_force: bool = True, band: float = 0.1, feedforward=False, **kw):
+                 hold_force: bool = True, band: float = 0.1, feedforward=False, tail_brake: float | None = None,
+                 tail_until: float = 0.5, **kw):
         super().__init__(*args, feedforward=feedforward, **kw)
         if not (0 <= band <= 0.5):
             raise ParameterError(f"band={band!r} out of range; valid [0, 0.5] (fraction of the tension set point)")
         self.loopers, self.speed_trims = bool(loopers), bool(speed_trims)
         self.neighbour_torque = bool(neighbour_torque)
         self.hold_force, self.band = bool(hold_force), float(band)
+        self.tail = None if tail_brake is None else TailBrake(tail_brake, tail_until)
+
+    def reset(self, ctx) -> None:
+        super().reset(ctx)
+        self._ends = None
+        if self.tail is not None and self.neighbour_torque:
+            names = tension_inputs(ctx.model, loopers=False, speed_trims=False, neighbour_torque=True)
+            self._ends = NeighbourEnds(ctx.model, ctx.trim, names, self.tail)
+            self._ends_plant = np.array([ctx.model.input_index(n) for n in names], dtype=int)
+
+    def _ends_free(self, free) -> set:
+        """Names of the neighbours' torque trims released at this sample."""
+        return {n for n, f in zip(self._ends.inputs, free) if f}
 
     def _design(self, model, tr, dt):
         d = design_tension(model, tr, dt=dt, q=self.q, weights=self.weights, loopers=self.loopers,

@@ -26,6 +26,7 @@ from vibctl.controllers.nmpc.prediction import PredictionModel, drive_prediction
 from vibctl.controllers.nmpc.rti import IPM_QP, RTISolver
 from vibctl.controllers.nmpc.budget import sample_budget
 from vibctl.controllers.lqr_design import input_limits, tension_inputs
+from vibctl.controllers.tail import NeighbourEnds, TailBrake
 from vibctl.controllers.nmpc.settings import (SETTINGS_GROUPS, SOLVERS, OCPSettings, QPSettings, RuntimeSettings,
                                               settings_group)
 
@@ -76,6 +77,7 @@ class _NMPC:
     # 10 ms the loops fall back to the LQR or slacken the strip, at 50 ms the terminal LQR fails
     DT_MAX = 0.005
     settings_groups = SETTINGS_GROUPS  # constructor keyword -> settings class (flat names routed by the registry)
+    _ends = None  # NMPCTension: its neighbours' torque trims through a strip end (vibctl.controllers.tail)
 
     def __init__(self, ocp: OCPSettings = OCPSettings(), qp: QPSettings = QPSettings(),
                  runtime: RuntimeSettings = RuntimeSettings(), **flat):
@@ -380,6 +382,12 @@ class _NMPC:
             if dead.any():
                 u = u.copy()
                 u[self._looper_rows[dead]] = 0.0
+        brake = None
+        if self._ends is not None:  # neighbours' torque trims released while a strip end passes (tail.py)
+            free, brake = self._ends.update(obs.p)
+            if free.any():
+                u = u.copy()
+                u[self._ends_rows[free]] = 0.0
         self._u_prev = u
         if self.n_delay:
             self._pending.append(u)
@@ -405,6 +413,8 @@ class _NMPC:
             self._prepared = False
         out = self._u_full  # zero but at the controller's inputs (_setup), which are written every sample
         out[self._u_slot] = u
+        if brake is not None:
+            out[self._ends_plant] += brake  # the tail brake: outside the plan, as the automation's torque
         self._t_fb.append(t_fb)
         self._t_prep.append(t_prep)
         self._t_step.append(time.perf_counter() - t0)
@@ -752,6 +762,10 @@ class NMPCTension(_NMPC):
     tension_band, looper_range, looper_max, speed_trim_max : see :func:`tension_prediction_model`.
     hold : plant states (names or kinds) held at their measured values over the horizon: a
         reduced-order prediction model (see :func:`tension_prediction_model`); default none.
+    tail_brake, tail_until : with ``neighbour_torque``: release the neighbours' torque trims while
+        a strip end passes their roll gaps and brake a neighbour the tail leaves by ``tail_brake``
+        times its set-up load torque until its detected load is down to ``tail_until``
+        (:class:`~vibctl.controllers.tail.TailBrake`); ``tail_brake=None`` (default): neither.
     tooth_lines : predict the pivot's tooth lines (:func:`tooth_line_frequencies`) with an
         internal model started from the estimated load torque (``lines`` of
         :func:`tension_prediction_model`; the :class:`LineObserver` with ``line_lead`` and
@@ -779,10 +793,12 @@ class NMPCTension(_NMPC):
     def __init__(self, *, inputs=None, tension_band: float = 0.15,
                  looper_range: float = math.radians(10.0), looper_max: float | None = None,
                  speed_trim_max: float = 0.02, hold=(), neighbour_torque: bool = False,
+                 tail_brake: float | None = None, tail_until: float = 0.5,
                  tooth_lines: bool = False, lines=None, ocp: OCPSettings = OCPSettings(horizon=10),
                  runtime: RuntimeSettings = RuntimeSettings(deadline_clock="off"), **kw):
         super().__init__(ocp=ocp, runtime=runtime, **kw)
         self.neighbour_torque = bool(neighbour_torque)
+        self.tail = None if tail_brake is None else TailBrake(tail_brake, tail_until)
         self.tooth_lines = bool(tooth_lines)
         self.lines = None if lines is None else tuple(float(x) for x in lines)
         self.inputs, self.tension_band, self.looper_range = inputs, tension_band, looper_range
@@ -803,3 +819,12 @@ class NMPCTension(_NMPC):
 
     def _disturbance(self, obs):
         return None if obs.d is None else np.asarray(obs.d, float).ravel()
+
+    def reset(self, ctx) -> None:
+        super().reset(ctx)
+        self._ends = None
+        if self.tail is not None and self.neighbour_torque:
+            names = [n for n in self.pm.u_names if n.endswith(".torque_trim")]
+            self._ends = NeighbourEnds(ctx.model, ctx.trim, names, self.tail)
+            self._ends_rows = np.array([self.pm.u_names.index(n) for n in names], dtype=int)
+            self._ends_plant = np.array([ctx.model.input_index(n) for n in names], dtype=int)
