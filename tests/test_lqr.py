@@ -480,17 +480,21 @@ def test_tension_channel_through_the_neighbours_meets_the_field_tail_out_targets
     r, w = run("lqr-tension+ekf", "tail-out")
     assert r.status == "ok"
     osc = lambda win, s, ws: win[ws][s]["shaft_torque_osc_rms_Nm"]  # noqa: E731
-    # target 0.5 (aim 0.4); measured 0.469 (seeds 1, 2: 0.457, 0.450)
+    # target 0.5 (aim 0.4); measured 0.474 (seeds 1-4: 0.459, 0.452, 0.449, 0.468)
     assert osc(w, "F3", "after") <= 0.5 * osc(pw, "F3", "after")
-    # F2 rolls before the event only (its strip leaves it); measured F4 x2.33 / 2.74 / 2.24, F2 x0.89
+    # F2 rolls before the event only (its strip leaves it); measured F4 x2.36 / 2.72 / 2.27, F2 x1.32
+    # (the tail brake's pulse inside `before`)
     for s, wins in (("F2", ("before",)), ("F4", ("all", "before", "after"))):
         for ws in wins:
             assert osc(w, s, ws) <= 3.0 * osc(pw, s, ws), (s, ws)
-            assert osc(w, s, ws) <= 0.05 * abs(w[ws][s]["shaft_torque_mean_Nm"]), (s, ws)  # measured <= 2.3 %
-    # target 10 % RMS; measured F3-F4 5.9 % before, 7.8 % after (pi 8.3 / 11.4). F2-F3 is checked in
-    # `steady` below: in `before` the tail runs out of F2 through that span (pi 17.8 % there)
-    for ws in ("before", "after"):
-        assert w[ws]["F3-F4"]["tension_dev_rms_Pa"] <= 0.10 * w[ws]["F3-F4"]["tension_mean_Pa"], ws
+            assert osc(w, s, ws) <= 0.05 * abs(w[ws][s]["shaft_torque_mean_Nm"]), (s, ws)  # measured <= 3.3 %
+    # target 10 % RMS about the set point in every window the gap holds strip; measured F2-F3 9.5 %
+    # before (seeds 1-4: 6.0-9.6 %; pi 18.5 %, tail_brake=none 18.4 %: the tail's transit of F2's
+    # roll gap, docs/tension-channel.md "The tail-out's own transient"), F3-F4 5.9 % before, 8.8 % after
+    # (pi 8.3 / 11.8); F2-F3 holds no strip after the event
+    rms = lambda win, g: np.hypot(win[g]["tension_dev_rms_Pa"], win[g]["tension_mean_Pa"] - m.mill.gap(g).sigma_ref)  # noqa: E731
+    for g, ws in (("F2-F3", "before"), ("F3-F4", "before"), ("F3-F4", "after")):
+        assert rms(w[ws], g) <= 0.10 * m.mill.gap(g).sigma_ref, (g, ws)
     assert not np.any(r["F3.torque_trim"]) and not np.any(r["F3.speed_trim"])
     rs, ws_ = run("lqr-tension+ekf", "steady")
     assert rs.status == "ok"

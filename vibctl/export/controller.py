@@ -56,6 +56,12 @@ def export_controller(model, controller: str, out, *, preset: str | None = None,
     ('lqr_drive', True)
     """
     validate_request(controller, conditions)
+    inner = _design(make_controller(controller)[0])
+    if getattr(inner, "tail", None) is not None and getattr(inner, "neighbour_torque", False):
+        # the neighbours' torque trims through a strip end (vibctl.controllers.tail) are Python only
+        plain = f"{controller}{',' if ':' in controller else ':'}tail_brake=none"
+        raise ParameterError(f"controller {controller}: its tail brake (tail_brake={inner.tail.gain:g}) has no C "
+                             f"export; export {plain} (the design without it)")
     if not (np.isfinite(dt) and 1e-4 <= dt <= 0.05):
         raise ParameterError(f"dt={dt!r} s out of range; valid [1e-4, 0.05] s")
     out = check_out_dir(out)

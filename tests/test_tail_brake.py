@@ -1,0 +1,87 @@
+"""The tension designs' neighbour trims through a strip end (vibctl.controllers.tail), csp-f2-f4."""
+import numpy as np
+import pytest
+
+from vibctl.controllers.tail import NeighbourEnds, TailBrake
+from vibctl.loop.scenarios import get_scenario
+from vibctl.loop.simulate import simulate
+from vibctl.plant.model import build_model
+from vibctl.plant.params import ParameterError
+from vibctl.plant.presets import load_preset
+from vibctl.plant.trim import trim
+from vibctl.registry import controller_settings, make_controller
+
+T_TAIL, TRANSIT_S = 4.78, 0.105  # tail-out: the tail leaves F2 at 4.78 s after its 0.105 s transit
+
+
+@pytest.fixture(scope="module")
+def model():
+    return build_model(load_preset("csp-f2-f4"))
+
+
+@pytest.mark.parametrize("kw, name", [({"gain": -0.1}, "gain"), ({"gain": 2.5}, "gain"), ({"gain": float("nan")}, "gain"),
+                                      ({"until": 1.0}, "until"), ({"until": -0.2}, "until"), ({"gain": True}, "gain")])
+def test_tail_brake_refuses_values_out_of_range(kw, name):
+    with pytest.raises(ParameterError, match=f"tail brake {name}=.*valid"):
+        TailBrake(**kw)
+
+
+def test_released_through_a_strip_end_and_braked_through_a_tail_only(model):
+    """A detected load sequence forces each path: F2's tail (1 -> 0) releases F2's trim and brakes it
+    while the load is above ``until``, tapered to zero there; F4's head (0 -> 1) only releases F4's."""
+    tr = trim(model)
+    ends = NeighbourEnds(model, tr, ("F2.torque_trim", "F4.torque_trim"), TailBrake(gain=1.0, until=0.4))
+    y = np.asarray(model.y(tr.x, np.zeros(model.nu), tr.p, 0.0)).ravel()
+    # the brake's scale is the load the tail takes from F2: its roll-gap load torque at the set-up
+    # (gear ratio 1; the same model equations, so to rounding)
+    assert ends.brake_Nm[0] == pytest.approx(-y[model.output_index("F2.load_torque")], rel=1e-9)
+    iF2, iF4 = model.schedule_index("F2.load"), model.schedule_index("F4.load")
+    out = []
+    for lam2, lam4 in ((1.0, 0.0), (1.0, 0.5), (0.85, 1.0), (0.7, 1.0), (0.4, 1.0), (0.1, 1.0), (0.0, 1.0)):
+        p = tr.p.copy()
+        p[iF2], p[iF4] = lam2, lam4
+        out.append(ends.update(p))
+    released = np.array([r for r, _ in out])
+    brake = np.array([b for _, b in out])
+    assert released[:, 0].tolist() == [False, False, True, True, True, True, True]
+    assert released[:, 1].tolist() == [True, True, False, False, False, False, False]
+    assert not brake[:, 1].any()  # a head's bite: no brake
+    # taper (lam - until) / (1 - until): 0.75 at 0.85, 0.5 at 0.7, none from `until` on
+    np.testing.assert_allclose(brake[2:4, 0] / ends.brake_Nm[0], [0.75, 0.5], rtol=1e-12)
+    assert not brake[:2, 0].any() and not brake[4:, 0].any()
+
+
+def test_the_tension_designs_take_the_tail_brake():
+    for name, gain in (("lqr-tension+ekf", 1.2), ("nmpc-tension+ekf", 0.8)):
+        s = controller_settings(name)
+        assert s["tail_brake"] == gain, name
+        assert controller_settings(name.split("+")[0])["tail_brake"] is None, name  # state feedback: off
+    with pytest.raises(ParameterError, match="tail brake gain"):
+        make_controller("lqr-tension+ekf:tail_brake=3")
+
+
+def test_f2_f3_tension_is_lost_in_the_tail_transit_under_pi(model):
+    """Where F2-F3's deviation in `before` comes from (pi, field, seed 0): the last 0.105 s, the
+    tail's transit of F2's roll gap, where F2's unloaded roll runs away; before it the tension holds."""
+    c, e = make_controller("pi")
+    r = simulate(model, get_scenario("tail-out"), c, estimator=e, seed=0, conditions="field")
+    g = model.mill.gap("F2-F3")
+    t, sig = r.t, r["F2-F3.tension"]
+    dev = lambda a, b: np.sqrt(np.mean((sig[(t >= a) & (t < b)] - g.sigma_ref) ** 2)) / g.sigma_ref  # noqa: E731
+    t_in = T_TAIL - TRANSIT_S
+    # measured 1.2 % before the transit, 56 % in it, 18.5 % over the window: bounds far from both
+    assert dev(3.78, t_in) < 0.03
+    assert dev(t_in, T_TAIL) > 0.40
+    assert dev(3.78, T_TAIL) > 0.10
+    # the roll's runaway: F2's roll speed more than doubles within the transit (measured x2.3)
+    w0 = np.mean(r["F2.omega_L"][(t >= 4.5) & (t < t_in)])
+    assert np.max(r["F2.omega_L"][(t >= t_in) & (t < T_TAIL)]) > 1.8 * w0
+
+
+def test_the_export_refuses_the_tail_brake(model, tmp_path):
+    """The C export has no tail brake: one line naming the setting that leaves it out."""
+    from vibctl.export.controller import export_controller
+    with pytest.raises(ParameterError, match=r"tail brake \(tail_brake=1.2\) has no C export; export "
+                                             r"lqr-tension\+ekf:tail_brake=none"):
+        export_controller(model, "lqr-tension+ekf", tmp_path / "out", conditions="field")
+    assert not (tmp_path / "out").exists()
