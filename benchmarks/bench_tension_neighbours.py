@@ -21,9 +21,17 @@ neighbours' motor-torque trims among the tension-channel inputs, docs/tension-ch
    start of the run to 0.5 (2 MN m) and 0.47 (1.88 MN m: the peak of the motor torque F3 needs
    under ``pi`` after tail-out, so no headroom above it) for ``pi``, ``lqr-drive+ekf`` and
    ``lqr-tension+ekf``.
+4. **Tensions through the tail-out.** Per design (``pi``, the tension designs with and without
+   their tail brake, the drive-side designs) each gap's tension RMS about its set point in every
+   window of ``tail-out`` where the gap holds strip, ``before`` split at the tail's arrival in F2's
+   roll gap, and F2's roll speed there; plot of F2-F3's tension and F2's roll speed through the
+   transit (``--tail-png``, default ``docs/tension-tail-out.png``).
+5. **Foresight.** ``pi`` under ideal conditions with F2's set-up load-torque feedforward advanced
+   by 0-30 ms (the true schedule read ahead): what knowing the tail before it arrives would do.
 
-Run: ``PYTHONPATH=. .venv/bin/python benchmarks/bench_tension_neighbours.py [--nmpc] [--png PATH]``
-(about 1 min; ``--nmpc`` adds about 3 min, 8 min on a busy machine); prints markdown tables.
+Run: ``PYTHONPATH=. .venv/bin/python benchmarks/bench_tension_neighbours.py [--nmpc] [--tensions] [--png PATH]``
+(about 2 min; ``--nmpc`` adds about 3 min, 8 min on a busy machine; ``--tensions``: parts 4 and 5
+only, about 2 min); prints markdown tables.
 """
 from __future__ import annotations
 
@@ -52,7 +60,7 @@ FACTORS = (0.0, 0.5, 1.0, 1.3, 2.0, 3.0, 6.0, 20.0)
 # few neighbour weights; and, for comparison, the disturbance held over the horizon
 # (the shipped default's other settings reset: these are the points measured before it)
 FORMER = ("line_sigma=300,weights.neighbour_roll_speed=0,weights.looper_angle=1,ekf.actuator=1e-4,"
-          "ekf.torque_reading_scale=1")
+          "ekf.torque_reading_scale=1,tail_brake=none")
 NMPC_LINES = ("nmpc-tension+ekf:neighbour_torque=1,tooth_lines=1,line_lead=10,ekf.load_rw_gain=1.5,"
               f"weights.input_rate=2.5,weights.shaft_torque=4,{FORMER}")
 NMPC_NEIGHBOUR = (1.0, 2.0, 2.5, 4.0)
@@ -65,6 +73,11 @@ NMPC_SHIPPED = "nmpc-tension+ekf"
 NMPC_NEW_NEIGHBOUR = (0.9, 1.2, 1.6, 2.2)
 NMPC_NEW = tuple(f"{NMPC_SHIPPED}:weights.neighbour_shaft_torque={b:g}" for b in NMPC_NEW_NEIGHBOUR)
 FAULTS = ("torque_limit:F3@3.8=0.5", "torque_limit:F3@3.8=0.47")
+# the tensions per window: pi, the tension designs (shipped, and without the tail brake) and the
+# drive-side designs
+TENSION_RUNS = ("pi", SHIPPED, f"{SHIPPED}:tail_brake=none,band=0.1", NMPC_SHIPPED, f"{NMPC_SHIPPED}:tail_brake=none",
+                "lqr-drive+ekf", "lqr-combined+ekf", "nmpc-drive+ekf")
+TAIL_S, TRANSIT_S = 4.78, 0.105  # the tail leaves F2 at 4.78 s after its transit of F2's roll gap
 # where a stand rolls in tail-out: F2 loses its strip at the event
 ROLLING = {"F2": ("before",), "F4": ("all", "before", "after")}
 
@@ -208,13 +221,110 @@ def limited_f3(model, seed) -> str:
     return "\n".join(out)
 
 
+def _dev(r, gap, a, b):
+    """RMS of ``gap``'s tension about its set point over ``a <= t < b`` where the gap holds strip, / set point."""
+    g = r.model.mill.gap(gap)
+    P = get_scenario("tail-out").schedule(r.model, r.t)
+    sel = (r.t >= a) & (r.t < b) & (P[r.model.schedule_index(f"{gap}.present")] > 0.5)
+    return float(np.sqrt(np.mean((r[f"{gap}.tension"][sel] - g.sigma_ref) ** 2)) / g.sigma_ref)
+
+
+def tensions(model, seed, png) -> str:
+    """Per design the gaps' tension RMS about the set point in every window of ``tail-out`` (where the
+    gap holds strip), ``before`` split at the tail's arrival in F2's roll gap; plot of F2-F3 there."""
+    sc = get_scenario("tail-out")
+    win = sc.windows(sc.t_start + sc.duration)
+    t_in = TAIL_S - TRANSIT_S
+    out = [f"`tail-out`, field conditions, seed {seed}: RMS of each gap's tension about its set point, per cent "
+           "of the set point, over the samples of the window where the gap holds strip (F2-F3 holds none "
+           f"after {TAIL_S} s); `before` split at the tail's arrival in F2's roll gap ({t_in:.3f} s):", "",
+           "| design | status | F2-F3 `all` | F2-F3 `before` | ... before the transit | ... in the transit "
+           "| F3-F4 `all` | F3-F4 `before` | F3-F4 `after` | F2's roll speed in the transit, max / before |",
+           "|---|---|---|---|---|---|---|---|---|---|"]
+    runs = {}
+    for spec in TENSION_RUNS:
+        c, e = make_controller(spec)
+        r = simulate(model, sc, c, estimator=e, seed=seed, conditions="field")
+        runs[spec] = r
+        w0 = np.mean(r["F2.omega_L"][(r.t >= 4.5) & (r.t < t_in)])
+        w1 = np.max(r["F2.omega_L"][(r.t >= t_in) & (r.t < TAIL_S)])
+        cells = [_dev(r, "F2-F3", *win["all"]), _dev(r, "F2-F3", *win["before"]), _dev(r, "F2-F3", win["before"][0], t_in),
+                 _dev(r, "F2-F3", t_in, TAIL_S)] + [_dev(r, "F3-F4", *win[k]) for k in ("all", "before", "after")]
+        out.append(f"| `{spec}` | {r.status} | " + " | ".join(f"{100 * x:.1f} %" for x in cells) + f" | x{w1 / w0:.2f} |")
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, (ax, ax2) = plt.subplots(2, 1, figsize=(6.4, 5.6), sharex=True)
+    for spec, r in runs.items():
+        sel = (r.t >= 4.55) & (r.t < 4.85)
+        ls = "--" if "tail_brake=none" in spec else "-"
+        ax.plot(r.t[sel], r["F2-F3.tension"][sel] / 1e6, ls, lw=1, label=spec.replace(",band=0.1", ""))
+        ax2.plot(r.t[sel], r["F2.omega_L"][sel], ls, lw=1)
+    for a_ in (ax, ax2):
+        a_.axvspan(t_in, TAIL_S, color="0.9")
+        a_.axvline(TAIL_S, color="k", lw=0.8)
+        a_.grid(True, lw=0.3)
+    ax.set_ylabel("F2-F3 tension (MPa)")
+    ax2.set_ylabel("F2 roll speed (rad/s)")
+    ax2.set_xlabel("t (s); grey: the tail's transit of F2's roll gap")
+    ax.set_title("csp-f2-f4 tail-out, field conditions, seed 0")
+    ax.legend(fontsize=6, ncol=2)
+    fig.tight_layout()
+    fig.savefig(png, dpi=110)
+    plt.close(fig)
+    return "\n".join(out)
+
+
+class _Foresight:
+    """``pi`` (ideal conditions) with F2's set-up load-torque feedforward advanced by ``lead_s``: what
+    knowing the tail ``lead_s`` ahead would do (the true schedule read ahead; no sensor has it)."""
+
+    def __init__(self, model, lead_s):
+        from vibctl.loop.automation import load_feedforward
+        self.inner, _ = make_controller("pi")
+        self.name, self.speed_loop, self.lead_s = "pi", True, lead_s
+        self._sc, self._m, self._ff = get_scenario("tail-out"), model, load_feedforward
+        self._x = trim(model).x
+        self._i = model.input_index("F2.torque_trim")
+
+    def reset(self, ctx):
+        self.inner.reset(ctx)
+
+    def __call__(self, obs):
+        u = np.array(self.inner(obs), dtype=float)
+        p = self._sc.schedule(self._m, [obs.t, obs.t + self.lead_s])
+        ff = self._ff(self._m, p, self._x)[0]
+        u[self._i] += ff[1] - ff[0]
+        return u
+
+
+def foresight(model) -> str:
+    """F2-F3's tension in ``before`` (ideal conditions) with F2's feedforward advanced by a lead."""
+    sc = get_scenario("tail-out")
+    win = sc.windows(sc.t_start + sc.duration)["before"]
+    out = ["`pi`, ideal conditions (true schedule, no delays), F2's set-up load-torque feedforward advanced by a "
+           "lead (the tail known that long before it reaches F2's roll gap): F2-F3 tension RMS about its set point "
+           "in `before`", "", "| lead (ms) | status | F2-F3 `before` | in the transit |", "|---|---|---|---|"]
+    for lead in (0.0, 0.005, 0.010, 0.020, 0.030):
+        r = simulate(model, sc, _Foresight(model, lead), conditions="ideal", loop="per_sample")
+        out.append(f"| {1e3 * lead:g} | {r.status} | {100 * _dev(r, 'F2-F3', *win):.1f} % | "
+                   f"{100 * _dev(r, 'F2-F3', TAIL_S - TRANSIT_S, TAIL_S):.1f} % |")
+    return "\n".join(out)
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser()
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--nmpc", action="store_true", help="also nmpc-tension+ekf:neighbour_torque=1 at a few weights")
     ap.add_argument("--png", default=str(Path(__file__).resolve().parents[1] / "docs" / "tension-neighbours.png"))
+    ap.add_argument("--tail-png", default=str(Path(__file__).resolve().parents[1] / "docs" / "tension-tail-out.png"))
+    ap.add_argument("--tensions", action="store_true", help="only the tensions per window and their plot")
     a = ap.parse_args(argv)
     model = build_model(load_preset("csp-f2-f4"))
+    print(tensions(model, a.seed, a.tail_png), "\n", flush=True)
+    print(foresight(model), "\n", flush=True)
+    if a.tensions:
+        return None
     print(authority(model), "\n", flush=True)
     rows, ref, extra = trade_off(model, a.seed, a.nmpc)
     print(trade_off_table(rows, ref, extra), "\n", flush=True)

@@ -1135,13 +1135,13 @@ def test_nmpc_tension_ekf_damps_f3_through_the_neighbours(mill_model):
             assert osc(w, s_, ws) <= 3.0 * osc(pw, s_, ws), (s_, ws)
             assert osc(w, s_, ws) <= 0.05 * abs(w[ws][s_]["shaft_torque_mean_Nm"]), (s_, ws)
     # 10 % RMS about the set point in every window the gap holds strip: measured F2-F3 8.3 % before
-    # (seeds 1-4: 4.7-8.2 %; pi 18.5 %, tail_brake=none 18.1 %, the design before the neighbours'
-    # trims were released through a strip end 21.7 %), F3-F4 5.9 % before, 6.9 % after
+    # (seeds 1-4: 4.7-8.2 %; pi 20.6 %, the former design tail_brake=none 24.5 %, its trims released
+    # without the brake, tail_brake=0, 18.1 %), F3-F4 5.9 % before, 6.9 % after
     for gn, ws in (("F2-F3", "before"), ("F3-F4", "before"), ("F3-F4", "after")):
         g, t = mill_model.mill.gap(gn), w[ws][gn]
         assert np.hypot(t["tension_dev_rms_Pa"], t["tension_mean_Pa"] - g.sigma_ref) <= 0.10 * g.sigma_ref, (gn, ws)
     # the neighbours' drives never reach their limit (which the plant would clip): measured peaks
-    # F2 6.75 MN m (84 % of 8), F4 1.56 MN m (52 % of 3)
+    # F2 3.78 MN m (47 % of 8; 6.75 before the tail brake), F4 1.55 MN m (52 % of 3)
     for s_ in ("F2", "F4"):
         assert np.max(np.abs(r[f"{s_}.motor_torque"])) <= 0.9 * mill_model.mill.stand(s_).T_M_max, s_
     assert not np.any(r["F3.torque_trim"]) and not np.any(r["F3.speed_trim"])

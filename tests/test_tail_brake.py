@@ -64,15 +64,18 @@ def test_f2_f3_tension_is_lost_in_the_tail_transit_under_pi(model):
     """Where F2-F3's deviation in `before` comes from (pi, field, seed 0): the last 0.105 s, the
     tail's transit of F2's roll gap, where F2's unloaded roll runs away; before it the tension holds."""
     c, e = make_controller("pi")
-    r = simulate(model, get_scenario("tail-out"), c, estimator=e, seed=0, conditions="field")
+    sc = get_scenario("tail-out")
+    r = simulate(model, sc, c, estimator=e, seed=0, conditions="field")
     g = model.mill.gap("F2-F3")
     t, sig = r.t, r["F2-F3.tension"]
     dev = lambda a, b: np.sqrt(np.mean((sig[(t >= a) & (t < b)] - g.sigma_ref) ** 2)) / g.sigma_ref  # noqa: E731
     t_in = T_TAIL - TRANSIT_S
-    # measured 1.2 % before the transit, 56 % in it, 18.5 % over the window: bounds far from both
-    assert dev(3.78, t_in) < 0.03
+    t0, t1 = sc.windows(r.t[-1] + r.dt)["before"]
+    assert t1 == pytest.approx(T_TAIL)
+    # measured 1.2 % before the transit, 56.7 % in it, 20.6 % over the window: bounds far from all three
+    assert dev(t0, t_in) < 0.03
     assert dev(t_in, T_TAIL) > 0.40
-    assert dev(3.78, T_TAIL) > 0.10
+    assert dev(t0, T_TAIL) > 0.10
     # the roll's runaway: F2's roll speed more than doubles within the transit (measured x2.3)
     w0 = np.mean(r["F2.omega_L"][(t >= 4.5) & (t < t_in)])
     assert np.max(r["F2.omega_L"][(t >= t_in) & (t < T_TAIL)]) > 1.8 * w0
