@@ -19,10 +19,11 @@ def model():
     return build_model(load_preset("csp-f2-f4"))
 
 
-@pytest.mark.parametrize("kw, name", [({"gain": -0.1}, "gain"), ({"gain": 2.5}, "gain"), ({"gain": float("nan")}, "gain"),
-                                      ({"until": 1.0}, "until"), ({"until": -0.2}, "until"), ({"gain": True}, "gain")])
+@pytest.mark.parametrize("kw, name", [({"gain": -0.1}, "tail_brake"), ({"gain": 2.5}, "tail_brake"),
+                                      ({"gain": float("nan")}, "tail_brake"), ({"until": 1.0}, "tail_until"),
+                                      ({"until": -0.2}, "tail_until"), ({"gain": True}, "tail_brake")])
 def test_tail_brake_refuses_values_out_of_range(kw, name):
-    with pytest.raises(ParameterError, match=f"tail brake {name}=.*valid"):
+    with pytest.raises(ParameterError, match=rf"^{name}=.* out of range; valid \["):
         TailBrake(**kw)
 
 
@@ -56,7 +57,7 @@ def test_the_tension_designs_take_the_tail_brake():
         s = controller_settings(name)
         assert s["tail_brake"] == gain, name
         assert controller_settings(name.split("+")[0])["tail_brake"] is None, name  # state feedback: off
-    with pytest.raises(ParameterError, match="tail brake gain"):
+    with pytest.raises(ParameterError, match=r"tail_brake=3.0 out of range; valid \[0, 2\]"):
         make_controller("lqr-tension+ekf:tail_brake=3")
 
 

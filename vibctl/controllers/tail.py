@@ -52,11 +52,13 @@ class TailBrake:
     until: float = 0.5
 
     def __post_init__(self):
-        for nm, v, lo, hi, closed in (("gain", self.gain, 0.0, 2.0, True), ("until", self.until, 0.0, 1.0, False)):
+        # named as the designs' settings (tail_brake, tail_until) take them
+        for nm, v, lo, hi, closed in (("tail_brake", self.gain, 0.0, 2.0, True),
+                                      ("tail_until", self.until, 0.0, 1.0, False)):
             ok = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and lo <= v and (
                 v <= hi if closed else v < hi)
             if not ok:
-                raise ParameterError(f"tail brake {nm}={v!r} out of range; valid [{lo:g}, {hi:g}{']' if closed else ')'}")
+                raise ParameterError(f"{nm}={v!r} out of range; valid [{lo:g}, {hi:g}{']' if closed else ')'}")
         object.__setattr__(self, "gain", float(self.gain))
         object.__setattr__(self, "until", float(self.until))
 
