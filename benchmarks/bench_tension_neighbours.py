@@ -224,8 +224,10 @@ def limited_f3(model, seed) -> str:
 def _dev(r, gap, a, b):
     """RMS of ``gap``'s tension about its set point over ``a <= t < b`` where the gap holds strip, / set point."""
     g = r.model.mill.gap(gap)
-    P = get_scenario("tail-out").schedule(r.model, r.t)
-    sel = (r.t >= a) & (r.t < b) & (P[r.model.schedule_index(f"{gap}.present")] > 0.5)
+    P = get_scenario("tail-out").schedule(r.model, r.t + 1e-9)
+    # the samples t0 <= t < t1 as vibctl.analysis.metrics takes them (to 1e-9 s: the sample at the event
+    # belongs to the window after it), the strip's presence read alike
+    sel = (r.t >= a - 1e-9) & (r.t < b - 1e-9) & (P[r.model.schedule_index(f"{gap}.present")] > 0.5)
     return float(np.sqrt(np.mean((r[f"{gap}.tension"][sel] - g.sigma_ref) ** 2)) / g.sigma_ref)
 
 

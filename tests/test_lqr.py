@@ -488,10 +488,10 @@ def test_tension_channel_through_the_neighbours_meets_the_field_tail_out_targets
         for ws in wins:
             assert osc(w, s, ws) <= 3.0 * osc(pw, s, ws), (s, ws)
             assert osc(w, s, ws) <= 0.05 * abs(w[ws][s]["shaft_torque_mean_Nm"]), (s, ws)  # measured <= 3.3 %
-    # target 10 % RMS about the set point in every window the gap holds strip; measured F2-F3 9.5 %
-    # before (seeds 1-4: 6.0-9.6 %; pi 20.6 %, the former design tail_brake=none,band=0.1 16.8 %: the
+    # target 10 % RMS about the set point in every window the gap holds strip; measured F2-F3 9.3 %
+    # before (seeds 1-4: 5.0-9.5 %; pi 20.3 %, the former design tail_brake=none,band=0.1 16.6 %: the
     # tail's transit of F2's roll gap, docs/tension-channel.md "Tension through the tail-out"), F3-F4
-    # 5.9 % before, 8.8 % after (pi 8.4 / 11.8); F2-F3 holds no strip after the event
+    # 5.9 % before, 8.8 % after (pi 8.3 / 11.8); F2-F3 holds no strip after the event
     rms = lambda win, g: np.hypot(win[g]["tension_dev_rms_Pa"], win[g]["tension_mean_Pa"] - m.mill.gap(g).sigma_ref)  # noqa: E731
     for g, ws in (("F2-F3", "before"), ("F3-F4", "before"), ("F3-F4", "after")):
         assert rms(w[ws], g) <= 0.10 * m.mill.gap(g).sigma_ref, (g, ws)

@@ -1134,9 +1134,9 @@ def test_nmpc_tension_ekf_damps_f3_through_the_neighbours(mill_model):
         for ws in windows:
             assert osc(w, s_, ws) <= 3.0 * osc(pw, s_, ws), (s_, ws)
             assert osc(w, s_, ws) <= 0.05 * abs(w[ws][s_]["shaft_torque_mean_Nm"]), (s_, ws)
-    # 10 % RMS about the set point in every window the gap holds strip: measured F2-F3 8.3 % before
-    # (seeds 1-4: 4.7-8.2 %; pi 20.6 %, the former design tail_brake=none 24.5 %, its trims released
-    # without the brake, tail_brake=0, 18.1 %), F3-F4 5.9 % before, 6.9 % after
+    # 10 % RMS about the set point in every window the gap holds strip: measured F2-F3 8.2 % before
+    # (seeds 1-4: 4.7-8.2 %; pi 20.3 %, the former design tail_brake=none 24.3 %, its trims released
+    # without the brake, tail_brake=0, about 18 %), F3-F4 5.9 % before, 6.9 % after
     for gn, ws in (("F2-F3", "before"), ("F3-F4", "before"), ("F3-F4", "after")):
         g, t = mill_model.mill.gap(gn), w[ws][gn]
         assert np.hypot(t["tension_dev_rms_Pa"], t["tension_mean_Pa"] - g.sigma_ref) <= 0.10 * g.sigma_ref, (gn, ws)
