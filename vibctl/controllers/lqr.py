@@ -54,6 +54,7 @@ import numpy as np
 from vibctl.plant.params import ParameterError
 from vibctl.plant.trim import Trim, TrimError, trim as solve_trim
 from vibctl.controllers import lqr_design
+from vibctl.controllers.tail import NeighbourEnds, TailBrake
 from vibctl.controllers.lqr_design import *  # noqa: F401,F403  (the design functions, re-exported)
 from vibctl.controllers.lqr_design import (FEEDFORWARD_MODES, LQRDesign, LQRWeights, check_limits, design_combined, design_drive,
                          design_tension, front_tension_offset)
@@ -245,6 +246,7 @@ class LQRController:
 
     name = "lqr"
     speed_loop = True
+    _ends = None  # LQRTension: its neighbours' torque trims through a strip end (vibctl.controllers.tail)
     # s: the longest sample time the designs support (measured, docs/controllers.md "Sample
     # time"): the torsional modes of the shipped presets reach 36 Hz, above the Nyquist
     # frequency of a longer sample (33 Hz at 15 ms), which then aliases them
@@ -531,11 +533,16 @@ class LQRController:
         prog = self._sample
         if prog is None or prog.field != field or prog.estimate != (obs.d is not None):
             prog = self._sample = LQRSampleProgram(self, obs.d is not None, field=field)
+        brake = free = None
+        if self._ends is not None:  # neighbours' torque trims released while a strip end passes (tail.py)
+            free, brake = self._ends.update(obs.p)
         call = prog.call()
         a = call.args
         a[0][:] = prog.state()
         prog.bind(call, x, obs.d, obs.p, obs.y, Ta)
         a[4][0] = 0.0
+        if prog.release:
+            prog.bind_release(call, self._ends_free(free), brake, self._ends_plant)
         call()
         if call.res[2][0] > 0:  # the gain scheduling acts: decided in Python, the sample again
             prog = self._sample = prog.decide(a[0].copy(), x, obs.p)
@@ -544,6 +551,8 @@ class LQRController:
             a[0][:] = prog.state()
             prog.bind(call, x, obs.d, obs.p, obs.y, Ta)
             a[4][0] = 1.0
+            if prog.release:
+                prog.bind_release(call, self._ends_free(free), brake, self._ends_plant)
             call()
         r = call.res
         prog.load(r[0])
@@ -627,6 +636,8 @@ class LQRController:
         """This controller's sample as CasADi (:class:`LQRSampleProgram`), after :meth:`reset`; under field
         conditions (the basic automation's torque observed) with the drive-limit logic
         (:class:`DriveLimit`) in it."""
+        if self._ends is not None:  # the strip ends at the neighbours are decided in Python
+            return None
         return LQRSampleProgram(self, estimate, field=getattr(ctx, "automation", None) is not None)
 
 
@@ -718,13 +729,27 @@ class LQRTension(LQRController):
     name = "lqr-tension"
 
     def __init__(self, *args, loopers: bool = True, speed_trims: bool = True, neighbour_torque: bool = False,
-                 hold_force: bool = True, band: float = 0.1, feedforward=False, **kw):
+                 hold_force: bool = True, band: float = 0.1, feedforward=False, tail_brake: float | None = None,
+                 tail_until: float = 0.5, **kw):
         super().__init__(*args, feedforward=feedforward, **kw)
         if not (0 <= band <= 0.5):
             raise ParameterError(f"band={band!r} out of range; valid [0, 0.5] (fraction of the tension set point)")
         self.loopers, self.speed_trims = bool(loopers), bool(speed_trims)
         self.neighbour_torque = bool(neighbour_torque)
         self.hold_force, self.band = bool(hold_force), float(band)
+        self.tail = None if tail_brake is None else TailBrake(tail_brake, tail_until)
+
+    def reset(self, ctx) -> None:
+        super().reset(ctx)
+        self._ends = None
+        if self.tail is not None and self.neighbour_torque:
+            names = tension_inputs(ctx.model, loopers=False, speed_trims=False, neighbour_torque=True)
+            self._ends = NeighbourEnds(ctx.model, ctx.trim, names, self.tail)
+            self._ends_plant = np.array([ctx.model.input_index(n) for n in names], dtype=int)
+
+    def _ends_free(self, free) -> set:
+        """Names of the neighbours' torque trims released at this sample."""
+        return {n for n, f in zip(self._ends.inputs, free) if f}
 
     def _design(self, model, tr, dt):
         d = design_tension(model, tr, dt=dt, q=self.q, weights=self.weights, loopers=self.loopers,
@@ -840,6 +865,10 @@ class LQRSampleProgram:
         nc = c._c.size
         nw = 0 if c._w is None else c._w.size
         self._sizes = (model.nx, model.nu, nc, nw, 1, c._flags_idx.size, 1)
+        # a design whose neighbours' torque trims a strip end releases (LQRTension's tail brake, decided in
+        # Python per sample): two more arguments, the released inputs ``rel`` (1: held at zero) and the
+        # brake's torques ``brake`` (the full input vector, added to the command outside the LQR)
+        self.release = c._ends is not None
         if self.field and c._jT.size and c._limit is None:  # as the first observation makes it
             from types import SimpleNamespace
 
@@ -858,7 +887,7 @@ class LQRSampleProgram:
         # what the function computes: every number and choice it is built from (a cache key)
         h = hashlib.sha1(repr((self._sizes, model.np_, len(model.stands), self.estimate, c.schedule, c.reference,
                                c._comp_delay, bool(d.delay), int(d.n_xi), c._flags, c._a_ref, c._m, self.field,
-                               self._lim_sizes, (c._sq.start, c._sq.stop))).encode())
+                               self._lim_sizes, (c._sq.start, c._sq.stop), self.release)).encode())
         if self._lim is not None:
             for a in (lim.iy, lim.iu, lim.T_max, lim.a, lim.rate, lim.margin, lim.margin_held, [lim.relax],
                       c._jT, c._sT, c._lo_T, c._hi_T):
@@ -912,6 +941,20 @@ class LQRSampleProgram:
                 a[5][:] = np.asarray(y, dtype=float)[self._rows]
             a[6][:] = Ta
 
+    def bind_release(self, call, names, brake, rows) -> None:
+        """Write the released inputs (``names``: the design's inputs held at zero this sample) and the
+        tail brake's torques (``brake`` on the plant inputs ``rows``; None: none) into ``call``'s last two
+        arguments (``rel``, ``brake``; with :attr:`release`)."""
+        rel, b = call.args[-2], call.args[-1]
+        rel[:] = 0.0
+        if names:
+            for j, nm in enumerate(self.controller._d.inputs):
+                if nm in names:
+                    rel[j] = 1.0
+        b[:] = 0.0
+        if brake is not None:
+            b[rows] += brake
+
     def _build(self):
         import casadi as ca  # deferred: importing the controllers needs no CasADi
 
@@ -959,6 +1002,13 @@ class LQRSampleProgram:
             jT = [int(j) for j in c._jT]
             lo[jT] = ca.fmin(ca.fmax(a, ca.DM(c._lo_T)), ca.DM(c._hi_T))
             hi[jT] = ca.fmin(ca.fmax(b, ca.DM(c._lo_T)), ca.DM(c._hi_T))
+        rel = ca.SX.sym("rel", m if self.release else 0)
+        brake = ca.SX.sym("brake", nu if self.release else 0)
+        if self.release:  # the released inputs held at zero as a saturated command (the states follow)
+            lo, hi = ca.SX(lo), ca.SX(hi)
+            for j in range(m):
+                lo[j] = ca.if_else(rel[j] > 0.5, 0, lo[j])
+                hi[j] = ca.if_else(rel[j] > 0.5, 0, hi[j])
         vs = ca.fmin(ca.fmax(v, lo), hi)
         dvs = vs - v
         saturated = ca.sum1(dvs != 0) > 0
@@ -999,14 +1049,19 @@ class LQRSampleProgram:
         u = ca.SX(uoff_n)
         for j, i in enumerate(d.input_index):
             u[int(i)] = uoff_n[int(i)] + applied[j]
+        if self.release:  # the tail brake, outside the LQR as the held offset (the drive gets it too)
+            u = u + brake
         if self._lim is not None:  # DriveLimit.returned
             lim_n[2] = ca.vertcat(lim_n[2][ns:], u[[int(i) for i in self._lim.iu]])
         s_next = ca.vertcat(ref_n, uoff_n, c_new, w_n, moving_n, fprev_n, pending_n, *lim_n)
+        extra, extra_names = ([rel, brake], ["rel", "brake"]) if self.release else ([], [])
         if not self.field:
-            return ca.Function("lqr_sample", [s, x, dd, p, skip], [s_next, u, event, saturated],
-                               ["s", "x", "d", "p", "skip"], ["s_next", "u", "event", "saturated"])
-        return ca.Function("lqr_field_sample", [s, x, dd, p, skip, yr, Ta], [s_next, u, event, saturated, held],
-                           ["s", "x", "d", "p", "skip", "y", "Ta"], ["s_next", "u", "event", "saturated", "held"])
+            return ca.Function("lqr_sample", [s, x, dd, p, skip, *extra], [s_next, u, event, saturated],
+                               ["s", "x", "d", "p", "skip", *extra_names], ["s_next", "u", "event", "saturated"])
+        return ca.Function("lqr_field_sample", [s, x, dd, p, skip, yr, Ta, *extra],
+                           [s_next, u, event, saturated, held],
+                           ["s", "x", "d", "p", "skip", "y", "Ta", *extra_names],
+                           ["s_next", "u", "event", "saturated", "held"])
 
     def _drive_limit(self, ca, parts, yr, Ta):
         """:meth:`DriveLimit.update` and :meth:`DriveLimit.bounds` as CasADi: the next limit state (its
