@@ -53,7 +53,7 @@ import numpy as np
 
 from vibctl.plant.params import ParameterError
 from vibctl.plant.trim import Trim, TrimError, trim as solve_trim
-from vibctl.controllers import lqr_design
+from vibctl.controllers import design_cache, lqr_design
 from vibctl.controllers.lqr_design import *  # noqa: F401,F403  (the design functions, re-exported)
 from vibctl.controllers.lqr_design import (FEEDFORWARD_MODES, LQRDesign, LQRWeights, check_limits, design_combined, design_drive,
                          design_tension, front_tension_offset)
@@ -309,8 +309,22 @@ class LQRController:
         """The design this controller uses at operating point ``tr`` (cached)."""
         key = (id(model), float(dt), tr.p.tobytes(), tr.x.tobytes(), getattr(self, "_comp_delay", 0))
         if key not in self._designs:
-            self._designs[key] = self._design(model, tr, dt)
+            self._designs[key] = design_cache.DESIGNS.get(
+                self._design_key(model, tr, dt), lambda: design_cache.read_only(
+                    self._design(model, design_cache.read_only_trim(tr), dt)))
         return self._designs[key]
+
+    def _design_key(self, model, tr: Trim, dt: float):
+        """The key of this controller's design at ``tr`` in :data:`~vibctl.controllers.design_cache.DESIGNS`:
+        its class, every setting (public attribute) and computation delay, the design model's
+        numbers, the operating point and ``dt``; ``None`` (uncached) for a setting without an exact key."""
+        try:
+            settings = {k: v for k, v in vars(self).items() if not k.startswith("_")}
+            return ("lqr", type(self).__module__, type(self).__qualname__, design_cache.value_key(settings),
+                    getattr(self, "_comp_delay", 0), design_cache.model_key(model), design_cache.value_key(tr),
+                    design_cache.value_key(float(dt)))
+        except design_cache.Uncacheable:
+            return None
 
     @staticmethod
     def configuration(model, p) -> tuple:
@@ -460,7 +474,7 @@ class LQRController:
             q = np.asarray(p, dtype=float).copy()
             q[self._flags_idx] = dest
             try:
-                tr = solve_trim(self._model, self.settled_schedule(self._model, q))
+                tr = design_cache.cached_trim(self._model, self.settled_schedule(self._model, q))
                 self._by_cfg[cfg] = self.design_at(self._model, tr, self._dt)
                 self._stats["redesigns"] += 1
             except (TrimError, np.linalg.LinAlgError, ValueError):
