@@ -6,7 +6,7 @@ One warm-up run (native code loaded), then ``--rounds`` pairs in the same proces
 empty caches (:data:`vibctl.controllers.design_cache.DESIGNS` and ``TRIMS`` cleared: every
 design and trim computed, as a study's first case) and the same run again (every one found).
 Prints per pair the run's wall time, the time inside the designs and trims of the gain
-scheduling (``LQRController.design_at`` and ``design_cache.cached_trim``), the calls of the
+scheduling and the design model's trims (``LQRController.design_at``, ``result_cache.cached_trim``), the calls of the
 designer, and whether every signal of the two runs is equal; then the medians and the ratio
 (empty / filled) of the whole run and of the design time.  The case is the field ``tail-out``
 of ``lqr-drive+ekf`` on ``csp-f2-f4`` (2 s of mill time).
@@ -20,6 +20,7 @@ import time
 import numpy as np
 
 from vibctl.controllers import design_cache, lqr
+from vibctl.plant import result_cache
 from vibctl.loop.scenarios import get_scenario
 from vibctl.loop.simulate import simulate
 from vibctl.plant.model import build_model
@@ -38,7 +39,7 @@ def main(argv=None):
     model = build_model(load_preset("csp-f2-f4"))
     sc = get_scenario("tail-out")
     spent = {"design_s": 0.0, "designs": 0}
-    design_at, trim_fn, design = lqr.LQRController.design_at, design_cache.cached_trim, lqr.LQRDrive._design
+    design_at, trim_fn, design = lqr.LQRController.design_at, result_cache.cached_trim, lqr.LQRDrive._design
 
     def timed(fn):
         def call(*args, **kw):
@@ -54,7 +55,7 @@ def main(argv=None):
         return design(self, *args)
 
     lqr.LQRController.design_at = timed(design_at)
-    design_cache.cached_trim = timed(trim_fn)
+    design_cache.cached_trim = result_cache.cached_trim = timed(trim_fn)  # the controller's and the loop's
     lqr.LQRDrive._design = counted
 
     def run():
@@ -78,7 +79,8 @@ def main(argv=None):
                          "filled_design_s": sb["design_s"], "empty_designs": sa["designs"],
                          "filled_designs": sb["designs"], "identical": bool(same)})
     finally:
-        lqr.LQRController.design_at, design_cache.cached_trim, lqr.LQRDrive._design = design_at, trim_fn, design
+        lqr.LQRController.design_at, lqr.LQRDrive._design = design_at, design
+        design_cache.cached_trim = result_cache.cached_trim = trim_fn
     med = {k: statistics.median(r[k] for r in rows) for k in rows[0] if k.endswith("_s")}
     out = {"loop": r0.solver.get("loop"), "redesigns": r0.solver.get("redesigns"), "rounds": rows,
            "median": med, "run_ratio": med["empty_wall_s"] / med["filled_wall_s"],
@@ -89,8 +91,8 @@ def main(argv=None):
         return
     print(f"loop {out['loop']}, {out['redesigns']} redesigns per run")
     for r in rows:
-        print(f"  empty {r['empty_wall_s']:.3f} s (designs {r['empty_design_s'] * 1e3:.1f} ms, {r['empty_designs']} computed)"
-              f" | filled {r['filled_wall_s']:.3f} s (designs {r['filled_design_s'] * 1e3:.2f} ms, "
+        print(f"  empty {r['empty_wall_s']:.3f} s (designs {r['empty_design_s'] * 1e3:.1f} ms, "
+              f"{r['empty_designs']} computed) | filled {r['filled_wall_s']:.3f} s (designs {r['filled_design_s'] * 1e3:.2f} ms, "
               f"{r['filled_designs']} computed) | identical {r['identical']}")
     print(f"median: run {med['empty_wall_s']:.3f} -> {med['filled_wall_s']:.3f} s (x{out['run_ratio']:.3f}, "
           f"{out['saved_s'] * 1e3:.0f} ms saved); designs {med['empty_design_s'] * 1e3:.1f} -> "

@@ -17,8 +17,8 @@ PACKAGE = ROOT / "vibctl"
 # bottom first; a module belongs to the layer of its longest listed prefix (docs/architecture.md,
 # "The layers as the tests check them")
 LAYERS = (
-    ("bottom", ("vibctl", "vibctl.plant", "vibctl.native", "vibctl.io", "vibctl.progress", "vibctl.records",
-                "vibctl.interrupts")),
+    ("bottom", ("vibctl", "vibctl.plant", "vibctl.plant.result_cache", "vibctl.native", "vibctl.io", "vibctl.progress",
+                "vibctl.records", "vibctl.interrupts")),
     ("loop parts", ("vibctl.loop", "vibctl.identification")),  # but loop.simulate, below
     ("closed loop", ("vibctl.loop.simulate", "vibctl.controllers", "vibctl.controllers.design_cache",
                      "vibctl.estimation")),

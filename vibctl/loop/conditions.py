@@ -33,6 +33,7 @@ from vibctl.loop.automation import BasicAutomation, load_feedforward
 from vibctl.loop.events import EventDetector, bite_forces, heads_in_flight
 from vibctl.loop.stepping import evaluate_outputs, output_call
 from vibctl.plant.trim import trim
+from vibctl.plant.result_cache import trim_copy
 
 if TYPE_CHECKING:  # named for type checkers; not imported at run time
     from vibctl.loop.contracts import Controller
@@ -114,7 +115,7 @@ class IdealConditions:
             p_ctx = scenario.schedule(model, t[:1])[:, 0]
             if not self.speed_loop:
                 p_ctx[i_sl] = 0.0
-            self.trim = trim(model, p_ctx)
+            self.trim = trim_copy(model, p_ctx)  # the design model's: solved once per process
         # the plant's states as the design model names them (a plant with drive-train options has more)
         self._seen = None if plant.state_names == model.state_names else plant.states_of(model)
         n = t.size
@@ -268,7 +269,7 @@ class FieldConditions(IdealConditions):
         det0 = EventDetector(model, dt, delay_steps=delay, rng=np.random.default_rng([seed, 2]))
         det0.sense(forces, P[:, 0])
         p_ctx = det0.update(t[0], x[sensors.idx], sensors.names, P[self._i_ref, 0], float(self.speed_loop))
-        self.trim = trim(model, p_ctx)
+        self.trim = trim_copy(model, p_ctx)  # the design model's: solved once per process
         # head-end tracking: the upstream load cells' and hot-metal detectors' detections of the heads in
         # flight at the start, before the run (a generator of their own: the other draws stay as they are)
         # (the plant's truth, t_true and the drawn lag_s, stays out of the detections)
