@@ -92,7 +92,8 @@ def main(argv=None):
     print(f"loop {out['loop']}, {out['redesigns']} redesigns per run")
     for r in rows:
         print(f"  empty {r['empty_wall_s']:.3f} s (designs {r['empty_design_s'] * 1e3:.1f} ms, "
-              f"{r['empty_designs']} computed) | filled {r['filled_wall_s']:.3f} s (designs {r['filled_design_s'] * 1e3:.2f} ms, "
+              f"{r['empty_designs']} computed) | filled {r['filled_wall_s']:.3f} s "
+              f"(designs {r['filled_design_s'] * 1e3:.2f} ms, "
               f"{r['filled_designs']} computed) | identical {r['identical']}")
     print(f"median: run {med['empty_wall_s']:.3f} -> {med['filled_wall_s']:.3f} s (x{out['run_ratio']:.3f}, "
           f"{out['saved_s'] * 1e3:.0f} ms saved); designs {med['empty_design_s'] * 1e3:.1f} -> "
