@@ -29,5 +29,6 @@ __all__ = ["DesignCache", "DESIGNS", "TRIMS", "Uncacheable", "value_key", "model
            "cached_trim"]
 
 
-#: the designs of this process (controllers' gains per operating point; LQRController.design_at)
+#: the designs of this process (controllers' gains per operating point; LQRController.design_at); a
+#: csp-f2-f4 design holds 45 kB (lqr-drive) to 57 kB (lqr-tension) of arrays: 256 of them ~15 MB
 DESIGNS = DesignCache(maxsize=256)
