@@ -704,6 +704,8 @@ def run_compiled(cond, controller, estimator, ctx, X: np.ndarray, U_inj, actuato
         call, sizes, nxz = loop_call(prog, segments[seg][2])
         L = call.length
         n = min(L, N - k0, segments[seg][1] - k0)
+        if field and kd < k0 + n:  # end the chunk at the first sample where the detection is known to act
+            n = min(n, cond.next_known(kd, k0 + n) - k0 + 1)
         dyn = {7: np.concatenate([skip[k0:k0 + n], np.zeros(L - n)])}
         if est_prog is not None:
             fl = est_prog.flags(n)
@@ -748,11 +750,17 @@ def run_compiled(cond, controller, estimator, ctx, X: np.ndarray, U_inj, actuato
             kf = kd
             F = cond.load_cell_forces(X[:, kd:last + 1], cond.U_plant[:, kd - 1:last], kd) if last >= kd else None
             k = kd
+            fresh = True  # the detection unchanged since its schedule ahead was run (Pd from kd on)
             while k <= last:
                 # the samples the detection passes without a change, while its schedule ahead is the one run
-                same = np.all(cond.schedule_ahead(k, last + 1) == Pd[:, k - k0:last + 1 - k0], axis=0)
-                q = int(np.argmin(same)) if not same.all() else last + 1 - k
-                k += cond.detect_quiet(k, F[:, k - kf:k - kf + q], cond.Y[:, k:k + q]) if q else 0
+                if fresh:
+                    q = last + 1 - k
+                else:
+                    same = np.all(cond.schedule_ahead(k, last + 1) == Pd[:, k - k0:last + 1 - k0], axis=0)
+                    q = int(np.argmin(same)) if not same.all() else last + 1 - k
+                k += cond.detect_quiet(k, F[:, k - kf:k - kf + q], cond.Y[:, k:k + q],
+                                       ahead=Pd[:, k - k0:k - k0 + q]) if q else 0
+                fresh = False
                 kd = k
                 if k > last:
                     break

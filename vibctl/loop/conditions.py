@@ -335,16 +335,17 @@ class FieldConditions(IdealConditions):
         self.P[self._i_lff, k], self._lff_next = self._lff_next, p[self._i_lff]
         return p
 
-    def detect_quiet(self, k0: int, forces: np.ndarray, Y: np.ndarray) -> int:
+    def detect_quiet(self, k0: int, forces: np.ndarray, Y: np.ndarray, ahead: np.ndarray | None = None) -> int:
         """:meth:`detect` of the samples ``k0, k0 + 1, ...`` at once while the detection sees nothing on
         them (:meth:`~vibctl.loop.events.EventDetector.advance_quiet`): ``forces`` their load cells'
-        forces (N, ``(n_stands, n)``, :meth:`load_cell_forces`), ``Y`` their readings as delivered.
+        forces (N, ``(n_stands, n)``, :meth:`load_cell_forces`), ``Y`` their readings as delivered,
+        ``ahead`` their :meth:`schedule_ahead` where the caller has it (``(np, n)``).
         Logs their detected schedule (:meth:`schedule_ahead`) and switches the looper feedforward as
         :meth:`detect`; returns how many samples were passed."""
         n = forces.shape[1]
         m = self.detector.advance_quiet(forces, self.P[:, k0:k0 + n], self.t[k0:k0 + n], Y)
         if m:
-            Pm = self.schedule_ahead(k0, k0 + m)
+            Pm = self.schedule_ahead(k0, k0 + m) if ahead is None else ahead[:, :m]
             self.P_seen[:, k0:k0 + m] = Pm
             self.P[self._i_lff, k0] = self._lff_next
             self.P[self._i_lff, k0 + 1:k0 + m] = Pm[self._i_lff, :m - 1]
@@ -358,6 +359,11 @@ class FieldConditions(IdealConditions):
         (the same numbers as :meth:`detect` computes one sample at a time)."""
         n = X.shape[1]
         return evaluate_outputs(self.plant, X, U_last, self.P[:, k0:k0 + n], self.t[k0:k0 + n])[self._i_force]
+
+    def next_known(self, k0: int, k1: int) -> int:
+        """The first sample of ``k0 .. k1 - 1`` (the next ones to be detected) at which the detection is
+        known to act before it reads it (:meth:`~vibctl.loop.events.EventDetector.next_known`), or ``k1``."""
+        return k0 + self.detector.next_known(self.t[k0:k1], self.P[:, k0:k1])
 
     def schedule_ahead(self, k0: int, k1: int) -> np.ndarray:
         """The detected schedules of samples ``k0 .. k1 - 1`` if the detection sees nothing new before

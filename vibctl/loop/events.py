@@ -561,6 +561,41 @@ class EventDetector:
         self._k += m
         return m
 
+    def next_known(self, t: np.ndarray, p_true: np.ndarray) -> int:
+        """The first of the next samples at which the detection is known to act before it reads them, or
+        ``n``: a hot-metal detector switching on the true strip presence (its delivery is then due,
+        after the lag drawn at that sample), a detector's delivery due, or a stand's tail ramp ending
+        (the set-up transit over: ``tail_out``).  What the load cells' noisy forces and the tension
+        readings will show is not known ahead; the detector is not changed.
+
+        Parameters
+        ----------
+        t : the sample times, s, ``(n,)`` (the samples the next :meth:`sense` calls get).
+        p_true : the true schedule per sample, ``(np, n)``.
+
+        Returns
+        -------
+        int : the index into ``t`` of the first such sample (0 .. n).
+        """
+        t = np.asarray(t, dtype=float)
+        n = t.size
+        if not self.started or n == 0:
+            return n
+        first = n
+        V = p_true[self._i_hmd]
+        Vp = np.concatenate([self._v_prev[:, None], V[:, :-1]], axis=1)
+        sw = np.where(self._hmd[:, None], V < Vp - 1e-9, V > Vp + 1e-9).any(axis=0)
+        if sw.any():
+            first = int(np.argmax(sw))
+        due = [d[0][0] for d in self._h_due if d]
+        if due:
+            first = min(first, max(0, min(due) - self._k))
+        for i in np.flatnonzero(self.dir < 0).tolist():  # the operations of _lam
+            ended = np.maximum(0.0, self.lam0[i] - (t - self.t_edge[i]) / self.T_tail[i]) <= 0.0
+            if ended.any():
+                first = min(first, int(np.argmax(ended)))
+        return first
+
     def schedule_ahead(self, t: np.ndarray, omega_ref: np.ndarray, speed_loop: float = 1.0) -> np.ndarray:
         """The schedules :meth:`update` would return at the sample times ``t`` if it detected nothing
         new until then (the load, looper and boundary ramps running on), without changing the detector.
