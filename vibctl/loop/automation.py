@@ -46,6 +46,9 @@ SPEED_JUMP_FACTOR = 5.0
 RESYNC_SAMPLES = 20
 
 
+_FF_BLOCK = 64  # schedule columns per call of the feedforward's mapped output function (more than one)
+
+
 def load_feedforward(model, P: np.ndarray, x_ref: np.ndarray, automation_on: bool | None = None) -> np.ndarray:
     """The plant's set-up load-torque feedforward (N m, per stand) for the schedule columns ``P``.
 
@@ -80,12 +83,27 @@ def load_feedforward(model, P: np.ndarray, x_ref: np.ndarray, automation_on: boo
         for s in model.stands:
             x[model.index(f"{s}.speed_int")] = 0.0
         rows = [model.output_index(f"{s}.torque_ref") for s in model.stands]
-    n = P2.shape[1]
-    key = ("ff_map", n)
+    # each distinct schedule column once (a run's schedule holds few distinct columns, each held over many
+    # samples), in blocks of a fixed width: one mapped function per model, whatever the run's length
+    if P2.shape[1] == 1:
+        cols, inv = P2, np.zeros(1, dtype=int)
+    else:
+        cols, inv = np.unique(P2, axis=1, return_inverse=True)
+    m = cols.shape[1]
+    width = 1 if m == 1 else _FF_BLOCK
+    key = ("ff_map", width)
     if key not in model.cache:
-        model.cache[key] = model.y.map(n)
-    Y = np.asarray(model.cache[key](np.repeat(x[:, None], n, axis=1), np.zeros((model.nu, n)), P2, np.zeros(n)))
-    out = Y[rows]
+        model.cache[key] = model.y.map(width)
+    f = model.cache[key]
+    Xb, Ub, tb = np.repeat(x[:, None], width, axis=1), np.zeros((model.nu, width)), np.zeros(width)
+    out_u = np.empty((len(rows), m))
+    for j in range(0, m, width):
+        Pb = cols[:, j:j + width]
+        w = Pb.shape[1]
+        if w < width:
+            Pb = np.concatenate([Pb, np.repeat(Pb[:, -1:], width - w, axis=1)], axis=1)
+        out_u[:, j:j + w] = np.asarray(f(Xb, Ub, Pb, tb))[rows, :w]
+    out = out_u[:, np.asarray(inv).ravel()]
     return out[:, 0] if one else out
 
 
