@@ -40,7 +40,11 @@ Under field conditions the sample also holds the basic automation
 delay (the command and the automation's torque of sample ``k`` act over ``k + 1``), and the
 controller's program reads the readings and the automation's torque (the LQR's drive-limit logic).
 The event detection stays Python: a chunk runs on the schedule the detection would give if it saw
-nothing new (its ramps running on, :meth:`~vibctl.loop.events.EventDetector.schedule_ahead`); after
+nothing new (its ramps running on, :meth:`~vibctl.loop.events.EventDetector.schedule_ahead`) and ends
+at the first sample where the detection is known to act before it reads it
+(:meth:`~vibctl.loop.conditions.FieldConditions.next_known`: a hot-metal detector switching on the
+true strip, a detector's delivery due, a tail's set-up transit ending), so few computed samples are
+cut off; after
 the chunk the detection itself reads the chunk's readings and load cells (their forces one mapped
 output call): the samples on which it sees nothing in bulk
 (:meth:`~vibctl.loop.conditions.FieldConditions.detect_quiet`), the others one by one
@@ -544,7 +548,7 @@ def run_compiled(cond, controller, estimator, ctx, X: np.ndarray, U_inj, actuato
     Returns
     -------
     ``(xhat_log, step_times, failures, first_error, clipped, figures)`` as the per-sample loop, with
-    ``figures``: ``{"chunks", "python_samples", "chunk", "chunk_reason"}`` (the chunk that ran, ``"c"``
+    ``figures``: ``{"chunks", "samples_computed", "python_samples", "chunk", "chunk_reason"}`` (the chunk that ran, ``"c"``
     or ``"vm"``, and why not C; see :func:`chunk_path`).
 
     Raises
@@ -680,6 +684,7 @@ def run_compiled(cond, controller, estimator, ctx, X: np.ndarray, U_inj, actuato
     k0 = 0
     counts = {"clipped": 0, "saturated": 0, "held": 0, "rejected_auto": 0}
     chunks = 0
+    computed = 0  # samples the chunks computed (the kept ones and those a cut dropped)
     python_samples = 0
     iu = ny + nxz
     nu, ns = plant.nu, spec.ns
@@ -730,6 +735,7 @@ def run_compiled(cond, controller, estimator, ctx, X: np.ndarray, U_inj, actuato
             raise CompiledLoopStop(k0, f"the compiled chunk from sample {k0} failed ({str(e).splitlines()[0][:120]})") \
                 from None
         chunks += 1
+        computed += n
         lap("chunks")
         ev_c, ev_e, bad = O[iu + nu], O[iu + nu + 1], O[iu + nu + 2]
         stop = np.flatnonzero((ev_c > 0) | (ev_e > 0) | (bad > 0))
@@ -828,7 +834,8 @@ def run_compiled(cond, controller, estimator, ctx, X: np.ndarray, U_inj, actuato
     if xhat_log is not None and N >= 1:
         xhat_log[:, N] = xhat_log[:, N - 1]
     cond.finish(N)
-    figures = {"chunks": chunks, "python_samples": python_samples, "chunk": path[0], "chunk_reason": path[1],
+    figures = {"chunks": chunks, "samples_computed": computed, "python_samples": python_samples, "chunk": path[0],
+               "chunk_reason": path[1],
                **{f"{k}_s": round(v, 6) for k, v in secs.items()}}
     return xhat_log, step_times, 0, None, counts["clipped"], figures
 
