@@ -83,12 +83,10 @@ def load_feedforward(model, P: np.ndarray, x_ref: np.ndarray, automation_on: boo
         for s in model.stands:
             x[model.index(f"{s}.speed_int")] = 0.0
         rows = [model.output_index(f"{s}.torque_ref") for s in model.stands]
-    # each distinct schedule column once (a run's schedule holds few distinct columns, each held over many
-    # samples), in blocks of a fixed width: one mapped function per model, whatever the run's length
-    if P2.shape[1] == 1:
-        cols, inv = P2, np.zeros(1, dtype=int)
-    else:
-        cols, inv = np.unique(P2, axis=1, return_inverse=True)
+    # each run of equal schedule columns once (a run's schedule is held over many samples between its
+    # events and ramps), in blocks of a fixed width: one mapped function per model, whatever the run's length
+    new_col = np.concatenate([[True], np.any(P2[:, 1:] != P2[:, :-1], axis=0)])
+    cols, inv = P2[:, new_col], np.cumsum(new_col) - 1
     m = cols.shape[1]
     width = 1 if m == 1 else _FF_BLOCK
     key = ("ff_map", width)
@@ -103,7 +101,7 @@ def load_feedforward(model, P: np.ndarray, x_ref: np.ndarray, automation_on: boo
         if w < width:
             Pb = np.concatenate([Pb, np.repeat(Pb[:, -1:], width - w, axis=1)], axis=1)
         out_u[:, j:j + w] = np.asarray(f(Xb, Ub, Pb, tb))[rows, :w]
-    out = out_u[:, np.asarray(inv).ravel()]
+    out = out_u[:, inv]
     return out[:, 0] if one else out
 
 
