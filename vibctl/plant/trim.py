@@ -165,13 +165,16 @@ def trim(model: MillModel, p: np.ndarray | None = None, x0: np.ndarray | None = 
         if g.looper is None and p[model.schedule_index(f"{g.name}.present")] > 0.5:
             swaps.append((model.index(f"{g.name}.tension"),
                           model.schedule_index(f"{model.mill.stands[j].name}.omega_ref"), g.sigma_ref))
-    xs = ca.SX.sym("x", model.nx)
-    ps = ca.SX.sym("p", model.np_)
-    r = model.f(xs, ca.DM.zeros(nu), ps, 0.0)
-    z_sym = [xs[k] for k in range(model.nx)]
-    for ix, ip, _ in swaps:
-        z_sym[ix] = ps[ip]
-    fr = ca.Function("trim_res", [xs, ps], [r, ca.jacobian(r, ca.vertcat(*z_sym))])
+    key = ("trim_res", tuple((ix, ip) for ix, ip, _ in swaps))  # the residual's function: one per unknowns' layout
+    fr = model.cache.get(key)
+    if fr is None:
+        xs = ca.SX.sym("x", model.nx)
+        ps = ca.SX.sym("p", model.np_)
+        r = model.f(xs, ca.DM.zeros(nu), ps, 0.0)
+        z_sym = [xs[k] for k in range(model.nx)]
+        for ix, ip, _ in swaps:
+            z_sym[ix] = ps[ip]
+        fr = model.cache[key] = ca.Function("trim_res", [xs, ps], [r, ca.jacobian(r, ca.vertcat(*z_sym))])
     scale = model.state_scale.copy()
     for ix, ip, _ in swaps:
         scale[ix] = 0.01 * abs(p[ip])
