@@ -49,6 +49,13 @@ us; the filter's and the plant's native code it calls, ~21 + 9 us at load 6, is 
 chunk's first build (three libraries for the four designs of tail-out, a few seconds each):
 9.4 s, pi 0.9 s; a plant of the same structure with its own design builds nothing
 (tests/test_compiled_loop.py).
+
+Since the field chunks end where the detection is known to act (``EventDetector.next_known``) and
+the set-up's load feedforward and trims cost less (load 6, ``--cases 0,2``, two rounds alternated
+against the former code): field lqr-drive+ekf with encoder_counts=0, C chunk run 0.312 / 0.378 s
+-> 0.235 / 0.296 s, loop 0.224 / 0.293 s -> 0.179 / 0.236 s, 2006 samples computed for 2000 (2246
+before; ``samples computed`` per line), per-sample run 1.54 / 1.38 s -> 0.86 / 1.31 s (the same
+set-up), ratio of the run 4.9 / 3.6x -> 3.6 / 4.4x; field pi C run 0.101 / 0.149 s -> 0.143 / 0.094 s.
 """
 from __future__ import annotations
 
@@ -154,6 +161,7 @@ def main(argv=None) -> int:
                 if k != "per_sample":  # where the compiled loop's time went (medians over the repeats)
                     row[k]["seconds"] = {p: float(np.median([r_.solver.get(f"loop_{p}_s", np.nan) for r_, _ in runs[k]]))
                                          for p in PARTS}
+                    row[k]["samples_computed"] = r.solver.get("loop_samples_computed")  # kept and cut off
                     row[k]["ratio_run"] = row["per_sample"]["run_s"] / row[k]["run_s"]
                     row[k]["ratio_loop"] = row["per_sample"]["loop_s"] / row[k]["loop_s"]
                     row[k].update(build[k])
@@ -169,7 +177,7 @@ def main(argv=None) -> int:
                   + (f"  ({cc['loop_reason']})" if cc["loop_reason"] else ""), flush=True)
             for k in ("vm", "c"):
                 print(f"{'':38s}   {k} loop's time: " + ", ".join(f"{p} {row[k]['seconds'][p]:.3f}" for p in PARTS)
-                      + " s", flush=True)
+                      + f" s; {row[k]['samples_computed']} samples computed", flush=True)
     finally:
         if chunk_env is None:
             os.environ.pop("VIBCTL_CHUNK", None)

@@ -548,8 +548,9 @@ def run_compiled(cond, controller, estimator, ctx, X: np.ndarray, U_inj, actuato
     Returns
     -------
     ``(xhat_log, step_times, failures, first_error, clipped, figures)`` as the per-sample loop, with
-    ``figures``: ``{"chunks", "samples_computed", "python_samples", "chunk", "chunk_reason"}`` (the chunk that ran, ``"c"``
-    or ``"vm"``, and why not C; see :func:`chunk_path`).
+    ``figures``: ``{"chunks", "samples_computed", "python_samples", "chunk", "chunk_reason"}`` (the samples
+    the chunks computed, kept or cut off; the chunk that ran, ``"c"`` or ``"vm"``, and why not C; see
+    :func:`chunk_path`).
 
     Raises
     ------
