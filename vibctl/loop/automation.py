@@ -46,6 +46,8 @@ SPEED_JUMP_FACTOR = 5.0
 RESYNC_SAMPLES = 20
 
 
+
+
 def load_feedforward(model, P: np.ndarray, x_ref: np.ndarray, automation_on: bool | None = None) -> np.ndarray:
     """The plant's set-up load-torque feedforward (N m, per stand) for the schedule columns ``P``.
 
