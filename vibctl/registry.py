@@ -39,6 +39,12 @@ LQR_EKF_OPTIONS = {"q": 2.0, "feedforward_lead": 10, "input_filter_hz": 20.0}
 # lqr-drive+ekf also weights the gaps' tensions (LQRWeights.tension 1, as lqr-combined): it holds the
 # F3-F4 tension of a soft strip through the tail-out (docs/output-feedback.md, "A soft strip")
 LQR_DRIVE_EKF_OPTIONS = {**LQR_EKF_OPTIONS, "weights": {"tension": 1.0}}
+# lqr-combined+ekf's own options (docs/output-feedback.md, "A stiff strip"): the tensions weighted 3x
+# lqr-drive's and the looper torques 4x as costly: a looper's pull on its gap's tension grows with
+# the strip's modulus, and on a stiff F3-F4 strip (E_s x1.4-1.5 of the box) the loopers designed on
+# the nominal strip took F3's damping; the design before it is
+# `lqr-combined+ekf:weights.tension=1,weights.looper_input=1`
+LQR_COMBINED_EKF_OPTIONS = {**LQR_EKF_OPTIONS, "weights": {"tension": 3.0, "looper_input": 4.0}}
 # the estimator of lqr-drive+ekf and lqr-combined+ekf (docs/output-feedback.md, "Robust over the
 # box" and "A soft strip"): input-side process noise on the motor torque (loop-transfer recovery at
 # the torque inputs), a motor-torque reading trusted 100x less than its white noise (a reading-gain
@@ -112,7 +118,7 @@ CONTROLLERS: dict[str, ControllerEntry] = {
                                  bite=True, bite_on=True),
     "lqr-tension": ControllerEntry("lqr", "LQRTension", "lqr", ekf=True, ekf_options=LQR_TENSION_EKF_OPTIONS,
                                    ekf_load_rw_gain=LQR_TENSION_LOAD_RW_GAIN, export=("", "+ekf")),
-    "lqr-combined": ControllerEntry("lqr", "LQRCombined", "lqr", ekf=True, ekf_options=LQR_EKF_OPTIONS,
+    "lqr-combined": ControllerEntry("lqr", "LQRCombined", "lqr", ekf=True, ekf_options=LQR_COMBINED_EKF_OPTIONS,
                                     ekf_load_rw_gain=LQG_LOAD_RW_GAIN, ekf_tuning=LQG_EKF_TUNING, bite=True,
                                     bite_on=True),
     "nmpc-drive": ControllerEntry("nmpc", "NMPCDrive", "nmpc", "DRIVE_WEIGHTS", ekf=True,

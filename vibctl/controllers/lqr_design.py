@@ -266,6 +266,9 @@ class LQRWeights:
         1 % shaft-torque line).
     target_factor : multiplier of the drive weights on the target stand.
     other_factor : multiplier of the drive weights on the other weighted stands.
+    looper_input : multiplier of every cost term of the looper-torque inputs (the input, its
+        integral, its band-passes), in (0, inf): above 1 the design leans less on the loopers, whose
+        pull on a gap's tension grows with the strip's modulus (a stiff strip).
     """
 
     shaft_torque: float = 10.0
@@ -277,14 +280,16 @@ class LQRWeights:
     internal_model: float = 1.0
     target_factor: float = 1.0
     other_factor: float = 1.0
+    looper_input: float = 1.0
 
     def __post_init__(self):
         for f in dataclasses.fields(self):
             v = getattr(self, f.name)
             if not (np.isfinite(v) and v >= 0):
                 raise ParameterError(f"weight {f.name}={v!r} out of range; valid [0, inf)")
-        if self.input <= 0:
-            raise ParameterError(f"weight input={self.input!r} out of range; valid (0, inf)")
+        for nm in ("input", "looper_input"):
+            if getattr(self, nm) <= 0:
+                raise ParameterError(f"weight {nm}={getattr(self, nm)!r} out of range; valid (0, inf)")
 
     def scaled(self, q: float) -> "LQRWeights":
         """The same weights with the performance terms (not ``state``, ``input``) multiplied by ``q``."""
@@ -407,13 +412,14 @@ def _velocity_unit(model, stand):
     return w0 * _torque_unit(model, stand) / sp.K
 
 
-def _input_units(model, inputs) -> np.ndarray:
-    """Bryson input units: 5 % of rated torque for a torque trim, else ``model.input_scale``."""
+def _input_units(model, inputs, looper_input: float = 1.0) -> np.ndarray:
+    """Bryson input units: 5 % of rated torque for a torque trim, else ``model.input_scale``; a
+    looper torque's divided by ``sqrt(looper_input)`` (its cost terms ``looper_input`` times)."""
     out = []
     for n in inputs:
         owner, sig = n.rsplit(".", 1)
         out.append(0.05 * model.mill.stand(owner).T_M0 if sig == "torque_trim" else
-                   model.input_scale[model.input_index(n)])
+                   model.input_scale[model.input_index(n)] / (math.sqrt(looper_input) if sig == "looper_torque" else 1.0))
     return np.asarray(out)
 
 
@@ -622,7 +628,7 @@ def design_lqr(model, tr: Trim, inputs, dt: float = 1e-3, weights: LQRWeights | 
             Az[sq, sd] = dt * np.eye(m)
         else:
             Bz[sq] = dt * np.eye(m)
-        Qz[sq, sq] = np.diag(1.0 / (_input_units(model, inputs) * input_integral_s) ** 2)
+        Qz[sq, sq] = np.diag(1.0 / (_input_units(model, inputs, weights.looper_input) * input_integral_s) ** 2)
     G = np.zeros((nxi, n))
     if nxi:  # xi+ = W xi + G dx: the target shaft torque in 1 % units, one period's growth ~ pi
         c_sh = _output_rows(lin, idx, [f"{stand}.shaft_torque"])[0] / _torque_unit(model, stand)
@@ -631,7 +637,7 @@ def design_lqr(model, tr: Trim, inputs, dt: float = 1e-3, weights: LQRWeights | 
         Az[sxi, sxi] = _resonator(lines, dt)
         Az[sxi, sx] = G
         Qz[sxi, sxi] = weights.internal_model * np.eye(nxi)
-    uu = _input_units(model, inputs)
+    uu = _input_units(model, inputs, weights.looper_input)
     if nnb:  # nb+ = Wb nb + Gb (applied input in Bryson units); cost on the band-passed input
         for k, f_hz in enumerate(notch):
             w = 2 * math.pi * f_hz
