@@ -69,7 +69,6 @@ def _after_f3(model, spec):
     return r.status, compute_metrics(r)["windows"]["after"]["F3"]["shaft_torque_osc_rms_Nm"]
 
 
-@pytest.mark.slow  # three field runs: 50 s wall on the loaded 2-core machine (9 s of CPU)
 def test_worst_box_draw_passes(mill_model):
     """The box's worst draw of the earlier design (F3-F4 E_s x1.47, F3.mu_b x1.48, tau_T x1.6):
     0.553 of ``pi`` before, now within the box's pass ratio 0.5."""
