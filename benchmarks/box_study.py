@@ -16,7 +16,9 @@ Written: the study's ``DIR/results.*``, ``summary.json``, ``report.html`` and ``
 worst draws with the command reproducing each). With ``--package-data`` also the short summary
 the comparison report shows beside the ratios (:func:`package_summary`, written to
 :data:`PACKAGE_DATA`, ``vibctl/reports/data/box_results.json``: per design the share ``ok``, the
-worst ratio and its draw's command, with the date, commit, draws and seed of the study). Exit
+worst ratio and its draw's command, with the date, commit, draws and seed of the study);
+``--merge-package-data`` replaces only the designs of this study in that summary (the same box:
+preset, draws, seed), each design's row then naming the commit, date and command it comes from. Exit
 status 1 when a drive-side design (:data:`DRIVE_SIDE`) ends not ``ok`` or above
 :data:`PASS_RATIO` in some draw.
 """
@@ -126,6 +128,26 @@ def package_summary(doc: dict, n_draws: int, seed: int, commit: str, date: str) 
             "designs": designs}
 
 
+def merge_package_summary(old: dict | None, new: dict) -> dict:
+    """``new``'s designs replacing theirs in ``old`` (a summary of the same box: preset, scenario,
+    conditions, draws, seed), the others kept; every design row then names the ``commit``, ``date``
+    and ``command`` of the study it comes from. ``old`` None or of another box: ``new``."""
+    same = old is not None and all(old.get(k) == new[k] for k in
+                                   ("preset", "scenario", "conditions", "pass_ratio", "draws", "seed"))
+    if not same:
+        return new
+    out = dict(old)
+    designs = {}
+    for d, v in old["designs"].items():
+        designs[d] = {**v, **{k: v.get(k, old[k]) for k in ("commit", "date", "command")}}
+    for d, v in new["designs"].items():
+        designs[d] = {**v, "commit": new["commit"], "date": new["date"], "command": new["command"]}
+    out["designs"] = designs
+    out["commit"], out["date"] = new["commit"], new["date"]
+    out["command"] = "per design (each row's command)"
+    return out
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", required=True)
@@ -135,6 +157,8 @@ def main(argv=None) -> int:
     ap.add_argument("--designs", default=",".join(DESIGNS))
     ap.add_argument("--package-data", action="store_true",
                     help=f"also write the report's box summary {PACKAGE_DATA.relative_to(PACKAGE_DATA.parents[3])}")
+    ap.add_argument("--merge-package-data", action="store_true",
+                    help="as --package-data, replacing only this study's designs in the summary (the same box)")
     a = ap.parse_args(argv)
     try:
         designs = split_controller_list(a.designs)  # a spec's own settings may hold commas
@@ -147,9 +171,14 @@ def main(argv=None) -> int:
     from vibctl.io import write_json
 
     write_json(Path(a.out) / "box.json", doc)
-    if a.package_data:
+    if a.package_data or a.merge_package_data:
+        import json
+
         date = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d")
-        write_json(PACKAGE_DATA, package_summary(doc, a.draws, a.seed, _commit(), date))
+        summary = package_summary(doc, a.draws, a.seed, _commit(), date)
+        if a.merge_package_data and PACKAGE_DATA.is_file():
+            summary = merge_package_summary(json.loads(PACKAGE_DATA.read_text(encoding="utf-8")), summary)
+        write_json(PACKAGE_DATA, summary)
     print(f"{'design':20s} {'draws':>5s} {'ok':>6s} {'worst':>7s} {'median':>7s} {'>0.5':>5s}")
     for d, v in doc["designs"].items():
         fmt = lambda x: "–" if x is None or not np.isfinite(x) else f"{x:.3f}"  # noqa: E731

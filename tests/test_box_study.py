@@ -125,3 +125,19 @@ def test_packaged_box_summary_covers_every_ekf_design():
     v = box["designs"]["lqr-drive+ekf"]
     assert f"<td>{100 * v['ok_share']:.1f} %</td>" in text and "Not in the box study: lqr-drive." in text
     assert box_table_html(["pi"], "csp-f3") == ""  # another mill: not its box
+
+
+def test_merged_package_summary_replaces_only_the_rerun_designs():
+    def summary(commit, designs, draws=500):
+        return {"preset": "csp-f2-f4", "scenario": "tail-out", "conditions": "field", "pass_ratio": 0.5,
+                "draws": draws, "seed": 0, "commit": commit, "date": "d-" + commit, "command": "cmd-" + commit,
+                "designs": {d: {"draws": draws, "ratio_worst": r} for d, r in designs.items()}}
+
+    old = summary("a", {"lqr-drive+ekf": 0.48, "lqr-combined+ekf": 0.55})
+    m = box_study.merge_package_summary(old, summary("b", {"lqr-combined+ekf": 0.47}))
+    assert m["designs"]["lqr-drive+ekf"]["ratio_worst"] == 0.48 and m["designs"]["lqr-drive+ekf"]["commit"] == "a"
+    assert m["designs"]["lqr-combined+ekf"] == {"draws": 500, "ratio_worst": 0.47, "commit": "b", "date": "d-b",
+                                                "command": "cmd-b"}
+    # another box (here: another number of draws) is not merged into: the new summary alone
+    other = summary("c", {"nmpc-drive+ekf": 0.3}, draws=40)
+    assert box_study.merge_package_summary(old, other) is other

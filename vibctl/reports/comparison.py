@@ -280,7 +280,8 @@ def box_results() -> dict | None:
     Written by ``benchmarks/box_study.py --package-data``: ``preset``, ``scenario``,
     ``conditions``, ``pass_ratio``, ``draws``, ``seed``, ``commit``, ``date``, ``command`` and per
     design ``draws``, ``ok_share``, ``ratio_worst``, ``ratio_median``, ``failed_draws`` and
-    ``worst`` (``status``, ``ratio``, ``command`` of the worst draw).
+    ``worst`` (``status``, ``ratio``, ``command`` of the worst draw); a design re-run on its own
+    (``--merge-package-data``) also its row's ``commit``, ``date`` and ``command``.
     """
     f = resources.files("vibctl.reports").joinpath(*BOX_RESULTS)
     if not f.is_file():
@@ -316,6 +317,8 @@ def box_table_html(controllers, preset: str, box: dict | None = None) -> str:
             w = v.get("worst")
             wtxt = "–" if w is None else f"{e(w['status'])}, ratio {_fmt(w['ratio'], '{:.3f}')}"
             cmd = "–" if w is None else f"<code>{e(w['command'])}</code>"
+            if v.get("commit") and v["commit"] != box["commit"]:  # a design re-run on its own
+                wtxt += f" (study at commit {e(v['commit'])}, {e(v.get('date', ''))})"
             out.append(f"<tr><td>{e(c)}</td><td>{v['draws']}</td><td>{100 * v['ok_share']:.1f} %</td>"
                        f"<td>{_fmt(v['ratio_worst'], '{:.3f}')}</td><td>{_fmt(v['ratio_median'], '{:.3f}')}</td>"
                        f"<td>{v['failed_draws']}</td><td>{wtxt}</td><td>{cmd}</td></tr>")
