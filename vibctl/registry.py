@@ -50,11 +50,15 @@ LQG_EKF_TUNING = {"load_rw_gain": LQG_LOAD_RW_GAIN, "actuator": 0.065, "torque_r
 # motor-torque reading trusted 100x less, the loop-transfer recovery at F3's torque input of LQG_EKF_TUNING
 # (disk margin 0.15 -> 0.87; it holds the unmodelled drive-train dynamics of docs/model.md), with a cheaper
 # input rate (7e4 N m) and load gain 2.25 for the soft strip; the design before it is the setting
-# `nmpc-drive+ekf:ekf.actuator=1e-4,ekf.torque_reading_scale=1,ekf.load_rw_gain=3,weights.input_rate=1;6e4`
-NMPC_EKF_TUNING = {"actuator": 0.02, "torque_reading_scale": 100.0}
-NMPC_EKF_OPTIONS = {"weights": {"input_rate": (1.0, 7.0e4), "twist_rate": (1.0, 0.12)}, "line_lead": 10.0,
+# `nmpc-drive+ekf:ekf.actuator=1e-4,ekf.torque_reading_scale=1,ekf.load_rw_gain=3,weights.input_rate=1;6e4`.
+# Over the uncertainty box (docs/robustness.md, "box-500"): tension process noise for the strip modulus
+# (1e-3 sigma_ref per sample, as LQG_EKF_TUNING's, smaller), a lighter twist-rate weight (scale 0.15 rad/s)
+# and the tooth lines advanced 12 samples; the design before it is NMPC_EKF_FORMER
+NMPC_EKF_TUNING = {"actuator": 0.02, "torque_reading_scale": 100.0, "tension": 1e-3}
+NMPC_EKF_OPTIONS = {"weights": {"input_rate": (1.0, 7.0e4), "twist_rate": (1.0, 0.15)}, "line_lead": 12.0,
                     "tension_floor": 0.3, "qp_solver": "ipm", "qp_tol": 1e-8, "hpipm_mode": "speed_abs",
                     "hpipm_mu0": 1e3, "qp_corrections": 10, "horizon": 15}
+NMPC_EKF_FORMER = "nmpc-drive+ekf:ekf.tension=1e-5,weights.twist_rate=1;0.12,line_lead=10"
 # lqr-tension+ekf damps through the neighbours' drives (docs/tension-channel.md, "Through the
 # neighbouring drives"); `neighbour_torque=0,input_filter_hz=none,ekf.load_rw_gain=5` is the
 # loopers-and-speed-trims design shipped before
