@@ -789,13 +789,13 @@ def test_nmpc_drive_ekf_under_field_conditions(mill_model):
 
     Readings only (1 sample of measurement delay), 1 sample of computation delay, the detected
     schedule; ratios to ``pi`` on the same run conditions.  Measured (horizon 15, the tuning held to
-    the 50 kN m trim-noise budget with the robust estimator: ``registry.NMPC_EKF_OPTIONS``,
-    ``NMPC_LOAD_RW_GAIN``, ``NMPC_EKF_TUNING``), seeds 0-4: 0.096 / 0.089 / 0.099 / 0.095 / 0.084
-    (``lqr-drive+ekf`` 0.129-0.135; before the estimator retune 0.088 on seed 0, before the noise
-    retune 0.047-0.053 with 405-422 kN m of trim noise).  This test runs seed 1 (0.089).  The
-    bound 0.10 is the ratio's aim within the budget; it leaves seed 1 about 10 % of room for drift
-    (the seeds spread by 0.015), and the target is 0.15 and ``lqr-drive+ekf``'s own ratio, asserted
-    too.  No fallbacks, no slack.  Real
+    the 50 kN m trim-noise budget with the robust estimator and the tension process noise of the
+    uncertainty box: ``registry.NMPC_EKF_OPTIONS``, ``NMPC_LOAD_RW_GAIN``, ``NMPC_EKF_TUNING``),
+    seeds 0-4: 0.122 / 0.104 / 0.122 / 0.119 / 0.086 (``lqr-drive+ekf`` 0.140-0.145; before the box
+    retune, ``registry.NMPC_EKF_FORMER``, 0.096 / 0.089 / 0.099 / 0.095 / 0.084; before the noise
+    retune 0.047-0.053 with 405-422 kN m of trim noise).  This test runs seed 1 (0.104).  The
+    bound 0.125 leaves seed 1 about 20 % of room for drift (the seeds spread by 0.036); the target
+    is 0.15 and ``lqr-drive+ekf``'s own ratio, asserted too.  No fallbacks, no slack.  Real
     time: a sample whose QP the fast path cannot solve goes to the interior point behind it (an
     overrun of the 1 ms sample); at most 10 of the 2000 samples (0.5 %; measured 0 on seeds 0-4).
     """
@@ -812,8 +812,8 @@ def test_nmpc_drive_ekf_under_field_conditions(mill_model):
             assert r.solver["fallbacks"] == 0 and not r.events
             assert c.stats()["qp_fast_path_fraction"] >= 1.0 - 10 / r.t.size, c.stats()
     ratio = rms["nmpc-drive+ekf"] / rms["pi"]
-    assert ratio <= 0.10, ratio
-    assert rms["nmpc-drive+ekf"] <= rms["lqr-drive+ekf"]
+    assert ratio <= 0.125, ratio
+    assert ratio <= 0.15 and rms["nmpc-drive+ekf"] <= rms["lqr-drive+ekf"]
 
 
 def test_nmpc_drive_ekf_strip_modulus_mismatch(mill_model):
@@ -831,7 +831,8 @@ def test_nmpc_drive_ekf_strip_modulus_mismatch(mill_model):
     lightens the twist-rate weight with them (scale 0.12 rad/s, input rate 4e4 N m, load gain 3):
     0.235, ``ok`` (x1.5: 0.142).  With the robust estimator (the torque reading trusted 100x less,
     input-side noise) at input rate 6e4 N m the strip goes slack (0.354-0.365); the shipped input
-    rate 7e4 N m with load gain 2.25: 0.304, ``ok`` (x1.5: 0.242).  The bound is the 0.2 target, 0.5 of pi, with
+    rate 7e4 N m with load gain 2.25: 0.304, ``ok`` (x1.5: 0.242); with the tension process noise,
+    the lighter twist-rate weight (scale 0.15 rad/s) and lead 12 of the box retune: 0.222, ``ok``.  The bound is the 0.2 target, 0.5 of pi, with
     ``ok``: a limit cycle shows as slack and a ratio near 1, far outside it.
     """
     from vibctl.registry import make_controller

@@ -122,15 +122,17 @@ def test_nmpc_loop_reports_its_disk_margin_and_input_side_noise_raises_it():
     """linearize_document of nmpc-drive+ekf (csp-f2-f4 tail-out before the event, field) holds the disk
     margin at F3's torque input, taken above 1 Hz (the linear loop's slow 0.12 Hz pair lies outside the
     unit circle and is counted, not checked). The shipped estimator has input-side process noise and
-    the reading trusted 100x less (registry.NMPC_EKF_TUNING): about 0.87 near 35 Hz (above 0.5, the
-    disk-margin target). The earlier estimator, which trusts its model of the command's effect (the
+    the reading trusted 100x less (registry.NMPC_EKF_TUNING): about 0.62 near 13 Hz (above 0.5, the
+    disk-margin target; 0.87 near 35 Hz before the tension process noise of the uncertainty box, which
+    moves the smallest margin down to the speed-tension band, as on the LQR designs' soft-strip
+    estimator). The earlier estimator, which trusts its model of the command's effect (the
     setting below), gives about 0.15 near 34 Hz (below 0.3: a phase margin under 17 deg). The bounds
     sit far from both values so the margin's frequency grid does not decide them."""
     m = build_model(load_preset("csp-f2-f4"))
     doc = linearize_document(m, "tail-out", "nmpc-drive+ekf", conditions="field")
     dm = doc["disk_margin"]
     assert dm["inputs"] == ["F3.torque_trim"] and dm["band_hz"][0] == 1.0 and dm["slow_unstable_poles"] == 2
-    assert dm["alpha"] > 0.5 and 20.0 < dm["freq_hz"] < 50.0, dm
+    assert dm["alpha"] > 0.5 and 5.0 < dm["freq_hz"] < 50.0, dm
     earlier = linearize_document(m, "tail-out", EARLIER_NMPC, conditions="field")["disk_margin"]
     assert 0.05 < earlier["alpha"] < 0.3, earlier
 

@@ -80,11 +80,11 @@ def test_comparison_summary_and_field_bench_use_the_metric(steady_lqr):
 
 
 def test_nmpc_drive_ekf_meets_trim_noise_budget(mill_model):
-    # pinned: csp-f2-f4 steady, field conditions, seed 0: F3's torque trim 45.4 kN m above 30 Hz
-    # (seeds 1 / 2: 44.7 / 40.1; 421 before the retune of registry.NMPC_EKF_OPTIONS and
-    # NMPC_LOAD_RW_GAIN, 43.9 before NMPC_EKF_TUNING), the only driven stand.  The bound is the
-    # budget itself: the figure has 9 % of it to spare, so tuning drift fails here before the
-    # budget is spent; the lower bound
+    # pinned: csp-f2-f4 steady, field conditions, seed 0: F3's torque trim 37.8 kN m above 30 Hz
+    # (seeds 1 / 2: 38.1 / 33.3; 45.4 before the box retune, registry.NMPC_EKF_FORMER; 421 before
+    # the retune of registry.NMPC_EKF_OPTIONS and NMPC_LOAD_RW_GAIN, 43.9 before NMPC_EKF_TUNING),
+    # the only driven stand.  The bound is the budget itself: the figure has 24 % of it to spare,
+    # so tuning drift fails here before the budget is spent; the lower bound
     # keeps the figure a measurement of the trim (a design that stops acting would pass the budget)
     c, e = make_controller("nmpc-drive+ekf")
     r = simulate(mill_model, get_scenario("steady"), c, estimator=e, seed=0, conditions="field")
