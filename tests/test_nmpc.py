@@ -848,6 +848,39 @@ def test_nmpc_drive_ekf_strip_modulus_mismatch(mill_model):
     assert rms["nmpc-drive+ekf"] / rms["pi"] <= 0.5, rms
 
 
+# one draw of the uncertainty box (benchmarks/box_study.py, 500 draws of seed 0): a soft F3-F4 strip
+# (E_s x0.52), F2-F3 x0.70, F3.K x0.87, F3.J_L x1.12, F3.C x1.92, F3.mu_b x1.32, every drive's torque
+# reading 2.3 % low, tau_T x0.95
+BOX_SOFT_DRAW = {"F2-F3.E_s": 1741701052.4875002, "F3-F4.E_s": 6483202834.4375, "F3.C": 22990.675425828,
+                 "F3.J_L": 1115.8524789740002, "F3.K": 9589772.550533999, "F3.mu_b": 0.026313881132599998,
+                 "F2.tau_T": 0.00284515130922, "F3.tau_T": 0.00284515130922, "F4.tau_T": 0.00284515130922}
+BOX_SOFT_GAIN = -0.023369196137
+
+
+@pytest.mark.slow  # three tail-out runs on a plant of its own (126 s at load 13 on 2 cores)
+def test_nmpc_drive_ekf_holds_a_soft_strip_box_draw(mill_model):
+    """``nmpc-drive+ekf`` on a soft-strip draw of the uncertainty box (field, tail-out, seed 0).
+
+    The design before the box retune (``registry.NMPC_EKF_FORMER``: the tension equation of the
+    nominal strip taken as exact by its EKF) lets the F3-F4 strip go slack here (measured
+    ``strip_slack``, 0.489 of ``pi``); the shipped design, its tension estimate following the
+    reading (``ekf.tension=1e-3``), ends ``ok`` at 0.319.  The bound is the box's pass ratio 0.5
+    of ``pi`` on the same plant (docs/robustness.md), with ``ok``: a slack strip shows as a status."""
+    from vibctl.registry import NMPC_EKF_FORMER, make_controller
+
+    sc = get_scenario("tail-out")
+    rms, status = {}, {}
+    for name in ("pi", "nmpc-drive+ekf", NMPC_EKF_FORMER):
+        c, e = make_controller(name)
+        r = simulate(mill_model, sc, c, e, conditions="field", plant_overrides=BOX_SOFT_DRAW, seed=0,
+                     sensors={"torque_gain_error": BOX_SOFT_GAIN})
+        status[name] = r.status
+        rms[name], _ = _osc(r, sc)
+    assert status["pi"] == "ok" and status["nmpc-drive+ekf"] == "ok", status
+    assert rms["nmpc-drive+ekf"] / rms["pi"] <= 0.5, rms
+    assert status[NMPC_EKF_FORMER] == "strip_slack", status  # the failure the retune removes
+
+
 def test_soft_rows_on_the_fast_path_give_the_qp_solution(mill_model, mill_trim):
     """A soft row in the active-set guess: the fast path reaches the QP's own solution (HPIPM, independent).
 

@@ -166,7 +166,8 @@ def test_nmpc_saturated_drive_hardly_falls_back(mill_model):
     shipped estimator trusts the reading 100x less and predicts the torque from the command: its
     QP never meets a limit row here (measured: 0 limit slacks, 0 fallbacks, 0 deadline misses
     under the default budget, against 909 of the earlier design) and F3's oscillation after
-    tail-out is 46.3 kN m against ``pi``'s 79.9 (the earlier design 79.3, ``strip_slack``): below
+    tail-out is 52.0 kN m against ``pi``'s 79.9 (46.3 before the box retune of
+    ``registry.NMPC_EKF_TUNING``; the earlier design 79.3, ``strip_slack``): below
     ``pi``'s, the campaign's bound being 2x it."""
     osc, st, _ = _run(mill_model, f"nmpc-drive+ekf:deadline_clock=off,{EARLIER_NMPC}", plant_overrides=_saturation_case())
     assert st["fallbacks"] <= 20, st
@@ -186,8 +187,9 @@ def test_drive_side_designs_on_a_saturating_drive(mill_model, case):
     faulted plant, and the NMPC's QPs fail on at most 20 samples (1 % of the run).  ``saturation``:
     the campaign's plant limit at 1.05 x the trim motor torque; ``torque_limit``: the limit halved
     at 5.0 s (``torque_limit:F3@5.0=0.5``).  Measured (N m, pi 79630 in both): saturation
-    lqr-drive+ekf 38940, lqr-combined+ekf 37994, nmpc-drive+ekf 46254 (0 fallbacks; the earlier
-    nmpc-drive+ekf 80609, 7 fallbacks); torque_limit 33724, 35496, 29972 (0 fallbacks)."""
+    lqr-drive+ekf 38940, lqr-combined+ekf 37994, nmpc-drive+ekf 52028 (0 fallbacks; 46254 before
+    the box retune; the earlier nmpc-drive+ekf 80609, 7 fallbacks); torque_limit 33724, 35496,
+    29972 (0 fallbacks; the NMPC's figure before the box retune)."""
     kw = {"plant_overrides": _saturation_case()} if case == "saturation" else {"faults": ("torque_limit:F3@5.0=0.5",)}
     pi, _, _ = _run(mill_model, "pi", **kw)
     for design in ("lqr-drive+ekf", "lqr-combined+ekf", "nmpc-drive+ekf"):
