@@ -789,13 +789,13 @@ def test_nmpc_drive_ekf_under_field_conditions(mill_model):
 
     Readings only (1 sample of measurement delay), 1 sample of computation delay, the detected
     schedule; ratios to ``pi`` on the same run conditions.  Measured (horizon 15, the tuning held to
-    the 50 kN m trim-noise budget with the robust estimator: ``registry.NMPC_EKF_OPTIONS``,
-    ``NMPC_LOAD_RW_GAIN``, ``NMPC_EKF_TUNING``), seeds 0-4: 0.096 / 0.089 / 0.099 / 0.095 / 0.084
-    (``lqr-drive+ekf`` 0.129-0.135; before the estimator retune 0.088 on seed 0, before the noise
-    retune 0.047-0.053 with 405-422 kN m of trim noise).  This test runs seed 1 (0.089).  The
-    bound 0.10 is the ratio's aim within the budget; it leaves seed 1 about 10 % of room for drift
-    (the seeds spread by 0.015), and the target is 0.15 and ``lqr-drive+ekf``'s own ratio, asserted
-    too.  No fallbacks, no slack.  Real
+    the 50 kN m trim-noise budget with the robust estimator and the tension process noise of the
+    uncertainty box: ``registry.NMPC_EKF_OPTIONS``, ``NMPC_LOAD_RW_GAIN``, ``NMPC_EKF_TUNING``),
+    seeds 0-4: 0.122 / 0.104 / 0.122 / 0.119 / 0.086 (``lqr-drive+ekf`` 0.140-0.145; before the box
+    retune, ``registry.NMPC_EKF_FORMER``, 0.096 / 0.089 / 0.099 / 0.095 / 0.084; before the noise
+    retune 0.047-0.053 with 405-422 kN m of trim noise).  This test runs seed 1 (0.104).  The
+    bound 0.125 leaves seed 1 about 20 % of room for drift (the seeds spread by 0.036); the target
+    is 0.15 and ``lqr-drive+ekf``'s own ratio, asserted too.  No fallbacks, no slack.  Real
     time: a sample whose QP the fast path cannot solve goes to the interior point behind it (an
     overrun of the 1 ms sample); at most 10 of the 2000 samples (0.5 %; measured 0 on seeds 0-4).
     """
@@ -812,8 +812,8 @@ def test_nmpc_drive_ekf_under_field_conditions(mill_model):
             assert r.solver["fallbacks"] == 0 and not r.events
             assert c.stats()["qp_fast_path_fraction"] >= 1.0 - 10 / r.t.size, c.stats()
     ratio = rms["nmpc-drive+ekf"] / rms["pi"]
-    assert ratio <= 0.10, ratio
-    assert rms["nmpc-drive+ekf"] <= rms["lqr-drive+ekf"]
+    assert ratio <= 0.125, ratio
+    assert ratio <= 0.15 and rms["nmpc-drive+ekf"] <= rms["lqr-drive+ekf"]
 
 
 def test_nmpc_drive_ekf_strip_modulus_mismatch(mill_model):
@@ -831,7 +831,8 @@ def test_nmpc_drive_ekf_strip_modulus_mismatch(mill_model):
     lightens the twist-rate weight with them (scale 0.12 rad/s, input rate 4e4 N m, load gain 3):
     0.235, ``ok`` (x1.5: 0.142).  With the robust estimator (the torque reading trusted 100x less,
     input-side noise) at input rate 6e4 N m the strip goes slack (0.354-0.365); the shipped input
-    rate 7e4 N m with load gain 2.25: 0.304, ``ok`` (x1.5: 0.242).  The bound is the 0.2 target, 0.5 of pi, with
+    rate 7e4 N m with load gain 2.25: 0.304, ``ok`` (x1.5: 0.242); with the tension process noise,
+    the lighter twist-rate weight (scale 0.15 rad/s) and lead 12 of the box retune: 0.222, ``ok``.  The bound is the 0.2 target, 0.5 of pi, with
     ``ok``: a limit cycle shows as slack and a ratio near 1, far outside it.
     """
     from vibctl.registry import make_controller
@@ -845,6 +846,39 @@ def test_nmpc_drive_ekf_strip_modulus_mismatch(mill_model):
         assert r.status == "ok", (name, r.status, r.events)
         rms[name], _ = _osc(r, sc)
     assert rms["nmpc-drive+ekf"] / rms["pi"] <= 0.5, rms
+
+
+# one draw of the uncertainty box (benchmarks/box_study.py, 500 draws of seed 0): a soft F3-F4 strip
+# (E_s x0.52), F2-F3 x0.70, F3.K x0.87, F3.J_L x1.12, F3.C x1.92, F3.mu_b x1.32, every drive's torque
+# reading 2.3 % low, tau_T x0.95
+BOX_SOFT_DRAW = {"F2-F3.E_s": 1741701052.4875002, "F3-F4.E_s": 6483202834.4375, "F3.C": 22990.675425828,
+                 "F3.J_L": 1115.8524789740002, "F3.K": 9589772.550533999, "F3.mu_b": 0.026313881132599998,
+                 "F2.tau_T": 0.00284515130922, "F3.tau_T": 0.00284515130922, "F4.tau_T": 0.00284515130922}
+BOX_SOFT_GAIN = -0.023369196137
+
+
+@pytest.mark.slow  # three tail-out runs on a plant of its own (126 s at load 13 on 2 cores)
+def test_nmpc_drive_ekf_holds_a_soft_strip_box_draw(mill_model):
+    """``nmpc-drive+ekf`` on a soft-strip draw of the uncertainty box (field, tail-out, seed 0).
+
+    The design before the box retune (``registry.NMPC_EKF_FORMER``: the tension equation of the
+    nominal strip taken as exact by its EKF) lets the F3-F4 strip go slack here (measured
+    ``strip_slack``, 0.489 of ``pi``); the shipped design, its tension estimate following the
+    reading (``ekf.tension=1e-3``), ends ``ok`` at 0.319.  The bound is the box's pass ratio 0.5
+    of ``pi`` on the same plant (docs/robustness.md), with ``ok``: a slack strip shows as a status."""
+    from vibctl.registry import NMPC_EKF_FORMER, make_controller
+
+    sc = get_scenario("tail-out")
+    rms, status = {}, {}
+    for name in ("pi", "nmpc-drive+ekf", NMPC_EKF_FORMER):
+        c, e = make_controller(name)
+        r = simulate(mill_model, sc, c, e, conditions="field", plant_overrides=BOX_SOFT_DRAW, seed=0,
+                     sensors={"torque_gain_error": BOX_SOFT_GAIN})
+        status[name] = r.status
+        rms[name], _ = _osc(r, sc)
+    assert status["pi"] == "ok" and status["nmpc-drive+ekf"] == "ok", status
+    assert rms["nmpc-drive+ekf"] / rms["pi"] <= 0.5, rms
+    assert status[NMPC_EKF_FORMER] == "strip_slack", status  # the failure the retune removes
 
 
 def test_soft_rows_on_the_fast_path_give_the_qp_solution(mill_model, mill_trim):
