@@ -352,3 +352,31 @@ def test_ideal_faults_equal_per_sample(mill_model):
     # reading's noise, 1e4 N m white, averages to 1e4 / sqrt(900) ~ 330 N m; the gain error is 0)
     w = slice(int(np.searchsorted(a.t, 4.3 + 1e-9)), a.t.size - 1)
     assert abs(np.mean(b.readings["F3.motor_torque"][w] - b.signals["F3.motor_torque"][w]) - 2e4) < 3e3
+
+
+@needs_cc
+def test_field_drawn_plant_builds_no_chunk_function(mill_model, monkeypatch):
+    # a study's drawn plant (same structure, other numbers; the design made on the nominal mill): the C
+    # chunk's functions of the first plant are reused with the second plant's numbers written into their
+    # input, so the second run spends no time building (compile_seconds is a sum of measured build times:
+    # any function built adds > 0), and its record is still the per-sample loop's on that plant
+    from vibctl.loop.compiled import compile_seconds
+
+    monkeypatch.delenv("VIBCTL_CHUNK", raising=False)
+    monkeypatch.delenv("VIBCTL_NO_CODEGEN", raising=False)
+    monkeypatch.delenv("VIBCTL_PER_PLANT_CODE", raising=False)
+    first = _field_pair(mill_model, "lqr-drive+ekf", duration=1.2, plant_overrides={"F3.K": 1.145e7, "F3.J_L": 855.0})[1]
+    assert first.solver["loop_chunk"] == "c", first.solver.get("loop_chunk_reason")
+    c0 = compile_seconds()
+    over = {"F3.K": 1.024e7, "F3.J_L": 1094.0}  # two of a study's draws (x0.85..1.15)
+    ctrl, est = make_controller("lqr-drive+ekf")
+    b = simulate(mill_model, get_scenario("tail-out"), ctrl, est, conditions="field", loop="auto", seed=3,
+                 duration=1.2, plant_overrides=over)
+    assert b.solver["loop"] == "compiled" and b.solver["loop_chunk"] == "c"
+    assert b.solver["redesigns"] >= 1  # the gain scheduling's other programs ran too, none built anew
+    assert compile_seconds() == c0
+    ctrl, est = make_controller("lqr-drive+ekf")
+    a = simulate(mill_model, get_scenario("tail-out"), ctrl, est, conditions="field", loop="per_sample", seed=3,
+                 duration=1.2, plant_overrides=over)
+    _same_field_record(a, b)
+    assert not np.array_equal(first.signals["F3.shaft_torque"], b.signals["F3.shaft_torque"])  # two plants indeed

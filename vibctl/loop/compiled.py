@@ -514,6 +514,14 @@ def _c_chunk(spec: _Spec, plant, ctrl_prog):
     return ("c", hit[0], sizes, nxz, hit[1], c, externals), None
 
 
+def _with_plant(hit: tuple, c_plant: np.ndarray) -> tuple:
+    """A C chunk's entry with another plant's numbers (of the same structure) in its vector ``c``: the
+    plant's step reads the last ``c_plant.size`` numbers of ``c`` (:func:`_native_parts`)."""
+    c = np.array(hit[5], dtype=float)
+    c[c.size - c_plant.size:] = c_plant
+    return hit[:5] + (c,) + hit[6:]
+
+
 def _segments(faults, plant, t: np.ndarray, N: int) -> list:
     """The samples ``[k_a, k_b)`` over which the actuator faults' plant changes stay the same, with them:
     ``[(k_a, k_b, overrides)]`` covering ``0 .. N``."""
@@ -658,7 +666,11 @@ def run_compiled(cond, controller, estimator, ctx, X: np.ndarray, U_inj, actuato
         fs, c_plant = _plant_step(pl, dt, n_sub)
         pkey = (id(fs), None if c_plant is None else hashlib.sha1(c_plant.tobytes()).hexdigest())
         if (key, pkey) not in cache:
-            full = (base_key, pkey, key)
+            # the C chunk takes the plant's numbers as an input (the last part of its vector c): one entry per
+            # mill structure (the step function, the size of its numbers), the plant's numbers written into
+            # a copy of c; the VM chunk holds them as constants: one entry per plant
+            skey = (id(fs), c_plant.size) if c_plant is not None else pkey
+            full = (base_key, skey if path[0] == "c" else pkey, key)
             hit = _CHUNKS.get(full + (path[0],))
             if hit is None:
                 t0 = time.perf_counter()
@@ -666,6 +678,7 @@ def run_compiled(cond, controller, estimator, ctx, X: np.ndarray, U_inj, actuato
                     hit, why = _c_chunk(spec, pl, p_)
                     if hit is None:  # this design or plant cannot be compiled whole: the VM chunk, said why
                         path[0], path[1] = "vm", why
+                        full = (base_key, pkey, key)
                 if hit is None:
                     f, sizes, nxz = _loop_function(spec, pl, p_)[:3]
                     hit = ("vm", _chunk_function(f), sizes, nxz, None, None, None)
@@ -673,6 +686,8 @@ def run_compiled(cond, controller, estimator, ctx, X: np.ndarray, U_inj, actuato
                 if len(_CHUNKS) >= CHUNK_CACHE:
                     _CHUNKS.pop(next(iter(_CHUNKS)))
                 _CHUNKS[full + (hit[0],)] = hit
+            elif hit[0] == "c" and c_plant is not None:
+                hit = _with_plant(hit, c_plant)
             # the function is shared, its buffers are this run's (concurrent runs of one process)
             kind, f, sizes, nxz, lib, c, externals = hit
             runner = _CChunk(f, lib, c, externals) if kind == "c" else _VMChunk(f)
