@@ -84,7 +84,12 @@ def load_feedforward(model, P: np.ndarray, x_ref: np.ndarray, automation_on: boo
         rows = [model.output_index(f"{s}.torque_ref") for s in model.stands]
     inverse = None
     if P2.shape[1] > 1:  # a schedule holds few distinct columns: each evaluated once (column by column as before)
-        P2, inverse = np.unique(P2, axis=1, return_inverse=True)
+        # the distinct columns sought among the first column of each run of equal ones (a schedule changes
+        # seldom: a few runs instead of a column per sample to sort), then spread back over each run
+        first = np.concatenate([[True], np.any(P2[:, 1:] != P2[:, :-1], axis=0)])
+        starts = np.flatnonzero(first)
+        P2, inv_runs = np.unique(P2[:, starts], axis=1, return_inverse=True)
+        inverse = np.repeat(inv_runs.ravel(), np.diff(np.append(starts, first.size)))
     n = P2.shape[1]
     key = ("ff_map", n)
     if key not in model.cache:
