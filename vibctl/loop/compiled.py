@@ -29,7 +29,8 @@ sample's wiring and a C loop over the chunk's samples into one library
 virtual machine's), calling the filter's and the plant's libraries through pointers; the loop stops
 after the first sample where Python decides.  Every number (the plant's, the filter's design data,
 the controller's) is one input vector, so the library is one per mill structure and design shape:
-a study over drawn plants compiles it once.  The VM chunk (``VIBCTL_CHUNK=vm``, no compiler,
+a study over drawn plants compiles it once, and builds the chunk's functions once: a plant of
+the same structure (the same step function) reuses them with its own numbers written into the vector.  The VM chunk (``VIBCTL_CHUNK=vm``, no compiler,
 ``VIBCTL_NO_CODEGEN``, or a sample that cannot be lifted): CasADi's virtual machine runs the
 sample's ``mapaccum`` over :data:`CHUNK` samples, nothing new compiled.  The two give the same
 records bit for bit; ``solver["loop_chunk"]`` names the one that ran and ``loop_chunk_reason`` why
