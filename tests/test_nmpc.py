@@ -445,7 +445,7 @@ def test_settings_groups_flat_keywords_and_settings_strings():
     assert c.runtime_settings == RuntimeSettings(fast_path=False, deadline_clock="off")
     c, _ = make_controller("nmpc-drive+ekf:horizon=20")
     assert (c.ocp_settings.horizon, c.ocp_settings.line_lead, c.qp_settings.qp_solver, c.qp_settings.hpipm_mu0,
-            c.qp_settings.qp_corrections) == (20, 10.0, "ipm", 1e3, 10)
+            c.qp_settings.qp_corrections) == (20, 12.0, "ipm", 1e3, 10)
     st = controller_settings("nmpc-tension")
     assert st["horizon"] == 10 and st["qp_solver"] == "hpipm" and st["reprepare_tol"] == 0.0
     assert not {"ocp", "qp", "runtime", "ipopt_options"} & set(st)

@@ -242,8 +242,9 @@ class RTISolver:
             self._fb_out = None
         self._nu = nu
         # whether the fast path runs in front of the QP solver (HPIPM's, or a compiled one; a CasADi
-        # plugin's solves the QP on its own)
-        self._fast_first = self.qp is not None or qp_solver in (NO_QP, CONDENSED_QP, IPM_QP)
+        # plugin's solves the QP on its own); a QP object set later (the export check's reference sets
+        # one) puts the fast path in front too: ``feedback`` tests ``qp`` beside this flag
+        self._fast_first = qp_solver in (NO_QP, CONDENSED_QP, IPM_QP)
 
     def set_terminal(self, S: np.ndarray) -> None:
         """Terminal weight of the QPs prepared from now on (scaled, from :meth:`ShootingOCP.lqr`)."""
@@ -278,7 +279,7 @@ class RTISolver:
         guessed active set and its KKT check; if that fails, the QP solver.
         """
         nu = self._nu
-        if self.fast_path and self._fast_first:
+        if self.fast_path and (self._fast_first or self.qp is not None):
             f = self.fast
             if zh0 is not f.inputs[1]:  # (a controller may bind its predicted state, NativeFunction.set_input)
                 f.inputs[1][:] = zh0
