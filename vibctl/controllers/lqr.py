@@ -737,6 +737,11 @@ class LQRDrive(LQRController):
     feedforward : as above; default ``False`` (with ``neighbour_torque``, ``"lq"`` feeds the tooth
         lines forward through the neighbours' torques: measured no better after tail-out, and its
         observer in the loop leaves a lightly damped F3 mode, docs/tension-channel.md).
+    tail_brake, tail_until : with ``neighbour_torque``: release the neighbours' torque trims while
+        a strip end passes their roll gaps and brake a neighbour the tail leaves by ``tail_brake``
+        (in [0, 2]) times its set-up load torque, scaled down to zero as its detected load falls to
+        ``tail_until`` (:class:`~vibctl.controllers.tail.TailBrake`); ``tail_brake=None``
+        (default): neither.
 """)
 class LQRTension(LQRController):
 
