@@ -547,27 +547,25 @@ class LQRController:
         prog = self._sample
         if prog is None or prog.field != field or prog.estimate != (obs.d is not None):
             prog = self._sample = LQRSampleProgram(self, obs.d is not None, field=field)
-        brake = free = None
+        released = brake = None
         if self._ends is not None:  # neighbours' torque trims released while a strip end passes (tail.py)
             free, brake = self._ends.update(obs.p)
-        call = prog.call()
-        a = call.args
-        a[0][:] = prog.state()
-        prog.bind(call, x, obs.d, obs.p, obs.y, Ta)
-        a[4][0] = 0.0
-        if prog.release:
-            prog.bind_release(call, self._ends_free(free), brake, self._ends_plant)
-        call()
-        if call.res[2][0] > 0:  # the gain scheduling acts: decided in Python, the sample again
-            prog = self._sample = prog.decide(a[0].copy(), x, obs.p)
+            released = self._ends_free(free)
+
+        def run(prog, skip: float):
             call = prog.call()
-            a = call.args
-            a[0][:] = prog.state()
+            call.args[0][:] = prog.state()
             prog.bind(call, x, obs.d, obs.p, obs.y, Ta)
-            a[4][0] = 1.0
+            call.args[4][0] = skip
             if prog.release:
-                prog.bind_release(call, self._ends_free(free), brake, self._ends_plant)
+                prog.bind_release(call, released, brake, self._ends_plant)
             call()
+            return call
+
+        call = run(prog, 0.0)
+        if call.res[2][0] > 0:  # the gain scheduling acts: decided in Python, the sample again
+            prog = self._sample = prog.decide(call.args[0].copy(), x, obs.p)
+            call = run(prog, 1.0)
         r = call.res
         prog.load(r[0])
         if r[3][0] > 0:
