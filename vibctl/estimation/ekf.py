@@ -130,6 +130,7 @@ True
 """
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, fields
 
@@ -616,6 +617,12 @@ class DriveEKF(ExtendedKalmanFilter):
         self._joseph(z[mask], H, self.R[np.ix_(mask, mask)], H @ self.x)
 
 
+@functools.lru_cache(maxsize=64)
+def _gate_threshold(alpha: float) -> float:
+    """The innovation gate's threshold: the chi-square (1 degree of freedom) quantile ``1 - alpha``."""
+    return float(scipy.stats.chi2.ppf(1.0 - alpha, 1))
+
+
 def _frozen(a, dtype=None) -> np.ndarray:
     """A read-only copy of ``a`` (same values, bit for bit)."""
     out = np.array(a, dtype=dtype)
@@ -915,7 +922,7 @@ class MillEKF:
         self._hist: list = []  # (u, p, t) of the intervals since the filter's time, oldest first
         self._p_prev = None
         self._t_prev = 0.0
-        self._gate = (float(scipy.stats.chi2.ppf(1.0 - self.gate_alpha, 1)) if self.gate_alpha else np.inf)
+        self._gate = _gate_threshold(self.gate_alpha) if self.gate_alpha else np.inf
         self._streak = np.zeros(len(self.y_names), dtype=int)
         self._same = np.zeros(len(self.y_names), dtype=int)
         self._y2 = np.diag(self.ekf.R).copy()  # running mean square of the accepted innovations

@@ -44,6 +44,7 @@ __all__ = ["BasicAutomation", "AutomationProgram", "load_feedforward", "speed_pi
 
 SPEED_JUMP_FACTOR = 5.0
 RESYNC_SAMPLES = 20
+FF_VALUES_KEPT = 64  # per model: the feedforward's columns evaluated, kept for the next run asking for them
 
 
 
@@ -91,11 +92,22 @@ def load_feedforward(model, P: np.ndarray, x_ref: np.ndarray, automation_on: boo
         P2, inv_runs = np.unique(P2[:, starts], axis=1, return_inverse=True)
         inverse = np.repeat(inv_runs.ravel(), np.diff(np.append(starts, first.size)))
     n = P2.shape[1]
-    key = ("ff_map", n)
-    if key not in model.cache:
-        model.cache[key] = model.y.map(n)
-    Y = np.asarray(model.cache[key](np.repeat(x[:, None], n, axis=1), np.zeros((model.nu, n)), P2, np.zeros(n)))
-    out = Y[rows] if inverse is None else Y[rows][:, inverse.ravel()]
+    # the model's outputs at these columns: evaluated once per model, columns and state in the process (a
+    # repeated run asks for the same few columns; the numbers are those of the evaluation)
+    vals = model.cache.setdefault(("ff_values",), {})
+    vkey = (P2.tobytes(), x.tobytes(), tuple(rows))
+    Yr = vals.get(vkey)
+    if Yr is None:
+        key = ("ff_map", n)
+        if key not in model.cache:
+            model.cache[key] = model.y.map(n)
+        Y = np.asarray(model.cache[key](np.repeat(x[:, None], n, axis=1), np.zeros((model.nu, n)), P2, np.zeros(n)))
+        Yr = Y[rows]
+        Yr.setflags(write=False)
+        if len(vals) >= FF_VALUES_KEPT:
+            vals.pop(next(iter(vals)), None)
+        vals[vkey] = Yr
+    out = Yr.copy() if inverse is None else Yr[:, inverse.ravel()]
     return out[:, 0] if one else out
 
 

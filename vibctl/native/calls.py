@@ -47,6 +47,44 @@ def _ptr(a: np.ndarray, offset: int = 0):
     return ctypes.cast(a.ctypes.data + 8 * offset, _c_dbl_p)
 
 
+_SHAPES: dict = {}  # per process: id of a CasADi function -> (the function, its inputs' and outputs' sizes)
+_ENTRIES: dict = {}  # per process: (library path, function name) -> (library, entry point, incref, work sizes)
+
+
+def _shape_of(f: ca.Function) -> tuple:
+    """The sizes of ``f``'s inputs and outputs, its inputs checked dense (once per function and process)."""
+    hit = _SHAPES.get(id(f))
+    if hit is not None and hit[0] is f:
+        return hit[1]
+    for i in range(f.n_in()):
+        if not f.sparsity_in(i).is_dense():
+            raise ValueError(f"{f.name()}: input {i} must be dense")
+    shape = (tuple(f.nnz_in(i) for i in range(f.n_in())), tuple(f.nnz_out(i) for i in range(f.n_out())))
+    if len(_SHAPES) >= 512:
+        _SHAPES.pop(next(iter(_SHAPES)))
+    _SHAPES[id(f)] = (f, shape)
+    return shape
+
+
+def _entry_of(lib: str, name: str) -> tuple:
+    """The loaded library ``lib``, the entry point of function ``name`` in it, its ``incref`` and its work
+    sizes ``(n_arg, n_res, n_iw, n_w)`` (each at least 1): loaded and asked once per process."""
+    key = (lib, name)
+    hit = _ENTRIES.get(key)
+    if hit is None:
+        handle = ctypes.CDLL(lib)
+        ll = ctypes.c_longlong
+        sz = [ll(), ll(), ll(), ll()]
+        getattr(handle, f"{name}_work")(*[ctypes.byref(v) for v in sz])
+        fn = getattr(handle, name)
+        fn.restype = ctypes.c_int
+        hit = (handle, fn, getattr(handle, f"{name}_incref"), tuple(max(int(v.value), 1) for v in sz))
+        if len(_ENTRIES) >= 512:
+            _ENTRIES.pop(next(iter(_ENTRIES)))
+        _ENTRIES[key] = hit
+    return hit
+
+
 class NativeFunction:
     """Call a CasADi function with dense vector inputs and outputs through ``ctypes``.
 
@@ -70,21 +108,13 @@ class NativeFunction:
 
     def __init__(self, f: ca.Function, lib: Path | None):
         self.f = f
-        self.inputs = [np.zeros(f.nnz_in(i)) for i in range(f.n_in())]
-        self.outputs = [np.zeros(f.nnz_out(i)) for i in range(f.n_out())]
-        for i in range(f.n_in()):
-            if not f.sparsity_in(i).is_dense():
-                raise ValueError(f"{f.name()}: input {i} must be dense")
+        n_in, n_out = _shape_of(f)
+        self.inputs = [np.zeros(n) for n in n_in]
+        self.outputs = [np.zeros(n) for n in n_out]
         self.native = lib is not None
         if not self.native:
             return
-        self._lib = ctypes.CDLL(str(lib))
-        name = f.name()
-        work = getattr(self._lib, f"{name}_work")
-        ll = ctypes.c_longlong
-        sz = [ll(), ll(), ll(), ll()]
-        work(*[ctypes.byref(v) for v in sz])
-        n_arg, n_res, n_iw, n_w = (max(int(v.value), 1) for v in sz)
+        self._lib, fn, incref, (n_arg, n_res, n_iw, n_w) = _entry_of(str(lib), f.name())
         self._iw = np.zeros(n_iw, dtype=np.int64)
         self._w = np.zeros(n_w)
         self._arg = (_c_dbl_p * n_arg)()
@@ -93,9 +123,8 @@ class NativeFunction:
             self._arg[i] = _ptr(a)
         for i, a in enumerate(self.outputs):
             self._res[i] = _ptr(a)
-        getattr(self._lib, f"{name}_incref")()
-        self._fn = getattr(self._lib, name)
-        self._fn.restype = ctypes.c_int
+        incref()
+        self._fn = fn
         # the arguments as ctypes objects made once (no argtypes: no conversion per call); the pointer
         # tables they point to are fixed, set_input / set_output change their entries
         self._args = (ctypes.c_void_p(ctypes.addressof(self._arg)), ctypes.c_void_p(ctypes.addressof(self._res)),
