@@ -3,7 +3,7 @@
 Case: ``csp-f2-f4`` ``tail-out`` (2 s, 2000 samples), ``conditions="field"``, seed 0, by default
 ``nmpc-drive+ekf`` (the NMPC's active-set logic has no compiled sample).  Each round runs the case on
 ``loop="per_sample"`` and on ``loop="auto"`` (the split loop: per sample one compiled call up to the
-controller's command and one after it, :mod:`vibctl.loop.compiled`), alternated, after a warm-up run of
+controller's command and one after it, :mod:`vibctl.loop.split`), alternated, after a warm-up run of
 each (code loading, the split functions built).  Reported per loop: the median and the fastest run
 (``simulate`` from call to return) and loop (``SimResult.wall_time_s``), the process's CPU time of the
 run; the ratios per-sample / split of each; whether the two records are equal bit for bit (the

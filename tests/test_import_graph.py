@@ -19,6 +19,7 @@ PACKAGE = ROOT / "vibctl"
 LAYERS = (
     ("bottom", ("vibctl", "vibctl.plant", "vibctl.plant.result_cache", "vibctl.native", "vibctl.io", "vibctl.progress",
                 "vibctl.records", "vibctl.interrupts")),
+    # loop parts: contracts, sensors, stepping, sample_parts, compiled, split, events, automation, faults, scenarios
     ("loop parts", ("vibctl.loop", "vibctl.identification")),  # but loop.simulate, below
     ("closed loop", ("vibctl.loop.simulate", "vibctl.controllers", "vibctl.controllers.design_cache",
                      "vibctl.controllers.lqr_program", "vibctl.controllers.lqr_closed_loop",
@@ -168,6 +169,7 @@ def test_the_graph_sees_a_cycle_and_an_upward_import():
     assert _layer("vibctl.plant.params") == _layer("vibctl.plant.rolling") < _layer("vibctl.cli")
     assert _layer("vibctl.controllers.nmpc.qp") == _layer("vibctl.controllers") == _layer("vibctl.loop.simulate")
     assert _layer("vibctl.loop.events") < _layer("vibctl.loop.simulate")
+    assert _layer("vibctl.loop.sample_parts") == _layer("vibctl.loop.split") == _layer("vibctl.loop.compiled")
     try:
         _layer("vibctl.not_in_the_table")
     except AssertionError:

@@ -1,4 +1,4 @@
-"""The split loop (vibctl.loop.compiled, a controller whose sample needs Python) is the per-sample loop.
+"""The split loop (vibctl.loop.split, a controller whose sample needs Python) is the per-sample loop.
 
 A controller without a compiled sample (the NMPC's active-set logic, a plain Python controller) runs
 with the rest of each sample compiled: one call up to its command (sensors with the run's seeded
@@ -14,9 +14,9 @@ import pytest
 
 pytestmark = pytest.mark.filterwarnings("ignore::vibctl.loop.scenarios.RunSpanWarning")  # short runs
 
-from vibctl.loop.compiled import SPLIT
 from vibctl.loop.scenarios import get_scenario
 from vibctl.loop.simulate import simulate
+from vibctl.loop.split import SPLIT
 from vibctl.registry import make_controller
 
 
@@ -149,11 +149,11 @@ def test_detection_missed_by_the_prefilter_runs_the_case_per_sample(mill_model, 
     # where the detection acts; the bulk detection finds it, and the case runs on the per-sample loop
     import casadi as ca
 
-    import vibctl.loop.compiled as compiled
+    import vibctl.loop.split as split_loop
     from vibctl.loop.conditions import FieldConditions
 
-    monkeypatch.setattr(compiled, "_CHUNKS", {})  # functions built with the blind pre-filter stay in this test
-    monkeypatch.setattr(compiled, "_load_cell_sides", lambda *a: (ca.MX(0), ca.MX(0)))
+    monkeypatch.setattr(split_loop, "CHUNK_FUNCTIONS", {})  # functions built with the blind pre-filter stay in this test
+    monkeypatch.setattr(split_loop, "_load_cell_sides", lambda *a: (ca.MX(0), ca.MX(0)))
     monkeypatch.setattr(FieldConditions, "next_known", lambda self, k0, k1: k1)
     a = simulate(mill_model, get_scenario("tail-out"), _Readings(), conditions="field", duration=1.2,
                  loop="per_sample")
