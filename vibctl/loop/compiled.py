@@ -16,11 +16,11 @@ is up to :data:`CHUNK` such samples in one call, and Python decides only between
     +-----------+
       | x^_k, d_k
       v
-    +-----------+  the controller's program on p_k (the schedule   event ------------> decide
-    | loop_post |  ahead), the injection, the actuators' range,    command not finite -> stop
-    |           |  the basic automation, the actuation's delay
-    +-----------+
-      | u_k (field: the plant input, one sample late)
+    +-----------+  the controller's program on p_k (field: the     event ------------> decide
+    | loop_post |  schedule detected ahead), the injection, the    command not finite -> stop
+    |           |  actuators' range, the basic automation, the
+    +-----------+  actuation's delay
+      | u_k (field: the command and the automation's torque of sample k - 1)
       v
     +-----------+  the plant's native RK4 substeps on p_plant_k    x not finite -----> end
     |plant step |
@@ -31,10 +31,10 @@ is up to :data:`CHUNK` such samples in one call, and Python decides only between
 
 Between chunks Python cuts the chunk after the first sample marked so: ``decide`` the gain scheduling's
 decision in Python, the sample run again with it; ``stop`` the case on the per-sample loop
-(:class:`CompiledLoopStop`).  Under field conditions it runs the event detection over the chunk's readings
-and forces and cuts the chunk at the first sample whose detected schedule is not the one run, and a chunk
-ends where the detection is known to act; a strip tearing in the kept samples is a ``stop``; a chunk ends where an
-actuator fault starts or stops.
+(:class:`CompiledLoopStop`), as is a strip tearing in the kept samples.  Under field conditions Python
+runs the event detection over the chunk's readings and forces and cuts the chunk at the first sample
+whose detected schedule is not the one run; a chunk ends where the detection is known to act and where
+an actuator fault starts or stops.
 
 A controller whose sample needs Python runs on the split loop instead (:mod:`vibctl.loop.split`: the
 same sample cut where the command enters, the controller called from Python every sample); the parts
