@@ -174,3 +174,32 @@ def test_field_measurement_delay_is_the_per_sample_record(mill_model, delay):
     assert b.solver["loop_chunk"] == SPLIT
     assert 0 < b.solver["loop_detected_singly"] < 0.1 * (b.t.size - 1)
     _bitwise(a, b)
+
+
+def test_detection_outputs_are_the_detections_own(mill_model, monkeypatch):
+    # the chunk's load-cell forces and the split loop's pre-filter take the plant's outputs from
+    # detection_outputs: the library the per-sample detection calls (output_call) with the plant's numbers,
+    # so equal doubles at any state (exact equality: one compiled code on the same inputs); under the
+    # plant's own code there is none, and both then leave the forces to the detection or to plant.y
+    import casadi as ca
+
+    from vibctl.loop.sample_parts import detection_outputs
+    from vibctl.loop.stepping import PER_PLANT_ENV, output_call
+    from vibctl.plant.trim import initial_guess
+
+    monkeypatch.delenv(PER_PLANT_ENV, raising=False)
+    p = mill_model.nominal_schedule.copy()
+    rng = np.random.default_rng(3)
+    x = initial_guess(mill_model, p) * (1.0 + 0.01 * rng.standard_normal(mill_model.nx))  # off the trim
+    u = 1e3 * rng.standard_normal(mill_model.nu)
+    f, c = detection_outputs(mill_model)
+    assert f is not None and c.size > 0
+    call = output_call(mill_model)
+    call.args[0][:], call.args[1][:], call.args[2][:], call.args[3][0] = x, u, p, 0.7
+    call()
+    rows = [mill_model.output_index(f"{s}.rolling_force") for s in mill_model.stands]
+    mine = np.array(f(x, u, p, 0.7, ca.DM(c))).ravel()
+    assert np.all(np.isfinite(mine[rows])) and np.all(mine[rows] > 0)  # rolling forces of a strip in the gaps
+    assert np.array_equal(mine, call.res[0])
+    monkeypatch.setenv(PER_PLANT_ENV, "1")
+    assert detection_outputs(mill_model) == (None, None)

@@ -95,13 +95,13 @@ def detection_outputs(plant):
 
 def _load_cell_function(plant, rows, lff_rows):
     """The plant's outputs as the per-sample detection evaluates them for its load cells
-    (:func:`~vibctl.loop.stepping.structure_function` ``"y"``: the same library, so the same doubles) and
+    (:func:`detection_outputs`: the same library, so the same doubles) and
     the rows of the forces: ``(function, constants, rows)``, or None where the chunk cannot compute them
     (the plant's own code, no structure function, or forces that read the plant input or the looper
     feedforward's schedule rows, which a chunk's sample holds otherwise than the detection)."""
-    if rows is None or per_plant_code():
+    if rows is None:
         return None
-    f, c = structure_function(plant, "y")
+    f, c = detection_outputs(plant)
     if f is None:
         return None
     rows = [int(r) for r in rows]

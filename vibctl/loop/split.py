@@ -50,9 +50,8 @@ from vibctl.loop.automation import AutomationProgram
 from vibctl.loop.contracts import Observation
 from vibctl.loop.events import BITE_FRACTION, BREAK_FRACTION, LOAD_CELL_NOISE, TAIL_FRACTION
 from vibctl.loop.sample_parts import (BUILD_TIMES, CHUNK, CHUNK_CACHE, CHUNK_FUNCTIONS, CompiledLoopStop, SampleSpec,
-                                      actuator_rows, fault_segments, plant_step, pre_post, sensor_noise,
-                                      start_state)
-from vibctl.loop.stepping import per_plant_code, structure_function
+                                      actuator_rows, detection_outputs, fault_segments, plant_step, pre_post,
+                                      sensor_noise, start_state)
 from vibctl.native.build import BufferedCall
 
 __all__ = ["SPLIT", "SIDE_MARGIN", "run_split"]
@@ -159,8 +158,10 @@ def _load_cell_sides(plant, F_set, x, u_last, p, t, z):
     stand's noisy force to its head and its tail threshold (:mod:`vibctl.loop.events`: ``BITE_FRACTION``,
     ``TAIL_FRACTION`` of the detection's set-up force ``F_set``, N), one number for all stands, and ``near`` 1 where a force lies within
     :data:`SIDE_MARGIN` of the set-up force of a threshold.  Between two samples of the same ``code``, neither
-    ``near``, no load cell crosses a threshold."""
-    fy, cy = structure_function(plant, "y") if not per_plant_code() else (None, None)
+    ``near``, no load cell crosses a threshold.  The forces are the plant's outputs as the detection evaluates
+    them (:func:`~vibctl.loop.sample_parts.detection_outputs`, as the chunk's; ``plant.y`` where the detection
+    runs the plant's own code)."""
+    fy, cy = detection_outputs(plant)
     yv = plant.y(x, u_last, p, t) if fy is None else fy(x, u_last, p, t, ca.DM(cy))
     scale = LOAD_CELL_NOISE * F_set
     code, near = ca.MX(0), ca.MX(0)
