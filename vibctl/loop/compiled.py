@@ -36,9 +36,16 @@ runs the event detection over the chunk's readings and forces and cuts the chunk
 whose detected schedule is not the one run; a chunk ends where the detection is known to act and where
 an actuator fault starts or stops.
 
-A controller whose sample needs Python runs on the split loop instead (:mod:`vibctl.loop.split`: the
-same sample cut where the command enters, the controller called from Python every sample); the parts
-both loops build their sample from are :mod:`vibctl.loop.sample_parts`.
+A controller whose sample needs Python (:func:`split_reason`) runs on the split loop instead
+(:mod:`vibctl.loop.split`, ``solver["loop_chunk"]`` :data:`SPLIT`: the same sample cut where the command
+enters, the controller called from Python every sample, the records the per-sample loop's bit for bit).
+The parts both loops build their sample from are in :mod:`vibctl.loop.sample_parts`.
+
+In this module, in reading order: :func:`run_compiled` (the loop over chunks and Python's decisions
+between them), ``_loop_function`` (one sample as the four calls drawn above, from
+:func:`~vibctl.loop.sample_parts.pre_post`), ``_c_chunk``, ``_native_parts`` and ``_CChunk`` (the C chunk:
+the sample's numbers lifted to one input vector, one library per mill structure and design shape),
+``_chunk_function`` and ``_VMChunk`` (the VM chunk), :func:`chunk_path` (which of the two runs).
 
 :func:`run_compiled` is the simulator's compiled path (``loop="compiled"``, and ``"auto"`` where it
 applies): one sample of the loop of :func:`vibctl.loop.simulate.simulate`'s drawing -- sensors
@@ -108,12 +115,6 @@ controller's program: its ``decide`` runs in Python, the samples before are kept
 is run again with ``skip``), or what this path does not follow (an estimator restart, a
 controller failure): the run then raises :class:`CompiledLoopStop` naming the sample, and the
 simulator runs the case on the per-sample loop (never a record that mixes the two).
-
-A controller whose sample needs Python (no ``compiled_sample``, or one that returns None for the run:
-the NMPC's active-set logic, a plain Python controller; :func:`split_reason`) runs on the split loop
-(``solver["loop_chunk"]`` :data:`SPLIT`, :func:`vibctl.loop.split.run_split`): per sample one compiled
-call up to the controller's command, the controller in Python, one compiled call after it; the records
-equal the per-sample loop's bit for bit.
 
 The sensor faults act on the delivered readings inside the chunk
 (:meth:`~vibctl.loop.faults.FaultInjector.apply_compiled`, a ``stuck`` reading's held value a state of

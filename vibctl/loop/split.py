@@ -2,30 +2,36 @@
 
 A controller whose sample needs Python (no ``compiled_sample``, or one that returns None for the run: the
 NMPC's active-set logic, a plain Python controller; :func:`vibctl.loop.compiled.split_reason`) runs here
-when :func:`vibctl.loop.compiled.run_compiled` is asked for the compiled loop (``solver["loop_chunk"]``
-:data:`SPLIT`).  One sample ``k``::
+on the compiled loop (``loop="compiled"``, or ``"auto"`` where it applies:
+:func:`~vibctl.loop.compiled.run_compiled` calls :func:`run_split`; ``solver["loop_chunk"]`` :data:`SPLIT`).
+One sample ``k``::
 
     S_k  loop state (the chunked loop's: plant x_k, command that acted, encoders,
       |  delay line, held faults, automation, filter's state)
       v
-    +-------------+  readings of x_k (the run's seeded noise, encoder counts),     compiled
-    | head        |  the delay line, the sensor faults, the filter's native sample  (CasADi's VM)
-    +-------------+                                          filter restart -> stop
+    +------------+  readings of x_k (the run's seeded noise,        compiled, CasADi's VM
+    | head       |  encoder counts), the delay line, the sensor
+    |            |  faults, the filter's native sample             filter restart -> stop
+    +------------+
       | y_k, x^_k, d_k
       v
-    +-------------+  p_k: the detected schedule (_LazyDetection: detected on the   Python
-    | controller  |  sample where it may act, else its schedule ahead);
-    |             |  u_k = controller(Observation(t_k, x^_k, y_k, p_k, d_k, ...))
-    +-------------+  (raises, or not finite: counted, the last good command held)
+    +------------+  p_k: the detected schedule (_LazyDetection:     Python
+    | controller |  singly where it may act, else its schedule
+    |            |  ahead); u_k = controller(Observation(t_k,
+    |            |  x^_k, y_k, p_k, d_k, ...))                     raises or not finite ->
+    +------------+                                                 counted, last good u held
       | u_k
       v
-    +-------------+  the injection, the actuators' range, the basic automation,    compiled
-    | tail        |  the actuation's delay, the plant's native RK4 step;           (CasADi's VM)
-    |             |  field: the load cells' sides of their thresholds at x_(k+1)
-    +-------------+                                          x not finite -> end
+    +------------+  the injection, the actuators' range, the        compiled, CasADi's VM
+    | tail       |  basic automation, the actuation's delay, the
+    |            |  plant's native RK4 step; field: the load
+    |            |  cells' sides of their thresholds at x_(k+1)    x not finite -> end
+    +------------+
       v
-    S_(k+1)           "stop": the case on the per-sample loop (CompiledLoopStop),
-                      as on a strip tearing (checked every CHUNK samples)
+    S_(k+1)
+
+    "stop": the case on the per-sample loop (CompiledLoopStop), as on a strip tearing
+    (the spans checked every CHUNK samples)
 
 The head and the tail are the chunked loop's own sample (:func:`~vibctl.loop.sample_parts.pre_post`, the same
 SX functions and native libraries) cut where the command enters (:func:`_split_functions`), so the records
@@ -35,6 +41,10 @@ there; an estimator restart or a tearing strip runs the case on the per-sample l
 The event detection runs one sample at a time only where it may act (:class:`_LazyDetection`: the known
 points, a load cell near or across a threshold, a present span's tension low); the other samples take its
 schedule ahead and are detected in bulk afterwards, as in the chunked loop.
+
+In this module, in reading order: :func:`run_split` (the loop over samples), ``_split_functions`` (the head
+and the tail, with ``_CommandInput`` standing in for the controller's program), ``_LazyDetection`` (the event
+detection where it may act) and ``_load_cell_sides`` (the tail's pre-filter of the load cells' thresholds).
 """
 from __future__ import annotations
 
@@ -76,8 +86,8 @@ class _CommandInput:
 
 
 def _split_functions(spec: SampleSpec, plant):
-    """The sample of :func:`_loop_function` cut where the controller's command enters, for the split loop:
-    ``(head, tail, sizes, nxz)``.
+    """The chunked loop's sample (:mod:`vibctl.loop.compiled`) cut where the controller's command enters,
+    for the split loop: ``(head, tail, sizes, nxz)``.
 
     ``head(S, noise, flags, p_prev, t_prev, active) -> (S_h, O_h)``: the readings, the delay line, the
     faults and the filter's sample (``O_h``: the readings as delivered, the filter's estimate and info);
@@ -291,7 +301,8 @@ class _LazyDetection:
 
 def run_split(cond, controller, est_prog, ctx, X, U_inj, actuator_range, dt, n_sub, sensors, tear, faults,
                plant_for, xhat_log, why: str, t_start: float, build0: float):
-    """The loop of a controller whose sample needs Python (:func:`run_compiled` without a controller program).
+    """The loop of a controller whose sample needs Python (:func:`~vibctl.loop.compiled.run_compiled`
+    without a controller program).
 
     Each sample is two compiled calls (:func:`_split_functions`), the controller's Python call between
     them: the head (sensors with the run's seeded noise, the encoders' counts, the delay line, the sensor
@@ -301,7 +312,7 @@ def run_split(cond, controller, est_prog, ctx, X, U_inj, actuator_range, dt, n_s
     delay, the plant's step, the load cells' sides at the next state).  A failing
     controller is counted and its last good command held, as on the per-sample loop; an estimator restart
     or a tearing strip raises :class:`CompiledLoopStop` (the case then runs on the per-sample loop).
-    Returns what :func:`run_compiled` returns, ``figures["chunk"]`` :data:`SPLIT`."""
+    Returns what :func:`~vibctl.loop.compiled.run_compiled` returns, ``figures["chunk"]`` :data:`SPLIT`."""
     model, plant, t, P = ctx.model, cond.plant, cond.t, cond.P
     N = t.size - 1
     field = cond.automation is not None
