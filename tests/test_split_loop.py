@@ -1,4 +1,4 @@
-"""The split loop (vibctl.loop.compiled, a controller whose sample needs Python) is the per-sample loop.
+"""The split loop (vibctl.loop.split, a controller whose sample needs Python) is the per-sample loop.
 
 A controller without a compiled sample (the NMPC's active-set logic, a plain Python controller) runs
 with the rest of each sample compiled: one call up to its command (sensors with the run's seeded
@@ -14,9 +14,9 @@ import pytest
 
 pytestmark = pytest.mark.filterwarnings("ignore::vibctl.loop.scenarios.RunSpanWarning")  # short runs
 
-from vibctl.loop.compiled import SPLIT
 from vibctl.loop.scenarios import get_scenario
 from vibctl.loop.simulate import simulate
+from vibctl.loop.split import SPLIT
 from vibctl.registry import make_controller
 
 
@@ -149,11 +149,11 @@ def test_detection_missed_by_the_prefilter_runs_the_case_per_sample(mill_model, 
     # where the detection acts; the bulk detection finds it, and the case runs on the per-sample loop
     import casadi as ca
 
-    import vibctl.loop.compiled as compiled
+    import vibctl.loop.split as split_loop
     from vibctl.loop.conditions import FieldConditions
 
-    monkeypatch.setattr(compiled, "_CHUNKS", {})  # functions built with the blind pre-filter stay in this test
-    monkeypatch.setattr(compiled, "_load_cell_sides", lambda *a: (ca.MX(0), ca.MX(0)))
+    monkeypatch.setattr(split_loop, "CHUNK_FUNCTIONS", {})  # functions built with the blind pre-filter stay in this test
+    monkeypatch.setattr(split_loop, "_load_cell_sides", lambda *a: (ca.MX(0), ca.MX(0)))
     monkeypatch.setattr(FieldConditions, "next_known", lambda self, k0, k1: k1)
     a = simulate(mill_model, get_scenario("tail-out"), _Readings(), conditions="field", duration=1.2,
                  loop="per_sample")
@@ -174,3 +174,32 @@ def test_field_measurement_delay_is_the_per_sample_record(mill_model, delay):
     assert b.solver["loop_chunk"] == SPLIT
     assert 0 < b.solver["loop_detected_singly"] < 0.1 * (b.t.size - 1)
     _bitwise(a, b)
+
+
+def test_detection_outputs_are_the_detections_own(mill_model, monkeypatch):
+    # the chunk's load-cell forces and the split loop's pre-filter take the plant's outputs from
+    # detection_outputs: the library the per-sample detection calls (output_call) with the plant's numbers,
+    # so equal doubles at any state (exact equality: one compiled code on the same inputs); under the
+    # plant's own code there is none, and both then leave the forces to the detection or to plant.y
+    import casadi as ca
+
+    from vibctl.loop.sample_parts import detection_outputs
+    from vibctl.loop.stepping import PER_PLANT_ENV, output_call
+    from vibctl.plant.trim import initial_guess
+
+    monkeypatch.delenv(PER_PLANT_ENV, raising=False)
+    p = mill_model.nominal_schedule.copy()
+    rng = np.random.default_rng(3)
+    x = initial_guess(mill_model, p) * (1.0 + 0.01 * rng.standard_normal(mill_model.nx))  # off the trim
+    u = 1e3 * rng.standard_normal(mill_model.nu)
+    f, c = detection_outputs(mill_model)
+    assert f is not None and c.size > 0
+    call = output_call(mill_model)
+    call.args[0][:], call.args[1][:], call.args[2][:], call.args[3][0] = x, u, p, 0.7
+    call()
+    rows = [mill_model.output_index(f"{s}.rolling_force") for s in mill_model.stands]
+    mine = np.array(f(x, u, p, 0.7, ca.DM(c))).ravel()
+    assert np.all(np.isfinite(mine[rows])) and np.all(mine[rows] > 0)  # rolling forces of a strip in the gaps
+    assert np.array_equal(mine, call.res[0])
+    monkeypatch.setenv(PER_PLANT_ENV, "1")
+    assert detection_outputs(mill_model) == (None, None)
