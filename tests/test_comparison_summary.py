@@ -93,3 +93,17 @@ def test_the_box_studys_worst_draw_stands_beside_the_ratios(field_comparison):
         w = box["designs"][name]["worst"]
         assert f"<td>{name}</td><td>{box['draws']}</td>" in head
         assert escape(w["command"]) in head
+
+
+def test_the_trim_noise_budget_is_named_a_steady_limit_outside_steady(field_comparison):
+    # the drives' budget is a limit in steady rolling (the designs are tuned to it there); in a window
+    # with a strip event the summary says so and marks a design above it as above the steady budget
+    from vibctl.analysis.metrics import TRIM_NOISE_BUDGET_NM
+    from vibctl.reports.comparison import summary_rows
+
+    results, metrics, html = field_comparison
+    assert "a limit in steady rolling" in html
+    rows = summary_rows(results, metrics)[0]
+    over = [r for r in rows if r["trim_hf_worst_Nm"] is not None and r["trim_hf_worst_Nm"] > TRIM_NOISE_BUDGET_NM]
+    assert ("above the steady budget" in html) == bool(over)
+    assert ", over budget" not in html

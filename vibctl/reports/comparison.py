@@ -376,7 +376,10 @@ def write_report(out_dir, results: dict, metrics: dict) -> Path:
              + " (linear analysis; – where the design has no linear closed loop or no mode in the band). Trim noise: RMS of the "
              "torque-trim command above 30 Hz in the same window (the first 0.5 s of the run not counted; "
              f"{html.escape(stand)} and the stand where it is largest), against the drives' budget of "
-             f"<b>{TRIM_NOISE_BUDGET_NM / 1e3:g} kN m</b>. Other stands: over the stands other than "
+             f"<b>{TRIM_NOISE_BUDGET_NM / 1e3:g} kN m</b>"
+             + (" (a limit in steady rolling, where the designs are held to it; with a strip event in the window a "
+                "reference: a design above it here is marked, not failed)" if sc.name != "steady" else "")
+             + ". Other stands: over the stands other than "
              f"{html.escape(stand)}, the largest ratio of a stand's oscillation to {html.escape(base)}'s on the "
              "same stand in the same window, and that stand (above ×1: worse there than "
              f"{html.escape(base)}; every stand counts, also one without strip in the window and so not in "
@@ -390,7 +393,7 @@ def write_report(out_dir, results: dict, metrics: dict) -> Path:
         worst = row["trim_hf_worst_Nm"]
         over = worst is not None and worst > TRIM_NOISE_BUDGET_NM
         worst_txt = "– (no trim command)" if worst is None else (f"{worst / 1e3:.1f} ({html.escape(row['trim_hf_worst_stand'])})"
-                                               + (", over budget" if over else ""))
+                                               + ((", over budget" if sc.name == "steady" else ", above the steady budget") if over else ""))
         parts.append(f"<tr><td>{html.escape(row['controller'])}</td><td>{_fmt(row['pct_of_baseline'], '{:.0f} %')}"
                      f"</td><td>{_others_html(row)}</td>"
                      f"<td>{_fmt(row['trim_hf_Nm'], '{:.1f}', 1e-3)}</td><td>{worst_txt}</td>"
