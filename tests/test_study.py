@@ -6,6 +6,7 @@ functions interpreted (``codegen=False``): a distinct plant then costs no C comp
 from __future__ import annotations
 
 import json
+import re
 import shlex
 import os
 import signal
@@ -389,6 +390,9 @@ def test_batch_size_spreads_cases_over_workers():
         assert 1 <= b <= BATCH_MAX and (-(-n // b) >= BATCHES_PER_WORKER * w or b == 1)
 
 
+_MACHINE_SLOW = re.compile(r"distributed\.\S+ - WARNING - (Event loop was unresponsive|full garbage collections took)")
+
+
 def test_sweep_cli_compiled_loop_quiet_shutdown(tmp_path, capfd):
     # two workers, the compiled loop: nothing built after each worker's first case, and the cluster
     # closes without a word on stderr (no heartbeat traceback)
@@ -398,7 +402,10 @@ def test_sweep_cli_compiled_loop_quiet_shutdown(tmp_path, capfd):
                "--quiet", "--json", "--out", str(out)])
     cap = capfd.readouterr()
     assert rc == 0, cap.err
-    assert cap.err.strip() == "", cap.err
+    # a loaded machine may make Dask say its event loop was slow or its garbage collection long: words about
+    # the machine, not the sweep; nothing else may be said
+    said = [ln for ln in cap.err.splitlines() if ln.strip() and not _MACHINE_SLOW.search(ln)]
+    assert said == [], cap.err
     s = json.loads(cap.out)
     assert (s["cases"], s["failed"]) == (6, 0) and s["batch_size"] == 1
     assert len(s["worker_compiles"]) == 2 and s["builds_after_first_case"] == 0
