@@ -20,8 +20,11 @@ demo: $(STAMP)
 	$(BIN)/vibctl compare --preset csp-f2-f4 --scenario tail-out --conditions field --controllers pi,lqr-drive+ekf,nmpc-drive+ekf,lqr-tension+ekf --out out/demo
 	@echo "report: out/demo/report.html"
 
+# the suite on TEST_WORKERS processes, then the tests marked serial (timing ratios, Dask clusters) alone
+TEST_WORKERS ?= 2
 test: $(STAMP)
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) -m "not slow and not serial"
+	$(BIN)/python -m pytest -q -m "serial and not slow"
 
 bench: $(STAMP)
 	$(BIN)/vibctl bench --out out/bench

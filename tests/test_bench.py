@@ -16,6 +16,9 @@ from vibctl.bench import run_benchmarks
 from vibctl.bench.ratios import interleaved_ratio, speed_ratios
 from vibctl.bench.simulation import bench_simulation
 
+# timing ratios / clusters of worker processes: run alone, after the parallel part of `make test`
+pytestmark = pytest.mark.serial
+
 
 @pytest.fixture(scope="module")
 def ratios():

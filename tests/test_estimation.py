@@ -425,6 +425,7 @@ def test_mill_ekf_agrees_with_an_independent_integrated_filter(f3_model):
 
 
 # --------------------------------------------------------------------------- speed
+@pytest.mark.serial  # a speed ratio: run alone, after the parallel part of `make test`
 def test_field_checks_do_not_make_the_filter_slower_than_plain_filterpy():
     from vibctl.bench.ekf import bench_ekf
 

@@ -16,6 +16,9 @@ from vibctl.loop.simulate import simulate
 from vibctl.native.build import have_compiler
 from vibctl.plant.params import ParameterError
 
+# timing ratios / clusters of worker processes: run alone, after the parallel part of `make test`
+pytestmark = pytest.mark.serial
+
 needs_cc = pytest.mark.skipif(not have_compiler(), reason="no C compiler (gcc or $CC) on this machine")
 
 

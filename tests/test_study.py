@@ -23,6 +23,9 @@ from vibctl.cli import main
 from vibctl.plant.params import ParameterError
 from vibctl.studies.sweep import StudySpec, build_cases, parse_draw, parse_vary, run_case, run_study
 
+# timing ratios / clusters of worker processes: run alone, after the parallel part of `make test`
+pytestmark = pytest.mark.serial
+
 DUR = 0.8  # s: impact at 0.5 s, 0.3 s of free decay after it (about 5 cycles at 17 Hz)
 
 
