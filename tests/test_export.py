@@ -459,6 +459,8 @@ def test_nmpc_export_move_blocking_and_reprepare_tol(f3_model, tmp_path):
 
 
 @needs_cc
+@pytest.mark.slow  # 4-6 min on 2 cores (the sparse qrqp of horizon 30 generated, built and run on ~300 samples); the
+# default suite keeps the generated QP path in test_nmpc_export_generated_qp_matches_python (qrqp on the condensed QP, ipm)
 def test_nmpc_export_qp_path_matches_python(f3_model, tmp_path, monkeypatch):
     """A design with ``qp_solver=qrqp``: the generated code solves the QP with qrqp where the fast path
     fails (not real time: milliseconds per such sample).  No active-set corrections (every sample
@@ -479,8 +481,9 @@ def test_nmpc_export_qp_path_matches_python(f3_model, tmp_path, monkeypatch):
                         dataclasses.replace(registry.CONTROLLERS["nmpc-drive"], ekf_load_rw_gain=5.0, ekf_tuning={}))
     meta = export_controller(f3_model, "nmpc-drive+ekf", tmp_path, scenario="tail-out", conditions="field")
     assert meta["nmpc"]["qp_solver_c"] == "qrqp"
+    # one timing pass: the step times are not what this test reads
     doc = check_export(tmp_path, f3_model, scenario="tail-out", seed=0, conditions="field", duration=0.5,
-                       rounding_floor=False, tuned_timing=False)
+                       rounding_floor=False, tuned_timing=False, timing_passes=1)
     cc = doc["c_counters"]
     assert doc["status"] in ("ok", "solver_fallback")
     assert cc["fallbacks"] == doc["python_fallbacks"]
