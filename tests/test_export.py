@@ -250,7 +250,7 @@ def test_field_lqr_export_on_a_saturating_drive_matches_python(mill_model, field
     assert meta["drive_limit"] is True and meta["automation_inputs"]
     kw = ({"plant_overrides": {"F3.T_M_max": _saturating_limit_Nm(mill_model)}} if case == "plant_limit"
           else {"faults": ("torque_limit:F3@5.0=0.5",)})
-    doc = check_export(out, mill_model, scenario="tail-out", conditions="field", seed=0, **kw)
+    doc = check_export(out, mill_model, scenario="tail-out", conditions="field", seed=0, **kw, timing_passes=1)
     assert doc["within_tolerance"] and doc["max_abs_diff_u"] <= 1e-6 * 3e6, doc["max_abs_diff_u"]
     assert doc["faults"] == list(kw.get("faults", ()))
     cc = doc["c_counters"]
@@ -341,7 +341,8 @@ def test_nmpc_export_matches_python_in_closed_loop(f3_model, tmp_path):
         assert api in h
     assert meta["comp_delay_steps"] == 1 and meta["nmpc"]["qp_solver_c"] == "ipm"
     assert meta["nmpc"]["interval"] == 1 and meta["nmpc"]["horizon"] == 15
-    doc = check_export(tmp_path, f3_model, scenario="tail-out", seed=0, conditions="field", tuned_timing=False)
+    doc = check_export(tmp_path, f3_model, scenario="tail-out", seed=0, conditions="field", tuned_timing=False,
+                       timing_passes=1)
     assert doc["samples"] == 2000 and doc["status"] in ("ok", "solver_fallback")
     assert doc["max_abs_diff_u"] <= 1e-6 * doc["torque_limit_Nm"]
     assert doc["max_abs_diff_u"] <= max(10 * doc["rounding_floor_Nm"], 1e-10 * doc["torque_limit_Nm"])
@@ -367,7 +368,8 @@ def test_nmpc_export_on_the_mill_matches_python(mill_model, tmp_path):
     694 N m (VM against compiled code) and the C's by 419 N m (measured with move blocking, 2
     samples per interval).  Measured now: floor 0.12 N m, C 0.11 N m against the reference."""
     export_controller(mill_model, "nmpc-drive+ekf", tmp_path, scenario="tail-out", conditions="field")
-    doc = check_export(tmp_path, mill_model, scenario="tail-out", seed=0, conditions="field", tuned_timing=False)
+    doc = check_export(tmp_path, mill_model, scenario="tail-out", seed=0, conditions="field", tuned_timing=False,
+                       timing_passes=1)
     assert doc["samples"] == 2000
     assert doc["rounding_floor_Nm"] <= 1e-6 * doc["torque_limit_Nm"]
     assert doc["max_abs_diff_u"] <= 1e-6 * doc["torque_limit_Nm"]
@@ -394,7 +396,7 @@ def test_nmpc_export_on_a_mismatched_plant_matches_python(mill_model, tmp_path):
     export_controller(mill_model, f"nmpc-drive+ekf:{RATE_BOUND_SETTINGS}", tmp_path, scenario="tail-out",
                       conditions="field")
     doc = check_export(tmp_path, mill_model, scenario="tail-out", seed=0, conditions="field", plant_overrides=po,
-                       tuned_timing=False)
+                       tuned_timing=False, timing_passes=1)
     assert doc["plant_overrides"] == po
     cc = doc["c_counters"]
     assert cc["qp_solves"] >= 10  # the interior point really ran
@@ -453,7 +455,7 @@ def test_nmpc_export_move_blocking_and_reprepare_tol(f3_model, tmp_path):
     assert "#define HAS_REPREP_TOL_ 1" in (tmp_path / "nmpc_drive_ekf.c").read_text()
     assert "move blocking" in (tmp_path / "README.md").read_text()
     doc = check_export(tmp_path, f3_model, scenario="tail-out", seed=0, conditions="field", duration=0.5,
-                       rounding_floor=False, tuned_timing=False)
+                       rounding_floor=False, tuned_timing=False, timing_passes=1)
     assert doc["max_abs_diff_u"] <= 1e-6 * doc["torque_limit_Nm"]
     assert doc["c_counters"]["fallbacks"] == doc["python_fallbacks"]
 
@@ -509,7 +511,7 @@ def test_nmpc_export_generated_qp_matches_python(f3_model, tmp_path, qp):
     c_src = (tmp_path / "nmpc_drive_ekf.c").read_text()
     assert "#define HAS_QP_ 1" in c_src and f"#define HAS_CQP_ {int(qp == 'condensed')}" in c_src
     doc = check_export(tmp_path, f3_model, scenario="tail-out", seed=0, conditions="field", duration=0.3,
-                       rounding_floor=False, tuned_timing=False)
+                       rounding_floor=False, tuned_timing=False, timing_passes=1)
     cc = doc["c_counters"]
     assert doc["reference_design"].endswith("as named")
     assert doc["status"] in ("ok", "solver_fallback")
@@ -533,7 +535,7 @@ def test_nmpc_export_of_an_hpipm_design_checks_the_fast_path_alone(f3_model, tmp
     assert meta["nmpc"]["qp_solver_c"] == "none" and meta["nmpc"]["qp_solver_python"] == "hpipm"
     assert "#define HAS_QP_ 0" in (tmp_path / "nmpc_drive_ekf.c").read_text()
     doc = check_export(tmp_path, f3_model, scenario="tail-out", seed=0, conditions="field", duration=0.3,
-                       rounding_floor=False, tuned_timing=False)
+                       rounding_floor=False, tuned_timing=False, timing_passes=1)
     assert "qp_solver=none" in doc["reference_design"] and "hpipm" in doc["named_design"]
     assert doc["max_abs_diff_u"] <= 1e-6 * doc["torque_limit_Nm"]
     cc = doc["c_counters"]
@@ -634,7 +636,8 @@ def test_nmpc_bite_feedforward_export_matches_python(mill_model, tmp_path):
     3.19e4 N m: after the bite the design itself moves that much when only its rounding changes)."""
     meta = export_controller(mill_model, "nmpc-drive+ekf:bite.on=1", tmp_path, scenario="bite", conditions="field")
     assert meta["bite"]["stands"] == ["F4"]
-    doc = check_export(tmp_path, mill_model, scenario="bite", seed=0, conditions="field", tuned_timing=False)
+    doc = check_export(tmp_path, mill_model, scenario="bite", seed=0, conditions="field", tuned_timing=False,
+                       timing_passes=1)
     assert doc["within_tolerance"] and doc["decisions_differ_samples"] == 0
     assert doc["c_counters"]["fallbacks"] == doc["python_fallbacks"]
     assert doc["max_abs_diff_u"] < 0.05 * meta["bite"]["amp_Nm"][0]
