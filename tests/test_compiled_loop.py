@@ -240,8 +240,11 @@ def test_zero_trim_sample_equals_per_sample(mill_model):
     _same_record(a, b)
 
 
-@pytest.mark.parametrize("name, sensors", [("lqr-drive+ekf", {"encoder_counts": 0, "delay_steps": 1}),
-                                           ("pi", {"delay_steps": 2})])
+@pytest.mark.parametrize("name, sensors", [
+    # the filter's queue through a delay inside the chunk also runs in every field pair below (one sample of
+    # delay); ideal conditions with a delay build a filter of their own (~50 s): slow
+    pytest.param("lqr-drive+ekf", {"encoder_counts": 0, "delay_steps": 1}, marks=pytest.mark.slow),
+    ("pi", {"delay_steps": 2})])
 def test_measurement_delay_equals_per_sample(mill_model, name, sensors):
     # the readings' delay line inside the chunk: the filter reads them one sample late (its queue), pi's
     # readings (counts quantized, noise seeded) are logged two samples late
