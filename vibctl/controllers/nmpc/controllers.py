@@ -62,8 +62,9 @@ def _finite_sum(a: np.ndarray, b: np.ndarray, ab: np.ndarray | None = None) -> b
     """``math.isfinite(a.sum() + b.sum())``, first by the squares' sums (two dot products, ``@``: the
     matmul ufunc, without ``np.dot``'s Python dispatch): finite, every entry is finite and below 1e154,
     so is the sum; else the sums themselves decide.  ``ab``: one array holding the entries of ``a`` and
-    ``b`` (the buffer both are views of): its squares' sum is the first test, one dot product."""
-    return math.isfinite(a @ a + b @ b if ab is None else ab @ ab) or math.isfinite(_sum(a) + _sum(b))
+    ``b`` (the buffer both are views of): its squares' sum is the first test, one dot product
+    (``ndarray.dot``: the same product as ``@``, without the matmul ufunc's dispatch)."""
+    return math.isfinite(a.dot(a) + b.dot(b) if ab is None else ab.dot(ab)) or math.isfinite(_sum(a) + _sum(b))
 
 
 def _float_bytes(a) -> bytes | None:
@@ -85,6 +86,7 @@ class _NMPC:
     settings_groups = SETTINGS_GROUPS  # constructor keyword -> settings class (flat names routed by the registry)
     _ends = None  # NMPCTension: its neighbours' torque trims through a strip end (vibctl.controllers.tail)
     _ends_now = None  # ... and this sample's (released, brake_Nm)
+    _lines_pending = False  # NMPCDrive: the tooth-line model still to switch to (_switch_lines)
 
     def __init__(self, ocp: OCPSettings = OCPSettings(), qp: QPSettings = QPSettings(),
                  runtime: RuntimeSettings = RuntimeSettings(), **flat):
@@ -120,6 +122,8 @@ class _NMPC:
         rs = self.runtime_settings
         self._wall_budget = rs.deadline * float(ctx.dt) if rs.deadline_clock == "wall" else None
         self._solver, self._split = rs.solver, rs.split  # (read every sample)
+        self._time_budget = rs.time_budget
+        self._tol0 = rs.reprepare_tol == 0.0  # any change of the schedule prepares again (_schedule_changed)
         self._ready = True
 
     def _setup(self, pm: PredictionModel, built: dict | None = None) -> None:
@@ -167,6 +171,11 @@ class _NMPC:
         # one input: the clipping's constants as floats (see _safe)
         self._safe_1 = ((float(self._du_max[0]), float(pm.u_lb[0]), float(pm.u_ub[0]), float(self._clip_tol[0]))
                         if pm.nu == 1 else None)
+        # one input, no looper rows, no strip end to release (NMPCTension's _ends, set after reset's
+        # _setup: tested per sample): the sample's input handled as a float from the clipping on, _u_prev
+        # its buffer (written in place: nothing else holds it), one delay sample at most
+        self._scalar = (self._safe_1 is not None and not self._loopers and self._pending.size <= 1
+                        and (pm.n_int == 0 or self._xi.size == 1))
         # where the input lands in the plant's inputs: a slice for consecutive indices
         ui = np.asarray(pm.u_index, dtype=int).ravel()
         self._u_slot = (slice(int(ui[0]), int(ui[0]) + ui.size)
@@ -224,18 +233,19 @@ class _NMPC:
         """The parameter vector ``[x, p, d]`` of this sample (a buffer reused every sample)."""
         d = self._disturbance(obs)
         th_d = self._th_d
-        th_d[:] = 0.0 if d is None else d
-        if self._line_obs is not None:
+        th_d[...] = 0.0 if d is None else d  # (an Ellipsis index: numpy's shortest path of a full copy)
+        lo = self._line_obs
+        if lo is not None:
             if d is None or not math.isfinite(float(d[0]) if d.size == 1 else _sum(d)):
                 self._xd[:] = 0.0  # no (usable) disturbance estimate: no line prediction
             else:
                 k = self.pm.line_d_index  # the entry the lines belong to: replaced by its slow part
                 if observe:
-                    th_d[k] = self._line_obs.update_into(th_d[k], self._xd)
+                    th_d[k] = lo.update_into(th_d[k], self._xd)
                 else:
-                    th_d[k] = self._line_obs.x[0]
-        self._th_x[:] = obs.x
-        self._th_p[:] = obs.p
+                    th_d[k] = lo.x[0]
+        self._th_x[...] = obs.x
+        self._th_p[...] = obs.p
         return self._th
 
     def _state(self, obs) -> np.ndarray:
@@ -316,19 +326,28 @@ class _NMPC:
         return u
 
     def __call__(self, obs) -> np.ndarray:
+        if self._lines_pending and obs.d is not None:
+            self._switch_lines()  # (NMPCDrive: once, at the first sample with a disturbance estimate)
         t0 = _clock()
         if not self._ready:
             raise RuntimeError(f"{self.name}: call reset(ctx) before the first sample")
         if self._ends is not None:  # neighbours' torque trims released while a strip end passes (tail.py)
             self._ends_now = self._ends.update(obs.p, self._ends.speeds(obs), obs.t)
         theta = self._theta(obs)
-        zh = self._predicted_state(theta)
+        # the predicted state (_predicted_state, inlined: theta is the bound parameter buffer), written
+        # behind theta in one buffer: one finiteness test of both (_finite_sum's, on that buffer)
+        pre = self._pre
+        if pre.run() != 0:
+            pre.outputs[0][:] = np.nan
+        zh = pre.outputs[0]
+        thzh = self._th_zh
+        finite = math.isfinite(thzh.dot(thzh)) or math.isfinite(_sum(theta) + _sum(zh))
         rti = self.rti
         solver, split = self._solver, self._split
-        finite = _finite_sum(theta, zh, self._th_zh if theta is self._th and zh is self._pre.outputs[0] else None)
         t_fb = t_prep = 0.0
         ok = False
         u = None
+        p = obs.p
         pb = _NO_BYTES
         if solver == "lqr":
             if finite:
@@ -349,8 +368,11 @@ class _NMPC:
             if self._p_prep is None:
                 p_new = True
             else:  # (the schedule's bytes, taken once for this test and the preparation's record below)
-                pb = _float_bytes(obs.p)
-                p_new = self._schedule_changed(obs.p, pb)
+                pb = p.tobytes() if p.__class__ is np.ndarray and p.dtype == np.float64 else None
+                if self._tol0 and pb is not None and pb == self._p_prep_bytes and p.shape == self._p_prep.shape:
+                    p_new = self._p_prep_nan  # (_schedule_changed's first test: the same bits)
+                else:
+                    p_new = self._schedule_changed(p, pb)
             bud = rti.budget
             if bud is not None:  # the sample's budget: the prediction and the next preparation first
                 rti.ops = self._ops_start
@@ -359,7 +381,7 @@ class _NMPC:
                     rti.wall_deadline = t0 + self._wall_budget
             if self._plan_ok and (not self._prepared or not split or p_new):
                 tp = _clock()
-                self._prepared = rti.prepare(theta, shift=self._shift)  # the plan w is unchanged
+                self._prepared = rti.prepare(theta, self._shift)  # the plan w is unchanged
                 t_prep += _clock() - tp
                 if bud is not None:
                     rti.ops += bud.prep
@@ -367,7 +389,7 @@ class _NMPC:
                 tf = _clock()
                 u, ok = rti.feedback(zh)
                 t_fb = _clock() - tf
-                budget = self.runtime_settings.time_budget
+                budget = self._time_budget
                 if bud is not None and rti.budget_hit:
                     self.deadline_misses += 1  # the budget stopped the corrections or the QP solver
                 elif ok and (rti.wall_deadline is not None or budget is not None) and \
@@ -396,29 +418,55 @@ class _NMPC:
                     rti.hold()  # the shifted previous plan stays the plan
                 else:
                     self._plan_ok = False
-        u = self._safe(np.asarray(u, float))
-        if self._loopers:
-            dead = np.asarray(obs.p)[self._looper_present] < 0.5
-            if dead.any():
-                u = u.copy()
-                u[self._looper_rows[dead]] = 0.0
         brake = None
-        if self._ends is not None:  # (this sample's, from above)
-            free, brake = self._ends_now
-            if free.any():
-                u = u.copy()
-                u[self._ends_rows[free]] = 0.0
-        self._u_prev = u
-        ua, pend = self._u_applied, self._pending
-        if pend.size:  # the oldest waiting input is applied during this sample, u waits
-            nu = self._nu
-            ua[:] = pend[:nu]
-            if pend.size > nu:
-                pend[:-nu] = pend[nu:]  # (numpy copies overlapping views as if through a temporary)
-            pend[-nu:] = u
+        if self._scalar and self._ends is None:
+            # one input (_setup): _safe's clipping on floats, the input kept in _u_prev's buffer, the
+            # delay line and the input integral's update on floats (the same roundings)
+            du0, lb, ub, tol = self._safe_1
+            up = self._u_prev
+            u0, up0 = float(u[0]), float(up[0])
+            v0 = u0 if math.isfinite(u0) else up0
+            lo, hi = up0 - du0, up0 + du0
+            lo = lo if lo >= lb else lb
+            hi = hi if hi <= ub else ub
+            v0 = v0 if v0 >= lo else lo
+            v0 = v0 if v0 <= hi else hi
+            if not abs(v0 - u0) <= tol:
+                self.clipped += 1
+            up[0] = v0
+            ua, pend = self._u_applied, self._pending
+            if pend.size:  # the waiting input is applied during this sample, v0 waits
+                ua[0] = pend[0]
+                pend[0] = v0
+            else:
+                ua[0] = v0
+            xi = self._xi
+            if xi.size:  # (_advance_aux's update on floats)
+                xi[0] = xi[0] * self._aux_a + self._aux_b * float(ua[0])
+            u = v0
         else:
-            ua[:] = u
-        self._advance_aux(ua)
+            u = self._safe(np.asarray(u, float))
+            if self._loopers:
+                dead = np.asarray(p)[self._looper_present] < 0.5
+                if dead.any():
+                    u = u.copy()
+                    u[self._looper_rows[dead]] = 0.0
+            if self._ends is not None:  # (this sample's, from above)
+                free, brake = self._ends_now
+                if free.any():
+                    u = u.copy()
+                    u[self._ends_rows[free]] = 0.0
+            self._u_prev = u
+            ua, pend = self._u_applied, self._pending
+            if pend.size:  # the oldest waiting input is applied during this sample, u waits
+                nu = self._nu
+                ua[:] = pend[:nu]
+                if pend.size > nu:
+                    pend[:-nu] = pend[nu:]  # (numpy copies overlapping views as if through a temporary)
+                pend[-nu:] = u
+            else:
+                ua[:] = u
+            self._advance_aux(ua)
         # the plan moves on by one shooting interval every `interval` samples (in between, the next
         # QP starts from the same linearization point, at most interval - 1 samples old)
         self._since_shift += 1
@@ -428,8 +476,9 @@ class _NMPC:
         if solver == "rti" and split and finite and self._plan_ok:
             # preparation of the next sample, after this sample's input is out
             tp = _clock()
-            self._keep_schedule(obs.p, pb)
-            self._prepared = rti.prepare(theta, shift=self._shift)
+            if pb is _NO_BYTES or pb is None or pb != self._p_prep_bytes:  # (the same bytes: kept already)
+                self._keep_schedule(p, pb)
+            self._prepared = rti.prepare(theta, self._shift)
             t_prep += _clock() - tp
             if not self._prepared:
                 self._plan_ok = False
@@ -757,16 +806,14 @@ class NMPCDrive(_NMPC):
             if lines:
                 self._setup(self._prediction_model(ctx.model, ctx.trim, lines))
 
-    def __call__(self, obs) -> np.ndarray:
-        if self._lines_pending and obs.d is not None:
-            # a disturbance estimate is there: switch (once) to the model with the tooth-line
-            # internal model; without an estimator the line states would stay zero.  Its solvers
-            # were built in reset: the switch costs no time at the sample
-            self._lines_pending = False
-            if self._with_lines is not None and self._ready:
-                self._setup(self._with_lines["pm"], self._with_lines)
-            self._with_lines = None
-        return _NMPC.__call__(self, obs)
+    def _switch_lines(self) -> None:
+        """A disturbance estimate is there (the sample's ``obs.d``): switch (once) to the model with the
+        tooth-line internal model; without an estimator the line states would stay zero.  Its solvers
+        were built in reset: the switch costs no time at the sample (and is not counted in its time)."""
+        self._lines_pending = False
+        if self._with_lines is not None and self._ready:
+            self._setup(self._with_lines["pm"], self._with_lines)
+        self._with_lines = None
 
     def reset(self, ctx) -> None:
         self._lines_pending = self.lines is None

@@ -17,6 +17,8 @@ from vibctl.plant.params import ParameterError
 
 __all__ = ["LineObserver"]
 
+_multiply, _add = np.multiply, np.add  # (the ufuncs, one global lookup each)
+
 
 class LineObserver:
     """Steady-state Kalman filter of a load-torque disturbance ``d = d0 + sum_i c_i``.
@@ -65,6 +67,10 @@ class LineObserver:
         self._xn = np.zeros(n)
         self._Ly = np.zeros(n)  # L * y of the update (a buffer reused every sample)
         self._G = G if lead else None
+        # update_into's bound products and the line states' views of both state buffers (x and the spare
+        # swap every update): the same products as update's, without a lookup or a view made per sample
+        self._Mdot, self._Gdot = self._M.dot, (G.dot if lead else None)
+        self._x_tail, self._xn_tail = self.x[1:], self._xn[1:]
 
     @property
     def M(self) -> np.ndarray:
@@ -85,17 +91,19 @@ class LineObserver:
     def update_into(self, y: float, lines: np.ndarray) -> float:
         """:meth:`update` with the line states written into ``lines`` (``(n - 1,)`` float64, contiguous;
         the same products, no array made per sample); returns the slow part ``d0`` (N m)."""
-        xn = self._xn  # (_advance's products, without its call)
-        np.dot(self._M, self.x, out=xn)
+        xn, x = self._xn, self.x  # (_advance's products, without its call)
+        self._Mdot(x, xn)  # (ndarray.dot with its output: np.dot's product, without np.dot's dispatch)
         Ly = self._Ly
-        np.multiply(self.L, float(y), out=Ly)
-        xn += Ly
-        self._xn, self.x = self.x, xn
-        G = self._G
-        if G is None:
-            lines[:] = xn[1:]
+        _multiply(self.L, float(y), Ly)
+        _add(xn, Ly, xn)
+        self._xn, self.x = x, xn
+        tail = self._xn_tail
+        self._xn_tail, self._x_tail = self._x_tail, tail
+        Gdot = self._Gdot
+        if Gdot is None:
+            lines[...] = tail
         else:
-            np.dot(G, xn[1:], out=lines)
+            Gdot(tail, lines)
         return float(xn[0])
 
     def _advance(self, y: float) -> np.ndarray:
@@ -105,4 +113,5 @@ class LineObserver:
         np.multiply(self.L, float(y), out=self._Ly)
         xn += self._Ly
         self._xn, self.x = self.x, xn
+        self._xn_tail, self._x_tail = self._x_tail, self._xn_tail
         return xn

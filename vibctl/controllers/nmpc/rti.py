@@ -265,12 +265,13 @@ class RTISolver:
         self._loaded = False
         # a non-finite QP entry reaches the Riccati blocks (every field the solvers read enters them,
         # with symbolic selectors: 0 * nan is nan); one sum over them and the linearization point tests it.
-        # First the squares' sum of the view over both (one dot product, ``@``): finite, every entry is
-        # finite and below 1e154, so is that sum; else the sum itself decides
+        # First the squares' sum of the view over both (one dot product, ``ndarray.dot``: the product of
+        # ``@`` without the matmul ufunc's dispatch): finite, every entry is finite and below 1e154, so is
+        # that sum; else the sum itself decides
         if p.run() != 0:
             return False
         v = self._check_view
-        return (v is not None and math.isfinite(v @ v)) or math.isfinite(_sum(self._ric_view) + _sum(self.wbar))
+        return (v is not None and math.isfinite(v.dot(v))) or math.isfinite(_sum(self._ric_view) + _sum(self.wbar))
 
     def feedback(self, zh0: np.ndarray) -> tuple[np.ndarray, bool]:
         """Solve the prepared QP for the state ``zh0``: first input (SI units) and success.
@@ -287,11 +288,11 @@ class RTISolver:
             a1, a2 = self._act_1, self._act_2  # the guesses one and two corrections back
             if self._prep_shift:  # the preparation factorized the guess shifted by one stage
                 head, tail = self._shift_views  # act[:-na], act[na:]: the last stage's guess kept
-                head[:] = tail  # (numpy copies overlapping views as if through a temporary)
-                a1[:] = self.act  # from now on the guess of the loaded QP, stage by stage
+                head[...] = tail  # (numpy copies overlapping views as if through a temporary)
+                a1[...] = self.act  # from now on the guess of the loaded QP, stage by stage
                 self._prep_shift = False
             else:
-                a1[:] = self.act
+                a1[...] = self.act
             bud = self.budget
             for k in range(self.max_corrections + 1):
                 if f.run() != 0:
@@ -399,7 +400,7 @@ class RTISolver:
         if self._lq:
             self.iterations = 0
             np.add(self.wbar, self._fast_dw, out=self.w)
-            self.act[:] = self._fast_next  # the guess at the accepted solution (its check passed)
+            self.act[...] = self._fast_next  # the guess at the accepted solution (its check passed)
             return
         if self.qp is not None:
             self.iterations = self.qp.iterations
