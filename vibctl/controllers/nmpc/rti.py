@@ -32,6 +32,7 @@ IPM_QP = "ipm"  # qp_solver: the Riccati-based interior point compiled in one fu
 
 _sum = np.add.reduce  # ndarray.sum's reduction without its Python wrapper (the same sum, bit for bit)
 _max = np.maximum.reduce
+_add = np.add
 
 SLACK_ACTIVE = 1e-6  # a plan's slack above this (units of its dimensionless row) guesses the soft row
 # active; an interior-point solution leaves inactive rows' slacks at about the QP tolerance
@@ -289,10 +290,7 @@ class RTISolver:
             if self._prep_shift:  # the preparation factorized the guess shifted by one stage
                 head, tail = self._shift_views  # act[:-na], act[na:]: the last stage's guess kept
                 head[...] = tail  # (numpy copies overlapping views as if through a temporary)
-                a1[...] = self.act  # from now on the guess of the loaded QP, stage by stage
-                self._prep_shift = False
-            else:
-                a1[...] = self.act
+                self._prep_shift = False  # from now on act is the guess of the loaded QP, stage by stage
             bud = self.budget
             for k in range(self.max_corrections + 1):
                 if f.run() != 0:
@@ -310,6 +308,8 @@ class RTISolver:
                     break  # a hard path row is violated: the guess cannot hold it, the QP solver does
                 if self._out_of_budget(bud.ric + bud.fast + bud.qp_reserve if bud is not None else 0):
                     break  # the next correction does not fit in the sample's budget: the QP solver (if it fits)
+                if not k:  # the guess one correction back: the one the loaded QP was factorized for
+                    a1[...] = self.act  # (unchanged since the first trial; copied only where one follows)
                 self.act[:] = self._fast_next  # the corrected guess (computed with the trial)
                 if np.array_equal(self.act, a1) or (k and np.array_equal(self.act, a2)):
                     break  # the guess stalls or cycles (e.g. a bound and a rate limit both active): the QP solver
@@ -399,7 +399,7 @@ class RTISolver:
         """The solved QP step becomes the plan; its active input bounds the next guess."""
         if self._lq:
             self.iterations = 0
-            np.add(self.wbar, self._fast_dw, out=self.w)
+            _add(self.wbar, self._fast_dw, self.w)
             self.act[...] = self._fast_next  # the guess at the accepted solution (its check passed)
             return
         if self.qp is not None:
