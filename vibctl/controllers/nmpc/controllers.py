@@ -106,6 +106,11 @@ class _NMPC:
     def _disturbance(self, obs) -> np.ndarray | None:
         return None
 
+    def _disturbance_entry(self) -> int | None:
+        """The entry of ``obs.d`` that :meth:`_disturbance` hands out alone (one float per sample), or
+        None (none, or more than one)."""
+        return None
+
     # -- interface -----------------------------------------------------------------------------
     def reset(self, ctx) -> None:
         """Build (or fetch from the caches) the prediction model, transcription and solvers."""
@@ -190,6 +195,8 @@ class _NMPC:
         self._p_prep = None
         self._p_prep_bytes, self._p_prep_nan = b"", False  # its bytes, and whether it holds a NaN
         self._n_bad = 0
+        # the disturbance a single float read from obs.d (NMPCDrive's stand), the line observer's entry
+        self._d_entry = self._disturbance_entry() if pm.n_d == 1 and pm.line_d_index == 0 else None
 
     def _build(self, pm: PredictionModel) -> dict:
         """The solvers of prediction model ``pm`` (transcription, terminal weight, RTI, predictor):
@@ -231,6 +238,21 @@ class _NMPC:
 
     def _theta(self, obs, observe: bool = True) -> np.ndarray:
         """The parameter vector ``[x, p, d]`` of this sample (a buffer reused every sample)."""
+        i, d = self._d_entry, obs.d
+        if i is not None and observe and d.__class__ is np.ndarray and d.dtype == np.float64 and d.ndim == 1:
+            # one disturbance entry (_setup): what _disturbance hands out, as one float
+            y = d[i]
+            lo = self._line_obs
+            if lo is None:
+                self._th_d[0] = y
+            elif math.isfinite(y):
+                self._th_d[0] = lo.update_into(y, self._xd)
+            else:
+                self._th_d[0] = y
+                self._xd[:] = 0.0  # no usable disturbance estimate: no line prediction
+            self._th_x[...] = obs.x
+            self._th_p[...] = obs.p
+            return self._th
         d = self._disturbance(obs)
         th_d = self._th_d
         th_d[...] = 0.0 if d is None else d  # (an Ellipsis index: numpy's shortest path of a full copy)
@@ -785,6 +807,9 @@ class NMPCDrive(_NMPC):
             d = np.asarray(d, float).ravel()
         i = self._i_stand
         return d[i:i + 1]
+
+    def _disturbance_entry(self) -> int | None:
+        return self._i_stand
 
     def _damped_stand(self) -> tuple[str | None, int | None]:
         return self._stand, self._i_stand
