@@ -300,14 +300,34 @@ def test_schedule_change_test_is_the_entrywise_comparison():
 
 def test_preparation_finiteness_test_is_the_sums(mill_model):
     """A preparation whose QP data are not finite fails (the controller falls back). Tested first by
-    the squares' sum of the linearization point and the Riccati blocks (one BLAS product), it answers
-    as the sum of both on finite data whose squares overflow (1e200: the sum is finite, so is the
-    test), on a sum that overflows (two entries of 1e308) and on NaN and inf entries."""
+    the squares' sum of the linearization point and the Riccati blocks, it answers as the sum of both
+    on finite data whose squares overflow (1e200: the sum is finite, so is the test), on a sum that
+    overflows (two entries of 1e308) and on NaN and inf entries.  The preparation's library sums the
+    squares itself (status 2 where that sum is not finite, then the sums decide); without it the
+    controller's dot product does."""
     import math
     c = NMPCDrive()
     simulate(mill_model, get_scenario("impact"), c, duration=0.005)
     rti = c.rti
     assert rti._check_view is not None and rti._check_view.size >= rti._ric_view.size + rti.wbar.size
+    assert rti.prep.native and rti._prep_tested
+    # the library's own test, on the data it writes: a terminal weight entry of 1e200 gives finite data
+    # whose squares overflow (the sums decide: finite), NaN and inf ones non-finite data
+    S0, v = rti.S.copy(), rti._check_view
+    for s00, expect in ((None, True), (1e200, True), (np.nan, False), (np.inf, False)):
+        rti.S[:] = S0
+        if s00 is not None:
+            rti.S[0] = s00
+        rc = rti.prep.run()
+        squares = math.isfinite(v.dot(v))
+        assert rc == (0 if squares else 2), s00
+        if s00 == 1e200:  # (the path where the library's sum overflows on finite data)
+            assert not squares and np.isfinite(v).all()
+        ok = rti.prepare(c._th, shift=False)
+        assert ok is math.isfinite(rti._ric_view.sum() + rti.wbar.sum()) is expect, s00
+    rti.S[:] = S0
+    # without the library's test: the data poisoned after the preparation, the dot product and the sums
+    rti._prep_tested = False
     run = rti.prep.run
     for entries in ((), (1e200,), (1e308, 1e308), (np.nan,), (np.inf,), (-np.inf, 1.0)):
         def poisoned(entries=entries):
@@ -320,6 +340,7 @@ def test_preparation_finiteness_test_is_the_sums(mill_model):
         assert ok is math.isfinite(rti._ric_view.sum() + rti.wbar.sum()), entries
         assert ok is (entries in ((), (1e200,))), entries
     rti.prep.run = run
+    rti._prep_tested = True
 
 
 def test_in_place_preparation_is_the_preparation(mill_model):

@@ -428,7 +428,10 @@ class ShootingOCP:
         """C of the preparation ``nmpc_prep`` (the arguments, result and work of :attr:`prep`) from its
         pieces (``_prep_parts``, generated into the same library): the head writes the linearization point
         into the QP buffer, the stage QPs and the Riccati blocks are written where they lie in it, the
-        recursion's cost-to-go passed between the stages in two small buffers."""
+        recursion's cost-to-go passed between the stages in two small buffers.  Last it sums the squares
+        of the data from the linearization point through the Riccati blocks and returns 2 where that sum
+        is not finite (a NaN or inf entry, or entries above about 1e154): the first part of
+        :meth:`~.rti.RTISolver.prepare`'s finiteness test, on the data just written."""
         head, stage, tail, back = self._prep_parts
         N, L, nw, nzh, na, L_ric = self.N, self.L, self.nw, self.nzh, self.n_act, self.L_ric
         nP, np_ = back.nnz_in(0), back.nnz_in(1)
@@ -444,6 +447,9 @@ class ShootingOCP:
         n_s = o_p + 2 * np_
         n_w = n_s + max(g.sz_w() for g in parts)
         o_Q, o_q = N * L, N * L + nzh * nzh
+        if self.off_w + self.n_w > self.off_ric:  # pragma: no cover - layout bookkeeping
+            raise RuntimeError("internal error: the linearization point must lie before the Riccati blocks")
+        n_check = self.off_ric + N * L_ric - self.off_w  # the test's range, from the linearization point on
         nin = [self.prep.nnz_in(i) for i in range(5)]
         names_in = ", ".join(f'"{self.prep.name_in(i)}"' for i in range(5))
         sp_in = ", ".join(f"vibctl_prep_s{i}" for i in range(5))
@@ -484,6 +490,19 @@ CASADI_SYMBOL_EXPORT int nmpc_prep(const casadi_real** arg, casadi_real** res, c
     if ({back.name()}(a, r, iw, ws, 0)) return 1;
     t = Pc; Pc = Pn; Pn = t;
     t = pc; pc = pn; pn = t;
+  }}
+  {{ /* the finiteness test of the prepared data (RTISolver.prepare): the squares' sum of the
+        linearization point, the cost and the Riccati blocks (one range of the buffer), in eight
+        partial sums; not finite (a NaN or inf entry, or squares that overflow): 2 */
+    const casadi_real* v = wb;
+    casadi_real s0 = 0, s1 = 0, s2 = 0, s3 = 0, s4 = 0, s5 = 0, s6 = 0, s7 = 0;
+    for (k = 0; k + 8 <= {n_check}; k += 8) {{
+      s0 += v[k] * v[k]; s1 += v[k + 1] * v[k + 1]; s2 += v[k + 2] * v[k + 2]; s3 += v[k + 3] * v[k + 3];
+      s4 += v[k + 4] * v[k + 4]; s5 += v[k + 5] * v[k + 5]; s6 += v[k + 6] * v[k + 6]; s7 += v[k + 7] * v[k + 7];
+    }}
+    for (; k < {n_check}; ++k) s0 += v[k] * v[k];
+    s0 = ((s0 + s1) + (s2 + s3)) + ((s4 + s5) + (s6 + s7));
+    if (!(s0 - s0 == 0.0)) return 2;
   }}
   return 0;
 }}

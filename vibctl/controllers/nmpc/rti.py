@@ -108,6 +108,7 @@ class RTISolver:
         self.ocp = ocp
         self.qp_solver = qp_solver
         self.prep = NativeFunction(ocp.prep, ocp.libs.get("prep"))
+        self._prep_tested = self.prep.native  # its library tests the data's finiteness (see prepare)
         self.shift = NativeFunction(ocp.shift, ocp.libs.get("shift"))
         self.equilibrium = NativeFunction(ocp.equilibrium, ocp.libs.get("equilibrium"))
         self.rollout = NativeFunction(ocp.rollout, ocp.libs.get("rollout"))
@@ -266,10 +267,15 @@ class RTISolver:
         self._loaded = False
         # a non-finite QP entry reaches the Riccati blocks (every field the solvers read enters them,
         # with symbolic selectors: 0 * nan is nan); one sum over them and the linearization point tests it.
-        # First the squares' sum of the view over both (one dot product, ``ndarray.dot``: the product of
-        # ``@`` without the matmul ufunc's dispatch): finite, every entry is finite and below 1e154, so is
-        # that sum; else the sum itself decides
-        if p.run() != 0:
+        # First the squares' sum of the view over both: finite, every entry is finite and below 1e154, so
+        # is that sum; else the sum itself decides.  The transcription's library sums the squares itself,
+        # on the data it has just written (ShootingOCP._prep_source: status 2 where that sum is not
+        # finite); without it, one dot product here (``ndarray.dot``: ``@``'s product without the matmul
+        # ufunc's dispatch)
+        rc = p.run()
+        if self._prep_tested:
+            return rc == 0 or (rc == 2 and math.isfinite(_sum(self._ric_view) + _sum(self.wbar)))
+        if rc != 0:
             return False
         v = self._check_view
         return (v is not None and math.isfinite(v.dot(v))) or math.isfinite(_sum(self._ric_view) + _sum(self.wbar))
