@@ -343,6 +343,39 @@ def test_preparation_finiteness_test_is_the_sums(mill_model):
     rti._prep_tested = True
 
 
+def test_predictor_and_first_trial_in_one_call(mill_model):
+    """The one-call predictor and first fast trial (``RTISolver.predict_first_trial``) computes what the
+    predictor's and the fast feedback's own libraries compute, bit for bit, and moves the guess on with
+    a shifted preparation as ``feedback`` does; where theta is not finite it returns 2 with the guess
+    untouched (the controller then tests the sums and falls back)."""
+    from vibctl.registry import make_controller
+    c, est = make_controller("nmpc-drive+ekf")
+    simulate(mill_model, get_scenario("tail-out"), c, estimator=est, conditions="field", duration=0.02)
+    rti, pre = c.rti, c._pre
+    assert rti.fused_ready
+    c._pending[:] = 0.3 * c.pm.u_ub  # a waiting input: the prediction through the delay moves the state
+    for shift in (False, True):
+        assert rti.prepare(c._th, shift)
+        act0 = rti.act.copy()
+        act0[::7] = 1.0  # a guess that differs from stage to stage (the shift moves it)
+        rti.act[:] = act0
+        assert rti.predict_first_trial() == 0
+        zh, out, act = pre.outputs[0].copy(), rti.fast.outputs[0].copy(), rti.act.copy()
+        na = c.ocp.n_act
+        shifted = np.concatenate([act0[na:], act0[-na:]]) if shift else act0
+        assert np.array_equal(act, shifted)  # moved on in place where the preparation shifted
+        pre.outputs[0][:] = 0.0
+        assert pre.run() == 0 and np.array_equal(pre.outputs[0], zh)  # the predictor's own library
+        rti.fast.outputs[0][:] = 0.0
+        assert rti.fast.run() == 0 and np.array_equal(rti.fast.outputs[0], out)  # the fast feedback's
+    # a NaN in theta: status 2, nothing else done (a predicted state from NaN is NaN, the guess kept)
+    assert rti.prepare(c._th, True)
+    act0 = rti.act.copy()
+    c._th[int(c.pm.z_index[0])] = np.nan  # a measured state of the prediction
+    assert rti.predict_first_trial() == 2
+    assert np.array_equal(rti.act, act0) and np.isnan(pre.outputs[0]).any()
+
+
 def test_in_place_preparation_is_the_preparation(mill_model):
     """The preparation's library (its pieces called on the QP buffer in place) writes every entry the
     layout names: the stage QPs, the terminal weight and gradient, the linearization point, the cost

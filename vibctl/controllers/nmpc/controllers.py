@@ -172,6 +172,7 @@ class _NMPC:
         self._pre.set_input(0, self._th)
         self.rti.prep.set_input(1, self._th)
         self.rti.fast.set_input(1, self._pre.outputs[0])  # the fast feedback reads the predicted state in place
+        self.rti.bind_prediction(*self._pf, self._th, self._aux, self._u_applied, self._pending, self._pre.outputs[0])
         self._clip_tol = 1e-6 * ocp.Du
         # one input: the clipping's constants as floats (see _safe)
         self._safe_1 = ((float(self._du_max[0]), float(pm.u_lb[0]), float(pm.u_ub[0]), float(self._clip_tol[0]))
@@ -225,6 +226,8 @@ class _NMPC:
         # state scaling and delay prediction (over the controller's sample, not the shooting interval)
         pre_f = ocp.predictor(n_delay, dt)
         pre = NativeFunction(*pre_f)
+        # the predictor and the fast feedback's first trial in one call (the samples that prepared before)
+        pf = ocp.predict_feedback(n_delay, dt) if rs.solver == "rti" and rs.split else (None, None)
         # the per-sample budget: operation counts of the compiled calls (the bound with "flops")
         limit = rs.deadline * dt * rs.flop_rate if rs.deadline_clock == "flops" else None
         if rs.solver == "rti" and rs.deadline_clock != "off":
@@ -234,7 +237,7 @@ class _NMPC:
                                  lead=oc.line_lead)
                     if pm.lines else None)
         return {"dt": dt, "pm": pm, "ocp": ocp, "theta_trim": theta_trim, "z_trim": z_trim, "S": S, "K": K,
-                "rti": rti, "n_delay": n_delay, "_pre": pre, "_line_obs": line_obs}
+                "rti": rti, "n_delay": n_delay, "_pre": pre, "_pf": pf, "_line_obs": line_obs}
 
     def _theta(self, obs, observe: bool = True) -> np.ndarray:
         """The parameter vector ``[x, p, d]`` of this sample (a buffer reused every sample)."""
@@ -356,14 +359,6 @@ class _NMPC:
         if self._ends is not None:  # neighbours' torque trims released while a strip end passes (tail.py)
             self._ends_now = self._ends.update(obs.p, self._ends.speeds(obs), obs.t)
         theta = self._theta(obs)
-        # the predicted state (_predicted_state, inlined: theta is the bound parameter buffer), written
-        # behind theta in one buffer: one finiteness test of both (_finite_sum's, on that buffer)
-        pre = self._pre
-        if pre.run() != 0:
-            pre.outputs[0][:] = np.nan
-        zh = pre.outputs[0]
-        thzh = self._th_zh
-        finite = math.isfinite(thzh.dot(thzh)) or math.isfinite(_sum(theta) + _sum(zh))
         rti = self.rti
         solver, split = self._solver, self._split
         t_fb = t_prep = 0.0
@@ -371,6 +366,31 @@ class _NMPC:
         u = None
         p = obs.p
         pb = _NO_BYTES
+        p_new = tried = None
+        pre = self._pre
+        zh = pre.outputs[0]
+        thzh = self._th_zh
+        rc = -1
+        if split and self._prepared and self._plan_ok and solver == "rti" and self._p_prep is not None:
+            # the schedule test first (the bytes taken once for it and the preparation's record below):
+            # unchanged, the QP prepared after the last sample holds, and the predictor and the fast
+            # feedback's first trial on it run in one call (RTISolver.predict_first_trial)
+            pb = p.tobytes() if p.__class__ is np.ndarray and p.dtype == np.float64 else None
+            if self._tol0 and pb is not None and pb == self._p_prep_bytes and p.shape == self._p_prep.shape:
+                p_new = self._p_prep_nan  # (_schedule_changed's first test: the same bits)
+            else:
+                p_new = self._schedule_changed(p, pb)
+            if not p_new and rti.fused_ready:
+                tf = _clock()
+                rc = rti.predict_first_trial()
+                if rc != 2:
+                    tried = rc  # theta and the predicted state finite: the trial ran
+                    t_fb = _clock() - tf  # (the feedback's time, the predictor's with it)
+        if rc == -1 and pre.run() != 0:
+            # the predicted state (_predicted_state, inlined: theta is the bound parameter buffer), written
+            # behind theta in one buffer: one finiteness test of both (_finite_sum's, on that buffer)
+            zh[:] = np.nan
+        finite = tried is not None or math.isfinite(thzh.dot(thzh)) or math.isfinite(_sum(theta) + _sum(zh))
         if solver == "lqr":
             if finite:
                 u = self._lqr(zh, theta)
@@ -389,7 +409,7 @@ class _NMPC:
             # schedule changed since (strip events), so the event is seen at its sample
             if self._p_prep is None:
                 p_new = True
-            else:  # (the schedule's bytes, taken once for this test and the preparation's record below)
+            elif p_new is None:  # (the schedule's bytes, taken once for this test and the preparation's record below)
                 pb = p.tobytes() if p.__class__ is np.ndarray and p.dtype == np.float64 else None
                 if self._tol0 and pb is not None and pb == self._p_prep_bytes and p.shape == self._p_prep.shape:
                     p_new = self._p_prep_nan  # (_schedule_changed's first test: the same bits)
@@ -409,8 +429,8 @@ class _NMPC:
                     rti.ops += bud.prep
             if self._prepared:
                 tf = _clock()
-                u, ok = rti.feedback(zh)
-                t_fb = _clock() - tf
+                u, ok = rti.feedback(zh, tried)
+                t_fb += _clock() - tf
                 budget = self._time_budget
                 if bud is not None and rti.budget_hit:
                     self.deadline_misses += 1  # the budget stopped the corrections or the QP solver

@@ -123,6 +123,7 @@ class ShootingOCP:
         self.libs = {}
         self._codegen = bool(codegen)
         self._predictors = {}
+        self._predict_feedback = {}  # predict_feedback's functions and libraries, per delay and sample time
         if codegen:
             head, stage, tail, back = self._prep_parts
             self.libs["prep"] = ctypes_library(head, prefix="nmpc_", also=(stage, tail, back),
@@ -172,6 +173,126 @@ class ShootingOCP:
             f = ca.Function(name, [th, aux, ua, pend], [zh], ["theta", "aux", "u_applied", "pending"], ["zh"], _CSE)
             self._predictors[key] = (f, ctypes_library(f, prefix="nmpc_") if self._codegen else None)
         return self._predictors[key]
+
+    def predict_feedback(self, n_delay: int, dt: float | None = None) -> tuple[ca.Function, object]:
+        """The predictor and the fast feedback's first trial in one native call, and its library (None
+        without native code): ``(theta, aux, u_applied, pending, qp_data, active, shift) -> (zh, out)``.
+
+        The function computes ``zh`` as :meth:`predictor` and ``out`` as :attr:`fast_feedback` on
+        ``(qp_data, zh, active)``, ``active`` first moved on by one stage where ``shift`` is 1
+        (``active[:-n_act] = active[n_act:]``, the last stage's guess kept).  The library's entry point
+        (the same generated code of both, called from C) runs the predictor (a failed one leaves ``zh``
+        NaN) and returns 2 where the squares' sum of ``theta`` and ``zh`` is not finite, having done
+        nothing else; else it moves the guess in place (``active`` is the caller's buffer), runs the
+        fast feedback and returns 0, or 3 where that call failed.  Built once per delay and sample time.
+        """
+        dt = self.dt if dt is None else float(dt)
+        key = (int(n_delay), dt)
+        if key in self._predict_feedback:
+            return self._predict_feedback[key]
+        pre, pre_lib = self.predictor(n_delay, dt)
+        fast = self.fast_feedback
+        N, na = self.N, self.n_act
+        ins = [ca.MX.sym(pre.name_in(i), pre.sparsity_in(i)) for i in range(4)]
+        data, act, sh = ca.MX.sym("qp_data", self.n_data), ca.MX.sym("active", N * na), ca.MX.sym("shift")
+        zh = pre(*ins)
+        act_b = sh * ca.vertcat(act[na:], act[(N - 1) * na:]) + (1 - sh) * act
+        name = f"{pre.name()}_feedback"
+        f = ca.Function(name, ins + [data, act, sh], [zh, fast(data, zh, act_b)],
+                        [pre.name_in(i) for i in range(4)] + ["qp_data", "active", "shift"], ["zh", "out"])
+        lib = None
+        if self._codegen and pre_lib is not None and self.libs.get("fast_feedback") is not None:
+            lib = ctypes_library(pre, prefix="nmpc_", also=(fast,), extra_source=self._predict_feedback_source(f, pre, fast))
+        self._predict_feedback[key] = (f, lib)
+        return f, lib
+
+    def _predict_feedback_source(self, f: ca.Function, pre: ca.Function, fast: ca.Function) -> str:
+        """C of :meth:`predict_feedback`'s entry point (named as ``f``), calling ``pre`` and ``fast``
+        (generated into the same library)."""
+        nm, N, na = f.name(), self.N, self.n_act
+        nth, nzh = pre.nnz_in(0), pre.nnz_out(0)
+        n_arg = max(pre.sz_arg(), fast.sz_arg())
+        n_res = max(pre.sz_res(), fast.sz_res())
+        n_iw = max(pre.sz_iw(), fast.sz_iw(), 1)
+        n_w = max(pre.sz_w(), fast.sz_w(), 1)
+        n_in, n_out = f.n_in(), f.n_out()
+        sps = "\n".join(f"static const casadi_int {nm}_s{i}[3] = {{{f.nnz_in(i)}, 1, 1}};" for i in range(n_in))
+        spo = "\n".join(f"static const casadi_int {nm}_so{i}[3] = {{{f.nnz_out(i)}, 1, 1}};" for i in range(n_out))
+        names_in = ", ".join(f'"{f.name_in(i)}"' for i in range(n_in))
+        names_out = ", ".join(f'"{f.name_out(i)}"' for i in range(n_out))
+        return f"""
+/* vibctl nmpc: the predictor and the fast feedback's first trial in one call ({nm}) */
+{sps}
+{spo}
+
+CASADI_SYMBOL_EXPORT int {nm}(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {{
+  const casadi_real** a = arg + {n_in};
+  casadi_real** r = res + {n_out};
+  const casadi_real* th = arg[0];
+  casadi_real* zh = res[0];
+  casadi_real* act = (casadi_real*) arg[5];
+  casadi_real s0 = 0, s1 = 0;
+  long long k;
+  (void) mem;
+  if (!zh || !res[1]) return 1;
+  a[0] = arg[0]; a[1] = arg[1]; a[2] = arg[2]; a[3] = arg[3];
+  r[0] = zh;
+  if ({pre.name()}(a, r, iw, w, 0)) {{
+    for (k = 0; k < {nzh}; ++k) zh[k] = NAN;
+    return 2;
+  }}
+  /* the sample's finiteness test of theta and zh (the controller's): their squares' sum */
+  for (k = 0; k < {nth}; ++k) s0 += th[k] * th[k];
+  for (k = 0; k < {nzh}; ++k) s1 += zh[k] * zh[k];
+  s0 += s1;
+  if (!(s0 - s0 == 0.0)) return 2;
+  if (arg[6] && arg[6][0] != 0.0) {{
+    for (k = 0; k < {(N - 1) * na}; ++k) act[k] = act[k + {na}];  /* the guess moved on by one stage */
+  }}
+  a[0] = arg[4]; a[1] = zh; a[2] = act;
+  r[0] = res[1];
+  return {fast.name()}(a, r, iw, w, 0) ? 3 : 0;
+}}
+
+CASADI_SYMBOL_EXPORT int {nm}_checkout(void) {{ return 0; }}
+CASADI_SYMBOL_EXPORT void {nm}_release(int mem) {{ (void) mem; }}
+CASADI_SYMBOL_EXPORT void {nm}_incref(void) {{}}
+CASADI_SYMBOL_EXPORT void {nm}_decref(void) {{}}
+CASADI_SYMBOL_EXPORT casadi_int {nm}_n_in(void) {{ return {n_in}; }}
+CASADI_SYMBOL_EXPORT casadi_int {nm}_n_out(void) {{ return {n_out}; }}
+CASADI_SYMBOL_EXPORT casadi_real {nm}_default_in(casadi_int i) {{ (void) i; return 0; }}
+CASADI_SYMBOL_EXPORT const char* {nm}_name_in(casadi_int i) {{
+  static const char* names[{n_in}] = {{{names_in}}};
+  return i >= 0 && i < {n_in} ? names[i] : 0;
+}}
+CASADI_SYMBOL_EXPORT const char* {nm}_name_out(casadi_int i) {{
+  static const char* names[{n_out}] = {{{names_out}}};
+  return i >= 0 && i < {n_out} ? names[i] : 0;
+}}
+CASADI_SYMBOL_EXPORT const casadi_int* {nm}_sparsity_in(casadi_int i) {{
+  static const casadi_int* sp[{n_in}] = {{{", ".join(f"{nm}_s{i}" for i in range(n_in))}}};
+  return i >= 0 && i < {n_in} ? sp[i] : 0;
+}}
+CASADI_SYMBOL_EXPORT const casadi_int* {nm}_sparsity_out(casadi_int i) {{
+  static const casadi_int* sp[{n_out}] = {{{", ".join(f"{nm}_so{i}" for i in range(n_out))}}};
+  return i >= 0 && i < {n_out} ? sp[i] : 0;
+}}
+CASADI_SYMBOL_EXPORT int {nm}_work(casadi_int* sz_arg, casadi_int* sz_res, casadi_int* sz_iw, casadi_int* sz_w) {{
+  if (sz_arg) *sz_arg = {n_in + n_arg};
+  if (sz_res) *sz_res = {n_out + n_res};
+  if (sz_iw) *sz_iw = {n_iw};
+  if (sz_w) *sz_w = {n_w};
+  return 0;
+}}
+CASADI_SYMBOL_EXPORT int {nm}_work_bytes(casadi_int* sz_arg, casadi_int* sz_res, casadi_int* sz_iw,
+                                         casadi_int* sz_w) {{
+  if (sz_arg) *sz_arg = {n_in + n_arg} * sizeof(const casadi_real*);
+  if (sz_res) *sz_res = {n_out + n_res} * sizeof(casadi_real*);
+  if (sz_iw) *sz_iw = {n_iw} * sizeof(casadi_int);
+  if (sz_w) *sz_w = {n_w} * sizeof(casadi_real);
+  return 0;
+}}
+"""
 
     # -- scaling -------------------------------------------------------------------------------
     def scale_state(self, z: np.ndarray, u_prev: np.ndarray) -> np.ndarray:

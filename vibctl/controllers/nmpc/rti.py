@@ -14,6 +14,7 @@ from __future__ import annotations
 import math
 import time
 
+import casadi as ca
 import numpy as np
 
 from vibctl.native.calls import HPIPM_MODES, HpipmQP, NativeFunction
@@ -247,6 +248,43 @@ class RTISolver:
         # plugin's solves the QP on its own); a QP object set later (the export check's reference sets
         # one) puts the fast path in front too: ``feedback`` tests ``qp`` beside this flag
         self._fast_first = qp_solver in (NO_QP, CONDENSED_QP, IPM_QP)
+        self._fused = None  # the predictor and the first fast trial in one call (bind_prediction)
+
+    def bind_prediction(self, f: ca.Function, lib, theta: np.ndarray, aux: np.ndarray, u_applied: np.ndarray,
+                        pending: np.ndarray, zh: np.ndarray) -> None:
+        """Run a controller's predictor and the fast feedback's first trial in one native call from now on
+        (:meth:`predict_first_trial`): ``f`` and ``lib`` from :meth:`ShootingOCP.predict_feedback`, the
+        predictor's buffers (read and written in place: ``zh`` the predicted state, as the fast feedback's
+        ``zh0``).  Nothing without a library."""
+        if lib is None:
+            self._fused = None
+            return
+        nf = NativeFunction(f, lib)
+        for i, buf in enumerate((theta, aux, u_applied, pending, self.data, self.act)):
+            nf.set_input(i, buf)
+        nf.set_output(0, zh)
+        nf.set_output(1, self._fast_out)
+        self._fused = nf
+
+    @property
+    def fused_ready(self) -> bool:
+        """Whether :meth:`predict_first_trial` can stand for the predictor and the first trial of
+        :meth:`feedback`: a bound library, and the fast path in front of the QP solver."""
+        return self._fused is not None and self.fast_path and (self._fast_first or self.qp is not None)
+
+    def predict_first_trial(self) -> int:
+        """The bound predictor and, where theta and the predicted state pass their finiteness test, the
+        fast feedback's first trial on the loaded QP (after :meth:`prepare`, with :attr:`fused_ready`).
+
+        Returns 2 where the squares' sum of theta and the predicted state is not finite (nothing else
+        done: the caller tests their sums), else the trial's status for ``feedback(zh0, tried=...)``:
+        0, or 3 where the call failed."""
+        nf = self._fused
+        nf.inputs[6][0] = 1.0 if self._prep_shift else 0.0  # the guess moves on with the shifted plan
+        rc = nf.run()
+        if rc != 2:
+            self._prep_shift = False  # (moved in place: from now on the loaded QP's guess)
+        return rc
 
     def set_terminal(self, S: np.ndarray) -> None:
         """Terminal weight of the QPs prepared from now on (scaled, from :meth:`ShootingOCP.lqr`)."""
@@ -280,11 +318,12 @@ class RTISolver:
         v = self._check_view
         return (v is not None and math.isfinite(v.dot(v))) or math.isfinite(_sum(self._ric_view) + _sum(self.wbar))
 
-    def feedback(self, zh0: np.ndarray) -> tuple[np.ndarray, bool]:
+    def feedback(self, zh0: np.ndarray, tried: int | None = None) -> tuple[np.ndarray, bool]:
         """Solve the prepared QP for the state ``zh0``: first input (SI units) and success.
 
         First the compiled fast feedback: forward pass of the Riccati solution for the
-        guessed active set and its KKT check; if that fails, the QP solver.
+        guessed active set and its KKT check; if that fails, the QP solver.  ``tried``: the status of
+        the first fast trial where :meth:`predict_first_trial` ran it (its output in place).
         """
         nu = self._nu
         if self.fast_path and (self._fast_first or self.qp is not None):
@@ -299,7 +338,7 @@ class RTISolver:
                 self._prep_shift = False  # from now on act is the guess of the loaded QP, stage by stage
             bud = self.budget
             for k in range(self.max_corrections + 1):
-                if f.run() != 0:
+                if (f.run() if tried is None or k else tried) != 0:
                     break
                 if bud is not None:
                     self.ops += bud.fast
