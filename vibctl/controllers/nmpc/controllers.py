@@ -59,11 +59,12 @@ _any = np.logical_or.reduce  # ndarray.any's, the same way
 
 
 def _finite_sum(a: np.ndarray, b: np.ndarray, ab: np.ndarray | None = None) -> bool:
-    """``math.isfinite(a.sum() + b.sum())``, first by the squares' sums (two dot products, ``@``: the
-    matmul ufunc, without ``np.dot``'s Python dispatch): finite, every entry is finite and below 1e154,
-    so is the sum; else the sums themselves decide.  ``ab``: one array holding the entries of ``a`` and
-    ``b`` (the buffer both are views of): its squares' sum is the first test, one dot product
-    (``ndarray.dot``: the same product as ``@``, without the matmul ufunc's dispatch)."""
+    """``math.isfinite(a.sum() + b.sum())``, first by the squares' sums (two dot products, ``ndarray.dot``:
+    the BLAS product of ``@`` without the matmul ufunc's dispatch): finite, every entry is finite and below
+    1e154, so is the sum; else the sums themselves decide.  ``ab``: one array holding the entries of ``a``
+    and ``b`` (the buffer both are views of): its squares' sum is the first test, one dot product.  (The
+    controller's sample runs the same test inline, or the predictor's library runs its first part:
+    :meth:`~.rti.RTISolver.predict_first_trial`.)"""
     return math.isfinite(a.dot(a) + b.dot(b) if ab is None else ab.dot(ab)) or math.isfinite(_sum(a) + _sum(b))
 
 
