@@ -59,11 +59,13 @@ _any = np.logical_or.reduce  # ndarray.any's, the same way
 
 
 def _finite_sum(a: np.ndarray, b: np.ndarray, ab: np.ndarray | None = None) -> bool:
-    """``math.isfinite(a.sum() + b.sum())``, first by the squares' sums (two dot products, ``@``: the
-    matmul ufunc, without ``np.dot``'s Python dispatch): finite, every entry is finite and below 1e154,
-    so is the sum; else the sums themselves decide.  ``ab``: one array holding the entries of ``a`` and
-    ``b`` (the buffer both are views of): its squares' sum is the first test, one dot product."""
-    return math.isfinite(a @ a + b @ b if ab is None else ab @ ab) or math.isfinite(_sum(a) + _sum(b))
+    """``math.isfinite(a.sum() + b.sum())``, first by the squares' sums (two dot products, ``ndarray.dot``:
+    the BLAS product of ``@`` without the matmul ufunc's dispatch): finite, every entry is finite and below
+    1e154, so is the sum; else the sums themselves decide.  ``ab``: one array holding the entries of ``a``
+    and ``b`` (the buffer both are views of): its squares' sum is the first test, one dot product.  (The
+    controller's sample runs the same test inline, or the predictor's library runs its first part:
+    :meth:`~.rti.RTISolver.predict_first_trial`.)"""
+    return math.isfinite(a.dot(a) + b.dot(b) if ab is None else ab.dot(ab)) or math.isfinite(_sum(a) + _sum(b))
 
 
 def _float_bytes(a) -> bytes | None:
@@ -85,6 +87,7 @@ class _NMPC:
     settings_groups = SETTINGS_GROUPS  # constructor keyword -> settings class (flat names routed by the registry)
     _ends = None  # NMPCTension: its neighbours' torque trims through a strip end (vibctl.controllers.tail)
     _ends_now = None  # ... and this sample's (released, brake_Nm)
+    _lines_pending = False  # NMPCDrive: the tooth-line model still to switch to (_switch_lines)
 
     def __init__(self, ocp: OCPSettings = OCPSettings(), qp: QPSettings = QPSettings(),
                  runtime: RuntimeSettings = RuntimeSettings(), **flat):
@@ -104,6 +107,11 @@ class _NMPC:
     def _disturbance(self, obs) -> np.ndarray | None:
         return None
 
+    def _disturbance_entry(self) -> int | None:
+        """The entry of ``obs.d`` that :meth:`_disturbance` hands out alone (one float per sample), or
+        None (none, or more than one)."""
+        return None
+
     # -- interface -----------------------------------------------------------------------------
     def reset(self, ctx) -> None:
         """Build (or fetch from the caches) the prediction model, transcription and solvers."""
@@ -120,6 +128,8 @@ class _NMPC:
         rs = self.runtime_settings
         self._wall_budget = rs.deadline * float(ctx.dt) if rs.deadline_clock == "wall" else None
         self._solver, self._split = rs.solver, rs.split  # (read every sample)
+        self._time_budget = rs.time_budget
+        self._tol0 = rs.reprepare_tol == 0.0  # any change of the schedule prepares again (_schedule_changed)
         self._ready = True
 
     def _setup(self, pm: PredictionModel, built: dict | None = None) -> None:
@@ -163,10 +173,16 @@ class _NMPC:
         self._pre.set_input(0, self._th)
         self.rti.prep.set_input(1, self._th)
         self.rti.fast.set_input(1, self._pre.outputs[0])  # the fast feedback reads the predicted state in place
+        self.rti.bind_prediction(*self._pf, self._th, self._aux, self._u_applied, self._pending, self._pre.outputs[0])
         self._clip_tol = 1e-6 * ocp.Du
         # one input: the clipping's constants as floats (see _safe)
         self._safe_1 = ((float(self._du_max[0]), float(pm.u_lb[0]), float(pm.u_ub[0]), float(self._clip_tol[0]))
                         if pm.nu == 1 else None)
+        # one input, no looper rows, no strip end to release (NMPCTension's _ends, set after reset's
+        # _setup: tested per sample): the sample's input handled as a float from the clipping on, _u_prev
+        # its buffer (written in place: nothing else holds it), one delay sample at most
+        self._scalar = (self._safe_1 is not None and not self._loopers and self._pending.size <= 1
+                        and (pm.n_int == 0 or self._xi.size == 1))
         # where the input lands in the plant's inputs: a slice for consecutive indices
         ui = np.asarray(pm.u_index, dtype=int).ravel()
         self._u_slot = (slice(int(ui[0]), int(ui[0]) + ui.size)
@@ -181,6 +197,8 @@ class _NMPC:
         self._p_prep = None
         self._p_prep_bytes, self._p_prep_nan = b"", False  # its bytes, and whether it holds a NaN
         self._n_bad = 0
+        # the disturbance a single float read from obs.d (NMPCDrive's stand), the line observer's entry
+        self._d_entry = self._disturbance_entry() if pm.n_d == 1 and pm.line_d_index == 0 else None
 
     def _build(self, pm: PredictionModel) -> dict:
         """The solvers of prediction model ``pm`` (transcription, terminal weight, RTI, predictor):
@@ -209,6 +227,8 @@ class _NMPC:
         # state scaling and delay prediction (over the controller's sample, not the shooting interval)
         pre_f = ocp.predictor(n_delay, dt)
         pre = NativeFunction(*pre_f)
+        # the predictor and the fast feedback's first trial in one call (the samples that prepared before)
+        pf = ocp.predict_feedback(n_delay, dt) if rs.solver == "rti" and rs.split else (None, None)
         # the per-sample budget: operation counts of the compiled calls (the bound with "flops")
         limit = rs.deadline * dt * rs.flop_rate if rs.deadline_clock == "flops" else None
         if rs.solver == "rti" and rs.deadline_clock != "off":
@@ -218,24 +238,40 @@ class _NMPC:
                                  lead=oc.line_lead)
                     if pm.lines else None)
         return {"dt": dt, "pm": pm, "ocp": ocp, "theta_trim": theta_trim, "z_trim": z_trim, "S": S, "K": K,
-                "rti": rti, "n_delay": n_delay, "_pre": pre, "_line_obs": line_obs}
+                "rti": rti, "n_delay": n_delay, "_pre": pre, "_pf": pf, "_line_obs": line_obs}
 
     def _theta(self, obs, observe: bool = True) -> np.ndarray:
         """The parameter vector ``[x, p, d]`` of this sample (a buffer reused every sample)."""
+        i, d = self._d_entry, obs.d
+        if i is not None and observe and d.__class__ is np.ndarray and d.dtype == np.float64 and d.ndim == 1:
+            # one disturbance entry (_setup): what _disturbance hands out, as one float
+            y = d[i]
+            lo = self._line_obs
+            if lo is None:
+                self._th_d[0] = y
+            elif math.isfinite(y):
+                self._th_d[0] = lo.update_into(y, self._xd)
+            else:
+                self._th_d[0] = y
+                self._xd[:] = 0.0  # no usable disturbance estimate: no line prediction
+            self._th_x[...] = obs.x
+            self._th_p[...] = obs.p
+            return self._th
         d = self._disturbance(obs)
         th_d = self._th_d
-        th_d[:] = 0.0 if d is None else d
-        if self._line_obs is not None:
+        th_d[...] = 0.0 if d is None else d  # (an Ellipsis index: numpy's shortest path of a full copy)
+        lo = self._line_obs
+        if lo is not None:
             if d is None or not math.isfinite(float(d[0]) if d.size == 1 else _sum(d)):
                 self._xd[:] = 0.0  # no (usable) disturbance estimate: no line prediction
             else:
                 k = self.pm.line_d_index  # the entry the lines belong to: replaced by its slow part
                 if observe:
-                    th_d[k] = self._line_obs.update_into(th_d[k], self._xd)
+                    th_d[k] = lo.update_into(th_d[k], self._xd)
                 else:
-                    th_d[k] = self._line_obs.x[0]
-        self._th_x[:] = obs.x
-        self._th_p[:] = obs.p
+                    th_d[k] = lo.x[0]
+        self._th_x[...] = obs.x
+        self._th_p[...] = obs.p
         return self._th
 
     def _state(self, obs) -> np.ndarray:
@@ -316,20 +352,46 @@ class _NMPC:
         return u
 
     def __call__(self, obs) -> np.ndarray:
+        if self._lines_pending and obs.d is not None:
+            self._switch_lines()  # (NMPCDrive: once, at the first sample with a disturbance estimate)
         t0 = _clock()
         if not self._ready:
             raise RuntimeError(f"{self.name}: call reset(ctx) before the first sample")
         if self._ends is not None:  # neighbours' torque trims released while a strip end passes (tail.py)
             self._ends_now = self._ends.update(obs.p, self._ends.speeds(obs), obs.t)
         theta = self._theta(obs)
-        zh = self._predicted_state(theta)
         rti = self.rti
         solver, split = self._solver, self._split
-        finite = _finite_sum(theta, zh, self._th_zh if theta is self._th and zh is self._pre.outputs[0] else None)
         t_fb = t_prep = 0.0
         ok = False
         u = None
+        p = obs.p
         pb = _NO_BYTES
+        p_new = tried = None
+        pre = self._pre
+        zh = pre.outputs[0]
+        thzh = self._th_zh
+        rc = -1
+        if split and self._prepared and self._plan_ok and solver == "rti" and self._p_prep is not None:
+            # the schedule test first (the bytes taken once for it and the preparation's record below):
+            # unchanged, the QP prepared after the last sample holds, and the predictor and the fast
+            # feedback's first trial on it run in one call (RTISolver.predict_first_trial)
+            pb = p.tobytes() if p.__class__ is np.ndarray and p.dtype == np.float64 else None
+            if self._tol0 and pb is not None and pb == self._p_prep_bytes and p.shape == self._p_prep.shape:
+                p_new = self._p_prep_nan  # (_schedule_changed's first test: the same bits)
+            else:
+                p_new = self._schedule_changed(p, pb)
+            if not p_new and rti.fused_ready:
+                tf = _clock()
+                rc = rti.predict_first_trial()
+                if rc != 2:
+                    tried = rc  # theta and the predicted state finite: the trial ran
+                    t_fb = _clock() - tf  # (the feedback's time, the predictor's with it)
+        if rc == -1 and pre.run() != 0:
+            # the predicted state (_predicted_state, inlined: theta is the bound parameter buffer), written
+            # behind theta in one buffer: one finiteness test of both (_finite_sum's, on that buffer)
+            zh[:] = np.nan
+        finite = tried is not None or math.isfinite(thzh.dot(thzh)) or math.isfinite(_sum(theta) + _sum(zh))
         if solver == "lqr":
             if finite:
                 u = self._lqr(zh, theta)
@@ -348,9 +410,12 @@ class _NMPC:
             # schedule changed since (strip events), so the event is seen at its sample
             if self._p_prep is None:
                 p_new = True
-            else:  # (the schedule's bytes, taken once for this test and the preparation's record below)
-                pb = _float_bytes(obs.p)
-                p_new = self._schedule_changed(obs.p, pb)
+            elif p_new is None:  # (the schedule's bytes, taken once for this test and the preparation's record below)
+                pb = p.tobytes() if p.__class__ is np.ndarray and p.dtype == np.float64 else None
+                if self._tol0 and pb is not None and pb == self._p_prep_bytes and p.shape == self._p_prep.shape:
+                    p_new = self._p_prep_nan  # (_schedule_changed's first test: the same bits)
+                else:
+                    p_new = self._schedule_changed(p, pb)
             bud = rti.budget
             if bud is not None:  # the sample's budget: the prediction and the next preparation first
                 rti.ops = self._ops_start
@@ -359,15 +424,15 @@ class _NMPC:
                     rti.wall_deadline = t0 + self._wall_budget
             if self._plan_ok and (not self._prepared or not split or p_new):
                 tp = _clock()
-                self._prepared = rti.prepare(theta, shift=self._shift)  # the plan w is unchanged
+                self._prepared = rti.prepare(theta, self._shift)  # the plan w is unchanged
                 t_prep += _clock() - tp
                 if bud is not None:
                     rti.ops += bud.prep
             if self._prepared:
                 tf = _clock()
-                u, ok = rti.feedback(zh)
-                t_fb = _clock() - tf
-                budget = self.runtime_settings.time_budget
+                u, ok = rti.feedback(zh, tried)
+                t_fb += _clock() - tf
+                budget = self._time_budget
                 if bud is not None and rti.budget_hit:
                     self.deadline_misses += 1  # the budget stopped the corrections or the QP solver
                 elif ok and (rti.wall_deadline is not None or budget is not None) and \
@@ -396,29 +461,55 @@ class _NMPC:
                     rti.hold()  # the shifted previous plan stays the plan
                 else:
                     self._plan_ok = False
-        u = self._safe(np.asarray(u, float))
-        if self._loopers:
-            dead = np.asarray(obs.p)[self._looper_present] < 0.5
-            if dead.any():
-                u = u.copy()
-                u[self._looper_rows[dead]] = 0.0
         brake = None
-        if self._ends is not None:  # (this sample's, from above)
-            free, brake = self._ends_now
-            if free.any():
-                u = u.copy()
-                u[self._ends_rows[free]] = 0.0
-        self._u_prev = u
-        ua, pend = self._u_applied, self._pending
-        if pend.size:  # the oldest waiting input is applied during this sample, u waits
-            nu = self._nu
-            ua[:] = pend[:nu]
-            if pend.size > nu:
-                pend[:-nu] = pend[nu:]  # (numpy copies overlapping views as if through a temporary)
-            pend[-nu:] = u
+        if self._scalar and self._ends is None:
+            # one input (_setup): _safe's clipping on floats, the input kept in _u_prev's buffer, the
+            # delay line and the input integral's update on floats (the same roundings)
+            du0, lb, ub, tol = self._safe_1
+            up = self._u_prev
+            u0, up0 = float(u[0]), float(up[0])
+            v0 = u0 if math.isfinite(u0) else up0
+            lo, hi = up0 - du0, up0 + du0
+            lo = lo if lo >= lb else lb
+            hi = hi if hi <= ub else ub
+            v0 = v0 if v0 >= lo else lo
+            v0 = v0 if v0 <= hi else hi
+            if not abs(v0 - u0) <= tol:
+                self.clipped += 1
+            up[0] = v0
+            ua, pend = self._u_applied, self._pending
+            if pend.size:  # the waiting input is applied during this sample, v0 waits
+                ua[0] = pend[0]
+                pend[0] = v0
+            else:
+                ua[0] = v0
+            xi = self._xi
+            if xi.size:  # (_advance_aux's update on floats)
+                xi[0] = xi[0] * self._aux_a + self._aux_b * float(ua[0])
+            u = v0
         else:
-            ua[:] = u
-        self._advance_aux(ua)
+            u = self._safe(np.asarray(u, float))
+            if self._loopers:
+                dead = np.asarray(p)[self._looper_present] < 0.5
+                if dead.any():
+                    u = u.copy()
+                    u[self._looper_rows[dead]] = 0.0
+            if self._ends is not None:  # (this sample's, from above)
+                free, brake = self._ends_now
+                if free.any():
+                    u = u.copy()
+                    u[self._ends_rows[free]] = 0.0
+            self._u_prev = u
+            ua, pend = self._u_applied, self._pending
+            if pend.size:  # the oldest waiting input is applied during this sample, u waits
+                nu = self._nu
+                ua[:] = pend[:nu]
+                if pend.size > nu:
+                    pend[:-nu] = pend[nu:]  # (numpy copies overlapping views as if through a temporary)
+                pend[-nu:] = u
+            else:
+                ua[:] = u
+            self._advance_aux(ua)
         # the plan moves on by one shooting interval every `interval` samples (in between, the next
         # QP starts from the same linearization point, at most interval - 1 samples old)
         self._since_shift += 1
@@ -428,8 +519,9 @@ class _NMPC:
         if solver == "rti" and split and finite and self._plan_ok:
             # preparation of the next sample, after this sample's input is out
             tp = _clock()
-            self._keep_schedule(obs.p, pb)
-            self._prepared = rti.prepare(theta, shift=self._shift)
+            if pb is _NO_BYTES or pb is None or pb != self._p_prep_bytes:  # (the same bytes: kept already)
+                self._keep_schedule(p, pb)
+            self._prepared = rti.prepare(theta, self._shift)
             t_prep += _clock() - tp
             if not self._prepared:
                 self._plan_ok = False
@@ -737,6 +829,9 @@ class NMPCDrive(_NMPC):
         i = self._i_stand
         return d[i:i + 1]
 
+    def _disturbance_entry(self) -> int | None:
+        return self._i_stand
+
     def _damped_stand(self) -> tuple[str | None, int | None]:
         return self._stand, self._i_stand
 
@@ -757,16 +852,14 @@ class NMPCDrive(_NMPC):
             if lines:
                 self._setup(self._prediction_model(ctx.model, ctx.trim, lines))
 
-    def __call__(self, obs) -> np.ndarray:
-        if self._lines_pending and obs.d is not None:
-            # a disturbance estimate is there: switch (once) to the model with the tooth-line
-            # internal model; without an estimator the line states would stay zero.  Its solvers
-            # were built in reset: the switch costs no time at the sample
-            self._lines_pending = False
-            if self._with_lines is not None and self._ready:
-                self._setup(self._with_lines["pm"], self._with_lines)
-            self._with_lines = None
-        return _NMPC.__call__(self, obs)
+    def _switch_lines(self) -> None:
+        """A disturbance estimate is there (the sample's ``obs.d``): switch (once) to the model with the
+        tooth-line internal model; without an estimator the line states would stay zero.  Its solvers
+        were built in reset: the switch costs no time at the sample (and is not counted in its time)."""
+        self._lines_pending = False
+        if self._with_lines is not None and self._ready:
+            self._setup(self._with_lines["pm"], self._with_lines)
+        self._with_lines = None
 
     def reset(self, ctx) -> None:
         self._lines_pending = self.lines is None

@@ -14,6 +14,7 @@ from __future__ import annotations
 import math
 import time
 
+import casadi as ca
 import numpy as np
 
 from vibctl.native.calls import HPIPM_MODES, HpipmQP, NativeFunction
@@ -32,6 +33,7 @@ IPM_QP = "ipm"  # qp_solver: the Riccati-based interior point compiled in one fu
 
 _sum = np.add.reduce  # ndarray.sum's reduction without its Python wrapper (the same sum, bit for bit)
 _max = np.maximum.reduce
+_add = np.add
 
 SLACK_ACTIVE = 1e-6  # a plan's slack above this (units of its dimensionless row) guesses the soft row
 # active; an interior-point solution leaves inactive rows' slacks at about the QP tolerance
@@ -107,6 +109,7 @@ class RTISolver:
         self.ocp = ocp
         self.qp_solver = qp_solver
         self.prep = NativeFunction(ocp.prep, ocp.libs.get("prep"))
+        self._prep_tested = self.prep.native  # its library tests the data's finiteness (see prepare)
         self.shift = NativeFunction(ocp.shift, ocp.libs.get("shift"))
         self.equilibrium = NativeFunction(ocp.equilibrium, ocp.libs.get("equilibrium"))
         self.rollout = NativeFunction(ocp.rollout, ocp.libs.get("rollout"))
@@ -245,6 +248,43 @@ class RTISolver:
         # plugin's solves the QP on its own); a QP object set later (the export check's reference sets
         # one) puts the fast path in front too: ``feedback`` tests ``qp`` beside this flag
         self._fast_first = qp_solver in (NO_QP, CONDENSED_QP, IPM_QP)
+        self._fused = None  # the predictor and the first fast trial in one call (bind_prediction)
+
+    def bind_prediction(self, f: ca.Function, lib, theta: np.ndarray, aux: np.ndarray, u_applied: np.ndarray,
+                        pending: np.ndarray, zh: np.ndarray) -> None:
+        """Run a controller's predictor and the fast feedback's first trial in one native call from now on
+        (:meth:`predict_first_trial`): ``f`` and ``lib`` from :meth:`ShootingOCP.predict_feedback`, the
+        predictor's buffers (read and written in place: ``zh`` the predicted state, as the fast feedback's
+        ``zh0``).  Nothing without a library."""
+        if lib is None:
+            self._fused = None
+            return
+        nf = NativeFunction(f, lib)
+        for i, buf in enumerate((theta, aux, u_applied, pending, self.data, self.act)):
+            nf.set_input(i, buf)
+        nf.set_output(0, zh)
+        nf.set_output(1, self._fast_out)
+        self._fused = nf
+
+    @property
+    def fused_ready(self) -> bool:
+        """Whether :meth:`predict_first_trial` can stand for the predictor and the first trial of
+        :meth:`feedback`: a bound library, and the fast path in front of the QP solver."""
+        return self._fused is not None and self.fast_path and (self._fast_first or self.qp is not None)
+
+    def predict_first_trial(self) -> int:
+        """The bound predictor and, where theta and the predicted state pass their finiteness test, the
+        fast feedback's first trial on the loaded QP (after :meth:`prepare`, with :attr:`fused_ready`).
+
+        Returns 2 where the squares' sum of theta and the predicted state is not finite (nothing else
+        done: the caller tests their sums), else the trial's status for ``feedback(zh0, tried=...)``:
+        0, or 3 where the call failed."""
+        nf = self._fused
+        nf.inputs[6][0] = 1.0 if self._prep_shift else 0.0  # the guess moves on with the shifted plan
+        rc = nf.run()
+        if rc != 2:
+            self._prep_shift = False  # (moved in place: from now on the loaded QP's guess)
+        return rc
 
     def set_terminal(self, S: np.ndarray) -> None:
         """Terminal weight of the QPs prepared from now on (scaled, from :meth:`ShootingOCP.lqr`)."""
@@ -265,18 +305,25 @@ class RTISolver:
         self._loaded = False
         # a non-finite QP entry reaches the Riccati blocks (every field the solvers read enters them,
         # with symbolic selectors: 0 * nan is nan); one sum over them and the linearization point tests it.
-        # First the squares' sum of the view over both (one dot product, ``@``): finite, every entry is
-        # finite and below 1e154, so is that sum; else the sum itself decides
-        if p.run() != 0:
+        # First the squares' sum of the view over both: finite, every entry is finite and below 1e154, so
+        # is that sum; else the sum itself decides.  The transcription's library sums the squares itself,
+        # on the data it has just written (ShootingOCP._prep_source: status 2 where that sum is not
+        # finite); without it, one dot product here (``ndarray.dot``: ``@``'s product without the matmul
+        # ufunc's dispatch)
+        rc = p.run()
+        if self._prep_tested:
+            return rc == 0 or (rc == 2 and math.isfinite(_sum(self._ric_view) + _sum(self.wbar)))
+        if rc != 0:
             return False
         v = self._check_view
-        return (v is not None and math.isfinite(v @ v)) or math.isfinite(_sum(self._ric_view) + _sum(self.wbar))
+        return (v is not None and math.isfinite(v.dot(v))) or math.isfinite(_sum(self._ric_view) + _sum(self.wbar))
 
-    def feedback(self, zh0: np.ndarray) -> tuple[np.ndarray, bool]:
+    def feedback(self, zh0: np.ndarray, tried: int | None = None) -> tuple[np.ndarray, bool]:
         """Solve the prepared QP for the state ``zh0``: first input (SI units) and success.
 
         First the compiled fast feedback: forward pass of the Riccati solution for the
-        guessed active set and its KKT check; if that fails, the QP solver.
+        guessed active set and its KKT check; if that fails, the QP solver.  ``tried``: the status of
+        the first fast trial where :meth:`predict_first_trial` ran it (its output in place).
         """
         nu = self._nu
         if self.fast_path and (self._fast_first or self.qp is not None):
@@ -287,14 +334,11 @@ class RTISolver:
             a1, a2 = self._act_1, self._act_2  # the guesses one and two corrections back
             if self._prep_shift:  # the preparation factorized the guess shifted by one stage
                 head, tail = self._shift_views  # act[:-na], act[na:]: the last stage's guess kept
-                head[:] = tail  # (numpy copies overlapping views as if through a temporary)
-                a1[:] = self.act  # from now on the guess of the loaded QP, stage by stage
-                self._prep_shift = False
-            else:
-                a1[:] = self.act
+                head[...] = tail  # (numpy copies overlapping views as if through a temporary)
+                self._prep_shift = False  # from now on act is the guess of the loaded QP, stage by stage
             bud = self.budget
             for k in range(self.max_corrections + 1):
-                if f.run() != 0:
+                if (f.run() if tried is None or k else tried) != 0:
                     break
                 if bud is not None:
                     self.ops += bud.fast
@@ -309,6 +353,8 @@ class RTISolver:
                     break  # a hard path row is violated: the guess cannot hold it, the QP solver does
                 if self._out_of_budget(bud.ric + bud.fast + bud.qp_reserve if bud is not None else 0):
                     break  # the next correction does not fit in the sample's budget: the QP solver (if it fits)
+                if not k:  # the guess one correction back: the one the loaded QP was factorized for
+                    a1[...] = self.act  # (unchanged since the first trial; copied only where one follows)
                 self.act[:] = self._fast_next  # the corrected guess (computed with the trial)
                 if np.array_equal(self.act, a1) or (k and np.array_equal(self.act, a2)):
                     break  # the guess stalls or cycles (e.g. a bound and a rate limit both active): the QP solver
@@ -398,8 +444,8 @@ class RTISolver:
         """The solved QP step becomes the plan; its active input bounds the next guess."""
         if self._lq:
             self.iterations = 0
-            np.add(self.wbar, self._fast_dw, out=self.w)
-            self.act[:] = self._fast_next  # the guess at the accepted solution (its check passed)
+            _add(self.wbar, self._fast_dw, self.w)
+            self.act[...] = self._fast_next  # the guess at the accepted solution (its check passed)
             return
         if self.qp is not None:
             self.iterations = self.qp.iterations
