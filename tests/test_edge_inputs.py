@@ -324,7 +324,7 @@ def test_the_handler_is_put_back_after_the_command(tmp_path):
     assert signal.getsignal(signal.SIGINT) is before
 
 
-@pytest.mark.parametrize("delay", [0.2, 0.5, 1.0])
+@pytest.mark.parametrize("delay", [0.05, 0.2, 0.5, 1.0])  # 0.05 s: while the command line still loads
 def test_ctrl_c_while_functions_compile(tmp_path, delay):
     import os
     import signal

@@ -32,7 +32,7 @@ LAYERS = (
                   "vibctl.identification.fit_solver", "vibctl.identification.fit_result")),
     # studies: sweep, spec, cases, runner, store, linear
     ("uses runs", ("vibctl.studies", "vibctl.bench", "vibctl.reports", "vibctl.export")),
-    ("top", ("vibctl.testing", "vibctl.cli", "vibctl.__main__")),
+    ("top", ("vibctl.testing", "vibctl.cli", "vibctl.launch", "vibctl.__main__")),
 )
 # within "closed loop": the simulator knows controllers and estimators only through loop.contracts
 SIMULATOR, NOT_FROM_SIMULATOR = "vibctl.loop.simulate", ("vibctl.controllers", "vibctl.estimation")
