@@ -22,10 +22,10 @@ from vibctl.estimation.ekf import (
     MillEKF,
     augmented_rhs,
     augmented_step,
-    consistency_runs,
     expected_load_rate,
     nominal_torques,
 )
+from vibctl.estimation.consistency import consistency_runs
 from vibctl.plant.params import ParameterError
 from vibctl.loop.scenarios import get_scenario
 from vibctl.loop.simulate import SensorModel, measurement_names, simulate
@@ -168,7 +168,7 @@ def test_missing_readings_are_left_out_of_the_update(f3_model):
     x_nan, _ = est.update(np.array([z[0], np.nan]), tr.u, tr.p, 1e-3)
     # the reference: the same prediction, then an update with the speed row only
     ref.ekf.predict(tr.u, tr.p, 0.0)
-    ref.ekf._joseph(z[:1, None], ref.H[:1], ref.R[:1, :1], ref.H[:1] @ ref.x)
+    ref.ekf.joseph_update(z[:1, None], ref.H[:1], ref.R[:1, :1], ref.H[:1] @ ref.x)
     assert np.all(np.isfinite(x_nan))
     np.testing.assert_allclose(x_nan, ref.x[: f3_model.nx, 0], rtol=1e-12)
 

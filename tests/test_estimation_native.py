@@ -146,7 +146,7 @@ def test_native_sample_takes_any_input_form_alike(field_record):
 def test_compiled_and_interpreted_sample_agree_bit_for_bit(field_record):
     """The library is built without fused multiply-adds: it computes what CasADi's virtual machine
     computes (the path without a compiler), so runs with and without compiled code agree."""
-    from vibctl.estimation.ekf import _NativeSample
+    from vibctl.estimation.sample import NativeSample
 
     rec = field_record
     ctx = rec.ctx
@@ -155,7 +155,7 @@ def test_compiled_and_interpreted_sample_agree_bit_for_bit(field_record):
     b.reset(ctx, rec.y_names)
     assert a.is_compiled
     st, par = b._nat.cur.copy(), b._nat.params.copy()
-    b._nat = _NativeSample(b._nat._fa.f, None, b._nat.layout)  # the same function, no library
+    b._nat = NativeSample(b._nat._fa.f, None, b._nat.layout)  # the same function, no library
     b._nat.cur[:], b._nat.params[:] = st, par
     assert b.is_native and not b.is_compiled
     for y, u, p, t, applied in rec.calls[:700]:  # through the spike (4.3 s) and the dropout (4.4 s)

@@ -37,7 +37,8 @@ from vibctl.plant.model import build_model
 from vibctl.plant.presets import load_preset
 from vibctl.loop.scenarios import get_scenario
 from vibctl.loop.simulate import simulate
-from vibctl.estimation.ekf import consistency_runs, EKFTuning, nominal_torques
+from vibctl.estimation.consistency import consistency_runs
+from vibctl.estimation.ekf import EKFTuning, nominal_torques
 from vibctl.plant.trim import trim
 from vibctl.analysis.metrics import compute_metrics
 from vibctl.loop.simulate import SensorModel

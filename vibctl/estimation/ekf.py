@@ -52,68 +52,28 @@ have shape ``(m,)`` or ``(m, 1)``: filterpy's generic update broadcasts a flat
 and silently returns an ``(n, m)`` "state"; here the boundary reshapes, and a
 wrong size raises :class:`~vibctl.plant.params.ParameterError`.
 
-**Measurement noise R** (diagonal, from the :class:`~vibctl.loop.simulate.SensorModel`):
-motor speed ``omega_noise**2 + q**2 / 12`` with the encoder quantum
-``q = 2 pi / (encoder_counts dt)`` (uniform rounding error; 2.64e-3 rad/s std
-with the defaults); motor torque ``torque_noise**2`` (1e4 N m); tension
-``(tension_noise sigma_ref)**2``; looper angle ``angle_noise**2``.
+The noise models (``Q``, ``R``, ``P0``) and their values are in :mod:`vibctl.estimation.tuning`.
 
-**Process noise Q** (diagonal; standard deviations per 1 ms sample, scaled by
-``dt / 1 ms`` in variance for other sample times; ``T_nom = P R mu(w_r)`` is the
-stand's nominal rolling torque; fields of :class:`EKFTuning`):
+**Where to read.** This module holds :class:`MillEKF`, the estimator the simulator runs, and
+:class:`EKFExportDescription`, the set-up filter as the C export generates it; start at
+:meth:`MillEKF.reset`, then :meth:`MillEKF.update`.  Its parts, by role:
 
-* ``d``: ``max(load_rw_gain r_S 1 ms, load_rw_floor T_nom)``.  ``r_S``
-  (:func:`expected_load_rate`) is the rms rate of change of the load torque the
-  excitation-free model misses, from the stand's documented excitation (tooth
-  modulation ``kappa``, tension ripples ``zeta_B``, ``zeta_F``); it matches the
-  simulated one (1.32e-3 vs 1.33e-3 T_nom per ms on csp-f3, 1.68e-3 vs 1.69e-3
-  on F3 of csp-f2-f4).  ``load_rw_gain = 20``: a random walk follows the
-  17 Hz tooth lines only with a phase lag, and the lag decides whether a
-  feedforward of ``d`` helps.  Lag of ``d_hat`` at 16.8 / 18.4 Hz on csp-f2-f4
-  ``steady`` (``pi``), and F3 oscillation after ``tail-out`` under
-  ``LQRDrive`` + EKF as a fraction of ``pi`` (LQRDrive of 2026-12-12; state
-  feedback, which has no ``d``: 0.27; the EKF with its ``d`` withheld: 0.27):
-  gain 1.5: 62 / 69 deg, 0.47 (the feedforward adds to the oscillation);
-  gain 10: 32 / 37 deg, 0.31; gain 20: 25 / 29 deg, 0.27; gain 80: 14 / 20 deg,
-  0.23.  20 is the smallest gain with a lag <= 30 deg (a feedforward then
-  cancels about half of a line); its shaft-torque error stays well inside the
-  2 % target (F3 of csp-f2-f4 / csp-f3: 0.40 % / 0.60 %; gain 1.5: 0.26 % /
-  0.53 %; gain 80: 0.57 % / 1.0 %); the price is a wide-band ``d_hat`` (noise about 3 % of T_nom rms at
-  gain 20, 9 % at gain 80: filter it to the band you use) and a conservative
-  covariance of the load-side states (NEES below its chi-square band on the
-  real plant, NIS inside).  Gain 1.5 is the value where the NEES is
-  consistent on the real plant.  The floor ``1e-4 T_nom`` (about 0.1 T_nom/s
-  of drift) serves stands without excitation data.
-* ``w_M``: ``motor_torque_noise T_nom dt / J_M`` with the default
-  ``max(xi / sqrt(2), 2e-3)``: the 1 % air-gap torque ripple at 300 Hz the
-  model does not know (rms ``xi / sqrt(2)``, per sample 8.6e-4 rad/s of speed
-  change on F3) as a white motor-side torque; the floor stands for
-  unmodelled motor-side torques of stands without ripple data.
-* ``w_L`` (1e-5 rad/s): only the within-sample change of the true load torque,
-  ``dd/dt dt^2 / (2 J_L) < 1e-5`` rad/s; the load uncertainty is in ``d``.
-* twist (1e-7 rad, about 1 N m of shaft torque): a kinematic integral of the
-  speeds, exact up to the RK4 error.
-* motor torque (1e-4 T_nom) and speed integrator (1e-5 T_nom): the current
-  loop and the speed PI are modelled exactly (the PI is basic automation in the
-  plant); the floors keep ``P`` positive definite.
-* tension (1e-5 sigma_ref), looper angle / rate / integrator (1e-6 rad,
-  1e-5 rad/s, 1e-6 m/s): mass flow and looper dynamics are exact once the
-  roll speeds are known.
+* :mod:`vibctl.estimation.tuning`: :class:`EKFTuning`, the compiled prediction
+  :func:`augmented_step` and the covariances :func:`process_noise`, :func:`initial_covariance`,
+  :func:`measurement_noise` (with their reasons and measurements);
+* :mod:`vibctl.estimation.reference`: :class:`DriveEKF`, the numpy filter of the reference path;
+* :mod:`vibctl.estimation.sample`: the one-call sample under field conditions
+  (:class:`~vibctl.estimation.sample.NativeSample`) and its CasADi program
+  (:class:`EKFSampleProgram`, the compiled closed loop's);
+* :mod:`vibctl.estimation.ekf_numerics`: the CasADi functions both this filter and the C export
+  are built from;
+* :mod:`vibctl.estimation.consistency`: the NEES / NIS study of the filter
+  (:func:`~vibctl.estimation.consistency.consistency_runs`): with its own assumptions true, the
+  ensemble NEES and NIS lie in their 95 % chi-square bands; on the real plant the filter is never
+  overconfident.
 
-**Initial covariance P0** (standard deviations): twist 20 % of the nominal
-twist ``T_nom / K``, roll speed 1 %, motor speed 0.1 %, motor torque 1 %, speed
-integrator 2 % of ``T_nom``, ``d`` 5 % of ``T_nom``, tension 5 % of its set
-point, looper angle and rate 0.02 rad (/s), looper integrator 0.01 m/s.
-
-**Consistency** (:func:`consistency_runs`, 20 seeds, initial errors drawn from
-``P0``): with the filter's own assumptions true (``truth="model"``, tuning
-``load_rw_gain=1.5`` so that the truth's random walk stays physical) the
-ensemble NEES and NIS lie in their two-sided 95 % chi-square bands at about
-95 % of the samples, which checks the Jacobian, the Joseph update and the
-noise bookkeeping; on the real plant the NIS stays in its band and the NEES
-below the band's upper end (the filter is never overconfident); the
-``load_rw_gain=1.5`` tuning puts the real-plant NEES inside the band too.
-``vibctl.bench.ekf.ekf_study()`` prints every figure.
+This module re-exports the names of ``tuning``, ``reference`` and ``sample`` its importers read
+from it (``from vibctl.estimation.ekf import EKFTuning, DriveEKF, ...``).
 
 Examples
 --------
@@ -132,27 +92,24 @@ from __future__ import annotations
 
 import functools
 import math
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 
-import casadi as ca
 import numpy as np
 import scipy.stats
-from filterpy.kalman import ExtendedKalmanFilter
 
-from vibctl.native.build import compiled
-from vibctl.loop.contracts import Context
 from vibctl.estimation.ekf_numerics import (SampleLayout, augmented_rhs, augmented_step_function, bias_step_function,
-                                            ekf_sample, lower_index)
-from vibctl.plant.model import MillModel, stand_tensions
-from vibctl.plant.params import ParameterError
-from vibctl.loop.sensors import SensorModel
-from vibctl.loop.sensors import Sensors
-from vibctl.loop.stepping import compiled_step
-from vibctl.plant.trim import trim as _trim, trim as solve_trim, TrimError
-from vibctl.native.build import cflags, native_library
-from vibctl.estimation.ekf_numerics import load_feedforward_function
+                                            ekf_sample, load_feedforward_function, lower_index)
+from vibctl.estimation.reference import DriveEKF, as_column
+from vibctl.estimation.sample import EKFSampleProgram, NativeSample, Predictor, as_flat, unpack_index
+from vibctl.estimation.tuning import (EKFTuning, augmented_step, expected_load_rate, initial_covariance,
+                                      measurement_noise, nominal_torques, owner_signal, process_noise,
+                                      torque_bias_stands)
 from vibctl.loop.automation import load_feedforward
-from vibctl.native.calls import NativeFunction
+from vibctl.loop.contracts import Context
+from vibctl.loop.sensors import SensorModel
+from vibctl.native.build import cflags, native_library
+from vibctl.plant.params import ParameterError
+from vibctl.plant.trim import TrimError, trim as solve_trim
 
 __all__ = [
     "EKFTuning",
@@ -169,452 +126,10 @@ __all__ = [
     "nominal_torques",
     "expected_load_rate",
     "torque_bias_stands",
-    "ConsistencyResult",
-    "consistency_runs",
 ]
 
-DT_REF = 1e-3  # s: the sample time the per-sample tuning values refer to
 GATE_MS_RATE = 0.02  # per sample: the innovation gate's running mean square (about 50 samples)
 _ndarray = np.ndarray
-
-
-@dataclass(frozen=True)
-class EKFTuning:
-    """Process noise and initial uncertainty of :class:`MillEKF` (see the module docstring).
-
-    Values are standard deviations; the per-sample ones refer to a 1 ms sample.
-    ``T_nom`` is a stand's nominal rolling torque (:func:`nominal_torques`).
-
-    Parameters
-    ----------
-    load_rw : random-walk increment of ``d`` per sample / T_nom (1), the same for
-        every stand; ``None`` (default) derives it per stand:
-        ``max(load_rw_gain r_S 1 ms, load_rw_floor T_nom)`` with ``r_S`` from
-        :func:`expected_load_rate`.
-    load_rw_gain : multiple of the expected load-torque rate (1); 20 keeps the lag
-        of ``d_hat`` at the tooth lines <= 30 deg, 1.5 makes the NEES consistent
-        on the real plant (module docstring).
-    load_rw_floor : floor of the derived increment / T_nom (1).
-    motor_torque_noise : unmodelled motor-side torque rms / T_nom (1); ``None``
-        uses ``max(xi / sqrt(2), motor_torque_floor)`` per stand.
-    motor_torque_floor : floor of the default ``motor_torque_noise`` (1).
-    roll_speed : roll-speed process noise per sample (rad/s).
-    twist : twist process noise per sample (rad).
-    actuator : motor-torque state noise per sample / T_nom (1).
-    speed_int : speed-integrator noise per sample / T_nom (1).
-    tension : tension noise per sample / sigma_ref (1).
-    looper_angle, looper_rate, looper_int : per sample (rad, rad/s, m/s).
-    p0_twist : initial twist std / nominal twist T_nom / K (1).
-    p0_omega_M, p0_omega_L : initial speed std / speed set point (1).
-    p0_motor_torque, p0_speed_int, p0_load : initial std / T_nom (1).
-    p0_tension : initial std / sigma_ref (1).
-    p0_looper_angle, p0_looper_rate, p0_looper_int : initial std (rad, rad/s, m/s).
-    torque_reading_scale : multiple of the sensor's torque noise taken as the motor-torque
-        readings' standard deviation (1), in (0, inf).
-    torque_bias_rw : random-walk increment per sample / T_nom (1) of a bias state per
-        motor-torque reading (``y = T_M + b``: a gain error ``g`` of the torque-from-current
-        model reads ``g T_M`` too much, which the bias takes instead of ``d``); 0 (default)
-        leaves the bias states out (:func:`torque_bias_stands`).
-    p0_torque_bias : initial std of the bias / T_nom (1); 0.05 covers a 5 % gain error at
-        nominal torque.
-    """
-
-    load_rw: float | None = None
-    load_rw_gain: float = 20.0
-    load_rw_floor: float = 1e-4
-    motor_torque_noise: float | None = None
-    motor_torque_floor: float = 2e-3
-    roll_speed: float = 1e-5
-    twist: float = 1e-7
-    actuator: float = 1e-4
-    speed_int: float = 1e-5
-    tension: float = 1e-5
-    looper_angle: float = 1e-6
-    looper_rate: float = 1e-5
-    looper_int: float = 1e-6
-    p0_twist: float = 0.2
-    p0_omega_M: float = 1e-3
-    p0_omega_L: float = 0.01
-    p0_motor_torque: float = 0.01
-    p0_speed_int: float = 0.02
-    p0_load: float = 0.05
-    p0_tension: float = 0.05
-    p0_looper_angle: float = 0.02
-    p0_looper_rate: float = 0.02
-    p0_looper_int: float = 0.01
-    torque_reading_scale: float = 1.0
-    torque_bias_rw: float = 0.0
-    p0_torque_bias: float = 0.05
-
-    def __post_init__(self):
-        for fld in fields(self):
-            v = getattr(self, fld.name)
-            if v is None and fld.name in ("motor_torque_noise", "load_rw"):
-                continue
-            try:
-                ok = math.isfinite(float(v)) and float(v) >= 0
-            except (TypeError, ValueError):
-                ok = False
-            if not ok:
-                raise ParameterError(f"EKFTuning.{fld.name}={v!r} must be a finite number >= 0")
-        if not self.torque_reading_scale > 0:
-            raise ParameterError(f"EKFTuning.torque_reading_scale={self.torque_reading_scale!r} out of range; "
-                                 "valid (0, inf)")
-
-
-# --------------------------------------------------------------------------- model
-def torque_bias_stands(model: MillModel, y_names, tuning: EKFTuning) -> tuple:
-    """The stands whose motor-torque reading gets a bias state (in ``y_names`` order); none if
-    ``tuning.torque_bias_rw`` is 0."""
-    if not tuning.torque_bias_rw > 0:
-        return ()
-    out = []
-    for n in y_names:
-        owner, sig = _kind(n)
-        if sig == "motor_torque" and owner in model.stands:
-            out.append(owner)
-    return tuple(out)
-
-
-def augmented_step(model: MillModel, dt: float, n_sub: int = 1, n_bias: int = 0) -> ca.Function:
-    """EKF prediction ``(z, u, p, t) -> (z_next, F)`` with the excitation switched off (cached).
-
-    ``z = [x; d]``; ``z_next`` is ``n_sub`` RK4 substeps of :func:`augmented_rhs`
-    over ``dt`` (s) with ``u``, ``p`` held and ``d`` constant, tensions clipped at
-    zero; ``F`` (dense, ``nz x nz``) its exact Jacobian with respect to ``z``.
-    The schedule entry ``excitation`` of ``p`` is ignored (forced to 0).
-    Compiled from :func:`augmented_step_function`; ``n_bias`` reading-bias states held
-    constant are appended to ``z`` (:func:`~vibctl.estimation.ekf_numerics.bias_step_function`).
-    """
-    key = ("ekf_step", float(dt), int(n_sub)) + ((int(n_bias),) if n_bias else ())
-    if key not in model.cache:
-        model.cache[key] = compiled(bias_step_function(augmented_step_function(model, dt, n_sub), n_bias))
-    return model.cache[key]
-
-
-def nominal_torques(model: MillModel) -> dict[str, float]:
-    """Nominal rolling torque ``T_nom = P R mu(w_r)`` per stand (N m), the scale of the tuning."""
-    out = {}
-    for s in model.mill.stands:
-        w_r = model.nominal_schedule[model.schedule_index(f"{s.name}.omega_ref")] / s.gear_ratio
-        mu = s.mu_a * math.exp(-s.mu_b * s.R * w_r + s.mu_c)
-        out[s.name] = float(model.passes[s.name].P * s.R * mu)
-    return out
-
-
-def expected_load_rate(model: MillModel) -> dict[str, float]:
-    """RMS rate of change (N m/s) of the load torque the excitation adds, per stand, from its parameters.
-
-    The excitation-free prediction misses the spindle-tooth modulation
-    ``kappa T_nom cos(w_r t) cos(z_a w_r t)`` (rms rate ``kappa T_nom z_a w_r / 2``)
-    and the back / front tension ripples ``zeta_B``, ``zeta_F`` at ``omega_TB``,
-    ``omega_TF`` (direct ``(T_B - T_F) R`` term and, outside paper mode, the
-    ``K_q`` change of the rolling force: rms rate ``|dT_L/dsigma| sigma zeta omega / sqrt(2)``).
-    The lines are independent, so the rates add in quadrature.
-
-    Examples
-    --------
-    >>> from vibctl.plant.presets import load_preset
-    >>> from vibctl.plant.model import build_model
-    >>> m = build_model(load_preset("csp-f2-f4"))
-    >>> r = expected_load_rate(m); T = nominal_torques(m)
-    >>> {s: round(r[s] * 1e-3 / T[s], 5) for s in m.stands}     # per 1 ms, relative to T_nom
-    {'F2': 0.0, 'F3': 0.0017, 'F4': 0.0}
-    """
-    tens = stand_tensions(model.mill)
-    Tn = nominal_torques(model)
-    kq = 0.0 if model.mill.paper_mode else 1.0
-    out = {}
-    for s in model.mill.stands:
-        ps = model.passes[s.name]
-        sb, sf = tens[s.name]
-        w_r = model.nominal_schedule[model.schedule_index(f"{s.name}.omega_ref")] / s.gear_ratio
-        mu = s.mu_a * math.exp(-s.mu_b * s.R * w_r + s.mu_c)
-        arm = ps.torque_arm_force * s.R * mu  # N m per Pa of deformation-resistance change
-        tooth = s.kappa * Tn[s.name] * s.z_a * w_r / 2
-        back = abs(sb * s.B * s.H * s.R - kq * 0.7 * sb * arm) * s.zeta_B * s.omega_TB / math.sqrt(2)
-        front = abs(sf * s.B * s.h * s.R + kq * 0.3 * sf * arm) * s.zeta_F * s.omega_TF / math.sqrt(2)
-        out[s.name] = math.sqrt(tooth**2 + back**2 + front**2)
-    return out
-
-
-def _kind(name: str) -> tuple[str, str]:
-    owner, sig = name.split(".", 1)
-    return owner, sig
-
-
-def _state_stds(model: MillModel, stand_table, gap_table) -> list[float]:
-    """Per-state standard deviations from per-signal rules; unknown signals get 1e-2 of the state scale."""
-    std = []
-    for i, n in enumerate(model.state_names):
-        owner, sig = _kind(n)
-        if owner in model.stands:
-            rule = stand_table.get(sig)
-            v = None if rule is None else rule(model.mill.stand(owner))
-        else:
-            rule = gap_table.get(sig)
-            v = None if rule is None else rule(model.mill.gap(owner))
-        std.append(float(v) if v is not None else 1e-2 * float(model.state_scale[i]))
-    return std
-
-
-def process_noise(model: MillModel, tuning: EKFTuning, dt: float, y_names=None) -> np.ndarray:
-    """Diagonal process-noise covariance ``Q`` of the augmented state (module docstring).
-
-    Parameters
-    ----------
-    model : the plant.
-    tuning : :class:`EKFTuning`.
-    dt : sample time in s; the per-1 ms variances scale with ``dt / 1 ms``.
-    y_names : the readings; given, the bias states of :func:`torque_bias_stands` follow ``d``
-        (increment ``torque_bias_rw T_nom``).
-
-    Returns
-    -------
-    ndarray, shape (nz, nz)
-        ``Q`` in SI units squared (states in ``model.state_names`` order, then ``d``, then the
-        biases; ``nz = nx + n_stands + n_bias``).
-    """
-    Tn = nominal_torques(model)
-
-    def motor(s):
-        rel = tuning.motor_torque_noise
-        if rel is None:
-            rel = max(s.xi / math.sqrt(2.0), tuning.motor_torque_floor)
-        return rel * Tn[s.name] * DT_REF / s.J_M
-
-    stand_table = {
-        "twist": lambda s: tuning.twist,
-        "omega_M": motor,
-        "omega_L": lambda s: tuning.roll_speed,
-        "motor_torque": lambda s: tuning.actuator * Tn[s.name],
-        "speed_int": lambda s: tuning.speed_int * Tn[s.name],
-    }
-    gap_table = {
-        "tension": lambda g: tuning.tension * g.sigma_ref,
-        "looper_angle": lambda g: tuning.looper_angle,
-        "looper_rate": lambda g: tuning.looper_rate,
-        "looper_int": lambda g: tuning.looper_int,
-    }
-    std = _state_stds(model, stand_table, gap_table)
-    if tuning.load_rw is None:
-        rate = expected_load_rate(model)
-        std += [max(tuning.load_rw_gain * rate[s] * DT_REF, tuning.load_rw_floor * Tn[s]) for s in model.stands]
-    else:
-        std += [tuning.load_rw * Tn[s] for s in model.stands]
-    if y_names is not None:
-        std += [tuning.torque_bias_rw * Tn[s] for s in torque_bias_stands(model, y_names, tuning)]
-    return np.diag(np.square(std) * (dt / DT_REF))
-
-
-def initial_covariance(model: MillModel, tuning: EKFTuning, y_names=None) -> np.ndarray:
-    """Diagonal initial covariance ``P0`` of the augmented state (module docstring).
-
-    Parameters
-    ----------
-    model : the plant.
-    tuning : :class:`EKFTuning`.
-    y_names : the readings; given, the bias states of :func:`torque_bias_stands` follow ``d``
-        (std ``p0_torque_bias T_nom``).
-
-    Returns
-    -------
-    ndarray, shape (nz, nz)
-    """
-    Tn = nominal_torques(model)
-
-    def w_ref(s):
-        return model.nominal_schedule[model.schedule_index(f"{s.name}.omega_ref")]
-
-    stand_table = {
-        "twist": lambda s: tuning.p0_twist * Tn[s.name] / s.K,
-        "omega_M": lambda s: tuning.p0_omega_M * w_ref(s),
-        "omega_L": lambda s: tuning.p0_omega_L * w_ref(s) / s.gear_ratio,
-        "motor_torque": lambda s: tuning.p0_motor_torque * Tn[s.name],
-        "speed_int": lambda s: tuning.p0_speed_int * Tn[s.name],
-    }
-    gap_table = {
-        "tension": lambda g: tuning.p0_tension * g.sigma_ref,
-        "looper_angle": lambda g: tuning.p0_looper_angle,
-        "looper_rate": lambda g: tuning.p0_looper_rate,
-        "looper_int": lambda g: tuning.p0_looper_int,
-    }
-    std = _state_stds(model, stand_table, gap_table) + [tuning.p0_load * Tn[s] for s in model.stands]
-    if y_names is not None:
-        std += [tuning.p0_torque_bias * Tn[s] for s in torque_bias_stands(model, y_names, tuning)]
-    return np.diag(np.square(std))
-
-
-def measurement_noise(model: MillModel, y_names, sensors: SensorModel | None = None,
-                      dt: float = 1e-3, torque_scale: float = 1.0) -> np.ndarray:
-    """Diagonal measurement covariance ``R`` of the readings ``y_names`` of a :class:`SensorModel`.
-
-    Parameters
-    ----------
-    model : the plant.
-    y_names : reading names (``S.omega_M``, ``S.motor_torque``, ``G.tension``, ``G.looper_angle``).
-    sensors : the sensor model (default :class:`SensorModel()`).
-    dt : sample time in s (sets the encoder quantum ``2 pi / (counts dt)``).
-    torque_scale : multiple of ``torque_noise`` taken as the motor-torque readings' standard
-        deviation (:attr:`EKFTuning.torque_reading_scale`), in (0, inf).
-
-    Returns
-    -------
-    ndarray, shape (m, m)
-        ``R`` in SI units squared; the encoder rounding counts as uniform noise ``q**2 / 12``.
-
-    Examples
-    --------
-    >>> from vibctl.plant.presets import load_preset
-    >>> from vibctl.plant.model import build_model
-    >>> m = build_model(load_preset("csp-f3"))
-    >>> R = measurement_noise(m, ("F3.omega_M", "F3.motor_torque"))
-    >>> [f"{v:.2e}" for v in np.sqrt(np.diag(R))]       # rad/s, N m
-    ['2.64e-03', '1.00e+04']
-    """
-    sensors = sensors or SensorModel()
-    var = []
-    for n in y_names:
-        owner, sig = _kind(n)
-        if sig == "omega_M":
-            q = 2 * math.pi / (sensors.encoder_counts * dt) if sensors.encoder_counts else 0.0
-            var.append(sensors.omega_noise**2 + q**2 / 12.0)
-        elif sig == "motor_torque":
-            var.append((torque_scale * sensors.torque_noise) ** 2)
-        elif sig == "tension":
-            var.append((sensors.tension_noise * model.mill.gap(owner).sigma_ref) ** 2)
-        elif sig == "looper_angle":
-            var.append(sensors.angle_noise**2)
-        else:
-            raise ParameterError(f"measurement {n!r} has no sensor model; valid signals: omega_M, motor_torque, "
-                                 "tension, looper_angle")
-    return np.diag(var)
-
-
-# --------------------------------------------------------------------------- filter
-def _column(v, n: int, what: str) -> np.ndarray:
-    """``v`` as an ``(n, 1)`` float column; a flat ``(n,)`` is accepted, anything else is an error."""
-    a = np.asarray(v, dtype=float)
-    if a.shape == (n, 1):
-        return a
-    if a.shape == (n,):
-        return a.reshape(n, 1)
-    raise ParameterError(f"{what} has shape {a.shape}; expected ({n},) or ({n}, 1)")
-
-
-class DriveEKF(ExtendedKalmanFilter):
-    """filterpy ``ExtendedKalmanFilter`` with a compiled nonlinear prediction and a Joseph update.
-
-    Parameters
-    ----------
-    step : CasADi function ``(z, u, p, t) -> (z_next, F)`` (e.g. :func:`augmented_step`).
-    H : (dim_z, dim_x) measurement matrix (linear measurement ``h(x) = H x``).
-    Q : (dim_x, dim_x) process-noise covariance per step.
-    R : (dim_z, dim_z) measurement-noise covariance.
-    x0 : (dim_x,) initial estimate.
-    P0 : (dim_x, dim_x) initial covariance.
-
-    Attributes
-    ----------
-    x, P, F, H, Q, R, K, S, SI, y, x_prior, P_prior, x_post, P_post : as in filterpy
-        (``x`` is a ``(dim_x, 1)`` column).
-    nis : float, normalised innovation squared ``y' S^-1 y`` of the last update.
-    """
-
-    def __init__(self, step: ca.Function, H, Q, R, x0, P0):
-        H = np.asarray(H, dtype=float)
-        dim_z, dim_x = H.shape
-        super().__init__(dim_x, dim_z)
-        if step.size1_in(0) != dim_x or step.size1_out(0) != dim_x:
-            raise ParameterError(f"step function state size {step.size1_in(0)} does not match H ({dim_x} columns)")
-        self.H = H
-        self.Q = np.asarray(Q, dtype=float).reshape(dim_x, dim_x)
-        self.R = np.asarray(R, dtype=float).reshape(dim_z, dim_z)
-        self.x = _column(x0, dim_x, "x0").copy()
-        self.P = np.asarray(P0, dtype=float).reshape(dim_x, dim_x).copy()
-        self.nis = float("nan")
-        self._step = step
-        # zero-copy call of the compiled prediction: inputs/outputs live in these arrays
-        self._nu, self._np = step.size1_in(1), step.size1_in(2)
-        self._z_in = np.zeros(dim_x)
-        self._u_in = np.zeros(self._nu)
-        self._p_in = np.zeros(self._np)
-        self._t_in = np.zeros(1)
-        self._z_out = np.zeros(dim_x)
-        self._F_out = np.zeros(dim_x * dim_x)
-        self._buf, self._eval = step.buffer()
-        for i, a in enumerate((self._z_in, self._u_in, self._p_in, self._t_in)):
-            self._buf.set_arg(i, memoryview(a))
-        self._buf.set_res(0, memoryview(self._z_out))
-        self._buf.set_res(1, memoryview(self._F_out))
-
-    @property
-    def step(self) -> ca.Function:
-        """The compiled prediction ``(z, u, p, t) -> (z_next, F)`` the filter was built with."""
-        return self._step
-
-    def predict(self, u=0, p=None, t: float = 0.0):
-        """Prior ``x = phi(x, u, p, t)``, ``F = dphi/dx`` (exact), ``P = F P F' + Q``.
-
-        ``u`` (dim_u,) held over the step, ``p`` (schedule) and ``t`` (s) as in the plant.
-        """
-        self._z_in[:] = self.x[:, 0]
-        self._u_in[:] = u
-        if p is None:
-            raise ParameterError("DriveEKF.predict needs the schedule p")
-        self._p_in[:] = p
-        self._t_in[0] = t
-        self._eval()
-        self.x = self._z_out.reshape(-1, 1).copy()
-        self.F = self._F_out.reshape(self.dim_x, self.dim_x, order="F").copy()
-        self.P = self.F @ self.P @ self.F.T + self.Q
-        self.x_prior = self.x
-        self.P_prior = self.P
-
-    def update(self, z, HJacobian=None, Hx=None, R=None, args=(), hx_args=(), residual=np.subtract):
-        """Joseph-form update with ``z`` of shape ``(dim_z,)`` or ``(dim_z, 1)``.
-
-        The measurement is linear (``H``) unless ``HJacobian`` and ``Hx`` are given
-        (filterpy's signature).  Unlike filterpy's generic update, a flat ``z`` is
-        reshaped to a column instead of broadcasting ``z - H x`` into a
-        ``(dim_z, dim_z)`` matrix, and a wrong size raises
-        :class:`~vibctl.plant.params.ParameterError`.
-        """
-        if z is None:
-            self.x_post, self.P_post = self.x, self.P
-            return
-        z = _column(z, self.dim_z, "measurement z")
-        H = self.H if HJacobian is None else np.asarray(HJacobian(self.x, *args), dtype=float)
-        R = self.R if R is None else (np.eye(self.dim_z) * R if np.isscalar(R) else R)
-        hx = H @ self.x if Hx is None else _column(Hx(self.x, *hx_args), self.dim_z, "Hx(x)")
-        self._joseph(z, H, R, hx, residual)
-
-    def _joseph(self, z, H, R, hx, residual=np.subtract):
-        P = self.P
-        PHT = P @ H.T
-        self.S = H @ PHT + R
-        self.SI = np.linalg.inv(self.S)
-        self.K = PHT @ self.SI
-        self.y = residual(z, hx)
-        self.x = self.x + self.K @ self.y
-        I_KH = self._I - self.K @ H
-        P = I_KH @ P @ I_KH.T + self.K @ R @ self.K.T
-        self.P = 0.5 * (P + P.T)
-        self.nis = float((self.y.T @ self.SI @ self.y)[0, 0])
-        self.z = z
-        self.x_post, self.P_post = self.x, self.P
-        self._log_likelihood = self._likelihood = self._mahalanobis = None
-
-    def update_partial(self, z, mask):
-        """Update with only the measurements where ``mask`` is True (the others are missing)."""
-        z = _column(z, self.dim_z, "measurement z")
-        mask = np.asarray(mask, dtype=bool).ravel()
-        if not mask.any():
-            self.x_post, self.P_post = self.x, self.P
-            self.nis = float("nan")
-            return
-        H = self.H[mask]
-        self._joseph(z[mask], H, self.R[np.ix_(mask, mask)], H @ self.x)
 
 
 @functools.lru_cache(maxsize=64)
@@ -893,7 +408,7 @@ class MillEKF:
         self._bias_index = [-1] * len(self.y_names)
         for i, n in enumerate(self.y_names):
             H[i, model.index(n)] = 1.0
-            owner, sig = _kind(n)
+            owner, sig = owner_signal(n)
             if sig == "motor_torque" and owner in self.bias_stands:
                 j = nx + ns + self.bias_stands.index(owner)
                 H[i, j] = 1.0
@@ -928,7 +443,7 @@ class MillEKF:
         self._y2 = np.diag(self.ekf.R).copy()  # running mean square of the accepted innovations
         self._z_last = np.full(len(self.y_names), np.nan)
         self._bounds_setup(model)
-        self._pred = _Predictor(self._step_fn)
+        self._pred = Predictor(self._step_fn)
         # field conditions: the basic automation (discrete speed PI on the readings) replaces
         # the model's continuous speed loop; its torque reference that acted is given to update()
         self._with_automation = getattr(ctx, "automation", None) is not None
@@ -997,7 +512,7 @@ class MillEKF:
                                  codegen_options={"casadi_int": "long long int"})
             cache[key] = (f, lib)
         f, lib = cache[key]
-        nat = _NativeSample(f, lib, layout)  # lib None (no compiler, unwritable cache): CasADi's VM
+        nat = NativeSample(f, lib, layout)  # lib None (no compiler, unwritable cache): CasADi's VM
         nat.params[:] = params
         st = nat.cur
         sl = layout.slices
@@ -1010,7 +525,7 @@ class MillEKF:
         st[sl["y2"]] = np.diag(ekf.R)
         self._flag_table = [[layout.flags(n, new) for new in (False, True)] for n in range(layout.delay + 2)]
         self._nq = 0
-        self._unpack = _unpack_index(nz)
+        self._unpack = unpack_index(nz)
         self._yshape = ((len(self.y_names),), (len(self.y_names), 1))
         self._ushape = ((model.nu,), (model.nu, 1))
         self._pshape = ((model.np_,), (model.np_, 1))
@@ -1054,6 +569,44 @@ class MillEKF:
         if self._nat is None:  # the reference path (numpy): its arithmetic is not the one-call sample's
             return None
         return EKFSampleProgram(self)
+
+    @property
+    def native_sample(self) -> NativeSample | None:
+        """The one-call sample the filter runs (:class:`~vibctl.estimation.sample.NativeSample`), None on the
+        reference path."""
+        return self._nat
+
+    def queue_flags(self, n: int) -> np.ndarray:
+        """The queue flags of the next ``n`` updates of the one-call sample, ``(n, n_flags)`` (no restart
+        among them; :meth:`EKFSampleProgram.flags`)."""
+        nq, new = self._nq, self._p_prev is not None
+        out = np.empty((n, self._nat.layout.n_flags))
+        for k in range(n):
+            m = nq + new
+            out[k] = self._flag_table[m][new]
+            nq, new = m - (m > self.delay), True
+            if nq == self.delay:  # the queue full: every later update has the flags of a full queue
+                out[k + 1:] = self._flag_table[self.delay + 1][True]
+                break
+        return out
+
+    def advance_queue(self, s: np.ndarray, n: int, rejected: int, p_last: np.ndarray, t_last: float) -> None:
+        """After ``n`` compiled updates: the state ``s``, the rejected readings, the last schedule and time
+        (:meth:`EKFSampleProgram.advance`)."""
+        if n <= 0:
+            return
+        nat = self._nat
+        m = self._nq + (self._p_prev is not None)
+        nq = m - (m > self.delay)
+        if n > 1:  # each later update queues one more reading, up to a full queue
+            nq = min(nq + n - 1, self.delay) if nq <= self.delay else nq
+        self._nq = nq
+        nat.cur[:] = s
+        self.rejected += int(rejected)
+        nat.p[:] = p_last
+        nat.t[0] = t_last
+        self._p_prev = nat.p
+        self._t_prev = float(t_last)
 
     def stats(self) -> dict:
         """``estimator_restarts`` (resets to a bounded state) and ``rejected_measurements`` (gated readings)."""
@@ -1110,7 +663,7 @@ class MillEKF:
             self.rejected += int(bad.sum())
             ok &= ~bad
         if ok.all():
-            ekf._joseph(z, ekf.H, ekf.R, ekf.H @ ekf.x)
+            ekf.joseph_update(z, ekf.H, ekf.R, ekf.H @ ekf.x)
         else:
             ekf.update_partial(np.where(ok[:, None], z, 0.0), ok)
 
@@ -1143,28 +696,28 @@ class MillEKF:
             return self._update_reference(y, u_prev, p, t, torque_automation)
         # the one-call sample, in this one Python frame; the bookkeeping (queue count, restarts) stays
         # here.  A float vector of the right length is copied into the sample's input buffer as it
-        # is; anything else is converted (or refused) first by _flat
+        # is; anything else is converted (or refused) first by as_flat
         if y.__class__ is not _ndarray or y.shape != self._yshape[0]:
-            y = _flat(y, self._yshape, f"y (readings {', '.join(self.y_names)})")
+            y = as_flat(y, self._yshape, f"y (readings {', '.join(self.y_names)})")
         nat.y[...] = y  # (an Ellipsis index: numpy's shortest path of a full copy)
         new = self._p_prev is not None
         if new:
             if u_prev.__class__ is not _ndarray or u_prev.shape != self._ushape[0]:
-                u_prev = _flat(u_prev, self._ushape, "u_prev")
+                u_prev = as_flat(u_prev, self._ushape, "u_prev")
             nat.u[...] = u_prev
             if self._with_automation:
                 T = torque_automation
                 nat.applied[...] = (T if T.__class__ is _ndarray and T.shape == self._Tshape
                                   else self._torque_automation(T))
         if p.__class__ is not _ndarray or p.shape != self._pshape[0]:
-            p = _flat(p, self._pshape, "p")
+            p = as_flat(p, self._pshape, "p")
         n = self._nq + new
         key = n + n + new
         if self._flags_of != key:  # (the same queue count as the last sample's: the same flags)
             nat.flags[...] = self._flag_table[n][new]
             self._flags_of = key
         # the library's entry point on the buffers holding the current state (ping-pong, see
-        # _NativeSample), inlined: no Python frame of its own
+        # NativeSample), inlined: no Python frame of its own
         k = nat.k
         rc = nat.runs[k]()
         nat.k = k = 1 - k
@@ -1193,9 +746,9 @@ class MillEKF:
         ekf = self.ekf
         if ekf is None:
             raise ParameterError("MillEKF.update called before reset(ctx, y_names)")
-        z = _column(y, ekf.dim_z, f"y (readings {', '.join(self.y_names)})")
+        z = as_column(y, ekf.dim_z, f"y (readings {', '.join(self.y_names)})")
         if self._p_prev is not None:
-            u = _column(u_prev, self.model.nu, "u_prev")[:, 0].copy()
+            u = as_column(u_prev, self.model.nu, "u_prev")[:, 0].copy()
             pp = self._p_prev
             if self._with_automation:  # the model's speed loop opened, the automation's torque as input
                 pp = pp.copy()
@@ -1208,7 +761,7 @@ class MillEKF:
             ekf.predict(u0, p0, t0)
         self._correct(z)
         xz = ekf.x[:, 0]
-        p_now = _column(p, self.model.np_, "p")[:, 0].copy()
+        p_now = as_column(p, self.model.np_, "p")[:, 0].copy()
         with np.errstate(invalid="ignore"):
             fine = (np.isfinite(xz).all() and bool(np.all(np.abs(xz - self._ref(p_now)) <= self._bound))
                     and bool(np.all(np.diag(ekf.P) >= 0)))  # False for a NaN covariance too
@@ -1249,305 +802,3 @@ class MillEKF:
         r = np.zeros(self.nz)
         r[: self.nx] = self._trim.x
         return r
-
-
-def _flat(a, shapes: tuple, what: str) -> np.ndarray:
-    """``a`` as a flat float vector of ``shapes[0] = (n,)``; a column ``shapes[1] = (n, 1)`` is accepted,
-    anything else is the :class:`ParameterError` of :func:`_column` naming ``what``."""
-    a = np.asarray(a, dtype=float)
-    if a.shape != shapes[0]:
-        if a.shape not in shapes:
-            _column(a, shapes[0][0], what)  # raises
-        a = a.reshape(-1)
-    return a
-
-
-def _unpack_index(n: int) -> np.ndarray:
-    """``(n, n)`` positions into a lower-triangle vector (:func:`lower_index`) giving the full symmetric matrix."""
-    k = np.empty(n * n, dtype=int)
-    k[lower_index(n)] = np.arange(n * (n + 1) // 2)
-    M = k.reshape(n, n, order="F")  # valid below the diagonal (column-major positions)
-    i, j = np.indices((n, n))
-    return np.where(i >= j, M, M.T)
-
-
-class _NativeSample:
-    """:func:`vibctl.estimation.ekf_numerics.ekf_sample` through ``ctypes``, state ping-ponged between two buffers.
-
-    Two :class:`~vibctl.native.calls.NativeFunction` views of the one library read the state
-    from one buffer and write it into the other, alternately: no copy of the state per
-    sample.  ``cur`` is the buffer holding the current state, ``buffers[k]``; ``runs[k]``
-    is the library's entry point reading it (and writing ``buffers[1 - k]``).  The sample's inputs
-    (``y``, ``u``, ``p``, ``t``, ``applied``, ``flags``, ``params``) and outputs
-    (``x_est``, ``info``) are shared.
-    """
-
-    def __init__(self, f: ca.Function, lib, layout: SampleLayout):
-        self.layout = layout
-        self._fa, self._fb = NativeFunction(f, lib), NativeFunction(f, lib)
-        self._s = (np.zeros(layout.size), np.zeros(layout.size))
-        self.y, self.u, self.p, self.t, self.applied, self.flags, self.params = self._fa.inputs[1:]
-        self.x_est, self.info = self._fa.outputs[1:]
-        for i, buf in enumerate((self.y, self.u, self.p, self.t, self.applied, self.flags, self.params), start=1):
-            self._fb.set_input(i, buf)
-        for i, buf in enumerate((self.x_est, self.info), start=1):
-            self._fb.set_output(i, buf)
-        self._fa.set_input(0, self._s[0])
-        self._fa.set_output(0, self._s[1])
-        self._fb.set_input(0, self._s[1])
-        self._fb.set_output(0, self._s[0])
-        self.buffers = self._s
-        self.runs = (self._fa.run, self._fb.run)
-        self.k = 0
-        self.cur = self._s[0]
-        self.function = f
-        self.lib = lib
-        self.compiled = self._fa.native
-
-    def state(self, name: str) -> np.ndarray:
-        """View of a part of the current state (:class:`SampleLayout` names)."""
-        return self.cur[self.layout.slices[name]]
-
-    def run(self) -> int:
-        """One sample from the current state; returns the library's status (0: success).
-        (:meth:`MillEKF.update` runs the same lines in its own frame.)"""
-        k = self.k
-        rc = self.runs[k]()
-        self.k = k = 1 - k
-        self.cur = self.buffers[k]
-        return rc
-
-
-class EKFSampleProgram:
-    """One sample of a :class:`MillEKF` as a CasADi function (the compiled closed loop).
-
-    ``function(s, y, u_new, p_new, t_new, applied, flags, params) -> (s_next, x_est, info)``: the
-    filter's one-call sample (:func:`~vibctl.estimation.ekf_numerics.ekf_sample`), its native library
-    where there is one (the per-sample path's, bit for bit), with ``params`` its design data and
-    ``flags`` (:meth:`flags`) the queue's per sample.  ``p_new``, ``t_new`` are the schedule and time
-    of the previous update (the interval that starts there), ``applied`` the basic automation's torque
-    that acted (field; else one zero).  Where ``info[0]`` is not 1 or ``x_est`` is not finite Python
-    would restart the filter: the caller stops there.  ``library`` is the native library ``function`` is
-    loaded from (None: the function is the SX sample itself); ``sample`` is that SX function (what
-    ``function`` computes, e.g. to count its operations).
-
-    Parameters
-    ----------
-    ekf : the reset :class:`MillEKF` on its one-call sample.
-    """
-
-    def __init__(self, ekf: "MillEKF"):
-        self.ekf = ekf
-        nat = ekf._nat
-        f = nat.function
-        self.function = f if nat.lib is None else ca.external(f.name(), str(nat.lib))
-        self.sample = f  # the sample's CasADi expressions (SX), which ``function`` computes
-        self.library = nat.lib  # the native library of ``function`` (None: CasADi's VM runs it)
-        self.key = (f.name(), str(nat.lib), id(f))  # what the function computes (one library per source)
-        self.params = nat.params.copy()
-        self.nx = ekf.nx
-
-    def state(self) -> np.ndarray:
-        """The filter's state vector (the one-call sample's ``s``)."""
-        return self.ekf._nat.cur.copy()
-
-    def flags(self, n: int) -> np.ndarray:
-        """The queue flags of the next ``n`` updates, ``(n, n_flags)`` (no restart among them)."""
-        e = self.ekf
-        nq, new = e._nq, e._p_prev is not None
-        out = np.empty((n, e._nat.layout.n_flags))
-        for k in range(n):
-            m = nq + new
-            out[k] = e._flag_table[m][new]
-            nq, new = m - (m > e.delay), True
-            if nq == e.delay:  # the queue full: every later update has the flags of a full queue
-                out[k + 1:] = e._flag_table[e.delay + 1][True]
-                break
-        return out
-
-    def advance(self, s: np.ndarray, n: int, rejected: int, p_last: np.ndarray, t_last: float) -> None:
-        """After ``n`` compiled updates: the state ``s``, the rejected readings, the last schedule and time."""
-        if n <= 0:
-            return
-        e = self.ekf
-        nat = e._nat
-        m = e._nq + (e._p_prev is not None)
-        nq = m - (m > e.delay)
-        if n > 1:  # each later update queues one more reading, up to a full queue
-            nq = min(nq + n - 1, e.delay) if nq <= e.delay else nq
-        e._nq = nq
-        nat.cur[:] = s
-        e.rejected += int(rejected)
-        nat.p[:] = p_last
-        nat.t[0] = t_last
-        e._p_prev = nat.p
-        e._t_prev = float(t_last)
-
-
-class _Predictor:
-    """Mean-only multi-step prediction with the EKF's compiled model (zero-copy buffers)."""
-
-    def __init__(self, step: ca.Function):
-        self._buf, self._eval = step.buffer()
-        n = step.size1_in(0)
-        self.z = np.zeros(n)
-        self.u = np.zeros(step.size1_in(1))
-        self.p = np.zeros(step.size1_in(2))
-        self.t = np.zeros(1)
-        self.out = np.zeros(n)
-        self._F = np.zeros(n * n)
-        for i, a in enumerate((self.z, self.u, self.p, self.t)):
-            self._buf.set_arg(i, memoryview(a))
-        self._buf.set_res(0, memoryview(self.out))
-        self._buf.set_res(1, memoryview(self._F))
-
-    def __call__(self, z0, hist):
-        self.z[:] = z0
-        for u, p, t in hist:
-            self.u[:] = u
-            self.p[:] = p
-            self.t[0] = t
-            self._eval()
-            self.z[:] = self.out
-        return self.z.copy()
-
-
-# --------------------------------------------------------------------------- consistency
-@dataclass
-class ConsistencyResult:
-    """Seeded Monte Carlo runs of :class:`MillEKF` against the true plant state.
-
-    ``nees[i, k]`` is ``e' P^-1 e`` of run ``i`` at sample ``t[k]`` for the
-    augmented state restricted to ``states`` (``e`` = truth - estimate, the true
-    ``d`` being the load torque the excitation-free model misses);
-    ``nis[i, k]`` the normalised innovation squared (``nm`` measurements).
-    ``shaft_err[i, k, j]`` the shaft-torque estimate error of stand ``j`` (N m).
-    """
-
-    t: np.ndarray
-    nees: np.ndarray
-    nis: np.ndarray
-    states: tuple
-    nm: int
-    shaft_err: np.ndarray
-    shaft_mean: np.ndarray
-
-    @property
-    def n_runs(self) -> int:
-        return self.nees.shape[0]
-
-    def chi2_band(self, dof: int, alpha: float = 0.05) -> tuple[float, float]:
-        """Two-sided ``1 - alpha`` band of a mean of ``n_runs`` chi-square(dof) variables."""
-        from scipy.stats import chi2  # deferred: scipy.stats takes ~1 s to import
-
-        n = self.n_runs
-        return chi2.ppf(alpha / 2, n * dof) / n, chi2.ppf(1 - alpha / 2, n * dof) / n
-
-
-def consistency_runs(model: MillModel, scenario, seeds=range(20), duration: float = 0.5, dt: float = 1e-3,
-                     n_sub: int = 4, sensors: SensorModel | None = None, estimator=None,
-                     states=None, initial_error: bool = True, truth: str = "plant") -> ConsistencyResult:
-    """NEES / NIS of the estimator over seeded runs of ``scenario`` under the PI baseline.
-
-    ``truth="plant"``: the plant and its sensors are those of
-    :func:`vibctl.loop.simulate.simulate` (same step, same seeded noise, excitation as
-    the scenario says).  ``truth="model"``: the filter's own assumptions hold:
-    the plant is the augmented model (:func:`augmented_step` with ``n_sub``
-    substeps, excitation off) driven by process noise drawn from the filter's
-    ``Q`` (so ``d`` is a true random walk), which checks the filter's
-    implementation (Jacobian, Joseph update, noise bookkeeping) against the
-    chi-square statistics.  The plant starts at the trim, the estimator
-    (default ``MillEKF(sensors=sensors)``) at the trim plus an error drawn from its
-    own initial covariance ``P0`` (seeded by the run's seed), as the NEES test
-    presumes.
-
-    Parameters
-    ----------
-    model, scenario : plant and scenario.
-    seeds : sensor-noise seeds, one run each.
-    duration : run length in s.
-    dt, n_sub : sample time (s) and plant RK4 substeps.
-    sensors : :class:`SensorModel` of the plant (and of the default estimator).
-    estimator : a :class:`MillEKF` (reset before each run).
-    states : names of the augmented states in the NEES (default all).
-    initial_error : draw the estimator's initial error from ``N(0, P0)`` (else start it exact).
-    truth : ``"plant"`` or ``"model"`` (see above).
-
-    Returns
-    -------
-    ConsistencyResult
-    """
-    if truth not in ("plant", "model"):
-        raise ParameterError(f"truth={truth!r}; valid: plant, model")
-    if estimator is not None and estimator.tuning.torque_bias_rw > 0:
-        raise ParameterError("consistency_runs has no truth for the torque-reading bias states; "
-                             "valid: EKFTuning.torque_bias_rw=0")
-    sensors = sensors or SensorModel()
-    est = estimator if estimator is not None else MillEKF(sensors=sensors)
-    t = scenario.times(dt, duration)
-    N = t.size - 1
-    P = scenario.schedule(model, t)
-    P_off = P.copy()
-    P_off[model.schedule_index("excitation")] = 0.0
-    tr = _trim(model, P[:, 0])
-    step = compiled_step(model, dt, n_sub) if truth == "plant" else augmented_step(model, dt, n_sub)
-    ctx = Context(model=model, trim=tr, dt=dt)
-    u = np.zeros(model.nu)
-    ymap = model.y.map(N)
-    iTL = [model.output_index(f"{s}.load_torque") for s in model.stands]
-    iTS = [model.output_index(f"{s}.shaft_torque") for s in model.stands]
-    names = None
-    nees, nis, serr = [], [], []
-    x0_user, d0_user = est.x0, est.d0
-    for seed in seeds:
-        meas = Sensors(model, sensors, dt, np.random.default_rng(seed))
-        est.x0, est.d0 = None, None
-        est.reset(ctx, meas.names)
-        if initial_error:
-            rng0 = np.random.default_rng([int(seed), 7])
-            z0 = est.x[:, 0] + np.linalg.cholesky(est.P) @ rng0.standard_normal(est.P.shape[0])
-            est.x0, est.d0 = z0[: model.nx], z0[model.nx:]
-            est.reset(ctx, meas.names)
-        if names is None:
-            names = tuple(states) if states is not None else est.state_names
-            sel = np.array([est.state_names.index(n) for n in names])
-        X = np.empty((model.nx, N))
-        Z = np.empty((len(est.state_names), N))
-        Ps = np.empty((N, sel.size, sel.size))
-        nis_k = np.empty(N)
-        x = tr.x.copy()
-        if truth == "model":
-            zt = np.concatenate([x, np.zeros(len(model.stands))])
-            Lq = np.sqrt(np.diag(est.Q))
-            rng_w = np.random.default_rng([int(seed), 11])
-            Dm = np.empty((len(model.stands), N))
-        for k in range(N):
-            y = meas(x)
-            est.update(y, u, P[:, k], t[k])
-            X[:, k] = x
-            Z[:, k] = est.x[:, 0]
-            Ps[k] = est.P[np.ix_(sel, sel)]
-            nis_k[k] = est.nis
-            if truth == "plant":
-                x = np.asarray(step(x, u, P[:, k], t[k])).ravel()
-            else:
-                Dm[:, k] = zt[model.nx:]
-                zt = np.asarray(step(zt, u, P[:, k], t[k])[0]).ravel() + Lq * rng_w.standard_normal(zt.size)
-                x = zt[: model.nx]
-        U = np.zeros((model.nu, N))
-        Y_on = np.asarray(ymap(X, U, P[:, :N], t[:N]))
-        if truth == "plant":
-            Y_off = np.asarray(ymap(X, U, P_off[:, :N], t[:N]))
-            D = Y_on[iTL] - Y_off[iTL]  # extra load torque the excitation-free model misses
-        else:
-            D = Dm
-        Zt = np.vstack([X, D])
-        e = (Zt - Z)[sel].T  # (N, n)
-        nees.append(np.einsum("ki,ki->k", e, np.linalg.solve(Ps, e[..., None])[..., 0]))
-        nis.append(nis_k)
-        Yh = np.asarray(ymap(Z[: model.nx], U, P[:, :N], t[:N]))
-        serr.append((Yh[iTS] - Y_on[iTS]).T)
-        shaft_mean = Y_on[iTS].mean(axis=1)
-    est.x0, est.d0 = x0_user, d0_user
-    return ConsistencyResult(t=t[:N], nees=np.array(nees), nis=np.array(nis), states=names, nm=len(meas.names),
-                             shaft_err=np.array(serr), shaft_mean=shaft_mean)

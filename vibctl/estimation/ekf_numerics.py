@@ -85,7 +85,7 @@ def augmented_step_function(model: MillModel, dt: float, n_sub: int = 1) -> ca.F
     schedule entry ``excitation`` forced to 0; ``F`` (dense) its exact Jacobian, by the
     chain rule through the RK4 stages (equal to CasADi's derivative of the whole step to
     1e-13, with 36 % fewer operations on ``csp-f2-f4``).
-    :func:`vibctl.estimation.ekf.augmented_step` compiles it; :mod:`vibctl.export` writes
+    :func:`vibctl.estimation.tuning.augmented_step` compiles it; :mod:`vibctl.export` writes
     C generated from it.
     """
     if not (np.isfinite(dt) and dt > 0):
