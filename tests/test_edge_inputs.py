@@ -6,6 +6,7 @@ the integrator cannot follow, a damaged library in the cache and Ctrl-C while fu
 """
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -349,3 +350,16 @@ def test_ctrl_c_while_functions_compile(tmp_path, delay):
     assert p.returncode in (130, -signal.SIGINT), err
     assert err.strip().splitlines()[-1:] == ["vibctl: interrupted"] and "Traceback" not in err, err
     assert not out.exists() or not any(f.name in ("metrics.json", "timeseries.csv") for f in out.rglob("*"))
+
+
+def test_a_reader_that_left_gets_no_error_line():
+    # `vibctl controllers | true`: the pipe's reader is gone before the first line is written; the command
+    # ends as one ended by SIGPIPE (141), with nothing on stderr (it was "vibctl: error: Broken pipe")
+    r, w = os.pipe()
+    os.close(r)  # the reader left before the command writes
+    try:
+        p = subprocess.run([sys.executable, "-m", "vibctl", "controllers"], stdout=w, stderr=subprocess.PIPE,
+                           text=True, timeout=120, cwd=ROOT)
+    finally:
+        os.close(w)
+    assert p.returncode == 141 and p.stderr == "", (p.returncode, p.stderr)

@@ -738,6 +738,9 @@ def main(argv=None) -> int:
             return _interrupted()
         print(f"vibctl: error: {e}".replace("vibctl: error: vibctl", "vibctl"), file=sys.stderr)
         return 2
+    except BrokenPipeError:  # the reader of the output left (e.g. `vibctl controllers | head -1`): nothing to say
+        _quiet_stdout()
+        return 141  # as a command ended by SIGPIPE
     except OSError as e:  # --out, preset files, caches: one line naming the file
         if interrupts.interrupted():
             return _interrupted()
@@ -754,6 +757,16 @@ def main(argv=None) -> int:
         return _interrupted()
     finally:
         interrupts.restore(previous)
+
+
+def _quiet_stdout() -> None:
+    """Point standard output at the null device: what is still buffered for a reader that left is dropped
+    (Python would otherwise report the broken pipe again when it flushes at exit)."""
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+    except (OSError, ValueError):  # no file descriptor behind sys.stdout (e.g. captured)
+        pass
 
 
 def console_main() -> None:

@@ -328,7 +328,7 @@ def ekf_update(h_index, R: np.ndarray, nz: int, name: str) -> ca.Function:
     ``R`` is the (diagonal) measurement covariance; ``mask[i]`` is 1 for a reading
     present, 0 for a missing one (its ``y[i]`` must be finite, e.g. 0).  ``P`` in and
     out as its lower triangle; ``P_post = P - W W'`` equals the Joseph form of
-    :class:`~vibctl.estimation.ekf.DriveEKF` for the optimal gain (module docstring).
+    :class:`~vibctl.estimation.reference.DriveEKF` for the optimal gain (this module's docstring).
     """
     h_index = [int(i) for i in h_index]
     r = _diagonal_r(R)
