@@ -312,6 +312,21 @@ class _NMPC:
         zeq_s = np.concatenate([(zeq - ocp.z_off) / ocp.Dz, np.zeros(ocp.pm.nu)])
         return ocp.Du * (-(self.K @ (zh - zeq_s)))
 
+    def _clip_one(self, u0: float, up0: float) -> float:
+        """:meth:`_safe` of a one-input design on floats: the input ``u0`` (its last ``up0``) clipped to the
+        bounds and the rate bound with np.maximum / np.minimum's comparisons for finite values, counted
+        in ``clipped`` where that moved it by more than the tolerance."""
+        du0, lb, ub, tol = self._safe_1
+        v0 = u0 if math.isfinite(u0) else up0
+        lo, hi = up0 - du0, up0 + du0
+        lo = lo if lo >= lb else lb
+        hi = hi if hi <= ub else ub
+        v0 = v0 if v0 >= lo else lo
+        v0 = v0 if v0 <= hi else hi
+        if not abs(v0 - u0) <= tol:
+            self.clipped += 1
+        return v0
+
     def _safe(self, u) -> np.ndarray:
         """Clip to the input bounds and the rate bound; never non-finite.
 
@@ -320,17 +335,7 @@ class _NMPC:
         """
         pm, up = self.pm, self._u_prev
         if u.size == 1 and self._safe_1 is not None:  # one input: the same comparisons on floats
-            du0, lb, ub, tol = self._safe_1  # (np.maximum / np.minimum's for finite values)
-            u0, up0 = float(u[0]), float(up[0])
-            v0 = u0 if math.isfinite(u0) else up0
-            lo, hi = up0 - du0, up0 + du0
-            lo = lo if lo >= lb else lb
-            hi = hi if hi <= ub else ub
-            v0 = v0 if v0 >= lo else lo
-            v0 = v0 if v0 <= hi else hi
-            if not abs(v0 - u0) <= tol:
-                self.clipped += 1
-            return np.array([v0])
+            return np.array([self._clip_one(float(u[0]), float(up[0]))])
         v = u if math.isfinite(u.sum()) else np.where(np.isfinite(u), u, up)
         v = np.minimum(np.maximum(v, np.maximum(up - self._du_max, pm.u_lb)), np.minimum(up + self._du_max, pm.u_ub))
         if not (np.abs(v - u) <= self._clip_tol).all():
@@ -465,17 +470,8 @@ class _NMPC:
         if self._scalar and self._ends is None:
             # one input (_setup): _safe's clipping on floats, the input kept in _u_prev's buffer, the
             # delay line and the input integral's update on floats (the same roundings)
-            du0, lb, ub, tol = self._safe_1
             up = self._u_prev
-            u0, up0 = float(u[0]), float(up[0])
-            v0 = u0 if math.isfinite(u0) else up0
-            lo, hi = up0 - du0, up0 + du0
-            lo = lo if lo >= lb else lb
-            hi = hi if hi <= ub else ub
-            v0 = v0 if v0 >= lo else lo
-            v0 = v0 if v0 <= hi else hi
-            if not abs(v0 - u0) <= tol:
-                self.clipped += 1
+            v0 = self._clip_one(float(u[0]), float(up[0]))
             up[0] = v0
             ua, pend = self._u_applied, self._pending
             if pend.size:  # the waiting input is applied during this sample, v0 waits
