@@ -20,6 +20,7 @@ libraries, and the HPIPM solver shipped with CasADi, through ``ctypes``.
 """
 from __future__ import annotations
 
+import ctypes
 import functools
 import hashlib
 import os
@@ -35,7 +36,7 @@ import numpy as np
 
 from vibctl.plant.params import ParameterError
 
-__all__ = ["compiled", "native_library", "native_flags", "cflags", "CFLAGS_ENV", "CFlagsError", "cache_dir",
+__all__ = ["compiled", "native_library", "loaded_library", "native_flags", "cflags", "CFLAGS_ENV", "CFlagsError", "cache_dir",
            "have_compiler", "verified", "publish", "BufferedCall", "build_count", "library_of"]
 
 CFLAGS_ENV = "VIBCTL_CFLAGS"
@@ -300,6 +301,19 @@ def native_library(f: ca.Function, flags: tuple[str, ...] | None = None, codegen
         except OSError:  # e.g. the cache filled up or became read-only meanwhile
             return None
     return lib
+
+
+_LOADED: dict = {}  # per process: library path -> its ctypes handle
+
+
+def loaded_library(path) -> ctypes.CDLL:
+    """The ``ctypes`` handle of the shared library at ``path``, loaded once per process (dlopen would
+    share the library anyway; this spares the handle and its symbol lookups)."""
+    key = str(path)
+    dll = _LOADED.get(key)
+    if dll is None:
+        dll = _LOADED[key] = ctypes.CDLL(key)
+    return dll
 
 
 def compiled(f: ca.Function, flags: tuple[str, ...] | None = None) -> ca.Function:

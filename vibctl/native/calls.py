@@ -19,7 +19,7 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
-from vibctl.native.build import native_flags, native_library
+from vibctl.native.build import loaded_library, native_flags, native_library
 
 __all__ = ["ctypes_library", "NativeFunction", "HpipmQP", "HPIPM_MODES"]
 
@@ -72,7 +72,7 @@ def _entry_of(lib: str, name: str) -> tuple:
     key = (lib, name)
     hit = _ENTRIES.get(key)
     if hit is None:
-        handle = ctypes.CDLL(lib)
+        handle = loaded_library(lib)
         ll = ctypes.c_longlong
         sz = [ll(), ll(), ll(), ll()]
         getattr(handle, f"{name}_work")(*[ctypes.byref(v) for v in sz])

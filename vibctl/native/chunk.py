@@ -25,7 +25,7 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
-from vibctl.native.build import cflags, native_library
+from vibctl.native.build import cflags, loaded_library, native_library
 
 __all__ = ["chunk_source", "chunk_library", "NativeChunk"]
 
@@ -143,17 +143,7 @@ def chunk_library(f: ca.Function, stop_rows, n_finite: int, externals=()) -> Pat
                           extra_source=chunk_source(f, stop_rows, n_finite, externals))
 
 
-_LOADED: dict = {}  # per process: library path -> its ctypes handle (loaded once; dlopen would share it anyway)
 _ENTRIES: dict = {}  # per process: (library path, function name) -> the entry points of a chunk's table
-
-
-def _load(path) -> ctypes.CDLL:
-    """The ``ctypes`` handle of the library at ``path``, loaded once per process."""
-    key = str(path)
-    dll = _LOADED.get(key)
-    if dll is None:
-        dll = _LOADED[key] = ctypes.CDLL(key)
-    return dll
 
 
 def _entries(name: str, path) -> tuple:
@@ -162,7 +152,7 @@ def _entries(name: str, path) -> tuple:
     key = (str(path), name)
     hit = _ENTRIES.get(key)
     if hit is None:
-        dll, out = _load(path), []
+        dll, out = loaded_library(path), []
         for suffix in ("", "_checkout", "_release", "_incref", "_decref"):
             try:
                 out.append(ctypes.cast(getattr(dll, name + suffix), ctypes.c_void_p).value)
@@ -203,12 +193,12 @@ class NativeChunk:
         self.nnz = [int(f.nnz_in(i)) for i in range(self.n_in)]
         self.S = np.zeros((self.capacity, f.nnz_out(0)))
         self.O = np.zeros((self.capacity, f.nnz_out(1)))
-        fn = getattr(_load(lib), f.name() + "_chunk")
+        fn = getattr(loaded_library(lib), f.name() + "_chunk")
         fn.restype = ctypes.c_longlong
         fn.argtypes = [ctypes.c_void_p] * 2 + [ctypes.c_longlong] + [ctypes.c_void_p] * 3
         self._fn = fn
         # the external functions' entry points, five per function (see chunk_source)
-        self._libs = [_load(path) for _, path in externals]  # held: the entry points stay valid
+        self._libs = [loaded_library(path) for _, path in externals]  # held: the entry points stay valid
         self._ext = (ctypes.c_void_p * max(5 * len(self._libs), 1))()
         for j, (name, path) in enumerate(externals):
             self._ext[5 * j:5 * j + 5] = _entries(name, path)
