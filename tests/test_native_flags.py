@@ -13,7 +13,7 @@ def test_default_flags(monkeypatch):
     monkeypatch.delenv("VIBCTL_CFLAGS", raising=False)
     assert cflags() == cflags("default") == ("-O2",)
     assert cflags("tuned")[:2] == ("-O3", "-march=native") and cflags("tuned")[2].startswith("-DVIBCTL_CPU_")
-    assert cflags("exact") == cflags("tuned") + ("-ffp-contract=off",)
+    assert cflags("exact") == cflags("tuned") + ("-ffp-contract=off", "-fno-tree-slp-vectorize")
     assert cflags("export") == cflags("dompc") == ("-O1",)
     assert _flags(None) == CFLAGS == ("-std=c99", "-Wall", "-Wextra", "-Werror", "-O1")
     with pytest.raises(ValueError, match="kind='nope'"):
@@ -25,7 +25,7 @@ def test_environment_replaces_every_kind(monkeypatch):
     monkeypatch.setenv("VIBCTL_CFLAGS", "-O2 -fno-tree-vectorize")
     for kind in ("default", "tuned", "export", "dompc"):
         assert cflags(kind) == ("-O2", "-fno-tree-vectorize")
-    assert cflags("exact") == ("-O2", "-fno-tree-vectorize", "-ffp-contract=off")  # exactness stays, last
+    assert cflags("exact") == ("-O2", "-fno-tree-vectorize", "-ffp-contract=off", "-fno-tree-slp-vectorize")  # last
     assert _flags(None) == ("-std=c99", "-Wall", "-Wextra", "-Werror", "-O2", "-fno-tree-vectorize")
     monkeypatch.setenv("VIBCTL_CFLAGS", "-O3 -march=native -ffp-contract=fast")
     assert cflags()[:3] == ("-O3", "-march=native", "-ffp-contract=fast")

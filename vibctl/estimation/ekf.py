@@ -502,13 +502,14 @@ class MillEKF:
             if auto:
                 automation = {"ff": load_feedforward_function(model, self._trim.x, "mill_ekf_ffwd"),
                               "iuT": self._iuT, "ixI": self._ixI, "i_sl": self._i_sl}
-            f = ekf_sample(bias_step_function(augmented_step_function(model, self.dt, self.n_sub), self.nb),
-                           h_index, layout, gate=self.gate_alpha is not None, stale=bool(self.stale_samples),
-                           automation=automation, name="mill_ekf_sample",
-                           bias_index=self._bias_index if self.nb else None)
-            # no contraction into fused multiply-adds ("exact": -ffp-contract=off): the library computes
-            # what CasADi's virtual machine computes, bit for bit, so runs with and without compiled code agree
-            lib = native_library(f, cflags("exact"),
+            step = bias_step_function(augmented_step_function(model, self.dt, self.n_sub), self.nb)
+            kw = dict(gate=self.gate_alpha is not None, stale=bool(self.stale_samples), automation=automation,
+                      name="mill_ekf_sample", bias_index=self._bias_index if self.nb else None)
+            f = ekf_sample(step, h_index, layout, **kw)
+            # the library from the same sample with F P F' + Q as compact C (covariance="kernel"), without
+            # contraction into fused multiply-adds ("exact": -ffp-contract=off): it computes what CasADi's
+            # virtual machine computes for f, bit for bit, so runs with and without compiled code agree
+            lib = native_library(ekf_sample(step, h_index, layout, covariance="kernel", **kw), cflags("exact"),
                                  codegen_options={"casadi_int": "long long int"})
             cache[key] = (f, lib)
         f, lib = cache[key]

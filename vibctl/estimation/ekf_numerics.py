@@ -31,6 +31,7 @@ from __future__ import annotations
 import casadi as ca
 import numpy as np
 
+from vibctl.native.kernels import covariance_kernel, covariance_plan
 from vibctl.plant.model import MillModel
 from vibctl.plant.params import ParameterError
 
@@ -196,24 +197,17 @@ def _covariance_lower(F, P, q_lower) -> ca.SX:
 
     With ``G = F P``, entry ``(i, j)`` is ``F[i, :] G[j, :]'`` or, equal by the symmetry of
     ``P``, ``F[j, :] G[i, :]'``: each entry is summed over the sparser of the two rows of
-    ``F`` (on ``csp-f2-f4`` 4.0k multiply-adds for the triangle instead of 6.0k).
+    ``F`` (on ``csp-f2-f4`` 4.0k multiply-adds for the triangle instead of 6.0k), in the order of
+    :func:`vibctl.native.kernels.covariance_plan`, which the compact C of the same product follows.
     """
-    n = F.shape[0]
-    G = ca.mtimes(F, P)
-    sp = F.sparsity()
-    cols = [[] for _ in range(n)]
-    for k, (i, j) in enumerate(zip(sp.row(), sp.get_col())):
-        cols[i].append((j, F.nz[k]))
+    plan = covariance_plan(F.sparsity())
+    G = ca.mtimes(F, P)  # G[b, c] summed over row b of F, ascending column (the plan's order)
     out = []
-    k = 0
-    for j in range(n):
-        for i in range(j, n):
-            a, b = (i, j) if len(cols[i]) <= len(cols[j]) else (j, i)
-            acc = q_lower[k]
-            for c, f in cols[a]:
-                acc = acc + f * G[b, c]
-            out.append(acc)
-            k += 1
+    for k, (_, _, a, b) in enumerate(plan.pairs):
+        acc = q_lower[k]
+        for c, pos in plan.rows[a]:
+            acc = acc + F.nz[pos] * G[b, c]
+        out.append(acc)
     return ca.vertcat(*out)
 
 
@@ -452,7 +446,8 @@ def _diagonal(M, what: str) -> np.ndarray:
 
 
 def ekf_sample(step_sx: ca.Function, h_index, layout: SampleLayout, gate: bool = True, stale: bool = True,
-               automation: dict | None = None, name: str = "ekf_sample", bias_index=None) -> ca.Function:
+               automation: dict | None = None, name: str = "ekf_sample", bias_index=None,
+               covariance: str = "expressions") -> ca.Function:
     """One sample of :class:`~vibctl.estimation.ekf.MillEKF` as one function.
 
     ``(s, y, u_new, p_new, t_new, applied, flags, params) -> (s_next, x_est, info)``
@@ -488,11 +483,19 @@ def ekf_sample(step_sx: ca.Function, h_index, layout: SampleLayout, gate: bool =
     name : the function's name.
     bias_index : per reading the index of its bias state, or -1 (default: none); a reading
         with one is the sum of its state and the bias (:func:`bias_step_function`).
+    covariance : ``"expressions"`` (default): one SX function, ``F P F' + Q`` written out;
+        ``"kernel"``: for code generation only, the same sample as an MX function of three parts,
+        the prior's mean and ``F`` (SX), ``F P F' + Q`` as the compact C of
+        :func:`vibctl.native.kernels.covariance_kernel` and the rest (SX): the same operations in
+        the same order, so its library computes what the SX function computes, bit for bit, with
+        a fraction of the machine code.  CasADi's virtual machine cannot evaluate it.
 
     Returns
     -------
     casadi.Function
     """
+    if covariance not in ("expressions", "kernel"):
+        raise ParameterError(f"covariance={covariance!r}; valid: 'expressions', 'kernel'")
     L = layout
     nz, nu, np_, m, D = L.nz, L.nu, L.np_, L.ny, L.delay
     q = D + 1
@@ -534,7 +537,12 @@ def ekf_sample(step_sx: ca.Function, h_index, layout: SampleLayout, gate: bool =
 
     # 2. prior at the readings' time
     q_lower = [qd[i] if i == j else 0.0 for j in range(nz) for i in range(j, nz)]
-    z_next, Pn = _predict(step_sx, z, P, cols_u[0], cols_p[0], ts[0], q_lower)
+    if covariance == "kernel":  # the prior's mean and F, the rest on symbols the kernel's C fills
+        z_prior, F = step_sx(z, cols_u[0], cols_p[0], ts[0])
+        F = ca.sparsify(F)
+        z_next, Pn = ca.SX.sym("z_prior", nz), ca.SX.sym("P_prior", nz * (nz + 1) // 2)
+    else:
+        z_next, Pn = _predict(step_sx, z, P, cols_u[0], cols_p[0], ts[0], q_lower)
     z1 = ca.if_else(predict, z_next, z)
     P1 = _unpack_lower(ca.if_else(predict, Pn, s[sl["P"]]), nz)
 
@@ -588,7 +596,15 @@ def ekf_sample(step_sx: ca.Function, h_index, layout: SampleLayout, gate: bool =
                         y_last_next, same_next, streak_next, y2_next)
     info = ca.vertcat(fine, rejected, nis, ca.sum1(ok))
     ins = [s, y, u_new, p_new, t_new, applied, flags, par]
+    names_in, names_out = ["s", "y", "u_new", "p_new", "t_new", "applied", "flags", "params"], ["s_next", "x_est", "info"]
+    if covariance == "kernel":
+        prior = ca.Function(name + "_prior", ins, [z_prior, F.nz[:]], {"cse": True})
+        post = ca.Function(name + "_post", [*ins, z_next, Pn], [s_next, zf, info], {"cse": True})
+        kernel = covariance_kernel(F.sparsity(), name + "_covariance")
+        mx = [ca.MX.sym(nm, v.sparsity()) for nm, v in zip(names_in, ins)]
+        zm, Fm = prior(*mx)
+        Pm = kernel(Fm, mx[0][sl["P"]], mx[7][ps["q"]])
+        return ca.Function(name, mx, post(*mx, zm, Pm), names_in, names_out)
     f = ca.Function(name, ins, [s_next, zf, info])
     # common subexpressions merged (the same operations, fewer of them: results unchanged)
-    return ca.Function(name, ins, f.call(ins), ["s", "y", "u_new", "p_new", "t_new", "applied", "flags", "params"],
-                       ["s_next", "x_est", "info"], {"cse": True})
+    return ca.Function(name, ins, f.call(ins), names_in, names_out, {"cse": True})

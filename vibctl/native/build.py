@@ -48,9 +48,11 @@ _DEFAULT_FLAGS = {
     "export": ("-O1",),         # the export check's build of an exported controller (see vibctl.export.runtime)
     "dompc": ("-O1",),          # do-mpc's NLP in the benchmark (do-mpc compile_nlp's own command)
 }
-# the field EKF's sample must compute what CasADi's virtual machine computes, bit for bit: no
-# contraction into fused multiply-adds, whatever the optimization flags (last: it wins)
-_EXACT = ("-ffp-contract=off",)
+# the field EKF's sample must compute what CasADi's virtual machine computes, bit for bit, whatever the
+# optimization flags (last: they win): no contraction into fused multiply-adds, and no vectorization of
+# straight-line code (gcc 12's -O3 -march=native made one of the filter's 390 Jacobian entries differ in
+# its last bit from the VM's on 5 of 60 drawn states); loops stay vectorized (elementwise: exact)
+_EXACT = ("-ffp-contract=off", "-fno-tree-slp-vectorize")
 # flags that change what the build produces (not how well it is optimized), or drop IEEE NaN / Inf
 # semantics the generated code tests with isfinite
 _REFUSED = ("-o", "-c", "-S", "-E", "-x", "-shared", "-Ofast", "-ffast-math", "-ffinite-math-only")
@@ -205,8 +207,9 @@ def cflags(kind: str = "default") -> tuple[str, ...]:
         ``-O3 -march=native`` (:func:`native_flags`): code tuned to this CPU (the NMPC's functions,
         the export check's ``cpu_tuned`` timing).
     ``"exact"``
-        ``"tuned"`` followed by ``-ffp-contract=off``: the field EKF's one-call sample, which must
-        compute what CasADi's virtual machine computes, bit for bit.
+        ``"tuned"`` followed by ``-ffp-contract=off -fno-tree-slp-vectorize``: the field EKF's one-call
+        sample and the compiled loop's chunk, which must compute what CasADi's virtual machine
+        computes, bit for bit (no fused multiply-adds, no vectorized straight-line code).
     ``"export"``
         ``-O1``: the export check's build of an exported controller (:mod:`vibctl.export.runtime`
         adds its ``-std=c99 -Wall -Wextra -Werror``).

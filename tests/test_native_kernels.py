@@ -1,0 +1,71 @@
+"""The compact C of ``F P F' + Q`` (vibctl.native.kernels) against its SX reference, bit for bit.
+
+The kernel and :func:`vibctl.estimation.ekf_numerics._covariance_lower`'s expressions follow one plan
+(:func:`covariance_plan`): the same products, each sum in the same order, no fused multiply-adds
+(``cflags("exact")``).  So the equality asserted here is exact (values: ``-0 == 0``), on the vector
+path the build takes with gcc and on the plain-loop path (``VIBCTL_SCALAR_KERNELS``).
+"""
+import casadi as ca
+import numpy as np
+import pytest
+
+from vibctl.estimation.ekf_numerics import _covariance_lower, _sym_lower, lower_index
+from vibctl.native.build import cflags, have_compiler, native_library
+from vibctl.native.calls import NativeFunction
+from vibctl.native.kernels import covariance_kernel, covariance_plan
+
+needs_cc = pytest.mark.skipif(not have_compiler(), reason="no C compiler: the kernel cannot be built")
+
+
+def _pattern(n, density, rng):
+    M = (rng.random((n, n)) < density) | np.eye(n, dtype=bool)
+    M[n - 1, :] = False
+    M[n - 1, n - 1] = True  # a row with one nonzero (as a held disturbance's row of the filter's F)
+    return ca.sparsify(ca.DM(M.astype(float))).sparsity()
+
+
+def _reference(sp):
+    n = sp.size1()
+    F = ca.SX.sym("F", sp)
+    Pl, P = _sym_lower("P", n)
+    q = ca.SX.sym("q", n)
+    ql = [q[i] if i == j else 0.0 for j in range(n) for i in range(j, n)]
+    return ca.Function("cov", [F.nz[:], Pl, q], [_covariance_lower(F, P, ql)])
+
+
+def test_plan_sums_each_entry_over_the_sparser_row():
+    sp = ca.sparsify(ca.DM([[1, 1, 1], [0, 1, 0], [1, 0, 1]])).sparsity()
+    plan = covariance_plan(sp)
+    assert plan.rows[0] == ((0, 0), (1, 2), (2, 4))  # row 0: columns 0, 1, 2 at F's nonzeros 0, 2, 4
+    assert plan.pairs[1] == (1, 0, 1, 0)  # entry (1, 0): over row 1 (one nonzero) against row 0 of G
+    # G: 3 rows of 3 columns over 6 nonzeros of F = 18; the triangle: 3 + 1 + 2 + 1 + 1 + 2
+    assert plan.multiply_adds == 18 + 10
+
+
+def test_kernel_refuses_an_empty_row():
+    sp = ca.Sparsity.triplet(3, 3, [0, 1], [0, 1])
+    with pytest.raises(ValueError, match="empty row"):
+        covariance_kernel(sp)
+
+
+@needs_cc
+@pytest.mark.parametrize("n, extra", [(26, ()), (5, ()), (26, ("-DVIBCTL_SCALAR_KERNELS",)), (7, ("-DVIBCTL_SCALAR_KERNELS",))])
+def test_kernel_computes_the_reference_bit_for_bit(n, extra):
+    rng = np.random.default_rng(n)
+    sp = _pattern(n, 0.5, rng)
+    ref = _reference(sp)
+    x = [ca.MX.sym(f"a{i}", ref.sparsity_in(i)) for i in range(3)]
+    g = ca.Function("cov", x, [covariance_kernel(sp, "cov_kernel")(*x)])
+    lib = native_library(g, cflags("exact") + extra, codegen_options={"casadi_int": "long long int"})
+    assert lib is not None
+    nf = NativeFunction(ref, lib)
+    assert nf.native
+    for trial in range(20):
+        A = rng.normal(size=(n, n)) * 10.0 ** rng.integers(-8, 4, size=n)  # states of very different scales
+        Pm = A @ A.T
+        F = rng.normal(size=sp.nnz())
+        F[rng.random(sp.nnz()) < 0.1] = 1.0  # exact ones, as the Jacobian's identity rows hold
+        ins = [F, Pm.ravel(order="F")[lower_index(n)], rng.random(n) * 1e-3]
+        want = np.asarray(ref(*ins)).ravel()
+        nf(*ins)
+        assert np.array_equal(nf.outputs[0], want)
