@@ -272,9 +272,13 @@ def rk4_step_function(model: MillModel, dt: float, n_sub: int, f: ca.Function | 
     # a strip cannot push: tension states are clipped at zero (slack is reported by the simulator)
     for i in model.tension_indices:
         xk[i] = ca.fmax(xk[i], 0)
+    # common subexpressions merged: what the substeps' stages share (terms of the schedule and of the
+    # numbers, a stage's own repeated terms) is computed once, the same operations on the same values
+    # (csp-f2-f4: 9988 -> 8454 instructions, 208 -> 87 cosines a step; records unchanged)
+    opts = {"cse": True}
     if c:
-        return ca.Function("step_c", [x, u, p, t, *c], [xk], ["x", "u", "p", "t", "c"], ["x_next"])
-    return ca.Function("step", [x, u, p, t], [xk], ["x", "u", "p", "t"], ["x_next"])
+        return ca.Function("step_c", [x, u, p, t, *c], [xk], ["x", "u", "p", "t", "c"], ["x_next"], opts)
+    return ca.Function("step", [x, u, p, t], [xk], ["x", "u", "p", "t"], ["x_next"], opts)
 
 
 #: smoothing width of the spindle-clearance dead zone, as a fraction of the clearance
