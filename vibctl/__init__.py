@@ -13,7 +13,7 @@ neither CasADi nor numpy)::
 """
 import importlib
 
-__version__ = "0.2.0"
+__version__ = "0.3.0.dev0"
 
 # public name -> module that defines it
 _PUBLIC = {
