@@ -3,7 +3,7 @@
 The kernel and :func:`vibctl.estimation.ekf_numerics._covariance_lower`'s expressions follow one plan
 (:func:`covariance_plan`): the same products, each sum in the same order, no fused multiply-adds
 (``cflags("exact")``).  So the equality asserted here is exact (values: ``-0 == 0``), on the vector
-path the build takes with gcc and on the plain-loop path (``VIBCTL_SCALAR_KERNELS``).
+paths (four lanes with AVX, two with SSE2 alone) and on the plain-loop path (``VIBCTL_SCALAR_KERNELS``).
 """
 import casadi as ca
 import numpy as np
@@ -49,7 +49,9 @@ def test_kernel_refuses_an_empty_row():
 
 
 @needs_cc
-@pytest.mark.parametrize("n, extra", [(26, ()), (5, ()), (26, ("-DVIBCTL_SCALAR_KERNELS",)), (7, ("-DVIBCTL_SCALAR_KERNELS",))])
+# the build's own flags (four lanes with AVX), two lanes (SSE2: -mno-avx), plain loops; n = 5, 7 leave padding lanes
+@pytest.mark.parametrize("n, extra", [(26, ()), (5, ()), (26, ("-mno-avx",)), (7, ("-mno-avx",)),
+                                      (26, ("-DVIBCTL_SCALAR_KERNELS",)), (7, ("-DVIBCTL_SCALAR_KERNELS",))])
 def test_kernel_computes_the_reference_bit_for_bit(n, extra):
     rng = np.random.default_rng(n)
     sp = _pattern(n, 0.5, rng)

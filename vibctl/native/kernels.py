@@ -96,12 +96,11 @@ def covariance_body(plan: CovariancePlan) -> str:
     ``G = F P`` row by row, each row the sum of scaled rows of ``P``; then per row ``a`` of ``F``
     the sums ``F[a, :] G[b, :]'`` for every ``b`` at once (over the rows of ``G'``), of which the
     triangle keeps the entries the plan sums over row ``a``.  Every sum is elementwise over a
-    row: with GNU C (gcc, clang) a row is held in vector registers of four lanes
-    (``vector_size``; lanes beyond ``n`` are padding), elsewhere, or with ``VIBCTL_SCALAR_KERNELS``
-    defined, it is a plain loop; each lane adds in the plan's order, so both compute the same bits.
+    row: with GNU C (gcc, clang) a row is held in vector registers (``vector_size``: four lanes with
+    AVX, two with SSE2; lanes beyond ``n`` are padding), elsewhere, or with ``VIBCTL_SCALAR_KERNELS``
+    defined, it is a plain loop; each lane adds in the plan's order, so all compute the same bits.
     """
     n = plan.n
-    nb = (n + 3) // 4  # vectors of four lanes per row
     lower = {}
     for j in range(n):
         for i in range(j, n):
@@ -127,34 +126,49 @@ def covariance_body(plan: CovariancePlan) -> str:
         _c_array("int", "keep_k", keep_k), _c_array("int", "keep_b", keep_b),
         "  int i, a, b, c, e;",
         "#if defined(__GNUC__) && !defined(VIBCTL_SCALAR_KERNELS)",
-        "  typedef double v4 __attribute__((vector_size(32)));",
-        f"  v4 Pv[{n}][{nb}], Gv[{n}][{nb}], GTv[{n}][{nb}], acc[{nb}];",
+        "#if defined(__AVX__)",  # four lanes where the CPU has 256-bit registers, else SSE2's two
+        "#define VIBCTL_VL 4",
+        "#else",
+        "#define VIBCTL_VL 2",
+        "#endif",
+        f"#define VIBCTL_NB (({n} + VIBCTL_VL - 1) / VIBCTL_VL)",
+        "  typedef double vv __attribute__((vector_size(8 * VIBCTL_VL)));",
+        f"  vv Pv[{n}][VIBCTL_NB], Gv[{n}][VIBCTL_NB], GTv[{n}][VIBCTL_NB], acc[VIBCTL_NB];",
         f"  for (i = 0; i < {n}; ++i)",
-        f"    for (c = 0; c < {4 * nb}; ++c) Pv[i][c / 4][c % 4] = c < {n} ? P[full[i * {n} + c]] : 0.0;",
+        f"    for (c = 0; c < VIBCTL_NB * VIBCTL_VL; ++c)",
+        f"      Pv[i][c / VIBCTL_VL][c % VIBCTL_VL] = c < {n} ? P[full[i * {n} + c]] : 0.0;",
         f"  for (b = 0; b < {n}; ++b) {{  /* G[b, :]: over row b of F, F[b, k] P[k, :] */",
         "    e = row_start[b];",
-        f"    for (i = 0; i < {nb}; ++i) acc[i] = F[row_pos[e]] * Pv[row_col[e]][i];",
+        "#pragma GCC unroll 16",
+        "    for (i = 0; i < VIBCTL_NB; ++i) acc[i] = F[row_pos[e]] * Pv[row_col[e]][i];",
         "    for (++e; e < row_start[b + 1]; ++e) {",
         "      const double f = F[row_pos[e]];",
-        "      const v4* pk = Pv[row_col[e]];",
-        f"      for (i = 0; i < {nb}; ++i) acc[i] += f * pk[i];",
+        "      const vv* pk = Pv[row_col[e]];",
+        "#pragma GCC unroll 16",
+        "      for (i = 0; i < VIBCTL_NB; ++i) acc[i] += f * pk[i];",
         "    }",
-        f"    for (i = 0; i < {nb}; ++i) Gv[b][i] = acc[i];",
+        "    for (i = 0; i < VIBCTL_NB; ++i) Gv[b][i] = acc[i];",
         "  }",
         f"  for (c = 0; c < {n}; ++c)",
-        f"    for (b = 0; b < {4 * nb}; ++b) GTv[c][b / 4][b % 4] = b < {n} ? Gv[b][c / 4][c % 4] : 0.0;",
+        "    for (b = 0; b < VIBCTL_NB * VIBCTL_VL; ++b)",
+        f"      GTv[c][b / VIBCTL_VL][b % VIBCTL_VL] = b < {n} ? Gv[b][c / VIBCTL_VL][c % VIBCTL_VL] : 0.0;",
         f"  for (a = 0; a < {n}; ++a) {{  /* acc[b] = F[a, :] G[b, :]', over row a of F; q[a] after the first term */",
         "    if (keep_start[a] == keep_start[a + 1]) continue;",
         "    e = row_start[a];",
-        f"    for (i = 0; i < {nb}; ++i) acc[i] = F[row_pos[e]] * GTv[row_col[e]][i];",
-        "    acc[a / 4][a % 4] = q[a] + acc[a / 4][a % 4];",
+        "#pragma GCC unroll 16",
+        "    for (i = 0; i < VIBCTL_NB; ++i) acc[i] = F[row_pos[e]] * GTv[row_col[e]][i];",
+        "    acc[a / VIBCTL_VL][a % VIBCTL_VL] = q[a] + acc[a / VIBCTL_VL][a % VIBCTL_VL];",
         "    for (++e; e < row_start[a + 1]; ++e) {",
         "      const double f = F[row_pos[e]];",
-        "      const v4* gc = GTv[row_col[e]];",
-        f"      for (i = 0; i < {nb}; ++i) acc[i] += f * gc[i];",
+        "      const vv* gc = GTv[row_col[e]];",
+        "#pragma GCC unroll 16",
+        "      for (i = 0; i < VIBCTL_NB; ++i) acc[i] += f * gc[i];",
         "    }",
-        "    for (e = keep_start[a]; e < keep_start[a + 1]; ++e) Pn[keep_k[e]] = acc[keep_b[e] / 4][keep_b[e] % 4];",
+        "    for (e = keep_start[a]; e < keep_start[a + 1]; ++e)",
+        "      Pn[keep_k[e]] = acc[keep_b[e] / VIBCTL_VL][keep_b[e] % VIBCTL_VL];",
         "  }",
+        "#undef VIBCTL_NB",
+        "#undef VIBCTL_VL",
         "#else",
         f"  casadi_real Pf[{n * n}], G[{n * n}], GT[{n * n}], acc[{n}];",
         f"  for (i = 0; i < {n * n}; ++i) Pf[i] = P[full[i]];",
