@@ -5,6 +5,8 @@ The kernel and :func:`vibctl.estimation.ekf_numerics._covariance_lower`'s expres
 (``cflags("exact")``).  So the equality asserted here is exact (values: ``-0 == 0``), on the vector
 paths (four lanes with AVX, two with SSE2 alone) and on the plain-loop path (``VIBCTL_SCALAR_KERNELS``).
 """
+import platform
+
 import casadi as ca
 import numpy as np
 import pytest
@@ -48,9 +50,14 @@ def test_kernel_refuses_an_empty_row():
         covariance_kernel(sp)
 
 
+X86 = platform.machine().lower() in ("x86_64", "amd64")
+NO_AVX = pytest.mark.skipif(not X86, reason="-mno-avx is an x86 flag")
+
+
 @needs_cc
 # the build's own flags (four lanes with AVX), two lanes (SSE2: -mno-avx), plain loops; n = 5, 7 leave padding lanes
-@pytest.mark.parametrize("n, extra", [(26, ()), (5, ()), (26, ("-mno-avx",)), (7, ("-mno-avx",)),
+@pytest.mark.parametrize("n, extra", [(26, ()), (5, ()), pytest.param(26, ("-mno-avx",), marks=NO_AVX),
+                                      pytest.param(7, ("-mno-avx",), marks=NO_AVX),
                                       (26, ("-DVIBCTL_SCALAR_KERNELS",)), (7, ("-DVIBCTL_SCALAR_KERNELS",))])
 def test_kernel_computes_the_reference_bit_for_bit(n, extra):
     rng = np.random.default_rng(n)
