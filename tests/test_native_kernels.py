@@ -78,3 +78,39 @@ def test_kernel_computes_the_reference_bit_for_bit(n, extra):
         want = np.asarray(ref(*ins)).ravel()
         nf(*ins)
         assert np.array_equal(nf.outputs[0], want)
+
+
+@needs_cc
+def test_exported_prediction_with_the_kernel_is_the_sx_prediction():
+    """The C export's EKF prior (``ekf_predict(..., covariance="kernel")``) computes the SX prior's numbers
+    bit for bit (the same plan, no contraction), here at the export check's portable ``-O1``; its
+    operation count is the kernel's multiplies and adds (a few % above the SX's, whose products with
+    an exact 1 of ``F`` CasADi drops)."""
+    from vibctl.controllers.nmpc.budget import operation_count
+    from vibctl.estimation.ekf_numerics import augmented_step_function, ekf_predict
+    from vibctl.plant.model import build_model
+    from vibctl.plant.presets import load_preset
+    from vibctl.plant.trim import trim
+
+    m = build_model(load_preset("csp-f3"))
+    tr = trim(m)
+    step = augmented_step_function(m, 1e-3, 1)
+    nz = step.size1_in(0)
+    Q = np.diag(np.linspace(1e-8, 1e-2, nz))
+    ref = ekf_predict(m, step, Q, "pred")
+    ker = ekf_predict(m, step, Q, "pred", covariance="kernel")
+    assert ker.class_name() == "MXFunction" and ref.class_name() == "SXFunction"
+    assert 1.0 <= operation_count(ker) / operation_count(ref) < 1.2
+    lib = native_library(ker, ("-O1", "-ffp-contract=off"), codegen_options={"casadi_int": "long long int"})
+    assert lib is not None
+    nf = NativeFunction(ref, lib)
+    rng = np.random.default_rng(3)
+    for trial in range(10):
+        A = rng.normal(size=(nz, nz))
+        z = np.r_[tr.x, np.zeros(nz - m.nx)] * (1 + 1e-3 * rng.normal(size=nz))
+        ins = [z, (A @ A.T * 1e-4).ravel(order="F")[lower_index(nz)], tr.u, tr.p]
+        want = [np.asarray(v).ravel() for v in ref(*ins)]
+        nf(*ins)
+        assert all(np.array_equal(a, b) for a, b in zip(want, nf.outputs))
+    # a full Q keeps the SX prediction (the kernel adds a diagonal only)
+    assert ekf_predict(m, step, Q + 1e-9, "pred", covariance="kernel").class_name() == "SXFunction"

@@ -267,14 +267,19 @@ def _update(z, P, y, mask, h_index, r, bias_index=None):
 
 
 # --------------------------------------------------------------------------- the parts
-def ekf_predict(model, step_sx: ca.Function, Q: np.ndarray, name: str) -> ca.Function:
+def ekf_predict(model, step_sx: ca.Function, Q: np.ndarray, name: str, covariance: str = "expressions") -> ca.Function:
     """``(z, P, u, p) -> (z_next, P_next)`` with ``P`` as its lower triangle.
 
     ``step_sx`` is :func:`augmented_step_function`; ``Q`` the process-noise covariance
     per sample.  The prediction of the mill EKF does not depend on time (the excitation
     is switched off inside it); a model that does is refused, since the generated step
-    carries no clock.
+    carries no clock.  ``covariance="kernel"`` (for code generation: the C export) returns the
+    same prediction with ``F P F' + Q`` as the compact C of
+    :func:`vibctl.native.kernels.covariance_kernel` (bit for bit the SX function's numbers; a
+    full ``Q`` keeps the SX function).
     """
+    if covariance not in ("expressions", "kernel"):
+        raise ParameterError(f"covariance={covariance!r}; valid: 'expressions', 'kernel'")
     nz = step_sx.size1_in(0)
     z = ca.SX.sym("z", nz)
     u = ca.SX.sym("u", step_sx.size1_in(1))
@@ -286,8 +291,17 @@ def ekf_predict(model, step_sx: ca.Function, Q: np.ndarray, name: str) -> ca.Fun
                              "time-invariant prediction")
     Pl, P = _sym_lower("P", nz)
     Qd = np.asarray(Q, dtype=float)
+    names_in, names_out = ["z", "P", "u", "p"], ["z_next", "P_next"]
+    if covariance == "kernel" and np.array_equal(Qd, np.diag(np.diag(Qd))):
+        z_prior, F = step_sx(z, u, p, 0.0)
+        F = ca.sparsify(F)
+        prior = ca.Function(name + "_prior", [z, u, p], [z_prior, F.nz[:]], {"cse": True})
+        kernel = covariance_kernel(F.sparsity(), name + "_covariance")
+        mx = [ca.MX.sym(nm, v.sparsity()) for nm, v in zip(names_in, (z, Pl, u, p))]
+        zm, Fm = prior(mx[0], mx[2], mx[3])
+        return ca.Function(name, mx, [zm, kernel(Fm, mx[1], ca.DM(np.diag(Qd)))], names_in, names_out)
     z_next, Pn = _predict(step_sx, z, P, u, p, 0.0, Qd.ravel(order="F")[lower_index(nz)].tolist())
-    return ca.Function(name, [z, Pl, u, p], [z_next, Pn], ["z", "P", "u", "p"], ["z_next", "P_next"], {"cse": True})
+    return ca.Function(name, [z, Pl, u, p], [z_next, Pn], names_in, names_out, {"cse": True})
 
 
 def ekf_mean(step_sx: ca.Function, name: str) -> ca.Function:

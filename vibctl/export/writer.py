@@ -85,7 +85,8 @@ def ekf_part(model, controller: str, ctx, cname: str, dt: float, y_read: tuple):
     nz = model.nx + len(model.stands)
     h_index = [int(np.argmax(r)) for r in d.H]
     step_sx = augmented_step_function(model, dt, d.n_sub)
-    functions = [ekf_predict(model, step_sx, d.Q, f"{cname}_ekf_predict"),
+    # the covariance prior as compact C (vibctl.native.kernels): the same numbers, a fraction of the code
+    functions = [ekf_predict(model, step_sx, d.Q, f"{cname}_ekf_predict", covariance="kernel"),
                  ekf_update(h_index, d.R, nz, f"{cname}_ekf_update"),
                  ekf_gate(h_index, d.R, nz, f"{cname}_ekf_gate"),
                  ekf_mean(step_sx, f"{cname}_ekf_mean")]

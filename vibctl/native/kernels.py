@@ -33,7 +33,15 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-__all__ = ["CovariancePlan", "covariance_plan", "covariance_kernel"]
+__all__ = ["CovariancePlan", "covariance_plan", "covariance_kernel", "kernel_operations"]
+
+_OPERATIONS: dict = {}  # per process: the kernels made here (their objects' hash) -> their arithmetic operations
+
+
+def kernel_operations(f: ca.Function) -> int | None:
+    """The arithmetic operations of one call of a kernel of this module (multiplies and adds), None for
+    another function: what :func:`vibctl.controllers.nmpc.budget.operation_count` counts for it."""
+    return _OPERATIONS.get(hash(f))
 
 
 @dataclass(frozen=True)
@@ -58,6 +66,13 @@ class CovariancePlan:
     def multiply_adds(self) -> int:
         """Multiplies (each followed by an add but a row's first) of ``G`` and of the triangle."""
         return self.n * sum(len(r) for r in self.rows) + sum(len(self.rows[a]) for _, _, a, _ in self.pairs)
+
+    @property
+    def operations(self) -> int:
+        """Multiplies and adds of ``lower(F P F' + diag(q))`` (``q`` added on the diagonal)."""
+        rows = [len(r) for r in self.rows]
+        adds = self.n * sum(max(r - 1, 0) for r in rows) + sum(max(rows[a] - 1, 0) for _, _, a, _ in self.pairs)
+        return self.multiply_adds + adds + self.n
 
 
 def covariance_plan(F_sparsity: ca.Sparsity) -> CovariancePlan:
@@ -96,9 +111,10 @@ def covariance_body(plan: CovariancePlan) -> str:
     ``G = F P`` row by row, each row the sum of scaled rows of ``P``; then per row ``a`` of ``F``
     the sums ``F[a, :] G[b, :]'`` for every ``b`` at once (over the rows of ``G'``), of which the
     triangle keeps the entries the plan sums over row ``a``.  Every sum is elementwise over a
-    row: with GNU C (gcc, clang) a row is held in vector registers (``vector_size``: four lanes with
-    AVX, two with SSE2; lanes beyond ``n`` are padding), elsewhere, or with ``VIBCTL_SCALAR_KERNELS``
-    defined, it is a plain loop; each lane adds in the plan's order, so all compute the same bits.
+    row: with GNU C (gcc, clang) on a CPU with double-precision vector registers a row is held in
+    them (``vector_size``: four lanes with AVX, two with SSE2 or AArch64's NEON; lanes beyond ``n``
+    are padding), elsewhere, or with ``VIBCTL_SCALAR_KERNELS`` defined, it is a plain loop; each
+    lane adds in the plan's order, so all compute the same bits.
     """
     n = plan.n
     lower = {}
@@ -125,7 +141,7 @@ def covariance_body(plan: CovariancePlan) -> str:
         _c_array("int", "full", full), _c_array("int", "keep_start", keep_start),
         _c_array("int", "keep_k", keep_k), _c_array("int", "keep_b", keep_b),
         "  int i, a, b, c, e;",
-        "#if defined(__GNUC__) && !defined(VIBCTL_SCALAR_KERNELS)",
+        "#if defined(__GNUC__) && (defined(__SSE2__) || defined(__aarch64__)) && !defined(VIBCTL_SCALAR_KERNELS)",
         "#if defined(__AVX__)",  # four lanes where the CPU has 256-bit registers, else SSE2's two
         "#define VIBCTL_VL 4",
         "#else",
@@ -208,6 +224,8 @@ def covariance_kernel(F_sparsity: ca.Sparsity, name: str = "covariance_kernel") 
         raise ValueError("F has an empty row: the kernel needs a nonzero in every row")
     n = plan.n
     ntri = n * (n + 1) // 2
-    return ca.Function.jit(name, covariance_body(plan), ["F", "P", "q"], ["Pn"],
-                           [ca.Sparsity.dense(F_sparsity.nnz()), ca.Sparsity.dense(ntri), ca.Sparsity.dense(n)],
-                           [ca.Sparsity.dense(ntri)], {"jit": False})
+    f = ca.Function.jit(name, covariance_body(plan), ["F", "P", "q"], ["Pn"],
+                        [ca.Sparsity.dense(F_sparsity.nnz()), ca.Sparsity.dense(ntri), ca.Sparsity.dense(n)],
+                        [ca.Sparsity.dense(ntri)], {"jit": False})
+    _OPERATIONS[hash(f)] = plan.operations
+    return f

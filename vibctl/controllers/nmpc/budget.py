@@ -23,6 +23,8 @@ import math
 
 import casadi as ca
 
+from vibctl.native.kernels import kernel_operations
+
 __all__ = ["operation_count", "SampleBudget", "sample_budget"]
 
 # MX operations that move or view data (no arithmetic)
@@ -83,6 +85,8 @@ def _count(f, branch, memo) -> int:
     elif cls in ("Map", "OmpMap", "ThreadMap"):
         info = f.info()
         n = int(info["n"]) * _count(info["f"], branch, memo)
+    elif cls == "JitFunction" and kernel_operations(f) is not None:  # compact C of vibctl.native.kernels
+        n = kernel_operations(f)
     else:
         raise TypeError(f"operation_count: {f.name()} is a {cls}, not CasADi expressions")
     memo[key] = n
