@@ -23,7 +23,10 @@ Measured on this preset (26 filter states, 10 readings, one sample of delay): th
 F' + Q`` 25194), the update 7869, the forward prediction 2044, the gate 30, the rest (the queue, the
 stale and bound checks, the choice between predicted and held covariance) ~2k; the plant's step 9805
 (4 RK4 substeps), its outputs 411; the LQR law 1284; the automation 188.  See
-``docs/field-conditions.md`` (the compiled loop) for what bounds them.
+``docs/field-conditions.md`` (the compiled loop) for what bounds them.  The counts are of the SX
+functions; in the filter's library ``F P F' + Q`` is compact C (``vibctl.native.kernels``) whose
+multiplies and adds, ``ekf_covariance_kernel``, are 27 211 (the same products: CasADi's SX drops the
+multiplications by an exact 1 of ``F``).
 """
 from __future__ import annotations
 
@@ -49,6 +52,7 @@ def main(argv=None) -> int:
     from vibctl.loop import automation as auto_mod
     from vibctl.loop.scenarios import get_scenario
     from vibctl.loop.simulate import simulate
+    from vibctl.native.kernels import covariance_plan
     from vibctl.plant.model import build_model
     from vibctl.plant.presets import load_preset
     from vibctl.registry import make_controller
@@ -99,6 +103,8 @@ def main(argv=None) -> int:
         "automation": operation_count(made["automation"].function),
     }
     counts["ekf_covariance"] = counts["ekf_predict"] - counts["ekf_mean_and_F"]
+    # what the compact C of the same product (the filter's library, vibctl.native.kernels) performs
+    counts["ekf_covariance_kernel"] = covariance_plan(ca.sparsify(F).sparsity()).operations
     counts["ekf_forward_prediction"] = counts["ekf_mean"] * desc.delay
     counts["F_nonzeros"] = int(ca.sparsify(F).nnz())
     counts["nz"], counts["readings"], counts["delay"] = nz, len(h_index), desc.delay
