@@ -114,3 +114,15 @@ def test_exported_prediction_with_the_kernel_is_the_sx_prediction():
         assert all(np.array_equal(a, b) for a, b in zip(want, nf.outputs))
     # a full Q keeps the SX prediction (the kernel adds a diagonal only)
     assert ekf_predict(m, step, Q + 1e-9, "pred", covariance="kernel").class_name() == "SXFunction"
+
+
+def test_a_constant_single_entry_row_keeps_the_sx():
+    """CasADi folds constants in a product (``c1 (c2 x) -> (c1 c2) x``) where a row of ``G = F P`` is one
+    product with a constant; the kernel does not, so such an ``F`` keeps the SX expressions."""
+    from vibctl.estimation.ekf_numerics import _kernel_computes_the_sx
+
+    x = ca.SX.sym("x", 3)
+    assert _kernel_computes_the_sx(ca.sparsify(ca.vertcat(ca.horzcat(x[0], x[1], 0), ca.horzcat(0, 1, 0),
+                                                          ca.horzcat(0, 0, -1))))
+    assert not _kernel_computes_the_sx(ca.sparsify(ca.vertcat(ca.horzcat(x[0], x[1], 0), ca.horzcat(0, 2.0, 0),
+                                                              ca.horzcat(x[2], 0, 1))))

@@ -211,6 +211,20 @@ def _covariance_lower(F, P, q_lower) -> ca.SX:
     return ca.vertcat(*out)
 
 
+def _kernel_computes_the_sx(F) -> bool:
+    """Whether :func:`vibctl.native.kernels.covariance_kernel` computes ``_covariance_lower(F, ...)`` bit
+    for bit: CasADi folds a constant into a product with a constant (``c1 (c2 x) -> (c1 c2) x``), which
+    the kernel does not, so a row of ``F`` whose one nonzero is a constant other than +-1 (a row of ``G``
+    that is such a product) keeps the SX."""
+    plan = covariance_plan(F.sparsity())
+    for r in plan.rows:
+        if len(r) == 1:
+            v = F.nz[r[0][1]]
+            if v.is_constant() and float(v) not in (1.0, -1.0):
+                return False
+    return True
+
+
 def _predict(step_sx: ca.Function, z, P, u, p, t, q_lower):
     """Prior mean and covariance ``(phi(z), lower(F P F' + Q))`` as expressions."""
     z_next, F = step_sx(z, u, p, t)
@@ -292,9 +306,9 @@ def ekf_predict(model, step_sx: ca.Function, Q: np.ndarray, name: str, covarianc
     Pl, P = _sym_lower("P", nz)
     Qd = np.asarray(Q, dtype=float)
     names_in, names_out = ["z", "P", "u", "p"], ["z_next", "P_next"]
-    if covariance == "kernel" and np.array_equal(Qd, np.diag(np.diag(Qd))):
-        z_prior, F = step_sx(z, u, p, 0.0)
-        F = ca.sparsify(F)
+    z_prior, F = step_sx(z, u, p, 0.0)
+    F = ca.sparsify(F)
+    if covariance == "kernel" and np.array_equal(Qd, np.diag(np.diag(Qd))) and _kernel_computes_the_sx(F):
         prior = ca.Function(name + "_prior", [z, u, p], [z_prior, F.nz[:]], {"cse": True})
         kernel = covariance_kernel(F.sparsity(), name + "_covariance")
         mx = [ca.MX.sym(nm, v.sparsity()) for nm, v in zip(names_in, (z, Pl, u, p))]
@@ -554,6 +568,9 @@ def ekf_sample(step_sx: ca.Function, h_index, layout: SampleLayout, gate: bool =
     if covariance == "kernel":  # the prior's mean and F, the rest on symbols the kernel's C fills
         z_prior, F = step_sx(z, cols_u[0], cols_p[0], ts[0])
         F = ca.sparsify(F)
+        if not _kernel_computes_the_sx(F):
+            covariance = "expressions"
+    if covariance == "kernel":
         z_next, Pn = ca.SX.sym("z_prior", nz), ca.SX.sym("P_prior", nz * (nz + 1) // 2)
     else:
         z_next, Pn = _predict(step_sx, z, P, cols_u[0], cols_p[0], ts[0], q_lower)
