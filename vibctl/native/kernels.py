@@ -21,6 +21,12 @@ bit for bit:
   nonzeros of row ``a`` of ``F``, ascending ``c``, with ``a`` the sparser of rows ``i`` and ``j``
   (the sum over the other row is the same number in exact arithmetic, ``P`` being symmetric).
 
+CasADi's SX folds a constant into a product with a constant (``c1 (c2 x) -> (c1 c2) x``); where
+``F`` has a row whose one nonzero is such a constant, the SX triangle would hold those folded
+products, so the filter keeps its SX for such an ``F``
+(:func:`vibctl.estimation.ekf_numerics.ekf_sample`); the mill filter's single-entry rows are its
+identity rows.
+
 :func:`covariance_kernel` is a ``casadi.Function.jit`` whose body is that C: CasADi's code
 generator writes it into the generated source of any function that calls it, so the kernel is
 part of a native library (:func:`vibctl.native.build.native_library`); CasADi's virtual machine
