@@ -127,6 +127,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import threading
 import time
 
 import casadi as ca
@@ -379,9 +380,14 @@ class _CChunk:
 
     def __init__(self, f: ca.Function, lib, c: np.ndarray, externals):
         self.length = CHUNK_C  # read at each run (a setting of the module)
+        self.f = f
         self.chunk = NativeChunk(f, lib, CHUNK_C, externals)
+        self.use_numbers(c)
+
+    def use_numbers(self, c: np.ndarray) -> None:
+        """The numbers of the plant, the filter and the controller (the function's last input) this run reads."""
         self.c = np.ascontiguousarray(c, dtype=float)
-        self.chunk.bind(f.n_in() - 1, self.c, per_sample=False)
+        self.chunk.bind(self.f.n_in() - 1, self.c, per_sample=False)
 
     def bind_fixed(self, fixed: dict) -> None:
         for i, R in fixed.items():
@@ -394,6 +400,43 @@ class _CChunk:
             ch.bind(i, R, origin=k0)
         done = ch(k0, n)
         return ch.S[:done].T, ch.O[:done].T, done
+
+
+_C_RUNNERS: dict = {}  # per process: a C chunk (its function, library, externals) -> its runners not in use
+_C_RUNNERS_KEPT = 4  # per C chunk: runners kept for the next runs (one per run at a time)
+_C_RUNNERS_LOCK = threading.Lock()  # the runs of a process may run at once (threads): one taker per runner
+
+
+def _c_runner(f: ca.Function, lib, c: np.ndarray, externals) -> _CChunk:
+    """A :class:`_CChunk` of ``f`` reading the numbers ``c``: one an earlier run of this process gave back
+    (:func:`_give_back`; setting up a chunk's entry points and buffers takes ~0.2 ms, a tenth of a tail-out's
+    Python), else a new one.  A run binds every input of its runner before its first call."""
+    key = (id(f), str(lib), tuple((name, str(path)) for name, path in externals), CHUNK_C)  # (its capacity)
+    with _C_RUNNERS_LOCK:
+        entry = _C_RUNNERS.get(key)
+        runner = entry[1].pop() if entry is not None and entry[0] is f and entry[1] else None
+    if runner is None:
+        runner = _CChunk(f, lib, c, externals)
+        runner.pool_key = key
+    else:
+        runner.use_numbers(c)
+    return runner
+
+
+def _give_back(runners) -> None:
+    """The C runners of a finished run, kept for the next runs (:func:`_c_runner`)."""
+    with _C_RUNNERS_LOCK:
+        for r in runners:
+            key = getattr(r, "pool_key", None)
+            if key is None:
+                continue  # a VM chunk: made per run
+            entry = _C_RUNNERS.get(key)
+            if entry is None or entry[0] is not r.f:  # (the id of a function dropped since: a new entry)
+                if len(_C_RUNNERS) >= CHUNK_CACHE:
+                    _C_RUNNERS.pop(next(iter(_C_RUNNERS)))
+                entry = _C_RUNNERS[key] = (r.f, [])
+            if len(entry[1]) < _C_RUNNERS_KEPT:
+                entry[1].append(r)
 
 
 CHUNK_ENV = "VIBCTL_CHUNK"
@@ -531,11 +574,21 @@ def run_compiled(cond, controller, estimator, ctx, X: np.ndarray, U_inj, actuato
 
     fixed = {1: rows(noise.T), 3: rows(t[None, :N]), 4: rows(lo_all), 5: rows(hi_all), 6: rows(inj_all),
              10: rows(t_prev[None, :]), 12: rows(active_all)}
+    # the inputs known only chunk by chunk (skip, the filter's flags; field: the schedules) are rows of
+    # this run's arrays too, bound once like the others; each chunk writes its rows k0 .. k0 + L - 1 in place
+    # before its call (what a cut chunk wrote is written again by the next one)
+    n_rows = N + max(CHUNK, CHUNK_C)
+    nfl = est_prog.function.nnz_in(6) if est_prog is not None else 0
+    skip_rows, flag_rows = np.zeros((n_rows, 1)), np.zeros((n_rows, nfl))
+    fixed.update({7: skip_rows, 8: flag_rows})
     if not field:
         P_prev = np.concatenate([np.zeros((P.shape[0], 1)), P[:, :N - 1]], axis=1)
         fixed.update({2: rows(P[:, :N]), 9: rows(P_prev), 11: rows(P[:, :N])})
     else:
         fixed[13] = rows(act["feedforward"][:, :N])
+        # the detected schedule, the one before it and the plant's, a row per sample
+        Pd_rows, Pprev_rows, Pplant_rows = (np.zeros((n_rows, P.shape[0])) for _ in range(3))
+        fixed.update({2: Pd_rows, 9: Pprev_rows, 11: Pplant_rows})
     # the loop state at sample 0
     x0 = cond.x0
     rf = spec.readings()
@@ -602,7 +655,7 @@ def run_compiled(cond, controller, estimator, ctx, X: np.ndarray, U_inj, actuato
                                                       + ([] if spec.forces is None else [spec.forces[1]])))
             # the function is shared, its buffers are this run's (concurrent runs of one process)
             kind, f, sizes, nxz, lib, c, externals = hit
-            runner = _CChunk(f, lib, c, externals) if kind == "c" else _VMChunk(f)
+            runner = _c_runner(f, lib, c, externals) if kind == "c" else _VMChunk(f)
             runner.bind_fixed(fixed)
             cache[(key, pkey)] = (runner, sizes, nxz)
         return cache[(key, pkey)]
@@ -642,26 +695,30 @@ def run_compiled(cond, controller, estimator, ctx, X: np.ndarray, U_inj, actuato
         n = min(L, N - k0, segments[seg][1] - k0)
         if field and kd < k0 + n:  # end the chunk at the first sample where the detection is known to act
             n = min(n, cond.next_known(kd, k0 + n) - k0 + 1)
-        dyn = {7: np.concatenate([skip[k0:k0 + n], np.zeros(L - n)])}
+        # this chunk's rows k0 .. k0 + L - 1 of the inputs bound as rows of the run (the samples past n padded)
+        skip_rows[k0:k0 + n, 0] = skip[k0:k0 + n]
+        skip_rows[k0 + n:k0 + L] = 0.0
         if est_prog is not None:
             fl = est_prog.flags(n)
-            dyn[8] = np.concatenate([fl, np.repeat(fl[-1:], L - n, axis=0)]) if L > n else fl
-        if field:  # the detected schedule: as detected before kd, ahead from there
+            flag_rows[k0:k0 + n] = fl
+            flag_rows[k0 + n:k0 + L] = fl[-1]
+        if field:  # the detected schedule: as detected before kd, ahead from there (views: (np, L), a column
+            # per sample, written into the rows bound)
             kb = min(k0 + L, N)
-            Pd = np.empty((P.shape[0], L))
+            Pd, Pprev, Pplant = Pd_rows[k0:k0 + L].T, Pprev_rows[k0:k0 + L].T, Pplant_rows[k0:k0 + L].T
             Pd[:, :kd - k0] = cond.P_seen[:, k0:kd]
             if kb > kd:
                 Pd[:, kd - k0:kb - k0] = cond.schedule_ahead(kd, kb)
             Pd[:, kb - k0:] = Pd[:, kb - k0 - 1:kb - k0]
-            Pprev = np.concatenate([cond.P_seen[:, k0 - 1:k0] if k0 else np.zeros((P.shape[0], 1)), Pd[:, :-1]], axis=1)
-            Pplant = P[:, k0:k0 + L].copy()
-            if Pplant.shape[1] < L:
-                Pplant = np.concatenate([Pplant, np.repeat(Pplant[:, -1:], L - Pplant.shape[1], axis=1)], axis=1)
+            Pprev[:, 0] = cond.P_seen[:, k0 - 1] if k0 else 0.0
+            Pprev[:, 1:] = Pd[:, :-1]
+            kp = min(k0 + L, P.shape[1])  # the plant's schedule: its own columns (to N), the last one repeated
+            Pplant[:, :kp - k0] = P[:, k0:kp]
+            Pplant[:, kp - k0:] = P[:, kp - 1:kp]
             Pplant[i_lff, kd - k0:] = Pprev[i_lff, kd - k0:]
-            dyn[2], dyn[9], dyn[11] = Pd.T.copy(), Pprev.T.copy(), Pplant.T.copy()  # samples as rows
         lap("inputs")
         try:
-            Sx, O, n = call.run(k0, n, state, dyn)
+            Sx, O, n = call.run(k0, n, state, {})
         except RuntimeError as e:  # the evaluation failed: this case on the per-sample loop
             raise CompiledLoopStop(k0, f"the compiled chunk from sample {k0} failed ({str(e).splitlines()[0][:120]})") \
                 from None
@@ -762,6 +819,7 @@ def run_compiled(cond, controller, estimator, ctx, X: np.ndarray, U_inj, actuato
             python_samples += 1
             lap("decide")
     wall = time.perf_counter() - t_loop
+    _give_back(v[0] for v in cache.values())  # (a run that raised leaves its runners to the collector)
     _finish(prog, state[i_sc[0]:i_sc[1]], counts)
     if auto_prog is not None:
         auto_prog.finish(state[i_a[0]:i_a[1]], counts["rejected_auto"])

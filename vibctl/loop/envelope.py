@@ -126,6 +126,16 @@ class ActuatorRange:
             self.hi[self._speed], self.lo[self._speed] = w, -w
         return self.lo, self.hi
 
+    def rows(self, P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The bounds at every column of the schedules ``P`` (``(np, n)``) at once: ``(lo, hi)``, ``(nu, n)``
+        each, new arrays (each column the numbers :meth:`__call__` gives at that schedule)."""
+        n = P.shape[1]
+        lo, hi = np.repeat(self.lo[:, None], n, axis=1), np.repeat(self.hi[:, None], n, axis=1)
+        if self._speed.size:
+            w = SPEED_TRIM_RANGE * np.abs(P[self._ref])
+            hi[self._speed], lo[self._speed] = w, -w
+        return lo, hi
+
 
 def _first_held(mask: np.ndarray, n_hold: int) -> int | None:
     """Index of the first sample at which ``mask`` has been true for ``n_hold`` samples in a row."""

@@ -297,6 +297,9 @@ class EventDetector:
         self._sigma_break = [BREAK_FRACTION * g.sigma_ref for g in self.gaps]
         self._i_load_list = self.i_load.tolist()
         self._i_hmd = np.concatenate([self.i_load, [self.i_entry, self.i_exit]]).astype(int)  # detector channels
+        # the thresholds as columns, for the tests over many samples at once (advance_quiet)
+        self._bite_col = (BITE_FRACTION * self.F_set)[:, None]
+        self._tail_col = (TAIL_FRACTION * self.F_set)[:, None]
         self.base = model.nominal_schedule.copy()
         self.started = False
         self.events: list[dict] = []
@@ -508,9 +511,11 @@ class EventDetector:
         if not self.started or n == 0:
             return 0
         ns = self.F_set.size
-        state = self.rng.bit_generator.state
-        F = force_true + self._noise_scale[:, None] * self.rng.standard_normal((n, ns)).T
-        self.rng.bit_generator.state = state  # drawn again below, as many as passed
+        rng = self.rng
+        state = rng.bit_generator.state
+        F = force_true + self._noise_scale[:, None] * rng.standard_normal((n, ns)).T
+        # the generator now stands after the n samples' noise: set back and drawn again below only where
+        # fewer are passed (the draws are sequential, so the first m of them are the m samples' noise)
         quiet = np.ones(n, dtype=bool)
         # the hot-metal detectors: no switching, nothing due to be delivered
         V = p_true[self._i_hmd]
@@ -523,12 +528,12 @@ class EventDetector:
         # the load cells (delayed): no threshold crossed, no ramp ending
         S = np.concatenate([np.array(self._f_line).T, F], axis=1)
         D, Dp = S[:, 1:n + 1], S[:, :n]
-        bite, tail = (BITE_FRACTION * self.F_set)[:, None], (TAIL_FRACTION * self.F_set)[:, None]
+        bite, tail = self._bite_col, self._tail_col
         quiet &= ~(((D > bite) & (bite >= Dp)) | ((D < tail) & (tail <= Dp))).any(axis=0)
-        for i in range(ns):
+        for i in np.flatnonzero(self.dir).tolist():  # the stands whose load ramps (the operations of _lam)
             if self.dir[i] > 0:
                 quiet &= ~(np.minimum(1.0, self.lam0[i] + (t - self.t_edge[i]) / self.T_bite[i]) >= 1.0)
-            elif self.dir[i] < 0:
+            else:
                 quiet &= ~(np.maximum(0.0, self.lam0[i] - (t - self.t_edge[i]) / self.T_tail[i]) <= 0.0)
         m = int(np.argmin(quiet)) if not quiet.all() else n
         # the spans: nothing changes while the counts stay below their thresholds
@@ -538,13 +543,20 @@ class EventDetector:
         for j in range(len(self.gaps)):
             pres = bool(self.holding[j] and self.holding[j + 1] and not self.broken[j])
             if pres != bool(self.present[j]) or (self.broken[j] and not (self.holding[j] and self.holding[j + 1])):
+                rng.bit_generator.state = state
                 return 0  # the next update changes the span (never met after an update: kept for safety)
             est, low, brk = bool(self.established[j]), int(self.low_count[j]), int(self.break_count[j])
             i_y = int(self._i_sig[j])
             if self.present[j] and i_y >= 0 and m:
+                v = y[i_y, :m]
+                if est and (v >= self._sigma_break[j]).all():
+                    # the common case, an established tension above the break threshold (so above the lost
+                    # one too) on every sample: no count runs, nothing changes (span_counts would give so)
+                    counts.append((True, 0, 0))
+                    continue
                 may_break = (self.dir[j] >= 0 and self.dir[j + 1] >= 0 and bool(h[j]) and bool(h[j + 1])
                              and self.holding[j] and self.holding[j + 1])
-                k_fin, E, Lo, Br = span_counts(y[i_y, :m], est, low, brk, self._sigma_half[j], self._sigma_lost[j],
+                k_fin, E, Lo, Br = span_counts(v, est, low, brk, self._sigma_half[j], self._sigma_lost[j],
                                                 self._sigma_break[j])
                 hit = np.zeros(k_fin.size, dtype=bool)
                 if self.dir[j] < 0:
@@ -568,13 +580,16 @@ class EventDetector:
                     if k_fin.size:
                         est, low, brk = bool(E[-1]), int(Lo[-1]), int(Br[-1])
                 counts.append((est, low, brk))
+        if m < n:  # the load cells' noise of the samples passed only
+            rng.bit_generator.state = state
+            if m:
+                rng.standard_normal((m, ns))
         if m == 0:
             return 0
-        self.rng.standard_normal((m, ns))  # the load cells' noise of the samples passed
         for j, (est, low, brk) in enumerate(counts):
             self.established[j], self.low_count[j], self.break_count[j] = est, low, brk
         line = S[:, m:m + self.delay + 1]
-        self._f_line = [line[:, i].copy() for i in range(line.shape[1])]
+        self._f_line = list(line.T.copy())  # the delay line: one vector per sample (rows of a fresh copy)
         self.f_prev = S[:, m].copy()
         self._v_prev = V[:, m - 1].copy()
         self._h_line = [self._h_out.copy()]

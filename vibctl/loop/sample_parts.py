@@ -259,7 +259,10 @@ def start_state(spec: SampleSpec, cond, rf: ca.Function, phase, noise0, active0,
 
 
 def actuator_rows(actuator_range, P: np.ndarray, nu: int, N: int):
-    """The actuators' range per sample ``(lo, hi)``, ``(nu, N)`` each: one call where the schedule changes."""
+    """The actuators' range per sample ``(lo, hi)``, ``(nu, N)`` each: every sample at once where the range
+    offers it (:meth:`~vibctl.loop.envelope.ActuatorRange.rows`), else one call where the schedule changes."""
+    if callable(getattr(actuator_range, "rows", None)):
+        return actuator_range.rows(P[:, :N])
     lo_all, hi_all = np.empty((nu, N)), np.empty((nu, N))
     starts = np.concatenate([[0], 1 + np.flatnonzero(np.any(P[:, 1:N] != P[:, :N - 1], axis=0)), [N]])
     for j0, j1 in zip(starts[:-1], starts[1:]):

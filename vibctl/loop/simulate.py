@@ -711,11 +711,11 @@ def _summary(status_events: list, controller, estimator, step_times, sim_failure
         status_events.append("solver_fallback")
     status = min(status_events, key=STATUS_SEVERITY.index) if status_events else "ok"
     st = np.asarray(step_times) * 1e3
-    q = (lambda v: float(np.percentile(st, v)) if st.size else 0.0)
+    q50, q95, q99 = (float(v) for v in np.percentile(st, (50, 95, 99))) if st.size else (0.0, 0.0, 0.0)  # one sort
     solver = {
-        "step_time_ms_median": q(50),
-        "step_time_ms_p95": q(95),
-        "step_time_ms_p99": q(99),
+        "step_time_ms_median": q50,
+        "step_time_ms_p95": q95,
+        "step_time_ms_p99": q99,
         "step_time_ms_max": float(st.max()) if st.size else 0.0,
         "overruns": int(np.sum(st[OVERRUN_SKIP:] > dt * 1e3)),
         "failures": failures,

@@ -227,6 +227,15 @@ def _pad(M: np.ndarray, n: int) -> np.ndarray:
     return M if M.shape[1] == n else np.concatenate([M, np.repeat(M[:, -1:], n - M.shape[1], axis=1)], axis=1)
 
 
+def _rows_padded(M: np.ndarray, n: int) -> np.ndarray:
+    """``M``'s columns as the rows of a new C-ordered ``(n, rows)`` array, padded by repeating the last one."""
+    R = np.empty((n, M.shape[0]))
+    R[:M.shape[1]] = M.T
+    if M.shape[1] < n:
+        R[M.shape[1]:] = M[:, -1]
+    return R
+
+
 def run_blocks(model: MillModel, dt: float, n_sub: int, x0, P, t, X) -> None:
     """Zero-input run: compiled blocks of ``BLOCK`` samples on bound buffers, into ``X``."""
     N = t.size - 1
@@ -261,14 +270,15 @@ def evaluate_outputs(model: MillModel, X, U, P, t) -> np.ndarray:
     n = t.size
     nb = -(-n // BLOCK)
     Y = np.empty((len(model.output_names), nb * BLOCK))
-    Xp, Up, Pp = _pad(X, nb * BLOCK), _pad(U, nb * BLOCK), _pad(P, nb * BLOCK)
+    # samples as rows (one transposed copy each): a block's inputs are then contiguous rows, written as they are
+    Xr, Ur, Pr = (_rows_padded(M, nb * BLOCK) for M in (X, U, P))
     tp = np.concatenate([t, np.full(nb * BLOCK - n, t[-1])])
     yo = call.res[0].reshape((len(model.output_names), BLOCK), order="F")
     for b in range(nb):
         sl = slice(b * BLOCK, (b + 1) * BLOCK)
-        call.args[0][:] = Xp[:, sl].ravel(order="F")
-        call.args[1][:] = Up[:, sl].ravel(order="F")
-        call.args[2][:] = Pp[:, sl].ravel(order="F")
+        call.args[0][:] = Xr[sl].ravel()
+        call.args[1][:] = Ur[sl].ravel()
+        call.args[2][:] = Pr[sl].ravel()
         call.args[3][:] = tp[sl]
         call()
         Y[:, sl] = yo
