@@ -247,6 +247,17 @@ class DriveLimit:
         return self.lo[stand_index] - Ta, self.hi[stand_index] - Ta
 
 
+def _trim_key(tr: Trim) -> tuple:
+    """An exact key of the operating point ``tr`` (as :func:`~vibctl.controllers.design_cache.value_key`: equal
+    only for trims a design cannot tell apart), its outputs' numbers as the bytes of one array: a key per
+    design, ~10 us instead of ~60 us of a float's ``repr`` per output (a tail-out run makes three)."""
+    vals = list(tr.outputs.values())
+    if not all(type(v) in (float, np.float64) for v in vals):
+        return design_cache.value_key(tr)
+    return ("trim", design_cache.value_key(tr.x), design_cache.value_key(tr.u), design_cache.value_key(tr.p),
+            tuple(tr.outputs), np.array(vals, dtype=float).tobytes(), design_cache.value_key(tr.residual))
+
+
 class LQRController:
     """Shared runtime: reference, saturation, anti-windup, gain scheduling, feedforward."""
 
@@ -341,7 +352,7 @@ class LQRController:
         try:
             settings = {k: v for k, v in vars(self).items() if not k.startswith("_")}
             return ("lqr", type(self).__module__, type(self).__qualname__, design_cache.value_key(settings),
-                    getattr(self, "_comp_delay", 0), design_cache.model_key(model), design_cache.value_key(tr),
+                    getattr(self, "_comp_delay", 0), design_cache.model_key(model), _trim_key(tr),
                     design_cache.value_key(float(dt)))
         except design_cache.Uncacheable:
             return None

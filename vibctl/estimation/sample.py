@@ -116,7 +116,7 @@ class EKFSampleProgram:
         self.ekf = ekf
         nat = ekf.native_sample
         f = nat.function
-        self.function = f if nat.lib is None else ca.external(f.name(), str(nat.lib))
+        self.function = f if nat.lib is None else _external(f.name(), str(nat.lib))
         self.sample = f  # the sample's CasADi expressions (SX), which ``function`` computes
         self.library = nat.lib  # the native library of ``function`` (None: CasADi's VM runs it)
         self.key = (f.name(), str(nat.lib), id(f))  # what the function computes (one library per source)
@@ -136,6 +136,21 @@ class EKFSampleProgram:
         """After ``n`` compiled updates: the state ``s``, the rejected readings, the last schedule and time
         (:meth:`MillEKF.advance_queue <vibctl.estimation.ekf.MillEKF.advance_queue>`)."""
         self.ekf.advance_queue(s, n, rejected, p_last, t_last)
+
+
+_EXTERNALS: dict = {}  # per process: (name, library) -> the CasADi function loaded from it
+_EXTERNALS_KEPT = 32
+
+
+def _external(name: str, lib: str) -> ca.Function:
+    """``casadi.external(name, lib)``, loaded once per process (a load takes ~0.3 ms; a library's code does
+    not change under its path: one per source)."""
+    f = _EXTERNALS.get((name, lib))
+    if f is None:
+        if len(_EXTERNALS) >= _EXTERNALS_KEPT:
+            _EXTERNALS.pop(next(iter(_EXTERNALS)))
+        f = _EXTERNALS[(name, lib)] = ca.external(name, lib)
+    return f
 
 
 class Predictor:

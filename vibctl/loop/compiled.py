@@ -773,23 +773,23 @@ def run_compiled(cond, controller, estimator, ctx, X: np.ndarray, U_inj, actuato
             lap("detect")
         if keep:
             ks = slice(k0, k0 + keep)
-            X[:, k0 + 1:k0 + 1 + keep] = xn[:, :keep]
-            cond.Y[:, ks] = O[:ny, :keep]
+            if not field:  # (field: the states, readings and plant inputs of all n samples are written above)
+                X[:, k0 + 1:k0 + 1 + keep] = xn[:, :keep]
+                cond.Y[:, ks] = O[:ny, :keep]
             cond.n_read = k0 + keep
             cond.U[:, ks] = O[iu:iu + nu, :keep]
             if field:
                 cond.T_auto[:, ks] = O[iu + nu + 7:iu + nu + 7 + ns, :keep]
-                cond.U_plant[:, ks] = O[iu + nu + 7 + ns:iu + nu + 7 + ns + nu, :keep]
-                counts["rejected_auto"] += int(np.sum(O[iu + nu + 7 + ns + nu, :keep]))
+                counts["rejected_auto"] += int(O[iu + nu + 7 + ns + nu, :keep].sum())
             if xhat_log is not None:
                 xhat_log[:, ks] = O[ny:ny + model.nx, :keep]
-            counts["clipped"] += int(np.sum(O[iu + nu + 4, :keep] > 0))
-            counts["saturated"] += int(np.sum(O[iu + nu + 3, :keep] > 0))
-            counts["held"] += int(np.sum(O[iu + nu + 6, :keep] > 0))
+            counts["clipped"] += int(np.count_nonzero(O[iu + nu + 4, :keep] > 0))
+            counts["saturated"] += int(np.count_nonzero(O[iu + nu + 3, :keep] > 0))
+            counts["held"] += int(np.count_nonzero(O[iu + nu + 6, :keep] > 0))
             new_state = Sx[:, keep - 1].copy()
             if est_prog is not None:
                 p_last = cond.P_seen[:, k0 + keep - 1] if field else P[:, k0 + keep - 1]
-                est_prog.advance(new_state[i_se[0]:i_se[1]], keep, int(np.sum(O[iu + nu + 5, :keep])),
+                est_prog.advance(new_state[i_se[0]:i_se[1]], keep, int(O[iu + nu + 5, :keep].sum()),
                                  p_last, float(t[k0 + keep - 1]))
             state = new_state
         if tear is not None and keep:

@@ -650,10 +650,6 @@ class EventDetector:
         if not self.started:
             raise RuntimeError("EventDetector.schedule_ahead before the first update")
 
-        def ramp(t0, width):
-            r = (t - t0) / width
-            return np.where(r <= 0.0, 0.0, np.where(r >= 1.0, 1.0, r))
-
         P = np.repeat(self.base[:, None], t.size, axis=1)
         for i, row in enumerate(self._i_load_list):
             if self.dir[i] > 0:
@@ -664,11 +660,19 @@ class EventDetector:
                 P[row] = self.lam0[i]
         P[self.i_ff] = 1.0
         P[self.i_wref] = omega_ref
-        for j in range(len(self.gaps)):
-            P[self.i_pres[j]] = float(self.present[j])
-            P[self.i_lff[j]] = ramp(self.t_pres[j], LOOPER_RAMP_S) if self.present[j] else 0.0
-        P[self.i_entry] = ramp(self.t_entry, BITE_RAMP_S) if self.entry else 1.0 - ramp(self.t_entry, TAIL_RAMP_S)
-        P[self.i_exit] = ramp(self.t_exit, BITE_RAMP_S) if self.exit else 1.0 - ramp(self.t_exit, TAIL_RAMP_S)
+        # the ramps of the gaps holding strip (their looper feedforward) and of the boundary tensions as the rows
+        # of one array, each sample's ``(t - t0) / width`` clipped to [0, 1] (the operations of _ramp)
+        pres = np.flatnonzero(self.present)
+        t0 = np.concatenate([self.t_pres[pres], [self.t_entry, self.t_exit]])
+        width = np.concatenate([np.full(pres.size, LOOPER_RAMP_S), [BITE_RAMP_S if self.entry else TAIL_RAMP_S,
+                                                                    BITE_RAMP_S if self.exit else TAIL_RAMP_S]])
+        r = (t[None, :] - t0[:, None]) / width[:, None]
+        R = np.where(r <= 0.0, 0.0, np.where(r >= 1.0, 1.0, r))
+        P[self.i_pres] = self.present[:, None]  # 1.0 where the gap holds strip, else 0.0
+        P[self.i_lff] = 0.0
+        P[self.i_lff[pres]] = R[:pres.size]
+        P[self.i_entry] = R[-2] if self.entry else 1.0 - R[-2]
+        P[self.i_exit] = R[-1] if self.exit else 1.0 - R[-1]
         P[self.i_speed_loop] = speed_loop
         return P
 
