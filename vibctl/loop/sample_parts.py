@@ -105,9 +105,12 @@ def _load_cell_function(plant, rows, lff_rows):
     if f is None:
         return None
     rows = [int(r) for r in rows]
-    reads_u = np.array(ca.DM(plant.y.jac_sparsity(0, 1), 1))[rows]  # structural dependence, 0/1
-    reads_p = np.array(ca.DM(plant.y.jac_sparsity(0, 2), 1))[rows][:, [int(i) for i in lff_rows]]
-    if reads_u.any() or reads_p.any():
+    key = ("load_cells_read_u_or_lff", tuple(rows), tuple(int(i) for i in lff_rows))
+    if key not in plant.cache:  # the outputs' structure: once per plant and rows (~0.3 ms a run otherwise)
+        reads_u = np.array(ca.DM(plant.y.jac_sparsity(0, 1), 1))[rows]  # structural dependence, 0/1
+        reads_p = np.array(ca.DM(plant.y.jac_sparsity(0, 2), 1))[rows][:, [int(i) for i in lff_rows]]
+        plant.cache[key] = bool(reads_u.any() or reads_p.any())
+    if plant.cache[key]:
         return None
     return f, np.asarray(c, dtype=float), rows
 
