@@ -353,18 +353,17 @@ class _VMChunk:
         self.call = BufferedCall(f)
 
     def bind_fixed(self, fixed: dict) -> None:
-        """The per-sample inputs known before the run (``{input: (samples + CHUNK, nnz)}``)."""
+        """The per-sample inputs, a row per sample of the run and past it (``{input: (samples + CHUNK, nnz)}``;
+        those known chunk by chunk written into in place before each call)."""
         self.fixed = fixed
 
-    def run(self, k0: int, n: int, state: np.ndarray, dyn: dict):
-        """Samples ``k0 .. k0 + n - 1`` from ``state`` (``dyn``: this chunk's other inputs, a row per sample of
-        the chunk): ``(states, outputs, n)``, a column per sample."""
+    def run(self, k0: int, n: int, state: np.ndarray):
+        """Samples ``k0 .. k0 + n - 1`` from ``state``, the other inputs the rows ``k0 ..`` of those bound
+        (:meth:`bind_fixed`): ``(states, outputs, n)``, a column per sample."""
         a = self.call.args
         a[0][:] = state
         for i, R in self.fixed.items():
             a[i][:] = R[k0:k0 + CHUNK].ravel()
-        for i, R in dyn.items():
-            a[i][:] = R.ravel()
         self.call()
         Sx = self.call.res[0].reshape((-1, CHUNK), order="F")[:, :n]
         O = self.call.res[1].reshape((-1, CHUNK), order="F")[:, :n]
@@ -393,11 +392,9 @@ class _CChunk:
         for i, R in fixed.items():
             self.chunk.bind(i, R)
 
-    def run(self, k0: int, n: int, state: np.ndarray, dyn: dict):
+    def run(self, k0: int, n: int, state: np.ndarray):
         ch = self.chunk
         ch.bind(0, state, per_sample=False)
-        for i, R in dyn.items():
-            ch.bind(i, R, origin=k0)
         done = ch(k0, n)
         return ch.S[:done].T, ch.O[:done].T, done
 
@@ -560,7 +557,7 @@ def run_compiled(cond, controller, estimator, ctx, X: np.ndarray, U_inj, actuato
     spec = SampleSpec(plant, dt, n_sub, sensors, faults, est_prog, auto_prog, act,
                  cond.load_cell_outputs() if field else None)
     phase, noise = sensor_noise(sensors, N)
-    # the actuators' range per sample: one call where the schedule changes, held in between
+    # the actuators' range per sample (every sample at once)
     lo_all, hi_all = actuator_rows(actuator_range, P, plant.nu, N)
     inj_all = np.zeros((plant.nu, N)) if U_inj is None else U_inj[:, :N]
     active_all = faults.sensor_active(t[:N]) if spec.nf else np.zeros((0, N))
@@ -718,7 +715,7 @@ def run_compiled(cond, controller, estimator, ctx, X: np.ndarray, U_inj, actuato
             Pplant[i_lff, kd - k0:] = Pprev[i_lff, kd - k0:]
         lap("inputs")
         try:
-            Sx, O, n = call.run(k0, n, state, {})
+            Sx, O, n = call.run(k0, n, state)
         except RuntimeError as e:  # the evaluation failed: this case on the per-sample loop
             raise CompiledLoopStop(k0, f"the compiled chunk from sample {k0} failed ({str(e).splitlines()[0][:120]})") \
                 from None
