@@ -12,6 +12,7 @@ helpers :func:`as_flat` and :func:`unpack_index`.  Start reading at :class:`Nati
 """
 from __future__ import annotations
 
+import functools
 from typing import TYPE_CHECKING
 
 import casadi as ca
@@ -38,13 +39,17 @@ def as_flat(a, shapes: tuple, what: str) -> np.ndarray:
     return a
 
 
+@functools.lru_cache(maxsize=16)
 def unpack_index(n: int) -> np.ndarray:
-    """``(n, n)`` positions into a lower-triangle vector (:func:`lower_index`) giving the full symmetric matrix."""
+    """``(n, n)`` positions into a lower-triangle vector (:func:`lower_index`) giving the full symmetric matrix
+    (made once per ``n`` and process, read only: a filter's reset asks for it, ~0.2 ms to make)."""
     k = np.empty(n * n, dtype=int)
     k[lower_index(n)] = np.arange(n * (n + 1) // 2)
     M = k.reshape(n, n, order="F")  # valid below the diagonal (column-major positions)
     i, j = np.indices((n, n))
-    return np.where(i >= j, M, M.T)
+    out = np.where(i >= j, M, M.T)
+    out.flags.writeable = False
+    return out
 
 
 class NativeSample:
