@@ -83,21 +83,24 @@ def load_feedforward(model, P: np.ndarray, x_ref: np.ndarray, automation_on: boo
         for s in model.stands:
             x[model.index(f"{s}.speed_int")] = 0.0
         rows = [model.output_index(f"{s}.torque_ref") for s in model.stands]
-    inverse = None
+    runs = None
     if P2.shape[1] > 1:  # a schedule holds few distinct columns: each evaluated once (column by column as before)
         # the distinct columns sought among the first column of each run of equal ones (a schedule changes
         # seldom: a few runs instead of a column per sample to sort), then spread back over each run
         first = np.concatenate([[True], np.any(P2[:, 1:] != P2[:, :-1], axis=0)])
         starts = np.flatnonzero(first)
-        P2, inv_runs = np.unique(P2[:, starts], axis=1, return_inverse=True)
-        inverse = np.repeat(inv_runs.ravel(), np.diff(np.append(starts, first.size)))
-    n = P2.shape[1]
-    # the model's outputs at these columns: evaluated once per model, columns and state in the process (a
-    # repeated run asks for the same few columns; the numbers are those of the evaluation)
+        P2, runs = P2[:, starts], np.diff(np.append(starts, first.size))
+    # the model's outputs at the distinct columns: evaluated once per model, columns and state in the process
+    # (a repeated run asks for the same runs of columns: found by their first columns, without sorting them
+    # again; the numbers are those of the evaluation)
     vals = model.cache.setdefault(("ff_values",), {})
-    vkey = (P2.tobytes(), x.tobytes(), tuple(rows))
-    Yr = vals.get(vkey)
-    if Yr is None:
+    vkey = (runs is not None, P2.tobytes(), x.tobytes(), tuple(rows))
+    hit = vals.get(vkey)
+    if hit is None:
+        inv_runs = None
+        if runs is not None:
+            P2, inv_runs = np.unique(P2, axis=1, return_inverse=True)
+        n = P2.shape[1]
         key = ("ff_map", n)
         if key not in model.cache:
             model.cache[key] = model.y.map(n)
@@ -106,7 +109,9 @@ def load_feedforward(model, P: np.ndarray, x_ref: np.ndarray, automation_on: boo
         Yr.setflags(write=False)
         if len(vals) >= FF_VALUES_KEPT:
             vals.pop(next(iter(vals)), None)
-        vals[vkey] = Yr
+        hit = vals[vkey] = (Yr, None if inv_runs is None else inv_runs.ravel())
+    Yr, inv_runs = hit
+    inverse = None if inv_runs is None else np.repeat(inv_runs, runs)
     out = Yr.copy() if inverse is None else Yr[:, inverse.ravel()]
     return out[:, 0] if one else out
 
