@@ -435,3 +435,22 @@ def test_field_drawn_load_cells_read_the_plant_of_the_run(mill_model, monkeypatc
     np.testing.assert_array_equal(F_b2, F_a2)
     assert np.min(np.abs(F_b1 - F_b2)[1]) > 0  # F3's forces: the two plants' differ at every sample
     _same_field_record(a2, b2)
+
+
+@needs_cc
+def test_a_chunk_kept_from_an_earlier_run_records_the_same_run(mill_model):
+    # the C chunk's runners are kept per process and bound again by the next run: a run made after another
+    # one (another seed: other readings and noise in the arrays the runner read) records what the same run
+    # recorded before it, bit for bit (the same operations on the same numbers: nothing of the other run read)
+    def run(seed):
+        ctrl, est = make_controller("lqr-drive+ekf")
+        return simulate(mill_model, get_scenario("tail-out"), ctrl, est, conditions="field", seed=seed)
+
+    a = run(3)
+    other = run(5)
+    b = run(3)
+    assert a.solver["loop_chunk"] == b.solver["loop_chunk"] == "c" and b.solver["loop_python_samples"] >= 2
+    assert not np.array_equal(a["F3.shaft_torque"], other["F3.shaft_torque"])  # the other run differs
+    for k, v in a.signals.items():
+        assert np.array_equal(b.signals[k], v, equal_nan=True), k
+    assert np.array_equal(a.p_detected, b.p_detected) and a.detections == b.detections

@@ -391,6 +391,13 @@ class _CChunk:
     def bind_fixed(self, fixed: dict) -> None:
         for i, R in fixed.items():
             self.chunk.bind(i, R)
+        self.bound = tuple(fixed)
+
+    def release(self) -> None:
+        """Let go of the run's arrays (the runner kept for a later run, which binds its own)."""
+        for i in getattr(self, "bound", ()):
+            self.chunk.bind(i, np.zeros((0, max(self.chunk.nnz[i], 1))))
+        self.bound = ()
 
     def run(self, k0: int, n: int, state: np.ndarray):
         ch = self.chunk
@@ -400,7 +407,7 @@ class _CChunk:
 
 
 _C_RUNNERS: dict = {}  # per process: a C chunk (its function, library, externals) -> its runners not in use
-_C_RUNNERS_KEPT = 4  # per C chunk: runners kept for the next runs (one per run at a time)
+_C_RUNNERS_KEPT = 2  # per C chunk: runners kept for the next runs (one per run at a time; ~0.5 MB each)
 _C_RUNNERS_LOCK = threading.Lock()  # the runs of a process may run at once (threads): one taker per runner
 
 
@@ -433,6 +440,7 @@ def _give_back(runners) -> None:
                     _C_RUNNERS.pop(next(iter(_C_RUNNERS)))
                 entry = _C_RUNNERS[key] = (r.f, [])
             if len(entry[1]) < _C_RUNNERS_KEPT:
+                r.release()
                 entry[1].append(r)
 
 
