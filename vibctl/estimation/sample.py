@@ -12,6 +12,7 @@ helpers :func:`as_flat` and :func:`unpack_index`.  Start reading at :class:`Nati
 """
 from __future__ import annotations
 
+import functools
 from typing import TYPE_CHECKING
 
 import casadi as ca
@@ -38,13 +39,17 @@ def as_flat(a, shapes: tuple, what: str) -> np.ndarray:
     return a
 
 
+@functools.lru_cache(maxsize=16)
 def unpack_index(n: int) -> np.ndarray:
-    """``(n, n)`` positions into a lower-triangle vector (:func:`lower_index`) giving the full symmetric matrix."""
+    """``(n, n)`` positions into a lower-triangle vector (:func:`lower_index`) giving the full symmetric matrix
+    (made once per ``n`` and process, read only: a filter's reset asks for it, ~0.2 ms to make)."""
     k = np.empty(n * n, dtype=int)
     k[lower_index(n)] = np.arange(n * (n + 1) // 2)
     M = k.reshape(n, n, order="F")  # valid below the diagonal (column-major positions)
     i, j = np.indices((n, n))
-    return np.where(i >= j, M, M.T)
+    out = np.where(i >= j, M, M.T)
+    out.flags.writeable = False
+    return out
 
 
 class NativeSample:
@@ -116,7 +121,7 @@ class EKFSampleProgram:
         self.ekf = ekf
         nat = ekf.native_sample
         f = nat.function
-        self.function = f if nat.lib is None else ca.external(f.name(), str(nat.lib))
+        self.function = f if nat.lib is None else _external(f.name(), str(nat.lib))
         self.sample = f  # the sample's CasADi expressions (SX), which ``function`` computes
         self.library = nat.lib  # the native library of ``function`` (None: CasADi's VM runs it)
         self.key = (f.name(), str(nat.lib), id(f))  # what the function computes (one library per source)
@@ -136,6 +141,21 @@ class EKFSampleProgram:
         """After ``n`` compiled updates: the state ``s``, the rejected readings, the last schedule and time
         (:meth:`MillEKF.advance_queue <vibctl.estimation.ekf.MillEKF.advance_queue>`)."""
         self.ekf.advance_queue(s, n, rejected, p_last, t_last)
+
+
+_EXTERNALS: dict = {}  # per process: (name, library) -> the CasADi function loaded from it
+_EXTERNALS_KEPT = 32
+
+
+def _external(name: str, lib: str) -> ca.Function:
+    """``casadi.external(name, lib)``, loaded once per process (a load takes ~0.3 ms; a library's code does
+    not change under its path: one per source)."""
+    f = _EXTERNALS.get((name, lib))
+    if f is None:
+        if len(_EXTERNALS) >= _EXTERNALS_KEPT:
+            _EXTERNALS.pop(next(iter(_EXTERNALS)))
+        f = _EXTERNALS[(name, lib)] = ca.external(name, lib)
+    return f
 
 
 class Predictor:

@@ -105,9 +105,12 @@ def _load_cell_function(plant, rows, lff_rows):
     if f is None:
         return None
     rows = [int(r) for r in rows]
-    reads_u = np.array(ca.DM(plant.y.jac_sparsity(0, 1), 1))[rows]  # structural dependence, 0/1
-    reads_p = np.array(ca.DM(plant.y.jac_sparsity(0, 2), 1))[rows][:, [int(i) for i in lff_rows]]
-    if reads_u.any() or reads_p.any():
+    key = ("load_cells_read_u_or_lff", tuple(rows), tuple(int(i) for i in lff_rows))
+    if key not in plant.cache:  # the outputs' structure: once per plant and rows (~0.3 ms a run otherwise)
+        reads_u = np.array(ca.DM(plant.y.jac_sparsity(0, 1), 1))[rows]  # structural dependence, 0/1
+        reads_p = np.array(ca.DM(plant.y.jac_sparsity(0, 2), 1))[rows][:, [int(i) for i in lff_rows]]
+        plant.cache[key] = bool(reads_u.any() or reads_p.any())
+    if plant.cache[key]:
         return None
     return f, np.asarray(c, dtype=float), rows
 
@@ -259,7 +262,10 @@ def start_state(spec: SampleSpec, cond, rf: ca.Function, phase, noise0, active0,
 
 
 def actuator_rows(actuator_range, P: np.ndarray, nu: int, N: int):
-    """The actuators' range per sample ``(lo, hi)``, ``(nu, N)`` each: one call where the schedule changes."""
+    """The actuators' range per sample ``(lo, hi)``, ``(nu, N)`` each: every sample at once where the range
+    offers it (:meth:`~vibctl.loop.envelope.ActuatorRange.rows`), else one call where the schedule changes."""
+    if callable(getattr(actuator_range, "rows", None)):
+        return actuator_range.rows(P[:, :N])
     lo_all, hi_all = np.empty((nu, N)), np.empty((nu, N))
     starts = np.concatenate([[0], 1 + np.flatnonzero(np.any(P[:, 1:N] != P[:, :N - 1], axis=0)), [N]])
     for j0, j1 in zip(starts[:-1], starts[1:]):
