@@ -228,8 +228,8 @@ def cflags(kind: str = "default") -> tuple[str, ...]:
 
     Examples
     --------
-    >>> cflags("exact")[-1]
-    '-ffp-contract=off'
+    >>> cflags("exact")[-2:]
+    ('-ffp-contract=off', '-fno-tree-slp-vectorize')
     """
     if kind not in _DEFAULT_FLAGS and kind != "exact":
         raise ValueError(f"kind={kind!r}; valid: {', '.join([*_DEFAULT_FLAGS, 'exact'])}")

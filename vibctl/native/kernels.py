@@ -89,7 +89,7 @@ def covariance_plan(F_sparsity: ca.Sparsity) -> CovariancePlan:
     >>> import casadi as ca
     >>> plan = covariance_plan(ca.Sparsity.diag(3))
     >>> plan.rows[1], plan.pairs[1], plan.multiply_adds
-    (((1, 1),), (1, 0, 0, 1), 15)
+    (((1, 1),), (1, 0, 1, 0), 15)
     """
     n = F_sparsity.size1()
     if F_sparsity.size2() != n:
