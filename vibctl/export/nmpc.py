@@ -386,8 +386,11 @@ def export_nmpc(model, controller: str, out, *, preset: str, scenario: str, dt: 
             c_array("int", "INT_U_", [i if pm.nu == pm.n_int else 0 for i in range(max(pm.n_int, 1))])]
     rows = []
     for k, (flags, tx) in enumerate(trims):
-        tab += [c_array("int", f"FLAGS_{k}_", flags), c_array("double", f"trim_x_{k}_", tx)]
-        rows.append(f"  {{FLAGS_{k}_, trim_x_{k}_}}")
+        # the terminal weight of the configuration (the Python design's terminal_weight, the layout of S)
+        s_k = np.asarray(design.ctrl.terminal_weight(flags), float).ravel(order="F")
+        tab += [c_array("int", f"FLAGS_{k}_", flags), c_array("double", f"trim_x_{k}_", tx),
+                c_array("double", f"S_TERM_{k}_", s_k)]
+        rows.append(f"  {{FLAGS_{k}_, trim_x_{k}_, S_TERM_{k}_}}")
     ekf_defs = "\n".join([f"#define DELAY_ {e['delay']}", f"#define HAS_AUTO_ {int(e['auto'])}",
                           f"#define I_SL_ {e['i_sl']}", f"#define HAS_GATE_ {int(e['gate'] is not None)}",
                           f"#define GATE_ {_lit(e['gate'] or 0.0)}", f"#define GATE_RESET_ {e['gate_reset']}",

@@ -18,6 +18,7 @@ import time
 import numpy as np
 
 from vibctl.plant.params import ParameterError
+from vibctl.plant.trim import TrimError
 from vibctl.native.calls import NativeFunction
 from vibctl.controllers.nmpc.description import NMPCExportDescription
 from vibctl.controllers.nmpc.observer import LineObserver
@@ -25,6 +26,8 @@ from vibctl.controllers.nmpc.ocp import OCPSolution, ShootingOCP
 from vibctl.controllers.nmpc.prediction import PredictionModel, drive_prediction_model, tension_prediction_model, tooth_line_frequencies
 from vibctl.controllers.nmpc.rti import IPM_QP, RTISolver
 from vibctl.controllers.nmpc.budget import sample_budget
+from vibctl.controllers import design_cache
+from vibctl.controllers.lqr import LQRController, flag_indices
 from vibctl.controllers.lqr_design import input_limits, tension_inputs
 from vibctl.controllers.tail import NeighbourEnds, TailBrake
 from vibctl.controllers.nmpc.settings import (SETTINGS_GROUPS, SOLVERS, OCPSettings, QPSettings, RuntimeSettings,
@@ -138,6 +141,8 @@ class _NMPC:
         model = self._ctx.model
         self.__dict__.update(built if built is not None else self._build(pm))
         ocp = self.ocp
+        self._flag_rows = flag_indices(model)
+        self._cfg = self._configuration(self._ctx.trim.p)  # the strip configuration of the terminal weight in use
         self._u_full = np.zeros(model.nu)
         self._u_prev = np.zeros(pm.nu)  # the last computed input
         # looper torques among the inputs, with their gap's presence row: held at zero while the
@@ -213,10 +218,12 @@ class _NMPC:
             ocp = ShootingOCP(pm, oc.horizon, dt_ocp, n_sub=oc.n_sub, soft_l1=oc.soft_l1,
                               soft_l2=oc.soft_l2, codegen=rs.codegen, limit_l1=oc.limit_l1)
             _OCP_CACHE[key] = ocp
-        # terminal weight and fallback gain: LQR of the same cost at this run's trim
+        # terminal weight and fallback gain: LQR of the same cost at this run's trim; the terminal
+        # weights of the other strip configurations as they are met (terminal_weight)
         theta_trim = pm.theta(tr.x, np.asarray(tr.p, float))
         z_trim = np.asarray(pm.equilibrium(theta_trim), float).ravel()
         S, K = ocp.lqr(theta_trim, z_trim)
+        terminals = {self._configuration(tr.p): S}
         rti = RTISolver(ocp, qs.qp_solver if rs.solver == "rti" else "hpipm", hpipm_mode=qs.hpipm_mode,
                         iter_max=qs.qp_iter_max, tol=qs.qp_tol, fast_path=rs.fast_path,
                         max_corrections=qs.qp_corrections, hpipm_mu0=qs.hpipm_mu0)
@@ -238,7 +245,7 @@ class _NMPC:
                                  lead=oc.line_lead)
                     if pm.lines else None)
         return {"dt": dt, "pm": pm, "ocp": ocp, "theta_trim": theta_trim, "z_trim": z_trim, "S": S, "K": K,
-                "rti": rti, "n_delay": n_delay, "_pre": pre, "_pf": pf, "_line_obs": line_obs}
+                "_terminals": terminals, "rti": rti, "n_delay": n_delay, "_pre": pre, "_pf": pf, "_line_obs": line_obs}
 
     def _theta(self, obs, observe: bool = True) -> np.ndarray:
         """The parameter vector ``[x, p, d]`` of this sample (a buffer reused every sample)."""
@@ -365,12 +372,15 @@ class _NMPC:
         if self._ends is not None:  # neighbours' torque trims released while a strip end passes (tail.py)
             self._ends_now = self._ends.update(obs.p, self._ends.speeds(obs), obs.t)
         theta = self._theta(obs)
+        p = obs.p
+        cfg = (np.asarray(p)[self._flag_rows] > 0.5).tobytes()
+        if cfg != self._cfg:  # a new strip configuration: its terminal weight from this sample's QP on
+            self._use_terminal(cfg)
         rti = self.rti
         solver, split = self._solver, self._split
         t_fb = t_prep = 0.0
         ok = False
         u = None
-        p = obs.p
         pb = _NO_BYTES
         p_new = tried = None
         pre = self._pre
@@ -531,6 +541,55 @@ class _NMPC:
         self._t_prep.append(t_prep)
         self._t_step.append(_clock() - t0)
         return out.copy()
+
+    def _configuration(self, p) -> bytes:
+        """The strip-presence configuration of schedule ``p`` (its flags snapped to 0/1, as
+        :meth:`~vibctl.controllers.lqr.LQRController.configuration`), as a key."""
+        return (np.asarray(p, float)[flag_indices(self._ctx.model)] > 0.5).tobytes()
+
+    def terminal_weight(self, flags) -> np.ndarray:
+        """The terminal weight (scaled, :meth:`~.ocp.ShootingOCP.lqr`) of the strip configuration ``flags``.
+
+        The LQR of the same cost at the trim of that configuration (this run's schedule with the
+        strip-presence flags ``flags``, in the rows of :func:`~vibctl.controllers.lqr.flag_indices`,
+        settled as :meth:`~vibctl.controllers.lqr.LQRController.settled_schedule`); the run's own
+        configuration keeps the weight of its trim.  The cost beyond the horizon is the
+        configuration's: a weight designed with a gap empty has no cost on that gap's tension
+        and F3's roll on its 17.2 Hz mode (no front tension), against the 20 Hz mode and the
+        tension's strong pull on the roll once F4 has bitten.  Cached per configuration; a
+        configuration without a trim keeps the weight in use.
+
+        Parameters
+        ----------
+        flags : 0/1 per flag row (sequence of int or bool).
+
+        Returns
+        -------
+        ndarray ``(nzh, nzh)``
+        """
+        fl = np.asarray(flags, dtype=bool).ravel()
+        key = fl.tobytes()
+        S = self._terminals.get(key)
+        if S is None:
+            model = self._ctx.model
+            q = np.asarray(self._ctx.trim.p, dtype=float).copy()
+            q[flag_indices(model)] = fl
+            try:
+                tr = design_cache.cached_trim(model, LQRController.settled_schedule(model, q))
+                theta = self.pm.theta(tr.x, np.asarray(tr.p, float))
+                S, _ = self.ocp.lqr(theta, np.asarray(self.pm.equilibrium(theta), float).ravel())
+            except (TrimError, np.linalg.LinAlgError, ValueError):
+                S = np.array(self.rti.S, dtype=float).reshape(self.ocp.nzh, self.ocp.nzh, order="F")
+            self._terminals[key] = S
+        return S
+
+    def _use_terminal(self, cfg: bytes) -> None:
+        """Make the terminal weight of configuration ``cfg`` (a :meth:`_configuration` key) the one of the
+        QPs prepared from now on (the prepared QP is prepared again: the schedule changed)."""
+        S = self.terminal_weight(np.frombuffer(cfg, dtype=bool))
+        self.rti.set_terminal(S)
+        self.S = S
+        self._cfg = cfg
 
     def _keep_schedule(self, p, pb=_NO_BYTES) -> None:
         """Keep ``p`` as the schedule of the split preparation (``_p_prep``; a copy, and its bytes ``pb``

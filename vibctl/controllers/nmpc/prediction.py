@@ -224,8 +224,18 @@ def drive_prediction_model(model, stand: str | None = None, weights: dict | None
     tension_floor : ``None`` (default): the strip tensions are held at their measured values.
         A fraction of the set point in [0, 1): the tensions of the gaps next to the stand
         are predicted too (the plant's tension dynamics, neighbours and loopers held), weighed
-        against their equilibrium (``tension`` weight) while the gap holds strip, and kept
-        above ``tension_floor * sigma_ref`` by a soft constraint: the strip must not go slack.
+        against their equilibrium (``tension`` weight) while the gap holds strip (the back gap's
+        only while the stand's front holds strip too, see below), and kept above
+        ``tension_floor * sigma_ref`` by a soft constraint: the strip must not go slack.
+        The back tension acts on the upstream neighbour's roll far more than on the stand's
+        (csp-f2-f4: the F2-F3 tension moves F2's load torque by 1.05e4 N m per MPa, F3's by 562,
+        the F3-F4 tension F3's by 4.63e3), and the prediction holds that neighbour.  With a front
+        strip the stand's own roll is held by the front tension and the back tension follows it;
+        without one (F3 before F4's head bite) the back-tension cost has the drive steer a
+        tension whose answer runs through the neighbour's torsional mode (F2 at 17.35 Hz, F3
+        without front tension at 17.2 Hz), which the prediction does not have: ``nmpc-drive+ekf``
+        drove the pair into a growing 15 Hz oscillation (F3's roll-speed std 1.89 rad/s, the
+        trim saturated), also on the true state.
 
     Returns
     -------
@@ -289,11 +299,17 @@ def drive_prediction_model(model, stand: str | None = None, weights: dict | None
                               np.full(2 * nl, LINE_SCALE)])
     wt = lambda k: w[k][0] / w[k][1]  # noqa: E731
     pres = [p[model.schedule_index(f"{g.name}.present")] for g in gaps]
+    # the tension rows' weights: the gap's strip, and for the back gap the stand's front strip too (the
+    # back tension acts on the held upstream neighbour's roll; see tension_floor in the docstring)
+    ist = model.stands.index(stand)
+    front = (p[model.schedule_index("exit_tension")] if ist == len(model.stands) - 1
+             else p[model.schedule_index(f"{model.mill.gaps[ist].name}.present")])
+    w_ten = [pres[j] * (front if g.downstream == stand else 1) for j, g in enumerate(gaps)]
     r = ca.vertcat(
         wt("shaft_torque") * (T_ML - T_ML_eq),
         wt("twist_rate") * (z[1] / n - z[2]),
         wt("speed") * (z[2] - zeq[2]),
-        *[wt("tension") * pres[j] * (z[5 + j] - zeq[5 + j]) for j in range(len(gaps))],
+        *[wt("tension") * w_ten[j] * (z[5 + j] - zeq[5 + j]) for j in range(len(gaps))],
         wt("input") * u,
         wt("input_rate") * (u - up),
         wt("input_integral") * z[i_xi],
@@ -321,7 +337,7 @@ def drive_prediction_model(model, stand: str | None = None, weights: dict | None
         raise ParameterError(f"u_max={u_max!r} N m out of range; valid (0, inf)")
     z_off = np.zeros(nz)  # no trim-dependent constants in the generated code: one build per model
     key = hashlib.sha1(repr((model.mill, stand, w, umax, torque_margin, n_newton, tau, lines, rate_bound,
-                             tension_floor)).encode()).hexdigest()
+                             tension_floor, "back tension weighed with the front strip")).encode()).hexdigest()
     return PredictionModel(
         name=f"drive_{stand}",
         f=f,

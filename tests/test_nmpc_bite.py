@@ -1,0 +1,83 @@
+"""``nmpc-drive+ekf`` through F4's head bite (``bite``): F3 without front strip before it, with after.
+
+Before the bite F3 is the last threaded stand: no front tension, so its roll mode lies at 17.2 Hz
+beside F2's 17.35 Hz, and the F2-F3 tension acts on F2's roll (1.05e4 N m per MPa) far more than on
+F3's (562 N m per MPa).  The drive's prediction holds F2, so the back tension is weighed only while
+F3's front holds strip (:func:`~vibctl.controllers.nmpc.prediction.drive_prediction_model`).  After
+the bite the cost beyond the horizon is the loaded configuration's
+(:meth:`~vibctl.controllers.nmpc.controllers.NMPCDrive.terminal_weight`), not the empty gap's.
+"""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from vibctl.controllers.lqr import LQRController, flag_indices
+from vibctl.loop.scenarios import get_scenario
+from vibctl.loop.simulate import simulate
+from vibctl.plant.model import build_model
+from vibctl.plant.presets import load_preset
+from vibctl.registry import make_controller
+
+
+@pytest.fixture(scope="module")
+def model():
+    return build_model(load_preset("csp-f2-f4"))
+
+
+@pytest.fixture(scope="module")
+def bite_run(model):
+    ctrl, est = make_controller("nmpc-drive+ekf")
+    return simulate(model, get_scenario("bite"), ctrl, est, conditions="ideal", seed=0)
+
+
+def _window(r, lo_s, hi_s):
+    t = r.t - r.t[0]
+    return (t > lo_s) & (t < hi_s)
+
+
+def test_f3_stays_damped_before_the_bite(bite_run):
+    """0.35-0.95 s into the run (F4 empty): F3's roll speed stays at the shipped design's level, the
+    torque trim off its 1 MN m bound.  Without the fix the loop grows a 15 Hz oscillation of F3 and
+    F2 through the F2-F3 strip: roll-speed std 1.89 rad/s, the trim saturated 46 % of the window."""
+    k = _window(bite_run, 0.35, 0.95)
+    w = bite_run["F3.omega_L"][k]
+    trim_Nm = np.abs(bite_run["F3.torque_trim"][k])
+    # 0.21 rad/s measured; the design's own level in steady is 0.23 (ideal, seed 0) and the state-feedback
+    # nmpc-drive's here 0.12: twice the steady level bounds a damped F3, the growing oscillation is 8x it
+    assert w.std() < 0.45
+    # 0.41 MN m measured: the trim's bound u_max is 1 MN m (0.25 T_M_max); 0.8 of it leaves no saturated sample
+    assert trim_Nm.max() < 0.8e6
+
+
+def test_bite_keeps_the_strip_and_f3_damped_after_it(bite_run):
+    """From 0.46 s after the bite to the end: no slack strip, F3's roll speed below twice its
+    steady level (0.37 rad/s measured; with the empty gap's terminal weight 1.85 and the strip slack)."""
+    assert not any(e["event"] == "strip_slack" for e in bite_run.events)
+    k = _window(bite_run, 1.1, 2.0)
+    assert bite_run["F3.omega_L"][k].std() < 0.5  # twice the steady 0.23 rad/s, plus the bite's own transient
+
+
+def test_terminal_weight_is_the_loaded_configurations(model):
+    """The weight the design switches to at the bite is the one a design reset at the loaded trim has
+    (the same LQR of the same cost, to rounding), and not the empty gap's."""
+    from vibctl.loop.contracts import Context
+    from vibctl.plant.trim import trim
+
+    sc = get_scenario("bite")
+    P = sc.schedule(model, sc.times(1e-3))
+    tr_empty = trim(model, P[:, 0])
+    loaded = LQRController.settled_schedule(model, P[:, -1])
+    ctrl, _ = make_controller("nmpc-drive+ekf")
+    design = ctrl.inner
+    design.reset(Context(model=model, trim=tr_empty, dt=1e-3))
+    S_empty = design.terminal_weight(np.asarray(tr_empty.p)[flag_indices(model)] > 0.5)
+    S_loaded = design.terminal_weight(loaded[flag_indices(model)] > 0.5)
+    ref, _ = make_controller("nmpc-drive+ekf")
+    ref.inner.reset(Context(model=model, trim=trim(model, loaded), dt=1e-3))
+    S_ref = np.array(ref.inner.rti.S, float).reshape(S_loaded.shape, order="F")
+    scale = np.abs(S_ref).max()
+    # the same Riccati equation from the same trim: equal to rounding (1e-9 of the largest entry)
+    assert np.abs(S_loaded - S_ref).max() < 1e-9 * scale
+    # the empty gap's weight is another design: its entries differ by a sizeable fraction of the largest
+    assert np.abs(S_empty - S_loaded).max() > 1e-2 * scale
