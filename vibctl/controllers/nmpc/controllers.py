@@ -244,8 +244,8 @@ class _NMPC:
         line_obs = (LineObserver(pm.lines, dt, sigma_slow=oc.slow_sigma, sigma_line=oc.line_sigma,
                                  lead=oc.line_lead)
                     if pm.lines else None)
-        return {"dt": dt, "pm": pm, "ocp": ocp, "theta_trim": theta_trim, "z_trim": z_trim, "S": S, "K": K,
-                "_terminals": terminals, "rti": rti, "n_delay": n_delay, "_pre": pre, "_pf": pf, "_line_obs": line_obs}
+        return {"dt": dt, "pm": pm, "ocp": ocp, "_ocp_key": key, "theta_trim": theta_trim, "z_trim": z_trim, "S": S,
+                "K": K, "_terminals": terminals, "rti": rti, "n_delay": n_delay, "_pre": pre, "_pf": pf, "_line_obs": line_obs}
 
     def _theta(self, obs, observe: bool = True) -> np.ndarray:
         """The parameter vector ``[x, p, d]`` of this sample (a buffer reused every sample)."""
@@ -574,12 +574,18 @@ class _NMPC:
             model = self._ctx.model
             q = np.asarray(self._ctx.trim.p, dtype=float).copy()
             q[flag_indices(model)] = fl
-            try:
-                tr = design_cache.cached_trim(model, LQRController.settled_schedule(model, q))
-                theta = self.pm.theta(tr.x, np.asarray(tr.p, float))
-                S, _ = self.ocp.lqr(theta, np.asarray(self.pm.equilibrium(theta), float).ravel())
-            except (TrimError, np.linalg.LinAlgError, ValueError):
-                S = np.array(self.rti.S, dtype=float).reshape(self.ocp.nzh, self.ocp.nzh, order="F")
+            # the same design on the same plant and schedule: the weight is kept per model and process
+            # (a run of the same case meets the same configurations: one DARE each, not one per run)
+            shared = ("nmpc_terminal", self._ocp_key, q.tobytes())
+            S = model.cache.get(shared)
+            if S is None:
+                try:
+                    tr = design_cache.cached_trim(model, LQRController.settled_schedule(model, q))
+                    theta = self.pm.theta(tr.x, np.asarray(tr.p, float))
+                    S, _ = self.ocp.lqr(theta, np.asarray(self.pm.equilibrium(theta), float).ravel())
+                    model.cache[shared] = S
+                except (TrimError, np.linalg.LinAlgError, ValueError):
+                    S = np.array(self.rti.S, dtype=float).reshape(self.ocp.nzh, self.ocp.nzh, order="F")
             self._terminals[key] = S
         return S
 
