@@ -19,9 +19,10 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import subprocess
 import sys
 from pathlib import Path
+
+from other_tree import run_snippet
 
 HERE = Path(__file__).resolve().parent.parent
 
@@ -59,12 +60,7 @@ print(json.dumps({"run_s": float(np.median(times)), "runs_s": times, "status": s
 
 
 def _one(tree: Path, preset: str, scenario: str, name: str, repeats: int) -> dict:
-    env = dict(os.environ, PYTHONPATH=str(tree))
-    p = subprocess.run([sys.executable, "-c", _SNIPPET, preset, scenario, name, str(repeats)], env=env,
-                       cwd=str(tree), capture_output=True, text=True, timeout=1800)
-    if p.returncode != 0:
-        raise SystemExit(f"{tree}: {name}: the run failed: {p.stderr.strip().splitlines()[-1:]}")
-    return json.loads(p.stdout.strip().splitlines()[-1])
+    return run_snippet(tree, _SNIPPET, (preset, scenario, name, repeats), name)
 
 
 def main(argv=None) -> int:

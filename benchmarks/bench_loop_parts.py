@@ -24,9 +24,10 @@ import argparse
 import json
 import os
 import statistics
-import subprocess
 import sys
 from pathlib import Path
+
+from other_tree import run_snippet
 
 HERE = Path(__file__).resolve().parent.parent
 
@@ -63,12 +64,7 @@ print(json.dumps({k: statistics.median(r[k] for r in rows) for k in rows[0]} | {
 
 
 def _one(tree: Path, a, clock: str) -> dict:
-    env = dict(os.environ, PYTHONPATH=str(tree))
-    p = subprocess.run([sys.executable, "-c", _SNIPPET, a.preset, a.scenario, a.controller, str(a.repeats), clock],
-                       env=env, cwd=str(tree), capture_output=True, text=True, timeout=1800)
-    if p.returncode != 0:
-        raise SystemExit(f"{tree}: {a.controller}: the run failed: {p.stderr.strip().splitlines()[-1:]}")
-    return json.loads(p.stdout.strip().splitlines()[-1])
+    return run_snippet(tree, _SNIPPET, (a.preset, a.scenario, a.controller, a.repeats, clock), a.controller)
 
 
 def main(argv=None) -> int:
