@@ -17,39 +17,17 @@ ratio of the medians, the range of the per-round ratios and the load average.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 from pathlib import Path
 
-from other_tree import run_snippet
+from other_tree import FIELD_RUN, finish, run_snippet
 
 HERE = Path(__file__).resolve().parent.parent
 
-# the run, written against both package layouts (0.2: flat modules; 0.3: vibctl.plant / vibctl.loop)
-_SNIPPET = r"""
-import json, sys, time
+# the run (other_tree.FIELD_RUN, both package layouts), then the medians of its repeats
+_SNIPPET = FIELD_RUN + r"""
 import numpy as np
-try:
-    from vibctl.plant.model import build_model
-    from vibctl.plant.presets import load_preset
-    from vibctl.loop.scenarios import get_scenario
-    from vibctl.loop.simulate import simulate
-except ImportError:
-    from vibctl.model import build_model
-    from vibctl.presets import load_preset
-    from vibctl.scenarios import get_scenario
-    from vibctl.simulate import simulate
-from vibctl.registry import make_controller
-
-preset, scenario, name, repeats = sys.argv[1], sys.argv[2], sys.argv[3], int(sys.argv[4])
-model, sc = build_model(load_preset(preset)), get_scenario(scenario)
-
-def once():
-    c, e = make_controller(name)
-    t0 = time.perf_counter()
-    r = simulate(model, sc, c, e, conditions="field")
-    return time.perf_counter() - t0, r
 
 _, r = once()
 times = [once()[0] for _ in range(repeats)]
@@ -102,11 +80,7 @@ def main(argv=None) -> int:
               f"{'/' + str(this[-1]['loop_chunk']) if this[-1]['loop_chunk'] else ''}) | "
               f"{t_rel / t_this:.1f}x (rounds {min(ratios):.1f}-{max(ratios):.1f}x) | "
               f"status {rel[-1]['status']} / {this[-1]['status']}", flush=True)
-    out["load_average"] = [list(load0), list(os.getloadavg())]
-    print(f"load average {tuple(round(x, 2) for x in load0)} -> {tuple(round(x, 2) for x in os.getloadavg())}")
-    if a.json:
-        Path(a.json).write_text(json.dumps(out, indent=2))
-    return 0
+    return finish(out, load0, a.json)
 
 
 if __name__ == "__main__":

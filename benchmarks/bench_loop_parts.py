@@ -21,35 +21,20 @@ the machine's noise is.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import statistics
 import sys
 from pathlib import Path
 
-from other_tree import run_snippet
+from other_tree import FIELD_RUN, finish, run_snippet
 
 HERE = Path(__file__).resolve().parent.parent
 
 _SNIPPET = r"""
-import json, statistics, sys, time
+import sys, time
 if sys.argv[5] == "cpu":
     time.perf_counter = time.thread_time  # every timer of the run reads the thread's CPU time
-from vibctl.plant.model import build_model
-from vibctl.plant.presets import load_preset
-from vibctl.loop.scenarios import get_scenario
-from vibctl.loop.simulate import simulate
-from vibctl.registry import make_controller
-
-preset, scenario, name, repeats = sys.argv[1], sys.argv[2], sys.argv[3], int(sys.argv[4])
-model, sc = build_model(load_preset(preset)), get_scenario(scenario)
-
-def once():
-    c, e = make_controller(name)
-    t0 = time.perf_counter()
-    r = simulate(model, sc, c, e, conditions="field")
-    return time.perf_counter() - t0, r
-
+""" + FIELD_RUN + r"""
 once()
 rows = []
 for _ in range(repeats):
@@ -106,11 +91,7 @@ def main(argv=None) -> int:
         d = statistics.median(r2.get(k, 0.0) - r1.get(k, 0.0) for r1, r2 in zip(res["other"], res["this"]))
         out["parts_ms"][k] = {"other": 1e3 * o, "this": 1e3 * t, "paired_difference": 1e3 * d}
         print(f"{k:10s} {1e3 * o:9.3f} {1e3 * t:9.3f} {1e3 * d:+20.3f}")
-    out["load_average"] = [list(load0), list(os.getloadavg())]
-    print(f"load average {tuple(round(x, 2) for x in load0)} -> {tuple(round(x, 2) for x in os.getloadavg())}")
-    if a.json:
-        Path(a.json).write_text(json.dumps(out, indent=2))
-    return 0
+    return finish(out, load0, a.json)
 
 
 if __name__ == "__main__":
