@@ -225,13 +225,6 @@ def _kernel_computes_the_sx(F) -> bool:
     return True
 
 
-def _predict(step_sx: ca.Function, z, P, u, p, t, q_lower):
-    """Prior mean and covariance ``(phi(z), lower(F P F' + Q))`` as expressions."""
-    z_next, F = step_sx(z, u, p, t)
-    F = ca.sparsify(F)  # structural zeros of the Jacobian cost nothing below
-    return z_next, _covariance_lower(F, P, q_lower)
-
-
 def _diagonal_r(R) -> np.ndarray:
     Rd = np.asarray(R, dtype=float)
     if not np.allclose(Rd, np.diag(np.diag(Rd)), rtol=0, atol=0):
@@ -306,15 +299,15 @@ def ekf_predict(model, step_sx: ca.Function, Q: np.ndarray, name: str, covarianc
     Pl, P = _sym_lower("P", nz)
     Qd = np.asarray(Q, dtype=float)
     names_in, names_out = ["z", "P", "u", "p"], ["z_next", "P_next"]
-    z_prior, F = step_sx(z, u, p, 0.0)
-    F = ca.sparsify(F)
+    z_next, F = step_sx(z, u, p, 0.0)
+    F = ca.sparsify(F)  # structural zeros of the Jacobian cost nothing below
     if covariance == "kernel" and np.array_equal(Qd, np.diag(np.diag(Qd))) and _kernel_computes_the_sx(F):
-        prior = ca.Function(name + "_prior", [z, u, p], [z_prior, F.nz[:]], {"cse": True})
+        prior = ca.Function(name + "_prior", [z, u, p], [z_next, F.nz[:]], {"cse": True})
         kernel = covariance_kernel(F.sparsity(), name + "_covariance")
         mx = [ca.MX.sym(nm, v.sparsity()) for nm, v in zip(names_in, (z, Pl, u, p))]
         zm, Fm = prior(mx[0], mx[2], mx[3])
         return ca.Function(name, mx, [zm, kernel(Fm, mx[1], ca.DM(np.diag(Qd)))], names_in, names_out)
-    z_next, Pn = _predict(step_sx, z, P, u, p, 0.0, Qd.ravel(order="F")[lower_index(nz)].tolist())
+    Pn = _covariance_lower(F, P, Qd.ravel(order="F")[lower_index(nz)].tolist())
     return ca.Function(name, [z, Pl, u, p], [z_next, Pn], names_in, names_out, {"cse": True})
 
 
@@ -565,15 +558,13 @@ def ekf_sample(step_sx: ca.Function, h_index, layout: SampleLayout, gate: bool =
 
     # 2. prior at the readings' time
     q_lower = [qd[i] if i == j else 0.0 for j in range(nz) for i in range(j, nz)]
-    if covariance == "kernel":  # the prior's mean and F, the rest on symbols the kernel's C fills
-        z_prior, F = step_sx(z, cols_u[0], cols_p[0], ts[0])
-        F = ca.sparsify(F)
-        if not _kernel_computes_the_sx(F):
-            covariance = "expressions"
-    if covariance == "kernel":
+    z_prior, F = step_sx(z, cols_u[0], cols_p[0], ts[0])
+    F = ca.sparsify(F)  # structural zeros of the Jacobian cost nothing below
+    if covariance == "kernel" and _kernel_computes_the_sx(F):  # the rest on symbols the kernel's C fills
         z_next, Pn = ca.SX.sym("z_prior", nz), ca.SX.sym("P_prior", nz * (nz + 1) // 2)
     else:
-        z_next, Pn = _predict(step_sx, z, P, cols_u[0], cols_p[0], ts[0], q_lower)
+        covariance = "expressions"
+        z_next, Pn = z_prior, _covariance_lower(F, P, q_lower)
     z1 = ca.if_else(predict, z_next, z)
     P1 = _unpack_lower(ca.if_else(predict, Pn, s[sl["P"]]), nz)
 
