@@ -12,15 +12,15 @@ helpers :func:`as_flat` and :func:`unpack_index`.  Start reading at :class:`Nati
 """
 from __future__ import annotations
 
-import functools
 from typing import TYPE_CHECKING
 
 import casadi as ca
 import numpy as np
 
-from vibctl.estimation.ekf_numerics import SampleLayout, lower_index
+from vibctl.estimation.ekf_numerics import SampleLayout
 from vibctl.estimation.reference import as_column
 from vibctl.native.calls import NativeFunction
+from vibctl.native.kernels import unpack_index
 
 if TYPE_CHECKING:
     from vibctl.estimation.ekf import MillEKF
@@ -37,19 +37,6 @@ def as_flat(a, shapes: tuple, what: str) -> np.ndarray:
             as_column(a, shapes[0][0], what)  # raises
         a = a.reshape(-1)
     return a
-
-
-@functools.lru_cache(maxsize=16)
-def unpack_index(n: int) -> np.ndarray:
-    """``(n, n)`` positions into a lower-triangle vector (:func:`lower_index`) giving the full symmetric matrix
-    (made once per ``n`` and process, read only: a filter's reset asks for it, ~0.2 ms to make)."""
-    k = np.empty(n * n, dtype=int)
-    k[lower_index(n)] = np.arange(n * (n + 1) // 2)
-    M = k.reshape(n, n, order="F")  # valid below the diagonal (column-major positions)
-    i, j = np.indices((n, n))
-    out = np.where(i >= j, M, M.T)
-    out.flags.writeable = False
-    return out
 
 
 class NativeSample:

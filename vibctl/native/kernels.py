@@ -34,12 +34,13 @@ does not evaluate it (where no library can be built, the SX reference runs).
 """
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import casadi as ca
 import numpy as np
 
-__all__ = ["CovariancePlan", "covariance_plan", "covariance_kernel", "kernel_operations"]
+__all__ = ["CovariancePlan", "covariance_plan", "covariance_kernel", "kernel_operations", "unpack_index"]
 
 _OPERATIONS: dict = {}  # per process: the kernels made here (their objects' hash) -> their arithmetic operations
 
@@ -105,6 +106,24 @@ def covariance_plan(F_sparsity: ca.Sparsity) -> CovariancePlan:
     return CovariancePlan(n, tuple(tuple(r) for r in rows), tuple(pairs))
 
 
+@functools.lru_cache(maxsize=16)
+def unpack_index(n: int) -> np.ndarray:
+    """``(n, n)`` positions into a lower-triangle vector (column-major: ``(0, 0), (1, 0), ..., (n-1, n-1)``,
+    the layout the filter's covariances travel in) giving the full symmetric matrix (made once per ``n``
+    and process, read only).
+
+    Examples
+    --------
+    >>> unpack_index(3).tolist()
+    [[0, 1, 2], [1, 3, 4], [2, 4, 5]]
+    """
+    r, c = np.triu_indices(n)  # row-major over r <= c: entry (c, r) of the lower triangle, column r
+    out = np.empty((n, n), dtype=int)
+    out[c, r] = out[r, c] = np.arange(r.size)
+    out.flags.writeable = False
+    return out
+
+
 def _c_array(ctype: str, name: str, values) -> str:
     vals = [int(v) for v in values]
     body = ",".join(str(v) for v in vals) if vals else "0"
@@ -123,11 +142,7 @@ def covariance_body(plan: CovariancePlan) -> str:
     lane adds in the plan's order, so all compute the same bits.
     """
     n = plan.n
-    lower = {}
-    for j in range(n):
-        for i in range(j, n):
-            lower[(i, j)] = len(lower)
-    full = [lower[(max(r, c), min(r, c))] for r in range(n) for c in range(n)]
+    full = unpack_index(n).ravel()  # P's full (row-major, symmetric) entries from its lower triangle
     start, col, pos = [0], [], []
     for r in plan.rows:
         col += [c for c, _ in r]
@@ -157,7 +172,7 @@ def covariance_body(plan: CovariancePlan) -> str:
         "  typedef double vv __attribute__((vector_size(8 * VIBCTL_VL)));",
         f"  vv Pv[{n}][VIBCTL_NB], Gv[{n}][VIBCTL_NB], GTv[{n}][VIBCTL_NB], acc[VIBCTL_NB];",
         f"  for (i = 0; i < {n}; ++i)",
-        f"    for (c = 0; c < VIBCTL_NB * VIBCTL_VL; ++c)",
+        "    for (c = 0; c < VIBCTL_NB * VIBCTL_VL; ++c)",
         f"      Pv[i][c / VIBCTL_VL][c % VIBCTL_VL] = c < {n} ? P[full[i * {n} + c]] : 0.0;",
         f"  for (b = 0; b < {n}; ++b) {{  /* G[b, :]: over row b of F, F[b, k] P[k, :] */",
         "    e = row_start[b];",
