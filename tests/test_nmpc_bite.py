@@ -81,3 +81,52 @@ def test_terminal_weight_is_the_loaded_configurations(model):
     assert np.abs(S_loaded - S_ref).max() < 1e-9 * scale
     # the empty gap's weight is another design: its entries differ by a sizeable fraction of the largest
     assert np.abs(S_empty - S_loaded).max() > 1e-2 * scale
+
+
+def test_fallback_gain_follows_the_configuration(model):
+    """The LQR fallback's gain after a sample of the loaded configuration (F4 bitten) is the LQR gain of
+    that configuration's trim, from an independent Riccati solution; a sample of the run's own
+    configuration leaves the gain (and the terminal weight) as reset designed them."""
+    from vibctl.loop.contracts import Context, Observation
+    from vibctl.plant.trim import trim
+
+    sc = get_scenario("bite")
+    P = sc.schedule(model, sc.times(1e-3))
+    tr_empty = trim(model, P[:, 0])
+    tr_loaded = trim(model, LQRController.settled_schedule(model, P[:, -1]))
+    fi = flag_indices(model)
+    # the two configurations differ (F4's presence): the test exercises a change
+    assert not np.array_equal(np.asarray(tr_empty.p)[fi] > 0.5, np.asarray(tr_loaded.p)[fi] > 0.5)
+
+    def sample(design, p):
+        x = np.asarray(tr_empty.x, float)
+        return design(Observation(t=0.0, x=x, y=np.zeros(0), y_names=(), p=np.asarray(p, float), d=None))
+
+    def reset_design():
+        ctrl, _ = make_controller("nmpc-drive")
+        design = getattr(ctrl, "inner", ctrl)
+        design.reset(Context(model=model, trim=tr_empty, dt=1e-3))
+        return design
+
+    def lqr_gain(design, tr):  # an independent design of the same cost at trim tr
+        pm = design.pm
+        theta = pm.theta(tr.x, np.asarray(tr.p, float))
+        return design.ocp.lqr(theta, np.asarray(pm.equilibrium(theta), float).ravel())[1]
+
+    design = reset_design()
+    K0, S0 = np.array(design.K, float), np.array(design.S, float)
+    sample(design, tr_empty.p)
+    # no configuration change: nothing moves, bit for bit
+    assert np.array_equal(design.K, K0) and np.array_equal(design.S, S0)
+
+    sample(design, tr_loaded.p)
+    K_ref = lqr_gain(design, tr_loaded)
+    scale = np.abs(K_ref).max()
+    # the same Riccati equation from the same trim: equal to rounding (1e-9 of the largest entry)
+    assert np.abs(np.asarray(design.K) - K_ref).max() < 1e-9 * scale
+    assert np.abs(design.fallback_gain(np.asarray(tr_loaded.p)[fi] > 0.5) - K_ref).max() < 1e-9 * scale
+    # the run's starting gain is another design (no front tension on F3): it differs by a sizeable fraction
+    assert np.abs(K0 - K_ref).max() > 1e-2 * scale
+    # back in the run's own configuration: the gain reset designed, again
+    sample(design, tr_empty.p)
+    assert np.array_equal(design.K, K0)

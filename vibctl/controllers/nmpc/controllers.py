@@ -121,6 +121,7 @@ class _NMPC:
         if not 1e-4 <= float(ctx.dt) <= self.DT_MAX:
             raise ParameterError(f"{type(self).name} supports dt in [1e-4, {self.DT_MAX:g}] s; got dt={ctx.dt:g} s")
         self._ctx = ctx
+        self._flag_rows = flag_indices(ctx.model)  # the strip-presence rows of the schedule (_configuration)
         self._setup(self._prediction_model(ctx.model, ctx.trim))
         self._t_step, self._t_fb, self._t_prep = [], [], []
         self.failures = self.fallbacks = self.lqr_fallbacks = self.deadline_misses = self.clipped = 0
@@ -141,8 +142,7 @@ class _NMPC:
         model = self._ctx.model
         self.__dict__.update(built if built is not None else self._build(pm))
         ocp = self.ocp
-        self._flag_rows = flag_indices(model)
-        self._cfg = self._configuration(self._ctx.trim.p)  # the strip configuration of the terminal weight in use
+        self._cfg = self._configuration(self._ctx.trim.p)  # the strip configuration of S and K in use
         self._u_full = np.zeros(model.nu)
         self._u_prev = np.zeros(pm.nu)  # the last computed input
         # looper torques among the inputs, with their gap's presence row: held at zero while the
@@ -218,12 +218,12 @@ class _NMPC:
             ocp = ShootingOCP(pm, oc.horizon, dt_ocp, n_sub=oc.n_sub, soft_l1=oc.soft_l1,
                               soft_l2=oc.soft_l2, codegen=rs.codegen, limit_l1=oc.limit_l1)
             _OCP_CACHE[key] = ocp
-        # terminal weight and fallback gain: LQR of the same cost at this run's trim; the terminal
-        # weights of the other strip configurations as they are met (terminal_weight)
+        # terminal weight and fallback gain: LQR of the same cost at this run's trim; those of the
+        # other strip configurations as they are met (_terminal_design)
         theta_trim = pm.theta(tr.x, np.asarray(tr.p, float))
         z_trim = np.asarray(pm.equilibrium(theta_trim), float).ravel()
         S, K = ocp.lqr(theta_trim, z_trim)
-        terminals = {self._configuration(tr.p): S}
+        terminals = {self._configuration(tr.p): (S, K)}
         rti = RTISolver(ocp, qs.qp_solver if rs.solver == "rti" else "hpipm", hpipm_mode=qs.hpipm_mode,
                         iter_max=qs.qp_iter_max, tol=qs.qp_tol, fast_path=rs.fast_path,
                         max_corrections=qs.qp_corrections, hpipm_mu0=qs.hpipm_mu0)
@@ -373,8 +373,8 @@ class _NMPC:
             self._ends_now = self._ends.update(obs.p, self._ends.speeds(obs), obs.t)
         theta = self._theta(obs)
         p = obs.p
-        cfg = (np.asarray(p)[self._flag_rows] > 0.5).tobytes()
-        if cfg != self._cfg:  # a new strip configuration: its terminal weight from this sample's QP on
+        cfg = self._configuration(p)
+        if cfg != self._cfg:  # a new strip configuration: its terminal weight and fallback gain from this sample on
             self._use_terminal(cfg)
         rti = self.rti
         solver, split = self._solver, self._split
@@ -544,8 +544,9 @@ class _NMPC:
 
     def _configuration(self, p) -> bytes:
         """The strip-presence configuration of schedule ``p`` (its flags snapped to 0/1, as
-        :meth:`~vibctl.controllers.lqr.LQRController.configuration`), as a key."""
-        return (np.asarray(p, float)[flag_indices(self._ctx.model)] > 0.5).tobytes()
+        :meth:`~vibctl.controllers.lqr.LQRController.configuration`), as a key: the bytes of the
+        flags as booleans, in the rows of :func:`~vibctl.controllers.lqr.flag_indices`."""
+        return (np.asarray(p)[self._flag_rows] > 0.5).tobytes()
 
     def terminal_weight(self, flags) -> np.ndarray:
         """The terminal weight (scaled, :meth:`~.ocp.ShootingOCP.lqr`) of the strip configuration ``flags``.
@@ -567,34 +568,60 @@ class _NMPC:
         -------
         ndarray ``(nzh, nzh)``
         """
+        return self._terminal_design(flags)[0]
+
+    def fallback_gain(self, flags) -> np.ndarray:
+        """The LQR fallback's gain (scaled, :meth:`~.ocp.ShootingOCP.lqr`) of the strip configuration ``flags``.
+
+        The gain of the same design as :meth:`terminal_weight` (one Riccati solution gives both):
+        the controller's ``K`` from the sample a configuration is met on, so that a fallback after a
+        strip event is the law of the configuration the mill is in.  A configuration without a trim
+        keeps the gain in use.
+
+        Parameters
+        ----------
+        flags : 0/1 per flag row (sequence of int or bool).
+
+        Returns
+        -------
+        ndarray ``(nu, nzh)``
+        """
+        return self._terminal_design(flags)[1]
+
+    def _terminal_design(self, flags) -> tuple[np.ndarray, np.ndarray]:
+        """``(S, K)`` of the strip configuration ``flags``: the terminal weight and the fallback gain of
+        the LQR at its trim (:meth:`terminal_weight`), cached per configuration and on ``model.cache``."""
         fl = np.asarray(flags, dtype=bool).ravel()
         key = fl.tobytes()
-        S = self._terminals.get(key)
-        if S is None:
+        SK = self._terminals.get(key)
+        if SK is None:
             model = self._ctx.model
             q = np.asarray(self._ctx.trim.p, dtype=float).copy()
-            q[flag_indices(model)] = fl
-            # the same design on the same plant and schedule: the weight is kept per model and process
-            # (a run of the same case meets the same configurations: one DARE each, not one per run)
+            q[self._flag_rows] = fl
+            # the same design on the same plant and schedule: the weight and gain are kept per model and
+            # process (a run of the same case meets the same configurations: one DARE each, not one per run)
             shared = ("nmpc_terminal", self._ocp_key, q.tobytes())
-            S = model.cache.get(shared)
-            if S is None:
+            SK = model.cache.get(shared)
+            if SK is None:
                 try:
                     tr = design_cache.cached_trim(model, LQRController.settled_schedule(model, q))
                     theta = self.pm.theta(tr.x, np.asarray(tr.p, float))
-                    S, _ = self.ocp.lqr(theta, np.asarray(self.pm.equilibrium(theta), float).ravel())
-                    model.cache[shared] = S
+                    SK = self.ocp.lqr(theta, np.asarray(self.pm.equilibrium(theta), float).ravel())
+                    SK = (np.asarray(SK[0], float), np.asarray(SK[1], float))
+                    model.cache[shared] = SK
                 except (TrimError, np.linalg.LinAlgError, ValueError):
-                    S = np.array(self.rti.S, dtype=float).reshape(self.ocp.nzh, self.ocp.nzh, order="F")
-            self._terminals[key] = S
-        return S
+                    SK = (np.array(self.rti.S, dtype=float).reshape(self.ocp.nzh, self.ocp.nzh, order="F"),
+                          np.array(self.K, dtype=float))
+            self._terminals[key] = SK
+        return SK
 
     def _use_terminal(self, cfg: bytes) -> None:
-        """Make the terminal weight of configuration ``cfg`` (a :meth:`_configuration` key) the one of the
-        QPs prepared from now on (the prepared QP is prepared again: the schedule changed)."""
-        S = self.terminal_weight(np.frombuffer(cfg, dtype=bool))
+        """Make the terminal weight and fallback gain of configuration ``cfg`` (a :meth:`_configuration`
+        key) the ones in use: the weight of the QPs prepared from now on (the prepared QP is prepared
+        again: the schedule changed), the gain of the LQR law (:meth:`_lqr`)."""
+        S, K = self._terminal_design(np.frombuffer(cfg, dtype=bool))
         self.rti.set_terminal(S)
-        self.S = S
+        self.S, self.K = S, K
         self._cfg = cfg
 
     def _keep_schedule(self, p, pb=_NO_BYTES) -> None:
