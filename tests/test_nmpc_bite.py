@@ -130,3 +130,19 @@ def test_fallback_gain_follows_the_configuration(model):
     # back in the run's own configuration: the gain reset designed, again
     sample(design, tr_empty.p)
     assert np.array_equal(design.K, K0)
+
+
+def test_bite_stays_within_the_sample_budget(model, bite_run):
+    """Through the bite every sample fits the default operation budget (0.8 ms at 2e9 flop/s), ideal
+    and field.  The drive swings from one trim bound to the other after the bite; the active-set
+    corrections used to judge the drive's limit rows at a trial far beyond the trim's bound and
+    cycled through all ten corrections, and the interior point behind them needed 17-27 iterations
+    where the budget leaves 4: one to three samples fell back (``solver_fallback``)."""
+    ctrl, est = make_controller("nmpc-drive+ekf")
+    field = simulate(model, get_scenario("bite"), ctrl, est, conditions="field", seed=0)
+    for r in (bite_run, field):
+        assert r.status == "ok"
+        assert r.solver["deadline_misses"] == 0 and r.solver["fallbacks"] == 0
+        # measured 0.42 (ideal) and 0.48 (field) of the budget at the heaviest sample, against 0.999
+        # before: below 0.7 leaves that sample room for a third more corrections
+        assert r.solver["sample_flops_max"] < 0.7 * r.solver["deadline_flops"]

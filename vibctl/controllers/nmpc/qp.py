@@ -266,16 +266,19 @@ def fast_feedback_function(ocp) -> ca.Function:
     dual = ca.mmax(ca.vertcat(*d_parts)) - tol
     h_left = [i for i in range(nh) if i not in hf]  # hard rows the guess cannot hold
     viol_gen = (ca.mmax(ca.vertcat(lg[h_left] - y[h_left], y[h_left] - ug[h_left])) - tol) if h_left else X(-tol)
-    if ns:  # slack each soft row needs at the trial (z, u): lower row lb - c, upper row c - ub
+
+    def soft_need(y):  # the soft rows' slack guess at row values y (the trial's, or with its input held)
+        if not ns:
+            return X(0, 1)
+        # slack each soft row needs at (z, u): lower row lb - c, upper row c - ub
         i_up = [nh + 2 * j for j in range(ns)]
         i_lo = [nh + 2 * j + 1 for j in range(ns)]
         need_lo = lg[i_lo] - y[i_lo] + ds - lbu[nu:]
         need_up = y[i_up] + ds - ug[i_up] - lbu[nu:]
-        s_new = ca.if_else(need_lo > tol, -1.0, 0.0) * (need_lo >= need_up) \
+        return ca.if_else(need_lo > tol, -1.0, 0.0) * (need_lo >= need_up) \
             + ca.if_else(need_up > tol, 1.0, 0.0) * (need_up > need_lo)
-    else:
-        s_new = X(0, 1)
-    act_next = _next_guess(ocp, a, dz, du, y, lg, ug, lbu, ubu, g_act, s_new, tol)
+
+    act_next = _next_guess(ocp, a, dz, du, y, lg, ug, lbu, ubu, g_act, soft_need, tol, D)
     step = ca.Function("fast_step", [dz, blk, rb, a], [dz1, ca.vertcat(dz, dv), viol, dual, viol_gen, act_next],
                        {"cse": X is ca.SX})
     data = ca.MX.sym("qp_data", ocp.n_data)
@@ -292,19 +295,26 @@ def fast_feedback_function(ocp) -> ca.Function:
     return ca.Function("nmpc_fast_feedback", [data, zh0, act], [out], ["qp_data", "zh0", "active"], ["out"])
 
 
-def _next_guess(ocp, a, dz, du, y, lg, ug, lbu, ubu, g_act, s_new, tol):
+def _next_guess(ocp, a, dz, du, y, lg, ug, lbu, ubu, g_act, soft_need, tol, D):
     """The active-set guess of one stage after a trial step (primal-dual active-set update).
 
     Inputs on or beyond a bound or a rate bound at the trial are fixed there (where both,
     the tighter: on the same side the rate limit where the rate-limited input stays
-    inside the bound, else the bound); with one input, a hard row the trial violates
-    takes the stage (it is tighter than what fixed the input, which the trial meets with
-    equality), a hard row that fixed the input stays unless a bound or rate is now hit;
-    fixed inputs whose multiplier has the wrong sign (``g_act`` > tol) are released;
-    each slack goes to the soft row the trial violates (``s_new``), but a limit row's is held by the
-    input while it can be (its slack stays at zero; a limit row whose slack is on it is not held by
-    the input).  At a solution whose
-    KKT check passed this is the guess for the next sample's (shifted) QP.
+    inside the bound, else the bound).  With one input, the rows are then judged with the
+    input where the guess fixes it: the trial's row values ``y`` moved by the rows' input
+    column of ``D`` times the input's move onto that bound, the stage's state held (an input
+    inside its bounds, or fixed on one, does not move).  A hard row still violated there takes
+    the stage (it is tighter than what fixed the input); one the input at its bound meets does
+    not (a trial far beyond a bound violates the drive's limit rows too, where the bound alone
+    holds them: measured on the head bite, such guesses cycled through ten corrections); a hard
+    row that fixed the input stays unless a bound or rate is now hit.  Fixed inputs whose
+    multiplier has the wrong sign (``g_act`` > tol) are released.  Each slack goes to the soft
+    row violated with the input there (``soft_need`` of the row values), but a limit row's is
+    held by the input while it can be (its slack stays at zero; a limit row whose slack is on
+    it is not held by the input), and at a released input the slacks of the soft rows the
+    input enters keep their guess (those rows' trial values are the ones at the bound the
+    input leaves).  At a solution whose KKT check passed this is the guess for the next
+    sample's (shifted) QP.
     """
     nu, nz, ng = ocp.pm.nu, ocp.pm.nz, ocp.ng
     ns, nh = ocp.nv - nu, ocp.hard.size
@@ -323,6 +333,22 @@ def _next_guess(ocp, a, dz, du, y, lg, ug, lbu, ubu, g_act, s_new, tol):
     fb = fb * (1 - same * tight)
     fr = fr * (fb == 0)
     rel = g_act > tol
+    # the slacks of the soft rows (upper 2 j, lower 2 j + 1 after the hard rows) the input enters
+    d_in = np.asarray(ca.DM(ocp.stage_sparsity["D"], 1.0)[:, 0]).ravel() != 0
+    moved = {j for j in range(ns) if d_in[nh + 2 * j] or d_in[nh + 2 * j + 1]}
+    if hf and nu == 1:  # the rows with the input where the guess fixes it (the state held)
+        # the input's move onto the tighter of its bound and its rate bound on the side it is beyond
+        # (the rate row is u - u_prev: its value moves with the input one to one; fb's and fr's rule
+        # above); zero inside both
+        room_dn = ca.fmax(lbu[0] - du[0], lgr[0] - yr[0])
+        room_up = ca.fmin(ubu[0] - du[0], ugr[0] - yr[0])
+        y = y + D[:, 0] * ca.fmin(ca.fmax(room_dn, 0.0), room_up)
+    s_new = soft_need(y)
+    if hf and nu == 1 and moved:
+        # a released input: the slacks of the soft rows it enters keep their guess (the trial's values of
+        # those rows are the ones at the bound the input leaves)
+        s_new = ca.vertcat(*[s_new[j] + rel[0] * (a[2 * nu + j] - s_new[j]) if j in moved else s_new[j]
+                             for j in range(ns)])
     parts = [fb * (1 - rel), fr * (1 - rel), s_new]
     if hf:
         ah = a[2 * nu + ns:]
