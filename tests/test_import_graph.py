@@ -21,7 +21,8 @@ LAYERS = (
                 "vibctl.records", "vibctl.interrupts")),
     # loop parts: contracts, sensors, stepping, sample_parts, compiled, split, events, automation, faults, scenarios
     ("loop parts", ("vibctl.loop", "vibctl.identification")),  # but loop.simulate, below
-    # closed loop: estimation (ekf, tuning, reference, sample, consistency, ekf_numerics)
+    # closed loop: estimation (ekf, tuning, reference, sample, consistency, ekf_numerics); controllers.nmpc
+    # (base, drive, tension, prediction, ocp, rti, qp, ipm, observer, budget, settings, description)
     ("closed loop", ("vibctl.loop.simulate", "vibctl.controllers", "vibctl.controllers.design_cache",
                      "vibctl.controllers.lqr_program", "vibctl.controllers.lqr_closed_loop",
                      "vibctl.estimation")),

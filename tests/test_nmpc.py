@@ -408,7 +408,7 @@ def test_finiteness_of_the_parameters_is_the_sums():
     ``isfinite(a.sum() + b.sum())`` (the squares' sums first): on finite data, data whose squares
     overflow but whose sum does not, sums that overflow, NaN and inf entries."""
     import math
-    from vibctl.controllers.nmpc.controllers import _finite_sum
+    from vibctl.controllers.nmpc.base import _finite_sum
     rng = np.random.default_rng(1)
     for va, vb in ((None, None), (1e200, None), (1e308, 1e308), (np.nan, None), (None, np.inf), (np.inf, -np.inf)):
         a, b = rng.normal(0.0, 1e6, 41), rng.normal(0.0, 1.0, 13)

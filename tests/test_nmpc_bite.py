@@ -5,7 +5,7 @@ beside F2's 17.35 Hz, and the F2-F3 tension acts on F2's roll (1.05e4 N m per MP
 F3's (562 N m per MPa).  The drive's prediction holds F2, so the back tension is weighed only while
 F3's front holds strip (:func:`~vibctl.controllers.nmpc.prediction.drive_prediction_model`).  After
 the bite the cost beyond the horizon is the loaded configuration's
-(:meth:`~vibctl.controllers.nmpc.controllers.NMPCDrive.terminal_weight`), not the empty gap's.
+(:meth:`~vibctl.controllers.nmpc.drive.NMPCDrive.terminal_weight`), not the empty gap's.
 """
 from __future__ import annotations
 

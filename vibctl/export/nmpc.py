@@ -13,7 +13,7 @@ few small functions built here from the design's data: the tooth-line observer
 (:class:`~vibctl.controllers.nmpc.observer.LineObserver`), the active-set guess after a full QP
 solve and the LQR fallback law; the state predicted through the computation delay is
 ``ShootingOCP.predictor``.  The glue (the C template :data:`NMPC_RUNTIME`) mirrors the
-per-sample logic of :class:`vibctl.controllers.nmpc.controllers._NMPC` with
+per-sample logic of :class:`vibctl.controllers.nmpc.base.NMPCBase` with
 ``solver="rti"``: theta and the predicted scaled state, fast path with active-set corrections, the QP when it fails, accept / hold, the fallbacks
 (shifted plan, LQR law, previous input), clipping, and the split preparation after the
 command (``NAME_prepare``; ``NAME_step`` = ``NAME_feedback`` + ``NAME_prepare``).
@@ -128,7 +128,7 @@ def line_observer_function(lo, name: str) -> ca.Function:
 
 
 def lqr_function(ocp, K: np.ndarray, name: str) -> ca.Function:
-    """``(zh, theta) -> u``: the fallback law ``u = -Du K (zh - zh_eq(theta))`` of ``_NMPC._lqr`` (SI units)."""
+    """``(zh, theta) -> u``: the fallback law ``u = -Du K (zh - zh_eq(theta))`` of ``NMPCBase._lqr`` (SI units)."""
     zh = ca.MX.sym("zh", ocp.nzh)
     th = ca.MX.sym("theta", ocp.pm.ntheta)
     zeq = ocp.equilibrium(th)

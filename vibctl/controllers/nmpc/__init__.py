@@ -55,7 +55,8 @@ The package, one concept a module:
 * :mod:`.rti`: the real-time iteration's runtime (:class:`RTISolver`);
 * :mod:`.qp`: the QP back-ends (active-set Riccati fast path, HPIPM, CasADi plugins);
 * :mod:`.observer`: the tooth-line observer (:class:`LineObserver`);
-* :mod:`.controllers`: the controllers (:class:`NMPCDrive`, :class:`NMPCTension`);
+* :mod:`.base`: the per-sample loop the controllers share (:class:`~.base.NMPCBase`), :mod:`.drive` and
+  :mod:`.tension` the controllers (:class:`NMPCDrive`, :class:`NMPCTension`);
 * :mod:`.settings`: their settings (:class:`OCPSettings`, :class:`QPSettings`, :class:`RuntimeSettings`);
 * :mod:`.description`: what the C export generates from a design (:class:`NMPCExportDescription`);
 * :mod:`.budget`: the per-sample operation budget (:func:`~.budget.operation_count`, :class:`~.budget.SampleBudget`).
@@ -80,7 +81,8 @@ Examples
 from __future__ import annotations
 
 from vibctl.native.calls import HpipmQP, NativeFunction
-from vibctl.controllers.nmpc.controllers import SOLVERS, NMPCDrive, NMPCTension
+from vibctl.controllers.nmpc.drive import NMPCDrive
+from vibctl.controllers.nmpc.tension import NMPCTension
 from vibctl.controllers.nmpc.description import NMPCExportDescription
 from vibctl.controllers.nmpc.observer import LineObserver
 from vibctl.controllers.nmpc.ocp import OCPSolution, ShootingOCP
@@ -88,7 +90,7 @@ from vibctl.controllers.nmpc.prediction import (DRIVE_WEIGHTS, TENSION_WEIGHTS, 
                          tension_prediction_model, tooth_line_frequencies)
 from vibctl.controllers.nmpc.qp import QP_SOLVERS, available_qp_solvers
 from vibctl.controllers.nmpc.rti import RTISolver
-from vibctl.controllers.nmpc.settings import OCPSettings, QPSettings, RuntimeSettings
+from vibctl.controllers.nmpc.settings import SOLVERS, OCPSettings, QPSettings, RuntimeSettings
 
 __all__ = [
     "NMPCDrive",

@@ -4,7 +4,7 @@ A frozen record of a set-up controller (after ``reset``): its prediction model a
 transcription (the CasADi functions the generated code is made of), the QP solver's
 compiled function, the LQR terminal weight and fallback gain, the tooth-line
 observer and the per-sample constants of its run-time logic.  Handed out by
-:meth:`vibctl.controllers.nmpc.controllers.NMPCDrive.export_description`; the export
+:meth:`vibctl.controllers.nmpc.drive.NMPCDrive.export_description`; the export
 (:mod:`vibctl.export.nmpc`) reads nothing else of the controller.
 """
 from __future__ import annotations

@@ -1,8 +1,9 @@
-"""The NMPC controllers the simulator runs: ``nmpc-drive`` (:class:`NMPCDrive`) and ``nmpc-tension`` (:class:`NMPCTension`).
+"""The per-sample loop the NMPC designs share (:class:`NMPCBase`; the designs: :mod:`.drive`, :mod:`.tension`).
 
 The controller interface (:mod:`vibctl.loop.contracts`) around the solvers: at
-``reset`` the prediction model, its transcription (cached per process, native code
-on disk) and the LQR terminal weight and fallback gain at the run's trim; every
+``reset`` the prediction model (the design's ``_prediction_model``), its transcription
+(cached per process, native code on disk) and the LQR terminal weight and fallback gain
+at the run's trim, those of the other strip configurations as they are met; every
 sample the parameter vector from the observation (measured state, schedule,
 disturbance estimate through the :class:`~.observer.LineObserver`), the real-time
 iteration with the preparation split off after the input is out, the fallbacks
@@ -23,17 +24,15 @@ from vibctl.native.calls import NativeFunction
 from vibctl.controllers.nmpc.description import NMPCExportDescription
 from vibctl.controllers.nmpc.observer import LineObserver
 from vibctl.controllers.nmpc.ocp import OCPSolution, ShootingOCP
-from vibctl.controllers.nmpc.prediction import PredictionModel, drive_prediction_model, tension_prediction_model, tooth_line_frequencies
+from vibctl.controllers.nmpc.prediction import PredictionModel
 from vibctl.controllers.nmpc.rti import IPM_QP, RTISolver
 from vibctl.controllers.nmpc.budget import sample_budget
 from vibctl.controllers import design_cache
 from vibctl.controllers.lqr import LQRController, flag_indices
-from vibctl.controllers.lqr_design import input_limits, tension_inputs
-from vibctl.controllers.tail import NeighbourEnds, TailBrake
-from vibctl.controllers.nmpc.settings import (SETTINGS_GROUPS, SOLVERS, OCPSettings, QPSettings, RuntimeSettings,
+from vibctl.controllers.nmpc.settings import (SETTINGS_GROUPS, OCPSettings, QPSettings, RuntimeSettings,
                                               settings_group)
 
-__all__ = ["NMPCDrive", "NMPCTension", "SOLVERS"]
+__all__ = ["NMPCBase"]
 
 
 _OCP_CACHE: dict = {}  # in-process cache of transcriptions (their native libraries are cached on disk)
@@ -79,8 +78,8 @@ def _float_bytes(a) -> bytes | None:
 _NO_BYTES = object()  # a schedule's bytes not taken yet (_float_bytes computes them)
 
 
-class _NMPC:
-    """Common machinery of :class:`NMPCDrive` and :class:`NMPCTension` (see :mod:`vibctl.controllers.nmpc`)."""
+class NMPCBase:
+    """Common machinery of :class:`~.drive.NMPCDrive` and :class:`~.tension.NMPCTension` (see :mod:`vibctl.controllers.nmpc`)."""
 
     name = "nmpc"
     speed_loop = True
@@ -791,265 +790,3 @@ class _NMPC:
             pm=self.pm, ocp=self.ocp, qp_function=rti.qp_function, K=K, S=S, du_max=du_max,
             aux_a=self._aux_a, aux_b=self._aux_b, line_observer=self._line_obs,
             qp_backup_function=rti.qp_backup_function, budget=rti.budget, deadline_clock=rs.deadline_clock)
-
-
-class NMPCDrive(_NMPC):
-    """``nmpc-drive``: NMPC of one stand's motor torque trim on its nonlinear drive model.
-
-    The prediction model (:func:`drive_prediction_model`) is the stand's two-inertia
-    drive with the torque lag and the speed PI, extracted from the plant, with the
-    strip tensions, looper states and neighbours held at their measured values and
-    the estimated load-torque disturbance (``obs.d``) held over the horizon.
-
-    The solver settings come in three groups (``ocp``, ``qp``, ``runtime`` below); a settings
-    string of :mod:`vibctl.registry` keeps their flat names (``nmpc-drive:horizon=20,qp_solver=ipm``),
-    given directly to the constructor they are a TypeError naming their group.
-
-    Parameters
-    ----------
-    stand : the damped stand (default: the mill's pivot).
-    u_max : torque-trim bound in N m (default ``0.25 T_M_max``).
-    torque_margin : torque reference and torque rate kept within this fraction of the drive's limits.
-    lines : angular frequencies (rad/s) of the disturbance internal model.  Default
-        (``None``): the stand's tooth lines as soon as the observation carries a
-        disturbance estimate ``obs.d`` (with an estimator), none without; ``reset`` builds
-        the solvers of both, so the switch costs no time at the sample.
-    rate_bound : bound the trim's rate (default); ``False`` keeps only its cost.
-    tension_floor : predict the neighbouring gaps' tensions and keep them above this fraction
-        of their set points by a soft constraint (see :func:`drive_prediction_model`); None
-        (default): tensions held at their measured values.
-    ocp : :class:`~.settings.OCPSettings`, the optimal control problem (the controller's
-        ``ocp_settings``):
-
-        horizon : shooting intervals (1 ms each by default), an integer in [2, 500]; 30 by default.
-        interval : samples per shooting interval, in [1, 20] (default 1): the OCP's ``horizon``
-            intervals span ``horizon * interval`` samples, its inputs are held over an interval (move
-            blocking: the same prediction time for a fraction of the QP size); the controller still
-            solves a QP every sample from the measured state, and the plan is shifted by one interval
-            every ``interval`` samples.  The input-rate bound and cost apply per interval, the applied
-            input is clipped to the rate bound per sample.
-        n_sub : RK4 substeps per prediction sample.
-        weights : overrides of :data:`DRIVE_WEIGHTS`.
-        soft_l1, soft_l2 : see :class:`ShootingOCP` (slack penalties).
-        limit_l1 : the exact penalty of the torque and torque-rate rows' slacks (default 1e5): the
-            QP stays feasible when the drive saturates; ``stats()["limit_slack_active"]`` counts the
-            samples whose solution uses one of those slacks (``"slack_active"`` any slack).
-        line_lead : samples by which the tooth-line states are advanced (:class:`LineObserver`),
-            against the lag of the estimator's disturbance estimate; default 0.
-        slow_sigma : process noise (N m per sample) of the slow disturbance part in the
-            :class:`LineObserver`, i.e. its bandwidth; default 1e3.
-        line_sigma : process noise (N m per sample) of each line state in the
-            :class:`LineObserver` (the lines' bandwidth); default 300.
-    qp : :class:`~.settings.QPSettings`, the QP solver behind the fast path (``qp_settings``):
-
-        qp_solver : ``"hpipm"`` (direct, default), ``"ipm"`` (vibctl's Riccati-based interior point in
-            one compiled function, the default of ``nmpc-drive+ekf``), ``"condensed"`` (the QP condensed
-            onto the stage controls, qrqp), ``"none"`` (the fast path only) or a CasADi QP plugin (see
-            :class:`RTISolver`).
-        qp_iter_max, qp_tol, hpipm_mode, hpipm_mu0 : HPIPM settings (``hpipm_mu0``: initial barrier
-            parameter, None for the mode's default); ``qp_iter_max``, ``qp_tol`` and ``hpipm_mu0``
-            (None: 1e3) are also the interior point's (``qp_solver="ipm"``).  ``qp_iter_max`` an
-            integer in [1, 200] with the interior point, [0, 1000] otherwise; ``qp_tol`` in (0, 1e-2].
-        qp_corrections : active-set corrections of the fast path's guess before the QP solver (see
-            :class:`~vibctl.controllers.nmpc.rti.RTISolver`, ``max_corrections``), default 3.
-    runtime : :class:`~.settings.RuntimeSettings`, how the OCP is run every sample (``runtime_settings``):
-
-        solver : ``"rti"`` (real time, default), ``"ipopt"`` (reference) or ``"lqr"`` (fallback law only).
-        split : preparation right after the feedback (True) or both in one go per sample.
-        fast_path : try the Riccati solution for the active set guessed from the previous plan
-            before the interior-point QP solver (same result when its KKT check passes).
-        reprepare_tol : with the split preparation, the QP is prepared again at the sample when the
-            schedule changed since (a strip event is seen at its sample); changes of at most this
-            fraction of ``max(1, |entry|)`` in every entry (the samples of a load ramp) keep the
-            prepared QP.  Default 0: any change.
-        time_budget : seconds per sample after which the shifted plan is applied instead (None: off,
-            so that simulations do not depend on the machine's load).
-        deadline, deadline_clock, flop_rate : the per-sample budget (:class:`RuntimeSettings`): a
-            fraction of the sample time (default 0.8), counted in floating-point operations at
-            ``flop_rate`` flop/s (``"flops"``, default: the same decisions on every machine), in wall
-            time (``"wall"``) or ``"off"``; a sample over it applies the fast path's or the fallback's
-            command and counts in ``deadline_misses``.
-        codegen : see :class:`ShootingOCP` (native libraries).
-        ipopt_options : options of the ``solver="ipopt"`` reference (API only).
-
-    With ``ctx.comp_delay_steps`` samples of computation delay (``conditions="field"``)
-    the state is predicted to the sample the input is applied in, with the inputs
-    already computed (:meth:`_predicted_state`).
-
-    Examples
-    --------
-    >>> c = NMPCDrive(ocp=OCPSettings(horizon=20), qp=QPSettings(qp_solver="ipm"))
-    >>> c.name, c.speed_loop, c.ocp_settings.horizon, c.qp_settings.qp_solver
-    ('nmpc-drive', True, 20, 'ipm')
-    >>> NMPCDrive(horizon=20)  # doctest: +ELLIPSIS
-    Traceback (most recent call last):
-    ...
-    TypeError: NMPCDrive: horizon is now OCPSettings(horizon=...): pass ocp=OCPSettings(horizon=20)
-    """
-
-    name = "nmpc-drive"
-
-    def __init__(self, stand: str | None = None, *, u_max: float | None = None,
-                 torque_margin: float = 0.95, lines=None, rate_bound: bool = True,
-                 tension_floor: float | None = None, **kw):
-        super().__init__(**kw)
-        self.stand, self.u_max, self.torque_margin = stand, u_max, torque_margin
-        self.tension_floor = tension_floor
-        self.rate_bound = bool(rate_bound)
-        self.lines = None if lines is None else tuple(lines)
-        self._lines_pending = False
-        self._with_lines = None
-
-    def _prediction_model(self, model, trim, lines=()):
-        self._stand = self.stand or model.mill.pivot
-        self._i_stand = model.stands.index(self._stand) if self._stand in model.stands else 0
-        if self.lines is not None:
-            lines = self.lines
-        return drive_prediction_model(model, self._stand, self.ocp_settings.weights, self.u_max, self.torque_margin,
-                                      lines, self.rate_bound, tension_floor=self.tension_floor)
-
-    def _disturbance(self, obs):
-        d = obs.d
-        if d is None:
-            return None
-        if type(d) is not np.ndarray or d.dtype != np.float64 or d.ndim != 1:
-            d = np.asarray(d, float).ravel()
-        i = self._i_stand
-        return d[i:i + 1]
-
-    def _disturbance_entry(self) -> int | None:
-        return self._i_stand
-
-    def _damped_stand(self) -> tuple[str | None, int | None]:
-        return self._stand, self._i_stand
-
-    def use_line_model(self) -> None:
-        """Switch now (after :meth:`reset`) to the prediction model with the tooth-line internal
-        model, as the first sample with a disturbance estimate does (nothing when ``lines`` was
-        given or the switch was made)."""
-        if not self._lines_pending:
-            return
-        self._lines_pending = False
-        built = self._with_lines  # the tooth-line model's solvers, built in reset
-        if built is not None:
-            self._setup(built["pm"], built)
-            self._with_lines = None
-        else:
-            ctx = self._ctx
-            lines = tooth_line_frequencies(ctx.model, self._stand)
-            if lines:
-                self._setup(self._prediction_model(ctx.model, ctx.trim, lines))
-
-    def _switch_lines(self) -> None:
-        """A disturbance estimate is there (the sample's ``obs.d``): switch (once) to the model with the
-        tooth-line internal model; without an estimator the line states would stay zero.  Its solvers
-        were built in reset: the switch costs no time at the sample (and is not counted in its time)."""
-        self._lines_pending = False
-        if self._with_lines is not None and self._ready:
-            self._setup(self._with_lines["pm"], self._with_lines)
-        self._with_lines = None
-
-    def reset(self, ctx) -> None:
-        self._lines_pending = self.lines is None
-        super().reset(ctx)
-        self._with_lines = None
-        if self._lines_pending:
-            lines = tooth_line_frequencies(ctx.model, self._stand)
-            if lines:
-                self._with_lines = self._build(self._prediction_model(ctx.model, ctx.trim, lines))
-
-
-class NMPCTension(_NMPC):
-    """``nmpc-tension``: NMPC of the looper torques, the neighbours' speed trims (and torques) on the whole mill.
-
-    The prediction model (:func:`tension_prediction_model`) is the full nonlinear
-    multi-stand plant (excitation off) with the pivot stand's torsional motion, the
-    tensions and looper angles in the cost and the tension band and looper range as
-    soft constraints.  The pivot's own motor is not used.
-
-    Parameters
-    ----------
-    inputs : plant inputs used (default: looper torques and the pivot's neighbours' speed trims).
-    neighbour_torque : also the pivot's neighbours' motor-torque trims (within their drives'
-        headroom at the trim) and their shaft torques in the cost (see
-        :func:`tension_prediction_model`).
-    tension_band, looper_range, looper_max, speed_trim_max : see :func:`tension_prediction_model`.
-    hold : plant states (names or kinds) held at their measured values over the horizon: a
-        reduced-order prediction model (see :func:`tension_prediction_model`); default none.
-    tail_brake, tail_until : with ``neighbour_torque``: release the neighbours' torque trims while
-        a strip end passes their roll gaps and brake a neighbour the tail leaves by ``tail_brake``
-        times its set-up load torque until its detected load is down to ``tail_until``, eased as its
-        measured motor speed falls to ``tail_floor`` of its set-up speed (0: no speed guard)
-        (:class:`~vibctl.controllers.tail.TailBrake`); ``tail_brake=None`` (default): neither.
-    tooth_lines : predict the pivot's tooth lines (:func:`tooth_line_frequencies`) with an
-        internal model started from the estimated load torque (``lines`` of
-        :func:`tension_prediction_model`; the :class:`LineObserver` with ``line_lead`` and
-        ``slow_sigma`` of the OCP settings); default ``False``: the estimated disturbance is
-        held over the horizon.  Without a disturbance estimate (no estimator) the line states
-        stay zero.
-    lines : angular frequencies (rad/s) of that internal model instead of the pivot's tooth
-        lines (with ``tooth_lines``; e.g. one of them only).
-    ocp : :class:`~.settings.OCPSettings`, default ``OCPSettings(horizon=10)``: horizon 10 shooting
-        intervals (the LQR terminal cost carries the tail; on the nonlinear runs 10 damped better
-        than 20 and costs half); pass ``horizon`` with any other OCP setting.
-    runtime : :class:`~.settings.RuntimeSettings`, default ``RuntimeSettings(deadline_clock="off")``:
-        no per-sample budget (the whole-mill model's preparation alone is above the default
-        operation budget: 2.6 million operations per sample on csp-f2-f4 against 1.6 million).
-    **kw : other parameters as :class:`NMPCDrive`.
-
-    Examples
-    --------
-    >>> NMPCTension().name
-    'nmpc-tension'
-    """
-
-    name = "nmpc-tension"
-
-    def __init__(self, *, inputs=None, tension_band: float = 0.15,
-                 looper_range: float = math.radians(10.0), looper_max: float | None = None,
-                 speed_trim_max: float = 0.02, hold=(), neighbour_torque: bool = False,
-                 tail_brake: float | None = None, tail_until: float = 0.5, tail_floor: float = 0.0,
-                 tooth_lines: bool = False, lines=None, ocp: OCPSettings = OCPSettings(horizon=10),
-                 runtime: RuntimeSettings = RuntimeSettings(deadline_clock="off"), **kw):
-        super().__init__(ocp=ocp, runtime=runtime, **kw)
-        self.neighbour_torque = bool(neighbour_torque)
-        self.tail = None if tail_brake is None else TailBrake(tail_brake, tail_until, tail_floor)
-        self.tooth_lines = bool(tooth_lines)
-        self.lines = None if lines is None else tuple(float(x) for x in lines)
-        self.inputs, self.tension_band, self.looper_range = inputs, tension_band, looper_range
-        self.looper_max, self.speed_trim_max = looper_max, speed_trim_max
-        self.hold = (hold,) if isinstance(hold, str) else tuple(hold or ())
-
-    def _prediction_model(self, model, trim):
-        torque_max = None
-        if self.neighbour_torque:  # the neighbours' drives: their symmetric headroom at this run's trim
-            names = tension_inputs(model, loopers=False, speed_trims=False, neighbour_torque=True)
-            lo, hi = input_limits(model, trim, names)
-            torque_max = {n: float(min(-a, b)) for n, a, b in zip(names, lo, hi)}
-        lines = ((tooth_line_frequencies(model, model.mill.pivot) if self.lines is None else self.lines)
-                 if self.tooth_lines else ())
-        known = () if (self.tail is None or not self.neighbour_torque) else tuple(torque_max)
-        return tension_prediction_model(model, self.inputs, self.ocp_settings.weights, self.tension_band,
-                                        self.looper_range, self.looper_max, self.speed_trim_max, hold=self.hold,
-                                        neighbour_torque=self.neighbour_torque, torque_max=torque_max, lines=lines,
-                                        known=known)
-
-    def _disturbance(self, obs):
-        d = None if obs.d is None else np.asarray(obs.d, float).ravel()
-        nk = self.pm.n_d - len(self._ctx.model.stands)  # the tail brake's torques, known over the horizon
-        if nk <= 0:
-            return d
-        brake = self._ends_now[1] if self._ends is not None and self._ends_now is not None else np.zeros(nk)
-        return np.concatenate([np.zeros(self.pm.n_d - nk) if d is None else d, brake])
-
-    def reset(self, ctx) -> None:
-        self._ends = self._ends_now = None
-        super().reset(ctx)
-        if self.tail is not None and self.neighbour_torque:
-            names = [n for n in self.pm.u_names if n.endswith(".torque_trim")]
-            known = tension_inputs(ctx.model, loopers=False, speed_trims=False, neighbour_torque=True)
-            if tuple(names) != tuple(known):  # pragma: no cover - the prediction's known torques, in its order
-                raise RuntimeError(f"internal error: torque trims {names} against the known torques {known}")
-            self._ends = NeighbourEnds(ctx.model, ctx.trim, names, self.tail)
-            self._ends_rows = np.array([self.pm.u_names.index(n) for n in names], dtype=int)
-            self._ends_plant = np.array([ctx.model.input_index(n) for n in names], dtype=int)
