@@ -195,6 +195,26 @@ def test_tail_out_drops_the_gap_tension_to_zero():
     assert r.status == "ok"
 
 
+
+@pytest.mark.parametrize("preset, off", [("csp-f2-f4", True), ("csp-f1-f6", True), ("csp-f3", False)])
+def test_tail_out_starts_without_the_tension_the_tail_has_passed(preset, off):
+    """The tail passes the stands in order: where the tail-out's stand is the mill's first (F2 of
+    csp-f2-f4) the stand the entry tension stands for (F1) lost the strip before the run began, so
+    the entry tension is off at every sample (on csp-f1-f6 the tail leaves F2 with F1 in the mill:
+    F1 empty, no entry tension either); a one-stand mill's tail-out is the entry's own event, whose
+    back tension ramps out at the event."""
+    m = _model(preset)
+    sc = get_scenario("tail-out")
+    t = sc.times(1e-3)
+    P = sc.schedule(m, t)
+    entry = P[m.schedule_index("entry_tension")]
+    if off:
+        assert np.all(entry == 0.0)
+    else:
+        assert entry[0] == 1.0 and entry[-1] == 0.0
+        assert np.all(entry[t < sc.event_s] == 1.0)
+
+
 class _SpeedTrimStep:
     """Steps one stand's speed reference by a fraction of its trim speed at ``t0`` (a test actuator)."""
 

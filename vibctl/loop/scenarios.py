@@ -11,7 +11,10 @@ A :class:`Scenario` is a list of :class:`Event` s on a clock (``t_start`` to
   ``stand="exit"``: the head reaches the stand after the mill's last one (its
   front tension ramps in over 10 ms).
 * ``tail_out`` at stand S: the tail leaves S.  The stands before S are empty from
-  the start (the tail has passed them); S's load ramps out over the tail's transit
+  the start (the tail has passed them), the stand the entry tension stands for among
+  them: with S the mill's first stand the entry tension is off from the start too (on
+  ``csp-f2-f4`` the tail left F1 one span transit before F2: 5.5 m at F2's entry speed
+  of 0.71 m/s, about 7.8 s, long before the run starts); S's load ramps out over the tail's transit
   of its roll gap ending at the event (0.105 s at F2: a strip end leaves the arc
   gradually, and a faster release would unwind the spindle violently enough to
   spin the emptied roll backwards), when the gap after S loses its strip.
@@ -36,7 +39,8 @@ scenarios are instances (times on the clock of the F3 field record, docs/model.m
 
 * ``steady``: rolling at the set point, excitation on.
 * ``bite``: head bite of the stand after the pivot (F4 at 1.64 s in the F3 record).
-* ``tail-out``: the tail leaves the stand before the pivot (F2 at 4.78 s).
+* ``tail-out``: the tail leaves the stand before the pivot (F2 at 4.78 s; on ``csp-f2-f4``
+  F2 rolls without back tension throughout: the tail left F1 before the run starts).
 * ``impact``: excitation off, a 10 % rolling-force step on the pivot stand at
   0.5 s, then free decay (the damping test).
 * ``paper-fig4``: one stand, three 2 s phases: both tensions, no back tension,
@@ -478,7 +482,7 @@ class Scenario:
                     P[row(f"{g}.looper_ff")] = present * (0.0 if tf is None else _ramp(t, tf, LOOPER_RAMP_S))
             if head0 < n:
                 P[row("exit_tension")] = _ramp(t, bites[n], BITE_RAMP_S) if n in bites else 0.0
-            if tail0 >= 0:
+            if tail0 >= -1:  # the tail has passed the stand the entry tension stands for (before S = the first)
                 P[row("entry_tension")] = 0.0
             elif -1 in tails:
                 P[row("entry_tension")] = 1.0 - _ramp(t, tails[-1], TAIL_RAMP_S)
