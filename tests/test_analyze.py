@@ -45,9 +45,20 @@ def test_tail_out_found_where_it_happened(tail_out):
     assert (ev["event"], ev["stand"]) == ("tail_out", "F2")
     assert abs(ev["t"] - 4.78) <= 5 * dt  # the scenario's tail-out
     det = next(e for e in sim["detections"] if e["event"] == "tail_out")  # the drive's detector of the run
-    # the drive's detector times the tail from its hot-metal detector, whose lag (drawn in 5-20 ms
-    # per event) it back-dates by the nominal 10 ms: off by up to 10 ms more
-    assert abs(ev["t"] - det["t"]) <= 5 * dt + 0.010
+    if det["source"] == "tension_load_cell":
+        # the drive found the tail from the F2-F3 span gone slack while the strip end was still in
+        # F2's roll gap (F2 rolling without back tension: its emptying roll speeds up), so before the
+        # end left it, within the end's transit of the gap
+        from vibctl.loop.scenarios import gap_transit_s
+        from vibctl.plant.model import build_model
+        from vibctl.plant.presets import load_preset
+
+        transit = gap_transit_s(build_model(load_preset(PRESET)), "F2")
+        assert ev["t"] - transit - 5 * dt <= det["t"] <= ev["t"] + 5 * dt
+    else:
+        # the drive's detector times the tail from its hot-metal detector, whose lag (drawn in 5-20 ms
+        # per event) it back-dates by the nominal 10 ms: off by up to 10 ms more
+        assert abs(ev["t"] - det["t"]) <= 5 * dt + 0.010
     assert set(res.document["windows"]) == {"all", "before", "after"}
 
 

@@ -17,9 +17,12 @@ from vibctl.registry import make_controller
 
 
 def test_tail_out_chunks_end_where_the_detection_acts(mill_model):
-    ctrl, est = make_controller("lqr-drive+ekf")  # its gain switch damps the tail: the transit empties F2
+    ctrl, est = make_controller("lqr-drive+ekf")
+    # the path under test forced: F2-F3's tension reading out through the tail's passage, so no slack
+    # span can end the tail before F2's set-up transit does (F2 rolling without back tension, the
+    # emptying roll slackens the span about 14 ms before the strip end leaves its gap)
     r = simulate(mill_model, get_scenario("tail-out"), ctrl, est, conditions="field", loop="compiled",
-                 sensors={"encoder_counts": 0})
+                 sensors={"encoder_counts": 0}, faults=["dropout:F2-F3.tension@4.6+0.3"])
     assert r.solver["loop"] == "compiled"
     sources = {(e["event"], e["source"]) for e in r.detections}
     # the path under test: the tail seen by a hot-metal detector, the stand emptied by the transit

@@ -6,12 +6,12 @@ import pytest
 
 from vibctl.cli import main
 from vibctl.controllers import SpeedPI
-from vibctl.loop.events import HMD_LAG_S
+from vibctl.loop.events import HMD_LAG_S, TENSION_LOST_FRACTION, TENSION_LOST_SAMPLES
 from vibctl.loop.faults import parse_fault
 from vibctl.analysis.metrics import compute_metrics
 from vibctl.plant.params import ParameterError
 from vibctl.registry import make_controller
-from vibctl.loop.scenarios import get_scenario
+from vibctl.loop.scenarios import gap_transit_s, get_scenario
 from vibctl.loop.sensors import HMD_LAG_RANGE_S, SensorModel
 from vibctl.loop.simulate import simulate
 
@@ -158,15 +158,39 @@ def test_boundary_tension_from_hot_metal_detector(f3_model):
     assert hit[0]["t_est"] == pytest.approx(hit[0]["t"] - HMD_LAG_S, abs=1e-12)
 
 
+def _tension_gone(model, r, gap, t_det, t_event):
+    """A tail-out the span's tension load cell found (``source`` ``tension_load_cell``): while the tail
+    crossed the upstream stand's roll gap (after it entered the gap, no later than the strip end left
+    it plus the detector's reach) the true tension had fallen below the level the reading has to stay
+    under for ``TENSION_LOST_SAMPLES`` samples."""
+    up = gap.split("-")[0]
+    dt = float(r.t[1] - r.t[0])
+    lo, hi = HMD_LAG_RANGE_S
+    assert t_event - gap_transit_s(model, up) < t_det <= t_event + hi + 2e-3 + 1e-9
+    k = int(np.argmin(np.abs(r.t - t_det))) - 1  # the reading is one sample old (measurement delay)
+    # the reading's noise is half the lost level (TENSION_LOST_FRACTION is twice the load cell's
+    # noise): three readings below it with the true tension above three times it would be three
+    # excursions of four standard deviations
+    sig = r[f"{gap}.tension"][k - TENSION_LOST_SAMPLES + 1:k + 1]
+    assert np.all(sig < 3 * TENSION_LOST_FRACTION * model.mill.gap(gap).sigma_ref), sig
+
+
 def _check_detection(mill_model, sc, r, signal, event, t_event):
     hits = [e for e in r.detections if e["event"] == event and e["signal"] == signal]
     assert len(hits) == 1, r.detections  # detected once, no chatter
     lag = hits[0]["t"] - t_event
-    # no later than the hot-metal detector's longest lag plus one sample of measurement delay and
-    # one of sampling (the load cells usually see it first); a detection timed from the detector's
-    # nominal lag is early by at most that lag minus the shortest drawn one (5 ms)
     lo, hi = HMD_LAG_RANGE_S
-    assert lo - HMD_LAG_S - 1e-9 <= lag <= hi + 2e-3 + 1e-9
+    gap = "F3-F4" if sc.name == "bite" else "F2-F3"
+    if hits[0]["source"] == "tension_load_cell":
+        # the tail's end still in F2's roll gap, its load fading, the emptying roll speeds up and
+        # slackens the span: the tension is gone before the end leaves the gap (on csp-f2-f4, F2
+        # rolling without back tension, about 14 ms before)
+        _tension_gone(mill_model, r, gap, hits[0]["t"], t_event)
+    else:
+        # no later than the hot-metal detector's longest lag plus one sample of measurement delay and
+        # one of sampling (the load cells usually see it first); a detection timed from the detector's
+        # nominal lag is early by at most that lag minus the shortest drawn one (5 ms)
+        assert lo - HMD_LAG_S - 1e-9 <= lag <= hi + 2e-3 + 1e-9
     # the detected schedule is not the true one: until the detector has seen the strip end, the true
     # load has moved (by >= 5 %: 9 of the 113 ms tail transit of F2, half of F4's 9 ms bite ramp)
     # and the detected one has not
@@ -176,7 +200,6 @@ def _check_detection(mill_model, sc, r, signal, event, t_event):
     k = int(np.argmin(np.abs(r.t - first))) - 1
     assert r.p_detected[i, k] == r.p_detected[i, 0] and abs(P_true[i, k] - P_true[i, 0]) > 0.05
     assert r.p_detected[i, -1] == P_true[i, -1]  # and it ends in the true configuration
-    gap = "F3-F4" if sc.name == "bite" else "F2-F3"
     ig = mill_model.schedule_index(f"{gap}.present")
     assert r.p_detected[ig, -1] == P_true[ig, -1]
 
@@ -431,4 +454,10 @@ def test_missing_tension_readings_do_not_fake_a_tail_out(mill_model):
                  faults=["dropout:F2-F3.tension@4.2+0.5"])
     lost = [e for e in r.detections if e["event"] == "gap_lost" and e["signal"] == "F2-F3.present"]
     lo, hi = HMD_LAG_RANGE_S  # the detector's drawn lag against the nominal it back-dates by
-    assert len(lost) == 1 and 4.78 + lo - HMD_LAG_S - 1e-9 <= lost[0]["t"] <= 4.78 + hi + 2e-3
+    assert len(lost) == 1 and lost[0]["t"] > 4.7  # not while the reading was missing
+    out = [e for e in r.detections if e["event"] == "tail_out" and e["signal"] == "F2.load"]
+    assert len(out) == 1 and out[0]["t"] == lost[0]["t"]
+    if out[0]["source"] == "tension_load_cell":  # the returned reading saw the span's tension gone
+        _tension_gone(mill_model, r, "F2-F3", out[0]["t"], 4.78)
+    else:
+        assert 4.78 + lo - HMD_LAG_S - 1e-9 <= lost[0]["t"] <= 4.78 + hi + 2e-3

@@ -872,11 +872,13 @@ def test_nmpc_drive_ekf_under_field_conditions(mill_model):
     schedule; ratios to ``pi`` on the same run conditions.  Measured (horizon 15, the tuning held to
     the 50 kN m trim-noise budget with the robust estimator and the tension process noise of the
     uncertainty box: ``registry.NMPC_EKF_OPTIONS``, ``NMPC_LOAD_RW_GAIN``, ``NMPC_EKF_TUNING``),
-    seeds 0-4: 0.122 / 0.104 / 0.122 / 0.119 / 0.086 (``lqr-drive+ekf`` 0.140-0.145; before the box
-    retune, ``registry.NMPC_EKF_FORMER``, 0.096 / 0.089 / 0.099 / 0.095 / 0.084; before the noise
-    retune 0.047-0.053 with 405-422 kN m of trim noise).  This test runs seed 1 (0.104).  The
-    bound 0.125 leaves seed 1 about 20 % of room for drift (the seeds spread by 0.036); the target
-    is 0.15 and ``lqr-drive+ekf``'s own ratio, asserted too.  No fallbacks, no slack.  Real
+    seeds 0-4: 0.116 / 0.132 / 0.128 / 0.113 / 0.118 (``lqr-drive+ekf`` 0.141-0.145), F2 rolling
+    without back tension as in the mill (before, with F2's entry tension held through the run:
+    0.122 / 0.104 / 0.122 / 0.119 / 0.086; before the box retune, ``registry.NMPC_EKF_FORMER``,
+    0.096 / 0.089 / 0.099 / 0.095 / 0.084; before the noise retune 0.047-0.053 with 405-422 kN m of
+    trim noise).  This test runs seed 1 (0.132, the largest of the five).  The bounds are the
+    target, 0.15, and ``lqr-drive+ekf``'s own ratio on the same seed (0.143: 8 % of room for
+    drift).  No fallbacks, no slack.  Real
     time: a sample whose QP the fast path cannot solve goes to the interior point behind it (an
     overrun of the 1 ms sample); at most 10 of the 2000 samples (0.5 %; measured 0 on seeds 0-4).
     """
@@ -893,8 +895,8 @@ def test_nmpc_drive_ekf_under_field_conditions(mill_model):
             assert r.solver["fallbacks"] == 0 and not r.events
             assert c.stats()["qp_fast_path_fraction"] >= 1.0 - 10 / r.t.size, c.stats()
     ratio = rms["nmpc-drive+ekf"] / rms["pi"]
-    assert ratio <= 0.125, ratio
-    assert ratio <= 0.15 and rms["nmpc-drive+ekf"] <= rms["lqr-drive+ekf"]
+    assert ratio <= 0.15, ratio
+    assert rms["nmpc-drive+ekf"] <= rms["lqr-drive+ekf"], rms
 
 
 def test_nmpc_drive_ekf_strip_modulus_mismatch(mill_model):
