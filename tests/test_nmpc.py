@@ -874,6 +874,7 @@ def test_nmpc_drive_ekf_under_field_conditions(mill_model):
     uncertainty box: ``registry.NMPC_EKF_OPTIONS``, ``NMPC_LOAD_RW_GAIN``, ``NMPC_EKF_TUNING``),
     seeds 0-4: 0.116 / 0.132 / 0.128 / 0.113 / 0.118 (``lqr-drive+ekf`` 0.141-0.145), F2 rolling
     without back tension as in the mill (before, with F2's entry tension held through the run:
+    0.121 / 0.102 / 0.119 on seeds 0-2, and before the terminal weight per strip configuration
     0.122 / 0.104 / 0.122 / 0.119 / 0.086; before the box retune, ``registry.NMPC_EKF_FORMER``,
     0.096 / 0.089 / 0.099 / 0.095 / 0.084; before the noise retune 0.047-0.053 with 405-422 kN m of
     trim noise).  This test runs seed 1 (0.132, the largest of the five).  The bounds are the
