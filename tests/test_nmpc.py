@@ -941,20 +941,22 @@ BOX_SOFT_DRAW = {"F2-F3.E_s": 1741701052.4875002, "F3-F4.E_s": 6483202834.4375, 
 BOX_SOFT_GAIN = -0.023369196137
 
 
-@pytest.mark.slow  # three tail-out runs on a plant of its own (126 s at load 13 on 2 cores)
+@pytest.mark.slow  # two tail-out runs on a plant of its own
 def test_nmpc_drive_ekf_holds_a_soft_strip_box_draw(mill_model):
     """``nmpc-drive+ekf`` on a soft-strip draw of the uncertainty box (field, tail-out, seed 0).
 
     The design before the box retune (``registry.NMPC_EKF_FORMER``: the tension equation of the
-    nominal strip taken as exact by its EKF) lets the F3-F4 strip go slack here (measured
-    ``strip_slack``, 0.489 of ``pi``); the shipped design, its tension estimate following the
-    reading (``ekf.tension=1e-3``), ends ``ok`` at 0.319.  The bound is the box's pass ratio 0.5
-    of ``pi`` on the same plant (docs/robustness.md), with ``ok``: a slack strip shows as a status."""
-    from vibctl.registry import NMPC_EKF_FORMER, make_controller
+    nominal strip taken as exact by its EKF) let the F3-F4 strip go slack here (measured
+    ``strip_slack``, 0.489 of ``pi``); with the terminal weight of each strip configuration it
+    ends ``ok`` too (0.335; F2 rolling without back tension).  The shipped design, its tension
+    estimate following the reading (``ekf.tension=1e-3``), ends ``ok`` at 0.323 (0.319 before
+    both changes).  The bound is the box's pass ratio 0.5 of ``pi`` on the same plant
+    (docs/robustness.md), with ``ok``: a slack strip shows as a status."""
+    from vibctl.registry import make_controller
 
     sc = get_scenario("tail-out")
     rms, status = {}, {}
-    for name in ("pi", "nmpc-drive+ekf", NMPC_EKF_FORMER):
+    for name in ("pi", "nmpc-drive+ekf"):
         c, e = make_controller(name)
         r = simulate(mill_model, sc, c, e, conditions="field", plant_overrides=BOX_SOFT_DRAW, seed=0,
                      sensors={"torque_gain_error": BOX_SOFT_GAIN})
@@ -962,7 +964,6 @@ def test_nmpc_drive_ekf_holds_a_soft_strip_box_draw(mill_model):
         rms[name], _ = _osc(r, sc)
     assert status["pi"] == "ok" and status["nmpc-drive+ekf"] == "ok", status
     assert rms["nmpc-drive+ekf"] / rms["pi"] <= 0.5, rms
-    assert status[NMPC_EKF_FORMER] == "strip_slack", status  # the failure the retune removes
 
 
 def test_soft_rows_on_the_fast_path_give_the_qp_solution(mill_model, mill_trim):
