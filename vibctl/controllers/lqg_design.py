@@ -49,7 +49,8 @@ import scipy.signal
 from vibctl.plant.params import ParameterError
 from vibctl.plant.linearize import Mode
 from vibctl.controllers.lqr_design import LQRDesign, active_states, zoh
-from vibctl.estimation.ekf import EKFTuning, measurement_noise, process_noise, torque_bias_stands
+from vibctl.estimation.ekf import EKFTuning, process_noise, torque_bias_stands
+from vibctl.estimation.tuning import reading_noise_at
 from vibctl.estimation.ekf_numerics import disturbance_matrix
 from vibctl.plant.linearize import linearize
 from vibctl.loop.sensors import measurement_names, SensorModel
@@ -160,7 +161,9 @@ def kalman_design(model, tr, dt: float = 1e-3, tuning=None, sensors=None, y_name
             H[i, nx + ns + bias.index(owner)] = 1.0
     sel = np.concatenate([idx, model.nx + np.arange(ns + nb)])
     Q = process_noise(model, tuning, dt, y_names)[np.ix_(sel, sel)]
-    R = measurement_noise(model, y_names, sensors, dt, tuning.torque_reading_scale)
+    # the readings' covariance under this trim's strip configuration (a torque reading of a stand
+    # without front strip: EKFTuning.torque_reading_scale_no_front), as the filter takes it there
+    R = reading_noise_at(model, y_names, tuning, tr.p, sensors, dt)
     # scaled coordinates: the SI problem spans many decades
     sc = np.sqrt(np.maximum(np.diag(Q), 1e-300))
     sy = np.sqrt(np.diag(R))

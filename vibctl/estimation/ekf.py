@@ -101,9 +101,9 @@ from vibctl.estimation.ekf_numerics import (SampleLayout, augmented_rhs, augment
                                             ekf_sample, load_feedforward_function, lower_index)
 from vibctl.estimation.reference import DriveEKF, as_column
 from vibctl.estimation.sample import EKFSampleProgram, NativeSample, Predictor, as_flat, unpack_index
-from vibctl.estimation.tuning import (EKFTuning, augmented_step, expected_load_rate, initial_covariance,
-                                      measurement_noise, nominal_torques, owner_signal, process_noise,
-                                      torque_bias_stands)
+from vibctl.estimation.tuning import (EKFTuning, augmented_step, expected_load_rate, front_gap_flags,
+                                      initial_covariance, measurement_noise, nominal_torques, open_reading_noise,
+                                      owner_signal, process_noise, torque_bias_stands)
 from vibctl.loop.automation import load_feedforward
 from vibctl.loop.contracts import Context
 from vibctl.loop.sensors import SensorModel
@@ -173,6 +173,10 @@ class EKFExportDescription:
         ``None`` without gating.
     gate_reset : consecutive rejections of one channel after which it is accepted again.
     stale_samples : equal consecutive readings taken for a frozen sensor (``None``: off).
+    R_open : the readings' covariance ``(ny, ny)`` for the readings ``open_flags`` marks while their
+        stand is loaded with its front gap empty (equal to ``R`` elsewhere).
+    open_flags : per reading ``None`` or the schedule indices ``(S.load, G.present)``
+        (:func:`~vibctl.estimation.tuning.front_gap_flags`; all ``None``: ``R`` in every configuration).
     """
 
     dt: float
@@ -191,6 +195,8 @@ class EKFExportDescription:
     gate: float | None
     gate_reset: int
     stale_samples: int | None
+    R_open: np.ndarray | None = None
+    open_flags: tuple = ()
 
 
 # s: the longest sample time the +ekf variants support (measured, docs/controllers.md "Sample
@@ -430,6 +436,12 @@ class MillEKF:
             x0=np.concatenate([x0, d0, np.zeros(nb)]),
             P0=initial_covariance(model, self.tuning, self.y_names),
         )
+        # a stand loaded with its front gap empty: its torque reading's variance (EKFTuning.
+        # torque_reading_scale_no_front), chosen per update by the schedule of the readings' time
+        self._open_flags = front_gap_flags(model, self.y_names, self.tuning)
+        self._R_base = self.ekf.R.copy()
+        self._R_open = open_reading_noise(model, self.y_names, self.tuning, sensors, self.dt)
+        self._R_by_cfg = {}
         self._trim = ctx.trim
         self._trims = {}  # restart states per strip configuration
         self._P0 = self.ekf.P.copy()
@@ -476,7 +488,7 @@ class MillEKF:
             R=_frozen(ekf.R), z0=_frozen(self._z0), P0=_frozen(self._P0), bound=_frozen(self._bound),
             delay=self.delay, iuT=_frozen(self._iuT), ixI=_frozen(self._ixI), i_sl=self._i_sl,
             gate=self._gate if self.gate_alpha is not None else None, gate_reset=self.gate_reset,
-            stale_samples=self.stale_samples)
+            stale_samples=self.stale_samples, R_open=_frozen(self._R_open), open_flags=self._open_flags)
 
     def _native_setup(self, ctx):
         """The compiled one-call sample (:func:`vibctl.estimation.ekf_numerics.ekf_sample`), or ``None`` without one."""
@@ -486,13 +498,13 @@ class MillEKF:
         layout = SampleLayout(nz, model.nu, model.np_, len(self.y_names), self.delay)
         try:
             params = layout.params(ekf.Q, ekf.R, self._bound, self._ref(None), self._gate, self.gate_reset,
-                                   self.stale_samples, GATE_MS_RATE)
+                                   self.stale_samples, GATE_MS_RATE, R_open=self._R_open)
         except ParameterError:  # a full Q or R: the reference path
             return None
         auto = self._with_automation
         # the compiled function depends on the model, the sample time and the structure only
         key = ("ekf_sample", self.dt, self.n_sub, self.delay, tuple(h_index), self.gate_alpha is not None,
-               bool(self.stale_samples), auto, tuple(self._bias_index),
+               bool(self.stale_samples), auto, tuple(self._bias_index), self._open_flags,
                # the set-up feedforward reads the state only in models without a setup_feedforward output
                tuple(self._trim.x) if auto and f"{model.stands[0]}.setup_feedforward" not in model.output_names
                else None)
@@ -504,7 +516,8 @@ class MillEKF:
                               "iuT": self._iuT, "ixI": self._ixI, "i_sl": self._i_sl}
             step = bias_step_function(augmented_step_function(model, self.dt, self.n_sub), self.nb)
             kw = dict(gate=self.gate_alpha is not None, stale=bool(self.stale_samples), automation=automation,
-                      name="mill_ekf_sample", bias_index=self._bias_index if self.nb else None)
+                      name="mill_ekf_sample", bias_index=self._bias_index if self.nb else None,
+                      open_flags=self._open_flags if any(f is not None for f in self._open_flags) else None)
             f = ekf_sample(step, h_index, layout, **kw)
             # the library from the same sample with F P F' + Q as compact C (covariance="kernel"), without
             # contraction into fused multiply-adds ("exact": -ffp-contract=off): it computes what CasADi's
@@ -760,6 +773,7 @@ class MillEKF:
         if len(self._hist) > self.delay:  # the interval that ends at the readings' time
             u0, p0, t0 = self._hist.pop(0)
             ekf.predict(u0, p0, t0)
+        ekf.R = self._readings_noise(self._p_prev)
         self._correct(z)
         xz = ekf.x[:, 0]
         p_now = as_column(p, self.model.np_, "p")[:, 0].copy()
@@ -779,6 +793,18 @@ class MillEKF:
                 self._hist.clear()
                 xz = ekf.x[:, 0]
         return xz[: self.nx].copy(), xz[self.nx:self.nx + self.ns].copy()
+
+    def _readings_noise(self, p_prev):
+        """``R`` of an update whose readings were taken under schedule ``p_prev`` (the previous update's;
+        ``None`` on the first): a reading of :func:`~vibctl.estimation.tuning.front_gap_flags` takes its
+        open variance where its stand is loaded and its front gap empty, as the one-call sample does."""
+        if p_prev is None or all(f is None for f in self._open_flags):
+            return self._R_base
+        pick = tuple(f is not None and p_prev[f[0]] > 0.5 and p_prev[f[1]] < 0.5 for f in self._open_flags)
+        R = self._R_by_cfg.get(pick)
+        if R is None:
+            R = self._R_by_cfg[pick] = np.diag(np.where(pick, np.diag(self._R_open), np.diag(self._R_base)))
+        return R
 
     def _torque_automation(self, torque_automation) -> np.ndarray:
         """The basic automation's torque reference of an update (N m per stand) as an array, checked."""

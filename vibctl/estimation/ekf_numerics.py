@@ -36,7 +36,8 @@ from vibctl.plant.model import MillModel
 from vibctl.plant.params import ParameterError
 
 __all__ = ["augmented_rhs", "augmented_step_function", "bias_step_function", "disturbance_matrix", "lower_index", "ekf_predict",
-           "ekf_mean", "ekf_gate", "ekf_update", "load_feedforward_function", "ekf_sample", "SampleLayout"]
+           "ekf_mean", "ekf_gate", "ekf_update", "load_feedforward_function", "ekf_sample", "SampleLayout",
+           "open_variances"]
 
 
 # --------------------------------------------------------------------------- model
@@ -320,40 +321,69 @@ def ekf_mean(step_sx: ca.Function, name: str) -> ca.Function:
     return ca.Function(name, [z, u, p], [z_next], ["z", "u", "p"], ["z_next"], {"cse": True})
 
 
-def ekf_gate(h_index, R: np.ndarray, nz: int, name: str) -> ca.Function:
+def open_variances(r, r_open, open_flags, p, new):
+    """The readings' variances ``r`` with those of :func:`ekf_sample`'s ``open_flags`` taken from
+    ``r_open`` where ``new`` and the schedule ``p`` has the reading's stand loaded and its front gap
+    empty (expressions; the other readings' entries are ``r``'s, unchanged)."""
+    return ca.vertcat(*[r[k] if of is None else
+                        ca.if_else(new * (p[int(of[0])] > 0.5) * (p[int(of[1])] < 0.5), r_open[k], r[k])
+                        for k, of in enumerate(open_flags)])
+
+
+def _open_inputs(R_open, open_flags, r, np_):
+    """``(r_expr, extra_inputs, extra_names)`` of :func:`ekf_gate` / :func:`ekf_update`: without
+    ``open_flags`` (or none set) ``r`` itself and no inputs, else the open variances on the inputs
+    ``p`` (the readings' schedule, ``np_``) and ``new`` (1 from the second sample on)."""
+    if open_flags is None or all(of is None for of in open_flags):
+        return r, [], []
+    if R_open is None or np_ is None:
+        raise ParameterError("open_flags need R_open and np_ (the schedule's size)")
+    p, new = ca.SX.sym("p", int(np_)), ca.SX.sym("new")
+    r_open = np.diag(np.asarray(R_open, dtype=float))
+    return open_variances(r, r_open, open_flags, p, new), [p, new], ["p", "new"]
+
+
+def ekf_gate(h_index, R: np.ndarray, nz: int, name: str, R_open=None, open_flags=None, np_=None) -> ca.Function:
     """``(z, P, y, y2) -> (innov, scale)``: innovation ``y - z[h]`` and the gate's scale per reading.
 
     The scale is the innovation variance ``P_hh + R_hh`` or, when larger, ``y2``, the running
     mean square of the reading's accepted innovations; the chi-square gate of
-    :class:`~vibctl.estimation.ekf.MillEKF` compares ``innov**2`` with ``gate * scale``."""
+    :class:`~vibctl.estimation.ekf.MillEKF` compares ``innov**2`` with ``gate * scale``.  With
+    ``open_flags`` (as :func:`ekf_sample`'s) the function takes two more inputs, ``p`` (the schedule
+    of the readings' time, ``np_`` entries) and ``new``, and the readings they mark take their
+    variance from ``R_open`` where :func:`open_variances` says so."""
     h_index = [int(i) for i in h_index]
     r = np.diag(np.asarray(R, dtype=float))
+    r, extra, extra_names = _open_inputs(R_open, open_flags, r, np_)
     z = ca.SX.sym("z", nz)
     Pl, P = _sym_lower("P", nz)
     y = ca.SX.sym("y", len(h_index))
     y2 = ca.SX.sym("y2", len(h_index))
     s = ca.vertcat(*[P[i, i] + r[k] for k, i in enumerate(h_index)])
-    return ca.Function(name, [z, Pl, y, y2], [y - z[h_index], ca.fmax(s, y2)], ["z", "P", "y", "y2"],
-                       ["innov", "scale"])
+    return ca.Function(name, [z, Pl, y, y2, *extra], [y - z[h_index], ca.fmax(s, y2)],
+                       ["z", "P", "y", "y2", *extra_names], ["innov", "scale"])
 
 
-def ekf_update(h_index, R: np.ndarray, nz: int, name: str) -> ca.Function:
+def ekf_update(h_index, R: np.ndarray, nz: int, name: str, R_open=None, open_flags=None,
+               np_=None) -> ca.Function:
     """``(z, P, y, mask) -> (z_post, P_post, nis)``: update for readings ``y = z[h_index] + v``.
 
     ``R`` is the (diagonal) measurement covariance; ``mask[i]`` is 1 for a reading
     present, 0 for a missing one (its ``y[i]`` must be finite, e.g. 0).  ``P`` in and
     out as its lower triangle; ``P_post = P - W W'`` equals the Joseph form of
     :class:`~vibctl.estimation.reference.DriveEKF` for the optimal gain (this module's docstring).
+    ``R_open``, ``open_flags``, ``np_``: the two more inputs ``p``, ``new`` of :func:`ekf_gate`.
     """
     h_index = [int(i) for i in h_index]
     r = _diagonal_r(R)
+    r, extra, extra_names = _open_inputs(R_open, open_flags, r, np_)
     z = ca.SX.sym("z", nz)
     Pl, P = _sym_lower("P", nz)
     y = ca.SX.sym("y", len(h_index))
     mask = ca.SX.sym("mask", len(h_index))
     z_post, P_post, nis = _update(z, P, y, mask, h_index, r)
-    return ca.Function(name, [z, Pl, y, mask], [z_post, _lower(P_post), nis],
-                       ["z", "P", "y", "mask"], ["z_post", "P_post", "nis"], {"cse": True})
+    return ca.Function(name, [z, Pl, y, mask, *extra], [z_post, _lower(P_post), nis],
+                       ["z", "P", "y", "mask", *extra_names], ["z_post", "P_post", "nis"], {"cse": True})
 
 
 def load_feedforward_function(model, x_ref: np.ndarray, name: str, automation_on: bool | None = None) -> ca.Function:
@@ -392,7 +422,9 @@ class SampleLayout:
     holds the ``n`` most recent intervals in its last ``n`` slots, the newest last.
 
     The design data ``params`` are the process-noise variances ``q`` (diagonal of
-    ``Q``, nz), the measurement-noise variances ``r`` (diagonal of ``R``, ny), the
+    ``Q``, nz), the measurement-noise variances ``r`` (diagonal of ``R``, ny) and
+    ``r_open`` (ny: those of a reading whose stand carries strip with its front gap empty,
+    :func:`ekf_sample`'s ``open_flags``), the
     bounds ``bound`` and their centre ``zref`` (nz each; ``1e300`` for no bound), and
     the scalars ``gate`` (threshold of the squared normalized innovation), ``gate_reset``,
     ``stale_samples`` and ``gate_ms_rate``: inputs, not constants, so that one compiled
@@ -418,7 +450,7 @@ class SampleLayout:
         self.slices, self.size = self._slices([("z", nz), ("P", nz * (nz + 1) // 2), ("U", nu * q),
                                                ("Pq", np_ * q), ("Tq", q), ("y_last", ny), ("same", ny),
                                                ("streak", ny), ("y2", ny)])
-        self.param_slices, self.n_params = self._slices([("q", nz), ("r", ny), ("bound", nz), ("zref", nz),
+        self.param_slices, self.n_params = self._slices([("q", nz), ("r", ny), ("r_open", ny), ("bound", nz), ("zref", nz),
                                                          ("gate", 1), ("gate_reset", 1), ("stale_samples", 1),
                                                          ("gate_ms_rate", 1)])
         self.n_flags = 2 + self.delay
@@ -432,12 +464,14 @@ class SampleLayout:
         return out, k
 
     def params(self, Q, R, bound, zref, gate: float | None, gate_reset: int, stale_samples: int | None,
-               gate_ms_rate: float) -> np.ndarray:
-        """The ``params`` vector (``Q`` and ``R`` must be diagonal; ``inf`` bounds become ``1e300``)."""
+               gate_ms_rate: float, R_open=None) -> np.ndarray:
+        """The ``params`` vector (``Q``, ``R`` and ``R_open`` must be diagonal; ``inf`` bounds become ``1e300``;
+        ``R_open`` (default ``R``) is the readings' covariance while their stand has no front strip)."""
         v = np.zeros(self.n_params)
         ps = self.param_slices
         v[ps["q"]] = _diagonal(Q, "Q")
         v[ps["r"]] = _diagonal(R, "R")
+        v[ps["r_open"]] = _diagonal(R if R_open is None else R_open, "R_open")
         b = np.asarray(bound, dtype=float)
         v[ps["bound"]] = np.where(np.isfinite(b), b, 1e300)
         v[ps["zref"]] = zref
@@ -468,7 +502,7 @@ def _diagonal(M, what: str) -> np.ndarray:
 
 def ekf_sample(step_sx: ca.Function, h_index, layout: SampleLayout, gate: bool = True, stale: bool = True,
                automation: dict | None = None, name: str = "ekf_sample", bias_index=None,
-               covariance: str = "expressions") -> ca.Function:
+               covariance: str = "expressions", open_flags=None) -> ca.Function:
     """One sample of :class:`~vibctl.estimation.ekf.MillEKF` as one function.
 
     ``(s, y, u_new, p_new, t_new, applied, flags, params) -> (s_next, x_est, info)``
@@ -504,6 +538,11 @@ def ekf_sample(step_sx: ca.Function, h_index, layout: SampleLayout, gate: bool =
     name : the function's name.
     bias_index : per reading the index of its bias state, or -1 (default: none); a reading
         with one is the sum of its state and the bias (:func:`bias_step_function`).
+    open_flags : per reading ``None`` or the schedule indices ``(load, front_present)`` of its stand's
+        ``S.load`` flag and its front gap's ``G.present`` flag (default: none): such a reading takes
+        its variance from ``r_open`` instead of ``r`` while the schedule of the readings' time
+        (``p_new``, the previous update's) has the stand loaded and the gap empty
+        (:func:`vibctl.estimation.tuning.front_gap_flags`); on the first sample (no ``new``), ``r``.
     covariance : ``"expressions"`` (default): one SX function, ``F P F' + Q`` written out;
         ``"kernel"``: for code generation only, the same sample as an MX function of three parts,
         the prior's mean and ``F`` (SX), ``F P F' + Q`` as the compact C of
@@ -538,6 +577,9 @@ def ekf_sample(step_sx: ca.Function, h_index, layout: SampleLayout, gate: bool =
     y_last, same, streak, y2 = s[sl["y_last"]], s[sl["same"]], s[sl["streak"]], s[sl["y2"]]
     new, predict, active = flags[0], flags[1], flags[2:]
     qd, r, bound, zref = par[ps["q"]], par[ps["r"]], par[ps["bound"]], par[ps["zref"]]
+    if open_flags is not None and any(of is not None for of in open_flags):
+        # a stand loaded with its front gap empty (the schedule of the readings' time): r_open
+        r = open_variances(r, par[ps["r_open"]], open_flags, p_new, flags[0])
     g, g_reset, n_stale, rate = (par[ps[k]][0] for k in ("gate", "gate_reset", "stale_samples", "gate_ms_rate"))
 
     # 1. the new interval into the queue

@@ -84,6 +84,9 @@ __all__ = [
     "measurement_noise",
     "nominal_torques",
     "expected_load_rate",
+    "front_gap_flags",
+    "open_reading_noise",
+    "reading_noise_at",
     "owner_signal",
     "process_noise",
     "torque_bias_stands",
@@ -131,6 +134,11 @@ class EKFTuning:
         leaves the bias states out (:func:`torque_bias_stands`).
     p0_torque_bias : initial std of the bias / T_nom (1); 0.05 covers a 5 % gain error at
         nominal torque.
+    torque_reading_scale_no_front : the same multiple for the motor-torque reading of a stand that
+        carries strip while its front gap holds none (the head not yet at the next stand), in
+        (0, inf); ``None`` (default): ``torque_reading_scale`` in every configuration.  Without
+        the front tension reading the filter sees the stand's roll only through its back gap and
+        the drive (docs/output-feedback.md, "Before the head reaches the next stand").
     """
 
     load_rw: float | None = None
@@ -159,11 +167,12 @@ class EKFTuning:
     torque_reading_scale: float = 1.0
     torque_bias_rw: float = 0.0
     p0_torque_bias: float = 0.05
+    torque_reading_scale_no_front: float | None = None
 
     def __post_init__(self):
         for fld in fields(self):
             v = getattr(self, fld.name)
-            if v is None and fld.name in ("motor_torque_noise", "load_rw"):
+            if v is None and fld.name in ("motor_torque_noise", "load_rw", "torque_reading_scale_no_front"):
                 continue
             try:
                 ok = math.isfinite(float(v)) and float(v) >= 0
@@ -171,9 +180,66 @@ class EKFTuning:
                 ok = False
             if not ok:
                 raise ParameterError(f"EKFTuning.{fld.name}={v!r} must be a finite number >= 0")
-        if not self.torque_reading_scale > 0:
-            raise ParameterError(f"EKFTuning.torque_reading_scale={self.torque_reading_scale!r} out of range; "
-                                 "valid (0, inf)")
+        for nm in ("torque_reading_scale", "torque_reading_scale_no_front"):
+            v = getattr(self, nm)
+            if v is not None and not v > 0:
+                raise ParameterError(f"EKFTuning.{nm}={v!r} out of range; valid (0, inf)"
+                                     + (" or None" if nm.endswith("no_front") else ""))
+
+
+def front_gap_flags(model: MillModel, y_names, tuning: EKFTuning) -> tuple:
+    """Per reading, the schedule indices ``(S.load, G.present)`` of a motor-torque reading of stand ``S``
+    whose front gap ``G`` (the gap ``S`` feeds) exists, or ``None``: the readings whose variance
+    changes while ``S`` carries strip and ``G`` holds none (``tuning.torque_reading_scale_no_front``;
+    every entry ``None`` when that is ``None``).
+
+    Examples
+    --------
+    >>> from vibctl.plant.presets import load_preset
+    >>> from vibctl.plant.model import build_model
+    >>> m = build_model(load_preset("csp-f2-f4"))
+    >>> y = ("F3.omega_M", "F3.motor_torque", "F4.motor_torque")
+    >>> f = front_gap_flags(m, y, EKFTuning(torque_reading_scale_no_front=1.0))
+    >>> [None if v is None else tuple(m.schedule_names[i] for i in v) for v in f]
+    [None, ('F3.load', 'F3-F4.present'), None]
+    """
+    out = []
+    front = {g.upstream: g.name for g in model.mill.gaps}
+    for n in y_names:
+        owner, sig = owner_signal(n)
+        if tuning.torque_reading_scale_no_front is None or sig != "motor_torque" or owner not in front:
+            out.append(None)
+        else:
+            out.append((model.schedule_index(f"{owner}.load"), model.schedule_index(f"{front[owner]}.present")))
+    return tuple(out)
+
+
+def open_reading_noise(model: MillModel, y_names, tuning: EKFTuning, sensors: SensorModel | None = None,
+                       dt: float = 1e-3) -> np.ndarray:
+    """Diagonal measurement covariance of ``y_names`` while every stand's front gap is empty: ``R`` of
+    :func:`measurement_noise` with the motor-torque readings of :func:`front_gap_flags` taken at
+    ``tuning.torque_reading_scale_no_front`` times the sensor's noise (the others as in ``R``)."""
+    R = measurement_noise(model, y_names, sensors, dt, tuning.torque_reading_scale)
+    if tuning.torque_reading_scale_no_front is None:
+        return R
+    R1 = measurement_noise(model, y_names, sensors, dt, tuning.torque_reading_scale_no_front)
+    pick = np.array([f is not None for f in front_gap_flags(model, y_names, tuning)], dtype=bool)
+    return np.diag(np.where(pick, np.diag(R1), np.diag(R)))
+
+
+def reading_noise_at(model: MillModel, y_names, tuning: EKFTuning, p, sensors: SensorModel | None = None,
+                     dt: float = 1e-3) -> np.ndarray:
+    """The measurement covariance of ``y_names`` under the strip configuration of schedule ``p``: a
+    reading of :func:`front_gap_flags` takes :func:`open_reading_noise`'s variance where its stand is
+    loaded and its front gap empty, every other reading :func:`measurement_noise`'s."""
+    R = measurement_noise(model, y_names, sensors, dt, tuning.torque_reading_scale)
+    flags = front_gap_flags(model, y_names, tuning)
+    if all(f is None for f in flags):
+        return R
+    p = np.asarray(p, dtype=float).ravel()
+    Ro = np.diag(open_reading_noise(model, y_names, tuning, sensors, dt))
+    pick = np.array([f is not None and p[f[0]] > 0.5 and p[f[1]] < 0.5 for f in flags], dtype=bool)
+    return np.diag(np.where(pick, Ro, np.diag(R)))
 
 
 

@@ -184,7 +184,8 @@ def source_text(cname, controller, preset, version, numerics, tables, has_ekf, e
                               f"#define I_SL_ {e['i_sl']}", f"#define HAS_GATE_ {int(e['gate'] is not None)}",
                               f"#define GATE_ {_lit(e['gate'] or 0.0)}", f"#define GATE_RESET_ {e['gate_reset']}",
                               f"#define GATE_MS_RATE_ {_lit(GATE_MS_RATE)}",
-                              f"#define STALE_SAMPLES_ {int(e['stale_samples'] or 0)}"])
+                              f"#define STALE_SAMPLES_ {int(e['stale_samples'] or 0)}",
+                              f"#define HAS_OPEN_R_ {int(bool(e.get('open_r')))}"])
     else:
         tab.append(c_array("double", "ZERO_D_", np.zeros(sz.ns)))
     tab.append(_drive_limit_tables(drive_limit, sz.ns))

@@ -85,10 +85,13 @@ def ekf_part(model, controller: str, ctx, cname: str, dt: float, y_read: tuple):
     nz = model.nx + len(model.stands)
     h_index = [int(np.argmax(r)) for r in d.H]
     step_sx = augmented_step_function(model, dt, d.n_sub)
+    # a torque reading with its own variance while its stand has no front strip: the update and gate
+    # read the previous sample's schedule (the readings' time) as the filter does
+    open_flags = d.open_flags if any(f is not None for f in d.open_flags) else None
     # the covariance prior as compact C (vibctl.native.kernels): the same numbers, a fraction of the code
     functions = [ekf_predict(model, step_sx, d.Q, f"{cname}_ekf_predict", covariance="kernel"),
-                 ekf_update(h_index, d.R, nz, f"{cname}_ekf_update"),
-                 ekf_gate(h_index, d.R, nz, f"{cname}_ekf_gate"),
+                 ekf_update(h_index, d.R, nz, f"{cname}_ekf_update", d.R_open, open_flags, model.np_),
+                 ekf_gate(h_index, d.R, nz, f"{cname}_ekf_gate", d.R_open, open_flags, model.np_),
                  ekf_mean(step_sx, f"{cname}_ekf_mean")]
     y_names = y_read
     auto = getattr(ctx, "automation", None)
@@ -102,5 +105,5 @@ def ekf_part(model, controller: str, ctx, cname: str, dt: float, y_read: tuple):
                 "h_index": h_index, "iuT": d.iuT, "ixI": d.ixI, "i_sl": d.i_sl, "delay": d.delay,
                 "auto": auto is not None, "gate": d.gate,
                 "gate_reset": d.gate_reset, "ny": len(y_read),
-                "r_diag": np.diag(d.R).copy(), "stale_samples": d.stale_samples}
+                "r_diag": np.diag(d.R).copy(), "stale_samples": d.stale_samples, "open_r": open_flags is not None}
     return functions, ekf_data, y_names
