@@ -4,7 +4,7 @@ Without the F3-F4 tension reading the filter of ``lqr-drive+ekf`` sees F3's tors
 motor-torque reading and the F2-F3 gap only; with that reading trusted 100x less than its noise
 (the loop-transfer recovery of the threaded mill) it lost F3's shaft torque and the tooth lines
 rang F3's roll at 0.40 rad/s std against the state feedback's 0.155.  While a loaded stand's front
-gap is empty its reading is trusted at ``EKFTuning.torque_reading_scale_no_front`` (3) times its
+gap is empty its reading is trusted at ``EKFTuning.torque_reading_scale_no_front`` (4) times its
 noise (docs/output-feedback.md, "Before the head reaches the next stand").
 """
 import numpy as np
@@ -56,9 +56,10 @@ def test_f3_rings_no_more_than_under_state_feedback_before_f4_bites(mill_model, 
     k = t > 0.05  # the start's first samples left out
     w_std = float(np.std(r["F3.omega_L"][k]))
     err = r["F3.shaft_torque_est"][k] - r["F3.shaft_torque"][k]
-    # measured 0.134 (ideal) / 0.141 (field) rad/s and 1.2e4 / 1.4e4 N m of shaft-torque error, with
-    # the reading trusted 100x less 0.40 rad/s and 3.6e4 / 3.8e4 N m: 0.2 rad/s lies between with
-    # room for the seed (seeds 0-2 within 0.005 rad/s), 2.2e4 N m likewise
+    # measured (seeds 0-2) 0.161-0.165 (ideal) / 0.165-0.169 (field) rad/s and 1.21e4-1.25e4 /
+    # 1.40e4-1.45e4 N m of shaft-torque error; with the reading at 100x its noise 0.400-0.404 /
+    # 0.395-0.400 rad/s and 3.26e4-3.45e4 N m: the bounds lie between, 0.2 rad/s 20 % above the
+    # state feedback's 0.155 (ideal)
     assert w_std <= 0.2
     assert float(np.std(err)) <= 2.2e4
 
@@ -103,10 +104,10 @@ def test_one_call_sample_and_reference_path_switch_the_reading_alike(mill_model)
         xb, db = ref.update(y, u, p, t, torque_automation=applied)
         old.update(y, u, p, t, torque_automation=applied)
         worst = max(worst, float(np.max(np.abs(np.r_[xa, da] - np.r_[xb, db]) / scale)))
-    # rounding only: measured 4.5e-11 of the state scale over the 300 samples; the reference path
-    # with the reading at 100x its noise would differ by 9.5 state scales, so 1e-7 tells them apart
+    # rounding only: measured 1.3e-10 of the state scale over the 300 samples; the filter with the
+    # reading at 100x its noise differs by 8.7 state scales, so 1e-7 tells them apart
     assert worst <= 1e-7
     it = mill_model.index("F3.twist")
-    # the filter's own F3 twist std after 0.3 s: measured 1.13e-3 rad trusted (3x) against 4.78e-3 rad
-    # (100x), the reference path's equal; half is far from both
+    # the filter's own F3 twist std after 0.3 s: measured 1.33e-3 rad trusted (4x) against 4.78e-3 rad
+    # (100x), the reference path's equal; half of the latter is far from both
     assert np.sqrt(nat.P[it, it]) < 0.5 * np.sqrt(old.P[it, it])

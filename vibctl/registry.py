@@ -50,11 +50,11 @@ LQR_COMBINED_EKF_OPTIONS = {**LQR_EKF_OPTIONS, "weights": {"tension": 3.0, "loop
 # the torque inputs), a motor-torque reading trusted 100x less than its white noise (a reading-gain
 # error of a few per cent is read as no load) and tension process noise for the strip modulus
 # (E_s x0.5-1.5 of the box: the tension follows its reading, not the nominal strip's model); while a
-# stand has no front strip (the head before F4) its torque reading trusted 3x its noise: without the
+# stand has no front strip (the head before F4) its torque reading trusted 4x its noise: without the
 # front tension the reading is what sees the stand's torsion (docs/output-feedback.md, "Before the
 # head reaches the next stand")
 LQG_EKF_TUNING = {"load_rw_gain": LQG_LOAD_RW_GAIN, "actuator": 0.065, "torque_reading_scale": 100.0,
-                  "tension": 4e-3, "torque_reading_scale_no_front": 3.0}
+                  "tension": 4e-3, "torque_reading_scale_no_front": 4.0}
 # the estimator of nmpc-drive+ekf (docs/controllers.md, "nmpc-drive+ekf"): input-side process noise and the
 # motor-torque reading trusted 100x less, the loop-transfer recovery at F3's torque input of LQG_EKF_TUNING
 # (disk margin 0.15 -> 0.87; it holds the unmodelled drive-train dynamics of docs/model.md), with a cheaper

@@ -13,7 +13,10 @@ values refer to.
 motor speed ``omega_noise**2 + q**2 / 12`` with the encoder quantum
 ``q = 2 pi / (encoder_counts dt)`` (uniform rounding error; 2.64e-3 rad/s std
 with the defaults); motor torque ``torque_noise**2`` (1e4 N m); tension
-``(tension_noise sigma_ref)**2``; looper angle ``angle_noise**2``.
+``(tension_noise sigma_ref)**2``; looper angle ``angle_noise**2``.  The filter takes the
+motor-torque readings at ``torque_reading_scale`` times their noise, and a loaded stand's reading
+while its front gap is empty at ``torque_reading_scale_no_front`` times (when set:
+:func:`front_gap_flags`, :func:`reading_noise_at`).
 
 **Process noise Q** (diagonal; standard deviations per 1 ms sample, scaled by
 ``dt / 1 ms`` in variance for other sample times; ``T_nom = P R mu(w_r)`` is the
