@@ -459,9 +459,32 @@ class LQRController:
     @staticmethod
     def dead_inputs(model, d: LQRDesign) -> np.ndarray:
         """Positions in ``d.inputs`` of the inputs held at zero in ``d``'s configuration: the looper
-        torques of gaps without strip there (a strip lost or broken)."""
-        return np.array([j for j, nm in enumerate(d.inputs) if nm.endswith(".looper_torque")
-                         and d.trim.p[model.schedule_index(nm.rsplit(".", 1)[0] + ".present")] < 0.5], dtype=int)
+        torques of gaps without strip there (a strip lost or broken) and the motor-torque trims of
+        the stands the tail has left (:meth:`emptied_stands`)."""
+        p = d.trim.p
+        emptied = set(LQRController.emptied_stands(model, d))
+        return np.array([j for j, nm in enumerate(d.inputs) if (
+            nm.endswith(".looper_torque") and p[model.schedule_index(nm.rsplit(".", 1)[0] + ".present")] < 0.5)
+            or (nm.endswith(".torque_trim") and nm.rsplit(".", 1)[0] in emptied)], dtype=int)
+
+    @staticmethod
+    def emptied_stands(model, d: LQRDesign) -> list:
+        """The stands the tail has left in ``d``'s configuration: empty (``load`` flag 0), with a
+        loaded stand downstream.
+
+        From the sample the detection sees such a stand's load fall, the design is the one of that
+        stand empty, trimmed with its spindle untwisted; the stand still unwinds from its loaded
+        twist and its span loses its tension with the tail, which no torque of that stand holds.
+        Driven by the design, its trim acted against both (its speed-loop integrator's and the
+        span's tension deviations: -1.25 MN m on ``csp-f2-f4``'s F2 through the tail-out, the motor
+        down to 45 % of its speed) and the free roll, swinging about that motor speed with its
+        spindle's amplitude, turned backwards; its trim is held at zero, as the basic automation
+        alone rolls an empty stand.  A stand ahead of the head (empty, nothing loaded downstream)
+        is not one: it sits at its empty trim, where the design's trim on it is nil.
+        """
+        p = d.trim.p
+        loaded = [p[model.schedule_index(f"{s}.load")] > 0.5 for s in model.stands]
+        return [s for i, s in enumerate(model.stands) if not loaded[i] and any(loaded[i + 1:])]
 
     @classmethod
     def held_inputs(cls, model, d: LQRDesign) -> np.ndarray:
