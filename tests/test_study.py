@@ -328,8 +328,10 @@ def test_sweep_survives_a_worker_killed_mid_sweep(tmp_path):
             while True:  # two cases stored, and the victim busy with a case
                 assert th.is_alive(), outcome
                 assert time.time() < deadline, "the sweep did not get going"
+                # a task's key names its batch's first case, vibctl-cases-<case>-<ns> (one case a
+                # task in a study this small, runner.batch_size)
                 in_flight = [k for k in watch.processing(workers=[w_addr]).get(w_addr, ())
-                             if str(k).startswith("vibctl-case-")]
+                             if str(k).startswith("vibctl-cases-")]
                 if len(list((out / "cases").glob("*.json"))) >= 2 and in_flight:
                     break
                 time.sleep(0.02)
@@ -347,7 +349,7 @@ def test_sweep_survives_a_worker_killed_mid_sweep(tmp_path):
         assert "error" not in set(df["status"]) and res.summary["failed"] == 0  # no case lost as an error row
         assert {p.stem for p in (out / "cases").glob("*.json")} == expected
         # the case the victim was running when killed was run again, on the survivor
-        lost = [k for k in expected if any(str(f).startswith(f"vibctl-case-{k}-") for f in in_flight)]
+        lost = [k for k in expected if any(str(f).startswith(f"vibctl-cases-{k}-") for f in in_flight)]
         assert lost and all(k not in stored_before for k in lost)
         pid = dict(zip(df["case"], df["worker_pid"]))
         assert all(pid[k] == workers[1].pid for k in lost)
