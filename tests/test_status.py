@@ -144,6 +144,11 @@ def test_a_growing_shaft_oscillation_is_named_and_a_ring_down_is_not(f2f4):
 
 
 @pytest.mark.slow
+@pytest.mark.xfail(strict=True, reason=(
+    "the NMPC design has changed since this case was measured: with the earlier estimator it no longer "
+    "drives this plant's 60 Hz mode unstable (the run ends ok; also at 45-70 Hz and with the reading "
+    "trusted 0.3x): the end-to-end case needs a loop that does; the classifier itself is tested on "
+    "constructed signals above"))
 def test_a_destabilised_second_shaft_mode_ends_oscillation_growing(f2f4):
     """The earlier nmpc-drive+ekf estimator (the motor torque trusted as a clean reading, no input-side
     noise) on a plant whose F3 has a second shaft mode at 60 Hz: its loop holds that mode at zeta -0.007
