@@ -21,27 +21,9 @@ from vibctl.plant.presets import load_preset
 from vibctl.registry import make_controller
 from vibctl.loop.scenarios import get_scenario
 from vibctl.loop.simulate import simulate
+from recorders import Recorder
 
 needs_cc = pytest.mark.skipif(not have_compiler(), reason="no C compiler: the native sample cannot be built")
-
-
-class _Recorder:
-    """Wraps an estimator; records what the simulator hands it (with the automation's torque that acted)."""
-
-    def __init__(self, inner):
-        self.inner, self.name, self.calls = inner, inner.name, []
-
-    def reset(self, ctx, y_names):
-        self.ctx, self.y_names = ctx, tuple(y_names)
-        return self.inner.reset(ctx, y_names)
-
-    def update(self, y, u, p, t, torque_automation=None):
-        self.calls.append((np.array(y), np.array(u), np.array(p), float(t),
-                           None if torque_automation is None else np.array(torque_automation, dtype=float)))
-        return self.inner.update(y, u, p, t, torque_automation=torque_automation)
-
-    def stats(self):
-        return self.inner.stats()
 
 
 FAULTS = ["spike:F3.omega_M@4.3=1000", "dropout:F3.motor_torque@4.4+0.05", "stuck:F2.omega_M@4.9+0.1"]
@@ -50,7 +32,7 @@ FAULTS = ["spike:F3.omega_M@4.3=1000", "dropout:F3.motor_torque@4.4+0.05", "stuc
 @pytest.fixture(scope="module")
 def field_record(mill_model):
     c, e = make_controller("lqr-drive+ekf")
-    rec = _Recorder(e)
+    rec = Recorder(e)
     simulate(mill_model, get_scenario("tail-out"), c, estimator=rec, seed=0, conditions="field", faults=FAULTS,
              duration=1.6)
     return rec

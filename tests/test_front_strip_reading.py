@@ -17,6 +17,7 @@ from vibctl.loop.sensors import measurement_names
 from vibctl.loop.simulate import simulate
 from vibctl.native.build import have_compiler
 from vibctl.registry import make_controller
+from recorders import Recorder
 
 needs_cc = pytest.mark.skipif(not have_compiler(), reason="no C compiler: the native sample cannot be built")
 
@@ -64,32 +65,13 @@ def test_f3_rings_no_more_than_under_state_feedback_before_f4_bites(mill_model, 
     assert float(np.std(err)) <= 2.2e4
 
 
-class _Recorder:
-    """Wraps an estimator; records what the simulator hands it."""
-
-    def __init__(self, inner):
-        self.inner, self.name, self.calls = inner, inner.name, []
-
-    def reset(self, ctx, y_names):
-        self.ctx, self.y_names = ctx, tuple(y_names)
-        return self.inner.reset(ctx, y_names)
-
-    def update(self, y, u, p, t, torque_automation=None):
-        self.calls.append((np.array(y), np.array(u), np.array(p), float(t),
-                           None if torque_automation is None else np.array(torque_automation, dtype=float)))
-        return self.inner.update(y, u, p, t, torque_automation=torque_automation)
-
-    def stats(self):
-        return self.inner.stats()
-
-
 @needs_cc
 def test_one_call_sample_and_reference_path_switch_the_reading_alike(mill_model):
     """The compiled sample picks the variance from the schedule it is handed as the reference path does:
     both agree to rounding on F4-empty readings, and the trusted reading shrinks F3's shaft-torque
     variance well below that of the filter reading it at 100x its noise."""
     c, e = make_controller("lqr-drive+ekf")
-    rec = _Recorder(e)
+    rec = Recorder(e)
     simulate(mill_model, get_scenario("bite"), c, estimator=rec, seed=0, conditions="field", duration=0.3)
     nat, ref = make_controller("lqr-drive+ekf")[1], make_controller("lqr-drive+ekf")[1]
     old = make_controller("lqr-drive+ekf:ekf.torque_reading_scale_no_front=100")[1]
