@@ -632,15 +632,24 @@ def test_field_bite_feedforward_export_matches_python(mill_model, tmp_path, spec
 def test_nmpc_bite_feedforward_export_matches_python(mill_model, tmp_path):
     """``nmpc-drive+ekf:bite.on=1`` on csp-f2-f4 ``bite`` (field, seed 0): the C's pulse on F4 is the
     Python's (a pulse missing or a sample off would differ by its 2.62 MN m), the same samples fall back,
-    and the commands agree within the check's bound (measured 1.24e4 N m against a rounding floor of
-    3.19e4 N m: after the bite the design itself moves that much when only its rounding changes)."""
+    and the commands agree within the design's own rounding floor.
+
+    Measured: the C within 1.4e-6 N m of the Python design up to 1.646 s (the new configuration's
+    terminal weight from 1.645 s); from 1.649 s F3's torque trim rides its -1 MN m bound and whether the
+    fast path's guess holds that bound on a sample is decided by rounding: 2.40e5 N m at 1.653 s, the C
+    on the bound with the design evaluated by CasADi's virtual machine (``rounding_floor_Nm`` the same
+    2.40e5 N m), the compiled design off it.  The Python design against itself with F2's speed reading
+    scaled by 1 + 1e-12 moves 3.0e5 N m (1.657 s)."""
     meta = export_controller(mill_model, "nmpc-drive+ekf:bite.on=1", tmp_path, scenario="bite", conditions="field")
     assert meta["bite"]["stands"] == ["F4"]
     doc = check_export(tmp_path, mill_model, scenario="bite", seed=0, conditions="field", tuned_timing=False,
                        timing_passes=1)
     assert doc["within_tolerance"] and doc["decisions_differ_samples"] == 0
+    assert doc["rounding_floor_measured"]  # the bound is the floor's, measured on this run
     assert doc["c_counters"]["fallbacks"] == doc["python_fallbacks"]
-    assert doc["max_abs_diff_u"] < 0.05 * meta["bite"]["amp_Nm"][0]
+    # a quarter of the pulse (6.5e5 N m): above twice the floors measured (2.40e5 virtual machine, 3.0e5
+    # a 1e-12 perturbation of one reading), below the 2.62e6 N m of a pulse missing or a sample off
+    assert doc["max_abs_diff_u"] < 0.25 * meta["bite"]["amp_Nm"][0]
 
 
 def test_export_without_a_waiting_stand_has_no_bite_code(mill_model, field_lqr_drive_export):
