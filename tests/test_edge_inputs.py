@@ -333,11 +333,17 @@ def test_ctrl_c_while_functions_compile(tmp_path, delay):
 
     env = {**os.environ, "VIBCTL_CACHE": str(tmp_path / "cache")}  # fresh: the run starts by compiling
     out = tmp_path / "run"
-    p = subprocess.Popen([sys.executable, "-m", "vibctl", "simulate", "--preset", "csp-f2-f4", "--scenario",
+    # the delay counts from the interpreter being up (a line on stderr, then `python -m vibctl`'s own
+    # start): a Ctrl-C inside Python's start-up (its site module) is the interpreter's to report, not
+    # vibctl's, and on a loaded machine 0.05 s from the process's start can land there
+    start = ("import runpy, sys; sys.stderr.write('up\\n'); sys.stderr.flush(); "
+             "sys.argv[0] = 'vibctl'; runpy.run_module('vibctl', run_name='__main__', alter_sys=True)")
+    p = subprocess.Popen([sys.executable, "-c", start, "simulate", "--preset", "csp-f2-f4", "--scenario",
                           "tail-out", "--controller", "lqr-drive+ekf", "--conditions", "field", "--no-plots",
                           "--out", str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT,
                          env=env, start_new_session=True)
     try:
+        assert p.stderr.readline() == "up\n"
         time.sleep(delay)
         os.killpg(p.pid, signal.SIGINT)  # as a terminal's Ctrl-C: to the compilers too
         _, err = p.communicate(timeout=60)

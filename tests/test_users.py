@@ -201,7 +201,9 @@ def test_every_controller_setting_is_documented_in_its_class_docstring():
 
         # "**kw : other parameters as :class:`NMPCDrive`": the forwarded keys are documented there
         for ref in re.findall(r"\*\*kw : other parameters as :class:`(\w+)`", doc):
-            doc += getattr(sys.modules[cls.__module__], ref).__doc__
+            # the class named in the design's module or in its package (vibctl.controllers.nmpc)
+            mod, pkg = sys.modules[cls.__module__], sys.modules[cls.__module__.rsplit(".", 1)[0]]
+            doc += getattr(mod, ref, None).__doc__ if hasattr(mod, ref) else getattr(pkg, ref).__doc__
         for key in controller_settings(name):
             top = key.split(".")[0]
             assert top in doc, f"{cls.__name__} docstring does not document {top!r}"
