@@ -146,7 +146,7 @@ def check_fit_request(model_or_mill, records, fit, channels=None, map=None) -> d
     stand), a record too short (fewer than :data:`MIN_PERIODS` periods of the slowest torsional
     mode of a stand whose parameter is fitted, or 200 samples), a sample time the torsional band
     does not fit under, a record whose motor speeds start more than :data:`SPEED_TOLERANCE` off the
-    preset's set point (the fit starts from the preset's steady state), a record with more than one
+    preset's steady state at the record's first schedule (the fit starts from it), a record with more than one
     strip event (bite, tail-out) or one within :data:`EVENT_MARGIN_S` of its start, and a stand
     parameter fitted from a record with no excitation in that stand's torsional band: the band RMS (0.7-1.4 times the preset's
     torsional frequency) of the stand's strain gauge (else its motor torque) must exceed
@@ -177,23 +177,10 @@ def check_fit_request(model_or_mill, records, fit, channels=None, map=None) -> d
     f_t = _torsional_frequencies(model, fit_stands) if fit_stands else {}
     from vibctl.plant.trim import trim  # deferred: as above
 
-    p_open = model.nominal_schedule.copy()
-    p_open[model.schedule_index("speed_loop")] = 0.0
-    x_trim = trim(model, p_open).x
+    trims: dict = {}  # the preset's steady state per starting schedule (speed loops open)
     chans_of = []
     for r in recs:
         src = r.source or "record"
-        for s in mill.stand_names:  # the record was taken at the preset's operating point
-            c = f"{s}.omega_M"
-            if c in r.signals:
-                w = r[c][:max(2, int(round(START_S / r.dt)))]
-                w = float(np.mean(w[np.isfinite(w)])) if np.isfinite(w).any() else float("nan")
-                w0 = float(x_trim[model.index(c)])
-                if np.isfinite(w) and abs(w / w0 - 1) > SPEED_TOLERANCE:
-                    raise RecordError(f"{src}: {c} starts at {w:.4g} rad/s, the preset's set point is {w0:.4g} rad/s "
-                                      f"({100 * (w / w0 - 1):+.1f} %, more than {100 * SPEED_TOLERANCE:g} %): the fit "
-                                      "starts from the preset's steady state; set the preset's speed (--set "
-                                      f"{mill.pivot}.omega_r=...) or its pass to the record's")
         chans = list(channels) if channels else default_channels(mill, r)
         for c in chans:
             if c not in r.signals:
@@ -228,6 +215,25 @@ def check_fit_request(model_or_mill, records, fit, channels=None, map=None) -> d
             raise RecordError(f"{src}: the {ev[0]['event'].replace('_', '-')} of {ev[0]['stand']} at "
                               f"{ev[0]['t']:.3f} s is within {EVENT_MARGIN_S:g} s of the record's start; the fit "
                               "starts from steady rolling: keep the record's steady part before the event")
+        # the steady state the fit starts from: the preset's trim at the record's first schedule (the
+        # strip's presence of its event's scenario: before a tail-out at the mill's first stand its entry
+        # tension is gone)
+        p0 = _scenario_of(model, r, ev, 1.0)(tuple(e["t"] for e in ev))[:, 0].copy()
+        key = p0.tobytes()
+        if key not in trims:
+            trims[key] = trim(model, p0).x
+        x_trim = trims[key]
+        for s in mill.stand_names:  # the record was taken at the preset's operating point
+            c = f"{s}.omega_M"
+            if c in r.signals:
+                w = r[c][:max(2, int(round(START_S / r.dt)))]
+                w = float(np.mean(w[np.isfinite(w)])) if np.isfinite(w).any() else float("nan")
+                w0 = float(x_trim[model.index(c)])
+                if np.isfinite(w) and abs(w / w0 - 1) > SPEED_TOLERANCE:
+                    raise RecordError(f"{src}: {c} starts at {w:.4g} rad/s, the preset's steady state has {w0:.4g} "
+                                      f"rad/s ({100 * (w / w0 - 1):+.1f} %, more than {100 * SPEED_TOLERANCE:g} %): the "
+                                      "fit starts from the preset's steady state; set the preset's speed (--set "
+                                      f"{mill.pivot}.omega_r=...) or its pass to the record's")
         for s in fit_stands:
             ch = f"{s}.shaft_torque" if f"{s}.shaft_torque" in r.signals else f"{s}.motor_torque"
             if ch not in r.signals:
