@@ -103,7 +103,7 @@ from vibctl.estimation.reference import DriveEKF, as_column
 from vibctl.estimation.sample import EKFSampleProgram, NativeSample, Predictor, as_flat, unpack_index
 from vibctl.estimation.tuning import (EKFTuning, augmented_step, expected_load_rate, front_gap_flags,
                                       initial_covariance, measurement_noise, nominal_torques, open_reading_noise,
-                                      owner_signal, process_noise, torque_bias_stands)
+                                      open_readings, owner_signal, process_noise, torque_bias_stands)
 from vibctl.loop.automation import load_feedforward
 from vibctl.loop.contracts import Context
 from vibctl.loop.sensors import SensorModel
@@ -800,7 +800,7 @@ class MillEKF:
         open variance where its stand is loaded and its front gap empty, as the one-call sample does."""
         if p_prev is None or all(f is None for f in self._open_flags):
             return self._R_base
-        pick = tuple(f is not None and p_prev[f[0]] > 0.5 and p_prev[f[1]] < 0.5 for f in self._open_flags)
+        pick = open_readings(self._open_flags, p_prev)
         R = self._R_by_cfg.get(pick)
         if R is None:
             R = self._R_by_cfg[pick] = np.diag(np.where(pick, np.diag(self._R_open), np.diag(self._R_base)))

@@ -89,6 +89,7 @@ __all__ = [
     "expected_load_rate",
     "front_gap_flags",
     "open_reading_noise",
+    "open_readings",
     "reading_noise_at",
     "owner_signal",
     "process_noise",
@@ -239,10 +240,15 @@ def reading_noise_at(model: MillModel, y_names, tuning: EKFTuning, p, sensors: S
     flags = front_gap_flags(model, y_names, tuning)
     if all(f is None for f in flags):
         return R
-    p = np.asarray(p, dtype=float).ravel()
     Ro = np.diag(open_reading_noise(model, y_names, tuning, sensors, dt))
-    pick = np.array([f is not None and p[f[0]] > 0.5 and p[f[1]] < 0.5 for f in flags], dtype=bool)
+    pick = np.array(open_readings(flags, np.asarray(p, dtype=float).ravel()), dtype=bool)
     return np.diag(np.where(pick, Ro, np.diag(R)))
+
+
+def open_readings(flags, p) -> tuple:
+    """Per reading of ``flags`` (:func:`front_gap_flags`), whether schedule ``p`` has its stand loaded and
+    its front gap empty: the readings that take :func:`open_reading_noise`'s variance under ``p``."""
+    return tuple(f is not None and p[f[0]] > 0.5 and p[f[1]] < 0.5 for f in flags)
 
 
 
